@@ -1,0 +1,82 @@
+//! Command-line interface: clap definitions (each flag defined once), one file per subcommand.
+//!
+//! Exit codes: 0 success; 1 a check failed (golden regression, compare tolerance); 2 an error (bad
+//! input, bad flag, I/O); clap's own usage errors also exit 2.
+
+pub mod progress;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+pub use progress::{Progress, ProgressMode};
+
+#[derive(Parser, Debug)]
+#[command(name = "fireflakes", version, about = "Fire flakes (embers) for OpenVDB fire sequences", long_about = None)]
+pub struct Cli {
+    /// Worker threads (default: all cores). Results do not depend on it.
+    #[arg(long, global = true)]
+    pub threads: Option<usize>,
+    /// Progress display for long work.
+    #[arg(long, global = true, value_enum, default_value_t = ProgressMode::Auto)]
+    pub progress: ProgressMode,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Print the build, the CPU features the kernels dispatch on, and the thread count.
+    Info(InfoArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct InfoArgs {
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Everything the process needs from the command line; returns the exit code.
+pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    if let Some(n) = cli.threads {
+        if n == 0 {
+            anyhow::bail!("--threads: must be at least 1");
+        }
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .map_err(|e| anyhow::anyhow!("--threads: {e}"))?;
+    }
+    match cli.command {
+        Command::Info(a) => info(&a),
+    }
+}
+
+fn info(a: &InfoArgs) -> anyhow::Result<ExitCode> {
+    #[cfg(target_arch = "x86_64")]
+    let feats = [
+        ("sse4.2", std::arch::is_x86_feature_detected!("sse4.2")),
+        ("avx2", std::arch::is_x86_feature_detected!("avx2")),
+        ("fma", std::arch::is_x86_feature_detected!("fma")),
+        ("avx512f", std::arch::is_x86_feature_detected!("avx512f")),
+    ];
+    #[cfg(not(target_arch = "x86_64"))]
+    let feats: [(&str, bool); 0] = [];
+    let threads = rayon::current_num_threads();
+    if a.json {
+        let f: serde_json::Map<String, serde_json::Value> = feats
+            .iter()
+            .map(|(k, v)| (k.to_string(), (*v).into()))
+            .collect();
+        println!(
+            "{}",
+            serde_json::json!({"version": env!("CARGO_PKG_VERSION"), "threads": threads, "cpu": f})
+        );
+    } else {
+        println!("fireflakes {}", env!("CARGO_PKG_VERSION"));
+        println!("threads: {threads}");
+        let on: Vec<&str> = feats.iter().filter(|f| f.1).map(|f| f.0).collect();
+        println!("cpu features: {}", on.join(" "));
+    }
+    Ok(ExitCode::SUCCESS)
+}

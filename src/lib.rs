@@ -1,0 +1,13 @@
+//! fireflakes: a file-in/file-out fire-flake (ember) pass for OpenVDB fire sequences.
+//!
+//! Data flow (ARCHITECTURE.md has the picture):
+//! VDB sequence → [`field::FireFrame`] → birth (neural | physics) → advection (neural | physics)
+//! → cache writer.
+
+pub mod atomic;
+pub mod error;
+pub mod field;
+pub mod flakes;
+pub mod rng;
+
+pub use error::{Error, Result};
