@@ -11,3 +11,4 @@ pub mod flakes;
 pub mod rng;
 
 pub use error::{Error, Result};
+pub mod nn;

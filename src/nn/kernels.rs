@@ -1,0 +1,853 @@
+//! Batched MLP forward passes over feature-major (structure-of-arrays) data.
+//!
+//! Layout: `x[f * n + s]` is feature `f` of sample `s` (and likewise for outputs). A batch is processed
+//! in tiles of [`Scratch::tile`] samples so the hidden activations of a tile (≤ 30 × tile floats per
+//! buffer) stay in L1/L2. Each layer is a register-blocked kernel: for a block of `OB` output neurons ×
+//! `SB` vectors of samples it keeps `OB·SB` accumulators in registers, broadcasts one weight at a time
+//! and streams the input rows; bias initialises the accumulators and ReLU is applied before the store.
+//!
+//! Dispatch ([`Isa`]): AVX-512F (16 lanes, 4 outputs × 4 vectors), AVX2+FMA (8 lanes, 4 × 2), and a
+//! portable scalar path written as `a * b + c` (never `f32::mul_add`, which is a libm call without the
+//! `fma` target feature). Tails use masked loads/stores, so within one ISA every sample goes through
+//! exactly the same arithmetic (`acc = b; acc = fma(w_i, x_i, acc)` for i = 0, 1, …) wherever it sits in
+//! a tile: the result of a sample never depends on N, on the tiling or on the thread count. The scalar
+//! path rounds twice per step (mul then add), so it differs from the FMA paths in the last bits.
+
+use super::mlp::Mlp;
+use std::cell::RefCell;
+use std::sync::OnceLock;
+
+/// Default samples per tile (measured: see BENCHMARKS.md "Neural kernels").
+pub const DEFAULT_TILE: usize = 256;
+
+/// An instruction-set path of the kernels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Isa {
+    /// Portable scalar code (the compiler may still vectorise it with the baseline SSE2).
+    Scalar,
+    /// AVX2 + FMA, 8 lanes.
+    Avx2Fma,
+    /// AVX-512F, 16 lanes.
+    Avx512,
+}
+
+impl Isa {
+    /// The best path this CPU supports (detected once).
+    pub fn detect() -> Isa {
+        static BEST: OnceLock<Isa> = OnceLock::new();
+        *BEST.get_or_init(|| {
+            if Isa::Avx512.is_available() {
+                Isa::Avx512
+            } else if Isa::Avx2Fma.is_available() {
+                Isa::Avx2Fma
+            } else {
+                Isa::Scalar
+            }
+        })
+    }
+
+    /// Whether this CPU can run the path.
+    pub fn is_available(self) -> bool {
+        match self {
+            Isa::Scalar => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Fma => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// Every path this CPU supports, scalar first.
+    pub fn available() -> Vec<Isa> {
+        [Isa::Scalar, Isa::Avx2Fma, Isa::Avx512]
+            .into_iter()
+            .filter(|i| i.is_available())
+            .collect()
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Scalar => "scalar",
+            Isa::Avx2Fma => "avx2+fma",
+            Isa::Avx512 => "avx512f",
+        }
+    }
+
+    /// f32 lanes per vector.
+    pub fn lanes(self) -> usize {
+        match self {
+            Isa::Scalar => 1,
+            Isa::Avx2Fma => 8,
+            Isa::Avx512 => 16,
+        }
+    }
+}
+
+/// Activation buffers for one tile, kept by the caller and reused (no allocation per call).
+///
+/// `x` receives a prepared input tile (e.g. normalised features), `o` a tile of outputs; `a` and `b`
+/// hold hidden activations in ping-pong. All are `width × tile`, row `f` at `f * tile`.
+#[derive(Clone, Debug)]
+pub struct Scratch {
+    tile: usize,
+    width: usize,
+    pub(crate) x: Vec<f32>,
+    pub(crate) o: Vec<f32>,
+    a: Vec<f32>,
+    b: Vec<f32>,
+}
+
+impl Scratch {
+    /// Buffers for networks no wider than `max_width`, `tile` samples per tile (rounded up to 16).
+    pub fn new(max_width: usize, tile: usize) -> Self {
+        let tile = tile.max(16).div_ceil(16) * 16;
+        let len = max_width * tile;
+        Scratch {
+            tile,
+            width: max_width,
+            x: vec![0.0; len],
+            o: vec![0.0; len],
+            a: vec![0.0; len],
+            b: vec![0.0; len],
+        }
+    }
+
+    /// Buffers sized for `mlp` with the default tile.
+    pub fn for_mlp(mlp: &Mlp) -> Self {
+        Self::new(mlp.max_width(), DEFAULT_TILE)
+    }
+
+    /// Samples per tile.
+    pub fn tile(&self) -> usize {
+        self.tile
+    }
+
+    /// Grows the buffers if a network wider than they were made for comes along (allocates only then).
+    pub fn ensure(&mut self, max_width: usize) {
+        if max_width > self.width {
+            *self = Scratch::new(max_width, self.tile);
+        }
+    }
+
+    /// Runs `mlp` on the `c ≤ tile` samples prepared in `self.x` (row stride `tile`), writing the
+    /// outputs into `self.o` (row stride `tile`).
+    pub(crate) fn run_prepared(&mut self, isa: Isa, mlp: &Mlp, c: usize) {
+        debug_assert!(c <= self.tile && mlp.max_width() <= self.width);
+        let t = self.tile;
+        // SAFETY: every buffer is width × tile ≥ rows × tile, c ≤ tile, and the buffers are distinct.
+        unsafe {
+            run_layers(
+                isa,
+                mlp,
+                self.x.as_ptr(),
+                t,
+                self.o.as_mut_ptr(),
+                t,
+                c,
+                self.a.as_mut_ptr(),
+                self.b.as_mut_ptr(),
+                t,
+            )
+        }
+    }
+}
+
+/// Checks the slice lengths of a batched call.
+fn check_io(mlp: &Mlp, x: &[f32], n: usize, out: &[f32]) {
+    assert!(
+        x.len() >= mlp.in_dim() * n,
+        "input has {} values, need {}×{}",
+        x.len(),
+        mlp.in_dim(),
+        n
+    );
+    assert!(
+        out.len() >= mlp.out_dim() * n,
+        "output has {} values, need {}×{}",
+        out.len(),
+        mlp.out_dim(),
+        n
+    );
+}
+
+/// Forward `n` feature-major samples with the best available path: `out[o * n + s]`.
+pub fn forward(mlp: &Mlp, x: &[f32], n: usize, out: &mut [f32], scratch: &mut Scratch) {
+    forward_isa(Isa::detect(), mlp, x, n, out, scratch)
+}
+
+/// [`forward`] with an explicit path (tests and benches). Panics if the path is not available or the
+/// slices are too short for `n` samples.
+pub fn forward_isa(
+    isa: Isa,
+    mlp: &Mlp,
+    x: &[f32],
+    n: usize,
+    out: &mut [f32],
+    scratch: &mut Scratch,
+) {
+    assert!(
+        isa.is_available(),
+        "{} is not available on this CPU",
+        isa.name()
+    );
+    check_io(mlp, x, n, out);
+    scratch.ensure(mlp.max_width());
+    let t = scratch.tile;
+    let mut t0 = 0;
+    while t0 < n {
+        let c = t.min(n - t0);
+        // SAFETY: rows are read at f*n + t0 .. + c ≤ f*n + n within the checked lengths.
+        unsafe {
+            run_layers(
+                isa,
+                mlp,
+                x.as_ptr().add(t0),
+                n,
+                out.as_mut_ptr().add(t0),
+                n,
+                c,
+                scratch.a.as_mut_ptr(),
+                scratch.b.as_mut_ptr(),
+                t,
+            );
+        }
+        t0 += c;
+    }
+}
+
+#[derive(Clone, Copy)]
+pub(crate) struct SendPtr(pub *mut f32);
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+thread_local! {
+    static TLS_SCRATCH: RefCell<Option<Scratch>> = const { RefCell::new(None) };
+}
+
+/// Runs `f` with this thread's reusable scratch (created once per thread, grown if needed).
+pub(crate) fn with_thread_scratch<R>(max_width: usize, f: impl FnOnce(&mut Scratch) -> R) -> R {
+    TLS_SCRATCH.with(|s| {
+        let mut s = s.borrow_mut();
+        let s = s.get_or_insert_with(|| Scratch::new(max_width, DEFAULT_TILE));
+        s.ensure(max_width);
+        f(s)
+    })
+}
+
+/// Rayon-parallel [`forward`] over tiles of [`DEFAULT_TILE`] samples. The output is bit-identical to
+/// [`forward`] with the same path, for any thread count.
+pub fn forward_par(mlp: &Mlp, x: &[f32], n: usize, out: &mut [f32]) {
+    forward_par_isa(Isa::detect(), mlp, x, n, out)
+}
+
+/// [`forward_par`] with an explicit path.
+pub fn forward_par_isa(isa: Isa, mlp: &Mlp, x: &[f32], n: usize, out: &mut [f32]) {
+    use rayon::prelude::*;
+    assert!(
+        isa.is_available(),
+        "{} is not available on this CPU",
+        isa.name()
+    );
+    check_io(mlp, x, n, out);
+    let t = DEFAULT_TILE;
+    let ntiles = n.div_ceil(t);
+    let outp = SendPtr(out.as_mut_ptr());
+    let w = mlp.max_width();
+    (0..ntiles).into_par_iter().for_each(|k| {
+        let outp = outp;
+        with_thread_scratch(w, |sc| {
+            let t0 = k * t;
+            let c = t.min(n - t0);
+            // SAFETY: lengths checked above; tiles write disjoint columns t0..t0+c of every row.
+            unsafe {
+                run_layers(
+                    isa,
+                    mlp,
+                    x.as_ptr().add(t0),
+                    n,
+                    outp.0.add(t0),
+                    n,
+                    c,
+                    sc.a.as_mut_ptr(),
+                    sc.b.as_mut_ptr(),
+                    sc.tile,
+                );
+            }
+        })
+    });
+}
+
+/// All layers of `mlp` on `c` samples: input rows at `x + f*xs`, output rows at `out + o*os`, hidden
+/// activations ping-pong in `a`/`b` with row stride `ts`.
+///
+/// # Safety
+/// The pointers must be valid for the rows and `c` columns described, `c ≤ ts`, the hidden buffers
+/// must hold `max_width × ts` floats, and no output overlaps an input.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn run_layers(
+    isa: Isa,
+    mlp: &Mlp,
+    x: *const f32,
+    xs: usize,
+    out: *mut f32,
+    os: usize,
+    c: usize,
+    a: *mut f32,
+    b: *mut f32,
+    ts: usize,
+) {
+    if c == 0 {
+        return;
+    }
+    let nl = mlp.layers.len();
+    let mut src = (x, xs);
+    for (l, d) in mlp.layers.iter().enumerate() {
+        let last = l + 1 == nl;
+        let dst = if last {
+            (out, os)
+        } else if l % 2 == 0 {
+            (a, ts)
+        } else {
+            (b, ts)
+        };
+        layer(isa, d, src.0, src.1, dst.0, dst.1, c, !last);
+        src = (dst.0 as *const f32, dst.1);
+    }
+}
+
+/// One dense layer `y = act(W·x + b)` on `width` samples.
+///
+/// # Safety
+/// `x` rows `0..in_dim` with stride `xs` and `y` rows `0..out_dim` with stride `ys` must be valid for
+/// `width` floats each and must not overlap.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+pub(crate) unsafe fn layer(
+    isa: Isa,
+    d: &super::mlp::Dense,
+    x: *const f32,
+    xs: usize,
+    y: *mut f32,
+    ys: usize,
+    width: usize,
+    relu: bool,
+) {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => x86::layer_avx512(d, x, xs, y, ys, width, relu),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma => x86::layer_avx2(d, x, xs, y, ys, width, relu),
+        _ => layer_scalar(d, x, xs, y, ys, width, relu),
+    }
+}
+
+/// The portable reference: per output row, start from the bias and add `w·x` input by input.
+#[allow(clippy::too_many_arguments)]
+unsafe fn layer_scalar(
+    d: &super::mlp::Dense,
+    x: *const f32,
+    xs: usize,
+    y: *mut f32,
+    ys: usize,
+    width: usize,
+    relu: bool,
+) {
+    let ni = d.in_dim;
+    for o in 0..d.out_dim {
+        let yr = std::slice::from_raw_parts_mut(y.add(o * ys), width);
+        yr.fill(d.b[o]);
+        for i in 0..ni {
+            let wv = d.w[o * ni + i];
+            let xr = std::slice::from_raw_parts(x.add(i * xs), width);
+            for (yv, &xv) in yr.iter_mut().zip(xr) {
+                *yv = wv * xv + *yv;
+            }
+        }
+        if relu {
+            for v in yr.iter_mut() {
+                *v = v.max(0.0);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::super::mlp::Dense;
+    use std::arch::x86_64::*;
+
+    // ---------------- AVX-512F: 16 lanes, 4 outputs × 4 vectors = 16 accumulators ----------------
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn layer_avx512(
+        d: &Dense,
+        x: *const f32,
+        xs: usize,
+        y: *mut f32,
+        ys: usize,
+        width: usize,
+        relu: bool,
+    ) {
+        const L: usize = 16;
+        let mut s = 0;
+        while s + 4 * L <= width {
+            outs512::<4>(d, x, xs, y, ys, s, relu, !0);
+            s += 4 * L;
+        }
+        while s + L <= width {
+            outs512::<1>(d, x, xs, y, ys, s, relu, !0);
+            s += L;
+        }
+        if s < width {
+            let m: __mmask16 = ((1u32 << (width - s)) - 1) as __mmask16;
+            outs512::<0>(d, x, xs, y, ys, s, relu, m);
+        }
+    }
+
+    /// `SB` full vectors of samples from column `s`; `SB == 0` means one masked vector.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn outs512<const SB: usize>(
+        d: &Dense,
+        x: *const f32,
+        xs: usize,
+        y: *mut f32,
+        ys: usize,
+        s: usize,
+        relu: bool,
+        m: __mmask16,
+    ) {
+        let no = d.out_dim;
+        let mut o = 0;
+        while o + 4 <= no {
+            block512::<4, SB>(d, x, xs, y, ys, s, o, relu, m);
+            o += 4;
+        }
+        while o < no {
+            block512::<1, SB>(d, x, xs, y, ys, s, o, relu, m);
+            o += 1;
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn block512<const OB: usize, const SB: usize>(
+        d: &Dense,
+        x: *const f32,
+        xs: usize,
+        y: *mut f32,
+        ys: usize,
+        s: usize,
+        o: usize,
+        relu: bool,
+        m: __mmask16,
+    ) {
+        const L: usize = 16;
+        let ni = d.in_dim;
+        let w = d.w.as_ptr();
+        let b = d.b.as_ptr();
+        if SB == 0 {
+            let mut acc = [_mm512_setzero_ps(); OB];
+            for (j, a) in acc.iter_mut().enumerate() {
+                *a = _mm512_set1_ps(*b.add(o + j));
+            }
+            for i in 0..ni {
+                let xv = _mm512_maskz_loadu_ps(m, x.add(i * xs + s));
+                for (j, a) in acc.iter_mut().enumerate() {
+                    let wv = _mm512_set1_ps(*w.add((o + j) * ni + i));
+                    *a = _mm512_fmadd_ps(wv, xv, *a);
+                }
+            }
+            for (j, a) in acc.iter().enumerate() {
+                let v = if relu {
+                    _mm512_max_ps(*a, _mm512_setzero_ps())
+                } else {
+                    *a
+                };
+                _mm512_mask_storeu_ps(y.add((o + j) * ys + s), m, v);
+            }
+            return;
+        }
+        let mut acc = [[_mm512_setzero_ps(); SB]; OB];
+        for (j, row) in acc.iter_mut().enumerate() {
+            let bj = _mm512_set1_ps(*b.add(o + j));
+            for a in row.iter_mut() {
+                *a = bj;
+            }
+        }
+        for i in 0..ni {
+            let xr = x.add(i * xs + s);
+            let mut xv = [_mm512_setzero_ps(); SB];
+            for (k, v) in xv.iter_mut().enumerate() {
+                *v = _mm512_loadu_ps(xr.add(k * L));
+            }
+            for (j, row) in acc.iter_mut().enumerate() {
+                let wv = _mm512_set1_ps(*w.add((o + j) * ni + i));
+                for (a, v) in row.iter_mut().zip(&xv) {
+                    *a = _mm512_fmadd_ps(wv, *v, *a);
+                }
+            }
+        }
+        for (j, row) in acc.iter().enumerate() {
+            let yr = y.add((o + j) * ys + s);
+            for (k, a) in row.iter().enumerate() {
+                let v = if relu {
+                    _mm512_max_ps(*a, _mm512_setzero_ps())
+                } else {
+                    *a
+                };
+                _mm512_storeu_ps(yr.add(k * L), v);
+            }
+        }
+    }
+
+    // ---------------- AVX2 + FMA: 8 lanes, 4 outputs × 2 vectors = 8 accumulators ----------------
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn layer_avx2(
+        d: &Dense,
+        x: *const f32,
+        xs: usize,
+        y: *mut f32,
+        ys: usize,
+        width: usize,
+        relu: bool,
+    ) {
+        const L: usize = 8;
+        let mut s = 0;
+        let full = _mm256_set1_epi32(-1);
+        while s + 2 * L <= width {
+            outs256::<2>(d, x, xs, y, ys, s, relu, full);
+            s += 2 * L;
+        }
+        while s + L <= width {
+            outs256::<1>(d, x, xs, y, ys, s, relu, full);
+            s += L;
+        }
+        if s < width {
+            let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            let m = _mm256_cmpgt_epi32(_mm256_set1_epi32((width - s) as i32), lane);
+            outs256::<0>(d, x, xs, y, ys, s, relu, m);
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn outs256<const SB: usize>(
+        d: &Dense,
+        x: *const f32,
+        xs: usize,
+        y: *mut f32,
+        ys: usize,
+        s: usize,
+        relu: bool,
+        m: __m256i,
+    ) {
+        let no = d.out_dim;
+        let mut o = 0;
+        while o + 4 <= no {
+            block256::<4, SB>(d, x, xs, y, ys, s, o, relu, m);
+            o += 4;
+        }
+        while o < no {
+            block256::<1, SB>(d, x, xs, y, ys, s, o, relu, m);
+            o += 1;
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn block256<const OB: usize, const SB: usize>(
+        d: &Dense,
+        x: *const f32,
+        xs: usize,
+        y: *mut f32,
+        ys: usize,
+        s: usize,
+        o: usize,
+        relu: bool,
+        m: __m256i,
+    ) {
+        const L: usize = 8;
+        let ni = d.in_dim;
+        let w = d.w.as_ptr();
+        let b = d.b.as_ptr();
+        if SB == 0 {
+            let mut acc = [_mm256_setzero_ps(); OB];
+            for (j, a) in acc.iter_mut().enumerate() {
+                *a = _mm256_set1_ps(*b.add(o + j));
+            }
+            for i in 0..ni {
+                let xv = _mm256_maskload_ps(x.add(i * xs + s), m);
+                for (j, a) in acc.iter_mut().enumerate() {
+                    let wv = _mm256_set1_ps(*w.add((o + j) * ni + i));
+                    *a = _mm256_fmadd_ps(wv, xv, *a);
+                }
+            }
+            for (j, a) in acc.iter().enumerate() {
+                let v = if relu {
+                    _mm256_max_ps(*a, _mm256_setzero_ps())
+                } else {
+                    *a
+                };
+                _mm256_maskstore_ps(y.add((o + j) * ys + s), m, v);
+            }
+            return;
+        }
+        let mut acc = [[_mm256_setzero_ps(); SB]; OB];
+        for (j, row) in acc.iter_mut().enumerate() {
+            let bj = _mm256_set1_ps(*b.add(o + j));
+            for a in row.iter_mut() {
+                *a = bj;
+            }
+        }
+        for i in 0..ni {
+            let xr = x.add(i * xs + s);
+            let mut xv = [_mm256_setzero_ps(); SB];
+            for (k, v) in xv.iter_mut().enumerate() {
+                *v = _mm256_loadu_ps(xr.add(k * L));
+            }
+            for (j, row) in acc.iter_mut().enumerate() {
+                let wv = _mm256_set1_ps(*w.add((o + j) * ni + i));
+                for (a, v) in row.iter_mut().zip(&xv) {
+                    *a = _mm256_fmadd_ps(wv, *v, *a);
+                }
+            }
+        }
+        for (j, row) in acc.iter().enumerate() {
+            let yr = y.add((o + j) * ys + s);
+            for (k, a) in row.iter().enumerate() {
+                let v = if relu {
+                    _mm256_max_ps(*a, _mm256_setzero_ps())
+                } else {
+                    *a
+                };
+                _mm256_storeu_ps(yr.add(k * L), v);
+            }
+        }
+    }
+
+    // ---------------- FMA peak: independent accumulators, no memory traffic ----------------
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn peak512(iters: u64) -> f32 {
+        let mut acc = [_mm512_set1_ps(1.0); 12];
+        for (k, a) in acc.iter_mut().enumerate() {
+            *a = _mm512_set1_ps(1.0 + k as f32 * 1e-3);
+        }
+        let mul = _mm512_set1_ps(0.999_999);
+        let add = _mm512_set1_ps(1e-6);
+        for _ in 0..iters {
+            for a in acc.iter_mut() {
+                *a = _mm512_fmadd_ps(*a, mul, add);
+            }
+        }
+        let mut s = _mm512_setzero_ps();
+        for a in acc {
+            s = _mm512_add_ps(s, a);
+        }
+        _mm512_reduce_add_ps(s)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn peak256(iters: u64) -> f32 {
+        let mut acc = [_mm256_set1_ps(1.0); 12];
+        for (k, a) in acc.iter_mut().enumerate() {
+            *a = _mm256_set1_ps(1.0 + k as f32 * 1e-3);
+        }
+        let mul = _mm256_set1_ps(0.999_999);
+        let add = _mm256_set1_ps(1e-6);
+        for _ in 0..iters {
+            for a in acc.iter_mut() {
+                *a = _mm256_fmadd_ps(*a, mul, add);
+            }
+        }
+        let mut s = _mm256_setzero_ps();
+        for a in acc {
+            s = _mm256_add_ps(s, a);
+        }
+        let mut out = [0f32; 8];
+        _mm256_storeu_ps(out.as_mut_ptr(), s);
+        out.iter().sum()
+    }
+}
+
+/// Single-core FMA peak of `isa` in GFLOP/s (an FMA counts 2 FLOPs), measured with a register-only
+/// loop of 12 independent vector accumulators (best of 3 runs of ~30 ms).
+pub fn fma_peak_gflops_isa(isa: Isa) -> f64 {
+    assert!(
+        isa.is_available(),
+        "{} is not available on this CPU",
+        isa.name()
+    );
+    let run = |iters: u64| -> f64 {
+        let t = std::time::Instant::now();
+        let r: f32 = match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { x86::peak512(std::hint::black_box(iters)) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Fma => unsafe { x86::peak256(std::hint::black_box(iters)) },
+            _ => {
+                let mut acc = [1.0f32; 12];
+                for _ in 0..iters {
+                    for a in acc.iter_mut() {
+                        *a = std::hint::black_box(*a) * 0.999_999 + 1e-6;
+                    }
+                }
+                acc.iter().sum()
+            }
+        };
+        std::hint::black_box(r);
+        let flops = 2.0 * 12.0 * isa.lanes() as f64 * iters as f64;
+        flops / t.elapsed().as_secs_f64() / 1e9
+    };
+    // calibrate to ~30 ms
+    let mut iters = 1u64 << 16;
+    loop {
+        let t = std::time::Instant::now();
+        run(iters);
+        if t.elapsed().as_secs_f64() > 0.01 || iters > 1 << 32 {
+            break;
+        }
+        iters *= 2;
+    }
+    iters *= 3;
+    (0..3).map(|_| run(iters)).fold(0.0, f64::max)
+}
+
+/// Single-core FMA peak of the best available path in GFLOP/s (see [`fma_peak_gflops_isa`]).
+pub fn fma_peak_gflops() -> f64 {
+    fma_peak_gflops_isa(Isa::detect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::{Counter, Stream};
+
+    fn random_input(f: usize, n: usize, seed: u64) -> Vec<f32> {
+        let mut c = Counter::new(seed, 0, 0, Stream::Training);
+        (0..f * n).map(|_| c.normal() * 2.0).collect()
+    }
+
+    fn random_mlp(dims: &[usize], seed: u64) -> Mlp {
+        let mut m = Mlp::he_init(dims, seed);
+        let mut c = Counter::new(seed, 1, 1, Stream::Training);
+        for l in &mut m.layers {
+            for b in &mut l.b {
+                *b = c.normal() * 0.3;
+            }
+        }
+        m
+    }
+
+    /// Reference per sample through `Mlp::forward_one` (scalar, sample-major).
+    fn reference(m: &Mlp, x: &[f32], n: usize) -> Vec<f32> {
+        let (fi, fo) = (m.in_dim(), m.out_dim());
+        let mut out = vec![0.0; fo * n];
+        for s in 0..n {
+            let xs: Vec<f32> = (0..fi).map(|f| x[f * n + s]).collect();
+            let y = m.forward_one(&xs);
+            for o in 0..fo {
+                out[o * n + s] = y[o];
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn scalar_kernel_equals_forward_one_bitwise() {
+        for dims in [&[5usize, 15, 5, 2][..], &[24, 30, 24, 12, 3]] {
+            let m = random_mlp(dims, 11);
+            let n = 613;
+            let x = random_input(dims[0], n, 5);
+            let mut out = vec![0.0; m.out_dim() * n];
+            let mut sc = Scratch::new(m.max_width(), 128);
+            forward_isa(Isa::Scalar, &m, &x, n, &mut out, &mut sc);
+            assert_eq!(out, reference(&m, &x, n));
+        }
+    }
+
+    #[test]
+    fn every_simd_path_matches_scalar_for_odd_and_edge_sizes() {
+        // Tolerance: |Δ| ≤ 1e-5·(1+|y|) (FMA single rounding vs mul+add double rounding through
+        // up to four layers).
+        for dims in [&[5usize, 15, 5, 2][..], &[24, 30, 24, 12, 3], &[3, 7, 1]] {
+            let m = random_mlp(dims, 21);
+            for n in [0usize, 1, 7, 15, 17, 33, 255, 257, 1000, 1031] {
+                let x = random_input(dims[0], n, n as u64);
+                let mut want = vec![0.0; m.out_dim() * n];
+                let mut sc = Scratch::new(m.max_width(), 256);
+                forward_isa(Isa::Scalar, &m, &x, n, &mut want, &mut sc);
+                for isa in Isa::available() {
+                    let mut got = vec![f32::NAN; m.out_dim() * n];
+                    forward_isa(isa, &m, &x, n, &mut got, &mut sc);
+                    for (k, (g, w)) in got.iter().zip(&want).enumerate() {
+                        assert!(
+                            (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                            "{} dims {dims:?} n {n} idx {k}: {g} vs {w}",
+                            isa.name()
+                        );
+                    }
+                    let mut par = vec![f32::NAN; m.out_dim() * n];
+                    forward_par_isa(isa, &m, &x, n, &mut par);
+                    assert_eq!(par, got, "{} forward_par differs from forward", isa.name());
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_sample_result_does_not_depend_on_its_position_or_the_tile() {
+        let m = random_mlp(&[24, 30, 24, 12, 3], 4);
+        let n = 301;
+        let x = random_input(24, n, 9);
+        for isa in Isa::available() {
+            let mut a = vec![0.0; 3 * n];
+            let mut b = vec![0.0; 3 * n];
+            forward_isa(isa, &m, &x, n, &mut a, &mut Scratch::new(30, 16));
+            forward_isa(isa, &m, &x, n, &mut b, &mut Scratch::new(30, 512));
+            assert_eq!(a, b, "{}", isa.name());
+            // sample 300 alone (n = 1, masked tail) equals sample 300 inside the batch
+            let one: Vec<f32> = (0..24).map(|f| x[f * n + 300]).collect();
+            let mut y = vec![0.0; 3];
+            forward_isa(isa, &m, &one, 1, &mut y, &mut Scratch::new(30, 16));
+            assert_eq!(
+                y,
+                vec![a[300], a[n + 300], a[2 * n + 300]],
+                "{}",
+                isa.name()
+            );
+        }
+    }
+
+    #[test]
+    fn scratch_grows_for_a_wider_network() {
+        let small = random_mlp(&[2, 3, 1], 1);
+        let wide = random_mlp(&[40, 50, 2], 2);
+        let mut sc = Scratch::for_mlp(&small);
+        let x = random_input(40, 20, 3);
+        let mut out = vec![0.0; 40];
+        forward(&wide, &x, 20, &mut out, &mut sc);
+        assert_eq!(out, {
+            let mut r = vec![0.0; 40];
+            forward(&wide, &x, 20, &mut r, &mut Scratch::for_mlp(&wide));
+            r
+        });
+    }
+
+    #[test]
+    fn fma_peak_is_positive_and_finite() {
+        let p = fma_peak_gflops_isa(Isa::Scalar);
+        assert!(p.is_finite() && p > 0.01, "{p}");
+    }
+}
