@@ -14,7 +14,6 @@
 //! docs/networks.md describes the formulas, units, file format and kernel design.
 
 pub mod kernels;
-pub mod kernels;
 pub mod mlp;
 pub mod model;
 
