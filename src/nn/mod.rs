@@ -16,7 +16,11 @@
 pub mod kernels;
 pub mod mlp;
 pub mod model;
+pub mod train;
 
 pub use kernels::{fma_peak_gflops, forward, forward_par, Isa, Scratch};
 pub use mlp::{Dense, Mlp};
 pub use model::{Model, ModelMeta, Normalizer};
+pub use train::{
+    split_holdout, train_generator, train_modifier, EpochMetrics, Net, TrainConfig, TrainReport,
+};
