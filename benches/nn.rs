@@ -1,1 +1,144 @@
-fn main() {}
+//! Neural kernels and training throughput.
+//!
+//! `cargo bench --bench nn` first prints a GFLOP/s table (single-thread forward per ISA path and
+//! batch size, rayon `forward_par`, and the single-core FMA peak), then runs the divan benchmarks
+//! (samples/s).
+
+use divan::counter::ItemsCount;
+use divan::Bencher;
+use fireflakes::nn::kernels::{self, forward_isa, forward_par_isa, Isa, Scratch};
+use fireflakes::nn::train::{self, TrainConfig};
+use fireflakes::nn::Mlp;
+use fireflakes::rng::{Counter, Stream};
+
+#[derive(Clone, Copy, Debug)]
+#[allow(dead_code)]
+struct Case {
+    isa: Isa,
+    n: usize,
+}
+
+fn cases() -> Vec<Case> {
+    let mut v = Vec::new();
+    for isa in Isa::available() {
+        for n in [10_000, 100_000, 1_000_000] {
+            v.push(Case { isa, n });
+        }
+    }
+    v
+}
+
+fn inputs(dim: usize, n: usize) -> Vec<f32> {
+    let mut c = Counter::new(0, 0, 0, Stream::Training);
+    (0..dim * n).map(|_| c.normal()).collect()
+}
+
+fn bench_forward(b: Bencher, mlp: &Mlp, case: Case) {
+    let x = inputs(mlp.in_dim(), case.n);
+    let mut out = vec![0.0f32; mlp.out_dim() * case.n];
+    let mut sc = Scratch::for_mlp(mlp);
+    b.counter(ItemsCount::new(case.n))
+        .bench_local(|| forward_isa(case.isa, mlp, &x, case.n, &mut out, &mut sc));
+}
+
+#[divan::bench(args = cases(), sample_count = 10, sample_size = 1)]
+fn generator_forward(b: Bencher, case: Case) {
+    bench_forward(b, &Mlp::generator(1), case)
+}
+
+#[divan::bench(args = cases(), sample_count = 10, sample_size = 1)]
+fn modifier_forward(b: Bencher, case: Case) {
+    bench_forward(b, &Mlp::modifier(1), case)
+}
+
+#[divan::bench(args = [100_000, 1_000_000], sample_count = 10, sample_size = 1)]
+fn modifier_forward_par(b: Bencher, n: usize) {
+    let m = Mlp::modifier(1);
+    let x = inputs(24, n);
+    let mut out = vec![0.0f32; 3 * n];
+    b.counter(ItemsCount::new(n))
+        .bench_local(|| forward_par_isa(Isa::detect(), &m, &x, n, &mut out));
+}
+
+/// One epoch over 200k samples in batches of 50,000 (4 AdamW steps + evaluation).
+#[divan::bench(sample_count = 5, sample_size = 1)]
+fn generator_train_epoch(b: Bencher) {
+    let n = 200_000;
+    let x = inputs(5, n);
+    let labels: Vec<u8> = (0..n).map(|s| (x[3 * n + s] > 0.0) as u8).collect();
+    let cfg = TrainConfig {
+        epochs: 1,
+        ..TrainConfig::generator()
+    };
+    b.counter(ItemsCount::new(n))
+        .bench_local(|| train::train_generator(&x, &labels, n, &cfg, None, |_| {}).unwrap());
+}
+
+#[divan::bench(sample_count = 5, sample_size = 1)]
+fn modifier_train_epoch(b: Bencher) {
+    let n = 200_000;
+    let x = inputs(24, n);
+    let y: Vec<f32> = x[..3 * n].iter().map(|v| v * 0.1).collect();
+    let cfg = TrainConfig {
+        epochs: 1,
+        ..TrainConfig::modifier()
+    };
+    b.counter(ItemsCount::new(n))
+        .bench_local(|| train::train_modifier(&x, &y, n, &cfg, None, |_| {}).unwrap());
+}
+
+fn gflops_table() {
+    println!("FMA peak (single core, GFLOP/s):");
+    for isa in Isa::available() {
+        println!(
+            "  {:<9} {:8.1}",
+            isa.name(),
+            kernels::fma_peak_gflops_isa(isa)
+        );
+    }
+    let peak = kernels::fma_peak_gflops();
+    println!("forward, single thread (GFLOP/s = 2·Σ(in·out)·N / t, best of runs ≥ 0.3 s):");
+    println!("  net        isa          N   GFLOP/s  %peak  Msamples/s");
+    for (name, m) in [
+        ("generator", Mlp::generator(1)),
+        ("modifier", Mlp::modifier(1)),
+    ] {
+        for isa in Isa::available() {
+            for n in [10_000, 100_000, 1_000_000] {
+                let g = kernels::measure_forward_gflops(isa, &m, n, 0.3);
+                println!(
+                    "  {name:<10} {:<9} {n:>8} {g:9.2} {:5.0}% {:10.1}",
+                    isa.name(),
+                    100.0 * g / peak,
+                    g * 1e9 / (2.0 * m.macs() as f64) / 1e6
+                );
+            }
+        }
+    }
+    println!("forward_par ({} threads):", rayon::current_num_threads());
+    for (name, m) in [
+        ("generator", Mlp::generator(1)),
+        ("modifier", Mlp::modifier(1)),
+    ] {
+        let n = 1_000_000;
+        let x = inputs(m.in_dim(), n);
+        let mut out = vec![0.0f32; m.out_dim() * n];
+        forward_par_isa(Isa::detect(), &m, &x, n, &mut out);
+        let mut best = f64::INFINITY;
+        for _ in 0..10 {
+            let t = std::time::Instant::now();
+            forward_par_isa(Isa::detect(), &m, &x, n, &mut out);
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+        let g = 2.0 * m.macs() as f64 * n as f64 / best / 1e9;
+        println!(
+            "  {name:<10} N={n}: {g:.2} GFLOP/s, {:.1} Msamples/s",
+            n as f64 / best / 1e6
+        );
+    }
+}
+
+fn main() {
+    gflops_table();
+    divan::main();
+}

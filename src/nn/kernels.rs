@@ -18,7 +18,7 @@ use std::cell::RefCell;
 use std::sync::OnceLock;
 
 /// Default samples per tile (measured: see BENCHMARKS.md "Neural kernels").
-pub const DEFAULT_TILE: usize = 256;
+pub const DEFAULT_TILE: usize = 128;
 
 /// An instruction-set path of the kernels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -201,6 +201,7 @@ pub fn forward_isa(
     let mut t0 = 0;
     while t0 < n {
         let c = t.min(n - t0);
+        prefetch_ahead(x, n, mlp.in_dim(), t0, t);
         // SAFETY: rows are read at f*n + t0 .. + c ≤ f*n + n within the checked lengths.
         unsafe {
             run_layers(
@@ -218,6 +219,39 @@ pub fn forward_isa(
         }
         t0 += c;
     }
+}
+
+/// Samples ahead of the current tile that [`prefetch_ahead`] fetches (measured: BENCHMARKS.md).
+pub const PREFETCH_DISTANCE: usize = 512;
+
+/// Prefetches the tile of width `t` that starts [`PREFETCH_DISTANCE`] samples after `t0`.
+#[inline]
+pub(crate) fn prefetch_ahead(x: &[f32], n: usize, rows: usize, t0: usize, t: usize) {
+    let p = t0 + PREFETCH_DISTANCE.max(t);
+    if p < n {
+        prefetch_cols(x, n, rows, p, t.min(n - p));
+    }
+}
+
+/// Software prefetch of columns `t0..t0+c` of `rows` feature rows (row stride `n`) into L2: a tile
+/// reads `in_dim` streams far apart, more than the hardware prefetchers follow.
+#[inline]
+pub(crate) fn prefetch_cols(x: &[f32], n: usize, rows: usize, t0: usize, c: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
+        for f in 0..rows {
+            let row = &x[f * n + t0..f * n + t0 + c];
+            let mut k = 0;
+            while k < c {
+                // SAFETY: prefetching an address inside the slice (prefetch never faults anyway).
+                unsafe { _mm_prefetch::<_MM_HINT_T1>(row.as_ptr().add(k) as *const i8) };
+                k += 16;
+            }
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (x, n, rows, t0, c);
 }
 
 #[derive(Clone, Copy)]
@@ -263,6 +297,7 @@ pub fn forward_par_isa(isa: Isa, mlp: &Mlp, x: &[f32], n: usize, out: &mut [f32]
         with_thread_scratch(w, |sc| {
             let t0 = k * t;
             let c = t.min(n - t0);
+            prefetch_ahead(x, n, mlp.in_dim(), t0, t);
             // SAFETY: lengths checked above; tiles write disjoint columns t0..t0+c of every row.
             unsafe {
                 run_layers(
@@ -381,7 +416,7 @@ mod x86 {
     use super::super::mlp::Dense;
     use std::arch::x86_64::*;
 
-    // ---------------- AVX-512F: 16 lanes, 4 outputs × 4 vectors = 16 accumulators ----------------
+    // ---------------- AVX-512F: 16 lanes, up to 6 outputs × 4 vectors = 24 accumulators ----------------
 
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn layer_avx512(
@@ -425,13 +460,17 @@ mod x86 {
     ) {
         let no = d.out_dim;
         let mut o = 0;
-        while o + 4 <= no {
-            block512::<4, SB>(d, x, xs, y, ys, s, o, relu, m);
-            o += 4;
-        }
         while o < no {
-            block512::<1, SB>(d, x, xs, y, ys, s, o, relu, m);
-            o += 1;
+            let r = (no - o).min(6);
+            match r {
+                6 => block512::<6, SB>(d, x, xs, y, ys, s, o, relu, m),
+                5 => block512::<5, SB>(d, x, xs, y, ys, s, o, relu, m),
+                4 => block512::<4, SB>(d, x, xs, y, ys, s, o, relu, m),
+                3 => block512::<3, SB>(d, x, xs, y, ys, s, o, relu, m),
+                2 => block512::<2, SB>(d, x, xs, y, ys, s, o, relu, m),
+                _ => block512::<1, SB>(d, x, xs, y, ys, s, o, relu, m),
+            }
+            o += r;
         }
     }
 
@@ -508,7 +547,7 @@ mod x86 {
         }
     }
 
-    // ---------------- AVX2 + FMA: 8 lanes, 4 outputs × 2 vectors = 8 accumulators ----------------
+    // ---------------- AVX2 + FMA: 8 lanes, up to 6 outputs × 2 vectors = 12 accumulators ----------------
 
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn layer_avx2(
@@ -553,13 +592,17 @@ mod x86 {
     ) {
         let no = d.out_dim;
         let mut o = 0;
-        while o + 4 <= no {
-            block256::<4, SB>(d, x, xs, y, ys, s, o, relu, m);
-            o += 4;
-        }
         while o < no {
-            block256::<1, SB>(d, x, xs, y, ys, s, o, relu, m);
-            o += 1;
+            let r = (no - o).min(6);
+            match r {
+                6 => block256::<6, SB>(d, x, xs, y, ys, s, o, relu, m),
+                5 => block256::<5, SB>(d, x, xs, y, ys, s, o, relu, m),
+                4 => block256::<4, SB>(d, x, xs, y, ys, s, o, relu, m),
+                3 => block256::<3, SB>(d, x, xs, y, ys, s, o, relu, m),
+                2 => block256::<2, SB>(d, x, xs, y, ys, s, o, relu, m),
+                _ => block256::<1, SB>(d, x, xs, y, ys, s, o, relu, m),
+            }
+            o += r;
         }
     }
 
@@ -637,6 +680,8 @@ mod x86 {
     }
 
     // ---------------- FMA peak: independent accumulators, no memory traffic ----------------
+    // The empty `asm!` makes every accumulator opaque to the optimiser each iteration (zero cost), so
+    // the FMA chain cannot be folded or shortened.
 
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn peak512(iters: u64) -> f32 {
@@ -649,6 +694,7 @@ mod x86 {
         for _ in 0..iters {
             for a in acc.iter_mut() {
                 *a = _mm512_fmadd_ps(*a, mul, add);
+                std::arch::asm!("/* {0} */", inout(zmm_reg) * a, options(nomem, nostack));
             }
         }
         let mut s = _mm512_setzero_ps();
@@ -669,6 +715,7 @@ mod x86 {
         for _ in 0..iters {
             for a in acc.iter_mut() {
                 *a = _mm256_fmadd_ps(*a, mul, add);
+                std::arch::asm!("/* {0} */", inout(ymm_reg) * a, options(nomem, nostack));
             }
         }
         let mut s = _mm256_setzero_ps();
@@ -678,6 +725,24 @@ mod x86 {
         let mut out = [0f32; 8];
         _mm256_storeu_ps(out.as_mut_ptr(), s);
         out.iter().sum()
+    }
+
+    /// Scalar `a * m + c` (mul + add: 2 FLOPs) on 12 independent accumulators.
+    pub(super) fn peak_scalar(iters: u64) -> f32 {
+        let mut acc = [1.0f32; 12];
+        for (k, a) in acc.iter_mut().enumerate() {
+            *a += k as f32 * 1e-3;
+        }
+        for _ in 0..iters {
+            for a in acc.iter_mut() {
+                *a = *a * 0.999_999 + 1e-6;
+                // SAFETY: an empty asm block that only claims to modify the register.
+                unsafe {
+                    std::arch::asm!("/* {0} */", inout(xmm_reg) * a, options(nomem, nostack))
+                };
+            }
+        }
+        acc.iter().sum()
     }
 }
 
@@ -696,11 +761,14 @@ pub fn fma_peak_gflops_isa(isa: Isa) -> f64 {
             Isa::Avx512 => unsafe { x86::peak512(std::hint::black_box(iters)) },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2Fma => unsafe { x86::peak256(std::hint::black_box(iters)) },
+            #[cfg(target_arch = "x86_64")]
+            _ => x86::peak_scalar(std::hint::black_box(iters)),
+            #[cfg(not(target_arch = "x86_64"))]
             _ => {
                 let mut acc = [1.0f32; 12];
                 for _ in 0..iters {
                     for a in acc.iter_mut() {
-                        *a = std::hint::black_box(*a) * 0.999_999 + 1e-6;
+                        *a = std::hint::black_box(*a * 0.999_999 + 1e-6);
                     }
                 }
                 acc.iter().sum()
@@ -727,6 +795,28 @@ pub fn fma_peak_gflops_isa(isa: Isa) -> f64 {
 /// Single-core FMA peak of the best available path in GFLOP/s (see [`fma_peak_gflops_isa`]).
 pub fn fma_peak_gflops() -> f64 {
     fma_peak_gflops_isa(Isa::detect())
+}
+
+/// Measured single-thread forward throughput of `mlp` with `isa` on `n` random feature-major samples:
+/// GFLOP/s = 2·Σ(in·out)·n / t, best of repeated runs over at least `min_seconds`. For the `bench`
+/// command (next to [`fma_peak_gflops`]) and the benches.
+pub fn measure_forward_gflops(isa: Isa, mlp: &Mlp, n: usize, min_seconds: f64) -> f64 {
+    let mut c = crate::rng::Counter::new(0, 0, 0, crate::rng::Stream::Training);
+    let x: Vec<f32> = (0..mlp.in_dim() * n).map(|_| c.normal()).collect();
+    let mut out = vec![0.0f32; mlp.out_dim() * n];
+    let mut sc = Scratch::for_mlp(mlp);
+    forward_isa(isa, mlp, &x, n, &mut out, &mut sc); // warm up
+    let start = std::time::Instant::now();
+    let mut best = f64::INFINITY;
+    let mut runs = 0;
+    while runs < 3 || start.elapsed().as_secs_f64() < min_seconds {
+        let t = std::time::Instant::now();
+        forward_isa(isa, mlp, &x, n, &mut out, &mut sc);
+        best = best.min(t.elapsed().as_secs_f64());
+        runs += 1;
+    }
+    std::hint::black_box(&out);
+    2.0 * mlp.macs() as f64 * n as f64 / best / 1e9
 }
 
 #[cfg(test)]

@@ -581,6 +581,7 @@ impl Model {
     {
         let tile_fn = |sc: &mut Scratch, t0: usize, c: usize| {
             let t = sc.tile();
+            kernels::prefetch_ahead(x, n, mlp.in_dim(), t0, t);
             norm.normalize_cols(x, n, t0, c, &mut sc.x, t);
             sc.run_prepared(isa, mlp, c);
             post(t0, c, &sc.o, t);
