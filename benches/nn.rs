@@ -2,7 +2,7 @@
 //!
 //! `cargo bench --bench nn` first prints a GFLOP/s table (single-thread forward per ISA path and
 //! batch size, rayon `forward_par`, and the single-core FMA peak), then runs the divan benchmarks
-//! (samples/s).
+//! (samples/s). With a filter argument (`cargo bench --bench nn -- train`) the table is skipped.
 
 use divan::counter::ItemsCount;
 use divan::Bencher;
@@ -139,6 +139,9 @@ fn gflops_table() {
 }
 
 fn main() {
-    gflops_table();
+    // `cargo bench --bench nn -- FILTER` runs only the matching divan benches
+    if !std::env::args().skip(1).any(|a| !a.starts_with('-')) {
+        gflops_table();
+    }
     divan::main();
 }

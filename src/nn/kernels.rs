@@ -381,6 +381,36 @@ pub(crate) unsafe fn layer(
     }
 }
 
+/// Dot product of two equal-length rows (training's weight gradients). Fixed summation order for a
+/// given ISA and length.
+#[inline]
+pub(crate) fn dot(isa: Isa, a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    match isa {
+        // SAFETY: the path was checked available by the caller's dispatch; n ≤ both lengths.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { x86::dot512(a.as_ptr(), b.as_ptr(), n) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma => unsafe { x86::dot256(a.as_ptr(), b.as_ptr(), n) },
+        _ => dot_scalar(&a[..n], &b[..n]),
+    }
+}
+
+fn dot_scalar(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let n8 = a.len() / 8 * 8;
+    for (ca, cb) in a[..n8].chunks_exact(8).zip(b[..n8].chunks_exact(8)) {
+        for k in 0..8 {
+            acc[k] += ca[k] * cb[k];
+        }
+    }
+    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    for (x, y) in a[n8..].iter().zip(&b[n8..]) {
+        s += x * y;
+    }
+    s
+}
+
 /// The portable reference: per output row, start from the bias and add `w·x` input by input.
 #[allow(clippy::too_many_arguments)]
 unsafe fn layer_scalar(
@@ -679,6 +709,61 @@ mod x86 {
         }
     }
 
+    // ---------------- dot products (training) ----------------
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn dot512(a: *const f32, b: *const f32, n: usize) -> f32 {
+        let mut acc = [_mm512_setzero_ps(); 4];
+        let mut s = 0;
+        while s + 64 <= n {
+            for (k, c) in acc.iter_mut().enumerate() {
+                let o = s + 16 * k;
+                *c = _mm512_fmadd_ps(_mm512_loadu_ps(a.add(o)), _mm512_loadu_ps(b.add(o)), *c);
+            }
+            s += 64;
+        }
+        while s < n {
+            let r = (n - s).min(16);
+            let m: __mmask16 = ((1u32 << r) - 1) as __mmask16;
+            acc[0] = _mm512_fmadd_ps(
+                _mm512_maskz_loadu_ps(m, a.add(s)),
+                _mm512_maskz_loadu_ps(m, b.add(s)),
+                acc[0],
+            );
+            s += r;
+        }
+        let t = _mm512_add_ps(_mm512_add_ps(acc[0], acc[1]), _mm512_add_ps(acc[2], acc[3]));
+        _mm512_reduce_add_ps(t)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn dot256(a: *const f32, b: *const f32, n: usize) -> f32 {
+        let mut acc = [_mm256_setzero_ps(); 4];
+        let mut s = 0;
+        while s + 32 <= n {
+            for (k, c) in acc.iter_mut().enumerate() {
+                let o = s + 8 * k;
+                *c = _mm256_fmadd_ps(_mm256_loadu_ps(a.add(o)), _mm256_loadu_ps(b.add(o)), *c);
+            }
+            s += 32;
+        }
+        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        while s < n {
+            let r = (n - s).min(8);
+            let m = _mm256_cmpgt_epi32(_mm256_set1_epi32(r as i32), lane);
+            acc[0] = _mm256_fmadd_ps(
+                _mm256_maskload_ps(a.add(s), m),
+                _mm256_maskload_ps(b.add(s), m),
+                acc[0],
+            );
+            s += r;
+        }
+        let t = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
+        let mut out = [0f32; 8];
+        _mm256_storeu_ps(out.as_mut_ptr(), t);
+        ((out[0] + out[4]) + (out[1] + out[5])) + ((out[2] + out[6]) + (out[3] + out[7]))
+    }
+
     // ---------------- FMA peak: independent accumulators, no memory traffic ----------------
     // The empty `asm!` makes every accumulator opaque to the optimiser each iteration (zero cost), so
     // the FMA chain cannot be folded or shortened.
@@ -747,7 +832,8 @@ mod x86 {
 }
 
 /// Single-core FMA peak of `isa` in GFLOP/s (an FMA counts 2 FLOPs), measured with a register-only
-/// loop of 12 independent vector accumulators (best of 3 runs of ~30 ms).
+/// loop of 12 independent vector accumulators (best of 10 runs of ~20 ms: the best run is the one
+/// least disturbed by other processes).
 pub fn fma_peak_gflops_isa(isa: Isa) -> f64 {
     assert!(
         isa.is_available(),
@@ -788,8 +874,8 @@ pub fn fma_peak_gflops_isa(isa: Isa) -> f64 {
         }
         iters *= 2;
     }
-    iters *= 3;
-    (0..3).map(|_| run(iters)).fold(0.0, f64::max)
+    iters *= 2;
+    (0..10).map(|_| run(iters)).fold(0.0, f64::max)
 }
 
 /// Single-core FMA peak of the best available path in GFLOP/s (see [`fma_peak_gflops_isa`]).
@@ -933,6 +1019,28 @@ mod tests {
             forward(&wide, &x, 20, &mut r, &mut Scratch::for_mlp(&wide));
             r
         });
+    }
+
+    #[test]
+    fn dot_paths_agree_with_f64() {
+        for n in [0usize, 1, 5, 16, 17, 63, 64, 65, 1000, 1024] {
+            let a = random_input(1, n, 1 + n as u64);
+            let b = random_input(1, n, 1000 + n as u64);
+            let want: f64 = a.iter().zip(&b).map(|(x, y)| *x as f64 * *y as f64).sum();
+            let mag: f64 = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (*x as f64 * *y as f64).abs())
+                .sum();
+            for isa in Isa::available() {
+                let got = dot(isa, &a, &b) as f64;
+                assert!(
+                    (got - want).abs() <= 1e-6 * (1.0 + mag),
+                    "{} n {n}: {got} vs {want}",
+                    isa.name()
+                );
+            }
+        }
     }
 
     #[test]

@@ -272,23 +272,6 @@ impl Work {
     }
 }
 
-/// Dot product of two equally long rows, 8 independent accumulators (fixed order).
-#[inline]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let n8 = a.len() / 8 * 8;
-    for (ca, cb) in a[..n8].chunks_exact(8).zip(b[..n8].chunks_exact(8)) {
-        for k in 0..8 {
-            acc[k] += ca[k] * cb[k];
-        }
-    }
-    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
-    for (x, y) in a[n8..].iter().zip(&b[n8..]) {
-        s += x * y;
-    }
-    s
-}
-
 /// Loss (sum over the chunk, f64) and gradient (sum over the chunk, flat: per layer W then b) of the
 /// samples `idx` of the normalised data `xn` (`dim × n`).
 #[allow(clippy::too_many_arguments)]
@@ -365,7 +348,7 @@ fn chunk_grad(
         for oo in 0..d.out_dim {
             let dy = &w.d1[oo * cap..oo * cap + c];
             for i in 0..d.in_dim {
-                g[oo * d.in_dim + i] += dot(dy, xrow(i));
+                g[oo * d.in_dim + i] += kernels::dot(isa, dy, xrow(i));
             }
             g[d.w.len() + oo] += dy.iter().sum::<f32>();
         }
