@@ -226,13 +226,16 @@ fn permutation(n: usize, seed: u64, epoch: i64) -> Vec<usize> {
 enum Target<'a> {
     /// Labels 0/1 → softmax cross-entropy on 2 logits.
     Labels(&'a [u8]),
-    /// Feature-major `3 × n` normalised targets → MSE.
+    /// Sample-major `n × outputs` normalised targets (and the output count) → MSE.
     Values(&'a [f32], usize),
 }
 
 /// Per-thread buffers of one gradient chunk.
 struct Work {
+    /// Row stride, ≥ the chunk size and padded so rows are not 4 KiB apart (4K aliasing made the
+    /// gather's strided stores ~10× slower).
     cap: usize,
+    ones: Vec<f32>,
     x: Vec<f32>,
     acts: Vec<Vec<f32>>,
     d1: Vec<f32>,
@@ -240,10 +243,12 @@ struct Work {
 }
 
 impl Work {
-    fn new(mlp: &Mlp, cap: usize) -> Self {
+    fn new(mlp: &Mlp, chunk: usize) -> Self {
         let w = mlp.max_width();
+        let cap = chunk.div_ceil(16) * 16 + 16;
         Work {
             cap,
+            ones: vec![1.0; cap],
             x: vec![0.0; mlp.in_dim() * cap],
             acts: mlp
                 .layers
@@ -273,14 +278,14 @@ impl Work {
 }
 
 /// Loss (sum over the chunk, f64) and gradient (sum over the chunk, flat: per layer W then b) of the
-/// samples `idx` of the normalised data `xn` (`dim × n`).
+/// samples `idx` of the normalised data `xs` (**sample-major** `n × dim`: a gather reads one or two
+/// cache lines per sample instead of one per feature).
 #[allow(clippy::too_many_arguments)]
 fn chunk_grad(
     isa: Isa,
     mlp: &Mlp,
     wt: &[Dense],
-    xn: &[f32],
-    n: usize,
+    xs: &[f32],
     target: Target<'_>,
     idx: &[usize],
     w: &mut Work,
@@ -289,10 +294,9 @@ fn chunk_grad(
     let c = idx.len();
     let cap = w.cap;
     let fin = mlp.in_dim();
-    for f in 0..fin {
-        let row = &xn[f * n..(f + 1) * n];
-        for (d, &i) in w.x[f * cap..f * cap + c].iter_mut().zip(idx) {
-            *d = row[i];
+    for (j, &i) in idx.iter().enumerate() {
+        for (f, &v) in xs[i * fin..(i + 1) * fin].iter().enumerate() {
+            w.x[f * cap + j] = v;
         }
     }
     w.forward(isa, mlp, c);
@@ -315,13 +319,12 @@ fn chunk_grad(
                 w.d1[j] = -g;
             }
         }
-        Target::Values(y, ny) => {
-            let no = mlp.out_dim();
+        Target::Values(y, no) => {
+            debug_assert_eq!(no, mlp.out_dim());
             let s = 2.0 / no as f32;
             for k in 0..no {
-                let row = &y[k * ny..(k + 1) * ny];
                 for (j, &i) in idx.iter().enumerate() {
-                    let e = out[k * cap + j] - row[i];
+                    let e = out[k * cap + j] - y[i * no + k];
                     loss += (e as f64) * (e as f64) / no as f64;
                     w.d1[k * cap + j] = s * e;
                 }
@@ -350,7 +353,7 @@ fn chunk_grad(
             for i in 0..d.in_dim {
                 g[oo * d.in_dim + i] += kernels::dot(isa, dy, xrow(i));
             }
-            g[d.w.len() + oo] += dy.iter().sum::<f32>();
+            g[d.w.len() + oo] += kernels::dot(isa, dy, &w.ones[..c]);
         }
         if l > 0 {
             // dX = Wᵀ·dZ, then through the ReLU of layer l−1
@@ -373,9 +376,7 @@ fn chunk_grad(
                     .iter_mut()
                     .zip(&a[i * cap..i * cap + c])
                 {
-                    if av <= 0.0 {
-                        *dx = 0.0;
-                    }
+                    *dx = if av > 0.0 { *dx } else { 0.0 };
                 }
             }
             std::mem::swap(&mut w.d1, &mut w.d2);
@@ -406,8 +407,7 @@ fn transposes(mlp: &Mlp) -> Vec<Dense> {
 fn batch_grad(
     isa: Isa,
     mlp: &Mlp,
-    xn: &[f32],
-    n: usize,
+    xs: &[f32],
     target: Target<'_>,
     idx: &[usize],
     chunk: usize,
@@ -421,7 +421,7 @@ fn batch_grad(
             || Work::new(mlp, chunk),
             |w, ch| {
                 let mut g = vec![0.0f32; np];
-                let l = chunk_grad(isa, mlp, &wt, xn, n, target, ch, w, &mut g);
+                let l = chunk_grad(isa, mlp, &wt, xs, target, ch, w, &mut g);
                 (l, g)
             },
         )
@@ -437,6 +437,17 @@ fn batch_grad(
     let inv = 1.0 / idx.len().max(1) as f64;
     total.iter_mut().for_each(|t| *t *= inv);
     loss * inv
+}
+
+/// Feature-major `dim × n` → sample-major `n × dim`.
+fn sample_major(x: &[f32], dim: usize, n: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; dim * n];
+    for f in 0..dim {
+        for (s, &v) in x[f * n..(f + 1) * n].iter().enumerate() {
+            out[s * dim + f] = v;
+        }
+    }
+    out
 }
 
 /// AdamW state.
@@ -499,6 +510,8 @@ fn check_len(len: usize, want: usize, what: &str) -> Result<()> {
 }
 
 /// The optimisation loop shared by both networks. `eval` computes the epoch metrics of a network.
+/// `xn` and the targets of `Target::Values` arrive feature-major and are converted to sample-major
+/// once here for the minibatch gathers.
 #[allow(clippy::too_many_arguments)]
 fn fit<P, E>(
     net: Net,
@@ -516,6 +529,16 @@ where
     E: FnMut(&Mlp) -> (String, f64, [Option<f64>; 4]),
 {
     let isa = Isa::detect();
+    let xs = sample_major(xn, mlp.in_dim(), n);
+    let ys;
+    let target = match target {
+        Target::Values(y, no) => {
+            ys = sample_major(y, no, n);
+            Target::Values(&ys, no)
+        }
+        t => t,
+    };
+    let xs = &xs[..];
     let np = mlp.n_params();
     let mut adam = Adam::new(np);
     let mut g = vec![0.0f64; np];
@@ -528,7 +551,7 @@ where
         let perm = permutation(n, cfg.seed, e as i64);
         let mut lsum = 0.0;
         for b in perm.chunks(cfg.batch) {
-            let l = batch_grad(isa, &mlp, xn, n, target, b, cfg.chunk, &mut g);
+            let l = batch_grad(isa, &mlp, xs, target, b, cfg.chunk, &mut g);
             adam.step(&mut mlp, &g, cfg);
             lsum += l * b.len() as f64;
             steps += 1;
@@ -726,7 +749,7 @@ pub fn train_modifier<P: FnMut(&EpochMetrics)>(
         mlp0,
         &xn,
         n,
-        Target::Values(&yn, n),
+        Target::Values(&yn, dout),
         cfg,
         n_val,
         eval,
@@ -795,19 +818,28 @@ mod tests {
     /// dividing by 2·eps with eps ≥ 1e-3; truncation error is O(eps²)).
     fn grad_check(mlp: &Mlp, xn: &[f32], n: usize, target: Target<'_>, eps: f32) {
         let idx = away_from_kinks(mlp, xn, n, 0.03);
+        let xs = sample_major(xn, mlp.in_dim(), n);
+        let ys;
+        let target = match target {
+            Target::Values(y, no) => {
+                ys = sample_major(y, no, n);
+                Target::Values(&ys, no)
+            }
+            t => t,
+        };
         assert!(idx.len() >= 10, "only {} usable samples", idx.len());
         let np = mlp.n_params();
         let mut g = vec![0.0; np];
         // chunk 7: several chunks, one partial: the reduction path is exercised
-        let _ = batch_grad(Isa::Scalar, mlp, xn, n, target, &idx, 7, &mut g);
+        let _ = batch_grad(Isa::Scalar, mlp, &xs, target, &idx, 7, &mut g);
         let p0 = flat(mlp);
         let mut scratch = vec![0.0; np];
         for k in 0..np {
             let mut m = mlp.clone();
             set_flat(&mut m, k, p0[k] + eps);
-            let lp = batch_grad(Isa::Scalar, &m, xn, n, target, &idx, 7, &mut scratch);
+            let lp = batch_grad(Isa::Scalar, &m, &xs, target, &idx, 7, &mut scratch);
             set_flat(&mut m, k, p0[k] - eps);
-            let lm = batch_grad(Isa::Scalar, &m, xn, n, target, &idx, 7, &mut scratch);
+            let lm = batch_grad(Isa::Scalar, &m, &xs, target, &idx, 7, &mut scratch);
             let fd = (lp - lm) / (2.0 * eps as f64);
             let err = (fd - g[k]).abs();
             assert!(
@@ -836,7 +868,7 @@ mod tests {
         let y: Vec<f32> = uniform(3, n, 5).iter().map(|v| v * 2.0 - 1.0).collect();
         let mut m = Mlp::modifier(6);
         m.layers[1].b.iter_mut().for_each(|b| *b = 0.05);
-        grad_check(&m, &x, n, Target::Values(&y, n), 2e-3);
+        grad_check(&m, &x, n, Target::Values(&y, 3), 2e-3);
     }
 
     #[test]
