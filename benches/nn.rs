@@ -89,14 +89,22 @@ fn modifier_train_epoch(b: Bencher) {
 
 fn gflops_table() {
     println!("FMA peak (single core, GFLOP/s):");
+    let mut peak = 0.0f64;
     for isa in Isa::available() {
-        println!(
-            "  {:<9} {:8.1}",
-            isa.name(),
-            kernels::fma_peak_gflops_isa(isa)
-        );
+        let p = kernels::fma_peak_gflops_isa(isa);
+        if isa == Isa::detect() {
+            peak = p;
+        }
+        println!("  {:<9} {:8.1}", isa.name(), p);
     }
-    let peak = kernels::fma_peak_gflops();
+    // the machine is shared with other jobs: the best of several measurements is the peak
+    peak = (0..5)
+        .map(|_| kernels::fma_peak_gflops())
+        .fold(peak, f64::max);
+    println!(
+        "  peak used for %peak ({}, best of 6 measurements): {peak:.1}",
+        Isa::detect().name()
+    );
     println!("forward, single thread (GFLOP/s = 2·Σ(in·out)·N / t, best of runs ≥ 0.3 s):");
     println!("  net        isa          N   GFLOP/s  %peak  Msamples/s");
     for (name, m) in [

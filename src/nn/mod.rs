@@ -18,9 +18,12 @@ pub mod mlp;
 pub mod model;
 pub mod train;
 
-pub use kernels::{fma_peak_gflops, forward, forward_par, Isa, Scratch};
+pub use kernels::{
+    fma_peak_gflops, forward, forward_par, measure_forward_gflops, Isa, Scratch, DEFAULT_TILE,
+};
 pub use mlp::{Dense, Mlp};
 pub use model::{Model, ModelMeta, Normalizer};
 pub use train::{
-    split_holdout, train_generator, train_modifier, EpochMetrics, Net, TrainConfig, TrainReport,
+    gather_soa, split_holdout, train_generator, train_modifier, EpochMetrics, Net, TrainConfig,
+    TrainReport,
 };

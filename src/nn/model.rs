@@ -564,25 +564,19 @@ impl Model {
         );
     }
 
-    /// Runs tiles of `mlp` on normalised features and hands each finished tile (`o` rows with stride
-    /// `tile`) to `post(t0, c, o, tile)`; sequential with `scratch` or rayon-parallel with per-thread
+    /// Runs tiles of `mlp`: `load(t0, c, buf, tile)` writes the normalised features of samples
+    /// `t0..t0+c` into `buf` (row stride `tile`), and each finished tile (`o` rows with stride `tile`)
+    /// goes to `post(t0, c, o, tile)`; sequential with `scratch` or rayon-parallel with per-thread
     /// scratches.
     #[allow(clippy::too_many_arguments)]
-    fn drive<P>(
-        isa: Isa,
-        mlp: &Mlp,
-        norm: &Normalizer,
-        x: &[f32],
-        n: usize,
-        scratch: Option<&mut Scratch>,
-        post: P,
-    ) where
+    fn drive<L, P>(isa: Isa, mlp: &Mlp, n: usize, scratch: Option<&mut Scratch>, load: L, post: P)
+    where
+        L: Fn(usize, usize, &mut [f32], usize) + Sync,
         P: Fn(usize, usize, &[f32], usize) + Sync,
     {
         let tile_fn = |sc: &mut Scratch, t0: usize, c: usize| {
             let t = sc.tile();
-            kernels::prefetch_ahead(x, n, mlp.in_dim(), t0, t);
-            norm.normalize_cols(x, n, t0, c, &mut sc.x, t);
+            load(t0, c, &mut sc.x, t);
             sc.run_prepared(isa, mlp, c);
             post(t0, c, &sc.o, t);
         };
@@ -620,25 +614,33 @@ impl Model {
         logit: bool,
     ) {
         self.check_soa(&self.generator, x, n, out, 1);
+        let load = array_loader(&self.gen_norm, x, n);
+        self.birth_core(isa, n, out, scratch, load, logit)
+    }
+
+    fn birth_core<L>(
+        &self,
+        isa: Isa,
+        n: usize,
+        out: &mut [f32],
+        scratch: Option<&mut Scratch>,
+        load: L,
+        logit: bool,
+    ) where
+        L: Fn(usize, usize, &mut [f32], usize) + Sync,
+    {
+        assert!(out.len() >= n, "output has {} values, need {n}", out.len());
         let op = SendPtr(out.as_mut_ptr());
-        Self::drive(
-            isa,
-            &self.generator,
-            &self.gen_norm,
-            x,
-            n,
-            scratch,
-            |t0, c, o, t| {
-                let op = op;
-                // SAFETY: out has ≥ n values (checked) and tiles write disjoint ranges t0..t0+c.
-                let dst = unsafe { std::slice::from_raw_parts_mut(op.0.add(t0), c) };
-                let (l0, l1) = (&o[..c], &o[t..t + c]);
-                for ((d, &a), &b) in dst.iter_mut().zip(l0).zip(l1) {
-                    let z = b - a;
-                    *d = if logit { z } else { 1.0 / (1.0 + (-z).exp()) };
-                }
-            },
-        );
+        Self::drive(isa, &self.generator, n, scratch, load, |t0, c, o, t| {
+            let op = op;
+            // SAFETY: out has ≥ n values (checked) and tiles write disjoint ranges t0..t0+c.
+            let dst = unsafe { std::slice::from_raw_parts_mut(op.0.add(t0), c) };
+            let (l0, l1) = (&o[..c], &o[t..t + c]);
+            for ((d, &a), &b) in dst.iter_mut().zip(l0).zip(l1) {
+                let z = b - a;
+                *d = if logit { z } else { 1.0 / (1.0 + (-z).exp()) };
+            }
+        });
     }
 
     /// p(born) = softmax(logits)[1] = 1 / (1 + exp(l0 − l1)) for `n` samples of generator features
@@ -678,27 +680,38 @@ impl Model {
         scratch: Option<&mut Scratch>,
     ) {
         self.check_soa(&self.modifier, x, n, out, 3);
+        let load = array_loader(&self.mod_in_norm, x, n);
+        self.delta_v_core(isa, n, out, scratch, load)
+    }
+
+    fn delta_v_core<L>(
+        &self,
+        isa: Isa,
+        n: usize,
+        out: &mut [f32],
+        scratch: Option<&mut Scratch>,
+        load: L,
+    ) where
+        L: Fn(usize, usize, &mut [f32], usize) + Sync,
+    {
+        assert!(
+            out.len() >= 3 * n,
+            "output has {} values, need 3×{n}",
+            out.len()
+        );
         let op = SendPtr(out.as_mut_ptr());
         let on = &self.mod_out_norm;
-        Self::drive(
-            isa,
-            &self.modifier,
-            &self.mod_in_norm,
-            x,
-            n,
-            scratch,
-            |t0, c, o, t| {
-                let op = op;
-                for k in 0..3 {
-                    // SAFETY: out has ≥ 3n values (checked); tiles write disjoint columns of each row.
-                    let dst = unsafe { std::slice::from_raw_parts_mut(op.0.add(k * n + t0), c) };
-                    let (m, s) = (on.mean[k], on.std[k]);
-                    for (d, &y) in dst.iter_mut().zip(&o[k * t..k * t + c]) {
-                        *d = y * s + m;
-                    }
+        Self::drive(isa, &self.modifier, n, scratch, load, |t0, c, o, t| {
+            let op = op;
+            for k in 0..3 {
+                // SAFETY: out has ≥ 3n values (checked); tiles write disjoint columns of each row.
+                let dst = unsafe { std::slice::from_raw_parts_mut(op.0.add(k * n + t0), c) };
+                let (m, s) = (on.mean[k], on.std[k]);
+                for (d, &y) in dst.iter_mut().zip(&o[k * t..k * t + c]) {
+                    *d = y * s + m;
                 }
-            },
-        );
+            }
+        });
     }
 
     /// Δv (voxels/frame, feature-major `3 × n`) for `n` samples of modifier features (feature-major
@@ -723,6 +736,65 @@ impl Model {
         scratch: &mut Scratch,
     ) {
         self.delta_v_impl(isa, x, n, out, Some(scratch))
+    }
+
+    /// [`Model::delta_v`] without a `24 × n` feature array: `fill(t0, c, buf, stride)` writes the raw
+    /// (un-normalised) features of samples `t0..t0+c` straight into the tile buffer, feature `f` of
+    /// sample `t0 + j` at `buf[f * stride + j]` (e.g. gathering the velocity stencil of each flake).
+    /// The features of a tile stay in L1. `scratch: None` runs tiles in parallel (then `fill` is
+    /// called from several threads; results are identical either way).
+    pub fn delta_v_fill<F>(&self, n: usize, fill: F, out: &mut [f32], scratch: Option<&mut Scratch>)
+    where
+        F: Fn(usize, usize, &mut [f32], usize) + Sync,
+    {
+        let load = fill_loader(&self.mod_in_norm, fill);
+        self.delta_v_core(Isa::detect(), n, out, scratch, load)
+    }
+
+    /// [`Model::birth_probability`] with features written per tile by `fill` (see
+    /// [`Model::delta_v_fill`]; 5 rows: vx, vy, vz, temperature, density).
+    pub fn birth_probability_fill<F>(
+        &self,
+        n: usize,
+        fill: F,
+        out: &mut [f32],
+        scratch: Option<&mut Scratch>,
+    ) where
+        F: Fn(usize, usize, &mut [f32], usize) + Sync,
+    {
+        let load = fill_loader(&self.gen_norm, fill);
+        self.birth_core(Isa::detect(), n, out, scratch, load, false)
+    }
+}
+
+/// Loader that normalises columns of a feature-major array (prefetching ahead).
+fn array_loader<'a>(
+    norm: &'a Normalizer,
+    x: &'a [f32],
+    n: usize,
+) -> impl Fn(usize, usize, &mut [f32], usize) + Sync + 'a {
+    move |t0, c, buf, t| {
+        kernels::prefetch_ahead(x, n, norm.dim(), t0, t);
+        norm.normalize_cols(x, n, t0, c, buf, t);
+    }
+}
+
+/// Loader that lets the caller write raw features, then normalises them in place.
+fn fill_loader<'a, F>(
+    norm: &'a Normalizer,
+    fill: F,
+) -> impl Fn(usize, usize, &mut [f32], usize) + Sync + 'a
+where
+    F: Fn(usize, usize, &mut [f32], usize) + Sync + 'a,
+{
+    move |t0, c, buf, t| {
+        fill(t0, c, buf, t);
+        for f in 0..norm.dim() {
+            let (m, r) = (norm.mean[f], 1.0 / norm.std[f]);
+            for v in &mut buf[f * t..f * t + c] {
+                *v = (*v - m) * r;
+            }
+        }
     }
 }
 
@@ -804,6 +876,27 @@ mod tests {
         let mut d3 = vec![0.0; 3 * n];
         back.delta_v_par(&xm, n, &mut d3);
         assert_eq!(d1, d3);
+        // the fill-based APIs (sequential and parallel) give the same bits as the array APIs
+        fn fill(
+            x: &[f32],
+            n: usize,
+            rows: usize,
+        ) -> impl Fn(usize, usize, &mut [f32], usize) + Sync + '_ {
+            move |t0, c, buf, t| {
+                for f in 0..rows {
+                    buf[f * t..f * t + c].copy_from_slice(&x[f * n + t0..f * n + t0 + c]);
+                }
+            }
+        }
+        for par in [false, true] {
+            let mut d4 = vec![0.0; 3 * n];
+            let mut sc2 = back.scratch();
+            back.delta_v_fill(n, fill(&xm, n, 24), &mut d4, (!par).then_some(&mut sc2));
+            assert_eq!(d1, d4, "delta_v_fill par={par}");
+            let mut p4 = vec![0.0; n];
+            back.birth_probability_fill(n, fill(&xg, n, 5), &mut p4, (!par).then_some(&mut sc2));
+            assert_eq!(p1, p4, "birth_probability_fill par={par}");
+        }
     }
 
     #[test]

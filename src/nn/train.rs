@@ -71,12 +71,12 @@ impl TrainConfig {
         }
     }
 
-    /// Paper defaults for the modifier (lr 1e-4, batch 50,000, weight decay 1e-4); 30 epochs, about a
+    /// Paper defaults for the modifier (lr 1e-4, batch 50,000, weight decay 1e-4); 60 epochs, about a
     /// minute per million samples on 2 cores.
     pub fn modifier() -> Self {
         TrainConfig {
             lr: 1e-4,
-            epochs: 30,
+            epochs: 60,
             ..Self::generator()
         }
     }
