@@ -293,6 +293,8 @@ pub fn forward_par_isa(isa: Isa, mlp: &Mlp, x: &[f32], n: usize, out: &mut [f32]
     let outp = SendPtr(out.as_mut_ptr());
     let w = mlp.max_width();
     (0..ntiles).into_par_iter().for_each(|k| {
+        // capture the whole (Send + Sync) wrapper, not its raw-pointer field
+        #[allow(clippy::redundant_locals)]
         let outp = outp;
         with_thread_scratch(w, |sc| {
             let t0 = k * t;
@@ -430,7 +432,7 @@ unsafe fn layer_scalar(
             let wv = d.w[o * ni + i];
             let xr = std::slice::from_raw_parts(x.add(i * xs), width);
             for (yv, &xv) in yr.iter_mut().zip(xr) {
-                *yv = wv * xv + *yv;
+                *yv += wv * xv; // two roundings (mul, add): no FMA contraction in Rust
             }
         }
         if relu {

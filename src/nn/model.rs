@@ -632,6 +632,7 @@ impl Model {
         assert!(out.len() >= n, "output has {} values, need {n}", out.len());
         let op = SendPtr(out.as_mut_ptr());
         Self::drive(isa, &self.generator, n, scratch, load, |t0, c, o, t| {
+            #[allow(clippy::redundant_locals)]
             let op = op;
             // SAFETY: out has ≥ n values (checked) and tiles write disjoint ranges t0..t0+c.
             let dst = unsafe { std::slice::from_raw_parts_mut(op.0.add(t0), c) };
@@ -702,6 +703,7 @@ impl Model {
         let op = SendPtr(out.as_mut_ptr());
         let on = &self.mod_out_norm;
         Self::drive(isa, &self.modifier, n, scratch, load, |t0, c, o, t| {
+            #[allow(clippy::redundant_locals)]
             let op = op;
             for k in 0..3 {
                 // SAFETY: out has ≥ 3n values (checked); tiles write disjoint columns of each row.
@@ -928,6 +930,25 @@ mod tests {
                 assert_eq!(dv[k * n + s], m.mod_out_norm.denormalize(k, y[k]));
             }
         }
+    }
+
+    #[test]
+    fn empty_and_single_sample_batches() {
+        let m = trained_looking(9);
+        let mut sc = m.scratch();
+        let mut none: [f32; 0] = [];
+        m.birth_probability(&[], 0, &mut none, &mut sc);
+        m.delta_v(&[], 0, &mut none, &mut sc);
+        m.delta_v_par(&[], 0, &mut none);
+        let xg = features(5, 1, 11);
+        let mut p = [f32::NAN];
+        m.birth_probability(&xg, 1, &mut p, &mut sc);
+        let f: Vec<f32> = (0..5)
+            .map(|k| (xg[k] - m.gen_norm.mean[k]) * (1.0 / m.gen_norm.std[k]))
+            .collect();
+        let l = m.generator.forward_one(&f);
+        let want = 1.0 / (1.0 + ((l[0] - l[1]) as f64).exp());
+        assert!((p[0] as f64 - want).abs() < 1e-6, "{} vs {want}", p[0]);
     }
 
     #[test]
