@@ -341,6 +341,11 @@ pub(crate) unsafe fn run_layers(
     if c == 0 {
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx512 && is_generator_shape(mlp) {
+        x86::fused_3layer_avx512::<5, 15, 5, 2>(mlp, x, xs, out, os, c);
+        return;
+    }
     let nl = mlp.layers.len();
     let mut src = (x, xs);
     for (l, d) in mlp.layers.iter().enumerate() {
@@ -355,6 +360,16 @@ pub(crate) unsafe fn run_layers(
         layer(isa, d, src.0, src.1, dst.0, dst.1, c, !last);
         src = (dst.0 as *const f32, dst.1);
     }
+}
+
+/// Whether `mlp` is 5→15→5→2 (the generator), which has a register-resident fused AVX-512 kernel.
+#[inline]
+fn is_generator_shape(mlp: &Mlp) -> bool {
+    mlp.layers.len() == 3
+        && mlp.layers[0].in_dim == 5
+        && mlp.layers[0].out_dim == 15
+        && mlp.layers[1].out_dim == 5
+        && mlp.layers[2].out_dim == 2
 }
 
 /// One dense layer `y = act(W·x + b)` on `width` samples.
@@ -577,6 +592,73 @@ mod x86 {
                 _mm512_storeu_ps(yr.add(k * L), v);
             }
         }
+    }
+
+    // ---------------- AVX-512F fused 3-layer network (the generator) ----------------
+    // All activations of a 16-sample vector live in registers (I + H1 ≤ 20 of 32 zmm); weights are
+    // broadcast from memory (an embedded-broadcast operand of the FMA). The arithmetic order is the
+    // layered kernel's (acc = b; acc = fma(w_i, x_i, acc) for i = 0..), so results are bit-identical.
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn fused_3layer_avx512<
+        const I: usize,
+        const H1: usize,
+        const H2: usize,
+        const O: usize,
+    >(
+        mlp: &super::Mlp,
+        x: *const f32,
+        xs: usize,
+        y: *mut f32,
+        ys: usize,
+        width: usize,
+    ) {
+        let (l0, l1, l2) = (&mlp.layers[0], &mlp.layers[1], &mlp.layers[2]);
+        debug_assert!(l0.in_dim == I && l0.out_dim == H1 && l1.out_dim == H2 && l2.out_dim == O);
+        let mut s = 0;
+        while s < width {
+            let r = (width - s).min(16);
+            let m: __mmask16 = if r == 16 {
+                !0
+            } else {
+                ((1u32 << r) - 1) as __mmask16
+            };
+            let mut xv = [_mm512_setzero_ps(); I];
+            for (i, v) in xv.iter_mut().enumerate() {
+                *v = _mm512_maskz_loadu_ps(m, x.add(i * xs + s));
+            }
+            let h1 = dense_regs::<I, H1>(&l0.w, &l0.b, &xv, true);
+            let h2 = dense_regs::<H1, H2>(&l1.w, &l1.b, &h1, true);
+            let o = dense_regs::<H2, O>(&l2.w, &l2.b, &h2, false);
+            for (k, v) in o.iter().enumerate() {
+                _mm512_mask_storeu_ps(y.add(k * ys + s), m, *v);
+            }
+            s += 16;
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn dense_regs<const I: usize, const O: usize>(
+        w: &[f32],
+        b: &[f32],
+        x: &[__m512; I],
+        relu: bool,
+    ) -> [__m512; O] {
+        let w = w.as_ptr();
+        let mut acc = [_mm512_setzero_ps(); O];
+        for (o, a) in acc.iter_mut().enumerate() {
+            let mut v = _mm512_set1_ps(*b.get_unchecked(o));
+            for (i, xi) in x.iter().enumerate() {
+                v = _mm512_fmadd_ps(_mm512_set1_ps(*w.add(o * I + i)), *xi, v);
+            }
+            *a = if relu {
+                _mm512_max_ps(v, _mm512_setzero_ps())
+            } else {
+                v
+            };
+        }
+        acc
     }
 
     // ---------------- AVX2 + FMA: 8 lanes, up to 6 outputs × 2 vectors = 12 accumulators ----------------
@@ -1005,6 +1087,63 @@ mod tests {
                 "{}",
                 isa.name()
             );
+        }
+    }
+
+    #[test]
+    fn fused_generator_kernel_equals_the_layered_kernel_bitwise() {
+        if !Isa::Avx512.is_available() {
+            eprintln!("note: no AVX-512 on this CPU, fused generator kernel not tested");
+            return;
+        }
+        let m = random_mlp(&[5, 15, 5, 2], 8);
+        for n in [1usize, 15, 16, 17, 300] {
+            let x = random_input(5, n, 40 + n as u64);
+            let mut fused = vec![0.0; 2 * n];
+            forward_isa(
+                Isa::Avx512,
+                &m,
+                &x,
+                n,
+                &mut fused,
+                &mut Scratch::for_mlp(&m),
+            );
+            let mut layered = vec![0.0; 2 * n];
+            let (mut a, mut b) = (vec![0.0; 15 * n], vec![0.0; 15 * n]);
+            // SAFETY: buffers sized rows × n.
+            unsafe {
+                layer(
+                    Isa::Avx512,
+                    &m.layers[0],
+                    x.as_ptr(),
+                    n,
+                    a.as_mut_ptr(),
+                    n,
+                    n,
+                    true,
+                );
+                layer(
+                    Isa::Avx512,
+                    &m.layers[1],
+                    a.as_ptr(),
+                    n,
+                    b.as_mut_ptr(),
+                    n,
+                    n,
+                    true,
+                );
+                layer(
+                    Isa::Avx512,
+                    &m.layers[2],
+                    b.as_ptr(),
+                    n,
+                    layered.as_mut_ptr(),
+                    n,
+                    n,
+                    false,
+                );
+            }
+            assert_eq!(fused, layered, "n {n}");
         }
     }
 
