@@ -916,8 +916,8 @@ mod x86 {
 }
 
 /// Single-core FMA peak of `isa` in GFLOP/s (an FMA counts 2 FLOPs), measured with a register-only
-/// loop of 12 independent vector accumulators (best of 10 runs of ~20 ms: the best run is the one
-/// least disturbed by other processes).
+/// loop of 12 independent vector accumulators (best of runs of ≥ 5 ms over ≥ 0.3 s: the best run is
+/// the one least disturbed by other processes).
 pub fn fma_peak_gflops_isa(isa: Isa) -> f64 {
     assert!(
         isa.is_available(),
@@ -948,18 +948,25 @@ pub fn fma_peak_gflops_isa(isa: Isa) -> f64 {
         let flops = 2.0 * 12.0 * isa.lanes() as f64 * iters as f64;
         flops / t.elapsed().as_secs_f64() / 1e9
     };
-    // calibrate to ~30 ms
-    let mut iters = 1u64 << 16;
+    // calibrate runs to ≥ 5 ms, then keep the best of runs over ≥ 0.3 s (like
+    // `measure_forward_gflops`): on a shared machine the best run is the least disturbed one
+    let mut iters = 1u64 << 14;
     loop {
         let t = std::time::Instant::now();
         run(iters);
-        if t.elapsed().as_secs_f64() > 0.01 || iters > 1 << 32 {
+        if t.elapsed().as_secs_f64() > 0.005 || iters > 1 << 32 {
             break;
         }
         iters *= 2;
     }
-    iters *= 2;
-    (0..10).map(|_| run(iters)).fold(0.0, f64::max)
+    let start = std::time::Instant::now();
+    let mut best = 0.0f64;
+    let mut runs = 0;
+    while runs < 10 || start.elapsed().as_secs_f64() < 0.3 {
+        best = best.max(run(iters));
+        runs += 1;
+    }
+    best
 }
 
 /// Single-core FMA peak of the best available path in GFLOP/s (see [`fma_peak_gflops_isa`]).

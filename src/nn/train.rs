@@ -81,6 +81,25 @@ impl TrainConfig {
         }
     }
 
+    /// [`TrainConfig::generator`] with lr 1e-3: with batches of 50,000 the paper's lr 1e-5 moves the
+    /// weights too little in a minutes-long run (measured on a 200k-sample toy task, 800 steps:
+    /// balanced accuracy 0.52 at lr 1e-5, 0.68 at 1e-4, 0.99 at 1e-3; docs/networks.md).
+    pub fn generator_fast() -> Self {
+        TrainConfig {
+            lr: 1e-3,
+            ..Self::generator()
+        }
+    }
+
+    /// [`TrainConfig::modifier`] with lr 1e-3 (same toy measurement: validation MSE 0.96× of
+    /// predicting zero at lr 1e-4 after 240 steps, 0.083× at 1e-3).
+    pub fn modifier_fast() -> Self {
+        TrainConfig {
+            lr: 1e-3,
+            ..Self::modifier()
+        }
+    }
+
     fn validate(&self) -> Result<()> {
         let bad = |k: &str, m: &str| Err(Error::usage(format!("training {k}"), m.to_string()));
         if !(self.lr.is_finite() && self.lr > 0.0) {
