@@ -148,3 +148,28 @@ fn numpy_and_safetensors_reproduce_the_rust_outputs() {
         "degenerate test probabilities"
     );
 }
+
+#[test]
+fn load_errors_name_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nope.safetensors");
+    let e = Model::load(&missing).unwrap_err().to_string();
+    assert!(e.contains("nope.safetensors"), "{e}");
+    let path = dir.path().join("cut.safetensors");
+    model().save(&path).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::write(&path, &bytes[..bytes.len() - 7]).unwrap();
+    let e = Model::load(&path).unwrap_err().to_string();
+    assert!(
+        e.starts_with(&format!("{}: invalid:", path.display())),
+        "{e}"
+    );
+    // a save over an existing file is atomic: no temporary file is left behind
+    model().save(&path).unwrap();
+    assert_eq!(Model::load(&path).unwrap(), model());
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(names, vec!["cut.safetensors".to_string()]);
+}
