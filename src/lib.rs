@@ -8,6 +8,7 @@ pub mod atomic;
 pub mod error;
 pub mod field;
 pub mod flakes;
+pub mod plot;
 pub mod rng;
 
 pub use error::{Error, Result};
