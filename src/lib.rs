@@ -6,6 +6,7 @@
 
 pub mod atomic;
 pub mod error;
+pub mod evaluate;
 pub mod field;
 pub mod flakes;
 pub mod plot;
