@@ -6,8 +6,10 @@
 
 pub mod atomic;
 pub mod error;
+pub mod evaluate;
 pub mod field;
 pub mod flakes;
+pub mod plot;
 pub mod rng;
 
 pub use error::{Error, Result};
