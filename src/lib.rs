@@ -11,3 +11,5 @@ pub mod flakes;
 pub mod rng;
 
 pub use error::{Error, Result};
+pub mod sequence;
+pub mod vdb;

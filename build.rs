@@ -1,0 +1,21 @@
+// Builds the OpenVDB shim (cpp/*.cpp) behind the cxx bridge in src/vdb/ffi.rs.
+fn main() {
+    let files = ["cpp/read.cpp", "cpp/write.cpp", "cpp/points.cpp"];
+    cxx_build::bridge("src/vdb/ffi.rs")
+        .files(files)
+        .std("c++17")
+        .flag_if_supported("-O2")
+        .flag_if_supported("-Wno-deprecated-declarations")
+        .flag_if_supported("-Wno-unused-parameter")
+        .include("/usr/include")
+        .compile("fireflakes_vdb");
+    println!("cargo:rustc-link-lib=openvdb");
+    println!("cargo:rustc-link-lib=tbb");
+    println!("cargo:rustc-link-lib=Imath-3_1");
+    for f in files
+        .iter()
+        .chain(["cpp/shim.h", "cpp/common.h", "src/vdb/ffi.rs"].iter())
+    {
+        println!("cargo:rerun-if-changed={f}");
+    }
+}

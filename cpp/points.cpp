@@ -1,0 +1,124 @@
+// VDB points: write a PointDataGrid of flakes (P, v, id, age, life, pscale, temperature) and read
+// any PointDataGrid back (missing attributes read as 0).
+#include "common.h"
+#include <openvdb/points/PointAttribute.h>
+#include <openvdb/points/PointConversion.h>
+#include <openvdb/points/PointCount.h>
+#include <openvdb/points/PointDataGrid.h>
+#include <openvdb/tools/PointIndexGrid.h>
+
+namespace ffvdb {
+
+using namespace openvdb;
+
+template <typename T, typename Src>
+static void populate(points::PointDataTree &tree, const tools::PointIndexTree &index,
+                     const std::string &name, const Src &src) {
+    std::vector<T> v(src.begin(), src.end());
+    points::appendAttribute<T>(tree, name);
+    points::PointAttributeVector<T> wrap(v);
+    points::populateAttribute<points::PointDataTree, tools::PointIndexTree,
+                              points::PointAttributeVector<T>>(tree, index, name, wrap);
+}
+
+void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const PointsC &p) {
+    std::string name = s(name_);
+    guarded("points grid '" + name + "'", [&] {
+        size_t n = p.px.size();
+        if (p.py.size() != n || p.pz.size() != n || p.vx.size() != n || p.vy.size() != n ||
+            p.vz.size() != n || p.id.size() != n || p.age.size() != n || p.life.size() != n ||
+            p.pscale.size() != n || p.temperature.size() != n)
+            throw std::runtime_error("invalid: points grid '" + name + "': attribute lengths differ");
+        if (!(voxel_size > 0.0) || !std::isfinite(voxel_size))
+            throw std::runtime_error("invalid: points grid '" + name + "': voxel size must be > 0");
+        std::vector<Vec3f> pos(n), vel(n);
+        for (size_t i = 0; i < n; ++i) {
+            pos[i] = Vec3f(p.px[i], p.py[i], p.pz[i]);
+            vel[i] = Vec3f(p.vx[i], p.vy[i], p.vz[i]);
+        }
+        points::PointAttributeVector<Vec3f> pw(pos);
+        math::Transform::Ptr xf = math::Transform::createLinearTransform(voxel_size);
+        auto index = tools::createPointIndexGrid<tools::PointIndexGrid>(pw, *xf);
+        auto g = points::createPointDataGrid<points::NullCodec, points::PointDataGrid>(*index, pw, *xf);
+        auto &tree = g->tree();
+        const auto &itree = index->tree();
+        {
+            points::appendAttribute<Vec3f>(tree, "v");
+            points::PointAttributeVector<Vec3f> vw(vel);
+            points::populateAttribute<points::PointDataTree, tools::PointIndexTree,
+                                      points::PointAttributeVector<Vec3f>>(tree, itree, "v", vw);
+        }
+        populate<int32_t>(tree, itree, "id", p.id);
+        populate<float>(tree, itree, "age", p.age);
+        populate<float>(tree, itree, "life", p.life);
+        populate<float>(tree, itree, "pscale", p.pscale);
+        populate<float>(tree, itree, "temperature", p.temperature);
+        g->setName(name);
+        w.impl->grids.push_back(g);
+    });
+}
+
+PointsC read_points_grid(VdbFile &vf, rust::Str grid_) {
+    auto &f = *vf.impl;
+    std::string grid = s(grid_);
+    return guarded(f.path + ": grid '" + grid + "'", [&] {
+        find_meta(f, grid);
+        auto pg = gridPtrCast<points::PointDataGrid>(f.file.readGrid(grid));
+        if (!pg)
+            throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid +
+                                     "' is not a PointDataGrid");
+        PointsC out;
+        const auto &xf = pg->transform();
+        for (auto leaf = pg->constTree().cbeginLeaf(); leaf; ++leaf) {
+            const auto &desc = leaf->attributeSet().descriptor();
+            auto pos_of = [&](const char *nm) { return desc.find(nm); };
+            auto type_is = [&](size_t i, const char *t) { return desc.valueType(i) == t; };
+            size_t pi = pos_of("P");
+            if (pi == points::AttributeSet::INVALID_POS)
+                throw std::runtime_error("invalid: " + f.path + ": grid '" + grid + "' has no P attribute");
+            points::AttributeHandle<Vec3f> ph(leaf->constAttributeArray(pi));
+            std::unique_ptr<points::AttributeHandle<Vec3f>> vh;
+            size_t vi = pos_of("v");
+            if (vi != points::AttributeSet::INVALID_POS) {
+                if (!type_is(vi, "vec3s"))
+                    throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute v has type " + desc.valueType(vi));
+                vh.reset(new points::AttributeHandle<Vec3f>(leaf->constAttributeArray(vi)));
+            }
+            std::unique_ptr<points::AttributeHandle<int32_t>> id32;
+            std::unique_ptr<points::AttributeHandle<int64_t>> id64;
+            size_t ii = pos_of("id");
+            if (ii != points::AttributeSet::INVALID_POS) {
+                if (type_is(ii, "int32")) id32.reset(new points::AttributeHandle<int32_t>(leaf->constAttributeArray(ii)));
+                else if (type_is(ii, "int64")) id64.reset(new points::AttributeHandle<int64_t>(leaf->constAttributeArray(ii)));
+                else throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute id has type " + desc.valueType(ii));
+            }
+            const char *fnames[4] = {"age", "life", "pscale", "temperature"};
+            std::unique_ptr<points::AttributeHandle<float>> fh[4];
+            for (int k = 0; k < 4; ++k) {
+                size_t ai = pos_of(fnames[k]);
+                if (ai == points::AttributeSet::INVALID_POS) continue;
+                if (!type_is(ai, "float"))
+                    throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute " + fnames[k] + " has type " + desc.valueType(ai));
+                fh[k].reset(new points::AttributeHandle<float>(leaf->constAttributeArray(ai)));
+            }
+            rust::Vec<float> *fouts[4] = {&out.age, &out.life, &out.pscale, &out.temperature};
+            for (auto it = leaf->beginIndexOn(); it; ++it) {
+                Index i = *it;
+                Vec3d ip = it.getCoord().asVec3d() + Vec3d(ph.get(i));
+                Vec3d wp = xf.indexToWorld(ip);
+                out.px.push_back(float(wp[0]));
+                out.py.push_back(float(wp[1]));
+                out.pz.push_back(float(wp[2]));
+                Vec3f v = vh ? vh->get(i) : Vec3f(0.0f);
+                out.vx.push_back(v[0]);
+                out.vy.push_back(v[1]);
+                out.vz.push_back(v[2]);
+                out.id.push_back(id32 ? id32->get(i) : id64 ? int32_t(id64->get(i)) : 0);
+                for (int k = 0; k < 4; ++k) fouts[k]->push_back(fh[k] ? fh[k]->get(i) : 0.0f);
+            }
+        }
+        return out;
+    });
+}
+
+} // namespace ffvdb

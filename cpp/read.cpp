@@ -1,0 +1,270 @@
+// Reading: open, list grids (metadata only), dense reads of float / vec3 grids, statistics, and
+// the bare-OpenVDB reference read used by benches/vdb_read.rs.
+#include "common.h"
+#include <openvdb/points/PointCount.h>
+#include <openvdb/points/PointDataGrid.h>
+#include <openvdb/tools/Dense.h>
+#include <cmath>
+#include <limits>
+
+namespace ffvdb {
+
+using namespace openvdb;
+
+VdbFile::VdbFile() = default;
+VdbFile::~VdbFile() = default;
+
+std::unique_ptr<VdbFile> open_vdb(rust::Str path_) {
+    std::string path = s(path_);
+    return guarded(path, [&] {
+        init_once();
+        auto f = std::make_unique<VdbFile>();
+        f->impl = std::make_unique<VdbFile::Impl>(path);
+        // open(false): no delayed loading / memory mapping. The default path segfaulted on
+        // corrupt files; this one reads everything eagerly and throws.
+        f->impl->file.open(false);
+        f->impl->meta = f->impl->file.readAllGridMetadata();
+        return f;
+    });
+}
+
+static std::string value_type_of(const GridBase &g) {
+    if (g.isType<points::PointDataGrid>()) return "points";
+    return g.valueType();
+}
+
+rust::Vec<GridInfoC> file_grids(VdbFile &vf) {
+    auto &f = *vf.impl;
+    return guarded(f.path, [&] {
+        rust::Vec<GridInfoC> out;
+        for (auto &g : *f.meta) {
+            GridInfoC gi;
+            const std::string where = f.path + ": grid '" + g->getName() + "'";
+            gi.name = rust::String(g->getName());
+            gi.value_type = rust::String(value_type_of(*g));
+            gi.grid_class = rust::String(GridBase::gridClassToString(g->getGridClass()));
+            gi.vector_type = rust::String(GridBase::vecTypeToString(g->getVectorType()));
+            Vec3d vs = g->transform().voxelSize();
+            for (int a = 0; a < 3; ++a) gi.voxel_size.push_back(vs[a]);
+            auto map = g->transform().baseMap();
+            gi.linear = map->isLinear();
+            Mat4d m = gi.linear ? map->getAffineMap()->getMat4() : Mat4d::identity();
+            for (int r = 0; r < 4; ++r)
+                for (int c = 0; c < 4; ++c) gi.transform.push_back(m(c, r));
+            gi.saved_as_half = g->saveFloatAsHalf();
+            gi.point_count = -1;
+
+            bool have_count = false, have_bbox = false;
+            if (auto c = g->getMetadata<Int64Metadata>(GridBase::META_FILE_VOXEL_COUNT)) {
+                if (c->value() < 0) throw std::runtime_error("invalid: " + where + ": negative voxel count");
+                gi.active_voxels = uint64_t(c->value());
+                have_count = true;
+            }
+            auto bmin = g->getMetadata<Vec3IMetadata>(GridBase::META_FILE_BBOX_MIN);
+            auto bmax = g->getMetadata<Vec3IMetadata>(GridBase::META_FILE_BBOX_MAX);
+            if (bmin && bmax) {
+                have_bbox = true;
+                Vec3i a = bmin->value(), b = bmax->value();
+                if (have_count && gi.active_voxels > 0)
+                    for (int x : {a[0], a[1], a[2], b[0], b[1], b[2]}) gi.bbox.push_back(x);
+            }
+            bool is_points = g->isType<points::PointDataGrid>();
+            if (!have_count || !have_bbox || is_points) {
+                // Older files lack the file_* statistics; points need the tree for the count.
+                GridBase::Ptr full = f.file.readGrid(g->getName());
+                gi.active_voxels = full->activeVoxelCount();
+                gi.bbox.clear();
+                if (gi.active_voxels > 0) {
+                    CoordBBox bb = full->evalActiveVoxelBoundingBox();
+                    for (int x : {bb.min().x(), bb.min().y(), bb.min().z(), bb.max().x(),
+                                  bb.max().y(), bb.max().z()})
+                        gi.bbox.push_back(x);
+                }
+                if (is_points) {
+                    auto pg = gridPtrCast<points::PointDataGrid>(full);
+                    gi.point_count = int64_t(points::pointCount(pg->constTree()));
+                }
+            }
+            for (auto it = g->beginMeta(); it != g->endMeta(); ++it) {
+                gi.meta_keys.push_back(rust::String(it->first));
+                gi.meta_vals.push_back(rust::String(it->second ? it->second->str() : ""));
+            }
+            out.push_back(std::move(gi));
+        }
+        return out;
+    });
+}
+
+rust::Vec<MetaC> file_metadata(const VdbFile &vf) {
+    rust::Vec<MetaC> out;
+    try {
+        auto m = vf.impl->file.getMetadata();
+        for (auto it = m->beginMeta(); it != m->endMeta(); ++it) {
+            MetaC c;
+            c.key = rust::String(it->first);
+            c.value = rust::String(it->second ? it->second->str() : "");
+            out.push_back(std::move(c));
+        }
+    } catch (...) {
+    }
+    return out;
+}
+
+static GridBase::Ptr read_grid(VdbFile::Impl &f, const std::string &name) {
+    find_meta(f, name); // typed "missinggrid" error first
+    return f.file.readGrid(name);
+}
+
+template <typename GridT, typename OutT>
+static void dense_into(const GridT &g, const CoordBBox &bb, OutT *out) {
+    tools::Dense<OutT, tools::LayoutXYZ> dense(bb, out);
+    tools::copyToDense(g, dense);
+}
+
+void read_float_dense(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bbox,
+                      rust::Slice<float> out) {
+    auto &f = *vf.impl;
+    std::string grid = s(grid_);
+    guarded(f.path + ": grid '" + grid + "'", [&] {
+        CoordBBox bb = to_bbox(bbox);
+        if (bbox_len(bb) != out.size()) throw std::runtime_error("invalid: output size mismatch");
+        GridBase::Ptr g = read_grid(f, grid);
+        if (auto fg = gridPtrCast<FloatGrid>(g)) {
+            dense_into(*fg, bb, out.data());
+        } else if (auto dg = gridPtrCast<DoubleGrid>(g)) {
+            std::vector<double> tmp(out.size());
+            dense_into(*dg, bb, tmp.data());
+            for (size_t n = 0; n < tmp.size(); ++n) out[n] = float(tmp[n]);
+        } else {
+            throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid +
+                                     "' has value type " + value_type_of(*g) +
+                                     ", expected float or double");
+        }
+    });
+}
+
+void read_vec3_dense(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bbox,
+                     rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z) {
+    auto &f = *vf.impl;
+    std::string grid = s(grid_);
+    guarded(f.path + ": grid '" + grid + "'", [&] {
+        CoordBBox bb = to_bbox(bbox);
+        size_t n = bbox_len(bb);
+        if (n != x.size() || n != y.size() || n != z.size())
+            throw std::runtime_error("invalid: output size mismatch");
+        GridBase::Ptr g = read_grid(f, grid);
+        std::vector<Vec3f> tmp(n);
+        if (auto vg = gridPtrCast<Vec3SGrid>(g)) {
+            dense_into(*vg, bb, tmp.data());
+        } else if (auto dg = gridPtrCast<Vec3DGrid>(g)) {
+            std::vector<Vec3d> t2(n);
+            dense_into(*dg, bb, t2.data());
+            for (size_t i = 0; i < n; ++i) tmp[i] = Vec3f(t2[i]);
+        } else {
+            throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid +
+                                     "' has value type " + value_type_of(*g) +
+                                     ", expected vec3s or vec3d");
+        }
+        float *px = x.data(), *py = y.data(), *pz = z.data();
+        for (size_t i = 0; i < n; ++i) {
+            px[i] = tmp[i][0];
+            py[i] = tmp[i][1];
+            pz[i] = tmp[i][2];
+        }
+    });
+}
+
+template <typename GridT> static StatsC scalar_stats(const GridT &g) {
+    StatsC st;
+    st.value_count = g.activeVoxelCount();
+    st.nonfinite = 0;
+    double lo = std::numeric_limits<double>::infinity(), hi = -lo;
+    for (auto it = g.cbeginValueOn(); it; ++it) {
+        double v = double(*it);
+        if (!std::isfinite(v)) {
+            st.nonfinite += it.isVoxelValue() ? 1 : it.getVoxelCount();
+            continue;
+        }
+        lo = std::min(lo, v);
+        hi = std::max(hi, v);
+    }
+    if (lo <= hi) {
+        st.min.push_back(lo);
+        st.max.push_back(hi);
+    }
+    return st;
+}
+
+template <typename GridT> static StatsC vec_stats(const GridT &g) {
+    StatsC st;
+    st.value_count = g.activeVoxelCount();
+    st.nonfinite = 0;
+    double inf = std::numeric_limits<double>::infinity();
+    double lo[3] = {inf, inf, inf}, hi[3] = {-inf, -inf, -inf};
+    for (auto it = g.cbeginValueOn(); it; ++it) {
+        auto v = *it;
+        if (!std::isfinite(double(v[0])) || !std::isfinite(double(v[1])) ||
+            !std::isfinite(double(v[2]))) {
+            st.nonfinite += it.isVoxelValue() ? 1 : it.getVoxelCount();
+            continue;
+        }
+        for (int a = 0; a < 3; ++a) {
+            lo[a] = std::min(lo[a], double(v[a]));
+            hi[a] = std::max(hi[a], double(v[a]));
+        }
+    }
+    if (lo[0] <= hi[0])
+        for (int a = 0; a < 3; ++a) {
+            st.min.push_back(lo[a]);
+            st.max.push_back(hi[a]);
+        }
+    return st;
+}
+
+StatsC grid_stats(VdbFile &vf, rust::Str grid_) {
+    auto &f = *vf.impl;
+    std::string grid = s(grid_);
+    return guarded(f.path + ": grid '" + grid + "'", [&] {
+        GridBase::Ptr g = read_grid(f, grid);
+        if (auto fg = gridPtrCast<FloatGrid>(g)) return scalar_stats(*fg);
+        if (auto dg = gridPtrCast<DoubleGrid>(g)) return scalar_stats(*dg);
+        if (auto ig = gridPtrCast<Int32Grid>(g)) return scalar_stats(*ig);
+        if (auto vg = gridPtrCast<Vec3SGrid>(g)) return vec_stats(*vg);
+        if (auto vd = gridPtrCast<Vec3DGrid>(g)) return vec_stats(*vd);
+        StatsC st;
+        st.value_count = g->activeVoxelCount();
+        st.nonfinite = 0;
+        if (auto pg = gridPtrCast<points::PointDataGrid>(g))
+            st.value_count = points::pointCount(pg->constTree());
+        return st;
+    });
+}
+
+double bench_bare_read(rust::Str path_, rust::Str a, rust::Str b, rust::Str vel) {
+    std::string path = s(path_);
+    return guarded(path, [&] {
+        init_once();
+        io::File file(path);
+        file.open(false);
+        auto ga = gridPtrCast<FloatGrid>(file.readGrid(s(a)));
+        auto gb = gridPtrCast<FloatGrid>(file.readGrid(s(b)));
+        auto gv = gridPtrCast<Vec3SGrid>(file.readGrid(s(vel)));
+        if (!ga || !gb || !gv) throw std::runtime_error("invalid: unexpected grid types");
+        CoordBBox bb = ga->evalActiveVoxelBoundingBox();
+        bb.expand(gb->evalActiveVoxelBoundingBox());
+        bb.expand(gv->evalActiveVoxelBoundingBox());
+        size_t n = bbox_len(bb);
+        std::vector<float> da(n), db(n);
+        std::vector<Vec3f> dv(n);
+        dense_into(*ga, bb, da.data());
+        dense_into(*gb, bb, db.data());
+        dense_into(*gv, bb, dv.data());
+        double sum = 0;
+        for (size_t i = 0; i < n; ++i)
+            sum += double(da[i]) + double(db[i]) + double(dv[i][0]) + double(dv[i][1]) +
+                   double(dv[i][2]);
+        return sum;
+    });
+}
+
+} // namespace ffvdb

@@ -1,0 +1,97 @@
+// Writing float / vec3 grids built from dense x-fastest arrays, and the file itself.
+#include "common.h"
+#include <openvdb/tools/Dense.h>
+
+namespace ffvdb {
+
+using namespace openvdb;
+
+VdbWriter::VdbWriter() = default;
+VdbWriter::~VdbWriter() = default;
+
+std::unique_ptr<VdbWriter> new_writer() {
+    init_once();
+    auto w = std::make_unique<VdbWriter>();
+    w->impl = std::make_unique<VdbWriter::Impl>();
+    return w;
+}
+
+static void put_meta(MetaMap &m, rust::Slice<const MetaIn> meta) {
+    for (const auto &e : meta) {
+        std::string k(e.key.data(), e.key.size());
+        switch (e.kind) {
+        case 0: m.insertMeta(k, StringMetadata(std::string(e.s.data(), e.s.size()))); break;
+        case 1: m.insertMeta(k, DoubleMetadata(e.f)); break;
+        case 2: m.insertMeta(k, Int64Metadata(e.i)); break;
+        default: throw std::runtime_error("invalid: metadata '" + k + "': unknown kind");
+        }
+    }
+}
+
+static void finish_grid(GridBase &g, rust::Str name, rust::Str grid_class, bool half,
+                        rust::Slice<const double> transform, rust::Slice<const MetaIn> meta) {
+    g.setName(s(name));
+    std::string cls = s(grid_class);
+    GridClass gc = GridBase::stringToGridClass(cls);
+    if (gc == GRID_UNKNOWN && !cls.empty() && cls != "unknown")
+        throw std::runtime_error("invalid: grid '" + s(name) + "': unknown grid class '" + cls + "'");
+    g.setGridClass(gc);
+    g.setSaveFloatAsHalf(half);
+    g.setTransform(to_transform(transform));
+    put_meta(g, meta);
+}
+
+void writer_add_float(VdbWriter &w, rust::Str name, rust::Slice<const int32_t> bbox,
+                      rust::Slice<const float> values, rust::Str grid_class, bool half,
+                      rust::Slice<const double> transform, float tolerance,
+                      rust::Slice<const MetaIn> meta) {
+    guarded("grid '" + s(name) + "'", [&] {
+        CoordBBox bb = to_bbox(bbox);
+        if (bbox_len(bb) != values.size()) throw std::runtime_error("invalid: grid '" + s(name) + "': value count does not match the box");
+        FloatGrid::Ptr g = FloatGrid::create(0.0f);
+        tools::Dense<float, tools::LayoutXYZ> dense(bb, const_cast<float *>(values.data()));
+        tools::copyFromDense(dense, g->tree(), tolerance);
+        finish_grid(*g, name, grid_class, half, transform, meta);
+        w.impl->grids.push_back(g);
+    });
+}
+
+void writer_add_vec3(VdbWriter &w, rust::Str name, rust::Slice<const int32_t> bbox,
+                     rust::Slice<const float> x, rust::Slice<const float> y,
+                     rust::Slice<const float> z, rust::Str grid_class, rust::Str vector_type,
+                     bool half, rust::Slice<const double> transform, float tolerance,
+                     rust::Slice<const MetaIn> meta) {
+    guarded("grid '" + s(name) + "'", [&] {
+        CoordBBox bb = to_bbox(bbox);
+        size_t n = bbox_len(bb);
+        if (n != x.size() || n != y.size() || n != z.size())
+            throw std::runtime_error("invalid: grid '" + s(name) + "': value count does not match the box");
+        std::vector<Vec3f> tmp(n);
+        for (size_t i = 0; i < n; ++i) tmp[i] = Vec3f(x[i], y[i], z[i]);
+        Vec3SGrid::Ptr g = Vec3SGrid::create(Vec3f(0.0f));
+        tools::Dense<Vec3f, tools::LayoutXYZ> dense(bb, tmp.data());
+        tools::copyFromDense(dense, g->tree(), Vec3f(tolerance));
+        std::string vt = s(vector_type);
+        if (!vt.empty()) g->setVectorType(GridBase::stringToVecType(vt));
+        finish_grid(*g, name, grid_class, half, transform, meta);
+        w.impl->grids.push_back(g);
+    });
+}
+
+void writer_write(VdbWriter &w, rust::Str path, rust::Str display_name,
+                  rust::Slice<const MetaIn> file_meta) {
+    guarded(s(display_name), [&] {
+        io::File file(s(path));
+        // OpenVDB skips zip for fog volumes; blosc is used for every grid.
+        uint32_t comp = io::COMPRESS_ACTIVE_MASK;
+        if (io::Archive::hasBloscCompression()) comp |= io::COMPRESS_BLOSC;
+        else comp |= io::COMPRESS_ZIP;
+        file.setCompression(comp);
+        MetaMap m;
+        put_meta(m, file_meta);
+        file.write(w.impl->grids, m);
+        file.close();
+    });
+}
+
+} // namespace ffvdb

@@ -1,0 +1,134 @@
+//! The cxx bridge to `cpp/` (private to `crate::vdb`). Kept in its own small file so that editing
+//! the safe wrapper does not regenerate (and recompile) the C++ side.
+
+#[cxx::bridge(namespace = "ffvdb")]
+pub(crate) mod ffi {
+    /// Grid description read from the file's metadata (no voxels).
+    struct GridInfoC {
+        name: String,
+        value_type: String,
+        grid_class: String,
+        vector_type: String,
+        voxel_size: Vec<f64>,
+        /// 16 numbers, row-major, column-vector convention: world = M * [i j k 1]^T.
+        transform: Vec<f64>,
+        /// The map is affine (OpenVDB `isLinear`); `transform` is meaningless otherwise.
+        linear: bool,
+        active_voxels: u64,
+        /// min xyz, max xyz; empty when the grid has no active voxels.
+        bbox: Vec<i32>,
+        saved_as_half: bool,
+        /// -1 unless the grid is a PointDataGrid.
+        point_count: i64,
+        meta_keys: Vec<String>,
+        meta_vals: Vec<String>,
+    }
+
+    struct MetaC {
+        key: String,
+        value: String,
+    }
+
+    /// Metadata to write; `kind` 0 = string `s`, 1 = float `f`, 2 = int `i`.
+    struct MetaIn {
+        key: String,
+        kind: u8,
+        s: String,
+        f: f64,
+        i: i64,
+    }
+
+    /// Active-value statistics (float: 1 component, vec3: 3).
+    struct StatsC {
+        value_count: u64,
+        nonfinite: u64,
+        min: Vec<f64>,
+        max: Vec<f64>,
+    }
+
+    /// Point attributes, world-space positions.
+    struct PointsC {
+        px: Vec<f32>,
+        py: Vec<f32>,
+        pz: Vec<f32>,
+        vx: Vec<f32>,
+        vy: Vec<f32>,
+        vz: Vec<f32>,
+        temperature: Vec<f32>,
+        age: Vec<f32>,
+        life: Vec<f32>,
+        pscale: Vec<f32>,
+        id: Vec<i32>,
+    }
+
+    unsafe extern "C++" {
+        include!("fireflakes/cpp/shim.h");
+
+        type VdbFile;
+        type VdbWriter;
+
+        fn open_vdb(path: &str) -> Result<UniquePtr<VdbFile>>;
+        fn file_grids(f: Pin<&mut VdbFile>) -> Result<Vec<GridInfoC>>;
+        fn file_metadata(f: &VdbFile) -> Vec<MetaC>;
+        fn read_float_dense(
+            f: Pin<&mut VdbFile>,
+            grid: &str,
+            bbox: &[i32],
+            out: &mut [f32],
+        ) -> Result<()>;
+        fn read_vec3_dense(
+            f: Pin<&mut VdbFile>,
+            grid: &str,
+            bbox: &[i32],
+            x: &mut [f32],
+            y: &mut [f32],
+            z: &mut [f32],
+        ) -> Result<()>;
+        fn grid_stats(f: Pin<&mut VdbFile>, grid: &str) -> Result<StatsC>;
+        fn bench_bare_read(path: &str, a: &str, b: &str, vel: &str) -> Result<f64>;
+
+        fn new_writer() -> UniquePtr<VdbWriter>;
+        #[allow(clippy::too_many_arguments)]
+        fn writer_add_float(
+            w: Pin<&mut VdbWriter>,
+            name: &str,
+            bbox: &[i32],
+            values: &[f32],
+            grid_class: &str,
+            half: bool,
+            transform: &[f64],
+            tolerance: f32,
+            meta: &[MetaIn],
+        ) -> Result<()>;
+        #[allow(clippy::too_many_arguments)]
+        fn writer_add_vec3(
+            w: Pin<&mut VdbWriter>,
+            name: &str,
+            bbox: &[i32],
+            x: &[f32],
+            y: &[f32],
+            z: &[f32],
+            grid_class: &str,
+            vector_type: &str,
+            half: bool,
+            transform: &[f64],
+            tolerance: f32,
+            meta: &[MetaIn],
+        ) -> Result<()>;
+        fn writer_write(
+            w: Pin<&mut VdbWriter>,
+            path: &str,
+            display_name: &str,
+            file_meta: &[MetaIn],
+        ) -> Result<()>;
+        fn writer_add_points(
+            w: Pin<&mut VdbWriter>,
+            name: &str,
+            voxel_size: f64,
+            pts: &PointsC,
+        ) -> Result<()>;
+        fn read_points_grid(f: Pin<&mut VdbFile>, grid: &str) -> Result<PointsC>;
+    }
+}
+
+pub(crate) use ffi::*;

@@ -1,0 +1,907 @@
+//! OpenVDB I/O: the only door to the C++ shim in `cpp/` (the cxx bridge is the private `ffi`).
+//!
+//! Conventions (ARCHITECTURE.md, "OpenVDB bridge"):
+//! - **Transforms** are 4×4 index→world matrices, row-major, column-vector convention:
+//!   `world = M · [i j k 1]ᵀ` (translation in the last column; OpenVDB stores the transpose).
+//!   [`read_frame`] accepts only axis-aligned affine maps (diagonal scale + translation, i.e. what
+//!   [`Transform`] can express) and requires every grid it uses to have the *same* map (relative
+//!   tolerance 1e-9 of the voxel size). Anything else is refused with `NotSupported` naming the two
+//!   grids: resampling would silently change the data, and no fire solver we target writes mixed
+//!   transforms.
+//! - **Staggered velocity** (grid class "staggered", a metadata flag only): MAC convention of
+//!   mantaflow. The x component stored at voxel (i,j,k) is the face between cells i-1 and i, i.e. at
+//!   index x = i − ½ (y, z likewise). Cell centre: `u(i) = ½ (U(i) + U(i+1))`, `v(j) = ½ (V(j) + V(j+1))`,
+//!   `w(k) = ½ (W(k) + W(k+1))`. The reader fetches one extra layer on the + side of the box for this,
+//!   and a staggered grid's active box [a, b] contributes cells [a−1, b] to the union box.
+//! - **Split velocity**: three float grids `<alias>.x/.y/.z` or `<alias>_x/_y/_z` for every velocity
+//!   alias (so `vel.x`, `vel_x`, `velocity.x`, `v.x`, …). A split grid of class "staggered" is averaged
+//!   along its own axis.
+//! - **Values** are read as stored (half floats are widened by OpenVDB); no unit conversion happens
+//!   here: the velocity is whatever the file holds (mantaflow: cells per time unit). Callers apply
+//!   unit flags.
+//! - **Box**: `ReadOptions::bbox` if given, otherwise the union of the active boxes of the grids used.
+//!   Voxels outside a grid's active set read as the grid's value there (background, usually 0).
+//! - **Voxel budget**: a box of more than `max_voxels` voxels is refused with `VoxelBudget` before
+//!   any allocation. Default [`DEFAULT_MAX_VOXELS`] = 200 M: a frame holds up to 7 f32 grids
+//!   (28 B/voxel → 5.6 GB) plus a 12 B/voxel vec3 staging buffer, and two frames are in flight, which
+//!   keeps the peak under ~14 GB on the 24 GB machine.
+//! - **Writing**: voxels whose value is exactly the background (0, tolerance 0) are inactive; every
+//!   other voxel is active. Blosc compression (zip if blosc is missing) + active mask. Writes go to a
+//!   temporary file next to the target, then rename (src/atomic.rs).
+
+mod ffi;
+
+use crate::atomic;
+use crate::error::{Error, Result};
+use crate::field::{Dims, FireFrame, IndexBox, Transform};
+use crate::flakes::Flakes;
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// Default voxel budget (see the module docs for the arithmetic).
+pub const DEFAULT_MAX_VOXELS: u64 = 200_000_000;
+
+/// One grid of a file, from its metadata (no voxels read, except for point grids whose count needs
+/// the tree, and for old files without the `file_*` statistics).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct GridInfo {
+    pub name: String,
+    /// OpenVDB's value type name ("float", "vec3s", "double", "int32", …) or "points".
+    pub value_type: String,
+    /// "fog volume", "level set", "staggered", "unknown".
+    pub class: String,
+    /// "invariant", "covariant", "contravariant relative", …
+    pub vector_type: String,
+    pub voxel_size: [f64; 3],
+    /// index→world, row-major, column-vector convention (module docs). Identity for non-affine maps.
+    pub transform: [[f64; 4]; 4],
+    /// Whether the map is affine (OpenVDB `isLinear`).
+    pub linear: bool,
+    pub active_voxels: u64,
+    /// Active voxel bounding box; `None` for an empty grid.
+    pub bbox: Option<IndexBox>,
+    pub saved_as_half: bool,
+    /// Number of points for a PointDataGrid.
+    pub point_count: Option<u64>,
+    /// Grid metadata as strings (OpenVDB's `str()` of each value).
+    pub metadata: Vec<(String, String)>,
+}
+
+impl GridInfo {
+    fn is_scalar(&self) -> bool {
+        self.value_type == "float" || self.value_type == "double"
+    }
+    fn is_vec3(&self) -> bool {
+        self.value_type == "vec3s" || self.value_type == "vec3d"
+    }
+    fn is_staggered(&self) -> bool {
+        self.class == "staggered"
+    }
+}
+
+/// Active-value statistics of one grid (computed in C++ over the sparse tree, never densified).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct GridStats {
+    /// Active values (voxels + tile voxels), or the point count for point grids.
+    pub value_count: u64,
+    /// Active values that are NaN or ±Inf (not included in min/max).
+    pub nonfinite: u64,
+    /// Per component (1 for scalars, 3 for vectors); empty when there is nothing finite or the type
+    /// has no ordering we report (points, bool, …).
+    pub min: Vec<f64>,
+    pub max: Vec<f64>,
+}
+
+/// Grid name aliases per role; the first name found in the file wins.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct GridNames {
+    pub density: Vec<String>,
+    pub temperature: Vec<String>,
+    pub vel: Vec<String>,
+    pub flame: Vec<String>,
+    pub fuel: Vec<String>,
+}
+
+fn strings(v: &[&str]) -> Vec<String> {
+    v.iter().map(|s| s.to_string()).collect()
+}
+
+impl Default for GridNames {
+    /// Houdini (density, temperature, vel, flame, heat), Blender (density, heat, velocity, flame,
+    /// fuel, temperature), mantaflow (density, heat, vel, flame, fuel), EmberGen (density,
+    /// temperature/heat, vel/velocity, flame).
+    fn default() -> Self {
+        GridNames {
+            density: strings(&["density"]),
+            temperature: strings(&["temperature", "heat", "temp"]),
+            vel: strings(&["vel", "velocity", "v"]),
+            flame: strings(&["flame", "flames", "fire"]),
+            fuel: strings(&["fuel"]),
+        }
+    }
+}
+
+/// Options of [`read_frame`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReadOptions {
+    pub names: GridNames,
+    /// Read exactly this box instead of the union of the active boxes.
+    pub bbox: Option<IndexBox>,
+    pub max_voxels: u64,
+    /// Frame number stored in the returned [`FireFrame`].
+    pub frame: i64,
+}
+
+impl Default for ReadOptions {
+    fn default() -> Self {
+        ReadOptions {
+            names: GridNames::default(),
+            bbox: None,
+            max_voxels: DEFAULT_MAX_VOXELS,
+            frame: 0,
+        }
+    }
+}
+
+/// A metadata value to write.
+#[derive(Clone, Debug, PartialEq)]
+pub enum MetaValue {
+    Str(String),
+    Float(f64),
+    Int(i64),
+}
+
+/// Options of the grid writers.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct WriteOptions {
+    /// Store the velocity grid as half floats.
+    pub half_vel: bool,
+    /// File-level metadata.
+    pub metadata: Vec<(String, MetaValue)>,
+}
+
+/// A dense float grid to write (x-fastest over `bbox`).
+#[derive(Clone, Debug)]
+pub struct FloatGridData<'a> {
+    pub name: String,
+    pub bbox: IndexBox,
+    pub values: &'a [f32],
+    /// "fog volume", "level set", "staggered", "unknown".
+    pub class: String,
+    pub half: bool,
+    /// index→world (module convention).
+    pub transform: [[f64; 4]; 4],
+    pub metadata: Vec<(String, MetaValue)>,
+}
+
+/// A dense vec3 grid to write, one x-fastest array per component.
+#[derive(Clone, Debug)]
+pub struct Vec3GridData<'a> {
+    pub name: String,
+    pub bbox: IndexBox,
+    pub values: [&'a [f32]; 3],
+    pub class: String,
+    /// "invariant", "covariant", "covariant normalize", "contravariant relative",
+    /// "contravariant absolute"; empty = OpenVDB default.
+    pub vector_type: String,
+    pub half: bool,
+    pub transform: [[f64; 4]; 4],
+    pub metadata: Vec<(String, MetaValue)>,
+}
+
+/// A grid for [`write_grids`].
+#[derive(Clone, Debug)]
+pub enum GridData<'a> {
+    Float(FloatGridData<'a>),
+    Vec3(Vec3GridData<'a>),
+}
+
+/// The 4×4 matrix of an axis-aligned [`Transform`].
+pub fn matrix_of(t: &Transform) -> [[f64; 4]; 4] {
+    let mut m = [[0.0; 4]; 4];
+    for a in 0..3 {
+        m[a][a] = t.voxel_size[a];
+        m[a][3] = t.origin[a];
+    }
+    m[3][3] = 1.0;
+    m
+}
+
+/// A uniform-scale matrix (voxel size `h`, index 0 at the world origin).
+pub fn uniform_matrix(h: f64) -> [[f64; 4]; 4] {
+    matrix_of(&Transform::uniform(h))
+}
+
+// ---------------------------------------------------------------------------------------------
+// error plumbing
+
+fn path_str(path: &Path) -> Result<&str> {
+    path.to_str()
+        .ok_or_else(|| Error::not_supported(path, "path is not valid UTF-8"))
+}
+
+/// Map a tagged C++ message onto the crate's errors (see cpp/shim.h).
+fn map_err(path: &Path, e: cxx::Exception) -> Error {
+    let msg = e.what();
+    let strip = |m: &str| -> String {
+        let p = path.to_string_lossy();
+        let m = m.strip_prefix(p.as_ref()).unwrap_or(m);
+        m.trim_start_matches(": ").to_string()
+    };
+    if let Some(m) = msg.strip_prefix("notsupported: ") {
+        Error::not_supported(path, strip(m))
+    } else if let Some(m) = msg.strip_prefix("missinggrid: ") {
+        Error::MissingGrid {
+            path: path.into(),
+            role: "grid".into(),
+            wanted: strip(m),
+            found: "other grids".into(),
+        }
+    } else {
+        Error::invalid(path, strip(msg.strip_prefix("invalid: ").unwrap_or(msg)))
+    }
+}
+
+fn check_file(path: &Path) -> Result<()> {
+    let md = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if !md.is_file() {
+        return Err(Error::invalid(path, "not a regular file"));
+    }
+    if md.len() == 0 {
+        return Err(Error::invalid(path, "empty file (0 bytes)"));
+    }
+    Ok(())
+}
+
+struct Opened {
+    path: PathBuf,
+    f: cxx::UniquePtr<ffi::VdbFile>,
+}
+
+impl Opened {
+    fn open(path: &Path) -> Result<Opened> {
+        check_file(path)?;
+        let f = ffi::open_vdb(path_str(path)?).map_err(|e| map_err(path, e))?;
+        Ok(Opened {
+            path: path.to_path_buf(),
+            f,
+        })
+    }
+    fn grids(&mut self) -> Result<Vec<GridInfo>> {
+        let raw = ffi::file_grids(self.f.pin_mut()).map_err(|e| map_err(&self.path, e))?;
+        raw.into_iter()
+            .map(|g| convert_info(&self.path, g))
+            .collect()
+    }
+    fn read_float(&mut self, grid: &str, bbox: &IndexBox, out: &mut [f32]) -> Result<()> {
+        ffi::read_float_dense(self.f.pin_mut(), grid, &box6(bbox), out)
+            .map_err(|e| map_err(&self.path, e))
+    }
+    fn read_vec3(&mut self, grid: &str, bbox: &IndexBox, out: [&mut [f32]; 3]) -> Result<()> {
+        let [x, y, z] = out;
+        ffi::read_vec3_dense(self.f.pin_mut(), grid, &box6(bbox), x, y, z)
+            .map_err(|e| map_err(&self.path, e))
+    }
+}
+
+fn box6(b: &IndexBox) -> [i32; 6] {
+    [b.min[0], b.min[1], b.min[2], b.max[0], b.max[1], b.max[2]]
+}
+
+fn convert_info(path: &Path, g: ffi::GridInfoC) -> Result<GridInfo> {
+    if g.voxel_size.len() != 3 || g.transform.len() != 16 {
+        return Err(Error::invalid(
+            path,
+            format!("grid {}: bad transform", g.name),
+        ));
+    }
+    let mut t = [[0.0; 4]; 4];
+    for r in 0..4 {
+        for c in 0..4 {
+            t[r][c] = g.transform[r * 4 + c];
+        }
+    }
+    let bbox = if g.bbox.len() == 6 {
+        Some(IndexBox::new(
+            [g.bbox[0], g.bbox[1], g.bbox[2]],
+            [g.bbox[3], g.bbox[4], g.bbox[5]],
+        ))
+    } else {
+        None
+    };
+    Ok(GridInfo {
+        name: g.name,
+        value_type: g.value_type,
+        class: g.grid_class,
+        vector_type: g.vector_type,
+        voxel_size: [g.voxel_size[0], g.voxel_size[1], g.voxel_size[2]],
+        transform: t,
+        linear: g.linear,
+        active_voxels: g.active_voxels,
+        bbox,
+        saved_as_half: g.saved_as_half,
+        point_count: (g.point_count >= 0).then_some(g.point_count as u64),
+        metadata: g.meta_keys.into_iter().zip(g.meta_vals).collect(),
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// listing and statistics
+
+/// The grids of a file from its metadata (no voxel read).
+pub fn list_grids(path: &Path) -> Result<Vec<GridInfo>> {
+    Opened::open(path)?.grids()
+}
+
+/// File-level metadata as strings.
+pub fn file_metadata(path: &Path) -> Result<Vec<(String, String)>> {
+    let o = Opened::open(path)?;
+    Ok(ffi::file_metadata(&o.f)
+        .into_iter()
+        .map(|m| (m.key, m.value))
+        .collect())
+}
+
+/// Every grid with its statistics (reads every grid's voxels, sparse, no densify). This is also the
+/// full-read validation `inspect` uses: a corrupt voxel buffer fails here.
+pub fn file_stats(path: &Path) -> Result<Vec<(GridInfo, GridStats)>> {
+    let mut o = Opened::open(path)?;
+    let grids = o.grids()?;
+    let mut out = Vec::with_capacity(grids.len());
+    for g in grids {
+        let s = ffi::grid_stats(o.f.pin_mut(), &g.name).map_err(|e| map_err(path, e))?;
+        out.push((
+            g,
+            GridStats {
+                value_count: s.value_count,
+                nonfinite: s.nonfinite,
+                min: s.min,
+                max: s.max,
+            },
+        ));
+    }
+    Ok(out)
+}
+
+/// Reference read for the bench: open `path`, read float grids `density` and `temperature` and
+/// vec3 grid `vel`, copy each into a `std::vector` over the union box, return the sum of all values.
+#[doc(hidden)]
+pub fn bench_bare_read(path: &Path) -> Result<f64> {
+    ffi::bench_bare_read(path_str(path)?, "density", "temperature", "vel")
+        .map_err(|e| map_err(path, e))
+}
+
+// ---------------------------------------------------------------------------------------------
+// read_frame
+
+/// Where a velocity comes from.
+enum VelSource {
+    Vec3(GridInfo),
+    Split([GridInfo; 3]),
+}
+
+fn find_role<'a>(
+    grids: &'a [GridInfo],
+    aliases: &[String],
+    ok: impl Fn(&GridInfo) -> bool,
+) -> Option<&'a GridInfo> {
+    aliases
+        .iter()
+        .find_map(|a| grids.iter().find(|g| &g.name == a && ok(g)))
+}
+
+fn grid_list(grids: &[GridInfo]) -> String {
+    if grids.is_empty() {
+        return "no grids".into();
+    }
+    grids
+        .iter()
+        .map(|g| format!("{} ({})", g.name, g.value_type))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+fn find_vel(grids: &[GridInfo], aliases: &[String]) -> Option<VelSource> {
+    if let Some(g) = find_role(grids, aliases, GridInfo::is_vec3) {
+        return Some(VelSource::Vec3(g.clone()));
+    }
+    for a in aliases {
+        for sep in [".", "_"] {
+            let comp = ["x", "y", "z"].map(|c| {
+                let n = format!("{a}{sep}{c}");
+                grids.iter().find(|g| g.name == n && g.is_scalar()).cloned()
+            });
+            if let [Some(x), Some(y), Some(z)] = comp {
+                return Some(VelSource::Split([x, y, z]));
+            }
+        }
+    }
+    None
+}
+
+fn missing(path: &Path, role: &str, aliases: &[String], grids: &[GridInfo]) -> Error {
+    Error::MissingGrid {
+        path: path.into(),
+        role: role.into(),
+        wanted: aliases.join(", "),
+        found: grid_list(grids),
+    }
+}
+
+/// Check that every used grid has the same axis-aligned affine map; return it.
+fn common_transform(path: &Path, used: &[&GridInfo]) -> Result<Transform> {
+    let first = used[0];
+    for g in used {
+        if !g.linear {
+            return Err(Error::not_supported(
+                path,
+                format!("grid {}: non-affine (frustum/nonlinear) transform", g.name),
+            ));
+        }
+        let m = &g.transform;
+        for r in 0..3 {
+            for c in 0..3 {
+                if r != c && m[r][c].abs() > 1e-12 * m[r][r].abs().max(m[c][c].abs()) {
+                    return Err(Error::not_supported(
+                        path,
+                        format!(
+                            "grid {}: rotated or sheared transform (only axis-aligned maps are supported)",
+                            g.name
+                        ),
+                    ));
+                }
+            }
+            if !(m[r][r] > 0.0) {
+                return Err(Error::not_supported(
+                    path,
+                    format!(
+                        "grid {}: non-positive scale {} on axis {r} (mirrored maps are not supported)",
+                        g.name, m[r][r]
+                    ),
+                ));
+            }
+        }
+        let h = first.transform[0][0]
+            .abs()
+            .max(first.transform[1][1].abs())
+            .max(first.transform[2][2].abs());
+        for r in 0..3 {
+            for c in 0..4 {
+                if (m[r][c] - first.transform[r][c]).abs() > 1e-9 * h {
+                    return Err(Error::not_supported(
+                        path,
+                        format!(
+                            "grids {} and {} have different transforms ({:?} vs {:?}); resample them onto one grid first",
+                            first.name, g.name, first.transform, g.transform
+                        ),
+                    ));
+                }
+            }
+        }
+    }
+    let m = &first.transform;
+    Ok(Transform {
+        voxel_size: [m[0][0], m[1][1], m[2][2]],
+        origin: [m[0][3], m[1][3], m[2][3]],
+    })
+}
+
+/// Cells a grid's active box covers (a staggered grid's faces [a, b] touch cells [a−1, b]).
+fn cell_box(g: &GridInfo, axes: [bool; 3]) -> IndexBox {
+    match g.bbox {
+        None => IndexBox::empty(),
+        Some(mut b) => {
+            for a in 0..3 {
+                if axes[a] {
+                    b.min[a] -= 1;
+                }
+            }
+            b
+        }
+    }
+}
+
+/// Average MAC faces along `axis` to cell centres: `dst(i) = ½ (src(i) + src(i+1))` where `src`
+/// covers the destination box extended by one layer on the + side of `axis`.
+fn faces_to_centres(src: &[f32], sdims: Dims, axis: usize, dst: &mut [f32], dims: Dims) {
+    if dims.is_empty() {
+        return;
+    }
+    let slab = dims.nx * dims.ny;
+    dst.par_chunks_mut(slab).enumerate().for_each(|(k, out)| {
+        for j in 0..dims.ny {
+            for i in 0..dims.nx {
+                let a = sdims.idx(i, j, k);
+                let b = match axis {
+                    0 => sdims.idx(i + 1, j, k),
+                    1 => sdims.idx(i, j + 1, k),
+                    _ => sdims.idx(i, j, k + 1),
+                };
+                out[i + dims.nx * j] = 0.5 * (src[a] + src[b]);
+            }
+        }
+    });
+}
+
+fn plus_one(b: &IndexBox, axes: [bool; 3]) -> IndexBox {
+    let mut e = *b;
+    for a in 0..3 {
+        if axes[a] {
+            e.max[a] += 1;
+        }
+    }
+    e
+}
+
+/// Read one frame: density, temperature, velocity (+ flame, fuel if present) onto one dense box.
+/// See the module docs for the box, staggering, transform and budget rules.
+pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
+    let mut o = Opened::open(path)?;
+    let grids = o.grids()?;
+    let n = &opts.names;
+    let density = find_role(&grids, &n.density, GridInfo::is_scalar)
+        .ok_or_else(|| missing(path, "density", &n.density, &grids))?
+        .clone();
+    let temperature = find_role(&grids, &n.temperature, GridInfo::is_scalar)
+        .ok_or_else(|| missing(path, "temperature", &n.temperature, &grids))?
+        .clone();
+    let vel = find_vel(&grids, &n.vel).ok_or_else(|| {
+        let mut w = n.vel.clone();
+        w.extend(n.vel.iter().map(|a| format!("{a}.x/.y/.z, {a}_x/_y/_z")));
+        missing(path, "velocity", &w, &grids)
+    })?;
+    let flame = find_role(&grids, &n.flame, GridInfo::is_scalar).cloned();
+    let fuel = find_role(&grids, &n.fuel, GridInfo::is_scalar).cloned();
+
+    let mut used: Vec<&GridInfo> = vec![&density, &temperature];
+    match &vel {
+        VelSource::Vec3(g) => used.push(g),
+        VelSource::Split(c) => used.extend(c.iter()),
+    }
+    used.extend(flame.iter());
+    used.extend(fuel.iter());
+    let transform = common_transform(path, &used)?;
+
+    let bbox = match opts.bbox {
+        Some(b) => b,
+        None => {
+            let mut b = IndexBox::empty();
+            for g in &used {
+                let axes = match &vel {
+                    VelSource::Vec3(v) if v.name == g.name && v.is_staggered() => [true; 3],
+                    VelSource::Split(c) => {
+                        let mut ax = [false; 3];
+                        for a in 0..3 {
+                            ax[a] = c[a].name == g.name && g.is_staggered();
+                        }
+                        ax
+                    }
+                    _ => [false; 3],
+                };
+                b = b.union(&cell_box(g, axes));
+            }
+            b
+        }
+    };
+    let voxels = bbox.voxel_count();
+    if voxels > opts.max_voxels {
+        let biggest = used
+            .iter()
+            .max_by_key(|g| g.bbox.map(|b| b.voxel_count()).unwrap_or(0))
+            .map(|g| g.name.clone())
+            .unwrap_or_default();
+        let d = bbox.dims();
+        return Err(Error::VoxelBudget {
+            path: path.into(),
+            grid: biggest,
+            dims: [d[0] as u64, d[1] as u64, d[2] as u64],
+            voxels,
+            budget: opts.max_voxels,
+        });
+    }
+
+    let mut f = FireFrame::zeroed(opts.frame, bbox, transform);
+    if bbox.is_empty() {
+        return Ok(f);
+    }
+    o.read_float(&density.name, &bbox, &mut f.density)?;
+    o.read_float(&temperature.name, &bbox, &mut f.temperature)?;
+    match &vel {
+        VelSource::Vec3(g) if g.is_staggered() => {
+            let ext = plus_one(&bbox, [true; 3]);
+            let sd = Dims::new(ext.dims());
+            let len = sd.len();
+            let mut s = [vec![0f32; len], vec![0f32; len], vec![0f32; len]];
+            {
+                let [x, y, z] = &mut s;
+                o.read_vec3(&g.name, &ext, [x, y, z])?;
+            }
+            let dims = f.dims;
+            for a in 0..3 {
+                faces_to_centres(&s[a], sd, a, &mut f.vel[a], dims);
+            }
+        }
+        VelSource::Vec3(g) => {
+            let [x, y, z] = &mut f.vel;
+            o.read_vec3(&g.name, &bbox, [x, y, z])?;
+        }
+        VelSource::Split(c) => {
+            for a in 0..3 {
+                if c[a].is_staggered() {
+                    let mut ax = [false; 3];
+                    ax[a] = true;
+                    let ext = plus_one(&bbox, ax);
+                    let sd = Dims::new(ext.dims());
+                    let mut s = vec![0f32; sd.len()];
+                    o.read_float(&c[a].name, &ext, &mut s)?;
+                    let dims = f.dims;
+                    faces_to_centres(&s, sd, a, &mut f.vel[a], dims);
+                } else {
+                    o.read_float(&c[a].name, &bbox, &mut f.vel[a])?;
+                }
+            }
+        }
+    }
+    if let Some(g) = &flame {
+        let mut v = vec![0f32; f.len()];
+        o.read_float(&g.name, &bbox, &mut v)?;
+        f.flame = Some(v);
+    }
+    if let Some(g) = &fuel {
+        let mut v = vec![0f32; f.len()];
+        o.read_float(&g.name, &bbox, &mut v)?;
+        f.fuel = Some(v);
+    }
+    Ok(f)
+}
+
+// ---------------------------------------------------------------------------------------------
+// writing
+
+fn meta_in(m: &[(String, MetaValue)]) -> Vec<ffi::MetaIn> {
+    m.iter()
+        .map(|(k, v)| {
+            let mut e = ffi::MetaIn {
+                key: k.clone(),
+                kind: 0,
+                s: String::new(),
+                f: 0.0,
+                i: 0,
+            };
+            match v {
+                MetaValue::Str(s) => e.s = s.clone(),
+                MetaValue::Float(f) => {
+                    e.kind = 1;
+                    e.f = *f
+                }
+                MetaValue::Int(i) => {
+                    e.kind = 2;
+                    e.i = *i
+                }
+            }
+            e
+        })
+        .collect()
+}
+
+fn flat(m: &[[f64; 4]; 4]) -> [f64; 16] {
+    let mut o = [0.0; 16];
+    for r in 0..4 {
+        for c in 0..4 {
+            o[r * 4 + c] = m[r][c];
+        }
+    }
+    o
+}
+
+fn check_len(path: &Path, name: &str, bbox: &IndexBox, len: usize) -> Result<()> {
+    if bbox.voxel_count() != len as u64 {
+        return Err(Error::invalid(
+            path,
+            format!(
+                "grid {name}: {len} values for a box of {} voxels",
+                bbox.voxel_count()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+fn add_grid(path: &Path, w: &mut cxx::UniquePtr<ffi::VdbWriter>, g: &GridData) -> Result<()> {
+    match g {
+        GridData::Float(g) => {
+            check_len(path, &g.name, &g.bbox, g.values.len())?;
+            ffi::writer_add_float(
+                w.pin_mut(),
+                &g.name,
+                &box6(&g.bbox),
+                g.values,
+                &g.class,
+                g.half,
+                &flat(&g.transform),
+                0.0,
+                &meta_in(&g.metadata),
+            )
+        }
+        GridData::Vec3(g) => {
+            for c in g.values {
+                check_len(path, &g.name, &g.bbox, c.len())?;
+            }
+            ffi::writer_add_vec3(
+                w.pin_mut(),
+                &g.name,
+                &box6(&g.bbox),
+                g.values[0],
+                g.values[1],
+                g.values[2],
+                &g.class,
+                &g.vector_type,
+                g.half,
+                &flat(&g.transform),
+                0.0,
+                &meta_in(&g.metadata),
+            )
+        }
+    }
+    .map_err(|e| map_err(path, e))
+}
+
+/// Write the assembled grids to `path` atomically.
+fn finish(
+    path: &Path,
+    mut w: cxx::UniquePtr<ffi::VdbWriter>,
+    meta: &[(String, MetaValue)],
+) -> Result<()> {
+    if let Some(dir) = path.parent() {
+        if !dir.as_os_str().is_empty() && !dir.is_dir() {
+            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        }
+    }
+    let tmp = atomic::temp_path_for(path);
+    let r = ffi::writer_write(
+        w.pin_mut(),
+        path_str(&tmp)?,
+        &path.to_string_lossy(),
+        &meta_in(meta),
+    )
+    .map_err(|e| Error::io(path, std::io::Error::other(e.what().to_string())));
+    match r {
+        Ok(()) => atomic::commit(&tmp, path),
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            Err(e)
+        }
+    }
+}
+
+/// Write arbitrary float / vec3 grids (tests, scene generator).
+pub fn write_grids(path: &Path, grids: &[GridData], opts: &WriteOptions) -> Result<()> {
+    path_str(path)?;
+    let mut w = ffi::new_writer();
+    for g in grids {
+        add_grid(path, &mut w, g)?;
+    }
+    finish(path, w, &opts.metadata)
+}
+
+/// Write a fire frame: `density`, `temperature` (fog volumes), `vel` (vec3s, cell-centred, class
+/// unknown, half if `opts.half_vel`), `flame` and `fuel` if present. Exactly-zero voxels are inactive.
+pub fn write_fire_frame(path: &Path, frame: &FireFrame, opts: &WriteOptions) -> Result<()> {
+    let m = matrix_of(&frame.transform);
+    let fl = |name: &str, v: &'static str, values| {
+        GridData::Float(FloatGridData {
+            name: name.into(),
+            bbox: frame.bbox,
+            values,
+            class: v.into(),
+            half: false,
+            transform: m,
+            metadata: vec![],
+        })
+    };
+    let mut grids = vec![
+        fl("density", "fog volume", &frame.density[..]),
+        fl("temperature", "fog volume", &frame.temperature[..]),
+        GridData::Vec3(Vec3GridData {
+            name: "vel".into(),
+            bbox: frame.bbox,
+            values: [&frame.vel[0], &frame.vel[1], &frame.vel[2]],
+            class: "unknown".into(),
+            vector_type: "contravariant relative".into(),
+            half: opts.half_vel,
+            transform: m,
+            metadata: vec![],
+        }),
+    ];
+    if let Some(v) = &frame.flame {
+        grids.push(fl("flame", "fog volume", v));
+    }
+    if let Some(v) = &frame.fuel {
+        grids.push(fl("fuel", "fog volume", v));
+    }
+    if frame.bbox.is_empty() {
+        // An empty frame: write empty grids (a zero-size box would be rejected by OpenVDB's Dense).
+        let one = IndexBox::new([0; 3], [0; 3]);
+        let z = [0f32; 1];
+        for g in grids.iter_mut() {
+            match g {
+                GridData::Float(g) => {
+                    g.bbox = one;
+                    g.values = &z;
+                }
+                GridData::Vec3(g) => {
+                    g.bbox = one;
+                    g.values = [&z, &z, &z];
+                }
+            }
+        }
+        return write_grids(path, &grids, opts);
+    }
+    write_grids(path, &grids, opts)
+}
+
+/// Write flakes as a PointDataGrid "flakes" (Houdini reads it as points): `P` (world, voxel-local
+/// offsets as OpenVDB stores them), `v` (vec3s), `id` (int32, the u32 id bit-cast), `age`, `life`,
+/// `pscale`, `temperature` (float). `voxel_size` is the point grid's voxel size (≈ the fire's).
+pub fn write_points(
+    path: &Path,
+    flakes: &Flakes,
+    voxel_size: f64,
+    metadata: &[(String, MetaValue)],
+) -> Result<()> {
+    path_str(path)?;
+    if !flakes.check() {
+        return Err(Error::invalid(
+            path,
+            "flake attribute arrays differ in length",
+        ));
+    }
+    let pts = ffi::PointsC {
+        px: flakes.px.clone(),
+        py: flakes.py.clone(),
+        pz: flakes.pz.clone(),
+        vx: flakes.vx.clone(),
+        vy: flakes.vy.clone(),
+        vz: flakes.vz.clone(),
+        temperature: flakes.temperature.clone(),
+        age: flakes.age.clone(),
+        life: flakes.life.clone(),
+        pscale: flakes.pscale.clone(),
+        id: flakes.id.iter().map(|&i| i as i32).collect(),
+    };
+    let mut w = ffi::new_writer();
+    ffi::writer_add_points(w.pin_mut(), "flakes", voxel_size, &pts)
+        .map_err(|e| map_err(path, e))?;
+    finish(path, w, metadata)
+}
+
+/// Read the points of a file: the grid "flakes" if present, else the first PointDataGrid. Missing
+/// attributes read as 0. Order is OpenVDB's leaf order (not the written order): match by `id`.
+pub fn read_points(path: &Path) -> Result<Flakes> {
+    let mut o = Opened::open(path)?;
+    let grids = o.grids()?;
+    let g = grids
+        .iter()
+        .find(|g| g.name == "flakes" && g.value_type == "points")
+        .or_else(|| grids.iter().find(|g| g.value_type == "points"))
+        .ok_or_else(|| Error::MissingGrid {
+            path: path.into(),
+            role: "points".into(),
+            wanted: "a PointDataGrid (flakes)".into(),
+            found: grid_list(&grids),
+        })?;
+    let p = ffi::read_points_grid(o.f.pin_mut(), &g.name).map_err(|e| map_err(path, e))?;
+    Ok(Flakes {
+        px: p.px,
+        py: p.py,
+        pz: p.pz,
+        vx: p.vx,
+        vy: p.vy,
+        vz: p.vz,
+        temperature: p.temperature,
+        age: p.age,
+        life: p.life,
+        pscale: p.pscale,
+        id: p.id.into_iter().map(|i| i as u32).collect(),
+    })
+}
