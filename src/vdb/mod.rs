@@ -481,7 +481,9 @@ fn common_transform(path: &Path, used: &[&GridInfo]) -> Result<Transform> {
     }
     let m = &first.transform;
     Ok(Transform {
-        voxel_size: [m[0][0], m[1][1], m[2][2]],
+        // OpenVDB's voxelSize() (the map's own scale) is exact where the recomposed matrix may be
+        // off by an ulp.
+        voxel_size: first.voxel_size,
         origin: [m[0][3], m[1][3], m[2][3]],
     })
 }

@@ -1,0 +1,655 @@
+//! OpenVDB bridge: write → read round trips and the real mantaflow cache.
+
+use fireflakes::field::{FireFrame, IndexBox, Transform};
+use fireflakes::flakes::{Flake, Flakes};
+use fireflakes::vdb::{self, *};
+use fireflakes::Error;
+use std::path::{Path, PathBuf};
+
+fn fixture(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("fixtures")
+        .join(rel)
+}
+
+/// A smooth blob with a sharp zero outside a sphere (so sparsity matters) and a swirl velocity.
+fn blob_frame(bbox: IndexBox, h: f64) -> FireFrame {
+    let mut f = FireFrame::zeroed(
+        3,
+        bbox,
+        Transform {
+            voxel_size: [h; 3],
+            origin: [0.25, -1.0, 2.0],
+        },
+    );
+    let d = f.dims;
+    let c = [d.nx as f32 / 2.0, d.ny as f32 / 2.0, d.nz as f32 / 2.0];
+    let r = d.nx.min(d.ny).min(d.nz) as f32 * 0.45;
+    f.flame = Some(vec![0.0; d.len()]);
+    for k in 0..d.nz {
+        for j in 0..d.ny {
+            for i in 0..d.nx {
+                let n = d.idx(i, j, k);
+                let (x, y, z) = (i as f32 - c[0], j as f32 - c[1], k as f32 - c[2]);
+                let q = (x * x + y * y + z * z).sqrt() / r;
+                if q < 1.0 {
+                    f.density[n] = 1.0 - q * q;
+                    f.temperature[n] = 2.0 * (1.0 - q);
+                    f.vel[0][n] = -y * 0.1;
+                    f.vel[1][n] = x * 0.1 + 1.0;
+                    f.vel[2][n] = 0.05 * z;
+                    f.flame.as_mut().unwrap()[n] = if q < 0.5 { 1.0 - 2.0 * q } else { 0.0 };
+                }
+            }
+        }
+    }
+    f
+}
+
+/// Field-by-field equality (without dumping megabytes on failure); transform to 1e-15 relative.
+fn assert_same(g: &FireFrame, f: &FireFrame) {
+    assert_eq!((g.frame, g.bbox, g.dims), (f.frame, f.bbox, f.dims));
+    for a in 0..3 {
+        let (x, y) = (g.transform.voxel_size[a], f.transform.voxel_size[a]);
+        assert!((x - y).abs() <= 1e-15 * y.abs(), "voxel size {x} vs {y}");
+        assert_eq!(g.transform.origin[a], f.transform.origin[a]);
+    }
+    assert!(g.density == f.density, "density differs");
+    assert!(g.temperature == f.temperature, "temperature differs");
+    assert!(g.vel == f.vel, "velocity differs");
+    assert!(g.flame == f.flame, "flame differs");
+    assert!(g.fuel == f.fuel, "fuel differs");
+}
+
+#[test]
+fn fire_frame_round_trip_exact_and_half() {
+    let dir = tempfile::tempdir().unwrap();
+    let bbox = IndexBox::new([-3, 4, 10], [16, 21, 27]);
+    let f = blob_frame(bbox, 0.1);
+    let p = dir.path().join("sub/frame.vdb");
+    let meta = vec![
+        (
+            "fireflakes_version".to_string(),
+            MetaValue::Str("test".into()),
+        ),
+        ("fps".to_string(), MetaValue::Float(24.0)),
+        ("frame".to_string(), MetaValue::Int(3)),
+    ];
+    write_fire_frame(
+        &p,
+        &f,
+        &WriteOptions {
+            half_vel: false,
+            metadata: meta,
+        },
+    )
+    .unwrap();
+    let g = read_frame(
+        &p,
+        &ReadOptions {
+            bbox: Some(bbox),
+            frame: 3,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_same(&g, &f);
+    // the union of active boxes is the sphere's box, inside the written one
+    let u = read_frame(&p, &ReadOptions::default()).unwrap();
+    assert!(u.bbox.voxel_count() < bbox.voxel_count());
+    let info = list_grids(&p).unwrap();
+    // OpenVDB writes grids in name order
+    let names: Vec<_> = info.iter().map(|g| g.name.as_str()).collect();
+    assert_eq!(names, ["density", "flame", "temperature", "vel"]);
+    assert_eq!(info[0].class, "fog volume");
+    let vel = info.iter().find(|g| g.name == "vel").unwrap();
+    assert_eq!(vel.value_type, "vec3s");
+    assert!(!vel.saved_as_half);
+    let active = f.density.iter().filter(|&&v| v != 0.0).count() as u64;
+    assert_eq!(
+        info[0].active_voxels, active,
+        "only nonzero voxels are active"
+    );
+    assert!(info[0].voxel_size.iter().all(|v| (v - 0.1).abs() < 1e-15));
+    assert_eq!(info[0].transform[0][3], 0.25);
+    assert_eq!(info[0].transform[1][3], -1.0);
+    let fm = file_metadata(&p).unwrap();
+    assert!(
+        fm.contains(&("fps".to_string(), "24".to_string())),
+        "{fm:?}"
+    );
+    assert!(fm.contains(&("fireflakes_version".to_string(), "test".to_string())));
+    assert!(fm.contains(&("frame".to_string(), "3".to_string())));
+
+    // half velocity: relative error ≤ 2^-11 (half has an 11-bit significand)
+    let ph = dir.path().join("half.vdb");
+    write_fire_frame(
+        &ph,
+        &f,
+        &WriteOptions {
+            half_vel: true,
+            metadata: vec![],
+        },
+    )
+    .unwrap();
+    assert!(list_grids(&ph)
+        .unwrap()
+        .iter()
+        .any(|g| g.name == "vel" && g.saved_as_half));
+    let h = read_frame(
+        &ph,
+        &ReadOptions {
+            bbox: Some(bbox),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(h.density, f.density);
+    let mut changed = 0;
+    for a in 0..3 {
+        for (x, y) in f.vel[a].iter().zip(&h.vel[a]) {
+            assert!((x - y).abs() <= x.abs() * 4.9e-4 + 1e-7, "{x} vs {y}");
+            changed += (x != y) as usize;
+        }
+    }
+    assert!(changed > 0, "half storage must round something");
+    // no temp files left behind
+    let names = |d: &Path| -> Vec<_> {
+        std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect()
+    };
+    assert_eq!(names(dir.path()).len(), 2, "{:?}", names(dir.path()));
+    assert_eq!(names(&dir.path().join("sub")).len(), 1);
+}
+
+fn fgrid<'a>(
+    name: &str,
+    bbox: IndexBox,
+    v: &'a [f32],
+    class: &str,
+    m: [[f64; 4]; 4],
+) -> GridData<'a> {
+    GridData::Float(FloatGridData {
+        name: name.into(),
+        bbox,
+        values: v,
+        class: class.into(),
+        half: false,
+        transform: m,
+        metadata: vec![],
+    })
+}
+
+/// Staggered MAC velocity: u(i) = ½(U(i)+U(i+1)). With U linear in the face position, the centre
+/// value is U at the centre exactly; the box grows by one cell on the − side.
+#[test]
+fn staggered_vec3_and_split_velocity_average_to_centres() {
+    let dir = tempfile::tempdir().unwrap();
+    let b = IndexBox::new([2, 3, 4], [9, 8, 11]);
+    let n = b.voxel_count() as usize;
+    let d = fireflakes::field::Dims::new(b.dims());
+    let mut den = vec![0f32; n];
+    let (mut ux, mut uy, mut uz) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+    for k in 0..d.nz {
+        for j in 0..d.ny {
+            for i in 0..d.nx {
+                let m = d.idx(i, j, k);
+                let (x, y, z) = (
+                    (i as i32 + b.min[0]) as f32,
+                    (j as i32 + b.min[1]) as f32,
+                    (k as i32 + b.min[2]) as f32,
+                );
+                den[m] = 1.0;
+                // face values at index x - 1/2 etc.
+                ux[m] = 3.0 * (x - 0.5) + 1.0;
+                uy[m] = -2.0 * (y - 0.5);
+                uz[m] = 0.5 * (z - 0.5) + y;
+            }
+        }
+    }
+    let m = uniform_matrix(0.5);
+    let vel = GridData::Vec3(Vec3GridData {
+        name: "vel".into(),
+        bbox: b,
+        values: [&ux, &uy, &uz],
+        class: "staggered".into(),
+        vector_type: String::new(),
+        half: false,
+        transform: m,
+        metadata: vec![],
+    });
+    let p = dir.path().join("stag.vdb");
+    write_grids(
+        &p,
+        &[
+            fgrid("density", b, &den, "fog volume", m),
+            fgrid("heat", b, &den, "fog volume", m),
+            vel,
+        ],
+        &WriteOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(list_grids(&p).unwrap()[2].class, "staggered");
+    let f = read_frame(&p, &ReadOptions::default()).unwrap();
+    assert_eq!(
+        f.bbox,
+        IndexBox::new([1, 2, 3], [9, 8, 11]),
+        "staggered faces reach one cell down"
+    );
+    let fd = f.dims;
+    // interior cell centre (i, j, k) in index space: exact linear average
+    for (i, j, k) in [(3, 4, 5), (5, 6, 9), (8, 7, 10)] {
+        let q = fd.idx((i - 1) as usize, (j - 2) as usize, (k - 3) as usize);
+        let (x, y, z) = (i as f32, j as f32, k as f32);
+        assert!(
+            (f.vel[0][q] - (3.0 * x + 1.0)).abs() < 1e-5,
+            "u at {i},{j},{k}: {}",
+            f.vel[0][q]
+        );
+        assert!((f.vel[1][q] - (-2.0 * y)).abs() < 1e-5);
+        assert!((f.vel[2][q] - (0.5 * z + y)).abs() < 1e-5);
+    }
+    // top boundary cell: face i+1 is outside the written box → 0, so u = U(i)/2
+    let q = fd.idx(8, 3, 3);
+    assert!(
+        (f.vel[0][q] - 0.5 * (3.0 * 8.5 + 1.0)).abs() < 1e-5,
+        "{}",
+        f.vel[0][q]
+    );
+    assert_eq!(f.density[fd.idx(0, 0, 0)], 0.0);
+    assert_eq!(f.temperature[fd.idx(1, 1, 1)], 1.0);
+
+    // split velocity in every naming form, plain (cell-centred) and staggered
+    for (names, class) in [
+        (["vel.x", "vel.y", "vel.z"], "unknown"),
+        (["vel_x", "vel_y", "vel_z"], "unknown"),
+        (["v.x", "v.y", "v.z"], "unknown"),
+        (["velocity_x", "velocity_y", "velocity_z"], "staggered"),
+    ] {
+        let p = dir.path().join(format!("{}.vdb", names[0]));
+        write_grids(
+            &p,
+            &[
+                fgrid("density", b, &den, "fog volume", m),
+                fgrid("temperature", b, &den, "fog volume", m),
+                fgrid(names[0], b, &ux, class, m),
+                fgrid(names[1], b, &uy, class, m),
+                fgrid(names[2], b, &uz, class, m),
+            ],
+            &WriteOptions::default(),
+        )
+        .unwrap();
+        let g = read_frame(
+            &p,
+            &ReadOptions {
+                bbox: Some(b),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let gd = g.dims;
+        let q = gd.idx(2, 3, 4);
+        let (i, j, k) = (4.0f32, 6.0f32, 8.0f32);
+        if class == "staggered" {
+            assert!((g.vel[0][q] - (3.0 * i + 1.0)).abs() < 1e-5, "{names:?}");
+            assert!((g.vel[1][q] - (-2.0 * j)).abs() < 1e-5);
+            assert!((g.vel[2][q] - (0.5 * k + j)).abs() < 1e-5);
+        } else {
+            assert_eq!(g.vel[0], ux, "{names:?}");
+            assert_eq!(g.vel[1], uy);
+            assert_eq!(g.vel[2], uz);
+        }
+    }
+}
+
+#[test]
+fn differing_boxes_union_and_transform_rules() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = matrix_of(&Transform {
+        voxel_size: [0.5, 0.25, 2.0],
+        origin: [1.0, 2.0, 3.0],
+    });
+    let b1 = IndexBox::new([0, 0, 0], [3, 3, 3]);
+    let b2 = IndexBox::new([10, -5, 2], [11, -4, 2]);
+    let ones = |b: IndexBox| vec![1f32; b.voxel_count() as usize];
+    let (v1, v2) = (ones(b1), ones(b2));
+    let twos: Vec<f32> = v2.iter().map(|x| x * 2.0).collect();
+    let zero = vec![0f32; b1.voxel_count() as usize];
+    let p = dir.path().join("boxes.vdb");
+    let vel = |mm| {
+        GridData::Vec3(Vec3GridData {
+            name: "velocity".into(),
+            bbox: b1,
+            values: [&v1, &zero, &zero],
+            class: "unknown".into(),
+            vector_type: String::new(),
+            half: true,
+            transform: mm,
+            metadata: vec![],
+        })
+    };
+    write_grids(
+        &p,
+        &[
+            fgrid("density", b1, &v1, "fog volume", m),
+            fgrid("temperature", b2, &twos, "fog volume", m),
+            vel(m),
+        ],
+        &WriteOptions::default(),
+    )
+    .unwrap();
+    let f = read_frame(&p, &ReadOptions::default()).unwrap();
+    assert_eq!(f.bbox, IndexBox::new([0, -5, 0], [11, 3, 3]));
+    assert_eq!(
+        f.transform,
+        Transform {
+            voxel_size: [0.5, 0.25, 2.0],
+            origin: [1.0, 2.0, 3.0]
+        }
+    );
+    let d = f.dims;
+    assert_eq!(f.density[d.idx(0, 5, 0)], 1.0);
+    assert_eq!(f.density[d.idx(10, 0, 2)], 0.0);
+    assert_eq!(f.temperature[d.idx(10, 0, 2)], 2.0);
+    assert_eq!(f.temperature[d.idx(0, 5, 0)], 0.0);
+    assert_eq!(f.vel[0][d.idx(3, 8, 3)], 1.0);
+    let info = list_grids(&p).unwrap();
+    assert_eq!(info[1].bbox, Some(b2));
+    assert_eq!(info[0].voxel_size, [0.5, 0.25, 2.0]);
+
+    // voxel budget: refused with the typed error before allocating
+    let e = read_frame(
+        &p,
+        &ReadOptions {
+            max_voxels: 100,
+            ..Default::default()
+        },
+    )
+    .unwrap_err();
+    match &e {
+        Error::VoxelBudget {
+            voxels,
+            budget,
+            dims,
+            ..
+        } => {
+            assert_eq!((*voxels, *budget, *dims), (12 * 9 * 4, 100, [12, 9, 4]));
+        }
+        other => panic!("{other}"),
+    }
+    assert!(e.to_string().contains("--max-voxels"));
+
+    // differing transform → NotSupported naming both grids
+    let mut m2 = m;
+    m2[0][3] += 0.25;
+    let p2 = dir.path().join("xf.vdb");
+    write_grids(
+        &p2,
+        &[
+            fgrid("density", b1, &v1, "fog volume", m),
+            fgrid("temperature", b1, &v1, "fog volume", m),
+            vel(m2),
+        ],
+        &WriteOptions::default(),
+    )
+    .unwrap();
+    let e = read_frame(&p2, &ReadOptions::default()).unwrap_err();
+    assert!(matches!(e, Error::NotSupported { .. }), "{e}");
+    let s = e.to_string();
+    assert!(
+        s.contains("density") && s.contains("velocity") && s.contains("xf.vdb"),
+        "{s}"
+    );
+    // rotated transform → NotSupported
+    let mut rot = [[0.0; 4]; 4];
+    rot[0][1] = -1.0;
+    rot[1][0] = 1.0;
+    rot[2][2] = 1.0;
+    rot[3][3] = 1.0;
+    let p3 = dir.path().join("rot.vdb");
+    write_grids(
+        &p3,
+        &[
+            fgrid("density", b1, &v1, "fog volume", rot),
+            fgrid("temperature", b1, &v1, "fog volume", rot),
+            vel(rot),
+        ],
+        &WriteOptions::default(),
+    )
+    .unwrap();
+    let info = list_grids(&p3).unwrap();
+    assert_eq!(
+        info[0].transform[0][1], -1.0,
+        "full matrix reported, column-vector convention"
+    );
+    let e = read_frame(&p3, &ReadOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("rotated"), "{e}");
+
+    // missing grid → MissingGrid listing what was wanted and found
+    let p4 = dir.path().join("nodens.vdb");
+    write_grids(
+        &p4,
+        &[fgrid("smoke", b1, &v1, "fog volume", m)],
+        &WriteOptions::default(),
+    )
+    .unwrap();
+    let e = read_frame(&p4, &ReadOptions::default()).unwrap_err();
+    match &e {
+        Error::MissingGrid { role, found, .. } => {
+            assert_eq!(role, "density");
+            assert!(found.contains("smoke (float)"), "{found}");
+        }
+        other => panic!("{other}"),
+    }
+    // aliases can be overridden
+    let mut names = GridNames::default();
+    names.density = vec!["smoke".into()];
+    names.temperature = vec!["smoke".into()];
+    let e = read_frame(
+        &p4,
+        &ReadOptions {
+            names,
+            ..Default::default()
+        },
+    )
+    .unwrap_err();
+    assert!(
+        matches!(&e, Error::MissingGrid { role, .. } if role == "velocity"),
+        "{e}"
+    );
+}
+
+#[test]
+fn points_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut fl = Flakes::new();
+    for n in 0..500u32 {
+        let t = n as f32;
+        fl.push(Flake {
+            p: [
+                (t * 0.37).sin() * 2.0,
+                t * 0.01 - 1.0,
+                (t * 0.11).cos() + 5.0,
+            ],
+            v: [t * 0.5, -1.0, 0.25],
+            temperature: 1.0 + t * 1e-3,
+            age: t * 0.04,
+            life: 3.0,
+            pscale: 0.01 + t * 1e-5,
+            id: n * 7 + 4_000_000_000 % 7,
+        });
+    }
+    fl.id[0] = u32::MAX; // bit-cast through int32 must survive
+    let p = dir.path().join("pts.vdb");
+    write_points(&p, &fl, 0.05, &[("frame".into(), MetaValue::Int(12))]).unwrap();
+    let info = list_grids(&p).unwrap();
+    assert_eq!(info.len(), 1);
+    assert_eq!(info[0].name, "flakes");
+    assert_eq!(info[0].value_type, "points");
+    assert_eq!(info[0].point_count, Some(500));
+    let back = read_points(&p).unwrap();
+    assert_eq!(back.len(), 500);
+    // leaf order differs from insertion order: match by id
+    let mut idx: Vec<usize> = (0..500).collect();
+    idx.sort_by_key(|&i| back.id[i]);
+    let mut orig: Vec<usize> = (0..500).collect();
+    orig.sort_by_key(|&i| fl.id[i]);
+    for (&a, &b) in orig.iter().zip(&idx) {
+        let (x, y) = (fl.get(a), back.get(b));
+        assert_eq!(x.id, y.id);
+        for c in 0..3 {
+            // positions are stored voxel-relative in f32: error ≤ ~1 ulp of the world position
+            assert!(
+                (x.p[c] - y.p[c]).abs() < 2e-6 * (1.0 + x.p[c].abs()),
+                "{x:?} {y:?}"
+            );
+        }
+        assert_eq!(
+            (x.v, x.temperature, x.age, x.life, x.pscale),
+            (y.v, y.temperature, y.age, y.life, y.pscale)
+        );
+    }
+    // empty flakes write a valid, empty grid
+    let pe = dir.path().join("empty.vdb");
+    write_points(&pe, &Flakes::new(), 0.05, &[]).unwrap();
+    assert!(read_points(&pe).unwrap().is_empty());
+    // a file without points
+    let e = read_points(&fixture("valid/mantaflow/fire_0001.vdb")).unwrap_err();
+    assert!(matches!(e, Error::MissingGrid { .. }), "{e}");
+}
+
+/// Expected values read with python3-openvdb (pyopenvdb 10.0.1), from the repo root:
+/// ```text
+/// /usr/bin/python3 -c "
+/// import pyopenvdb as vdb
+/// f='fixtures/valid/mantaflow/fire_0008.vdb'
+/// d=vdb.read(f,'density').getConstAccessor(); h=vdb.read(f,'heat').getConstAccessor()
+/// v=vdb.read(f,'vel').getConstAccessor(); fl=vdb.read(f,'flame').getConstAccessor()
+/// for c in [(30,20,30),(31,15,32),(20,25,28)]:
+///     i,j,k=c
+///     print(c, repr(d.getValue(c)), repr(h.getValue(c)), repr(fl.getValue(c)), v.getValue(c),
+///           v.getValue((i+1,j,k))[0], v.getValue((i,j+1,k))[1], v.getValue((i,j,k+1))[2])"
+/// (30, 20, 30) 0.33780285716056824 0.44125911593437195 0.0 (-1.3818359375, 1.0625, -1.1865234375) -1.7060546875 1.841796875 -1.640625
+/// (31, 15, 32) 0.42254459857940674 1.3610806465148926 0.2080317884683609 (0.662109375, 3.314453125, 0.232177734375) 0.2197265625 4.0703125 -0.080810546875
+/// (20, 25, 28) 0.9903478622436523 1.391364336013794 0.0 (-1.9638671875, 1.248046875, -0.9296875) -2.359375 0.96533203125 -0.251220703125
+/// ```
+/// Cell-centred velocity = ½(face at i + face at i+1) per axis.
+#[test]
+fn mantaflow_cache_matches_pyopenvdb() {
+    let p = fixture("valid/mantaflow/fire_0008.vdb");
+    let info = list_grids(&p).unwrap();
+    let names: Vec<_> = info.iter().map(|g| g.name.as_str()).collect();
+    assert_eq!(names, ["density", "flame", "fuel", "heat", "vel"]);
+    let vel = &info[4];
+    assert_eq!(
+        (vel.value_type.as_str(), vel.class.as_str()),
+        ("vec3s", "staggered")
+    );
+    assert!(vel.saved_as_half);
+    assert!(!info[0].saved_as_half);
+    for g in &info {
+        for a in 0..3 {
+            // mantaflow stores the voxel size as f32(1/96)
+            assert_eq!(
+                g.voxel_size[a],
+                (1.0f32 / 96.0) as f64,
+                "{:?}",
+                g.voxel_size
+            );
+        }
+    }
+    assert_eq!(info[0].active_voxels, 13051);
+    assert_eq!(
+        info[0].bbox,
+        Some(IndexBox::new([16, 11, 15], [47, 33, 49]))
+    );
+    assert_eq!(vel.bbox, Some(IndexBox::new([13, 8, 13], [49, 35, 51])));
+
+    let f = read_frame(
+        &p,
+        &ReadOptions {
+            frame: 8,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(f.frame, 8);
+    // union: density/heat [16..47]x[11..33]x[15..49], staggered vel [13..49] → cells [12..49]
+    assert_eq!(f.bbox, IndexBox::new([12, 7, 12], [49, 35, 51]));
+    assert!(f.fuel.is_some() && f.flame.is_some());
+    let at = |c: [i32; 3]| {
+        f.dims.idx(
+            (c[0] - f.bbox.min[0]) as usize,
+            (c[1] - f.bbox.min[1]) as usize,
+            (c[2] - f.bbox.min[2]) as usize,
+        )
+    };
+    let expect: [([i32; 3], f32, f32, f32, [f32; 3], [f32; 3]); 3] = [
+        (
+            [30, 20, 30],
+            0.33780285716056824,
+            0.44125911593437195,
+            0.0,
+            [-1.3818359375, 1.0625, -1.1865234375],
+            [-1.7060546875, 1.841796875, -1.640625],
+        ),
+        (
+            [31, 15, 32],
+            0.42254459857940674,
+            1.3610806465148926,
+            0.2080317884683609,
+            [0.662109375, 3.314453125, 0.232177734375],
+            [0.2197265625, 4.0703125, -0.080810546875],
+        ),
+        (
+            [20, 25, 28],
+            0.9903478622436523,
+            1.391364336013794,
+            0.0,
+            [-1.9638671875, 1.248046875, -0.9296875],
+            [-2.359375, 0.96533203125, -0.251220703125],
+        ),
+    ];
+    for (c, dens, heat, flame, lo, hi) in expect {
+        let n = at(c);
+        assert_eq!(f.density[n], dens, "{c:?}");
+        assert_eq!(f.temperature[n], heat, "{c:?}");
+        assert_eq!(f.flame.as_ref().unwrap()[n], flame, "{c:?}");
+        for a in 0..3 {
+            assert_eq!(f.vel[a][n], 0.5 * (lo[a] + hi[a]), "{c:?} axis {a}");
+        }
+    }
+    let st = file_stats(&p).unwrap();
+    let (_, ds) = &st[0];
+    assert_eq!(ds.value_count, 13051);
+    // vdb_print -l: "Min value: 1.00051e-06, Max value: 1.11339"
+    assert!((ds.min[0] - 1.00051e-06).abs() < 1e-10, "{:?}", ds.min);
+    assert!((ds.max[0] - 1.11339).abs() < 1e-5, "{:?}", ds.max);
+    assert_eq!(st[4].1.min.len(), 3);
+}
+
+#[test]
+fn bridge_bare_read_sums_the_same_voxels() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = blob_frame(IndexBox::new([0, 0, 0], [20, 25, 30]), 0.1);
+    let p = dir.path().join("b.vdb");
+    write_fire_frame(&p, &f, &WriteOptions::default()).unwrap();
+    let g = read_frame(&p, &ReadOptions::default()).unwrap();
+    let ours: f64 = g
+        .density
+        .iter()
+        .chain(&g.temperature)
+        .chain(&g.vel[0])
+        .chain(&g.vel[1])
+        .chain(&g.vel[2])
+        .map(|&v| v as f64)
+        .sum();
+    let bare = vdb::bench_bare_read(&p).unwrap();
+    assert!(
+        (ours - bare).abs() < 1e-9 * ours.abs().max(1.0),
+        "{ours} vs {bare}"
+    );
+    assert!(ours.abs() > 1.0);
+}
