@@ -40,6 +40,9 @@ void read_vec3_dense(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox
                      rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z);
 StatsC grid_stats(VdbFile &f, rust::Str grid);
 double bench_bare_read(rust::Str path, rust::Str a, rust::Str b, rust::Str vel);
+// Full read of every grid in a forked child: "" if fine, else the reason (error text, signal,
+// timeout).
+rust::String validate_isolated(rust::Str path, double timeout_s);
 
 // write.cpp
 std::unique_ptr<VdbWriter> new_writer();

@@ -3,6 +3,8 @@
 //! Exit codes: 0 success; 1 a check failed (golden regression, compare tolerance); 2 an error (bad
 //! input, bad flag, I/O); clap's own usage errors also exit 2.
 
+pub mod gridargs;
+pub mod inspect;
 pub mod progress;
 
 use clap::{Parser, Subcommand};
@@ -27,6 +29,8 @@ pub struct Cli {
 pub enum Command {
     /// Print the build, the CPU features the kernels dispatch on, and the thread count.
     Info(InfoArgs),
+    /// List the grids of a .vdb file or sequence (types, class, voxel size, boxes, min/max, gaps).
+    Inspect(inspect::InspectArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -49,6 +53,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     }
     match cli.command {
         Command::Info(a) => info(&a),
+        Command::Inspect(a) => inspect::run(&a),
     }
 }
 

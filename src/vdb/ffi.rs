@@ -86,6 +86,7 @@ pub(crate) mod ffi {
         ) -> Result<()>;
         fn grid_stats(f: Pin<&mut VdbFile>, grid: &str) -> Result<StatsC>;
         fn bench_bare_read(path: &str, a: &str, b: &str, vel: &str) -> Result<f64>;
+        fn validate_isolated(path: &str, timeout_s: f64) -> Result<String>;
 
         fn new_writer() -> UniquePtr<VdbWriter>;
         #[allow(clippy::too_many_arguments)]

@@ -25,11 +25,24 @@
 //!   any allocation. Default [`DEFAULT_MAX_VOXELS`] = 200 M: a frame holds up to 7 f32 grids
 //!   (28 B/voxel → 5.6 GB) plus a 12 B/voxel vec3 staging buffer, and two frames are in flight, which
 //!   keeps the peak under ~14 GB on the 24 GB machine.
+//! - **Untrusted input**: OpenVDB 10's reader is not memory-safe on corrupt files (a flipped size
+//!   field in a blosc chunk makes `bloscFromStream` read past its buffer and abort in malloc; a
+//!   truncated header made it loop on a bogus count). Two defences run before OpenVDB parses a
+//!   file for [`read_frame`], [`read_points`] and [`file_stats`]: (1) [`check_header`], an
+//!   independent Rust pass over the header and grid descriptors (magic, version 213..=224, every
+//!   count and string against the bytes left, every grid's end offset ≤ file length); (2) a full
+//!   read of every grid in a forked child process ([`set_isolated_validation`], on by default):
+//!   if the child dies by a signal or times out (60 s + 1 s per 20 MB) the file is `Invalid`,
+//!   and the parent never reads it. The child only reads (no TBB, nothing written back), so it is
+//!   safe after `fork` in a multi-threaded process; its cost is a second decompression of the
+//!   file (see the bench). [`list_grids`] runs only the header pass (metadata reads were not seen
+//!   to crash).
 //! - **Writing**: voxels whose value is exactly the background (0, tolerance 0) are inactive; every
 //!   other voxel is active. Blosc compression (zip if blosc is missing) + active mask. Writes go to a
 //!   temporary file next to the target, then rename (src/atomic.rs).
 
 mod ffi;
+mod header;
 
 use crate::atomic;
 use crate::error::{Error, Result};
@@ -37,6 +50,28 @@ use crate::field::{Dims, FireFrame, IndexBox, Transform};
 use crate::flakes::Flakes;
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+
+pub use header::{check as check_header, Descriptor};
+
+static ISOLATED: AtomicBool = AtomicBool::new(true);
+
+/// Turn the isolated validation (module docs, "Untrusted input") on or off for the process.
+/// On by default; turn it off only for files this process wrote itself.
+pub fn set_isolated_validation(on: bool) {
+    ISOLATED.store(on, Ordering::Relaxed);
+}
+
+/// Whether full reads first validate the file in a forked child.
+pub fn isolated_validation() -> bool {
+    ISOLATED.load(Ordering::Relaxed)
+}
+
+/// Validate a file the way [`read_frame`] does before reading it: the header pass
+/// ([`check_header`]) and, if enabled, a full read of every grid in a forked child.
+pub fn validate(path: &Path) -> Result<()> {
+    Opened::open_validated(path).map(|_| ())
+}
 
 /// Default voxel budget (see the module docs for the arithmetic).
 pub const DEFAULT_MAX_VOXELS: u64 = 200_000_000;
@@ -259,13 +294,30 @@ struct Opened {
 }
 
 impl Opened {
+    /// Header pass + OpenVDB open (metadata only).
     fn open(path: &Path) -> Result<Opened> {
         check_file(path)?;
+        header::check(path)?;
         let f = ffi::open_vdb(path_str(path)?).map_err(|e| map_err(path, e))?;
         Ok(Opened {
             path: path.to_path_buf(),
             f,
         })
+    }
+    /// [`Opened::open`] after the isolated full read (if enabled).
+    fn open_validated(path: &Path) -> Result<Opened> {
+        check_file(path)?;
+        header::check(path)?;
+        if isolated_validation() {
+            let len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+            let timeout = 60.0 + len as f64 / 20e6;
+            let why =
+                ffi::validate_isolated(path_str(path)?, timeout).map_err(|e| map_err(path, e))?;
+            if !why.is_empty() {
+                return Err(Error::invalid(path, why));
+            }
+        }
+        Opened::open(path)
     }
     fn grids(&mut self) -> Result<Vec<GridInfo>> {
         let raw = ffi::file_grids(self.f.pin_mut()).map_err(|e| map_err(&self.path, e))?;
@@ -345,7 +397,7 @@ pub fn file_metadata(path: &Path) -> Result<Vec<(String, String)>> {
 /// Every grid with its statistics (reads every grid's voxels, sparse, no densify). This is also the
 /// full-read validation `inspect` uses: a corrupt voxel buffer fails here.
 pub fn file_stats(path: &Path) -> Result<Vec<(GridInfo, GridStats)>> {
-    let mut o = Opened::open(path)?;
+    let mut o = Opened::open_validated(path)?;
     let grids = o.grids()?;
     let mut out = Vec::with_capacity(grids.len());
     for g in grids {
@@ -535,10 +587,48 @@ fn plus_one(b: &IndexBox, axes: [bool; 3]) -> IndexBox {
     e
 }
 
+/// Which grids of a file [`read_frame`] would use for each role (no voxels read).
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct Roles {
+    pub density: Option<String>,
+    pub temperature: Option<String>,
+    /// One vec3 grid name, or three split component names joined by ','.
+    pub vel: Option<String>,
+    pub vel_staggered: bool,
+    pub flame: Option<String>,
+    pub fuel: Option<String>,
+}
+
+/// Resolve the grid roles of a file's grids with the given aliases.
+pub fn roles(grids: &[GridInfo], names: &GridNames) -> Roles {
+    let name = |g: Option<&GridInfo>| g.map(|g| g.name.clone());
+    let (vel, vel_staggered) = match find_vel(grids, &names.vel) {
+        Some(VelSource::Vec3(g)) => (Some(g.name.clone()), g.is_staggered()),
+        Some(VelSource::Split(c)) => (
+            Some(
+                c.iter()
+                    .map(|g| g.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(","),
+            ),
+            c.iter().any(GridInfo::is_staggered),
+        ),
+        None => (None, false),
+    };
+    Roles {
+        density: name(find_role(grids, &names.density, GridInfo::is_scalar)),
+        temperature: name(find_role(grids, &names.temperature, GridInfo::is_scalar)),
+        vel,
+        vel_staggered,
+        flame: name(find_role(grids, &names.flame, GridInfo::is_scalar)),
+        fuel: name(find_role(grids, &names.fuel, GridInfo::is_scalar)),
+    }
+}
+
 /// Read one frame: density, temperature, velocity (+ flame, fuel if present) onto one dense box.
 /// See the module docs for the box, staggering, transform and budget rules.
 pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
-    let mut o = Opened::open(path)?;
+    let mut o = Opened::open_validated(path)?;
     let grids = o.grids()?;
     let n = &opts.names;
     let density = find_role(&grids, &n.density, GridInfo::is_scalar)
@@ -880,7 +970,7 @@ pub fn write_points(
 /// Read the points of a file: the grid "flakes" if present, else the first PointDataGrid. Missing
 /// attributes read as 0. Order is OpenVDB's leaf order (not the written order): match by `id`.
 pub fn read_points(path: &Path) -> Result<Flakes> {
-    let mut o = Opened::open(path)?;
+    let mut o = Opened::open_validated(path)?;
     let grids = o.grids()?;
     let g = grids
         .iter()
