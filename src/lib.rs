@@ -9,8 +9,10 @@ pub mod error;
 pub mod evaluate;
 pub mod field;
 pub mod flakes;
+pub mod nn;
 pub mod plot;
 pub mod rng;
+pub mod sequence;
+pub mod vdb;
 
 pub use error::{Error, Result};
-pub mod nn;
