@@ -5,6 +5,7 @@
 //! → cache writer.
 
 pub mod atomic;
+pub mod cache;
 pub mod error;
 pub mod field;
 pub mod flakes;
