@@ -643,6 +643,12 @@ pub fn time_codes(path: &Path) -> Result<Vec<f64>> {
 
 fn read_text(path: &Path) -> Result<String> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    if bytes.starts_with(b"PXR-USDC") {
+        return Err(Error::not_supported(
+            path,
+            "binary USD crate file (usdc); fireflakes reads the .usda it writes",
+        ));
+    }
     String::from_utf8(bytes).map_err(|_| Error::invalid(path, "not UTF-8 text (is it a .usdc?)"))
 }
 

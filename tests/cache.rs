@@ -1,0 +1,484 @@
+//! Cache round trips for every format, independent readers (the shared Houdini/PLY checkers and
+//! Pixar's usd-core), Houdini's own reference files, and a corpus of corrupt caches.
+
+use fireflakes::cache::{self, usd, CacheMeta, Format};
+use fireflakes::flakes::{Flake, Flakes};
+use fireflakes::Error;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// Deterministic flakes with values that exercise the float formatters (tiny, huge, negative,
+/// non-terminating decimals) and ids up to u32::MAX.
+fn sample(n: usize) -> Flakes {
+    let mut f = Flakes::with_capacity(n);
+    for i in 0..n {
+        let h = (i as u32).wrapping_mul(2_654_435_761);
+        let u = h as f32 / u32::MAX as f32;
+        let x = i as f32;
+        f.push(Flake {
+            p: [u * 10.0 - 5.0, x * 1e-3, (x * 0.37).sin() * 1e-7],
+            v: [1.0 / (x + 3.0), -u * 3.3e4, 0.1 * (x * 0.01).cos()],
+            temperature: u,
+            age: x / 24.0,
+            life: 1.0 + u * 2.0,
+            pscale: 0.002 + u * 0.01,
+            id: if i == 1 { u32::MAX } else { i as u32 * 3 },
+        });
+    }
+    f
+}
+
+/// (extension, PLY ASCII?)
+const CASES: [(&str, bool); 7] = [
+    ("bgeo", false),
+    ("bgeo.gz", false),
+    ("geo", false),
+    ("geo.gz", false),
+    ("ply", false),
+    ("ply", true),
+    ("usda", false),
+];
+
+fn meta(ascii: bool, cd: bool) -> CacheMeta {
+    CacheMeta {
+        frame: 12,
+        fps: 24.0,
+        ply_ascii: ascii,
+        with_cd: cd,
+        voxel_size: 0.05,
+    }
+}
+
+#[test]
+fn round_trip_every_format_0_1_and_1000_points() {
+    let dir = tempfile::tempdir().unwrap();
+    for n in [0, 1, 1000] {
+        let f = sample(n);
+        for (ext, ascii) in CASES {
+            for cd in [false, true] {
+                let p = dir.path().join(format!("f{n}_{ascii}_{cd}.{ext}"));
+                cache::write(&p, &f, &meta(ascii, cd)).unwrap();
+                let g = cache::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+                assert_eq!(g, f, "{} (n={n})", p.display());
+            }
+        }
+    }
+    // only the finished files are there: no temporary files left behind
+    for e in std::fs::read_dir(dir.path()).unwrap() {
+        let name = e.unwrap().file_name().to_string_lossy().into_owned();
+        assert!(!name.starts_with('.'), "temporary file {name} left behind");
+    }
+}
+
+#[test]
+fn round_trip_one_million_points() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = sample(1_000_000);
+    for ext in ["bgeo", "bgeo.gz", "geo", "ply", "usda"] {
+        let p = dir.path().join(format!("m.{ext}"));
+        cache::write(&p, &f, &meta(false, false)).unwrap();
+        let g = cache::read(&p).unwrap();
+        assert!(g == f, "{ext}: 1M round trip differs");
+    }
+    // the binary sizes are exactly the payload plus a small header
+    let ply = std::fs::metadata(dir.path().join("m.ply")).unwrap().len();
+    assert!(ply > 44_000_000 && ply < 44_001_000, "{ply}");
+    let bgeo = std::fs::metadata(dir.path().join("m.bgeo")).unwrap().len();
+    assert!(bgeo > 44_000_000 && bgeo < 44_004_000, "{bgeo}");
+}
+
+#[test]
+fn ascii_writers_refuse_non_finite_values_and_leave_no_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut f = sample(3);
+    f.vy[2] = f32::NAN;
+    for ext in ["geo", "geo.gz", "usda"] {
+        let p = dir.path().join(format!("nan.{ext}"));
+        let e = cache::write(&p, &f, &meta(false, false)).unwrap_err();
+        assert!(matches!(e, Error::Invalid { .. }), "{e}");
+        assert!(
+            e.to_string().contains("vy") && e.to_string().contains("nan."),
+            "{e}"
+        );
+        assert!(!p.exists());
+    }
+    let p = dir.path().join("nan.ply");
+    assert!(cache::write(&p, &f, &meta(true, false)).is_err());
+    // binary formats carry NaN bit-exactly
+    let p = dir.path().join("nan.bgeo");
+    cache::write(&p, &f, &meta(false, false)).unwrap();
+    assert!(cache::read(&p).unwrap().vy[2].is_nan());
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+}
+
+#[test]
+fn vdb_points_report_the_missing_bridge() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("x.vdb");
+    assert_eq!(cache::format_for(&p).unwrap(), Format::Vdb);
+    let e = cache::write(&p, &sample(2), &meta(false, false)).unwrap_err();
+    assert!(matches!(e, Error::NotSupported { .. }), "{e}");
+    assert!(!p.exists());
+}
+
+/// `../shared` (tools and reference files) from the crate root or any ancestor of it.
+fn shared() -> Option<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    root.ancestors()
+        .map(|a| a.join("shared"))
+        .find(|s| s.join("tools/geo_dump.py").is_file())
+}
+
+fn python() -> Option<&'static str> {
+    let ok = Command::new("python3").arg("-c").arg("pass").status();
+    match ok {
+        Ok(s) if s.success() => Some("python3"),
+        _ => {
+            println!("note: python3 is absent; skipping the independent-reader check");
+            None
+        }
+    }
+}
+
+fn run_json(args: &[&std::ffi::OsStr]) -> serde_json::Value {
+    let out = Command::new("python3").args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{:?} failed: {}{}",
+        args,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn range(c: &[f32]) -> [f64; 2] {
+    let lo = c.iter().copied().fold(f32::INFINITY, f32::min) as f64;
+    let hi = c.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
+    [lo, hi]
+}
+
+fn close(a: f64, b: f64) -> bool {
+    // ASCII text is parsed to f64 by Python; shortest f32 text is within 2^-24 relative
+    (a - b).abs() <= 1e-7 * a.abs().max(b.abs()) + 1e-30
+}
+
+#[test]
+fn geo_dump_agrees_on_counts_and_ranges() {
+    let (Some(sh), Some(_)) = (shared(), python()) else {
+        println!("note: ../shared/tools or python3 absent; skipped");
+        return;
+    };
+    let tool = sh.join("tools/geo_dump.py");
+    let dir = tempfile::tempdir().unwrap();
+    let f = sample(5000);
+    let cd: Vec<[f32; 3]> = f
+        .temperature
+        .iter()
+        .map(|&t| cache::ember_color(t))
+        .collect();
+    let cdc: [Vec<f32>; 3] = [0, 1, 2].map(|c| cd.iter().map(|x| x[c]).collect());
+    let idf: Vec<f32> = f.id.iter().map(|&i| i as i32 as f32).collect();
+    let expect: Vec<(&str, usize, &str, Vec<&[f32]>)> = vec![
+        ("P", 3, "fpreal32", vec![&f.px, &f.py, &f.pz]),
+        ("v", 3, "fpreal32", vec![&f.vx, &f.vy, &f.vz]),
+        ("id", 1, "int32", vec![&idf]),
+        ("age", 1, "fpreal32", vec![&f.age]),
+        ("life", 1, "fpreal32", vec![&f.life]),
+        ("pscale", 1, "fpreal32", vec![&f.pscale]),
+        ("temperature", 1, "fpreal32", vec![&f.temperature]),
+        ("Cd", 3, "fpreal32", vec![&cdc[0], &cdc[1], &cdc[2]]),
+    ];
+    for ext in ["bgeo", "bgeo.gz", "geo", "geo.gz"] {
+        let p = dir.path().join(format!("c.{ext}"));
+        cache::write(&p, &f, &meta(false, true)).unwrap();
+        let j = run_json(&[tool.as_os_str(), p.as_os_str(), "--json".as_ref()]);
+        assert_eq!(j["pointcount"], 5000, "{ext}");
+        assert_eq!(j["fileversion"], "19.5.569");
+        let enc = if ext.starts_with("bgeo") {
+            "binary"
+        } else {
+            "ascii"
+        };
+        assert_eq!(j["encoding"], enc);
+        let attrs = j["attributes"].as_array().unwrap();
+        assert_eq!(attrs.len(), expect.len(), "{ext}: {attrs:?}");
+        for (a, (name, size, storage, cols)) in attrs.iter().zip(&expect) {
+            assert_eq!(a["name"], *name, "{ext}");
+            assert_eq!(a["size"], *size as u64, "{ext} {name}");
+            assert_eq!(a["storage"], *storage, "{ext} {name}");
+            for (c, col) in cols.iter().enumerate() {
+                let want = range(col);
+                let got = [
+                    a["range"][c][0].as_f64().unwrap(),
+                    a["range"][c][1].as_f64().unwrap(),
+                ];
+                assert!(
+                    close(got[0], want[0]) && close(got[1], want[1]),
+                    "{ext} {name}[{c}]: {got:?} vs {want:?}"
+                );
+                if enc == "binary" {
+                    // binary carries the f32 bits; compare at f32 (JSON text went through f64)
+                    let g32 = [got[0] as f32, got[1] as f32];
+                    assert_eq!(g32, [want[0] as f32, want[1] as f32], "{ext} {name}[{c}]");
+                }
+            }
+        }
+    }
+    // the empty cache is consistent too
+    let p = dir.path().join("empty.bgeo");
+    cache::write(&p, &Flakes::new(), &meta(false, false)).unwrap();
+    let j = run_json(&[tool.as_os_str(), p.as_os_str(), "--json".as_ref()]);
+    assert_eq!(j["pointcount"], 0);
+}
+
+#[test]
+fn ply_dump_agrees_on_counts_and_ranges() {
+    let (Some(sh), Some(_)) = (shared(), python()) else {
+        println!("note: ../shared/tools or python3 absent; skipped");
+        return;
+    };
+    let tool = sh.join("tools/ply_dump.py");
+    let dir = tempfile::tempdir().unwrap();
+    let f = sample(3000);
+    let idf: Vec<f32> = f.id.iter().map(|&i| i as f32).collect();
+    let cols: [(&str, &str, &[f32]); 11] = [
+        ("x", "float", &f.px),
+        ("y", "float", &f.py),
+        ("z", "float", &f.pz),
+        ("vx", "float", &f.vx),
+        ("vy", "float", &f.vy),
+        ("vz", "float", &f.vz),
+        ("id", "uint", &idf),
+        ("age", "float", &f.age),
+        ("life", "float", &f.life),
+        ("temperature", "float", &f.temperature),
+        ("pscale", "float", &f.pscale),
+    ];
+    for ascii in [false, true] {
+        let p = dir.path().join(format!("c{ascii}.ply"));
+        cache::write(&p, &f, &meta(ascii, true)).unwrap();
+        let j = run_json(&[tool.as_os_str(), p.as_os_str(), "--json".as_ref()]);
+        assert_eq!(j["vertexcount"], 3000);
+        assert_eq!(
+            j["format"],
+            if ascii {
+                "ascii"
+            } else {
+                "binary_little_endian"
+            }
+        );
+        let props = j["properties"].as_array().unwrap();
+        assert_eq!(props.len(), 14); // 11 + red green blue
+        for (pr, (name, ty, col)) in props.iter().zip(cols) {
+            assert_eq!(pr["name"], name);
+            assert_eq!(pr["type"], ty);
+            let want = range(col);
+            let got = [
+                pr["range"][0].as_f64().unwrap(),
+                pr["range"][1].as_f64().unwrap(),
+            ];
+            if name == "id" {
+                assert_eq!(got, [0.0, u32::MAX as f64]);
+            } else {
+                assert!(
+                    close(got[0], want[0]) && close(got[1], want[1]),
+                    "{name}: {got:?} vs {want:?}"
+                );
+            }
+        }
+        assert_eq!(props[11]["name"], "red");
+        assert_eq!(props[11]["type"], "uchar");
+    }
+}
+
+const USD_CHECK: &str = r#"
+import sys, json
+from pxr import Usd, UsdGeom, Vt
+st = Usd.Stage.Open(sys.argv[1])
+prim = st.GetDefaultPrim()
+pts = UsdGeom.Points(prim)
+t = float(sys.argv[2]) if len(sys.argv) > 2 else Usd.TimeCode.Default()
+P = pts.GetPointsAttr().Get(t)
+V = pts.GetVelocitiesAttr().Get(t)
+ids = pts.GetIdsAttr().Get(t)
+w = pts.GetWidthsAttr().Get(t)
+pv = UsdGeom.PrimvarsAPI(prim)
+age = pv.GetPrimvar("age").Get(t)
+out = {
+  "type": prim.GetTypeName(), "count": len(P), "nv": len(V), "nids": len(ids), "nw": len(w),
+  "p0": list(P[0]) if len(P) else None, "v_last": list(V[-1]) if len(V) else None,
+  "id1": int(ids[1]) if len(ids) > 1 else None, "w0": w[0] if len(w) else None,
+  "age_last": age[-1] if len(age) else None,
+  "age_interp": pv.GetPrimvar("age").GetInterpolation(),
+  "temp_n": len(pv.GetPrimvar("temperature").Get(t)), "life_n": len(pv.GetPrimvar("life").Get(t)),
+  "start": st.GetStartTimeCode(), "end": st.GetEndTimeCode(), "tcps": st.GetTimeCodesPerSecond(),
+  "samples": pts.GetPointsAttr().GetTimeSamples(),
+  "extent": [list(e) for e in pts.GetExtentAttr().Get(t) or []],
+}
+print(json.dumps(out))
+"#;
+
+fn usd_core() -> bool {
+    let ok = Command::new("python3")
+        .args(["-c", "import pxr.Usd"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        println!("note: Pixar usd-core (pip install usd-core) is absent; skipping the USD check");
+    }
+    ok
+}
+
+#[test]
+fn usd_core_opens_the_layers() {
+    if !usd_core() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let f = sample(2000);
+    let p = dir.path().join("frame.0012.usda");
+    cache::write(&p, &f, &meta(false, true)).unwrap();
+    let j = run_json(&["-c".as_ref(), USD_CHECK.as_ref(), p.as_os_str()]);
+    assert_eq!(j["type"], "Points");
+    for k in ["count", "nv", "nids", "nw", "temp_n", "life_n"] {
+        assert_eq!(j[k], 2000, "{k}");
+    }
+    let p0: Vec<f64> = serde_json::from_value(j["p0"].clone()).unwrap();
+    assert_eq!(p0, [f.px[0] as f64, f.py[0] as f64, f.pz[0] as f64]);
+    let vl: Vec<f64> = serde_json::from_value(j["v_last"].clone()).unwrap();
+    assert_eq!(
+        vl,
+        [f.vx[1999] as f64, f.vy[1999] as f64, f.vz[1999] as f64]
+    );
+    assert_eq!(j["id1"], u32::MAX as u64);
+    assert_eq!(j["w0"].as_f64().unwrap(), (2.0 * f.pscale[0]) as f64);
+    assert_eq!(j["age_last"].as_f64().unwrap(), f.age[1999] as f64);
+    assert_eq!(j["age_interp"], "vertex");
+    assert_eq!(j["start"], 12.0);
+    assert_eq!(j["tcps"], 24.0);
+    assert_eq!(j["extent"].as_array().unwrap().len(), 2);
+
+    // the animated layer: one file, time samples for every frame
+    let a = dir.path().join("anim.usda");
+    let mut w = usd::UsdAnimationWriter::create(&a, &meta(false, false)).unwrap();
+    for fr in 10..15 {
+        w.add_frame(fr, &sample(100 * (fr as usize - 9))).unwrap();
+    }
+    w.finish().unwrap();
+    let j = run_json(&[
+        "-c".as_ref(),
+        USD_CHECK.as_ref(),
+        a.as_os_str(),
+        "13".as_ref(),
+    ]);
+    assert_eq!(j["count"], 400);
+    assert_eq!(j["nids"], 400);
+    assert_eq!(j["start"], 10.0);
+    assert_eq!(j["end"], 14.0);
+    assert_eq!(
+        j["samples"],
+        serde_json::json!([10.0, 11.0, 12.0, 13.0, 14.0])
+    );
+    assert_eq!(usd::read_frame(&a, Some(13.0)).unwrap(), sample(400));
+}
+
+#[test]
+fn houdini_reference_files_decode() {
+    let Some(sh) = shared() else {
+        println!("note: ../shared/reference absent; skipped");
+        return;
+    };
+    let dir = sh.join("reference/houdini");
+    // box.geo lists the tuples in text; the three files hold the same P
+    let want: [[f32; 3]; 8] = [
+        [0.5, -0.5, 0.5],
+        [-0.5, -0.5, 0.5],
+        [0.5, 0.5, 0.5],
+        [-0.5, 0.5, 0.5],
+        [-0.5, -0.5, -0.5],
+        [0.5, -0.5, -0.5],
+        [-0.5, 0.5, -0.5],
+        [0.5, 0.5, -0.5],
+    ];
+    for name in ["box.geo", "box.bgeo", "boxattr.bgeo"] {
+        let f = cache::read(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(f.len(), 8, "{name}");
+        for (k, w) in want.iter().enumerate() {
+            assert_eq!([f.px[k], f.py[k], f.pz[k]], *w, "{name} point {k}");
+        }
+        // attributes the file lacks get their defaults
+        assert_eq!(f.id, (0..8).collect::<Vec<u32>>());
+        assert_eq!(f.vx, [0.0; 8]);
+        assert_eq!(f.pscale, [1.0; 8]);
+    }
+}
+
+fn corpus() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/invalid/caches")
+}
+
+#[test]
+fn corrupt_caches_give_errors_naming_the_file() {
+    let mut n = 0;
+    for e in std::fs::read_dir(corpus()).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "md" || x == "py") {
+            continue;
+        }
+        let name = p.file_name().unwrap().to_string_lossy().into_owned();
+        match cache::read(&p) {
+            Ok(f) => panic!("{name}: read {} flakes from a corrupt cache", f.len()),
+            Err(e) => {
+                let s = e.to_string();
+                assert!(
+                    matches!(e, Error::Invalid { .. } | Error::NotSupported { .. })
+                        || (name.ends_with(".abc") && matches!(e, Error::Usage { .. })),
+                    "{name}: {s}"
+                );
+                assert!(
+                    s.contains(&name),
+                    "{name}: message does not name the file: {s}"
+                );
+                println!("{s}");
+            }
+        }
+        n += 1;
+    }
+    assert!(n >= 15, "corpus has only {n} files");
+}
+
+#[test]
+fn every_truncation_of_a_small_cache_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = sample(40);
+    for (ext, ascii) in CASES {
+        let full = dir.path().join(format!("full_{ascii}.{ext}"));
+        cache::write(&full, &f, &meta(ascii, true)).unwrap();
+        let bytes = std::fs::read(&full).unwrap();
+        let cut = dir.path().join(format!("cut_{ascii}.{ext}"));
+        // every cut inside the first 600 bytes, then every 97th
+        let cuts = (0..bytes.len()).filter(|&k| k < 600 || k % 97 == 0);
+        for k in cuts {
+            std::fs::write(&cut, &bytes[..k]).unwrap();
+            match cache::read(&cut) {
+                Err(Error::Invalid { .. }) => {}
+                Err(e) => panic!("{ext} cut at {k}: unexpected error kind {e}"),
+                Ok(g) => {
+                    // ASCII PLY/USDA cut within trailing whitespace can still be complete
+                    assert_eq!(
+                        g,
+                        f,
+                        "{ext} cut at {k} of {} read different data",
+                        bytes.len()
+                    );
+                    assert!(
+                        k + 2 >= bytes.len(),
+                        "{ext} cut at {k} of {} accepted",
+                        bytes.len()
+                    );
+                }
+            }
+        }
+    }
+}
