@@ -52,7 +52,6 @@ fn write<const FMT: usize>(b: Bencher, n: usize) {
     };
     cache::write(&path, &f, &meta).unwrap();
     let bytes = std::fs::metadata(&path).unwrap().len();
-    println!("{ext} n={n}: {bytes} bytes");
     b.counter(BytesCount::new(bytes))
         .bench(|| cache::write(&path, &f, &meta).unwrap());
 }

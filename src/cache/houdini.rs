@@ -13,7 +13,7 @@
 //! attributes out of it; topology, primitives and anything else are skipped, so Houdini's own files
 //! (with polygons) read fine.
 
-use super::{ember_color, put_f32s, CacheMeta, Columns};
+use super::{ember_color, put_f32s, put_f32x3, CacheMeta, Columns};
 use crate::error::{Error, Result};
 use crate::flakes::Flakes;
 use std::collections::HashMap;
@@ -219,13 +219,20 @@ impl<W: Write> Sink for BinarySink<W> {
         while start < n {
             let end = (start + CHUNK).min(n);
             self.buf.clear();
-            if size == 1 {
-                put_f32s(&mut self.buf, &cols[0][start..end]);
-            } else {
-                self.buf.reserve((end - start) * size * 4);
-                for k in start..end {
-                    for c in cols {
-                        self.buf.extend_from_slice(&c[k].to_le_bytes());
+            match cols {
+                [a] => put_f32s(&mut self.buf, &a[start..end]),
+                [a, b, c] => put_f32x3(
+                    &mut self.buf,
+                    &a[start..end],
+                    &b[start..end],
+                    &c[start..end],
+                ),
+                _ => {
+                    self.buf.reserve((end - start) * size * 4);
+                    for k in start..end {
+                        for c in cols {
+                            self.buf.extend_from_slice(&c[k].to_le_bytes());
+                        }
                     }
                 }
             }
@@ -241,10 +248,10 @@ impl<W: Write> Sink for BinarySink<W> {
         self.uniform_header(JID_INT32, col.len())?;
         for chunk in col.chunks(CHUNK) {
             self.buf.clear();
-            self.buf.reserve(chunk.len() * 4);
-            for &x in chunk {
-                // int32 storage, as Houdini's id; ids above i32::MAX keep their bits.
-                self.buf.extend_from_slice(&x.to_le_bytes());
+            self.buf.resize(chunk.len() * 4, 0);
+            // int32 storage, as Houdini's id; ids above i32::MAX keep their bits.
+            for (d, x) in self.buf.chunks_exact_mut(4).zip(chunk) {
+                d.copy_from_slice(&x.to_le_bytes());
             }
             self.w.write_all(&self.buf)?;
         }

@@ -278,12 +278,27 @@ pub(crate) fn read_all(path: &Path, gz: bool) -> Result<Vec<u8>> {
     }
 }
 
-/// Append the little-endian bytes of `vals` to `out`.
+/// Append the little-endian bytes of `vals` to `out` (one resize, then fixed-size stores the
+/// compiler vectorises).
 #[inline]
 pub(crate) fn put_f32s(out: &mut Vec<u8>, vals: &[f32]) {
-    out.reserve(vals.len() * 4);
-    for v in vals {
-        out.extend_from_slice(&v.to_le_bytes());
+    let start = out.len();
+    out.resize(start + vals.len() * 4, 0);
+    for (d, v) in out[start..].chunks_exact_mut(4).zip(vals) {
+        d.copy_from_slice(&v.to_le_bytes());
+    }
+}
+
+/// Append the interleaved little-endian tuples `(a[k], b[k], c[k])` to `out`.
+#[inline]
+pub(crate) fn put_f32x3(out: &mut Vec<u8>, a: &[f32], b: &[f32], c: &[f32]) {
+    let n = a.len().min(b.len()).min(c.len());
+    let start = out.len();
+    out.resize(start + n * 12, 0);
+    for (k, d) in out[start..].chunks_exact_mut(12).enumerate() {
+        d[0..4].copy_from_slice(&a[k].to_le_bytes());
+        d[4..8].copy_from_slice(&b[k].to_le_bytes());
+        d[8..12].copy_from_slice(&c[k].to_le_bytes());
     }
 }
 
