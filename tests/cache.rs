@@ -76,8 +76,11 @@ fn round_trip_one_million_points() {
     let f = sample(1_000_000);
     for ext in ["bgeo", "bgeo.gz", "geo", "ply", "usda"] {
         let p = dir.path().join(format!("m.{ext}"));
+        let t0 = std::time::Instant::now();
         cache::write(&p, &f, &meta(false, false)).unwrap();
+        let t1 = t0.elapsed();
         let g = cache::read(&p).unwrap();
+        println!("{ext}: write {t1:?}, write+read {:?}", t0.elapsed());
         assert!(g == f, "{ext}: 1M round trip differs");
     }
     // the binary sizes are exactly the payload plus a small header
@@ -459,6 +462,7 @@ fn every_truncation_of_a_small_cache_is_an_error() {
         let cut = dir.path().join(format!("cut_{ascii}.{ext}"));
         // every cut inside the first 600 bytes, then every 97th
         let cuts = (0..bytes.len()).filter(|&k| k < 600 || k % 97 == 0);
+        let t0 = std::time::Instant::now();
         for k in cuts {
             std::fs::write(&cut, &bytes[..k]).unwrap();
             match cache::read(&cut) {

@@ -82,6 +82,8 @@ pub trait Sink {
     fn f32_array(&mut self, v: &[f32]) -> io::Result<()>;
     /// A short array of int32 (uniform in binary).
     fn i32_array(&mut self, v: &[i32]) -> io::Result<()>;
+    /// A short array of fpreal64 (uniform in binary, as Houdini writes attribute defaults).
+    fn f64_array(&mut self, v: &[f64]) -> io::Result<()>;
     /// The data keys of an fpreal32 attribute's `values` list: the tuple `k` is
     /// `(cols[0][k], cols[1][k], ..)`.
     fn f32_values(&mut self, cols: &[&[f32]]) -> io::Result<()>;
@@ -201,6 +203,13 @@ impl<W: Write> Sink for BinarySink<W> {
     }
     fn i32_array(&mut self, v: &[i32]) -> io::Result<()> {
         self.uniform_header(JID_INT32, v.len())?;
+        for x in v {
+            self.w.write_all(&x.to_le_bytes())?;
+        }
+        Ok(())
+    }
+    fn f64_array(&mut self, v: &[f64]) -> io::Result<()> {
+        self.uniform_header(JID_REAL64, v.len())?;
         for x in v {
             self.w.write_all(&x.to_le_bytes())?;
         }
@@ -370,8 +379,9 @@ impl<W: Write> Sink for AsciiSink<W> {
         Ok(())
     }
     fn end_array(&mut self) -> io::Result<()> {
-        self.stack.pop();
-        self.indent()?;
+        if self.stack.pop().is_some_and(|l| l.count > 0) {
+            self.indent()?;
+        }
         self.w.write_all(b"]")
     }
     fn begin_map(&mut self) -> io::Result<()> {
@@ -385,8 +395,9 @@ impl<W: Write> Sink for AsciiSink<W> {
         Ok(())
     }
     fn end_map(&mut self) -> io::Result<()> {
-        self.stack.pop();
-        self.indent()?;
+        if self.stack.pop().is_some_and(|l| l.count > 0) {
+            self.indent()?;
+        }
         self.w.write_all(b"}")
     }
     fn key(&mut self, k: &str) -> io::Result<()> {
@@ -451,6 +462,25 @@ impl<W: Write> Sink for AsciiSink<W> {
                 self.line.push(b',');
             }
             self.line.extend_from_slice(x.to_string().as_bytes());
+        }
+        self.line.push(b']');
+        self.flush_line()
+    }
+    fn f64_array(&mut self, v: &[f64]) -> io::Result<()> {
+        self.pre(false)?;
+        let mut b = ryu::Buffer::new();
+        self.line.push(b'[');
+        for (k, &x) in v.iter().enumerate() {
+            if k > 0 {
+                self.line.push(b',');
+            }
+            if x.is_finite() {
+                let t = b.format_finite(x);
+                self.line
+                    .extend_from_slice(t.strip_suffix(".0").unwrap_or(t).as_bytes());
+            } else {
+                self.line.push(b'0');
+            }
         }
         self.line.push(b']');
         self.flush_line()
@@ -684,17 +714,13 @@ pub fn emit<S: Sink>(s: &mut S, flakes: &Flakes, meta: &CacheMeta) -> io::Result
                 s.string("storage")?;
                 s.string("fpreal64")?;
                 s.string("values")?;
-                s.begin_array()?;
-                s.real(a.default)?;
-                s.end_array()?;
+                s.f64_array(&[a.default])?;
             }
             Data::U32(_) => {
                 s.string("storage")?;
                 s.string("int32")?;
                 s.string("values")?;
-                s.begin_array()?;
-                s.int(a.default as i64)?;
-                s.end_array()?;
+                s.i32_array(&[a.default as i32])?;
             }
         }
         s.end_array()?;
