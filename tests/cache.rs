@@ -462,7 +462,6 @@ fn every_truncation_of_a_small_cache_is_an_error() {
         let cut = dir.path().join(format!("cut_{ascii}.{ext}"));
         // every cut inside the first 600 bytes, then every 97th
         let cuts = (0..bytes.len()).filter(|&k| k < 600 || k % 97 == 0);
-        let t0 = std::time::Instant::now();
         for k in cuts {
             std::fs::write(&cut, &bytes[..k]).unwrap();
             match cache::read(&cut) {
