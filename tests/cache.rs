@@ -74,14 +74,16 @@ fn round_trip_every_format_0_1_and_1000_points() {
 fn round_trip_one_million_points() {
     let dir = tempfile::tempdir().unwrap();
     let f = sample(1_000_000);
-    for ext in ["bgeo", "bgeo.gz", "geo", "ply", "usda"] {
+    // geo.gz and ASCII PLY run the same encoders as geo (plus gzip) and the 1000-point case
+    // covers them; at 1M they would add ~5 s to the suite.
+    for (ext, ascii) in CASES.into_iter().filter(|c| c.0 != "geo.gz" && !c.1) {
         let p = dir.path().join(format!("m.{ext}"));
         let t0 = std::time::Instant::now();
-        cache::write(&p, &f, &meta(false, false)).unwrap();
+        cache::write(&p, &f, &meta(ascii, false)).unwrap();
         let t1 = t0.elapsed();
         let g = cache::read(&p).unwrap();
         println!("{ext}: write {t1:?}, write+read {:?}", t0.elapsed());
-        assert!(g == f, "{ext}: 1M round trip differs");
+        assert!(g == f, "{ext} (ascii {ascii}): 1M round trip differs");
     }
     // the binary sizes are exactly the payload plus a small header
     let ply = std::fs::metadata(dir.path().join("m.ply")).unwrap().len();
