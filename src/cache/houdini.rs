@@ -490,54 +490,53 @@ impl<W: Write> Sink for AsciiSink<W> {
         let n = cols.first().map_or(0, |c| c.len());
         self.string(if size == 1 { "arrays" } else { "tuples" })?;
         self.pre(false)?;
-        let mut b = ryu::Buffer::new();
-        self.line.extend_from_slice(b"[");
-        if size == 1 {
-            self.line.push(b'[');
-        }
-        for k in 0..n {
-            if k > 0 {
-                self.line.push(b',');
-            }
-            if size > 1 {
-                self.line.push(b'[');
-                for (c, col) in cols.iter().enumerate() {
-                    if c > 0 {
-                        self.line.push(b',');
+        self.w.write_all(if size == 1 { b"[[" } else { b"[" })?;
+        let w = &mut self.w;
+        super::par_text(
+            n,
+            |s, e, line| {
+                let mut b = ryu::Buffer::new();
+                for k in s..e {
+                    if k > 0 {
+                        line.push(b',');
                     }
-                    push_f32(&mut self.line, &mut b, col[k]);
+                    if size > 1 {
+                        line.push(b'[');
+                        for (c, col) in cols.iter().enumerate() {
+                            if c > 0 {
+                                line.push(b',');
+                            }
+                            push_f32(line, &mut b, col[k]);
+                        }
+                        line.push(b']');
+                    } else {
+                        push_f32(line, &mut b, cols[0][k]);
+                    }
                 }
-                self.line.push(b']');
-            } else {
-                push_f32(&mut self.line, &mut b, cols[0][k]);
-            }
-            if self.line.len() > 1 << 16 {
-                self.flush_line()?;
-            }
-        }
-        if size == 1 {
-            self.line.push(b']');
-        }
-        self.line.push(b']');
-        self.flush_line()
+            },
+            &mut |x| w.write_all(x),
+        )?;
+        self.w.write_all(if size == 1 { b"]]" } else { b"]" })
     }
     fn u32_values(&mut self, col: &[u32]) -> io::Result<()> {
         self.string("arrays")?;
         self.pre(false)?;
-        self.line.extend_from_slice(b"[[");
-        for (k, &x) in col.iter().enumerate() {
-            if k > 0 {
-                self.line.push(b',');
-            }
-            // int32 storage: ids above i32::MAX are written as their int32 bit pattern
-            self.line
-                .extend_from_slice((x as i32).to_string().as_bytes());
-            if self.line.len() > 1 << 16 {
-                self.flush_line()?;
-            }
-        }
-        self.line.extend_from_slice(b"]]");
-        self.flush_line()
+        self.w.write_all(b"[[")?;
+        let w = &mut self.w;
+        super::par_text(
+            col.len(),
+            |s, e, line| {
+                for (k, &x) in col.iter().enumerate().take(e).skip(s) {
+                    if k > 0 {
+                        line.push(b',');
+                    }
+                    // int32 storage: ids above i32::MAX are written as their int32 bit pattern
+                    let _ = write!(line, "{}", x as i32);
+                }
+            },
+            &mut |x| w.write_all(x),
+        )?;
+        self.w.write_all(b"]]")
     }
 }
 

@@ -278,6 +278,46 @@ pub(crate) fn read_all(path: &Path, gz: bool) -> Result<Vec<u8>> {
     }
 }
 
+/// Format `n` items as text in parallel and emit the pieces in order: `f(start, end, buf)` appends
+/// items `start..end` to `buf` (it writes any separator before item `k > 0` itself). Chunks have a
+/// fixed size, so the output does not depend on the thread count.
+pub(crate) fn par_text<F>(
+    n: usize,
+    f: F,
+    emit: &mut dyn FnMut(&[u8]) -> std::io::Result<()>,
+) -> std::io::Result<()>
+where
+    F: Fn(usize, usize, &mut Vec<u8>) + Sync,
+{
+    use rayon::prelude::*;
+    const CHUNK: usize = 8192;
+    let chunks = n.div_ceil(CHUNK);
+    if chunks <= 1 {
+        let mut b = Vec::new();
+        f(0, n, &mut b);
+        return emit(&b);
+    }
+    let batch = rayon::current_num_threads().max(1) * 4;
+    let mut bufs: Vec<Vec<u8>> = vec![Vec::new(); batch.min(chunks)];
+    let mut c0 = 0;
+    while c0 < chunks {
+        let c1 = (c0 + batch).min(chunks);
+        bufs[..c1 - c0]
+            .par_iter_mut()
+            .enumerate()
+            .for_each(|(j, b)| {
+                b.clear();
+                let s = (c0 + j) * CHUNK;
+                f(s, (s + CHUNK).min(n), b);
+            });
+        for b in &bufs[..c1 - c0] {
+            emit(b)?;
+        }
+        c0 = c1;
+    }
+    Ok(())
+}
+
 /// Append the little-endian bytes of `vals` to `out` (one resize, then fixed-size stores the
 /// compiler vectorises).
 #[inline]
@@ -319,6 +359,74 @@ mod tests {
         let e = f("out/x.usdc").unwrap_err().to_string();
         assert!(e.contains("out/x.usdc") && e.contains(".bgeo.gz"), "{e}");
         assert!(f("x").is_err());
+    }
+
+    #[test]
+    fn par_text_is_ordered_and_complete() {
+        let n = 100_003;
+        let mut out = Vec::new();
+        par_text(
+            n,
+            |s, e, b| {
+                for k in s..e {
+                    if k > 0 {
+                        b.push(b',');
+                    }
+                    b.extend_from_slice(k.to_string().as_bytes());
+                }
+            },
+            &mut |x| {
+                out.extend_from_slice(x);
+                Ok(())
+            },
+        )
+        .unwrap();
+        let want: Vec<String> = (0..n).map(|k| k.to_string()).collect();
+        assert_eq!(String::from_utf8(out).unwrap(), want.join(","));
+    }
+
+    #[test]
+    fn text_output_does_not_depend_on_the_thread_count() {
+        use crate::flakes::Flake;
+        let mut f = Flakes::new();
+        for i in 0..30_000u32 {
+            let x = i as f32;
+            f.push(Flake {
+                p: [x * 0.37, -x, 1.0 / (x + 1.0)],
+                v: [x.sin(), 0.5, x.cos()],
+                temperature: (x * 0.01).fract(),
+                age: x / 24.0,
+                life: 3.0,
+                pscale: 0.01,
+                id: i * 2,
+            });
+        }
+        let meta = CacheMeta {
+            ply_ascii: true,
+            with_cd: true,
+            ..CacheMeta::default()
+        };
+        let encode_all = || {
+            let mut a = Vec::new();
+            houdini::encode(&mut a, &f, &meta, houdini::Encoding::Ascii).unwrap();
+            let mut b = Vec::new();
+            ply::encode(&mut b, &f, &meta).unwrap();
+            let mut c = Vec::new();
+            usd::encode(&mut c, &f, &meta).unwrap();
+            (a, b, c)
+        };
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(encode_all);
+        let four = rayon::ThreadPoolBuilder::new()
+            .num_threads(4)
+            .build()
+            .unwrap()
+            .install(encode_all);
+        assert!(one == four);
+        assert_eq!(one.1.iter().filter(|&&c| c == b'\n').count(), 30_000 + 19);
     }
 
     #[test]

@@ -69,31 +69,36 @@ pub fn encode<W: Write>(w: &mut W, flakes: &Flakes, meta: &CacheMeta) -> std::io
     const CHUNK: usize = 16 * 1024;
     let mut buf: Vec<u8> = Vec::with_capacity(CHUNK * 56);
     let mut start = 0;
-    let mut ryu = ryu::Buffer::new();
+    if meta.ply_ascii {
+        return super::par_text(
+            n,
+            |s, e, buf| {
+                let mut ryu = ryu::Buffer::new();
+                for k in s..e {
+                    let vals = [f.px[k], f.py[k], f.pz[k], f.vx[k], f.vy[k], f.vz[k]];
+                    for v in vals {
+                        push_ascii(buf, &mut ryu, v);
+                        buf.push(b' ');
+                    }
+                    let _ = write!(buf, "{}", f.id[k]);
+                    for v in [f.age[k], f.life[k], f.temperature[k], f.pscale[k]] {
+                        buf.push(b' ');
+                        push_ascii(buf, &mut ryu, v);
+                    }
+                    if meta.with_cd {
+                        let [r, g, b] = rgb8(f.temperature[k]);
+                        let _ = write!(buf, " {r} {g} {b}");
+                    }
+                    buf.push(b'\n');
+                }
+            },
+            &mut |x| w.write_all(x),
+        );
+    }
     while start < n {
         let end = (start + CHUNK).min(n);
         buf.clear();
-        if meta.ply_ascii {
-            for k in start..end {
-                let vals = [f.px[k], f.py[k], f.pz[k], f.vx[k], f.vy[k], f.vz[k]];
-                for v in vals {
-                    push_ascii(&mut buf, &mut ryu, v);
-                    buf.push(b' ');
-                }
-                buf.extend_from_slice(f.id[k].to_string().as_bytes());
-                for v in [f.age[k], f.life[k], f.temperature[k], f.pscale[k]] {
-                    buf.push(b' ');
-                    push_ascii(&mut buf, &mut ryu, v);
-                }
-                if meta.with_cd {
-                    for c in rgb8(f.temperature[k]) {
-                        buf.push(b' ');
-                        buf.extend_from_slice(c.to_string().as_bytes());
-                    }
-                }
-                buf.push(b'\n');
-            }
-        } else {
+        {
             for k in start..end {
                 let rec = [
                     f.px[k].to_le_bytes(),

@@ -98,30 +98,50 @@ fn num(out: &mut Vec<u8>, b: &mut ryu::Buffer, v: f32) {
 fn value(out: &mut Vec<u8>, a: usize, f: &Flakes) {
     let mut b = ryu::Buffer::new();
     let n = f.len();
-    let vec3 = |out: &mut Vec<u8>, b: &mut ryu::Buffer, x: &[f32], y: &[f32], z: &[f32]| {
+    let vec3 = |out: &mut Vec<u8>, _: &mut ryu::Buffer, x: &[f32], y: &[f32], z: &[f32]| {
         out.push(b'[');
-        for k in 0..x.len() {
-            if k > 0 {
-                out.extend_from_slice(b", ");
-            }
-            out.push(b'(');
-            num(out, b, x[k]);
-            out.extend_from_slice(b", ");
-            num(out, b, y[k]);
-            out.extend_from_slice(b", ");
-            num(out, b, z[k]);
-            out.push(b')');
-        }
+        let _ = super::par_text(
+            x.len(),
+            |s, e, out| {
+                let mut b = ryu::Buffer::new();
+                for k in s..e {
+                    if k > 0 {
+                        out.extend_from_slice(b", ");
+                    }
+                    out.push(b'(');
+                    num(out, &mut b, x[k]);
+                    out.extend_from_slice(b", ");
+                    num(out, &mut b, y[k]);
+                    out.extend_from_slice(b", ");
+                    num(out, &mut b, z[k]);
+                    out.push(b')');
+                }
+            },
+            &mut |t| {
+                out.extend_from_slice(t);
+                Ok(())
+            },
+        );
         out.push(b']');
     };
-    let scalars = |out: &mut Vec<u8>, b: &mut ryu::Buffer, x: &mut dyn Iterator<Item = f32>| {
+    let scalars = |out: &mut Vec<u8>, _: &mut ryu::Buffer, x: &[f32], scale: f32| {
         out.push(b'[');
-        for (k, v) in x.enumerate() {
-            if k > 0 {
-                out.extend_from_slice(b", ");
-            }
-            num(out, b, v);
-        }
+        let _ = super::par_text(
+            x.len(),
+            |s, e, out| {
+                let mut b = ryu::Buffer::new();
+                for (k, &v) in x.iter().enumerate().take(e).skip(s) {
+                    if k > 0 {
+                        out.extend_from_slice(b", ");
+                    }
+                    num(out, &mut b, v * scale);
+                }
+            },
+            &mut |t| {
+                out.extend_from_slice(t);
+                Ok(())
+            },
+        );
         out.push(b']');
     };
     match ATTRS[a].name {
@@ -151,12 +171,21 @@ fn value(out: &mut Vec<u8>, a: usize, f: &Flakes) {
         }
         "ids" => {
             out.push(b'[');
-            for (k, id) in f.id.iter().enumerate() {
-                if k > 0 {
-                    out.extend_from_slice(b", ");
-                }
-                out.extend_from_slice(id.to_string().as_bytes());
-            }
+            let _ = super::par_text(
+                n,
+                |s, e, out| {
+                    for (k, id) in f.id.iter().enumerate().take(e).skip(s) {
+                        if k > 0 {
+                            out.extend_from_slice(b", ");
+                        }
+                        let _ = write!(out, "{id}");
+                    }
+                },
+                &mut |t| {
+                    out.extend_from_slice(t);
+                    Ok(())
+                },
+            );
             out.push(b']');
         }
         "points" => vec3(out, &mut b, &f.px, &f.py, &f.pz),
@@ -168,10 +197,10 @@ fn value(out: &mut Vec<u8>, a: usize, f: &Flakes) {
             let bl: Vec<f32> = c.iter().map(|c| c[2]).collect();
             vec3(out, &mut b, &r, &g, &bl);
         }
-        "primvars:age" => scalars(out, &mut b, &mut f.age.iter().copied()),
-        "primvars:life" => scalars(out, &mut b, &mut f.life.iter().copied()),
-        "primvars:temperature" => scalars(out, &mut b, &mut f.temperature.iter().copied()),
-        "widths" => scalars(out, &mut b, &mut f.pscale.iter().map(|&s| 2.0 * s)),
+        "primvars:age" => scalars(out, &mut b, &f.age, 1.0),
+        "primvars:life" => scalars(out, &mut b, &f.life, 1.0),
+        "primvars:temperature" => scalars(out, &mut b, &f.temperature, 1.0),
+        "widths" => scalars(out, &mut b, &f.pscale, 2.0),
         other => unreachable!("attribute {other}"),
     }
 }
