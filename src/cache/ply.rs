@@ -261,7 +261,9 @@ pub fn read(path: &Path) -> Result<Flakes> {
         .ok_or_else(|| bad("header does not end with a newline".into()))?;
     let text = std::str::from_utf8(&data[..end]).map_err(|_| bad("header is not text".into()))?;
     let mut format = None;
-    let mut elements: Vec<(String, u64, Vec<(String, Option<usize>)>)> = Vec::new();
+    // (name, count, properties as (name, byte size; None for lists))
+    type Element = (String, u64, Vec<(String, Option<usize>)>);
+    let mut elements: Vec<Element> = Vec::new();
     for line in text.lines().skip(1) {
         let w: Vec<&str> = line.split_whitespace().collect();
         match w.as_slice() {

@@ -396,7 +396,7 @@ impl UsdAnimationWriter {
                     )
                     .map_err(io)?;
                 }
-                write!(w, "    {} {}.timeSamples = {{\n", spec.ty, spec.name).map_err(io)?;
+                writeln!(w, "    {} {}.timeSamples = {{", spec.ty, spec.name).map_err(io)?;
                 let mut part = File::open(&paths[k]).map_err(|e| Error::io(&paths[k], e))?;
                 io::copy(&mut part, w).map_err(io)?;
                 w.write_all(b"    }\n").map_err(io)?;
