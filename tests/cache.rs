@@ -117,13 +117,57 @@ fn ascii_writers_refuse_non_finite_values_and_leave_no_file() {
 }
 
 #[test]
-fn vdb_points_report_the_missing_bridge() {
+fn vdb_points_round_trip_and_vdb_print_lists_them() {
     let dir = tempfile::tempdir().unwrap();
-    let p = dir.path().join("x.vdb");
+    let p = dir.path().join("flakes.0012.vdb");
     assert_eq!(cache::format_for(&p).unwrap(), Format::Vdb);
-    let e = cache::write(&p, &sample(2), &meta(false, false)).unwrap_err();
-    assert!(matches!(e, Error::NotSupported { .. }), "{e}");
-    assert!(!p.exists());
+    let f = sample(5000);
+    cache::write(&p, &f, &meta(false, false)).unwrap();
+    // OpenVDB stores points in leaf order; cache::read returns them sorted by id
+    let want = cache::sort_by_id(&f);
+    let got = cache::read(&p).unwrap();
+    assert_eq!(got.len(), 5000);
+    assert_eq!(got.id, want.id);
+    for k in 0..got.len() {
+        let (x, y) = (want.get(k), got.get(k));
+        for c in 0..3 {
+            // positions are stored voxel-relative in f32: error ~1 ulp of the world position
+            assert!(
+                (x.p[c] - y.p[c]).abs() < 2e-6 * (1.0 + x.p[c].abs()),
+                "{x:?} {y:?}"
+            );
+        }
+        assert_eq!(
+            (x.v, x.temperature, x.age, x.life, x.pscale),
+            (y.v, y.temperature, y.age, y.life, y.pscale)
+        );
+    }
+    // 0 points
+    let e = dir.path().join("empty.vdb");
+    cache::write(&e, &Flakes::new(), &meta(false, false)).unwrap();
+    assert!(cache::read(&e).unwrap().is_empty());
+    // a bad voxel size is a usage error naming the file
+    let m = CacheMeta {
+        voxel_size: 0.0,
+        ..meta(false, false)
+    };
+    let err = cache::write(&dir.path().join("bad.vdb"), &f, &m).unwrap_err();
+    assert!(
+        matches!(err, Error::Usage { .. }) && err.to_string().contains("bad.vdb"),
+        "{err}"
+    );
+    // the independent OpenVDB tool lists the points grid
+    match Command::new("vdb_print").arg("-l").arg(&p).output() {
+        Ok(out) => {
+            let text = String::from_utf8_lossy(&out.stdout).into_owned();
+            assert!(out.status.success(), "vdb_print failed: {text}");
+            assert!(
+                text.contains("flakes") && text.contains("ptdataidx"),
+                "{text}"
+            );
+        }
+        Err(_) => println!("note: vdb_print (libopenvdb-tools) absent; skipped"),
+    }
 }
 
 /// `../shared` (tools and reference files) from the crate root or any ancestor of it.

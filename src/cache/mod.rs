@@ -117,11 +117,44 @@ pub fn write(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
         Format::GeoGz => houdini::write(path, flakes, meta, houdini::Encoding::Ascii, true),
         Format::Ply => ply::write(path, flakes, meta),
         Format::Usda => usd::write(path, flakes, meta),
-        Format::Vdb => Err(Error::not_supported(
-            path,
-            "VDB points need the OpenVDB bridge",
-        )),
+        Format::Vdb => write_vdb(path, flakes, meta),
     }
+}
+
+/// VDB points through the OpenVDB bridge (atomic there): a PointDataGrid "flakes" with voxel size
+/// `meta.voxel_size`, file metadata `fireflakes_frame`, `fireflakes_fps`, `creator`.
+fn write_vdb(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
+    use crate::vdb::MetaValue;
+    if !(meta.voxel_size.is_finite() && meta.voxel_size > 0.0) {
+        return Err(Error::usage(
+            "voxel_size",
+            format!(
+                "{}: VDB points need a positive voxel size, got {}",
+                path.display(),
+                meta.voxel_size
+            ),
+        ));
+    }
+    let md = vec![
+        ("fireflakes_frame".to_string(), MetaValue::Int(meta.frame)),
+        ("fireflakes_fps".to_string(), MetaValue::Float(meta.fps)),
+        (
+            "creator".to_string(),
+            MetaValue::Str(concat!("fireflakes ", env!("CARGO_PKG_VERSION")).to_string()),
+        ),
+    ];
+    crate::vdb::write_points(path, flakes, meta.voxel_size, &md)
+}
+
+/// Sort flakes by id (stable): VDB points come back in OpenVDB's leaf order.
+pub fn sort_by_id(f: &Flakes) -> Flakes {
+    let mut order: Vec<usize> = (0..f.len()).collect();
+    order.sort_by_key(|&k| f.id[k]);
+    let mut out = Flakes::with_capacity(f.len());
+    for k in order {
+        out.push(f.get(k));
+    }
+    out
 }
 
 /// Read a cache written by this tool (or by Houdini / any PLY writer for the point attributes).
@@ -130,12 +163,7 @@ pub fn read(path: &Path) -> Result<Flakes> {
         Format::Bgeo | Format::BgeoGz | Format::Geo | Format::GeoGz => houdini::read(path)?,
         Format::Ply => ply::read(path)?,
         Format::Usda => usd::read(path)?,
-        Format::Vdb => {
-            return Err(Error::not_supported(
-                path,
-                "VDB points need the OpenVDB bridge",
-            ))
-        }
+        Format::Vdb => sort_by_id(&crate::vdb::read_points(path)?),
     };
     debug_assert!(f.check());
     Ok(f)
