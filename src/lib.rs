@@ -5,6 +5,7 @@
 //! → cache writer.
 
 pub mod atomic;
+pub mod cache;
 pub mod error;
 pub mod evaluate;
 pub mod field;
