@@ -4,10 +4,14 @@
 //! VDB sequence → [`field::FireFrame`] → birth (neural | physics) → advection (neural | physics)
 //! → cache writer.
 
+pub mod advect;
 pub mod atomic;
+pub mod emit;
 pub mod error;
 pub mod field;
 pub mod flakes;
+pub mod pipeline;
+pub mod plume;
 pub mod rng;
 
 pub use error::{Error, Result};
