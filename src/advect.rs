@@ -237,22 +237,50 @@ impl PackedField {
         if plane == 0 {
             return;
         }
+        let h = fire.transform.voxel_size;
+        let [u, v, w] = &fire.vel;
+        let temp = &fire.temperature;
+        // central differences, one-sided at the box faces (exactly FireFrame::curl_at)
+        let nb = |i: usize, n: usize| -> (usize, usize, f32) {
+            let lo = i.saturating_sub(1);
+            let hi = (i + 1).min(n - 1);
+            (lo, hi, (hi - lo) as f32)
+        };
         self.data
             .par_chunks_mut(plane)
             .enumerate()
             .for_each(|(k, slab)| {
+                let (k0, k1, sz) = nb(k, d.nz);
+                let hz = sz * h[2] as f32;
                 for j in 0..d.ny {
-                    for i in 0..d.nx {
-                        let n = d.idx(i, j, k);
-                        let w = fire.curl_at([i, j, k]);
-                        slab[i + d.nx * j] = [
-                            fire.vel[0][n],
-                            fire.vel[1][n],
-                            fire.vel[2][n],
-                            w[0],
-                            w[1],
-                            w[2],
-                            fire.temperature[n],
+                    let (j0, j1, sy) = nb(j, d.ny);
+                    let hy = sy * h[1] as f32;
+                    let row = d.idx(0, j, k);
+                    let (ry0, ry1) = (d.idx(0, j0, k), d.idx(0, j1, k));
+                    let (rz0, rz1) = (d.idx(0, j, k0), d.idx(0, j, k1));
+                    let out = &mut slab[d.nx * j..d.nx * (j + 1)];
+                    for (i, o) in out.iter_mut().enumerate() {
+                        let (i0, i1, sx) = nb(i, d.nx);
+                        let hx = sx * h[0] as f32;
+                        let n = row + i;
+                        let dd = |g: &[f32], a: usize, b: usize, s: f32| -> f32 {
+                            if s == 0.0 {
+                                0.0
+                            } else {
+                                (g[b] - g[a]) / s
+                            }
+                        };
+                        let dx = |g: &[f32]| dd(g, row + i0, row + i1, hx);
+                        let dy = |g: &[f32]| dd(g, ry0 + i, ry1 + i, hy);
+                        let dz = |g: &[f32]| dd(g, rz0 + i, rz1 + i, hz);
+                        *o = [
+                            u[n],
+                            v[n],
+                            w[n],
+                            dy(w) - dz(v),
+                            dz(u) - dx(w),
+                            dx(v) - dy(u),
+                            temp[n],
                             0.0,
                         ];
                     }
@@ -650,6 +678,10 @@ mod tests {
             if q.iter().all(|x| x.fract() == 0.0) {
                 assert_eq!(s.w, w);
             }
+        }
+        for n in 0..f.len() {
+            let ijk = f.dims.ijk(n);
+            assert_eq!(&pf.data[n][3..6], &f.curl_at(ijk)[..], "{ijk:?}");
         }
         // half a voxel outside the last centre: half the boundary value; far away: zero
         let g = uniform_frame([2.0, 0.0, 0.0], 1.0, [4, 4, 4]);

@@ -185,7 +185,7 @@ impl Default for PhysicsBirth {
         PhysicsBirth {
             birth_temperature: 0.5,
             birth_energy: 0.02,
-            birth_chance: 0.01,
+            birth_chance: 0.04,
             c_temperature: 1.0,
         }
     }
