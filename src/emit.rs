@@ -23,7 +23,8 @@ pub struct SpawnParams {
     pub pscale: Option<f32>,
     /// Log-normal spread of the radius: `pscale · exp(pscale_spread · N(0,1))`.
     pub pscale_spread: f32,
-    /// Mean life in seconds (flakes die when `age ≥ life`); `f32::INFINITY`: no age limit.
+    /// Longest life in seconds (flakes die when `age ≥ life`); `f32::INFINITY`: no age limit
+    /// (the `life` attribute is then `f32::MAX`).
     pub max_age: f32,
     /// Relative spread of the life: `life = max_age · (1 − life_spread · U[0,1))`.
     pub life_spread: f32,
@@ -124,7 +125,13 @@ pub fn spawn_in_voxel(ctx: &EmitContext, ijk: [usize; 3], count: u32, out: &mut 
             ijk[2] as f32 + jit.uniform() - 0.5,
         ];
         let pscale = pscale0 * (sp.pscale_spread * att.normal()).exp();
-        let life = sp.max_age * (1.0 - sp.life_spread.clamp(0.0, 1.0) * att.uniform());
+        let r = att.uniform();
+        // no age limit: the largest finite f32 (text caches cannot hold ∞)
+        let life = if sp.max_age.is_finite() {
+            sp.max_age * (1.0 - sp.life_spread.clamp(0.0, 1.0) * r)
+        } else {
+            f32::MAX
+        };
         out.flakes.push(Flake {
             p: f.local_to_world(q),
             v: f.sample_vel(q),
@@ -378,7 +385,7 @@ mod tests {
             let u = cur.sample_vel(q);
             assert_eq!(fl.v, u);
             assert_eq!(fl.temperature, cur.sample(&cur.temperature, q));
-            assert!(fl.pscale > 0.0 && fl.life > 0.0 && fl.life <= sp.max_age);
+            assert!(fl.pscale > 0.0 && fl.life > 0.5 * sp.max_age && fl.life <= sp.max_age);
             *per_voxel.entry(out.voxel[n]).or_insert(0u32) += 1;
         }
         // 2.5 per voxel: 2 or 3 each, mean close to 2.5

@@ -318,6 +318,36 @@ fn step_impl(
     Ok(stats)
 }
 
+/// Run frames in order: `read` each frame, [`step`], `write` the flakes, then `on_frame` with the
+/// frame's statistics (read and write times filled in). The I/O of the command lives in the
+/// closures, so both methods and the tests share the loop. Stops at the first error.
+pub fn run_sequence(
+    params: &Params,
+    state: &mut State,
+    frames: impl IntoIterator<Item = i64>,
+    emitter: &dyn Emitter,
+    advector: &dyn Advector,
+    mut read: impl FnMut(i64) -> Result<FireFrame>,
+    mut write: impl FnMut(i64, &Flakes) -> Result<()>,
+    mut on_frame: impl FnMut(&FrameStats),
+) -> Result<()> {
+    for f in frames {
+        let t = Instant::now();
+        let mut fire = read(f)?;
+        fire.frame = f;
+        let t_read = ms(t);
+        step(params, state, fire, emitter, advector)?;
+        let t = Instant::now();
+        write(f, &state.flakes)?;
+        let t_write = ms(t);
+        state.record_io(t_read, t_write);
+        if let Some(s) = state.stats.last() {
+            on_frame(s);
+        }
+    }
+    Ok(())
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     if v.is_empty() {
         return 0.0;
@@ -593,6 +623,69 @@ mod tests {
         f.transform.voxel_size = [1.0; 3];
         let e = step(&Params::default(), &mut st, f, &birth, &adv).unwrap_err();
         assert!(e.to_string().contains("frame 2"), "{e}");
+    }
+
+    #[test]
+    fn run_sequence_reads_steps_and_writes_every_frame() {
+        let pp = PlumeParams::small();
+        let params = Params::default();
+        let birth = PhysicsBirth {
+            birth_chance: 0.5,
+            ..PhysicsBirth::default()
+        };
+        let adv = PhysicsAdvector::new(MotionParams::default());
+        let mut st = State::new();
+        let mut written = Vec::new();
+        let mut seen = Vec::new();
+        run_sequence(
+            &params,
+            &mut st,
+            5..=9,
+            &birth,
+            &adv,
+            |f| Ok(plume_frame(&pp, f)),
+            |f, fl| {
+                written.push((f, fl.len()));
+                Ok(())
+            },
+            |s| seen.push(s.frame),
+        )
+        .unwrap();
+        assert_eq!(seen, vec![5, 6, 7, 8, 9]);
+        assert_eq!(written.iter().map(|w| w.0).collect::<Vec<_>>(), seen);
+        for (w, s) in written.iter().zip(&st.stats) {
+            assert_eq!(w.1 as u64, s.alive);
+            assert!(s.times.read > 0.0);
+        }
+        assert!(written[4].1 > 0);
+        // the same run through step() directly gives the same flakes
+        let mut st2 = State::new();
+        for f in 5..=9 {
+            step(&params, &mut st2, plume_frame(&pp, f), &birth, &adv).unwrap();
+        }
+        assert_eq!(st.flakes, st2.flakes);
+        // a failing reader stops the run with its error
+        let e = run_sequence(
+            &params,
+            &mut State::new(),
+            1..=3,
+            &birth,
+            &adv,
+            |f| {
+                if f == 2 {
+                    Err(Error::MissingFrame {
+                        path: "fire.0002.vdb".into(),
+                        frame: 2,
+                    })
+                } else {
+                    Ok(plume_frame(&pp, f))
+                }
+            },
+            |_, _| Ok(()),
+            |_| {},
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("fire.0002.vdb"), "{e}");
     }
 
     #[test]
