@@ -14,6 +14,9 @@
 //! exactly for a frozen drag rate, so it is unconditionally stable; constant forces integrate
 //! exactly).
 
+// `!(x >= t)` is deliberate: NaN must fail every test.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use crate::field::FireFrame;
 use crate::flakes::Flakes;
 use rayon::prelude::*;
@@ -464,6 +467,7 @@ impl Advector for PhysicsAdvector {
 }
 
 #[cfg(test)]
+#[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
     use crate::field::{IndexBox, Transform};

@@ -10,6 +10,9 @@
 //! depend on thread count, on the dense box of the frame or on how a run was split into chunks. Work
 //! is split into z-slabs and the slabs' results are concatenated in slab order.
 
+// `!(x >= t)` is deliberate: NaN must fail every test.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use crate::field::FireFrame;
 use crate::flakes::{Flake, Flakes};
 use crate::rng::{Counter, Stream};

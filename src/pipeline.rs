@@ -1,6 +1,9 @@
 //! The per-frame pipeline shared by both methods: birth → advection → death, with statistics and
 //! per-stage timings (docs/physics.md, "Pipeline").
 
+// `!(x >= t)` is deliberate: NaN must fail every test.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use crate::advect::{AdvectContext, Advector, PhysicsAdvector, StepRecord};
 use crate::emit::{Births, EmitContext, Emitter, SpawnParams};
 use crate::error::{Error, Result};
@@ -39,8 +42,11 @@ pub struct Params {
     pub min_speed: f32,
     /// Attributes at birth, including `max_age` (life).
     pub spawn: SpawnParams,
-    /// Flakes outside die; `None`: the world bounds of the current frame's dense box.
+    /// Flakes outside die; `None`: the world bounds of the current frame's dense box, grown by
+    /// `domain_padding` voxels on every side.
     pub domain: Option<Bounds>,
+    /// Voxels added around the frame's box when `domain` is `None`.
+    pub domain_padding: f32,
 }
 
 impl Default for Params {
@@ -53,6 +59,7 @@ impl Default for Params {
             min_speed: 0.05,
             spawn: SpawnParams::default(),
             domain: None,
+            domain_padding: 0.0,
         }
     }
 }
@@ -95,6 +102,9 @@ impl Params {
         }
         if !(self.spawn.pscale_spread >= 0.0 && self.spawn.pscale_spread.is_finite()) {
             return Err(Error::usage("--pscale-spread", "must be ≥ 0"));
+        }
+        if !(self.domain_padding >= 0.0 && self.domain_padding.is_finite()) {
+            return Err(Error::usage("--domain-padding", "must be ≥ 0"));
         }
         if let Some(b) = self.domain {
             if (0..3).any(|a| !(b.min[a] < b.max[a])) {
@@ -276,7 +286,11 @@ fn step_impl(
     advect(&actx, &mut state.flakes);
     let domain = params.domain.unwrap_or_else(|| {
         let (min, max) = fire.world_bounds();
-        Bounds { min, max }
+        let pad = [0, 1, 2].map(|a| params.domain_padding * fire.transform.voxel_size[a] as f32);
+        Bounds {
+            min: [0, 1, 2].map(|a| min[a] - pad[a]),
+            max: [0, 1, 2].map(|a| max[a] + pad[a]),
+        }
     });
     let fl = &state.flakes;
     let min2 = params.min_speed * params.min_speed;
@@ -321,6 +335,7 @@ fn step_impl(
 /// Run frames in order: `read` each frame, [`step`], `write` the flakes, then `on_frame` with the
 /// frame's statistics (read and write times filled in). The I/O of the command lives in the
 /// closures, so both methods and the tests share the loop. Stops at the first error.
+#[allow(clippy::too_many_arguments)]
 pub fn run_sequence(
     params: &Params,
     state: &mut State,
