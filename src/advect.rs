@@ -86,7 +86,7 @@ impl Default for MotionParams {
         MotionParams {
             c_flow: 2.0,
             c_drag: 0.5,
-            c_lift: 0.05,
+            c_lift: 0.2,
             c_buoy: 0.6,
             up: [0.0, 1.0, 0.0],
             heat_rate: 1.5,
