@@ -34,4 +34,20 @@ fn main() {
         }
     }
     print!("{}", pipeline::summary_table("physics", &st.stats));
+    // distribution of |ΔE| over the voxels that pass the temperature test (for --birth-energy)
+    let (a, b) = (plume_frame(&pp, 49), plume_frame(&pp, 50));
+    let mut de: Vec<f32> = (0..b.len())
+        .filter(|&n| b.density[n] > 0.0 && b.temperature[n] >= birth.birth_temperature)
+        .map(|n| birth.energy_change(&b, Some(&a), b.dims.ijk(n), n))
+        .collect();
+    de.sort_by(f32::total_cmp);
+    let q = |p: f64| de[((de.len() - 1) as f64 * p) as usize];
+    println!(
+        "hot voxels {}; |dE| quantiles 10% {:.4} 50% {:.4} 90% {:.4} 99% {:.4}",
+        de.len(),
+        q(0.1),
+        q(0.5),
+        q(0.9),
+        q(0.99)
+    );
 }

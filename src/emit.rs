@@ -175,6 +175,16 @@ where
     }
 }
 
+/// The energy change of a run's first frame, which has no previous frame (`--first-frame`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+pub enum FirstFrame {
+    /// Compare with an empty fire (energy 0): right when the sequence starts at ignition.
+    #[default]
+    Empty,
+    /// No energy change, so no births (for runs starting in the middle of a burning fire).
+    Skip,
+}
+
 /// Kim et al.'s three birth parameters plus the energy definition (docs/physics.md).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PhysicsBirth {
@@ -188,15 +198,18 @@ pub struct PhysicsBirth {
     /// Weight of the temperature in the energy density `E = ρ (½|u|² + c_T·T)`, in (world/s)² per
     /// unit of temperature.
     pub c_temperature: f32,
+    /// The energy change of a frame without a previous frame.
+    pub first_frame: FirstFrame,
 }
 
 impl Default for PhysicsBirth {
     fn default() -> Self {
         PhysicsBirth {
             birth_temperature: 0.5,
-            birth_energy: 0.02,
-            birth_chance: 0.04,
+            birth_energy: 0.1,
+            birth_chance: 0.08,
             c_temperature: 1.0,
+            first_frame: FirstFrame::Empty,
         }
     }
 }
@@ -210,7 +223,8 @@ impl PhysicsBirth {
     }
 
     /// |ΔE| at dense voxel `ijk` of `cur` against the same global voxel of `prev` (0 energy where
-    /// `prev` does not cover it). Without a previous frame the change is 0.
+    /// `prev` does not cover it). Without a previous frame: `|E|` ([`FirstFrame::Empty`]) or 0
+    /// ([`FirstFrame::Skip`]).
     #[inline]
     pub fn energy_change(
         &self,
@@ -219,8 +233,13 @@ impl PhysicsBirth {
         ijk: [usize; 3],
         n: usize,
     ) -> f32 {
-        let Some(p) = prev else { return 0.0 };
         let e = self.energy(cur, n);
+        let Some(p) = prev else {
+            return match self.first_frame {
+                FirstFrame::Empty => e.abs(),
+                FirstFrame::Skip => 0.0,
+            };
+        };
         let g = global_index(cur, ijk);
         let pd = p.dims.as_array();
         let mut l = [0usize; 3];
@@ -314,6 +333,7 @@ mod tests {
             birth_energy: 0.0,
             birth_chance: 3.0,
             c_temperature: 1.0,
+            first_frame: FirstFrame::Empty,
         };
         let mut out = Births::new();
         b.emit(&ctx(&cur, Some(&prev), &sp), &mut out);
@@ -338,6 +358,7 @@ mod tests {
             birth_energy: 0.0,
             birth_chance: 1.0,
             c_temperature: 1.0,
+            first_frame: FirstFrame::Empty,
         };
         base.emit(&ctx(&cur, Some(&prev), &sp), &mut out);
         let all = out.len();
@@ -413,15 +434,23 @@ mod tests {
             birth_energy: 1.0, // E = 1·(0 + 1·1) = 1 ≥ 1
             birth_chance: 0.2,
             c_temperature: 1.0,
+            first_frame: FirstFrame::Empty,
         };
         let mut out = Births::new();
         b.emit(&ctx(&cur, Some(&prev), &sp), &mut out);
         let p = out.len() as f64 / cur.len() as f64;
         // binomial standard error sqrt(0.16/64000) ≈ 0.0016
         assert!((p - 0.2).abs() < 0.01, "{p}");
-        // no previous frame: no energy change, no births
-        b.emit(&ctx(&cur, None, &sp), &mut out);
-        assert_eq!(out.len(), 0);
+        // no previous frame: compared with an empty fire (same as prev = zeros) or skipped
+        let mut again = Births::new();
+        b.emit(&ctx(&cur, None, &sp), &mut again);
+        assert_eq!(again, out);
+        let skip = PhysicsBirth {
+            first_frame: FirstFrame::Skip,
+            ..b
+        };
+        skip.emit(&ctx(&cur, None, &sp), &mut again);
+        assert_eq!(again.len(), 0);
         // energy threshold just above the change: nothing
         let b2 = PhysicsBirth {
             birth_energy: 1.0001,

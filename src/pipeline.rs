@@ -528,7 +528,10 @@ mod tests {
             assert!(st.flakes.check());
         }
         assert_eq!(st.stats.len(), 12);
-        assert_eq!(st.stats[0].born, 0, "no previous frame: no energy change");
+        assert!(
+            st.stats[0].born > 0,
+            "first frame compared with an empty fire"
+        );
         let total: u64 = st.stats.iter().map(|s| s.born).sum();
         assert!(total > 100, "{total}");
         assert_eq!(st.next_id as u64, total);

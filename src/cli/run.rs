@@ -3,8 +3,11 @@
 use super::{Progress, ProgressMode};
 use anyhow::Context;
 use fireflakes::advect::{MotionParams, PhysicsAdvector};
-use fireflakes::emit::{PhysicsBirth, SpawnParams};
+use fireflakes::emit::{FirstFrame, PhysicsBirth, SpawnParams};
+use fireflakes::cache::{self, CacheMeta};
 use fireflakes::pipeline::{self, Bounds, FrameStats, Params, State, VelocityUnit};
+use fireflakes::sequence::{self, Missing, Sequence};
+use fireflakes::vdb::{self, ReadOptions};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -67,6 +70,15 @@ pub struct RunArgs {
     /// Write per-frame statistics (born, died, alive, mean speed, timings) as JSON.
     #[arg(long)]
     pub stats: Option<PathBuf>,
+    /// What to do with frames missing on disk.
+    #[arg(long, value_enum, default_value_t = Missing::Error)]
+    pub missing: Missing,
+    /// Refuse frames whose dense box has more voxels than this.
+    #[arg(long)]
+    pub max_voxels: Option<u64>,
+    /// Also write a colour per flake derived from its temperature.
+    #[arg(long)]
+    pub cd: bool,
 
     /// Unit of the input velocity grid.
     #[arg(long, value_enum, default_value_t = VelocityUnit::WorldPerSecond)]
@@ -90,6 +102,10 @@ pub struct RunArgs {
     /// c_T: weight of the temperature in the energy, (world/s)² per temperature unit.
     #[arg(long, default_value_t = PhysicsBirth::default().c_temperature)]
     pub birth_energy_temperature_weight: f32,
+
+    /// Energy change of the first frame of the run (no previous frame).
+    #[arg(long, value_enum, default_value_t = FirstFrame::Empty)]
+    pub first_frame: FirstFrame,
 
     /// Linear (Stokes) flow coupling, 1/s.
     #[arg(long, default_value_t = MotionParams::default().c_flow)]
@@ -207,6 +223,7 @@ impl RunArgs {
             birth_energy: self.birth_energy,
             birth_chance: self.birth_chance,
             c_temperature: self.birth_energy_temperature_weight,
+            first_frame: self.first_frame,
         };
         let motion = MotionParams {
             c_flow: self.c_flow,
@@ -238,21 +255,72 @@ fn write_stats(path: &PathBuf, stats: &[FrameStats], args: &RunArgs) -> anyhow::
     Ok(())
 }
 
+/// Max voxels of one densified frame (`--max-voxels`).
+fn read_options(args: &RunArgs, frame: i64) -> ReadOptions {
+    ReadOptions {
+        frame,
+        max_voxels: args.max_voxels.unwrap_or(ReadOptions::default().max_voxels),
+        ..ReadOptions::default()
+    }
+}
+
 pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
     let (params, birth, motion) = args.params()?;
     let advector = PhysicsAdvector::new(motion);
-    let frames: Vec<i64> = todo_frames(args)?;
-    let mut bar = Progress::new(progress, frames.len() as u64, "frames");
+    let input = Sequence::parse(&args.input).context("--input")?;
+    let output = Sequence::parse(&args.output).context("--output")?;
+    let wanted = args
+        .frames
+        .as_deref()
+        .map(sequence::parse_frames)
+        .transpose()?;
+    if output.is_single() && wanted.as_ref().is_none_or(|f| f.len() > 1) && !input.is_single() {
+        anyhow::bail!(
+            "--output: {} has no frame token ($F4, ####, %04d) but the run writes several frames",
+            args.output
+        );
+    }
+    // check the cache format before reading anything
+    cache::format_for(&output.path_for(0)).context("--output")?;
+    let sources = input.resolve(wanted.as_deref(), args.missing)?;
+    if sources.is_empty() {
+        anyhow::bail!("--input: no frames of {} found on disk", args.input);
+    }
+    let paths: std::collections::BTreeMap<i64, PathBuf> =
+        sources.iter().map(|s| (s.frame, s.path.clone())).collect();
+    let mut bar = Progress::new(progress, sources.len() as u64, "frames");
     let mut state = State::new();
+    let mut voxel_size = 0.1f64;
     let result = pipeline::run_sequence(
         &params,
         &mut state,
-        frames.iter().copied(),
+        sources.iter().map(|s| s.frame),
         &birth,
         &advector,
-        |f| read_frame(args, &params, f),
-        |f, flakes| write_frame(args, &params, f, flakes),
-        |s| bar.inc(&format!("frame {} alive {}", s.frame, s.alive)),
+        |f| {
+            let mut fire = vdb::read_frame(&paths[&f], &read_options(args, f))?;
+            let factor = pipeline::velocity_factor(
+                args.velocity_unit,
+                fire.voxel_size(),
+                args.fps,
+                args.time_units_per_frame,
+                args.velocity_scale,
+            );
+            pipeline::scale_velocity(&mut fire, factor);
+            voxel_size = fire.voxel_size();
+            Ok(fire)
+        },
+        |f, flakes| {
+            let meta = CacheMeta {
+                frame: f,
+                fps: args.fps as f64,
+                voxel_size,
+                with_cd: args.cd,
+                ..CacheMeta::default()
+            };
+            cache::write(&output.path_for(f), flakes, &meta)
+        },
+        |s| bar.inc(&format!("frame {} born {} alive {}", s.frame, s.born, s.alive)),
     );
     bar.finish();
     if let Some(p) = &args.stats {
