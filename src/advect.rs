@@ -300,35 +300,31 @@ impl PackedField {
     /// Trilinear sample at a world position; corners outside the box count as zero (background).
     #[inline]
     pub fn sample(&self, p: [f32; 3]) -> Sample {
+        if self.data.is_empty() {
+            return Sample::default();
+        }
         let mut idx = [[0usize; 2]; 3];
         let mut wt = [[0f32; 2]; 3];
         for a in 0..3 {
-            let n = self.dims[a];
+            let n = self.dims[a] as i32;
             let q = p[a] * self.inv_h[a] - self.offset[a];
-            let fl = q.floor();
-            let f = q - fl;
-            // i0 = fl, i1 = fl + 1; out-of-range corners get weight 0 (index clamped, never read
-            // with non-zero weight). Far-away (or NaN) positions: every weight 0.
-            let i0 = fl as i64;
-            let (mut w0, mut w1) = (1.0 - f, f);
-            if !(q.is_finite()) || n == 0 {
+            // far away (|q| beyond the box by more than a voxel) or NaN: every weight is 0
+            if !(q > -1.0 && q < n as f32) {
                 return Sample::default();
             }
-            if i0 < 0 || i0 >= n as i64 {
-                w0 = 0.0;
-            }
-            if i0 + 1 < 0 || i0 + 1 >= n as i64 {
-                w1 = 0.0;
-            }
-            let c0 = i0.clamp(0, n as i64 - 1) as usize;
-            let c1 = (i0 + 1).clamp(0, n as i64 - 1) as usize;
-            idx[a] = [c0, c1];
+            // floor without a libm call: q > −1, so truncation then a correction for q < 0
+            let t = q as i32;
+            let i0 = if (t as f32) > q { t - 1 } else { t };
+            let f = q - i0 as f32;
+            // corners outside the box get weight 0 (their index is clamped, never read with weight)
+            let w0 = if i0 >= 0 { 1.0 - f } else { 0.0 };
+            let w1 = if i0 + 1 < n { f } else { 0.0 };
+            idx[a] = [i0.max(0) as usize, (i0 + 1).min(n - 1) as usize];
             wt[a] = [w0, w1];
         }
         let (nx, nxy) = (self.dims[0], self.dims[0] * self.dims[1]);
         let mut acc = [0f32; 8];
-        for (dz, (&iz, &wz)) in idx[2].iter().zip(&wt[2]).enumerate() {
-            let _ = dz;
+        for (&iz, &wz) in idx[2].iter().zip(&wt[2]) {
             if wz == 0.0 {
                 continue;
             }
