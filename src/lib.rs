@@ -8,10 +8,13 @@ pub mod advect;
 pub mod atomic;
 pub mod emit;
 pub mod error;
+pub mod evaluate;
 pub mod field;
 pub mod flakes;
 pub mod pipeline;
+pub mod plot;
 pub mod plume;
 pub mod rng;
 
 pub use error::{Error, Result};
+pub mod nn;
