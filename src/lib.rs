@@ -11,10 +11,12 @@ pub mod error;
 pub mod evaluate;
 pub mod field;
 pub mod flakes;
+pub mod nn;
 pub mod pipeline;
 pub mod plot;
 pub mod plume;
 pub mod rng;
+pub mod sequence;
+pub mod vdb;
 
 pub use error::{Error, Result};
-pub mod nn;
