@@ -6,6 +6,7 @@
 pub mod gridargs;
 pub mod inspect;
 pub mod progress;
+pub mod run;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -31,6 +32,8 @@ pub enum Command {
     Info(InfoArgs),
     /// List the grids of a .vdb file or sequence (types, class, voxel size, boxes, min/max, gaps).
     Inspect(inspect::InspectArgs),
+    /// Spawn and move fire flakes over a fire sequence, writing a cache per frame.
+    Run(Box<run::RunArgs>),
 }
 
 #[derive(clap::Args, Debug)]
@@ -54,6 +57,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Info(a) => info(&a),
         Command::Inspect(a) => inspect::run(&a),
+        Command::Run(a) => run::run(&a, cli.progress),
     }
 }
 

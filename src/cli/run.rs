@@ -4,10 +4,14 @@ use super::{Progress, ProgressMode};
 use anyhow::Context;
 use fireflakes::advect::{MotionParams, PhysicsAdvector};
 use fireflakes::emit::{FirstFrame, PhysicsBirth, SpawnParams};
-use fireflakes::cache::{self, CacheMeta};
+use fireflakes::flakes::Flakes;
 use fireflakes::pipeline::{self, Bounds, FrameStats, Params, State, VelocityUnit};
 use fireflakes::sequence::{self, Missing, Sequence};
-use fireflakes::vdb::{self, ReadOptions};
+use fireflakes::vdb;
+use std::io::Write;
+use std::path::Path;
+
+use super::gridargs::GridArgs;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -73,12 +77,8 @@ pub struct RunArgs {
     /// What to do with frames missing on disk.
     #[arg(long, value_enum, default_value_t = Missing::Error)]
     pub missing: Missing,
-    /// Refuse frames whose dense box has more voxels than this.
-    #[arg(long)]
-    pub max_voxels: Option<u64>,
-    /// Also write a colour per flake derived from its temperature.
-    #[arg(long)]
-    pub cd: bool,
+    #[command(flatten)]
+    pub grid: GridArgs,
 
     /// Unit of the input velocity grid.
     #[arg(long, value_enum, default_value_t = VelocityUnit::WorldPerSecond)]
@@ -180,7 +180,10 @@ impl RunArgs {
         }
         let finite = [
             ("--birth-chance", self.birth_chance),
-            ("--birth-energy-temperature-weight", self.birth_energy_temperature_weight),
+            (
+                "--birth-energy-temperature-weight",
+                self.birth_energy_temperature_weight,
+            ),
             ("--c-flow", self.c_flow),
             ("--c-drag", self.c_drag),
             ("--c-lift", self.c_lift),
@@ -255,13 +258,64 @@ fn write_stats(path: &PathBuf, stats: &[FrameStats], args: &RunArgs) -> anyhow::
     Ok(())
 }
 
-/// Max voxels of one densified frame (`--max-voxels`).
-fn read_options(args: &RunArgs, frame: i64) -> ReadOptions {
-    ReadOptions {
-        frame,
-        max_voxels: args.max_voxels.unwrap_or(ReadOptions::default().max_voxels),
-        ..ReadOptions::default()
+/// Until the cache module lands on main: binary little-endian PLY with x y z vx vy vz temperature
+/// age life pscale (float) and id (uint), written atomically. Other extensions are refused.
+fn check_output_format(path: &Path) -> fireflakes::Result<()> {
+    let name = path.to_string_lossy().to_ascii_lowercase();
+    if name.ends_with(".ply") {
+        Ok(())
+    } else {
+        Err(fireflakes::Error::not_supported(
+            path,
+            "--output: only .ply caches are written by this build",
+        ))
     }
+}
+
+fn write_ply(path: &Path, f: &Flakes) -> fireflakes::Result<()> {
+    check_output_format(path)?;
+    fireflakes::atomic::write_with(path, |w| {
+        let io = |e| fireflakes::Error::io(path, e);
+        let mut head = format!(
+            "ply\nformat binary_little_endian 1.0\ncomment fireflakes\nelement vertex {}\n",
+            f.len()
+        );
+        for p in [
+            "x",
+            "y",
+            "z",
+            "vx",
+            "vy",
+            "vz",
+            "temperature",
+            "age",
+            "life",
+            "pscale",
+        ] {
+            head.push_str(&format!("property float {p}\n"));
+        }
+        head.push_str("property uint id\nend_header\n");
+        w.write_all(head.as_bytes()).map_err(io)?;
+        let mut rec = Vec::with_capacity(44 * f.len());
+        for n in 0..f.len() {
+            for v in [
+                f.px[n],
+                f.py[n],
+                f.pz[n],
+                f.vx[n],
+                f.vy[n],
+                f.vz[n],
+                f.temperature[n],
+                f.age[n],
+                f.life[n],
+                f.pscale[n],
+            ] {
+                rec.extend_from_slice(&v.to_le_bytes());
+            }
+            rec.extend_from_slice(&f.id[n].to_le_bytes());
+        }
+        w.write_all(&rec).map_err(io)
+    })
 }
 
 pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
@@ -274,23 +328,23 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
         .as_deref()
         .map(sequence::parse_frames)
         .transpose()?;
-    if output.is_single() && wanted.as_ref().is_none_or(|f| f.len() > 1) && !input.is_single() {
-        anyhow::bail!(
-            "--output: {} has no frame token ($F4, ####, %04d) but the run writes several frames",
-            args.output
-        );
-    }
     // check the cache format before reading anything
-    cache::format_for(&output.path_for(0)).context("--output")?;
+    check_output_format(&output.path_for(0))?;
     let sources = input.resolve(wanted.as_deref(), args.missing)?;
     if sources.is_empty() {
         anyhow::bail!("--input: no frames of {} found on disk", args.input);
+    }
+    if output.is_single() && sources.len() > 1 {
+        anyhow::bail!(
+            "--output: {} has no frame token ($F4, ####, %04d) but the run writes {} frames",
+            args.output,
+            sources.len()
+        );
     }
     let paths: std::collections::BTreeMap<i64, PathBuf> =
         sources.iter().map(|s| (s.frame, s.path.clone())).collect();
     let mut bar = Progress::new(progress, sources.len() as u64, "frames");
     let mut state = State::new();
-    let mut voxel_size = 0.1f64;
     let result = pipeline::run_sequence(
         &params,
         &mut state,
@@ -298,7 +352,7 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
         &birth,
         &advector,
         |f| {
-            let mut fire = vdb::read_frame(&paths[&f], &read_options(args, f))?;
+            let mut fire = vdb::read_frame(&paths[&f], &args.grid.read_options(f))?;
             let factor = pipeline::velocity_factor(
                 args.velocity_unit,
                 fire.voxel_size(),
@@ -307,20 +361,15 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
                 args.velocity_scale,
             );
             pipeline::scale_velocity(&mut fire, factor);
-            voxel_size = fire.voxel_size();
             Ok(fire)
         },
-        |f, flakes| {
-            let meta = CacheMeta {
-                frame: f,
-                fps: args.fps as f64,
-                voxel_size,
-                with_cd: args.cd,
-                ..CacheMeta::default()
-            };
-            cache::write(&output.path_for(f), flakes, &meta)
+        |f, flakes| write_ply(&output.path_for(f), flakes),
+        |s| {
+            bar.inc(&format!(
+                "frame {} born {} alive {}",
+                s.frame, s.born, s.alive
+            ))
         },
-        |s| bar.inc(&format!("frame {} born {} alive {}", s.frame, s.born, s.alive)),
     );
     bar.finish();
     if let Some(p) = &args.stats {
