@@ -4,14 +4,18 @@
 //! VDB sequence → [`field::FireFrame`] → birth (neural | physics) → advection (neural | physics)
 //! → cache writer.
 
+pub mod advect;
 pub mod atomic;
 pub mod cache;
+pub mod emit;
 pub mod error;
 pub mod evaluate;
 pub mod field;
 pub mod flakes;
 pub mod nn;
+pub mod pipeline;
 pub mod plot;
+pub mod plume;
 pub mod rng;
 pub mod sequence;
 pub mod vdb;
