@@ -55,6 +55,13 @@ pub enum Error {
     /// A bad argument or flag value, named.
     #[error("{flag}: {msg}")]
     Usage { flag: String, msg: String },
+    /// The built-in fire solver failed on a scene (e.g. it produced non-finite values).
+    #[error("scene {scene}: frame {frame}: {msg}")]
+    Solver {
+        scene: String,
+        frame: i64,
+        msg: String,
+    },
 }
 
 impl Error {

@@ -7,6 +7,7 @@
 pub mod atomic;
 pub mod error;
 pub mod field;
+pub mod firesim;
 pub mod flakes;
 pub mod rng;
 

@@ -1,0 +1,20 @@
+//! Built-in fire solver and the six demo scenes (`fireflakes scene`).
+//!
+//! - [`solver`]: MAC-grid smoke/fire solver (advection, combustion, buoyancy, cooling, vorticity
+//!   confinement, moving emitters, projection).
+//! - [`poisson`]: the multigrid-preconditioned CG pressure solve.
+//! - [`scenes`]: presets, [`simulate`] (streams [`crate::field::FireFrame`]s, numbered from 1).
+//! - [`preview`]: a PNG contact sheet of max-projections.
+//!
+//! Formulas, units, defaults and tolerances: docs/firesim.md.
+
+pub mod poisson;
+pub mod preview;
+pub mod scenes;
+pub mod solver;
+
+pub use preview::PreviewSheet;
+pub use scenes::{
+    domain, parse_res, preset, simulate, SceneParams, SceneSpec, SceneStats, PRESETS,
+};
+pub use solver::{Emitter, Shape, Solver, SolverParams, StepStats};
