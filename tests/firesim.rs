@@ -1,0 +1,110 @@
+//! Every preset at a reduced resolution: fields change over time, stay finite, don't explode, and
+//! runs are deterministic for a seed.
+
+use fireflakes::firesim::{preset, simulate, PreviewSheet, SceneParams, PRESETS};
+
+fn checksum(g: &[f32]) -> f64 {
+    g.iter()
+        .enumerate()
+        .map(|(i, v)| *v as f64 * (1.0 + (i % 7) as f64))
+        .sum()
+}
+
+#[test]
+fn every_preset_changes_over_time_stays_finite_and_bounded() {
+    for name in PRESETS {
+        let spec = preset(name).unwrap();
+        let mut p = SceneParams::new(&spec);
+        p.res = [12, 24, 12];
+        p.frames = 10;
+        p.seed = 7;
+        let mut sums = Vec::new();
+        let mut sheet = PreviewSheet::new(p.frames, 3);
+        let mut numbers = Vec::new();
+        let stats = simulate(&spec, &p, |f| {
+            assert_eq!(f.dims.as_array(), [12, 24, 12]);
+            assert!(f.flame.is_some() && f.fuel.is_some());
+            numbers.push(f.frame);
+            sums.push((
+                checksum(&f.temperature),
+                checksum(&f.density),
+                checksum(&f.vel[1]),
+            ));
+            sheet.add(&f);
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(numbers, (1..=10).collect::<Vec<i64>>(), "{name}");
+        assert_eq!(stats.frames, 10);
+        eprintln!(
+            "{name}: max speed per frame {:?}, max T {:?}, substeps {}, pcg mean {:.1} max {}, div {:.2e}",
+            stats
+                .max_speed
+                .iter()
+                .map(|v| (v * 100.0).round() / 100.0)
+                .collect::<Vec<_>>(),
+            stats
+                .max_temperature
+                .iter()
+                .map(|v| (v * 100.0).round() / 100.0)
+                .collect::<Vec<_>>(),
+            stats.substeps,
+            stats.pcg_mean_iterations,
+            stats.pcg_max_iterations,
+            stats.max_divergence
+        );
+        // changes over time
+        for w in sums.windows(2) {
+            assert_ne!(w[0], w[1], "{name}: consecutive frames identical");
+        }
+        // something burns
+        assert!(stats.max_temperature.iter().any(|t| *t > 0.5), "{name}");
+        // not exploding: the domain is 2 units tall; flames move at a few units/s
+        assert!(
+            stats.max_speed.iter().all(|v| v.is_finite() && *v < 20.0),
+            "{name}: {:?}",
+            stats.max_speed
+        );
+        assert!(
+            stats.max_speed.iter().any(|v| *v > 0.05),
+            "{name}: nothing moves"
+        );
+        assert_eq!(stats.unconverged, 0, "{name}");
+        assert!(
+            stats.max_divergence <= spec.solver.tolerance * 1.05,
+            "{name}"
+        );
+        let png = sheet.encode_png().unwrap();
+        assert!(png.starts_with(b"\x89PNG"));
+    }
+}
+
+#[test]
+fn deterministic_for_a_seed_and_thread_count() {
+    let spec = preset("attack").unwrap();
+    let mut p = SceneParams::new(&spec);
+    p.res = [10, 20, 10];
+    p.frames = 4;
+    let run = |threads: usize, seed: u64| {
+        let mut p = p.clone();
+        p.seed = seed;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut last = None;
+            simulate(&spec, &p, |f| {
+                last = Some(f);
+                Ok(())
+            })
+            .unwrap();
+            last.unwrap()
+        })
+    };
+    let a = run(1, 5);
+    let b = run(3, 5);
+    assert_eq!(a, b);
+    let c = run(2, 6);
+    assert_ne!(a.temperature, c.temperature);
+}
