@@ -4,6 +4,7 @@
 //! input, bad flag, I/O); clap's own usage errors also exit 2.
 
 pub mod progress;
+pub mod scene;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -27,6 +28,8 @@ pub struct Cli {
 pub enum Command {
     /// Print the build, the CPU features the kernels dispatch on, and the thread count.
     Info(InfoArgs),
+    /// Run a built-in fire scene (the embedded demo input) and write it as a sequence.
+    Scene(scene::SceneArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -49,6 +52,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     }
     match cli.command {
         Command::Info(a) => info(&a),
+        Command::Scene(a) => scene::run(&a, cli.progress),
     }
 }
 

@@ -25,15 +25,20 @@ pub struct PreviewSheet {
 /// Fire colour of temperature `t` and smoke density `rho` (linear RGB in [0,1]).
 #[inline]
 pub fn fire_colour(t: f32, rho: f32) -> [f32; 3] {
-    let x = (t / 1.6).clamp(0.0, 1.0);
+    // dark red at ignition, orange, yellow, white near 3
+    let x = (t / 3.0).clamp(0.0, 1.0);
+    let ramp = |a: f32, b: f32| {
+        let y = ((x - a) / (b - a)).clamp(0.0, 1.0);
+        y * y * (3.0 - 2.0 * y)
+    };
     let fire = [
-        (3.0 * x).min(1.0),
-        (3.0 * x - 1.0).clamp(0.0, 1.0),
-        (3.0 * x - 2.0).clamp(0.0, 1.0),
+        ramp(0.03, 0.35),
+        0.9 * ramp(0.2, 0.7),
+        0.8 * ramp(0.55, 1.0),
     ];
-    let smoke = 0.45 * (1.0 - (-1.5 * rho.max(0.0)).exp());
+    let smoke = 0.35 * (1.0 - (-1.2 * rho.max(0.0)).exp());
     let bg = [0.02, 0.02, 0.035];
-    [0, 1, 2].map(|c| (bg[c] + smoke + fire[c] * (1.0 - 0.5 * smoke)).min(1.0))
+    [0, 1, 2].map(|c| (bg[c] * (1.0 - smoke) + smoke + fire[c] * (1.0 - 0.6 * smoke)).min(1.0))
 }
 
 fn project(f: &FireFrame, along_z: bool) -> (usize, usize, Vec<[f32; 3]>) {
@@ -162,7 +167,7 @@ mod tests {
         assert_eq!(s.frames(), &[1, 2]);
         let mut f = FireFrame::zeroed(2, IndexBox::from_dims([4, 8, 6]), Transform::uniform(0.1));
         let n = f.dims.idx(1, 6, 3);
-        f.temperature[n] = 2.0;
+        f.temperature[n] = 4.0;
         s.add(&f);
         f.frame = 7; // not wanted
         s.add(&f);

@@ -138,7 +138,7 @@ pub fn preset(name: &str) -> Result<SceneSpec> {
             "explosive fuel bursts that balloon out and roll upwards",
             120,
             SolverParams {
-                heat_release: 2.5,
+                heat_release: 1.6,
                 vorticity: 0.5,
                 ..base
             },
@@ -392,6 +392,8 @@ pub struct SceneStats {
     /// Projections that hit the iteration cap before the tolerance.
     pub unconverged: usize,
     pub seconds: f64,
+    /// Seconds in advection, sources+forces, projection (see `Solver::timings`).
+    pub phase_seconds: [f64; 3],
 }
 
 fn first_non_finite(f: &FireFrame) -> Option<&'static str> {
@@ -450,6 +452,7 @@ pub fn simulate(
     }
     stats.pcg_mean_iterations = iters_total as f32 / stats.substeps.max(1) as f32;
     stats.seconds = start.elapsed().as_secs_f64();
+    stats.phase_seconds = solver.timings;
     Ok(stats)
 }
 

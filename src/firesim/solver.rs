@@ -50,16 +50,16 @@ pub struct SolverParams {
 impl Default for SolverParams {
     fn default() -> Self {
         SolverParams {
-            cfl: 2.0,
+            cfl: 4.0,
             max_substeps: 6,
             maccormack: true,
             ignition: 0.3,
             burn_rate: 6.0,
-            heat_release: 2.0,
+            heat_release: 1.2,
             smoke_yield: 0.6,
             buoyancy: 2.0,
             density_weight: 0.25,
-            cooling_radiative: 0.35,
+            cooling_radiative: 0.5,
             cooling_linear: 0.3,
             smoke_decay: 0.15,
             vorticity: 0.35,
@@ -243,7 +243,9 @@ impl Weights {
     fn new(d: Dims, x: f32, y: f32, z: f32) -> Self {
         let cl = |v: f32, n: usize| -> (usize, usize, f32) {
             let hi = (n - 1) as f32;
-            let v = if v.is_finite() { v.clamp(0.0, hi) } else { 0.0 };
+            // f32::max maps NaN to 0, so a non-finite coordinate samples the corner instead of
+            // indexing out of bounds
+            let v = v.max(0.0).min(hi);
             let i0 = v as usize;
             let i1 = (i0 + 1).min(n - 1);
             (i0, i1, v - i0 as f32)
@@ -298,11 +300,11 @@ impl Weights {
     }
 }
 
-/// Midpoint (RK2) trace through the cell-centred velocity `cc` (world units/s) for `s = ±dt/h`.
+/// Midpoint (RK2) trace through the cell-centred velocity `cc` (world units/s) for `s = ±dt/h`,
+/// with the first stage's velocity `v1` at the start point supplied by the caller (it is known
+/// without interpolation at cell centres and faces).
 #[inline(always)]
-fn trace(cc: &[Vec<f32>; 3], d: Dims, p: [f32; 3], s: f32) -> [f32; 3] {
-    let w = Weights::new(d, p[0], p[1], p[2]);
-    let v1 = [w.sample(&cc[0]), w.sample(&cc[1]), w.sample(&cc[2])];
+fn trace(cc: &[Vec<f32>; 3], d: Dims, p: [f32; 3], v1: [f32; 3], s: f32) -> [f32; 3] {
     let m = [
         p[0] + 0.5 * s * v1[0],
         p[1] + 0.5 * s * v1[1],
@@ -333,6 +335,8 @@ pub struct Solver {
     pub step_count: u64,
     /// Simulated time (s).
     pub time: f64,
+    /// Wall-clock seconds spent in advection, in sources+forces, and in the projection.
+    pub timings: [f64; 3],
     fdims: [Dims; 3],
     vel0: [Vec<f32>; 3],
     velh: [Vec<f32>; 3],
@@ -343,6 +347,7 @@ pub struct Solver {
     hat: [Vec<f32>; 3],
     out: [Vec<f32>; 3],
     back: Vec<[f32; 3]>,
+    backc: Vec<[f32; 3]>,
     /// Pressure in unit form (kept as the next solve's initial guess).
     q: Vec<f32>,
     rhs: Vec<f32>,
@@ -384,6 +389,7 @@ impl Solver {
             seed,
             step_count: 0,
             time: 0.0,
+            timings: [0.0; 3],
             fdims,
             vel0: [zf(0), zf(1), zf(2)],
             velh: [zf(0), zf(1), zf(2)],
@@ -393,6 +399,7 @@ impl Solver {
             hat: z3(),
             out: z3(),
             back: vec![[0.0; 3]; maxf],
+            backc: vec![[0.0; 3]; n],
             q: vec![0.0; n],
             rhs: vec![0.0; n],
             expand: vec![0.0; n],
@@ -465,7 +472,7 @@ impl Solver {
             let n = d.len();
             let old = [&self.density, &self.temperature, &self.fuel];
             let [h0, h1, h2] = &mut self.hat;
-            self.back[..n]
+            self.backc[..n]
                 .par_chunks_mut(slab)
                 .zip(h0.par_chunks_mut(slab))
                 .zip(h1.par_chunks_mut(slab))
@@ -475,7 +482,9 @@ impl Solver {
                     for j in 0..d.ny {
                         for i in 0..d.nx {
                             let l = i + d.nx * j;
-                            let pb = trace(cc, d, [i as f32, j as f32, k as f32], -s);
+                            let nn = l + slab * k;
+                            let v1 = [cc[0][nn], cc[1][nn], cc[2][nn]];
+                            let pb = trace(cc, d, [i as f32, j as f32, k as f32], v1, -s);
                             bk[l] = pb;
                             let w = Weights::new(d, pb[0], pb[1], pb[2]);
                             a[l] = w.sample(old[0]);
@@ -486,7 +495,7 @@ impl Solver {
                 });
             if mc {
                 let hat = &self.hat;
-                let back = &self.back;
+                let back = &self.backc;
                 let [o0, o1, o2] = &mut self.out;
                 o0.par_chunks_mut(slab)
                     .zip(o1.par_chunks_mut(slab))
@@ -498,9 +507,12 @@ impl Solver {
                             for i in 0..d.nx {
                                 let l = i + d.nx * j;
                                 let nn = l + slab * k;
-                                let pf = trace(cc, d, [i as f32, j as f32, k as f32], s);
-                                let wf = Weights::new(d, pf[0], pf[1], pf[2]);
+                                // reverse step: a true forward trace (the velocity pass uses
+                                // the reflected back-trace instead, see docs/firesim.md)
                                 let pb = back[nn];
+                                let v1 = [cc[0][nn], cc[1][nn], cc[2][nn]];
+                                let pf = trace(cc, d, [i as f32, j as f32, k as f32], v1, s);
+                                let wf = Weights::new(d, pf[0], pf[1], pf[2]);
                                 let wb = Weights::new(d, pb[0], pb[1], pb[2]);
                                 for f in 0..3 {
                                     let bar = wf.sample(&hat[f]);
@@ -529,6 +541,8 @@ impl Solver {
             off[comp] = -0.5; // cell coordinate of face index 0 along `comp`
             let old = &self.vel0[comp];
             let hat = &mut self.velh[comp];
+            let dn = d.as_array();
+            let backc = &self.backc;
             self.back[..n]
                 .par_chunks_mut(slab)
                 .zip(hat.par_chunks_mut(slab))
@@ -538,7 +552,19 @@ impl Solver {
                         for i in 0..fd.nx {
                             let l = i + fd.nx * j;
                             let p = [i as f32 + off[0], j as f32 + off[1], k as f32 + off[2]];
-                            let pb = trace(cc, d, p, -s);
+                            // back-trace of the face: mean displacement of the back-traces of
+                            // the two adjacent cell centres (traced in the scalar pass)
+                            let ijk = [i, j, k];
+                            let mut lo = ijk;
+                            let mut hi = ijk;
+                            lo[comp] = lo[comp].saturating_sub(1);
+                            hi[comp] = hi[comp].min(dn[comp] - 1);
+                            let a0 = d.idx(lo[0], lo[1], lo[2]);
+                            let a1 = d.idx(hi[0], hi[1], hi[2]);
+                            let (b0, b1) = (backc[a0], backc[a1]);
+                            let pb = [0, 1, 2].map(|c| {
+                                p[c] + 0.5 * ((b0[c] - lo[c] as f32) + (b1[c] - hi[c] as f32))
+                            });
                             bk[l] = pb;
                             let w =
                                 Weights::new(fd, pb[0] - off[0], pb[1] - off[1], pb[2] - off[2]);
@@ -558,14 +584,15 @@ impl Solver {
                                 let l = i + fd.nx * j;
                                 let nn = l + slab * k;
                                 let p = [i as f32 + off[0], j as f32 + off[1], k as f32 + off[2]];
-                                let pf = trace(cc, d, p, s);
+                                let pb = back[nn];
+                                let pf =
+                                    [2.0 * p[0] - pb[0], 2.0 * p[1] - pb[1], 2.0 * p[2] - pb[2]];
                                 let wf = Weights::new(
                                     fd,
                                     pf[0] - off[0],
                                     pf[1] - off[1],
                                     pf[2] - off[2],
                                 );
-                                let pb = back[nn];
                                 let wb = Weights::new(
                                     fd,
                                     pb[0] - off[0],
@@ -972,12 +999,19 @@ impl Solver {
 
     /// One substep of length `dt` with the given emitters.
     pub fn step(&mut self, dt: f32, emitters: &[Emitter]) -> StepStats {
+        let t0 = std::time::Instant::now();
         self.advect(dt);
+        let t1 = std::time::Instant::now();
         self.react(dt);
         self.add_forces(dt);
         self.apply_emitters(emitters, dt);
+        let t2 = std::time::Instant::now();
         let solve = self.project(dt);
+        let t3 = std::time::Instant::now();
         let divergence = self.divergence_error(dt);
+        self.timings[0] += (t1 - t0).as_secs_f64();
+        self.timings[1] += (t2 - t1).as_secs_f64();
+        self.timings[2] += (t3 - t2).as_secs_f64();
         self.step_count += 1;
         self.time += dt as f64;
         StepStats {

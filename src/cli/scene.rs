@@ -1,0 +1,81 @@
+//! `fireflakes scene NAME`: run a built-in fire scene, write its frames and/or a PNG contact sheet.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use fireflakes::firesim::{parse_res, preset, simulate, PreviewSheet, SceneParams};
+
+use super::{Progress, ProgressMode};
+
+#[derive(clap::Args, Debug)]
+pub struct SceneArgs {
+    /// Preset: attack, down, fireball, hellfire, rotating-fireball, running.
+    pub name: String,
+    /// Resolution NXxNYxNZ, y up (the domain is 2 world units tall, voxel size 2/NY).
+    #[arg(long, default_value = "65x130x130")]
+    pub res: String,
+    /// Frames to simulate (default: the preset's length).
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Frames per second of the output sequence.
+    #[arg(long, default_value_t = 24.0)]
+    pub fps: f32,
+    /// Seed of the scene's random variations and flicker.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Write a PNG contact sheet (max-projections of temperature and smoke, front and side).
+    #[arg(long)]
+    pub preview: Option<PathBuf>,
+    /// Frames shown on the contact sheet.
+    #[arg(long, default_value_t = 6)]
+    pub preview_frames: usize,
+}
+
+pub fn run(a: &SceneArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
+    let spec = preset(&a.name)?;
+    let mut p = SceneParams::new(&spec);
+    p.res = parse_res(&a.res)?;
+    if let Some(f) = a.frames {
+        p.frames = f;
+    }
+    p.fps = a.fps;
+    p.seed = a.seed;
+    p.validate()?;
+    let mut sheet = a
+        .preview
+        .as_ref()
+        .map(|_| PreviewSheet::new(p.frames, a.preview_frames.max(1)));
+    let mut bar = Progress::new(progress, p.frames as u64, spec.name);
+    let stats = simulate(&spec, &p, |f| {
+        if let Some(s) = sheet.as_mut() {
+            s.add(&f);
+        }
+        bar.inc(&format!("frame {}", f.frame));
+        Ok(())
+    })?;
+    bar.finish();
+    if let (Some(s), Some(path)) = (&sheet, &a.preview) {
+        s.write(path)?;
+        eprintln!("wrote {} (frames {:?})", path.display(), s.frames());
+    }
+    let vmax = stats.max_speed.iter().fold(0.0f32, |m, v| m.max(*v));
+    eprintln!(
+        "scene {}: {} frames at {}x{}x{} in {:.2} s ({:.3} s/frame), {} substeps, PCG iterations mean {:.1} max {}, max |div u|*dt {:.2e}, max speed {:.2} units/s; advection {:.1} s, sources+forces {:.1} s, projection {:.1} s",
+        spec.name,
+        stats.frames,
+        p.res[0],
+        p.res[1],
+        p.res[2],
+        stats.seconds,
+        stats.seconds / stats.frames.max(1) as f64,
+        stats.substeps,
+        stats.pcg_mean_iterations,
+        stats.pcg_max_iterations,
+        stats.max_divergence,
+        vmax,
+        stats.phase_seconds[0],
+        stats.phase_seconds[1],
+        stats.phase_seconds[2]
+    );
+    Ok(ExitCode::SUCCESS)
+}
