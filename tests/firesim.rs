@@ -108,3 +108,46 @@ fn deterministic_for_a_seed_and_thread_count() {
     let c = run(2, 6);
     assert_ne!(a.temperature, c.temperature);
 }
+
+fn bin() -> std::process::Command {
+    std::process::Command::new(env!("CARGO_BIN_EXE_fireflakes"))
+}
+
+#[test]
+fn cli_scene_writes_a_preview_and_rejects_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let png_path = dir.path().join("sheet.png");
+    let out = bin()
+        .args(["--progress", "none", "scene", "down", "--res", "8x16x8"])
+        .args(["--frames", "3", "--preview-frames", "3", "--preview"])
+        .arg(&png_path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let bytes = std::fs::read(&png_path).unwrap();
+    let dec = png::Decoder::new(std::io::Cursor::new(bytes));
+    let r = dec.read_info().unwrap();
+    let info = r.info();
+    // 3 panels of max(nx, nz) = 8 px scaled by 8, gaps of 2 px; two rows of 16 px scaled by 8
+    assert_eq!(info.width, 3 * (8 * 8 + 2) + 2);
+    assert_eq!(info.height, 2 * (16 * 8 + 2) + 2);
+
+    let out = bin().args(["scene", "campfire"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("rotating-fireball") && err.contains("campfire"),
+        "{err}"
+    );
+
+    let out = bin()
+        .args(["scene", "down", "--res", "8x16"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--res"));
+}
