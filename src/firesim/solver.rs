@@ -287,6 +287,20 @@ impl Weights {
         }
         s
     }
+    /// Interpolated value and the min/max of the 8 samples, in one pass over the corners.
+    #[inline(always)]
+    fn sample_min_max(&self, g: &[f32]) -> (f32, f32, f32) {
+        let mut s = 0.0;
+        let mut lo = f32::INFINITY;
+        let mut hi = f32::NEG_INFINITY;
+        for c in 0..8 {
+            let v = g[self.idx[c]];
+            s += self.w[c] * v;
+            lo = lo.min(v);
+            hi = hi.max(v);
+        }
+        (s, lo, hi)
+    }
     #[inline(always)]
     fn min_max(&self, g: &[f32]) -> (f32, f32) {
         let mut lo = f32::INFINITY;
@@ -348,6 +362,8 @@ pub struct Solver {
     out: [Vec<f32>; 3],
     back: Vec<[f32; 3]>,
     backc: Vec<[f32; 3]>,
+    /// Min/max of the 8 samples around each face's back-trace (MacCormack clamp).
+    minmax: Vec<[f32; 2]>,
     /// Pressure in unit form (kept as the next solve's initial guess).
     q: Vec<f32>,
     rhs: Vec<f32>,
@@ -400,6 +416,7 @@ impl Solver {
             out: z3(),
             back: vec![[0.0; 3]; maxf],
             backc: vec![[0.0; 3]; n],
+            minmax: vec![[0.0; 2]; maxf],
             q: vec![0.0; n],
             rhs: vec![0.0; n],
             expand: vec![0.0; n],
@@ -546,8 +563,9 @@ impl Solver {
             self.back[..n]
                 .par_chunks_mut(slab)
                 .zip(hat.par_chunks_mut(slab))
+                .zip(self.minmax[..n].par_chunks_mut(slab))
                 .enumerate()
-                .for_each(|(k, (bk, a))| {
+                .for_each(|(k, ((bk, a), mm))| {
                     for j in 0..fd.ny {
                         for i in 0..fd.nx {
                             let l = i + fd.nx * j;
@@ -568,13 +586,16 @@ impl Solver {
                             bk[l] = pb;
                             let w =
                                 Weights::new(fd, pb[0] - off[0], pb[1] - off[1], pb[2] - off[2]);
-                            a[l] = w.sample(old);
+                            let (v, lo, hi) = w.sample_min_max(old);
+                            a[l] = v;
+                            mm[l] = [lo, hi];
                         }
                     }
                 });
             let hat = &self.velh[comp];
             if mc {
                 let back = &self.back;
+                let minmax = &self.minmax;
                 self.vel[comp]
                     .par_chunks_mut(slab)
                     .enumerate()
@@ -593,14 +614,8 @@ impl Solver {
                                     pf[1] - off[1],
                                     pf[2] - off[2],
                                 );
-                                let wb = Weights::new(
-                                    fd,
-                                    pb[0] - off[0],
-                                    pb[1] - off[1],
-                                    pb[2] - off[2],
-                                );
                                 let bar = wf.sample(hat);
-                                let (lo, hi) = wb.min_max(old);
+                                let [lo, hi] = minmax[nn];
                                 let v = hat[nn] + 0.5 * (old[nn] - bar);
                                 o[l] = v.clamp(lo, hi);
                             }
