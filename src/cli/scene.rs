@@ -60,7 +60,7 @@ pub fn run(a: &SceneArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
     }
     let vmax = stats.max_speed.iter().fold(0.0f32, |m, v| m.max(*v));
     eprintln!(
-        "scene {}: {} frames at {}x{}x{} in {:.2} s ({:.3} s/frame), {} substeps, PCG iterations mean {:.1} max {}, max |div u|*dt {:.2e}, max speed {:.2} units/s; advection {:.1} s, sources+forces {:.1} s, projection {:.1} s",
+        "scene {}: {} frames at {}x{}x{} in {:.2} s ({:.3} s/frame), {} substeps, PCG iterations mean {:.1} max {} ({} above tolerance), max |div u|*dt {:.2e}, max speed {:.2} units/s; advection {:.1} s, sources+forces {:.1} s, projection {:.1} s",
         spec.name,
         stats.frames,
         p.res[0],
@@ -71,6 +71,7 @@ pub fn run(a: &SceneArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
         stats.substeps,
         stats.pcg_mean_iterations,
         stats.pcg_max_iterations,
+        stats.unconverged,
         stats.max_divergence,
         vmax,
         stats.phase_seconds[0],

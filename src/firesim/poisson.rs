@@ -308,70 +308,73 @@ impl Poisson {
         self.z.copy_from_slice(&self.levels[0].x);
     }
 
-    /// Solve `A q = b` starting from the guess in `q`; stop when `max|b − A q| ≤ tol` or after
-    /// `max_iters` iterations.
+    /// Solve `A q = b` starting from the guess in `q`; stop when the true residual
+    /// `max|b − A q| ≤ tol` or after `max_iters` iterations in total. When the recursively updated
+    /// residual says "converged" (or CG breaks down) but the true residual, recomputed from `q`, is
+    /// still above `tol` (f32 drift), CG restarts from the current `q`.
     pub fn solve(&mut self, b: &[f32], q: &mut [f32], tol: f32, max_iters: usize) -> SolveStats {
         let d = self.levels[0].d;
         assert_eq!(b.len(), d.len());
         assert_eq!(q.len(), d.len());
-        residual(d, 1.0, q, b, &mut self.r);
         let initial = max_abs(b);
-        let mut res = max_abs(&self.r);
         let mut it = 0;
-        if res <= tol {
-            return SolveStats {
-                iterations: 0,
-                residual: res,
-                initial,
-                converged: true,
-            };
-        }
-        self.precondition();
-        self.p.copy_from_slice(&self.z);
-        let mut rz = dot(&self.r, &self.z, &mut self.partial);
-        while it < max_iters {
-            it += 1;
-            apply(d, 1.0, &self.p, &mut self.ap);
-            let pap = dot(&self.p, &self.ap, &mut self.partial);
-            if pap <= 0.0 || !pap.is_finite() {
+        let mut res;
+        loop {
+            residual(d, 1.0, q, b, &mut self.r);
+            res = max_abs(&self.r);
+            if res <= tol || it >= max_iters {
                 break;
             }
-            let alpha = (rz / pap) as f32;
-            {
-                let (p, ap) = (&self.p, &self.ap);
-                q.par_chunks_mut(REDUCE_CHUNK)
-                    .zip(self.r.par_chunks_mut(REDUCE_CHUNK))
+            let start = it;
+            self.precondition();
+            self.p.copy_from_slice(&self.z);
+            let mut rz = dot(&self.r, &self.z, &mut self.partial);
+            while it < max_iters {
+                it += 1;
+                apply(d, 1.0, &self.p, &mut self.ap);
+                let pap = dot(&self.p, &self.ap, &mut self.partial);
+                if pap <= 0.0 || !pap.is_finite() {
+                    break;
+                }
+                let alpha = (rz / pap) as f32;
+                {
+                    let (p, ap) = (&self.p, &self.ap);
+                    q.par_chunks_mut(REDUCE_CHUNK)
+                        .zip(self.r.par_chunks_mut(REDUCE_CHUNK))
+                        .enumerate()
+                        .for_each(|(c, (qc, rc))| {
+                            let o = c * REDUCE_CHUNK;
+                            for l in 0..qc.len() {
+                                qc[l] += alpha * p[o + l];
+                                rc[l] -= alpha * ap[o + l];
+                            }
+                        });
+                }
+                if max_abs(&self.r) <= tol {
+                    break;
+                }
+                self.precondition();
+                let rz_new = dot(&self.r, &self.z, &mut self.partial);
+                let beta = (rz_new / rz) as f32;
+                rz = rz_new;
+                let z = &self.z;
+                self.p
+                    .par_chunks_mut(REDUCE_CHUNK)
                     .enumerate()
-                    .for_each(|(c, (qc, rc))| {
+                    .for_each(|(c, pc)| {
                         let o = c * REDUCE_CHUNK;
-                        for l in 0..qc.len() {
-                            qc[l] += alpha * p[o + l];
-                            rc[l] -= alpha * ap[o + l];
+                        for l in 0..pc.len() {
+                            pc[l] = z[o + l] + beta * pc[l];
                         }
                     });
             }
-            res = max_abs(&self.r);
-            if res <= tol {
+            if it == start {
+                // immediate breakdown: nothing more to gain
+                residual(d, 1.0, q, b, &mut self.r);
+                res = max_abs(&self.r);
                 break;
             }
-            self.precondition();
-            let rz_new = dot(&self.r, &self.z, &mut self.partial);
-            let beta = (rz_new / rz) as f32;
-            rz = rz_new;
-            let z = &self.z;
-            self.p
-                .par_chunks_mut(REDUCE_CHUNK)
-                .enumerate()
-                .for_each(|(c, pc)| {
-                    let o = c * REDUCE_CHUNK;
-                    for l in 0..pc.len() {
-                        pc[l] = z[o + l] + beta * pc[l];
-                    }
-                });
         }
-        // report the true residual
-        residual(d, 1.0, q, b, &mut self.r);
-        res = max_abs(&self.r);
         SolveStats {
             iterations: it,
             residual: res,
