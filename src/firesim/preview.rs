@@ -31,12 +31,9 @@ pub fn fire_colour(t: f32, rho: f32) -> [f32; 3] {
         let y = ((x - a) / (b - a)).clamp(0.0, 1.0);
         y * y * (3.0 - 2.0 * y)
     };
-    let fire = [
-        ramp(0.03, 0.35),
-        0.9 * ramp(0.2, 0.7),
-        0.8 * ramp(0.55, 1.0),
-    ];
-    let smoke = 0.35 * (1.0 - (-1.2 * rho.max(0.0)).exp());
+    let r = ramp(0.1, 0.4);
+    let fire = [r, 0.3 * r + 0.6 * ramp(0.3, 0.75), 0.8 * ramp(0.55, 1.0)];
+    let smoke = 0.28 * (1.0 - (-1.2 * rho.max(0.0)).exp());
     let bg = [0.02, 0.02, 0.035];
     [0, 1, 2].map(|c| (bg[c] * (1.0 - smoke) + smoke + fire[c] * (1.0 - 0.6 * smoke)).min(1.0))
 }

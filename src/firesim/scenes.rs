@@ -139,7 +139,7 @@ pub fn preset(name: &str) -> Result<SceneSpec> {
             120,
             SolverParams {
                 heat_release: 1.6,
-                vorticity: 0.5,
+                vorticity: 0.8,
                 ..base
             },
         ),
@@ -201,6 +201,7 @@ struct Ctx {
     m: f32,
     phase: f32,
     amp: f32,
+    seed: u64,
 }
 
 fn smoothstep(x: f32) -> f32 {
@@ -221,6 +222,7 @@ impl SceneSpec {
             m: x.min(z),
             phase: c.uniform(),
             amp: 0.9 + 0.2 * c.uniform(),
+            seed,
         }
     }
 
@@ -279,23 +281,32 @@ impl SceneSpec {
                 out.push(e);
             }
             Kind::Fireball => {
+                // a burst every 2.5 s: four seeded fuel lumps that expand, collide and roll up
                 let period = 2.5;
-                let ph = (t / period + 0.1 * c.phase).fract() * period;
+                let tt = t + 0.1 * c.phase * period;
+                let burst_ix = (tt / period).floor();
+                let ph = tt - burst_ix * period;
                 if ph < 0.4 {
                     let burst = ph < 0.25;
-                    let r = 0.08 * c.m * (1.0 + 1.5 * smoothstep(ph / 0.4));
-                    let mut e = Emitter::new(Shape::Sphere {
-                        centre: [0.0, 0.25 * c.y, 0.0],
-                        radius: r,
-                    });
-                    e.solid = false;
-                    e.fuel = 2.5 * c.amp;
-                    e.temperature = 1.5;
-                    e.smoke = 2.0;
-                    e.expansion = if burst { 7.0 } else { 0.0 };
-                    e.flicker = 0.5;
-                    e.shell = 2.0;
-                    out.push(e);
+                    let grow = 1.0 + 1.5 * smoothstep(ph / 0.4);
+                    for lump in 0..4u64 {
+                        let mut rc =
+                            Counter::new(c.seed, burst_ix as i64, 100 + lump, Stream::Scene);
+                        let off = [0, 1, 2].map(|_| (2.0 * rc.uniform() - 1.0) * 0.09 * c.m);
+                        let r = (0.05 + 0.03 * rc.uniform()) * c.m * grow;
+                        let mut e = Emitter::new(Shape::Sphere {
+                            centre: [off[0], 0.22 * c.y + off[1], off[2]],
+                            radius: r,
+                        });
+                        e.solid = false;
+                        e.fuel = 2.5 * c.amp;
+                        e.temperature = 1.5;
+                        e.smoke = 2.0;
+                        e.expansion = if burst { 8.0 } else { 0.0 };
+                        e.flicker = 0.6;
+                        e.shell = 2.0;
+                        out.push(e);
+                    }
                 }
             }
             Kind::Hellfire => {
