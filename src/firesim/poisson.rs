@@ -13,6 +13,35 @@ use crate::field::Dims;
 /// Number of elements per fixed chunk for deterministic reductions (independent of thread count).
 pub const REDUCE_CHUNK: usize = 8192;
 
+/// The float types the stencil runs on: f32 in the multigrid preconditioner, f64 in the outer CG
+/// (so the pressure keeps enough digits for `max|∇·u|·Δt ≤ 1e-4` even where it is large).
+pub trait Real:
+    Copy
+    + Send
+    + Sync
+    + Default
+    + PartialOrd
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::AddAssign
+    + From<f32>
+{
+    fn abs_f64(self) -> f64;
+}
+impl Real for f32 {
+    #[inline(always)]
+    fn abs_f64(self) -> f64 {
+        self.abs() as f64
+    }
+}
+impl Real for f64 {
+    #[inline(always)]
+    fn abs_f64(self) -> f64 {
+        self.abs()
+    }
+}
+
 /// A raw pointer that may be shared between the threads of one red-black sweep.
 ///
 /// Safety contract: during one colour pass every thread writes only cells of that colour inside its
@@ -28,11 +57,11 @@ unsafe impl Sync for SharedMut {}
 /// # Safety
 /// `x` must point to at least `d.len()` readable floats.
 #[inline(always)]
-unsafe fn stencil(x: *const f32, d: Dims, i: usize, j: usize, k: usize, n: usize) -> (f32, f32) {
+unsafe fn stencil<T: Real>(x: *const T, d: Dims, i: usize, j: usize, k: usize, n: usize) -> (T, T) {
     let sx = 1;
     let sy = d.nx;
     let sz = d.nx * d.ny;
-    let mut s = 0.0f32;
+    let mut s = T::default();
     let mut c = 0.0f32;
     if i > 0 {
         s += *x.add(n - sx);
@@ -61,15 +90,16 @@ unsafe fn stencil(x: *const f32, d: Dims, i: usize, j: usize, k: usize, n: usize
         s += *x.add(n + sz);
         c += 1.0;
     }
-    (s, c)
+    (s, T::from(c))
 }
 
 /// `out = scale · A x` on a grid of dims `d`.
-pub fn apply(d: Dims, scale: f32, x: &[f32], out: &mut [f32]) {
+pub fn apply<T: Real>(d: Dims, scale: f32, x: &[T], out: &mut [T]) {
     let slab = d.nx * d.ny;
     let xp = x.as_ptr() as usize;
+    let scale = T::from(scale);
     out.par_chunks_mut(slab).enumerate().for_each(|(k, o)| {
-        let xp = xp as *const f32;
+        let xp = xp as *const T;
         for j in 0..d.ny {
             for i in 0..d.nx {
                 let l = i + d.nx * j;
@@ -83,11 +113,12 @@ pub fn apply(d: Dims, scale: f32, x: &[f32], out: &mut [f32]) {
 }
 
 /// `r = b − scale · A x`.
-pub fn residual(d: Dims, scale: f32, x: &[f32], b: &[f32], r: &mut [f32]) {
+pub fn residual<T: Real>(d: Dims, scale: f32, x: &[T], b: &[T], r: &mut [T]) {
     let slab = d.nx * d.ny;
     let xp = x.as_ptr() as usize;
+    let scale = T::from(scale);
     r.par_chunks_mut(slab).enumerate().for_each(|(k, o)| {
-        let xp = xp as *const f32;
+        let xp = xp as *const T;
         for j in 0..d.ny {
             for i in 0..d.nx {
                 let l = i + d.nx * j;
@@ -163,7 +194,7 @@ fn prolong_add(cd: Dims, xc: &[f32], fd: Dims, xf: &mut [f32]) {
 }
 
 /// Deterministic dot product in f64: fixed chunks, partial sums reduced in chunk order.
-pub fn dot(a: &[f32], b: &[f32], partial: &mut [f64]) -> f64 {
+pub fn dot<T: Real + Into<f64>>(a: &[T], b: &[T], partial: &mut [f64]) -> f64 {
     let nchunks = a.len().div_ceil(REDUCE_CHUNK);
     let partial = &mut partial[..nchunks];
     partial.par_iter_mut().enumerate().for_each(|(c, out)| {
@@ -171,7 +202,8 @@ pub fn dot(a: &[f32], b: &[f32], partial: &mut [f64]) -> f64 {
         let hi = (lo + REDUCE_CHUNK).min(a.len());
         let mut s = 0.0f64;
         for n in lo..hi {
-            s += a[n] as f64 * b[n] as f64;
+            let (x, y): (f64, f64) = (a[n].into(), b[n].into());
+            s += x * y;
         }
         *out = s;
     });
@@ -179,10 +211,10 @@ pub fn dot(a: &[f32], b: &[f32], partial: &mut [f64]) -> f64 {
 }
 
 /// Maximum absolute value (order independent, hence deterministic).
-pub fn max_abs(a: &[f32]) -> f32 {
+pub fn max_abs<T: Real>(a: &[T]) -> f64 {
     a.par_chunks(REDUCE_CHUNK)
-        .map(|c| c.iter().fold(0.0f32, |m, v| m.max(v.abs())))
-        .reduce(|| 0.0, f32::max)
+        .map(|c| c.iter().fold(0.0f64, |m, v| m.max(v.abs_f64())))
+        .reduce(|| 0.0, f64::max)
 }
 
 struct Level {
@@ -212,10 +244,11 @@ pub struct Poisson {
     pub sweeps: usize,
     /// Symmetric sweeps on the coarsest level.
     pub coarse_sweeps: usize,
-    r: Vec<f32>,
-    z: Vec<f32>,
-    p: Vec<f32>,
-    ap: Vec<f32>,
+    b: Vec<f64>,
+    r: Vec<f64>,
+    z: Vec<f64>,
+    p: Vec<f64>,
+    ap: Vec<f64>,
     partial: Vec<f64>,
 }
 
@@ -244,6 +277,7 @@ impl Poisson {
             levels,
             sweeps: 2,
             coarse_sweeps: 24,
+            b: vec![0.0; n],
             r: vec![0.0; n],
             z: vec![0.0; n],
             p: vec![0.0; n],
@@ -303,20 +337,32 @@ impl Poisson {
 
     /// `z = M⁻¹ r` (one V-cycle from a zero guess).
     fn precondition(&mut self) {
-        self.levels[0].b.copy_from_slice(&self.r);
+        let lb = &mut self.levels[0].b;
+        lb.par_iter_mut()
+            .zip(self.r.par_iter())
+            .for_each(|(o, r)| *o = *r as f32);
         self.vcycle(0);
-        self.z.copy_from_slice(&self.levels[0].x);
+        self.z
+            .par_iter_mut()
+            .zip(self.levels[0].x.par_iter())
+            .for_each(|(o, x)| *o = *x as f64);
     }
 
     /// Solve `A q = b` starting from the guess in `q`; stop when the true residual
     /// `max|b − A q| ≤ tol` or after `max_iters` iterations in total. When the recursively updated
     /// residual says "converged" (or CG breaks down) but the true residual, recomputed from `q`, is
     /// still above `tol` (f32 drift), CG restarts from the current `q`.
-    pub fn solve(&mut self, b: &[f32], q: &mut [f32], tol: f32, max_iters: usize) -> SolveStats {
+    pub fn solve(&mut self, b: &[f32], q: &mut [f64], tol: f32, max_iters: usize) -> SolveStats {
         let d = self.levels[0].d;
         assert_eq!(b.len(), d.len());
         assert_eq!(q.len(), d.len());
-        let initial = max_abs(b);
+        let initial = max_abs(b) as f32;
+        let tol = tol as f64;
+        let mut bb = std::mem::take(&mut self.b);
+        bb.par_iter_mut()
+            .zip(b.par_iter())
+            .for_each(|(o, v)| *o = *v as f64);
+        let b = &bb[..];
         let mut it = 0;
         let mut res;
         loop {
@@ -336,7 +382,7 @@ impl Poisson {
                 if pap <= 0.0 || !pap.is_finite() {
                     break;
                 }
-                let alpha = (rz / pap) as f32;
+                let alpha = rz / pap;
                 {
                     let (p, ap) = (&self.p, &self.ap);
                     q.par_chunks_mut(REDUCE_CHUNK)
@@ -355,7 +401,7 @@ impl Poisson {
                 }
                 self.precondition();
                 let rz_new = dot(&self.r, &self.z, &mut self.partial);
-                let beta = (rz_new / rz) as f32;
+                let beta = rz_new / rz;
                 rz = rz_new;
                 let z = &self.z;
                 self.p
@@ -375,9 +421,10 @@ impl Poisson {
                 break;
             }
         }
+        self.b = bb;
         SolveStats {
             iterations: it,
-            residual: res,
+            residual: res as f32,
             initial,
             converged: res <= tol,
         }
@@ -400,19 +447,19 @@ mod tests {
         let b = random_rhs(d);
         let mut p = Poisson::new(d);
         assert!(p.level_count() >= 2);
-        let mut q = vec![0.0; d.len()];
-        let st = p.solve(&b, &mut q, 1e-5, 100);
+        let mut q = vec![0.0f64; d.len()];
+        let st = p.solve(&b, &mut q, 1e-6, 100);
         assert!(st.converged, "{st:?}");
         assert!(st.iterations < 30, "{st:?}");
         // independent check of the residual with the plain operator
-        let mut aq = vec![0.0; d.len()];
+        let mut aq = vec![0.0f64; d.len()];
         apply(d, 1.0, &q, &mut aq);
         let worst = aq
             .iter()
             .zip(&b)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
-        assert!(worst <= 2e-5, "{worst}");
+            .map(|(a, b)| (a - *b as f64).abs())
+            .fold(0.0f64, f64::max);
+        assert!(worst <= 1.01e-6, "{worst}");
     }
 
     #[test]
@@ -426,7 +473,7 @@ mod tests {
                 .unwrap();
             pool.install(|| {
                 let mut p = Poisson::new(d);
-                let mut q = vec![0.0; d.len()];
+                let mut q = vec![0.0f64; d.len()];
                 p.solve(&b, &mut q, 1e-6, 100);
                 q
             })

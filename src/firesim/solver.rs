@@ -365,7 +365,7 @@ pub struct Solver {
     /// Min/max of the 8 samples around each face's back-trace (MacCormack clamp).
     minmax: Vec<[f32; 2]>,
     /// Pressure in unit form (kept as the next solve's initial guess).
-    q: Vec<f32>,
+    q: Vec<f64>,
     rhs: Vec<f32>,
     /// Prescribed divergence per cell (1/s), from expansion sources.
     expand: Vec<f32>,
@@ -445,7 +445,7 @@ impl Solver {
     pub fn max_speed(&self) -> f32 {
         max_abs(&self.vel[0])
             .max(max_abs(&self.vel[1]))
-            .max(max_abs(&self.vel[2]))
+            .max(max_abs(&self.vel[2])) as f32
     }
 
     /// Fill `cc` with cell-centred velocity averaged from `src` faces.
@@ -984,7 +984,7 @@ impl Solver {
                 for j in 0..d.ny {
                     for i in 1..d.nx {
                         let n = i + d.nx * (j + d.ny * k);
-                        o[i + (d.nx + 1) * j] -= q[n] - q[n - 1];
+                        o[i + (d.nx + 1) * j] -= (q[n] - q[n - 1]) as f32;
                     }
                 }
             });
@@ -995,7 +995,7 @@ impl Solver {
                     for i in 0..d.nx {
                         let lo = i + d.nx * (j - 1 + d.ny * k);
                         let hi = if j < d.ny { q[lo + d.nx] } else { 0.0 };
-                        o[i + d.nx * j] -= hi - q[lo];
+                        o[i + d.nx * j] -= (hi - q[lo]) as f32;
                     }
                 }
             });
@@ -1006,7 +1006,7 @@ impl Solver {
                 let k = km1 + 1;
                 for l in 0..slab {
                     let n = l + slab * k;
-                    o[l] -= q[n] - q[n - slab];
+                    o[l] -= (q[n] - q[n - slab]) as f32;
                 }
             });
         st
