@@ -151,3 +151,51 @@ fn cli_scene_writes_a_preview_and_rejects_bad_input() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--res"));
 }
+
+#[test]
+fn cli_scene_writes_raw_frames_with_metadata() {
+    use fireflakes::firesim::raw::read_raw;
+    let dir = tempfile::tempdir().unwrap();
+    let pat = dir.path().join("fire.$F4.ffraw");
+    let out = bin()
+        .args(["--progress", "none", "scene", "running", "--res", "8x16x8"])
+        .args(["--frames", "3", "--seed", "4", "--out"])
+        .arg(&pat)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // the same frames straight from the library
+    let spec = preset("running").unwrap();
+    let mut p = SceneParams::new(&spec);
+    p.res = [8, 16, 8];
+    p.frames = 3;
+    p.seed = 4;
+    let mut lib = Vec::new();
+    simulate(&spec, &p, |f| {
+        lib.push(f);
+        Ok(())
+    })
+    .unwrap();
+    for f in 1..=3 {
+        let (g, meta) = read_raw(&dir.path().join(format!("fire.{f:04}.ffraw"))).unwrap();
+        assert_eq!(g, lib[f - 1]);
+        let get = |k: &str| meta.iter().find(|(a, _)| a == k).map(|(_, v)| v.clone());
+        assert_eq!(get("fireflakes_scene").as_deref(), Some("running"));
+        assert_eq!(get("fireflakes_seed").as_deref(), Some("4"));
+        assert_eq!(get("fireflakes_res").as_deref(), Some("8x16x8"));
+        assert!((g.transform.voxel_size[1] - 2.0 / 16.0).abs() < 1e-12);
+    }
+    let out = bin()
+        .args([
+            "scene", "running", "--res", "8x16x8", "--frames", "2", "--out",
+        ])
+        .arg(dir.path().join("fixed.ffraw"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--out"));
+}

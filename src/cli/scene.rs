@@ -3,7 +3,9 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use fireflakes::firesim::{parse_res, preset, simulate, PreviewSheet, SceneParams};
+use fireflakes::firesim::raw::{expand_frame_pattern, write_raw};
+use fireflakes::firesim::{parse_res, preset, scene_metadata, simulate, PreviewSheet, SceneParams};
+use fireflakes::Error;
 
 use super::{Progress, ProgressMode};
 
@@ -11,6 +13,9 @@ use super::{Progress, ProgressMode};
 pub struct SceneArgs {
     /// Preset: attack, down, fireball, hellfire, rotating-fireball, running.
     pub name: String,
+    /// Output frame pattern, `$F4` = zero-padded frame number; `.ffraw` writes raw dumps.
+    #[arg(long)]
+    pub out: Option<String>,
     /// Resolution NXxNYxNZ, y up (the domain is 2 world units tall, voxel size 2/NY).
     #[arg(long, default_value = "65x130x130")]
     pub res: String,
@@ -41,6 +46,27 @@ pub fn run(a: &SceneArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
     p.fps = a.fps;
     p.seed = a.seed;
     p.validate()?;
+    let out = a.out.as_deref();
+    if let Some(pat) = out {
+        if !pat.contains("$F") && p.frames > 1 {
+            return Err(Error::usage(
+                "--out",
+                format!(
+                    "{pat:?}: needs a frame number placeholder such as $F4 for {} frames",
+                    p.frames
+                ),
+            )
+            .into());
+        }
+        if !pat.ends_with(".ffraw") {
+            return Err(Error::usage(
+                "--out",
+                format!("{pat:?}: this build writes .ffraw dumps only"),
+            )
+            .into());
+        }
+    }
+    let meta = scene_metadata(&spec, &p);
     let mut sheet = a
         .preview
         .as_ref()
@@ -49,6 +75,10 @@ pub fn run(a: &SceneArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
     let stats = simulate(&spec, &p, |f| {
         if let Some(s) = sheet.as_mut() {
             s.add(&f);
+        }
+        if let Some(pat) = out {
+            let path = PathBuf::from(expand_frame_pattern(pat, f.frame));
+            write_raw(&path, &f, &meta)?;
         }
         bar.inc(&format!("frame {}", f.frame));
         Ok(())

@@ -10,11 +10,13 @@
 
 pub mod poisson;
 pub mod preview;
+pub mod raw;
 pub mod scenes;
 pub mod solver;
 
 pub use preview::PreviewSheet;
 pub use scenes::{
-    domain, parse_res, preset, simulate, SceneParams, SceneSpec, SceneStats, PRESETS,
+    domain, parse_res, preset, scene_metadata, simulate, SceneParams, SceneSpec, SceneStats,
+    PRESETS,
 };
 pub use solver::{Emitter, Shape, Solver, SolverParams, StepStats};

@@ -96,6 +96,44 @@ impl SceneParams {
     }
 }
 
+/// The scene's parameters as (key, value) strings for file metadata (`fireflakes_scene`, …).
+pub fn scene_metadata(spec: &SceneSpec, p: &SceneParams) -> Vec<(String, String)> {
+    let (h, origin) = domain(p.res);
+    let sp = &spec.solver;
+    let kv = |k: &str, v: String| (format!("fireflakes_{k}"), v);
+    vec![
+        kv("scene", spec.name.to_string()),
+        kv("scene_description", spec.description.to_string()),
+        kv("res", format!("{}x{}x{}", p.res[0], p.res[1], p.res[2])),
+        kv("frames", p.frames.to_string()),
+        kv("fps", p.fps.to_string()),
+        kv("seed", p.seed.to_string()),
+        kv("voxel_size", h.to_string()),
+        kv("origin", format!("{} {} {}", origin[0], origin[1], origin[2])),
+        kv("velocity_units", "world units per second".to_string()),
+        kv("temperature_units", "dimensionless, ambient 0".to_string()),
+        kv(
+            "solver",
+            format!(
+                "MAC grid, MacCormack {}, MGPCG tol {:e}, cfl {}, ignition {}, burn_rate {}, heat_release {}, smoke_yield {}, buoyancy {}, density_weight {}, cooling_radiative {}, cooling_linear {}, smoke_decay {}, vorticity {}",
+                sp.maccormack,
+                sp.tolerance,
+                sp.cfl,
+                sp.ignition,
+                sp.burn_rate,
+                sp.heat_release,
+                sp.smoke_yield,
+                sp.buoyancy,
+                sp.density_weight,
+                sp.cooling_radiative,
+                sp.cooling_linear,
+                sp.smoke_decay,
+                sp.vorticity
+            ),
+        ),
+    ]
+}
+
 /// Parse `65x130x130` (also `×` or `,` as separators).
 pub fn parse_res(s: &str) -> Result<[usize; 3]> {
     let parts: Vec<&str> = s

@@ -1,0 +1,178 @@
+//! A raw frame dump (`.ffraw`): a dependency-free way to save solver frames.
+//!
+//! Layout: the 8 magic bytes `FFRAW01\n`, a little-endian `u64` header length, a JSON header
+//! (`frame`, `bbox`, `transform`, `grids` in storage order, `metadata` string pairs), then each grid
+//! as `nx·ny·nz` little-endian f32 values, x fastest: density, temperature, vel.x, vel.y, vel.z,
+//! then flame and fuel when present.
+
+use std::io::Write;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::field::{Dims, FireFrame, IndexBox, Transform};
+
+const MAGIC: &[u8; 8] = b"FFRAW01\n";
+
+#[derive(Serialize, Deserialize)]
+struct Header {
+    frame: i64,
+    bbox: IndexBox,
+    transform: Transform,
+    grids: Vec<String>,
+    metadata: Vec<(String, String)>,
+}
+
+/// Write `f` atomically as a raw dump with string metadata.
+pub fn write_raw(path: &Path, f: &FireFrame, metadata: &[(String, String)]) -> Result<()> {
+    let grids = f.scalar_grids();
+    let header = Header {
+        frame: f.frame,
+        bbox: f.bbox,
+        transform: f.transform,
+        grids: grids.iter().map(|(n, _)| n.to_string()).collect(),
+        metadata: metadata.to_vec(),
+    };
+    let json = serde_json::to_vec(&header).map_err(|e| Error::invalid(path, e.to_string()))?;
+    crate::atomic::write_with(path, |w| {
+        let io = |e| Error::io(path, e);
+        w.write_all(MAGIC).map_err(io)?;
+        w.write_all(&(json.len() as u64).to_le_bytes())
+            .map_err(io)?;
+        w.write_all(&json).map_err(io)?;
+        let mut buf = Vec::with_capacity(f.len() * 4);
+        for (_, g) in &grids {
+            buf.clear();
+            for v in g.iter() {
+                buf.extend_from_slice(&v.to_le_bytes());
+            }
+            w.write_all(&buf).map_err(io)?;
+        }
+        Ok(())
+    })
+}
+
+/// Read a raw dump back: the frame and its metadata.
+pub fn read_raw(path: &Path) -> Result<(FireFrame, Vec<(String, String)>)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    if bytes.len() < 16 || &bytes[..8] != MAGIC {
+        return Err(Error::invalid(
+            path,
+            "not a fireflakes raw dump (bad magic)",
+        ));
+    }
+    let hl = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes")) as usize;
+    let body = bytes
+        .get(16..16usize.saturating_add(hl))
+        .ok_or_else(|| Error::invalid(path, "truncated header"))?;
+    let h: Header =
+        serde_json::from_slice(body).map_err(|e| Error::invalid(path, format!("header: {e}")))?;
+    let dims = Dims::new(h.bbox.dims());
+    let n = dims.len();
+    let mut off = 16 + hl;
+    let mut f = FireFrame::zeroed(h.frame, h.bbox, h.transform);
+    for name in &h.grids {
+        let end = off + n * 4;
+        let raw = bytes
+            .get(off..end)
+            .ok_or_else(|| Error::invalid(path, format!("grid {name}: truncated")))?;
+        let vals: Vec<f32> = raw
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect();
+        match name.as_str() {
+            "density" => f.density = vals,
+            "temperature" => f.temperature = vals,
+            "vel.x" => f.vel[0] = vals,
+            "vel.y" => f.vel[1] = vals,
+            "vel.z" => f.vel[2] = vals,
+            "flame" => f.flame = Some(vals),
+            "fuel" => f.fuel = Some(vals),
+            other => return Err(Error::invalid(path, format!("unknown grid {other:?}"))),
+        }
+        off = end;
+    }
+    if off != bytes.len() {
+        return Err(Error::invalid(
+            path,
+            format!("{} trailing bytes", bytes.len() - off),
+        ));
+    }
+    Ok((f, h.metadata))
+}
+
+/// Expand a frame pattern: `$F4` → zero-padded to 4 digits, `$F` → unpadded (Houdini style).
+pub fn expand_frame_pattern(pattern: &str, frame: i64) -> String {
+    let mut out = String::with_capacity(pattern.len() + 8);
+    let b = pattern.as_bytes();
+    let mut i = 0;
+    while i < b.len() {
+        if b[i] == b'$' && i + 1 < b.len() && b[i + 1] == b'F' {
+            let mut j = i + 2;
+            let mut width = 0usize;
+            while j < b.len() && b[j].is_ascii_digit() && j < i + 4 {
+                width = width * 10 + (b[j] - b'0') as usize;
+                j += 1;
+            }
+            if frame < 0 {
+                out.push_str(&format!(
+                    "-{:0width$}",
+                    -frame,
+                    width = width.saturating_sub(1)
+                ));
+            } else {
+                out.push_str(&format!("{frame:0width$}"));
+            }
+            i = j;
+        } else {
+            let ch = pattern[i..].chars().next().expect("in bounds");
+            out.push(ch);
+            i += ch.len_utf8();
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn raw_round_trip_and_corruption() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.ffraw");
+        let mut f = FireFrame::zeroed(
+            3,
+            IndexBox::new([0, 0, 0], [2, 3, 1]),
+            Transform {
+                voxel_size: [0.5; 3],
+                origin: [1.0, 2.0, 3.0],
+            },
+        );
+        for n in 0..f.len() {
+            f.density[n] = n as f32;
+            f.vel[2][n] = -(n as f32) * 0.25;
+        }
+        f.flame = Some(vec![0.5; f.len()]);
+        let meta = vec![("scene".to_string(), "down".to_string())];
+        write_raw(&p, &f, &meta).unwrap();
+        let (g, m) = read_raw(&p).unwrap();
+        assert_eq!(g, f);
+        assert_eq!(m, meta);
+        let bytes = std::fs::read(&p).unwrap();
+        std::fs::write(&p, &bytes[..bytes.len() - 3]).unwrap();
+        let e = read_raw(&p).unwrap_err().to_string();
+        assert!(e.contains("truncated") && e.contains("a.ffraw"), "{e}");
+        std::fs::write(&p, b"garbage garbage garbage").unwrap();
+        assert!(read_raw(&p).unwrap_err().to_string().contains("magic"));
+    }
+
+    #[test]
+    fn frame_patterns() {
+        assert_eq!(expand_frame_pattern("fire.$F4.vdb", 7), "fire.0007.vdb");
+        assert_eq!(expand_frame_pattern("fire.$F.vdb", 12), "fire.12.vdb");
+        assert_eq!(expand_frame_pattern("ü/$F3_x", 5), "ü/005_x");
+        assert_eq!(expand_frame_pattern("none", 5), "none");
+    }
+}
