@@ -138,6 +138,8 @@ fn smooth_color(d: Dims, scale: f32, x: &mut [f32], b: &[f32], color: usize) {
     let xp = SharedMut(x.as_mut_ptr());
     let inv_scale = 1.0 / scale;
     (0..d.nz).into_par_iter().for_each(|k| {
+        // capture the whole Send+Sync wrapper, not its raw-pointer field
+        #[allow(clippy::redundant_locals)]
         let xp = xp;
         for j in 0..d.ny {
             let i0 = (j + k + color) & 1;

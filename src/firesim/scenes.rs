@@ -136,9 +136,7 @@ pub fn scene_metadata(spec: &SceneSpec, p: &SceneParams) -> Vec<(String, String)
 
 /// Parse `65x130x130` (also `×` or `,` as separators).
 pub fn parse_res(s: &str) -> Result<[usize; 3]> {
-    let parts: Vec<&str> = s
-        .split(|c| c == 'x' || c == 'X' || c == '×' || c == ',')
-        .collect();
+    let parts: Vec<&str> = s.split(['x', 'X', '×', ',']).collect();
     let bad = || {
         Error::usage(
             "--res",

@@ -814,9 +814,9 @@ impl Solver {
             .enumerate()
             .for_each(|(km1, o)| {
                 let k = km1 + 1;
-                for l in 0..slab {
+                for (l, o) in o.iter_mut().enumerate() {
                     let n = l + slab * k;
-                    o[l] += dt * 0.5 * (f[2][n - slab] + f[2][n]);
+                    *o += dt * 0.5 * (f[2][n - slab] + f[2][n]);
                 }
             });
     }
@@ -1004,9 +1004,9 @@ impl Solver {
             .enumerate()
             .for_each(|(km1, o)| {
                 let k = km1 + 1;
-                for l in 0..slab {
+                for (l, o) in o.iter_mut().enumerate() {
                     let n = l + slab * k;
-                    o[l] -= (q[n] - q[n - slab]) as f32;
+                    *o -= (q[n] - q[n - slab]) as f32;
                 }
             });
         st
@@ -1061,10 +1061,7 @@ impl Solver {
             voxel_size: [self.h as f64; 3],
             origin: self.origin,
         };
-        let mut cc = [Vec::new(), Vec::new(), Vec::new()];
-        for c in 0..3 {
-            cc[c] = vec![0.0; d.len()];
-        }
+        let mut cc = [vec![0.0; d.len()], vec![0.0; d.len()], vec![0.0; d.len()]];
         Self::centre_velocity(d, &self.vel, &mut cc);
         FireFrame {
             frame,
