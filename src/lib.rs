@@ -6,9 +6,14 @@
 
 pub mod atomic;
 pub mod error;
+pub mod evaluate;
 pub mod field;
 pub mod firesim;
 pub mod flakes;
+pub mod nn;
+pub mod plot;
 pub mod rng;
+pub mod sequence;
+pub mod vdb;
 
 pub use error::{Error, Result};
