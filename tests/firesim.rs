@@ -199,3 +199,69 @@ fn cli_scene_writes_raw_frames_with_metadata() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--out"));
 }
+
+#[test]
+fn cli_scene_writes_vdb_frames_that_reopen_with_grids_and_metadata() {
+    use fireflakes::field::IndexBox;
+    use fireflakes::vdb::{file_metadata, list_grids, read_frame, ReadOptions};
+    let dir = tempfile::tempdir().unwrap();
+    let pat = dir.path().join("fire.$F4.vdb");
+    let out = bin()
+        .args(["--progress", "none", "scene", "attack", "--res", "8x16x10"])
+        .args(["--frames", "3", "--seed", "9", "--out"])
+        .arg(&pat)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let spec = preset("attack").unwrap();
+    let mut p = SceneParams::new(&spec);
+    p.res = [8, 16, 10];
+    p.frames = 3;
+    p.seed = 9;
+    let mut lib = Vec::new();
+    simulate(&spec, &p, |f| {
+        lib.push(f);
+        Ok(())
+    })
+    .unwrap();
+    for f in 1..=3i64 {
+        let path = dir.path().join(format!("fire.{f:04}.vdb"));
+        let mut names: Vec<String> = list_grids(&path)
+            .unwrap()
+            .into_iter()
+            .map(|g| g.name)
+            .collect();
+        names.sort();
+        assert_eq!(names, ["density", "flame", "fuel", "temperature", "vel"]);
+        let meta = file_metadata(&path).unwrap();
+        let get = |k: &str| meta.iter().find(|(a, _)| a == k).map(|(_, v)| v.clone());
+        assert_eq!(get("fireflakes_scene").as_deref(), Some("attack"));
+        assert_eq!(get("fireflakes_seed").as_deref(), Some("9"));
+        assert_eq!(get("fireflakes_res").as_deref(), Some("8x16x10"));
+        assert!(get("fireflakes_solver").unwrap().contains("MGPCG"));
+        let want = &lib[f as usize - 1];
+        let g = read_frame(
+            &path,
+            &ReadOptions {
+                bbox: Some(IndexBox::from_dims([8, 16, 10])),
+                frame: f,
+                ..ReadOptions::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(g.frame, f);
+        for a in 0..3 {
+            assert!((g.transform.voxel_size[a] - 2.0 / 16.0).abs() < 1e-9);
+            assert!((g.transform.origin[a] - want.transform.origin[a]).abs() < 1e-9);
+        }
+        assert_eq!(g.density, want.density);
+        assert_eq!(g.temperature, want.temperature);
+        assert_eq!(g.vel, want.vel);
+        assert_eq!(g.flame, want.flame);
+        assert_eq!(g.fuel, want.fuel);
+    }
+}

@@ -3,8 +3,10 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use fireflakes::firesim::raw::{expand_frame_pattern, write_raw};
+use fireflakes::firesim::raw::write_raw;
 use fireflakes::firesim::{parse_res, preset, scene_metadata, simulate, PreviewSheet, SceneParams};
+use fireflakes::sequence::Sequence;
+use fireflakes::vdb::{write_fire_frame, MetaValue, WriteOptions};
 use fireflakes::Error;
 
 use super::{Progress, ProgressMode};
@@ -13,9 +15,14 @@ use super::{Progress, ProgressMode};
 pub struct SceneArgs {
     /// Preset: attack, down, fireball, hellfire, rotating-fireball, running.
     pub name: String,
-    /// Output frame pattern, `$F4` = zero-padded frame number; `.ffraw` writes raw dumps.
+    /// Output frame pattern (`fire.$F4.vdb`, `fire.####.vdb`, …): OpenVDB files with grids
+    /// density, temperature, vel, flame, fuel and the scene parameters as file metadata
+    /// (`.ffraw` instead writes raw dumps, see docs/firesim.md).
     #[arg(long)]
     pub out: Option<String>,
+    /// Store the velocity grid as half floats.
+    #[arg(long)]
+    pub half_vel: bool,
     /// Resolution NXxNYxNZ, y up (the domain is 2 world units tall, voxel size 2/NY).
     #[arg(long, default_value = "65x130x130")]
     pub res: String,
@@ -46,27 +53,47 @@ pub fn run(a: &SceneArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
     p.fps = a.fps;
     p.seed = a.seed;
     p.validate()?;
-    let out = a.out.as_deref();
-    if let Some(pat) = out {
-        if !pat.contains("$F") && p.frames > 1 {
-            return Err(Error::usage(
-                "--out",
-                format!(
-                    "{pat:?}: needs a frame number placeholder such as $F4 for {} frames",
-                    p.frames
-                ),
-            )
-            .into());
+    let out = match a.out.as_deref() {
+        Some(pat) => {
+            let seq = Sequence::parse(pat).map_err(|e| Error::usage("--out", e.to_string()))?;
+            if seq.is_single() && p.frames > 1 {
+                return Err(Error::usage(
+                    "--out",
+                    format!(
+                        "{pat:?}: needs a frame token such as $F4 or #### for {} frames",
+                        p.frames
+                    ),
+                )
+                .into());
+            }
+            let raw = pat.ends_with(".ffraw");
+            if !raw && !pat.ends_with(".vdb") {
+                return Err(Error::usage(
+                    "--out",
+                    format!("{pat:?}: the file name must end in .vdb (or .ffraw)"),
+                )
+                .into());
+            }
+            Some((seq, raw))
         }
-        if !pat.ends_with(".ffraw") {
-            return Err(Error::usage(
-                "--out",
-                format!("{pat:?}: this build writes .ffraw dumps only"),
-            )
-            .into());
-        }
-    }
+        None => None,
+    };
     let meta = scene_metadata(&spec, &p);
+    let vdb_opts = WriteOptions {
+        half_vel: a.half_vel,
+        metadata: meta.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
+    };
+    let raw_meta: Vec<(String, String)> = meta
+        .iter()
+        .map(|(k, v)| {
+            let s = match v {
+                MetaValue::Str(s) => s.clone(),
+                MetaValue::Float(x) => x.to_string(),
+                MetaValue::Int(i) => i.to_string(),
+            };
+            (k.clone(), s)
+        })
+        .collect();
     let mut sheet = a
         .preview
         .as_ref()
@@ -76,9 +103,13 @@ pub fn run(a: &SceneArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
         if let Some(s) = sheet.as_mut() {
             s.add(&f);
         }
-        if let Some(pat) = out {
-            let path = PathBuf::from(expand_frame_pattern(pat, f.frame));
-            write_raw(&path, &f, &meta)?;
+        if let Some((seq, raw)) = &out {
+            let path = seq.path_for(f.frame);
+            if *raw {
+                write_raw(&path, &f, &raw_meta)?;
+            } else {
+                write_fire_frame(&path, &f, &vdb_opts)?;
+            }
         }
         bar.inc(&format!("frame {}", f.frame));
         Ok(())

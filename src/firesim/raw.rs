@@ -102,38 +102,6 @@ pub fn read_raw(path: &Path) -> Result<(FireFrame, Vec<(String, String)>)> {
     Ok((f, h.metadata))
 }
 
-/// Expand a frame pattern: `$F4` → zero-padded to 4 digits, `$F` → unpadded (Houdini style).
-pub fn expand_frame_pattern(pattern: &str, frame: i64) -> String {
-    let mut out = String::with_capacity(pattern.len() + 8);
-    let b = pattern.as_bytes();
-    let mut i = 0;
-    while i < b.len() {
-        if b[i] == b'$' && i + 1 < b.len() && b[i + 1] == b'F' {
-            let mut j = i + 2;
-            let mut width = 0usize;
-            while j < b.len() && b[j].is_ascii_digit() && j < i + 4 {
-                width = width * 10 + (b[j] - b'0') as usize;
-                j += 1;
-            }
-            if frame < 0 {
-                out.push_str(&format!(
-                    "-{:0width$}",
-                    -frame,
-                    width = width.saturating_sub(1)
-                ));
-            } else {
-                out.push_str(&format!("{frame:0width$}"));
-            }
-            i = j;
-        } else {
-            let ch = pattern[i..].chars().next().expect("in bounds");
-            out.push(ch);
-            i += ch.len_utf8();
-        }
-    }
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -166,13 +134,5 @@ mod tests {
         assert!(e.contains("truncated") && e.contains("a.ffraw"), "{e}");
         std::fs::write(&p, b"garbage garbage garbage").unwrap();
         assert!(read_raw(&p).unwrap_err().to_string().contains("magic"));
-    }
-
-    #[test]
-    fn frame_patterns() {
-        assert_eq!(expand_frame_pattern("fire.$F4.vdb", 7), "fire.0007.vdb");
-        assert_eq!(expand_frame_pattern("fire.$F.vdb", 12), "fire.12.vdb");
-        assert_eq!(expand_frame_pattern("ü/$F3_x", 5), "ü/005_x");
-        assert_eq!(expand_frame_pattern("none", 5), "none");
     }
 }

@@ -10,6 +10,7 @@ use super::solver::{Emitter, Shape, Solver, SolverParams};
 use crate::error::{Error, Result};
 use crate::field::FireFrame;
 use crate::rng::{Counter, Stream};
+use crate::vdb::MetaValue;
 
 /// Names of the presets, in documentation order.
 pub const PRESETS: [&str; 6] = [
@@ -96,23 +97,24 @@ impl SceneParams {
     }
 }
 
-/// The scene's parameters as (key, value) strings for file metadata (`fireflakes_scene`, …).
-pub fn scene_metadata(spec: &SceneSpec, p: &SceneParams) -> Vec<(String, String)> {
+/// The scene's parameters as typed file metadata (`fireflakes_scene`, …; docs/firesim.md).
+pub fn scene_metadata(spec: &SceneSpec, p: &SceneParams) -> Vec<(String, MetaValue)> {
     let (h, origin) = domain(p.res);
     let sp = &spec.solver;
-    let kv = |k: &str, v: String| (format!("fireflakes_{k}"), v);
+    let key = |k: &str| format!("fireflakes_{k}");
+    let st = |k: &str, v: String| (key(k), MetaValue::Str(v));
     vec![
-        kv("scene", spec.name.to_string()),
-        kv("scene_description", spec.description.to_string()),
-        kv("res", format!("{}x{}x{}", p.res[0], p.res[1], p.res[2])),
-        kv("frames", p.frames.to_string()),
-        kv("fps", p.fps.to_string()),
-        kv("seed", p.seed.to_string()),
-        kv("voxel_size", h.to_string()),
-        kv("origin", format!("{} {} {}", origin[0], origin[1], origin[2])),
-        kv("velocity_units", "world units per second".to_string()),
-        kv("temperature_units", "dimensionless, ambient 0".to_string()),
-        kv(
+        st("scene", spec.name.to_string()),
+        st("scene_description", spec.description.to_string()),
+        st("res", format!("{}x{}x{}", p.res[0], p.res[1], p.res[2])),
+        (key("frames"), MetaValue::Int(p.frames as i64)),
+        (key("fps"), MetaValue::Float(p.fps as f64)),
+        (key("seed"), MetaValue::Int(p.seed as i64)),
+        (key("voxel_size"), MetaValue::Float(h as f64)),
+        st("origin", format!("{} {} {}", origin[0], origin[1], origin[2])),
+        st("velocity_units", "world units per second".to_string()),
+        st("temperature_units", "dimensionless, ambient 0".to_string()),
+        st(
             "solver",
             format!(
                 "MAC grid, MacCormack {}, MGPCG tol {:e}, cfl {}, ignition {}, burn_rate {}, heat_release {}, smoke_yield {}, buoyancy {}, density_weight {}, cooling_radiative {}, cooling_linear {}, smoke_decay {}, vorticity {}",
