@@ -11,6 +11,7 @@ pub mod emit;
 pub mod error;
 pub mod evaluate;
 pub mod field;
+pub mod firesim;
 pub mod flakes;
 pub mod nn;
 pub mod pipeline;
