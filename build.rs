@@ -1,6 +1,11 @@
 // Builds the OpenVDB shim (cpp/*.cpp) behind the cxx bridge in src/vdb/ffi.rs.
 fn main() {
-    let files = ["cpp/read.cpp", "cpp/write.cpp", "cpp/points.cpp"];
+    let files = [
+        "cpp/read.cpp",
+        "cpp/write.cpp",
+        "cpp/points.cpp",
+        "cpp/isolated.cpp",
+    ];
     cxx_build::bridge("src/vdb/ffi.rs")
         .files(files)
         .std("c++17")

@@ -653,3 +653,49 @@ fn bridge_bare_read_sums_the_same_voxels() {
     );
     assert!(ours.abs() > 1.0);
 }
+
+/// The isolated read (forked child, shared buffer) and the in-process read give identical frames,
+/// for a staggered vec3 (mantaflow), split components and plain grids with flame/fuel. (Other tests
+/// in this binary may run in either mode meanwhile; both modes must give the same results.)
+#[test]
+fn isolated_and_in_process_reads_agree() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = blob_frame(IndexBox::new([-2, 0, 3], [14, 12, 19]), 0.2);
+    let plain = dir.path().join("plain.vdb");
+    write_fire_frame(&plain, &f, &WriteOptions::default()).unwrap();
+    let b = IndexBox::new([0, 0, 0], [5, 6, 7]);
+    let n = b.voxel_count() as usize;
+    let vals: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37).sin()).collect();
+    let m = uniform_matrix(0.1);
+    let split = dir.path().join("split.vdb");
+    write_grids(
+        &split,
+        &[
+            fgrid("density", b, &vals, "fog volume", m),
+            fgrid("heat", b, &vals, "fog volume", m),
+            fgrid("vel_x", b, &vals, "staggered", m),
+            fgrid("vel_y", b, &vals, "unknown", m),
+            fgrid("vel_z", b, &vals, "staggered", m),
+        ],
+        &WriteOptions::default(),
+    )
+    .unwrap();
+    for p in [
+        fixture("valid/mantaflow/fire_0016.vdb"),
+        plain.clone(),
+        split.clone(),
+    ] {
+        vdb::set_isolated_validation(true);
+        let a = read_frame(&p, &ReadOptions::default()).unwrap();
+        vdb::set_isolated_validation(false);
+        let b = read_frame(&p, &ReadOptions::default()).unwrap();
+        vdb::set_isolated_validation(true);
+        assert_same(&a, &b);
+        assert!(a.density.iter().any(|&v| v != 0.0), "{}", p.display());
+    }
+    let g = read_frame(&plain, &ReadOptions::default()).unwrap();
+    assert!(g.flame.is_some());
+    // split: vel_x staggered along x, vel_y plain, vel_z staggered along z → box grows on −x, −z
+    let s = read_frame(&split, &ReadOptions::default()).unwrap();
+    assert_eq!(s.bbox, IndexBox::new([-1, 0, -1], [5, 6, 7]));
+}

@@ -56,6 +56,19 @@ pub use header::{check as check_header, Descriptor};
 
 static ISOLATED: AtomicBool = AtomicBool::new(true);
 
+/// Every call into OpenVDB holds this lock shared; `fork()` for an isolated read holds it
+/// exclusively, so no other thread is inside OpenVDB (holding one of its registry mutexes) when the
+/// child is forked — a forked child inheriting a locked mutex would deadlock.
+static VDB_LOCK: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+fn vdb_shared() -> std::sync::RwLockReadGuard<'static, ()> {
+    VDB_LOCK.read().unwrap_or_else(|e| e.into_inner())
+}
+
+fn vdb_exclusive() -> std::sync::RwLockWriteGuard<'static, ()> {
+    VDB_LOCK.write().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Turn the isolated validation (module docs, "Untrusted input") on or off for the process.
 /// On by default; turn it off only for files this process wrote itself.
 pub fn set_isolated_validation(on: bool) {
@@ -298,6 +311,7 @@ impl Opened {
     fn open(path: &Path) -> Result<Opened> {
         check_file(path)?;
         header::check(path)?;
+        let _g = vdb_shared();
         let f = ffi::open_vdb(path_str(path)?).map_err(|e| map_err(path, e))?;
         Ok(Opened {
             path: path.to_path_buf(),
@@ -311,6 +325,7 @@ impl Opened {
         if isolated_validation() {
             let len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
             let timeout = 60.0 + len as f64 / 20e6;
+            let _g = vdb_exclusive();
             let why =
                 ffi::validate_isolated(path_str(path)?, timeout).map_err(|e| map_err(path, e))?;
             if !why.is_empty() {
@@ -320,17 +335,20 @@ impl Opened {
         Opened::open(path)
     }
     fn grids(&mut self) -> Result<Vec<GridInfo>> {
+        let _g = vdb_shared();
         let raw = ffi::file_grids(self.f.pin_mut()).map_err(|e| map_err(&self.path, e))?;
         raw.into_iter()
             .map(|g| convert_info(&self.path, g))
             .collect()
     }
     fn read_float(&mut self, grid: &str, bbox: &IndexBox, out: &mut [f32]) -> Result<()> {
+        let _g = vdb_shared();
         ffi::read_float_dense(self.f.pin_mut(), grid, &box6(bbox), out)
             .map_err(|e| map_err(&self.path, e))
     }
     fn read_vec3(&mut self, grid: &str, bbox: &IndexBox, out: [&mut [f32]; 3]) -> Result<()> {
         let [x, y, z] = out;
+        let _g = vdb_shared();
         ffi::read_vec3_dense(self.f.pin_mut(), grid, &box6(bbox), x, y, z)
             .map_err(|e| map_err(&self.path, e))
     }
@@ -388,6 +406,7 @@ pub fn list_grids(path: &Path) -> Result<Vec<GridInfo>> {
 /// File-level metadata as strings.
 pub fn file_metadata(path: &Path) -> Result<Vec<(String, String)>> {
     let o = Opened::open(path)?;
+    let _g = vdb_shared();
     Ok(ffi::file_metadata(&o.f)
         .into_iter()
         .map(|m| (m.key, m.value))
@@ -401,6 +420,7 @@ pub fn file_stats(path: &Path) -> Result<Vec<(GridInfo, GridStats)>> {
     let grids = o.grids()?;
     let mut out = Vec::with_capacity(grids.len());
     for g in grids {
+        let _g = vdb_shared();
         let s = ffi::grid_stats(o.f.pin_mut(), &g.name).map_err(|e| map_err(path, e))?;
         out.push((
             g,
@@ -419,6 +439,7 @@ pub fn file_stats(path: &Path) -> Result<Vec<(GridInfo, GridStats)>> {
 /// vec3 grid `vel`, copy each into a `std::vector` over the union box, return the sum of all values.
 #[doc(hidden)]
 pub fn bench_bare_read(path: &Path) -> Result<f64> {
+    let _g = vdb_shared();
     ffi::bench_bare_read(path_str(path)?, "density", "temperature", "vel")
         .map_err(|e| map_err(path, e))
 }
@@ -696,55 +717,173 @@ pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
     if bbox.is_empty() {
         return Ok(f);
     }
-    o.read_float(&density.name, &bbox, &mut f.density)?;
-    o.read_float(&temperature.name, &bbox, &mut f.temperature)?;
+    if flame.is_some() {
+        f.flame = Some(vec![0f32; f.len()]);
+    }
+    if fuel.is_some() {
+        f.fuel = Some(vec![0f32; f.len()]);
+    }
+    // one request per grid to read: name, vec3?, box to read, staggered axes, destination
+    let mut reqs: Vec<Req> = vec![
+        Req::scalar(&density.name, bbox, Dest::Density),
+        Req::scalar(&temperature.name, bbox, Dest::Temperature),
+    ];
     match &vel {
-        VelSource::Vec3(g) if g.is_staggered() => {
-            let ext = plus_one(&bbox, [true; 3]);
-            let sd = Dims::new(ext.dims());
-            let len = sd.len();
-            let mut s = [vec![0f32; len], vec![0f32; len], vec![0f32; len]];
-            {
-                let [x, y, z] = &mut s;
-                o.read_vec3(&g.name, &ext, [x, y, z])?;
-            }
-            let dims = f.dims;
-            for a in 0..3 {
-                faces_to_centres(&s[a], sd, a, &mut f.vel[a], dims);
-            }
-        }
         VelSource::Vec3(g) => {
-            let [x, y, z] = &mut f.vel;
-            o.read_vec3(&g.name, &bbox, [x, y, z])?;
+            let st = [g.is_staggered(); 3];
+            reqs.push(Req {
+                name: g.name.clone(),
+                vec3: true,
+                bbox: plus_one(&bbox, st),
+                stagger: st,
+                dest: Dest::VelAll,
+            });
         }
         VelSource::Split(c) => {
             for a in 0..3 {
-                if c[a].is_staggered() {
-                    let mut ax = [false; 3];
-                    ax[a] = true;
-                    let ext = plus_one(&bbox, ax);
-                    let sd = Dims::new(ext.dims());
-                    let mut s = vec![0f32; sd.len()];
-                    o.read_float(&c[a].name, &ext, &mut s)?;
-                    let dims = f.dims;
-                    faces_to_centres(&s, sd, a, &mut f.vel[a], dims);
-                } else {
-                    o.read_float(&c[a].name, &bbox, &mut f.vel[a])?;
-                }
+                let mut st = [false; 3];
+                st[a] = c[a].is_staggered();
+                reqs.push(Req {
+                    name: c[a].name.clone(),
+                    vec3: false,
+                    bbox: plus_one(&bbox, st),
+                    stagger: st,
+                    dest: Dest::Vel(a),
+                });
             }
         }
     }
     if let Some(g) = &flame {
-        let mut v = vec![0f32; f.len()];
-        o.read_float(&g.name, &bbox, &mut v)?;
-        f.flame = Some(v);
+        reqs.push(Req::scalar(&g.name, bbox, Dest::Flame));
     }
     if let Some(g) = &fuel {
-        let mut v = vec![0f32; f.len()];
-        o.read_float(&g.name, &bbox, &mut v)?;
-        f.fuel = Some(v);
+        reqs.push(Req::scalar(&g.name, bbox, Dest::Fuel));
+    }
+
+    if isolated_validation() {
+        // the whole read happens in a forked child (module docs, "Untrusted input")
+        let names: Vec<&str> = reqs.iter().map(|r| r.name.as_str()).collect();
+        let kinds: Vec<u8> = reqs.iter().map(|r| r.vec3 as u8).collect();
+        let boxes: Vec<i32> = reqs.iter().flat_map(|r| box6(&r.bbox)).collect();
+        let len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+        drop(o);
+        let _g = vdb_exclusive();
+        let iso = ffi::read_dense_isolated(
+            path_str(path)?,
+            &names.join("\n"),
+            &kinds,
+            &boxes,
+            60.0 + len as f64 / 20e6,
+        )
+        .map_err(|e| map_err(path, e))?;
+        let data = ffi::iso_data(&iso);
+        let mut off = 0;
+        for r in &reqs {
+            let n = r.bbox.voxel_count() as usize;
+            let comps = if r.vec3 { 3 } else { 1 };
+            for c in 0..comps {
+                let src = &data[off + c * n..off + (c + 1) * n];
+                place(&mut f, r, c, src);
+            }
+            off += comps * n;
+        }
+        return Ok(f);
+    }
+
+    for r in &reqs {
+        let n = r.bbox.voxel_count() as usize;
+        let direct = !r.stagger.iter().any(|&s| s);
+        match (r.vec3, direct) {
+            (false, true) => {
+                let dst = dest_mut(&mut f, &r.dest, 0);
+                o.read_float(&r.name, &r.bbox, dst)?;
+            }
+            (false, false) => {
+                let mut tmp = vec![0f32; n];
+                o.read_float(&r.name, &r.bbox, &mut tmp)?;
+                place(&mut f, r, 0, &tmp);
+            }
+            (true, true) => {
+                let [x, y, z] = &mut f.vel;
+                o.read_vec3(&r.name, &r.bbox, [x, y, z])?;
+            }
+            (true, false) => {
+                let mut s = [vec![0f32; n], vec![0f32; n], vec![0f32; n]];
+                {
+                    let [x, y, z] = &mut s;
+                    o.read_vec3(&r.name, &r.bbox, [x, y, z])?;
+                }
+                for (c, comp) in s.iter().enumerate() {
+                    place(&mut f, r, c, comp);
+                }
+            }
+        }
     }
     Ok(f)
+}
+
+/// Where a read grid goes in the frame.
+enum Dest {
+    Density,
+    Temperature,
+    /// One velocity component (split grids).
+    Vel(usize),
+    /// All three components (vec3 grid).
+    VelAll,
+    Flame,
+    Fuel,
+}
+
+struct Req {
+    name: String,
+    vec3: bool,
+    /// The box to read (the frame box, + one layer on staggered axes).
+    bbox: IndexBox,
+    stagger: [bool; 3],
+    dest: Dest,
+}
+
+impl Req {
+    fn scalar(name: &str, bbox: IndexBox, dest: Dest) -> Req {
+        Req {
+            name: name.into(),
+            vec3: false,
+            bbox,
+            stagger: [false; 3],
+            dest,
+        }
+    }
+}
+
+fn dest_mut<'a>(f: &'a mut FireFrame, d: &Dest, comp: usize) -> &'a mut [f32] {
+    match d {
+        Dest::Density => &mut f.density,
+        Dest::Temperature => &mut f.temperature,
+        Dest::Vel(a) => &mut f.vel[*a],
+        Dest::VelAll => &mut f.vel[comp],
+        Dest::Flame => f.flame.as_mut().expect("flame allocated"),
+        Dest::Fuel => f.fuel.as_mut().expect("fuel allocated"),
+    }
+}
+
+/// Put component `comp` of request `r` (read over `r.bbox`) into the frame, averaging staggered
+/// faces to centres along the component's axis.
+fn place(f: &mut FireFrame, r: &Req, comp: usize, src: &[f32]) {
+    let dims = f.dims;
+    let axis = match r.dest {
+        Dest::Vel(a) => a,
+        _ => comp,
+    };
+    let staggered = r.stagger[axis] && matches!(r.dest, Dest::Vel(_) | Dest::VelAll);
+    let dst = dest_mut(f, &r.dest, comp);
+    if staggered {
+        faces_to_centres(src, Dims::new(r.bbox.dims()), axis, dst, dims);
+    } else {
+        // a request without staggering always covers exactly the frame box
+        dst.par_chunks_mut(1 << 16)
+            .zip(src.par_chunks(1 << 16))
+            .for_each(|(d, s)| d.copy_from_slice(s));
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -803,6 +942,7 @@ fn add_grid(path: &Path, w: &mut cxx::UniquePtr<ffi::VdbWriter>, g: &GridData) -
     match g {
         GridData::Float(g) => {
             check_len(path, &g.name, &g.bbox, g.values.len())?;
+            let _g = vdb_shared();
             ffi::writer_add_float(
                 w.pin_mut(),
                 &g.name,
@@ -819,6 +959,7 @@ fn add_grid(path: &Path, w: &mut cxx::UniquePtr<ffi::VdbWriter>, g: &GridData) -
             for c in g.values {
                 check_len(path, &g.name, &g.bbox, c.len())?;
             }
+            let _g = vdb_shared();
             ffi::writer_add_vec3(
                 w.pin_mut(),
                 &g.name,
@@ -850,6 +991,7 @@ fn finish(
         }
     }
     let tmp = atomic::temp_path_for(path);
+    let _g = vdb_shared();
     let r = ffi::writer_write(
         w.pin_mut(),
         path_str(&tmp)?,
@@ -869,7 +1011,10 @@ fn finish(
 /// Write arbitrary float / vec3 grids (tests, scene generator).
 pub fn write_grids(path: &Path, grids: &[GridData], opts: &WriteOptions) -> Result<()> {
     path_str(path)?;
-    let mut w = ffi::new_writer();
+    let mut w = {
+        let _g = vdb_shared();
+        ffi::new_writer()
+    };
     for g in grids {
         add_grid(path, &mut w, g)?;
     }
@@ -961,9 +1106,17 @@ pub fn write_points(
         pscale: flakes.pscale.clone(),
         id: flakes.id.iter().map(|&i| i as i32).collect(),
     };
-    let mut w = ffi::new_writer();
-    ffi::writer_add_points(w.pin_mut(), "flakes", voxel_size, &pts)
-        .map_err(|e| map_err(path, e))?;
+    let mut w = {
+        let _g = vdb_shared();
+        ffi::new_writer()
+    };
+    {
+        // scoped: `finish` takes the lock again (std's RwLock is not reentrant: a nested read
+        // behind a waiting writer deadlocks)
+        let _g = vdb_shared();
+        ffi::writer_add_points(w.pin_mut(), "flakes", voxel_size, &pts)
+            .map_err(|e| map_err(path, e))?;
+    }
     finish(path, w, metadata)
 }
 
@@ -982,6 +1135,7 @@ pub fn read_points(path: &Path) -> Result<Flakes> {
             wanted: "a PointDataGrid (flakes)".into(),
             found: grid_list(&grids),
         })?;
+    let _g = vdb_shared();
     let p = ffi::read_points_grid(o.f.pin_mut(), &g.name).map_err(|e| map_err(path, e))?;
     Ok(Flakes {
         px: p.px,
