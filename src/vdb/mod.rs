@@ -31,12 +31,15 @@
 //!   file for [`read_frame`], [`read_points`] and [`file_stats`]: (1) [`check_header`], an
 //!   independent Rust pass over the header and grid descriptors (magic, version 213..=224, every
 //!   count and string against the bytes left, every grid's end offset ≤ file length); (2) a full
-//!   read of every grid in a forked child process ([`set_isolated_validation`], on by default):
-//!   if the child dies by a signal or times out (60 s + 1 s per 20 MB) the file is `Invalid`,
-//!   and the parent never reads it. The child only reads (no TBB, nothing written back), so it is
-//!   safe after `fork` in a multi-threaded process; its cost is a second decompression of the
-//!   file (see the bench). [`list_grids`] runs only the header pass (metadata reads were not seen
-//!   to crash).
+//!   read in a forked child process ([`set_isolated_validation`], on by default). For
+//!   [`read_frame`] the child does the *whole* dense read (serially: no TBB after `fork`) into a
+//!   `MAP_SHARED` buffer that the parent copies into the frame, so isolation costs a fork and one
+//!   copy, not a second read; for [`file_stats`] and [`read_points`] the child reads every grid
+//!   and the parent then reads again. If the child errors, dies by a signal or times out
+//!   (60 s + 1 s per 20 MB) the file is `Invalid`, and the parent never parses it. Every call into
+//!   OpenVDB holds a process-wide `RwLock` shared and the fork holds it exclusively, so no other
+//!   thread is inside OpenVDB (holding a registry mutex) when the child is forked.
+//!   [`list_grids`] runs only the header pass (metadata reads were not seen to crash).
 //! - **Writing**: voxels whose value is exactly the background (0, tolerance 0) are inactive; every
 //!   other voxel is active. Blosc compression (zip if blosc is missing) + active mask. Writes go to a
 //!   temporary file next to the target, then rename (src/atomic.rs).
