@@ -42,22 +42,10 @@ StatsC grid_stats(VdbFile &f, rust::Str grid);
 double bench_bare_read(rust::Str path, rust::Str a, rust::Str b, rust::Str vel);
 
 // isolated.cpp
-// Dense results of an isolated read, in a MAP_SHARED mapping (opaque to Rust).
-struct IsoRead {
-    struct Impl;
-    std::unique_ptr<Impl> impl;
-    IsoRead();
-    ~IsoRead();
-};
 // Full read of every grid in a forked child: "" if fine, else the reason (error text, signal,
 // timeout).
 rust::String validate_isolated(rust::Str path, double timeout_s);
-// Dense reads in a forked child. names: '\n'-separated; kinds: 0 float, 1 vec3; boxes: 6 per
-// request. Output: concatenated, float n or vec3 as 3 blocks of n (x, y, z).
-std::unique_ptr<IsoRead> read_dense_isolated(rust::Str path, rust::Str names,
-                                             rust::Slice<const uint8_t> kinds,
-                                             rust::Slice<const int32_t> boxes, double timeout_s);
-rust::Slice<const float> iso_data(const IsoRead &r);
+
 
 // write.cpp
 std::unique_ptr<VdbWriter> new_writer();

@@ -66,7 +66,6 @@ pub(crate) mod ffi {
 
         type VdbFile;
         type VdbWriter;
-        type IsoRead;
 
         fn open_vdb(path: &str) -> Result<UniquePtr<VdbFile>>;
         fn file_grids(f: Pin<&mut VdbFile>) -> Result<Vec<GridInfoC>>;
@@ -88,14 +87,6 @@ pub(crate) mod ffi {
         fn grid_stats(f: Pin<&mut VdbFile>, grid: &str) -> Result<StatsC>;
         fn bench_bare_read(path: &str, a: &str, b: &str, vel: &str) -> Result<f64>;
         fn validate_isolated(path: &str, timeout_s: f64) -> Result<String>;
-        fn read_dense_isolated(
-            path: &str,
-            names: &str,
-            kinds: &[u8],
-            boxes: &[i32],
-            timeout_s: f64,
-        ) -> Result<UniquePtr<IsoRead>>;
-        fn iso_data(r: &IsoRead) -> &[f32];
 
         fn new_writer() -> UniquePtr<VdbWriter>;
         #[allow(clippy::too_many_arguments)]

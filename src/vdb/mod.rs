@@ -31,11 +31,9 @@
 //!   file for [`read_frame`], [`read_points`] and [`file_stats`]: (1) [`check_header`], an
 //!   independent Rust pass over the header and grid descriptors (magic, version 213..=224, every
 //!   count and string against the bytes left, every grid's end offset ≤ file length); (2) a full
-//!   read in a forked child process ([`set_isolated_validation`], on by default). For
-//!   [`read_frame`] the child does the *whole* dense read (serially: no TBB after `fork`) into a
-//!   `MAP_SHARED` buffer that the parent copies into the frame, so isolation costs a fork and one
-//!   copy, not a second read; for [`file_stats`] and [`read_points`] the child reads every grid
-//!   and the parent then reads again. If the child errors, dies by a signal or times out
+//!   read of every grid in a forked child process ([`set_isolated_validation`], on by default;
+//!   used by [`read_frame`], [`file_stats`], [`read_points`]); the parent then reads the file
+//!   itself (parallel `copyToDense`). If the child errors, dies by a signal or times out
 //!   (60 s + 1 s per 20 MB) the file is `Invalid`, and the parent never parses it. Every call into
 //!   OpenVDB holds a process-wide `RwLock` shared and the fork holds it exclusively, so no other
 //!   thread is inside OpenVDB (holding a registry mutex) when the child is forked.
@@ -763,36 +761,7 @@ pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
         reqs.push(Req::scalar(&g.name, bbox, Dest::Fuel));
     }
 
-    if isolated_validation() {
-        // the whole read happens in a forked child (module docs, "Untrusted input")
-        let names: Vec<&str> = reqs.iter().map(|r| r.name.as_str()).collect();
-        let kinds: Vec<u8> = reqs.iter().map(|r| r.vec3 as u8).collect();
-        let boxes: Vec<i32> = reqs.iter().flat_map(|r| box6(&r.bbox)).collect();
-        let len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-        drop(o);
-        let _g = vdb_exclusive();
-        let iso = ffi::read_dense_isolated(
-            path_str(path)?,
-            &names.join("\n"),
-            &kinds,
-            &boxes,
-            60.0 + len as f64 / 20e6,
-        )
-        .map_err(|e| map_err(path, e))?;
-        let data = ffi::iso_data(&iso);
-        let mut off = 0;
-        for r in &reqs {
-            let n = r.bbox.voxel_count() as usize;
-            let comps = if r.vec3 { 3 } else { 1 };
-            for c in 0..comps {
-                let src = &data[off + c * n..off + (c + 1) * n];
-                place(&mut f, r, c, src);
-            }
-            off += comps * n;
-        }
-        return Ok(f);
-    }
-
+    // (the file was validated in a forked child by `open_validated` when isolation is on)
     for r in &reqs {
         let n = r.bbox.voxel_count() as usize;
         let direct = !r.stagger.iter().any(|&s| s);
