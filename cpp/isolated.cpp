@@ -109,8 +109,10 @@ rust::String validate_isolated(rust::Str path_, double timeout_s) {
         auto meta = file.readAllGridMetadata();
         for (auto &g : *meta) {
             try {
+                // readGrid reads every buffer (no delayed loading). Nothing else here: e.g.
+                // activeVoxelCount() runs a TBB reduction, and TBB is not usable after fork.
                 GridBase::Ptr full = file.readGrid(g->getName());
-                (void)full->activeVoxelCount();
+                (void)full;
             } catch (const std::exception &e) {
                 throw std::runtime_error("grid '" + g->getName() + "': " + e.what());
             }
