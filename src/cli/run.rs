@@ -120,7 +120,7 @@ pub struct RunArgs {
     #[arg(long, default_value_t = MotionParams::default().c_buoy)]
     pub c_buoy: f32,
     /// Up direction x,y,z (normalised).
-    #[arg(long, value_parser = parse_vec3, default_value = "0,1,0")]
+    #[arg(long, value_parser = parse_vec3, default_value = "0,1,0", allow_hyphen_values = true)]
     pub up: [f32; 3],
     /// Rate at which a flake heats towards the fire temperature, 1/s.
     #[arg(long, default_value_t = MotionParams::default().heat_rate)]
@@ -148,7 +148,7 @@ pub struct RunArgs {
     #[arg(long, default_value_t = SpawnParams::default().pscale_spread)]
     pub pscale_spread: f32,
     /// World box xmin,ymin,zmin,xmax,ymax,zmax outside which flakes die (default: the frame's box).
-    #[arg(long, value_parser = parse_bounds)]
+    #[arg(long, value_parser = parse_bounds, allow_hyphen_values = true)]
     pub domain: Option<Bounds>,
     /// Voxels added around the frame's box when --domain is not given.
     #[arg(long, default_value_t = 0.0)]
@@ -378,4 +378,58 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
     result?;
     eprint!("{}", pipeline::summary_table("physics", &state.stats));
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    fn parse(extra: &[&str]) -> RunArgs {
+        let mut v = vec![
+            "fireflakes",
+            "run",
+            "--input",
+            "a.$F4.vdb",
+            "--output",
+            "b.$F4.ply",
+        ];
+        v.extend_from_slice(extra);
+        match crate::cli::Cli::try_parse_from(v).unwrap().command {
+            crate::cli::Command::Run(a) => *a,
+            _ => unreachable!(),
+        }
+    }
+
+    #[test]
+    fn flags_become_validated_params() {
+        let a = parse(&[
+            "--up",
+            "0,0,2",
+            "--max-age",
+            "inf",
+            "--domain",
+            "-1,-1,-1,1,2,3",
+            "--birth-chance",
+            "2.5",
+        ]);
+        let (p, b, m) = a.params().unwrap();
+        assert_eq!(m.up, [0.0, 0.0, 1.0]);
+        assert!(p.spawn.max_age.is_infinite());
+        assert_eq!(p.domain.unwrap().max, [1.0, 2.0, 3.0]);
+        assert_eq!(b.birth_chance, 2.5);
+        assert_eq!(
+            b,
+            PhysicsBirth {
+                birth_chance: 2.5,
+                ..PhysicsBirth::default()
+            }
+        );
+        let e = parse(&["--up", "0,0,0"]).params().unwrap_err();
+        assert!(e.to_string().contains("--up"), "{e}");
+        let e = parse(&["--c-drag=-1"]).params().unwrap_err();
+        assert!(e.to_string().contains("--c-drag"), "{e}");
+        assert!(parse_bounds("0,0,0,1,1").is_err());
+        assert!(parse_vec3("1,nan,0").is_err());
+    }
 }
