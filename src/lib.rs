@@ -6,10 +6,12 @@
 
 pub mod advect;
 pub mod atomic;
+pub mod cache;
 pub mod emit;
 pub mod error;
 pub mod evaluate;
 pub mod field;
+pub mod firesim;
 pub mod flakes;
 pub mod nn;
 pub mod pipeline;

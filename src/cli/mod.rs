@@ -7,6 +7,7 @@ pub mod gridargs;
 pub mod inspect;
 pub mod progress;
 pub mod run;
+pub mod scene;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -34,6 +35,8 @@ pub enum Command {
     Inspect(inspect::InspectArgs),
     /// Spawn and move fire flakes over a fire sequence, writing a cache per frame.
     Run(Box<run::RunArgs>),
+    /// Run a built-in fire scene (the embedded demo input) and write it as a sequence.
+    Scene(scene::SceneArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -58,6 +61,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Info(a) => info(&a),
         Command::Inspect(a) => inspect::run(&a),
         Command::Run(a) => run::run(&a, cli.progress),
+        Command::Scene(a) => scene::run(&a, cli.progress),
     }
 }
 
