@@ -49,25 +49,10 @@ fn run(dir: &Path, out: &str, extra: &[&str]) -> Output {
         .unwrap()
 }
 
-/// Vertex count and id column of a binary PLY written by `run` (x..pscale float, id uint).
-fn read_ply(path: &Path) -> (usize, Vec<u32>) {
-    let b = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let end = b.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
-    let head = std::str::from_utf8(&b[..end]).unwrap();
-    let n: usize = head
-        .lines()
-        .find_map(|l| l.strip_prefix("element vertex "))
-        .unwrap()
-        .parse()
-        .unwrap();
-    assert_eq!(b.len() - end, 44 * n, "{}", path.display());
-    let ids = (0..n)
-        .map(|i| {
-            let o = end + 44 * i + 40;
-            u32::from_le_bytes(b[o..o + 4].try_into().unwrap())
-        })
-        .collect();
-    (n, ids)
+/// Count and ids of a cache, through the cache module's reader.
+fn read_cache(path: &Path) -> (usize, Vec<u32>) {
+    let f = fireflakes::cache::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    (f.len(), f.id)
 }
 
 fn stderr(o: &Output) -> String {
@@ -114,7 +99,7 @@ fn writes_a_cache_every_frame_with_stats() {
         assert!(alive > 0, "frame {f}: no flakes");
         assert!(fr["mean_speed"].as_f64().unwrap() > 0.1);
         let cache = dir.path().join(format!("out/flakes.{f:04}.ply"));
-        let (n, ids) = read_ply(&cache);
+        let (n, ids) = read_cache(&cache);
         assert_eq!(n as u64, alive, "frame {f}");
         assert!(ids.windows(2).all(|w| w[0] < w[1]));
     }
@@ -129,13 +114,15 @@ fn one_and_two_threads_give_identical_caches() {
     for t in ["1", "2"] {
         let o = run(
             dir.path(),
-            &format!("t{t}/flakes.$F4.ply"),
+            &format!("t{t}/flakes.$F4.bgeo"),
             &["--threads", t, "--seed", "9", "--birth-chance", "0.4"],
         );
         assert!(o.status.success(), "{}", stderr(&o));
         outs.push(
             (1..=5)
-                .map(|f| std::fs::read(dir.path().join(format!("t{t}/flakes.{f:04}.ply"))).unwrap())
+                .map(|f| {
+                    std::fs::read(dir.path().join(format!("t{t}/flakes.{f:04}.bgeo"))).unwrap()
+                })
                 .collect::<Vec<_>>(),
         );
     }
@@ -196,7 +183,7 @@ fn the_mantaflow_plume_gives_flakes_every_frame() {
     for fr in doc["frames"].as_array().unwrap() {
         let f = fr["frame"].as_i64().unwrap();
         assert!(fr["alive"].as_u64().unwrap() > 0, "frame {f}: {fr}");
-        let (n, _) = read_ply(&dir.path().join(format!("flakes.{f:04}.ply")));
+        let (n, _) = read_cache(&dir.path().join(format!("flakes.{f:04}.ply")));
         assert_eq!(n as u64, fr["alive"].as_u64().unwrap());
     }
 }

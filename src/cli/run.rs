@@ -3,13 +3,11 @@
 use super::{Progress, ProgressMode};
 use anyhow::Context;
 use fireflakes::advect::{MotionParams, PhysicsAdvector};
+use fireflakes::cache::{self, CacheMeta};
 use fireflakes::emit::{FirstFrame, PhysicsBirth, SpawnParams};
-use fireflakes::flakes::Flakes;
 use fireflakes::pipeline::{self, Bounds, FrameStats, Params, State, VelocityUnit};
 use fireflakes::sequence::{self, Missing, Sequence};
 use fireflakes::vdb;
-use std::io::Write;
-use std::path::Path;
 
 use super::gridargs::GridArgs;
 use std::path::PathBuf;
@@ -79,6 +77,9 @@ pub struct RunArgs {
     pub missing: Missing,
     #[command(flatten)]
     pub grid: GridArgs,
+    /// Also write a colour per flake (Cd) derived from its temperature.
+    #[arg(long)]
+    pub cd: bool,
 
     /// Unit of the input velocity grid.
     #[arg(long, value_enum, default_value_t = VelocityUnit::WorldPerSecond)]
@@ -258,66 +259,6 @@ fn write_stats(path: &PathBuf, stats: &[FrameStats], args: &RunArgs) -> anyhow::
     Ok(())
 }
 
-/// Until the cache module lands on main: binary little-endian PLY with x y z vx vy vz temperature
-/// age life pscale (float) and id (uint), written atomically. Other extensions are refused.
-fn check_output_format(path: &Path) -> fireflakes::Result<()> {
-    let name = path.to_string_lossy().to_ascii_lowercase();
-    if name.ends_with(".ply") {
-        Ok(())
-    } else {
-        Err(fireflakes::Error::not_supported(
-            path,
-            "--output: only .ply caches are written by this build",
-        ))
-    }
-}
-
-fn write_ply(path: &Path, f: &Flakes) -> fireflakes::Result<()> {
-    check_output_format(path)?;
-    fireflakes::atomic::write_with(path, |w| {
-        let io = |e| fireflakes::Error::io(path, e);
-        let mut head = format!(
-            "ply\nformat binary_little_endian 1.0\ncomment fireflakes\nelement vertex {}\n",
-            f.len()
-        );
-        for p in [
-            "x",
-            "y",
-            "z",
-            "vx",
-            "vy",
-            "vz",
-            "temperature",
-            "age",
-            "life",
-            "pscale",
-        ] {
-            head.push_str(&format!("property float {p}\n"));
-        }
-        head.push_str("property uint id\nend_header\n");
-        w.write_all(head.as_bytes()).map_err(io)?;
-        let mut rec = Vec::with_capacity(44 * f.len());
-        for n in 0..f.len() {
-            for v in [
-                f.px[n],
-                f.py[n],
-                f.pz[n],
-                f.vx[n],
-                f.vy[n],
-                f.vz[n],
-                f.temperature[n],
-                f.age[n],
-                f.life[n],
-                f.pscale[n],
-            ] {
-                rec.extend_from_slice(&v.to_le_bytes());
-            }
-            rec.extend_from_slice(&f.id[n].to_le_bytes());
-        }
-        w.write_all(&rec).map_err(io)
-    })
-}
-
 pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
     let (params, birth, motion) = args.params()?;
     let advector = PhysicsAdvector::new(motion);
@@ -329,7 +270,7 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
         .map(sequence::parse_frames)
         .transpose()?;
     // check the cache format before reading anything
-    check_output_format(&output.path_for(0))?;
+    cache::format_for(&output.path_for(0)).context("--output")?;
     let sources = input.resolve(wanted.as_deref(), args.missing)?;
     if sources.is_empty() {
         anyhow::bail!("--input: no frames of {} found on disk", args.input);
@@ -345,6 +286,7 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
         sources.iter().map(|s| (s.frame, s.path.clone())).collect();
     let mut bar = Progress::new(progress, sources.len() as u64, "frames");
     let mut state = State::new();
+    let voxel_size = std::cell::Cell::new(0.1f64);
     let result = pipeline::run_sequence(
         &params,
         &mut state,
@@ -361,9 +303,19 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
                 args.velocity_scale,
             );
             pipeline::scale_velocity(&mut fire, factor);
+            voxel_size.set(fire.voxel_size());
             Ok(fire)
         },
-        |f, flakes| write_ply(&output.path_for(f), flakes),
+        |f, flakes| {
+            let meta = CacheMeta {
+                frame: f,
+                fps: args.fps as f64,
+                voxel_size: voxel_size.get(),
+                with_cd: args.cd,
+                ..CacheMeta::default()
+            };
+            cache::write(&output.path_for(f), flakes, &meta)
+        },
         |s| {
             bar.inc(&format!(
                 "frame {} born {} alive {}",
