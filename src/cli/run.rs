@@ -3,13 +3,11 @@
 use super::{Progress, ProgressMode};
 use anyhow::Context;
 use fireflakes::advect::{MotionParams, PhysicsAdvector};
+use fireflakes::cache::{self, CacheMeta};
 use fireflakes::emit::{FirstFrame, PhysicsBirth, SpawnParams};
-use fireflakes::flakes::Flakes;
 use fireflakes::pipeline::{self, Bounds, FrameStats, Params, State, VelocityUnit};
 use fireflakes::sequence::{self, Missing, Sequence};
 use fireflakes::vdb;
-use std::io::Write;
-use std::path::Path;
 
 use super::gridargs::GridArgs;
 use std::path::PathBuf;
@@ -79,6 +77,9 @@ pub struct RunArgs {
     pub missing: Missing,
     #[command(flatten)]
     pub grid: GridArgs,
+    /// Also write a colour per flake (Cd) derived from its temperature.
+    #[arg(long)]
+    pub cd: bool,
 
     /// Unit of the input velocity grid.
     #[arg(long, value_enum, default_value_t = VelocityUnit::WorldPerSecond)]
@@ -120,7 +121,7 @@ pub struct RunArgs {
     #[arg(long, default_value_t = MotionParams::default().c_buoy)]
     pub c_buoy: f32,
     /// Up direction x,y,z (normalised).
-    #[arg(long, value_parser = parse_vec3, default_value = "0,1,0")]
+    #[arg(long, value_parser = parse_vec3, default_value = "0,1,0", allow_hyphen_values = true)]
     pub up: [f32; 3],
     /// Rate at which a flake heats towards the fire temperature, 1/s.
     #[arg(long, default_value_t = MotionParams::default().heat_rate)]
@@ -148,7 +149,7 @@ pub struct RunArgs {
     #[arg(long, default_value_t = SpawnParams::default().pscale_spread)]
     pub pscale_spread: f32,
     /// World box xmin,ymin,zmin,xmax,ymax,zmax outside which flakes die (default: the frame's box).
-    #[arg(long, value_parser = parse_bounds)]
+    #[arg(long, value_parser = parse_bounds, allow_hyphen_values = true)]
     pub domain: Option<Bounds>,
     /// Voxels added around the frame's box when --domain is not given.
     #[arg(long, default_value_t = 0.0)]
@@ -258,66 +259,6 @@ fn write_stats(path: &PathBuf, stats: &[FrameStats], args: &RunArgs) -> anyhow::
     Ok(())
 }
 
-/// Until the cache module lands on main: binary little-endian PLY with x y z vx vy vz temperature
-/// age life pscale (float) and id (uint), written atomically. Other extensions are refused.
-fn check_output_format(path: &Path) -> fireflakes::Result<()> {
-    let name = path.to_string_lossy().to_ascii_lowercase();
-    if name.ends_with(".ply") {
-        Ok(())
-    } else {
-        Err(fireflakes::Error::not_supported(
-            path,
-            "--output: only .ply caches are written by this build",
-        ))
-    }
-}
-
-fn write_ply(path: &Path, f: &Flakes) -> fireflakes::Result<()> {
-    check_output_format(path)?;
-    fireflakes::atomic::write_with(path, |w| {
-        let io = |e| fireflakes::Error::io(path, e);
-        let mut head = format!(
-            "ply\nformat binary_little_endian 1.0\ncomment fireflakes\nelement vertex {}\n",
-            f.len()
-        );
-        for p in [
-            "x",
-            "y",
-            "z",
-            "vx",
-            "vy",
-            "vz",
-            "temperature",
-            "age",
-            "life",
-            "pscale",
-        ] {
-            head.push_str(&format!("property float {p}\n"));
-        }
-        head.push_str("property uint id\nend_header\n");
-        w.write_all(head.as_bytes()).map_err(io)?;
-        let mut rec = Vec::with_capacity(44 * f.len());
-        for n in 0..f.len() {
-            for v in [
-                f.px[n],
-                f.py[n],
-                f.pz[n],
-                f.vx[n],
-                f.vy[n],
-                f.vz[n],
-                f.temperature[n],
-                f.age[n],
-                f.life[n],
-                f.pscale[n],
-            ] {
-                rec.extend_from_slice(&v.to_le_bytes());
-            }
-            rec.extend_from_slice(&f.id[n].to_le_bytes());
-        }
-        w.write_all(&rec).map_err(io)
-    })
-}
-
 pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
     let (params, birth, motion) = args.params()?;
     let advector = PhysicsAdvector::new(motion);
@@ -329,7 +270,7 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
         .map(sequence::parse_frames)
         .transpose()?;
     // check the cache format before reading anything
-    check_output_format(&output.path_for(0))?;
+    cache::format_for(&output.path_for(0)).context("--output")?;
     let sources = input.resolve(wanted.as_deref(), args.missing)?;
     if sources.is_empty() {
         anyhow::bail!("--input: no frames of {} found on disk", args.input);
@@ -345,6 +286,7 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
         sources.iter().map(|s| (s.frame, s.path.clone())).collect();
     let mut bar = Progress::new(progress, sources.len() as u64, "frames");
     let mut state = State::new();
+    let voxel_size = std::cell::Cell::new(0.1f64);
     let result = pipeline::run_sequence(
         &params,
         &mut state,
@@ -361,9 +303,19 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
                 args.velocity_scale,
             );
             pipeline::scale_velocity(&mut fire, factor);
+            voxel_size.set(fire.voxel_size());
             Ok(fire)
         },
-        |f, flakes| write_ply(&output.path_for(f), flakes),
+        |f, flakes| {
+            let meta = CacheMeta {
+                frame: f,
+                fps: args.fps as f64,
+                voxel_size: voxel_size.get(),
+                with_cd: args.cd,
+                ..CacheMeta::default()
+            };
+            cache::write(&output.path_for(f), flakes, &meta)
+        },
         |s| {
             bar.inc(&format!(
                 "frame {} born {} alive {}",
@@ -378,4 +330,58 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
     result?;
     eprint!("{}", pipeline::summary_table("physics", &state.stats));
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    fn parse(extra: &[&str]) -> RunArgs {
+        let mut v = vec![
+            "fireflakes",
+            "run",
+            "--input",
+            "a.$F4.vdb",
+            "--output",
+            "b.$F4.ply",
+        ];
+        v.extend_from_slice(extra);
+        match crate::cli::Cli::try_parse_from(v).unwrap().command {
+            crate::cli::Command::Run(a) => *a,
+            _ => unreachable!(),
+        }
+    }
+
+    #[test]
+    fn flags_become_validated_params() {
+        let a = parse(&[
+            "--up",
+            "0,0,2",
+            "--max-age",
+            "inf",
+            "--domain",
+            "-1,-1,-1,1,2,3",
+            "--birth-chance",
+            "2.5",
+        ]);
+        let (p, b, m) = a.params().unwrap();
+        assert_eq!(m.up, [0.0, 0.0, 1.0]);
+        assert!(p.spawn.max_age.is_infinite());
+        assert_eq!(p.domain.unwrap().max, [1.0, 2.0, 3.0]);
+        assert_eq!(b.birth_chance, 2.5);
+        assert_eq!(
+            b,
+            PhysicsBirth {
+                birth_chance: 2.5,
+                ..PhysicsBirth::default()
+            }
+        );
+        let e = parse(&["--up", "0,0,0"]).params().unwrap_err();
+        assert!(e.to_string().contains("--up"), "{e}");
+        let e = parse(&["--c-drag=-1"]).params().unwrap_err();
+        assert!(e.to_string().contains("--c-drag"), "{e}");
+        assert!(parse_bounds("0,0,0,1,1").is_err());
+        assert!(parse_vec3("1,nan,0").is_err());
+    }
 }
