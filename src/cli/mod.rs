@@ -3,9 +3,11 @@
 //! Exit codes: 0 success; 1 a check failed (golden regression, compare tolerance); 2 an error (bad
 //! input, bad flag, I/O); clap's own usage errors also exit 2.
 
+pub mod compare;
 pub mod gridargs;
 pub mod inspect;
 pub mod progress;
+pub mod render;
 pub mod run;
 pub mod scene;
 
@@ -37,6 +39,10 @@ pub enum Command {
     Run(Box<run::RunArgs>),
     /// Run a built-in fire scene (the embedded demo input) and write it as a sequence.
     Scene(scene::SceneArgs),
+    /// Compare two flake cache sequences (curves, distributions), or gate on golden caches.
+    Compare(compare::CompareArgs),
+    /// Render preview frames of a flake cache (and the fire) to EXR / PNG.
+    Render(Box<render::RenderArgs>),
 }
 
 #[derive(clap::Args, Debug)]
@@ -62,6 +68,8 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Inspect(a) => inspect::run(&a),
         Command::Run(a) => run::run(&a, cli.progress),
         Command::Scene(a) => scene::run(&a, cli.progress),
+        Command::Compare(a) => compare::run(&a, cli.progress),
+        Command::Render(a) => render::run(&a, cli.progress),
     }
 }
 

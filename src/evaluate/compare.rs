@@ -7,6 +7,7 @@
 //! - relative error of a curve value: |b − a| / max(|a|, 1) for counts, |b − a| / max(|a|, ε) for speeds;
 //! - occupancy overlap: Σ_bins min(p_a, p_b) with p the normalised counts in a `bins³` grid over the
 //!   common bounds (1 = same distribution, 0 = disjoint; two empty frames overlap 1, one empty 0);
+//!   by default `bins` follows the point count ([`auto_bins`]) so sampling noise does not dominate;
 //! - W1(position axis) / extent of that axis, W1(speed) / mean speed of A: the 1-D earth mover's
 //!   distance between the two empirical distributions, evaluated on 512 quantiles.
 
@@ -146,7 +147,15 @@ pub struct FrameComparison {
     pub w1_speed: f64,
 }
 
-/// Compare one frame (the trackers carry the born/died state of each sequence).
+/// Occupancy bins per axis for `n` points when the user asks for automatic binning: about 32 points
+/// per bin if they filled the box, `round(cbrt(n / 32))`, clamped to 2..=16 — enough samples per bin
+/// that two draws from the same distribution overlap well above 0.8.
+pub fn auto_bins(n: usize) -> usize {
+    ((n as f64 / 32.0).cbrt().round() as usize).clamp(2, 16)
+}
+
+/// Compare one frame (the trackers carry the born/died state of each sequence). `bins` = 0 picks
+/// [`auto_bins`] from the smaller point count.
 pub fn compare_frame(
     frame: i64,
     a: &Flakes,
@@ -156,6 +165,11 @@ pub fn compare_frame(
     bins: usize,
 ) -> FrameComparison {
     let (lo, hi) = joint_bounds(a, b);
+    let bins = if bins == 0 {
+        auto_bins(a.len().min(b.len()))
+    } else {
+        bins
+    };
     let w1p = [(&a.px, &b.px, 0usize), (&a.py, &b.py, 1), (&a.pz, &b.pz, 2)].map(|(x, y, ax)| {
         let d = wasserstein1(x, y, 512);
         if d.is_finite() {
@@ -433,6 +447,20 @@ mod tests {
         assert!(!d.is_empty());
         assert!(d.iter().all(|x| x.frame == 12), "{d:?}");
         assert!(d.iter().any(|x| x.metric == "mean_speed"));
+    }
+
+    #[test]
+    fn two_draws_of_one_distribution_overlap_well_with_auto_bins() {
+        for n in [300, 3000, 30000] {
+            let a = cloud(n, 11, 0.0, 0);
+            let b = cloud(n, 12, 0.0, 0);
+            let (mut ta, mut tb) = (Tracker::default(), Tracker::default());
+            let c = compare_frame(1, &a, &b, &mut ta, &mut tb, 0);
+            assert!(c.occupancy_overlap > 0.8, "n={n}: {}", c.occupancy_overlap);
+        }
+        assert_eq!(auto_bins(10), 2);
+        assert_eq!(auto_bins(50_000), 12);
+        assert_eq!(auto_bins(10_000_000), 16);
     }
 
     #[test]

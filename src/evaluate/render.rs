@@ -78,7 +78,7 @@ impl Default for RenderParams {
             radius_scale: 1.0,
             min_radius_px: 0.8,
             fire: FireMode::Emission,
-            fire_gain: 0.35,
+            fire_gain: 0.15,
         }
     }
 }

@@ -1,0 +1,199 @@
+//! `fireflakes render`: orthographic preview frames of a flake cache sequence (and the fire behind
+//! it) as linear EXR (`flakes.R/G/B`, `fire.R/G/B`, `A`) and/or tone-mapped PNG.
+
+use anyhow::{bail, Context};
+use fireflakes::cache;
+use fireflakes::evaluate::render::{self, FireMode, RenderParams, View};
+use fireflakes::field::FireFrame;
+use fireflakes::sequence::{self, Missing, Sequence};
+use fireflakes::vdb;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use super::gridargs::GridArgs;
+use super::{Progress, ProgressMode};
+
+#[derive(clap::Args, Debug)]
+pub struct RenderArgs {
+    /// Flake cache pattern (any format the tool writes), e.g. 'flakes.$F4.bgeo'.
+    #[arg(long)]
+    pub flakes: String,
+    /// Fire sequence to show behind the flakes (and to frame the camera), e.g. 'fire.$F4.vdb'.
+    #[arg(long)]
+    pub fire: Option<String>,
+    /// Output pattern: .exr (linear HDR) or .png (tone-mapped), e.g. 'preview.$F4.exr'.
+    #[arg(long)]
+    pub out: String,
+    /// With an .exr output, also write a tone-mapped .png beside each frame.
+    #[arg(long)]
+    pub png: bool,
+    /// Frames to render (default: every frame of the flake cache on disk).
+    #[arg(long)]
+    pub frames: Option<String>,
+    /// Image width in pixels (height follows the aspect of the framed bounds).
+    #[arg(long, default_value_t = 480)]
+    pub width: usize,
+    #[arg(long, value_enum, default_value_t = View::Front)]
+    pub view: View,
+    /// How the fire is drawn (when --fire is given).
+    #[arg(long, value_enum, default_value_t = FireMode::Emission)]
+    pub fire_mode: FireMode,
+    /// Linear exposure multiplier.
+    #[arg(long, default_value_t = 1.0)]
+    pub exposure: f32,
+    /// Motion-blur shutter as a fraction of a frame (0 = off, 0.5 = 180°).
+    #[arg(long, default_value_t = 0.5)]
+    pub shutter: f32,
+    /// Frames per second of the sequence (for the shutter length).
+    #[arg(long, default_value_t = 24.0)]
+    pub fps: f32,
+    /// Disc radius = pscale × this (world units), at least --min-radius pixels.
+    #[arg(long, default_value_t = 1.0)]
+    pub radius_scale: f32,
+    #[arg(long, default_value_t = 0.8)]
+    pub min_radius: f32,
+    /// World bounds to frame "x0,y0,z0,x1,y1,z1" (default: the fire's domain, else the flakes').
+    #[arg(long, allow_hyphen_values = true)]
+    pub bounds: Option<String>,
+    #[command(flatten)]
+    pub grids: GridArgs,
+}
+
+fn parse_bounds(s: &str) -> anyhow::Result<([f32; 3], [f32; 3])> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--bounds {s:?}"))?;
+    if v.len() != 6 || v.iter().any(|x| !x.is_finite()) || (0..3).any(|a| v[a + 3] <= v[a]) {
+        bail!("--bounds {s:?}: expected six finite numbers x0,y0,z0,x1,y1,z1 with max > min");
+    }
+    Ok(([v[0], v[1], v[2]], [v[3], v[4], v[5]]))
+}
+
+fn is_png(p: &Path) -> bool {
+    p.extension()
+        .map(|e| e.eq_ignore_ascii_case("png"))
+        .unwrap_or(false)
+}
+
+pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
+    if args.width == 0 || args.width > 16384 {
+        bail!("--width: must be 1..=16384, got {}", args.width);
+    }
+    let out = Sequence::parse(&args.out).context("--out")?;
+    let probe = out.path_for(0);
+    let ext_ok = probe
+        .extension()
+        .map(|e| e.eq_ignore_ascii_case("exr") || e.eq_ignore_ascii_case("png"))
+        .unwrap_or(false);
+    if !ext_ok {
+        bail!("--out {}: the extension must be .exr or .png", args.out);
+    }
+    let wanted = args
+        .frames
+        .as_deref()
+        .map(sequence::parse_frames)
+        .transpose()
+        .context("--frames")?;
+    let flakes_seq = Sequence::parse(&args.flakes).context("--flakes")?;
+    let sources = flakes_seq.resolve(wanted.as_deref(), Missing::Error)?;
+    if sources.is_empty() {
+        bail!("--flakes {}: no cache files found", args.flakes);
+    }
+    if out.is_single() && sources.len() > 1 {
+        bail!(
+            "--out {}: no frame token but {} frames to render",
+            args.out,
+            sources.len()
+        );
+    }
+    let fire_seq = args
+        .fire
+        .as_deref()
+        .map(Sequence::parse)
+        .transpose()
+        .context("--fire")?;
+    let read_fire = |frame: i64| -> anyhow::Result<Option<FireFrame>> {
+        match &fire_seq {
+            None => Ok(None),
+            Some(s) => {
+                let p = s.path_for(frame);
+                Ok(Some(vdb::read_frame(&p, &args.grids.read_options(frame))?))
+            }
+        }
+    };
+    // a fixed camera for the whole sequence
+    let bounds = match (&args.bounds, &fire_seq) {
+        (Some(b), _) => parse_bounds(b)?,
+        (None, Some(_)) => {
+            let f = read_fire(sources[0].frame)?.expect("fire sequence given");
+            f.world_bounds()
+        }
+        (None, None) => flake_bounds(&sources.iter().map(|s| s.path.clone()).collect::<Vec<_>>())?,
+    };
+    let params = RenderParams {
+        width: args.width,
+        view: args.view,
+        exposure: args.exposure,
+        shutter: args.shutter,
+        fps: args.fps,
+        radius_scale: args.radius_scale,
+        min_radius_px: args.min_radius,
+        fire: args.fire_mode,
+        ..Default::default()
+    };
+    let mut bar = Progress::new(progress, sources.len() as u64, "render");
+    let mut written = 0usize;
+    let mut last = PathBuf::new();
+    for s in &sources {
+        let flakes = cache::read(&s.path)?;
+        let fire = read_fire(s.frame)?;
+        let r = render::render(&flakes, fire.as_ref(), bounds.0, bounds.1, &params);
+        let path = out.path_for(s.frame);
+        if is_png(&path) {
+            render::tonemap(&r).save_png(&path)?;
+        } else {
+            render::write_exr(&path, &r)?;
+            if args.png {
+                render::tonemap(&r).save_png(&path.with_extension("png"))?;
+            }
+        }
+        written += 1;
+        last = path;
+        bar.inc(&format!("frame {}", s.frame));
+    }
+    bar.finish();
+    eprintln!(
+        "rendered {written} frame(s) at {}x{} ({:?} view), last: {}",
+        params.width,
+        render::image_height(params.width, bounds.0, bounds.1, params.view),
+        params.view,
+        last.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Union of the flakes' positions over all frames, padded by 5%.
+fn flake_bounds(paths: &[PathBuf]) -> anyhow::Result<([f32; 3], [f32; 3])> {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for p in paths {
+        let f = cache::read(p)?;
+        for (a, col) in [&f.px, &f.py, &f.pz].into_iter().enumerate() {
+            for &v in col.iter() {
+                lo[a] = lo[a].min(v);
+                hi[a] = hi[a].max(v);
+            }
+        }
+    }
+    if !lo[0].is_finite() {
+        return Ok(([0.0; 3], [1.0; 3]));
+    }
+    for a in 0..3 {
+        let pad = ((hi[a] - lo[a]) * 0.05).max(1e-3);
+        lo[a] -= pad;
+        hi[a] += pad;
+    }
+    Ok((lo, hi))
+}
