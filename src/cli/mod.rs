@@ -4,6 +4,7 @@
 //! input, bad flag, I/O); clap's own usage errors also exit 2.
 
 pub mod compare;
+pub mod demo;
 pub mod gridargs;
 pub mod inspect;
 pub mod progress;
@@ -43,6 +44,8 @@ pub enum Command {
     Compare(compare::CompareArgs),
     /// Render preview frames of a flake cache (and the fire) to EXR / PNG.
     Render(Box<render::RenderArgs>),
+    /// The main job on the built-in demo scene: fire → physics and neural flakes → previews → plot.
+    Demo(demo::DemoArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -63,13 +66,19 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             .build_global()
             .map_err(|e| anyhow::anyhow!("--threads: {e}"))?;
     }
-    match cli.command {
+    dispatch(cli.command, cli.progress)
+}
+
+/// Run one subcommand (the thread pool is already set up).
+pub fn dispatch(command: Command, progress: ProgressMode) -> anyhow::Result<ExitCode> {
+    match command {
         Command::Info(a) => info(&a),
         Command::Inspect(a) => inspect::run(&a),
-        Command::Run(a) => run::run(&a, cli.progress),
-        Command::Scene(a) => scene::run(&a, cli.progress),
-        Command::Compare(a) => compare::run(&a, cli.progress),
-        Command::Render(a) => render::run(&a, cli.progress),
+        Command::Run(a) => run::run(&a, progress),
+        Command::Scene(a) => scene::run(&a, progress),
+        Command::Compare(a) => compare::run(&a, progress),
+        Command::Render(a) => render::run(&a, progress),
+        Command::Demo(a) => demo::run(&a, progress),
     }
 }
 
