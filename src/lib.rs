@@ -19,6 +19,7 @@ pub mod plot;
 pub mod plume;
 pub mod rng;
 pub mod sequence;
+pub mod train;
 pub mod vdb;
 
 pub use error::{Error, Result};

@@ -8,6 +8,7 @@ pub mod inspect;
 pub mod progress;
 pub mod run;
 pub mod scene;
+pub mod train;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -37,6 +38,8 @@ pub enum Command {
     Run(Box<run::RunArgs>),
     /// Run a built-in fire scene (the embedded demo input) and write it as a sequence.
     Scene(scene::SceneArgs),
+    /// Build datasets from the physics method and train the generator and velocity modifier.
+    Train(Box<train::TrainArgs>),
 }
 
 #[derive(clap::Args, Debug)]
@@ -62,6 +65,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Inspect(a) => inspect::run(&a),
         Command::Run(a) => run::run(&a, cli.progress),
         Command::Scene(a) => scene::run(&a, cli.progress),
+        Command::Train(a) => train::run(&a, cli.progress),
     }
 }
 

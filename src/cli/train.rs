@@ -1,0 +1,404 @@
+//! `fireflakes train`: build scenes (or read `--input` sequences), the datasets, train both networks,
+//! write the model, per-epoch CSVs and PNG curves.
+
+use super::gridargs::GridArgs;
+use super::{Progress, ProgressMode};
+use anyhow::Context;
+use fireflakes::advect::MotionParams;
+use fireflakes::emit::PhysicsBirth;
+use fireflakes::firesim::{self, SceneParams};
+use fireflakes::nn::{Model, TrainConfig};
+use fireflakes::pipeline::{self, Params, VelocityUnit};
+use fireflakes::sequence::{Missing, Sequence};
+use fireflakes::train::{self, Dataset, DatasetConfig, Metrics, SceneCollector, TrainSettings};
+use fireflakes::vdb;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct TrainArgs {
+    /// Built-in training scenes, comma-separated (see `fireflakes scene --help`).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "attack,down,hellfire,rotating-fireball"
+    )]
+    pub scenes: Vec<String>,
+    /// Fire sequences on disk to train on as well (repeatable), e.g. 'fire.$F4.vdb'. With --input and
+    /// no explicit --scenes only the sequences are used.
+    #[arg(long)]
+    pub input: Vec<String>,
+    /// Resolution of the built-in scenes, NXxNYxNZ.
+    #[arg(long, default_value = "33x65x65")]
+    pub res: String,
+    /// Frames per built-in scene.
+    #[arg(long, default_value_t = 60)]
+    pub frames: usize,
+    /// Held-out scenes evaluated with the trained model (built like the training scenes);
+    /// the metrics go into the model's validation metadata.
+    #[arg(long, value_delimiter = ',')]
+    pub eval_scenes: Vec<String>,
+    /// Output model file (safetensors).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Epochs of both networks (overrides --generator-epochs / --modifier-epochs).
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    #[arg(long, default_value_t = TrainConfig::generator_fast().epochs)]
+    pub generator_epochs: usize,
+    #[arg(long, default_value_t = TrainConfig::modifier_fast().epochs)]
+    pub modifier_epochs: usize,
+    /// Generator learning rate (the paper's is 1e-5; see docs/networks.md).
+    #[arg(long, default_value_t = TrainConfig::generator_fast().lr)]
+    pub lr_generator: f32,
+    /// Modifier learning rate (the paper's is 1e-4).
+    #[arg(long, default_value_t = TrainConfig::modifier_fast().lr)]
+    pub lr_modifier: f32,
+    /// Minibatch size of both networks.
+    #[arg(long, default_value_t = 50_000)]
+    pub batch: usize,
+    /// AdamW weight decay of both networks.
+    #[arg(long, default_value_t = TrainConfig::generator_fast().weight_decay)]
+    pub weight_decay: f32,
+    /// Maximum modifier samples (the generator keeps at most 4/3 as many, half born / half not).
+    #[arg(long, default_value_t = 1_500_000)]
+    pub max_samples: usize,
+    /// Positives kept per frame at most.
+    #[arg(long, default_value_t = 20_000)]
+    pub max_positives_per_frame: usize,
+    /// Speed bins of the modifier balance.
+    #[arg(long, default_value_t = 16)]
+    pub speed_bins: usize,
+    /// Width of a speed bin, voxels/frame.
+    #[arg(long, default_value_t = 0.25)]
+    pub speed_bin_width: f32,
+    /// Physics birth chance of the labelling run (high, so births are frequent).
+    #[arg(long, default_value_t = 1.0)]
+    pub birth_chance: f32,
+    /// Physics advection substeps per frame (stored in the model; the neural run uses the same).
+    #[arg(long, default_value_t = Params::default().substeps)]
+    pub substeps: u32,
+    /// Longest flake life in seconds in the physics run.
+    #[arg(long, default_value_t = 3.0)]
+    pub max_age: f32,
+    /// Frames per second (built-in scenes and --input).
+    #[arg(long, default_value_t = 24.0)]
+    pub fps: f32,
+    /// Seed of scenes, physics, sampling, split and initialisation.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Directory for generator.csv, modifier.csv and curves.png.
+    #[arg(long)]
+    pub curves: Option<PathBuf>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Unit of the --input velocity grid.
+    #[arg(long, value_enum, default_value_t = VelocityUnit::WorldPerSecond)]
+    pub velocity_unit: VelocityUnit,
+    #[command(flatten)]
+    pub grid: GridArgs,
+}
+
+enum Source {
+    Scene(String),
+    Input(String),
+}
+
+impl Source {
+    fn name(&self) -> String {
+        match self {
+            Source::Scene(s) => s.clone(),
+            Source::Input(p) => p.clone(),
+        }
+    }
+}
+
+fn sources(args: &TrainArgs, scenes: &[String]) -> Vec<Source> {
+    let mut v: Vec<Source> = scenes.iter().cloned().map(Source::Scene).collect();
+    v.extend(args.input.iter().cloned().map(Source::Input));
+    v
+}
+
+fn scenes_given() -> bool {
+    std::env::args().any(|a| a == "--scenes" || a.starts_with("--scenes="))
+}
+
+/// Runs the physics method over every source and collects the datasets.
+fn build(
+    args: &TrainArgs,
+    srcs: &[Source],
+    cfg: &DatasetConfig,
+    res: [usize; 3],
+    progress: ProgressMode,
+    what: &str,
+) -> anyhow::Result<Dataset> {
+    let mut frames_total = 0u64;
+    let mut inputs = Vec::new();
+    for s in srcs {
+        match s {
+            Source::Scene(_) => frames_total += args.frames as u64,
+            Source::Input(p) => {
+                let seq = Sequence::parse(p).with_context(|| format!("--input {p}"))?;
+                let fs = seq.resolve(None, Missing::Error)?;
+                if fs.is_empty() {
+                    anyhow::bail!("--input: no frames of {p} found on disk");
+                }
+                frames_total += fs.len() as u64;
+                inputs.push(fs);
+            }
+        }
+    }
+    let bin_cap = cfg.bin_cap(srcs.len());
+    let mut bar = Progress::new(progress, frames_total, what);
+    let mut data = Vec::new();
+    let mut inputs = inputs.into_iter();
+    for s in srcs {
+        let mut col = SceneCollector::new(&s.name(), cfg, bin_cap)?;
+        match s {
+            Source::Scene(name) => {
+                let spec = firesim::preset(name).context("--scenes")?;
+                let sp = SceneParams {
+                    res,
+                    frames: args.frames,
+                    fps: args.fps,
+                    seed: args.seed,
+                    ..SceneParams::new(&spec)
+                };
+                firesim::simulate(&spec, &sp, |f| {
+                    let fc = col.push(f)?;
+                    bar.inc(&format!(
+                        "{name} frame {} born {} alive {}",
+                        fc.frame, fc.born, fc.alive
+                    ));
+                    Ok(())
+                })?;
+            }
+            Source::Input(p) => {
+                let fs = inputs.next().expect("one list per input");
+                for src in fs {
+                    let mut fire = vdb::read_frame(&src.path, &args.grid.read_options(src.frame))?;
+                    fire.frame = src.frame;
+                    let factor = pipeline::velocity_factor(
+                        args.velocity_unit,
+                        fire.voxel_size(),
+                        args.fps,
+                        1.0,
+                        1.0,
+                    );
+                    pipeline::scale_velocity(&mut fire, factor);
+                    let fc = col.push(fire)?;
+                    bar.inc(&format!("{p} frame {} born {}", fc.frame, fc.born));
+                }
+            }
+        }
+        data.push(col.finish());
+    }
+    bar.finish();
+    Ok(Dataset::from_scenes(data, cfg))
+}
+
+fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSettings)> {
+    if !(args.birth_chance > 0.0 && args.birth_chance.is_finite()) {
+        anyhow::bail!("--birth-chance: must be > 0");
+    }
+    if args.frames == 0 {
+        anyhow::bail!("--frames: must be at least 1");
+    }
+    let params = Params {
+        seed: args.seed,
+        fps: args.fps,
+        substeps: args.substeps,
+        spawn: fireflakes::emit::SpawnParams {
+            max_age: args.max_age,
+            ..Params::default().spawn
+        },
+        ..Params::default()
+    };
+    let cfg = DatasetConfig {
+        seed: args.seed,
+        params,
+        birth: PhysicsBirth {
+            birth_chance: args.birth_chance,
+            ..PhysicsBirth::default()
+        },
+        motion: MotionParams::default(),
+        max_positives_per_frame: args.max_positives_per_frame,
+        max_generator_samples: args.max_samples.saturating_mul(4) / 3,
+        max_modifier_samples: args.max_samples,
+        speed_bins: args.speed_bins,
+        speed_bin_width: args.speed_bin_width,
+    };
+    cfg.validate()?;
+    let (ge, me) = match args.epochs {
+        Some(e) => (e, e),
+        None => (args.generator_epochs, args.modifier_epochs),
+    };
+    let settings = TrainSettings {
+        generator: TrainConfig {
+            lr: args.lr_generator,
+            weight_decay: args.weight_decay,
+            batch: args.batch,
+            epochs: ge,
+            seed: args.seed.wrapping_add(1),
+            ..TrainConfig::generator_fast()
+        },
+        modifier: TrainConfig {
+            lr: args.lr_modifier,
+            weight_decay: args.weight_decay,
+            batch: args.batch,
+            epochs: me,
+            seed: args.seed.wrapping_add(2),
+            ..TrainConfig::modifier_fast()
+        },
+        seed: args.seed,
+        ..TrainSettings::default()
+    };
+    if ge == 0 || me == 0 {
+        anyhow::bail!("--epochs: must be at least 1");
+    }
+    Ok((cfg, settings))
+}
+
+fn metrics_json(m: &Metrics) -> serde_json::Value {
+    serde_json::to_value(m).unwrap_or_default()
+}
+
+pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
+    let start = Instant::now();
+    let res = firesim::parse_res(&args.res)?;
+    let scenes: Vec<String> = if !args.input.is_empty() && !scenes_given() {
+        Vec::new()
+    } else {
+        args.scenes
+            .iter()
+            .filter(|s| !s.is_empty())
+            .cloned()
+            .collect()
+    };
+    for s in scenes.iter().chain(&args.eval_scenes) {
+        firesim::preset(s).context("--scenes/--eval-scenes")?;
+    }
+    let srcs = sources(args, &scenes);
+    if srcs.is_empty() {
+        anyhow::bail!("--scenes/--input: nothing to train on");
+    }
+    let (cfg, settings) = config(args)?;
+    // fail on an unwritable output before the long work
+    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        if !parent.is_dir() {
+            anyhow::bail!("--out: directory {} does not exist", parent.display());
+        }
+    }
+
+    let ds = build(args, &srcs, &cfg, res, progress, "frames")?;
+    let t_data = start.elapsed().as_secs_f64();
+    if ds.n_gen < 10 || ds.n_mod < 10 {
+        anyhow::bail!(
+            "the physics run gave only {} generator and {} modifier samples; use more --frames, a \
+             larger --res or a higher --birth-chance",
+            ds.n_gen,
+            ds.n_mod
+        );
+    }
+    eprintln!(
+        "dataset: generator {} samples ({} born), modifier {} samples, birth rate {:.5}, {:.1} s",
+        ds.n_gen,
+        ds.positives(),
+        ds.n_mod,
+        ds.birth_rate(),
+        t_data
+    );
+
+    let total_epochs = (settings.generator.epochs + settings.modifier.epochs) as u64;
+    let mut bar = Progress::new(progress, total_epochs, "epochs");
+    let t_train = Instant::now();
+    let trained = train::train(&ds, &cfg, &settings, |m| {
+        let detail = match (m.balanced_accuracy, m.mse, m.mse_zero) {
+            (Some(b), _, _) => format!(
+                "{} epoch {} balanced accuracy {b:.4}",
+                m.net.name(),
+                m.epoch
+            ),
+            (_, Some(e), Some(z)) => {
+                format!(
+                    "{} epoch {} mse {e:.3e} (zero {z:.3e})",
+                    m.net.name(),
+                    m.epoch
+                )
+            }
+            _ => format!("{} epoch {}", m.net.name(), m.epoch),
+        };
+        bar.inc(&detail);
+    })?;
+    bar.finish();
+    let t_train = t_train.elapsed().as_secs_f64();
+    let mut model: Model = trained.model;
+
+    // held-out scenes
+    let mut held = serde_json::Map::new();
+    for name in &args.eval_scenes {
+        let src = [Source::Scene(name.clone())];
+        let eval_cfg = DatasetConfig { ..cfg.clone() };
+        let eds = build(args, &src, &eval_cfg, res, progress, name)?;
+        let m = train::evaluate(&model, &eds);
+        eprintln!(
+            "held-out {name}: balanced accuracy {:.4}, modifier MSE {:.4e} vs {:.4e} for Δv = 0 (ratio {:.4})",
+            m.balanced_accuracy, m.mse, m.mse_zero, m.mse_ratio
+        );
+        held.insert(name.clone(), metrics_json(&m));
+    }
+    model.meta.validation = serde_json::json!({
+        "holdout": metrics_json(&trained.validation),
+        "held_out_scenes": held,
+    });
+    let command: Vec<String> = std::env::args().collect();
+    let t = &mut model.meta.training;
+    t["command"] = command.join(" ").into();
+    t["scenes"] = scenes.clone().into();
+    t["inputs"] = args.input.clone().into();
+    t["resolution"] = res.to_vec().into();
+    t["frames_per_scene"] = args.frames.into();
+    t["seed"] = args.seed.into();
+    t["dataset_seconds"] = t_data.into();
+    t["train_seconds"] = t_train.into();
+    t["generator_samples_per_second"] = trained.generator.samples_per_second.into();
+    t["modifier_samples_per_second"] = trained.modifier.samples_per_second.into();
+    model.meta.training_scenes = srcs.iter().map(|s| s.name()).collect();
+    model
+        .save(&args.out)
+        .with_context(|| format!("--out {}", args.out.display()))?;
+
+    let mut curve_files = Vec::new();
+    if let Some(dir) = &args.curves {
+        curve_files = train::write_curves(dir, &trained.generator, &trained.modifier)
+            .with_context(|| format!("--curves {}", dir.display()))?;
+    }
+    let v = &trained.validation;
+    let summary = serde_json::json!({
+        "model": args.out,
+        "scenes": model.meta.training_scenes,
+        "sample_counts": trained.counts,
+        "validation": model.meta.validation,
+        "birth_rate": ds.birth_rate(),
+        "curves": curve_files,
+        "seconds": start.elapsed().as_secs_f64(),
+    });
+    if args.json {
+        println!("{summary}");
+    } else {
+        println!(
+            "trained {}: generator balanced accuracy {:.4} ({} validation samples), modifier MSE {:.4e} vs {:.4e} for Δv = 0 ({:.3}×, {} samples), {:.1} s",
+            args.out.display(),
+            v.balanced_accuracy,
+            v.generator_samples,
+            v.mse,
+            v.mse_zero,
+            v.mse_ratio,
+            v.modifier_samples,
+            start.elapsed().as_secs_f64()
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}

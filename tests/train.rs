@@ -1,0 +1,214 @@
+//! `fireflakes train` end to end on tiny scenes, and the embedded default model.
+
+mod common;
+
+use common::{code, fireflakes, stderr, stdout};
+use fireflakes::nn::Model;
+
+#[test]
+fn train_on_a_tiny_scene_writes_a_loadable_model_csv_and_png() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = fireflakes(
+        [
+            "--progress",
+            "none",
+            "train",
+            "--scenes",
+            "hellfire",
+            "--res",
+            "12x24x12",
+            "--frames",
+            "8",
+            "--epochs",
+            "2",
+            "--batch",
+            "2000",
+            "--seed",
+            "3",
+            "--out",
+            "m.safetensors",
+            "--curves",
+            "curves",
+            "--json",
+        ],
+        dir.path(),
+    );
+    assert_eq!(code(&out), 0, "{}", stderr(&out));
+    let summary: serde_json::Value = serde_json::from_str(stdout(&out).trim()).unwrap();
+    let m = Model::load(&dir.path().join("m.safetensors")).unwrap();
+    let meta = &m.meta;
+    assert_eq!(meta.training_scenes, vec!["hellfire".to_string()]);
+    assert_eq!(meta.generator_arch, "5-15-5-2");
+    assert_eq!(meta.modifier_arch, "24-30-24-12-3");
+    assert_eq!(meta.generator_units[0], "voxels/frame");
+    assert_eq!(meta.modifier_output_units[0], "voxels/frame per substep");
+    assert_eq!(meta.training["substeps_per_frame"].as_u64(), Some(4));
+    assert_eq!(meta.training["resolution"], serde_json::json!([12, 24, 12]));
+    assert_eq!(meta.training["frames_per_scene"].as_u64(), Some(8));
+    assert_eq!(meta.training["seed"].as_u64(), Some(3));
+    assert!(meta.training["command"]
+        .as_str()
+        .unwrap()
+        .contains("--frames 8"));
+    let g = &meta.sample_counts["generator"];
+    let (born, not_born) = (g["born"].as_u64().unwrap(), g["not_born"].as_u64().unwrap());
+    assert!(born > 0 && born == not_born, "{g}");
+    assert_eq!(
+        g["train"].as_u64().unwrap() + g["validation"].as_u64().unwrap(),
+        born + not_born
+    );
+    let rate = meta.birth_prior["birth_rate"].as_f64().unwrap();
+    assert!(rate > 0.0 && rate < 1.0, "{rate}");
+    let v = &meta.validation["holdout"];
+    let bal = v["balanced_accuracy"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&bal));
+    assert!(v["mse_zero"].as_f64().unwrap() > 0.0);
+    assert_eq!(summary["validation"], meta.validation);
+    // curves
+    let csv = std::fs::read_to_string(dir.path().join("curves/generator.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 3, "{csv}");
+    assert!(csv.starts_with("net,epoch,"));
+    let csv = std::fs::read_to_string(dir.path().join("curves/modifier.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 3, "{csv}");
+    let png = std::fs::read(dir.path().join("curves/curves.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+
+    // same command, same seed: the same model bytes (deterministic)
+    let out2 = fireflakes(
+        [
+            "--progress",
+            "none",
+            "--threads",
+            "1",
+            "train",
+            "--scenes",
+            "hellfire",
+            "--res",
+            "12x24x12",
+            "--frames",
+            "8",
+            "--epochs",
+            "2",
+            "--batch",
+            "2000",
+            "--seed",
+            "3",
+            "--out",
+            "m2.safetensors",
+        ],
+        dir.path(),
+    );
+    assert_eq!(code(&out2), 0, "{}", stderr(&out2));
+    assert!(stdout(&out2).starts_with("trained m2.safetensors: generator balanced accuracy"));
+    let m2 = Model::load(&dir.path().join("m2.safetensors")).unwrap();
+    assert_eq!(m2.generator, m.generator);
+    assert_eq!(m2.modifier, m.modifier);
+    assert_eq!(m2.meta.sample_counts, m.meta.sample_counts);
+}
+
+#[test]
+fn train_from_vdb_input_sequence() {
+    let dir = tempfile::tempdir().unwrap();
+    let made = fireflakes(
+        [
+            "--progress",
+            "none",
+            "scene",
+            "attack",
+            "--res",
+            "10x20x10",
+            "--frames",
+            "6",
+            "--out",
+            "fire.$F4.vdb",
+        ],
+        dir.path(),
+    );
+    assert_eq!(code(&made), 0, "{}", stderr(&made));
+    let out = fireflakes(
+        [
+            "--progress",
+            "none",
+            "train",
+            "--input",
+            "fire.$F4.vdb",
+            "--epochs",
+            "1",
+            "--batch",
+            "1000",
+            "--out",
+            "m.safetensors",
+            "--json",
+        ],
+        dir.path(),
+    );
+    assert_eq!(code(&out), 0, "{}", stderr(&out));
+    let m = Model::load(&dir.path().join("m.safetensors")).unwrap();
+    assert_eq!(m.meta.training_scenes, vec!["fire.$F4.vdb".to_string()]);
+    assert_eq!(m.meta.training["scenes"], serde_json::json!([]));
+    let s = &m.meta.sample_counts["scenes"][0];
+    assert_eq!(s["frames"].as_u64(), Some(6));
+}
+
+#[test]
+fn train_rejects_bad_flags_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    for (args, needle) in [
+        (vec!["--scenes", "campfire"], "campfire"),
+        (vec!["--res", "12x24"], "--res"),
+        (vec!["--epochs", "0"], "--epochs"),
+        (vec!["--birth-chance", "0"], "--birth-chance"),
+        (vec!["--out", "no/such/dir/m.safetensors"], "--out"),
+        (vec!["--input", "missing.$F4.vdb"], "missing"),
+    ] {
+        let mut a = vec!["--progress", "none", "train", "--frames", "2"];
+        if !args.contains(&"--out") {
+            a.extend(["--out", "m.safetensors"]);
+        }
+        a.extend(args.iter().copied());
+        let out = fireflakes(&a, dir.path());
+        assert_eq!(code(&out), 2, "{a:?}: {}", stderr(&out));
+        let e = stderr(&out);
+        assert!(
+            e.contains("fireflakes: error:") && e.contains(needle),
+            "{a:?}: {e}"
+        );
+        assert!(!dir.path().join("m.safetensors").exists());
+    }
+}
+
+#[test]
+fn embedded_default_model_loads_with_its_metadata() {
+    let m = Model::embedded_default();
+    let meta = &m.meta;
+    assert_eq!(
+        meta.training_scenes,
+        ["attack", "down", "hellfire", "rotating-fireball"].map(String::from)
+    );
+    assert_eq!(meta.training["resolution"], serde_json::json!([33, 65, 65]));
+    assert_eq!(meta.training["frames_per_scene"].as_u64(), Some(60));
+    assert_eq!(meta.training["substeps_per_frame"].as_u64(), Some(4));
+    assert_eq!(meta.modifier_output_units[0], "voxels/frame per substep");
+    let v = &meta.validation;
+    let bal = v["holdout"]["balanced_accuracy"].as_f64().unwrap();
+    assert!(bal > 0.6, "held-out balanced accuracy {bal}");
+    let ratio = v["holdout"]["mse_ratio"].as_f64().unwrap();
+    assert!(ratio < 1.0, "modifier MSE ratio {ratio}");
+    for s in ["fireball", "running"] {
+        assert!(
+            v["held_out_scenes"][s]["balanced_accuracy"]
+                .as_f64()
+                .is_some(),
+            "{s}"
+        );
+    }
+    let g = &meta.sample_counts["generator"];
+    assert_eq!(g["born"], g["not_born"]);
+    assert!(meta.birth_prior["birth_rate"].as_f64().unwrap() > 0.0);
+    // the committed file is the embedded one
+    let file = Model::load(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.safetensors"),
+    )
+    .unwrap();
+    assert_eq!(file, m);
+}
