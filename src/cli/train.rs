@@ -353,7 +353,10 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
         "holdout": metrics_json(&trained.validation),
         "held_out_scenes": held,
     });
-    let command: Vec<String> = std::env::args().collect();
+    // the command line, with the program as `fireflakes` (not the build path)
+    let command: Vec<String> = std::iter::once("fireflakes".to_string())
+        .chain(std::env::args().skip(1))
+        .collect();
     let t = &mut model.meta.training;
     t["command"] = command.join(" ").into();
     t["scenes"] = scenes.clone().into();
