@@ -11,6 +11,7 @@ pub mod progress;
 pub mod render;
 pub mod run;
 pub mod scene;
+pub mod train;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -46,6 +47,8 @@ pub enum Command {
     Render(Box<render::RenderArgs>),
     /// The main job on the built-in demo scene: fire → physics and neural flakes → previews → plot.
     Demo(demo::DemoArgs),
+    /// Build datasets from the physics method and train the generator and velocity modifier.
+    Train(Box<train::TrainArgs>),
 }
 
 #[derive(clap::Args, Debug)]
@@ -79,6 +82,7 @@ pub fn dispatch(command: Command, progress: ProgressMode) -> anyhow::Result<Exit
         Command::Compare(a) => compare::run(&a, progress),
         Command::Render(a) => render::run(&a, progress),
         Command::Demo(a) => demo::run(&a, progress),
+        Command::Train(a) => train::run(&a, progress),
     }
 }
 
