@@ -13,6 +13,7 @@ pub mod evaluate;
 pub mod field;
 pub mod firesim;
 pub mod flakes;
+pub mod neural;
 pub mod nn;
 pub mod pipeline;
 pub mod plot;
