@@ -7,6 +7,7 @@
 pub mod advect;
 pub mod atomic;
 pub mod cache;
+pub mod checkpoint;
 pub mod emit;
 pub mod error;
 pub mod evaluate;

@@ -3,6 +3,7 @@
 //! Exit codes: 0 success; 1 a check failed (golden regression, compare tolerance); 2 an error (bad
 //! input, bad flag, I/O); clap's own usage errors also exit 2.
 
+pub mod bench;
 pub mod gridargs;
 pub mod inspect;
 pub mod progress;
@@ -35,6 +36,10 @@ pub enum Command {
     Inspect(inspect::InspectArgs),
     /// Spawn and move fire flakes over a fire sequence, writing a cache per frame.
     Run(Box<run::RunArgs>),
+    /// Print the --amount that gives --target-count births over a run's frames (neural).
+    Calibrate(Box<run::CalibrateArgs>),
+    /// Time physics and neural on a built-in scene in memory (per-stage medians, GFLOP/s, scaling).
+    Bench(bench::BenchArgs),
     /// Run a built-in fire scene (the embedded demo input) and write it as a sequence.
     Scene(scene::SceneArgs),
 }
@@ -62,6 +67,8 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Inspect(a) => inspect::run(&a),
         Command::Run(a) => run::run(&a, cli.progress),
         Command::Scene(a) => scene::run(&a, cli.progress),
+        Command::Calibrate(a) => run::calibrate_cmd(&a),
+        Command::Bench(a) => bench::run(&a),
     }
 }
 

@@ -1,0 +1,218 @@
+//! Run checkpoints for farm chunks and crash recovery (docs/neural.md, "Checkpoints").
+//!
+//! Layout of `DIR/checkpoint.ffck` (little-endian), rewritten atomically after every frame:
+//!
+//! ```text
+//! magic    8 bytes  "FFCKPT\0\x01"
+//! version  u32      1
+//! key_len  u32      length of the run key (UTF-8 JSON of the parameters that shape the result)
+//! key      key_len bytes
+//! frame    i64      the last frame whose cache is written
+//! next_id  u32
+//! count    u64      live flakes
+//! arrays   11 × count × 4 bytes: px py pz vx vy vz temperature age life pscale (f32 bits), id (u32)
+//! checksum u64      FNV-1a 64 of every byte above
+//! ```
+//!
+//! The previous fire frame is not stored: on resume it is re-read from the input sequence (it is
+//! the input of frame `frame`), which keeps checkpoints small.
+
+use crate::error::{Error, Result};
+use crate::flakes::Flakes;
+use std::path::{Path, PathBuf};
+
+pub const MAGIC: &[u8; 8] = b"FFCKPT\0\x01";
+pub const VERSION: u32 = 1;
+/// The file name inside the checkpoint directory.
+pub const FILE_NAME: &str = "checkpoint.ffck";
+
+/// What a checkpoint holds.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Checkpoint {
+    /// The parameters of the run, as text (resuming with different ones is refused).
+    pub key: String,
+    pub frame: i64,
+    pub next_id: u32,
+    pub flakes: Flakes,
+}
+
+/// FNV-1a, 64 bit.
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+pub fn path_in(dir: &Path) -> PathBuf {
+    dir.join(FILE_NAME)
+}
+
+impl Checkpoint {
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let f = &self.flakes;
+        let n = f.len();
+        let mut b = Vec::with_capacity(40 + self.key.len() + 44 * n);
+        b.extend_from_slice(MAGIC);
+        b.extend_from_slice(&VERSION.to_le_bytes());
+        b.extend_from_slice(&(self.key.len() as u32).to_le_bytes());
+        b.extend_from_slice(self.key.as_bytes());
+        b.extend_from_slice(&self.frame.to_le_bytes());
+        b.extend_from_slice(&self.next_id.to_le_bytes());
+        b.extend_from_slice(&(n as u64).to_le_bytes());
+        for a in [
+            &f.px,
+            &f.py,
+            &f.pz,
+            &f.vx,
+            &f.vy,
+            &f.vz,
+            &f.temperature,
+            &f.age,
+            &f.life,
+            &f.pscale,
+        ] {
+            for v in a.iter() {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        for v in &f.id {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        let h = fnv1a64(&b);
+        b.extend_from_slice(&h.to_le_bytes());
+        b
+    }
+
+    pub fn from_bytes(b: &[u8], path: &Path) -> Result<Self> {
+        let bad = |m: &str| Error::invalid(path, format!("checkpoint: {m}"));
+        if b.len() < 8 + 4 + 4 + 8 + 4 + 8 + 8 {
+            return Err(bad("truncated"));
+        }
+        if &b[..8] != MAGIC {
+            return Err(bad("not a fireflakes checkpoint (bad magic)"));
+        }
+        let (body, tail) = b.split_at(b.len() - 8);
+        let want = u64::from_le_bytes(tail.try_into().unwrap());
+        if fnv1a64(body) != want {
+            return Err(bad("checksum mismatch (corrupt or truncated)"));
+        }
+        let mut o = 8usize;
+        let mut take = |n: usize| -> Result<&[u8]> {
+            if o + n > body.len() {
+                return Err(bad("truncated"));
+            }
+            let s = &body[o..o + n];
+            o += n;
+            Ok(s)
+        };
+        let version = u32::from_le_bytes(take(4)?.try_into().unwrap());
+        if version != VERSION {
+            return Err(Error::not_supported(
+                path,
+                format!("checkpoint version {version} (this build reads {VERSION})"),
+            ));
+        }
+        let kl = u32::from_le_bytes(take(4)?.try_into().unwrap()) as usize;
+        let key = String::from_utf8(take(kl)?.to_vec()).map_err(|_| bad("key is not UTF-8"))?;
+        let frame = i64::from_le_bytes(take(8)?.try_into().unwrap());
+        let next_id = u32::from_le_bytes(take(4)?.try_into().unwrap());
+        let n = u64::from_le_bytes(take(8)?.try_into().unwrap());
+        let n = usize::try_from(n).map_err(|_| bad("flake count too large"))?;
+        let hdr = 8 + 4 + 4 + kl + 8 + 4 + 8;
+        if n.checked_mul(44).is_none_or(|x| x != body.len() - hdr) {
+            return Err(bad("flake count does not match the file size"));
+        }
+        let mut f = Flakes::default();
+        let mut rd = |dst: &mut Vec<f32>| -> Result<()> {
+            let s = take(4 * n)?;
+            dst.extend(
+                s.chunks_exact(4)
+                    .map(|c| f32::from_le_bytes(c.try_into().unwrap())),
+            );
+            Ok(())
+        };
+        rd(&mut f.px)?;
+        rd(&mut f.py)?;
+        rd(&mut f.pz)?;
+        rd(&mut f.vx)?;
+        rd(&mut f.vy)?;
+        rd(&mut f.vz)?;
+        rd(&mut f.temperature)?;
+        rd(&mut f.age)?;
+        rd(&mut f.life)?;
+        rd(&mut f.pscale)?;
+        let s = take(4 * n)?;
+        f.id.extend(
+            s.chunks_exact(4)
+                .map(|c| u32::from_le_bytes(c.try_into().unwrap())),
+        );
+        Ok(Checkpoint {
+            key,
+            frame,
+            next_id,
+            flakes: f,
+        })
+    }
+
+    /// Write `DIR/checkpoint.ffck` atomically (creating DIR).
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        crate::atomic::write_bytes(&path_in(dir), &self.to_bytes())
+    }
+
+    /// Load `DIR/checkpoint.ffck`; `Ok(None)` when there is none.
+    pub fn load(dir: &Path) -> Result<Option<Self>> {
+        let p = path_in(dir);
+        match std::fs::read(&p) {
+            Ok(b) => Self::from_bytes(&b, &p).map(Some),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(Error::io(p, e)),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::flakes::Flake;
+
+    #[test]
+    fn round_trip_and_corruption() {
+        let mut f = Flakes::default();
+        for i in 0..5u32 {
+            f.push(Flake {
+                p: [i as f32, -0.5, f32::MIN_POSITIVE],
+                v: [1.0, 2.0, 3.0 + i as f32],
+                temperature: 0.7,
+                age: 0.1,
+                life: f32::MAX,
+                pscale: 0.01,
+                id: u32::MAX - i,
+            });
+        }
+        let c = Checkpoint {
+            key: "{\"seed\":1}".into(),
+            frame: -3,
+            next_id: 77,
+            flakes: f,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        c.save(dir.path()).unwrap();
+        assert_eq!(Checkpoint::load(dir.path()).unwrap().unwrap(), c);
+        let b = c.to_bytes();
+        let p = Path::new("ck");
+        for cut in [0, 10, b.len() - 1] {
+            assert!(Checkpoint::from_bytes(&b[..cut], p).is_err());
+        }
+        let mut x = b.clone();
+        x[50] ^= 1;
+        let e = Checkpoint::from_bytes(&x, p).unwrap_err().to_string();
+        assert!(e.contains("checksum"), "{e}");
+        assert!(Checkpoint::load(&dir.path().join("none"))
+            .unwrap()
+            .is_none());
+    }
+}

@@ -1,0 +1,273 @@
+//! `fireflakes run --method neural` end to end: caches per frame, thread-count independence,
+//! chunked/resumed runs byte for byte, SIGKILL recovery, input errors (exit 2).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_fireflakes"))
+}
+
+fn ok(o: &Output) {
+    assert!(
+        o.status.success(),
+        "exit {:?}\nstdout: {}\nstderr: {}",
+        o.status.code(),
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// A small fireball sequence (16×32×32, `frames` frames) in `dir`.
+fn scene(dir: &Path, frames: usize) -> String {
+    let pat = dir.join("fire.$F4.vdb").to_string_lossy().into_owned();
+    let o = Command::new(bin())
+        .args(["scene", "fireball", "--res", "16x32x32", "--frames"])
+        .arg(frames.to_string())
+        .args(["--out", &pat])
+        .output()
+        .unwrap();
+    ok(&o);
+    pat
+}
+
+fn run(input: &str, out: &Path, extra: &[&str]) -> Output {
+    Command::new(bin())
+        .args(["run", "--input", input, "--output"])
+        .arg(out.join("fl.$F4.ply"))
+        .args(["--amount", "0.1", "--seed", "4"])
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+fn caches(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "ply"))
+        .map(|p| {
+            (
+                p.file_name().unwrap().to_string_lossy().into_owned(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn neural_run_writes_every_frame_and_is_thread_independent() {
+    let d = tempfile::tempdir().unwrap();
+    let input = scene(d.path(), 10);
+    let (a, b) = (d.path().join("a"), d.path().join("b"));
+    let stats = d.path().join("s.json");
+    let o = Command::new(bin())
+        .args(["--threads", "1"])
+        .args(["run", "--input", &input, "--output"])
+        .arg(a.join("fl.$F4.ply"))
+        .args(["--amount", "0.1", "--seed", "4", "--stats"])
+        .arg(&stats)
+        .output()
+        .unwrap();
+    ok(&o);
+    let o = Command::new(bin())
+        .args(["--threads", "2"])
+        .args(["run", "--input", &input, "--output"])
+        .arg(b.join("fl.$F4.ply"))
+        .args(["--amount", "0.1", "--seed", "4"])
+        .output()
+        .unwrap();
+    ok(&o);
+    let (ca, cb) = (caches(&a), caches(&b));
+    assert_eq!(ca.len(), 10);
+    assert_eq!(ca, cb, "--threads 1 and 2 differ");
+    // every cache holds the alive count of its frame, and the flakes move
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&stats).unwrap()).unwrap();
+    assert_eq!(doc["method"], "neural");
+    let frames = doc["frames"].as_array().unwrap();
+    let mut total = 0;
+    for (k, f) in frames.iter().enumerate() {
+        let fl = fireflakes::cache::read(&a.join(format!("fl.{:04}.ply", k + 1))).unwrap();
+        assert_eq!(fl.len() as u64, f["alive"].as_u64().unwrap());
+        total += f["born"].as_u64().unwrap();
+    }
+    assert!(total > 50, "{total}");
+    assert!(doc["input"][9]["max_temperature"].as_f64().unwrap() > 0.3);
+    // a different seed gives different flakes
+    let c = d.path().join("c");
+    ok(&run(&input, &c, &["--seed", "5"]));
+    assert_ne!(caches(&c), ca);
+}
+
+#[test]
+fn chunked_resumed_run_equals_one_run_byte_for_byte_and_target_count_is_exact() {
+    let d = tempfile::tempdir().unwrap();
+    let input = scene(d.path(), 12);
+    let one = d.path().join("one");
+    ok(&run(&input, &one, &["--frames", "1-12"]));
+    let ch = d.path().join("chunked");
+    let ck = d.path().join("ck");
+    let ckf = ck.to_string_lossy().into_owned();
+    ok(&run(
+        &input,
+        &ch,
+        &["--frames", "1-5", "--checkpoint", &ckf],
+    ));
+    ok(&run(
+        &input,
+        &ch,
+        &["--frames", "6-12", "--checkpoint", &ckf, "--resume"],
+    ));
+    assert_eq!(caches(&one).len(), 12);
+    assert_eq!(caches(&one), caches(&ch));
+    // resuming with other parameters is refused
+    let o = run(
+        &input,
+        &ch,
+        &[
+            "--frames",
+            "6-12",
+            "--checkpoint",
+            &ckf,
+            "--resume",
+            "--max-age",
+            "1",
+        ],
+    );
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("different parameters"));
+    // --target-count: calibrate prints TH, and a run with it gives exactly N births
+    let o = Command::new(bin())
+        .args([
+            "calibrate",
+            "--input",
+            &input,
+            "--target-count",
+            "321",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    ok(&o);
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["births"], 321);
+    let stats = d.path().join("t.json");
+    let o = Command::new(bin())
+        .args(["run", "--input", &input, "--output"])
+        .arg(d.path().join("t/fl.$F4.ply"))
+        .args(["--target-count", "321", "--stats"])
+        .arg(&stats)
+        .output()
+        .unwrap();
+    ok(&o);
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&stats).unwrap()).unwrap();
+    assert_eq!(doc["summary"]["total_born"], 321);
+    assert_eq!(
+        doc["run"]["amount"].as_f64().unwrap() as f32,
+        j["amount"].as_f64().unwrap() as f32
+    );
+}
+
+#[test]
+fn a_killed_run_resumes_without_losing_or_duplicating_a_frame() {
+    let d = tempfile::tempdir().unwrap();
+    let input = scene(d.path(), 14);
+    // enough work per frame that the run is still going when we kill it
+    let heavy = ["--amount", "1", "--substeps", "600", "--max-age", "inf"];
+    let reference = d.path().join("ref");
+    let ck = d.path().join("ck");
+    let ckf = ck.to_string_lossy().into_owned();
+    let killed = d.path().join("killed");
+    let mut child = Command::new(bin())
+        .args(["run", "--input", &input, "--output"])
+        .arg(killed.join("fl.$F4.ply"))
+        .args(["--seed", "4", "--checkpoint", &ckf])
+        .args(heavy)
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    let at = loop {
+        if let Ok(Some(c)) = fireflakes::checkpoint::Checkpoint::load(&ck) {
+            if c.frame >= 3 {
+                break c.frame;
+            }
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run finished before it could be killed"
+        );
+        assert!(t.elapsed() < Duration::from_secs(60));
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    assert!(at < 14, "killed at {at}");
+    let o = Command::new(bin())
+        .args(["run", "--input", &input, "--output"])
+        .arg(killed.join("fl.$F4.ply"))
+        .args(["--seed", "4", "--checkpoint", &ckf, "--resume"])
+        .args(heavy)
+        .output()
+        .unwrap();
+    ok(&o);
+    let o = Command::new(bin())
+        .args(["run", "--input", &input, "--output"])
+        .arg(reference.join("fl.$F4.ply"))
+        .args(["--seed", "4"])
+        .args(heavy)
+        .output()
+        .unwrap();
+    ok(&o);
+    let (a, b) = (caches(&reference), caches(&killed));
+    assert_eq!(a.len(), 14);
+    assert_eq!(a, b);
+    // no temporary files left next to the caches
+    assert_eq!(std::fs::read_dir(&killed).unwrap().count(), 14);
+}
+
+#[test]
+fn missing_frame_missing_grid_and_nan_are_errors_with_exit_2() {
+    let d = tempfile::tempdir().unwrap();
+    let input = scene(d.path(), 4);
+    std::fs::remove_file(d.path().join("fire.0003.vdb")).unwrap();
+    let o = run(&input, &d.path().join("o"), &["--frames", "1-4"]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("fire.0003.vdb") && e.contains("frame 3"), "{e}");
+
+    let fx =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/invalid/semantic_no_velocity.vdb");
+    let o = run(&fx.to_string_lossy(), &d.path().join("o"), &[]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("semantic_no_velocity.vdb") && e.contains("vel"),
+        "{e}"
+    );
+
+    // a frame with NaN temperature voxels
+    let src = d.path().join("fire.0002.vdb");
+    let mut f = fireflakes::vdb::read_frame(&src, &Default::default()).unwrap();
+    let n = f.len() / 2;
+    f.temperature[n] = f32::NAN;
+    f.temperature[n + 1] = f32::INFINITY;
+    let bad = d.path().join("nan.vdb");
+    fireflakes::vdb::write_fire_frame(&bad, &f, &Default::default()).unwrap();
+    let o = run(&bad.to_string_lossy(), &d.path().join("n"), &[]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("nan.vdb") && e.contains("temperature") && e.contains("non-finite"),
+        "{e}"
+    );
+    let o = run(
+        &bad.to_string_lossy(),
+        &d.path().join("n"),
+        &["--nan", "zero"],
+    );
+    ok(&o);
+}
