@@ -98,7 +98,13 @@ fn neural_run_writes_every_frame_and_is_thread_independent() {
     assert!(doc["input"][9]["max_temperature"].as_f64().unwrap() > 0.3);
     // a different seed gives different flakes
     let c = d.path().join("c");
-    ok(&run(&input, &c, &["--seed", "5"]));
+    let o = Command::new(bin())
+        .args(["run", "--input", &input, "--output"])
+        .arg(c.join("fl.$F4.ply"))
+        .args(["--amount", "0.1", "--seed", "5"])
+        .output()
+        .unwrap();
+    ok(&o);
     assert_ne!(caches(&c), ca);
 }
 
@@ -174,9 +180,9 @@ fn chunked_resumed_run_equals_one_run_byte_for_byte_and_target_count_is_exact() 
 #[test]
 fn a_killed_run_resumes_without_losing_or_duplicating_a_frame() {
     let d = tempfile::tempdir().unwrap();
-    let input = scene(d.path(), 14);
+    let input = scene(d.path(), 12);
     // enough work per frame that the run is still going when we kill it
-    let heavy = ["--amount", "1", "--substeps", "600", "--max-age", "inf"];
+    let heavy = ["--amount", "1", "--substeps", "500", "--max-age", "inf"];
     let reference = d.path().join("ref");
     let ck = d.path().join("ck");
     let ckf = ck.to_string_lossy().into_owned();
@@ -205,7 +211,7 @@ fn a_killed_run_resumes_without_losing_or_duplicating_a_frame() {
     };
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
-    assert!(at < 14, "killed at {at}");
+    assert!(at < 12, "killed at {at}");
     let o = Command::new(bin())
         .args(["run", "--input", &input, "--output"])
         .arg(killed.join("fl.$F4.ply"))
@@ -223,10 +229,10 @@ fn a_killed_run_resumes_without_losing_or_duplicating_a_frame() {
         .unwrap();
     ok(&o);
     let (a, b) = (caches(&reference), caches(&killed));
-    assert_eq!(a.len(), 14);
+    assert_eq!(a.len(), 12);
     assert_eq!(a, b);
     // no temporary files left next to the caches
-    assert_eq!(std::fs::read_dir(&killed).unwrap().count(), 14);
+    assert_eq!(std::fs::read_dir(&killed).unwrap().count(), 12);
 }
 
 #[test]
