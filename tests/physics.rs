@@ -51,23 +51,8 @@ fn run(dir: &Path, out: &str, extra: &[&str]) -> Output {
 
 /// Vertex count and id column of a binary PLY written by `run` (x..pscale float, id uint).
 fn read_ply(path: &Path) -> (usize, Vec<u32>) {
-    let b = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let end = b.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
-    let head = std::str::from_utf8(&b[..end]).unwrap();
-    let n: usize = head
-        .lines()
-        .find_map(|l| l.strip_prefix("element vertex "))
-        .unwrap()
-        .parse()
-        .unwrap();
-    assert_eq!(b.len() - end, 44 * n, "{}", path.display());
-    let ids = (0..n)
-        .map(|i| {
-            let o = end + 44 * i + 40;
-            u32::from_le_bytes(b[o..o + 4].try_into().unwrap())
-        })
-        .collect();
-    (n, ids)
+    let f = fireflakes::cache::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    (f.len(), f.id.clone())
 }
 
 fn stderr(o: &Output) -> String {

@@ -512,9 +512,13 @@ fn write_stats(
     setup: &Setup,
     wall_ms: f64,
 ) -> anyhow::Result<()> {
+    let key: serde_json::Value = serde_json::from_str(&setup.key)?;
     let doc = serde_json::json!({
         "method": format!("{:?}", args.method).to_lowercase(),
-        "run": serde_json::from_str::<serde_json::Value>(&setup.key)?,
+        "params": key["params"],
+        "birth": key["birth"],
+        "motion": key["motion"],
+        "run": key,
         "summary": pipeline::summarize(stats),
         "wall_ms": wall_ms,
         "input": inputs,
@@ -540,7 +544,7 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
     };
     let output = Sequence::parse(out_pat).context("--output")?;
     // check the cache format before reading anything
-    fireflakes::cache::format_for(&output.path_for(0))?;
+    fireflakes::cache::format_for(&output.path_for(0)).context("--output")?;
     let frames = input_frames(args)?;
     if output.is_single() && frames.len() > 1 {
         anyhow::bail!(
