@@ -41,24 +41,24 @@ pub enum BirthMode {
 }
 
 /// The prior birth rate π stored in a model's `birth_prior` metadata: a number, or an object with
-/// one of the keys `pi`, `rate`, `born_fraction`, `prior`.
+/// one of the keys `pi`, `birth_rate`, `rate`, `born_fraction`, `prior`.
 pub fn model_prior(m: &Model) -> Option<f32> {
     let v = &m.meta.birth_prior;
     let x = v.as_f64().or_else(|| {
-        ["pi", "rate", "born_fraction", "prior"]
+        ["pi", "birth_rate", "rate", "born_fraction", "prior"]
             .iter()
             .find_map(|k| v.get(k).and_then(|x| x.as_f64()))
     })?;
     (x > 0.0 && x < 1.0).then_some(x as f32)
 }
 
-/// Substeps per frame the modifier was trained with (`training.substeps`), if recorded.
+/// Substeps per frame the modifier was trained with (`training.substeps_per_frame`), if recorded.
 pub fn model_substeps(m: &Model) -> Option<u32> {
     let v = m
         .meta
         .training
-        .get("substeps")
-        .or_else(|| m.meta.sample_counts.get("substeps"))?;
+        .get("substeps_per_frame")
+        .or_else(|| m.meta.training.get("substeps"))?;
     v.as_u64()
         .and_then(|s| u32::try_from(s).ok())
         .filter(|&s| s > 0)
@@ -270,6 +270,13 @@ impl Advector for NeuralAdvector {
         let k = to_vox(fire, ctx.dt);
         let kinv = k.map(|x| 1.0 / x);
         let d = fire.dims.as_array();
+        let (sy, sz) = (d[0], d[0] * d[1]);
+        let inv_h = [0, 1, 2].map(|a| (1.0 / fire.transform.voxel_size[a]) as f32);
+        let off = [0, 1, 2].map(|a| {
+            (fire.transform.origin[a] / fire.transform.voxel_size[a] + fire.bbox.min[a] as f64)
+                as f32
+        });
+        let dmax = d.map(|x| (x - 1) as f32);
         let model = &*self.model;
         let width = model.modifier.max_width();
         let (heat, cool) = (self.heat_rate, self.cool_rate);
@@ -301,29 +308,39 @@ impl Advector for NeuralAdvector {
                 let c = px.len();
                 let mut dv = [0f32; 3 * FLAKE_CHUNK];
                 let mut vox = [0u32; FLAKE_CHUNK];
+                let mut vijk = [[0u32; 3]; FLAKE_CHUNK];
                 kernels::with_thread_scratch(width, |sc| {
                     for _ in 0..steps {
                         // the voxel of every flake (clamped into the box)
                         for n in 0..c {
-                            let q = fire.world_to_local([px[n], py[n], pz[n]]);
-                            let v = fire.voxel_of(q);
-                            vox[n] = fire.dims.idx(v[0], v[1], v[2]) as u32;
+                            let p = [px[n], py[n], pz[n]];
+                            let mut ijk = [0u32; 3];
+                            for a in 0..3 {
+                                let q = p[a] * inv_h[a] - off[a] + 0.5;
+                                ijk[a] = q.floor().clamp(0.0, dmax[a]) as u32;
+                            }
+                            vijk[n] = ijk;
+                            vox[n] =
+                                fire.dims
+                                    .idx(ijk[0] as usize, ijk[1] as usize, ijk[2] as usize)
+                                    as u32;
                         }
                         {
-                            let (vx, vy, vz, vox) = (&*vx, &*vy, &*vz, &vox);
+                            let (vx, vy, vz, vox, vijk) = (&*vx, &*vy, &*vz, &vox, &vijk);
                             let fill = |t0: usize, cnt: usize, buf: &mut [f32], s: usize| {
                                 for j in 0..cnt {
                                     let n = t0 + j;
                                     let lin = vox[n] as usize;
-                                    let [i, jj, kk] = fire.dims.ijk(lin);
+                                    let [i, jj, kk] = vijk[n].map(|x| x as usize);
+                                    // neighbours as offsets from the centre (clamped at the box)
                                     let nb = [
                                         lin,
-                                        fire.dims.idx(i.saturating_sub(1), jj, kk),
-                                        fire.dims.idx((i + 1).min(d[0] - 1), jj, kk),
-                                        fire.dims.idx(i, jj.saturating_sub(1), kk),
-                                        fire.dims.idx(i, (jj + 1).min(d[1] - 1), kk),
-                                        fire.dims.idx(i, jj, kk.saturating_sub(1)),
-                                        fire.dims.idx(i, jj, (kk + 1).min(d[2] - 1)),
+                                        lin - usize::from(i > 0),
+                                        lin + usize::from(i + 1 < d[0]),
+                                        lin - if jj > 0 { sy } else { 0 },
+                                        lin + if jj + 1 < d[1] { sy } else { 0 },
+                                        lin - if kk > 0 { sz } else { 0 },
+                                        lin + if kk + 1 < d[2] { sz } else { 0 },
                                     ];
                                     for (p, &m) in nb.iter().enumerate() {
                                         for a in 0..3 {
