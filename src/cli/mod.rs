@@ -9,6 +9,7 @@ pub mod inspect;
 pub mod progress;
 pub mod run;
 pub mod scene;
+pub mod train;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -42,6 +43,8 @@ pub enum Command {
     Bench(bench::BenchArgs),
     /// Run a built-in fire scene (the embedded demo input) and write it as a sequence.
     Scene(scene::SceneArgs),
+    /// Build datasets from the physics method and train the generator and velocity modifier.
+    Train(Box<train::TrainArgs>),
 }
 
 #[derive(clap::Args, Debug)]
@@ -69,6 +72,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Scene(a) => scene::run(&a, cli.progress),
         Command::Calibrate(a) => run::calibrate_cmd(&a),
         Command::Bench(a) => bench::run(&a),
+        Command::Train(a) => train::run(&a, cli.progress),
     }
 }
 

@@ -297,10 +297,9 @@ pub fn load_model(path: Option<&Path>) -> anyhow::Result<Model> {
     }
 }
 
-/// The built-in model. Until `models/default.safetensors` is embedded (`Model::embedded_default`),
-/// a fixed-seed untrained model (so the command works end to end; pass --model for real flakes).
+/// The built-in model (`models/default.safetensors`, embedded in the binary).
 pub fn default_model() -> Model {
-    Model::untrained(0)
+    Model::embedded_default()
 }
 
 /// Per-frame input statistics (for choosing --temperature-scale / velocity units).
