@@ -1,5 +1,8 @@
 //! `fireflakes run`: read a fire sequence, spawn and move flakes, write a cache per frame.
 
+// `!(x >= t)` is deliberate: NaN must fail every test.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use super::{Progress, ProgressMode};
 use anyhow::Context;
 use fireflakes::advect::{Advector, MotionParams, PhysicsAdvector};
@@ -504,7 +507,7 @@ pub fn calibrate_cmd(a: &CalibrateArgs) -> anyhow::Result<ExitCode> {
 
 /// Write the statistics JSON atomically.
 fn write_stats(
-    path: &PathBuf,
+    path: &Path,
     stats: &[FrameStats],
     inputs: &[InputStats],
     args: &RunArgs,
