@@ -277,3 +277,44 @@ fn missing_frame_missing_grid_and_nan_are_errors_with_exit_2() {
     );
     ok(&o);
 }
+
+#[test]
+fn bench_prints_both_methods_and_writes_csv() {
+    let d = tempfile::tempdir().unwrap();
+    let csv = d.path().join("b.csv");
+    let o = Command::new(bin())
+        .args([
+            "bench",
+            "--res",
+            "16x32x32",
+            "--frames",
+            "4",
+            "--no-scaling",
+            "--csv",
+        ])
+        .arg(&csv)
+        .output()
+        .unwrap();
+    ok(&o);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("neural/physics compute time ratio"), "{out}");
+    assert!(out.contains("GFLOP/s"), "{out}");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let rows: Vec<&str> = text.lines().collect();
+    assert!(rows[0].starts_with("section,method,res"));
+    // physics and neural rows with the same born count come from the calibrated amount
+    assert!(rows
+        .iter()
+        .any(|r| r.starts_with("run,physics,16x32x32,4,")));
+    assert!(rows.iter().any(|r| r.starts_with("run,neural,16x32x32,4,")));
+    let peak: f64 = rows
+        .iter()
+        .find(|r| r.starts_with("kernels,fma_peak"))
+        .unwrap()
+        .split(',')
+        .nth(5)
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(peak > 1.0, "{peak}");
+}
