@@ -7,12 +7,14 @@
 pub mod advect;
 pub mod atomic;
 pub mod cache;
+pub mod checkpoint;
 pub mod emit;
 pub mod error;
 pub mod evaluate;
 pub mod field;
 pub mod firesim;
 pub mod flakes;
+pub mod neural;
 pub mod nn;
 pub mod pipeline;
 pub mod plot;
