@@ -111,6 +111,9 @@ pub struct RunArgs {
     /// Also write a colour per flake (ember ramp of the temperature).
     #[arg(long)]
     pub with_cd: bool,
+    /// PLY output as `format ascii 1.0` instead of binary little-endian.
+    #[arg(long)]
+    pub ply_ascii: bool,
     /// Seed of every random decision.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -629,6 +632,7 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
         let ckdir = args.checkpoint.clone();
         let fps = args.fps as f64;
         let with_cd = args.with_cd;
+        let ply_ascii = args.ply_ascii;
         let output = &output;
         s.spawn(move || {
             for job in wrx {
@@ -636,7 +640,7 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
                 let meta = fireflakes::cache::CacheMeta {
                     frame: job.frame,
                     fps,
-                    ply_ascii: false,
+                    ply_ascii,
                     with_cd,
                     voxel_size: job.voxel_size,
                 };
