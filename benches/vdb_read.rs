@@ -1,7 +1,9 @@
 //! Read density + temperature + vel of a 65×130×130 frame (smooth blob filling ~40 % of the box,
 //! written once with `write_fire_frame`), three ways:
 //! - `read_frame_default`: `vdb::read_frame` as the pipeline calls it (header pass + isolated
-//!   validation in a forked child + dense read);
+//!   validation in a forked child + dense read), validation cache cleared every iteration;
+//! - `read_frame_default_reread`: the same file read again with the validation cache kept (the
+//!   file's (dev, inode, size, mtime, ctime) was validated before, so no fork);
 //! - `read_frame_trusted`: the same with isolated validation off (the bridge's own overhead);
 //! - `bare_cpp`: a bare C++ loop (open, readGrid ×3, copyToDense into std::vector, sum).
 //! Run: `CARGO_TARGET_DIR=... cargo bench --bench vdb_read`
@@ -80,6 +82,18 @@ fn sum(f: &FireFrame) -> f64 {
 fn read_frame_default(b: Bencher) {
     let p = &fixture().path;
     vdb::set_isolated_validation(true);
+    b.bench(|| {
+        vdb::clear_validation_cache();
+        sum(&vdb::read_frame(p, &vdb::ReadOptions::default()).unwrap())
+    });
+}
+
+#[divan::bench(sample_count = 30)]
+fn read_frame_default_reread(b: Bencher) {
+    let p = &fixture().path;
+    vdb::set_isolated_validation(true);
+    vdb::clear_validation_cache();
+    vdb::read_frame(p, &vdb::ReadOptions::default()).unwrap();
     b.bench(|| sum(&vdb::read_frame(p, &vdb::ReadOptions::default()).unwrap()));
 }
 

@@ -4,6 +4,9 @@
 #include <openvdb/points/PointCount.h>
 #include <openvdb/points/PointDataGrid.h>
 #include <openvdb/tools/Dense.h>
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+#include <algorithm>
 #include <cmath>
 #include <limits>
 
@@ -121,6 +124,51 @@ static void dense_into(const GridT &g, const CoordBBox &bb, OutT *out) {
     tools::copyToDense(g, dense);
 }
 
+// Write every voxel of `bb` exactly once, x fastest: `store(n, v)` gets the linear index in the
+// box and the tree's value there (the same values as tools::copyToDense: leaves are copied,
+// active or not; a leaf-sized block with no leaf takes the tile / background value there). The box
+// is cut into leaf-aligned 8^3 blocks processed in parallel (each block writes disjoint outputs,
+// so the result does not depend on the split). No staging buffer and no pre-fill of the output.
+template <typename TreeT, typename Store>
+static void fill_box(const TreeT &tree, const CoordBBox &bb, const Store &store) {
+    using LeafT = typename TreeT::LeafNodeType;
+    constexpr int D = int(LeafT::DIM);
+    constexpr int L = int(LeafT::LOG2DIM);
+    const Coord lo = bb.min(), hi = bb.max();
+    const Coord b0(lo.x() & ~(D - 1), lo.y() & ~(D - 1), lo.z() & ~(D - 1));
+    const size_t bx = size_t((hi.x() - b0.x()) / D) + 1, by = size_t((hi.y() - b0.y()) / D) + 1,
+                 bz = size_t((hi.z() - b0.z()) / D) + 1;
+    const size_t nx = size_t(bb.dim().x()), slab = nx * size_t(bb.dim().y());
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, bx * by * bz), [&](const tbb::blocked_range<size_t> &r) {
+        tree::ValueAccessor<const TreeT> acc(tree);
+        for (size_t b = r.begin(); b < r.end(); ++b) {
+            const Coord o(b0.x() + int(b % bx) * D, b0.y() + int((b / bx) % by) * D,
+                          b0.z() + int(b / (bx * by)) * D);
+            const int x0 = std::max(o.x(), lo.x()), x1 = std::min(o.x() + D - 1, hi.x());
+            const int y0 = std::max(o.y(), lo.y()), y1 = std::min(o.y() + D - 1, hi.y());
+            const int z0 = std::max(o.z(), lo.z()), z1 = std::min(o.z() + D - 1, hi.z());
+            if (const LeafT *leaf = acc.probeConstLeaf(o)) {
+                const auto *buf = leaf->buffer().data();
+                for (int z = z0; z <= z1; ++z)
+                    for (int y = y0; y <= y1; ++y) {
+                        size_t n = size_t(x0 - lo.x()) + nx * size_t(y - lo.y()) +
+                                   slab * size_t(z - lo.z());
+                        const int s = ((y & (D - 1)) << L) | (z & (D - 1));
+                        for (int x = x0; x <= x1; ++x, ++n) store(n, buf[((x & (D - 1)) << 2 * L) | s]);
+                    }
+            } else {
+                const auto v = acc.getValue(o);
+                for (int z = z0; z <= z1; ++z)
+                    for (int y = y0; y <= y1; ++y) {
+                        size_t n = size_t(x0 - lo.x()) + nx * size_t(y - lo.y()) +
+                                   slab * size_t(z - lo.z());
+                        for (int x = x0; x <= x1; ++x, ++n) store(n, v);
+                    }
+            }
+        }
+    });
+}
+
 void read_float_dense(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bbox,
                       rust::Slice<float> out) {
     auto &f = *vf.impl;
@@ -128,13 +176,13 @@ void read_float_dense(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> b
     guarded(f.path + ": grid '" + grid + "'", [&] {
         CoordBBox bb = to_bbox(bbox);
         if (bbox_len(bb) != out.size()) throw std::runtime_error("invalid: output size mismatch");
+        if (out.empty()) return;
         GridBase::Ptr g = read_grid(f, grid);
+        float *o = out.data();
         if (auto fg = gridPtrCast<FloatGrid>(g)) {
-            dense_into(*fg, bb, out.data());
+            fill_box(fg->constTree(), bb, [o](size_t n, float v) { o[n] = v; });
         } else if (auto dg = gridPtrCast<DoubleGrid>(g)) {
-            std::vector<double> tmp(out.size());
-            dense_into(*dg, bb, tmp.data());
-            for (size_t n = 0; n < tmp.size(); ++n) out[n] = float(tmp[n]);
+            fill_box(dg->constTree(), bb, [o](size_t n, double v) { o[n] = float(v); });
         } else {
             throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid +
                                      "' has value type " + value_type_of(*g) +
@@ -152,24 +200,23 @@ void read_vec3_dense(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bb
         size_t n = bbox_len(bb);
         if (n != x.size() || n != y.size() || n != z.size())
             throw std::runtime_error("invalid: output size mismatch");
+        if (n == 0) return;
         GridBase::Ptr g = read_grid(f, grid);
-        std::vector<Vec3f> tmp(n);
+        float *px = x.data(), *py = y.data(), *pz = z.data();
+        // split into the three SoA outputs while copying (Vec3d: via Vec3f, as before)
+        auto split = [=](size_t i, const Vec3f &v) {
+            px[i] = v[0];
+            py[i] = v[1];
+            pz[i] = v[2];
+        };
         if (auto vg = gridPtrCast<Vec3SGrid>(g)) {
-            dense_into(*vg, bb, tmp.data());
+            fill_box(vg->constTree(), bb, split);
         } else if (auto dg = gridPtrCast<Vec3DGrid>(g)) {
-            std::vector<Vec3d> t2(n);
-            dense_into(*dg, bb, t2.data());
-            for (size_t i = 0; i < n; ++i) tmp[i] = Vec3f(t2[i]);
+            fill_box(dg->constTree(), bb, [&](size_t i, const Vec3d &v) { split(i, Vec3f(v)); });
         } else {
             throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid +
                                      "' has value type " + value_type_of(*g) +
                                      ", expected vec3s or vec3d");
-        }
-        float *px = x.data(), *py = y.data(), *pz = z.data();
-        for (size_t i = 0; i < n; ++i) {
-            px[i] = tmp[i][0];
-            py[i] = tmp[i][1];
-            pz[i] = tmp[i][2];
         }
     });
 }

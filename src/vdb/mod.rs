@@ -87,6 +87,58 @@ pub fn validate(path: &Path) -> Result<()> {
     Opened::open_validated(path).map(|_| ())
 }
 
+/// Identity of a file's contents for the validation cache: device, inode, size, and the
+/// modification and status-change times to the nanosecond. Any write to the file changes the
+/// ctime, which user code cannot set back, so a cached "valid" never covers changed bytes.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+struct FileKey {
+    dev: u64,
+    ino: u64,
+    size: u64,
+    mtime: (i64, i64),
+    ctime: (i64, i64),
+}
+
+impl FileKey {
+    fn of(path: &Path) -> Option<FileKey> {
+        use std::os::unix::fs::MetadataExt;
+        let m = std::fs::metadata(path).ok()?;
+        Some(FileKey {
+            dev: m.dev(),
+            ino: m.ino(),
+            size: m.size(),
+            mtime: (m.mtime(), m.mtime_nsec()),
+            ctime: (m.ctime(), m.ctime_nsec()),
+        })
+    }
+}
+
+/// Files whose isolated validation succeeded (bounded; cleared when full).
+static VALIDATED: std::sync::Mutex<Option<std::collections::HashSet<FileKey>>> =
+    std::sync::Mutex::new(None);
+const VALIDATED_MAX: usize = 1 << 16;
+
+fn validated_before(k: &FileKey) -> bool {
+    let g = VALIDATED.lock().unwrap_or_else(|e| e.into_inner());
+    g.as_ref().is_some_and(|s| s.contains(k))
+}
+
+fn remember_validated(k: FileKey) {
+    let mut g = VALIDATED.lock().unwrap_or_else(|e| e.into_inner());
+    let s = g.get_or_insert_with(Default::default);
+    if s.len() >= VALIDATED_MAX {
+        s.clear();
+    }
+    s.insert(k);
+}
+
+/// Forget every cached isolated validation, so the next read of any file forks the validating
+/// child again (benches measure the cold cost with it; a process never needs it for safety).
+pub fn clear_validation_cache() {
+    let mut g = VALIDATED.lock().unwrap_or_else(|e| e.into_inner());
+    *g = None;
+}
+
 /// Default voxel budget (see the module docs for the arithmetic).
 pub const DEFAULT_MAX_VOXELS: u64 = 200_000_000;
 
@@ -324,13 +376,20 @@ impl Opened {
         check_file(path)?;
         header::check(path)?;
         if isolated_validation() {
-            let len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-            let timeout = 60.0 + len as f64 / 20e6;
-            let _g = vdb_exclusive();
-            let why =
-                ffi::validate_isolated(path_str(path)?, timeout).map_err(|e| map_err(path, e))?;
-            if !why.is_empty() {
-                return Err(Error::invalid(path, why));
+            let before = FileKey::of(path);
+            if !before.as_ref().is_some_and(validated_before) {
+                let len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+                let timeout = 60.0 + len as f64 / 20e6;
+                let _g = vdb_exclusive();
+                let why = ffi::validate_isolated(path_str(path)?, timeout)
+                    .map_err(|e| map_err(path, e))?;
+                if !why.is_empty() {
+                    return Err(Error::invalid(path, why));
+                }
+                // remember only if the file did not change while the child read it
+                if let Some(k) = before.filter(|k| FileKey::of(path).as_ref() == Some(k)) {
+                    remember_validated(k);
+                }
             }
         }
         Opened::open(path)
