@@ -221,6 +221,123 @@ void read_vec3_dense(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bb
     });
 }
 
+// Staggered (MAC) variant of fill_box: for every cell c of `bb`, `store(n, v, nb)` gets the value
+// at c and nb[a] = the value at c + e_a (a = 0, 1, 2), so the caller averages faces to centres in
+// the same pass. Neighbours inside the block come from the leaf buffer; across the + faces of the
+// block from the neighbouring leaf, or its tile / background value when there is no leaf there.
+template <typename TreeT, typename Store>
+static void fill_box_staggered(const TreeT &tree, const CoordBBox &bb, const Store &store) {
+    using LeafT = typename TreeT::LeafNodeType;
+    using V = typename TreeT::ValueType;
+    constexpr int D = int(LeafT::DIM);
+    constexpr int L = int(LeafT::LOG2DIM);
+    const Coord lo = bb.min(), hi = bb.max();
+    const Coord b0(lo.x() & ~(D - 1), lo.y() & ~(D - 1), lo.z() & ~(D - 1));
+    const size_t bx = size_t((hi.x() - b0.x()) / D) + 1, by = size_t((hi.y() - b0.y()) / D) + 1,
+                 bz = size_t((hi.z() - b0.z()) / D) + 1;
+    const size_t nx = size_t(bb.dim().x()), slab = nx * size_t(bb.dim().y());
+    const int step[3] = {1 << 2 * L, 1 << L, 1}; // buffer offset of +x, +y, +z
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, bx * by * bz), [&](const tbb::blocked_range<size_t> &r) {
+        tree::ValueAccessor<const TreeT> acc(tree);
+        for (size_t b = r.begin(); b < r.end(); ++b) {
+            const Coord o(b0.x() + int(b % bx) * D, b0.y() + int((b / bx) % by) * D,
+                          b0.z() + int(b / (bx * by)) * D);
+            const int x0 = std::max(o.x(), lo.x()), x1 = std::min(o.x() + D - 1, hi.x());
+            const int y0 = std::max(o.y(), lo.y()), y1 = std::min(o.y() + D - 1, hi.y());
+            const int z0 = std::max(o.z(), lo.z()), z1 = std::min(o.z() + D - 1, hi.z());
+            const LeafT *leaf = acc.probeConstLeaf(o);
+            const V *buf = leaf ? leaf->buffer().data() : nullptr;
+            const V here = leaf ? V() : acc.getValue(o);
+            // the + neighbour blocks
+            const V *nbuf[3];
+            V ntile[3];
+            for (int a = 0; a < 3; ++a) {
+                Coord on = o;
+                on[a] += D;
+                const LeafT *nl = acc.probeConstLeaf(on);
+                nbuf[a] = nl ? nl->buffer().data() : nullptr;
+                ntile[a] = nl ? V() : acc.getValue(on);
+            }
+            for (int z = z0; z <= z1; ++z)
+                for (int y = y0; y <= y1; ++y) {
+                    size_t n = size_t(x0 - lo.x()) + nx * size_t(y - lo.y()) +
+                               slab * size_t(z - lo.z());
+                    for (int x = x0; x <= x1; ++x, ++n) {
+                        const int l[3] = {x & (D - 1), y & (D - 1), z & (D - 1)};
+                        const int i = (l[0] << 2 * L) | (l[1] << L) | l[2];
+                        V nb[3];
+                        for (int a = 0; a < 3; ++a) {
+                            if (l[a] < D - 1)
+                                nb[a] = buf ? buf[i + step[a]] : here;
+                            else // wraps to local 0 along a in the + neighbour block
+                                nb[a] = nbuf[a] ? nbuf[a][i - (D - 1) * step[a]] : ntile[a];
+                        }
+                        store(n, buf ? buf[i] : here, nb);
+                    }
+                }
+        }
+    });
+}
+
+// Cell-centred values of a staggered float grid along `axis` over the frame box `bbox`:
+// out(c) = 0.5 (float(U(c)) + float(U(c + e_axis))) (module docs of src/vdb/mod.rs).
+void read_float_staggered(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bbox,
+                          uint8_t axis, rust::Slice<float> out) {
+    auto &f = *vf.impl;
+    std::string grid = s(grid_);
+    guarded(f.path + ": grid '" + grid + "'", [&] {
+        CoordBBox bb = to_bbox(bbox);
+        if (bbox_len(bb) != out.size()) throw std::runtime_error("invalid: output size mismatch");
+        if (axis > 2) throw std::runtime_error("invalid: staggered axis out of range");
+        if (out.empty()) return;
+        GridBase::Ptr g = read_grid(f, grid);
+        float *o = out.data();
+        const int a = axis;
+        if (auto fg = gridPtrCast<FloatGrid>(g)) {
+            fill_box_staggered(fg->constTree(), bb, [o, a](size_t n, float v, const float *nb) {
+                o[n] = 0.5f * (v + nb[a]);
+            });
+        } else if (auto dg = gridPtrCast<DoubleGrid>(g)) {
+            fill_box_staggered(dg->constTree(), bb, [o, a](size_t n, double v, const double *nb) {
+                o[n] = 0.5f * (float(v) + float(nb[a]));
+            });
+        } else {
+            throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid +
+                                     "' has value type " + value_type_of(*g) +
+                                     ", expected float or double");
+        }
+    });
+}
+
+// Cell-centred SoA velocity of a staggered vec3 grid over the frame box `bbox`:
+// x(c) = 0.5 (U(c).x + U(c + e_x).x), y with e_y, z with e_z (components as float first).
+void read_vec3_staggered(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bbox,
+                         rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z) {
+    auto &f = *vf.impl;
+    std::string grid = s(grid_);
+    guarded(f.path + ": grid '" + grid + "'", [&] {
+        CoordBBox bb = to_bbox(bbox);
+        size_t n = bbox_len(bb);
+        if (n != x.size() || n != y.size() || n != z.size())
+            throw std::runtime_error("invalid: output size mismatch");
+        if (n == 0) return;
+        GridBase::Ptr g = read_grid(f, grid);
+        float *p[3] = {x.data(), y.data(), z.data()};
+        auto avg = [p](size_t i, const auto &v, const auto *nb) {
+            for (int a = 0; a < 3; ++a) p[a][i] = 0.5f * (float(v[a]) + float(nb[a][a]));
+        };
+        if (auto vg = gridPtrCast<Vec3SGrid>(g)) {
+            fill_box_staggered(vg->constTree(), bb, avg);
+        } else if (auto dg = gridPtrCast<Vec3DGrid>(g)) {
+            fill_box_staggered(dg->constTree(), bb, avg);
+        } else {
+            throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid +
+                                     "' has value type " + value_type_of(*g) +
+                                     ", expected vec3s or vec3d");
+        }
+    });
+}
+
 template <typename GridT> static StatsC scalar_stats(const GridT &g) {
     StatsC st;
     st.value_count = g.activeVoxelCount();

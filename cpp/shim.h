@@ -38,6 +38,10 @@ void read_float_dense(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbo
                       rust::Slice<float> out);
 void read_vec3_dense(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox,
                      rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z);
+void read_float_staggered(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox,
+                          uint8_t axis, rust::Slice<float> out);
+void read_vec3_staggered(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox,
+                         rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z);
 StatsC grid_stats(VdbFile &f, rust::Str grid);
 double bench_bare_read(rust::Str path, rust::Str a, rust::Str b, rust::Str vel);
 

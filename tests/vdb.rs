@@ -699,3 +699,41 @@ fn isolated_and_in_process_reads_agree() {
     let s = read_frame(&split, &ReadOptions::default()).unwrap();
     assert_eq!(s.bbox, IndexBox::new([-1, 0, -1], [5, 6, 7]));
 }
+
+/// The isolated-validation cache never covers changed bytes: a file validated (and cached) and then
+/// overwritten in place (same path and inode) with bytes that pass the header pass but fail the
+/// child's full read is refused again.
+#[test]
+fn validation_cache_does_not_hide_an_in_place_rewrite() {
+    let good = std::fs::read(fixture("valid/mantaflow/fire_0016.vdb")).unwrap();
+    // corrupt fixtures whose header is fine, so only the isolated child can catch them
+    let bad: Vec<Vec<u8>> = std::fs::read_dir(fixture("invalid"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "vdb"))
+        .filter(|p| vdb::check_header(p).is_ok())
+        .filter(|p| {
+            vdb::clear_validation_cache();
+            // an error, not a crash of the child: other tests here briefly turn isolation off,
+            // and this file must not take the test process down if read in-process meanwhile
+            vdb::validate(p).is_err_and(|e| !e.to_string().contains("signal"))
+        })
+        .map(|p| std::fs::read(p).unwrap())
+        .collect();
+    assert!(!bad.is_empty(), "no corrupt fixture with a valid header");
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("f.vdb");
+    std::fs::write(&p, &good).unwrap();
+    // older than the 2 s "racy" window, so the validation is cached
+    std::thread::sleep(std::time::Duration::from_millis(2100));
+    vdb::set_isolated_validation(true);
+    let a = read_frame(&p, &ReadOptions::default()).unwrap();
+    let again = read_frame(&p, &ReadOptions::default()).unwrap();
+    assert_same(&a, &again);
+    let mut f = std::fs::OpenOptions::new().write(true).open(&p).unwrap();
+    use std::io::Write;
+    f.write_all(&bad[0]).unwrap();
+    f.set_len(bad[0].len() as u64).unwrap();
+    drop(f);
+    assert!(read_frame(&p, &ReadOptions::default()).is_err());
+}

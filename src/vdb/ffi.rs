@@ -84,6 +84,23 @@ pub(crate) mod ffi {
             y: &mut [f32],
             z: &mut [f32],
         ) -> Result<()>;
+        /// Staggered float grid averaged along `axis` to the cells of `bbox` (the frame box).
+        fn read_float_staggered(
+            f: Pin<&mut VdbFile>,
+            grid: &str,
+            bbox: &[i32],
+            axis: u8,
+            out: &mut [f32],
+        ) -> Result<()>;
+        /// Staggered vec3 grid averaged to the cells of `bbox` (the frame box), split to SoA.
+        fn read_vec3_staggered(
+            f: Pin<&mut VdbFile>,
+            grid: &str,
+            bbox: &[i32],
+            x: &mut [f32],
+            y: &mut [f32],
+            z: &mut [f32],
+        ) -> Result<()>;
         fn grid_stats(f: Pin<&mut VdbFile>, grid: &str) -> Result<StatsC>;
         fn bench_bare_read(path: &str, a: &str, b: &str, vel: &str) -> Result<f64>;
         fn validate_isolated(path: &str, timeout_s: f64) -> Result<String>;

@@ -23,8 +23,9 @@
 //!   Voxels outside a grid's active set read as the grid's value there (background, usually 0).
 //! - **Voxel budget**: a box of more than `max_voxels` voxels is refused with `VoxelBudget` before
 //!   any allocation. Default [`DEFAULT_MAX_VOXELS`] = 200 M: a frame holds up to 7 f32 grids
-//!   (28 B/voxel → 5.6 GB) plus a 12 B/voxel vec3 staging buffer, and two frames are in flight, which
-//!   keeps the peak under ~14 GB on the 24 GB machine.
+//!   (28 B/voxel → 5.6 GB; OpenVDB writes straight into them, no staging buffer, staggered faces
+//!   averaged during the copy) plus the decoded trees, and two frames are in flight, which keeps
+//!   the peak well under the 24 GB machine.
 //! - **Untrusted input**: OpenVDB 10's reader is not memory-safe on corrupt files (a flipped size
 //!   field in a blosc chunk makes `bloscFromStream` read past its buffer and abort in malloc; a
 //!   truncated header made it loop on a bogus count). Two defences run before OpenVDB parses a
@@ -33,8 +34,12 @@
 //!   count and string against the bytes left, every grid's end offset ≤ file length); (2) a full
 //!   read of every grid in a forked child process ([`set_isolated_validation`], on by default;
 //!   used by [`read_frame`], [`file_stats`], [`read_points`]); the parent then reads the file
-//!   itself (parallel `copyToDense`). If the child errors, dies by a signal or times out
-//!   (60 s + 1 s per 20 MB) the file is `Invalid`, and the parent never parses it. Every call into
+//!   itself (C++ fills the frame's slices directly, leaf blocks in parallel). If the child errors, dies by a signal or times out
+//!   (60 s + 1 s per 20 MB) the file is `Invalid`, and the parent never parses it. A success is
+//!   cached per (device, inode, size, mtime, ctime) (taken before the fork, kept only if unchanged
+//!   after it, and not for a file changed in the last 2 s, whose timestamps could survive a second
+//!   write), so re-reading an unchanged file does not fork again ([`clear_validation_cache`]).
+//!   Every call into
 //!   OpenVDB holds a process-wide `RwLock` shared and the fork holds it exclusively, so no other
 //!   thread is inside OpenVDB (holding a registry mutex) when the child is forked.
 //!   [`list_grids`] runs only the header pass (metadata reads were not seen to crash).
@@ -47,9 +52,8 @@ mod header;
 
 use crate::atomic;
 use crate::error::{Error, Result};
-use crate::field::{Dims, FireFrame, IndexBox, Transform};
+use crate::field::{FireFrame, IndexBox, Transform};
 use crate::flakes::Flakes;
-use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -123,7 +127,19 @@ fn validated_before(k: &FileKey) -> bool {
     g.as_ref().is_some_and(|s| s.contains(k))
 }
 
+/// A file changed less than this long ago is not cached: file timestamps come from a coarse clock
+/// (a few ms on Linux, 2 s on some file systems), so a second write right after the validated one
+/// could leave (size, mtime, ctime) unchanged ("racy" entries, as in git's index).
+const RACY_SECS: i64 = 2;
+
 fn remember_validated(k: FileKey) {
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs() as i64)
+        .unwrap_or(0);
+    if now - k.mtime.0.max(k.ctime.0) <= RACY_SECS {
+        return;
+    }
     let mut g = VALIDATED.lock().unwrap_or_else(|e| e.into_inner());
     let s = g.get_or_insert_with(Default::default);
     if s.len() >= VALIDATED_MAX {
@@ -406,6 +422,28 @@ impl Opened {
         ffi::read_float_dense(self.f.pin_mut(), grid, &box6(bbox), out)
             .map_err(|e| map_err(&self.path, e))
     }
+    fn read_float_staggered(
+        &mut self,
+        grid: &str,
+        bbox: &IndexBox,
+        axis: usize,
+        out: &mut [f32],
+    ) -> Result<()> {
+        let _g = vdb_shared();
+        ffi::read_float_staggered(self.f.pin_mut(), grid, &box6(bbox), axis as u8, out)
+            .map_err(|e| map_err(&self.path, e))
+    }
+    fn read_vec3_staggered(
+        &mut self,
+        grid: &str,
+        bbox: &IndexBox,
+        out: [&mut [f32]; 3],
+    ) -> Result<()> {
+        let [x, y, z] = out;
+        let _g = vdb_shared();
+        ffi::read_vec3_staggered(self.f.pin_mut(), grid, &box6(bbox), x, y, z)
+            .map_err(|e| map_err(&self.path, e))
+    }
     fn read_vec3(&mut self, grid: &str, bbox: &IndexBox, out: [&mut [f32]; 3]) -> Result<()> {
         let [x, y, z] = out;
         let _g = vdb_shared();
@@ -636,38 +674,6 @@ fn cell_box(g: &GridInfo, axes: [bool; 3]) -> IndexBox {
     }
 }
 
-/// Average MAC faces along `axis` to cell centres: `dst(i) = ½ (src(i) + src(i+1))` where `src`
-/// covers the destination box extended by one layer on the + side of `axis`.
-fn faces_to_centres(src: &[f32], sdims: Dims, axis: usize, dst: &mut [f32], dims: Dims) {
-    if dims.is_empty() {
-        return;
-    }
-    let slab = dims.nx * dims.ny;
-    dst.par_chunks_mut(slab).enumerate().for_each(|(k, out)| {
-        for j in 0..dims.ny {
-            for i in 0..dims.nx {
-                let a = sdims.idx(i, j, k);
-                let b = match axis {
-                    0 => sdims.idx(i + 1, j, k),
-                    1 => sdims.idx(i, j + 1, k),
-                    _ => sdims.idx(i, j, k + 1),
-                };
-                out[i + dims.nx * j] = 0.5 * (src[a] + src[b]);
-            }
-        }
-    });
-}
-
-fn plus_one(b: &IndexBox, axes: [bool; 3]) -> IndexBox {
-    let mut e = *b;
-    for a in 0..3 {
-        if axes[a] {
-            e.max[a] += 1;
-        }
-    }
-    e
-}
-
 /// Which grids of a file [`read_frame`] would use for each role (no voxels read).
 #[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct Roles {
@@ -785,8 +791,8 @@ pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
     }
     // one request per grid to read: name, vec3?, box to read, staggered axes, destination
     let mut reqs: Vec<Req> = vec![
-        Req::scalar(&density.name, bbox, Dest::Density),
-        Req::scalar(&temperature.name, bbox, Dest::Temperature),
+        Req::scalar(&density.name, Dest::Density),
+        Req::scalar(&temperature.name, Dest::Temperature),
     ];
     match &vel {
         VelSource::Vec3(g) => {
@@ -794,7 +800,6 @@ pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
             reqs.push(Req {
                 name: g.name.clone(),
                 vec3: true,
-                bbox: plus_one(&bbox, st),
                 stagger: st,
                 dest: Dest::VelAll,
             });
@@ -806,7 +811,6 @@ pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
                 reqs.push(Req {
                     name: c[a].name.clone(),
                     vec3: false,
-                    bbox: plus_one(&bbox, st),
                     stagger: st,
                     dest: Dest::Vel(a),
                 });
@@ -814,39 +818,32 @@ pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
         }
     }
     if let Some(g) = &flame {
-        reqs.push(Req::scalar(&g.name, bbox, Dest::Flame));
+        reqs.push(Req::scalar(&g.name, Dest::Flame));
     }
     if let Some(g) = &fuel {
-        reqs.push(Req::scalar(&g.name, bbox, Dest::Fuel));
+        reqs.push(Req::scalar(&g.name, Dest::Fuel));
     }
 
     // (the file was validated in a forked child by `open_validated` when isolation is on)
+    // Every request writes straight into the frame's arrays (C++ fills the Rust slices); a
+    // staggered grid is averaged to cell centres in the same pass (no padded staging copy).
     for r in &reqs {
-        let n = r.bbox.voxel_count() as usize;
-        let direct = !r.stagger.iter().any(|&s| s);
-        match (r.vec3, direct) {
-            (false, true) => {
+        match (r.vec3, r.stagger.iter().position(|&s| s)) {
+            (false, None) => {
                 let dst = dest_mut(&mut f, &r.dest, 0);
-                o.read_float(&r.name, &r.bbox, dst)?;
+                o.read_float(&r.name, &bbox, dst)?;
             }
-            (false, false) => {
-                let mut tmp = vec![0f32; n];
-                o.read_float(&r.name, &r.bbox, &mut tmp)?;
-                place(&mut f, r, 0, &tmp);
+            (false, Some(axis)) => {
+                let dst = dest_mut(&mut f, &r.dest, 0);
+                o.read_float_staggered(&r.name, &bbox, axis, dst)?;
             }
-            (true, true) => {
+            (true, None) => {
                 let [x, y, z] = &mut f.vel;
-                o.read_vec3(&r.name, &r.bbox, [x, y, z])?;
+                o.read_vec3(&r.name, &bbox, [x, y, z])?;
             }
-            (true, false) => {
-                let mut s = [vec![0f32; n], vec![0f32; n], vec![0f32; n]];
-                {
-                    let [x, y, z] = &mut s;
-                    o.read_vec3(&r.name, &r.bbox, [x, y, z])?;
-                }
-                for (c, comp) in s.iter().enumerate() {
-                    place(&mut f, r, c, comp);
-                }
+            (true, Some(_)) => {
+                let [x, y, z] = &mut f.vel;
+                o.read_vec3_staggered(&r.name, &bbox, [x, y, z])?;
             }
         }
     }
@@ -868,18 +865,15 @@ enum Dest {
 struct Req {
     name: String,
     vec3: bool,
-    /// The box to read (the frame box, + one layer on staggered axes).
-    bbox: IndexBox,
     stagger: [bool; 3],
     dest: Dest,
 }
 
 impl Req {
-    fn scalar(name: &str, bbox: IndexBox, dest: Dest) -> Req {
+    fn scalar(name: &str, dest: Dest) -> Req {
         Req {
             name: name.into(),
             vec3: false,
-            bbox,
             stagger: [false; 3],
             dest,
         }
@@ -894,26 +888,6 @@ fn dest_mut<'a>(f: &'a mut FireFrame, d: &Dest, comp: usize) -> &'a mut [f32] {
         Dest::VelAll => &mut f.vel[comp],
         Dest::Flame => f.flame.as_mut().expect("flame allocated"),
         Dest::Fuel => f.fuel.as_mut().expect("fuel allocated"),
-    }
-}
-
-/// Put component `comp` of request `r` (read over `r.bbox`) into the frame, averaging staggered
-/// faces to centres along the component's axis.
-fn place(f: &mut FireFrame, r: &Req, comp: usize, src: &[f32]) {
-    let dims = f.dims;
-    let axis = match r.dest {
-        Dest::Vel(a) => a,
-        _ => comp,
-    };
-    let staggered = r.stagger[axis] && matches!(r.dest, Dest::Vel(_) | Dest::VelAll);
-    let dst = dest_mut(f, &r.dest, comp);
-    if staggered {
-        faces_to_centres(src, Dims::new(r.bbox.dims()), axis, dst, dims);
-    } else {
-        // a request without staggering always covers exactly the frame box
-        dst.par_chunks_mut(1 << 16)
-            .zip(src.par_chunks(1 << 16))
-            .for_each(|(d, s)| d.copy_from_slice(s));
     }
 }
 
