@@ -1,6 +1,6 @@
 //! Integration tests running the `fireflakes` binary.
 
-mod common;
+use crate::common;
 
 use common::{code, fireflakes, fixture, stderr, stdout};
 use fireflakes::vdb;

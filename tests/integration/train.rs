@@ -1,6 +1,6 @@
 //! `fireflakes train` end to end on tiny scenes, and the embedded default model.
 
-mod common;
+use crate::common;
 
 use common::{code, fireflakes, stderr, stdout};
 use fireflakes::nn::Model;

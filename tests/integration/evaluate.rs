@@ -1,6 +1,6 @@
 //! `compare` (curves, golden gate) and `render` through the binary.
 
-mod common;
+use crate::common;
 use common::{code, fireflakes, stderr, stdout};
 use fireflakes::cache::{self, CacheMeta};
 use fireflakes::flakes::{Flake, Flakes};

@@ -1,0 +1,14 @@
+//! The one integration-test target: every area is a module, sharing `common` (the helper that runs
+//! the `fireflakes` binary in a temp dir). One target means one link of the OpenVDB-backed crate.
+
+mod common;
+
+mod cache;
+mod cli;
+mod evaluate;
+mod firesim;
+mod nn;
+mod physics;
+mod run;
+mod train;
+mod vdb;
