@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Reproduce docs/fidelity.md: neural vs physics on the held-out scenes and on the mantaflow plume,
+# with the neural run calibrated (--target-count) to the physics birth count.
+# Usage: scripts/fidelity.sh [OUT_DIR] [RES] [FRAMES]   (run from the repository root)
+set -euo pipefail
+OUT="${1:-fidelity}"
+RES="${2:-65x130x130}"
+FRAMES="${3:-60}"
+FF="${FIREFLAKES:-target/release/fireflakes}"
+[ -x "$FF" ] || cargo build --release
+mkdir -p "$OUT"
+
+births() { python3 -c "import json,sys; print(sum(f['born'] for f in json.load(open(sys.argv[1]))['frames']))" "$1"; }
+
+pair() { # name input-pattern extra-run-flags...
+    local name="$1" input="$2"; shift 2
+    "$FF" --progress none run --method physics --input "$input" --output "$OUT/$name/physics/fl.\$F4.bgeo" \
+        --stats "$OUT/$name/physics/stats.json" "$@"
+    local n; n=$(births "$OUT/$name/physics/stats.json")
+    "$FF" --progress none run --method neural --input "$input" --output "$OUT/$name/neural/fl.\$F4.bgeo" \
+        --target-count "$n" --stats "$OUT/$name/neural/stats.json" "$@"
+    "$FF" --progress none compare "$OUT/$name/physics/fl.\$F4.bgeo" "$OUT/$name/neural/fl.\$F4.bgeo" \
+        --labels physics,neural --json --plot "$OUT/$name/compare.png" > "$OUT/$name/compare.json"
+    python3 - "$OUT/$name/compare.json" "$name" <<'PY'
+import json, sys
+s = json.load(open(sys.argv[1]))["summary"]
+print(f"{sys.argv[2]}: frames {s['frames']}, born {s['total_born_a']} / {s['total_born_b']}, "
+      f"median rel. error born {s['born_median_rel_error']:.3f}, alive {s['alive_median_rel_error']:.3f}, "
+      f"mean speed {s['mean_speed_median_rel_error']:.3f}, occupancy overlap {s['occupancy_overlap_median']:.3f}, "
+      f"W1 position {s['w1_position_median']:.4f}, W1 speed {s['w1_speed_median']:.3f}")
+PY
+}
+
+for scene in fireball running; do
+    "$FF" --progress none scene "$scene" --res "$RES" --frames "$FRAMES" --out "$OUT/$scene/fire/fire.\$F4.vdb"
+    pair "$scene" "$OUT/$scene/fire/fire.\$F4.vdb"
+done
+pair mantaflow '../shared/fixtures/mantaflow-plume/fire_####.vdb' \
+    --velocity-unit voxels-per-time-unit --time-units-per-frame 1.2 --temperature-scale 1.4 --domain-padding 8
