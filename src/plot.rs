@@ -213,7 +213,15 @@ pub fn tick_label(v: f64) -> String {
     if a == 0.0 {
         "0".into()
     } else if !(1e-3..1e6).contains(&a) {
-        format!("{v:.0e}")
+        // mantissa with up to two decimals, trailing zeros dropped: 3.5e-4, 2e-4, 1.25e6
+        let s = format!("{v:.2e}");
+        let (m, e) = s.split_once('e').unwrap_or((&s, "0"));
+        let m = if m.contains('.') {
+            m.trim_end_matches('0').trim_end_matches('.')
+        } else {
+            m
+        };
+        format!("{m}e{e}")
     } else if a >= 1000.0 {
         format!("{:.0}", v)
     } else {
@@ -486,6 +494,9 @@ mod tests {
         assert!((t[0] - 0.02).abs() < 1e-12 && t.len() == 3, "{t:?}");
         assert_eq!(tick_label(0.25), "0.25");
         assert_eq!(tick_label(12000.0), "12000");
+        assert_eq!(tick_label(3.5e-4), "3.5e-4");
+        assert_eq!(tick_label(2e-4), "2e-4");
+        assert_eq!(tick_label(-1.25e6), "-1.25e6");
     }
 
     #[test]
