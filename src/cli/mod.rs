@@ -28,6 +28,11 @@ pub struct Cli {
     /// Progress display for long work.
     #[arg(long, global = true, value_enum, default_value_t = ProgressMode::Auto)]
     pub progress: ProgressMode,
+    /// Input .vdb files come from a trusted writer: skip the forked-child validation read that
+    /// guards against OpenVDB crashing on corrupt files (the header check still runs). Saves one
+    /// decompression per file; a corrupt file may then abort the process.
+    #[arg(long, global = true)]
+    pub trust_input: bool,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -73,6 +78,9 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             .num_threads(n)
             .build_global()
             .map_err(|e| anyhow::anyhow!("--threads: {e}"))?;
+    }
+    if cli.trust_input {
+        fireflakes::vdb::set_isolated_validation(false);
     }
     dispatch(cli.command, cli.progress)
 }

@@ -207,3 +207,29 @@ fn invalid_corpus_errors_never_crash() {
         }
     }
 }
+
+/// `--trust-input` skips only the forked-child validation: valid files read the same, and files
+/// that fail the header check still fail cleanly.
+#[test]
+fn trust_input_reads_the_same_and_still_rejects_bad_headers() {
+    let dir = tempfile::tempdir().unwrap();
+    let f8 = fixture("valid/mantaflow/fire_0008.vdb");
+    let f8 = f8.to_string_lossy();
+    let a = fireflakes(["inspect", &*f8, "--read", "--json"], dir.path());
+    let b = fireflakes(
+        ["--trust-input", "inspect", &*f8, "--read", "--json"],
+        dir.path(),
+    );
+    assert_eq!(code(&a), 0, "{}", stderr(&a));
+    assert_eq!(code(&b), 0, "{}", stderr(&b));
+    assert_eq!(stdout(&a), stdout(&b));
+    for bad in ["empty.vdb", "truncated_small_000008.vdb", "text.vdb"] {
+        let p = fixture(&format!("invalid/{bad}"));
+        let o = fireflakes(
+            ["--trust-input", "inspect", &*p.to_string_lossy(), "--read"],
+            dir.path(),
+        );
+        assert_eq!(code(&o), 2, "{bad}: {}", stderr(&o));
+        assert!(stderr(&o).contains(bad), "{bad}: {}", stderr(&o));
+    }
+}
