@@ -295,6 +295,24 @@ impl<W: Write> AsciiSink<W> {
     pub fn into_inner(self) -> W {
         self.w
     }
+    /// Open an array (`[`) or a map (`{`) at the current position.
+    fn open(&mut self, bracket: &[u8], map: bool) -> io::Result<()> {
+        self.pre(false)?;
+        self.w.write_all(bracket)?;
+        self.stack.push(Level {
+            map,
+            count: 0,
+            after_key: false,
+        });
+        Ok(())
+    }
+    /// Close the innermost array or map, on its own line when it had entries.
+    fn close(&mut self, bracket: &[u8]) -> io::Result<()> {
+        if self.stack.pop().is_some_and(|l| l.count > 0) {
+            self.indent()?;
+        }
+        self.w.write_all(bracket)
+    }
     fn indent(&mut self) -> io::Result<()> {
         self.w.write_all(b"\n")?;
         for _ in 0..self.stack.len() {
@@ -369,36 +387,16 @@ fn push_f32(line: &mut Vec<u8>, buf: &mut ryu::Buffer, v: f32) {
 
 impl<W: Write> Sink for AsciiSink<W> {
     fn begin_array(&mut self) -> io::Result<()> {
-        self.pre(false)?;
-        self.w.write_all(b"[")?;
-        self.stack.push(Level {
-            map: false,
-            count: 0,
-            after_key: false,
-        });
-        Ok(())
+        self.open(b"[", false)
     }
     fn end_array(&mut self) -> io::Result<()> {
-        if self.stack.pop().is_some_and(|l| l.count > 0) {
-            self.indent()?;
-        }
-        self.w.write_all(b"]")
+        self.close(b"]")
     }
     fn begin_map(&mut self) -> io::Result<()> {
-        self.pre(false)?;
-        self.w.write_all(b"{")?;
-        self.stack.push(Level {
-            map: true,
-            count: 0,
-            after_key: false,
-        });
-        Ok(())
+        self.open(b"{", true)
     }
     fn end_map(&mut self) -> io::Result<()> {
-        if self.stack.pop().is_some_and(|l| l.count > 0) {
-            self.indent()?;
-        }
-        self.w.write_all(b"}")
+        self.close(b"}")
     }
     fn key(&mut self, k: &str) -> io::Result<()> {
         let top = self.stack.last().copied();
