@@ -123,12 +123,16 @@ pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode
             }
         }
     };
-    // a fixed camera for the whole sequence
+    // a fixed camera for the whole sequence; the first fire frame, read for the bounds, is kept
+    // for rendering the first frame
+    let mut first_fire = None;
     let bounds = match (&args.bounds, &fire_seq) {
         (Some(b), _) => parse_bounds(b)?,
         (None, Some(_)) => {
             let f = read_fire(sources[0].frame)?.expect("fire sequence given");
-            f.world_bounds()
+            let b = f.world_bounds();
+            first_fire = Some(f);
+            b
         }
         (None, None) => flake_bounds(&sources.iter().map(|s| s.path.clone()).collect::<Vec<_>>())?,
     };
@@ -148,7 +152,10 @@ pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode
     let mut last = PathBuf::new();
     for s in &sources {
         let flakes = cache::read(&s.path)?;
-        let fire = read_fire(s.frame)?;
+        let fire = match first_fire.take() {
+            Some(f) => Some(f),
+            None => read_fire(s.frame)?,
+        };
         let r = render::render(&flakes, fire.as_ref(), bounds.0, bounds.1, &params);
         let path = out.path_for(s.frame);
         if is_png(&path) {
