@@ -97,6 +97,12 @@ pub fn format_for(path: &Path) -> Result<Format> {
         Format::Usda
     } else if name.ends_with(".vdb") {
         Format::Vdb
+    } else if name.ends_with(".sc") {
+        return Err(Error::not_supported(
+            path,
+            "Blosc-compressed Houdini geometry (.bgeo.sc, the File Cache SOP's default) cannot be \
+             read: write .bgeo.gz or .bgeo instead, or decompress each file with Houdini's `hsc -d`",
+        ));
     } else {
         return Err(Error::not_supported(
             path,
@@ -138,10 +144,34 @@ pub fn sort_by_id(f: &Flakes) -> Flakes {
 /// Read a cache written by this tool (or by Houdini / any PLY writer for the point attributes);
 /// every format but `.vdb`.
 pub fn read(path: &Path) -> Result<Flakes> {
-    let f = match format_for(path)? {
-        Format::Bgeo | Format::BgeoGz | Format::Geo | Format::GeoGz => houdini::read(path)?,
-        Format::Ply => ply::read(path)?,
-        Format::Usda => usd::read(path)?,
+    read_with_attributes(path).map(|(f, _)| f)
+}
+
+/// The names a flake id is read from, in order of preference: Houdini's `id`, `flake_id` (kept by
+/// importers that drop `id`, e.g. Blender's PLY importer), USD's `ids`.
+pub const ID_NAMES: [&str; 3] = ["id", "flake_id", "ids"];
+
+/// Which optional attributes a cache file really held (the reader fills the others with defaults:
+/// velocity 0, id = point index, age/life/temperature 0, pscale 1).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Attributes {
+    /// The attribute the ids came from (one of [`ID_NAMES`]); `None`: the ids are point indices.
+    pub id: Option<String>,
+    pub velocity: bool,
+    pub age: bool,
+    pub life: bool,
+    pub temperature: bool,
+    pub pscale: bool,
+}
+
+/// [`read`], and which attributes the file held.
+pub fn read_with_attributes(path: &Path) -> Result<(Flakes, Attributes)> {
+    let (f, a) = match format_for(path)? {
+        Format::Bgeo | Format::BgeoGz | Format::Geo | Format::GeoGz => {
+            houdini::read_with_attributes(path)?
+        }
+        Format::Ply => ply::read_with_attributes(path)?,
+        Format::Usda => usd::read_with_attributes(path)?,
         Format::Vdb => {
             return Err(Error::not_supported(
                 path,
@@ -150,7 +180,7 @@ pub fn read(path: &Path) -> Result<Flakes> {
         }
     };
     debug_assert!(f.check());
-    Ok(f)
+    Ok((f, a))
 }
 
 /// Every column of `flakes` must have the same length.
@@ -218,6 +248,8 @@ pub(crate) struct Columns {
     pub p: Option<[Vec<f32>; 3]>,
     pub v: Option<[Vec<f32>; 3]>,
     pub id: Option<Vec<u32>>,
+    /// The attribute `id` came from (one of [`ID_NAMES`]).
+    pub id_name: Option<&'static str>,
     pub age: Option<Vec<f32>>,
     pub life: Option<Vec<f32>>,
     pub pscale: Option<Vec<f32>>,
@@ -225,6 +257,22 @@ pub(crate) struct Columns {
 }
 
 impl Columns {
+    /// The flakes, and which optional attributes were present.
+    pub fn into_flakes_with(self, path: &Path, n: usize) -> Result<(Flakes, Attributes)> {
+        let attrs = Attributes {
+            id: self
+                .id
+                .as_ref()
+                .map(|_| self.id_name.unwrap_or("id").to_string()),
+            velocity: self.v.is_some(),
+            age: self.age.is_some(),
+            life: self.life.is_some(),
+            temperature: self.temperature.is_some(),
+            pscale: self.pscale.is_some(),
+        };
+        Ok((self.into_flakes(path, n)?, attrs))
+    }
+
     pub fn into_flakes(self, path: &Path, n: usize) -> Result<Flakes> {
         let bad = |what: &str, got: usize| {
             Error::invalid(
@@ -368,6 +416,11 @@ mod tests {
         assert_eq!(f("x.ply").unwrap(), Format::Ply);
         assert_eq!(f("x.usda").unwrap(), Format::Usda);
         assert_eq!(f("x.vdb").unwrap(), Format::Vdb);
+        let e = f("cache/em.0001.bgeo.sc").unwrap_err().to_string();
+        assert!(
+            e.contains("em.0001.bgeo.sc") && e.contains("Blosc") && e.contains("hsc -d"),
+            "{e}"
+        );
         let e = f("out/x.usdc").unwrap_err().to_string();
         assert!(e.contains("out/x.usdc") && e.contains(".bgeo.gz"), "{e}");
         assert!(f("x").is_err());
@@ -448,5 +501,84 @@ mod tests {
         assert_eq!(ember_color(0.5), [1.0, 0.5, 0.0]);
         assert_eq!(ember_color(5.0), [1.0, 1.0, 1.0]);
         assert_eq!(ember_color(f32::NAN), [0.0, 0.0, 0.0]);
+    }
+}
+
+#[cfg(test)]
+mod attribute_tests {
+    use super::*;
+    use fireflakes_base::flakes::Flake;
+
+    fn sample() -> Flakes {
+        let mut f = Flakes::new();
+        for i in 0..4u32 {
+            f.push(Flake {
+                p: [i as f32, 0.5, -1.0],
+                v: [0.25 * i as f32, 1.0, 0.0],
+                temperature: 0.5,
+                age: 0.125,
+                life: 1.0,
+                pscale: 0.01,
+                id: 100 + 3 * i,
+            });
+        }
+        f
+    }
+
+    #[test]
+    fn ids_come_from_id_or_flake_id_and_presence_is_reported() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = sample();
+        let meta = CacheMeta::default();
+        // every format: our own files carry every attribute
+        for ext in ["bgeo", "geo.gz", "ply", "usda"] {
+            let p = dir.path().join(format!("a.{ext}"));
+            write(&p, &f, &meta).unwrap();
+            let (g, a) = read_with_attributes(&p).unwrap();
+            assert_eq!(g, f, "{ext}");
+            let want = if ext == "usda" { "ids" } else { "id" };
+            assert_eq!(a.id.as_deref(), Some(want), "{ext}");
+            assert!(
+                a.velocity && a.age && a.life && a.temperature && a.pscale,
+                "{ext}"
+            );
+        }
+        // .geo with the id renamed flake_id, and with it removed
+        let p = dir.path().join("a.geo");
+        write(&p, &f, &meta).unwrap();
+        let text = std::fs::read_to_string(&p).unwrap();
+        assert_eq!(text.matches("\"id\"").count(), 1, "{text}");
+        let q = dir.path().join("b.geo");
+        std::fs::write(&q, text.replace("\"id\"", "\"flake_id\"")).unwrap();
+        let (g, a) = read_with_attributes(&q).unwrap();
+        assert_eq!(g.id, f.id);
+        assert_eq!(a.id.as_deref(), Some("flake_id"));
+        let r = dir.path().join("c.geo");
+        std::fs::write(&r, text.replace("\"id\"", "\"serial\"")).unwrap();
+        let (g, a) = read_with_attributes(&r).unwrap();
+        assert_eq!(a.id, None);
+        assert_eq!(g.id, vec![0, 1, 2, 3], "point indices when there is no id");
+        // PLY as Blender writes custom attributes: float flake_id, velocity_x/_y/_z
+        let ply = "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n\
+                   property float z\nproperty float velocity_x\nproperty float velocity_y\n\
+                   property float velocity_z\nproperty float flake_id\nend_header\n\
+                   0 0 0 1 2 3 7\n1 1 1 -1 -2 -3 9\n";
+        let p = dir.path().join("blender.ply");
+        std::fs::write(&p, ply).unwrap();
+        let (g, a) = read_with_attributes(&p).unwrap();
+        assert_eq!(g.id, vec![7, 9]);
+        assert_eq!(
+            (g.vx.clone(), g.vz.clone()),
+            (vec![1.0, -1.0], vec![3.0, -3.0])
+        );
+        assert_eq!(a.id.as_deref(), Some("flake_id"));
+        assert!(a.velocity && !a.age && !a.life);
+        // a fractional float id is refused, naming the property
+        std::fs::write(&p, ply.replace(" 9\n", " 9.5\n")).unwrap();
+        let e = read_with_attributes(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("flake_id 9.5") && e.contains("blender.ply"),
+            "{e}"
+        );
     }
 }

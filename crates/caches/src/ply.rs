@@ -201,16 +201,21 @@ pub fn encode_with_ply_rs<W: Write>(
     ply_rs_bw::writer::Writer::new().write_ply(w, &mut ply)
 }
 
-/// A vertex as read; property slots as in [`PROPERTIES`].
+/// Other names the reader accepts, read into the slots after [`PROPERTIES`]: `flake_id` (an id
+/// Blender's PLY importer keeps; `id` wins when both are present) and Blender's exported float3
+/// attribute `velocity` as `velocity_x velocity_y velocity_z` (used when `vx vy vz` are absent).
+pub const ALIASES: [&str; 4] = ["flake_id", "velocity_x", "velocity_y", "velocity_z"];
+
+/// A vertex as read; property slots as in [`PROPERTIES`], then [`ALIASES`].
 #[derive(Default)]
-struct Vertex([f64; 11]);
+struct Vertex([f64; 15]);
 
 impl PropertyAccess for Vertex {
     fn new() -> Self {
         Vertex::default()
     }
     fn set_property(&mut self, name: &str, p: Property) -> PropertyAccessResult {
-        let Some(slot) = PROPERTIES.iter().position(|&q| q == name) else {
+        let Some(slot) = PROPERTIES.iter().chain(&ALIASES).position(|&q| q == name) else {
             return PropertyAccessResult::Ignored;
         };
         let v = match p {
@@ -243,6 +248,11 @@ fn type_size(t: &str) -> Option<usize> {
 /// Read a PLY point cloud (any of the three encodings) into flakes. Properties other than ours are
 /// ignored; missing optional ones get defaults; `x y z` are required.
 pub fn read(path: &Path) -> Result<Flakes> {
+    read_with_attributes(path).map(|(f, _)| f)
+}
+
+/// [`read`], and which optional properties the file held.
+pub fn read_with_attributes(path: &Path) -> Result<(Flakes, crate::Attributes)> {
     let data = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let bad = |m: String| Error::invalid(path, m);
     // Our own header pass: it names what is wrong and checks the body size before ply-rs-bw
@@ -351,17 +361,27 @@ pub fn read(path: &Path) -> Result<Flakes> {
     }
     if has("vx") && has("vy") && has("vz") {
         c.v = Some([col(3), col(4), col(5)]);
+    } else if has("velocity_x") && has("velocity_y") && has("velocity_z") {
+        c.v = Some([col(12), col(13), col(14)]);
     }
-    if has("id") {
+    let id_slot = if has("id") {
+        Some(("id", 6))
+    } else if has("flake_id") {
+        Some(("flake_id", 11))
+    } else {
+        None
+    };
+    if let Some((name, slot)) = id_slot {
         let mut id = Vec::with_capacity(n);
         for (k, v) in verts.iter().enumerate() {
-            let x = v.0[6];
+            let x = v.0[slot];
             if !(0.0..=u32::MAX as f64).contains(&x) || x.fract() != 0.0 {
-                return Err(bad(format!("id {x} of vertex {k} is not a u32")));
+                return Err(bad(format!("{name} {x} of vertex {k} is not a u32")));
             }
             id.push(x as u32);
         }
         c.id = Some(id);
+        c.id_name = Some(name);
     }
     if has("age") {
         c.age = Some(col(7));
@@ -375,7 +395,7 @@ pub fn read(path: &Path) -> Result<Flakes> {
     if has("pscale") {
         c.pscale = Some(col(10));
     }
-    c.into_flakes(path, n)
+    c.into_flakes_with(path, n)
 }
 
 #[cfg(test)]

@@ -685,9 +685,22 @@ pub fn read(path: &Path) -> Result<Flakes> {
     read_frame(path, None)
 }
 
+/// [`read`], and which optional attributes the layer held.
+pub fn read_with_attributes(path: &Path) -> Result<(Flakes, crate::Attributes)> {
+    read_frame_with_attributes(path, None)
+}
+
 /// Read the flakes at time code `frame` (`None`: the default value, else the first sample).
 /// Attributes with samples but none at `frame` are an error naming the frame.
 pub fn read_frame(path: &Path, frame: Option<f64>) -> Result<Flakes> {
+    read_frame_with_attributes(path, frame).map(|(f, _)| f)
+}
+
+/// [`read_frame`], and which optional attributes the layer held.
+pub fn read_frame_with_attributes(
+    path: &Path,
+    frame: Option<f64>,
+) -> Result<(Flakes, crate::Attributes)> {
     let text = read_text(path)?;
     let attrs = parse(&text).map_err(|m| Error::invalid(path, m))?;
     let bad = |m: String| Error::invalid(path, m);
@@ -752,12 +765,13 @@ pub fn read_frame(path: &Path, frame: Option<f64>) -> Result<Flakes> {
             );
         }
         c.id = Some(ids);
+        c.id_name = Some("ids");
     }
     c.age = floats("primvars:age")?;
     c.life = floats("primvars:life")?;
     c.temperature = floats("primvars:temperature")?;
     c.pscale = floats("widths")?.map(|w| w.into_iter().map(|x| x * 0.5).collect());
-    c.into_flakes(path, n)
+    c.into_flakes_with(path, n)
 }
 
 #[cfg(test)]

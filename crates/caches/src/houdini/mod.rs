@@ -76,7 +76,7 @@ mod value;
 pub use ascii::decode_ascii;
 pub use binary::decode_binary;
 pub use layout::{emit, encode, write};
-pub use points::flakes_from;
+pub use points::{flakes_from, flakes_with_attributes};
 pub use sink::{AsciiSink, BinarySink, Sink};
 pub use value::{Nums, Value};
 
@@ -103,9 +103,14 @@ pub fn decode(d: &[u8]) -> R<Value> {
 
 /// Read `.bgeo`, `.geo` (and gzipped) point attributes.
 pub fn read(path: &Path) -> Result<Flakes> {
+    read_with_attributes(path).map(|(f, _)| f)
+}
+
+/// [`read`], and which optional attributes the file held.
+pub fn read_with_attributes(path: &Path) -> Result<(Flakes, crate::Attributes)> {
     let data = crate::read_all(path, false)?;
     let doc = decode(&data).map_err(|m| Error::invalid(path, m))?;
-    flakes_from(&doc).map_err(|m| Error::invalid(path, m))
+    flakes_with_attributes(&doc).map_err(|m| Error::invalid(path, m))
 }
 
 #[cfg(test)]

@@ -278,6 +278,12 @@ fn component(flat: &[f32], size: usize, c: usize) -> Vec<f32> {
 
 /// Take the point attributes out of a decoded document.
 pub fn flakes_from(doc: &Value) -> R<Flakes> {
+    flakes_with_attributes(doc).map(|(f, _)| f)
+}
+
+/// [`flakes_from`], and which optional attributes the document held. The id comes from `id`, else
+/// from `flake_id`.
+pub fn flakes_with_attributes(doc: &Value) -> R<(Flakes, crate::Attributes)> {
     let top = kv(doc, "top level")?;
     let n = get(&top, "pointcount")
         .and_then(as_int)
@@ -314,7 +320,7 @@ pub fn flakes_from(doc: &Value) -> R<Flakes> {
         };
         let wanted = matches!(
             name,
-            "P" | "v" | "id" | "age" | "life" | "pscale" | "temperature"
+            "P" | "v" | "id" | "flake_id" | "age" | "life" | "pscale" | "temperature"
         );
         if ty != "numeric" || !wanted {
             continue; // strings, arrays, and attributes we do not carry
@@ -338,7 +344,10 @@ pub fn flakes_from(doc: &Value) -> R<Flakes> {
             }
         };
         match name {
-            "id" => {
+            "id" | "flake_id" => {
+                if name == "flake_id" && cols.id_name == Some("id") {
+                    continue; // `id` wins
+                }
                 let flat: Vec<i64> = attr_values(values, n, size, name)?;
                 let mut id = Vec::with_capacity(n);
                 for k in 0..n {
@@ -353,6 +362,7 @@ pub fn flakes_from(doc: &Value) -> R<Flakes> {
                     id.push(u);
                 }
                 cols.id = Some(id);
+                cols.id_name = Some(if name == "id" { "id" } else { "flake_id" });
             }
             _ => {
                 let flat: Vec<f32> = attr_values(values, n, size, name)?;
@@ -385,8 +395,9 @@ pub fn flakes_from(doc: &Value) -> R<Flakes> {
     if n > 0 && cols.p.is_none() {
         return Err("points but no P attribute".into());
     }
-    cols.into_flakes(Path::new(""), n).map_err(|e| match e {
-        Error::Invalid { msg, .. } => msg,
-        e => e.to_string(),
-    })
+    cols.into_flakes_with(Path::new(""), n)
+        .map_err(|e| match e {
+            Error::Invalid { msg, .. } => msg,
+            e => e.to_string(),
+        })
 }
