@@ -1,5 +1,5 @@
 // VDB points: write a PointDataGrid of flakes (P, v, id, age, life, pscale, temperature) and read
-// any PointDataGrid back (missing attributes read as 0).
+// any PointDataGrid back (missing attributes read as 0; the attribute names found are returned).
 #include "common.h"
 #include <openvdb/points/PointAttribute.h>
 #include <openvdb/points/PointConversion.h>
@@ -84,13 +84,21 @@ PointsC read_points_grid(VdbFile &vf, rust::Str grid_) {
                     throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute v has type " + desc.valueType(vi));
                 vh.reset(new points::AttributeHandle<Vec3f>(leaf->constAttributeArray(vi)));
             }
+            if (out.attributes.empty())
+                for (const auto &kv : desc.map()) out.attributes.push_back(rust::String(kv.first));
             std::unique_ptr<points::AttributeHandle<int32_t>> id32;
             std::unique_ptr<points::AttributeHandle<int64_t>> id64;
+            // the id: `id`, else `flake_id`
+            const char *id_name = "id";
             size_t ii = pos_of("id");
+            if (ii == points::AttributeSet::INVALID_POS) {
+                id_name = "flake_id";
+                ii = pos_of("flake_id");
+            }
             if (ii != points::AttributeSet::INVALID_POS) {
                 if (type_is(ii, "int32")) id32.reset(new points::AttributeHandle<int32_t>(leaf->constAttributeArray(ii)));
                 else if (type_is(ii, "int64")) id64.reset(new points::AttributeHandle<int64_t>(leaf->constAttributeArray(ii)));
-                else throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute id has type " + desc.valueType(ii));
+                else throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute " + id_name + " has type " + desc.valueType(ii));
             }
             const char *fnames[4] = {"age", "life", "pscale", "temperature"};
             std::unique_ptr<points::AttributeHandle<float>> fh[4];

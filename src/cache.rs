@@ -26,6 +26,18 @@ pub fn read(path: &Path) -> Result<Flakes> {
     }
 }
 
+/// [`read`], and which attributes the file held (for a `.vdb` the points' attribute names; a
+/// reader fills absent ones with defaults, so a trainer must know).
+pub fn read_with_attributes(path: &Path) -> Result<(Flakes, Attributes)> {
+    match format_for(path)? {
+        Format::Vdb => {
+            let (f, a) = crate::vdb::read_points_with_attributes(path)?;
+            Ok((sort_by_id(&f), a))
+        }
+        _ => fireflakes_caches::read_with_attributes(path),
+    }
+}
+
 /// VDB points through the OpenVDB bridge (atomic there): a PointDataGrid "flakes" with voxel size
 /// `meta.voxel_size`, file metadata `fireflakes_frame`, `fireflakes_fps`, `creator`.
 fn write_vdb(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {

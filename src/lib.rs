@@ -23,6 +23,7 @@ pub use fireflakes_nn as nn;
 pub mod cache;
 pub mod checkpoint;
 pub mod input;
+pub mod learn;
 pub mod sequence;
 pub mod session;
 pub mod vdb;

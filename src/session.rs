@@ -24,7 +24,9 @@ use crate::field::FireFrame;
 use crate::flakes::Flakes;
 use crate::input::{FireInput, FrameFile};
 use crate::math::above;
-use crate::neural::{calibrate_amount, model_substeps, BirthMode, NeuralAdvector, NeuralBirth};
+use crate::neural::{
+    calibrate_amount, model_deaths, model_substeps, BirthMode, NeuralAdvector, NeuralBirth,
+};
 use crate::nn::Model;
 use crate::pipeline::{self, FrameStats, Params, State};
 use crate::sequence::Sequence;
@@ -93,6 +95,17 @@ impl Default for NeuralSpec {
     }
 }
 
+/// Which of the death rules in [`Params`] the user set (`false`: a learned model's fitted value,
+/// if it has one, replaces the default).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct DeathsExplicit {
+    pub max_age: bool,
+    pub life_spread: bool,
+    pub min_speed: bool,
+    /// `--domain-padding` or `--domain`.
+    pub domain_padding: bool,
+}
+
 /// Where the caches go.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct OutputSpec {
@@ -128,6 +141,9 @@ pub struct RunSpec {
     /// `true` when `params.substeps` was chosen by the user; otherwise a neural model's training
     /// value replaces it.
     pub substeps_explicit: bool,
+    /// The death rules the user chose; the others come from a learned model's `training.deaths`
+    /// when it has them (models trained from caches, docs/training.md).
+    pub deaths_explicit: DeathsExplicit,
     /// Write the flake state after every frame into this directory.
     pub checkpoint: Option<PathBuf>,
     /// Continue from the checkpoint in [`RunSpec::checkpoint`].
@@ -148,6 +164,7 @@ impl RunSpec {
             motion: MotionParams::default(),
             params: Params::default(),
             substeps_explicit: false,
+            deaths_explicit: DeathsExplicit::default(),
             checkpoint: None,
             resume: false,
             stats: None,
@@ -493,13 +510,30 @@ impl Session {
         &self.frames
     }
 
-    /// The run's parameters with the model's substep count applied.
-    fn params(&self) -> Params {
+    /// The run's parameters with the model's substep count and fitted death rules applied (for
+    /// every one the user did not set).
+    pub fn params(&self) -> Params {
         let mut p = self.spec.params;
-        if let (false, Some(m)) = (self.spec.substeps_explicit, &self.model) {
+        let Some(m) = &self.model else {
+            return p;
+        };
+        if !self.spec.substeps_explicit {
             if let Some(s) = model_substeps(m) {
                 p.substeps = s;
             }
+        }
+        let d = model_deaths(m);
+        let x = self.spec.deaths_explicit;
+        let pick = |explicit: bool, fitted: Option<f32>, v: &mut f32| {
+            if let (false, Some(f)) = (explicit, fitted) {
+                *v = f;
+            }
+        };
+        pick(x.max_age, d.max_age, &mut p.spawn.max_age);
+        pick(x.life_spread, d.life_spread, &mut p.spawn.life_spread);
+        pick(x.min_speed, d.min_speed, &mut p.min_speed);
+        if p.domain.is_none() {
+            pick(x.domain_padding, d.domain_padding, &mut p.domain_padding);
         }
         p
     }

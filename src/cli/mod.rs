@@ -14,6 +14,7 @@ pub mod render;
 pub mod run;
 pub mod scene;
 pub mod train;
+pub mod train_caches;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;

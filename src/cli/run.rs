@@ -13,7 +13,8 @@ use fireflakes::nn::Model;
 use fireflakes::pipeline::{Bounds, Params, VelocityUnit};
 use fireflakes::sequence::Missing;
 use fireflakes::session::{
-    Control, Event, Method, ModelSource, NeuralSpec, Observer, OutputSpec, RunSpec, Session,
+    Control, DeathsExplicit, Event, Method, ModelSource, NeuralSpec, Observer, OutputSpec, RunSpec,
+    Session,
 };
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -151,15 +152,18 @@ pub struct RunArgs {
     #[arg(long)]
     pub substeps: Option<u32>,
 
-    /// Flakes slower than this (world units/s) die.
-    #[arg(long, default_value_t = Params::default().min_speed)]
-    pub min_speed: f32,
-    /// Longest flake life in seconds ('inf': no limit).
-    #[arg(long, default_value_t = SpawnParams::default().max_age)]
-    pub max_age: f32,
-    /// Relative spread of the life (0..1): life = max_age·(1 − spread·U).
-    #[arg(long, default_value_t = SpawnParams::default().life_spread)]
-    pub life_spread: f32,
+    /// Flakes slower than this (world units/s) die [default: a learned model's fitted value, else
+    /// 0.05].
+    #[arg(long)]
+    pub min_speed: Option<f32>,
+    /// Longest flake life in seconds ('inf': no limit) [default: a learned model's fitted value,
+    /// else 3].
+    #[arg(long)]
+    pub max_age: Option<f32>,
+    /// Relative spread of the life (0..1): life = max_age·(1 − spread·U) [default: a learned
+    /// model's fitted value, else 0.5].
+    #[arg(long)]
+    pub life_spread: Option<f32>,
     /// Median flake radius in world units (default: 0.1 × voxel size).
     #[arg(long)]
     pub pscale: Option<f32>,
@@ -169,9 +173,10 @@ pub struct RunArgs {
     /// World box xmin,ymin,zmin,xmax,ymax,zmax outside which flakes die (default: the frame's box).
     #[arg(long, value_parser = parse_bounds, allow_hyphen_values = true)]
     pub domain: Option<Bounds>,
-    /// Voxels added around the frame's box when --domain is not given.
-    #[arg(long, default_value_t = 0.0)]
-    pub domain_padding: f32,
+    /// Voxels added around the frame's box when --domain is not given [default: a learned model's
+    /// fitted value, else 0].
+    #[arg(long)]
+    pub domain_padding: Option<f32>,
 }
 
 impl RunArgs {
@@ -236,17 +241,25 @@ impl RunArgs {
                 fps: self.fps,
                 time_scale: self.time_scale,
                 substeps: self.substeps.unwrap_or(Params::default().substeps),
-                min_speed: self.min_speed,
+                min_speed: self.min_speed.unwrap_or(Params::default().min_speed),
                 spawn: SpawnParams {
                     pscale: self.pscale,
                     pscale_spread: self.pscale_spread,
-                    max_age: self.max_age,
-                    life_spread: self.life_spread,
+                    max_age: self.max_age.unwrap_or(SpawnParams::default().max_age),
+                    life_spread: self
+                        .life_spread
+                        .unwrap_or(SpawnParams::default().life_spread),
                 },
                 domain: self.domain,
-                domain_padding: self.domain_padding,
+                domain_padding: self.domain_padding.unwrap_or(0.0),
             },
             substeps_explicit: self.substeps.is_some(),
+            deaths_explicit: DeathsExplicit {
+                max_age: self.max_age.is_some(),
+                life_spread: self.life_spread.is_some(),
+                min_speed: self.min_speed.is_some(),
+                domain_padding: self.domain_padding.is_some() || self.domain.is_some(),
+            },
             checkpoint: self.checkpoint.clone(),
             resume: self.resume,
             stats: self.stats.clone(),

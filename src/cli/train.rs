@@ -8,9 +8,11 @@ use anyhow::Context;
 use fireflakes::advect::MotionParams;
 use fireflakes::emit::PhysicsBirth;
 use fireflakes::firesim::{self, SceneParams};
+use fireflakes::neural::NanPolicy;
 use fireflakes::nn::{Model, TrainConfig};
 use fireflakes::pipeline::{self, Params, VelocityUnit};
 use fireflakes::sequence::{Missing, Sequence};
+use fireflakes::train::caches::FlakeTimeUnit;
 use fireflakes::train::{self, Dataset, DatasetConfig, Metrics, SceneCollector, TrainSettings};
 use fireflakes::vdb;
 use std::path::PathBuf;
@@ -95,11 +97,62 @@ pub struct TrainArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
-    /// Unit of the --input velocity grid.
+    /// Unit of the --input / --fire velocity grid.
     #[arg(long, value_parser = choice::<VelocityUnit>(), default_value = "world-per-second")]
     pub velocity_unit: VelocityUnit,
     #[command(flatten)]
     pub grid: GridArgs,
+
+    /// Learn from existing caches: a fire sequence (repeatable; paired in order with --flakes),
+    /// e.g. 'shotA/fire.$F4.vdb'. Both networks learn the flakes of the paired cache instead of
+    /// the physics method (docs/training.md).
+    #[arg(long, value_name = "PATTERN")]
+    pub fire: Vec<String>,
+    /// The flake cache of the --fire at the same position ('shotA/embers.$F4.bgeo'; .bgeo,
+    /// .bgeo.gz, .geo, .geo.gz, .ply, .usda, .vdb). Flakes are followed by their id attribute (id,
+    /// flake_id or ids).
+    #[arg(long, value_name = "PATTERN")]
+    pub flakes: Vec<String>,
+    /// Frames of every --fire/--flakes pair to learn from (default: every frame on disk, which
+    /// must be the same contiguous range on both sides); a list like 1-12, 1001-1100.
+    #[arg(long, value_name = "LIST")]
+    pub cache_frames: Option<String>,
+    /// Fraction of every pair's frames (its last ones) held out for validation, never trained on.
+    #[arg(long, default_value_t = 0.2)]
+    pub holdout_frames: f64,
+    /// Hold out whole pairs instead (repeatable, 1-based position of the --fire/--flakes pair);
+    /// the other pairs are then trained on every frame.
+    #[arg(long, value_name = "N")]
+    pub holdout_pair: Vec<usize>,
+    /// After training, run the model over this fire sequence (repeatable, paired with
+    /// --eval-flakes), calibrated to the reference's births, and print the `compare` metrics.
+    #[arg(long, value_name = "PATTERN")]
+    pub eval_fire: Vec<String>,
+    /// The reference flake cache of the --eval-fire at the same position.
+    #[arg(long, value_name = "PATTERN")]
+    pub eval_flakes: Vec<String>,
+    /// Time unit of the flake caches' v, age and life.
+    #[arg(long, value_parser = choice::<FlakeTimeUnit>(), default_value = "second")]
+    pub flake_time_unit: FlakeTimeUnit,
+    /// Map a birth to the voxel of its first position, not back along −v·age to where it was born.
+    #[arg(long)]
+    pub no_back_projection: bool,
+    /// Solver time units per frame of the --fire velocity, for --velocity-unit
+    /// voxels-per-time-unit (mantaflow's dt).
+    #[arg(long, default_value_t = 1.0)]
+    pub time_units_per_frame: f32,
+    /// Extra factor on the --fire velocity (after the unit conversion).
+    #[arg(long, default_value_t = 1.0)]
+    pub velocity_scale: f32,
+    /// Factor on the --fire temperature (mantaflow heat 0..1.75: about 1.4).
+    #[arg(long, default_value_t = 1.0)]
+    pub temperature_scale: f32,
+    /// Factor on the --fire density.
+    #[arg(long, default_value_t = 1.0)]
+    pub density_scale: f32,
+    /// NaN/Inf voxels in the --fire input: error (naming file, grid, voxel) or replace with zero.
+    #[arg(long, value_parser = choice::<NanPolicy>(), default_value = "error")]
+    pub nan: NanPolicy,
 }
 
 enum Source {
@@ -200,7 +253,7 @@ fn build(
     Ok(Dataset::from_scenes(data, cfg))
 }
 
-fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSettings)> {
+pub(super) fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSettings)> {
     if !(args.birth_chance > 0.0 && args.birth_chance.is_finite()) {
         anyhow::bail!("--birth-chance: must be > 0");
     }
@@ -267,6 +320,12 @@ fn metrics_json(m: &Metrics) -> serde_json::Value {
 }
 
 pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
+    if !args.flakes.is_empty() || !args.fire.is_empty() {
+        return super::train_caches::run(args, progress);
+    }
+    if !args.eval_fire.is_empty() || !args.eval_flakes.is_empty() {
+        anyhow::bail!("--eval-fire/--eval-flakes: only with --fire/--flakes (use --eval-scenes)");
+    }
     let start = Instant::now();
     let res = firesim::parse_res(&args.res)?;
     let scenes: Vec<String> = if !args.input.is_empty() && !scenes_given() {

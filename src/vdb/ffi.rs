@@ -61,6 +61,8 @@ pub(crate) mod ffi {
         life: Vec<f32>,
         pscale: Vec<f32>,
         id: Vec<i32>,
+        /// Reading: the attribute names of the grid (writing: ignored).
+        attributes: Vec<String>,
     }
 
     unsafe extern "C++" {

@@ -30,6 +30,7 @@ pub fn write_points(
         life: flakes.life.clone(),
         pscale: flakes.pscale.clone(),
         id: flakes.id.iter().map(|&i| i as i32).collect(),
+        attributes: Vec::new(),
     };
     let mut w = {
         let _g = vdb_shared();
@@ -48,6 +49,11 @@ pub fn write_points(
 /// Read the points of a file: the grid "flakes" if present, else the first PointDataGrid. Missing
 /// attributes read as 0. Order is OpenVDB's leaf order (not the written order): match by `id`.
 pub fn read_points(path: &Path) -> Result<Flakes> {
+    read_points_with_attributes(path).map(|(f, _)| f)
+}
+
+/// [`read_points`], and which attributes the grid held (the id from `id`, else `flake_id`).
+pub fn read_points_with_attributes(path: &Path) -> Result<(Flakes, crate::cache::Attributes)> {
     let mut o = Opened::open_validated(path)?;
     let grids = o.grids()?;
     let g = grids
@@ -62,7 +68,19 @@ pub fn read_points(path: &Path) -> Result<Flakes> {
         })?;
     let _g = vdb_shared();
     let p = ffi::read_points_grid(o.f.pin_mut(), &g.name).map_err(|e| map_err(path, e))?;
-    Ok(Flakes {
+    let has = |n: &str| p.attributes.iter().any(|a| a == n);
+    let attrs = crate::cache::Attributes {
+        id: ["id", "flake_id"]
+            .into_iter()
+            .find(|n| has(n))
+            .map(String::from),
+        velocity: has("v"),
+        age: has("age"),
+        life: has("life"),
+        temperature: has("temperature"),
+        pscale: has("pscale"),
+    };
+    let f = Flakes {
         px: p.px,
         py: p.py,
         pz: p.pz,
@@ -74,5 +92,6 @@ pub fn read_points(path: &Path) -> Result<Flakes> {
         life: p.life,
         pscale: p.pscale,
         id: p.id.into_iter().map(|i| i as u32).collect(),
-    })
+    };
+    Ok((f, attrs))
 }

@@ -497,6 +497,11 @@ fn points_round_trip() {
     assert_eq!(info[0].point_count, Some(500));
     let back = read_points(&p).unwrap();
     assert_eq!(back.len(), 500);
+    // the attributes the grid holds are reported (a trainer must tell an id from point indices)
+    let (same, attrs) = fireflakes::vdb::read_points_with_attributes(&p).unwrap();
+    assert_eq!(same, back);
+    assert_eq!(attrs.id.as_deref(), Some("id"));
+    assert!(attrs.velocity && attrs.age && attrs.life && attrs.temperature && attrs.pscale);
     // leaf order differs from insertion order: match by id
     let mut idx: Vec<usize> = (0..500).collect();
     idx.sort_by_key(|&i| back.id[i]);
@@ -521,6 +526,8 @@ fn points_round_trip() {
     let pe = dir.path().join("empty.vdb");
     write_points(&pe, &Flakes::new(), 0.05, &[]).unwrap();
     assert!(read_points(&pe).unwrap().is_empty());
+    let (_, attrs) = fireflakes::vdb::read_points_with_attributes(&pe).unwrap();
+    assert_eq!(attrs.id, None, "no points, no attributes");
     // a file without points
     let e = read_points(&fixture("valid/mantaflow/fire_0001.vdb")).unwrap_err();
     assert!(matches!(e, Error::MissingGrid { .. }), "{e}");

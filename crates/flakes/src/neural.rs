@@ -63,6 +63,59 @@ pub fn model_substeps(m: &Model) -> Option<u32> {
         .filter(|&s| s > 0)
 }
 
+/// Over what time a model's Δv is defined (`training.delta_v_per` in the metadata).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum DeltaVPer {
+    /// Δv over one advection substep (models learned from the physics recording): the modifier
+    /// runs every substep.
+    #[default]
+    Substep,
+    /// Δv over one frame (models learned from per-frame caches, the paper's definition): the
+    /// modifier runs once per frame, at the flake's position at the start of the frame, and the
+    /// change is applied in equal parts over the frame's position substeps.
+    Frame,
+}
+
+/// The model's [`DeltaVPer`]: `training.delta_v_per` = `"frame"` or `"substep"` (absent: substep).
+pub fn model_delta_v_per(m: &Model) -> DeltaVPer {
+    match m.meta.training.get("delta_v_per").and_then(|v| v.as_str()) {
+        Some("frame") => DeltaVPer::Frame,
+        _ => DeltaVPer::Substep,
+    }
+}
+
+/// Death rules a model learned from caches carries (`training.deaths`): the run uses them for
+/// every rule the user does not set.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ModelDeaths {
+    /// Longest life, seconds.
+    pub max_age: Option<f32>,
+    /// `life = max_age · (1 − life_spread · U)`.
+    pub life_spread: Option<f32>,
+    /// Flakes slower than this (world units/s) die.
+    pub min_speed: Option<f32>,
+    /// Voxels around the frame's box inside which flakes live.
+    pub domain_padding: Option<f32>,
+}
+
+/// The death rules in the model's `training.deaths` (every field optional; values that are not
+/// finite non-negative numbers are ignored).
+pub fn model_deaths(m: &Model) -> ModelDeaths {
+    let d = m.meta.training.get("deaths");
+    let get = |k: &str| {
+        d.and_then(|d| d.get(k))
+            .and_then(|v| v.as_f64())
+            .filter(|x| x.is_finite() && *x >= 0.0)
+            .map(|x| x as f32)
+    };
+    ModelDeaths {
+        max_age: get("max_age").filter(|&x| x > 0.0),
+        life_spread: get("life_spread").filter(|&x| x <= 1.0),
+        min_speed: get("min_speed"),
+        domain_padding: get("domain_padding_voxels"),
+    }
+}
+
 /// `world/s → voxels/frame` factor per axis.
 #[inline]
 fn to_vox(fire: &FireFrame, dt: f32) -> [f32; 3] {
@@ -244,21 +297,27 @@ pub struct NeuralAdvector {
     pub heat_rate: f32,
     /// Radiative cooling, 1/s.
     pub cool_rate: f32,
+    /// What the model's Δv spans (from its metadata, [`model_delta_v_per`]).
+    pub delta_v_per: DeltaVPer,
 }
 
 impl NeuralAdvector {
     pub fn new(model: Arc<Model>) -> Self {
         let m = crate::advect::MotionParams::default();
+        let delta_v_per = model_delta_v_per(&model);
         NeuralAdvector {
             model,
             heat_rate: m.heat_rate,
             cool_rate: m.cool_rate,
+            delta_v_per,
         }
     }
 }
 
 impl Advector for NeuralAdvector {
     /// Per substep: Δv = modifier(stencil(voxel of p), v) in voxels/frame; v += Δv; p += v·dt_sub.
+    /// A per-frame model ([`DeltaVPer::Frame`]) evaluates Δv once at the start of the frame and
+    /// adds Δv / substeps before each substep's move.
     fn advect(&self, ctx: &AdvectContext, flakes: &mut Flakes) {
         let fire = ctx.fire;
         if fire.is_empty() {
@@ -266,6 +325,12 @@ impl Advector for NeuralAdvector {
         }
         let steps = ctx.substeps.max(1);
         let h = ctx.dt / steps as f32;
+        // network evaluations per frame, and moves per evaluation
+        let (evals, moves) = match self.delta_v_per {
+            DeltaVPer::Substep => (steps, 1),
+            DeltaVPer::Frame => (1, steps),
+        };
+        let share = 1.0 / moves as f32;
         let k = to_vox(fire, ctx.dt);
         let kinv = k.map(|x| 1.0 / x);
         let d = fire.dims.as_array();
@@ -309,7 +374,7 @@ impl Advector for NeuralAdvector {
                 let mut vox = [0u32; FLAKE_CHUNK];
                 let mut vijk = [[0u32; 3]; FLAKE_CHUNK];
                 kernels::with_thread_scratch(width, |sc| {
-                    for _ in 0..steps {
+                    for _ in 0..evals {
                         // the voxel of every flake (clamped into the box)
                         for n in 0..c {
                             let p = [px[n], py[n], pz[n]];
@@ -353,14 +418,10 @@ impl Advector for NeuralAdvector {
                             };
                             model.delta_v_fill(c, fill, &mut dv[..3 * c], Some(sc));
                         }
+                        if moves > 1 {
+                            dv[..3 * c].iter_mut().for_each(|d| *d *= share);
+                        }
                         for n in 0..c {
-                            // v (voxels/frame) += Δv, back to world/s
-                            vx[n] = (vx[n] * k[0] + dv[n]) * kinv[0];
-                            vy[n] = (vy[n] * k[1] + dv[c + n]) * kinv[1];
-                            vz[n] = (vz[n] * k[2] + dv[2 * c + n]) * kinv[2];
-                            px[n] += vx[n] * h;
-                            py[n] += vy[n] * h;
-                            pz[n] += vz[n] * h;
                             // t relaxes towards heat·T/(heat+cool) (exact for frozen T)
                             let t_fire = fire.temperature[vox[n] as usize];
                             let eq = if rate > 0.0 {
@@ -368,7 +429,16 @@ impl Advector for NeuralAdvector {
                             } else {
                                 0.0
                             };
-                            tt[n] = eq + (tt[n] - eq) * decay;
+                            for _ in 0..moves {
+                                // v (voxels/frame) += Δv, back to world/s
+                                vx[n] = (vx[n] * k[0] + dv[n]) * kinv[0];
+                                vy[n] = (vy[n] * k[1] + dv[c + n]) * kinv[1];
+                                vz[n] = (vz[n] * k[2] + dv[2 * c + n]) * kinv[2];
+                                px[n] += vx[n] * h;
+                                py[n] += vy[n] * h;
+                                pz[n] += vz[n] * h;
+                                tt[n] = eq + (tt[n] - eq) * decay;
+                            }
                         }
                     }
                 });
@@ -617,6 +687,81 @@ mod tests {
         }
         assert!((fl.age[0] - dt).abs() < 1e-7);
         assert!(fl.temperature[0] > 0.0);
+    }
+
+    #[test]
+    fn a_per_frame_model_applies_dv_once_per_frame_spread_over_the_substeps() {
+        // zero weights, output mean (1, 0, -2) voxels/frame; metadata: Δv per frame
+        let mut m = Model::untrained(1);
+        for l in &mut m.modifier.layers {
+            l.w.iter_mut().for_each(|w| *w = 0.0);
+            l.b.iter_mut().for_each(|b| *b = 0.0);
+        }
+        m.mod_out_norm.mean = vec![1.0, 0.0, -2.0];
+        m.meta.training = serde_json::json!({ "delta_v_per": "frame", "substeps_per_frame": 4 });
+        assert_eq!(model_delta_v_per(&m), DeltaVPer::Frame);
+        let adv = NeuralAdvector::new(Arc::new(m));
+        assert_eq!(adv.delta_v_per, DeltaVPer::Frame);
+        let fire = plume_frame(&PlumeParams::small(), 2);
+        let h = fire.voxel_size() as f32;
+        let (lo, hi) = fire.world_bounds();
+        let c = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
+        let mut fl = Flakes::default();
+        fl.push(fireflakes_base::flakes::Flake {
+            p: c,
+            v: [0.0; 3],
+            temperature: 0.0,
+            age: 0.0,
+            life: 10.0,
+            pscale: 0.01,
+            id: 0,
+        });
+        let dt = 1.0 / 24.0;
+        for substeps in [1u32, 4] {
+            let mut f = fl.clone();
+            let ctx = AdvectContext {
+                frame: 2,
+                seed: 0,
+                dt,
+                substeps,
+                fire: &fire,
+            };
+            adv.advect(&ctx, &mut f);
+            // one frame: v = (1, 0, -2) voxels/frame whatever the substeps
+            let v = [f.vx[0], f.vy[0], f.vz[0]];
+            let want = [h / dt, 0.0, -2.0 * h / dt];
+            for a in 0..3 {
+                assert!(
+                    (v[a] - want[a]).abs() <= 1e-4 * want[0],
+                    "{substeps}: {v:?}"
+                );
+            }
+            // position: the ramp v_s = s/S·Δv gives Δp = Δv·(S+1)/(2S) voxels
+            let r = (substeps + 1) as f32 / (2 * substeps) as f32;
+            let dp = [f.px[0] - c[0], f.py[0] - c[1], f.pz[0] - c[2]];
+            let wantp = [r * h, 0.0, -2.0 * r * h];
+            for a in 0..3 {
+                assert!(
+                    (dp[a] - wantp[a]).abs() <= 1e-5,
+                    "{substeps}: {dp:?} {wantp:?}"
+                );
+            }
+        }
+        // deaths from the metadata; nonsense values are ignored
+        let mut m = Model::untrained(2);
+        m.meta.training = serde_json::json!({ "deaths": {
+            "max_age": 0.9, "life_spread": 0.4, "min_speed": -1.0, "domain_padding_voxels": 3.5 } });
+        let d = model_deaths(&m);
+        assert_eq!(
+            d,
+            ModelDeaths {
+                max_age: Some(0.9),
+                life_spread: Some(0.4),
+                min_speed: None,
+                domain_padding: Some(3.5)
+            }
+        );
+        assert_eq!(model_delta_v_per(&m), DeltaVPer::Substep);
     }
 
     #[test]

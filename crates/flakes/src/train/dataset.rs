@@ -135,21 +135,21 @@ impl DatasetConfig {
 
 /// Keeps the `cap` items with the smallest keys (ties: the earlier pushed).
 #[derive(Clone, Debug)]
-struct BottomK<T> {
+pub(crate) struct BottomK<T> {
     cap: usize,
     items: Vec<(u64, u64, T)>,
     pushed: u64,
 }
 
 impl<T> BottomK<T> {
-    fn new(cap: usize) -> Self {
+    pub(crate) fn new(cap: usize) -> Self {
         BottomK {
             cap,
             items: Vec::new(),
             pushed: 0,
         }
     }
-    fn push(&mut self, key: u64, t: T) {
+    pub(crate) fn push(&mut self, key: u64, t: T) {
         self.pushed += 1;
         if self.cap == 0 {
             return;
@@ -166,10 +166,90 @@ impl<T> BottomK<T> {
             self.items.truncate(self.cap);
         }
     }
-    fn into_sorted(mut self) -> Vec<(u64, T)> {
+    pub(crate) fn into_sorted(mut self) -> Vec<(u64, T)> {
         self.shrink();
         self.items.sort_unstable_by_key(|e| (e.0, e.1));
         self.items.into_iter().map(|(k, _, t)| (k, t)).collect()
+    }
+}
+
+/// What [`sample_generator_frame`] found and kept in one frame.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct GeneratorFrame {
+    /// Voxels with density > 0.
+    pub evaluated: u64,
+    /// Evaluated voxels marked born.
+    pub positives: u64,
+    pub positives_kept: u64,
+    pub negatives_kept: u64,
+}
+
+/// The balanced generator samples of one frame, appended to `out`: every voxel with density > 0 is
+/// evaluated; `born[n]` (dense index) marks the positives. Every positive is kept (at most
+/// `max_positives` and at most as many as there are negatives, by the smallest sampling key
+/// `Counter(seed, frame, voxel_key, Stream::Training)`), and exactly as many negatives, again by
+/// the smallest keys: a uniform sample without replacement that does not depend on traversal
+/// order or threads. Features `vx vy vz` in voxels per frame (`fac` from [`vpf_factor`]),
+/// `temperature`, `density`.
+pub fn sample_generator_frame(
+    seed: u64,
+    max_positives: usize,
+    fire: &FireFrame,
+    fac: [f32; 3],
+    born: &[bool],
+    out: &mut Vec<GenSample>,
+) -> GeneratorFrame {
+    let frame = fire.frame;
+    let key_of = |n: usize| {
+        let ijk = fire.dims.ijk(n);
+        Counter::new(
+            seed,
+            frame,
+            voxel_key(global_index(fire, ijk)),
+            Stream::Training,
+        )
+        .next_u64()
+    };
+    let (mut evaluated, mut positives) = (0u64, 0u64);
+    for n in 0..fire.len() {
+        if fire.density[n] > 0.0 {
+            evaluated += 1;
+            positives += u64::from(born[n]);
+        }
+    }
+    // exact 1:1: at most as many positives as there are negatives to pair them with
+    let keep = (max_positives as u64).min(evaluated - positives) as usize;
+    let mut pos = BottomK::new(keep);
+    for n in 0..fire.len() {
+        if fire.density[n] > 0.0 && born[n] {
+            pos.push(key_of(n), n);
+        }
+    }
+    let pos = pos.into_sorted();
+    let mut neg = BottomK::new(pos.len());
+    if !pos.is_empty() {
+        for n in 0..fire.len() {
+            if fire.density[n] > 0.0 && !born[n] {
+                neg.push(key_of(n), n);
+            }
+        }
+    }
+    let neg = neg.into_sorted();
+    let feat = |n: usize| {
+        let v = to_vpf([fire.vel[0][n], fire.vel[1][n], fire.vel[2][n]], fac);
+        [v[0], v[1], v[2], fire.temperature[n], fire.density[n]]
+    };
+    for &(k, n) in &pos {
+        out.push((k, feat(n), 1));
+    }
+    for &(k, n) in &neg {
+        out.push((k, feat(n), 0));
+    }
+    GeneratorFrame {
+        evaluated,
+        positives,
+        positives_kept: pos.len() as u64,
+        negatives_kept: neg.len() as u64,
     }
 }
 
@@ -308,55 +388,18 @@ impl SceneCollector {
         for &v in &self.state.births.voxel {
             self.born_mask[v as usize] = true;
         }
-        let key_of = |n: usize| {
-            let ijk = fire.dims.ijk(n);
-            Counter::new(
-                cfg.seed,
-                frame,
-                voxel_key(global_index(fire, ijk)),
-                Stream::Training,
-            )
-            .next_u64()
-        };
-        let (mut evaluated, mut positives) = (0u64, 0u64);
-        for n in 0..fire.len() {
-            if fire.density[n] > 0.0 {
-                evaluated += 1;
-                positives += u64::from(self.born_mask[n]);
-            }
-        }
-        // exact 1:1: at most as many positives as there are negatives to pair them with
-        let keep = (cfg.max_positives_per_frame as u64).min(evaluated - positives) as usize;
-        let mut pos = BottomK::new(keep);
-        for n in 0..fire.len() {
-            if fire.density[n] > 0.0 && self.born_mask[n] {
-                pos.push(key_of(n), n);
-            }
-        }
-        let pos = pos.into_sorted();
-        let mut neg = BottomK::new(pos.len());
-        if !pos.is_empty() {
-            for n in 0..fire.len() {
-                if fire.density[n] > 0.0 && !self.born_mask[n] {
-                    neg.push(key_of(n), n);
-                }
-            }
-        }
-        let neg = neg.into_sorted();
-        let feat = |n: usize| {
-            let v = to_vpf([fire.vel[0][n], fire.vel[1][n], fire.vel[2][n]], fac);
-            [v[0], v[1], v[2], fire.temperature[n], fire.density[n]]
-        };
-        for &(k, n) in &pos {
-            self.generator.push((k, feat(n), 1));
-        }
-        for &(k, n) in &neg {
-            self.generator.push((k, feat(n), 0));
-        }
-        fc.evaluated = evaluated;
-        fc.positives = positives;
-        fc.positives_kept = pos.len() as u64;
-        fc.negatives_kept = neg.len() as u64;
+        let g = sample_generator_frame(
+            cfg.seed,
+            cfg.max_positives_per_frame,
+            fire,
+            fac,
+            &self.born_mask,
+            &mut self.generator,
+        );
+        fc.evaluated = g.evaluated;
+        fc.positives = g.positives;
+        fc.positives_kept = g.positives_kept;
+        fc.negatives_kept = g.negatives_kept;
 
         // modifier: one sample per flake and substep
         for r in &self.recs {

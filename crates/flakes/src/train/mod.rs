@@ -2,6 +2,7 @@
 //! trainings, validation metrics, the model metadata and the loss curves (`fireflakes train`).
 //! docs/networks.md ("Datasets", "Training", "The default model") has the conventions.
 
+pub mod caches;
 pub mod dataset;
 
 pub use fireflakes_nn::DEFAULT_MODEL_BYTES;
@@ -136,6 +137,59 @@ pub struct Trained {
     pub counts: serde_json::Value,
 }
 
+/// Trains both networks on `train` (calling `on_epoch` after every epoch of either), evaluating
+/// every epoch on `val` (may be empty), and assembles the model (tensors and normalisation; the
+/// metadata is the defaults, the callers fill it). Returns the model, both reports and the
+/// metrics on `val`.
+pub fn fit(
+    train: &Dataset,
+    val: &Dataset,
+    settings: &TrainSettings,
+    mut on_epoch: impl FnMut(&EpochMetrics),
+) -> Result<(Model, TrainReport, TrainReport, Metrics)> {
+    let gval = (val.n_gen > 0).then_some((&val.gen_x[..], &val.gen_y[..], val.n_gen));
+    let (gen, gen_norm, grep) = train_generator(
+        &train.gen_x,
+        &train.gen_y,
+        train.n_gen,
+        &settings.generator,
+        gval,
+        &mut on_epoch,
+    )?;
+    let mval = (val.n_mod > 0).then_some((&val.mod_x[..], &val.mod_y[..], val.n_mod));
+    let (modi, nin, nout, mrep) = train_modifier(
+        &train.mod_x,
+        &train.mod_y,
+        train.n_mod,
+        &settings.modifier,
+        mval,
+        &mut on_epoch,
+    )?;
+    let model = Model {
+        generator: gen,
+        gen_norm,
+        modifier: modi,
+        mod_in_norm: nin,
+        mod_out_norm: nout,
+        meta: ModelMeta::default(),
+    };
+    let validation = evaluate(&model, val);
+    Ok((model, grep, mrep, validation))
+}
+
+/// The samples `gi` (generator) and `mi` (modifier) of `ds` as a dataset of their own.
+fn subset(ds: &Dataset, gi: &[usize], mi: &[usize]) -> Dataset {
+    Dataset {
+        gen_x: gather_soa(&ds.gen_x, GEN_DIM, ds.n_gen, gi),
+        gen_y: gather_soa(&ds.gen_y, 1, ds.n_gen, gi),
+        n_gen: gi.len(),
+        mod_x: gather_soa(&ds.mod_x, MOD_DIM, ds.n_mod, mi),
+        mod_y: gather_soa(&ds.mod_y, MOD_OUT, ds.n_mod, mi),
+        n_mod: mi.len(),
+        scenes: Vec::new(),
+    }
+}
+
 /// Splits both datasets (`settings.holdout` held out), trains both networks (calling `on_epoch`
 /// after every epoch of either) and assembles the model: tensors, normalisation, and the metadata
 /// that follows from the data (`training_scenes`, `sample_counts`, `validation`, `birth_prior`,
@@ -145,45 +199,13 @@ pub fn train(
     ds: &Dataset,
     data_cfg: &DatasetConfig,
     settings: &TrainSettings,
-    mut on_epoch: impl FnMut(&EpochMetrics),
+    on_epoch: impl FnMut(&EpochMetrics),
 ) -> Result<Trained> {
     let (gtr, gva) = split_holdout(ds.n_gen, settings.holdout, settings.seed);
     let (mtr, mva) = split_holdout(ds.n_mod, settings.holdout, settings.seed ^ 0x4d4f_4431);
-    let gx_tr = gather_soa(&ds.gen_x, GEN_DIM, ds.n_gen, &gtr);
-    let gy_tr = gather_soa(&ds.gen_y, 1, ds.n_gen, &gtr);
-    let gx_va = gather_soa(&ds.gen_x, GEN_DIM, ds.n_gen, &gva);
-    let gy_va = gather_soa(&ds.gen_y, 1, ds.n_gen, &gva);
-    let mx_tr = gather_soa(&ds.mod_x, MOD_DIM, ds.n_mod, &mtr);
-    let my_tr = gather_soa(&ds.mod_y, MOD_OUT, ds.n_mod, &mtr);
-    let mx_va = gather_soa(&ds.mod_x, MOD_DIM, ds.n_mod, &mva);
-    let my_va = gather_soa(&ds.mod_y, MOD_OUT, ds.n_mod, &mva);
-    let gval = (!gva.is_empty()).then_some((&gx_va[..], &gy_va[..], gva.len()));
-    let (gen, gen_norm, grep) = train_generator(
-        &gx_tr,
-        &gy_tr,
-        gtr.len(),
-        &settings.generator,
-        gval,
-        &mut on_epoch,
-    )?;
-    let mval = (!mva.is_empty()).then_some((&mx_va[..], &my_va[..], mva.len()));
-    let (modi, nin, nout, mrep) = train_modifier(
-        &mx_tr,
-        &my_tr,
-        mtr.len(),
-        &settings.modifier,
-        mval,
-        &mut on_epoch,
-    )?;
-    let mut model = Model {
-        generator: gen,
-        gen_norm,
-        modifier: modi,
-        mod_in_norm: nin,
-        mod_out_norm: nout,
-        meta: ModelMeta::default(),
-    };
-    let validation = evaluate_arrays(&model, &gx_va, &gy_va, gva.len(), &mx_va, &my_va, mva.len());
+    let tr = subset(ds, &gtr, &mtr);
+    let va = subset(ds, &gva, &mva);
+    let (mut model, grep, mrep, validation) = fit(&tr, &va, settings, on_epoch)?;
     let mut counts = ds.counts_json();
     counts["generator"]["train"] = gtr.len().into();
     counts["generator"]["validation"] = gva.len().into();
@@ -207,6 +229,7 @@ pub fn train(
         "fps": data_cfg.params.fps,
         "time_scale": data_cfg.params.time_scale,
         "velocity_unit": "voxels/frame = world units/s · dt / voxel size (per axis), dt = time_scale / fps",
+        "delta_v_per": "substep",
         "delta_v": "v(after one substep) − v(before), voxels/frame; the neural advector applies \
                     substeps_per_frame substeps per frame",
         "generator": settings.generator,
@@ -214,6 +237,72 @@ pub fn train(
         "holdout": settings.holdout,
         "split_seed": settings.seed,
         "dataset": data_cfg,
+    });
+    Ok(Trained {
+        model,
+        generator: grep,
+        modifier: mrep,
+        validation,
+        counts,
+    })
+}
+
+/// Trains both networks from cache datasets ([`caches`]): `train` and `val` (the held-out frames
+/// or sequences, may be empty) and fills the metadata of a per-frame model: `delta_v_per =
+/// "frame"`, `substeps_per_frame` (position substeps of the run), `deaths` (fitted, the run
+/// applies them), the birth prior of the caches and the dataset description. The caller adds the
+/// command line and the sources.
+pub fn train_from_caches(
+    train: &Dataset,
+    val: &Dataset,
+    cfg: &caches::CacheConfig,
+    deaths: &caches::DeathStats,
+    settings: &TrainSettings,
+    on_epoch: impl FnMut(&EpochMetrics),
+) -> Result<Trained> {
+    let (mut model, grep, mrep, validation) = fit(train, val, settings, on_epoch)?;
+    let mut counts = train.counts_json();
+    let vpos = val.positives();
+    counts["generator"]["train"] = train.n_gen.into();
+    counts["generator"]["validation"] = val.n_gen.into();
+    counts["generator"]["validation_born"] = vpos.into();
+    counts["modifier"]["train"] = train.n_mod.into();
+    counts["modifier"]["validation"] = val.n_mod.into();
+    counts["validation_scenes"] = serde_json::to_value(&val.scenes).unwrap_or_default();
+    let (fitted, how) = caches::fit_deaths(deaths, cfg.dt());
+    let m = &mut model.meta;
+    m.training_scenes = train.scenes.iter().map(|s| s.name.clone()).collect();
+    m.sample_counts = counts.clone();
+    m.validation = serde_json::json!({ "holdout": validation });
+    m.modifier_output_units = vec!["voxels/frame per frame".into(); 3];
+    m.birth_prior = serde_json::json!({
+        "birth_rate": train.birth_rate(),
+        "definition": "voxels (density > 0) holding a birth / evaluated voxels over the training \
+                       frames of the flake caches, before the 1:1 balancing",
+        "per_scene": train.scenes.iter().map(|s| (s.name.clone(), s.birth_rate().into()))
+            .collect::<serde_json::Map<String, serde_json::Value>>(),
+    });
+    m.training = serde_json::json!({
+        "source": "caches",
+        "substeps_per_frame": cfg.substeps,
+        "fps": cfg.fps,
+        "time_scale": cfg.time_scale,
+        "velocity_unit": "voxels/frame = world units/s · dt / voxel size (per axis), dt = time_scale / fps",
+        "delta_v_per": "frame",
+        "delta_v": "v(frame k) − v(frame k−1) of the same id, voxels/frame, features at the \
+                    position of frame k−1 in the fire of frame k; the run evaluates the modifier \
+                    once per frame and adds Δv/substeps_per_frame before each position substep",
+        "deaths": {
+            "max_age": fitted.max_age,
+            "life_spread": fitted.life_spread,
+            "min_speed": fitted.min_speed,
+            "domain_padding_voxels": fitted.domain_padding,
+            "how": how,
+            "observed": deaths,
+        },
+        "generator": settings.generator,
+        "modifier": settings.modifier,
+        "dataset": cfg,
     });
     Ok(Trained {
         model,
