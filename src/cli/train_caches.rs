@@ -147,9 +147,9 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
         speed_bin_width: dcfg.speed_bin_width,
     };
     cfg.validate()?;
-    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+    if let Some(parent) = args.output.parent().filter(|p| !p.as_os_str().is_empty()) {
         if !parent.is_dir() {
-            bail!("--out: directory {} does not exist", parent.display());
+            bail!("--output: directory {} does not exist", parent.display());
         }
     }
     let frames = args
@@ -324,8 +324,8 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
     t["modifier_samples_per_second"] = trained.modifier.samples_per_second.into();
     model.meta.training_scenes = args.flakes.clone();
     model
-        .save(&args.out)
-        .with_context(|| format!("--out {}", args.out.display()))?;
+        .save(&args.output)
+        .with_context(|| format!("--output {}", args.output.display()))?;
 
     // evaluation against reference caches
     let mut eval_out = Vec::new();
@@ -337,7 +337,7 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
             fps: args.fps,
             ..Params::default()
         };
-        spec.neural.model = ModelSource::File(args.out.clone());
+        spec.neural.model = ModelSource::File(args.output.clone());
         let (learned, _) = learn::evaluate_run(spec.clone(), frames, &Quiet)
             .with_context(|| format!("--eval-fire {} / --eval-flakes {flakes}", input.pattern))?;
         // the built-in model with the same death rules, so the networks are what differs
@@ -374,11 +374,13 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
             "flakes": flakes,
             "trained": eval_json(&learned),
             "default_model": eval_json(&default),
-            "frames": learned.frames.iter().map(|f| serde_json::json!({
+            "frames": learned.frames.iter().zip(&default.frames).map(|(f, d)| serde_json::json!({
                 "frame": f.frame,
                 "reference": {"born": f.a.born, "alive": f.a.alive, "mean_speed": f.a.mean_speed},
-                "trained": {"born": f.b.born, "alive": f.b.alive, "mean_speed": f.b.mean_speed},
-                "occupancy_overlap": f.occupancy_overlap,
+                "trained": {"born": f.b.born, "alive": f.b.alive, "mean_speed": f.b.mean_speed,
+                            "occupancy_overlap": f.occupancy_overlap},
+                "default_model": {"born": d.b.born, "alive": d.b.alive, "mean_speed": d.b.mean_speed,
+                                  "occupancy_overlap": d.occupancy_overlap},
             })).collect::<Vec<_>>(),
         }));
     }
@@ -390,8 +392,8 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
     });
     if !eval_out.is_empty() {
         model
-            .save(&args.out)
-            .with_context(|| format!("--out {}", args.out.display()))?;
+            .save(&args.output)
+            .with_context(|| format!("--output {}", args.output.display()))?;
     }
     if let Some(dir) = &args.curves {
         let mut files = train::write_curves(dir, &trained.generator, &trained.modifier)
@@ -401,7 +403,8 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
     }
     let v = &trained.validation;
     let summary = serde_json::json!({
-        "model": args.out,
+        "schema": "fireflakes.train-caches/1",
+        "model": args.output,
         "flakes": args.flakes,
         "sample_counts": trained.counts,
         "validation": model.meta.validation,
@@ -419,7 +422,7 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
         println!(
             "trained {} from {} cache pair(s): generator balanced accuracy {:.4} on {} held-out \
              samples, modifier MSE {:.4e} vs {:.4e} for Δv = 0 ({:.3}×, {} held-out samples), {:.1} s",
-            args.out.display(),
+            args.output.display(),
             sets.len(),
             v.balanced_accuracy,
             v.generator_samples,

@@ -11,4 +11,6 @@ mod nn;
 mod physics;
 mod run;
 mod train;
+mod train_caches;
+mod train_roundtrip;
 mod vdb;
