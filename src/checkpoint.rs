@@ -1,40 +1,110 @@
-//! Run checkpoints for farm chunks and crash recovery (docs/neural.md, "Checkpoints").
+//! Run checkpoints for farm chunks and crash recovery (README "Render farm", docs/neural.md).
 //!
 //! Layout of `DIR/checkpoint.ffck` (little-endian), rewritten atomically after every frame:
 //!
 //! ```text
-//! magic    8 bytes  "FFCKPT\0\x01"
-//! version  u32      1
-//! key_len  u32      length of the run key (UTF-8 JSON of the parameters that shape the result)
-//! key      key_len bytes
-//! frame    i64      the last frame whose cache is written
-//! next_id  u32
-//! count    u64      live flakes
-//! arrays   11 × count × 4 bytes: px py pz vx vy vz temperature age life pscale (f32 bits), id (u32)
-//! checksum u64      FNV-1a 64 of every byte above
+//! magic       8 bytes  "FFCKPT\0\x01"
+//! version     u32      2
+//! header_len  u32      length of the header
+//! header      header_len bytes of UTF-8 JSON (below)
+//! columns     for each entry of header.columns, in order: count values of its type
+//! checksum    u64      FNV-1a 64 of every byte above
 //! ```
+//!
+//! The header is `{"key": {…}, "frame", "next_id", "count", "columns": [{"name", "type"}],
+//! "inputs": [{"frame", "path", "size", "mtime_ns"}]}`:
+//!
+//! - `key`: every setting that changes the output (the run key, [`crate::session`]); a resume with
+//!   a different key is refused, naming the first setting that differs;
+//! - `frame`: the last frame whose cache is written; `next_id`: the next flake id;
+//! - `columns`: the per-flake columns stored, by name and type (`f32`, `u32`). They are the float
+//!   columns of [`Flakes::float_columns`] plus `id`: a new per-flake attribute is one more named
+//!   column, so adding one does not change the layout of the others. A reader refuses a checkpoint
+//!   that lacks a column it needs or holds one it does not know (dropping state would change the
+//!   result);
+//! - `inputs`: the fingerprint (size, modification time in ns) of every input file the run has read
+//!   up to `frame`: a resume re-checks them, so a changed or different input is refused.
 //!
 //! The previous fire frame is not stored: on resume it is re-read from the input sequence (it is
 //! the input of frame `frame`), which keeps checkpoints small.
+//!
+//! [`Checkpoint::validate`] checks what a checksum cannot: ids unique and below `next_id`, every
+//! value finite (`life` may be +∞), the column lengths.
 
 use crate::bytes::{Le, ReadError, ReadLe};
 use crate::error::{Error, Result};
 use crate::flakes::Flakes;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 pub const MAGIC: &[u8; 8] = b"FFCKPT\0\x01";
-pub const VERSION: u32 = 1;
+/// 1: fixed columns and a text key (until issue 13); 2: JSON header with a column table and input
+/// fingerprints.
+pub const VERSION: u32 = 2;
 /// The file name inside the checkpoint directory.
 pub const FILE_NAME: &str = "checkpoint.ffck";
+/// The largest checkpoint read (1 GiB: ~20 M flakes).
+pub const MAX_BYTES: u64 = 1 << 30;
+/// The largest header.
+const MAX_HEADER: u64 = 64 << 20;
+
+/// The size and modification time of an input file when it was read.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct InputFingerprint {
+    pub frame: i64,
+    /// The file read for the frame (informational: resumes compare size and time, so a path
+    /// mapped differently on another machine still matches).
+    pub path: PathBuf,
+    pub size: u64,
+    /// Modification time in nanoseconds since the Unix epoch.
+    pub mtime_ns: i128,
+}
+
+impl InputFingerprint {
+    /// The fingerprint of `path` now (`None` when it cannot be read: in-memory test sources).
+    pub fn of(frame: i64, path: &Path) -> Option<Self> {
+        let m = std::fs::metadata(path).ok()?;
+        let t = m.modified().ok()?;
+        let mtime_ns = match t.duration_since(std::time::UNIX_EPOCH) {
+            Ok(d) => d.as_nanos() as i128,
+            Err(e) => -(e.duration().as_nanos() as i128),
+        };
+        Some(InputFingerprint {
+            frame,
+            path: path.to_path_buf(),
+            size: m.len(),
+            mtime_ns,
+        })
+    }
+}
 
 /// What a checkpoint holds.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Checkpoint {
-    /// The parameters of the run, as text (resuming with different ones is refused).
-    pub key: String,
+    /// The settings of the run (resuming with different ones is refused).
+    pub key: serde_json::Value,
     pub frame: i64,
     pub next_id: u32,
     pub flakes: Flakes,
+    /// Every input file read up to `frame`, in frame order.
+    pub inputs: Vec<InputFingerprint>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Column {
+    name: String,
+    #[serde(rename = "type")]
+    ty: String,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Header {
+    key: serde_json::Value,
+    frame: i64,
+    next_id: u32,
+    count: u64,
+    columns: Vec<Column>,
+    inputs: Vec<InputFingerprint>,
 }
 
 /// FNV-1a, 64 bit.
@@ -55,27 +125,34 @@ impl Checkpoint {
     pub fn to_bytes(&self) -> Vec<u8> {
         let f = &self.flakes;
         let n = f.len();
-        let mut b = Vec::with_capacity(40 + self.key.len() + 44 * n);
+        let cols = f.float_columns();
+        let mut columns: Vec<Column> = cols
+            .iter()
+            .map(|(name, _)| Column {
+                name: name.to_string(),
+                ty: "f32".into(),
+            })
+            .collect();
+        columns.push(Column {
+            name: "id".into(),
+            ty: "u32".into(),
+        });
+        let header = serde_json::to_vec(&Header {
+            key: self.key.clone(),
+            frame: self.frame,
+            next_id: self.next_id,
+            count: n as u64,
+            columns,
+            inputs: self.inputs.clone(),
+        })
+        .expect("the header serialises");
+        let mut b = Vec::with_capacity(24 + header.len() + 4 * (cols.len() + 1) * n);
         b.extend_from_slice(MAGIC);
         b.extend_from_slice(&VERSION.to_le_bytes());
-        b.extend_from_slice(&(self.key.len() as u32).to_le_bytes());
-        b.extend_from_slice(self.key.as_bytes());
-        b.extend_from_slice(&self.frame.to_le_bytes());
-        b.extend_from_slice(&self.next_id.to_le_bytes());
-        b.extend_from_slice(&(n as u64).to_le_bytes());
-        for a in [
-            &f.px,
-            &f.py,
-            &f.pz,
-            &f.vx,
-            &f.vy,
-            &f.vz,
-            &f.temperature,
-            &f.age,
-            &f.life,
-            &f.pscale,
-        ] {
-            for v in a.iter() {
+        b.extend_from_slice(&(header.len() as u32).to_le_bytes());
+        b.extend_from_slice(&header);
+        for (_, c) in &cols {
+            for v in c.iter() {
                 b.extend_from_slice(&v.to_le_bytes());
             }
         }
@@ -89,14 +166,14 @@ impl Checkpoint {
 
     pub fn from_bytes(b: &[u8], path: &Path) -> Result<Self> {
         let bad = |m: &str| Error::invalid(path, format!("checkpoint: {m}"));
-        if b.len() < 8 + 4 + 4 + 8 + 4 + 8 + 8 {
+        if b.len() < 8 + 4 + 4 + 8 {
             return Err(bad("truncated"));
         }
         if &b[..8] != MAGIC {
             return Err(bad("not a fireflakes checkpoint (bad magic)"));
         }
         let (body, tail) = b.split_at(b.len() - 8);
-        let want = u64::from_le_bytes(tail.try_into().unwrap());
+        let want = u64::from_le_bytes(tail.try_into().expect("8 bytes"));
         if fnv1a64(body) != want {
             return Err(bad("checksum mismatch (corrupt or truncated)"));
         }
@@ -107,39 +184,130 @@ impl Checkpoint {
         if version != VERSION {
             return Err(Error::not_supported(
                 path,
-                format!("checkpoint version {version} (this build reads {VERSION})"),
+                format!(
+                    "checkpoint version {version} (this build reads {VERSION}); start the run again without --resume"
+                ),
             ));
         }
-        let kl = r.u32("key length").map_err(bad_read)?;
-        let key = r.string(kl as u64, 1 << 20, "key").map_err(bad_read)?;
-        let frame = r.i64("frame").map_err(bad_read)?;
-        let next_id = r.u32("next id").map_err(bad_read)?;
-        let n = r.u64("flake count").map_err(bad_read)?;
-        if n.checked_mul(44) != Some(r.remaining()) {
-            return Err(bad("flake count does not match the file size"));
+        let hl = r.u32("header length").map_err(bad_read)?;
+        let text = r
+            .string(hl as u64, MAX_HEADER, "header")
+            .map_err(bad_read)?;
+        let h: Header = serde_json::from_str(&text).map_err(|e| bad(&format!("header: {e}")))?;
+        let n = h.count;
+        let width = |ty: &str| match ty {
+            "f32" | "u32" => Some(4u64),
+            _ => None,
+        };
+        let mut total = 0u64;
+        for c in &h.columns {
+            let w = width(&c.ty).ok_or_else(|| {
+                bad(&format!(
+                    "column {:?} has type {:?} (this build reads f32 and u32)",
+                    c.name, c.ty
+                ))
+            })?;
+            total = n
+                .checked_mul(w)
+                .and_then(|x| x.checked_add(total))
+                .ok_or_else(|| bad("flake count overflows"))?;
+        }
+        if total != r.remaining() {
+            return Err(bad(&format!(
+                "{n} flakes × {} columns do not match the {} bytes of columns present",
+                h.columns.len(),
+                r.remaining()
+            )));
         }
         let mut f = Flakes::default();
-        for (dst, what) in [
-            (&mut f.px, "px"),
-            (&mut f.py, "py"),
-            (&mut f.pz, "pz"),
-            (&mut f.vx, "vx"),
-            (&mut f.vy, "vy"),
-            (&mut f.vz, "vz"),
-            (&mut f.temperature, "temperature"),
-            (&mut f.age, "age"),
-            (&mut f.life, "life"),
-            (&mut f.pscale, "pscale"),
-        ] {
-            *dst = r.f32s(n, what).map_err(bad_read)?;
+        let mut seen: Vec<&str> = Vec::new();
+        let mut id = None;
+        for c in &h.columns {
+            if seen.contains(&c.name.as_str()) {
+                return Err(bad(&format!("column {:?} appears twice", c.name)));
+            }
+            seen.push(&c.name);
+            if c.name == "id" {
+                if c.ty != "u32" {
+                    return Err(bad("column \"id\" must be u32"));
+                }
+                id = Some(r.u32s(n, "id").map_err(bad_read)?);
+                continue;
+            }
+            let mut cols = f.float_columns_mut();
+            let Some((_, dst)) = cols.iter_mut().find(|(name, _)| *name == c.name) else {
+                return Err(Error::not_supported(
+                    path,
+                    format!(
+                        "checkpoint column {:?} is not known to this build (written by a newer fireflakes?)",
+                        c.name
+                    ),
+                ));
+            };
+            if c.ty != "f32" {
+                return Err(bad(&format!("column {:?} must be f32", c.name)));
+            }
+            **dst = r.f32s(n, "column").map_err(bad_read)?;
         }
-        f.id = r.u32s(n, "id").map_err(bad_read)?;
-        Ok(Checkpoint {
-            key,
-            frame,
-            next_id,
+        for (name, _) in f.float_columns() {
+            if !seen.contains(&name) {
+                return Err(bad(&format!("column {name:?} is missing")));
+            }
+        }
+        f.id = id.ok_or_else(|| bad("column \"id\" is missing"))?;
+        let c = Checkpoint {
+            key: h.key,
+            frame: h.frame,
+            next_id: h.next_id,
             flakes: f,
-        })
+            inputs: h.inputs,
+        };
+        c.validate(path)?;
+        Ok(c)
+    }
+
+    /// What a checksum cannot guarantee: ids unique and below `next_id`, finite values, consistent
+    /// columns, inputs in frame order up to `frame`.
+    pub fn validate(&self, path: &Path) -> Result<()> {
+        let bad = |m: String| Error::invalid(path, format!("checkpoint: {m}"));
+        let f = &self.flakes;
+        if !f.check() {
+            return Err(bad("the columns have different lengths".into()));
+        }
+        let mut ids = f.id.clone();
+        ids.sort_unstable();
+        if let Some(w) = ids.windows(2).find(|w| w[0] == w[1]) {
+            return Err(bad(format!("flake id {} appears twice", w[0])));
+        }
+        if let Some(&max) = ids.last() {
+            if max >= self.next_id {
+                return Err(bad(format!(
+                    "flake id {max} is not below the next id {}",
+                    self.next_id
+                )));
+            }
+        }
+        if let Some((col, n, v, count)) = f.non_finite() {
+            return Err(bad(format!(
+                "{count} non-finite value(s), first {col} = {v} of flake id {}",
+                f.id[n]
+            )));
+        }
+        if let Some(w) = self.inputs.windows(2).find(|w| w[1].frame <= w[0].frame) {
+            return Err(bad(format!(
+                "input frames out of order ({} after {})",
+                w[1].frame, w[0].frame
+            )));
+        }
+        if let Some(last) = self.inputs.last() {
+            if last.frame != self.frame {
+                return Err(bad(format!(
+                    "the last input read is frame {} but the checkpoint is at frame {}",
+                    last.frame, self.frame
+                )));
+            }
+        }
+        Ok(())
     }
 
     /// Write `DIR/checkpoint.ffck` atomically (creating DIR).
@@ -148,15 +316,62 @@ impl Checkpoint {
         crate::atomic::write_bytes(&path_in(dir), &self.to_bytes())
     }
 
-    /// Load `DIR/checkpoint.ffck`; `Ok(None)` when there is none.
+    /// Load `DIR/checkpoint.ffck`; `Ok(None)` when there is none. Reads at most [`MAX_BYTES`].
     pub fn load(dir: &Path) -> Result<Option<Self>> {
+        use std::io::Read;
         let p = path_in(dir);
-        match std::fs::read(&p) {
-            Ok(b) => Self::from_bytes(&b, &p).map(Some),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(Error::io(p, e)),
+        let file = match std::fs::File::open(&p) {
+            Ok(f) => f,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(Error::io(p, e)),
+        };
+        let mut b = Vec::new();
+        file.take(MAX_BYTES + 1)
+            .read_to_end(&mut b)
+            .map_err(|e| Error::io(&p, e))?;
+        if b.len() as u64 > MAX_BYTES {
+            return Err(Error::invalid(
+                &p,
+                format!("checkpoint: larger than {MAX_BYTES} bytes"),
+            ));
+        }
+        Self::from_bytes(&b, &p).map(Some)
+    }
+}
+
+/// The first difference between two run keys, as (dotted path, checkpoint value, this run's
+/// value); `None` when they are equal.
+pub fn key_difference(
+    checkpoint: &serde_json::Value,
+    run: &serde_json::Value,
+) -> Option<(String, String, String)> {
+    use serde_json::Value;
+    fn walk(a: &Value, b: &Value, at: &str) -> Option<(String, String, String)> {
+        match (a, b) {
+            (Value::Object(x), Value::Object(y)) => {
+                let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+                keys.sort();
+                keys.dedup();
+                keys.into_iter().find_map(|k| {
+                    let path = if at.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{at}.{k}")
+                    };
+                    match (x.get(k), y.get(k)) {
+                        (Some(p), Some(q)) => walk(p, q, &path),
+                        (p, q) => Some((path, show(p), show(q))),
+                    }
+                })
+            }
+            _ if a == b => None,
+            _ => Some((at.to_string(), a.to_string(), b.to_string())),
         }
     }
+    fn show(v: Option<&Value>) -> String {
+        v.map_or("(not recorded)".into(), |v| v.to_string())
+    }
+    walk(checkpoint, run, "")
 }
 
 #[cfg(test)]
@@ -164,8 +379,7 @@ mod tests {
     use super::*;
     use crate::flakes::Flake;
 
-    #[test]
-    fn round_trip_and_corruption() {
+    fn sample() -> Checkpoint {
         let mut f = Flakes::default();
         for i in 0..5u32 {
             f.push(Flake {
@@ -173,23 +387,47 @@ mod tests {
                 v: [1.0, 2.0, 3.0 + i as f32],
                 temperature: 0.7,
                 age: 0.1,
-                life: f32::MAX,
+                life: if i == 0 { f32::INFINITY } else { f32::MAX },
                 pscale: 0.01,
-                id: u32::MAX - i,
+                id: 70 + i,
             });
         }
-        let c = Checkpoint {
-            key: "{\"seed\":1}".into(),
+        Checkpoint {
+            key: serde_json::json!({"params": {"seed": 1}}),
             frame: -3,
             next_id: 77,
             flakes: f,
-        };
+            inputs: vec![
+                InputFingerprint {
+                    frame: -4,
+                    path: "a".into(),
+                    size: 10,
+                    mtime_ns: 5,
+                },
+                InputFingerprint {
+                    frame: -3,
+                    path: "b".into(),
+                    size: 11,
+                    mtime_ns: -6,
+                },
+            ],
+        }
+    }
+
+    /// `c` as bytes with a correct checksum (what a forger with this source can write).
+    fn forged(c: &Checkpoint) -> Vec<u8> {
+        c.to_bytes()
+    }
+
+    #[test]
+    fn round_trip_and_corruption() {
+        let c = sample();
         let dir = tempfile::tempdir().unwrap();
         c.save(dir.path()).unwrap();
         assert_eq!(Checkpoint::load(dir.path()).unwrap().unwrap(), c);
         let b = c.to_bytes();
         let p = Path::new("ck");
-        for cut in [0, 10, b.len() - 1] {
+        for cut in [0, 10, 30, b.len() - 1] {
             assert!(Checkpoint::from_bytes(&b[..cut], p).is_err());
         }
         let mut x = b.clone();
@@ -199,5 +437,134 @@ mod tests {
         assert!(Checkpoint::load(&dir.path().join("none"))
             .unwrap()
             .is_none());
+        // an old version is named, with what to do
+        let mut old = b.clone();
+        old[8..12].copy_from_slice(&1u32.to_le_bytes());
+        let n = old.len() - 8;
+        let h = fnv1a64(&old[..n]);
+        old[n..].copy_from_slice(&h.to_le_bytes());
+        let e = Checkpoint::from_bytes(&old, p).unwrap_err().to_string();
+        assert!(
+            e.contains("version 1") && e.contains("without --resume"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn forged_checkpoints_with_a_valid_checksum_are_refused() {
+        let p = Path::new("ck");
+        let check = |c: Checkpoint, want: &str| {
+            let e = Checkpoint::from_bytes(&forged(&c), p)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(want), "{want}: {e}");
+        };
+        let mut c = sample();
+        c.flakes.id[3] = c.flakes.id[1];
+        check(c, "appears twice");
+        let mut c = sample();
+        c.next_id = 0;
+        check(c, "not below the next id 0");
+        let mut c = sample();
+        c.flakes.px[2] = f32::NAN;
+        check(c, "non-finite");
+        let mut c = sample();
+        c.flakes.temperature[0] = f32::NEG_INFINITY;
+        check(c, "temperature");
+        let mut c = sample();
+        c.flakes.life[1] = f32::NAN;
+        check(c, "life");
+        let mut c = sample();
+        c.inputs.swap(0, 1);
+        check(c, "out of order");
+        let mut c = sample();
+        c.frame = 9;
+        check(c, "last input read is frame -3");
+        // a column count that lies about the bytes
+        let c = sample();
+        let mut b = c.to_bytes();
+        let text = String::from_utf8_lossy(&b[16..16 + 300]).into_owned();
+        assert!(text.contains("\"count\":5"), "{text}");
+        let at = 16 + text.find("\"count\":5").unwrap() + 8;
+        b[at] = b'6';
+        let n = b.len() - 8;
+        let h = fnv1a64(&b[..n]);
+        b[n..].copy_from_slice(&h.to_le_bytes());
+        let e = Checkpoint::from_bytes(&b, p).unwrap_err().to_string();
+        assert!(e.contains("do not match"), "{e}");
+    }
+
+    #[test]
+    fn columns_are_named_and_unknown_or_missing_ones_are_refused() {
+        let p = Path::new("ck");
+        let c = sample();
+        let b = c.to_bytes();
+        let hl = u32::from_le_bytes(b[12..16].try_into().unwrap()) as usize;
+        let header: serde_json::Value = serde_json::from_slice(&b[16..16 + hl]).unwrap();
+        let names: Vec<&str> = header["columns"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["name"].as_str().unwrap())
+            .collect();
+        assert_eq!(
+            names,
+            [
+                "px",
+                "py",
+                "pz",
+                "vx",
+                "vy",
+                "vz",
+                "temperature",
+                "age",
+                "life",
+                "pscale",
+                "id"
+            ]
+        );
+        // rewrite the header with a renamed column (same length): an unknown column
+        let rebuild = |header: &serde_json::Value| {
+            let text = serde_json::to_vec(header).unwrap();
+            let mut out = b[..12].to_vec();
+            out.extend_from_slice(&(text.len() as u32).to_le_bytes());
+            out.extend_from_slice(&text);
+            out.extend_from_slice(&b[16 + hl..b.len() - 8]);
+            let h = fnv1a64(&out);
+            out.extend_from_slice(&h.to_le_bytes());
+            out
+        };
+        assert_eq!(Checkpoint::from_bytes(&rebuild(&header), p).unwrap(), c);
+        let mut h2 = header.clone();
+        h2["columns"][7]["name"] = "ash".into();
+        let e = Checkpoint::from_bytes(&rebuild(&h2), p)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("\"ash\" is not known"), "{e}");
+        let mut h3 = header.clone();
+        h3["columns"][7]["name"] = "pscale".into();
+        let e = Checkpoint::from_bytes(&rebuild(&h3), p)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("twice"), "{e}");
+    }
+
+    #[test]
+    fn key_differences_name_the_setting() {
+        let a = serde_json::json!({"params": {"seed": 1, "fps": 24.0}, "amount": 0.1});
+        assert_eq!(key_difference(&a, &a), None);
+        let mut b = a.clone();
+        b["params"]["seed"] = 2.into();
+        assert_eq!(
+            key_difference(&a, &b),
+            Some(("params.seed".into(), "1".into(), "2".into()))
+        );
+        let mut c = a.clone();
+        c["kernel"] = "avx2".into();
+        assert_eq!(
+            key_difference(&a, &c).unwrap().0,
+            "kernel",
+            "a setting only one side records"
+        );
     }
 }

@@ -6,7 +6,7 @@
 //! [`fireflakes_firesim`] (the built-in fire solver) → [`fireflakes_flakes`] (birth, advection,
 //! pipeline, training, compare, render) → this crate: the OpenVDB bridge ([`vdb`]), frame
 //! sequences ([`sequence`]), every cache format by extension ([`cache`]), checkpoints
-//! ([`checkpoint`]) and the [`session`] that runs a whole sequence — what the CLI, the farm commands
+//! ([`checkpoint`]) the [`session`] that runs a whole sequence and the render-farm jobs ([`farm`]) — what the CLI, the farm commands
 //! and any other front end drive.
 //!
 //! Data flow: VDB sequence → [`field::FireFrame`] → birth (neural | physics) → advection
@@ -22,6 +22,7 @@ pub use fireflakes_nn as nn;
 
 pub mod cache;
 pub mod checkpoint;
+pub mod farm;
 pub mod input;
 pub mod sequence;
 pub mod session;

@@ -17,7 +17,7 @@
 use crate::advect::{Advector, MotionParams, PhysicsAdvector};
 use crate::base::choice::Choice;
 use crate::cache::{self, CacheMeta};
-use crate::checkpoint::Checkpoint;
+use crate::checkpoint::{key_difference, Checkpoint, InputFingerprint};
 use crate::emit::{EmitContext, Emitter, PhysicsBirth};
 use crate::error::{Error, Result};
 use crate::field::FireFrame;
@@ -56,12 +56,93 @@ pub enum ModelSource {
     File(PathBuf),
 }
 
+/// The largest model file read (a trained model is a few hundred KB).
+pub const MAX_MODEL_BYTES: u64 = 256 << 20;
+
 impl ModelSource {
     pub fn load(&self) -> Result<Model> {
+        self.load_hashed().map(|(m, _)| m)
+    }
+
+    /// The model and the FNV-1a 64 hash of its file's bytes (hex), which the run key records: a
+    /// model replaced at the same path is another model.
+    pub fn load_hashed(&self) -> Result<(Model, String)> {
+        use std::io::Read;
         match self {
-            ModelSource::Embedded => Ok(Model::embedded_default()),
-            ModelSource::File(p) => Model::load(p),
+            ModelSource::Embedded => Ok((
+                Model::embedded_default(),
+                format!(
+                    "{:016x}",
+                    crate::checkpoint::fnv1a64(crate::nn::DEFAULT_MODEL_BYTES)
+                ),
+            )),
+            ModelSource::File(p) => {
+                let f = std::fs::File::open(p).map_err(|e| Error::io(p, e))?;
+                let mut bytes = Vec::new();
+                f.take(MAX_MODEL_BYTES + 1)
+                    .read_to_end(&mut bytes)
+                    .map_err(|e| Error::io(p, e))?;
+                if bytes.len() as u64 > MAX_MODEL_BYTES {
+                    return Err(Error::invalid(
+                        p,
+                        format!("larger than {MAX_MODEL_BYTES} bytes: not a fireflakes model"),
+                    ));
+                }
+                let m = Model::from_bytes(&bytes, p)?;
+                Ok((m, format!("{:016x}", crate::checkpoint::fnv1a64(&bytes))))
+            }
         }
+    }
+}
+
+/// One of N contiguous parts of a run's frames (a farm chunk): `--chunk K/N`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Chunk {
+    /// 1-based.
+    pub index: u32,
+    pub count: u32,
+}
+
+impl Chunk {
+    /// The most chunks a run may be split into.
+    pub const MAX: u32 = 10_000;
+
+    /// Parse "K/N".
+    pub fn parse(s: &str) -> Result<Chunk> {
+        let bad = || {
+            Error::param(
+                "chunk",
+                format!("{s:?}: expected K/N with 1 ≤ K ≤ N, e.g. 2/5"),
+            )
+        };
+        let (k, n) = s.split_once('/').ok_or_else(bad)?;
+        let index: u32 = k.trim().parse().map_err(|_| bad())?;
+        let count: u32 = n.trim().parse().map_err(|_| bad())?;
+        let c = Chunk { index, count };
+        c.validate()?;
+        Ok(c)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if self.index < 1 || self.index > self.count || self.count > Chunk::MAX {
+            return Err(Error::param(
+                "chunk",
+                format!(
+                    "{}/{}: expected K/N with 1 ≤ K ≤ N ≤ {}",
+                    self.index,
+                    self.count,
+                    Chunk::MAX
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The index range of this chunk in a list of `n` frames: part k of N has frames
+    /// `⌊(k−1)·n/N⌋ .. ⌊k·n/N⌋` (sizes differ by at most one, the later parts larger).
+    pub fn range(&self, n: usize) -> std::ops::Range<usize> {
+        let (k, c) = (self.index as usize, self.count as usize);
+        (k - 1) * n / c..k * n / c
     }
 }
 
@@ -130,8 +211,14 @@ pub struct RunSpec {
     pub substeps_explicit: bool,
     /// Write the flake state after every frame into this directory.
     pub checkpoint: Option<PathBuf>,
-    /// Continue from the checkpoint in [`RunSpec::checkpoint`].
+    /// Continue from the checkpoint in [`RunSpec::checkpoint`]; without one the run fails (unless
+    /// [`RunSpec::start_if_no_checkpoint`]).
     pub resume: bool,
+    /// With [`RunSpec::resume`]: start from the run's first frame when the directory holds no
+    /// checkpoint (`--resume-or-start`). Only for a run that starts at the first frame of the job.
+    pub start_if_no_checkpoint: bool,
+    /// Run only this part of the frames (the checkpoint key records the whole frame list).
+    pub chunk: Option<Chunk>,
     /// Write per-frame statistics as JSON here.
     pub stats: Option<PathBuf>,
 }
@@ -150,6 +237,8 @@ impl RunSpec {
             substeps_explicit: false,
             checkpoint: None,
             resume: false,
+            start_if_no_checkpoint: false,
+            chunk: None,
             stats: None,
         }
     }
@@ -207,39 +296,85 @@ impl RunSpec {
         if self.resume && self.checkpoint.is_none() {
             return Err(Error::param("resume", "needs a checkpoint directory"));
         }
+        if self.start_if_no_checkpoint && !self.resume {
+            return Err(Error::param(
+                "start_if_no_checkpoint",
+                "only applies when resuming",
+            ));
+        }
+        if let Some(c) = &self.chunk {
+            c.validate()?;
+        }
         Ok(())
     }
 
-    /// The parameters that shape the result, as text: a checkpoint written with one key is only
-    /// resumed with the same key.
-    fn key(&self, params: &Params, amount: f32) -> String {
+    /// Every setting that shapes the result (the run key): a checkpoint written with one key is
+    /// only resumed with the same key, and `--stats` records it. `model` is the model file's
+    /// content hash (`None`: physics); `job_frames` the whole frame list of a chunked run.
+    fn key(
+        &self,
+        params: &Params,
+        amount: f32,
+        model: Option<&str>,
+        job_frames: Option<Vec<i64>>,
+    ) -> serde_json::Value {
+        let n = &self.input.names;
         serde_json::json!({
-            "method": format!("{:?}", self.method),
+            "method": self.method.name(),
             "params": params,
             "birth": self.birth,
             "motion": self.motion,
-            "model": match &self.neural.model {
-                ModelSource::Embedded => None,
-                ModelSource::File(p) => Some(p),
-            },
+            "model": model,
             "amount": amount,
+            "target_count": self.neural.target_count,
             "birth_mode": self.neural.mode,
             "birth_threshold": self.neural.threshold,
             "birth_prior": self.neural.prior,
             "policy": self.input.policy,
-            "velocity": [
-                format!("{:?}", self.input.units.velocity_unit),
-                self.input.units.time_units_per_frame.to_string(),
-                self.input.units.velocity_scale.to_string(),
-            ],
+            "velocity": self.input.units,
+            "input": {
+                "grids": {
+                    "density": n.density,
+                    "temperature": n.temperature,
+                    "vel": n.vel,
+                    "flame": n.flame,
+                    "fuel": n.fuel,
+                },
+                "bbox": self.input.bbox,
+                "missing": self.input.missing.name(),
+                "frames": job_frames,
+            },
+            "output": self.output.as_ref().map(|o| serde_json::json!({
+                "pattern": o.pattern,
+                "ply_ascii": o.ply_ascii,
+                "with_cd": o.with_cd,
+            })),
         })
-        .to_string()
+    }
+}
+
+/// The library field a run-key path stands for (the CLI maps fields to flags).
+fn key_field(path: &str) -> String {
+    let leaf = path.rsplit('.').next().unwrap_or(path);
+    match path {
+        "input.grids.density" => "density_grid".into(),
+        "input.grids.temperature" => "temperature_grid".into(),
+        "input.grids.vel" => "vel_grid".into(),
+        "input.grids.flame" => "flame_grid".into(),
+        "input.grids.fuel" => "fuel_grid".into(),
+        "input.frames" => "frames".into(),
+        p if p.starts_with("output") => "output".into(),
+        _ => leaf.to_string(),
     }
 }
 
 /// Reads the fire of one frame (in world units per second, policy applied).
 pub trait FrameSource: Sync {
     fn read(&self, frame: &FrameFile) -> Result<FireFrame>;
+    /// The fingerprint the checkpoint records for the frame's file (`None`: not a file).
+    fn fingerprint(&self, frame: &FrameFile) -> Option<InputFingerprint> {
+        InputFingerprint::of(frame.frame, &frame.path)
+    }
 }
 
 impl FrameSource for FireInput {
@@ -408,10 +543,15 @@ impl RunReport {
 /// A checked run, ready to go.
 pub struct Session {
     spec: RunSpec,
+    /// Every frame of the run (all chunks).
+    job: Vec<FrameFile>,
+    /// The frames this session covers (its chunk; all of `job` without one).
     frames: Vec<FrameFile>,
     source: Box<dyn FrameSource>,
     sink: Option<Box<dyn FrameSink>>,
     model: Option<Arc<Model>>,
+    /// The model file's content hash (hex FNV-1a 64).
+    model_hash: Option<String>,
 }
 
 impl std::fmt::Debug for Session {
@@ -471,16 +611,49 @@ impl Session {
         let mut spec = spec;
         let up = crate::math::norm(spec.motion.up);
         spec.motion.up = spec.motion.up.map(|x| x / up);
-        let model = match spec.method {
-            Method::Neural => Some(Arc::new(spec.neural.model.load()?)),
-            Method::Physics => None,
+        let job = frames;
+        let frames = match spec.chunk {
+            None => job.clone(),
+            Some(c) => {
+                if c.count as usize > job.len() {
+                    return Err(Error::param(
+                        "chunk",
+                        format!(
+                            "{}/{}: more chunks than the run's {} frame(s)",
+                            c.index,
+                            c.count,
+                            job.len()
+                        ),
+                    ));
+                }
+                let r = c.range(job.len());
+                if r.start > 0 && !spec.resume {
+                    return Err(Error::param(
+                        "chunk",
+                        format!(
+                            "{}/{} starts at frame {} and continues from the checkpoint of frame {}: it needs --resume",
+                            c.index, c.count, job[r.start].frame, job[r.start - 1].frame
+                        ),
+                    ));
+                }
+                job[r].to_vec()
+            }
+        };
+        let (model, model_hash) = match spec.method {
+            Method::Neural => {
+                let (m, h) = spec.neural.model.load_hashed()?;
+                (Some(Arc::new(m)), Some(h))
+            }
+            Method::Physics => (None, None),
         };
         Ok(Session {
             spec,
+            job,
             frames,
             source,
             sink,
             model,
+            model_hash,
         })
     }
 
@@ -488,9 +661,26 @@ impl Session {
         &self.spec
     }
 
-    /// The input frames this run covers.
+    /// The input frames this run covers (its chunk).
     pub fn frames(&self) -> &[FrameFile] {
         &self.frames
+    }
+
+    /// Every input frame of the run (all chunks).
+    pub fn job_frames(&self) -> &[FrameFile] {
+        &self.job
+    }
+
+    /// The run key of this session (every setting that shapes the result).
+    fn run_key(&self, params: &Params, amount: f32) -> serde_json::Value {
+        self.spec.key(
+            params,
+            amount,
+            self.model_hash.as_deref(),
+            self.spec
+                .chunk
+                .map(|_| self.job.iter().map(|f| f.frame).collect()),
+        )
     }
 
     /// The run's parameters with the model's substep count applied.
@@ -528,7 +718,8 @@ impl Session {
         let params = self.params();
         let b = self.neural_birth(model.clone(), self.spec.neural.amount)?;
         let mut rs = Vec::new();
-        for f in &self.frames {
+        // over every frame of the run, so each chunk finds the same amount
+        for f in &self.job {
             let fire = self.source.read(f)?;
             let ctx = EmitContext {
                 frame: f.frame,
@@ -575,44 +766,22 @@ impl Session {
                 (Box::new(b), Box::new(a))
             }
         };
-        let key = self.spec.key(&params, amount);
+        let key = self.run_key(&params, amount);
         let mut state = State::new();
         let mut todo: Vec<FrameFile> = self.frames.clone();
         let mut resumed_after = None;
+        let mut inputs_read: Vec<InputFingerprint> = Vec::new();
         if self.spec.resume {
-            let dir = self.spec.checkpoint.as_deref().expect("validated");
-            if let Some(c) = Checkpoint::load(dir)? {
-                if c.key != key {
-                    return Err(Error::invalid(
-                        dir,
-                        "the checkpoint was written with different parameters",
-                    ));
-                }
-                let first = self.frames[0].frame;
-                if c.frame < first - 1 {
-                    return Err(Error::invalid(
-                        dir,
-                        format!(
-                            "the checkpoint is at frame {} but the run starts at frame {first} (frames {}..{} are missing)",
-                            c.frame,
-                            c.frame + 1,
-                            first - 1
-                        ),
-                    ));
-                }
+            if let Some(c) = self.resume_point(&key)? {
                 todo.retain(|f| f.frame > c.frame);
                 // the previous fire frame (birth energy, transform check), re-read from the input
-                let seq = self.spec.input.sequence()?;
-                let pp = seq.path_for(c.frame);
-                if pp.exists() {
-                    state.prev = Some(self.source.read(&FrameFile {
-                        frame: c.frame,
-                        path: pp,
-                    })?);
+                if let Some(prev) = self.input_file(c.frame)? {
+                    state.prev = Some(self.source.read(&prev)?);
                 }
                 state.flakes = c.flakes;
                 state.next_id = c.next_id;
                 state.frame = Some(c.frame);
+                inputs_read = c.inputs;
                 resumed_after = Some(c.frame);
                 obs.on_event(&Event::Resumed {
                     after_frame: c.frame,
@@ -631,6 +800,7 @@ impl Session {
             &*emitter,
             &*advector,
             &key,
+            inputs_read,
             obs,
             &mut inputs,
             &mut wait_read,
@@ -651,6 +821,177 @@ impl Session {
         Ok(report)
     }
 
+    /// The files of `frames` in this run's input (the run's own list first, then the sequence
+    /// with the missing-frame policy); frames without a file are left out.
+    fn input_files(&self, frames: &[i64]) -> Result<Vec<FrameFile>> {
+        let (known, other): (Vec<i64>, Vec<i64>) = frames
+            .iter()
+            .partition(|f| self.job.iter().any(|j| j.frame == **f));
+        let mut out: Vec<FrameFile> = self
+            .job
+            .iter()
+            .filter(|j| known.contains(&j.frame))
+            .cloned()
+            .collect();
+        if !other.is_empty() {
+            let seq = self.spec.input.sequence()?;
+            let missing = match self.spec.input.missing {
+                crate::sequence::Missing::Error => crate::sequence::Missing::Skip,
+                m => m,
+            };
+            out.extend(
+                seq.resolve(Some(&other), missing)?
+                    .into_iter()
+                    .filter(|s| s.path.exists())
+                    .map(|s| FrameFile {
+                        frame: s.frame,
+                        path: s.path,
+                    }),
+            );
+        }
+        out.sort_by_key(|f| f.frame);
+        Ok(out)
+    }
+
+    /// The file of one frame of this run's input, if there is one.
+    fn input_file(&self, frame: i64) -> Result<Option<FrameFile>> {
+        Ok(self.input_files(&[frame])?.into_iter().next())
+    }
+
+    /// The checkpoint to continue from, checked: written with the same settings (else the error
+    /// names the first setting that differs), from the same input files, at the frame right before
+    /// this run's first frame — or at one of this run's frames (a retry continues after the last
+    /// frame written). `None`: no checkpoint and `start_if_no_checkpoint` (start from the first
+    /// frame).
+    fn resume_point(&self, key: &serde_json::Value) -> Result<Option<Checkpoint>> {
+        let dir = self.spec.checkpoint.as_deref().expect("validated");
+        let d = dir.display();
+        let first = self.frames[0].frame;
+        let last = self.frames[self.frames.len() - 1].frame;
+        let pos = self.job.iter().position(|f| f.frame == first).unwrap_or(0);
+        // the frame whose state this run starts from, when the whole frame list is known
+        let need = (pos > 0).then(|| self.job[pos - 1].frame);
+        let Some(c) = Checkpoint::load(dir)? else {
+            if self.spec.start_if_no_checkpoint && need.is_none() {
+                return Ok(None);
+            }
+            let why = match (need, self.spec.chunk) {
+                (Some(p), Some(ch)) => format!(
+                    "chunk {}/{} continues from the state after frame {p}, which the chunks before it write: run them first with the same --checkpoint",
+                    ch.index, ch.count
+                ),
+                _ => "--resume continues a run from its checkpoint; start without --resume (or with --resume-or-start)".into(),
+            };
+            return Err(Error::param(
+                "resume",
+                format!("no checkpoint for frame {first} in {d} ({why})"),
+            ));
+        };
+        if let Some((path, was, now)) = key_difference(&c.key, key) {
+            return Err(Error::param(
+                key_field(&path),
+                format!(
+                    "the checkpoint in {d} was written with {path} = {was}, this run has {now}; resume with the same setting or start again without --resume"
+                ),
+            ));
+        }
+        let inside = self.frames.iter().any(|f| f.frame == c.frame);
+        if !inside && Some(c.frame) != need {
+            if c.frame > last {
+                return Err(Error::invalid(
+                    dir,
+                    format!(
+                        "the checkpoint is at frame {}, past this run's last frame {last} (did a later chunk already run?)",
+                        c.frame
+                    ),
+                ));
+            }
+            let gap: Vec<i64> = match need {
+                Some(_) => self
+                    .job
+                    .iter()
+                    .map(|f| f.frame)
+                    .filter(|&f| f > c.frame && f < first)
+                    .collect(),
+                None => {
+                    // no frame list beyond this run: the run's own step (else the checkpoint's)
+                    let step = match (&self.frames[..], &c.inputs[..]) {
+                        ([a, b, ..], _) => b.frame - a.frame,
+                        (_, [.., a, b]) => b.frame - a.frame,
+                        _ => 1,
+                    }
+                    .max(1);
+                    if c.frame + step == first {
+                        Vec::new()
+                    } else {
+                        let mut g = Vec::new();
+                        let mut f = c.frame + step;
+                        while f < first && g.len() < 1_000_000 {
+                            g.push(f);
+                            f += step;
+                        }
+                        g
+                    }
+                }
+            };
+            if c.frame < first && !gap.is_empty() {
+                return Err(Error::invalid(
+                    dir,
+                    format!(
+                        "the checkpoint is at frame {} but this run starts at frame {first}: frame(s) {}..={} were never run (chunks must be contiguous)",
+                        c.frame,
+                        gap[0],
+                        gap[gap.len() - 1]
+                    ),
+                ));
+            }
+            if c.frame >= first || need.is_some() {
+                return Err(Error::invalid(
+                    dir,
+                    format!(
+                        "the checkpoint is at frame {}, which is not a frame of this run (frames {first}..={last})",
+                        c.frame
+                    ),
+                ));
+            }
+        }
+        // the inputs read so far are the same files, unchanged
+        let frames: Vec<i64> = c.inputs.iter().map(|i| i.frame).collect();
+        let now = self.input_files(&frames)?;
+        for rec in &c.inputs {
+            let cur = now
+                .iter()
+                .find(|f| f.frame == rec.frame)
+                .and_then(|f| self.source.fingerprint(f));
+            match cur {
+                Some(n) if n.size == rec.size && n.mtime_ns == rec.mtime_ns => {}
+                Some(n) => {
+                    return Err(Error::invalid(
+                        &n.path,
+                        format!(
+                            "input frame {} is not the file the checkpoint in {d} was written from ({} bytes modified at {} ns then, {} bytes modified at {} ns now): resume with the same input, or start again without --resume",
+                            rec.frame, rec.size, rec.mtime_ns, n.size, n.mtime_ns
+                        ),
+                    ))
+                }
+                None => {
+                    return Err(Error::invalid(
+                        crate::error::Subject::named(format!(
+                            "input {}",
+                            self.spec.input.pattern
+                        )),
+                        format!(
+                            "has no frame {} but the checkpoint in {d} was written from it ({})",
+                            rec.frame,
+                            rec.path.display()
+                        ),
+                    ))
+                }
+            }
+        }
+        Ok(Some(c))
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn step_all(
         &self,
@@ -659,7 +1000,8 @@ impl Session {
         todo: &[FrameFile],
         emitter: &dyn Emitter,
         advector: &dyn Advector,
-        key: &str,
+        key: &serde_json::Value,
+        mut inputs_read: Vec<InputFingerprint>,
         obs: &dyn Observer,
         inputs: &mut Vec<InputStats>,
         wait_read: &mut f64,
@@ -669,19 +1011,24 @@ impl Session {
             flakes: Flakes,
             next_id: u32,
             voxel_size: f64,
+            inputs: Vec<InputFingerprint>,
         }
         let source = &*self.source;
         let sink = self.sink.as_deref();
         let ckdir = self.spec.checkpoint.as_deref();
         std::thread::scope(|s| {
             // reader: frame N+1 is read while N is computed (bounded: one frame in flight)
-            let (rtx, rrx) = std::sync::mpsc::sync_channel::<Result<(FireFrame, f64)>>(1);
+            type Read = (FireFrame, f64, Option<InputFingerprint>);
+            let (rtx, rrx) = std::sync::mpsc::sync_channel::<Result<Read>>(1);
             s.spawn(move || {
                 for f in todo {
                     let t = Instant::now();
+                    // the fingerprint is taken before the read: a file changed while it is read
+                    // does not match it afterwards
+                    let print = source.fingerprint(f);
                     let r = source
                         .read(f)
-                        .map(|fire| (fire, t.elapsed().as_secs_f64() * 1e3));
+                        .map(|fire| (fire, t.elapsed().as_secs_f64() * 1e3, print));
                     let stop = r.is_err();
                     if rtx.send(r).is_err() || stop {
                         break;
@@ -701,10 +1048,11 @@ impl Session {
                     if r.is_ok() {
                         if let Some(dir) = ckdir {
                             r = Checkpoint {
-                                key: key.to_string(),
+                                key: key.clone(),
                                 frame: job.frame,
                                 next_id: job.next_id,
                                 flakes: job.flakes,
+                                inputs: job.inputs,
                             }
                             .save(dir);
                         }
@@ -731,7 +1079,10 @@ impl Session {
                 let t = Instant::now();
                 let Ok(r) = rrx.recv() else { break };
                 *wait_read += t.elapsed().as_secs_f64() * 1e3;
-                let (fire, read_ms) = r?;
+                let (fire, read_ms, print) = r?;
+                if let Some(p) = print {
+                    inputs_read.push(p);
+                }
                 inputs.push(InputStats::of(&fire, params.dt()));
                 let voxel_size = fire.voxel_size();
                 let st = pipeline::step(params, state, fire, emitter, advector)?;
@@ -744,6 +1095,11 @@ impl Session {
                         flakes: state.flakes.clone(),
                         next_id: state.next_id,
                         voxel_size,
+                        inputs: if ckdir.is_some() {
+                            inputs_read.clone()
+                        } else {
+                            Vec::new()
+                        },
                     })
                     .is_err()
                 {
@@ -789,8 +1145,7 @@ impl Session {
         params: &Params,
         amount: f32,
     ) -> Result<()> {
-        let key: serde_json::Value =
-            serde_json::from_str(&self.spec.key(params, amount)).expect("the key is JSON");
+        let key = self.run_key(params, amount);
         let doc = serde_json::json!({
             "schema": "fireflakes.stats/1",
             "method": self.spec.method.name(),

@@ -7,6 +7,7 @@ pub mod bench;
 pub mod choice;
 pub mod compare;
 pub mod demo;
+pub mod farm;
 pub mod gridargs;
 pub mod inspect;
 pub mod progress;
@@ -61,6 +62,8 @@ pub enum Command {
     Demo(demo::DemoArgs),
     /// Build datasets from the physics method and train the generator and velocity modifier.
     Train(Box<train::TrainArgs>),
+    /// Write a render-farm job (Open Job Description or OpenCue) that runs a `run` in chained chunks.
+    Farm(farm::FarmArgs),
     /// Print a shell completion script (bash, zsh or fish) to standard output.
     Completions(CompletionsArgs),
     /// Print the man page (roff) to standard output, or write one page per subcommand to a folder.
@@ -95,6 +98,7 @@ const FIELD_FLAGS: &[(&str, &str)] = &[
     ("c_temperature", "--birth-energy-temperature-weight"),
     ("threshold", "--birth-threshold"),
     ("prior", "--birth-prior"),
+    ("start_if_no_checkpoint", "--resume-or-start"),
 ];
 
 /// The flag that sets library field `field`, if this binary has one (the library names fields;
@@ -185,6 +189,7 @@ pub fn dispatch(command: Command, progress: ProgressMode) -> anyhow::Result<Exit
         Command::Render(a) => render::run(&a, progress),
         Command::Demo(a) => demo::run(&a, progress),
         Command::Train(a) => train::run(&a, progress),
+        Command::Farm(a) => farm::run(&a),
         Command::Completions(a) => completions(&a),
         Command::Man(a) => man(&a),
     }

@@ -19,7 +19,7 @@ use fireflakes::nn::Model;
 use fireflakes::pipeline::{Bounds, Params, VelocityUnit};
 use fireflakes::sequence::Missing;
 use fireflakes::session::{
-    Control, Event, Method, ModelSource, NeuralSpec, Observer, OutputSpec, RunSpec, Session,
+    Chunk, Control, Event, Method, ModelSource, NeuralSpec, Observer, OutputSpec, RunSpec, Session,
 };
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -237,9 +237,19 @@ pub struct OutputArgs {
     #[arg(long, value_name = "DIR")]
     pub checkpoint: Option<PathBuf>,
     /// Continue from the checkpoint in --checkpoint DIR: it must hold the frame before the first
-    /// frame to run, written with the same settings and input (else exit 2, naming what differs).
+    /// frame to run (or one of the run's frames: a retry continues after the last frame written),
+    /// written with the same settings and input; else exit 2 ("no checkpoint for frame N in DIR",
+    /// or the setting that differs).
     #[arg(long, requires = "checkpoint")]
     pub resume: bool,
+    /// Like --resume, but start from the first frame when DIR holds no checkpoint (only for a run
+    /// that starts at the first frame: not for --chunk K/N with K > 1).
+    #[arg(long, requires = "checkpoint", conflicts_with = "resume")]
+    pub resume_or_start: bool,
+    /// Run only part K of N of the frames (contiguous parts, sizes differing by at most one); the
+    /// farm jobs run `--frames LIST --chunk K/N` for K = 1..N, each K > 1 with --resume.
+    #[arg(long, value_name = "K/N")]
+    pub chunk: Option<String>,
     /// Write per-frame statistics (born, died, alive, mean speed, timings) as JSON
     /// (docs/json.md, fireflakes.stats/1).
     #[arg(long, value_name = "FILE")]
@@ -316,7 +326,9 @@ impl RunArgs {
             params: params(&self.input, &self.flakes),
             substeps_explicit: self.flakes.substeps.is_some(),
             checkpoint: o.checkpoint.clone(),
-            resume: o.resume,
+            resume: o.resume || o.resume_or_start,
+            start_if_no_checkpoint: o.resume_or_start,
+            chunk: o.chunk.as_deref().map(Chunk::parse).transpose()?,
             stats: o.stats.clone(),
         };
         spec.validate()?;

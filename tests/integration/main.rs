@@ -6,6 +6,7 @@ mod common;
 mod cache;
 mod cli;
 mod evaluate;
+mod farm;
 mod firesim;
 mod nn;
 mod physics;

@@ -33,10 +33,14 @@ fn scene(dir: &Path, frames: usize) -> String {
 }
 
 fn run(input: &str, out: &Path, extra: &[&str]) -> Output {
+    run_as(input, out, "0.1", "4", extra)
+}
+
+fn run_as(input: &str, out: &Path, amount: &str, seed: &str, extra: &[&str]) -> Output {
     Command::new(bin())
         .args(["run", "--input", input, "--output"])
         .arg(out.join("fl.$F4.ply"))
-        .args(["--amount", "0.1", "--seed", "4"])
+        .args(["--amount", amount, "--seed", seed])
         .args(extra)
         .output()
         .unwrap()
@@ -144,7 +148,11 @@ fn chunked_resumed_run_equals_one_run_byte_for_byte_and_target_count_is_exact() 
         ],
     );
     assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("different parameters"));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("--max-age: the checkpoint in") && e.contains("params.spawn.max_age"),
+        "{e}"
+    );
     // --target-count: calibrate prints TH, and a run with it gives exactly N births
     let o = Command::new(bin())
         .args([
@@ -175,6 +183,138 @@ fn chunked_resumed_run_equals_one_run_byte_for_byte_and_target_count_is_exact() 
         doc["run"]["amount"].as_f64().unwrap() as f32,
         j["amount"].as_f64().unwrap() as f32
     );
+}
+
+fn err(o: &Output) -> String {
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "stdout: {}\nstderr: {}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn resume_refuses_to_guess_and_chunks_equal_one_run() {
+    let d = tempfile::tempdir().unwrap();
+    let input = scene(d.path(), 12);
+    let one = d.path().join("one");
+    ok(&run(&input, &one, &["--frames", "1-12"]));
+    let ck = d.path().join("ck");
+    let ckf = ck.to_string_lossy().into_owned();
+    let out = d.path().join("chunks");
+    let chunk_as = |input: &str, amount: &str, seed: &str, k: &str, extra: &[&str]| {
+        let mut a = vec!["--frames", "1-12", "--checkpoint", &ckf, "--chunk", k];
+        a.extend_from_slice(extra);
+        run_as(input, &out, amount, seed, &a)
+    };
+    let chunk = |k: &str, extra: &[&str]| chunk_as(&input, "0.1", "4", k, extra);
+    // a later chunk on a machine without the checkpoint fails instead of restarting
+    let e = err(&chunk("2/3", &["--resume"]));
+    assert!(e.contains("no checkpoint for frame 5 in"), "{e}");
+    assert!(e.contains("after frame 4"), "{e}");
+    assert!(std::fs::read_dir(&out).is_err(), "nothing written");
+    let e = err(&chunk("2/3", &[]));
+    assert!(e.contains("--chunk") && e.contains("needs --resume"), "{e}");
+    ok(&chunk("1/3", &[]));
+    // chunk 3 right after chunk 1: frames 5..=8 were never run
+    let e = err(&chunk("3/3", &["--resume"]));
+    assert!(e.contains("frame(s) 5..=8 were never run"), "{e}");
+    // a checkpoint from another seed, amount, grid list, model or input names the setting
+    let e = err(&chunk_as(&input, "0.1", "5", "2/3", &["--resume"]));
+    assert!(
+        e.contains("--seed: the checkpoint in") && e.contains("= 4, this run has 5"),
+        "{e}"
+    );
+    let e = err(&chunk_as(&input, "0.2", "4", "2/3", &["--resume"]));
+    assert!(e.contains("--amount:"), "{e}");
+    let e = err(&chunk("2/3", &["--resume", "--density-grid", "smoke"]));
+    assert!(e.contains("--density-grid:"), "{e}");
+    let model = d.path().join("m.safetensors");
+    let mut m = fireflakes::nn::Model::embedded_default();
+    m.meta.training_scenes.push("a copy".into());
+    m.save(&model).unwrap();
+    let e = err(&chunk(
+        "2/3",
+        &["--resume", "--model", &model.to_string_lossy()],
+    ));
+    assert!(
+        e.contains("--model:"),
+        "the file's bytes, not its path: {e}"
+    );
+    // other files (the same scene written again) are refused; the same files under another
+    // path (a copy keeping the modification times, as a farm's path mapping sees them) resume
+    let other = d.path().join("other");
+    std::fs::create_dir(&other).unwrap();
+    let other_input = scene(&other, 12);
+    let e = err(&chunk_as(&other_input, "0.1", "4", "2/3", &["--resume"]));
+    assert!(
+        e.contains("fire.0001.vdb") && e.contains("is not the file the checkpoint"),
+        "{e}"
+    );
+    let mapped = d.path().join("mapped");
+    std::fs::create_dir(&mapped).unwrap();
+    for k in 1..=12 {
+        let name = format!("fire.{k:04}.vdb");
+        let src = d.path().join(&name);
+        std::fs::copy(&src, mapped.join(&name)).unwrap();
+        let t = std::fs::metadata(&src).unwrap().modified().unwrap();
+        std::fs::File::options()
+            .write(true)
+            .open(mapped.join(&name))
+            .unwrap()
+            .set_modified(t)
+            .unwrap();
+    }
+    let mapped_input = mapped.join("fire.$F4.vdb").to_string_lossy().into_owned();
+    ok(&chunk_as(&mapped_input, "0.1", "4", "2/3", &["--resume"]));
+    ok(&chunk("3/3", &["--resume"]));
+    assert_eq!(caches(&one), caches(&out), "three chunks == one run");
+    // re-running an earlier chunk after a later one: the checkpoint is past it
+    let e = err(&chunk("2/3", &["--resume"]));
+    assert!(e.contains("past this run's last frame 8"), "{e}");
+    // a retry of the last chunk continues after the last frame written (nothing left)
+    ok(&chunk("3/3", &["--resume"]));
+    // a model replaced at the same path is another model
+    let ck2 = d.path().join("ck2");
+    let ck2f = ck2.to_string_lossy().into_owned();
+    let mf = model.to_string_lossy().into_owned();
+    let with_model = |k: &str, extra: &[&str]| {
+        let mut a = vec![
+            "--frames",
+            "1-12",
+            "--checkpoint",
+            &ck2f,
+            "--chunk",
+            k,
+            "--model",
+            &mf,
+        ];
+        a.extend_from_slice(extra);
+        run(&input, &d.path().join("m"), &a)
+    };
+    ok(&with_model("1/2", &[]));
+    m.meta.training_scenes.push("replaced".into());
+    m.save(&model).unwrap();
+    let e = err(&with_model("2/2", &["--resume"]));
+    assert!(e.contains("--model: the checkpoint in"), "{e}");
+    // --resume-or-start starts on an empty folder, and only there
+    let ck3 = d.path().join("ck3").to_string_lossy().into_owned();
+    ok(&run(
+        &input,
+        &d.path().join("r"),
+        &["--frames", "1-4", "--checkpoint", &ck3, "--resume-or-start"],
+    ));
+    let e = err(&run_as(
+        &input,
+        &d.path().join("r"),
+        "0.1",
+        "9",
+        &["--frames", "1-4", "--checkpoint", &ck3, "--resume-or-start"],
+    ));
+    assert!(e.contains("--seed:"), "{e}");
 }
 
 #[test]
