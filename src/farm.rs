@@ -897,9 +897,9 @@ mod tests {
         j.run.rest.push("it's".into());
         let x = opencue_spec(&j, &cue).unwrap();
         assert!(x.contains("<layer name=\"flakes_c001\""));
-        assert!(x.contains("<range>1-5</range><chunk>5</chunk>"));
+        assert!(x.contains("<range>1-6</range><chunk>6</chunk>"));
         assert!(x.contains("<layer name=\"flakes\" type=\"Render\">"));
-        assert!(x.contains("<range>11-16</range><chunk>6</chunk>"));
+        assert!(x.contains("<range>12-16</range><chunk>5</chunk>"));
         assert!(x.contains("'/shots/a/fire.$F4.vdb'"));
         assert!(
             x.contains("'it'\"'\"'s'") || x.contains("'it'&quot;'&quot;'s'"),

@@ -139,10 +139,13 @@ impl Chunk {
     }
 
     /// The index range of this chunk in a list of `n` frames: part k of N has frames
-    /// `⌊(k−1)·n/N⌋ .. ⌊k·n/N⌋` (sizes differ by at most one, the later parts larger).
+    /// The first `n mod N` parts have `⌊n/N⌋ + 1` frames, the others `⌊n/N⌋` (sizes differ by at
+    /// most one, the earlier parts larger; with `farm --chunk-size S` no part has more than S).
     pub fn range(&self, n: usize) -> std::ops::Range<usize> {
-        let (k, c) = (self.index as usize, self.count as usize);
-        (k - 1) * n / c..k * n / c
+        let (k, c) = (self.index as usize - 1, self.count as usize);
+        let (base, extra) = (n / c, n % c);
+        let start = |k: usize| k * base + k.min(extra);
+        start(k)..start(k + 1)
     }
 }
 
@@ -1329,5 +1332,37 @@ mod tests {
             spec.validate().unwrap_err(),
             Error::Param { field, .. } if field == "target_count"
         ));
+    }
+
+    #[test]
+    fn chunks_partition_the_frames_contiguously() {
+        for n in 1..=40usize {
+            for count in 1..=n as u32 {
+                let mut next = 0;
+                let mut sizes = Vec::new();
+                for index in 1..=count {
+                    let r = Chunk { index, count }.range(n);
+                    assert_eq!(r.start, next, "{index}/{count} of {n}");
+                    next = r.end;
+                    sizes.push(r.len());
+                }
+                assert_eq!(next, n);
+                let (lo, hi) = (sizes.iter().min().unwrap(), sizes.iter().max().unwrap());
+                assert!(*lo >= 1 && hi - lo <= 1, "{sizes:?}");
+                assert!(
+                    sizes.windows(2).all(|w| w[0] >= w[1]),
+                    "earlier larger: {sizes:?}"
+                );
+            }
+        }
+        assert_eq!(Chunk { index: 1, count: 3 }.range(16), 0..6);
+        assert_eq!(Chunk { index: 3, count: 3 }.range(16), 11..16);
+        assert_eq!(Chunk::parse(" 2/5").unwrap(), Chunk { index: 2, count: 5 });
+        for bad in ["0/3", "4/3", "3", "a/b", "1/10001", "-1/2"] {
+            assert!(
+                matches!(Chunk::parse(bad), Err(Error::Param { field, .. }) if field == "chunk"),
+                "{bad}"
+            );
+        }
     }
 }

@@ -28,8 +28,8 @@ pub enum FarmKind {
 
 #[derive(clap::Args, Debug)]
 pub struct FarmCommon {
-    /// Frames per chunk (a count; the chunks split the frames into contiguous parts whose sizes
-    /// differ by at most one).
+    /// The most frames per chunk (a count): ⌈frames/N⌉ chunks, contiguous, sizes differing by at
+    /// most one (16 frames with --chunk-size 6: 6, 5, 5).
     #[arg(
         long,
         value_name = "N",

@@ -9,7 +9,7 @@
 //!
 //! Needs python3 (or `FIREFLAKES_PYTHON`) with `openjd-cli`, `opencue-pyoutline` and `packaging`
 //! (.ci/install-deps installs them) and `../shared/fixtures/mantaflow-plume`. Without them the
-//! tests fail under CI (`CI` set) and print a loud SKIP line elsewhere.
+//! tests fail, saying what is missing (never a quiet pass).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -26,28 +26,25 @@ fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// The plume pattern, or `None` (after saying why) when a prerequisite is missing.
-fn prerequisites(modules: &str) -> Option<String> {
-    let plume = repo().join("../shared/fixtures/mantaflow-plume");
+/// The plume pattern; a missing prerequisite fails the test loudly (it is never skipped: CI
+/// installs the tools, and a farm test that passes without them would prove nothing).
+fn prerequisites(modules: &str) -> String {
+    let plume = repo()
+        .ancestors()
+        .map(|a| a.join("shared/fixtures/mantaflow-plume"))
+        .find(|p| p.join("fire_0016.vdb").is_file())
+        .unwrap_or_else(|| panic!("farm test cannot run: no shared/fixtures/mantaflow-plume/fire_0016.vdb beside {} or an ancestor", repo().display()));
     let have_py = Command::new(python())
         .args(["-c", &format!("import {modules}")])
         .output()
         .is_ok_and(|o| o.status.success());
-    let why = if !plume.join("fire_0016.vdb").exists() {
-        format!("the shared mantaflow plume is not at {}", plume.display())
-    } else if !have_py {
-        format!(
-            "`{}` cannot import {modules} (pip install openjd-cli opencue-pyoutline packaging, or set FIREFLAKES_PYTHON)",
+    if !have_py {
+        panic!(
+            "farm test cannot run: `{}` cannot import {modules} (.ci/install-deps installs them: pip install openjd-cli opencue-pyoutline packaging; or set FIREFLAKES_PYTHON)",
             python()
-        )
-    } else {
-        return Some(plume.join("fire_####.vdb").to_string_lossy().into_owned());
-    };
-    if std::env::var_os("CI").is_some() {
-        panic!("farm test cannot run under CI: {why}");
+        );
     }
-    eprintln!("SKIP (farm test NOT RUN): {why}");
-    None
+    plume.join("fire_####.vdb").to_string_lossy().into_owned()
 }
 
 /// The plume's units (README) and a fixed amount.
@@ -123,9 +120,7 @@ fn openjd(args: &[&str], cwd: &Path) -> Output {
 
 #[test]
 fn openjd_template_runs_in_three_chained_chunks_byte_identical_to_one_run() {
-    let Some(input) = prerequisites("openjd.cli") else {
-        return;
-    };
+    let input = prerequisites("openjd.cli");
     let d = tempfile::tempdir().unwrap();
     one_run(&input, &d.path().join("one"));
     // the run's own paths are only defaults for the descriptions: the farm passes its own
@@ -219,9 +214,7 @@ fn openjd_template_runs_in_three_chained_chunks_byte_identical_to_one_run() {
 
 #[test]
 fn openjd_wedge_template_checks_and_runs_independent_chains() {
-    let Some(input) = prerequisites("openjd.cli") else {
-        return;
-    };
+    let input = prerequisites("openjd.cli");
     let d = tempfile::tempdir().unwrap();
     let o = farm(
         "openjd",
@@ -287,9 +280,7 @@ fn openjd_wedge_template_checks_and_runs_independent_chains() {
 
 #[test]
 fn opencue_spec_matches_pyoutline_and_runs_in_order_byte_identical_to_one_run() {
-    let Some(input) = prerequisites("outline.cuerun, outline.modules.shell, packaging") else {
-        return;
-    };
+    let input = prerequisites("outline.cuerun, outline.modules.shell, packaging");
     let d = tempfile::tempdir().unwrap();
     one_run(&input, &d.path().join("one"));
     let out = d.path().join("cue out");
