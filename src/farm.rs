@@ -8,6 +8,10 @@
 //! dependencies (OpenCue: `LAYER_ON_LAYER`). The last step is named `Flakes`, so
 //! `openjd run job.yaml --step Flakes --run-dependencies` runs the whole chain in order.
 //!
+//! With `--target-count`, a `Calibrate` step (OpenCue: layer `calibrate`) comes first: `fireflakes
+//! calibrate` over the whole frame list writes `CHECKPOINT/calibration.json`, and every chunk
+//! takes its amount from it (`run --amount-from`), so the calibration pass runs once.
+//!
 //! Every chunk runs the *same* command — `fireflakes run … --frames LIST --chunk K/N` — and
 //! fireflakes splits the list into N contiguous parts itself: the frame list stays editable at
 //! submission (the `Frames` job parameter) and the checkpoint key (which records the whole list)
@@ -103,8 +107,9 @@ impl Wedge {
 pub enum Births {
     /// `--amount TH`.
     Amount(f32),
-    /// `--target-count N`: every chunk calibrates over the whole frame list (the same pass, so
-    /// every chunk finds the same amount).
+    /// `--target-count N`: a Calibrate step (OpenCue: layer) runs `fireflakes calibrate` once over
+    /// the whole frame list and writes `CHECKPOINT/calibration.json`; every chunk reads the amount
+    /// from it (`run --amount-from`).
     TargetCount(u64),
 }
 
@@ -122,7 +127,13 @@ pub struct FarmRun {
     pub seed: u64,
     /// Every other argument of the run, passed to each chunk verbatim.
     pub rest: Vec<String>,
+    /// The part of `rest` that `fireflakes calibrate` takes (the input's and the neural method's
+    /// settings, `--time-scale`): the Calibrate step's arguments.
+    pub calibrate_rest: Vec<String>,
 }
+
+/// The calibration file of a chain, inside its checkpoint folder.
+pub const CALIBRATION_FILE: &str = "calibration.json";
 
 /// A chunked run, optionally wedged.
 #[derive(Clone, Debug, PartialEq)]
@@ -183,7 +194,8 @@ impl FarmJob {
             ));
         }
         let chains = self.wedge.as_ref().map_or(1, |w| w.values.len());
-        let steps = self.chunks as usize * chains + usize::from(chains > 1);
+        let calibrate = usize::from(matches!(self.run.births, Births::TargetCount(_)));
+        let steps = (self.chunks as usize + calibrate) * chains + usize::from(chains > 1);
         if steps > MAX_STEPS {
             return Err(Error::param(
                 "chunks",
@@ -218,6 +230,38 @@ impl FarmJob {
         ];
         v.extend(r.rest.iter().map(String::as_str));
         v
+    }
+
+    /// The arguments of `fireflakes calibrate` writing `checkpoint/calibration.json` (for a Calibrate
+    /// step), with `seed` and `target` as the job writes them.
+    fn calibrate_args(
+        &self,
+        input: &str,
+        frames: &str,
+        target: &str,
+        seed: &str,
+        checkpoint: &str,
+    ) -> Vec<String> {
+        let mut a: Vec<String> = [
+            "--progress",
+            "plain",
+            "calibrate",
+            "--input",
+            input,
+            "--frames",
+            frames,
+            "--target-count",
+            target,
+            "--seed",
+            seed,
+            "--output",
+            &format!("{checkpoint}/{CALIBRATION_FILE}"),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        a.extend(self.run.calibrate_rest.iter().cloned());
+        a
     }
 
     /// The chunk's step (or layer) name.
@@ -413,7 +457,7 @@ pub fn openjd_template(job: &FarmJob) -> Result<String> {
                 "type: INT".into(),
                 format!(
                     "description: {}",
-                    y("births over the whole frame list (--target-count; every chunk calibrates the same --amount)")
+                    y("births over the whole frame list (--target-count): the Calibrate step finds the --amount once, every chunk reads it")
                 ),
                 format!("default: {n}"),
                 "minValue: 0".into(),
@@ -439,9 +483,53 @@ pub fn openjd_template(job: &FarmJob) -> Result<String> {
         Some(w) => w.values.iter().map(|v| Some(v.as_str())).collect(),
     };
     let mut last_steps = Vec::new();
+    let calibrated = matches!(r.births, Births::TargetCount(_));
     for value in &chains {
         let label = value.map(|v| job.wedge.as_ref().expect("wedged").label(v));
         let mut prev: Option<String> = None;
+        if calibrated {
+            let (name, checkpoint) = match &label {
+                None => (
+                    "Calibrate".to_string(),
+                    "{{Param.CheckpointDir}}".to_string(),
+                ),
+                Some(l) => (
+                    format!("Calibrate {l}"),
+                    format!("{{{{Param.CheckpointDir}}}}/{l}"),
+                ),
+            };
+            let seed = match (wedge_setting, value) {
+                (Some(WedgeSetting::Seed), Some(v)) => v.to_string(),
+                _ => "{{Param.Seed}}".into(),
+            };
+            let args = job.calibrate_args(
+                "{{Param.InputPattern}}",
+                "{{Param.Frames}}",
+                "{{Param.TargetCount}}",
+                &seed,
+                &checkpoint,
+            );
+            push(&mut t, &format!("  - name: {}", y(&name)));
+            push(
+                &mut t,
+                &format!(
+                    "    description: {}",
+                    y(&format!("the --amount giving TargetCount births over the Frames list, written to {checkpoint}/{CALIBRATION_FILE} for every chunk"))
+                ),
+            );
+            push(&mut t, "    script:");
+            push(&mut t, "      actions:");
+            push(&mut t, "        onRun:");
+            push(&mut t, "          command: \"{{Param.Fireflakes}}\"");
+            push(
+                &mut t,
+                &format!(
+                    "          args: [{}]",
+                    args.iter().map(|a| y(a)).collect::<Vec<_>>().join(", ")
+                ),
+            );
+            prev = Some(name);
+        }
         for k in 1..=job.chunks {
             let name = match (&label, k == job.chunks) {
                 (None, true) => "Flakes".to_string(),
@@ -486,9 +574,10 @@ pub fn openjd_template(job: &FarmJob) -> Result<String> {
                 (Births::Amount(_), _, _) => {
                     args.extend(["--amount".into(), "{{Param.Amount}}".into()])
                 }
-                (Births::TargetCount(_), _, _) => {
-                    args.extend(["--target-count".into(), "{{Param.TargetCount}}".into()])
-                }
+                (Births::TargetCount(_), _, _) => args.extend([
+                    "--amount-from".into(),
+                    format!("{checkpoint}/{CALIBRATION_FILE}"),
+                ]),
             }
             match (wedge_setting, value) {
                 (Some(WedgeSetting::Seed), Some(v)) => {
@@ -711,6 +800,32 @@ pub fn opencue_spec(job: &FarmJob, cue: &CueOptions) -> Result<String> {
             }
         };
         let mut prev: Option<String> = None;
+        if let Births::TargetCount(n) = r.births {
+            let name = match &label {
+                None => "calibrate".to_string(),
+                Some((_, l)) => format!("calibrate_{l}"),
+            };
+            let seed = match (job.wedge.as_ref().map(|w| w.setting), value) {
+                (Some(WedgeSetting::Seed), Some(v)) => v.to_string(),
+                _ => r.seed.to_string(),
+            };
+            let mut args = vec![cue.executable.clone()];
+            args.extend(job.calibrate_args(
+                &r.input,
+                &frames_text,
+                &n.to_string(),
+                &seed,
+                checkpoint.trim_end_matches('/'),
+            ));
+            let cmd: Vec<String> = args.iter().map(|a| shell_quote(a)).collect();
+            layers.push_str(&format!(
+                "<layer name=\"{name}\" type=\"Render\"><cmd>{}</cmd><range>{}</range><chunk>{}</chunk><env/><services><service>shell</service></services><outputs/></layer>",
+                xml_escape(&cmd.join(" ")),
+                frames_text,
+                r.frames.len()
+            ));
+            prev = Some(name);
+        }
         for k in 1..=job.chunks {
             let name = match (&label, k == job.chunks) {
                 (None, true) => "flakes".to_string(),
@@ -747,9 +862,10 @@ pub fn opencue_spec(job: &FarmJob, cue: &CueOptions) -> Result<String> {
                     args.extend(["--amount".into(), v.to_string()])
                 }
                 (Births::Amount(a), _, _) => args.extend(["--amount".into(), a.to_string()]),
-                (Births::TargetCount(n), _, _) => {
-                    args.extend(["--target-count".into(), n.to_string()])
-                }
+                (Births::TargetCount(_), _, _) => args.extend([
+                    "--amount-from".into(),
+                    format!("{}/{CALIBRATION_FILE}", checkpoint.trim_end_matches('/')),
+                ]),
             }
             match (job.wedge.as_ref().map(|w| w.setting), value) {
                 (Some(WedgeSetting::Seed), Some(v)) => {
@@ -800,6 +916,7 @@ mod tests {
                 births: Births::Amount(0.25),
                 seed: 3,
                 rest: vec!["--c-drag".into(), "0.5".into()],
+                calibrate_rest: Vec::new(),
             },
             chunks,
             wedge: None,
@@ -836,6 +953,65 @@ mod tests {
             assert!(!block.contains("default:"), "{p}: {block}");
         }
         assert!(!t.contains("embeddedFiles"));
+    }
+
+    #[test]
+    fn a_target_count_job_calibrates_once_then_every_chunk_reads_the_amount() {
+        let mut j = job(2);
+        j.run.births = Births::TargetCount(2000);
+        j.run.calibrate_rest = vec!["--velocity-unit".into(), "voxels-per-time-unit".into()];
+        let t = openjd_template(&j).unwrap();
+        let names: Vec<&str> = t
+            .lines()
+            .skip_while(|l| *l != "steps:")
+            .filter_map(|l| l.strip_prefix("  - name: "))
+            .collect();
+        assert_eq!(
+            names,
+            ["\"Calibrate\"", "\"Flakes chunk 1/2\"", "\"Flakes\""]
+        );
+        let cal = t
+            .split("  - name: ")
+            .find(|b| b.starts_with("\"Calibrate\""))
+            .unwrap();
+        assert!(
+            cal.contains("\"calibrate\", \"--input\", \"{{Param.InputPattern}}\", \"--frames\", \"{{Param.Frames}}\", \"--target-count\", \"{{Param.TargetCount}}\", \"--seed\", \"{{Param.Seed}}\", \"--output\", \"{{Param.CheckpointDir}}/calibration.json\", \"--velocity-unit\", \"voxels-per-time-unit\"]"),
+            "{cal}"
+        );
+        assert!(!cal.contains("--c-drag"), "calibrate takes no drag: {cal}");
+        assert!(t.contains("      - dependsOn: \"Calibrate\""));
+        assert_eq!(
+            t.matches("\"--amount-from\", \"{{Param.CheckpointDir}}/calibration.json\"")
+                .count(),
+            2
+        );
+        assert!(!t.contains("\"run\", \"--target-count\""));
+        // seed wedges calibrate per chain
+        j.wedge = Some(Wedge::parse("seed=1,2").unwrap());
+        let t = openjd_template(&j).unwrap();
+        assert!(t.contains("name: \"Calibrate seed-2\""), "{t}");
+        assert!(t.contains(
+            "\"--seed\", \"2\", \"--output\", \"{{Param.CheckpointDir}}/seed-2/calibration.json\""
+        ));
+        // OpenCue: a calibrate layer first, the chunks after it
+        let cue = CueOptions {
+            executable: "fireflakes".into(),
+            facility: "local".into(),
+            show: "testing".into(),
+            shot: "shot010".into(),
+            user: "artist".into(),
+            uid: 1000,
+        };
+        j.wedge = None;
+        let x = opencue_spec(&j, &cue).unwrap();
+        assert!(x.contains("<layers><layer name=\"calibrate\""), "{x}");
+        assert!(x.contains("calibrate --input '/shots/a/fire.$F4.vdb' --frames 1-16 --target-count 2000 --seed 3 --output /shots/a/ck/calibration.json"), "{x}");
+        assert!(x.contains("<deplayer>flakes_c001</deplayer><onjob>fireflakes_flakes</onjob><onlayer>calibrate</onlayer>"));
+        assert_eq!(
+            x.matches("--amount-from /shots/a/ck/calibration.json")
+                .count(),
+            2
+        );
     }
 
     #[test]

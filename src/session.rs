@@ -890,7 +890,12 @@ impl Session {
                 format!("no checkpoint for frame {first} in {d} ({why})"),
             ));
         };
-        if let Some((path, was, now)) = key_difference(&c.key, key) {
+        // the checkpoint's key went through JSON text, and serde_json's default float parser may
+        // land one ulp off: compare with this run's key after the same trip (an f32 amount of
+        // 0.018397987 read back as …85495 against …85498 is the same setting)
+        let key: serde_json::Value =
+            serde_json::from_str(&key.to_string()).expect("the run key is JSON");
+        if let Some((path, was, now)) = key_difference(&c.key, &key) {
             return Err(Error::param(
                 key_field(&path),
                 format!(
@@ -1364,5 +1369,35 @@ mod tests {
                 "{bad}"
             );
         }
+    }
+
+    #[test]
+    fn a_resume_matches_a_key_whose_floats_went_through_json_text() {
+        // serde_json's default parser reads this f32 amount's f64 back one ulp off
+        let dir = tempfile::tempdir().unwrap();
+        let pp = PlumeParams::small();
+        let spec = |resume: bool| {
+            let mut s = physics_spec();
+            s.neural.amount = 0.018_397_987;
+            s.checkpoint = Some(dir.path().to_path_buf());
+            s.resume = resume;
+            s
+        };
+        let mut a =
+            Session::with_io(spec(false), frames(1..=2), Box::new(Plume(pp, None)), None).unwrap();
+        a.run(&Quiet).unwrap();
+        let mut b =
+            Session::with_io(spec(true), frames(3..=4), Box::new(Plume(pp, None)), None).unwrap();
+        let r = b.run(&Quiet).unwrap();
+        assert_eq!(r.stats.iter().map(|s| s.frame).collect::<Vec<_>>(), [3, 4]);
+        // a real difference is still named
+        let mut c = spec(true);
+        c.neural.amount = 0.5;
+        let mut c = Session::with_io(c, frames(3..=4), Box::new(Plume(pp, None)), None).unwrap();
+        let e = c.run(&Quiet).unwrap_err();
+        assert!(
+            matches!(&e, Error::Param { field, .. } if field == "amount"),
+            "{e}"
+        );
     }
 }

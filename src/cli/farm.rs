@@ -113,6 +113,47 @@ fn rest(args: &[String]) -> Vec<String> {
     out
 }
 
+/// The arguments of `rest` (the run's, without the generator's) that `fireflakes calibrate` takes
+/// too, found through the two subcommands' own flag definitions.
+fn calibrate_rest(rest: &[String]) -> Vec<String> {
+    use clap::CommandFactory;
+    let mut cmd = Cli::command();
+    cmd.build();
+    let find = |name: &str| {
+        cmd.find_subcommand(name)
+            .expect("the subcommand exists")
+            .clone()
+    };
+    let (run, cal) = (find("run"), find("calibrate"));
+    let arg_of = |c: &clap::Command, long: &str| {
+        c.get_arguments()
+            .find(|a| {
+                a.get_long() == Some(long) || a.get_all_aliases().is_some_and(|v| v.contains(&long))
+            })
+            .map(|a| (a.get_id().clone(), a.get_action().takes_values()))
+    };
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < rest.len() {
+        let a = &rest[i];
+        let Some(flag) = a.strip_prefix("--") else {
+            i += 1;
+            continue;
+        };
+        let (long, inline) = match flag.split_once('=') {
+            Some((l, _)) => (l, true),
+            None => (flag, false),
+        };
+        let takes = arg_of(&run, long).is_some_and(|(_, t)| t);
+        let n = if takes && !inline { 2 } else { 1 };
+        if arg_of(&cal, long).is_some() {
+            out.extend(rest[i..(i + n).min(rest.len())].iter().cloned());
+        }
+        i += n;
+    }
+    out
+}
+
 /// Parse and check the run after `--`, and describe the job.
 fn job(c: &FarmCommon) -> anyhow::Result<FarmJob> {
     if c.run.first().map(String::as_str) != Some("run") {
@@ -186,6 +227,7 @@ fn job(c: &FarmCommon) -> anyhow::Result<FarmJob> {
             },
             seed: a.flakes.seed,
             rest: rest(&c.run[1..]),
+            calibrate_rest: calibrate_rest(&rest(&c.run[1..])),
         },
         chunks,
         wedge,
@@ -321,6 +363,30 @@ mod tests {
         assert_eq!(
             j.run.rest,
             ["--c-drag", "0.5", "--velocity-unit", "voxels-per-time-unit"]
+        );
+        // calibrate takes the input's units but not the physics drag
+        assert_eq!(
+            j.run.calibrate_rest,
+            ["--velocity-unit", "voxels-per-time-unit"]
+        );
+        assert_eq!(
+            calibrate_rest(&[
+                "--time-scale=2".into(),
+                "--max-age".into(),
+                "3".into(),
+                "--model".into(),
+                "m.safetensors".into(),
+                "--ply-ascii".into(),
+                "--nan".into(),
+                "zero".into(),
+            ]),
+            [
+                "--time-scale=2",
+                "--model",
+                "m.safetensors",
+                "--nan",
+                "zero"
+            ]
         );
         // a bad run flag fails at generation time, named
         let mut bad = c.run.clone();

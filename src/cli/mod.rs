@@ -316,11 +316,14 @@ mod tests {
             "--seed",
             "--density-grid",
             "--velocity-unit",
+            // its own: the calibration JSON file (run --amount-from reads it)
+            "--output",
         ] {
             assert!(l.contains(&want.to_string()), "calibrate lacks {want}");
         }
         for run_only in [
-            "--output",
+            "--amount-from",
+            "--chunk",
             "--checkpoint",
             "--resume",
             "--stats",

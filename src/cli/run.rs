@@ -266,12 +266,65 @@ pub struct RunArgs {
     pub method: Method,
     #[command(flatten)]
     pub neural: NeuralArgs,
+    /// Take --amount from a calibration file (fireflakes.calibration/1 JSON, written by
+    /// `calibrate --output FILE`; the farm jobs' Calibrate step writes it once for every chunk).
+    #[arg(
+        long,
+        value_name = "FILE",
+        conflicts_with_all = ["amount", "target_count"],
+        help_heading = "Neural method"
+    )]
+    pub amount_from: Option<PathBuf>,
     #[command(flatten)]
     pub physics: PhysicsArgs,
     #[command(flatten)]
     pub flakes: FlakeArgs,
     #[command(flatten)]
     pub output: OutputArgs,
+}
+
+/// The largest calibration file read.
+const MAX_CALIBRATION_BYTES: u64 = 1 << 20;
+
+/// The `amount` of a fireflakes.calibration/1 file (checked: the schema, a number in [0, 1]).
+/// `amount_bits` (the f32's bits, when present) gives it exactly: a decimal read through f64 could
+/// round to a neighbouring f32, and the run would then differ from one with `--target-count`.
+pub fn read_calibration(path: &Path) -> anyhow::Result<f32> {
+    use std::io::Read;
+    let what = || format!("--amount-from {}", path.display());
+    let mut text = String::new();
+    std::fs::File::open(path)
+        .and_then(|f| f.take(MAX_CALIBRATION_BYTES).read_to_string(&mut text))
+        .with_context(what)?;
+    let doc: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("not a calibration file (JSON: {e})"))
+        .with_context(what)?;
+    if doc["schema"] != "fireflakes.calibration/1" {
+        anyhow::bail!(
+            "{}: not a calibration file (schema {}, expected \"fireflakes.calibration/1\")",
+            what(),
+            doc["schema"]
+        );
+    }
+    match doc["amount"].as_f64() {
+        Some(a) if (0.0..=1.0).contains(&a) => match doc.get("amount_bits") {
+            None => Ok(a as f32),
+            Some(b) => match b.as_u64().and_then(|b| u32::try_from(b).ok()) {
+                Some(bits) if (f32::from_bits(bits) as f64 - a).abs() <= 1e-6 * a.max(1e-3) => {
+                    Ok(f32::from_bits(bits))
+                }
+                _ => anyhow::bail!(
+                    "{}: \"amount_bits\" {b} is not the bits of \"amount\" {a} (edit both or remove amount_bits)",
+                    what()
+                ),
+            },
+        },
+        _ => anyhow::bail!(
+            "{}: \"amount\" is {}, expected a number in [0, 1]",
+            what(),
+            doc["amount"]
+        ),
+    }
 }
 
 /// The method-independent parameters of the flags (seed, time, spawn, deaths, domain).
@@ -306,7 +359,13 @@ impl RunArgs {
                 with_cd: o.with_cd,
             }),
             method: self.method,
-            neural: self.neural.spec(),
+            neural: NeuralSpec {
+                amount: match &self.amount_from {
+                    Some(p) => read_calibration(p)?,
+                    None => self.neural.amount,
+                },
+                ..self.neural.spec()
+            },
             birth: PhysicsBirth {
                 birth_temperature: p.birth_temperature,
                 birth_energy: p.birth_energy,
@@ -365,6 +424,10 @@ pub struct CalibrateArgs {
     /// Print JSON (docs/json.md, fireflakes.calibration/1).
     #[arg(long)]
     pub json: bool,
+    /// Also write the JSON (fireflakes.calibration/1) to FILE, atomically, for `run --amount-from
+    /// FILE`.
+    #[arg(long, value_name = "FILE", alias = "out")]
+    pub output: Option<PathBuf>,
 }
 
 impl CalibrateArgs {
@@ -388,11 +451,13 @@ pub fn calibrate_cmd(a: &CalibrateArgs) -> anyhow::Result<ExitCode> {
     let c = Session::new(a.spec()?)?
         .calibrate()?
         .expect("a target count was given");
+    let doc = serde_json::json!({"schema": "fireflakes.calibration/1", "amount": c.amount, "amount_bits": c.amount.to_bits(), "target_count": c.target, "candidates": c.candidates, "births": c.births});
+    if let Some(p) = &a.output {
+        fireflakes::atomic::write_bytes(p, format!("{doc}\n").as_bytes())
+            .with_context(|| format!("--output {}", p.display()))?;
+    }
     if a.json {
-        println!(
-            "{}",
-            serde_json::json!({"schema": "fireflakes.calibration/1", "amount": c.amount, "target_count": c.target, "candidates": c.candidates, "births": c.births})
-        );
+        println!("{doc}");
     } else {
         println!("amount {:?}", c.amount);
         eprintln!(

@@ -86,11 +86,12 @@ fn caches(dir: &Path) -> Vec<(String, Vec<u8>)> {
 }
 
 /// One `fireflakes run` of frames 1-16 into `out`.
-fn one_run(input: &str, out: &Path) {
+fn one_run(input: &str, out: &Path, births: &[&str]) {
     let o = Command::new(bin())
         .args(["run", "--input", input, "--output"])
         .arg(out.join("fl.$F4.bgeo"))
-        .args(["--frames", "1-16", "--amount", "0.05"])
+        .args(["--frames", "1-16"])
+        .args(births)
         .args(PLUME)
         .output()
         .unwrap();
@@ -122,7 +123,7 @@ fn openjd(args: &[&str], cwd: &Path) -> Output {
 fn openjd_template_runs_in_three_chained_chunks_byte_identical_to_one_run() {
     let input = prerequisites("openjd.cli");
     let d = tempfile::tempdir().unwrap();
-    one_run(&input, &d.path().join("one"));
+    one_run(&input, &d.path().join("one"), &["--amount", "0.05"]);
     // the run's own paths are only defaults for the descriptions: the farm passes its own
     let o = farm(
         "openjd",
@@ -213,6 +214,90 @@ fn openjd_template_runs_in_three_chained_chunks_byte_identical_to_one_run() {
 }
 
 #[test]
+fn openjd_target_count_job_calibrates_once_and_equals_one_target_count_run() {
+    let input = prerequisites("openjd.cli");
+    let d = tempfile::tempdir().unwrap();
+    let one = d.path().join("one");
+    let o = Command::new(bin())
+        .args(["run", "--input", &input, "--output"])
+        .arg(one.join("fl.$F4.bgeo"))
+        .args(["--frames", "1-16", "--target-count", "2000"])
+        .args(PLUME)
+        .output()
+        .unwrap();
+    ok(&o, "one --target-count run");
+    let o = farm(
+        "openjd",
+        &["--chunks", "3", "--output", "job.yaml"],
+        &[
+            &[
+                "run",
+                "--input",
+                "fire.$F4.vdb",
+                "--output",
+                "x/fl.$F4.bgeo",
+            ][..],
+            &[
+                "--checkpoint",
+                "ck",
+                "--frames",
+                "1-16",
+                "--target-count",
+                "2000",
+            ],
+            PLUME,
+        ]
+        .concat(),
+        d.path(),
+    );
+    ok(&o, "farm openjd --target-count");
+    ok(
+        &openjd(&["check", "job.yaml", "--extensions", ""], d.path()),
+        "openjd check (target count)",
+    );
+    let out = d.path().join("out");
+    let o = openjd(
+        &[
+            "run",
+            "job.yaml",
+            "--step",
+            "Flakes",
+            "--run-dependencies",
+            "-p",
+            &format!("Fireflakes={}", bin().display()),
+            "-p",
+            &format!("InputPattern={input}"),
+            "-p",
+            &format!("OutputPattern={}/fl.$F4.bgeo", out.display()),
+            "-p",
+            &format!("CheckpointDir={}", d.path().join("ck").display()),
+        ],
+        d.path(),
+    );
+    ok(&o, "openjd run (target count)");
+    let log = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert_eq!(
+        log.matches("classified births over the frames").count(),
+        1,
+        "one calibration pass, in the Calibrate step:\n{log}"
+    );
+    assert!(!log.contains("--target-count 2000: --amount"), "{log}");
+    let cal: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.path().join("ck/calibration.json")).unwrap())
+            .unwrap();
+    assert_eq!(cal["births"], 2000);
+    assert_eq!(
+        caches(&one),
+        caches(&out),
+        "Calibrate + 3 chunks == one --target-count run"
+    );
+}
+
+#[test]
 fn openjd_wedge_template_checks_and_runs_independent_chains() {
     let input = prerequisites("openjd.cli");
     let d = tempfile::tempdir().unwrap();
@@ -282,7 +367,8 @@ fn openjd_wedge_template_checks_and_runs_independent_chains() {
 fn opencue_spec_matches_pyoutline_and_runs_in_order_byte_identical_to_one_run() {
     let input = prerequisites("outline.cuerun, outline.modules.shell, packaging");
     let d = tempfile::tempdir().unwrap();
-    one_run(&input, &d.path().join("one"));
+    // --target-count: a calibrate layer first, then the chunk layers read its amount
+    one_run(&input, &d.path().join("one"), &["--target-count", "2000"]);
     let out = d.path().join("cue out");
     let o = farm(
         "opencue",
@@ -302,7 +388,7 @@ fn opencue_spec_matches_pyoutline_and_runs_in_order_byte_identical_to_one_run() 
             &["run", "--input", &input, "--output"][..],
             &[&*format!("{}/fl.$F4.bgeo", out.display())],
             &["--checkpoint", &d.path().join("ck").to_string_lossy()],
-            &["--frames", "1-16", "--amount", "0.05"],
+            &["--frames", "1-16", "--target-count", "2000"],
             PLUME,
         ]
         .concat(),
@@ -340,9 +426,12 @@ fn opencue_spec_matches_pyoutline_and_runs_in_order_byte_identical_to_one_run() 
         .output()
         .unwrap();
     ok(&o, "opencue_local_run.py");
+    let xml = std::fs::read_to_string(d.path().join("job.xml")).unwrap();
+    assert!(xml.contains("<layers><layer name=\"calibrate\""), "{xml}");
+    assert!(d.path().join("ck/calibration.json").is_file());
     assert_eq!(
         caches(&d.path().join("one")),
         caches(&out),
-        "3 OpenCue layers == one run"
+        "calibrate + 3 OpenCue layers == one --target-count run"
     );
 }

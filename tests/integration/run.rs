@@ -183,6 +183,61 @@ fn chunked_resumed_run_equals_one_run_byte_for_byte_and_target_count_is_exact() 
         doc["run"]["amount"].as_f64().unwrap() as f32,
         j["amount"].as_f64().unwrap() as f32
     );
+    // calibrate --output FILE, then run --amount-from FILE == the --target-count run
+    let cal = d.path().join("cal/calibration.json");
+    let o = Command::new(bin())
+        .args([
+            "calibrate",
+            "--input",
+            &input,
+            "--target-count",
+            "321",
+            "--output",
+        ])
+        .arg(&cal)
+        .output()
+        .unwrap();
+    ok(&o);
+    let f: serde_json::Value = serde_json::from_slice(&std::fs::read(&cal).unwrap()).unwrap();
+    assert_eq!(f["schema"], "fireflakes.calibration/1");
+    assert_eq!(
+        f["amount_bits"].as_u64().unwrap() as u32,
+        (j["amount"].as_f64().unwrap() as f32).to_bits()
+    );
+    let o = Command::new(bin())
+        .args(["run", "--input", &input, "--output"])
+        .arg(d.path().join("af/fl.$F4.ply"))
+        .arg("--amount-from")
+        .arg(&cal)
+        .output()
+        .unwrap();
+    ok(&o);
+    assert_eq!(caches(&d.path().join("t")), caches(&d.path().join("af")));
+    // not a calibration file, or amount_bits that disagree with amount: exit 2, named
+    let bad = d.path().join("bad.json");
+    for text in [
+        "{\"schema\": \"fireflakes.stats/1\", \"amount\": 0.1}".to_string(),
+        "{\"schema\": \"fireflakes.calibration/1\", \"amount\": 1.5}".to_string(),
+        format!(
+            "{{\"schema\": \"fireflakes.calibration/1\", \"amount\": 0.2, \"amount_bits\": {}}}",
+            0.1f32.to_bits()
+        ),
+    ] {
+        std::fs::write(&bad, &text).unwrap();
+        let o = Command::new(bin())
+            .args(["run", "--input", &input, "--output"])
+            .arg(d.path().join("bad/fl.$F4.ply"))
+            .arg("--amount-from")
+            .arg(&bad)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2), "{text}");
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            e.contains("--amount-from") && e.contains("bad.json"),
+            "{text}: {e}"
+        );
+    }
 }
 
 fn err(o: &Output) -> String {
