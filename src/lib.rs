@@ -6,8 +6,8 @@
 //! [`fireflakes_firesim`] (the built-in fire solver) → [`fireflakes_flakes`] (birth, advection,
 //! pipeline, training, compare, render) → this crate: the OpenVDB bridge ([`vdb`]), frame
 //! sequences ([`sequence`]), every cache format by extension ([`cache`]), checkpoints
-//! ([`checkpoint`]) the [`session`] that runs a whole sequence and the render-farm jobs ([`farm`]) — what the CLI, the farm commands
-//! and any other front end drive.
+//! ([`checkpoint`]), the [`session`] that runs a whole sequence — what the CLI, the farm jobs
+//! and any other front end drive — and the render-farm job writers ([`farm`]).
 //!
 //! Data flow: VDB sequence → [`field::FireFrame`] → birth (neural | physics) → advection
 //! (neural | physics) → cache writer.
