@@ -211,6 +211,25 @@ fn openjd_template_runs_in_three_chained_chunks_byte_identical_to_one_run() {
         caches(&out),
         "3 chunks on openjd == one run"
     );
+    // Frames edited at submission: the same template over 1-9 (chunks of 3) gives the first nine
+    // frames of the one run (the run is causal with a fixed --amount)
+    let out9 = d.path().join("nine");
+    let mut a: Vec<String> = ["run", "job.yaml", "--step", "Flakes", "--run-dependencies"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    a.extend(params(&d.path().join("ck9")));
+    let i = a
+        .iter()
+        .position(|x| x.starts_with("OutputPattern="))
+        .unwrap();
+    a[i] = format!("OutputPattern={}/fl.$F4.bgeo", out9.display());
+    a.extend(["-p".into(), "Frames=1-9".into()]);
+    let o = openjd(&a.iter().map(String::as_str).collect::<Vec<_>>(), d.path());
+    ok(&o, "openjd run -p Frames=1-9");
+    let mut first9 = caches(&d.path().join("one"));
+    first9.truncate(9);
+    assert_eq!(first9, caches(&out9), "Frames=1-9 == the first nine frames");
 }
 
 #[test]
