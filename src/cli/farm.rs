@@ -52,7 +52,8 @@ pub struct FarmCommon {
     pub output: Option<PathBuf>,
     /// The run to chunk: `run` and its flags (with --output and --checkpoint DIR, a folder every
     /// worker sees), e.g. `-- run --input 'fire.$F4.vdb' --output 'fl/fl.$F4.bgeo' --checkpoint
-    /// ck --frames 1-100 --amount 0.1`.
+    /// ck --frames 1-100 --amount 0.1`. Flags for the chunks' processes (--threads,
+    /// --trust-input) go here too, after `run`: before `farm` they only apply to this command.
     #[arg(last = true, required = true, value_name = "run ARGS")]
     pub run: Vec<String>,
 }
@@ -171,6 +172,12 @@ fn job(c: &FarmCommon) -> anyhow::Result<FarmJob> {
         bail!("farm: the arguments after -- must be a `run`");
     };
     let a: RunArgs = *a;
+    if c.run
+        .iter()
+        .any(|x| x == "--progress" || x.starts_with("--progress="))
+    {
+        bail!("--progress: the farm job sets --progress plain (PROGRESS lines for farm logs); leave it out of the run");
+    }
     for (given, flag) in [
         (a.output.resume, "--resume"),
         (a.output.resume_or_start, "--resume-or-start"),
@@ -411,6 +418,14 @@ mod tests {
         ]))
         .unwrap_err();
         assert!(e.to_string().contains("--checkpoint"), "{e}");
+        let mut r = c.run.clone();
+        r.push("--progress=bar".into());
+        let e = job(&FarmCommon {
+            run: r,
+            ..common(&[])
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains("--progress plain"), "{e}");
         let mut r = c.run.clone();
         r.push("--resume".into());
         let e = job(&FarmCommon {
