@@ -22,7 +22,8 @@ pub enum FarmKind {
     /// step per chunk, chained, the last named Flakes.
     Openjd(FarmCommon),
     /// An OpenCue job spec (cjsl 1.15 XML): one layer per chunk, each LAYER_ON_LAYER on the one
-    /// before, the last named flakes.
+    /// before, the last named flakes. The run's --input, --output and --checkpoint are written as
+    /// absolute paths (relative ones against the current folder).
     Opencue(CueArgs),
 }
 
@@ -287,7 +288,17 @@ pub fn run(a: &FarmArgs) -> anyhow::Result<ExitCode> {
             );
         }
         FarmKind::Opencue(cue) => {
-            let job = job(&cue.common)?;
+            let mut job = job(&cue.common)?;
+            // an OpenCue spec has no submission-time parameters and RQD runs the command in a
+            // folder of its own: relative paths are made absolute here (against this folder)
+            for p in [
+                &mut job.run.input,
+                &mut job.run.output,
+                &mut job.run.checkpoint,
+            ] {
+                let abs = std::path::absolute(&*p).with_context(|| format!("{p}"))?;
+                *p = abs.to_string_lossy().into_owned();
+            }
             let user = match &cue.user {
                 Some(u) => u.clone(),
                 None => std::env::var("USER").unwrap_or_else(|_| "artist".into()),

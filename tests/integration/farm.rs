@@ -454,3 +454,44 @@ fn opencue_spec_matches_pyoutline_and_runs_in_order_byte_identical_to_one_run() 
         "calibrate + 3 OpenCue layers == one --target-count run"
     );
 }
+
+#[test]
+fn opencue_paths_are_written_absolute_and_root_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let run = [
+        "run",
+        "--input",
+        "fire/f.$F4.vdb",
+        "--output",
+        "fl.$F4.bgeo",
+        "--checkpoint",
+        "ck",
+        "--frames",
+        "1-4",
+    ];
+    let o = farm(
+        "opencue",
+        &["--chunks", "2", "--user", "artist", "--uid", "1000"],
+        &run,
+        d.path(),
+    );
+    ok(&o, "farm opencue");
+    let xml = String::from_utf8_lossy(&o.stdout);
+    let root = std::fs::canonicalize(d.path()).unwrap();
+    let abs = |p: &str| format!("{}/{p}", d.path().display());
+    let abs2 = |p: &str| format!("{}/{p}", root.display());
+    for p in ["fire/f.$F4.vdb", "fl.$F4.bgeo", "ck"] {
+        assert!(
+            xml.contains(&abs(p)) || xml.contains(&abs2(p)),
+            "{p} not absolute in {xml}"
+        );
+    }
+    let o = farm(
+        "opencue",
+        &["--chunks", "2", "--user", "root", "--uid", "1000"],
+        &run,
+        d.path(),
+    );
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("root"));
+}
