@@ -296,7 +296,7 @@ pub fn run(a: &FarmArgs) -> anyhow::Result<ExitCode> {
                 &mut job.run.output,
                 &mut job.run.checkpoint,
             ] {
-                let abs = std::path::absolute(&*p).with_context(|| format!("{p}"))?;
+                let abs = std::path::absolute(&*p).with_context(|| p.to_string())?;
                 *p = abs.to_string_lossy().into_owned();
             }
             let user = match &cue.user {
