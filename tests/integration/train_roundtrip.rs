@@ -183,6 +183,7 @@ fn physics_caches_learned_back_match_the_physics_run_and_the_internal_recording(
         ],
     );
     let internal = compare(d, "ho/ph.$F4.bgeo", "ho/int.$F4.bgeo");
+    println!("held-out fireball, model from caches: {trained}\ninternal recording: {internal}");
     within_goals("model from the internal recording", &internal);
     // "a few percent": every median error within 3 points of the internal model's, the overlap
     // within 0.03
