@@ -1,71 +1,62 @@
 //! Read density + temperature + vel of a 65×130×130 frame (smooth blob filling ~40 % of the box,
-//! written once with `write_fire_frame`), three ways:
-//! - `read_frame_default`: `vdb::read_frame` as the pipeline calls it (header pass + isolated
-//!   validation in a forked child + dense read), validation cache cleared every iteration;
-//! - `read_frame_default_reread`: the same file read again with the validation cache kept (the
-//!   file's (dev, inode, size, mtime, ctime) was validated before, so no fork);
-//! - `read_frame_trusted`: the same with isolated validation off (the bridge's own overhead);
-//! - `bare_cpp`: a bare C++ loop (open, readGrid ×3, copyToDense into std::vector, sum).
+//! written once with `write_fire_frame`), four ways, samples interleaved in one run (the order
+//! rotates every round) so that the load of a shared machine hits all of them alike:
+//! - `bare_cpp`: a bare C++ loop (open, readGrid ×3, copyToDense into std::vector, sum);
+//! - `trusted`: `vdb::read_frame` with isolation off (`--trust-input`: OpenVDB reads in this
+//!   process);
+//! - `default`: `vdb::read_frame` as the pipeline calls it: the isolated reader process (already
+//!   running, as for every frame of a sequence after the first) parses the file and fills the
+//!   shared buffer, this process copies the arrays out;
+//! - `default_first`: the same with the reader stopped before every sample, so each sample forks
+//!   and starts a new reader first (what a command reading one file pays).
 //!
-//! Run: `CARGO_TARGET_DIR=... cargo bench --bench vdb_read`
+//! Prints the median and fastest wall time per read, the ratios of the medians to `bare_cpp` and
+//! to `trusted`, the CPU time per read (this process + the reader process, from /proc), and the
+//! load average before and after.
+//!
+//! Run: `cargo bench --bench vdb_read` (`FF_BENCH_SAMPLES=N`, default 31).
 
-use divan::Bencher;
 use fireflakes::field::{FireFrame, IndexBox, Transform};
 use fireflakes::vdb;
-use std::path::PathBuf;
-use std::sync::OnceLock;
+use std::path::Path;
+use std::time::Instant;
 
-fn main() {
-    divan::main();
-}
-
-struct Fixture {
-    _dir: tempfile::TempDir,
-    path: PathBuf,
-}
-
-fn fixture() -> &'static Fixture {
-    static F: OnceLock<Fixture> = OnceLock::new();
-    F.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("blob.vdb");
-        let bbox = IndexBox::from_dims([65, 130, 130]);
-        let mut f = FireFrame::zeroed(1, bbox, Transform::uniform(1.0 / 128.0));
-        let d = f.dims;
-        // an ellipsoid inscribed in the box scaled so that it fills 40 % of it: π/6 · s³ = 0.4
-        let s = (0.4f32 / (std::f32::consts::PI / 6.0)).cbrt();
-        let r = [
-            d.nx as f32 / 2.0 * s,
-            d.ny as f32 / 2.0 * s,
-            d.nz as f32 / 2.0 * s,
-        ];
-        let c = [d.nx as f32 / 2.0, d.ny as f32 / 2.0, d.nz as f32 / 2.0];
-        let mut inside = 0usize;
-        for k in 0..d.nz {
-            for j in 0..d.ny {
-                for i in 0..d.nx {
-                    let x = (i as f32 + 0.5 - c[0]) / r[0];
-                    let y = (j as f32 + 0.5 - c[1]) / r[1];
-                    let z = (k as f32 + 0.5 - c[2]) / r[2];
-                    let q = x * x + y * y + z * z;
-                    if q < 1.0 {
-                        inside += 1;
-                        let n = d.idx(i, j, k);
-                        let w = (1.0 - q) * (1.0 - q);
-                        f.density[n] = w;
-                        f.temperature[n] = 1.5 * w + 0.1 * (3.0 * y).sin();
-                        f.vel[0][n] = -z * 2.0;
-                        f.vel[1][n] = 1.0 + w;
-                        f.vel[2][n] = x * 2.0;
-                    }
+fn write_fixture(path: &Path) {
+    let bbox = IndexBox::from_dims([65, 130, 130]);
+    let mut f = FireFrame::zeroed(1, bbox, Transform::uniform(1.0 / 128.0));
+    let d = f.dims;
+    // an ellipsoid inscribed in the box scaled so that it fills 40 % of it: π/6 · s³ = 0.4
+    let s = (0.4f32 / (std::f32::consts::PI / 6.0)).cbrt();
+    let r = [
+        d.nx as f32 / 2.0 * s,
+        d.ny as f32 / 2.0 * s,
+        d.nz as f32 / 2.0 * s,
+    ];
+    let c = [d.nx as f32 / 2.0, d.ny as f32 / 2.0, d.nz as f32 / 2.0];
+    let mut inside = 0usize;
+    for k in 0..d.nz {
+        for j in 0..d.ny {
+            for i in 0..d.nx {
+                let x = (i as f32 + 0.5 - c[0]) / r[0];
+                let y = (j as f32 + 0.5 - c[1]) / r[1];
+                let z = (k as f32 + 0.5 - c[2]) / r[2];
+                let q = x * x + y * y + z * z;
+                if q < 1.0 {
+                    inside += 1;
+                    let n = d.idx(i, j, k);
+                    let w = (1.0 - q) * (1.0 - q);
+                    f.density[n] = w;
+                    f.temperature[n] = 1.5 * w + 0.1 * (3.0 * y).sin();
+                    f.vel[0][n] = -z * 2.0;
+                    f.vel[1][n] = 1.0 + w;
+                    f.vel[2][n] = x * 2.0;
                 }
             }
         }
-        let frac = inside as f64 / d.len() as f64;
-        assert!((frac - 0.4).abs() < 0.02, "fill {frac}");
-        vdb::write_fire_frame(&path, &f, &vdb::WriteOptions::default()).unwrap();
-        Fixture { _dir: dir, path }
-    })
+    }
+    let frac = inside as f64 / d.len() as f64;
+    assert!((frac - 0.4).abs() < 0.02, "fill {frac}");
+    vdb::write_fire_frame(path, &f, &vdb::WriteOptions::default()).unwrap();
 }
 
 fn sum(f: &FireFrame) -> f64 {
@@ -79,35 +70,97 @@ fn sum(f: &FireFrame) -> f64 {
         .sum()
 }
 
-#[divan::bench(sample_count = 30)]
-fn read_frame_default(b: Bencher) {
-    let p = &fixture().path;
-    vdb::set_isolated_validation(true);
-    b.bench(|| {
-        vdb::clear_validation_cache();
-        sum(&vdb::read_frame(p, &vdb::ReadOptions::default()).unwrap())
-    });
+/// utime + stime of a process in seconds (/proc/PID/stat, clock ticks of 1/100 s).
+fn cpu_seconds(pid: &str) -> f64 {
+    let Ok(s) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return 0.0;
+    };
+    // fields after the ")" that ends the command name: state is field 3, utime 14, stime 15
+    let rest = &s[s.rfind(')').map_or(0, |i| i + 1)..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let t = |i: usize| f.get(i - 3).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (t(14) + t(15)) / 100.0
 }
 
-#[divan::bench(sample_count = 30)]
-fn read_frame_default_reread(b: Bencher) {
-    let p = &fixture().path;
-    vdb::set_isolated_validation(true);
-    vdb::clear_validation_cache();
-    vdb::read_frame(p, &vdb::ReadOptions::default()).unwrap();
-    b.bench(|| sum(&vdb::read_frame(p, &vdb::ReadOptions::default()).unwrap()));
+/// CPU seconds of this process and of the isolated reader (if running).
+fn cpu_now() -> f64 {
+    let reader = vdb::isolated_reader_pid().map_or(0.0, |p| cpu_seconds(&p.to_string()));
+    cpu_seconds("self") + reader
 }
 
-#[divan::bench(sample_count = 30)]
-fn read_frame_trusted(b: Bencher) {
-    let p = &fixture().path;
-    vdb::set_isolated_validation(false);
-    b.bench(|| sum(&vdb::read_frame(p, &vdb::ReadOptions::default()).unwrap()));
-    vdb::set_isolated_validation(true);
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_default()
 }
 
-#[divan::bench(sample_count = 30)]
-fn bare_cpp(b: Bencher) {
-    let p = &fixture().path;
-    b.bench(|| vdb::bench_bare_read(p).unwrap());
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn main() {
+    // `cargo bench` passes "--bench"; nothing to filter here
+    let samples: usize = std::env::var("FF_BENCH_SAMPLES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(31);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("blob.vdb");
+    write_fixture(&path);
+    let p = path.as_path();
+    let opts = vdb::ReadOptions::default();
+    let names = ["bare_cpp", "trusted", "default", "default_first"];
+    let run = |k: usize| -> (f64, f64, f64) {
+        if k == 3 {
+            vdb::stop_isolated_reader();
+        }
+        let c0 = cpu_now();
+        let t = Instant::now();
+        let s = match k {
+            0 => vdb::bench_bare_read(p).unwrap(),
+            1 => vdb::with_isolation(false, || sum(&vdb::read_frame(p, &opts).unwrap())),
+            _ => vdb::with_isolation(true, || sum(&vdb::read_frame(p, &opts).unwrap())),
+        };
+        let wall = t.elapsed().as_secs_f64() * 1e3;
+        // the reader of `default_first` is still running here: its CPU counts
+        let cpu = (cpu_now() - c0) * 1e3;
+        (wall, cpu, s)
+    };
+    // warm-up: page cache, the reader process, allocator
+    let sums: Vec<f64> = (0..4).map(|k| run(k).2).collect();
+    for s in &sums {
+        assert!((s - sums[0]).abs() <= 1e-9 * sums[0].abs(), "sums differ: {sums:?}");
+    }
+    let load0 = loadavg();
+    let mut wall = vec![Vec::new(); 4];
+    let mut cpu = vec![0.0; 4];
+    for i in 0..samples {
+        for j in 0..4 {
+            let k = (i + j) % 4;
+            let (w, c, _) = run(k);
+            wall[k].push(w);
+            cpu[k] += c;
+        }
+    }
+    let load1 = loadavg();
+    let med: Vec<f64> = wall.iter_mut().map(|v| median(v)).collect();
+    println!(
+        "vdb_read: 65x130x130 blob (density, temperature, vel), {samples} interleaved samples each; load average {load0} -> {load1}"
+    );
+    println!(
+        "{:<14} {:>10} {:>10} {:>8} {:>10} {:>12}",
+        "read", "median ms", "min ms", "/ bare", "/ trusted", "CPU ms/read"
+    );
+    for k in 0..4 {
+        println!(
+            "{:<14} {:>10.2} {:>10.2} {:>7.3}x {:>9.3}x {:>12.1}",
+            names[k],
+            med[k],
+            wall[k][0],
+            med[k] / med[0],
+            med[k] / med[1],
+            cpu[k] / samples as f64
+        );
+    }
 }

@@ -8,7 +8,10 @@
 #include <tbb/parallel_for.h>
 #include <algorithm>
 #include <cmath>
+#include <atomic>
 #include <limits>
+#include <system_error>
+#include <thread>
 
 namespace ffvdb {
 
@@ -36,66 +39,99 @@ static std::string value_type_of(const GridBase &g) {
     return g.valueType();
 }
 
+std::vector<GridMeta> grid_metas(io::File &file, const GridPtrVec &meta, const std::string &path) {
+    std::vector<GridMeta> out;
+    for (auto &g : meta) {
+        GridMeta gi;
+        const std::string where = path + ": grid '" + g->getName() + "'";
+        gi.name = g->getName();
+        gi.value_type = value_type_of(*g);
+        gi.grid_class = GridBase::gridClassToString(g->getGridClass());
+        gi.vector_type = GridBase::vecTypeToString(g->getVectorType());
+        Vec3d vs = g->transform().voxelSize();
+        for (int a = 0; a < 3; ++a) gi.voxel_size[a] = vs[a];
+        auto map = g->transform().baseMap();
+        gi.linear = map->isLinear();
+        Mat4d m = gi.linear ? map->getAffineMap()->getMat4() : Mat4d::identity();
+        for (int r = 0; r < 4; ++r)
+            for (int c = 0; c < 4; ++c) gi.transform[r * 4 + c] = m(c, r);
+        gi.saved_as_half = g->saveFloatAsHalf();
+
+        bool have_count = false, have_bbox = false;
+        if (auto c = g->getMetadata<Int64Metadata>(GridBase::META_FILE_VOXEL_COUNT)) {
+            if (c->value() < 0) throw std::runtime_error("invalid: " + where + ": negative voxel count");
+            gi.active_voxels = uint64_t(c->value());
+            have_count = true;
+        }
+        auto bmin = g->getMetadata<Vec3IMetadata>(GridBase::META_FILE_BBOX_MIN);
+        auto bmax = g->getMetadata<Vec3IMetadata>(GridBase::META_FILE_BBOX_MAX);
+        if (bmin && bmax) {
+            have_bbox = true;
+            Vec3i a = bmin->value(), b = bmax->value();
+            if (have_count && gi.active_voxels > 0) {
+                gi.has_bbox = true;
+                for (int k = 0; k < 3; ++k) {
+                    gi.bbox[k] = a[k];
+                    gi.bbox[3 + k] = b[k];
+                }
+            }
+        }
+        bool is_points = g->isType<points::PointDataGrid>();
+        if (!have_count || !have_bbox || is_points) {
+            // Older files lack the file_* statistics; points need the tree for the count.
+            GridBase::Ptr full = file.readGrid(g->getName());
+            gi.active_voxels = full->activeVoxelCount();
+            gi.has_bbox = false;
+            if (gi.active_voxels > 0) {
+                CoordBBox bb = full->evalActiveVoxelBoundingBox();
+                gi.has_bbox = true;
+                for (int k = 0; k < 3; ++k) {
+                    gi.bbox[k] = bb.min()[k];
+                    gi.bbox[3 + k] = bb.max()[k];
+                }
+            }
+            if (is_points) {
+                auto pg = gridPtrCast<points::PointDataGrid>(full);
+                gi.point_count = int64_t(points::pointCount(pg->constTree()));
+            }
+        }
+        for (auto it = g->beginMeta(); it != g->endMeta(); ++it)
+            gi.meta.emplace_back(it->first, it->second ? it->second->str() : "");
+        out.push_back(std::move(gi));
+    }
+    return out;
+}
+
+static GridInfoC to_info(const GridMeta &g) {
+    GridInfoC gi;
+    gi.name = rust::String(g.name);
+    gi.value_type = rust::String(g.value_type);
+    gi.grid_class = rust::String(g.grid_class);
+    gi.vector_type = rust::String(g.vector_type);
+    for (double v : g.voxel_size) gi.voxel_size.push_back(v);
+    for (double v : g.transform) gi.transform.push_back(v);
+    gi.linear = g.linear;
+    gi.active_voxels = g.active_voxels;
+    if (g.has_bbox)
+        for (int32_t v : g.bbox) gi.bbox.push_back(v);
+    gi.saved_as_half = g.saved_as_half;
+    gi.point_count = g.point_count;
+    for (auto &kv : g.meta) {
+        gi.meta_keys.push_back(rust::String(kv.first));
+        gi.meta_vals.push_back(rust::String(kv.second));
+    }
+    return gi;
+}
+
+rust::Vec<GridInfoC> grid_infos(const std::vector<GridMeta> &metas) {
+    rust::Vec<GridInfoC> out;
+    for (auto &g : metas) out.push_back(to_info(g));
+    return out;
+}
+
 rust::Vec<GridInfoC> file_grids(VdbFile &vf) {
     auto &f = *vf.impl;
-    return guarded(f.path, [&] {
-        rust::Vec<GridInfoC> out;
-        for (auto &g : *f.meta) {
-            GridInfoC gi;
-            const std::string where = f.path + ": grid '" + g->getName() + "'";
-            gi.name = rust::String(g->getName());
-            gi.value_type = rust::String(value_type_of(*g));
-            gi.grid_class = rust::String(GridBase::gridClassToString(g->getGridClass()));
-            gi.vector_type = rust::String(GridBase::vecTypeToString(g->getVectorType()));
-            Vec3d vs = g->transform().voxelSize();
-            for (int a = 0; a < 3; ++a) gi.voxel_size.push_back(vs[a]);
-            auto map = g->transform().baseMap();
-            gi.linear = map->isLinear();
-            Mat4d m = gi.linear ? map->getAffineMap()->getMat4() : Mat4d::identity();
-            for (int r = 0; r < 4; ++r)
-                for (int c = 0; c < 4; ++c) gi.transform.push_back(m(c, r));
-            gi.saved_as_half = g->saveFloatAsHalf();
-            gi.point_count = -1;
-
-            bool have_count = false, have_bbox = false;
-            if (auto c = g->getMetadata<Int64Metadata>(GridBase::META_FILE_VOXEL_COUNT)) {
-                if (c->value() < 0) throw std::runtime_error("invalid: " + where + ": negative voxel count");
-                gi.active_voxels = uint64_t(c->value());
-                have_count = true;
-            }
-            auto bmin = g->getMetadata<Vec3IMetadata>(GridBase::META_FILE_BBOX_MIN);
-            auto bmax = g->getMetadata<Vec3IMetadata>(GridBase::META_FILE_BBOX_MAX);
-            if (bmin && bmax) {
-                have_bbox = true;
-                Vec3i a = bmin->value(), b = bmax->value();
-                if (have_count && gi.active_voxels > 0)
-                    for (int x : {a[0], a[1], a[2], b[0], b[1], b[2]}) gi.bbox.push_back(x);
-            }
-            bool is_points = g->isType<points::PointDataGrid>();
-            if (!have_count || !have_bbox || is_points) {
-                // Older files lack the file_* statistics; points need the tree for the count.
-                GridBase::Ptr full = f.file.readGrid(g->getName());
-                gi.active_voxels = full->activeVoxelCount();
-                gi.bbox.clear();
-                if (gi.active_voxels > 0) {
-                    CoordBBox bb = full->evalActiveVoxelBoundingBox();
-                    for (int x : {bb.min().x(), bb.min().y(), bb.min().z(), bb.max().x(),
-                                  bb.max().y(), bb.max().z()})
-                        gi.bbox.push_back(x);
-                }
-                if (is_points) {
-                    auto pg = gridPtrCast<points::PointDataGrid>(full);
-                    gi.point_count = int64_t(points::pointCount(pg->constTree()));
-                }
-            }
-            for (auto it = g->beginMeta(); it != g->endMeta(); ++it) {
-                gi.meta_keys.push_back(rust::String(it->first));
-                gi.meta_vals.push_back(rust::String(it->second ? it->second->str() : ""));
-            }
-            out.push_back(std::move(gi));
-        }
-        return out;
-    });
+    return guarded(f.path, [&] { return grid_infos(grid_metas(f.file, *f.meta, f.path)); });
 }
 
 rust::Vec<MetaC> file_metadata(const VdbFile &vf) {
@@ -124,13 +160,48 @@ static void dense_into(const GridT &g, const CoordBBox &bb, OutT *out) {
     tools::copyToDense(g, dense);
 }
 
+// Run f(begin, end) over [0, n) in chunks: TBB, or `threads` plain threads taking chunks from a
+// shared counter (the isolated reader). The chunks write disjoint outputs, so the result does not
+// depend on the split.
+template <typename F> static void par_blocks(size_t n, Par par, const F &f) {
+    if (par.tbb) {
+        tbb::parallel_for(tbb::blocked_range<size_t>(0, n),
+                          [&](const tbb::blocked_range<size_t> &r) { f(r.begin(), r.end()); });
+        return;
+    }
+    const size_t t = std::min<size_t>(size_t(std::max(par.threads, 1)), std::max<size_t>(n / 16, 1));
+    if (t <= 1) {
+        f(0, n);
+        return;
+    }
+    const size_t chunk = std::max<size_t>(n / (t * 8), 1);
+    std::atomic<size_t> next{0};
+    auto work = [&] {
+        for (;;) {
+            size_t b = next.fetch_add(chunk);
+            if (b >= n) return;
+            f(b, std::min(n, b + chunk));
+        }
+    };
+    std::vector<std::thread> pool;
+    for (size_t i = 1; i < t; ++i) {
+        try {
+            pool.emplace_back(work);
+        } catch (const std::system_error &) {
+            break; // fewer threads: the calling thread takes the rest
+        }
+    }
+    work();
+    for (auto &th : pool) th.join();
+}
+
 // Write every voxel of `bb` exactly once, x fastest: `store(n, v)` gets the linear index in the
 // box and the tree's value there (the same values as tools::copyToDense: leaves are copied,
 // active or not; a leaf-sized block with no leaf takes the tile / background value there). The box
 // is cut into leaf-aligned 8^3 blocks processed in parallel (each block writes disjoint outputs,
 // so the result does not depend on the split). No staging buffer and no pre-fill of the output.
 template <typename TreeT, typename Store>
-static void fill_box(const TreeT &tree, const CoordBBox &bb, const Store &store) {
+static void fill_box(const TreeT &tree, const CoordBBox &bb, const Store &store, Par par) {
     using LeafT = typename TreeT::LeafNodeType;
     constexpr int D = int(LeafT::DIM);
     constexpr int L = int(LeafT::LOG2DIM);
@@ -139,9 +210,9 @@ static void fill_box(const TreeT &tree, const CoordBBox &bb, const Store &store)
     const size_t bx = size_t((hi.x() - b0.x()) / D) + 1, by = size_t((hi.y() - b0.y()) / D) + 1,
                  bz = size_t((hi.z() - b0.z()) / D) + 1;
     const size_t nx = size_t(bb.dim().x()), slab = nx * size_t(bb.dim().y());
-    tbb::parallel_for(tbb::blocked_range<size_t>(0, bx * by * bz), [&](const tbb::blocked_range<size_t> &r) {
+    par_blocks(bx * by * bz, par, [&](size_t b_begin, size_t b_end) {
         tree::ValueAccessor<const TreeT> acc(tree);
-        for (size_t b = r.begin(); b < r.end(); ++b) {
+        for (size_t b = b_begin; b < b_end; ++b) {
             const Coord o(b0.x() + int(b % bx) * D, b0.y() + int((b / bx) % by) * D,
                           b0.z() + int(b / (bx * by)) * D);
             const int x0 = std::max(o.x(), lo.x()), x1 = std::min(o.x() + D - 1, hi.x());
@@ -169,64 +240,13 @@ static void fill_box(const TreeT &tree, const CoordBBox &bb, const Store &store)
     });
 }
 
-void read_float_dense(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bbox,
-                      rust::Slice<float> out) {
-    auto &f = *vf.impl;
-    std::string grid = s(grid_);
-    guarded(f.path + ": grid '" + grid + "'", [&] {
-        CoordBBox bb = to_bbox(bbox);
-        if (bbox_len(bb) != out.size()) throw std::runtime_error("invalid: output size mismatch");
-        if (out.empty()) return;
-        GridBase::Ptr g = read_grid(f, grid);
-        float *o = out.data();
-        if (auto fg = gridPtrCast<FloatGrid>(g)) {
-            fill_box(fg->constTree(), bb, [o](size_t n, float v) { o[n] = v; });
-        } else if (auto dg = gridPtrCast<DoubleGrid>(g)) {
-            fill_box(dg->constTree(), bb, [o](size_t n, double v) { o[n] = float(v); });
-        } else {
-            throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid +
-                                     "' has value type " + value_type_of(*g) +
-                                     ", expected float or double");
-        }
-    });
-}
-
-void read_vec3_dense(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bbox,
-                     rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z) {
-    auto &f = *vf.impl;
-    std::string grid = s(grid_);
-    guarded(f.path + ": grid '" + grid + "'", [&] {
-        CoordBBox bb = to_bbox(bbox);
-        size_t n = bbox_len(bb);
-        if (n != x.size() || n != y.size() || n != z.size())
-            throw std::runtime_error("invalid: output size mismatch");
-        if (n == 0) return;
-        GridBase::Ptr g = read_grid(f, grid);
-        float *px = x.data(), *py = y.data(), *pz = z.data();
-        // split into the three SoA outputs while copying (Vec3d: via Vec3f, as before)
-        auto split = [=](size_t i, const Vec3f &v) {
-            px[i] = v[0];
-            py[i] = v[1];
-            pz[i] = v[2];
-        };
-        if (auto vg = gridPtrCast<Vec3SGrid>(g)) {
-            fill_box(vg->constTree(), bb, split);
-        } else if (auto dg = gridPtrCast<Vec3DGrid>(g)) {
-            fill_box(dg->constTree(), bb, [&](size_t i, const Vec3d &v) { split(i, Vec3f(v)); });
-        } else {
-            throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid +
-                                     "' has value type " + value_type_of(*g) +
-                                     ", expected vec3s or vec3d");
-        }
-    });
-}
-
 // Staggered (MAC) variant of fill_box: for every cell c of `bb`, `store(n, v, nb)` gets the value
 // at c and nb[a] = the value at c + e_a (a = 0, 1, 2), so the caller averages faces to centres in
 // the same pass. Neighbours inside the block come from the leaf buffer; across the + faces of the
 // block from the neighbouring leaf, or its tile / background value when there is no leaf there.
 template <typename TreeT, typename Store>
-static void fill_box_staggered(const TreeT &tree, const CoordBBox &bb, const Store &store) {
+static void fill_box_staggered(const TreeT &tree, const CoordBBox &bb, const Store &store,
+                               Par par) {
     using LeafT = typename TreeT::LeafNodeType;
     using V = typename TreeT::ValueType;
     constexpr int D = int(LeafT::DIM);
@@ -237,9 +257,9 @@ static void fill_box_staggered(const TreeT &tree, const CoordBBox &bb, const Sto
                  bz = size_t((hi.z() - b0.z()) / D) + 1;
     const size_t nx = size_t(bb.dim().x()), slab = nx * size_t(bb.dim().y());
     const int step[3] = {1 << 2 * L, 1 << L, 1}; // buffer offset of +x, +y, +z
-    tbb::parallel_for(tbb::blocked_range<size_t>(0, bx * by * bz), [&](const tbb::blocked_range<size_t> &r) {
+    par_blocks(bx * by * bz, par, [&](size_t b_begin, size_t b_end) {
         tree::ValueAccessor<const TreeT> acc(tree);
-        for (size_t b = r.begin(); b < r.end(); ++b) {
+        for (size_t b = b_begin; b < b_end; ++b) {
             const Coord o(b0.x() + int(b % bx) * D, b0.y() + int((b / bx) % by) * D,
                           b0.z() + int(b / (bx * by)) * D);
             const int x0 = std::max(o.x(), lo.x()), x1 = std::min(o.x() + D - 1, hi.x());
@@ -279,69 +299,89 @@ static void fill_box_staggered(const TreeT &tree, const CoordBBox &bb, const Sto
     });
 }
 
-// Cell-centred values of a staggered float grid along `axis` over the frame box `bbox`:
-// out(c) = 0.5 (float(U(c)) + float(U(c + e_axis))) (module docs of src/vdb/mod.rs).
-void read_float_staggered(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bbox,
-                          uint8_t axis, rust::Slice<float> out) {
-    auto &f = *vf.impl;
-    std::string grid = s(grid_);
-    guarded(f.path + ": grid '" + grid + "'", [&] {
-        CoordBBox bb = to_bbox(bbox);
-        if (bbox_len(bb) != out.size()) throw std::runtime_error("invalid: output size mismatch");
-        if (axis > 2) throw std::runtime_error("invalid: staggered axis out of range");
-        if (out.empty()) return;
-        GridBase::Ptr g = read_grid(f, grid);
-        float *o = out.data();
-        const int a = axis;
-        if (auto fg = gridPtrCast<FloatGrid>(g)) {
-            fill_box_staggered(fg->constTree(), bb, [o, a](size_t n, float v, const float *nb) {
-                o[n] = 0.5f * (v + nb[a]);
-            });
-        } else if (auto dg = gridPtrCast<DoubleGrid>(g)) {
-            fill_box_staggered(dg->constTree(), bb, [o, a](size_t n, double v, const double *nb) {
-                o[n] = 0.5f * (float(v) + float(nb[a]));
-            });
-        } else {
-            throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid +
-                                     "' has value type " + value_type_of(*g) +
-                                     ", expected float or double");
-        }
-    });
+static std::runtime_error wrong_type(const std::string &path, const GridBase &g, const char *want) {
+    return std::runtime_error("notsupported: " + path + ": grid '" + g.getName() + "' has value type " +
+                              value_type_of(g) + ", expected " + want);
 }
 
-// Cell-centred SoA velocity of a staggered vec3 grid over the frame box `bbox`:
-// x(c) = 0.5 (U(c).x + U(c + e_x).x), y with e_y, z with e_z (components as float first).
-void read_vec3_staggered(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bbox,
-                         rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z) {
+template <typename GridT> static const GridT *as(const GridBase &g) {
+    return g.isType<GridT>() ? static_cast<const GridT *>(&g) : nullptr;
+}
+
+void fill_grid(const GridBase &g, const CoordBBox &bb, bool vec3, int axis, float *const out[3],
+               Par par, const std::string &path) {
+    if (!vec3) {
+        if (axis < -1 || axis > 2) throw std::runtime_error("invalid: staggered axis out of range");
+        float *o = out[0];
+        const int a = axis;
+        if (auto fg = as<FloatGrid>(g)) {
+            if (a < 0)
+                fill_box(fg->constTree(), bb, [o](size_t n, float v) { o[n] = v; }, par);
+            else // out(c) = 0.5 (U(c) + U(c + e_axis)) (module docs of src/vdb/mod.rs)
+                fill_box_staggered(fg->constTree(), bb,
+                                   [o, a](size_t n, float v, const float *nb) { o[n] = 0.5f * (v + nb[a]); },
+                                   par);
+        } else if (auto dg = as<DoubleGrid>(g)) {
+            if (a < 0)
+                fill_box(dg->constTree(), bb, [o](size_t n, double v) { o[n] = float(v); }, par);
+            else
+                fill_box_staggered(dg->constTree(), bb,
+                                   [o, a](size_t n, double v, const double *nb) {
+                                       o[n] = 0.5f * (float(v) + float(nb[a]));
+                                   },
+                                   par);
+        } else {
+            throw wrong_type(path, g, "float or double");
+        }
+        return;
+    }
+    if (axis != -1 && axis != 3) throw std::runtime_error("invalid: vec3 staggering out of range");
+    float *px = out[0], *py = out[1], *pz = out[2];
+    // split into the three SoA outputs while copying (Vec3d: via Vec3f, as before)
+    auto split = [=](size_t i, const Vec3f &v) {
+        px[i] = v[0];
+        py[i] = v[1];
+        pz[i] = v[2];
+    };
+    // staggered: x(c) = 0.5 (U(c).x + U(c + e_x).x), y with e_y, z with e_z (components as float first)
+    float *p[3] = {px, py, pz};
+    auto avg = [p](size_t i, const auto &v, const auto *nb) {
+        for (int a = 0; a < 3; ++a) p[a][i] = 0.5f * (float(v[a]) + float(nb[a][a]));
+    };
+    if (auto vg = as<Vec3SGrid>(g)) {
+        if (axis < 0)
+            fill_box(vg->constTree(), bb, split, par);
+        else
+            fill_box_staggered(vg->constTree(), bb, avg, par);
+    } else if (auto dg = as<Vec3DGrid>(g)) {
+        if (axis < 0)
+            fill_box(dg->constTree(), bb, [&](size_t i, const Vec3d &v) { split(i, Vec3f(v)); }, par);
+        else
+            fill_box_staggered(dg->constTree(), bb, avg, par);
+    } else {
+        throw wrong_type(path, g, "vec3s or vec3d");
+    }
+}
+
+void read_grid_dense(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bbox, bool vec3,
+                     int8_t axis, rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z) {
     auto &f = *vf.impl;
     std::string grid = s(grid_);
     guarded(f.path + ": grid '" + grid + "'", [&] {
         CoordBBox bb = to_bbox(bbox);
         size_t n = bbox_len(bb);
-        if (n != x.size() || n != y.size() || n != z.size())
+        if (n != x.size() || (vec3 && (n != y.size() || n != z.size())))
             throw std::runtime_error("invalid: output size mismatch");
         if (n == 0) return;
         GridBase::Ptr g = read_grid(f, grid);
-        float *p[3] = {x.data(), y.data(), z.data()};
-        auto avg = [p](size_t i, const auto &v, const auto *nb) {
-            for (int a = 0; a < 3; ++a) p[a][i] = 0.5f * (float(v[a]) + float(nb[a][a]));
-        };
-        if (auto vg = gridPtrCast<Vec3SGrid>(g)) {
-            fill_box_staggered(vg->constTree(), bb, avg);
-        } else if (auto dg = gridPtrCast<Vec3DGrid>(g)) {
-            fill_box_staggered(dg->constTree(), bb, avg);
-        } else {
-            throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid +
-                                     "' has value type " + value_type_of(*g) +
-                                     ", expected vec3s or vec3d");
-        }
+        float *const out[3] = {x.data(), vec3 ? y.data() : nullptr, vec3 ? z.data() : nullptr};
+        fill_grid(*g, bb, vec3, axis, out, Par{true, 0}, f.path);
     });
 }
 
-template <typename GridT> static StatsC scalar_stats(const GridT &g) {
-    StatsC st;
+template <typename GridT> static GridStatsPlain scalar_stats(const GridT &g) {
+    GridStatsPlain st;
     st.value_count = g.activeVoxelCount();
-    st.nonfinite = 0;
     double lo = std::numeric_limits<double>::infinity(), hi = -lo;
     for (auto it = g.cbeginValueOn(); it; ++it) {
         double v = double(*it);
@@ -359,10 +399,9 @@ template <typename GridT> static StatsC scalar_stats(const GridT &g) {
     return st;
 }
 
-template <typename GridT> static StatsC vec_stats(const GridT &g) {
-    StatsC st;
+template <typename GridT> static GridStatsPlain vec_stats(const GridT &g) {
+    GridStatsPlain st;
     st.value_count = g.activeVoxelCount();
-    st.nonfinite = 0;
     double inf = std::numeric_limits<double>::infinity();
     double lo[3] = {inf, inf, inf}, hi[3] = {-inf, -inf, -inf};
     for (auto it = g.cbeginValueOn(); it; ++it) {
@@ -385,23 +424,31 @@ template <typename GridT> static StatsC vec_stats(const GridT &g) {
     return st;
 }
 
+GridStatsPlain stats_of(const GridBase &g) {
+    if (auto fg = as<FloatGrid>(g)) return scalar_stats(*fg);
+    if (auto dg = as<DoubleGrid>(g)) return scalar_stats(*dg);
+    if (auto ig = as<Int32Grid>(g)) return scalar_stats(*ig);
+    if (auto vg = as<Vec3SGrid>(g)) return vec_stats(*vg);
+    if (auto vd = as<Vec3DGrid>(g)) return vec_stats(*vd);
+    GridStatsPlain st;
+    st.value_count = g.activeVoxelCount();
+    if (auto pg = as<points::PointDataGrid>(g)) st.value_count = points::pointCount(pg->constTree());
+    return st;
+}
+
+StatsC to_stats(const GridStatsPlain &p) {
+    StatsC st;
+    st.value_count = p.value_count;
+    st.nonfinite = p.nonfinite;
+    for (double v : p.min) st.min.push_back(v);
+    for (double v : p.max) st.max.push_back(v);
+    return st;
+}
+
 StatsC grid_stats(VdbFile &vf, rust::Str grid_) {
     auto &f = *vf.impl;
     std::string grid = s(grid_);
-    return guarded(f.path + ": grid '" + grid + "'", [&] {
-        GridBase::Ptr g = read_grid(f, grid);
-        if (auto fg = gridPtrCast<FloatGrid>(g)) return scalar_stats(*fg);
-        if (auto dg = gridPtrCast<DoubleGrid>(g)) return scalar_stats(*dg);
-        if (auto ig = gridPtrCast<Int32Grid>(g)) return scalar_stats(*ig);
-        if (auto vg = gridPtrCast<Vec3SGrid>(g)) return vec_stats(*vg);
-        if (auto vd = gridPtrCast<Vec3DGrid>(g)) return vec_stats(*vd);
-        StatsC st;
-        st.value_count = g->activeVoxelCount();
-        st.nonfinite = 0;
-        if (auto pg = gridPtrCast<points::PointDataGrid>(g))
-            st.value_count = points::pointCount(pg->constTree());
-        return st;
-    });
+    return guarded(f.path + ": grid '" + grid + "'", [&] { return to_stats(stats_of(*read_grid(f, grid))); });
 }
 
 double bench_bare_read(rust::Str path_, rust::Str a, rust::Str b, rust::Str vel) {

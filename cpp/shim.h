@@ -14,6 +14,7 @@ struct MetaC;
 struct MetaIn;
 struct StatsC;
 struct PointsC;
+struct ReadReqC;
 
 // An open .vdb file (opaque to Rust); the OpenVDB state lives in Impl (common.h).
 struct VdbFile {
@@ -34,22 +35,26 @@ struct VdbWriter {
 std::unique_ptr<VdbFile> open_vdb(rust::Str path);
 rust::Vec<GridInfoC> file_grids(VdbFile &f);
 rust::Vec<MetaC> file_metadata(const VdbFile &f);
-void read_float_dense(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox,
-                      rust::Slice<float> out);
-void read_vec3_dense(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox,
-                     rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z);
-void read_float_staggered(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox,
-                          uint8_t axis, rust::Slice<float> out);
-void read_vec3_staggered(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox,
-                         rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z);
+// Dense fill of one grid over `bbox` (see fill_grid in common.h for `vec3` / `axis`).
+void read_grid_dense(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox, bool vec3,
+                     int8_t axis, rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z);
 StatsC grid_stats(VdbFile &f, rust::Str grid);
 double bench_bare_read(rust::Str path, rust::Str a, rust::Str b, rust::Str vel);
 
-// isolated.cpp
-// Full read of every grid in a forked child: "" if fine, else the reason (error text, signal,
-// timeout).
-rust::String validate_isolated(rust::Str path, double timeout_s);
-
+// isolated.cpp: the isolated reader process (see the file's header). Call only under the Rust
+// side's reader mutex; `sandbox_start` only while holding the OpenVDB lock exclusively.
+bool sandbox_running();
+int32_t sandbox_pid();
+void sandbox_start();
+void sandbox_stop();
+rust::Vec<GridInfoC> sandbox_open(rust::Str path, double timeout_s);
+void sandbox_read(rust::Str path, rust::Slice<const ReadReqC> reqs, rust::Slice<const int32_t> bbox,
+                  uint32_t threads, double timeout_s, rust::Slice<float> d0, rust::Slice<float> d1,
+                  rust::Slice<float> d2, rust::Slice<float> d3, rust::Slice<float> d4,
+                  rust::Slice<float> d5, rust::Slice<float> d6);
+rust::Vec<StatsC> sandbox_stats(rust::Str path, double timeout_s);
+void sandbox_validate(rust::Str path, double timeout_s);
+void sandbox_test_fault(uint8_t kind, double timeout_s);
 
 // write.cpp
 std::unique_ptr<VdbWriter> new_writer();

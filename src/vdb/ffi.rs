@@ -48,6 +48,16 @@ pub(crate) mod ffi {
         max: Vec<f64>,
     }
 
+    /// One grid of an isolated frame read: `dest` is the first of the seven frame arrays it fills
+    /// (density, temperature, vel x, y, z, flame, fuel); a vec3 grid fills `dest..dest + 3`.
+    struct ReadReqC {
+        name: String,
+        vec3: bool,
+        /// As `read_grid_dense`.
+        axis: i8,
+        dest: u8,
+    }
+
     /// Point attributes, world-space positions.
     struct PointsC {
         px: Vec<f32>,
@@ -72,40 +82,46 @@ pub(crate) mod ffi {
         fn open_vdb(path: &str) -> Result<UniquePtr<VdbFile>>;
         fn file_grids(f: Pin<&mut VdbFile>) -> Result<Vec<GridInfoC>>;
         fn file_metadata(f: &VdbFile) -> Vec<MetaC>;
-        fn read_float_dense(
+        /// Dense fill of one grid over `bbox`: a float/double grid into `x` (`axis` −1, or the
+        /// axis it is staggered along), or a vec3 grid into `x`, `y`, `z` (`axis` −1, or 3 when
+        /// staggered: each component averaged along its own axis to the cell centres).
+        #[allow(clippy::too_many_arguments)]
+        fn read_grid_dense(
             f: Pin<&mut VdbFile>,
             grid: &str,
             bbox: &[i32],
-            out: &mut [f32],
-        ) -> Result<()>;
-        fn read_vec3_dense(
-            f: Pin<&mut VdbFile>,
-            grid: &str,
-            bbox: &[i32],
-            x: &mut [f32],
-            y: &mut [f32],
-            z: &mut [f32],
-        ) -> Result<()>;
-        /// Staggered float grid averaged along `axis` to the cells of `bbox` (the frame box).
-        fn read_float_staggered(
-            f: Pin<&mut VdbFile>,
-            grid: &str,
-            bbox: &[i32],
-            axis: u8,
-            out: &mut [f32],
-        ) -> Result<()>;
-        /// Staggered vec3 grid averaged to the cells of `bbox` (the frame box), split to SoA.
-        fn read_vec3_staggered(
-            f: Pin<&mut VdbFile>,
-            grid: &str,
-            bbox: &[i32],
+            vec3: bool,
+            axis: i8,
             x: &mut [f32],
             y: &mut [f32],
             z: &mut [f32],
         ) -> Result<()>;
         fn grid_stats(f: Pin<&mut VdbFile>, grid: &str) -> Result<StatsC>;
         fn bench_bare_read(path: &str, a: &str, b: &str, vel: &str) -> Result<f64>;
-        fn validate_isolated(path: &str, timeout_s: f64) -> Result<String>;
+        // the isolated reader process (cpp/isolated.cpp; src/vdb/isolation.rs)
+        fn sandbox_running() -> bool;
+        fn sandbox_pid() -> i32;
+        fn sandbox_start() -> Result<()>;
+        fn sandbox_stop();
+        fn sandbox_open(path: &str, timeout_s: f64) -> Result<Vec<GridInfoC>>;
+        #[allow(clippy::too_many_arguments)]
+        fn sandbox_read(
+            path: &str,
+            reqs: &[ReadReqC],
+            bbox: &[i32],
+            threads: u32,
+            timeout_s: f64,
+            d0: &mut [f32],
+            d1: &mut [f32],
+            d2: &mut [f32],
+            d3: &mut [f32],
+            d4: &mut [f32],
+            d5: &mut [f32],
+            d6: &mut [f32],
+        ) -> Result<()>;
+        fn sandbox_stats(path: &str, timeout_s: f64) -> Result<Vec<StatsC>>;
+        fn sandbox_validate(path: &str, timeout_s: f64) -> Result<()>;
+        fn sandbox_test_fault(kind: u8, timeout_s: f64) -> Result<()>;
 
         fn new_writer() -> UniquePtr<VdbWriter>;
         #[allow(clippy::too_many_arguments)]

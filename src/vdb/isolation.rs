@@ -1,5 +1,7 @@
-//! The process-wide OpenVDB lock, the forked validation child and its cache of validated files,
-//! and [`Opened`]: a file opened for reading only after the header pass and the validation.
+//! The process-wide OpenVDB lock; the isolated reader process (`cpp/isolated.cpp`: a long-lived
+//! forked reader that parses untrusted files and fills frames into shared memory, so this process
+//! never parses them) and the cache of files it validated; [`Opened`]: a file opened in this
+//! process (trusted files, metadata, and points after the isolated validation).
 
 use super::*;
 
@@ -18,21 +20,149 @@ pub(super) fn vdb_exclusive() -> std::sync::RwLockWriteGuard<'static, ()> {
     VDB_LOCK.write().unwrap_or_else(|e| e.into_inner())
 }
 
-/// Turn the isolated validation (module docs, "Untrusted input") on or off for the process.
-/// On by default; turn it off only for files this process wrote itself.
+/// Turn isolated reading (module docs, "Untrusted input") on or off for the process. On by
+/// default; turn it off only for files from a trusted writer (`--trust-input`).
 pub fn set_isolated_validation(on: bool) {
     ISOLATED.store(on, Ordering::Relaxed);
 }
 
-/// Whether full reads first validate the file in a forked child.
-pub fn isolated_validation() -> bool {
-    ISOLATED.load(Ordering::Relaxed)
+thread_local! {
+    /// A per-thread override of [`ISOLATED`] ([`with_isolation`]).
+    static ISOLATED_HERE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
 }
 
-/// Validate a file the way [`read_frame`] does before reading it: the header pass
-/// ([`check_header`]) and, if enabled, a full read of every grid in a forked child.
+/// Whether full reads go through the isolated reader process (on this thread).
+pub fn isolated_validation() -> bool {
+    ISOLATED_HERE
+        .with(|c| c.get())
+        .unwrap_or_else(|| ISOLATED.load(Ordering::Relaxed))
+}
+
+/// Run `f` with isolated reading on or off for the calling thread only (other threads keep the
+/// process setting of [`set_isolated_validation`]): tests and benches compare both paths without
+/// changing what concurrent readers do.
+pub fn with_isolation<T>(on: bool, f: impl FnOnce() -> T) -> T {
+    struct Restore(Option<bool>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            ISOLATED_HERE.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(ISOLATED_HERE.with(|c| c.replace(Some(on))));
+    f()
+}
+
+/// Validate a file: the header pass ([`check_header`]) and, if isolation is on, a full read of
+/// every grid in the isolated reader (remembered, see [`clear_validation_cache`]).
 pub fn validate(path: &Path) -> Result<()> {
     Opened::open_validated(path).map(|_| ())
+}
+
+/// Seconds the isolated reader may take for one request on `path`: 60 s + 1 s per 20 MB.
+fn timeout_for(path: &Path) -> f64 {
+    let len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    60.0 + len as f64 / 20e6
+}
+
+/// Serializes the use of the isolated reader (one request at a time; it owns one shared buffer).
+static READER: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Why a request to the isolated reader did not give a result.
+pub(super) enum Fail {
+    /// The reader had ended before the request reached it (not the file's fault): ask a new one.
+    Retry(String),
+    Err(Error),
+}
+
+impl From<Error> for Fail {
+    fn from(e: Error) -> Self {
+        Fail::Err(e)
+    }
+}
+
+/// A bridge result as a [`Fail`] ("retry: " messages from cpp/isolated.cpp become `Retry`).
+pub(super) fn conv<T>(path: &Path, r: std::result::Result<T, cxx::Exception>) -> std::result::Result<T, Fail> {
+    r.map_err(|e| match e.what().strip_prefix("retry: ") {
+        Some(m) => Fail::Retry(m.to_string()),
+        None => Fail::Err(map_err(path, e)),
+    })
+}
+
+/// Run `f(path, timeout)` against the isolated reader: header pass first, the reader started
+/// (forked, with the OpenVDB lock held exclusively) if it is not running, and `f` asked again
+/// once with a new reader if the old one had ended before the request.
+pub(super) fn with_reader<T>(
+    path: &Path,
+    mut f: impl FnMut(&Path, f64) -> std::result::Result<T, Fail>,
+) -> Result<T> {
+    check_file(path)?;
+    header::check(path)?;
+    path_str(path)?;
+    let timeout = timeout_for(path);
+    REQUESTS_HERE.with(|c| c.set(c.get() + 1));
+    let _r = READER.lock().unwrap_or_else(|e| e.into_inner());
+    let mut why = String::new();
+    for _ in 0..2 {
+        if !ffi::sandbox_running() {
+            let _x = vdb_exclusive();
+            ffi::sandbox_start().map_err(|e| map_err(path, e))?;
+        }
+        match f(path, timeout) {
+            Ok(v) => return Ok(v),
+            Err(Fail::Err(e)) => return Err(e),
+            Err(Fail::Retry(m)) => why = m,
+        }
+    }
+    Err(Error::io(path, std::io::Error::other(why)))
+}
+
+/// The grids of `path` as the isolated reader lists them (the file stays open in the reader for
+/// the next request of the same [`with_reader`] call).
+pub(super) fn reader_open(path: &Path, timeout: f64) -> std::result::Result<Vec<GridInfo>, Fail> {
+    let raw = conv(path, ffi::sandbox_open(path_str(path)?, timeout))?;
+    Ok(raw
+        .into_iter()
+        .map(|g| convert_info(path, g))
+        .collect::<Result<Vec<_>>>()?)
+}
+
+thread_local! {
+    static REQUESTS_HERE: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
+/// How many files this thread has asked the isolated reader about (tests: a cached validation
+/// does not ask).
+#[doc(hidden)]
+pub fn isolated_reader_requests() -> u64 {
+    REQUESTS_HERE.with(|c| c.get())
+}
+
+/// Process id of the isolated reader, if one is running (tests: a crash replaces it).
+#[doc(hidden)]
+pub fn isolated_reader_pid() -> Option<u32> {
+    let _r = READER.lock().unwrap_or_else(|e| e.into_inner());
+    let p = ffi::sandbox_pid();
+    (p > 0).then_some(p as u32)
+}
+
+/// Stop the isolated reader (the next isolated read starts a new one; benches measure that start).
+#[doc(hidden)]
+pub fn stop_isolated_reader() {
+    let _r = READER.lock().unwrap_or_else(|e| e.into_inner());
+    ffi::sandbox_stop();
+}
+
+/// Make the isolated reader crash (`kind` 1) or hang (`kind` 2) on its next request, answered
+/// within `timeout` seconds: the error the caller gets (tests of the crash and timeout handling).
+#[doc(hidden)]
+pub fn isolated_reader_fault(kind: u8, timeout: f64) -> Result<()> {
+    let p = Path::new("(isolated reader test)");
+    let _r = READER.lock().unwrap_or_else(|e| e.into_inner());
+    if !ffi::sandbox_running() {
+        let _x = vdb_exclusive();
+        ffi::sandbox_start().map_err(|e| map_err(p, e))?;
+    }
+    ffi::sandbox_test_fault(kind, timeout).map_err(|e| map_err(p, e))
 }
 
 /// Identity of a file's contents for the validation cache: device, inode, size, and the
@@ -127,22 +257,19 @@ impl Opened {
             f,
         })
     }
-    /// [`Opened::open`] after the isolated full read (if enabled).
+    /// [`Opened::open`] after the isolated reader read every grid (if isolation is on; a success
+    /// is cached per file identity, see [`FileKey`]).
     pub(super) fn open_validated(path: &Path) -> Result<Opened> {
         check_file(path)?;
         header::check(path)?;
         if isolated_validation() {
             let before = FileKey::of(path);
             if !before.as_ref().is_some_and(validated_before) {
-                let len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-                let timeout = 60.0 + len as f64 / 20e6;
-                let _g = vdb_exclusive();
-                let why = ffi::validate_isolated(path_str(path)?, timeout)
-                    .map_err(|e| map_err(path, e))?;
-                if !why.is_empty() {
-                    return Err(Error::invalid(path, why));
-                }
-                // remember only if the file did not change while the child read it
+                with_reader(path, |path, timeout| {
+                    reader_open(path, timeout)?;
+                    conv(path, ffi::sandbox_validate(path_str(path)?, timeout))
+                })?;
+                // remember only if the file did not change while the reader read it
                 if let Some(k) = before.filter(|k| FileKey::of(path).as_ref() == Some(k)) {
                     remember_validated(k);
                 }
@@ -157,47 +284,18 @@ impl Opened {
             .map(|g| convert_info(&self.path, g))
             .collect()
     }
-    pub(super) fn read_float(
+    /// Dense fill of one grid (`ffi::read_grid_dense`); `out[1..]` are empty for scalar grids.
+    pub(super) fn read_dense(
         &mut self,
         grid: &str,
         bbox: &IndexBox,
-        out: &mut [f32],
-    ) -> Result<()> {
-        let _g = vdb_shared();
-        ffi::read_float_dense(self.f.pin_mut(), grid, &box6(bbox), out)
-            .map_err(|e| map_err(&self.path, e))
-    }
-    pub(super) fn read_float_staggered(
-        &mut self,
-        grid: &str,
-        bbox: &IndexBox,
-        axis: usize,
-        out: &mut [f32],
-    ) -> Result<()> {
-        let _g = vdb_shared();
-        ffi::read_float_staggered(self.f.pin_mut(), grid, &box6(bbox), axis as u8, out)
-            .map_err(|e| map_err(&self.path, e))
-    }
-    pub(super) fn read_vec3_staggered(
-        &mut self,
-        grid: &str,
-        bbox: &IndexBox,
+        vec3: bool,
+        axis: i8,
         out: [&mut [f32]; 3],
     ) -> Result<()> {
         let [x, y, z] = out;
         let _g = vdb_shared();
-        ffi::read_vec3_staggered(self.f.pin_mut(), grid, &box6(bbox), x, y, z)
-            .map_err(|e| map_err(&self.path, e))
-    }
-    pub(super) fn read_vec3(
-        &mut self,
-        grid: &str,
-        bbox: &IndexBox,
-        out: [&mut [f32]; 3],
-    ) -> Result<()> {
-        let [x, y, z] = out;
-        let _g = vdb_shared();
-        ffi::read_vec3_dense(self.f.pin_mut(), grid, &box6(bbox), x, y, z)
+        ffi::read_grid_dense(self.f.pin_mut(), grid, &box6(bbox), vec3, axis, x, y, z)
             .map_err(|e| map_err(&self.path, e))
     }
 }

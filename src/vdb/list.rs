@@ -18,23 +18,33 @@ pub fn file_metadata(path: &Path) -> Result<Vec<(String, String)>> {
 }
 
 /// Every grid with its statistics (reads every grid's voxels, sparse, no densify). This is also the
-/// full-read validation `inspect` uses: a corrupt voxel buffer fails here.
+/// full-read validation `inspect` uses: a corrupt voxel buffer fails here. With isolation on, the
+/// isolated reader lists the grids and computes the statistics (this process never parses the
+/// file).
 pub fn file_stats(path: &Path) -> Result<Vec<(GridInfo, GridStats)>> {
-    let mut o = Opened::open_validated(path)?;
+    let stats_of = |s: ffi::StatsC| GridStats {
+        value_count: s.value_count,
+        nonfinite: s.nonfinite,
+        min: s.min,
+        max: s.max,
+    };
+    if isolation::isolated_validation() {
+        return isolation::with_reader(path, |path, timeout| {
+            let grids = isolation::reader_open(path, timeout)?;
+            let stats = isolation::conv(path, ffi::sandbox_stats(path_str(path)?, timeout))?;
+            if stats.len() != grids.len() {
+                return Err(Error::invalid(path, "the isolated reader returned statistics for a different number of grids").into());
+            }
+            Ok(grids.into_iter().zip(stats.into_iter().map(stats_of)).collect())
+        });
+    }
+    let mut o = Opened::open(path)?;
     let grids = o.grids()?;
     let mut out = Vec::with_capacity(grids.len());
     for g in grids {
         let _g = vdb_shared();
         let s = ffi::grid_stats(o.f.pin_mut(), &g.name).map_err(|e| map_err(path, e))?;
-        out.push((
-            g,
-            GridStats {
-                value_count: s.value_count,
-                nonfinite: s.nonfinite,
-                min: s.min,
-                max: s.max,
-            },
-        ));
+        out.push((g, stats_of(s)));
     }
     Ok(out)
 }

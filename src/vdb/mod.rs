@@ -68,7 +68,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 pub use header::{check as check_header, Descriptor};
 pub use isolation::{
-    clear_validation_cache, isolated_validation, set_isolated_validation, validate,
+    clear_validation_cache, isolated_reader_fault, isolated_reader_pid, isolated_reader_requests,
+    isolated_validation,
+    set_isolated_validation, stop_isolated_reader, validate, with_isolation,
 };
 use isolation::{vdb_shared, Opened};
 pub use list::{bench_bare_read, file_metadata, file_stats, list_grids};
@@ -262,7 +264,9 @@ fn map_err(path: &Path, e: cxx::Exception) -> Error {
         let m = m.strip_prefix(p.as_ref()).unwrap_or(m);
         m.trim_start_matches(": ").to_string()
     };
-    if let Some(m) = msg.strip_prefix("notsupported: ") {
+    if let Some(m) = msg.strip_prefix("io: ") {
+        Error::io(path, std::io::Error::other(strip(m)))
+    } else if let Some(m) = msg.strip_prefix("notsupported: ") {
         Error::not_supported(path, strip(m))
     } else if let Some(m) = msg.strip_prefix("missinggrid: ") {
         Error::MissingGrid {

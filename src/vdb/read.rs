@@ -173,24 +173,132 @@ pub fn roles(grids: &[GridInfo], names: &GridNames) -> Roles {
 }
 
 /// Read one frame: density, temperature, velocity (+ flame, fuel if present) onto one dense box.
-/// See the module docs for the box, staggering, transform and budget rules.
+/// See the module docs for the box, staggering, transform and budget rules. With isolation on
+/// (the default) the isolated reader process parses the file and fills the arrays into shared
+/// memory, and this process copies them into the frame; otherwise OpenVDB reads the file here.
 pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
-    let mut o = Opened::open_validated(path)?;
+    if isolation::isolated_validation() {
+        return read_isolated(path, opts);
+    }
+    let mut o = Opened::open(path)?;
     let grids = o.grids()?;
+    let plan = plan(path, &grids, opts)?;
+    let mut f = plan.frame(opts.frame);
+    if f.is_empty() {
+        return Ok(f);
+    }
+    // Every request writes straight into the frame's arrays (C++ fills the Rust slices); a
+    // staggered grid is averaged to cell centres in the same pass (no padded staging copy).
+    for r in &plan.reqs {
+        let (vec3, axis) = r.kind();
+        if vec3 {
+            let [x, y, z] = &mut f.vel;
+            o.read_dense(&r.name, &plan.bbox, true, axis, [x, y, z])?;
+        } else {
+            let dst = dest_mut(&mut f, &r.dest);
+            o.read_dense(&r.name, &plan.bbox, false, axis, [dst, &mut [], &mut []])?;
+        }
+    }
+    Ok(f)
+}
+
+/// [`read_frame`] through the isolated reader: it lists the grids (this process resolves the
+/// roles, the box and the budget from that list), then decodes the grids and fills them into the
+/// shared buffer, grid by grid; each grid is copied into the frame while the next one decodes.
+fn read_isolated(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
+    let threads = rayon::current_num_threads().clamp(1, 64) as u32;
+    isolation::with_reader(path, |path, timeout| {
+        let grids = isolation::reader_open(path, timeout)?;
+        let plan = plan(path, &grids, opts)?;
+        let mut f = plan.frame(opts.frame);
+        if f.is_empty() {
+            return Ok(f);
+        }
+        let reqs: Vec<ffi::ReadReqC> = plan
+            .reqs
+            .iter()
+            .map(|r| {
+                let (vec3, axis) = r.kind();
+                ffi::ReadReqC {
+                    name: r.name.clone(),
+                    vec3,
+                    axis,
+                    dest: r.dest.index(),
+                }
+            })
+            .collect();
+        let FireFrame {
+            density,
+            temperature,
+            vel: [vx, vy, vz],
+            flame,
+            fuel,
+            ..
+        } = &mut f;
+        let flame = flame.as_deref_mut().unwrap_or(&mut []);
+        let fuel = fuel.as_deref_mut().unwrap_or(&mut []);
+        isolation::conv(
+            path,
+            ffi::sandbox_read(
+                path_str(path)?,
+                &reqs,
+                &box6(&plan.bbox),
+                threads,
+                timeout,
+                density,
+                temperature,
+                vx,
+                vy,
+                vz,
+                flame,
+                fuel,
+            ),
+        )?;
+        Ok(f)
+    })
+}
+
+/// What [`read_frame`] reads: from the grid list alone (no voxels).
+struct Plan {
+    transform: Transform,
+    bbox: IndexBox,
+    reqs: Vec<Req>,
+    flame: bool,
+    fuel: bool,
+}
+
+impl Plan {
+    /// The zeroed frame the requests fill (empty when the box is).
+    fn frame(&self, frame: i64) -> FireFrame {
+        let mut f = FireFrame::zeroed(frame, self.bbox, self.transform);
+        if !self.bbox.is_empty() {
+            if self.flame {
+                f.flame = Some(vec![0f32; f.len()]);
+            }
+            if self.fuel {
+                f.fuel = Some(vec![0f32; f.len()]);
+            }
+        }
+        f
+    }
+}
+
+/// Resolve roles, the common transform, the box and the voxel budget.
+fn plan(path: &Path, grids: &[GridInfo], opts: &ReadOptions) -> Result<Plan> {
     let n = &opts.names;
-    let density = find_role(&grids, &n.density, GridInfo::is_scalar)
-        .ok_or_else(|| missing(path, "density", &n.density, &grids))?
+    let density = find_role(grids, &n.density, GridInfo::is_scalar)
+        .ok_or_else(|| missing(path, "density", &n.density, grids))?
         .clone();
-    let temperature = find_role(&grids, &n.temperature, GridInfo::is_scalar)
-        .ok_or_else(|| missing(path, "temperature", &n.temperature, &grids))?
+    let temperature = find_role(grids, &n.temperature, GridInfo::is_scalar)
+        .ok_or_else(|| missing(path, "temperature", &n.temperature, grids))?
         .clone();
-    let vel = find_vel(&grids, &n.vel).ok_or_else(|| {
+    let vel = find_vel(grids, &n.vel).ok_or_else(|| {
         let mut w = n.vel.clone();
         w.extend(n.vel.iter().map(|a| format!("{a}.x/.y/.z, {a}_x/_y/_z")));
-        missing(path, "velocity", &w, &grids)
+        missing(path, "velocity", &w, grids)
     })?;
-    let flame = find_role(&grids, &n.flame, GridInfo::is_scalar).cloned();
-    let fuel = find_role(&grids, &n.fuel, GridInfo::is_scalar).cloned();
+    let flame = find_role(grids, &n.flame, GridInfo::is_scalar).cloned();
+    let fuel = find_role(grids, &n.fuel, GridInfo::is_scalar).cloned();
 
     let mut used: Vec<&GridInfo> = vec![&density, &temperature];
     match &vel {
@@ -238,22 +346,20 @@ pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
             budget: opts.max_voxels,
         });
     }
+    // 7 arrays of 4-byte values must also have a size in bytes (the budget is the user's to raise)
+    if voxels
+        .checked_mul(28)
+        .is_none_or(|b| usize::try_from(b).is_err())
+    {
+        return Err(Error::not_supported(
+            path,
+            format!("a box of {voxels} voxels is too large to allocate"),
+        ));
+    }
 
-    let mut f = FireFrame::zeroed(opts.frame, bbox, transform);
-    if bbox.is_empty() {
-        return Ok(f);
-    }
-    if flame.is_some() {
-        f.flame = Some(vec![0f32; f.len()]);
-    }
-    if fuel.is_some() {
-        f.fuel = Some(vec![0f32; f.len()]);
-    }
-    // one request per grid to read: name, vec3?, box to read, staggered axes, destination
-    let mut reqs: Vec<Req> = vec![
-        Req::scalar(&density.name, Dest::Density),
-        Req::scalar(&temperature.name, Dest::Temperature),
-    ];
+    // one request per grid to read: name, vec3?, staggered axes, destination. The velocity
+    // first: it is the biggest, so the isolated read copies it out while the scalars decode.
+    let mut reqs: Vec<Req> = Vec::new();
     match &vel {
         VelSource::Vec3(g) => {
             let st = [g.is_staggered(); 3];
@@ -277,37 +383,21 @@ pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
             }
         }
     }
+    reqs.push(Req::scalar(&density.name, Dest::Density));
+    reqs.push(Req::scalar(&temperature.name, Dest::Temperature));
     if let Some(g) = &flame {
         reqs.push(Req::scalar(&g.name, Dest::Flame));
     }
     if let Some(g) = &fuel {
         reqs.push(Req::scalar(&g.name, Dest::Fuel));
     }
-
-    // (the file was validated in a forked child by `open_validated` when isolation is on)
-    // Every request writes straight into the frame's arrays (C++ fills the Rust slices); a
-    // staggered grid is averaged to cell centres in the same pass (no padded staging copy).
-    for r in &reqs {
-        match (r.vec3, r.stagger.iter().position(|&s| s)) {
-            (false, None) => {
-                let dst = dest_mut(&mut f, &r.dest, 0);
-                o.read_float(&r.name, &bbox, dst)?;
-            }
-            (false, Some(axis)) => {
-                let dst = dest_mut(&mut f, &r.dest, 0);
-                o.read_float_staggered(&r.name, &bbox, axis, dst)?;
-            }
-            (true, None) => {
-                let [x, y, z] = &mut f.vel;
-                o.read_vec3(&r.name, &bbox, [x, y, z])?;
-            }
-            (true, Some(_)) => {
-                let [x, y, z] = &mut f.vel;
-                o.read_vec3_staggered(&r.name, &bbox, [x, y, z])?;
-            }
-        }
-    }
-    Ok(f)
+    Ok(Plan {
+        transform,
+        bbox,
+        reqs,
+        flame: flame.is_some(),
+        fuel: fuel.is_some(),
+    })
 }
 
 /// Where a read grid goes in the frame.
@@ -329,7 +419,31 @@ struct Req {
     dest: Dest,
 }
 
+impl Dest {
+    /// Index of the (first) frame array: density, temperature, vel x, y, z, flame, fuel.
+    fn index(&self) -> u8 {
+        match self {
+            Dest::Density => 0,
+            Dest::Temperature => 1,
+            Dest::Vel(a) => 2 + *a as u8,
+            Dest::VelAll => 2,
+            Dest::Flame => 5,
+            Dest::Fuel => 6,
+        }
+    }
+}
+
 impl Req {
+    /// (vec3, axis) as `ffi::read_grid_dense` takes them.
+    fn kind(&self) -> (bool, i8) {
+        let axis = self.stagger.iter().position(|&s| s);
+        match (self.vec3, axis) {
+            (true, None) => (true, -1),
+            (true, Some(_)) => (true, 3),
+            (false, None) => (false, -1),
+            (false, Some(a)) => (false, a as i8),
+        }
+    }
     fn scalar(name: &str, dest: Dest) -> Req {
         Req {
             name: name.into(),
@@ -340,12 +454,12 @@ impl Req {
     }
 }
 
-fn dest_mut<'a>(f: &'a mut FireFrame, d: &Dest, comp: usize) -> &'a mut [f32] {
+fn dest_mut<'a>(f: &'a mut FireFrame, d: &Dest) -> &'a mut [f32] {
     match d {
         Dest::Density => &mut f.density,
         Dest::Temperature => &mut f.temperature,
         Dest::Vel(a) => &mut f.vel[*a],
-        Dest::VelAll => &mut f.vel[comp],
+        Dest::VelAll => &mut f.vel[0],
         Dest::Flame => f.flame.as_mut().expect("flame allocated"),
         Dest::Fuel => f.fuel.as_mut().expect("fuel allocated"),
     }

@@ -662,9 +662,24 @@ fn bridge_bare_read_sums_the_same_voxels() {
     assert!(ours.abs() > 1.0);
 }
 
-/// The isolated read (forked child, shared buffer) and the in-process read give identical frames,
-/// for a staggered vec3 (mantaflow), split components and plain grids with flame/fuel. (Other tests
-/// in this binary may run in either mode meanwhile; both modes must give the same results.)
+/// Bit-for-bit equality of every array (NaN payloads and signed zeros included).
+fn assert_bits_same(g: &FireFrame, f: &FireFrame) {
+    assert_same(g, f);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let opt = |v: &Option<Vec<f32>>| v.as_deref().map(bits);
+    assert!(bits(&g.density) == bits(&f.density), "density bits differ");
+    assert!(bits(&g.temperature) == bits(&f.temperature), "temperature bits differ");
+    for a in 0..3 {
+        assert!(bits(&g.vel[a]) == bits(&f.vel[a]), "vel[{a}] bits differ");
+    }
+    assert!(opt(&g.flame) == opt(&f.flame), "flame bits differ");
+    assert!(opt(&g.fuel) == opt(&f.fuel), "fuel bits differ");
+}
+
+/// The isolated read (the reader process fills the shared buffer, this process copies) and the
+/// in-process read give bit-identical frames and statistics, for a staggered vec3 (mantaflow, with
+/// flame and fuel), split components (two staggered, one not) and plain grids with flame; and the
+/// isolated fill gives the same bits with 1 and 3 fill threads.
 #[test]
 fn isolated_and_in_process_reads_agree() {
     let dir = tempfile::tempdir().unwrap();
@@ -693,14 +708,26 @@ fn isolated_and_in_process_reads_agree() {
         plain.clone(),
         split.clone(),
     ] {
-        vdb::set_isolated_validation(true);
-        let a = read_frame(&p, &ReadOptions::default()).unwrap();
-        vdb::set_isolated_validation(false);
-        let b = read_frame(&p, &ReadOptions::default()).unwrap();
-        vdb::set_isolated_validation(true);
-        assert_same(&a, &b);
+        let a = with_isolation(true, || read_frame(&p, &ReadOptions::default())).unwrap();
+        let b = with_isolation(false, || read_frame(&p, &ReadOptions::default())).unwrap();
+        assert_bits_same(&a, &b);
         assert!(a.density.iter().any(|&v| v != 0.0), "{}", p.display());
+        for threads in [1, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let c = pool.install(|| with_isolation(true, || read_frame(&p, &ReadOptions::default())))
+                .unwrap();
+            assert_bits_same(&a, &c);
+        }
+        let sa = with_isolation(true, || file_stats(&p)).unwrap();
+        let sb = with_isolation(false, || file_stats(&p)).unwrap();
+        assert_eq!(sa, sb, "{}", p.display());
+        assert!(sa.iter().all(|(_, s)| s.value_count > 0));
     }
+    let m16 = with_isolation(true, || read_frame(&fixture("valid/mantaflow/fire_0016.vdb"), &ReadOptions::default())).unwrap();
+    assert!(m16.flame.is_some() && m16.fuel.is_some());
     let g = read_frame(&plain, &ReadOptions::default()).unwrap();
     assert!(g.flame.is_some());
     // split: vel_x staggered along x, vel_y plain, vel_z staggered along z → box grows on −x, −z
@@ -708,40 +735,84 @@ fn isolated_and_in_process_reads_agree() {
     assert_eq!(s.bbox, IndexBox::new([-1, 0, -1], [5, 6, 7]));
 }
 
-/// The isolated-validation cache never covers changed bytes: a file validated (and cached) and then
-/// overwritten in place (same path and inode) with bytes that pass the header pass but fail the
-/// child's full read is refused again.
+/// A crash or a hang of the isolated reader is an `Invalid` error for that request, never a
+/// signal or a stall of this process; the next read starts a new reader and succeeds. Real
+/// corrupt fixtures that crash OpenVDB (glibc aborts on the corrupted heap) take the same path.
+#[test]
+fn isolated_reader_crashes_and_hangs_are_errors() {
+    let good = fixture("valid/mantaflow/fire_0008.vdb");
+    let reference = with_isolation(false, || read_frame(&good, &ReadOptions::default())).unwrap();
+    let read_good = || {
+        let f = with_isolation(true, || read_frame(&good, &ReadOptions::default())).unwrap();
+        assert_bits_same(&f, &reference);
+    };
+    read_good();
+    let e = isolated_reader_fault(1, 30.0).unwrap_err();
+    assert!(matches!(e, Error::Invalid { .. }), "{e}");
+    assert!(e.to_string().contains("crashed") && e.to_string().contains("signal 11"), "{e}");
+    read_good();
+    let t = std::time::Instant::now();
+    let e = isolated_reader_fault(2, 1.0).unwrap_err();
+    assert!(t.elapsed().as_secs_f64() < 10.0, "{:?}", t.elapsed());
+    assert!(matches!(e, Error::Invalid { .. }), "{e}");
+    assert!(e.to_string().contains("did not finish within 1 s"), "{e}");
+    read_good();
+    let mut crashed = Vec::new();
+    for entry in std::fs::read_dir(fixture("invalid")).unwrap() {
+        let p = entry.unwrap().path();
+        if p.extension().is_none_or(|e| e != "vdb") {
+            continue;
+        }
+        let e = with_isolation(true, || read_frame(&p, &ReadOptions::default())).unwrap_err();
+        if e.to_string().contains("crashed on this file (signal") {
+            assert!(matches!(e, Error::Invalid { .. }), "{e}");
+            crashed.push(p.file_name().unwrap().to_string_lossy().into_owned());
+            read_good();
+        }
+    }
+    assert!(!crashed.is_empty(), "no fixture crashes OpenVDB any more: test the crash path another way");
+}
+
+/// The validation cache (for [`vdb::validate`] and VDB points reads, which parse in this process
+/// after the isolated reader read every grid) never covers changed bytes: a file validated (and
+/// cached) and then overwritten in place (same path and inode) with bytes that pass the header
+/// pass but fail the full read is refused again. Frame reads never use the cache (the isolated
+/// reader parses every frame itself).
 #[test]
 fn validation_cache_does_not_hide_an_in_place_rewrite() {
     let good = std::fs::read(fixture("valid/mantaflow/fire_0016.vdb")).unwrap();
-    // corrupt fixtures whose header is fine, so only the isolated child can catch them
+    // corrupt fixtures whose header is fine, so only the full read can catch them
     let bad: Vec<Vec<u8>> = std::fs::read_dir(fixture("invalid"))
         .unwrap()
         .map(|e| e.unwrap().path())
         .filter(|p| p.extension().is_some_and(|e| e == "vdb"))
         .filter(|p| vdb::check_header(p).is_ok())
-        .filter(|p| {
-            vdb::clear_validation_cache();
-            // an error, not a crash of the child: other tests here briefly turn isolation off,
-            // and this file must not take the test process down if read in-process meanwhile
-            vdb::validate(p).is_err_and(|e| !e.to_string().contains("signal"))
-        })
+        .filter(|p| with_isolation(true, || vdb::validate(p)).is_err())
         .map(|p| std::fs::read(p).unwrap())
         .collect();
     assert!(!bad.is_empty(), "no corrupt fixture with a valid header");
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("f.vdb");
     std::fs::write(&p, &good).unwrap();
-    // older than the 2 s "racy" window, so the validation is cached
-    std::thread::sleep(std::time::Duration::from_millis(2100));
-    vdb::set_isolated_validation(true);
-    let a = read_frame(&p, &ReadOptions::default()).unwrap();
-    let again = read_frame(&p, &ReadOptions::default()).unwrap();
-    assert_same(&a, &again);
-    let mut f = std::fs::OpenOptions::new().write(true).open(&p).unwrap();
-    use std::io::Write;
-    f.write_all(&bad[0]).unwrap();
-    f.set_len(bad[0].len() as u64).unwrap();
-    drop(f);
-    assert!(read_frame(&p, &ReadOptions::default()).is_err());
+    // older than the "racy" window (timestamps in whole seconds ≤ 2 s from now), so the
+    // validation is cached
+    std::thread::sleep(std::time::Duration::from_millis(3100));
+    with_isolation(true, || {
+        let n0 = isolated_reader_requests();
+        vdb::validate(&p).unwrap();
+        assert_eq!(isolated_reader_requests(), n0 + 1);
+        vdb::validate(&p).unwrap();
+        assert_eq!(isolated_reader_requests(), n0 + 1, "a cached validation asked the reader");
+        let a = read_frame(&p, &ReadOptions::default()).unwrap();
+        let again = read_frame(&p, &ReadOptions::default()).unwrap();
+        assert_eq!(isolated_reader_requests(), n0 + 3, "frame reads go to the reader every time");
+        assert_bits_same(&a, &again);
+        let mut f = std::fs::OpenOptions::new().write(true).open(&p).unwrap();
+        use std::io::Write;
+        f.write_all(&bad[0]).unwrap();
+        f.set_len(bad[0].len() as u64).unwrap();
+        drop(f);
+        assert!(vdb::validate(&p).is_err());
+        assert!(read_frame(&p, &ReadOptions::default()).is_err());
+    });
 }
