@@ -1,5 +1,6 @@
 //! Read density + temperature + vel of a 65×130×130 frame (smooth blob filling ~40 % of the box,
-//! written once with `write_fire_frame`), four ways, samples interleaved in one run (the order
+//! written once with `write_fire_frame`; or the file `FF_BENCH_VDB` names, which needs grids
+//! `density`, `temperature` and vec3 `vel`), seven ways, samples interleaved in one run (the order
 //! rotates every round) so that the load of a shared machine hits all of them alike:
 //! - `bare_cpp`: a bare C++ loop (open, readGrid ×3, copyToDense into std::vector, sum);
 //! - `trusted`: `vdb::read_frame` with isolation off (`--trust-input`: OpenVDB reads in this
@@ -7,14 +8,17 @@
 //! - `default`: `vdb::read_frame` as the pipeline calls it: the isolated reader process (already
 //!   running, as for every frame of a sequence after the first) parses the file and fills the
 //!   shared buffer, this process copies the arrays out;
-//! - `default_first`: the same with the reader stopped before every sample, so each sample forks
+//! - `*_cold`: the same three with the file dropped from the page cache before every sample
+//!   (`posix_fadvise(DONTNEED)`), so it is read from the disk;
+//! - `default_first`: `default` with the reader stopped before every sample, so each sample forks
 //!   and starts a new reader first (what a command reading one file pays).
 //!
 //! Prints the median and fastest wall time per read, the ratios of the medians to `bare_cpp` and
-//! to `trusted`, the CPU time per read (this process + the reader process, from /proc), and the
+//! to `trusted` (cold rows: to the cold ones), the CPU time per read (this process + the reader process, from /proc), and the
 //! load average before and after.
 //!
-//! Run: `cargo bench --bench vdb_read` (`FF_BENCH_SAMPLES=N`, default 31).
+//! Run: `cargo bench --bench vdb_read` (`FF_BENCH_SAMPLES=N`, default 31; `FF_BENCH_SEQ=DIR` for
+//! whole sequences, see [`sequence`]).
 
 use fireflakes::field::{FireFrame, IndexBox, Transform};
 use fireflakes::vdb;
@@ -78,7 +82,11 @@ fn cpu_seconds(pid: &str) -> f64 {
     // fields after the ")" that ends the command name: state is field 3, utime 14, stime 15
     let rest = &s[s.rfind(')').map_or(0, |i| i + 1)..];
     let f: Vec<&str> = rest.split_whitespace().collect();
-    let t = |i: usize| f.get(i - 3).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    let t = |i: usize| {
+        f.get(i - 3)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
     (t(14) + t(15)) / 100.0
 }
 
@@ -99,28 +107,108 @@ fn median(v: &mut [f64]) -> f64 {
     v[v.len() / 2]
 }
 
+/// `FF_BENCH_SEQ=DIR`: every `.vdb` of DIR in name order read once per pass, three ways
+/// (`bare_cpp`, `trusted`, `default`, passes interleaved and rotated); prints the median pass time
+/// and ms per frame (the bare read of a sequence that `run` is compared with in BENCHMARKS.md).
+fn sequence(dir: &Path, passes: usize) {
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "vdb"))
+        .collect();
+    files.sort();
+    assert!(!files.is_empty(), "no .vdb in {}", dir.display());
+    let opts = vdb::ReadOptions::default();
+    let names = ["bare_cpp", "trusted", "default"];
+    let pass = |k: usize| -> f64 {
+        let t = Instant::now();
+        for p in &files {
+            let s = match k {
+                0 => vdb::bench_bare_read(p).unwrap(),
+                _ => vdb::with_isolation(k == 2, || sum(&vdb::read_frame(p, &opts).unwrap())),
+            };
+            std::hint::black_box(s);
+        }
+        t.elapsed().as_secs_f64() * 1e3
+    };
+    for k in 0..3 {
+        pass(k); // warm-up: page cache, the reader process
+    }
+    let load0 = loadavg();
+    let mut wall = vec![Vec::new(); 3];
+    for i in 0..passes {
+        for j in 0..3 {
+            let k = (i + j) % 3;
+            wall[k].push(pass(k));
+        }
+    }
+    let load1 = loadavg();
+    println!(
+        "vdb_read sequence: {} frames of {}, {passes} interleaved passes each; load average {load0} -> {load1}",
+        files.len(),
+        dir.display()
+    );
+    println!(
+        "{:<10} {:>14} {:>12} {:>10}",
+        "read", "median pass ms", "ms/frame", "/ trusted"
+    );
+    let med: Vec<f64> = wall.iter_mut().map(|v| median(v)).collect();
+    for k in 0..3 {
+        println!(
+            "{:<10} {:>14.1} {:>12.2} {:>9.3}x",
+            names[k],
+            med[k],
+            med[k] / files.len() as f64,
+            med[k] / med[1]
+        );
+    }
+}
+
 fn main() {
     // `cargo bench` passes "--bench"; nothing to filter here
     let samples: usize = std::env::var("FF_BENCH_SAMPLES")
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(31);
+    if let Some(d) = std::env::var_os("FF_BENCH_SEQ") {
+        sequence(Path::new(&d), samples);
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("blob.vdb");
-    write_fixture(&path);
+    let path = match std::env::var_os("FF_BENCH_VDB") {
+        Some(p) => std::path::PathBuf::from(p),
+        None => {
+            let p = dir.path().join("blob.vdb");
+            write_fixture(&p);
+            p
+        }
+    };
     let p = path.as_path();
     let opts = vdb::ReadOptions::default();
-    let names = ["bare_cpp", "trusted", "default", "default_first"];
+    // (name, isolated (None = bare C++), cold page cache, fresh reader process)
+    let cases: [(&str, Option<bool>, bool, bool); 7] = [
+        ("bare_cpp", None, false, false),
+        ("trusted", Some(false), false, false),
+        ("default", Some(true), false, false),
+        ("bare_cpp_cold", None, true, false),
+        ("trusted_cold", Some(false), true, false),
+        ("default_cold", Some(true), true, false),
+        ("default_first", Some(true), false, true),
+    ];
+    let n = cases.len();
     let run = |k: usize| -> (f64, f64, f64) {
-        if k == 3 {
+        let (_, iso, cold, first) = cases[k];
+        if first {
             vdb::stop_isolated_reader();
+        }
+        if cold {
+            vdb::drop_page_cache(p).unwrap();
         }
         let c0 = cpu_now();
         let t = Instant::now();
-        let s = match k {
-            0 => vdb::bench_bare_read(p).unwrap(),
-            1 => vdb::with_isolation(false, || sum(&vdb::read_frame(p, &opts).unwrap())),
-            _ => vdb::with_isolation(true, || sum(&vdb::read_frame(p, &opts).unwrap())),
+        let s = match iso {
+            None => vdb::bench_bare_read(p).unwrap(),
+            Some(on) => vdb::with_isolation(on, || sum(&vdb::read_frame(p, &opts).unwrap())),
         };
         let wall = t.elapsed().as_secs_f64() * 1e3;
         // the reader of `default_first` is still running here: its CPU counts
@@ -128,16 +216,19 @@ fn main() {
         (wall, cpu, s)
     };
     // warm-up: page cache, the reader process, allocator
-    let sums: Vec<f64> = (0..4).map(|k| run(k).2).collect();
+    let sums: Vec<f64> = (0..n).map(|k| run(k).2).collect();
     for s in &sums {
-        assert!((s - sums[0]).abs() <= 1e-9 * sums[0].abs(), "sums differ: {sums:?}");
+        assert!(
+            (s - sums[0]).abs() <= 1e-9 * sums[0].abs(),
+            "sums differ: {sums:?}"
+        );
     }
     let load0 = loadavg();
-    let mut wall = vec![Vec::new(); 4];
-    let mut cpu = vec![0.0; 4];
+    let mut wall = vec![Vec::new(); n];
+    let mut cpu = vec![0.0; n];
     for i in 0..samples {
-        for j in 0..4 {
-            let k = (i + j) % 4;
+        for j in 0..n {
+            let k = (i + j) % n;
             let (w, c, _) = run(k);
             wall[k].push(w);
             cpu[k] += c;
@@ -145,21 +236,26 @@ fn main() {
     }
     let load1 = loadavg();
     let med: Vec<f64> = wall.iter_mut().map(|v| median(v)).collect();
+    let bytes = std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
     println!(
-        "vdb_read: 65x130x130 blob (density, temperature, vel), {samples} interleaved samples each; load average {load0} -> {load1}"
+        "vdb_read: {} ({:.1} MB), {samples} interleaved samples each; load average {load0} -> {load1}",
+        if std::env::var_os("FF_BENCH_VDB").is_some() { p.display().to_string() } else { "65x130x130 blob (density, temperature, vel)".into() },
+        bytes as f64 / 1e6
     );
     println!(
         "{:<14} {:>10} {:>10} {:>8} {:>10} {:>12}",
         "read", "median ms", "min ms", "/ bare", "/ trusted", "CPU ms/read"
     );
-    for k in 0..4 {
+    for k in 0..n {
+        // cold rows against the cold bare / trusted rows
+        let (b, t) = if cases[k].2 { (3, 4) } else { (0, 1) };
         println!(
             "{:<14} {:>10.2} {:>10.2} {:>7.3}x {:>9.3}x {:>12.1}",
-            names[k],
+            cases[k].0,
             med[k],
             wall[k][0],
-            med[k] / med[0],
-            med[k] / med[1],
+            med[k] / med[b],
+            med[k] / med[t],
             cpu[k] / samples as f64
         );
     }

@@ -12,6 +12,8 @@
 #include <limits>
 #include <system_error>
 #include <thread>
+#include <fcntl.h>
+#include <unistd.h>
 
 namespace ffvdb {
 
@@ -449,6 +451,17 @@ StatsC grid_stats(VdbFile &vf, rust::Str grid_) {
     auto &f = *vf.impl;
     std::string grid = s(grid_);
     return guarded(f.path + ": grid '" + grid + "'", [&] { return to_stats(stats_of(*read_grid(f, grid))); });
+}
+
+void drop_page_cache(rust::Str path_) {
+    std::string path = s(path_);
+    int fd = open(path.c_str(), O_RDONLY | O_CLOEXEC);
+    if (fd < 0) throw std::runtime_error("io: " + path + ": cannot open");
+    // written pages must be clean before they can be dropped
+    fdatasync(fd);
+    int r = posix_fadvise(fd, 0, 0, POSIX_FADV_DONTNEED);
+    close(fd);
+    if (r != 0) throw std::runtime_error("io: " + path + ": posix_fadvise failed");
 }
 
 double bench_bare_read(rust::Str path_, rust::Str a, rust::Str b, rust::Str vel) {

@@ -40,6 +40,8 @@ void read_grid_dense(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox
                      int8_t axis, rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z);
 StatsC grid_stats(VdbFile &f, rust::Str grid);
 double bench_bare_read(rust::Str path, rust::Str a, rust::Str b, rust::Str vel);
+// Drop a file from the page cache (benches: a cold read).
+void drop_page_cache(rust::Str path);
 
 // isolated.cpp: the isolated reader process (see the file's header). Call only under the Rust
 // side's reader mutex; `sandbox_start` only while holding the OpenVDB lock exclusively.

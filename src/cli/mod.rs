@@ -30,9 +30,10 @@ pub struct Cli {
     /// Progress display for long work.
     #[arg(long, global = true, value_enum, default_value_t = ProgressMode::Auto)]
     pub progress: ProgressMode,
-    /// Input .vdb files come from a trusted writer: skip the forked-child validation read that
-    /// guards against OpenVDB crashing on corrupt files (the header check still runs). Saves one
-    /// decompression per file; a corrupt file may then abort the process.
+    /// Input .vdb files come from a trusted writer: OpenVDB parses them in this process instead of
+    /// the isolated reader process that guards against OpenVDB crashing on corrupt files (the
+    /// header check still runs). Saves about one memory copy per frame; a corrupt file may then
+    /// abort the process.
     #[arg(long, global = true)]
     pub trust_input: bool,
     #[command(subcommand)]

@@ -98,6 +98,7 @@ pub(crate) mod ffi {
         ) -> Result<()>;
         fn grid_stats(f: Pin<&mut VdbFile>, grid: &str) -> Result<StatsC>;
         fn bench_bare_read(path: &str, a: &str, b: &str, vel: &str) -> Result<f64>;
+        fn drop_page_cache(path: &str) -> Result<()>;
         // the isolated reader process (cpp/isolated.cpp; src/vdb/isolation.rs)
         fn sandbox_running() -> bool;
         fn sandbox_pid() -> i32;

@@ -81,7 +81,10 @@ impl From<Error> for Fail {
 }
 
 /// A bridge result as a [`Fail`] ("retry: " messages from cpp/isolated.cpp become `Retry`).
-pub(super) fn conv<T>(path: &Path, r: std::result::Result<T, cxx::Exception>) -> std::result::Result<T, Fail> {
+pub(super) fn conv<T>(
+    path: &Path,
+    r: std::result::Result<T, cxx::Exception>,
+) -> std::result::Result<T, Fail> {
     r.map_err(|e| match e.what().strip_prefix("retry: ") {
         Some(m) => Fail::Retry(m.to_string()),
         None => Fail::Err(map_err(path, e)),

@@ -33,9 +33,16 @@ pub fn file_stats(path: &Path) -> Result<Vec<(GridInfo, GridStats)>> {
             let grids = isolation::reader_open(path, timeout)?;
             let stats = isolation::conv(path, ffi::sandbox_stats(path_str(path)?, timeout))?;
             if stats.len() != grids.len() {
-                return Err(Error::invalid(path, "the isolated reader returned statistics for a different number of grids").into());
+                return Err(Error::invalid(
+                    path,
+                    "the isolated reader returned statistics for a different number of grids",
+                )
+                .into());
             }
-            Ok(grids.into_iter().zip(stats.into_iter().map(stats_of)).collect())
+            Ok(grids
+                .into_iter()
+                .zip(stats.into_iter().map(stats_of))
+                .collect())
         });
     }
     let mut o = Opened::open(path)?;
@@ -56,4 +63,11 @@ pub fn bench_bare_read(path: &Path) -> Result<f64> {
     let _g = vdb_shared();
     ffi::bench_bare_read(path_str(path)?, "density", "temperature", "vel")
         .map_err(|e| map_err(path, e))
+}
+
+/// Flush and drop `path`'s pages from the page cache (`posix_fadvise(DONTNEED)`), so the next read
+/// comes from the disk (benches: cold reads; needs no privileges).
+#[doc(hidden)]
+pub fn drop_page_cache(path: &Path) -> Result<()> {
+    ffi::drop_page_cache(path_str(path)?).map_err(|e| map_err(path, e))
 }

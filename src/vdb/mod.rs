@@ -1,7 +1,7 @@
 //! OpenVDB I/O: the only door to the C++ shim in `cpp/` (the cxx bridge is the private `ffi`).
 //!
 //! Modules: `header` (the independent header pass), `isolation` (the process-wide OpenVDB lock,
-//! the forked validation child and its cache), `list` (grids, metadata, statistics), `read`
+//! the isolated reader process and the validation cache), `list` (grids, metadata, statistics), `read`
 //! ([`read_frame`]: roles, boxes, staggered velocity), `write` (grids), `points` (VDB points).
 //!
 //! Conventions (ARCHITECTURE.md, "OpenVDB bridge"):
@@ -35,17 +35,23 @@
 //!   truncated header made it loop on a bogus count). Two defences run before OpenVDB parses a
 //!   file for [`read_frame`], [`read_points`] and [`file_stats`]: (1) [`check_header`], an
 //!   independent Rust pass over the header and grid descriptors (magic, version 213..=224, every
-//!   count and string against the bytes left, every grid's end offset ≤ file length); (2) a full
-//!   read of every grid in a forked child process ([`set_isolated_validation`], on by default;
-//!   used by [`read_frame`], [`file_stats`], [`read_points`]); the parent then reads the file
-//!   itself (C++ fills the frame's slices directly, leaf blocks in parallel). If the child errors, dies by a signal or times out
-//!   (60 s + 1 s per 20 MB) the file is `Invalid`, and the parent never parses it. A success is
-//!   cached per (device, inode, size, mtime, ctime) (taken before the fork, kept only if unchanged
-//!   after it, and not for a file changed in the last 2 s, whose timestamps could survive a second
-//!   write), so re-reading an unchanged file does not fork again ([`clear_validation_cache`]).
-//!   Every call into
+//!   count and string against the bytes left, every grid's end offset ≤ file length); (2) with
+//!   isolation on ([`set_isolated_validation`], the default) this process never parses the file:
+//!   a long-lived **isolated reader process** (`cpp/isolated.cpp`, forked once at first use and
+//!   reused for every file after) opens it, lists its grids (this process resolves the roles, the
+//!   box and the budget from that list), decodes the grids a frame needs and fills the dense
+//!   arrays straight into a shared memory file (memfd) this process created before the fork; this
+//!   process copies each array into the frame while the reader decodes the next grid. So a frame
+//!   costs one decompression, as with `--trust-input`, plus one memory copy. A reader that errors,
+//!   dies by a signal or does not answer in time (60 s + 1 s per 20 MB) makes the file `Invalid`
+//!   (naming it and the signal); it is killed and a fresh one forked for the next file.
+//!   [`file_stats`] runs in the reader too. [`read_points`] and [`validate`] still parse in this
+//!   process, after the reader read every grid; that success is cached per (device, inode, size,
+//!   mtime, ctime) (taken before the request, kept only if unchanged after it, and not for a file
+//!   changed in the last 2 s, whose timestamps could survive a second write), so validating an
+//!   unchanged file again does not ask the reader ([`clear_validation_cache`]). Every call into
 //!   OpenVDB holds a process-wide `RwLock` shared and the fork holds it exclusively, so no other
-//!   thread is inside OpenVDB (holding a registry mutex) when the child is forked.
+//!   thread is inside OpenVDB (holding a registry mutex) when the reader is forked.
 //!   [`list_grids`] runs only the header pass (metadata reads were not seen to crash).
 //! - **Writing**: voxels whose value is exactly the background (0, tolerance 0) are inactive; every
 //!   other voxel is active. Blosc compression (zip if blosc is missing) + active mask. Writes go to a
@@ -69,11 +75,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 pub use header::{check as check_header, Descriptor};
 pub use isolation::{
     clear_validation_cache, isolated_reader_fault, isolated_reader_pid, isolated_reader_requests,
-    isolated_validation,
-    set_isolated_validation, stop_isolated_reader, validate, with_isolation,
+    isolated_validation, set_isolated_validation, stop_isolated_reader, validate, with_isolation,
 };
 use isolation::{vdb_shared, Opened};
-pub use list::{bench_bare_read, file_metadata, file_stats, list_grids};
+pub use list::{bench_bare_read, drop_page_cache, file_metadata, file_stats, list_grids};
 pub use points::{read_points, write_points};
 use read::grid_list;
 pub use read::{read_frame, roles, Roles};

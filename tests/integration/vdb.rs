@@ -668,7 +668,10 @@ fn assert_bits_same(g: &FireFrame, f: &FireFrame) {
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     let opt = |v: &Option<Vec<f32>>| v.as_deref().map(bits);
     assert!(bits(&g.density) == bits(&f.density), "density bits differ");
-    assert!(bits(&g.temperature) == bits(&f.temperature), "temperature bits differ");
+    assert!(
+        bits(&g.temperature) == bits(&f.temperature),
+        "temperature bits differ"
+    );
     for a in 0..3 {
         assert!(bits(&g.vel[a]) == bits(&f.vel[a]), "vel[{a}] bits differ");
     }
@@ -717,7 +720,8 @@ fn isolated_and_in_process_reads_agree() {
                 .num_threads(threads)
                 .build()
                 .unwrap();
-            let c = pool.install(|| with_isolation(true, || read_frame(&p, &ReadOptions::default())))
+            let c = pool
+                .install(|| with_isolation(true, || read_frame(&p, &ReadOptions::default())))
                 .unwrap();
             assert_bits_same(&a, &c);
         }
@@ -726,7 +730,13 @@ fn isolated_and_in_process_reads_agree() {
         assert_eq!(sa, sb, "{}", p.display());
         assert!(sa.iter().all(|(_, s)| s.value_count > 0));
     }
-    let m16 = with_isolation(true, || read_frame(&fixture("valid/mantaflow/fire_0016.vdb"), &ReadOptions::default())).unwrap();
+    let m16 = with_isolation(true, || {
+        read_frame(
+            &fixture("valid/mantaflow/fire_0016.vdb"),
+            &ReadOptions::default(),
+        )
+    })
+    .unwrap();
     assert!(m16.flame.is_some() && m16.fuel.is_some());
     let g = read_frame(&plain, &ReadOptions::default()).unwrap();
     assert!(g.flame.is_some());
@@ -749,7 +759,10 @@ fn isolated_reader_crashes_and_hangs_are_errors() {
     read_good();
     let e = isolated_reader_fault(1, 30.0).unwrap_err();
     assert!(matches!(e, Error::Invalid { .. }), "{e}");
-    assert!(e.to_string().contains("crashed") && e.to_string().contains("signal 11"), "{e}");
+    assert!(
+        e.to_string().contains("crashed") && e.to_string().contains("signal 11"),
+        "{e}"
+    );
     read_good();
     let t = std::time::Instant::now();
     let e = isolated_reader_fault(2, 1.0).unwrap_err();
@@ -770,7 +783,10 @@ fn isolated_reader_crashes_and_hangs_are_errors() {
             read_good();
         }
     }
-    assert!(!crashed.is_empty(), "no fixture crashes OpenVDB any more: test the crash path another way");
+    assert!(
+        !crashed.is_empty(),
+        "no fixture crashes OpenVDB any more: test the crash path another way"
+    );
 }
 
 /// The validation cache (for [`vdb::validate`] and VDB points reads, which parse in this process
@@ -802,10 +818,18 @@ fn validation_cache_does_not_hide_an_in_place_rewrite() {
         vdb::validate(&p).unwrap();
         assert_eq!(isolated_reader_requests(), n0 + 1);
         vdb::validate(&p).unwrap();
-        assert_eq!(isolated_reader_requests(), n0 + 1, "a cached validation asked the reader");
+        assert_eq!(
+            isolated_reader_requests(),
+            n0 + 1,
+            "a cached validation asked the reader"
+        );
         let a = read_frame(&p, &ReadOptions::default()).unwrap();
         let again = read_frame(&p, &ReadOptions::default()).unwrap();
-        assert_eq!(isolated_reader_requests(), n0 + 3, "frame reads go to the reader every time");
+        assert_eq!(
+            isolated_reader_requests(),
+            n0 + 3,
+            "frame reads go to the reader every time"
+        );
         assert_bits_same(&a, &again);
         let mut f = std::fs::OpenOptions::new().write(true).open(&p).unwrap();
         use std::io::Write;
@@ -815,4 +839,56 @@ fn validation_cache_does_not_hide_an_in_place_rewrite() {
         assert!(vdb::validate(&p).is_err());
         assert!(read_frame(&p, &ReadOptions::default()).is_err());
     });
+}
+
+/// A frame of a sequence that crashes OpenVDB (a flipped byte in a blosc chunk: glibc aborts on
+/// the corrupted heap inside the isolated reader) ends `fireflakes run` with exit 2 and an error
+/// naming the file and the crash, never a signal; the frame before it is written, nothing of it or
+/// after it is.
+#[test]
+fn run_over_a_file_that_crashes_openvdb_exits_2_naming_it() {
+    let bin = env!("CARGO_BIN_EXE_fireflakes");
+    let dir = tempfile::tempdir().unwrap();
+    let pat = dir
+        .path()
+        .join("fire.$F4.vdb")
+        .to_string_lossy()
+        .into_owned();
+    let o = std::process::Command::new(bin)
+        .args([
+            "scene", "fireball", "--res", "16x32x32", "--frames", "3", "--output", &pat,
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let crashing = fixture("invalid/flip_real_009156_1.vdb");
+    std::fs::copy(&crashing, dir.path().join("fire.0002.vdb")).unwrap();
+    let out = dir.path().join("out");
+    let o = std::process::Command::new(bin)
+        .args([
+            "--progress",
+            "none",
+            "run",
+            "--input",
+            &pat,
+            "--frames",
+            "1-3",
+            "--output",
+        ])
+        .arg(out.join("fl.$F4.ply"))
+        .args(["--amount", "0.1"])
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(
+        e.contains("fire.0002.vdb") && e.contains("crashed on this file"),
+        "{e}"
+    );
+    let mut written: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    written.sort();
+    assert_eq!(written, ["fl.0001.ply"]);
 }
