@@ -15,6 +15,7 @@ pub mod render;
 pub mod run;
 pub mod scene;
 pub mod train;
+pub mod train_caches;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};

@@ -19,7 +19,8 @@ use fireflakes::nn::Model;
 use fireflakes::pipeline::{Bounds, Params, VelocityUnit};
 use fireflakes::sequence::Missing;
 use fireflakes::session::{
-    Chunk, Control, Event, Method, ModelSource, NeuralSpec, Observer, OutputSpec, RunSpec, Session,
+    Chunk, Control, DeathsExplicit, Event, Method, ModelSource, NeuralSpec, Observer, OutputSpec,
+    RunSpec, Session,
 };
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -195,15 +196,18 @@ pub struct FlakeArgs {
     /// Advection substeps per frame (neural default: the model's training value, else 4).
     #[arg(long, value_name = "N")]
     pub substeps: Option<u32>,
-    /// Flakes slower than this die, world units/s.
-    #[arg(long, value_name = "SPEED", default_value_t = Params::default().min_speed)]
-    pub min_speed: f32,
-    /// Longest flake life, seconds ('inf': no limit).
-    #[arg(long, value_name = "SECONDS", default_value_t = SpawnParams::default().max_age)]
-    pub max_age: f32,
-    /// Relative spread of the life, 0..1 (dimensionless): life = max_age·(1 − spread·U).
-    #[arg(long, value_name = "SPREAD", default_value_t = SpawnParams::default().life_spread)]
-    pub life_spread: f32,
+    /// Flakes slower than this die, world units/s [default: a learned model's fitted value, else
+    /// 0.05].
+    #[arg(long, value_name = "SPEED")]
+    pub min_speed: Option<f32>,
+    /// Longest flake life, seconds ('inf': no limit) [default: a learned model's fitted value,
+    /// else 3].
+    #[arg(long, value_name = "SECONDS")]
+    pub max_age: Option<f32>,
+    /// Relative spread of the life, 0..1 (dimensionless): life = max_age·(1 − spread·U)
+    /// [default: a learned model's fitted value, else 0.5].
+    #[arg(long, value_name = "SPREAD")]
+    pub life_spread: Option<f32>,
     /// Median flake radius, world units (default: 0.1 × voxel size).
     #[arg(long, value_name = "RADIUS")]
     pub pscale: Option<f32>,
@@ -214,9 +218,10 @@ pub struct FlakeArgs {
     /// the frame's box).
     #[arg(long, value_name = "BOX", value_parser = parse_bounds, allow_hyphen_values = true)]
     pub domain: Option<Bounds>,
-    /// Voxels added around the frame's box when --domain is not given (voxels).
-    #[arg(long, value_name = "VOXELS", default_value_t = 0.0)]
-    pub domain_padding: f32,
+    /// Voxels added around the frame's box when --domain is not given (voxels) [default: a
+    /// learned model's fitted value, else 0].
+    #[arg(long, value_name = "VOXELS")]
+    pub domain_padding: Option<f32>,
 }
 
 /// Where a run's results go (run only).
@@ -334,15 +339,25 @@ fn params(input: &InputArgs, f: &FlakeArgs) -> Params {
         fps: input.fps,
         time_scale: f.time_scale,
         substeps: f.substeps.unwrap_or(Params::default().substeps),
-        min_speed: f.min_speed,
+        min_speed: f.min_speed.unwrap_or(Params::default().min_speed),
         spawn: SpawnParams {
             pscale: f.pscale,
             pscale_spread: f.pscale_spread,
-            max_age: f.max_age,
-            life_spread: f.life_spread,
+            max_age: f.max_age.unwrap_or(SpawnParams::default().max_age),
+            life_spread: f.life_spread.unwrap_or(SpawnParams::default().life_spread),
         },
         domain: f.domain,
-        domain_padding: f.domain_padding,
+        domain_padding: f.domain_padding.unwrap_or(0.0),
+    }
+}
+
+/// Which death rules the flags set (a learned model's fitted rules fill the others).
+fn deaths_explicit(f: &FlakeArgs) -> DeathsExplicit {
+    DeathsExplicit {
+        max_age: f.max_age.is_some(),
+        life_spread: f.life_spread.is_some(),
+        min_speed: f.min_speed.is_some(),
+        domain_padding: f.domain_padding.is_some() || f.domain.is_some(),
     }
 }
 
@@ -384,6 +399,7 @@ impl RunArgs {
             },
             params: params(&self.input, &self.flakes),
             substeps_explicit: self.flakes.substeps.is_some(),
+            deaths_explicit: deaths_explicit(&self.flakes),
             checkpoint: o.checkpoint.clone(),
             resume: o.resume || o.resume_or_start,
             start_if_no_checkpoint: o.resume_or_start,
