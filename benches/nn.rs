@@ -1,12 +1,12 @@
 //! Neural kernels and training throughput.
 //!
 //! `cargo bench --bench nn` first prints a GFLOP/s table (single-thread forward per ISA path and
-//! batch size, rayon `forward_par`, and the single-core FMA peak), then runs the divan benchmarks
+//! batch size, the rayon pool, and the single-core FMA peak), then runs the divan benchmarks
 //! (samples/s). With a filter argument (`cargo bench --bench nn -- train`) the table is skipped.
 
 use divan::counter::ItemsCount;
 use divan::Bencher;
-use fireflakes::nn::kernels::{self, forward_isa, forward_par_isa, Isa, Scratch};
+use fireflakes::nn::kernels::{self, forward, Exec, Isa, Scratch};
 use fireflakes::nn::optim::{self, TrainConfig};
 use fireflakes::nn::Mlp;
 use fireflakes::rng::{Counter, Stream};
@@ -38,7 +38,9 @@ fn bench_forward(b: Bencher, mlp: &Mlp, case: Case) {
     let mut out = vec![0.0f32; mlp.out_dim() * case.n];
     let mut sc = Scratch::for_mlp(mlp);
     b.counter(ItemsCount::new(case.n))
-        .bench_local(|| forward_isa(case.isa, mlp, &x, case.n, &mut out, &mut sc));
+        .bench_local(|| {
+            forward(mlp, &x, case.n, &mut out, &mut Exec::caller(&mut sc).with_isa(case.isa))
+        });
 }
 
 #[divan::bench(args = cases(), sample_count = 10, sample_size = 1)]
@@ -57,7 +59,7 @@ fn modifier_forward_par(b: Bencher, n: usize) {
     let x = inputs(24, n);
     let mut out = vec![0.0f32; 3 * n];
     b.counter(ItemsCount::new(n))
-        .bench_local(|| forward_par_isa(Isa::detect(), &m, &x, n, &mut out));
+        .bench_local(|| forward(&m, &x, n, &mut out, &mut Exec::pool()));
 }
 
 /// One epoch over 200k samples in batches of 50,000 (4 AdamW steps + evaluation).
@@ -123,7 +125,7 @@ fn gflops_table() {
             }
         }
     }
-    println!("forward_par ({} threads):", rayon::current_num_threads());
+    println!("forward on the pool ({} threads):", rayon::current_num_threads());
     for (name, m) in [
         ("generator", Mlp::generator(1)),
         ("modifier", Mlp::modifier(1)),
@@ -131,11 +133,11 @@ fn gflops_table() {
         let n = 1_000_000;
         let x = inputs(m.in_dim(), n);
         let mut out = vec![0.0f32; m.out_dim() * n];
-        forward_par_isa(Isa::detect(), &m, &x, n, &mut out);
+        forward(&m, &x, n, &mut out, &mut Exec::pool());
         let mut best = f64::INFINITY;
         for _ in 0..10 {
             let t = std::time::Instant::now();
-            forward_par_isa(Isa::detect(), &m, &x, n, &mut out);
+            forward(&m, &x, n, &mut out, &mut Exec::pool());
             best = best.min(t.elapsed().as_secs_f64());
         }
         let g = 2.0 * m.macs() as f64 * n as f64 / best / 1e9;
@@ -147,9 +149,13 @@ fn gflops_table() {
 }
 
 fn main() {
-    // `cargo bench --bench nn -- FILTER` runs only the matching divan benches
+    // `cargo bench --bench nn -- FILTER` runs only the matching divan benches;
+    // FIREFLAKES_NN_TABLE_ONLY=1 prints only the table (for interleaved before/after runs)
     if !std::env::args().skip(1).any(|a| !a.starts_with('-')) {
         gflops_table();
+        if std::env::var_os("FIREFLAKES_NN_TABLE_ONLY").is_some() {
+            return;
+        }
     }
     divan::main();
 }

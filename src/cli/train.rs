@@ -8,7 +8,7 @@ use anyhow::Context;
 use fireflakes::advect::MotionParams;
 use fireflakes::emit::PhysicsBirth;
 use fireflakes::firesim::{self, SceneParams};
-use fireflakes::nn::{Model, TrainConfig};
+use fireflakes::nn::{Model, ModifierStep, TrainConfig};
 use fireflakes::pipeline::{self, Params, VelocityUnit};
 use fireflakes::sequence::{Missing, Sequence};
 use fireflakes::train::{self, Dataset, DatasetConfig, Metrics, SceneCollector, TrainSettings};
@@ -77,9 +77,14 @@ pub struct TrainArgs {
     /// Physics birth chance of the labelling run (high, so births are frequent).
     #[arg(long, default_value_t = 1.0)]
     pub birth_chance: f32,
-    /// Physics advection substeps per frame (stored in the model; the neural run uses the same).
+    /// Physics advection substeps per frame of the labelling run (stored in the model; a
+    /// per-substep model is applied with the same count).
     #[arg(long, default_value_t = Params::default().substeps)]
     pub substeps: u32,
+    /// Modifier targets: Δv over a whole frame (applied once per frame, the paper's definition) or
+    /// over one physics substep (applied per substep).
+    #[arg(long, value_parser = choice::<ModifierStep>(), default_value = "frame")]
+    pub modifier_step: ModifierStep,
     /// Longest flake life in seconds in the physics run.
     #[arg(long, default_value_t = 3.0)]
     pub max_age: f32,
@@ -230,6 +235,7 @@ fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSettings)> {
         max_modifier_samples: args.max_samples,
         speed_bins: args.speed_bins,
         speed_bin_width: args.speed_bin_width,
+        modifier_step: args.modifier_step,
     };
     cfg.validate()?;
     let (ge, me) = match args.epochs {

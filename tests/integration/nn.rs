@@ -3,7 +3,7 @@
 //! Needs `python3` with the pip packages `safetensors` and `numpy` (set `FIREFLAKES_PYTHON` to pick an
 //! interpreter, e.g. a venv). Without them the test prints a note and passes without checking.
 
-use fireflakes::nn::{Model, Normalizer};
+use fireflakes::nn::{Exec, Head, Model, Normalizer, Soa};
 use fireflakes::rng::{Counter, Stream};
 use std::process::Command;
 
@@ -103,8 +103,9 @@ fn numpy_and_safetensors_reproduce_the_rust_outputs() {
     let mut sc = loaded.scratch();
     let mut p = vec![0.0; n];
     let mut dv = vec![0.0; 3 * n];
-    loaded.birth_probability(&xg, n, &mut p, &mut sc);
-    loaded.delta_v(&xm, n, &mut dv, &mut sc);
+    let mut exec = Exec::caller(&mut sc);
+    loaded.infer(Head::BirthProbability, n, &Soa::new(&xg, n), &mut p, &mut exec);
+    loaded.infer(Head::DeltaV, n, &Soa::new(&xm, n), &mut dv, &mut exec);
     let out = Command::new(&py)
         .args(["-c", SCRIPT])
         .arg(&path)
@@ -119,7 +120,7 @@ fn numpy_and_safetensors_reproduce_the_rust_outputs() {
         String::from_utf8_lossy(&out.stderr)
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(v["version"], 1);
+    assert_eq!(v["version"], fireflakes::nn::model::VERSION);
     assert_eq!(v["scenes"], serde_json::json!(["attack", "down"]));
     assert_eq!(
         v["features"],

@@ -3,8 +3,9 @@
 //! stencil at the flake plus the flake velocity). docs/neural.md has the decision rule and units.
 //!
 //! Units: the networks see velocities in **voxels per frame** (`world velocity · dt / voxel size`,
-//! per axis) and output Δv per substep in voxels per frame. Features are written straight into the
-//! kernels' tile buffers (`Model::*_fill`), so no feature array is ever built.
+//! per axis) and output Δv in voxels per frame — per frame or per substep, as the model's
+//! `modifier_step` says. Features are written straight into the kernels' tile buffers (a
+//! [`fireflakes_nn::Features`] closure), so no feature array is ever built.
 //!
 //! Determinism: every random number is a [`Counter`] keyed by `(seed, frame, voxel key or flake id,
 //! stream)`; work is split into fixed chunks (of voxels or flakes) whose results are concatenated in
@@ -16,7 +17,7 @@ use fireflakes_base::error::{Error, Result};
 use fireflakes_base::field::FireFrame;
 use fireflakes_base::flakes::Flakes;
 use fireflakes_base::rng::{Counter, Stream};
-use fireflakes_nn::{kernels, Model};
+use fireflakes_nn::{kernels, Exec, Head, Model, ModifierStep};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::sync::{Arc, Mutex};
@@ -175,7 +176,13 @@ impl NeuralBirth {
                 }
             };
             kernels::with_thread_scratch(model.generator.max_width(), |sc| {
-                model.birth_probability_fill(m, fill, &mut ch.p, Some(sc));
+                model.infer(
+                    Head::BirthProbability,
+                    m,
+                    &fill,
+                    &mut ch.p,
+                    &mut Exec::caller(sc),
+                );
             });
             for (&v, &p) in ch.cand.iter().zip(&ch.p) {
                 let ijk = f.dims.ijk(v as usize);
@@ -258,14 +265,21 @@ impl NeuralAdvector {
 }
 
 impl Advector for NeuralAdvector {
-    /// Per substep: Δv = modifier(stencil(voxel of p), v) in voxels/frame; v += Δv; p += v·dt_sub.
+    /// A per-substep model ([`ModifierStep::Substep`]), per substep of `h = dt / substeps`:
+    /// Δv = modifier(stencil(voxel of p), v) in voxels/frame; v += Δv; p += v·h.
+    /// A per-frame model ([`ModifierStep::Frame`]), once per frame whatever `ctx.substeps`:
+    /// v' = v + Δv; p += ½(v + v')·dt (the trapezoid: the physics velocity changes smoothly over
+    /// the frame, so the mean of the two ends follows the path better than v' alone).
     fn advect(&self, ctx: &AdvectContext, flakes: &mut Flakes) {
         let fire = ctx.fire;
         if fire.is_empty() {
             return;
         }
-        let steps = ctx.substeps.max(1);
+        let per_frame = self.model.meta.modifier_step == ModifierStep::Frame;
+        let steps = if per_frame { 1 } else { ctx.substeps.max(1) };
         let h = ctx.dt / steps as f32;
+        // share of the old velocity in the position update
+        let w_old = if per_frame { 0.5 } else { 0.0 };
         let k = to_vox(fire, ctx.dt);
         let kinv = k.map(|x| 1.0 / x);
         let d = fire.dims.as_array();
@@ -351,16 +365,29 @@ impl Advector for NeuralAdvector {
                                     buf[23 * s + j] = vz[n] * k[2];
                                 }
                             };
-                            model.delta_v_fill(c, fill, &mut dv[..3 * c], Some(sc));
+                            model.infer(
+                                Head::DeltaV,
+                                c,
+                                &fill,
+                                &mut dv[..3 * c],
+                                &mut Exec::caller(sc),
+                            );
                         }
                         for n in 0..c {
+                            let v0 = [vx[n], vy[n], vz[n]];
                             // v (voxels/frame) += Δv, back to world/s
                             vx[n] = (vx[n] * k[0] + dv[n]) * kinv[0];
                             vy[n] = (vy[n] * k[1] + dv[c + n]) * kinv[1];
                             vz[n] = (vz[n] * k[2] + dv[2 * c + n]) * kinv[2];
-                            px[n] += vx[n] * h;
-                            py[n] += vy[n] * h;
-                            pz[n] += vz[n] * h;
+                            if per_frame {
+                                px[n] += (v0[0] * w_old + vx[n] * (1.0 - w_old)) * h;
+                                py[n] += (v0[1] * w_old + vy[n] * (1.0 - w_old)) * h;
+                                pz[n] += (v0[2] * w_old + vz[n] * (1.0 - w_old)) * h;
+                            } else {
+                                px[n] += vx[n] * h;
+                                py[n] += vy[n] * h;
+                                pz[n] += vz[n] * h;
+                            }
                             // t relaxes towards heat·T/(heat+cool) (exact for frozen T)
                             let t_fire = fire.temperature[vox[n] as usize];
                             let eq = if rate > 0.0 {
@@ -536,7 +563,13 @@ mod tests {
                 ];
                 let mut p = [0f32];
                 let mut sc = m.scratch();
-                m.birth_probability(&x, 1, &mut p, &mut sc);
+                m.infer(
+                    Head::BirthProbability,
+                    1,
+                    &fireflakes_nn::Soa::new(&x, 1),
+                    &mut p,
+                    &mut Exec::caller(&mut sc),
+                );
                 if p[0] > 0.5 {
                     expect.push(n as u32);
                 }
@@ -617,6 +650,55 @@ mod tests {
         }
         assert!((fl.age[0] - dt).abs() < 1e-7);
         assert!(fl.temperature[0] > 0.0);
+    }
+
+    #[test]
+    fn a_per_frame_model_applies_dv_once_with_the_trapezoid() {
+        // zero weights, output mean (1, 0, -2) voxels/frame per frame; ctx asks for 4 substeps
+        let mut m = Model::untrained(1);
+        for l in &mut m.modifier.layers {
+            l.w.iter_mut().for_each(|w| *w = 0.0);
+            l.b.iter_mut().for_each(|b| *b = 0.0);
+        }
+        m.mod_out_norm.mean = vec![1.0, 0.0, -2.0];
+        m.meta.modifier_step = ModifierStep::Frame;
+        let adv = NeuralAdvector::new(Arc::new(m));
+        let fire = plume_frame(&PlumeParams::small(), 2);
+        let h = fire.voxel_size() as f32;
+        let (lo, hi) = fire.world_bounds();
+        let c = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
+        let mut fl = Flakes::default();
+        let dt = 1.0 / 24.0;
+        let v0 = [0.5 * h / dt, 0.0, 0.0]; // 0.5 voxels/frame along x
+        fl.push(fireflakes_base::flakes::Flake {
+            p: c,
+            v: v0,
+            temperature: 0.0,
+            age: 0.0,
+            life: 10.0,
+            pscale: 0.01,
+            id: 0,
+        });
+        let ctx = AdvectContext {
+            frame: 2,
+            seed: 0,
+            dt,
+            substeps: 4,
+            fire: &fire,
+        };
+        adv.advect(&ctx, &mut fl);
+        // v' = (1.5, 0, -2) voxels/frame; p moved ½(v + v')·dt = (1, 0, -1) voxels
+        let v = [fl.vx[0], fl.vy[0], fl.vz[0]];
+        let want = [1.5 * h / dt, 0.0, -2.0 * h / dt];
+        for a in 0..3 {
+            assert!((v[a] - want[a]).abs() <= 1e-4 * want[0].abs(), "{v:?}");
+        }
+        let dp = [fl.px[0] - c[0], fl.py[0] - c[1], fl.pz[0] - c[2]];
+        let wantp = [h, 0.0, -h];
+        for a in 0..3 {
+            assert!((dp[a] - wantp[a]).abs() <= 1e-4, "{dp:?} {wantp:?}");
+        }
+        assert!((fl.age[0] - dt).abs() < 1e-7);
     }
 
     #[test]

@@ -3,11 +3,12 @@
 //!
 //! - [`mlp`]: the network type ([`Dense`] layers in PyTorch `nn.Linear` layout, ReLU in between) and
 //!   He/Kaiming initialisation from the counter RNG.
-//! - [`kernels`]: batched feature-major forward passes with runtime SIMD dispatch (AVX-512F,
-//!   AVX2+FMA, portable scalar), a reusable [`kernels::Scratch`], and a rayon entry point.
-//! - [`model`]: the pair of networks plus their normalisation statistics and metadata, stored as
-//!   safetensors; convenience batched APIs [`model::Model::birth_probability`] and
-//!   [`model::Model::delta_v`].
+//! - [`kernels`]: batched feature-major forward passes with runtime SIMD dispatch (AVX-512F and
+//!   AVX2+FMA from one lane-generic kernel, portable scalar), the execution context [`Exec`]
+//!   (path, calling thread with a reusable [`Scratch`] or the rayon pool).
+//! - [`model`]: the pair of networks plus their normalisation statistics and metadata
+//!   ([`model::file`]: the safetensors format; [`model::infer`]: the one inference entry point
+//!   [`Model::infer`]).
 //! - [`optim`]: hand-written backprop, softmax cross-entropy / MSE, AdamW, deterministic parallel
 //!   gradient reduction, per-epoch metrics.
 //!
@@ -21,10 +22,10 @@ pub mod optim;
 
 pub use embedded::DEFAULT_MODEL_BYTES;
 pub use kernels::{
-    fma_peak_gflops, forward, forward_par, measure_forward_gflops, Isa, Scratch, DEFAULT_TILE,
+    fma_peak_gflops, forward, measure_forward_gflops, Exec, Isa, Scratch, Threads, DEFAULT_TILE,
 };
 pub use mlp::{Dense, Mlp};
-pub use model::{Model, ModelMeta, Normalizer};
+pub use model::{Features, Head, Model, ModelMeta, ModifierStep, Normalizer, Soa};
 pub use optim::{
     gather_soa, split_holdout, train_generator, train_modifier, EpochMetrics, Net, TrainConfig,
     TrainReport,

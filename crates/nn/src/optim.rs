@@ -285,13 +285,8 @@ impl Work {
         let nl = mlp.layers.len();
         for (l, d) in mlp.layers.iter().enumerate() {
             let (prev, rest) = self.acts.split_at_mut(l);
-            let src: *const f32 = if l == 0 {
-                self.x.as_ptr()
-            } else {
-                prev[l - 1].as_ptr()
-            };
-            // SAFETY: buffers are rows × cap with c ≤ cap; src and dst are different buffers.
-            unsafe { kernels::layer(isa, d, src, cap, rest[0].as_mut_ptr(), cap, c, l + 1 < nl) };
+            let src: &[f32] = if l == 0 { &self.x } else { &prev[l - 1] };
+            kernels::layer(isa, d, src, cap, &mut rest[0], cap, c, l + 1 < nl);
         }
     }
 }
@@ -376,19 +371,7 @@ fn chunk_grad(
         }
         if l > 0 {
             // dX = Wᵀ·dZ, then through the ReLU of layer l−1
-            // SAFETY: d1 holds out_dim rows, d2 in_dim rows, cap columns each; distinct buffers.
-            unsafe {
-                kernels::layer(
-                    isa,
-                    &wt[l],
-                    w.d1.as_ptr(),
-                    cap,
-                    w.d2.as_mut_ptr(),
-                    cap,
-                    c,
-                    false,
-                )
-            };
+            kernels::layer(isa, &wt[l], &w.d1, cap, &mut w.d2, cap, c, false);
             let a = &w.acts[l - 1];
             for i in 0..d.in_dim {
                 for (dx, &av) in w.d2[i * cap..i * cap + c]
@@ -613,7 +596,7 @@ where
 /// Generator metrics on normalised features: (loss, accuracy, balanced accuracy).
 fn gen_eval(mlp: &Mlp, xn: &[f32], labels: &[u8], n: usize) -> (f64, f64, f64) {
     let mut z = vec![0.0f32; 2 * n];
-    kernels::forward_par(mlp, xn, n, &mut z);
+    kernels::forward(mlp, xn, n, &mut z, &mut kernels::Exec::pool());
     let (mut loss, mut cm) = (0.0f64, [[0usize; 2]; 2]);
     for s in 0..n {
         let t = (z[n + s] - z[s]) as f64;
@@ -701,7 +684,7 @@ pub fn train_generator<P: FnMut(&EpochMetrics)>(
 fn mod_eval(mlp: &Mlp, xn: &[f32], y: &[f32], n: usize, on: &Normalizer) -> (f64, f64, f64) {
     let no = mlp.out_dim();
     let mut z = vec![0.0f32; no * n];
-    kernels::forward_par(mlp, xn, n, &mut z);
+    kernels::forward(mlp, xn, n, &mut z, &mut kernels::Exec::pool());
     let (mut loss, mut mse, mut mz) = (0.0f64, 0.0f64, 0.0f64);
     for k in 0..no {
         let r = 1.0 / on.std[k];

@@ -27,6 +27,7 @@ use crate::pipeline::{self, Params, State};
 use fireflakes_base::error::{Error, Result};
 use fireflakes_base::field::FireFrame;
 use fireflakes_base::rng::{Counter, Stream};
+use fireflakes_nn::ModifierStep;
 use serde::{Deserialize, Serialize};
 
 /// Generator input width.
@@ -69,12 +70,17 @@ pub struct DatasetConfig {
     pub speed_bins: usize,
     /// Width of a speed bin, voxels/frame.
     pub speed_bin_width: f32,
+    /// Modifier targets per substep (Δv of one physics substep) or per frame (Δv over the whole
+    /// frame, from the flake's state at the start of the frame): what the trained model's
+    /// `modifier_step` says.
+    #[serde(default)]
+    pub modifier_step: ModifierStep,
 }
 
 impl Default for DatasetConfig {
     /// Birth chance 1 (every qualifying voxel gives birth: the "high birth chance" of the paper),
     /// the pipeline defaults otherwise (24 fps, 4 substeps), 20k positives per frame, 2M generator
-    /// and 1.5M modifier samples, 16 speed bins of 0.25 voxels/frame.
+    /// and 1.5M modifier samples, 16 speed bins of 0.25 voxels/frame, per-frame Δv targets.
     fn default() -> Self {
         DatasetConfig {
             seed: 0,
@@ -89,6 +95,7 @@ impl Default for DatasetConfig {
             max_modifier_samples: 1_500_000,
             speed_bins: 16,
             speed_bin_width: 0.25,
+            modifier_step: ModifierStep::Frame,
         }
     }
 }
@@ -358,9 +365,27 @@ impl SceneCollector {
         fc.positives_kept = pos.len() as u64;
         fc.negatives_kept = neg.len() as u64;
 
-        // modifier: one sample per flake and substep
-        for r in &self.recs {
-            let (x, y) = modifier_sample(r, fac);
+        // modifier: one sample per flake and substep, or per flake and frame
+        let per_frame = cfg.modifier_step == ModifierStep::Frame;
+        let mut k = 0;
+        while k < self.recs.len() {
+            let r = &self.recs[k];
+            // a flake's substeps are consecutive records (substep 0, 1, …)
+            let mut last = k;
+            if per_frame {
+                while last + 1 < self.recs.len()
+                    && self.recs[last + 1].id == r.id
+                    && self.recs[last + 1].substep > self.recs[last].substep
+                {
+                    last += 1;
+                }
+            }
+            k = last + 1;
+            let (x, y) = if per_frame {
+                frame_sample(r, &self.recs[last], fac)
+            } else {
+                modifier_sample(r, fac)
+            };
             let speed = (x[21] * x[21] + x[22] * x[22] + x[23] * x[23]).sqrt();
             if !x.iter().chain(&y).all(|v| v.is_finite()) {
                 continue;
@@ -403,6 +428,21 @@ impl SceneCollector {
             modifier,
         }
     }
+}
+
+/// The per-frame modifier sample of one flake from its first and last substep records of the
+/// frame: `x` = the stencil at the voxel and the velocity at the start of the frame, `y` =
+/// v(end of frame) − v(start), voxels per frame.
+pub fn frame_sample(
+    first: &StepRecord,
+    last: &StepRecord,
+    fac: [f32; 3],
+) -> ([f32; MOD_DIM], [f32; MOD_OUT]) {
+    let whole = StepRecord {
+        v_after: last.v_after,
+        ..*first
+    };
+    modifier_sample(&whole, fac)
 }
 
 /// The modifier features and target of one substep record, in voxels per frame (`fac` from
@@ -688,67 +728,89 @@ mod tests {
     #[test]
     fn uniform_flow_modifier_targets() {
         // uniform flow, no quadratic drag, lift or buoyancy: dv/dτ = c_flow (u − v), which the
-        // integrator solves exactly: Δv = (u − v)(1 − e^{−c_flow h}) per substep. The flow turns
-        // between frames, so flakes born in frame 1 (v = u1) relax towards u2 afterwards.
-        let cfg = DatasetConfig {
-            motion: MotionParams {
-                c_buoy: 0.0,
-                c_lift: 0.0,
-                c_drag: 0.0,
-                ..MotionParams::default()
-            },
-            seed: 2,
-            ..DatasetConfig::default()
-        };
-        let h = 0.1;
-        let flows = [[0.6, 1.2, -0.3], [-0.6, 0.6, 0.9], [-0.6, 0.6, 0.9]];
-        let mut c = SceneCollector::new("u", &cfg, 100_000).unwrap();
-        let mut st = State::new();
-        let adv = PhysicsAdvector::new(cfg.motion);
-        let params = Params {
-            seed: 2,
-            ..cfg.params
-        };
-        let fac = vpf_factor(params.dt(), [h; 3]);
-        // 0.6 world/s · (1/24) s / 0.1 = 0.25 voxels/frame
-        assert!((to_vpf(flows[0], fac)[0] - 0.25).abs() < 1e-6);
-        let mut recs = Vec::new();
-        for (fr, u) in (1..=3).zip(flows) {
-            let fire = uniform_frame(fr, u, h);
-            c.push(fire.clone()).unwrap();
-            pipeline::step_recorded(&params, &mut st, fire, &cfg.birth, &adv, &mut recs).unwrap();
-        }
-        let data = c.finish();
-        assert_eq!(data.modifier.len(), recs.len(), "no cap reached");
-        let g = 1.0 - (-cfg.motion.c_flow * params.dt() / params.substeps as f32).exp();
-        let mut moving = 0;
-        for (_, x, y) in &data.modifier {
-            let u = &x[0..3];
-            assert!(
-                flows.iter().any(|f| {
-                    let fv = to_vpf(*f, fac);
-                    (0..7).all(|p| (0..3).all(|a| (x[3 * p + a] - fv[a]).abs() < 1e-6))
-                }),
-                "stencil is not a uniform flow: {x:?}"
-            );
-            for a in 0..3 {
-                let want = (u[a] - x[21 + a]) * g;
-                assert!((y[a] - want).abs() < 1e-6, "Δv {y:?} vs {want} ({x:?})");
+        // integrator solves exactly: Δv = (u − v)(1 − e^{−c_flow h}) per substep of h, and so
+        // (u − v)(1 − e^{−c_flow dt}) over the frame's substeps together. The flow turns between
+        // frames, so flakes born in frame 1 (v = u1) relax towards u2 afterwards.
+        for step in [ModifierStep::Substep, ModifierStep::Frame] {
+            let cfg = DatasetConfig {
+                motion: MotionParams {
+                    c_buoy: 0.0,
+                    c_lift: 0.0,
+                    c_drag: 0.0,
+                    ..MotionParams::default()
+                },
+                seed: 2,
+                modifier_step: step,
+                ..DatasetConfig::default()
+            };
+            let h = 0.1;
+            let flows = [[0.6, 1.2, -0.3], [-0.6, 0.6, 0.9], [-0.6, 0.6, 0.9]];
+            let mut c = SceneCollector::new("u", &cfg, 100_000).unwrap();
+            let mut st = State::new();
+            let adv = PhysicsAdvector::new(cfg.motion);
+            let params = Params {
+                seed: 2,
+                ..cfg.params
+            };
+            let fac = vpf_factor(params.dt(), [h; 3]);
+            // 0.6 world/s · (1/24) s / 0.1 = 0.25 voxels/frame
+            assert!((to_vpf(flows[0], fac)[0] - 0.25).abs() < 1e-6);
+            let mut recs = Vec::new();
+            for (fr, u) in (1..=3).zip(flows) {
+                let fire = uniform_frame(fr, u, h);
+                c.push(fire.clone()).unwrap();
+                pipeline::step_recorded(&params, &mut st, fire, &cfg.birth, &adv, &mut recs)
+                    .unwrap();
             }
-            if y.iter().any(|d| d.abs() > 1e-3) {
-                moving += 1;
+            let data = c.finish();
+            let per_flake = match step {
+                ModifierStep::Substep => 1,
+                ModifierStep::Frame => params.substeps as usize,
+            };
+            assert_eq!(data.modifier.len() * per_flake, recs.len(), "no cap reached");
+            let hs = params.dt() / params.substeps as f32 * per_flake as f32;
+            let g = 1.0 - (-cfg.motion.c_flow * hs).exp();
+            let mut moving = 0;
+            for (_, x, y) in &data.modifier {
+                let u = &x[0..3];
+                assert!(
+                    flows.iter().any(|f| {
+                        let fv = to_vpf(*f, fac);
+                        (0..7).all(|p| (0..3).all(|a| (x[3 * p + a] - fv[a]).abs() < 1e-6))
+                    }),
+                    "stencil is not a uniform flow: {x:?}"
+                );
+                for a in 0..3 {
+                    let want = (u[a] - x[21 + a]) * g;
+                    assert!(
+                        (y[a] - want).abs() < 2e-6,
+                        "{step:?}: Δv {y:?} vs {want} ({x:?})"
+                    );
+                }
+                if y.iter().any(|d| d.abs() > 1e-3) {
+                    moving += 1;
+                }
             }
+            assert!(moving > 100, "only {moving} samples with a real Δv");
+            // the targets are the recorded Δv converted (per frame: first and last substep)
+            let mut want: Vec<[f32; 3]> = match step {
+                ModifierStep::Substep => recs.iter().map(|r| modifier_sample(r, fac).1).collect(),
+                ModifierStep::Frame => recs
+                    .chunks(per_flake)
+                    .map(|g| {
+                        assert!(g.iter().all(|r| r.id == g[0].id && r.frame == g[0].frame));
+                        frame_sample(&g[0], &g[per_flake - 1], fac).1
+                    })
+                    .collect(),
+            };
+            let mut got: Vec<[f32; 3]> = data.modifier.iter().map(|s| s.2).collect();
+            let ord = |a: &[f32; 3], b: &[f32; 3]| {
+                (a[0], a[1], a[2]).partial_cmp(&(b[0], b[1], b[2])).unwrap()
+            };
+            want.sort_by(ord);
+            got.sort_by(ord);
+            assert_eq!(want, got, "{step:?}");
         }
-        assert!(moving > 100, "only {moving} samples with a real Δv");
-        // the targets are the recorded Δv converted
-        let mut want: Vec<[f32; 3]> = recs.iter().map(|r| modifier_sample(r, fac).1).collect();
-        let mut got: Vec<[f32; 3]> = data.modifier.iter().map(|s| s.2).collect();
-        let ord = |a: &[f32; 3], b: &[f32; 3]| {
-            (a[0], a[1], a[2]).partial_cmp(&(b[0], b[1], b[2])).unwrap()
-        };
-        want.sort_by(ord);
-        got.sort_by(ord);
-        assert_eq!(want, got);
     }
 
     #[test]

@@ -14,8 +14,8 @@ pub use dataset::{
 use crate::plot::{figure, Chart};
 use fireflakes_base::error::Result;
 use fireflakes_nn::{
-    gather_soa, split_holdout, train_generator, train_modifier, EpochMetrics, Model, ModelMeta,
-    TrainConfig, TrainReport,
+    gather_soa, split_holdout, train_generator, train_modifier, EpochMetrics, Exec, Head, Model,
+    ModelMeta, ModifierStep, Soa, TrainConfig, TrainReport,
 };
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -83,7 +83,13 @@ pub fn evaluate_arrays(
     };
     if n_gen > 0 {
         let mut p = vec![0.0f32; n_gen];
-        model.birth_probability_par(gen_x, n_gen, &mut p);
+        model.infer(
+            Head::BirthProbability,
+            n_gen,
+            &Soa::new(gen_x, n_gen),
+            &mut p,
+            &mut Exec::pool(),
+        );
         let t = model.meta.birth_threshold;
         let mut cm = [[0u64; 2]; 2];
         for (s, &y) in gen_y[..n_gen].iter().enumerate() {
@@ -101,7 +107,13 @@ pub fn evaluate_arrays(
     }
     if n_mod > 0 {
         let mut d = vec![0.0f32; 3 * n_mod];
-        model.delta_v_par(mod_x, n_mod, &mut d);
+        model.infer(
+            Head::DeltaV,
+            n_mod,
+            &Soa::new(mod_x, n_mod),
+            &mut d,
+            &mut Exec::pool(),
+        );
         let (mut e, mut z) = (0.0f64, 0.0f64);
         for (p, t) in d.iter().zip(&mod_y[..3 * n_mod]) {
             e += ((p - t) as f64).powi(2);
@@ -193,7 +205,12 @@ pub fn train(
     m.training_scenes = ds.scenes.iter().map(|s| s.name.clone()).collect();
     m.sample_counts = counts.clone();
     m.validation = serde_json::json!({ "holdout": validation });
-    m.modifier_output_units = vec!["voxels/frame per substep".into(); 3];
+    m.modifier_step = data_cfg.modifier_step;
+    let per = match data_cfg.modifier_step {
+        ModifierStep::Frame => "voxels/frame per frame",
+        ModifierStep::Substep => "voxels/frame per substep",
+    };
+    m.modifier_output_units = vec![per.into(); 3];
     m.birth_prior = serde_json::json!({
         "birth_rate": ds.birth_rate(),
         "definition": "positives / evaluated voxels (density > 0) over all training frames, \
@@ -207,8 +224,13 @@ pub fn train(
         "fps": data_cfg.params.fps,
         "time_scale": data_cfg.params.time_scale,
         "velocity_unit": "voxels/frame = world units/s · dt / voxel size (per axis), dt = time_scale / fps",
-        "delta_v": "v(after one substep) − v(before), voxels/frame; the neural advector applies \
-                    substeps_per_frame substeps per frame",
+        "delta_v": match data_cfg.modifier_step {
+            ModifierStep::Frame => "v(end of the frame) − v(start of the frame), voxels/frame, from \
+                the physics run's substeps_per_frame substeps; the neural advector applies it once per \
+                frame (modifier_step = frame)",
+            ModifierStep::Substep => "v(after one substep) − v(before), voxels/frame; the neural \
+                advector applies substeps_per_frame substeps per frame",
+        },
         "generator": settings.generator,
         "modifier": settings.modifier,
         "holdout": settings.holdout,
@@ -345,6 +367,9 @@ mod tests {
         assert_eq!(meta.training_scenes, vec!["synthetic".to_string()]);
         assert_eq!(meta.birth_prior["birth_rate"].as_f64(), Some(0.1));
         assert_eq!(meta.training["substeps_per_frame"].as_u64(), Some(4));
+        // the default dataset has per-frame targets, and the model says so
+        assert_eq!(meta.modifier_step, ModifierStep::Frame);
+        assert_eq!(meta.modifier_output_units[0], "voxels/frame per frame");
         assert_eq!(
             meta.sample_counts["generator"]["validation"].as_u64(),
             Some(1200)
@@ -358,6 +383,7 @@ mod tests {
         assert_eq!(back.mod_out_norm, t.model.mod_out_norm);
         assert_eq!(back.meta.training_scenes, t.model.meta.training_scenes);
         assert_eq!(back.meta.sample_counts, t.model.meta.sample_counts);
+        assert_eq!(back.meta.modifier_step, ModifierStep::Frame);
         assert_eq!(
             back.meta.training["substeps_per_frame"],
             t.model.meta.training["substeps_per_frame"]

@@ -1,0 +1,840 @@
+//! Batched MLP forward passes over feature-major (structure-of-arrays) data.
+//!
+//! Layout: `x[f * n + s]` is feature `f` of sample `s` (and likewise for outputs). A batch is processed
+//! in tiles of [`Scratch::tile`] samples so the hidden activations of a tile (≤ 30 × tile floats per
+//! buffer) stay in L1/L2. Each layer is a register-blocked kernel: for a block of `OB` output neurons ×
+//! `SB` vectors of samples it keeps `OB·SB` accumulators in registers, broadcasts one weight at a time
+//! and streams the input rows; bias initialises the accumulators and ReLU is applied before the store.
+//!
+//! Dispatch ([`Isa`]): AVX-512F (16 lanes, up to 6 outputs × 4 vectors), AVX2+FMA (8 lanes, 6 × 2) —
+//! one generic kernel over a lane trait (`simd.rs`) — and a portable scalar path written as
+//! `a * b + c` (never `f32::mul_add`, which is a libm call without the `fma` target feature). Tails use
+//! masked loads/stores, so within one ISA every sample goes through exactly the same arithmetic
+//! (`acc = b; acc = fma(w_i, x_i, acc)` for i = 0, 1, …) wherever it sits in a tile: the result of a
+//! sample never depends on N, on the tiling or on the thread count. AVX-512 and AVX2 give the same
+//! bits; the scalar path rounds twice per step (mul then add), so it differs in the last bits.
+//!
+//! Execution ([`Exec`]): the path, and where the tiles run — on the calling thread with the
+//! caller's [`Scratch`], or over the rayon pool with one scratch per worker thread. Outputs are cut
+//! into disjoint per-tile slices (no shared raw pointers), so both give the same bits.
+
+mod simd;
+
+use super::mlp::{Dense, Mlp};
+use rayon::prelude::*;
+use std::cell::RefCell;
+use std::sync::OnceLock;
+
+/// Default samples per tile (measured: see BENCHMARKS.md "Neural kernels").
+pub const DEFAULT_TILE: usize = 128;
+
+/// An instruction-set path of the kernels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Isa {
+    /// Portable scalar code (the compiler may still vectorise it with the baseline SSE2).
+    Scalar,
+    /// AVX2 + FMA, 8 lanes.
+    Avx2Fma,
+    /// AVX-512F, 16 lanes.
+    Avx512,
+}
+
+impl Isa {
+    /// The best path this CPU supports (detected once).
+    pub fn detect() -> Isa {
+        static BEST: OnceLock<Isa> = OnceLock::new();
+        *BEST.get_or_init(|| {
+            if Isa::Avx512.is_available() {
+                Isa::Avx512
+            } else if Isa::Avx2Fma.is_available() {
+                Isa::Avx2Fma
+            } else {
+                Isa::Scalar
+            }
+        })
+    }
+
+    /// Whether this CPU can run the path.
+    pub fn is_available(self) -> bool {
+        match self {
+            Isa::Scalar => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Fma => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// Every path this CPU supports, scalar first.
+    pub fn available() -> Vec<Isa> {
+        [Isa::Scalar, Isa::Avx2Fma, Isa::Avx512]
+            .into_iter()
+            .filter(|i| i.is_available())
+            .collect()
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Scalar => "scalar",
+            Isa::Avx2Fma => "avx2+fma",
+            Isa::Avx512 => "avx512f",
+        }
+    }
+
+    /// f32 lanes per vector.
+    pub fn lanes(self) -> usize {
+        match self {
+            Isa::Scalar => 1,
+            Isa::Avx2Fma => 8,
+            Isa::Avx512 => 16,
+        }
+    }
+
+    fn assert_available(self) {
+        assert!(
+            self.is_available(),
+            "{} is not available on this CPU",
+            self.name()
+        );
+    }
+}
+
+/// Activation buffers for one tile, kept by the caller and reused (no allocation per call).
+///
+/// `x` receives a prepared input tile (e.g. normalised features), `o` a tile of outputs; `a` and `b`
+/// hold hidden activations in ping-pong. All are `width × tile`, row `f` at `f * tile`.
+#[derive(Clone, Debug)]
+pub struct Scratch {
+    tile: usize,
+    width: usize,
+    x: Vec<f32>,
+    o: Vec<f32>,
+    a: Vec<f32>,
+    b: Vec<f32>,
+}
+
+impl Scratch {
+    /// Buffers for networks no wider than `max_width`, `tile` samples per tile (rounded up to 16).
+    pub fn new(max_width: usize, tile: usize) -> Self {
+        let tile = tile.max(16).div_ceil(16) * 16;
+        let len = max_width * tile;
+        Scratch {
+            tile,
+            width: max_width,
+            x: vec![0.0; len],
+            o: vec![0.0; len],
+            a: vec![0.0; len],
+            b: vec![0.0; len],
+        }
+    }
+
+    /// Buffers sized for `mlp` with the default tile.
+    pub fn for_mlp(mlp: &Mlp) -> Self {
+        Self::new(mlp.max_width(), DEFAULT_TILE)
+    }
+
+    /// Samples per tile.
+    pub fn tile(&self) -> usize {
+        self.tile
+    }
+
+    /// Grows the buffers if a network wider than they were made for comes along (allocates only then).
+    pub fn ensure(&mut self, max_width: usize) {
+        if max_width > self.width {
+            *self = Scratch::new(max_width, self.tile);
+        }
+    }
+
+    /// The input tile (`width × tile`, row stride [`Scratch::tile`]) that [`Scratch::run`] reads.
+    pub fn input(&mut self) -> &mut [f32] {
+        &mut self.x
+    }
+
+    /// The output tile of the last [`Scratch::run`] (row stride [`Scratch::tile`]).
+    pub fn output(&self) -> &[f32] {
+        &self.o
+    }
+
+    /// Runs `mlp` on `c ≤ tile` samples whose inputs are in [`Scratch::input`], or, with
+    /// `src = Some((x, stride))`, in the rows of `x` (`x[f * stride + j]` for sample `j`). The outputs
+    /// land in [`Scratch::output`].
+    /// Panics if `mlp` is wider than the scratch ([`Scratch::ensure`] first) or `c > tile`.
+    pub fn run(&mut self, isa: Isa, mlp: &Mlp, src: Option<(&[f32], usize)>, c: usize) {
+        self.run_to(isa, mlp, src, None, c)
+    }
+
+    /// [`Scratch::run`] with the outputs written to the rows of `dst = (y, stride)` instead of
+    /// [`Scratch::output`] when given.
+    pub fn run_to(
+        &mut self,
+        isa: Isa,
+        mlp: &Mlp,
+        src: Option<(&[f32], usize)>,
+        dst: Option<(&mut [f32], usize)>,
+        c: usize,
+    ) {
+        assert!(
+            mlp.max_width() <= self.width,
+            "a network of width {} in a scratch of width {}",
+            mlp.max_width(),
+            self.width
+        );
+        assert!(c <= self.tile, "{c} samples in a tile of {}", self.tile);
+        let Scratch {
+            tile, x, o, a, b, ..
+        } = self;
+        let (inp, is) = src.unwrap_or((&x[..], *tile));
+        let (out, os) = dst.unwrap_or((&mut o[..], *tile));
+        run_layers(isa, mlp, inp, is, out, os, c, a, b, *tile);
+    }
+}
+
+/// Where the tiles of a batched call run.
+#[derive(Debug)]
+pub enum Threads<'a> {
+    /// On the calling thread, with this scratch (its tile size is the tile).
+    Caller(&'a mut Scratch),
+    /// Spread over the current rayon pool in tiles of [`DEFAULT_TILE`], one reused scratch per
+    /// worker thread.
+    Pool,
+}
+
+/// The execution context of inference: the kernel path and where the tiles run. Results do not
+/// depend on the threads (every sample goes through the same arithmetic wherever it runs), only on
+/// the path.
+#[derive(Debug)]
+pub struct Exec<'a> {
+    pub isa: Isa,
+    pub threads: Threads<'a>,
+}
+
+impl<'a> Exec<'a> {
+    /// The best path, on the calling thread with `scratch`.
+    pub fn caller(scratch: &'a mut Scratch) -> Self {
+        Exec {
+            isa: Isa::detect(),
+            threads: Threads::Caller(scratch),
+        }
+    }
+
+    /// The best path, over the rayon pool.
+    pub fn pool() -> Exec<'static> {
+        Exec {
+            isa: Isa::detect(),
+            threads: Threads::Pool,
+        }
+    }
+
+    /// The same context with another path (panics if this CPU lacks it).
+    pub fn with_isa(self, isa: Isa) -> Self {
+        isa.assert_available();
+        Exec { isa, ..self }
+    }
+
+    /// Runs `n` samples in tiles: `tile(scratch, t0, c, None)` leaves the outputs of samples
+    /// `t0..t0+c` in `scratch.output()`; then `post(k, output, tile, dst)` writes output row `k` of
+    /// the tile into `dst` (`c` values: row `k` of `out`, row stride `n`, columns `t0..t0+c`).
+    /// `out` holds `rows × n` values. With `direct` (outputs need no post-processing) and on the
+    /// calling thread, `tile` gets `Some((&mut out[t0..], n))` to write into instead and `post`
+    /// is not called.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn drive<T, P>(
+        &mut self,
+        n: usize,
+        width: usize,
+        rows: usize,
+        out: &mut [f32],
+        direct: bool,
+        tile: T,
+        post: P,
+    ) where
+        T: Fn(&mut Scratch, usize, usize, Option<(&mut [f32], usize)>) + Sync,
+        P: Fn(usize, &[f32], usize, &mut [f32]) + Sync,
+    {
+        assert!(
+            out.len() >= rows * n,
+            "output has {} values, need {rows}×{n}",
+            out.len()
+        );
+        if n == 0 {
+            return;
+        }
+        match &mut self.threads {
+            Threads::Caller(sc) => {
+                sc.ensure(width);
+                let t = sc.tile();
+                let mut t0 = 0;
+                while t0 < n {
+                    let c = t.min(n - t0);
+                    if direct {
+                        tile(sc, t0, c, Some((&mut out[t0..], n)));
+                    } else {
+                        tile(sc, t0, c, None);
+                        for k in 0..rows {
+                            post(k, sc.output(), t, &mut out[k * n + t0..k * n + t0 + c]);
+                        }
+                    }
+                    t0 += c;
+                }
+            }
+            Threads::Pool => {
+                let t = DEFAULT_TILE;
+                // column k of the tiles: tile j owns out[r * n + j*t ..][..c] of every row r
+                let mut cols: Vec<Vec<&mut [f32]>> = (0..n.div_ceil(t))
+                    .map(|_| Vec::with_capacity(rows))
+                    .collect();
+                for row in out[..rows * n].chunks_mut(n) {
+                    for (j, c) in row.chunks_mut(t).enumerate() {
+                        cols[j].push(c);
+                    }
+                }
+                cols.into_par_iter().enumerate().for_each(|(j, mut dst)| {
+                    with_thread_scratch(width, |sc| {
+                        let t0 = j * t;
+                        let c = t.min(n - t0);
+                        tile(sc, t0, c, None);
+                        for (k, d) in dst.iter_mut().enumerate() {
+                            post(k, sc.output(), sc.tile(), d);
+                        }
+                    })
+                });
+            }
+        }
+    }
+}
+
+/// Checks the slice lengths of a batched call.
+fn check_io(mlp: &Mlp, x: &[f32], n: usize, out: &[f32]) {
+    assert!(
+        x.len() >= mlp.in_dim() * n,
+        "input has {} values, need {}×{}",
+        x.len(),
+        mlp.in_dim(),
+        n
+    );
+    assert!(
+        out.len() >= mlp.out_dim() * n,
+        "output has {} values, need {}×{}",
+        out.len(),
+        mlp.out_dim(),
+        n
+    );
+}
+
+/// Forward `n` feature-major samples through `mlp`: `out[o * n + s]`. Panics if the path is not
+/// available or the slices are too short for `n` samples.
+pub fn forward(mlp: &Mlp, x: &[f32], n: usize, out: &mut [f32], exec: &mut Exec) {
+    exec.isa.assert_available();
+    check_io(mlp, x, n, out);
+    let isa = exec.isa;
+    let ni = mlp.in_dim();
+    exec.drive(
+        n,
+        mlp.max_width(),
+        mlp.out_dim(),
+        out,
+        true,
+        |sc, t0, c, dst| {
+            prefetch_ahead(x, n, ni, t0, sc.tile());
+            sc.run_to(isa, mlp, Some((&x[t0..], n)), dst, c);
+        },
+        |k, o, t, dst| dst.copy_from_slice(&o[k * t..k * t + dst.len()]),
+    );
+}
+
+/// Samples ahead of the current tile that `prefetch_ahead` fetches (measured: BENCHMARKS.md).
+pub const PREFETCH_DISTANCE: usize = 512;
+
+/// Prefetches the tile of width `t` that starts [`PREFETCH_DISTANCE`] samples after `t0`.
+#[inline]
+pub(crate) fn prefetch_ahead(x: &[f32], n: usize, rows: usize, t0: usize, t: usize) {
+    let p = t0 + PREFETCH_DISTANCE.max(t);
+    if p < n {
+        prefetch_cols(x, n, rows, p, t.min(n - p));
+    }
+}
+
+/// Software prefetch of columns `t0..t0+c` of `rows` feature rows (row stride `n`) into L2: a tile
+/// reads `in_dim` streams far apart, more than the hardware prefetchers follow.
+#[inline]
+pub(crate) fn prefetch_cols(x: &[f32], n: usize, rows: usize, t0: usize, c: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
+        for f in 0..rows {
+            let row = &x[f * n + t0..f * n + t0 + c];
+            for k in (0..c).step_by(16) {
+                // SAFETY: prefetching an address inside the slice (prefetch never faults anyway).
+                unsafe { _mm_prefetch::<_MM_HINT_T1>(row[k..].as_ptr() as *const i8) };
+            }
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (x, n, rows, t0, c);
+}
+
+thread_local! {
+    static TLS_SCRATCH: RefCell<Option<Scratch>> = const { RefCell::new(None) };
+}
+
+/// Runs `f` with this thread's reusable scratch (created once per thread with [`DEFAULT_TILE`],
+/// grown if needed).
+pub fn with_thread_scratch<R>(max_width: usize, f: impl FnOnce(&mut Scratch) -> R) -> R {
+    TLS_SCRATCH.with(|s| {
+        let mut s = s.borrow_mut();
+        let s = s.get_or_insert_with(|| Scratch::new(max_width, DEFAULT_TILE));
+        s.ensure(max_width);
+        f(s)
+    })
+}
+
+/// All layers of `mlp` on `c` samples: input rows `x[f * xs ..]`, output rows `out[o * os ..]`,
+/// hidden activations ping-pong in `a`/`b` with row stride `ts`.
+#[allow(clippy::too_many_arguments)]
+fn run_layers(
+    isa: Isa,
+    mlp: &Mlp,
+    x: &[f32],
+    xs: usize,
+    out: &mut [f32],
+    os: usize,
+    c: usize,
+    a: &mut [f32],
+    b: &mut [f32],
+    ts: usize,
+) {
+    if c == 0 {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if isa != Isa::Scalar && is_generator_shape(mlp) {
+        check_rows(x, mlp.in_dim(), xs, c, "input");
+        check_rows(out, mlp.out_dim(), os, c, "output");
+        let (x, out) = (x.as_ptr(), out.as_mut_ptr());
+        // SAFETY: the path is available (the caller's context), rows checked, distinct slices.
+        unsafe {
+            if isa == Isa::Avx512 {
+                simd::fused_generator_avx512(mlp, x, xs, out, os, c)
+            } else {
+                simd::fused_generator_avx2(mlp, x, xs, out, os, c)
+            }
+        };
+        return;
+    }
+    let nl = mlp.layers.len();
+    let (mut a, mut b) = (a, b);
+    for (l, d) in mlp.layers.iter().enumerate() {
+        let last = l + 1 == nl;
+        match (l, last) {
+            (0, true) => layer(isa, d, x, xs, out, os, c, false),
+            (0, false) => layer(isa, d, x, xs, a, ts, c, true),
+            (_, true) => layer(isa, d, a, ts, out, os, c, false),
+            (_, false) => {
+                layer(isa, d, a, ts, b, ts, c, true);
+                std::mem::swap(&mut a, &mut b);
+            }
+        }
+    }
+}
+
+/// Whether `mlp` is 5→15→5→2 (the generator), which has a register-resident fused kernel.
+#[inline]
+fn is_generator_shape(mlp: &Mlp) -> bool {
+    mlp.layers.len() == 3
+        && mlp.layers[0].in_dim == 5
+        && mlp.layers[0].out_dim == 15
+        && mlp.layers[1].out_dim == 5
+        && mlp.layers[2].out_dim == 2
+}
+
+#[inline]
+fn check_rows(v: &[f32], rows: usize, stride: usize, width: usize, what: &str) {
+    assert!(
+        width <= stride || rows <= 1,
+        "{what}: {width} columns in rows of stride {stride}"
+    );
+    assert!(
+        rows == 0 || v.len() >= (rows - 1) * stride + width,
+        "{what}: {} values for {rows} rows of stride {stride} and {width} columns",
+        v.len()
+    );
+}
+
+/// One dense layer `y = act(W·x + b)` on `width` samples: input row `i` at `x[i * xs ..]`, output
+/// row `o` at `y[o * ys ..]`. Panics if a slice is too short or the path unavailable.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+pub(crate) fn layer(
+    isa: Isa,
+    d: &Dense,
+    x: &[f32],
+    xs: usize,
+    y: &mut [f32],
+    ys: usize,
+    width: usize,
+    relu: bool,
+) {
+    check_rows(x, d.in_dim, xs, width, "layer input");
+    check_rows(y, d.out_dim, ys, width, "layer output");
+    if width == 0 {
+        return;
+    }
+    match isa {
+        // SAFETY: the rows are checked above, x and y are distinct borrows, and the path was
+        // checked available when the execution context was made.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe {
+            simd::layer_avx512(d, x.as_ptr(), xs, y.as_mut_ptr(), ys, width, relu)
+        },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma => unsafe {
+            simd::layer_avx2(d, x.as_ptr(), xs, y.as_mut_ptr(), ys, width, relu)
+        },
+        _ => layer_scalar(d, x, xs, y, ys, width, relu),
+    }
+}
+
+/// Dot product of two equal-length rows (training's weight gradients). Fixed summation order for a
+/// given ISA and length.
+#[inline]
+pub(crate) fn dot(isa: Isa, a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    match isa {
+        // SAFETY: the path was checked available by the caller's dispatch; n ≤ both lengths.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { simd::dot_avx512(a.as_ptr(), b.as_ptr(), n) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma => unsafe { simd::dot_avx2(a.as_ptr(), b.as_ptr(), n) },
+        _ => dot_scalar(&a[..n], &b[..n]),
+    }
+}
+
+fn dot_scalar(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let n8 = a.len() / 8 * 8;
+    for (ca, cb) in a[..n8].chunks_exact(8).zip(b[..n8].chunks_exact(8)) {
+        for k in 0..8 {
+            acc[k] += ca[k] * cb[k];
+        }
+    }
+    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    for (x, y) in a[n8..].iter().zip(&b[n8..]) {
+        s += x * y;
+    }
+    s
+}
+
+/// The portable reference: per output row, start from the bias and add `w·x` input by input.
+#[allow(clippy::too_many_arguments)]
+fn layer_scalar(
+    d: &Dense,
+    x: &[f32],
+    xs: usize,
+    y: &mut [f32],
+    ys: usize,
+    width: usize,
+    relu: bool,
+) {
+    let ni = d.in_dim;
+    for o in 0..d.out_dim {
+        let yr = &mut y[o * ys..o * ys + width];
+        yr.fill(d.b[o]);
+        for i in 0..ni {
+            let wv = d.w[o * ni + i];
+            let xr = &x[i * xs..i * xs + width];
+            for (yv, &xv) in yr.iter_mut().zip(xr) {
+                *yv += wv * xv; // two roundings (mul, add): no FMA contraction in Rust
+            }
+        }
+        if relu {
+            for v in yr.iter_mut() {
+                *v = v.max(0.0);
+            }
+        }
+    }
+}
+
+/// Scalar `a * m + c` (mul + add: 2 FLOPs) on 12 independent accumulators.
+fn peak_scalar(iters: u64) -> f32 {
+    let mut acc = [1.0f32; 12];
+    for (k, a) in acc.iter_mut().enumerate() {
+        *a += k as f32 * 1e-3;
+    }
+    for _ in 0..iters {
+        for a in acc.iter_mut() {
+            *a = *a * 0.999_999 + 1e-6;
+            // an empty asm block that only claims to modify the register keeps the chain opaque
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the block has no instructions.
+            unsafe {
+                std::arch::asm!("/* {0} */", inout(xmm_reg) * a, options(nomem, nostack))
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            {
+                *a = std::hint::black_box(*a);
+            }
+        }
+    }
+    acc.iter().sum()
+}
+
+/// Single-core FMA peak of `isa` in GFLOP/s (an FMA counts 2 FLOPs), measured with a register-only
+/// loop of 12 independent vector accumulators (best of runs of ≥ 5 ms over ≥ 0.3 s: the best run is
+/// the one least disturbed by other processes).
+pub fn fma_peak_gflops_isa(isa: Isa) -> f64 {
+    isa.assert_available();
+    let run = |iters: u64| -> f64 {
+        let t = std::time::Instant::now();
+        let iters = std::hint::black_box(iters);
+        let r: f32 = match isa {
+            // SAFETY: the path is available (asserted above).
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { simd::peak_avx512(iters) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Fma => unsafe { simd::peak_avx2(iters) },
+            _ => peak_scalar(iters),
+        };
+        std::hint::black_box(r);
+        let flops = 2.0 * 12.0 * isa.lanes() as f64 * iters as f64;
+        flops / t.elapsed().as_secs_f64() / 1e9
+    };
+    // calibrate runs to ≥ 5 ms, then keep the best of runs over ≥ 0.3 s (like
+    // `measure_forward_gflops`): on a shared machine the best run is the least disturbed one
+    let mut iters = 1u64 << 14;
+    loop {
+        let t = std::time::Instant::now();
+        run(iters);
+        if t.elapsed().as_secs_f64() > 0.005 || iters > 1 << 32 {
+            break;
+        }
+        iters *= 2;
+    }
+    let start = std::time::Instant::now();
+    let mut best = 0.0f64;
+    let mut runs = 0;
+    while runs < 10 || start.elapsed().as_secs_f64() < 0.3 {
+        best = best.max(run(iters));
+        runs += 1;
+    }
+    best
+}
+
+/// Single-core FMA peak of the best available path in GFLOP/s (see [`fma_peak_gflops_isa`]).
+pub fn fma_peak_gflops() -> f64 {
+    fma_peak_gflops_isa(Isa::detect())
+}
+
+/// Measured single-thread forward throughput of `mlp` with `isa` on `n` random feature-major samples:
+/// GFLOP/s = 2·Σ(in·out)·n / t, best of repeated runs over at least `min_seconds`. For the `bench`
+/// command (next to [`fma_peak_gflops`]) and the benches.
+pub fn measure_forward_gflops(isa: Isa, mlp: &Mlp, n: usize, min_seconds: f64) -> f64 {
+    let mut c = fireflakes_base::rng::Counter::new(0, 0, 0, fireflakes_base::rng::Stream::Training);
+    let x: Vec<f32> = (0..mlp.in_dim() * n).map(|_| c.normal()).collect();
+    let mut out = vec![0.0f32; mlp.out_dim() * n];
+    let mut sc = Scratch::for_mlp(mlp);
+    let mut exec = Exec::caller(&mut sc).with_isa(isa);
+    forward(mlp, &x, n, &mut out, &mut exec); // warm up
+    let start = std::time::Instant::now();
+    let mut best = f64::INFINITY;
+    let mut runs = 0;
+    while runs < 3 || start.elapsed().as_secs_f64() < min_seconds {
+        let t = std::time::Instant::now();
+        forward(mlp, &x, n, &mut out, &mut exec);
+        best = best.min(t.elapsed().as_secs_f64());
+        runs += 1;
+    }
+    std::hint::black_box(&out);
+    2.0 * mlp.macs() as f64 * n as f64 / best / 1e9
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fireflakes_base::rng::{Counter, Stream};
+
+    fn random_input(f: usize, n: usize, seed: u64) -> Vec<f32> {
+        let mut c = Counter::new(seed, 0, 0, Stream::Training);
+        (0..f * n).map(|_| c.normal() * 2.0).collect()
+    }
+
+    fn random_mlp(dims: &[usize], seed: u64) -> Mlp {
+        let mut m = Mlp::he_init(dims, seed);
+        let mut c = Counter::new(seed, 1, 1, Stream::Training);
+        for l in &mut m.layers {
+            for b in &mut l.b {
+                *b = c.normal() * 0.3;
+            }
+        }
+        m
+    }
+
+    /// Reference per sample through `Mlp::forward_one` (scalar, sample-major).
+    fn reference(m: &Mlp, x: &[f32], n: usize) -> Vec<f32> {
+        let (fi, fo) = (m.in_dim(), m.out_dim());
+        let mut out = vec![0.0; fo * n];
+        for s in 0..n {
+            let xs: Vec<f32> = (0..fi).map(|f| x[f * n + s]).collect();
+            let y = m.forward_one(&xs);
+            for o in 0..fo {
+                out[o * n + s] = y[o];
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn scalar_kernel_equals_forward_one_bitwise() {
+        for dims in [&[5usize, 15, 5, 2][..], &[24, 30, 24, 12, 3]] {
+            let m = random_mlp(dims, 11);
+            let n = 613;
+            let x = random_input(dims[0], n, 5);
+            let mut out = vec![0.0; m.out_dim() * n];
+            let mut sc = Scratch::new(m.max_width(), 128);
+            forward(&m, &x, n, &mut out, &mut Exec::caller(&mut sc).with_isa(Isa::Scalar));
+            assert_eq!(out, reference(&m, &x, n));
+        }
+    }
+
+    #[test]
+    fn every_simd_path_matches_scalar_for_odd_and_edge_sizes() {
+        // Tolerance: |Δ| ≤ 1e-5·(1+|y|) (FMA single rounding vs mul+add double rounding through
+        // up to four layers).
+        for dims in [&[5usize, 15, 5, 2][..], &[24, 30, 24, 12, 3], &[3, 7, 1]] {
+            let m = random_mlp(dims, 21);
+            for n in [0usize, 1, 7, 15, 17, 33, 255, 257, 1000, 1031] {
+                let x = random_input(dims[0], n, n as u64);
+                let mut want = vec![0.0; m.out_dim() * n];
+                let mut sc = Scratch::new(m.max_width(), 256);
+                forward(&m, &x, n, &mut want, &mut Exec::caller(&mut sc).with_isa(Isa::Scalar));
+                for isa in Isa::available() {
+                    let mut got = vec![f32::NAN; m.out_dim() * n];
+                    forward(&m, &x, n, &mut got, &mut Exec::caller(&mut sc).with_isa(isa));
+                    for (k, (g, w)) in got.iter().zip(&want).enumerate() {
+                        assert!(
+                            (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                            "{} dims {dims:?} n {n} idx {k}: {g} vs {w}",
+                            isa.name()
+                        );
+                    }
+                    let mut par = vec![f32::NAN; m.out_dim() * n];
+                    forward(&m, &x, n, &mut par, &mut Exec::pool().with_isa(isa));
+                    assert_eq!(par, got, "{} forward_par differs from forward", isa.name());
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_sample_result_does_not_depend_on_its_position_or_the_tile() {
+        let m = random_mlp(&[24, 30, 24, 12, 3], 4);
+        let n = 301;
+        let x = random_input(24, n, 9);
+        for isa in Isa::available() {
+            let mut a = vec![0.0; 3 * n];
+            let mut b = vec![0.0; 3 * n];
+            forward(&m, &x, n, &mut a, &mut Exec::caller(&mut Scratch::new(30, 16)).with_isa(isa));
+            forward(&m, &x, n, &mut b, &mut Exec::caller(&mut Scratch::new(30, 512)).with_isa(isa));
+            assert_eq!(a, b, "{}", isa.name());
+            // sample 300 alone (n = 1, masked tail) equals sample 300 inside the batch
+            let one: Vec<f32> = (0..24).map(|f| x[f * n + 300]).collect();
+            let mut y = vec![0.0; 3];
+            forward(&m, &one, 1, &mut y, &mut Exec::caller(&mut Scratch::new(30, 16)).with_isa(isa));
+            assert_eq!(
+                y,
+                vec![a[300], a[n + 300], a[2 * n + 300]],
+                "{}",
+                isa.name()
+            );
+        }
+    }
+
+    #[test]
+    fn fused_generator_kernel_equals_the_layered_kernel_bitwise() {
+        let m = random_mlp(&[5, 15, 5, 2], 8);
+        for isa in Isa::available() {
+            if isa == Isa::Scalar {
+                continue;
+            }
+            for n in [1usize, 15, 16, 17, 300] {
+                let x = random_input(5, n, 40 + n as u64);
+                let mut fused = vec![0.0; 2 * n];
+                let mut sc = Scratch::for_mlp(&m);
+                forward(&m, &x, n, &mut fused, &mut Exec::caller(&mut sc).with_isa(isa));
+                let mut layered = vec![0.0; 2 * n];
+                let (mut a, mut b) = (vec![0.0; 15 * n], vec![0.0; 15 * n]);
+                layer(isa, &m.layers[0], &x, n, &mut a, n, n, true);
+                layer(isa, &m.layers[1], &a, n, &mut b, n, n, true);
+                layer(isa, &m.layers[2], &b, n, &mut layered, n, n, false);
+                assert_eq!(fused, layered, "{} n {n}", isa.name());
+            }
+        }
+    }
+
+    #[test]
+    fn avx512_and_avx2_give_the_same_bits() {
+        if !(Isa::Avx512.is_available() && Isa::Avx2Fma.is_available()) {
+            eprintln!("note: this CPU lacks AVX-512 or AVX2: the two vector paths are not compared");
+            return;
+        }
+        for dims in [&[5usize, 15, 5, 2][..], &[24, 30, 24, 12, 3], &[3, 7, 1]] {
+            let m = random_mlp(dims, 31);
+            for n in [1usize, 9, 100, 1031] {
+                let x = random_input(dims[0], n, 70 + n as u64);
+                let run = |isa| {
+                    let mut out = vec![0.0; m.out_dim() * n];
+                    forward(&m, &x, n, &mut out, &mut Exec::pool().with_isa(isa));
+                    out.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+                };
+                assert_eq!(run(Isa::Avx512), run(Isa::Avx2Fma), "dims {dims:?} n {n}");
+            }
+        }
+    }
+
+    #[test]
+    fn scratch_grows_for_a_wider_network() {
+        let small = random_mlp(&[2, 3, 1], 1);
+        let wide = random_mlp(&[40, 50, 2], 2);
+        let mut sc = Scratch::for_mlp(&small);
+        let x = random_input(40, 20, 3);
+        let mut out = vec![0.0; 40];
+        forward(&wide, &x, 20, &mut out, &mut Exec::caller(&mut sc));
+        assert_eq!(out, {
+            let mut r = vec![0.0; 40];
+            forward(&wide, &x, 20, &mut r, &mut Exec::caller(&mut Scratch::for_mlp(&wide)));
+            r
+        });
+    }
+
+    #[test]
+    fn dot_paths_agree_with_f64() {
+        for n in [0usize, 1, 5, 16, 17, 63, 64, 65, 1000, 1024] {
+            let a = random_input(1, n, 1 + n as u64);
+            let b = random_input(1, n, 1000 + n as u64);
+            let want: f64 = a.iter().zip(&b).map(|(x, y)| *x as f64 * *y as f64).sum();
+            let mag: f64 = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (*x as f64 * *y as f64).abs())
+                .sum();
+            for isa in Isa::available() {
+                let got = dot(isa, &a, &b) as f64;
+                assert!(
+                    (got - want).abs() <= 1e-6 * (1.0 + mag),
+                    "{} n {n}: {got} vs {want}",
+                    isa.name()
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn fma_peak_is_positive_and_finite() {
+        let p = fma_peak_gflops_isa(Isa::Scalar);
+        assert!(p.is_finite() && p > 0.01, "{p}");
+    }
+}
