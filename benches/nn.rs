@@ -37,10 +37,15 @@ fn bench_forward(b: Bencher, mlp: &Mlp, case: Case) {
     let x = inputs(mlp.in_dim(), case.n);
     let mut out = vec![0.0f32; mlp.out_dim() * case.n];
     let mut sc = Scratch::for_mlp(mlp);
-    b.counter(ItemsCount::new(case.n))
-        .bench_local(|| {
-            forward(mlp, &x, case.n, &mut out, &mut Exec::caller(&mut sc).with_isa(case.isa))
-        });
+    b.counter(ItemsCount::new(case.n)).bench_local(|| {
+        forward(
+            mlp,
+            &x,
+            case.n,
+            &mut out,
+            &mut Exec::caller(&mut sc).with_isa(case.isa),
+        )
+    });
 }
 
 #[divan::bench(args = cases(), sample_count = 10, sample_size = 1)]
@@ -125,7 +130,10 @@ fn gflops_table() {
             }
         }
     }
-    println!("forward on the pool ({} threads):", rayon::current_num_threads());
+    println!(
+        "forward on the pool ({} threads):",
+        rayon::current_num_threads()
+    );
     for (name, m) in [
         ("generator", Mlp::generator(1)),
         ("modifier", Mlp::modifier(1)),

@@ -83,7 +83,7 @@ pub struct TrainArgs {
     pub substeps: u32,
     /// Modifier targets: Δv over a whole frame (applied once per frame, the paper's definition) or
     /// over one physics substep (applied per substep).
-    #[arg(long, value_parser = choice::<ModifierStep>(), default_value = "frame")]
+    #[arg(long, value_parser = choice::<ModifierStep>(), default_value = "substep")]
     pub modifier_step: ModifierStep,
     /// Longest flake life in seconds in the physics run.
     #[arg(long, default_value_t = 3.0)]

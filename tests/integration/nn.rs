@@ -104,7 +104,13 @@ fn numpy_and_safetensors_reproduce_the_rust_outputs() {
     let mut p = vec![0.0; n];
     let mut dv = vec![0.0; 3 * n];
     let mut exec = Exec::caller(&mut sc);
-    loaded.infer(Head::BirthProbability, n, &Soa::new(&xg, n), &mut p, &mut exec);
+    loaded.infer(
+        Head::BirthProbability,
+        n,
+        &Soa::new(&xg, n),
+        &mut p,
+        &mut exec,
+    );
     loaded.infer(Head::DeltaV, n, &Soa::new(&xm, n), &mut dv, &mut exec);
     let out = Command::new(&py)
         .args(["-c", SCRIPT])
@@ -120,7 +126,7 @@ fn numpy_and_safetensors_reproduce_the_rust_outputs() {
         String::from_utf8_lossy(&out.stderr)
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(v["version"], fireflakes::nn::model::VERSION);
+    assert_eq!(v["version"], 1);
     assert_eq!(v["scenes"], serde_json::json!(["attack", "down"]));
     assert_eq!(
         v["features"],

@@ -41,9 +41,7 @@ fn train_on_a_tiny_scene_writes_a_loadable_model_csv_and_png() {
     assert_eq!(meta.generator_arch, "5-15-5-2");
     assert_eq!(meta.modifier_arch, "24-30-24-12-3");
     assert_eq!(meta.generator_units[0], "voxels/frame");
-    // the default targets are per frame, recorded from a 4-substep physics run
-    assert_eq!(meta.modifier_step, fireflakes::nn::ModifierStep::Frame);
-    assert_eq!(meta.modifier_output_units[0], "voxels/frame per frame");
+    assert_eq!(meta.modifier_output_units[0], "voxels/frame per substep");
     assert_eq!(meta.training["substeps_per_frame"].as_u64(), Some(4));
     assert_eq!(meta.training["resolution"], serde_json::json!([12, 24, 12]));
     assert_eq!(meta.training["frames_per_scene"].as_u64(), Some(8));

@@ -80,7 +80,7 @@ pub struct DatasetConfig {
 impl Default for DatasetConfig {
     /// Birth chance 1 (every qualifying voxel gives birth: the "high birth chance" of the paper),
     /// the pipeline defaults otherwise (24 fps, 4 substeps), 20k positives per frame, 2M generator
-    /// and 1.5M modifier samples, 16 speed bins of 0.25 voxels/frame, per-frame Δv targets.
+    /// and 1.5M modifier samples, 16 speed bins of 0.25 voxels/frame, per-substep Δv targets (the embedded model's).
     fn default() -> Self {
         DatasetConfig {
             seed: 0,
@@ -95,7 +95,7 @@ impl Default for DatasetConfig {
             max_modifier_samples: 1_500_000,
             speed_bins: 16,
             speed_bin_width: 0.25,
-            modifier_step: ModifierStep::Frame,
+            modifier_step: ModifierStep::Substep,
         }
     }
 }
@@ -767,7 +767,11 @@ mod tests {
                 ModifierStep::Substep => 1,
                 ModifierStep::Frame => params.substeps as usize,
             };
-            assert_eq!(data.modifier.len() * per_flake, recs.len(), "no cap reached");
+            assert_eq!(
+                data.modifier.len() * per_flake,
+                recs.len(),
+                "no cap reached"
+            );
             let hs = params.dt() / params.substeps as f32 * per_flake as f32;
             let g = 1.0 - (-cfg.motion.c_flow * hs).exp();
             let mut moving = 0;

@@ -367,9 +367,9 @@ mod tests {
         assert_eq!(meta.training_scenes, vec!["synthetic".to_string()]);
         assert_eq!(meta.birth_prior["birth_rate"].as_f64(), Some(0.1));
         assert_eq!(meta.training["substeps_per_frame"].as_u64(), Some(4));
-        // the default dataset has per-frame targets, and the model says so
-        assert_eq!(meta.modifier_step, ModifierStep::Frame);
-        assert_eq!(meta.modifier_output_units[0], "voxels/frame per frame");
+        // the default dataset has per-substep targets (like the embedded model), and the model says so
+        assert_eq!(meta.modifier_step, ModifierStep::Substep);
+        assert_eq!(meta.modifier_output_units[0], "voxels/frame per substep");
         assert_eq!(
             meta.sample_counts["generator"]["validation"].as_u64(),
             Some(1200)
@@ -383,7 +383,7 @@ mod tests {
         assert_eq!(back.mod_out_norm, t.model.mod_out_norm);
         assert_eq!(back.meta.training_scenes, t.model.meta.training_scenes);
         assert_eq!(back.meta.sample_counts, t.model.meta.sample_counts);
-        assert_eq!(back.meta.modifier_step, ModifierStep::Frame);
+        assert_eq!(back.meta.modifier_step, ModifierStep::Substep);
         assert_eq!(
             back.meta.training["substeps_per_frame"],
             t.model.meta.training["substeps_per_frame"]

@@ -170,6 +170,7 @@ impl Scratch {
 
     /// [`Scratch::run`] with the outputs written to the rows of `dst = (y, stride)` instead of
     /// [`Scratch::output`] when given.
+    #[inline]
     pub fn run_to(
         &mut self,
         isa: Isa,
@@ -396,6 +397,7 @@ pub fn with_thread_scratch<R>(max_width: usize, f: impl FnOnce(&mut Scratch) -> 
 /// All layers of `mlp` on `c` samples: input rows `x[f * xs ..]`, output rows `out[o * os ..]`,
 /// hidden activations ping-pong in `a`/`b` with row stride `ts`.
 #[allow(clippy::too_many_arguments)]
+#[inline]
 fn run_layers(
     isa: Isa,
     mlp: &Mlp,
@@ -695,7 +697,13 @@ mod tests {
             let x = random_input(dims[0], n, 5);
             let mut out = vec![0.0; m.out_dim() * n];
             let mut sc = Scratch::new(m.max_width(), 128);
-            forward(&m, &x, n, &mut out, &mut Exec::caller(&mut sc).with_isa(Isa::Scalar));
+            forward(
+                &m,
+                &x,
+                n,
+                &mut out,
+                &mut Exec::caller(&mut sc).with_isa(Isa::Scalar),
+            );
             assert_eq!(out, reference(&m, &x, n));
         }
     }
@@ -710,10 +718,22 @@ mod tests {
                 let x = random_input(dims[0], n, n as u64);
                 let mut want = vec![0.0; m.out_dim() * n];
                 let mut sc = Scratch::new(m.max_width(), 256);
-                forward(&m, &x, n, &mut want, &mut Exec::caller(&mut sc).with_isa(Isa::Scalar));
+                forward(
+                    &m,
+                    &x,
+                    n,
+                    &mut want,
+                    &mut Exec::caller(&mut sc).with_isa(Isa::Scalar),
+                );
                 for isa in Isa::available() {
                     let mut got = vec![f32::NAN; m.out_dim() * n];
-                    forward(&m, &x, n, &mut got, &mut Exec::caller(&mut sc).with_isa(isa));
+                    forward(
+                        &m,
+                        &x,
+                        n,
+                        &mut got,
+                        &mut Exec::caller(&mut sc).with_isa(isa),
+                    );
                     for (k, (g, w)) in got.iter().zip(&want).enumerate() {
                         assert!(
                             (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
@@ -737,13 +757,31 @@ mod tests {
         for isa in Isa::available() {
             let mut a = vec![0.0; 3 * n];
             let mut b = vec![0.0; 3 * n];
-            forward(&m, &x, n, &mut a, &mut Exec::caller(&mut Scratch::new(30, 16)).with_isa(isa));
-            forward(&m, &x, n, &mut b, &mut Exec::caller(&mut Scratch::new(30, 512)).with_isa(isa));
+            forward(
+                &m,
+                &x,
+                n,
+                &mut a,
+                &mut Exec::caller(&mut Scratch::new(30, 16)).with_isa(isa),
+            );
+            forward(
+                &m,
+                &x,
+                n,
+                &mut b,
+                &mut Exec::caller(&mut Scratch::new(30, 512)).with_isa(isa),
+            );
             assert_eq!(a, b, "{}", isa.name());
             // sample 300 alone (n = 1, masked tail) equals sample 300 inside the batch
             let one: Vec<f32> = (0..24).map(|f| x[f * n + 300]).collect();
             let mut y = vec![0.0; 3];
-            forward(&m, &one, 1, &mut y, &mut Exec::caller(&mut Scratch::new(30, 16)).with_isa(isa));
+            forward(
+                &m,
+                &one,
+                1,
+                &mut y,
+                &mut Exec::caller(&mut Scratch::new(30, 16)).with_isa(isa),
+            );
             assert_eq!(
                 y,
                 vec![a[300], a[n + 300], a[2 * n + 300]],
@@ -764,7 +802,13 @@ mod tests {
                 let x = random_input(5, n, 40 + n as u64);
                 let mut fused = vec![0.0; 2 * n];
                 let mut sc = Scratch::for_mlp(&m);
-                forward(&m, &x, n, &mut fused, &mut Exec::caller(&mut sc).with_isa(isa));
+                forward(
+                    &m,
+                    &x,
+                    n,
+                    &mut fused,
+                    &mut Exec::caller(&mut sc).with_isa(isa),
+                );
                 let mut layered = vec![0.0; 2 * n];
                 let (mut a, mut b) = (vec![0.0; 15 * n], vec![0.0; 15 * n]);
                 layer(isa, &m.layers[0], &x, n, &mut a, n, n, true);
@@ -778,7 +822,9 @@ mod tests {
     #[test]
     fn avx512_and_avx2_give_the_same_bits() {
         if !(Isa::Avx512.is_available() && Isa::Avx2Fma.is_available()) {
-            eprintln!("note: this CPU lacks AVX-512 or AVX2: the two vector paths are not compared");
+            eprintln!(
+                "note: this CPU lacks AVX-512 or AVX2: the two vector paths are not compared"
+            );
             return;
         }
         for dims in [&[5usize, 15, 5, 2][..], &[24, 30, 24, 12, 3], &[3, 7, 1]] {
@@ -805,7 +851,13 @@ mod tests {
         forward(&wide, &x, 20, &mut out, &mut Exec::caller(&mut sc));
         assert_eq!(out, {
             let mut r = vec![0.0; 40];
-            forward(&wide, &x, 20, &mut r, &mut Exec::caller(&mut Scratch::for_mlp(&wide)));
+            forward(
+                &wide,
+                &x,
+                20,
+                &mut r,
+                &mut Exec::caller(&mut Scratch::for_mlp(&wide)),
+            );
             r
         });
     }

@@ -291,7 +291,11 @@ unsafe fn dot<V: Lanes>(a: *const f32, b: *const f32, n: usize) -> f32 {
     while s < n {
         let r = (n - s).min(V::N);
         let m = V::mask(r);
-        acc[0] = V::fma(V::load_masked(a.add(s), m), V::load_masked(b.add(s), m), acc[0]);
+        acc[0] = V::fma(
+            V::load_masked(a.add(s), m),
+            V::load_masked(b.add(s), m),
+            acc[0],
+        );
         s += r;
     }
     V::sum(V::add(V::add(acc[0], acc[1]), V::add(acc[2], acc[3])))

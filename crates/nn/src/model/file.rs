@@ -2,7 +2,7 @@
 //! JSON-encoded values of the `__metadata__` map, one key per field. docs/networks.md ("File
 //! format") has the tensor names and shapes.
 
-use super::{check_arch, Model, ModelMeta, Normalizer, FORMAT, VERSION};
+use super::{check_arch, version_for, Model, ModelMeta, ModifierStep, Normalizer, FORMAT, VERSION};
 use crate::mlp::{Dense, Mlp};
 use fireflakes_base::error::{Error, Result, Subject};
 use std::collections::HashMap;
@@ -55,12 +55,18 @@ impl Model {
             .collect::<Result<_>>()?;
         let meta = serde_json::to_value(&self.meta)
             .map_err(|e| Error::invalid(Subject::named("model"), format!("metadata: {e}")))?;
-        let map: HashMap<String, String> = meta
+        let mut map: HashMap<String, String> = meta
             .as_object()
             .expect("ModelMeta serialises to an object")
             .iter()
             .map(|(k, v)| (k.clone(), v.to_string()))
             .collect();
+        // the version the step needs; a per-substep model stays a version-1 file without the key
+        let step = self.meta.modifier_step;
+        map.insert("version".into(), version_for(step).to_string());
+        if step == ModifierStep::Substep {
+            map.remove("modifier_step");
+        }
         safetensors::serialize(views, Some(map))
             .map_err(|e| Error::invalid(Subject::named("model"), format!("safetensors: {e}")))
     }
@@ -319,6 +325,12 @@ mod tests {
         let back = Model::from_bytes(&v1, Subject::named("v1.safetensors")).unwrap();
         assert_eq!(back.meta.version, 1);
         assert_eq!(back.meta.modifier_step, ModifierStep::Substep);
+        // a per-substep model is still written as version 1 without the key
+        let plain = m.to_bytes().unwrap();
+        let (_, header) = safetensors::SafeTensors::read_metadata(&plain).unwrap();
+        let map = header.metadata().as_ref().unwrap();
+        assert_eq!(map.get("version").map(|s| s.as_str()), Some("1"));
+        assert!(!map.contains_key("modifier_step"));
         m.meta.modifier_step = ModifierStep::Frame;
         let bytes = m.to_bytes().unwrap();
         let back = Model::from_bytes(&bytes, Subject::named("v2.safetensors")).unwrap();
@@ -327,7 +339,10 @@ mod tests {
         // the value is JSON "frame" in the metadata map (what other tools read)
         let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
         let map = header.metadata().as_ref().unwrap();
-        assert_eq!(map.get("modifier_step").map(|s| s.as_str()), Some("\"frame\""));
+        assert_eq!(
+            map.get("modifier_step").map(|s| s.as_str()),
+            Some("\"frame\"")
+        );
         let bad = rewrite(
             &m,
             |_| {},
@@ -338,7 +353,11 @@ mod tests {
         let e = Model::from_bytes(&bad, std::path::Path::new("bad.safetensors"))
             .unwrap_err()
             .to_string();
-        assert!(e.contains("bad.safetensors") && e.contains("modifier_step") || e.contains("sometimes"), "{e}");
+        assert!(
+            e.contains("bad.safetensors")
+                && (e.contains("modifier_step") || e.contains("sometimes")),
+            "{e}"
+        );
     }
 
     #[test]

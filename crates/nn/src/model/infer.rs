@@ -125,14 +125,7 @@ impl Model {
     /// Runs `head` on `n` samples from `x` into `out` (`head.rows() × n`, feature-major) with the
     /// path and threads of `exec`. Panics if `out` is too short, `x` cannot hold `n` samples or the
     /// path is not available on this CPU.
-    pub fn infer(
-        &self,
-        head: Head,
-        n: usize,
-        x: &impl Features,
-        out: &mut [f32],
-        exec: &mut Exec,
-    ) {
+    pub fn infer(&self, head: Head, n: usize, x: &impl Features, out: &mut [f32], exec: &mut Exec) {
         let (mlp, norm) = head.net(self);
         let dim = mlp.in_dim();
         x.check(dim, n);
@@ -246,9 +239,21 @@ mod tests {
         let mut lg = vec![0.0; n];
         let mut dv = vec![0.0; 3 * n];
         let mut scalar = Exec::caller(&mut sc).with_isa(Isa::Scalar);
-        m.infer(Head::BirthProbability, n, &Soa::new(&xg, n), &mut p, &mut scalar);
+        m.infer(
+            Head::BirthProbability,
+            n,
+            &Soa::new(&xg, n),
+            &mut p,
+            &mut scalar,
+        );
         m.infer(Head::DeltaV, n, &Soa::new(&xm, n), &mut dv, &mut scalar);
-        m.infer(Head::BirthLogit, n, &Soa::new(&xg, n), &mut lg, &mut Exec::pool());
+        m.infer(
+            Head::BirthLogit,
+            n,
+            &Soa::new(&xg, n),
+            &mut lg,
+            &mut Exec::pool(),
+        );
         for s in 0..n {
             let f: Vec<f32> = (0..5)
                 .map(|k| (xg[k * n + s] - m.gen_norm.mean[k]) * (1.0 / m.gen_norm.std[k]))
@@ -274,7 +279,13 @@ mod tests {
         let mut sc = m.scratch();
         let mut none: [f32; 0] = [];
         for head in [Head::BirthProbability, Head::DeltaV] {
-            m.infer(head, 0, &Soa::new(&[], 0), &mut none, &mut Exec::caller(&mut sc));
+            m.infer(
+                head,
+                0,
+                &Soa::new(&[], 0),
+                &mut none,
+                &mut Exec::caller(&mut sc),
+            );
             m.infer(head, 0, &Soa::new(&[], 0), &mut none, &mut Exec::pool());
         }
         let xg = features(5, 1, 11);

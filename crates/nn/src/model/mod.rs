@@ -17,11 +17,20 @@ use serde::{Deserialize, Serialize};
 
 /// Format marker stored under the `format` metadata key.
 pub const FORMAT: &str = "fireflakes-model";
-/// Newest model-file version this build reads and the one it writes. Version 2 added
-/// [`ModelMeta::modifier_step`] (a version-1 file has none: its Δv is per substep); older builds
-/// refuse version 2, so a per-frame model is never applied per substep by a build that does not
-/// know the difference.
+/// Newest model-file version this build reads. Version 2 added [`ModelMeta::modifier_step`] (a
+/// version-1 file has none: its Δv is per substep). A per-substep model is still written as version
+/// 1 without the key (older builds read it as before); a per-frame model is written as version 2,
+/// which older builds refuse, so it is never applied per substep by a build that does not know the
+/// difference.
 pub const VERSION: u32 = 2;
+
+/// The file version a model with this modifier step is written as.
+pub fn version_for(step: ModifierStep) -> u32 {
+    match step {
+        ModifierStep::Substep => 1,
+        ModifierStep::Frame => 2,
+    }
+}
 
 /// When the modifier's Δv applies (`modifier_step` metadata).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -164,7 +173,7 @@ impl Normalizer {
 pub struct ModelMeta {
     /// Always [`FORMAT`].
     pub format: String,
-    /// File-format version ([`VERSION`]).
+    /// File-format version ([`version_for`] the modifier step when written; at most [`VERSION`]).
     pub version: u32,
     /// Generator layer sizes, e.g. `"5-15-5-2"`.
     pub generator_arch: String,
@@ -229,7 +238,7 @@ impl Default for ModelMeta {
     fn default() -> Self {
         ModelMeta {
             format: FORMAT.into(),
-            version: VERSION,
+            version: version_for(ModifierStep::Substep),
             generator_arch: super::mlp::dims_to_arch(&GENERATOR_DIMS),
             modifier_arch: super::mlp::dims_to_arch(&MODIFIER_DIMS),
             generator_features: strings(&["vx", "vy", "vz", "temperature", "density"]),
@@ -437,7 +446,6 @@ pub(crate) mod testing {
         let mut c = Counter::new(seed, 0, 0, Stream::Training);
         (0..dim * n).map(|_| c.normal()).collect()
     }
-
 }
 
 #[cfg(test)]
