@@ -216,7 +216,34 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<ExitCode> {
     writeln!(csv, "kernels,generator,,,,{g_gen:.3},,")?;
     writeln!(csv, "kernels,modifier,,,,,{g_mod:.3},")?;
     writeln!(csv, "kernels,fma_peak,,,,{peak:.3},,")?;
+    // every path against its own peak (one core; modifier in a 50k batch)
+    writeln!(
+        out,
+        "{:<10} {:>12} {:>12} {:>10} {:>12} {:>10}",
+        "path", "peak GFLOP/s", "generator", "% peak", "modifier", "% peak"
+    )?;
+    for isa in Isa::available() {
+        let pk = nn::kernels::fma_peak_gflops_isa(isa);
+        let g = nn::measure_forward_gflops(isa, &model.generator, 200_000, 0.2);
+        let m = nn::measure_forward_gflops(isa, &model.modifier, 50_000, 0.2);
+        writeln!(
+            out,
+            "{:<10} {pk:>12.1} {g:>12.1} {:>9.0}% {m:>12.1} {:>9.0}%",
+            isa.name(),
+            100.0 * g / pk,
+            100.0 * m / pk
+        )?;
+        let name = isa.name();
+        writeln!(csv, "kernels,fma_peak/{name},,,,{pk:.3},,")?;
+        writeln!(csv, "kernels,generator/{name},,,,{g:.3},,")?;
+        writeln!(csv, "kernels,modifier/{name},,,,,{m:.3},")?;
+    }
+    writeln!(
+        out,
+        "(scalar: the peak is one lane of mul+add; the scalar kernel is auto-vectorised with SSE2, so it can exceed 100 %)"
+    )?;
 
+    let mut speedups: Vec<(String, usize, f64, f64)> = Vec::new();
     if !a.no_scaling {
         writeln!(
             out,
@@ -241,12 +268,17 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<ExitCode> {
             let prev = &fr[fr.len() - 2];
             for count in [10_000usize, 100_000, 1_000_000] {
                 let fl = seed_flakes(last, count);
-                for (m, e, adv) in [
+                let mut advect = [0.0f64; 2];
+                for (mi, (m, e, adv)) in [
                     (Method::Physics, &pb as &dyn Emitter, &pa as &dyn Advector),
                     (Method::Neural, &nb as &dyn Emitter, &na as &dyn Advector),
-                ] {
+                ]
+                .into_iter()
+                .enumerate()
+                {
                     let b = time_birth(e, &params, prev, last);
                     let ad = time_advect(adv, &params, last, &fl);
+                    advect[mi] = ad;
                     let name = format!("{m:?}").to_lowercase();
                     writeln!(
                         out,
@@ -264,7 +296,28 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<ExitCode> {
                         b + ad
                     )?;
                 }
+                speedups.push((r.clone(), count, advect[0], advect[1]));
             }
+        }
+    }
+    if !speedups.is_empty() {
+        writeln!(
+            out,
+            "\nadvection speed-up (physics / neural advect ms, medians of 3; the paper reports 24×)"
+        )?;
+        writeln!(
+            out,
+            "{:<14} {:>9} {:>10} {:>10} {:>9} {:>14}",
+            "res", "flakes", "physics", "neural", "speed-up", "ns/flake-step"
+        )?;
+        for (r, count, p, nrl) in &speedups {
+            // neural time per flake and substep (the embedded model runs params.substeps per frame)
+            let per = nrl * 1e6 / (*count as f64 * params.substeps.max(1) as f64);
+            writeln!(
+                out,
+                "{r:<14} {count:>9} {p:>10.2} {nrl:>10.2} {:>8.1}× {per:>14.2}",
+                p / nrl.max(1e-9)
+            )?;
         }
     }
     print!("{out}");

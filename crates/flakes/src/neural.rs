@@ -289,7 +289,7 @@ impl Advector for NeuralAdvector {
             (fire.transform.origin[a] / fire.transform.voxel_size[a] + fire.bbox.min[a] as f64)
                 as f32
         });
-        let dmax = d.map(|x| (x - 1) as f32);
+        let dmax = d.map(|x| (x - 1) as u32);
         let model = &*self.model;
         let width = model.modifier.max_width();
         let (heat, cool) = (self.heat_rate, self.cool_rate);
@@ -330,7 +330,9 @@ impl Advector for NeuralAdvector {
                             let mut ijk = [0u32; 3];
                             for a in 0..3 {
                                 let q = p[a] * inv_h[a] - off[a] + 0.5;
-                                ijk[a] = q.floor().clamp(0.0, dmax[a]) as u32;
+                                // = floor(q) clamped to 0..=dmax for every q (NaN → 0), without
+                                // the libm `floor` call of baseline x86-64 (no SSE4.1 `roundss`)
+                                ijk[a] = (q.max(0.0) as u32).min(dmax[a]);
                             }
                             vijk[n] = ijk;
                             vox[n] =
