@@ -143,7 +143,7 @@ fn physics_caches_learned_back_match_the_physics_run_and_the_internal_recording(
     let j: serde_json::Value = serde_json::from_str(s.trim()).unwrap();
     assert_eq!(j["schema"], "fireflakes.train-caches/1");
     let m = Model::load(&d.join("cache.safetensors")).unwrap();
-    assert_eq!(m.meta.training["delta_v_per"], "frame");
+    assert_eq!(m.meta.modifier_step, fireflakes::nn::ModifierStep::Frame);
     // the physics run's own death rules come back from the caches (max age 3 s, spread 0.5,
     // min speed 0.05 world units/s)
     let deaths = &m.meta.training["deaths"];

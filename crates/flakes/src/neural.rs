@@ -3,8 +3,9 @@
 //! stencil at the flake plus the flake velocity). docs/neural.md has the decision rule and units.
 //!
 //! Units: the networks see velocities in **voxels per frame** (`world velocity · dt / voxel size`,
-//! per axis) and output Δv per substep in voxels per frame. Features are written straight into the
-//! kernels' tile buffers (`Model::*_fill`), so no feature array is ever built.
+//! per axis) and output Δv in voxels per frame — per frame or per substep, as the model's
+//! `modifier_step` says. Features are written straight into the kernels' tile buffers (a
+//! [`fireflakes_nn::Features`] closure), so no feature array is ever built.
 //!
 //! Determinism: every random number is a [`Counter`] keyed by `(seed, frame, voxel key or flake id,
 //! stream)`; work is split into fixed chunks (of voxels or flakes) whose results are concatenated in
@@ -16,7 +17,7 @@ use fireflakes_base::error::{Error, Result};
 use fireflakes_base::field::FireFrame;
 use fireflakes_base::flakes::Flakes;
 use fireflakes_base::rng::{Counter, Stream};
-use fireflakes_nn::{kernels, Model};
+use fireflakes_nn::{kernels, Exec, Head, Model, ModifierStep};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::sync::{Arc, Mutex};
@@ -61,27 +62,6 @@ pub fn model_substeps(m: &Model) -> Option<u32> {
     v.as_u64()
         .and_then(|s| u32::try_from(s).ok())
         .filter(|&s| s > 0)
-}
-
-/// Over what time a model's Δv is defined (`training.delta_v_per` in the metadata).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
-pub enum DeltaVPer {
-    /// Δv over one advection substep (models learned from the physics recording): the modifier
-    /// runs every substep.
-    #[default]
-    Substep,
-    /// Δv over one frame (models learned from per-frame caches, the paper's definition): the
-    /// modifier runs once per frame, at the flake's position at the start of the frame, and the
-    /// change is applied in equal parts over the frame's position substeps.
-    Frame,
-}
-
-/// The model's [`DeltaVPer`]: `training.delta_v_per` = `"frame"` or `"substep"` (absent: substep).
-pub fn model_delta_v_per(m: &Model) -> DeltaVPer {
-    match m.meta.training.get("delta_v_per").and_then(|v| v.as_str()) {
-        Some("frame") => DeltaVPer::Frame,
-        _ => DeltaVPer::Substep,
-    }
 }
 
 /// Death rules a model learned from caches carries (`training.deaths`): the run uses them for
@@ -228,7 +208,13 @@ impl NeuralBirth {
                 }
             };
             kernels::with_thread_scratch(model.generator.max_width(), |sc| {
-                model.birth_probability_fill(m, fill, &mut ch.p, Some(sc));
+                model.infer(
+                    Head::BirthProbability,
+                    m,
+                    &fill,
+                    &mut ch.p,
+                    &mut Exec::caller(sc),
+                );
             });
             for (&v, &p) in ch.cand.iter().zip(&ch.p) {
                 let ijk = f.dims.ijk(v as usize);
@@ -297,26 +283,26 @@ pub struct NeuralAdvector {
     pub heat_rate: f32,
     /// Radiative cooling, 1/s.
     pub cool_rate: f32,
-    /// What the model's Δv spans (from its metadata, [`model_delta_v_per`]).
-    pub delta_v_per: DeltaVPer,
+    /// What the model's Δv spans (its file's `modifier_step`).
+    pub modifier_step: ModifierStep,
 }
 
 impl NeuralAdvector {
     pub fn new(model: Arc<Model>) -> Self {
         let m = crate::advect::MotionParams::default();
-        let delta_v_per = model_delta_v_per(&model);
+        let modifier_step = model.meta.modifier_step;
         NeuralAdvector {
             model,
             heat_rate: m.heat_rate,
             cool_rate: m.cool_rate,
-            delta_v_per,
+            modifier_step,
         }
     }
 }
 
 impl Advector for NeuralAdvector {
     /// Per substep: Δv = modifier(stencil(voxel of p), v) in voxels/frame; v += Δv; p += v·dt_sub.
-    /// A per-frame model ([`DeltaVPer::Frame`]) evaluates Δv once at the start of the frame and
+    /// A per-frame model ([`ModifierStep::Frame`]) evaluates Δv once at the start of the frame and
     /// adds Δv / substeps before each substep's move.
     fn advect(&self, ctx: &AdvectContext, flakes: &mut Flakes) {
         let fire = ctx.fire;
@@ -326,9 +312,9 @@ impl Advector for NeuralAdvector {
         let steps = ctx.substeps.max(1);
         let h = ctx.dt / steps as f32;
         // network evaluations per frame, and moves per evaluation
-        let (evals, moves) = match self.delta_v_per {
-            DeltaVPer::Substep => (steps, 1),
-            DeltaVPer::Frame => (1, steps),
+        let (evals, moves) = match self.modifier_step {
+            ModifierStep::Substep => (steps, 1),
+            ModifierStep::Frame => (1, steps),
         };
         let share = 1.0 / moves as f32;
         let k = to_vox(fire, ctx.dt);
@@ -340,7 +326,7 @@ impl Advector for NeuralAdvector {
             (fire.transform.origin[a] / fire.transform.voxel_size[a] + fire.bbox.min[a] as f64)
                 as f32
         });
-        let dmax = d.map(|x| (x - 1) as f32);
+        let dmax = d.map(|x| (x - 1) as u32);
         let model = &*self.model;
         let width = model.modifier.max_width();
         let (heat, cool) = (self.heat_rate, self.cool_rate);
@@ -381,7 +367,9 @@ impl Advector for NeuralAdvector {
                             let mut ijk = [0u32; 3];
                             for a in 0..3 {
                                 let q = p[a] * inv_h[a] - off[a] + 0.5;
-                                ijk[a] = q.floor().clamp(0.0, dmax[a]) as u32;
+                                // = floor(q) clamped to 0..=dmax for every q (NaN → 0), without
+                                // the libm `floor` call of baseline x86-64 (no SSE4.1 `roundss`)
+                                ijk[a] = (q.max(0.0) as u32).min(dmax[a]);
                             }
                             vijk[n] = ijk;
                             vox[n] =
@@ -416,7 +404,13 @@ impl Advector for NeuralAdvector {
                                     buf[23 * s + j] = vz[n] * k[2];
                                 }
                             };
-                            model.delta_v_fill(c, fill, &mut dv[..3 * c], Some(sc));
+                            model.infer(
+                                Head::DeltaV,
+                                c,
+                                &fill,
+                                &mut dv[..3 * c],
+                                &mut Exec::caller(sc),
+                            );
                         }
                         if moves > 1 {
                             dv[..3 * c].iter_mut().for_each(|d| *d *= share);
@@ -606,7 +600,13 @@ mod tests {
                 ];
                 let mut p = [0f32];
                 let mut sc = m.scratch();
-                m.birth_probability(&x, 1, &mut p, &mut sc);
+                m.infer(
+                    Head::BirthProbability,
+                    1,
+                    &fireflakes_nn::Soa::new(&x, 1),
+                    &mut p,
+                    &mut Exec::caller(&mut sc),
+                );
                 if p[0] > 0.5 {
                     expect.push(n as u32);
                 }
@@ -698,10 +698,10 @@ mod tests {
             l.b.iter_mut().for_each(|b| *b = 0.0);
         }
         m.mod_out_norm.mean = vec![1.0, 0.0, -2.0];
-        m.meta.training = serde_json::json!({ "delta_v_per": "frame", "substeps_per_frame": 4 });
-        assert_eq!(model_delta_v_per(&m), DeltaVPer::Frame);
+        m.meta.modifier_step = ModifierStep::Frame;
+        m.meta.training = serde_json::json!({ "substeps_per_frame": 4 });
         let adv = NeuralAdvector::new(Arc::new(m));
-        assert_eq!(adv.delta_v_per, DeltaVPer::Frame);
+        assert_eq!(adv.modifier_step, ModifierStep::Frame);
         let fire = plume_frame(&PlumeParams::small(), 2);
         let h = fire.voxel_size() as f32;
         let (lo, hi) = fire.world_bounds();
@@ -761,7 +761,7 @@ mod tests {
                 domain_padding: Some(3.5)
             }
         );
-        assert_eq!(model_delta_v_per(&m), DeltaVPer::Substep);
+        assert_eq!(m.meta.modifier_step, ModifierStep::Substep);
     }
 
     #[test]
