@@ -315,7 +315,14 @@ pub fn run(opts: &Options) -> Result<Report, String> {
         }
     }
     if opts.minimize > 0 {
-        let all: Vec<&Mutant> = mutants.iter().chain(base.iter()).collect();
+        // a baseline's id is "baseline-" + the id of a baseline mutant (whose index may equal a
+        // mutant's): look it up among the baselines only
+        let find = |id: &str| -> Option<&Mutant> {
+            match id.strip_prefix("baseline-") {
+                Some(b) => base.iter().find(|m| m.id() == b),
+                None => mutants.iter().find(|m| m.id() == id),
+            }
+        };
         let todo: Vec<usize> = (0..groups.len())
             .filter(|&g| matches!(groups[g].class, Class::Crash | Class::Panic | Class::OverMemory | Class::Other))
             .filter(|&g| groups[g].example.kind.has_files())
@@ -323,10 +330,7 @@ pub fn run(opts: &Options) -> Result<Report, String> {
         log(opts, &format!("minimising {} distinct failures …", todo.len()));
         let found: Vec<Option<(String, usize, usize)>> = pool(&todo, opts.workers, |_, &g| {
             let ex = &groups[g].example;
-            let m = all.iter().find(|m| {
-                let id = m.id();
-                ex.id == id || ex.id == format!("baseline-{id}")
-            })?;
+            let m = find(&ex.id)?;
             let (mm, before, after) = crate::minimize::minimize(m, &groups[g].example.outcome, &work_root, &ctx, opts.minimize)?;
             let dir = fail_root.join(format!("{}-min", ex.id));
             let o = groups[g].example.outcome.clone();

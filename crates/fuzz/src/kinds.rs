@@ -694,7 +694,7 @@ fn flags_mutant(rng: &mut Rng, index: usize, seeds: &Seeds) -> Mutant {
         if spec.flag == "--frames" && matches!(m.check, Check::Run { .. }) {
             m.check = Check::Run { prefix: "o.".into(), min: 0 };
         }
-        if spec.flag == "--birth-threshold" || spec.flag == "--amount" {
+        if matches!(spec.flag, "--birth-threshold" | "--amount" | "--model") {
             // neural only: a physics run ignores them
             if t == 1 {
                 m.ops.push(format!("{} {v} (ignored by physics)", spec.flag));
