@@ -269,7 +269,7 @@ pub fn run(opts: &Options) -> Result<Report, String> {
             fails.fetch_add(1, Ordering::Relaxed);
             log(opts, &format!("  {} {}: {}", r.id, r.outcome.class.name(), r.outcome.detail));
         }
-        if n % 100 == 0 || n == total {
+        if n.is_multiple_of(100) || n == total {
             log(opts, &format!("[{n}/{total}] {} failing, {:.0} s", fails.load(Ordering::Relaxed), t0.elapsed().as_secs_f64()));
         }
         r

@@ -42,7 +42,7 @@ fn parse_size(s: &str) -> Option<u64> {
         _ => (s, 1),
     };
     let v: f64 = num.parse().ok()?;
-    (v.is_finite() && v > 0.0).then(|| (v * mul as f64) as u64)
+    (v.is_finite() && v > 0.0).then_some((v * mul as f64) as u64)
 }
 
 fn main() -> ExitCode {

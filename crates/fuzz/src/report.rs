@@ -4,7 +4,7 @@ use crate::campaign::Report;
 use crate::classify::Class;
 
 fn gib(b: u64) -> String {
-    if b >= 1 << 30 && b % (1 << 30) == 0 {
+    if b >= 1 << 30 && b.is_multiple_of(1 << 30) {
         format!("{} GiB", b >> 30)
     } else {
         format!("{:.0} MiB", b as f64 / (1 << 20) as f64)

@@ -125,7 +125,7 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>) -> Option<Edit> {
                 match old.find(key) {
                     Some(p) => {
                         let q = p + key.len();
-                        let len = mutate::number_spans(old[q..].as_bytes())
+                        let len = mutate::number_spans(&old.as_bytes()[q..])
                             .first()
                             .filter(|s| s.start == 0)
                             .map_or(0, |s| s.end);

@@ -59,7 +59,8 @@ pub fn geo_mutate(rng: &mut Rng, t: &mut Vec<u8>) -> Option<String> {
     match rng.weighted(&[8, 4, 3, 3, 2, 2]) {
         0 => Some(format!("geo {}", mutate::special_numbers(rng, t, 0))),
         1 => {
-            let key: &[u8] = *rng.pick(&[&b"\"pointcount\""[..], b"\"size\"", b"\"vertexcount\"", b"\"tuplesize\"", b"\"pagesize\""]);
+            let keys: [&[u8]; 5] = [b"\"pointcount\"", b"\"size\"", b"\"vertexcount\"", b"\"tuplesize\"", b"\"pagesize\""];
+            let key = *rng.pick(&keys);
             let s = number_after(t, key)?;
             let v = *rng.pick(&["0", "-1", "1", "2147483648", "4294967296", "18446744073709551615", "99999999999999", "1e3", "2.5", "1e309"]);
             let old = String::from_utf8_lossy(&t[s.start..s.end]).into_owned();
