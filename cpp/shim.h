@@ -62,8 +62,9 @@ void writer_add_vec3(VdbWriter &w, rust::Str name, rust::Slice<const int32_t> bb
                      rust::Slice<const float> z, rust::Str grid_class, rust::Str vector_type,
                      bool half, rust::Slice<const double> transform, float tolerance,
                      rust::Slice<const MetaIn> meta);
-void writer_write(VdbWriter &w, rust::Str path, rust::Str display_name,
-                  rust::Slice<const MetaIn> file_meta);
+// The whole .vdb file, encoded in memory (the caller writes it atomically and checked).
+std::unique_ptr<std::string> writer_encode(VdbWriter &w, rust::Str display_name,
+                                           rust::Slice<const MetaIn> file_meta);
 
 // points.cpp
 void writer_add_points(VdbWriter &w, rust::Str name, double voxel_size, const PointsC &pts);

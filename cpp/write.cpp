@@ -1,6 +1,7 @@
 // Writing float / vec3 grids built from dense x-fastest arrays, and the file itself.
 #include "common.h"
 #include <openvdb/tools/Dense.h>
+#include <sstream>
 
 namespace ffvdb {
 
@@ -78,19 +79,34 @@ void writer_add_vec3(VdbWriter &w, rust::Str name, rust::Slice<const int32_t> bb
     });
 }
 
-void writer_write(VdbWriter &w, rust::Str path, rust::Str display_name,
-                  rust::Slice<const MetaIn> file_meta) {
-    guarded(s(display_name), [&] {
-        io::File file(s(path));
+namespace {
+// Archive::write(std::ostream&, …, seekable, …) is what io::File::write runs on its ofstream;
+// it is protected, so a subclass exposes it for an in-memory stream. The bytes are the ones
+// io::File would write (grid offsets included), except the random UUID, which the Rust side
+// replaces with one derived from the content.
+struct MemoryArchive : public io::Archive {
+    void encode(std::ostream &os, const GridCPtrVec &grids, const MetaMap &meta) const {
+        this->write(os, grids, /*seekable=*/true, meta);
+    }
+};
+} // namespace
+
+std::unique_ptr<std::string> writer_encode(VdbWriter &w, rust::Str display_name,
+                                           rust::Slice<const MetaIn> file_meta) {
+    return guarded(s(display_name), [&] {
+        MemoryArchive archive;
         // OpenVDB skips zip for fog volumes; blosc is used for every grid.
         uint32_t comp = io::COMPRESS_ACTIVE_MASK;
         if (io::Archive::hasBloscCompression()) comp |= io::COMPRESS_BLOSC;
         else comp |= io::COMPRESS_ZIP;
-        file.setCompression(comp);
+        archive.setCompression(comp);
         MetaMap m;
         put_meta(m, file_meta);
-        file.write(w.impl->grids, m);
-        file.close();
+        std::ostringstream os(std::ios_base::out | std::ios_base::binary);
+        GridCPtrVec grids(w.impl->grids.begin(), w.impl->grids.end());
+        archive.encode(os, grids, m);
+        if (!os) throw std::runtime_error("invalid: encoding the file failed (stream error)");
+        return std::make_unique<std::string>(os.str());
     });
 }
 

@@ -21,7 +21,11 @@ pub fn write(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
 /// for the point attributes). VDB points come back sorted by id.
 pub fn read(path: &Path) -> Result<Flakes> {
     match format_for(path)? {
-        Format::Vdb => Ok(sort_by_id(&crate::vdb::read_points(path)?)),
+        Format::Vdb => {
+            let f = sort_by_id(&crate::vdb::read_points(path)?);
+            check_finite_values(path, &f)?;
+            Ok(f)
+        }
         _ => fireflakes_caches::read(path),
     }
 }
@@ -44,6 +48,7 @@ fn write_vdb(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
             "flake columns have different lengths (internal error)",
         ));
     }
+    check_finite_values(path, flakes)?;
     let md = vec![
         ("fireflakes_frame".to_string(), MetaValue::Int(meta.frame)),
         ("fireflakes_fps".to_string(), MetaValue::Float(meta.fps)),

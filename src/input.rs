@@ -161,12 +161,12 @@ impl FireInput {
                 return Err(Error::param(field, format!("must be finite, got {v}")));
             }
         }
-        if !(self.fps.is_finite() && self.fps > 0.0) {
-            return Err(Error::param(
-                "fps",
-                format!("must be > 0, got {}", self.fps),
-            ));
-        }
+        crate::limits::FPS
+            .check(self.fps)
+            .map_err(|m| Error::param("fps", m))?;
+        crate::limits::MAX_VOXELS
+            .check(self.max_voxels)
+            .map_err(|m| Error::param("max_voxels", m))?;
         Ok(())
     }
 }

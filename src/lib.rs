@@ -13,7 +13,7 @@
 //! (neural | physics) → cache writer.
 
 pub use fireflakes_base as base;
-pub use fireflakes_base::{atomic, bytes, error, field, flakes, image, math, meta, rng};
+pub use fireflakes_base::{atomic, bytes, error, field, flakes, image, limits, math, meta, rng};
 pub use fireflakes_base::{Error, Result};
 pub use fireflakes_firesim as firesim;
 pub use fireflakes_firesim::plume;

@@ -28,6 +28,12 @@ pub enum Missing {
 
 fireflakes_base::choices!(Missing { Error = "error": "stop with an error naming the frame and the path", Hold = "hold": "use the closest earlier frame that exists", Skip = "skip": "leave the frame out" });
 
+/// Widest frame padding a pattern may ask for (an i64 frame has at most 19 digits and a sign).
+pub const MAX_PAD: usize = 32;
+
+/// Most frames a frame list may name (over all its items).
+pub const MAX_FRAMES: u64 = 10_000_000;
+
 /// A parsed file-name pattern.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Sequence {
@@ -65,6 +71,11 @@ impl Sequence {
                 pad: None,
             });
         };
+        if pad > MAX_PAD {
+            return Err(bad(&format!(
+                "frame padding of {pad} digits is over the limit of {MAX_PAD}"
+            )));
+        }
         let (prefix, suffix) = (&pattern[..start], &pattern[end..]);
         if suffix.contains('/') || suffix.contains(std::path::MAIN_SEPARATOR) {
             return Err(bad(
@@ -231,7 +242,7 @@ fn find_tokens(s: &str) -> Vec<(usize, usize, usize)> {
                 while j < b.len() && b[j].is_ascii_digit() {
                     j += 1;
                 }
-                let pad = s[i + 2..j].parse().unwrap_or(0);
+                let pad = digits_width(&s[i + 2..j]);
                 out.push((i, j, pad));
                 i = j;
             }
@@ -241,7 +252,7 @@ fn find_tokens(s: &str) -> Vec<(usize, usize, usize)> {
                     j += 1;
                 }
                 if b.get(j) == Some(&b'd') {
-                    let pad = s[i + 1..j].parse().unwrap_or(0);
+                    let pad = digits_width(&s[i + 1..j]);
                     out.push((i, j + 1, pad));
                     i = j + 1;
                 } else {
@@ -252,6 +263,16 @@ fn find_tokens(s: &str) -> Vec<(usize, usize, usize)> {
         }
     }
     out
+}
+
+/// A padding width written as digits (`$F4`, `%04d`): empty is 0, anything over `usize` saturates
+/// (and is refused as over [`MAX_PAD`]).
+fn digits_width(d: &str) -> usize {
+    if d.is_empty() {
+        0
+    } else {
+        d.parse().unwrap_or(usize::MAX)
+    }
 }
 
 /// Parse a frame list: `1001-1100`, `1-100x2`, `1,5,10-12`, `-5--1`. Sorted, deduplicated.
@@ -296,14 +317,12 @@ pub fn parse_frames(spec: &str) -> Result<Vec<i64>> {
         if b < a {
             return Err(bad(format!("{part:?}: end {b} is before start {a}")));
         }
-        if (b - a) / step > 10_000_000 {
-            return Err(bad(format!("{part:?}: more than 10 million frames")));
+        // i128: `b - a` of two i64 frames cannot overflow there
+        let count = (b as i128 - a as i128) / step as i128 + 1;
+        if count + out.len() as i128 > MAX_FRAMES as i128 {
+            return Err(bad(format!("more than {MAX_FRAMES} frames in the list")));
         }
-        let mut f = a;
-        while f <= b {
-            out.push(f);
-            f += step;
-        }
+        out.extend((0..count).map(|k| (a as i128 + k * step as i128) as i64));
     }
     out.sort_unstable();
     out.dedup();
@@ -405,6 +424,43 @@ mod tests {
                 "{bad}: {e}"
             );
         }
+    }
+
+    #[test]
+    fn huge_paddings_and_frame_lists_are_refused() {
+        // these panicked ("Formatting argument out of range") or grew memory without bound
+        for p in [
+            "x.%65536d.vdb".to_string(),
+            "x.$F65536.vdb".to_string(),
+            format!("x.{}.vdb", "#".repeat(65536)),
+            "x.$F99999999999999999999999.vdb".to_string(),
+            "x.%33d.vdb".to_string(),
+        ] {
+            let e = Sequence::parse(&p).unwrap_err();
+            assert!(e.to_string().contains("over the limit of 32"), "{e}");
+        }
+        let s = Sequence::parse("x.%032d.vdb").unwrap();
+        assert_eq!(s.path_for(-1).to_str().unwrap().len(), "x..vdb".len() + 32);
+        for bad in [
+            "9223372036854775807-9223372036854775807x1,0-10000000",
+            "-9223372036854775808-9223372036854775807",
+            "1-10000001",
+            "0-5000000,6000000-11000000",
+        ] {
+            let e = parse_frames(bad).unwrap_err();
+            assert!(
+                e.to_string().contains("more than 10000000 frames"),
+                "{bad}: {e}"
+            );
+        }
+        // the extremes themselves are fine, and a huge step does not overflow
+        assert_eq!(parse_frames("9223372036854775807").unwrap(), vec![i64::MAX]);
+        assert_eq!(
+            parse_frames("-9223372036854775808-9223372036854775807x9223372036854775807").unwrap(),
+            vec![i64::MIN, -1, i64::MAX - 1]
+        );
+        assert_eq!(parse_frames("1-2x9223372036854775807").unwrap(), vec![1]);
+        assert_eq!(parse_frames("1-10000000").unwrap().len(), 10_000_000);
     }
 
     #[test]

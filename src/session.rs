@@ -19,7 +19,7 @@ use crate::base::choice::Choice;
 use crate::cache::{self, CacheMeta};
 use crate::checkpoint::Checkpoint;
 use crate::emit::{EmitContext, Emitter, PhysicsBirth};
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, Subject};
 use crate::field::FireFrame;
 use crate::flakes::Flakes;
 use crate::input::{FireInput, FrameFile};
@@ -276,6 +276,18 @@ impl FrameSink for CacheSink {
     }
 }
 
+/// The files a run reads (its input frames and its model file), to refuse outputs over them.
+fn input_ids(spec: &RunSpec, frames: &[FrameFile]) -> crate::atomic::Inputs {
+    let mut ids = crate::atomic::Inputs::new();
+    for f in frames {
+        ids.add(&f.path);
+    }
+    if let (Method::Neural, ModelSource::File(p)) = (spec.method, &spec.neural.model) {
+        ids.add(p);
+    }
+    ids
+}
+
 /// What a run tells its observer.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Event<'a> {
@@ -447,6 +459,11 @@ impl Session {
                         ),
                     ));
                 }
+                // an output must never replace an input (the same path, a hard link, a symlink)
+                let inputs = input_ids(&spec, &frames);
+                for f in &frames {
+                    crate::atomic::refuse_overwrite(&inputs, "output", &output.path_for(f.frame))?;
+                }
                 Some(Box::new(CacheSink {
                     output,
                     fps: spec.params.fps as f64,
@@ -456,6 +473,13 @@ impl Session {
             }
             None => None,
         };
+        let inputs = input_ids(&spec, &frames);
+        if let Some(p) = &spec.stats {
+            crate::atomic::refuse_overwrite(&inputs, "stats", p)?;
+        }
+        if let Some(d) = &spec.checkpoint {
+            crate::atomic::refuse_overwrite(&inputs, "checkpoint", &crate::checkpoint::path_in(d))?;
+        }
         let source: Box<dyn FrameSource> = Box::new(spec.input.clone());
         Session::with_io(spec, frames, source, sink)
     }
@@ -506,12 +530,39 @@ impl Session {
 
     fn neural_birth(&self, model: Arc<Model>, amount: f32) -> Result<NeuralBirth> {
         let n = &self.spec.neural;
+        // a value that came from the model is the model's fault: the error names the model file
+        // and its metadata, not a flag the user never gave
+        let model_subject = || match &n.model {
+            ModelSource::File(p) => Subject::File(p.clone()),
+            ModelSource::Embedded => Subject::named("the embedded default model"),
+        };
+        let from_model = model.meta.birth_threshold;
+        if n.threshold.is_none() && !crate::limits::OPEN_UNIT.contains(from_model as f64) {
+            return Err(Error::invalid(
+                model_subject(),
+                format!("birth_threshold metadata {from_model} is not in (0, 1)"),
+            ));
+        }
+        let model_prior = if n.mode == BirthMode::Prior && n.prior.is_none() {
+            match crate::neural::model_prior(&model) {
+                Ok(Some(p)) => Some(p),
+                Ok(None) => {
+                    return Err(Error::invalid(
+                        model_subject(),
+                        "has no birth_prior metadata, which the prior birth mode needs",
+                    ))
+                }
+                Err(m) => return Err(Error::invalid(model_subject(), m)),
+            }
+        } else {
+            None
+        };
         let mut b = NeuralBirth::new(model);
         b.mode = n.mode;
         if let Some(t) = n.threshold {
             b.threshold = t;
         }
-        if let Some(p) = n.prior {
+        if let Some(p) = n.prior.or(model_prior) {
             b.prior = p;
         }
         b.amount = amount;

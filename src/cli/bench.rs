@@ -2,11 +2,13 @@
 //! MLP kernels' GFLOP/s next to the FMA peak, and a scaling table (resolution, live flakes).
 
 use super::run::load_model;
+use super::value;
 use anyhow::Context;
 use fireflakes::advect::{AdvectContext, Advector, MotionParams, PhysicsAdvector};
 use fireflakes::emit::{EmitContext, Emitter, PhysicsBirth};
 use fireflakes::field::FireFrame;
 use fireflakes::flakes::{Flake, Flakes};
+use fireflakes::limits;
 use fireflakes::math::median;
 use fireflakes::neural::{NeuralAdvector, NeuralBirth};
 use fireflakes::nn::{self, Isa, Model};
@@ -25,7 +27,7 @@ pub struct BenchArgs {
     #[arg(long, default_value = "65x130x130")]
     pub res: String,
     /// Frames simulated (and timed).
-    #[arg(long, default_value_t = 24)]
+    #[arg(long, value_parser = value::usize_in(limits::SCENE_FRAMES), default_value_t = 24)]
     pub frames: usize,
     /// Built-in scene.
     #[arg(long, default_value = "fireball")]

@@ -10,7 +10,9 @@ use fireflakes::sequence::{self, Missing, Sequence};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use super::value;
 use super::{Progress, ProgressMode};
+use fireflakes::limits;
 
 #[derive(clap::Args, Debug)]
 pub struct CompareArgs {
@@ -25,26 +27,26 @@ pub struct CompareArgs {
     #[arg(long, value_name = "DIR")]
     pub golden: Option<PathBuf>,
     /// Frames to compare (default: every frame of A on disk).
-    #[arg(long)]
+    #[arg(long, value_parser = value::frame_list)]
     pub frames: Option<String>,
     /// Relative error allowed per frame on born/alive counts and on mean speed/temperature
     /// (golden check); overrides --count-tolerance and --value-tolerance.
-    #[arg(long)]
+    #[arg(long, value_parser = value::f64_in(limits::NON_NEGATIVE))]
     pub tolerance: Option<f64>,
     /// Relative error allowed on born/alive counts (golden check).
-    #[arg(long, default_value_t = Tolerance::default().count)]
+    #[arg(long, value_parser = value::f64_in(limits::NON_NEGATIVE), default_value_t = Tolerance::default().count)]
     pub count_tolerance: f64,
     /// Relative error allowed on mean speed and mean temperature (golden check).
-    #[arg(long, default_value_t = Tolerance::default().value)]
+    #[arg(long, value_parser = value::f64_in(limits::NON_NEGATIVE), default_value_t = Tolerance::default().value)]
     pub value_tolerance: f64,
     /// Minimum occupancy-histogram overlap per frame (golden check).
-    #[arg(long, default_value_t = Tolerance::default().overlap)]
+    #[arg(long, value_parser = value::f64_in(limits::UNIT), default_value_t = Tolerance::default().overlap)]
     pub min_overlap: f64,
     /// Largest normalised Wasserstein-1 distance of positions and speeds (golden check).
-    #[arg(long, default_value_t = Tolerance::default().w1)]
+    #[arg(long, value_parser = value::f64_in(limits::NON_NEGATIVE), default_value_t = Tolerance::default().w1)]
     pub max_w1: f64,
     /// Occupancy histogram bins per axis (0 = automatic from the point count, ~32 points per bin).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, value_parser = value::usize_in(limits::BINS), default_value_t = 0)]
     pub bins: usize,
     /// Names of A and B in the report and the plot.
     #[arg(long, value_delimiter = ',', default_values_t = ["A".to_string(), "B".to_string()])]
@@ -106,10 +108,16 @@ fn read(path: &Path) -> anyhow::Result<Flakes> {
 }
 
 pub fn run(args: &CompareArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
-    if args.bins > 256 {
-        bail!("--bins: must be 0 (automatic) to 256, got {}", args.bins);
-    }
     let files = pairs(args)?;
+    if let Some(p) = &args.plot {
+        // the plot must not replace one of the caches it compares
+        let mut inputs = fireflakes::atomic::Inputs::new();
+        for (_, a, b) in &files {
+            inputs.add(a);
+            inputs.add(b);
+        }
+        fireflakes::atomic::refuse_overwrite(&inputs, "plot", p)?;
+    }
     let mut bar = Progress::new(progress, files.len() as u64, "compare");
     let (mut ta, mut tb) = (Tracker::default(), Tracker::default());
     let mut frames: Vec<FrameComparison> = Vec::with_capacity(files.len());

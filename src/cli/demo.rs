@@ -9,7 +9,9 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
+use super::value;
 use super::{dispatch, Cli, ProgressMode};
+use fireflakes::limits;
 
 #[derive(clap::Args, Debug)]
 pub struct DemoArgs {
@@ -22,7 +24,7 @@ pub struct DemoArgs {
     /// Grid resolution X×Y×Z (the paper's is 65x130x130).
     #[arg(long, default_value = "40x80x80")]
     pub res: String,
-    #[arg(long, default_value_t = 48)]
+    #[arg(long, value_parser = value::usize_in(limits::SCENE_FRAMES), default_value_t = 48)]
     pub frames: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

@@ -23,7 +23,7 @@ pub struct GridArgs {
     #[arg(long, value_name = "NAMES", value_delimiter = ',')]
     pub fuel_grid: Vec<String>,
     /// Refuse to densify a box of more voxels than this (memory guard).
-    #[arg(long, value_name = "N", default_value_t = DEFAULT_MAX_VOXELS)]
+    #[arg(long, value_parser = super::value::u64_in(fireflakes::limits::MAX_VOXELS), value_name = "N", default_value_t = DEFAULT_MAX_VOXELS)]
     pub max_voxels: u64,
     /// Read only this index box: "x0,y0,z0,x1,y1,z1" (inclusive).
     #[arg(long, value_name = "BOX", value_parser = parse_bbox, allow_hyphen_values = true)]

@@ -4,6 +4,7 @@
 
 use super::choice::choice;
 use super::gridargs::GridArgs;
+use super::value;
 use fireflakes::sequence::{gaps, parse_frames, Missing, Sequence};
 use fireflakes::vdb::{self, GridInfo, GridStats, Roles};
 use std::path::Path;
@@ -18,7 +19,7 @@ pub struct InspectArgs {
     #[arg(long)]
     pub json: bool,
     /// Frames to inspect (`1001-1100`, `1-100x2`, `1,5,7`, `-5--1`); default: every frame on disk.
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(long, value_parser = value::frame_list, allow_hyphen_values = true)]
     pub frames: Option<String>,
     /// What to do with requested frames that are not on disk.
     #[arg(long, value_parser = choice::<Missing>(), default_value = "error")]

@@ -14,6 +14,7 @@ pub mod render;
 pub mod run;
 pub mod scene;
 pub mod train;
+pub mod value;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -24,7 +25,7 @@ pub use progress::{Progress, ProgressMode};
 #[command(name = "fireflakes", version, about = "Fire flakes (embers) for OpenVDB fire sequences", long_about = None)]
 pub struct Cli {
     /// Worker threads (default: all cores). Results do not depend on it.
-    #[arg(long, global = true)]
+    #[arg(long, value_parser = value::usize_in(fireflakes::limits::THREADS), global = true)]
     pub threads: Option<usize>,
     /// Progress display for long work.
     #[arg(long, global = true, value_enum, default_value_t = ProgressMode::Auto)]
@@ -137,9 +138,6 @@ pub fn hint(e: &anyhow::Error) -> Option<&'static str> {
 /// Everything the process needs from the command line; returns the exit code.
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     if let Some(n) = cli.threads {
-        if n == 0 {
-            anyhow::bail!("--threads: must be at least 1");
-        }
         rayon::ThreadPoolBuilder::new()
             .num_threads(n)
             .build_global()

@@ -2,10 +2,12 @@
 //! it) as linear EXR (`flakes.R/G/B`, `fire.R/G/B`, `A`) and/or tone-mapped PNG.
 
 use super::choice::choice;
+use super::value;
 use anyhow::{bail, Context};
 use fireflakes::cache;
 use fireflakes::evaluate::render::{self, FireMode, RenderParams, View};
 use fireflakes::field::FireFrame;
+use fireflakes::limits;
 use fireflakes::sequence::{self, Missing, Sequence};
 use fireflakes::vdb;
 use std::path::{Path, PathBuf};
@@ -29,10 +31,10 @@ pub struct RenderArgs {
     #[arg(long)]
     pub png: bool,
     /// Frames to render (default: every frame of the flake cache on disk).
-    #[arg(long)]
+    #[arg(long, value_parser = value::frame_list)]
     pub frames: Option<String>,
     /// Image width in pixels (height follows the aspect of the framed bounds).
-    #[arg(long, default_value_t = 480)]
+    #[arg(long, value_parser = value::usize_in(limits::IMAGE_SIZE), default_value_t = 480)]
     pub width: usize,
     #[arg(long, value_parser = choice::<View>(), default_value = "front")]
     pub view: View,
@@ -40,18 +42,18 @@ pub struct RenderArgs {
     #[arg(long, value_parser = choice::<FireMode>(), default_value = "emission")]
     pub fire_mode: FireMode,
     /// Linear exposure multiplier.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::EXPOSURE), default_value_t = 1.0)]
     pub exposure: f32,
     /// Motion-blur shutter as a fraction of a frame (0 = off, 0.5 = 180°).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, value_parser = value::f32_in(limits::SHUTTER), default_value_t = 0.5)]
     pub shutter: f32,
     /// Frames per second of the sequence (for the shutter length).
-    #[arg(long, default_value_t = 24.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FPS), default_value_t = 24.0)]
     pub fps: f32,
     /// Disc radius = pscale × this (world units), at least --min-radius pixels.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::POSITIVE_SCALE), default_value_t = 1.0)]
     pub radius_scale: f32,
-    #[arg(long, default_value_t = 0.8)]
+    #[arg(long, value_parser = value::f32_in(limits::MIN_RADIUS_PX), default_value_t = 0.8)]
     pub min_radius: f32,
     /// World bounds to frame "x0,y0,z0,x1,y1,z1" (default: the fire's domain, else the flakes').
     #[arg(long, allow_hyphen_values = true)]
@@ -71,9 +73,6 @@ fn is_png(p: &Path) -> bool {
 }
 
 pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
-    if args.width == 0 || args.width > 16384 {
-        bail!("--width: must be 1..=16384, got {}", args.width);
-    }
     let out = Sequence::parse(&args.out).context("--out")?;
     let probe = out.path_for(0);
     let ext_ok = probe
@@ -140,6 +139,23 @@ pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode
         fire: args.fire_mode,
         ..Default::default()
     };
+    // no image may replace a cache or a fire frame it is made from
+    let mut inputs = fireflakes::atomic::Inputs::new();
+    for s in &sources {
+        inputs.add(&s.path);
+        if let Some(f) = &fire_seq {
+            inputs.add(&f.path_for(s.frame));
+        }
+    }
+    for s in &sources {
+        let p = out.path_for(s.frame);
+        fireflakes::atomic::refuse_overwrite(&inputs, "out", &p)?;
+        if args.png {
+            fireflakes::atomic::refuse_overwrite(&inputs, "out", &p.with_extension("png"))?;
+        }
+    }
+    // the image size, checked once for the whole sequence (a fixed camera)
+    let height = render::image_height(params.width, bounds.0, bounds.1, params.view)?;
     let mut bar = Progress::new(progress, sources.len() as u64, "render");
     let mut written = 0usize;
     let mut last = PathBuf::new();
@@ -149,7 +165,7 @@ pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode
             Some(f) => Some(f),
             None => read_fire(s.frame)?,
         };
-        let r = render::render(&flakes, fire.as_ref(), bounds.0, bounds.1, &params);
+        let r = render::render(&flakes, fire.as_ref(), bounds.0, bounds.1, &params)?;
         let path = out.path_for(s.frame);
         if is_png(&path) {
             render::tonemap(&r).save_png(&path)?;
@@ -167,14 +183,16 @@ pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode
     eprintln!(
         "rendered {written} frame(s) at {}x{} ({:?} view), last: {}",
         params.width,
-        render::image_height(params.width, bounds.0, bounds.1, params.view),
+        height,
         params.view,
         last.display()
     );
     Ok(ExitCode::SUCCESS)
 }
 
-/// Union of the flakes' positions over all frames, padded by 5%.
+/// Union of the flakes' positions over all frames, padded by 5% of the largest extent on every
+/// axis (a sheet of flakes with no extent along one axis still frames as a sensible image, not
+/// a 16×8800 sliver).
 fn flake_bounds(paths: &[PathBuf]) -> anyhow::Result<([f32; 3], [f32; 3])> {
     let mut lo = [f32::INFINITY; 3];
     let mut hi = [f32::NEG_INFINITY; 3];
@@ -190,10 +208,13 @@ fn flake_bounds(paths: &[PathBuf]) -> anyhow::Result<([f32; 3], [f32; 3])> {
     if !lo[0].is_finite() {
         return Ok(([0.0; 3], [1.0; 3]));
     }
+    let largest = (0..3)
+        .map(|a| hi[a] as f64 - lo[a] as f64)
+        .fold(0.0f64, f64::max);
+    let pad = (largest * 0.05).max(1e-3);
     for a in 0..3 {
-        let pad = ((hi[a] - lo[a]) * 0.05).max(1e-3);
-        lo[a] -= pad;
-        hi[a] += pad;
+        lo[a] = (lo[a] as f64 - pad) as f32;
+        hi[a] = (hi[a] as f64 + pad) as f32;
     }
     Ok((lo, hi))
 }

@@ -2,11 +2,13 @@
 
 use super::choice::choice;
 use super::gridargs::GridArgs;
+use super::value;
 use super::{Progress, ProgressMode};
 use anyhow::Context;
 use fireflakes::advect::MotionParams;
 use fireflakes::emit::{FirstFrame, PhysicsBirth, SpawnParams};
 use fireflakes::input::{FireInput, Units};
+use fireflakes::limits;
 use fireflakes::math::{parse_box, parse_floats};
 use fireflakes::neural::{BirthMode, InputPolicy, NanPolicy};
 use fireflakes::nn::Model;
@@ -37,7 +39,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub output: Option<String>,
     /// Frame range A-B (inclusive); default: every frame of the input on disk.
-    #[arg(long)]
+    #[arg(long, value_parser = value::frame_list)]
     pub frames: Option<String>,
     #[arg(long, value_parser = choice::<Method>(), default_value = "neural")]
     pub method: Method,
@@ -45,7 +47,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Neural: the artist's amount TH in [0, 1]: a classified birth survives if r ≤ TH.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::UNIT), default_value_t = 1.0)]
     pub amount: f32,
     /// Neural: calibrate --amount so the run's frames give exactly N births in total.
     #[arg(long, value_name = "N")]
@@ -54,16 +56,16 @@ pub struct RunArgs {
     #[arg(long, value_parser = choice::<BirthMode>(), default_value = "classifier")]
     pub birth_mode: BirthMode,
     /// Neural: p(born) threshold of --birth-mode classifier (default: the model's).
-    #[arg(long)]
+    #[arg(long, value_parser = value::f32_in(limits::OPEN_UNIT))]
     pub birth_threshold: Option<f32>,
     /// Neural: prior π of --birth-mode prior (default: the model's birth_prior).
-    #[arg(long)]
+    #[arg(long, value_parser = value::f32_in(limits::OPEN_UNIT))]
     pub birth_prior: Option<f32>,
     /// Factor on the input temperature (mantaflow heat 0..1.75: about 1.4).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE), default_value_t = 1.0)]
     pub temperature_scale: f32,
     /// Factor on the input density.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE), default_value_t = 1.0)]
     pub density_scale: f32,
     /// NaN/Inf voxels in the input: error (naming file, grid, voxel) or replace with zero.
     #[arg(long, value_parser = choice::<NanPolicy>(), default_value = "error")]
@@ -85,10 +87,10 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Frames per second of the sequence.
-    #[arg(long, default_value_t = 24.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FPS), default_value_t = 24.0)]
     pub fps: f32,
     /// Simulated seconds per real second (0.5: slow motion).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::TIME_SCALE), default_value_t = 1.0)]
     pub time_scale: f32,
     /// Write per-frame statistics (born, died, alive, mean speed, timings) as JSON.
     #[arg(long)]
@@ -103,23 +105,23 @@ pub struct RunArgs {
     #[arg(long, value_parser = choice::<VelocityUnit>(), default_value = "world-per-second")]
     pub velocity_unit: VelocityUnit,
     /// Solver time units per frame, for --velocity-unit voxels-per-time-unit (mantaflow's dt).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::TIME_UNITS_PER_FRAME), default_value_t = 1.0)]
     pub time_units_per_frame: f32,
     /// Extra factor on the input velocity (after the unit conversion).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE), default_value_t = 1.0)]
     pub velocity_scale: f32,
 
     /// Minimum fire temperature of an emitting voxel.
-    #[arg(long, default_value_t = PhysicsBirth::default().birth_temperature)]
+    #[arg(long, value_parser = value::f32_in(limits::NOT_NAN), default_value_t = PhysicsBirth::default().birth_temperature)]
     pub birth_temperature: f32,
     /// Minimum |ΔE| since the previous frame, E = ρ(½|u|² + c_T·T).
-    #[arg(long, default_value_t = PhysicsBirth::default().birth_energy)]
+    #[arg(long, value_parser = value::f32_in(limits::NOT_NAN), default_value_t = PhysicsBirth::default().birth_energy)]
     pub birth_energy: f32,
     /// Expected births per qualifying voxel per frame (a probability when ≤ 1).
-    #[arg(long, default_value_t = PhysicsBirth::default().birth_chance)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), default_value_t = PhysicsBirth::default().birth_chance)]
     pub birth_chance: f32,
     /// c_T: weight of the temperature in the energy, (world/s)² per temperature unit.
-    #[arg(long, default_value_t = PhysicsBirth::default().c_temperature)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE), default_value_t = PhysicsBirth::default().c_temperature)]
     pub birth_energy_temperature_weight: f32,
 
     /// Energy change of the first frame of the run (no previous frame).
@@ -127,50 +129,50 @@ pub struct RunArgs {
     pub first_frame: FirstFrame,
 
     /// Linear (Stokes) flow coupling, 1/s.
-    #[arg(long, default_value_t = MotionParams::default().c_flow)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), default_value_t = MotionParams::default().c_flow)]
     pub c_flow: f32,
     /// Quadratic drag, 1/world unit.
-    #[arg(long, default_value_t = MotionParams::default().c_drag)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), default_value_t = MotionParams::default().c_drag)]
     pub c_drag: f32,
     /// Lift c_lift·t·(v × ω), per temperature unit.
-    #[arg(long, default_value_t = MotionParams::default().c_lift)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE), default_value_t = MotionParams::default().c_lift)]
     pub c_lift: f32,
     /// Buoyancy, world units/s² per temperature unit.
-    #[arg(long, default_value_t = MotionParams::default().c_buoy)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE), default_value_t = MotionParams::default().c_buoy)]
     pub c_buoy: f32,
     /// Up direction x,y,z (normalised).
     #[arg(long, value_parser = parse_vec3, default_value = "0,1,0", allow_hyphen_values = true)]
     pub up: [f32; 3],
     /// Rate at which a flake heats towards the fire temperature, 1/s.
-    #[arg(long, default_value_t = MotionParams::default().heat_rate)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), default_value_t = MotionParams::default().heat_rate)]
     pub heat_rate: f32,
     /// Rate of radiative cooling, 1/s.
-    #[arg(long, default_value_t = MotionParams::default().cool_rate)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), default_value_t = MotionParams::default().cool_rate)]
     pub cool_rate: f32,
     /// Advection substeps per frame (neural default: the model's training value, else 4).
-    #[arg(long)]
+    #[arg(long, value_parser = value::u32_in(limits::SUBSTEPS))]
     pub substeps: Option<u32>,
 
     /// Flakes slower than this (world units/s) die.
-    #[arg(long, default_value_t = Params::default().min_speed)]
+    #[arg(long, value_parser = value::f32_in(limits::NON_NEGATIVE), default_value_t = Params::default().min_speed)]
     pub min_speed: f32,
     /// Longest flake life in seconds ('inf': no limit).
-    #[arg(long, default_value_t = SpawnParams::default().max_age)]
+    #[arg(long, value_parser = value::f32_in(limits::MAX_AGE), default_value_t = SpawnParams::default().max_age)]
     pub max_age: f32,
     /// Relative spread of the life (0..1): life = max_age·(1 − spread·U).
-    #[arg(long, default_value_t = SpawnParams::default().life_spread)]
+    #[arg(long, value_parser = value::f32_in(limits::UNIT), default_value_t = SpawnParams::default().life_spread)]
     pub life_spread: f32,
     /// Median flake radius in world units (default: 0.1 × voxel size).
-    #[arg(long)]
+    #[arg(long, value_parser = value::f32_in(limits::POSITIVE_SCALE))]
     pub pscale: Option<f32>,
     /// Log-normal spread of the radius.
-    #[arg(long, default_value_t = SpawnParams::default().pscale_spread)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), default_value_t = SpawnParams::default().pscale_spread)]
     pub pscale_spread: f32,
     /// World box xmin,ymin,zmin,xmax,ymax,zmax outside which flakes die (default: the frame's box).
     #[arg(long, value_parser = parse_bounds, allow_hyphen_values = true)]
     pub domain: Option<Bounds>,
     /// Voxels added around the frame's box when --domain is not given.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), default_value_t = 0.0)]
     pub domain_padding: f32,
 }
 

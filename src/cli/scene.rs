@@ -9,7 +9,9 @@ use fireflakes::firesim::{parse_res, preset, scene_metadata, simulate, PreviewSh
 use fireflakes::sequence::Sequence;
 use fireflakes::vdb::{write_fire_frame, MetaValue, WriteOptions};
 
+use super::value;
 use super::{Progress, ProgressMode};
+use fireflakes::limits;
 
 #[derive(clap::Args, Debug)]
 pub struct SceneArgs {
@@ -27,10 +29,10 @@ pub struct SceneArgs {
     #[arg(long, default_value = "65x130x130")]
     pub res: String,
     /// Frames to simulate (default: the preset's length).
-    #[arg(long)]
+    #[arg(long, value_parser = value::usize_in(limits::SCENE_FRAMES))]
     pub frames: Option<usize>,
     /// Frames per second of the output sequence.
-    #[arg(long, default_value_t = 24.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FPS), default_value_t = 24.0)]
     pub fps: f32,
     /// Seed of the scene's random variations and flicker.
     #[arg(long, default_value_t = 0)]
@@ -39,7 +41,7 @@ pub struct SceneArgs {
     #[arg(long)]
     pub preview: Option<PathBuf>,
     /// Frames shown on the contact sheet.
-    #[arg(long, default_value_t = 6)]
+    #[arg(long, value_parser = value::usize_in(limits::PREVIEW_FRAMES), default_value_t = 6)]
     pub preview_frames: usize,
 }
 

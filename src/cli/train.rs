@@ -3,11 +3,13 @@
 
 use super::choice::choice;
 use super::gridargs::GridArgs;
+use super::value;
 use super::{Progress, ProgressMode};
 use anyhow::Context;
 use fireflakes::advect::MotionParams;
 use fireflakes::emit::PhysicsBirth;
 use fireflakes::firesim::{self, SceneParams};
+use fireflakes::limits;
 use fireflakes::nn::{Model, TrainConfig};
 use fireflakes::pipeline::{self, Params, VelocityUnit};
 use fireflakes::sequence::{Missing, Sequence};
@@ -34,7 +36,7 @@ pub struct TrainArgs {
     #[arg(long, default_value = "33x65x65")]
     pub res: String,
     /// Frames per built-in scene.
-    #[arg(long, default_value_t = 60)]
+    #[arg(long, value_parser = value::usize_in(limits::SCENE_FRAMES), default_value_t = 60)]
     pub frames: usize,
     /// Held-out scenes evaluated with the trained model (built like the training scenes);
     /// the metrics go into the model's validation metadata.
@@ -44,47 +46,47 @@ pub struct TrainArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Epochs of both networks (overrides --generator-epochs / --modifier-epochs).
-    #[arg(long)]
+    #[arg(long, value_parser = value::usize_in(limits::EPOCHS))]
     pub epochs: Option<usize>,
-    #[arg(long, default_value_t = TrainConfig::generator_fast().epochs)]
+    #[arg(long, value_parser = value::usize_in(limits::EPOCHS), default_value_t = TrainConfig::generator_fast().epochs)]
     pub generator_epochs: usize,
-    #[arg(long, default_value_t = TrainConfig::modifier_fast().epochs)]
+    #[arg(long, value_parser = value::usize_in(limits::EPOCHS), default_value_t = TrainConfig::modifier_fast().epochs)]
     pub modifier_epochs: usize,
     /// Generator learning rate (the paper's is 1e-5; see docs/networks.md).
-    #[arg(long, default_value_t = TrainConfig::generator_fast().lr)]
+    #[arg(long, value_parser = value::f32_in(limits::LEARNING_RATE), default_value_t = TrainConfig::generator_fast().lr)]
     pub lr_generator: f32,
     /// Modifier learning rate (the paper's is 1e-4).
-    #[arg(long, default_value_t = TrainConfig::modifier_fast().lr)]
+    #[arg(long, value_parser = value::f32_in(limits::LEARNING_RATE), default_value_t = TrainConfig::modifier_fast().lr)]
     pub lr_modifier: f32,
     /// Minibatch size of both networks.
-    #[arg(long, default_value_t = 50_000)]
+    #[arg(long, value_parser = value::usize_in(limits::BATCH), default_value_t = 50_000)]
     pub batch: usize,
     /// AdamW weight decay of both networks.
-    #[arg(long, default_value_t = TrainConfig::generator_fast().weight_decay)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), default_value_t = TrainConfig::generator_fast().weight_decay)]
     pub weight_decay: f32,
     /// Maximum modifier samples (the generator keeps at most 4/3 as many, half born / half not).
-    #[arg(long, default_value_t = 1_500_000)]
+    #[arg(long, value_parser = value::usize_in(limits::SAMPLES), default_value_t = 1_500_000)]
     pub max_samples: usize,
     /// Positives kept per frame at most.
-    #[arg(long, default_value_t = 20_000)]
+    #[arg(long, value_parser = value::usize_in(limits::SAMPLES), default_value_t = 20_000)]
     pub max_positives_per_frame: usize,
     /// Speed bins of the modifier balance.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, value_parser = value::usize_in(limits::SPEED_BINS), default_value_t = 16)]
     pub speed_bins: usize,
     /// Width of a speed bin, voxels/frame.
-    #[arg(long, default_value_t = 0.25)]
+    #[arg(long, value_parser = value::f32_in(limits::POSITIVE_SCALE), default_value_t = 0.25)]
     pub speed_bin_width: f32,
     /// Physics birth chance of the labelling run (high, so births are frequent).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::POSITIVE_SCALE), default_value_t = 1.0)]
     pub birth_chance: f32,
     /// Physics advection substeps per frame (stored in the model; the neural run uses the same).
-    #[arg(long, default_value_t = Params::default().substeps)]
+    #[arg(long, value_parser = value::u32_in(limits::SUBSTEPS), default_value_t = Params::default().substeps)]
     pub substeps: u32,
     /// Longest flake life in seconds in the physics run.
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, value_parser = value::f32_in(limits::MAX_AGE), default_value_t = 3.0)]
     pub max_age: f32,
     /// Frames per second (built-in scenes and --input).
-    #[arg(long, default_value_t = 24.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FPS), default_value_t = 24.0)]
     pub fps: f32,
     /// Seed of scenes, physics, sampling, split and initialisation.
     #[arg(long, default_value_t = 0)]
@@ -201,12 +203,6 @@ fn build(
 }
 
 fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSettings)> {
-    if !(args.birth_chance > 0.0 && args.birth_chance.is_finite()) {
-        anyhow::bail!("--birth-chance: must be > 0");
-    }
-    if args.frames == 0 {
-        anyhow::bail!("--frames: must be at least 1");
-    }
     let params = Params {
         seed: args.seed,
         fps: args.fps,
@@ -256,9 +252,6 @@ fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSettings)> {
         seed: args.seed,
         ..TrainSettings::default()
     };
-    if ge == 0 || me == 0 {
-        anyhow::bail!("--epochs: must be at least 1");
-    }
     Ok((cfg, settings))
 }
 

@@ -135,12 +135,12 @@ pub(crate) mod ffi {
             tolerance: f32,
             meta: &[MetaIn],
         ) -> Result<()>;
-        fn writer_write(
+        /// The whole file, encoded in memory (written atomically by the caller).
+        fn writer_encode(
             w: Pin<&mut VdbWriter>,
-            path: &str,
             display_name: &str,
             file_meta: &[MetaIn],
-        ) -> Result<()>;
+        ) -> Result<UniquePtr<CxxString>>;
         fn writer_add_points(
             w: Pin<&mut VdbWriter>,
             name: &str,

@@ -84,6 +84,8 @@ impl R<'_> {
 pub struct Descriptor {
     pub name: String,
     pub grid_type: String,
+    /// The grid whose tree this one shares (empty: its own tree).
+    pub instance_parent: String,
     pub grid_pos: i64,
     pub block_pos: i64,
     pub end_pos: i64,
@@ -143,9 +145,16 @@ pub fn check(path: &Path) -> Result<(u32, Vec<Descriptor>)> {
         )));
     }
     for _ in 0..nmeta {
-        r.string("metadata name")?;
-        r.string("metadata type")?;
+        let name = r.string("metadata name")?;
+        let ty = r.string("metadata type")?;
         let n = r.u32("metadata size")?;
+        if let Some(want) = meta_size(&ty) {
+            if n as u64 != want {
+                return Err(r.bad(&format!(
+                    "file metadata {name:?} of type {ty} claims {n} bytes, the type has {want}"
+                )));
+            }
+        }
         r.skip(n as u64, "metadata value")?;
     }
     let ngrids = r.u32("grid count")? as i32;
@@ -160,9 +169,11 @@ pub fn check(path: &Path) -> Result<(u32, Vec<Descriptor>)> {
     for _ in 0..ngrids {
         let name = r.string("grid name")?;
         let grid_type = r.string("grid type")?;
-        if version >= 216 {
-            r.string("instance parent")?;
-        }
+        let instance_parent = if version >= 216 {
+            r.string("instance parent")?
+        } else {
+            String::new()
+        };
         let grid_pos = r.i64("grid position")?;
         let block_pos = r.i64("block position")?;
         let end_pos = r.i64("end position")?;
@@ -182,17 +193,631 @@ pub fn check(path: &Path) -> Result<(u32, Vec<Descriptor>)> {
         out.push(Descriptor {
             name,
             grid_type,
+            instance_parent,
             grid_pos,
             block_pos,
             end_pos,
         });
         r.seek(end_pos as u64)?;
     }
+    drop(r);
+    if version >= tree::MIN_WALK_VERSION {
+        for d in &out {
+            if d.instance_parent.is_empty() {
+                tree::walk_grid(&mut f, len, path, d)?;
+            }
+        }
+    }
     Ok((version, out))
+}
+
+/// Bytes of a metadata value of a fixed-size type (OpenVDB's `TypedMetadata<T>::readValue`
+/// reads `sizeof(T)` whatever size the file claims, so a claim that differs desynchronises the
+/// stream); `None` for variable-size and unknown types.
+fn meta_size(ty: &str) -> Option<u64> {
+    Some(match ty {
+        "bool" => 1,
+        "int32" | "float" => 4,
+        "int64" | "double" | "vec2i" | "vec2s" => 8,
+        "vec3i" | "vec3s" => 12,
+        "vec2d" | "vec4i" | "vec4s" => 16,
+        "vec3d" => 24,
+        "vec4d" => 32,
+        "mat4s" => 64,
+        "mat4d" => 128,
+        _ => return None,
+    })
+}
+
+/// The grid walk: every count, mask, chunk size and offset of a grid's metadata, transform,
+/// topology and leaf buffers checked against the bytes present, as OpenVDB 10 will read them.
+mod tree {
+    use super::*;
+    use crate::bytes::Le;
+    use std::io::{BufReader, Read, Seek, SeekFrom};
+
+    /// Files from this version on are walked (node-mask compression, per-grid compression flags:
+    /// what every OpenVDB since 2013 writes); older ones get the descriptor checks only.
+    pub const MIN_WALK_VERSION: u32 = 222;
+
+    const COMPRESS_ZIP: u32 = 0x1;
+    const COMPRESS_ACTIVE_MASK: u32 = 0x2;
+    const COMPRESS_BLOSC: u32 = 0x4;
+    /// `NO_MASK_AND_ALL_VALS`: every value stored.
+    const ALL_VALS: u8 = 6;
+
+    /// What the walk found in one grid (for tests and the points/vec3 checks).
+    #[derive(Clone, Debug, PartialEq, Eq)]
+    pub struct TreeSummary {
+        pub leaves: u64,
+        pub root_tiles: u64,
+        pub root_children: u64,
+        /// File offset of the root's tile count (the child count follows).
+        pub root_at: u64,
+        /// The leaf buffers were walked to the grid's end (value types with standard leaves).
+        pub buffers_checked: bool,
+    }
+
+    /// The tree layout a grid type names: value bytes (full, as stored in half), node log2 dims
+    /// (internal levels, then the leaf), and whether leaf buffers are the standard compressed
+    /// values (points and bool/mask leaves have their own formats).
+    struct TreeType {
+        value: u64,
+        half_value: u64,
+        levels: Vec<u32>,
+        standard_leaves: bool,
+    }
+
+    fn tree_type(name: &str) -> Option<TreeType> {
+        let rest = name.strip_prefix("Tree_")?;
+        let (rest, half) = match rest.strip_suffix("_HalfFloat") {
+            Some(r) => (r, true),
+            None => (rest, false),
+        };
+        let mut parts = rest.split('_');
+        let vt = parts.next()?;
+        let levels: Vec<u32> = parts.map(|p| p.parse().ok()).collect::<Option<_>>()?;
+        if levels.len() < 2
+            || levels.iter().any(|&l| l == 0 || l > 8)
+            || levels.iter().sum::<u32>() > 30
+        {
+            return None;
+        }
+        let (value, half_value, standard): (u64, u64, bool) = match vt {
+            "float" => (4, 2, true),
+            "double" => (8, 2, true),
+            "int32" => (4, 4, true),
+            "int64" => (8, 8, true),
+            "vec2i" => (8, 8, true),
+            "vec2s" => (8, 4, true),
+            "vec2d" => (16, 4, true),
+            "vec3i" => (12, 12, true),
+            "vec3s" => (12, 6, true),
+            "vec3d" => (24, 6, true),
+            "vec4i" => (16, 16, true),
+            "vec4s" => (16, 8, true),
+            "vec4d" => (32, 8, true),
+            "bool" => (1, 1, false),
+            "ptidx32" | "ptdataidx32" => (4, 4, false),
+            "ptidx64" | "ptdataidx64" => (8, 8, false),
+            _ => return None,
+        };
+        Some(TreeType {
+            value,
+            half_value: if half { half_value } else { value },
+            levels,
+            standard_leaves: standard,
+        })
+    }
+
+    fn popcount(mask: &[u8]) -> u64 {
+        mask.iter().map(|b| b.count_ones() as u64).sum()
+    }
+
+    struct Topo<'a> {
+        r: Le<'a>,
+        base: u64,
+        path: &'a Path,
+        grid: &'a str,
+        t: TreeType,
+        compression: u32,
+        /// Active values per leaf, in buffer order.
+        leaf_active: Vec<u64>,
+    }
+
+    impl Topo<'_> {
+        fn bad(&self, m: String) -> Error {
+            Error::invalid(
+                self.path,
+                format!(
+                    "grid {}: {m} at byte {} (corrupt or truncated)",
+                    self.grid,
+                    self.base + self.r.position()
+                ),
+            )
+        }
+        fn read(&self, e: ReadError) -> Error {
+            Error::invalid(
+                self.path,
+                format!("grid {}: {e} (offset {} in the file)", self.grid, self.base),
+            )
+        }
+        fn u32(&mut self, what: &'static str) -> Result<u32> {
+            self.r.u32(what).map_err(|e| self.read(e))
+        }
+        fn take(&mut self, n: u64, what: &'static str) -> Result<&[u8]> {
+            let r = &mut self.r;
+            r.take(n, what)
+                .map_err(|e| Error::invalid(self.path, format!("grid {}: {e}", self.grid)))
+        }
+        fn skip(&mut self, n: u64, what: &'static str) -> Result<()> {
+            self.take(n, what).map(|_| ())
+        }
+        fn string(&mut self, what: &'static str) -> Result<String> {
+            let n = self.u32(what)?;
+            let b = self.take(n as u64, what)?.to_vec();
+            Ok(String::from_utf8_lossy(&b).into_owned())
+        }
+
+        /// `MetaMap::readMeta`; returns the delayed-load metadata's leaf count, if any.
+        fn metadata(&mut self) -> Result<Option<u64>> {
+            let n = self.u32("grid metadata count")?;
+            if n as u64 * 12 > self.r.remaining() {
+                return Err(self.bad(format!("grid metadata count {n} is larger than the grid")));
+            }
+            let mut delayed = None;
+            for _ in 0..n {
+                let name = self.string("metadata name")?;
+                let ty = self.string("metadata type")?;
+                let size = self.u32("metadata size")? as u64;
+                if size > self.r.remaining() {
+                    return Err(self.bad(format!(
+                        "metadata {name:?} claims {size} bytes, {} are left in the grid",
+                        self.r.remaining()
+                    )));
+                }
+                if let Some(want) = meta_size(&ty) {
+                    if size != want {
+                        return Err(self.bad(format!(
+                            "metadata {name:?} of type {ty} claims {size} bytes, the type has {want}"
+                        )));
+                    }
+                }
+                let at = self.r.position();
+                if ty == "__delayedload" && size > 0 {
+                    delayed = Some(self.delayed_load(size)?);
+                }
+                let consumed = self.r.position() - at;
+                self.skip(size - consumed, "metadata value")?;
+            }
+            Ok(delayed)
+        }
+
+        /// `DelayedLoadMetadata::readValue`: u32 count, then a mask (blosc-compressed or `count`
+        /// bytes) and the compressed sizes (blosc-compressed, `count` × 8 bytes, or none). Its
+        /// counts drive allocations in OpenVDB (`resize(count)`, `reserve(blosc nbytes)`): they
+        /// must fit the metadata's size and, later, equal the leaf count.
+        fn delayed_load(&mut self, size: u64) -> Result<u64> {
+            let start = self.r.position();
+            let count = self.u32("delayed-load count")? as u64;
+            for (what, item) in [("delayed-load mask", 1u64), ("delayed-load sizes", 8u64)] {
+                let bytes = self.u32(what)? as u64;
+                if item == 8 && bytes == u32::MAX as u64 {
+                    break; // no compressed sizes stored
+                }
+                if bytes > 0 {
+                    let chunk = self.take(bytes, what)?.to_vec();
+                    if chunk.len() < 16 {
+                        return Err(self.bad(format!("{what}: a {bytes}-byte blosc chunk")));
+                    }
+                    // OpenVDB reserves the chunk's uncompressed size (its blosc header) before
+                    // decompressing: bounded by the entries (whose count must equal the
+                    // leaves, themselves bounded by the bytes present). Writers store up to
+                    // 2 × count × item (mantaflow's files: 128 bytes of sizes for 8 leaves).
+                    let nbytes = u32::from_le_bytes(chunk[4..8].try_into().expect("4")) as u64;
+                    if nbytes > 4 * count * item + 256 {
+                        return Err(self.bad(format!(
+                            "{what}: blosc chunk of {nbytes} uncompressed bytes for {count} entries"
+                        )));
+                    }
+                } else {
+                    self.skip(count * item, what)?;
+                }
+            }
+            // OpenVDB skips unknown trailing bytes (forward compatibility); it never reads
+            // more than the metadata's size
+            if self.r.position() - start > size {
+                return Err(self.bad(format!(
+                    "delayed-load metadata needs {} bytes, its size says {size}",
+                    self.r.position() - start
+                )));
+            }
+            Ok(count)
+        }
+
+        /// `math::Transform::read` (file version ≥ 219): the map's type name, then its values.
+        fn transform(&mut self, depth: u32) -> Result<()> {
+            let ty = self.string("transform type")?;
+            let bytes = match ty.as_str() {
+                "AffineMap" | "UnitaryMap" => 128,
+                "ScaleMap" | "UniformScaleMap" => 120,
+                "ScaleTranslateMap" | "UniformScaleTranslateMap" => 144,
+                "TranslationMap" => 24,
+                "NonlinearFrustumMap" if depth == 0 => {
+                    self.skip(48 + 16, "frustum map")?;
+                    return self.transform(1);
+                }
+                _ => return Err(self.bad(format!("unknown transform map type {ty:?}"))),
+            };
+            self.skip(bytes, "transform values")
+        }
+
+        /// `io::readCompressedValues` for `dest` values selected by a mask with `active` bits.
+        fn compressed_values(&mut self, dest: u64, active: u64) -> Result<()> {
+            let meta = self.take(1, "value compression flag")?[0];
+            if meta > ALL_VALS {
+                return Err(self.bad(format!("value compression flag {meta} (0..=6)")));
+            }
+            if matches!(meta, 2 | 4 | 5) {
+                self.skip(self.t.value, "inactive value")?;
+                if meta == 5 {
+                    self.skip(self.t.value, "second inactive value")?;
+                }
+            }
+            if matches!(meta, 3..=5) {
+                self.skip(dest / 8, "selection mask")?;
+            }
+            let count = if self.compression & COMPRESS_ACTIVE_MASK != 0 && meta != ALL_VALS {
+                active
+            } else {
+                dest
+            };
+            let half = self.t.half_value != self.t.value;
+            if half && count == 0 {
+                return Ok(()); // HalfReader reads nothing for no values
+            }
+            let bytes = count * self.t.half_value;
+            let comp = self.compression;
+            let r = &mut self.r;
+            chunk(
+                comp,
+                bytes,
+                |n| r.take(n, "value chunk").map(|b| b.to_vec()),
+                |e| e,
+            )
+            .map_err(|m| self.bad(m))
+        }
+
+        /// An internal node of `levels[0]` (children of `levels[1..]`), or a leaf when
+        /// `levels` has one entry.
+        fn node(&mut self, levels: &[u32]) -> Result<()> {
+            let n = 1u64 << (3 * levels[0]);
+            if levels.len() == 1 {
+                let m = self.take(n / 8, "leaf value mask")?;
+                let a = popcount(m);
+                self.leaf_active.push(a);
+                return Ok(());
+            }
+            let child = self.take(n / 8, "child mask")?.to_vec();
+            let value = self.take(n / 8, "value mask")?;
+            let active = popcount(value);
+            self.compressed_values(n, active)?;
+            // each child needs at least its own masks: a mask claiming more children than the
+            // bytes left is refused before the recursion
+            let kids = popcount(&child);
+            let least = 1u64 << (3 * levels[1]) >> 3;
+            if kids.saturating_mul(least) > self.r.remaining() {
+                return Err(self.bad(format!(
+                    "{kids} child nodes cannot fit in the {} bytes left",
+                    self.r.remaining()
+                )));
+            }
+            for (byte, b) in child.iter().enumerate() {
+                for bit in 0..8 {
+                    if b >> bit & 1 == 1 {
+                        let _ = byte;
+                        self.node(&levels[1..])?;
+                    }
+                }
+            }
+            Ok(())
+        }
+
+        fn root(&mut self) -> Result<(u64, u64, u64)> {
+            let bytes = self.t.value;
+            self.skip(bytes, "background value")?;
+            let root_at = self.base + self.r.position();
+            let tiles = self.u32("root tile count")? as u64;
+            let children = self.u32("root child count")? as u64;
+            let tile = 12 + bytes + 1;
+            let least_child = 12 + 2 * ((1u64 << (3 * self.t.levels[0])) / 8) + 1;
+            let need = tiles
+                .saturating_mul(tile)
+                .saturating_add(children.saturating_mul(least_child));
+            if need > self.r.remaining() {
+                return Err(self.bad(format!(
+                    "root claims {tiles} tiles and {children} children ({need} bytes at least); \
+                     {} bytes are left before the grid's data",
+                    self.r.remaining()
+                )));
+            }
+            let dim: i64 = 1 << self.t.levels.iter().sum::<u32>();
+            let mut origins: Vec<[i32; 3]> = Vec::new();
+            let coord = |b: &[u8]| -> [i32; 3] {
+                [0, 4, 8].map(|o| i32::from_le_bytes(b[o..o + 4].try_into().expect("4")))
+            };
+            for _ in 0..tiles {
+                let b = self.take(tile, "root tile")?;
+                let o = coord(b);
+                let active = b[tile as usize - 1];
+                if active > 1 {
+                    return Err(self.bad(format!("root tile active flag {active}")));
+                }
+                origins.push(o);
+            }
+            let levels = self.t.levels.clone();
+            let mut last: Option<[i32; 3]> = None;
+            for _ in 0..children {
+                let b = self.take(12, "root child origin")?;
+                let o = coord(b);
+                // OpenVDB writes the children of its sorted table, in order
+                if last.is_some_and(|l| l >= o) {
+                    return Err(self.bad(format!(
+                        "root child at {o:?} out of order (after {:?})",
+                        last.expect("checked")
+                    )));
+                }
+                last = Some(o);
+                origins.push(o);
+                self.node(&levels)?;
+            }
+            for o in &origins {
+                if o.iter().any(|&c| (c as i64).rem_euclid(dim) != 0) {
+                    return Err(self.bad(format!(
+                        "root node at {o:?} is not aligned to the {dim}-voxel root grid"
+                    )));
+                }
+            }
+            origins.sort_unstable();
+            if origins.windows(2).any(|w| w[0] == w[1]) {
+                return Err(self.bad("two root nodes at the same origin".into()));
+            }
+            Ok((tiles, children, root_at))
+        }
+    }
+
+    /// One value chunk (`io::readData`): blosc or zip chunks start with an i64 size — negative
+    /// for `-size` raw bytes, which must be exactly `bytes` (OpenVDB 10 reads a raw chunk of the
+    /// stored size before comparing: a heap overflow), positive for a compressed chunk (blosc:
+    /// its header's uncompressed size must be `bytes`, its compressed size the chunk's);
+    /// uncompressed grids store `bytes` raw.
+    fn chunk<E>(
+        compression: u32,
+        bytes: u64,
+        mut take: impl FnMut(u64) -> std::result::Result<Vec<u8>, E>,
+        err: impl Fn(E) -> E,
+    ) -> std::result::Result<(), String>
+    where
+        E: std::fmt::Display,
+    {
+        let msg = |e: E| err(e).to_string();
+        if compression & (COMPRESS_BLOSC | COMPRESS_ZIP) == 0 {
+            take(bytes).map_err(msg)?;
+            return Ok(());
+        }
+        let size = take(8).map_err(msg)?;
+        let n = i64::from_le_bytes(size[..8].try_into().expect("8"));
+        if n <= 0 {
+            let raw = n.unsigned_abs();
+            if raw != bytes {
+                return Err(format!(
+                    "a raw chunk of {raw} bytes where {bytes} are expected"
+                ));
+            }
+            take(raw).map_err(msg)?;
+            return Ok(());
+        }
+        let n = n as u64;
+        if compression & COMPRESS_BLOSC != 0 {
+            let c = take(n).map_err(msg)?;
+            if c.len() < 16 {
+                return Err(format!("a {n}-byte blosc chunk (the header alone is 16)"));
+            }
+            let nbytes = u32::from_le_bytes(c[4..8].try_into().expect("4")) as u64;
+            let cbytes = u32::from_le_bytes(c[12..16].try_into().expect("4")) as u64;
+            if nbytes != bytes || cbytes != n {
+                return Err(format!(
+                    "blosc chunk of {n} bytes says {cbytes} compressed / {nbytes} uncompressed; \
+                     {bytes} uncompressed bytes are expected"
+                ));
+            }
+        } else {
+            take(n).map_err(msg)?;
+        }
+        Ok(())
+    }
+
+    /// The leaf buffers (`LeafNode::readBuffers` for every leaf, in order) through a buffered
+    /// reader: mask (skipped), compressed values.
+    struct Data<'a> {
+        r: BufReader<&'a File>,
+        pos: u64,
+        end: u64,
+    }
+
+    impl Data<'_> {
+        fn take(&mut self, n: u64, what: &'static str) -> std::result::Result<Vec<u8>, String> {
+            if n > self.end - self.pos {
+                return Err(format!(
+                    "{what}: {n} bytes needed at byte {} but the grid ends at {}",
+                    self.pos, self.end
+                ));
+            }
+            if n > 64 {
+                // skipped, never allocated (chunk sizes only matter for blosc headers: read
+                // the first 16 bytes)
+                let mut head = vec![0u8; 16];
+                self.r.read_exact(&mut head).map_err(|e| e.to_string())?;
+                self.r
+                    .seek_relative((n - 16) as i64)
+                    .map_err(|e| e.to_string())?;
+                self.pos += n;
+                return Ok(head);
+            }
+            let mut b = vec![0u8; n as usize];
+            self.r.read_exact(&mut b).map_err(|e| e.to_string())?;
+            self.pos += n;
+            Ok(b)
+        }
+    }
+
+    /// Walk grid `d` (a file version ≥ [`MIN_WALK_VERSION`], grid offsets present).
+    pub fn walk_grid(
+        f: &mut File,
+        len: u64,
+        path: &Path,
+        d: &Descriptor,
+    ) -> Result<Option<TreeSummary>> {
+        let Some(t) = tree_type(&d.grid_type) else {
+            return Ok(None); // an unknown value type: OpenVDB refuses it by name
+        };
+        let (gp, bp, ep) = (d.grid_pos as u64, d.block_pos as u64, d.end_pos as u64);
+        let io = |e: std::io::Error| Error::io(path, e);
+        f.seek(SeekFrom::Start(gp)).map_err(io)?;
+        let mut topo = crate::bytes::try_zeroed::<u8>((bp - gp) as usize, "grid topology")
+            .map_err(|e| Error::invalid(path, format!("grid {}: {e}", d.name)))?;
+        f.read_exact(&mut topo).map_err(io)?;
+        let standard = t.standard_leaves;
+        let mut w = Topo {
+            r: Le::new(&topo),
+            base: gp,
+            path,
+            grid: &d.name,
+            t,
+            compression: 0,
+            leaf_active: Vec::new(),
+        };
+        let c = w.u32("grid compression flags")?;
+        if c & !(COMPRESS_ZIP | COMPRESS_ACTIVE_MASK | COMPRESS_BLOSC) != 0 {
+            return Err(w.bad(format!("unknown compression flags {c:#x}")));
+        }
+        w.compression = c;
+        let delayed = w.metadata()?;
+        w.transform(0)?;
+        let buffers = w.u32("tree buffer count")?;
+        if buffers != 1 {
+            return Err(w.bad(format!("tree buffer count {buffers} (OpenVDB writes 1)")));
+        }
+        let (tiles, children, root_at) = w.root()?;
+        if w.r.remaining() != 0 {
+            return Err(Error::invalid(
+                path,
+                format!(
+                    "grid {}: the topology ends at byte {} but the data starts at byte {bp}: the \
+                     stored tree does not match its type {}",
+                    d.name,
+                    gp + w.r.position(),
+                    d.grid_type
+                ),
+            ));
+        }
+        let leaves = w.leaf_active.len() as u64;
+        if let Some(count) = delayed {
+            if count != leaves {
+                return Err(Error::invalid(
+                    path,
+                    format!(
+                        "grid {}: delayed-load metadata for {count} leaves, the tree has {leaves}",
+                        d.name
+                    ),
+                ));
+            }
+        }
+        let mut summary = TreeSummary {
+            leaves,
+            root_tiles: tiles,
+            root_children: children,
+            root_at,
+            buffers_checked: false,
+        };
+        if !standard {
+            return Ok(Some(summary));
+        }
+        let leaf_values = 1u64 << (3 * w.t.levels.last().copied().expect("levels"));
+        let (value, half_value, compression) = (w.t.value, w.t.half_value, w.compression);
+        let leaf_active = std::mem::take(&mut w.leaf_active);
+        drop(w);
+        f.seek(SeekFrom::Start(bp)).map_err(io)?;
+        let mut data = Data {
+            r: BufReader::with_capacity(1 << 16, &*f),
+            pos: bp,
+            end: ep.min(len),
+        };
+        let bad = |pos: u64, m: String| {
+            Error::invalid(
+                path,
+                format!(
+                    "grid {}: leaf data at byte {pos}: {m} (corrupt or truncated)",
+                    d.name
+                ),
+            )
+        };
+        for (k, &active) in leaf_active.iter().enumerate() {
+            let at = data.pos;
+            data.take(leaf_values / 8, "leaf mask")
+                .map_err(|m| bad(at, m))?;
+            let meta = data
+                .take(1, "value compression flag")
+                .map_err(|m| bad(at, m))?[0];
+            if meta > ALL_VALS {
+                return Err(bad(at, format!("leaf {k}: value compression flag {meta}")));
+            }
+            if matches!(meta, 2 | 4 | 5) {
+                data.take(value * if meta == 5 { 2 } else { 1 }, "inactive values")
+                    .map_err(|m| bad(at, m))?;
+            }
+            if matches!(meta, 3..=5) {
+                data.take(leaf_values / 8, "selection mask")
+                    .map_err(|m| bad(at, m))?;
+            }
+            let count = if compression & COMPRESS_ACTIVE_MASK != 0 && meta != ALL_VALS {
+                active
+            } else {
+                leaf_values
+            };
+            if half_value != value && count == 0 {
+                continue;
+            }
+            let pos = data.pos;
+            chunk(
+                compression,
+                count * half_value,
+                |n| data.take(n, "value chunk"),
+                |e| e,
+            )
+            .map_err(|m| bad(pos, format!("leaf {k}: {m}")))?;
+        }
+        if data.pos != ep {
+            return Err(Error::invalid(
+                path,
+                format!(
+                    "grid {}: its {} leaves end at byte {} but the grid ends at byte {ep}: the \
+                     stored data does not match the type {}",
+                    d.name,
+                    leaf_active.len(),
+                    data.pos,
+                    d.grid_type
+                ),
+            ));
+        }
+        summary.buffers_checked = true;
+        Ok(Some(summary))
+    }
 }
 
 #[cfg(test)]
 mod tests {
+    use super::tree::{walk_grid, TreeSummary};
     use super::*;
 
     #[test]
@@ -210,6 +835,108 @@ mod tests {
             // the next descriptor starts where the previous grid ends
             assert!(w[0].end_pos < w[1].grid_pos);
         }
+    }
+
+    fn mantaflow() -> (std::path::PathBuf, Vec<u8>) {
+        let p =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/valid/mantaflow/fire_0001.vdb");
+        let d = std::fs::read(&p).unwrap();
+        (p, d)
+    }
+
+    fn walk_all(p: &Path) -> Result<Vec<TreeSummary>> {
+        let (_, ds) = check(p)?;
+        let mut f = File::open(p).unwrap();
+        let len = f.metadata().unwrap().len();
+        Ok(ds
+            .iter()
+            .map(|d| walk_grid(&mut f, len, p, d).unwrap().unwrap())
+            .collect())
+    }
+
+    #[test]
+    fn the_walk_covers_every_byte_of_a_real_file() {
+        let (p, _) = mantaflow();
+        let s = walk_all(&p).unwrap();
+        assert_eq!(s.len(), 5);
+        for t in &s {
+            // every leaf buffer walked to the grid's end
+            assert!(t.buffers_checked && t.leaves > 0, "{t:?}");
+            assert_eq!(t.root_tiles, 0);
+            assert_eq!(t.root_children, 1);
+        }
+    }
+
+    fn edited(
+        data: &[u8],
+        f: impl FnOnce(&mut Vec<u8>),
+    ) -> (tempfile::TempDir, std::path::PathBuf) {
+        let mut v = data.to_vec();
+        f(&mut v);
+        let dir = tempfile::tempdir().unwrap();
+        let q = dir.path().join("e.vdb");
+        std::fs::write(&q, &v).unwrap();
+        (dir, q)
+    }
+
+    #[test]
+    fn lying_trees_are_refused_before_openvdb_reads_them() {
+        let (p, data) = mantaflow();
+        let (_, ds) = check(&p).unwrap();
+        let s = walk_all(&p).unwrap();
+        let vel = ds.iter().position(|d| d.name == "vel").unwrap();
+        // a vec3s tree labelled vec3d (OpenVDB reads it as an empty tree: zero velocity)
+        let at = data
+            .windows(26)
+            .position(|w| w == b"Tree_vec3s_5_4_3_HalfFloat")
+            .unwrap();
+        let (_d1, q) = edited(&data, |v| v[at + 9] = b'd');
+        let e = check(&q).unwrap_err().to_string();
+        assert!(
+            e.contains("grid vel") && e.contains("does not match its type Tree_vec3d"),
+            "{e}"
+        );
+        // a root tile count of 0xffffffff (OpenVDB read it for 60 s)
+        let root = s[vel].root_at as usize;
+        let (_d2, q) = edited(&data, |v| {
+            v[root..root + 4].copy_from_slice(&u32::MAX.to_le_bytes())
+        });
+        let t = std::time::Instant::now();
+        let e = check(&q).unwrap_err().to_string();
+        assert!(e.contains("root claims 4294967295 tiles"), "{e}");
+        assert!(t.elapsed().as_secs() < 5);
+        // a child count the bytes cannot hold
+        let (_d3, q) = edited(&data, |v| {
+            v[root + 4..root + 8].copy_from_slice(&1000u32.to_le_bytes())
+        });
+        assert!(check(&q).unwrap_err().to_string().contains("1000 children"));
+        // a grid metadata entry claiming a gigabyte
+        let d0 = &ds[0];
+        let meta_count_at = d0.grid_pos as usize + 4;
+        let mut le = crate::bytes::Le::new(&data[meta_count_at + 4..]);
+        let n = le.u32("n").unwrap() as usize;
+        let name_len = n;
+        let ty_at = meta_count_at + 4 + 4 + name_len;
+        let ty_len = u32::from_le_bytes(data[ty_at..ty_at + 4].try_into().unwrap()) as usize;
+        let size_at = ty_at + 4 + ty_len;
+        let (_d4, q) = edited(&data, |v| {
+            v[size_at..size_at + 4].copy_from_slice(&(1u32 << 30).to_le_bytes())
+        });
+        let e = check(&q).unwrap_err().to_string();
+        assert!(e.contains("claims 1073741824 bytes"), "{e}");
+        // a leaf chunk size changed: found by the data walk
+        let (_d5, q) = edited(&data, |v| {
+            let bp = ds[vel].block_pos as usize;
+            // leaf mask (64 bytes), flag byte, then the chunk's i64 size
+            let o = bp + 64 + 1;
+            let n = i64::from_le_bytes(v[o..o + 8].try_into().unwrap());
+            v[o..o + 8].copy_from_slice(&(n + 1).to_le_bytes());
+        });
+        let e = check(&q).unwrap_err().to_string();
+        assert!(
+            e.contains("grid vel") && (e.contains("leaf") || e.contains("does not match")),
+            "{e}"
+        );
     }
 
     #[test]

@@ -239,15 +239,22 @@ pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
         });
     }
 
-    let mut f = FireFrame::zeroed(opts.frame, bbox, transform);
+    let alloc = |e: crate::bytes::ReadError| {
+        let d = bbox.dims();
+        Error::invalid(
+            path,
+            format!("box {}x{}x{} ({voxels} voxels): {e}", d[0], d[1], d[2]),
+        )
+    };
+    let mut f = FireFrame::try_zeroed(opts.frame, bbox, transform).map_err(alloc)?;
     if bbox.is_empty() {
         return Ok(f);
     }
     if flame.is_some() {
-        f.flame = Some(vec![0f32; f.len()]);
+        f.flame = Some(crate::bytes::try_zeroed(f.len(), "flame grid").map_err(alloc)?);
     }
     if fuel.is_some() {
-        f.fuel = Some(vec![0f32; f.len()]);
+        f.fuel = Some(crate::bytes::try_zeroed(f.len(), "fuel grid").map_err(alloc)?);
     }
     // one request per grid to read: name, vec3?, box to read, staggered axes, destination
     let mut reqs: Vec<Req> = vec![

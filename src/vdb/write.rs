@@ -92,33 +92,74 @@ fn add_grid(path: &Path, w: &mut cxx::UniquePtr<ffi::VdbWriter>, g: &GridData) -
     .map_err(|e| map_err(path, e))
 }
 
-/// Write the assembled grids to `path` atomically.
+/// Where OpenVDB's header puts the file's UUID (36 ASCII characters after the 8-byte magic,
+/// the u32 file version, the two u32 library version numbers and the grid-offsets flag; file
+/// versions 222 and later, which is all OpenVDB 10 writes).
+pub const UUID_AT: usize = 21;
+const UUID_LEN: usize = 36;
+
+/// A UUID for a .vdb file derived from its content (every byte but the UUID field): identical
+/// grids and metadata give identical files, any difference gives a different UUID (OpenVDB
+/// writes a random one per write, which made every output differ between identical runs).
+/// Formatted like a version-8 ("custom") RFC 9562 UUID: two FNV-1a 64 hashes with different
+/// offsets, version nibble 8, variant bits 10.
+pub fn content_uuid(head: &[u8], tail: &[u8]) -> [u8; UUID_LEN] {
+    let fnv = |seed: u64| {
+        let mut h = seed;
+        for &b in head.iter().chain(tail) {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        h
+    };
+    let mut bytes = [0u8; 16];
+    bytes[..8].copy_from_slice(&fnv(0xcbf2_9ce4_8422_2325).to_be_bytes());
+    bytes[8..].copy_from_slice(&fnv(0x6c62_272e_07bb_0142).to_be_bytes());
+    bytes[6] = (bytes[6] & 0x0f) | 0x80;
+    bytes[8] = (bytes[8] & 0x3f) | 0x80;
+    let hex = b"0123456789abcdef";
+    let mut out = [0u8; UUID_LEN];
+    let mut k = 0;
+    for (i, b) in bytes.iter().enumerate() {
+        if matches!(i, 4 | 6 | 8 | 10) {
+            out[k] = b'-';
+            k += 1;
+        }
+        out[k] = hex[(b >> 4) as usize];
+        out[k + 1] = hex[(b & 15) as usize];
+        k += 2;
+    }
+    out
+}
+
+/// Encode the assembled grids in memory, give the file its content UUID and write it
+/// atomically (checked writes, length check, fsync, rename, directory fsync: a full disk is an
+/// error and leaves nothing under `path`).
 pub(super) fn finish(
     path: &Path,
     mut w: cxx::UniquePtr<ffi::VdbWriter>,
     meta: &[(String, MetaValue)],
 ) -> Result<()> {
-    if let Some(dir) = path.parent() {
-        if !dir.as_os_str().is_empty() && !dir.is_dir() {
-            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        }
+    let bytes = {
+        let _g = vdb_shared();
+        ffi::writer_encode(w.pin_mut(), &path.to_string_lossy(), &meta_in(meta))
+            .map_err(|e| map_err(path, e))?
+    };
+    let b = bytes.as_bytes();
+    if b.len() < UUID_AT + UUID_LEN
+        || !b[UUID_AT..UUID_AT + UUID_LEN]
+            .iter()
+            .all(|c| c.is_ascii_graphic())
+    {
+        return Err(Error::invalid(
+            path,
+            "OpenVDB wrote a header without a 36-character UUID (internal error)",
+        ));
     }
-    let tmp = atomic::temp_path_for(path);
-    let _g = vdb_shared();
-    let r = ffi::writer_write(
-        w.pin_mut(),
-        path_str(&tmp)?,
-        &path.to_string_lossy(),
-        &meta_in(meta),
-    )
-    .map_err(|e| Error::io(path, std::io::Error::other(e.what().to_string())));
-    match r {
-        Ok(()) => atomic::commit(&tmp, path),
-        Err(e) => {
-            let _ = std::fs::remove_file(&tmp);
-            Err(e)
-        }
-    }
+    let (head, rest) = b.split_at(UUID_AT);
+    let tail = &rest[UUID_LEN..];
+    let uuid = content_uuid(head, tail);
+    atomic::write_pieces(path, &[head, &uuid, tail])
 }
 
 /// Write arbitrary float / vec3 grids (tests, scene generator).

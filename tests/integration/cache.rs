@@ -109,11 +109,15 @@ fn ascii_writers_refuse_non_finite_values_and_leave_no_file() {
     }
     let p = dir.path().join("nan.ply");
     assert!(cache::write(&p, &f, &meta(true, false)).is_err());
-    // binary formats carry NaN bit-exactly
-    let p = dir.path().join("nan.bgeo");
-    cache::write(&p, &f, &meta(false, false)).unwrap();
-    assert!(cache::read(&p).unwrap().vy[2].is_nan());
-    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    // binary formats refuse them too: every reader refuses a non-finite value (a NaN position
+    // poisons statistics and renders), so no writer makes a cache its readers would refuse
+    for ext in ["bgeo", "bgeo.gz", "ply", "vdb"] {
+        let p = dir.path().join(format!("nan.{ext}"));
+        let e = cache::write(&p, &f, &meta(false, false)).unwrap_err();
+        assert!(e.to_string().contains("vy"), "{ext}: {e}");
+        assert!(!p.exists());
+    }
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
 }
 
 #[test]

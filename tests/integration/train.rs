@@ -170,7 +170,10 @@ fn train_rejects_bad_flags_by_name() {
         assert_eq!(code(&out), 2, "{a:?}: {}", stderr(&out));
         let e = stderr(&out);
         assert!(
-            e.contains("fireflakes: error:") && e.contains(needle),
+            // range errors come from the flag parser (clap: "error: invalid value … for
+            // '--epochs <EPOCHS>'"), the others from the run
+            (e.contains("fireflakes: error:") || e.contains("error: invalid value"))
+                && e.contains(needle),
             "{a:?}: {e}"
         );
         assert!(!dir.path().join("m.safetensors").exists());

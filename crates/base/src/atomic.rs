@@ -1,60 +1,276 @@
 //! Atomic file writes: write to a temporary file next to the target, then rename over it.
 //!
-//! A reader (or a render farm picking up frames as they appear) never sees a half-written cache; a
-//! failed or killed write leaves at most a `.name.tmp-PID-N` file behind and never a truncated target.
+//! A reader (or a render farm picking up frames as they appear) never sees a half-written cache:
+//! the bytes go to `.NAME.tmp-HOST-PID-N` in the target's directory; every write is checked (a
+//! full disk is an error, not a short file), the file's length is compared with the bytes
+//! written, the data is fsynced, and only then is the file renamed onto the target and the
+//! directory fsynced (so the rename itself survives a power cut). A failed write removes its
+//! temporary file and leaves the target as it was.
+//!
+//! A killed run cannot remove its temporary files; the next write into the same directory does
+//! ([`remove_stale_temps`]): a temporary file of this host whose process is no longer alive is
+//! deleted. Files of live processes, of other hosts (a shared farm folder) and anything not named
+//! like a temporary file are never touched.
+//!
+//! [`refuse_overwrite`] keeps an output from replacing one of the run's inputs (same device and
+//! inode: the same path, a hard link, or a symlink to it).
 
 use crate::error::{Error, Result};
+use std::collections::HashSet;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Mutex, OnceLock};
 
 static COUNTER: AtomicU64 = AtomicU64::new(0);
 
-/// A unique temporary path in the same directory as `target` (same filesystem, so rename is atomic).
+/// This host's name as it appears in temporary file names (characters other than ASCII letters,
+/// digits, `.` and `_` become `_`, so the name parses back unambiguously).
+pub fn host_tag() -> &'static str {
+    static HOST: OnceLock<String> = OnceLock::new();
+    HOST.get_or_init(|| {
+        let mut buf = [0u8; 256];
+        // SAFETY: gethostname writes at most `buf.len()` bytes into `buf`.
+        let r = unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) };
+        let raw = if r == 0 {
+            let n = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
+            String::from_utf8_lossy(&buf[..n]).into_owned()
+        } else {
+            String::new()
+        };
+        let t: String = raw
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || c == '.' || c == '_' {
+                    c
+                } else {
+                    '_'
+                }
+            })
+            .collect();
+        if t.is_empty() {
+            "localhost".into()
+        } else {
+            t
+        }
+    })
+}
+
+/// A unique temporary path in the same directory as `target` (same filesystem, so rename is
+/// atomic): `.NAME.tmp-HOST-PID-N`.
 pub fn temp_path_for(target: &Path) -> PathBuf {
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
     let name = target
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "out".into());
-    let tmp = format!(".{name}.tmp-{}-{n}", std::process::id());
+    let tmp = format!(".{name}.tmp-{}-{}-{n}", host_tag(), std::process::id());
     match target.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.join(tmp),
         _ => PathBuf::from(tmp),
     }
 }
 
-/// Move a finished temporary file onto `target`, or remove it on error.
+/// The (host, pid) of a temporary file name made by [`temp_path_for`], if it is one.
+pub fn parse_temp_name(name: &str) -> Option<(&str, u32)> {
+    let rest = name.strip_prefix('.')?;
+    let at = rest.rfind(".tmp-")?;
+    if at == 0 {
+        return None;
+    }
+    let tail = &rest[at + 5..];
+    let mut parts = tail.rsplitn(3, '-');
+    let n = parts.next()?;
+    let pid = parts.next()?;
+    let host = parts.next()?;
+    let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    if !digits(n) || !digits(pid) || host.is_empty() {
+        return None;
+    }
+    Some((host, pid.parse().ok()?))
+}
+
+/// Whether process `pid` exists on this host (`kill(pid, 0)`: EPERM means it exists but belongs
+/// to someone else).
+pub fn process_alive(pid: u32) -> bool {
+    let Ok(p) = libc::pid_t::try_from(pid) else {
+        return true;
+    };
+    if p <= 0 {
+        return true;
+    }
+    // SAFETY: signal 0 only checks for the process; nothing is sent.
+    let r = unsafe { libc::kill(p, 0) };
+    r == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
+}
+
+/// Remove the temporary files that dead runs of this host left in `dir` (see the module docs);
+/// returns the paths removed. Errors reading the directory are ignored (a later write reports
+/// what matters).
+pub fn remove_stale_temps(dir: &Path) -> Vec<PathBuf> {
+    let mut removed = Vec::new();
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return removed;
+    };
+    let me = std::process::id();
+    for e in rd.flatten() {
+        let name = e.file_name();
+        let Some(name) = name.to_str() else { continue };
+        let Some((host, pid)) = parse_temp_name(name) else {
+            continue;
+        };
+        if host != host_tag() || pid == me || process_alive(pid) {
+            continue;
+        }
+        if e.file_type().map(|t| t.is_file()).unwrap_or(false) {
+            let p = e.path();
+            if std::fs::remove_file(&p).is_ok() {
+                removed.push(p);
+            }
+        }
+    }
+    removed
+}
+
+/// [`remove_stale_temps`] once per directory per process (the first write into it).
+fn clean_once(dir: &Path) {
+    static SEEN: Mutex<Option<HashSet<PathBuf>>> = Mutex::new(None);
+    let key = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
+    let first = {
+        let mut g = SEEN.lock().unwrap_or_else(|p| p.into_inner());
+        g.get_or_insert_with(HashSet::new).insert(key)
+    };
+    if first {
+        remove_stale_temps(dir);
+    }
+}
+
+fn dir_of(target: &Path) -> &Path {
+    match target.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    }
+}
+
+/// fsync a directory, so a rename inside it is durable.
+pub fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    File::open(dir)?.sync_all()
+}
+
+/// Move a finished (fsynced) temporary file onto `target` and fsync the directory, or remove
+/// the temporary file on error.
 pub fn commit(tmp: &Path, target: &Path) -> Result<()> {
     std::fs::rename(tmp, target).map_err(|e| {
         let _ = std::fs::remove_file(tmp);
         Error::io(target, e)
-    })
+    })?;
+    sync_dir(dir_of(target)).map_err(|e| Error::io(dir_of(target), e))
 }
 
-/// Write `target` atomically through a buffered writer. On any error the temporary file is removed
+/// Counts what passes through, so the file's final length can be checked against it.
+struct Counting<W> {
+    inner: W,
+    n: u64,
+}
+
+impl<W: Write> Write for Counting<W> {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        let k = self.inner.write(b)?;
+        self.n += k as u64;
+        Ok(k)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+/// Write `target` atomically through a buffered writer. On any error (including a full disk,
+/// found by the write, the flush, the fsync or the length check) the temporary file is removed
 /// and `target` is left as it was.
 pub fn write_with<F>(target: &Path, f: F) -> Result<()>
 where
     F: FnOnce(&mut BufWriter<File>) -> Result<()>,
 {
-    if let Some(dir) = target.parent() {
-        if !dir.as_os_str().is_empty() && !dir.is_dir() {
-            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        }
+    let dir = dir_of(target);
+    if !dir.is_dir() {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     }
+    clean_once(dir);
     let tmp = temp_path_for(target);
     let result = (|| {
-        let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        let file = File::options()
+            .write(true)
+            .create_new(true)
+            .open(&tmp)
+            .map_err(|e| Error::io(&tmp, e))?;
         let mut w = BufWriter::with_capacity(1 << 20, file);
         f(&mut w)?;
-        w.flush().map_err(|e| Error::io(target, e))?;
         let file = w
             .into_inner()
             .map_err(|e| Error::io(target, e.into_error()))?;
-        file.sync_data().map_err(|e| Error::io(target, e))?;
-        Ok(())
+        finish_file(target, file, None)
+    })();
+    match result {
+        Ok(()) => commit(&tmp, target),
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            Err(e)
+        }
+    }
+}
+
+/// fsync `file` and check its length (`expect`, or its own position when `None`).
+fn finish_file(target: &Path, mut file: File, expect: Option<u64>) -> Result<()> {
+    use std::io::Seek;
+    file.flush().map_err(|e| Error::io(target, e))?;
+    file.sync_all().map_err(|e| Error::io(target, e))?;
+    let len = file.metadata().map_err(|e| Error::io(target, e))?.len();
+    let want = match expect {
+        Some(n) => n,
+        None => file.stream_position().map_err(|e| Error::io(target, e))?,
+    };
+    if len != want {
+        return Err(Error::io(
+            target,
+            std::io::Error::other(format!(
+                "wrote {want} bytes but the file has {len} (the disk is full or failing)"
+            )),
+        ));
+    }
+    Ok(())
+}
+
+/// Write byte pieces atomically (one file, the pieces in order; no copy into one buffer).
+pub fn write_pieces(target: &Path, pieces: &[&[u8]]) -> Result<()> {
+    let dir = dir_of(target);
+    if !dir.is_dir() {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    clean_once(dir);
+    let tmp = temp_path_for(target);
+    let total: u64 = pieces.iter().map(|p| p.len() as u64).sum();
+    let result = (|| {
+        let file = File::options()
+            .write(true)
+            .create_new(true)
+            .open(&tmp)
+            .map_err(|e| Error::io(&tmp, e))?;
+        let mut w = Counting { inner: file, n: 0 };
+        for p in pieces {
+            w.write_all(p).map_err(|e| Error::io(target, e))?;
+        }
+        let n = w.n;
+        finish_file(target, w.inner, Some(total)).and_then(|()| {
+            if n == total {
+                Ok(())
+            } else {
+                Err(Error::io(
+                    target,
+                    std::io::Error::other(format!("wrote {n} of {total} bytes")),
+                ))
+            }
+        })
     })();
     match result {
         Ok(()) => commit(&tmp, target),
@@ -67,9 +283,61 @@ where
 
 /// Write a whole byte buffer atomically.
 pub fn write_bytes(target: &Path, bytes: &[u8]) -> Result<()> {
-    write_with(target, |w| {
-        w.write_all(bytes).map_err(|e| Error::io(target, e))
-    })
+    write_pieces(target, &[bytes])
+}
+
+/// A file's identity (device, inode), if it exists.
+pub fn file_id(p: &Path) -> Option<(u64, u64)> {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::metadata(p).ok().map(|m| (m.dev(), m.ino()))
+}
+
+/// The identities of a run's inputs, to check outputs against.
+#[derive(Clone, Debug, Default)]
+pub struct Inputs {
+    ids: std::collections::HashMap<(u64, u64), PathBuf>,
+}
+
+impl Inputs {
+    pub fn new() -> Inputs {
+        Inputs::default()
+    }
+    /// Remember `p` (nothing when it does not exist).
+    pub fn add(&mut self, p: &Path) {
+        if let Some(id) = file_id(p) {
+            self.ids.entry(id).or_insert_with(|| p.to_path_buf());
+        }
+    }
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+    /// The input that `output` would overwrite, if any (same device and inode).
+    pub fn overwritten_by(&self, output: &Path) -> Option<&Path> {
+        file_id(output).and_then(|id| self.ids.get(&id).map(|p| p.as_path()))
+    }
+}
+
+/// Refuse to write `output` (the value of field `field`) over one of `inputs`: an error naming
+/// the field, both paths and what would be lost.
+pub fn refuse_overwrite(inputs: &Inputs, field: &str, output: &Path) -> Result<()> {
+    match inputs.overwritten_by(output) {
+        Some(i) if i == output => Err(Error::param(
+            field,
+            format!(
+                "{} is an input of this run; writing it would destroy the input",
+                output.display()
+            ),
+        )),
+        Some(i) => Err(Error::param(
+            field,
+            format!(
+                "{} is the same file as the input {}; writing it would destroy the input",
+                output.display(),
+                i.display()
+            ),
+        )),
+        None => Ok(()),
+    }
 }
 
 #[cfg(test)]
@@ -94,5 +362,95 @@ mod tests {
             std::fs::read(dir.path().join("sub/dir/b.bin")).unwrap(),
             b"x"
         );
+        write_pieces(&p, &[b"ne", b"", b"w"]).unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"new");
+    }
+
+    #[test]
+    fn a_full_disk_is_an_error_and_leaves_the_target_alone() {
+        // a writer that fails like a full disk after some bytes (ENOSPC from write(2))
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.bin");
+        write_bytes(&p, b"before").unwrap();
+        let r = write_with(&p, |w| {
+            w.write_all(&[1u8; 100]).map_err(|e| Error::io(&p, e))?;
+            Err(Error::io(
+                &p,
+                std::io::Error::from_raw_os_error(libc::ENOSPC),
+            ))
+        });
+        let e = r.unwrap_err().to_string();
+        assert!(e.contains("No space left on device"), "{e}");
+        assert_eq!(std::fs::read(&p).unwrap(), b"before");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn temp_names_parse_back_and_stale_ones_are_removed() {
+        let t = temp_path_for(Path::new("d/fl.0001.bgeo"));
+        let name = t.file_name().unwrap().to_str().unwrap();
+        assert_eq!(
+            parse_temp_name(name),
+            Some((host_tag(), std::process::id()))
+        );
+        assert_eq!(t.parent(), Some(Path::new("d")));
+        for not in [
+            "fl.0001.bgeo",
+            ".fl.tmp-",
+            ".fl.tmp-host-12-x",
+            ".fl.tmp-12-3",
+            "..tmp-h-1-2",
+            ".x.tmp--1-2",
+        ] {
+            assert_eq!(parse_temp_name(not), None, "{not}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        // a dead process: a child that has exited and been reaped
+        let mut c = std::process::Command::new("true").spawn().unwrap();
+        let dead = c.id();
+        c.wait().unwrap();
+        assert!(!process_alive(dead));
+        assert!(process_alive(std::process::id()));
+        let host = host_tag();
+        let stale = dir.path().join(format!(".a.bgeo.tmp-{host}-{dead}-0"));
+        let mine = dir
+            .path()
+            .join(format!(".a.bgeo.tmp-{host}-{}-7", std::process::id()));
+        let other_host = dir.path().join(format!(".a.bgeo.tmp-elsewhere-{dead}-0"));
+        let live = dir.path().join(format!(".a.bgeo.tmp-{host}-1-0")); // init is alive
+        let keep = dir.path().join("a.bgeo");
+        for p in [&stale, &mine, &other_host, &live, &keep] {
+            std::fs::write(p, b"x").unwrap();
+        }
+        assert_eq!(remove_stale_temps(dir.path()), vec![stale.clone()]);
+        for p in [&mine, &other_host, &live, &keep] {
+            assert!(p.exists(), "{}", p.display());
+        }
+        assert!(!stale.exists());
+    }
+
+    #[test]
+    fn outputs_over_inputs_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = dir.path().join("in.vdb");
+        std::fs::write(&a, b"input").unwrap();
+        let link = dir.path().join("link.vdb");
+        std::fs::hard_link(&a, &link).unwrap();
+        let mut ins = Inputs::new();
+        ins.add(&a);
+        ins.add(&dir.path().join("missing.vdb"));
+        let e = refuse_overwrite(&ins, "output", &a)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("output: ") && e.contains("is an input"),
+            "{e}"
+        );
+        let e = refuse_overwrite(&ins, "stats", &link)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("same file as the input"), "{e}");
+        refuse_overwrite(&ins, "output", &dir.path().join("new.bgeo")).unwrap();
+        assert_eq!(std::fs::read(&a).unwrap(), b"input");
     }
 }

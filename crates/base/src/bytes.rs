@@ -83,6 +83,74 @@ pub fn try_zeroed<T: Copy + Default>(len: usize, what: &'static str) -> Result<V
     Ok(v)
 }
 
+/// Read everything `r` yields, refusing more than `max` bytes: a file that never ends
+/// (`/dev/zero`), a runaway pipe or a gzip bomb is an error after `max` bytes instead of a read
+/// until memory runs out. The buffer grows fallibly ([`ReadError::Alloc`]). `size_hint` (e.g. the
+/// file's length) reserves up front when it is within `max`.
+pub fn read_capped<R: Read>(
+    mut r: R,
+    max: u64,
+    size_hint: u64,
+    what: &'static str,
+) -> Result<Vec<u8>, ReadError> {
+    let mut v: Vec<u8> = Vec::new();
+    let first = size_hint.min(max).min(1 << 30) as usize;
+    v.try_reserve_exact(first).map_err(|_| ReadError::Alloc {
+        what,
+        bytes: first as u64,
+    })?;
+    let mut chunk = [0u8; 1 << 16];
+    loop {
+        let n = match r.read(&mut chunk) {
+            Ok(0) => return Ok(v),
+            Ok(n) => n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => {
+                return Err(ReadError::Io {
+                    what,
+                    msg: e.to_string(),
+                })
+            }
+        };
+        if v.len() as u64 + n as u64 > max {
+            return Err(ReadError::TooLarge {
+                what,
+                count: v.len() as u64 + n as u64,
+                max,
+            });
+        }
+        v.try_reserve(n).map_err(|_| ReadError::Alloc {
+            what,
+            bytes: (v.len() + n) as u64,
+        })?;
+        v.extend_from_slice(&chunk[..n]);
+    }
+}
+
+/// [`read_capped`] of a file: errors name the reason ("over the limit of N bytes"), the caller
+/// names the file. The file's length (from its metadata) only sizes the first reservation: a
+/// device or a pipe reports 0 and is still read, up to `max`.
+pub fn read_file(
+    path: &std::path::Path,
+    max: u64,
+    what: &'static str,
+) -> Result<Vec<u8>, ReadError> {
+    let io = |e: std::io::Error| ReadError::Io {
+        what,
+        msg: e.to_string(),
+    };
+    let f = std::fs::File::open(path).map_err(io)?;
+    let hint = f.metadata().map(|m| m.len()).unwrap_or(0);
+    if hint > max {
+        return Err(ReadError::TooLarge {
+            what,
+            count: hint,
+            max,
+        });
+    }
+    read_capped(f, max, hint, what)
+}
+
 /// The capacity to reserve for `count` items announced by a file whose items cannot be checked
 /// against the bytes left (text): `count` itself up to `soft_max`, so a lying count reserves at most
 /// `soft_max` and the vector grows only as items really arrive. Counts over `hard_max` are refused.
@@ -368,6 +436,19 @@ mod tests {
             try_zeroed::<u64>(usize::MAX / 4, "huge"),
             Err(ReadError::Alloc { .. })
         ));
+    }
+
+    #[test]
+    fn capped_reads_stop_at_the_cap() {
+        let data = vec![7u8; 300_000];
+        assert_eq!(read_capped(&data[..], 300_000, 0, "d").unwrap(), data);
+        let e = read_capped(&data[..], 299_999, 0, "d").unwrap_err();
+        assert!(matches!(e, ReadError::TooLarge { max: 299_999, .. }), "{e}");
+        // a source that never ends: /dev/zero
+        let e = read_file(std::path::Path::new("/dev/zero"), 1 << 20, "zero").unwrap_err();
+        assert!(e.to_string().contains("over the limit of 1048576"), "{e}");
+        let e = read_file(std::path::Path::new("/nonexistent/x"), 10, "x").unwrap_err();
+        assert!(matches!(e, ReadError::Io { .. }));
     }
 
     #[test]

@@ -136,6 +136,16 @@ impl Error {
             error,
         }
     }
+    /// A failed capped read ([`crate::bytes::ReadError`]) of `subject`: an I/O failure stays
+    /// [`Error::Io`], anything else (too large, truncated, no memory) is [`Error::Invalid`].
+    pub fn read(subject: impl Into<Subject>, e: crate::bytes::ReadError) -> Self {
+        match e {
+            crate::bytes::ReadError::Io { msg, .. } => {
+                Error::io(subject, std::io::Error::other(msg))
+            }
+            e => Error::invalid(subject, e.to_string()),
+        }
+    }
     pub fn invalid(subject: impl Into<Subject>, msg: impl Into<String>) -> Self {
         Error::Invalid {
             subject: subject.into(),

@@ -161,6 +161,40 @@ pub struct FireFrame {
 
 impl FireFrame {
     /// A frame with every value zero.
+    /// [`FireFrame::zeroed`] with fallible allocation: a box whose voxel count does not fit, or
+    /// whose five grids the allocator refuses, is an error instead of an abort.
+    pub fn try_zeroed(
+        frame: i64,
+        bbox: IndexBox,
+        transform: Transform,
+    ) -> std::result::Result<Self, crate::bytes::ReadError> {
+        let n = bbox
+            .checked_len()
+            .and_then(|n| usize::try_from(n).ok())
+            .filter(|n| n.checked_mul(4 * 5).is_some())
+            .ok_or(crate::bytes::ReadError::TooLarge {
+                what: "voxels of the box",
+                count: bbox.voxel_count(),
+                max: (usize::MAX / 20) as u64,
+            })?;
+        let z = |what| crate::bytes::try_zeroed::<f32>(n, what);
+        Ok(FireFrame {
+            frame,
+            bbox,
+            dims: Dims::new(bbox.dims()),
+            transform,
+            density: z("density grid")?,
+            temperature: z("temperature grid")?,
+            vel: [
+                z("velocity grid")?,
+                z("velocity grid")?,
+                z("velocity grid")?,
+            ],
+            flame: None,
+            fuel: None,
+        })
+    }
+
     pub fn zeroed(frame: i64, bbox: IndexBox, transform: Transform) -> Self {
         let dims = Dims::new(bbox.dims());
         let n = dims.len();

@@ -9,6 +9,7 @@ pub mod error;
 pub mod field;
 pub mod flakes;
 pub mod image;
+pub mod limits;
 pub mod math;
 pub mod meta;
 pub mod rng;

@@ -110,6 +110,7 @@ pub fn format_for(path: &Path) -> Result<Format> {
 /// as it was and no temporary file stays behind.
 pub fn write(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
     check_columns(path, flakes)?;
+    check_finite_values(path, flakes)?;
     match format_for(path)? {
         Format::Bgeo => houdini::write(path, flakes, meta, houdini::Encoding::Binary, false),
         Format::BgeoGz => houdini::write(path, flakes, meta, houdini::Encoding::Binary, true),
@@ -150,6 +151,27 @@ pub fn read(path: &Path) -> Result<Flakes> {
         }
     };
     debug_assert!(f.check());
+    check_finite_values(path, &f)?;
+    Ok(f)
+}
+
+/// [`read`] of bytes already in memory (fuzz targets, tests); `path` picks the format by its
+/// extension and names the errors.
+pub fn read_bytes(data: &[u8], path: &Path) -> Result<Flakes> {
+    let f = match format_for(path)? {
+        Format::Bgeo | Format::BgeoGz | Format::Geo | Format::GeoGz => {
+            houdini::read_bytes(data, path)?
+        }
+        Format::Ply => ply::read_bytes(data, path)?,
+        Format::Usda => usd::read_bytes(data, path)?,
+        Format::Vdb => {
+            return Err(Error::not_supported(
+                path,
+                "VDB points are read through the OpenVDB bridge (fireflakes::cache::read)",
+            ))
+        }
+    };
+    check_finite_values(path, &f)?;
     Ok(f)
 }
 
@@ -173,6 +195,24 @@ pub(crate) fn check_finite(path: &Path, flakes: &Flakes) -> Result<()> {
                 path,
                 format!(
                     "attribute {name} of flake {i} (id {}) is {} and a text cache cannot hold it",
+                    flakes.id[i], col[i]
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// For every reader and writer: a cache holds finite values only (a NaN position or an
+/// overflowed `1e309` would poison statistics, bounds and renders downstream, so no writer makes
+/// a file its readers would refuse). The error names the attribute, the flake and its id.
+pub fn check_finite_values(path: &Path, flakes: &Flakes) -> Result<()> {
+    for (name, col) in float_columns(flakes) {
+        if let Some(i) = col.iter().position(|v| !v.is_finite()) {
+            return Err(Error::invalid(
+                path,
+                format!(
+                    "attribute {name} of point {i} (id {}) is {}: a flake cache holds finite values only",
                     flakes.id[i], col[i]
                 ),
             ));
@@ -275,19 +315,38 @@ impl Columns {
 
 /// Open a file for reading (gzip-transparent when `gz`), whole into memory.
 pub(crate) fn read_all(path: &Path, gz: bool) -> Result<Vec<u8>> {
-    let raw = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    gunzip_if(read_file(path)?, path, gz)
+}
+
+/// The bytes, gunzipped (capped) when `gz` or when they start with the gzip magic.
+pub(crate) fn gunzip_if(raw: Vec<u8>, path: &Path, gz: bool) -> Result<Vec<u8>> {
     if gz || raw.starts_with(&[0x1f, 0x8b]) {
-        use std::io::Read;
-        let mut out = Vec::with_capacity(raw.len() * 3);
-        flate2::read::MultiGzDecoder::new(&raw[..])
-            .read_to_end(&mut out)
-            .map_err(|e| {
-                Error::invalid(path, format!("gzip stream is corrupt or truncated: {e}"))
-            })?;
-        Ok(out)
+        // a gzip bomb (a small file inflating to terabytes) stops at the same cap
+        fireflakes_base::bytes::read_capped(
+            flate2::read::MultiGzDecoder::new(&raw[..]),
+            MAX_CACHE_BYTES,
+            raw.len() as u64 * 3,
+            "decompressed gzip stream",
+        )
+        .map_err(|e| match e {
+            fireflakes_base::bytes::ReadError::Io { msg, .. } => {
+                Error::invalid(path, format!("gzip stream is corrupt or truncated: {msg}"))
+            }
+            e => Error::invalid(path, e.to_string()),
+        })
     } else {
         Ok(raw)
     }
+}
+
+/// Largest cache file (or decompressed gzip stream) a reader takes into memory: 16 GiB, past
+/// 300 million flakes in any format.
+pub const MAX_CACHE_BYTES: u64 = 16 << 30;
+
+/// A whole cache file, at most [`MAX_CACHE_BYTES`].
+pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>> {
+    fireflakes_base::bytes::read_file(path, MAX_CACHE_BYTES, "cache file")
+        .map_err(|e| Error::read(path, e))
 }
 
 /// Format `n` items as text in parallel and emit the pieces in order: `f(start, end, buf)` appends

@@ -229,6 +229,66 @@ impl PropertyAccess for Vertex {
     }
 }
 
+/// An ASCII body must be exactly the declared elements: per element `count` lines, each with one
+/// value per scalar property (lists: a count, then that many values), and nothing after them.
+fn check_ascii_body(
+    body: &[u8],
+    elements: &[(String, u64, Vec<(String, Option<usize>)>)],
+) -> std::result::Result<(), String> {
+    let text = std::str::from_utf8(body).map_err(|_| "the ASCII body is not text".to_string())?;
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    for (name, count, props) in elements {
+        for k in 0..*count {
+            let Some((ln, line)) = lines.next() else {
+                return Err(format!(
+                    "truncated: element {name} has {k} of its {count} lines"
+                ));
+            };
+            let mut w = line.split_whitespace();
+            for (pname, size) in props {
+                let n = match size {
+                    Some(_) => 1,
+                    None => {
+                        let c = w.next().ok_or_else(|| {
+                            format!("body line {}: no count for list {pname}", ln + 1)
+                        })?;
+                        c.parse::<usize>().map_err(|_| {
+                            format!("body line {}: list count {c:?} of {pname}", ln + 1)
+                        })?
+                    }
+                };
+                for _ in 0..n {
+                    w.next().ok_or_else(|| {
+                        format!(
+                            "body line {}: element {name} {k} has no value for {pname}",
+                            ln + 1
+                        )
+                    })?;
+                }
+            }
+            if let Some(x) = w.next() {
+                return Err(format!(
+                    "body line {}: element {name} {k} has an extra value {x:?} (the header \
+                     declares {} properties)",
+                    ln + 1,
+                    props.len()
+                ));
+            }
+        }
+    }
+    if let Some((ln, _)) = lines.next() {
+        return Err(format!(
+            "body line {}: more lines than the header declares ({} elements)",
+            ln + 1,
+            elements.iter().map(|e| e.1).sum::<u64>()
+        ));
+    }
+    Ok(())
+}
+
 /// Size in bytes of a PLY scalar type name.
 fn type_size(t: &str) -> Option<usize> {
     Some(match t {
@@ -243,7 +303,12 @@ fn type_size(t: &str) -> Option<usize> {
 /// Read a PLY point cloud (any of the three encodings) into flakes. Properties other than ours are
 /// ignored; missing optional ones get defaults; `x y z` are required.
 pub fn read(path: &Path) -> Result<Flakes> {
-    let data = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let data = crate::read_file(path)?;
+    read_bytes(&data, path)
+}
+
+/// [`read`] of a file's bytes (`path` names the errors).
+pub fn read_bytes(data: &[u8], path: &Path) -> Result<Flakes> {
     let bad = |m: String| Error::invalid(path, m);
     // Our own header pass: it names what is wrong and checks the body size before ply-rs-bw
     // allocates anything.
@@ -276,6 +341,12 @@ pub fn read(path: &Path) -> Result<Flakes> {
                 elements.push((name.to_string(), c, vec![]));
             }
             ["property", "list", _, _, name] => match elements.last_mut() {
+                Some(e) if e.2.iter().any(|p| p.0 == *name) => {
+                    return Err(bad(format!(
+                        "property {name} of element {} is declared twice",
+                        e.0
+                    )))
+                }
                 Some(e) => e.2.push((name.to_string(), None)),
                 None => return Err(bad("property before any element".into())),
             },
@@ -283,6 +354,12 @@ pub fn read(path: &Path) -> Result<Flakes> {
                 let s =
                     type_size(ty).ok_or_else(|| bad(format!("unknown property type {ty:?}")))?;
                 match elements.last_mut() {
+                    Some(e) if e.2.iter().any(|p| p.0 == *name) => {
+                        return Err(bad(format!(
+                            "property {name} of element {} is declared twice",
+                            e.0
+                        )))
+                    }
                     Some(e) => e.2.push((name.to_string(), Some(s))),
                     None => return Err(bad("property before any element".into())),
                 }
@@ -318,21 +395,23 @@ pub fn read(path: &Path) -> Result<Flakes> {
             let rec: u64 = props.iter().map(|p| p.1.unwrap_or(0) as u64).sum();
             need = need.saturating_add(rec.saturating_mul(*count));
         }
+        // exactly: a count lower than the body, inserted bytes or a property whose type changed
+        // size all leave the body a different length than the header says
         let have = (data.len() - body) as u64;
         if have < need {
             return Err(bad(format!(
                 "truncated: the header declares {need} body bytes, the file has {have}"
             )));
         }
-    } else {
-        // ASCII: at least one line per vertex must be there
-        let lines = data[body..].iter().filter(|&&c| c == b'\n').count() as u64;
-        let total: u64 = elements.iter().map(|e| e.1).sum();
-        if lines + 1 < total {
+        if have > need {
             return Err(bad(format!(
-                "truncated: the header declares {total} element lines, the file has {lines}"
+                "{} bytes after the declared elements (the header declares {need} body bytes, the \
+                 file has {have}): the element counts or property types do not match the body",
+                have - need
             )));
         }
+    } else {
+        check_ascii_body(&data[body..], &elements).map_err(bad)?;
     }
     let has = |p: &str| vertex.2.iter().any(|q| q.0 == p);
     let parser = Parser::<Vertex>::new();

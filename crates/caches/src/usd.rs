@@ -670,7 +670,10 @@ pub fn time_codes(path: &Path) -> Result<Vec<f64>> {
 }
 
 fn read_text(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    text_of(crate::read_file(path)?, path)
+}
+
+fn text_of(bytes: Vec<u8>, path: &Path) -> Result<String> {
     if bytes.starts_with(b"PXR-USDC") {
         return Err(Error::not_supported(
             path,
@@ -688,8 +691,16 @@ pub fn read(path: &Path) -> Result<Flakes> {
 /// Read the flakes at time code `frame` (`None`: the default value, else the first sample).
 /// Attributes with samples but none at `frame` are an error naming the frame.
 pub fn read_frame(path: &Path, frame: Option<f64>) -> Result<Flakes> {
-    let text = read_text(path)?;
-    let attrs = parse(&text).map_err(|m| Error::invalid(path, m))?;
+    frame_of_text(&read_text(path)?, path, frame)
+}
+
+/// [`read`] of a file's bytes (`path` names the errors).
+pub fn read_bytes(data: &[u8], path: &Path) -> Result<Flakes> {
+    frame_of_text(&text_of(data.to_vec(), path)?, path, None)
+}
+
+fn frame_of_text(text: &str, path: &Path, frame: Option<f64>) -> Result<Flakes> {
+    let attrs = parse(text).map_err(|m| Error::invalid(path, m))?;
     let bad = |m: String| Error::invalid(path, m);
     let pick = |name: &str| -> Result<Option<&Raw>> {
         let Some((_, a)) = attrs.iter().find(|a| a.0 == name) else {

@@ -84,15 +84,12 @@ impl SceneParams {
                 format!("{cells} cells is more than the 4e8 this solver allows"),
             ));
         }
-        if self.frames == 0 {
-            return Err(Error::param("frames", "must be at least 1"));
-        }
-        if !(self.fps.is_finite() && self.fps > 0.0 && self.fps <= 1000.0) {
-            return Err(Error::param(
-                "fps",
-                format!("{}: must be in (0, 1000]", self.fps),
-            ));
-        }
+        fireflakes_base::limits::SCENE_FRAMES
+            .check(self.frames as u64)
+            .map_err(|m| Error::param("frames", m))?;
+        fireflakes_base::limits::FPS
+            .check(self.fps)
+            .map_err(|m| Error::param("fps", m))?;
         Ok(())
     }
 }

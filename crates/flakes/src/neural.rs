@@ -40,15 +40,29 @@ pub enum BirthMode {
 fireflakes_base::choices!(BirthMode { Classifier = "classifier": "the paper's rule: born where p(born) > the model's birth_threshold", Prior = "prior": "correct the balanced classifier with the prior birth rate, then a Bernoulli draw" });
 
 /// The prior birth rate π stored in a model's `birth_prior` metadata: a number, or an object with
-/// one of the keys `pi`, `birth_rate`, `rate`, `born_fraction`, `prior`.
-pub fn model_prior(m: &Model) -> Option<f32> {
+/// one of the keys `pi`, `birth_rate`, `rate`, `born_fraction`, `prior`. `Ok(None)` when the model
+/// has none; an error (the sentence, for the caller to put after the model's name) when it has one
+/// that is not a probability strictly inside (0, 1) — never a silent default.
+pub fn model_prior(m: &Model) -> std::result::Result<Option<f32>, String> {
     let v = &m.meta.birth_prior;
-    let x = v.as_f64().or_else(|| {
+    if v.is_null() {
+        return Ok(None);
+    }
+    let x = v.as_f64().map(|x| ("birth_prior", x)).or_else(|| {
         ["pi", "birth_rate", "rate", "born_fraction", "prior"]
             .iter()
-            .find_map(|k| v.get(k).and_then(|x| x.as_f64()))
-    })?;
-    (x > 0.0 && x < 1.0).then_some(x as f32)
+            .find_map(|k| v.get(k).and_then(|x| x.as_f64()).map(|x| (*k, x)))
+    });
+    match x {
+        None => Err(format!("birth_prior metadata {v} has no prior number")),
+        Some((k, x)) if fireflakes_base::limits::OPEN_UNIT.contains(x) => {
+            let _ = k;
+            Ok(Some(x as f32))
+        }
+        Some((k, x)) => Err(format!(
+            "birth_prior metadata {k} = {x} is not a probability in (0, 1)"
+        )),
+    }
 }
 
 /// Substeps per frame the modifier was trained with (`training.substeps_per_frame`), if recorded.
@@ -95,7 +109,9 @@ impl NeuralBirth {
     /// Classifier mode with the model's threshold, its prior (or 0.5) and amount 1.
     pub fn new(model: Arc<Model>) -> Self {
         let threshold = model.meta.birth_threshold;
-        let prior = model_prior(&model).unwrap_or(0.5);
+        // the classifier mode never uses the prior; the prior mode takes it from the model only
+        // through `model_prior`, which refuses a bad one
+        let prior = model_prior(&model).ok().flatten().unwrap_or(0.5);
         NeuralBirth {
             model,
             mode: BirthMode::Classifier,
@@ -620,12 +636,30 @@ mod tests {
     }
 
     #[test]
+    fn a_bad_model_prior_is_an_error_not_a_default() {
+        let mut m = Model::untrained(3);
+        assert_eq!(model_prior(&m), Ok(None));
+        for (v, key) in [
+            (serde_json::json!(0.0), "birth_prior"),
+            (serde_json::json!(1.0), "birth_prior"),
+            (serde_json::json!({"birth_rate": -0.5}), "birth_rate"),
+            (serde_json::json!({"pi": 1.5}), "pi"),
+        ] {
+            m.meta.birth_prior = v;
+            let e = model_prior(&m).unwrap_err();
+            assert!(e.contains(key) && e.contains("not a probability"), "{e}");
+        }
+        m.meta.birth_prior = serde_json::json!("half");
+        assert!(model_prior(&m).unwrap_err().contains("no prior number"));
+    }
+
+    #[test]
     fn prior_mode_and_policies() {
         let pi = 0.01f32;
         let mut m = Model::untrained(3);
         m.meta.birth_prior = serde_json::json!({ "pi": pi });
         let m = Arc::new(m);
-        assert_eq!(model_prior(&m), Some(pi));
+        assert_eq!(model_prior(&m), Ok(Some(pi)));
         let mut b = NeuralBirth::new(m.clone());
         b.mode = BirthMode::Prior;
         let fire = plume_frame(&PlumeParams::small(), 4);

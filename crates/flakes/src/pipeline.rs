@@ -6,6 +6,7 @@ use crate::emit::{Births, EmitContext, Emitter, SpawnParams};
 use fireflakes_base::error::{Error, Result, Subject};
 use fireflakes_base::field::FireFrame;
 use fireflakes_base::flakes::Flakes;
+use fireflakes_base::limits;
 use fireflakes_base::math::median;
 use fireflakes_base::math::{above, at_least, below};
 use rayon::prelude::*;
@@ -69,18 +70,12 @@ impl Params {
     }
     /// Check the values (named by their flags).
     pub fn validate(&self) -> Result<()> {
-        if !(self.fps > 0.0 && self.fps.is_finite()) {
-            return Err(Error::param(
-                "fps",
-                format!("must be > 0, got {}", self.fps),
-            ));
-        }
-        if !(self.time_scale > 0.0 && self.time_scale.is_finite()) {
-            return Err(Error::param(
-                "time_scale",
-                format!("must be > 0, got {}", self.time_scale),
-            ));
-        }
+        limits::FPS
+            .check(self.fps)
+            .map_err(|m| Error::param("fps", m))?;
+        limits::TIME_SCALE
+            .check(self.time_scale)
+            .map_err(|m| Error::param("time_scale", m))?;
         if self.substeps == 0 || self.substeps > 1000 {
             return Err(Error::param("substeps", "must be in 1..=1000"));
         }

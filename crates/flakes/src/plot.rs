@@ -54,12 +54,18 @@ pub fn nice_ticks(lo: f64, hi: f64, target: usize) -> Vec<f64> {
             10.0
         };
     let first = (lo / step).ceil() * step;
-    let mut t = Vec::new();
-    let mut v = first;
-    while v <= hi + step * 1e-9 {
-        t.push(if v.abs() < step * 1e-9 { 0.0 } else { v });
-        v += step;
+    // ticks by index (`first + k·step`), never by repeated addition: on a range below the
+    // resolution of its values (a flat curve around 1e6 padded by 1e-10) `v += step` makes no
+    // progress and the loop never ends
+    let n = ((hi + step * 1e-9 - first) / step).floor();
+    if !(n.is_finite() && (0.0..=(100 * target.max(1)) as f64).contains(&n)) {
+        return vec![lo, hi];
     }
+    let mut t: Vec<f64> = (0..=n as usize)
+        .map(|k| first + k as f64 * step)
+        .map(|v| if v.abs() < step * 1e-9 { 0.0 } else { v })
+        .collect();
+    t.dedup();
     t
 }
 
@@ -280,6 +286,15 @@ mod tests {
         assert_eq!(t, vec![0.0, 20.0, 40.0, 60.0, 80.0]);
         let t = nice_ticks(0.013, 0.047, 4);
         assert!((t[0] - 0.02).abs() < 1e-12 && t.len() == 3, "{t:?}");
+        // a range below the resolution of its values: a handful of ticks, no endless loop
+        let t = nice_ticks(1e6, 1e6 + 1e-10, 5);
+        assert!(!t.is_empty() && t.len() <= 6, "{t:?}");
+        let t = nice_ticks(0.0, f64::MIN_POSITIVE, 5);
+        assert!(!t.is_empty() && t.len() <= 6, "{t:?}");
+        assert_eq!(
+            nice_ticks(-f64::MAX, f64::MAX, 5),
+            vec![-f64::MAX, f64::MAX]
+        );
         assert_eq!(tick_label(0.25), "0.25");
         assert_eq!(tick_label(12000.0), "12000");
         assert_eq!(tick_label(3.5e-4), "3.5e-4");

@@ -120,7 +120,13 @@ fn shell_arg(a: &str) -> String {
 }
 
 /// Save a failing mutant: its files, `repro.sh`, `stderr.txt`, `mutant.json`.
-pub fn save_failure(dir: &Path, m: &Mutant, o: &Outcome, stderr: &[u8], opts: &Options) -> std::io::Result<()> {
+pub fn save_failure(
+    dir: &Path,
+    m: &Mutant,
+    o: &Outcome,
+    stderr: &[u8],
+    opts: &Options,
+) -> std::io::Result<()> {
     let _ = std::fs::remove_dir_all(dir);
     std::fs::create_dir_all(dir.join("files"))?;
     let mut setup = String::new();
@@ -130,10 +136,20 @@ pub fn save_failure(dir: &Path, m: &Mutant, o: &Outcome, stderr: &[u8], opts: &O
             std::fs::create_dir_all(parent)?;
         }
         std::fs::write(&p, data)?;
-        if let Some(parent) = Path::new(rel).parent().filter(|p| !p.as_os_str().is_empty()) {
-            setup.push_str(&format!("mkdir -p \"$W\"/{}\n", quote(&parent.display().to_string())));
+        if let Some(parent) = Path::new(rel)
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+        {
+            setup.push_str(&format!(
+                "mkdir -p \"$W\"/{}\n",
+                quote(&parent.display().to_string())
+            ));
         }
-        setup.push_str(&format!("cp \"$D/files/\"{} \"$W/\"{}\n", quote(rel), quote(rel)));
+        setup.push_str(&format!(
+            "cp \"$D/files/\"{} \"$W/\"{}\n",
+            quote(rel),
+            quote(rel)
+        ));
     }
     let args: Vec<String> = m.args.iter().map(|a| shell_arg(a)).collect();
     let script = format!(
@@ -157,7 +173,10 @@ pub fn save_failure(dir: &Path, m: &Mutant, o: &Outcome, stderr: &[u8], opts: &O
     std::fs::set_permissions(&rp, std::fs::Permissions::from_mode(0o755))?;
     std::fs::write(dir.join("stderr.txt"), stderr)?;
     let meta = serde_json::json!({"mutant": m, "outcome": o});
-    std::fs::write(dir.join("mutant.json"), serde_json::to_vec_pretty(&meta).unwrap_or_default())?;
+    std::fs::write(
+        dir.join("mutant.json"),
+        serde_json::to_vec_pretty(&meta).unwrap_or_default(),
+    )?;
     Ok(())
 }
 
@@ -183,23 +202,49 @@ fn pool<T: Sync, R: Send>(jobs: &[T], workers: usize, f: impl Fn(usize, &T) -> R
             });
         }
     });
-    slots.into_iter().map(|m| m.into_inner().unwrap().expect("every job ran")).collect()
+    slots
+        .into_iter()
+        .map(|m| m.into_inner().unwrap().expect("every job ran"))
+        .collect()
 }
 
 pub fn run(opts: &Options) -> Result<Report, String> {
     let t0 = std::time::Instant::now();
     std::fs::create_dir_all(&opts.out).map_err(|e| format!("{}: {e}", opts.out.display()))?;
     let out = opts.out.canonicalize().map_err(|e| e.to_string())?;
-    let binary = opts.binary.canonicalize().map_err(|e| format!("--binary {}: {e}", opts.binary.display()))?;
-    let opts = &Options { out: out.clone(), binary: binary.clone(), ..opts.clone() };
-    log(opts, &format!("fireflakes-fuzz: making seeds with {} …", binary.display()));
-    let seeds: Seeds = seeds::make(&binary, &out.join("seeds"), opts.repo.as_deref(), opts.shared.as_deref())?;
-    let tools = opts.shared.as_ref().map(|s| s.join("tools")).filter(|t| t.join("ply_dump.py").exists());
+    let binary = opts
+        .binary
+        .canonicalize()
+        .map_err(|e| format!("--binary {}: {e}", opts.binary.display()))?;
+    let opts = &Options {
+        out: out.clone(),
+        binary: binary.clone(),
+        ..opts.clone()
+    };
+    log(
+        opts,
+        &format!("fireflakes-fuzz: making seeds with {} …", binary.display()),
+    );
+    let seeds: Seeds = seeds::make(
+        &binary,
+        &out.join("seeds"),
+        opts.repo.as_deref(),
+        opts.shared.as_deref(),
+    )?;
+    let tools = opts
+        .shared
+        .as_ref()
+        .map(|s| s.join("tools"))
+        .filter(|t| t.join("ply_dump.py").exists());
     let mut notes = seeds.notes.clone();
     if tools.is_none() {
         notes.push("no shared/tools (ply_dump.py, geo_dump.py): accepted caches are NOT cross-checked by an independent decoder".into());
     }
-    let ctx = Ctx { binary: &binary, limits: opts.limits, tools: tools.as_deref() };
+    let ctx = Ctx {
+        binary: &binary,
+        limits: opts.limits,
+        tools: tools.as_deref(),
+    };
     let work_root = out.join("work");
     let fail_root = out.join("failures");
     let _ = std::fs::remove_dir_all(&fail_root);
@@ -215,7 +260,13 @@ pub fn run(opts: &Options) -> Result<Report, String> {
             }
         }
     }
-    log(opts, &format!("baselines: {} runs (every seed file through every command of its kind)", base.len()));
+    log(
+        opts,
+        &format!(
+            "baselines: {} runs (every seed file through every command of its kind)",
+            base.len()
+        ),
+    );
     let run_one = |m: &Mutant, tag: &str| -> Record {
         let id = format!("{tag}{}", m.id());
         let work = work_root.join(format!("work-{id}"));
@@ -235,7 +286,15 @@ pub fn run(opts: &Options) -> Result<Report, String> {
             let _ = save_failure(&fail_root.join(&id), m, &o, &stderr, opts);
         }
         let _ = std::fs::remove_dir_all(&work);
-        Record { id, kind: m.kind, index: m.index, seed: m.seed.clone(), ops: m.ops.clone(), args: m.args.clone(), outcome: o }
+        Record {
+            id,
+            kind: m.kind,
+            index: m.index,
+            seed: m.seed.clone(),
+            ops: m.ops.clone(),
+            args: m.args.clone(),
+            outcome: o,
+        }
     };
     let baselines = pool(&base, opts.workers, |_, m| run_one(m, "baseline-"));
     for b in &baselines {
@@ -258,7 +317,14 @@ pub fn run(opts: &Options) -> Result<Report, String> {
         .flat_map(|&k| (0..opts.per_kind).map(move |i| (k, i)))
         .map(|(k, i)| kinds::mutant(k, i, opts.seed, &seeds))
         .collect();
-    log(opts, &format!("running {} mutants on {} workers …", mutants.len(), opts.workers));
+    log(
+        opts,
+        &format!(
+            "running {} mutants on {} workers …",
+            mutants.len(),
+            opts.workers
+        ),
+    );
     let done = AtomicUsize::new(0);
     let fails = AtomicUsize::new(0);
     let total = mutants.len();
@@ -267,10 +333,25 @@ pub fn run(opts: &Options) -> Result<Report, String> {
         let n = done.fetch_add(1, Ordering::Relaxed) + 1;
         if r.outcome.class.is_failure() {
             fails.fetch_add(1, Ordering::Relaxed);
-            log(opts, &format!("  {} {}: {}", r.id, r.outcome.class.name(), r.outcome.detail));
+            log(
+                opts,
+                &format!(
+                    "  {} {}: {}",
+                    r.id,
+                    r.outcome.class.name(),
+                    r.outcome.detail
+                ),
+            );
         }
         if n.is_multiple_of(100) || n == total {
-            log(opts, &format!("[{n}/{total}] {} failing, {:.0} s", fails.load(Ordering::Relaxed), t0.elapsed().as_secs_f64()));
+            log(
+                opts,
+                &format!(
+                    "[{n}/{total}] {} failing, {:.0} s",
+                    fails.load(Ordering::Relaxed),
+                    t0.elapsed().as_secs_f64()
+                ),
+            );
         }
         r
     });
@@ -282,7 +363,10 @@ pub fn run(opts: &Options) -> Result<Report, String> {
         if rs.is_empty() {
             continue;
         }
-        let counts = Class::ALL.iter().map(|&c| (c, rs.iter().filter(|r| r.outcome.class == c).count())).collect();
+        let counts = Class::ALL
+            .iter()
+            .map(|&c| (c, rs.iter().filter(|r| r.outcome.class == c).count()))
+            .collect();
         rows.push(KindRow {
             kind: k,
             tried: rs.len(),
@@ -298,7 +382,10 @@ pub fn run(opts: &Options) -> Result<Report, String> {
         if !r.outcome.class.is_failure() {
             continue;
         }
-        match groups.iter_mut().find(|g| g.kind == r.kind && g.signature == r.outcome.signature) {
+        match groups
+            .iter_mut()
+            .find(|g| g.kind == r.kind && g.signature == r.outcome.signature)
+        {
             Some(g) => {
                 g.count += 1;
                 g.ids.push(r.id.clone());
@@ -324,14 +411,28 @@ pub fn run(opts: &Options) -> Result<Report, String> {
             }
         };
         let todo: Vec<usize> = (0..groups.len())
-            .filter(|&g| matches!(groups[g].class, Class::Crash | Class::Panic | Class::OverMemory | Class::Other))
+            .filter(|&g| {
+                matches!(
+                    groups[g].class,
+                    Class::Crash | Class::Panic | Class::OverMemory | Class::Other
+                )
+            })
             .filter(|&g| groups[g].example.kind.has_files())
             .collect();
-        log(opts, &format!("minimising {} distinct failures …", todo.len()));
+        log(
+            opts,
+            &format!("minimising {} distinct failures …", todo.len()),
+        );
         let found: Vec<Option<(String, usize, usize)>> = pool(&todo, opts.workers, |_, &g| {
             let ex = &groups[g].example;
             let m = find(&ex.id)?;
-            let (mm, before, after) = crate::minimize::minimize(m, &groups[g].example.outcome, &work_root, &ctx, opts.minimize)?;
+            let (mm, before, after) = crate::minimize::minimize(
+                m,
+                &groups[g].example.outcome,
+                &work_root,
+                &ctx,
+                opts.minimize,
+            )?;
             let dir = fail_root.join(format!("{}-min", ex.id));
             let o = groups[g].example.outcome.clone();
             save_failure(&dir, &mm, &o, b"", opts).ok()?;

@@ -105,8 +105,12 @@ pub fn normalize(s: &str, max: usize) -> String {
     // temp work dirs
     let mut o = out;
     while let Some(p) = o.find("/work-") {
-        let end = o[p..].find(['/', ' ', '\'', '"', ':']).map_or(o.len(), |e| p + e + 1);
-        let end = o[end..].find(['/', ' ', '\'', '"', ':']).map_or(o.len(), |e| end + e);
+        let end = o[p..]
+            .find(['/', ' ', '\'', '"', ':'])
+            .map_or(o.len(), |e| p + e + 1);
+        let end = o[end..]
+            .find(['/', ' ', '\'', '"', ':'])
+            .map_or(o.len(), |e| end + e);
         o.replace_range(p..end, "<W>");
     }
     o
@@ -115,19 +119,40 @@ pub fn normalize(s: &str, max: usize) -> String {
 /// First line of `stderr` that says something (the `fireflakes: error:` line, a panic, a glibc
 /// abort message).
 fn key_line(stderr: &str) -> String {
-    for pat in ["panicked at", "memory allocation of", "free(): ", "malloc(): ", "double free", "corrupted", "terminate called", "fireflakes: error:", "error:"] {
+    for pat in [
+        "panicked at",
+        "memory allocation of",
+        "free(): ",
+        "malloc(): ",
+        "double free",
+        "corrupted",
+        "terminate called",
+        "fireflakes: error:",
+        "error:",
+    ] {
         if let Some(l) = stderr.lines().find(|l| l.contains(pat)) {
             return l.trim().to_string();
         }
     }
-    stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("").trim().to_string()
+    stderr
+        .lines()
+        .rev()
+        .find(|l| !l.trim().is_empty())
+        .unwrap_or("")
+        .trim()
+        .to_string()
 }
 
 /// The panic location line and message (`panicked at src/x.rs:1:2:` + the next line).
 fn panic_site(stderr: &str) -> Option<String> {
     let lines: Vec<&str> = stderr.lines().collect();
     let i = lines.iter().position(|l| l.contains("panicked at"))?;
-    let at = lines[i].split("panicked at").nth(1).unwrap_or("").trim().trim_end_matches(':');
+    let at = lines[i]
+        .split("panicked at")
+        .nth(1)
+        .unwrap_or("")
+        .trim()
+        .trim_end_matches(':');
     let msg = lines.get(i + 1).copied().unwrap_or("").trim();
     Some(format!("{at}: {msg}"))
 }
@@ -151,11 +176,21 @@ pub fn wrapped_number(err: &str, args: &[String], files: &[(String, Vec<u8>)]) -
                 if let Ok(v) = num.parse::<u128>() {
                     let negative = s > 0 && b[s - 1] == b'-';
                     let le = (v as u64).to_le_bytes();
-                    let has = |d: &[u8]| d.windows(8).any(|w| w == le) || crate::mutate::find(d, num.as_bytes()).is_some();
+                    let has = |d: &[u8]| {
+                        d.windows(8).any(|w| w == le)
+                            || crate::mutate::find(d, num.as_bytes()).is_some()
+                    };
                     let in_files = files.iter().any(|(_, d)| {
-                        has(d) || (d.starts_with(&[0x1f, 0x8b]) && gunzip_capped(d).is_some_and(|x| has(&x)))
+                        has(d)
+                            || (d.starts_with(&[0x1f, 0x8b])
+                                && gunzip_capped(d).is_some_and(|x| has(&x)))
                     });
-                    if v >= 1 << 63 && v < u64::MAX as u128 && !negative && !in_files && !args.iter().any(|a| a.contains(num)) {
+                    if v >= 1 << 63
+                        && v < u64::MAX as u128
+                        && !negative
+                        && !in_files
+                        && !args.iter().any(|a| a.contains(num))
+                    {
                         return Some(num.to_string());
                     }
                 }
@@ -170,7 +205,9 @@ pub fn wrapped_number(err: &str, args: &[String], files: &[(String, Vec<u8>)]) -
 /// A message about index boxes and voxel counts (where a wrapped extent shows); byte counts such
 /// as "wanted N bytes" are products of file counts and are left to the reader's own checks.
 fn about_boxes(line: &str) -> bool {
-    ["box", "voxel", "dims", "extent"].iter().any(|w| line.contains(w))
+    ["box", "voxel", "dims", "extent"]
+        .iter()
+        .any(|w| line.contains(w))
 }
 
 /// The decompressed bytes of a gzip payload (as far as it decodes), at most 256 MiB.
@@ -198,7 +235,12 @@ fn over_memory_text(e: &str) -> bool {
 
 pub fn classify(m: &Mutant, r: &RunResult, work: &Path, ctx: &Ctx) -> Outcome {
     let err = String::from_utf8_lossy(&r.stderr).into_owned();
-    let sub = m.args.iter().find(|a| !a.starts_with("--")).cloned().unwrap_or_default();
+    let sub = m
+        .args
+        .iter()
+        .find(|a| !a.starts_with("--"))
+        .cloned()
+        .unwrap_or_default();
     let mk = |class: Class, signature: String, detail: String| Outcome {
         class,
         signature,
@@ -212,58 +254,108 @@ pub fn classify(m: &Mutant, r: &RunResult, work: &Path, ctx: &Ctx) -> Outcome {
         Status::TimedOut => mk(
             Class::Stall,
             format!("stall in {sub}"),
-            format!("killed after {:.1} s; last stderr: {}", r.wall.as_secs_f64(), short(&line)),
+            format!(
+                "killed after {:.1} s; last stderr: {}",
+                r.wall.as_secs_f64(),
+                short(&line)
+            ),
         ),
         Status::Signaled(sig) => {
             if over_memory_text(&err) || sig == libc::SIGKILL {
                 mk(
                     Class::OverMemory,
-                    format!("{} in {sub}: {}", runner::signal_name(sig), normalize(&line, 80)),
+                    format!(
+                        "{} in {sub}: {}",
+                        runner::signal_name(sig),
+                        normalize(&line, 80)
+                    ),
                     format!("{}; {}", runner::signal_name(sig), short(&line)),
                 )
             } else if let Some(p) = panic_site(&err) {
-                mk(Class::Panic, format!("panic {}", normalize(&p, 120)), format!("{}: {}", runner::signal_name(sig), short(&p)))
+                mk(
+                    Class::Panic,
+                    format!("panic {}", normalize(&p, 120)),
+                    format!("{}: {}", runner::signal_name(sig), short(&p)),
+                )
             } else {
                 mk(
                     Class::Crash,
-                    format!("{} in {sub}: {}", runner::signal_name(sig), normalize(&line, 80)),
+                    format!(
+                        "{} in {sub}: {}",
+                        runner::signal_name(sig),
+                        normalize(&line, 80)
+                    ),
                     format!("{}; {}", runner::signal_name(sig), short(&line)),
                 )
             }
         }
         Status::Exited(code) => {
             if over_memory_text(&err) && code != 0 && code != 2 {
-                return mk(Class::OverMemory, format!("exit {code} in {sub}: {}", normalize(&line, 80)), short(&line));
+                return mk(
+                    Class::OverMemory,
+                    format!("exit {code} in {sub}: {}", normalize(&line, 80)),
+                    short(&line),
+                );
             }
             if code == 101 || err.contains("panicked at") {
                 let p = panic_site(&err).unwrap_or_else(|| line.clone());
-                return mk(Class::Panic, format!("panic {}", normalize(&p, 120)), short(&p));
+                return mk(
+                    Class::Panic,
+                    format!("panic {}", normalize(&p, 120)),
+                    short(&p),
+                );
             }
             match code {
                 0 => {
                     if let Some(why) = &m.refuse {
-                        return mk(Class::Insane, format!("accepted: {}", normalize(why, 100)), format!("exit 0 but must refuse: {why}"));
+                        return mk(
+                            Class::Insane,
+                            format!("accepted: {}", normalize(why, 100)),
+                            format!("exit 0 but must refuse: {why}"),
+                        );
                     }
                     match sanity(m, r, work, ctx) {
                         Ok(()) => mk(Class::Exit0, String::new(), String::new()),
-                        Err(why) => mk(Class::Insane, format!("insane {sub}: {}", normalize(&why, 100)), why),
+                        Err(why) => mk(
+                            Class::Insane,
+                            format!("insane {sub}: {}", normalize(&why, 100)),
+                            why,
+                        ),
                     }
                 }
                 2 => {
                     if line.is_empty() {
-                        mk(Class::Other, format!("exit 2 without a message in {sub}"), "exit 2, empty stderr".into())
-                    } else if let Some(n) = wrapped_number(&line, &m.args, &m.files).filter(|_| about_boxes(&line)) {
+                        mk(
+                            Class::Other,
+                            format!("exit 2 without a message in {sub}"),
+                            "exit 2, empty stderr".into(),
+                        )
+                    } else if let Some(n) =
+                        wrapped_number(&line, &m.args, &m.files).filter(|_| about_boxes(&line))
+                    {
                         mk(
                             Class::Insane,
-                            format!("exit 2 with a wrapped integer in {sub}: {}", normalize(&line, 80)),
-                            format!("the message shows {n} (wrapped arithmetic): {}", short(&line)),
+                            format!(
+                                "exit 2 with a wrapped integer in {sub}: {}",
+                                normalize(&line, 80)
+                            ),
+                            format!(
+                                "the message shows {n} (wrapped arithmetic): {}",
+                                short(&line)
+                            ),
                         )
                     } else {
                         mk(Class::Exit2, String::new(), short(&line))
                     }
                 }
-                c if m.verdict_codes.contains(&c) => mk(Class::Verdict, String::new(), short(&line)),
-                c => mk(Class::Other, format!("exit {c} in {sub}: {}", normalize(&line, 80)), format!("exit {c}: {}", short(&line))),
+                c if m.verdict_codes.contains(&c) => {
+                    mk(Class::Verdict, String::new(), short(&line))
+                }
+                c => mk(
+                    Class::Other,
+                    format!("exit {c} in {sub}: {}", normalize(&line, 80)),
+                    format!("exit {c}: {}", short(&line)),
+                ),
             }
         }
     }
@@ -303,11 +395,19 @@ fn sanity(m: &Mutant, r: &RunResult, work: &Path, ctx: &Ctx) -> Result<(), Strin
             let v = json_of(r)?;
             let alive = compare_sane(&v, false)?;
             if let (Some(t), Some(dir)) = (tool, ctx.tools) {
-                let file = m.files.first().map(|(n, _)| work.join(n)).ok_or("no input file")?;
+                let file = m
+                    .files
+                    .first()
+                    .map(|(n, _)| work.join(n))
+                    .ok_or("no input file")?;
                 match independent_count(*t, dir, &file) {
                     Ok(n) if n == alive => Ok(()),
-                    Ok(n) => Err(format!("read {alive} points; the independent decoder counts {n}")),
-                    Err(why) => Err(format!("read {alive} points from a file the independent decoder rejects: {why}")),
+                    Ok(n) => Err(format!(
+                        "read {alive} points; the independent decoder counts {n}"
+                    )),
+                    Err(why) => Err(format!(
+                        "read {alive} points from a file the independent decoder rejects: {why}"
+                    )),
                 }
             } else {
                 Ok(())
@@ -328,7 +428,10 @@ fn sanity(m: &Mutant, r: &RunResult, work: &Path, ctx: &Ctx) -> Result<(), Strin
                     return Err(format!("{}: {w}×{h}, asked for width {width}", name(&p)));
                 }
                 if h == 0 || h > 16384 {
-                    return Err(format!("{}: rendered {w}×{h} (height past 16384)", name(&p)));
+                    return Err(format!(
+                        "{}: rendered {w}×{h} (height past 16384)",
+                        name(&p)
+                    ));
                 }
             }
             Ok(())
@@ -339,7 +442,10 @@ fn sanity(m: &Mutant, r: &RunResult, work: &Path, ctx: &Ctx) -> Result<(), Strin
                 .filter(|p| !name(p).contains(".tmp"))
                 .collect();
             if outs.len() < *min {
-                return Err(format!("exit 0 but {} output file(s), expected at least {min}", outs.len()));
+                return Err(format!(
+                    "exit 0 but {} output file(s), expected at least {min}",
+                    outs.len()
+                ));
             }
             if let Some(last) = outs.last() {
                 read_back(last, work, ctx)?;
@@ -364,7 +470,9 @@ fn sanity(m: &Mutant, r: &RunResult, work: &Path, ctx: &Ctx) -> Result<(), Strin
 }
 
 fn name(p: &Path) -> String {
-    p.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+    p.file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default()
 }
 
 fn files_with_prefix(dir: &Path, prefix: &str, suffix: &str) -> Vec<PathBuf> {
@@ -388,11 +496,15 @@ pub fn png_size(p: &Path) -> Result<(u32, u32), String> {
     let mut b = [0u8; 24];
     let mut f = std::fs::File::open(p).map_err(|e| format!("{}: {e}", name(p)))?;
     use std::io::Read;
-    f.read_exact(&mut b).map_err(|_| format!("{}: shorter than a PNG header", name(p)))?;
+    f.read_exact(&mut b)
+        .map_err(|_| format!("{}: shorter than a PNG header", name(p)))?;
     if &b[..8] != b"\x89PNG\r\n\x1a\n" || &b[12..16] != b"IHDR" {
         return Err(format!("{}: not a PNG", name(p)));
     }
-    Ok((u32::from_be_bytes(b[16..20].try_into().unwrap()), u32::from_be_bytes(b[20..24].try_into().unwrap())))
+    Ok((
+        u32::from_be_bytes(b[16..20].try_into().unwrap()),
+        u32::from_be_bytes(b[20..24].try_into().unwrap()),
+    ))
 }
 
 /// `compare F F --json` on an output of the run, under the same limits.
@@ -401,12 +513,16 @@ fn read_back(file: &Path, work: &Path, ctx: &Ctx) -> Result<(), String> {
     std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
     let f = file.display().to_string();
     let args = vec!["compare".to_string(), f.clone(), f, "--json".to_string()];
-    let r = runner::run(ctx.binary, &args, &dir, ctx.limits).map_err(|e| format!("read-back: {e}"))?;
+    let r =
+        runner::run(ctx.binary, &args, &dir, ctx.limits).map_err(|e| format!("read-back: {e}"))?;
     let _ = std::fs::remove_dir_all(&dir);
     match r.status {
         Status::Exited(0) => {
-            let v: Value = serde_json::from_slice(&r.stdout).map_err(|e| format!("read-back JSON: {e}"))?;
-            compare_sane(&v, false).map(|_| ()).map_err(|e| format!("output {}: {e}", name(file)))
+            let v: Value =
+                serde_json::from_slice(&r.stdout).map_err(|e| format!("read-back JSON: {e}"))?;
+            compare_sane(&v, false)
+                .map(|_| ())
+                .map_err(|e| format!("output {}: {e}", name(file)))
         }
         s => Err(format!(
             "output {} does not read back ({s:?}): {}",
@@ -429,27 +545,53 @@ pub fn compare_sane(v: &Value, golden: bool) -> Result<u64, String> {
                         "frame {} {side}.{k} is {} (non-finite values were read){}",
                         f["frame"],
                         f[side][k],
-                        if golden { " and the golden gate passed" } else { "" }
+                        if golden {
+                            " and the golden gate passed"
+                        } else {
+                            ""
+                        }
                     ));
                 }
             }
         }
         for k in ["occupancy_overlap", "w1_speed"] {
             if !f[k].is_number() {
-                return Err(format!("frame {} {k} is {}{}", f["frame"], f[k], if golden { " and the golden gate passed" } else { "" }));
+                return Err(format!(
+                    "frame {} {k} is {}{}",
+                    f["frame"],
+                    f[k],
+                    if golden {
+                        " and the golden gate passed"
+                    } else {
+                        ""
+                    }
+                ));
             }
         }
         if let Some(w) = f["w1_position"].as_array() {
             if w.iter().any(|x| !x.is_number()) {
-                return Err(format!("frame {} w1_position {:?} (non-finite positions){}", f["frame"], w, if golden { " and the golden gate passed" } else { "" }));
+                return Err(format!(
+                    "frame {} w1_position {:?} (non-finite positions){}",
+                    f["frame"],
+                    w,
+                    if golden {
+                        " and the golden gate passed"
+                    } else {
+                        ""
+                    }
+                ));
             }
         }
     }
-    f0["a"]["alive"].as_u64().ok_or_else(|| "no point count".into())
+    f0["a"]["alive"]
+        .as_u64()
+        .ok_or_else(|| "no point count".into())
 }
 
 fn i128_of(v: &Value) -> Option<i128> {
-    v.as_i64().map(|x| x as i128).or_else(|| v.as_u64().map(|x| x as i128))
+    v.as_i64()
+        .map(|x| x as i128)
+        .or_else(|| v.as_u64().map(|x| x as i128))
 }
 
 /// `inspect --json`: boxes ordered, active counts within the box volume, fire-frame dims equal to
@@ -466,16 +608,23 @@ pub fn inspect_sane(v: &Value) -> Result<(), String> {
             let mx = g["bbox"]["max"].as_array().ok_or("bbox.max")?;
             let mut vol: i128 = 1;
             for a in 0..3 {
-                let (lo, hi) = (i128_of(&mn[a]).ok_or("bbox")?, i128_of(&mx[a]).ok_or("bbox")?);
+                let (lo, hi) = (
+                    i128_of(&mn[a]).ok_or("bbox")?,
+                    i128_of(&mx[a]).ok_or("bbox")?,
+                );
                 if hi < lo {
-                    return Err(format!("grid {gname}: bbox max {hi} below min {lo} on axis {a}"));
+                    return Err(format!(
+                        "grid {gname}: bbox max {hi} below min {lo} on axis {a}"
+                    ));
                 }
                 vol = vol.saturating_mul(hi - lo + 1);
             }
             if g["point_count"].is_null() {
                 let active = i128_of(&g["active_voxels"]).unwrap_or(0);
                 if active > vol {
-                    return Err(format!("grid {gname}: {active} active voxels in a box of {vol}"));
+                    return Err(format!(
+                        "grid {gname}: {active} active voxels in a box of {vol}"
+                    ));
                 }
             }
         }
@@ -489,7 +638,9 @@ pub fn inspect_sane(v: &Value) -> Result<(), String> {
                 let ext = i128_of(&mx[a]).ok_or("bbox")? - i128_of(&mn[a]).ok_or("bbox")? + 1;
                 let d = i128_of(&dims[a]).ok_or("dims")?;
                 if d != ext || ext <= 0 {
-                    return Err(format!("fire frame: dims[{a}] = {d} but the box extent is {ext}"));
+                    return Err(format!(
+                        "fire frame: dims[{a}] = {d} but the box extent is {ext}"
+                    ));
                 }
                 prod = prod.saturating_mul(d);
             }
@@ -518,7 +669,12 @@ pub fn independent_count(t: Tool, dir: &Path, file: &Path) -> Result<u64, String
     let text = String::from_utf8_lossy(&out.stdout);
     if !out.status.success() {
         let why = text.lines().next().unwrap_or("").to_string();
-        let why = why.split("INVALID:").nth(1).unwrap_or(&why).trim().to_string();
+        let why = why
+            .split("INVALID:")
+            .nth(1)
+            .unwrap_or(&why)
+            .trim()
+            .to_string();
         return Err(why);
     }
     let v: Value = serde_json::from_str(text.trim()).map_err(|e| format!("decoder output: {e}"))?;
@@ -542,21 +698,45 @@ mod tests {
             "/tmp/x<W>/in.vdb: bad"
         );
         let e = "thread 'main' panicked at src/sequence.rs:88:17:\nFormatting argument out of range\nnote: run with";
-        assert_eq!(panic_site(e).unwrap(), "src/sequence.rs:88:17: Formatting argument out of range");
+        assert_eq!(
+            panic_site(e).unwrap(),
+            "src/sequence.rs:88:17: Formatting argument out of range"
+        );
     }
 
     #[test]
     fn wrapped_numbers_in_messages() {
         let e = "error: grid vel: active box [18446744073709551614, 1, 1] is 18446744073709551614 voxels";
-        assert_eq!(wrapped_number(e, &[], &[]).as_deref(), Some("18446744073709551614"));
+        assert_eq!(
+            wrapped_number(e, &[], &[]).as_deref(),
+            Some("18446744073709551614")
+        );
         let args = vec!["--max-voxels=18446744073709551615".to_string()];
-        assert_eq!(wrapped_number("budget 18446744073709551615 exceeded", &args, &[]), None);
-        assert_eq!(wrapped_number("got 18446744073709551615 bytes", &[], &[]), None);
-        assert_eq!(wrapped_number("file is 9223372036854775807 bytes", &[], &[]), None);
-        assert_eq!(wrapped_number("offsets -9223372036854775808, 1", &[], &[]), None);
+        assert_eq!(
+            wrapped_number("budget 18446744073709551615 exceeded", &args, &[]),
+            None
+        );
+        assert_eq!(
+            wrapped_number("got 18446744073709551615 bytes", &[], &[]),
+            None
+        );
+        assert_eq!(
+            wrapped_number("file is 9223372036854775807 bytes", &[], &[]),
+            None
+        );
+        assert_eq!(
+            wrapped_number("offsets -9223372036854775808, 1", &[], &[]),
+            None
+        );
         // a count field of the file echoed back is not wrapped arithmetic
-        let f = vec![("in.vdb".to_string(), [&b"xx"[..], &u64::MAX.to_le_bytes()].concat())];
-        assert_eq!(wrapped_number("count 18446744073709551615 too large", &[], &f), None);
+        let f = vec![(
+            "in.vdb".to_string(),
+            [&b"xx"[..], &u64::MAX.to_le_bytes()].concat(),
+        )];
+        assert_eq!(
+            wrapped_number("count 18446744073709551615 too large", &[], &f),
+            None
+        );
     }
 
     #[test]
@@ -574,8 +754,10 @@ mod tests {
 
     #[test]
     fn compare_sanity_catches_non_finite_statistics() {
-        let fr = |speed: Value| json!({"frames": [{"frame": 1, "a": {"alive": 3, "born": 3, "died": 0, "mean_speed": speed, "mean_temperature": 0.5},
-            "b": {"alive": 3, "born": 3, "died": 0, "mean_speed": 1.0, "mean_temperature": 0.5}, "occupancy_overlap": 1.0, "w1_position": [0.0, 0.0, 0.0], "w1_speed": 0.0}]});
+        let fr = |speed: Value| {
+            json!({"frames": [{"frame": 1, "a": {"alive": 3, "born": 3, "died": 0, "mean_speed": speed, "mean_temperature": 0.5},
+            "b": {"alive": 3, "born": 3, "died": 0, "mean_speed": 1.0, "mean_temperature": 0.5}, "occupancy_overlap": 1.0, "w1_position": [0.0, 0.0, 0.0], "w1_speed": 0.0}]})
+        };
         assert_eq!(compare_sane(&fr(json!(1.0)), false).unwrap(), 3);
         let e = compare_sane(&fr(Value::Null), true).unwrap_err();
         assert!(e.contains("golden gate passed"), "{e}");

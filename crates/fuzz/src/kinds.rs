@@ -84,7 +84,14 @@ impl Kind {
     pub fn is_cache(self) -> bool {
         matches!(
             self,
-            Kind::VdbPoints | Kind::Bgeo | Kind::BgeoGz | Kind::Geo | Kind::GeoGz | Kind::PlyBin | Kind::PlyAscii | Kind::Usda
+            Kind::VdbPoints
+                | Kind::Bgeo
+                | Kind::BgeoGz
+                | Kind::Geo
+                | Kind::GeoGz
+                | Kind::PlyBin
+                | Kind::PlyAscii
+                | Kind::Usda
         )
     }
 
@@ -165,7 +172,13 @@ fn n_ops(rng: &mut Rng) -> usize {
 }
 
 /// Edit a file of `kind` once (format-aware when that applies, else a byte edit).
-fn edit_once(rng: &mut Rng, kind: Kind, d: &mut Vec<u8>, refuse: &mut Option<String>, last_frame: i64) -> String {
+fn edit_once(
+    rng: &mut Rng,
+    kind: Kind,
+    d: &mut Vec<u8>,
+    refuse: &mut Option<String>,
+    last_frame: i64,
+) -> String {
     let aware = rng.chance(3, 5);
     let n = d.len();
     let fallback = |rng: &mut Rng, d: &mut Vec<u8>, bounds: &[usize]| {
@@ -221,7 +234,11 @@ fn edit_once(rng: &mut Rng, kind: Kind, d: &mut Vec<u8>, refuse: &mut Option<Str
             // 3 in 4: edit the document and recompress
             if rng.chance(3, 4) {
                 if let Some(mut inner) = gz::gunzip(d) {
-                    let ik = if kind == Kind::BgeoGz { Kind::Bgeo } else { Kind::Geo };
+                    let ik = if kind == Kind::BgeoGz {
+                        Kind::Bgeo
+                    } else {
+                        Kind::Geo
+                    };
                     let what = edit_once(rng, ik, &mut inner, refuse, last_frame);
                     *d = gz::gzip(&inner);
                     return format!("inside gzip: {what}");
@@ -238,7 +255,11 @@ fn edit_once(rng: &mut Rng, kind: Kind, d: &mut Vec<u8>, refuse: &mut Option<Str
                     return e.desc;
                 }
             }
-            let b = [8, 8 + u64::from_le_bytes(d.get(..8).and_then(|x| x.try_into().ok()).unwrap_or([0; 8])).min(n as u64) as usize];
+            let b = [
+                8,
+                8 + u64::from_le_bytes(d.get(..8).and_then(|x| x.try_into().ok()).unwrap_or([0; 8]))
+                    .min(n as u64) as usize,
+            ];
             fallback(rng, d, &b)
         }
         Kind::Checkpoint => {
@@ -280,7 +301,9 @@ pub fn variant_weights(kind: Kind) -> &'static [u32] {
 /// baseline: each must be a clean exit 0).
 pub fn baselines(kind: Kind, k: usize, seeds: &Seeds) -> Vec<Mutant> {
     let files = seeds.files(kind);
-    let Some(sf) = files.get(k) else { return Vec::new() };
+    let Some(sf) = files.get(k) else {
+        return Vec::new();
+    };
     let mut out = Vec::new();
     for (v, &w) in variant_weights(kind).iter().enumerate() {
         if w == 0 {
@@ -333,7 +356,11 @@ fn file_mutant(rng: &mut Rng, kind: Kind, index: usize, seeds: &Seeds) -> Mutant
         }
     }
     let forced_prior = refuse.as_deref().is_some_and(|r| r.contains("birth_prior"));
-    let v = if kind == Kind::Model && forced_prior { 1 } else { rng.weighted(variant_weights(kind)) };
+    let v = if kind == Kind::Model && forced_prior {
+        1
+    } else {
+        rng.weighted(variant_weights(kind))
+    };
     let mut m = command_for(v, kind, index, seeds, d, &sf.data, refuse);
     m.seed = sf.name.clone();
     m.ops = ops;
@@ -342,7 +369,15 @@ fn file_mutant(rng: &mut Rng, kind: Kind, index: usize, seeds: &Seeds) -> Mutant
 
 /// Command `v` of those that read a file of `kind` ([`variant_weights`]); `clean` is the
 /// unmutated seed (the candidate of a golden comparison).
-fn command_for(v: usize, kind: Kind, index: usize, seeds: &Seeds, data: Vec<u8>, clean: &[u8], refuse: Option<String>) -> Mutant {
+fn command_for(
+    v: usize,
+    kind: Kind,
+    index: usize,
+    seeds: &Seeds,
+    data: Vec<u8>,
+    clean: &[u8],
+    refuse: Option<String>,
+) -> Mutant {
     let fire = seeds.fire_pattern();
     let bgeo1 = seeds.cache_frame(Kind::Bgeo, 1);
     let mut m = Mutant {
@@ -372,20 +407,55 @@ fn command_for(v: usize, kind: Kind, index: usize, seeds: &Seeds, data: Vec<u8>,
                     m.check = Check::InspectJson;
                 }
                 2 => {
-                    m.args = s(&["run", "--input", &mpath, "--output", "{W}/o.bgeo", "--method", "physics"]);
-                    m.check = Check::Run { prefix: "o.".into(), min: 1 };
+                    m.args = s(&[
+                        "run",
+                        "--input",
+                        &mpath,
+                        "--output",
+                        "{W}/o.bgeo",
+                        "--method",
+                        "physics",
+                    ]);
+                    m.check = Check::Run {
+                        prefix: "o.".into(),
+                        min: 1,
+                    };
                 }
                 3 => {
                     m.args = s(&["run", "--input", &mpath, "--output", "{W}/o.ply"]);
-                    m.check = Check::Run { prefix: "o.".into(), min: 1 };
+                    m.check = Check::Run {
+                        prefix: "o.".into(),
+                        min: 1,
+                    };
                 }
                 4 => {
-                    m.args = s(&["render", "--flakes", &bgeo1, "--fire", &mpath, "--out", "{W}/r.png", "--width", "64"]);
-                    m.check = Check::Render { width: 64, prefix: "r.".into() };
+                    m.args = s(&[
+                        "render",
+                        "--flakes",
+                        &bgeo1,
+                        "--fire",
+                        &mpath,
+                        "--out",
+                        "{W}/r.png",
+                        "--width",
+                        "64",
+                    ]);
+                    m.check = Check::Render {
+                        width: 64,
+                        prefix: "r.".into(),
+                    };
                 }
                 _ => {
-                    // no voxel budget: the densifying read itself must cope with any box
-                    m.args = s(&["inspect", &mpath, "--json", "--read", "--max-voxels", "18446744073709551615"]);
+                    // the largest voxel budget the parser takes (2^40): the densifying read itself
+                    // must cope with any box (a clean allocation error under the memory cap)
+                    m.args = s(&[
+                        "inspect",
+                        &mpath,
+                        "--json",
+                        "--read",
+                        "--max-voxels",
+                        "1099511627776",
+                    ]);
                     m.check = Check::InspectJson;
                 }
             }
@@ -404,8 +474,19 @@ fn command_for(v: usize, kind: Kind, index: usize, seeds: &Seeds, data: Vec<u8>,
                 }
                 1 => {
                     m.files.push((input, data));
-                    m.args = s(&["render", "--flakes", &mpath, "--out", "{W}/r.png", "--width", "64"]);
-                    m.check = Check::Render { width: 64, prefix: "r.".into() };
+                    m.args = s(&[
+                        "render",
+                        "--flakes",
+                        &mpath,
+                        "--out",
+                        "{W}/r.png",
+                        "--width",
+                        "64",
+                    ]);
+                    m.check = Check::Render {
+                        width: 64,
+                        prefix: "r.".into(),
+                    };
                 }
                 2 => {
                     // the mutant is the golden reference of the clean seed
@@ -427,21 +508,74 @@ fn command_for(v: usize, kind: Kind, index: usize, seeds: &Seeds, data: Vec<u8>,
         Kind::Model => {
             m.files.push((input, data));
             if v == 1 {
-                m.args = s(&["run", "--input", &fire, "--frames", "1-2", "--output", "{W}/o.$F4.bgeo", "--model", &mpath, "--birth-mode", "prior"]);
-                m.check = Check::Run { prefix: "o.".into(), min: 2 };
+                m.args = s(&[
+                    "run",
+                    "--input",
+                    &fire,
+                    "--frames",
+                    "1-2",
+                    "--output",
+                    "{W}/o.$F4.bgeo",
+                    "--model",
+                    &mpath,
+                    "--birth-mode",
+                    "prior",
+                ]);
+                m.check = Check::Run {
+                    prefix: "o.".into(),
+                    min: 2,
+                };
             } else if v == 2 {
-                m.args = s(&["calibrate", "--input", &fire, "--frames", "1-2", "--target-count", "20", "--model", &mpath, "--json"]);
+                m.args = s(&[
+                    "calibrate",
+                    "--input",
+                    &fire,
+                    "--frames",
+                    "1-2",
+                    "--target-count",
+                    "20",
+                    "--model",
+                    &mpath,
+                    "--json",
+                ]);
                 m.check = Check::Calibrate;
             } else {
-                m.args = s(&["run", "--input", &fire, "--frames", "1-2", "--output", "{W}/o.$F4.bgeo", "--model", &mpath]);
-                m.check = Check::Run { prefix: "o.".into(), min: 2 };
+                m.args = s(&[
+                    "run",
+                    "--input",
+                    &fire,
+                    "--frames",
+                    "1-2",
+                    "--output",
+                    "{W}/o.$F4.bgeo",
+                    "--model",
+                    &mpath,
+                ]);
+                m.check = Check::Run {
+                    prefix: "o.".into(),
+                    min: 2,
+                };
             }
         }
         Kind::Checkpoint => {
             m.files.push(("ck/checkpoint.ffck".into(), data));
             let frames = format!("{}-{}", seeds.first_frame, seeds.last_frame);
-            m.args = s(&["run", "--input", &fire, "--frames", &frames, "--output", "{W}/o.$F4.bgeo", "--checkpoint", "{W}/ck", "--resume"]);
-            m.check = Check::Run { prefix: "o.".into(), min: 0 };
+            m.args = s(&[
+                "run",
+                "--input",
+                &fire,
+                "--frames",
+                &frames,
+                "--output",
+                "{W}/o.$F4.bgeo",
+                "--checkpoint",
+                "{W}/ck",
+                "--resume",
+            ]);
+            m.check = Check::Run {
+                prefix: "o.".into(),
+                min: 0,
+            };
         }
         _ => unreachable!(),
     }
@@ -450,8 +584,27 @@ fn command_for(v: usize, kind: Kind, index: usize, seeds: &Seeds, data: Vec<u8>,
 
 /// Widths for frame-token padding: the edges of usize/u32/i32 and of what `format!` accepts.
 const WIDTHS: &[&str] = &[
-    "0", "1", "2", "4", "9", "10", "19", "20", "21", "64", "100", "255", "256", "1000", "4096",
-    "65535", "65536", "100000", "2147483648", "4294967296", "18446744073709551615",
+    "0",
+    "1",
+    "2",
+    "4",
+    "9",
+    "10",
+    "19",
+    "20",
+    "21",
+    "64",
+    "100",
+    "255",
+    "256",
+    "1000",
+    "4096",
+    "65535",
+    "65536",
+    "100000",
+    "2147483648",
+    "4294967296",
+    "18446744073709551615",
     "99999999999999999999",
 ];
 
@@ -468,9 +621,37 @@ fn token(rng: &mut Rng) -> String {
         5 => format!("$F{w}$F{w}"),
         6 => format!("#{}", rep('#', wn.min(65536))),
         _ => (*rng.pick(&[
-            "$F", "%d", "####", "$F4$F4", "%04d#", "$F-1", "$F+4", "%-4d", "%+04d", "%ld", "%x",
-            "%s", "%n", "%%", "%", "$", "$FF4", "${F}", "$F04", "%04", "%4$d", "%*d", "é$F4",
-            "$F4/x", "", "%0-4d", "$F0", "%00d", "\u{202e}$F4", "$F4.$F4", "%0004d",
+            "$F",
+            "%d",
+            "####",
+            "$F4$F4",
+            "%04d#",
+            "$F-1",
+            "$F+4",
+            "%-4d",
+            "%+04d",
+            "%ld",
+            "%x",
+            "%s",
+            "%n",
+            "%%",
+            "%",
+            "$",
+            "$FF4",
+            "${F}",
+            "$F04",
+            "%04",
+            "%4$d",
+            "%*d",
+            "é$F4",
+            "$F4/x",
+            "",
+            "%0-4d",
+            "$F0",
+            "%00d",
+            "\u{202e}$F4",
+            "$F4.$F4",
+            "%0004d",
         ]))
         .to_string(),
     }
@@ -495,17 +676,88 @@ fn pattern_mutant(rng: &mut Rng, index: usize, seeds: &Seeds) -> Mutant {
         refuse: None,
     };
     match rng.weighted(&[3, 1, 1, 2, 1, 1, 1]) {
-        0 => m.args = vec!["inspect".into(), format!("{fire_dir}/fire.{tok}.vdb"), "--json".into()],
-        1 => {
-            let f = *rng.pick(&["9223372036854775807", "-9223372036854775808", "1-3", "0-4294967296x1000000000", "1-3x9223372036854775807", "-9223372036854775808--9223372036854775807"]);
-            m.ops.push(format!("--frames {f}"));
-            m.args = vec!["inspect".into(), format!("{fire_dir}/fire.{tok}.vdb"), "--json".into(), "--missing".into(), "skip".into(), "--frames".into(), f.into()];
+        0 => {
+            m.args = vec![
+                "inspect".into(),
+                format!("{fire_dir}/fire.{tok}.vdb"),
+                "--json".into(),
+            ]
         }
-        2 => m.args = vec!["run".into(), "--input".into(), format!("{fire_dir}/fire.{tok}.vdb"), "--frames".into(), "1-1".into(), "--output".into(), "{W}/o.$F4.bgeo".into()],
-        3 => m.args = vec!["run".into(), "--input".into(), fire, "--frames".into(), "1-1".into(), "--output".into(), format!("{{W}}/o.{tok}.bgeo")],
-        4 => m.args = vec!["render".into(), "--flakes".into(), bgeo, "--frames".into(), "1".into(), "--out".into(), format!("{{W}}/r.{tok}.png"), "--width".into(), "32".into()],
-        5 => m.args = vec!["scene".into(), "fireball".into(), "--res".into(), "9x17x17".into(), "--frames".into(), "1".into(), "--out".into(), format!("{{W}}/f.{tok}.vdb")],
-        _ => m.args = vec!["compare".into(), format!("{bgeo_dir}/flakes.{tok}.bgeo"), bgeo, "--json".into()],
+        1 => {
+            let f = *rng.pick(&[
+                "9223372036854775807",
+                "-9223372036854775808",
+                "1-3",
+                "0-4294967296x1000000000",
+                "1-3x9223372036854775807",
+                "-9223372036854775808--9223372036854775807",
+            ]);
+            m.ops.push(format!("--frames {f}"));
+            m.args = vec![
+                "inspect".into(),
+                format!("{fire_dir}/fire.{tok}.vdb"),
+                "--json".into(),
+                "--missing".into(),
+                "skip".into(),
+                "--frames".into(),
+                f.into(),
+            ];
+        }
+        2 => {
+            m.args = vec![
+                "run".into(),
+                "--input".into(),
+                format!("{fire_dir}/fire.{tok}.vdb"),
+                "--frames".into(),
+                "1-1".into(),
+                "--output".into(),
+                "{W}/o.$F4.bgeo".into(),
+            ]
+        }
+        3 => {
+            m.args = vec![
+                "run".into(),
+                "--input".into(),
+                fire,
+                "--frames".into(),
+                "1-1".into(),
+                "--output".into(),
+                format!("{{W}}/o.{tok}.bgeo"),
+            ]
+        }
+        4 => {
+            m.args = vec![
+                "render".into(),
+                "--flakes".into(),
+                bgeo,
+                "--frames".into(),
+                "1".into(),
+                "--out".into(),
+                format!("{{W}}/r.{tok}.png"),
+                "--width".into(),
+                "32".into(),
+            ]
+        }
+        5 => {
+            m.args = vec![
+                "scene".into(),
+                "fireball".into(),
+                "--res".into(),
+                "9x17x17".into(),
+                "--frames".into(),
+                "1".into(),
+                "--out".into(),
+                format!("{{W}}/f.{tok}.vdb"),
+            ]
+        }
+        _ => {
+            m.args = vec![
+                "compare".into(),
+                format!("{bgeo_dir}/flakes.{tok}.bgeo"),
+                bgeo,
+                "--json".into(),
+            ]
+        }
     }
     m
 }
@@ -526,15 +778,47 @@ struct FlagSpec {
     refuse: &'static [&'static str],
 }
 
-const fn f(flag: &'static str, values: &'static [&'static str], refuse: &'static [&'static str]) -> FlagSpec {
-    FlagSpec { flag, values, refuse }
+const fn f(
+    flag: &'static str,
+    values: &'static [&'static str],
+    refuse: &'static [&'static str],
+) -> FlagSpec {
+    FlagSpec {
+        flag,
+        values,
+        refuse,
+    }
 }
 
-const GLOBAL: &[FlagSpec] = &[f("--threads", &["0", "1", "3", "64", "100000", "4294967296", "18446744073709551615", "-1", "x"], &["0"])];
+const GLOBAL: &[FlagSpec] = &[f(
+    "--threads",
+    &[
+        "0",
+        "1",
+        "3",
+        "64",
+        "100000",
+        "4294967296",
+        "18446744073709551615",
+        "-1",
+        "x",
+    ],
+    &["0", "100000", "4294967296", "18446744073709551615"],
+)];
 
 const FRAMES: &[&str] = &[
-    "1-4294967296", "0-0", "-9223372036854775808-9223372036854775807", "1-3x0", "1-3x-1", "3-1",
-    "1-100000000", "9223372036854775807", "1,1,1,1", "1-2x9223372036854775807", "1--1", "1-2,2-3",
+    "1-4294967296",
+    "0-0",
+    "-9223372036854775808-9223372036854775807",
+    "1-3x0",
+    "1-3x-1",
+    "3-1",
+    "1-100000000",
+    "9223372036854775807",
+    "1,1,1,1",
+    "1-2x9223372036854775807",
+    "1--1",
+    "1-2,2-3",
 ];
 
 const BBOX: &[&str] = &[
@@ -549,72 +833,276 @@ const BBOX: &[&str] = &[
 ];
 
 const RUN: &[FlagSpec] = &[
-    f("--fps", &["0", "-1", "1e-45", "nan", "inf", "1e38", "-0", "0.001"], &["0", "-1", "1e-45", "nan", "inf", "-0"]),
-    f("--time-scale", &["0", "-1", "nan", "inf", "1e30", "1e-30"], &["-1", "nan", "inf"]),
+    f(
+        "--fps",
+        &["0", "-1", "1e-45", "nan", "inf", "1e38", "-0", "0.001"],
+        &["0", "-1", "1e-45", "nan", "inf", "1e38", "-0", "0.001"],
+    ),
+    f(
+        "--time-scale",
+        &["0", "-1", "nan", "inf", "1e30", "1e-30"],
+        &["0", "-1", "nan", "inf", "1e30"],
+    ),
     f("--frames", FRAMES, &[]),
-    f("--max-voxels", &["0", "1", "100", "18446744073709551615", "18446744073709551616", "-1"], &[]),
+    f(
+        "--max-voxels",
+        &[
+            "0",
+            "1",
+            "100",
+            "1099511627776",
+            "18446744073709551615",
+            "18446744073709551616",
+            "-1",
+        ],
+        &["0", "18446744073709551615"],
+    ),
     f("--bbox", BBOX, &[]),
-    f("--domain-padding", &["1e30", "nan", "inf", "-1", "1e6", "-1e30", "3e38"], &["nan", "inf"]),
-    f("--domain", &["-1e38,-1e38,-1e38,1e38,1e38,1e38", "0,0,0,0,0,0", "1,1,1,0,0,0", "-3e38,0,0,3e38,1,1"], &["1,1,1,0,0,0"]),
-    f("--substeps", &["0", "4294967295", "100000", "1"], &["0"]),
-    f("--amount", &["nan", "-1", "2", "inf", "0"], &["nan", "-1", "2", "inf"]),
-    f("--birth-threshold", &["0", "1", "-1", "nan", "2"], &["-1", "nan", "2"]),
-    f("--max-age", &["0", "-1", "nan", "inf", "1e-30"], &["-1", "nan"]),
-    f("--pscale", &["0", "-1", "nan", "1e30", "inf"], &["-1", "nan", "inf"]),
-    f("--life-spread", &["-1", "2", "nan", "inf"], &["-1", "2", "nan", "inf"]),
-    f("--seed", &["18446744073709551615", "18446744073709551616", "-1"], &[]),
-    f("--target-count", &["0", "18446744073709551615", "1", "4294967296"], &[]),
-    f("--time-units-per-frame", &["0", "-1", "1e-45", "nan", "3e38"], &["0", "-1", "nan"]),
-    f("--velocity-scale", &["1e38", "inf", "nan", "-1e38"], &["inf", "nan"]),
-    f("--temperature-scale", &["1e38", "-1", "nan", "inf"], &["nan", "inf"]),
+    f(
+        "--domain-padding",
+        &["1e30", "nan", "inf", "-1", "1e6", "-1e30", "3e38"],
+        &["nan", "inf"],
+    ),
+    f(
+        "--domain",
+        &[
+            "-1e38,-1e38,-1e38,1e38,1e38,1e38",
+            "0,0,0,0,0,0",
+            "1,1,1,0,0,0",
+            "-3e38,0,0,3e38,1,1",
+        ],
+        &["1,1,1,0,0,0"],
+    ),
+    f(
+        "--substeps",
+        &["0", "4294967295", "100000", "1"],
+        &["0", "4294967295", "100000"],
+    ),
+    f(
+        "--amount",
+        &["nan", "-1", "2", "inf", "0"],
+        &["nan", "-1", "2", "inf"],
+    ),
+    f(
+        "--birth-threshold",
+        &["0", "1", "-1", "nan", "2"],
+        &["-1", "nan", "2"],
+    ),
+    f(
+        "--max-age",
+        &["0", "-1", "nan", "inf", "1e-30"],
+        &["-1", "nan"],
+    ),
+    f(
+        "--pscale",
+        &["0", "-1", "nan", "1e30", "inf"],
+        &["-1", "nan", "inf"],
+    ),
+    f(
+        "--life-spread",
+        &["-1", "2", "nan", "inf"],
+        &["-1", "2", "nan", "inf"],
+    ),
+    f(
+        "--seed",
+        &["18446744073709551615", "18446744073709551616", "-1"],
+        &[],
+    ),
+    f(
+        "--target-count",
+        &["0", "18446744073709551615", "1", "4294967296"],
+        &[],
+    ),
+    f(
+        "--time-units-per-frame",
+        &["0", "-1", "1e-45", "nan", "3e38"],
+        &["0", "-1", "nan"],
+    ),
+    f(
+        "--velocity-scale",
+        &["1e38", "inf", "nan", "-1e38"],
+        &["inf", "nan"],
+    ),
+    f(
+        "--temperature-scale",
+        &["1e38", "-1", "nan", "inf"],
+        &["nan", "inf"],
+    ),
     f("--min-speed", &["nan", "-1", "inf", "1e30"], &["nan"]),
-    f("--up", &["0,0,0", "1e38,1e38,1e38", "nan,1,0", "3e38,3e38,3e38"], &["0,0,0"]),
-    f("--model", &["/dev/zero", "/dev/null", "/", "/proc/self/mem", "{W}", "/nonexistent"], &["/dev/zero", "/dev/null", "/", "/proc/self/mem", "{W}", "/nonexistent"]),
-    f("--c-drag", &["nan", "-1", "1e38", "inf"], &["nan", "-1", "inf"]),
-    f("--heat-rate", &["nan", "-1", "1e38", "inf"], &["nan", "-1", "inf"]),
+    f(
+        "--up",
+        &["0,0,0", "1e38,1e38,1e38", "nan,1,0", "3e38,3e38,3e38"],
+        &["0,0,0"],
+    ),
+    f(
+        "--model",
+        &[
+            "/dev/zero",
+            "/dev/null",
+            "/",
+            "/proc/self/mem",
+            "{W}",
+            "/nonexistent",
+        ],
+        &[
+            "/dev/zero",
+            "/dev/null",
+            "/",
+            "/proc/self/mem",
+            "{W}",
+            "/nonexistent",
+        ],
+    ),
+    f(
+        "--c-drag",
+        &["nan", "-1", "1e38", "inf"],
+        &["nan", "-1", "inf"],
+    ),
+    f(
+        "--heat-rate",
+        &["nan", "-1", "1e38", "inf"],
+        &["nan", "-1", "inf"],
+    ),
 ];
 
 const RENDER: &[FlagSpec] = &[
-    f("--width", &["0", "1", "16384", "16385", "100000", "4294967296", "-1"], &["0", "16385", "100000", "4294967296"]),
-    f("--exposure", &["nan", "inf", "-1", "0", "1e38"], &["nan", "inf", "-1"]),
-    f("--fps", &["0", "nan", "1e-45", "-1", "inf"], &["0", "nan", "-1", "inf"]),
-    f("--shutter", &["nan", "-1", "1e30", "2", "inf"], &["nan", "-1", "inf"]),
-    f("--radius-scale", &["1e30", "nan", "-1", "inf"], &["nan", "-1", "inf"]),
-    f("--min-radius", &["1e30", "nan", "-1", "inf"], &["nan", "inf"]),
-    f("--bounds", &["0,0,0,1e-30,1e30,1e-30", "-1e38,-1e38,-1e38,1e38,1e38,1e38", "0,0,0,1,1000000,1", "0,0,0,1e-30,1e-30,1e-30", "nan,0,0,1,1,1", "0,0,0,1000000,1,1"], &[]),
+    f(
+        "--width",
+        &["0", "1", "16384", "16385", "100000", "4294967296", "-1"],
+        &["0", "16385", "100000", "4294967296"],
+    ),
+    f(
+        "--exposure",
+        &["nan", "inf", "-1", "0", "1e38"],
+        &["nan", "inf", "-1", "1e38"],
+    ),
+    f(
+        "--fps",
+        &["0", "nan", "1e-45", "-1", "inf"],
+        &["0", "nan", "1e-45", "-1", "inf"],
+    ),
+    f(
+        "--shutter",
+        &["nan", "-1", "1e30", "2", "inf"],
+        &["nan", "-1", "1e30", "2", "inf"],
+    ),
+    f(
+        "--radius-scale",
+        &["1e30", "nan", "-1", "inf"],
+        &["1e30", "nan", "-1", "inf"],
+    ),
+    f(
+        "--min-radius",
+        &["1e30", "nan", "-1", "inf"],
+        &["1e30", "nan", "-1", "inf"],
+    ),
+    f(
+        "--bounds",
+        &[
+            "0,0,0,1e-30,1e30,1e-30",
+            "-1e38,-1e38,-1e38,1e38,1e38,1e38",
+            "0,0,0,1,1000000,1",
+            "0,0,0,1e-30,1e-30,1e-30",
+            "nan,0,0,1,1,1",
+            "0,0,0,1000000,1,1",
+        ],
+        &[],
+    ),
     f("--frames", FRAMES, &[]),
 ];
 
 const SCENE: &[FlagSpec] = &[
-    f("--res", &["0x0x0", "1x1x1", "2x2x2", "100000x100000x100000", "4294967296x1x1", "17x33x33x4", "-1x5x5", "9x17", "2000x2000x2000"], &["0x0x0", "-1x5x5", "9x17", "17x33x33x4"]),
-    f("--frames", &["0", "4294967296", "100000", "18446744073709551615"], &[]),
-    f("--fps", &["0", "nan", "-1", "inf"], &["0", "nan", "-1", "inf"]),
-    f("--preview-frames", &["0", "1000000", "18446744073709551615"], &[]),
+    f(
+        "--res",
+        &[
+            "0x0x0",
+            "1x1x1",
+            "2x2x2",
+            "100000x100000x100000",
+            "4294967296x1x1",
+            "17x33x33x4",
+            "-1x5x5",
+            "9x17",
+            "2000x2000x2000",
+        ],
+        &["0x0x0", "-1x5x5", "9x17", "17x33x33x4"],
+    ),
+    f(
+        "--frames",
+        &["0", "4294967296", "100000", "18446744073709551615"],
+        &["0", "4294967296", "100000", "18446744073709551615"],
+    ),
+    f(
+        "--fps",
+        &["0", "nan", "-1", "inf"],
+        &["0", "nan", "-1", "inf"],
+    ),
+    f(
+        "--preview-frames",
+        &["0", "1000000", "18446744073709551615"],
+        &["1000000", "18446744073709551615"],
+    ),
     f("--seed", &["18446744073709551615"], &[]),
 ];
 
 const INSPECT: &[FlagSpec] = &[
     f("--frames", FRAMES, &[]),
-    f("--max-voxels", &["0", "1", "18446744073709551615"], &[]),
+    f(
+        "--max-voxels",
+        &["0", "1", "18446744073709551615"],
+        &["0", "18446744073709551615"],
+    ),
     f("--bbox", BBOX, &[]),
 ];
 
 const COMPARE: &[FlagSpec] = &[
-    f("--bins", &["0", "1", "256", "257", "18446744073709551615"], &["257", "18446744073709551615"]),
+    f(
+        "--bins",
+        &["0", "1", "256", "257", "18446744073709551615"],
+        &["257", "18446744073709551615"],
+    ),
     f("--tolerance", &["nan", "-1", "inf"], &["nan", "-1"]),
-    f("--min-overlap", &["nan", "2", "-1"], &["nan"]),
-    f("--max-w1", &["nan", "-1"], &["nan"]),
+    f("--min-overlap", &["nan", "2", "-1"], &["nan", "2", "-1"]),
+    f("--max-w1", &["nan", "-1"], &["nan", "-1"]),
     f("--frames", FRAMES, &[]),
 ];
 
 const TRAIN: &[FlagSpec] = &[
-    f("--epochs", &["0", "18446744073709551615"], &[]),
-    f("--batch", &["0", "1", "18446744073709551615"], &["0"]),
-    f("--max-samples", &["0", "18446744073709551615"], &[]),
-    f("--res", &["0x0x0", "1x1x1", "100000x100000x100000"], &["0x0x0"]),
-    f("--lr-generator", &["nan", "-1", "inf", "1e38"], &["nan", "-1", "inf"]),
-    f("--speed-bins", &["0", "18446744073709551615"], &["0"]),
-    f("--speed-bin-width", &["0", "nan", "-1"], &["0", "nan", "-1"]),
+    f(
+        "--epochs",
+        &["0", "18446744073709551615"],
+        &["0", "18446744073709551615"],
+    ),
+    f(
+        "--batch",
+        &["0", "1", "18446744073709551615"],
+        &["0", "18446744073709551615"],
+    ),
+    f(
+        "--max-samples",
+        &["0", "18446744073709551615"],
+        &["0", "18446744073709551615"],
+    ),
+    f(
+        "--res",
+        &["0x0x0", "1x1x1", "100000x100000x100000"],
+        &["0x0x0"],
+    ),
+    f(
+        "--lr-generator",
+        &["nan", "-1", "inf", "1e38"],
+        &["nan", "-1", "inf"],
+    ),
+    f(
+        "--speed-bins",
+        &["0", "18446744073709551615"],
+        &["0", "18446744073709551615"],
+    ),
+    f(
+        "--speed-bin-width",
+        &["0", "nan", "-1"],
+        &["0", "nan", "-1"],
+    ),
 ];
 
 fn flags_mutant(rng: &mut Rng, index: usize, seeds: &Seeds) -> Mutant {
@@ -635,13 +1123,90 @@ fn flags_mutant(rng: &mut Rng, index: usize, seeds: &Seeds) -> Mutant {
     };
     let t = rng.weighted(&[6, 2, 4, 2, 2, 2, 1, 2]);
     let (name, base, specs): (&str, Vec<String>, &[FlagSpec]) = match t {
-        0 => ("run", s(&["run", "--input", &fire, "--frames", "1-2", "--output", "{W}/o.$F4.bgeo"]), RUN),
-        1 => ("run physics", s(&["run", "--input", &fire, "--frames", "1-2", "--output", "{W}/o.$F4.bgeo", "--method", "physics"]), RUN),
-        2 => ("render", s(&["render", "--flakes", &bgeo, "--frames", "1-2", "--out", "{W}/r.$F4.png", "--width", "64"]), RENDER),
-        3 => ("scene", s(&["scene", "fireball", "--res", "9x17x17", "--frames", "2", "--out", "{W}/f.$F4.vdb"]), SCENE),
-        4 => ("inspect", s(&["inspect", &fire, "--json", "--read"]), INSPECT),
+        0 => (
+            "run",
+            s(&[
+                "run",
+                "--input",
+                &fire,
+                "--frames",
+                "1-2",
+                "--output",
+                "{W}/o.$F4.bgeo",
+            ]),
+            RUN,
+        ),
+        1 => (
+            "run physics",
+            s(&[
+                "run",
+                "--input",
+                &fire,
+                "--frames",
+                "1-2",
+                "--output",
+                "{W}/o.$F4.bgeo",
+                "--method",
+                "physics",
+            ]),
+            RUN,
+        ),
+        2 => (
+            "render",
+            s(&[
+                "render",
+                "--flakes",
+                &bgeo,
+                "--frames",
+                "1-2",
+                "--out",
+                "{W}/r.$F4.png",
+                "--width",
+                "64",
+            ]),
+            RENDER,
+        ),
+        3 => (
+            "scene",
+            s(&[
+                "scene",
+                "fireball",
+                "--res",
+                "9x17x17",
+                "--frames",
+                "2",
+                "--out",
+                "{W}/f.$F4.vdb",
+            ]),
+            SCENE,
+        ),
+        4 => (
+            "inspect",
+            s(&["inspect", &fire, "--json", "--read"]),
+            INSPECT,
+        ),
         5 => ("compare", s(&["compare", &bgeo, &ply, "--json"]), COMPARE),
-        6 => ("train", s(&["train", "--scenes", "fireball", "--res", "9x17x17", "--frames", "3", "--epochs", "1", "--max-samples", "2000", "--batch", "500", "--out", "{W}/m.safetensors"]), TRAIN),
+        6 => (
+            "train",
+            s(&[
+                "train",
+                "--scenes",
+                "fireball",
+                "--res",
+                "9x17x17",
+                "--frames",
+                "3",
+                "--epochs",
+                "1",
+                "--max-samples",
+                "2000",
+                "--batch",
+                "500",
+                "--out",
+                "{W}/m.safetensors",
+            ]),
+            TRAIN,
+        ),
         _ => {
             // outputs aimed at inputs: a local copy of the fire frames and of a cache
             for (k, (name, data)) in seeds.fire_frames.iter().enumerate().take(2) {
@@ -652,10 +1217,49 @@ fn flags_mutant(rng: &mut Rng, index: usize, seeds: &Seeds) -> Mutant {
             let local = "{W}/in/fire.$F4.vdb";
             let which = rng.below(4);
             let (desc, args): (&str, Vec<String>) = match which {
-                0 => ("run --output = --input", s(&["run", "--input", local, "--frames", "1-2", "--output", "{W}/in/fire.$F4.vdb"])),
-                1 => ("run --stats = an input frame", s(&["run", "--input", local, "--frames", "1-2", "--output", "{W}/o.$F4.bgeo", "--stats", "{W}/in/fire.0001.vdb"])),
-                2 => ("scene --out = an existing input", s(&["scene", "fireball", "--res", "9x17x17", "--frames", "2", "--out", "{W}/in/fire.$F4.vdb"])),
-                _ => ("compare --plot = an input", s(&["compare", &bgeo, &bgeo, "--plot", "{W}/in/fire.0001.vdb"])),
+                0 => (
+                    "run --output = --input",
+                    s(&[
+                        "run",
+                        "--input",
+                        local,
+                        "--frames",
+                        "1-2",
+                        "--output",
+                        "{W}/in/fire.$F4.vdb",
+                    ]),
+                ),
+                1 => (
+                    "run --stats = an input frame",
+                    s(&[
+                        "run",
+                        "--input",
+                        local,
+                        "--frames",
+                        "1-2",
+                        "--output",
+                        "{W}/o.$F4.bgeo",
+                        "--stats",
+                        "{W}/in/fire.0001.vdb",
+                    ]),
+                ),
+                2 => (
+                    "scene --out = an existing input",
+                    s(&[
+                        "scene",
+                        "fireball",
+                        "--res",
+                        "9x17x17",
+                        "--frames",
+                        "2",
+                        "--out",
+                        "{W}/in/fire.$F4.vdb",
+                    ]),
+                ),
+                _ => (
+                    "compare --plot = an input",
+                    s(&["compare", &bgeo, &bgeo, "--plot", "{W}/in/fire.0001.vdb"]),
+                ),
             };
             m.seed = "output over input".into();
             m.ops.push(desc.into());
@@ -672,9 +1276,17 @@ fn flags_mutant(rng: &mut Rng, index: usize, seeds: &Seeds) -> Mutant {
     m.seed = name.to_string();
     m.args = base;
     m.check = match t {
-        0 | 1 => Check::Run { prefix: "o.".into(), min: 1 },
-        2 => Check::Render { width: 64, prefix: "r.".into() },
-        3 => Check::Scene { prefix: "f.".into() },
+        0 | 1 => Check::Run {
+            prefix: "o.".into(),
+            min: 1,
+        },
+        2 => Check::Render {
+            width: 64,
+            prefix: "r.".into(),
+        },
+        3 => Check::Scene {
+            prefix: "f.".into(),
+        },
         4 => Check::InspectJson,
         5 => Check::CacheJson { tool: None },
         _ => Check::None,
@@ -683,26 +1295,42 @@ fn flags_mutant(rng: &mut Rng, index: usize, seeds: &Seeds) -> Mutant {
     // the reason to refuse, per flag: a flag set twice keeps its last value
     let mut reasons: Vec<(&str, Option<String>)> = Vec::new();
     for _ in 0..k {
-        let spec = if rng.chance(1, 8) { &GLOBAL[0] } else { rng.pick(specs) };
+        let spec = if rng.chance(1, 8) {
+            &GLOBAL[0]
+        } else {
+            rng.pick(specs)
+        };
         let v = rng.pick(spec.values).to_string();
         set_flag(&mut m.args, spec.flag, &v);
         if spec.flag == "--width" {
             if let Ok(w) = v.parse::<usize>() {
-                m.check = Check::Render { width: w, prefix: "r.".into() };
+                m.check = Check::Render {
+                    width: w,
+                    prefix: "r.".into(),
+                };
             }
         }
         if spec.flag == "--frames" && matches!(m.check, Check::Run { .. }) {
-            m.check = Check::Run { prefix: "o.".into(), min: 0 };
+            m.check = Check::Run {
+                prefix: "o.".into(),
+                min: 0,
+            };
         }
         if matches!(spec.flag, "--birth-threshold" | "--amount" | "--model") {
             // neural only: a physics run ignores them
             if t == 1 {
-                m.ops.push(format!("{} {v} (ignored by physics)", spec.flag));
+                m.ops
+                    .push(format!("{} {v} (ignored by physics)", spec.flag));
                 continue;
             }
         }
         reasons.retain(|(f, _)| *f != spec.flag);
-        reasons.push((spec.flag, spec.refuse.contains(&v.as_str()).then(|| format!("{} {v} accepted", spec.flag))));
+        reasons.push((
+            spec.flag,
+            spec.refuse
+                .contains(&v.as_str())
+                .then(|| format!("{} {v} accepted", spec.flag)),
+        ));
         m.ops.push(format!("{} {}", spec.flag, short(&v)));
     }
     m.refuse = reasons.into_iter().find_map(|(_, r)| r);
@@ -743,7 +1371,17 @@ mod tests {
         set_flag(&mut a, "--frames", "-5");
         set_flag(&mut a, "--fps", "0");
         set_flag(&mut a, "--threads", "0");
-        assert_eq!(a, s(&["--threads=0", "run", "--frames=-5", "--output", "x", "--fps=0"]));
+        assert_eq!(
+            a,
+            s(&[
+                "--threads=0",
+                "run",
+                "--frames=-5",
+                "--output",
+                "x",
+                "--fps=0"
+            ])
+        );
     }
 
     #[test]
@@ -761,10 +1399,18 @@ mod determinism {
     use crate::seeds::SeedFile;
 
     fn fake_seeds() -> Seeds {
-        let mut s = Seeds { dir: "/nonexistent/seeds".into(), first_frame: 1, last_frame: 3, ..Default::default() };
+        let mut s = Seeds {
+            dir: "/nonexistent/seeds".into(),
+            first_frame: 1,
+            last_frame: 3,
+            ..Default::default()
+        };
         let ply = b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n012345678901234567890123".to_vec();
-        let geo = br#"["fileversion","19.5","pointcount",2,"attributes",[["P",[1,2,3,4,5,6]]]]"#.to_vec();
-        let usda = b"#usda 1.0\ndef Points \"f\" {\n point3f[] points = [(1, 2, 3), (4, 5, 6)]\n}\n".to_vec();
+        let geo =
+            br#"["fileversion","19.5","pointcount",2,"attributes",[["P",[1,2,3,4,5,6]]]]"#.to_vec();
+        let usda =
+            b"#usda 1.0\ndef Points \"f\" {\n point3f[] points = [(1, 2, 3), (4, 5, 6)]\n}\n"
+                .to_vec();
         let mut ck = b"FFCKPT\0\x01".to_vec();
         ck.extend_from_slice(&1u32.to_le_bytes());
         ck.extend_from_slice(&2u32.to_le_bytes());
@@ -775,12 +1421,20 @@ mod determinism {
         ck.extend_from_slice(&[0u8; 44]);
         ck.extend_from_slice(&[0u8; 8]);
         crate::formats::checkpoint::reseal(&mut ck);
-        let vdb: Vec<u8> = [&0x5644_4220i64.to_le_bytes()[..], &224u32.to_le_bytes(), &[0u8; 64]].concat();
+        let vdb: Vec<u8> = [
+            &0x5644_4220i64.to_le_bytes()[..],
+            &224u32.to_le_bytes(),
+            &[0u8; 64],
+        ]
+        .concat();
         for (k, d) in [
             (Kind::VdbVolume, vdb.clone()),
             (Kind::VdbPoints, vdb),
             (Kind::Bgeo, b"\x7fNSJb[\x11\x03]".to_vec()),
-            (Kind::BgeoGz, crate::formats::gz::gzip(b"\x7fNSJb[\x11\x03]")),
+            (
+                Kind::BgeoGz,
+                crate::formats::gz::gzip(b"\x7fNSJb[\x11\x03]"),
+            ),
             (Kind::Geo, geo.clone()),
             (Kind::GeoGz, crate::formats::gz::gzip(&geo)),
             (Kind::PlyBin, ply.clone()),
@@ -789,9 +1443,18 @@ mod determinism {
             (Kind::Model, b"\x02\0\0\0\0\0\0\0{}".to_vec()),
             (Kind::Checkpoint, ck),
         ] {
-            s.by_kind.insert(k, vec![SeedFile { name: format!("fake {}", k.name()), data: d }]);
+            s.by_kind.insert(
+                k,
+                vec![SeedFile {
+                    name: format!("fake {}", k.name()),
+                    data: d,
+                }],
+            );
         }
-        s.fire_frames = vec![("fire.0001.vdb".into(), vec![1, 2, 3]), ("fire.0002.vdb".into(), vec![4, 5])];
+        s.fire_frames = vec![
+            ("fire.0001.vdb".into(), vec![1, 2, 3]),
+            ("fire.0002.vdb".into(), vec![4, 5]),
+        ];
         s
     }
 
@@ -803,7 +1466,12 @@ mod determinism {
             for i in 0..40 {
                 let a = mutant(k, i, 7, &s);
                 let b = mutant(k, i, 7, &s);
-                assert_eq!((&a.files, &a.args, &a.ops), (&b.files, &b.args, &b.ops), "{} {i}", k.name());
+                assert_eq!(
+                    (&a.files, &a.args, &a.ops),
+                    (&b.files, &b.args, &b.ops),
+                    "{} {i}",
+                    k.name()
+                );
                 let c = mutant(k, i, 8, &s);
                 differ += (a.files != c.files || a.args != c.args) as usize;
                 if k.has_files() {
@@ -811,7 +1479,11 @@ mod determinism {
                 }
                 assert!(!a.args.is_empty());
             }
-            assert!(differ > 10, "{}: seeds 7 and 8 give the same mutants ({differ}/40 differ)", k.name());
+            assert!(
+                differ > 10,
+                "{}: seeds 7 and 8 give the same mutants ({differ}/40 differ)",
+                k.name()
+            );
         }
     }
 }

@@ -64,7 +64,10 @@ fn real_main() -> Result<ExitCode, String> {
         seed: 1,
         per_kind: 200,
         kinds: Kind::ALL.to_vec(),
-        limits: Limits { mem_cap: 2 << 30, timeout: Duration::from_secs(20) },
+        limits: Limits {
+            mem_cap: 2 << 30,
+            timeout: Duration::from_secs(20),
+        },
         workers: 2,
         repo: None,
         shared: None,
@@ -81,7 +84,10 @@ fn real_main() -> Result<ExitCode, String> {
             _ => (a.clone(), None),
         };
         let mut val = |name: &str| -> Result<String, String> {
-            inline.clone().or_else(|| args.next()).ok_or_else(|| format!("{name}: needs a value"))
+            inline
+                .clone()
+                .or_else(|| args.next())
+                .ok_or_else(|| format!("{name}: needs a value"))
         };
         match flag.as_str() {
             "-h" | "--help" => {
@@ -90,16 +96,25 @@ fn real_main() -> Result<ExitCode, String> {
             }
             "--binary" => binary = Some(PathBuf::from(val("--binary")?)),
             "--seed" => o.seed = val("--seed")?.parse().map_err(|e| format!("--seed: {e}"))?,
-            "--per-kind" => o.per_kind = val("--per-kind")?.parse().map_err(|e| format!("--per-kind: {e}"))?,
+            "--per-kind" => {
+                o.per_kind = val("--per-kind")?
+                    .parse()
+                    .map_err(|e| format!("--per-kind: {e}"))?
+            }
             "--kinds" => {
                 o.kinds = val("--kinds")?
                     .split(',')
                     .filter(|s| !s.is_empty())
-                    .map(|k| Kind::from_name(k.trim()).ok_or_else(|| format!("--kinds: unknown kind {k:?}")))
+                    .map(|k| {
+                        Kind::from_name(k.trim())
+                            .ok_or_else(|| format!("--kinds: unknown kind {k:?}"))
+                    })
                     .collect::<Result<_, _>>()?;
             }
             "--timeout" => {
-                let t: f64 = val("--timeout")?.parse().map_err(|e| format!("--timeout: {e}"))?;
+                let t: f64 = val("--timeout")?
+                    .parse()
+                    .map_err(|e| format!("--timeout: {e}"))?;
                 if !(t > 0.0 && t < 86400.0) {
                     return Err("--timeout: must be in (0, 86400) seconds".into());
                 }
@@ -107,10 +122,14 @@ fn real_main() -> Result<ExitCode, String> {
             }
             "--mem-cap" => {
                 let v = val("--mem-cap")?;
-                o.limits.mem_cap = parse_size(&v).filter(|&b| b >= 64 << 20).ok_or_else(|| format!("--mem-cap {v:?}: expected a size of at least 64M, e.g. 2G"))?;
+                o.limits.mem_cap = parse_size(&v).filter(|&b| b >= 64 << 20).ok_or_else(|| {
+                    format!("--mem-cap {v:?}: expected a size of at least 64M, e.g. 2G")
+                })?;
             }
             "--workers" => {
-                o.workers = val("--workers")?.parse().map_err(|e| format!("--workers: {e}"))?;
+                o.workers = val("--workers")?
+                    .parse()
+                    .map_err(|e| format!("--workers: {e}"))?;
                 if o.workers == 0 || o.workers > 64 {
                     return Err("--workers: 1..=64".into());
                 }
@@ -118,13 +137,20 @@ fn real_main() -> Result<ExitCode, String> {
             "--out" => o.out = PathBuf::from(val("--out")?),
             "--repo" => repo = PathBuf::from(val("--repo")?),
             "--shared" => shared = Some(PathBuf::from(val("--shared")?)),
-            "--minimize" => o.minimize = val("--minimize")?.parse().map_err(|e| format!("--minimize: {e}"))?,
+            "--minimize" => {
+                o.minimize = val("--minimize")?
+                    .parse()
+                    .map_err(|e| format!("--minimize: {e}"))?
+            }
             "--json" => json = true,
             "--quiet" => o.quiet = true,
             _ => return Err(format!("unknown argument {a:?}\n\n{USAGE}")),
         }
     }
-    let repo = repo.canonicalize().ok().filter(|r| r.join("fixtures").is_dir());
+    let repo = repo
+        .canonicalize()
+        .ok()
+        .filter(|r| r.join("fixtures").is_dir());
     o.binary = match binary {
         Some(b) => b,
         None => repo
@@ -133,9 +159,16 @@ fn real_main() -> Result<ExitCode, String> {
             .ok_or("--binary: not given, $FIREFLAKES unset and no repository found")?,
     };
     if !o.binary.is_file() {
-        return Err(format!("--binary {}: not a file (build it: cargo build --release)", o.binary.display()));
+        return Err(format!(
+            "--binary {}: not a file (build it: cargo build --release)",
+            o.binary.display()
+        ));
     }
-    o.shared = shared.or_else(|| repo.as_ref().map(|r| r.join("../shared")).filter(|s| s.is_dir()));
+    o.shared = shared.or_else(|| {
+        repo.as_ref()
+            .map(|r| r.join("../shared"))
+            .filter(|s| s.is_dir())
+    });
     o.repo = repo;
     let r = campaign::run(&o)?;
     let txt = report::text(&r);
@@ -152,5 +185,9 @@ fn real_main() -> Result<ExitCode, String> {
         .iter()
         .any(|row| row.counts.iter().any(|(c, n)| c.is_failure() && *n > 0))
         || r.baselines.iter().any(|b| b.outcome.class != Class::Exit0);
-    Ok(if failed { ExitCode::from(1) } else { ExitCode::SUCCESS })
+    Ok(if failed {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    })
 }

@@ -8,7 +8,13 @@ use crate::kinds::Mutant;
 use std::path::Path;
 
 /// The smaller mutant, the file size before and after; `None` when there is nothing to shrink.
-pub fn minimize(m: &Mutant, o: &Outcome, work_root: &Path, ctx: &Ctx, budget: usize) -> Option<(Mutant, usize, usize)> {
+pub fn minimize(
+    m: &Mutant,
+    o: &Outcome,
+    work_root: &Path,
+    ctx: &Ctx,
+    budget: usize,
+) -> Option<(Mutant, usize, usize)> {
     if o.class == Class::Stall || m.files.is_empty() {
         return None;
     }

@@ -79,7 +79,11 @@ pub fn interesting_bytes(rng: &mut Rng, width: usize, cur: u64) -> (Vec<u8>, Str
     };
     let w = width.min(8);
     let b = v.to_le_bytes();
-    let shown = if w >= 8 { v } else { v & ((1u64 << (8 * w)) - 1) };
+    let shown = if w >= 8 {
+        v
+    } else {
+        v & ((1u64 << (8 * w)) - 1)
+    };
     (b[..w].to_vec(), format!("{shown:#x}"))
 }
 
@@ -125,7 +129,9 @@ pub fn set_byte(rng: &mut Rng, d: &mut [u8], range: (usize, usize)) -> String {
         return "set byte: nothing".into();
     }
     let p = lo + rng.below_usize(hi - lo);
-    let v = *rng.pick(&[0u8, 1, 0x7f, 0x80, 0xfe, 0xff, b'\n', b' ', b'"', b'[', b'{']);
+    let v = *rng.pick(&[
+        0u8, 1, 0x7f, 0x80, 0xfe, 0xff, b'\n', b' ', b'"', b'[', b'{',
+    ]);
     d[p] = v;
     format!("byte {p} = {v:#04x}")
 }
@@ -173,7 +179,11 @@ pub fn duplicate_chunk(rng: &mut Rng, d: &mut Vec<u8>, range: (usize, usize)) ->
     let at = lo + rng.below_usize(hi - lo);
     let len = rng.small_len((hi - at).min(1 << 16));
     let chunk = d[at..at + len].to_vec();
-    let times = if rng.chance(1, 8) { rng.range(2, 64) } else { 1 };
+    let times = if rng.chance(1, 8) {
+        rng.range(2, 64)
+    } else {
+        1
+    };
     let mut ins = Vec::with_capacity(chunk.len() * times);
     for _ in 0..times {
         ins.extend_from_slice(&chunk);
@@ -235,7 +245,10 @@ pub fn number_spans(t: &[u8]) -> Vec<Span> {
     while i < t.len() {
         let c = t[i];
         let prev_word = i > 0 && (word(t[i - 1]) || t[i - 1] == b'.');
-        if !prev_word && (c.is_ascii_digit() || ((c == b'-' || c == b'+') && i + 1 < t.len() && t[i + 1].is_ascii_digit())) {
+        if !prev_word
+            && (c.is_ascii_digit()
+                || ((c == b'-' || c == b'+') && i + 1 < t.len() && t[i + 1].is_ascii_digit()))
+        {
             let s = i;
             i += 1;
             while i < t.len() && t[i].is_ascii_digit() {
@@ -272,7 +285,10 @@ pub fn number_spans(t: &[u8]) -> Vec<Span> {
         if !prev_word {
             for w in [&b"inf"[..], b"nan"] {
                 if t[i..].starts_with(w) && !t.get(i + 3).is_some_and(|&b| word(b)) {
-                    out.push(Span { start: i, end: i + 3 });
+                    out.push(Span {
+                        start: i,
+                        end: i + 3,
+                    });
                 }
             }
         }
@@ -307,7 +323,12 @@ pub fn special_numbers(rng: &mut Rng, t: &mut Vec<u8>, lo: usize) -> String {
 /// Line-level text edits: delete, duplicate, swap with the next, or insert a junk line.
 pub fn line_op(rng: &mut Rng, t: &mut Vec<u8>, lo: usize) -> String {
     let starts: Vec<usize> = std::iter::once(0)
-        .chain(t.iter().enumerate().filter(|(_, &b)| b == b'\n').map(|(i, _)| i + 1))
+        .chain(
+            t.iter()
+                .enumerate()
+                .filter(|(_, &b)| b == b'\n')
+                .map(|(i, _)| i + 1),
+        )
         .filter(|&s| s >= lo && s < t.len())
         .collect();
     if starts.is_empty() {
@@ -323,7 +344,11 @@ pub fn line_op(rng: &mut Rng, t: &mut Vec<u8>, lo: usize) -> String {
             format!("delete line at {s}")
         }
         1 => {
-            let times = if rng.chance(1, 6) { rng.range(2, 1000) } else { 1 };
+            let times = if rng.chance(1, 6) {
+                rng.range(2, 1000)
+            } else {
+                1
+            };
             let mut ins = Vec::new();
             for _ in 0..times {
                 ins.extend_from_slice(&line);
@@ -358,7 +383,11 @@ pub fn line_op(rng: &mut Rng, t: &mut Vec<u8>, lo: usize) -> String {
 
 /// Deep nesting: `n` copies of `open` inserted at a random position after `lo`.
 pub fn deep_nesting(rng: &mut Rng, t: &mut Vec<u8>, lo: usize, open: u8) -> String {
-    let at = if t.len() > lo { lo + rng.below_usize(t.len() - lo) } else { t.len() };
+    let at = if t.len() > lo {
+        lo + rng.below_usize(t.len() - lo)
+    } else {
+        t.len()
+    };
     let n = *rng.pick(&[200usize, 10_000, 100_000]);
     t.splice(at..at, std::iter::repeat_n(open, n));
     format!("insert {n} × {:?} at {at}", open as char)
@@ -373,7 +402,9 @@ pub fn swap_word(rng: &mut Rng, t: &mut Vec<u8>, from: &[&str], to: &[&str]) -> 
         while let Some(p) = find(&t[i..], wb) {
             let at = i + p;
             let before_ok = at == 0 || !t[at - 1].is_ascii_alphanumeric();
-            let after_ok = t.get(at + wb.len()).is_none_or(|b| !b.is_ascii_alphanumeric());
+            let after_ok = t
+                .get(at + wb.len())
+                .is_none_or(|b| !b.is_ascii_alphanumeric());
             if before_ok && after_ok {
                 hits.push((at, wb.len(), *w));
             }

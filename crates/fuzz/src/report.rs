@@ -35,14 +35,23 @@ pub fn table(r: &Report) -> String {
     let mut tot = vec![0usize; cols.len()];
     let mut tried = 0;
     for row in &r.rows {
-        s.push_str(&format!("| {} | {} | {} |", row.kind.name(), row.seeds, row.tried));
+        s.push_str(&format!(
+            "| {} | {} | {} |",
+            row.kind.name(),
+            row.seeds,
+            row.tried
+        ));
         tried += row.tried;
         for (i, c) in cols.iter().enumerate() {
             let n = row.counts.iter().find(|(k, _)| k == c).map_or(0, |x| x.1);
             tot[i] += n;
             s.push_str(&format!(" {n} |"));
         }
-        s.push_str(&format!(" {} | {:.0} |\n", gib(row.max_rss), row.wall_ms as f64 / 1e3));
+        s.push_str(&format!(
+            " {} | {:.0} |\n",
+            gib(row.max_rss),
+            row.wall_ms as f64 / 1e3
+        ));
     }
     s.push_str(&format!("| **total** | | {tried} |"));
     for n in &tot {
@@ -55,13 +64,20 @@ pub fn table(r: &Report) -> String {
 pub fn text(r: &Report) -> String {
     let mut s = table(r);
     s.push_str("\nexit1 = a golden drift (the gate's verdict, clean); insane = exit 0 with a result that fails its check or an input that must be refused; other = any other exit.\n");
-    let bad: Vec<_> = r.baselines.iter().filter(|b| b.outcome.class != Class::Exit0).collect();
+    let bad: Vec<_> = r
+        .baselines
+        .iter()
+        .filter(|b| b.outcome.class != Class::Exit0)
+        .collect();
     s.push_str(&format!(
         "\nbaselines (unmutated seeds through the same commands): {} run, {} not exit 0\n",
         r.baselines.len(),
         bad.len()
     ));
-    s.push_str(&format!("\n{} distinct failure(s) (kind, class, signature; count; example; reproducer):\n", r.groups.len()));
+    s.push_str(&format!(
+        "\n{} distinct failure(s) (kind, class, signature; count; example; reproducer):\n",
+        r.groups.len()
+    ));
     for g in &r.groups {
         s.push_str(&format!(
             "\n- [{}] {} ×{}: {}\n  example {}: seed {}; edits: {}\n  detail: {}\n  reproducer: {}/failures/{}/repro.sh\n",
@@ -77,11 +93,17 @@ pub fn text(r: &Report) -> String {
             g.example.id
         ));
         if let Some((dir, before, after)) = &g.minimized {
-            s.push_str(&format!("  minimised: {before} → {after} bytes: {dir}/repro.sh\n"));
+            s.push_str(&format!(
+                "  minimised: {before} → {after} bytes: {dir}/repro.sh\n"
+            ));
         }
         if g.count > 1 {
             let ids: Vec<&str> = g.ids.iter().take(12).map(|x| x.as_str()).collect();
-            s.push_str(&format!("  all: {}{}\n", ids.join(" "), if g.ids.len() > 12 { " …" } else { "" }));
+            s.push_str(&format!(
+                "  all: {}{}\n",
+                ids.join(" "),
+                if g.ids.len() > 12 { " …" } else { "" }
+            ));
         }
     }
     if !r.notes.is_empty() {

@@ -53,7 +53,12 @@ fn read_capped(p: &Path) -> Vec<u8> {
 
 /// Run `binary args` in `cwd` under `limits`. `Err` only when the harness itself fails (the
 /// binary cannot be started, the work dir is unusable).
-pub fn run(binary: &Path, args: &[String], cwd: &Path, limits: Limits) -> std::io::Result<RunResult> {
+pub fn run(
+    binary: &Path,
+    args: &[String],
+    cwd: &Path,
+    limits: Limits,
+) -> std::io::Result<RunResult> {
     let out_p = cwd.join(".stdout");
     let err_p = cwd.join(".stderr");
     let out = File::create(&out_p)?;
@@ -75,11 +80,17 @@ pub fn run(binary: &Path, args: &[String], cwd: &Path, limits: Limits) -> std::i
             if libc::setpgid(0, 0) != 0 {
                 return Err(std::io::Error::last_os_error());
             }
-            let as_lim = libc::rlimit { rlim_cur: cap as libc::rlim_t, rlim_max: cap as libc::rlim_t };
+            let as_lim = libc::rlimit {
+                rlim_cur: cap as libc::rlim_t,
+                rlim_max: cap as libc::rlim_t,
+            };
             if libc::setrlimit(libc::RLIMIT_AS, &as_lim) != 0 {
                 return Err(std::io::Error::last_os_error());
             }
-            let core = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+            let core = libc::rlimit {
+                rlim_cur: 0,
+                rlim_max: 0,
+            };
             libc::setrlimit(libc::RLIMIT_CORE, &core);
             Ok(())
         });
@@ -115,7 +126,11 @@ pub fn run(binary: &Path, args: &[String], cwd: &Path, limits: Limits) -> std::i
             loop {
                 // SAFETY: as above.
                 let r = unsafe { libc::wait4(pid, &mut status, 0, &mut ru) };
-                if r == pid || (r < 0 && std::io::Error::last_os_error().kind() != std::io::ErrorKind::Interrupted) {
+                if r == pid
+                    || (r < 0
+                        && std::io::Error::last_os_error().kind()
+                            != std::io::ErrorKind::Interrupted)
+                {
                     break;
                 }
             }
@@ -166,14 +181,27 @@ mod tests {
     use super::*;
 
     fn sh(script: &str, limits: Limits) -> RunResult {
-        let dir = std::env::temp_dir().join(format!("ffuzz-runner-{}-{}", std::process::id(), crate::rng::hash_str(script)));
+        let dir = std::env::temp_dir().join(format!(
+            "ffuzz-runner-{}-{}",
+            std::process::id(),
+            crate::rng::hash_str(script)
+        ));
         std::fs::create_dir_all(&dir).unwrap();
-        let r = run(Path::new("/bin/sh"), &["-c".to_string(), script.to_string()], &dir, limits).unwrap();
+        let r = run(
+            Path::new("/bin/sh"),
+            &["-c".to_string(), script.to_string()],
+            &dir,
+            limits,
+        )
+        .unwrap();
         std::fs::remove_dir_all(&dir).unwrap();
         r
     }
 
-    const L: Limits = Limits { mem_cap: 1 << 30, timeout: Duration::from_secs(5) };
+    const L: Limits = Limits {
+        mem_cap: 1 << 30,
+        timeout: Duration::from_secs(5),
+    };
 
     #[test]
     fn exit_codes_signals_and_output() {
@@ -191,7 +219,10 @@ mod tests {
 
     #[test]
     fn the_timeout_kills_the_whole_group() {
-        let lim = Limits { timeout: Duration::from_millis(300), ..L };
+        let lim = Limits {
+            timeout: Duration::from_millis(300),
+            ..L
+        };
         let t = Instant::now();
         // a grandchild that would outlive its parent
         let r = sh("sleep 30 & sleep 30", lim);
@@ -202,10 +233,29 @@ mod tests {
     #[test]
     fn the_address_space_cap_applies() {
         // a child that needs a 64 MiB stack-free allocation of 512 MiB: fails under a 256 MiB cap
-        let lim = Limits { mem_cap: 256 << 20, ..L };
+        let lim = Limits {
+            mem_cap: 256 << 20,
+            ..L
+        };
         let r = sh("python3 -c 'b = bytearray(512 << 20)' 2>&1 || exit 7", lim);
-        assert_eq!(r.status, Status::Exited(7), "{}", String::from_utf8_lossy(&r.stdout));
-        let r = sh("python3 -c 'b = bytearray(16 << 20); print(len(b))'", Limits { mem_cap: 1 << 30, ..L });
-        assert_eq!(r.status, Status::Exited(0), "{}", String::from_utf8_lossy(&r.stderr));
+        assert_eq!(
+            r.status,
+            Status::Exited(7),
+            "{}",
+            String::from_utf8_lossy(&r.stdout)
+        );
+        let r = sh(
+            "python3 -c 'b = bytearray(16 << 20); print(len(b))'",
+            Limits {
+                mem_cap: 1 << 30,
+                ..L
+            },
+        );
+        assert_eq!(
+            r.status,
+            Status::Exited(0),
+            "{}",
+            String::from_utf8_lossy(&r.stderr)
+        );
     }
 }

@@ -42,29 +42,55 @@ impl Seeds {
     }
 
     pub fn fire_pattern(&self) -> String {
-        self.dir.join("fire").join("fire.$F4.vdb").display().to_string()
+        self.dir
+            .join("fire")
+            .join("fire.$F4.vdb")
+            .display()
+            .to_string()
     }
 
     pub fn cache_pattern(&self, k: Kind) -> String {
-        self.dir.join("caches").join(k.name()).join(format!("flakes.$F4.{}", k.ext())).display().to_string()
+        self.dir
+            .join("caches")
+            .join(k.name())
+            .join(format!("flakes.$F4.{}", k.ext()))
+            .display()
+            .to_string()
     }
 
     pub fn cache_frame(&self, k: Kind, f: i64) -> String {
-        self.dir.join("caches").join(k.name()).join(format!("flakes.{f:04}.{}", k.ext())).display().to_string()
+        self.dir
+            .join("caches")
+            .join(k.name())
+            .join(format!("flakes.{f:04}.{}", k.ext()))
+            .display()
+            .to_string()
     }
 
     fn add(&mut self, k: Kind, name: impl Into<String>, path: &Path) -> Result<(), String> {
         let data = std::fs::read(path).map_err(|e| format!("seed {}: {e}", path.display()))?;
-        self.by_kind.entry(k).or_default().push(SeedFile { name: name.into(), data });
+        self.by_kind.entry(k).or_default().push(SeedFile {
+            name: name.into(),
+            data,
+        });
         Ok(())
     }
 }
 
-const SEED_LIMITS: Limits = Limits { mem_cap: 8 << 30, timeout: Duration::from_secs(900) };
+const SEED_LIMITS: Limits = Limits {
+    mem_cap: 8 << 30,
+    timeout: Duration::from_secs(900),
+};
 
-fn run_ok(binary: &Path, args: &[String], cwd: &Path, made_by: &mut Vec<String>) -> Result<(), String> {
+fn run_ok(
+    binary: &Path,
+    args: &[String],
+    cwd: &Path,
+    made_by: &mut Vec<String>,
+) -> Result<(), String> {
     made_by.push(format!("fireflakes {}", args.join(" ")));
-    let r = runner::run(binary, args, cwd, SEED_LIMITS).map_err(|e| format!("cannot run {}: {e}", binary.display()))?;
+    let r = runner::run(binary, args, cwd, SEED_LIMITS)
+        .map_err(|e| format!("cannot run {}: {e}", binary.display()))?;
     if r.status != Status::Exited(0) {
         return Err(format!(
             "seed command failed ({:?}): fireflakes {}\n{}",
@@ -105,24 +131,63 @@ vdb.write(out, grids=grids)
 "#;
 
 /// Make every seed under `dir` (created; existing content is replaced).
-pub fn make(binary: &Path, dir: &Path, repo: Option<&Path>, shared: Option<&Path>) -> Result<Seeds, String> {
+pub fn make(
+    binary: &Path,
+    dir: &Path,
+    repo: Option<&Path>,
+    shared: Option<&Path>,
+) -> Result<Seeds, String> {
     let _ = std::fs::remove_dir_all(dir);
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let dir = dir.canonicalize().map_err(|e| e.to_string())?;
-    let mut s = Seeds { dir: dir.clone(), first_frame: 1, last_frame: 3, ..Default::default() };
+    let mut s = Seeds {
+        dir: dir.clone(),
+        first_frame: 1,
+        last_frame: 3,
+        ..Default::default()
+    };
     let mut made = Vec::new();
     let fire = s.fire_pattern();
     let d = |p: &str| dir.join(p).display().to_string();
-    run_ok(binary, &a(&["scene", "fireball", "--res", "17x33x33", "--frames", "3", "--out", &fire]), &dir, &mut made)?;
+    run_ok(
+        binary,
+        &a(&[
+            "scene", "fireball", "--res", "17x33x33", "--frames", "3", "--out", &fire,
+        ]),
+        &dir,
+        &mut made,
+    )?;
     let half = d("fire_half/fire.$F4.vdb");
-    run_ok(binary, &a(&["scene", "fireball", "--res", "17x33x33", "--frames", "3", "--half-vel", "--seed", "1", "--out", &half]), &dir, &mut made)?;
+    run_ok(
+        binary,
+        &a(&[
+            "scene",
+            "fireball",
+            "--res",
+            "17x33x33",
+            "--frames",
+            "3",
+            "--half-vel",
+            "--seed",
+            "1",
+            "--out",
+            &half,
+        ]),
+        &dir,
+        &mut made,
+    )?;
     for f in 1..=3 {
         let name = format!("fire.{f:04}.vdb");
         let p = dir.join("fire").join(&name);
         s.add(Kind::VdbVolume, format!("fire/{name}"), &p)?;
-        s.fire_frames.push((name, std::fs::read(&p).map_err(|e| e.to_string())?));
+        s.fire_frames
+            .push((name, std::fs::read(&p).map_err(|e| e.to_string())?));
     }
-    s.add(Kind::VdbVolume, "fire_half/fire.0003.vdb", &dir.join("fire_half/fire.0003.vdb"))?;
+    s.add(
+        Kind::VdbVolume,
+        "fire_half/fire.0003.vdb",
+        &dir.join("fire_half/fire.0003.vdb"),
+    )?;
     if let Some(r) = repo {
         for f in ["fire_0001.vdb", "fire_0008.vdb"] {
             let p = r.join("fixtures/valid/mantaflow").join(f);
@@ -144,11 +209,17 @@ pub fn make(binary: &Path, dir: &Path, repo: Option<&Path>, shared: Option<&Path
     if have_pyopenvdb {
         std::fs::create_dir_all(dir.join("edge")).map_err(|e| e.to_string())?;
         for (name, lo, hi) in [
-            ("edge/x_near_pm2p31.vdb", i32::MIN as i64 + 1, i32::MAX as i64 - 1),
+            (
+                "edge/x_near_pm2p31.vdb",
+                i32::MIN as i64 + 1,
+                i32::MAX as i64 - 1,
+            ),
             ("edge/x_full_i32.vdb", i32::MIN as i64, i32::MAX as i64),
         ] {
             let out = dir.join(name);
-            made.push(format!("/usr/bin/python3 (pyopenvdb) voxels at x={lo} and x={hi} → {name}"));
+            made.push(format!(
+                "/usr/bin/python3 (pyopenvdb) voxels at x={lo} and x={hi} → {name}"
+            ));
             let st = std::process::Command::new(py)
                 .args(["-c", EDGE_SCRIPT, &lo.to_string(), &hi.to_string()])
                 .arg(&out)
@@ -161,7 +232,10 @@ pub fn make(binary: &Path, dir: &Path, repo: Option<&Path>, shared: Option<&Path
             }
         }
     } else {
-        s.notes.push("/usr/bin/python3 has no pyopenvdb (Debian python3-openvdb): no ±2^31-edge VDB seeds".into());
+        s.notes.push(
+            "/usr/bin/python3 has no pyopenvdb (Debian python3-openvdb): no ±2^31-edge VDB seeds"
+                .into(),
+        );
     }
     // caches in every format
     let formats: &[(Kind, &str, &[&str])] = &[
@@ -179,7 +253,12 @@ pub fn make(binary: &Path, dir: &Path, repo: Option<&Path>, shared: Option<&Path
         (Kind::Bgeo, "bgeo-cd", &["--with-cd"]),
     ];
     for (k, sub, extra) in formats {
-        let out = dir.join("caches").join(sub).join(format!("flakes.$F4.{}", k.ext())).display().to_string();
+        let out = dir
+            .join("caches")
+            .join(sub)
+            .join(format!("flakes.$F4.{}", k.ext()))
+            .display()
+            .to_string();
         let mut args = a(&["run", "--input", &fire, "--output", &out]);
         args.extend(extra.iter().map(|x| x.to_string()));
         run_ok(binary, &args, &dir, &mut made)?;
@@ -190,12 +269,20 @@ pub fn make(binary: &Path, dir: &Path, repo: Option<&Path>, shared: Option<&Path
     }
     if let Some(sh) = shared {
         let h = sh.join("reference/houdini");
-        for (f, k) in [("box.bgeo", Kind::Bgeo), ("boxattr.bgeo", Kind::Bgeo), ("box.geo", Kind::Geo)] {
+        for (f, k) in [
+            ("box.bgeo", Kind::Bgeo),
+            ("boxattr.bgeo", Kind::Bgeo),
+            ("box.geo", Kind::Geo),
+        ] {
             let p = h.join(f);
             if p.exists() {
                 s.add(k, format!("shared/reference/houdini/{f}"), &p)?;
                 let data = std::fs::read(&p).map_err(|e| e.to_string())?;
-                let gzk = if k == Kind::Bgeo { Kind::BgeoGz } else { Kind::GeoGz };
+                let gzk = if k == Kind::Bgeo {
+                    Kind::BgeoGz
+                } else {
+                    Kind::GeoGz
+                };
                 s.by_kind.entry(gzk).or_default().push(SeedFile {
                     name: format!("shared/reference/houdini/{f} (gzipped)"),
                     data: crate::formats::gz::gzip(&data),
@@ -203,13 +290,33 @@ pub fn make(binary: &Path, dir: &Path, repo: Option<&Path>, shared: Option<&Path
             }
         }
     } else {
-        s.notes.push("no shared/ folder: the Houdini reference files are not seeds".into());
+        s.notes
+            .push("no shared/ folder: the Houdini reference files are not seeds".into());
     }
     // checkpoint after frame 2 of 1-3
     let ck = d("ck");
     let ckout = d("ckout/o.$F4.bgeo");
-    run_ok(binary, &a(&["run", "--input", &fire, "--frames", "1-2", "--output", &ckout, "--checkpoint", &ck]), &dir, &mut made)?;
-    s.add(Kind::Checkpoint, "ck/checkpoint.ffck (after frame 2)", &dir.join("ck/checkpoint.ffck"))?;
+    run_ok(
+        binary,
+        &a(&[
+            "run",
+            "--input",
+            &fire,
+            "--frames",
+            "1-2",
+            "--output",
+            &ckout,
+            "--checkpoint",
+            &ck,
+        ]),
+        &dir,
+        &mut made,
+    )?;
+    s.add(
+        Kind::Checkpoint,
+        "ck/checkpoint.ffck (after frame 2)",
+        &dir.join("ck/checkpoint.ffck"),
+    )?;
     // models
     if let Some(r) = repo {
         let p = r.join("models/default.safetensors");
@@ -223,12 +330,35 @@ pub fn make(binary: &Path, dir: &Path, repo: Option<&Path>, shared: Option<&Path
     std::fs::create_dir_all(dir.join("model")).map_err(|e| e.to_string())?;
     match run_ok(
         binary,
-        &a(&["train", "--scenes", "fireball", "--res", "9x17x17", "--frames", "4", "--epochs", "2", "--max-samples", "4000", "--batch", "1000", "--out", &tiny]),
+        &a(&[
+            "train",
+            "--scenes",
+            "fireball",
+            "--res",
+            "9x17x17",
+            "--frames",
+            "4",
+            "--epochs",
+            "2",
+            "--max-samples",
+            "4000",
+            "--batch",
+            "1000",
+            "--out",
+            &tiny,
+        ]),
         &dir,
         &mut made,
     ) {
-        Ok(()) => s.add(Kind::Model, "model/tiny.safetensors (train)", Path::new(&tiny))?,
-        Err(e) => s.notes.push(format!("no trained seed model: {}", e.lines().next().unwrap_or(""))),
+        Ok(()) => s.add(
+            Kind::Model,
+            "model/tiny.safetensors (train)",
+            Path::new(&tiny),
+        )?,
+        Err(e) => s.notes.push(format!(
+            "no trained seed model: {}",
+            e.lines().next().unwrap_or("")
+        )),
     }
     if s.files(Kind::Model).is_empty() {
         return Err("no model seed (models/default.safetensors not found and train failed)".into());

@@ -9,6 +9,9 @@ use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
 
+/// Largest model file [`Model::load`] reads (the shipped model is 16 kB).
+pub const MAX_MODEL_BYTES: u64 = 256 << 20;
+
 /// Format marker stored under the `format` metadata key.
 pub const FORMAT: &str = "fireflakes-model";
 /// Newest model-file version this build reads and the one it writes.
@@ -397,9 +400,11 @@ impl Model {
         fireflakes_base::atomic::write_bytes(path, &bytes)
     }
 
-    /// Reads a model file.
+    /// Reads a model file (at most [`MAX_MODEL_BYTES`]).
     pub fn load(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        // a model is a few kB to a few MB; `--model /dev/zero` must not read until memory runs out
+        let bytes = fireflakes_base::bytes::read_file(path, MAX_MODEL_BYTES, "model file")
+            .map_err(|e| Error::read(path, e))?;
         Self::from_bytes(&bytes, path)
     }
 

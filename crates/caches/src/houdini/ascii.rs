@@ -108,6 +108,13 @@ impl<'a> Asc<'a> {
                     }
                     run = self.i;
                 }
+                // JSON strings hold no raw control characters (a NUL or a newline inside one is
+                // a corrupt file, not text)
+                c if c < 0x20 => {
+                    return Err(format!(
+                        "control character {c:#04x} inside the string starting at byte {start}"
+                    ))
+                }
                 _ => self.i += 1,
             }
         }

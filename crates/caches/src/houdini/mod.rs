@@ -104,7 +104,17 @@ pub fn decode(d: &[u8]) -> R<Value> {
 /// Read `.bgeo`, `.geo` (and gzipped) point attributes.
 pub fn read(path: &Path) -> Result<Flakes> {
     let data = crate::read_all(path, false)?;
-    let doc = decode(&data).map_err(|m| Error::invalid(path, m))?;
+    flakes_of(&data, path)
+}
+
+/// [`read`] of a file's bytes (gzipped or not; `path` names the errors).
+pub fn read_bytes(data: &[u8], path: &Path) -> Result<Flakes> {
+    let data = crate::gunzip_if(data.to_vec(), path, false)?;
+    flakes_of(&data, path)
+}
+
+fn flakes_of(data: &[u8], path: &Path) -> Result<Flakes> {
+    let doc = decode(data).map_err(|m| Error::invalid(path, m))?;
     flakes_from(&doc).map_err(|m| Error::invalid(path, m))
 }
 

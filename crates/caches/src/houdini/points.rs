@@ -316,8 +316,8 @@ pub fn flakes_from(doc: &Value) -> R<Flakes> {
             name,
             "P" | "v" | "id" | "age" | "life" | "pscale" | "temperature"
         );
-        if ty != "numeric" || !wanted {
-            continue; // strings, arrays, and attributes we do not carry
+        if ty != "numeric" {
+            continue; // strings and arrays: not carried
         }
         let body = kv(&pair[1], &format!("attribute {name} body"))?;
         let size = match get(&body, "size") {
@@ -328,6 +328,12 @@ pub fn flakes_from(doc: &Value) -> R<Flakes> {
             None => 1,
         };
         let values = get(&body, "values").ok_or_else(|| format!("attribute {name}: no values"))?;
+        if !wanted {
+            // a numeric attribute we do not carry (Cd, …) must still have the values its header
+            // claims: a file whose layout lies is refused whichever attribute lies
+            attr_values::<f32>(values, n, size, name)?;
+            continue;
+        }
         let need = |k: usize| -> R<()> {
             if size < k {
                 Err(format!(

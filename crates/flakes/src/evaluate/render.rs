@@ -9,7 +9,7 @@
 //! corner; the world bounds map exactly onto the image, pixel centres at half-integers.
 
 use crate::plot::Image;
-use fireflakes_base::error::Result;
+use fireflakes_base::error::{Error, Result};
 use fireflakes_base::field::FireFrame;
 use fireflakes_base::flakes::Flakes;
 use std::path::Path;
@@ -157,23 +157,63 @@ fn planck_rgb(t: f32) -> [f32; 3] {
     [(c[0] / m) as f32, (c[1] / m) as f32, (c[2] / m) as f32]
 }
 
-/// Image height for `width` and the world bounds seen in `view`.
-pub fn image_height(width: usize, lo: [f32; 3], hi: [f32; 3], view: View) -> usize {
+/// Largest image side a render draws (the `--width` limit, and the height's).
+pub const MAX_IMAGE_SIDE: usize = 16_384;
+
+/// Image height for `width` and the world bounds seen in `view`: an error (naming the field
+/// `bounds`) when the bounds are not finite, not ordered on the two image axes, or so tall for
+/// their width that the image would be over [`MAX_IMAGE_SIDE`] pixels high.
+pub fn image_height(width: usize, lo: [f32; 3], hi: [f32; 3], view: View) -> Result<usize> {
     let (h, v, _) = view.axes();
-    let aspect = (hi[v] - lo[v]) / (hi[h] - lo[h]).max(1e-12);
-    ((width as f32 * aspect).round() as usize).max(1)
+    let axis = ["x", "y", "z"];
+    for a in [h, v] {
+        let (l, u) = (lo[a] as f64, hi[a] as f64);
+        if !(l.is_finite() && u.is_finite() && l < u) {
+            return Err(Error::param(
+                "bounds",
+                format!(
+                    "the framed {} range [{l}, {u}] must be finite with min below max",
+                    axis[a]
+                ),
+            ));
+        }
+    }
+    // in f64: extents of ±3e38 bounds overflow f32
+    let aspect = (hi[v] as f64 - lo[v] as f64) / (hi[h] as f64 - lo[h] as f64);
+    let height = (width as f64 * aspect).round().max(1.0);
+    if !(height <= MAX_IMAGE_SIDE as f64) {
+        return Err(Error::param(
+            "bounds",
+            format!(
+                "the framed bounds are {:.3e} wide ({}) and {:.3e} tall ({}): a {width}-pixel-wide \
+                 image would be {height:.0} pixels tall, over {MAX_IMAGE_SIDE}",
+                hi[h] as f64 - lo[h] as f64,
+                axis[h],
+                hi[v] as f64 - lo[v] as f64,
+                axis[v]
+            ),
+        ));
+    }
+    Ok(height as usize)
 }
 
-/// Render flakes (and optionally the fire) inside world bounds `lo..hi`.
+/// Render flakes (and optionally the fire) inside world bounds `lo..hi` (the image size is
+/// checked first: [`image_height`]).
 pub fn render(
     flakes: &Flakes,
     fire: Option<&FireFrame>,
     lo: [f32; 3],
     hi: [f32; 3],
     p: &RenderParams,
-) -> Render {
-    let w = p.width.max(1);
-    let h = image_height(w, lo, hi, p.view);
+) -> Result<Render> {
+    if p.width == 0 || p.width > MAX_IMAGE_SIDE {
+        return Err(Error::param(
+            "width",
+            format!("must be in 1..={MAX_IMAGE_SIDE}, got {}", p.width),
+        ));
+    }
+    let w = p.width;
+    let h = image_height(w, lo, hi, p.view)?;
     let (ah, av, _) = p.view.axes();
     let sx = w as f32 / (hi[ah] - lo[ah]).max(1e-12);
     let sy = h as f32 / (hi[av] - lo[av]).max(1e-12);
@@ -214,7 +254,7 @@ pub fn render(
     if let (Some(f), true) = (fire, p.fire != FireMode::None) {
         project_fire(&mut out, f, lo, hi, p);
     }
-    out
+    Ok(out)
 }
 
 fn splat(out: &mut Render, cx: f32, cy: f32, r: f32, col: [f32; 3], e: f32, wgt: f32) {
@@ -327,8 +367,16 @@ pub fn write_exr(path: &Path, r: &Render) -> Result<()> {
         AnyChannel::new("fire.B", plane(&|i| r.fire[i][2])),
         AnyChannel::new("A", plane(&|i| r.alpha[i])),
     ];
-    let image = exr::image::Image::from_channels(
+    // Increasing line order: the tiles are still compressed in parallel, but written in one
+    // fixed order (with the default "unspecified" order they land as the threads finish, so two
+    // identical renders gave different bytes)
+    let encoding = Encoding {
+        line_order: LineOrder::Increasing,
+        ..Encoding::FAST_LOSSLESS
+    };
+    let image = exr::image::Image::from_encoded_channels(
         (r.width, r.height),
+        encoding,
         AnyChannels::sort(SmallVec::from_vec(channels)),
     );
     let mut buf = std::io::Cursor::new(Vec::new());
@@ -401,7 +449,7 @@ mod tests {
             min_radius_px: 0.5,
             ..Default::default()
         };
-        let r = render(&f, None, [0.0; 3], [1.0; 3], &p);
+        let r = render(&f, None, [0.0; 3], [1.0; 3], &p).unwrap();
         assert_eq!((r.width, r.height), (100, 100));
         // x = 0.25 → column 25 boundary; y = 0.75 → row 25 boundary: the disc centre sits on the
         // corner shared by pixels (24|25, 24|25); pick the brightest pixel
@@ -428,6 +476,40 @@ mod tests {
     }
 
     #[test]
+    fn image_sizes_are_capped_and_bounds_checked() {
+        let p = RenderParams::default();
+        let f = Flakes::new();
+        // a tall extent (1 wide, 1e6 tall) would draw 480 x 480,000,000 pixels
+        let e = render(&f, None, [0.0; 3], [1.0, 1e6, 1.0], &p).unwrap_err();
+        let s = e.to_string();
+        assert!(s.starts_with("bounds: ") && s.contains("over 16384"), "{s}");
+        for (lo, hi) in [
+            ([0.0, 0.0, 0.0], [f32::INFINITY, 1.0, 1.0]),
+            ([f32::NAN, 0.0, 0.0], [1.0, 1.0, 1.0]),
+            ([0.0, 1.0, 0.0], [1.0, 1.0, 1.0]),
+            ([-3e38, -3e38, 0.0], [3e38, 3e38, 1.0]),
+        ] {
+            let r = render(&f, None, lo, hi, &p);
+            if lo[0] == -3e38 {
+                // huge but finite and square: a 480 x 480 image of nothing
+                let r = r.unwrap();
+                assert_eq!((r.width, r.height), (480, 480));
+            } else {
+                assert!(
+                    r.unwrap_err().to_string().starts_with("bounds: "),
+                    "{lo:?} {hi:?}"
+                );
+            }
+        }
+        let wide = RenderParams { width: 16_385, ..p };
+        assert!(render(&f, None, [0.0; 3], [1.0; 3], &wide).is_err());
+        assert_eq!(
+            image_height(480, [0.0; 3], [1.0, 0.5, 1.0], View::Front).unwrap(),
+            240
+        );
+    }
+
+    #[test]
     fn motion_blur_spreads_energy_along_velocity_and_keeps_it() {
         let mut f = Flakes::new();
         f.push(Flake {
@@ -447,8 +529,8 @@ mod tests {
             shutter: 0.5,
             ..still.clone()
         };
-        let a = render(&f, None, [0.0; 3], [1.0; 3], &still);
-        let b = render(&f, None, [0.0; 3], [1.0; 3], &blur);
+        let a = render(&f, None, [0.0; 3], [1.0; 3], &still).unwrap();
+        let b = render(&f, None, [0.0; 3], [1.0; 3], &blur).unwrap();
         let sum = |r: &Render| r.flakes.iter().map(|p| p[0] as f64).sum::<f64>();
         let lit = |r: &Render| r.flakes.iter().filter(|p| p[0] > 0.0).count();
         assert!((sum(&a) - sum(&b)).abs() / sum(&a) < 0.05);
@@ -473,7 +555,8 @@ mod tests {
             [0.0; 3],
             [1.0, 0.5, 1.0],
             &RenderParams::default(),
-        );
+        )
+        .unwrap();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("a.exr");
         write_exr(&path, &r).unwrap();

@@ -13,9 +13,19 @@ pub enum Tok {
     /// A real scalar.
     Real { at: usize, width: usize },
     /// A string (token definition or inline): offset of its length marker, payload span.
-    Str { marker: usize, start: usize, end: usize },
+    Str {
+        marker: usize,
+        start: usize,
+        end: usize,
+    },
     /// A uniform array: offset of the element type byte, of the length marker, data span.
-    Uniform { et: usize, marker: usize, start: usize, end: usize, elem: u8 },
+    Uniform {
+        et: usize,
+        marker: usize,
+        start: usize,
+        end: usize,
+        elem: u8,
+    },
     /// A container begin byte.
     Begin { at: usize },
     /// A container end byte.
@@ -71,7 +81,11 @@ pub fn scan(d: &[u8]) -> Vec<Tok> {
                 if end > d.len() {
                     break;
                 }
-                out.push(Tok::Str { marker, start: i, end });
+                out.push(Tok::Str {
+                    marker,
+                    start: i,
+                    end,
+                });
                 i = end;
             }
             0x2d | 0x26 => {
@@ -86,7 +100,11 @@ pub fn scan(d: &[u8]) -> Vec<Tok> {
                 if end > d.len() {
                     break;
                 }
-                out.push(Tok::Str { marker, start: i, end });
+                out.push(Tok::Str {
+                    marker,
+                    start: i,
+                    end,
+                });
                 i = end;
             }
             0x11..=0x14 | 0x21 | 0x22 => {
@@ -116,7 +134,13 @@ pub fn scan(d: &[u8]) -> Vec<Tok> {
                 if end > d.len() {
                     break;
                 }
-                out.push(Tok::Uniform { et: et_at, marker, start: i, end, elem: et });
+                out.push(Tok::Uniform {
+                    et: et_at,
+                    marker,
+                    start: i,
+                    end,
+                    elem: et,
+                });
                 i = end;
             }
             0x5b | 0x7b => out.push(Tok::Begin { at }),
@@ -129,11 +153,42 @@ pub fn scan(d: &[u8]) -> Vec<Tok> {
 }
 
 const NAMES: &[&str] = &[
-    "P", "v", "id", "pscale", "age", "life", "temperature", "Cd", "fpreal32", "fpreal64", "fpreal16",
-    "int32", "int64", "int8", "string", "numeric", "pointcount", "vertexcount", "primitivecount",
-    "size", "tuplesize", "storage", "values", "rawpagedata", "pagesize", "packing", "arrays",
-    "constantpageflags", "attributes", "pointattributes", "topology", "info", "fileversion", "",
-    "Ṕ", "P\0",
+    "P",
+    "v",
+    "id",
+    "pscale",
+    "age",
+    "life",
+    "temperature",
+    "Cd",
+    "fpreal32",
+    "fpreal64",
+    "fpreal16",
+    "int32",
+    "int64",
+    "int8",
+    "string",
+    "numeric",
+    "pointcount",
+    "vertexcount",
+    "primitivecount",
+    "size",
+    "tuplesize",
+    "storage",
+    "values",
+    "rawpagedata",
+    "pagesize",
+    "packing",
+    "arrays",
+    "constantpageflags",
+    "attributes",
+    "pointattributes",
+    "topology",
+    "info",
+    "fileversion",
+    "",
+    "Ṕ",
+    "P\0",
 ];
 
 /// Encode a length marker (the shortest form unless `wide`).
@@ -166,25 +221,74 @@ fn marker_len(d: &[u8], at: usize) -> usize {
 
 pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>) -> Option<String> {
     let toks = scan(d);
-    let ints: Vec<Tok> = toks.iter().copied().filter(|t| matches!(t, Tok::Int { .. })).collect();
-    let reals: Vec<Tok> = toks.iter().copied().filter(|t| matches!(t, Tok::Real { .. })).collect();
-    let strs: Vec<Tok> = toks.iter().copied().filter(|t| matches!(t, Tok::Str { .. })).collect();
-    let unis: Vec<Tok> = toks.iter().copied().filter(|t| matches!(t, Tok::Uniform { .. })).collect();
-    let ends: Vec<Tok> = toks.iter().copied().filter(|t| matches!(t, Tok::End { .. } | Tok::Begin { .. })).collect();
+    let ints: Vec<Tok> = toks
+        .iter()
+        .copied()
+        .filter(|t| matches!(t, Tok::Int { .. }))
+        .collect();
+    let reals: Vec<Tok> = toks
+        .iter()
+        .copied()
+        .filter(|t| matches!(t, Tok::Real { .. }))
+        .collect();
+    let strs: Vec<Tok> = toks
+        .iter()
+        .copied()
+        .filter(|t| matches!(t, Tok::Str { .. }))
+        .collect();
+    let unis: Vec<Tok> = toks
+        .iter()
+        .copied()
+        .filter(|t| matches!(t, Tok::Uniform { .. }))
+        .collect();
+    let ends: Vec<Tok> = toks
+        .iter()
+        .copied()
+        .filter(|t| matches!(t, Tok::End { .. } | Tok::Begin { .. }))
+        .collect();
     match rng.weighted(&[5, 2, 4, 3, 3, 4, 2]) {
         0 => {
             // an integer (pointcount, tuple size, page size…) becomes an edge value, widened to
             // int64 when it needs more bytes
-            let Tok::Int { at, width } = *rng.pick_opt(&ints)? else { unreachable!() };
-            let v: i64 = *rng.pick(&[0, -1, 1, 2, 3, 4, 1023, 1025, i32::MAX as i64, i32::MIN as i64, 1 << 32, i64::MAX, i64::MIN, 1 << 40]);
+            let Tok::Int { at, width } = *rng.pick_opt(&ints)? else {
+                unreachable!()
+            };
+            let v: i64 = *rng.pick(&[
+                0,
+                -1,
+                1,
+                2,
+                3,
+                4,
+                1023,
+                1025,
+                i32::MAX as i64,
+                i32::MIN as i64,
+                1 << 32,
+                i64::MAX,
+                i64::MIN,
+                1 << 40,
+            ]);
             let mut new = vec![0x14u8];
             new.extend_from_slice(&v.to_le_bytes());
             d.splice(at..at + 1 + width, new);
             Some(format!("bgeo int at {at} = {v}"))
         }
         1 => {
-            let Tok::Real { at, width } = *rng.pick_opt(&reals)? else { unreachable!() };
-            let v: f64 = *rng.pick(&[f64::NAN, f64::INFINITY, -f64::INFINITY, 1e20, -1e20, 1e300, 0.0, -0.0, 5e-324]);
+            let Tok::Real { at, width } = *rng.pick_opt(&reals)? else {
+                unreachable!()
+            };
+            let v: f64 = *rng.pick(&[
+                f64::NAN,
+                f64::INFINITY,
+                -f64::INFINITY,
+                1e20,
+                -1e20,
+                1e300,
+                0.0,
+                -0.0,
+                5e-324,
+            ]);
             let mut new = vec![0x1au8];
             new.extend_from_slice(&v.to_le_bytes());
             d.splice(at..at + 1 + width, new);
@@ -192,7 +296,14 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>) -> Option<String> {
         }
         2 => {
             // a string token: an attribute name or a storage type swapped
-            let Tok::Str { marker: m, start, end } = *rng.pick_opt(&strs)? else { unreachable!() };
+            let Tok::Str {
+                marker: m,
+                start,
+                end,
+            } = *rng.pick_opt(&strs)?
+            else {
+                unreachable!()
+            };
             let old = String::from_utf8_lossy(&d[start..end]).into_owned();
             let new = *rng.pick(NAMES);
             let mut rep = marker(new.len() as u64, false);
@@ -202,31 +313,65 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>) -> Option<String> {
         }
         3 => {
             // a uniform array's element type changes (fpreal32 data read as int8, fpreal64…)
-            let Tok::Uniform { et, elem, .. } = *rng.pick_opt(&unis)? else { unreachable!() };
-            let new = *rng.pick(&[0x10u8, 0x11, 0x12, 0x13, 0x14, 0x18, 0x19, 0x1a, 0x21, 0x22, 0x27, 0x40, 0x00]);
+            let Tok::Uniform { et, elem, .. } = *rng.pick_opt(&unis)? else {
+                unreachable!()
+            };
+            let new = *rng.pick(&[
+                0x10u8, 0x11, 0x12, 0x13, 0x14, 0x18, 0x19, 0x1a, 0x21, 0x22, 0x27, 0x40, 0x00,
+            ]);
             d[et] = new;
             Some(format!("bgeo uniform array type {elem:#04x} → {new:#04x}"))
         }
         4 => {
             // a uniform array's length lies
-            let Tok::Uniform { marker: m, start, end, elem, .. } = *rng.pick_opt(&unis)? else { unreachable!() };
+            let Tok::Uniform {
+                marker: m,
+                start,
+                end,
+                elem,
+                ..
+            } = *rng.pick_opt(&unis)?
+            else {
+                unreachable!()
+            };
             let w = width_of(elem).unwrap_or(4) as u64;
             let n = (end - start) as u64 / w.max(1);
-            let v = *rng.pick(&[0u64, n.saturating_sub(1), n + 1, n * 2, u32::MAX as u64, 1 << 40, u64::MAX / w.max(1), u64::MAX]);
+            let v = *rng.pick(&[
+                0u64,
+                n.saturating_sub(1),
+                n + 1,
+                n * 2,
+                u32::MAX as u64,
+                1 << 40,
+                u64::MAX / w.max(1),
+                u64::MAX,
+            ]);
             let ml = marker_len(d, m);
             d.splice(m..m + ml, marker(v, rng.chance(1, 3)));
             Some(format!("bgeo uniform array length {n} → {v}"))
         }
         5 => {
             // values inside a float array: NaN, ∞, 1e20 (positions, velocities, temperatures)
-            let fl: Vec<Tok> = unis.iter().copied().filter(|t| matches!(t, Tok::Uniform { elem: 0x19, .. })).collect();
-            let Tok::Uniform { start, end, .. } = *rng.pick_opt(&fl)? else { unreachable!() };
+            let fl: Vec<Tok> = unis
+                .iter()
+                .copied()
+                .filter(|t| matches!(t, Tok::Uniform { elem: 0x19, .. }))
+                .collect();
+            let Tok::Uniform { start, end, .. } = *rng.pick_opt(&fl)? else {
+                unreachable!()
+            };
             let n = (end - start) / 4;
             if n == 0 {
                 return None;
             }
             let k = rng.range(1, 4.min(n));
-            let bits = *rng.pick(&[0x7fc0_0000u32, 0x7f80_0000, 0xff80_0000, 0x60ad_78ec, 0x7f7f_ffff]);
+            let bits = *rng.pick(&[
+                0x7fc0_0000u32,
+                0x7f80_0000,
+                0xff80_0000,
+                0x60ad_78ec,
+                0x7f7f_ffff,
+            ]);
             let mut at = Vec::new();
             for _ in 0..k {
                 let e = rng.below_usize(n);
@@ -240,13 +385,17 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>) -> Option<String> {
             match rng.below(3) {
                 0 => {
                     let t = *rng.pick_opt(&ends)?;
-                    let (Tok::End { at } | Tok::Begin { at }) = t else { unreachable!() };
+                    let (Tok::End { at } | Tok::Begin { at }) = t else {
+                        unreachable!()
+                    };
                     d.remove(at);
                     Some(format!("bgeo remove container byte at {at}"))
                 }
                 1 => {
                     let t = *rng.pick_opt(&ends)?;
-                    let (Tok::End { at } | Tok::Begin { at }) = t else { unreachable!() };
+                    let (Tok::End { at } | Tok::Begin { at }) = t else {
+                        unreachable!()
+                    };
                     let b = d[at];
                     d.insert(at, b);
                     Some(format!("bgeo double container byte at {at}"))
@@ -293,7 +442,15 @@ mod tests {
         let t = scan(&d);
         assert_eq!(t.len(), 6, "{t:?}");
         assert_eq!(t[2], Tok::Int { at: 21, width: 1 });
-        assert!(matches!(t[4], Tok::Uniform { elem: 0x19, start: 29, end: 41, .. }));
+        assert!(matches!(
+            t[4],
+            Tok::Uniform {
+                elem: 0x19,
+                start: 29,
+                end: 41,
+                ..
+            }
+        ));
         assert_eq!(marker(300, false), vec![0xf2, 0x2c, 0x01]);
     }
 }

@@ -45,7 +45,14 @@ pub fn layout(d: &[u8]) -> Option<Layout> {
     if arrays.checked_add(n.checked_mul(44)?)?.checked_add(8)? != d.len() {
         return None;
     }
-    Some(Layout { key, frame, next_id, count, n, arrays })
+    Some(Layout {
+        key,
+        frame,
+        next_id,
+        count,
+        n,
+        arrays,
+    })
 }
 
 /// Recompute the trailing checksum.
@@ -63,7 +70,19 @@ pub struct Edit {
 }
 
 /// Array index of each column in the file.
-const COLUMNS: [&str; 11] = ["px", "py", "pz", "vx", "vy", "vz", "temperature", "age", "life", "pscale", "id"];
+const COLUMNS: [&str; 11] = [
+    "px",
+    "py",
+    "pz",
+    "vx",
+    "vy",
+    "vz",
+    "temperature",
+    "age",
+    "life",
+    "pscale",
+    "id",
+];
 
 /// `last_frame`: the last frame of the resumed run (a checkpoint frame past it is nonsense).
 pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, last_frame: i64) -> Option<Edit> {
@@ -71,7 +90,10 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, last_frame: i64) -> Option<Edit> {
     let col = |c: usize, i: usize| l.arrays + 4 * (c * l.n + i);
     let forged = |desc: String, refuse: Option<String>, d: &mut Vec<u8>| {
         reseal(d);
-        Some(Edit { desc: format!("{desc} (checksum recomputed)"), refuse })
+        Some(Edit {
+            desc: format!("{desc} (checksum recomputed)"),
+            refuse,
+        })
     };
     match rng.weighted(&[3, 3, 3, 3, 4, 3, 2, 2]) {
         0 => {
@@ -79,20 +101,28 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, last_frame: i64) -> Option<Edit> {
             let n = d.len();
             let bounds = [8, 12, 16, l.frame, l.next_id, l.count, l.arrays, n - 8];
             let what = mutate::byte_op(rng, d, (0, n), &bounds);
-            Some(Edit { desc: format!("checkpoint raw: {what}"), refuse: None })
+            Some(Edit {
+                desc: format!("checkpoint raw: {what}"),
+                refuse: None,
+            })
         }
         1 => {
             let v: i64 = *rng.pick(&[i64::MIN, -1, 0, 1, 2, 3, 4, 100, 1 << 40, i64::MAX]);
             d[l.frame..l.frame + 8].copy_from_slice(&v.to_le_bytes());
-            let refuse = (v > last_frame).then(|| format!("checkpoint frame {v} is past the run's last frame {last_frame}"));
+            let refuse = (v > last_frame)
+                .then(|| format!("checkpoint frame {v} is past the run's last frame {last_frame}"));
             forged(format!("checkpoint frame = {v}"), refuse, d)
         }
         2 => {
-            let ids: Vec<u32> = (0..l.n).map(|i| u32::from_le_bytes(d[col(10, i)..col(10, i) + 4].try_into().unwrap())).collect();
+            let ids: Vec<u32> = (0..l.n)
+                .map(|i| u32::from_le_bytes(d[col(10, i)..col(10, i) + 4].try_into().unwrap()))
+                .collect();
             let max = ids.iter().copied().max();
             let v: u32 = *rng.pick(&[0, 1, max.unwrap_or(0), u32::MAX]);
             d[l.next_id..l.next_id + 4].copy_from_slice(&v.to_le_bytes());
-            let refuse = max.filter(|&m| m >= v).map(|m| format!("checkpoint next_id {v} is not above the largest id {m}"));
+            let refuse = max
+                .filter(|&m| m >= v)
+                .map(|m| format!("checkpoint next_id {v} is not above the largest id {m}"));
             forged(format!("checkpoint next_id = {v}"), refuse, d)
         }
         3 if l.n >= 2 => {
@@ -103,12 +133,20 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, last_frame: i64) -> Option<Edit> {
                 let b = col(10, 1 + rng.below_usize(l.n - 1));
                 let v: [u8; 4] = d[a..a + 4].try_into().unwrap();
                 d[b..b + 4].copy_from_slice(&v);
-                forged("checkpoint duplicate flake id".into(), Some("checkpoint has duplicate flake ids".into()), d)
+                forged(
+                    "checkpoint duplicate flake id".into(),
+                    Some("checkpoint has duplicate flake ids".into()),
+                    d,
+                )
             } else {
                 let k = rng.below_usize(l.n);
                 let v = next.saturating_add(rng.below(3) as u32);
                 d[col(10, k)..col(10, k) + 4].copy_from_slice(&v.to_le_bytes());
-                forged(format!("checkpoint id[{k}] = {v} (next_id {next})"), Some(format!("checkpoint id {v} is not below next_id {next}")), d)
+                forged(
+                    format!("checkpoint id[{k}] = {v} (next_id {next})"),
+                    Some(format!("checkpoint id {v} is not below next_id {next}")),
+                    d,
+                )
             }
         }
         4 if l.n >= 1 => {
@@ -128,11 +166,22 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, last_frame: i64) -> Option<Edit> {
                 || (name == "-1" && matches!(COLUMNS[c], "life" | "pscale" | "age"))
                 || (name == "1e30" && c < 3);
             let refuse = nonsense.then(|| format!("checkpoint {}[{k}] = {name}", COLUMNS[c]));
-            forged(format!("checkpoint {}[{k}] = {name}", COLUMNS[c]), refuse, d)
+            forged(
+                format!("checkpoint {}[{k}] = {name}", COLUMNS[c]),
+                refuse,
+                d,
+            )
         }
         5 => {
             // the flake count: with or without matching bytes
-            let v: u64 = *rng.pick(&[0, 1, l.n as u64 + 1, u32::MAX as u64, u64::MAX / 44 + 1, u64::MAX]);
+            let v: u64 = *rng.pick(&[
+                0,
+                1,
+                l.n as u64 + 1,
+                u32::MAX as u64,
+                u64::MAX / 44 + 1,
+                u64::MAX,
+            ]);
             d[l.count..l.count + 8].copy_from_slice(&v.to_le_bytes());
             if v == 0 {
                 d.drain(l.arrays..d.len() - 8);

@@ -10,7 +10,9 @@ use std::io::{Read, Write};
 
 pub fn gunzip(d: &[u8]) -> Option<Vec<u8>> {
     let mut out = Vec::new();
-    flate2::read::MultiGzDecoder::new(d).read_to_end(&mut out).ok()?;
+    flate2::read::MultiGzDecoder::new(d)
+        .read_to_end(&mut out)
+        .ok()?;
     Some(out)
 }
 
@@ -63,6 +65,9 @@ pub fn stream_op(rng: &mut Rng, d: &mut Vec<u8>) -> String {
                 "gzip garbage member after the end".into()
             }
         }
-        _ => format!("gzip bytes: {}", mutate::byte_op(rng, d, (0, n), &[10, n.saturating_sub(8)])),
+        _ => format!(
+            "gzip bytes: {}",
+            mutate::byte_op(rng, d, (0, n), &[10, n.saturating_sub(8)])
+        ),
     }
 }

@@ -7,18 +7,53 @@ use crate::rng::Rng;
 /// Byte offset just past `end_header\n` (or the file length when there is none).
 pub fn body_start(d: &[u8]) -> usize {
     match mutate::find(d, b"end_header") {
-        Some(p) => d[p..].iter().position(|&b| b == b'\n').map_or(d.len(), |q| p + q + 1),
+        Some(p) => d[p..]
+            .iter()
+            .position(|&b| b == b'\n')
+            .map_or(d.len(), |q| p + q + 1),
         None => d.len(),
     }
 }
 
 const TYPES: &[&str] = &[
-    "float", "double", "uchar", "char", "short", "ushort", "int", "uint", "float32", "float64",
-    "int8", "uint8", "int16", "uint16", "int32", "uint32", "list uchar float", "list int int",
-    "bogus", "",
+    "float",
+    "double",
+    "uchar",
+    "char",
+    "short",
+    "ushort",
+    "int",
+    "uint",
+    "float32",
+    "float64",
+    "int8",
+    "uint8",
+    "int16",
+    "uint16",
+    "int32",
+    "uint32",
+    "list uchar float",
+    "list int int",
+    "bogus",
+    "",
 ];
 
-const NAMES: &[&str] = &["x", "y", "z", "vx", "vy", "vz", "id", "age", "life", "pscale", "temperature", "red", "nx", ""];
+const NAMES: &[&str] = &[
+    "x",
+    "y",
+    "z",
+    "vx",
+    "vy",
+    "vz",
+    "id",
+    "age",
+    "life",
+    "pscale",
+    "temperature",
+    "red",
+    "nx",
+    "",
+];
 
 /// Header lines as (start, end) byte spans (without the newline).
 fn header_lines(d: &[u8], end: usize) -> Vec<(usize, usize)> {
@@ -37,8 +72,15 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, ascii: bool) -> Option<String> {
     let body = body_start(d);
     let lines = header_lines(d, body);
     let text = |d: &[u8], l: (usize, usize)| String::from_utf8_lossy(&d[l.0..l.1]).into_owned();
-    let count_line = lines.iter().copied().find(|&l| text(d, l).starts_with("element vertex"));
-    let props: Vec<(usize, usize)> = lines.iter().copied().filter(|&l| text(d, l).starts_with("property")).collect();
+    let count_line = lines
+        .iter()
+        .copied()
+        .find(|&l| text(d, l).starts_with("element vertex"));
+    let props: Vec<(usize, usize)> = lines
+        .iter()
+        .copied()
+        .filter(|&l| text(d, l).starts_with("property"))
+        .collect();
     match rng.weighted(&[6, 4, 1, 2, 2, 2, 1, 6]) {
         0 => {
             // the vertex count lies
@@ -81,7 +123,10 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, ascii: bool) -> Option<String> {
             let cur = ty.last().copied().unwrap_or("");
             let others: Vec<&str> = NAMES.iter().copied().filter(|x| *x != cur).collect();
             let name = *rng.pick(&others);
-            let new = format!("property {} {name}", ty[1..ty.len().saturating_sub(1)].join(" "));
+            let new = format!(
+                "property {} {name}",
+                ty[1..ty.len().saturating_sub(1)].join(" ")
+            );
             d.splice(l.0..l.1, new.bytes());
             Some(format!("ply property {t:?} renamed → {new:?}"))
         }
@@ -93,11 +138,17 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, ascii: bool) -> Option<String> {
             match rng.below(3) {
                 0 => {
                     d.drain(l.0..=l.1);
-                    Some(format!("ply delete {:?}", String::from_utf8_lossy(&line).trim()))
+                    Some(format!(
+                        "ply delete {:?}",
+                        String::from_utf8_lossy(&line).trim()
+                    ))
                 }
                 1 => {
                     d.splice(l.1 + 1..l.1 + 1, line.iter().copied());
-                    Some(format!("ply duplicate {:?}", String::from_utf8_lossy(&line).trim()))
+                    Some(format!(
+                        "ply duplicate {:?}",
+                        String::from_utf8_lossy(&line).trim()
+                    ))
                 }
                 _ => {
                     let m = *props.get(k + 1)?;
@@ -110,7 +161,10 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, ascii: bool) -> Option<String> {
             }
         }
         4 => {
-            let l = lines.iter().copied().find(|&l| text(d, l).starts_with("format"))?;
+            let l = lines
+                .iter()
+                .copied()
+                .find(|&l| text(d, l).starts_with("format"))?;
             let old = text(d, l);
             let forms: Vec<&str> = [
                 "format binary_big_endian 1.0",
@@ -176,18 +230,30 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, ascii: bool) -> Option<String> {
                 if rng.chance(1, 3) {
                     Some(format!("ply body: {}", mutate::line_op(rng, d, body)))
                 } else {
-                    Some(format!("ply body: {}", mutate::special_numbers(rng, d, body)))
+                    Some(format!(
+                        "ply body: {}",
+                        mutate::special_numbers(rng, d, body)
+                    ))
                 }
             } else if rng.chance(1, 3) && d.len() >= body + 4 {
                 let n = (d.len() - body) / 4;
                 let k = rng.below_usize(n);
-                let bits = *rng.pick(&[0x7fc0_0000u32, 0x7f80_0000, 0xff80_0000, 0x7f7f_ffff, 0x6120_0000]);
+                let bits = *rng.pick(&[
+                    0x7fc0_0000u32,
+                    0x7f80_0000,
+                    0xff80_0000,
+                    0x7f7f_ffff,
+                    0x6120_0000,
+                ]);
                 let o = body + 4 * k;
                 d[o..o + 4].copy_from_slice(&bits.to_le_bytes());
                 Some(format!("ply body float {k} = {bits:#x}"))
             } else {
                 let n = d.len();
-                Some(format!("ply body: {}", mutate::byte_op(rng, d, (body, n), &[body])))
+                Some(format!(
+                    "ply body: {}",
+                    mutate::byte_op(rng, d, (body, n), &[body])
+                ))
             }
         }
     }

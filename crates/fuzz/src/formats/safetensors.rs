@@ -32,7 +32,9 @@ fn rebuild(d: &[u8], old_len: u64, h: &Map<String, Value>) -> Vec<u8> {
     out
 }
 
-const DTYPES: &[&str] = &["F16", "BF16", "F64", "I32", "I64", "U8", "I8", "BOOL", "F8_E4M3", "U64", "X", ""];
+const DTYPES: &[&str] = &[
+    "F16", "BF16", "F64", "I32", "I64", "U8", "I8", "BOOL", "F8_E4M3", "U64", "X", "",
+];
 
 pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>) -> Option<Edit> {
     let (n, mut h) = split(d)?;
@@ -42,8 +44,16 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>) -> Option<Edit> {
     match rng.weighted(&[3, 3, 3, 4, 2, 6, 3, 2]) {
         0 => {
             let (b, v) = mutate::interesting_bytes(rng, 8, n);
-            let v = if rng.chance(1, 4) { format!("{}", d.len()) } else { v };
-            let bytes = if let Ok(x) = v.parse::<u64>() { x.to_le_bytes().to_vec() } else { b };
+            let v = if rng.chance(1, 4) {
+                format!("{}", d.len())
+            } else {
+                v
+            };
+            let bytes = if let Ok(x) = v.parse::<u64>() {
+                x.to_le_bytes().to_vec()
+            } else {
+                b
+            };
             d[..8].copy_from_slice(&bytes);
             plain(format!("safetensors header length {n} → {v}"))
         }
@@ -120,7 +130,9 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>) -> Option<Edit> {
             let new: String = if k == "birth_prior" && rng.chance(2, 3) {
                 // the prior the --birth-mode prior uses: 0, 1, −0.5, NaN are not priors
                 let bad = *rng.pick(&["0", "1", "-0.5", "1.5", "\"nan\"", "null", "1e309"]);
-                refuse = Some(format!("model birth_prior.birth_rate = {bad} (not a probability in (0,1))"));
+                refuse = Some(format!(
+                    "model birth_prior.birth_rate = {bad} (not a probability in (0,1))"
+                ));
                 let key = "\"birth_rate\":";
                 match old.find(key) {
                     Some(p) => {
@@ -140,7 +152,19 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>) -> Option<Edit> {
                         mutate::special_numbers(rng, &mut t, 0);
                         String::from_utf8_lossy(&t).into_owned()
                     }
-                    1 => (*rng.pick(&["0", "1", "-0.5", "null", "[]", "{}", "\"\"", "1e309", "NaN", "99999999999999999999"])).to_string(),
+                    1 => (*rng.pick(&[
+                        "0",
+                        "1",
+                        "-0.5",
+                        "null",
+                        "[]",
+                        "{}",
+                        "\"\"",
+                        "1e309",
+                        "NaN",
+                        "99999999999999999999",
+                    ]))
+                    .to_string(),
                     2 => old.chars().take(old.len() / 2).collect(),
                     _ => format!("{old}{old}"),
                 }
@@ -155,13 +179,19 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>) -> Option<Edit> {
             meta.insert(k.clone(), json!(new.clone()));
             *d = rebuild(d, n, &h);
             let short: String = new.chars().take(60).collect();
-            Some(Edit { desc: format!("safetensors metadata {k} → {short:?}"), refuse })
+            Some(Edit {
+                desc: format!("safetensors metadata {k} → {short:?}"),
+                refuse,
+            })
         }
         6 => {
             // weights: NaN / ∞ / huge inside a tensor's data
             let t = rng.pick_opt(&tensors)?.clone();
             let off = h[&t]["data_offsets"].as_array()?.clone();
-            let (a, b) = (off.first()?.as_u64()? as usize, off.get(1)?.as_u64()? as usize);
+            let (a, b) = (
+                off.first()?.as_u64()? as usize,
+                off.get(1)?.as_u64()? as usize,
+            );
             let base = 8 + n as usize;
             if b <= a || base + b > d.len() {
                 return None;
@@ -170,8 +200,12 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>) -> Option<Edit> {
             let bits = *rng.pick(&[0x7fc0_0000u32, 0x7f80_0000, 0xff80_0000, 0x7f7f_ffff, 0]);
             let o = base + a + 4 * k;
             d[o..o + 4].copy_from_slice(&bits.to_le_bytes());
-            let refuse = (t.contains("norm") && t.ends_with("std") && bits == 0).then(|| format!("model {t}[{k}] = 0 (division by a zero std)"));
-            Some(Edit { desc: format!("safetensors {t}[{k}] bits = {bits:#x}"), refuse })
+            let refuse = (t.contains("norm") && t.ends_with("std") && bits == 0)
+                .then(|| format!("model {t}[{k}] = 0 (division by a zero std)"));
+            Some(Edit {
+                desc: format!("safetensors {t}[{k}] bits = {bits:#x}"),
+                refuse,
+            })
         }
         _ => {
             // trailing or missing data bytes

@@ -5,9 +5,32 @@ use crate::mutate::{self, find};
 use crate::rng::Rng;
 
 const GEO_STRINGS: &[&str] = &[
-    "P", "v", "id", "pscale", "age", "life", "temperature", "Cd", "fpreal32", "fpreal64", "int32",
-    "int64", "string", "numeric", "pointcount", "vertexcount", "size", "tuplesize", "storage",
-    "values", "tuples", "arrays", "rawpagedata", "", "\\u0000", "P\\\"",
+    "P",
+    "v",
+    "id",
+    "pscale",
+    "age",
+    "life",
+    "temperature",
+    "Cd",
+    "fpreal32",
+    "fpreal64",
+    "int32",
+    "int64",
+    "string",
+    "numeric",
+    "pointcount",
+    "vertexcount",
+    "size",
+    "tuplesize",
+    "storage",
+    "values",
+    "tuples",
+    "arrays",
+    "rawpagedata",
+    "",
+    "\\u0000",
+    "P\\\"",
 ];
 
 /// Spans of JSON strings (inside the quotes).
@@ -39,11 +62,19 @@ fn json_strings(t: &[u8]) -> Vec<(usize, usize)> {
 /// The number right after the first occurrence of `"key"` (its span).
 fn number_after(t: &[u8], key: &[u8]) -> Option<mutate::Span> {
     let p = find(t, key)?;
-    mutate::number_spans(&t[p..]).first().map(|s| mutate::Span { start: s.start + p, end: s.end + p })
+    mutate::number_spans(&t[p..]).first().map(|s| mutate::Span {
+        start: s.start + p,
+        end: s.end + p,
+    })
 }
 
 fn bracket_op(rng: &mut Rng, t: &mut Vec<u8>, set: &[u8]) -> Option<String> {
-    let pos: Vec<usize> = t.iter().enumerate().filter(|(_, b)| set.contains(b)).map(|(i, _)| i).collect();
+    let pos: Vec<usize> = t
+        .iter()
+        .enumerate()
+        .filter(|(_, b)| set.contains(b))
+        .map(|(i, _)| i)
+        .collect();
     let at = *rng.pick_opt(&pos)?;
     let b = t[at];
     if rng.chance(1, 2) {
@@ -59,10 +90,27 @@ pub fn geo_mutate(rng: &mut Rng, t: &mut Vec<u8>) -> Option<String> {
     match rng.weighted(&[8, 4, 3, 3, 2, 2]) {
         0 => Some(format!("geo {}", mutate::special_numbers(rng, t, 0))),
         1 => {
-            let keys: [&[u8]; 5] = [b"\"pointcount\"", b"\"size\"", b"\"vertexcount\"", b"\"tuplesize\"", b"\"pagesize\""];
+            let keys: [&[u8]; 5] = [
+                b"\"pointcount\"",
+                b"\"size\"",
+                b"\"vertexcount\"",
+                b"\"tuplesize\"",
+                b"\"pagesize\"",
+            ];
             let key = *rng.pick(&keys);
             let s = number_after(t, key)?;
-            let v = *rng.pick(&["0", "-1", "1", "2147483648", "4294967296", "18446744073709551615", "99999999999999", "1e3", "2.5", "1e309"]);
+            let v = *rng.pick(&[
+                "0",
+                "-1",
+                "1",
+                "2147483648",
+                "4294967296",
+                "18446744073709551615",
+                "99999999999999",
+                "1e3",
+                "2.5",
+                "1e309",
+            ]);
             let old = String::from_utf8_lossy(&t[s.start..s.end]).into_owned();
             t.splice(s.start..s.end, v.bytes());
             Some(format!("geo {} {old} → {v}", String::from_utf8_lossy(key)))
@@ -82,25 +130,54 @@ pub fn geo_mutate(rng: &mut Rng, t: &mut Vec<u8>) -> Option<String> {
 }
 
 const USD_TYPES: &[&str] = &[
-    "point3f[]", "float3[]", "double3[]", "vector3f[]", "color3f[]", "int[]", "int64[]", "float[]",
-    "double[]", "uint[]", "point3f", "texCoord2f[]", "string[]", "half3[]",
+    "point3f[]",
+    "float3[]",
+    "double3[]",
+    "vector3f[]",
+    "color3f[]",
+    "int[]",
+    "int64[]",
+    "float[]",
+    "double[]",
+    "uint[]",
+    "point3f",
+    "texCoord2f[]",
+    "string[]",
+    "half3[]",
 ];
 
 pub fn usda_mutate(rng: &mut Rng, t: &mut Vec<u8>) -> Option<String> {
     match rng.weighted(&[8, 4, 2, 3, 3, 2, 2]) {
         0 => Some(format!("usda {}", mutate::special_numbers(rng, t, 0))),
-        1 => Some(format!("usda type {}", mutate::swap_word(rng, t, USD_TYPES, USD_TYPES)?)),
+        1 => Some(format!(
+            "usda type {}",
+            mutate::swap_word(rng, t, USD_TYPES, USD_TYPES)?
+        )),
         2 => {
             let p = find(t, b"#usda")?;
-            let new = *rng.pick(&[&b"#usda 2.0"[..], b"#usdc 1.0", b"PXR-USDC", b"#usda", b"#sdf 1.0"]);
-            let end = t[p..].iter().position(|&b| b == b'\n').map_or(t.len(), |q| p + q);
+            let new = *rng.pick(&[
+                &b"#usda 2.0"[..],
+                b"#usdc 1.0",
+                b"PXR-USDC",
+                b"#usda",
+                b"#sdf 1.0",
+            ]);
+            let end = t[p..]
+                .iter()
+                .position(|&b| b == b'\n')
+                .map_or(t.len(), |q| p + q);
             t.splice(p..end, new.iter().copied());
             Some(format!("usda header → {:?}", String::from_utf8_lossy(new)))
         }
         3 => Some(format!("usda {}", bracket_op(rng, t, b"()[]{},=")?)),
         4 => {
             // one tuple duplicated (counts no longer agree), or a tuple loses a component
-            let starts: Vec<usize> = t.iter().enumerate().filter(|(_, &b)| b == b'(').map(|(i, _)| i).collect();
+            let starts: Vec<usize> = t
+                .iter()
+                .enumerate()
+                .filter(|(_, &b)| b == b'(')
+                .map(|(i, _)| i)
+                .collect();
             let s = *rng.pick_opt(&starts)?;
             let e = s + t[s..].iter().position(|&b| b == b')')? + 1;
             if rng.chance(1, 2) {

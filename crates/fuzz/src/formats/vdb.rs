@@ -124,8 +124,17 @@ impl Cur<'_> {
         self.o += n;
         Some(s)
     }
-    fn metas(&mut self, fields: &mut Vec<Field>, strings: &mut Vec<Str>, what: &str) -> Option<Vec<Meta>> {
-        fields.push(Field { name: format!("{what} metadata count"), off: self.o, width: 4 });
+    fn metas(
+        &mut self,
+        fields: &mut Vec<Field>,
+        strings: &mut Vec<Str>,
+        what: &str,
+    ) -> Option<Vec<Meta>> {
+        fields.push(Field {
+            name: format!("{what} metadata count"),
+            off: self.o,
+            width: 4,
+        });
         let n = self.u32()?;
         if n > 4096 {
             return None;
@@ -135,14 +144,23 @@ impl Cur<'_> {
             let name = self.string()?;
             let ty = self.string()?;
             let size_off = self.o;
-            fields.push(Field { name: format!("{what} metadata {} size", name.text), off: size_off, width: 4 });
+            fields.push(Field {
+                name: format!("{what} metadata {} size", name.text),
+                off: size_off,
+                width: 4,
+            });
             let size = self.u32()? as usize;
             let v = (self.o, self.o + size);
             self.d.get(v.0..v.1)?;
             self.o += size;
             strings.push(name.clone());
             strings.push(ty.clone());
-            out.push(Meta { name: name.text, type_name: ty, size_off, value: v });
+            out.push(Meta {
+                name: name.text,
+                type_name: ty,
+                size_off,
+                value: v,
+            });
         }
         Some(out)
     }
@@ -181,27 +199,59 @@ pub fn layout(d: &[u8]) -> Layout {
 
 fn parse(d: &[u8], l: &mut Layout) -> Option<()> {
     let mut c = Cur { d, o: 0 };
-    l.fields.push(Field { name: "magic".into(), off: 0, width: 8 });
+    l.fields.push(Field {
+        name: "magic".into(),
+        off: 0,
+        width: 8,
+    });
     c.i64()?;
-    l.fields.push(Field { name: "file version".into(), off: 8, width: 4 });
+    l.fields.push(Field {
+        name: "file version".into(),
+        off: 8,
+        width: 4,
+    });
     l.version = c.u32()?;
-    l.fields.push(Field { name: "library major".into(), off: 12, width: 4 });
-    l.fields.push(Field { name: "library minor".into(), off: 16, width: 4 });
+    l.fields.push(Field {
+        name: "library major".into(),
+        off: 12,
+        width: 4,
+    });
+    l.fields.push(Field {
+        name: "library minor".into(),
+        off: 16,
+        width: 4,
+    });
     c.o = 20;
-    l.fields.push(Field { name: "has grid offsets".into(), off: 20, width: 1 });
+    l.fields.push(Field {
+        name: "has grid offsets".into(),
+        off: 20,
+        width: 1,
+    });
     c.o += 1;
     if (220..222).contains(&l.version) {
-        l.fields.push(Field { name: "compression".into(), off: c.o, width: 1 });
+        l.fields.push(Field {
+            name: "compression".into(),
+            off: c.o,
+            width: 1,
+        });
         c.o += 1;
     }
-    l.fields.push(Field { name: "uuid".into(), off: c.o, width: 4 });
+    l.fields.push(Field {
+        name: "uuid".into(),
+        off: c.o,
+        width: 4,
+    });
     c.o += if l.version >= 218 { 36 } else { 16 };
     let (mut fields, mut strings) = (Vec::new(), Vec::new());
     let fm = c.metas(&mut fields, &mut strings, "file");
     l.fields.append(&mut fields);
     l.strings.append(&mut strings);
     l.file_meta = fm?;
-    l.fields.push(Field { name: "grid count".into(), off: c.o, width: 4 });
+    l.fields.push(Field {
+        name: "grid count".into(),
+        off: c.o,
+        width: 4,
+    });
     let ng = c.u32()?;
     if ng > 1024 {
         return None;
@@ -216,7 +266,11 @@ fn parse(d: &[u8], l: &mut Layout) -> Option<()> {
         }
         let pf = [c.o, c.o + 8, c.o + 16];
         for (k, n) in ["gridPos", "blockPos", "endPos"].iter().enumerate() {
-            l.fields.push(Field { name: format!("grid {} {n}", name.text), off: pf[k], width: 8 });
+            l.fields.push(Field {
+                name: format!("grid {} {n}", name.text),
+                off: pf[k],
+                width: 8,
+            });
         }
         let gp = c.i64()?;
         let bp = c.i64()?;
@@ -237,7 +291,11 @@ fn parse(d: &[u8], l: &mut Layout) -> Option<()> {
         // the grid itself
         let mut gc = Cur { d, o: g.grid_pos };
         if l.version >= 222 {
-            l.fields.push(Field { name: format!("grid {} compression", g.name), off: gc.o, width: 4 });
+            l.fields.push(Field {
+                name: format!("grid {} compression", g.name),
+                off: gc.o,
+                width: 4,
+            });
             gc.u32();
         }
         let mut f2 = Vec::new();
@@ -252,7 +310,11 @@ fn parse(d: &[u8], l: &mut Layout) -> Option<()> {
                     gc.o += sz;
                     let vs = value_size(&g.type_name.text);
                     let buf_off = gc.o;
-                    l.fields.push(Field { name: format!("grid {} buffer count", g.name), off: buf_off, width: 4 });
+                    l.fields.push(Field {
+                        name: format!("grid {} buffer count", g.name),
+                        off: buf_off,
+                        width: 4,
+                    });
                     let bg = (buf_off + 4, buf_off + 4 + vs);
                     let tiles_off = bg.1;
                     let children_off = tiles_off + 4;
@@ -260,10 +322,28 @@ fn parse(d: &[u8], l: &mut Layout) -> Option<()> {
                         let rd = |o: usize| u32::from_le_bytes(d[o..o + 4].try_into().unwrap());
                         let (tiles, children) = (rd(tiles_off), rd(children_off));
                         let first = children_off + 4 + tiles as usize * (12 + vs + 1);
-                        let first_child = (tiles < 1 << 16 && children > 0 && first + 12 <= d.len()).then_some(first);
-                        l.fields.push(Field { name: format!("grid {} root tiles", g.name), off: tiles_off, width: 4 });
-                        l.fields.push(Field { name: format!("grid {} root children", g.name), off: children_off, width: 4 });
-                        g.topo = Some(Topo { background: bg, tiles_off, children_off, tiles, children, first_child, value_size: vs });
+                        let first_child =
+                            (tiles < 1 << 16 && children > 0 && first + 12 <= d.len())
+                                .then_some(first);
+                        l.fields.push(Field {
+                            name: format!("grid {} root tiles", g.name),
+                            off: tiles_off,
+                            width: 4,
+                        });
+                        l.fields.push(Field {
+                            name: format!("grid {} root children", g.name),
+                            off: children_off,
+                            width: 4,
+                        });
+                        g.topo = Some(Topo {
+                            background: bg,
+                            tiles_off,
+                            children_off,
+                            tiles,
+                            children,
+                            first_child,
+                            value_size: vs,
+                        });
                     }
                 }
             }
@@ -294,7 +374,20 @@ const TREE_TYPES: &[&str] = &[
     "",
 ];
 
-const META_TYPES: &[&str] = &["string", "int32", "int64", "float", "double", "vec3i", "vec3d", "vec3s", "bool", "__delayedload", "mat4d", "bogus"];
+const META_TYPES: &[&str] = &[
+    "string",
+    "int32",
+    "int64",
+    "float",
+    "double",
+    "vec3i",
+    "vec3d",
+    "vec3s",
+    "bool",
+    "__delayedload",
+    "mat4d",
+    "bogus",
+];
 
 /// Splice `ins` over `d[at..at + del]`; with `fix`, shift every grid position field beyond `at`
 /// by the length change so the descriptors still describe the file.
@@ -306,7 +399,11 @@ pub fn splice_fixed(d: &mut Vec<u8>, l: &Layout, at: usize, del: usize, ins: &[u
     }
     for g in &l.grids {
         for &f in &g.pos_fields {
-            let nf = if f >= at + del { (f as i64 + delta) as usize } else { f };
+            let nf = if f >= at + del {
+                (f as i64 + delta) as usize
+            } else {
+                f
+            };
             if nf + 8 > d.len() || (f >= at && f < at + del) {
                 continue;
             }
@@ -401,7 +498,10 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, l: &Layout) -> Option<String> {
                 let mut ins = (new.len() as u32).to_le_bytes().to_vec();
                 ins.extend_from_slice(new.as_bytes());
                 splice_fixed(d, l, s.len_off, 4 + s.len, &ins, fix);
-                Some(format!("vdb metadata {} type {:?} → {new:?}{fixs}", m.name, s.text))
+                Some(format!(
+                    "vdb metadata {} type {:?} → {new:?}{fixs}",
+                    m.name, s.text
+                ))
             }
         }
         4 => {
@@ -447,7 +547,11 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, l: &Layout) -> Option<String> {
                     for c in origin {
                         rec.extend_from_slice(&c.to_le_bytes());
                     }
-                    let val = if t.value_size >= 4 { 1.0f32.to_le_bytes().to_vec() } else { vec![1] };
+                    let val = if t.value_size >= 4 {
+                        1.0f32.to_le_bytes().to_vec()
+                    } else {
+                        vec![1]
+                    };
                     for k in 0..t.value_size {
                         rec.push(val[k % val.len()]);
                     }
@@ -455,7 +559,10 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, l: &Layout) -> Option<String> {
                     let at = t.children_off + 4;
                     put_u32(d, t.tiles_off, t.tiles + 1);
                     splice_fixed(d, l, at, 0, &rec, true);
-                    Some(format!("vdb grid {} insert active root tile at {origin:?}", g.name))
+                    Some(format!(
+                        "vdb grid {} insert active root tile at {origin:?}",
+                        g.name
+                    ))
                 }
             }
         }
@@ -475,7 +582,11 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, l: &Layout) -> Option<String> {
         _ => {
             // a byte edit inside one grid's topology or buffers
             let g = rng.pick_opt(&l.grids)?.clone();
-            let (lo, hi) = if rng.chance(1, 2) { (g.grid_pos, g.block_pos) } else { (g.block_pos, g.end_pos) };
+            let (lo, hi) = if rng.chance(1, 2) {
+                (g.grid_pos, g.block_pos)
+            } else {
+                (g.block_pos, g.end_pos)
+            };
             if hi <= lo || hi > d.len() {
                 return None;
             }
@@ -483,7 +594,10 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, l: &Layout) -> Option<String> {
             let n = sub.len();
             let what = mutate::byte_op(rng, &mut sub, (0, n), &[]);
             splice_fixed(d, l, lo, hi - lo, &sub, fix);
-            Some(format!("vdb grid {} bytes {lo}..{hi}: {what}{fixs}", g.name))
+            Some(format!(
+                "vdb grid {} bytes {lo}..{hi}: {what}{fixs}",
+                g.name
+            ))
         }
     }
 }
@@ -498,7 +612,10 @@ mod tests {
     use super::*;
 
     fn real() -> Option<Vec<u8>> {
-        let p = concat!(env!("CARGO_MANIFEST_DIR"), "/../../fixtures/valid/mantaflow/fire_0001.vdb");
+        let p = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../fixtures/valid/mantaflow/fire_0001.vdb"
+        );
         std::fs::read(p).ok()
     }
 

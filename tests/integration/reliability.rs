@@ -1,0 +1,1053 @@
+//! Reliability regressions (issue 16, docs/reliability.md): every crash, stall, runaway
+//! allocation and silent wrong success the fuzzing harness found, as a fixture
+//! (fixtures/invalid/fuzz/, fixtures/valid/edge/, fixtures/valid/plot/) or a command line, run
+//! under the harness's limits (2 GiB of address space, 20 s wall, its own process group), with
+//! the outcome it must have now. Plus the cases the harness cannot see: lying PLY bodies, a
+//! relabelled vec3 tree, outputs over inputs, stale temporary files, a full disk, and
+//! byte-identical outputs across identical runs.
+
+use crate::common::{fireflakes, fixture, stderr};
+use fireflakes_fuzz::runner::{self, Limits, Status};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+const LIMITS: Limits = Limits {
+    mem_cap: 2 << 30,
+    timeout: Duration::from_secs(20),
+};
+
+struct Run {
+    status: Status,
+    err: String,
+    wall: Duration,
+}
+
+/// `fireflakes ARGS` in `cwd` under the harness limits.
+fn capped(args: &[&str], cwd: &Path) -> Run {
+    let args: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+    let r = runner::run(
+        Path::new(env!("CARGO_BIN_EXE_fireflakes")),
+        &args,
+        cwd,
+        LIMITS,
+    )
+    .expect("start fireflakes");
+    Run {
+        status: r.status,
+        err: String::from_utf8_lossy(&r.stderr).into_owned(),
+        wall: r.wall,
+    }
+}
+
+/// Exit 2 with a message containing every `want`, quickly, under the caps.
+fn refused(args: &[&str], cwd: &Path, want: &[&str]) -> String {
+    let r = capped(args, cwd);
+    assert_eq!(
+        r.status,
+        Status::Exited(2),
+        "{args:?}: {:?}\n{}",
+        r.status,
+        r.err
+    );
+    for w in want {
+        assert!(r.err.contains(w), "{args:?}: no {w:?} in\n{}", r.err);
+    }
+    assert!(!r.err.contains("panicked"), "{}", r.err);
+    r.err
+}
+
+fn accepted(args: &[&str], cwd: &Path) -> String {
+    let r = capped(args, cwd);
+    assert_eq!(
+        r.status,
+        Status::Exited(0),
+        "{args:?}: {:?}\n{}",
+        r.status,
+        r.err
+    );
+    r.err
+}
+
+fn fx(rel: &str) -> String {
+    fixture(rel).display().to_string()
+}
+
+fn png_size(p: &Path) -> (u32, u32) {
+    let b = std::fs::read(p).unwrap();
+    assert_eq!(&b[1..4], b"PNG");
+    let be = |o: usize| u32::from_be_bytes(b[o..o + 4].try_into().unwrap());
+    (be(16), be(20))
+}
+
+#[test]
+fn frame_tokens_and_frame_lists_are_bounded() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    let hashes = format!("x.{}.vdb", "#".repeat(65_536));
+    for p in ["x.%65536d.vdb", "x.$F65536.vdb", hashes.as_str()] {
+        refused(&["inspect", p], w, &["over the limit of 32"]);
+        refused(
+            &[
+                "scene", "fireball", "--res", "9x17x17", "--frames", "1", "--out", p,
+            ],
+            w,
+            &["over the limit of 32"],
+        );
+    }
+    // the frame-list loop wrapped at i64::MAX and pushed until memory ran out
+    refused(
+        &["inspect", "x.$F4.vdb", "--frames", "0-9223372036854775807"],
+        w,
+        &["--frames", "more than 10000000 frames"],
+    );
+    let r = refused(
+        &["inspect", "x.$F4.vdb", "--frames", "9223372036854775807"],
+        w,
+        &["does not exist"],
+    );
+    assert!(r.contains("9223372036854775807"), "{r}");
+}
+
+#[test]
+fn flag_ranges_are_checked_by_the_parser() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    let ply = w.join("a.0001.ply");
+    std::fs::write(&ply, "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n").unwrap();
+    let ply = ply.display().to_string();
+    for (args, flag) in [
+        (
+            vec!["--threads", "18446744073709551615", "info"],
+            "--threads",
+        ),
+        (vec!["--threads", "100000", "info"], "--threads"),
+        (vec!["--threads", "0", "info"], "--threads"),
+        (
+            vec![
+                "scene",
+                "fireball",
+                "--res",
+                "9x17x17",
+                "--frames",
+                "4294967296",
+                "--out",
+                "f.$F4.vdb",
+            ],
+            "--frames",
+        ),
+        (
+            vec![
+                "scene",
+                "fireball",
+                "--res",
+                "9x17x17",
+                "--frames",
+                "18446744073709551615",
+                "--out",
+                "f.$F4.vdb",
+            ],
+            "--frames",
+        ),
+        (
+            vec![
+                "train",
+                "--scenes",
+                "fireball",
+                "--res",
+                "9x17x17",
+                "--frames",
+                "3",
+                "--epochs",
+                "18446744073709551615",
+                "--out",
+                "m.safetensors",
+            ],
+            "--epochs",
+        ),
+        (
+            vec![
+                "train",
+                "--scenes",
+                "fireball",
+                "--res",
+                "9x17x17",
+                "--frames",
+                "3",
+                "--speed-bins",
+                "18446744073709551615",
+                "--out",
+                "m.safetensors",
+            ],
+            "--speed-bins",
+        ),
+        (
+            vec![
+                "render",
+                "--flakes",
+                &ply,
+                "--out",
+                "r.png",
+                "--exposure",
+                "nan",
+            ],
+            "--exposure",
+        ),
+        (
+            vec!["render", "--flakes", &ply, "--out", "r.png", "--fps", "0"],
+            "--fps",
+        ),
+        (
+            vec!["render", "--flakes", &ply, "--out", "r.png", "--shutter=-1"],
+            "--shutter",
+        ),
+        (
+            vec![
+                "render", "--flakes", &ply, "--out", "r.png", "--width", "16385",
+            ],
+            "--width",
+        ),
+        (
+            vec![
+                "run", "--input", "x.vdb", "--output", "o.bgeo", "--fps", "1e-45",
+            ],
+            "--fps",
+        ),
+        (
+            vec![
+                "run",
+                "--input",
+                "x.vdb",
+                "--output",
+                "o.bgeo",
+                "--max-voxels",
+                "18446744073709551615",
+            ],
+            "--max-voxels",
+        ),
+        (
+            vec![
+                "run",
+                "--input",
+                "x.vdb",
+                "--output",
+                "o.bgeo",
+                "--time-scale",
+                "inf",
+            ],
+            "--time-scale",
+        ),
+        (
+            vec![
+                "run",
+                "--input",
+                "x.vdb",
+                "--output",
+                "o.bgeo",
+                "--birth-prior",
+                "1",
+            ],
+            "--birth-prior",
+        ),
+        (
+            vec![
+                "run", "--input", "x.vdb", "--output", "o.bgeo", "--amount", "1e309",
+            ],
+            "--amount",
+        ),
+        (vec!["compare", &ply, &ply, "--tolerance=-1"], "--tolerance"),
+        (
+            vec!["compare", &ply, &ply, "--min-overlap", "nan"],
+            "--min-overlap",
+        ),
+    ] {
+        let e = refused(&args, w, &[flag]);
+        assert!(
+            e.contains("must be") || e.contains("not a"),
+            "{args:?}: {e}"
+        );
+    }
+}
+
+#[test]
+fn render_sizes_are_capped_and_huge_positions_render() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    // positions of 1e20 made the renderer panic with "capacity overflow"
+    accepted(
+        &[
+            "render",
+            "--flakes",
+            &fx("invalid/fuzz/huge_position.ply"),
+            "--out",
+            "r.png",
+            "--width",
+            "64",
+        ],
+        w,
+    );
+    let (pw, ph) = png_size(&w.join("r.png"));
+    assert_eq!(pw, 64);
+    assert!(ph <= 16_384, "{ph}");
+    // a tall framing would draw a 480 x 480,000,000 image: refused with the size
+    let flakes = fx("invalid/fuzz/huge_position.ply");
+    refused(
+        &[
+            "render",
+            "--flakes",
+            &flakes,
+            "--out",
+            "t.png",
+            "--bounds",
+            "0,0,0,1,1000000,1",
+        ],
+        w,
+        &["--bounds", "over 16384"],
+    );
+    // a fire frame at the ±2^31 edges asked for a 4.9e15-byte image
+    refused(
+        &[
+            "render",
+            "--flakes",
+            &flakes,
+            "--fire",
+            &fx("valid/edge/edge_x_full_i32.vdb"),
+            "--out",
+            "e.png",
+            "--width",
+            "64",
+        ],
+        w,
+        &["[4294967296, 1, 1]", "over the budget"],
+    );
+}
+
+#[test]
+fn identical_sequences_plot_without_an_endless_tick_loop() {
+    let d = tempfile::tempdir().unwrap();
+    let pat = fx("valid/plot/plot_a.$F4.bgeo");
+    accepted(&["compare", &pat, &pat, "--plot", "p.png"], d.path());
+    let (w, h) = png_size(&d.path().join("p.png"));
+    assert!(w > 100 && h > 100, "{w}x{h}");
+}
+
+#[test]
+fn boxes_at_the_index_edges_never_wrap() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    let near = fx("valid/edge/edge_x_near_pm2p31.vdb");
+    let full = fx("valid/edge/edge_x_full_i32.vdb");
+    // the real extents (2^32 - 2 and 2^32 voxels), never 18446744073709551614 or "0 voxels"
+    refused(
+        &["inspect", &near, "--read"],
+        w,
+        &["[4294967294, 1, 1]", "4294967294 voxels"],
+    );
+    refused(
+        &["inspect", &full, "--read"],
+        w,
+        &["[4294967296, 1, 1]", "4294967296 voxels"],
+    );
+    refused(
+        &["run", "--input", &full, "--output", "o.bgeo"],
+        w,
+        &["[4294967296, 1, 1]"],
+    );
+    // with the largest budget the parser takes, the allocation itself fails cleanly under the cap
+    let e = refused(
+        &["inspect", &near, "--read", "--max-voxels", "1099511627776"],
+        w,
+        &["4294967294x1x1"],
+    );
+    assert!(e.contains("cannot allocate"), "{e}");
+    // --bbox at the int32 extremes: the true (huge) box, refused by the budget
+    refused(
+        &[
+            "inspect",
+            &near,
+            "--read",
+            "--bbox=-2147483648,-2147483648,-2147483648,2147483647,2147483647,2147483647",
+        ],
+        w,
+        &["[4294967296, 4294967296, 4294967296]", "over the budget"],
+    );
+    // listing them is fine and shows the true boxes
+    let out = fireflakes(["inspect", &near, "--json"], w);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let g = &v["files"][0]["grids"][0];
+    assert_eq!(g["bbox"]["min"][0], -2147483647);
+    assert_eq!(g["bbox"]["max"][0], 2147483646);
+}
+
+#[test]
+fn lying_vdb_headers_are_refused_at_once() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    // a root tile count of 0xffffffff: the OpenVDB child read it for its 60 s timeout
+    for cmd in [vec!["inspect"], vec!["inspect", "--read"]] {
+        let mut args = cmd.clone();
+        let f = fx("invalid/fuzz/root_tiles_ffffffff.vdb");
+        args.insert(1, &f);
+        let r = capped(&args, w);
+        assert_eq!(r.status, Status::Exited(2), "{}", r.err);
+        assert!(r.err.contains("root claims 4294967295 tiles"), "{}", r.err);
+        assert!(r.wall < Duration::from_secs(5), "{:?}", r.wall);
+    }
+}
+
+/// The mantaflow frame with its velocity tree relabelled from vec3s to vec3d (same length, the
+/// offsets stay right): OpenVDB reads the bytes as an empty vec3d tree, so every velocity was 0
+/// and no flake survived, exit 0.
+#[test]
+fn a_vec3s_tree_labelled_vec3d_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let mut b = std::fs::read(fixture("valid/mantaflow/fire_0001.vdb")).unwrap();
+    let pat = b"Tree_vec3s_5_4_3_HalfFloat";
+    let at = b.windows(pat.len()).position(|x| x == pat).unwrap();
+    b[at + 9] = b'd';
+    let p = d.path().join("relabel.vdb");
+    std::fs::write(&p, &b).unwrap();
+    let p = p.display().to_string();
+    for args in [
+        vec!["inspect", p.as_str()],
+        vec!["inspect", p.as_str(), "--read"],
+        vec![
+            "run",
+            "--input",
+            p.as_str(),
+            "--output",
+            "o.bgeo",
+            "--method",
+            "physics",
+        ],
+    ] {
+        refused(
+            &args,
+            d.path(),
+            &[
+                "grid vel",
+                "does not match its type Tree_vec3d_5_4_3_HalfFloat",
+            ],
+        );
+    }
+    assert!(!d.path().join("o.bgeo").exists());
+}
+
+#[test]
+fn text_caches_refuse_non_finite_numbers() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    let f = fx("invalid/fuzz/text_1e309.ply");
+    refused(
+        &["compare", &f, &f, "--json"],
+        w,
+        &["attribute py of point 1", "inf"],
+    );
+    // a hand-made .geo and .usda: accepted with a finite number, refused with 1e309
+    let geo = |v: &str| {
+        format!(
+            r#"["fileversion","19.5","pointcount",1,"attributes",["pointattributes",[[["scope","public","type","numeric","name","P","options",{{}}],["size",3,"storage","fpreal32","values",["size",3,"storage","fpreal32","tuples",[[0,{v},0]]]]]]]]"#
+        )
+    };
+    let usda = |v: &str| {
+        format!("#usda 1.0\ndef Points \"flakes\" {{\n    point3f[] points = [(0, 0, {v})]\n}}\n")
+    };
+    for (name, text, bad, want) in [
+        (
+            "p.geo",
+            &geo as &dyn Fn(&str) -> String,
+            "-1e309",
+            "attribute py of point 0",
+        ),
+        ("p.usda", &usda, "1e309", "attribute pz of point 0"),
+    ] {
+        let p = w.join(name);
+        std::fs::write(&p, text("0.5")).unwrap();
+        let ps = p.display().to_string();
+        let out = fireflakes(["compare", &ps, &ps, "--json"], w);
+        assert!(out.status.success(), "{name}: {}", stderr(&out));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["frames"][0]["a"]["alive"], 1, "{name}");
+        std::fs::write(&p, text(bad)).unwrap();
+        refused(&["compare", &ps, &ps, "--json"], w, &[want, "inf"]);
+    }
+}
+
+/// A binary PLY of `n` vertices x y z (float) and `tail` extra body bytes.
+fn binary_ply(count_in_header: usize, n: usize, tail: &[u8], types: [&str; 3]) -> Vec<u8> {
+    let mut b = format!(
+        "ply\nformat binary_little_endian 1.0\nelement vertex {count_in_header}\nproperty {} x\nproperty {} y\nproperty {} z\nend_header\n",
+        types[0], types[1], types[2]
+    )
+    .into_bytes();
+    for i in 0..n {
+        for c in 0..3 {
+            b.extend_from_slice(&((i * 3 + c) as f32).to_le_bytes());
+        }
+    }
+    b.extend_from_slice(tail);
+    b
+}
+
+#[test]
+fn ply_files_that_lie_about_their_body_are_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    let put = |name: &str, b: &[u8]| {
+        let p = w.join(name);
+        std::fs::write(&p, b).unwrap();
+        p.display().to_string()
+    };
+    let good = put("good.ply", &binary_ply(4, 4, &[], ["float"; 3]));
+    let out = fireflakes(["compare", &good, &good, "--json"], w);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["frames"][0]["a"]["alive"], 4);
+    for (name, bytes, want) in [
+        (
+            "fewer.ply",
+            binary_ply(3, 4, &[], ["float"; 3]),
+            "12 bytes after the declared elements",
+        ),
+        (
+            "zero.ply",
+            binary_ply(0, 4, &[], ["float"; 3]),
+            "48 bytes after the declared elements",
+        ),
+        (
+            "inserted.ply",
+            binary_ply(4, 4, b"\x00\x01\x02", ["float"; 3]),
+            "3 bytes after the declared elements",
+        ),
+        (
+            "retyped.ply",
+            binary_ply(4, 4, &[], ["float", "ushort", "float"]),
+            "8 bytes after the declared elements",
+        ),
+        (
+            "short.ply",
+            binary_ply(5, 4, &[], ["float"; 3]),
+            "truncated",
+        ),
+        (
+            "twice.ply",
+            {
+                let mut b = binary_ply(4, 4, &[], ["float"; 3]);
+                let at = b
+                    .windows(16)
+                    .position(|x| x == b"property float z")
+                    .unwrap();
+                b.splice(at..at, b"property float z\n".iter().copied());
+                b
+            },
+            "declared twice",
+        ),
+    ] {
+        let p = put(name, &bytes);
+        refused(&["compare", &p, &p, "--json"], w, &[name, want]);
+    }
+    for (name, want) in [
+        (
+            "invalid/fuzz/ascii_extra_vertex.ply",
+            "more lines than the header declares",
+        ),
+        (
+            "invalid/fuzz/bin_count0_body12.ply",
+            "12 bytes after the declared elements",
+        ),
+    ] {
+        let p = fx(name);
+        refused(&["compare", &p, &p, "--json"], w, &[want]);
+    }
+    let ascii = put("missing_value.ply", b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 1\n");
+    refused(
+        &["compare", &ascii, &ascii, "--json"],
+        w,
+        &["has no value for z"],
+    );
+}
+
+#[test]
+fn models_are_read_capped_and_their_priors_checked() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    let fire = w.join("fire.$F4.vdb").display().to_string();
+    accepted(
+        &[
+            "scene", "fireball", "--res", "9x17x17", "--frames", "2", "--out", &fire,
+        ],
+        w,
+    );
+    // --model /dev/zero read until memory ran out
+    let r = refused(
+        &[
+            "run",
+            "--input",
+            &fire,
+            "--output",
+            "o.$F4.bgeo",
+            "--model",
+            "/dev/zero",
+        ],
+        w,
+        &["/dev/zero", "over the limit of 268435456"],
+    );
+    assert!(!r.contains("out of memory"), "{r}");
+    // a model whose birth_prior is out of range became a silent 0.5
+    let b = std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.safetensors"))
+        .unwrap();
+    let n = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
+    let mut h: serde_json::Value = serde_json::from_slice(&b[8..8 + n]).unwrap();
+    h["__metadata__"]["birth_prior"] = serde_json::json!("-0.5");
+    let mut hj = serde_json::to_vec(&h).unwrap();
+    while (8 + hj.len()) % 8 != 0 {
+        hj.push(b' ');
+    }
+    let mut m = (hj.len() as u64).to_le_bytes().to_vec();
+    m.extend_from_slice(&hj);
+    m.extend_from_slice(&b[8 + n..]);
+    let model = w.join("bad_prior.safetensors");
+    std::fs::write(&model, &m).unwrap();
+    let model = model.display().to_string();
+    let e = refused(
+        &[
+            "run",
+            "--input",
+            &fire,
+            "--output",
+            "p.$F4.bgeo",
+            "--model",
+            &model,
+            "--birth-mode",
+            "prior",
+        ],
+        w,
+        &[
+            "bad_prior.safetensors",
+            "birth_prior",
+            "-0.5",
+            "not a probability",
+        ],
+    );
+    assert!(
+        !e.contains("--birth-prior"),
+        "names a flag that was never given: {e}"
+    );
+    // the classifier mode does not use the prior: the model runs
+    accepted(
+        &[
+            "run",
+            "--input",
+            &fire,
+            "--output",
+            "q.$F4.bgeo",
+            "--model",
+            &model,
+        ],
+        w,
+    );
+    // an explicit --birth-prior replaces the model's
+    accepted(
+        &[
+            "run",
+            "--input",
+            &fire,
+            "--output",
+            "s.$F4.bgeo",
+            "--model",
+            &model,
+            "--birth-mode",
+            "prior",
+            "--birth-prior",
+            "0.1",
+        ],
+        w,
+    );
+}
+
+#[test]
+fn outputs_never_overwrite_inputs() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    let fire = w.join("fire.$F4.vdb").display().to_string();
+    accepted(
+        &[
+            "scene", "fireball", "--res", "9x17x17", "--frames", "2", "--out", &fire,
+        ],
+        w,
+    );
+    let before = std::fs::read(w.join("fire.0001.vdb")).unwrap();
+    std::fs::hard_link(w.join("fire.0002.vdb"), w.join("link.vdb")).unwrap();
+    // a render whose frame 1 image is a symlink to a cache it reads
+    std::os::unix::fs::symlink(w.join("c.0001.bgeo"), w.join("r.0001.png")).unwrap();
+    accepted(
+        &[
+            "run",
+            "--input",
+            &fire,
+            "--output",
+            "c.$F4.bgeo",
+            "--method",
+            "physics",
+        ],
+        w,
+    );
+    let cache = w.join("c.$F4.bgeo").display().to_string();
+    for (args, flag) in [
+        (vec!["run", "--input", &fire, "--output", &fire], "--output"),
+        (
+            vec![
+                "run",
+                "--input",
+                &fire,
+                "--output",
+                "o.$F4.bgeo",
+                "--stats",
+                "fire.0001.vdb",
+            ],
+            "--stats",
+        ),
+        (
+            vec![
+                "run",
+                "--input",
+                &fire,
+                "--output",
+                "o.$F4.bgeo",
+                "--stats",
+                "link.vdb",
+            ],
+            "--stats",
+        ),
+        (
+            vec!["compare", &cache, &cache, "--plot", "c.0001.bgeo"],
+            "--plot",
+        ),
+        (
+            vec!["render", "--flakes", &cache, "--out", "r.$F4.png"],
+            "--out",
+        ),
+    ] {
+        let e = refused(&args, w, &[flag, "destroy the input"]);
+        assert!(
+            e.contains("fire.0001.vdb") || e.contains("c.0001.bgeo") || e.contains("link.vdb"),
+            "{e}"
+        );
+    }
+    assert_eq!(std::fs::read(w.join("fire.0001.vdb")).unwrap(), before);
+    assert!(!w.join("o.0001.bgeo").exists());
+}
+
+#[test]
+fn a_run_removes_the_temp_files_of_dead_runs_only() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    let fire = w.join("fire.$F4.vdb").display().to_string();
+    accepted(
+        &[
+            "scene", "fireball", "--res", "9x17x17", "--frames", "2", "--out", &fire,
+        ],
+        w,
+    );
+    let out = w.join("out");
+    std::fs::create_dir(&out).unwrap();
+    // a finished (reaped) child's pid is dead; pid 1 and this test's own are alive
+    let mut c = std::process::Command::new("true").spawn().unwrap();
+    let dead = c.id();
+    c.wait().unwrap();
+    let host = fireflakes::atomic::host_tag();
+    let stale = out.join(format!(".fl.0001.bgeo.tmp-{host}-{dead}-0"));
+    let alive = out.join(format!(".fl.0001.bgeo.tmp-{host}-{}-0", std::process::id()));
+    let remote = out.join(format!(".fl.0001.bgeo.tmp-otherhost.example-{dead}-0"));
+    let unrelated = out.join(".notes.txt");
+    for p in [&stale, &alive, &remote, &unrelated] {
+        std::fs::write(p, b"partial").unwrap();
+    }
+    accepted(
+        &[
+            "run",
+            "--input",
+            &fire,
+            "--output",
+            "out/fl.$F4.bgeo",
+            "--method",
+            "physics",
+        ],
+        w,
+    );
+    assert!(!stale.exists(), "the dead run's temp file stayed");
+    for p in [&alive, &remote, &unrelated] {
+        assert!(p.exists(), "{} was removed", p.display());
+    }
+    let mut left: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| {
+            n.contains(".tmp-")
+                && !n.contains(&std::process::id().to_string())
+                && !n.contains("otherhost")
+        })
+        .collect();
+    left.sort();
+    assert!(left.is_empty(), "temp files left by the run: {left:?}");
+}
+
+/// Every output format, twice from identical inputs: the same bytes.
+#[test]
+fn identical_runs_write_identical_bytes_in_every_format() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    let mut files: Vec<PathBuf> = Vec::new();
+    for pass in ["a", "b"] {
+        let p = w.join(pass);
+        std::fs::create_dir(&p).unwrap();
+        let fire = p.join("fire.$F4.vdb").display().to_string();
+        accepted(
+            &[
+                "scene",
+                "fireball",
+                "--res",
+                "9x17x17",
+                "--frames",
+                "2",
+                "--out",
+                &fire,
+                "--preview",
+                &p.join("sheet.png").display().to_string(),
+            ],
+            w,
+        );
+        for ext in ["bgeo", "bgeo.gz", "geo", "geo.gz", "ply", "usda", "vdb"] {
+            let out = p.join(format!("fl.$F4.{ext}")).display().to_string();
+            accepted(
+                &[
+                    "--threads",
+                    if pass == "a" { "1" } else { "2" },
+                    "run",
+                    "--input",
+                    &fire,
+                    "--output",
+                    &out,
+                ],
+                w,
+            );
+        }
+        let ply_ascii = p.join("fa.$F4.ply").display().to_string();
+        accepted(
+            &[
+                "run",
+                "--input",
+                &fire,
+                "--output",
+                &ply_ascii,
+                "--ply-ascii",
+                "--with-cd",
+            ],
+            w,
+        );
+        let exr = p.join("r.$F4.exr").display().to_string();
+        let cache = p.join("fl.$F4.bgeo").display().to_string();
+        accepted(
+            &[
+                "render", "--flakes", &cache, "--fire", &fire, "--out", &exr, "--png", "--width",
+                "96",
+            ],
+            w,
+        );
+        accepted(
+            &[
+                "compare",
+                &cache,
+                &p.join("fl.$F4.ply").display().to_string(),
+                "--plot",
+                &p.join("cmp.png").display().to_string(),
+            ],
+            w,
+        );
+        accepted(
+            &[
+                "run",
+                "--input",
+                &fire,
+                "--output",
+                &p.join("st.$F4.geo").display().to_string(),
+                "--stats",
+                &p.join("stats.json").display().to_string(),
+            ],
+            w,
+        );
+        if pass == "a" {
+            let mut names: Vec<PathBuf> = std::fs::read_dir(&p)
+                .unwrap()
+                .map(|e| e.unwrap().path())
+                .collect();
+            names.sort();
+            files = names;
+        }
+    }
+    let exts: std::collections::BTreeSet<String> = files
+        .iter()
+        .map(|f| {
+            let n = f.file_name().unwrap().to_string_lossy().into_owned();
+            n.split_once('.')
+                .map(|(_, e)| {
+                    e.trim_start_matches(|c: char| c.is_ascii_digit() || c == '.')
+                        .to_string()
+                })
+                .unwrap_or(n)
+        })
+        .collect();
+    for want in [
+        "bgeo", "bgeo.gz", "geo", "geo.gz", "ply", "usda", "vdb", "exr", "png", "json",
+    ] {
+        assert!(
+            exts.iter().any(|e| e.ends_with(want)),
+            "no {want} output: {exts:?}"
+        );
+    }
+    assert!(files.len() >= 25, "{files:?}");
+    for a in &files {
+        let b = w.join("b").join(a.file_name().unwrap());
+        let (x, y) = (std::fs::read(a).unwrap(), std::fs::read(&b).unwrap());
+        if a.file_name().unwrap() == "stats.json" {
+            // wall-clock timings differ by nature; everything else must not
+            let strip = |v: &[u8]| {
+                let mut j: serde_json::Value = serde_json::from_slice(v).unwrap();
+                strip_times(&mut j);
+                j
+            };
+            assert_eq!(strip(&x), strip(&y), "stats.json differs beyond timings");
+            continue;
+        }
+        assert!(
+            x == y,
+            "{} differs between identical runs ({} vs {} bytes)",
+            a.display(),
+            x.len(),
+            y.len()
+        );
+    }
+}
+
+/// Remove the wall-clock fields (`times`, `median*`, `*_ms`, `wall*`) from a stats document.
+fn strip_times(v: &mut serde_json::Value) {
+    match v {
+        serde_json::Value::Object(m) => {
+            m.retain(|k, _| {
+                !(k == "times"
+                    || k.ends_with("_ms")
+                    || k.starts_with("median")
+                    || k.starts_with("wall"))
+            });
+            for x in m.values_mut() {
+                strip_times(x);
+            }
+        }
+        serde_json::Value::Array(a) => a.iter_mut().for_each(strip_times),
+        _ => {}
+    }
+}
+
+/// A full disk: a 1 MiB tmpfs (mounted in a private mount namespace with `unshare`, so nothing
+/// outside this test sees it). Every writer — caches in every format, VDB volumes (`scene`) and
+/// VDB points — must exit 2 naming the failure and leave no file under a final name that does
+/// not read back, and no temporary file.
+#[test]
+fn a_full_disk_fails_every_writer_with_exit_2_and_loses_nothing() {
+    let unshare = ["/usr/bin/unshare", "/bin/unshare"]
+        .into_iter()
+        .find(|p| Path::new(p).exists());
+    let probe = unshare.map(|u| {
+        std::process::Command::new(u)
+            .args(["-rm", "sh", "-c", "d=$(mktemp -d) && mount -t tmpfs -o size=64k tmpfs \"$d\" && umount \"$d\"; rmdir \"$d\""])
+            .status()
+            .map(|s| s.success())
+            .unwrap_or(false)
+    });
+    if probe != Some(true) {
+        // say so loudly: this is not a pass
+        eprintln!(
+            "\n*** SKIPPED a_full_disk_fails_every_writer_with_exit_2_and_loses_nothing: cannot mount \
+             a tmpfs in a user namespace here (unshare -rm); the mocked full-disk unit test in \
+             crates/base (atomic.rs) still ran ***\n"
+        );
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    let fire = w.join("fire.$F4.vdb").display().to_string();
+    accepted(
+        &[
+            "scene", "fireball", "--res", "17x33x33", "--frames", "3", "--out", &fire,
+        ],
+        w,
+    );
+    let bin = env!("CARGO_BIN_EXE_fireflakes");
+    let full = w.join("full");
+    std::fs::create_dir(&full).unwrap();
+    // each command in a fresh tmpfs sized so that the first frame fits and a later one does not
+    // (tmpfs counts 4 KiB pages: caches here are 1-12 kB a frame, VDB points ~40 kB, the fire
+    // frames ~250 kB)
+    let script = format!(
+        r#"set -u
+F="{full}"
+BIN="{bin}"
+IN="{fire}"
+one() {{
+  size="$1"; shift
+  mount -t tmpfs -o size=$size tmpfs "$F" || exit 97
+  "$BIN" "$@" >/dev/null 2>"$F.err"; rc=$?
+  echo "=== $*"; echo "rc $rc"; head -n 3 "$F.err"
+  for f in "$F"/* "$F"/.[!.]*; do [ -e "$f" ] || continue
+    case "$f" in
+      *.tmp-*) echo "TEMP $f" ;;
+      *.vdb) if "$BIN" inspect "$f" >/dev/null 2>&1; then echo "OK $f"; else echo "UNREADABLE $f"; fi ;;
+      *) if "$BIN" compare "$f" "$f" >/dev/null 2>&1; then echo "OK $f"; else echo "UNREADABLE $f"; fi ;;
+    esac
+  done
+  umount "$F"
+}}
+one 8k run --input "$IN" --output "$F/o.\$F4.bgeo" --method physics
+one 8k run --input "$IN" --output "$F/o.\$F4.geo" --method physics
+one 8k run --input "$IN" --output "$F/o.\$F4.ply" --method physics --ply-ascii
+one 8k run --input "$IN" --output "$F/o.\$F4.usda" --method physics
+one 64k run --input "$IN" --output "$F/o.\$F4.vdb" --method physics
+one 300k scene fireball --res 17x33x33 --frames 3 --out "$F/s.\$F4.vdb"
+"#,
+        full = full.display(),
+        fire = fire.replace('$', "\\$"),
+        bin = bin
+    );
+    let o = std::process::Command::new(unshare.unwrap())
+        .args(["-rm", "sh", "-c", &script])
+        .current_dir(w)
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        o.status.success(),
+        "{out}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let blocks: Vec<&str> = out.split("=== ").filter(|b| !b.is_empty()).collect();
+    assert_eq!(blocks.len(), 6, "{out}");
+    for b in blocks {
+        assert!(
+            b.contains("rc 2\n"),
+            "a writer did not exit 2 on a full disk:\n{b}"
+        );
+        assert!(
+            b.contains("OK "),
+            "the frame that fitted is not there:\n{b}"
+        );
+        assert!(
+            b.contains("No space left on device"),
+            "no ENOSPC message:\n{b}"
+        );
+        assert!(
+            !b.contains("UNREADABLE"),
+            "a cut file under a final name:\n{b}"
+        );
+        assert!(!b.contains("TEMP "), "a temporary file left behind:\n{b}");
+    }
+}
