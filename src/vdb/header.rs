@@ -200,7 +200,6 @@ pub fn check(path: &Path) -> Result<(u32, Vec<Descriptor>)> {
         });
         r.seek(end_pos as u64)?;
     }
-    drop(r);
     if version >= tree::MIN_WALK_VERSION {
         for d in &out {
             if d.instance_parent.is_empty() {

@@ -600,7 +600,7 @@ fn models_are_read_capped_and_their_priors_checked() {
     let mut h: serde_json::Value = serde_json::from_slice(&b[8..8 + n]).unwrap();
     h["__metadata__"]["birth_prior"] = serde_json::json!("-0.5");
     let mut hj = serde_json::to_vec(&h).unwrap();
-    while (8 + hj.len()) % 8 != 0 {
+    while !(8 + hj.len()).is_multiple_of(8) {
         hj.push(b' ');
     }
     let mut m = (hj.len() as u64).to_le_bytes().to_vec();

@@ -229,11 +229,14 @@ impl PropertyAccess for Vertex {
     }
 }
 
+/// A header's element: name, count, properties (name, byte size; `None` for a list).
+type Element = (String, u64, Vec<(String, Option<usize>)>);
+
 /// An ASCII body must be exactly the declared elements: per element `count` lines, each with one
 /// value per scalar property (lists: a count, then that many values), and nothing after them.
 fn check_ascii_body(
     body: &[u8],
-    elements: &[(String, u64, Vec<(String, Option<usize>)>)],
+    elements: &[Element],
 ) -> std::result::Result<(), String> {
     let text = std::str::from_utf8(body).map_err(|_| "the ASCII body is not text".to_string())?;
     let mut lines = text

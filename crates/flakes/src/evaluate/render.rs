@@ -181,7 +181,7 @@ pub fn image_height(width: usize, lo: [f32; 3], hi: [f32; 3], view: View) -> Res
     // in f64: extents of ±3e38 bounds overflow f32
     let aspect = (hi[v] as f64 - lo[v] as f64) / (hi[h] as f64 - lo[h] as f64);
     let height = (width as f64 * aspect).round().max(1.0);
-    if !(height <= MAX_IMAGE_SIDE as f64) {
+    if !fireflakes_base::math::at_most(height, MAX_IMAGE_SIDE as f64) {
         return Err(Error::param(
             "bounds",
             format!(
