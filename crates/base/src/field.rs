@@ -160,7 +160,6 @@ pub struct FireFrame {
 }
 
 impl FireFrame {
-    /// A frame with every value zero.
     /// [`FireFrame::zeroed`] with fallible allocation: a box whose voxel count does not fit, or
     /// whose five grids the allocator refuses, is an error instead of an abort.
     pub fn try_zeroed(
@@ -195,6 +194,7 @@ impl FireFrame {
         })
     }
 
+    /// A frame with every value zero.
     pub fn zeroed(frame: i64, bbox: IndexBox, transform: Transform) -> Self {
         let dims = Dims::new(bbox.dims());
         let n = dims.len();

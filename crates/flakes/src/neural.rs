@@ -55,10 +55,7 @@ pub fn model_prior(m: &Model) -> std::result::Result<Option<f32>, String> {
     });
     match x {
         None => Err(format!("birth_prior metadata {v} has no prior number")),
-        Some((k, x)) if fireflakes_base::limits::OPEN_UNIT.contains(x) => {
-            let _ = k;
-            Ok(Some(x as f32))
-        }
+        Some((_, x)) if fireflakes_base::limits::OPEN_UNIT.contains(x) => Ok(Some(x as f32)),
         Some((k, x)) => Err(format!(
             "birth_prior metadata {k} = {x} is not a probability in (0, 1)"
         )),
