@@ -21,11 +21,7 @@ pub fn write(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
 /// for the point attributes). VDB points come back sorted by id.
 pub fn read(path: &Path) -> Result<Flakes> {
     match format_for(path)? {
-        Format::Vdb => {
-            let f = sort_by_id(&crate::vdb::read_points(path)?);
-            check_finite_values(path, &f)?;
-            Ok(f)
-        }
+        Format::Vdb => Ok(sort_by_id(&crate::vdb::read_points(path)?)),
         _ => fireflakes_caches::read(path),
     }
 }
@@ -48,7 +44,6 @@ fn write_vdb(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
             "flake columns have different lengths (internal error)",
         ));
     }
-    check_finite_values(path, flakes)?;
     let md = vec![
         ("fireflakes_frame".to_string(), MetaValue::Int(meta.frame)),
         ("fireflakes_fps".to_string(), MetaValue::Float(meta.fps)),

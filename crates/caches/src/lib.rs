@@ -110,7 +110,6 @@ pub fn format_for(path: &Path) -> Result<Format> {
 /// as it was and no temporary file stays behind.
 pub fn write(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
     check_columns(path, flakes)?;
-    check_finite_values(path, flakes)?;
     match format_for(path)? {
         Format::Bgeo => houdini::write(path, flakes, meta, houdini::Encoding::Binary, false),
         Format::BgeoGz => houdini::write(path, flakes, meta, houdini::Encoding::Binary, true),
@@ -151,7 +150,6 @@ pub fn read(path: &Path) -> Result<Flakes> {
         }
     };
     debug_assert!(f.check());
-    check_finite_values(path, &f)?;
     Ok(f)
 }
 
@@ -171,7 +169,6 @@ pub fn read_bytes(data: &[u8], path: &Path) -> Result<Flakes> {
             ))
         }
     };
-    check_finite_values(path, &f)?;
     Ok(f)
 }
 
@@ -203,16 +200,19 @@ pub(crate) fn check_finite(path: &Path, flakes: &Flakes) -> Result<()> {
     Ok(())
 }
 
-/// For every reader and writer: a cache holds finite values only (a NaN position or an
-/// overflowed `1e309` would poison statistics, bounds and renders downstream, so no writer makes
-/// a file its readers would refuse). The error names the attribute, the flake and its id.
-pub fn check_finite_values(path: &Path, flakes: &Flakes) -> Result<()> {
+/// For the text readers (.geo, .usda, ASCII PLY): the writers never put a non-finite number in a
+/// text cache (JSON and USDA have no portable NaN/Inf, see [`check_finite`]), so one read back —
+/// `1e309` overflowing to inf, a `nan` or `inf` token — is a corrupt file, refused naming the
+/// attribute, the point and its id. Binary caches carry NaN/Inf bits as written (a `life` of +inf
+/// is a flake that never dies); the golden gate and the renderer deal with them.
+pub(crate) fn check_text_finite(path: &Path, flakes: &Flakes) -> Result<()> {
     for (name, col) in float_columns(flakes) {
         if let Some(i) = col.iter().position(|v| !v.is_finite()) {
             return Err(Error::invalid(
                 path,
                 format!(
-                    "attribute {name} of point {i} (id {}) is {}: a flake cache holds finite values only",
+                    "attribute {name} of point {i} (id {}) is {}: a text cache holds finite \
+                     numbers only (a number like 1e309 overflows)",
                     flakes.id[i], col[i]
                 ),
             ));

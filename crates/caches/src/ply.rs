@@ -234,10 +234,7 @@ type Element = (String, u64, Vec<(String, Option<usize>)>);
 
 /// An ASCII body must be exactly the declared elements: per element `count` lines, each with one
 /// value per scalar property (lists: a count, then that many values), and nothing after them.
-fn check_ascii_body(
-    body: &[u8],
-    elements: &[Element],
-) -> std::result::Result<(), String> {
+fn check_ascii_body(body: &[u8], elements: &[Element]) -> std::result::Result<(), String> {
     let text = std::str::from_utf8(body).map_err(|_| "the ASCII body is not text".to_string())?;
     let mut lines = text
         .lines()
@@ -457,7 +454,11 @@ pub fn read_bytes(data: &[u8], path: &Path) -> Result<Flakes> {
     if has("pscale") {
         c.pscale = Some(col(10));
     }
-    c.into_flakes(path, n)
+    let f = c.into_flakes(path, n)?;
+    if format == "ascii" {
+        crate::check_text_finite(path, &f)?;
+    }
+    Ok(f)
 }
 
 #[cfg(test)]

@@ -691,12 +691,16 @@ pub fn read(path: &Path) -> Result<Flakes> {
 /// Read the flakes at time code `frame` (`None`: the default value, else the first sample).
 /// Attributes with samples but none at `frame` are an error naming the frame.
 pub fn read_frame(path: &Path, frame: Option<f64>) -> Result<Flakes> {
-    frame_of_text(&read_text(path)?, path, frame)
+    let f = frame_of_text(&read_text(path)?, path, frame)?;
+    crate::check_text_finite(path, &f)?;
+    Ok(f)
 }
 
 /// [`read`] of a file's bytes (`path` names the errors).
 pub fn read_bytes(data: &[u8], path: &Path) -> Result<Flakes> {
-    frame_of_text(&text_of(data.to_vec(), path)?, path, None)
+    let f = frame_of_text(&text_of(data.to_vec(), path)?, path, None)?;
+    crate::check_text_finite(path, &f)?;
+    Ok(f)
 }
 
 fn frame_of_text(text: &str, path: &Path, frame: Option<f64>) -> Result<Flakes> {

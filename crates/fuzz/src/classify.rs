@@ -2,7 +2,7 @@
 //! with a message) or a failure (signal, panic, stall, memory, exit 0 with an insane result,
 //! anything else). Failures get a signature so a report lists each distinct one once.
 
-use crate::kinds::{Check, Mutant, Tool};
+use crate::kinds::{Check, Kind, Mutant, Tool};
 use crate::runner::{self, Limits, RunResult, Status};
 use serde::Serialize;
 use serde_json::Value;
@@ -393,7 +393,19 @@ fn sanity(m: &Mutant, r: &RunResult, work: &Path, ctx: &Ctx) -> Result<(), Strin
         Check::InspectJson => inspect_sane(&json_of(r)?),
         Check::CacheJson { tool } => {
             let v = json_of(r)?;
-            let alive = compare_sane(&v, false)?;
+            // binary caches carry NaN/inf bits as written (the tool's policy: the golden gate
+            // fails on them, a plain compare shows their statistics as null); text caches cannot
+            // hold them, so a null statistic read from one is a reader that let 1e309 through
+            let alive = if matches!(
+                m.kind,
+                Kind::Bgeo | Kind::BgeoGz | Kind::PlyBin | Kind::VdbPoints
+            ) {
+                v["frames"][0]["a"]["alive"]
+                    .as_u64()
+                    .ok_or("no point count")?
+            } else {
+                compare_sane(&v, false)?
+            };
             if let (Some(t), Some(dir)) = (tool, ctx.tools) {
                 let file = m
                     .files

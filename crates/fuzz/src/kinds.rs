@@ -1256,10 +1256,26 @@ fn flags_mutant(rng: &mut Rng, index: usize, seeds: &Seeds) -> Mutant {
                         "{W}/in/fire.$F4.vdb",
                     ]),
                 ),
-                _ => (
-                    "compare --plot = an input",
-                    s(&["compare", &bgeo, &bgeo, "--plot", "{W}/in/fire.0001.vdb"]),
-                ),
+                _ => {
+                    // the plot aimed at one of the two caches compared (local copies)
+                    for f in seeds.first_frame..=seeds.last_frame {
+                        let name = format!("in/c.{f:04}.bgeo");
+                        if let Ok(d) = std::fs::read(seeds.cache_frame(Kind::Bgeo, f)) {
+                            m.files.push((name.clone(), d));
+                            m.keep.push(name);
+                        }
+                    }
+                    (
+                        "compare --plot = an input",
+                        s(&[
+                            "compare",
+                            "{W}/in/c.$F4.bgeo",
+                            &bgeo,
+                            "--plot",
+                            &format!("{{W}}/in/c.{:04}.bgeo", seeds.first_frame),
+                        ]),
+                    )
+                }
             };
             m.seed = "output over input".into();
             m.ops.push(desc.into());

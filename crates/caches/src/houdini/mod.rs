@@ -115,7 +115,11 @@ pub fn read_bytes(data: &[u8], path: &Path) -> Result<Flakes> {
 
 fn flakes_of(data: &[u8], path: &Path) -> Result<Flakes> {
     let doc = decode(data).map_err(|m| Error::invalid(path, m))?;
-    flakes_from(&doc).map_err(|m| Error::invalid(path, m))
+    let f = flakes_from(&doc).map_err(|m| Error::invalid(path, m))?;
+    if !data.starts_with(MAGIC) {
+        crate::check_text_finite(path, &f)?;
+    }
+    Ok(f)
 }
 
 #[cfg(test)]

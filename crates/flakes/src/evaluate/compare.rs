@@ -107,7 +107,11 @@ pub fn wasserstein1(a: &[f32], b: &[f32], q: usize) -> f64 {
 
 fn speeds(f: &Flakes) -> Vec<f32> {
     (0..f.len())
-        .map(|n| (f.vx[n].powi(2) + f.vy[n].powi(2) + f.vz[n].powi(2)).sqrt())
+        .map(|n| {
+            // in f64: squares of speeds over 1.8e19 overflow f32 (and made the statistic NaN)
+            let (a, b, c) = (f.vx[n] as f64, f.vy[n] as f64, f.vz[n] as f64);
+            ((a * a + b * b + c * c).sqrt()).min(f32::MAX as f64) as f32
+        })
         .collect()
 }
 
@@ -128,9 +132,11 @@ pub fn joint_bounds(a: &Flakes, b: &Flakes) -> ([f32; 3], [f32; 3]) {
             lo[ax] = 0.0;
             hi[ax] = 1.0;
         }
-        let pad = ((hi[ax] - lo[ax]) * 1e-3).max(1e-6);
-        lo[ax] -= pad;
-        hi[ax] += pad;
+        // in f64, clamped to the f32 range: extents near ±3.4e38 overflow f32
+        let pad = ((hi[ax] as f64 - lo[ax] as f64) * 1e-3).max(1e-6);
+        let m = f32::MAX as f64;
+        lo[ax] = (lo[ax] as f64 - pad).max(-m) as f32;
+        hi[ax] = (hi[ax] as f64 + pad).min(m) as f32;
     }
     (lo, hi)
 }
@@ -174,7 +180,7 @@ pub fn compare_frame(
     let w1p = [(&a.px, &b.px, 0usize), (&a.py, &b.py, 1), (&a.pz, &b.pz, 2)].map(|(x, y, ax)| {
         let d = wasserstein1(x, y, 512);
         if d.is_finite() {
-            d / (hi[ax] - lo[ax]) as f64
+            d / (hi[ax] as f64 - lo[ax] as f64)
         } else {
             d
         }
@@ -657,6 +663,33 @@ mod tests {
         assert_eq!(s.missing_in_golden, vec![3]);
         assert_eq!(s.missing_in_candidate, vec![2]);
         assert_eq!(s.common, vec![1]);
+    }
+
+    #[test]
+    fn huge_finite_values_give_finite_statistics() {
+        // speeds of 1e20 and positions near ±3.4e38 overflowed f32 squares and extents: the
+        // statistics came out NaN (null in the JSON)
+        let mut a = cloud(10, 3, 0.0, 100);
+        let mut b = cloud(10, 4, 0.0, 100);
+        a.vx[0] = 1e20;
+        b.vy[1] = -3e38;
+        a.px[2] = 3.4e38;
+        b.px[3] = -3.4e38;
+        let c = compare_frame(
+            1,
+            &a,
+            &b,
+            &mut Tracker::default(),
+            &mut Tracker::default(),
+            0,
+        );
+        assert!(c.w1_speed.is_finite(), "{}", c.w1_speed);
+        assert!(
+            c.w1_position.iter().all(|w| w.is_finite()),
+            "{:?}",
+            c.w1_position
+        );
+        assert!(c.occupancy_overlap.is_finite());
     }
 
     #[test]
