@@ -71,31 +71,10 @@ fn bounded_fuzz_run_finds_no_crash_stall_or_overuse() {
     );
     println!("{txt}");
     eprintln!("{}", report::table(&r));
-    // Known open, reported loudly but not failing this gate: forged checkpoints (checksum
-    // recomputed) whose state is nonsense are issue 16 item 4, built on another branch (i13,
-    // checkpoint format 2). Remove this exception when that lands.
-    let known_open = |rec: &campaign::Record| {
-        rec.kind == Kind::Checkpoint
-            && rec.outcome.class == Class::Insane
-            && rec.ops.iter().any(|o| o.contains("checksum recomputed"))
-    };
-    let open: Vec<String> = r
-        .records
-        .iter()
-        .filter(|rec| known_open(rec))
-        .map(|rec| format!("{}: {}", rec.id, rec.outcome.detail))
-        .collect();
-    if !open.is_empty() {
-        eprintln!(
-            "\n*** KNOWN OPEN (issue 16 item 4, not this gate): {} forged checkpoint(s) accepted:\n{}\n",
-            open.len(),
-            open.join("\n")
-        );
-    }
     let failing: Vec<String> = r
         .records
         .iter()
-        .filter(|rec| rec.outcome.class.is_failure() && !known_open(rec))
+        .filter(|rec| rec.outcome.class.is_failure())
         .map(|rec| {
             format!(
                 "{} {}: {}",

@@ -1051,3 +1051,112 @@ one 300k scene fireball --res 17x33x33 --frames 3 --out "$F/s.\$F4.vdb"
         assert!(!b.contains("TEMP "), "a temporary file left behind:\n{b}");
     }
 }
+
+/// The same guarantee without a mount namespace (runs everywhere): the child's file-size limit
+/// (`RLIMIT_FSIZE`, SIGXFSZ ignored, so a write past it fails with EFBIG like a full disk fails
+/// with ENOSPC). Every writer must exit 2 naming the failure, leave no temporary file, and every
+/// file under a final name must read back.
+#[test]
+fn a_file_size_limit_fails_every_writer_with_exit_2_and_loses_nothing() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    let fire = w.join("fire.$F4.vdb").display().to_string();
+    accepted(
+        &[
+            "scene", "fireball", "--res", "17x33x33", "--frames", "3", "--out", &fire,
+        ],
+        w,
+    );
+    let bin = env!("CARGO_BIN_EXE_fireflakes");
+    // (limit in 512-byte blocks, command): caches of this input are 1–12 kB a frame, VDB points
+    // tens of kB, the scene's VDB frames about 100–250 kB
+    let cases: [(&str, Vec<&str>); 4] = [
+        (
+            "4",
+            vec![
+                "run",
+                "--input",
+                &fire,
+                "--output",
+                "o.$F4.bgeo",
+                "--method",
+                "physics",
+            ],
+        ),
+        (
+            "8",
+            vec![
+                "run",
+                "--input",
+                &fire,
+                "--output",
+                "o.$F4.usda",
+                "--method",
+                "physics",
+            ],
+        ),
+        (
+            "40",
+            vec![
+                "run",
+                "--input",
+                &fire,
+                "--output",
+                "o.$F4.vdb",
+                "--method",
+                "physics",
+            ],
+        ),
+        (
+            "200",
+            vec![
+                "scene",
+                "fireball",
+                "--res",
+                "17x33x33",
+                "--frames",
+                "3",
+                "--out",
+                "s.$F4.vdb",
+            ],
+        ),
+    ];
+    for (blocks, args) in cases {
+        let sub = w.join(format!("lim{blocks}"));
+        std::fs::create_dir(&sub).unwrap();
+        let o = std::process::Command::new("sh")
+            .arg("-c")
+            .arg(format!(
+                "trap '' XFSZ; ulimit -f {blocks}; exec \"$0\" \"$@\""
+            ))
+            .arg(bin)
+            .args(&args)
+            .current_dir(&sub)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(
+            o.status.code(),
+            Some(2),
+            "{args:?} under {blocks} blocks: {err}"
+        );
+        assert!(err.contains("File too large"), "{args:?}: {err}");
+        for e in std::fs::read_dir(&sub).unwrap() {
+            let p = e.unwrap().path();
+            let n = p.file_name().unwrap().to_string_lossy().into_owned();
+            assert!(!n.contains(".tmp-"), "{args:?}: temporary file {n} left");
+            let ps = p.display().to_string();
+            // scene frames are fire volumes; run outputs (VDB points included) are caches
+            let back = if n.starts_with("s.") {
+                fireflakes(["inspect", &ps, "--read"], w)
+            } else {
+                fireflakes(["compare", &ps, &ps], w)
+            };
+            assert!(
+                back.status.success(),
+                "{args:?}: {n} under a final name does not read back: {}",
+                stderr(&back)
+            );
+        }
+    }
+}

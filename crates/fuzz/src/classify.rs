@@ -396,10 +396,11 @@ fn sanity(m: &Mutant, r: &RunResult, work: &Path, ctx: &Ctx) -> Result<(), Strin
             // binary caches carry NaN/inf bits as written (the tool's policy: the golden gate
             // fails on them, a plain compare shows their statistics as null); text caches cannot
             // hold them, so a null statistic read from one is a reader that let 1e309 through
-            let alive = if matches!(
+            let nan_bits = matches!(
                 m.kind,
                 Kind::Bgeo | Kind::BgeoGz | Kind::PlyBin | Kind::VdbPoints
-            ) {
+            );
+            let alive = if nan_bits {
                 v["frames"][0]["a"]["alive"]
                     .as_u64()
                     .ok_or("no point count")?
@@ -417,6 +418,10 @@ fn sanity(m: &Mutant, r: &RunResult, work: &Path, ctx: &Ctx) -> Result<(), Strin
                     Ok(n) => Err(format!(
                         "read {alive} points; the independent decoder counts {n}"
                     )),
+                    // geo_dump.py prints the decoded document as strict JSON, which has no
+                    // NaN/inf: its "invalid number" on a binary cache is its own limit, not
+                    // evidence against the file
+                    Err(why) if nan_bits && why.contains("invalid number") => Ok(()),
                     Err(why) => Err(format!(
                         "read {alive} points from a file the independent decoder rejects: {why}"
                     )),

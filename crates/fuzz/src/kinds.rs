@@ -1427,16 +1427,7 @@ mod determinism {
         let usda =
             b"#usda 1.0\ndef Points \"f\" {\n point3f[] points = [(1, 2, 3), (4, 5, 6)]\n}\n"
                 .to_vec();
-        let mut ck = b"FFCKPT\0\x01".to_vec();
-        ck.extend_from_slice(&1u32.to_le_bytes());
-        ck.extend_from_slice(&2u32.to_le_bytes());
-        ck.extend_from_slice(b"{}");
-        ck.extend_from_slice(&2i64.to_le_bytes());
-        ck.extend_from_slice(&2u32.to_le_bytes());
-        ck.extend_from_slice(&1u64.to_le_bytes());
-        ck.extend_from_slice(&[0u8; 44]);
-        ck.extend_from_slice(&[0u8; 8]);
-        crate::formats::checkpoint::reseal(&mut ck);
+        let ck = crate::formats::checkpoint::tests::tiny(1);
         let vdb: Vec<u8> = [
             &0x5644_4220i64.to_le_bytes()[..],
             &224u32.to_le_bytes(),

@@ -1,7 +1,7 @@
-//! Format-aware edits of run checkpoints (`checkpoint.ffck`, layout in the main crate's
-//! `src/checkpoint.rs` docs): `magic[8] version:u32 key_len:u32 key frame:i64 next_id:u32
-//! count:u64 px py pz vx vy vz temperature age life pscale:[f32; count] id:[u32; count]
-//! checksum:u64` (FNV-1a 64 of everything before it).
+//! Format-aware edits of run checkpoints (`checkpoint.ffck`, format 2, layout in the main crate's
+//! `src/checkpoint.rs` docs): `magic[8] version:u32 header_len:u32 header(JSON: key, frame,
+//! next_id, count, columns [{name, type}], inputs) columns(count values each, f32/u32, in the
+//! header's order) checksum:u64` (FNV-1a 64 of everything before it).
 //!
 //! Raw edits leave the checksum as it is (they must be caught by it); forged edits recompute it so
 //! they reach the field validation — the ones that make nonsense state (duplicate ids, ids at or
@@ -10,6 +10,7 @@
 
 use crate::mutate;
 use crate::rng::Rng;
+use serde_json::Value;
 
 pub fn fnv1a64(bytes: &[u8]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -20,39 +21,64 @@ pub fn fnv1a64(bytes: &[u8]) -> u64 {
     h
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+const MAGIC: &[u8; 8] = b"FFCKPT\0\x01";
+
+#[derive(Clone, Debug, PartialEq)]
 pub struct Layout {
-    pub key: (usize, usize),
-    pub frame: usize,
-    pub next_id: usize,
-    pub count: usize,
+    pub header: Value,
+    /// Byte range of the header JSON.
+    pub header_at: (usize, usize),
+    /// Column names in file order.
+    pub columns: Vec<String>,
     pub n: usize,
-    /// Start of the first array (px).
+    /// Start of the first column.
     pub arrays: usize,
 }
 
+impl Layout {
+    /// Byte offset of value `i` of column `name`.
+    pub fn at(&self, name: &str, i: usize) -> Option<usize> {
+        let c = self.columns.iter().position(|x| x == name)?;
+        Some(self.arrays + 4 * (c * self.n + i))
+    }
+}
+
 pub fn layout(d: &[u8]) -> Option<Layout> {
-    if d.len() < 44 || &d[..8] != b"FFCKPT\0\x01" {
+    if d.len() < 24 || &d[..8] != MAGIC || u32::from_le_bytes(d[8..12].try_into().ok()?) != 2 {
         return None;
     }
-    let kl = u32::from_le_bytes(d[12..16].try_into().ok()?) as usize;
-    let key = (16, 16 + kl);
-    let frame = key.1;
-    let next_id = frame + 8;
-    let count = next_id + 4;
-    let n = u64::from_le_bytes(d.get(count..count + 8)?.try_into().ok()?) as usize;
-    let arrays = count + 8;
-    if arrays.checked_add(n.checked_mul(44)?)?.checked_add(8)? != d.len() {
+    let hl = u32::from_le_bytes(d[12..16].try_into().ok()?) as usize;
+    let header_at = (16, 16usize.checked_add(hl)?);
+    let header: Value = serde_json::from_slice(d.get(header_at.0..header_at.1)?).ok()?;
+    let n = header["count"].as_u64()? as usize;
+    let columns: Vec<String> = header["columns"]
+        .as_array()?
+        .iter()
+        .map(|c| c["name"].as_str().map(str::to_string))
+        .collect::<Option<_>>()?;
+    let arrays = header_at.1;
+    if arrays
+        .checked_add(n.checked_mul(4 * columns.len())?)?
+        .checked_add(8)?
+        != d.len()
+    {
         return None;
     }
     Some(Layout {
-        key,
-        frame,
-        next_id,
-        count,
+        header,
+        header_at,
+        columns,
         n,
         arrays,
     })
+}
+
+/// Replace the header JSON (fixing `header_len`).
+fn set_header(d: &mut Vec<u8>, l: &Layout, h: &Value) {
+    let b = serde_json::to_vec(h).unwrap_or_default();
+    let hl = b.len() as u32;
+    d.splice(l.header_at.0..l.header_at.1, b);
+    d[12..16].copy_from_slice(&hl.to_le_bytes());
 }
 
 /// Recompute the trailing checksum.
@@ -69,25 +95,9 @@ pub struct Edit {
     pub refuse: Option<String>,
 }
 
-/// Array index of each column in the file.
-const COLUMNS: [&str; 11] = [
-    "px",
-    "py",
-    "pz",
-    "vx",
-    "vy",
-    "vz",
-    "temperature",
-    "age",
-    "life",
-    "pscale",
-    "id",
-];
-
 /// `last_frame`: the last frame of the resumed run (a checkpoint frame past it is nonsense).
 pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, last_frame: i64) -> Option<Edit> {
     let l = layout(d)?;
-    let col = |c: usize, i: usize| l.arrays + 4 * (c * l.n + i);
     let forged = |desc: String, refuse: Option<String>, d: &mut Vec<u8>| {
         reseal(d);
         Some(Edit {
@@ -95,11 +105,16 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, last_frame: i64) -> Option<Edit> {
             refuse,
         })
     };
+    let ids: Vec<u32> = (0..l.n)
+        .filter_map(|i| l.at("id", i))
+        .map(|o| u32::from_le_bytes(d[o..o + 4].try_into().unwrap()))
+        .collect();
+    let next = l.header["next_id"].as_u64().unwrap_or(0);
     match rng.weighted(&[3, 3, 3, 3, 4, 3, 2, 2]) {
         0 => {
             // raw byte edits: the checksum must catch them
             let n = d.len();
-            let bounds = [8, 12, 16, l.frame, l.next_id, l.count, l.arrays, n - 8];
+            let bounds = [8, 12, 16, l.header_at.1, l.arrays, n - 8];
             let what = mutate::byte_op(rng, d, (0, n), &bounds);
             Some(Edit {
                 desc: format!("checkpoint raw: {what}"),
@@ -108,29 +123,29 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, last_frame: i64) -> Option<Edit> {
         }
         1 => {
             let v: i64 = *rng.pick(&[i64::MIN, -1, 0, 1, 2, 3, 4, 100, 1 << 40, i64::MAX]);
-            d[l.frame..l.frame + 8].copy_from_slice(&v.to_le_bytes());
+            let mut h = l.header.clone();
+            h["frame"] = v.into();
+            set_header(d, &l, &h);
             let refuse = (v > last_frame)
                 .then(|| format!("checkpoint frame {v} is past the run's last frame {last_frame}"));
             forged(format!("checkpoint frame = {v}"), refuse, d)
         }
         2 => {
-            let ids: Vec<u32> = (0..l.n)
-                .map(|i| u32::from_le_bytes(d[col(10, i)..col(10, i) + 4].try_into().unwrap()))
-                .collect();
             let max = ids.iter().copied().max();
-            let v: u32 = *rng.pick(&[0, 1, max.unwrap_or(0), u32::MAX]);
-            d[l.next_id..l.next_id + 4].copy_from_slice(&v.to_le_bytes());
+            let v: u64 = *rng.pick(&[0, 1, max.unwrap_or(0) as u64, u32::MAX as u64]);
+            let mut h = l.header.clone();
+            h["next_id"] = v.into();
+            set_header(d, &l, &h);
             let refuse = max
-                .filter(|&m| m >= v)
+                .filter(|&m| m as u64 >= v)
                 .map(|m| format!("checkpoint next_id {v} is not above the largest id {m}"));
             forged(format!("checkpoint next_id = {v}"), refuse, d)
         }
-        3 if l.n >= 2 => {
+        3 if l.n >= 2 && !ids.is_empty() => {
             // duplicate ids, or an id at/after next_id
-            let next = u32::from_le_bytes(d[l.next_id..l.next_id + 4].try_into().unwrap());
             if rng.chance(1, 2) {
-                let a = col(10, 0);
-                let b = col(10, 1 + rng.below_usize(l.n - 1));
+                let a = l.at("id", 0)?;
+                let b = l.at("id", 1 + rng.below_usize(l.n - 1))?;
                 let v: [u8; 4] = d[a..a + 4].try_into().unwrap();
                 d[b..b + 4].copy_from_slice(&v);
                 forged(
@@ -140,8 +155,9 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, last_frame: i64) -> Option<Edit> {
                 )
             } else {
                 let k = rng.below_usize(l.n);
-                let v = next.saturating_add(rng.below(3) as u32);
-                d[col(10, k)..col(10, k) + 4].copy_from_slice(&v.to_le_bytes());
+                let v = (next as u32).saturating_add(rng.below(3) as u32);
+                let o = l.at("id", k)?;
+                d[o..o + 4].copy_from_slice(&v.to_le_bytes());
                 forged(
                     format!("checkpoint id[{k}] = {v} (next_id {next})"),
                     Some(format!("checkpoint id {v} is not below next_id {next}")),
@@ -150,61 +166,55 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, last_frame: i64) -> Option<Edit> {
             }
         }
         4 if l.n >= 1 => {
-            // non-finite or nonsense state
-            let c = rng.below_usize(10);
+            // non-finite or nonsense state in a float column
+            let floats: Vec<&String> = l.columns.iter().filter(|c| *c != "id").collect();
+            let name = rng.pick(&floats).to_string();
             let k = rng.below_usize(l.n);
-            let (bits, name) = *rng.pick(&[
+            let (bits, what) = *rng.pick(&[
                 (0x7fc0_0000u32, "NaN"),
                 (0x7f80_0000, "+inf"),
                 (0xff80_0000, "-inf"),
                 (0x7149_f2ca, "1e30"),
                 (0xbf80_0000, "-1"),
             ]);
-            let o = col(c, k);
+            let o = l.at(&name, k)?;
             d[o..o + 4].copy_from_slice(&bits.to_le_bytes());
-            let nonsense = bits & 0x7f80_0000 == 0x7f80_0000
-                || (name == "-1" && matches!(COLUMNS[c], "life" | "pscale" | "age"))
-                || (name == "1e30" && c < 3);
-            let refuse = nonsense.then(|| format!("checkpoint {}[{k}] = {name}", COLUMNS[c]));
-            forged(
-                format!("checkpoint {}[{k}] = {name}", COLUMNS[c]),
-                refuse,
-                d,
-            )
+            // non-finite state must be refused (`life` may be +inf: a flake that never dies);
+            // a finite 1e30 position or a −1 age/life/pscale is left to the run (the flake
+            // leaves the domain or dies at once), the checkpoint's validation does not judge it
+            let nonsense = bits & 0x7f80_0000 == 0x7f80_0000 && !(name == "life" && what == "+inf");
+            let refuse = nonsense.then(|| format!("checkpoint {name}[{k}] = {what}"));
+            forged(format!("checkpoint {name}[{k}] = {what}"), refuse, d)
         }
         5 => {
             // the flake count: with or without matching bytes
-            let v: u64 = *rng.pick(&[
-                0,
-                1,
-                l.n as u64 + 1,
-                u32::MAX as u64,
-                u64::MAX / 44 + 1,
-                u64::MAX,
-            ]);
-            d[l.count..l.count + 8].copy_from_slice(&v.to_le_bytes());
+            let v: u64 = *rng.pick(&[0, 1, l.n as u64 + 1, u32::MAX as u64, u64::MAX]);
+            let mut h = l.header.clone();
+            h["count"] = v.into();
             if v == 0 {
                 d.drain(l.arrays..d.len() - 8);
             }
+            set_header(d, &l, &h);
             forged(format!("checkpoint count = {v}"), None, d)
         }
         6 => {
-            // the key (run parameters) or its length
+            // the header itself: its length, or special numbers inside it
             if rng.chance(1, 2) {
-                let (b, v) = mutate::interesting_bytes(rng, 4, (l.key.1 - l.key.0) as u64);
+                let (b, v) =
+                    mutate::interesting_bytes(rng, 4, (l.header_at.1 - l.header_at.0) as u64);
                 d[12..16].copy_from_slice(&b);
-                forged(format!("checkpoint key length = {v}"), None, d)
+                forged(format!("checkpoint header length = {v}"), None, d)
             } else {
-                let mut key = d[l.key.0..l.key.1].to_vec();
-                let what = mutate::special_numbers(rng, &mut key, 0);
-                let kl = key.len() as u32;
-                d.splice(l.key.0..l.key.1, key);
-                d[12..16].copy_from_slice(&kl.to_le_bytes());
-                forged(format!("checkpoint key {what}"), None, d)
+                let mut hb = d[l.header_at.0..l.header_at.1].to_vec();
+                let what = mutate::special_numbers(rng, &mut hb, 0);
+                let hl = hb.len() as u32;
+                d.splice(l.header_at.0..l.header_at.1, hb);
+                d[12..16].copy_from_slice(&hl.to_le_bytes());
+                forged(format!("checkpoint header {what}"), None, d)
             }
         }
         _ => {
-            let v: u32 = *rng.pick(&[0, 2, u32::MAX]);
+            let v: u32 = *rng.pick(&[0, 1, 3, u32::MAX]);
             d[8..12].copy_from_slice(&v.to_le_bytes());
             forged(format!("checkpoint version = {v}"), None, d)
         }
@@ -212,18 +222,33 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, last_frame: i64) -> Option<Edit> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn tiny(n: usize) -> Vec<u8> {
-        let key = b"{\"k\":1}";
-        let mut d = b"FFCKPT\0\x01".to_vec();
-        d.extend_from_slice(&1u32.to_le_bytes());
-        d.extend_from_slice(&(key.len() as u32).to_le_bytes());
-        d.extend_from_slice(key);
-        d.extend_from_slice(&2i64.to_le_bytes());
-        d.extend_from_slice(&(n as u32).to_le_bytes());
-        d.extend_from_slice(&(n as u64).to_le_bytes());
+    pub(crate) fn tiny(n: usize) -> Vec<u8> {
+        let cols = [
+            "px",
+            "py",
+            "pz",
+            "vx",
+            "vy",
+            "vz",
+            "temperature",
+            "age",
+            "life",
+            "pscale",
+            "id",
+        ];
+        let header = serde_json::json!({
+            "key": {"k": 1}, "frame": 2, "next_id": n, "count": n,
+            "columns": cols.iter().map(|c| serde_json::json!({"name": c, "type": if *c == "id" { "u32" } else { "f32" }})).collect::<Vec<_>>(),
+            "inputs": [],
+        });
+        let hb = serde_json::to_vec(&header).unwrap();
+        let mut d = MAGIC.to_vec();
+        d.extend_from_slice(&2u32.to_le_bytes());
+        d.extend_from_slice(&(hb.len() as u32).to_le_bytes());
+        d.extend_from_slice(&hb);
         for c in 0..10 {
             for i in 0..n {
                 d.extend_from_slice(&((c * 10 + i) as f32).to_le_bytes());
@@ -242,7 +267,8 @@ mod tests {
         let d = tiny(3);
         let l = layout(&d).unwrap();
         assert_eq!(l.n, 3);
-        assert_eq!(l.frame, 23);
+        assert_eq!(l.header["frame"], 2);
+        assert_eq!(l.at("id", 1), Some(l.arrays + 4 * (10 * 3 + 1)));
         let mut refused = 0;
         for s in 0..200 {
             let mut r = Rng::new(s);
