@@ -6,7 +6,7 @@
 # with a test (tests/integration/reliability.rs).
 #
 # Usage: scripts/fuzz.sh N [SEED] [OUT]   (from the repository root)
-#   N     mutants per kind (CI runs 120 with seed 1; 1000 takes about 20-40 minutes on 2 cores)
+#   N     mutants per kind (CI runs 20 with seed 1; 300 took about 10 minutes on 2 loaded cores)
 #   SEED  run seed (default: the date as YYYYMMDD, printed; the same seed gives the same mutants)
 #   OUT   output directory (default fuzz-out)
 # Extra harness options go in FUZZ_OPTS, e.g. FUZZ_OPTS="--kinds vdb-volume,ply-bin --workers 4".
