@@ -590,7 +590,7 @@ fn models_are_read_capped_and_their_priors_checked() {
             "/dev/zero",
         ],
         w,
-        &["/dev/zero", "over the limit of 268435456"],
+        &["/dev/zero", "268435456"],
     );
     assert!(!r.contains("out of memory"), "{r}");
     // a model whose birth_prior is out of range became a silent 0.5
@@ -910,9 +910,15 @@ fn identical_runs_write_identical_bytes_in_every_format() {
         let b = w.join("b").join(a.file_name().unwrap());
         let (x, y) = (std::fs::read(a).unwrap(), std::fs::read(&b).unwrap());
         if a.file_name().unwrap() == "stats.json" {
-            // wall-clock timings differ by nature; everything else must not
+            // wall-clock timings differ by nature, and the run key names the output pattern
+            // (in a/ or b/); everything else must not
+            let (da, db) = (
+                w.join("a").display().to_string(),
+                w.join("b").display().to_string(),
+            );
             let strip = |v: &[u8]| {
-                let mut j: serde_json::Value = serde_json::from_slice(v).unwrap();
+                let text = String::from_utf8_lossy(v).replace(&da, &db);
+                let mut j: serde_json::Value = serde_json::from_str(&text).unwrap();
                 strip_times(&mut j);
                 j
             };

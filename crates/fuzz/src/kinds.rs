@@ -566,8 +566,9 @@ fn command_for(
                 &fire,
                 "--frames",
                 &frames,
+                // relative, as the checkpoint was written (the child runs in {W})
                 "--output",
-                "{W}/o.$F4.bgeo",
+                "o.$F4.bgeo",
                 "--checkpoint",
                 "{W}/ck",
                 "--resume",

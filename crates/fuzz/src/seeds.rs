@@ -293,9 +293,12 @@ pub fn make(
         s.notes
             .push("no shared/ folder: the Houdini reference files are not seeds".into());
     }
-    // checkpoint after frame 2 of 1-3
+    // checkpoint after frame 2 of 1-3; the output pattern is relative (run in ckout/), because a
+    // resume must write the same pattern and each mutant resumes in its own work directory
     let ck = d("ck");
-    let ckout = d("ckout/o.$F4.bgeo");
+    let ckout_dir = dir.join("ckout");
+    std::fs::create_dir_all(&ckout_dir).map_err(|e| format!("{}: {e}", ckout_dir.display()))?;
+    let ckout = "o.$F4.bgeo".to_string();
     run_ok(
         binary,
         &a(&[
@@ -309,7 +312,7 @@ pub fn make(
             "--checkpoint",
             &ck,
         ]),
-        &dir,
+        &ckout_dir,
         &mut made,
     )?;
     s.add(
