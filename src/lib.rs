@@ -24,6 +24,7 @@ pub mod cache;
 pub mod checkpoint;
 pub mod farm;
 pub mod input;
+pub mod learn;
 pub mod sequence;
 pub mod session;
 pub mod vdb;

@@ -14,4 +14,6 @@ mod physics;
 mod reliability;
 mod run;
 mod train;
+mod train_caches;
+mod train_roundtrip;
 mod vdb;

@@ -76,7 +76,7 @@ mod value;
 pub use ascii::decode_ascii;
 pub use binary::decode_binary;
 pub use layout::{emit, encode, write};
-pub use points::flakes_from;
+pub use points::{flakes_from, flakes_with_attributes};
 pub use sink::{AsciiSink, BinarySink, Sink};
 pub use value::{Nums, Value};
 
@@ -103,6 +103,11 @@ pub fn decode(d: &[u8]) -> R<Value> {
 
 /// Read `.bgeo`, `.geo` (and gzipped) point attributes.
 pub fn read(path: &Path) -> Result<Flakes> {
+    read_with_attributes(path).map(|(f, _)| f)
+}
+
+/// [`read`], and which optional attributes the file held.
+pub fn read_with_attributes(path: &Path) -> Result<(Flakes, crate::Attributes)> {
     let data = crate::read_all(path, false)?;
     flakes_of(&data, path)
 }
@@ -110,16 +115,16 @@ pub fn read(path: &Path) -> Result<Flakes> {
 /// [`read`] of a file's bytes (gzipped or not; `path` names the errors).
 pub fn read_bytes(data: &[u8], path: &Path) -> Result<Flakes> {
     let data = crate::gunzip_if(data.to_vec(), path, false)?;
-    flakes_of(&data, path)
+    flakes_of(&data, path).map(|(f, _)| f)
 }
 
-fn flakes_of(data: &[u8], path: &Path) -> Result<Flakes> {
+fn flakes_of(data: &[u8], path: &Path) -> Result<(Flakes, crate::Attributes)> {
     let doc = decode(data).map_err(|m| Error::invalid(path, m))?;
-    let f = flakes_from(&doc).map_err(|m| Error::invalid(path, m))?;
+    let (f, a) = flakes_with_attributes(&doc).map_err(|m| Error::invalid(path, m))?;
     if !data.starts_with(MAGIC) {
         crate::check_text_finite(path, &f)?;
     }
-    Ok(f)
+    Ok((f, a))
 }
 
 #[cfg(test)]
