@@ -14,7 +14,9 @@ use std::process::ExitCode;
 
 use super::choice::choice;
 use super::inspect::fmt_ranges;
+use super::value;
 use super::{Progress, ProgressMode};
+use fireflakes::limits;
 
 #[derive(clap::Args, Debug)]
 pub struct CompareArgs {
@@ -33,7 +35,7 @@ pub struct CompareArgs {
     /// Frames to compare, default every frame of A on disk (with --golden: every frame of both).
     /// Syntax: A-B (inclusive), A-BxS (every S-th frame from A), single frames and lists A,B,C-D,
     /// negative frames -5--1.
-    #[arg(long, value_name = "LIST", allow_hyphen_values = true)]
+    #[arg(long, value_parser = value::frame_list, value_name = "LIST", allow_hyphen_values = true)]
     pub frames: Option<String>,
     /// Without --golden: what to do with frames missing on either side (error, hold the closest
     /// earlier frame, skip the frame). The golden gate accepts only error.
@@ -42,24 +44,24 @@ pub struct CompareArgs {
     /// Relative error allowed per frame on born/alive counts and on mean speed/temperature
     /// (golden check; dimensionless, |b − a| / |a|); overrides --count-tolerance and
     /// --value-tolerance.
-    #[arg(long, value_name = "REL")]
+    #[arg(long, value_parser = value::f64_in(limits::NON_NEGATIVE), value_name = "REL")]
     pub tolerance: Option<f64>,
     /// Relative error allowed on born/alive counts (golden check; dimensionless, |b − a| / max(a, 1)).
-    #[arg(long, value_name = "REL", default_value_t = Tolerance::default().count)]
+    #[arg(long, value_parser = value::f64_in(limits::NON_NEGATIVE), value_name = "REL", default_value_t = Tolerance::default().count)]
     pub count_tolerance: f64,
     /// Relative error allowed on mean speed and mean temperature (golden check; dimensionless).
-    #[arg(long, value_name = "REL", default_value_t = Tolerance::default().value)]
+    #[arg(long, value_parser = value::f64_in(limits::NON_NEGATIVE), value_name = "REL", default_value_t = Tolerance::default().value)]
     pub value_tolerance: f64,
     /// Minimum occupancy-histogram overlap per frame (golden check; 0..1, 1 = identical).
-    #[arg(long, value_name = "FRACTION", default_value_t = Tolerance::default().overlap)]
+    #[arg(long, value_parser = value::f64_in(limits::UNIT), value_name = "FRACTION", default_value_t = Tolerance::default().overlap)]
     pub min_overlap: f64,
     /// Largest Wasserstein-1 distance of positions (per axis, divided by the axis extent) and
     /// speeds (divided by A's mean speed) per frame (golden check; dimensionless).
-    #[arg(long, value_name = "W1", default_value_t = Tolerance::default().w1)]
+    #[arg(long, value_parser = value::f64_in(limits::NON_NEGATIVE), value_name = "W1", default_value_t = Tolerance::default().w1)]
     pub max_w1: f64,
     /// Occupancy histogram bins per axis, 0..=256 (0 = automatic from the point count, ~32 points
     /// per bin).
-    #[arg(long, value_name = "N", default_value_t = 0)]
+    #[arg(long, value_parser = value::usize_in(limits::BINS), value_name = "N", default_value_t = 0)]
     pub bins: usize,
     /// Names of A and B in the report and the plot.
     #[arg(long, value_delimiter = ',', default_values_t = ["A".to_string(), "B".to_string()])]
@@ -199,12 +201,18 @@ struct Verdict {
 }
 
 pub fn run(args: &CompareArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
-    if args.bins > 256 {
-        bail!("--bins: must be 0 (automatic) to 256, got {}", args.bins);
-    }
     let golden = args.golden.is_some();
     let plan = plan(args)?;
     let files = &plan.files;
+    if let Some(p) = &args.plot {
+        // the plot must not replace one of the caches it compares
+        let mut inputs = fireflakes::atomic::Inputs::new();
+        for (_, a, b) in files {
+            inputs.add(a);
+            inputs.add(b);
+        }
+        fireflakes::atomic::refuse_overwrite(&inputs, "plot", p)?;
+    }
     let mut bar = Progress::new(progress, files.len() as u64, "compare");
     let (mut ta, mut tb) = (Tracker::default(), Tracker::default());
     let mut frames: Vec<FrameComparison> = Vec::with_capacity(files.len());

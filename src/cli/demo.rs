@@ -9,7 +9,9 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
+use super::value;
 use super::{dispatch, Cli, ProgressMode};
+use fireflakes::limits;
 
 #[derive(clap::Args, Debug)]
 pub struct DemoArgs {
@@ -28,7 +30,7 @@ pub struct DemoArgs {
     #[arg(long, value_name = "NXxNYxNZ", default_value = "40x80x80")]
     pub res: String,
     /// Number of frames of the scene, a count N (frames 1..=N).
-    #[arg(long, value_name = "N", default_value_t = 48)]
+    #[arg(long, value_parser = value::usize_in(limits::SCENE_FRAMES), value_name = "N", default_value_t = 48)]
     pub frames: usize,
     /// Seed of the scene and both runs.
     #[arg(long, default_value_t = 0)]

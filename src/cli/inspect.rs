@@ -4,6 +4,7 @@
 
 use super::choice::choice;
 use super::gridargs::GridArgs;
+use super::value;
 use fireflakes::sequence::{gaps, parse_frames, Missing, Sequence};
 use fireflakes::vdb::{self, GridInfo, GridStats, Roles};
 use std::path::Path;
@@ -19,7 +20,7 @@ pub struct InspectArgs {
     pub json: bool,
     /// Frames to inspect, default every frame on disk. Syntax: A-B (inclusive), A-BxS (every S-th
     /// frame from A), single frames and lists A,B,C-D, negative frames -5--1.
-    #[arg(long, value_name = "LIST", allow_hyphen_values = true)]
+    #[arg(long, value_parser = value::frame_list, value_name = "LIST", allow_hyphen_values = true)]
     pub frames: Option<String>,
     /// What to do with requested frames that are not on disk.
     #[arg(long, value_parser = choice::<Missing>(), default_value = "error")]

@@ -2,10 +2,12 @@
 //! it) as linear EXR (`flakes.R/G/B`, `fire.R/G/B`, `A`) and/or tone-mapped PNG.
 
 use super::choice::choice;
+use super::value;
 use anyhow::{bail, Context};
 use fireflakes::cache;
 use fireflakes::evaluate::render::{self, FireMode, RenderParams, View};
 use fireflakes::field::FireFrame;
+use fireflakes::limits;
 use fireflakes::sequence::{self, Missing, Sequence};
 use fireflakes::vdb;
 use std::path::{Path, PathBuf};
@@ -30,14 +32,14 @@ pub struct RenderArgs {
     pub png: bool,
     /// Frames to render, default every frame of the flake cache on disk. Syntax: A-B (inclusive),
     /// A-BxS (every S-th frame from A), single frames and lists A,B,C-D, negative frames -5--1.
-    #[arg(long, value_name = "LIST", allow_hyphen_values = true)]
+    #[arg(long, value_parser = value::frame_list, value_name = "LIST", allow_hyphen_values = true)]
     pub frames: Option<String>,
     /// What to do with requested frames missing on disk (flake cache or fire): error, hold the
     /// closest earlier frame, or skip the frame.
     #[arg(long, value_parser = choice::<Missing>(), default_value = "error")]
     pub missing: Missing,
     /// Image width in pixels (height follows the aspect of the framed bounds).
-    #[arg(long, value_name = "PIXELS", default_value_t = 480)]
+    #[arg(long, value_parser = value::usize_in(limits::IMAGE_SIZE), value_name = "PIXELS", default_value_t = 480)]
     pub width: usize,
     /// Orthographic camera direction.
     #[arg(long, value_parser = choice::<View>(), default_value = "front")]
@@ -46,20 +48,20 @@ pub struct RenderArgs {
     #[arg(long, value_parser = choice::<FireMode>(), default_value = "emission")]
     pub fire_mode: FireMode,
     /// Linear exposure multiplier (dimensionless).
-    #[arg(long, value_name = "FACTOR", default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::EXPOSURE), value_name = "FACTOR", default_value_t = 1.0)]
     pub exposure: f32,
     /// Motion-blur shutter as a fraction of a frame (0 = off, 0.5 = 180°).
-    #[arg(long, value_name = "FRACTION", default_value_t = 0.5)]
+    #[arg(long, value_parser = value::f32_in(limits::SHUTTER), value_name = "FRACTION", default_value_t = 0.5)]
     pub shutter: f32,
     /// Frames per second of the sequence, frames/s (for the shutter length).
-    #[arg(long, value_name = "FPS", default_value_t = 24.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FPS), value_name = "FPS", default_value_t = 24.0)]
     pub fps: f32,
     /// Disc radius = pscale × this (dimensionless factor on the world-unit pscale), at least
     /// --min-radius pixels.
-    #[arg(long, value_name = "FACTOR", default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::POSITIVE_SCALE), value_name = "FACTOR", default_value_t = 1.0)]
     pub radius_scale: f32,
     /// Smallest disc radius, pixels.
-    #[arg(long, value_name = "PIXELS", default_value_t = 0.8)]
+    #[arg(long, value_parser = value::f32_in(limits::MIN_RADIUS_PX), value_name = "PIXELS", default_value_t = 0.8)]
     pub min_radius: f32,
     /// World bounds to frame "x0,y0,z0,x1,y1,z1", world units (default: the fire's domain, else
     /// the flakes').
@@ -80,9 +82,6 @@ fn is_png(p: &Path) -> bool {
 }
 
 pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
-    if args.width == 0 || args.width > 16384 {
-        bail!("--width: must be 1..=16384, got {}", args.width);
-    }
     let out = Sequence::parse(&args.output).context("--output")?;
     let probe = out.path_for(0);
     let ext_ok = probe
@@ -170,6 +169,23 @@ pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode
         fire: args.fire_mode,
         ..Default::default()
     };
+    // no image may replace a cache or a fire frame it is made from
+    let mut inputs = fireflakes::atomic::Inputs::new();
+    for s in &sources {
+        inputs.add(&s.path);
+        if let Some(f) = &fire_seq {
+            inputs.add(&f.path_for(s.frame));
+        }
+    }
+    for s in &sources {
+        let p = out.path_for(s.frame);
+        fireflakes::atomic::refuse_overwrite(&inputs, "output", &p)?;
+        if args.png {
+            fireflakes::atomic::refuse_overwrite(&inputs, "output", &p.with_extension("png"))?;
+        }
+    }
+    // the image size, checked once for the whole sequence (a fixed camera)
+    let height = render::image_height(params.width, bounds.0, bounds.1, params.view)?;
     let mut bar = Progress::new(progress, sources.len() as u64, "render");
     let mut written = 0usize;
     let mut last = PathBuf::new();
@@ -179,7 +195,7 @@ pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode
             Some(f) => Some(f),
             None => read_fire(s.frame)?,
         };
-        let r = render::render(&flakes, fire.as_ref(), bounds.0, bounds.1, &params);
+        let r = render::render(&flakes, fire.as_ref(), bounds.0, bounds.1, &params)?;
         let path = out.path_for(s.frame);
         if is_png(&path) {
             render::tonemap(&r).save_png(&path)?;
@@ -197,14 +213,16 @@ pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode
     eprintln!(
         "rendered {written} frame(s) at {}x{} ({:?} view), last: {}",
         params.width,
-        render::image_height(params.width, bounds.0, bounds.1, params.view),
+        height,
         params.view,
         last.display()
     );
     Ok(ExitCode::SUCCESS)
 }
 
-/// Union of the flakes' positions over all frames, padded by 5%.
+/// Union of the flakes' positions over all frames, padded by 5% of the largest extent on every
+/// axis (a sheet of flakes with no extent along one axis still frames as a sensible image, not
+/// a 16×8800 sliver).
 fn flake_bounds(paths: &[PathBuf]) -> anyhow::Result<([f32; 3], [f32; 3])> {
     let mut lo = [f32::INFINITY; 3];
     let mut hi = [f32::NEG_INFINITY; 3];
@@ -220,10 +238,13 @@ fn flake_bounds(paths: &[PathBuf]) -> anyhow::Result<([f32; 3], [f32; 3])> {
     if !lo[0].is_finite() {
         return Ok(([0.0; 3], [1.0; 3]));
     }
+    let largest = (0..3)
+        .map(|a| hi[a] as f64 - lo[a] as f64)
+        .fold(0.0f64, f64::max);
+    let pad = (largest * 0.05).max(1e-3);
     for a in 0..3 {
-        let pad = ((hi[a] - lo[a]) * 0.05).max(1e-3);
-        lo[a] -= pad;
-        hi[a] += pad;
+        lo[a] = (lo[a] as f64 - pad) as f32;
+        hi[a] = (hi[a] as f64 + pad) as f32;
     }
     Ok((lo, hi))
 }

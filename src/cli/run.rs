@@ -8,11 +8,13 @@
 
 use super::choice::choice;
 use super::gridargs::GridArgs;
+use super::value;
 use super::{Progress, ProgressMode};
 use anyhow::Context;
 use fireflakes::advect::MotionParams;
 use fireflakes::emit::{FirstFrame, PhysicsBirth, SpawnParams};
 use fireflakes::input::{FireInput, Units};
+use fireflakes::limits;
 use fireflakes::math::{parse_box, parse_floats};
 use fireflakes::neural::{BirthMode, InputPolicy, NanPolicy};
 use fireflakes::nn::Model;
@@ -43,7 +45,7 @@ pub struct InputArgs {
     pub input: String,
     /// Frames to run, default every frame of the input on disk. Syntax: A-B (inclusive), A-BxS
     /// (every S-th frame from A), single frames and lists A,B,C-D, negative frames -5--1.
-    #[arg(long, value_name = "LIST", allow_hyphen_values = true)]
+    #[arg(long, value_parser = value::frame_list, value_name = "LIST", allow_hyphen_values = true)]
     pub frames: Option<String>,
     /// What to do with requested frames that are not on disk.
     #[arg(long, value_parser = choice::<Missing>(), default_value = "error")]
@@ -55,22 +57,22 @@ pub struct InputArgs {
     pub velocity_unit: VelocityUnit,
     /// Solver time units per frame, for --velocity-unit voxels-per-time-unit (mantaflow's dt;
     /// dimensionless).
-    #[arg(long, value_name = "UNITS", default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::TIME_UNITS_PER_FRAME), value_name = "UNITS", default_value_t = 1.0)]
     pub time_units_per_frame: f32,
     /// Extra factor on the input velocity, after the unit conversion (dimensionless).
-    #[arg(long, value_name = "FACTOR", default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE), value_name = "FACTOR", default_value_t = 1.0)]
     pub velocity_scale: f32,
     /// Factor on the input temperature, dimensionless (mantaflow heat 0..1.75: about 1.4).
-    #[arg(long, value_name = "FACTOR", default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE), value_name = "FACTOR", default_value_t = 1.0)]
     pub temperature_scale: f32,
     /// Factor on the input density (dimensionless).
-    #[arg(long, value_name = "FACTOR", default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE), value_name = "FACTOR", default_value_t = 1.0)]
     pub density_scale: f32,
     /// NaN/Inf voxels in the input: error (naming file, grid, voxel) or replace with zero.
     #[arg(long, value_parser = choice::<NanPolicy>(), default_value = "error")]
     pub nan: NanPolicy,
     /// Frames per second of the sequence (frames/s).
-    #[arg(long, value_name = "FPS", default_value_t = 24.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FPS), value_name = "FPS", default_value_t = 24.0)]
     pub fps: f32,
 }
 
@@ -108,7 +110,7 @@ pub struct NeuralArgs {
     #[arg(long, value_name = "FILE")]
     pub model: Option<PathBuf>,
     /// The artist's amount TH in [0, 1] (dimensionless): a classified birth survives if r ≤ TH.
-    #[arg(long, value_name = "TH", default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::UNIT), value_name = "TH", default_value_t = 1.0)]
     pub amount: f32,
     /// Calibrate --amount so the run's frames give exactly N births in total (flakes).
     #[arg(long, value_name = "N")]
@@ -118,10 +120,10 @@ pub struct NeuralArgs {
     pub birth_mode: BirthMode,
     /// p(born) threshold of --birth-mode classifier, a probability in [0, 1] (default: the
     /// model's).
-    #[arg(long, value_name = "P")]
+    #[arg(long, value_parser = value::f32_in(limits::OPEN_UNIT), value_name = "P")]
     pub birth_threshold: Option<f32>,
     /// Prior π of --birth-mode prior, a probability in (0, 1) (default: the model's birth_prior).
-    #[arg(long, value_name = "P")]
+    #[arg(long, value_parser = value::f32_in(limits::OPEN_UNIT), value_name = "P")]
     pub birth_prior: Option<f32>,
 }
 
@@ -146,31 +148,31 @@ impl NeuralArgs {
 #[command(next_help_heading = "Physics method")]
 pub struct PhysicsArgs {
     /// Minimum fire temperature of an emitting voxel (temperature units of the input).
-    #[arg(long, value_name = "T", default_value_t = PhysicsBirth::default().birth_temperature)]
+    #[arg(long, value_parser = value::f32_in(limits::NOT_NAN), value_name = "T", default_value_t = PhysicsBirth::default().birth_temperature)]
     pub birth_temperature: f32,
     /// Minimum |ΔE| since the previous frame, E = ρ(½|u|² + c_T·T) (density × (world/s)²).
-    #[arg(long, value_name = "E", default_value_t = PhysicsBirth::default().birth_energy)]
+    #[arg(long, value_parser = value::f32_in(limits::NOT_NAN), value_name = "E", default_value_t = PhysicsBirth::default().birth_energy)]
     pub birth_energy: f32,
     /// Expected births per qualifying voxel per frame (flakes; a probability when ≤ 1).
-    #[arg(long, value_name = "N", default_value_t = PhysicsBirth::default().birth_chance)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), value_name = "N", default_value_t = PhysicsBirth::default().birth_chance)]
     pub birth_chance: f32,
     /// c_T: weight of the temperature in the energy, (world/s)² per temperature unit.
-    #[arg(long, value_name = "C", default_value_t = PhysicsBirth::default().c_temperature)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE), value_name = "C", default_value_t = PhysicsBirth::default().c_temperature)]
     pub birth_energy_temperature_weight: f32,
     /// Energy change of the first frame of the run (no previous frame).
     #[arg(long, value_parser = choice::<FirstFrame>(), default_value = "empty")]
     pub first_frame: FirstFrame,
     /// Linear (Stokes) flow coupling, 1/s.
-    #[arg(long, value_name = "RATE", default_value_t = MotionParams::default().c_flow)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), value_name = "RATE", default_value_t = MotionParams::default().c_flow)]
     pub c_flow: f32,
     /// Quadratic drag, 1/world unit.
-    #[arg(long, value_name = "C", default_value_t = MotionParams::default().c_drag)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), value_name = "C", default_value_t = MotionParams::default().c_drag)]
     pub c_drag: f32,
     /// Lift c_lift·t·(v × ω), per temperature unit.
-    #[arg(long, value_name = "C", default_value_t = MotionParams::default().c_lift)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE), value_name = "C", default_value_t = MotionParams::default().c_lift)]
     pub c_lift: f32,
     /// Buoyancy, world units/s² per temperature unit.
-    #[arg(long, value_name = "C", default_value_t = MotionParams::default().c_buoy)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE), value_name = "C", default_value_t = MotionParams::default().c_buoy)]
     pub c_buoy: f32,
     /// Up direction x,y,z (world axes; normalised).
     #[arg(long, value_name = "X,Y,Z", value_parser = parse_vec3, default_value = "0,1,0", allow_hyphen_values = true)]
@@ -185,34 +187,34 @@ pub struct FlakeArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Simulated seconds per real second (dimensionless; 0.5: slow motion).
-    #[arg(long, value_name = "FACTOR", default_value_t = 1.0)]
+    #[arg(long, value_parser = value::f32_in(limits::TIME_SCALE), value_name = "FACTOR", default_value_t = 1.0)]
     pub time_scale: f32,
     /// Rate at which a flake heats towards the fire temperature, 1/s.
-    #[arg(long, value_name = "RATE", default_value_t = MotionParams::default().heat_rate)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), value_name = "RATE", default_value_t = MotionParams::default().heat_rate)]
     pub heat_rate: f32,
     /// Rate of radiative cooling, 1/s.
-    #[arg(long, value_name = "RATE", default_value_t = MotionParams::default().cool_rate)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), value_name = "RATE", default_value_t = MotionParams::default().cool_rate)]
     pub cool_rate: f32,
     /// Advection substeps per frame (neural default: the model's training value, else 4).
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_parser = value::u32_in(limits::SUBSTEPS), value_name = "N")]
     pub substeps: Option<u32>,
     /// Flakes slower than this die, world units/s [default: a learned model's fitted value, else
     /// 0.05].
-    #[arg(long, value_name = "SPEED")]
+    #[arg(long, value_parser = value::f32_in(limits::NON_NEGATIVE), value_name = "SPEED")]
     pub min_speed: Option<f32>,
     /// Longest flake life, seconds ('inf': no limit) [default: a learned model's fitted value,
     /// else 3].
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, value_parser = value::f32_in(limits::MAX_AGE), value_name = "SECONDS")]
     pub max_age: Option<f32>,
     /// Relative spread of the life, 0..1 (dimensionless): life = max_age·(1 − spread·U)
     /// [default: a learned model's fitted value, else 0.5].
-    #[arg(long, value_name = "SPREAD")]
+    #[arg(long, value_parser = value::f32_in(limits::UNIT), value_name = "SPREAD")]
     pub life_spread: Option<f32>,
     /// Median flake radius, world units (default: 0.1 × voxel size).
-    #[arg(long, value_name = "RADIUS")]
+    #[arg(long, value_parser = value::f32_in(limits::POSITIVE_SCALE), value_name = "RADIUS")]
     pub pscale: Option<f32>,
     /// Log-normal spread of the radius (σ of ln radius, dimensionless).
-    #[arg(long, value_name = "SIGMA", default_value_t = SpawnParams::default().pscale_spread)]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), value_name = "SIGMA", default_value_t = SpawnParams::default().pscale_spread)]
     pub pscale_spread: f32,
     /// World box xmin,ymin,zmin,xmax,ymax,zmax (world units) outside which flakes die (default:
     /// the frame's box).
@@ -220,7 +222,7 @@ pub struct FlakeArgs {
     pub domain: Option<Bounds>,
     /// Voxels added around the frame's box when --domain is not given (voxels) [default: a
     /// learned model's fitted value, else 0].
-    #[arg(long, value_name = "VOXELS")]
+    #[arg(long, value_parser = value::f32_in(limits::FINITE_NON_NEGATIVE), value_name = "VOXELS")]
     pub domain_padding: Option<f32>,
 }
 
@@ -432,6 +434,7 @@ pub struct CalibrateArgs {
     /// Simulated seconds per real second (dimensionless; must be the run's).
     #[arg(
         long,
+        value_parser = value::f32_in(limits::TIME_SCALE),
         value_name = "FACTOR",
         default_value_t = 1.0,
         help_heading = "Flakes"

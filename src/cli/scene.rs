@@ -9,7 +9,9 @@ use fireflakes::firesim::{parse_res, preset, scene_metadata, simulate, PreviewSh
 use fireflakes::sequence::Sequence;
 use fireflakes::vdb::{write_fire_frame, MetaValue, WriteOptions};
 
+use super::value;
 use super::{Progress, ProgressMode};
+use fireflakes::limits;
 
 #[derive(clap::Args, Debug)]
 pub struct SceneArgs {
@@ -27,10 +29,10 @@ pub struct SceneArgs {
     #[arg(long, value_name = "NXxNYxNZ", default_value = "65x130x130")]
     pub res: String,
     /// Number of frames to simulate, a count N (frames 1..=N; default: the preset's length).
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_parser = value::usize_in(limits::SCENE_FRAMES), value_name = "N")]
     pub frames: Option<usize>,
     /// Frames per second of the output sequence (frames/s).
-    #[arg(long, value_name = "FPS", default_value_t = 24.0)]
+    #[arg(long, value_parser = value::f32_in(limits::FPS), value_name = "FPS", default_value_t = 24.0)]
     pub fps: f32,
     /// Seed of the scene's random variations and flicker.
     #[arg(long, default_value_t = 0)]
@@ -39,7 +41,7 @@ pub struct SceneArgs {
     #[arg(long, value_name = "PNG")]
     pub preview: Option<PathBuf>,
     /// Number of frames shown on the contact sheet.
-    #[arg(long, value_name = "N", default_value_t = 6)]
+    #[arg(long, value_parser = value::usize_in(limits::PREVIEW_FRAMES), value_name = "N", default_value_t = 6)]
     pub preview_frames: usize,
 }
 

@@ -183,7 +183,7 @@ pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
     let mut o = Opened::open(path)?;
     let grids = o.grids()?;
     let plan = plan(path, &grids, opts)?;
-    let mut f = plan.frame(opts.frame);
+    let mut f = plan.frame(path, opts.frame)?;
     if f.is_empty() {
         return Ok(f);
     }
@@ -210,7 +210,7 @@ fn read_isolated(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
     isolation::with_reader(path, |path, timeout| {
         let grids = isolation::reader_open(path, timeout)?;
         let plan = plan(path, &grids, opts)?;
-        let mut f = plan.frame(opts.frame);
+        let mut f = plan.frame(path, opts.frame)?;
         if f.is_empty() {
             return Ok(f);
         }
@@ -269,17 +269,31 @@ struct Plan {
 
 impl Plan {
     /// The zeroed frame the requests fill (empty when the box is).
-    fn frame(&self, frame: i64) -> FireFrame {
-        let mut f = FireFrame::zeroed(frame, self.bbox, self.transform);
+    /// Allocated fallibly: a box too big for memory is an error naming it, not an abort.
+    fn frame(&self, path: &Path, frame: i64) -> Result<FireFrame> {
+        let alloc = |e: crate::bytes::ReadError| {
+            let d = self.bbox.dims();
+            Error::invalid(
+                path,
+                format!(
+                    "box {}x{}x{} ({} voxels): {e}",
+                    d[0],
+                    d[1],
+                    d[2],
+                    self.bbox.voxel_count()
+                ),
+            )
+        };
+        let mut f = FireFrame::try_zeroed(frame, self.bbox, self.transform).map_err(alloc)?;
         if !self.bbox.is_empty() {
             if self.flame {
-                f.flame = Some(vec![0f32; f.len()]);
+                f.flame = Some(crate::bytes::try_zeroed(f.len(), "flame grid").map_err(alloc)?);
             }
             if self.fuel {
-                f.fuel = Some(vec![0f32; f.len()]);
+                f.fuel = Some(crate::bytes::try_zeroed(f.len(), "fuel grid").map_err(alloc)?);
             }
         }
-        f
+        Ok(f)
     }
 }
 

@@ -183,6 +183,25 @@ pub fn read_with_attributes(path: &Path) -> Result<(Flakes, Attributes)> {
     Ok((f, a))
 }
 
+/// [`read`] of bytes already in memory (fuzz targets, tests); `path` picks the format by its
+/// extension and names the errors.
+pub fn read_bytes(data: &[u8], path: &Path) -> Result<Flakes> {
+    let f = match format_for(path)? {
+        Format::Bgeo | Format::BgeoGz | Format::Geo | Format::GeoGz => {
+            houdini::read_bytes(data, path)?
+        }
+        Format::Ply => ply::read_bytes(data, path)?,
+        Format::Usda => usd::read_bytes(data, path)?,
+        Format::Vdb => {
+            return Err(Error::not_supported(
+                path,
+                "VDB points are read through the OpenVDB bridge (fireflakes::cache::read)",
+            ))
+        }
+    };
+    Ok(f)
+}
+
 /// Every column of `flakes` must have the same length.
 pub(crate) fn check_columns(path: &Path, flakes: &Flakes) -> Result<()> {
     if flakes.check() {
@@ -203,6 +222,27 @@ pub(crate) fn check_finite(path: &Path, flakes: &Flakes) -> Result<()> {
                 path,
                 format!(
                     "attribute {name} of flake {i} (id {}) is {} and a text cache cannot hold it",
+                    flakes.id[i], col[i]
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// For the text readers (.geo, .usda, ASCII PLY): the writers never put a non-finite number in a
+/// text cache (JSON and USDA have no portable NaN/Inf, see [`check_finite`]), so one read back —
+/// `1e309` overflowing to inf, a `nan` or `inf` token — is a corrupt file, refused naming the
+/// attribute, the point and its id. Binary caches carry NaN/Inf bits as written (a `life` of +inf
+/// is a flake that never dies); the golden gate and the renderer deal with them.
+pub(crate) fn check_text_finite(path: &Path, flakes: &Flakes) -> Result<()> {
+    for (name, col) in float_columns(flakes) {
+        if let Some(i) = col.iter().position(|v| !v.is_finite()) {
+            return Err(Error::invalid(
+                path,
+                format!(
+                    "attribute {name} of point {i} (id {}) is {}: a text cache holds finite \
+                     numbers only (a number like 1e309 overflows)",
                     flakes.id[i], col[i]
                 ),
             ));
@@ -323,19 +363,38 @@ impl Columns {
 
 /// Open a file for reading (gzip-transparent when `gz`), whole into memory.
 pub(crate) fn read_all(path: &Path, gz: bool) -> Result<Vec<u8>> {
-    let raw = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    gunzip_if(read_file(path)?, path, gz)
+}
+
+/// The bytes, gunzipped (capped) when `gz` or when they start with the gzip magic.
+pub(crate) fn gunzip_if(raw: Vec<u8>, path: &Path, gz: bool) -> Result<Vec<u8>> {
     if gz || raw.starts_with(&[0x1f, 0x8b]) {
-        use std::io::Read;
-        let mut out = Vec::with_capacity(raw.len() * 3);
-        flate2::read::MultiGzDecoder::new(&raw[..])
-            .read_to_end(&mut out)
-            .map_err(|e| {
-                Error::invalid(path, format!("gzip stream is corrupt or truncated: {e}"))
-            })?;
-        Ok(out)
+        // a gzip bomb (a small file inflating to terabytes) stops at the same cap
+        fireflakes_base::bytes::read_capped(
+            flate2::read::MultiGzDecoder::new(&raw[..]),
+            MAX_CACHE_BYTES,
+            raw.len() as u64 * 3,
+            "decompressed gzip stream",
+        )
+        .map_err(|e| match e {
+            fireflakes_base::bytes::ReadError::Io { msg, .. } => {
+                Error::invalid(path, format!("gzip stream is corrupt or truncated: {msg}"))
+            }
+            e => Error::invalid(path, e.to_string()),
+        })
     } else {
         Ok(raw)
     }
+}
+
+/// Largest cache file (or decompressed gzip stream) a reader takes into memory: 16 GiB, past
+/// 300 million flakes in any format.
+pub const MAX_CACHE_BYTES: u64 = 16 << 30;
+
+/// A whole cache file, at most [`MAX_CACHE_BYTES`].
+pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>> {
+    fireflakes_base::bytes::read_file(path, MAX_CACHE_BYTES, "cache file")
+        .map_err(|e| Error::read(path, e))
 }
 
 /// Format `n` items as text in parallel and emit the pieces in order: `f(start, end, buf)` appends

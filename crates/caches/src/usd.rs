@@ -670,7 +670,10 @@ pub fn time_codes(path: &Path) -> Result<Vec<f64>> {
 }
 
 fn read_text(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    text_of(crate::read_file(path)?, path)
+}
+
+fn text_of(bytes: Vec<u8>, path: &Path) -> Result<String> {
     if bytes.starts_with(b"PXR-USDC") {
         return Err(Error::not_supported(
             path,
@@ -696,13 +699,29 @@ pub fn read_frame(path: &Path, frame: Option<f64>) -> Result<Flakes> {
     read_frame_with_attributes(path, frame).map(|(f, _)| f)
 }
 
+/// [`read`] of a file's bytes (`path` names the errors).
+pub fn read_bytes(data: &[u8], path: &Path) -> Result<Flakes> {
+    let (f, _) = frame_of_text(&text_of(data.to_vec(), path)?, path, None)?;
+    crate::check_text_finite(path, &f)?;
+    Ok(f)
+}
+
 /// [`read_frame`], and which optional attributes the layer held.
 pub fn read_frame_with_attributes(
     path: &Path,
     frame: Option<f64>,
 ) -> Result<(Flakes, crate::Attributes)> {
-    let text = read_text(path)?;
-    let attrs = parse(&text).map_err(|m| Error::invalid(path, m))?;
+    let (f, a) = frame_of_text(&read_text(path)?, path, frame)?;
+    crate::check_text_finite(path, &f)?;
+    Ok((f, a))
+}
+
+fn frame_of_text(
+    text: &str,
+    path: &Path,
+    frame: Option<f64>,
+) -> Result<(Flakes, crate::Attributes)> {
+    let attrs = parse(text).map_err(|m| Error::invalid(path, m))?;
     let bad = |m: String| Error::invalid(path, m);
     let pick = |name: &str| -> Result<Option<&Raw>> {
         let Some((_, a)) = attrs.iter().find(|a| a.0 == name) else {

@@ -109,8 +109,22 @@ pub fn read(path: &Path) -> Result<Flakes> {
 /// [`read`], and which optional attributes the file held.
 pub fn read_with_attributes(path: &Path) -> Result<(Flakes, crate::Attributes)> {
     let data = crate::read_all(path, false)?;
-    let doc = decode(&data).map_err(|m| Error::invalid(path, m))?;
-    flakes_with_attributes(&doc).map_err(|m| Error::invalid(path, m))
+    flakes_of(&data, path)
+}
+
+/// [`read`] of a file's bytes (gzipped or not; `path` names the errors).
+pub fn read_bytes(data: &[u8], path: &Path) -> Result<Flakes> {
+    let data = crate::gunzip_if(data.to_vec(), path, false)?;
+    flakes_of(&data, path).map(|(f, _)| f)
+}
+
+fn flakes_of(data: &[u8], path: &Path) -> Result<(Flakes, crate::Attributes)> {
+    let doc = decode(data).map_err(|m| Error::invalid(path, m))?;
+    let (f, a) = flakes_with_attributes(&doc).map_err(|m| Error::invalid(path, m))?;
+    if !data.starts_with(MAGIC) {
+        crate::check_text_finite(path, &f)?;
+    }
+    Ok((f, a))
 }
 
 #[cfg(test)]

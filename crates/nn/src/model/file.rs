@@ -81,8 +81,11 @@ impl Model {
     }
 
     /// Reads a model file.
+    /// Reads a model file (at most [`MAX_MODEL_BYTES`](super::MAX_MODEL_BYTES)).
     pub fn load(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        // a model is a few kB to a few MB; `--model /dev/zero` must not read until memory runs out
+        let bytes = fireflakes_base::bytes::read_file(path, super::MAX_MODEL_BYTES, "model file")
+            .map_err(|e| Error::read(path, e))?;
         Self::from_bytes(&bytes, path)
     }
 

@@ -17,6 +17,8 @@ use serde::{Deserialize, Serialize};
 
 /// Format marker stored under the `format` metadata key.
 pub const FORMAT: &str = "fireflakes-model";
+/// Largest model file [`Model::load`] reads (the shipped model is 16 kB).
+pub const MAX_MODEL_BYTES: u64 = 256 << 20;
 /// Newest model-file version this build reads. Version 2 added [`ModelMeta::modifier_step`] (a
 /// version-1 file has none: its Δv is per substep). A per-substep model is still written as version
 /// 1 without the key (older builds read it as before); a per-frame model is written as version 2,
