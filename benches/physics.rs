@@ -58,6 +58,8 @@ fn birth(b: divan::Bencher) {
         cur,
         prev: Some(prev),
         spawn: &sp,
+        amount: 1.0,
+        mask: None,
     };
     let mut out = Births::new();
     b.bench_local(|| {
@@ -93,6 +95,8 @@ fn advect_with(b: divan::Bencher, n: usize, sorted: bool) {
         dt: 1.0 / 24.0,
         substeps: 4,
         fire: cur,
+        collider: None,
+        forces: None,
     };
     let mut base = flakes(cur, n);
     if sorted {

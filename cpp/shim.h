@@ -62,6 +62,9 @@ void writer_add_vec3(VdbWriter &w, rust::Str name, rust::Slice<const int32_t> bb
                      rust::Slice<const float> z, rust::Str grid_class, rust::Str vector_type,
                      bool half, rust::Slice<const double> transform, float tolerance,
                      rust::Slice<const MetaIn> meta);
+void writer_add_level_set(VdbWriter &w, rust::Str name, rust::Slice<const int32_t> bbox,
+                          rust::Slice<const float> values, float half_width,
+                          rust::Slice<const double> transform);
 void writer_write(VdbWriter &w, rust::Str path, rust::Str display_name,
                   rust::Slice<const MetaIn> file_meta);
 

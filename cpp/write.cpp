@@ -1,6 +1,8 @@
 // Writing float / vec3 grids built from dense x-fastest arrays, and the file itself.
 #include "common.h"
 #include <openvdb/tools/Dense.h>
+#include <openvdb/tools/Prune.h>
+#include <openvdb/tools/SignedFloodFill.h>
 
 namespace ffvdb {
 
@@ -74,6 +76,28 @@ void writer_add_vec3(VdbWriter &w, rust::Str name, rust::Slice<const int32_t> bb
         std::string vt = s(vector_type);
         if (!vt.empty()) g->setVectorType(GridBase::stringToVecType(vt));
         finish_grid(*g, name, grid_class, half, transform, meta);
+        w.impl->grids.push_back(g);
+    });
+}
+
+void writer_add_level_set(VdbWriter &w, rust::Str name, rust::Slice<const int32_t> bbox,
+                          rust::Slice<const float> values, float half_width,
+                          rust::Slice<const double> transform) {
+    guarded("grid '" + s(name) + "'", [&] {
+        CoordBBox bb = to_bbox(bbox);
+        if (bbox_len(bb) != values.size()) throw std::runtime_error("invalid: grid '" + s(name) + "': value count does not match the box");
+        if (!(half_width > 0.0f)) throw std::runtime_error("invalid: grid '" + s(name) + "': half width must be > 0");
+        // background = +width: voxels at +width (outside the band) become inactive
+        FloatGrid::Ptr g = FloatGrid::create(half_width);
+        tools::Dense<float, tools::LayoutXYZ> dense(bb, const_cast<float *>(values.data()));
+        tools::copyFromDense(dense, g->tree(), 0.0f);
+        // voxels deep inside (at -width) are inactive too; then the sign is flood-filled into the
+        // inactive interior and uniform nodes are pruned to tiles
+        for (auto it = g->tree().beginValueOn(); it; ++it)
+            if (*it <= -half_width) it.setValueOff();
+        tools::signedFloodFill(g->tree());
+        tools::pruneLevelSet(g->tree());
+        finish_grid(*g, name, "level set", false, transform, rust::Slice<const MetaIn>());
         w.impl->grids.push_back(g);
     });
 }

@@ -17,11 +17,12 @@ pub use fireflakes_base::{atomic, bytes, error, field, flakes, image, math, meta
 pub use fireflakes_base::{Error, Result};
 pub use fireflakes_firesim as firesim;
 pub use fireflakes_firesim::plume;
-pub use fireflakes_flakes::{advect, emit, evaluate, neural, pipeline, plot, train};
+pub use fireflakes_flakes::{advect, emit, ember, evaluate, neural, pipeline, plot, train};
 pub use fireflakes_nn as nn;
 
 pub mod cache;
 pub mod checkpoint;
+pub mod grids;
 pub mod input;
 pub mod sequence;
 pub mod session;

@@ -20,8 +20,10 @@ use crate::cache::{self, CacheMeta};
 use crate::checkpoint::Checkpoint;
 use crate::emit::{EmitContext, Emitter, PhysicsBirth};
 use crate::error::{Error, Result};
+use crate::ember::FrameInputs;
 use crate::field::FireFrame;
 use crate::flakes::Flakes;
+use crate::grids::{EmberGrids, EmberInputs, FrameGrids};
 use crate::input::{FireInput, FrameFile};
 use crate::math::above;
 use crate::neural::{calibrate_amount, model_substeps, BirthMode, NeuralAdvector, NeuralBirth};
@@ -134,6 +136,9 @@ pub struct RunSpec {
     pub resume: bool,
     /// Write per-frame statistics as JSON here.
     pub stats: Option<PathBuf>,
+    /// Collision SDF, emission mask and keyframed amount (the ember parameters are in
+    /// `params.ember`).
+    pub ember: EmberInputs,
 }
 
 impl RunSpec {
@@ -151,6 +156,18 @@ impl RunSpec {
             checkpoint: None,
             resume: false,
             stats: None,
+            ember: EmberInputs::default(),
+        }
+    }
+
+    /// The amount factor `a(f)` of frame `frame` that the frame's births see (ember::emission):
+    /// the keyed amount if keyed; otherwise the constant `--amount` for physics (a factor on the
+    /// birth chance) and 1 for neural (whose constant TH is `NeuralBirth::amount`).
+    pub fn frame_amount(&self, frame: i64) -> f32 {
+        match (&self.ember.amount, self.method) {
+            (Some(k), _) => k.at(frame),
+            (None, Method::Physics) => self.neural.amount,
+            (None, Method::Neural) => 1.0,
         }
     }
 
@@ -207,6 +224,26 @@ impl RunSpec {
         if self.resume && self.checkpoint.is_none() {
             return Err(Error::param("resume", "needs a checkpoint directory"));
         }
+        // amounts: a factor ≥ 0 on the physics birth chance; the neural kept fraction TH in [0, 1]
+        let a = &self.neural.amount;
+        let top = match self.method {
+            Method::Neural => 1.0,
+            Method::Physics => f32::INFINITY,
+        };
+        if !(*a >= 0.0 && *a <= top && a.is_finite()) {
+            return Err(Error::param(
+                "amount",
+                format!("must be in [0, {top}], got {a}"),
+            ));
+        }
+        if let Some(k) = &self.ember.amount {
+            if k.max() > top {
+                return Err(Error::param(
+                    "amount",
+                    format!("keys must be in [0, {top}] for the {} method, got {k}", self.method.name()),
+                ));
+            }
+        }
         Ok(())
     }
 
@@ -227,6 +264,7 @@ impl RunSpec {
             "birth_threshold": self.neural.threshold,
             "birth_prior": self.neural.prior,
             "policy": self.input.policy,
+            "ember": self.ember,
             "velocity": [
                 format!("{:?}", self.input.units.velocity_unit),
                 self.input.units.time_units_per_frame.to_string(),
@@ -412,6 +450,7 @@ pub struct Session {
     source: Box<dyn FrameSource>,
     sink: Option<Box<dyn FrameSink>>,
     model: Option<Arc<Model>>,
+    grids: EmberGrids,
 }
 
 impl std::fmt::Debug for Session {
@@ -475,12 +514,15 @@ impl Session {
             Method::Neural => Some(Arc::new(spec.neural.model.load()?)),
             Method::Physics => None,
         };
+        // static collision / mask grids are read (and checked) here, before any frame
+        let grids = EmberGrids::open(&spec.ember, spec.input.max_voxels)?;
         Ok(Session {
             spec,
             frames,
             source,
             sink,
             model,
+            grids,
         })
     }
 
@@ -496,6 +538,8 @@ impl Session {
     /// The run's parameters with the model's substep count applied.
     fn params(&self) -> Params {
         let mut p = self.spec.params;
+        // the ember terms use the run's motion coefficients (up normalised by `with_io`)
+        p.motion = self.spec.motion;
         if let (false, Some(m)) = (self.spec.substeps_explicit, &self.model) {
             if let Some(s) = model_substeps(m) {
                 p.substeps = s;
@@ -530,6 +574,7 @@ impl Session {
         let mut rs = Vec::new();
         for f in &self.frames {
             let fire = self.source.read(f)?;
+            let grids = self.grids.frame(f.frame, false)?;
             let ctx = EmitContext {
                 frame: f.frame,
                 seed: params.seed,
@@ -537,6 +582,8 @@ impl Session {
                 cur: &fire,
                 prev: None,
                 spawn: &params.spawn,
+                amount: self.spec.frame_amount(f.frame),
+                mask: grids.mask.as_deref(),
             };
             b.amount_candidates(&ctx, &mut rs);
         }
@@ -560,7 +607,13 @@ impl Session {
                 candidates: c.candidates,
             });
         }
-        let amount = calibration.map_or(self.spec.neural.amount, |c| c.amount);
+        // with keys the per-frame factor is the keyed amount and TH is a scale on it (1 uncalibrated)
+        let base = if self.spec.ember.amount.is_some() {
+            1.0
+        } else {
+            self.spec.neural.amount
+        };
+        let amount = calibration.map_or(base, |c| c.amount);
         let params = self.params();
         let (emitter, advector): (Box<dyn Emitter>, Box<dyn Advector>) = match &self.model {
             None => (
@@ -671,17 +724,21 @@ impl Session {
             voxel_size: f64,
         }
         let source = &*self.source;
+        let grids = &self.grids;
         let sink = self.sink.as_deref();
         let ckdir = self.spec.checkpoint.as_deref();
         std::thread::scope(|s| {
-            // reader: frame N+1 is read while N is computed (bounded: one frame in flight)
-            let (rtx, rrx) = std::sync::mpsc::sync_channel::<Result<(FireFrame, f64)>>(1);
+            // reader: frame N+1 (fire, collision and mask grids) is read while N is computed
+            // (bounded: one frame in flight)
+            type Read = (FireFrame, FrameGrids, f64);
+            let (rtx, rrx) = std::sync::mpsc::sync_channel::<Result<Read>>(1);
             s.spawn(move || {
                 for f in todo {
                     let t = Instant::now();
-                    let r = source
-                        .read(f)
-                        .map(|fire| (fire, t.elapsed().as_secs_f64() * 1e3));
+                    let r = source.read(f).and_then(|fire| {
+                        let g = grids.frame(f.frame, true)?;
+                        Ok((fire, g, t.elapsed().as_secs_f64() * 1e3))
+                    });
                     let stop = r.is_err();
                     if rtx.send(r).is_err() || stop {
                         break;
@@ -731,10 +788,16 @@ impl Session {
                 let t = Instant::now();
                 let Ok(r) = rrx.recv() else { break };
                 *wait_read += t.elapsed().as_secs_f64() * 1e3;
-                let (fire, read_ms) = r?;
+                let (fire, grids, read_ms) = r?;
                 inputs.push(InputStats::of(&fire, params.dt()));
                 let voxel_size = fire.voxel_size();
-                let st = pipeline::step(params, state, fire, emitter, advector)?;
+                let fi = FrameInputs {
+                    amount: self.spec.frame_amount(fire.frame),
+                    mask: grids.mask.as_deref(),
+                    collider: grids.collider.as_deref(),
+                    collider_prev: grids.collider_prev.as_deref(),
+                };
+                let st = pipeline::step_with(params, &fi, state, fire, emitter, advector)?;
                 if let Some(last) = state.stats.last_mut() {
                     last.times.read = read_ms;
                 }

@@ -109,6 +109,8 @@ fn time_advect(a: &dyn Advector, params: &Params, fire: &FireFrame, fl: &Flakes)
                 dt: params.dt(),
                 substeps: params.substeps,
                 fire,
+                collider: None,
+                forces: None,
             },
             &mut f,
         );
@@ -130,6 +132,8 @@ fn time_birth(e: &dyn Emitter, params: &Params, prev: &FireFrame, fire: &FireFra
                 cur: fire,
                 prev: Some(prev),
                 spawn: &params.spawn,
+                amount: 1.0,
+                mask: None,
             },
             &mut out,
         );
@@ -173,6 +177,8 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<ExitCode> {
                 cur: f,
                 prev: None,
                 spawn: &params.spawn,
+                amount: 1.0,
+                mask: None,
             },
             &mut rs,
         );

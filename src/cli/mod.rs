@@ -7,6 +7,7 @@ pub mod bench;
 pub mod choice;
 pub mod compare;
 pub mod demo;
+pub mod ember;
 pub mod gridargs;
 pub mod inspect;
 pub mod progress;
@@ -74,6 +75,7 @@ const FIELD_FLAGS: &[(&str, &str)] = &[
     ("c_temperature", "--birth-energy-temperature-weight"),
     ("threshold", "--birth-threshold"),
     ("prior", "--birth-prior"),
+    ("turbulence_frequency", "--turbulence"),
 ];
 
 /// The flag that sets library field `field`, if this binary has one (the library names fields;

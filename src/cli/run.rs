@@ -6,6 +6,8 @@ use super::{Progress, ProgressMode};
 use anyhow::Context;
 use fireflakes::advect::MotionParams;
 use fireflakes::emit::{FirstFrame, PhysicsBirth, SpawnParams};
+use fireflakes::ember::emission::Keys;
+use fireflakes::grids::EmberInputs;
 use fireflakes::input::{FireInput, Units};
 use fireflakes::math::{parse_box, parse_floats};
 use fireflakes::neural::{BirthMode, InputPolicy, NanPolicy};
@@ -21,6 +23,13 @@ use std::sync::Mutex;
 
 fn parse_vec3(s: &str) -> Result<[f32; 3], String> {
     parse_floats::<3>(s, "x,y,z")
+}
+
+fn parse_amount(s: &str) -> Result<Keys, String> {
+    Keys::parse(s, "amount").map_err(|e| match e {
+        fireflakes::Error::Param { msg, .. } => msg,
+        e => e.to_string(),
+    })
 }
 
 fn parse_bounds(s: &str) -> Result<Bounds, String> {
@@ -44,9 +53,11 @@ pub struct RunArgs {
     /// Neural: the model file (.safetensors from `fireflakes train`); default: the built-in model.
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Neural: the artist's amount TH in [0, 1]: a classified birth survives if r ≤ TH.
-    #[arg(long, default_value_t = 1.0)]
-    pub amount: f32,
+    /// The artist's amount: neural TH in [0, 1] (a classified birth survives if r ≤ TH), physics a
+    /// factor on the birth chance; keyframes 'F:V,F:V' (e.g. '1:0.05,48:0.3') are linear between
+    /// keys and held outside.
+    #[arg(long, value_name = "TH|F:V,…", value_parser = parse_amount, default_value = "1")]
+    pub amount: Keys,
     /// Neural: calibrate --amount so the run's frames give exactly N births in total.
     #[arg(long, value_name = "N")]
     pub target_count: Option<u64>,
@@ -172,6 +183,8 @@ pub struct RunArgs {
     /// Voxels added around the frame's box when --domain is not given.
     #[arg(long, default_value_t = 0.0)]
     pub domain_padding: f32,
+    #[command(flatten)]
+    pub ember: super::ember::EmberArgs,
 }
 
 impl RunArgs {
@@ -212,7 +225,11 @@ impl RunArgs {
                 mode: self.birth_mode,
                 threshold: self.birth_threshold,
                 prior: self.birth_prior,
-                amount: self.amount,
+                amount: if self.amount.is_constant() {
+                    self.amount.at(0)
+                } else {
+                    1.0
+                },
                 target_count: self.target_count,
             },
             birth: PhysicsBirth {
@@ -245,11 +262,18 @@ impl RunArgs {
                 },
                 domain: self.domain,
                 domain_padding: self.domain_padding,
+                ember: self.ember.params(),
+                motion: MotionParams::default(),
             },
             substeps_explicit: self.substeps.is_some(),
             checkpoint: self.checkpoint.clone(),
             resume: self.resume,
             stats: self.stats.clone(),
+            ember: EmberInputs {
+                collision: self.ember.collision.clone(),
+                mask: self.ember.emit_mask.clone(),
+                amount: (!self.amount.is_constant()).then(|| self.amount.clone()),
+            },
         };
         spec.validate()?;
         Ok(spec)

@@ -7,7 +7,7 @@ use anyhow::Context;
 use fireflakes::firesim::raw::write_raw;
 use fireflakes::firesim::{parse_res, preset, scene_metadata, simulate, PreviewSheet, SceneParams};
 use fireflakes::sequence::Sequence;
-use fireflakes::vdb::{write_fire_frame, MetaValue, WriteOptions};
+use fireflakes::vdb::{write_fire_frame, write_level_set, MetaValue, WriteOptions};
 
 use super::{Progress, ProgressMode};
 
@@ -41,6 +41,12 @@ pub struct SceneArgs {
     /// Frames shown on the contact sheet.
     #[arg(long, default_value_t = 6)]
     pub preview_frames: usize,
+    /// Also write the scene's solid (obstacle) bodies per frame as OpenVDB level sets (grid
+    /// `surface`, negative inside, a 3-voxel narrow band on the fire's grid): a pattern such as
+    /// 'solid.$F4.vdb', for `run --collision` (scenes with solids: attack, down,
+    /// rotating-fireball, running).
+    #[arg(long, value_name = "PATTERN")]
+    pub solids: Option<String>,
 }
 
 pub fn run(a: &SceneArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
@@ -67,6 +73,28 @@ pub fn run(a: &SceneArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
                 anyhow::bail!("--out: {pat:?}: the file name must end in .vdb (or .ffraw)");
             }
             Some((seq, raw))
+        }
+        None => None,
+    };
+    let solids = match a.solids.as_deref() {
+        Some(pat) => {
+            let seq = Sequence::parse(pat).context("--solids")?;
+            if seq.is_single() && p.frames > 1 {
+                anyhow::bail!(
+                    "--solids: {pat:?} needs a frame token such as $F4 or #### for {} frames",
+                    p.frames
+                );
+            }
+            if !pat.ends_with(".vdb") {
+                anyhow::bail!("--solids: {pat:?}: the file name must end in .vdb");
+            }
+            if !spec.has_solids(p.res, p.seed) {
+                anyhow::bail!(
+                    "--solids: scene {} has no solid bodies (scenes with solids: attack, down, rotating-fireball, running)",
+                    spec.name
+                );
+            }
+            Some(seq)
         }
         None => None,
     };
@@ -102,6 +130,21 @@ pub fn run(a: &SceneArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
             } else {
                 write_fire_frame(&path, &f, &vdb_opts)?;
             }
+        }
+        if let Some(seq) = &solids {
+            // the bodies where they are when this frame is handed out (no body: all outside)
+            let sdf = spec
+                .solid_sdf(&p, f.frame)
+                .unwrap_or_else(|| vec![f32::MAX; f.len()]);
+            write_level_set(
+                &seq.path_for(f.frame),
+                "surface",
+                f.bbox,
+                &f.transform,
+                &sdf,
+                3.0,
+                &vdb_opts.metadata,
+            )?;
         }
         bar.inc(&format!("frame {}", f.frame));
         Ok(())

@@ -135,6 +135,16 @@ pub(crate) mod ffi {
             tolerance: f32,
             meta: &[MetaIn],
         ) -> Result<()>;
+        /// A level set (narrow band `half_width` world units, values already clamped to it):
+        /// voxels at ±width inactive, the interior flood-filled, class "level set".
+        fn writer_add_level_set(
+            w: Pin<&mut VdbWriter>,
+            name: &str,
+            bbox: &[i32],
+            values: &[f32],
+            half_width: f32,
+            transform: &[f64],
+        ) -> Result<()>;
         fn writer_write(
             w: Pin<&mut VdbWriter>,
             path: &str,

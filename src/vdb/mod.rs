@@ -52,6 +52,7 @@
 //!   temporary file next to the target, then rename (src/atomic.rs).
 
 mod ffi;
+mod grid;
 mod header;
 mod isolation;
 mod list;
@@ -72,6 +73,7 @@ pub use isolation::{
 };
 use isolation::{vdb_shared, Opened};
 pub use list::{bench_bare_read, file_metadata, file_stats, list_grids};
+pub use grid::{read_world_grid, write_level_set, GridUse, MASK_SLACK};
 pub use points::{read_points, write_points};
 use read::grid_list;
 pub use read::{read_frame, roles, Roles};

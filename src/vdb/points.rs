@@ -74,5 +74,7 @@ pub fn read_points(path: &Path) -> Result<Flakes> {
         life: p.life,
         pscale: p.pscale,
         id: p.id.into_iter().map(|i| i as u32).collect(),
+        spin: None,
+        state: None,
     })
 }

@@ -59,7 +59,7 @@ fn missing(path: &Path, role: &str, aliases: &[String], grids: &[GridInfo]) -> E
 }
 
 /// Check that every used grid has the same axis-aligned affine map; return it.
-fn common_transform(path: &Path, used: &[&GridInfo]) -> Result<Transform> {
+pub(super) fn common_transform(path: &Path, used: &[&GridInfo]) -> Result<Transform> {
     let first = used[0];
     for g in used {
         if !g.linear {

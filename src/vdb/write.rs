@@ -28,7 +28,7 @@ fn meta_in(m: &[(String, MetaValue)]) -> Vec<ffi::MetaIn> {
         .collect()
 }
 
-fn flat(m: &[[f64; 4]; 4]) -> [f64; 16] {
+pub(super) fn flat(m: &[[f64; 4]; 4]) -> [f64; 16] {
     let mut o = [0.0; 16];
     for r in 0..4 {
         for c in 0..4 {

@@ -3,8 +3,113 @@
 //! Positions are world units, velocities world units per second, `age` and `life` seconds,
 //! `temperature` in the tool's dimensionless scale, `pscale` world units (radius). `id` is stable for
 //! the life of a flake and never reused within a run (it is what Houdini's `id` attribute carries).
+//!
+//! Two groups of columns are optional (docs/physics.md, "Embers"): [`Spin`] (orientation quaternion
+//! and angular velocity, when the run tumbles its flakes) and `state` (ember state bits, when the run
+//! tracks the life cycle or sticky collisions). `None` means "not tracked": every flake is then
+//! un-rotated, not spinning, burning and free, and no cache or checkpoint carries the columns. Every
+//! path that adds, removes or reorders flakes ([`Flakes::push`], [`Flakes::extend_from`],
+//! [`Flakes::retain_mask`], [`Flakes::select`]) keeps the optional columns in step.
 
 use serde::{Deserialize, Serialize};
+
+/// Ember state bits (the `state` column).
+pub mod state {
+    /// The flake has gone out: no glow, gravity and drag move it.
+    pub const ASH: u8 = 1;
+    /// The flake stuck to a collision surface.
+    pub const STUCK: u8 = 2;
+    /// The flake could not be placed outside a collision surface: it dies this frame.
+    pub const DEAD: u8 = 4;
+}
+
+/// Orientation and angular velocity per flake (structure of arrays).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Spin {
+    /// Orientation: unit quaternion `(x, y, z, w)` (Houdini's `orient` order), rotating the
+    /// flake's local frame into world space.
+    pub qx: Vec<f32>,
+    pub qy: Vec<f32>,
+    pub qz: Vec<f32>,
+    pub qw: Vec<f32>,
+    /// Angular velocity in world space, radians per second (Houdini's `w`).
+    pub wx: Vec<f32>,
+    pub wy: Vec<f32>,
+    pub wz: Vec<f32>,
+}
+
+impl Spin {
+    fn columns(&mut self) -> [&mut Vec<f32>; 7] {
+        [
+            &mut self.qx,
+            &mut self.qy,
+            &mut self.qz,
+            &mut self.qw,
+            &mut self.wx,
+            &mut self.wy,
+            &mut self.wz,
+        ]
+    }
+    fn lens_are(&self, n: usize) -> bool {
+        [
+            &self.qx, &self.qy, &self.qz, &self.qw, &self.wx, &self.wy, &self.wz,
+        ]
+        .iter()
+        .all(|c| c.len() == n)
+    }
+    /// `n` flakes with the identity orientation and no spin.
+    pub fn identity(n: usize) -> Spin {
+        Spin {
+            qx: vec![0.0; n],
+            qy: vec![0.0; n],
+            qz: vec![0.0; n],
+            qw: vec![1.0; n],
+            wx: vec![0.0; n],
+            wy: vec![0.0; n],
+            wz: vec![0.0; n],
+        }
+    }
+    fn push(&mut self, q: [f32; 4], w: [f32; 3]) {
+        self.qx.push(q[0]);
+        self.qy.push(q[1]);
+        self.qz.push(q[2]);
+        self.qw.push(q[3]);
+        self.wx.push(w[0]);
+        self.wy.push(w[1]);
+        self.wz.push(w[2]);
+    }
+    /// Orientation `(x, y, z, w)` of flake `n`.
+    #[inline]
+    pub fn orient(&self, n: usize) -> [f32; 4] {
+        [self.qx[n], self.qy[n], self.qz[n], self.qw[n]]
+    }
+    /// Angular velocity of flake `n`.
+    #[inline]
+    pub fn w(&self, n: usize) -> [f32; 3] {
+        [self.wx[n], self.wy[n], self.wz[n]]
+    }
+}
+
+/// The optional per-flake ember columns of one flake, for pushing and for tests.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Ember {
+    /// Unit quaternion `(x, y, z, w)`.
+    pub orient: [f32; 4],
+    /// Angular velocity, radians per second (world space).
+    pub w: [f32; 3],
+    /// [`state`] bits.
+    pub state: u8,
+}
+
+impl Default for Ember {
+    fn default() -> Self {
+        Ember {
+            orient: [0.0, 0.0, 0.0, 1.0],
+            w: [0.0; 3],
+            state: 0,
+        }
+    }
+}
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Flakes {
@@ -19,6 +124,50 @@ pub struct Flakes {
     pub life: Vec<f32>,
     pub pscale: Vec<f32>,
     pub id: Vec<u32>,
+    /// Orientation and angular velocity; `None` when the run does not tumble its flakes.
+    #[serde(default)]
+    pub spin: Option<Spin>,
+    /// Ember [`state`] bits; `None` when the run tracks no life cycle (every flake burning, free).
+    #[serde(default)]
+    pub state: Option<Vec<u8>>,
+}
+
+/// A chunk of every column of [`Flakes`] ([`Flakes::chunks_mut`]).
+#[derive(Debug)]
+pub struct ChunkMut<'a> {
+    pub px: &'a mut [f32],
+    pub py: &'a mut [f32],
+    pub pz: &'a mut [f32],
+    pub vx: &'a mut [f32],
+    pub vy: &'a mut [f32],
+    pub vz: &'a mut [f32],
+    pub temperature: &'a mut [f32],
+    pub age: &'a mut [f32],
+    pub life: &'a mut [f32],
+    pub pscale: &'a mut [f32],
+    pub id: &'a [u32],
+    pub spin: Option<SpinMut<'a>>,
+    pub state: Option<&'a mut [u8]>,
+}
+
+/// A chunk of the [`Spin`] columns.
+#[derive(Debug)]
+pub struct SpinMut<'a> {
+    pub qx: &'a mut [f32],
+    pub qy: &'a mut [f32],
+    pub qz: &'a mut [f32],
+    pub qw: &'a mut [f32],
+    pub wx: &'a mut [f32],
+    pub wy: &'a mut [f32],
+    pub wz: &'a mut [f32],
+}
+
+impl SpinMut<'_> {
+    /// Orientation `(x, y, z, w)` of flake `n` of the chunk.
+    #[inline]
+    pub fn orient(&self, n: usize) -> [f32; 4] {
+        [self.qx[n], self.qy[n], self.qz[n], self.qw[n]]
+    }
 }
 
 /// One flake, for pushing and for tests.
@@ -50,7 +199,37 @@ impl Flakes {
             life: Vec::with_capacity(n),
             pscale: Vec::with_capacity(n),
             id: Vec::with_capacity(n),
+            spin: None,
+            state: None,
         }
+    }
+    /// Start tracking orientation and spin (existing flakes: identity, no spin). No-op if tracked.
+    pub fn track_spin(&mut self) {
+        if self.spin.is_none() {
+            self.spin = Some(Spin::identity(self.len()));
+        }
+    }
+    /// Start tracking ember state bits (existing flakes: 0, burning and free). No-op if tracked.
+    pub fn track_state(&mut self) {
+        if self.state.is_none() {
+            self.state = Some(vec![0; self.len()]);
+        }
+    }
+    /// The state bits of flake `n` (0 when not tracked).
+    #[inline]
+    pub fn state_of(&self, n: usize) -> u8 {
+        self.state.as_ref().map_or(0, |s| s[n])
+    }
+    /// Whether flake `n` is ash (gone out).
+    #[inline]
+    pub fn is_ash(&self, n: usize) -> bool {
+        self.state_of(n) & state::ASH != 0
+    }
+    /// Flakes that are ash (0 when the state is not tracked).
+    pub fn ash_count(&self) -> usize {
+        self.state
+            .as_ref()
+            .map_or(0, |s| s.iter().filter(|&&b| b & state::ASH != 0).count())
     }
     #[inline]
     pub fn len(&self) -> usize {
@@ -63,8 +242,22 @@ impl Flakes {
     pub fn clear(&mut self) {
         self.for_each_column(|c| c.clear());
         self.id.clear();
+        if let Some(s) = &mut self.state {
+            s.clear();
+        }
     }
+    /// Append one flake; tracked optional columns get their defaults (identity, no spin, burning).
     pub fn push(&mut self, f: Flake) {
+        self.push_ember(f, Ember::default());
+    }
+    /// Append one flake with its ember columns (ignored where the column is not tracked).
+    pub fn push_ember(&mut self, f: Flake, e: Ember) {
+        if let Some(s) = &mut self.spin {
+            s.push(e.orient, e.w);
+        }
+        if let Some(s) = &mut self.state {
+            s.push(e.state);
+        }
         self.px.push(f.p[0]);
         self.py.push(f.p[1]);
         self.pz.push(f.p[2]);
@@ -88,8 +281,46 @@ impl Flakes {
             id: self.id[n],
         }
     }
-    /// Append all flakes of `other` (keeps order).
+    /// The ember columns of flake `n` (defaults where not tracked).
+    pub fn get_ember(&self, n: usize) -> Ember {
+        let mut e = Ember::default();
+        if let Some(s) = &self.spin {
+            e.orient = s.orient(n);
+            e.w = s.w(n);
+        }
+        e.state = self.state_of(n);
+        e
+    }
+    /// Append all flakes of `other` (keeps order). A column tracked by either side is tracked by
+    /// the result (defaults for the flakes of the side without it).
     pub fn extend_from(&mut self, other: &Flakes) {
+        let n_other = other.len();
+        if other.spin.is_some() {
+            self.track_spin();
+        }
+        if other.state.is_some() {
+            self.track_state();
+        }
+        match (&mut self.spin, &other.spin) {
+            (Some(a), Some(b)) => {
+                for (d, s) in a.columns().into_iter().zip([
+                    &b.qx, &b.qy, &b.qz, &b.qw, &b.wx, &b.wy, &b.wz,
+                ]) {
+                    d.extend_from_slice(s);
+                }
+            }
+            (Some(a), None) => {
+                for _ in 0..n_other {
+                    a.push([0.0, 0.0, 0.0, 1.0], [0.0; 3]);
+                }
+            }
+            _ => {}
+        }
+        match (&mut self.state, &other.state) {
+            (Some(a), Some(b)) => a.extend_from_slice(b),
+            (Some(a), None) => a.resize(a.len() + n_other, 0),
+            _ => {}
+        }
         self.px.extend_from_slice(&other.px);
         self.py.extend_from_slice(&other.py);
         self.pz.extend_from_slice(&other.pz);
@@ -117,6 +348,39 @@ impl Flakes {
         }
         self.for_each_column(|c| compact(c, keep));
         compact(&mut self.id, keep);
+        if let Some(s) = &mut self.state {
+            compact(s, keep);
+        }
+    }
+    /// The flakes at `order` (any indices, in that order), every tracked column included.
+    pub fn select(&self, order: &[usize]) -> Flakes {
+        let pick = |c: &Vec<f32>| order.iter().map(|&k| c[k]).collect::<Vec<f32>>();
+        Flakes {
+            px: pick(&self.px),
+            py: pick(&self.py),
+            pz: pick(&self.pz),
+            vx: pick(&self.vx),
+            vy: pick(&self.vy),
+            vz: pick(&self.vz),
+            temperature: pick(&self.temperature),
+            age: pick(&self.age),
+            life: pick(&self.life),
+            pscale: pick(&self.pscale),
+            id: order.iter().map(|&k| self.id[k]).collect(),
+            spin: self.spin.as_ref().map(|s| Spin {
+                qx: pick(&s.qx),
+                qy: pick(&s.qy),
+                qz: pick(&s.qz),
+                qw: pick(&s.qw),
+                wx: pick(&s.wx),
+                wy: pick(&s.wy),
+                wz: pick(&s.wz),
+            }),
+            state: self
+                .state
+                .as_ref()
+                .map(|s| order.iter().map(|&k| s[k]).collect()),
+        }
     }
     /// Apply `f` to every f32 column.
     fn for_each_column(&mut self, mut f: impl FnMut(&mut Vec<f32>)) {
@@ -134,6 +398,79 @@ impl Flakes {
         ] {
             f(c);
         }
+        if let Some(s) = &mut self.spin {
+            for c in s.columns() {
+                f(c);
+            }
+        }
+    }
+    /// Every column split into chunks of `size` flakes (the last one shorter), for parallel loops
+    /// over whole flakes (`into_par_iter()` on the result). Optional columns are `Some` exactly when
+    /// tracked.
+    pub fn chunks_mut(&mut self, size: usize) -> Vec<ChunkMut<'_>> {
+        let n = self.len();
+        let size = size.max(1);
+        let Flakes {
+            px,
+            py,
+            pz,
+            vx,
+            vy,
+            vz,
+            temperature,
+            age,
+            life,
+            pscale,
+            id,
+            spin,
+            state,
+        } = self;
+        let mut it = [px, py, pz, vx, vy, vz, temperature, age, life, pscale]
+            .map(|c| c.chunks_mut(size));
+        let mut ids = id.chunks(size);
+        let mut sp = spin.as_mut().map(|s| {
+            [
+                &mut s.qx, &mut s.qy, &mut s.qz, &mut s.qw, &mut s.wx, &mut s.wy, &mut s.wz,
+            ]
+            .map(|c| c.chunks_mut(size))
+        });
+        let mut st = state.as_mut().map(|s| s.chunks_mut(size));
+        let mut out = Vec::with_capacity(n.div_ceil(size));
+        for _ in 0..n.div_ceil(size) {
+            let mut c = it.iter_mut().map(|c| c.next().expect("columns in step"));
+            let mut take = || c.next().expect("ten columns");
+            let (px, py, pz, vx, vy, vz) = (take(), take(), take(), take(), take(), take());
+            let (temperature, age, life, pscale) = (take(), take(), take(), take());
+            let spin = sp.as_mut().map(|s| {
+                let mut k = s.iter_mut().map(|c| c.next().expect("spin columns in step"));
+                let mut t = || k.next().expect("seven spin columns");
+                SpinMut {
+                    qx: t(),
+                    qy: t(),
+                    qz: t(),
+                    qw: t(),
+                    wx: t(),
+                    wy: t(),
+                    wz: t(),
+                }
+            });
+            out.push(ChunkMut {
+                px,
+                py,
+                pz,
+                vx,
+                vy,
+                vz,
+                temperature,
+                age,
+                life,
+                pscale,
+                id: ids.next().expect("id column in step"),
+                spin,
+                state: st.as_mut().map(|s| s.next().expect("state column in step")),
+            });
+        }
+        out
     }
     /// Consistency check: every column has the same length.
     pub fn check(&self) -> bool {
@@ -152,6 +489,8 @@ impl Flakes {
         ]
         .iter()
         .all(|c| c.len() == n)
+            && self.spin.as_ref().is_none_or(|s| s.lens_are(n))
+            && self.state.as_ref().is_none_or(|s| s.len() == n)
     }
     /// Mean speed (world units per second); 0 for no flakes.
     pub fn mean_speed(&self) -> f64 {
@@ -207,5 +546,76 @@ mod tests {
         let mut g = Flakes::new();
         g.extend_from(&f);
         assert_eq!(g, f);
+        assert!(g.spin.is_none() && g.state.is_none());
+    }
+
+    #[test]
+    fn optional_columns_follow_every_path() {
+        let e = |i: u32| Ember {
+            orient: [0.6, 0.0, 0.0, 0.8],
+            w: [i as f32, 0.0, -1.0],
+            state: (i % 2) as u8 * state::ASH,
+        };
+        let mut f = Flakes::new();
+        f.push(flake(0));
+        f.track_spin();
+        f.track_state();
+        assert_eq!(f.get_ember(0), Ember::default());
+        for i in 1..6 {
+            f.push_ember(flake(i), e(i));
+        }
+        assert!(f.check());
+        assert_eq!(f.get_ember(3), e(3));
+        assert_eq!(f.ash_count(), 3);
+        // retain keeps the optional columns in step
+        f.retain_mask(&[true, false, true, true, false, true]);
+        assert_eq!(f.id, vec![0, 2, 3, 5]);
+        assert_eq!(f.get_ember(2), e(3));
+        assert!(f.check());
+        // select reorders every column
+        let s = f.select(&[3, 0]);
+        assert_eq!(s.id, vec![5, 0]);
+        assert_eq!(s.get_ember(0), e(5));
+        assert_eq!(s.get_ember(1), Ember::default());
+        // extending an untracked set by a tracked one tracks it (defaults for the old flakes)
+        let mut g = Flakes::new();
+        g.push(flake(9));
+        g.extend_from(&f);
+        assert!(g.check() && g.spin.is_some());
+        assert_eq!(g.get_ember(0), Ember::default());
+        assert_eq!(g.get_ember(3), e(3));
+        // and the other way round
+        let mut h = f.clone();
+        let mut plain = Flakes::new();
+        plain.push(flake(7));
+        h.extend_from(&plain);
+        assert!(h.check());
+        assert_eq!(h.get_ember(4), Ember::default());
+        // untracked sets ignore ember values
+        let mut u = Flakes::new();
+        u.push_ember(flake(1), e(1));
+        assert_eq!(u.get_ember(0), Ember::default());
+        assert!(!u.is_ash(0));
+        h.clear();
+        assert!(h.check() && h.is_empty() && h.spin.is_some());
+        // chunks cover every flake and column
+        let mut k = f.clone();
+        let cs = k.chunks_mut(3);
+        assert_eq!(cs.len(), 2);
+        assert_eq!(cs[1].id, &[5]);
+        assert_eq!(cs[1].spin.as_ref().unwrap().orient(0), e(5).orient);
+        assert_eq!(cs[0].state.as_ref().unwrap().len(), 3);
+        for mut c in cs {
+            c.vx.iter_mut().for_each(|v| *v = -1.0);
+            if let Some(s) = c.state.as_mut() {
+                s.iter_mut().for_each(|b| *b |= state::STUCK);
+            }
+        }
+        assert!(k.vx.iter().all(|&v| v == -1.0));
+        assert!(k.state.as_ref().unwrap().iter().all(|b| b & state::STUCK != 0));
+        assert!(Flakes::new().chunks_mut(8).is_empty());
+        // a JSON round trip keeps them (and old JSON without them reads as untracked)
+        let back: Flakes = serde_json::from_str(&serde_json::to_string(&f).unwrap()).unwrap();
+        assert_eq!(back, f);
     }
 }

@@ -28,6 +28,10 @@ pub enum Stream {
     Scene = 5,
     /// Dataset sampling and training shuffles.
     Training = 6,
+    /// A born flake's initial orientation (tumbling).
+    Orient = 7,
+    /// The lattice values of the curl-noise turbulence.
+    Turbulence = 8,
 }
 
 /// A counter-based generator for one `(seed, frame, id, stream)` key.

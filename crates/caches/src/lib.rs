@@ -269,6 +269,8 @@ impl Columns {
             life: scalar(self.life, "life", 0.0)?,
             pscale: scalar(self.pscale, "pscale", 1.0)?,
             id,
+            spin: None,
+            state: None,
         })
     }
 }

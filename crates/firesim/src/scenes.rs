@@ -425,6 +425,54 @@ impl SceneSpec {
     }
 }
 
+impl SceneSpec {
+    /// Whether the scene has solid (obstacle) bodies: `attack`, `down`, `rotating-fireball`,
+    /// `running`.
+    pub fn has_solids(&self, res: [usize; 3], seed: u64) -> bool {
+        // the solid bodies exist at every time of these presets; probe a few instants
+        (0..8).any(|k| {
+            self.emitters_at(res, seed, 0.3 * k as f32)
+                .iter()
+                .any(|e| e.solid)
+        })
+    }
+
+    /// The signed distance (world units, negative inside) to the union of the solid bodies at the
+    /// end of frame `frame` (time `frame / fps`, when `simulate` hands the frame out), sampled at
+    /// the cell centres of the scene's grid (x fastest). `None` when no solid body exists then.
+    pub fn solid_sdf(&self, params: &SceneParams, frame: i64) -> Option<Vec<f32>> {
+        let t = frame as f32 / params.fps;
+        let solids: Vec<Emitter> = self
+            .emitters_at(params.res, params.seed, t)
+            .into_iter()
+            .filter(|e| e.solid)
+            .collect();
+        if solids.is_empty() {
+            return None;
+        }
+        let (h, origin) = domain(params.res);
+        let [nx, ny, nz] = params.res;
+        let mut out = Vec::with_capacity(nx * ny * nz);
+        for k in 0..nz {
+            for j in 0..ny {
+                for i in 0..nx {
+                    let p = [
+                        (origin[0] + i as f64 * h as f64) as f32,
+                        (origin[1] + j as f64 * h as f64) as f32,
+                        (origin[2] + k as f64 * h as f64) as f32,
+                    ];
+                    let d = solids
+                        .iter()
+                        .map(|e| e.shape.sdf(p))
+                        .fold(f32::INFINITY, f32::min);
+                    out.push(d);
+                }
+            }
+        }
+        Some(out)
+    }
+}
+
 /// What a run did.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct SceneStats {
@@ -549,6 +597,30 @@ mod tests {
         assert!((o[0] - 0.5 * h as f64 + 0.5).abs() < 1e-6);
         assert!((o[1] - 0.5 * h as f64).abs() < 1e-9);
         assert!((o[2] - 0.5 * h as f64 + 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn solid_sdfs_follow_the_moving_bodies() {
+        let spec = preset("rotating-fireball").unwrap();
+        let mut p = SceneParams::new(&spec);
+        p.res = [16, 32, 16];
+        assert!(spec.has_solids(p.res, 0));
+        let a = spec.solid_sdf(&p, 3).unwrap();
+        let b = spec.solid_sdf(&p, 12).unwrap();
+        assert_eq!(a.len(), 16 * 32 * 16);
+        assert!(a.iter().any(|&d| d < 0.0), "the sphere is inside the domain");
+        assert_ne!(a, b, "the body moves");
+        // the minimum is about minus the radius (0.09 · min extent; h = 1/16)
+        let (h, _) = domain(p.res);
+        let r = 0.09 * 16.0 * h;
+        let min = a.iter().fold(f32::INFINITY, |m, &d| m.min(d));
+        assert!(min <= -r + h && min >= -r - 1e-4, "{min} vs {}", -r);
+        // fireball and hellfire have no solid bodies
+        for name in ["fireball", "hellfire"] {
+            let s = preset(name).unwrap();
+            assert!(!s.has_solids(p.res, 0));
+            assert!(s.solid_sdf(&SceneParams { res: p.res, ..SceneParams::new(&s) }, 3).is_none());
+        }
     }
 
     #[test]

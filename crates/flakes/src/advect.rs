@@ -14,8 +14,10 @@
 //! exactly for a frozen drag rate, so it is unconditionally stable; constant forces integrate
 //! exactly).
 
+use crate::ember::collide::Collider;
 use fireflakes_base::field::FireFrame;
-use fireflakes_base::flakes::Flakes;
+use crate::ember::Forces;
+use fireflakes_base::flakes::{ChunkMut, Flakes};
 use fireflakes_base::math::above;
 pub(crate) use fireflakes_base::math::{cross, norm};
 use rayon::prelude::*;
@@ -32,6 +34,12 @@ pub struct AdvectContext<'a> {
     /// Substeps per frame (≥ 1).
     pub substeps: u32,
     pub fire: &'a FireFrame,
+    /// The obstacle: after every substep flakes are put back outside it
+    /// ([`crate::ember::collide`]). The pipeline tracks the `state` column when it is set.
+    pub collider: Option<&'a Collider<'a>>,
+    /// The explicit accelerations applied after every substep's own Δv (wind, turbulence,
+    /// gravity on ash: [`crate::ember::Forces`]); `None` when there are none.
+    pub forces: Option<&'a Forces>,
 }
 
 /// The motion stage of a method.
@@ -371,31 +379,25 @@ impl PhysicsAdvector {
         let h = ctx.dt / steps as f32;
         let fire = ctx.fire;
         let recording = rec.is_some();
-        let Flakes {
-            px,
-            py,
-            pz,
-            vx,
-            vy,
-            vz,
-            temperature,
-            age,
-            id,
-            ..
-        } = flakes;
-        let recs: Vec<Vec<StepRecord>> = (
-            px.par_chunks_mut(CHUNK),
-            py.par_chunks_mut(CHUNK),
-            pz.par_chunks_mut(CHUNK),
-            vx.par_chunks_mut(CHUNK),
-            vy.par_chunks_mut(CHUNK),
-            vz.par_chunks_mut(CHUNK),
-            temperature.par_chunks_mut(CHUNK),
-            age.par_chunks_mut(CHUNK),
-            id.par_chunks(CHUNK),
-        )
+        let collider = ctx.collider;
+        let forces = ctx.forces;
+        let recs: Vec<Vec<StepRecord>> = flakes
+            .chunks_mut(CHUNK)
             .into_par_iter()
-            .map(|(px, py, pz, vx, vy, vz, tt, age, id)| {
+            .map(|c| {
+                let ChunkMut {
+                    px,
+                    py,
+                    pz,
+                    vx,
+                    vy,
+                    vz,
+                    temperature: tt,
+                    age,
+                    id,
+                    mut state,
+                    ..
+                } = c;
                 let mut out = Vec::new();
                 if recording {
                     out.reserve(px.len() * steps as usize);
@@ -404,9 +406,13 @@ impl PhysicsAdvector {
                     let mut p = [px[n], py[n], pz[n]];
                     let mut v = [vx[n], vy[n], vz[n]];
                     let mut t = tt[n];
+                    let mut st = state.as_ref().map_or(0, |s| s[n]);
+                    // wind + turbulence at the flake, held over the frame's substeps
+                    let extra = forces.map(|f| f.air_extra(p));
                     for s in 0..steps {
                         let before = v;
                         let t0 = t;
+                        let p0 = p;
                         let voxel = if recording {
                             Some(fire.voxel_of(fire.world_to_local(p)))
                         } else {
@@ -426,11 +432,23 @@ impl PhysicsAdvector {
                                 h,
                             });
                         }
+                        // after the substep (and its record): the explicit ember terms, then keep
+                        // the flake outside obstacles
+                        if let (Some(f), Some(e)) = (forces, extra) {
+                            let u = crate::ember::fire_velocity(fire, p);
+                            f.kick(h, 0.5, &mut p, &mut v, before, u, e, st);
+                        }
+                        if let Some(c) = collider {
+                            c.resolve(h, p0, &mut p, &mut v, &mut st);
+                        }
                     }
                     [px[n], py[n], pz[n]] = p;
                     [vx[n], vy[n], vz[n]] = v;
                     tt[n] = t;
                     age[n] += ctx.dt;
+                    if let Some(s) = state.as_mut() {
+                        s[n] = st;
+                    }
                 }
                 out
             })
@@ -730,6 +748,8 @@ mod tests {
             dt: 0.25,
             substeps: 5,
             fire: &f,
+            collider: None,
+            forces: None,
         };
         let mut rec = Vec::new();
         adv.advect_recording(&ctx, &mut fl, Some(&mut rec));
@@ -762,6 +782,8 @@ mod tests {
             dt: 1.0 / 24.0,
             substeps: 3,
             fire: &f,
+            collider: None,
+            forces: None,
         };
         let go = |n| {
             let pool = rayon::ThreadPoolBuilder::new()

@@ -10,6 +10,7 @@
 //! depend on thread count, on the dense box of the frame or on how a run was split into chunks. Work
 //! is split into z-slabs and the slabs' results are concatenated in slab order.
 
+use crate::ember::grid::WorldGrid;
 use fireflakes_base::field::FireFrame;
 use fireflakes_base::flakes::{Flake, Flakes};
 use fireflakes_base::math::{above, at_least};
@@ -53,6 +54,27 @@ pub struct EmitContext<'a> {
     /// The previous frame of the sequence (None for the first frame of a run).
     pub prev: Option<&'a FireFrame>,
     pub spawn: &'a SpawnParams,
+    /// The frame's keyed amount `a(f)` (1: not keyed): multiplies the birth chance (physics) or the
+    /// kept fraction (neural). See [`crate::ember::emission`].
+    pub amount: f32,
+    /// Emission mask in [0, 1] (world-space grid), multiplying the same.
+    pub mask: Option<&'a WorldGrid>,
+}
+
+impl EmitContext<'_> {
+    /// `a(f) · m(voxel centre)`: the factor on the birth chance or kept fraction of voxel `ijk`.
+    #[inline]
+    pub fn birth_scale(&self, ijk: [usize; 3]) -> f32 {
+        match self.mask {
+            None => self.amount,
+            Some(m) => {
+                let p = self
+                    .cur
+                    .local_to_world([ijk[0] as f32, ijk[1] as f32, ijk[2] as f32]);
+                self.amount * m.sample(p).clamp(0.0, 1.0)
+            }
+        }
+    }
 }
 
 /// The flakes born in one frame, in deterministic voxel order (z-slab, then y, then x, then the
@@ -253,7 +275,8 @@ impl PhysicsBirth {
         (e - self.energy(p, p.dims.idx(l[0], l[1], l[2]))).abs()
     }
 
-    /// Births for one voxel (the three tests of Kim et al.).
+    /// Births for one voxel (the three tests of Kim et al.), the chance scaled by the frame's
+    /// amount and the mask ([`EmitContext::birth_scale`]).
     #[inline]
     pub fn count(&self, ctx: &EmitContext, ijk: [usize; 3], n: usize) -> u32 {
         let f = ctx.cur;
@@ -265,7 +288,7 @@ impl PhysicsBirth {
         if !at_least(self.energy_change(f, ctx.prev, ijk, n), self.birth_energy) {
             return 0;
         }
-        let c = self.birth_chance;
+        let c = self.birth_chance * ctx.birth_scale(ijk);
         if !above(c, 0.0) || !c.is_finite() {
             return 0;
         }
@@ -305,6 +328,8 @@ mod tests {
             cur,
             prev,
             spawn,
+            amount: 1.0,
+            mask: None,
         }
     }
 

@@ -114,8 +114,9 @@ impl NeuralBirth {
         if !(self.prior > 0.0 && self.prior < 1.0) {
             return Err(Error::param("birth_prior", "must be in (0, 1)"));
         }
-        if !(self.amount >= 0.0 && self.amount <= 1.0) {
-            return Err(Error::param("amount", "must be in [0, 1]"));
+        // a scale on the keyed amount after calibration may exceed 1 (r ≤ TH·a(f)·m)
+        if !(self.amount >= 0.0 && self.amount.is_finite()) {
+            return Err(Error::param("amount", "must be finite and ≥ 0"));
         }
         Ok(())
     }
@@ -184,10 +185,12 @@ impl NeuralBirth {
                     continue;
                 }
                 let r = Counter::new(ctx.seed, ctx.frame, key, Stream::Amount).uniform();
-                if want_r {
-                    ch.amount_r.push(r);
+                // the frame's keyed amount and the mask scale the kept fraction (ember::emission)
+                let scale = ctx.birth_scale(ijk);
+                if want_r && scale > 0.0 {
+                    ch.amount_r.push(r / scale);
                 }
-                if spawn && r <= self.amount {
+                if spawn && r <= self.amount * scale {
                     spawn_in_voxel(ctx, ijk, 1, &mut ch.births);
                 }
             }
@@ -199,8 +202,10 @@ impl NeuralBirth {
         *self.work.lock().unwrap_or_else(|e| e.into_inner()) = work;
     }
 
-    /// The `Stream::Amount` numbers r of every classified birth of this frame (in voxel order),
-    /// appended to `out`: with `--amount TH`, exactly the candidates with r ≤ TH are born.
+    /// The ratios `r / (a(f)·m)` of every classified birth of this frame that the frame's amount
+    /// and mask allow at all (in voxel order; `r` its `Stream::Amount` number), appended to `out`:
+    /// with `amount = TH`, exactly the candidates with ratio ≤ TH are born (without keys or mask
+    /// the ratio is `r`).
     pub fn amount_candidates(&self, ctx: &EmitContext, out: &mut Vec<f32>) {
         let work = self.run_chunks(ctx, true, false);
         for ch in &work {
@@ -221,16 +226,17 @@ impl Emitter for NeuralBirth {
     }
 }
 
-/// The `--amount` that gives exactly `target` births, from the `r` values of every classified
+/// The `--amount` that gives exactly `target` births, from the ratios of every classified
 /// birth of the run ([`NeuralBirth::amount_candidates`] over the frames): the `target`-th smallest
-/// r (1 when there are fewer candidates than `target`, 0 for `target = 0`). Returns (TH, candidates).
+/// ratio (when there are fewer candidates than `target`: 1, or the largest ratio if that is above
+/// 1 — keyed amounts; 0 for `target = 0`). Returns (TH, candidates).
 pub fn calibrate_amount(rs: &mut [f32], target: u64) -> (f32, usize) {
     let n = rs.len();
     if target == 0 {
         return (0.0, n);
     }
     if target as usize >= n {
-        return (1.0, n);
+        return (rs.iter().copied().fold(1.0, f32::max), n);
     }
     let t = target as usize - 1;
     let (_, th, _) = rs.select_nth_unstable_by(t, |a, b| a.total_cmp(b));
@@ -281,6 +287,8 @@ impl Advector for NeuralAdvector {
         let (heat, cool) = (self.heat_rate, self.cool_rate);
         let rate = heat + cool;
         let decay = (-rate * h).exp();
+        let collider = ctx.collider;
+        let forces = ctx.forces;
         let Flakes {
             px,
             py,
@@ -290,8 +298,11 @@ impl Advector for NeuralAdvector {
             vz,
             temperature,
             age,
+            state,
             ..
         } = flakes;
+        let states =
+            crate::ember::collide::state_chunks(state.as_deref_mut(), px.len(), FLAKE_CHUNK);
         (
             px.par_chunks_mut(FLAKE_CHUNK),
             py.par_chunks_mut(FLAKE_CHUNK),
@@ -301,13 +312,21 @@ impl Advector for NeuralAdvector {
             vz.par_chunks_mut(FLAKE_CHUNK),
             temperature.par_chunks_mut(FLAKE_CHUNK),
             age.par_chunks_mut(FLAKE_CHUNK),
+            states.into_par_iter(),
         )
             .into_par_iter()
-            .for_each(|(px, py, pz, vx, vy, vz, tt, age)| {
+            .for_each(|(px, py, pz, vx, vy, vz, tt, age, mut st)| {
                 let c = px.len();
                 let mut dv = [0f32; 3 * FLAKE_CHUNK];
                 let mut vox = [0u32; FLAKE_CHUNK];
                 let mut vijk = [[0u32; 3]; FLAKE_CHUNK];
+                // wind + turbulence at every flake, held over the frame's substeps
+                let mut extra = [[0f32; 3]; FLAKE_CHUNK];
+                if let Some(f) = forces {
+                    for n in 0..c {
+                        extra[n] = f.air_extra([px[n], py[n], pz[n]]);
+                    }
+                }
                 kernels::with_thread_scratch(width, |sc| {
                     for _ in 0..steps {
                         // the voxel of every flake (clamped into the box)
@@ -353,6 +372,13 @@ impl Advector for NeuralAdvector {
                             };
                             model.delta_v_fill(c, fill, &mut dv[..3 * c], Some(sc));
                         }
+                        // substep start positions, for the collision pass below
+                        let mut p0 = [[0f32; 3]; FLAKE_CHUNK];
+                        if collider.is_some() {
+                            for n in 0..c {
+                                p0[n] = [px[n], py[n], pz[n]];
+                            }
+                        }
                         for n in 0..c {
                             // v (voxels/frame) += Δv, back to world/s
                             vx[n] = (vx[n] * k[0] + dv[n]) * kinv[0];
@@ -369,6 +395,37 @@ impl Advector for NeuralAdvector {
                                 0.0
                             };
                             tt[n] = eq + (tt[n] - eq) * decay;
+                        }
+                        // after the network's Δv and the move: the explicit ember terms, then
+                        // keep flakes outside obstacles
+                        if let Some(f) = forces {
+                            for n in 0..c {
+                                let mut p = [px[n], py[n], pz[n]];
+                                let mut v = [vx[n], vy[n], vz[n]];
+                                let b = st.as_deref().map_or(0, |s| s[n]);
+                                let u = crate::ember::fire_velocity(fire, p);
+                                // the velocity before the network's Δv
+                                let v0 = [
+                                    v[0] - dv[n] * kinv[0],
+                                    v[1] - dv[c + n] * kinv[1],
+                                    v[2] - dv[2 * c + n] * kinv[2],
+                                ];
+                                f.kick(h, 1.0, &mut p, &mut v, v0, u, extra[n], b);
+                                [px[n], py[n], pz[n]] = p;
+                                [vx[n], vy[n], vz[n]] = v;
+                            }
+                        }
+                        if let Some(col) = collider {
+                            let mut no_state = 0u8;
+                            for n in 0..c {
+                                let mut p = [px[n], py[n], pz[n]];
+                                let mut v = [vx[n], vy[n], vz[n]];
+                                let b = st.as_deref_mut().map_or(&mut no_state, |s| &mut s[n]);
+                                if col.resolve(h, p0[n], &mut p, &mut v, b) {
+                                    [px[n], py[n], pz[n]] = p;
+                                    [vx[n], vy[n], vz[n]] = v;
+                                }
+                            }
                         }
                     }
                 });
@@ -519,6 +576,8 @@ mod tests {
             cur: &fire,
             prev: None,
             spawn: &spawn,
+            amount: 1.0,
+            mask: None,
         };
         let mut out = Births::new();
         birth.emit(&ctx, &mut out);
@@ -602,6 +661,8 @@ mod tests {
             dt,
             substeps: 2,
             fire: &fire,
+            collider: None,
+            forces: None,
         };
         adv.advect(&ctx, &mut fl);
         // after 2 substeps v = 2·(1,0,-2) voxels/frame; p moved (1 + 2)·(1,0,-2)·h/2
@@ -637,6 +698,8 @@ mod tests {
             cur: &fire,
             prev: None,
             spawn: &spawn,
+            amount: 1.0,
+            mask: None,
         };
         let mut out = Births::new();
         b.emit(&ctx, &mut out);

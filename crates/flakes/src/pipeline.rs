@@ -1,8 +1,11 @@
 //! The per-frame pipeline shared by both methods: birth → advection → death, with statistics and
 //! per-stage timings (docs/physics.md, "Pipeline").
 
-use crate::advect::{AdvectContext, Advector, PhysicsAdvector, StepRecord};
+use crate::advect::{AdvectContext, Advector, MotionParams, PhysicsAdvector, StepRecord};
 use crate::emit::{Births, EmitContext, Emitter, SpawnParams};
+use crate::ember::collide::Collider;
+use crate::ember::{self, EmberParams, FrameInputs};
+use fireflakes_base::flakes::state as flake_state;
 use fireflakes_base::error::{Error, Result, Subject};
 use fireflakes_base::field::FireFrame;
 use fireflakes_base::flakes::Flakes;
@@ -45,6 +48,13 @@ pub struct Params {
     pub domain: Option<Bounds>,
     /// Voxels added around the frame's box when `domain` is `None`.
     pub domain_padding: f32,
+    /// The ember terms beyond the paper (default: all off).
+    #[serde(default)]
+    pub ember: EmberParams,
+    /// The motion coefficients the ember terms use (drag rate, up); the physics method's own
+    /// [`MotionParams`] (the session sets both from the same flags).
+    #[serde(default)]
+    pub motion: MotionParams,
 }
 
 impl Default for Params {
@@ -58,6 +68,8 @@ impl Default for Params {
             spawn: SpawnParams::default(),
             domain: None,
             domain_padding: 0.0,
+            ember: EmberParams::default(),
+            motion: MotionParams::default(),
         }
     }
 }
@@ -112,7 +124,7 @@ impl Params {
                 ));
             }
         }
-        Ok(())
+        self.ember.validate()
     }
 }
 
@@ -135,6 +147,9 @@ pub struct FrameStats {
     /// World units per second, over the flakes alive after the frame.
     pub mean_speed: f64,
     pub mean_temperature: f64,
+    /// Flakes alive after the frame that are ash (0 without a life cycle).
+    #[serde(default)]
+    pub ash: u64,
     pub times: StageTimes,
 }
 
@@ -200,7 +215,7 @@ fn check_frame(fire: &FireFrame, prev: Option<&FireFrame>) -> Result<()> {
     Ok(())
 }
 
-/// One frame with a generic advector.
+/// One frame with a generic advector (no per-frame ember inputs).
 pub fn step(
     params: &Params,
     state: &mut State,
@@ -208,7 +223,27 @@ pub fn step(
     emitter: &dyn Emitter,
     advector: &dyn Advector,
 ) -> Result<FrameStats> {
-    step_impl(params, state, fire, emitter, |ctx, fl| {
+    step_with(
+        params,
+        &FrameInputs::default(),
+        state,
+        fire,
+        emitter,
+        advector,
+    )
+}
+
+/// One frame with a generic advector and the frame's ember inputs (keyed amount, emission mask,
+/// collision SDF).
+pub fn step_with(
+    params: &Params,
+    inputs: &FrameInputs,
+    state: &mut State,
+    fire: FireFrame,
+    emitter: &dyn Emitter,
+    advector: &dyn Advector,
+) -> Result<FrameStats> {
+    step_impl(params, inputs, state, fire, emitter, |ctx, fl| {
         advector.advect(ctx, fl)
     })
 }
@@ -223,13 +258,19 @@ pub fn step_recorded(
     advector: &PhysicsAdvector,
     rec: &mut Vec<StepRecord>,
 ) -> Result<FrameStats> {
-    step_impl(params, state, fire, emitter, |ctx, fl| {
-        advector.advect_recording(ctx, fl, Some(rec))
-    })
+    step_impl(
+        params,
+        &FrameInputs::default(),
+        state,
+        fire,
+        emitter,
+        |ctx, fl| advector.advect_recording(ctx, fl, Some(rec)),
+    )
 }
 
 fn step_impl(
     params: &Params,
+    inputs: &FrameInputs,
     state: &mut State,
     fire: FireFrame,
     emitter: &dyn Emitter,
@@ -237,8 +278,22 @@ fn step_impl(
 ) -> Result<FrameStats> {
     params.validate()?;
     check_frame(&fire, state.prev.as_ref())?;
+    if !(inputs.amount >= 0.0 && inputs.amount.is_finite()) {
+        return Err(Error::param(
+            "amount",
+            format!("frame {}: must be finite and ≥ 0, got {}", fire.frame, inputs.amount),
+        ));
+    }
     let dt = params.dt();
     let frame = fire.frame;
+    let em = &params.ember;
+    // the optional flake columns this run tracks
+    if em.tumble {
+        state.flakes.track_spin();
+    }
+    if em.needs_state(inputs.collider.is_some()) {
+        state.flakes.track_state();
+    }
 
     // birth
     let t0 = Instant::now();
@@ -249,6 +304,8 @@ fn step_impl(
         cur: &fire,
         prev: state.prev.as_ref(),
         spawn: &params.spawn,
+        amount: inputs.amount,
+        mask: inputs.mask,
     };
     emitter.emit(&ectx, &mut state.births);
     let born = state.births.len() as u64;
@@ -262,19 +319,45 @@ fn step_impl(
         *id = state.next_id + k as u32;
     }
     state.next_id += born as u32;
+    let first_born = state.flakes.len();
     state.flakes.extend_from(&state.births.flakes);
+    if em.tumble {
+        ember::orient_births(params.seed, &mut state.flakes, first_born);
+    }
     let t_birth = ms(t0);
 
-    // advection + death
+    // advection (collisions after every substep), the ember terms, death
     let t1 = Instant::now();
+    let collider = inputs
+        .collider
+        .map(|g| Collider::new(g, inputs.collider_prev, dt, em.collision));
+    let forces = ember::Forces::for_frame(
+        em,
+        &params.motion,
+        params.seed,
+        (frame as f64 * dt as f64) as f32,
+        state.flakes.state.is_some(),
+    );
     let actx = AdvectContext {
         frame,
         seed: params.seed,
         dt,
         substeps: params.substeps,
         fire: &fire,
+        collider: collider.as_ref(),
+        forces: forces.as_ref(),
     };
     advect(&actx, &mut state.flakes);
+    ember::end_frame(
+        &ember::FramePass {
+            fire: &fire,
+            motion: &params.motion,
+            ember: em,
+            forces: forces.as_ref(),
+            dt,
+        },
+        &mut state.flakes,
+    );
     let domain = params.domain.unwrap_or_else(|| {
         let (min, max) = fire.world_bounds();
         let pad = [0, 1, 2].map(|a| params.domain_padding * fire.transform.voxel_size[a] as f32);
@@ -285,15 +368,21 @@ fn step_impl(
     });
     let fl = &state.flakes;
     let min2 = params.min_speed * params.min_speed;
+    let kill_ash = em.ash == ember::AshMode::Kill;
     let keep: Vec<bool> = (0..fl.len())
         .into_par_iter()
         .with_min_len(4096)
         .map(|n| {
             let p = [fl.px[n], fl.py[n], fl.pz[n]];
             let s2 = fl.vx[n] * fl.vx[n] + fl.vy[n] * fl.vy[n] + fl.vz[n] * fl.vz[n];
+            let st = fl.state_of(n);
+            // stuck flakes rest on their surface: they die by age, not by speed
+            let moving = s2 >= min2 || st & flake_state::STUCK != 0;
+            let gone = st & flake_state::DEAD != 0 || (kill_ash && st & flake_state::ASH != 0);
             // NaN state never survives
             domain.contains(p)
-                && s2 >= min2
+                && moving
+                && !gone
                 && fl.age[n] < fl.life[n]
                 && fl.temperature[n].is_finite()
         })
@@ -310,6 +399,7 @@ fn step_impl(
         alive: state.flakes.len() as u64,
         mean_speed: state.flakes.mean_speed(),
         mean_temperature: state.flakes.mean_temperature(),
+        ash: state.flakes.ash_count() as u64,
         times: StageTimes {
             read: 0.0,
             birth: t_birth,
