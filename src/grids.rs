@@ -25,7 +25,10 @@ impl GridSource {
     pub fn parse(s: &str) -> GridSource {
         if let Some(i) = s.rfind(':') {
             let (path, grid) = (&s[..i], &s[i + 1..]);
-            if path.to_ascii_lowercase().ends_with(".vdb") && !grid.is_empty() && !grid.contains('/') {
+            if path.to_ascii_lowercase().ends_with(".vdb")
+                && !grid.is_empty()
+                && !grid.contains('/')
+            {
                 return GridSource {
                     pattern: path.into(),
                     grid: Some(grid.into()),
@@ -85,7 +88,8 @@ impl GridInput {
         field: &'static str,
         max_voxels: u64,
     ) -> Result<GridInput> {
-        let seq = Sequence::parse(&source.pattern).map_err(|e| Error::param(field, e.to_string()))?;
+        let seq =
+            Sequence::parse(&source.pattern).map_err(|e| Error::param(field, e.to_string()))?;
         let mut g = GridInput {
             usage,
             field,
@@ -113,7 +117,12 @@ impl GridInput {
                 format!("{}: no such file", path.display()),
             ));
         }
-        read_world_grid(&path, self.source.grid.as_deref(), self.usage, self.max_voxels)
+        read_world_grid(
+            &path,
+            self.source.grid.as_deref(),
+            self.usage,
+            self.max_voxels,
+        )
     }
 
     /// The grid of `frame` (an error naming the file when a sequence frame is missing).

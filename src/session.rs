@@ -18,9 +18,9 @@ use crate::advect::{Advector, MotionParams, PhysicsAdvector};
 use crate::base::choice::Choice;
 use crate::cache::{self, CacheMeta};
 use crate::checkpoint::Checkpoint;
+use crate::ember::FrameInputs;
 use crate::emit::{EmitContext, Emitter, PhysicsBirth};
 use crate::error::{Error, Result};
-use crate::ember::FrameInputs;
 use crate::field::FireFrame;
 use crate::flakes::Flakes;
 use crate::grids::{EmberGrids, EmberInputs, FrameGrids};
@@ -240,7 +240,10 @@ impl RunSpec {
             if k.max() > top {
                 return Err(Error::param(
                     "amount",
-                    format!("keys must be in [0, {top}] for the {} method, got {k}", self.method.name()),
+                    format!(
+                        "keys must be in [0, {top}] for the {} method, got {k}",
+                        self.method.name()
+                    ),
                 ));
             }
         }
@@ -855,6 +858,7 @@ impl Session {
         let key: serde_json::Value =
             serde_json::from_str(&self.spec.key(params, amount)).expect("the key is JSON");
         let doc = serde_json::json!({
+            "schema": "fireflakes.stats/1",
             "method": self.spec.method.name(),
             "params": key["params"],
             "birth": key["birth"],

@@ -55,19 +55,20 @@ fn parse_turbulence(s: &str) -> Result<(f32, Option<f32>), String> {
     }
 }
 
-fn parse_source(s: &str) -> Result<GridSource, String> {
+pub(super) fn parse_source(s: &str) -> Result<GridSource, String> {
     if s.trim().is_empty() {
         return Err("expected FILE.vdb[:GRID]".into());
     }
     Ok(GridSource::parse(s))
 }
 
-#[derive(clap::Args, Debug, Clone, Default)]
+#[derive(clap::Args, Debug, Clone)]
 #[command(next_help_heading = "Embers (beyond the paper; docs/physics.md)")]
 pub struct EmberArgs {
-    /// Defaults for every ember flag below.
-    #[arg(long, value_parser = choice::<Preset>(), default_value = "ember")]
-    pub preset: Option<Preset>,
+    /// Defaults for every ember flag below: paper (the published methods, every ember term off;
+    /// the caches are those of earlier versions) or ember (life cycle, ash, shrink, tumbling).
+    #[arg(long, value_parser = choice::<Preset>(), default_value = "paper")]
+    pub preset: Preset,
     /// A burning flake whose temperature falls below this goes out and becomes ash (tool scale:
     /// ambient 0, flame ~1; '-inf': never). Preset ember: 0.2.
     #[arg(long, value_name = "T", allow_hyphen_values = true)]
@@ -122,7 +123,7 @@ pub struct EmberArgs {
 impl EmberArgs {
     /// The preset's parameters with every given flag applied.
     pub fn params(&self) -> EmberParams {
-        let mut e = self.preset.unwrap_or(Preset::Ember).params();
+        let mut e = self.preset.params();
         let set = |dst: &mut f32, v: Option<f32>| {
             if let Some(v) = v {
                 *dst = v;

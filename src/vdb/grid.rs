@@ -23,14 +23,22 @@ pub enum GridUse {
 /// clamped).
 pub const MASK_SLACK: f32 = 1e-3;
 
-fn pick<'a>(path: &Path, grids: &'a [GridInfo], name: Option<&str>, usage: GridUse) -> Result<&'a GridInfo> {
+fn pick<'a>(
+    path: &Path,
+    grids: &'a [GridInfo],
+    name: Option<&str>,
+    usage: GridUse,
+) -> Result<&'a GridInfo> {
     let float = |g: &&GridInfo| g.is_scalar();
     if let Some(n) = name {
         return match grids.iter().find(|g| g.name == n) {
             Some(g) if g.is_scalar() => Ok(g),
             Some(g) => Err(Error::not_supported(
                 path,
-                format!("grid {n} has value type {}, expected float or double", g.value_type),
+                format!(
+                    "grid {n} has value type {}, expected float or double",
+                    g.value_type
+                ),
             )),
             None => Err(Error::MissingGrid {
                 path: path.into(),
@@ -69,7 +77,9 @@ fn pick<'a>(path: &Path, grids: &'a [GridInfo], name: Option<&str>, usage: GridU
             GridUse::Mask => "emission mask".into(),
         },
         wanted: match usage {
-            GridUse::Collision => "a level set, surface, sdf, collision, distance (or FILE.vdb:GRID)".into(),
+            GridUse::Collision => {
+                "a level set, surface, sdf, collision, distance (or FILE.vdb:GRID)".into()
+            }
             GridUse::Mask => "mask, emit, density or a single float grid (or FILE.vdb:GRID)".into(),
         },
         found: read::grid_list(grids),
@@ -118,7 +128,10 @@ pub fn read_world_grid(
     }
     let mut data = Vec::new();
     data.try_reserve_exact(voxels as usize).map_err(|_| {
-        Error::invalid(path, format!("grid {}: cannot allocate {voxels} voxels", g.name))
+        Error::invalid(
+            path,
+            format!("grid {}: cannot allocate {voxels} voxels", g.name),
+        )
     })?;
     data.resize(voxels as usize, 0f32);
     o.read_float(&g.name, &bbox, &mut data)?;
@@ -126,7 +139,10 @@ pub fn read_world_grid(
     if let Some(i) = data.iter().position(|v| !v.is_finite()) {
         return Err(Error::invalid(
             path,
-            format!("grid {}: non-finite value {} at dense index {i}", g.name, data[i]),
+            format!(
+                "grid {}: non-finite value {} at dense index {i}",
+                g.name, data[i]
+            ),
         ));
     }
     let outside = match usage {
@@ -164,10 +180,17 @@ pub fn write_level_set(
     if bbox.voxel_count() != sdf.len() as u64 || sdf.is_empty() {
         return Err(Error::invalid(
             path,
-            format!("grid {name}: {} values for a box of {} voxels", sdf.len(), bbox.voxel_count()),
+            format!(
+                "grid {name}: {} values for a box of {} voxels",
+                sdf.len(),
+                bbox.voxel_count()
+            ),
         ));
     }
-    let h = transform.voxel_size.iter().fold(f64::INFINITY, |a, &b| a.min(b)) as f32;
+    let h = transform
+        .voxel_size
+        .iter()
+        .fold(f64::INFINITY, |a, &b| a.min(b)) as f32;
     let w = half_width * h;
     if !(w > 0.0 && w.is_finite()) {
         return Err(Error::param("half_width", "must be > 0"));

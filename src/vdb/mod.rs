@@ -67,13 +67,13 @@ use crate::flakes::Flakes;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 
+pub use grid::{read_world_grid, write_level_set, GridUse, MASK_SLACK};
 pub use header::{check as check_header, Descriptor};
 pub use isolation::{
     clear_validation_cache, isolated_validation, set_isolated_validation, validate,
 };
 use isolation::{vdb_shared, Opened};
 pub use list::{bench_bare_read, file_metadata, file_stats, list_grids};
-pub use grid::{read_world_grid, write_level_set, GridUse, MASK_SLACK};
 pub use points::{read_points, write_points};
 use read::grid_list;
 pub use read::{read_frame, roles, Roles};

@@ -608,7 +608,10 @@ mod tests {
         let a = spec.solid_sdf(&p, 3).unwrap();
         let b = spec.solid_sdf(&p, 12).unwrap();
         assert_eq!(a.len(), 16 * 32 * 16);
-        assert!(a.iter().any(|&d| d < 0.0), "the sphere is inside the domain");
+        assert!(
+            a.iter().any(|&d| d < 0.0),
+            "the sphere is inside the domain"
+        );
         assert_ne!(a, b, "the body moves");
         // the minimum is about minus the radius (0.09 · min extent; h = 1/16)
         let (h, _) = domain(p.res);
@@ -619,7 +622,15 @@ mod tests {
         for name in ["fireball", "hellfire"] {
             let s = preset(name).unwrap();
             assert!(!s.has_solids(p.res, 0));
-            assert!(s.solid_sdf(&SceneParams { res: p.res, ..SceneParams::new(&s) }, 3).is_none());
+            assert!(s
+                .solid_sdf(
+                    &SceneParams {
+                        res: p.res,
+                        ..SceneParams::new(&s)
+                    },
+                    3
+                )
+                .is_none());
         }
     }
 

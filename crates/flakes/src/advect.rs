@@ -15,8 +15,8 @@
 //! exactly).
 
 use crate::ember::collide::Collider;
-use fireflakes_base::field::FireFrame;
 use crate::ember::Forces;
+use fireflakes_base::field::FireFrame;
 use fireflakes_base::flakes::{ChunkMut, Flakes};
 use fireflakes_base::math::above;
 pub(crate) use fireflakes_base::math::{cross, norm};

@@ -8,8 +8,8 @@
 //! the files and the session, this crate owns what happens to the flakes in between.
 
 pub mod advect;
-pub mod emit;
 pub mod ember;
+pub mod emit;
 pub mod evaluate;
 pub mod neural;
 pub mod pipeline;

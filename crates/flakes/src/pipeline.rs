@@ -2,12 +2,12 @@
 //! per-stage timings (docs/physics.md, "Pipeline").
 
 use crate::advect::{AdvectContext, Advector, MotionParams, PhysicsAdvector, StepRecord};
-use crate::emit::{Births, EmitContext, Emitter, SpawnParams};
 use crate::ember::collide::Collider;
 use crate::ember::{self, EmberParams, FrameInputs};
-use fireflakes_base::flakes::state as flake_state;
+use crate::emit::{Births, EmitContext, Emitter, SpawnParams};
 use fireflakes_base::error::{Error, Result, Subject};
 use fireflakes_base::field::FireFrame;
+use fireflakes_base::flakes::state as flake_state;
 use fireflakes_base::flakes::Flakes;
 use fireflakes_base::math::median;
 use fireflakes_base::math::{above, at_least, below};
@@ -281,7 +281,10 @@ fn step_impl(
     if !(inputs.amount >= 0.0 && inputs.amount.is_finite()) {
         return Err(Error::param(
             "amount",
-            format!("frame {}: must be finite and ≥ 0, got {}", fire.frame, inputs.amount),
+            format!(
+                "frame {}: must be finite and ≥ 0, got {}",
+                fire.frame, inputs.amount
+            ),
         ));
     }
     let dt = params.dt();

@@ -19,7 +19,7 @@
 
 use super::grid::WorldGrid;
 use fireflakes_base::flakes::state;
-use fireflakes_base::math::{dot, norm, sub};
+use fireflakes_base::math::{above, at_least, dot, norm, sub};
 use serde::{Deserialize, Serialize};
 
 /// The collision response (`--bounce`, `--friction`, `--stick`).
@@ -74,7 +74,7 @@ impl<'a> Collider<'a> {
     /// Whether `p` is inside (φ < 0).
     #[inline]
     pub fn inside(&self, p: [f32; 3]) -> bool {
-        !(self.sdf.sample(p) >= 0.0)
+        !at_least(self.sdf.sample(p), 0.0)
     }
 
     /// The surface's normal speed at `p` (world units/s along the outward normal).
@@ -120,7 +120,7 @@ impl<'a> Collider<'a> {
     fn trace(&self, p0: [f32; 3], p1: [f32; 3]) -> Option<[f32; 3]> {
         let d = sub(p1, p0);
         let len = norm(d);
-        if !(len > 0.0) {
+        if !above(len, 0.0) {
             return None;
         }
         let dir = [d[0] / len, d[1] / len, d[2] / len];
@@ -129,7 +129,7 @@ impl<'a> Collider<'a> {
         for _ in 0..32 {
             let x = [p0[0] + t * dir[0], p0[1] + t * dir[1], p0[2] + t * dir[2]];
             let phi = self.sdf.sample(x);
-            if !(phi >= self.margin) {
+            if !at_least(phi, self.margin) {
                 return Some(x);
             }
             if t >= len {
@@ -139,7 +139,7 @@ impl<'a> Collider<'a> {
         }
         // not resolved in 32 steps: check the end point only
         let phi = self.sdf.sample(p1);
-        (!(phi >= self.margin)).then_some(p1)
+        (!at_least(phi, self.margin)).then_some(p1)
     }
 
     /// Resolve one flake after a substep of length `h` that moved it from `p0` to `p` with
@@ -243,9 +243,14 @@ mod tests {
 
     fn plane(y0: f32) -> WorldGrid {
         // φ = y − y0 on [-1, 1]³, h = 0.1
-        WorldGrid::from_fn("plane", [21, 21, 21], 0.1, [-1.0; 3], Outside::Distance, |p| {
-            p[1] - y0
-        })
+        WorldGrid::from_fn(
+            "plane",
+            [21, 21, 21],
+            0.1,
+            [-1.0; 3],
+            Outside::Distance,
+            |p| p[1] - y0,
+        )
         .unwrap()
     }
 
@@ -292,12 +297,22 @@ mod tests {
     #[test]
     fn fast_flakes_do_not_tunnel_through_a_thin_wall() {
         // a slab |y| < 0.05 (one voxel thick at h = 0.1)
-        let g = WorldGrid::from_fn("slab", [21, 21, 21], 0.1, [-1.0; 3], Outside::Distance, |p| {
-            p[1].abs() - 0.05
-        })
+        let g = WorldGrid::from_fn(
+            "slab",
+            [21, 21, 21],
+            0.1,
+            [-1.0; 3],
+            Outside::Distance,
+            |p| p[1].abs() - 0.05,
+        )
         .unwrap();
         let c = Collider::new(&g, None, 0.1, CollisionParams::default());
-        let (p0, mut p, mut v, mut st) = ([0.0f32, 0.5, 0.0], [0.0f32, -0.5, 0.0], [0.0, -10.0, 0.0], 0);
+        let (p0, mut p, mut v, mut st) = (
+            [0.0f32, 0.5, 0.0],
+            [0.0f32, -0.5, 0.0],
+            [0.0, -10.0, 0.0],
+            0,
+        );
         assert!(g.sample(p) >= 0.0, "the end point alone is outside");
         assert!(c.resolve(0.1, p0, &mut p, &mut v, &mut st));
         assert!(p[1] > 0.0 && g.sample(p) >= 0.0, "{p:?}");

@@ -130,7 +130,16 @@ mod tests {
 
     #[test]
     fn bad_keys_name_the_field() {
-        for s in ["", "x", "1:", "1:0.1,1:0.2", "a:0.1", "1:-0.5", "1:nan", "0.1,0.2"] {
+        for s in [
+            "",
+            "x",
+            "1:",
+            "1:0.1,1:0.2",
+            "a:0.1",
+            "1:-0.5",
+            "1:nan",
+            "0.1,0.2",
+        ] {
             let e = Keys::parse(s, "amount").unwrap_err();
             assert!(
                 matches!(&e, Error::Param { field, .. } if field == "amount"),

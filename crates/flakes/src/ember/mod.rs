@@ -130,7 +130,10 @@ impl EmberParams {
             ("friction", self.collision.friction),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
-                return Err(Error::param(field, format!("must be finite and ≥ 0, got {v}")));
+                return Err(Error::param(
+                    field,
+                    format!("must be finite and ≥ 0, got {v}"),
+                ));
             }
         }
         if !self.gravity.is_finite() {
@@ -148,7 +151,10 @@ impl EmberParams {
         }
         let e = self.collision.bounce;
         if !(0.0..=1.0).contains(&e) {
-            return Err(Error::param("bounce", format!("must be in [0, 1], got {e}")));
+            return Err(Error::param(
+                "bounce",
+                format!("must be in [0, 1], got {e}"),
+            ));
         }
         Ok(())
     }
@@ -233,8 +239,8 @@ impl Forces {
         time: f32,
         ash_possible: bool,
     ) -> Option<Forces> {
-        let turbulence =
-            (e.turbulence > 0.0).then(|| Turbulence::new(seed, e.turbulence, e.turbulence_frequency));
+        let turbulence = (e.turbulence > 0.0)
+            .then(|| Turbulence::new(seed, e.turbulence, e.turbulence_frequency));
         let gravity = if ash_possible {
             [0, 1, 2].map(|a| -e.gravity * m.up[a])
         } else {
@@ -375,7 +381,9 @@ fn views(f: &mut Flakes) -> Vec<View<'_>> {
     for (((((((px, py), pz), vx), vy), vz), t), pscale) in cols {
         let state = st.as_mut().and_then(|i| i.next());
         let spin = sp.as_mut().map(|its| {
-            let mut k = its.iter_mut().map(|i| i.next().expect("spin columns in step"));
+            let mut k = its
+                .iter_mut()
+                .map(|i| i.next().expect("spin columns in step"));
             [(); 7].map(|_| k.next().expect("seven spin columns"))
         });
         out.push(View {

@@ -97,8 +97,15 @@ fn ash_under_gravity_and_drag_reaches_the_derived_terminal_velocity() {
         st.flakes.push_ember(f, e);
         let mut last = 0.0;
         for frame in 1..=(4.0 * fps) as i64 {
-            step_with(&p, &FrameInputs::default(), &mut st, still_air(frame), &Nothing, &adv)
-                .unwrap();
+            step_with(
+                &p,
+                &FrameInputs::default(),
+                &mut st,
+                still_air(frame),
+                &Nothing,
+                &adv,
+            )
+            .unwrap();
             last = st.flakes.vy[0];
             // the box is 4 units: keep the flake inside by moving it back up (velocity untouched)
             st.flakes.py[0] = 0.0;
@@ -142,7 +149,15 @@ fn a_flake_in_uniform_wind_settles_at_the_wind_speed() {
         ..Flake::default()
     });
     for frame in 1..=96 {
-        step_with(&p, &FrameInputs::default(), &mut st, still_air(frame), &Nothing, &adv).unwrap();
+        step_with(
+            &p,
+            &FrameInputs::default(),
+            &mut st,
+            still_air(frame),
+            &Nothing,
+            &adv,
+        )
+        .unwrap();
         st.flakes.px[0] = 0.0;
         st.flakes.pz[0] = 0.0;
     }
@@ -180,7 +195,15 @@ fn burning_flakes_go_out_below_the_extinguish_temperature_and_shrink_until_then(
     // t = e^{−τ}: out when e^{−τ} < 0.3, i.e. after τ = ln(1/0.3) = 1.204 s → frame 29
     let mut out_at = None;
     for frame in 1..=40 {
-        step_with(&p, &FrameInputs::default(), &mut st, still_air(frame), &Nothing, &adv).unwrap();
+        step_with(
+            &p,
+            &FrameInputs::default(),
+            &mut st,
+            still_air(frame),
+            &Nothing,
+            &adv,
+        )
+        .unwrap();
         if out_at.is_none() && st.flakes.is_ash(0) {
             out_at = Some(frame);
         }
@@ -188,7 +211,11 @@ fn burning_flakes_go_out_below_the_extinguish_temperature_and_shrink_until_then(
     assert_eq!(out_at, Some(29));
     // shrinking only while burning: 28 frames of e^{−0.5 dt}
     let want = 0.1 * (-0.5 * 28.0 * dt).exp();
-    assert!((st.flakes.pscale[0] / want - 1.0).abs() < 1e-5, "{} vs {want}", st.flakes.pscale[0]);
+    assert!(
+        (st.flakes.pscale[0] / want - 1.0).abs() < 1e-5,
+        "{} vs {want}",
+        st.flakes.pscale[0]
+    );
     assert_eq!(st.stats.last().unwrap().ash, 1);
     // --ash kill removes it the frame it goes out
     let mut p2 = p;
@@ -202,15 +229,28 @@ fn burning_flakes_go_out_below_the_extinguish_temperature_and_shrink_until_then(
         ..Flake::default()
     });
     for frame in 1..=40 {
-        step_with(&p2, &FrameInputs::default(), &mut st, still_air(frame), &Nothing, &adv).unwrap();
+        step_with(
+            &p2,
+            &FrameInputs::default(),
+            &mut st,
+            still_air(frame),
+            &Nothing,
+            &adv,
+        )
+        .unwrap();
         assert_eq!(st.flakes.len(), usize::from(frame < 29), "frame {frame}");
     }
 }
 
 fn plane_sdf(y0: f32) -> WorldGrid {
-    WorldGrid::from_fn("plane", [24, 24, 24], 0.2, [-2.3; 3], Outside::Distance, |p| {
-        p[1] - y0
-    })
+    WorldGrid::from_fn(
+        "plane",
+        [24, 24, 24],
+        0.2,
+        [-2.3; 3],
+        Outside::Distance,
+        |p| p[1] - y0,
+    )
     .unwrap()
 }
 
@@ -260,7 +300,10 @@ fn falling_ash_bounces_off_a_plane_with_the_restitution_and_never_ends_inside() 
         for frame in 1..=30 {
             step_with(&p, &inputs, &mut st, still_air(frame), &Nothing, adv).unwrap();
             let y = st.flakes.py[0];
-            assert!(sdf.sample([st.flakes.px[0], y, st.flakes.pz[0]]) >= 0.0, "{method}: inside at frame {frame}: y {y}");
+            assert!(
+                sdf.sample([st.flakes.px[0], y, st.flakes.pz[0]]) >= 0.0,
+                "{method}: inside at frame {frame}: y {y}"
+            );
             let vy = st.flakes.vy[0];
             if prev_vy < 0.0 && vy > 0.0 {
                 bounces.push((prev_vy, vy));
@@ -350,18 +393,39 @@ fn a_zero_mask_gives_no_births_and_a_half_mask_about_half() {
     let half = mask_of(0.5);
     let one = mask_of(1.0);
     for neural in [false, true] {
-        let full: u64 = born(&plume_run(1, EmberParams::default(), |_| 1.0, None, neural, 12))
-            .iter()
-            .sum();
-        let ones: u64 = born(&plume_run(1, EmberParams::default(), |_| 1.0, Some(&one), neural, 12))
-            .iter()
-            .sum();
+        let full: u64 = born(&plume_run(
+            1,
+            EmberParams::default(),
+            |_| 1.0,
+            None,
+            neural,
+            12,
+        ))
+        .iter()
+        .sum();
+        let ones: u64 = born(&plume_run(
+            1,
+            EmberParams::default(),
+            |_| 1.0,
+            Some(&one),
+            neural,
+            12,
+        ))
+        .iter()
+        .sum();
         assert_eq!(ones, full, "a mask of 1 changes nothing (neural {neural})");
         let z = plume_run(1, EmberParams::default(), |_| 1.0, Some(&zero), neural, 12);
         assert_eq!(born(&z).iter().sum::<u64>(), 0, "neural {neural}");
-        let h: u64 = born(&plume_run(1, EmberParams::default(), |_| 1.0, Some(&half), neural, 12))
-            .iter()
-            .sum();
+        let h: u64 = born(&plume_run(
+            1,
+            EmberParams::default(),
+            |_| 1.0,
+            Some(&half),
+            neural,
+            12,
+        ))
+        .iter()
+        .sum();
         // each birth survives with probability ½ (independent draws per voxel): binomial with
         // σ = √(N/4); 4σ
         let n = full as f64;
@@ -382,7 +446,10 @@ fn keyframed_amount_zero_gives_no_births_on_those_frames() {
         let b = born(&st);
         assert!(b[0] > 0 && b[6] > 0 && b[7] > 0, "{b:?}");
         assert_eq!((b[2], b[3], b[4]), (0, 0, 0), "neural {neural}: {b:?}");
-        assert!(b[1] > 0 && b[1] < b[0] * 3 / 4, "half-way frame thinned: {b:?}");
+        assert!(
+            b[1] > 0 && b[1] < b[0] * 3 / 4,
+            "half-way frame thinned: {b:?}"
+        );
     }
 }
 
@@ -407,8 +474,14 @@ fn orientations_stay_unit_and_everything_is_identical_across_thread_counts() {
             assert!((l - 1.0).abs() < 1e-5, "|q| = {l}");
             spinning += usize::from(norm(s.w(n)) > 0.1);
         }
-        assert!(spinning > a.flakes.len() / 4, "the swirl spins the flakes: {spinning}");
-        assert!(a.flakes.ash_count() > 0, "neural {neural}: some flakes went out");
+        assert!(
+            spinning > a.flakes.len() / 4,
+            "the swirl spins the flakes: {spinning}"
+        );
+        assert!(
+            a.flakes.ash_count() > 0,
+            "neural {neural}: some flakes went out"
+        );
         // turbulence and wind change the result
         let c = plume_run(1, EmberParams::ember(), |_| 1.0, None, neural, 24);
         assert_ne!(a.flakes.px, c.flakes.px);

@@ -156,7 +156,8 @@ mod tests {
         let n = 20_000;
         let mut m = [0f64; 3];
         let mut v2 = [0f64; 3];
-        let mut c = fireflakes_base::rng::Counter::new(1, 0, 0, fireflakes_base::rng::Stream::Orient);
+        let mut c =
+            fireflakes_base::rng::Counter::new(1, 0, 0, fireflakes_base::rng::Stream::Orient);
         for _ in 0..n {
             let q = uniform_rotation(c.uniform(), c.uniform(), c.uniform());
             let z = normal(q);

@@ -209,6 +209,9 @@ mod tests {
         // continuous in time across a lattice slice (τ = t·A·F = 1 at t = 1/3)
         let u0 = a.velocity(p, 1.0 / 3.0 - 1e-4);
         let u1 = a.velocity(p, 1.0 / 3.0 + 1e-4);
-        assert!((0..3).all(|k| (u0[k] - u1[k]).abs() < 1e-2), "{u0:?} {u1:?}");
+        assert!(
+            (0..3).all(|k| (u0[k] - u1[k]).abs() < 1e-2),
+            "{u0:?} {u1:?}"
+        );
     }
 }
