@@ -117,3 +117,76 @@ fn advect_with(b: divan::Bencher, n: usize, sorted: bool) {
         fl
     });
 }
+
+/// The cost of each ember term (docs/physics.md, "Embers beyond the paper") on top of the paper's
+/// advection of 50 000 flakes: compare each row with `none`.
+#[divan::bench(args = ["none", "wind", "turbulence", "collision", "ash_gravity", "tumble", "life_cycle"])]
+fn ember_term(b: divan::Bencher, term: &str) {
+    use fireflakes::ember::collide::{Collider, CollisionParams};
+    use fireflakes::ember::grid::{Outside, WorldGrid};
+    use fireflakes::ember::{end_frame, EmberParams, Forces, FramePass};
+    let (_, cur) = frames();
+    let m = MotionParams::default();
+    let adv = PhysicsAdvector::new(m);
+    let mut e = EmberParams::default();
+    match term {
+        "wind" => e.wind = [0.5, 0.0, 0.0],
+        "turbulence" => e.turbulence = 0.3,
+        "tumble" => e.tumble = true,
+        "life_cycle" => {
+            e.extinguish_temperature = 0.2;
+            e.burn_rate = 0.15;
+        }
+        _ => {}
+    }
+    let ash = term == "ash_gravity";
+    let forces = Forces::for_frame(&e, &m, 7, 1.7, ash);
+    // a sphere in the middle of the plume column on a 64³ grid
+    let (lo, hi) = cur.world_bounds();
+    let c = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
+    let r = 0.15 * (hi[0] - lo[0]);
+    let h = (hi[1] - lo[1]) as f64 / 64.0;
+    let origin = [0, 1, 2].map(|a| lo[a] as f64 + 0.5 * h);
+    let sphere = WorldGrid::from_fn("sphere", [64; 3], h, origin, Outside::Distance, |p| {
+        ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2)).sqrt() - r
+    })
+    .unwrap();
+    let collider = (term == "collision")
+        .then(|| Collider::new(&sphere, None, 1.0 / 24.0, CollisionParams::default()));
+    let ctx = AdvectContext {
+        frame: 41,
+        seed: 7,
+        dt: 1.0 / 24.0,
+        substeps: 4,
+        fire: cur,
+        collider: collider.as_ref(),
+        forces: forces.as_ref(),
+    };
+    let mut base = flakes(cur, 50_000);
+    if ash || collider.is_some() || term == "life_cycle" {
+        base.track_state();
+    }
+    if ash {
+        base.state
+            .as_mut()
+            .unwrap()
+            .fill(fireflakes::flakes::state::ASH);
+    }
+    if e.tumble {
+        fireflakes::ember::orient_births(7, &mut base, 0);
+    }
+    b.with_inputs(|| base.clone()).bench_local_values(|mut fl| {
+        adv.advect(&ctx, &mut fl);
+        end_frame(
+            &FramePass {
+                fire: cur,
+                motion: &m,
+                ember: &e,
+                forces: forces.as_ref(),
+                dt: 1.0 / 24.0,
+            },
+            &mut fl,
+        );
+        fl
+    });
+}

@@ -1,5 +1,6 @@
-// VDB points: write a PointDataGrid of flakes (P, v, id, age, life, pscale, temperature) and read
-// any PointDataGrid back (missing attributes read as 0).
+// VDB points: write a PointDataGrid of flakes (P, v, id, age, life, pscale, temperature and the
+// optional ember attributes orient (quats), w (vec3s), ash, stuck (int32)) and read any
+// PointDataGrid back (missing attributes read as 0; missing ember attributes as empty columns).
 #include "common.h"
 #include <openvdb/points/PointAttribute.h>
 #include <openvdb/points/PointConversion.h>
@@ -29,6 +30,9 @@ void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const P
             p.vz.size() != n || p.id.size() != n || p.age.size() != n || p.life.size() != n ||
             p.pscale.size() != n || p.temperature.size() != n)
             throw std::runtime_error("invalid: points grid '" + name + "': attribute lengths differ");
+        if ((!p.orient.empty() && p.orient.size() != 4 * n) || (!p.w.empty() && p.w.size() != 3 * n) ||
+            (!p.ash.empty() && p.ash.size() != n) || (!p.stuck.empty() && p.stuck.size() != n))
+            throw std::runtime_error("invalid: points grid '" + name + "': ember attribute lengths differ");
         if (!(voxel_size > 0.0) || !std::isfinite(voxel_size))
             throw std::runtime_error("invalid: points grid '" + name + "': voxel size must be > 0");
         std::vector<Vec3f> pos(n), vel(n);
@@ -53,6 +57,19 @@ void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const P
         populate<float>(tree, itree, "life", p.life);
         populate<float>(tree, itree, "pscale", p.pscale);
         populate<float>(tree, itree, "temperature", p.temperature);
+        if (!p.orient.empty()) {
+            std::vector<math::Quats> q(n);
+            for (size_t i = 0; i < n; ++i)
+                q[i] = math::Quats(p.orient[4 * i], p.orient[4 * i + 1], p.orient[4 * i + 2], p.orient[4 * i + 3]);
+            populate<math::Quats>(tree, itree, "orient", q);
+        }
+        if (!p.w.empty()) {
+            std::vector<Vec3f> wv(n);
+            for (size_t i = 0; i < n; ++i) wv[i] = Vec3f(p.w[3 * i], p.w[3 * i + 1], p.w[3 * i + 2]);
+            populate<Vec3f>(tree, itree, "w", wv);
+        }
+        if (!p.ash.empty()) populate<int32_t>(tree, itree, "ash", p.ash);
+        if (!p.stuck.empty()) populate<int32_t>(tree, itree, "stuck", p.stuck);
         g->setName(name);
         w.impl->grids.push_back(g);
     });
@@ -102,6 +119,29 @@ PointsC read_points_grid(VdbFile &vf, rust::Str grid_) {
                 fh[k].reset(new points::AttributeHandle<float>(leaf->constAttributeArray(ai)));
             }
             rust::Vec<float> *fouts[4] = {&out.age, &out.life, &out.pscale, &out.temperature};
+            // ember attributes: present in every leaf of a grid we wrote (one descriptor)
+            std::unique_ptr<points::AttributeHandle<math::Quats>> qh;
+            std::unique_ptr<points::AttributeHandle<Vec3f>> wh;
+            std::unique_ptr<points::AttributeHandle<int32_t>> ah, sh;
+            size_t qi = pos_of("orient");
+            if (qi != points::AttributeSet::INVALID_POS) {
+                if (!type_is(qi, "quats"))
+                    throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute orient has type " + desc.valueType(qi));
+                qh.reset(new points::AttributeHandle<math::Quats>(leaf->constAttributeArray(qi)));
+            }
+            size_t wi = pos_of("w");
+            if (wi != points::AttributeSet::INVALID_POS) {
+                if (!type_is(wi, "vec3s"))
+                    throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute w has type " + desc.valueType(wi));
+                wh.reset(new points::AttributeHandle<Vec3f>(leaf->constAttributeArray(wi)));
+            }
+            for (auto [nm, h] : {std::pair<const char *, std::unique_ptr<points::AttributeHandle<int32_t>> *>{"ash", &ah}, {"stuck", &sh}}) {
+                size_t ai = pos_of(nm);
+                if (ai == points::AttributeSet::INVALID_POS) continue;
+                if (!type_is(ai, "int32"))
+                    throw std::runtime_error(std::string("notsupported: ") + f.path + ": grid '" + grid + "': attribute " + nm + " has type " + desc.valueType(ai));
+                h->reset(new points::AttributeHandle<int32_t>(leaf->constAttributeArray(ai)));
+            }
             for (auto it = leaf->beginIndexOn(); it; ++it) {
                 Index i = *it;
                 Vec3d ip = it.getCoord().asVec3d() + Vec3d(ph.get(i));
@@ -115,6 +155,16 @@ PointsC read_points_grid(VdbFile &vf, rust::Str grid_) {
                 out.vz.push_back(v[2]);
                 out.id.push_back(id32 ? id32->get(i) : id64 ? int32_t(id64->get(i)) : 0);
                 for (int k = 0; k < 4; ++k) fouts[k]->push_back(fh[k] ? fh[k]->get(i) : 0.0f);
+                if (qh) {
+                    math::Quats q = qh->get(i);
+                    for (int c = 0; c < 4; ++c) out.orient.push_back(q[c]);
+                }
+                if (wh) {
+                    Vec3f w = wh->get(i);
+                    for (int c = 0; c < 3; ++c) out.w.push_back(w[c]);
+                }
+                if (ah) out.ash.push_back(ah->get(i));
+                if (sh) out.stuck.push_back(sh->get(i));
             }
         }
         return out;

@@ -11,6 +11,9 @@
 //! next_id  u32
 //! count    u64      live flakes
 //! arrays   11 × count × 4 bytes: px py pz vx vy vz temperature age life pscale (f32 bits), id (u32)
+//! ember    only when the run tracks ember columns (docs/physics.md, "Embers"): u8 flags
+//!          (1: spin, 2: state), then 7 × count × 4 bytes qx qy qz qw wx wy wz (f32) if spin,
+//!          count bytes of state bits if state
 //! checksum u64      FNV-1a 64 of every byte above
 //! ```
 //!
@@ -82,6 +85,21 @@ impl Checkpoint {
         for v in &f.id {
             b.extend_from_slice(&v.to_le_bytes());
         }
+        // the ember columns (absent for the paper's runs: their checkpoints are unchanged)
+        let flags = u8::from(f.spin.is_some()) | (u8::from(f.state.is_some()) << 1);
+        if flags != 0 {
+            b.push(flags);
+            if let Some(sp) = &f.spin {
+                for a in [&sp.qx, &sp.qy, &sp.qz, &sp.qw, &sp.wx, &sp.wy, &sp.wz] {
+                    for v in a.iter() {
+                        b.extend_from_slice(&v.to_le_bytes());
+                    }
+                }
+            }
+            if let Some(st) = &f.state {
+                b.extend_from_slice(st);
+            }
+        }
         let h = fnv1a64(&b);
         b.extend_from_slice(&h.to_le_bytes());
         b
@@ -115,9 +133,11 @@ impl Checkpoint {
         let frame = r.i64("frame").map_err(bad_read)?;
         let next_id = r.u32("next id").map_err(bad_read)?;
         let n = r.u64("flake count").map_err(bad_read)?;
-        if n.checked_mul(44) != Some(r.remaining()) {
-            return Err(bad("flake count does not match the file size"));
-        }
+        let base = n.checked_mul(44);
+        let extra = match (base, r.remaining()) {
+            (Some(b), have) if have >= b => have - b,
+            _ => return Err(bad("flake count does not match the file size")),
+        };
         let mut f = Flakes::default();
         for (dst, what) in [
             (&mut f.px, "px"),
@@ -134,6 +154,32 @@ impl Checkpoint {
             *dst = r.f32s(n, what).map_err(bad_read)?;
         }
         f.id = r.u32s(n, "id").map_err(bad_read)?;
+        if extra > 0 {
+            let flags = r.u8("ember flags").map_err(bad_read)?;
+            let want =
+                1 + if flags & 1 != 0 { 28 * n } else { 0 } + if flags & 2 != 0 { n } else { 0 };
+            if flags & !3 != 0 || flags == 0 || want != extra {
+                return Err(bad("flake count does not match the file size"));
+            }
+            if flags & 1 != 0 {
+                let mut sp = crate::flakes::Spin::default();
+                for (dst, what) in [
+                    (&mut sp.qx, "qx"),
+                    (&mut sp.qy, "qy"),
+                    (&mut sp.qz, "qz"),
+                    (&mut sp.qw, "qw"),
+                    (&mut sp.wx, "wx"),
+                    (&mut sp.wy, "wy"),
+                    (&mut sp.wz, "wz"),
+                ] {
+                    *dst = r.f32s(n, what).map_err(bad_read)?;
+                }
+                f.spin = Some(sp);
+            }
+            if flags & 2 != 0 {
+                f.state = Some(r.take(n, "state").map_err(bad_read)?.to_vec());
+            }
+        }
         Ok(Checkpoint {
             key,
             frame,
@@ -199,5 +245,56 @@ mod tests {
         assert!(Checkpoint::load(&dir.path().join("none"))
             .unwrap()
             .is_none());
+    }
+
+    #[test]
+    fn ember_columns_round_trip_and_the_paper_layout_is_unchanged() {
+        let mut f = Flakes::default();
+        for i in 0..3u32 {
+            f.push(Flake {
+                p: [i as f32, 0.0, 0.0],
+                v: [0.0; 3],
+                temperature: 0.5,
+                age: 0.0,
+                life: 1.0,
+                pscale: 0.01,
+                id: i,
+            });
+        }
+        let plain = Checkpoint {
+            key: "k".into(),
+            frame: 1,
+            next_id: 3,
+            flakes: f.clone(),
+        };
+        // the paper's checkpoints: exactly the 44 bytes per flake of the layout
+        assert_eq!(
+            plain.to_bytes().len(),
+            8 + 4 + 4 + 1 + 8 + 4 + 8 + 44 * 3 + 8
+        );
+        for (spin, state) in [(true, false), (false, true), (true, true)] {
+            let mut g = f.clone();
+            if spin {
+                g.track_spin();
+                let s = g.spin.as_mut().unwrap();
+                s.qx[1] = 0.6;
+                s.qw[1] = 0.8;
+                s.wz[2] = -3.0;
+            }
+            if state {
+                g.track_state();
+                g.state.as_mut().unwrap()[2] = crate::flakes::state::ASH;
+            }
+            let c = Checkpoint {
+                flakes: g,
+                ..plain.clone()
+            };
+            let b = c.to_bytes();
+            assert_eq!(Checkpoint::from_bytes(&b, Path::new("ck")).unwrap(), c);
+            // a cut-off ember block is refused, not read as a paper checkpoint
+            let mut cut = b[..b.len() - 9].to_vec();
+            cut.extend_from_slice(&fnv1a64(&cut).to_le_bytes());
+            assert!(Checkpoint::from_bytes(&cut, Path::new("ck")).is_err());
+        }
     }
 }

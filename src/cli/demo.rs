@@ -10,6 +10,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use super::{dispatch, Cli, ProgressMode};
+use fireflakes::base::choice::Choice;
 
 #[derive(clap::Args, Debug)]
 pub struct DemoArgs {
@@ -36,6 +37,10 @@ pub struct DemoArgs {
     /// Cache format of the flake sequences (extension).
     #[arg(long, default_value = "bgeo")]
     pub format: String,
+    /// Ember preset of both runs (`run --preset`): ember (flakes go out, fall as grey ash and
+    /// tumble; the preview shows glowing embers and ash) or paper (the published methods).
+    #[arg(long, value_parser = super::choice::choice::<super::ember::Preset>(), default_value = "ember")]
+    pub preset: super::ember::Preset,
 }
 
 fn q(p: &Path) -> String {
@@ -91,6 +96,7 @@ pub fn run(a: &DemoArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
     let preview = d.join("preview/neural.$F4.exr");
     let plot = d.join("compare.png");
     let seed = a.seed.to_string();
+    let preset = a.preset.name().to_string();
     step(
         &[
             s("scene"),
@@ -121,6 +127,9 @@ pub fn run(a: &DemoArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
             seed.clone(),
             s("--stats"),
             q(&phys_stats),
+            s("--preset"),
+            preset.clone(),
+            s("--with-cd"),
         ],
         progress,
     )?;
@@ -140,6 +149,9 @@ pub fn run(a: &DemoArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
             target.to_string(),
             s("--stats"),
             q(&neur_stats),
+            s("--preset"),
+            preset.clone(),
+            s("--with-cd"),
         ],
         progress,
     )?;

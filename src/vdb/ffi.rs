@@ -61,6 +61,12 @@ pub(crate) mod ffi {
         life: Vec<f32>,
         pscale: Vec<f32>,
         id: Vec<i32>,
+        /// Ember columns, empty when the run does not track them: `orient` (x, y, z, w per
+        /// point, quats in the file), `w` (x, y, z per point, rad/s), `ash` and `stuck` (0/1).
+        orient: Vec<f32>,
+        w: Vec<f32>,
+        ash: Vec<i32>,
+        stuck: Vec<i32>,
     }
 
     unsafe extern "C++" {

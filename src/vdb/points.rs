@@ -1,10 +1,12 @@
 //! VDB points: flakes as a PointDataGrid.
 
 use super::*;
+use crate::flakes::{state, Spin};
 
 /// Write flakes as a PointDataGrid "flakes" (Houdini reads it as points): `P` (world, voxel-local
 /// offsets as OpenVDB stores them), `v` (vec3s), `id` (int32, the u32 id bit-cast), `age`, `life`,
-/// `pscale`, `temperature` (float). `voxel_size` is the point grid's voxel size (≈ the fire's).
+/// `pscale`, `temperature` (float) and, when the run tracks them, the ember attributes `orient`
+/// (quats, x y z w), `w` (vec3s, rad/s), `ash`, `stuck` (int32 0/1). `voxel_size` is the point grid's voxel size (≈ the fire's).
 pub fn write_points(
     path: &Path,
     flakes: &Flakes,
@@ -30,6 +32,14 @@ pub fn write_points(
         life: flakes.life.clone(),
         pscale: flakes.pscale.clone(),
         id: flakes.id.iter().map(|&i| i as i32).collect(),
+        orient: flakes.spin.as_ref().map_or_else(Vec::new, |s| {
+            (0..flakes.len()).flat_map(|k| s.orient(k)).collect()
+        }),
+        w: flakes.spin.as_ref().map_or_else(Vec::new, |s| {
+            (0..flakes.len()).flat_map(|k| s.w(k)).collect()
+        }),
+        ash: flag(flakes, state::ASH),
+        stuck: flag(flakes, state::STUCK),
     };
     let mut w = {
         let _g = vdb_shared();
@@ -62,6 +72,7 @@ pub fn read_points(path: &Path) -> Result<Flakes> {
         })?;
     let _g = vdb_shared();
     let p = ffi::read_points_grid(o.f.pin_mut(), &g.name).map_err(|e| map_err(path, e))?;
+    let n = p.px.len();
     Ok(Flakes {
         px: p.px,
         py: p.py,
@@ -74,7 +85,34 @@ pub fn read_points(path: &Path) -> Result<Flakes> {
         life: p.life,
         pscale: p.pscale,
         id: p.id.into_iter().map(|i| i as u32).collect(),
-        spin: None,
-        state: None,
+        spin: (!p.orient.is_empty() || !p.w.is_empty()).then(|| {
+            let mut s = Spin::identity(n);
+            for k in 0..n {
+                if let Some(q) = p.orient.get(4 * k..4 * k + 4) {
+                    (s.qx[k], s.qy[k], s.qz[k], s.qw[k]) = (q[0], q[1], q[2], q[3]);
+                }
+                if let Some(w) = p.w.get(3 * k..3 * k + 3) {
+                    (s.wx[k], s.wy[k], s.wz[k]) = (w[0], w[1], w[2]);
+                }
+            }
+            s
+        }),
+        state: (!p.ash.is_empty() || !p.stuck.is_empty()).then(|| {
+            (0..n)
+                .map(|k| {
+                    let a = p.ash.get(k).is_some_and(|&v| v != 0);
+                    let s = p.stuck.get(k).is_some_and(|&v| v != 0);
+                    (if a { state::ASH } else { 0 }) | (if s { state::STUCK } else { 0 })
+                })
+                .collect()
+        }),
     })
+}
+
+/// The 0/1 values of state bit `bit` per flake; empty when the state is not tracked.
+fn flag(f: &Flakes, bit: u8) -> Vec<i32> {
+    match &f.state {
+        Some(s) => s.iter().map(|&b| i32::from(b & bit != 0)).collect(),
+        None => Vec::new(),
+    }
 }

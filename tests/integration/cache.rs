@@ -530,3 +530,64 @@ fn every_truncation_of_a_small_cache_is_an_error() {
         }
     }
 }
+
+/// `sample(n)` with every ember column: a unit orientation, a spin and state bits per flake.
+fn ember_sample(n: usize) -> Flakes {
+    use fireflakes::flakes::state;
+    let mut f = sample(n);
+    f.track_spin();
+    f.track_state();
+    let s = f.spin.as_mut().unwrap();
+    for k in 0..n {
+        let a = 0.01 * k as f32;
+        (s.qx[k], s.qy[k], s.qz[k], s.qw[k]) = (0.0, a.sin(), 0.0, a.cos());
+        (s.wx[k], s.wy[k], s.wz[k]) = (a, -2.0 * a, 0.5);
+    }
+    for (k, b) in f.state.as_mut().unwrap().iter_mut().enumerate() {
+        *b = [0, state::ASH, state::STUCK][k % 3];
+    }
+    f
+}
+
+#[test]
+fn ember_attributes_survive_vdb_points_and_usd_core_reads_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = ember_sample(3000);
+    let p = dir.path().join("ember.vdb");
+    cache::write(&p, &f, &meta(false, false)).unwrap();
+    let (want, got) = (cache::sort_by_id(&f), cache::read(&p).unwrap());
+    assert_eq!(got.spin, want.spin, "orient and w through VDB points");
+    assert_eq!(got.state, want.state, "ash and stuck through VDB points");
+    if !usd_core() {
+        return;
+    }
+    let u = dir.path().join("ember.usda");
+    cache::write(&u, &f, &meta(false, true)).unwrap();
+    let script = r#"
+import sys, json
+from pxr import Usd, UsdGeom
+st = Usd.Stage.Open(sys.argv[1])  # the stage must outlive its prims
+prim = st.GetDefaultPrim()
+pv = UsdGeom.PrimvarsAPI(prim)
+q = pv.GetPrimvar("orient")
+o = q.Get()
+print(json.dumps({"type": str(q.GetTypeName()), "interp": q.GetInterpolation(), "n": len(o),
+  "q7": [o[7].GetReal()] + list(o[7].GetImaginary()), "w7": list(pv.GetPrimvar("w").Get()[7]),
+  "ash": list(pv.GetPrimvar("ash").Get()[:3]), "stuck": list(pv.GetPrimvar("stuck").Get()[:3])}))
+"#;
+    let j = run_json(&["-c".as_ref(), script.as_ref(), u.as_os_str()]);
+    assert_eq!(j["type"], "quatf[]");
+    assert_eq!(j["interp"], "vertex");
+    assert_eq!(j["n"], 3000);
+    let s = f.spin.as_ref().unwrap();
+    let q7: Vec<f32> = serde_json::from_value(j["q7"].clone()).unwrap();
+    assert_eq!(
+        q7,
+        [s.qw[7], s.qx[7], s.qy[7], s.qz[7]],
+        "Usd reads (real, imaginary)"
+    );
+    let w7: Vec<f32> = serde_json::from_value(j["w7"].clone()).unwrap();
+    assert_eq!(w7, [s.wx[7], s.wy[7], s.wz[7]]);
+    assert_eq!(j["ash"], serde_json::json!([0, 1, 0]));
+    assert_eq!(j["stuck"], serde_json::json!([0, 0, 1]));
+}

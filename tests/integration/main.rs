@@ -5,6 +5,7 @@ mod common;
 
 mod cache;
 mod cli;
+mod ember;
 mod evaluate;
 mod firesim;
 mod nn;

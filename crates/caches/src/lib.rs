@@ -9,7 +9,7 @@ pub mod ply;
 pub mod usd;
 
 use fireflakes_base::error::{Error, Result};
-use fireflakes_base::flakes::Flakes;
+use fireflakes_base::flakes::{state, Flakes, Spin};
 use std::path::Path;
 
 /// A cache file format.
@@ -128,11 +128,7 @@ pub fn write(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
 pub fn sort_by_id(f: &Flakes) -> Flakes {
     let mut order: Vec<usize> = (0..f.len()).collect();
     order.sort_by_key(|&k| f.id[k]);
-    let mut out = Flakes::with_capacity(f.len());
-    for k in order {
-        out.push(f.get(k));
-    }
-    out
+    f.select(&order)
 }
 
 /// Read a cache written by this tool (or by Houdini / any PLY writer for the point attributes);
@@ -167,7 +163,19 @@ pub(crate) fn check_columns(path: &Path, flakes: &Flakes) -> Result<()> {
 
 /// For text formats: every value must be finite (JSON and USDA have no portable NaN/Inf).
 pub(crate) fn check_finite(path: &Path, flakes: &Flakes) -> Result<()> {
-    for (name, col) in float_columns(flakes) {
+    let spin: Vec<(&'static str, &[f32])> = match &flakes.spin {
+        Some(s) => vec![
+            ("orient", &s.qx),
+            ("orient", &s.qy),
+            ("orient", &s.qz),
+            ("orient", &s.qw),
+            ("w", &s.wx),
+            ("w", &s.wy),
+            ("w", &s.wz),
+        ],
+        None => vec![],
+    };
+    for (name, col) in float_columns(flakes).into_iter().chain(spin) {
         if let Some(i) = col.iter().position(|v| !v.is_finite()) {
             return Err(Error::invalid(
                 path,
@@ -211,6 +219,46 @@ pub fn ember_color(temperature: f32) -> [f32; 3] {
     [c(3.0 * t), c(3.0 * t - 1.0), c(3.0 * t - 2.0)]
 }
 
+/// The colour of ash (a flake that has gone out, `state::ASH`): a warm mid-dark grey, linear RGB.
+pub const ASH_COLOR: [f32; 3] = [0.18, 0.17, 0.16];
+
+/// The display colour of flake `n`: [`ember_color`] of its temperature while it burns,
+/// [`ASH_COLOR`] once it has gone out (docs/physics.md, "Embers").
+#[inline]
+pub fn flake_color(f: &Flakes, n: usize) -> [f32; 3] {
+    if f.is_ash(n) {
+        ASH_COLOR
+    } else {
+        ember_color(f.temperature[n])
+    }
+}
+
+/// The optional ember columns of a cache (docs/caches.md, "Ember attributes"): written when the
+/// flakes track them, read back when the file has them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct EmberColumns {
+    /// `orient` (unit quaternion x, y, z, w) and `w` (angular velocity, rad/s).
+    pub spin: bool,
+    /// `ash` and `stuck` (0 or 1 each, from the state bits).
+    pub state: bool,
+}
+
+impl EmberColumns {
+    pub fn of(f: &Flakes) -> Self {
+        EmberColumns {
+            spin: f.spin.is_some(),
+            state: f.state.is_some(),
+        }
+    }
+}
+
+/// The 0/1 values of state bit `bit` (`state::ASH`, `state::STUCK`) per flake.
+pub(crate) fn state_flag(f: &Flakes, bit: u8) -> Vec<u32> {
+    (0..f.len())
+        .map(|n| u32::from(f.state_of(n) & bit != 0))
+        .collect()
+}
+
 /// Assemble flakes from decoded columns; missing optional columns get defaults (velocity 0, id =
 /// point index, age/life/temperature 0, pscale 1 — Houdini's default point scale).
 #[derive(Default)]
@@ -222,6 +270,13 @@ pub(crate) struct Columns {
     pub life: Option<Vec<f32>>,
     pub pscale: Option<Vec<f32>>,
     pub temperature: Option<Vec<f32>>,
+    /// `orient` x, y, z, w.
+    pub orient: Option<[Vec<f32>; 4]>,
+    /// `w`, rad/s.
+    pub w: Option<[Vec<f32>; 3]>,
+    /// 0/1 per flake.
+    pub ash: Option<Vec<f32>>,
+    pub stuck: Option<Vec<f32>>,
 }
 
 impl Columns {
@@ -257,6 +312,60 @@ impl Columns {
         if id.len() != n {
             return Err(bad("id", id.len()));
         }
+        // ember columns: orient or w alone make both (identity / no spin for the other)
+        let spin = if self.orient.is_some() || self.w.is_some() {
+            let [qx, qy, qz, qw] = self
+                .orient
+                .unwrap_or_else(|| [vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![1.0; n]]);
+            let [wx, wy, wz] = self
+                .w
+                .unwrap_or_else(|| [vec![0.0; n], vec![0.0; n], vec![0.0; n]]);
+            for (name, c) in [
+                ("orient", &qx),
+                ("orient", &qy),
+                ("orient", &qz),
+                ("orient", &qw),
+            ]
+            .into_iter()
+            .chain([("w", &wx), ("w", &wy), ("w", &wz)])
+            {
+                if c.len() != n {
+                    return Err(bad(name, c.len()));
+                }
+            }
+            Some(Spin {
+                qx,
+                qy,
+                qz,
+                qw,
+                wx,
+                wy,
+                wz,
+            })
+        } else {
+            None
+        };
+        let st = if self.ash.is_some() || self.stuck.is_some() {
+            let mut s = vec![0u8; n];
+            for (name, col, bit) in [
+                ("ash", &self.ash, state::ASH),
+                ("stuck", &self.stuck, state::STUCK),
+            ] {
+                if let Some(c) = col {
+                    if c.len() != n {
+                        return Err(bad(name, c.len()));
+                    }
+                    for (k, &v) in c.iter().enumerate() {
+                        if v != 0.0 {
+                            s[k] |= bit;
+                        }
+                    }
+                }
+            }
+            Some(s)
+        } else {
+            None
+        };
         Ok(Flakes {
             px,
             py,
@@ -269,8 +378,8 @@ impl Columns {
             life: scalar(self.life, "life", 0.0)?,
             pscale: scalar(self.pscale, "pscale", 1.0)?,
             id,
-            spin: None,
-            state: None,
+            spin,
+            state: st,
         })
     }
 }
@@ -441,6 +550,76 @@ mod tests {
             .install(encode_all);
         assert!(one == four);
         assert_eq!(one.1.iter().filter(|&&c| c == b'\n').count(), 30_000 + 19);
+    }
+
+    /// Flakes with every ember column, values that are exact in f32 text (the text formats print
+    /// the shortest round-trip form).
+    fn ember_flakes() -> Flakes {
+        use fireflakes_base::flakes::{Ember, Flake};
+        let mut f = Flakes::new();
+        f.track_spin();
+        f.track_state();
+        for i in 0..5u32 {
+            let x = i as f32;
+            // a unit quaternion: rotation by 0.3·i about a tilted axis
+            let (s, c) = (0.15 * x).sin_cos();
+            let ax = [0.6, 0.0, 0.8];
+            f.push_ember(
+                Flake {
+                    p: [x, 2.0 * x, -x],
+                    v: [0.5, -0.25, 0.125],
+                    temperature: 0.1 * x,
+                    age: 0.5,
+                    life: 3.0,
+                    pscale: 0.01,
+                    id: 10 + i,
+                },
+                Ember {
+                    orient: [ax[0] * s, ax[1] * s, ax[2] * s, c],
+                    w: [x, -x, 0.5],
+                    state: [0, state::ASH, state::STUCK, state::ASH | state::STUCK, 0][i as usize],
+                },
+            );
+        }
+        f
+    }
+
+    #[test]
+    fn ember_columns_round_trip_through_every_format_and_colour_ash_grey() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = ember_flakes();
+        for (ext, ascii) in [
+            ("bgeo", false),
+            ("bgeo.gz", false),
+            ("geo", false),
+            ("geo.gz", false),
+            ("ply", false),
+            ("ply", true),
+            ("usda", false),
+        ] {
+            let p = dir.path().join(format!("e{}.{ext}", ascii as u8));
+            let meta = CacheMeta {
+                ply_ascii: ascii,
+                with_cd: true,
+                ..CacheMeta::default()
+            };
+            write(&p, &f, &meta).unwrap();
+            let g = read(&p).unwrap();
+            assert_eq!(g, f, "{ext} ascii={ascii}");
+        }
+        // the paper's flakes carry none of the columns and read back without them
+        let mut plain = f.clone();
+        plain.spin = None;
+        plain.state = None;
+        let p = dir.path().join("plain.bgeo");
+        write(&p, &plain, &CacheMeta::default()).unwrap();
+        let g = read(&p).unwrap();
+        assert!(g.spin.is_none() && g.state.is_none());
+        // Cd: ember ramp while burning, ash grey once out
+        assert_eq!(flake_color(&f, 0), ember_color(0.0));
+        assert_eq!(flake_color(&f, 2), ember_color(0.2));
+        assert_eq!(flake_color(&f, 1), ASH_COLOR);
+        assert_eq!(flake_color(&f, 3), ASH_COLOR);
     }
 
     #[test]

@@ -1,5 +1,7 @@
 //! Stanford PLY point clouds: one `vertex` element with `x y z vx vy vz` (float), `id` (uint),
-//! `age life temperature pscale` (float) and, with `CacheMeta::with_cd`, `red green blue` (uchar).
+//! `age life temperature pscale` (float), when the run tracks them the ember properties
+//! `qx qy qz qw` (orientation quaternion), `wx wy wz` (angular velocity, rad/s) (float) and `ash stuck`
+//! (uchar 0/1), and with `CacheMeta::with_cd` `red green blue` (uchar).
 //!
 //! Writing is a direct writer (header text + one bulk pass of 52-byte little-endian records, or
 //! ryu-formatted ASCII lines); `ply-rs-bw`'s generic writer goes through a per-vertex property map
@@ -7,8 +9,9 @@
 //! element, after a header check of our own so that a truncated or inconsistent body is reported
 //! with the byte counts.
 
-use super::{ember_color, CacheMeta, Columns};
+use super::{flake_color, CacheMeta, Columns};
 use fireflakes_base::error::{Error, Result};
+use fireflakes_base::flakes::state;
 use fireflakes_base::flakes::Flakes;
 use ply_rs_bw::parser::Parser;
 use ply_rs_bw::ply::{Property, PropertyAccess, PropertyAccessResult};
@@ -49,6 +52,14 @@ fn header(flakes: &Flakes, meta: &CacheMeta) -> String {
         let ty = if p == "id" { "uint" } else { "float" };
         h.push_str(&format!("property {ty} {p}\n"));
     }
+    if flakes.spin.is_some() {
+        for p in SPIN_PROPERTIES {
+            h.push_str(&format!("property float {p}\n"));
+        }
+    }
+    if flakes.state.is_some() {
+        h.push_str("property uchar ash\nproperty uchar stuck\n");
+    }
     if meta.with_cd {
         h.push_str("property uchar red\nproperty uchar green\nproperty uchar blue\n");
     }
@@ -56,9 +67,57 @@ fn header(flakes: &Flakes, meta: &CacheMeta) -> String {
     h
 }
 
+/// The ember properties of the spin columns, in file order (after [`PROPERTIES`]).
+pub const SPIN_PROPERTIES: [&str; 7] = ["qx", "qy", "qz", "qw", "wx", "wy", "wz"];
+
+/// Every property the reader maps to a column, in slot order.
+const READ_PROPERTIES: [&str; 20] = [
+    "x",
+    "y",
+    "z",
+    "vx",
+    "vy",
+    "vz",
+    "id",
+    "age",
+    "life",
+    "temperature",
+    "pscale",
+    "qx",
+    "qy",
+    "qz",
+    "qw",
+    "wx",
+    "wy",
+    "wz",
+    "ash",
+    "stuck",
+];
+
 #[inline]
-fn rgb8(t: f32) -> [u8; 3] {
-    ember_color(t).map(|c| (c * 255.0 + 0.5) as u8)
+fn rgb8(f: &Flakes, k: usize) -> [u8; 3] {
+    flake_color(f, k).map(|c| (c * 255.0 + 0.5) as u8)
+}
+
+/// The spin values of flake `k` (empty when not tracked).
+#[inline]
+fn spin_of(f: &Flakes, k: usize) -> Option<[f32; 7]> {
+    f.spin.as_ref().map(|s| {
+        let q = s.orient(k);
+        let w = s.w(k);
+        [q[0], q[1], q[2], q[3], w[0], w[1], w[2]]
+    })
+}
+
+/// `ash`, `stuck` of flake `k` (None when not tracked).
+#[inline]
+fn flags_of(f: &Flakes, k: usize) -> Option<[u8; 2]> {
+    f.state.as_ref().map(|s| {
+        [
+            u8::from(s[k] & state::ASH != 0),
+            u8::from(s[k] & state::STUCK != 0),
+        ]
+    })
 }
 
 /// Encode the PLY file to any writer.
@@ -85,8 +144,17 @@ pub fn encode<W: Write>(w: &mut W, flakes: &Flakes, meta: &CacheMeta) -> std::io
                         buf.push(b' ');
                         push_ascii(buf, &mut ryu, v);
                     }
+                    if let Some(sp) = spin_of(f, k) {
+                        for v in sp {
+                            buf.push(b' ');
+                            push_ascii(buf, &mut ryu, v);
+                        }
+                    }
+                    if let Some([a, s]) = flags_of(f, k) {
+                        let _ = write!(buf, " {a} {s}");
+                    }
                     if meta.with_cd {
-                        let [r, g, b] = rgb8(f.temperature[k]);
+                        let [r, g, b] = rgb8(f, k);
                         let _ = write!(buf, " {r} {g} {b}");
                     }
                     buf.push(b'\n');
@@ -114,8 +182,16 @@ pub fn encode<W: Write>(w: &mut W, flakes: &Flakes, meta: &CacheMeta) -> std::io
                     f.pscale[k].to_le_bytes(),
                 ];
                 buf.extend_from_slice(rec.as_flattened());
+                if let Some(sp) = spin_of(f, k) {
+                    for v in sp {
+                        buf.extend_from_slice(&v.to_le_bytes());
+                    }
+                }
+                if let Some(fl) = flags_of(f, k) {
+                    buf.extend_from_slice(&fl);
+                }
                 if meta.with_cd {
-                    buf.extend_from_slice(&rgb8(f.temperature[k]));
+                    buf.extend_from_slice(&rgb8(f, k));
                 }
             }
         }
@@ -201,16 +277,16 @@ pub fn encode_with_ply_rs<W: Write>(
     ply_rs_bw::writer::Writer::new().write_ply(w, &mut ply)
 }
 
-/// A vertex as read; property slots as in [`PROPERTIES`].
+/// A vertex as read; property slots as in [`READ_PROPERTIES`].
 #[derive(Default)]
-struct Vertex([f64; 11]);
+struct Vertex([f64; 20]);
 
 impl PropertyAccess for Vertex {
     fn new() -> Self {
         Vertex::default()
     }
     fn set_property(&mut self, name: &str, p: Property) -> PropertyAccessResult {
-        let Some(slot) = PROPERTIES.iter().position(|&q| q == name) else {
+        let Some(slot) = READ_PROPERTIES.iter().position(|&q| q == name) else {
             return PropertyAccessResult::Ignored;
         };
         let v = match p {
@@ -374,6 +450,18 @@ pub fn read(path: &Path) -> Result<Flakes> {
     }
     if has("pscale") {
         c.pscale = Some(col(10));
+    }
+    if ["qx", "qy", "qz", "qw"].iter().all(|p| has(p)) {
+        c.orient = Some([col(11), col(12), col(13), col(14)]);
+    }
+    if ["wx", "wy", "wz"].iter().all(|p| has(p)) {
+        c.w = Some([col(15), col(16), col(17)]);
+    }
+    if has("ash") {
+        c.ash = Some(col(18));
+    }
+    if has("stuck") {
+        c.stuck = Some(col(19));
     }
     c.into_flakes(path, n)
 }

@@ -3,7 +3,10 @@
 //! Attributes: `point3f[] points`, `vector3f[] velocities` (units per second), `int64[] ids`,
 //! `float[] widths` (= 2 * pscale, vertex interpolation), `float[] primvars:age`,
 //! `primvars:temperature`, `primvars:life` (vertex interpolation), `float3[] extent`, and with
-//! `with_cd` `color3f[] primvars:displayColor`. Layer metadata: `startTimeCode`, `endTimeCode`,
+//! `with_cd` `color3f[] primvars:displayColor`; when the run tracks them the ember primvars
+//! `quatf[] primvars:orient` (Houdini's `orient`; USDA writes quaternions real part first,
+//! `(w, x, y, z)`), `vector3f[] primvars:w` (angular velocity, rad/s) and `int[] primvars:ash`,
+//! `int[] primvars:stuck` (0/1), vertex interpolation. Layer metadata: `startTimeCode`, `endTimeCode`,
 //! `timeCodesPerSecond` / `framesPerSecond` (= fps), `upAxis = "Y"`, `metersPerUnit = 1`.
 //!
 //! [`write()`] writes one frame with default (unsampled) values; [`UsdAnimationWriter`] writes one
@@ -12,8 +15,9 @@
 //! frame. [`read`] / [`read_frame`] parse what these writers produce (and hand-edited files of the
 //! same shape).
 
-use super::{ember_color, CacheMeta};
+use super::{flake_color, CacheMeta, EmberColumns};
 use fireflakes_base::error::{Error, Result};
+use fireflakes_base::flakes::state;
 use fireflakes_base::flakes::Flakes;
 use std::fs::File;
 use std::io::{self, BufWriter, Write};
@@ -29,7 +33,7 @@ struct AttrSpec {
     vertex: bool,
 }
 
-const ATTRS: [AttrSpec; 9] = [
+const ATTRS: [AttrSpec; 13] = [
     AttrSpec {
         ty: "float3[]",
         name: "extent",
@@ -51,6 +55,11 @@ const ATTRS: [AttrSpec; 9] = [
         vertex: true,
     },
     AttrSpec {
+        ty: "int[]",
+        name: "primvars:ash",
+        vertex: true,
+    },
+    AttrSpec {
         ty: "color3f[]",
         name: "primvars:displayColor",
         vertex: true,
@@ -61,8 +70,23 @@ const ATTRS: [AttrSpec; 9] = [
         vertex: true,
     },
     AttrSpec {
+        ty: "quatf[]",
+        name: "primvars:orient",
+        vertex: true,
+    },
+    AttrSpec {
+        ty: "int[]",
+        name: "primvars:stuck",
+        vertex: true,
+    },
+    AttrSpec {
         ty: "float[]",
         name: "primvars:temperature",
+        vertex: true,
+    },
+    AttrSpec {
+        ty: "vector3f[]",
+        name: "primvars:w",
         vertex: true,
     },
     AttrSpec {
@@ -76,7 +100,6 @@ const ATTRS: [AttrSpec; 9] = [
         vertex: true,
     },
 ];
-const DISPLAY_COLOR: usize = 4;
 
 #[inline]
 fn num(out: &mut Vec<u8>, b: &mut ryu::Buffer, v: f32) {
@@ -191,7 +214,7 @@ fn value(out: &mut Vec<u8>, a: usize, f: &Flakes) {
         "points" => vec3(out, &mut b, &f.px, &f.py, &f.pz),
         "velocities" => vec3(out, &mut b, &f.vx, &f.vy, &f.vz),
         "primvars:displayColor" => {
-            let c: Vec<[f32; 3]> = f.temperature.iter().map(|&t| ember_color(t)).collect();
+            let c: Vec<[f32; 3]> = (0..n).map(|k| flake_color(f, k)).collect();
             let r: Vec<f32> = c.iter().map(|c| c[0]).collect();
             let g: Vec<f32> = c.iter().map(|c| c[1]).collect();
             let bl: Vec<f32> = c.iter().map(|c| c[2]).collect();
@@ -201,6 +224,50 @@ fn value(out: &mut Vec<u8>, a: usize, f: &Flakes) {
         "primvars:life" => scalars(out, &mut b, &f.life, 1.0),
         "primvars:temperature" => scalars(out, &mut b, &f.temperature, 1.0),
         "widths" => scalars(out, &mut b, &f.pscale, 2.0),
+        "primvars:orient" => {
+            // USDA quaternion literals are (real, i, j, k); untracked: identity
+            let sp = f
+                .spin
+                .clone()
+                .unwrap_or_else(|| fireflakes_base::flakes::Spin::identity(n));
+            out.push(b'[');
+            for k in 0..n {
+                if k > 0 {
+                    out.extend_from_slice(b", ");
+                }
+                out.push(b'(');
+                for (c, v) in [sp.qw[k], sp.qx[k], sp.qy[k], sp.qz[k]]
+                    .into_iter()
+                    .enumerate()
+                {
+                    if c > 0 {
+                        out.extend_from_slice(b", ");
+                    }
+                    num(out, &mut b, v);
+                }
+                out.push(b')');
+            }
+            out.push(b']');
+        }
+        "primvars:w" => match &f.spin {
+            Some(sp) => vec3(out, &mut b, &sp.wx, &sp.wy, &sp.wz),
+            None => vec3(out, &mut b, &vec![0.0; n], &vec![0.0; n], &vec![0.0; n]),
+        },
+        "primvars:ash" | "primvars:stuck" => {
+            let bit = if ATTRS[a].name == "primvars:ash" {
+                state::ASH
+            } else {
+                state::STUCK
+            };
+            out.push(b'[');
+            for k in 0..n {
+                if k > 0 {
+                    out.extend_from_slice(b", ");
+                }
+                out.push(if f.state_of(k) & bit != 0 { b'1' } else { b'0' });
+            }
+            out.push(b']');
+        }
         other => unreachable!("attribute {other}"),
     }
 }
@@ -220,8 +287,15 @@ fn layer_header(out: &mut Vec<u8>, start: f64, end: f64, fps: f64, doc: &str) {
     );
 }
 
-fn wanted(a: usize, with_cd: bool) -> bool {
-    a != DISPLAY_COLOR || with_cd
+/// Whether attribute `a` is written: colour with `with_cd`, the ember primvars when the flakes
+/// track their columns.
+fn wanted(a: usize, with_cd: bool, cols: EmberColumns) -> bool {
+    match ATTRS[a].name {
+        "primvars:displayColor" => with_cd,
+        "primvars:orient" | "primvars:w" => cols.spin,
+        "primvars:ash" | "primvars:stuck" => cols.state,
+        _ => true,
+    }
 }
 
 /// Encode one frame (default values) to any writer.
@@ -240,7 +314,7 @@ pub fn encode<W: Write>(w: &mut W, f: &Flakes, meta: &CacheMeta) -> io::Result<(
         ),
     );
     for (a, spec) in ATTRS.iter().enumerate() {
-        if !wanted(a, meta.with_cd) {
+        if !wanted(a, meta.with_cd, EmberColumns::of(f)) {
             continue;
         }
         out.extend_from_slice(format!("    {} {} = ", spec.ty, spec.name).as_bytes());
@@ -269,7 +343,11 @@ pub fn write(path: &Path, f: &Flakes, meta: &CacheMeta) -> Result<()> {
 pub struct UsdAnimationWriter {
     target: PathBuf,
     meta: CacheMeta,
-    parts: Vec<(PathBuf, BufWriter<File>)>,
+    /// One temporary file per written attribute, by index into [`ATTRS`] (the ember primvars are
+    /// added at the first frame, when the flakes show which columns the run tracks).
+    parts: Vec<Option<(PathBuf, BufWriter<File>)>>,
+    /// The ember columns of the first frame (every frame must have the same).
+    cols: Option<EmberColumns>,
     first: Option<i64>,
     last: Option<i64>,
     frames: usize,
@@ -287,21 +365,31 @@ impl UsdAnimationWriter {
         let mut w = UsdAnimationWriter {
             target: path.to_path_buf(),
             meta: meta.clone(),
-            parts: Vec::new(),
+            parts: (0..ATTRS.len()).map(|_| None).collect(),
+            cols: None,
             first: None,
             last: None,
             frames: 0,
             buf: Vec::with_capacity(1 << 16),
         };
+        w.open_parts(EmberColumns {
+            spin: false,
+            state: false,
+        })?;
+        Ok(w)
+    }
+
+    /// Open the temporary file of every attribute written with `cols` that has none yet.
+    fn open_parts(&mut self, cols: EmberColumns) -> Result<()> {
         for a in 0..ATTRS.len() {
-            if !wanted(a, meta.with_cd) {
+            if !wanted(a, self.meta.with_cd, cols) || self.parts[a].is_some() {
                 continue;
             }
-            let tmp = fireflakes_base::atomic::temp_path_for(path);
+            let tmp = fireflakes_base::atomic::temp_path_for(&self.target);
             let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-            w.parts.push((tmp, BufWriter::with_capacity(1 << 18, file)));
+            self.parts[a] = Some((tmp, BufWriter::with_capacity(1 << 18, file)));
         }
-        Ok(w)
+        Ok(())
     }
 
     /// Append frame `frame` (frames must increase).
@@ -316,19 +404,30 @@ impl UsdAnimationWriter {
                 ));
             }
         }
-        let mut k = 0;
-        for a in 0..ATTRS.len() {
-            if !wanted(a, self.meta.with_cd) {
-                continue;
+        let cols = EmberColumns::of(f);
+        match self.cols {
+            None => {
+                self.open_parts(cols)?;
+                self.cols = Some(cols);
             }
+            Some(c) if c != cols => {
+                return Err(Error::invalid(
+                    &self.target,
+                    format!("frame {frame}: the ember columns differ from the first frame's (internal error)"),
+                ));
+            }
+            Some(_) => {}
+        }
+        for a in 0..ATTRS.len() {
+            let Some((tmp, w)) = &mut self.parts[a] else {
+                continue;
+            };
             self.buf.clear();
             self.buf
                 .extend_from_slice(format!("        {frame}: ").as_bytes());
             value(&mut self.buf, a, f);
             self.buf.extend_from_slice(b",\n");
-            let (tmp, w) = &mut self.parts[k];
             w.write_all(&self.buf).map_err(|e| Error::io(&*tmp, e))?;
-            k += 1;
         }
         self.first.get_or_insert(frame);
         self.last = Some(frame);
@@ -346,23 +445,27 @@ impl UsdAnimationWriter {
         let parts = std::mem::take(&mut self.parts);
         let mut paths = Vec::new();
         let mut flush_err = None;
-        for (tmp, mut w) in parts {
+        for part in parts {
+            let Some((tmp, mut w)) = part else {
+                paths.push(None);
+                continue;
+            };
             if let Err(e) = w.flush() {
                 flush_err.get_or_insert(Error::io(&tmp, e));
             }
-            paths.push(tmp);
+            paths.push(Some(tmp));
         }
         let result = match flush_err {
             Some(e) => Err(e),
             None => self.assemble(&paths),
         };
-        for p in &paths {
+        for p in paths.iter().flatten() {
             let _ = std::fs::remove_file(p);
         }
         result
     }
 
-    fn assemble(&self, paths: &[PathBuf]) -> Result<()> {
+    fn assemble(&self, paths: &[Option<PathBuf>]) -> Result<()> {
         let target = &self.target;
         let (start, end) = match (self.first, self.last) {
             (Some(a), Some(b)) => (a as f64, b as f64),
@@ -382,11 +485,8 @@ impl UsdAnimationWriter {
                 ),
             );
             w.write_all(&out).map_err(io)?;
-            let mut k = 0;
-            for (a, spec) in ATTRS.iter().enumerate() {
-                if !wanted(a, self.meta.with_cd) {
-                    continue;
-                }
+            for (spec, path) in ATTRS.iter().zip(paths) {
+                let Some(path) = path else { continue };
                 if spec.vertex {
                     write!(
                         w,
@@ -396,10 +496,9 @@ impl UsdAnimationWriter {
                     .map_err(io)?;
                 }
                 writeln!(w, "    {} {}.timeSamples = {{", spec.ty, spec.name).map_err(io)?;
-                let mut part = File::open(&paths[k]).map_err(|e| Error::io(&paths[k], e))?;
+                let mut part = File::open(path).map_err(|e| Error::io(path, e))?;
                 io::copy(&mut part, w).map_err(io)?;
                 w.write_all(b"    }\n").map_err(io)?;
-                k += 1;
             }
             w.write_all(b"}\n").map_err(io)
         })
@@ -408,7 +507,7 @@ impl UsdAnimationWriter {
 
 impl Drop for UsdAnimationWriter {
     fn drop(&mut self) {
-        for (p, _) in self.parts.drain(..) {
+        for (p, _) in self.parts.drain(..).flatten() {
             let _ = std::fs::remove_file(p);
         }
     }
@@ -757,6 +856,22 @@ pub fn read_frame(path: &Path, frame: Option<f64>) -> Result<Flakes> {
     c.life = floats("primvars:life")?;
     c.temperature = floats("primvars:temperature")?;
     c.pscale = floats("widths")?.map(|w| w.into_iter().map(|x| x * 0.5).collect());
+    if let Some(q) = floats("primvars:orient")? {
+        if !q.len().is_multiple_of(4) {
+            return Err(bad(format!(
+                "attribute primvars:orient: {} numbers is not a list of quaternions",
+                q.len()
+            )));
+        }
+        // (w, x, y, z) in the file
+        let [w, x, y, z] = [0, 1, 2, 3].map(|c| q.iter().skip(c).step_by(4).copied().collect());
+        c.orient = Some([x, y, z, w]);
+    }
+    if let Some(w) = floats("primvars:w")? {
+        c.w = Some(split3("primvars:w", w)?);
+    }
+    c.ash = floats("primvars:ash")?;
+    c.stuck = floats("primvars:stuck")?;
     c.into_flakes(path, n)
 }
 
@@ -823,5 +938,40 @@ mod tests {
         w.add_frame(1, &sample(2, 0.0)).unwrap();
         drop(w);
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn animation_carries_the_ember_primvars_of_its_frames() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("ember.usda");
+        let ember = |n: u32, shift: f32| {
+            let mut f = sample(n, shift);
+            f.track_spin();
+            f.track_state();
+            let sp = f.spin.as_mut().unwrap();
+            for k in 0..n as usize {
+                // 90° about z: (x, y, z, w) = (0, 0, √½, √½)
+                sp.qz[k] = std::f32::consts::FRAC_1_SQRT_2;
+                sp.qw[k] = std::f32::consts::FRAC_1_SQRT_2;
+                sp.wy[k] = k as f32;
+            }
+            f.state.as_mut().unwrap()[0] = state::ASH;
+            f
+        };
+        let mut w = UsdAnimationWriter::create(&p, &CacheMeta::default()).unwrap();
+        w.add_frame(1, &ember(2, 0.0)).unwrap();
+        w.add_frame(2, &ember(3, 1.0)).unwrap();
+        // a frame without the columns after frames with them is refused
+        assert!(w.add_frame(3, &sample(1, 0.0)).is_err());
+        w.finish().unwrap();
+        assert_eq!(read_frame(&p, Some(2.0)).unwrap(), ember(3, 1.0));
+        let text = std::fs::read_to_string(&p).unwrap();
+        assert!(
+            text.contains("quatf[] primvars:orient.timeSamples"),
+            "{text}"
+        );
+        // real part first in the file
+        assert!(text.contains("(0.70710677, 0, 0, 0.70710677)"), "{text}");
+        assert!(text.contains("int[] primvars:ash.timeSamples"));
     }
 }

@@ -23,8 +23,8 @@ pub fn emit<S: Sink>(s: &mut S, flakes: &Flakes, meta: &CacheMeta) -> io::Result
         let mut r = Vec::with_capacity(n);
         let mut g = Vec::with_capacity(n);
         let mut b = Vec::with_capacity(n);
-        for &t in &flakes.temperature {
-            let c = ember_color(t);
+        for k in 0..n {
+            let c = flake_color(flakes, k);
             r.push(c[0]);
             g.push(c[1]);
             b.push(c[2]);
@@ -75,6 +75,38 @@ pub fn emit<S: Sink>(s: &mut S, flakes: &Flakes, meta: &CacheMeta) -> io::Result
             data: Data::F32(vec![&flakes.temperature]),
         },
     ];
+    // ember columns (docs/caches.md): Houdini's `orient` (quaternion x, y, z, w) and `w`
+    // (angular velocity, rad/s), and the 0/1 integers `ash`, `stuck`
+    if let Some(sp) = &flakes.spin {
+        attrs.push(Attr {
+            name: "orient",
+            typeinfo: Some("quaternion"),
+            default: 0.0,
+            data: Data::F32(vec![&sp.qx, &sp.qy, &sp.qz, &sp.qw]),
+        });
+        attrs.push(Attr {
+            name: "w",
+            typeinfo: Some("vector"),
+            default: 0.0,
+            data: Data::F32(vec![&sp.wx, &sp.wy, &sp.wz]),
+        });
+    }
+    let flags = flakes.state.is_some().then(|| {
+        [
+            state_flag(flakes, state::ASH),
+            state_flag(flakes, state::STUCK),
+        ]
+    });
+    if let Some([ash, stuck]) = &flags {
+        for (name, c) in [("ash", ash), ("stuck", stuck)] {
+            attrs.push(Attr {
+                name,
+                typeinfo: None,
+                default: 0.0,
+                data: Data::U32(c),
+            });
+        }
+    }
     if let Some([r, g, b]) = &cd {
         attrs.push(Attr {
             name: "Cd",

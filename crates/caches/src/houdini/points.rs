@@ -314,7 +314,16 @@ pub fn flakes_from(doc: &Value) -> R<Flakes> {
         };
         let wanted = matches!(
             name,
-            "P" | "v" | "id" | "age" | "life" | "pscale" | "temperature"
+            "P" | "v"
+                | "id"
+                | "age"
+                | "life"
+                | "pscale"
+                | "temperature"
+                | "orient"
+                | "w"
+                | "ash"
+                | "stuck"
         );
         if ty != "numeric" || !wanted {
             continue; // strings, arrays, and attributes we do not carry
@@ -365,6 +374,14 @@ pub fn flakes_from(doc: &Value) -> R<Flakes> {
                         need(3)?;
                         cols.v = Some([0, 1, 2].map(|c| component(&flat, size, c)));
                     }
+                    "orient" => {
+                        need(4)?;
+                        cols.orient = Some([0, 1, 2, 3].map(|c| component(&flat, size, c)));
+                    }
+                    "w" => {
+                        need(3)?;
+                        cols.w = Some([0, 1, 2].map(|c| component(&flat, size, c)));
+                    }
                     _ => {
                         let col = if size == 1 {
                             flat
@@ -375,6 +392,8 @@ pub fn flakes_from(doc: &Value) -> R<Flakes> {
                             "age" => cols.age = Some(col),
                             "life" => cols.life = Some(col),
                             "pscale" => cols.pscale = Some(col),
+                            "ash" => cols.ash = Some(col),
+                            "stuck" => cols.stuck = Some(col),
                             _ => cols.temperature = Some(col),
                         }
                     }

@@ -157,6 +157,12 @@ fn planck_rgb(t: f32) -> [f32; 3] {
     [(c[0] / m) as f32, (c[1] / m) as f32, (c[2] / m) as f32]
 }
 
+/// The colour of ash in renders (linear RGB, unit luminance scale; `cache::ASH_COLOR` normalised).
+pub const ASH_SHADE: [f32; 3] = [1.0, 0.94, 0.89];
+/// The radiance of ash (blackbody_intensity scale: 1 at temperature 1, 0.06 at the ember preset's
+/// extinguish temperature 0.2): dimmer than any burning flake, lit by the fire, not glowing.
+pub const ASH_RADIANCE: f32 = 0.04;
+
 /// Image height for `width` and the world bounds seen in `view`.
 pub fn image_height(width: usize, lo: [f32; 3], hi: [f32; 3], view: View) -> usize {
     let (h, v, _) = view.axes();
@@ -192,9 +198,14 @@ pub fn render(
         let (cx, cy) = to_px(pos[ah][n], pos[av][n]);
         let (dx, dy) = (vel[ah][n] * shutter_s * sx, -vel[av][n] * shutter_s * sy);
         let r = (flakes.pscale[n] * p.radius_scale * sx).max(p.min_radius_px);
-        let k = flake_kelvin(flakes.temperature[n]);
-        let col = blackbody(k);
-        let e = blackbody_intensity(k) * p.exposure;
+        // burning flakes glow (blackbody); ash (gone out, docs/physics.md "Embers") does not: a
+        // grey disc lit by the scene, not by itself
+        let (col, e) = if flakes.is_ash(n) {
+            (ASH_SHADE, ASH_RADIANCE * p.exposure)
+        } else {
+            let k = flake_kelvin(flakes.temperature[n]);
+            (blackbody(k), blackbody_intensity(k) * p.exposure)
+        };
         let len = (dx * dx + dy * dy).sqrt();
         let samples = if len > 0.5 {
             (len.ceil() as usize + 1).min(64)
@@ -425,6 +436,45 @@ mod tests {
         // nothing far away
         assert_eq!(r.flakes[80 * 100 + 80], [0.0; 3]);
         assert!(r.alpha[best] > 0.0);
+    }
+
+    #[test]
+    fn ash_is_a_dim_grey_disc_and_burning_flakes_glow() {
+        use fireflakes_base::flakes::{state, Ember};
+        let mut f = Flakes::new();
+        f.track_state();
+        for (x, st) in [(0.25, 0), (0.75, state::ASH)] {
+            f.push_ember(
+                Flake {
+                    p: [x, 0.5, 0.5],
+                    temperature: 0.3,
+                    pscale: 0.05,
+                    ..Default::default()
+                },
+                Ember {
+                    state: st,
+                    ..Ember::default()
+                },
+            );
+        }
+        let p = RenderParams {
+            width: 100,
+            fire: FireMode::None,
+            ..Default::default()
+        };
+        let r = render(&f, None, [0.0; 3], [1.0; 3], &p);
+        let (glow, ash) = (r.flakes[50 * 100 + 25], r.flakes[50 * 100 + 75]);
+        let k = flake_kelvin(0.3);
+        let want = blackbody(k).map(|c| c * blackbody_intensity(k));
+        for c in 0..3 {
+            assert!((glow[c] - want[c]).abs() < 1e-5, "{glow:?} vs {want:?}");
+            assert!(
+                (ash[c] - ASH_SHADE[c] * ASH_RADIANCE).abs() < 1e-6,
+                "{ash:?}"
+            );
+        }
+        assert!(glow[0] > 2.0 * glow[2], "burning is red-orange: {glow:?}");
+        assert!(ash[0] < glow[0], "ash is dimmer than the ember");
     }
 
     #[test]
