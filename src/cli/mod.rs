@@ -8,6 +8,7 @@ pub mod choice;
 pub mod compare;
 pub mod demo;
 pub mod ember;
+pub mod farm;
 pub mod gridargs;
 pub mod inspect;
 pub mod progress;
@@ -15,6 +16,7 @@ pub mod render;
 pub mod run;
 pub mod scene;
 pub mod train;
+pub mod train_caches;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -62,6 +64,8 @@ pub enum Command {
     Demo(demo::DemoArgs),
     /// Build datasets from the physics method and train the generator and velocity modifier.
     Train(Box<train::TrainArgs>),
+    /// Write a render-farm job (Open Job Description or OpenCue) that runs a `run` in chained chunks.
+    Farm(farm::FarmArgs),
     /// Print a shell completion script (bash, zsh or fish) to standard output.
     Completions(CompletionsArgs),
     /// Print the man page (roff) to standard output, or write one page per subcommand to a folder.
@@ -97,6 +101,7 @@ const FIELD_FLAGS: &[(&str, &str)] = &[
     ("threshold", "--birth-threshold"),
     ("prior", "--birth-prior"),
     ("turbulence_frequency", "--turbulence"),
+    ("start_if_no_checkpoint", "--resume-or-start"),
 ];
 
 /// The flag that sets library field `field`, if this binary has one (the library names fields;
@@ -187,6 +192,7 @@ pub fn dispatch(command: Command, progress: ProgressMode) -> anyhow::Result<Exit
         Command::Render(a) => render::run(&a, progress),
         Command::Demo(a) => demo::run(&a, progress),
         Command::Train(a) => train::run(&a, progress),
+        Command::Farm(a) => farm::run(&a),
         Command::Completions(a) => completions(&a),
         Command::Man(a) => man(&a),
     }
@@ -313,11 +319,14 @@ mod tests {
             "--seed",
             "--density-grid",
             "--velocity-unit",
+            // its own: the calibration JSON file (run --amount-from reads it)
+            "--output",
         ] {
             assert!(l.contains(&want.to_string()), "calibrate lacks {want}");
         }
         for run_only in [
-            "--output",
+            "--amount-from",
+            "--chunk",
             "--checkpoint",
             "--resume",
             "--stats",

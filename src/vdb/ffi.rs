@@ -67,6 +67,8 @@ pub(crate) mod ffi {
         w: Vec<f32>,
         ash: Vec<i32>,
         stuck: Vec<i32>,
+        /// Reading: the attribute names of the grid (writing: ignored).
+        attributes: Vec<String>,
     }
 
     unsafe extern "C++" {

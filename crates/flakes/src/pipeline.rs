@@ -48,12 +48,14 @@ pub struct Params {
     pub domain: Option<Bounds>,
     /// Voxels added around the frame's box when `domain` is `None`.
     pub domain_padding: f32,
-    /// The ember terms beyond the paper (default: all off).
-    #[serde(default)]
+    /// The ember terms beyond the paper (default: all off; not serialised then, so a paper run's
+    /// run key is that of earlier versions).
+    #[serde(default, skip_serializing_if = "EmberParams::is_paper")]
     pub ember: EmberParams,
-    /// The motion coefficients the ember terms use (drag rate, up); the physics method's own
-    /// [`MotionParams`] (the session sets both from the same flags).
-    #[serde(default)]
+    /// The motion coefficients the ember terms use (drag rate, up): the physics method's own
+    /// [`MotionParams`], which the session sets here from the same flags (not serialised: the run
+    /// key records them once, as `motion`).
+    #[serde(skip)]
     pub motion: MotionParams,
 }
 

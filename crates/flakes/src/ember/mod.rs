@@ -108,6 +108,11 @@ impl EmberParams {
         }
     }
 
+    /// Whether these are the paper's (every term off): `*self == EmberParams::paper()`.
+    pub fn is_paper(&self) -> bool {
+        *self == Self::paper()
+    }
+
     /// Whether the run tracks the `state` column.
     pub fn needs_state(&self, collisions: bool) -> bool {
         self.extinguish_temperature.is_finite() || collisions
