@@ -22,6 +22,8 @@
 //!   column, so adding one does not change the layout of the others. A reader refuses a checkpoint
 //!   that lacks a column it needs or holds one it does not know (dropping state would change the
 //!   result);
+//! - the ember columns (docs/physics.md, "Embers"), only when the run tracks them: `qx qy qz qw
+//!   wx wy wz` (f32: orientation and angular velocity) and `state` (u8: the state bits);
 //! - `inputs`: the fingerprint (size, modification time in ns) of every input file the run has read
 //!   up to `frame`: a resume re-checks them, so a changed or different input is refused.
 //!
@@ -33,7 +35,7 @@
 
 use crate::bytes::{Le, ReadError, ReadLe};
 use crate::error::{Error, Result};
-use crate::flakes::Flakes;
+use crate::flakes::{Flakes, Spin};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -107,6 +109,20 @@ struct Header {
     inputs: Vec<InputFingerprint>,
 }
 
+/// The names of the spin columns (orientation quaternion x y z w, angular velocity x y z).
+const SPIN_COLUMNS: [&str; 7] = ["qx", "qy", "qz", "qw", "wx", "wy", "wz"];
+
+/// The spin columns of `f` by name, empty when it does not track them.
+fn ember_spin_columns(f: &Flakes) -> Vec<(&'static str, &Vec<f32>)> {
+    match &f.spin {
+        Some(s) => SPIN_COLUMNS
+            .into_iter()
+            .zip([&s.qx, &s.qy, &s.qz, &s.qw, &s.wx, &s.wy, &s.wz])
+            .collect(),
+        None => Vec::new(),
+    }
+}
+
 /// FNV-1a, 64 bit.
 pub fn fnv1a64(bytes: &[u8]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -137,6 +153,21 @@ impl Checkpoint {
             name: "id".into(),
             ty: "u32".into(),
         });
+        // the ember columns, when the run tracks them (docs/physics.md, "Embers"): a paper run's
+        // checkpoint has none
+        let spin = ember_spin_columns(f);
+        for (name, _) in &spin {
+            columns.push(Column {
+                name: name.to_string(),
+                ty: "f32".into(),
+            });
+        }
+        if f.state.is_some() {
+            columns.push(Column {
+                name: "state".into(),
+                ty: "u8".into(),
+            });
+        }
         let header = serde_json::to_vec(&Header {
             key: self.key.clone(),
             frame: self.frame,
@@ -158,6 +189,14 @@ impl Checkpoint {
         }
         for v in &f.id {
             b.extend_from_slice(&v.to_le_bytes());
+        }
+        for (_, c) in &spin {
+            for v in c.iter() {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        if let Some(st) = &f.state {
+            b.extend_from_slice(st);
         }
         let h = fnv1a64(&b);
         b.extend_from_slice(&h.to_le_bytes());
@@ -197,13 +236,14 @@ impl Checkpoint {
         let n = h.count;
         let width = |ty: &str| match ty {
             "f32" | "u32" => Some(4u64),
+            "u8" => Some(1u64),
             _ => None,
         };
         let mut total = 0u64;
         for c in &h.columns {
             let w = width(&c.ty).ok_or_else(|| {
                 bad(&format!(
-                    "column {:?} has type {:?} (this build reads f32 and u32)",
+                    "column {:?} has type {:?} (this build reads f32, u32 and u8)",
                     c.name, c.ty
                 ))
             })?;
@@ -234,6 +274,25 @@ impl Checkpoint {
                 id = Some(r.u32s(n, "id").map_err(bad_read)?);
                 continue;
             }
+            if c.name == "state" {
+                if c.ty != "u8" {
+                    return Err(bad("column \"state\" must be u8"));
+                }
+                f.state = Some(r.take(n, "state").map_err(bad_read)?.to_vec());
+                continue;
+            }
+            if let Some(k) = SPIN_COLUMNS.iter().position(|s| *s == c.name) {
+                if c.ty != "f32" {
+                    return Err(bad(&format!("column {:?} must be f32", c.name)));
+                }
+                let v = r.f32s(n, "column").map_err(bad_read)?;
+                let sp = f.spin.get_or_insert_with(Spin::default);
+                *[
+                    &mut sp.qx, &mut sp.qy, &mut sp.qz, &mut sp.qw, &mut sp.wx, &mut sp.wy,
+                    &mut sp.wz,
+                ][k] = v;
+                continue;
+            }
             let mut cols = f.float_columns_mut();
             let Some((_, dst)) = cols.iter_mut().find(|(name, _)| *name == c.name) else {
                 return Err(Error::not_supported(
@@ -255,6 +314,13 @@ impl Checkpoint {
             }
         }
         f.id = id.ok_or_else(|| bad("column \"id\" is missing"))?;
+        if f.spin.is_some() {
+            if let Some(c) = SPIN_COLUMNS.iter().find(|c| !seen.contains(c)) {
+                return Err(bad(&format!(
+                    "column {c:?} is missing (the spin columns go together)"
+                )));
+            }
+        }
         let c = Checkpoint {
             key: h.key,
             frame: h.frame,
@@ -378,6 +444,50 @@ pub fn key_difference(
 mod tests {
     use super::*;
     use crate::flakes::Flake;
+
+    #[test]
+    fn ember_columns_round_trip_and_a_paper_checkpoint_has_none() {
+        let plain = sample();
+        let text = String::from_utf8_lossy(&plain.to_bytes()).into_owned();
+        assert!(!text.contains("\"qx\"") && !text.contains("\"state\""));
+        for (spin, state) in [(true, false), (false, true), (true, true)] {
+            let mut c = sample();
+            if spin {
+                c.flakes.track_spin();
+                let s = c.flakes.spin.as_mut().unwrap();
+                s.qx[1] = 0.6;
+                s.qw[1] = 0.8;
+                s.wz[2] = -3.0;
+            }
+            if state {
+                c.flakes.track_state();
+                c.flakes.state.as_mut().unwrap()[2] = crate::flakes::state::ASH;
+            }
+            let b = c.to_bytes();
+            assert_eq!(Checkpoint::from_bytes(&b, Path::new("ck")).unwrap(), c);
+        }
+        // a spin column left out is refused, not read as "no spin"
+        let mut c = sample();
+        c.flakes.track_spin();
+        let n = c.flakes.len();
+        let b = c.to_bytes();
+        let hl = u32::from_le_bytes(b[12..16].try_into().unwrap()) as usize;
+        let mut h: serde_json::Value = serde_json::from_slice(&b[16..16 + hl]).unwrap();
+        let cols = h["columns"].as_array_mut().unwrap();
+        assert_eq!(cols.last().unwrap()["name"], "wz");
+        cols.pop();
+        let text = serde_json::to_vec(&h).unwrap();
+        let mut out = b[..12].to_vec();
+        out.extend_from_slice(&(text.len() as u32).to_le_bytes());
+        out.extend_from_slice(&text);
+        out.extend_from_slice(&b[16 + hl..b.len() - 8 - 4 * n]);
+        let sum = fnv1a64(&out);
+        out.extend_from_slice(&sum.to_le_bytes());
+        let e = Checkpoint::from_bytes(&out, Path::new("ck"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("wz"), "{e}");
+    }
 
     fn sample() -> Checkpoint {
         let mut f = Flakes::default();

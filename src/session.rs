@@ -18,10 +18,12 @@ use crate::advect::{Advector, MotionParams, PhysicsAdvector};
 use crate::base::choice::Choice;
 use crate::cache::{self, CacheMeta};
 use crate::checkpoint::{key_difference, Checkpoint, InputFingerprint};
+use crate::ember::FrameInputs;
 use crate::emit::{EmitContext, Emitter, PhysicsBirth};
 use crate::error::{Error, Result, Subject};
 use crate::field::FireFrame;
 use crate::flakes::Flakes;
+use crate::grids::{EmberGrids, EmberInputs, FrameGrids};
 use crate::input::{FireInput, FrameFile};
 use crate::math::above;
 use crate::neural::{
@@ -240,6 +242,9 @@ pub struct RunSpec {
     pub chunk: Option<Chunk>,
     /// Write per-frame statistics as JSON here.
     pub stats: Option<PathBuf>,
+    /// Collision SDF, emission mask and keyframed amount (the ember parameters are in
+    /// `params.ember`).
+    pub ember: EmberInputs,
 }
 
 impl RunSpec {
@@ -260,6 +265,18 @@ impl RunSpec {
             start_if_no_checkpoint: false,
             chunk: None,
             stats: None,
+            ember: EmberInputs::default(),
+        }
+    }
+
+    /// The amount factor `a(f)` of frame `frame` that the frame's births see (ember::emission):
+    /// the keyed amount if keyed; otherwise the constant `--amount` for physics (a factor on the
+    /// birth chance) and 1 for neural (whose constant TH is `NeuralBirth::amount`).
+    pub fn frame_amount(&self, frame: i64) -> f32 {
+        match (&self.ember.amount, self.method) {
+            (Some(k), _) => k.at(frame),
+            (None, Method::Physics) => self.neural.amount,
+            (None, Method::Neural) => 1.0,
         }
     }
 
@@ -316,6 +333,29 @@ impl RunSpec {
         if self.resume && self.checkpoint.is_none() {
             return Err(Error::param("resume", "needs a checkpoint directory"));
         }
+        // amounts: a factor ≥ 0 on the physics birth chance; the neural kept fraction TH in [0, 1]
+        let a = &self.neural.amount;
+        let top = match self.method {
+            Method::Neural => 1.0,
+            Method::Physics => f32::INFINITY,
+        };
+        if !(*a >= 0.0 && *a <= top && a.is_finite()) {
+            return Err(Error::param(
+                "amount",
+                format!("must be in [0, {top}], got {a}"),
+            ));
+        }
+        if let Some(k) = &self.ember.amount {
+            if k.max() > top {
+                return Err(Error::param(
+                    "amount",
+                    format!(
+                        "keys must be in [0, {top}] for the {} method, got {k}",
+                        self.method.name()
+                    ),
+                ));
+            }
+        }
         if self.start_if_no_checkpoint && !self.resume {
             return Err(Error::param(
                 "start_if_no_checkpoint",
@@ -339,7 +379,7 @@ impl RunSpec {
         job_frames: Option<Vec<i64>>,
     ) -> serde_json::Value {
         let n = &self.input.names;
-        serde_json::json!({
+        let mut key = serde_json::json!({
             "method": self.method.name(),
             "params": params,
             "birth": self.birth,
@@ -369,7 +409,13 @@ impl RunSpec {
                 "ply_ascii": o.ply_ascii,
                 "with_cd": o.with_cd,
             })),
-        })
+        });
+        // the ember inputs (collision, mask, keyed amount) only when given: a paper run's key is
+        // that of earlier versions
+        if self.ember != EmberInputs::default() {
+            key["ember"] = serde_json::json!(self.ember);
+        }
+        key
     }
 }
 
@@ -582,6 +628,7 @@ pub struct Session {
     source: Box<dyn FrameSource>,
     sink: Option<Box<dyn FrameSink>>,
     model: Option<Arc<Model>>,
+    grids: EmberGrids,
     /// The model file's content hash (hex FNV-1a 64).
     model_hash: Option<String>,
 }
@@ -690,6 +737,8 @@ impl Session {
             }
             Method::Physics => (None, None),
         };
+        // static collision / mask grids are read (and checked) here, before any frame
+        let grids = EmberGrids::open(&spec.ember, spec.input.max_voxels)?;
         Ok(Session {
             spec,
             job,
@@ -697,6 +746,7 @@ impl Session {
             source,
             sink,
             model,
+            grids,
             model_hash,
         })
     }
@@ -731,6 +781,8 @@ impl Session {
     /// every one the user did not set).
     pub fn params(&self) -> Params {
         let mut p = self.spec.params;
+        // the ember terms use the run's motion coefficients (up normalised by `with_io`)
+        p.motion = self.spec.motion;
         let Some(m) = &self.model else {
             return p;
         };
@@ -809,6 +861,7 @@ impl Session {
         // over every frame of the run, so each chunk finds the same amount
         for f in &self.job {
             let fire = self.source.read(f)?;
+            let grids = self.grids.frame(f.frame, false)?;
             let ctx = EmitContext {
                 frame: f.frame,
                 seed: params.seed,
@@ -816,6 +869,8 @@ impl Session {
                 cur: &fire,
                 prev: None,
                 spawn: &params.spawn,
+                amount: self.spec.frame_amount(f.frame),
+                mask: grids.mask.as_deref(),
             };
             b.amount_candidates(&ctx, &mut rs);
         }
@@ -839,7 +894,13 @@ impl Session {
                 candidates: c.candidates,
             });
         }
-        let amount = calibration.map_or(self.spec.neural.amount, |c| c.amount);
+        // with keys the per-frame factor is the keyed amount and TH is a scale on it (1 uncalibrated)
+        let base = if self.spec.ember.amount.is_some() {
+            1.0
+        } else {
+            self.spec.neural.amount
+        };
+        let amount = calibration.map_or(base, |c| c.amount);
         let params = self.params();
         let (emitter, advector): (Box<dyn Emitter>, Box<dyn Advector>) = match &self.model {
             None => (
@@ -1107,11 +1168,13 @@ impl Session {
             inputs: Vec<InputFingerprint>,
         }
         let source = &*self.source;
+        let grids = &self.grids;
         let sink = self.sink.as_deref();
         let ckdir = self.spec.checkpoint.as_deref();
         std::thread::scope(|s| {
-            // reader: frame N+1 is read while N is computed (bounded: one frame in flight)
-            type Read = (FireFrame, f64, Option<InputFingerprint>);
+            // reader: frame N+1 (fire, collision and mask grids) is read while N is computed
+            // (bounded: one frame in flight)
+            type Read = (FireFrame, FrameGrids, f64, Option<InputFingerprint>);
             let (rtx, rrx) = std::sync::mpsc::sync_channel::<Result<Read>>(1);
             s.spawn(move || {
                 for f in todo {
@@ -1119,9 +1182,10 @@ impl Session {
                     // the fingerprint is taken before the read: a file changed while it is read
                     // does not match it afterwards
                     let print = source.fingerprint(f);
-                    let r = source
-                        .read(f)
-                        .map(|fire| (fire, t.elapsed().as_secs_f64() * 1e3, print));
+                    let r = source.read(f).and_then(|fire| {
+                        let g = grids.frame(f.frame, true)?;
+                        Ok((fire, g, t.elapsed().as_secs_f64() * 1e3, print))
+                    });
                     let stop = r.is_err();
                     if rtx.send(r).is_err() || stop {
                         break;
@@ -1172,13 +1236,19 @@ impl Session {
                 let t = Instant::now();
                 let Ok(r) = rrx.recv() else { break };
                 *wait_read += t.elapsed().as_secs_f64() * 1e3;
-                let (fire, read_ms, print) = r?;
+                let (fire, grids, read_ms, print) = r?;
                 if let Some(p) = print {
                     inputs_read.push(p);
                 }
                 inputs.push(InputStats::of(&fire, params.dt()));
                 let voxel_size = fire.voxel_size();
-                let st = pipeline::step(params, state, fire, emitter, advector)?;
+                let fi = FrameInputs {
+                    amount: self.spec.frame_amount(fire.frame),
+                    mask: grids.mask.as_deref(),
+                    collider: grids.collider.as_deref(),
+                    collider_prev: grids.collider_prev.as_deref(),
+                };
+                let st = pipeline::step_with(params, &fi, state, fire, emitter, advector)?;
                 if let Some(last) = state.stats.last_mut() {
                     last.times.read = read_ms;
                 }

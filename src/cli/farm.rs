@@ -231,7 +231,11 @@ fn job(c: &FarmCommon) -> anyhow::Result<FarmJob> {
             frames,
             births: match a.neural.target_count {
                 Some(n) => Births::TargetCount(n),
-                None => Births::Amount(a.neural.amount),
+                None if a.neural.amount.is_constant() => Births::Amount(a.neural.amount.at(0)),
+                None => anyhow::bail!(
+                    "--amount: keyframes ({}) are not supported by the farm job writers yet; give a constant --amount or --target-count",
+                    a.neural.amount
+                ),
             },
             seed: a.flakes.seed,
             rest: rest(&c.run[1..]),

@@ -7,6 +7,7 @@ pub mod bench;
 pub mod choice;
 pub mod compare;
 pub mod demo;
+pub mod ember;
 pub mod farm;
 pub mod gridargs;
 pub mod inspect;
@@ -101,6 +102,7 @@ const FIELD_FLAGS: &[(&str, &str)] = &[
     ("c_temperature", "--birth-energy-temperature-weight"),
     ("threshold", "--birth-threshold"),
     ("prior", "--birth-prior"),
+    ("turbulence_frequency", "--turbulence"),
     ("start_if_no_checkpoint", "--resume-or-start"),
 ];
 

@@ -12,7 +12,9 @@ use super::value;
 use super::{Progress, ProgressMode};
 use anyhow::Context;
 use fireflakes::advect::MotionParams;
+use fireflakes::ember::emission::Keys;
 use fireflakes::emit::{FirstFrame, PhysicsBirth, SpawnParams};
+use fireflakes::grids::{EmberInputs, GridSource};
 use fireflakes::input::{FireInput, Units};
 use fireflakes::limits;
 use fireflakes::math::{parse_box, parse_floats};
@@ -30,6 +32,13 @@ use std::sync::Mutex;
 
 fn parse_vec3(s: &str) -> Result<[f32; 3], String> {
     parse_floats::<3>(s, "x,y,z")
+}
+
+fn parse_amount(s: &str) -> Result<Keys, String> {
+    Keys::parse(s, "amount").map_err(|e| match e {
+        fireflakes::Error::Param { msg, .. } => msg,
+        e => e.to_string(),
+    })
 }
 
 fn parse_bounds(s: &str) -> Result<Bounds, String> {
@@ -109,9 +118,11 @@ pub struct NeuralArgs {
     /// The model file (.safetensors from `fireflakes train`); default: the built-in model.
     #[arg(long, value_name = "FILE")]
     pub model: Option<PathBuf>,
-    /// The artist's amount TH in [0, 1] (dimensionless): a classified birth survives if r ≤ TH.
-    #[arg(long, value_parser = value::f32_in(limits::UNIT), value_name = "TH", default_value_t = 1.0)]
-    pub amount: f32,
+    /// The artist's amount (dimensionless): neural TH in [0, 1] (a classified birth survives if
+    /// r ≤ TH), physics a factor ≥ 0 on the birth chance; keyframes 'F:V,F:V' (e.g.
+    /// '1:0.05,48:0.3') are linear between keys and held outside.
+    #[arg(long, value_name = "TH|F:V,…", value_parser = parse_amount, default_value = "1")]
+    pub amount: Keys,
     /// Calibrate --amount so the run's frames give exactly N births in total (flakes).
     #[arg(long, value_name = "N")]
     pub target_count: Option<u64>,
@@ -128,6 +139,11 @@ pub struct NeuralArgs {
 }
 
 impl NeuralArgs {
+    /// The keyframed amount, `None` when constant (then it is `NeuralSpec::amount`).
+    fn keys(&self) -> Option<Keys> {
+        (!self.amount.is_constant()).then(|| self.amount.clone())
+    }
+
     fn spec(&self) -> NeuralSpec {
         NeuralSpec {
             model: match &self.model {
@@ -137,7 +153,12 @@ impl NeuralArgs {
             mode: self.birth_mode,
             threshold: self.birth_threshold,
             prior: self.birth_prior,
-            amount: self.amount,
+            // keyed: the keys are the per-frame factor and TH scales them (1 uncalibrated)
+            amount: if self.amount.is_constant() {
+                self.amount.at(0)
+            } else {
+                1.0
+            },
             target_count: self.target_count,
         }
     }
@@ -288,6 +309,8 @@ pub struct RunArgs {
     pub flakes: FlakeArgs,
     #[command(flatten)]
     pub output: OutputArgs,
+    #[command(flatten)]
+    pub ember: super::ember::EmberArgs,
 }
 
 /// The largest calibration file read.
@@ -335,7 +358,7 @@ pub fn read_calibration(path: &Path) -> anyhow::Result<f32> {
 }
 
 /// The method-independent parameters of the flags (seed, time, spawn, deaths, domain).
-fn params(input: &InputArgs, f: &FlakeArgs) -> Params {
+fn params(input: &InputArgs, f: &FlakeArgs, ember: fireflakes::ember::EmberParams) -> Params {
     Params {
         seed: f.seed,
         fps: input.fps,
@@ -350,6 +373,9 @@ fn params(input: &InputArgs, f: &FlakeArgs) -> Params {
         },
         domain: f.domain,
         domain_padding: f.domain_padding.unwrap_or(0.0),
+        ember,
+        // the session copies the run's motion coefficients here
+        motion: MotionParams::default(),
     }
 }
 
@@ -379,7 +405,7 @@ impl RunArgs {
             neural: NeuralSpec {
                 amount: match &self.amount_from {
                     Some(p) => read_calibration(p)?,
-                    None => self.neural.amount,
+                    None => self.neural.spec().amount,
                 },
                 ..self.neural.spec()
             },
@@ -399,7 +425,7 @@ impl RunArgs {
                 heat_rate: self.flakes.heat_rate,
                 cool_rate: self.flakes.cool_rate,
             },
-            params: params(&self.input, &self.flakes),
+            params: params(&self.input, &self.flakes, self.ember.params()),
             substeps_explicit: self.flakes.substeps.is_some(),
             deaths_explicit: deaths_explicit(&self.flakes),
             checkpoint: o.checkpoint.clone(),
@@ -407,6 +433,11 @@ impl RunArgs {
             start_if_no_checkpoint: o.resume_or_start,
             chunk: o.chunk.as_deref().map(Chunk::parse).transpose()?,
             stats: o.stats.clone(),
+            ember: EmberInputs {
+                collision: self.ember.collision.clone(),
+                mask: self.ember.emit_mask.clone(),
+                amount: self.neural.keys(),
+            },
         };
         spec.validate()?;
         Ok(spec)
@@ -440,6 +471,9 @@ pub struct CalibrateArgs {
         help_heading = "Flakes"
     )]
     pub time_scale: f32,
+    /// The run's emission mask, if it has one (embers; see `run --emit-mask`).
+    #[arg(long, value_name = "FILE.vdb[:GRID]", value_parser = super::ember::parse_source, help_heading = "Embers")]
+    pub emit_mask: Option<GridSource>,
     /// Print JSON (docs/json.md, fireflakes.calibration/1).
     #[arg(long)]
     pub json: bool,
@@ -457,6 +491,8 @@ impl CalibrateArgs {
         spec.params.seed = self.seed;
         spec.params.fps = self.input.fps;
         spec.params.time_scale = self.time_scale;
+        spec.ember.amount = self.neural.keys();
+        spec.ember.mask = self.emit_mask.clone();
         spec.validate()?;
         Ok(spec)
     }

@@ -71,6 +71,12 @@ pub(crate) mod ffi {
         life: Vec<f32>,
         pscale: Vec<f32>,
         id: Vec<i32>,
+        /// Ember columns, empty when the run does not track them: `orient` (x, y, z, w per
+        /// point, quats in the file), `w` (x, y, z per point, rad/s), `ash` and `stuck` (0/1).
+        orient: Vec<f32>,
+        w: Vec<f32>,
+        ash: Vec<i32>,
+        stuck: Vec<i32>,
         /// Reading: the attribute names of the grid (writing: ignored).
         attributes: Vec<String>,
     }
@@ -153,6 +159,16 @@ pub(crate) mod ffi {
             transform: &[f64],
             tolerance: f32,
             meta: &[MetaIn],
+        ) -> Result<()>;
+        /// A level set (narrow band `half_width` world units, values already clamped to it):
+        /// voxels at ±width inactive, the interior flood-filled, class "level set".
+        fn writer_add_level_set(
+            w: Pin<&mut VdbWriter>,
+            name: &str,
+            bbox: &[i32],
+            values: &[f32],
+            half_width: f32,
+            transform: &[f64],
         ) -> Result<()>;
         /// The whole file, encoded in memory (written atomically by the caller).
         fn writer_encode(

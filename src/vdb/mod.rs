@@ -58,6 +58,7 @@
 //!   temporary file next to the target, then rename (src/atomic.rs).
 
 mod ffi;
+mod grid;
 mod header;
 mod isolation;
 mod list;
@@ -72,6 +73,7 @@ use crate::flakes::Flakes;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 
+pub use grid::{read_world_grid, write_level_set, GridUse, MASK_SLACK};
 pub use header::{check as check_header, Descriptor};
 pub use isolation::{
     clear_validation_cache, isolated_reader_fault, isolated_reader_pid, isolated_reader_requests,

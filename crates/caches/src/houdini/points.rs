@@ -320,7 +320,17 @@ pub fn flakes_with_attributes(doc: &Value) -> R<(Flakes, crate::Attributes)> {
         };
         let wanted = matches!(
             name,
-            "P" | "v" | "id" | "flake_id" | "age" | "life" | "pscale" | "temperature"
+            "P" | "v"
+                | "id"
+                | "flake_id"
+                | "age"
+                | "life"
+                | "pscale"
+                | "temperature"
+                | "orient"
+                | "w"
+                | "ash"
+                | "stuck"
         );
         if ty != "numeric" {
             continue; // strings and arrays: not carried
@@ -381,6 +391,14 @@ pub fn flakes_with_attributes(doc: &Value) -> R<(Flakes, crate::Attributes)> {
                         need(3)?;
                         cols.v = Some([0, 1, 2].map(|c| component(&flat, size, c)));
                     }
+                    "orient" => {
+                        need(4)?;
+                        cols.orient = Some([0, 1, 2, 3].map(|c| component(&flat, size, c)));
+                    }
+                    "w" => {
+                        need(3)?;
+                        cols.w = Some([0, 1, 2].map(|c| component(&flat, size, c)));
+                    }
                     _ => {
                         let col = if size == 1 {
                             flat
@@ -391,6 +409,8 @@ pub fn flakes_with_attributes(doc: &Value) -> R<(Flakes, crate::Attributes)> {
                             "age" => cols.age = Some(col),
                             "life" => cols.life = Some(col),
                             "pscale" => cols.pscale = Some(col),
+                            "ash" => cols.ash = Some(col),
+                            "stuck" => cols.stuck = Some(col),
                             _ => cols.temperature = Some(col),
                         }
                     }

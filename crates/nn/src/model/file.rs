@@ -80,7 +80,6 @@ impl Model {
         fireflakes_base::atomic::write_bytes(path, &bytes)
     }
 
-    /// Reads a model file.
     /// Reads a model file (at most [`MAX_MODEL_BYTES`](super::MAX_MODEL_BYTES)).
     pub fn load(path: &Path) -> Result<Self> {
         // a model is a few kB to a few MB; `--model /dev/zero` must not read until memory runs out
