@@ -11,8 +11,8 @@ use std::time::Instant;
 
 use super::value;
 use super::{dispatch, Cli, ProgressMode};
-use fireflakes::limits;
 use fireflakes::base::choice::Choice;
+use fireflakes::limits;
 
 #[derive(clap::Args, Debug)]
 pub struct DemoArgs {

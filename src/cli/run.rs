@@ -629,8 +629,20 @@ mod tests {
             crate::cli::describe(&e),
             "--up: must be a finite, non-zero vector"
         );
-        let e = parse(&["--c-drag=-1"]).spec().unwrap_err();
-        assert_eq!(crate::cli::describe(&e), "--c-drag: must be ≥ 0, got -1");
+        // the parser refuses a negative drag before the library sees it, naming the flag
+        let Err(e) = crate::cli::Cli::try_parse_from([
+            "fireflakes",
+            "run",
+            "--input",
+            "a.$F4.vdb",
+            "--output",
+            "b.$F4.ply",
+            "--c-drag=-1",
+        ]) else {
+            panic!("--c-drag=-1 must be refused");
+        };
+        let e = e.to_string();
+        assert!(e.contains("--c-drag") && e.contains("≥ 0, got -1"), "{e}");
         assert!(parse_bounds("0,0,0,1,1").is_err());
         assert!(parse_vec3("1,nan,0").is_err());
     }

@@ -109,13 +109,15 @@ fn ascii_writers_refuse_non_finite_values_and_leave_no_file() {
     }
     let p = dir.path().join("nan.ply");
     assert!(cache::write(&p, &f, &meta(true, false)).is_err());
-    // binary formats refuse them too: every reader refuses a non-finite value (a NaN position
-    // poisons statistics and renders), so no writer makes a cache its readers would refuse
-    for ext in ["bgeo", "bgeo.gz", "ply", "vdb"] {
+    // binary caches carry non-finite values as written (bit-exact; the golden gate fails on them,
+    // `life` +inf is legal): they write and read back the NaN
+    for ext in ["bgeo", "bgeo.gz", "ply"] {
         let p = dir.path().join(format!("nan.{ext}"));
-        let e = cache::write(&p, &f, &meta(false, false)).unwrap_err();
-        assert!(e.to_string().contains("vy"), "{ext}: {e}");
-        assert!(!p.exists());
+        cache::write(&p, &f, &meta(false, false)).unwrap_or_else(|e| panic!("{ext}: {e}"));
+        let back = cache::read(&p).unwrap_or_else(|e| panic!("{ext}: {e}"));
+        assert!(back.vy[2].is_nan(), "{ext}: {:?}", back.vy);
+        assert_eq!(back.vx, f.vx, "{ext}");
+        std::fs::remove_file(&p).unwrap();
     }
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
 }
@@ -186,10 +188,10 @@ fn python() -> Option<&'static str> {
     let ok = Command::new("python3").arg("-c").arg("pass").status();
     match ok {
         Ok(s) if s.success() => Some("python3"),
-        _ => {
-            println!("note: python3 is absent; skipping the independent-reader check");
-            None
-        }
+        // a missing checker must fail, never pass quietly (.ci/install-deps installs it)
+        _ => panic!(
+            "python3 is absent: the independent-reader check cannot run (bash .ci/install-deps)"
+        ),
     }
 }
 
@@ -377,9 +379,10 @@ fn usd_core() -> bool {
         .args(["-c", "import pxr.Usd"])
         .status()
         .is_ok_and(|s| s.success());
-    if !ok {
-        println!("note: Pixar usd-core (pip install usd-core) is absent; skipping the USD check");
-    }
+    assert!(
+        ok,
+        "Pixar usd-core is absent: the USD check cannot run (bash .ci/install-deps, or pip install usd-core)"
+    );
     ok
 }
 

@@ -211,13 +211,10 @@ fn mantaflow() -> Option<PathBuf> {
 
 #[test]
 fn foreign_simulator_is_learned_and_beats_the_default_model_on_unseen_frames() {
-    let Some(manta) = mantaflow() else {
-        println!(
-            "NOTE: ../shared/fixtures/mantaflow-plume is absent: the foreign-simulator round \
-             trip was NOT run"
-        );
-        return;
-    };
+    // the shared material is part of CI: its absence must fail, never pass quietly
+    let manta = mantaflow().expect(
+        "../shared/fixtures/mantaflow-plume is absent: the foreign-simulator round trip cannot run",
+    );
     // the simulator needs numpy and pyopenvdb (.ci/install-deps installs python3-openvdb)
     let py = "/usr/bin/python3";
     let has = Command::new(py)

@@ -790,10 +790,10 @@ fn isolated_reader_crashes_and_hangs_are_errors() {
             read_good();
         }
     }
-    assert!(
-        !crashed.is_empty(),
-        "no fixture crashes OpenVDB any more: test the crash path another way"
-    );
+    // The independent tree walk (src/vdb/header.rs) now refuses most of the fixtures that used to
+    // crash OpenVDB before OpenVDB sees them; the crash path itself is covered by the injected
+    // faults above. Whatever still reaches OpenVDB and crashes it was reported as a typed error.
+    println!("fixtures that still crash OpenVDB inside the reader: {crashed:?}");
 }
 
 /// The validation cache (for [`vdb::validate`] and VDB points reads, which parse in this process
@@ -888,8 +888,11 @@ fn run_over_a_file_that_crashes_openvdb_exits_2_naming_it() {
         .unwrap();
     let e = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{e}");
+    // refused either by the independent tree walk (corrupt) or, if it gets past it, by the
+    // isolated reader's crash report: both name the file, neither is a signal
     assert!(
-        e.contains("fire.0002.vdb") && e.contains("crashed on this file"),
+        e.contains("fire.0002.vdb")
+            && (e.contains("crashed on this file") || e.contains("corrupt or truncated")),
         "{e}"
     );
     let mut written: Vec<String> = std::fs::read_dir(&out)

@@ -285,7 +285,7 @@ pub fn mutant(kind: Kind, index: usize, seed: u64, seeds: &Seeds) -> Mutant {
     }
 }
 
-/// Command weights per kind (the variant index picks the command in [`command_for`]).
+/// Command weights per kind (the variant index picks the command in `command_for`).
 pub fn variant_weights(kind: Kind) -> &'static [u32] {
     match kind {
         Kind::VdbVolume => &[3, 4, 2, 2, 1, 1],

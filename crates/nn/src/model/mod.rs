@@ -1,7 +1,7 @@
 //! The trained pair of networks with their normalisation statistics and metadata.
 //!
 //! - this module: the types ([`Model`], [`Normalizer`], [`ModelMeta`]) and their consistency check;
-//! - [`file`]: the safetensors file format (loadable from PyTorch / numpy; tensor names follow
+//! - [`file`](mod@file): the safetensors file format (loadable from PyTorch / numpy; tensor names follow
 //!   `nn.Sequential` with Linear layers at even indices and ReLU in between);
 //! - [`infer`]: inference, one entry point [`Model::infer`] with an explicit execution context.
 
