@@ -60,9 +60,6 @@ pub enum ModelSource {
     File(PathBuf),
 }
 
-/// The largest model file read (a trained model is a few hundred KB).
-pub const MAX_MODEL_BYTES: u64 = 256 << 20;
-
 impl ModelSource {
     pub fn load(&self) -> Result<Model> {
         self.load_hashed().map(|(m, _)| m)
@@ -71,7 +68,6 @@ impl ModelSource {
     /// The model and the FNV-1a 64 hash of its file's bytes (hex), which the run key records: a
     /// model replaced at the same path is another model.
     pub fn load_hashed(&self) -> Result<(Model, String)> {
-        use std::io::Read;
         match self {
             ModelSource::Embedded => Ok((
                 Model::embedded_default(),
@@ -81,17 +77,10 @@ impl ModelSource {
                 ),
             )),
             ModelSource::File(p) => {
-                let f = std::fs::File::open(p).map_err(|e| Error::io(p, e))?;
-                let mut bytes = Vec::new();
-                f.take(MAX_MODEL_BYTES + 1)
-                    .read_to_end(&mut bytes)
-                    .map_err(|e| Error::io(p, e))?;
-                if bytes.len() as u64 > MAX_MODEL_BYTES {
-                    return Err(Error::invalid(
-                        p,
-                        format!("larger than {MAX_MODEL_BYTES} bytes: not a fireflakes model"),
-                    ));
-                }
+                // the same capped read as `Model::load` (`--model /dev/zero` must not fill memory)
+                let bytes =
+                    crate::base::bytes::read_file(p, crate::nn::MAX_MODEL_BYTES, "model file")
+                        .map_err(|e| Error::read(p, e))?;
                 let m = Model::from_bytes(&bytes, p)?;
                 Ok((m, format!("{:016x}", crate::checkpoint::fnv1a64(&bytes))))
             }
