@@ -275,6 +275,15 @@ fn y(s: &str) -> String {
     serde_json::to_string(s).expect("a string serialises")
 }
 
+/// A step's `script` block running the tool with `args` (one list item per argument, no shell).
+fn run_script<S: AsRef<str>>(args: &[S]) -> String {
+    let args: Vec<String> = args.iter().map(|a| y(a.as_ref())).collect();
+    format!(
+        "    script:\n      actions:\n        onRun:\n          command: \"{{{{Param.Fireflakes}}}}\"\n          args: [{}]",
+        args.join(", ")
+    )
+}
+
 fn refuse(args: &[&str], bad: impl Fn(&str) -> Option<String>) -> Result<()> {
     for a in args {
         if let Some(why) = bad(a) {
@@ -517,17 +526,7 @@ pub fn openjd_template(job: &FarmJob) -> Result<String> {
                     y(&format!("the --amount giving TargetCount births over the Frames list, written to {checkpoint}/{CALIBRATION_FILE} for every chunk"))
                 ),
             );
-            push(&mut t, "    script:");
-            push(&mut t, "      actions:");
-            push(&mut t, "        onRun:");
-            push(&mut t, "          command: \"{{Param.Fireflakes}}\"");
-            push(
-                &mut t,
-                &format!(
-                    "          args: [{}]",
-                    args.iter().map(|a| y(a)).collect::<Vec<_>>().join(", ")
-                ),
-            );
+            push(&mut t, &run_script(&args));
             prev = Some(name);
         }
         for k in 1..=job.chunks {
@@ -606,17 +605,7 @@ pub fn openjd_template(job: &FarmJob) -> Result<String> {
                 push(&mut t, "    dependencies:");
                 push(&mut t, &format!("      - dependsOn: {}", y(p)));
             }
-            push(&mut t, "    script:");
-            push(&mut t, "      actions:");
-            push(&mut t, "        onRun:");
-            push(&mut t, "          command: \"{{Param.Fireflakes}}\"");
-            push(
-                &mut t,
-                &format!(
-                    "          args: [{}]",
-                    args.iter().map(|a| y(a)).collect::<Vec<_>>().join(", ")
-                ),
-            );
+            push(&mut t, &run_script(&args));
             prev = Some(name);
         }
         last_steps.push(prev.expect("at least one chunk"));
@@ -650,29 +639,18 @@ pub fn openjd_template(job: &FarmJob) -> Result<String> {
         for s in &last_steps {
             push(&mut t, &format!("      - dependsOn: {}", y(s)));
         }
-        push(&mut t, "    script:");
-        push(&mut t, "      actions:");
-        push(&mut t, "        onRun:");
-        push(&mut t, "          command: \"{{Param.Fireflakes}}\"");
         let pat = "{{Param.OutputDir}}/{{Task.Param.Wedge}}/{{Param.OutputName}}";
         push(
             &mut t,
-            &format!(
-                "          args: [{}]",
-                [
-                    "--progress",
-                    "plain",
-                    "compare",
-                    pat,
-                    pat,
-                    "--frames",
-                    "{{Param.Frames}}"
-                ]
-                .iter()
-                .map(|a| y(a))
-                .collect::<Vec<_>>()
-                .join(", ")
-            ),
+            &run_script(&[
+                "--progress",
+                "plain",
+                "compare",
+                pat,
+                pat,
+                "--frames",
+                "{{Param.Frames}}",
+            ]),
         );
     }
     Ok(t)
