@@ -302,19 +302,15 @@ pub struct NeuralAdvector {
     pub heat_rate: f32,
     /// Radiative cooling, 1/s.
     pub cool_rate: f32,
-    /// What the model's Δv spans (its file's `modifier_step`).
-    pub modifier_step: ModifierStep,
 }
 
 impl NeuralAdvector {
     pub fn new(model: Arc<Model>) -> Self {
         let m = crate::advect::MotionParams::default();
-        let modifier_step = model.meta.modifier_step;
         NeuralAdvector {
             model,
             heat_rate: m.heat_rate,
             cool_rate: m.cool_rate,
-            modifier_step,
         }
     }
 }
@@ -331,7 +327,8 @@ impl Advector for NeuralAdvector {
         let steps = ctx.substeps.max(1);
         let h = ctx.dt / steps as f32;
         // network evaluations per frame, and moves per evaluation
-        let (evals, moves) = match self.modifier_step {
+        // what the model's Δv spans: its file's `modifier_step`
+        let (evals, moves) = match self.model.meta.modifier_step {
             ModifierStep::Substep => (steps, 1),
             ModifierStep::Frame => (1, steps),
         };
@@ -777,7 +774,7 @@ mod tests {
         m.meta.modifier_step = ModifierStep::Frame;
         m.meta.training = serde_json::json!({ "substeps_per_frame": 4 });
         let adv = NeuralAdvector::new(Arc::new(m));
-        assert_eq!(adv.modifier_step, ModifierStep::Frame);
+        assert_eq!(adv.model.meta.modifier_step, ModifierStep::Frame);
         let fire = plume_frame(&PlumeParams::small(), 2);
         let h = fire.voxel_size() as f32;
         let (lo, hi) = fire.world_bounds();
