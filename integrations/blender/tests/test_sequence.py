@@ -103,6 +103,9 @@ class CommandTest(unittest.TestCase):
 
     def test_progress_lines(self):
         self.assertEqual(runner.parse_progress("PROGRESS 3/16 frames 3"), (3, 16, "frames", "3"))
+        # the line `fireflakes --progress plain run` prints (src/cli/run.rs)
+        self.assertEqual(runner.parse_progress("PROGRESS 3/16 frames frame 3 born 1472 alive 3945"),
+                         (3, 16, "frames", "frame 3 born 1472 alive 3945"))
         self.assertEqual(runner.parse_progress("PROGRESS 1/2"), (1, 2, "", ""))
         self.assertIsNone(runner.parse_progress("progress 1/2 frames"))
         self.assertIsNone(runner.parse_progress("error: PROGRESS 1/2"))
