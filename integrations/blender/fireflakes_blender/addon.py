@@ -356,8 +356,8 @@ class FIREFLAKES_OT_generate(bpy.types.Operator):
         if code != 0:
             self.report({"ERROR"}, run.failure(code))
             return {"CANCELLED"}
-        if not os.path.isfile(output):
-            self.report({"ERROR"}, f"fireflakes exited 0 but wrote no {output}")
+        if not os.path.isfile(output) or os.path.getmtime(output) < run.started - 2.0:
+            self.report({"ERROR"}, f"fireflakes exited 0 but did not write {output}")
             return {"CANCELLED"}
         if not self.import_result:
             self.report({"INFO"}, f"fireflakes: wrote {output}")

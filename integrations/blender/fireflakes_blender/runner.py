@@ -19,6 +19,7 @@ import shutil
 import signal
 import subprocess
 import threading
+import time
 
 PROGRESS = re.compile(r"^PROGRESS (\d+)/(\d+)(?: (\S+))?(?: (.*))?$")
 OUTPUT_NAME = "flakes.usda"
@@ -92,6 +93,7 @@ class Run:
         self._stdout = collections.deque(maxlen=200)
         self._lock = threading.Lock()
         self._events = collections.deque()
+        self.started = time.time()  # wall clock, to compare with the output's mtime
         try:
             self.proc = subprocess.Popen(self.cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                          stderr=subprocess.PIPE, env=env, text=True, errors="replace",
