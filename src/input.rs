@@ -76,6 +76,11 @@ pub struct FireInput {
     pub policy: InputPolicy,
     /// Frames per second (voxels-per-frame units need it).
     pub fps: f32,
+    /// Detect the source before a run (`--source`; [`crate::source::resolve_spec`]); `None`: use
+    /// the fields as they are.
+    pub source: Option<crate::source::SourceRequest>,
+    /// What the detection found (set by [`crate::source::resolve_spec`]).
+    pub detection: Option<crate::source::Detection>,
 }
 
 impl FireInput {
@@ -91,6 +96,8 @@ impl FireInput {
             units: Units::default(),
             policy: InputPolicy::default(),
             fps: 24.0,
+            source: None,
+            detection: None,
         }
     }
 

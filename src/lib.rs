@@ -25,4 +25,5 @@ pub mod checkpoint;
 pub mod input;
 pub mod sequence;
 pub mod session;
+pub mod source;
 pub mod vdb;

@@ -28,6 +28,7 @@ use crate::neural::{calibrate_amount, model_substeps, BirthMode, NeuralAdvector,
 use crate::nn::Model;
 use crate::pipeline::{self, FrameStats, Params, State};
 use crate::sequence::Sequence;
+use crate::source::UpAxis;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -102,6 +103,9 @@ pub struct OutputSpec {
     pub ply_ascii: bool,
     /// Also write a colour per flake.
     pub with_cd: bool,
+    /// The caches' up axis (`None`: the input's, from the source detection, else Y). Points are
+    /// rotated when it differs from the input's.
+    pub up_axis: Option<UpAxis>,
 }
 
 impl OutputSpec {
@@ -110,6 +114,7 @@ impl OutputSpec {
             pattern: pattern.into(),
             ply_ascii: false,
             with_cd: false,
+            up_axis: None,
         }
     }
 }
@@ -252,6 +257,11 @@ impl FrameSource for FireInput {
 pub trait FrameSink: Send + Sync {
     /// Write frame `frame`'s flakes; `voxel_size` is the fire's (VDB points use it).
     fn write(&self, frame: i64, flakes: &Flakes, voxel_size: f64) -> Result<()>;
+    /// Every frame was written: complete the output (an animated layer is written here). Not
+    /// called for a failed or cancelled run.
+    fn finish(&self) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// Caches by extension (the default sink of a run with an output).
@@ -261,18 +271,97 @@ pub struct CacheSink {
     pub fps: f64,
     pub ply_ascii: bool,
     pub with_cd: bool,
+    /// The up axis of the input's points and of the caches (rotated when they differ).
+    pub input_up: UpAxis,
+    pub up_axis: UpAxis,
 }
 
-impl FrameSink for CacheSink {
-    fn write(&self, frame: i64, flakes: &Flakes, voxel_size: f64) -> Result<()> {
-        let meta = CacheMeta {
+/// Rotate flakes from up axis `from` to `to` (a quarter turn about X; positions and velocities).
+pub fn reorient(flakes: &Flakes, from: UpAxis, to: UpAxis) -> std::borrow::Cow<'_, Flakes> {
+    if from == to {
+        return std::borrow::Cow::Borrowed(flakes);
+    }
+    let mut f = flakes.clone();
+    let turn = |y: &mut Vec<f32>, z: &mut Vec<f32>| {
+        for (y, z) in y.iter_mut().zip(z.iter_mut()) {
+            let (a, b) = (*y, *z);
+            match to {
+                // Y up → Z up: (x, y, z) → (x, −z, y)
+                UpAxis::Z => (*y, *z) = (-b, a),
+                // Z up → Y up: (x, y, z) → (x, z, −y)
+                UpAxis::Y => (*y, *z) = (b, -a),
+            }
+        }
+    };
+    turn(&mut f.py, &mut f.pz);
+    turn(&mut f.vy, &mut f.vz);
+    std::borrow::Cow::Owned(f)
+}
+
+impl CacheSink {
+    fn meta(&self, frame: i64, voxel_size: f64) -> CacheMeta {
+        CacheMeta {
             frame,
             fps: self.fps,
             ply_ascii: self.ply_ascii,
             with_cd: self.with_cd,
             voxel_size,
-        };
-        cache::write(&self.output.path_for(frame), flakes, &meta)
+        }
+    }
+}
+
+impl FrameSink for CacheSink {
+    fn write(&self, frame: i64, flakes: &Flakes, voxel_size: f64) -> Result<()> {
+        let meta = self.meta(frame, voxel_size);
+        let path = self.output.path_for(frame);
+        let flakes = reorient(flakes, self.input_up, self.up_axis);
+        match cache::format_for(&path)? {
+            cache::Format::Usda => cache::usd::write_with_up(&path, &flakes, &meta, self.up_axis),
+            _ => cache::write(&path, &flakes, &meta),
+        }
+    }
+}
+
+/// One animated `.usda` for the whole run (`--output flakes.usda` without a frame token): every
+/// frame becomes time samples; [`FrameSink::finish`] writes the layer atomically.
+pub struct AnimationSink {
+    sink: CacheSink,
+    writer: std::sync::Mutex<Option<cache::usd::UsdAnimationWriter>>,
+}
+
+impl AnimationSink {
+    pub fn new(sink: CacheSink) -> Result<Self> {
+        let path = sink.output.path_for(0);
+        let w = cache::usd::UsdAnimationWriter::create_with_up(
+            &path,
+            &sink.meta(0, 0.0),
+            sink.up_axis,
+        )?;
+        Ok(AnimationSink {
+            sink,
+            writer: std::sync::Mutex::new(Some(w)),
+        })
+    }
+}
+
+impl FrameSink for AnimationSink {
+    fn write(&self, frame: i64, flakes: &Flakes, _: f64) -> Result<()> {
+        let flakes = reorient(flakes, self.sink.input_up, self.sink.up_axis);
+        let mut g = self.writer.lock().unwrap_or_else(|e| e.into_inner());
+        match g.as_mut() {
+            Some(w) => w.add_frame(frame, &flakes),
+            None => Err(Error::invalid(
+                self.sink.output.path_for(0),
+                "the animated layer was already finished",
+            )),
+        }
+    }
+    fn finish(&self) -> Result<()> {
+        let w = self.writer.lock().unwrap_or_else(|e| e.into_inner()).take();
+        match w {
+            Some(w) => w.finish(),
+            None => Ok(()),
+        }
     }
 }
 
@@ -430,6 +519,7 @@ impl Session {
         spec.input.fps = spec.params.fps;
         spec.validate()?;
         let frames = spec.input.resolve()?;
+        crate::source::resolve_spec(&mut spec, &frames)?;
         let sink: Option<Box<dyn FrameSink>> = match &spec.output {
             Some(o) => {
                 let output = Sequence::parse(&o.pattern)
@@ -437,7 +527,18 @@ impl Session {
                 // the cache format, before anything is read
                 cache::format_for(&output.path_for(0))
                     .map_err(|e| Error::param("output", e.to_string()))?;
-                if output.is_single() && frames.len() > 1 {
+                let animated = output.is_single()
+                    && cache::format_for(&output.path_for(0))? == cache::Format::Usda;
+                if animated && spec.resume {
+                    return Err(Error::param(
+                        "output",
+                        format!(
+                            "{} is one animated layer; resuming needs per-frame caches (put a frame token in the name, e.g. flakes.$F4.usda)",
+                            o.pattern
+                        ),
+                    ));
+                }
+                if output.is_single() && frames.len() > 1 && !animated {
                     return Err(Error::param(
                         "output",
                         format!(
@@ -447,12 +548,24 @@ impl Session {
                         ),
                     ));
                 }
-                Some(Box::new(CacheSink {
+                let input_up = spec
+                    .input
+                    .detection
+                    .as_ref()
+                    .map_or(UpAxis::Y, |d| d.up_axis);
+                let sink = CacheSink {
                     output,
                     fps: spec.params.fps as f64,
                     ply_ascii: o.ply_ascii,
                     with_cd: o.with_cd,
-                }))
+                    input_up,
+                    up_axis: o.up_axis.unwrap_or(input_up),
+                };
+                if animated {
+                    Some(Box::new(AnimationSink::new(sink)?))
+                } else {
+                    Some(Box::new(sink))
+                }
             }
             None => None,
         };
@@ -644,6 +757,10 @@ impl Session {
             wall_ms: wall.elapsed().as_secs_f64() * 1e3,
             wait_read_ms: wait_read,
         };
+        let result = result.and_then(|_| match &self.sink {
+            Some(k) => k.finish(),
+            None => Ok(()),
+        });
         if let Some(p) = &self.spec.stats {
             self.write_stats(p, &report, &params, amount)?;
         }
@@ -801,6 +918,7 @@ impl Session {
             "summary": pipeline::summarize(&report.stats),
             "wall_ms": report.wall_ms,
             "input": report.inputs,
+            "source": self.spec.input.detection,
             "frames": report.stats,
         });
         let bytes = serde_json::to_vec_pretty(&doc).expect("statistics serialise");

@@ -67,6 +67,17 @@ impl GridArgs {
             fuel: merged(&self.fuel_grid, d.fuel),
         }
     }
+    /// Only the names the user gave (the source detection puts its own between them and the
+    /// defaults).
+    pub fn user_names(&self) -> GridNames {
+        GridNames {
+            density: self.density_grid.clone(),
+            temperature: self.temperature_grid.clone(),
+            vel: self.vel_grid.clone(),
+            flame: self.flame_grid.clone(),
+            fuel: self.fuel_grid.clone(),
+        }
+    }
     pub fn read_options(&self, frame: i64) -> ReadOptions {
         ReadOptions {
             names: self.names(),

@@ -5,6 +5,7 @@
 use super::choice::choice;
 use super::gridargs::GridArgs;
 use fireflakes::sequence::{gaps, parse_frames, Missing, Sequence};
+use fireflakes::source::{Given, Source, SourceRequest};
 use fireflakes::vdb::{self, GridInfo, GridStats, Roles};
 use std::path::Path;
 use std::process::ExitCode;
@@ -28,6 +29,10 @@ pub struct InspectArgs {
     /// the fire-frame box; fails like the pipeline would (missing grids, voxel budget, transforms).
     #[arg(long)]
     pub read: bool,
+    /// Which solver wrote the input (`auto`: recognise it and measure the units); the detected
+    /// source and units are printed after the files.
+    #[arg(long, value_parser = choice::<Source>(), default_value = "auto")]
+    pub source: Source,
     #[command(flatten)]
     pub grids: GridArgs,
 }
@@ -281,6 +286,37 @@ pub fn run(a: &InspectArgs) -> anyhow::Result<ExitCode> {
     }
     let frames: Vec<i64> = sources.iter().map(|s| s.frame).collect();
     let gap_list = gaps(&on_disk);
+    // the source and units a run would use (fire files only)
+    let fire = !reports.is_empty()
+        && reports
+            .iter()
+            .all(|r| r.roles.density.is_some() && r.roles.vel.is_some());
+    let detection = if fire && failures.is_empty() {
+        let mut input = fireflakes::input::FireInput::new(a.path.clone());
+        input.frames = wanted.clone();
+        input.missing = a.missing;
+        input.names = a.grids.names();
+        input.bbox = a.grids.bbox;
+        input.max_voxels = a.grids.max_voxels;
+        let req = SourceRequest {
+            source: a.source,
+            strict: false,
+            given: Given {
+                names: a.grids.user_names(),
+                ..Given::default()
+            },
+        };
+        let files: Vec<fireflakes::input::FrameFile> = sources
+            .iter()
+            .map(|s| fireflakes::input::FrameFile {
+                frame: s.frame,
+                path: s.path.clone(),
+            })
+            .collect();
+        Some(fireflakes::source::detect(&input, &files, &req).map_err(|e| e.to_string()))
+    } else {
+        None
+    };
     if a.json {
         let v = serde_json::json!({
             "schema": "fireflakes.inspect/1",
@@ -290,9 +326,26 @@ pub fn run(a: &InspectArgs) -> anyhow::Result<ExitCode> {
             "gaps": gap_list,
             "files": reports,
             "errors": failures,
+            "source": match &detection {
+                Some(Ok(d)) => serde_json::to_value(d)?,
+                Some(Err(e)) => serde_json::json!({ "error": e }),
+                None => serde_json::Value::Null,
+            },
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
-    } else if !seq.is_single() {
+    } else {
+        match &detection {
+            Some(Ok(d)) => {
+                println!("{}", d.line());
+                for w in &d.warnings {
+                    println!("warning: {w}");
+                }
+            }
+            Some(Err(e)) => println!("source: not detected ({e})"),
+            None => {}
+        }
+    }
+    if !a.json && !seq.is_single() {
         println!(
             "sequence {}: {} frame(s) on disk ({}), inspected {} ({})",
             a.path,

@@ -21,6 +21,7 @@ use fireflakes::sequence::Missing;
 use fireflakes::session::{
     Control, Event, Method, ModelSource, NeuralSpec, Observer, OutputSpec, RunSpec, Session,
 };
+use fireflakes::source::{Given, Source, SourceRequest, UpAxis};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Mutex;
@@ -49,28 +50,39 @@ pub struct InputArgs {
     pub missing: Missing,
     #[command(flatten)]
     pub grid: GridArgs,
-    /// Unit of the input velocity grid.
-    #[arg(long, value_parser = choice::<VelocityUnit>(), default_value = "world-per-second")]
-    pub velocity_unit: VelocityUnit,
+    /// Which solver wrote the input: sets grid names, velocity and time units, the temperature
+    /// scale and the up axis. `auto` recognises it from metadata and grids and measures the
+    /// velocity and temperature scales from the data; the flags below override it.
+    #[arg(long, value_parser = choice::<Source>(), default_value = "auto")]
+    pub source: Source,
+    /// Refuse to run (exit 2) when the data contradicts the units by more than 3× (default: warn).
+    #[arg(long)]
+    pub strict: bool,
+    /// Unit of the input velocity grid (default: from --source).
+    #[arg(long, value_parser = choice::<VelocityUnit>())]
+    pub velocity_unit: Option<VelocityUnit>,
     /// Solver time units per frame, for --velocity-unit voxels-per-time-unit (mantaflow's dt;
-    /// dimensionless).
-    #[arg(long, value_name = "UNITS", default_value_t = 1.0)]
-    pub time_units_per_frame: f32,
-    /// Extra factor on the input velocity, after the unit conversion (dimensionless).
-    #[arg(long, value_name = "FACTOR", default_value_t = 1.0)]
-    pub velocity_scale: f32,
-    /// Factor on the input temperature, dimensionless (mantaflow heat 0..1.75: about 1.4).
-    #[arg(long, value_name = "FACTOR", default_value_t = 1.0)]
-    pub temperature_scale: f32,
+    /// dimensionless; default: measured from the data, else 1).
+    #[arg(long, value_name = "UNITS")]
+    pub time_units_per_frame: Option<f32>,
+    /// Extra factor on the input velocity, after the unit conversion (dimensionless; default:
+    /// measured from the data for sources whose magnitude is unknown, else 1).
+    #[arg(long, value_name = "FACTOR")]
+    pub velocity_scale: Option<f32>,
+    /// Factor on the input temperature, dimensionless (default: from --source, or measured: the
+    /// burning voxels' 95th percentile mapped onto the built-in solver's; mantaflow heat ≈ 1.4).
+    #[arg(long, value_name = "FACTOR")]
+    pub temperature_scale: Option<f32>,
     /// Factor on the input density (dimensionless).
     #[arg(long, value_name = "FACTOR", default_value_t = 1.0)]
     pub density_scale: f32,
     /// NaN/Inf voxels in the input: error (naming file, grid, voxel) or replace with zero.
     #[arg(long, value_parser = choice::<NanPolicy>(), default_value = "error")]
     pub nan: NanPolicy,
-    /// Frames per second of the sequence (frames/s).
-    #[arg(long, value_name = "FPS", default_value_t = 24.0)]
-    pub fps: f32,
+    /// Frames per second of the sequence (frames/s; default: the input's fireflakes_fps
+    /// metadata, else 24).
+    #[arg(long, value_name = "FPS")]
+    pub fps: Option<f32>,
 }
 
 impl InputArgs {
@@ -85,17 +97,40 @@ impl InputArgs {
         input.bbox = self.grid.bbox;
         input.max_voxels = self.grid.max_voxels;
         input.units = Units {
-            velocity_unit: self.velocity_unit,
-            time_units_per_frame: self.time_units_per_frame,
-            velocity_scale: self.velocity_scale,
+            velocity_unit: self.velocity_unit.unwrap_or_default(),
+            time_units_per_frame: self.time_units_per_frame.unwrap_or(1.0),
+            velocity_scale: self.velocity_scale.unwrap_or(1.0),
         };
         input.policy = InputPolicy {
-            temperature_scale: self.temperature_scale,
+            temperature_scale: self.temperature_scale.unwrap_or(1.0),
             density_scale: self.density_scale,
             nan: self.nan,
         };
-        input.fps = self.fps;
+        input.fps = self.fps();
+        input.source = Some(self.source_request(false));
         Ok(input)
+    }
+
+    /// The --fps flag, or 24 until the source detection reads the input's metadata.
+    pub fn fps(&self) -> f32 {
+        self.fps.unwrap_or(24.0)
+    }
+
+    /// What the user fixed, for the source detection; `up_direction`: `--up` was given.
+    pub fn source_request(&self, up_direction: bool) -> SourceRequest {
+        SourceRequest {
+            source: self.source,
+            strict: self.strict,
+            given: Given {
+                velocity_unit: self.velocity_unit,
+                time_units_per_frame: self.time_units_per_frame,
+                velocity_scale: self.velocity_scale,
+                temperature_scale: self.temperature_scale,
+                fps: self.fps,
+                up_direction,
+                names: self.grid.user_names(),
+            },
+        }
     }
 }
 
@@ -171,9 +206,9 @@ pub struct PhysicsArgs {
     /// Buoyancy, world units/s² per temperature unit.
     #[arg(long, value_name = "C", default_value_t = MotionParams::default().c_buoy)]
     pub c_buoy: f32,
-    /// Up direction x,y,z (world axes; normalised).
-    #[arg(long, value_name = "X,Y,Z", value_parser = parse_vec3, default_value = "0,1,0", allow_hyphen_values = true)]
-    pub up: [f32; 3],
+    /// Up direction x,y,z (world axes; normalised; default: the source's up axis, 0,1,0 or 0,0,1).
+    #[arg(long, value_name = "X,Y,Z", value_parser = parse_vec3, allow_hyphen_values = true)]
+    pub up: Option<[f32; 3]>,
 }
 
 /// Flake settings of both methods: seed, time, heat, spawn attributes, deaths, domain (run, farm).
@@ -224,12 +259,17 @@ pub struct FlakeArgs {
 #[command(next_help_heading = "Output")]
 pub struct OutputArgs {
     /// Output cache pattern, e.g. 'flakes/fl.$F4.bgeo'; the extension picks the format (.bgeo,
-    /// .bgeo.gz, .geo, .geo.gz, .ply, .usda, .vdb).
+    /// .bgeo.gz, .geo, .geo.gz, .ply, .usda, .vdb). A .usda without a frame token is one animated
+    /// layer (time samples per frame).
     #[arg(long, value_name = "PATTERN", alias = "out")]
     pub output: Option<String>,
     /// Also write a colour per flake (ember ramp of the temperature).
     #[arg(long)]
     pub with_cd: bool,
+    /// Up axis of the caches (default: the input's, from --source): the USD layer declares it,
+    /// and points are turned a quarter about X when it differs from the input's.
+    #[arg(long, value_parser = choice::<UpAxis>())]
+    pub up_axis: Option<UpAxis>,
     /// PLY output as `format ascii 1.0` instead of binary little-endian.
     #[arg(long)]
     pub ply_ascii: bool,
@@ -268,7 +308,7 @@ pub struct RunArgs {
 fn params(input: &InputArgs, f: &FlakeArgs) -> Params {
     Params {
         seed: f.seed,
-        fps: input.fps,
+        fps: input.fps(),
         time_scale: f.time_scale,
         substeps: f.substeps.unwrap_or(Params::default().substeps),
         min_speed: f.min_speed,
@@ -288,12 +328,15 @@ impl RunArgs {
     pub fn spec(&self) -> anyhow::Result<RunSpec> {
         let p = &self.physics;
         let o = &self.output;
+        let mut input = self.input.fire_input()?;
+        input.source = Some(self.input.source_request(p.up.is_some()));
         let spec = RunSpec {
-            input: self.input.fire_input()?,
+            input,
             output: o.output.as_ref().map(|pat| OutputSpec {
                 pattern: pat.clone(),
                 ply_ascii: o.ply_ascii,
                 with_cd: o.with_cd,
+                up_axis: o.up_axis,
             }),
             method: self.method,
             neural: self.neural.spec(),
@@ -309,7 +352,7 @@ impl RunArgs {
                 c_drag: p.c_drag,
                 c_lift: p.c_lift,
                 c_buoy: p.c_buoy,
-                up: p.up,
+                up: p.up.unwrap_or([0.0, 1.0, 0.0]),
                 heat_rate: self.flakes.heat_rate,
                 cool_rate: self.flakes.cool_rate,
             },
@@ -361,7 +404,7 @@ impl CalibrateArgs {
         let mut spec = RunSpec::new(self.input.fire_input()?);
         spec.neural = self.neural.spec();
         spec.params.seed = self.seed;
-        spec.params.fps = self.input.fps;
+        spec.params.fps = self.input.fps();
         spec.params.time_scale = self.time_scale;
         spec.validate()?;
         Ok(spec)
@@ -434,6 +477,12 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
         anyhow::bail!("--output: required");
     }
     let mut session = Session::new(args.spec()?)?;
+    if let Some(d) = &session.spec().input.detection {
+        eprintln!("{}", d.line());
+        for w in &d.warnings {
+            eprintln!("warning: {w}");
+        }
+    }
     let term = Terminal {
         mode: progress,
         bar: Mutex::new(None),

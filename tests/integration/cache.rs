@@ -298,7 +298,7 @@ fn ply_dump_agrees_on_counts_and_ranges() {
         ("vx", "float", &f.vx),
         ("vy", "float", &f.vy),
         ("vz", "float", &f.vz),
-        ("id", "uint", &idf),
+        ("flake_id", "uint", &idf),
         ("age", "float", &f.age),
         ("life", "float", &f.life),
         ("temperature", "float", &f.temperature),
@@ -327,7 +327,7 @@ fn ply_dump_agrees_on_counts_and_ranges() {
                 pr["range"][0].as_f64().unwrap(),
                 pr["range"][1].as_f64().unwrap(),
             ];
-            if name == "id" {
+            if name == "flake_id" {
                 assert_eq!(got, [0.0, u32::MAX as f64]);
             } else {
                 assert!(

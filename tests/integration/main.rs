@@ -10,5 +10,6 @@ mod firesim;
 mod nn;
 mod physics;
 mod run;
+mod source;
 mod train;
 mod vdb;

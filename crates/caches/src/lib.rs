@@ -12,6 +12,31 @@ use fireflakes_base::error::{Error, Result};
 use fireflakes_base::flakes::Flakes;
 use std::path::Path;
 
+/// The up axis a cache declares (USD `upAxis`) and its points are in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum UpAxis {
+    /// +Y is up (Houdini, Maya, USD's default).
+    #[default]
+    Y,
+    /// +Z is up (Blender).
+    Z,
+}
+
+fireflakes_base::choices!(UpAxis {
+    Y = "y": "+Y is up (Houdini, Maya, USD default)",
+    Z = "z": "+Z is up (Blender)",
+});
+
+impl UpAxis {
+    /// The unit up vector.
+    pub fn vector(self) -> [f32; 3] {
+        match self {
+            UpAxis::Y => [0.0, 1.0, 0.0],
+            UpAxis::Z => [0.0, 0.0, 1.0],
+        }
+    }
+}
+
 /// A cache file format.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Format {

@@ -1,5 +1,7 @@
-//! Stanford PLY point clouds: one `vertex` element with `x y z vx vy vz` (float), `id` (uint),
-//! `age life temperature pscale` (float) and, with `CacheMeta::with_cd`, `red green blue` (uchar).
+//! Stanford PLY point clouds: one `vertex` element with `x y z vx vy vz` (float), `flake_id`
+//! (uint; Blender's importer drops a property named `id`, the reader accepts both), `age life
+//! temperature pscale` (float) and, with `CacheMeta::with_cd`, `red green blue` (uchar, the ember
+//! colour sRGB-encoded, as importers decode it).
 //!
 //! Writing is a direct writer (header text + one bulk pass of 52-byte little-endian records, or
 //! ryu-formatted ASCII lines); `ply-rs-bw`'s generic writer goes through a per-vertex property map
@@ -23,7 +25,7 @@ pub const PROPERTIES: [&str; 11] = [
     "vx",
     "vy",
     "vz",
-    "id",
+    "flake_id",
     "age",
     "life",
     "temperature",
@@ -46,7 +48,7 @@ fn header(flakes: &Flakes, meta: &CacheMeta) -> String {
     ));
     h.push_str(&format!("element vertex {}\n", flakes.len()));
     for p in PROPERTIES {
-        let ty = if p == "id" { "uint" } else { "float" };
+        let ty = if p == "flake_id" { "uint" } else { "float" };
         h.push_str(&format!("property {ty} {p}\n"));
     }
     if meta.with_cd {
@@ -56,9 +58,22 @@ fn header(flakes: &Flakes, meta: &CacheMeta) -> String {
     h
 }
 
+/// The ember colour as 8-bit sRGB: Blender's PLY importer (and most viewers) decode `uchar` colours
+/// as sRGB, so encoding the linear [`ember_color`] here makes the decoded value match USD's linear
+/// `displayColor` and Houdini's `Cd` (within 1/255 in sRGB).
 #[inline]
-fn rgb8(t: f32) -> [u8; 3] {
-    ember_color(t).map(|c| (c * 255.0 + 0.5) as u8)
+pub fn rgb8(t: f32) -> [u8; 3] {
+    ember_color(t).map(|c| (srgb_encode(c) * 255.0 + 0.5) as u8)
+}
+
+/// Linear → sRGB transfer function (IEC 61966-2-1), for values in [0, 1].
+pub fn srgb_encode(c: f32) -> f32 {
+    let c = c.clamp(0.0, 1.0);
+    if c <= 0.003_130_8 {
+        12.92 * c
+    } else {
+        1.055 * c.powf(1.0 / 2.4) - 0.055
+    }
 }
 
 /// Encode the PLY file to any writer.
@@ -162,7 +177,7 @@ pub fn encode_with_ply_rs<W: Write>(
     };
     let mut el = ElementDef::new("vertex".to_string());
     for p in PROPERTIES {
-        let t = if p == "id" {
+        let t = if p == "flake_id" {
             ScalarType::UInt
         } else {
             ScalarType::Float
@@ -189,7 +204,7 @@ pub fn encode_with_ply_rs<W: Write>(
             f.pscale[k],
         ];
         for (p, v) in PROPERTIES.iter().zip(vals) {
-            if *p == "id" {
+            if *p == "flake_id" {
                 e.insert(p.to_string(), Property::UInt(f.id[k]));
             } else {
                 e.insert(p.to_string(), Property::Float(v));
@@ -210,6 +225,8 @@ impl PropertyAccess for Vertex {
         Vertex::default()
     }
     fn set_property(&mut self, name: &str, p: Property) -> PropertyAccessResult {
+        // `id` (other writers, older fireflakes) reads like `flake_id`
+        let name = if name == "id" { "flake_id" } else { name };
         let Some(slot) = PROPERTIES.iter().position(|&q| q == name) else {
             return PropertyAccessResult::Ignored;
         };
@@ -352,7 +369,7 @@ pub fn read(path: &Path) -> Result<Flakes> {
     if has("vx") && has("vy") && has("vz") {
         c.v = Some([col(3), col(4), col(5)]);
     }
-    if has("id") {
+    if has("flake_id") || has("id") {
         let mut id = Vec::with_capacity(n);
         for (k, v) in verts.iter().enumerate() {
             let x = v.0[6];
@@ -409,5 +426,49 @@ mod tests {
         };
         assert_eq!(body(&a), body(&b));
         assert_eq!(body(&a).len(), 50 * 44);
+    }
+
+    #[test]
+    fn colours_are_srgb_encoded_and_ids_are_flake_id() {
+        // the values Blender 4.5 decodes back (notes: 0.25 → 137, 0.5 → 188, 0.75 → 225)
+        assert_eq!((srgb_encode(0.25) * 255.0 + 0.5) as u8, 137);
+        assert_eq!((srgb_encode(0.5) * 255.0 + 0.5) as u8, 188);
+        assert_eq!((srgb_encode(0.75) * 255.0 + 0.5) as u8, 225);
+        assert_eq!(rgb8(0.0), [0, 0, 0]);
+        assert_eq!(rgb8(1.0), [255, 255, 255]);
+        // ember_color(0.5) = (1, 0.5, 0)
+        assert_eq!(rgb8(0.5), [255, 188, 0]);
+        let mut f = Flakes::new();
+        f.push(Flake {
+            p: [1.0, 2.0, 3.0],
+            v: [0.0; 3],
+            temperature: 0.5,
+            age: 0.0,
+            life: 1.0,
+            pscale: 0.1,
+            id: 77,
+        });
+        let meta = CacheMeta {
+            ply_ascii: true,
+            with_cd: true,
+            ..CacheMeta::default()
+        };
+        let mut a = Vec::new();
+        encode(&mut a, &f, &meta).unwrap();
+        let text = String::from_utf8(a).unwrap();
+        assert!(text.contains("property uint flake_id\n"), "{text}");
+        assert!(!text.contains(" id\n"), "{text}");
+        assert!(
+            text.trim_end().ends_with(" 77 0 1 0.5 0.1 255 188 0"),
+            "{text}"
+        );
+        // an older file with `id` still reads
+        let old = text.replace("flake_id", "id");
+        let dir = std::env::temp_dir().join(format!("ff-ply-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("old.ply");
+        std::fs::write(&p, old).unwrap();
+        assert_eq!(read(&p).unwrap().id, vec![77]);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

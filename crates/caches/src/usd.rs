@@ -3,16 +3,18 @@
 //! Attributes: `point3f[] points`, `vector3f[] velocities` (units per second), `int64[] ids`,
 //! `float[] widths` (= 2 * pscale, vertex interpolation), `float[] primvars:age`,
 //! `primvars:temperature`, `primvars:life` (vertex interpolation), `float3[] extent`, and with
-//! `with_cd` `color3f[] primvars:displayColor`. Layer metadata: `startTimeCode`, `endTimeCode`,
-//! `timeCodesPerSecond` / `framesPerSecond` (= fps), `upAxis = "Y"`, `metersPerUnit = 1`.
+//! `with_cd` `color3f[] primvars:displayColor`, and `int[] primvars:id` (vertex; the id Blender
+//! imports as its stable `id`). Layer metadata: `startTimeCode`, `endTimeCode`,
+//! `timeCodesPerSecond` / `framesPerSecond` (= fps), `upAxis` (`Y` or `Z`, the axis the points
+//! are in), `metersPerUnit = 1`.
 //!
-//! [`write()`] writes one frame with default (unsampled) values; [`UsdAnimationWriter`] writes one
+//! [`write()`] writes one frame as one time sample at its frame (so value clips stitch); [`UsdAnimationWriter`] writes one
 //! file with `timeSamples` for a whole range, streaming each attribute's samples to its own
 //! temporary file and concatenating them at [`UsdAnimationWriter::finish`], so memory stays one
 //! frame. [`read`] / [`read_frame`] parse what these writers produce (and hand-edited files of the
 //! same shape).
 
-use super::{ember_color, CacheMeta};
+use super::{ember_color, CacheMeta, UpAxis};
 use fireflakes_base::error::{Error, Result};
 use fireflakes_base::flakes::Flakes;
 use std::fs::File;
@@ -29,7 +31,7 @@ struct AttrSpec {
     vertex: bool,
 }
 
-const ATTRS: [AttrSpec; 9] = [
+const ATTRS: [AttrSpec; 10] = [
     AttrSpec {
         ty: "float3[]",
         name: "extent",
@@ -53,6 +55,11 @@ const ATTRS: [AttrSpec; 9] = [
     AttrSpec {
         ty: "color3f[]",
         name: "primvars:displayColor",
+        vertex: true,
+    },
+    AttrSpec {
+        ty: "int[]",
+        name: "primvars:id",
         vertex: true,
     },
     AttrSpec {
@@ -188,6 +195,27 @@ fn value(out: &mut Vec<u8>, a: usize, f: &Flakes) {
             );
             out.push(b']');
         }
+        "primvars:id" => {
+            // Blender imports only int primvars as its stable `id` (int64 `ids` are dropped);
+            // the u32 ids are written as their int32 bit pattern (exact below 2^31)
+            out.push(b'[');
+            let _ = super::par_text(
+                n,
+                |s, e, out| {
+                    for (k, id) in f.id.iter().enumerate().take(e).skip(s) {
+                        if k > 0 {
+                            out.extend_from_slice(b", ");
+                        }
+                        let _ = write!(out, "{}", *id as i32);
+                    }
+                },
+                &mut |t| {
+                    out.extend_from_slice(t);
+                    Ok(())
+                },
+            );
+            out.push(b']');
+        }
         "points" => vec3(out, &mut b, &f.px, &f.py, &f.pz),
         "velocities" => vec3(out, &mut b, &f.vx, &f.vy, &f.vz),
         "primvars:displayColor" => {
@@ -205,7 +233,11 @@ fn value(out: &mut Vec<u8>, a: usize, f: &Flakes) {
     }
 }
 
-fn layer_header(out: &mut Vec<u8>, start: f64, end: f64, fps: f64, doc: &str) {
+fn layer_header(out: &mut Vec<u8>, start: f64, end: f64, fps: f64, up: UpAxis, doc: &str) {
+    let up = match up {
+        UpAxis::Y => "Y",
+        UpAxis::Z => "Z",
+    };
     let mut b = ryu::Buffer::new();
     let mut t = |v: f64| -> String {
         let s = b.format(v);
@@ -214,7 +246,7 @@ fn layer_header(out: &mut Vec<u8>, start: f64, end: f64, fps: f64, doc: &str) {
     let (start, end, fps) = (t(start), t(end), t(fps));
     out.extend_from_slice(
         format!(
-            "#usda 1.0\n(\n    defaultPrim = \"{PRIM}\"\n    doc = \"{doc}\"\n    endTimeCode = {end}\n    framesPerSecond = {fps}\n    metersPerUnit = 1\n    startTimeCode = {start}\n    timeCodesPerSecond = {fps}\n    upAxis = \"Y\"\n)\n\ndef Points \"{PRIM}\"\n{{\n"
+            "#usda 1.0\n(\n    defaultPrim = \"{PRIM}\"\n    doc = \"{doc}\"\n    endTimeCode = {end}\n    framesPerSecond = {fps}\n    metersPerUnit = 1\n    startTimeCode = {start}\n    timeCodesPerSecond = {fps}\n    upAxis = \"{up}\"\n)\n\ndef Points \"{PRIM}\"\n{{\n"
         )
         .as_bytes(),
     );
@@ -224,8 +256,19 @@ fn wanted(a: usize, with_cd: bool) -> bool {
     a != DISPLAY_COLOR || with_cd
 }
 
-/// Encode one frame (default values) to any writer.
+/// Encode one frame, Y up, to any writer (see [`encode_with_up`]).
 pub fn encode<W: Write>(w: &mut W, f: &Flakes, meta: &CacheMeta) -> io::Result<()> {
+    encode_with_up(w, f, meta, UpAxis::Y)
+}
+
+/// Encode one frame to any writer: every attribute as one time sample at `meta.frame` (not a
+/// default value), so that value clips over per-frame files animate; the layer declares `up`.
+pub fn encode_with_up<W: Write>(
+    w: &mut W,
+    f: &Flakes,
+    meta: &CacheMeta,
+    up: UpAxis,
+) -> io::Result<()> {
     let mut out = Vec::with_capacity(1 << 16);
     let frame = meta.frame as f64;
     layer_header(
@@ -233,6 +276,7 @@ pub fn encode<W: Write>(w: &mut W, f: &Flakes, meta: &CacheMeta) -> io::Result<(
         frame,
         frame,
         meta.fps,
+        up,
         &format!(
             "fireflakes {} flakes, frame {}",
             env!("CARGO_PKG_VERSION"),
@@ -243,23 +287,40 @@ pub fn encode<W: Write>(w: &mut W, f: &Flakes, meta: &CacheMeta) -> io::Result<(
         if !wanted(a, meta.with_cd) {
             continue;
         }
-        out.extend_from_slice(format!("    {} {} = ", spec.ty, spec.name).as_bytes());
-        value(&mut out, a, f);
         if spec.vertex {
-            out.extend_from_slice(b" (\n        interpolation = \"vertex\"\n    )");
+            out.extend_from_slice(
+                format!(
+                    "    {} {} (\n        interpolation = \"vertex\"\n    )\n",
+                    spec.ty, spec.name
+                )
+                .as_bytes(),
+            );
         }
-        out.push(b'\n');
+        out.extend_from_slice(
+            format!(
+                "    {} {}.timeSamples = {{\n        {}: ",
+                spec.ty, spec.name, meta.frame
+            )
+            .as_bytes(),
+        );
+        value(&mut out, a, f);
+        out.extend_from_slice(b",\n    }\n");
         w.write_all(&out)?;
         out.clear();
     }
     w.write_all(b"}\n")
 }
 
-/// Write one frame to a `.usda` file atomically.
+/// Write one frame to a `.usda` file atomically, Y up.
 pub fn write(path: &Path, f: &Flakes, meta: &CacheMeta) -> Result<()> {
+    write_with_up(path, f, meta, UpAxis::Y)
+}
+
+/// Write one frame to a `.usda` file atomically, declaring `up` as the layer's up axis.
+pub fn write_with_up(path: &Path, f: &Flakes, meta: &CacheMeta, up: UpAxis) -> Result<()> {
     super::check_finite(path, f)?;
     fireflakes_base::atomic::write_with(path, |w| {
-        encode(w, f, meta).map_err(|e| Error::io(path, e))
+        encode_with_up(w, f, meta, up).map_err(|e| Error::io(path, e))
     })
 }
 
@@ -269,6 +330,7 @@ pub fn write(path: &Path, f: &Flakes, meta: &CacheMeta) -> Result<()> {
 pub struct UsdAnimationWriter {
     target: PathBuf,
     meta: CacheMeta,
+    up: UpAxis,
     parts: Vec<(PathBuf, BufWriter<File>)>,
     first: Option<i64>,
     last: Option<i64>,
@@ -277,8 +339,13 @@ pub struct UsdAnimationWriter {
 }
 
 impl UsdAnimationWriter {
-    /// Start a layer at `path`; `meta.fps` and `meta.with_cd` apply to every frame.
+    /// Start a layer at `path`, Y up; `meta.fps` and `meta.with_cd` apply to every frame.
     pub fn create(path: &Path, meta: &CacheMeta) -> Result<Self> {
+        Self::create_with_up(path, meta, UpAxis::Y)
+    }
+
+    /// Start a layer at `path` that declares `up` as its up axis.
+    pub fn create_with_up(path: &Path, meta: &CacheMeta, up: UpAxis) -> Result<Self> {
         if let Some(dir) = path.parent() {
             if !dir.as_os_str().is_empty() && !dir.is_dir() {
                 std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
@@ -287,6 +354,7 @@ impl UsdAnimationWriter {
         let mut w = UsdAnimationWriter {
             target: path.to_path_buf(),
             meta: meta.clone(),
+            up,
             parts: Vec::new(),
             first: None,
             last: None,
@@ -376,6 +444,7 @@ impl UsdAnimationWriter {
                 start,
                 end,
                 self.meta.fps,
+                self.up,
                 &format!(
                     "fireflakes {} flakes, frames {start}-{end}",
                     env!("CARGO_PKG_VERSION")
@@ -658,7 +727,7 @@ fn parse(text: &str) -> R<Vec<(String, Attr<'_>)>> {
     Ok(attrs)
 }
 
-/// Time codes of the samples in a layer written by [`UsdAnimationWriter`] (empty for a per-frame file).
+/// Time codes of the samples in a layer (the frames of a [`UsdAnimationWriter`] layer, the one frame of a per-frame file).
 pub fn time_codes(path: &Path) -> Result<Vec<f64>> {
     let text = read_text(path)?;
     let attrs = parse(&text).map_err(|m| Error::invalid(path, m))?;
@@ -795,7 +864,21 @@ mod tests {
         assert_eq!(read(&p).unwrap(), f);
         let text = std::fs::read_to_string(&p).unwrap();
         assert!(text.contains("startTimeCode = 7\n") && text.contains("timeCodesPerSecond = 24\n"));
-        assert!(text.contains("float[] widths = [0.03, 0.03"));
+        // one time sample at the file's frame (value clips stitch these), not a default
+        assert!(text.contains("float[] widths.timeSamples = {\n        7: [0.03, 0.03"));
+        assert!(!text.contains("widths = ["));
+        assert_eq!(time_codes(&p).unwrap(), [7.0]);
+        assert_eq!(read_frame(&p, Some(7.0)).unwrap(), f);
+        // the id Blender imports, and the declared up axis
+        assert!(text.contains("int[] primvars:id (\n        interpolation = \"vertex\"\n    )\n"));
+        assert!(
+            text.contains("int[] primvars:id.timeSamples = {\n        7: [10, 11, 12, 13, 14],")
+        );
+        assert!(text.contains("upAxis = \"Y\"\n"));
+        write_with_up(&p, &f, &meta, UpAxis::Z).unwrap();
+        let text = std::fs::read_to_string(&p).unwrap();
+        assert!(text.contains("upAxis = \"Z\"\n"));
+        assert_eq!(read(&p).unwrap(), f);
     }
 
     #[test]
