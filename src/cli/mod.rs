@@ -7,6 +7,7 @@ pub mod bench;
 pub mod choice;
 pub mod compare;
 pub mod demo;
+pub mod farm;
 pub mod gridargs;
 pub mod inspect;
 pub mod progress;
@@ -14,6 +15,7 @@ pub mod render;
 pub mod run;
 pub mod scene;
 pub mod train;
+pub mod train_caches;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -30,9 +32,10 @@ pub struct Cli {
     /// Progress display for long work.
     #[arg(long, global = true, value_enum, default_value_t = ProgressMode::Auto)]
     pub progress: ProgressMode,
-    /// Input .vdb files come from a trusted writer: skip the forked-child validation read that
-    /// guards against OpenVDB crashing on corrupt files (the header check still runs). Saves one
-    /// decompression per file; a corrupt file may then abort the process.
+    /// Input .vdb files come from a trusted writer: OpenVDB parses them in this process instead of
+    /// the isolated reader process that guards against OpenVDB crashing on corrupt files (the
+    /// header check still runs). Saves about one memory copy per frame; a corrupt file may then
+    /// abort the process.
     #[arg(long, global = true)]
     pub trust_input: bool,
     #[command(subcommand)]
@@ -61,6 +64,8 @@ pub enum Command {
     Demo(demo::DemoArgs),
     /// Build datasets from the physics method and train the generator and velocity modifier.
     Train(Box<train::TrainArgs>),
+    /// Write a render-farm job (Open Job Description or OpenCue) that runs a `run` in chained chunks.
+    Farm(farm::FarmArgs),
     /// Print a shell completion script (bash, zsh or fish) to standard output.
     Completions(CompletionsArgs),
     /// Print the man page (roff) to standard output, or write one page per subcommand to a folder.
@@ -95,6 +100,7 @@ const FIELD_FLAGS: &[(&str, &str)] = &[
     ("c_temperature", "--birth-energy-temperature-weight"),
     ("threshold", "--birth-threshold"),
     ("prior", "--birth-prior"),
+    ("start_if_no_checkpoint", "--resume-or-start"),
 ];
 
 /// The flag that sets library field `field`, if this binary has one (the library names fields;
@@ -185,6 +191,7 @@ pub fn dispatch(command: Command, progress: ProgressMode) -> anyhow::Result<Exit
         Command::Render(a) => render::run(&a, progress),
         Command::Demo(a) => demo::run(&a, progress),
         Command::Train(a) => train::run(&a, progress),
+        Command::Farm(a) => farm::run(&a),
         Command::Completions(a) => completions(&a),
         Command::Man(a) => man(&a),
     }
@@ -311,11 +318,14 @@ mod tests {
             "--seed",
             "--density-grid",
             "--velocity-unit",
+            // its own: the calibration JSON file (run --amount-from reads it)
+            "--output",
         ] {
             assert!(l.contains(&want.to_string()), "calibrate lacks {want}");
         }
         for run_only in [
-            "--output",
+            "--amount-from",
+            "--chunk",
             "--checkpoint",
             "--resume",
             "--stats",
