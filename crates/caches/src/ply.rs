@@ -1,7 +1,9 @@
-//! Stanford PLY point clouds: one `vertex` element with `x y z vx vy vz` (float), `id` (uint),
-//! `age life temperature pscale` (float), when the run tracks them the ember properties
-//! `qx qy qz qw` (orientation quaternion), `wx wy wz` (angular velocity, rad/s) (float) and `ash stuck`
-//! (uchar 0/1), and with `CacheMeta::with_cd` `red green blue` (uchar).
+//! Stanford PLY point clouds: one `vertex` element with `x y z vx vy vz` (float), `flake_id`
+//! (uint; Blender's importer drops a property named `id`, the reader accepts both), `age life
+//! temperature pscale` (float), when the run tracks them the ember properties `qx qy qz qw`
+//! (orientation quaternion), `wx wy wz` (angular velocity, rad/s) (float) and `ash stuck` (uchar 0/1),
+//! and with `CacheMeta::with_cd` `red green blue` (uchar, the flake colour sRGB-encoded, as importers
+//! decode it).
 //!
 //! Writing is a direct writer (header text + one bulk pass of 52-byte little-endian records, or
 //! ryu-formatted ASCII lines); `ply-rs-bw`'s generic writer goes through a per-vertex property map
@@ -9,7 +11,7 @@
 //! element, after a header check of our own so that a truncated or inconsistent body is reported
 //! with the byte counts.
 
-use super::{flake_color, CacheMeta, Columns};
+use super::{ember_color, flake_color, CacheMeta, Columns};
 use fireflakes_base::error::{Error, Result};
 use fireflakes_base::flakes::state;
 use fireflakes_base::flakes::Flakes;
@@ -26,7 +28,7 @@ pub const PROPERTIES: [&str; 11] = [
     "vx",
     "vy",
     "vz",
-    "id",
+    "flake_id",
     "age",
     "life",
     "temperature",
@@ -49,7 +51,7 @@ fn header(flakes: &Flakes, meta: &CacheMeta) -> String {
     ));
     h.push_str(&format!("element vertex {}\n", flakes.len()));
     for p in PROPERTIES {
-        let ty = if p == "id" { "uint" } else { "float" };
+        let ty = if p == "flake_id" { "uint" } else { "float" };
         h.push_str(&format!("property {ty} {p}\n"));
     }
     if flakes.spin.is_some() {
@@ -70,9 +72,10 @@ fn header(flakes: &Flakes, meta: &CacheMeta) -> String {
 /// The ember properties of the spin columns, in file order (after [`PROPERTIES`]).
 pub const SPIN_PROPERTIES: [&str; 7] = ["qx", "qy", "qz", "qw", "wx", "wy", "wz"];
 
+/// The colour of flake `k` ([`flake_color`]: the ember ramp, or ash grey) as 8-bit sRGB.
 #[inline]
-fn rgb8(f: &Flakes, k: usize) -> [u8; 3] {
-    flake_color(f, k).map(|c| (c * 255.0 + 0.5) as u8)
+fn flake_rgb8(f: &Flakes, k: usize) -> [u8; 3] {
+    flake_color(f, k).map(|c| (srgb_encode(c) * 255.0 + 0.5) as u8)
 }
 
 /// The spin values of flake `k` (empty when not tracked).
@@ -94,6 +97,24 @@ fn flags_of(f: &Flakes, k: usize) -> Option<[u8; 2]> {
             u8::from(s[k] & state::STUCK != 0),
         ]
     })
+}
+
+/// The ember colour as 8-bit sRGB: Blender's PLY importer (and most viewers) decode `uchar` colours
+/// as sRGB, so encoding the linear [`ember_color`] here makes the decoded value match USD's linear
+/// `displayColor` and Houdini's `Cd` (within 1/255 in sRGB).
+#[inline]
+pub fn rgb8(t: f32) -> [u8; 3] {
+    ember_color(t).map(|c| (srgb_encode(c) * 255.0 + 0.5) as u8)
+}
+
+/// Linear → sRGB transfer function (IEC 61966-2-1), for values in [0, 1].
+pub fn srgb_encode(c: f32) -> f32 {
+    let c = c.clamp(0.0, 1.0);
+    if c <= 0.003_130_8 {
+        12.92 * c
+    } else {
+        1.055 * c.powf(1.0 / 2.4) - 0.055
+    }
 }
 
 /// Encode the PLY file to any writer.
@@ -130,7 +151,7 @@ pub fn encode<W: Write>(w: &mut W, flakes: &Flakes, meta: &CacheMeta) -> std::io
                         let _ = write!(buf, " {a} {s}");
                     }
                     if meta.with_cd {
-                        let [r, g, b] = rgb8(f, k);
+                        let [r, g, b] = flake_rgb8(f, k);
                         let _ = write!(buf, " {r} {g} {b}");
                     }
                     buf.push(b'\n');
@@ -167,7 +188,7 @@ pub fn encode<W: Write>(w: &mut W, flakes: &Flakes, meta: &CacheMeta) -> std::io
                     buf.extend_from_slice(&fl);
                 }
                 if meta.with_cd {
-                    buf.extend_from_slice(&rgb8(f, k));
+                    buf.extend_from_slice(&flake_rgb8(f, k));
                 }
             }
         }
@@ -214,7 +235,7 @@ pub fn encode_with_ply_rs<W: Write>(
     };
     let mut el = ElementDef::new("vertex".to_string());
     for p in PROPERTIES {
-        let t = if p == "id" {
+        let t = if p == "flake_id" {
             ScalarType::UInt
         } else {
             ScalarType::Float
@@ -241,7 +262,7 @@ pub fn encode_with_ply_rs<W: Write>(
             f.pscale[k],
         ];
         for (p, v) in PROPERTIES.iter().zip(vals) {
-            if *p == "id" {
+            if *p == "flake_id" {
                 e.insert(p.to_string(), Property::UInt(f.id[k]));
             } else {
                 e.insert(p.to_string(), Property::Float(v));
@@ -253,10 +274,10 @@ pub fn encode_with_ply_rs<W: Write>(
     ply_rs_bw::writer::Writer::new().write_ply(w, &mut ply)
 }
 
-/// Other names the reader accepts, read into the slots after [`PROPERTIES`]: `flake_id` (an id
-/// Blender's PLY importer keeps; `id` wins when both are present) and Blender's exported float3
+/// Other names the reader accepts, read into the slots after [`PROPERTIES`]: `id` (Houdini and
+/// other writers, older fireflakes; this writer's `flake_id` wins when both are present) and Blender's exported float3
 /// attribute `velocity` as `velocity_x velocity_y velocity_z` (used when `vx vy vz` are absent).
-pub const ALIASES: [&str; 4] = ["flake_id", "velocity_x", "velocity_y", "velocity_z"];
+pub const ALIASES: [&str; 4] = ["id", "velocity_x", "velocity_y", "velocity_z"];
 
 /// The ember properties the reader maps, in the slots after [`ALIASES`].
 const EMBER_PROPERTIES: [&str; 9] = ["qx", "qy", "qz", "qw", "wx", "wy", "wz", "ash", "stuck"];
@@ -508,10 +529,11 @@ fn bytes_with_attributes(data: &[u8], path: &Path) -> Result<(Flakes, crate::Att
     } else if has("velocity_x") && has("velocity_y") && has("velocity_z") {
         c.v = Some([col(12), col(13), col(14)]);
     }
-    let id_slot = if has("id") {
-        Some(("id", 6))
-    } else if has("flake_id") {
-        Some(("flake_id", 11))
+    // `flake_id` (this writer) or `id` (other writers, older fireflakes)
+    let id_slot = if has("flake_id") {
+        Some(("flake_id", 6))
+    } else if has("id") {
+        Some(("id", 11))
     } else {
         None
     };
@@ -589,5 +611,49 @@ mod tests {
         };
         assert_eq!(body(&a), body(&b));
         assert_eq!(body(&a).len(), 50 * 44);
+    }
+
+    #[test]
+    fn colours_are_srgb_encoded_and_ids_are_flake_id() {
+        // the values Blender 4.5 decodes back (notes: 0.25 → 137, 0.5 → 188, 0.75 → 225)
+        assert_eq!((srgb_encode(0.25) * 255.0 + 0.5) as u8, 137);
+        assert_eq!((srgb_encode(0.5) * 255.0 + 0.5) as u8, 188);
+        assert_eq!((srgb_encode(0.75) * 255.0 + 0.5) as u8, 225);
+        assert_eq!(rgb8(0.0), [0, 0, 0]);
+        assert_eq!(rgb8(1.0), [255, 255, 255]);
+        // ember_color(0.5) = (1, 0.5, 0)
+        assert_eq!(rgb8(0.5), [255, 188, 0]);
+        let mut f = Flakes::new();
+        f.push(Flake {
+            p: [1.0, 2.0, 3.0],
+            v: [0.0; 3],
+            temperature: 0.5,
+            age: 0.0,
+            life: 1.0,
+            pscale: 0.1,
+            id: 77,
+        });
+        let meta = CacheMeta {
+            ply_ascii: true,
+            with_cd: true,
+            ..CacheMeta::default()
+        };
+        let mut a = Vec::new();
+        encode(&mut a, &f, &meta).unwrap();
+        let text = String::from_utf8(a).unwrap();
+        assert!(text.contains("property uint flake_id\n"), "{text}");
+        assert!(!text.contains(" id\n"), "{text}");
+        assert!(
+            text.trim_end().ends_with(" 77 0 1 0.5 0.1 255 188 0"),
+            "{text}"
+        );
+        // an older file with `id` still reads
+        let old = text.replace("flake_id", "id");
+        let dir = std::env::temp_dir().join(format!("ff-ply-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("old.ply");
+        std::fs::write(&p, old).unwrap();
+        assert_eq!(read(&p).unwrap().id, vec![77]);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
