@@ -11,7 +11,7 @@ use fireflakes::emit::PhysicsBirth;
 use fireflakes::firesim::{self, SceneParams};
 use fireflakes::limits;
 use fireflakes::neural::NanPolicy;
-use fireflakes::nn::{Model, ModifierStep, TrainConfig};
+use fireflakes::nn::{Model, ModifierArch, ModifierStep, TrainConfig};
 use fireflakes::pipeline::{self, Params, VelocityUnit};
 use fireflakes::sequence::{Missing, Sequence};
 use fireflakes::train::caches::FlakeTimeUnit;
@@ -92,6 +92,11 @@ pub struct TrainArgs {
     /// over one physics substep (applied per substep).
     #[arg(long, value_parser = choice::<ModifierStep>(), default_value = "substep")]
     pub modifier_step: ModifierStep,
+    /// Modifier inputs: the paper's 24 (fire velocity stencil + flake velocity) or extended (+ the
+    /// flake's temperature and the fire temperature at its voxel; same hidden sizes). Recorded in
+    /// the model (file version 3 for extended: older builds refuse it).
+    #[arg(long, value_parser = choice::<ModifierArch>(), default_value = "paper")]
+    pub modifier_arch: ModifierArch,
     /// Longest flake life in the physics run, seconds.
     #[arg(long, value_parser = value::f32_in(limits::MAX_AGE), default_value_t = 3.0)]
     pub max_age: f32,
@@ -294,6 +299,7 @@ pub(super) fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSe
         speed_bins: args.speed_bins,
         speed_bin_width: args.speed_bin_width,
         modifier_step: args.modifier_step,
+        modifier_arch: args.modifier_arch,
     };
     cfg.validate()?;
     let (ge, me) = match args.epochs {

@@ -115,6 +115,13 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
     {
         bail!("--fire/--flakes: learns from caches only; --scenes/--input train from the physics method (one or the other)");
     }
+    if args.modifier_arch != fireflakes::nn::ModifierArch::Paper {
+        bail!(
+            "--modifier-arch: learning from caches trains the paper's inputs only (the caches' \
+             flake temperature is not learned); the extended modifier trains from the physics \
+             method (--scenes/--input)"
+        );
+    }
     if !(0.0..1.0).contains(&args.holdout_frames) {
         bail!(
             "--holdout-frames: must be in [0, 1), got {}",

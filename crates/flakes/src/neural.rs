@@ -17,7 +17,7 @@ use fireflakes_base::error::{Error, Result};
 use fireflakes_base::field::FireFrame;
 use fireflakes_base::flakes::Flakes;
 use fireflakes_base::rng::{Counter, Stream};
-use fireflakes_nn::{kernels, Exec, Head, Model, ModifierStep};
+use fireflakes_nn::{kernels, Exec, Head, Model, ModifierArch, ModifierStep};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::sync::{Arc, Mutex};
@@ -344,6 +344,8 @@ impl Advector for NeuralAdvector {
         });
         let dmax = d.map(|x| (x - 1) as u32);
         let model = &*self.model;
+        // the extended modifier also sees the flake's and the fire's temperature
+        let extended = model.meta.modifier_inputs == ModifierArch::Extended;
         let width = model.modifier.max_width();
         let (heat, cool) = (self.heat_rate, self.cool_rate);
         let rate = heat + cool;
@@ -407,7 +409,7 @@ impl Advector for NeuralAdvector {
                                     as u32;
                         }
                         {
-                            let (vx, vy, vz, vox, vijk) = (&*vx, &*vy, &*vz, &vox, &vijk);
+                            let (vx, vy, vz, tt, vox, vijk) = (&*vx, &*vy, &*vz, &*tt, &vox, &vijk);
                             let fill = |t0: usize, cnt: usize, buf: &mut [f32], s: usize| {
                                 for j in 0..cnt {
                                     let n = t0 + j;
@@ -431,6 +433,10 @@ impl Advector for NeuralAdvector {
                                     buf[21 * s + j] = vx[n] * k[0];
                                     buf[22 * s + j] = vy[n] * k[1];
                                     buf[23 * s + j] = vz[n] * k[2];
+                                    if extended {
+                                        buf[24 * s + j] = tt[n];
+                                        buf[25 * s + j] = fire.temperature[lin];
+                                    }
                                 }
                             };
                             model.infer(
@@ -837,6 +843,73 @@ mod tests {
             }
         );
         assert_eq!(m.meta.modifier_step, ModifierStep::Substep);
+    }
+
+    #[test]
+    fn the_extended_modifier_sees_the_flake_and_fire_temperature_as_inputs_24_and_25() {
+        // a network that copies input 24 to Δvx and input 25 to Δvy through ReLU units (both
+        // temperatures are ≥ 0) and ignores the paper's 24: the advector must put the flake's
+        // temperature and the fire's at its voxel there
+        let mut m = Model::untrained_with(3, ModifierArch::Extended);
+        assert_eq!(m.modifier.in_dim(), 26);
+        for l in &mut m.modifier.layers {
+            l.w.iter_mut().for_each(|w| *w = 0.0);
+            l.b.iter_mut().for_each(|b| *b = 0.0);
+        }
+        let ls = &mut m.modifier.layers;
+        ls[0].w[24] = 1.0; // unit 0 ← input 24 (row-major out × in)
+        let i0 = ls[0].in_dim;
+        ls[0].w[i0 + 25] = 1.0; // unit 1 ← input 25
+        for l in ls.iter_mut().skip(1) {
+            let i = l.in_dim;
+            l.w[0] = 1.0;
+            l.w[i + 1] = 1.0;
+        }
+        m.meta.modifier_step = ModifierStep::Frame;
+        m.validate(&fireflakes_base::error::Subject::named("t"))
+            .unwrap();
+        let adv = NeuralAdvector::new(Arc::new(m));
+        let fire = plume_frame(&PlumeParams::small(), 2);
+        let (lo, hi) = fire.world_bounds();
+        let mut fl = Flakes::default();
+        let mut want = Vec::new();
+        for (n, f) in [0.3f32, 0.5, 0.7].into_iter().enumerate() {
+            let p = [0, 1, 2].map(|a| lo[a] + f * (hi[a] - lo[a]));
+            fl.push(fireflakes_base::flakes::Flake {
+                p,
+                v: [0.0; 3],
+                temperature: 0.25 + n as f32,
+                age: 0.0,
+                life: 10.0,
+                pscale: 0.01,
+                id: n as u32,
+            });
+            let v = fire.voxel_of(fire.world_to_local(p));
+            want.push((
+                0.25 + n as f32,
+                fire.temperature[fire.dims.idx(v[0], v[1], v[2])],
+            ));
+        }
+        assert!(want.iter().any(|w| w.1 > 0.1), "{want:?}");
+        let dt = 1.0 / 24.0;
+        let ctx = AdvectContext {
+            frame: 2,
+            seed: 0,
+            dt,
+            substeps: 1,
+            fire: &fire,
+            collider: None,
+            forces: None,
+        };
+        adv.advect(&ctx, &mut fl);
+        let h = fire.voxel_size() as f32;
+        for (n, (t, tf)) in want.into_iter().enumerate() {
+            // Δv (voxels/frame) = (t_flake, t_fire, 0) → world/s · dt / h
+            let got = [fl.vx[n] * dt / h, fl.vy[n] * dt / h, fl.vz[n] * dt / h];
+            assert!((got[0] - t).abs() < 1e-5, "{n}: {got:?} vs {t}");
+            assert!((got[1] - tf).abs() < 1e-5, "{n}: {got:?} vs {tf}");
+            assert!(got[2].abs() < 1e-6, "{n}: {got:?}");
+        }
     }
 
     #[test]

@@ -25,8 +25,10 @@ pub use kernels::{
     fma_peak_gflops, forward, measure_forward_gflops, Exec, Isa, Scratch, Threads, DEFAULT_TILE,
 };
 pub use mlp::{Dense, Mlp};
-pub use model::{Features, Head, Model, ModelMeta, ModifierStep, Normalizer, Soa, MAX_MODEL_BYTES};
+pub use model::{
+    Features, Head, Model, ModelMeta, ModifierArch, ModifierStep, Normalizer, Soa, MAX_MODEL_BYTES,
+};
 pub use optim::{
-    gather_soa, split_holdout, train_generator, train_modifier, EpochMetrics, Net, TrainConfig,
-    TrainReport,
+    gather_soa, split_holdout, train_generator, train_modifier, train_modifier_arch, EpochMetrics,
+    Net, TrainConfig, TrainReport,
 };

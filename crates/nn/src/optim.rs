@@ -11,8 +11,8 @@
 //! thread count (on one machine: the kernels' ISA path is part of the arithmetic).
 
 use super::kernels::{self, Isa};
-use super::mlp::{Dense, Mlp, GENERATOR_DIMS, MODIFIER_DIMS};
-use super::model::Normalizer;
+use super::mlp::{Dense, Mlp, GENERATOR_DIMS};
+use super::model::{ModifierArch, Normalizer};
 use fireflakes_base::error::{Error, Result, Subject};
 use fireflakes_base::rng::{Counter, Stream};
 use rayon::prelude::*;
@@ -712,8 +712,23 @@ pub fn train_modifier<P: FnMut(&EpochMetrics)>(
     val: Option<(&[f32], &[f32], usize)>,
     progress: P,
 ) -> Result<(Mlp, Normalizer, Normalizer, TrainReport)> {
+    train_modifier_arch(x_soa, y_soa, n, ModifierArch::Paper, cfg, val, progress)
+}
+
+/// [`train_modifier`] for the given modifier inputs: `arch.inputs() × n` features, layer sizes
+/// [`ModifierArch::dims`].
+pub fn train_modifier_arch<P: FnMut(&EpochMetrics)>(
+    x_soa: &[f32],
+    y_soa: &[f32],
+    n: usize,
+    arch: ModifierArch,
+    cfg: &TrainConfig,
+    val: Option<(&[f32], &[f32], usize)>,
+    progress: P,
+) -> Result<(Mlp, Normalizer, Normalizer, TrainReport)> {
     cfg.validate()?;
-    let (din, dout) = (MODIFIER_DIMS[0], MODIFIER_DIMS[4]);
+    let dims = arch.dims();
+    let (din, dout) = (dims[0], dims[4]);
     if n == 0 {
         return Err(Error::invalid(
             Subject::named("modifier training data"),
@@ -742,7 +757,7 @@ pub fn train_modifier<P: FnMut(&EpochMetrics)>(
         }
         None => None,
     };
-    let mlp0 = Mlp::he_init(&MODIFIER_DIMS, cfg.seed);
+    let mlp0 = Mlp::he_init(&dims, cfg.seed);
     let y_raw = &y_soa[..dout * n];
     let eval = |m: &Mlp| {
         let (set, (l, mse, mz)) = match &valn {

@@ -30,7 +30,7 @@
 
 use super::dataset::{
     sample_generator_frame, to_vpf, vpf_factor, BottomK, DatasetConfig, GenSample, ModSample,
-    SceneCounts, SceneData, MOD_DIM, MOD_OUT, MOD_SALT,
+    SceneCounts, SceneData, MOD_DIM, MOD_MAX, MOD_OUT, MOD_SALT,
 };
 use crate::neural::ModelDeaths;
 use fireflakes_base::error::{Error, Result};
@@ -326,7 +326,7 @@ struct Entry {
 struct Part {
     counts: SceneCounts,
     generator: Vec<GenSample>,
-    bins: Vec<BottomK<([f32; MOD_DIM], [f32; MOD_OUT])>>,
+    bins: Vec<BottomK<([f32; MOD_MAX], [f32; MOD_OUT])>>,
 }
 
 impl Part {
@@ -612,6 +612,8 @@ impl CacheCollector {
             if !x.iter().chain(&y).all(|v| v.is_finite()) {
                 return false;
             }
+            // caches train the paper's inputs only (their flake temperature is not learned)
+            let x = super::dataset::extend_sample(&x, 0.0, 0.0);
             let speed = (x[21] * x[21] + x[22] * x[22] + x[23] * x[23]).sqrt();
             let b = speed_bin(speed, cfg.speed_bins, cfg.speed_bin_width);
             part.counts.records_per_bin[b] += 1;

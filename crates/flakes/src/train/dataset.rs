@@ -27,13 +27,16 @@ use crate::pipeline::{self, Params, State};
 use fireflakes_base::error::{Error, Result};
 use fireflakes_base::field::FireFrame;
 use fireflakes_base::rng::{Counter, Stream};
-use fireflakes_nn::ModifierStep;
+use fireflakes_nn::{ModifierArch, ModifierStep};
 use serde::{Deserialize, Serialize};
 
 /// Generator input width.
 pub const GEN_DIM: usize = 5;
-/// Modifier input width.
+/// Modifier input width of the paper's architecture.
 pub const MOD_DIM: usize = 24;
+/// Widest modifier input ([`ModifierArch::Extended`]): the width samples are stored with; a
+/// dataset keeps its architecture's first [`ModifierArch::inputs`] values.
+pub const MOD_MAX: usize = 26;
 /// Modifier output width.
 pub const MOD_OUT: usize = 3;
 /// Salt that separates the modifier sampling keys from the generator's.
@@ -75,6 +78,10 @@ pub struct DatasetConfig {
     /// `modifier_step` says.
     #[serde(default)]
     pub modifier_step: ModifierStep,
+    /// What the modifier sees (`--modifier-arch`); not serialised for the paper's inputs (the
+    /// metadata of paper models stays as before).
+    #[serde(default, skip_serializing_if = "ModifierArch::is_paper")]
+    pub modifier_arch: ModifierArch,
 }
 
 impl Default for DatasetConfig {
@@ -96,6 +103,7 @@ impl Default for DatasetConfig {
             speed_bins: 16,
             speed_bin_width: 0.25,
             modifier_step: ModifierStep::Substep,
+            modifier_arch: ModifierArch::Paper,
         }
     }
 }
@@ -263,7 +271,7 @@ pub fn sample_generator_frame(
 /// One generator sample: `(key, features, label)`.
 pub type GenSample = (u64, [f32; GEN_DIM], u8);
 /// One modifier sample: `(key, features, Δv)`.
-pub type ModSample = (u64, [f32; MOD_DIM], [f32; MOD_OUT]);
+pub type ModSample = (u64, [f32; MOD_MAX], [f32; MOD_OUT]);
 
 /// What one frame contributed.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -326,7 +334,7 @@ pub struct SceneCollector {
     advector: PhysicsAdvector,
     recs: Vec<StepRecord>,
     generator: Vec<GenSample>,
-    bins: Vec<BottomK<([f32; MOD_DIM], [f32; MOD_OUT])>>,
+    bins: Vec<BottomK<([f32; MOD_MAX], [f32; MOD_OUT])>>,
     counts: SceneCounts,
     born_mask: Vec<bool>,
 }
@@ -429,6 +437,7 @@ impl SceneCollector {
             } else {
                 modifier_sample(r, fac)
             };
+            let x = extend_sample(&x, r.temperature, fire.temperature[r.voxel as usize]);
             let speed = (x[21] * x[21] + x[22] * x[22] + x[23] * x[23]).sqrt();
             if !x.iter().chain(&y).all(|v| v.is_finite()) {
                 continue;
@@ -473,6 +482,17 @@ impl SceneCollector {
     }
 }
 
+/// The stored sample: the paper's 24 features, then the [`ModifierArch::Extended`] ones — the
+/// flake temperature and the fire temperature at its voxel at the start of the step (grid units).
+/// A paper dataset keeps the first 24.
+pub fn extend_sample(x: &[f32; MOD_DIM], flake_t: f32, fire_t: f32) -> [f32; MOD_MAX] {
+    let mut e = [0.0f32; MOD_MAX];
+    e[..MOD_DIM].copy_from_slice(x);
+    e[MOD_DIM] = flake_t;
+    e[MOD_DIM + 1] = fire_t;
+    e
+}
+
 /// The per-frame modifier sample of one flake from its first and last substep records of the
 /// frame: `x` = the stencil at the voxel and the velocity at the start of the frame, `y` =
 /// v(end of frame) − v(start), voxels per frame.
@@ -508,9 +528,12 @@ pub struct Dataset {
     pub gen_x: Vec<f32>,
     pub gen_y: Vec<u8>,
     pub n_gen: usize,
+    /// Feature-major `mod_dim × n_mod`.
     pub mod_x: Vec<f32>,
     pub mod_y: Vec<f32>,
     pub n_mod: usize,
+    /// Modifier inputs per sample (the architecture's [`ModifierArch::inputs`]).
+    pub mod_dim: usize,
     pub scenes: Vec<SceneCounts>,
 }
 
@@ -565,10 +588,11 @@ impl Dataset {
             gen_y.push(y);
         }
         let n_mod = mods.len();
-        let mut mod_x = vec![0.0f32; MOD_DIM * n_mod];
+        let mod_dim = cfg.modifier_arch.inputs();
+        let mut mod_x = vec![0.0f32; mod_dim * n_mod];
         let mut mod_y = vec![0.0f32; MOD_OUT * n_mod];
         for (s, (_, _, (x, y))) in mods.iter().enumerate() {
-            for f in 0..MOD_DIM {
+            for f in 0..mod_dim {
                 mod_x[f * n_mod + s] = x[f];
             }
             for f in 0..MOD_OUT {
@@ -582,6 +606,7 @@ impl Dataset {
             mod_x,
             mod_y,
             n_mod,
+            mod_dim,
             scenes: counts,
         }
     }
@@ -857,6 +882,31 @@ mod tests {
             want.sort_by(ord);
             got.sort_by(ord);
             assert_eq!(want, got, "{step:?}");
+            // the extended inputs 24, 25: the flake temperature at the start of the step and
+            // the fire temperature at its voxel then
+            let frames: Vec<FireFrame> = (1..=3)
+                .zip(flows)
+                .map(|(fr, u)| uniform_frame(fr, u, h))
+                .collect();
+            let mut want_t: Vec<[u32; 2]> = recs
+                .chunks(per_flake)
+                .map(|g| {
+                    let fire = &frames[(g[0].frame - 1) as usize];
+                    [
+                        g[0].temperature.to_bits(),
+                        fire.temperature[g[0].voxel as usize].to_bits(),
+                    ]
+                })
+                .collect();
+            let mut got_t: Vec<[u32; 2]> = data
+                .modifier
+                .iter()
+                .map(|s| [s.1[24].to_bits(), s.1[25].to_bits()])
+                .collect();
+            want_t.sort_unstable();
+            got_t.sort_unstable();
+            assert_eq!(want_t, got_t, "{step:?}");
+            assert!(got_t.iter().any(|t| t[0] != 0 && t[1] != 0));
         }
     }
 

@@ -9,14 +9,14 @@ pub use fireflakes_nn::DEFAULT_MODEL_BYTES;
 
 pub use dataset::{
     modifier_sample, to_vpf, vpf_factor, Dataset, DatasetConfig, FrameCounts, SceneCollector,
-    SceneCounts, SceneData, GEN_DIM, MOD_DIM, MOD_OUT,
+    SceneCounts, SceneData, GEN_DIM, MOD_DIM, MOD_MAX, MOD_OUT,
 };
 
 use crate::plot::{figure, Chart};
 use fireflakes_base::error::Result;
 use fireflakes_nn::{
-    gather_soa, split_holdout, train_generator, train_modifier, EpochMetrics, Exec, Head, Model,
-    ModelMeta, ModifierStep, Soa, TrainConfig, TrainReport,
+    gather_soa, split_holdout, train_generator, train_modifier_arch, EpochMetrics, Exec, Head,
+    Model, ModelMeta, ModifierArch, ModifierStep, Soa, TrainConfig, TrainReport,
 };
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -169,24 +169,41 @@ pub fn fit(
         &mut on_epoch,
     )?;
     let mval = (val.n_mod > 0).then_some((&val.mod_x[..], &val.mod_y[..], val.n_mod));
-    let (modi, nin, nout, mrep) = train_modifier(
+    let arch = arch_of(train.mod_dim)?;
+    let (modi, nin, nout, mrep) = train_modifier_arch(
         &train.mod_x,
         &train.mod_y,
         train.n_mod,
+        arch,
         &settings.modifier,
         mval,
         &mut on_epoch,
     )?;
+    let mut meta = ModelMeta::default();
+    meta.set_modifier_inputs(arch);
     let model = Model {
         generator: gen,
         gen_norm,
         modifier: modi,
         mod_in_norm: nin,
         mod_out_norm: nout,
-        meta: ModelMeta::default(),
+        meta,
     };
     let validation = evaluate(&model, val);
     Ok((model, grep, mrep, validation))
+}
+
+/// The modifier architecture whose input width a dataset has.
+fn arch_of(mod_dim: usize) -> Result<ModifierArch> {
+    [ModifierArch::Paper, ModifierArch::Extended]
+        .into_iter()
+        .find(|a| a.inputs() == mod_dim)
+        .ok_or_else(|| {
+            fireflakes_base::error::Error::param(
+                "modifier_arch",
+                format!("no modifier architecture takes {mod_dim} inputs"),
+            )
+        })
 }
 
 /// The samples `gi` (generator) and `mi` (modifier) of `ds` as a dataset of their own.
@@ -195,9 +212,10 @@ fn subset(ds: &Dataset, gi: &[usize], mi: &[usize]) -> Dataset {
         gen_x: gather_soa(&ds.gen_x, GEN_DIM, ds.n_gen, gi),
         gen_y: gather_soa(&ds.gen_y, 1, ds.n_gen, gi),
         n_gen: gi.len(),
-        mod_x: gather_soa(&ds.mod_x, MOD_DIM, ds.n_mod, mi),
+        mod_x: gather_soa(&ds.mod_x, ds.mod_dim, ds.n_mod, mi),
         mod_y: gather_soa(&ds.mod_y, MOD_OUT, ds.n_mod, mi),
         n_mod: mi.len(),
+        mod_dim: ds.mod_dim,
         scenes: Vec::new(),
     }
 }
@@ -412,6 +430,7 @@ mod tests {
             mod_x: mx,
             mod_y: my,
             n_mod: n,
+            mod_dim: MOD_DIM,
             scenes: vec![SceneCounts {
                 name: "synthetic".into(),
                 evaluated: 10,

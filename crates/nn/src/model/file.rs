@@ -61,11 +61,15 @@ impl Model {
             .iter()
             .map(|(k, v)| (k.clone(), v.to_string()))
             .collect();
-        // the version the step needs; a per-substep model stays a version-1 file without the key
-        let step = self.meta.modifier_step;
-        map.insert("version".into(), version_for(step).to_string());
+        // the version the step and inputs need; a per-substep paper model stays a version-1 file
+        // without either key, a per-frame paper model a version-2 file without modifier_inputs
+        let (step, inputs) = (self.meta.modifier_step, self.meta.modifier_inputs);
+        map.insert("version".into(), version_for(step, inputs).to_string());
         if step == ModifierStep::Substep {
             map.remove("modifier_step");
+        }
+        if inputs.is_paper() {
+            map.remove("modifier_inputs");
         }
         safetensors::serialize(views, Some(map))
             .map_err(|e| Error::invalid(Subject::named("model"), format!("safetensors: {e}")))
@@ -140,7 +144,8 @@ impl Model {
         let meta: ModelMeta = serde_json::from_value(serde_json::Value::Object(obj))
             .map_err(|e| Error::invalid(name, format!("metadata: {e}")))?;
         let gen_dims = check_arch(name, "generator", &meta.generator_arch, 5, 2)?;
-        let mod_dims = check_arch(name, "modifier", &meta.modifier_arch, 24, 3)?;
+        let mod_in = meta.modifier_inputs.inputs();
+        let mod_dims = check_arch(name, "modifier", &meta.modifier_arch, mod_in, 3)?;
 
         let mut expected: Vec<String> = Vec::new();
         let mut get = |tname: String, shape: &[usize]| -> Result<Vec<f32>> {
@@ -200,7 +205,7 @@ impl Model {
             })
         };
         let gen_norm = read_norm("generator.norm", 5)?;
-        let mod_in_norm = read_norm("modifier.norm_in", 24)?;
+        let mod_in_norm = read_norm("modifier.norm_in", mod_in)?;
         let mod_out_norm = read_norm("modifier.norm_out", 3)?;
         let mut extra: Vec<&str> = st
             .names()
@@ -337,7 +342,10 @@ mod tests {
         let bytes = m.to_bytes().unwrap();
         let back = Model::from_bytes(&bytes, Subject::named("v2.safetensors")).unwrap();
         assert_eq!(back.meta.modifier_step, ModifierStep::Frame);
-        assert_eq!(back.meta.version, VERSION);
+        assert_eq!(
+            back.meta.version, 2,
+            "a per-frame paper model is a version-2 file"
+        );
         // the value is JSON "frame" in the metadata map (what other tools read)
         let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
         let map = header.metadata().as_ref().unwrap();
@@ -360,6 +368,108 @@ mod tests {
                 && (e.contains("modifier_step") || e.contains("sometimes")),
             "{e}"
         );
+    }
+
+    #[test]
+    fn extended_modifier_files_are_version_3_round_trip_and_unknown_inputs_are_refused() {
+        use super::super::{testing::features, ModifierArch};
+        let mut m = Model::untrained_with(5, ModifierArch::Extended);
+        m.mod_in_norm = Normalizer {
+            mean: (0..26).map(|k| k as f32 * 0.01).collect(),
+            std: (0..26).map(|k| 0.5 + k as f32 * 0.02).collect(),
+        };
+        assert_eq!(m.meta.modifier_arch, "26-30-24-12-3");
+        assert_eq!(
+            &m.meta.modifier_features[24..],
+            &["flake.temperature", "fire_c.temperature"]
+        );
+        let bytes = m.to_bytes().unwrap();
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        let map = header.metadata().as_ref().unwrap();
+        assert_eq!(map.get("version").map(|s| s.as_str()), Some("3"));
+        assert_eq!(
+            map.get("modifier_inputs").map(|s| s.as_str()),
+            Some("\"extended\"")
+        );
+        let back = Model::from_bytes(&bytes, Subject::named("ext.safetensors")).unwrap();
+        assert_eq!(back.meta.modifier_inputs, ModifierArch::Extended);
+        assert_eq!(back.modifier.in_dim(), 26);
+        let n = 37;
+        let x = features(26, n, 3);
+        let run = |model: &Model| {
+            let mut out = vec![0.0; 3 * n];
+            let soa = Soa::new(&x, n);
+            model.infer(Head::DeltaV, n, &soa, &mut out, &mut Exec::pool());
+            out.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        };
+        assert_eq!(run(&m), run(&back));
+        // a paper model carries no modifier_inputs key (its file is what it was before)
+        let plain = trained_looking(5).to_bytes().unwrap();
+        let (_, header) = safetensors::SafeTensors::read_metadata(&plain).unwrap();
+        assert!(!header
+            .metadata()
+            .as_ref()
+            .unwrap()
+            .contains_key("modifier_inputs"));
+        // refusals, each naming the file: an unknown input set; a future version (what a
+        // version-2 build says of an extended file); extended inputs listed in another order; an
+        // extended file whose network takes 24 inputs
+        let cases: Vec<(Vec<u8>, &str)> = vec![
+            (
+                rewrite(
+                    &m,
+                    |_| {},
+                    |mm| {
+                        mm.insert("modifier_inputs".into(), "\"fancy\"".into());
+                    },
+                ),
+                "fancy",
+            ),
+            (
+                rewrite(
+                    &m,
+                    |_| {},
+                    |mm| {
+                        mm.insert("version".into(), "4".into());
+                    },
+                ),
+                "model file version 4 (this build reads versions 1..=3)",
+            ),
+            (
+                rewrite(
+                    &m,
+                    |_| {},
+                    |mm| {
+                        let mut f = ModifierArch::Extended.feature_names();
+                        f.swap(24, 25);
+                        mm.insert(
+                            "modifier_features".into(),
+                            serde_json::to_string(&f).unwrap(),
+                        );
+                    },
+                ),
+                "are not the Extended inputs",
+            ),
+            (
+                rewrite(
+                    &trained_looking(5),
+                    |_| {},
+                    |mm| {
+                        mm.insert("modifier_inputs".into(), "\"extended\"".into());
+                    },
+                ),
+                "metadata modifier_arch 24-30-24-12-3 must take 26 inputs and give 3 outputs",
+            ),
+        ];
+        for (bytes, want) in cases {
+            let e = Model::from_bytes(&bytes, std::path::Path::new("x.safetensors"))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("x.safetensors") && e.contains(want),
+                "{want}: {e}"
+            );
+        }
     }
 
     #[test]

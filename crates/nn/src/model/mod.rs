@@ -23,14 +23,74 @@ pub const MAX_MODEL_BYTES: u64 = 256 << 20;
 /// version-1 file has none: its Δv is per substep). A per-substep model is still written as version
 /// 1 without the key (older builds read it as before); a per-frame model is written as version 2,
 /// which older builds refuse, so it is never applied per substep by a build that does not know the
-/// difference.
-pub const VERSION: u32 = 2;
+/// difference. Version 3 added [`ModelMeta::modifier_inputs`] (an extended modifier, whose inputs a
+/// version-2 build would not gather); paper-input models never carry the key and keep versions 1/2.
+pub const VERSION: u32 = 3;
 
-/// The file version a model with this modifier step is written as.
-pub fn version_for(step: ModifierStep) -> u32 {
-    match step {
-        ModifierStep::Substep => 1,
-        ModifierStep::Frame => 2,
+/// The file version a model with this modifier step and these modifier inputs is written as: the
+/// lowest version that can describe it, so older builds read every model they can apply and
+/// refuse the others.
+pub fn version_for(step: ModifierStep, inputs: ModifierArch) -> u32 {
+    match (inputs, step) {
+        (ModifierArch::Extended, _) => 3,
+        (ModifierArch::Paper, ModifierStep::Substep) => 1,
+        (ModifierArch::Paper, ModifierStep::Frame) => 2,
+    }
+}
+
+/// What the velocity modifier sees (`modifier_inputs` metadata; `train --modifier-arch`). Both have
+/// the paper's hidden sizes 30-24-12 and 3 outputs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ModifierArch {
+    /// The paper's 24 inputs: the fire velocity at the 7-point stencil (centre, −x, +x, −y, +y,
+    /// −z, +z) and the flake velocity, voxels/frame.
+    #[default]
+    Paper,
+    /// The paper's 24, then the flake's own temperature and the fire temperature at its voxel
+    /// (grid units): the physics' buoyancy and lift scale with the flake temperature, which
+    /// relaxes towards the fire's during the step.
+    Extended,
+}
+
+fireflakes_base::choices!(ModifierArch { Paper = "paper": "the paper's 24 inputs (fire velocity stencil + flake velocity)", Extended = "extended": "the paper's 24 inputs + flake temperature + fire temperature at the flake's voxel" });
+
+impl ModifierArch {
+    /// Input features.
+    pub fn inputs(self) -> usize {
+        match self {
+            ModifierArch::Paper => 24,
+            ModifierArch::Extended => 26,
+        }
+    }
+
+    /// Layer sizes: the inputs, the paper's hidden sizes, 3 outputs.
+    pub fn dims(self) -> [usize; 5] {
+        let mut d = MODIFIER_DIMS;
+        d[0] = self.inputs();
+        d
+    }
+
+    /// Feature names in input order (what `modifier_features` must list for an extended model).
+    pub fn feature_names(self) -> Vec<String> {
+        let mut v = modifier_feature_names();
+        if self == ModifierArch::Extended {
+            v.push("flake.temperature".into());
+            v.push("fire_c.temperature".into());
+        }
+        v
+    }
+
+    /// Units of [`ModifierArch::feature_names`].
+    pub fn units(self) -> Vec<String> {
+        let mut v = vec!["voxels/frame".to_string(); 24];
+        v.resize(self.inputs(), "grid units".into());
+        v
+    }
+
+    /// `true` for the paper's inputs (the metadata key is then not written).
+    pub fn is_paper(&self) -> bool {
+        *self == ModifierArch::Paper
     }
 }
 
@@ -175,7 +235,8 @@ impl Normalizer {
 pub struct ModelMeta {
     /// Always [`FORMAT`].
     pub format: String,
-    /// File-format version ([`version_for`] the modifier step when written; at most [`VERSION`]).
+    /// File-format version ([`version_for`] the modifier step and inputs when written; at most
+    /// [`VERSION`]).
     pub version: u32,
     /// Generator layer sizes, e.g. `"5-15-5-2"`.
     pub generator_arch: String,
@@ -213,6 +274,10 @@ pub struct ModelMeta {
     /// Whether Δv is per substep or per frame (missing in version-1 files: per substep).
     #[serde(default)]
     pub modifier_step: ModifierStep,
+    /// The modifier's inputs (missing before version 3: the paper's 24). An unknown value is
+    /// refused when the file is read.
+    #[serde(default)]
+    pub modifier_inputs: ModifierArch,
     /// The fireflakes version that wrote the file.
     pub producer: String,
 }
@@ -240,7 +305,7 @@ impl Default for ModelMeta {
     fn default() -> Self {
         ModelMeta {
             format: FORMAT.into(),
-            version: version_for(ModifierStep::Substep),
+            version: version_for(ModifierStep::Substep, ModifierArch::Paper),
             generator_arch: super::mlp::dims_to_arch(&GENERATOR_DIMS),
             modifier_arch: super::mlp::dims_to_arch(&MODIFIER_DIMS),
             generator_features: strings(&["vx", "vy", "vz", "temperature", "density"]),
@@ -266,6 +331,7 @@ impl Default for ModelMeta {
             birth_prior: serde_json::Value::Null,
             training: serde_json::Value::Null,
             modifier_step: ModifierStep::Substep,
+            modifier_inputs: ModifierArch::Paper,
             producer: format!("fireflakes {}", env!("CARGO_PKG_VERSION")),
         }
     }
@@ -283,17 +349,35 @@ pub struct Model {
     pub meta: ModelMeta,
 }
 
+impl ModelMeta {
+    /// Sets the modifier inputs and everything that follows from them (`modifier_arch`,
+    /// `modifier_features`, `modifier_units`).
+    pub fn set_modifier_inputs(&mut self, arch: ModifierArch) {
+        self.modifier_inputs = arch;
+        self.modifier_arch = super::mlp::dims_to_arch(&arch.dims());
+        self.modifier_features = arch.feature_names();
+        self.modifier_units = arch.units();
+    }
+}
+
 impl Model {
     /// An untrained model (He initialisation, identity normalisation): for tests and as a training
     /// starting point.
     pub fn untrained(seed: u64) -> Self {
+        Self::untrained_with(seed, ModifierArch::Paper)
+    }
+
+    /// [`Model::untrained`] with the given modifier inputs.
+    pub fn untrained_with(seed: u64, arch: ModifierArch) -> Self {
+        let mut meta = ModelMeta::default();
+        meta.set_modifier_inputs(arch);
         Model {
             generator: Mlp::generator(seed),
             gen_norm: Normalizer::identity(GENERATOR_DIMS[0]),
-            modifier: Mlp::modifier(seed ^ 0x6d6f_6469),
-            mod_in_norm: Normalizer::identity(MODIFIER_DIMS[0]),
+            modifier: Mlp::he_init(&arch.dims(), seed ^ 0x6d6f_6469),
+            mod_in_norm: Normalizer::identity(arch.inputs()),
             mod_out_norm: Normalizer::identity(*MODIFIER_DIMS.last().unwrap()),
-            meta: ModelMeta::default(),
+            meta,
         }
     }
 
@@ -329,7 +413,7 @@ impl Model {
                 "modifier",
                 &self.modifier,
                 &m.modifier_arch,
-                MODIFIER_DIMS[0],
+                m.modifier_inputs.inputs(),
                 MODIFIER_DIMS[4],
                 &m.modifier_features,
                 &m.modifier_outputs,
@@ -354,6 +438,19 @@ impl Model {
                     ),
                 ));
             }
+        }
+        // an extended modifier's inputs are gathered by name order: the file must list exactly them
+        if !m.modifier_inputs.is_paper() && m.modifier_features != m.modifier_inputs.feature_names()
+        {
+            return Err(Error::invalid(
+                name,
+                format!(
+                    "metadata modifier_features {:?} are not the {:?} inputs {:?}",
+                    m.modifier_features,
+                    m.modifier_inputs,
+                    m.modifier_inputs.feature_names()
+                ),
+            ));
         }
         if m.generator_units.len() != m.generator_features.len()
             || m.modifier_units.len() != m.modifier_features.len()
