@@ -6,12 +6,13 @@
 //! `velocity`, mantaflow's staggered `vel` with `heat`), and whatever the conventions leave open it
 //! **measures from the data**:
 //!
-//! - **velocity scale**: the factor `s` (voxels moved per frame per stored velocity unit) for which
-//!   semi-Lagrangian advection of density and heat of frame `t` by `s·u` best predicts frame `t+1`
-//!   (least squares with a free gain and offset per field, so decay and sources do not bias it; a
-//!   1-D search over `log s` on four frame pairs around two thirds of the run, on a grid of at
-//!   most 48 voxels per axis; the backtrace follows the velocity interpolated in time in substeps
-//!   of at most one voxel; the 10 % worst-fitting active voxels are trimmed);
+//! - **velocity scale**: the factor `s` (voxels moved per frame per stored velocity unit) of the
+//!   transport equation `∂q/∂t = −s·u·∇q − k·q + c` for density and heat over centred triples of
+//!   seven consecutive frames around two thirds of the run (`∂q/∂t` by centred differences in time,
+//!   the advection term over the displacement `±s·u` of one frame at the middle frame, iterated to
+//!   its fixed point; a decay rate `k` and source `c` per field; Tukey-weighted least squares so
+//!   sources and boundaries do not bias it), on a grid of at most 64 voxels per axis coarsened until
+//!   the fire moves at most about one voxel per frame (see `measure_velocity`);
 //! - **temperature scale**: the 95th percentile of the temperature over burning voxels, mapped onto
 //!   the built-in solver's value ([`REFERENCE_TEMPERATURE`]).
 //!
@@ -111,8 +112,11 @@ pub struct MeasuredVelocity {
     /// Residual of the best fit over the residual without motion (0: perfect, 1: motion explains
     /// nothing).
     pub fit: f64,
-    /// The frame pairs used.
-    pub pairs: Vec<[i64; 2]>,
+    /// The frames used (consecutive centred triples of them).
+    pub frames: Vec<i64>,
+    /// The factor (1, 2, 4 or 8) by which the starting grid (at most 64 voxels per axis) was
+    /// coarsened so the fire moves at most about a voxel per frame.
+    pub coarsened: u32,
 }
 
 /// The temperature statistic measured from the data.
@@ -616,21 +620,22 @@ pub fn resolve_spec(spec: &mut RunSpec, frames: &[FrameFile]) -> Result<()> {
 // ---------------------------------------------------------------------------------------------
 // measurement
 
-/// Consecutive frames read for the measurement (four pairs).
-const MEASURE_FRAMES: usize = 5;
+/// Consecutive frames read for the measurement (five centred triples).
+const MEASURE_FRAMES: usize = 7;
+
+/// Largest coarse grid (voxels per axis) the measurement starts from.
+const MEASURE_GRID: usize = 64;
 
 /// Raw frames (stored units, no scales) on a common coarse grid.
 struct Samples {
-    /// Consecutive pairs: (a, b, frame step).
-    pairs: Vec<(Coarse, Coarse, i64, [i64; 2])>,
+    /// Consecutive frames (coarse, frame number), equally spaced.
+    frames: Vec<(Coarse, i64)>,
     /// Flame / temperature of the frames read, for the temperature statistic.
     burning: Vec<f32>,
     voxel_size: f64,
-    /// Largest coarse speed per unit (substep count of the backtrace).
-    max_speed: f64,
 }
 
-/// One frame averaged onto blocks of `k` voxels over a fixed box.
+/// One frame averaged onto blocks of voxels over a fixed box.
 #[derive(Clone)]
 struct Coarse {
     dims: [usize; 3],
@@ -638,6 +643,47 @@ struct Coarse {
     temperature: Vec<f32>,
     /// Velocity in coarse voxels per stored unit.
     vel: [Vec<f32>; 3],
+}
+
+impl Coarse {
+    fn idx(&self, i: usize, j: usize, k: usize) -> usize {
+        i + self.dims[0] * (j + self.dims[1] * k)
+    }
+
+    /// Average blocks of `m` coarse voxels (the velocity stays in the new voxels' units).
+    fn coarsen(&self, m: usize) -> Coarse {
+        let d = self.dims;
+        let cd = d.map(|x| x.div_ceil(m));
+        let n = cd[0] * cd[1] * cd[2];
+        let mut c = Coarse {
+            dims: cd,
+            density: vec![0.0; n],
+            temperature: vec![0.0; n],
+            vel: [vec![0.0; n], vec![0.0; n], vec![0.0; n]],
+        };
+        for k in 0..d[2] {
+            for j in 0..d[1] {
+                for i in 0..d[0] {
+                    let s = self.idx(i, j, k);
+                    let t = c.idx(i / m, j / m, k / m);
+                    c.density[t] += self.density[s];
+                    c.temperature[t] += self.temperature[s];
+                    for a in 0..3 {
+                        c.vel[a][t] += self.vel[a][s];
+                    }
+                }
+            }
+        }
+        let mm = (m * m * m) as f32;
+        for t in 0..n {
+            c.density[t] /= mm;
+            c.temperature[t] /= mm;
+            for a in 0..3 {
+                c.vel[a][t] /= mm * m as f32;
+            }
+        }
+        c
+    }
 }
 
 fn coarse(f: &FireFrame, bx: &IndexBox, k: usize) -> Coarse {
@@ -690,23 +736,27 @@ fn coarse(f: &FireFrame, bx: &IndexBox, k: usize) -> Coarse {
     c
 }
 
-/// The frames to measure on: up to five consecutive frames around two thirds of the run (or the
-/// frame after a one-frame run, when it is on disk).
+/// The frames to measure on: up to seven consecutive frames around two thirds of the run (or the
+/// frames after a short run, when they are on disk), averaged onto one box of at most
+/// [`MEASURE_GRID`] voxels per axis.
 fn read_samples(input: &FireInput, frames: &[FrameFile]) -> Result<Option<Samples>> {
     let mut list: Vec<FrameFile> = frames.to_vec();
     list.dedup_by(|a, b| a.path == b.path);
-    if list.len() == 1 {
+    if list.len() < 3 {
         if let Ok(seq) = input.sequence() {
             if !seq.is_single() {
-                let f = list[0].frame + 1;
-                let p = seq.path_for(f);
-                if p.is_file() {
+                while list.len() < 3 {
+                    let f = list[list.len() - 1].frame + 1;
+                    let p = seq.path_for(f);
+                    if !p.is_file() {
+                        break;
+                    }
                     list.push(FrameFile { frame: f, path: p });
                 }
             }
         }
     }
-    if list.len() < 2 {
+    if list.len() < 3 {
         return Ok(None);
     }
     // up to MEASURE_FRAMES consecutive frames around two thirds of the run (the fire is
@@ -714,9 +764,8 @@ fn read_samples(input: &FireInput, frames: &[FrameFile]) -> Result<Option<Sample
     let want = MEASURE_FRAMES.min(list.len());
     let centre = (list.len() * 2) / 3;
     let start = centre.saturating_sub(want / 2).min(list.len() - want);
-    let chosen: Vec<&FrameFile> = list[start..start + want].iter().collect();
     let mut raw = Vec::new();
-    for f in &chosen {
+    for f in &list[start..start + want] {
         // a frame that cannot be read ends the sample: the run reports it when it gets there
         // (after writing the frames before it), so the measurement must not fail first
         let Ok(mut fire) = vdb::read_frame(&f.path, &input.read_options(f.frame)) else {
@@ -725,7 +774,7 @@ fn read_samples(input: &FireInput, frames: &[FrameFile]) -> Result<Option<Sample
         fire.frame = f.frame;
         raw.push(fire);
     }
-    if raw.len() < 2 {
+    if raw.len() < 3 {
         return Ok(None);
     }
     let voxel_size = raw[0].voxel_size();
@@ -733,38 +782,46 @@ fn read_samples(input: &FireInput, frames: &[FrameFile]) -> Result<Option<Sample
     for f in &raw {
         burning_temperatures(f, &mut burning);
     }
-    let mut pairs = Vec::new();
-    for w in raw.windows(2) {
-        let (a, b) = (&w[0], &w[1]);
-        let step = b.frame - a.frame;
-        if step <= 0 || a.transform != b.transform {
-            continue;
+    // the longest run of equally spaced, increasing frames with one transform
+    let mut best = (0, 1);
+    let mut run = 0;
+    for i in 1..raw.len() {
+        let gap = raw[i].frame - raw[i - 1].frame;
+        let continues = gap > 0
+            && raw[i].transform == raw[run].transform
+            && (i - run < 2 || gap == raw[run + 1].frame - raw[run].frame);
+        if !continues {
+            run = if gap > 0 && raw[i].transform == raw[i - 1].transform {
+                i - 1
+            } else {
+                i
+            };
         }
-        let bx = a.bbox.union(&b.bbox);
-        let d = bx.dims();
-        let k = d.iter().copied().max().unwrap_or(1).div_ceil(48).max(1);
-        let (ca, cb) = (coarse(a, &bx, k), coarse(b, &bx, k));
-        pairs.push((ca, cb, step, [a.frame, b.frame]));
+        if i + 1 - run > best.1 - best.0 {
+            best = (run, i + 1);
+        }
     }
-    if pairs.is_empty() {
+    let raw = &raw[best.0..best.1];
+    if raw.len() < 3 {
         return Ok(None);
     }
-    let mut max_speed = 0f64;
-    for (a, b, _, _) in &pairs {
-        for c in [a, b] {
-            for i in 0..c.density.len() {
-                let v = (c.vel[0][i].powi(2) + c.vel[1][i].powi(2) + c.vel[2][i].powi(2)).sqrt();
-                if v.is_finite() {
-                    max_speed = max_speed.max(v as f64);
-                }
-            }
-        }
+    let mut bx = raw[0].bbox;
+    for f in raw {
+        bx = bx.union(&f.bbox);
     }
+    let k = bx
+        .dims()
+        .iter()
+        .copied()
+        .max()
+        .unwrap_or(1)
+        .div_ceil(MEASURE_GRID)
+        .max(1);
+    let frames = raw.iter().map(|f| (coarse(f, &bx, k), f.frame)).collect();
     Ok(Some(Samples {
-        pairs,
+        frames,
         burning,
         voxel_size,
-        max_speed,
     }))
 }
 
@@ -813,197 +870,310 @@ fn measure_temperature(s: &Samples) -> Option<MeasuredTemperature> {
     })
 }
 
-/// Trilinear sample of a coarse grid at a continuous index (0 outside).
-fn sample(g: &[f32], d: [usize; 3], q: [f32; 3]) -> f32 {
-    let mut i0 = [0i64; 3];
-    let mut w = [0f32; 3];
+/// Normal equations of a small weighted least-squares problem.
+struct Normal<const N: usize> {
+    a: [[f64; N]; N],
+    b: [f64; N],
+}
+
+impl<const N: usize> Normal<N> {
+    fn new() -> Self {
+        Normal {
+            a: [[0.0; N]; N],
+            b: [0.0; N],
+        }
+    }
+    fn add(&mut self, x: &[f64; N], y: f64, w: f64) {
+        for r in 0..N {
+            self.b[r] += w * x[r] * y;
+            for c in 0..N {
+                self.a[r][c] += w * x[r] * x[c];
+            }
+        }
+    }
+    /// Gaussian elimination with partial pivoting; `None` when singular.
+    fn solve(mut self) -> Option<[f64; N]> {
+        for c in 0..N {
+            let p = (c..N).max_by(|&i, &j| self.a[i][c].abs().total_cmp(&self.a[j][c].abs()))?;
+            if self.a[p][c].abs() < 1e-300 {
+                return None;
+            }
+            self.a.swap(c, p);
+            self.b.swap(c, p);
+            for r in 0..N {
+                if r != c {
+                    let f = self.a[r][c] / self.a[c][c];
+                    for k in c..N {
+                        self.a[r][k] -= f * self.a[c][k];
+                    }
+                    self.b[r] -= f * self.b[c];
+                }
+            }
+        }
+        let x: [f64; N] = std::array::from_fn(|i| self.b[i] / self.a[i][i]);
+        x.iter().all(|v| v.is_finite()).then_some(x)
+    }
+}
+
+/// One observation of the transport equation of one field at one voxel of the middle frame of a
+/// centred triple (frames t−g, t, t+g): `dq` = (q(t+g) − q(t−g)) / 2g (per frame), `adv` the
+/// advection term per stored velocity unit at that voxel (see [`observations`]), `q` = q(t).
+struct Obs {
+    field: usize,
+    dq: f64,
+    adv: f64,
+    q: f64,
+}
+
+/// Trilinear sample of a coarse grid at a continuous index (`None` outside the box).
+fn sample(g: &[f32], d: [usize; 3], q: [f64; 3]) -> Option<f64> {
+    let mut i0 = [0usize; 3];
+    let mut w = [0f64; 3];
     for a in 0..3 {
-        let f = q[a].floor();
-        i0[a] = f as i64;
+        if !(q[a] >= 0.0 && q[a] <= (d[a] - 1) as f64) {
+            return None;
+        }
+        let f = q[a].floor().min((d[a] - 2) as f64);
+        i0[a] = f as usize;
         w[a] = q[a] - f;
     }
     let mut s = 0.0;
     for c in 0..8 {
         let o = [c & 1, (c >> 1) & 1, (c >> 2) & 1];
         let mut wt = 1.0;
-        let mut idx = [0usize; 3];
-        let mut inside = true;
         for a in 0..3 {
-            let ii = i0[a] + o[a] as i64;
-            if ii < 0 || ii >= d[a] as i64 {
-                inside = false;
-                break;
-            }
-            idx[a] = ii as usize;
             wt *= if o[a] == 1 { w[a] } else { 1.0 - w[a] };
         }
-        if inside {
-            s += wt * g[idx[0] + d[0] * (idx[1] + d[1] * idx[2])];
+        if wt != 0.0 {
+            let i = [0, 1, 2].map(|a| i0[a] + o[a]);
+            s += wt * g[i[0] + d[0] * (i[1] + d[1] * i[2])] as f64;
         }
     }
-    s
+    Some(s)
 }
 
-/// Least-squares affine fit `y ≈ α·p + β` over `idx`: (α, β).
-fn affine(p: &[f32], y: &[f32], idx: &[usize]) -> Option<(f64, f64)> {
-    let n = idx.len() as f64;
-    let (mut sp, mut sy, mut spp, mut spy) = (0.0, 0.0, 0.0, 0.0);
-    for &i in idx {
-        let (p, y) = (p[i] as f64, y[i] as f64);
-        sp += p;
-        sy += y;
-        spp += p * p;
-        spy += p * y;
-    }
-    let var = spp - sp * sp / n;
-    if n < 2.0 || var <= 0.0 {
-        return None;
-    }
-    let alpha = (spy - sp * sy / n) / var;
-    Some((alpha, (sy - alpha * sp) / n))
-}
-
-/// Residual of the best affine fit `b ≈ α·pred + β`, trimmed: the 10 % worst-fitting voxels of
-/// the active ones (where `a` or `b` is non-zero) are left out and the fit repeated, so local
-/// sources (inflow, burning) that no advection predicts do not pull the scale towards zero. The
-/// sum is divided by `b`'s total variance (1: nothing explained).
-fn fit_residual(pred: &[f32], b: &[f32], active: &[usize]) -> f64 {
-    let all: Vec<usize> = (0..b.len()).collect();
-    let mean = b.iter().map(|&v| v as f64).sum::<f64>() / b.len().max(1) as f64;
-    let sst: f64 = b.iter().map(|&v| (v as f64 - mean).powi(2)).sum();
-    if sst <= 0.0 {
-        return 1.0;
-    }
-    let Some((al, be)) = affine(pred, b, &all) else {
-        return 1.0;
-    };
-    let r = |i: usize, al: f64, be: f64| (b[i] as f64 - al * pred[i] as f64 - be).powi(2);
-    let drop = active.len() / 10;
-    let mut worst: Vec<(f64, usize)> = active.iter().map(|&i| (r(i, al, be), i)).collect();
-    let mut keep = vec![true; b.len()];
-    if drop > 0 {
-        let k = worst.len() - drop;
-        worst.select_nth_unstable_by(k, |x, y| x.0.total_cmp(&y.0));
-        for &(_, i) in &worst[k..] {
-            keep[i] = false;
+/// The observations of every centred triple of `frames` (interior voxels where the field or its
+/// change is non-zero), each field divided by its RMS change so density and heat weigh alike.
+///
+/// The advection term at scale `s` (voxels per frame per stored unit) is the centred difference of
+/// the middle frame along the velocity over the displacement of one frame step,
+/// `(q(x + s·g·u) − q(x − s·g·u)) / 2sg`, so that for a field carried by `s·u` the model
+/// `dq = −s·adv` holds exactly whatever the displacement: `q(t±g)(x) = q(t)(x ∓ s·g·u)`. Without
+/// `s` (the first guess) it is `u·∇q` by centred differences of one voxel.
+fn observations(frames: &[(Coarse, i64)], s: Option<f64>) -> Vec<Obs> {
+    let mut out = Vec::new();
+    let mut scale = [0f64; 2];
+    let mut count = [0usize; 2];
+    for w in frames.windows(3) {
+        let (a, b, c) = (&w[0].0, &w[1].0, &w[2].0);
+        let step = (w[2].1 - w[0].1) as f64 / 2.0;
+        let d = b.dims;
+        if d.iter().any(|&n| n < 3) {
+            continue;
         }
-    }
-    let kept: Vec<usize> = (0..b.len()).filter(|&i| keep[i]).collect();
-    let Some((al, be)) = affine(pred, b, &kept) else {
-        return 1.0;
-    };
-    let sse: f64 = kept.iter().map(|&i| r(i, al, be)).sum();
-    (sse / sst).clamp(0.0, 1.0)
-}
-
-/// Sum over pairs and fields of the fit residual after advecting frame a by `scale` voxels per
-/// frame per unit. The backtrace from each voxel of frame b runs in substeps of at most one voxel
-/// through the velocity interpolated in time between both frames (b's at the start, a's at the
-/// end), so accelerating and curved flow is followed rather than extrapolated from one point.
-fn objective(s: &Samples, scale: f64) -> f64 {
-    let mut total = 0.0;
-    let mut pred = Vec::new();
-    for (a, b, step, _) in &s.pairs {
-        let d = a.dims;
-        let disp = (scale * *step as f64) as f32;
-        let n = ((disp as f64 * s.max_speed).ceil() as usize).clamp(1, 16);
-        let h = disp / n as f32;
-        pred.clear();
-        pred.resize(2 * a.density.len(), 0.0);
-        for z in 0..d[2] {
-            for y in 0..d[1] {
-                for x in 0..d[0] {
-                    let i = x + d[0] * (y + d[1] * z);
-                    let mut q = [x as f32, y as f32, z as f32];
-                    for k in 0..n {
-                        // time from b (τ = 1) back to a (τ = 0), velocity at the substep's middle
-                        let tau = 1.0 - (k as f32 + 0.5) / n as f32;
-                        for ax in 0..3 {
-                            let ua = sample(&a.vel[ax], d, q);
-                            let ub = sample(&b.vel[ax], d, q);
-                            q[ax] -= h * ((1.0 - tau) * ua + tau * ub);
+        for field in 0..2 {
+            fn g(f: &Coarse, field: usize) -> &[f32] {
+                if field == 0 {
+                    &f.density
+                } else {
+                    &f.temperature
+                }
+            }
+            let (ga, gb, gc) = (g(a, field), g(b, field), g(c, field));
+            // voxels where the field is below 1 % of its peak in the triple carry no signal,
+            // only noise around zero (and would collapse the robust scale)
+            let peak = [ga, gb, gc]
+                .iter()
+                .flat_map(|v| v.iter())
+                .fold(0f32, |m, &v| if v.is_finite() { m.max(v.abs()) } else { m });
+            let floor = 0.01 * peak;
+            for z in 1..d[2] - 1 {
+                for y in 1..d[1] - 1 {
+                    for x in 1..d[0] - 1 {
+                        let i = b.idx(x, y, z);
+                        if ga[i].abs().max(gb[i].abs()).max(gc[i].abs()) < floor {
+                            continue;
                         }
+                        let dq = (gc[i] - ga[i]) as f64 / (2.0 * step);
+                        let q = gb[i] as f64;
+                        let u = [0, 1, 2].map(|k| b.vel[k][i] as f64);
+                        let adv = match s {
+                            Some(s) if s > 0.0 => {
+                                let h = s * step;
+                                let p = [x as f64, y as f64, z as f64];
+                                let fwd = sample(gb, d, [0, 1, 2].map(|k| p[k] + h * u[k]));
+                                let back = sample(gb, d, [0, 1, 2].map(|k| p[k] - h * u[k]));
+                                match (fwd, back) {
+                                    (Some(f), Some(bk)) => (f - bk) / (2.0 * h),
+                                    _ => continue,
+                                }
+                            }
+                            _ => {
+                                let grad = [
+                                    (gb[b.idx(x + 1, y, z)] - gb[b.idx(x - 1, y, z)]) as f64,
+                                    (gb[b.idx(x, y + 1, z)] - gb[b.idx(x, y - 1, z)]) as f64,
+                                    (gb[b.idx(x, y, z + 1)] - gb[b.idx(x, y, z - 1)]) as f64,
+                                ];
+                                (0..3).map(|k| u[k] * grad[k] / 2.0).sum()
+                            }
+                        };
+                        if (dq == 0.0 && adv == 0.0) || !(dq.is_finite() && adv.is_finite()) {
+                            continue;
+                        }
+                        scale[field] += dq * dq;
+                        count[field] += 1;
+                        out.push(Obs { field, dq, adv, q });
                     }
-                    pred[i] = sample(&a.density, d, q);
-                    pred[a.density.len() + i] = sample(&a.temperature, d, q);
                 }
             }
         }
-        let m = a.density.len();
-        let act = |x: &[f32], y: &[f32]| -> Vec<usize> {
-            (0..m).filter(|&i| x[i] != 0.0 || y[i] != 0.0).collect()
-        };
-        total += fit_residual(&pred[..m], &b.density, &act(&a.density, &b.density));
-        total += fit_residual(
-            &pred[m..],
-            &b.temperature,
-            &act(&a.temperature, &b.temperature),
-        );
     }
-    total
+    let rms = [0, 1].map(|f| (scale[f] / count[f].max(1) as f64).sqrt());
+    out.retain(|o| rms[o.field] > 0.0);
+    for o in &mut out {
+        let r = rms[o.field];
+        o.dq /= r;
+        o.adv /= r;
+        o.q /= r;
+    }
+    out
 }
 
-fn measure_velocity(s: &Samples) -> Option<MeasuredVelocity> {
-    // speeds (coarse voxels per unit) where something is
+/// The robust (Tukey biweight, iteratively reweighted) least-squares fit of
+/// `dq = −s·adv − k_f·q + c_f` (a shared scale `s`, a decay rate and a source term per field), and
+/// its weighted residual over the same fit without motion. `None` when it is singular.
+fn continuity_fit(obs: &[Obs]) -> Option<(f64, f64)> {
+    if obs.len() < 16 {
+        return None;
+    }
+    let row = |o: &Obs, motion: bool| -> [f64; 5] {
+        let mut x = [0.0; 5];
+        x[0] = if motion { -o.adv } else { 0.0 };
+        x[1 + 2 * o.field] = -o.q;
+        x[2 + 2 * o.field] = 1.0;
+        x
+    };
+    let solve = |w: &[f64], motion: bool| -> Option<[f64; 5]> {
+        let mut n = Normal::<5>::new();
+        for (o, &wt) in obs.iter().zip(w) {
+            n.add(&row(o, motion), o.dq, wt);
+        }
+        for i in 0..5 {
+            if n.a[i][i] == 0.0 {
+                n.a[i][i] = 1.0;
+            }
+        }
+        n.solve()
+    };
+    let resid = |p: &[f64; 5], o: &Obs, motion: bool| -> f64 {
+        let x = row(o, motion);
+        o.dq - (0..5).map(|i| x[i] * p[i]).sum::<f64>()
+    };
+    let mut w = vec![1.0; obs.len()];
+    let mut p = solve(&w, true)?;
+    for _ in 0..8 {
+        let mut r: Vec<f64> = obs.iter().map(|o| resid(&p, o, true).abs()).collect();
+        let mid = r.len() / 2;
+        let mad = *r.select_nth_unstable_by(mid, f64::total_cmp).1;
+        // Tukey's cut at 4.685 robust standard deviations (never below a tenth of the RMS
+        // residual, so a majority of near-perfect voxels cannot zero every other weight)
+        let rms = (r.iter().map(|v| v * v).sum::<f64>() / r.len() as f64).sqrt();
+        let cut = (4.685 * 1.4826 * mad).max(0.1 * rms).max(1e-12);
+        for (wt, o) in w.iter_mut().zip(obs) {
+            let u = resid(&p, o, true) / cut;
+            *wt = if u.abs() < 1.0 {
+                (1.0 - u * u).powi(2)
+            } else {
+                0.0
+            };
+        }
+        p = solve(&w, true)?;
+    }
+    let sse = |p: &[f64; 5], motion: bool| -> f64 {
+        obs.iter()
+            .zip(&w)
+            .map(|(o, wt)| wt * resid(p, o, motion).powi(2))
+            .sum()
+    };
+    let p0 = solve(&w, false)?;
+    let (s1, s0) = (sse(&p, true), sse(&p0, false));
+    let fit = if s0 > 0.0 {
+        (s1 / s0).clamp(0.0, 1.0)
+    } else {
+        1.0
+    };
+    Some((p[0], fit))
+}
+
+/// 90th percentile of the speed (coarse voxels per stored unit) where the fields are non-zero.
+fn speed_p90(frames: &[(Coarse, i64)]) -> f64 {
     let mut sp: Vec<f32> = Vec::new();
-    for (a, _, _, _) in &s.pairs {
-        for i in 0..a.density.len() {
-            if a.density[i] > 0.0 || a.temperature[i] > 0.0 {
-                let v = (a.vel[0][i].powi(2) + a.vel[1][i].powi(2) + a.vel[2][i].powi(2)).sqrt();
+    for (c, _) in frames {
+        for i in 0..c.density.len() {
+            if c.density[i] != 0.0 || c.temperature[i] != 0.0 {
+                let v = (c.vel[0][i].powi(2) + c.vel[1][i].powi(2) + c.vel[2][i].powi(2)).sqrt();
                 if v.is_finite() {
                     sp.push(v);
                 }
             }
         }
     }
-    if sp.len() < 8 {
-        return None;
+    if sp.is_empty() {
+        return 0.0;
     }
-    sp.sort_by(f32::total_cmp);
-    let u99 = sp[((sp.len() - 1) as f64 * 0.99).round() as usize] as f64;
-    if !(u99 > 0.0 && u99.is_finite()) {
-        return None;
-    }
-    // coarse displacement of the fast voxels from 0.01 to 12 coarse voxels per frame
-    let (lo, hi) = ((0.01 / u99).ln(), (12.0 / u99).ln());
-    let n = 48;
-    let xs: Vec<f64> = (0..=n)
-        .map(|i| lo + (hi - lo) * i as f64 / n as f64)
-        .collect();
-    let ys: Vec<f64> = xs.iter().map(|&x| objective(s, x.exp())).collect();
-    let best = (0..ys.len())
-        .min_by(|&i, &j| ys[i].total_cmp(&ys[j]))
-        .expect("non-empty");
-    // golden section between the neighbours
-    let (mut a, mut b) = (xs[best.saturating_sub(1)], xs[(best + 1).min(n)]);
-    let g = 0.618_033_988_75;
-    let mut c = b - g * (b - a);
-    let mut dd = a + g * (b - a);
-    let (mut fc, mut fd) = (objective(s, c.exp()), objective(s, dd.exp()));
-    for _ in 0..20 {
-        if fc < fd {
-            b = dd;
-            dd = c;
-            fd = fc;
-            c = b - g * (b - a);
-            fc = objective(s, c.exp());
-        } else {
-            a = c;
-            c = dd;
-            fc = fd;
-            dd = a + g * (b - a);
-            fd = objective(s, dd.exp());
+    let k = ((sp.len() - 1) as f64 * 0.9).round() as usize;
+    *sp.select_nth_unstable_by(k, f32::total_cmp).1 as f64
+}
+
+/// The velocity scale from the transport equation over centred frame triples: `∂q/∂t` by centred
+/// differences in time regressed on the advection term (see [`observations`], [`continuity_fit`]).
+/// The first guess uses one-voxel gradients (the linearisation); then the advection term is taken
+/// over the displacement of the current estimate and the fit repeated to its fixed point (the
+/// centred forward + backward advection residual, exact for a translated field). Both hold only
+/// while the fire moves at most about a voxel per frame (features wider than a few displacements;
+/// beyond that the time difference aliases and the estimate collapses towards zero — measured on
+/// the mantaflow plume: 0.21, 0.56, 0.99 at grids of 48, 24, 12 voxels where it moves ~7, 3, 1
+/// voxels per frame), so the grid is halved (at most three times, never below 12 voxels per axis)
+/// until the estimate is self-consistent: the fast voxels (90th percentile) move at most one
+/// coarse voxel per frame at the measured scale.
+fn measure_velocity(s: &Samples) -> Option<MeasuredVelocity> {
+    let mut frames = s.frames.clone();
+    let mut factor = 1usize;
+    let solve = |frames: &[(Coarse, i64)]| -> Option<(f64, f64)> {
+        let mut est = continuity_fit(&observations(frames, None))?;
+        for _ in 0..12 {
+            if !(est.0.is_finite() && est.0 > 0.0) {
+                return None;
+            }
+            let next = continuity_fit(&observations(frames, Some(est.0)))?;
+            let done = (next.0 / est.0 - 1.0).abs() < 1e-3;
+            est = next;
+            if done {
+                break;
+            }
         }
+        Some(est)
+    };
+    let mut est = solve(&frames)?;
+    for _ in 0..3 {
+        let disp = est.0.abs() * speed_p90(&frames);
+        if disp <= 1.0 || frames[0].0.dims.iter().any(|&n| n < 24) {
+            break;
+        }
+        frames = frames.iter().map(|(c, f)| (c.coarsen(2), *f)).collect();
+        factor *= 2;
+        est = solve(&frames)?;
     }
-    let x = 0.5 * (a + b);
-    let fbest = objective(s, x.exp());
-    let f0 = objective(s, 0.0);
-    let fit = if f0 > 0.0 { fbest / f0 } else { 1.0 };
-    // the coarse grid's voxels are k fine voxels; the velocity was divided by k, so the scale is
-    // already in fine voxels per frame per unit
+    let (scale, fit) = est;
+    if !(scale.is_finite() && scale > 0.0) {
+        return None;
+    }
+    // the coarse velocity is in coarse voxels per unit, so the scale is in fine voxels per frame
+    // per unit at every level
     Some(MeasuredVelocity {
-        voxels_per_frame_per_unit: x.exp(),
+        voxels_per_frame_per_unit: scale,
         fit,
-        pairs: s.pairs.iter().map(|p| p.3).collect(),
+        frames: s.frames.iter().map(|f| f.1).collect(),
+        coarsened: factor as u32,
     })
 }

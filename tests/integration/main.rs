@@ -3,6 +3,7 @@
 
 mod common;
 
+mod blender;
 mod cache;
 mod cli;
 mod ember;

@@ -183,12 +183,14 @@ fn auto_measures_the_mantaflow_plume_and_warns_on_contradicting_flags() {
     assert_eq!(d.velocity_unit, VelocityUnit::VoxelsPerTimeUnit);
     let m = d.measured_velocity.clone().unwrap();
     let rel = (m.voxels_per_frame_per_unit / 1.2 - 1.0).abs();
-    // measured 0.928 (−23 %): the estimator reads slow on this plume (docs/caches.md "Sources")
+    // measured 0.99 (−17.5 %) on a 12-voxel grid (coarsened 4×: the plume moves ~7 voxels per
+    // frame at the 48-voxel start); the bound is 20 % (docs/caches.md "Sources")
     assert!(
-        rel < 0.25,
+        rel < 0.20,
         "measured {} vs 1.2",
         m.voxels_per_frame_per_unit
     );
+    assert_eq!(m.coarsened, 4);
     assert!(m.fit < 0.5, "fit {}", m.fit);
     assert!((d.time_units_per_frame as f64 - m.voxels_per_frame_per_unit).abs() < 0.01);
     assert!(
