@@ -526,6 +526,91 @@ impl Observer for Quiet {
     }
 }
 
+/// Bytes of frames the `--target-count` calibration pass keeps for the run by default
+/// ([`Session::set_calibration_keep`]): 4 frames of 65×130×130 with flame and fuel (31 MB each),
+/// held at the start of the run while few flakes are alive, so a run's peak memory grows by at
+/// most this much (BENCHMARKS.md "Run": each kept frame saves one read of the second pass).
+pub const CALIBRATION_KEEP_BYTES: u64 = 128 << 20;
+
+/// A frame the calibration pass read and kept for the run, with the fingerprint of its file taken
+/// before that read.
+struct Kept {
+    frame: i64,
+    fire: FireFrame,
+    print: Option<InputFingerprint>,
+}
+
+/// The bytes of a frame's grids.
+fn frame_bytes(f: &FireFrame) -> u64 {
+    let grids = 5 + u64::from(f.flame.is_some()) + u64::from(f.fuel.is_some());
+    f.len() as u64 * 4 * grids
+}
+
+/// Frames the reader thread reads ahead of the compute thread beyond the one it holds (0: a
+/// rendezvous; the reader reads frame N+1 while N is computed and hands it over when N is done).
+const READ_AHEAD: usize = 0;
+
+/// Flake snapshots the writer thread may hold (the one it writes and the ones waiting): each is a
+/// copy of every flake column, the largest memory of a run with many flakes.
+const WRITE_SNAPSHOTS: usize = 1;
+
+/// Copy every column of `src` into `dst`, reusing `dst`'s buffers (a snapshot for the writer
+/// without a fresh allocation per frame).
+fn copy_flakes(src: &Flakes, dst: &mut Flakes) {
+    let Flakes {
+        px,
+        py,
+        pz,
+        vx,
+        vy,
+        vz,
+        temperature,
+        age,
+        life,
+        pscale,
+        id,
+        spin,
+        state,
+    } = dst;
+    for (d, s) in [
+        (px, &src.px),
+        (py, &src.py),
+        (pz, &src.pz),
+        (vx, &src.vx),
+        (vy, &src.vy),
+        (vz, &src.vz),
+        (temperature, &src.temperature),
+        (age, &src.age),
+        (life, &src.life),
+        (pscale, &src.pscale),
+    ] {
+        d.clone_from(s);
+    }
+    id.clone_from(&src.id);
+    match (&src.spin, spin) {
+        (None, d) => *d = None,
+        (Some(s), Some(d)) => {
+            for (dc, sc) in [
+                (&mut d.qx, &s.qx),
+                (&mut d.qy, &s.qy),
+                (&mut d.qz, &s.qz),
+                (&mut d.qw, &s.qw),
+                (&mut d.wx, &s.wx),
+                (&mut d.wy, &s.wy),
+                (&mut d.wz, &s.wz),
+            ] {
+                dc.clone_from(sc);
+            }
+        }
+        (Some(s), d) => *d = Some(s.clone()),
+    }
+    match (&src.state, state) {
+        (None, d) => *d = None,
+        (Some(s), Some(d)) => d.clone_from(s),
+        (Some(s), d) => *d = Some(s.clone()),
+    }
+}
+
 /// Per-frame input statistics (for choosing --temperature-scale / velocity units).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct InputStats {
@@ -620,6 +705,8 @@ pub struct Session {
     grids: EmberGrids,
     /// The model file's content hash (hex FNV-1a 64).
     model_hash: Option<String>,
+    /// Bytes of calibration frames kept for the run ([`Session::set_calibration_keep`]).
+    calibration_keep: u64,
 }
 
 impl std::fmt::Debug for Session {
@@ -737,6 +824,7 @@ impl Session {
             model,
             grids,
             model_hash,
+            calibration_keep: CALIBRATION_KEEP_BYTES,
         })
     }
 
@@ -841,14 +929,41 @@ impl Session {
     /// The amount giving `spec.neural.target_count` births over the frames: one generator-only
     /// pass; the N-th smallest `Stream::Amount` number of the classified births is the exact TH.
     pub fn calibrate(&self) -> Result<Option<Calibration>> {
+        Ok(self.calibrate_keeping(0)?.0)
+    }
+
+    /// [`Session::calibrate`], keeping the frames it read that this session's run reads first,
+    /// within [`Session::set_calibration_keep`]'s byte budget, so the run does not read them again.
+    ///
+    /// The candidates do not depend on the order the frames are read in (TH is the N-th smallest
+    /// ratio of all of them), so the pass reads the job's frames outside this session first and
+    /// then this session's frames last to first, keeping the most recent reads: what is kept at
+    /// the end is the run's first frames, in frame order.
+    fn calibrate_keeping(&self, budget: u64) -> Result<(Option<Calibration>, Vec<Kept>)> {
         let (Some(target), Some(model)) = (self.spec.neural.target_count, &self.model) else {
-            return Ok(None);
+            return Ok((None, Vec::new()));
         };
         let params = self.params();
         let b = self.neural_birth(model.clone(), self.spec.neural.amount)?;
         let mut rs = Vec::new();
+        let mine = |f: &FrameFile| self.frames.iter().any(|g| g.frame == f.frame);
+        let order: Vec<(&FrameFile, bool)> = self
+            .job
+            .iter()
+            .filter(|f| !mine(f))
+            .map(|f| (f, false))
+            .chain(self.frames.iter().rev().map(|f| (f, true)))
+            .collect();
+        // newest read last; the oldest are dropped first when over budget
+        let mut kept: std::collections::VecDeque<Kept> = std::collections::VecDeque::new();
+        let mut kept_bytes = 0u64;
         // over every frame of the run, so each chunk finds the same amount
-        for f in &self.job {
+        for (f, keep) in order {
+            let print = if keep && budget > 0 {
+                self.source.fingerprint(f)
+            } else {
+                None
+            };
             let fire = self.source.read(f)?;
             let grids = self.grids.frame(f.frame, false)?;
             let ctx = EmitContext {
@@ -862,20 +977,47 @@ impl Session {
                 mask: grids.mask.as_deref(),
             };
             b.amount_candidates(&ctx, &mut rs);
+            drop(grids);
+            let bytes = frame_bytes(&fire);
+            if keep && bytes <= budget {
+                kept_bytes += bytes;
+                kept.push_back(Kept {
+                    frame: f.frame,
+                    fire,
+                    print,
+                });
+                while kept_bytes > budget {
+                    let k = kept
+                        .pop_front()
+                        .expect("over budget means something is kept");
+                    kept_bytes -= frame_bytes(&k.fire);
+                }
+            }
         }
         let (amount, candidates) = calibrate_amount(&mut rs, target);
-        Ok(Some(Calibration {
-            target,
-            amount,
-            candidates,
-            births: target.min(candidates as u64),
-        }))
+        let mut kept: Vec<Kept> = kept.into();
+        kept.reverse();
+        Ok((
+            Some(Calibration {
+                target,
+                amount,
+                candidates,
+                births: target.min(candidates as u64),
+            }),
+            kept,
+        ))
+    }
+
+    /// Keep up to `bytes` of the frames the `--target-count` calibration pass reads for the run
+    /// that follows it (default [`CALIBRATION_KEEP_BYTES`]; 0 reads every frame twice).
+    pub fn set_calibration_keep(&mut self, bytes: u64) {
+        self.calibration_keep = bytes;
     }
 
     /// Run every frame (see the module documentation).
     pub fn run(&mut self, obs: &dyn Observer) -> Result<RunReport> {
         let wall = Instant::now();
-        let calibration = self.calibrate()?;
+        let (calibration, mut kept) = self.calibrate_keeping(self.calibration_keep)?;
         if let Some(c) = &calibration {
             obs.on_event(&Event::Calibrated {
                 target: c.target,
@@ -914,7 +1056,10 @@ impl Session {
                 todo.retain(|f| f.frame > c.frame);
                 // the previous fire frame (birth energy, transform check), re-read from the input
                 if let Some(prev) = self.input_file(c.frame)? {
-                    state.prev = Some(self.source.read(&prev)?);
+                    state.prev = Some(match kept.iter().position(|k| k.frame == c.frame) {
+                        Some(i) => kept.remove(i).fire,
+                        None => self.source.read(&prev)?,
+                    });
                 }
                 state.flakes = c.flakes;
                 state.next_id = c.next_id;
@@ -928,6 +1073,8 @@ impl Session {
                 });
             }
         }
+        // the kept calibration frames this run still reads, in its order
+        kept.retain(|k| todo.iter().any(|f| f.frame == k.frame));
         obs.on_event(&Event::Started { frames: todo.len() });
         let mut inputs = Vec::new();
         let mut wait_read = 0.0f64;
@@ -942,6 +1089,7 @@ impl Session {
             obs,
             &mut inputs,
             &mut wait_read,
+            kept,
         );
         let report = RunReport {
             method: self.spec.method,
@@ -1148,6 +1296,7 @@ impl Session {
         obs: &dyn Observer,
         inputs: &mut Vec<InputStats>,
         wait_read: &mut f64,
+        kept: Vec<Kept>,
     ) -> Result<()> {
         struct WriteJob {
             frame: i64,
@@ -1161,13 +1310,30 @@ impl Session {
         let sink = self.sink.as_deref();
         let ckdir = self.spec.checkpoint.as_deref();
         std::thread::scope(|s| {
-            // reader: frame N+1 (fire, collision and mask grids) is read while N is computed
-            // (bounded: one frame in flight)
+            // reader: frame N+1 (fire, collision and mask grids) is read while N is computed;
+            // a rendezvous channel, so at most one frame is read ahead (the reader holds it until
+            // the compute thread takes it, then starts the next)
             type Read = (FireFrame, FrameGrids, f64, Option<InputFingerprint>);
-            let (rtx, rrx) = std::sync::mpsc::sync_channel::<Result<Read>>(1);
+            let (rtx, rrx) = std::sync::mpsc::sync_channel::<Result<Read>>(READ_AHEAD);
             s.spawn(move || {
+                let mut kept = std::collections::VecDeque::from(kept);
                 for f in todo {
                     let t = Instant::now();
+                    // a frame the calibration pass kept (its fingerprint from before that read)
+                    let k = match kept.front() {
+                        Some(k) if k.frame == f.frame => kept.pop_front(),
+                        _ => None,
+                    };
+                    if let Some(k) = k {
+                        let r = grids
+                            .frame(f.frame, true)
+                            .map(|g| (k.fire, g, t.elapsed().as_secs_f64() * 1e3, k.print));
+                        let stop = r.is_err();
+                        if rtx.send(r).is_err() || stop {
+                            break;
+                        }
+                        continue;
+                    }
                     // the fingerprint is taken before the read: a file changed while it is read
                     // does not match it afterwards
                     let print = source.fingerprint(f);
@@ -1181,9 +1347,11 @@ impl Session {
                     }
                 }
             });
-            // writer: caches (then the checkpoint) on their own thread
-            let (wtx, wrx) = std::sync::mpsc::sync_channel::<WriteJob>(2);
-            let (dtx, drx) = std::sync::mpsc::channel::<Result<(i64, f64)>>();
+            // writer: caches (then the checkpoint) on their own thread, from a snapshot of the
+            // flakes; it hands the snapshot's buffers back, and at most WRITE_SNAPSHOTS are in
+            // flight (the compute thread waits for the writer rather than allocating another)
+            let (wtx, wrx) = std::sync::mpsc::channel::<WriteJob>();
+            let (dtx, drx) = std::sync::mpsc::channel::<(Result<(i64, f64)>, Flakes)>();
             s.spawn(move || {
                 for job in wrx {
                     let t = Instant::now();
@@ -1191,30 +1359,36 @@ impl Session {
                         Some(k) => k.write(job.frame, &job.flakes, job.voxel_size),
                         None => Ok(()),
                     };
+                    let mut flakes = job.flakes;
                     if r.is_ok() {
                         if let Some(dir) = ckdir {
-                            r = Checkpoint {
+                            let c = Checkpoint {
                                 key: key.clone(),
                                 frame: job.frame,
                                 next_id: job.next_id,
-                                flakes: job.flakes,
+                                flakes,
                                 inputs: job.inputs,
-                            }
-                            .save(dir);
+                            };
+                            r = c.save(dir);
+                            flakes = c.flakes;
                         }
                     }
                     let stop = r.is_err();
-                    if dtx
-                        .send(r.map(|_| (job.frame, t.elapsed().as_secs_f64() * 1e3)))
-                        .is_err()
-                        || stop
-                    {
+                    let r = r.map(|_| (job.frame, t.elapsed().as_secs_f64() * 1e3));
+                    if dtx.send((r, flakes)).is_err() || stop {
                         break;
                     }
                 }
             });
             let mut done = 0usize;
-            let absorb = |r: Result<(i64, f64)>, state: &mut State| -> Result<()> {
+            let mut in_flight = 0usize;
+            let mut spare: Vec<Flakes> = Vec::new();
+            let absorb = |(r, buf): (Result<(i64, f64)>, Flakes),
+                          state: &mut State,
+                          (in_flight, spare): (&mut usize, &mut Vec<Flakes>)|
+             -> Result<()> {
+                *in_flight -= 1;
+                spare.push(buf);
                 let (f, ms) = r?;
                 if let Some(st) = state.stats.iter_mut().rev().find(|s| s.frame == f) {
                     st.times.write = ms;
@@ -1241,10 +1415,22 @@ impl Session {
                 if let Some(last) = state.stats.last_mut() {
                     last.times.read = read_ms;
                 }
+                while let Ok(r) = drx.try_recv() {
+                    absorb(r, state, (&mut in_flight, &mut spare))?;
+                    done += 1;
+                }
+                if in_flight >= WRITE_SNAPSHOTS {
+                    let Ok(r) = drx.recv() else { break };
+                    absorb(r, state, (&mut in_flight, &mut spare))?;
+                    done += 1;
+                }
+                let mut snapshot = spare.pop().unwrap_or_default();
+                copy_flakes(&state.flakes, &mut snapshot);
+                in_flight += 1;
                 if wtx
                     .send(WriteJob {
                         frame: st.frame,
-                        flakes: state.flakes.clone(),
+                        flakes: snapshot,
                         next_id: state.next_id,
                         voxel_size,
                         inputs: if ckdir.is_some() {
@@ -1257,10 +1443,6 @@ impl Session {
                 {
                     break;
                 }
-                while let Ok(r) = drx.try_recv() {
-                    absorb(r, state)?;
-                    done += 1;
-                }
                 let control = obs.on_event(&Event::Frame {
                     stats: &st,
                     done: k + 1,
@@ -1269,14 +1451,14 @@ impl Session {
                 if control == Control::Stop {
                     drop(wtx);
                     for r in drx.iter() {
-                        absorb(r, state)?;
+                        absorb(r, state, (&mut in_flight, &mut spare))?;
                     }
                     return Err(Error::Cancelled { frame: st.frame });
                 }
             }
             drop(wtx);
             for r in drx.iter() {
-                absorb(r, state)?;
+                absorb(r, state, (&mut in_flight, &mut spare))?;
                 done += 1;
             }
             if done != todo.len() {
@@ -1513,6 +1695,119 @@ mod tests {
                 "{bad}"
             );
         }
+    }
+
+    /// Plume frames, counting the reads of each frame.
+    struct Counted(PlumeParams, Mutex<Vec<i64>>);
+    impl FrameSource for Counted {
+        fn read(&self, f: &FrameFile) -> Result<FireFrame> {
+            self.1.lock().unwrap().push(f.frame);
+            let mut fire = plume_frame(&self.0, f.frame);
+            fire.frame = f.frame;
+            Ok(fire)
+        }
+        fn fingerprint(&self, f: &FrameFile) -> Option<InputFingerprint> {
+            Some(InputFingerprint {
+                frame: f.frame,
+                path: f.path.clone(),
+                size: 1000 + f.frame as u64,
+                mtime_ns: 7,
+            })
+        }
+    }
+    /// Every flake of every frame written.
+    #[derive(Default)]
+    struct Caches(Mutex<Vec<(i64, Flakes)>>);
+    impl FrameSink for Arc<Caches> {
+        fn write(&self, frame: i64, flakes: &Flakes, _: f64) -> Result<()> {
+            self.0.lock().unwrap().push((frame, flakes.clone()));
+            Ok(())
+        }
+    }
+
+    /// A `--target-count` run over `job` (this session: `chunk`), keeping `keep` bytes of
+    /// calibration frames: (the caches written, the frames read in order, the calibration).
+    fn target_run(
+        keep: u64,
+        job: std::ops::RangeInclusive<i64>,
+        chunk: Option<(Chunk, &Path)>,
+    ) -> (Vec<(i64, Flakes)>, Vec<i64>, Calibration) {
+        let mut spec = RunSpec::new(FireInput::new("fire.$F4.vdb"));
+        spec.neural.target_count = Some(300);
+        if let Some((c, dir)) = chunk {
+            spec.chunk = Some(c);
+            spec.checkpoint = Some(dir.to_path_buf());
+            spec.resume = c.index > 1;
+        }
+        let caches = Arc::new(Caches::default());
+        let src = Arc::new(Counted(PlumeParams::small(), Mutex::new(Vec::new())));
+        struct Shared(Arc<Counted>);
+        impl FrameSource for Shared {
+            fn read(&self, f: &FrameFile) -> Result<FireFrame> {
+                self.0.read(f)
+            }
+            fn fingerprint(&self, f: &FrameFile) -> Option<InputFingerprint> {
+                self.0.fingerprint(f)
+            }
+        }
+        let mut s = Session::with_io(
+            spec,
+            frames(job),
+            Box::new(Shared(src.clone())),
+            Some(Box::new(caches.clone())),
+        )
+        .unwrap();
+        s.set_calibration_keep(keep);
+        let rep = s.run(&Quiet).unwrap();
+        let written = caches.0.lock().unwrap().clone();
+        let reads = src.1.lock().unwrap().clone();
+        (written, reads, rep.calibration.unwrap())
+    }
+
+    #[test]
+    fn calibration_frames_kept_for_the_run_give_the_same_caches() {
+        let one = {
+            let f = plume_frame(&PlumeParams::small(), 1);
+            frame_bytes(&f)
+        };
+        // every frame read twice: once calibrating (last to first), once running
+        let (base, reads, cal) = target_run(0, 1..=6, None);
+        assert_eq!(reads, [6, 5, 4, 3, 2, 1, 1, 2, 3, 4, 5, 6]);
+        assert!(cal.candidates > 300, "{cal:?}");
+        assert_eq!(
+            base.iter().map(|w| w.0).collect::<Vec<_>>(),
+            [1, 2, 3, 4, 5, 6]
+        );
+        assert!(base[5].1.len() > 100);
+        // a budget of 2.5 frames keeps frames 1 and 2; a large one every frame
+        for (keep, again) in [(one * 5 / 2, vec![3, 4, 5, 6]), (one * 100, vec![])] {
+            let (w, reads, c) = target_run(keep, 1..=6, None);
+            assert_eq!(c, cal);
+            let mut want = vec![6, 5, 4, 3, 2, 1];
+            want.extend(again);
+            assert_eq!(reads, want, "keep {keep}");
+            assert_eq!(w, base, "keep {keep}");
+        }
+    }
+
+    #[test]
+    fn chunked_target_runs_keep_only_their_own_frames() {
+        let one = frame_bytes(&plume_frame(&PlumeParams::small(), 1));
+        let (base, _, cal) = target_run(0, 1..=6, None);
+        let dir = tempfile::tempdir().unwrap();
+        let mut all = Vec::new();
+        for (index, reads_want) in [
+            (1, vec![4, 5, 6, 3, 2, 1, 3]),
+            (2, vec![1, 2, 3, 6, 5, 4, 3, 6]),
+        ] {
+            let c = Chunk { index, count: 2 };
+            let (w, reads, c2) = target_run(one * 2, 1..=6, Some((c, dir.path())));
+            assert_eq!(c2, cal);
+            // chunk 2 re-reads frame 3 (the previous frame of its resume point)
+            assert_eq!(reads, reads_want, "chunk {index}");
+            all.extend(w);
+        }
+        assert_eq!(all, base);
     }
 
     #[test]

@@ -1,0 +1,83 @@
+#!/usr/bin/env bash
+# Issue 14 goals 2 and 4: `run` (default safe reader) against a bare read of the same frames, with
+# wall / CPU / peak RSS and the per-stage sums of `--stats`.
+#
+#   scripts/run-vs-read.sh [-n FRAMES] [-r REPEATS] [-d DIR] [-k] [-- EXTRA RUN ARGS]
+#
+# - frames: DIR/fb/fire.$F4.vdb from `fireflakes scene fireball --res 65x130x130 --frames FRAMES`
+#   (made once, kept between calls; DIR defaults to /tmp/ff-run-vs-read; -k keeps the caches);
+# - per repeat, in this order: the bare reads of the sequence (the vdb_read bench's sequence mode:
+#   bare C++, trusted and default `vdb::read_frame`, one pass each), then `run` with the default
+#   reader writing .bgeo with `--stats`; every command under `/usr/bin/time -f '%e %U %S %M'`;
+# - prints one line per repeat: wall, user+sys CPU and peak RSS of `run`, the bare-read walls and
+#   the ratios, the largest live count and how many frames had ≥ 500k / ≥ 1M live flakes, and the
+#   Σ of read (reader-thread wall), birth, advect, write (writer-thread wall) over the frames and
+#   the main thread's wait for reads;
+# - FF (default target/release/fireflakes) and BENCH (default: the newest vdb_read bench binary
+#   under target/release/deps) can be given in the environment; NICE (default 15) is the nice level.
+#
+# Take only ratios measured in one call on a shared machine; the load average is printed.
+set -euo pipefail
+N=48
+R=3
+DIR=/tmp/ff-run-vs-read
+KEEP=0
+while [ $# -gt 0 ]; do
+  case "$1" in
+    -n) N=$2; shift 2 ;;
+    -r) R=$2; shift 2 ;;
+    -d) DIR=$2; shift 2 ;;
+    -k) KEEP=1; shift ;;
+    --) shift; break ;;
+    *) echo "usage: $0 [-n FRAMES] [-r REPEATS] [-d DIR] [-k] [-- EXTRA RUN ARGS]" >&2; exit 2 ;;
+  esac
+done
+EXTRA=("$@")
+ROOT=$(cd "$(dirname "$0")/.." && pwd)
+FF=${FF:-$ROOT/target/release/fireflakes}
+NICE=${NICE:-15}
+if [ -z "${BENCH:-}" ]; then
+  BENCH=$(ls -t "$ROOT"/target/release/deps/vdb_read-* 2>/dev/null | grep -v '\.d$' | head -1 || true)
+fi
+[ -x "$FF" ] || { echo "no $FF: cargo build --release --bin fireflakes" >&2; exit 2; }
+[ -x "${BENCH:-}" ] || { echo "no vdb_read bench binary: cargo bench --bench vdb_read --no-run" >&2; exit 2; }
+mkdir -p "$DIR/fb"
+last=$(printf '%s/fb/fire.%04d.vdb' "$DIR" "$N")
+if [ ! -f "$last" ] || [ "$(ls "$DIR"/fb/*.vdb | wc -l)" -ne "$N" ]; then
+  rm -f "$DIR"/fb/*.vdb
+  echo "simulating $N frames of fireball 65x130x130 into $DIR/fb ..." >&2
+  nice -n "$NICE" "$FF" --progress none scene fireball --res 65x130x130 --frames "$N" \
+    --output "$DIR/fb/fire.\$F4.vdb" >&2
+fi
+T=(/usr/bin/time -f '%e %U %S %M')
+echo "load before: $(cut -d' ' -f1-3 /proc/loadavg); frames $N; run args: ${EXTRA[*]:-(none)}"
+for r in $(seq 1 "$R"); do
+  out="$DIR/o$r"
+  rm -rf "$out"
+  mkdir -p "$out"
+  bare=$(FF_BENCH_SEQ="$DIR/fb" FF_BENCH_SAMPLES=1 nice -n "$NICE" "$BENCH" --bench 2>&1)
+  # the sequence mode's per-case lines: "  NAME  median … ms"
+  b_cpp=$(echo "$bare" | awk '$1=="bare_cpp"{print $2}')
+  b_tr=$(echo "$bare" | awk '$1=="trusted"{print $2}')
+  b_def=$(echo "$bare" | awk '$1=="default"{print $2}')
+  tm=$( { "${T[@]}" nice -n "$NICE" "$FF" --progress none run --input "$DIR/fb/fire.\$F4.vdb" \
+      --frames "1-$N" --output "$out/fl.\$F4.bgeo" --stats "$out/stats.json" "${EXTRA[@]}" \
+      >/dev/null; } 2>&1 | tail -1)
+  python3 - "$out/stats.json" "$tm" "$b_cpp" "$b_tr" "$b_def" "$r" <<'EOF'
+import json, sys
+st = json.load(open(sys.argv[1]))
+wall, user, sys_, rss = sys.argv[2].split()
+wall, cpu = float(wall), float(user) + float(sys_)
+b_cpp, b_tr, b_def = (float(x) / 1e3 for x in sys.argv[3:6])
+fr = st["frames"]
+alive = [f["alive"] for f in fr]
+s = lambda k: sum(f["times"][k] for f in fr) / 1e3
+print(f"repeat {sys.argv[6]}: run wall {wall:.1f} s cpu {cpu:.1f} s rss {int(rss)/1024:.0f} MB | "
+      f"bare_cpp {b_cpp:.1f} s trusted {b_tr:.1f} s default {b_def:.1f} s | "
+      f"run/bare_cpp {wall/b_cpp:.2f}x run/trusted {wall/b_tr:.2f}x | "
+      f"max alive {max(alive)} (>=500k: {sum(a >= 500000 for a in alive)} frames, >=1M: {sum(a >= 1000000 for a in alive)}) | "
+      f"sum read {s('read'):.1f} birth {s('birth'):.1f} advect {s('advect'):.1f} write {s('write'):.1f} s")
+EOF
+  [ "$KEEP" = 1 ] || rm -rf "$out"
+done
+echo "load after: $(cut -d' ' -f1-3 /proc/loadavg)"
