@@ -9,7 +9,8 @@
 # - per repeat, in this order: the bare reads of the sequence (the vdb_read bench's sequence mode:
 #   bare C++, trusted and default `vdb::read_frame`, one pass each), then `run` with the default
 #   reader writing .bgeo with `--stats`; every command under `/usr/bin/time -f '%e %U %S %M'`;
-# - prints one line per repeat: wall, user+sys CPU and peak RSS of `run`, the bare-read walls and
+# - prints one line per repeat: wall, user+sys CPU (and, with perf, the CPU of the whole process
+#   tree incl. the isolated reader process) and peak RSS of `run`, the bare-read walls and
 #   the ratios, the largest live count and how many frames had ≥ 500k / ≥ 1M live flakes, and the
 #   Σ of read (reader-thread wall), birth, advect, write (writer-thread wall) over the frames and
 #   the main thread's wait for reads;
@@ -60,19 +61,24 @@ for r in $(seq 1 "$R"); do
   b_cpp=$(echo "$bare" | awk '$1=="bare_cpp"{print $2}')
   b_tr=$(echo "$bare" | awk '$1=="trusted"{print $2}')
   b_def=$(echo "$bare" | awk '$1=="default"{print $2}')
-  tm=$( { "${T[@]}" nice -n "$NICE" "$FF" --progress none run --input "$DIR/fb/fire.\$F4.vdb" \
+  # CPU of the whole process tree (the isolated reader process included) when perf is there
+  PS=()
+  command -v perf >/dev/null && PS=(perf stat -x, -e task-clock -o "$out/pstat")
+  tm=$( { "${T[@]}" "${PS[@]}" nice -n "$NICE" "$FF" --progress none run --input "$DIR/fb/fire.\$F4.vdb" \
       --frames "1-$N" --output "$out/fl.\$F4.bgeo" --stats "$out/stats.json" "${EXTRA[@]}" \
       >/dev/null; } 2>&1 | tail -1)
-  python3 - "$out/stats.json" "$tm" "$b_cpp" "$b_tr" "$b_def" "$r" <<'EOF'
+  all=$( [ -f "$out/pstat" ] && grep task-clock "$out/pstat" | cut -d, -f1 || echo nan)
+  python3 - "$out/stats.json" "$tm" "$b_cpp" "$b_tr" "$b_def" "$r" "$all" <<'EOF'
 import json, sys
 st = json.load(open(sys.argv[1]))
+cpu_all = float(sys.argv[7]) / 1e3
 wall, user, sys_, rss = sys.argv[2].split()
 wall, cpu = float(wall), float(user) + float(sys_)
 b_cpp, b_tr, b_def = (float(x) / 1e3 for x in sys.argv[3:6])
 fr = st["frames"]
 alive = [f["alive"] for f in fr]
 s = lambda k: sum(f["times"][k] for f in fr) / 1e3
-print(f"repeat {sys.argv[6]}: run wall {wall:.1f} s cpu {cpu:.1f} s rss {int(rss)/1024:.0f} MB | "
+print(f"repeat {sys.argv[6]}: run wall {wall:.1f} s cpu {cpu:.1f} s (with the reader process {cpu_all:.1f} s) rss {int(rss)/1024:.0f} MB | "
       f"bare_cpp {b_cpp:.1f} s trusted {b_tr:.1f} s default {b_def:.1f} s | "
       f"run/bare_cpp {wall/b_cpp:.2f}x run/trusted {wall/b_tr:.2f}x | "
       f"max alive {max(alive)} (>=500k: {sum(a >= 500000 for a in alive)} frames, >=1M: {sum(a >= 1000000 for a in alive)}) | "
