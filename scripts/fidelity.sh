@@ -2,6 +2,7 @@
 # Reproduce docs/fidelity.md: neural vs physics on the held-out scenes and on the mantaflow plume,
 # with the neural run calibrated (--target-count) to the physics birth count.
 # Usage: scripts/fidelity.sh [OUT_DIR] [RES] [FRAMES]   (run from the repository root)
+# MODEL=FILE runs the neural method with --model FILE instead of the built-in model.
 set -euo pipefail
 OUT="${1:-fidelity}"
 RES="${2:-65x130x130}"
@@ -17,7 +18,7 @@ pair() { # name input-pattern extra-run-flags...
     "$FF" --progress none run --method physics --input "$input" --output "$OUT/$name/physics/fl.\$F4.bgeo" \
         --stats "$OUT/$name/physics/stats.json" "$@"
     local n; n=$(births "$OUT/$name/physics/stats.json")
-    "$FF" --progress none run --method neural --input "$input" --output "$OUT/$name/neural/fl.\$F4.bgeo" \
+    "$FF" --progress none run --method neural ${MODEL:+--model "$MODEL"} --input "$input" --output "$OUT/$name/neural/fl.\$F4.bgeo" \
         --target-count "$n" --stats "$OUT/$name/neural/stats.json" "$@"
     "$FF" --progress none compare "$OUT/$name/physics/fl.\$F4.bgeo" "$OUT/$name/neural/fl.\$F4.bgeo" \
         --labels physics,neural --json --plot "$OUT/$name/compare.png" > "$OUT/$name/compare.json"

@@ -19,3 +19,25 @@ impl Model {
         .expect("the embedded default model is valid (checked by tests/train.rs)")
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use crate::{Model, ModifierArch, ModifierStep};
+
+    #[test]
+    fn the_shipped_models_load_with_the_step_and_inputs_their_docs_state() {
+        let d = Model::embedded_default();
+        assert_eq!(d.meta.modifier_step, ModifierStep::Substep);
+        assert_eq!(d.meta.modifier_inputs, ModifierArch::Paper);
+        // models/per-frame.safetensors (docs/fidelity.md, "Per-frame modifier"): the paper's
+        // architecture, Δv once per frame, a version-2 file, same training scenes as the default
+        let bytes = include_bytes!("../../../models/per-frame.safetensors");
+        let f =
+            Model::from_bytes(bytes, fireflakes_base::error::Subject::named("per-frame")).unwrap();
+        assert_eq!(f.meta.modifier_step, ModifierStep::Frame);
+        assert_eq!(f.meta.modifier_inputs, ModifierArch::Paper);
+        assert_eq!(f.meta.version, 2);
+        assert_eq!(f.meta.modifier_arch, "24-30-24-12-3");
+        assert_eq!(f.meta.training_scenes, d.meta.training_scenes);
+    }
+}
