@@ -29,7 +29,7 @@ use crate::math::above;
 use crate::neural::{
     calibrate_amount, model_deaths, model_substeps, BirthMode, NeuralAdvector, NeuralBirth,
 };
-use crate::nn::Model;
+use crate::nn::{Isa, Kernel, Model};
 use crate::pipeline::{self, FrameStats, Params, State};
 use crate::sequence::Sequence;
 use serde::{Deserialize, Serialize};
@@ -155,6 +155,16 @@ pub struct NeuralSpec {
     pub amount: f32,
     /// Calibrate the amount so the run's frames give exactly this many births.
     pub target_count: Option<u64>,
+    /// The velocity modifier's kernel path (the run key records the path it resolves to: a
+    /// checkpoint is resumed only on the same one).
+    pub kernel: Kernel,
+}
+
+impl NeuralSpec {
+    /// The kernel path on this CPU (an error naming `kernel` when the choice cannot run here).
+    pub fn isa(&self) -> Result<Isa> {
+        self.kernel.resolve().map_err(|m| Error::param("kernel", m))
+    }
 }
 
 impl Default for NeuralSpec {
@@ -166,6 +176,7 @@ impl Default for NeuralSpec {
             prior: None,
             amount: 1.0,
             target_count: None,
+            kernel: Kernel::Auto,
         }
     }
 }
@@ -273,6 +284,9 @@ impl RunSpec {
     pub fn validate(&self) -> Result<()> {
         self.params.validate()?;
         self.input.validate()?;
+        if self.method == Method::Neural {
+            self.neural.isa()?;
+        }
         let b = &self.birth;
         let m = &self.motion;
         for (field, v) in [
@@ -403,6 +417,11 @@ impl RunSpec {
         // that of earlier versions
         if self.ember != EmberInputs::default() {
             key["ember"] = serde_json::json!(self.ember);
+        }
+        // the modifier's kernel path: bf16 (amx) and f32 give different bits
+        if self.method == Method::Neural {
+            key["kernel"] =
+                serde_json::json!(self.neural.isa().map_or("unavailable", Kernel::recorded));
         }
         key
     }
@@ -826,6 +845,7 @@ impl Session {
             None
         };
         let mut b = NeuralBirth::new(model);
+        b.isa = n.isa()?;
         b.mode = n.mode;
         if let Some(t) = n.threshold {
             b.threshold = t;
@@ -899,6 +919,7 @@ impl Session {
             Some(model) => {
                 let b = self.neural_birth(model.clone(), amount)?;
                 let mut a = NeuralAdvector::new(model.clone());
+                a.isa = self.spec.neural.isa()?;
                 a.heat_rate = self.spec.motion.heat_rate;
                 a.cool_rate = self.spec.motion.cool_rate;
                 (Box::new(b), Box::new(a))

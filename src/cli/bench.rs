@@ -11,10 +11,10 @@ use fireflakes::flakes::{Flake, Flakes};
 use fireflakes::limits;
 use fireflakes::math::median;
 use fireflakes::neural::{NeuralAdvector, NeuralBirth};
-use fireflakes::nn::{self, Isa, Model};
+use fireflakes::nn::{self, Isa, Kernel, Model, ModifierStep};
 use fireflakes::pipeline::{self, Params, State};
 use fireflakes::rng::{Counter, Stream};
-use fireflakes::session::Method;
+use fireflakes_base::choice::Choice;
 use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -41,6 +41,16 @@ pub struct BenchArgs {
     /// Skip the scaling table (2× resolution and 10k/100k/1M flakes).
     #[arg(long)]
     pub no_scaling: bool,
+    /// Interleaved rounds per case of the scaling table (every method once per round; the
+    /// speed-up is the median of the per-round ratios).
+    #[arg(long, value_parser = value::usize_in(limits::Count::new(1, 100)), value_name = "N", default_value_t = 5)]
+    pub rounds: usize,
+    /// Order of the seeded flakes of the scaling table: `slab` (the order every frame of a run
+    /// leaves its flakes in) or `birth` (seeding order: random voxels).
+    #[arg(long, value_parser = ["slab", "birth"], default_value = "slab")]
+    pub order: String,
+    #[command(flatten)]
+    pub kernel: super::run::KernelArgs,
 }
 
 fn ms(t: Instant) -> f64 {
@@ -99,6 +109,47 @@ fn seed_flakes(fire: &FireFrame, n: usize) -> Flakes {
     fl
 }
 
+/// One timed advection of a copy of `fl` (ms).
+fn time_advect_once(a: &dyn Advector, params: &Params, fire: &FireFrame, fl: &Flakes) -> f64 {
+    let mut f = fl.clone();
+    let t = Instant::now();
+    a.advect(
+        &AdvectContext {
+            frame: fire.frame,
+            seed: params.seed,
+            dt: params.dt(),
+            substeps: params.substeps,
+            fire,
+            collider: None,
+            forces: None,
+        },
+        &mut f,
+    );
+    let r = ms(t);
+    std::hint::black_box(&f);
+    r
+}
+
+/// Best-of-5 copy bandwidth (read + write, GB/s counting both) of `bytes`-sized buffers on the
+/// pool's threads: the memory floor of one read + one write of the flake state per frame.
+fn copy_bandwidth(bytes: usize) -> f64 {
+    use rayon::prelude::*;
+    let n = bytes / 4;
+    let src: Vec<f32> = (0..n).map(|i| i as f32).collect();
+    let mut dst = vec![0f32; n];
+    let mut best = f64::INFINITY;
+    for _ in 0..5 {
+        let t = Instant::now();
+        dst.par_chunks_mut(1 << 16)
+            .zip(src.par_chunks(1 << 16))
+            .for_each(|(d, s)| d.copy_from_slice(s));
+        best = best.min(t.elapsed().as_secs_f64());
+        std::hint::black_box(&dst);
+    }
+    2.0 * bytes as f64 / best / 1e9
+}
+
+#[allow(dead_code)]
 fn time_advect(a: &dyn Advector, params: &Params, fire: &FireFrame, fl: &Flakes) -> f64 {
     let mut v = Vec::new();
     for _ in 0..3 {
@@ -187,7 +238,14 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<ExitCode> {
     }
     let (th, cand) = fireflakes::neural::calibrate_amount(&mut rs, total);
     nb.amount = th;
-    let na = NeuralAdvector::new(model.clone());
+    let kisa = a
+        .kernel
+        .kernel
+        .resolve()
+        .map_err(|m| anyhow::anyhow!("--kernel {}: {m}", a.kernel.kernel.name()))?;
+    nb.isa = kisa;
+    let mut na = NeuralAdvector::new(model.clone());
+    na.isa = kisa;
     let neur = run_method(&params, &frames, &nb, &na)?;
     writeln!(
         out,
@@ -251,18 +309,72 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<ExitCode> {
         "(scalar: the peak is one lane of mul+add; the scalar kernel is auto-vectorised with SSE2, so it can exceed 100 %)"
     )?;
 
-    let mut speedups: Vec<(String, usize, f64, f64)> = Vec::new();
+    // the neural variants of the scaling table: the model as it is (its own modifier step) on
+    // the chosen kernel, and for comparison the f32 path and a per-frame evaluation of the same
+    // weights (the cost of a per-frame model: cost does not depend on the weights)
+    let isa = na.isa;
+    let kname = Kernel::recorded(isa);
+    let step = model.meta.modifier_step;
+    let step_name = match step {
+        ModifierStep::Frame => "frame",
+        ModifierStep::Substep => "substep",
+    };
+    let mut variants: Vec<(String, NeuralAdvector)> = Vec::new();
+    let with = |m: &Arc<Model>, isa: Isa| {
+        let mut a = NeuralAdvector::new(m.clone());
+        a.isa = isa;
+        a
+    };
+    let per_frame = if step == ModifierStep::Frame {
+        model.clone()
+    } else {
+        let mut m = (*model).clone();
+        m.meta.modifier_step = ModifierStep::Frame;
+        Arc::new(m)
+    };
+    let f32isa = Isa::detect();
+    variants.push((format!("neural/{kname}"), with(&model, isa)));
+    if isa != f32isa {
+        variants.push((
+            format!("neural/{}", Kernel::recorded(f32isa)),
+            with(&model, f32isa),
+        ));
+    }
+    if step == ModifierStep::Substep {
+        variants.push((format!("neural-frame/{kname}"), with(&per_frame, isa)));
+        if isa != f32isa {
+            variants.push((
+                format!("neural-frame/{}", Kernel::recorded(f32isa)),
+                with(&per_frame, f32isa),
+            ));
+        }
+    }
+    writeln!(
+        out,
+        "\nneural kernel: {} (--kernel {}); model: {} (modifier step: {step_name}, {} substeps per frame)",
+        isa.name(),
+        a.kernel.kernel.name(),
+        a.model.as_ref().map_or("the embedded default".into(), |p| p.display().to_string()),
+        params.substeps
+    )?;
+    if step == ModifierStep::Substep {
+        writeln!(
+            out,
+            "neural-frame/*: the same weights evaluated once per frame (a per-frame model's cost; its motion is not this model's)"
+        )?;
+    }
+    let mut speedups: Vec<(String, usize, String, f64, f64, f64, u32)> = Vec::new();
     if !a.no_scaling {
         writeln!(
             out,
-            "\nscaling (ms/frame, median of 3; birth on the last frame, advection of N seeded flakes)"
+            "\nscaling (ms/frame; birth: median of 3 on the last frame; advection of N seeded flakes in {} order: median of {} interleaved rounds)",
+            a.order, a.rounds
         )?;
         writeln!(
             out,
-            "{:<8} {:<14} {:>9} {:>10} {:>10} {:>10}",
+            "{:<20} {:<14} {:>9} {:>10} {:>10} {:>10}",
             "method", "res", "flakes", "birth", "advect", "compute"
         )?;
-        let n = frames.len();
         let mut cases: Vec<(String, Vec<FireFrame>)> = vec![(a.res.clone(), frames)];
         let res2 = res.map(|x| 2 * x);
         let r2 = format!("{}x{}x{}", res2[0], res2[1], res2[2]);
@@ -270,61 +382,130 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<ExitCode> {
         let big = simulate(&a.scene, res2, 3)?;
         eprintln!("2× scene simulated in {:.1} s", t.elapsed().as_secs_f64());
         cases.push((r2, big));
-        let _ = n;
         for (r, fr) in &cases {
             let last = &fr[fr.len() - 1];
             let prev = &fr[fr.len() - 2];
+            let bp = time_birth(&pb, &params, prev, last);
+            let bn = time_birth(&nb, &params, prev, last);
             for count in [10_000usize, 100_000, 1_000_000] {
-                let fl = seed_flakes(last, count);
-                let mut advect = [0.0f64; 2];
-                for (mi, (m, e, adv)) in [
-                    (Method::Physics, &pb as &dyn Emitter, &pa as &dyn Advector),
-                    (Method::Neural, &nb as &dyn Emitter, &na as &dyn Advector),
-                ]
-                .into_iter()
-                .enumerate()
-                {
-                    let b = time_birth(e, &params, prev, last);
-                    let ad = time_advect(adv, &params, last, &fl);
-                    advect[mi] = ad;
-                    let name = format!("{m:?}").to_lowercase();
+                let mut fl = seed_flakes(last, count);
+                if a.order == "slab" {
+                    pipeline::sort_by_slab(last, &mut fl);
+                }
+                // rounds: physics, then every neural variant, once each
+                let mut tp = Vec::new();
+                let mut tv: Vec<Vec<f64>> = vec![Vec::new(); variants.len()];
+                let mut ratios: Vec<Vec<f64>> = vec![Vec::new(); variants.len()];
+                for _ in 0..a.rounds {
+                    let p = time_advect_once(&pa, &params, last, &fl);
+                    tp.push(p);
+                    for (k, (_, adv)) in variants.iter().enumerate() {
+                        let t = time_advect_once(adv, &params, last, &fl);
+                        tv[k].push(t);
+                        ratios[k].push(p / t.max(1e-9));
+                    }
+                }
+                let p = median(tp);
+                writeln!(
+                    out,
+                    "{:<20} {:<14} {:>9} {:>10.2} {:>10.2} {:>10.2}",
+                    "physics",
+                    r,
+                    count,
+                    bp,
+                    p,
+                    bp + p
+                )?;
+                writeln!(
+                    csv,
+                    "scaling,physics,{r},1,{count},{bp:.4},{p:.4},{:.4}",
+                    bp + p
+                )?;
+                for (k, (name, adv)) in variants.iter().enumerate() {
+                    let t = median(tv[k].clone());
+                    // the main row keeps the name "neural" (the model as it is, chosen kernel)
+                    let csv_name = if k == 0 { "neural" } else { name.as_str() };
                     writeln!(
                         out,
-                        "{:<8} {:<14} {:>9} {:>10.2} {:>10.2} {:>10.2}",
+                        "{:<20} {:<14} {:>9} {:>10.2} {:>10.2} {:>10.2}",
                         name,
                         r,
                         count,
-                        b,
-                        ad,
-                        b + ad
+                        bn,
+                        t,
+                        bn + t
                     )?;
                     writeln!(
                         csv,
-                        "scaling,{name},{r},1,{count},{b:.4},{ad:.4},{:.4}",
-                        b + ad
+                        "scaling,{csv_name},{r},1,{count},{bn:.4},{t:.4},{:.4}",
+                        bn + t
                     )?;
+                    let evals = match adv.model.meta.modifier_step {
+                        ModifierStep::Frame => 1,
+                        ModifierStep::Substep => params.substeps.max(1),
+                    };
+                    speedups.push((
+                        r.clone(),
+                        count,
+                        name.clone(),
+                        p,
+                        t,
+                        median(ratios[k].clone()),
+                        evals,
+                    ));
                 }
-                speedups.push((r.clone(), count, advect[0], advect[1]));
             }
         }
     }
     if !speedups.is_empty() {
+        // machine limits: one core's peaks, the pool's threads, copy bandwidth of 32 MB
+        let threads = rayon::current_num_threads() as f64;
+        let fpk = nn::kernels::fma_peak_gflops_isa(f32isa);
+        let apk = Isa::Amx
+            .is_available()
+            .then(|| nn::kernels::fma_peak_gflops_isa(Isa::Amx));
+        let bw = copy_bandwidth(32 << 20);
+        let flop = 2.0 * model.modifier.macs() as f64;
+        // 8 advected f32 columns (p, v, temperature, age) read and written once
+        let floor_mem = 64.0 / bw;
         writeln!(
             out,
-            "\nadvection speed-up (physics / neural advect ms, medians of 3; the paper reports 24×)"
+            "\nmachine limits ({threads} threads): f32 FMA peak {fpk:.0} GFLOP/s per core{}; copy bandwidth {bw:.1} GB/s (read + write, 32 MB)",
+            apk.map_or(String::new(), |p| format!(", AMX tdpbf16ps peak {p:.0} GFLOP/s per core"))
         )?;
         writeln!(
             out,
-            "{:<14} {:>9} {:>10} {:>10} {:>9} {:>14}",
-            "res", "flakes", "physics", "neural", "speed-up", "ns/flake-step"
+            "floors per flake-frame: memory (32 B read + 32 B written) {floor_mem:.2} ns; modifier MLP ({flop:.0} FLOP per evaluation) {:.2} ns per evaluation at the f32 peak{}",
+            flop / (fpk * threads),
+            apk.map_or(String::new(), |p| format!(", {:.3} ns at the AMX peak", flop / (p * threads)))
         )?;
-        for (r, count, p, nrl) in &speedups {
-            // neural time per flake and substep (the embedded model runs params.substeps per frame)
-            let per = nrl * 1e6 / (*count as f64 * params.substeps.max(1) as f64);
+        writeln!(csv, "limits,copy_bandwidth_gbs,,,,{bw:.3},,")?;
+        writeln!(
+            csv,
+            "limits,memory_floor_ns_per_flake_frame,,,,{floor_mem:.4},,"
+        )?;
+        writeln!(
+            out,
+            "\nadvection speed-up (physics / neural advect ms: median of the per-round ratios; the paper reports 24×)"
+        )?;
+        writeln!(
+            out,
+            "{:<14} {:>9} {:<20} {:>10} {:>10} {:>9} {:>12} {:>11}",
+            "res",
+            "flakes",
+            "neural",
+            "physics",
+            "neural",
+            "speed-up",
+            "ns/flake-fr",
+            "evals/frame"
+        )?;
+        for (r, count, name, p, nrl, ratio, evals) in &speedups {
+            // wall time per flake and frame (the pool's threads together)
+            let per = nrl * 1e6 / *count as f64;
             writeln!(
                 out,
-                "{r:<14} {count:>9} {p:>10.2} {nrl:>10.2} {:>8.1}× {per:>14.2}",
-                p / nrl.max(1e-9)
+                "{r:<14} {count:>9} {name:<20} {p:>10.2} {nrl:>10.2} {ratio:>8.1}× {per:>12.2} {evals:>11}"
             )?;
         }
     }

@@ -19,7 +19,7 @@ use fireflakes::input::{FireInput, Units};
 use fireflakes::limits;
 use fireflakes::math::{parse_box, parse_floats};
 use fireflakes::neural::{BirthMode, InputPolicy, NanPolicy};
-use fireflakes::nn::Model;
+use fireflakes::nn::{Kernel, Model};
 use fireflakes::pipeline::{Bounds, Params, VelocityUnit};
 use fireflakes::sequence::Missing;
 use fireflakes::session::{
@@ -136,6 +136,19 @@ pub struct NeuralArgs {
     /// Prior π of --birth-mode prior, a probability in (0, 1) (default: the model's birth_prior).
     #[arg(long, value_parser = value::f32_in(limits::OPEN_UNIT), value_name = "P")]
     pub birth_prior: Option<f32>,
+    #[command(flatten)]
+    pub kernel: KernelArgs,
+}
+
+/// The neural kernel choice (run, calibrate, farm, bench).
+#[derive(clap::Args, Debug, Clone)]
+pub struct KernelArgs {
+    /// The velocity modifier's kernel path. The run key, checkpoints and --stats record the path
+    /// it resolves to (amx, f32 or scalar): a resume on another path is refused. Same machine and
+    /// kernel → same bytes for any thread count and chunking; across CPU models only f32 and
+    /// scalar give the same bytes (docs/networks.md).
+    #[arg(long, value_parser = choice::<Kernel>(), default_value = "auto")]
+    pub kernel: Kernel,
 }
 
 impl NeuralArgs {
@@ -151,6 +164,7 @@ impl NeuralArgs {
                 None => ModelSource::Embedded,
             },
             mode: self.birth_mode,
+            kernel: self.kernel.kernel,
             threshold: self.birth_threshold,
             prior: self.birth_prior,
             // keyed: the keys are the per-frame factor and TH scales them (1 uncalibrated)

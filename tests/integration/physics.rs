@@ -101,7 +101,11 @@ fn writes_a_cache_every_frame_with_stats() {
         let cache = dir.path().join(format!("out/flakes.{f:04}.ply"));
         let (n, ids) = read_ply(&cache);
         assert_eq!(n as u64, alive, "frame {f}");
-        assert!(ids.windows(2).all(|w| w[0] < w[1]));
+        // flakes are in slab order (pipeline::slab_order), every id once
+        let mut sorted = ids.clone();
+        sorted.sort_unstable();
+        sorted.dedup();
+        assert_eq!(sorted.len(), ids.len(), "frame {f}: repeated ids");
     }
     assert_eq!(doc["birth"]["birth_chance"].as_f64(), Some(0.5));
 }

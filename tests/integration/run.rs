@@ -287,6 +287,9 @@ fn resume_refuses_to_guess_and_chunks_equal_one_run() {
     assert!(e.contains("--amount:"), "{e}");
     let e = err(&chunk("2/3", &["--resume", "--density-grid", "smoke"]));
     assert!(e.contains("--density-grid:"), "{e}");
+    // the kernel path is part of the key (auto resolves to amx or f32, never scalar)
+    let e = err(&chunk("2/3", &["--resume", "--kernel", "scalar"]));
+    assert!(e.contains("--kernel:") && e.contains("\"scalar\""), "{e}");
     let model = d.path().join("m.safetensors");
     let mut m = fireflakes::nn::Model::embedded_default();
     m.meta.training_scenes.push("a copy".into());

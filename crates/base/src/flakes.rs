@@ -335,6 +335,40 @@ impl Flakes {
         self.pscale.extend_from_slice(&other.pscale);
         self.id.extend_from_slice(&other.id);
     }
+    /// Replace the flakes by the ones at `order` (each index at most once, any order): one gather
+    /// pass per column, the columns in parallel. With `order` the kept flakes of a compaction in
+    /// their new order, this is compaction and re-ordering in one pass.
+    pub fn gather_order(&mut self, order: &[u32]) {
+        use rayon::prelude::*;
+        fn pick<T: Copy + Send + Sync>(v: &mut Vec<T>, order: &[u32]) {
+            let g: Vec<T> = order.iter().map(|&k| v[k as usize]).collect();
+            *v = g;
+        }
+        let mut cols: Vec<&mut Vec<f32>> = vec![
+            &mut self.px,
+            &mut self.py,
+            &mut self.pz,
+            &mut self.vx,
+            &mut self.vy,
+            &mut self.vz,
+            &mut self.temperature,
+            &mut self.age,
+            &mut self.life,
+            &mut self.pscale,
+        ];
+        if let Some(s) = &mut self.spin {
+            cols.extend(s.columns());
+        }
+        rayon::join(
+            || cols.into_par_iter().for_each(|c| pick(c, order)),
+            || {
+                pick(&mut self.id, order);
+                if let Some(s) = &mut self.state {
+                    pick(s, order);
+                }
+            },
+        );
+    }
     /// Keep the flakes for which `keep[n]` is true, preserving order (stable compaction).
     pub fn retain_mask(&mut self, keep: &[bool]) {
         assert_eq!(keep.len(), self.len());

@@ -17,7 +17,7 @@ use fireflakes_base::error::{Error, Result};
 use fireflakes_base::field::FireFrame;
 use fireflakes_base::flakes::Flakes;
 use fireflakes_base::rng::{Counter, Stream};
-use fireflakes_nn::{kernels, Exec, Head, Model, ModifierStep};
+use fireflakes_nn::{kernels, Exec, Head, Isa, Kernel, Model, ModifierStep};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::sync::{Arc, Mutex};
@@ -132,6 +132,9 @@ pub struct NeuralBirth {
     /// The artist's `--amount` TH: a classified birth survives if r ≤ TH, r from
     /// `Counter(seed, frame, voxel, Stream::Amount)`.
     pub amount: f32,
+    /// The kernel path; the generator runs on its f32 path ([`Isa::f32_path`]: births never
+    /// depend on bf16).
+    pub isa: Isa,
     work: Mutex<Vec<BirthChunk>>,
 }
 
@@ -148,6 +151,7 @@ impl NeuralBirth {
             threshold,
             prior,
             amount: 1.0,
+            isa: Isa::detect(),
             work: Mutex::new(Vec::new()),
         }
     }
@@ -194,6 +198,7 @@ impl NeuralBirth {
         work.resize_with(nchunks, BirthChunk::default);
         let k = to_vox(f, ctx.dt);
         let model = &*self.model;
+        let isa = self.isa.f32_path();
         work.par_iter_mut().enumerate().for_each(|(c, ch)| {
             ch.cand.clear();
             ch.births.clear();
@@ -227,7 +232,7 @@ impl NeuralBirth {
                     m,
                     &fill,
                     &mut ch.p,
-                    &mut Exec::caller(sc),
+                    &mut Exec::caller(sc).with_isa(isa),
                 );
             });
             for (&v, &p) in ch.cand.iter().zip(&ch.p) {
@@ -302,6 +307,8 @@ pub struct NeuralAdvector {
     pub heat_rate: f32,
     /// Radiative cooling, 1/s.
     pub cool_rate: f32,
+    /// The modifier's kernel path (default: [`Kernel::Auto`] on this CPU).
+    pub isa: Isa,
 }
 
 impl NeuralAdvector {
@@ -311,6 +318,7 @@ impl NeuralAdvector {
             model,
             heat_rate: m.heat_rate,
             cool_rate: m.cool_rate,
+            isa: Kernel::Auto.resolve().unwrap_or_else(|_| Isa::detect()),
         }
     }
 }
@@ -336,7 +344,6 @@ impl Advector for NeuralAdvector {
         let k = to_vox(fire, ctx.dt);
         let kinv = k.map(|x| 1.0 / x);
         let d = fire.dims.as_array();
-        let (sy, sz) = (d[0], d[0] * d[1]);
         let inv_h = [0, 1, 2].map(|a| (1.0 / fire.transform.voxel_size[a]) as f32);
         let off = [0, 1, 2].map(|a| {
             (fire.transform.origin[a] / fire.transform.voxel_size[a] + fire.bbox.min[a] as f64)
@@ -344,6 +351,7 @@ impl Advector for NeuralAdvector {
         });
         let dmax = d.map(|x| (x - 1) as u32);
         let model = &*self.model;
+        let isa = self.isa;
         let width = model.modifier.max_width();
         let (heat, cool) = (self.heat_rate, self.cool_rate);
         let rate = heat + cool;
@@ -407,39 +415,60 @@ impl Advector for NeuralAdvector {
                                     as u32;
                         }
                         {
-                            let (vx, vy, vz, vox, vijk) = (&*vx, &*vy, &*vz, &vox, &vijk);
-                            let fill = |t0: usize, cnt: usize, buf: &mut [f32], s: usize| {
-                                for j in 0..cnt {
-                                    let n = t0 + j;
-                                    let lin = vox[n] as usize;
-                                    let [i, jj, kk] = vijk[n].map(|x| x as usize);
-                                    // neighbours as offsets from the centre (clamped at the box)
-                                    let nb = [
-                                        lin,
-                                        lin - usize::from(i > 0),
-                                        lin + usize::from(i + 1 < d[0]),
-                                        lin - if jj > 0 { sy } else { 0 },
-                                        lin + if jj + 1 < d[1] { sy } else { 0 },
-                                        lin - if kk > 0 { sz } else { 0 },
-                                        lin + if kk + 1 < d[2] { sz } else { 0 },
-                                    ];
-                                    for (p, &m) in nb.iter().enumerate() {
-                                        for a in 0..3 {
-                                            buf[(3 * p + a) * s + j] = fire.vel[a][m] * k[a];
-                                        }
-                                    }
-                                    buf[21 * s + j] = vx[n] * k[0];
-                                    buf[22 * s + j] = vy[n] * k[1];
-                                    buf[23 * s + j] = vz[n] * k[2];
-                                }
+                            let fill = Stencil {
+                                fire,
+                                k,
+                                d,
+                                vox: &vox,
+                                vijk: &vijk,
+                                v: [&*vx, &*vy, &*vz],
                             };
                             model.infer(
                                 Head::DeltaV,
                                 c,
                                 &fill,
                                 &mut dv[..3 * c],
-                                &mut Exec::caller(sc),
+                                &mut Exec::caller(sc).with_isa(isa),
                             );
+                        }
+                        if forces.is_none() && collider.is_none() {
+                            // no per-move terms: every move of a flake in closed form, one
+                            // vectorisable pass (a per-substep model has one move per evaluation:
+                            // the same arithmetic as the general loop below)
+                            let m = moves as f32;
+                            let (ramp, decay_m) = if moves > 1 {
+                                // v_s = v0 + (s/m)·Δv for s = 1..=m: Σ v_s·h = h·(m·v0 + (m+1)/2·Δv)
+                                ((m + 1.0) * 0.5 * h, decay.powi(moves as i32))
+                            } else {
+                                (h, decay)
+                            };
+                            let dvw = [0, 1, 2].map(|a| &dv[a * c..(a + 1) * c]);
+                            for n in 0..c {
+                                let t_fire = fire.temperature[vox[n] as usize];
+                                let eq = if rate > 0.0 {
+                                    heat * t_fire / rate
+                                } else {
+                                    0.0
+                                };
+                                if moves == 1 {
+                                    vx[n] = (vx[n] * k[0] + dvw[0][n]) * kinv[0];
+                                    vy[n] = (vy[n] * k[1] + dvw[1][n]) * kinv[1];
+                                    vz[n] = (vz[n] * k[2] + dvw[2][n]) * kinv[2];
+                                    px[n] += vx[n] * h;
+                                    py[n] += vy[n] * h;
+                                    pz[n] += vz[n] * h;
+                                } else {
+                                    let d = [0, 1, 2].map(|a| dvw[a][n] * kinv[a]);
+                                    px[n] += m * h * vx[n] + ramp * d[0];
+                                    py[n] += m * h * vy[n] + ramp * d[1];
+                                    pz[n] += m * h * vz[n] + ramp * d[2];
+                                    vx[n] += d[0];
+                                    vy[n] += d[1];
+                                    vz[n] += d[2];
+                                }
+                                tt[n] = eq + (tt[n] - eq) * decay_m;
+                            }
+                            continue;
                         }
                         if moves > 1 {
                             dv[..3 * c].iter_mut().for_each(|d| *d *= share);
@@ -491,6 +520,78 @@ impl Advector for NeuralAdvector {
                     *a += ctx.dt;
                 }
             });
+    }
+}
+
+/// The modifier's features of a chunk of flakes: the 7-point stencil of the fire velocity at each
+/// flake's voxel (clamped at the box) and the flake velocity, in voxels/frame; normalised in the
+/// same pass as the gather (the same arithmetic as gathering, then [`Normalizer::normalize_tile`]).
+struct Stencil<'a> {
+    fire: &'a FireFrame,
+    /// world/s → voxels/frame per axis.
+    k: [f32; 3],
+    d: [usize; 3],
+    vox: &'a [u32],
+    vijk: &'a [[u32; 3]],
+    v: [&'a [f32]; 3],
+}
+
+impl Stencil<'_> {
+    #[inline]
+    fn write(&self, t0: usize, c: usize, buf: &mut [f32], s: usize, mr: &[(f32, f32); 24]) {
+        let (d, k) = (self.d, self.k);
+        let (sy, sz) = (d[0], d[0] * d[1]);
+        let vel = &self.fire.vel;
+        for j in 0..c {
+            let n = t0 + j;
+            let lin = self.vox[n] as usize;
+            let [i, jj, kk] = self.vijk[n].map(|x| x as usize);
+            // neighbours as offsets from the centre (clamped at the box)
+            let nb = [
+                lin,
+                lin - usize::from(i > 0),
+                lin + usize::from(i + 1 < d[0]),
+                lin - if jj > 0 { sy } else { 0 },
+                lin + if jj + 1 < d[1] { sy } else { 0 },
+                lin - if kk > 0 { sz } else { 0 },
+                lin + if kk + 1 < d[2] { sz } else { 0 },
+            ];
+            for (p, &m) in nb.iter().enumerate() {
+                for a in 0..3 {
+                    let f = 3 * p + a;
+                    buf[f * s + j] = (vel[a][m] * k[a] - mr[f].0) * mr[f].1;
+                }
+            }
+            for a in 0..3 {
+                let f = 21 + a;
+                buf[f * s + j] = (self.v[a][n] * k[a] - mr[f].0) * mr[f].1;
+            }
+        }
+    }
+}
+
+impl fireflakes_nn::Features for Stencil<'_> {
+    fn fill(&self, t0: usize, c: usize, buf: &mut [f32], stride: usize) {
+        // x − 0 and · 1 are exact: the raw features
+        self.write(t0, c, buf, stride, &[(0.0, 1.0); 24]);
+    }
+
+    fn fill_normalized(
+        &self,
+        norm: &fireflakes_nn::Normalizer,
+        t0: usize,
+        c: usize,
+        buf: &mut [f32],
+        stride: usize,
+    ) {
+        if norm.dim() != 24 {
+            self.fill(t0, c, buf, stride);
+            norm.normalize_tile(buf, stride, c);
+            return;
+        }
+        // the (mean, 1/std) pairs normalize_tile uses
+        let mr: [(f32, f32); 24] = std::array::from_fn(|f| (norm.mean[f], 1.0 / norm.std[f]));
+        self.write(t0, c, buf, stride, &mr);
     }
 }
 
@@ -597,11 +698,22 @@ mod tests {
     }
 
     fn run(threads: usize, amount: f32, frames: i64) -> State {
+        run_on(
+            threads,
+            amount,
+            frames,
+            NeuralAdvector::new(model()).isa,
+            model(),
+        )
+    }
+
+    fn run_on(threads: usize, amount: f32, frames: i64, isa: Isa, m: Arc<Model>) -> State {
         let pp = PlumeParams::small();
-        let m = model();
         let mut birth = NeuralBirth::new(m.clone());
         birth.amount = amount;
-        let adv = NeuralAdvector::new(m);
+        birth.isa = isa;
+        let mut adv = NeuralAdvector::new(m);
+        adv.isa = isa;
         let params = Params {
             seed: 5,
             ..Params::default()
@@ -692,6 +804,56 @@ mod tests {
         assert!(a.stats.iter().all(|s| s.born > 0));
         let fewer = run(1, 0.01, 8);
         assert!(fewer.stats[0].born < a.stats[0].born);
+    }
+
+    /// Every kernel path: 1 and 2 threads give the same bytes; the f32 paths give the same bytes
+    /// as each other; against the scalar path after 8 frames of a trained-looking model, f32
+    /// positions are within 1e-3 voxel and AMX (bf16) positions within 0.5 voxel at the 99th
+    /// percentile (bf16 keeps 8 bits; the error grows along the trajectory, perf notes: one frame
+    /// ≤ 0.05 voxel) with the same births.
+    #[test]
+    fn every_kernel_path_is_thread_independent_and_close_to_scalar() {
+        let mut m = Model::untrained(7);
+        let mut c = Counter::new(3, 0, 0, Stream::Training);
+        for l in &mut m.modifier.layers {
+            l.w.iter_mut().for_each(|w| *w *= 0.3);
+            l.b.iter_mut().for_each(|b| *b = c.normal() * 0.05);
+        }
+        m.mod_out_norm.std = vec![0.05; 3];
+        let m = Arc::new(m);
+        let scalar = run_on(1, 0.05, 8, Isa::Scalar, m.clone());
+        assert!(scalar.flakes.len() > 50, "{}", scalar.flakes.len());
+        let h = PlumeParams::small().voxel_size as f32;
+        let mut f32_bytes = None;
+        for isa in Isa::available() {
+            let a = run_on(1, 0.05, 8, isa, m.clone());
+            let b = run_on(2, 0.05, 8, isa, m.clone());
+            assert_eq!(a.flakes, b.flakes, "{}: 1 vs 2 threads", isa.name());
+            if matches!(isa, Isa::Avx2Fma | Isa::Avx512) {
+                match &f32_bytes {
+                    None => f32_bytes = Some(a.flakes.clone()),
+                    Some(f) => assert_eq!(&a.flakes, f, "{} vs the other f32 path", isa.name()),
+                }
+            }
+            assert_eq!(
+                a.flakes.id,
+                scalar.flakes.id,
+                "{}: births differ",
+                isa.name()
+            );
+            let mut d: Vec<f32> = (0..a.flakes.len())
+                .map(|n| {
+                    let dx = a.flakes.px[n] - scalar.flakes.px[n];
+                    let dy = a.flakes.py[n] - scalar.flakes.py[n];
+                    let dz = a.flakes.pz[n] - scalar.flakes.pz[n];
+                    (dx * dx + dy * dy + dz * dz).sqrt() / h
+                })
+                .collect();
+            d.sort_by(f32::total_cmp);
+            let p99 = d[d.len() * 99 / 100];
+            let bound = if isa.is_bf16() { 0.5 } else { 1e-3 };
+            assert!(p99 <= bound, "{}: p99 |Δp| {p99} voxels", isa.name());
+        }
     }
 
     #[test]

@@ -170,6 +170,62 @@ impl State {
     }
 }
 
+/// The slab (z voxel layer, clamped into the grid) of a world z in `fire`'s grid, and the slab
+/// count.
+fn slab_fn(fire: &FireFrame) -> (impl Fn(f32) -> u32 + Sync, usize) {
+    let nz = fire.dims.as_array()[2].max(1);
+    let t = &fire.transform;
+    let oz = (t.origin[2] / t.voxel_size[2] + fire.bbox.min[2] as f64) as f32;
+    let iz = (1.0 / t.voxel_size[2]) as f32;
+    let zmax = (nz - 1) as u32;
+    // floor clamped into 0..=zmax (NaN → 0) without the libm floor
+    (
+        move |z: f32| ((z * iz - oz + 0.5).max(0.0) as u32).min(zmax),
+        nz,
+    )
+}
+
+/// Puts `fl` in the order a frame of the pipeline leaves its survivors in ([`slab_order`] in
+/// `fire`'s grid), e.g. for benchmarks of seeded flakes.
+pub fn sort_by_slab(fire: &FireFrame, fl: &mut Flakes) {
+    let (slab, nz) = slab_fn(fire);
+    let slabs: Vec<u32> = fl
+        .pz
+        .par_iter()
+        .with_min_len(4096)
+        .map(|&z| slab(z))
+        .collect();
+    fl.gather_order(&slab_order(&slabs, nz));
+}
+
+/// Slab of a flake that dies this frame.
+const DEAD_SLAB: u32 = u32::MAX;
+
+/// The flakes' new order after a frame: the survivors (slab ≠ [`DEAD_SLAB`]) sorted by slab with a
+/// stable counting sort (within a slab, the previous order). The order is a function of the flake
+/// data only (never of threads or chunking), ids are unchanged, and flakes near each other in z
+/// sit near each other in memory, so the next frame's stencil reads hit cache.
+pub fn slab_order(slabs: &[u32], nslabs: usize) -> Vec<u32> {
+    let mut start = vec![0u32; nslabs + 1];
+    for &s in slabs {
+        if s != DEAD_SLAB {
+            start[s as usize + 1] += 1;
+        }
+    }
+    for k in 0..nslabs {
+        start[k + 1] += start[k];
+    }
+    let mut order = vec![0u32; start[nslabs] as usize];
+    for (n, &s) in slabs.iter().enumerate() {
+        if s != DEAD_SLAB {
+            let at = &mut start[s as usize];
+            order[*at as usize] = n as u32;
+            *at += 1;
+        }
+    }
+    order
+}
+
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
@@ -369,7 +425,10 @@ fn step_impl(
     let fl = &state.flakes;
     let min2 = params.min_speed * params.min_speed;
     let kill_ash = em.ash == ember::AshMode::Kill;
-    let keep: Vec<bool> = (0..fl.len())
+    // one pass: the slab (z voxel layer of this frame's grid) of every surviving flake, or
+    // `DEAD_SLAB` for a flake that dies; then a stable counting sort by slab is the compaction
+    let (slab, nz) = slab_fn(&fire);
+    let slabs: Vec<u32> = (0..fl.len())
         .into_par_iter()
         .with_min_len(4096)
         .map(|n| {
@@ -380,15 +439,21 @@ fn step_impl(
             let moving = s2 >= min2 || st & flake_state::STUCK != 0;
             let gone = st & flake_state::DEAD != 0 || (kill_ash && st & flake_state::ASH != 0);
             // NaN state never survives
-            domain.contains(p)
+            let keep = domain.contains(p)
                 && moving
                 && !gone
                 && fl.age[n] < fl.life[n]
-                && fl.temperature[n].is_finite()
+                && fl.temperature[n].is_finite();
+            if keep {
+                slab(p[2])
+            } else {
+                DEAD_SLAB
+            }
         })
         .collect();
     let before = fl.len();
-    state.flakes.retain_mask(&keep);
+    let order = slab_order(&slabs, nz);
+    state.flakes.gather_order(&order);
     let died = (before - state.flakes.len()) as u64;
     let t_advect = ms(t1);
 
@@ -546,6 +611,43 @@ mod tests {
     }
 
     #[test]
+    fn slab_order_is_a_stable_permutation_of_the_survivors() {
+        let slabs = [3, DEAD_SLAB, 0, 3, 1, DEAD_SLAB, 0, 2, 1, 3];
+        assert_eq!(slab_order(&slabs, 4), vec![2, 6, 4, 8, 7, 0, 3, 9]);
+        assert!(slab_order(&[DEAD_SLAB; 5], 4).is_empty());
+        assert!(slab_order(&[], 1).is_empty());
+        // a gather by the order moves every column with its id
+        let pp = PlumeParams::small();
+        let params = Params {
+            seed: 4,
+            ..Params::default()
+        };
+        let st = run_frames(&pp, &params, 1..=6);
+        let mut fl = st.flakes.clone();
+        fl.track_state();
+        for (n, s) in fl.state.as_mut().unwrap().iter_mut().enumerate() {
+            *s = (n % 7) as u8;
+        }
+        let before = fl.clone();
+        sort_by_slab(&plume_frame(&pp, 6), &mut fl);
+        assert_eq!(fl.len(), before.len());
+        assert!(fl.check());
+        let mut ids = fl.id.clone();
+        ids.sort_unstable();
+        let mut want = before.id.clone();
+        want.sort_unstable();
+        assert_eq!(ids, want, "not a permutation");
+        for n in 0..fl.len() {
+            let k = before.id.iter().position(|&i| i == fl.id[n]).unwrap();
+            assert_eq!(fl.get(n), before.get(k));
+            assert_eq!(
+                fl.state.as_ref().unwrap()[n],
+                before.state.as_ref().unwrap()[k]
+            );
+        }
+    }
+
+    #[test]
     fn ids_are_sequential_and_stats_are_consistent() {
         let pp = PlumeParams::small();
         let params = Params {
@@ -574,8 +676,20 @@ mod tests {
         let total: u64 = st.stats.iter().map(|s| s.born).sum();
         assert!(total > 100, "{total}");
         assert_eq!(st.next_id as u64, total);
-        // surviving ids are strictly increasing (births are appended, compaction keeps order)
-        assert!(st.flakes.id.windows(2).all(|w| w[0] < w[1]));
+        // survivors are in slab order (z layer of the last frame's grid; within a slab the
+        // previous frame's order); ids are unique
+        let (slab, _) = slab_fn(&plume_frame(&pp, 12));
+        let slabs: Vec<u32> = st.flakes.pz.iter().map(|&z| slab(z)).collect();
+        assert!(slabs.windows(2).all(|w| w[0] <= w[1]), "not in slab order");
+        assert!(
+            slabs
+                .iter()
+                .collect::<std::collections::BTreeSet<_>>()
+                .len()
+                > 3
+        );
+        let ids: std::collections::BTreeSet<u32> = st.flakes.id.iter().copied().collect();
+        assert_eq!(ids.len(), st.flakes.len());
         // every flake is in the domain, fast enough and young enough
         let (lo, hi) = plume_frame(&pp, 12).world_bounds();
         for n in 0..st.flakes.len() {

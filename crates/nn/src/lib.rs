@@ -22,7 +22,8 @@ pub mod optim;
 
 pub use embedded::DEFAULT_MODEL_BYTES;
 pub use kernels::{
-    fma_peak_gflops, forward, measure_forward_gflops, Exec, Isa, Scratch, Threads, DEFAULT_TILE,
+    fma_peak_gflops, forward, measure_forward_gflops, Exec, Isa, Kernel, Scratch, Threads,
+    DEFAULT_TILE,
 };
 pub use mlp::{Dense, Mlp};
 pub use model::{Features, Head, Model, ModelMeta, ModifierStep, Normalizer, Soa, MAX_MODEL_BYTES};

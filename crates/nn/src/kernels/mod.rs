@@ -18,6 +18,8 @@
 //! caller's [`Scratch`], or over the rayon pool with one scratch per worker thread. Outputs are cut
 //! into disjoint per-tile slices (no shared raw pointers), so both give the same bits.
 
+#[cfg(target_arch = "x86_64")]
+pub mod amx;
 mod simd;
 
 use super::mlp::{Dense, Mlp};
@@ -37,6 +39,9 @@ pub enum Isa {
     Avx2Fma,
     /// AVX-512F, 16 lanes.
     Avx512,
+    /// AMX-BF16 tiles (bf16 weights and activations, f32 sums) for networks whose layers are at
+    /// most [`amx::MAX_DIM`] wide; any other network, and training, run the AVX-512 f32 path.
+    Amx,
 }
 
 impl Isa {
@@ -65,6 +70,8 @@ impl Isa {
             }
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Amx => amx::enable(),
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
         }
@@ -72,7 +79,7 @@ impl Isa {
 
     /// Every path this CPU supports, scalar first.
     pub fn available() -> Vec<Isa> {
-        [Isa::Scalar, Isa::Avx2Fma, Isa::Avx512]
+        [Isa::Scalar, Isa::Avx2Fma, Isa::Avx512, Isa::Amx]
             .into_iter()
             .filter(|i| i.is_available())
             .collect()
@@ -83,7 +90,21 @@ impl Isa {
             Isa::Scalar => "scalar",
             Isa::Avx2Fma => "avx2+fma",
             Isa::Avx512 => "avx512f",
+            Isa::Amx => "amx-bf16",
         }
+    }
+
+    /// The f32 path this one uses for everything but the AMX networks (itself for the f32 paths).
+    pub fn f32_path(self) -> Isa {
+        match self {
+            Isa::Amx => Isa::Avx512,
+            i => i,
+        }
+    }
+
+    /// Whether results are bf16 (not bit-identical to the f32 paths).
+    pub fn is_bf16(self) -> bool {
+        self == Isa::Amx
     }
 
     /// f32 lanes per vector.
@@ -91,7 +112,7 @@ impl Isa {
         match self {
             Isa::Scalar => 1,
             Isa::Avx2Fma => 8,
-            Isa::Avx512 => 16,
+            Isa::Avx512 | Isa::Amx => 16,
         }
     }
 
@@ -101,6 +122,58 @@ impl Isa {
             "{} is not available on this CPU",
             self.name()
         );
+    }
+}
+
+/// The kernel choice of a run (`--kernel`): which path the velocity modifier runs on. The
+/// generator (births) always runs on the f32 path of the choice, so births never depend on bf16.
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Kernel {
+    /// AMX-BF16 when the CPU and the OS allow it, else the best f32 path.
+    #[default]
+    Auto,
+    /// AMX-BF16 (an error where it is unavailable).
+    Amx,
+    /// The best f32 path (AVX-512 or AVX2+FMA, bit-identical to each other; scalar without FMA).
+    F32,
+    /// The portable scalar reference.
+    Scalar,
+}
+
+fireflakes_base::choices!(Kernel {
+    Auto = "auto": "AMX-BF16 where the CPU and OS allow it, else f32",
+    Amx = "amx": "AMX-BF16 tiles (bf16 weights/activations, f32 sums; bits specific to the CPU model)",
+    F32 = "f32": "AVX-512 or AVX2+FMA f32 (the same bits on every x86-64 CPU with FMA)",
+    Scalar = "scalar": "the portable scalar reference"
+});
+
+impl Kernel {
+    /// The path this choice runs on this CPU, or why it cannot run (for [`Kernel::Amx`]).
+    pub fn resolve(self) -> std::result::Result<Isa, String> {
+        match self {
+            Kernel::Auto if Isa::Amx.is_available() => Ok(Isa::Amx),
+            Kernel::Auto | Kernel::F32 => Ok(Isa::detect()),
+            Kernel::Scalar => Ok(Isa::Scalar),
+            Kernel::Amx if Isa::Amx.is_available() => Ok(Isa::Amx),
+            Kernel::Amx => Err(
+                "AMX-BF16 is not available here (needs CPUID AMX-BF16 and AMX-TILE, AVX-512 BF16, \
+                 the OS's XTILEDATA state and Linux's arch_prctl permission)"
+                    .into(),
+            ),
+        }
+    }
+
+    /// The name a resolved path is recorded under (run key, checkpoint, stats): `amx`, `f32` or
+    /// `scalar` (AVX-512 and AVX2+FMA give the same bits, so both are `f32`).
+    pub fn recorded(isa: Isa) -> &'static str {
+        match isa {
+            Isa::Amx => "amx",
+            Isa::Avx512 | Isa::Avx2Fma => "f32",
+            Isa::Scalar => "scalar",
+        }
     }
 }
 
@@ -116,6 +189,9 @@ pub struct Scratch {
     o: Vec<f32>,
     a: Vec<f32>,
     b: Vec<f32>,
+    /// The AMX path's buffers (made on first use).
+    #[cfg(target_arch = "x86_64")]
+    amx: Option<amx::Buf>,
 }
 
 impl Scratch {
@@ -130,6 +206,8 @@ impl Scratch {
             o: vec![0.0; len],
             a: vec![0.0; len],
             b: vec![0.0; len],
+            #[cfg(target_arch = "x86_64")]
+            amx: None,
         }
     }
 
@@ -179,6 +257,31 @@ impl Scratch {
         dst: Option<(&mut [f32], usize)>,
         c: usize,
     ) {
+        #[cfg(target_arch = "x86_64")]
+        let net = if isa == Isa::Amx {
+            amx::packed(mlp)
+        } else {
+            None
+        };
+        #[cfg(target_arch = "x86_64")]
+        let net = net.as_deref();
+        #[cfg(not(target_arch = "x86_64"))]
+        let net = None;
+        self.run_with(isa, mlp, net, src, dst, c)
+    }
+
+    /// [`Scratch::run_to`] with the AMX form of `mlp` given (`isa == Amx` and `net` = Some) or
+    /// not (the f32 path of `isa`).
+    #[inline]
+    pub(crate) fn run_with(
+        &mut self,
+        isa: Isa,
+        mlp: &Mlp,
+        net: Option<&Packed>,
+        src: Option<(&[f32], usize)>,
+        dst: Option<(&mut [f32], usize)>,
+        c: usize,
+    ) {
         assert!(
             mlp.max_width() <= self.width,
             "a network of width {} in a scratch of width {}",
@@ -191,8 +294,36 @@ impl Scratch {
         } = self;
         let (inp, is) = src.unwrap_or((&x[..], *tile));
         let (out, os) = dst.unwrap_or((&mut o[..], *tile));
-        run_layers(isa, mlp, inp, is, out, os, c, a, b, *tile);
+        #[cfg(target_arch = "x86_64")]
+        if let (Isa::Amx, Some(net)) = (isa, net) {
+            let buf = self.amx.get_or_insert_with(|| amx::Buf::new(*tile));
+            amx::run_slices(net, mlp, inp, is, out, os, c, buf);
+            return;
+        }
+        let _ = net;
+        run_layers(isa.f32_path(), mlp, inp, is, out, os, c, a, b, *tile);
     }
+}
+
+/// A network in the form the AMX path runs (a placeholder type off x86-64).
+#[cfg(target_arch = "x86_64")]
+pub(crate) type Packed = amx::Net;
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) enum Packed {}
+
+/// The AMX form of `mlp` when `isa` is [`Isa::Amx`] and the network fits (this thread's cache).
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn packed_for(isa: Isa, mlp: &Mlp) -> Option<std::sync::Arc<Packed>> {
+    if isa == Isa::Amx {
+        amx::packed(mlp)
+    } else {
+        None
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) fn packed_for(_: Isa, _: &Mlp) -> Option<std::sync::Arc<Packed>> {
+    None
 }
 
 /// Where the tiles of a batched call run.
@@ -334,6 +465,7 @@ pub fn forward(mlp: &Mlp, x: &[f32], n: usize, out: &mut [f32], exec: &mut Exec)
     check_io(mlp, x, n, out);
     let isa = exec.isa;
     let ni = mlp.in_dim();
+    let net = packed_for(isa, mlp);
     exec.drive(
         n,
         mlp.max_width(),
@@ -342,7 +474,7 @@ pub fn forward(mlp: &Mlp, x: &[f32], n: usize, out: &mut [f32], exec: &mut Exec)
         true,
         |sc, t0, c, dst| {
             prefetch_ahead(x, n, ni, t0, sc.tile());
-            sc.run_to(isa, mlp, Some((&x[t0..], n)), dst, c);
+            sc.run_with(isa, mlp, net.as_deref(), Some((&x[t0..], n)), dst, c);
         },
         |k, o, t, dst| dst.copy_from_slice(&o[k * t..k * t + dst.len()]),
     );
@@ -415,6 +547,7 @@ fn run_layers(
     }
     #[cfg(target_arch = "x86_64")]
     if isa != Isa::Scalar && is_generator_shape(mlp) {
+        let isa = isa.f32_path();
         check_rows(x, mlp.in_dim(), xs, c, "input");
         check_rows(out, mlp.out_dim(), os, c, "output");
         let (x, out) = (x.as_ptr(), out.as_mut_ptr());
@@ -486,7 +619,7 @@ pub(crate) fn layer(
     if width == 0 {
         return;
     }
-    match isa {
+    match isa.f32_path() {
         // SAFETY: the rows are checked above, x and y are distinct borrows, and the path was
         // checked available when the execution context was made.
         #[cfg(target_arch = "x86_64")]
@@ -506,7 +639,7 @@ pub(crate) fn layer(
 #[inline]
 pub(crate) fn dot(isa: Isa, a: &[f32], b: &[f32]) -> f32 {
     let n = a.len().min(b.len());
-    match isa {
+    match isa.f32_path() {
         // SAFETY: the path was checked available by the caller's dispatch; n ≤ both lengths.
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 => unsafe { simd::dot_avx512(a.as_ptr(), b.as_ptr(), n) },
@@ -586,7 +719,8 @@ fn peak_scalar(iters: u64) -> f32 {
 }
 
 /// Single-core FMA peak of `isa` in GFLOP/s (an FMA counts 2 FLOPs), measured with a register-only
-/// loop of 12 independent vector accumulators (best of runs of ≥ 5 ms over ≥ 0.3 s: the best run is
+/// loop of 12 independent vector accumulators (AMX: 4 independent `tdpbf16ps` of 16×16×32 bf16
+/// products, 16384 FLOP each) (best of runs of ≥ 5 ms over ≥ 0.3 s: the best run is
 /// the one least disturbed by other processes).
 pub fn fma_peak_gflops_isa(isa: Isa) -> f64 {
     isa.assert_available();
@@ -596,13 +730,23 @@ pub fn fma_peak_gflops_isa(isa: Isa) -> f64 {
         let r: f32 = match isa {
             // SAFETY: the path is available (asserted above).
             #[cfg(target_arch = "x86_64")]
+            Isa::Amx => unsafe {
+                amx::peak(iters);
+                0.0
+            },
+            // SAFETY: the path is available (asserted above).
+            #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => unsafe { simd::peak_avx512(iters) },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2Fma => unsafe { simd::peak_avx2(iters) },
             _ => peak_scalar(iters),
         };
         std::hint::black_box(r);
-        let flops = 2.0 * 12.0 * isa.lanes() as f64 * iters as f64;
+        let flops = if isa == Isa::Amx {
+            4.0 * 16384.0 * iters as f64
+        } else {
+            2.0 * 12.0 * isa.lanes() as f64 * iters as f64
+        };
         flops / t.elapsed().as_secs_f64() / 1e9
     };
     // calibrate runs to ≥ 5 ms, then keep the best of runs over ≥ 0.3 s (like
@@ -725,7 +869,7 @@ mod tests {
                     &mut want,
                     &mut Exec::caller(&mut sc).with_isa(Isa::Scalar),
                 );
-                for isa in Isa::available() {
+                for isa in Isa::available().into_iter().filter(|i| !i.is_bf16()) {
                     let mut got = vec![f32::NAN; m.out_dim() * n];
                     forward(
                         &m,
@@ -795,7 +939,7 @@ mod tests {
     fn fused_generator_kernel_equals_the_layered_kernel_bitwise() {
         let m = random_mlp(&[5, 15, 5, 2], 8);
         for isa in Isa::available() {
-            if isa == Isa::Scalar {
+            if isa == Isa::Scalar || isa.is_bf16() {
                 continue;
             }
             for n in [1usize, 15, 16, 17, 300] {
@@ -839,6 +983,88 @@ mod tests {
                 assert_eq!(run(Isa::Avx512), run(Isa::Avx2Fma), "dims {dims:?} n {n}");
             }
         }
+    }
+
+    /// The AMX path against the scalar model of its arithmetic ([`amx::emulate`]: bf16 inputs,
+    /// weights and hidden activations, exact sums) and against the f32 scalar path, for the
+    /// shipped shapes, an "extended" modifier (32 wide) and odd sizes. Bounds (measured with a
+    /// margin of ≥ 3×): vs the emulation |Δ| ≤ 2e-2·(1 + |y|) (a TMUL f32 sum that rounds a hidden
+    /// activation to the neighbouring bf16 moves the output by ~2⁻⁸ of a term), rms ≤ 1e-3 (measured ≤ 1.2e-4); vs f32
+    /// scalar |Δ| ≤ 0.1·(1 + |y|), rms ≤ 1.5e-2 (measured 1e-3–7e-3; bf16 keeps 8 bits: 2⁻⁹ relative per rounding
+    /// through up to four layers of random weights).
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn amx_path_matches_its_bf16_model_and_scalar_within_bounds() {
+        if !Isa::Amx.is_available() {
+            eprintln!("NOTE: this CPU/OS has no AMX-BF16: the AMX path is not tested here");
+            return;
+        }
+        for dims in [
+            &[24usize, 30, 24, 12, 3][..],
+            &[5, 15, 5, 2],
+            &[28, 32, 32, 12, 3],
+            &[3, 7, 1],
+            &[32, 17, 32],
+        ] {
+            let m = random_mlp(dims, 51);
+            for n in [1usize, 15, 16, 17, 33, 130, 1031] {
+                let x = random_input(dims[0], n, 90 + n as u64);
+                let mut got = vec![f32::NAN; m.out_dim() * n];
+                let mut sc = Scratch::new(m.max_width(), 128);
+                forward(
+                    &m,
+                    &x,
+                    n,
+                    &mut got,
+                    &mut Exec::caller(&mut sc).with_isa(Isa::Amx),
+                );
+                let mut f32s = vec![0.0; m.out_dim() * n];
+                forward(
+                    &m,
+                    &x,
+                    n,
+                    &mut f32s,
+                    &mut Exec::caller(&mut sc).with_isa(Isa::Scalar),
+                );
+                let (mut se, mut ss, mut k) = (0.0f64, 0.0f64, 0usize);
+                for s in 0..n {
+                    let xs: Vec<f32> = (0..dims[0]).map(|f| x[f * n + s]).collect();
+                    let e = amx::emulate(&m, &xs);
+                    for (o, &eo) in e.iter().enumerate() {
+                        let g = got[o * n + s];
+                        let w = f32s[o * n + s];
+                        assert!(
+                            (g - eo).abs() <= 2e-2 * (1.0 + eo.abs()),
+                            "dims {dims:?} n {n} s {s} o {o}: amx {g} vs bf16 model {eo}"
+                        );
+                        assert!(
+                            (g - w).abs() <= 0.1 * (1.0 + w.abs()),
+                            "dims {dims:?} n {n} s {s} o {o}: amx {g} vs f32 {w}"
+                        );
+                        se += ((g - eo) as f64 / (1.0 + eo.abs() as f64)).powi(2);
+                        ss += ((g - w) as f64 / (1.0 + w.abs() as f64)).powi(2);
+                        k += 1;
+                    }
+                }
+                let (re, rs) = ((se / k as f64).sqrt(), (ss / k as f64).sqrt());
+                assert!(re <= 1e-3, "dims {dims:?} n {n}: rms vs bf16 model {re}");
+                assert!(rs <= 1.5e-2, "dims {dims:?} n {n}: rms vs f32 {rs}");
+                // the pool gives the same bits
+                let mut par = vec![f32::NAN; m.out_dim() * n];
+                forward(&m, &x, n, &mut par, &mut Exec::pool().with_isa(Isa::Amx));
+                assert_eq!(par, got, "dims {dims:?} n {n}: pool differs");
+            }
+        }
+        // a network wider than 32 runs the f32 path (bit-identical to AVX-512)
+        let wide = random_mlp(&[40, 50, 2], 2);
+        let x = random_input(40, 70, 3);
+        let run = |isa| {
+            let mut out = vec![0.0; 140];
+            forward(&wide, &x, 70, &mut out, &mut Exec::pool().with_isa(isa));
+            out
+        };
+        assert_eq!(run(Isa::Amx), run(Isa::Avx512));
+        assert!(amx::Net::new(&wide).is_none());
     }
 
     #[test]

@@ -136,6 +136,8 @@ impl Model {
             isa.name()
         );
         let on = &self.mod_out_norm;
+        // the AMX form of the network, packed (or found in this thread's cache) once per call
+        let net = kernels::packed_for(isa, mlp);
         exec.drive(
             n,
             mlp.max_width(),
@@ -145,7 +147,7 @@ impl Model {
             |sc, t0, c, _| {
                 let t = sc.tile();
                 x.fill_normalized(norm, t0, c, &mut sc.input()[..dim * t], t);
-                sc.run(isa, mlp, None, c);
+                sc.run_with(isa, mlp, net.as_deref(), None, None, c);
             },
             |k, o, t, dst| {
                 let c = dst.len();

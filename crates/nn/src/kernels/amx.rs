@@ -1,0 +1,480 @@
+//! The AMX-BF16 path (`tdpbf16ps`): bf16 weights and activations, f32 accumulation, bias/ReLU and
+//! the bf16 conversion in f32 between layers. Built on stable Rust: the tile instructions through
+//! `asm!` (the `amx-tile` target feature and the AMX intrinsics are unstable in Rust 1.95), the
+//! AVX-512 BF16 conversions through the stable intrinsics.
+//!
+//! Detection: CPUID.(7,0):EDX bits 22 (AMX-BF16) and 24 (AMX-TILE), OSXSAVE and XCR0 bits 17–18
+//! (XTILECFG/XTILEDATA enabled by the OS), AVX-512F/BW/BF16 for the conversions; then Linux's
+//! permission for the tile data (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`, a raw
+//! syscall, asked once per process). Any failure makes the path unavailable.
+//!
+//! Form: the transposed product `C = W · Xᵀ` per block of 16 samples. A tile = 16 output neurons ×
+//! 32 inputs of the weights (bf16, zero-padded), B tile = the block's activations in VNNI pairs
+//! (row `r` = inputs `2r, 2r+1` of the 16 samples), C tile = 16 outputs × 16 samples in f32, started
+//! from the bias. So every layer reads and writes feature-major rows, like the f32 kernels, and
+//! the network runs on any layer sizes up to [`MAX_DIM`] (padding K to 32, outputs to 16 or 32).
+//! Between layers an AVX-512 pass applies ReLU in f32 and converts pairs of output rows to bf16
+//! (round to nearest even, `vcvtne2ps2bf16`) interleaved into the next B tiles.
+//!
+//! Determinism: element `(o, s)` of C depends only on the weights and sample `s`'s column, so a
+//! sample's result never depends on its position, the tile or the thread. The rounding of the
+//! TMUL's f32 sums is implementation specific (no sequential recipe reproduces it, see
+//! docs/networks.md): the same CPU model gives the same bits, another may differ in the last bits.
+
+use crate::mlp::Mlp;
+use std::arch::asm;
+use std::arch::x86_64::*;
+use std::cell::{Cell, RefCell};
+use std::sync::{Arc, OnceLock};
+
+/// Widest layer (inputs or outputs) the AMX path runs.
+pub const MAX_DIM: usize = 32;
+
+const ARCH_REQ_XCOMP_PERM: i64 = 0x1023;
+const XFEATURE_XTILEDATA: i64 = 18;
+const SYS_ARCH_PRCTL: i64 = 158;
+
+/// Whether the CPU and the OS support AMX-BF16 (and the AVX-512 conversions it needs here).
+pub fn cpu_supports() -> bool {
+    let r = __cpuid_count(7, 0);
+    let amx = r.edx & (1 << 22) != 0 && r.edx & (1 << 24) != 0;
+    let osxsave = __cpuid(1).ecx & (1 << 27) != 0;
+    if !(amx && osxsave) {
+        return false;
+    }
+    // SAFETY: OSXSAVE is set, so xgetbv is enabled.
+    let xcr0 = unsafe { _xgetbv(0) };
+    xcr0 & (3 << 17) == 3 << 17
+        && is_x86_feature_detected!("avx512f")
+        && is_x86_feature_detected!("avx512bw")
+        && is_x86_feature_detected!("avx512bf16")
+}
+
+/// Asks Linux for the tile-data state (once per process); whether the AMX path can run.
+pub fn enable() -> bool {
+    static OK: OnceLock<bool> = OnceLock::new();
+    *OK.get_or_init(|| {
+        if !cpu_supports() || !cfg!(target_os = "linux") {
+            return false;
+        }
+        let r: i64;
+        // SAFETY: arch_prctl(ARCH_REQ_XCOMP_PERM, 18) only changes the process's permitted
+        // XSAVE features; rcx and r11 are clobbered by `syscall`.
+        unsafe {
+            asm!("syscall",
+                inlateout("rax") SYS_ARCH_PRCTL => r,
+                in("rdi") ARCH_REQ_XCOMP_PERM, in("rsi") XFEATURE_XTILEDATA,
+                lateout("rcx") _, lateout("r11") _, options(nostack));
+        }
+        r == 0
+    })
+}
+
+/// One 16 × 64-byte tile, cache-line aligned.
+#[repr(C, align(64))]
+#[derive(Clone, Copy)]
+pub(crate) struct Tile([u8; 1024]);
+
+const ZERO: Tile = Tile([0; 1024]);
+
+/// One layer packed for the tiles: `nt` (1 or 2) A tiles of weights (row `o` = output `16t + o`,
+/// 32 bf16 inputs) and bias tiles (row `o` = the bias of output `16t + o` 16 times, f32).
+struct Layer {
+    in_dim: usize,
+    out_dim: usize,
+    w: [Tile; 2],
+    bias: [Tile; 2],
+    nt: usize,
+}
+
+/// A network packed for the AMX path ([`Net::new`]).
+pub struct Net {
+    layers: Vec<Layer>,
+}
+
+impl std::fmt::Debug for Net {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let dims: Vec<usize> = std::iter::once(self.layers[0].in_dim)
+            .chain(self.layers.iter().map(|l| l.out_dim))
+            .collect();
+        write!(f, "amx::Net{dims:?}")
+    }
+}
+
+/// Round-to-nearest-even f32 → bf16 bits (what `vcvtne2ps2bf16` does for normal numbers).
+pub fn bf16(x: f32) -> u16 {
+    let u = x.to_bits();
+    if x.is_nan() {
+        return ((u >> 16) | 0x40) as u16;
+    }
+    (u.wrapping_add(0x7fff + ((u >> 16) & 1)) >> 16) as u16
+}
+
+/// The f32 value of bf16 bits.
+pub fn from_bf16(h: u16) -> f32 {
+    f32::from_bits((h as u32) << 16)
+}
+
+impl Net {
+    /// Packs `m`; `None` if a layer has more than [`MAX_DIM`] inputs or outputs.
+    pub fn new(m: &Mlp) -> Option<Net> {
+        if m.layers.is_empty()
+            || m.layers
+                .iter()
+                .any(|d| d.in_dim > MAX_DIM || d.out_dim > MAX_DIM || d.in_dim == 0)
+        {
+            return None;
+        }
+        let layers = m
+            .layers
+            .iter()
+            .map(|d| {
+                let mut l = Layer {
+                    in_dim: d.in_dim,
+                    out_dim: d.out_dim,
+                    w: [ZERO; 2],
+                    bias: [ZERO; 2],
+                    nt: d.out_dim.div_ceil(16),
+                };
+                for o in 0..d.out_dim {
+                    let (t, r) = (o / 16, o % 16);
+                    for i in 0..d.in_dim {
+                        let at = r * 64 + 2 * i;
+                        l.w[t].0[at..at + 2].copy_from_slice(&bf16(d.weight(o, i)).to_le_bytes());
+                    }
+                    for s in 0..16 {
+                        let at = r * 64 + 4 * s;
+                        l.bias[t].0[at..at + 4].copy_from_slice(&d.b[o].to_le_bytes());
+                    }
+                }
+                l
+            })
+            .collect();
+        Some(Net { layers })
+    }
+
+    pub fn in_dim(&self) -> usize {
+        self.layers[0].in_dim
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.layers[self.layers.len() - 1].out_dim
+    }
+
+    fn same_shape(&self, m: &Mlp) -> bool {
+        self.layers.len() == m.layers.len()
+            && self
+                .layers
+                .iter()
+                .zip(&m.layers)
+                .all(|(a, b)| a.in_dim == b.in_dim && a.out_dim == b.out_dim)
+    }
+}
+
+thread_local! {
+    /// Networks packed on this thread, with the network they were packed from (compared by
+    /// value, bit for bit, so a changed network is never run with stale weights).
+    static PACKED: RefCell<Vec<(Mlp, Arc<Net>)>> = const { RefCell::new(Vec::new()) };
+    static CONFIGURED: Cell<bool> = const { Cell::new(false) };
+}
+
+fn same_bits(a: &Mlp, b: &Mlp) -> bool {
+    let eq = |x: &[f32], y: &[f32]| {
+        x.len() == y.len() && x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits())
+    };
+    a.layers.len() == b.layers.len()
+        && a.layers.iter().zip(&b.layers).all(|(p, q)| {
+            p.in_dim == q.in_dim && p.out_dim == q.out_dim && eq(&p.w, &q.w) && eq(&p.b, &q.b)
+        })
+}
+
+/// The packed form of `m`, from this thread's cache (packed on first use; a few networks kept).
+pub fn packed(m: &Mlp) -> Option<Arc<Net>> {
+    PACKED.with(|c| {
+        let mut c = c.borrow_mut();
+        if let Some((_, n)) = c.iter().find(|(k, _)| same_bits(k, m)) {
+            return Some(n.clone());
+        }
+        let n = Arc::new(Net::new(m)?);
+        if c.len() >= 4 {
+            c.remove(0);
+        }
+        c.push((m.clone(), n.clone()));
+        Some(n)
+    })
+}
+
+/// Loads the tile configuration (palette 1, 8 tiles of 16 rows × 64 bytes) on this thread once.
+///
+/// # Safety
+/// [`enable`] returned true.
+unsafe fn configure() {
+    if CONFIGURED.with(|c| c.get()) {
+        return;
+    }
+    #[repr(C, align(64))]
+    struct Cfg([u8; 64]);
+    let mut c = Cfg([0; 64]);
+    c.0[0] = 1;
+    for t in 0..8 {
+        c.0[16 + 2 * t..18 + 2 * t].copy_from_slice(&64u16.to_le_bytes());
+        c.0[48 + t] = 16;
+    }
+    // SAFETY: a valid palette-1 configuration; AMX is enabled (caller).
+    unsafe { asm!("ldtilecfg [{0}]", in(reg) c.0.as_ptr(), options(nostack, readonly)) };
+    CONFIGURED.with(|c| c.set(true));
+}
+
+/// Buffers of one tile of samples: `y` = f32 layer outputs (32 rows, row stride `tile`), `v` = the
+/// next layer's B tiles (one per block of 16 samples).
+#[derive(Clone)]
+pub(crate) struct Buf {
+    tile: usize,
+    y: Vec<Tile>,
+    v: Vec<Tile>,
+}
+
+impl std::fmt::Debug for Buf {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "amx::Buf({} samples)", self.tile)
+    }
+}
+
+impl Buf {
+    /// For tiles of `tile` (a multiple of 16) samples.
+    pub(crate) fn new(tile: usize) -> Self {
+        debug_assert!(tile % 16 == 0);
+        Buf {
+            tile,
+            // 32 rows × tile f32 = 32·tile·4 bytes = tile/8 tiles
+            y: vec![ZERO; tile / 8],
+            v: vec![ZERO; tile / 16],
+        }
+    }
+}
+
+/// Runs `net` on `c ≤ buf.tile` samples: input row `f` of sample `j` at `x[f * xs + j]`, output row
+/// `o` at `out[o * os + j]`.
+///
+/// # Safety
+/// [`enable`] returned true; `x` holds `in_dim` rows of `c` values at stride `xs`, `out` `out_dim`
+/// rows at stride `os` (`c ≤ xs, os`); the CPU has AVX-512F/BW/BF16 (implied by [`enable`]).
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+pub(crate) unsafe fn run(
+    net: &Net,
+    x: *const f32,
+    xs: usize,
+    c: usize,
+    out: *mut f32,
+    os: usize,
+    buf: &mut Buf,
+) {
+    assert!(c <= buf.tile);
+    if c == 0 {
+        return;
+    }
+    // SAFETY: the caller's contract covers every pointer below; buffers are sized for the tile.
+    unsafe {
+        configure();
+        let blocks = c.div_ceil(16);
+        let ys = buf.tile;
+        let y = buf.y.as_mut_ptr() as *mut f32;
+        let v = buf.v.as_mut_ptr() as *mut u8;
+        to_vnni(x, xs, net.layers[0].in_dim, c, v, false);
+        let nl = net.layers.len();
+        for (l, ly) in net.layers.iter().enumerate() {
+            let w0 = ly.w[0].0.as_ptr();
+            asm!("tileloadd tmm4, [{b} + {s}*1]", b = in(reg) w0, s = in(reg) 64usize, options(nostack));
+            if ly.nt == 2 {
+                let w1 = ly.w[1].0.as_ptr();
+                asm!("tileloadd tmm5, [{b} + {s}*1]", b = in(reg) w1, s = in(reg) 64usize, options(nostack));
+            }
+            let (b0, b1) = (ly.bias[0].0.as_ptr(), ly.bias[1].0.as_ptr());
+            let cs = ys * 4; // C rows are rows of y
+            let mut j = 0;
+            while j < blocks {
+                let pair = j + 1 < blocks;
+                let va = v.add(j * 1024);
+                let ya = y.add(16 * j) as *mut u8;
+                if pair {
+                    // two blocks at once: 2 or 4 independent tdpbf16ps
+                    let vb = va.add(1024);
+                    let yb = ya.add(64);
+                    asm!(
+                        "tileloadd tmm2, [{va} + {s}*1]",
+                        "tileloadd tmm3, [{vb} + {s}*1]",
+                        "tileloadd tmm0, [{b0} + {s}*1]",
+                        "tileloadd tmm6, [{b0} + {s}*1]",
+                        "tdpbf16ps tmm0, tmm4, tmm2",
+                        "tdpbf16ps tmm6, tmm4, tmm3",
+                        "tilestored [{ya} + {cs}*1], tmm0",
+                        "tilestored [{yb} + {cs}*1], tmm6",
+                        va = in(reg) va, vb = in(reg) vb, b0 = in(reg) b0, s = in(reg) 64usize,
+                        ya = in(reg) ya, yb = in(reg) yb, cs = in(reg) cs, options(nostack)
+                    );
+                    if ly.nt == 2 {
+                        let (ya, yb) = (ya.add(16 * cs), yb.add(16 * cs));
+                        asm!(
+                            "tileloadd tmm1, [{b1} + {s}*1]",
+                            "tileloadd tmm7, [{b1} + {s}*1]",
+                            "tdpbf16ps tmm1, tmm5, tmm2",
+                            "tdpbf16ps tmm7, tmm5, tmm3",
+                            "tilestored [{ya} + {cs}*1], tmm1",
+                            "tilestored [{yb} + {cs}*1], tmm7",
+                            b1 = in(reg) b1, s = in(reg) 64usize,
+                            ya = in(reg) ya, yb = in(reg) yb, cs = in(reg) cs, options(nostack)
+                        );
+                    }
+                    j += 2;
+                } else {
+                    asm!(
+                        "tileloadd tmm2, [{va} + {s}*1]",
+                        "tileloadd tmm0, [{b0} + {s}*1]",
+                        "tdpbf16ps tmm0, tmm4, tmm2",
+                        "tilestored [{ya} + {cs}*1], tmm0",
+                        va = in(reg) va, b0 = in(reg) b0, s = in(reg) 64usize,
+                        ya = in(reg) ya, cs = in(reg) cs, options(nostack)
+                    );
+                    if ly.nt == 2 {
+                        let ya = ya.add(16 * cs);
+                        asm!(
+                            "tileloadd tmm1, [{b1} + {s}*1]",
+                            "tdpbf16ps tmm1, tmm5, tmm2",
+                            "tilestored [{ya} + {cs}*1], tmm1",
+                            b1 = in(reg) b1, s = in(reg) 64usize,
+                            ya = in(reg) ya, cs = in(reg) cs, options(nostack)
+                        );
+                    }
+                    j += 1;
+                }
+            }
+            if l + 1 < nl {
+                to_vnni(y, ys, ly.out_dim, c, v, true);
+            } else {
+                for o in 0..ly.out_dim {
+                    std::ptr::copy_nonoverlapping(y.add(o * ys), out.add(o * os), c);
+                }
+            }
+        }
+    }
+}
+
+/// Converts `rows` f32 rows of `c` samples (stride `xs`) into B tiles: tile `j` row `r` = inputs
+/// `2r, 2r+1` of samples `16j..16j+16` interleaved as bf16 pairs; rows past the inputs are zero
+/// (their weights are zero too, and a stale value could be NaN). `relu` clamps at 0 first.
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn to_vnni(x: *const f32, xs: usize, rows: usize, c: usize, v: *mut u8, relu: bool) {
+    // interleave: result word 2i = low half word i (input 2r), 2i + 1 = high half word i (2r + 1)
+    let idx = _mm512_set_epi16(
+        31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4,
+        19, 3, 18, 2, 17, 1, 16, 0,
+    );
+    let z = _mm512_setzero_ps();
+    let pairs = rows.div_ceil(2);
+    let blocks = c.div_ceil(16);
+    // SAFETY: reads stay inside the `rows × c` input (masked tail), writes inside `blocks` tiles.
+    unsafe {
+        for j in 0..blocks {
+            let n = (c - 16 * j).min(16);
+            let m: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
+            let t = v.add(j * 1024);
+            for r in 0..16 {
+                let dst = t.add(r * 64) as *mut __m512i;
+                if r >= pairs {
+                    _mm512_store_si512(dst, _mm512_setzero_si512());
+                    continue;
+                }
+                let mut a = _mm512_maskz_loadu_ps(m, x.add(2 * r * xs + 16 * j));
+                let mut b = if 2 * r + 1 < rows {
+                    _mm512_maskz_loadu_ps(m, x.add((2 * r + 1) * xs + 16 * j))
+                } else {
+                    z
+                };
+                if relu {
+                    a = _mm512_max_ps(a, z);
+                    b = _mm512_max_ps(b, z);
+                }
+                let h: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(b, a));
+                _mm512_store_si512(dst, _mm512_permutexvar_epi16(idx, h));
+            }
+        }
+    }
+}
+
+/// Runs `net` (packed from a network of the same shape as `m`) through [`run`] with slices.
+/// Panics if the slices are too short.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn run_slices(
+    net: &Net,
+    m: &Mlp,
+    x: &[f32],
+    xs: usize,
+    out: &mut [f32],
+    os: usize,
+    c: usize,
+    buf: &mut Buf,
+) {
+    assert!(net.same_shape(m), "packed network of another shape");
+    assert!(enable(), "AMX is not available on this CPU");
+    super::check_rows(x, net.in_dim(), xs, c, "input");
+    super::check_rows(out, net.out_dim(), os, c, "output");
+    // SAFETY: AMX enabled (asserted), rows checked.
+    unsafe { run(net, x.as_ptr(), xs, c, out.as_mut_ptr(), os, buf) }
+}
+
+/// Peak `tdpbf16ps` throughput of one core in GFLOP/s: 4 independent 16×16×32 products per
+/// iteration (16384 FLOP each) on zero tiles, `iters` iterations.
+///
+/// # Safety
+/// [`enable`] returned true.
+pub(crate) unsafe fn peak(iters: u64) {
+    // SAFETY: AMX enabled (caller); the tiles only hold zeros loaded from `z`.
+    unsafe {
+        configure();
+        let z = ZERO;
+        asm!(
+            "tileloadd tmm4, [{z} + {s}*1]",
+            "tileloadd tmm5, [{z} + {s}*1]",
+            "tileloadd tmm6, [{z} + {s}*1]",
+            "tileloadd tmm7, [{z} + {s}*1]",
+            "tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3",
+            z = in(reg) z.0.as_ptr(), s = in(reg) 64usize, options(nostack)
+        );
+        for _ in 0..iters {
+            asm!(
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                options(nostack, nomem)
+            );
+        }
+    }
+}
+
+/// The scalar model of the AMX arithmetic (bf16 inputs, weights and hidden activations, sums in
+/// f64): what the kernel computes up to the TMUL's f32 summation. For tests and error studies.
+pub fn emulate(m: &Mlp, x: &[f32]) -> Vec<f32> {
+    let r = |v: f32| from_bf16(bf16(v));
+    let mut a: Vec<f32> = x.iter().map(|&v| r(v)).collect();
+    let nl = m.layers.len();
+    for (l, d) in m.layers.iter().enumerate() {
+        let y: Vec<f32> = (0..d.out_dim)
+            .map(|o| {
+                let s: f64 = a
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &ai)| r(d.weight(o, i)) as f64 * ai as f64)
+                    .sum::<f64>()
+                    + d.b[o] as f64;
+                if l + 1 < nl {
+                    r((s as f32).max(0.0))
+                } else {
+                    s as f32
+                }
+            })
+            .collect();
+        a = y;
+    }
+    a
+}
