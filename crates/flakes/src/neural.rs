@@ -1034,7 +1034,9 @@ mod tests {
         m.meta.modifier_step = ModifierStep::Frame;
         m.validate(&fireflakes_base::error::Subject::named("t"))
             .unwrap();
-        let adv = NeuralAdvector::new(Arc::new(m));
+        let mut adv = NeuralAdvector::new(Arc::new(m));
+        // an f32 path: the layout is checked to 1e-5 (the AMX path rounds activations to bf16)
+        adv.isa = Isa::detect();
         let fire = plume_frame(&PlumeParams::small(), 2);
         let (lo, hi) = fire.world_bounds();
         let mut fl = Flakes::default();
