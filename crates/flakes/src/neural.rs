@@ -525,7 +525,8 @@ impl Advector for NeuralAdvector {
 
 /// The modifier's features of a chunk of flakes: the 7-point stencil of the fire velocity at each
 /// flake's voxel (clamped at the box) and the flake velocity, in voxels/frame; normalised in the
-/// same pass as the gather (the same arithmetic as gathering, then [`Normalizer::normalize_tile`]).
+/// same pass as the gather (the same arithmetic as gathering, then
+/// [`fireflakes_nn::Normalizer::normalize_tile`]).
 struct Stencil<'a> {
     fire: &'a FireFrame,
     /// world/s → voxels/frame per axis.

@@ -243,7 +243,7 @@ impl std::fmt::Debug for Buf {
 impl Buf {
     /// For tiles of `tile` (a multiple of 16) samples.
     pub(crate) fn new(tile: usize) -> Self {
-        debug_assert!(tile % 16 == 0);
+        debug_assert!(tile.is_multiple_of(16));
         Buf {
             tile,
             // 32 rows × tile f32 = 32·tile·4 bytes = tile/8 tiles
