@@ -304,7 +304,7 @@ fn ply_dump_agrees_on_counts_and_ranges() {
         ("vx", "float", &f.vx),
         ("vy", "float", &f.vy),
         ("vz", "float", &f.vz),
-        ("id", "uint", &idf),
+        ("flake_id", "uint", &idf),
         ("age", "float", &f.age),
         ("life", "float", &f.life),
         ("temperature", "float", &f.temperature),
@@ -333,7 +333,7 @@ fn ply_dump_agrees_on_counts_and_ranges() {
                 pr["range"][0].as_f64().unwrap(),
                 pr["range"][1].as_f64().unwrap(),
             ];
-            if name == "id" {
+            if name == "flake_id" {
                 assert_eq!(got, [0.0, u32::MAX as f64]);
             } else {
                 assert!(
@@ -395,7 +395,14 @@ fn usd_core_opens_the_layers() {
     let f = sample(2000);
     let p = dir.path().join("frame.0012.usda");
     cache::write(&p, &f, &meta(false, true)).unwrap();
-    let j = run_json(&["-c".as_ref(), USD_CHECK.as_ref(), p.as_os_str()]);
+    // a per-frame file holds one time sample at its frame (so value clips stitch and animate)
+    let j = run_json(&[
+        "-c".as_ref(),
+        USD_CHECK.as_ref(),
+        p.as_os_str(),
+        "12".as_ref(),
+    ]);
+    assert_eq!(j["samples"], serde_json::json!([12.0]));
     assert_eq!(j["type"], "Points");
     for k in ["count", "nv", "nids", "nw", "temp_n", "life_n"] {
         assert_eq!(j[k], 2000, "{k}");
@@ -577,12 +584,13 @@ st = Usd.Stage.Open(sys.argv[1])  # the stage must outlive its prims
 prim = st.GetDefaultPrim()
 pv = UsdGeom.PrimvarsAPI(prim)
 q = pv.GetPrimvar("orient")
-o = q.Get()
+t = float(sys.argv[2])  # a per-frame file holds one time sample at its frame
+o = q.Get(t)
 print(json.dumps({"type": str(q.GetTypeName()), "interp": q.GetInterpolation(), "n": len(o),
-  "q7": [o[7].GetReal()] + list(o[7].GetImaginary()), "w7": list(pv.GetPrimvar("w").Get()[7]),
-  "ash": list(pv.GetPrimvar("ash").Get()[:3]), "stuck": list(pv.GetPrimvar("stuck").Get()[:3])}))
+  "q7": [o[7].GetReal()] + list(o[7].GetImaginary()), "w7": list(pv.GetPrimvar("w").Get(t)[7]),
+  "ash": list(pv.GetPrimvar("ash").Get(t)[:3]), "stuck": list(pv.GetPrimvar("stuck").Get(t)[:3])}))
 "#;
-    let j = run_json(&["-c".as_ref(), script.as_ref(), u.as_os_str()]);
+    let j = run_json(&["-c".as_ref(), script.as_ref(), u.as_os_str(), "12".as_ref()]);
     assert_eq!(j["type"], "quatf[]");
     assert_eq!(j["interp"], "vertex");
     assert_eq!(j["n"], 3000);

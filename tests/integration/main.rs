@@ -14,6 +14,7 @@ mod nn;
 mod physics;
 mod reliability;
 mod run;
+mod source;
 mod train;
 mod train_caches;
 mod train_roundtrip;
