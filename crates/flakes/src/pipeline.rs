@@ -199,7 +199,7 @@ pub fn sort_by_slab(fire: &FireFrame, fl: &mut Flakes) {
 }
 
 /// Slab of a flake that dies this frame.
-const DEAD_SLAB: u32 = u32::MAX;
+pub const DEAD_SLAB: u32 = u32::MAX;
 
 /// The flakes' new order after a frame: the survivors (slab ≠ [`DEAD_SLAB`]) sorted by slab with a
 /// stable counting sort (within a slab, the previous order). The order is a function of the flake
