@@ -107,6 +107,10 @@ impl Wedge {
 pub enum Births {
     /// `--amount TH`.
     Amount(f32),
+    /// Keyframed `--amount 'F:V,…'` (the text `Keys` displays, which parses back to the same
+    /// values): keys are in absolute frames, so every chunk passes the same text and each frame
+    /// gets the amount it gets in one run.
+    Keyed(String),
     /// `--target-count N`: a Calibrate step (OpenCue: layer) runs `fireflakes calibrate` once over
     /// the whole frame list and writes `CHECKPOINT/calibration.json`; every chunk reads the amount
     /// from it (`run --amount-from`).
@@ -472,7 +476,19 @@ pub fn openjd_template(job: &FarmJob) -> Result<String> {
                 "minValue: 0".into(),
             ],
         ),
-        Births::Amount(_) => {}
+        Births::Keyed(k) if wedge_setting != Some(WedgeSetting::Amount) => param(
+            &mut t,
+            &[
+                "name: Amount".into(),
+                "type: STRING".into(),
+                format!(
+                    "description: {}",
+                    y("the keyframed neural amount F:V,… (--amount; linear between keys, held outside)")
+                ),
+                format!("default: {}", y(k)),
+            ],
+        ),
+        Births::Amount(_) | Births::Keyed(_) => {}
     }
     if wedge_setting != Some(WedgeSetting::Seed) {
         param(
@@ -570,7 +586,7 @@ pub fn openjd_template(job: &FarmJob) -> Result<String> {
                 (_, Some(WedgeSetting::Amount), Some(v)) => {
                     args.extend(["--amount".into(), v.to_string()])
                 }
-                (Births::Amount(_), _, _) => {
+                (Births::Amount(_) | Births::Keyed(_), _, _) => {
                     args.extend(["--amount".into(), "{{Param.Amount}}".into()])
                 }
                 (Births::TargetCount(_), _, _) => args.extend([
@@ -840,6 +856,7 @@ pub fn opencue_spec(job: &FarmJob, cue: &CueOptions) -> Result<String> {
                     args.extend(["--amount".into(), v.to_string()])
                 }
                 (Births::Amount(a), _, _) => args.extend(["--amount".into(), a.to_string()]),
+                (Births::Keyed(k), _, _) => args.extend(["--amount".into(), k.clone()]),
                 (Births::TargetCount(_), _, _) => args.extend([
                     "--amount-from".into(),
                     format!("{}/{CALIBRATION_FILE}", checkpoint.trim_end_matches('/')),

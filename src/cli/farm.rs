@@ -230,12 +230,13 @@ fn job(c: &FarmCommon) -> anyhow::Result<FarmJob> {
             frames_text,
             frames,
             births: match a.neural.target_count {
-                Some(n) => Births::TargetCount(n),
-                None if a.neural.amount.is_constant() => Births::Amount(a.neural.amount.at(0)),
-                None => anyhow::bail!(
-                    "--amount: keyframes ({}) are not supported by the farm job writers yet; give a constant --amount or --target-count",
+                Some(_) if !a.neural.amount.is_constant() => anyhow::bail!(
+                    "--amount: keyframes ({}) with --target-count are not supported by the farm job writers: the Calibrate step's file holds one amount in [0, 1] for `run --amount-from`, which replaces --amount, while a keyed run calibrates a scale on the keys (it can exceed 1); give the keys without --target-count, or a constant --amount",
                     a.neural.amount
                 ),
+                Some(n) => Births::TargetCount(n),
+                None if a.neural.amount.is_constant() => Births::Amount(a.neural.amount.at(0)),
+                None => Births::Keyed(a.neural.amount.to_string()),
             },
             seed: a.flakes.seed,
             rest: rest(&c.run[1..]),

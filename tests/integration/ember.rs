@@ -193,3 +193,64 @@ fn no_flake_ends_a_frame_inside_a_sphere_in_the_plume_and_ember_runs_are_thread_
     let g = fireflakes::cache::read(&plain).unwrap();
     assert!(g.spin.is_none() && g.state.is_none());
 }
+
+#[test]
+fn scene_solids_as_a_moving_collision_pattern_keep_every_flake_out_on_every_frame() {
+    // `scene --solids` writes the moving bodies of the scene as level sets per frame; `run
+    // --collision` with that pattern must leave no flake inside the frame's solid
+    let d = tempfile::tempdir().unwrap();
+    let fire = d.path().join("fire.$F4.vdb");
+    let solid = d.path().join("solid.$F4.vdb");
+    let o = bin()
+        .args(["--progress", "none", "scene", "rotating-fireball"])
+        .args(["--res", "16x32x32", "--frames", "12", "--output"])
+        .arg(&fire)
+        .arg("--solids")
+        .arg(&solid)
+        .output()
+        .unwrap();
+    ok(&o);
+    let run = |out: &Path, extra: &[&str]| {
+        bin()
+            .args(["--progress", "none", "run", "--method", "physics"])
+            .arg("--input")
+            .arg(&fire)
+            .arg("--output")
+            .arg(out.join("fl.$F4.ply"))
+            .args(["--seed", "5", "--birth-chance", "1"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    // φ of the frame's solid at every flake of that frame's cache: (flakes inside, flakes)
+    let inside = |dir: &Path| -> (usize, usize, usize) {
+        let (mut n, mut total, mut frames_with) = (0, 0, 0);
+        for f in 1..=12 {
+            let s = PathBuf::from(solid.to_string_lossy().replace("$F4", &format!("{f:04}")));
+            let g = read_world_grid(&s, None, GridUse::Collision, 1 << 26).unwrap();
+            let h = g.voxel_size();
+            let c = fireflakes::cache::read(&dir.join(format!("fl.{f:04}.ply"))).unwrap();
+            total += c.len();
+            let k = (0..c.len())
+                .filter(|&k| g.sample([c.px[k], c.py[k], c.pz[k]]) < -1e-4 * h)
+                .count();
+            n += k;
+            frames_with += usize::from(k > 0);
+        }
+        (n, total, frames_with)
+    };
+    let free = d.path().join("free");
+    ok(&run(&free, &[]));
+    let (n_free, total_free, frames_free) = inside(&free);
+    // not vacuous: without the collision the moving solid holds flakes on several frames
+    assert!(
+        n_free > 10 && frames_free >= 3,
+        "{n_free} of {total_free} flakes inside on {frames_free} frames without collision"
+    );
+    let col = d.path().join("col");
+    let pat = solid.to_string_lossy().into_owned();
+    ok(&run(&col, &["--collision", &pat, "--bounce", "0.3"]));
+    let (n, total, _) = inside(&col);
+    assert_eq!(n, 0, "{n} of {total} flakes inside the moving solid");
+    assert!(total > total_free / 4, "{total} vs {total_free}");
+}

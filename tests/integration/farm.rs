@@ -495,3 +495,74 @@ fn opencue_paths_are_written_absolute_and_root_is_refused() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("root"));
 }
+
+#[test]
+fn keyed_amount_reaches_every_chunk_and_the_chunks_equal_one_run() {
+    let input = prerequisites("outline.cuerun, outline.modules.shell, packaging");
+    let d = tempfile::tempdir().unwrap();
+    // keys in absolute frames: nothing born on frames 1-3, a ramp, a hold after 12
+    let keys = "1:0,3:0,8:0.2,12:0.05";
+    one_run(&input, &d.path().join("one"), &["--amount", keys]);
+    let out = d.path().join("cue");
+    let run = |births: &[&str]| {
+        farm(
+            "opencue",
+            &[
+                "--chunk-size",
+                "6",
+                "--user",
+                "ci",
+                "--uid",
+                "1000",
+                "--executable",
+                &bin().to_string_lossy(),
+                "--output",
+                "job.xml",
+            ],
+            &[
+                &["run", "--input", &input, "--output"][..],
+                &[&*format!("{}/fl.$F4.bgeo", out.display())],
+                &["--checkpoint", &d.path().join("ck").to_string_lossy()],
+                &["--frames", "1-16"],
+                births,
+                PLUME,
+            ]
+            .concat(),
+            d.path(),
+        )
+    };
+    ok(&run(&["--amount", keys]), "farm opencue --amount KEYS");
+    let xml = std::fs::read_to_string(d.path().join("job.xml")).unwrap();
+    assert_eq!(
+        xml.matches(&format!("--amount {keys}")).count(),
+        3,
+        "every chunk layer passes the keys: {xml}"
+    );
+    let o = Command::new(python())
+        .arg(repo().join("scripts/farm/opencue_local_run.py"))
+        .arg("job.xml")
+        .current_dir(d.path())
+        .output()
+        .unwrap();
+    ok(&o, "opencue_local_run.py");
+    let one = caches(&d.path().join("one"));
+    assert_eq!(
+        one,
+        caches(&out),
+        "3 OpenCue chunks with keys == one keyed run"
+    );
+    // the keys act: frames 1-3 hold no flake (amount 0), later frames do
+    let counts: Vec<usize> = one.iter().map(|(_, b)| b.len()).collect();
+    assert!(
+        counts[..3].iter().all(|&n| n == counts[0]) && counts[15] > counts[0],
+        "{counts:?}"
+    );
+    // keys with --target-count stay refused (the calibration file holds one amount in [0, 1])
+    let o = run(&["--amount", keys, "--target-count", "500"]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("--amount") && e.contains("--target-count"),
+        "{e}"
+    );
+}

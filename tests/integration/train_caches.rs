@@ -224,3 +224,26 @@ fn train_caches_with_mismatched_frame_ranges_are_refused() {
     );
     refused(d, &out, &["frame 5", "fire.0005.vdb"]);
 }
+
+#[test]
+fn train_caches_refuse_the_extended_modifier() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = fireflakes(
+        [
+            "--progress",
+            "none",
+            "train",
+            "--fire",
+            "fire.$F4.vdb",
+            "--flakes",
+            "fl.$F4.ply",
+            "--modifier-arch",
+            "extended",
+            "--output",
+            "m.safetensors",
+        ],
+        d,
+    );
+    refused(d, &out, &["--modifier-arch", "paper's inputs only"]);
+}
