@@ -28,4 +28,5 @@ pub mod input;
 pub mod learn;
 pub mod sequence;
 pub mod session;
+pub mod source;
 pub mod vdb;
