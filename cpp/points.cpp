@@ -32,7 +32,8 @@ void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const P
             p.pscale.size() != n || p.temperature.size() != n)
             throw std::runtime_error("invalid: points grid '" + name + "': attribute lengths differ");
         if ((!p.orient.empty() && p.orient.size() != 4 * n) || (!p.w.empty() && p.w.size() != 3 * n) ||
-            (!p.ash.empty() && p.ash.size() != n) || (!p.stuck.empty() && p.stuck.size() != n))
+            (!p.ash.empty() && p.ash.size() != n) || (!p.stuck.empty() && p.stuck.size() != n) ||
+            (!p.cd.empty() && p.cd.size() != 3 * n))
             throw std::runtime_error("invalid: points grid '" + name + "': ember attribute lengths differ");
         if (!(voxel_size > 0.0) || !std::isfinite(voxel_size))
             throw std::runtime_error("invalid: points grid '" + name + "': voxel size must be > 0");
@@ -69,6 +70,11 @@ void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const P
             for (size_t i = 0; i < n; ++i) wv[i] = Vec3f(p.w[3 * i], p.w[3 * i + 1], p.w[3 * i + 2]);
             populate<Vec3f>(tree, itree, "w", wv);
         }
+        if (!p.cd.empty()) {
+            std::vector<Vec3f> cv(n);
+            for (size_t i = 0; i < n; ++i) cv[i] = Vec3f(p.cd[3 * i], p.cd[3 * i + 1], p.cd[3 * i + 2]);
+            populate<Vec3f>(tree, itree, "Cd", cv);
+        }
         if (!p.ash.empty()) populate<int32_t>(tree, itree, "ash", p.ash);
         if (!p.stuck.empty()) populate<int32_t>(tree, itree, "stuck", p.stuck);
         g->setName(name);
@@ -103,7 +109,10 @@ PointsC read_points_grid(VdbFile &vf, rust::Str grid_) {
                 vh.reset(new points::AttributeHandle<Vec3f>(leaf->constAttributeArray(vi)));
             }
             if (out.attributes.empty())
-                for (const auto &kv : desc.map()) out.attributes.push_back(rust::String(kv.first));
+                for (const auto &kv : desc.map()) {
+                    out.attributes.push_back(rust::String(kv.first));
+                    out.attribute_types.push_back(rust::String(desc.valueType(kv.second)));
+                }
             std::unique_ptr<points::AttributeHandle<int32_t>> id32;
             std::unique_ptr<points::AttributeHandle<int64_t>> id64;
             // the id: `id`, else `flake_id`
@@ -138,6 +147,10 @@ PointsC read_points_grid(VdbFile &vf, rust::Str grid_) {
                     throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute orient has type " + desc.valueType(qi));
                 qh.reset(new points::AttributeHandle<math::Quats>(leaf->constAttributeArray(qi)));
             }
+            std::unique_ptr<points::AttributeHandle<Vec3f>> ch;
+            size_t ci = pos_of("Cd");
+            if (ci != points::AttributeSet::INVALID_POS && type_is(ci, "vec3s"))
+                ch.reset(new points::AttributeHandle<Vec3f>(leaf->constAttributeArray(ci)));
             size_t wi = pos_of("w");
             if (wi != points::AttributeSet::INVALID_POS) {
                 if (!type_is(wi, "vec3s"))
@@ -171,6 +184,10 @@ PointsC read_points_grid(VdbFile &vf, rust::Str grid_) {
                 if (wh) {
                     Vec3f w = wh->get(i);
                     for (int c = 0; c < 3; ++c) out.w.push_back(w[c]);
+                }
+                if (ch) {
+                    Vec3f c = ch->get(i);
+                    for (int k = 0; k < 3; ++k) out.cd.push_back(c[k]);
                 }
                 if (ah) out.ash.push_back(ah->get(i));
                 if (sh) out.stuck.push_back(sh->get(i));

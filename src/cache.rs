@@ -64,5 +64,5 @@ fn write_vdb(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
             MetaValue::Str(concat!("fireflakes ", env!("CARGO_PKG_VERSION")).to_string()),
         ),
     ];
-    crate::vdb::write_points(path, flakes, meta.voxel_size, &md)
+    crate::vdb::write_points(path, flakes, meta.voxel_size, &md, meta.with_cd)
 }

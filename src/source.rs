@@ -600,11 +600,21 @@ impl Detection {
 
 /// Detect the source for a run and apply it: grid names, units, temperature scale, fps (the run's
 /// too), and the physics up direction when not given. Does nothing without a request.
+///
+/// The measurement reads the whole sequence on disk, not only `frames` (the frames this run or
+/// chunk asked for): every chunk of a job and a resumed run then measure the same units, and a
+/// checkpoint written by one chunk matches the next.
 pub fn resolve_spec(spec: &mut RunSpec, frames: &[FrameFile]) -> Result<()> {
     let Some(req) = spec.input.source.clone() else {
         return Ok(());
     };
-    let d = detect(&spec.input, frames, &req)?;
+    let whole = FireInput {
+        frames: None,
+        ..spec.input.clone()
+    }
+    .resolve()
+    .unwrap_or_else(|_| frames.to_vec());
+    let d = detect(&spec.input, &whole, &req)?;
     spec.input.names = d.names.clone();
     spec.input.units = d.units();
     spec.input.policy.temperature_scale = d.temperature_scale;

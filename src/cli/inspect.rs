@@ -66,6 +66,16 @@ struct FileReport {
     roles: Roles,
     #[serde(skip_serializing_if = "Option::is_none")]
     fire_frame: Option<FrameSummary>,
+    /// The attributes of the points grid (name, OpenVDB value type) when the file holds one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    point_attributes: Option<Vec<PointAttribute>>,
+}
+
+#[derive(serde::Serialize)]
+struct PointAttribute {
+    name: String,
+    #[serde(rename = "type")]
+    value_type: String,
 }
 
 fn inspect_file(path: &Path, frame: i64, a: &InspectArgs) -> fireflakes::Result<FileReport> {
@@ -90,7 +100,18 @@ fn inspect_file(path: &Path, frame: i64, a: &InspectArgs) -> fireflakes::Result<
     } else {
         None
     };
+    let point_attributes = if infos.iter().any(|g| g.value_type == "points") {
+        Some(
+            vdb::point_attributes(path)?
+                .into_iter()
+                .map(|(name, value_type)| PointAttribute { name, value_type })
+                .collect(),
+        )
+    } else {
+        None
+    };
     Ok(FileReport {
+        point_attributes,
         fire_frame,
         frame,
         path: path.display().to_string(),
@@ -223,6 +244,13 @@ fn print_table(r: &FileReport) {
             if f.has_flame { ", flame" } else { "" },
             if f.has_fuel { ", fuel" } else { "" }
         );
+    }
+    if let Some(pa) = &r.point_attributes {
+        let a: Vec<String> = pa
+            .iter()
+            .map(|a| format!("{} ({})", a.name, a.value_type))
+            .collect();
+        println!("  point attributes: {}", a.join(", "));
     }
     if !r.metadata.is_empty() {
         let m: Vec<String> = r.metadata.iter().map(|(k, v)| format!("{k}={v}")).collect();

@@ -77,8 +77,13 @@ pub(crate) mod ffi {
         w: Vec<f32>,
         ash: Vec<i32>,
         stuck: Vec<i32>,
+        /// `Cd` (linear r, g, b per point, vec3s in the file); empty: not written / not in the
+        /// grid.
+        cd: Vec<f32>,
         /// Reading: the attribute names of the grid (writing: ignored).
         attributes: Vec<String>,
+        /// Reading: the OpenVDB value type of each of `attributes` (`vec3s`, `float`, `int32`…).
+        attribute_types: Vec<String>,
     }
 
     unsafe extern "C++" {

@@ -81,7 +81,7 @@ pub use isolation::{
 };
 use isolation::{vdb_shared, Opened};
 pub use list::{bench_bare_read, drop_page_cache, file_metadata, file_stats, list_grids};
-pub use points::{read_points, read_points_with_attributes, write_points};
+pub use points::{point_attributes, read_points, read_points_with_attributes, write_points};
 use read::grid_list;
 pub use read::{read_frame, roles, Roles};
 use write::finish;

@@ -6,12 +6,15 @@ use crate::flakes::{state, Spin};
 /// Write flakes as a PointDataGrid "flakes" (Houdini reads it as points): `P` (world, voxel-local
 /// offsets as OpenVDB stores them), `v` (vec3s), `id` (int32, the u32 id bit-cast), `age`, `life`,
 /// `pscale`, `temperature` (float) and, when the run tracks them, the ember attributes `orient`
-/// (quats, x y z w), `w` (vec3s, rad/s), `ash`, `stuck` (int32 0/1). `voxel_size` is the point grid's voxel size (≈ the fire's).
+/// (quats, x y z w), `w` (vec3s, rad/s), `ash`, `stuck` (int32 0/1); with `with_cd`, `Cd` (vec3s,
+/// linear RGB: the flake colour of the other caches, [`fireflakes_caches::flake_color`]).
+/// `voxel_size` is the point grid's voxel size (≈ the fire's).
 pub fn write_points(
     path: &Path,
     flakes: &Flakes,
     voxel_size: f64,
     metadata: &[(String, MetaValue)],
+    with_cd: bool,
 ) -> Result<()> {
     path_str(path)?;
     if !flakes.check() {
@@ -40,7 +43,15 @@ pub fn write_points(
         }),
         ash: flag(flakes, state::ASH),
         stuck: flag(flakes, state::STUCK),
+        cd: if with_cd {
+            (0..flakes.len())
+                .flat_map(|k| fireflakes_caches::flake_color(flakes, k))
+                .collect()
+        } else {
+            Vec::new()
+        },
         attributes: Vec::new(),
+        attribute_types: Vec::new(),
     };
     let mut w = {
         let _g = vdb_shared();
@@ -62,22 +73,16 @@ pub fn read_points(path: &Path) -> Result<Flakes> {
     read_points_with_attributes(path).map(|(f, _)| f)
 }
 
+/// The attributes of the points grid of `path` (the one [`read_points`] reads) with their OpenVDB
+/// value types (`vec3s`, `float`, `int32`, `quats`…), in the file's order — for `inspect`.
+pub fn point_attributes(path: &Path) -> Result<Vec<(String, String)>> {
+    let p = points_grid(path)?;
+    Ok(p.attributes.into_iter().zip(p.attribute_types).collect())
+}
+
 /// [`read_points`], and which attributes the grid held (the id from `id`, else `flake_id`).
 pub fn read_points_with_attributes(path: &Path) -> Result<(Flakes, crate::cache::Attributes)> {
-    let mut o = Opened::open_validated(path)?;
-    let grids = o.grids()?;
-    let g = grids
-        .iter()
-        .find(|g| g.name == "flakes" && g.value_type == "points")
-        .or_else(|| grids.iter().find(|g| g.value_type == "points"))
-        .ok_or_else(|| Error::MissingGrid {
-            path: path.into(),
-            role: "points".into(),
-            wanted: "a PointDataGrid (flakes)".into(),
-            found: grid_list(&grids),
-        })?;
-    let _g = vdb_shared();
-    let p = ffi::read_points_grid(o.f.pin_mut(), &g.name).map_err(|e| map_err(path, e))?;
+    let p = points_grid(path)?;
     let n = p.px.len();
     let has = |n: &str| p.attributes.iter().any(|a| a == n);
     let attrs = crate::cache::Attributes {
@@ -126,6 +131,25 @@ pub fn read_points_with_attributes(path: &Path) -> Result<(Flakes, crate::cache:
         }),
     };
     Ok((f, attrs))
+}
+
+/// The points grid of `path` (`flakes`, else the first PointDataGrid), read through the bridge.
+fn points_grid(path: &Path) -> Result<ffi::PointsC> {
+    let mut o = Opened::open_validated(path)?;
+    let grids = o.grids()?;
+    let g = grids
+        .iter()
+        .find(|g| g.name == "flakes" && g.value_type == "points")
+        .or_else(|| grids.iter().find(|g| g.value_type == "points"))
+        .ok_or_else(|| Error::MissingGrid {
+            path: path.into(),
+            role: "points".into(),
+            wanted: "a PointDataGrid (flakes)".into(),
+            found: grid_list(&grids),
+        })?;
+    let _g = vdb_shared();
+    let p = ffi::read_points_grid(o.f.pin_mut(), &g.name).map_err(|e| map_err(path, e))?;
+    Ok(p)
 }
 
 /// The 0/1 values of state bit `bit` per flake; empty when the state is not tracked.

@@ -148,6 +148,51 @@ fn vdb_points_round_trip_and_vdb_print_lists_them() {
             (y.v, y.temperature, y.age, y.life, y.pscale)
         );
     }
+    // the point attributes as OpenVDB stored them (its own descriptor): no Cd unless asked for
+    let names =
+        |p: &Path| -> Vec<(String, String)> { fireflakes::vdb::point_attributes(p).unwrap() };
+    let plain = names(&p);
+    for want in [
+        ("P", "vec3s"),
+        ("v", "vec3s"),
+        ("id", "int32"),
+        ("temperature", "float"),
+    ] {
+        assert!(
+            plain.iter().any(|(n, t)| (n.as_str(), t.as_str()) == want),
+            "{want:?} not in {plain:?}"
+        );
+    }
+    assert!(!plain.iter().any(|(n, _)| n == "Cd"), "{plain:?}");
+    let pc = dir.path().join("cd.0012.vdb");
+    cache::write(&pc, &f, &meta(false, true)).unwrap();
+    let with = names(&pc);
+    assert!(
+        with.iter().any(|(n, t)| n == "Cd" && t == "vec3s"),
+        "--with-cd wrote no vec3s Cd: {with:?}"
+    );
+    assert_eq!(with.len(), plain.len() + 1, "{with:?}");
+    // and `inspect` lists them (text and JSON)
+    let bin = env!("CARGO_BIN_EXE_fireflakes");
+    let o = Command::new(bin)
+        .args(["inspect", "--json"])
+        .arg(&pc)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let pa = &j["files"][0]["point_attributes"];
+    assert!(
+        pa.as_array()
+            .is_some_and(|a| a.iter().any(|x| x["name"] == "Cd" && x["type"] == "vec3s")),
+        "{j}"
+    );
+    let o = Command::new(bin).arg("inspect").arg(&pc).output().unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains("point attributes: ") && text.contains("Cd (vec3s)"),
+        "{text}"
+    );
     // 0 points
     let e = dir.path().join("empty.vdb");
     cache::write(&e, &Flakes::new(), &meta(false, false)).unwrap();

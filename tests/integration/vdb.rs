@@ -489,7 +489,14 @@ fn points_round_trip() {
     }
     fl.id[0] = u32::MAX; // bit-cast through int32 must survive
     let p = dir.path().join("pts.vdb");
-    write_points(&p, &fl, 0.05, &[("frame".into(), MetaValue::Int(12))]).unwrap();
+    write_points(
+        &p,
+        &fl,
+        0.05,
+        &[("frame".into(), MetaValue::Int(12))],
+        false,
+    )
+    .unwrap();
     let info = list_grids(&p).unwrap();
     assert_eq!(info.len(), 1);
     assert_eq!(info[0].name, "flakes");
@@ -524,7 +531,7 @@ fn points_round_trip() {
     }
     // empty flakes write a valid, empty grid
     let pe = dir.path().join("empty.vdb");
-    write_points(&pe, &Flakes::new(), 0.05, &[]).unwrap();
+    write_points(&pe, &Flakes::new(), 0.05, &[], false).unwrap();
     assert!(read_points(&pe).unwrap().is_empty());
     let (_, attrs) = fireflakes::vdb::read_points_with_attributes(&pe).unwrap();
     assert_eq!(attrs.id, None, "no points, no attributes");
