@@ -662,63 +662,6 @@ const READ_AHEAD: usize = 0;
 /// copy of every flake column, the largest memory of a run with many flakes.
 const WRITE_SNAPSHOTS: usize = 1;
 
-/// Copy every column of `src` into `dst`, reusing `dst`'s buffers (a snapshot for the writer
-/// without a fresh allocation per frame).
-fn copy_flakes(src: &Flakes, dst: &mut Flakes) {
-    let Flakes {
-        px,
-        py,
-        pz,
-        vx,
-        vy,
-        vz,
-        temperature,
-        age,
-        life,
-        pscale,
-        id,
-        spin,
-        state,
-    } = dst;
-    for (d, s) in [
-        (px, &src.px),
-        (py, &src.py),
-        (pz, &src.pz),
-        (vx, &src.vx),
-        (vy, &src.vy),
-        (vz, &src.vz),
-        (temperature, &src.temperature),
-        (age, &src.age),
-        (life, &src.life),
-        (pscale, &src.pscale),
-    ] {
-        d.clone_from(s);
-    }
-    id.clone_from(&src.id);
-    match (&src.spin, spin) {
-        (None, d) => *d = None,
-        (Some(s), Some(d)) => {
-            for (dc, sc) in [
-                (&mut d.qx, &s.qx),
-                (&mut d.qy, &s.qy),
-                (&mut d.qz, &s.qz),
-                (&mut d.qw, &s.qw),
-                (&mut d.wx, &s.wx),
-                (&mut d.wy, &s.wy),
-                (&mut d.wz, &s.wz),
-            ] {
-                dc.clone_from(sc);
-            }
-        }
-        (Some(s), d) => *d = Some(s.clone()),
-    }
-    match (&src.state, state) {
-        (None, d) => *d = None,
-        (Some(s), Some(d)) => d.clone_from(s),
-        (Some(s), d) => *d = Some(s.clone()),
-    }
-}
-
 /// Per-frame input statistics (for choosing --temperature-scale / velocity units).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct InputStats {
@@ -1563,7 +1506,7 @@ impl Session {
                     done += 1;
                 }
                 let mut snapshot = spare.pop().unwrap_or_default();
-                copy_flakes(&state.flakes, &mut snapshot);
+                snapshot.copy_from(&state.flakes);
                 in_flight += 1;
                 if wtx
                     .send(WriteJob {

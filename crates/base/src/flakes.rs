@@ -50,12 +50,13 @@ impl Spin {
             &mut self.wz,
         ]
     }
-    fn lens_are(&self, n: usize) -> bool {
+    fn columns_ref(&self) -> [&Vec<f32>; 7] {
         [
             &self.qx, &self.qy, &self.qz, &self.qw, &self.wx, &self.wy, &self.wz,
         ]
-        .iter()
-        .all(|c| c.len() == n)
+    }
+    fn lens_are(&self, n: usize) -> bool {
+        self.columns_ref().iter().all(|c| c.len() == n)
     }
     /// `n` flakes with the identity orientation and no spin.
     pub fn identity(n: usize) -> Spin {
@@ -335,6 +336,54 @@ impl Flakes {
         self.pscale.extend_from_slice(&other.pscale);
         self.id.extend_from_slice(&other.id);
     }
+    /// The ten `f32` columns every flake has, in declaration order.
+    fn f32_columns(&self) -> [&Vec<f32>; 10] {
+        [
+            &self.px,
+            &self.py,
+            &self.pz,
+            &self.vx,
+            &self.vy,
+            &self.vz,
+            &self.temperature,
+            &self.age,
+            &self.life,
+            &self.pscale,
+        ]
+    }
+    /// [`Flakes::f32_columns`], mutable.
+    fn f32_columns_mut(&mut self) -> [&mut Vec<f32>; 10] {
+        [
+            &mut self.px,
+            &mut self.py,
+            &mut self.pz,
+            &mut self.vx,
+            &mut self.vy,
+            &mut self.vz,
+            &mut self.temperature,
+            &mut self.age,
+            &mut self.life,
+            &mut self.pscale,
+        ]
+    }
+    /// Make `self` a copy of `src`, reusing `self`'s buffers (no allocation once they are large
+    /// enough): a snapshot for a writer thread without a fresh allocation per frame.
+    pub fn copy_from(&mut self, src: &Flakes) {
+        for (d, s) in self.f32_columns_mut().into_iter().zip(src.f32_columns()) {
+            d.clone_from(s);
+        }
+        self.id.clone_from(&src.id);
+        match (&mut self.spin, &src.spin) {
+            (Some(d), Some(s)) => {
+                for (dc, sc) in d.columns().into_iter().zip(s.columns_ref()) {
+                    dc.clone_from(sc);
+                }
+            }
+            (d, s) => d.clone_from(s),
+        }
+        // `Option::clone_from` reuses the vector when both sides hold one
+        self.state.clone_from(&src.state);
+    }
     /// Replace the flakes by the ones at `order` (each index at most once, any order): one gather
     /// pass per column, the columns in parallel. With `order` the kept flakes of a compaction in
     /// their new order, this is compaction and re-ordering in one pass.
@@ -344,6 +393,8 @@ impl Flakes {
             let g: Vec<T> = order.iter().map(|&k| v[k as usize]).collect();
             *v = g;
         }
+        // the columns spelled out (not `f32_columns_mut`): the borrows of spin, id and state
+        // below must stay disjoint from these
         let mut cols: Vec<&mut Vec<f32>> = vec![
             &mut self.px,
             &mut self.py,
@@ -638,6 +689,30 @@ mod tests {
         g.extend_from(&f);
         assert_eq!(g, f);
         assert!(g.spin.is_none() && g.state.is_none());
+    }
+
+    #[test]
+    fn copy_from_gives_an_equal_copy_whatever_the_target_held() {
+        let mut plain = Flakes::new();
+        for i in 0..4 {
+            plain.push(flake(i));
+        }
+        let mut ember = plain.clone();
+        ember.track_spin();
+        ember.track_state();
+        ember.spin.as_mut().unwrap().wz[2] = 7.0;
+        ember.state.as_mut().unwrap()[1] = state::ASH;
+        ember.push(flake(9));
+        // into an empty target, a longer one with the optional columns, and back to plain
+        let mut dst = Flakes::new();
+        for src in [&ember, &plain, &ember, &ember] {
+            dst.copy_from(src);
+            assert_eq!(&dst, src);
+            assert!(dst.check());
+        }
+        dst.copy_from(&plain);
+        assert_eq!(dst, plain);
+        assert!(dst.spin.is_none() && dst.state.is_none());
     }
 
     #[test]
