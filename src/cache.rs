@@ -66,3 +66,144 @@ fn write_vdb(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
     ];
     crate::vdb::write_points(path, flakes, meta.voxel_size, &md, meta.with_cd)
 }
+
+/// The frames of one animated `.usda` (a stage written by `run --output flakes.usda`): every time
+/// sample, read once.
+#[derive(Debug)]
+pub struct AnimatedStage {
+    pub path: std::path::PathBuf,
+    /// (frame, flakes) in frame order.
+    frames: Vec<(i64, Flakes)>,
+}
+
+impl AnimatedStage {
+    /// The stage at `path` when it is one: a `.usda` whose points have time samples (at whole
+    /// frames; a fractional time code is an error naming the file). `None` for any other file.
+    pub fn open(path: &Path) -> Result<Option<AnimatedStage>> {
+        if format_for(path).ok() != Some(Format::Usda) || !path.is_file() {
+            return Ok(None);
+        }
+        let samples = fireflakes_caches::usd::read_samples(path)?;
+        if samples.is_empty() {
+            return Ok(None);
+        }
+        let mut frames = Vec::with_capacity(samples.len());
+        for (t, f) in samples {
+            if t.fract() != 0.0 || !t.is_finite() || t.abs() > 1e15 {
+                return Err(Error::invalid(
+                    path,
+                    format!("time code {t} is not a whole frame"),
+                ));
+            }
+            frames.push((t as i64, f));
+        }
+        frames.sort_by_key(|f| f.0);
+        Ok(Some(AnimatedStage {
+            path: path.to_path_buf(),
+            frames,
+        }))
+    }
+
+    /// The frames it holds, in order.
+    pub fn frames(&self) -> Vec<i64> {
+        self.frames.iter().map(|f| f.0).collect()
+    }
+
+    /// The flakes at `frame`, if the stage has a sample there.
+    pub fn get(&self, frame: i64) -> Option<&Flakes> {
+        self.frames
+            .binary_search_by_key(&frame, |f| f.0)
+            .ok()
+            .map(|i| &self.frames[i].1)
+    }
+}
+
+/// One frame of a flake-cache sequence: its own file, or a time sample of an animated stage.
+#[derive(Clone, Debug)]
+pub struct CacheFrame {
+    pub frame: i64,
+    /// The file (the stage's for a time sample).
+    pub path: std::path::PathBuf,
+    /// The frame whose data this is (differs from `frame` for `Missing::Hold`).
+    pub source_frame: i64,
+    stage: Option<std::sync::Arc<AnimatedStage>>,
+}
+
+impl CacheFrame {
+    /// The flakes of the frame.
+    pub fn read(&self) -> Result<Flakes> {
+        match &self.stage {
+            None => read(&self.path),
+            Some(s) => s.get(self.source_frame).cloned().ok_or_else(|| {
+                Error::invalid(
+                    &self.path,
+                    format!("has no time sample at frame {}", self.source_frame),
+                )
+            }),
+        }
+    }
+}
+
+/// The frames of a flake-cache pattern: the files of a pattern with a frame token, or — a `.usda`
+/// with no frame token holding time samples — the stage's time samples (startTimeCode ..
+/// endTimeCode); any other single file is frame 0 (or every requested frame). `frames`: the frames
+/// wanted (default: all there are), `missing`: what to do with a wanted frame that is not there.
+pub fn cache_frames(
+    pattern: &str,
+    frames: Option<&[i64]>,
+    missing: crate::sequence::Missing,
+) -> Result<Vec<CacheFrame>> {
+    use crate::sequence::{Missing, Sequence};
+    let seq = Sequence::parse(pattern)?;
+    let stage = if seq.is_single() {
+        AnimatedStage::open(Path::new(pattern))?
+    } else {
+        None
+    };
+    let Some(stage) = stage else {
+        return Ok(seq
+            .resolve(frames, missing)?
+            .into_iter()
+            .map(|s| CacheFrame {
+                frame: s.frame,
+                source_frame: s.held_from.unwrap_or(s.frame),
+                path: s.path,
+                stage: None,
+            })
+            .collect());
+    };
+    let on = stage.frames();
+    let stage = std::sync::Arc::new(stage);
+    let wanted = frames.map_or_else(|| on.clone(), <[i64]>::to_vec);
+    let mut out = Vec::with_capacity(wanted.len());
+    for f in wanted {
+        let src = if on.binary_search(&f).is_ok() {
+            f
+        } else {
+            match missing {
+                Missing::Skip => continue,
+                Missing::Hold => {
+                    let i = on.partition_point(|&x| x < f);
+                    on[i.saturating_sub(1)]
+                }
+                Missing::Error => {
+                    return Err(Error::invalid(
+                        &stage.path,
+                        format!(
+                            "has no time sample at frame {f} (its frames: {}..{})",
+                            on[0],
+                            on[on.len() - 1]
+                        ),
+                    ))
+                }
+            }
+        };
+        out.push(CacheFrame {
+            frame: f,
+            path: stage.path.clone(),
+            source_frame: src,
+            stage: Some(stage.clone()),
+        });
+    }
+    Ok(out)
+}

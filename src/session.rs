@@ -27,7 +27,8 @@ use crate::grids::{EmberGrids, EmberInputs, FrameGrids};
 use crate::input::{FireInput, FrameFile};
 use crate::math::above;
 use crate::neural::{
-    calibrate_amount, model_deaths, model_substeps, BirthMode, NeuralAdvector, NeuralBirth,
+    calibrate_amount, model_deaths, model_substeps, BirthMode, NetFrame, NeuralAdvector,
+    NeuralBirth,
 };
 use crate::nn::{Isa, Kernel, Model};
 use crate::pipeline::{self, FrameStats, Params, State};
@@ -331,6 +332,15 @@ impl RunSpec {
         let up = crate::math::norm(m.up);
         if !above(up, 0.0) || !up.is_finite() {
             return Err(Error::param("up", "must be a finite, non-zero vector"));
+        }
+        if self.method == Method::Neural && NetFrame::for_up(m.up).is_none() {
+            return Err(Error::param(
+                "up",
+                format!(
+                    "{:?} is not along an axis: the neural method turns its Y-up networks by quarter turns, so up must be ±x, ±y or ±z",
+                    m.up
+                ),
+            ));
         }
         if self.neural.target_count.is_some() && self.method != Method::Neural {
             return Err(Error::param(
@@ -998,8 +1008,20 @@ impl Session {
             b.prior = p;
         }
         b.amount = amount;
+        b.frame = self.net_frame()?;
         b.validate()?;
         Ok(b)
+    }
+
+    /// The input's axes in the networks' Y-up frame: from the up direction (the source's up axis,
+    /// or `--up`), so a Z-up input's buoyancy is learnt buoyancy along +Z.
+    fn net_frame(&self) -> Result<NetFrame> {
+        NetFrame::for_up(self.spec.motion.up).ok_or_else(|| {
+            Error::param(
+                "up",
+                "the neural method needs an up direction along an axis (±x, ±y or ±z): its networks are turned by quarter turns",
+            )
+        })
     }
 
     /// The amount giving `spec.neural.target_count` births over the frames: one generator-only
@@ -1118,6 +1140,7 @@ impl Session {
                 let b = self.neural_birth(model.clone(), amount)?;
                 let mut a = NeuralAdvector::new(model.clone());
                 a.isa = self.spec.neural.isa()?;
+                a.frame = self.net_frame()?;
                 a.heat_rate = self.spec.motion.heat_rate;
                 a.cool_rate = self.spec.motion.cool_rate;
                 (Box::new(b), Box::new(a))
@@ -1677,6 +1700,76 @@ mod tests {
             st2.stats.iter().map(|s| s.alive).collect::<Vec<_>>()
         );
         assert_eq!(rep.stats.last().unwrap().alive, st2.flakes.len() as u64);
+    }
+
+    /// A Z-up input (the plume turned as Blender stores it) run with up Z: the neural method's
+    /// births are the Y-up run's voxel for voxel (the same count every frame) and its flakes rise
+    /// along +Z as the Y-up run's rise along +Y (the networks see the fire turned into their Y-up
+    /// frame). Seen as if it were Y up, the learnt buoyancy pushes along +Y, sideways.
+    #[test]
+    fn the_neural_method_follows_a_z_up_input() {
+        struct ZUp(PlumeParams);
+        impl FrameSource for ZUp {
+            fn read(&self, f: &FrameFile) -> Result<FireFrame> {
+                let mut fire = plume_frame(&self.0, f.frame);
+                fire.frame = f.frame;
+                Ok(crate::neural::turn_to_z_up(&fire))
+            }
+        }
+        #[derive(Default)]
+        struct Last(Mutex<Option<Flakes>>);
+        impl FrameSink for Arc<Last> {
+            fn write(&self, _: i64, flakes: &Flakes, _: f64) -> Result<()> {
+                *self.0.lock().unwrap() = Some(flakes.clone());
+                Ok(())
+            }
+        }
+        let run = |z_up: bool, up: [f32; 3]| -> (Vec<u64>, Flakes) {
+            let mut spec = RunSpec::new(FireInput::new("fire.$F4.vdb"));
+            assert_eq!(spec.method, Method::Neural);
+            spec.motion.up = up;
+            let sink = Arc::new(Last::default());
+            let src: Box<dyn FrameSource> = if z_up {
+                Box::new(ZUp(PlumeParams::small()))
+            } else {
+                Box::new(Plume(PlumeParams::small(), None))
+            };
+            let mut s =
+                Session::with_io(spec, frames(1..=10), src, Some(Box::new(sink.clone()))).unwrap();
+            let rep = s.run(&Quiet).unwrap();
+            let born = rep.stats.iter().map(|s| s.born).collect();
+            let last = sink.0.lock().unwrap().take().unwrap();
+            (born, last)
+        };
+        let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
+        let (born_y, y) = run(false, [0.0, 1.0, 0.0]);
+        let (born_z, z) = run(true, [0.0, 0.0, 1.0]);
+        let (born_w, wrong) = run(true, [0.0, 1.0, 0.0]);
+        assert!(y.len() > 100, "{}", y.len());
+        assert_eq!(born_y, born_z);
+        let (rise_y, rise_z) = (mean(&y.vy), mean(&z.vz));
+        let (side_y, side_z) = (mean(&y.vz), -mean(&z.vy));
+        let (rise_w, side_w) = (mean(&wrong.vz), -mean(&wrong.vy));
+        eprintln!(
+            "Y up: rise {rise_y:.4} side {side_y:.4}; Z up: rise {rise_z:.4} side {side_z:.4}; \
+             Z up seen as Y up: rise {rise_w:.4} side {side_w:.4}, births {born_w:?} vs {born_y:?}"
+        );
+        assert!(rise_y > 0.0, "{rise_y}");
+        assert!(
+            (rise_z - rise_y).abs() < 0.03 * rise_y,
+            "{rise_z} vs {rise_y}"
+        );
+        assert!(
+            (side_z - side_y).abs() < 0.03 * rise_y,
+            "{side_z} vs {side_y}"
+        );
+        // without the turn (measured: rise −15 %, sideways drift 0.07 → −0.28, other births)
+        assert_ne!(born_w, born_y);
+        assert!(rise_w < 0.95 * rise_y, "{rise_w} vs {rise_y}");
+        assert!(
+            (side_w - side_y).abs() > 0.1 * rise_y,
+            "{side_w} vs {side_y}"
+        );
     }
 
     #[test]

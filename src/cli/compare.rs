@@ -2,7 +2,7 @@
 //! and the golden-regression gate (`--golden DIR`).
 
 use anyhow::{bail, Context};
-use fireflakes::cache;
+use fireflakes::cache::{self, CacheFrame};
 use fireflakes::evaluate::compare::{
     self, Drift, FrameComparison, FrameSets, NonFiniteValue, Tolerance, Tracker,
 };
@@ -20,7 +20,8 @@ use fireflakes::limits;
 
 #[derive(clap::Args, Debug)]
 pub struct CompareArgs {
-    /// Reference cache pattern (e.g. 'physics/flakes.$F4.bgeo'); with --golden, the candidate.
+    /// Reference cache pattern (e.g. 'physics/flakes.$F4.bgeo', or one animated .usda: its time
+    /// samples are the frames); with --golden, the candidate.
     #[arg(value_name = "A_PATTERN")]
     pub a: String,
     /// Cache pattern to compare against A.
@@ -79,7 +80,7 @@ pub struct CompareArgs {
 struct Plan {
     ref_pattern: String,
     cand_pattern: String,
-    files: Vec<(i64, PathBuf, PathBuf)>,
+    files: Vec<(i64, CacheFrame, CacheFrame)>,
     sets: Option<FrameSets>,
 }
 
@@ -101,18 +102,14 @@ fn golden_pattern(golden: &str, candidate: &str) -> anyhow::Result<String> {
     Ok(p.join(name).to_string_lossy().into_owned())
 }
 
-/// The frames of a sequence on disk (a single file is frame 0).
-fn on_disk(pattern: &str) -> anyhow::Result<Vec<(i64, PathBuf)>> {
+/// The frames of a sequence on disk (a single file is frame 0, an animated .usda its time
+/// samples).
+fn on_disk(pattern: &str) -> anyhow::Result<Vec<CacheFrame>> {
     let seq = Sequence::parse(pattern)?;
-    if seq.is_single() {
-        let p = PathBuf::from(pattern);
-        return Ok(if p.exists() { vec![(0, p)] } else { vec![] });
+    if seq.is_single() && !Path::new(pattern).exists() {
+        return Ok(vec![]);
     }
-    Ok(seq
-        .discover()?
-        .into_iter()
-        .map(|f| (f, seq.path_for(f)))
-        .collect())
+    Ok(cache::cache_frames(pattern, None, Missing::Error)?)
 }
 
 fn plan(args: &CompareArgs) -> anyhow::Result<Plan> {
@@ -132,13 +129,13 @@ fn plan(args: &CompareArgs) -> anyhow::Result<Plan> {
             let ref_pattern = golden_pattern(golden, &args.a)?;
             let g = on_disk(&ref_pattern).with_context(|| format!("--golden {ref_pattern}"))?;
             let c = on_disk(&args.a).with_context(|| args.a.clone())?;
-            let gf: Vec<i64> = g.iter().map(|x| x.0).collect();
-            let cf: Vec<i64> = c.iter().map(|x| x.0).collect();
+            let gf: Vec<i64> = g.iter().map(|x| x.frame).collect();
+            let cf: Vec<i64> = c.iter().map(|x| x.frame).collect();
             let sets = compare::frame_sets(&gf, &cf, wanted.as_deref());
-            let path = |v: &[(i64, PathBuf)], f: i64| {
+            let path = |v: &[CacheFrame], f: i64| {
                 v.iter()
-                    .find(|x| x.0 == f)
-                    .map(|x| x.1.clone())
+                    .find(|x| x.frame == f)
+                    .cloned()
                     .expect("a common frame")
             };
             let files = sets
@@ -154,15 +151,13 @@ fn plan(args: &CompareArgs) -> anyhow::Result<Plan> {
             })
         }
         (None, Some(b)) => {
-            let sa = Sequence::parse(&args.a)?
-                .resolve(wanted.as_deref(), args.missing)
+            let sa = cache::cache_frames(&args.a, wanted.as_deref(), args.missing)
                 .with_context(|| format!("reading {}", args.a))?;
             if sa.is_empty() {
                 bail!("{}: no cache files found", args.a);
             }
             let frames: Vec<i64> = sa.iter().map(|s| s.frame).collect();
-            let sb = Sequence::parse(b)?
-                .resolve(Some(&frames), args.missing)
+            let sb = cache::cache_frames(b, Some(&frames), args.missing)
                 .with_context(|| format!("reading {b}"))?;
             // with --missing skip, a frame missing on either side is left out
             let files = sa
@@ -170,7 +165,7 @@ fn plan(args: &CompareArgs) -> anyhow::Result<Plan> {
                 .filter_map(|x| {
                     sb.iter()
                         .find(|y| y.frame == x.frame)
-                        .map(|y| (x.frame, x.path.clone(), y.path.clone()))
+                        .map(|y| (x.frame, x.clone(), y.clone()))
                 })
                 .collect();
             Ok(Plan {
@@ -185,8 +180,8 @@ fn plan(args: &CompareArgs) -> anyhow::Result<Plan> {
     }
 }
 
-fn read(path: &Path) -> anyhow::Result<Flakes> {
-    Ok(cache::read(path)?)
+fn read(f: &CacheFrame) -> anyhow::Result<Flakes> {
+    Ok(f.read()?)
 }
 
 /// The golden verdict of one frame.
@@ -208,8 +203,8 @@ pub fn run(args: &CompareArgs, progress: ProgressMode) -> anyhow::Result<ExitCod
         // the plot must not replace one of the caches it compares
         let mut inputs = fireflakes::atomic::Inputs::new();
         for (_, a, b) in files {
-            inputs.add(a);
-            inputs.add(b);
+            inputs.add(&a.path);
+            inputs.add(&b.path);
         }
         fireflakes::atomic::refuse_overwrite(&inputs, "plot", p)?;
     }

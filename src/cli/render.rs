@@ -18,7 +18,8 @@ use super::{Progress, ProgressMode};
 
 #[derive(clap::Args, Debug)]
 pub struct RenderArgs {
-    /// Flake cache pattern (any format the tool writes), e.g. 'flakes.$F4.bgeo'.
+    /// Flake cache pattern (any format the tool writes), e.g. 'flakes.$F4.bgeo', or one animated
+    /// .usda (its time samples are the frames).
     #[arg(long, value_name = "PATTERN")]
     pub flakes: String,
     /// Fire sequence to show behind the flakes (and to frame the camera), e.g. 'fire.$F4.vdb'.
@@ -100,10 +101,9 @@ pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode
         .map(sequence::parse_frames)
         .transpose()
         .context("--frames")?;
-    let flakes_seq = Sequence::parse(&args.flakes).context("--flakes")?;
-    let mut sources = flakes_seq
-        .resolve(wanted.as_deref(), args.missing)
-        .context("--flakes")?;
+    // a pattern, or one animated .usda whose time samples are the frames
+    let mut sources =
+        cache::cache_frames(&args.flakes, wanted.as_deref(), args.missing).context("--flakes")?;
     if sources.is_empty() {
         bail!("--flakes {}: no cache files found", args.flakes);
     }
@@ -156,7 +156,7 @@ pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode
             first_fire = Some(f);
             b
         }
-        (None, None) => flake_bounds(&sources.iter().map(|s| s.path.clone()).collect::<Vec<_>>())?,
+        (None, None) => flake_bounds(&sources)?,
     };
     let params = RenderParams {
         width: args.width,
@@ -190,7 +190,7 @@ pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode
     let mut written = 0usize;
     let mut last = PathBuf::new();
     for s in &sources {
-        let flakes = cache::read(&s.path)?;
+        let flakes = s.read()?;
         let fire = match first_fire.take() {
             Some(f) => Some(f),
             None => read_fire(s.frame)?,
@@ -223,11 +223,11 @@ pub fn run(args: &RenderArgs, progress: ProgressMode) -> anyhow::Result<ExitCode
 /// Union of the flakes' positions over all frames, padded by 5% of the largest extent on every
 /// axis (a sheet of flakes with no extent along one axis still frames as a sensible image, not
 /// a 16×8800 sliver).
-fn flake_bounds(paths: &[PathBuf]) -> anyhow::Result<([f32; 3], [f32; 3])> {
+fn flake_bounds(frames: &[cache::CacheFrame]) -> anyhow::Result<([f32; 3], [f32; 3])> {
     let mut lo = [f32::INFINITY; 3];
     let mut hi = [f32::NEG_INFINITY; 3];
-    for p in paths {
-        let f = cache::read(p)?;
+    for p in frames {
+        let f = p.read()?;
         for (a, col) in [&f.px, &f.py, &f.pz].into_iter().enumerate() {
             for &v in col.iter() {
                 lo[a] = lo[a].min(v);

@@ -340,3 +340,135 @@ fn render_writes_exr_with_named_channels_and_a_png_with_the_flake_on_its_pixel()
     assert_eq!(code(&o), 2);
     assert!(stderr(&o).contains("--out"), "{}", stderr(&o));
 }
+
+/// `run --output x.usda` (one animated stage) against the per-frame `.bgeo` caches of the same
+/// run: `compare` and `render` read every time sample of the stage as a frame (not only the
+/// first), so the curves are identical frame by frame and a frame renders to the same image.
+/// usd-core (Pixar's reader) counts the points of every sample independently.
+#[test]
+fn compare_and_render_read_every_time_sample_of_an_animated_usda() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    let ok = |o: &std::process::Output| assert_eq!(code(o), 0, "{}", stderr(o));
+    ok(&fireflakes(
+        [
+            "scene",
+            "fireball",
+            "--res",
+            "17x33x33",
+            "--frames",
+            "4",
+            "--out",
+            "f.$F4.vdb",
+        ],
+        w,
+    ));
+    for out in ["stage.usda", "per.$F4.bgeo"] {
+        ok(&fireflakes(
+            [
+                "run",
+                "--input",
+                "f.$F4.vdb",
+                "--output",
+                out,
+                "--method",
+                "physics",
+                "--seed",
+                "3",
+            ],
+            w,
+        ));
+    }
+    assert!(!w.join("stage.0001.usda").exists());
+    let counts: Vec<usize> = (1..=4)
+        .map(|f| {
+            cache::read(&w.join(format!("per.{f:04}.bgeo")))
+                .unwrap()
+                .len()
+        })
+        .collect();
+    assert!(
+        counts[1] > 0 && counts.windows(2).any(|c| c[0] != c[1]),
+        "{counts:?}"
+    );
+    // compare: four frames, identical per-frame curves
+    let o = fireflakes(["compare", "stage.usda", "per.$F4.bgeo", "--json"], w);
+    ok(&o);
+    let j: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let frames = j["frames"].as_array().unwrap();
+    let nums: Vec<i64> = frames
+        .iter()
+        .map(|f| f["frame"].as_i64().unwrap())
+        .collect();
+    assert_eq!(nums, [1, 2, 3, 4], "{}", stdout(&o));
+    for (f, &n) in frames.iter().zip(&counts) {
+        assert_eq!(f["a"]["alive"], n, "{f}");
+        for k in ["alive", "born", "died", "mean_speed", "mean_temperature"] {
+            assert_eq!(f["a"][k], f["b"][k], "{k}: {f}");
+        }
+        assert_eq!(f["occupancy_overlap"], 1.0, "{f}");
+    }
+    assert_eq!(j["summary"]["mean_speed_median_rel_error"], 0.0);
+    // the other way round, and a frame missing from the stage is an error naming it
+    let o = fireflakes(
+        ["compare", "per.$F4.bgeo", "stage.usda", "--frames", "2-3"],
+        w,
+    );
+    ok(&o);
+    assert!(stderr(&o).contains("compared 2 frames"), "{}", stderr(&o));
+    let o = fireflakes(["compare", "stage.usda", "stage.usda", "--frames", "9"], w);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("stage.usda") && stderr(&o).contains("frame 9"),
+        "{}",
+        stderr(&o)
+    );
+    // render: one image per time sample; frame 3 of the stage is frame 3 of the caches
+    for (flakes, out) in [("stage.usda", "s.$F4.png"), ("per.$F4.bgeo", "p.$F4.png")] {
+        ok(&fireflakes(
+            [
+                "render", "--flakes", flakes, "--output", out, "--width", "64",
+            ],
+            w,
+        ));
+    }
+    for f in 1..=4 {
+        let (s, p) = (format!("s.{f:04}.png"), format!("p.{f:04}.png"));
+        let (a, b) = (
+            std::fs::read(w.join(&s)).unwrap(),
+            std::fs::read(w.join(&p)).unwrap(),
+        );
+        assert!(a == b, "{s} and {p} differ");
+    }
+    assert_ne!(
+        std::fs::read(w.join("s.0001.png")).unwrap(),
+        std::fs::read(w.join("s.0004.png")).unwrap()
+    );
+    // usd-core sees the same point count at every time code
+    let py = r#"
+import sys, json
+from pxr import Usd, UsdGeom
+st = Usd.Stage.Open(sys.argv[1])
+pts = UsdGeom.Points(st.GetPrimAtPath(st.GetDefaultPrim().GetPath()))
+a = pts.GetPointsAttr()
+print(json.dumps([[t, len(a.Get(t))] for t in a.GetTimeSamples()] + [[st.GetStartTimeCode(), st.GetEndTimeCode()]]))
+"#;
+    let o = std::process::Command::new("python3")
+        .args(["-c", py])
+        .arg(w.join("stage.usda"))
+        .output()
+        .expect("python3");
+    assert!(
+        o.status.success(),
+        "usd-core (bash .ci/install-deps) could not read the stage: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let j: Vec<(f64, f64)> = serde_json::from_slice(&o.stdout).unwrap();
+    let want: Vec<(f64, f64)> = counts
+        .iter()
+        .enumerate()
+        .map(|(i, &n)| ((i + 1) as f64, n as f64))
+        .chain([(1.0, 4.0)])
+        .collect();
+    assert_eq!(j, want);
+}

@@ -1003,7 +1003,7 @@ one() {{
   size="$1"; shift
   mount -t tmpfs -o size=$size tmpfs "$F" || exit 97
   "$BIN" "$@" >/dev/null 2>"$F.err"; rc=$?
-  echo "=== $*"; echo "rc $rc"; head -n 3 "$F.err"
+  echo "=== $*"; echo "rc $rc"; head -n 3 "$F.err"; echo "last: $(tail -n 1 "$F.err")"
   for f in "$F"/* "$F"/.[!.]*; do [ -e "$f" ] || continue
     case "$f" in
       *.tmp-*) echo "TEMP $f" ;;
@@ -1019,6 +1019,16 @@ one 8k run --input "$IN" --output "$F/o.\$F4.ply" --method physics --ply-ascii
 one 8k run --input "$IN" --output "$F/o.\$F4.usda" --method physics
 one 64k run --input "$IN" --output "$F/o.\$F4.vdb" --method physics
 one 300k scene fireball --res 17x33x33 --frames 3 --out "$F/s.\$F4.vdb"
+# the single animated stage (no frame token): on 8k its per-attribute parts do not fit; then a
+# disk where the parts fit and the assembled layer does not (sized from the layer written on a
+# roomy disk: parts ≤ layer + 1 page each)
+one 8k run --input "$IN" --output "$F/anim.usda" --method physics --birth-chance 4
+mount -t tmpfs -o size=4m tmpfs "$F" || exit 97
+"$BIN" run --input "$IN" --output "$F/anim.usda" --method physics --birth-chance 4 >/dev/null 2>&1 || exit 96
+kb=$(( ($(stat -c %s "$F/anim.usda") + 1023) / 1024 ))
+umount "$F"
+echo "layer ${{kb}}k"
+one $(( kb + 64 ))k run --input "$IN" --output "$F/anim.usda" --method physics --birth-chance 4
 "#,
         full = full.display(),
         fire = fire.replace('$', "\\$"),
@@ -1036,16 +1046,36 @@ one 300k scene fireball --res 17x33x33 --frames 3 --out "$F/s.\$F4.vdb"
         String::from_utf8_lossy(&o.stderr)
     );
     let blocks: Vec<&str> = out.split("=== ").filter(|b| !b.is_empty()).collect();
-    assert_eq!(blocks.len(), 6, "{out}");
+    assert_eq!(blocks.len(), 8, "{out}");
+    // the layer must be larger than the 64k of slack of the last case (or it would fit)
+    let kb: u64 = out
+        .split("layer ")
+        .nth(1)
+        .and_then(|r| r.split('k').next())
+        .and_then(|n| n.parse().ok())
+        .expect("the layer size");
+    assert!(kb > 100, "the animated layer is only {kb} kB:\n{out}");
     for b in blocks {
         assert!(
             b.contains("rc 2\n"),
             "a writer did not exit 2 on a full disk:\n{b}"
         );
-        assert!(
-            b.contains("OK "),
-            "the frame that fitted is not there:\n{b}"
-        );
+        if b.contains("anim.usda") {
+            // one stage for the whole run: all or nothing, and the error names it
+            let err = b.lines().find(|l| l.starts_with("last: ")).unwrap_or("");
+            assert!(
+                err.contains("anim.usda")
+                    && !err.contains(".tmp-")
+                    && err.contains("No space left on device"),
+                "the error does not name the layer:\n{b}"
+            );
+            assert!(!b.contains("OK "), "a layer under the final name:\n{b}");
+        } else {
+            assert!(
+                b.contains("OK "),
+                "the frame that fitted is not there:\n{b}"
+            );
+        }
         assert!(
             b.contains("No space left on device"),
             "no ENOSPC message:\n{b}"
@@ -1165,4 +1195,55 @@ fn a_file_size_limit_fails_every_writer_with_exit_2_and_loses_nothing() {
             );
         }
     }
+    // the single animated stage (no frame token): a limit above each per-attribute part and below
+    // the assembled layer (half the layer's size without a limit; the largest part, points, is
+    // about a quarter) fails at the assembly — nothing under the final name, no part left
+    let free = w.join("free");
+    std::fs::create_dir(&free).unwrap();
+    // (birth chance 8: a layer of ~1.7 MB, so that half of it is above the ~0.5 MB shared buffer
+    // the fire reader grows, which the limit applies to as well)
+    let run = [
+        "run",
+        "--input",
+        &fire,
+        "--output",
+        "anim.usda",
+        "--method",
+        "physics",
+        "--birth-chance",
+        "8",
+    ];
+    let o = fireflakes(run, &free);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let size = std::fs::metadata(free.join("anim.usda")).unwrap().len();
+    assert!(size > 1_200_000, "the layer is only {size} bytes");
+    let blocks = (size / 2 / 512).to_string();
+    let sub = w.join("anim");
+    std::fs::create_dir(&sub).unwrap();
+    let o = std::process::Command::new("sh")
+        .arg("-c")
+        .arg(format!(
+            "trap '' XFSZ; ulimit -f {blocks}; exec \"$0\" \"$@\""
+        ))
+        .arg(bin)
+        .args(run)
+        .current_dir(&sub)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "anim.usda under {blocks} blocks: {err}"
+    );
+    let last = err.lines().last().unwrap_or("");
+    assert!(
+        last.contains("anim.usda") && last.contains("File too large") && !last.contains(".tmp-"),
+        "the error does not name the layer: {err}"
+    );
+    let left: Vec<_> = std::fs::read_dir(&sub)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert!(left.is_empty(), "files left after a failed stage: {left:?}");
 }

@@ -454,7 +454,7 @@ impl UsdAnimationWriter {
                 continue;
             }
             let tmp = fireflakes_base::atomic::temp_path_for(&self.target);
-            let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+            let file = File::create(&tmp).map_err(|e| Error::io(&self.target, e))?;
             self.parts[a] = Some((tmp, BufWriter::with_capacity(1 << 18, file)));
         }
         Ok(())
@@ -487,7 +487,7 @@ impl UsdAnimationWriter {
             Some(_) => {}
         }
         for a in 0..ATTRS.len() {
-            let Some((tmp, w)) = &mut self.parts[a] else {
+            let Some((_, w)) = &mut self.parts[a] else {
                 continue;
             };
             self.buf.clear();
@@ -495,7 +495,9 @@ impl UsdAnimationWriter {
                 .extend_from_slice(format!("        {frame}: ").as_bytes());
             value(&mut self.buf, a, f);
             self.buf.extend_from_slice(b",\n");
-            w.write_all(&self.buf).map_err(|e| Error::io(&*tmp, e))?;
+            // named by the layer the user asked for (the part is only a temporary file)
+            w.write_all(&self.buf)
+                .map_err(|e| Error::io(&self.target, e))?;
         }
         self.first.get_or_insert(frame);
         self.last = Some(frame);
@@ -519,7 +521,7 @@ impl UsdAnimationWriter {
                 continue;
             };
             if let Err(e) = w.flush() {
-                flush_err.get_or_insert(Error::io(&tmp, e));
+                flush_err.get_or_insert(Error::io(&self.target, e));
             }
             paths.push(Some(tmp));
         }
@@ -884,12 +886,41 @@ pub fn read_frame_with_attributes(
     Ok((f, a))
 }
 
+/// Every time sample of an animated layer (a [`UsdAnimationWriter`] stage), parsed once: the
+/// flakes at each time code of `points`, in file order. Empty when the layer holds no samples
+/// (a layer of defaults: read it with [`read`]).
+pub fn read_samples(path: &Path) -> Result<Vec<(f64, Flakes)>> {
+    let text = read_text(path)?;
+    let attrs = parse(&text).map_err(|m| Error::invalid(path, m))?;
+    let times: Vec<f64> = attrs
+        .iter()
+        .find(|a| a.0 == "points")
+        .map(|a| a.1.samples.iter().map(|s| s.0).collect())
+        .unwrap_or_default();
+    times
+        .into_iter()
+        .map(|t| {
+            let (f, _) = frame_of_attrs(&attrs, path, Some(t))?;
+            crate::check_text_finite(path, &f)?;
+            Ok((t, f))
+        })
+        .collect()
+}
+
 fn frame_of_text(
     text: &str,
     path: &Path,
     frame: Option<f64>,
 ) -> Result<(Flakes, crate::Attributes)> {
     let attrs = parse(text).map_err(|m| Error::invalid(path, m))?;
+    frame_of_attrs(&attrs, path, frame)
+}
+
+fn frame_of_attrs(
+    attrs: &[(String, Attr<'_>)],
+    path: &Path,
+    frame: Option<f64>,
+) -> Result<(Flakes, crate::Attributes)> {
     let bad = |m: String| Error::invalid(path, m);
     let pick = |name: &str| -> Result<Option<&Raw>> {
         let Some((_, a)) = attrs.iter().find(|a| a.0 == name) else {

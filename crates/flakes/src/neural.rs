@@ -113,6 +113,173 @@ fn to_vox(fire: &FireFrame, dt: f32) -> [f32; 3] {
     [0, 1, 2].map(|a| (dt as f64 / fire.transform.voxel_size[a]) as f32)
 }
 
+/// How the field's axes map into the networks' frame, which is **Y up** (the frame they were
+/// trained in): `net[a] = sign[a] · field[axis[a]]`, a proper rotation by quarter turns taking the
+/// field's up axis to +Y. A Z-up field (Blender) is turned a quarter about X, (x, y, z) → (x, z, −y).
+///
+/// Rotations by quarter turns only permute and negate components, so the networks see exactly the
+/// features (bit for bit) of the field rotated to Y up, and Δv turned back is exactly the rotated
+/// Δv: a Z-up run gives the rotated Y-up run's flakes. Resolved once per run; the Y-up frame runs
+/// the unrotated code.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct NetFrame {
+    /// The field axis feeding network axis `a`.
+    axis: [usize; 3],
+    /// Whether network axis `a` is the negated field axis.
+    neg: [bool; 3],
+}
+
+impl Default for NetFrame {
+    fn default() -> Self {
+        NetFrame::Y_UP
+    }
+}
+
+impl NetFrame {
+    /// The field is Y up: features as they are.
+    pub const Y_UP: NetFrame = NetFrame {
+        axis: [0, 1, 2],
+        neg: [false; 3],
+    };
+
+    /// The rotation taking `up` (a direction along an axis: ±x, ±y or ±z, any length) to +Y;
+    /// `None` when `up` is not along an axis (quarter turns cannot map it to +Y exactly).
+    pub fn for_up(up: [f32; 3]) -> Option<NetFrame> {
+        let along: Vec<usize> = (0..3).filter(|&a| up[a] != 0.0).collect();
+        let &[u] = along.as_slice() else {
+            return None;
+        };
+        if !up[u].is_finite() {
+            return None;
+        }
+        let pos = up[u] > 0.0;
+        let (axis, neg) = match (u, pos) {
+            (1, true) => ([0, 1, 2], [false, false, false]),
+            // half turn about x: (x, −y, −z)
+            (1, false) => ([0, 1, 2], [false, true, true]),
+            // quarter turn about x: (x, z, −y)
+            (2, true) => ([0, 2, 1], [false, false, true]),
+            // (x, −z, y)
+            (2, false) => ([0, 2, 1], [false, true, false]),
+            // quarter turn about z: (−y, x, z)
+            (0, true) => ([1, 0, 2], [true, false, false]),
+            // (y, −x, z)
+            _ => ([1, 0, 2], [false, true, false]),
+        };
+        Some(NetFrame { axis, neg })
+    }
+
+    /// Whether the field is already Y up.
+    pub fn is_identity(&self) -> bool {
+        *self == NetFrame::Y_UP
+    }
+
+    fn sign(&self, a: usize) -> f32 {
+        if self.neg[a] {
+            -1.0
+        } else {
+            1.0
+        }
+    }
+
+    /// A field vector in the networks' frame.
+    pub fn to_net(&self, v: [f32; 3]) -> [f32; 3] {
+        [0, 1, 2].map(|a| self.sign(a) * v[self.axis[a]])
+    }
+
+    /// A network-frame vector back in the field's frame.
+    pub fn from_net(&self, v: [f32; 3]) -> [f32; 3] {
+        let mut out = [0f32; 3];
+        for a in 0..3 {
+            out[self.axis[a]] = self.sign(a) * v[a];
+        }
+        out
+    }
+
+    /// The per-axis `world/s → voxels/frame` factors `k` (field axes) as the factors of the
+    /// network axes with the signs folded in: `sign·(u·k) = u·(sign·k)` exactly.
+    fn net_factors(&self, k: [f32; 3]) -> [f32; 3] {
+        [0, 1, 2].map(|a| self.sign(a) * k[self.axis[a]])
+    }
+
+    /// The field components feeding the network axes (a permutation of `v`).
+    fn net_slices<'a>(&self, v: [&'a [f32]; 3]) -> [&'a [f32]; 3] {
+        self.axis.map(|f| v[f])
+    }
+
+    /// For each network stencil slot (centre, −x, +x, −y, +y, −z, +z of the network's axes), the
+    /// field stencil slot holding that neighbour: the neighbour above stays the neighbour above.
+    fn stencil_slots(&self) -> [usize; 7] {
+        let mut s = [0usize; 7];
+        for a in 0..3 {
+            let f = 1 + 2 * self.axis[a];
+            let (minus, plus) = if self.neg[a] { (f + 1, f) } else { (f, f + 1) };
+            s[1 + 2 * a] = minus;
+            s[2 + 2 * a] = plus;
+        }
+        s
+    }
+
+    /// Turn the modifier's Δv rows (`dv[k·c + n]`, network axes) back into the field's axes.
+    fn dv_from_net(&self, dv: &mut [f32], c: usize) {
+        if self.is_identity() {
+            return;
+        }
+        let mut net = [0f32; 3 * FLAKE_CHUNK];
+        net[..3 * c].copy_from_slice(&dv[..3 * c]);
+        for a in 0..3 {
+            let (src, f) = (&net[a * c..(a + 1) * c], self.axis[a]);
+            let dst = &mut dv[f * c..(f + 1) * c];
+            if self.neg[a] {
+                dst.iter_mut().zip(src).for_each(|(d, &x)| *d = -x);
+            } else {
+                dst.copy_from_slice(src);
+            }
+        }
+    }
+}
+
+/// The Y-up frame `g` as a Z-up source (Blender) stores the same fire: turned a quarter about x,
+/// field (X, Y, Z) = (x', −z', y') of `g`'s (x', y', z') — grids, velocities, box and transform
+/// (for tests and comparisons of the up-axis handling).
+pub fn turn_to_z_up(g: &FireFrame) -> FireFrame {
+    use fireflakes_base::field::{IndexBox, Transform};
+    let [nx, ny, nz] = g.dims.as_array();
+    let (b, t) = (g.bbox.min, g.transform);
+    let bbox = IndexBox::new(
+        [b[0], -(b[2] + nz as i32 - 1), b[1]],
+        [b[0] + nx as i32 - 1, -b[2], b[1] + ny as i32 - 1],
+    );
+    let transform = Transform {
+        voxel_size: [t.voxel_size[0], t.voxel_size[2], t.voxel_size[1]],
+        origin: [t.origin[0], -t.origin[2], t.origin[1]],
+    };
+    let dims = fireflakes_base::field::Dims::new([nx, nz, ny]);
+    let grid = |src: &[f32], sign: f32| -> Vec<f32> {
+        (0..src.len())
+            .map(|n| {
+                let [i, j, k] = dims.ijk(n);
+                sign * src[g.dims.idx(i, k, nz - 1 - j)]
+            })
+            .collect()
+    };
+    FireFrame {
+        frame: g.frame,
+        bbox,
+        dims,
+        transform,
+        density: grid(&g.density, 1.0),
+        temperature: grid(&g.temperature, 1.0),
+        vel: [
+            grid(&g.vel[0], 1.0),
+            grid(&g.vel[2], -1.0),
+            grid(&g.vel[1], 1.0),
+        ],
+        flame: g.flame.as_deref().map(|f| grid(f, 1.0)),
+        fuel: g.fuel.as_deref().map(|f| grid(f, 1.0)),
+    }
+}
+
 #[derive(Default)]
 struct BirthChunk {
     cand: Vec<u32>,
@@ -135,6 +302,8 @@ pub struct NeuralBirth {
     /// The kernel path; the generator runs on its f32 path ([`Isa::f32_path`]: births never
     /// depend on bf16).
     pub isa: Isa,
+    /// The field's axes in the generator's (Y-up) frame: its velocity features are rotated.
+    pub frame: NetFrame,
     work: Mutex<Vec<BirthChunk>>,
 }
 
@@ -152,6 +321,7 @@ impl NeuralBirth {
             prior,
             amount: 1.0,
             isa: Isa::detect(),
+            frame: NetFrame::Y_UP,
             work: Mutex::new(Vec::new()),
         }
     }
@@ -196,7 +366,11 @@ impl NeuralBirth {
             std::mem::take(&mut *w)
         };
         work.resize_with(nchunks, BirthChunk::default);
-        let k = to_vox(f, ctx.dt);
+        // the velocity features in the network's axes (a permutation; signs folded into k)
+        let k = self.frame.net_factors(to_vox(f, ctx.dt));
+        let vel = self
+            .frame
+            .net_slices([&f.vel[0][..], &f.vel[1][..], &f.vel[2][..]]);
         let model = &*self.model;
         let isa = self.isa.f32_path();
         work.par_iter_mut().enumerate().for_each(|(c, ch)| {
@@ -219,9 +393,9 @@ impl NeuralBirth {
             let fill = |t0: usize, cnt: usize, buf: &mut [f32], s: usize| {
                 for (j, &v) in cand[t0..t0 + cnt].iter().enumerate() {
                     let v = v as usize;
-                    buf[j] = f.vel[0][v] * k[0];
-                    buf[s + j] = f.vel[1][v] * k[1];
-                    buf[2 * s + j] = f.vel[2][v] * k[2];
+                    buf[j] = vel[0][v] * k[0];
+                    buf[s + j] = vel[1][v] * k[1];
+                    buf[2 * s + j] = vel[2][v] * k[2];
                     buf[3 * s + j] = f.temperature[v];
                     buf[4 * s + j] = f.density[v];
                 }
@@ -309,6 +483,9 @@ pub struct NeuralAdvector {
     pub cool_rate: f32,
     /// The modifier's kernel path (default: [`Kernel::Auto`] on this CPU).
     pub isa: Isa,
+    /// The field's axes in the modifier's (Y-up) frame: the stencil and the flake velocity are
+    /// rotated into it, Δv back.
+    pub frame: NetFrame,
 }
 
 impl NeuralAdvector {
@@ -319,6 +496,7 @@ impl NeuralAdvector {
             heat_rate: m.heat_rate,
             cool_rate: m.cool_rate,
             isa: Kernel::Auto.resolve().unwrap_or_else(|_| Isa::detect()),
+            frame: NetFrame::Y_UP,
         }
     }
 }
@@ -343,6 +521,12 @@ impl Advector for NeuralAdvector {
         let share = 1.0 / moves as f32;
         let k = to_vox(fire, ctx.dt);
         let kinv = k.map(|x| 1.0 / x);
+        // the features in the network's (Y-up) axes: resolved here once per frame
+        let frame = self.frame;
+        let rotated = !frame.is_identity();
+        let kn = frame.net_factors(k);
+        let slots = frame.stencil_slots();
+        let fire_vel = [&fire.vel[0][..], &fire.vel[1][..], &fire.vel[2][..]];
         let d = fire.dims.as_array();
         let inv_h = [0, 1, 2].map(|a| (1.0 / fire.transform.voxel_size[a]) as f32);
         let off = [0, 1, 2].map(|a| {
@@ -418,21 +602,23 @@ impl Advector for NeuralAdvector {
                         }
                         {
                             let fill = Stencil {
-                                fire,
-                                k,
+                                vel: frame.net_slices(fire_vel),
+                                k: kn,
                                 d,
+                                slots,
                                 vox: &vox,
                                 vijk: &vijk,
-                                v: [&*vx, &*vy, &*vz],
+                                v: frame.net_slices([&*vx, &*vy, &*vz]),
                                 extended: extended.then_some((&*tt, &fire.temperature[..])),
                             };
-                            model.infer(
-                                Head::DeltaV,
-                                c,
-                                &fill,
-                                &mut dv[..3 * c],
-                                &mut Exec::caller(sc).with_isa(isa),
-                            );
+                            let dv = &mut dv[..3 * c];
+                            let mut ex = Exec::caller(sc).with_isa(isa);
+                            if rotated {
+                                model.infer(Head::DeltaV, c, &Rotated(fill), dv, &mut ex);
+                            } else {
+                                model.infer(Head::DeltaV, c, &fill, dv, &mut ex);
+                            }
+                            frame.dv_from_net(dv, c);
                         }
                         if forces.is_none() && collider.is_none() {
                             // no per-move terms: every move of a flake in closed form, one
@@ -530,11 +716,18 @@ impl Advector for NeuralAdvector {
 /// flake's voxel (clamped at the box) and the flake velocity, in voxels/frame; normalised in the
 /// same pass as the gather (the same arithmetic as gathering, then
 /// [`fireflakes_nn::Normalizer::normalize_tile`]).
+///
+/// In a field that is not Y up ([`NetFrame`]) `vel`, `v` and `k` are the field's components and
+/// factors in the network's axis order (signs folded into `k`) and `slots` picks each network
+/// stencil slot's neighbour; only [`Rotated`] applies `slots` (the Y-up path runs without it).
 struct Stencil<'a> {
-    fire: &'a FireFrame,
-    /// world/s → voxels/frame per axis.
+    /// The fire velocity components feeding the network's x, y, z.
+    vel: [&'a [f32]; 3],
+    /// world/s → voxels/frame per network axis (signed).
     k: [f32; 3],
     d: [usize; 3],
+    /// The field stencil slot of each network stencil slot.
+    slots: [usize; 7],
     vox: &'a [u32],
     vijk: &'a [[u32; 3]],
     v: [&'a [f32]; 3],
@@ -544,11 +737,19 @@ struct Stencil<'a> {
 }
 
 impl Stencil<'_> {
-    #[inline]
-    fn write(&self, t0: usize, c: usize, buf: &mut [f32], s: usize, mr: &[(f32, f32); 24]) {
+    /// `ROT`: permute the stencil slots by `slots` (a field that is not Y up).
+    #[inline(always)]
+    fn write<const ROT: bool>(
+        &self,
+        t0: usize,
+        c: usize,
+        buf: &mut [f32],
+        s: usize,
+        mr: &[(f32, f32); 24],
+    ) {
         let (d, k) = (self.d, self.k);
         let (sy, sz) = (d[0], d[0] * d[1]);
-        let vel = &self.fire.vel;
+        let vel = &self.vel;
         for j in 0..c {
             let n = t0 + j;
             let lin = self.vox[n] as usize;
@@ -563,6 +764,7 @@ impl Stencil<'_> {
                 lin - if kk > 0 { sz } else { 0 },
                 lin + if kk + 1 < d[2] { sz } else { 0 },
             ];
+            let nb = if ROT { self.slots.map(|f| nb[f]) } else { nb };
             for (p, &m) in nb.iter().enumerate() {
                 for a in 0..3 {
                     let f = 3 * p + a;
@@ -581,10 +783,34 @@ impl Stencil<'_> {
     }
 }
 
+impl Stencil<'_> {
+    fn fill_with<const ROT: bool>(&self, t0: usize, c: usize, buf: &mut [f32], stride: usize) {
+        // x − 0 and · 1 are exact: the raw features
+        self.write::<ROT>(t0, c, buf, stride, &[(0.0, 1.0); 24]);
+    }
+
+    fn fill_normalized_with<const ROT: bool>(
+        &self,
+        norm: &fireflakes_nn::Normalizer,
+        t0: usize,
+        c: usize,
+        buf: &mut [f32],
+        stride: usize,
+    ) {
+        if norm.dim() != 24 {
+            self.fill_with::<ROT>(t0, c, buf, stride);
+            norm.normalize_tile(buf, stride, c);
+            return;
+        }
+        // the (mean, 1/std) pairs normalize_tile uses
+        let mr: [(f32, f32); 24] = std::array::from_fn(|f| (norm.mean[f], 1.0 / norm.std[f]));
+        self.write::<ROT>(t0, c, buf, stride, &mr);
+    }
+}
+
 impl fireflakes_nn::Features for Stencil<'_> {
     fn fill(&self, t0: usize, c: usize, buf: &mut [f32], stride: usize) {
-        // x − 0 and · 1 are exact: the raw features
-        self.write(t0, c, buf, stride, &[(0.0, 1.0); 24]);
+        self.fill_with::<false>(t0, c, buf, stride);
     }
 
     fn fill_normalized(
@@ -595,14 +821,28 @@ impl fireflakes_nn::Features for Stencil<'_> {
         buf: &mut [f32],
         stride: usize,
     ) {
-        if norm.dim() != 24 {
-            self.fill(t0, c, buf, stride);
-            norm.normalize_tile(buf, stride, c);
-            return;
-        }
-        // the (mean, 1/std) pairs normalize_tile uses
-        let mr: [(f32, f32); 24] = std::array::from_fn(|f| (norm.mean[f], 1.0 / norm.std[f]));
-        self.write(t0, c, buf, stride, &mr);
+        self.fill_normalized_with::<false>(norm, t0, c, buf, stride);
+    }
+}
+
+/// The stencil of a field that is not Y up: the neighbour slots permuted into the network's axes.
+struct Rotated<'a>(Stencil<'a>);
+
+impl fireflakes_nn::Features for Rotated<'_> {
+    fn fill(&self, t0: usize, c: usize, buf: &mut [f32], stride: usize) {
+        self.0.fill_with::<true>(t0, c, buf, stride);
+    }
+
+    fn fill_normalized(
+        &self,
+        norm: &fireflakes_nn::Normalizer,
+        t0: usize,
+        c: usize,
+        buf: &mut [f32],
+        stride: usize,
+    ) {
+        self.0
+            .fill_normalized_with::<true>(norm, t0, c, buf, stride);
     }
 }
 
@@ -1078,6 +1318,237 @@ mod tests {
             assert!((got[0] - t).abs() < 1e-5, "{n}: {got:?} vs {t}");
             assert!((got[1] - tf).abs() < 1e-5, "{n}: {got:?} vs {tf}");
             assert!(got[2].abs() < 1e-6, "{n}: {got:?}");
+        }
+    }
+
+    /// Flakes of the Y-up frame in the Z-up field's axes (positions and velocities).
+    fn flakes_to_z_up(fl: &Flakes) -> Flakes {
+        let z = NetFrame::for_up([0.0, 0.0, 1.0]).unwrap();
+        let mut out = fl.clone();
+        for n in 0..fl.len() {
+            let p = z.from_net([fl.px[n], fl.py[n], fl.pz[n]]);
+            let v = z.from_net([fl.vx[n], fl.vy[n], fl.vz[n]]);
+            [out.px[n], out.py[n], out.pz[n]] = p;
+            [out.vx[n], out.vy[n], out.vz[n]] = v;
+        }
+        out
+    }
+
+    fn bits(f: &Flakes) -> Vec<[u32; 7]> {
+        (0..f.len())
+            .map(|n| {
+                [
+                    f.px[n],
+                    f.py[n],
+                    f.pz[n],
+                    f.vx[n],
+                    f.vy[n],
+                    f.vz[n],
+                    f.temperature[n],
+                ]
+                .map(f32::to_bits)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn net_frames_are_proper_rotations_taking_up_to_y() {
+        for (up, want) in [
+            ([0.0, 1.0, 0.0], [0.0, 1.0, 0.0]),
+            ([0.0, 0.0, 1.0], [0.0, 1.0, 0.0]),
+            ([0.0, 0.0, -2.0], [0.0, 1.0, 0.0]),
+            ([3.0, 0.0, 0.0], [0.0, 1.0, 0.0]),
+            ([-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]),
+            ([0.0, -1.0, 0.0], [0.0, 1.0, 0.0]),
+        ] {
+            let r = NetFrame::for_up(up).unwrap();
+            let u = up.map(|x: f32| x.signum() * (x != 0.0) as u8 as f32);
+            assert_eq!(r.to_net(u), want, "{up:?}");
+            // det +1: e_x × e_y = e_z survives the map
+            let [ex, ey, ez] =
+                [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]].map(|e| r.to_net(e));
+            let cross = [
+                ex[1] * ey[2] - ex[2] * ey[1],
+                ex[2] * ey[0] - ex[0] * ey[2],
+                ex[0] * ey[1] - ex[1] * ey[0],
+            ];
+            assert_eq!(cross, ez, "{up:?}");
+            let v = [0.25, -1.5, 7.0];
+            assert_eq!(r.from_net(r.to_net(v)), v);
+            // the stencil slots are the neighbours along the mapped directions
+            let dir = |slot: usize| -> [f32; 3] {
+                let mut d = [0.0; 3];
+                if slot > 0 {
+                    d[(slot - 1) / 2] = if slot % 2 == 1 { -1.0 } else { 1.0 };
+                }
+                d
+            };
+            let slots = r.stencil_slots();
+            for (p, &f) in slots.iter().enumerate() {
+                assert_eq!(r.to_net(dir(f)), dir(p), "{up:?} slot {p}");
+            }
+        }
+        // the Blender frame: a quarter turn about x, (x, y, z) → (x, z, −y)
+        let z = NetFrame::for_up([0.0, 0.0, 1.0]).unwrap();
+        assert_eq!(z.to_net([1.0, 2.0, 3.0]), [1.0, 3.0, -2.0]);
+        assert!(NetFrame::for_up([0.0, 1.0, 0.0]).unwrap().is_identity());
+        assert_eq!(NetFrame::for_up([0.0, 1.0, 1.0]), None);
+        assert_eq!(NetFrame::for_up([0.0; 3]), None);
+    }
+
+    /// The modifier on a Z-up field gives exactly (bit for bit) the rotated flakes of the same
+    /// fire stored Y up, on every kernel path, over 4 frames of 2 substeps (per-substep and
+    /// per-frame models, the closed-form and the general loop); without the rotation it does not.
+    #[test]
+    fn a_z_up_field_advects_exactly_the_rotated_y_up_flakes() {
+        let pp = PlumeParams::small();
+        let mut m = Model::untrained(7);
+        let mut c = Counter::new(3, 0, 0, Stream::Training);
+        for l in &mut m.modifier.layers {
+            l.w.iter_mut().for_each(|w| *w *= 0.3);
+            l.b.iter_mut().for_each(|b| *b = c.normal() * 0.05);
+        }
+        m.mod_out_norm.std = vec![0.05; 3];
+        // births of the Y-up frame 2 (every classified voxel), moving
+        let birth = NeuralBirth::new(Arc::new(Model::untrained(7)));
+        let spawn = SpawnParams::default();
+        let fire2 = plume_frame(&pp, 2);
+        let mut out = Births::new();
+        birth.emit(
+            &EmitContext {
+                frame: 2,
+                seed: 1,
+                dt: 1.0 / 24.0,
+                cur: &fire2,
+                prev: None,
+                spawn: &spawn,
+                amount: 1.0,
+                mask: None,
+            },
+            &mut out,
+        );
+        let start = out.flakes;
+        assert!(start.len() > 200, "{}", start.len());
+        let frames: Vec<(FireFrame, FireFrame)> = (2..=5)
+            .map(|f| {
+                let g = plume_frame(&pp, f);
+                let z = turn_to_z_up(&g);
+                (g, z)
+            })
+            .collect();
+        let z_frame = NetFrame::for_up([0.0, 0.0, 1.0]).unwrap();
+        for step in [ModifierStep::Substep, ModifierStep::Frame] {
+            let mut m = m.clone();
+            m.meta.modifier_step = step;
+            let m = Arc::new(m);
+            for isa in Isa::available() {
+                let run = |frame: NetFrame, z_up: bool, general: bool| -> Flakes {
+                    let mut a = NeuralAdvector::new(m.clone());
+                    a.isa = isa;
+                    a.frame = frame;
+                    let mut fl = if z_up {
+                        flakes_to_z_up(&start)
+                    } else {
+                        start.clone()
+                    };
+                    // an obstacle far away: the general per-move loop, no effect on the motion
+                    let sdf = crate::ember::grid::WorldGrid::new(
+                        "far",
+                        fireflakes_base::field::IndexBox::from_dims([2, 2, 2]),
+                        fireflakes_base::field::Transform::uniform(1.0),
+                        vec![1e6; 8],
+                        crate::ember::grid::Outside::Value(1e6),
+                    )
+                    .unwrap();
+                    let far = crate::ember::collide::Collider::new(
+                        &sdf,
+                        None,
+                        0.0,
+                        crate::ember::collide::CollisionParams::default(),
+                    );
+                    for (g, z) in &frames {
+                        let ctx = AdvectContext {
+                            frame: g.frame,
+                            seed: 0,
+                            dt: 1.0 / 24.0,
+                            substeps: 2,
+                            fire: if z_up { z } else { g },
+                            collider: general.then_some(&far),
+                            forces: None,
+                        };
+                        a.advect(&ctx, &mut fl);
+                    }
+                    fl
+                };
+                for general in [false, true] {
+                    let y = run(NetFrame::Y_UP, false, general);
+                    let z = run(z_frame, true, general);
+                    let what = format!("{} {step:?} general {general}", isa.name());
+                    assert!(
+                        y.py.iter().zip(&start.py).any(|(a, b)| a != b),
+                        "{what}: nothing moved"
+                    );
+                    assert_eq!(bits(&z), bits(&flakes_to_z_up(&y)), "{what}");
+                    // not a no-op: the Z-up field seen as if it were Y up moves differently
+                    let wrong = run(NetFrame::Y_UP, true, general);
+                    let h = pp.voxel_size as f32;
+                    let off = (0..wrong.len())
+                        .filter(|&n| {
+                            let w = [wrong.px[n], wrong.py[n], wrong.pz[n]];
+                            let r = [z.px[n], z.py[n], z.pz[n]];
+                            (0..3).any(|a| (w[a] - r[a]).abs() > 0.01 * h)
+                        })
+                        .count();
+                    assert!(off > wrong.len() / 2, "{what}: {off} of {}", wrong.len());
+                }
+            }
+        }
+    }
+
+    /// The generator on a Z-up field classifies exactly the voxels the Y-up field does (its
+    /// velocity features rotated into Y up); without the rotation it classifies other voxels.
+    #[test]
+    fn a_z_up_field_gives_the_generator_the_rotated_features() {
+        let pp = PlumeParams::small();
+        let g = plume_frame(&pp, 4);
+        let z = turn_to_z_up(&g);
+        let spawn = SpawnParams::default();
+        let births = |fire: &FireFrame, frame: NetFrame, isa: Isa| -> Vec<u32> {
+            let mut b = NeuralBirth::new(model());
+            b.isa = isa;
+            b.frame = frame;
+            let mut out = Births::new();
+            let ctx = EmitContext {
+                frame: 4,
+                seed: 1,
+                dt: 1.0 / 24.0,
+                cur: fire,
+                prev: None,
+                spawn: &spawn,
+                amount: 1.0,
+                mask: None,
+            };
+            b.emit(&ctx, &mut out);
+            let mut v = out.voxel;
+            v.sort_unstable();
+            v
+        };
+        let [_, _, nz] = g.dims.as_array();
+        let z_frame = NetFrame::for_up([0.0, 0.0, 1.0]).unwrap();
+        for isa in Isa::available() {
+            let y = births(&g, NetFrame::Y_UP, isa);
+            assert!(y.len() > 50 && y.len() < g.len(), "{}", y.len());
+            // each Y-up voxel (i, j, k) is the Z-up voxel (i, nz − 1 − k, j)
+            let mut want: Vec<u32> = y
+                .iter()
+                .map(|&v| {
+                    let [i, j, k] = g.dims.ijk(v as usize);
+                    z.dims.idx(i, nz - 1 - k, j) as u32
+                })
+                .collect();
+            want.sort_unstable();
+            assert_eq!(births(&z, z_frame, isa), want, "{}", isa.name());
+            assert_ne!(births(&z, NetFrame::Y_UP, isa), want, "{}", isa.name());
         }
     }
 
