@@ -30,7 +30,8 @@ mod tests {
         assert_eq!(d.meta.modifier_step, ModifierStep::Substep);
         assert_eq!(d.meta.modifier_inputs, ModifierArch::Paper);
         // models/per-frame.safetensors (docs/fidelity.md, "Per-frame modifier"): the paper's
-        // architecture, Δv once per frame, a version-2 file, same training scenes as the default
+        // architecture, Δv once per frame, a version-2 file, the default's training scenes at
+        // the judged resolution 65×130×130
         let bytes = include_bytes!("../../../models/per-frame.safetensors");
         let f =
             Model::from_bytes(bytes, fireflakes_base::error::Subject::named("per-frame")).unwrap();
@@ -39,5 +40,9 @@ mod tests {
         assert_eq!(f.meta.version, 2);
         assert_eq!(f.meta.modifier_arch, "24-30-24-12-3");
         assert_eq!(f.meta.training_scenes, d.meta.training_scenes);
+        assert_eq!(
+            f.meta.training["resolution"],
+            serde_json::json!([65, 130, 130])
+        );
     }
 }
