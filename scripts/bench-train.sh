@@ -4,9 +4,10 @@
 #   scripts/bench-train.sh [RES] [FRAMES] [SCENE] [REPEATS] [OUT_DIR]     (defaults 33x65x65 24 hellfire 3)
 # Both learn the same scene: `train --input fire` (today: the physics method recorded while it runs,
 # birth chance 1) and `train --fire fire --flakes caches` (caches written by `run --method physics
-# --birth-chance 1`, read back). Per command: dataset building (samples/s = generator + modifier
-# samples, training and validation, over the dataset wall time: the recording's includes the physics
-# simulation, the caches' the fire + cache reads) and training (samples/s per epoch, each network).
+# --preset paper --birth-chance 1`, read back: the paper's flakes, as the recording records them).
+# Per command: dataset building (samples/s = generator + modifier samples, training and
+# validation, over the dataset wall time: the recording's includes the physics simulation, the
+# caches' the fire + cache reads) and training (samples/s per epoch, each network).
 set -euo pipefail
 RES="${1:-33x65x65}"; N="${2:-24}"; SCENE="${3:-hellfire}"; R="${4:-3}"
 OUT="${5:-${TMPDIR:-/tmp}/fireflakes-bench-train}"
@@ -15,7 +16,7 @@ FF="${FIREFLAKES:-target/release/fireflakes}"
 command -v python3 >/dev/null || { echo "bench-train: python3 missing" >&2; exit 2; }
 mkdir -p "$OUT"
 "$FF" --progress none scene "$SCENE" --res "$RES" --frames "$N" --output "$OUT/fire.\$F4.vdb" >/dev/null
-"$FF" --progress none run --method physics --birth-chance 1 --input "$OUT/fire.\$F4.vdb" \
+"$FF" --progress none run --method physics --preset paper --birth-chance 1 --input "$OUT/fire.\$F4.vdb" \
     --output "$OUT/ph.\$F4.bgeo" >/dev/null 2>&1
 E=(--generator-epochs 20 --modifier-epochs 10 --seed 0)
 for i in $(seq "$R"); do

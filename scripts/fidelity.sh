@@ -3,22 +3,26 @@
 # with the neural run calibrated (--target-count) to the physics birth count.
 # Usage: scripts/fidelity.sh [OUT_DIR] [RES] [FRAMES]   (run from the repository root)
 # MODEL=FILE runs the neural method with --model FILE instead of the built-in model.
+# Both runs use --preset paper (the published methods; docs/fidelity.md's main table) unless
+# PRESET=ember (the run default: ash flakes and all, docs/fidelity.md "Under the ember preset").
 set -euo pipefail
 OUT="${1:-fidelity}"
 RES="${2:-65x130x130}"
 FRAMES="${3:-60}"
 FF="${FIREFLAKES:-target/release/fireflakes}"
+PRESET="${PRESET:-paper}"
+SUFFIX=""; [ "$PRESET" = paper ] || SUFFIX="-$PRESET"   # OUT/fireball-ember/… next to OUT/fireball/…
 [ -x "$FF" ] || cargo build --release
 mkdir -p "$OUT"
 
 births() { python3 -c "import json,sys; print(sum(f['born'] for f in json.load(open(sys.argv[1]))['frames']))" "$1"; }
 
 pair() { # name input-pattern extra-run-flags...
-    local name="$1" input="$2"; shift 2
-    "$FF" --progress none run --method physics --input "$input" --output "$OUT/$name/physics/fl.\$F4.bgeo" \
+    local name="$1$SUFFIX" input="$2"; shift 2
+    "$FF" --progress none run --method physics --preset "$PRESET" --input "$input" --output "$OUT/$name/physics/fl.\$F4.bgeo" \
         --stats "$OUT/$name/physics/stats.json" "$@"
     local n; n=$(births "$OUT/$name/physics/stats.json")
-    "$FF" --progress none run --method neural ${MODEL:+--model "$MODEL"} --input "$input" --output "$OUT/$name/neural/fl.\$F4.bgeo" \
+    "$FF" --progress none run --method neural --preset "$PRESET" ${MODEL:+--model "$MODEL"} --input "$input" --output "$OUT/$name/neural/fl.\$F4.bgeo" \
         --target-count "$n" --stats "$OUT/$name/neural/stats.json" "$@"
     "$FF" --progress none compare "$OUT/$name/physics/fl.\$F4.bgeo" "$OUT/$name/neural/fl.\$F4.bgeo" \
         --labels physics,neural --json --plot "$OUT/$name/compare.png" > "$OUT/$name/compare.json"
@@ -33,7 +37,12 @@ PY
 }
 
 for scene in fireball running; do
-    "$FF" --progress none scene "$scene" --res "$RES" --frames "$FRAMES" --output "$OUT/$scene/fire/fire.\$F4.vdb"
+    # the scene is kept between calls with the same OUT, RES and FRAMES (e.g. PRESET=ember after paper)
+    if [ "$(cat "$OUT/$scene/fire/made-with" 2>/dev/null)" != "$RES $FRAMES" ]; then
+        rm -f "$OUT/$scene/fire/made-with"
+        "$FF" --progress none scene "$scene" --res "$RES" --frames "$FRAMES" --output "$OUT/$scene/fire/fire.\$F4.vdb"
+        echo "$RES $FRAMES" > "$OUT/$scene/fire/made-with"
+    fi
     pair "$scene" "$OUT/$scene/fire/fire.\$F4.vdb"
 done
 pair mantaflow '../shared/fixtures/mantaflow-plume/fire_####.vdb' \

@@ -15,7 +15,8 @@
 #   Σ of read (reader-thread wall), birth, advect, write (writer-thread wall) over the frames and
 #   the main thread's wait for reads;
 # - FF (default target/release/fireflakes) and BENCH (default: the newest vdb_read bench binary
-#   under target/release/deps) can be given in the environment; NICE (default 15) is the nice level.
+#   under target/release/deps) can be given in the environment; NICE (default 15) is the nice level;
+#   PRESET (default paper, the methods the issue 14 figures measured; ember: run's default).
 #
 # Take only ratios measured in one call on a shared machine; the load average is printed.
 set -euo pipefail
@@ -36,6 +37,8 @@ done
 EXTRA=("$@")
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 FF=${FF:-$ROOT/target/release/fireflakes}
+# the issue 14 figures are the paper's methods (then the default); PRESET=ember for the run default
+PRESET=${PRESET:-paper}
 NICE=${NICE:-15}
 if [ -z "${BENCH:-}" ]; then
   BENCH=$(ls -t "$ROOT"/target/release/deps/vdb_read-* 2>/dev/null | grep -v '\.d$' | head -1 || true)
@@ -51,7 +54,7 @@ if [ ! -f "$last" ] || [ "$(ls "$DIR"/fb/*.vdb | wc -l)" -ne "$N" ]; then
     --output "$DIR/fb/fire.\$F4.vdb" >&2
 fi
 T=(/usr/bin/time -f '%e %U %S %M')
-echo "load before: $(cut -d' ' -f1-3 /proc/loadavg); frames $N; run args: ${EXTRA[*]:-(none)}"
+echo "load before: $(cut -d' ' -f1-3 /proc/loadavg); frames $N; run args: --preset $PRESET ${EXTRA[*]:-}"
 for r in $(seq 1 "$R"); do
   out="$DIR/o$r"
   rm -rf "$out"
@@ -65,7 +68,7 @@ for r in $(seq 1 "$R"); do
   PS=()
   command -v perf >/dev/null && PS=(perf stat -x, -e task-clock -o "$out/pstat")
   tm=$( { "${T[@]}" "${PS[@]}" nice -n "$NICE" "$FF" --progress none run --input "$DIR/fb/fire.\$F4.vdb" \
-      --frames "1-$N" --output "$out/fl.\$F4.bgeo" --stats "$out/stats.json" "${EXTRA[@]}" \
+      --frames "1-$N" --output "$out/fl.\$F4.bgeo" --stats "$out/stats.json" --preset "$PRESET" "${EXTRA[@]}" \
       >/dev/null; } 2>&1 | tail -1)
   all=$( [ -f "$out/pstat" ] && grep task-clock "$out/pstat" | cut -d, -f1 || echo nan)
   python3 - "$out/stats.json" "$tm" "$b_cpp" "$b_tr" "$b_def" "$r" "$all" <<'EOF'

@@ -18,7 +18,7 @@ use crate::advect::{Advector, MotionParams, PhysicsAdvector};
 use crate::base::choice::Choice;
 use crate::cache::{self, CacheMeta};
 use crate::checkpoint::{key_difference, Checkpoint, InputFingerprint};
-use crate::ember::FrameInputs;
+use crate::ember::{EmberParams, FrameInputs};
 use crate::emit::{EmitContext, Emitter, PhysicsBirth};
 use crate::error::{Error, Result, Subject};
 use crate::field::FireFrame;
@@ -253,7 +253,9 @@ pub struct RunSpec {
 }
 
 impl RunSpec {
-    /// A neural run of `input` with every default.
+    /// A neural run of `input` with every default of `fireflakes run`, including its ember
+    /// preset ([`EmberParams::ember`]: flakes go out, fall as ash, shrink and tumble). For the
+    /// published methods set `params.ember = EmberParams::paper()` (the [`Params::default`]).
     pub fn new(input: FireInput) -> Self {
         RunSpec {
             input,
@@ -262,7 +264,10 @@ impl RunSpec {
             neural: NeuralSpec::default(),
             birth: PhysicsBirth::default(),
             motion: MotionParams::default(),
-            params: Params::default(),
+            params: Params {
+                ember: EmberParams::ember(),
+                ..Params::default()
+            },
             substeps_explicit: false,
             deaths_explicit: DeathsExplicit::default(),
             checkpoint: None,
@@ -1259,7 +1264,24 @@ impl Session {
         // 0.018397987 read back as …85495 against …85498 is the same setting)
         let key: serde_json::Value =
             serde_json::from_str(&key.to_string()).expect("the run key is JSON");
-        if let Some((path, was, now)) = key_difference(&c.key, &key) {
+        // the ember inputs are recorded only when given: compare them field by field (so the
+        // difference names the collision, mask or amount keys rather than the whole group)
+        let (mut was_key, mut key) = (c.key.clone(), key);
+        for k in [&mut was_key, &mut key] {
+            if let Some(m) = k.as_object_mut() {
+                m.entry("ember")
+                    .or_insert_with(|| serde_json::json!(EmberInputs::default()));
+            }
+        }
+        if let Some((path, was, now)) = key_difference(&was_key, &key) {
+            // `params.ember` is recorded only when not the paper's (every term off)
+            let name = |v: String| match (path.as_str(), v.as_str()) {
+                ("params.ember", "(not recorded)") => {
+                    "(not recorded: the paper's, every ember term off)".to_string()
+                }
+                _ => v,
+            };
+            let (was, now) = (name(was), name(now));
             return Err(Error::param(
                 key_field(&path),
                 format!(

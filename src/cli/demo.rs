@@ -39,8 +39,9 @@ pub struct DemoArgs {
     /// Cache format of the flake sequences (extension).
     #[arg(long, default_value = "bgeo")]
     pub format: String,
-    /// Ember preset of both runs (`run --preset`): ember (flakes go out, fall as grey ash and
-    /// tumble; the preview shows glowing embers and ash) or paper (the published methods).
+    /// Ember preset of both runs (`run --preset`): ember (run's default: flakes go out, fall as
+    /// grey ash and tumble; the preview shows glowing embers and ash) or paper (the published
+    /// methods).
     #[arg(long, value_parser = super::choice::choice::<super::ember::Preset>(), default_value = "ember")]
     pub preset: super::ember::Preset,
 }
@@ -98,7 +99,11 @@ pub fn run(a: &DemoArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
     let preview = d.join("preview/neural.$F4.exr");
     let plot = d.join("compare.png");
     let seed = a.seed.to_string();
-    let preset = a.preset.name().to_string();
+    // the runs print as the user would type them: `--preset` only when not run's default
+    let preset: Vec<String> = match a.preset {
+        super::ember::Preset::Ember => Vec::new(),
+        p => vec![s("--preset"), p.name().to_string()],
+    };
     step(
         &[
             s("scene"),
@@ -129,10 +134,11 @@ pub fn run(a: &DemoArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
             seed.clone(),
             s("--stats"),
             q(&phys_stats),
-            s("--preset"),
-            preset.clone(),
             s("--with-cd"),
-        ],
+        ]
+        .into_iter()
+        .chain(preset.iter().cloned())
+        .collect::<Vec<_>>(),
         progress,
     )?;
     let target = total_born(&phys_stats)?.max(1);
@@ -151,10 +157,11 @@ pub fn run(a: &DemoArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
             target.to_string(),
             s("--stats"),
             q(&neur_stats),
-            s("--preset"),
-            preset.clone(),
             s("--with-cd"),
-        ],
+        ]
+        .into_iter()
+        .chain(preset.iter().cloned())
+        .collect::<Vec<_>>(),
         progress,
     )?;
     step(

@@ -65,9 +65,10 @@ pub(super) fn parse_source(s: &str) -> Result<GridSource, String> {
 #[derive(clap::Args, Debug, Clone)]
 #[command(next_help_heading = "Embers (beyond the paper; docs/physics.md)")]
 pub struct EmberArgs {
-    /// Defaults for every ember flag below: paper (the published methods, every ember term off;
-    /// the caches are those of earlier versions) or ember (life cycle, ash, shrink, tumbling).
-    #[arg(long, value_parser = choice::<Preset>(), default_value = "paper")]
+    /// Defaults for every ember flag below: ember (the default: life cycle, ash, shrink,
+    /// tumbling) or paper (the published methods, every ember term off: the caches and the run key
+    /// of the earlier default).
+    #[arg(long, value_parser = choice::<Preset>(), default_value = "ember")]
     pub preset: Preset,
     /// A burning flake whose temperature falls below this goes out and becomes ash (tool scale:
     /// ambient 0, flame ~1; '-inf': never). Preset ember: 0.2.

@@ -104,6 +104,8 @@ const FIELD_FLAGS: &[(&str, &str)] = &[
     ("prior", "--birth-prior"),
     ("turbulence_frequency", "--turbulence"),
     ("start_if_no_checkpoint", "--resume-or-start"),
+    // the ember parameters as a whole (`params.ember` of the run key) are the preset's
+    ("ember", "--preset"),
 ];
 
 /// The flag that sets library field `field`, if this binary has one (the library names fields;
@@ -160,6 +162,9 @@ pub fn hint(e: &anyhow::Error) -> Option<&'static str> {
             fireflakes::Error::NonFinite { .. } => {
                 Some("--nan zero replaces non-finite voxels with 0")
             }
+            fireflakes::Error::Param { field, .. } if field == "ember" => Some(
+                "the default --preset is ember; a checkpoint written with the paper's settings (--preset paper, the default of earlier versions) resumes with --preset paper",
+            ),
             _ => None,
         })
 }

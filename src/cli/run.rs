@@ -663,6 +663,26 @@ mod tests {
     }
 
     #[test]
+    fn the_default_preset_is_ember_and_paper_turns_every_term_off() {
+        use fireflakes::ember::EmberParams;
+        let e = parse(&[]).spec().unwrap().params.ember;
+        assert_eq!(e, EmberParams::ember());
+        assert!(e.extinguish_temperature == 0.2 && e.tumble && e.burn_rate > 0.0);
+        // the library's run has the same default as the command line
+        let lib = RunSpec::new(fireflakes::input::FireInput::new("a.$F4.vdb"));
+        assert_eq!(lib.params.ember, e);
+        let p = parse(&["--preset", "paper"]).spec().unwrap().params.ember;
+        assert!(p.is_paper(), "{p:?}");
+        // a flag overrides the preset it is given with
+        let t = parse(&["--preset", "paper", "--tumble", "on"]);
+        assert!(t.spec().unwrap().params.ember.tumble);
+        let t = parse(&["--tumble", "off"]).spec().unwrap().params.ember;
+        assert!(!t.tumble && t.extinguish_temperature == 0.2);
+        // the run key's `params.ember` is the preset's flag
+        assert_eq!(crate::cli::flag_for("ember").as_deref(), Some("--preset"));
+    }
+
+    #[test]
     fn flags_become_validated_params() {
         let a = parse(&[
             "--up",

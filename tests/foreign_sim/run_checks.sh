@@ -5,7 +5,8 @@
 # 2. every file checked by the independent ../shared/tools/{geo_dump,ply_dump}.py;
 # 3. fireflakes' own readers: `compare` .geo vs .ply must agree exactly (born/alive/speed errors 0,
 #    overlap 1);
-# 4. the tool's default neural run (--target-count = the foreign births) and its physics run on the
+# 4. the tool's neural run (--target-count = the foreign births) and its physics run, both the
+#    paper's methods (--preset paper: the foreign sim has no ash), on the
 #    same input, each compared with the foreign caches (`compare --json`): the numbers in
 #    /work/notes/foreign.md. Exit 1 when a check fails, 2 when a tool is missing.
 set -euo pipefail
@@ -76,9 +77,9 @@ run_case() { # name input unit-flags-for-sim -- unit-flags-for-fireflakes
     check_files "$d/foreign"
     same_formats "$d/foreign"
     local n; n=$(births "$d/foreign/stats.json")
-    "$FF" --progress none run --input "$input" --output "$d/neural/fl.\$F4.bgeo" --target-count "$n" \
+    "$FF" --progress none run --preset paper --input "$input" --output "$d/neural/fl.\$F4.bgeo" --target-count "$n" \
         --stats "$d/neural/stats.json" "${ff[@]}" 2> "$d/neural.log"
-    "$FF" --progress none run --method physics --input "$input" --output "$d/physics/fl.\$F4.bgeo" \
+    "$FF" --progress none run --method physics --preset paper --input "$input" --output "$d/physics/fl.\$F4.bgeo" \
         --stats "$d/physics/stats.json" "${ff[@]}" 2> "$d/physics.log"
     "$FF" --progress none compare "$d/foreign/em.\$F4.ply" "$d/neural/fl.\$F4.bgeo" --labels foreign,neural \
         --json --plot "$d/foreign-vs-neural.png" > "$d/foreign-vs-neural.json"

@@ -65,8 +65,9 @@ fn physics_caches_learned_back_match_the_physics_run_and_the_internal_recording(
     };
     scene("hellfire", "tr/fire.$F4.vdb");
     scene("fireball", "ho/fire.$F4.vdb");
-    // the teacher: physics with birth chance 1 (as the internal recording labels births), so the
-    // per-frame counts of the small held-out scene are not dominated by Poisson noise
+    // the teacher: the paper's physics (`--preset paper`, as the internal recording) with birth
+    // chance 1 (as the recording labels births), so the per-frame counts of the small held-out
+    // scene are not dominated by Poisson noise
     let physics = |input: &str, out: &str| {
         run(
             d,
@@ -74,6 +75,8 @@ fn physics_caches_learned_back_match_the_physics_run_and_the_internal_recording(
                 "run",
                 "--method",
                 "physics",
+                "--preset",
+                "paper",
                 "--birth-chance",
                 "1",
                 "--input",
@@ -172,6 +175,8 @@ fn physics_caches_learned_back_match_the_physics_run_and_the_internal_recording(
         d,
         &[
             "run",
+            "--preset",
+            "paper",
             "--model",
             "internal.safetensors",
             "--input",
