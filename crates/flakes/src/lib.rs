@@ -15,3 +15,4 @@ pub mod neural;
 pub mod pipeline;
 pub mod plot;
 pub mod train;
+mod vfield;

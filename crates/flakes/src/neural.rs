@@ -13,10 +13,13 @@
 
 use crate::advect::{AdvectContext, Advector};
 use crate::emit::{spawn_in_voxel, voxel_key, Births, EmitContext, Emitter};
+use crate::vfield::{self, VelField};
 use fireflakes_base::error::{Error, Result};
 use fireflakes_base::field::FireFrame;
 use fireflakes_base::flakes::Flakes;
 use fireflakes_base::rng::{Counter, Stream};
+#[cfg(target_arch = "x86_64")]
+use fireflakes_nn::kernels::amx;
 use fireflakes_nn::{kernels, Exec, Head, Isa, Kernel, Model, ModifierArch, ModifierStep};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -309,7 +312,18 @@ pub struct NeuralAdvector {
     pub cool_rate: f32,
     /// The modifier's kernel path (default: [`Kernel::Auto`] on this CPU).
     pub isa: Isa,
+    /// The frame's halo-padded velocity field (rebuilt per frame, buffers kept).
+    field: Mutex<VelField>,
+    /// Whether the gather uses the padded field (`None`: when there are at least
+    /// [`FIELD_FLAKES_PER_VOXEL`] flakes per padded voxel); the same bits either way on the f32
+    /// paths.
+    padded: Option<bool>,
 }
+
+/// Flakes per padded voxel from which the padded field pays for its build (one pass over the grid
+/// per frame) against the clamped gather from the frame's own arrays (measured: bench at
+/// 65×130×130, 10k flakes = 0.009 per voxel spent most of its time building the field).
+pub const FIELD_FLAKES_PER_VOXEL: f64 = 1.0 / 16.0;
 
 impl NeuralAdvector {
     pub fn new(model: Arc<Model>) -> Self {
@@ -319,6 +333,162 @@ impl NeuralAdvector {
             heat_rate: m.heat_rate,
             cool_rate: m.cool_rate,
             isa: Kernel::Auto.resolve().unwrap_or_else(|_| Isa::detect()),
+            field: Mutex::new(VelField::default()),
+            padded: None,
+        }
+    }
+}
+
+/// The paper's modifier (24 inputs, every layer ≤ 32 wide) rewritten for the AMX gather: inputs in
+/// the padded field's layout — stencil point `p` axis `a` at input `4p + a`, the flake velocity at
+/// 28..31, inputs `4p + 3` and 31 unused (zero weights) — taking raw voxels/frame (the input
+/// normalisation folded into layer 1: `W·diag(1/σ)`, `b − W·(μ/σ)`) and giving Δv in voxels/frame
+/// (the output scale folded into the last layer: `σ·W`, `σ·b + μ`). The same function in exact
+/// arithmetic; `None` for any other network.
+#[cfg(target_arch = "x86_64")]
+fn tile_net(model: &Model) -> Option<amx::Net> {
+    let m = &model.modifier;
+    let (ni, no) = (&model.mod_in_norm, &model.mod_out_norm);
+    if m.in_dim() != 24 || m.out_dim() != 3 || ni.dim() != 24 || no.dim() != 3 {
+        return None;
+    }
+    let mut layers = m.layers.clone();
+    let l0 = &m.layers[0];
+    let r: Vec<f64> = ni.std.iter().map(|&s| (1.0 / s) as f64).collect();
+    let mut first = fireflakes_nn::Dense::zeros(32, l0.out_dim);
+    for o in 0..l0.out_dim {
+        let mut shift = 0f64;
+        for f in 0..24 {
+            let col = if f < 21 {
+                4 * (f / 3) + f % 3
+            } else {
+                28 + f - 21
+            };
+            let w = l0.weight(o, f) as f64 * r[f];
+            first.w[o * 32 + col] = w as f32;
+            shift += w * ni.mean[f] as f64;
+        }
+        first.b[o] = (l0.b[o] as f64 - shift) as f32;
+    }
+    layers[0] = first;
+    let last = layers.last_mut()?;
+    for o in 0..3 {
+        let (mu, s) = (no.mean[o] as f64, no.std[o] as f64);
+        for i in 0..last.in_dim {
+            let w = &mut last.w[o * last.in_dim + i];
+            *w = (*w as f64 * s) as f32;
+        }
+        last.b[o] = (last.b[o] as f64 * s + mu) as f32;
+    }
+    amx::Net::new(&fireflakes_nn::Mlp { layers })
+}
+
+/// Samples per AMX call (the kernel's buffers stay in L1).
+#[cfg(target_arch = "x86_64")]
+const AMX_CALL: usize = 128;
+
+/// A thread's buffers of the AMX gather: the B tiles of a chunk and the kernel's buffers.
+#[cfg(target_arch = "x86_64")]
+struct TileBufs {
+    tiles: Vec<amx::Tile>,
+    buf: amx::Buf,
+}
+
+#[cfg(target_arch = "x86_64")]
+thread_local! {
+    static TILE_BUFS: std::cell::RefCell<Option<TileBufs>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Where the gather reads the stencil: the padded field (7 reads at fixed offsets) or the frame's
+/// own arrays (clamped neighbours, × k at the read: the same f32 values).
+#[derive(Clone, Copy)]
+enum Src<'a> {
+    Padded(&'a VelField),
+    Direct(&'a FireFrame),
+}
+
+impl Src<'_> {
+    /// The 7 stencil voxels of a flake (centre, −x, +x, −y, +y, −z, +z) in voxels/frame (f32),
+    /// from its padded index `pad` or unpadded index `lin`.
+    #[inline]
+    fn stencil(&self, pad: u32, lin: u32, k: [f32; 3], st: &[isize; 7]) -> [[f32; 3]; 7] {
+        match *self {
+            Src::Padded(f) => {
+                let ctr = pad as isize;
+                // the padded index of an interior voxel ± one step stays inside the field
+                st.map(|o| {
+                    let v = f.f4[(ctr + o) as usize];
+                    [v[0], v[1], v[2]]
+                })
+            }
+            Src::Direct(fire) => direct_stencil(fire, lin, k),
+        }
+    }
+}
+
+/// The clamped 7-point stencil of unpadded voxel `lin` from the frame's arrays, × k.
+#[inline]
+fn direct_stencil(fire: &FireFrame, lin: u32, k: [f32; 3]) -> [[f32; 3]; 7] {
+    let d = fire.dims.as_array();
+    let (sy, sz) = (d[0], d[0] * d[1]);
+    let lin = lin as usize;
+    let (i, jj, kk) = (lin % d[0], (lin / d[0]) % d[1], lin / sz);
+    let nb = [
+        lin,
+        lin - usize::from(i > 0),
+        lin + usize::from(i + 1 < d[0]),
+        lin - if jj > 0 { sy } else { 0 },
+        lin + if jj + 1 < d[1] { sy } else { 0 },
+        lin - if kk > 0 { sz } else { 0 },
+        lin + if kk + 1 < d[2] { sz } else { 0 },
+    ];
+    let vel = &fire.vel;
+    nb.map(|m| [vel[0][m] * k[0], vel[1][m] * k[1], vel[2][m] * k[2]])
+}
+
+/// Writes the AMX input tiles of `c` flakes: per flake the 7 stencil voxels' bf16 (x, y, z, 0) as
+/// two pairs each (tile rows 2p, 2p+1) and the flake velocity in voxels/frame (rows 14, 15); the
+/// lanes past `c` in the last tile are zero.
+#[cfg(target_arch = "x86_64")]
+fn gather_tiles(
+    src: Src,
+    pad: &[u32],
+    lin: &[u32],
+    v: [&[f32]; 3],
+    k: [f32; 3],
+    c: usize,
+    tiles: &mut [amx::Tile],
+) {
+    let pair = |x: f32, y: f32| vfield::bf16(x) as u32 | (vfield::bf16(y) as u32) << 16;
+    for (j, t) in tiles[..c.div_ceil(16)].iter_mut().enumerate() {
+        let t = t.pairs_mut();
+        let n0 = 16 * j;
+        let m = (c - n0).min(16);
+        for s in 0..m {
+            let n = n0 + s;
+            match src {
+                Src::Padded(field) => {
+                    let st = field.stencil();
+                    let ctr = pad[n] as isize;
+                    for (p, &o) in st.iter().enumerate() {
+                        // the padded index of an interior voxel ± one step stays inside
+                        let x = field.bf[(ctr + o) as usize];
+                        t[2 * p][s] = x as u32;
+                        t[2 * p + 1][s] = (x >> 32) as u32;
+                    }
+                }
+                Src::Direct(fire) => {
+                    for (p, w) in direct_stencil(fire, lin[n], k).iter().enumerate() {
+                        t[2 * p][s] = pair(w[0], w[1]);
+                        t[2 * p + 1][s] = pair(w[2], 0.0);
+                    }
+                }
+            }
+            t[14][s] = pair(v[0][n] * k[0], v[1][n] * k[1]);
+            t[15][s] = pair(v[2][n] * k[2], 0.0);
+        }
+        for row in t.iter_mut() {
+            row[m..].fill(0);
         }
     }
 }
@@ -343,23 +513,70 @@ impl Advector for NeuralAdvector {
         let share = 1.0 / moves as f32;
         let k = to_vox(fire, ctx.dt);
         let kinv = k.map(|x| 1.0 / x);
-        let d = fire.dims.as_array();
-        let inv_h = [0, 1, 2].map(|a| (1.0 / fire.transform.voxel_size[a]) as f32);
-        let off = [0, 1, 2].map(|a| {
-            (fire.transform.origin[a] / fire.transform.voxel_size[a] + fire.bbox.min[a] as f64)
-                as f32
-        });
-        let dmax = d.map(|x| (x - 1) as u32);
         let model = &*self.model;
         // the extended modifier also sees the flake's and the fire's temperature
         let extended = model.meta.modifier_inputs == ModifierArch::Extended;
         let isa = self.isa;
+        // the vector voxel index / move on every path but the scalar reference (same bits)
+        let vector = isa != Isa::Scalar;
+        // the AMX path with the network prepared once per frame for the gathered tiles (else the
+        // generic inference, which packs the network itself)
+        #[cfg(target_arch = "x86_64")]
+        let tnet = if isa == Isa::Amx {
+            tile_net(model)
+        } else {
+            None
+        };
+        #[cfg(target_arch = "x86_64")]
+        let tnet = tnet.as_ref();
+        #[cfg(not(target_arch = "x86_64"))]
+        let tnet: Option<&()> = None;
+        let mut guard = self.field.lock().unwrap_or_else(|e| e.into_inner());
+        // a function of the flake count and the grid only (never of threads or chunking)
+        let padded = self.padded.unwrap_or(
+            flakes.len() as f64 >= VelField::padded_len(fire) as f64 * FIELD_FLAKES_PER_VOXEL,
+        );
+        if padded {
+            guard.rebuild(fire, k, tnet.is_some());
+        } else {
+            guard.geometry(fire);
+        }
+        let field = &*guard;
+        let src = if padded {
+            Src::Padded(field)
+        } else {
+            Src::Direct(fire)
+        };
         let width = model.modifier.max_width();
         let (heat, cool) = (self.heat_rate, self.cool_rate);
         let rate = heat + cool;
         let decay = (-rate * h).exp();
         let collider = ctx.collider;
         let forces = ctx.forces;
+        let mv = if moves > 1 {
+            // v_s = v0 + (s/m)·Δv for s = 1..=m: Σ v_s·h = h·(m·v0 + (m+1)/2·Δv)
+            vfield::Move {
+                k,
+                kinv,
+                h,
+                moves,
+                ramp: (moves as f32 + 1.0) * 0.5 * h,
+                decay_m: decay.powi(moves as i32),
+                heat,
+                rate,
+            }
+        } else {
+            vfield::Move {
+                k,
+                kinv,
+                h,
+                moves,
+                ramp: h,
+                decay_m: decay,
+                heat,
+                rate,
+            }
+        };
         let Flakes {
             px,
             py,
@@ -389,8 +606,8 @@ impl Advector for NeuralAdvector {
             .for_each(|(px, py, pz, vx, vy, vz, tt, age, mut st)| {
                 let c = px.len();
                 let mut dv = [0f32; 3 * FLAKE_CHUNK];
-                let mut vox = [0u32; FLAKE_CHUNK];
-                let mut vijk = [[0u32; 3]; FLAKE_CHUNK];
+                let mut pad = [0u32; FLAKE_CHUNK];
+                let mut lin = [0u32; FLAKE_CHUNK];
                 // wind + turbulence at every flake, held over the frame's substeps
                 let mut extra = [[0f32; 3]; FLAKE_CHUNK];
                 if let Some(f) = forces {
@@ -398,32 +615,41 @@ impl Advector for NeuralAdvector {
                         extra[n] = f.air_extra([px[n], py[n], pz[n]]);
                     }
                 }
-                kernels::with_thread_scratch(width, |sc| {
-                    for _ in 0..evals {
-                        // the voxel of every flake (clamped into the box)
-                        for n in 0..c {
-                            let p = [px[n], py[n], pz[n]];
-                            let mut ijk = [0u32; 3];
-                            for a in 0..3 {
-                                let q = p[a] * inv_h[a] - off[a] + 0.5;
-                                // = floor(q) clamped to 0..=dmax for every q (NaN → 0), without
-                                // the libm `floor` call of baseline x86-64 (no SSE4.1 `roundss`)
-                                ijk[a] = (q.max(0.0) as u32).min(dmax[a]);
+                for _ in 0..evals {
+                    // the voxel of every flake (clamped into the box), padded and unpadded
+                    field.voxels([&*px, &*py, &*pz], &mut pad, &mut lin, vector);
+                    match tnet {
+                        #[cfg(target_arch = "x86_64")]
+                        Some(net) => TILE_BUFS.with(|b| {
+                            // phase split: gather the whole chunk, then the network in calls
+                            // of AMX_CALL samples (no tile is loaded right after its stores)
+                            let mut b = b.borrow_mut();
+                            let b = b.get_or_insert_with(|| TileBufs {
+                                tiles: vec![amx::Tile::ZERO; FLAKE_CHUNK / 16],
+                                buf: amx::Buf::new(AMX_CALL),
+                            });
+                            gather_tiles(src, &pad, &lin, [&*vx, &*vy, &*vz], k, c, &mut b.tiles);
+                            let mut t0 = 0;
+                            while t0 < c {
+                                let m = (c - t0).min(AMX_CALL);
+                                amx::run_tiles(
+                                    net,
+                                    &b.tiles[t0 / 16..],
+                                    m,
+                                    &mut dv[t0..3 * c],
+                                    c,
+                                    &mut b.buf,
+                                );
+                                t0 += m;
                             }
-                            vijk[n] = ijk;
-                            vox[n] =
-                                fire.dims
-                                    .idx(ijk[0] as usize, ijk[1] as usize, ijk[2] as usize)
-                                    as u32;
-                        }
-                        {
+                        }),
+                        _ => kernels::with_thread_scratch(width, |sc| {
                             let fill = Stencil {
-                                fire,
-                                k,
-                                d,
-                                vox: &vox,
-                                vijk: &vijk,
+                                src,
+                                pad: &pad,
+                                lin: &lin,
                                 v: [&*vx, &*vy, &*vz],
+                                k,
                                 extended: extended.then_some((&*tt, &fire.temperature[..])),
                             };
                             model.infer(
@@ -433,92 +659,67 @@ impl Advector for NeuralAdvector {
                                 &mut dv[..3 * c],
                                 &mut Exec::caller(sc).with_isa(isa),
                             );
-                        }
-                        if forces.is_none() && collider.is_none() {
-                            // no per-move terms: every move of a flake in closed form, one
-                            // vectorisable pass (a per-substep model has one move per evaluation:
-                            // the same arithmetic as the general loop below)
-                            let m = moves as f32;
-                            let (ramp, decay_m) = if moves > 1 {
-                                // v_s = v0 + (s/m)·Δv for s = 1..=m: Σ v_s·h = h·(m·v0 + (m+1)/2·Δv)
-                                ((m + 1.0) * 0.5 * h, decay.powi(moves as i32))
-                            } else {
-                                (h, decay)
-                            };
-                            let dvw = [0, 1, 2].map(|a| &dv[a * c..(a + 1) * c]);
-                            for n in 0..c {
-                                let t_fire = fire.temperature[vox[n] as usize];
-                                let eq = if rate > 0.0 {
-                                    heat * t_fire / rate
-                                } else {
-                                    0.0
-                                };
-                                if moves == 1 {
-                                    vx[n] = (vx[n] * k[0] + dvw[0][n]) * kinv[0];
-                                    vy[n] = (vy[n] * k[1] + dvw[1][n]) * kinv[1];
-                                    vz[n] = (vz[n] * k[2] + dvw[2][n]) * kinv[2];
-                                    px[n] += vx[n] * h;
-                                    py[n] += vy[n] * h;
-                                    pz[n] += vz[n] * h;
-                                } else {
-                                    let d = [0, 1, 2].map(|a| dvw[a][n] * kinv[a]);
-                                    px[n] += m * h * vx[n] + ramp * d[0];
-                                    py[n] += m * h * vy[n] + ramp * d[1];
-                                    pz[n] += m * h * vz[n] + ramp * d[2];
-                                    vx[n] += d[0];
-                                    vy[n] += d[1];
-                                    vz[n] += d[2];
-                                }
-                                tt[n] = eq + (tt[n] - eq) * decay_m;
+                        }),
+                    }
+                    if forces.is_none() && collider.is_none() {
+                        // no per-move terms: every move of a flake in closed form, one
+                        // vectorisable pass (a per-substep model has one move per evaluation:
+                        // the same arithmetic as the general loop below)
+                        vfield::integrate(
+                            &mv,
+                            &fire.temperature,
+                            &lin[..c],
+                            &dv[..3 * c],
+                            c,
+                            [&mut *px, &mut *py, &mut *pz],
+                            [&mut *vx, &mut *vy, &mut *vz],
+                            &mut *tt,
+                            vector,
+                        );
+                        continue;
+                    }
+                    if moves > 1 {
+                        dv[..3 * c].iter_mut().for_each(|d| *d *= share);
+                    }
+                    for n in 0..c {
+                        // t relaxes towards heat·T/(heat+cool) (exact for frozen T)
+                        let t_fire = fire.temperature[lin[n] as usize];
+                        let eq = if rate > 0.0 {
+                            heat * t_fire / rate
+                        } else {
+                            0.0
+                        };
+                        for _ in 0..moves {
+                            let p0 = [px[n], py[n], pz[n]];
+                            let v0 = [vx[n], vy[n], vz[n]];
+                            // v (voxels/frame) += Δv, back to world/s
+                            vx[n] = (vx[n] * k[0] + dv[n]) * kinv[0];
+                            vy[n] = (vy[n] * k[1] + dv[c + n]) * kinv[1];
+                            vz[n] = (vz[n] * k[2] + dv[2 * c + n]) * kinv[2];
+                            px[n] += vx[n] * h;
+                            py[n] += vy[n] * h;
+                            pz[n] += vz[n] * h;
+                            tt[n] = eq + (tt[n] - eq) * decay;
+                            // after the network's Δv and the move: the explicit ember terms,
+                            // then keep the flake outside obstacles
+                            let mut p = [px[n], py[n], pz[n]];
+                            let mut v = [vx[n], vy[n], vz[n]];
+                            let mut b = st.as_deref().map_or(0, |s| s[n]);
+                            if let Some(f) = forces {
+                                let u = crate::ember::fire_velocity(fire, p);
+                                f.kick(h, 1.0, &mut p, &mut v, v0, u, extra[n], b);
                             }
-                            continue;
-                        }
-                        if moves > 1 {
-                            dv[..3 * c].iter_mut().for_each(|d| *d *= share);
-                        }
-                        for n in 0..c {
-                            // t relaxes towards heat·T/(heat+cool) (exact for frozen T)
-                            let t_fire = fire.temperature[vox[n] as usize];
-                            let eq = if rate > 0.0 {
-                                heat * t_fire / rate
-                            } else {
-                                0.0
-                            };
-                            for _ in 0..moves {
-                                let p0 = [px[n], py[n], pz[n]];
-                                let v0 = [vx[n], vy[n], vz[n]];
-                                // v (voxels/frame) += Δv, back to world/s
-                                vx[n] = (vx[n] * k[0] + dv[n]) * kinv[0];
-                                vy[n] = (vy[n] * k[1] + dv[c + n]) * kinv[1];
-                                vz[n] = (vz[n] * k[2] + dv[2 * c + n]) * kinv[2];
-                                px[n] += vx[n] * h;
-                                py[n] += vy[n] * h;
-                                pz[n] += vz[n] * h;
-                                tt[n] = eq + (tt[n] - eq) * decay;
-                                if forces.is_none() && collider.is_none() {
-                                    continue;
-                                }
-                                // after the network's Δv and the move: the explicit ember terms,
-                                // then keep the flake outside obstacles
-                                let mut p = [px[n], py[n], pz[n]];
-                                let mut v = [vx[n], vy[n], vz[n]];
-                                let mut b = st.as_deref().map_or(0, |s| s[n]);
-                                if let Some(f) = forces {
-                                    let u = crate::ember::fire_velocity(fire, p);
-                                    f.kick(h, 1.0, &mut p, &mut v, v0, u, extra[n], b);
-                                }
-                                if let Some(col) = collider {
-                                    col.resolve(h, p0, &mut p, &mut v, &mut b);
-                                }
-                                [px[n], py[n], pz[n]] = p;
-                                [vx[n], vy[n], vz[n]] = v;
-                                if let Some(s) = st.as_deref_mut() {
-                                    s[n] = b;
-                                }
+                            if let Some(col) = collider {
+                                col.resolve(h, p0, &mut p, &mut v, &mut b);
+                            }
+                            [px[n], py[n], pz[n]] = p;
+                            [vx[n], vy[n], vz[n]] = v;
+                            if let Some(s) = st.as_deref_mut() {
+                                s[n] = b;
                             }
                         }
                     }
-                });
+                }
                 for a in age.iter_mut() {
                     *a += ctx.dt;
                 }
@@ -527,17 +728,17 @@ impl Advector for NeuralAdvector {
 }
 
 /// The modifier's features of a chunk of flakes: the 7-point stencil of the fire velocity at each
-/// flake's voxel (clamped at the box) and the flake velocity, in voxels/frame; normalised in the
-/// same pass as the gather (the same arithmetic as gathering, then
-/// [`fireflakes_nn::Normalizer::normalize_tile`]).
+/// flake's voxel (the padded field: the clamped neighbours, in voxels/frame) and the flake
+/// velocity in voxels/frame; normalised in the same pass as the gather (the same arithmetic as
+/// gathering, then [`fireflakes_nn::Normalizer::normalize_tile`]).
 struct Stencil<'a> {
-    fire: &'a FireFrame,
+    src: Src<'a>,
+    /// Padded and unpadded voxel of every flake.
+    pad: &'a [u32],
+    lin: &'a [u32],
+    v: [&'a [f32]; 3],
     /// world/s → voxels/frame per axis.
     k: [f32; 3],
-    d: [usize; 3],
-    vox: &'a [u32],
-    vijk: &'a [[u32; 3]],
-    v: [&'a [f32]; 3],
     /// The extended modifier's inputs 24/25: the flake's temperature and the fire's temperature
     /// (both raw; a 26-input normaliser is applied by `normalize_tile` after the fill).
     extended: Option<(&'a [f32], &'a [f32])>,
@@ -546,27 +747,18 @@ struct Stencil<'a> {
 impl Stencil<'_> {
     #[inline]
     fn write(&self, t0: usize, c: usize, buf: &mut [f32], s: usize, mr: &[(f32, f32); 24]) {
-        let (d, k) = (self.d, self.k);
-        let (sy, sz) = (d[0], d[0] * d[1]);
-        let vel = &self.fire.vel;
+        let k = self.k;
+        let st = match self.src {
+            Src::Padded(f) => f.stencil(),
+            Src::Direct(_) => [0; 7],
+        };
         for j in 0..c {
             let n = t0 + j;
-            let lin = self.vox[n] as usize;
-            let [i, jj, kk] = self.vijk[n].map(|x| x as usize);
-            // neighbours as offsets from the centre (clamped at the box)
-            let nb = [
-                lin,
-                lin - usize::from(i > 0),
-                lin + usize::from(i + 1 < d[0]),
-                lin - if jj > 0 { sy } else { 0 },
-                lin + if jj + 1 < d[1] { sy } else { 0 },
-                lin - if kk > 0 { sz } else { 0 },
-                lin + if kk + 1 < d[2] { sz } else { 0 },
-            ];
-            for (p, &m) in nb.iter().enumerate() {
+            let w = self.src.stencil(self.pad[n], self.lin[n], k, &st);
+            for (p, v) in w.iter().enumerate() {
                 for a in 0..3 {
                     let f = 3 * p + a;
-                    buf[f * s + j] = (vel[a][m] * k[a] - mr[f].0) * mr[f].1;
+                    buf[f * s + j] = (v[a] - mr[f].0) * mr[f].1;
                 }
             }
             for a in 0..3 {
@@ -575,7 +767,7 @@ impl Stencil<'_> {
             }
             if let Some((tt, temperature)) = self.extended {
                 buf[24 * s + j] = tt[n];
-                buf[25 * s + j] = temperature[lin];
+                buf[25 * s + j] = temperature[self.lin[n] as usize];
             }
         }
     }
@@ -864,6 +1056,193 @@ mod tests {
             let p99 = d[d.len() * 99 / 100];
             let bound = if isa.is_bf16() { 0.5 } else { 1e-3 };
             assert!(p99 <= bound, "{}: p99 |Δp| {p99} voxels", isa.name());
+        }
+    }
+
+    /// Flakes inside, on the faces of the box, in and beyond the halo, and at ±inf/NaN positions
+    /// or velocities: every path runs them (no panic, no out-of-bounds read), the f32 paths give
+    /// the same bits as each other, and finite flakes are within the stated bounds of the scalar
+    /// path (f32: 1e-5 relative; AMX: 0.05 voxel and 5 % of the velocity change, one frame),
+    /// for a per-substep and a per-frame model, 1 and 2 threads, whole or cut into two calls.
+    #[test]
+    fn edge_halo_and_non_finite_flakes_agree_on_every_path() {
+        let mut base = Model::untrained(11);
+        let mut c = Counter::new(4, 0, 0, Stream::Training);
+        for l in &mut base.modifier.layers {
+            l.w.iter_mut().for_each(|w| *w *= 0.3);
+            l.b.iter_mut().for_each(|b| *b = c.normal() * 0.05);
+        }
+        base.mod_out_norm.std = vec![0.05; 3];
+        base.mod_in_norm.mean = (0..24).map(|f| 0.1 * (f % 3) as f32).collect();
+        base.mod_in_norm.std = (0..24).map(|f| 0.5 + 0.05 * f as f32).collect();
+        let fire = plume_frame(&PlumeParams::small(), 4);
+        let h = fire.voxel_size() as f32;
+        let (lo, hi) = fire.world_bounds();
+        let mid = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
+        let mut fl = Flakes::default();
+        let push = |fl: &mut Flakes, p: [f32; 3], v: [f32; 3]| {
+            let id = fl.len() as u32;
+            fl.push(fireflakes_base::flakes::Flake {
+                p,
+                v,
+                temperature: 0.5,
+                age: 0.0,
+                life: 10.0,
+                pscale: 0.01,
+                id,
+            });
+        };
+        for n in 0..1500 {
+            // a grid through the box and 3 voxels beyond it on every side
+            let u = [n % 17, (n / 17) % 11, (n / 187) % 9].map(|x| x as f32);
+            let p = [0, 1, 2].map(|a| {
+                let t = u[a] / [16.0, 10.0, 8.0][a];
+                lo[a] - 3.0 * h + t * (hi[a] - lo[a] + 6.0 * h)
+            });
+            push(&mut fl, p, [0.1 * u[0], -0.05 * u[1], 0.2]);
+        }
+        for a in 0..3 {
+            for x in [lo[a], hi[a], lo[a] - 0.5 * h, hi[a] + 0.5 * h, lo[a] + h] {
+                let mut p = mid;
+                p[a] = x;
+                push(&mut fl, p, [0.0; 3]);
+            }
+        }
+        let finite = fl.len();
+        for x in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            for a in 0..3 {
+                let mut p = mid;
+                p[a] = x;
+                push(&mut fl, p, [0.0; 3]);
+                let mut v = [0.0; 3];
+                v[a] = x;
+                push(&mut fl, mid, v);
+            }
+        }
+        for step in [ModifierStep::Substep, ModifierStep::Frame] {
+            let mut m = base.clone();
+            m.meta.modifier_step = step;
+            let m = Arc::new(m);
+            let run_with = |isa: Isa, threads: usize, split: bool, padded: Option<bool>| {
+                let mut adv = NeuralAdvector::new(m.clone());
+                adv.isa = isa;
+                adv.padded = padded;
+                let ctx = AdvectContext {
+                    frame: 4,
+                    seed: 0,
+                    dt: 1.0 / 24.0,
+                    substeps: 4,
+                    fire: &fire,
+                    collider: None,
+                    forces: None,
+                };
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap()
+                    .install(|| {
+                        if split {
+                            // the same flakes in two calls (chunk boundaries elsewhere)
+                            let cut = 700;
+                            let mut a = fl.select(&(0..cut).collect::<Vec<_>>());
+                            let mut b = fl.select(&(cut..fl.len()).collect::<Vec<_>>());
+                            adv.advect(&ctx, &mut a);
+                            adv.advect(&ctx, &mut b);
+                            a.extend_from(&b);
+                            a
+                        } else {
+                            let mut f = fl.clone();
+                            adv.advect(&ctx, &mut f);
+                            f
+                        }
+                    })
+            };
+            // the padded field (forced: these few flakes would read the arrays directly)
+            let run =
+                |isa: Isa, threads: usize, split: bool| run_with(isa, threads, split, Some(true));
+            let scalar = run(Isa::Scalar, 1, false);
+            let bits = |f: &Flakes| -> Vec<u32> {
+                [&f.px, &f.py, &f.pz, &f.vx, &f.vy, &f.vz, &f.temperature]
+                    .iter()
+                    .flat_map(|c| c.iter().map(|x| x.to_bits()))
+                    .collect()
+            };
+            let mut f32_bits = None;
+            for isa in Isa::available() {
+                let a = run(isa, 1, false);
+                // the direct gather from the frame's arrays gives the same bits on every path
+                let direct = run_with(isa, 2, false, Some(false));
+                assert_eq!(
+                    bits(&a),
+                    bits(&direct),
+                    "{step:?} {}: padded vs direct",
+                    isa.name()
+                );
+                for (t, split) in [(2, false), (2, true), (1, true)] {
+                    let b = run(isa, t, split);
+                    assert_eq!(
+                        bits(&a),
+                        bits(&b),
+                        "{step:?} {}: {t} threads, split {split}",
+                        isa.name()
+                    );
+                }
+                if matches!(isa, Isa::Avx2Fma | Isa::Avx512) {
+                    match &f32_bits {
+                        None => f32_bits = Some(bits(&a)),
+                        Some(f) => assert_eq!(&bits(&a), f, "{step:?} {}", isa.name()),
+                    }
+                }
+                for n in 0..a.len() {
+                    let (p, q) = (
+                        [a.px[n], a.py[n], a.pz[n]],
+                        [scalar.px[n], scalar.py[n], scalar.pz[n]],
+                    );
+                    if n >= finite {
+                        // the non-finite flakes stay non-finite on every path
+                        assert_eq!(
+                            p.iter().all(|x| x.is_finite()),
+                            q.iter().all(|x| x.is_finite()),
+                            "{step:?} {} flake {n}: {p:?} vs {q:?}",
+                            isa.name()
+                        );
+                        continue;
+                    }
+                    // the velocity change of the frame on the scalar path (world/s)
+                    let dv_scale = [
+                        scalar.vx[n] - fl.vx[n],
+                        scalar.vy[n] - fl.vy[n],
+                        scalar.vz[n] - fl.vz[n],
+                    ]
+                    .iter()
+                    .fold(0f32, |m, d| m.max(d.abs()));
+                    for a0 in 0..3 {
+                        let e = (p[a0] - q[a0]).abs();
+                        let (v, w) = (
+                            [a.vx[n], a.vy[n], a.vz[n]][a0],
+                            [scalar.vx[n], scalar.vy[n], scalar.vz[n]][a0],
+                        );
+                        if isa.is_bf16() {
+                            assert!(e <= 0.05 * h, "{step:?} flake {n}: |Δp| {} voxels", e / h);
+                            assert!(
+                                (v - w).abs() <= 0.05 * dv_scale + 0.01 * h * 24.0,
+                                "{step:?} flake {n}: v {v} vs {w}"
+                            );
+                        } else {
+                            assert!(
+                                e <= 1e-5 * (1.0 + q[a0].abs()),
+                                "{step:?} {} flake {n}: {p:?} vs {q:?}",
+                                isa.name()
+                            );
+                            assert!(
+                                (v - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                                "{step:?} {} flake {n}",
+                                isa.name()
+                            );
+                        }
+                    }
+                }
+            }
         }
     }
 

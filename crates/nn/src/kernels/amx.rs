@@ -50,6 +50,38 @@ pub fn cpu_supports() -> bool {
         && is_x86_feature_detected!("avx512bf16")
 }
 
+/// What the CPU and the OS say about AMX (for `fireflakes info`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Support {
+    /// CPUID.(7,0):EDX bit 24 and bit 22.
+    pub amx_tile: bool,
+    pub amx_bf16: bool,
+    /// CPUID.(7,1):EAX bit 5 (the AVX-512 BF16 conversions this path uses).
+    pub avx512_bf16: bool,
+    /// The OS enables the tile state (XCR0 bits 17–18).
+    pub os_enabled: bool,
+    /// Linux granted the tile-data permission (`arch_prctl(ARCH_REQ_XCOMP_PERM)`); asked only when
+    /// everything else is there.
+    pub permission: bool,
+}
+
+impl Support {
+    /// Detects (and, when the CPU and OS have AMX, asks for the permission once per process).
+    pub fn detect() -> Support {
+        let r = __cpuid_count(7, 0);
+        let osxsave = __cpuid(1).ecx & (1 << 27) != 0;
+        // SAFETY: xgetbv is enabled when OSXSAVE is set.
+        let xcr0 = if osxsave { unsafe { _xgetbv(0) } } else { 0 };
+        Support {
+            amx_tile: r.edx & (1 << 24) != 0,
+            amx_bf16: r.edx & (1 << 22) != 0,
+            avx512_bf16: is_x86_feature_detected!("avx512bf16"),
+            os_enabled: xcr0 & (3 << 17) == 3 << 17,
+            permission: enable(),
+        }
+    }
+}
+
 /// Asks Linux for the tile-data state (once per process); whether the AMX path can run.
 pub fn enable() -> bool {
     static OK: OnceLock<bool> = OnceLock::new();
@@ -70,12 +102,32 @@ pub fn enable() -> bool {
     })
 }
 
-/// One 16 × 64-byte tile, cache-line aligned.
+/// One 16 × 64-byte tile, cache-line aligned. As an input of [`run_tiles`]: the B tile of a block
+/// of 16 samples, row `r` = inputs `2r, 2r + 1` of the 16 samples as bf16 pairs (sample `s` at
+/// bytes `64r + 4s`, input `2r` in the low half).
 #[repr(C, align(64))]
 #[derive(Clone, Copy)]
-pub(crate) struct Tile([u8; 1024]);
+pub struct Tile(pub [u8; 1024]);
 
-const ZERO: Tile = Tile([0; 1024]);
+impl Tile {
+    /// A zero tile.
+    pub const ZERO: Tile = Tile([0; 1024]);
+
+    /// The tile as 16 rows × 16 u32 (bf16 pairs): `[r][s]`.
+    #[inline]
+    pub fn pairs_mut(&mut self) -> &mut [[u32; 16]; 16] {
+        // SAFETY: 1024 bytes, 64-byte aligned ⇒ a valid, aligned [[u32; 16]; 16].
+        unsafe { &mut *(self.0.as_mut_ptr() as *mut [[u32; 16]; 16]) }
+    }
+}
+
+impl std::fmt::Debug for Tile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "amx::Tile")
+    }
+}
+
+const ZERO: Tile = Tile::ZERO;
 
 /// One layer packed for the tiles: `nt` (1 or 2) A tiles of weights (row `o` = output `16t + o`,
 /// 32 bf16 inputs) and bias tiles (row `o` = the bias of output `16t + o` 16 times, f32).
@@ -228,7 +280,7 @@ unsafe fn configure() {
 /// Buffers of one tile of samples: `y` = f32 layer outputs (32 rows, row stride `tile`), `v` = the
 /// next layer's B tiles (one per block of 16 samples).
 #[derive(Clone)]
-pub(crate) struct Buf {
+pub struct Buf {
     tile: usize,
     y: Vec<Tile>,
     v: Vec<Tile>,
@@ -241,9 +293,9 @@ impl std::fmt::Debug for Buf {
 }
 
 impl Buf {
-    /// For tiles of `tile` (a multiple of 16) samples.
-    pub(crate) fn new(tile: usize) -> Self {
-        debug_assert!(tile.is_multiple_of(16));
+    /// For calls of up to `tile` (a multiple of 16) samples.
+    pub fn new(tile: usize) -> Self {
+        assert!(tile.is_multiple_of(16), "AMX buffers for {tile} samples");
         Buf {
             tile,
             // 32 rows × tile f32 = 32·tile·4 bytes = tile/8 tiles
@@ -275,14 +327,28 @@ pub(crate) unsafe fn run(
     }
     // SAFETY: the caller's contract covers every pointer below; buffers are sized for the tile.
     unsafe {
+        let v = buf.v.as_mut_ptr() as *mut u8;
+        to_vnni(x, xs, net.layers[0].in_dim, c, v, false);
+        run_from(net, v, c, out, os, buf);
+    }
+}
+
+/// [`run`] from the first layer's B tiles at `input` (`c.div_ceil(16)` tiles).
+///
+/// # Safety
+/// As [`run`]; `input` holds the tiles (it may be `buf.v`).
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn run_from(net: &Net, input: *const u8, c: usize, out: *mut f32, os: usize, buf: &mut Buf) {
+    // SAFETY: the caller's contract covers every pointer below; buffers are sized for the tile.
+    unsafe {
         configure();
         let blocks = c.div_ceil(16);
         let ys = buf.tile;
         let y = buf.y.as_mut_ptr() as *mut f32;
         let v = buf.v.as_mut_ptr() as *mut u8;
-        to_vnni(x, xs, net.layers[0].in_dim, c, v, false);
         let nl = net.layers.len();
         for (l, ly) in net.layers.iter().enumerate() {
+            let src = if l == 0 { input } else { v as *const u8 };
             let w0 = ly.w[0].0.as_ptr();
             asm!("tileloadd tmm4, [{b} + {s}*1]", b = in(reg) w0, s = in(reg) 64usize, options(nostack));
             if ly.nt == 2 {
@@ -294,7 +360,7 @@ pub(crate) unsafe fn run(
             let mut j = 0;
             while j < blocks {
                 let pair = j + 1 < blocks;
-                let va = v.add(j * 1024);
+                let va = src.add(j * 1024);
                 let ya = y.add(16 * j) as *mut u8;
                 if pair {
                     // two blocks at once: 2 or 4 independent tdpbf16ps
@@ -420,6 +486,37 @@ pub(crate) fn run_slices(
     super::check_rows(out, net.out_dim(), os, c, "output");
     // SAFETY: AMX enabled (asserted), rows checked.
     unsafe { run(net, x.as_ptr(), xs, c, out.as_mut_ptr(), os, buf) }
+}
+
+/// Runs `net` on `c` samples whose first-layer input is already in B-tile form (`input[j]` = the
+/// tile of samples `16j..16j + 16`, see [`Tile`]; inputs past the network's are ignored because
+/// their weights are zero), output row `o` of sample `j` at `out[o * os + j]`. The caller prepares
+/// the network once ([`Net::new`]) and the tiles in its own layout (e.g. a gather that writes
+/// bf16 pairs straight into them), so nothing is converted or looked up per call. Panics if AMX is
+/// unavailable, `c > buf`'s size, or the slices are too short.
+pub fn run_tiles(net: &Net, input: &[Tile], c: usize, out: &mut [f32], os: usize, buf: &mut Buf) {
+    assert!(enable(), "AMX is not available on this CPU");
+    assert!(c <= buf.tile, "{c} samples in AMX buffers of {}", buf.tile);
+    assert!(
+        input.len() >= c.div_ceil(16),
+        "{} input tiles for {c} samples",
+        input.len()
+    );
+    super::check_rows(out, net.out_dim(), os, c, "output");
+    if c == 0 {
+        return;
+    }
+    // SAFETY: AMX enabled (asserted; it implies AVX-512F/BW/BF16), tiles and rows checked.
+    unsafe {
+        run_from(
+            net,
+            input.as_ptr() as *const u8,
+            c,
+            out.as_mut_ptr(),
+            os,
+            buf,
+        )
+    }
 }
 
 /// Peak `tdpbf16ps` throughput of one core in GFLOP/s: 4 independent 16×16×32 products per
