@@ -112,6 +112,14 @@ impl Default for Ember {
     }
 }
 
+/// Spare columns of [`Flakes::gather_order_with`], kept between frames.
+#[derive(Clone, Debug, Default)]
+pub struct GatherScratch {
+    f: [Vec<f32>; 2],
+    id: Vec<u32>,
+    state: Vec<u8>,
+}
+
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Flakes {
     pub px: Vec<f32>,
@@ -385,13 +393,24 @@ impl Flakes {
         self.state.clone_from(&src.state);
     }
     /// Replace the flakes by the ones at `order` (each index at most once, any order): one gather
-    /// pass per column, the columns in parallel. With `order` the kept flakes of a compaction in
-    /// their new order, this is compaction and re-ordering in one pass.
+    /// pass per column. With `order` the kept flakes of a compaction in their new order, this is
+    /// compaction and re-ordering in one pass. Allocates a spare column per call:
+    /// [`Flakes::gather_order_with`] keeps them between calls.
     pub fn gather_order(&mut self, order: &[u32]) {
-        use rayon::prelude::*;
-        fn pick<T: Copy + Send + Sync>(v: &mut Vec<T>, order: &[u32]) {
-            let g: Vec<T> = order.iter().map(|&k| v[k as usize]).collect();
-            *v = g;
+        self.gather_order_with(order, &mut GatherScratch::default());
+    }
+
+    /// [`Flakes::gather_order`] through the spare columns of `scratch`: each column is gathered
+    /// into a spare, then the two swap, so the old column becomes the spare of the next one — no
+    /// allocation per column or frame once the spares are as long as the columns (peak memory:
+    /// two spare f32 columns, one u32 and one u8, instead of a fresh vector per column per frame).
+    /// Two halves of the columns run in parallel, one spare each. The result is the same as
+    /// [`Flakes::gather_order`]'s.
+    pub fn gather_order_with(&mut self, order: &[u32], scratch: &mut GatherScratch) {
+        fn pick<T: Copy>(v: &mut Vec<T>, order: &[u32], spare: &mut Vec<T>) {
+            spare.clear();
+            spare.extend(order.iter().map(|&k| v[k as usize]));
+            std::mem::swap(v, spare);
         }
         // the columns spelled out (not `f32_columns_mut`): the borrows of spin, id and state
         // below must stay disjoint from these
@@ -410,12 +429,24 @@ impl Flakes {
         if let Some(s) = &mut self.spin {
             cols.extend(s.columns());
         }
+        let half = cols.len().div_ceil(2);
+        let (a, b) = cols.split_at_mut(half);
+        let [sa, sb] = &mut scratch.f;
+        let (id, state) = (&mut self.id, &mut self.state);
+        let (sid, sst) = (&mut scratch.id, &mut scratch.state);
         rayon::join(
-            || cols.into_par_iter().for_each(|c| pick(c, order)),
             || {
-                pick(&mut self.id, order);
-                if let Some(s) = &mut self.state {
-                    pick(s, order);
+                for c in a.iter_mut() {
+                    pick(c, order, sa);
+                }
+                pick(id, order, sid);
+            },
+            || {
+                for c in b.iter_mut() {
+                    pick(c, order, sb);
+                }
+                if let Some(s) = state {
+                    pick(s, order, sst);
                 }
             },
         );
@@ -713,6 +744,40 @@ mod tests {
         dst.copy_from(&plain);
         assert_eq!(dst, plain);
         assert!(dst.spin.is_none() && dst.state.is_none());
+    }
+
+    /// Spares reused across calls of growing and shrinking sets (with and without the optional
+    /// columns) give what `select` gives, every column moving with its id.
+    #[test]
+    fn gather_order_with_reused_spares_equals_select() {
+        let mut sc = GatherScratch::default();
+        for (n, order, ember) in [
+            (9usize, vec![8u32, 0, 3, 4], true),
+            (3, vec![2, 1, 0], false),
+            (12, vec![11, 10, 9, 1, 2, 3, 4, 5, 6], true),
+            (5, vec![], true),
+            (6, vec![5], false),
+        ] {
+            let mut f = Flakes::new();
+            for i in 0..n as u32 {
+                f.push(flake(i));
+            }
+            if ember {
+                f.track_spin();
+                f.track_state();
+                for i in 0..n {
+                    f.spin.as_mut().unwrap().wx[i] = i as f32 * 0.5;
+                    f.state.as_mut().unwrap()[i] = (i % 3) as u8;
+                }
+            }
+            let want = f.select(&order.iter().map(|&k| k as usize).collect::<Vec<_>>());
+            let mut g = f.clone();
+            g.gather_order(&order);
+            assert_eq!(g, want);
+            f.gather_order_with(&order, &mut sc);
+            assert_eq!(f, want, "{n} {order:?}");
+            assert!(f.check());
+        }
     }
 
     #[test]

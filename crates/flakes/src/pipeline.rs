@@ -162,6 +162,17 @@ pub struct State {
     pub stats: Vec<FrameStats>,
     /// The last frame's births (with the voxel each came from), for the generator dataset.
     pub births: Births,
+    /// Buffers of the kill/re-order pass, kept between frames (no per-frame allocation of
+    /// flake-sized vectors).
+    scratch: StepScratch,
+}
+
+/// The kill/re-order pass's buffers: every flake's slab, the new order, the spare columns.
+#[derive(Clone, Debug, Default)]
+struct StepScratch {
+    slabs: Vec<u32>,
+    order: Vec<u32>,
+    gather: fireflakes_base::flakes::GatherScratch,
 }
 
 impl State {
@@ -206,6 +217,13 @@ pub const DEAD_SLAB: u32 = u32::MAX;
 /// data only (never of threads or chunking), ids are unchanged, and flakes near each other in z
 /// sit near each other in memory, so the next frame's stencil reads hit cache.
 pub fn slab_order(slabs: &[u32], nslabs: usize) -> Vec<u32> {
+    let mut order = Vec::new();
+    slab_order_into(slabs, nslabs, &mut order);
+    order
+}
+
+/// [`slab_order`] into `order` (its buffer reused).
+pub fn slab_order_into(slabs: &[u32], nslabs: usize, order: &mut Vec<u32>) {
     let mut start = vec![0u32; nslabs + 1];
     for &s in slabs {
         if s != DEAD_SLAB {
@@ -215,7 +233,8 @@ pub fn slab_order(slabs: &[u32], nslabs: usize) -> Vec<u32> {
     for k in 0..nslabs {
         start[k + 1] += start[k];
     }
-    let mut order = vec![0u32; start[nslabs] as usize];
+    order.clear();
+    order.resize(start[nslabs] as usize, 0);
     for (n, &s) in slabs.iter().enumerate() {
         if s != DEAD_SLAB {
             let at = &mut start[s as usize];
@@ -223,7 +242,6 @@ pub fn slab_order(slabs: &[u32], nslabs: usize) -> Vec<u32> {
             *at += 1;
         }
     }
-    order
 }
 
 fn ms(t: Instant) -> f64 {
@@ -428,7 +446,8 @@ fn step_impl(
     // one pass: the slab (z voxel layer of this frame's grid) of every surviving flake, or
     // `DEAD_SLAB` for a flake that dies; then a stable counting sort by slab is the compaction
     let (slab, nz) = slab_fn(&fire);
-    let slabs: Vec<u32> = (0..fl.len())
+    let mut sc = std::mem::take(&mut state.scratch);
+    (0..fl.len())
         .into_par_iter()
         .with_min_len(4096)
         .map(|n| {
@@ -450,10 +469,11 @@ fn step_impl(
                 DEAD_SLAB
             }
         })
-        .collect();
+        .collect_into_vec(&mut sc.slabs);
     let before = fl.len();
-    let order = slab_order(&slabs, nz);
-    state.flakes.gather_order(&order);
+    slab_order_into(&sc.slabs, nz, &mut sc.order);
+    state.flakes.gather_order_with(&sc.order, &mut sc.gather);
+    state.scratch = sc;
     let died = (before - state.flakes.len()) as u64;
     let t_advect = ms(t1);
 
