@@ -245,14 +245,28 @@ fn man(a: &ManArgs) -> anyhow::Result<ExitCode> {
 
 fn info(a: &InfoArgs) -> anyhow::Result<ExitCode> {
     #[cfg(target_arch = "x86_64")]
+    let amx = fireflakes::nn::kernels::amx::Support::detect();
+    #[cfg(target_arch = "x86_64")]
     let feats = [
         ("sse4.2", std::arch::is_x86_feature_detected!("sse4.2")),
         ("avx2", std::arch::is_x86_feature_detected!("avx2")),
         ("fma", std::arch::is_x86_feature_detected!("fma")),
         ("avx512f", std::arch::is_x86_feature_detected!("avx512f")),
+        ("avx512bf16", amx.avx512_bf16),
+        ("amx-tile", amx.amx_tile),
+        ("amx-bf16", amx.amx_bf16),
     ];
     #[cfg(not(target_arch = "x86_64"))]
     let feats: [(&str, bool); 0] = [];
+    // the AMX state: the OS's tile state and Linux's permission
+    #[cfg(target_arch = "x86_64")]
+    let (amx_os, amx_perm) = (amx.os_enabled, amx.permission);
+    #[cfg(not(target_arch = "x86_64"))]
+    let (amx_os, amx_perm) = (false, false);
+    let auto = fireflakes::nn::Kernel::Auto
+        .resolve()
+        .map(fireflakes::nn::Kernel::recorded)
+        .unwrap_or("f32");
     let threads = rayon::current_num_threads();
     if a.json {
         let f: serde_json::Map<String, serde_json::Value> = feats
@@ -261,13 +275,23 @@ fn info(a: &InfoArgs) -> anyhow::Result<ExitCode> {
             .collect();
         println!(
             "{}",
-            serde_json::json!({"schema": "fireflakes.info/1", "version": env!("CARGO_PKG_VERSION"), "threads": threads, "cpu": f})
+            serde_json::json!({"schema": "fireflakes.info/1", "version": env!("CARGO_PKG_VERSION"),
+                "threads": threads, "cpu": f,
+                "amx": {"os_enabled": amx_os, "permission": amx_perm},
+                "kernel_auto": auto})
         );
     } else {
         println!("fireflakes {}", env!("CARGO_PKG_VERSION"));
         println!("threads: {threads}");
         let on: Vec<&str> = feats.iter().filter(|f| f.1).map(|f| f.0).collect();
         println!("cpu features: {}", on.join(" "));
+        let yn = |b: bool| if b { "yes" } else { "no" };
+        println!(
+            "amx: tile state enabled by the OS: {}, tile-data permission granted: {}",
+            yn(amx_os),
+            yn(amx_perm)
+        );
+        println!("--kernel auto runs: {auto}");
     }
     Ok(ExitCode::SUCCESS)
 }
