@@ -116,6 +116,173 @@ fn to_vox(fire: &FireFrame, dt: f32) -> [f32; 3] {
     [0, 1, 2].map(|a| (dt as f64 / fire.transform.voxel_size[a]) as f32)
 }
 
+/// How the field's axes map into the networks' frame, which is **Y up** (the frame they were
+/// trained in): `net[a] = sign[a] · field[axis[a]]`, a proper rotation by quarter turns taking the
+/// field's up axis to +Y. A Z-up field (Blender) is turned a quarter about X, (x, y, z) → (x, z, −y).
+///
+/// Rotations by quarter turns only permute and negate components, so the networks see exactly the
+/// features (bit for bit) of the field rotated to Y up, and Δv turned back is exactly the rotated
+/// Δv: a Z-up run gives the rotated Y-up run's flakes. Resolved once per run; the Y-up frame runs
+/// the unrotated code.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct NetFrame {
+    /// The field axis feeding network axis `a`.
+    axis: [usize; 3],
+    /// Whether network axis `a` is the negated field axis.
+    neg: [bool; 3],
+}
+
+impl Default for NetFrame {
+    fn default() -> Self {
+        NetFrame::Y_UP
+    }
+}
+
+impl NetFrame {
+    /// The field is Y up: features as they are.
+    pub const Y_UP: NetFrame = NetFrame {
+        axis: [0, 1, 2],
+        neg: [false; 3],
+    };
+
+    /// The rotation taking `up` (a direction along an axis: ±x, ±y or ±z, any length) to +Y;
+    /// `None` when `up` is not along an axis (quarter turns cannot map it to +Y exactly).
+    pub fn for_up(up: [f32; 3]) -> Option<NetFrame> {
+        let along: Vec<usize> = (0..3).filter(|&a| up[a] != 0.0).collect();
+        let &[u] = along.as_slice() else {
+            return None;
+        };
+        if !up[u].is_finite() {
+            return None;
+        }
+        let pos = up[u] > 0.0;
+        let (axis, neg) = match (u, pos) {
+            (1, true) => ([0, 1, 2], [false, false, false]),
+            // half turn about x: (x, −y, −z)
+            (1, false) => ([0, 1, 2], [false, true, true]),
+            // quarter turn about x: (x, z, −y)
+            (2, true) => ([0, 2, 1], [false, false, true]),
+            // (x, −z, y)
+            (2, false) => ([0, 2, 1], [false, true, false]),
+            // quarter turn about z: (−y, x, z)
+            (0, true) => ([1, 0, 2], [true, false, false]),
+            // (y, −x, z)
+            _ => ([1, 0, 2], [false, true, false]),
+        };
+        Some(NetFrame { axis, neg })
+    }
+
+    /// Whether the field is already Y up.
+    pub fn is_identity(&self) -> bool {
+        *self == NetFrame::Y_UP
+    }
+
+    fn sign(&self, a: usize) -> f32 {
+        if self.neg[a] {
+            -1.0
+        } else {
+            1.0
+        }
+    }
+
+    /// A field vector in the networks' frame.
+    pub fn to_net(&self, v: [f32; 3]) -> [f32; 3] {
+        [0, 1, 2].map(|a| self.sign(a) * v[self.axis[a]])
+    }
+
+    /// A network-frame vector back in the field's frame.
+    pub fn from_net(&self, v: [f32; 3]) -> [f32; 3] {
+        let mut out = [0f32; 3];
+        for a in 0..3 {
+            out[self.axis[a]] = self.sign(a) * v[a];
+        }
+        out
+    }
+
+    /// The per-axis `world/s → voxels/frame` factors `k` (field axes) as the factors of the
+    /// network axes with the signs folded in: `sign·(u·k) = u·(sign·k)` exactly.
+    fn net_factors(&self, k: [f32; 3]) -> [f32; 3] {
+        [0, 1, 2].map(|a| self.sign(a) * k[self.axis[a]])
+    }
+
+    /// The field components feeding the network axes (a permutation of `v`).
+    fn net_slices<'a>(&self, v: [&'a [f32]; 3]) -> [&'a [f32]; 3] {
+        self.axis.map(|f| v[f])
+    }
+
+    /// For each network stencil slot (centre, −x, +x, −y, +y, −z, +z of the network's axes), the
+    /// field stencil slot holding that neighbour: the neighbour above stays the neighbour above.
+    fn stencil_slots(&self) -> [usize; 7] {
+        let mut s = [0usize; 7];
+        for a in 0..3 {
+            let f = 1 + 2 * self.axis[a];
+            let (minus, plus) = if self.neg[a] { (f + 1, f) } else { (f, f + 1) };
+            s[1 + 2 * a] = minus;
+            s[2 + 2 * a] = plus;
+        }
+        s
+    }
+
+    /// Turn the modifier's Δv rows (`dv[k·c + n]`, network axes) back into the field's axes.
+    fn dv_from_net(&self, dv: &mut [f32], c: usize) {
+        if self.is_identity() {
+            return;
+        }
+        let mut net = [0f32; 3 * FLAKE_CHUNK];
+        net[..3 * c].copy_from_slice(&dv[..3 * c]);
+        for a in 0..3 {
+            let (src, f) = (&net[a * c..(a + 1) * c], self.axis[a]);
+            let dst = &mut dv[f * c..(f + 1) * c];
+            if self.neg[a] {
+                dst.iter_mut().zip(src).for_each(|(d, &x)| *d = -x);
+            } else {
+                dst.copy_from_slice(src);
+            }
+        }
+    }
+}
+
+/// The Y-up frame `g` as a Z-up source (Blender) stores the same fire: turned a quarter about x,
+/// field (X, Y, Z) = (x', −z', y') of `g`'s (x', y', z') — grids, velocities, box and transform
+/// (for tests and comparisons of the up-axis handling).
+pub fn turn_to_z_up(g: &FireFrame) -> FireFrame {
+    use fireflakes_base::field::{IndexBox, Transform};
+    let [nx, ny, nz] = g.dims.as_array();
+    let (b, t) = (g.bbox.min, g.transform);
+    let bbox = IndexBox::new(
+        [b[0], -(b[2] + nz as i32 - 1), b[1]],
+        [b[0] + nx as i32 - 1, -b[2], b[1] + ny as i32 - 1],
+    );
+    let transform = Transform {
+        voxel_size: [t.voxel_size[0], t.voxel_size[2], t.voxel_size[1]],
+        origin: [t.origin[0], -t.origin[2], t.origin[1]],
+    };
+    let dims = fireflakes_base::field::Dims::new([nx, nz, ny]);
+    let grid = |src: &[f32], sign: f32| -> Vec<f32> {
+        (0..src.len())
+            .map(|n| {
+                let [i, j, k] = dims.ijk(n);
+                sign * src[g.dims.idx(i, k, nz - 1 - j)]
+            })
+            .collect()
+    };
+    FireFrame {
+        frame: g.frame,
+        bbox,
+        dims,
+        transform,
+        density: grid(&g.density, 1.0),
+        temperature: grid(&g.temperature, 1.0),
+        vel: [
+            grid(&g.vel[0], 1.0),
+            grid(&g.vel[2], -1.0),
+            grid(&g.vel[1], 1.0),
+        ],
+        flame: g.flame.as_deref().map(|f| grid(f, 1.0)),
+        fuel: g.fuel.as_deref().map(|f| grid(f, 1.0)),
+    }
+}
+
 #[derive(Default)]
 struct BirthChunk {
     cand: Vec<u32>,
@@ -138,6 +305,8 @@ pub struct NeuralBirth {
     /// The kernel path; the generator runs on its f32 path ([`Isa::f32_path`]: births never
     /// depend on bf16).
     pub isa: Isa,
+    /// The field's axes in the generator's (Y-up) frame: its velocity features are rotated.
+    pub frame: NetFrame,
     work: Mutex<Vec<BirthChunk>>,
 }
 
@@ -155,6 +324,7 @@ impl NeuralBirth {
             prior,
             amount: 1.0,
             isa: Isa::detect(),
+            frame: NetFrame::Y_UP,
             work: Mutex::new(Vec::new()),
         }
     }
@@ -199,7 +369,11 @@ impl NeuralBirth {
             std::mem::take(&mut *w)
         };
         work.resize_with(nchunks, BirthChunk::default);
-        let k = to_vox(f, ctx.dt);
+        // the velocity features in the network's axes (a permutation; signs folded into k)
+        let k = self.frame.net_factors(to_vox(f, ctx.dt));
+        let vel = self
+            .frame
+            .net_slices([&f.vel[0][..], &f.vel[1][..], &f.vel[2][..]]);
         let model = &*self.model;
         let isa = self.isa.f32_path();
         work.par_iter_mut().enumerate().for_each(|(c, ch)| {
@@ -222,9 +396,9 @@ impl NeuralBirth {
             let fill = |t0: usize, cnt: usize, buf: &mut [f32], s: usize| {
                 for (j, &v) in cand[t0..t0 + cnt].iter().enumerate() {
                     let v = v as usize;
-                    buf[j] = f.vel[0][v] * k[0];
-                    buf[s + j] = f.vel[1][v] * k[1];
-                    buf[2 * s + j] = f.vel[2][v] * k[2];
+                    buf[j] = vel[0][v] * k[0];
+                    buf[s + j] = vel[1][v] * k[1];
+                    buf[2 * s + j] = vel[2][v] * k[2];
                     buf[3 * s + j] = f.temperature[v];
                     buf[4 * s + j] = f.density[v];
                 }
@@ -312,6 +486,9 @@ pub struct NeuralAdvector {
     pub cool_rate: f32,
     /// The modifier's kernel path (default: [`Kernel::Auto`] on this CPU).
     pub isa: Isa,
+    /// The field's axes in the modifier's (Y-up) frame: the stencil and the flake velocity are
+    /// rotated into it, Δv back.
+    pub frame: NetFrame,
     /// The frame's halo-padded velocity field (rebuilt per frame, buffers kept).
     field: Mutex<VelField>,
     /// Whether the gather uses the padded field (`None`: when there are at least
@@ -333,6 +510,7 @@ impl NeuralAdvector {
             heat_rate: m.heat_rate,
             cool_rate: m.cool_rate,
             isa: Kernel::Auto.resolve().unwrap_or_else(|_| Isa::detect()),
+            frame: NetFrame::Y_UP,
             field: Mutex::new(VelField::default()),
             padded: None,
         }
@@ -400,20 +578,24 @@ thread_local! {
 }
 
 /// Where the gather reads the stencil: the padded field (7 reads at fixed offsets) or the frame's
-/// own arrays (clamped neighbours, × k at the read: the same f32 values).
+/// own arrays (clamped neighbours, × k at the read: the same f32 values). Both in the network's
+/// axes ([`NetFrame`]): components permuted, signs in `k`, neighbour slots permuted.
 #[derive(Clone, Copy)]
 enum Src<'a> {
-    Padded(&'a VelField),
-    Direct(&'a FireFrame),
+    /// The field and the offsets of the network's stencil slots in it.
+    Padded(&'a VelField, [isize; 7]),
+    /// The frame, its velocity components in the network's order, the field slot of each
+    /// network slot.
+    Direct(&'a FireFrame, [&'a [f32]; 3], [usize; 7]),
 }
 
 impl Src<'_> {
-    /// The 7 stencil voxels of a flake (centre, −x, +x, −y, +y, −z, +z) in voxels/frame (f32),
-    /// from its padded index `pad` or unpadded index `lin`.
+    /// The 7 stencil voxels of a flake (the network's centre, −x, +x, −y, +y, −z, +z) in
+    /// voxels/frame (f32), from its padded index `pad` or unpadded index `lin`.
     #[inline]
-    fn stencil(&self, pad: u32, lin: u32, k: [f32; 3], st: &[isize; 7]) -> [[f32; 3]; 7] {
+    fn stencil(&self, pad: u32, lin: u32, k: [f32; 3]) -> [[f32; 3]; 7] {
         match *self {
-            Src::Padded(f) => {
+            Src::Padded(f, st) => {
                 let ctr = pad as isize;
                 // the padded index of an interior voxel ± one step stays inside the field
                 st.map(|o| {
@@ -421,14 +603,21 @@ impl Src<'_> {
                     [v[0], v[1], v[2]]
                 })
             }
-            Src::Direct(fire) => direct_stencil(fire, lin, k),
+            Src::Direct(fire, vel, slots) => direct_stencil(fire, vel, slots, lin, k),
         }
     }
 }
 
-/// The clamped 7-point stencil of unpadded voxel `lin` from the frame's arrays, × k.
+/// The clamped 7-point stencil of unpadded voxel `lin` from the frame's arrays (components `vel`,
+/// slots permuted by `slots`), × k.
 #[inline]
-fn direct_stencil(fire: &FireFrame, lin: u32, k: [f32; 3]) -> [[f32; 3]; 7] {
+fn direct_stencil(
+    fire: &FireFrame,
+    vel: [&[f32]; 3],
+    slots: [usize; 7],
+    lin: u32,
+    k: [f32; 3],
+) -> [[f32; 3]; 7] {
     let d = fire.dims.as_array();
     let (sy, sz) = (d[0], d[0] * d[1]);
     let lin = lin as usize;
@@ -442,8 +631,10 @@ fn direct_stencil(fire: &FireFrame, lin: u32, k: [f32; 3]) -> [[f32; 3]; 7] {
         lin - if kk > 0 { sz } else { 0 },
         lin + if kk + 1 < d[2] { sz } else { 0 },
     ];
-    let vel = &fire.vel;
-    nb.map(|m| [vel[0][m] * k[0], vel[1][m] * k[1], vel[2][m] * k[2]])
+    slots.map(|f| {
+        let m = nb[f];
+        [vel[0][m] * k[0], vel[1][m] * k[1], vel[2][m] * k[2]]
+    })
 }
 
 /// Writes the AMX input tiles of `c` flakes: per flake the 7 stencil voxels' bf16 (x, y, z, 0) as
@@ -467,8 +658,7 @@ fn gather_tiles(
         for s in 0..m {
             let n = n0 + s;
             match src {
-                Src::Padded(field) => {
-                    let st = field.stencil();
+                Src::Padded(field, st) => {
                     let ctr = pad[n] as isize;
                     for (p, &o) in st.iter().enumerate() {
                         // the padded index of an interior voxel ± one step stays inside
@@ -477,8 +667,11 @@ fn gather_tiles(
                         t[2 * p + 1][s] = (x >> 32) as u32;
                     }
                 }
-                Src::Direct(fire) => {
-                    for (p, w) in direct_stencil(fire, lin[n], k).iter().enumerate() {
+                Src::Direct(fire, vel, slots) => {
+                    for (p, w) in direct_stencil(fire, vel, slots, lin[n], k)
+                        .iter()
+                        .enumerate()
+                    {
                         t[2 * p][s] = pair(w[0], w[1]);
                         t[2 * p + 1][s] = pair(w[2], 0.0);
                     }
@@ -513,6 +706,12 @@ impl Advector for NeuralAdvector {
         let share = 1.0 / moves as f32;
         let k = to_vox(fire, ctx.dt);
         let kinv = k.map(|x| 1.0 / x);
+        // the features in the network's (Y-up) axes, resolved once per frame: the components
+        // permuted, the signs folded into the factors (exact), the neighbour slots permuted
+        let frame = self.frame;
+        let kn = frame.net_factors(k);
+        let slots = frame.stencil_slots();
+        let vel_net = frame.net_slices([&fire.vel[0][..], &fire.vel[1][..], &fire.vel[2][..]]);
         let model = &*self.model;
         // the extended modifier also sees the flake's and the fire's temperature
         let extended = model.meta.modifier_inputs == ModifierArch::Extended;
@@ -537,15 +736,16 @@ impl Advector for NeuralAdvector {
             flakes.len() as f64 >= VelField::padded_len(fire) as f64 * FIELD_FLAKES_PER_VOXEL,
         );
         if padded {
-            guard.rebuild(fire, k, tnet.is_some());
+            guard.rebuild(fire, vel_net, kn, tnet.is_some());
         } else {
             guard.geometry(fire);
         }
         let field = &*guard;
         let src = if padded {
-            Src::Padded(field)
+            let st = field.stencil();
+            Src::Padded(field, slots.map(|f| st[f]))
         } else {
-            Src::Direct(fire)
+            Src::Direct(fire, vel_net, slots)
         };
         let width = model.modifier.max_width();
         let (heat, cool) = (self.heat_rate, self.cool_rate);
@@ -628,7 +828,8 @@ impl Advector for NeuralAdvector {
                                 tiles: vec![amx::Tile::ZERO; FLAKE_CHUNK / 16],
                                 buf: amx::Buf::new(AMX_CALL),
                             });
-                            gather_tiles(src, &pad, &lin, [&*vx, &*vy, &*vz], k, c, &mut b.tiles);
+                            let v = frame.net_slices([&*vx, &*vy, &*vz]);
+                            gather_tiles(src, &pad, &lin, v, kn, c, &mut b.tiles);
                             let mut t0 = 0;
                             while t0 < c {
                                 let m = (c - t0).min(AMX_CALL);
@@ -648,8 +849,8 @@ impl Advector for NeuralAdvector {
                                 src,
                                 pad: &pad,
                                 lin: &lin,
-                                v: [&*vx, &*vy, &*vz],
-                                k,
+                                v: frame.net_slices([&*vx, &*vy, &*vz]),
+                                k: kn,
                                 extended: extended.then_some((&*tt, &fire.temperature[..])),
                             };
                             model.infer(
@@ -661,6 +862,8 @@ impl Advector for NeuralAdvector {
                             );
                         }),
                     }
+                    // Δv from the network's axes back into the field's (exact)
+                    frame.dv_from_net(&mut dv, c);
                     if forces.is_none() && collider.is_none() {
                         // no per-move terms: every move of a flake in closed form, one
                         // vectorisable pass (a per-substep model has one move per evaluation:
@@ -748,13 +951,9 @@ impl Stencil<'_> {
     #[inline]
     fn write(&self, t0: usize, c: usize, buf: &mut [f32], s: usize, mr: &[(f32, f32); 24]) {
         let k = self.k;
-        let st = match self.src {
-            Src::Padded(f) => f.stencil(),
-            Src::Direct(_) => [0; 7],
-        };
         for j in 0..c {
             let n = t0 + j;
-            let w = self.src.stencil(self.pad[n], self.lin[n], k, &st);
+            let w = self.src.stencil(self.pad[n], self.lin[n], k);
             for (p, v) in w.iter().enumerate() {
                 for a in 0..3 {
                     let f = 3 * p + a;
@@ -1457,6 +1656,237 @@ mod tests {
             assert!((got[0] - t).abs() < 1e-5, "{n}: {got:?} vs {t}");
             assert!((got[1] - tf).abs() < 1e-5, "{n}: {got:?} vs {tf}");
             assert!(got[2].abs() < 1e-6, "{n}: {got:?}");
+        }
+    }
+
+    /// Flakes of the Y-up frame in the Z-up field's axes (positions and velocities).
+    fn flakes_to_z_up(fl: &Flakes) -> Flakes {
+        let z = NetFrame::for_up([0.0, 0.0, 1.0]).unwrap();
+        let mut out = fl.clone();
+        for n in 0..fl.len() {
+            let p = z.from_net([fl.px[n], fl.py[n], fl.pz[n]]);
+            let v = z.from_net([fl.vx[n], fl.vy[n], fl.vz[n]]);
+            [out.px[n], out.py[n], out.pz[n]] = p;
+            [out.vx[n], out.vy[n], out.vz[n]] = v;
+        }
+        out
+    }
+
+    fn bits(f: &Flakes) -> Vec<[u32; 7]> {
+        (0..f.len())
+            .map(|n| {
+                [
+                    f.px[n],
+                    f.py[n],
+                    f.pz[n],
+                    f.vx[n],
+                    f.vy[n],
+                    f.vz[n],
+                    f.temperature[n],
+                ]
+                .map(f32::to_bits)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn net_frames_are_proper_rotations_taking_up_to_y() {
+        for (up, want) in [
+            ([0.0, 1.0, 0.0], [0.0, 1.0, 0.0]),
+            ([0.0, 0.0, 1.0], [0.0, 1.0, 0.0]),
+            ([0.0, 0.0, -2.0], [0.0, 1.0, 0.0]),
+            ([3.0, 0.0, 0.0], [0.0, 1.0, 0.0]),
+            ([-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]),
+            ([0.0, -1.0, 0.0], [0.0, 1.0, 0.0]),
+        ] {
+            let r = NetFrame::for_up(up).unwrap();
+            let u = up.map(|x: f32| x.signum() * (x != 0.0) as u8 as f32);
+            assert_eq!(r.to_net(u), want, "{up:?}");
+            // det +1: e_x × e_y = e_z survives the map
+            let [ex, ey, ez] =
+                [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]].map(|e| r.to_net(e));
+            let cross = [
+                ex[1] * ey[2] - ex[2] * ey[1],
+                ex[2] * ey[0] - ex[0] * ey[2],
+                ex[0] * ey[1] - ex[1] * ey[0],
+            ];
+            assert_eq!(cross, ez, "{up:?}");
+            let v = [0.25, -1.5, 7.0];
+            assert_eq!(r.from_net(r.to_net(v)), v);
+            // the stencil slots are the neighbours along the mapped directions
+            let dir = |slot: usize| -> [f32; 3] {
+                let mut d = [0.0; 3];
+                if slot > 0 {
+                    d[(slot - 1) / 2] = if slot % 2 == 1 { -1.0 } else { 1.0 };
+                }
+                d
+            };
+            let slots = r.stencil_slots();
+            for (p, &f) in slots.iter().enumerate() {
+                assert_eq!(r.to_net(dir(f)), dir(p), "{up:?} slot {p}");
+            }
+        }
+        // the Blender frame: a quarter turn about x, (x, y, z) → (x, z, −y)
+        let z = NetFrame::for_up([0.0, 0.0, 1.0]).unwrap();
+        assert_eq!(z.to_net([1.0, 2.0, 3.0]), [1.0, 3.0, -2.0]);
+        assert!(NetFrame::for_up([0.0, 1.0, 0.0]).unwrap().is_identity());
+        assert_eq!(NetFrame::for_up([0.0, 1.0, 1.0]), None);
+        assert_eq!(NetFrame::for_up([0.0; 3]), None);
+    }
+
+    /// The modifier on a Z-up field gives exactly (bit for bit) the rotated flakes of the same
+    /// fire stored Y up, on every kernel path, over 4 frames of 2 substeps (per-substep and
+    /// per-frame models, the closed-form and the general loop); without the rotation it does not.
+    #[test]
+    fn a_z_up_field_advects_exactly_the_rotated_y_up_flakes() {
+        let pp = PlumeParams::small();
+        let mut m = Model::untrained(7);
+        let mut c = Counter::new(3, 0, 0, Stream::Training);
+        for l in &mut m.modifier.layers {
+            l.w.iter_mut().for_each(|w| *w *= 0.3);
+            l.b.iter_mut().for_each(|b| *b = c.normal() * 0.05);
+        }
+        m.mod_out_norm.std = vec![0.05; 3];
+        // births of the Y-up frame 2 (every classified voxel), moving
+        let birth = NeuralBirth::new(Arc::new(Model::untrained(7)));
+        let spawn = SpawnParams::default();
+        let fire2 = plume_frame(&pp, 2);
+        let mut out = Births::new();
+        birth.emit(
+            &EmitContext {
+                frame: 2,
+                seed: 1,
+                dt: 1.0 / 24.0,
+                cur: &fire2,
+                prev: None,
+                spawn: &spawn,
+                amount: 1.0,
+                mask: None,
+            },
+            &mut out,
+        );
+        let start = out.flakes;
+        assert!(start.len() > 200, "{}", start.len());
+        let frames: Vec<(FireFrame, FireFrame)> = (2..=5)
+            .map(|f| {
+                let g = plume_frame(&pp, f);
+                let z = turn_to_z_up(&g);
+                (g, z)
+            })
+            .collect();
+        let z_frame = NetFrame::for_up([0.0, 0.0, 1.0]).unwrap();
+        for step in [ModifierStep::Substep, ModifierStep::Frame] {
+            let mut m = m.clone();
+            m.meta.modifier_step = step;
+            let m = Arc::new(m);
+            for isa in Isa::available() {
+                let run = |frame: NetFrame, z_up: bool, general: bool| -> Flakes {
+                    let mut a = NeuralAdvector::new(m.clone());
+                    a.isa = isa;
+                    a.frame = frame;
+                    let mut fl = if z_up {
+                        flakes_to_z_up(&start)
+                    } else {
+                        start.clone()
+                    };
+                    // an obstacle far away: the general per-move loop, no effect on the motion
+                    let sdf = crate::ember::grid::WorldGrid::new(
+                        "far",
+                        fireflakes_base::field::IndexBox::from_dims([2, 2, 2]),
+                        fireflakes_base::field::Transform::uniform(1.0),
+                        vec![1e6; 8],
+                        crate::ember::grid::Outside::Value(1e6),
+                    )
+                    .unwrap();
+                    let far = crate::ember::collide::Collider::new(
+                        &sdf,
+                        None,
+                        0.0,
+                        crate::ember::collide::CollisionParams::default(),
+                    );
+                    for (g, z) in &frames {
+                        let ctx = AdvectContext {
+                            frame: g.frame,
+                            seed: 0,
+                            dt: 1.0 / 24.0,
+                            substeps: 2,
+                            fire: if z_up { z } else { g },
+                            collider: general.then_some(&far),
+                            forces: None,
+                        };
+                        a.advect(&ctx, &mut fl);
+                    }
+                    fl
+                };
+                for general in [false, true] {
+                    let y = run(NetFrame::Y_UP, false, general);
+                    let z = run(z_frame, true, general);
+                    let what = format!("{} {step:?} general {general}", isa.name());
+                    assert!(
+                        y.py.iter().zip(&start.py).any(|(a, b)| a != b),
+                        "{what}: nothing moved"
+                    );
+                    assert_eq!(bits(&z), bits(&flakes_to_z_up(&y)), "{what}");
+                    // not a no-op: the Z-up field seen as if it were Y up moves differently
+                    let wrong = run(NetFrame::Y_UP, true, general);
+                    let h = pp.voxel_size as f32;
+                    let off = (0..wrong.len())
+                        .filter(|&n| {
+                            let w = [wrong.px[n], wrong.py[n], wrong.pz[n]];
+                            let r = [z.px[n], z.py[n], z.pz[n]];
+                            (0..3).any(|a| (w[a] - r[a]).abs() > 0.01 * h)
+                        })
+                        .count();
+                    assert!(off > wrong.len() / 2, "{what}: {off} of {}", wrong.len());
+                }
+            }
+        }
+    }
+
+    /// The generator on a Z-up field classifies exactly the voxels the Y-up field does (its
+    /// velocity features rotated into Y up); without the rotation it classifies other voxels.
+    #[test]
+    fn a_z_up_field_gives_the_generator_the_rotated_features() {
+        let pp = PlumeParams::small();
+        let g = plume_frame(&pp, 4);
+        let z = turn_to_z_up(&g);
+        let spawn = SpawnParams::default();
+        let births = |fire: &FireFrame, frame: NetFrame, isa: Isa| -> Vec<u32> {
+            let mut b = NeuralBirth::new(model());
+            b.isa = isa;
+            b.frame = frame;
+            let mut out = Births::new();
+            let ctx = EmitContext {
+                frame: 4,
+                seed: 1,
+                dt: 1.0 / 24.0,
+                cur: fire,
+                prev: None,
+                spawn: &spawn,
+                amount: 1.0,
+                mask: None,
+            };
+            b.emit(&ctx, &mut out);
+            let mut v = out.voxel;
+            v.sort_unstable();
+            v
+        };
+        let [_, _, nz] = g.dims.as_array();
+        let z_frame = NetFrame::for_up([0.0, 0.0, 1.0]).unwrap();
+        for isa in Isa::available() {
+            let y = births(&g, NetFrame::Y_UP, isa);
+            assert!(y.len() > 50 && y.len() < g.len(), "{}", y.len());
+            // each Y-up voxel (i, j, k) is the Z-up voxel (i, nz − 1 − k, j)
+            let mut want: Vec<u32> = y
+                .iter()
+                .map(|&v| {
+                    let [i, j, k] = g.dims.ijk(v as usize);
+                    z.dims.idx(i, nz - 1 - k, j) as u32
+                })
+                .collect();
+            want.sort_unstable();
+            assert_eq!(births(&z, z_frame, isa), want, "{}", isa.name());
+            assert_ne!(births(&z, NetFrame::Y_UP, isa), want, "{}", isa.name());
         }
     }
 

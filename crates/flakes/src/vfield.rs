@@ -48,8 +48,10 @@ impl VelField {
         fire.dims.as_array().iter().map(|x| x + 2).product()
     }
 
-    /// Rebuilds the field for `fire` with `k` = world/s → voxels/frame; `bf16` chooses the form.
-    pub fn rebuild(&mut self, fire: &FireFrame, k: [f32; 3], bf16: bool) {
+    /// Rebuilds the field for `fire` from the velocity components `vel` (the frame's, or a
+    /// permutation of them: the network's axes) with `k` = world/s → voxels/frame per component;
+    /// `bf16` chooses the form.
+    pub fn rebuild(&mut self, fire: &FireFrame, vel: [&[f32]; 3], k: [f32; 3], bf16: bool) {
         let d = fire.dims.as_array();
         self.d = d;
         self.pd = d.map(|x| x + 2);
@@ -61,7 +63,6 @@ impl VelField {
         let pd = self.pd;
         let n = pd[0] * pd[1] * pd[2];
         let plane = pd[0] * pd[1];
-        let vel = &fire.vel;
         // the unpadded row of padded row (j, k): the halo repeats the faces
         let cl = |x: usize, n: usize| x.saturating_sub(1).min(n - 1);
         let srow = move |j: usize, kk: usize| d[0] * (cl(j, d[1]) + d[1] * cl(kk, d[2]));
@@ -483,9 +484,10 @@ mod tests {
         let d = fire.dims.as_array();
         let k = [0.37f32, 0.41, 0.29];
         let mut f = VelField::default();
-        f.rebuild(&fire, k, false);
+        let vel = [&fire.vel[0][..], &fire.vel[1][..], &fire.vel[2][..]];
+        f.rebuild(&fire, vel, k, false);
         let mut b = VelField::default();
-        b.rebuild(&fire, k, true);
+        b.rebuild(&fire, vel, k, true);
         let st = f.stencil();
         for kk in 0..d[2] {
             for j in 0..d[1] {
@@ -591,12 +593,19 @@ mod tests {
     fn scalar_bf16_equals_the_vector_conversion() {
         let mut xs = special();
         xs.extend([
-            1e-39f32, -1e-39, 1.17e-38, -3.0e-40, 1.0, 1.00390625, 1.01171875, -2.5e-3,
+            1e-39f32,
+            -1e-39,
+            1.17e-38,
+            -3.0e-40,
+            1.0,
+            1.0 + 1.0 / 256.0,
+            1.0 + 3.0 / 256.0,
+            -2.5e-3,
         ]);
         let mut c =
             fireflakes_base::rng::Counter::new(9, 0, 0, fireflakes_base::rng::Stream::Training);
         xs.extend((0..200).map(|_| c.normal() * 10f32.powi((c.uniform() * 20.0) as i32 - 10)));
-        while xs.len() % 16 != 0 {
+        while !xs.len().is_multiple_of(16) {
             xs.push(0.5);
         }
         let n = xs.len();
