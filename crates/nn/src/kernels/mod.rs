@@ -992,6 +992,59 @@ mod tests {
     /// activation to the neighbouring bf16 moves the output by ~2⁻⁸ of a term), rms ≤ 1e-3 (measured ≤ 1.2e-4); vs f32
     /// scalar |Δ| ≤ 0.1·(1 + |y|), rms ≤ 1.5e-2 (measured 1e-3–7e-3; bf16 keeps 8 bits: 2⁻⁹ relative per rounding
     /// through up to four layers of random weights).
+    /// `amx::run_tiles` on B tiles written by hand (bf16 pairs, the layout a gather writes) gives
+    /// the bits of the f32-input AMX path on the same (bf16-exact) inputs, for partial blocks and
+    /// calls of up to 128 samples.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn amx_tiles_input_equals_the_f32_input_path() {
+        if !Isa::Amx.is_available() {
+            eprintln!("NOTE: this CPU/OS has no AMX-BF16: run_tiles is not tested here");
+            return;
+        }
+        for dims in [
+            &[24usize, 30, 24, 12, 3][..],
+            &[32, 30, 24, 12, 3],
+            &[3, 7, 1],
+        ] {
+            let m = random_mlp(dims, 52);
+            let ni = dims[0];
+            for n in [1usize, 16, 17, 100, 128] {
+                // inputs exactly representable in bf16, so both paths see the same values
+                let x: Vec<f32> = random_input(ni, n, 7 + n as u64)
+                    .iter()
+                    .map(|&v| amx::from_bf16(amx::bf16(v)))
+                    .collect();
+                let mut tiles = vec![amx::Tile::ZERO; n.div_ceil(16)];
+                for s in 0..n {
+                    let t = tiles[s / 16].pairs_mut();
+                    for r in 0..16 {
+                        let at = |i: usize| amx::bf16(x[i * n + s]) as u32;
+                        // rows past the inputs are zero (a zero weight times NaN is NaN)
+                        let lo = if 2 * r < ni { at(2 * r) } else { 0 };
+                        let hi = if 2 * r + 1 < ni { at(2 * r + 1) } else { 0 };
+                        t[r][s % 16] = lo | hi << 16;
+                    }
+                }
+                let net = amx::Net::new(&m).unwrap();
+                let mut buf = amx::Buf::new(128);
+                let mut got = vec![f32::NAN; m.out_dim() * n];
+                amx::run_tiles(&net, &tiles, n, &mut got, n, &mut buf);
+                let mut want = vec![0.0; m.out_dim() * n];
+                let mut sc = Scratch::new(m.max_width(), 128);
+                forward(
+                    &m,
+                    &x,
+                    n,
+                    &mut want,
+                    &mut Exec::caller(&mut sc).with_isa(Isa::Amx),
+                );
+                let b = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(b(&got), b(&want), "{dims:?} n {n}");
+            }
+        }
+    }
+
     #[test]
     #[cfg(target_arch = "x86_64")]
     fn amx_path_matches_its_bf16_model_and_scalar_within_bounds() {
