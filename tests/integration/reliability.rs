@@ -1099,64 +1099,63 @@ fn a_file_size_limit_fails_every_writer_with_exit_2_and_loses_nothing() {
     let fire = w.join("fire.$F4.vdb").display().to_string();
     accepted(
         &[
-            "scene", "fireball", "--res", "17x33x33", "--frames", "3", "--out", &fire,
+            "scene", "fireball", "--res", "17x33x33", "--frames", "6", "--out", &fire,
         ],
         w,
     );
     let bin = env!("CARGO_BIN_EXE_fireflakes");
-    // (limit in 512-byte blocks, command): caches of this input are 1–12 kB a frame, VDB points
-    // tens of kB, the scene's VDB frames about 100–250 kB
-    let cases: [(&str, Vec<&str>); 4] = [
-        (
-            "4",
-            vec![
-                "run",
-                "--input",
-                &fire,
-                "--output",
-                "o.$F4.bgeo",
-                "--method",
-                "physics",
-            ],
-        ),
-        (
+    // The limit applies to every file the process writes, the shared buffer the fire reader grows
+    // for each frame (about 0.5 MB here) included, so a limit below that stops a run at its first
+    // read and never reaches a writer. Each run case is therefore sized from the same run without
+    // a limit: the limit is 85 % of its largest cache file, which must be above the reader's
+    // buffer, and the error must name a cache, not a fire frame.
+    let mut cases: Vec<(u64, Vec<&str>)> = Vec::new();
+    for (i, out) in ["o.$F4.bgeo", "o.$F4.usda", "o.$F4.vdb"]
+        .into_iter()
+        .enumerate()
+    {
+        let args = vec![
+            "run",
+            "--input",
+            &fire,
+            "--output",
+            out,
+            "--method",
+            "physics",
+            "--birth-chance",
             "8",
-            vec![
-                "run",
-                "--input",
-                &fire,
-                "--output",
-                "o.$F4.usda",
-                "--method",
-                "physics",
-            ],
-        ),
-        (
-            "40",
-            vec![
-                "run",
-                "--input",
-                &fire,
-                "--output",
-                "o.$F4.vdb",
-                "--method",
-                "physics",
-            ],
-        ),
-        (
-            "200",
-            vec![
-                "scene",
-                "fireball",
-                "--res",
-                "17x33x33",
-                "--frames",
-                "3",
-                "--out",
-                "s.$F4.vdb",
-            ],
-        ),
-    ];
+        ];
+        let free = w.join(format!("free{i}"));
+        std::fs::create_dir(&free).unwrap();
+        let o = fireflakes(&args, &free);
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        let largest = std::fs::read_dir(&free)
+            .unwrap()
+            .map(|e| e.unwrap().metadata().unwrap().len())
+            .max()
+            .unwrap();
+        let limit = largest * 85 / 100;
+        assert!(
+            limit > 600_000,
+            "{out}: the largest cache is {largest} bytes, too small for a limit above the \
+             reader's buffer: make the input bigger"
+        );
+        cases.push((limit / 512, args));
+    }
+    // the scene's VDB frames are about 250–300 kB, and `scene` reads no fire
+    cases.push((
+        200,
+        vec![
+            "scene",
+            "fireball",
+            "--res",
+            "17x33x33",
+            "--frames",
+            "3",
+            "--out",
+            "s.$F4.vdb",
+        ],
+    ));
     for (blocks, args) in cases {
         let sub = w.join(format!("lim{blocks}"));
         std::fs::create_dir(&sub).unwrap();
@@ -1176,7 +1175,14 @@ fn a_file_size_limit_fails_every_writer_with_exit_2_and_loses_nothing() {
             Some(2),
             "{args:?} under {blocks} blocks: {err}"
         );
-        assert!(err.contains("File too large"), "{args:?}: {err}");
+        let last = err.lines().last().unwrap_or("");
+        assert!(last.contains("File too large"), "{args:?}: {err}");
+        let named = if args[0] == "scene" { "s.0" } else { "o.0" };
+        assert!(
+            last.contains(named) && !last.contains("fire.0"),
+            "{args:?}: the error does not name the file being written: {err}"
+        );
+        let mut kept = 0;
         for e in std::fs::read_dir(&sub).unwrap() {
             let p = e.unwrap().path();
             let n = p.file_name().unwrap().to_string_lossy().into_owned();
@@ -1193,7 +1199,13 @@ fn a_file_size_limit_fails_every_writer_with_exit_2_and_loses_nothing() {
                 "{args:?}: {n} under a final name does not read back: {}",
                 stderr(&back)
             );
+            kept += 1;
         }
+        // a run's first frames are below the limit: written before the one that failed
+        assert!(
+            args[0] == "scene" || kept > 0,
+            "{args:?}: no frame was written before the limit"
+        );
     }
     // the single animated stage (no frame token): a limit above each per-attribute part and below
     // the assembled layer (half the layer's size without a limit; the largest part, points, is
