@@ -112,11 +112,13 @@ impl Default for Ember {
     }
 }
 
-/// Spare columns of [`Flakes::gather_order_with`], kept between frames.
+/// Spare columns of [`Flakes::gather_order_with`], kept between frames: one f32 column, one u32
+/// (`id`, which a caller may also use as a u32 buffer between calls: its contents are not kept)
+/// and one u8.
 #[derive(Clone, Debug, Default)]
 pub struct GatherScratch {
-    f: [Vec<f32>; 2],
-    id: Vec<u32>,
+    f: Vec<f32>,
+    pub id: Vec<u32>,
     state: Vec<u8>,
 }
 
@@ -402,9 +404,9 @@ impl Flakes {
 
     /// [`Flakes::gather_order`] through the spare columns of `scratch`: each column is gathered
     /// into a spare, then the two swap, so the old column becomes the spare of the next one — no
-    /// allocation per column or frame once the spares are as long as the columns (peak memory:
-    /// two spare f32 columns, one u32 and one u8, instead of a fresh vector per column per frame).
-    /// Two halves of the columns run in parallel, one spare each. The result is the same as
+    /// allocation per column or frame once the spares are as long as the columns (memory: one
+    /// spare column of each type instead of a fresh vector per column per frame). The f32 columns
+    /// run one after another beside the id and state columns. The result is the same as
     /// [`Flakes::gather_order`]'s.
     pub fn gather_order_with(&mut self, order: &[u32], scratch: &mut GatherScratch) {
         fn pick<T: Copy>(v: &mut Vec<T>, order: &[u32], spare: &mut Vec<T>) {
@@ -429,22 +431,17 @@ impl Flakes {
         if let Some(s) = &mut self.spin {
             cols.extend(s.columns());
         }
-        let half = cols.len().div_ceil(2);
-        let (a, b) = cols.split_at_mut(half);
-        let [sa, sb] = &mut scratch.f;
+        let sf = &mut scratch.f;
         let (id, state) = (&mut self.id, &mut self.state);
         let (sid, sst) = (&mut scratch.id, &mut scratch.state);
         rayon::join(
             || {
-                for c in a.iter_mut() {
-                    pick(c, order, sa);
+                for c in cols.iter_mut() {
+                    pick(c, order, sf);
                 }
-                pick(id, order, sid);
             },
             || {
-                for c in b.iter_mut() {
-                    pick(c, order, sb);
-                }
+                pick(id, order, sid);
                 if let Some(s) = state {
                     pick(s, order, sst);
                 }

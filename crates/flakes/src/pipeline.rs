@@ -167,10 +167,10 @@ pub struct State {
     scratch: StepScratch,
 }
 
-/// The kill/re-order pass's buffers: every flake's slab, the new order, the spare columns.
+/// The kill/re-order pass's buffers: the new order and the spare columns (whose u32 spare holds
+/// every flake's slab until the order is made: one flake-sized u32 buffer less).
 #[derive(Clone, Debug, Default)]
 struct StepScratch {
-    slabs: Vec<u32>,
     order: Vec<u32>,
     gather: fireflakes_base::flakes::GatherScratch,
 }
@@ -469,9 +469,9 @@ fn step_impl(
                 DEAD_SLAB
             }
         })
-        .collect_into_vec(&mut sc.slabs);
+        .collect_into_vec(&mut sc.gather.id);
     let before = fl.len();
-    slab_order_into(&sc.slabs, nz, &mut sc.order);
+    slab_order_into(&sc.gather.id, nz, &mut sc.order);
     state.flakes.gather_order_with(&sc.order, &mut sc.gather);
     state.scratch = sc;
     let died = (before - state.flakes.len()) as u64;
