@@ -6,6 +6,18 @@ use std::process::ExitCode;
 mod cli;
 
 fn main() -> ExitCode {
+    // One malloc arena for every thread (glibc): the per-thread arenas of the rayon workers kept
+    // ≈ 19 MB of freed flake-sized buffers at 1.15M live flakes (peak RSS of a 96-frame `run`
+    // 312 → 293 MB, wall unchanged; BENCHMARKS.md "Issue 14 wave 5"). Before any thread starts.
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // glibc's malloc.h: `int mallopt(int param, int value)`, M_ARENA_MAX = -8
+        unsafe extern "C" {
+            fn mallopt(param: i32, value: i32) -> i32;
+        }
+        // SAFETY: mallopt only changes the allocator's tuning; called before other threads exist.
+        unsafe { mallopt(-8, 1) };
+    }
     let args = cli::Cli::parse();
     match cli::run(args) {
         Ok(code) => code,
