@@ -552,18 +552,7 @@ impl Flakes {
     }
     /// Apply `f` to every f32 column.
     fn for_each_column(&mut self, mut f: impl FnMut(&mut Vec<f32>)) {
-        for c in [
-            &mut self.px,
-            &mut self.py,
-            &mut self.pz,
-            &mut self.vx,
-            &mut self.vy,
-            &mut self.vz,
-            &mut self.temperature,
-            &mut self.age,
-            &mut self.life,
-            &mut self.pscale,
-        ] {
+        for c in self.f32_columns_mut() {
             f(c);
         }
         if let Some(s) = &mut self.spin {
@@ -645,20 +634,7 @@ impl Flakes {
     /// Consistency check: every column has the same length.
     pub fn check(&self) -> bool {
         let n = self.len();
-        [
-            &self.px,
-            &self.py,
-            &self.pz,
-            &self.vx,
-            &self.vy,
-            &self.vz,
-            &self.temperature,
-            &self.age,
-            &self.life,
-            &self.pscale,
-        ]
-        .iter()
-        .all(|c| c.len() == n)
+        self.f32_columns().iter().all(|c| c.len() == n)
             && self.spin.as_ref().is_none_or(|s| s.lens_are(n))
             && self.state.as_ref().is_none_or(|s| s.len() == n)
     }
