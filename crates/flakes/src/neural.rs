@@ -1208,6 +1208,19 @@ mod tests {
         assert!(fewer.stats[0].born < a.stats[0].born);
     }
 
+    /// An untrained model (`seed`) whose modifier moves flakes like a trained one: weights × 0.3,
+    /// biases N(0, 0.05²) from the counter RNG (`noise`), output scale 0.05.
+    fn lively_model(seed: u64, noise: u64) -> Model {
+        let mut m = Model::untrained(seed);
+        let mut c = Counter::new(noise, 0, 0, Stream::Training);
+        for l in &mut m.modifier.layers {
+            l.w.iter_mut().for_each(|w| *w *= 0.3);
+            l.b.iter_mut().for_each(|b| *b = c.normal() * 0.05);
+        }
+        m.mod_out_norm.std = vec![0.05; 3];
+        m
+    }
+
     /// Every kernel path: 1 and 2 threads give the same bytes; the f32 paths give the same bytes
     /// as each other; against the scalar path after 8 frames of a trained-looking model, f32
     /// positions are within 1e-3 voxel and AMX (bf16) positions within 0.5 voxel at the 99th
@@ -1215,13 +1228,7 @@ mod tests {
     /// ≤ 0.05 voxel) with the same births.
     #[test]
     fn every_kernel_path_is_thread_independent_and_close_to_scalar() {
-        let mut m = Model::untrained(7);
-        let mut c = Counter::new(3, 0, 0, Stream::Training);
-        for l in &mut m.modifier.layers {
-            l.w.iter_mut().for_each(|w| *w *= 0.3);
-            l.b.iter_mut().for_each(|b| *b = c.normal() * 0.05);
-        }
-        m.mod_out_norm.std = vec![0.05; 3];
+        let m = lively_model(7, 3);
         let m = Arc::new(m);
         let scalar = run_on(1, 0.05, 8, Isa::Scalar, m.clone());
         assert!(scalar.flakes.len() > 50, "{}", scalar.flakes.len());
@@ -1265,13 +1272,7 @@ mod tests {
     /// for a per-substep and a per-frame model, 1 and 2 threads, whole or cut into two calls.
     #[test]
     fn edge_halo_and_non_finite_flakes_agree_on_every_path() {
-        let mut base = Model::untrained(11);
-        let mut c = Counter::new(4, 0, 0, Stream::Training);
-        for l in &mut base.modifier.layers {
-            l.w.iter_mut().for_each(|w| *w *= 0.3);
-            l.b.iter_mut().for_each(|b| *b = c.normal() * 0.05);
-        }
-        base.mod_out_norm.std = vec![0.05; 3];
+        let mut base = lively_model(11, 4);
         base.mod_in_norm.mean = (0..24).map(|f| 0.1 * (f % 3) as f32).collect();
         base.mod_in_norm.std = (0..24).map(|f| 0.5 + 0.05 * f as f32).collect();
         let fire = plume_frame(&PlumeParams::small(), 4);
@@ -1740,13 +1741,7 @@ mod tests {
     #[test]
     fn a_z_up_field_advects_exactly_the_rotated_y_up_flakes() {
         let pp = PlumeParams::small();
-        let mut m = Model::untrained(7);
-        let mut c = Counter::new(3, 0, 0, Stream::Training);
-        for l in &mut m.modifier.layers {
-            l.w.iter_mut().for_each(|w| *w *= 0.3);
-            l.b.iter_mut().for_each(|b| *b = c.normal() * 0.05);
-        }
-        m.mod_out_norm.std = vec![0.05; 3];
+        let m = lively_model(7, 3);
         // births of the Y-up frame 2 (every classified voxel), moving
         let birth = NeuralBirth::new(Arc::new(Model::untrained(7)));
         let spawn = SpawnParams::default();
