@@ -656,6 +656,17 @@ struct Coarse {
 }
 
 impl Coarse {
+    /// A zeroed grid of `dims` coarse voxels.
+    fn zeros(dims: [usize; 3]) -> Coarse {
+        let n = dims[0] * dims[1] * dims[2];
+        Coarse {
+            dims,
+            density: vec![0.0; n],
+            temperature: vec![0.0; n],
+            vel: [vec![0.0; n], vec![0.0; n], vec![0.0; n]],
+        }
+    }
+
     fn idx(&self, i: usize, j: usize, k: usize) -> usize {
         i + self.dims[0] * (j + self.dims[1] * k)
     }
@@ -663,14 +674,8 @@ impl Coarse {
     /// Average blocks of `m` coarse voxels (the velocity stays in the new voxels' units).
     fn coarsen(&self, m: usize) -> Coarse {
         let d = self.dims;
-        let cd = d.map(|x| x.div_ceil(m));
-        let n = cd[0] * cd[1] * cd[2];
-        let mut c = Coarse {
-            dims: cd,
-            density: vec![0.0; n],
-            temperature: vec![0.0; n],
-            vel: [vec![0.0; n], vec![0.0; n], vec![0.0; n]],
-        };
+        let mut c = Coarse::zeros(d.map(|x| x.div_ceil(m)));
+        let n = c.density.len();
         for k in 0..d[2] {
             for j in 0..d[1] {
                 for i in 0..d[0] {
@@ -698,14 +703,8 @@ impl Coarse {
 
 fn coarse(f: &FireFrame, bx: &IndexBox, k: usize) -> Coarse {
     let d = bx.dims();
-    let cd = [d[0].div_ceil(k), d[1].div_ceil(k), d[2].div_ceil(k)];
-    let n = cd[0] * cd[1] * cd[2];
-    let mut c = Coarse {
-        dims: cd,
-        density: vec![0.0; n],
-        temperature: vec![0.0; n],
-        vel: [vec![0.0; n], vec![0.0; n], vec![0.0; n]],
-    };
+    let mut c = Coarse::zeros(d.map(|x| x.div_ceil(k)));
+    let n = c.density.len();
     let mut cnt = vec![0u32; n];
     let fd = f.dims.as_array();
     let clean = |v: f32| if v.is_finite() { v } else { 0.0 };
@@ -722,7 +721,7 @@ fn coarse(f: &FireFrame, bx: &IndexBox, k: usize) -> Coarse {
                     continue;
                 }
                 let ci = [0, 1, 2].map(|a| l[a] as usize / k);
-                let ci = ci[0] + cd[0] * (ci[1] + cd[1] * ci[2]);
+                let ci = c.idx(ci[0], ci[1], ci[2]);
                 let fi = f.dims.idx(i, j, kz);
                 c.density[ci] += clean(f.density[fi]);
                 c.temperature[ci] += clean(f.temperature[fi]);
