@@ -1104,6 +1104,19 @@ fn a_file_size_limit_fails_every_writer_with_exit_2_and_loses_nothing() {
         w,
     );
     let bin = env!("CARGO_BIN_EXE_fireflakes");
+    // the binary under a file-size limit of `blocks` 512-byte blocks, SIGXFSZ ignored
+    let limited = |blocks: &str, args: &[&str], dir: &std::path::Path| {
+        std::process::Command::new("sh")
+            .arg("-c")
+            .arg(format!(
+                "trap '' XFSZ; ulimit -f {blocks}; exec \"$0\" \"$@\""
+            ))
+            .arg(bin)
+            .args(args)
+            .current_dir(dir)
+            .output()
+            .unwrap()
+    };
     // The limit applies to every file the process writes, the shared buffer the fire reader grows
     // for each frame (about 0.5 MB here) included, so a limit below that stops a run at its first
     // read and never reaches a writer. Each run case is therefore sized from the same run without
@@ -1159,16 +1172,7 @@ fn a_file_size_limit_fails_every_writer_with_exit_2_and_loses_nothing() {
     for (blocks, args) in cases {
         let sub = w.join(format!("lim{blocks}"));
         std::fs::create_dir(&sub).unwrap();
-        let o = std::process::Command::new("sh")
-            .arg("-c")
-            .arg(format!(
-                "trap '' XFSZ; ulimit -f {blocks}; exec \"$0\" \"$@\""
-            ))
-            .arg(bin)
-            .args(&args)
-            .current_dir(&sub)
-            .output()
-            .unwrap();
+        let o = limited(&blocks.to_string(), &args, &sub);
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(
             o.status.code(),
@@ -1232,16 +1236,7 @@ fn a_file_size_limit_fails_every_writer_with_exit_2_and_loses_nothing() {
     let blocks = (size / 2 / 512).to_string();
     let sub = w.join("anim");
     std::fs::create_dir(&sub).unwrap();
-    let o = std::process::Command::new("sh")
-        .arg("-c")
-        .arg(format!(
-            "trap '' XFSZ; ulimit -f {blocks}; exec \"$0\" \"$@\""
-        ))
-        .arg(bin)
-        .args(run)
-        .current_dir(&sub)
-        .output()
-        .unwrap();
+    let o = limited(&blocks, &run, &sub);
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(
         o.status.code(),
