@@ -523,11 +523,17 @@ impl NeuralAdvector {
 /// normalisation folded into layer 1: `W·diag(1/σ)`, `b − W·(μ/σ)`) and giving Δv in voxels/frame
 /// (the output scale folded into the last layer: `σ·W`, `σ·b + μ`). The same function in exact
 /// arithmetic; `None` for any other network.
+///
+/// The extended modifier (26 inputs) also takes its two temperatures in the unused slots, already
+/// normalised by the gather (`(T − μ)/σ` in f32, then bf16: the mean is removed before the
+/// rounding): the flake's at input 31, the fire's at its voxel in the centre point's fourth lane
+/// (input 3).
 #[cfg(target_arch = "x86_64")]
 fn tile_net(model: &Model) -> Option<amx::Net> {
     let m = &model.modifier;
     let (ni, no) = (&model.mod_in_norm, &model.mod_out_norm);
-    if m.in_dim() != 24 || m.out_dim() != 3 || ni.dim() != 24 || no.dim() != 3 {
+    let inputs = m.in_dim();
+    if !(inputs == 24 || inputs == 26) || m.out_dim() != 3 || ni.dim() != inputs || no.dim() != 3 {
         return None;
     }
     let mut layers = m.layers.clone();
@@ -546,6 +552,11 @@ fn tile_net(model: &Model) -> Option<amx::Net> {
             first.w[o * 32 + col] = w as f32;
             shift += w * ni.mean[f] as f64;
         }
+        if inputs == 26 {
+            // normalised by the gather: the weights as they are
+            first.w[o * 32 + TILE_FLAKE_T] = l0.weight(o, 24);
+            first.w[o * 32 + TILE_FIRE_T] = l0.weight(o, 25);
+        }
         first.b[o] = (l0.b[o] as f64 - shift) as f32;
     }
     layers[0] = first;
@@ -560,6 +571,13 @@ fn tile_net(model: &Model) -> Option<amx::Net> {
     }
     amx::Net::new(&fireflakes_nn::Mlp { layers })
 }
+
+/// The folded network's inputs of the extended modifier's flake temperature (row 15, high half) and
+/// fire temperature (the centre point's fourth lane: row 1, high half).
+#[cfg(target_arch = "x86_64")]
+const TILE_FLAKE_T: usize = 31;
+#[cfg(target_arch = "x86_64")]
+const TILE_FIRE_T: usize = 3;
 
 /// Samples per AMX call (the kernel's buffers stay in L1).
 #[cfg(target_arch = "x86_64")]
@@ -637,16 +655,31 @@ fn direct_stencil(
     })
 }
 
+/// The extended modifier's temperatures for the AMX gather: the chunk's flake temperatures, the
+/// frame's temperature grid, and the (μ, 1/σ) of inputs 24 (flake) and 25 (fire).
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct TileTemps<'a> {
+    flake: &'a [f32],
+    fire: &'a [f32],
+    norm: [(f32, f32); 2],
+}
+
 /// Writes the AMX input tiles of `c` flakes: per flake the 7 stencil voxels' bf16 (x, y, z, 0) as
 /// two pairs each (tile rows 2p, 2p+1) and the flake velocity in voxels/frame (rows 14, 15); the
-/// lanes past `c` in the last tile are zero.
+/// lanes past `c` in the last tile are zero. With `temps` (the extended modifier) the centre
+/// point's fourth lane is the fire's normalised temperature at the flake's voxel (the padded
+/// field's fourth lane, or computed the same way) and row 15's high half the flake's; the other
+/// points' fourth lanes stay 0.
 #[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
 fn gather_tiles(
     src: Src,
     pad: &[u32],
     lin: &[u32],
     v: [&[f32]; 3],
     k: [f32; 3],
+    temps: Option<TileTemps>,
     c: usize,
     tiles: &mut [amx::Tile],
 ) {
@@ -664,21 +697,31 @@ fn gather_tiles(
                         // the padded index of an interior voxel ± one step stays inside
                         let x = field.bf[(ctr + o) as usize];
                         t[2 * p][s] = x as u32;
-                        t[2 * p + 1][s] = (x >> 32) as u32;
+                        // the fourth lane (a temperature or 0) only at the centre
+                        let hi = (x >> 32) as u32;
+                        t[2 * p + 1][s] = if p == 0 { hi } else { hi & 0xffff };
                     }
                 }
                 Src::Direct(fire, vel, slots) => {
+                    let w0 = temps.map_or(0.0, |tp| {
+                        let (mu, r) = tp.norm[1];
+                        (tp.fire[lin[n] as usize] - mu) * r
+                    });
                     for (p, w) in direct_stencil(fire, vel, slots, lin[n], k)
                         .iter()
                         .enumerate()
                     {
                         t[2 * p][s] = pair(w[0], w[1]);
-                        t[2 * p + 1][s] = pair(w[2], 0.0);
+                        t[2 * p + 1][s] = pair(w[2], if p == 0 { w0 } else { 0.0 });
                     }
                 }
             }
+            let tf = temps.map_or(0.0, |tp| {
+                let (mu, r) = tp.norm[0];
+                (tp.flake[n] - mu) * r
+            });
             t[14][s] = pair(v[0][n] * k[0], v[1][n] * k[1]);
-            t[15][s] = pair(v[2][n] * k[2], 0.0);
+            t[15][s] = pair(v[2][n] * k[2], tf);
         }
         for row in t.iter_mut() {
             row[m..].fill(0);
@@ -735,8 +778,19 @@ impl Advector for NeuralAdvector {
         let padded = self.padded.unwrap_or(
             flakes.len() as f64 >= VelField::padded_len(fire) as f64 * FIELD_FLAKES_PER_VOXEL,
         );
+        // the extended modifier's (μ, 1/σ) of inputs 24 (flake temperature) and 25 (fire's),
+        // the normalize_tile arithmetic
+        let tnorm: [(f32, f32); 2] = if extended {
+            let ni = &model.mod_in_norm;
+            [24, 25].map(|f| (ni.mean[f], 1.0 / ni.std[f]))
+        } else {
+            [(0.0, 1.0); 2]
+        };
         if padded {
-            guard.rebuild(fire, vel_net, kn, tnet.is_some());
+            // the AMX gather of the extended modifier reads the fire temperature from the field
+            let w = (extended && tnet.is_some())
+                .then(|| (&fire.temperature[..], tnorm[1].0, tnorm[1].1));
+            guard.rebuild(fire, vel_net, kn, tnet.is_some(), w);
         } else {
             guard.geometry(fire);
         }
@@ -829,7 +883,12 @@ impl Advector for NeuralAdvector {
                                 buf: amx::Buf::new(AMX_CALL),
                             });
                             let v = frame.net_slices([&*vx, &*vy, &*vz]);
-                            gather_tiles(src, &pad, &lin, v, kn, c, &mut b.tiles);
+                            let temps = extended.then_some(TileTemps {
+                                flake: &*tt,
+                                fire: &fire.temperature,
+                                norm: tnorm,
+                            });
+                            gather_tiles(src, &pad, &lin, v, kn, temps, c, &mut b.tiles);
                             let mut t0 = 0;
                             while t0 < c {
                                 let m = (c - t0).min(AMX_CALL);
@@ -943,13 +1002,15 @@ struct Stencil<'a> {
     /// world/s → voxels/frame per axis.
     k: [f32; 3],
     /// The extended modifier's inputs 24/25: the flake's temperature and the fire's temperature
-    /// (both raw; a 26-input normaliser is applied by `normalize_tile` after the fill).
+    /// (raw; normalised in the same pass as the gather like the other inputs).
     extended: Option<(&'a [f32], &'a [f32])>,
 }
 
 impl Stencil<'_> {
+    /// The features of flakes `t0..t0 + c`, each `(x − mr.0)·mr.1` (the `normalize_tile`
+    /// arithmetic; `(0, 1)` pairs give the raw values exactly).
     #[inline]
-    fn write(&self, t0: usize, c: usize, buf: &mut [f32], s: usize, mr: &[(f32, f32); 24]) {
+    fn write(&self, t0: usize, c: usize, buf: &mut [f32], s: usize, mr: &[(f32, f32); 26]) {
         let k = self.k;
         for j in 0..c {
             let n = t0 + j;
@@ -965,8 +1026,8 @@ impl Stencil<'_> {
                 buf[f * s + j] = (self.v[a][n] * k[a] - mr[f].0) * mr[f].1;
             }
             if let Some((tt, temperature)) = self.extended {
-                buf[24 * s + j] = tt[n];
-                buf[25 * s + j] = temperature[self.lin[n] as usize];
+                buf[24 * s + j] = (tt[n] - mr[24].0) * mr[24].1;
+                buf[25 * s + j] = (temperature[self.lin[n] as usize] - mr[25].0) * mr[25].1;
             }
         }
     }
@@ -975,7 +1036,7 @@ impl Stencil<'_> {
 impl fireflakes_nn::Features for Stencil<'_> {
     fn fill(&self, t0: usize, c: usize, buf: &mut [f32], stride: usize) {
         // x − 0 and · 1 are exact: the raw features
-        self.write(t0, c, buf, stride, &[(0.0, 1.0); 24]);
+        self.write(t0, c, buf, stride, &[(0.0, 1.0); 26]);
     }
 
     fn fill_normalized(
@@ -986,13 +1047,20 @@ impl fireflakes_nn::Features for Stencil<'_> {
         buf: &mut [f32],
         stride: usize,
     ) {
-        if norm.dim() != 24 {
+        let dim = if self.extended.is_some() { 26 } else { 24 };
+        if norm.dim() != dim {
             self.fill(t0, c, buf, stride);
             norm.normalize_tile(buf, stride, c);
             return;
         }
-        // the (mean, 1/std) pairs normalize_tile uses
-        let mr: [(f32, f32); 24] = std::array::from_fn(|f| (norm.mean[f], 1.0 / norm.std[f]));
+        // the (mean, 1/std) pairs normalize_tile uses (past `dim`: unused)
+        let mr: [(f32, f32); 26] = std::array::from_fn(|f| {
+            if f < dim {
+                (norm.mean[f], 1.0 / norm.std[f])
+            } else {
+                (0.0, 1.0)
+            }
+        });
         self.write(t0, c, buf, stride, &mr);
     }
 }
@@ -1211,7 +1279,12 @@ mod tests {
     /// An untrained model (`seed`) whose modifier moves flakes like a trained one: weights × 0.3,
     /// biases N(0, 0.05²) from the counter RNG (`noise`), output scale 0.05.
     fn lively_model(seed: u64, noise: u64) -> Model {
-        let mut m = Model::untrained(seed);
+        lively_model_with(seed, noise, ModifierArch::Paper)
+    }
+
+    /// [`lively_model`] with the given modifier inputs.
+    fn lively_model_with(seed: u64, noise: u64, arch: ModifierArch) -> Model {
+        let mut m = Model::untrained_with(seed, arch);
         let mut c = Counter::new(noise, 0, 0, Stream::Training);
         for l in &mut m.modifier.layers {
             l.w.iter_mut().for_each(|w| *w *= 0.3);
@@ -1272,9 +1345,22 @@ mod tests {
     /// for a per-substep and a per-frame model, 1 and 2 threads, whole or cut into two calls.
     #[test]
     fn edge_halo_and_non_finite_flakes_agree_on_every_path() {
-        let mut base = lively_model(11, 4);
-        base.mod_in_norm.mean = (0..24).map(|f| 0.1 * (f % 3) as f32).collect();
-        base.mod_in_norm.std = (0..24).map(|f| 0.5 + 0.05 * f as f32).collect();
+        for arch in [ModifierArch::Paper, ModifierArch::Extended] {
+            edge_halo_and_non_finite_flakes_agree_on_every_path_with(arch);
+        }
+    }
+
+    /// [`edge_halo_and_non_finite_flakes_agree_on_every_path`] for one modifier architecture (the
+    /// extended one also sees the flake's and the fire's temperature: the flakes' temperatures
+    /// vary).
+    fn edge_halo_and_non_finite_flakes_agree_on_every_path_with(arch: ModifierArch) {
+        let mut base = lively_model_with(11, 4, arch);
+        let dim = arch.inputs();
+        base.mod_in_norm.mean = (0..dim).map(|f| 0.1 * (f % 3) as f32).collect();
+        base.mod_in_norm.std = (0..dim).map(|f| 0.5 + 0.05 * f as f32).collect();
+        // the AMX path runs the gathered tiles for both (not the generic inference)
+        #[cfg(target_arch = "x86_64")]
+        assert!(tile_net(&base).is_some(), "{arch:?}");
         let fire = plume_frame(&PlumeParams::small(), 4);
         let h = fire.voxel_size() as f32;
         let (lo, hi) = fire.world_bounds();
@@ -1285,7 +1371,7 @@ mod tests {
             fl.push(fireflakes_base::flakes::Flake {
                 p,
                 v,
-                temperature: 0.5,
+                temperature: 0.2 + 0.013 * (id % 97) as f32,
                 age: 0.0,
                 life: 10.0,
                 pscale: 0.01,
@@ -1375,7 +1461,7 @@ mod tests {
                 assert_eq!(
                     bits(&a),
                     bits(&direct),
-                    "{step:?} {}: padded vs direct",
+                    "{arch:?} {step:?} {}: padded vs direct",
                     isa.name()
                 );
                 for (t, split) in [(2, false), (2, true), (1, true)] {
@@ -1383,7 +1469,7 @@ mod tests {
                     assert_eq!(
                         bits(&a),
                         bits(&b),
-                        "{step:?} {}: {t} threads, split {split}",
+                        "{arch:?} {step:?} {}: {t} threads, split {split}",
                         isa.name()
                     );
                 }
@@ -1423,10 +1509,14 @@ mod tests {
                             [scalar.vx[n], scalar.vy[n], scalar.vz[n]][a0],
                         );
                         if isa.is_bf16() {
-                            assert!(e <= 0.05 * h, "{step:?} flake {n}: |Δp| {} voxels", e / h);
+                            assert!(
+                                e <= 0.05 * h,
+                                "{arch:?} {step:?} flake {n}: |Δp| {} voxels",
+                                e / h
+                            );
                             assert!(
                                 (v - w).abs() <= 0.05 * dv_scale + 0.01 * h * 24.0,
-                                "{step:?} flake {n}: v {v} vs {w}"
+                                "{arch:?} {step:?} flake {n}: v {v} vs {w}"
                             );
                         } else {
                             assert!(

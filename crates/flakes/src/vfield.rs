@@ -26,7 +26,9 @@ pub(crate) struct VelField {
     pub off: [f32; 3],
     /// (vx·k, vy·k, vz·k, 0) per padded voxel (empty unless built).
     pub f4: Vec<[f32; 4]>,
-    /// bf16 (vx·k, vy·k, vz·k, 0) per padded voxel, x in the low 16 bits (empty unless built).
+    /// bf16 (vx·k, vy·k, vz·k, w) per padded voxel, x in the low 16 bits (empty unless built);
+    /// w = 0, or the normalised scalar of [`VelField::rebuild`]'s `w` (the extended modifier's
+    /// fire temperature).
     pub bf: Vec<u64>,
 }
 
@@ -50,8 +52,16 @@ impl VelField {
 
     /// Rebuilds the field for `fire` from the velocity components `vel` (the frame's, or a
     /// permutation of them: the network's axes) with `k` = world/s → voxels/frame per component;
-    /// `bf16` chooses the form.
-    pub fn rebuild(&mut self, fire: &FireFrame, vel: [&[f32]; 3], k: [f32; 3], bf16: bool) {
+    /// `bf16` chooses the form. `w = Some((s, m, r))` puts bf16((s − m)·r) of the per-voxel scalar
+    /// `s` (the frame's layout) in the bf16 form's fourth lane (else 0; the f32 form's is 0).
+    pub fn rebuild(
+        &mut self,
+        fire: &FireFrame,
+        vel: [&[f32]; 3],
+        k: [f32; 3],
+        bf16: bool,
+        w: Option<(&[f32], f32, f32)>,
+    ) {
         let d = fire.dims.as_array();
         self.d = d;
         self.pd = d.map(|x| x + 2);
@@ -78,7 +88,8 @@ impl VelField {
                         let sr = srow(j, kk);
                         let out = &mut slab[pd[0] * j..pd[0] * (j + 1)];
                         let src = [0, 1, 2].map(|a| &vel[a][sr..sr + d[0]]);
-                        pack_bf16_row(src, k, &mut out[1..d[0] + 1], vector);
+                        let w = w.map(|(s, m, r)| (&s[sr..sr + d[0]], m, r));
+                        pack_bf16_row(src, k, w, &mut out[1..d[0] + 1], vector);
                         out[0] = out[1];
                         out[d[0] + 1] = out[d[0]];
                     }
@@ -184,21 +195,29 @@ pub(crate) fn bf16(x: f32) -> u16 {
     (u.wrapping_add(0x7fff + ((u >> 16) & 1)) >> 16) as u16
 }
 
-/// One row of bf16 (x·k0, y·k1, z·k2, 0) voxels (the vector and the scalar loop give the same
-/// bits).
-fn pack_bf16_row(src: [&[f32]; 3], k: [f32; 3], out: &mut [u64], vector: bool) {
+/// One row of bf16 (x·k0, y·k1, z·k2, w) voxels, w = bf16((s − m)·r) of the optional scalar
+/// row or 0 (the vector and the scalar loop give the same bits).
+fn pack_bf16_row(
+    src: [&[f32]; 3],
+    k: [f32; 3],
+    w: Option<(&[f32], f32, f32)>,
+    out: &mut [u64],
+    vector: bool,
+) {
     let n = out.len();
     let mut i = 0;
     #[cfg(target_arch = "x86_64")]
     if vector {
         // SAFETY: AVX-512F/BF16 checked by the caller; reads/writes below n.
-        i = unsafe { pack_bf16_avx512(src, k, out) };
+        i = unsafe { pack_bf16_avx512(src, k, w, out) };
     }
     let _ = vector;
     while i < n {
+        let lane = w.map_or(0, |(s, m, r)| (bf16((s[i] - m) * r) as u64) << 48);
         out[i] = bf16(src[0][i] * k[0]) as u64
             | (bf16(src[1][i] * k[1]) as u64) << 16
-            | (bf16(src[2][i] * k[2]) as u64) << 32;
+            | (bf16(src[2][i] * k[2]) as u64) << 32
+            | lane;
         i += 1;
     }
 }
@@ -206,14 +225,22 @@ fn pack_bf16_row(src: [&[f32]; 3], k: [f32; 3], out: &mut [u64], vector: bool) {
 /// The 16-voxel blocks of [`pack_bf16_row`]; returns how many voxels it did.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bf16")]
-unsafe fn pack_bf16_avx512(src: [&[f32]; 3], k: [f32; 3], out: &mut [u64]) -> usize {
+unsafe fn pack_bf16_avx512(
+    src: [&[f32]; 3],
+    k: [f32; 3],
+    w: Option<(&[f32], f32, f32)>,
+    out: &mut [u64],
+) -> usize {
     use std::arch::x86_64::*;
     let n = out
         .len()
         .min(src[0].len())
         .min(src[1].len())
-        .min(src[2].len());
+        .min(src[2].len())
+        .min(w.map_or(usize::MAX, |w| w.0.len()));
     let kv = k.map(|x| _mm512_set1_ps(x));
+    let (wm, wr) = w.map_or((0.0, 0.0), |w| (w.1, w.2));
+    let (wm, wr) = (_mm512_set1_ps(wm), _mm512_set1_ps(wr));
     let mut i = 0;
     while i + 16 <= n {
         // SAFETY: i + 16 ≤ n for every load and store.
@@ -223,6 +250,11 @@ unsafe fn pack_bf16_avx512(src: [&[f32]; 3], k: [f32; 3], out: &mut [u64]) -> us
                 std::mem::transmute(_mm512_cvtneps_pbh(x))
             };
             let (bx, by, bz) = (cv(0), cv(1), cv(2));
+            // (s − m)·r: sub then mul, the scalar loop's bits
+            let bw: Option<__m256i> = w.map(|(s, _, _)| {
+                let x = _mm512_sub_ps(_mm512_loadu_ps(s.as_ptr().add(i)), wm);
+                std::mem::transmute(_mm512_cvtneps_pbh(_mm512_mul_ps(x, wr)))
+            });
             for half in 0..2 {
                 let e = |b: __m256i| {
                     if half == 0 {
@@ -231,13 +263,16 @@ unsafe fn pack_bf16_avx512(src: [&[f32]; 3], k: [f32; 3], out: &mut [u64]) -> us
                         _mm512_cvtepu16_epi64(_mm256_extracti128_si256::<1>(b))
                     }
                 };
-                let v = _mm512_or_si512(
+                let mut v = _mm512_or_si512(
                     e(bx),
                     _mm512_or_si512(
                         _mm512_slli_epi64::<16>(e(by)),
                         _mm512_slli_epi64::<32>(e(bz)),
                     ),
                 );
+                if let Some(bw) = bw {
+                    v = _mm512_or_si512(v, _mm512_slli_epi64::<48>(e(bw)));
+                }
                 _mm512_storeu_si512(out.as_mut_ptr().add(i + 8 * half) as *mut _, v);
             }
         }
@@ -485,9 +520,9 @@ mod tests {
         let k = [0.37f32, 0.41, 0.29];
         let mut f = VelField::default();
         let vel = [&fire.vel[0][..], &fire.vel[1][..], &fire.vel[2][..]];
-        f.rebuild(&fire, vel, k, false);
+        f.rebuild(&fire, vel, k, false, None);
         let mut b = VelField::default();
-        b.rebuild(&fire, vel, k, true);
+        b.rebuild(&fire, vel, k, true, None);
         let st = f.stencil();
         for kk in 0..d[2] {
             for j in 0..d[1] {
@@ -610,20 +645,25 @@ mod tests {
         }
         let n = xs.len();
         let one = vec![1.0f32; n];
+        // the fourth lane: (s − m)·r of the same values reversed
+        let ws: Vec<f32> = xs.iter().rev().copied().collect();
+        let w = Some((&ws[..], 0.3f32, 1.7f32));
         let mut scalar = vec![0u64; n];
-        pack_bf16_row([&xs, &one, &one], [1.0; 3], &mut scalar, false);
+        pack_bf16_row([&xs, &one, &one], [1.0; 3], w, &mut scalar, false);
         if avx512bf16() {
             let mut vector = vec![0u64; n];
-            pack_bf16_row([&xs, &one, &one], [1.0; 3], &mut vector, true);
+            pack_bf16_row([&xs, &one, &one], [1.0; 3], w, &mut vector, true);
             for i in 0..n {
-                let (a, b) = (scalar[i] & 0xffff, vector[i] & 0xffff);
-                // NaN payloads may differ; both must be NaN
-                let nan = xs[i].is_nan();
-                assert!(
-                    a == b || nan && a & 0x7f80 == 0x7f80 && b & 0x7f80 == 0x7f80,
-                    "{}: {a:#x} vs {b:#x}",
-                    xs[i]
-                );
+                for (lane, x) in [(0, xs[i]), (48, (ws[i] - 0.3) * 1.7)] {
+                    let (a, b) = ((scalar[i] >> lane) & 0xffff, (vector[i] >> lane) & 0xffff);
+                    // NaN payloads may differ; both must be NaN
+                    let nan = x.is_nan();
+                    assert!(
+                        a == b || nan && a & 0x7f80 == 0x7f80 && b & 0x7f80 == 0x7f80,
+                        "lane {lane}, {x}: {a:#x} vs {b:#x}"
+                    );
+                }
+                assert_eq!(scalar[i] >> 48, bf16((ws[i] - 0.3) * 1.7) as u64);
             }
         } else {
             eprintln!("AVX-512 BF16 not available: only the scalar conversion checked");
