@@ -682,12 +682,32 @@ fn gather_tiles(
     temps: Option<TileTemps>,
     c: usize,
     tiles: &mut [amx::Tile],
+    vector: bool,
 ) {
     let pair = |x: f32, y: f32| vfield::bf16(x) as u32 | (vfield::bf16(y) as u32) << 16;
     for (j, t) in tiles[..c.div_ceil(16)].iter_mut().enumerate() {
         let t = t.pairs_mut();
         let n0 = 16 * j;
         let m = (c - n0).min(16);
+        if let (true, 16, Src::Padded(field, st)) = (vector, m, src) {
+            let r = n0..n0 + 16;
+            let tf = temps.map(|tp| (&tp.flake[r.clone()], tp.norm[0].0, tp.norm[0].1));
+            // SAFETY: the caller checked AVX-512F/BF16 (`vector`); 16 flakes in every slice.
+            let done = unsafe {
+                gather_tile_avx512(
+                    &field.bf,
+                    st,
+                    &pad[r.clone()],
+                    v.map(|x| &x[r.clone()]),
+                    k,
+                    tf,
+                    t,
+                )
+            };
+            if done {
+                continue;
+            }
+        }
         for s in 0..m {
             let n = n0 + s;
             match src {
@@ -727,6 +747,83 @@ fn gather_tiles(
             row[m..].fill(0);
         }
     }
+}
+
+/// A full tile of [`gather_tiles`] from the padded field with AVX-512: the stencil words moved
+/// by gathers (the same bits), the velocity and flake-temperature pairs converted by
+/// `vcvtneps2bf16` (the bits of `vfield::bf16`, tested in vfield). Returns false (nothing
+/// written) when an index would fall outside the field, so the checked scalar loop runs.
+///
+/// # Safety
+/// AVX-512F and AVX-512 BF16 are available; every slice holds at least 16 values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn gather_tile_avx512(
+    bf: &[u64],
+    st: [isize; 7],
+    pad: &[u32],
+    v: [&[f32]; 3],
+    k: [f32; 3],
+    tf: Option<(&[f32], f32, f32)>,
+    t: &mut [[u32; 16]; 16],
+) -> bool {
+    use std::arch::x86_64::*;
+    assert!(pad.len() >= 16 && v.iter().all(|x| x.len() >= 16));
+    assert!(tf.is_none_or(|t| t.0.len() >= 16));
+    let (omin, omax) = (st.iter().min().copied(), st.iter().max().copied());
+    let (omin, omax) = (omin.unwrap_or(0), omax.unwrap_or(0));
+    if bf.len() >= i32::MAX as usize || omin < i32::MIN as isize || omax > i32::MAX as isize {
+        return false;
+    }
+    // SAFETY: 16 values in every slice (asserted); the gathers read indexes checked against the
+    // field's length below; the stores write 64-byte rows of `t`.
+    unsafe {
+        let idx = _mm512_loadu_si512(pad.as_ptr() as *const _);
+        let (lo, hi) = (
+            _mm512_reduce_min_epu32(idx) as isize,
+            _mm512_reduce_max_epu32(idx) as isize,
+        );
+        if lo + omin < 0 || hi + omax >= bf.len() as isize {
+            return false;
+        }
+        let base = bf.as_ptr();
+        let low16 = _mm512_set1_epi32(0xffff);
+        let join = |a: __m256i, b: __m256i| _mm512_inserti64x4::<1>(_mm512_castsi256_si512(a), b);
+        for (p, &o) in st.iter().enumerate() {
+            let ip = _mm512_add_epi32(idx, _mm512_set1_epi32(o as i32));
+            let a = _mm512_i32gather_epi64::<8>(_mm512_castsi512_si256(ip), base as *const _);
+            let b =
+                _mm512_i32gather_epi64::<8>(_mm512_extracti64x4_epi64::<1>(ip), base as *const _);
+            let row_lo = join(_mm512_cvtepi64_epi32(a), _mm512_cvtepi64_epi32(b));
+            let mut row_hi = join(
+                _mm512_cvtepi64_epi32(_mm512_srli_epi64::<32>(a)),
+                _mm512_cvtepi64_epi32(_mm512_srli_epi64::<32>(b)),
+            );
+            if p > 0 {
+                // the fourth lane (a temperature or 0) only at the centre
+                row_hi = _mm512_and_si512(row_hi, low16);
+            }
+            _mm512_storeu_si512(t[2 * p].as_mut_ptr() as *mut _, row_lo);
+            _mm512_storeu_si512(t[2 * p + 1].as_mut_ptr() as *mut _, row_hi);
+        }
+        let cv = |x: __m512| -> __m512i {
+            _mm512_cvtepu16_epi32(std::mem::transmute::<__m256bh, __m256i>(
+                _mm512_cvtneps_pbh(x),
+            ))
+        };
+        let vk = |a: usize| _mm512_mul_ps(_mm512_loadu_ps(v[a].as_ptr()), _mm512_set1_ps(k[a]));
+        let r14 = _mm512_or_si512(cv(vk(0)), _mm512_slli_epi32::<16>(cv(vk(1))));
+        let mut r15 = cv(vk(2));
+        if let Some((tt, m, r)) = tf {
+            // (t − m)·r: sub then mul, the scalar gather's arithmetic
+            let x = _mm512_sub_ps(_mm512_loadu_ps(tt.as_ptr()), _mm512_set1_ps(m));
+            let x = _mm512_mul_ps(x, _mm512_set1_ps(r));
+            r15 = _mm512_or_si512(r15, _mm512_slli_epi32::<16>(cv(x)));
+        }
+        _mm512_storeu_si512(t[14].as_mut_ptr() as *mut _, r14);
+        _mm512_storeu_si512(t[15].as_mut_ptr() as *mut _, r15);
+    }
+    true
 }
 
 impl Advector for NeuralAdvector {
@@ -771,6 +868,12 @@ impl Advector for NeuralAdvector {
         };
         #[cfg(target_arch = "x86_64")]
         let tnet = tnet.as_ref();
+        // the AVX-512 tile gather (the same bits as the scalar loop; `Isa::Amx` implies the CPU
+        // has it, checked again here)
+        #[cfg(target_arch = "x86_64")]
+        let vector_gather = vector
+            && std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bf16");
         #[cfg(not(target_arch = "x86_64"))]
         let tnet: Option<&()> = None;
         let mut guard = self.field.lock().unwrap_or_else(|e| e.into_inner());
@@ -790,7 +893,10 @@ impl Advector for NeuralAdvector {
             // the AMX gather of the extended modifier reads the fire temperature from the field
             let w = (extended && tnet.is_some())
                 .then(|| (&fire.temperature[..], tnorm[1].0, tnorm[1].1));
-            guard.rebuild(fire, vel_net, kn, tnet.is_some(), w);
+            // only the rows and planes the flakes' stencils read (the rest is never read)
+            guard.geometry(fire);
+            let [rows, planes] = guard.flake_box(&flakes.py, &flakes.pz);
+            guard.rebuild_box(fire, vel_net, kn, tnet.is_some(), w, rows, planes);
         } else {
             guard.geometry(fire);
         }
@@ -888,7 +994,17 @@ impl Advector for NeuralAdvector {
                                 fire: &fire.temperature,
                                 norm: tnorm,
                             });
-                            gather_tiles(src, &pad, &lin, v, kn, temps, c, &mut b.tiles);
+                            gather_tiles(
+                                src,
+                                &pad,
+                                &lin,
+                                v,
+                                kn,
+                                temps,
+                                c,
+                                &mut b.tiles,
+                                vector_gather,
+                            );
                             let mut t0 = 0;
                             while t0 < c {
                                 let m = (c - t0).min(AMX_CALL);
@@ -1342,7 +1458,9 @@ mod tests {
     /// or velocities: every path runs them (no panic, no out-of-bounds read), the f32 paths give
     /// the same bits as each other, and finite flakes are within the stated bounds of the scalar
     /// path (f32: 1e-5 relative; AMX: 0.05 voxel and 5 % of the velocity change, one frame),
-    /// for a per-substep and a per-frame model, 1 and 2 threads, whole or cut into two calls.
+    /// for a per-substep and a per-frame model, 1 and 2 threads, whole or cut into two calls;
+    /// for the paper's 24-input modifier and the extended 26-input one (both on AMX's gathered
+    /// tiles).
     #[test]
     fn edge_halo_and_non_finite_flakes_agree_on_every_path() {
         for arch in [ModifierArch::Paper, ModifierArch::Extended] {
@@ -1531,6 +1649,89 @@ mod tests {
                             );
                         }
                     }
+                }
+            }
+        }
+    }
+
+    /// The padded field is built only in the rows and planes the flakes read: after a frame
+    /// with flakes everywhere, a frame with flakes in a small box (and one NaN flake) gives the
+    /// bits of the direct gather from that frame's arrays on every path (no stale voxel of the
+    /// previous frame is read), for the paper's and the extended modifier.
+    #[test]
+    fn the_partly_rebuilt_field_never_reads_the_previous_frame() {
+        let (a, b) = (
+            plume_frame(&PlumeParams::small(), 2),
+            plume_frame(&PlumeParams::small(), 6),
+        );
+        assert_eq!(a.dims, b.dims);
+        let (lo, hi) = b.world_bounds();
+        let flakes = |box_lo: f32, box_hi: f32, nan: bool| {
+            let mut fl = Flakes::default();
+            for n in 0..600u32 {
+                let u = [n % 7, (n / 7) % 9, n / 63].map(|x| x as f32);
+                let p = [0, 1, 2].map(|ax| {
+                    let t = box_lo + (box_hi - box_lo) * u[ax] / [6.0, 8.0, 9.0][ax];
+                    lo[ax] + t * (hi[ax] - lo[ax])
+                });
+                fl.push(fireflakes_base::flakes::Flake {
+                    p,
+                    v: [0.1, 0.2, -0.1],
+                    temperature: 0.3 + 0.01 * (n % 13) as f32,
+                    age: 0.0,
+                    life: 10.0,
+                    pscale: 0.01,
+                    id: n,
+                });
+            }
+            if nan {
+                let mut p = [0, 1, 2].map(|ax| 0.5 * (lo[ax] + hi[ax]));
+                p[1] = f32::NAN;
+                fl.push(fireflakes_base::flakes::Flake {
+                    p,
+                    v: [0.0; 3],
+                    temperature: 0.5,
+                    age: 0.0,
+                    life: 10.0,
+                    pscale: 0.01,
+                    id: 600,
+                });
+            }
+            fl
+        };
+        let ctx = |fire| AdvectContext {
+            frame: 4,
+            seed: 0,
+            dt: 1.0 / 24.0,
+            substeps: 4,
+            fire,
+            collider: None,
+            forces: None,
+        };
+        let bits = |f: &Flakes| -> Vec<u32> {
+            [&f.px, &f.py, &f.pz, &f.vx, &f.vy, &f.vz, &f.temperature]
+                .iter()
+                .flat_map(|c| c.iter().map(|x| x.to_bits()))
+                .collect()
+        };
+        for arch in [ModifierArch::Paper, ModifierArch::Extended] {
+            let mut m = lively_model_with(5, 2, arch);
+            m.meta.modifier_step = ModifierStep::Frame;
+            let m = Arc::new(m);
+            for isa in Isa::available() {
+                for nan in [false, true] {
+                    let mut adv = NeuralAdvector::new(m.clone());
+                    adv.isa = isa;
+                    adv.padded = Some(true);
+                    adv.advect(&ctx(&a), &mut flakes(-0.1, 1.1, false));
+                    let mut got = flakes(0.4, 0.6, nan);
+                    adv.advect(&ctx(&b), &mut got);
+                    let mut direct = NeuralAdvector::new(m.clone());
+                    direct.isa = isa;
+                    direct.padded = Some(false);
+                    let mut want = flakes(0.4, 0.6, nan);
+                    direct.advect(&ctx(&b), &mut want);
+                    assert_eq!(bits(&got), bits(&want), "{arch:?} {} nan {nan}", isa.name());
                 }
             }
         }

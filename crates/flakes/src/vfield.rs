@@ -54,6 +54,8 @@ impl VelField {
     /// permutation of them: the network's axes) with `k` = world/s → voxels/frame per component;
     /// `bf16` chooses the form. `w = Some((s, m, r))` puts bf16((s − m)·r) of the per-voxel scalar
     /// `s` (the frame's layout) in the bf16 form's fourth lane (else 0; the f32 form's is 0).
+    /// (The advector builds only the flakes' box: [`VelField::rebuild_box`].)
+    #[cfg(test)]
     pub fn rebuild(
         &mut self,
         fire: &FireFrame,
@@ -62,29 +64,43 @@ impl VelField {
         bf16: bool,
         w: Option<(&[f32], f32, f32)>,
     ) {
-        let d = fire.dims.as_array();
-        self.d = d;
-        self.pd = d.map(|x| x + 2);
-        let t = &fire.transform;
-        for a in 0..3 {
-            self.inv_h[a] = (1.0 / t.voxel_size[a]) as f32;
-            self.off[a] = (t.origin[a] / t.voxel_size[a] + fire.bbox.min[a] as f64) as f32;
-        }
+        let pd = fire.dims.as_array().map(|x| x + 2);
+        self.rebuild_box(fire, vel, k, bf16, w, [0, pd[1]], [0, pd[2]]);
+    }
+
+    /// [`VelField::rebuild`] of the padded rows `rows[0]..rows[1]` of the padded z-planes
+    /// `planes[0]..planes[1]` only (whole rows along x); the rest of the field keeps whatever it
+    /// held (a caller reads only inside the box: see [`VelField::flake_box`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn rebuild_box(
+        &mut self,
+        fire: &FireFrame,
+        vel: [&[f32]; 3],
+        k: [f32; 3],
+        bf16: bool,
+        w: Option<(&[f32], f32, f32)>,
+        rows: [usize; 2],
+        planes: [usize; 2],
+    ) {
+        self.geometry(fire);
+        let d = self.d;
         let pd = self.pd;
         let n = pd[0] * pd[1] * pd[2];
         let plane = pd[0] * pd[1];
         // the unpadded row of padded row (j, k): the halo repeats the faces
         let cl = |x: usize, n: usize| x.saturating_sub(1).min(n - 1);
         let srow = move |j: usize, kk: usize| d[0] * (cl(j, d[1]) + d[1] * cl(kk, d[2]));
+        let planes = planes[0].min(pd[2])..planes[1].min(pd[2]);
+        let rows = rows[0].min(pd[1])..rows[1].min(pd[1]);
         if bf16 {
             self.f4 = Vec::new();
             self.bf.resize(n, 0);
             let vector = avx512bf16();
-            self.bf
+            self.bf[plane * planes.start..plane * planes.end]
                 .par_chunks_mut(plane)
-                .enumerate()
-                .for_each(|(kk, slab)| {
-                    for j in 0..pd[1] {
+                .zip(planes)
+                .for_each(|(slab, kk)| {
+                    for j in rows.clone() {
                         let sr = srow(j, kk);
                         let out = &mut slab[pd[0] * j..pd[0] * (j + 1)];
                         let src = [0, 1, 2].map(|a| &vel[a][sr..sr + d[0]]);
@@ -97,11 +113,11 @@ impl VelField {
         } else {
             self.bf = Vec::new();
             self.f4.resize(n, [0.0; 4]);
-            self.f4
+            self.f4[plane * planes.start..plane * planes.end]
                 .par_chunks_mut(plane)
-                .enumerate()
-                .for_each(|(kk, slab)| {
-                    for j in 0..pd[1] {
+                .zip(planes)
+                .for_each(|(slab, kk)| {
+                    for j in rows.clone() {
                         let sr = srow(j, kk);
                         let out = &mut slab[pd[0] * j..pd[0] * (j + 1)];
                         let (x, y, z) = (
@@ -119,6 +135,43 @@ impl VelField {
         }
     }
 
+    /// The padded rows and z-planes (half-open, `[rows, planes]`) the 7-point stencils of flakes
+    /// at `y`, `z` read: the voxel index per axis is monotone in the position (NaN → 0), so the
+    /// flakes' voxels lie between those of the smallest and the largest coordinate, and the
+    /// stencil adds one voxel each side (padded index = voxel + 1 ± 1). Needs
+    /// [`VelField::geometry`]. One pass over two columns (a parallel min/max).
+    pub fn flake_box(&self, y: &[f32], z: &[f32]) -> [[usize; 2]; 2] {
+        let range = |a: usize, c: &[f32]| -> [usize; 2] {
+            let (lo, hi, nan) = c
+                .par_chunks(1 << 14)
+                .map(|c| {
+                    c.iter().fold(
+                        (f32::INFINITY, f32::NEG_INFINITY, false),
+                        |(lo, hi, nan), &x| (lo.min(x), hi.max(x), nan | x.is_nan()),
+                    )
+                })
+                .reduce(
+                    || (f32::INFINITY, f32::NEG_INFINITY, false),
+                    |a, b| (a.0.min(b.0), a.1.max(b.1), a.2 | b.2),
+                );
+            if lo > hi {
+                // no finite coordinate: NaN flakes read voxel 0, none reads nothing
+                return if nan { [0, 3] } else { [0, 0] };
+            }
+            let v = |x: f32| self.axis_voxel(a, x) as usize;
+            let first = if nan { 0 } else { v(lo) };
+            [first, v(hi) + 3]
+        };
+        [range(1, y), range(2, z)]
+    }
+
+    /// The voxel index of coordinate `x` on axis `a`: [`VelField::ijk`]'s arithmetic.
+    #[inline]
+    pub fn axis_voxel(&self, a: usize, x: f32) -> u32 {
+        let q = x * self.inv_h[a] - self.off[a] + 0.5;
+        (q.max(0.0) as u32).min((self.d[a] - 1) as u32)
+    }
+
     /// Offsets of the stencil points centre, −x, +x, −y, +y, −z, +z in the padded field.
     pub fn stencil(&self) -> [isize; 7] {
         let (sy, sz) = (self.pd[0] as isize, (self.pd[0] * self.pd[1]) as isize);
@@ -129,12 +182,7 @@ impl VelField {
     /// ends), without the libm `floor` call of baseline x86-64.
     #[inline]
     pub fn ijk(&self, p: [f32; 3]) -> [u32; 3] {
-        let mut ijk = [0u32; 3];
-        for a in 0..3 {
-            let q = p[a] * self.inv_h[a] - self.off[a] + 0.5;
-            ijk[a] = (q.max(0.0) as u32).min((self.d[a] - 1) as u32);
-        }
-        ijk
+        [0, 1, 2].map(|a| self.axis_voxel(a, p[a]))
     }
 
     /// For every flake: `pad[n]` = the padded index of its voxel, `lin[n]` = the frame's (unpadded)
@@ -621,6 +669,65 @@ mod tests {
                 (i + 1) + f.pd[0] * ((j + 1) + f.pd[1] * (kk + 1))
             );
         }
+    }
+
+    /// The box [`VelField::flake_box`] returns holds every flake's 7 stencil points (padded rows
+    /// and planes), for flakes inside, outside, on the faces, NaN and ±inf; and it is the
+    /// smallest such box of whole rows.
+    #[test]
+    fn the_flake_box_holds_every_stencil_read() {
+        let fire = plume_frame(&PlumeParams::small(), 3);
+        let mut f = VelField::default();
+        f.geometry(&fire);
+        let (lo, hi) = fire.world_bounds();
+        let h = fire.voxel_size() as f32;
+        let sp = special();
+        for case in 0..6 {
+            let (mut y, mut z) = (Vec::new(), Vec::new());
+            for n in 0..40 {
+                let t = n as f32 / 39.0;
+                // a slab of the box, then wider than the box, then single points
+                let (a, b) = [
+                    (0.3, 0.4),
+                    (-0.2, 1.3),
+                    (0.5, 0.5),
+                    (0.0, 0.0),
+                    (1.0, 1.0),
+                    (0.7, 0.9),
+                ][case];
+                let u = a + (b - a) * t;
+                y.push(lo[1] + u * (hi[1] - lo[1]) + 0.25 * h * (n % 3) as f32);
+                z.push(lo[2] + (1.0 - u) * (hi[2] - lo[2]));
+            }
+            if case == 1 {
+                y.extend(&sp);
+                z.extend(sp.iter().rev());
+            }
+            let [rows, planes] = f.flake_box(&y, &z);
+            let (mut rmin, mut rmax, mut pmin, mut pmax) = (usize::MAX, 0, usize::MAX, 0);
+            for n in 0..y.len() {
+                let v = f.ijk([0.0, y[n], z[n]]);
+                let (r, p) = (v[1] as usize + 1, v[2] as usize + 1);
+                assert!(
+                    rows[0] < r && r + 1 < rows[1],
+                    "case {case} y {}: {r} in {rows:?}",
+                    y[n]
+                );
+                assert!(
+                    planes[0] < p && p + 1 < planes[1],
+                    "case {case} z {}: {p} in {planes:?}",
+                    z[n]
+                );
+                (rmin, rmax, pmin, pmax) = (rmin.min(r), rmax.max(r), pmin.min(p), pmax.max(p));
+            }
+            assert_eq!(
+                [rows, planes],
+                [[rmin - 1, rmax + 2], [pmin - 1, pmax + 2]],
+                "case {case}"
+            );
+        }
+        assert_eq!(f.flake_box(&[], &[]), [[0, 0], [0, 0]]);
+        assert_eq!(f.flake_box(&[f32::NAN], &[f32::NAN]), [[0, 3], [0, 3]]);
     }
 
     /// The scalar bf16 conversion equals the vector one on normal, subnormal, special values.
