@@ -671,11 +671,15 @@ impl Coarse {
         i + self.dims[0] * (j + self.dims[1] * k)
     }
 
-    /// Average blocks of `m` coarse voxels (the velocity stays in the new voxels' units).
+    /// Average blocks of `m` coarse voxels (the velocity stays in the new voxels' units), as
+    /// [`coarse`] does: density and temperature over the whole block (what lies beyond the grid
+    /// counts as empty), the velocity over the voxels the block holds, so a block cut by the
+    /// grid's edge does not slow the fire down.
     fn coarsen(&self, m: usize) -> Coarse {
         let d = self.dims;
         let mut c = Coarse::zeros(d.map(|x| x.div_ceil(m)));
         let n = c.density.len();
+        let mut cnt = vec![0u32; n];
         for k in 0..d[2] {
             for j in 0..d[1] {
                 for i in 0..d[0] {
@@ -686,6 +690,7 @@ impl Coarse {
                     for a in 0..3 {
                         c.vel[a][t] += self.vel[a][s];
                     }
+                    cnt[t] += 1;
                 }
             }
         }
@@ -693,8 +698,10 @@ impl Coarse {
         for t in 0..n {
             c.density[t] /= mm;
             c.temperature[t] /= mm;
-            for a in 0..3 {
-                c.vel[a][t] /= mm * m as f32;
+            if cnt[t] > 0 {
+                for a in 0..3 {
+                    c.vel[a][t] /= cnt[t] as f32 * m as f32;
+                }
             }
         }
         c
@@ -1185,4 +1192,31 @@ fn measure_velocity(s: &Samples) -> Option<MeasuredVelocity> {
         frames: s.frames.iter().map(|f| f.1).collect(),
         coarsened: factor as u32,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A uniform flow keeps its speed (in the new voxels' units) in every block, edge blocks
+    /// included, on a grid whose size no block count divides; density averages over the block.
+    #[test]
+    fn coarsening_keeps_a_uniform_velocity_at_the_grid_edges() {
+        let mut c = Coarse::zeros([5, 7, 3]);
+        c.density.fill(1.0);
+        c.vel[0].fill(4.0);
+        c.vel[1].fill(-2.0);
+        let h = c.coarsen(2);
+        assert_eq!(h.dims, [3, 4, 2]);
+        for t in 0..h.density.len() {
+            assert_eq!(
+                (h.vel[0][t], h.vel[1][t], h.vel[2][t]),
+                (2.0, -1.0, 0.0),
+                "block {t}"
+            );
+        }
+        // the corner block holds 1 of 8 voxels: density 1/8, the interior ones 1
+        assert_eq!(h.density[h.idx(2, 3, 1)], 0.125);
+        assert_eq!(h.density[h.idx(0, 0, 0)], 1.0);
+    }
 }
