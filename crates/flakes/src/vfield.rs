@@ -27,7 +27,7 @@ pub(crate) struct VelField {
     /// (vx·k, vy·k, vz·k, 0) per padded voxel (empty unless built).
     pub f4: Vec<[f32; 4]>,
     /// bf16 (vx·k, vy·k, vz·k, w) per padded voxel, x in the low 16 bits (empty unless built);
-    /// w = 0, or the normalised scalar of [`VelField::rebuild`]'s `w` (the extended modifier's
+    /// w = 0, or the normalised scalar of [`VelField::rebuild_box`]'s `w` (the extended modifier's
     /// fire temperature).
     pub bf: Vec<u64>,
 }
@@ -50,11 +50,7 @@ impl VelField {
         fire.dims.as_array().iter().map(|x| x + 2).product()
     }
 
-    /// Rebuilds the field for `fire` from the velocity components `vel` (the frame's, or a
-    /// permutation of them: the network's axes) with `k` = world/s → voxels/frame per component;
-    /// `bf16` chooses the form. `w = Some((s, m, r))` puts bf16((s − m)·r) of the per-voxel scalar
-    /// `s` (the frame's layout) in the bf16 form's fourth lane (else 0; the f32 form's is 0).
-    /// (The advector builds only the flakes' box: [`VelField::rebuild_box`].)
+    /// [`VelField::rebuild_box`] of the whole field (the advector builds only the flakes' box).
     #[cfg(test)]
     pub fn rebuild(
         &mut self,
@@ -68,9 +64,13 @@ impl VelField {
         self.rebuild_box(fire, vel, k, bf16, w, [0, pd[1]], [0, pd[2]]);
     }
 
-    /// [`VelField::rebuild`] of the padded rows `rows[0]..rows[1]` of the padded z-planes
-    /// `planes[0]..planes[1]` only (whole rows along x); the rest of the field keeps whatever it
-    /// held (a caller reads only inside the box: see [`VelField::flake_box`]).
+    /// Builds the field for `fire` from the velocity components `vel` (the frame's, or a
+    /// permutation of them: the network's axes) with `k` = world/s → voxels/frame per component,
+    /// in the padded rows `rows[0]..rows[1]` of the padded z-planes `planes[0]..planes[1]` only
+    /// (whole rows along x); the rest of the field keeps whatever it held (a caller reads only
+    /// inside the box: see [`VelField::flake_box`]). `bf16` chooses the form;
+    /// `w = Some((s, m, r))` puts bf16((s − m)·r) of the per-voxel scalar `s` (the frame's
+    /// layout) in the bf16 form's fourth lane (else 0; the f32 form's is 0).
     #[allow(clippy::too_many_arguments)]
     pub fn rebuild_box(
         &mut self,
