@@ -893,9 +893,16 @@ impl Advector for NeuralAdvector {
             // the AMX gather of the extended modifier reads the fire temperature from the field
             let w = (extended && tnet.is_some())
                 .then(|| (&fire.temperature[..], tnorm[1].0, tnorm[1].1));
-            // only the rows and planes the flakes' stencils read (the rest is never read)
+            // one evaluation per frame (a per-frame model): only the rows and planes the
+            // flakes' stencils read now (the rest is never read); several (per substep): the
+            // flakes move between them, so the whole field
             guard.geometry(fire);
-            let [rows, planes] = guard.flake_box(&flakes.py, &flakes.pz);
+            let pd = guard.pd;
+            let [rows, planes] = if evals == 1 {
+                guard.flake_box(&flakes.py, &flakes.pz)
+            } else {
+                [[0, pd[1]], [0, pd[2]]]
+            };
             guard.rebuild_box(fire, vel_net, kn, tnet.is_some(), w, rows, planes);
         } else {
             guard.geometry(fire);
@@ -1655,9 +1662,11 @@ mod tests {
     }
 
     /// The padded field is built only in the rows and planes the flakes read: after a frame
-    /// with flakes everywhere, a frame with flakes in a small box (and one NaN flake) gives the
-    /// bits of the direct gather from that frame's arrays on every path (no stale voxel of the
-    /// previous frame is read), for the paper's and the extended modifier.
+    /// with flakes everywhere, a frame with fast flakes in a small box (and one NaN flake) gives
+    /// the bits of the direct gather from that frame's arrays on every path (no stale voxel of
+    /// the previous frame is read), for the paper's and the extended modifier once per frame and
+    /// for a per-substep model (whose flakes leave the frame's starting box between
+    /// evaluations).
     #[test]
     fn the_partly_rebuilt_field_never_reads_the_previous_frame() {
         let (a, b) = (
@@ -1674,9 +1683,11 @@ mod tests {
                     let t = box_lo + (box_hi - box_lo) * u[ax] / [6.0, 8.0, 9.0][ax];
                     lo[ax] + t * (hi[ax] - lo[ax])
                 });
+                // fast: several voxels in the frame, so a per-substep model's later
+                // evaluations read voxels outside the box of the frame's start
                 fl.push(fireflakes_base::flakes::Flake {
                     p,
-                    v: [0.1, 0.2, -0.1],
+                    v: [0, 1, 2].map(|ax| [2.0, 3.0, -2.5][ax] * (hi[ax] - lo[ax])),
                     temperature: 0.3 + 0.01 * (n % 13) as f32,
                     age: 0.0,
                     life: 10.0,
@@ -1714,9 +1725,13 @@ mod tests {
                 .flat_map(|c| c.iter().map(|x| x.to_bits()))
                 .collect()
         };
-        for arch in [ModifierArch::Paper, ModifierArch::Extended] {
+        for (arch, step) in [
+            (ModifierArch::Paper, ModifierStep::Frame),
+            (ModifierArch::Extended, ModifierStep::Frame),
+            (ModifierArch::Paper, ModifierStep::Substep),
+        ] {
             let mut m = lively_model_with(5, 2, arch);
-            m.meta.modifier_step = ModifierStep::Frame;
+            m.meta.modifier_step = step;
             let m = Arc::new(m);
             for isa in Isa::available() {
                 for nan in [false, true] {
@@ -1731,7 +1746,12 @@ mod tests {
                     direct.padded = Some(false);
                     let mut want = flakes(0.4, 0.6, nan);
                     direct.advect(&ctx(&b), &mut want);
-                    assert_eq!(bits(&got), bits(&want), "{arch:?} {} nan {nan}", isa.name());
+                    assert_eq!(
+                        bits(&got),
+                        bits(&want),
+                        "{arch:?} {step:?} {} nan {nan}",
+                        isa.name()
+                    );
                 }
             }
         }
