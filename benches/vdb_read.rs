@@ -63,15 +63,17 @@ fn write_fixture(path: &Path) {
     vdb::write_fire_frame(path, &f, &vdb::WriteOptions::default()).unwrap();
 }
 
+/// The same checksum as the bare C++ read's (one loop over the voxels, five values each): a
+/// `chain()` of the five arrays summed through an iterator cost ≈ 7× that loop and was ≈ 15 % of
+/// a `trusted` pass, which made the Rust reads look slower than the C++ one.
 fn sum(f: &FireFrame) -> f64 {
-    f.density
-        .iter()
-        .chain(&f.temperature)
-        .chain(&f.vel[0])
-        .chain(&f.vel[1])
-        .chain(&f.vel[2])
-        .map(|&v| v as f64)
-        .sum()
+    let [x, y, z] = &f.vel;
+    let mut s = 0.0f64;
+    for i in 0..f.density.len() {
+        s +=
+            f.density[i] as f64 + f.temperature[i] as f64 + x[i] as f64 + y[i] as f64 + z[i] as f64;
+    }
+    s
 }
 
 /// utime + stime of a process in seconds (/proc/PID/stat, clock ticks of 1/100 s).
@@ -107,9 +109,15 @@ fn median(v: &mut [f64]) -> f64 {
     v[v.len() / 2]
 }
 
-/// `FF_BENCH_SEQ=DIR`: every `.vdb` of DIR in name order read once per pass, three ways
-/// (`bare_cpp`, `trusted`, `default`, passes interleaved and rotated); prints the median pass time
-/// and ms per frame (the bare read of a sequence that `run` is compared with in BENCHMARKS.md).
+/// `FF_BENCH_SEQ=DIR`: every `.vdb` of DIR in name order read once per pass, five ways (passes
+/// interleaved and rotated); prints the median pass time and ms per frame (the bare read of a
+/// sequence that `run` is compared with in BENCHMARKS.md). Every way but `trusted_all` reads what
+/// `run` reads and what `bare_cpp` reads: density, temperature and vel (flame and fuel are not
+/// read, `ReadOptions::flame_fuel` false):
+/// - `bare_cpp`, `trusted`, `default` as in the module docs;
+/// - `default_reused`: `default` into the arrays of the frame read before (as `run`'s reader
+///   thread does: no allocation or zeroing per frame);
+/// - `trusted_all`: `trusted` with flame and fuel too (the default [`vdb::ReadOptions`]).
 fn sequence(dir: &Path, passes: usize) {
     let mut files: Vec<_> = std::fs::read_dir(dir)
         .unwrap()
@@ -118,27 +126,49 @@ fn sequence(dir: &Path, passes: usize) {
         .collect();
     files.sort();
     assert!(!files.is_empty(), "no .vdb in {}", dir.display());
-    let opts = vdb::ReadOptions::default();
-    let names = ["bare_cpp", "trusted", "default"];
+    let all = vdb::ReadOptions::default();
+    let opts = vdb::ReadOptions {
+        flame_fuel: false,
+        ..Default::default()
+    };
+    let names = [
+        "bare_cpp",
+        "trusted",
+        "default",
+        "default_reused",
+        "trusted_all",
+    ];
+    let ways = names.len();
     let pass = |k: usize| -> f64 {
         let t = Instant::now();
+        let mut old: Option<FireFrame> = None;
         for p in &files {
             let s = match k {
                 0 => vdb::bench_bare_read(p).unwrap(),
-                _ => vdb::with_isolation(k == 2, || sum(&vdb::read_frame(p, &opts).unwrap())),
+                1 => vdb::with_isolation(false, || sum(&vdb::read_frame(p, &opts).unwrap())),
+                2 => vdb::with_isolation(true, || sum(&vdb::read_frame(p, &opts).unwrap())),
+                3 => {
+                    let f = vdb::with_isolation(true, || {
+                        vdb::read_frame_reusing(p, &opts, old.take()).unwrap()
+                    });
+                    let s = sum(&f);
+                    old = Some(f);
+                    s
+                }
+                _ => vdb::with_isolation(false, || sum(&vdb::read_frame(p, &all).unwrap())),
             };
             std::hint::black_box(s);
         }
         t.elapsed().as_secs_f64() * 1e3
     };
-    for k in 0..3 {
+    for k in 0..ways {
         pass(k); // warm-up: page cache, the reader process
     }
     let load0 = loadavg();
-    let mut wall = vec![Vec::new(); 3];
+    let mut wall = vec![Vec::new(); ways];
     for i in 0..passes {
-        for j in 0..3 {
-            let k = (i + j) % 3;
+        for j in 0..ways {
+            let k = (i + j) % ways;
             wall[k].push(pass(k));
         }
     }
@@ -149,13 +179,13 @@ fn sequence(dir: &Path, passes: usize) {
         dir.display()
     );
     println!(
-        "{:<10} {:>14} {:>12} {:>10}",
+        "{:<14} {:>14} {:>12} {:>10}",
         "read", "median pass ms", "ms/frame", "/ trusted"
     );
     let med: Vec<f64> = wall.iter_mut().map(|v| median(v)).collect();
-    for k in 0..3 {
+    for k in 0..ways {
         println!(
-            "{:<10} {:>14.1} {:>12.2} {:>9.3}x",
+            "{:<14} {:>14.1} {:>12.2} {:>9.3}x",
             names[k],
             med[k],
             med[k] / files.len() as f64,

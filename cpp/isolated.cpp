@@ -16,6 +16,7 @@
 // (0 ok + payload, 1 error + tagged message, 'g' + u32 k: grid k of a read is in the slot).
 #include "common.h"
 #include <fcntl.h>
+#include <malloc.h>
 #include <poll.h>
 #include <signal.h>
 #include <sys/mman.h>
@@ -367,6 +368,12 @@ void close_other_fds(int a, int b) {
     sigemptyset(&none);
     pthread_sigmask(SIG_SETMASK, &none, nullptr);
 
+    // Keep freed memory in the heap: each grid's tree is allocated, filled out and freed, and the
+    // next grid (and frame) reuses the same pages instead of faulting fresh zeroed ones in (glibc
+    // would otherwise trim the heap and unmap large blocks after every grid). Fixed thresholds
+    // also stop glibc's dynamic mmap threshold from growing.
+    mallopt(M_MMAP_THRESHOLD, 32 << 20);
+    mallopt(M_TRIM_THRESHOLD, 256 << 20);
     Server sv;
     sv.sock = sock;
     sv.memfd = memfd;

@@ -16,7 +16,10 @@
 #   the main thread's wait for reads;
 # - FF (default target/release/fireflakes) and BENCH (default: the newest vdb_read bench binary
 #   under target/release/deps) can be given in the environment; NICE (default 15) is the nice level;
-#   PRESET (default paper, the methods the issue 14 figures measured; ember: run's default).
+#   PRESET (default paper, the methods the issue 14 figures measured; ember: run's default);
+# - FF2=another/fireflakes: each repeat also runs that binary right after FF (same bare reads,
+#   order alternating between repeats), prints its line too and `cmp`s the two runs' caches
+#   (an old binary against a new one, side by side in one call).
 #
 # Take only ratios measured in one call on a shared machine; the load average is printed.
 set -euo pipefail
@@ -64,29 +67,48 @@ for r in $(seq 1 "$R"); do
   b_cpp=$(echo "$bare" | awk '$1=="bare_cpp"{print $2}')
   b_tr=$(echo "$bare" | awk '$1=="trusted"{print $2}')
   b_def=$(echo "$bare" | awk '$1=="default"{print $2}')
+  b_reu=$(echo "$bare" | awk '$1=="default_reused"{print $2}')
+  b_all=$(echo "$bare" | awk '$1=="trusted_all"{print $2}')
+  bins=("$FF")
+  [ -n "${FF2:-}" ] && { if [ $((r % 2)) = 1 ]; then bins=("$FF" "$FF2"); else bins=("$FF2" "$FF"); fi; }
+  for bin in "${bins[@]}"; do
+  o="$out/$(basename "$(dirname "$bin")")-$(echo "$bin" | md5sum | cut -c1-6)"
+  mkdir -p "$o"
   # CPU of the whole process tree (the isolated reader process included) when perf is there
   PS=()
-  command -v perf >/dev/null && PS=(perf stat -x, -e task-clock -o "$out/pstat")
-  tm=$( { "${T[@]}" "${PS[@]}" nice -n "$NICE" "$FF" --progress none run --input "$DIR/fb/fire.\$F4.vdb" \
-      --frames "1-$N" --output "$out/fl.\$F4.bgeo" --stats "$out/stats.json" --preset "$PRESET" "${EXTRA[@]}" \
+  command -v perf >/dev/null && PS=(perf stat -x, -e task-clock -o "$o/pstat")
+  tm=$( { "${T[@]}" "${PS[@]}" nice -n "$NICE" "$bin" --progress none run --input "$DIR/fb/fire.\$F4.vdb" \
+      --frames "1-$N" --output "$o/fl.\$F4.bgeo" --stats "$o/stats.json" --preset "$PRESET" "${EXTRA[@]}" \
       >/dev/null; } 2>&1 | tail -1)
-  all=$( [ -f "$out/pstat" ] && grep task-clock "$out/pstat" | cut -d, -f1 || echo nan)
-  python3 - "$out/stats.json" "$tm" "$b_cpp" "$b_tr" "$b_def" "$r" "$all" <<'EOF'
+  all=$( [ -f "$o/pstat" ] && grep task-clock "$o/pstat" | cut -d, -f1 || echo nan)
+  [ -n "${FF2:-}" ] && echo -n "[$bin] "
+  python3 - "$o/stats.json" "$tm" "$b_cpp" "$b_tr" "$b_def" "$r" "$all" "${b_reu:-nan}" "${b_all:-nan}" <<'EOF2'
 import json, sys
 st = json.load(open(sys.argv[1]))
 cpu_all = float(sys.argv[7]) / 1e3
 wall, user, sys_, rss = sys.argv[2].split()
 wall, cpu = float(wall), float(user) + float(sys_)
-b_cpp, b_tr, b_def = (float(x) / 1e3 for x in sys.argv[3:6])
+b_cpp, b_tr, b_def, b_reu, b_all = (float(x) / 1e3 for x in sys.argv[3:6] + sys.argv[8:10])
 fr = st["frames"]
 alive = [f["alive"] for f in fr]
 s = lambda k: sum(f["times"][k] for f in fr) / 1e3
-print(f"repeat {sys.argv[6]}: run wall {wall:.1f} s cpu {cpu:.1f} s (with the reader process {cpu_all:.1f} s) rss {int(rss)/1024:.0f} MB | "
-      f"bare_cpp {b_cpp:.1f} s trusted {b_tr:.1f} s default {b_def:.1f} s | "
+print(f"repeat {sys.argv[6]}: run wall {wall:.2f} s cpu {cpu:.1f} s (with the reader process {cpu_all:.2f} s) rss {int(rss)/1024:.0f} MB | "
+      f"bare_cpp {b_cpp:.2f} s trusted {b_tr:.2f} s default {b_def:.2f} s default_reused {b_reu:.2f} s trusted_all {b_all:.2f} s "
+      f"(default/trusted {b_def/b_tr:.3f}) | "
       f"run/bare_cpp {wall/b_cpp:.2f}x run/trusted {wall/b_tr:.2f}x | "
       f"max alive {max(alive)} (>=500k: {sum(a >= 500000 for a in alive)} frames, >=1M: {sum(a >= 1000000 for a in alive)}) | "
       f"sum read {s('read'):.1f} birth {s('birth'):.1f} advect {s('advect'):.1f} write {s('write'):.1f} s")
-EOF
+EOF2
+  done
+  if [ -n "${FF2:-}" ]; then
+    d1="$out/$(basename "$(dirname "$FF")")-$(echo "$FF" | md5sum | cut -c1-6)"
+    d2="$out/$(basename "$(dirname "$FF2")")-$(echo "$FF2" | md5sum | cut -c1-6)"
+    same=0; diff=0
+    for c in "$d1"/fl.*.bgeo; do
+      if cmp -s "$c" "$d2/$(basename "$c")"; then same=$((same + 1)); else diff=$((diff + 1)); fi
+    done
+    echo "caches FF vs FF2: $same identical, $diff differ"
+  fi
   [ "$KEEP" = 1 ] || rm -rf "$out"
 done
 echo "load after: $(cut -d' ' -f1-3 /proc/loadavg)"

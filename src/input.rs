@@ -137,13 +137,30 @@ impl FireInput {
             bbox: self.bbox,
             max_voxels: self.max_voxels,
             frame,
+            flame_fuel: true,
         }
     }
 
     /// Read frame `frame` from `path` with the grid names, NaN policy, scales and unit conversion
-    /// (velocities in world units per second afterwards).
+    /// (velocities in world units per second afterwards). Only the grids the flake methods use
+    /// (density, temperature, velocity; no flame or fuel: [`ReadOptions::flame_fuel`]).
     pub fn read(&self, frame: i64, path: &std::path::Path) -> Result<FireFrame> {
-        let mut fire = vdb::read_frame(path, &self.read_options(frame))?;
+        self.read_reusing(frame, path, None)
+    }
+
+    /// [`FireInput::read`] into the arrays of a frame the caller is done with
+    /// ([`vdb::read_frame_reusing`]).
+    pub fn read_reusing(
+        &self,
+        frame: i64,
+        path: &std::path::Path,
+        reuse: Option<FireFrame>,
+    ) -> Result<FireFrame> {
+        let opts = ReadOptions {
+            flame_fuel: false,
+            ..self.read_options(frame)
+        };
+        let mut fire = vdb::read_frame_reusing(path, &opts, reuse)?;
         fire.frame = frame;
         apply_input_policy(&mut fire, path, &self.policy)?;
         let factor = velocity_factor(

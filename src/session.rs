@@ -465,6 +465,12 @@ fn key_field(path: &str) -> String {
 /// Reads the fire of one frame (in world units per second, policy applied).
 pub trait FrameSource: Sync {
     fn read(&self, frame: &FrameFile) -> Result<FireFrame>;
+    /// [`FrameSource::read`] into the arrays of `reuse`, a frame the run is done with (the
+    /// default drops it and reads into new arrays).
+    fn read_reusing(&self, frame: &FrameFile, reuse: Option<FireFrame>) -> Result<FireFrame> {
+        drop(reuse);
+        self.read(frame)
+    }
     /// The fingerprint the checkpoint records for the frame's file (`None`: not a file).
     fn fingerprint(&self, frame: &FrameFile) -> Option<InputFingerprint> {
         InputFingerprint::of(frame.frame, &frame.path)
@@ -474,6 +480,9 @@ pub trait FrameSource: Sync {
 impl FrameSource for FireInput {
     fn read(&self, f: &FrameFile) -> Result<FireFrame> {
         FireInput::read(self, f.frame, &f.path)
+    }
+    fn read_reusing(&self, f: &FrameFile, reuse: Option<FireFrame>) -> Result<FireFrame> {
+        FireInput::read_reusing(self, f.frame, &f.path, reuse)
     }
 }
 
@@ -1441,6 +1450,9 @@ impl Session {
             // the compute thread takes it, then starts the next)
             type Read = (FireFrame, FrameGrids, f64, Option<InputFingerprint>);
             let (rtx, rrx) = std::sync::mpsc::sync_channel::<Result<Read>>(READ_AHEAD);
+            // frames the compute thread is done with go back to the reader, which fills the next
+            // frames into their arrays (no allocation, page faults or zeroing per frame)
+            let (ftx, frx) = std::sync::mpsc::channel::<FireFrame>();
             s.spawn(move || {
                 let mut kept = std::collections::VecDeque::from(kept);
                 for f in todo {
@@ -1463,10 +1475,12 @@ impl Session {
                     // the fingerprint is taken before the read: a file changed while it is read
                     // does not match it afterwards
                     let print = source.fingerprint(f);
-                    let r = source.read(f).and_then(|fire| {
-                        let g = grids.frame(f.frame, true)?;
-                        Ok((fire, g, t.elapsed().as_secs_f64() * 1e3, print))
-                    });
+                    let r = source
+                        .read_reusing(f, frx.try_iter().last())
+                        .and_then(|fire| {
+                            let g = grids.frame(f.frame, true)?;
+                            Ok((fire, g, t.elapsed().as_secs_f64() * 1e3, print))
+                        });
                     let stop = r.is_err();
                     if rtx.send(r).is_err() || stop {
                         break;
@@ -1537,7 +1551,11 @@ impl Session {
                     collider: grids.collider.as_deref(),
                     collider_prev: grids.collider_prev.as_deref(),
                 };
+                state.recycle = true;
                 let st = pipeline::step_with(params, &fi, state, fire, emitter, advector)?;
+                if let Some(old) = state.retired.take() {
+                    let _ = ftx.send(old);
+                }
                 if let Some(last) = state.stats.last_mut() {
                     last.times.read = read_ms;
                 }
@@ -1722,6 +1740,65 @@ mod tests {
             st2.stats.iter().map(|s| s.alive).collect::<Vec<_>>()
         );
         assert_eq!(rep.stats.last().unwrap().alive, st2.flakes.len() as u64);
+    }
+
+    /// The reader thread gets the frames the run is done with back (to read into their arrays):
+    /// from the fourth read on every read gets one, never the frame still in use as `prev` or
+    /// one still being stepped, and the flakes are those of a run without reuse.
+    #[test]
+    fn frames_the_run_is_done_with_go_back_to_the_reader() {
+        struct Reusing(PlumeParams, Mutex<Vec<(i64, Option<i64>)>>);
+        impl FrameSource for Reusing {
+            fn read(&self, f: &FrameFile) -> Result<FireFrame> {
+                self.read_reusing(f, None)
+            }
+            fn read_reusing(&self, f: &FrameFile, reuse: Option<FireFrame>) -> Result<FireFrame> {
+                self.1
+                    .lock()
+                    .unwrap()
+                    .push((f.frame, reuse.map(|r| r.frame)));
+                let mut fire = plume_frame(&self.0, f.frame);
+                fire.frame = f.frame;
+                Ok(fire)
+            }
+        }
+        let pp = PlumeParams::small();
+        let src = Arc::new(Reusing(pp, Mutex::new(Vec::new())));
+        struct Shared(Arc<Reusing>);
+        impl FrameSource for Shared {
+            fn read(&self, f: &FrameFile) -> Result<FireFrame> {
+                self.0.read(f)
+            }
+            fn read_reusing(&self, f: &FrameFile, reuse: Option<FireFrame>) -> Result<FireFrame> {
+                self.0.read_reusing(f, reuse)
+            }
+        }
+        let run = |source: Box<dyn FrameSource>| {
+            let mem = Arc::new(Memory::default());
+            let mut s = Session::with_io(
+                physics_spec(),
+                frames(1..=10),
+                source,
+                Some(Box::new(mem.clone())),
+            )
+            .unwrap();
+            s.run(&Quiet).unwrap();
+            let w = mem.0.lock().unwrap().clone();
+            w
+        };
+        let with = run(Box::new(Shared(src.clone())));
+        let without = run(Box::new(Plume(pp, None)));
+        assert_eq!(with, without);
+        let reads = src.1.lock().unwrap().clone();
+        assert_eq!(reads.len(), 10);
+        for &(f, r) in &reads {
+            if let Some(r) = r {
+                assert!(r <= f - 3, "frame {f} read into frame {r}'s arrays");
+            }
+            if f >= 4 {
+                assert!(r.is_some(), "frame {f} got no old frame: {reads:?}");
+            }
+        }
     }
 
     /// A Z-up input (the plume turned as Blender stores it) run with up Z: the neural method's

@@ -27,6 +27,7 @@ use crate::pipeline::{velocity_factor, VelocityUnit};
 use crate::session::RunSpec;
 use crate::vdb::{self, GridInfo, GridNames};
 use fireflakes_base::choice::Choice;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// The solver that wrote a fire cache.
@@ -773,24 +774,40 @@ fn read_samples(input: &FireInput, frames: &[FrameFile]) -> Result<Option<Sample
     let want = MEASURE_FRAMES.min(list.len());
     let centre = (list.len() * 2) / 3;
     let start = centre.saturating_sub(want / 2).min(list.len() - want);
-    let mut raw = Vec::new();
-    for f in &list[start..start + want] {
-        // a frame that cannot be read ends the sample: the run reports it when it gets there
-        // (after writing the frames before it), so the measurement must not fail first
-        let Ok(mut fire) = vdb::read_frame(&f.path, &input.read_options(f.frame)) else {
-            break;
-        };
-        fire.frame = f.frame;
-        raw.push(fire);
-    }
+    // the frames are read on a second thread while this one collects the burning temperatures
+    // of the frame before (the same values in the same order as one frame after the other)
+    let mut raw: Vec<FireFrame> = Vec::new();
+    let mut burning = Vec::new();
+    let iso = vdb::isolated_validation();
+    std::thread::scope(|s| {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<FireFrame>(0);
+        let list = &list[start..start + want];
+        s.spawn(move || {
+            for f in list {
+                // a frame that cannot be read ends the sample: the run reports it when it gets
+                // there (after writing the frames before it), so the measurement must not fail
+                // first
+                let read = vdb::with_isolation(iso, || {
+                    vdb::read_frame(&f.path, &input.read_options(f.frame))
+                });
+                let Ok(mut fire) = read else {
+                    break;
+                };
+                fire.frame = f.frame;
+                if tx.send(fire).is_err() {
+                    break;
+                }
+            }
+        });
+        for fire in rx {
+            burning_temperatures(&fire, &mut burning);
+            raw.push(fire);
+        }
+    });
     if raw.len() < 3 {
         return Ok(None);
     }
     let voxel_size = raw[0].voxel_size();
-    let mut burning = Vec::new();
-    for f in &raw {
-        burning_temperatures(f, &mut burning);
-    }
     // the longest run of equally spaced, increasing frames with one transform
     let mut best = (0, 1);
     let mut run = 0;
@@ -826,7 +843,11 @@ fn read_samples(input: &FireInput, frames: &[FrameFile]) -> Result<Option<Sample
         .unwrap_or(1)
         .div_ceil(MEASURE_GRID)
         .max(1);
-    let frames = raw.iter().map(|f| (coarse(f, &bx, k), f.frame)).collect();
+    // one frame per task (each frame's sums in the same order as serially)
+    let frames = raw
+        .par_iter()
+        .map(|f| (coarse(f, &bx, k), f.frame))
+        .collect();
     Ok(Some(Samples {
         frames,
         burning,

@@ -84,6 +84,7 @@ impl GridArgs {
             bbox: self.bbox,
             max_voxels: self.max_voxels,
             frame,
+            flame_fuel: true,
         }
     }
 }

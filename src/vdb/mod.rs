@@ -83,7 +83,7 @@ use isolation::{vdb_shared, Opened};
 pub use list::{bench_bare_read, drop_page_cache, file_metadata, file_stats, list_grids};
 pub use points::{point_attributes, read_points, read_points_with_attributes, write_points};
 use read::grid_list;
-pub use read::{read_frame, roles, Roles};
+pub use read::{read_frame, read_frame_reusing, roles, Roles};
 use write::finish;
 pub use write::{write_fire_frame, write_grids};
 
@@ -179,6 +179,10 @@ pub struct ReadOptions {
     pub max_voxels: u64,
     /// Frame number stored in the returned [`FireFrame`].
     pub frame: i64,
+    /// Also read the flame and fuel grids when the file has them (default). No flake method uses
+    /// them, so `run` reads without (`FireInput::read`): the box and the transform check still
+    /// cover them, so the frame is the same but for `flame` / `fuel` being `None`.
+    pub flame_fuel: bool,
 }
 
 impl Default for ReadOptions {
@@ -188,6 +192,7 @@ impl Default for ReadOptions {
             bbox: None,
             max_voxels: DEFAULT_MAX_VOXELS,
             frame: 0,
+            flame_fuel: true,
         }
     }
 }

@@ -177,13 +177,24 @@ pub fn roles(grids: &[GridInfo], names: &GridNames) -> Roles {
 /// (the default) the isolated reader process parses the file and fills the arrays into shared
 /// memory, and this process copies them into the frame; otherwise OpenVDB reads the file here.
 pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
+    read_frame_reusing(path, opts, None)
+}
+
+/// [`read_frame`] into the arrays of `reuse` (a frame the caller is done with): no allocation,
+/// page faults or zeroing when the box has the same size (every voxel of the box is written, so
+/// the old values never show). A sequence reader hands each frame back when it is done with it.
+pub fn read_frame_reusing(
+    path: &Path,
+    opts: &ReadOptions,
+    reuse: Option<FireFrame>,
+) -> Result<FireFrame> {
     if isolation::isolated_validation() {
-        return read_isolated(path, opts);
+        return read_isolated(path, opts, reuse);
     }
     let mut o = Opened::open(path)?;
     let grids = o.grids()?;
     let plan = plan(path, &grids, opts)?;
-    let mut f = plan.frame(path, opts.frame)?;
+    let mut f = plan.frame(path, opts.frame, reuse)?;
     if f.is_empty() {
         return Ok(f);
     }
@@ -205,12 +216,13 @@ pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
 /// [`read_frame`] through the isolated reader: it lists the grids (this process resolves the
 /// roles, the box and the budget from that list), then decodes the grids and fills them into the
 /// shared buffer, grid by grid; each grid is copied into the frame while the next one decodes.
-fn read_isolated(path: &Path, opts: &ReadOptions) -> Result<FireFrame> {
+fn read_isolated(path: &Path, opts: &ReadOptions, reuse: Option<FireFrame>) -> Result<FireFrame> {
     let threads = rayon::current_num_threads().clamp(1, 64) as u32;
+    let mut reuse = reuse;
     isolation::with_reader(path, |path, timeout| {
         let grids = isolation::reader_open(path, timeout)?;
         let plan = plan(path, &grids, opts)?;
-        let mut f = plan.frame(path, opts.frame)?;
+        let mut f = plan.frame(path, opts.frame, reuse.take())?;
         if f.is_empty() {
             return Ok(f);
         }
@@ -268,9 +280,10 @@ struct Plan {
 }
 
 impl Plan {
-    /// The zeroed frame the requests fill (empty when the box is).
-    /// Allocated fallibly: a box too big for memory is an error naming it, not an abort.
-    fn frame(&self, path: &Path, frame: i64) -> Result<FireFrame> {
+    /// The frame the requests fill (empty when the box is): zeroed, or `reuse`'s arrays resized
+    /// to the box (their old values are overwritten by the fill). Allocated fallibly: a box too
+    /// big for memory is an error naming it, not an abort.
+    fn frame(&self, path: &Path, frame: i64, reuse: Option<FireFrame>) -> Result<FireFrame> {
         let alloc = |e: crate::bytes::ReadError| {
             let d = self.bbox.dims();
             Error::invalid(
@@ -284,7 +297,45 @@ impl Plan {
                 ),
             )
         };
-        let mut f = FireFrame::try_zeroed(frame, self.bbox, self.transform).map_err(alloc)?;
+        let mut f = match reuse {
+            Some(r) if !self.bbox.is_empty() => {
+                let n = usize::try_from(self.bbox.voxel_count()).map_err(|_| {
+                    alloc(crate::bytes::ReadError::TooLarge {
+                        what: "voxels of the box",
+                        count: self.bbox.voxel_count(),
+                        max: usize::MAX as u64,
+                    })
+                })?;
+                let FireFrame {
+                    density,
+                    temperature,
+                    vel: [vx, vy, vz],
+                    flame,
+                    fuel,
+                    ..
+                } = r;
+                let fit = |v: Option<Vec<f32>>, on: bool, what| match on {
+                    true => resize_for(v.unwrap_or_default(), n, what).map(Some),
+                    false => Ok(None),
+                };
+                return Ok(FireFrame {
+                    frame,
+                    bbox: self.bbox,
+                    dims: crate::field::Dims::new(self.bbox.dims()),
+                    transform: self.transform,
+                    density: resize_for(density, n, "density grid").map_err(alloc)?,
+                    temperature: resize_for(temperature, n, "temperature grid").map_err(alloc)?,
+                    vel: [
+                        resize_for(vx, n, "velocity grid").map_err(alloc)?,
+                        resize_for(vy, n, "velocity grid").map_err(alloc)?,
+                        resize_for(vz, n, "velocity grid").map_err(alloc)?,
+                    ],
+                    flame: fit(flame, self.flame, "flame grid").map_err(alloc)?,
+                    fuel: fit(fuel, self.fuel, "fuel grid").map_err(alloc)?,
+                });
+            }
+            _ => FireFrame::try_zeroed(frame, self.bbox, self.transform).map_err(alloc)?,
+        };
         if !self.bbox.is_empty() {
             if self.flame {
                 f.flame = Some(crate::bytes::try_zeroed(f.len(), "flame grid").map_err(alloc)?);
@@ -295,6 +346,23 @@ impl Plan {
         }
         Ok(f)
     }
+}
+
+/// `v` with length `n`: as it is when it has that length, else cut or grown (fallibly; the grown
+/// part zeroed) — every value is overwritten by the fill either way.
+fn resize_for(
+    mut v: Vec<f32>,
+    n: usize,
+    what: &'static str,
+) -> std::result::Result<Vec<f32>, crate::bytes::ReadError> {
+    if v.len() != n {
+        if v.capacity() < n {
+            // a fresh zeroed vector: cheaper than growing (no copy of the old values)
+            return crate::bytes::try_zeroed(n, what);
+        }
+        v.resize(n, 0.0);
+    }
+    Ok(v)
 }
 
 /// Resolve roles, the common transform, the box and the voxel budget.
@@ -399,6 +467,11 @@ fn plan(path: &Path, grids: &[GridInfo], opts: &ReadOptions) -> Result<Plan> {
     }
     reqs.push(Req::scalar(&density.name, Dest::Density));
     reqs.push(Req::scalar(&temperature.name, Dest::Temperature));
+    // flame and fuel: in the box and the transform check above either way, read only if asked
+    let (flame, fuel) = match opts.flame_fuel {
+        true => (flame, fuel),
+        false => (None, None),
+    };
     if let Some(g) = &flame {
         reqs.push(Req::scalar(&g.name, Dest::Flame));
     }

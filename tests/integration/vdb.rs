@@ -759,6 +759,55 @@ fn isolated_and_in_process_reads_agree() {
     assert_eq!(s.bbox, IndexBox::new([-1, 0, -1], [5, 6, 7]));
 }
 
+/// `flame_fuel: false` (what `run` reads) gives the same box and bits without flame and fuel;
+/// reading into the arrays of an old frame (same size filled with NaN, larger, smaller, with or
+/// without flame) gives the same bits as a fresh read: every voxel is overwritten. Both paths.
+#[test]
+fn lean_and_reused_reads_match_fresh_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let plain = dir.path().join("plain.vdb");
+    let f = blob_frame(IndexBox::new([-2, 0, 3], [14, 12, 19]), 0.2);
+    write_fire_frame(&plain, &f, &WriteOptions::default()).unwrap();
+    let lean = ReadOptions {
+        flame_fuel: false,
+        ..Default::default()
+    };
+    for p in [fixture("valid/mantaflow/fire_0016.vdb"), plain] {
+        for iso in [true, false] {
+            let full = with_isolation(iso, || read_frame(&p, &ReadOptions::default())).unwrap();
+            assert!(full.flame.is_some(), "{}", p.display());
+            let l = with_isolation(iso, || read_frame(&p, &lean)).unwrap();
+            assert!(l.flame.is_none() && l.fuel.is_none());
+            let mut want = full.clone();
+            want.flame = None;
+            want.fuel = None;
+            assert_bits_same(&want, &l);
+            let mut nan = full.clone();
+            for v in [&mut nan.density, &mut nan.temperature]
+                .into_iter()
+                .chain(nan.vel.iter_mut())
+                .chain(nan.flame.iter_mut())
+                .chain(nan.fuel.iter_mut())
+            {
+                v.fill(f32::NAN);
+            }
+            let big = blob_frame(IndexBox::new([0, 0, 0], [40, 40, 40]), 0.3);
+            let small = blob_frame(IndexBox::new([0, 0, 0], [3, 3, 3]), 0.3);
+            let mut bare = small.clone();
+            bare.flame = None;
+            for old in [nan, big, small, bare] {
+                let r = with_isolation(iso, || {
+                    read_frame_reusing(&p, &ReadOptions::default(), Some(old.clone()))
+                })
+                .unwrap();
+                assert_bits_same(&full, &r);
+                let r = with_isolation(iso, || read_frame_reusing(&p, &lean, Some(old))).unwrap();
+                assert_bits_same(&want, &r);
+            }
+        }
+    }
+}
+
 /// A crash or a hang of the isolated reader is an `Invalid` error for that request, never a
 /// signal or a stall of this process; the next read starts a new reader and succeeds. Real
 /// corrupt fixtures that crash OpenVDB (glibc aborts on the corrupted heap) take the same path.

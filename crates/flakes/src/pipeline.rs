@@ -162,6 +162,11 @@ pub struct State {
     pub stats: Vec<FrameStats>,
     /// The last frame's births (with the voxel each came from), for the generator dataset.
     pub births: Births,
+    /// Keep the frame `prev` held before each step in [`State::retired`] instead of dropping it
+    /// (a reader that fills new frames into old arrays takes it from there).
+    pub recycle: bool,
+    /// With [`State::recycle`]: the frame the last step replaced as `prev`.
+    pub retired: Option<FireFrame>,
     /// Buffers of the kill/re-order pass, kept between frames (no per-frame allocation of
     /// flake-sized vectors).
     scratch: StepScratch,
@@ -492,7 +497,10 @@ fn step_impl(
             write: 0.0,
         },
     };
-    state.prev = Some(fire);
+    let old = state.prev.replace(fire);
+    if state.recycle {
+        state.retired = old;
+    }
     state.frame = Some(frame);
     state.stats.push(stats);
     Ok(stats)

@@ -250,13 +250,26 @@ fn bounds(f: &Flakes) -> [f32; 6] {
         f32::INFINITY,
         f32::NEG_INFINITY,
     ];
+    // 16 lanes per column so the loop vectorizes; a non-finite value becomes NaN, which min and
+    // max skip (the same extremes as skipping it)
+    const L: usize = 16;
+    let fin = |v: f32| if v.is_finite() { v } else { f32::NAN };
     for (k, col) in [&f.px, &f.py, &f.pz].into_iter().enumerate() {
-        for &v in col.iter() {
-            if v.is_finite() {
-                b[2 * k] = b[2 * k].min(v);
-                b[2 * k + 1] = b[2 * k + 1].max(v);
+        let mut lo = [f32::INFINITY; L];
+        let mut hi = [f32::NEG_INFINITY; L];
+        let mut chunks = col.chunks_exact(L);
+        for c in &mut chunks {
+            for i in 0..L {
+                lo[i] = lo[i].min(fin(c[i]));
+                hi[i] = hi[i].max(fin(c[i]));
             }
         }
+        for &v in chunks.remainder() {
+            lo[0] = lo[0].min(fin(v));
+            hi[0] = hi[0].max(fin(v));
+        }
+        b[2 * k] = lo.iter().fold(f32::INFINITY, |a, &v| a.min(v));
+        b[2 * k + 1] = hi.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
     }
     if !b[0].is_finite() {
         return [0.0; 6];
