@@ -523,11 +523,17 @@ impl NeuralAdvector {
 /// normalisation folded into layer 1: `W·diag(1/σ)`, `b − W·(μ/σ)`) and giving Δv in voxels/frame
 /// (the output scale folded into the last layer: `σ·W`, `σ·b + μ`). The same function in exact
 /// arithmetic; `None` for any other network.
+///
+/// The extended modifier (26 inputs) also takes its two temperatures in the unused slots, already
+/// normalised by the gather (`(T − μ)/σ` in f32, then bf16: the mean is removed before the
+/// rounding): the flake's at input 31, the fire's at its voxel in the centre point's fourth lane
+/// (input 3).
 #[cfg(target_arch = "x86_64")]
 fn tile_net(model: &Model) -> Option<amx::Net> {
     let m = &model.modifier;
     let (ni, no) = (&model.mod_in_norm, &model.mod_out_norm);
-    if m.in_dim() != 24 || m.out_dim() != 3 || ni.dim() != 24 || no.dim() != 3 {
+    let inputs = m.in_dim();
+    if !(inputs == 24 || inputs == 26) || m.out_dim() != 3 || ni.dim() != inputs || no.dim() != 3 {
         return None;
     }
     let mut layers = m.layers.clone();
@@ -546,6 +552,11 @@ fn tile_net(model: &Model) -> Option<amx::Net> {
             first.w[o * 32 + col] = w as f32;
             shift += w * ni.mean[f] as f64;
         }
+        if inputs == 26 {
+            // normalised by the gather: the weights as they are
+            first.w[o * 32 + TILE_FLAKE_T] = l0.weight(o, 24);
+            first.w[o * 32 + TILE_FIRE_T] = l0.weight(o, 25);
+        }
         first.b[o] = (l0.b[o] as f64 - shift) as f32;
     }
     layers[0] = first;
@@ -560,6 +571,13 @@ fn tile_net(model: &Model) -> Option<amx::Net> {
     }
     amx::Net::new(&fireflakes_nn::Mlp { layers })
 }
+
+/// The folded network's inputs of the extended modifier's flake temperature (row 15, high half) and
+/// fire temperature (the centre point's fourth lane: row 1, high half).
+#[cfg(target_arch = "x86_64")]
+const TILE_FLAKE_T: usize = 31;
+#[cfg(target_arch = "x86_64")]
+const TILE_FIRE_T: usize = 3;
 
 /// Samples per AMX call (the kernel's buffers stay in L1).
 #[cfg(target_arch = "x86_64")]
@@ -637,24 +655,59 @@ fn direct_stencil(
     })
 }
 
+/// The extended modifier's temperatures for the AMX gather: the chunk's flake temperatures, the
+/// frame's temperature grid, and the (μ, 1/σ) of inputs 24 (flake) and 25 (fire).
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct TileTemps<'a> {
+    flake: &'a [f32],
+    fire: &'a [f32],
+    norm: [(f32, f32); 2],
+}
+
 /// Writes the AMX input tiles of `c` flakes: per flake the 7 stencil voxels' bf16 (x, y, z, 0) as
 /// two pairs each (tile rows 2p, 2p+1) and the flake velocity in voxels/frame (rows 14, 15); the
-/// lanes past `c` in the last tile are zero.
+/// lanes past `c` in the last tile are zero. With `temps` (the extended modifier) the centre
+/// point's fourth lane is the fire's normalised temperature at the flake's voxel (the padded
+/// field's fourth lane, or computed the same way) and row 15's high half the flake's; the other
+/// points' fourth lanes stay 0.
 #[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
 fn gather_tiles(
     src: Src,
     pad: &[u32],
     lin: &[u32],
     v: [&[f32]; 3],
     k: [f32; 3],
+    temps: Option<TileTemps>,
     c: usize,
     tiles: &mut [amx::Tile],
+    vector: bool,
 ) {
     let pair = |x: f32, y: f32| vfield::bf16(x) as u32 | (vfield::bf16(y) as u32) << 16;
     for (j, t) in tiles[..c.div_ceil(16)].iter_mut().enumerate() {
         let t = t.pairs_mut();
         let n0 = 16 * j;
         let m = (c - n0).min(16);
+        if let (true, 16, Src::Padded(field, st)) = (vector, m, src) {
+            let r = n0..n0 + 16;
+            let tf = temps.map(|tp| (&tp.flake[r.clone()], tp.norm[0].0, tp.norm[0].1));
+            // SAFETY: the caller checked AVX-512F/BF16 (`vector`); 16 flakes in every slice.
+            let done = unsafe {
+                gather_tile_avx512(
+                    &field.bf,
+                    st,
+                    &pad[r.clone()],
+                    v.map(|x| &x[r.clone()]),
+                    k,
+                    tf,
+                    t,
+                )
+            };
+            if done {
+                continue;
+            }
+        }
         for s in 0..m {
             let n = n0 + s;
             match src {
@@ -664,26 +717,113 @@ fn gather_tiles(
                         // the padded index of an interior voxel ± one step stays inside
                         let x = field.bf[(ctr + o) as usize];
                         t[2 * p][s] = x as u32;
-                        t[2 * p + 1][s] = (x >> 32) as u32;
+                        // the fourth lane (a temperature or 0) only at the centre
+                        let hi = (x >> 32) as u32;
+                        t[2 * p + 1][s] = if p == 0 { hi } else { hi & 0xffff };
                     }
                 }
                 Src::Direct(fire, vel, slots) => {
+                    let w0 = temps.map_or(0.0, |tp| {
+                        let (mu, r) = tp.norm[1];
+                        (tp.fire[lin[n] as usize] - mu) * r
+                    });
                     for (p, w) in direct_stencil(fire, vel, slots, lin[n], k)
                         .iter()
                         .enumerate()
                     {
                         t[2 * p][s] = pair(w[0], w[1]);
-                        t[2 * p + 1][s] = pair(w[2], 0.0);
+                        t[2 * p + 1][s] = pair(w[2], if p == 0 { w0 } else { 0.0 });
                     }
                 }
             }
+            let tf = temps.map_or(0.0, |tp| {
+                let (mu, r) = tp.norm[0];
+                (tp.flake[n] - mu) * r
+            });
             t[14][s] = pair(v[0][n] * k[0], v[1][n] * k[1]);
-            t[15][s] = pair(v[2][n] * k[2], 0.0);
+            t[15][s] = pair(v[2][n] * k[2], tf);
         }
         for row in t.iter_mut() {
             row[m..].fill(0);
         }
     }
+}
+
+/// A full tile of [`gather_tiles`] from the padded field with AVX-512: the stencil words moved
+/// by gathers (the same bits), the velocity and flake-temperature pairs converted by
+/// `vcvtneps2bf16` (the bits of `vfield::bf16`, tested in vfield). Returns false (nothing
+/// written) when an index would fall outside the field, so the checked scalar loop runs.
+///
+/// # Safety
+/// AVX-512F and AVX-512 BF16 are available; every slice holds at least 16 values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn gather_tile_avx512(
+    bf: &[u64],
+    st: [isize; 7],
+    pad: &[u32],
+    v: [&[f32]; 3],
+    k: [f32; 3],
+    tf: Option<(&[f32], f32, f32)>,
+    t: &mut [[u32; 16]; 16],
+) -> bool {
+    use std::arch::x86_64::*;
+    assert!(pad.len() >= 16 && v.iter().all(|x| x.len() >= 16));
+    assert!(tf.is_none_or(|t| t.0.len() >= 16));
+    let (omin, omax) = (st.iter().min().copied(), st.iter().max().copied());
+    let (omin, omax) = (omin.unwrap_or(0), omax.unwrap_or(0));
+    if bf.len() >= i32::MAX as usize || omin < i32::MIN as isize || omax > i32::MAX as isize {
+        return false;
+    }
+    // SAFETY: 16 values in every slice (asserted); the gathers read indexes checked against the
+    // field's length below; the stores write 64-byte rows of `t`.
+    unsafe {
+        let idx = _mm512_loadu_si512(pad.as_ptr() as *const _);
+        let (lo, hi) = (
+            _mm512_reduce_min_epu32(idx) as isize,
+            _mm512_reduce_max_epu32(idx) as isize,
+        );
+        if lo + omin < 0 || hi + omax >= bf.len() as isize {
+            return false;
+        }
+        let base = bf.as_ptr();
+        let low16 = _mm512_set1_epi32(0xffff);
+        let join = |a: __m256i, b: __m256i| _mm512_inserti64x4::<1>(_mm512_castsi256_si512(a), b);
+        for (p, &o) in st.iter().enumerate() {
+            let ip = _mm512_add_epi32(idx, _mm512_set1_epi32(o as i32));
+            let a = _mm512_i32gather_epi64::<8>(_mm512_castsi512_si256(ip), base as *const _);
+            let b =
+                _mm512_i32gather_epi64::<8>(_mm512_extracti64x4_epi64::<1>(ip), base as *const _);
+            let row_lo = join(_mm512_cvtepi64_epi32(a), _mm512_cvtepi64_epi32(b));
+            let mut row_hi = join(
+                _mm512_cvtepi64_epi32(_mm512_srli_epi64::<32>(a)),
+                _mm512_cvtepi64_epi32(_mm512_srli_epi64::<32>(b)),
+            );
+            if p > 0 {
+                // the fourth lane (a temperature or 0) only at the centre
+                row_hi = _mm512_and_si512(row_hi, low16);
+            }
+            _mm512_storeu_si512(t[2 * p].as_mut_ptr() as *mut _, row_lo);
+            _mm512_storeu_si512(t[2 * p + 1].as_mut_ptr() as *mut _, row_hi);
+        }
+        let cv = |x: __m512| -> __m512i {
+            _mm512_cvtepu16_epi32(std::mem::transmute::<__m256bh, __m256i>(
+                _mm512_cvtneps_pbh(x),
+            ))
+        };
+        let vk = |a: usize| _mm512_mul_ps(_mm512_loadu_ps(v[a].as_ptr()), _mm512_set1_ps(k[a]));
+        let r14 = _mm512_or_si512(cv(vk(0)), _mm512_slli_epi32::<16>(cv(vk(1))));
+        let mut r15 = cv(vk(2));
+        if let Some((tt, m, r)) = tf {
+            // (t − m)·r: sub then mul, the scalar gather's arithmetic
+            let x = _mm512_sub_ps(_mm512_loadu_ps(tt.as_ptr()), _mm512_set1_ps(m));
+            let x = _mm512_mul_ps(x, _mm512_set1_ps(r));
+            r15 = _mm512_or_si512(r15, _mm512_slli_epi32::<16>(cv(x)));
+        }
+        _mm512_storeu_si512(t[14].as_mut_ptr() as *mut _, r14);
+        _mm512_storeu_si512(t[15].as_mut_ptr() as *mut _, r15);
+    }
+    true
 }
 
 impl Advector for NeuralAdvector {
@@ -728,6 +868,12 @@ impl Advector for NeuralAdvector {
         };
         #[cfg(target_arch = "x86_64")]
         let tnet = tnet.as_ref();
+        // the AVX-512 tile gather (the same bits as the scalar loop; `Isa::Amx` implies the CPU
+        // has it, checked again here)
+        #[cfg(target_arch = "x86_64")]
+        let vector_gather = vector
+            && std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bf16");
         #[cfg(not(target_arch = "x86_64"))]
         let tnet: Option<&()> = None;
         let mut guard = self.field.lock().unwrap_or_else(|e| e.into_inner());
@@ -735,8 +881,22 @@ impl Advector for NeuralAdvector {
         let padded = self.padded.unwrap_or(
             flakes.len() as f64 >= VelField::padded_len(fire) as f64 * FIELD_FLAKES_PER_VOXEL,
         );
+        // the extended modifier's (μ, 1/σ) of inputs 24 (flake temperature) and 25 (fire's),
+        // the normalize_tile arithmetic
+        let tnorm: [(f32, f32); 2] = if extended {
+            let ni = &model.mod_in_norm;
+            [24, 25].map(|f| (ni.mean[f], 1.0 / ni.std[f]))
+        } else {
+            [(0.0, 1.0); 2]
+        };
         if padded {
-            guard.rebuild(fire, vel_net, kn, tnet.is_some());
+            // the AMX gather of the extended modifier reads the fire temperature from the field
+            let w = (extended && tnet.is_some())
+                .then(|| (&fire.temperature[..], tnorm[1].0, tnorm[1].1));
+            // only the rows and planes the flakes' stencils read (the rest is never read)
+            guard.geometry(fire);
+            let [rows, planes] = guard.flake_box(&flakes.py, &flakes.pz);
+            guard.rebuild_box(fire, vel_net, kn, tnet.is_some(), w, rows, planes);
         } else {
             guard.geometry(fire);
         }
@@ -829,7 +989,22 @@ impl Advector for NeuralAdvector {
                                 buf: amx::Buf::new(AMX_CALL),
                             });
                             let v = frame.net_slices([&*vx, &*vy, &*vz]);
-                            gather_tiles(src, &pad, &lin, v, kn, c, &mut b.tiles);
+                            let temps = extended.then_some(TileTemps {
+                                flake: &*tt,
+                                fire: &fire.temperature,
+                                norm: tnorm,
+                            });
+                            gather_tiles(
+                                src,
+                                &pad,
+                                &lin,
+                                v,
+                                kn,
+                                temps,
+                                c,
+                                &mut b.tiles,
+                                vector_gather,
+                            );
                             let mut t0 = 0;
                             while t0 < c {
                                 let m = (c - t0).min(AMX_CALL);
@@ -943,13 +1118,15 @@ struct Stencil<'a> {
     /// world/s → voxels/frame per axis.
     k: [f32; 3],
     /// The extended modifier's inputs 24/25: the flake's temperature and the fire's temperature
-    /// (both raw; a 26-input normaliser is applied by `normalize_tile` after the fill).
+    /// (raw; normalised in the same pass as the gather like the other inputs).
     extended: Option<(&'a [f32], &'a [f32])>,
 }
 
 impl Stencil<'_> {
+    /// The features of flakes `t0..t0 + c`, each `(x − mr.0)·mr.1` (the `normalize_tile`
+    /// arithmetic; `(0, 1)` pairs give the raw values exactly).
     #[inline]
-    fn write(&self, t0: usize, c: usize, buf: &mut [f32], s: usize, mr: &[(f32, f32); 24]) {
+    fn write(&self, t0: usize, c: usize, buf: &mut [f32], s: usize, mr: &[(f32, f32); 26]) {
         let k = self.k;
         for j in 0..c {
             let n = t0 + j;
@@ -965,8 +1142,8 @@ impl Stencil<'_> {
                 buf[f * s + j] = (self.v[a][n] * k[a] - mr[f].0) * mr[f].1;
             }
             if let Some((tt, temperature)) = self.extended {
-                buf[24 * s + j] = tt[n];
-                buf[25 * s + j] = temperature[self.lin[n] as usize];
+                buf[24 * s + j] = (tt[n] - mr[24].0) * mr[24].1;
+                buf[25 * s + j] = (temperature[self.lin[n] as usize] - mr[25].0) * mr[25].1;
             }
         }
     }
@@ -975,7 +1152,7 @@ impl Stencil<'_> {
 impl fireflakes_nn::Features for Stencil<'_> {
     fn fill(&self, t0: usize, c: usize, buf: &mut [f32], stride: usize) {
         // x − 0 and · 1 are exact: the raw features
-        self.write(t0, c, buf, stride, &[(0.0, 1.0); 24]);
+        self.write(t0, c, buf, stride, &[(0.0, 1.0); 26]);
     }
 
     fn fill_normalized(
@@ -986,13 +1163,20 @@ impl fireflakes_nn::Features for Stencil<'_> {
         buf: &mut [f32],
         stride: usize,
     ) {
-        if norm.dim() != 24 {
+        let dim = if self.extended.is_some() { 26 } else { 24 };
+        if norm.dim() != dim {
             self.fill(t0, c, buf, stride);
             norm.normalize_tile(buf, stride, c);
             return;
         }
-        // the (mean, 1/std) pairs normalize_tile uses
-        let mr: [(f32, f32); 24] = std::array::from_fn(|f| (norm.mean[f], 1.0 / norm.std[f]));
+        // the (mean, 1/std) pairs normalize_tile uses (past `dim`: unused)
+        let mr: [(f32, f32); 26] = std::array::from_fn(|f| {
+            if f < dim {
+                (norm.mean[f], 1.0 / norm.std[f])
+            } else {
+                (0.0, 1.0)
+            }
+        });
         self.write(t0, c, buf, stride, &mr);
     }
 }
@@ -1211,7 +1395,12 @@ mod tests {
     /// An untrained model (`seed`) whose modifier moves flakes like a trained one: weights × 0.3,
     /// biases N(0, 0.05²) from the counter RNG (`noise`), output scale 0.05.
     fn lively_model(seed: u64, noise: u64) -> Model {
-        let mut m = Model::untrained(seed);
+        lively_model_with(seed, noise, ModifierArch::Paper)
+    }
+
+    /// [`lively_model`] with the given modifier inputs.
+    fn lively_model_with(seed: u64, noise: u64, arch: ModifierArch) -> Model {
+        let mut m = Model::untrained_with(seed, arch);
         let mut c = Counter::new(noise, 0, 0, Stream::Training);
         for l in &mut m.modifier.layers {
             l.w.iter_mut().for_each(|w| *w *= 0.3);
@@ -1269,12 +1458,27 @@ mod tests {
     /// or velocities: every path runs them (no panic, no out-of-bounds read), the f32 paths give
     /// the same bits as each other, and finite flakes are within the stated bounds of the scalar
     /// path (f32: 1e-5 relative; AMX: 0.05 voxel and 5 % of the velocity change, one frame),
-    /// for a per-substep and a per-frame model, 1 and 2 threads, whole or cut into two calls.
+    /// for a per-substep and a per-frame model, 1 and 2 threads, whole or cut into two calls;
+    /// for the paper's 24-input modifier and the extended 26-input one (both on AMX's gathered
+    /// tiles).
     #[test]
     fn edge_halo_and_non_finite_flakes_agree_on_every_path() {
-        let mut base = lively_model(11, 4);
-        base.mod_in_norm.mean = (0..24).map(|f| 0.1 * (f % 3) as f32).collect();
-        base.mod_in_norm.std = (0..24).map(|f| 0.5 + 0.05 * f as f32).collect();
+        for arch in [ModifierArch::Paper, ModifierArch::Extended] {
+            edge_halo_and_non_finite_flakes_agree_on_every_path_with(arch);
+        }
+    }
+
+    /// [`edge_halo_and_non_finite_flakes_agree_on_every_path`] for one modifier architecture (the
+    /// extended one also sees the flake's and the fire's temperature: the flakes' temperatures
+    /// vary).
+    fn edge_halo_and_non_finite_flakes_agree_on_every_path_with(arch: ModifierArch) {
+        let mut base = lively_model_with(11, 4, arch);
+        let dim = arch.inputs();
+        base.mod_in_norm.mean = (0..dim).map(|f| 0.1 * (f % 3) as f32).collect();
+        base.mod_in_norm.std = (0..dim).map(|f| 0.5 + 0.05 * f as f32).collect();
+        // the AMX path runs the gathered tiles for both (not the generic inference)
+        #[cfg(target_arch = "x86_64")]
+        assert!(tile_net(&base).is_some(), "{arch:?}");
         let fire = plume_frame(&PlumeParams::small(), 4);
         let h = fire.voxel_size() as f32;
         let (lo, hi) = fire.world_bounds();
@@ -1285,7 +1489,7 @@ mod tests {
             fl.push(fireflakes_base::flakes::Flake {
                 p,
                 v,
-                temperature: 0.5,
+                temperature: 0.2 + 0.013 * (id % 97) as f32,
                 age: 0.0,
                 life: 10.0,
                 pscale: 0.01,
@@ -1375,7 +1579,7 @@ mod tests {
                 assert_eq!(
                     bits(&a),
                     bits(&direct),
-                    "{step:?} {}: padded vs direct",
+                    "{arch:?} {step:?} {}: padded vs direct",
                     isa.name()
                 );
                 for (t, split) in [(2, false), (2, true), (1, true)] {
@@ -1383,7 +1587,7 @@ mod tests {
                     assert_eq!(
                         bits(&a),
                         bits(&b),
-                        "{step:?} {}: {t} threads, split {split}",
+                        "{arch:?} {step:?} {}: {t} threads, split {split}",
                         isa.name()
                     );
                 }
@@ -1423,10 +1627,14 @@ mod tests {
                             [scalar.vx[n], scalar.vy[n], scalar.vz[n]][a0],
                         );
                         if isa.is_bf16() {
-                            assert!(e <= 0.05 * h, "{step:?} flake {n}: |Δp| {} voxels", e / h);
+                            assert!(
+                                e <= 0.05 * h,
+                                "{arch:?} {step:?} flake {n}: |Δp| {} voxels",
+                                e / h
+                            );
                             assert!(
                                 (v - w).abs() <= 0.05 * dv_scale + 0.01 * h * 24.0,
-                                "{step:?} flake {n}: v {v} vs {w}"
+                                "{arch:?} {step:?} flake {n}: v {v} vs {w}"
                             );
                         } else {
                             assert!(
@@ -1441,6 +1649,89 @@ mod tests {
                             );
                         }
                     }
+                }
+            }
+        }
+    }
+
+    /// The padded field is built only in the rows and planes the flakes read: after a frame
+    /// with flakes everywhere, a frame with flakes in a small box (and one NaN flake) gives the
+    /// bits of the direct gather from that frame's arrays on every path (no stale voxel of the
+    /// previous frame is read), for the paper's and the extended modifier.
+    #[test]
+    fn the_partly_rebuilt_field_never_reads_the_previous_frame() {
+        let (a, b) = (
+            plume_frame(&PlumeParams::small(), 2),
+            plume_frame(&PlumeParams::small(), 6),
+        );
+        assert_eq!(a.dims, b.dims);
+        let (lo, hi) = b.world_bounds();
+        let flakes = |box_lo: f32, box_hi: f32, nan: bool| {
+            let mut fl = Flakes::default();
+            for n in 0..600u32 {
+                let u = [n % 7, (n / 7) % 9, n / 63].map(|x| x as f32);
+                let p = [0, 1, 2].map(|ax| {
+                    let t = box_lo + (box_hi - box_lo) * u[ax] / [6.0, 8.0, 9.0][ax];
+                    lo[ax] + t * (hi[ax] - lo[ax])
+                });
+                fl.push(fireflakes_base::flakes::Flake {
+                    p,
+                    v: [0.1, 0.2, -0.1],
+                    temperature: 0.3 + 0.01 * (n % 13) as f32,
+                    age: 0.0,
+                    life: 10.0,
+                    pscale: 0.01,
+                    id: n,
+                });
+            }
+            if nan {
+                let mut p = [0, 1, 2].map(|ax| 0.5 * (lo[ax] + hi[ax]));
+                p[1] = f32::NAN;
+                fl.push(fireflakes_base::flakes::Flake {
+                    p,
+                    v: [0.0; 3],
+                    temperature: 0.5,
+                    age: 0.0,
+                    life: 10.0,
+                    pscale: 0.01,
+                    id: 600,
+                });
+            }
+            fl
+        };
+        let ctx = |fire| AdvectContext {
+            frame: 4,
+            seed: 0,
+            dt: 1.0 / 24.0,
+            substeps: 4,
+            fire,
+            collider: None,
+            forces: None,
+        };
+        let bits = |f: &Flakes| -> Vec<u32> {
+            [&f.px, &f.py, &f.pz, &f.vx, &f.vy, &f.vz, &f.temperature]
+                .iter()
+                .flat_map(|c| c.iter().map(|x| x.to_bits()))
+                .collect()
+        };
+        for arch in [ModifierArch::Paper, ModifierArch::Extended] {
+            let mut m = lively_model_with(5, 2, arch);
+            m.meta.modifier_step = ModifierStep::Frame;
+            let m = Arc::new(m);
+            for isa in Isa::available() {
+                for nan in [false, true] {
+                    let mut adv = NeuralAdvector::new(m.clone());
+                    adv.isa = isa;
+                    adv.padded = Some(true);
+                    adv.advect(&ctx(&a), &mut flakes(-0.1, 1.1, false));
+                    let mut got = flakes(0.4, 0.6, nan);
+                    adv.advect(&ctx(&b), &mut got);
+                    let mut direct = NeuralAdvector::new(m.clone());
+                    direct.isa = isa;
+                    direct.padded = Some(false);
+                    let mut want = flakes(0.4, 0.6, nan);
+                    direct.advect(&ctx(&b), &mut want);
+                    assert_eq!(bits(&got), bits(&want), "{arch:?} {} nan {nan}", isa.name());
                 }
             }
         }
