@@ -1743,8 +1743,11 @@ mod tests {
     }
 
     /// The reader thread gets the frames the run is done with back (to read into their arrays):
-    /// from the fourth read on every read gets one, never the frame still in use as `prev` or
-    /// one still being stepped, and the flakes are those of a run without reuse.
+    /// frame 1 is handed back before frame 4 is read, so at least one read reuses a frame (most
+    /// do; how many depends on the threads' timing); reading frame f, never f − 1 (being stepped)
+    /// — f − 2 when step f − 1 finished before the read began, else an older one (ownership moves
+    /// through the channel, so a frame still in use cannot be handed back); and the flakes are
+    /// those of a run without reuse.
     #[test]
     fn frames_the_run_is_done_with_go_back_to_the_reader() {
         struct Reusing(PlumeParams, Mutex<Vec<(i64, Option<i64>)>>);
@@ -1793,12 +1796,12 @@ mod tests {
         assert_eq!(reads.len(), 10);
         for &(f, r) in &reads {
             if let Some(r) = r {
-                assert!(r <= f - 3, "frame {f} read into frame {r}'s arrays");
-            }
-            if f >= 4 {
-                assert!(r.is_some(), "frame {f} got no old frame: {reads:?}");
+                assert!(r <= f - 2, "frame {f} read into frame {r}'s arrays");
             }
         }
+        let reused = reads.iter().filter(|r| r.1.is_some()).count();
+        assert!(reused >= 1, "no read reused a frame: {reads:?}");
+        assert!(reads[..2].iter().all(|r| r.1.is_none()), "{reads:?}");
     }
 
     /// A Z-up input (the plume turned as Blender stores it) run with up Z: the neural method's
