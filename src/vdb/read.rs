@@ -298,71 +298,22 @@ impl Plan {
             )
         };
         let mut f = match reuse {
-            Some(r) if !self.bbox.is_empty() => {
-                let n = usize::try_from(self.bbox.voxel_count()).map_err(|_| {
-                    alloc(crate::bytes::ReadError::TooLarge {
-                        what: "voxels of the box",
-                        count: self.bbox.voxel_count(),
-                        max: usize::MAX as u64,
-                    })
-                })?;
-                let FireFrame {
-                    density,
-                    temperature,
-                    vel: [vx, vy, vz],
-                    flame,
-                    fuel,
-                    ..
-                } = r;
-                let fit = |v: Option<Vec<f32>>, on: bool, what| match on {
-                    true => resize_for(v.unwrap_or_default(), n, what).map(Some),
-                    false => Ok(None),
-                };
-                return Ok(FireFrame {
-                    frame,
-                    bbox: self.bbox,
-                    dims: crate::field::Dims::new(self.bbox.dims()),
-                    transform: self.transform,
-                    density: resize_for(density, n, "density grid").map_err(alloc)?,
-                    temperature: resize_for(temperature, n, "temperature grid").map_err(alloc)?,
-                    vel: [
-                        resize_for(vx, n, "velocity grid").map_err(alloc)?,
-                        resize_for(vy, n, "velocity grid").map_err(alloc)?,
-                        resize_for(vz, n, "velocity grid").map_err(alloc)?,
-                    ],
-                    flame: fit(flame, self.flame, "flame grid").map_err(alloc)?,
-                    fuel: fit(fuel, self.fuel, "fuel grid").map_err(alloc)?,
-                });
-            }
-            _ => FireFrame::try_zeroed(frame, self.bbox, self.transform).map_err(alloc)?,
-        };
+            Some(r) if !self.bbox.is_empty() => r.try_reshape(frame, self.bbox, self.transform),
+            _ => FireFrame::try_zeroed(frame, self.bbox, self.transform),
+        }
+        .map_err(alloc)?;
         if !self.bbox.is_empty() {
-            if self.flame {
-                f.flame = Some(crate::bytes::try_zeroed(f.len(), "flame grid").map_err(alloc)?);
-            }
-            if self.fuel {
-                f.fuel = Some(crate::bytes::try_zeroed(f.len(), "fuel grid").map_err(alloc)?);
-            }
+            // an old frame's flame / fuel arrays when it had them, else fresh zeroed ones
+            let n = f.len();
+            let fit = |v: Option<Vec<f32>>, on: bool, what| match on {
+                true => crate::field::reshape(v.unwrap_or_default(), n, what).map(Some),
+                false => Ok(None),
+            };
+            f.flame = fit(f.flame.take(), self.flame, "flame grid").map_err(alloc)?;
+            f.fuel = fit(f.fuel.take(), self.fuel, "fuel grid").map_err(alloc)?;
         }
         Ok(f)
     }
-}
-
-/// `v` with length `n`: as it is when it has that length, else cut or grown (fallibly; the grown
-/// part zeroed) — every value is overwritten by the fill either way.
-fn resize_for(
-    mut v: Vec<f32>,
-    n: usize,
-    what: &'static str,
-) -> std::result::Result<Vec<f32>, crate::bytes::ReadError> {
-    if v.len() != n {
-        if v.capacity() < n {
-            // a fresh zeroed vector: cheaper than growing (no copy of the old values)
-            return crate::bytes::try_zeroed(n, what);
-        }
-        v.resize(n, 0.0);
-    }
-    Ok(v)
 }
 
 /// Resolve roles, the common transform, the box and the voxel budget.

@@ -167,15 +167,7 @@ impl FireFrame {
         bbox: IndexBox,
         transform: Transform,
     ) -> std::result::Result<Self, crate::bytes::ReadError> {
-        let n = bbox
-            .checked_len()
-            .and_then(|n| usize::try_from(n).ok())
-            .filter(|n| n.checked_mul(4 * 5).is_some())
-            .ok_or(crate::bytes::ReadError::TooLarge {
-                what: "voxels of the box",
-                count: bbox.voxel_count(),
-                max: (usize::MAX / 20) as u64,
-            })?;
+        let n = Self::checked_voxels(bbox)?;
         let z = |what| crate::bytes::try_zeroed::<f32>(n, what);
         Ok(FireFrame {
             frame,
@@ -192,6 +184,54 @@ impl FireFrame {
             flame: None,
             fuel: None,
         })
+    }
+
+    /// [`FireFrame::try_zeroed`] in the arrays of `self`, a frame the caller is done with: each
+    /// array keeps its allocation when it is large enough (cut or grown in place) and is
+    /// allocated afresh (zeroed, fallibly) when not. The values are **not** cleared: for a
+    /// reader that overwrites every voxel of the box. `flame` and `fuel` are kept as they are.
+    pub fn try_reshape(
+        self,
+        frame: i64,
+        bbox: IndexBox,
+        transform: Transform,
+    ) -> std::result::Result<Self, crate::bytes::ReadError> {
+        let n = Self::checked_voxels(bbox)?;
+        let FireFrame {
+            density,
+            temperature,
+            vel: [vx, vy, vz],
+            flame,
+            fuel,
+            ..
+        } = self;
+        Ok(FireFrame {
+            frame,
+            bbox,
+            dims: Dims::new(bbox.dims()),
+            transform,
+            density: reshape(density, n, "density grid")?,
+            temperature: reshape(temperature, n, "temperature grid")?,
+            vel: [
+                reshape(vx, n, "velocity grid")?,
+                reshape(vy, n, "velocity grid")?,
+                reshape(vz, n, "velocity grid")?,
+            ],
+            flame,
+            fuel,
+        })
+    }
+
+    /// The voxel count of `bbox` when its five f32 grids are addressable.
+    fn checked_voxels(bbox: IndexBox) -> std::result::Result<usize, crate::bytes::ReadError> {
+        bbox.checked_len()
+            .and_then(|n| usize::try_from(n).ok())
+            .filter(|n| n.checked_mul(4 * 5).is_some())
+            .ok_or(crate::bytes::ReadError::TooLarge {
+                what: "voxels of the box",
+                count: bbox.voxel_count(),
+                max: (usize::MAX / 20) as u64,
+            })
     }
 
     /// A frame with every value zero.
@@ -411,6 +451,23 @@ impl FireFrame {
         }
         v
     }
+}
+
+/// `v` with length `n`: as it is when it has that length, cut or grown in place when its
+/// capacity allows (the grown part zeroed), else a fresh zeroed vector (cheaper than growing:
+/// no copy of the old values). Allocation is fallible.
+pub fn reshape(
+    mut v: Vec<f32>,
+    n: usize,
+    what: &'static str,
+) -> std::result::Result<Vec<f32>, crate::bytes::ReadError> {
+    if v.len() != n {
+        if v.capacity() < n {
+            return crate::bytes::try_zeroed(n, what);
+        }
+        v.resize(n, 0.0);
+    }
+    Ok(v)
 }
 
 #[cfg(test)]
