@@ -19,6 +19,7 @@ use fireflakes::train::{self, Dataset, DatasetConfig, Metrics, SceneCollector, T
 use fireflakes::vdb;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::Arc;
 use std::time::Instant;
 
 #[derive(clap::Args, Debug, Clone)]
@@ -97,6 +98,13 @@ pub struct TrainArgs {
     /// the model (file version 3 for extended: older builds refuse it).
     #[arg(long, value_parser = choice::<ModifierArch>(), default_value = "paper")]
     pub modifier_arch: ModifierArch,
+    /// Also learn from a neural run with this model (DAgger, one round): every training scene is
+    /// run a second time with the physics births and this model's motion, and each of its flakes
+    /// gets the physics' Δv from its state there as a modifier sample (same speed bins and caps
+    /// as the physics run's samples). The per-frame mean Δv of the model and of the physics on
+    /// those states goes into the metadata (sample_counts.scenes[].rollout) and to stderr.
+    #[arg(long, value_name = "FILE")]
+    pub modifier_rollout: Option<PathBuf>,
     /// Longest flake life in the physics run, seconds.
     #[arg(long, value_parser = value::f32_in(limits::MAX_AGE), default_value_t = 3.0)]
     pub max_age: f32,
@@ -202,6 +210,7 @@ fn build(
     res: [usize; 3],
     progress: ProgressMode,
     what: &str,
+    rollout: Option<&Arc<Model>>,
 ) -> anyhow::Result<Dataset> {
     let mut frames_total = 0u64;
     let mut inputs = Vec::new();
@@ -225,6 +234,9 @@ fn build(
     let mut inputs = inputs.into_iter();
     for s in srcs {
         let mut col = SceneCollector::new(&s.name(), cfg, bin_cap)?;
+        if let Some(m) = rollout {
+            col = col.with_rollout(m.clone());
+        }
         match s {
             Source::Scene(name) => {
                 let spec = firesim::preset(name).context("--scenes")?;
@@ -237,8 +249,12 @@ fn build(
                 };
                 firesim::simulate(&spec, &sp, |f| {
                     let fc = col.push(f)?;
+                    let shadow = match rollout {
+                        Some(_) => format!(" (rollout {})", fc.rollout_alive),
+                        None => String::new(),
+                    };
                     bar.inc(&format!(
-                        "{name} frame {} born {} alive {}",
+                        "{name} frame {} born {} alive {}{shadow}",
                         fc.frame, fc.born, fc.alive
                     ));
                     Ok(())
@@ -300,6 +316,10 @@ pub(super) fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSe
         speed_bin_width: args.speed_bin_width,
         modifier_step: args.modifier_step,
         modifier_arch: args.modifier_arch,
+        modifier_rollout: args
+            .modifier_rollout
+            .as_ref()
+            .map(|p| p.display().to_string()),
     };
     cfg.validate()?;
     let (ge, me) = match args.epochs {
@@ -327,6 +347,36 @@ pub(super) fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSe
         ..TrainSettings::default()
     };
     Ok((cfg, settings))
+}
+
+/// One line per rollout scene: records, and the mean Δv_y of the model against the physics on the
+/// rollout's states over thirds of the frames (voxels/frame).
+fn rollout_summary(sc: &fireflakes::train::SceneCounts) -> String {
+    let n = sc.rollout.len();
+    let parts: Vec<String> = (0..3)
+        .filter_map(|q| {
+            let fr = &sc.rollout[q * n / 3..(q + 1) * n / 3];
+            let w: u64 = fr.iter().map(|f| f.flakes).sum();
+            (w > 0).then(|| {
+                let mean = |g: &dyn Fn(&fireflakes::train::RolloutFrame) -> f64| {
+                    fr.iter().map(|f| g(f) * f.flakes as f64).sum::<f64>() / w as f64
+                };
+                format!(
+                    "frames {}-{} model {:+.4} physics {:+.4}",
+                    fr[0].frame,
+                    fr[fr.len() - 1].frame,
+                    mean(&|f| f.dv_model[1]),
+                    mean(&|f| f.dv_physics[1])
+                )
+            })
+        })
+        .collect();
+    format!(
+        "rollout {}: {} records; mean Δv_y (voxels/frame) on the rollout's states: {}",
+        sc.name,
+        sc.rollout_records,
+        parts.join(", ")
+    )
 }
 
 fn metrics_json(m: &Metrics) -> serde_json::Value {
@@ -366,7 +416,15 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
         }
     }
 
-    let ds = build(args, &srcs, &cfg, res, progress, "frames")?;
+    let rollout = match &args.modifier_rollout {
+        Some(p) => {
+            Some(Arc::new(Model::load(p).with_context(|| {
+                format!("--modifier-rollout {}", p.display())
+            })?))
+        }
+        None => None,
+    };
+    let ds = build(args, &srcs, &cfg, res, progress, "frames", rollout.as_ref())?;
     let t_data = start.elapsed().as_secs_f64();
     if ds.n_gen < 10 || ds.n_mod < 10 {
         anyhow::bail!(
@@ -384,6 +442,9 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
         ds.birth_rate(),
         t_data
     );
+    for sc in ds.scenes.iter().filter(|s| !s.rollout.is_empty()) {
+        eprintln!("{}", rollout_summary(sc));
+    }
 
     let total_epochs = (settings.generator.epochs + settings.modifier.epochs) as u64;
     let mut bar = Progress::new(progress, total_epochs, "epochs");
@@ -415,7 +476,7 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
     for name in &args.eval_scenes {
         let src = [Source::Scene(name.clone())];
         let eval_cfg = DatasetConfig { ..cfg.clone() };
-        let eds = build(args, &src, &eval_cfg, res, progress, name)?;
+        let eds = build(args, &src, &eval_cfg, res, progress, name, None)?;
         let m = train::evaluate(&model, &eds);
         eprintln!(
             "held-out {name}: balanced accuracy {:.4}, modifier MSE {:.4e} vs {:.4e} for Δv = 0 (ratio {:.4})",
@@ -442,6 +503,17 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
     t["train_seconds"] = t_train.into();
     t["generator_samples_per_second"] = trained.generator.samples_per_second.into();
     t["modifier_samples_per_second"] = trained.modifier.samples_per_second.into();
+    if let (Some(p), Some(m)) = (&args.modifier_rollout, &rollout) {
+        t["modifier_rollout"] = serde_json::json!({
+            "file": p.display().to_string(),
+            "modifier_step": m.meta.modifier_step,
+            "modifier_inputs": m.meta.modifier_inputs,
+            "command": m.meta.training.get("command").cloned().unwrap_or_default(),
+            "what": "every scene run a second time with the physics births and death rules and \
+                     this model's motion; each of its flakes labelled with the physics' Δv from its \
+                     state there (same speed bins and caps as the physics samples)",
+        });
+    }
     model.meta.training_scenes = srcs.iter().map(|s| s.name()).collect();
     model
         .save(&args.output)

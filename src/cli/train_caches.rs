@@ -122,6 +122,12 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
              method (--scenes/--input)"
         );
     }
+    if args.modifier_rollout.is_some() {
+        bail!(
+            "--modifier-rollout: labels a neural run's states with the physics method, so it trains \
+             from --scenes/--input, not from caches"
+        );
+    }
     if !(0.0..1.0).contains(&args.holdout_frames) {
         bail!(
             "--holdout-frames: must be in [0, 1), got {}",

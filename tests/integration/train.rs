@@ -151,6 +151,65 @@ fn train_from_vdb_input_sequence() {
 }
 
 #[test]
+fn train_with_a_rollout_adds_the_models_states_and_records_where_they_came_from() {
+    let dir = tempfile::tempdir().unwrap();
+    let rollout = concat!(env!("CARGO_MANIFEST_DIR"), "/models/per-frame.safetensors");
+    let train = |extra: &[&str], out: &str| {
+        let mut a = vec![
+            "--progress",
+            "none",
+            "train",
+            "--scenes",
+            "hellfire",
+            "--res",
+            "12x24x12",
+            "--frames",
+            "8",
+            "--epochs",
+            "1",
+            "--batch",
+            "2000",
+            "--modifier-step",
+            "frame",
+            "--out",
+            out,
+        ];
+        a.extend(extra);
+        let o = fireflakes(&a, dir.path());
+        assert_eq!(code(&o), 0, "{}", stderr(&o));
+        (Model::load(&dir.path().join(out)).unwrap(), stderr(&o))
+    };
+    let (plain, _) = train(&[], "plain.safetensors");
+    let (m, err) = train(&["--modifier-rollout", rollout], "r.safetensors");
+    assert!(err.contains("rollout hellfire: "), "{err}");
+    let t = &m.meta.training;
+    assert_eq!(t["modifier_rollout"]["file"].as_str(), Some(rollout));
+    assert_eq!(
+        t["modifier_rollout"]["modifier_step"].as_str(),
+        Some("frame")
+    );
+    assert_eq!(t["dataset"]["modifier_rollout"].as_str(), Some(rollout));
+    assert!(plain.meta.training.get("modifier_rollout").is_none());
+    assert!(plain.meta.training["dataset"]
+        .get("modifier_rollout")
+        .is_none());
+    let (s, p) = (
+        &m.meta.sample_counts["scenes"][0],
+        &plain.meta.sample_counts["scenes"][0],
+    );
+    let frames = s["rollout"].as_array().unwrap();
+    assert_eq!(frames.len(), 8);
+    assert_eq!(frames[7]["frame"].as_i64(), Some(8));
+    let records = s["rollout_records"].as_u64().unwrap();
+    assert!(records > 0 && p.get("rollout").is_none(), "{s}");
+    // the physics run beside the rollout is the same; the rollout's samples come on top (the
+    // caps are not reached at this size)
+    assert_eq!(s["records"], p["records"]);
+    let n = |m: &Model| m.meta.sample_counts["modifier"]["total"].as_u64().unwrap();
+    assert_eq!(n(&m), n(&plain) + records / 4);
+}
+
+#[test]
 fn train_rejects_bad_flags_by_name() {
     let dir = tempfile::tempdir().unwrap();
     for (args, needle) in [
@@ -160,6 +219,10 @@ fn train_rejects_bad_flags_by_name() {
         (vec!["--birth-chance", "0"], "--birth-chance"),
         (vec!["--out", "no/such/dir/m.safetensors"], "--out"),
         (vec!["--input", "missing.$F4.vdb"], "missing"),
+        (
+            vec!["--modifier-rollout", "no-such-model.safetensors"],
+            "no-such-model.safetensors",
+        ),
     ] {
         let mut a = vec!["--progress", "none", "train", "--frames", "2"];
         if !args.contains(&"--out") {

@@ -18,17 +18,24 @@
 //!   at most `bin_cap` samples (smallest keys `Counter(seed ^ MOD_SALT, frame, id·2^16 + substep)`),
 //!   which flattens the speed histogram per scene as Choi et al. did.
 //!
+//! - **rollout samples** (optional, [`SceneCollector::with_rollout`]): the same modifier samples from
+//!   a second run of the scene moved by a neural model, labelled with the physics' Δv from the
+//!   states that run visits ([`RolloutAdvector`]; DAgger's data aggregation).
+//!
 //! [`Dataset::from_scenes`] concatenates the scenes and cuts both sets to their maxima (smallest keys
 //! again, positives and negatives separately so the 1:1 balance survives).
 
-use crate::advect::{MotionParams, PhysicsAdvector, StepRecord};
+use crate::advect::{AdvectContext, Advector, MotionParams, PhysicsAdvector, StepRecord};
 use crate::emit::{global_index, voxel_key, PhysicsBirth};
+use crate::neural::NeuralAdvector;
 use crate::pipeline::{self, Params, State};
 use fireflakes_base::error::{Error, Result};
 use fireflakes_base::field::FireFrame;
+use fireflakes_base::flakes::Flakes;
 use fireflakes_base::rng::{Counter, Stream};
-use fireflakes_nn::{ModifierArch, ModifierStep};
+use fireflakes_nn::{Model, ModifierArch, ModifierStep};
 use serde::{Deserialize, Serialize};
+use std::sync::{Arc, Mutex};
 
 /// Generator input width.
 pub const GEN_DIM: usize = 5;
@@ -41,6 +48,9 @@ pub const MOD_MAX: usize = 26;
 pub const MOD_OUT: usize = 3;
 /// Salt that separates the modifier sampling keys from the generator's.
 pub const MOD_SALT: u64 = 0x4d4f_4444_4154_4131;
+/// Salt of the rollout samples' keys ([`SceneCollector::with_rollout`]), so they never share a
+/// key with the physics run's samples of the same flake id and frame.
+pub const ROLLOUT_SALT: u64 = 0x524f_4c4c_4f55_5431;
 
 /// Per-axis factor from world units/s to voxels per frame: `dt / voxel_size[a]`.
 #[inline]
@@ -82,6 +92,11 @@ pub struct DatasetConfig {
     /// metadata of paper models stays as before).
     #[serde(default, skip_serializing_if = "ModifierArch::is_paper")]
     pub modifier_arch: ModifierArch,
+    /// The model whose rollout states are labelled too (`--modifier-rollout`, as given; the
+    /// collector gets the model itself from [`SceneCollector::with_rollout`]); not serialised
+    /// when there is none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub modifier_rollout: Option<String>,
 }
 
 impl Default for DatasetConfig {
@@ -104,6 +119,7 @@ impl Default for DatasetConfig {
             speed_bin_width: 0.25,
             modifier_step: ModifierStep::Substep,
             modifier_arch: ModifierArch::Paper,
+            modifier_rollout: None,
         }
     }
 }
@@ -289,6 +305,25 @@ pub struct FrameCounts {
     pub alive: u64,
     /// Substep records of the frame (modifier candidates).
     pub records: u64,
+    /// Substep records of the rollout's flakes (0 without a rollout).
+    #[serde(default)]
+    pub rollout_records: u64,
+    /// Flakes alive in the rollout after the frame.
+    #[serde(default)]
+    pub rollout_alive: u64,
+}
+
+/// One frame of a rollout ([`SceneCollector::with_rollout`]): the mean Δv over the frame that the
+/// rollout's model gave its flakes and the mean Δv the physics method gives the same flakes from
+/// the same states (voxels/frame, before the ember terms; the whole frame whatever the model's
+/// step). Their difference is the model's signed error on the states it visits itself.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RolloutFrame {
+    pub frame: i64,
+    /// Flakes advected (alive at the start of the frame's advection, births included).
+    pub flakes: u64,
+    pub dv_model: [f64; 3],
+    pub dv_physics: [f64; 3],
 }
 
 /// Per-scene counts.
@@ -306,6 +341,16 @@ pub struct SceneCounts {
     pub modifier_per_bin: Vec<u64>,
     /// Modifier candidates per speed bin (before the cap): the natural speed histogram.
     pub records_per_bin: Vec<u64>,
+    /// Substep records of the rollout (included in `records_per_bin`; 0 without a rollout).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub rollout_records: u64,
+    /// The rollout's frames (empty without a rollout).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rollout: Vec<RolloutFrame>,
+}
+
+fn is_zero(v: &u64) -> bool {
+    *v == 0
 }
 
 impl SceneCounts {
@@ -337,6 +382,127 @@ pub struct SceneCollector {
     bins: Vec<BottomK<([f32; MOD_MAX], [f32; MOD_OUT])>>,
     counts: SceneCounts,
     born_mask: Vec<bool>,
+    rollout: Option<Rollout>,
+}
+
+/// A second run of the scene beside the physics one: the same physics births and death rules, a
+/// neural model's motion ([`RolloutAdvector`]).
+struct Rollout {
+    state: State,
+    advector: RolloutAdvector,
+}
+
+/// Moves the flakes with a neural model and records, for every flake and substep, what the
+/// physics method would do over the frame from the same state: the physics advector runs on a
+/// copy of the flakes (every substep recorded, as in the physics run), then the neural advector
+/// moves the flakes themselves. Used for DAgger-style datasets ([`SceneCollector::with_rollout`]):
+/// the labels are the physics' Δv on the states the model visits, not only on the physics' own.
+pub struct RolloutAdvector {
+    pub physics: PhysicsAdvector,
+    pub neural: NeuralAdvector,
+    /// The physics records of the last [`Advector::advect`] call (flake order, then substep).
+    pub recs: Mutex<Vec<StepRecord>>,
+    /// The last call's means ([`RolloutFrame`]; `frame` from the context).
+    pub last: Mutex<RolloutFrame>,
+}
+
+impl RolloutAdvector {
+    /// The physics advector with `motion`; the neural one with `model` and the same heating and
+    /// cooling rates (its kernel path the run's default, [`NeuralAdvector::new`]).
+    pub fn new(motion: MotionParams, model: Arc<Model>) -> Self {
+        let mut neural = NeuralAdvector::new(model);
+        neural.heat_rate = motion.heat_rate;
+        neural.cool_rate = motion.cool_rate;
+        RolloutAdvector {
+            physics: PhysicsAdvector::new(motion),
+            neural,
+            recs: Mutex::new(Vec::new()),
+            last: Mutex::new(RolloutFrame::default()),
+        }
+    }
+}
+
+impl Advector for RolloutAdvector {
+    fn advect(&self, ctx: &AdvectContext, flakes: &mut Flakes) {
+        let mut copy = flakes.clone();
+        let mut recs = self.recs.lock().unwrap_or_else(|e| e.into_inner());
+        recs.clear();
+        self.physics
+            .advect_recording(ctx, &mut copy, Some(&mut recs));
+        let v0 = [flakes.vx.clone(), flakes.vy.clone(), flakes.vz.clone()];
+        self.neural.advect(ctx, flakes);
+        let fac = vpf_factor(ctx.dt, ctx.fire.transform.voxel_size);
+        let mut f = RolloutFrame {
+            frame: ctx.frame,
+            flakes: flakes.len() as u64,
+            ..RolloutFrame::default()
+        };
+        let (vm, vp) = (
+            [&flakes.vx, &flakes.vy, &flakes.vz],
+            [&copy.vx, &copy.vy, &copy.vz],
+        );
+        for a in 0..3 {
+            for n in 0..flakes.len() {
+                f.dv_model[a] += f64::from((vm[a][n] - v0[a][n]) * fac[a]);
+                f.dv_physics[a] += f64::from((vp[a][n] - v0[a][n]) * fac[a]);
+            }
+            let d = flakes.len().max(1) as f64;
+            f.dv_model[a] /= d;
+            f.dv_physics[a] /= d;
+        }
+        *self.last.lock().unwrap_or_else(|e| e.into_inner()) = f;
+    }
+}
+
+/// Bins the modifier samples of a frame's records (`recs`, flake order then substep): one per
+/// record, or per flake and frame (first and last substep) for per-frame targets. Keys
+/// `Counter(seed ^ salt, frame, id·2^16 + substep)`. Returns the number of records.
+#[allow(clippy::too_many_arguments)]
+fn bin_records(
+    cfg: &DatasetConfig,
+    recs: &[StepRecord],
+    fire: &FireFrame,
+    fac: [f32; 3],
+    salt: u64,
+    bins: &mut [BottomK<([f32; MOD_MAX], [f32; MOD_OUT])>],
+    per_bin: &mut [u64],
+) {
+    let per_frame = cfg.modifier_step == ModifierStep::Frame;
+    let mut k = 0;
+    while k < recs.len() {
+        let r = &recs[k];
+        // a flake's substeps are consecutive records (substep 0, 1, …)
+        let mut last = k;
+        if per_frame {
+            while last + 1 < recs.len()
+                && recs[last + 1].id == r.id
+                && recs[last + 1].substep > recs[last].substep
+            {
+                last += 1;
+            }
+        }
+        k = last + 1;
+        let (x, y) = if per_frame {
+            frame_sample(r, &recs[last], fac)
+        } else {
+            modifier_sample(r, fac)
+        };
+        let x = extend_sample(&x, r.temperature, fire.temperature[r.voxel as usize]);
+        let speed = (x[21] * x[21] + x[22] * x[22] + x[23] * x[23]).sqrt();
+        if !x.iter().chain(&y).all(|v| v.is_finite()) {
+            continue;
+        }
+        let b = cfg.speed_bin(speed);
+        per_bin[b] += 1;
+        let key = Counter::new(
+            cfg.seed ^ salt,
+            r.frame,
+            (u64::from(r.id) << 16) | u64::from(r.substep),
+            Stream::Training,
+        )
+        .next_u64();
+        bins[b].push(key, (x, y));
+    }
 }
 
 impl SceneCollector {
@@ -365,12 +531,27 @@ impl SceneCollector {
                 ..SceneCounts::default()
             },
             born_mask: Vec::new(),
+            rollout: None,
         })
     }
 
+    /// Also runs the scene with `model`'s motion (the physics births and death rules) and adds,
+    /// per flake and frame of that run, the physics' Δv from the flake's state there as a modifier
+    /// sample ([`RolloutAdvector`]): DAgger's data aggregation, one round. The samples go into the
+    /// same speed bins and caps as the physics run's (keys salted with [`ROLLOUT_SALT`]), so a
+    /// full bin keeps about half of each; [`SceneCounts::rollout`] gets the per-frame means.
+    pub fn with_rollout(mut self, model: Arc<Model>) -> Self {
+        self.rollout = Some(Rollout {
+            state: State::new(),
+            advector: RolloutAdvector::new(self.cfg.motion, model),
+        });
+        self
+    }
+
     /// One frame (velocity in world units/s): physics birth + advection with recording, then the
-    /// samples of the frame.
+    /// samples of the frame (and the rollout's frame, if any).
     pub fn push(&mut self, fire: FireFrame) -> Result<FrameCounts> {
+        let shadow = self.rollout.is_some().then(|| fire.clone());
         let cfg = &self.cfg;
         self.recs.clear();
         let st = pipeline::step_recorded(
@@ -417,41 +598,35 @@ impl SceneCollector {
         fc.negatives_kept = g.negatives_kept;
 
         // modifier: one sample per flake and substep, or per flake and frame
-        let per_frame = cfg.modifier_step == ModifierStep::Frame;
-        let mut k = 0;
-        while k < self.recs.len() {
-            let r = &self.recs[k];
-            // a flake's substeps are consecutive records (substep 0, 1, …)
-            let mut last = k;
-            if per_frame {
-                while last + 1 < self.recs.len()
-                    && self.recs[last + 1].id == r.id
-                    && self.recs[last + 1].substep > self.recs[last].substep
-                {
-                    last += 1;
-                }
-            }
-            k = last + 1;
-            let (x, y) = if per_frame {
-                frame_sample(r, &self.recs[last], fac)
-            } else {
-                modifier_sample(r, fac)
-            };
-            let x = extend_sample(&x, r.temperature, fire.temperature[r.voxel as usize]);
-            let speed = (x[21] * x[21] + x[22] * x[22] + x[23] * x[23]).sqrt();
-            if !x.iter().chain(&y).all(|v| v.is_finite()) {
-                continue;
-            }
-            let b = cfg.speed_bin(speed);
-            self.counts.records_per_bin[b] += 1;
-            let key = Counter::new(
-                cfg.seed ^ MOD_SALT,
-                frame,
-                (u64::from(r.id) << 16) | u64::from(r.substep),
-                Stream::Training,
-            )
-            .next_u64();
-            self.bins[b].push(key, (x, y));
+        bin_records(
+            cfg,
+            &self.recs,
+            fire,
+            fac,
+            MOD_SALT,
+            &mut self.bins,
+            &mut self.counts.records_per_bin,
+        );
+
+        // the rollout: the same frame with the model's motion, labelled by the physics
+        if let (Some(r), Some(sf)) = (self.rollout.as_mut(), shadow) {
+            let rs = pipeline::step(&cfg.params, &mut r.state, sf, &cfg.birth, &r.advector)?;
+            let rfire = r.state.prev.as_ref().expect("step keeps the frame");
+            let recs = r.advector.recs.lock().unwrap_or_else(|e| e.into_inner());
+            bin_records(
+                cfg,
+                &recs,
+                rfire,
+                fac,
+                MOD_SALT ^ ROLLOUT_SALT,
+                &mut self.bins,
+                &mut self.counts.records_per_bin,
+            );
+            fc.rollout_records = recs.len() as u64;
+            fc.rollout_alive = rs.alive;
+            self.counts.rollout_records += fc.rollout_records;
+            let last = *r.advector.last.lock().unwrap_or_else(|e| e.into_inner());
+            self.counts.rollout.push(last);
         }
 
         let c = &mut self.counts;
@@ -908,6 +1083,204 @@ mod tests {
             assert_eq!(want_t, got_t, "{step:?}");
             assert!(got_t.iter().any(|t| t[0] != 0 && t[1] != 0));
         }
+    }
+
+    /// A per-frame model whose modifier gives Δv = 0 exactly (last layer and output mean zero).
+    fn still_model() -> Model {
+        let mut m = Model::untrained(5);
+        let l = m.modifier.layers.last_mut().unwrap();
+        l.w.iter_mut().for_each(|w| *w = 0.0);
+        l.b.iter_mut().for_each(|b| *b = 0.0);
+        m.mod_out_norm.mean = vec![0.0; 3];
+        m.meta.modifier_step = ModifierStep::Frame;
+        m
+    }
+
+    #[test]
+    fn rollout_advector_labels_the_models_states_with_the_physics_step() {
+        // a sheared, hot flow: every physics term (drag, lift from the vorticity, buoyancy) acts
+        let h = 0.1;
+        let mut fire = uniform_frame(4, [0.0; 3], h);
+        for n in 0..fire.len() {
+            let [i, j, k] = fire.dims.ijk(n);
+            fire.vel[0][n] = 0.3 * j as f32 - 0.1 * k as f32;
+            fire.vel[1][n] = 0.8 + 0.05 * i as f32;
+            fire.vel[2][n] = -0.2 * i as f32 + 0.07 * j as f32;
+        }
+        let mut flakes = Flakes::new();
+        for n in 0..40u32 {
+            let q = [
+                2.3 + 0.17 * n as f32,
+                3.1 + 0.11 * n as f32,
+                6.0 - 0.09 * n as f32,
+            ];
+            flakes.push(fireflakes_base::flakes::Flake {
+                p: fire.local_to_world(q),
+                v: [0.4 - 0.02 * n as f32, 0.1 * (n % 5) as f32, -0.3],
+                temperature: 0.2 + 0.03 * n as f32,
+                age: 0.0,
+                life: 3.0,
+                pscale: 0.01,
+                id: n,
+            });
+        }
+        let motion = MotionParams::default();
+        let mut model = Model::untrained(11);
+        model.meta.modifier_step = ModifierStep::Frame;
+        let model = Arc::new(model);
+        let adv = RolloutAdvector::new(motion, model.clone());
+        let ctx = AdvectContext {
+            frame: 4,
+            seed: 0,
+            dt: 1.0 / 24.0,
+            substeps: 4,
+            fire: &fire,
+            collider: None,
+            forces: None,
+        };
+        let start = flakes.clone();
+        adv.advect(&ctx, &mut flakes);
+        // the flakes moved as the neural advector moves them …
+        let mut neural = start.clone();
+        let mut na = NeuralAdvector::new(model);
+        na.heat_rate = motion.heat_rate;
+        na.cool_rate = motion.cool_rate;
+        na.advect(&ctx, &mut neural);
+        assert_eq!(flakes, neural);
+        // … and the records are the physics' substeps from the same states
+        let mut phys = start.clone();
+        let mut want = Vec::new();
+        PhysicsAdvector::new(motion).advect_recording(&ctx, &mut phys, Some(&mut want));
+        let recs = adv.recs.lock().unwrap().clone();
+        assert_eq!(recs, want);
+        assert_eq!(recs.len(), 4 * 40);
+        for (n, g) in recs.chunks(4).enumerate() {
+            assert_eq!(
+                g[0].v_before,
+                start.get(n).v,
+                "flake {n}: the label starts at its state"
+            );
+            assert_eq!(g[3].v_after, phys.get(n).v);
+        }
+        // the model and the physics disagree here, and the means say by how much
+        let fac = vpf_factor(ctx.dt, fire.transform.voxel_size);
+        let last = *adv.last.lock().unwrap();
+        assert_eq!((last.frame, last.flakes), (4, 40));
+        for a in 0..3 {
+            let col = |f: &Flakes| match a {
+                0 => f.vx.clone(),
+                1 => f.vy.clone(),
+                _ => f.vz.clone(),
+            };
+            let (v0, vm, vp) = (col(&start), col(&neural), col(&phys));
+            let m: f64 = (0..40)
+                .map(|n| f64::from((vm[n] - v0[n]) * fac[a]))
+                .sum::<f64>()
+                / 40.0;
+            let p: f64 = (0..40)
+                .map(|n| f64::from((vp[n] - v0[n]) * fac[a]))
+                .sum::<f64>()
+                / 40.0;
+            assert!((last.dv_model[a] - m).abs() < 1e-9 && (last.dv_physics[a] - p).abs() < 1e-9);
+        }
+        assert!(
+            (0..3).any(|a| (last.dv_model[a] - last.dv_physics[a]).abs() > 1e-3),
+            "{last:?}"
+        );
+    }
+
+    #[test]
+    fn rollout_samples_are_physics_labels_on_the_rollouts_states() {
+        // uniform flow that turns after frame 1, only the Stokes term: the physics Δv over a frame
+        // is (u − v)(1 − e^{−c_flow dt}) from ANY state. The rollout's model never changes a
+        // velocity, so its flakes born in frame 1 still have v = u1 at the start of frame 3, where
+        // the physics flakes have relaxed towards u2.
+        let cfg = DatasetConfig {
+            motion: MotionParams {
+                c_buoy: 0.0,
+                c_lift: 0.0,
+                c_drag: 0.0,
+                ..MotionParams::default()
+            },
+            seed: 3,
+            modifier_step: ModifierStep::Frame,
+            ..DatasetConfig::default()
+        };
+        let h = 0.1;
+        let flows = [[0.6, 1.2, -0.3], [-0.6, 0.6, 0.9], [-0.6, 0.6, 0.9]];
+        let collect = |rollout: bool| {
+            let mut c = SceneCollector::new("r", &cfg, 100_000).unwrap();
+            if rollout {
+                c = c.with_rollout(Arc::new(still_model()));
+            }
+            let fcs: Vec<FrameCounts> = (1..=3)
+                .zip(flows)
+                .map(|(fr, u)| c.push(uniform_frame(fr, u, h)).unwrap())
+                .collect();
+            (fcs, c.finish())
+        };
+        let (plain_fc, plain) = collect(false);
+        let (fcs, data) = collect(true);
+        let params = Params {
+            seed: 3,
+            ..cfg.params
+        };
+        let fac = vpf_factor(params.dt(), [h; 3]);
+        let g = 1.0 - (-cfg.motion.c_flow * params.dt()).exp();
+        let (u1, u2) = (to_vpf(flows[0], fac), to_vpf(flows[1], fac));
+        // the physics run is unchanged by the rollout beside it
+        for (a, b) in plain_fc.iter().zip(&fcs) {
+            assert_eq!((a.born, a.alive, a.records), (b.born, b.alive, b.records));
+            assert_eq!(a.rollout_records, 0);
+            // same births and death rules: the rollout has the same flakes
+            assert_eq!(b.rollout_alive, b.alive);
+            assert_eq!(b.rollout_records, b.records);
+        }
+        let born1 = fcs[0].born as usize;
+        assert!(born1 > 20, "{born1}");
+        assert_eq!(fcs[0].alive as usize, born1, "nobody dies in frame 1");
+        let recs: u64 = fcs.iter().map(|f| f.records + f.rollout_records).sum();
+        assert_eq!(data.modifier.len() as u64 * 4, recs, "every record kept");
+        assert_eq!(plain.modifier.len() * 2, data.modifier.len());
+        assert_eq!(data.counts.rollout_records, recs / 2);
+        // every label is the physics step from the sample's own state
+        let close = |a: &[f32], b: &[f32; 3]| (0..3).all(|i| (a[i] - b[i]).abs() < 1e-6);
+        for (_, x, y) in &data.modifier {
+            for a in 0..3 {
+                let want = (x[a] - x[21 + a]) * g;
+                assert!((y[a] - want).abs() < 2e-6, "Δv {y:?} vs {want} ({x:?})");
+            }
+        }
+        // state (flow u2, v = u1): the physics run has it once per frame-1 flake (frame 2), the
+        // rollout twice (frames 2 and 3, its flakes keep v = u1)
+        let lagging = |d: &SceneData| {
+            d.modifier
+                .iter()
+                .filter(|(_, x, _)| close(&x[0..3], &u2) && close(&x[21..24], &u1))
+                .count()
+        };
+        assert_eq!(lagging(&plain), born1);
+        assert_eq!(lagging(&data), 3 * born1);
+        // the per-frame means: the model gives 0; the physics the relaxation of those states
+        let r = &data.counts.rollout;
+        assert_eq!(r.len(), 3);
+        assert!(r.iter().all(|f| f.dv_model == [0.0; 3]));
+        assert!(r[0].dv_physics.iter().all(|d| d.abs() < 1e-6), "{:?}", r[0]);
+        let n3 = r[2].flakes as f64;
+        assert_eq!(n3 as u64, fcs[1].alive + fcs[2].born);
+        // frame 3: born1 flakes at v = u1, the rest at v = u2 (born in frames 2 and 3)
+        let want_y = f64::from((u2[1] - u1[1]) * g) * born1 as f64 / n3;
+        assert!(
+            (r[2].dv_physics[1] - want_y).abs() < 1e-5,
+            "{:?} vs {want_y}",
+            r[2]
+        );
+        // the counts round-trip through the metadata's JSON
+        let j = serde_json::to_value(&data.counts).unwrap();
+        let back: SceneCounts = serde_json::from_value(j).unwrap();
+        assert_eq!(back, data.counts);
+        let pj = serde_json::to_value(&plain.counts).unwrap();
+        assert!(pj.get("rollout").is_none() && pj.get("rollout_records").is_none());
     }
 
     #[test]

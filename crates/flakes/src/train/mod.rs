@@ -8,8 +8,8 @@ pub mod dataset;
 pub use fireflakes_nn::DEFAULT_MODEL_BYTES;
 
 pub use dataset::{
-    modifier_sample, to_vpf, vpf_factor, Dataset, DatasetConfig, FrameCounts, SceneCollector,
-    SceneCounts, SceneData, GEN_DIM, MOD_DIM, MOD_MAX, MOD_OUT,
+    modifier_sample, to_vpf, vpf_factor, Dataset, DatasetConfig, FrameCounts, RolloutAdvector,
+    RolloutFrame, SceneCollector, SceneCounts, SceneData, GEN_DIM, MOD_DIM, MOD_MAX, MOD_OUT,
 };
 
 use crate::plot::{figure, Chart};
