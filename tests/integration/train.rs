@@ -154,10 +154,12 @@ fn train_from_vdb_input_sequence() {
 fn train_with_a_rollout_adds_the_models_states_and_records_where_they_came_from() {
     let dir = tempfile::tempdir().unwrap();
     let rollout = concat!(env!("CARGO_MANIFEST_DIR"), "/models/per-frame.safetensors");
-    let train = |extra: &[&str], out: &str| {
-        let mut a = vec![
-            "--progress",
-            "none",
+    let train = |threads: Option<&str>, extra: &[&str], out: &str| {
+        let mut a = vec!["--progress", "none"];
+        if let Some(t) = threads {
+            a.extend(["--threads", t]);
+        }
+        a.extend([
             "train",
             "--scenes",
             "hellfire",
@@ -173,14 +175,14 @@ fn train_with_a_rollout_adds_the_models_states_and_records_where_they_came_from(
             "frame",
             "--out",
             out,
-        ];
+        ]);
         a.extend(extra);
         let o = fireflakes(&a, dir.path());
         assert_eq!(code(&o), 0, "{}", stderr(&o));
         (Model::load(&dir.path().join(out)).unwrap(), stderr(&o))
     };
-    let (plain, _) = train(&[], "plain.safetensors");
-    let (m, err) = train(&["--modifier-rollout", rollout], "r.safetensors");
+    let (plain, _) = train(None, &[], "plain.safetensors");
+    let (m, err) = train(Some("2"), &["--modifier-rollout", rollout], "r.safetensors");
     assert!(err.contains("rollout hellfire: "), "{err}");
     let t = &m.meta.training;
     assert_eq!(t["modifier_rollout"]["file"].as_str(), Some(rollout));
@@ -207,6 +209,14 @@ fn train_with_a_rollout_adds_the_models_states_and_records_where_they_came_from(
     assert_eq!(s["records"], p["records"]);
     let n = |m: &Model| m.meta.sample_counts["modifier"]["total"].as_u64().unwrap();
     assert_eq!(n(&m), n(&plain) + records / 4);
+    // one thread: the same samples and the same model
+    let (m1, _) = train(
+        Some("1"),
+        &["--modifier-rollout", rollout],
+        "r1.safetensors",
+    );
+    assert_eq!(m1.meta.sample_counts, m.meta.sample_counts);
+    assert_eq!(m1.modifier, m.modifier);
 }
 
 #[test]
