@@ -160,7 +160,35 @@ impl FireInput {
             flame_fuel: false,
             ..self.read_options(frame)
         };
-        let mut fire = vdb::read_frame_reusing(path, &opts, reuse)?;
+        let fire = vdb::read_frame_reusing(path, &opts, reuse)?;
+        self.finish_read(fire, frame, path)
+    }
+
+    /// [`FireInput::read_reusing`] that first shows `sample` the raw frame (stored units, before
+    /// the policy and the scales, with flame and fuel: what the source measurement reads). The
+    /// frame returned is the one `read_reusing` gives (flame and fuel dropped).
+    pub fn read_reusing_sampled(
+        &self,
+        frame: i64,
+        path: &std::path::Path,
+        reuse: Option<FireFrame>,
+        sample: &mut dyn FnMut(&FireFrame),
+    ) -> Result<FireFrame> {
+        let mut fire = vdb::read_frame_reusing(path, &self.read_options(frame), reuse)?;
+        fire.frame = frame;
+        sample(&fire);
+        fire.flame = None;
+        fire.fuel = None;
+        self.finish_read(fire, frame, path)
+    }
+
+    /// The policy and the unit conversion of a frame just read.
+    fn finish_read(
+        &self,
+        mut fire: FireFrame,
+        frame: i64,
+        path: &std::path::Path,
+    ) -> Result<FireFrame> {
         fire.frame = frame;
         apply_input_policy(&mut fire, path, &self.policy)?;
         let factor = velocity_factor(

@@ -475,6 +475,18 @@ pub trait FrameSource: Sync {
     fn fingerprint(&self, frame: &FrameFile) -> Option<InputFingerprint> {
         InputFingerprint::of(frame.frame, &frame.path)
     }
+    /// [`FrameSource::read_reusing`] that first shows the raw frame to `sample` (a deferred
+    /// source measurement, [`crate::source::Deferred`]). The default does not (the measurement
+    /// then reads the frame itself at the end).
+    fn read_sampled(
+        &self,
+        frame: &FrameFile,
+        reuse: Option<FireFrame>,
+        sample: &mut dyn FnMut(&FireFrame),
+    ) -> Result<FireFrame> {
+        let _ = sample;
+        self.read_reusing(frame, reuse)
+    }
 }
 
 impl FrameSource for FireInput {
@@ -483,6 +495,14 @@ impl FrameSource for FireInput {
     }
     fn read_reusing(&self, f: &FrameFile, reuse: Option<FireFrame>) -> Result<FireFrame> {
         FireInput::read_reusing(self, f.frame, &f.path, reuse)
+    }
+    fn read_sampled(
+        &self,
+        f: &FrameFile,
+        reuse: Option<FireFrame>,
+        sample: &mut dyn FnMut(&FireFrame),
+    ) -> Result<FireFrame> {
+        FireInput::read_reusing_sampled(self, f.frame, &f.path, reuse, sample)
     }
 }
 
@@ -782,6 +802,8 @@ pub struct Session {
     model_hash: Option<String>,
     /// Bytes of calibration frames kept for the run ([`Session::set_calibration_keep`]).
     calibration_keep: u64,
+    /// The source measurement left to the run ([`Session::new_deferring`]).
+    deferred: Option<std::sync::Mutex<crate::source::Deferred>>,
 }
 
 impl std::fmt::Debug for Session {
@@ -796,11 +818,29 @@ impl std::fmt::Debug for Session {
 impl Session {
     /// Check `spec`, resolve its input frames on disk, check the output pattern and load the model.
     /// Nothing is read or written yet.
-    pub fn new(mut spec: RunSpec) -> Result<Session> {
+    pub fn new(spec: RunSpec) -> Result<Session> {
+        Session::open(spec, false)
+    }
+
+    /// [`Session::new`] that leaves the source measurement to the run when the units do not
+    /// depend on it ([`crate::source::resolve_spec_deferring`]): the run samples the measured
+    /// frames as it reads them (each file read once), and [`Session::run`] completes the
+    /// detection (`spec().input.detection`, its warnings, `--stats`) at the end, with the values
+    /// measuring first gives.
+    pub fn new_deferring(spec: RunSpec) -> Result<Session> {
+        Session::open(spec, true)
+    }
+
+    fn open(mut spec: RunSpec, defer: bool) -> Result<Session> {
         spec.input.fps = spec.params.fps;
         spec.validate()?;
         let frames = spec.input.resolve()?;
-        crate::source::resolve_spec(&mut spec, &frames)?;
+        let deferred = if defer {
+            crate::source::resolve_spec_deferring(&mut spec, &frames)?
+        } else {
+            crate::source::resolve_spec(&mut spec, &frames)?;
+            None
+        };
         let sink: Option<Box<dyn FrameSink>> = match &spec.output {
             Some(o) => {
                 let output = Sequence::parse(&o.pattern)
@@ -863,7 +903,9 @@ impl Session {
             crate::atomic::refuse_overwrite(&inputs, "checkpoint", &crate::checkpoint::path_in(d))?;
         }
         let source: Box<dyn FrameSource> = Box::new(spec.input.clone());
-        Session::with_io(spec, frames, source, sink)
+        let mut s = Session::with_io(spec, frames, source, sink)?;
+        s.deferred = deferred.map(std::sync::Mutex::new);
+        Ok(s)
     }
 
     /// A session over any frame source and sink (frames from memory, flakes to a test's vector).
@@ -924,6 +966,7 @@ impl Session {
             grids,
             model_hash,
             calibration_keep: CALIBRATION_KEEP_BYTES,
+            deferred: None,
         })
     }
 
@@ -1218,6 +1261,16 @@ impl Session {
             Some(k) => k.finish(),
             None => Ok(()),
         });
+        // the deferred source measurement: the frames the run did not read, then the detection
+        // (after a failed run it stays without the measured values)
+        let result = result.and_then(|_| match self.deferred.take() {
+            Some(d) => {
+                let d = d.into_inner().unwrap_or_else(|e| e.into_inner()).finish()?;
+                self.spec.input.detection = Some(d);
+                Ok(())
+            }
+            None => Ok(()),
+        });
         if let Some(p) = &self.spec.stats {
             self.write_stats(p, &report, &params, amount)?;
         }
@@ -1441,6 +1494,7 @@ impl Session {
             inputs: Vec<InputFingerprint>,
         }
         let source = &*self.source;
+        let deferred = self.deferred.as_ref();
         let grids = &self.grids;
         let sink = self.sink.as_deref();
         let ckdir = self.spec.checkpoint.as_deref();
@@ -1475,12 +1529,21 @@ impl Session {
                     // the fingerprint is taken before the read: a file changed while it is read
                     // does not match it afterwards
                     let print = source.fingerprint(f);
-                    let r = source
-                        .read_reusing(f, frx.try_iter().last())
-                        .and_then(|fire| {
-                            let g = grids.frame(f.frame, true)?;
-                            Ok((fire, g, t.elapsed().as_secs_f64() * 1e3, print))
-                        });
+                    let reuse = frx.try_iter().last();
+                    // a frame the deferred source measurement reads: sampled on the way
+                    let lock = |d: &'_ std::sync::Mutex<crate::source::Deferred>| {
+                        d.lock().unwrap_or_else(|e| e.into_inner()).wants(f)
+                    };
+                    let read = match deferred.filter(|d| lock(d)) {
+                        Some(d) => source.read_sampled(f, reuse, &mut |raw| {
+                            d.lock().unwrap_or_else(|e| e.into_inner()).sample(f, raw)
+                        }),
+                        None => source.read_reusing(f, reuse),
+                    };
+                    let r = read.and_then(|fire| {
+                        let g = grids.frame(f.frame, true)?;
+                        Ok((fire, g, t.elapsed().as_secs_f64() * 1e3, print))
+                    });
                     let stop = r.is_err();
                     if rtx.send(r).is_err() || stop {
                         break;

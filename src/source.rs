@@ -21,7 +21,7 @@
 //! [`RunSpec`]; [`detect`] alone is what `inspect` prints.
 
 use crate::error::{Error, Result, Subject};
-use crate::field::{FireFrame, IndexBox};
+use crate::field::{FireFrame, IndexBox, Transform};
 use crate::input::{FireInput, FrameFile, Units};
 use crate::pipeline::{velocity_factor, VelocityUnit};
 use crate::session::RunSpec;
@@ -359,6 +359,21 @@ pub fn measure(
     frames: &[FrameFile],
     req: &SourceRequest,
 ) -> Result<Measurement> {
+    let (mut m, probe) = measure_head(input, frames, req)?;
+    let samples = read_samples(&probe, frames)?;
+    m.voxel_size = samples.as_ref().map_or(1.0, |s| s.voxel_size);
+    m.velocity = samples.as_ref().and_then(measure_velocity);
+    m.temperature = samples.as_ref().and_then(measure_temperature);
+    Ok(m)
+}
+
+/// [`measure`] up to the frames: the source, its grid names, the fps; and the input to read the
+/// measured frames with.
+fn measure_head(
+    input: &FireInput,
+    frames: &[FrameFile],
+    req: &SourceRequest,
+) -> Result<(Measurement, FireInput)> {
     let Some(first) = frames.first() else {
         return Err(Error::invalid(
             Subject::named(format!("input {}", input.pattern)),
@@ -384,17 +399,32 @@ pub fn measure(
     let mut probe = input.clone();
     probe.names = names.clone();
     probe.fps = fps;
-    let samples = read_samples(&probe, frames)?;
-    Ok(Measurement {
+    let m = Measurement {
         pattern: input.pattern.clone(),
         source,
         evidence,
         names,
         meta_fps,
-        voxel_size: samples.as_ref().map_or(1.0, |s| s.voxel_size),
-        velocity: samples.as_ref().and_then(measure_velocity),
-        temperature: samples.as_ref().and_then(measure_temperature),
-    })
+        voxel_size: 1.0,
+        velocity: None,
+        temperature: None,
+    };
+    Ok((m, probe))
+}
+
+/// Whether [`decide`] uses the measured values for the units of `req` with `source` (else they
+/// only feed the warnings): the magnitude of a source that leaves it open and no velocity flag,
+/// or a temperature scale neither a flag nor the source gives.
+fn units_need_measurement(source: Option<Source>, req: &SourceRequest) -> bool {
+    let g = &req.given;
+    let fixes_magnitude = matches!(
+        source,
+        Some(Source::Houdini) | Some(Source::Fireflakes) | Some(Source::Embergen)
+    );
+    let velocity_flag =
+        g.velocity_unit.is_some() || g.time_units_per_frame.is_some() || g.velocity_scale.is_some();
+    let temperature = g.temperature_scale.is_some() || preset(source).temperature_scale.is_some();
+    !(fixes_magnitude || velocity_flag) || !temperature
 }
 
 /// Resolve the units of a run from a [`measure`]ment and the flags of `req` (`req.source` and its
@@ -606,8 +636,22 @@ impl Detection {
 /// chunk asked for): every chunk of a job and a resumed run then measure the same units, and a
 /// checkpoint written by one chunk matches the next.
 pub fn resolve_spec(spec: &mut RunSpec, frames: &[FrameFile]) -> Result<()> {
+    resolve(spec, frames, false).map(|_| ())
+}
+
+/// [`resolve_spec`], leaving the measurement to the run when the units do not depend on it (see
+/// [`Deferred`]): `spec` then holds the detection without the measured values and warnings, which
+/// [`Deferred::finish`] gives after the run.
+pub fn resolve_spec_deferring(
+    spec: &mut RunSpec,
+    frames: &[FrameFile],
+) -> Result<Option<Deferred>> {
+    resolve(spec, frames, true)
+}
+
+fn resolve(spec: &mut RunSpec, frames: &[FrameFile], defer: bool) -> Result<Option<Deferred>> {
     let Some(req) = spec.input.source.clone() else {
-        return Ok(());
+        return Ok(None);
     };
     let whole = FireInput {
         frames: None,
@@ -615,7 +659,35 @@ pub fn resolve_spec(spec: &mut RunSpec, frames: &[FrameFile]) -> Result<()> {
     }
     .resolve()
     .unwrap_or_else(|_| frames.to_vec());
-    let d = detect(&spec.input, &whole, &req)?;
+    let (mut m, probe) = measure_head(&spec.input, &whole, &req)?;
+    let mut deferred = None;
+    let d = if defer && !req.strict && !units_need_measurement(m.source, &req) {
+        // the detection without the measurement: the same units (decide uses the measured values
+        // only for what units_need_measurement names)
+        let window = measure_window(&probe, &whole);
+        let plan = window.as_ref().and_then(|w| StreamPlan::new(&probe, w));
+        // the voxel size the measurement will report (the first measured frame's)
+        if let Some(p) = &plan {
+            let v = p.heads[0].1.voxel_size;
+            m.voxel_size = (v[0] * v[1] * v[2]).cbrt();
+        }
+        let d = decide(&m, &req)?;
+        deferred = Some(Deferred {
+            req: req.clone(),
+            m,
+            probe,
+            window,
+            plan,
+            iso: vdb::isolated_validation(),
+        });
+        d
+    } else {
+        let samples = read_samples(&probe, &whole)?;
+        m.voxel_size = samples.as_ref().map_or(1.0, |s| s.voxel_size);
+        m.velocity = samples.as_ref().and_then(measure_velocity);
+        m.temperature = samples.as_ref().and_then(measure_temperature);
+        decide(&m, &req)?
+    };
     spec.input.names = d.names.clone();
     spec.input.units = d.units();
     spec.input.policy.temperature_scale = d.temperature_scale;
@@ -625,7 +697,7 @@ pub fn resolve_spec(spec: &mut RunSpec, frames: &[FrameFile]) -> Result<()> {
         spec.motion.up = d.up_axis.vector();
     }
     spec.input.detection = Some(d);
-    Ok(())
+    Ok(deferred)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -638,6 +710,7 @@ const MEASURE_FRAMES: usize = 7;
 const MEASURE_GRID: usize = 64;
 
 /// Raw frames (stored units, no scales) on a common coarse grid.
+#[cfg_attr(test, derive(Debug, PartialEq))]
 struct Samples {
     /// Consecutive frames (coarse, frame number), equally spaced.
     frames: Vec<(Coarse, i64)>,
@@ -648,6 +721,7 @@ struct Samples {
 
 /// One frame averaged onto blocks of voxels over a fixed box.
 #[derive(Clone)]
+#[cfg_attr(test, derive(Debug, PartialEq))]
 struct Coarse {
     dims: [usize; 3],
     density: Vec<f32>,
@@ -757,6 +831,21 @@ fn coarse(f: &FireFrame, bx: &IndexBox, k: usize) -> Coarse {
 /// frames after a short run, when they are on disk), averaged onto one box of at most
 /// [`MEASURE_GRID`] voxels per axis.
 fn read_samples(input: &FireInput, frames: &[FrameFile]) -> Result<Option<Samples>> {
+    let Some(list) = measure_window(input, frames) else {
+        return Ok(None);
+    };
+    let iso = vdb::isolated_validation();
+    // each frame coarsened as it arrives, on the box the grid lists give before any voxel is
+    // read (two frames' arrays in memory, not seven); the path below when that cannot be
+    // decided up front (a header or a read fails, a box differs from its header's)
+    match samples_streamed(input, &list, iso) {
+        Some(s) => Ok(s),
+        None => samples_holding(input, &list, iso),
+    }
+}
+
+/// The frames [`read_samples`] measures on (`None`: fewer than three).
+fn measure_window(input: &FireInput, frames: &[FrameFile]) -> Option<Vec<FrameFile>> {
     let mut list: Vec<FrameFile> = frames.to_vec();
     list.dedup_by(|a, b| a.path == b.path);
     if list.len() < 3 {
@@ -774,21 +863,25 @@ fn read_samples(input: &FireInput, frames: &[FrameFile]) -> Result<Option<Sample
         }
     }
     if list.len() < 3 {
-        return Ok(None);
+        return None;
     }
     // up to MEASURE_FRAMES consecutive frames around two thirds of the run (the fire is
     // developed there, and the sequence usually goes on)
     let want = MEASURE_FRAMES.min(list.len());
     let centre = (list.len() * 2) / 3;
     let start = centre.saturating_sub(want / 2).min(list.len() - want);
+    Some(list[start..start + want].to_vec())
+}
+
+/// [`read_samples`] with every frame read and held first, then coarsened (the frames' own boxes
+/// decide the run and the measured box; a read that fails ends the sample).
+fn samples_holding(input: &FireInput, list: &[FrameFile], iso: bool) -> Result<Option<Samples>> {
     // the frames are read on a second thread while this one collects the burning temperatures
     // of the frame before (the same values in the same order as one frame after the other)
     let mut raw: Vec<FireFrame> = Vec::new();
     let mut burning = Vec::new();
-    let iso = vdb::isolated_validation();
     std::thread::scope(|s| {
         let (tx, rx) = std::sync::mpsc::sync_channel::<FireFrame>(0);
-        let list = &list[start..start + want];
         s.spawn(move || {
             for f in list {
                 // a frame that cannot be read ends the sample: the run reports it when it gets
@@ -816,40 +909,15 @@ fn read_samples(input: &FireInput, frames: &[FrameFile]) -> Result<Option<Sample
     }
     let voxel_size = raw[0].voxel_size();
     // the longest run of equally spaced, increasing frames with one transform
-    let mut best = (0, 1);
-    let mut run = 0;
-    for i in 1..raw.len() {
-        let gap = raw[i].frame - raw[i - 1].frame;
-        let continues = gap > 0
-            && raw[i].transform == raw[run].transform
-            && (i - run < 2 || gap == raw[run + 1].frame - raw[run].frame);
-        if !continues {
-            run = if gap > 0 && raw[i].transform == raw[i - 1].transform {
-                i - 1
-            } else {
-                i
-            };
-        }
-        if i + 1 - run > best.1 - best.0 {
-            best = (run, i + 1);
-        }
-    }
+    let runs: Vec<(i64, Transform)> = raw.iter().map(|f| (f.frame, f.transform)).collect();
+    let best = longest_run(&runs);
     let raw = &raw[best.0..best.1];
     if raw.len() < 3 {
         return Ok(None);
     }
-    let mut bx = raw[0].bbox;
-    for f in raw {
-        bx = bx.union(&f.bbox);
-    }
-    let k = bx
-        .dims()
-        .iter()
-        .copied()
-        .max()
-        .unwrap_or(1)
-        .div_ceil(MEASURE_GRID)
-        .max(1);
+    let Some((bx, k)) = measure_box(raw.iter().map(|f| f.bbox)) else {
+        return Ok(None);
+    };
     // one frame per task (each frame's sums in the same order as serially)
     let frames = raw
         .par_iter()
@@ -860,6 +928,265 @@ fn read_samples(input: &FireInput, frames: &[FrameFile]) -> Result<Option<Sample
         burning,
         voxel_size,
     }))
+}
+
+/// The longest run of equally spaced, increasing frames with one transform among `frames`
+/// (frame number, transform), as `start..end`.
+fn longest_run(frames: &[(i64, Transform)]) -> (usize, usize) {
+    let mut best = (0, 1);
+    let mut run = 0;
+    for i in 1..frames.len() {
+        let gap = frames[i].0 - frames[i - 1].0;
+        let continues = gap > 0
+            && frames[i].1 == frames[run].1
+            && (i - run < 2 || gap == frames[run + 1].0 - frames[run].0);
+        if !continues {
+            run = if gap > 0 && frames[i].1 == frames[i - 1].1 {
+                i - 1
+            } else {
+                i
+            };
+        }
+        if i + 1 - run > best.1 - best.0 {
+            best = (run, i + 1);
+        }
+    }
+    best
+}
+
+/// The common coarse box of `boxes` and its block size (at most [`MEASURE_GRID`] blocks per axis).
+fn measure_box(boxes: impl Iterator<Item = IndexBox>) -> Option<(IndexBox, usize)> {
+    let bx = boxes.reduce(|a, b| a.union(&b))?;
+    let k = bx
+        .dims()
+        .iter()
+        .copied()
+        .max()
+        .unwrap_or(1)
+        .div_ceil(MEASURE_GRID)
+        .max(1);
+    Some((bx, k))
+}
+
+/// [`read_samples`] with each frame coarsened as it arrives: the frames' boxes and transforms come
+/// from their grid lists first (no voxels), so the measured box and the longest run are known
+/// before the reads, which then go into two reused frames. The same samples as reading all the
+/// frames and then coarsening them; `None` when that cannot be promised up front (a header or a
+/// read fails, or a frame's box or transform differs from its header's: the caller then reads
+/// the frames the other way, which also decides what a failed read means).
+fn samples_streamed(input: &FireInput, list: &[FrameFile], iso: bool) -> Option<Option<Samples>> {
+    let mut plan = StreamPlan::new(input, list)?;
+    std::thread::scope(|s| {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<FireFrame>>(0);
+        let (btx, brx) = std::sync::mpsc::channel::<FireFrame>();
+        s.spawn(move || {
+            for f in list {
+                let read = vdb::with_isolation(iso, || {
+                    vdb::read_frame_reusing(
+                        &f.path,
+                        &input.read_options(f.frame),
+                        brx.try_iter().last(),
+                    )
+                });
+                let stop = read.is_err();
+                if tx.send(read).is_err() || stop {
+                    break;
+                }
+            }
+        });
+        for (i, read) in rx.into_iter().enumerate() {
+            match read {
+                Ok(fire) => {
+                    plan.sample(i, &fire);
+                    let _ = btx.send(fire);
+                }
+                Err(_) => plan.failed = true,
+            }
+            if plan.failed {
+                break;
+            }
+        }
+    });
+    plan.samples().map(Some)
+}
+
+/// One measured frame: its burning temperatures, its coarse grid (frames in the longest run), its
+/// voxel size.
+type Sampled = (Vec<f32>, Option<Coarse>, f64);
+
+/// The samples of a window of frames, filled one frame at a time in any order: the frames' boxes
+/// and transforms from their grid lists (no voxels), so the longest run and the measured box are
+/// known before any frame is read.
+struct StreamPlan {
+    heads: Vec<(IndexBox, Transform)>,
+    frames: Vec<i64>,
+    best: (usize, usize),
+    bx: IndexBox,
+    k: usize,
+    /// Per frame of the window: its burning temperatures, its coarse grid (frames in the run),
+    /// its voxel size.
+    got: Vec<Option<Sampled>>,
+    /// A frame's box or transform differed from its header's (or a read failed).
+    failed: bool,
+}
+
+impl StreamPlan {
+    /// `None` when a header cannot be read or the longest run is shorter than three frames.
+    fn new(input: &FireInput, list: &[FrameFile]) -> Option<StreamPlan> {
+        let heads: Vec<(IndexBox, Transform)> = list
+            .iter()
+            .map(|f| vdb::frame_box(&f.path, &input.read_options(f.frame)))
+            .collect::<Result<_>>()
+            .ok()?;
+        let runs: Vec<(i64, Transform)> = list
+            .iter()
+            .zip(&heads)
+            .map(|(f, h)| (f.frame, h.1))
+            .collect();
+        let best = longest_run(&runs);
+        if best.1 - best.0 < 3 {
+            return None;
+        }
+        let (bx, k) = measure_box(heads[best.0..best.1].iter().map(|h| h.0))?;
+        Some(StreamPlan {
+            frames: list.iter().map(|f| f.frame).collect(),
+            got: vec![None; heads.len()],
+            heads,
+            best,
+            bx,
+            k,
+            failed: false,
+        })
+    }
+
+    /// Sample frame `i` of the window (raw: stored units, flame included).
+    fn sample(&mut self, i: usize, fire: &FireFrame) {
+        if (fire.bbox, fire.transform) != self.heads[i] {
+            self.failed = true;
+            return;
+        }
+        let mut burning = Vec::new();
+        burning_temperatures(fire, &mut burning);
+        let c = (self.best.0..self.best.1)
+            .contains(&i)
+            .then(|| coarse(fire, &self.bx, self.k));
+        self.got[i] = Some((burning, c, fire.voxel_size()));
+    }
+
+    /// The samples, once every frame is in (`None`: a frame is missing or failed).
+    fn samples(self) -> Option<Samples> {
+        if self.failed {
+            return None;
+        }
+        let mut burning = Vec::new();
+        let mut frames = Vec::new();
+        let mut voxel_size = None;
+        for (i, g) in self.got.into_iter().enumerate() {
+            let (b, c, h) = g?;
+            voxel_size.get_or_insert(h);
+            burning.extend(b);
+            if let Some(c) = c {
+                frames.push((c, self.frames[i]));
+            }
+        }
+        Some(Samples {
+            frames,
+            burning,
+            voxel_size: voxel_size?,
+        })
+    }
+}
+
+/// A measurement left to the run ([`resolve_spec_deferring`]): the run's units do not depend on it
+/// (the source or the flags fix the velocity magnitude and the temperature scale, and the request
+/// is not strict), so the run samples the measured frames as it reads them
+/// ([`Deferred::wants`], [`Deferred::sample`]) and [`Deferred::finish`] reads only the ones it did
+/// not (a chunk, a resumed run, frames past a short run). The detection is the one measuring
+/// first gives, value for value; only its warnings come after the run.
+pub struct Deferred {
+    req: SourceRequest,
+    m: Measurement,
+    probe: FireInput,
+    window: Option<Vec<FrameFile>>,
+    plan: Option<StreamPlan>,
+    iso: bool,
+}
+
+impl std::fmt::Debug for Deferred {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Deferred")
+            .field("window", &self.window)
+            .finish()
+    }
+}
+
+impl Deferred {
+    /// The window index of `f` when the measurement reads it and has not sampled it yet.
+    fn index(&self, f: &FrameFile) -> Option<usize> {
+        let p = self.plan.as_ref()?;
+        if p.failed {
+            return None;
+        }
+        let w = self.window.as_ref()?;
+        w.iter()
+            .position(|x| x.frame == f.frame && x.path == f.path)
+            .filter(|&i| p.got[i].is_none())
+    }
+    /// The measurement reads `f` (and has not sampled it yet).
+    pub fn wants(&self, f: &FrameFile) -> bool {
+        self.index(f).is_some()
+    }
+    /// Sample the raw frame of `f` (stored units, before the policy and the scales, flame read:
+    /// [`FireInput::read_reusing_sampled`]).
+    pub fn sample(&mut self, f: &FrameFile, raw: &FireFrame) {
+        if let Some(i) = self.index(f) {
+            if let Some(p) = self.plan.as_mut() {
+                p.sample(i, raw);
+            }
+        }
+    }
+    /// Read the frames the run did not sample, measure and decide: the detection measuring first
+    /// gives.
+    pub fn finish(self) -> Result<Detection> {
+        let Deferred {
+            req,
+            mut m,
+            probe,
+            window,
+            plan,
+            iso,
+        } = self;
+        let samples = match window {
+            None => None,
+            Some(w) => {
+                let streamed = plan.and_then(|mut p| {
+                    for (i, f) in w.iter().enumerate() {
+                        if p.failed {
+                            break;
+                        }
+                        if p.got[i].is_none() {
+                            let read = vdb::with_isolation(iso, || {
+                                vdb::read_frame(&f.path, &probe.read_options(f.frame))
+                            });
+                            match read {
+                                Ok(fire) => p.sample(i, &fire),
+                                Err(_) => p.failed = true,
+                            }
+                        }
+                    }
+                    p.samples()
+                });
+                match streamed {
+                    Some(s) => Some(s),
+                    None => samples_holding(&probe, &w, iso)?,
+                }
+            }
+        };
+        m.voxel_size = samples.as_ref().map_or(1.0, |s| s.voxel_size);
+        m.velocity = samples.as_ref().and_then(measure_velocity);
+        m.temperature = samples.as_ref().and_then(measure_temperature);
+        decide(&m, &req)
+    }
 }
 
 /// Temperatures of the burning voxels of `f`: flame ≥ 10 % of its maximum when there is a flame
@@ -1218,6 +1545,139 @@ fn measure_velocity(s: &Samples) -> Option<MeasuredVelocity> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A measurement left to the run gives the detection of measuring first, value for value,
+    /// whichever frames the run sampled (all, some, none: the rest are read at the end); the
+    /// measured values (and the warning of contradicting flags) only come then, the units before.
+    /// A request whose units need the measurement is not deferred.
+    #[test]
+    fn a_deferred_measurement_gives_the_detection_of_measuring_first() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let dir = root
+            .ancestors()
+            .map(|a| a.join("shared/fixtures/mantaflow-plume"))
+            .find(|p| p.join("fire_0001.vdb").is_file())
+            .expect("../shared/fixtures/mantaflow-plume is missing (see ../shared/README.md)");
+        let input = FireInput::new(dir.join("fire_$F4.vdb").to_string_lossy());
+        let spec = |req: SourceRequest| {
+            let mut s = RunSpec::new(input.clone());
+            s.input.source = Some(req);
+            s
+        };
+        // flags fix the units (world units per second contradicts this file: a warning)
+        let given = SourceRequest {
+            given: Given {
+                velocity_unit: Some(VelocityUnit::WorldPerSecond),
+                temperature_scale: Some(1.4),
+                ..Given::default()
+            },
+            ..SourceRequest::default()
+        };
+        let mut first = spec(given.clone());
+        let files = first.input.resolve().unwrap();
+        resolve_spec(&mut first, &files).unwrap();
+        let want = first.input.detection.clone().unwrap();
+        assert_eq!(want.warnings.len(), 1, "{:?}", want.warnings);
+        assert!(want.measured_velocity.is_some() && want.measured_temperature.is_some());
+        for sampled in [16usize, 11, 0] {
+            let mut s = spec(given.clone());
+            let d = resolve_spec_deferring(&mut s, &files).unwrap().unwrap();
+            let early = s.input.detection.clone().unwrap();
+            assert!(early.warnings.is_empty() && early.measured_velocity.is_none());
+            assert_eq!(
+                (
+                    early.velocity_unit,
+                    early.time_units_per_frame,
+                    early.velocity_scale
+                ),
+                (
+                    want.velocity_unit,
+                    want.time_units_per_frame,
+                    want.velocity_scale
+                )
+            );
+            assert_eq!(early.temperature_scale, want.temperature_scale);
+            assert_eq!(
+                early.implied_voxels_per_frame_per_unit,
+                want.implied_voxels_per_frame_per_unit
+            );
+            assert_eq!(s.input.names, first.input.names);
+            // the run's reads: the first `sampled` frames, each read as the run reads it
+            let mut d = d;
+            let mut n = 0;
+            for f in files.iter().take(sampled) {
+                let wanted = d.wants(f);
+                let fire = s
+                    .input
+                    .read_reusing_sampled(f.frame, &f.path, None, &mut |raw| d.sample(f, raw))
+                    .unwrap();
+                // the run's frame is the lean read's
+                assert!(fire.flame.is_none() && fire.fuel.is_none());
+                assert_eq!(
+                    fire.density,
+                    s.input.read(f.frame, &f.path).unwrap().density
+                );
+                n += usize::from(wanted && !d.wants(f));
+            }
+            // the window is frames 8-14 (seven around two thirds of 16)
+            assert_eq!(n, sampled.clamp(7, 14) - 7, "{sampled}");
+            assert_eq!(
+                d.finish().unwrap(),
+                want,
+                "{sampled} frames sampled by the run"
+            );
+        }
+        // the source leaves the magnitude open and no flag gives it: measured first
+        let mut s = spec(SourceRequest::default());
+        assert!(resolve_spec_deferring(&mut s, &files).unwrap().is_none());
+        assert!(s.input.detection.unwrap().measured_velocity.is_some());
+        // strict: measured first (a contradiction must stop the run before it writes)
+        let mut s = spec(SourceRequest {
+            strict: true,
+            ..given.clone()
+        });
+        assert!(resolve_spec_deferring(&mut s, &files).is_err());
+    }
+
+    /// The frames coarsened as they arrive (boxes from the grid lists) give the samples of
+    /// reading every frame first, bit for bit: the mantaflow plume, whose box grows every frame
+    /// (so the measured box is the union) and which has a flame grid (the burning statistic);
+    /// and a window with a frame that cannot be read goes the other way (the streamed reader
+    /// declines it).
+    #[test]
+    fn frames_coarsened_on_arrival_give_the_samples_of_holding_them() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let dir = root
+            .ancestors()
+            .map(|a| a.join("shared/fixtures/mantaflow-plume"))
+            .find(|p| p.join("fire_0001.vdb").is_file())
+            .expect("../shared/fixtures/mantaflow-plume is missing (see ../shared/README.md)");
+        let mut input = FireInput::new(dir.join("fire_$F4.vdb").to_string_lossy());
+        input.names = names_for(&preset(Some(Source::Mantaflow)), &GridNames::default());
+        let files = input.resolve().unwrap();
+        for window in [&files[9..16], &files[0..3], &files[4..11]] {
+            let held = samples_holding(&input, window, true).unwrap().unwrap();
+            assert_eq!(held.frames.len(), window.len());
+            assert!(!held.burning.is_empty());
+            let streamed = samples_streamed(&input, window, true).unwrap().unwrap();
+            assert!(streamed == held, "{:?}", window[0].frame);
+            // the in-process reader too
+            let streamed = samples_streamed(&input, window, false).unwrap().unwrap();
+            assert!(streamed == held, "{:?}", window[0].frame);
+        }
+        // a window whose middle file is not a VDB: not streamed; held, the sample ends there
+        let tmp = tempfile::tempdir().unwrap();
+        let mut bad = files[9..14].to_vec();
+        for f in bad.iter_mut() {
+            let to = tmp.path().join(f.path.file_name().unwrap());
+            std::fs::copy(&f.path, &to).unwrap();
+            f.path = to;
+        }
+        std::fs::write(&bad[3].path, b"not a vdb").unwrap();
+        assert!(samples_streamed(&input, &bad, true).is_none());
+        let held = samples_holding(&input, &bad, true).unwrap().unwrap();
+        assert_eq!(held.frames.len(), 3);
+    }
 
     /// A uniform flow keeps its speed (in the new voxels' units) in every block, edge blocks
     /// included, on a grid whose size no block count divides; density averages over the block.

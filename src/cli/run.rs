@@ -622,11 +622,17 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
     if args.output.output.is_none() {
         anyhow::bail!("--output: required");
     }
-    let mut session = Session::new(args.spec()?)?;
+    // the source measurement, when the units do not depend on it, on the frames the run reads
+    // (its warnings after the run)
+    let mut session = Session::new_deferring(args.spec()?)?;
+    let mut warned = false;
+    let mut line = String::new();
     if let Some(d) = &session.spec().input.detection {
-        eprintln!("{}", d.line());
+        line = d.line();
+        eprintln!("{line}");
         for w in &d.warnings {
             eprintln!("warning: {w}");
+            warned = true;
         }
     }
     let term = Terminal {
@@ -638,6 +644,15 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
         b.finish();
     }
     let report = result?;
+    if let Some(d) = &session.spec().input.detection {
+        // what the measurement on the run's frames added (the measured speed)
+        if d.line() != line {
+            eprintln!("{}", d.line());
+        }
+        for w in d.warnings.iter().filter(|_| !warned) {
+            eprintln!("warning: {w}");
+        }
+    }
     eprint!("{}", report.summary());
     Ok(ExitCode::SUCCESS)
 }

@@ -83,7 +83,7 @@ use isolation::{vdb_shared, Opened};
 pub use list::{bench_bare_read, drop_page_cache, file_metadata, file_stats, list_grids};
 pub use points::{point_attributes, read_points, read_points_with_attributes, write_points};
 use read::grid_list;
-pub use read::{read_frame, read_frame_reusing, roles, Roles};
+pub use read::{frame_box, read_frame, read_frame_reusing, roles, Roles};
 use write::finish;
 pub use write::{write_fire_frame, write_grids};
 

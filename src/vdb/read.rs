@@ -213,6 +213,15 @@ pub fn read_frame_reusing(
     Ok(f)
 }
 
+/// The index box and transform [`read_frame`] gives `path` with `opts`, from the grid list alone
+/// (no voxel is read): a reader that must know a frame's box before its voxels arrive (the source
+/// measurement) takes it from here.
+pub fn frame_box(path: &Path, opts: &ReadOptions) -> Result<(IndexBox, Transform)> {
+    let grids = super::list_grids(path)?;
+    let p = plan(path, &grids, opts)?;
+    Ok((p.bbox, p.transform))
+}
+
 /// [`read_frame`] through the isolated reader: it lists the grids (this process resolves the
 /// roles, the box and the budget from that list), then decodes the grids and fills them into the
 /// shared buffer, grid by grid; each grid is copied into the frame while the next one decodes.
