@@ -790,21 +790,24 @@ fn coarse(f: &FireFrame, bx: &IndexBox, k: usize) -> Coarse {
     let mut cnt = vec![0u32; n];
     let fd = f.dims.as_array();
     let clean = |v: f32| if v.is_finite() { v } else { 0.0 };
+    // the offset of the frame's box in `bx` per axis; rows outside `bx` are skipped, and along x
+    // only the voxels inside it are summed (the same sums in the same order as voxel by voxel)
+    let off = [0, 1, 2].map(|a| f.bbox.min[a] as i64 - bx.min[a] as i64);
+    let inside = |a: usize, v: usize| {
+        let l = off[a] + v as i64;
+        (0..d[a] as i64).contains(&l).then_some(l as usize)
+    };
+    let xs: Vec<usize> = (0..fd[0]).filter(|&i| inside(0, i).is_some()).collect();
+    let cd = c.dims;
     for kz in 0..fd[2] {
+        let Some(lz) = inside(2, kz) else { continue };
         for j in 0..fd[1] {
-            for i in 0..fd[0] {
-                let g = [
-                    f.bbox.min[0] as i64 + i as i64,
-                    f.bbox.min[1] as i64 + j as i64,
-                    f.bbox.min[2] as i64 + kz as i64,
-                ];
-                let l = [0, 1, 2].map(|a| g[a] - bx.min[a] as i64);
-                if (0..3).any(|a| l[a] < 0 || l[a] >= d[a] as i64) {
-                    continue;
-                }
-                let ci = [0, 1, 2].map(|a| l[a] as usize / k);
-                let ci = c.idx(ci[0], ci[1], ci[2]);
-                let fi = f.dims.idx(i, j, kz);
+            let Some(ly) = inside(1, j) else { continue };
+            let row = cd[0] * (ly / k + cd[1] * (lz / k));
+            let fr = f.dims.idx(0, j, kz);
+            for &i in &xs {
+                let ci = row + (off[0] + i as i64) as usize / k;
+                let fi = fr + i;
                 c.density[ci] += clean(f.density[fi]);
                 c.temperature[ci] += clean(f.temperature[fi]);
                 for a in 0..3 {
@@ -1198,9 +1201,10 @@ fn burning_temperatures(f: &FireFrame, out: &mut Vec<f32>) {
             .filter(|v| v.is_finite())
             .fold(0f32, f32::max)
     };
-    match &f.flame {
-        Some(fl) if max(fl) > 0.0 => {
-            let t = 0.1 * max(fl);
+    let flame_max = f.flame.as_deref().map(max);
+    match (&f.flame, flame_max) {
+        (Some(fl), Some(m)) if m > 0.0 => {
+            let t = 0.1 * m;
             out.extend(
                 fl.iter()
                     .zip(&f.temperature)
