@@ -583,7 +583,7 @@ const TILE_FIRE_T: usize = 3;
 #[cfg(target_arch = "x86_64")]
 const AMX_CALL: usize = 128;
 
-/// A thread's buffers of the AMX gather: the B tiles of a chunk and the kernel's buffers.
+/// A thread's buffers of the AMX gather: the A tiles of a chunk and the kernel's buffers.
 #[cfg(target_arch = "x86_64")]
 struct TileBufs {
     tiles: Vec<amx::Tile>,
@@ -665,12 +665,12 @@ struct TileTemps<'a> {
     norm: [(f32, f32); 2],
 }
 
-/// Writes the AMX input tiles of `c` flakes: per flake the 7 stencil voxels' bf16 (x, y, z, 0) as
-/// two pairs each (tile rows 2p, 2p+1) and the flake velocity in voxels/frame (rows 14, 15); the
-/// lanes past `c` in the last tile are zero. With `temps` (the extended modifier) the centre
-/// point's fourth lane is the fire's normalised temperature at the flake's voxel (the padded
-/// field's fourth lane, or computed the same way) and row 15's high half the flake's; the other
-/// points' fourth lanes stay 0.
+/// Writes the AMX input tiles of `c` flakes, one 64-byte row per flake: words 0..6 = the 7 stencil
+/// voxels' bf16 (x, y, z, 0) (the padded field's words as they are), word 7 = the flake velocity
+/// in voxels/frame (x, y, z, 0). With `temps` (the extended modifier) the centre point's fourth
+/// lane is the fire's normalised temperature at the flake's voxel (the padded field's fourth lane,
+/// or computed the same way) and word 7's the flake's; the other points' fourth lanes stay 0.
+/// Rows past `c` in the last tile are zero.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 fn gather_tiles(
@@ -684,9 +684,11 @@ fn gather_tiles(
     tiles: &mut [amx::Tile],
     vector: bool,
 ) {
-    let pair = |x: f32, y: f32| vfield::bf16(x) as u32 | (vfield::bf16(y) as u32) << 16;
+    let pair = |x: f32, y: f32| vfield::bf16(x) as u64 | (vfield::bf16(y) as u64) << 16;
+    // the fourth lane (a temperature or 0) only at the centre
+    const LOW48: u64 = (1 << 48) - 1;
     for (j, t) in tiles[..c.div_ceil(16)].iter_mut().enumerate() {
-        let t = t.pairs_mut();
+        let t = t.rows_mut();
         let n0 = 16 * j;
         let m = (c - n0).min(16);
         if let (true, 16, Src::Padded(field, st)) = (vector, m, src) {
@@ -708,7 +710,7 @@ fn gather_tiles(
                 continue;
             }
         }
-        for s in 0..m {
+        for (s, row) in t[..m].iter_mut().enumerate() {
             let n = n0 + s;
             match src {
                 Src::Padded(field, st) => {
@@ -716,10 +718,7 @@ fn gather_tiles(
                     for (p, &o) in st.iter().enumerate() {
                         // the padded index of an interior voxel ± one step stays inside
                         let x = field.bf[(ctr + o) as usize];
-                        t[2 * p][s] = x as u32;
-                        // the fourth lane (a temperature or 0) only at the centre
-                        let hi = (x >> 32) as u32;
-                        t[2 * p + 1][s] = if p == 0 { hi } else { hi & 0xffff };
+                        row[p] = if p == 0 { x } else { x & LOW48 };
                     }
                 }
                 Src::Direct(fire, vel, slots) => {
@@ -731,8 +730,7 @@ fn gather_tiles(
                         .iter()
                         .enumerate()
                     {
-                        t[2 * p][s] = pair(w[0], w[1]);
-                        t[2 * p + 1][s] = pair(w[2], if p == 0 { w0 } else { 0.0 });
+                        row[p] = pair(w[0], w[1]) | pair(w[2], if p == 0 { w0 } else { 0.0 }) << 32;
                     }
                 }
             }
@@ -740,18 +738,17 @@ fn gather_tiles(
                 let (mu, r) = tp.norm[0];
                 (tp.flake[n] - mu) * r
             });
-            t[14][s] = pair(v[0][n] * k[0], v[1][n] * k[1]);
-            t[15][s] = pair(v[2][n] * k[2], tf);
+            row[7] = pair(v[0][n] * k[0], v[1][n] * k[1]) | pair(v[2][n] * k[2], tf) << 32;
         }
-        for row in t.iter_mut() {
-            row[m..].fill(0);
+        for row in t[m..].iter_mut() {
+            *row = [0; 8];
         }
     }
 }
 
-/// A full tile of [`gather_tiles`] from the padded field with AVX-512: the stencil words moved
-/// by gathers (the same bits), the velocity and flake-temperature pairs converted by
-/// `vcvtneps2bf16` (the bits of `vfield::bf16`, tested in vfield). Returns false (nothing
+/// A full tile of [`gather_tiles`] from the padded field with AVX-512: each flake's 7 stencil
+/// words moved by one gather (the same bits), the velocity and flake-temperature pairs converted
+/// by `vcvtneps2bf16` (the bits of `vfield::bf16`, tested in vfield). Returns false (nothing
 /// written) when an index would fall outside the field, so the checked scalar loop runs.
 ///
 /// # Safety
@@ -765,7 +762,7 @@ unsafe fn gather_tile_avx512(
     v: [&[f32]; 3],
     k: [f32; 3],
     tf: Option<(&[f32], f32, f32)>,
-    t: &mut [[u32; 16]; 16],
+    t: &mut [[u64; 8]; 16],
 ) -> bool {
     use std::arch::x86_64::*;
     assert!(pad.len() >= 16 && v.iter().all(|x| x.len() >= 16));
@@ -786,26 +783,6 @@ unsafe fn gather_tile_avx512(
         if lo + omin < 0 || hi + omax >= bf.len() as isize {
             return false;
         }
-        let base = bf.as_ptr();
-        let low16 = _mm512_set1_epi32(0xffff);
-        let join = |a: __m256i, b: __m256i| _mm512_inserti64x4::<1>(_mm512_castsi256_si512(a), b);
-        for (p, &o) in st.iter().enumerate() {
-            let ip = _mm512_add_epi32(idx, _mm512_set1_epi32(o as i32));
-            let a = _mm512_i32gather_epi64::<8>(_mm512_castsi512_si256(ip), base as *const _);
-            let b =
-                _mm512_i32gather_epi64::<8>(_mm512_extracti64x4_epi64::<1>(ip), base as *const _);
-            let row_lo = join(_mm512_cvtepi64_epi32(a), _mm512_cvtepi64_epi32(b));
-            let mut row_hi = join(
-                _mm512_cvtepi64_epi32(_mm512_srli_epi64::<32>(a)),
-                _mm512_cvtepi64_epi32(_mm512_srli_epi64::<32>(b)),
-            );
-            if p > 0 {
-                // the fourth lane (a temperature or 0) only at the centre
-                row_hi = _mm512_and_si512(row_hi, low16);
-            }
-            _mm512_storeu_si512(t[2 * p].as_mut_ptr() as *mut _, row_lo);
-            _mm512_storeu_si512(t[2 * p + 1].as_mut_ptr() as *mut _, row_hi);
-        }
         let cv = |x: __m512| -> __m512i {
             _mm512_cvtepu16_epi32(std::mem::transmute::<__m256bh, __m256i>(
                 _mm512_cvtneps_pbh(x),
@@ -820,11 +797,50 @@ unsafe fn gather_tile_avx512(
             let x = _mm512_mul_ps(x, _mm512_set1_ps(r));
             r15 = _mm512_or_si512(r15, _mm512_slli_epi32::<16>(cv(x)));
         }
-        _mm512_storeu_si512(t[14].as_mut_ptr() as *mut _, r14);
-        _mm512_storeu_si512(t[15].as_mut_ptr() as *mut _, r15);
+        // word 7 of every flake: (r14, r15) as one u64
+        let mut vel = [0u64; 16];
+        let (w_lo, w_hi) = (
+            _mm512_unpacklo_epi32(r14, r15),
+            _mm512_unpackhi_epi32(r14, r15),
+        );
+        // unpack works per 128-bit lane: lo holds flakes 0,1 | 4,5 | 8,9 | 12,13, hi the others
+        let first =
+            _mm512_permutex2var_epi64(w_lo, _mm512_set_epi64(11, 10, 3, 2, 9, 8, 1, 0), w_hi);
+        let second =
+            _mm512_permutex2var_epi64(w_lo, _mm512_set_epi64(15, 14, 7, 6, 13, 12, 5, 4), w_hi);
+        _mm512_storeu_si512(vel.as_mut_ptr() as *mut _, first);
+        _mm512_storeu_si512(vel.as_mut_ptr().add(8) as *mut _, second);
+        // the fourth lane of points 1..6 masked to 0; word 7 replaced by the velocity
+        let keep = _mm512_set_epi64(0, LOW48_I, LOW48_I, LOW48_I, LOW48_I, LOW48_I, LOW48_I, -1);
+        let offs = _mm512_set_epi64(
+            0,
+            st[6] as i64,
+            st[5] as i64,
+            st[4] as i64,
+            st[3] as i64,
+            st[2] as i64,
+            st[1] as i64,
+            st[0] as i64,
+        );
+        let base = bf.as_ptr();
+        for (s, row) in t.iter_mut().enumerate() {
+            let ip = _mm512_add_epi64(_mm512_set1_epi64(pad[s] as i64), offs);
+            let g = _mm512_mask_i64gather_epi64::<8>(
+                _mm512_setzero_si512(),
+                0x7f,
+                ip,
+                base as *const _,
+            );
+            let w = _mm512_mask_set1_epi64(_mm512_and_si512(g, keep), 0x80, vel[s] as i64);
+            _mm512_storeu_si512(row.as_mut_ptr() as *mut _, w);
+        }
     }
     true
 }
+
+/// The low 48 bits (x, y, z of a stencil word) as an i64 lane.
+#[cfg(target_arch = "x86_64")]
+const LOW48_I: i64 = (1 << 48) - 1;
 
 impl Advector for NeuralAdvector {
     /// Per substep: Δv = modifier(stencil(voxel of p), v) in voxels/frame; v += Δv; p += v·dt_sub.

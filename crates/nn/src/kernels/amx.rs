@@ -8,15 +8,17 @@
 //! permission for the tile data (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`, a raw
 //! syscall, asked once per process). Any failure makes the path unavailable.
 //!
-//! Form: the transposed product `C = W · Xᵀ` per block of 16 samples. A tile = 16 output neurons ×
-//! 32 inputs of the weights (bf16, zero-padded), B tile = the block's activations in VNNI pairs
-//! (row `r` = inputs `2r, 2r+1` of the 16 samples), C tile = 16 outputs × 16 samples in f32, started
-//! from the bias. So every layer reads and writes feature-major rows, like the f32 kernels, and
-//! the network runs on any layer sizes up to [`MAX_DIM`] (padding K to 32, outputs to 16 or 32).
-//! Between layers an AVX-512 pass applies ReLU in f32 and converts pairs of output rows to bf16
-//! (round to nearest even, `vcvtne2ps2bf16`) interleaved into the next B tiles.
+//! Form: `C = X · Wᵀ` per block of 16 samples. A tile = the block's activations, one row per sample
+//! (32 bf16 inputs, zero-padded), B tile = 16 output neurons' weights in VNNI pairs (row `r` =
+//! inputs `2r, 2r+1`), C tile = 16 samples × 16 outputs in f32, started from zero. So the network
+//! runs on any layer sizes up to [`MAX_DIM`] (padding K to 32, outputs to 16 or 32), and a sample's
+//! outputs are one row of C: between layers an AVX-512 pass adds the bias (one register per 16
+//! outputs), applies ReLU and converts the row to bf16 (round to nearest even, `vcvtne2ps2bf16`)
+//! — which is already the next layer's A-tile row; no interleave, no bias tiles. The f32 input of
+//! [`run`] is converted to rows by a 16 × 16 transpose of bf16 pairs; the last layer's outputs are
+//! gathered back to feature-major rows.
 //!
-//! Determinism: element `(o, s)` of C depends only on the weights and sample `s`'s column, so a
+//! Determinism: element `(s, o)` of C depends only on the weights and sample `s`'s row, so a
 //! sample's result never depends on its position, the tile or the thread. The rounding of the
 //! TMUL's f32 sums is implementation specific (no sequential recipe reproduces it, see
 //! docs/networks.md): the same CPU model gives the same bits, another may differ in the last bits.
@@ -102,9 +104,9 @@ pub fn enable() -> bool {
     })
 }
 
-/// One 16 × 64-byte tile, cache-line aligned. As an input of [`run_tiles`]: the B tile of a block
-/// of 16 samples, row `r` = inputs `2r, 2r + 1` of the 16 samples as bf16 pairs (sample `s` at
-/// bytes `64r + 4s`, input `2r` in the low half).
+/// One 16 × 64-byte tile, cache-line aligned. As an input of [`run_tiles`]: the A tile of a block
+/// of 16 samples, row `s` = sample `s`'s 32 bf16 inputs (input `i` at bytes `64s + 2i`; a row is
+/// 8 little-endian `u64` words of 4 inputs each, see [`Tile::rows_mut`]).
 #[repr(C, align(64))]
 #[derive(Clone, Copy)]
 pub struct Tile(pub [u8; 1024]);
@@ -113,11 +115,12 @@ impl Tile {
     /// A zero tile.
     pub const ZERO: Tile = Tile([0; 1024]);
 
-    /// The tile as 16 rows × 16 u32 (bf16 pairs): `[r][s]`.
+    /// The tile as 16 rows (samples) × 8 u64 words: word `w` of row `s` = inputs `4w..4w + 4` of
+    /// sample `s`, input `4w` in the low 16 bits.
     #[inline]
-    pub fn pairs_mut(&mut self) -> &mut [[u32; 16]; 16] {
-        // SAFETY: 1024 bytes, 64-byte aligned ⇒ a valid, aligned [[u32; 16]; 16].
-        unsafe { &mut *(self.0.as_mut_ptr() as *mut [[u32; 16]; 16]) }
+    pub fn rows_mut(&mut self) -> &mut [[u64; 8]; 16] {
+        // SAFETY: 1024 bytes, 64-byte aligned ⇒ a valid, aligned [[u64; 8]; 16].
+        unsafe { &mut *(self.0.as_mut_ptr() as *mut [[u64; 8]; 16]) }
     }
 }
 
@@ -129,13 +132,14 @@ impl std::fmt::Debug for Tile {
 
 const ZERO: Tile = Tile::ZERO;
 
-/// One layer packed for the tiles: `nt` (1 or 2) A tiles of weights (row `o` = output `16t + o`,
-/// 32 bf16 inputs) and bias tiles (row `o` = the bias of output `16t + o` 16 times, f32).
+/// One layer packed for the tiles: `nt` (1 or 2) B tiles of weights (tile `t` row `r` column `n`
+/// = the bf16 pair of inputs `2r, 2r + 1` of output `16t + n`; zero past the layer) and the bias
+/// (f32, zero past the outputs).
 struct Layer {
     in_dim: usize,
     out_dim: usize,
     w: [Tile; 2],
-    bias: [Tile; 2],
+    bias: [f32; 32],
     nt: usize,
 }
 
@@ -185,19 +189,16 @@ impl Net {
                     in_dim: d.in_dim,
                     out_dim: d.out_dim,
                     w: [ZERO; 2],
-                    bias: [ZERO; 2],
+                    bias: [0.0; 32],
                     nt: d.out_dim.div_ceil(16),
                 };
                 for o in 0..d.out_dim {
-                    let (t, r) = (o / 16, o % 16);
+                    let (t, n) = (o / 16, o % 16);
                     for i in 0..d.in_dim {
-                        let at = r * 64 + 2 * i;
+                        let at = (i / 2) * 64 + 4 * n + 2 * (i % 2);
                         l.w[t].0[at..at + 2].copy_from_slice(&bf16(d.weight(o, i)).to_le_bytes());
                     }
-                    for s in 0..16 {
-                        let at = r * 64 + 4 * s;
-                        l.bias[t].0[at..at + 4].copy_from_slice(&d.b[o].to_le_bytes());
-                    }
+                    l.bias[o] = d.b[o];
                 }
                 l
             })
@@ -277,8 +278,8 @@ unsafe fn configure() {
     CONFIGURED.with(|c| c.set(true));
 }
 
-/// Buffers of one tile of samples: `y` = f32 layer outputs (32 rows, row stride `tile`), `v` = the
-/// next layer's B tiles (one per block of 16 samples).
+/// Buffers of one call of up to `tile` samples: `y` = the f32 C tiles of a layer (two per block of
+/// 16 samples: outputs 0..16 and 16..32), `v` = the next layer's A tiles (one per block).
 #[derive(Clone)]
 pub struct Buf {
     tile: usize,
@@ -298,7 +299,6 @@ impl Buf {
         assert!(tile.is_multiple_of(16), "AMX buffers for {tile} samples");
         Buf {
             tile,
-            // 32 rows × tile f32 = 32·tile·4 bytes = tile/8 tiles
             y: vec![ZERO; tile / 8],
             v: vec![ZERO; tile / 16],
         }
@@ -328,12 +328,17 @@ pub(crate) unsafe fn run(
     // SAFETY: the caller's contract covers every pointer below; buffers are sized for the tile.
     unsafe {
         let v = buf.v.as_mut_ptr() as *mut u8;
-        to_vnni(x, xs, net.layers[0].in_dim, c, v, false);
+        to_rows(x, xs, net.layers[0].in_dim, c, v);
         run_from(net, v, c, out, os, buf);
     }
 }
 
-/// [`run`] from the first layer's B tiles at `input` (`c.div_ceil(16)` tiles).
+/// [`run`] from the first layer's A tiles at `input` (`c.div_ceil(16)` tiles).
+///
+/// Per layer: the weights in tmm4 (outputs 0..16) and tmm5 (16..32); per pair of blocks the A
+/// tiles in tmm2/tmm3 and the C tiles (from zero) in tmm0/tmm1 and tmm6/tmm7, stored to `y`;
+/// then one AVX-512 pass adds the bias, applies ReLU and converts each sample's outputs to one
+/// bf16 row of the next layer's A tile (or, after the last layer, gathers the output columns).
 ///
 /// # Safety
 /// As [`run`]; `input` holds the tiles (it may be `buf.v`).
@@ -343,8 +348,7 @@ unsafe fn run_from(net: &Net, input: *const u8, c: usize, out: *mut f32, os: usi
     unsafe {
         configure();
         let blocks = c.div_ceil(16);
-        let ys = buf.tile;
-        let y = buf.y.as_mut_ptr() as *mut f32;
+        let y = buf.y.as_mut_ptr() as *mut u8;
         let v = buf.v.as_mut_ptr() as *mut u8;
         let nl = net.layers.len();
         for (l, ly) in net.layers.iter().enumerate() {
@@ -355,81 +359,149 @@ unsafe fn run_from(net: &Net, input: *const u8, c: usize, out: *mut f32, os: usi
                 let w1 = ly.w[1].0.as_ptr();
                 asm!("tileloadd tmm5, [{b} + {s}*1]", b = in(reg) w1, s = in(reg) 64usize, options(nostack));
             }
-            let (b0, b1) = (ly.bias[0].0.as_ptr(), ly.bias[1].0.as_ptr());
-            let cs = ys * 4; // C rows are rows of y
             let mut j = 0;
             while j < blocks {
-                let pair = j + 1 < blocks;
                 let va = src.add(j * 1024);
-                let ya = y.add(16 * j) as *mut u8;
-                if pair {
+                // block j's C tiles at y + 2048 j (outputs 0..16) and + 1024 (16..32)
+                let ya = y.add(2048 * j);
+                if j + 1 < blocks {
                     // two blocks at once: 2 or 4 independent tdpbf16ps
                     let vb = va.add(1024);
-                    let yb = ya.add(64);
-                    asm!(
-                        "tileloadd tmm2, [{va} + {s}*1]",
-                        "tileloadd tmm3, [{vb} + {s}*1]",
-                        "tileloadd tmm0, [{b0} + {s}*1]",
-                        "tileloadd tmm6, [{b0} + {s}*1]",
-                        "tdpbf16ps tmm0, tmm4, tmm2",
-                        "tdpbf16ps tmm6, tmm4, tmm3",
-                        "tilestored [{ya} + {cs}*1], tmm0",
-                        "tilestored [{yb} + {cs}*1], tmm6",
-                        va = in(reg) va, vb = in(reg) vb, b0 = in(reg) b0, s = in(reg) 64usize,
-                        ya = in(reg) ya, yb = in(reg) yb, cs = in(reg) cs, options(nostack)
-                    );
+                    let yb = ya.add(2048);
                     if ly.nt == 2 {
-                        let (ya, yb) = (ya.add(16 * cs), yb.add(16 * cs));
                         asm!(
-                            "tileloadd tmm1, [{b1} + {s}*1]",
-                            "tileloadd tmm7, [{b1} + {s}*1]",
-                            "tdpbf16ps tmm1, tmm5, tmm2",
-                            "tdpbf16ps tmm7, tmm5, tmm3",
-                            "tilestored [{ya} + {cs}*1], tmm1",
-                            "tilestored [{yb} + {cs}*1], tmm7",
-                            b1 = in(reg) b1, s = in(reg) 64usize,
-                            ya = in(reg) ya, yb = in(reg) yb, cs = in(reg) cs, options(nostack)
+                            "tileloadd tmm2, [{va} + {s}*1]",
+                            "tileloadd tmm3, [{vb} + {s}*1]",
+                            "tilezero tmm0",
+                            "tilezero tmm6",
+                            "tilezero tmm1",
+                            "tilezero tmm7",
+                            "tdpbf16ps tmm0, tmm2, tmm4",
+                            "tdpbf16ps tmm6, tmm3, tmm4",
+                            "tdpbf16ps tmm1, tmm2, tmm5",
+                            "tdpbf16ps tmm7, tmm3, tmm5",
+                            "tilestored [{ya} + {s}*1], tmm0",
+                            "tilestored [{yb} + {s}*1], tmm6",
+                            "tilestored [{ya1} + {s}*1], tmm1",
+                            "tilestored [{yb1} + {s}*1], tmm7",
+                            va = in(reg) va, vb = in(reg) vb, s = in(reg) 64usize,
+                            ya = in(reg) ya, yb = in(reg) yb, ya1 = in(reg) ya.add(1024),
+                            yb1 = in(reg) yb.add(1024), options(nostack)
+                        );
+                    } else {
+                        asm!(
+                            "tileloadd tmm2, [{va} + {s}*1]",
+                            "tileloadd tmm3, [{vb} + {s}*1]",
+                            "tilezero tmm0",
+                            "tilezero tmm6",
+                            "tdpbf16ps tmm0, tmm2, tmm4",
+                            "tdpbf16ps tmm6, tmm3, tmm4",
+                            "tilestored [{ya} + {s}*1], tmm0",
+                            "tilestored [{yb} + {s}*1], tmm6",
+                            va = in(reg) va, vb = in(reg) vb, s = in(reg) 64usize,
+                            ya = in(reg) ya, yb = in(reg) yb, options(nostack)
                         );
                     }
                     j += 2;
                 } else {
                     asm!(
                         "tileloadd tmm2, [{va} + {s}*1]",
-                        "tileloadd tmm0, [{b0} + {s}*1]",
-                        "tdpbf16ps tmm0, tmm4, tmm2",
-                        "tilestored [{ya} + {cs}*1], tmm0",
-                        va = in(reg) va, b0 = in(reg) b0, s = in(reg) 64usize,
-                        ya = in(reg) ya, cs = in(reg) cs, options(nostack)
+                        "tilezero tmm0",
+                        "tdpbf16ps tmm0, tmm2, tmm4",
+                        "tilestored [{ya} + {s}*1], tmm0",
+                        va = in(reg) va, s = in(reg) 64usize, ya = in(reg) ya, options(nostack)
                     );
                     if ly.nt == 2 {
-                        let ya = ya.add(16 * cs);
                         asm!(
-                            "tileloadd tmm1, [{b1} + {s}*1]",
-                            "tdpbf16ps tmm1, tmm5, tmm2",
-                            "tilestored [{ya} + {cs}*1], tmm1",
-                            b1 = in(reg) b1, s = in(reg) 64usize,
-                            ya = in(reg) ya, cs = in(reg) cs, options(nostack)
+                            "tilezero tmm1",
+                            "tdpbf16ps tmm1, tmm2, tmm5",
+                            "tilestored [{ya} + {s}*1], tmm1",
+                            s = in(reg) 64usize, ya = in(reg) ya.add(1024), options(nostack)
                         );
                     }
                     j += 1;
                 }
             }
             if l + 1 < nl {
-                to_vnni(y, ys, ly.out_dim, c, v, true);
+                // a pass of its own after the products (measured: interleaving it one pair
+                // behind the products was no faster)
+                to_next(y, ly, blocks, v);
             } else {
-                for o in 0..ly.out_dim {
-                    std::ptr::copy_nonoverlapping(y.add(o * ys), out.add(o * os), c);
-                }
+                to_out(y, ly, c, out, os);
             }
         }
     }
 }
 
-/// Converts `rows` f32 rows of `c` samples (stride `xs`) into B tiles: tile `j` row `r` = inputs
-/// `2r, 2r+1` of samples `16j..16j+16` interleaved as bf16 pairs; rows past the inputs are zero
-/// (their weights are zero too, and a stale value could be NaN). `relu` clamps at 0 first.
+/// The hidden layer's C tiles of `blocks` blocks at `y` → the next layer's A tiles at `v`: per
+/// sample row, `max(C + bias, 0)` (outputs past the layer forced to 0, so a 0·inf of a zero weight
+/// never reaches the next layer) converted to bf16 (`vcvtne2ps2bf16`: round to nearest even)
+/// as one 64-byte row.
 #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
-unsafe fn to_vnni(x: *const f32, xs: usize, rows: usize, c: usize, v: *mut u8, relu: bool) {
+unsafe fn to_next(y: *const u8, ly: &Layer, blocks: usize, v: *mut u8) {
+    let n0 = ly.out_dim.min(16);
+    let n1 = ly.out_dim.saturating_sub(16);
+    let m0: __mmask16 = ((1u32 << n0) - 1) as u16;
+    let m1: __mmask16 = ((1u32 << n1) - 1) as u16;
+    let z = _mm512_setzero_ps();
+    // SAFETY: reads inside the C tiles of `blocks` blocks, writes inside their A tiles; the bias
+    // array holds 32 values.
+    unsafe {
+        let b0 = _mm512_loadu_ps(ly.bias.as_ptr());
+        let b1 = _mm512_loadu_ps(ly.bias.as_ptr().add(16));
+        for j in 0..blocks {
+            let c0 = y.add(2048 * j) as *const f32;
+            let c1 = c0.add(256);
+            let t = v.add(1024 * j);
+            for s in 0..16 {
+                let a = _mm512_max_ps(
+                    _mm512_maskz_add_ps(m0, _mm512_load_ps(c0.add(16 * s)), b0),
+                    z,
+                );
+                let b = if n1 > 0 {
+                    _mm512_max_ps(
+                        _mm512_maskz_add_ps(m1, _mm512_load_ps(c1.add(16 * s)), b1),
+                        z,
+                    )
+                } else {
+                    z
+                };
+                let h: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(b, a));
+                _mm512_store_si512(t.add(64 * s) as *mut __m512i, h);
+            }
+        }
+    }
+}
+
+/// The last layer's C tiles at `y` → output row `o` of sample `j` at `out[o * os + j]` (a column
+/// of the C tile gathered per block, + bias).
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn to_out(y: *const u8, ly: &Layer, c: usize, out: *mut f32, os: usize) {
+    let col = _mm512_set_epi32(
+        240, 224, 208, 192, 176, 160, 144, 128, 112, 96, 80, 64, 48, 32, 16, 0,
+    );
+    // SAFETY: the gathers read inside the C tiles of `c.div_ceil(16)` blocks; the masked stores
+    // write the c values of each output row.
+    unsafe {
+        for j in 0..c.div_ceil(16) {
+            let n = (c - 16 * j).min(16);
+            let m: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
+            for o in 0..ly.out_dim {
+                let base = (y.add(2048 * j + 1024 * (o / 16)) as *const f32).add(o % 16);
+                let g = _mm512_i32gather_ps::<4>(col, base);
+                let r = _mm512_add_ps(g, _mm512_set1_ps(ly.bias[o]));
+                _mm512_mask_storeu_ps(out.add(o * os + 16 * j), m, r);
+            }
+        }
+    }
+}
+
+/// Converts `rows` f32 rows of `c` samples (stride `xs`) into A tiles: tile `j` row `s` = the
+/// inputs of sample `16j + s` as bf16 (round to nearest even), zero past the inputs and past the
+/// samples. Per block: the inputs in pairs across the 16 samples (`vcvtne2ps2bf16` and an
+/// interleave), then a 16 × 16 transpose of the pairs.
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn to_rows(x: *const f32, xs: usize, rows: usize, c: usize, v: *mut u8) {
     // interleave: result word 2i = low half word i (input 2r), 2i + 1 = high half word i (2r + 1)
     let idx = _mm512_set_epi16(
         31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4,
@@ -443,28 +515,57 @@ unsafe fn to_vnni(x: *const f32, xs: usize, rows: usize, c: usize, v: *mut u8, r
         for j in 0..blocks {
             let n = (c - 16 * j).min(16);
             let m: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
-            let t = v.add(j * 1024);
-            for r in 0..16 {
-                let dst = t.add(r * 64) as *mut __m512i;
-                if r >= pairs {
-                    _mm512_store_si512(dst, _mm512_setzero_si512());
-                    continue;
-                }
-                let mut a = _mm512_maskz_loadu_ps(m, x.add(2 * r * xs + 16 * j));
-                let mut b = if 2 * r + 1 < rows {
+            let mut p = [_mm512_setzero_si512(); 16];
+            for (r, pr) in p.iter_mut().enumerate().take(pairs) {
+                let a = _mm512_maskz_loadu_ps(m, x.add(2 * r * xs + 16 * j));
+                let b = if 2 * r + 1 < rows {
                     _mm512_maskz_loadu_ps(m, x.add((2 * r + 1) * xs + 16 * j))
                 } else {
                     z
                 };
-                if relu {
-                    a = _mm512_max_ps(a, z);
-                    b = _mm512_max_ps(b, z);
-                }
                 let h: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(b, a));
-                _mm512_store_si512(dst, _mm512_permutexvar_epi16(idx, h));
+                *pr = _mm512_permutexvar_epi16(idx, h);
+            }
+            let t = transpose16(p);
+            for (s, row) in t.iter().enumerate() {
+                _mm512_store_si512(v.add(1024 * j + 64 * s) as *mut __m512i, *row);
             }
         }
     }
+}
+
+/// The 16 × 16 transpose of 32-bit elements: `out[c]` lane `r` = `r_in[r]` lane `c`.
+#[target_feature(enable = "avx512f")]
+fn transpose16(r: [__m512i; 16]) -> [__m512i; 16] {
+    let mut t = [_mm512_setzero_si512(); 16];
+    for i in 0..8 {
+        // per 128-bit lane: (r[2i][0], r[2i+1][0], r[2i][1], r[2i+1][1]) and elements 2, 3
+        t[2 * i] = _mm512_unpacklo_epi32(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm512_unpackhi_epi32(r[2 * i], r[2 * i + 1]);
+    }
+    let mut u = [_mm512_setzero_si512(); 16];
+    for g in 0..4 {
+        // u[4g + e] lane L = rows 4g..4g+4, element 4L + e
+        let (a, b) = (t[4 * g], t[4 * g + 2]);
+        let (c, d) = (t[4 * g + 1], t[4 * g + 3]);
+        u[4 * g] = _mm512_unpacklo_epi64(a, b);
+        u[4 * g + 1] = _mm512_unpackhi_epi64(a, b);
+        u[4 * g + 2] = _mm512_unpacklo_epi64(c, d);
+        u[4 * g + 3] = _mm512_unpackhi_epi64(c, d);
+    }
+    let mut o = [_mm512_setzero_si512(); 16];
+    for e in 0..4 {
+        // lanes 0/2 and 1/3 of row groups (0, 1) and (2, 3)
+        let v0 = _mm512_shuffle_i32x4::<0x88>(u[e], u[4 + e]);
+        let w0 = _mm512_shuffle_i32x4::<0xdd>(u[e], u[4 + e]);
+        let v1 = _mm512_shuffle_i32x4::<0x88>(u[8 + e], u[12 + e]);
+        let w1 = _mm512_shuffle_i32x4::<0xdd>(u[8 + e], u[12 + e]);
+        o[e] = _mm512_shuffle_i32x4::<0x88>(v0, v1);
+        o[8 + e] = _mm512_shuffle_i32x4::<0xdd>(v0, v1);
+        o[4 + e] = _mm512_shuffle_i32x4::<0x88>(w0, w1);
+        o[12 + e] = _mm512_shuffle_i32x4::<0xdd>(w0, w1);
+    }
+    o
 }
 
 /// Runs `net` (packed from a network of the same shape as `m`) through [`run`] with slices.

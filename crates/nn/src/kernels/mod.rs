@@ -992,7 +992,7 @@ mod tests {
     /// activation to the neighbouring bf16 moves the output by ~2⁻⁸ of a term), rms ≤ 1e-3 (measured ≤ 1.2e-4); vs f32
     /// scalar |Δ| ≤ 0.1·(1 + |y|), rms ≤ 1.5e-2 (measured 1e-3–7e-3; bf16 keeps 8 bits: 2⁻⁹ relative per rounding
     /// through up to four layers of random weights).
-    /// `amx::run_tiles` on B tiles written by hand (bf16 pairs, the layout a gather writes) gives
+    /// `amx::run_tiles` on A tiles written by hand (a bf16 row per sample, the layout a gather writes) gives
     /// the bits of the f32-input AMX path on the same (bf16-exact) inputs, for partial blocks and
     /// calls of up to 128 samples.
     #[test]
@@ -1017,13 +1017,13 @@ mod tests {
                     .collect();
                 let mut tiles = vec![amx::Tile::ZERO; n.div_ceil(16)];
                 for s in 0..n {
-                    let t = tiles[s / 16].pairs_mut();
-                    for r in 0..16 {
-                        let at = |i: usize| amx::bf16(x[i * n + s]) as u32;
-                        // rows past the inputs are zero (a zero weight times NaN is NaN)
-                        let lo = if 2 * r < ni { at(2 * r) } else { 0 };
-                        let hi = if 2 * r + 1 < ni { at(2 * r + 1) } else { 0 };
-                        t[r][s % 16] = lo | hi << 16;
+                    let row = &mut tiles[s / 16].rows_mut()[s % 16];
+                    for (w, word) in row.iter_mut().enumerate() {
+                        // inputs past the network's are zero (a zero weight times NaN is NaN)
+                        *word = (0..4)
+                            .filter(|q| 4 * w + q < ni)
+                            .map(|q| (amx::bf16(x[(4 * w + q) * n + s]) as u64) << (16 * q))
+                            .fold(0, |a, b| a | b);
                     }
                 }
                 let net = amx::Net::new(&m).unwrap();
@@ -1041,6 +1041,72 @@ mod tests {
                 );
                 let b = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                 assert_eq!(b(&got), b(&want), "{dims:?} n {n}");
+            }
+        }
+    }
+
+    /// A non-finite sample (NaN, ±inf in one input or all) on the AMX path leaves every other
+    /// sample's bits unchanged, and its own outputs have the emulation's class: NaN where it is
+    /// NaN, the same infinity, else within the emulation bound (a zero-padded input or output
+    /// never turns an infinity into a 0·inf NaN). Odd sizes: partial blocks and calls.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn amx_non_finite_samples_stay_in_their_row() {
+        if !Isa::Amx.is_available() {
+            eprintln!("NOTE: this CPU/OS has no AMX-BF16: the AMX path is not tested here");
+            return;
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for dims in [&[24usize, 30, 24, 12, 3][..], &[5, 15, 5, 2], &[32, 17, 32]] {
+            let m = random_mlp(dims, 61);
+            let (ni, no) = (dims[0], m.out_dim());
+            for n in [1usize, 17, 37, 145] {
+                let x = random_input(ni, n, 3 + n as u64);
+                let run = |x: &[f32]| {
+                    let mut out = vec![f32::NAN; no * n];
+                    let mut sc = Scratch::new(m.max_width(), 128);
+                    forward(
+                        &m,
+                        x,
+                        n,
+                        &mut out,
+                        &mut Exec::caller(&mut sc).with_isa(Isa::Amx),
+                    );
+                    out
+                };
+                let base = run(&x);
+                let bad = n / 2;
+                for (case, v) in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY]
+                    .iter()
+                    .enumerate()
+                {
+                    for all in [false, true] {
+                        let mut xb = x.clone();
+                        for f in 0..ni {
+                            if all || f == (case + n) % ni {
+                                xb[f * n + bad] = *v;
+                            }
+                        }
+                        let got = run(&xb);
+                        for s in (0..n).filter(|&s| s != bad) {
+                            let col = |v: &[f32]| (0..no).map(|o| v[o * n + s]).collect::<Vec<_>>();
+                            assert_eq!(bits(&col(&got)), bits(&col(&base)), "{dims:?} n {n} s {s}");
+                        }
+                        let xs: Vec<f32> = (0..ni).map(|f| xb[f * n + bad]).collect();
+                        for (o, e) in amx::emulate(&m, &xs).into_iter().enumerate() {
+                            let g = got[o * n + bad];
+                            let ok = if e.is_nan() || e.is_infinite() {
+                                g.to_bits() == e.to_bits() || (e.is_nan() && g.is_nan())
+                            } else {
+                                (g - e).abs() <= 2e-2 * (1.0 + e.abs())
+                            };
+                            assert!(
+                                ok,
+                                "{dims:?} n {n} {v} all {all} o {o}: amx {g} vs bf16 model {e}"
+                            );
+                        }
+                    }
+                }
             }
         }
     }
