@@ -288,8 +288,12 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<ExitCode> {
         "{:<10} {:>12} {:>12} {:>10} {:>12} {:>10}",
         "path", "peak GFLOP/s", "generator", "% peak", "modifier", "% peak"
     )?;
+    let mut amx_peak = None;
     for isa in Isa::available() {
         let pk = nn::kernels::fma_peak_gflops_isa(isa);
+        if isa == Isa::Amx {
+            amx_peak = Some(pk);
+        }
         let g = nn::measure_forward_gflops(isa, &model.generator, 200_000, 0.2);
         let m = nn::measure_forward_gflops(isa, &model.modifier, 50_000, 0.2);
         writeln!(
@@ -304,9 +308,28 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<ExitCode> {
         writeln!(csv, "kernels,generator/{name},,,,{g:.3},,")?;
         writeln!(csv, "kernels,modifier/{name},,,,,{m:.3},")?;
     }
+    // the advector's form of the AMX path: A tiles written by its gather, calls of 128 samples
+    let tiles = amx_peak
+        .and_then(|pk| nn::measure_tiles_gflops(&model.modifier, 50_000, 0.2).map(|t| (pk, t)));
+    if let Some((pk, t)) = tiles {
+        writeln!(
+            out,
+            "{:<10} {pk:>12.1} {:>12} {:>10} {t:>12.1} {:>9.0}%",
+            "amx-tiles",
+            "-",
+            "-",
+            100.0 * t / pk
+        )?;
+        writeln!(csv, "kernels,modifier/amx-tiles,,,,,{t:.3},")?;
+    }
     writeln!(
         out,
-        "(scalar: the peak is one lane of mul+add; the scalar kernel is auto-vectorised with SSE2, so it can exceed 100 %)"
+        "(scalar: the peak is one lane of mul+add; the scalar kernel is auto-vectorised with SSE2, so it can exceed 100 %{})",
+        if tiles.is_some() {
+            "; amx-tiles: the neural advector's form, input tiles ready from its gather"
+        } else {
+            ""
+        }
     )?;
 
     // the neural variants of the scaling table: the model as it is (its own modifier step) on

@@ -987,145 +987,171 @@ impl Advector for NeuralAdvector {
         )
             .into_par_iter()
             .for_each(|(px, py, pz, vx, vy, vz, tt, age, mut st)| {
-                let c = px.len();
-                let mut dv = [0f32; 3 * FLAKE_CHUNK];
-                let mut pad = [0u32; FLAKE_CHUNK];
-                let mut lin = [0u32; FLAKE_CHUNK];
-                // wind + turbulence at every flake, held over the frame's substeps
-                let mut extra = [[0f32; 3]; FLAKE_CHUNK];
-                if let Some(f) = forces {
-                    for n in 0..c {
-                        extra[n] = f.air_extra([px[n], py[n], pz[n]]);
+                CHUNK_BUFS.with(|cb| {
+                    let c = px.len();
+                    // this thread's buffers (every value read below is written first for this
+                    // chunk: no zeroing per chunk)
+                    let mut cb = cb.borrow_mut();
+                    let ChunkBufs {
+                        dv,
+                        pad,
+                        lin,
+                        extra,
+                    } = &mut *cb;
+                    let (dv, pad, lin) = (&mut dv[..], &mut pad[..], &mut lin[..]);
+                    // wind + turbulence at every flake, held over the frame's substeps
+                    if let Some(f) = forces {
+                        for n in 0..c {
+                            extra[n] = f.air_extra([px[n], py[n], pz[n]]);
+                        }
                     }
-                }
-                for _ in 0..evals {
-                    // the voxel of every flake (clamped into the box), padded and unpadded
-                    field.voxels([&*px, &*py, &*pz], &mut pad, &mut lin, vector);
-                    match tnet {
-                        #[cfg(target_arch = "x86_64")]
-                        Some(net) => TILE_BUFS.with(|b| {
-                            // phase split: gather the whole chunk, then the network in calls
-                            // of AMX_CALL samples (no tile is loaded right after its stores)
-                            let mut b = b.borrow_mut();
-                            let b = b.get_or_insert_with(|| TileBufs {
-                                tiles: vec![amx::Tile::ZERO; FLAKE_CHUNK / 16],
-                                buf: amx::Buf::new(AMX_CALL),
-                            });
-                            let v = frame.net_slices([&*vx, &*vy, &*vz]);
-                            let temps = extended.then_some(TileTemps {
-                                flake: &*tt,
-                                fire: &fire.temperature,
-                                norm: tnorm,
-                            });
-                            gather_tiles(
-                                src,
-                                &pad,
-                                &lin,
-                                v,
-                                kn,
-                                temps,
-                                c,
-                                &mut b.tiles,
-                                vector_gather,
-                            );
-                            let mut t0 = 0;
-                            while t0 < c {
-                                let m = (c - t0).min(AMX_CALL);
-                                amx::run_tiles(
-                                    net,
-                                    &b.tiles[t0 / 16..],
-                                    m,
-                                    &mut dv[t0..3 * c],
+                    for _ in 0..evals {
+                        // the voxel of every flake (clamped into the box), padded and unpadded
+                        field.voxels([&*px, &*py, &*pz], pad, lin, vector);
+                        match tnet {
+                            #[cfg(target_arch = "x86_64")]
+                            Some(net) => TILE_BUFS.with(|b| {
+                                // phase split: gather the whole chunk, then the network in calls
+                                // of AMX_CALL samples (no tile is loaded right after its stores)
+                                let mut b = b.borrow_mut();
+                                let b = b.get_or_insert_with(|| TileBufs {
+                                    tiles: vec![amx::Tile::ZERO; FLAKE_CHUNK / 16],
+                                    buf: amx::Buf::new(AMX_CALL),
+                                });
+                                let v = frame.net_slices([&*vx, &*vy, &*vz]);
+                                let temps = extended.then_some(TileTemps {
+                                    flake: &*tt,
+                                    fire: &fire.temperature,
+                                    norm: tnorm,
+                                });
+                                gather_tiles(
+                                    src,
+                                    pad,
+                                    lin,
+                                    v,
+                                    kn,
+                                    temps,
                                     c,
-                                    &mut b.buf,
+                                    &mut b.tiles,
+                                    vector_gather,
                                 );
-                                t0 += m;
-                            }
-                        }),
-                        _ => kernels::with_thread_scratch(width, |sc| {
-                            let fill = Stencil {
-                                src,
-                                pad: &pad,
-                                lin: &lin,
-                                v: frame.net_slices([&*vx, &*vy, &*vz]),
-                                k: kn,
-                                extended: extended.then_some((&*tt, &fire.temperature[..])),
-                            };
-                            model.infer(
-                                Head::DeltaV,
+                                let mut t0 = 0;
+                                while t0 < c {
+                                    let m = (c - t0).min(AMX_CALL);
+                                    amx::run_tiles(
+                                        net,
+                                        &b.tiles[t0 / 16..],
+                                        m,
+                                        &mut dv[t0..3 * c],
+                                        c,
+                                        &mut b.buf,
+                                    );
+                                    t0 += m;
+                                }
+                            }),
+                            _ => kernels::with_thread_scratch(width, |sc| {
+                                let fill = Stencil {
+                                    src,
+                                    pad,
+                                    lin,
+                                    v: frame.net_slices([&*vx, &*vy, &*vz]),
+                                    k: kn,
+                                    extended: extended.then_some((&*tt, &fire.temperature[..])),
+                                };
+                                model.infer(
+                                    Head::DeltaV,
+                                    c,
+                                    &fill,
+                                    &mut dv[..3 * c],
+                                    &mut Exec::caller(sc).with_isa(isa),
+                                );
+                            }),
+                        }
+                        // Δv from the network's axes back into the field's (exact)
+                        frame.dv_from_net(dv, c);
+                        if forces.is_none() && collider.is_none() {
+                            // no per-move terms: every move of a flake in closed form, one
+                            // vectorisable pass (a per-substep model has one move per evaluation:
+                            // the same arithmetic as the general loop below)
+                            vfield::integrate(
+                                &mv,
+                                &fire.temperature,
+                                &lin[..c],
+                                &dv[..3 * c],
                                 c,
-                                &fill,
-                                &mut dv[..3 * c],
-                                &mut Exec::caller(sc).with_isa(isa),
+                                [&mut *px, &mut *py, &mut *pz],
+                                [&mut *vx, &mut *vy, &mut *vz],
+                                &mut *tt,
+                                vector,
                             );
-                        }),
-                    }
-                    // Δv from the network's axes back into the field's (exact)
-                    frame.dv_from_net(&mut dv, c);
-                    if forces.is_none() && collider.is_none() {
-                        // no per-move terms: every move of a flake in closed form, one
-                        // vectorisable pass (a per-substep model has one move per evaluation:
-                        // the same arithmetic as the general loop below)
-                        vfield::integrate(
-                            &mv,
-                            &fire.temperature,
-                            &lin[..c],
-                            &dv[..3 * c],
-                            c,
-                            [&mut *px, &mut *py, &mut *pz],
-                            [&mut *vx, &mut *vy, &mut *vz],
-                            &mut *tt,
-                            vector,
-                        );
-                        continue;
-                    }
-                    if moves > 1 {
-                        dv[..3 * c].iter_mut().for_each(|d| *d *= share);
-                    }
-                    for n in 0..c {
-                        // t relaxes towards heat·T/(heat+cool) (exact for frozen T)
-                        let t_fire = fire.temperature[lin[n] as usize];
-                        let eq = if rate > 0.0 {
-                            heat * t_fire / rate
-                        } else {
-                            0.0
-                        };
-                        for _ in 0..moves {
-                            let p0 = [px[n], py[n], pz[n]];
-                            let v0 = [vx[n], vy[n], vz[n]];
-                            // v (voxels/frame) += Δv, back to world/s
-                            vx[n] = (vx[n] * k[0] + dv[n]) * kinv[0];
-                            vy[n] = (vy[n] * k[1] + dv[c + n]) * kinv[1];
-                            vz[n] = (vz[n] * k[2] + dv[2 * c + n]) * kinv[2];
-                            px[n] += vx[n] * h;
-                            py[n] += vy[n] * h;
-                            pz[n] += vz[n] * h;
-                            tt[n] = eq + (tt[n] - eq) * decay;
-                            // after the network's Δv and the move: the explicit ember terms,
-                            // then keep the flake outside obstacles
-                            let mut p = [px[n], py[n], pz[n]];
-                            let mut v = [vx[n], vy[n], vz[n]];
-                            let mut b = st.as_deref().map_or(0, |s| s[n]);
-                            if let Some(f) = forces {
-                                let u = crate::ember::fire_velocity(fire, p);
-                                f.kick(h, 1.0, &mut p, &mut v, v0, u, extra[n], b);
-                            }
-                            if let Some(col) = collider {
-                                col.resolve(h, p0, &mut p, &mut v, &mut b);
-                            }
-                            [px[n], py[n], pz[n]] = p;
-                            [vx[n], vy[n], vz[n]] = v;
-                            if let Some(s) = st.as_deref_mut() {
-                                s[n] = b;
+                            continue;
+                        }
+                        if moves > 1 {
+                            dv[..3 * c].iter_mut().for_each(|d| *d *= share);
+                        }
+                        for n in 0..c {
+                            // t relaxes towards heat·T/(heat+cool) (exact for frozen T)
+                            let t_fire = fire.temperature[lin[n] as usize];
+                            let eq = if rate > 0.0 {
+                                heat * t_fire / rate
+                            } else {
+                                0.0
+                            };
+                            for _ in 0..moves {
+                                let p0 = [px[n], py[n], pz[n]];
+                                let v0 = [vx[n], vy[n], vz[n]];
+                                // v (voxels/frame) += Δv, back to world/s
+                                vx[n] = (vx[n] * k[0] + dv[n]) * kinv[0];
+                                vy[n] = (vy[n] * k[1] + dv[c + n]) * kinv[1];
+                                vz[n] = (vz[n] * k[2] + dv[2 * c + n]) * kinv[2];
+                                px[n] += vx[n] * h;
+                                py[n] += vy[n] * h;
+                                pz[n] += vz[n] * h;
+                                tt[n] = eq + (tt[n] - eq) * decay;
+                                // after the network's Δv and the move: the explicit ember terms,
+                                // then keep the flake outside obstacles
+                                let mut p = [px[n], py[n], pz[n]];
+                                let mut v = [vx[n], vy[n], vz[n]];
+                                let mut b = st.as_deref().map_or(0, |s| s[n]);
+                                if let Some(f) = forces {
+                                    let u = crate::ember::fire_velocity(fire, p);
+                                    f.kick(h, 1.0, &mut p, &mut v, v0, u, extra[n], b);
+                                }
+                                if let Some(col) = collider {
+                                    col.resolve(h, p0, &mut p, &mut v, &mut b);
+                                }
+                                [px[n], py[n], pz[n]] = p;
+                                [vx[n], vy[n], vz[n]] = v;
+                                if let Some(s) = st.as_deref_mut() {
+                                    s[n] = b;
+                                }
                             }
                         }
                     }
-                }
-                for a in age.iter_mut() {
-                    *a += ctx.dt;
-                }
+                    for a in age.iter_mut() {
+                        *a += ctx.dt;
+                    }
+                })
             });
     }
+}
+
+/// A thread's per-chunk buffers of [`NeuralAdvector::advect`]: Δv (3 rows), the padded and
+/// unpadded voxel of every flake, the held wind + turbulence.
+struct ChunkBufs {
+    dv: Vec<f32>,
+    pad: Vec<u32>,
+    lin: Vec<u32>,
+    extra: Vec<[f32; 3]>,
+}
+
+thread_local! {
+    static CHUNK_BUFS: std::cell::RefCell<ChunkBufs> = std::cell::RefCell::new(ChunkBufs {
+        dv: vec![0.0; 3 * FLAKE_CHUNK],
+        pad: vec![0; FLAKE_CHUNK],
+        lin: vec![0; FLAKE_CHUNK],
+        extra: vec![[0.0; 3]; FLAKE_CHUNK],
+    });
 }
 
 /// The modifier's features of a chunk of flakes: the 7-point stencil of the fire velocity at each

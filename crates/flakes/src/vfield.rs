@@ -142,18 +142,10 @@ impl VelField {
     /// [`VelField::geometry`]. One pass over two columns (a parallel min/max).
     pub fn flake_box(&self, y: &[f32], z: &[f32]) -> [[usize; 2]; 2] {
         let range = |a: usize, c: &[f32]| -> [usize; 2] {
-            let (lo, hi, nan) = c
-                .par_chunks(1 << 14)
-                .map(|c| {
-                    c.iter().fold(
-                        (f32::INFINITY, f32::NEG_INFINITY, false),
-                        |(lo, hi, nan), &x| (lo.min(x), hi.max(x), nan | x.is_nan()),
-                    )
-                })
-                .reduce(
-                    || (f32::INFINITY, f32::NEG_INFINITY, false),
-                    |a, b| (a.0.min(b.0), a.1.max(b.1), a.2 | b.2),
-                );
+            let (lo, hi, nan) = c.par_chunks(1 << 14).map(min_max_nan).reduce(
+                || (f32::INFINITY, f32::NEG_INFINITY, false),
+                |a, b| (a.0.min(b.0), a.1.max(b.1), a.2 | b.2),
+            );
             if lo > hi {
                 // no finite coordinate: NaN flakes read voxel 0, none reads nothing
                 return if nan { [0, 3] } else { [0, 0] };
@@ -205,6 +197,33 @@ impl VelField {
             pad[n] = (i + 1 + p0 * (j + 1 + p1 * (k + 1))) as u32;
         }
     }
+}
+
+/// The smallest and the largest non-NaN value of `c` (±inf when there is none) and whether `c`
+/// holds a NaN: `f32::min`/`max` folded over the values, written as 16 independent compare-and-
+/// select lanes so it vectorises (a NaN never compares, so it never replaces a bound; of the
+/// zeros −0 and +0 either may be kept, which maps to the same voxel).
+fn min_max_nan(c: &[f32]) -> (f32, f32, bool) {
+    let mut lo = [f32::INFINITY; 16];
+    let mut hi = [f32::NEG_INFINITY; 16];
+    let mut nan = [false; 16];
+    let mut it = c.chunks_exact(16);
+    for ch in &mut it {
+        for i in 0..16 {
+            let x = ch[i];
+            lo[i] = if x < lo[i] { x } else { lo[i] };
+            hi[i] = if x > hi[i] { x } else { hi[i] };
+            nan[i] |= x.is_nan();
+        }
+    }
+    for (i, &x) in it.remainder().iter().enumerate() {
+        lo[i] = if x < lo[i] { x } else { lo[i] };
+        hi[i] = if x > hi[i] { x } else { hi[i] };
+        nan[i] |= x.is_nan();
+    }
+    let lo = lo.iter().fold(f32::INFINITY, |a, &b| a.min(b));
+    let hi = hi.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    (lo, hi, nan.iter().any(|&b| b))
 }
 
 /// Whether the AVX-512F loops may run.
@@ -674,6 +693,37 @@ mod tests {
     /// The box [`VelField::flake_box`] returns holds every flake's 7 stencil points (padded rows
     /// and planes), for flakes inside, outside, on the faces, NaN and ±inf; and it is the
     /// smallest such box of whole rows.
+    #[test]
+    fn the_lane_min_max_is_the_folded_min_max() {
+        let fold = |c: &[f32]| {
+            c.iter().fold(
+                (f32::INFINITY, f32::NEG_INFINITY, false),
+                |(l, h, n), &x| (l.min(x), h.max(x), n | x.is_nan()),
+            )
+        };
+        let sp = special();
+        for len in [0usize, 1, 5, 16, 17, 40, 100] {
+            for at in [None, Some(0), Some(len / 2), Some(len.saturating_sub(1))] {
+                for &v in &sp {
+                    let mut c: Vec<f32> = (0..len).map(|i| ((i * 37) % 23) as f32 - 11.5).collect();
+                    if let (Some(a), true) = (at, len > 0) {
+                        c[a] = v;
+                    }
+                    let (l, h, n) = min_max_nan(&c);
+                    let (fl, fh, fnan) = fold(&c);
+                    assert_eq!(
+                        (l.to_bits(), h.to_bits(), n),
+                        (fl.to_bits(), fh.to_bits(), fnan),
+                        "{len} {at:?} {v}"
+                    );
+                }
+            }
+        }
+        // all NaN: no bound
+        let (l, h, n) = min_max_nan(&[f32::NAN; 20]);
+        assert!(l == f32::INFINITY && h == f32::NEG_INFINITY && n);
+    }
+
     #[test]
     fn the_flake_box_holds_every_stencil_read() {
         let fire = plume_frame(&PlumeParams::small(), 3);

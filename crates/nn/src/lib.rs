@@ -22,8 +22,8 @@ pub mod optim;
 
 pub use embedded::DEFAULT_MODEL_BYTES;
 pub use kernels::{
-    fma_peak_gflops, forward, measure_forward_gflops, Exec, Isa, Kernel, Scratch, Threads,
-    DEFAULT_TILE,
+    fma_peak_gflops, forward, measure_forward_gflops, measure_tiles_gflops, Exec, Isa, Kernel,
+    Scratch, Threads, DEFAULT_TILE,
 };
 pub use mlp::{Dense, Mlp};
 pub use model::{

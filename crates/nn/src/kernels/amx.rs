@@ -526,6 +526,49 @@ unsafe fn to_rows(x: *const f32, xs: usize, rows: usize, c: usize, v: *mut u8) {
                 let h: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(b, a));
                 *pr = _mm512_permutexvar_epi16(idx, h);
             }
+            if pairs <= 4 {
+                // at most 8 inputs (the generator's 5): a 4 × 16 transpose, each row's 4 words
+                // moved to the front of an otherwise zero row
+                let (t0, t1) = (
+                    _mm512_unpacklo_epi32(p[0], p[1]),
+                    _mm512_unpackhi_epi32(p[0], p[1]),
+                );
+                let (t2, t3) = (
+                    _mm512_unpacklo_epi32(p[2], p[3]),
+                    _mm512_unpackhi_epi32(p[2], p[3]),
+                );
+                // u[e] lane L = row 4L + e
+                let u = [
+                    _mm512_unpacklo_epi64(t0, t2),
+                    _mm512_unpackhi_epi64(t0, t2),
+                    _mm512_unpacklo_epi64(t1, t3),
+                    _mm512_unpackhi_epi64(t1, t3),
+                ];
+                for s in 0..16 {
+                    let l = (4 * (s / 4)) as i32;
+                    let idx = _mm512_set_epi32(
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                        l + 3,
+                        l + 2,
+                        l + 1,
+                        l,
+                    );
+                    let row = _mm512_maskz_permutexvar_epi32(0x000f, idx, u[s % 4]);
+                    _mm512_store_si512(v.add(1024 * j + 64 * s) as *mut __m512i, row);
+                }
+                continue;
+            }
             let t = transpose16(p);
             for (s, row) in t.iter().enumerate() {
                 _mm512_store_si512(v.add(1024 * j + 64 * s) as *mut __m512i, *row);

@@ -775,6 +775,62 @@ pub fn fma_peak_gflops() -> f64 {
     fma_peak_gflops_isa(Isa::detect())
 }
 
+/// Measured single-thread throughput (GFLOP/s, as [`measure_forward_gflops`]) of `mlp` on the
+/// AMX path fed with ready A tiles ([`amx::run_tiles`], calls of 128 samples: the neural
+/// advector's gathered-tile form), `n` random samples; `None` without AMX or for a network the
+/// path does not run.
+pub fn measure_tiles_gflops(mlp: &Mlp, n: usize, min_seconds: f64) -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !amx::enable() {
+            return None;
+        }
+        let net = amx::Net::new(mlp)?;
+        let n = n.div_ceil(16) * 16;
+        let mut c =
+            fireflakes_base::rng::Counter::new(0, 0, 1, fireflakes_base::rng::Stream::Training);
+        let mut tiles = vec![amx::Tile::ZERO; n / 16];
+        for t in &mut tiles {
+            for row in t.rows_mut() {
+                for (w, word) in row.iter_mut().enumerate() {
+                    *word = (0..4)
+                        .filter(|q| 4 * w + q < mlp.in_dim())
+                        .map(|q| (amx::bf16(c.normal()) as u64) << (16 * q))
+                        .fold(0, |a, b| a | b);
+                }
+            }
+        }
+        const CALL: usize = 128;
+        let mut buf = amx::Buf::new(CALL);
+        let mut out = vec![0.0f32; mlp.out_dim() * n];
+        let mut run = || {
+            let mut t0 = 0;
+            while t0 < n {
+                let m = (n - t0).min(CALL);
+                amx::run_tiles(&net, &tiles[t0 / 16..], m, &mut out[t0..], n, &mut buf);
+                t0 += m;
+            }
+        };
+        run(); // warm up
+        let start = std::time::Instant::now();
+        let mut best = f64::INFINITY;
+        let mut runs = 0;
+        while runs < 3 || start.elapsed().as_secs_f64() < min_seconds {
+            let t = std::time::Instant::now();
+            run();
+            best = best.min(t.elapsed().as_secs_f64());
+            runs += 1;
+        }
+        std::hint::black_box(&out);
+        Some(2.0 * mlp.macs() as f64 * n as f64 / best / 1e9)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (mlp, n, min_seconds);
+        None
+    }
+}
+
 /// Measured single-thread forward throughput of `mlp` with `isa` on `n` random feature-major samples:
 /// GFLOP/s = 2·Σ(in·out)·n / t, best of repeated runs over at least `min_seconds`. For the `bench`
 /// command (next to [`fma_peak_gflops`]) and the benches.
