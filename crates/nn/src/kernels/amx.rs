@@ -15,8 +15,8 @@
 //! outputs are one row of C: between layers an AVX-512 pass adds the bias (one register per 16
 //! outputs), applies ReLU and converts the row to bf16 (round to nearest even, `vcvtne2ps2bf16`)
 //! — which is already the next layer's A-tile row; no interleave, no bias tiles. The f32 input of
-//! [`run`] is converted to rows by a 16 × 16 transpose of bf16 pairs; the last layer's outputs are
-//! gathered back to feature-major rows.
+//! the generic entry (`run`) is converted to rows by a 16 × 16 transpose of bf16 pairs; the last
+//! layer's outputs are gathered back to feature-major rows.
 //!
 //! Determinism: element `(s, o)` of C depends only on the weights and sample `s`'s row, so a
 //! sample's result never depends on its position, the tile or the thread. The rounding of the
