@@ -408,9 +408,12 @@ pub struct RolloutAdvector {
 
 impl RolloutAdvector {
     /// The physics advector with `motion`; the neural one with `model` and the same heating and
-    /// cooling rates (its kernel path the run's default, [`NeuralAdvector::new`]).
+    /// cooling rates. Its kernel path is the f32 path of the detected one ([`fireflakes_nn::Isa::f32_path`]):
+    /// the samples a training machine collects do not depend on whether it has AMX (bf16), and
+    /// AVX2 and AVX-512 machines give the same bits.
     pub fn new(motion: MotionParams, model: Arc<Model>) -> Self {
         let mut neural = NeuralAdvector::new(model);
+        neural.isa = neural.isa.f32_path();
         neural.heat_rate = motion.heat_rate;
         neural.cool_rate = motion.cool_rate;
         RolloutAdvector {
@@ -1140,9 +1143,11 @@ mod tests {
         };
         let start = flakes.clone();
         adv.advect(&ctx, &mut flakes);
-        // the flakes moved as the neural advector moves them …
+        // the flakes moved as the neural advector moves them on the f32 path (never bf16) …
         let mut neural = start.clone();
         let mut na = NeuralAdvector::new(model);
+        assert!(!adv.neural.isa.is_bf16(), "{}", adv.neural.isa.name());
+        na.isa = na.isa.f32_path();
         na.heat_rate = motion.heat_rate;
         na.cool_rate = motion.cool_rate;
         na.advect(&ctx, &mut neural);
