@@ -1550,18 +1550,22 @@ fn measure_velocity(s: &Samples) -> Option<MeasuredVelocity> {
 mod tests {
     use super::*;
 
+    /// The shared mantaflow plume (../shared/fixtures/mantaflow-plume).
+    fn plume_dir() -> std::path::PathBuf {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .ancestors()
+            .map(|a| a.join("shared/fixtures/mantaflow-plume"))
+            .find(|p| p.join("fire_0001.vdb").is_file())
+            .expect("../shared/fixtures/mantaflow-plume is missing (see ../shared/README.md)")
+    }
+
     /// A measurement left to the run gives the detection of measuring first, value for value,
     /// whichever frames the run sampled (all, some, none: the rest are read at the end); the
     /// measured values (and the warning of contradicting flags) only come then, the units before.
     /// A request whose units need the measurement is not deferred.
     #[test]
     fn a_deferred_measurement_gives_the_detection_of_measuring_first() {
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-        let dir = root
-            .ancestors()
-            .map(|a| a.join("shared/fixtures/mantaflow-plume"))
-            .find(|p| p.join("fire_0001.vdb").is_file())
-            .expect("../shared/fixtures/mantaflow-plume is missing (see ../shared/README.md)");
+        let dir = plume_dir();
         let input = FireInput::new(dir.join("fire_$F4.vdb").to_string_lossy());
         let spec = |req: SourceRequest| {
             let mut s = RunSpec::new(input.clone());
@@ -1650,12 +1654,7 @@ mod tests {
     /// declines it).
     #[test]
     fn frames_coarsened_on_arrival_give_the_samples_of_holding_them() {
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-        let dir = root
-            .ancestors()
-            .map(|a| a.join("shared/fixtures/mantaflow-plume"))
-            .find(|p| p.join("fire_0001.vdb").is_file())
-            .expect("../shared/fixtures/mantaflow-plume is missing (see ../shared/README.md)");
+        let dir = plume_dir();
         let mut input = FireInput::new(dir.join("fire_$F4.vdb").to_string_lossy());
         input.names = names_for(&preset(Some(Source::Mantaflow)), &GridNames::default());
         let files = input.resolve().unwrap();

@@ -821,6 +821,17 @@ impl Dataset {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The physics with only the flow's pull (no quadratic drag, lift or buoyancy): in a uniform
+    /// flow dv/dτ = c_flow (u − v), which the integrator solves exactly.
+    fn flow_only() -> MotionParams {
+        MotionParams {
+            c_buoy: 0.0,
+            c_lift: 0.0,
+            c_drag: 0.0,
+            ..MotionParams::default()
+        }
+    }
     use fireflakes_base::field::{IndexBox, Transform};
 
     /// A 12×12×12 frame of uniform flow `u` (world/s) with a hot, dense 6³ core.
@@ -979,12 +990,7 @@ mod tests {
         // frames, so flakes born in frame 1 (v = u1) relax towards u2 afterwards.
         for step in [ModifierStep::Substep, ModifierStep::Frame] {
             let cfg = DatasetConfig {
-                motion: MotionParams {
-                    c_buoy: 0.0,
-                    c_lift: 0.0,
-                    c_drag: 0.0,
-                    ..MotionParams::default()
-                },
+                motion: flow_only(),
                 seed: 2,
                 modifier_step: step,
                 ..DatasetConfig::default()
@@ -1201,12 +1207,7 @@ mod tests {
         // velocity, so its flakes born in frame 1 still have v = u1 at the start of frame 3, where
         // the physics flakes have relaxed towards u2.
         let cfg = DatasetConfig {
-            motion: MotionParams {
-                c_buoy: 0.0,
-                c_lift: 0.0,
-                c_drag: 0.0,
-                ..MotionParams::default()
-            },
+            motion: flow_only(),
             seed: 3,
             modifier_step: ModifierStep::Frame,
             ..DatasetConfig::default()
