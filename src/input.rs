@@ -156,12 +156,7 @@ impl FireInput {
         path: &std::path::Path,
         reuse: Option<FireFrame>,
     ) -> Result<FireFrame> {
-        let opts = ReadOptions {
-            flame_fuel: false,
-            ..self.read_options(frame)
-        };
-        let fire = vdb::read_frame_reusing(path, &opts, reuse)?;
-        self.finish_read(fire, frame, path)
+        self.read_raw(frame, path, reuse, None)
     }
 
     /// [`FireInput::read_reusing`] that first shows `sample` the raw frame (stored units, before
@@ -174,11 +169,29 @@ impl FireInput {
         reuse: Option<FireFrame>,
         sample: &mut dyn FnMut(&FireFrame),
     ) -> Result<FireFrame> {
-        let mut fire = vdb::read_frame_reusing(path, &self.read_options(frame), reuse)?;
-        fire.frame = frame;
-        sample(&fire);
-        fire.flame = None;
-        fire.fuel = None;
+        self.read_raw(frame, path, reuse, Some(sample))
+    }
+
+    /// The read of [`FireInput::read_reusing`]; with `sample`, flame and fuel are read too and
+    /// `sample` sees the raw frame before they are dropped and the policy and units applied.
+    fn read_raw(
+        &self,
+        frame: i64,
+        path: &std::path::Path,
+        reuse: Option<FireFrame>,
+        sample: Option<&mut dyn FnMut(&FireFrame)>,
+    ) -> Result<FireFrame> {
+        let opts = ReadOptions {
+            flame_fuel: sample.is_some(),
+            ..self.read_options(frame)
+        };
+        let mut fire = vdb::read_frame_reusing(path, &opts, reuse)?;
+        if let Some(sample) = sample {
+            fire.frame = frame;
+            sample(&fire);
+            fire.flame = None;
+            fire.fuel = None;
+        }
         self.finish_read(fire, frame, path)
     }
 

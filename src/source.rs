@@ -352,6 +352,16 @@ pub fn detect(input: &FireInput, frames: &[FrameFile], req: &SourceRequest) -> R
     decide(&measure(input, frames, req)?, req)
 }
 
+impl Measurement {
+    /// The head's measurement completed by the frames' samples (none: nothing measured).
+    fn measured(mut self, samples: Option<&Samples>) -> Measurement {
+        self.voxel_size = samples.map_or(1.0, |s| s.voxel_size);
+        self.velocity = samples.and_then(measure_velocity);
+        self.temperature = samples.and_then(measure_temperature);
+        self
+    }
+}
+
 /// Read the first frame's metadata and grids, recognise the source (or take `req.source`) and
 /// measure the velocity and temperature scales on a few frames (see the module docs).
 pub fn measure(
@@ -359,12 +369,9 @@ pub fn measure(
     frames: &[FrameFile],
     req: &SourceRequest,
 ) -> Result<Measurement> {
-    let (mut m, probe) = measure_head(input, frames, req)?;
+    let (m, probe) = measure_head(input, frames, req)?;
     let samples = read_samples(&probe, frames)?;
-    m.voxel_size = samples.as_ref().map_or(1.0, |s| s.voxel_size);
-    m.velocity = samples.as_ref().and_then(measure_velocity);
-    m.temperature = samples.as_ref().and_then(measure_temperature);
-    Ok(m)
+    Ok(m.measured(samples.as_ref()))
 }
 
 /// [`measure`] up to the frames: the source, its grid names, the fps; and the input to read the
@@ -683,10 +690,7 @@ fn resolve(spec: &mut RunSpec, frames: &[FrameFile], defer: bool) -> Result<Opti
         d
     } else {
         let samples = read_samples(&probe, &whole)?;
-        m.voxel_size = samples.as_ref().map_or(1.0, |s| s.voxel_size);
-        m.velocity = samples.as_ref().and_then(measure_velocity);
-        m.temperature = samples.as_ref().and_then(measure_temperature);
-        decide(&m, &req)?
+        decide(&m.measured(samples.as_ref()), &req)?
     };
     spec.input.names = d.names.clone();
     spec.input.units = d.units();
@@ -1153,7 +1157,7 @@ impl Deferred {
     pub fn finish(self) -> Result<Detection> {
         let Deferred {
             req,
-            mut m,
+            m,
             probe,
             window,
             plan,
@@ -1185,10 +1189,7 @@ impl Deferred {
                 }
             }
         };
-        m.voxel_size = samples.as_ref().map_or(1.0, |s| s.voxel_size);
-        m.velocity = samples.as_ref().and_then(measure_velocity);
-        m.temperature = samples.as_ref().and_then(measure_temperature);
-        decide(&m, &req)
+        decide(&m.measured(samples.as_ref()), &req)
     }
 }
 
