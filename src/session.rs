@@ -1261,16 +1261,17 @@ impl Session {
             Some(k) => k.finish(),
             None => Ok(()),
         });
-        // the deferred source measurement: the frames the run did not read, then the detection
-        // (after a failed run it stays without the measured values)
-        let result = result.and_then(|_| match self.deferred.take() {
+        // the deferred source measurement: the frames the run did not read, then the detection;
+        // after a failed run too, so that its stats hold the measured values as when measuring
+        // first (the run's own error stays the one reported)
+        let result = match self.deferred.take() {
             Some(d) => {
-                let d = d.into_inner().unwrap_or_else(|e| e.into_inner()).finish()?;
-                self.spec.input.detection = Some(d);
-                Ok(())
+                let finished = d.into_inner().unwrap_or_else(|e| e.into_inner()).finish();
+                let finished = finished.map(|d| self.spec.input.detection = Some(d));
+                result.and(finished)
             }
-            None => Ok(()),
-        });
+            None => result,
+        };
         if let Some(p) = &self.spec.stats {
             self.write_stats(p, &report, &params, amount)?;
         }
