@@ -905,6 +905,7 @@ impl Advector for NeuralAdvector {
         } else {
             [(0.0, 1.0); 2]
         };
+        guard.geometry(fire);
         if padded {
             // the AMX gather of the extended modifier reads the fire temperature from the field
             let w = (extended && tnet.is_some())
@@ -912,16 +913,12 @@ impl Advector for NeuralAdvector {
             // one evaluation per frame (a per-frame model): only the rows and planes the
             // flakes' stencils read now (the rest is never read); several (per substep): the
             // flakes move between them, so the whole field
-            guard.geometry(fire);
-            let pd = guard.pd;
-            let [rows, planes] = if evals == 1 {
-                guard.flake_box(&flakes.py, &flakes.pz)
+            if evals == 1 {
+                let [rows, planes] = guard.flake_box(&flakes.py, &flakes.pz);
+                guard.rebuild_box(fire, vel_net, kn, tnet.is_some(), w, rows, planes);
             } else {
-                [[0, pd[1]], [0, pd[2]]]
-            };
-            guard.rebuild_box(fire, vel_net, kn, tnet.is_some(), w, rows, planes);
-        } else {
-            guard.geometry(fire);
+                guard.rebuild(fire, vel_net, kn, tnet.is_some(), w);
+            }
         }
         let field = &*guard;
         let src = if padded {

@@ -50,8 +50,8 @@ impl VelField {
         fire.dims.as_array().iter().map(|x| x + 2).product()
     }
 
-    /// [`VelField::rebuild_box`] of the whole field (the advector builds only the flakes' box).
-    #[cfg(test)]
+    /// [`VelField::rebuild_box`] of the whole field (the advector's per-substep models; per-frame
+    /// ones build only the flakes' box, [`VelField::flake_box`]).
     pub fn rebuild(
         &mut self,
         fire: &FireFrame,
@@ -690,9 +690,8 @@ mod tests {
         }
     }
 
-    /// The box [`VelField::flake_box`] returns holds every flake's 7 stencil points (padded rows
-    /// and planes), for flakes inside, outside, on the faces, NaN and ±inf; and it is the
-    /// smallest such box of whole rows.
+    /// The 16-lane min/max gives the bounds of the `f32::min`/`max` fold, NaN skipped, for
+    /// lengths around the lane width and ±inf, ±0 and MAX at the start, middle and end.
     #[test]
     fn the_lane_min_max_is_the_folded_min_max() {
         let fold = |c: &[f32]| {
@@ -724,6 +723,9 @@ mod tests {
         assert!(l == f32::INFINITY && h == f32::NEG_INFINITY && n);
     }
 
+    /// The box [`VelField::flake_box`] returns holds every flake's 7 stencil points (padded rows
+    /// and planes), for flakes inside, outside, on the faces, NaN and ±inf; and it is the
+    /// smallest such box of whole rows.
     #[test]
     fn the_flake_box_holds_every_stencil_read() {
         let fire = plume_frame(&PlumeParams::small(), 3);
