@@ -418,9 +418,20 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
 
     let rollout = match &args.modifier_rollout {
         Some(p) => {
-            Some(Arc::new(Model::load(p).with_context(|| {
-                format!("--modifier-rollout {}", p.display())
-            })?))
+            let m =
+                Model::load(p).with_context(|| format!("--modifier-rollout {}", p.display()))?;
+            // a per-substep model moves its flakes as `run` moves them: at its own count
+            if m.meta.modifier_step == ModifierStep::Substep {
+                if let Some(s) =
+                    fireflakes::neural::model_substeps(&m).filter(|&s| s != args.substeps)
+                {
+                    anyhow::bail!(
+                        "--modifier-rollout {}: a per-substep model trained with {s} substeps per frame; give --substeps {s}",
+                        p.display()
+                    );
+                }
+            }
+            Some(Arc::new(m))
         }
         None => None,
     };

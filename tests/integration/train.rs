@@ -233,6 +233,16 @@ fn train_rejects_bad_flags_by_name() {
             vec!["--modifier-rollout", "no-such-model.safetensors"],
             "no-such-model.safetensors",
         ),
+        // the embedded default is per substep, trained with 4 per frame
+        (
+            vec![
+                "--substeps",
+                "2",
+                "--modifier-rollout",
+                concat!(env!("CARGO_MANIFEST_DIR"), "/models/default.safetensors"),
+            ],
+            "trained with 4 substeps per frame; give --substeps 4",
+        ),
     ] {
         let mut a = vec!["--progress", "none", "train", "--frames", "2"];
         if !args.contains(&"--out") {

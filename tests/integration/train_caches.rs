@@ -226,11 +226,14 @@ fn train_caches_with_mismatched_frame_ranges_are_refused() {
 }
 
 #[test]
-fn train_caches_refuse_the_extended_modifier() {
-    let dir = tempfile::tempdir().unwrap();
-    let d = dir.path();
-    let out = fireflakes(
-        [
+fn train_caches_refuse_the_extended_modifier_and_a_rollout() {
+    for (flag, needle) in [
+        (["--modifier-arch", "extended"], "paper's inputs only"),
+        (["--modifier-rollout", "m0.safetensors"], "not from caches"),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let mut a = vec![
             "--progress",
             "none",
             "train",
@@ -238,12 +241,10 @@ fn train_caches_refuse_the_extended_modifier() {
             "fire.$F4.vdb",
             "--flakes",
             "fl.$F4.ply",
-            "--modifier-arch",
-            "extended",
-            "--output",
-            "m.safetensors",
-        ],
-        d,
-    );
-    refused(d, &out, &["--modifier-arch", "paper's inputs only"]);
+        ];
+        a.extend(flag);
+        a.extend(["--output", "m.safetensors"]);
+        let out = fireflakes(&a, d);
+        refused(d, &out, &[flag[0], needle]);
+    }
 }
