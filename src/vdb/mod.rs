@@ -30,6 +30,10 @@
 //!   (28 B/voxel → 5.6 GB; OpenVDB writes straight into them, no staging buffer, staggered faces
 //!   averaged during the copy) plus the decoded trees, and two frames are in flight, which keeps
 //!   the peak well under the 24 GB machine.
+//! - **Axis length**: a box longer than [`crate::limits::MAX_AXIS_VOXELS`] (2²⁴) voxels along
+//!   any axis is refused (`NotSupported`, naming the file and the grid) before any allocation: a
+//!   thin box passes the budget, but the vector kernels' f32 index arithmetic needs every axis's
+//!   last centre exact in f32.
 //! - **Untrusted input**: OpenVDB 10's reader is not memory-safe on corrupt files (a flipped size
 //!   field in a blosc chunk makes `bloscFromStream` read past its buffer and abort in malloc; a
 //!   truncated header made it loop on a bogus count). Two defences run before OpenVDB parses a

@@ -1,6 +1,7 @@
 //! `read_frame`: grid roles, the union or crop box, staggered velocity, the dense fill.
 
 use super::*;
+use crate::limits;
 use crate::math::above;
 
 /// Where a velocity comes from.
@@ -387,6 +388,28 @@ fn plan(path: &Path, grids: &[GridInfo], opts: &ReadOptions) -> Result<Plan> {
             voxels,
             budget: opts.max_voxels,
         });
+    }
+    // every axis within the kernels' limit (a thin box passes the budget: 1 × 1 × 2^24 + 2)
+    let d = bbox.dims();
+    if let Some(a) = (0..3).find(|&a| d[a] as u64 > limits::MAX_AXIS_VOXELS) {
+        // the grid reaching furthest along that axis (the box is the union of theirs)
+        let grid = used
+            .iter()
+            .max_by_key(|g| g.bbox.map(|b| b.dims()[a]).unwrap_or(0))
+            .map(|g| g.name.clone())
+            .unwrap_or_default();
+        return Err(Error::not_supported(
+            path,
+            format!(
+                "grid {grid}: the frame's box {}x{}x{} is {} voxels along {}, over the limit of {} voxels per axis",
+                d[0],
+                d[1],
+                d[2],
+                d[a],
+                ["x", "y", "z"][a],
+                limits::MAX_AXIS_VOXELS
+            ),
+        ));
     }
     // 7 arrays of 4-byte values must also have a size in bytes (the budget is the user's to raise)
     if voxels

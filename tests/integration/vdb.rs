@@ -385,6 +385,43 @@ fn differing_boxes_union_and_transform_rules() {
         "{e}"
     );
 
+    // an axis over 2^24 voxels under the budget (1 × 1 × 2^24 + 2 from two one-voxel grids):
+    // refused naming the file and the grid that reaches that far, before anything is allocated
+    let far = IndexBox::new([0, 0, 1 << 24], [0, 0, (1 << 24) + 1]);
+    let near = IndexBox::new([0; 3], [0; 3]);
+    let p3 = dir.path().join("thin.vdb");
+    let one = [1f32];
+    let (two, zeros) = ([2f32; 2], [0f32]);
+    write_grids(
+        &p3,
+        &[
+            fgrid("density", near, &one, "fog volume", m),
+            fgrid("temperature", far, &two, "fog volume", m),
+            GridData::Vec3(Vec3GridData {
+                name: "velocity".into(),
+                bbox: near,
+                values: [&one, &zeros, &zeros],
+                class: "unknown".into(),
+                vector_type: String::new(),
+                half: true,
+                transform: m,
+                metadata: vec![],
+            }),
+        ],
+        &WriteOptions::default(),
+    )
+    .unwrap();
+    let e = read_frame(&p3, &ReadOptions::default()).unwrap_err();
+    assert!(matches!(e, Error::NotSupported { .. }), "{e:?}");
+    let msg = e.to_string();
+    assert!(
+        msg.contains("thin.vdb")
+            && msg.contains("grid temperature")
+            && msg.contains("1x1x16777218 is 16777218 voxels along z")
+            && msg.contains("limit of 16777216 voxels per axis"),
+        "{msg}"
+    );
+
     // differing transform → NotSupported naming both grids
     let mut m2 = m;
     m2[0][3] += 0.25;
