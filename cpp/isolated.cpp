@@ -20,6 +20,7 @@
 #include <poll.h>
 #include <signal.h>
 #include <sys/mman.h>
+#include <sys/prctl.h>
 #include <sys/resource.h>
 #include <sys/socket.h>
 #include <sys/stat.h>
@@ -357,6 +358,8 @@ void close_other_fds(int a, int b) {
         if (devnull > 2 && devnull != sock && devnull != memfd) close(devnull);
     }
     close_other_fds(sock, memfd);
+    // its own name in ps / top / perf (a fork keeps the forking thread's)
+    prctl(PR_SET_NAME, "ff-isolated", 0, 0, 0);
     // out of the terminal's process group (Ctrl-C is the parent's to handle) and no core files
     setpgid(0, 0);
     struct rlimit core = {0, 0};
