@@ -424,8 +424,18 @@ fn measure_head(
 /// or a temperature scale neither a flag nor the source gives.
 fn units_need_measurement(source: Option<Source>, req: &SourceRequest) -> bool {
     let g = &req.given;
-    let temperature = g.temperature_scale.is_some() || preset(source).temperature_scale.is_some();
+    let temperature = given_temperature_scale(source, g).is_some();
     !(source_fixes_magnitude(source) || any_velocity_flag(g)) || !temperature
+}
+
+/// The temperature scale the flag or the source gives (the measurement gives it otherwise); one
+/// rule for [`decide`] and [`units_need_measurement`].
+fn given_temperature_scale(source: Option<Source>, g: &Given) -> Option<(f32, Origin)> {
+    match (g.temperature_scale, preset(source).temperature_scale) {
+        (Some(t), _) => Some((t, Origin::Flag)),
+        (None, Some(t)) => Some((t, Origin::Source)),
+        (None, None) => None,
+    }
 }
 
 /// The sources whose velocities are world units per second as stored (no magnitude to measure);
@@ -503,10 +513,9 @@ pub fn decide(m: &Measurement, req: &SourceRequest) -> Result<Detection> {
     let implied = velocity_factor(unit, h, fps, tupf, vscale) as f64 / (h * fps as f64);
 
     // temperature
-    let (temperature_scale, t_origin) = match (g.temperature_scale, p.temperature_scale) {
-        (Some(t), _) => (t, Origin::Flag),
-        (None, Some(t)) => (t, Origin::Source),
-        (None, None) => match &measured_temperature {
+    let (temperature_scale, t_origin) = match given_temperature_scale(source, g) {
+        Some(given) => given,
+        None => match &measured_temperature {
             Some(m) => (
                 round3(m.reference as f64 / m.p95_burning as f64),
                 Origin::Measured,
@@ -1216,15 +1225,61 @@ impl Deferred {
         let d = decide(&m.measured(samples.as_ref()), &req)?;
         let got = run_units(&d);
         if got != used {
-            return Err(Error::invalid(
-                Subject::named(format!("input {pattern}")),
+            // the library names the field, the CLI its flag (`--strict`) and the hint
+            return Err(Error::param(
+                "strict",
                 format!(
-                    "the source measurement after the run gave other units than the run used ({got:?}, the run: {used:?}); rerun with --strict (it measures first)"
+                    "input {pattern}: the source measurement after the run gave other units than the run used ({}); the caches this run wrote have the run's units: rerun measuring the source first",
+                    units_difference(&used, &got)
                 ),
             ));
         }
         Ok(d)
     }
+}
+
+/// What differs between two [`run_units`], readably: "temperature × 2 (the run: × 1)" and so on.
+fn units_difference(
+    run: &(Units, f32, f32, UpAxis, GridNames),
+    measured: &(Units, f32, f32, UpAxis, GridNames),
+) -> String {
+    let (ru, rt, rf, ra, rn) = run;
+    let (mu, mt, mf, ma, mn) = measured;
+    let vel = |u: &Units| {
+        format!(
+            "{} × {} time units/frame × {}",
+            u.velocity_unit.name(),
+            u.time_units_per_frame,
+            u.velocity_scale
+        )
+    };
+    let mut out = Vec::new();
+    if ru != mu {
+        out.push(format!("velocity {} (the run: {})", vel(mu), vel(ru)));
+    }
+    if rt != mt {
+        out.push(format!("temperature × {mt} (the run: × {rt})"));
+    }
+    if rf != mf {
+        out.push(format!("fps {mf} (the run: {rf})"));
+    }
+    if ra != ma {
+        out.push(format!("up {} (the run: {})", ma.name(), ra.name()));
+    }
+    if rn != mn {
+        let names = |n: &GridNames| {
+            format!(
+                "density {} temperature {} vel {} flame {} fuel {}",
+                n.density.join("|"),
+                n.temperature.join("|"),
+                n.vel.join("|"),
+                n.flame.join("|"),
+                n.fuel.join("|")
+            )
+        };
+        out.push(format!("grid names {} (the run: {})", names(mn), names(rn)));
+    }
+    out.join(", ")
 }
 
 /// Temperatures of the burning voxels of `f`: flame ≥ 10 % of its maximum when there is a flame
@@ -1675,11 +1730,19 @@ mod tests {
         let mut s = spec(given.clone());
         let mut d = resolve_spec_deferring(&mut s, &files).unwrap().unwrap();
         d.used.1 *= 2.0;
-        let e = d.finish().unwrap_err().to_string();
+        let e = d.finish().unwrap_err();
+        assert!(
+            matches!(&e, Error::Param { field, .. } if field == "strict"),
+            "{e:?}"
+        );
+        let e = e.to_string();
+        let t = s.input.policy.temperature_scale;
         assert!(
             e.contains("input ")
                 && e.contains("other units than the run used")
-                && e.contains("--strict"),
+                && e.contains(&format!("temperature × {t} (the run: × {})", t * 2.0))
+                && !e.contains("velocity")
+                && !e.contains("--"),
             "{e}"
         );
         // the source leaves the magnitude open and no flag gives it: measured first

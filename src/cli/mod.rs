@@ -162,6 +162,9 @@ pub fn hint(e: &anyhow::Error) -> Option<&'static str> {
             fireflakes::Error::NonFinite { .. } => {
                 Some("--nan zero replaces non-finite voxels with 0")
             }
+            fireflakes::Error::Param { field, .. } if field == "strict" => {
+                Some("--strict measures the source's units before the run writes anything")
+            }
             fireflakes::Error::Param { field, .. } if field == "ember" => Some(
                 "the default --preset is ember; a checkpoint written with the paper's settings (--preset paper, the default of earlier versions) resumes with --preset paper",
             ),
