@@ -5,6 +5,11 @@
 # MODEL=FILE runs the neural method with --model FILE instead of the built-in model.
 # Both runs use --preset paper (the published methods; docs/fidelity.md's main table) unless
 # PRESET=ember (the run default: ash flakes and all, docs/fidelity.md "Under the ember preset").
+# KERNEL=K passes --kernel K to the neural run (default: auto, the shipped path; f32 is portable).
+# NEURAL=NAME writes the neural run to OUT/<input>/NAME instead of OUT/<input>/neural, and
+# REUSE_PHYSICS=1 keeps a finished physics run of an earlier call with the same OUT (its
+# stats.json exists), so several models or kernels are compared against one physics run
+# (docs/fidelity.md, "Wave 9"). The physics run does not depend on MODEL or KERNEL.
 set -euo pipefail
 OUT="${1:-fidelity}"
 RES="${2:-65x130x130}"
@@ -19,14 +24,18 @@ births() { python3 -c "import json,sys; print(sum(f['born'] for f in json.load(o
 
 pair() { # name input-pattern extra-run-flags...
     local name="$1$SUFFIX" input="$2"; shift 2
-    "$FF" --progress none run --method physics --preset "$PRESET" --input "$input" --output "$OUT/$name/physics/fl.\$F4.bgeo" \
-        --stats "$OUT/$name/physics/stats.json" "$@"
+    local nn="${NEURAL:-neural}" tail=""; [ "$nn" = neural ] || tail="-$nn"
+    if [ -z "${REUSE_PHYSICS:-}" ] || [ ! -f "$OUT/$name/physics/stats.json" ]; then
+        rm -f "$OUT/$name/physics/stats.json"   # written last: a run cut short is never reused
+        "$FF" --progress none run --method physics --preset "$PRESET" --input "$input" --output "$OUT/$name/physics/fl.\$F4.bgeo" \
+            --stats "$OUT/$name/physics/stats.json" "$@"
+    fi
     local n; n=$(births "$OUT/$name/physics/stats.json")
-    "$FF" --progress none run --method neural --preset "$PRESET" ${MODEL:+--model "$MODEL"} --input "$input" --output "$OUT/$name/neural/fl.\$F4.bgeo" \
-        --target-count "$n" --stats "$OUT/$name/neural/stats.json" "$@"
-    "$FF" --progress none compare "$OUT/$name/physics/fl.\$F4.bgeo" "$OUT/$name/neural/fl.\$F4.bgeo" \
-        --labels physics,neural --json --plot "$OUT/$name/compare.png" > "$OUT/$name/compare.json"
-    python3 - "$OUT/$name/compare.json" "$name" <<'PY'
+    "$FF" --progress none run --method neural --preset "$PRESET" ${MODEL:+--model "$MODEL"} ${KERNEL:+--kernel "$KERNEL"} \
+        --input "$input" --output "$OUT/$name/$nn/fl.\$F4.bgeo" --target-count "$n" --stats "$OUT/$name/$nn/stats.json" "$@"
+    "$FF" --progress none compare "$OUT/$name/physics/fl.\$F4.bgeo" "$OUT/$name/$nn/fl.\$F4.bgeo" \
+        --labels physics,neural --json --plot "$OUT/$name/compare$tail.png" > "$OUT/$name/compare$tail.json"
+    python3 - "$OUT/$name/compare$tail.json" "$name${tail}" <<'PY'
 import json, sys
 s = json.load(open(sys.argv[1]))["summary"]
 print(f"{sys.argv[2]}: frames {s['frames']}, born {s['total_born_a']} / {s['total_born_b']}, "
@@ -42,6 +51,7 @@ for scene in fireball running; do
         rm -f "$OUT/$scene/fire/made-with"
         "$FF" --progress none scene "$scene" --res "$RES" --frames "$FRAMES" --output "$OUT/$scene/fire/fire.\$F4.vdb"
         echo "$RES $FRAMES" > "$OUT/$scene/fire/made-with"
+        rm -f "$OUT/$scene/physics/stats.json" "$OUT/$scene"-*/physics/stats.json   # a new scene: no reuse
     fi
     pair "$scene" "$OUT/$scene/fire/fire.\$F4.vdb"
 done
