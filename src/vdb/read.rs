@@ -392,16 +392,23 @@ fn plan(path: &Path, grids: &[GridInfo], opts: &ReadOptions) -> Result<Plan> {
     // every axis within the kernels' limit (a thin box passes the budget: 1 × 1 × 2^24 + 2)
     let d = bbox.dims();
     if let Some(a) = (0..3).find(|&a| d[a] as u64 > limits::MAX_AXIS_VOXELS) {
-        // the grid reaching furthest along that axis (the box is the union of theirs)
-        let grid = used
-            .iter()
-            .max_by_key(|g| g.bbox.map(|b| b.dims()[a]).unwrap_or(0))
-            .map(|g| g.name.clone())
-            .unwrap_or_default();
+        // a box asked for is named as such; else the grid reaching furthest along that axis (the
+        // box is the union of theirs)
+        let what = match opts.bbox {
+            Some(_) => "the box asked for".to_string(),
+            None => {
+                let grid = used
+                    .iter()
+                    .max_by_key(|g| g.bbox.map(|b| b.dims()[a]).unwrap_or(0))
+                    .map(|g| g.name.clone())
+                    .unwrap_or_default();
+                format!("grid {grid}: the frame's box")
+            }
+        };
         return Err(Error::not_supported(
             path,
             format!(
-                "grid {grid}: the frame's box {}x{}x{} is {} voxels along {}, over the limit of {} voxels per axis",
+                "{what} {}x{}x{} is {} voxels along {}, over the limit of {} voxels per axis",
                 d[0],
                 d[1],
                 d[2],

@@ -352,11 +352,28 @@ fn boxes_at_the_index_edges_never_wrap() {
         w,
         &["[4294967296, 1, 1]"],
     );
-    // with the largest budget the parser takes, the allocation itself fails cleanly under the cap
-    let e = refused(
+    // with the largest budget the parser takes, that box is refused by the axis limit (2^24)
+    refused(
         &["inspect", &near, "--read", "--max-voxels", "1099511627776"],
         w,
-        &["4294967294x1x1"],
+        &[
+            "4294967294x1x1",
+            "over the limit of 16777216 voxels per axis",
+        ],
+    );
+    // and a box within the axis limit at that budget (2^24 × 2^16 × 1 = 2^40 voxels): the
+    // allocation itself fails cleanly under the cap
+    let e = refused(
+        &[
+            "inspect",
+            &near,
+            "--read",
+            "--max-voxels",
+            "1099511627776",
+            "--bbox=0,0,0,16777215,65535,0",
+        ],
+        w,
+        &["16777216x65536x1"],
     );
     assert!(e.contains("cannot allocate"), "{e}");
     // --bbox at the int32 extremes: the true (huge) box, refused by the budget

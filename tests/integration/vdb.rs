@@ -421,6 +421,22 @@ fn differing_boxes_union_and_transform_rules() {
             && msg.contains("limit of 16777216 voxels per axis"),
         "{msg}"
     );
+    // a box asked for (`--bbox`) that long is named as that, not as a grid
+    let e = read_frame(
+        &p,
+        &ReadOptions {
+            bbox: Some(IndexBox::new([0; 3], [(1 << 24) + 4, 0, 0])),
+            ..Default::default()
+        },
+    )
+    .unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        msg.contains(
+            "boxes.vdb: not supported: the box asked for 16777221x1x1 is 16777221 voxels along x"
+        ),
+        "{msg}"
+    );
 
     // differing transform → NotSupported naming both grids
     let mut m2 = m;
