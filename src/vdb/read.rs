@@ -373,6 +373,40 @@ fn plan(path: &Path, grids: &[GridInfo], opts: &ReadOptions) -> Result<Plan> {
             b
         }
     };
+    // every axis within the kernels' limit (a thin box passes the budget: 1 × 1 × 2^24 + 2),
+    // checked first: raising the voxel budget would not help such a box
+    let d = bbox.dims();
+    if let Some(a) = (0..3).find(|&a| d[a] as u64 > limits::MAX_AXIS_VOXELS) {
+        // a box asked for is named as such; else the grids at its two ends along that axis (the
+        // box is the union of theirs)
+        let what = match opts.bbox {
+            Some(_) => "the box asked for".to_string(),
+            None => {
+                let boxed = || used.iter().filter_map(|g| g.bbox.map(|b| (g, b)));
+                let low = boxed().min_by_key(|(_, b)| b.min[a]).map(|(g, _)| &g.name);
+                let high = boxed().max_by_key(|(_, b)| b.max[a]).map(|(g, _)| &g.name);
+                match (low, high) {
+                    (Some(l), Some(h)) if l != h => {
+                        format!("the frame's box (from grid {l} to grid {h})")
+                    }
+                    (Some(g), _) => format!("grid {g}: the frame's box"),
+                    _ => "the frame's box".to_string(),
+                }
+            }
+        };
+        return Err(Error::not_supported(
+            path,
+            format!(
+                "{what} {}x{}x{} is {} voxels along {}, over the limit of {} voxels per axis",
+                d[0],
+                d[1],
+                d[2],
+                d[a],
+                ["x", "y", "z"][a],
+                limits::MAX_AXIS_VOXELS
+            ),
+        ));
+    }
     let voxels = bbox.voxel_count();
     if voxels > opts.max_voxels {
         let biggest = used
@@ -388,35 +422,6 @@ fn plan(path: &Path, grids: &[GridInfo], opts: &ReadOptions) -> Result<Plan> {
             voxels,
             budget: opts.max_voxels,
         });
-    }
-    // every axis within the kernels' limit (a thin box passes the budget: 1 × 1 × 2^24 + 2)
-    let d = bbox.dims();
-    if let Some(a) = (0..3).find(|&a| d[a] as u64 > limits::MAX_AXIS_VOXELS) {
-        // a box asked for is named as such; else the grid reaching furthest along that axis (the
-        // box is the union of theirs)
-        let what = match opts.bbox {
-            Some(_) => "the box asked for".to_string(),
-            None => {
-                let grid = used
-                    .iter()
-                    .max_by_key(|g| g.bbox.map(|b| b.dims()[a]).unwrap_or(0))
-                    .map(|g| g.name.clone())
-                    .unwrap_or_default();
-                format!("grid {grid}: the frame's box")
-            }
-        };
-        return Err(Error::not_supported(
-            path,
-            format!(
-                "{what} {}x{}x{} is {} voxels along {}, over the limit of {} voxels per axis",
-                d[0],
-                d[1],
-                d[2],
-                d[a],
-                ["x", "y", "z"][a],
-                limits::MAX_AXIS_VOXELS
-            ),
-        ));
     }
     // 7 arrays of 4-byte values must also have a size in bytes (the budget is the user's to raise)
     if voxels

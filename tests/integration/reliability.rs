@@ -336,23 +336,27 @@ fn boxes_at_the_index_edges_never_wrap() {
     let w = d.path();
     let near = fx("valid/edge/edge_x_near_pm2p31.vdb");
     let full = fx("valid/edge/edge_x_full_i32.vdb");
-    // the real extents (2^32 - 2 and 2^32 voxels), never 18446744073709551614 or "0 voxels"
+    // the real extents (2^32 - 2 and 2^32 voxels), never 18446744073709551614 or "0 voxels";
+    // refused by the axis limit (2^24) before the budget, which raising would not help
     refused(
         &["inspect", &near, "--read"],
         w,
-        &["[4294967294, 1, 1]", "4294967294 voxels"],
+        &["4294967294x1x1 is 4294967294 voxels along x"],
     );
     refused(
         &["inspect", &full, "--read"],
         w,
-        &["[4294967296, 1, 1]", "4294967296 voxels"],
+        &["4294967296x1x1 is 4294967296 voxels along x"],
     );
     refused(
         &["run", "--input", &full, "--output", "o.bgeo"],
         w,
-        &["[4294967296, 1, 1]"],
+        &[
+            "4294967296x1x1",
+            "over the limit of 16777216 voxels per axis",
+        ],
     );
-    // with the largest budget the parser takes, that box is refused by the axis limit (2^24)
+    // with the largest budget the parser takes, too
     refused(
         &["inspect", &near, "--read", "--max-voxels", "1099511627776"],
         w,
@@ -385,7 +389,10 @@ fn boxes_at_the_index_edges_never_wrap() {
             "--bbox=-2147483648,-2147483648,-2147483648,2147483647,2147483647,2147483647",
         ],
         w,
-        &["[4294967296, 4294967296, 4294967296]", "over the budget"],
+        &[
+            "the box asked for 4294967296x4294967296x4294967296",
+            "over the limit of 16777216 voxels per axis",
+        ],
     );
     // listing them is fine and shows the true boxes
     let out = fireflakes(["inspect", &near, "--json"], w);

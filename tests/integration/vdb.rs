@@ -385,8 +385,9 @@ fn differing_boxes_union_and_transform_rules() {
         "{e}"
     );
 
-    // an axis over 2^24 voxels under the budget (1 × 1 × 2^24 + 2 from two one-voxel grids):
-    // refused naming the file and the grid that reaches that far, before anything is allocated
+    // an axis over 2^24 voxels under the budget (1 × 1 × 2^24 + 2: a one-voxel grid at the
+    // origin, a two-voxel one 2^24 away): refused naming the file and the grids at the box's two
+    // ends, before anything is allocated
     let far = IndexBox::new([0, 0, 1 << 24], [0, 0, (1 << 24) + 1]);
     let near = IndexBox::new([0; 3], [0; 3]);
     let p3 = dir.path().join("thin.vdb");
@@ -416,12 +417,26 @@ fn differing_boxes_union_and_transform_rules() {
     let msg = e.to_string();
     assert!(
         msg.contains("thin.vdb")
-            && msg.contains("grid temperature")
+            && msg.contains("from grid density to grid temperature")
             && msg.contains("1x1x16777218 is 16777218 voxels along z")
             && msg.contains("limit of 16777216 voxels per axis"),
         "{msg}"
     );
-    // a box asked for (`--bbox`) that long is named as that, not as a grid
+    // a box asked for (`--bbox`) that long is named as that, not as a grid; one voxel over
+    // the limit is refused (exactly 2^24 reads: tests/integration/reliability.rs)
+    let e = read_frame(
+        &p,
+        &ReadOptions {
+            bbox: Some(IndexBox::new([0; 3], [1 << 24, 0, 0])),
+            ..Default::default()
+        },
+    )
+    .unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("the box asked for 16777217x1x1 is 16777217 voxels along x"),
+        "{e}"
+    );
     let e = read_frame(
         &p,
         &ReadOptions {

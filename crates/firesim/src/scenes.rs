@@ -77,6 +77,16 @@ impl SceneParams {
                 ),
             ));
         }
+        let axis = fireflakes_base::limits::MAX_AXIS_VOXELS;
+        if self.res.iter().any(|&n| n as u64 > axis) {
+            return Err(Error::param(
+                "res",
+                format!(
+                    "{}x{}x{}: an axis is longer than the {axis} cells the flake kernels take",
+                    self.res[0], self.res[1], self.res[2]
+                ),
+            ));
+        }
         let cells = self.res.iter().map(|&n| n as u64).product::<u64>();
         if cells > 400_000_000 {
             return Err(Error::param(
@@ -581,6 +591,16 @@ mod tests {
             e => panic!("{e}"),
         };
         assert_eq!(field(p.validate().unwrap_err()), "res");
+        // under the cell cap (4 × 4 × (2^24 + 1) ≈ 2.7e8) but an axis over the kernels' limit
+        p.res = [4, 4, (1 << 24) + 1];
+        let e = p.validate().unwrap_err();
+        assert!(
+            e.to_string().contains("longer than the 16777216 cells"),
+            "{e}"
+        );
+        assert_eq!(field(e), "res");
+        p.res = [4, 4, 1 << 24];
+        assert!(p.validate().is_ok());
         p.res = [16, 32, 16];
         p.fps = 0.0;
         assert_eq!(field(p.validate().unwrap_err()), "fps");
