@@ -303,7 +303,8 @@ fn render_sizes_are_capped_and_huge_positions_render() {
         w,
         &["--bounds", "over 16384"],
     );
-    // a fire frame at the ±2^31 edges asked for a 4.9e15-byte image
+    // a fire frame at the ±2^31 edges asked for a 4.9e15-byte image: refused when it is read
+    // (its x axis is over the 2^24 limit, checked before the budget)
     refused(
         &[
             "render",
@@ -317,7 +318,10 @@ fn render_sizes_are_capped_and_huge_positions_render() {
             "64",
         ],
         w,
-        &["[4294967296, 1, 1]", "over the budget"],
+        &[
+            "4294967296x1x1 is 4294967296 voxels along x",
+            "over the limit of 16777216 voxels per axis",
+        ],
     );
 }
 
