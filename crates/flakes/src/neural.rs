@@ -597,6 +597,11 @@ const fn tile_local_col(j: usize) -> usize {
     4 * (j + 1) + 3
 }
 
+/// The local inputs of 16 consecutive flakes (the group `n / 16` of flake `n`), one row of 16 per
+/// input: flake `n`'s input `j` is `tile[n / 16][j][n % 16]` (what the vector loops load and store
+/// as they are; no loop transposes).
+type LocTile = [[f32; 16]; 6];
+
 /// The first of a local modifier's 6 local inputs: after the paper's 24 and the temperatures.
 fn local_base(arch: ModifierArch) -> usize {
     if arch.has_temperatures() {
@@ -627,7 +632,7 @@ fn local_rows(
     vector: bool,
     p: [&[f32]; 3],
     c: usize,
-    out: &mut [[f32; 6]],
+    out: &mut [LocTile],
 ) {
     let unbf = |x: u64| f32::from_bits(((x & 0xffff) as u32) << 16);
     let round = |x: f32| f32::from_bits((vfield::bf16(x) as u32) << 16);
@@ -673,7 +678,7 @@ fn local_rows_from(
     frame: NetFrame,
     p: [&[f32]; 3],
     range: std::ops::Range<usize>,
-    out: &mut [[f32; 6]],
+    out: &mut [LocTile],
     padded: bool,
     read: impl Fn(usize) -> [f32; 3],
 ) {
@@ -714,7 +719,10 @@ fn local_rows_from(
             s[2] += wm * v[2];
         }
         let o = frame.to_net(off);
-        out[n] = [o[0], o[1], o[2], s[0], s[1], s[2]];
+        let t = &mut out[n / 16];
+        for (j, x) in [o[0], o[1], o[2], s[0], s[1], s[2]].into_iter().enumerate() {
+            t[j][n % 16] = x;
+        }
     }
 }
 
@@ -734,7 +742,7 @@ unsafe fn local_rows_avx512(
     bf16: bool,
     p: [&[f32]; 3],
     c: usize,
-    out: &mut [[f32; 6]],
+    out: &mut [LocTile],
 ) -> usize {
     use std::arch::x86_64::*;
     let len = field.pd.iter().product::<usize>();
@@ -742,7 +750,7 @@ unsafe fn local_rows_avx512(
     // every axis's last centre d − 1 exact in f32 (the clamp below relies on it: a larger axis
     // would round d − 1 up to d and its upper corner would fall outside the halo)
     assert!(field.d.iter().all(|&x| x <= 1 << 24));
-    assert!(p.iter().all(|x| x.len() >= c) && out.len() >= c);
+    assert!(p.iter().all(|x| x.len() >= c) && 16 * out.len() >= c);
     let inv = field.inv_h.map(|x| _mm512_set1_ps(x));
     let off = field.off.map(|x| _mm512_set1_ps(x));
     let (half, nhalf, z, one) = (
@@ -827,16 +835,14 @@ unsafe fn local_rows_avx512(
                 s[c] = _mm512_add_ps(s[c], _mm512_mul_ps(w, v[c]));
             }
         }
-        let mut t = [[0f32; 16]; 6];
+        // n is a multiple of 16: the group's rows as they are
+        let t = &mut out[n / 16];
         for a in 0..3 {
             // SAFETY: 16 floats each
             unsafe {
                 _mm512_storeu_ps(t[a].as_mut_ptr(), _mm512_mul_ps(sgn[a], o[frame.axis[a]]));
                 _mm512_storeu_ps(t[3 + a].as_mut_ptr(), s[a]);
             }
-        }
-        for (l, row) in out[n..n + 16].iter_mut().enumerate() {
-            *row = std::array::from_fn(|j| t[j][l]);
         }
         n += 16;
     }
@@ -962,7 +968,7 @@ struct TileTemps<'a> {
 #[cfg(target_arch = "x86_64")]
 #[derive(Clone, Copy)]
 struct TileLocal<'a> {
-    rows: &'a [[f32; 6]],
+    rows: &'a [LocTile],
     norm: [(f32, f32); 6],
 }
 
@@ -997,18 +1003,9 @@ fn gather_tiles(
         if let (true, 16, Src::Padded(field, st)) = (vector, m, src) {
             let r = n0..n0 + 16;
             let tf = temps.map(|tp| (&tp.flake[r.clone()], tp.norm[0].0, tp.norm[0].1));
-            // the local inputs' fourth lanes of words 1..6, as the scalar loop writes them
-            let lanes: Option<[[u64; 8]; 16]> = local.map(|l| {
-                std::array::from_fn(|s| {
-                    let mut w = [0u64; 8];
-                    for (j, x) in l.rows[n0 + s].iter().enumerate() {
-                        let (mu, r) = l.norm[j];
-                        w[j + 1] = (vfield::bf16((x - mu) * r) as u64) << 48;
-                    }
-                    w
-                })
-            });
-            // SAFETY: the caller checked AVX-512F/BF16 (`vector`); 16 flakes in every slice.
+            // the local inputs of this tile's 16 flakes (group j) and their (μ, 1/σ)
+            let lanes = local.map(|l| (&l.rows[j], l.norm));
+            // SAFETY: the caller checked AVX-512F/BW/BF16 (`vector`); 16 flakes in every slice.
             let done = unsafe {
                 gather_tile_avx512(
                     &field.bf,
@@ -1017,7 +1014,7 @@ fn gather_tiles(
                     v.map(|x| &x[r.clone()]),
                     k,
                     tf,
-                    lanes.as_ref(),
+                    lanes,
                     t,
                 )
             };
@@ -1031,7 +1028,7 @@ fn gather_tiles(
             let lane = |p: usize| -> f32 {
                 local.map_or(0.0, |l| {
                     let (mu, r) = l.norm[p - 1];
-                    (l.rows[n][p - 1] - mu) * r
+                    (l.rows[n / 16][p - 1][n % 16] - mu) * r
                 })
             };
             match src {
@@ -1076,13 +1073,15 @@ fn gather_tiles(
 /// A full tile of [`gather_tiles`] from the padded field with AVX-512: each flake's 7 stencil
 /// words moved by one gather (the same bits), the velocity and flake-temperature pairs converted
 /// by `vcvtneps2bf16` (the bits of `vfield::bf16`, tested in vfield); `lanes` (the local
-/// modifiers) OR-ed into the words as they are. Returns false (nothing
+/// modifiers: the tile's 16 flakes' 6 local inputs and their (μ, 1/σ)) normalised 16 flakes at a
+/// time (sub then mul, the scalar loop's arithmetic), converted the same way and moved into the
+/// fourth lanes of words 1..6 by `vpermw`. Returns false (nothing
 /// written) when an index would fall outside the field, so the checked scalar loop runs.
 ///
 /// # Safety
-/// AVX-512F and AVX-512 BF16 are available; every slice holds at least 16 values.
+/// AVX-512F, AVX-512BW and AVX-512 BF16 are available; every slice holds at least 16 values.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bf16")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn gather_tile_avx512(
     bf: &[u64],
@@ -1091,7 +1090,7 @@ unsafe fn gather_tile_avx512(
     v: [&[f32]; 3],
     k: [f32; 3],
     tf: Option<(&[f32], f32, f32)>,
-    lanes: Option<&[[u64; 8]; 16]>,
+    lanes: Option<(&LocTile, [(f32, f32); 6])>,
     t: &mut [[u64; 8]; 16],
 ) -> bool {
     use std::arch::x86_64::*;
@@ -1152,6 +1151,28 @@ unsafe fn gather_tile_avx512(
             st[1] as i64,
             st[0] as i64,
         );
+        // the local inputs as bf16 words, 32 per register: [l0 | l1], [l2 | l3], [l4 | l5]
+        let loc = lanes.map(|(l, norm)| {
+            let h: [__m256i; 6] = std::array::from_fn(|j| {
+                let x = _mm512_sub_ps(_mm512_loadu_ps(l[j].as_ptr()), _mm512_set1_ps(norm[j].0));
+                let x = _mm512_mul_ps(x, _mm512_set1_ps(norm[j].1));
+                std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(x))
+            });
+            [0, 2, 4].map(|j| _mm512_inserti64x4::<1>(_mm512_castsi256_si512(h[j]), h[j + 1]))
+        });
+        // flake s's input j goes to 16-bit element 4(j + 1) + 3 (the fourth lane of word j + 1):
+        // element 7, 15, 23 ← element s of the first half of [l0|l1], [l2|l3], [l4|l5], element
+        // 11, 19, 27 ← element 16 + s of the second half (one index vector, one mask per register)
+        let mut ix = [0i16; 32];
+        for e in [11, 19, 27] {
+            ix[e] = 16;
+        }
+        let ix = _mm512_loadu_si512(ix.as_ptr() as *const _);
+        let masks: [__mmask32; 3] = [
+            (1 << 7) | (1 << 11),
+            (1 << 15) | (1 << 19),
+            (1 << 23) | (1 << 27),
+        ];
         let base = bf.as_ptr();
         for (s, row) in t.iter_mut().enumerate() {
             let ip = _mm512_add_epi64(_mm512_set1_epi64(pad[s] as i64), offs);
@@ -1162,9 +1183,13 @@ unsafe fn gather_tile_avx512(
                 base as *const _,
             );
             let mut w = _mm512_mask_set1_epi64(_mm512_and_si512(g, keep), 0x80, vel[s] as i64);
-            if let Some(l) = lanes {
+            if let Some(l) = loc {
                 // the local inputs in the fourth lanes of words 1..6 (0 elsewhere)
-                w = _mm512_or_si512(w, _mm512_loadu_si512(l[s].as_ptr() as *const _));
+                let i = _mm512_add_epi16(ix, _mm512_set1_epi16(s as i16));
+                let mut x = _mm512_maskz_permutexvar_epi16(masks[0], i, l[0]);
+                x = _mm512_mask_permutexvar_epi16(x, masks[1], i, l[1]);
+                x = _mm512_mask_permutexvar_epi16(x, masks[2], i, l[2]);
+                w = _mm512_or_si512(w, x);
             }
             _mm512_storeu_si512(row.as_mut_ptr() as *mut _, w);
         }
@@ -1226,6 +1251,7 @@ impl Advector for NeuralAdvector {
         #[cfg(target_arch = "x86_64")]
         let vector_gather = vector
             && std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
             && std::arch::is_x86_feature_detected!("avx512bf16");
         #[cfg(not(target_arch = "x86_64"))]
         let tnet: Option<&()> = None;
@@ -1507,7 +1533,7 @@ struct ChunkBufs {
     pad: Vec<u32>,
     lin: Vec<u32>,
     extra: Vec<[f32; 3]>,
-    loc: Vec<[f32; 6]>,
+    loc: Vec<LocTile>,
 }
 
 thread_local! {
@@ -1516,7 +1542,7 @@ thread_local! {
         pad: vec![0; FLAKE_CHUNK],
         lin: vec![0; FLAKE_CHUNK],
         extra: vec![[0.0; 3]; FLAKE_CHUNK],
-        loc: vec![[0.0; 6]; FLAKE_CHUNK],
+        loc: vec![[[0.0; 16]; 6]; FLAKE_CHUNK / 16],
     });
 }
 
@@ -1536,7 +1562,7 @@ struct Stencil<'a> {
     /// (raw; normalised in the same pass as the gather like the other inputs).
     extended: Option<(&'a [f32], &'a [f32])>,
     /// The local modifiers' last 6 inputs of every flake ([`local_rows`], raw).
-    local: Option<&'a [[f32; 6]]>,
+    local: Option<&'a [LocTile]>,
 }
 
 impl Stencil<'_> {
@@ -1564,9 +1590,9 @@ impl Stencil<'_> {
                 buf[25 * s + j] = (temperature[self.lin[n] as usize] - mr[25].0) * mr[25].1;
             }
             if let Some(l) = self.local {
-                for (i, &x) in l[n].iter().enumerate() {
+                for (i, row) in l[n / 16].iter().enumerate() {
                     let f = base + i;
-                    buf[f * s + j] = (x - mr[f].0) * mr[f].1;
+                    buf[f * s + j] = (row[n % 16] - mr[f].0) * mr[f].1;
                 }
             }
         }
@@ -2457,11 +2483,19 @@ mod tests {
                         Src::Padded(&field, slots.map(|s| st[s])),
                         Src::Direct(f, vel, slots),
                     ] {
-                        let mut out = vec![[0f32; 6]; n];
+                        // flake m's inputs out of the groups of 16
+                        let rows = |t: &[LocTile]| -> Vec<[f32; 6]> {
+                            (0..n)
+                                .map(|m| std::array::from_fn(|j| t[m / 16][j][m % 16]))
+                                .collect()
+                        };
+                        let mut out = vec![[[f32::NAN; 16]; 6]; n.div_ceil(16)];
                         local_rows(src, &field, frame, kn, bf16, false, p, n, &mut out);
+                        let out = rows(&out);
                         // the AVX-512 loop (where the CPU has it): the scalar loop's bits
-                        let mut vec_out = vec![[0f32; 6]; n];
+                        let mut vec_out = vec![[[f32::NAN; 16]; 6]; n.div_ceil(16)];
                         local_rows(src, &field, frame, kn, bf16, true, p, n, &mut vec_out);
+                        let vec_out = rows(&vec_out);
                         assert_eq!(
                             out.iter()
                                 .flat_map(|r| r.map(f32::to_bits))
@@ -2509,6 +2543,117 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The AVX-512 tile gather writes the scalar loop's words bit for bit: the 7 stencil words,
+    /// the velocity (and flake temperature) word, and the local modifiers' 6 normalised bf16 lanes
+    /// (`vpermw` placement) — for the local inputs `local_rows` gives at flakes through the box and
+    /// beyond it, and for tiles of special values (±0, subnormals, the bf16 rounding ties, ±inf,
+    /// NaN, huge values that overflow when normalised); with and without the temperatures.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_vector_tile_gather_writes_the_scalar_loops_words() {
+        if !(vfield::avx512f()
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512bf16"))
+        {
+            eprintln!(
+                "SKIPPED: this CPU lacks AVX-512F/BW/BF16 (only the scalar tile gather runs here)"
+            );
+            return;
+        }
+        let fire = plume_frame(&PlumeParams::small(), 4);
+        let (lo, hi) = fire.world_bounds();
+        let h = fire.voxel_size() as f32;
+        let frame = NetFrame::Y_UP;
+        let kn = frame.net_factors([0.7, 1.3, 0.9]);
+        let vel = frame.net_slices([&fire.vel[0][..], &fire.vel[1][..], &fire.vel[2][..]]);
+        let tnorm = [(0.3f32, 1.7f32), (0.2, 0.6)];
+        let mut field = VelField::default();
+        field.rebuild(
+            &fire,
+            vel,
+            kn,
+            true,
+            Some((&fire.temperature[..], tnorm[1].0, tnorm[1].1)),
+        );
+        let st = field.stencil();
+        let src = Src::Padded(&field, frame.stencil_slots().map(|s| st[s]));
+        // 40 full tiles and a tail of 7 (the scalar loop either way)
+        let c = 16 * 40 + 7;
+        let p: [Vec<f32>; 3] = [0, 1, 2].map(|a| {
+            (0..c)
+                .map(|n| {
+                    let t = ((n * [7, 11, 13][a]) % 97) as f32 / 96.0;
+                    lo[a] - 2.0 * h + t * (hi[a] - lo[a] + 4.0 * h)
+                })
+                .collect()
+        });
+        let p = [&p[0][..], &p[1][..], &p[2][..]];
+        let v: [Vec<f32>; 3] = [0, 1, 2].map(|a| {
+            (0..c)
+                .map(|n| 0.01 * (n % 23) as f32 - 0.1 * a as f32)
+                .collect()
+        });
+        let v = [&v[0][..], &v[1][..], &v[2][..]];
+        let tt: Vec<f32> = (0..c).map(|n| 0.05 * (n % 31) as f32).collect();
+        let (mut pad, mut lin) = (vec![0u32; c], vec![0u32; c]);
+        field.voxels(p, &mut pad, &mut lin, false);
+        let mut loc = vec![[[0f32; 16]; 6]; c.div_ceil(16)];
+        local_rows(src, &field, frame, kn, true, false, p, c, &mut loc);
+        // tiles 30..39: special values (the last tile keeps local_rows' values)
+        let special = [
+            0.0,
+            -0.0,
+            1e-40,
+            -1e-40,
+            f32::MIN_POSITIVE,
+            1.0 + 1.0 / 256.0,
+            1.0 + 3.0 / 256.0,
+            -(1.0 + 1.0 / 256.0),
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            -f32::NAN,
+            f32::from_bits(0x7fa0_0001),
+            3e38,
+            -3e38,
+            f32::MAX,
+        ];
+        for (g, t) in loc[30..40].iter_mut().enumerate() {
+            for (j, row) in t.iter_mut().enumerate() {
+                for (l, x) in row.iter_mut().enumerate() {
+                    *x = special[(l + 3 * j + 5 * g) % special.len()];
+                }
+            }
+        }
+        let lnorm: [(f32, f32); 6] =
+            std::array::from_fn(|j| (0.1 * j as f32 - 0.2, 0.5 + 0.3 * j as f32));
+        for (temps, local) in [(false, true), (true, true), (true, false), (false, false)] {
+            let tp = temps.then_some(TileTemps {
+                flake: &tt,
+                fire: &fire.temperature,
+                norm: tnorm,
+            });
+            let lt = local.then_some(TileLocal {
+                rows: &loc,
+                norm: lnorm,
+            });
+            let [scalar, vector] = [false, true].map(|vector| {
+                let mut tiles = vec![amx::Tile::ZERO; c.div_ceil(16)];
+                gather_tiles(src, &pad, &lin, v, kn, tp, lt, c, &mut tiles, vector);
+                tiles
+                    .iter_mut()
+                    .flat_map(|t| *t.rows_mut())
+                    .collect::<Vec<[u64; 8]>>()
+            });
+            for (n, (a, b)) in scalar.iter().zip(&vector).enumerate() {
+                assert_eq!(a, b, "temps {temps} local {local}: row {n}");
+            }
+            // the lanes are there (not all zero) when the local inputs are
+            let lanes = scalar.iter().any(|r| r[1..7].iter().any(|w| w >> 48 != 0));
+            assert_eq!(lanes, local, "temps {temps} local {local}");
         }
     }
 
