@@ -89,6 +89,12 @@ pub struct TrainArgs {
     /// per-substep model is applied with the same count).
     #[arg(long, value_parser = value::u32_in(limits::SUBSTEPS), default_value_t = Params::default().substeps)]
     pub substeps: u32,
+    /// The ember life cycle of the labelling run: paper (the default: every ember term off, the
+    /// datasets of earlier versions) or ember (`run`'s default: flakes go out and fall as ash, so
+    /// the modifier sees ash states; its labels stay the integrator's own Δv, without the explicit
+    /// ember terms, which the neural method applies itself).
+    #[arg(long, value_parser = choice::<super::ember::Preset>(), default_value = "paper")]
+    pub preset: super::ember::Preset,
     /// Modifier targets: Δv over a whole frame (applied once per frame, the paper's definition) or
     /// over one physics substep (applied per substep).
     #[arg(long, value_parser = choice::<ModifierStep>(), default_value = "substep")]
@@ -299,6 +305,7 @@ pub(super) fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSe
             max_age: args.max_age,
             ..Params::default().spawn
         },
+        ember: args.preset.params(),
         ..Params::default()
     };
     let cfg = DatasetConfig {

@@ -220,6 +220,70 @@ fn train_with_a_rollout_adds_the_models_states_and_records_where_they_came_from(
 }
 
 #[test]
+fn train_preset_ember_labels_a_run_with_the_life_cycle_and_paper_stays_the_default() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = |extra: &[&str], out: &str| {
+        let mut a = vec![
+            "--progress",
+            "none",
+            "train",
+            "--scenes",
+            "hellfire",
+            "--res",
+            "12x24x12",
+            "--frames",
+            "12",
+            "--epochs",
+            "1",
+            "--batch",
+            "2000",
+            "--modifier-step",
+            "frame",
+            "--out",
+            out,
+        ];
+        a.extend(extra);
+        let o = fireflakes(&a, dir.path());
+        assert_eq!(code(&o), 0, "{}", stderr(&o));
+        Model::load(&dir.path().join(out)).unwrap()
+    };
+    let plain = train(&[], "plain.safetensors");
+    let paper = train(&["--preset", "paper"], "paper.safetensors");
+    let ember = train(&["--preset", "ember"], "ember.safetensors");
+    // paper is the default: the same datasets and weights, and no ember parameters in the
+    // metadata (the metadata of earlier versions)
+    assert_eq!(paper.generator, plain.generator);
+    assert_eq!(paper.modifier, plain.modifier);
+    assert_eq!(paper.meta.sample_counts, plain.meta.sample_counts);
+    let params = |m: &Model| m.meta.training["dataset"]["params"].clone();
+    assert_eq!(params(&paper), params(&plain));
+    assert!(params(&plain).get("ember").is_none(), "{}", params(&plain));
+    let delta = |m: &Model| m.meta.training["delta_v"].as_str().unwrap().to_string();
+    assert!(delta(&plain).starts_with("v(end of the frame)"));
+    // ember: the life cycle is recorded (preset flag, parameters, label definition) and the
+    // flakes that go out change the modifier's samples
+    let t = &ember.meta.training;
+    assert!(t["command"].as_str().unwrap().contains("--preset ember"));
+    let e = &params(&ember)["ember"];
+    assert_eq!(
+        e["extinguish_temperature"].as_f64(),
+        Some(0.2f32 as f64),
+        "{e}"
+    );
+    assert!(
+        delta(&ember).contains("integrator's own Δv"),
+        "{}",
+        delta(&ember)
+    );
+    assert_ne!(ember.modifier, plain.modifier);
+    // the births do not depend on the life cycle
+    assert_eq!(
+        ember.meta.sample_counts["generator"],
+        plain.meta.sample_counts["generator"]
+    );
+}
+
+#[test]
 fn train_rejects_bad_flags_by_name() {
     let dir = tempfile::tempdir().unwrap();
     for (args, needle) in [
@@ -227,6 +291,7 @@ fn train_rejects_bad_flags_by_name() {
         (vec!["--res", "12x24"], "--res"),
         (vec!["--epochs", "0"], "--epochs"),
         (vec!["--birth-chance", "0"], "--birth-chance"),
+        (vec!["--preset", "campfire"], "--preset"),
         (vec!["--out", "no/such/dir/m.safetensors"], "--out"),
         (vec!["--input", "missing.$F4.vdb"], "missing"),
         (

@@ -490,6 +490,7 @@ fn bin_records(
     let per_frame = cfg.modifier_step == ModifierStep::Frame;
     let mut k = 0;
     while k < recs.len() {
+        let k0 = k;
         let r = &recs[k];
         // a flake's substeps are consecutive records (substep 0, 1, …)
         let mut last = k;
@@ -503,7 +504,7 @@ fn bin_records(
         }
         k = last + 1;
         let (x, y) = if per_frame {
-            frame_sample(r, &recs[last], fac)
+            frame_sample(&recs[k0..=last], fac)
         } else {
             modifier_sample(r, fac)
         };
@@ -708,19 +709,32 @@ pub fn record_local_inputs(r: &StepRecord, fire: &FireFrame, fac: [f32; 3]) -> [
     crate::neural::local_inputs(fire, q, fire.dims.ijk(r.voxel as usize), fac)
 }
 
-/// The per-frame modifier sample of one flake from its first and last substep records of the
-/// frame: `x` = the stencil at the voxel and the velocity at the start of the frame, `y` =
-/// v(end of frame) − v(start), voxels per frame.
-pub fn frame_sample(
-    first: &StepRecord,
-    last: &StepRecord,
-    fac: [f32; 3],
-) -> ([f32; MOD_DIM], [f32; MOD_OUT]) {
+/// The per-frame modifier sample of one flake from its substep records of the frame (`recs`,
+/// substep order, at least one): `x` = the stencil at the voxel and the velocity at the start of
+/// the frame, `y` = the sum over the substeps of the integrator's own Δv (`v_after − v_before` of
+/// each record), voxels per frame. When the records chain (each substep starts where the previous
+/// one ended: no explicit term between them, as under the paper preset) that sum is computed as
+/// v(end of frame) − v(start), the label of earlier versions bit for bit; under the ember life
+/// cycle the explicit terms applied after each substep (gravity on ash, wind, turbulence,
+/// flutter, collisions: [`crate::ember::Forces`]) break the chain and are left out of the label,
+/// since the neural advector applies them itself outside the network.
+pub fn frame_sample(recs: &[StepRecord], fac: [f32; 3]) -> ([f32; MOD_DIM], [f32; MOD_OUT]) {
+    let (first, last) = (&recs[0], &recs[recs.len() - 1]);
     let whole = StepRecord {
         v_after: last.v_after,
         ..*first
     };
-    modifier_sample(&whole, fac)
+    let (x, y) = modifier_sample(&whole, fac);
+    if recs.windows(2).all(|w| w[1].v_before == w[0].v_after) {
+        return (x, y);
+    }
+    let mut d = [0.0f32; 3];
+    for r in recs {
+        for (a, d) in d.iter_mut().enumerate() {
+            *d += r.v_after[a] - r.v_before[a];
+        }
+    }
+    (x, to_vpf(d, fac))
 }
 
 /// The modifier features and target of one substep record, in voxels per frame (`fac` from
@@ -1177,14 +1191,22 @@ mod tests {
                 }
             }
             assert!(moving > 100, "only {moving} samples with a real Δv");
-            // the targets are the recorded Δv converted (per frame: first and last substep)
+            // the targets are the recorded Δv converted (per frame: the paper preset's records
+            // chain, so the label is v(end) − v(start) of the first and last substep, the label
+            // of earlier versions bit for bit)
             let mut want: Vec<[f32; 3]> = match step {
                 ModifierStep::Substep => recs.iter().map(|r| modifier_sample(r, fac).1).collect(),
                 ModifierStep::Frame => recs
                     .chunks(per_flake)
                     .map(|g| {
                         assert!(g.iter().all(|r| r.id == g[0].id && r.frame == g[0].frame));
-                        frame_sample(&g[0], &g[per_flake - 1], fac).1
+                        let whole = StepRecord {
+                            v_after: g[per_flake - 1].v_after,
+                            ..g[0]
+                        };
+                        let old = modifier_sample(&whole, fac);
+                        assert_eq!(frame_sample(g, fac), old);
+                        old.1
                     })
                     .collect(),
             };
@@ -1221,6 +1243,79 @@ mod tests {
             assert_eq!(want_t, got_t, "{step:?}");
             assert!(got_t.iter().any(|t| t[0] != 0 && t[1] != 0));
         }
+    }
+
+    #[test]
+    fn ember_frame_labels_are_the_integrators_own_dv_without_the_gravity_kicks() {
+        // still air, linear drag only (dv/dτ = −c_flow·v, solved exactly: v ← v·e^{−c h} per
+        // substep), every flake goes out at the end of its first frame and falls as ash: after each
+        // substep the ember kick adds gravity, −g·φ(c_flow, h) along y (the kick's own drag terms
+        // cancel in still air without wind). The per-frame label must be the drag part alone,
+        // Σ_s v_s·(e^{−c h} − 1) over the substeps' start velocities v_s (which the kicks move),
+        // not v(end) − v(start), which would hold the kicks of substeps 0..2.
+        let motion = flow_only();
+        let ember = crate::ember::EmberParams {
+            extinguish_temperature: 1e6,
+            ..crate::ember::EmberParams::paper()
+        };
+        let cfg = DatasetConfig {
+            motion,
+            seed: 3,
+            modifier_step: ModifierStep::Frame,
+            params: Params {
+                ember,
+                motion,
+                min_speed: 0.0,
+                ..Params::default()
+            },
+            ..DatasetConfig::default()
+        };
+        let h = 0.1;
+        let mut c = SceneCollector::new("ash", &cfg, 100_000).unwrap();
+        for fr in 1..=3 {
+            c.push(uniform_frame(fr, [0.0; 3], h)).unwrap();
+        }
+        let data = c.finish();
+        let p = cfg.params;
+        let fac = vpf_factor(p.dt(), [h; 3]);
+        let hs = p.dt() / p.substeps as f32;
+        let e = (-motion.c_flow * hs).exp();
+        // the kick of one substep, voxels/frame
+        let kick = -ember.gravity * crate::ember::phi(motion.c_flow, hs) * fac[1];
+        let (mut falling, mut worst) = (0, 0.0f32);
+        // the ash chain from the frame's start velocity: (label, v(end) − v(start))
+        let chain = |v0: [f32; 3]| {
+            let (mut v, mut label) = (v0, [0.0f32; 3]);
+            for s in 0..p.substeps {
+                for a in 0..3 {
+                    label[a] += v[a] * (e - 1.0);
+                    v[a] *= e;
+                }
+                if s + 1 < p.substeps {
+                    v[1] += kick;
+                }
+            }
+            (label, [0, 1, 2].map(|a| v[a] - v0[a]))
+        };
+        for (_, x, y) in &data.modifier {
+            let v0 = [x[21], x[22], x[23]];
+            let (want, whole) = chain(v0);
+            if v0 == [0.0; 3] && *y == [0.0; 3] {
+                // born this frame (still air, not ash yet): no kick, no Δv
+                continue;
+            }
+            for a in 0..3 {
+                worst = worst.max((y[a] - want[a]).abs());
+            }
+            falling += 1;
+            // the label of earlier versions, v(end) − v(start), would hold three kicks
+            assert!(
+                (whole[1] - y[1] - 3.0 * kick).abs() < 1e-5 && kick < -1e-3,
+                "{whole:?} vs {y:?} (kick {kick})"
+            );
+        }
+        assert!(worst < 1e-5, "label off by {worst}");
+        assert!(falling > 100, "only {falling} falling ash samples");
     }
 
     /// A per-frame model whose modifier gives Δv = 0 exactly (last layer and output mean zero).

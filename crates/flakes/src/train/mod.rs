@@ -265,6 +265,12 @@ pub fn train(
         "time_scale": data_cfg.params.time_scale,
         "velocity_unit": "voxels/frame = world units/s · dt / voxel size (per axis), dt = time_scale / fps",
         "delta_v": match data_cfg.modifier_step {
+            ModifierStep::Frame if !data_cfg.params.ember.is_paper() => "the sum over the physics \
+                run's substeps_per_frame substeps of the integrator's own Δv (v after − v before \
+                each substep), voxels/frame: the explicit ember terms (gravity on ash, wind and \
+                turbulence after each substep, flutter at the end of the frame) are not in it, the \
+                neural method applies them itself; the neural advector evaluates it once per frame (modifier_step = frame) \
+                and adds Δv/substeps before each position substep",
             ModifierStep::Frame => "v(end of the frame) − v(start of the frame), voxels/frame, from \
                 the physics run's substeps_per_frame substeps; the neural advector evaluates it once per \
                 frame (modifier_step = frame) and adds Δv/substeps before each position substep",
