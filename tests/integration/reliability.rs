@@ -336,27 +336,48 @@ fn boxes_at_the_index_edges_never_wrap() {
     let w = d.path();
     let near = fx("valid/edge/edge_x_near_pm2p31.vdb");
     let full = fx("valid/edge/edge_x_full_i32.vdb");
-    // the real extents (2^32 - 2 and 2^32 voxels), never 18446744073709551614 or "0 voxels"
+    // the real extents (2^32 - 2 and 2^32 voxels), never 18446744073709551614 or "0 voxels";
+    // refused by the axis limit (2^24) before the budget, which raising would not help
     refused(
         &["inspect", &near, "--read"],
         w,
-        &["[4294967294, 1, 1]", "4294967294 voxels"],
+        &["4294967294x1x1 is 4294967294 voxels along x"],
     );
     refused(
         &["inspect", &full, "--read"],
         w,
-        &["[4294967296, 1, 1]", "4294967296 voxels"],
+        &["4294967296x1x1 is 4294967296 voxels along x"],
     );
     refused(
         &["run", "--input", &full, "--output", "o.bgeo"],
         w,
-        &["[4294967296, 1, 1]"],
+        &[
+            "4294967296x1x1",
+            "over the limit of 16777216 voxels per axis",
+        ],
     );
-    // with the largest budget the parser takes, the allocation itself fails cleanly under the cap
-    let e = refused(
+    // with the largest budget the parser takes, too
+    refused(
         &["inspect", &near, "--read", "--max-voxels", "1099511627776"],
         w,
-        &["4294967294x1x1"],
+        &[
+            "4294967294x1x1",
+            "over the limit of 16777216 voxels per axis",
+        ],
+    );
+    // and a box within the axis limit at that budget (2^24 × 2^16 × 1 = 2^40 voxels): the
+    // allocation itself fails cleanly under the cap
+    let e = refused(
+        &[
+            "inspect",
+            &near,
+            "--read",
+            "--max-voxels",
+            "1099511627776",
+            "--bbox=0,0,0,16777215,65535,0",
+        ],
+        w,
+        &["16777216x65536x1"],
     );
     assert!(e.contains("cannot allocate"), "{e}");
     // --bbox at the int32 extremes: the true (huge) box, refused by the budget
@@ -368,7 +389,10 @@ fn boxes_at_the_index_edges_never_wrap() {
             "--bbox=-2147483648,-2147483648,-2147483648,2147483647,2147483647,2147483647",
         ],
         w,
-        &["[4294967296, 4294967296, 4294967296]", "over the budget"],
+        &[
+            "the box asked for 4294967296x4294967296x4294967296",
+            "over the limit of 16777216 voxels per axis",
+        ],
     );
     // listing them is fine and shows the true boxes
     let out = fireflakes(["inspect", &near, "--json"], w);
