@@ -639,7 +639,7 @@ fn local_rows(
     // the AVX-512 loop on the padded field (the same bits), the scalar one on the rest
     let mut n0 = 0;
     #[cfg(target_arch = "x86_64")]
-    if let (true, Src::Padded(..)) = (vector && vfield::avx512f(), src) {
+    if let (true, Src::Padded(..)) = (vector && vfield::avx512f() && vector_fits(field), src) {
         // SAFETY: AVX-512F checked; the field holds the form `bf16` names (built for this
         // frame); the slices hold c flakes
         n0 = unsafe { local_rows_avx512(field, frame, bf16, p, c, out) };
@@ -724,6 +724,13 @@ fn local_rows_from(
             t[j][n % 16] = x;
         }
     }
+}
+
+/// The padded field is within [`local_rows_avx512`]'s index arithmetic: its length in 32-bit
+/// gather indices and every axis's last centre exact in f32. A larger field (a thin 1 × 11 × 2²⁴
+/// box is under the default voxel budget) takes the scalar loop, which gives the same bits.
+fn vector_fits(field: &VelField) -> bool {
+    field.pd.iter().product::<usize>() < 1 << 29 && field.d.iter().all(|&x| x <= 1 << 24)
 }
 
 /// AVX-512 [`local_rows_from`] from the padded field (its bf16 words when `bf16`, else its f32
@@ -1732,6 +1739,25 @@ mod tests {
 
     fn model() -> Arc<Model> {
         Arc::new(Model::untrained(7))
+    }
+
+    /// Fields past the AVX-512 local gather's index arithmetic take the scalar loop instead of
+    /// reaching its asserts (a thin 1 × 11 × 2^24 box is under the default voxel budget).
+    #[test]
+    fn oversized_fields_leave_the_vector_local_gather() {
+        let field = |d: [usize; 3]| VelField {
+            d,
+            pd: d.map(|x| x + 2),
+            ..Default::default()
+        };
+        assert!(vector_fits(&field([65, 130, 130])));
+        assert!(vector_fits(&field([1, 1, 1 << 24])));
+        // 3 × 13 × (2^24 + 2) padded voxels ≥ 2^29
+        assert!(!vector_fits(&field([1, 11, 1 << 24])));
+        assert!(!vector_fits(&field([1, 1, (1 << 24) + 1])));
+        // the largest cube under the limit and the first over it (≈ 812³ padded)
+        assert!(vector_fits(&field([810, 810, 810])));
+        assert!(!vector_fits(&field([812, 812, 812])));
     }
 
     fn run(threads: usize, amount: f32, frames: i64) -> State {
