@@ -17,7 +17,7 @@ pub enum Preset {
     Paper,
 }
 
-fireflakes::base::choices!(Preset { Ember = "ember": "flakes go out below --extinguish-temperature and fall as fluttering ash, shrink while burning, tumble", Paper = "paper": "Choi et al. / Kim et al. as published: no life cycle, no tumbling, no ember attributes" });
+fireflakes::base::choices!(Preset { Ember = "ember": "flakes go out below the extinguish temperature (0.2, or run's --extinguish-temperature) and fall as fluttering ash, shrink while burning, tumble", Paper = "paper": "Choi et al. / Kim et al. as published: no life cycle, no tumbling, no ember attributes" });
 
 impl Preset {
     pub fn params(self) -> EmberParams {

@@ -171,9 +171,10 @@ pub const SCENE_FRAMES: Count = Count::new(1, 10_000);
 /// allocation itself is fallible below that).
 pub const MAX_VOXELS: Count = Count::new(1, 1 << 40);
 /// Voxels along one axis of a densified frame: 2²⁴ (every voxel index below it is an integer f32
-/// holds exactly, which the vector kernels' index arithmetic relies on, e.g. the AVX-512 local
-/// gather; the limit is conservative by a voxel or two). A thin box can be under the voxel budget
-/// and still over this; the built-in solver's `--res` has the same limit.
+/// holds exactly, which the vector kernels' f32 index arithmetic needs — the AVX-512 local gather
+/// also falls back to its scalar loop past it; the limit is conservative by a voxel or two). A thin
+/// box can be under the voxel budget and still over this; the built-in solver's `--res` has the
+/// same limit.
 pub const MAX_AXIS_VOXELS: u64 = 1 << 24;
 /// Advection substeps per frame.
 pub const SUBSTEPS: Count = Count::new(1, 1000);

@@ -986,6 +986,14 @@ struct TileLocal<'a> {
 /// or computed the same way) and word 7's the flake's; the other points' fourth lanes stay 0, or
 /// with `local` (the local modifiers) hold the 6 normalised local inputs. Rows past `c` in the
 /// last tile are zero.
+/// The CPU has what [`gather_tile_avx512`] uses (AVX-512F/BW/BF16; cached by std).
+#[cfg(target_arch = "x86_64")]
+fn tile_gather_features() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512bw")
+        && std::arch::is_x86_feature_detected!("avx512bf16")
+}
+
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 fn gather_tiles(
@@ -1000,6 +1008,9 @@ fn gather_tiles(
     tiles: &mut [amx::Tile],
     vector: bool,
 ) {
+    // `vector` asks for the AVX-512 gather; the CPU's features are checked here too, so this safe
+    // function never runs it without them
+    let vector = vector && tile_gather_features();
     let pair = |x: f32, y: f32| vfield::bf16(x) as u64 | (vfield::bf16(y) as u64) << 16;
     // the fourth lane (a temperature or 0) only at the centre
     const LOW48: u64 = (1 << 48) - 1;
@@ -1012,7 +1023,7 @@ fn gather_tiles(
             let tf = temps.map(|tp| (&tp.flake[r.clone()], tp.norm[0].0, tp.norm[0].1));
             // the local inputs of this tile's 16 flakes (group j) and their (μ, 1/σ)
             let lanes = local.map(|l| (&l.rows[j], l.norm));
-            // SAFETY: the caller checked AVX-512F/BW/BF16 (`vector`); 16 flakes in every slice.
+            // SAFETY: AVX-512F/BW/BF16 checked above (`vector`); 16 flakes in every slice.
             let done = unsafe {
                 gather_tile_avx512(
                     &field.bf,
@@ -1256,10 +1267,7 @@ impl Advector for NeuralAdvector {
         // the AVX-512 tile gather (the same bits as the scalar loop; `Isa::Amx` implies the CPU
         // has it, checked again here)
         #[cfg(target_arch = "x86_64")]
-        let vector_gather = vector
-            && std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512bw")
-            && std::arch::is_x86_feature_detected!("avx512bf16");
+        let vector_gather = vector && tile_gather_features();
         #[cfg(not(target_arch = "x86_64"))]
         let tnet: Option<&()> = None;
         let mut guard = self.field.lock().unwrap_or_else(|e| e.into_inner());
@@ -2580,12 +2588,13 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_vector_tile_gather_writes_the_scalar_loops_words() {
-        if !(vfield::avx512f()
-            && std::arch::is_x86_feature_detected!("avx512bw")
-            && std::arch::is_x86_feature_detected!("avx512bf16"))
-        {
-            eprintln!(
-                "SKIPPED: this CPU lacks AVX-512F/BW/BF16 (only the scalar tile gather runs here)"
+        if !tile_gather_features() {
+            // straight to the process's stderr (libtest captures eprintln! of a passing test)
+            use std::io::Write;
+            let _ = writeln!(
+                std::io::stderr(),
+                "\n*** SKIPPED the_vector_tile_gather_writes_the_scalar_loops_words: this CPU \
+                 lacks AVX-512F/BW/BF16 (only the scalar tile gather runs here) ***\n"
             );
             return;
         }
@@ -2677,6 +2686,32 @@ mod tests {
             for (n, (a, b)) in scalar.iter().zip(&vector).enumerate() {
                 assert_eq!(a, b, "temps {temps} local {local}: row {n}");
             }
+            // and the vector side really was the AVX-512 gather: it takes every full tile here
+            let Src::Padded(_, st7) = src else {
+                unreachable!()
+            };
+            let taken = (0..c / 16)
+                .filter(|&j| {
+                    let r = 16 * j..16 * j + 16;
+                    let tf = tp.map(|tp| (&tp.flake[r.clone()], tp.norm[0].0, tp.norm[0].1));
+                    let lanes = lt.map(|l| (&l.rows[j], l.norm));
+                    let mut t = [[0u64; 8]; 16];
+                    // SAFETY: the features were checked at the top; 16 values in every slice
+                    unsafe {
+                        gather_tile_avx512(
+                            &field.bf,
+                            st7,
+                            &pad[r.clone()],
+                            v.map(|x| &x[r.clone()]),
+                            kn,
+                            tf,
+                            lanes,
+                            &mut t,
+                        )
+                    }
+                })
+                .count();
+            assert_eq!(taken, c / 16, "temps {temps} local {local}");
             // the lanes are there (not all zero) when the local inputs are
             let lanes = scalar.iter().any(|r| r[1..7].iter().any(|w| w >> 48 != 0));
             assert_eq!(lanes, local, "temps {temps} local {local}");
