@@ -217,7 +217,9 @@ fn vdb_points_round_trip_and_vdb_print_lists_them() {
                 "{text}"
             );
         }
-        Err(_) => println!("note: vdb_print (libopenvdb-tools) absent; skipped"),
+        Err(_) => crate::common::loud(
+            "SKIPPED: vdb_print (libopenvdb-tools) absent: the points grid was not listed by OpenVDB's own tool",
+        ),
     }
 }
 
@@ -266,7 +268,9 @@ fn close(a: f64, b: f64) -> bool {
 #[test]
 fn geo_dump_agrees_on_counts_and_ranges() {
     let (Some(sh), Some(_)) = (shared(), python()) else {
-        println!("note: ../shared/tools or python3 absent; skipped");
+        crate::common::loud(
+            "SKIPPED: ../shared/tools or python3 absent: no independent decoder checked this cache",
+        );
         return;
     };
     let tool = sh.join("tools/geo_dump.py");
@@ -335,7 +339,9 @@ fn geo_dump_agrees_on_counts_and_ranges() {
 #[test]
 fn ply_dump_agrees_on_counts_and_ranges() {
     let (Some(sh), Some(_)) = (shared(), python()) else {
-        println!("note: ../shared/tools or python3 absent; skipped");
+        crate::common::loud(
+            "SKIPPED: ../shared/tools or python3 absent: no independent decoder checked this cache",
+        );
         return;
     };
     let tool = sh.join("tools/ply_dump.py");
@@ -494,7 +500,9 @@ fn usd_core_opens_the_layers() {
 #[test]
 fn houdini_reference_files_decode() {
     let Some(sh) = shared() else {
-        println!("note: ../shared/reference absent; skipped");
+        crate::common::loud(
+            "SKIPPED: ../shared/reference absent: not compared with the Houdini-written files",
+        );
         return;
     };
     let dir = sh.join("reference/houdini");

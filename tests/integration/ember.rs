@@ -32,7 +32,7 @@ fn plume() -> (PathBuf, &'static str) {
     if shared.join("fire_0016.vdb").is_file() {
         (shared.join("fire_$F4.vdb"), "1-16")
     } else {
-        println!("note: ../shared/fixtures/mantaflow-plume absent; using frames 1,8,16 of fixtures/valid/mantaflow");
+        crate::common::loud("../shared/fixtures/mantaflow-plume absent: using frames 1,8,16 of fixtures/valid/mantaflow");
         (fixture("valid/mantaflow/fire_$F4.vdb"), "1,8,16")
     }
 }

@@ -32,7 +32,7 @@ fn bounded_fuzz_run_finds_no_crash_stall_or_overuse() {
         Err(_) => PER_KIND,
     };
     if per_kind == 0 {
-        eprintln!("\n*** FIREFLAKES_FUZZ_PER_KIND=0: the CI fuzz run was SKIPPED on request ***\n");
+        crate::common::loud("FIREFLAKES_FUZZ_PER_KIND=0: the CI fuzz run was SKIPPED on request");
         return;
     }
     let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
@@ -41,9 +41,9 @@ fn bounded_fuzz_run_finds_no_crash_stall_or_overuse() {
         .map(|a| a.join("shared"))
         .find(|s| s.join("tools/ply_dump.py").exists());
     if shared.is_none() {
-        eprintln!(
-            "\n*** note: no ../shared/tools (ply_dump.py, geo_dump.py): accepted PLY/.geo/.bgeo \
-             mutants are NOT cross-checked by the independent decoders in this run ***\n"
+        crate::common::loud(
+            "note: no ../shared/tools (ply_dump.py, geo_dump.py): accepted PLY/.geo/.bgeo \
+             mutants are NOT cross-checked by the independent decoders in this run",
         );
     }
     let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("fuzz-ci");

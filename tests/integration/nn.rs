@@ -83,10 +83,10 @@ fn write_f32(path: &std::path::Path, v: &[f32]) {
 fn numpy_and_safetensors_reproduce_the_rust_outputs() {
     let py = python();
     if !has_modules(&py) {
-        eprintln!(
-            "note: skipping the Python interop check: `{py}` lacks the pip packages safetensors and numpy \
+        crate::common::loud(&format!(
+            "SKIPPED the Python interop check: `{py}` lacks the pip packages safetensors and numpy \
              (pip install safetensors numpy, or set FIREFLAKES_PYTHON)"
-        );
+        ));
         return;
     }
     let dir = tempfile::tempdir().unwrap();

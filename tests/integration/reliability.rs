@@ -1000,10 +1000,10 @@ fn a_full_disk_fails_every_writer_with_exit_2_and_loses_nothing() {
     });
     if probe != Some(true) {
         // say so loudly: this is not a pass
-        eprintln!(
-            "\n*** SKIPPED a_full_disk_fails_every_writer_with_exit_2_and_loses_nothing: cannot mount \
+        crate::common::loud(
+            "SKIPPED a_full_disk_fails_every_writer_with_exit_2_and_loses_nothing: cannot mount \
              a tmpfs in a user namespace here (unshare -rm); the mocked full-disk unit test in \
-             crates/base (atomic.rs) still ran ***\n"
+             crates/base (atomic.rs) still ran",
         );
         return;
     }

@@ -18,6 +18,14 @@ where
         .expect("failed to start the fireflakes binary")
 }
 
+/// Say `msg` where the person running `cargo test` sees it: straight to the process's stderr, past
+/// libtest's capture (an `eprintln!` of a passing test is swallowed). For a check that did not run
+/// (a tool or file missing) — such a test must never pass quietly.
+pub fn loud(msg: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "\n*** {msg} ***\n");
+}
+
 /// A path under the repository's fixtures/.
 pub fn fixture(rel: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -1022,8 +1022,11 @@ mod tests {
     #[test]
     fn avx512_and_avx2_give_the_same_bits() {
         if !(Isa::Avx512.is_available() && Isa::Avx2Fma.is_available()) {
-            eprintln!(
-                "note: this CPU lacks AVX-512 or AVX2: the two vector paths are not compared"
+            // straight to the process's stderr (libtest captures eprintln! of a passing test)
+            use std::io::Write;
+            let _ = writeln!(
+                std::io::stderr(),
+                "\n*** SKIPPED avx512_and_avx2_give_the_same_bits: this CPU lacks AVX-512 or AVX2 ***\n"
             );
             return;
         }
