@@ -979,13 +979,6 @@ struct TileLocal<'a> {
     norm: [(f32, f32); 6],
 }
 
-/// Writes the AMX input tiles of `c` flakes, one 64-byte row per flake: words 0..6 = the 7 stencil
-/// voxels' bf16 (x, y, z, 0) (the padded field's words as they are), word 7 = the flake velocity
-/// in voxels/frame (x, y, z, 0). With `temps` (the extended modifier) the centre point's fourth
-/// lane is the fire's normalised temperature at the flake's voxel (the padded field's fourth lane,
-/// or computed the same way) and word 7's the flake's; the other points' fourth lanes stay 0, or
-/// with `local` (the local modifiers) hold the 6 normalised local inputs. Rows past `c` in the
-/// last tile are zero.
 /// The CPU has what [`gather_tile_avx512`] uses (AVX-512F/BW/BF16; cached by std).
 #[cfg(target_arch = "x86_64")]
 fn tile_gather_features() -> bool {
@@ -994,6 +987,13 @@ fn tile_gather_features() -> bool {
         && std::arch::is_x86_feature_detected!("avx512bf16")
 }
 
+/// Writes the AMX input tiles of `c` flakes, one 64-byte row per flake: words 0..6 = the 7 stencil
+/// voxels' bf16 (x, y, z, 0) (the padded field's words as they are), word 7 = the flake velocity
+/// in voxels/frame (x, y, z, 0). With `temps` (the extended modifier) the centre point's fourth
+/// lane is the fire's normalised temperature at the flake's voxel (the padded field's fourth lane,
+/// or computed the same way) and word 7's the flake's; the other points' fourth lanes stay 0, or
+/// with `local` (the local modifiers) hold the 6 normalised local inputs. Rows past `c` in the
+/// last tile are zero. Returns how many tiles the AVX-512 gather wrote (the rest: the scalar loop).
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 fn gather_tiles(
@@ -1007,13 +1007,14 @@ fn gather_tiles(
     c: usize,
     tiles: &mut [amx::Tile],
     vector: bool,
-) {
+) -> usize {
     // `vector` asks for the AVX-512 gather; the CPU's features are checked here too, so this safe
     // function never runs it without them
     let vector = vector && tile_gather_features();
     let pair = |x: f32, y: f32| vfield::bf16(x) as u64 | (vfield::bf16(y) as u64) << 16;
     // the fourth lane (a temperature or 0) only at the centre
     const LOW48: u64 = (1 << 48) - 1;
+    let mut vectored = 0;
     for (j, t) in tiles[..c.div_ceil(16)].iter_mut().enumerate() {
         let t = t.rows_mut();
         let n0 = 16 * j;
@@ -1037,6 +1038,7 @@ fn gather_tiles(
                 )
             };
             if done {
+                vectored += 1;
                 continue;
             }
         }
@@ -1086,6 +1088,7 @@ fn gather_tiles(
             *row = [0; 8];
         }
     }
+    vectored
 }
 
 /// A full tile of [`gather_tiles`] from the padded field with AVX-512: each flake's 7 stencil
@@ -2675,43 +2678,20 @@ mod tests {
                 rows: &loc,
                 norm: lnorm,
             });
-            let [scalar, vector] = [false, true].map(|vector| {
+            let [(scalar, none), (vector, taken)] = [false, true].map(|vector| {
                 let mut tiles = vec![amx::Tile::ZERO; c.div_ceil(16)];
-                gather_tiles(src, &pad, &lin, v, kn, tp, lt, c, &mut tiles, vector);
-                tiles
+                let taken = gather_tiles(src, &pad, &lin, v, kn, tp, lt, c, &mut tiles, vector);
+                let rows = tiles
                     .iter_mut()
                     .flat_map(|t| *t.rows_mut())
-                    .collect::<Vec<[u64; 8]>>()
+                    .collect::<Vec<[u64; 8]>>();
+                (rows, taken)
             });
             for (n, (a, b)) in scalar.iter().zip(&vector).enumerate() {
                 assert_eq!(a, b, "temps {temps} local {local}: row {n}");
             }
             // and the vector side really was the AVX-512 gather: it takes every full tile here
-            let Src::Padded(_, st7) = src else {
-                unreachable!()
-            };
-            let taken = (0..c / 16)
-                .filter(|&j| {
-                    let r = 16 * j..16 * j + 16;
-                    let tf = tp.map(|tp| (&tp.flake[r.clone()], tp.norm[0].0, tp.norm[0].1));
-                    let lanes = lt.map(|l| (&l.rows[j], l.norm));
-                    let mut t = [[0u64; 8]; 16];
-                    // SAFETY: the features were checked at the top; 16 values in every slice
-                    unsafe {
-                        gather_tile_avx512(
-                            &field.bf,
-                            st7,
-                            &pad[r.clone()],
-                            v.map(|x| &x[r.clone()]),
-                            kn,
-                            tf,
-                            lanes,
-                            &mut t,
-                        )
-                    }
-                })
-                .count();
-            assert_eq!(taken, c / 16, "temps {temps} local {local}");
+            assert_eq!((none, taken), (0, c / 16), "temps {temps} local {local}");
             // the lanes are there (not all zero) when the local inputs are
             let lanes = scalar.iter().any(|r| r[1..7].iter().any(|w| w >> 48 != 0));
             assert_eq!(lanes, local, "temps {temps} local {local}");
