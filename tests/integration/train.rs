@@ -4,6 +4,43 @@ use crate::common;
 
 use common::{code, fireflakes, stderr, stdout};
 use fireflakes::nn::Model;
+use std::path::Path;
+
+/// `fireflakes [--threads T] train` with a per-frame modifier on hellfire at 12×24×12 (`frames`
+/// frames, 1 epoch) plus `extra`, writing `out` in `dir`: the model and the stderr.
+fn train_hellfire(
+    dir: &Path,
+    threads: Option<&str>,
+    frames: &str,
+    extra: &[&str],
+    out: &str,
+) -> (Model, String) {
+    let mut a = vec!["--progress", "none"];
+    if let Some(t) = threads {
+        a.extend(["--threads", t]);
+    }
+    a.extend([
+        "train",
+        "--scenes",
+        "hellfire",
+        "--res",
+        "12x24x12",
+        "--frames",
+        frames,
+        "--epochs",
+        "1",
+        "--batch",
+        "2000",
+        "--modifier-step",
+        "frame",
+        "--out",
+        out,
+    ]);
+    a.extend(extra);
+    let o = fireflakes(&a, dir);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    (Model::load(&dir.join(out)).unwrap(), stderr(&o))
+}
 
 #[test]
 fn train_on_a_tiny_scene_writes_a_loadable_model_csv_and_png() {
@@ -155,31 +192,7 @@ fn train_with_a_rollout_adds_the_models_states_and_records_where_they_came_from(
     let dir = tempfile::tempdir().unwrap();
     let rollout = concat!(env!("CARGO_MANIFEST_DIR"), "/models/per-frame.safetensors");
     let train = |threads: Option<&str>, extra: &[&str], out: &str| {
-        let mut a = vec!["--progress", "none"];
-        if let Some(t) = threads {
-            a.extend(["--threads", t]);
-        }
-        a.extend([
-            "train",
-            "--scenes",
-            "hellfire",
-            "--res",
-            "12x24x12",
-            "--frames",
-            "8",
-            "--epochs",
-            "1",
-            "--batch",
-            "2000",
-            "--modifier-step",
-            "frame",
-            "--out",
-            out,
-        ]);
-        a.extend(extra);
-        let o = fireflakes(&a, dir.path());
-        assert_eq!(code(&o), 0, "{}", stderr(&o));
-        (Model::load(&dir.path().join(out)).unwrap(), stderr(&o))
+        train_hellfire(dir.path(), threads, "8", extra, out)
     };
     let (plain, _) = train(None, &[], "plain.safetensors");
     let (m, err) = train(Some("2"), &["--modifier-rollout", rollout], "r.safetensors");
@@ -222,31 +235,7 @@ fn train_with_a_rollout_adds_the_models_states_and_records_where_they_came_from(
 #[test]
 fn train_preset_ember_labels_a_run_with_the_life_cycle_and_paper_stays_the_default() {
     let dir = tempfile::tempdir().unwrap();
-    let train = |extra: &[&str], out: &str| {
-        let mut a = vec![
-            "--progress",
-            "none",
-            "train",
-            "--scenes",
-            "hellfire",
-            "--res",
-            "12x24x12",
-            "--frames",
-            "12",
-            "--epochs",
-            "1",
-            "--batch",
-            "2000",
-            "--modifier-step",
-            "frame",
-            "--out",
-            out,
-        ];
-        a.extend(extra);
-        let o = fireflakes(&a, dir.path());
-        assert_eq!(code(&o), 0, "{}", stderr(&o));
-        Model::load(&dir.path().join(out)).unwrap()
-    };
+    let train = |extra: &[&str], out: &str| train_hellfire(dir.path(), None, "12", extra, out).0;
     let plain = train(&[], "plain.safetensors");
     let paper = train(&["--preset", "paper"], "paper.safetensors");
     let ember = train(&["--preset", "ember"], "ember.safetensors");
