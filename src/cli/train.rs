@@ -95,6 +95,13 @@ pub struct TrainArgs {
     /// ember terms, which the neural method applies itself).
     #[arg(long, value_parser = choice::<super::ember::Preset>(), default_value = "paper")]
     pub preset: super::ember::Preset,
+    /// Also record every scene under the ember preset and add up to N modifier samples from that
+    /// run's ash (flakes that went out: cold, falling against the flow, states the paper run never
+    /// has), speed-balanced with their own per-bin cap. The paper run's samples stay exactly those
+    /// of the same command without this flag; burning flakes of the ember run are not used. With
+    /// --preset paper only; about twice the dataset time.
+    #[arg(long, value_parser = value::usize_in(limits::SAMPLES), value_name = "N")]
+    pub ash_samples: Option<usize>,
     /// Modifier targets: Δv over a whole frame (applied once per frame, the paper's definition) or
     /// over one physics substep (applied per substep).
     #[arg(long, value_parser = choice::<ModifierStep>(), default_value = "substep")]
@@ -235,11 +242,12 @@ fn build(
         }
     }
     let bin_cap = cfg.bin_cap(srcs.len());
+    let ash_cap = cfg.ash_bin_cap(srcs.len());
     let mut bar = Progress::new(progress, frames_total, what);
     let mut data = Vec::new();
     let mut inputs = inputs.into_iter();
     for s in srcs {
-        let mut col = SceneCollector::new(&s.name(), cfg, bin_cap)?;
+        let mut col = SceneCollector::new(&s.name(), cfg, bin_cap)?.with_ash_cap(ash_cap);
         if let Some(m) = rollout {
             col = col.with_rollout(m.clone());
         }
@@ -255,10 +263,14 @@ fn build(
                 };
                 firesim::simulate(&spec, &sp, |f| {
                     let fc = col.push(f)?;
-                    let shadow = match rollout {
+                    let mut shadow = match rollout {
                         Some(_) => format!(" (rollout {})", fc.rollout_alive),
                         None => String::new(),
                     };
+                    if cfg.ash.is_some() {
+                        shadow +=
+                            &format!(" (ember {}, ash records {})", fc.ash_alive, fc.ash_records);
+                    }
                     bar.inc(&format!(
                         "{name} frame {} born {} alive {}{shadow}",
                         fc.frame, fc.born, fc.alive
@@ -327,6 +339,10 @@ pub(super) fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSe
             .modifier_rollout
             .as_ref()
             .map(|p| p.display().to_string()),
+        ash: args.ash_samples.map(|n| train::AshRecording {
+            max_samples: n,
+            ember: super::ember::Preset::Ember.params(),
+        }),
     };
     cfg.validate()?;
     let (ge, me) = match args.epochs {
@@ -452,8 +468,12 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
             ds.n_mod
         );
     }
+    let ash = match cfg.ash {
+        Some(_) => format!(" ({} of them from the ember recording's ash)", ds.n_ash),
+        None => String::new(),
+    };
     eprintln!(
-        "dataset: generator {} samples ({} born), modifier {} samples, birth rate {:.5}, {:.1} s",
+        "dataset: generator {} samples ({} born), modifier {} samples{ash}, birth rate {:.5}, {:.1} s",
         ds.n_gen,
         ds.positives(),
         ds.n_mod,

@@ -128,6 +128,12 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
              from --scenes/--input, not from caches"
         );
     }
+    if args.ash_samples.is_some() {
+        bail!(
+            "--ash-samples: records the physics method under the ember preset, so it trains from \
+             --scenes/--input, not from caches"
+        );
+    }
     if !(0.0..1.0).contains(&args.holdout_frames) {
         bail!(
             "--holdout-frames: must be in [0, 1), got {}",

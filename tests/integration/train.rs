@@ -273,6 +273,54 @@ fn train_preset_ember_labels_a_run_with_the_life_cycle_and_paper_stays_the_defau
 }
 
 #[test]
+fn train_ash_samples_adds_the_ember_runs_ash_and_leaves_the_paper_samples_as_they_were() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = |threads, extra: &[&str], out: &str| {
+        train_hellfire(dir.path(), threads, "20", extra, out).0
+    };
+    let plain = train(None, &[], "plain.safetensors");
+    let ash = train(None, &["--ash-samples", "40"], "ash.safetensors");
+    let counts = |m: &Model| m.meta.sample_counts.clone();
+    let (p, a) = (counts(&plain), counts(&ash));
+    // the births and the generator do not see the second recording
+    assert_eq!(a["generator"], p["generator"]);
+    assert_eq!(ash.generator, plain.generator);
+    // the paper recording's samples are the same; the ash come on top, with their own per-bin
+    // cap (ceil(2·40 / 16) = 5 for one scene) and overall cut (40)
+    let (ps, s) = (&p["scenes"][0], &a["scenes"][0]);
+    for k in ["records", "records_per_bin", "modifier_per_bin", "born"] {
+        assert_eq!(s[k], ps[k], "{k}");
+    }
+    assert!(ps.get("ash_records").is_none() && p["modifier"].get("ash").is_none());
+    let per_bin: Vec<u64> = serde_json::from_value(s["ash_per_bin"].clone()).unwrap();
+    let cand: Vec<u64> = serde_json::from_value(s["ash_records_per_bin"].clone()).unwrap();
+    assert_eq!(per_bin.len(), 16);
+    for (k, c) in per_bin.iter().zip(&cand) {
+        assert_eq!(*k, (*c).min(5), "{per_bin:?} of {cand:?}");
+    }
+    let n_ash = a["modifier"]["ash"].as_u64().unwrap();
+    assert_eq!(n_ash, per_bin.iter().sum::<u64>().min(40));
+    assert!(n_ash >= 10, "only {n_ash} ash samples");
+    let total = |c: &serde_json::Value| c["modifier"]["total"].as_u64().unwrap();
+    assert_eq!(total(&a), total(&p) + n_ash);
+    assert_ne!(ash.modifier, plain.modifier);
+    // recorded: the flag, the ember parameters of the second run, the label definition
+    let t = &ash.meta.training;
+    assert!(t["command"].as_str().unwrap().contains("--ash-samples 40"));
+    assert_eq!(t["dataset"]["ash"]["max_samples"].as_u64(), Some(40));
+    assert_eq!(
+        t["dataset"]["ash"]["ember"]["extinguish_temperature"].as_f64(),
+        Some(0.2f32 as f64)
+    );
+    assert!(t["delta_v"].as_str().unwrap().contains("ash recording"));
+    assert!(plain.meta.training["dataset"].get("ash").is_none());
+    // one thread: the same samples and weights
+    let one = train(Some("1"), &["--ash-samples", "40"], "ash1.safetensors");
+    assert_eq!(counts(&one), a);
+    assert_eq!(one.modifier, ash.modifier);
+}
+
+#[test]
 fn train_rejects_bad_flags_by_name() {
     let dir = tempfile::tempdir().unwrap();
     for (args, needle) in [
@@ -281,6 +329,23 @@ fn train_rejects_bad_flags_by_name() {
         (vec!["--epochs", "0"], "--epochs"),
         (vec!["--birth-chance", "0"], "--birth-chance"),
         (vec!["--preset", "campfire"], "--preset"),
+        (vec!["--ash-samples", "0"], "--ash-samples"),
+        // the ash recording sits beside a paper recording
+        (
+            vec!["--ash-samples", "9", "--preset", "ember"],
+            "--ash-samples",
+        ),
+        (
+            vec![
+                "--ash-samples",
+                "9",
+                "--fire",
+                "f.$F4.vdb",
+                "--flakes",
+                "e.$F4.bgeo",
+            ],
+            "--ash-samples",
+        ),
         (vec!["--out", "no/such/dir/m.safetensors"], "--out"),
         (vec!["--input", "missing.$F4.vdb"], "missing"),
         (

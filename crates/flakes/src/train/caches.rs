@@ -355,6 +355,7 @@ impl Part {
             counts,
             generator: self.generator,
             modifier,
+            ash: Vec::new(),
         }
     }
 }

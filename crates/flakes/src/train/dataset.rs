@@ -68,6 +68,23 @@ pub const MOD_SALT: u64 = 0x4d4f_4444_4154_4131;
 /// Salt of the rollout samples' keys ([`SceneCollector::with_rollout`]), so they never share a
 /// key with the physics run's samples of the same flake id and frame.
 pub const ROLLOUT_SALT: u64 = 0x524f_4c4c_4f55_5431;
+/// Salt of the ash samples' keys ([`AshRecording`]), so they never share a key with the paper
+/// run's samples of the same flake id and frame.
+pub const ASH_SALT: u64 = 0x4153_4852_4543_3031;
+
+/// A second recording of every scene beside the paper one (`--ash-samples`): the same frames,
+/// births and death rules under the ember life cycle `ember`, of which only the records of flakes
+/// that are **ash** at the start of the frame are kept — the states (cold flakes falling against the
+/// flow) the paper run never has. Its samples get their own speed bins and per-bin cap
+/// ([`DatasetConfig::ash_bin_cap`]) and their own overall cut (`max_samples`), so the paper run's
+/// samples are exactly those of a dataset without it.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AshRecording {
+    /// Ash modifier samples kept overall at most.
+    pub max_samples: usize,
+    /// The life cycle of the second run (`run`'s ember preset).
+    pub ember: crate::ember::EmberParams,
+}
 
 /// Per-axis factor from world units/s to voxels per frame: `dt / voxel_size[a]`.
 #[inline]
@@ -114,6 +131,10 @@ pub struct DatasetConfig {
     /// when there is none.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub modifier_rollout: Option<String>,
+    /// The ember recording whose ash records are added ([`AshRecording`]); not serialised when
+    /// there is none (the metadata of earlier versions).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ash: Option<AshRecording>,
 }
 
 impl Default for DatasetConfig {
@@ -137,6 +158,7 @@ impl Default for DatasetConfig {
             modifier_step: ModifierStep::Substep,
             modifier_arch: ModifierArch::Paper,
             modifier_rollout: None,
+            ash: None,
         }
     }
 }
@@ -146,6 +168,14 @@ impl DatasetConfig {
     /// bins))` (assumes about half the bins of a scene are populated; the global cut trims the rest).
     pub fn bin_cap(&self, scenes: usize) -> usize {
         (2 * self.max_modifier_samples).div_ceil((scenes * self.speed_bins).max(1))
+    }
+
+    /// The per-scene, per-bin cap of the ash samples for `scenes` scenes ([`AshRecording`]): the
+    /// same rule as [`Self::bin_cap`] with `ash.max_samples`; 0 without an ash recording.
+    pub fn ash_bin_cap(&self, scenes: usize) -> usize {
+        self.ash.map_or(0, |a| {
+            (2 * a.max_samples).div_ceil((scenes * self.speed_bins).max(1))
+        })
     }
 
     /// The speed bin of a flake speed (voxels/frame).
@@ -176,6 +206,26 @@ impl DatasetConfig {
         }
         if self.max_positives_per_frame == 0 {
             return Err(Error::param("max_positives_per_frame", "must be ≥ 1"));
+        }
+        if let Some(a) = &self.ash {
+            if a.max_samples == 0 {
+                return Err(Error::param("ash_samples", "must be at least 1"));
+            }
+            if !self.params.ember.is_paper() {
+                return Err(Error::param(
+                    "ash_samples",
+                    "the ash come from a second recording under the ember life cycle, beside a \
+                     main recording under the paper preset (preset paper)",
+                ));
+            }
+            if !a.ember.extinguish_temperature.is_finite() {
+                return Err(Error::param(
+                    "ash_samples",
+                    "the second recording's life cycle never puts a flake out (extinguish \
+                     temperature −∞): it would have no ash",
+                ));
+            }
+            a.ember.validate()?;
         }
         Ok(())
     }
@@ -328,6 +378,12 @@ pub struct FrameCounts {
     /// Flakes alive in the rollout after the frame.
     #[serde(default)]
     pub rollout_alive: u64,
+    /// Substep records of the ash recording's flakes that were ash at the start of the frame
+    /// (0 without one), and its flakes alive after the frame.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub ash_records: u64,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub ash_alive: u64,
 }
 
 /// One frame of a rollout ([`SceneCollector::with_rollout`]): the mean Δv over the frame that the
@@ -364,6 +420,14 @@ pub struct SceneCounts {
     /// The rollout's frames (empty without a rollout).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub rollout: Vec<RolloutFrame>,
+    /// The ash recording ([`AshRecording`]; 0 / empty without one): its substep records of ash
+    /// flakes, its candidates per speed bin (before the cap) and the samples kept per bin.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub ash_records: u64,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ash_records_per_bin: Vec<u64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ash_per_bin: Vec<u64>,
 }
 
 fn is_zero(v: &u64) -> bool {
@@ -387,6 +451,8 @@ pub struct SceneData {
     pub counts: SceneCounts,
     pub generator: Vec<GenSample>,
     pub modifier: Vec<ModSample>,
+    /// The ash recording's modifier samples ([`AshRecording`]; empty without one).
+    pub ash: Vec<ModSample>,
 }
 
 /// Runs the physics method over one scene's frames and collects both datasets.
@@ -400,6 +466,20 @@ pub struct SceneCollector {
     counts: SceneCounts,
     born_mask: Vec<bool>,
     rollout: Option<Rollout>,
+    ash: Option<AshRun>,
+}
+
+/// The ash recording's run ([`AshRecording`]): its own state, advector, records and bins.
+struct AshRun {
+    params: Params,
+    state: State,
+    advector: PhysicsAdvector,
+    recs: Vec<StepRecord>,
+    /// The records of the flakes that were ash at the start of the frame.
+    keep: Vec<StepRecord>,
+    /// Those flakes' ids, sorted.
+    ids: Vec<u32>,
+    bins: Vec<BottomK<([f32; MOD_MAX], [f32; MOD_OUT])>>,
 }
 
 /// A second run of the scene beside the physics one: the same physics births and death rules, a
@@ -533,13 +613,30 @@ fn bin_records(
 
 impl SceneCollector {
     /// A collector for scene `name`; `bin_cap` modifier samples per speed bin at most (see
-    /// [`DatasetConfig::bin_cap`]).
+    /// [`DatasetConfig::bin_cap`]). With `cfg.ash` the scene is also recorded under its ember life
+    /// cycle, keeping [`DatasetConfig::ash_bin_cap`]`(1)` ash samples per bin (one scene; set the
+    /// cap for several with [`Self::with_ash_cap`]).
     pub fn new(name: &str, cfg: &DatasetConfig, bin_cap: usize) -> Result<Self> {
         cfg.validate()?;
         let params = Params {
             seed: cfg.seed,
             ..cfg.params
         };
+        let ash = cfg.ash.map(|a| AshRun {
+            params: Params {
+                ember: a.ember,
+                ..params
+            },
+            state: State::new(),
+            advector: PhysicsAdvector::new(cfg.motion),
+            recs: Vec::new(),
+            keep: Vec::new(),
+            ids: Vec::new(),
+            bins: (0..cfg.speed_bins)
+                .map(|_| BottomK::new(cfg.ash_bin_cap(1)))
+                .collect(),
+        });
+        let ash_bins = if ash.is_some() { cfg.speed_bins } else { 0 };
         Ok(SceneCollector {
             cfg: DatasetConfig {
                 params,
@@ -554,11 +651,23 @@ impl SceneCollector {
                 name: name.to_string(),
                 modifier_per_bin: vec![0; cfg.speed_bins],
                 records_per_bin: vec![0; cfg.speed_bins],
+                ash_records_per_bin: vec![0; ash_bins],
+                ash_per_bin: vec![0; ash_bins],
                 ..SceneCounts::default()
             },
             born_mask: Vec::new(),
             rollout: None,
+            ash,
         })
+    }
+
+    /// At most `cap` ash samples per speed bin ([`DatasetConfig::ash_bin_cap`] for the number of
+    /// scenes); no effect without an ash recording. Call before the first frame.
+    pub fn with_ash_cap(mut self, cap: usize) -> Self {
+        if let Some(a) = self.ash.as_mut() {
+            a.bins.iter_mut().for_each(|b| *b = BottomK::new(cap));
+        }
+        self
     }
 
     /// Also runs the scene with `model`'s motion (the physics births and death rules) and adds,
@@ -578,6 +687,7 @@ impl SceneCollector {
     /// samples of the frame (and the rollout's frame, if any).
     pub fn push(&mut self, fire: FireFrame) -> Result<FrameCounts> {
         let shadow = self.rollout.is_some().then(|| fire.clone());
+        let ash_fire = self.ash.is_some().then(|| fire.clone());
         let cfg = &self.cfg;
         self.recs.clear();
         let st = pipeline::step_recorded(
@@ -655,6 +765,50 @@ impl SceneCollector {
             self.counts.rollout.push(last);
         }
 
+        // the ash recording: the same frame under the ember life cycle; only the records of the
+        // flakes that were ash when it began (burning flakes are the paper run's)
+        if let (Some(a), Some(af)) = (self.ash.as_mut(), ash_fire) {
+            let fl = &a.state.flakes;
+            a.ids.clear();
+            a.ids
+                .extend((0..fl.len()).filter(|&n| fl.is_ash(n)).map(|n| fl.id[n]));
+            a.ids.sort_unstable();
+            a.recs.clear();
+            let st = pipeline::step_recorded(
+                &a.params,
+                &mut a.state,
+                af,
+                &cfg.birth,
+                &a.advector,
+                &mut a.recs,
+            )?;
+            let ids = &a.ids;
+            a.keep.clear();
+            a.keep.extend(
+                a.recs
+                    .iter()
+                    .filter(|r| ids.binary_search(&r.id).is_ok())
+                    .copied(),
+            );
+            let afire = a
+                .state
+                .prev
+                .as_ref()
+                .expect("step_recorded keeps the frame");
+            bin_records(
+                cfg,
+                &a.keep,
+                afire,
+                fac,
+                MOD_SALT ^ ASH_SALT,
+                &mut a.bins,
+                &mut self.counts.ash_records_per_bin,
+            );
+            fc.ash_records = a.keep.len() as u64;
+            fc.ash_alive = st.alive;
+            self.counts.ash_records += fc.ash_records;
+        }
+
         let c = &mut self.counts;
         c.frames += 1;
         c.evaluated += fc.evaluated;
@@ -675,10 +829,17 @@ impl SceneCollector {
             counts.modifier_per_bin[b] = v.len() as u64;
             modifier.extend(v.into_iter().map(|(k, (x, y))| (k, x, y)));
         }
+        let mut ash = Vec::new();
+        for (b, bin) in self.ash.into_iter().flat_map(|a| a.bins).enumerate() {
+            let v = bin.into_sorted();
+            counts.ash_per_bin[b] = v.len() as u64;
+            ash.extend(v.into_iter().map(|(k, (x, y))| (k, x, y)));
+        }
         SceneData {
             counts,
             generator: self.generator,
             modifier,
+            ash,
         }
     }
 }
@@ -763,6 +924,8 @@ pub struct Dataset {
     pub n_mod: usize,
     /// Modifier inputs per sample (the architecture's [`ModifierArch::inputs`]).
     pub mod_dim: usize,
+    /// The last `n_ash` modifier samples are the ash recording's ([`AshRecording`]; 0 without).
+    pub n_ash: usize,
     pub scenes: Vec<SceneCounts>,
 }
 
@@ -777,11 +940,14 @@ fn cut<T>(mut v: Vec<(u64, usize, T)>, max: usize) -> Vec<(u64, usize, T)> {
 
 impl Dataset {
     /// Concatenates the scenes (in order) and cuts to `cfg.max_generator_samples` (half positives,
-    /// half negatives) and `cfg.max_modifier_samples` by the smallest sampling keys.
+    /// half negatives) and `cfg.max_modifier_samples` by the smallest sampling keys. The ash
+    /// samples ([`AshRecording`]) are cut to their own `max_samples` and come after the others,
+    /// which are those of the same scenes without an ash recording.
     pub fn from_scenes(scenes: Vec<SceneData>, cfg: &DatasetConfig) -> Dataset {
         let mut pos = Vec::new();
         let mut neg = Vec::new();
         let mut mods = Vec::new();
+        let mut ash = Vec::new();
         let mut counts = Vec::new();
         for s in scenes {
             counts.push(s.counts);
@@ -797,11 +963,18 @@ impl Dataset {
                 let i = mods.len();
                 mods.push((k, i, (x, y)));
             }
+            for (k, x, y) in s.ash {
+                let i = ash.len();
+                ash.push((k, i, (x, y)));
+            }
         }
         let half = cfg.max_generator_samples / 2;
         let pos = cut(pos, half);
         let neg = cut(neg, half);
-        let mods = cut(mods, cfg.max_modifier_samples);
+        let mut mods = cut(mods, cfg.max_modifier_samples);
+        let ash = cut(ash, cfg.ash.map_or(0, |a| a.max_samples));
+        let n_ash = ash.len();
+        mods.extend(ash);
         let n_gen = pos.len() + neg.len();
         let mut gen_x = vec![0.0f32; GEN_DIM * n_gen];
         let mut gen_y = Vec::with_capacity(n_gen);
@@ -837,6 +1010,7 @@ impl Dataset {
             mod_y,
             n_mod,
             mod_dim,
+            n_ash,
             scenes: counts,
         }
     }
@@ -862,11 +1036,15 @@ impl Dataset {
     /// Sample counts as JSON (for the model metadata).
     pub fn counts_json(&self) -> serde_json::Value {
         let pos = self.positives();
-        serde_json::json!({
+        let mut v = serde_json::json!({
             "generator": {"born": pos, "not_born": self.n_gen - pos, "total": self.n_gen},
             "modifier": {"total": self.n_mod},
             "scenes": self.scenes,
-        })
+        });
+        if self.n_ash > 0 {
+            v["modifier"]["ash"] = self.n_ash.into();
+        }
+        v
     }
 }
 
@@ -1242,6 +1420,163 @@ mod tests {
             got_t.sort_unstable();
             assert_eq!(want_t, got_t, "{step:?}");
             assert!(got_t.iter().any(|t| t[0] != 0 && t[1] != 0));
+        }
+    }
+
+    /// The bits of a sample's features and label (a multiset key).
+    fn sample_bits(x: &[f32; MOD_MAX], y: &[f32; MOD_OUT]) -> Vec<u32> {
+        x.iter().chain(y).map(|v| v.to_bits()).collect()
+    }
+
+    #[test]
+    fn an_ash_recording_adds_exactly_the_ember_runs_ash_records_with_their_own_cap() {
+        // a uniform updraft; under the test's life cycle every flake goes out at the end of its
+        // first frame and falls as ash from then on (no flake dies: no minimum speed, 5 frames
+        // under the 3 s age limit)
+        let motion = flow_only();
+        let ember = crate::ember::EmberParams {
+            extinguish_temperature: 1e6,
+            ..crate::ember::EmberParams::paper()
+        };
+        let paper = DatasetConfig {
+            motion,
+            seed: 5,
+            modifier_step: ModifierStep::Frame,
+            params: Params {
+                motion,
+                min_speed: 0.0,
+                ..Params::default()
+            },
+            ..DatasetConfig::default()
+        };
+        let mixed = DatasetConfig {
+            ash: Some(AshRecording {
+                max_samples: 7,
+                ember,
+            }),
+            ..paper.clone()
+        };
+        let ember_only = DatasetConfig {
+            params: Params {
+                ember,
+                ..paper.params
+            },
+            ..paper.clone()
+        };
+        let run = |cfg: &DatasetConfig, ash_cap: usize| {
+            let mut c = SceneCollector::new("u", cfg, 100_000)
+                .unwrap()
+                .with_ash_cap(ash_cap);
+            let fc: Vec<FrameCounts> = (1..=5)
+                .map(|fr| c.push(uniform_frame(fr, [0.0, 0.5, 0.0], 0.1)).unwrap())
+                .collect();
+            (c.finish(), fc)
+        };
+        let (p, pfc) = run(&paper, 0);
+        let (m, mfc) = run(&mixed, 100_000);
+        let (e, efc) = run(&ember_only, 0);
+        // the paper recording is untouched: the same samples, counts and frames
+        assert_eq!(m.generator, p.generator);
+        assert_eq!(m.modifier, p.modifier);
+        let plain = SceneCounts {
+            ash_records: 0,
+            ash_records_per_bin: Vec::new(),
+            ash_per_bin: Vec::new(),
+            ..m.counts.clone()
+        };
+        assert_eq!(plain, p.counts);
+        assert!(p.ash.is_empty() && p.counts.ash_per_bin.is_empty());
+        // the ash records are those of the flakes alive (all ash) after the ember run's previous
+        // frame, one per substep
+        let subs = u64::from(paper.params.substeps);
+        for k in 0..5 {
+            let prev = if k == 0 { 0 } else { efc[k - 1].alive };
+            assert_eq!(mfc[k].ash_records, subs * prev, "frame {}", k + 1);
+            assert_eq!(mfc[k].ash_alive, efc[k].alive);
+            assert_eq!(
+                (mfc[k].born, mfc[k].alive, mfc[k].records),
+                (pfc[k].born, pfc[k].alive, pfc[k].records)
+            );
+        }
+        assert!(m.counts.ash_records > 100, "{:?}", m.counts);
+        // …and as samples they are the ember-only dataset's minus its newborn flakes' (one per
+        // flake born in the frame), bit for bit
+        let mut pool: std::collections::HashMap<Vec<u32>, usize> = Default::default();
+        for (_, x, y) in &e.modifier {
+            *pool.entry(sample_bits(x, y)).or_default() += 1;
+        }
+        for (_, x, y) in &m.ash {
+            let n = pool
+                .get_mut(&sample_bits(x, y))
+                .expect("an ember-run sample");
+            assert!(*n > 0, "an ash sample twice");
+            *n -= 1;
+        }
+        let born: u64 = efc.iter().map(|f| f.born).sum();
+        assert_eq!(e.modifier.len() as u64 - m.ash.len() as u64, born);
+        assert_eq!(m.ash.len() as u64, m.counts.ash_records / subs);
+        assert_eq!(m.counts.ash_per_bin, m.counts.ash_records_per_bin);
+        // their own per-bin cap keeps the smallest keys of each bin
+        let (c, _) = run(&mixed, 3);
+        let bin = |x: &[f32; MOD_MAX]| {
+            mixed.speed_bin((x[21] * x[21] + x[22] * x[22] + x[23] * x[23]).sqrt())
+        };
+        let mut want = Vec::new();
+        for b in 0..mixed.speed_bins {
+            let mut v: Vec<_> = m.ash.iter().filter(|s| bin(&s.1) == b).collect();
+            v.sort_by_key(|s| s.0);
+            want.extend(v.into_iter().take(3).map(|s| s.0));
+            let r = c.counts.ash_records_per_bin[b];
+            assert_eq!(c.counts.ash_per_bin[b], r.min(3), "bin {b}");
+        }
+        let mut got: Vec<u64> = c.ash.iter().map(|s| s.0).collect();
+        got.sort_unstable();
+        want.sort_unstable();
+        assert_eq!(got, want);
+        assert!(c.counts.ash_records_per_bin.iter().any(|&r| r > 3));
+        assert_eq!(c.modifier, p.modifier);
+        // the dataset: the paper samples as without the recording, then the ash cut to 7
+        let (dp, dm) = (
+            Dataset::from_scenes(vec![p], &paper),
+            Dataset::from_scenes(vec![m], &mixed),
+        );
+        assert_eq!((dm.n_ash, dm.n_mod), (7, dp.n_mod + 7));
+        assert_eq!((&dm.gen_x, &dm.gen_y), (&dp.gen_x, &dp.gen_y));
+        for f in 0..dm.mod_dim {
+            assert_eq!(
+                dm.mod_x[f * dm.n_mod..f * dm.n_mod + dp.n_mod],
+                dp.mod_x[f * dp.n_mod..(f + 1) * dp.n_mod],
+                "feature {f}"
+            );
+        }
+        assert_eq!(dm.counts_json()["modifier"]["ash"], 7);
+        assert!(dp.counts_json()["modifier"].get("ash").is_none());
+        // an ash recording beside an ember main recording, or one that never puts a flake out, is
+        // refused by field
+        for bad in [
+            DatasetConfig {
+                params: ember_only.params,
+                ..mixed.clone()
+            },
+            DatasetConfig {
+                ash: Some(AshRecording {
+                    max_samples: 7,
+                    ember: crate::ember::EmberParams::paper(),
+                }),
+                ..mixed.clone()
+            },
+            DatasetConfig {
+                ash: Some(AshRecording {
+                    max_samples: 0,
+                    ember,
+                }),
+                ..mixed.clone()
+            },
+        ] {
+            match bad.validate() {
+                Err(Error::Param { field, .. }) => assert_eq!(field, "ash_samples"),
+                other => panic!("{other:?}"),
+            }
         }
     }
 

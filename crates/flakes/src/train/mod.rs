@@ -8,8 +8,9 @@ pub mod dataset;
 pub use fireflakes_nn::DEFAULT_MODEL_BYTES;
 
 pub use dataset::{
-    modifier_sample, to_vpf, vpf_factor, Dataset, DatasetConfig, FrameCounts, RolloutAdvector,
-    RolloutFrame, SceneCollector, SceneCounts, SceneData, GEN_DIM, MOD_DIM, MOD_MAX, MOD_OUT,
+    modifier_sample, to_vpf, vpf_factor, AshRecording, Dataset, DatasetConfig, FrameCounts,
+    RolloutAdvector, RolloutFrame, SceneCollector, SceneCounts, SceneData, GEN_DIM, MOD_DIM,
+    MOD_MAX, MOD_OUT,
 };
 
 use crate::plot::{figure, Chart};
@@ -216,6 +217,7 @@ fn subset(ds: &Dataset, gi: &[usize], mi: &[usize]) -> Dataset {
         mod_y: gather_soa(&ds.mod_y, MOD_OUT, ds.n_mod, mi),
         n_mod: mi.len(),
         mod_dim: ds.mod_dim,
+        n_ash: 0,
         scenes: Vec::new(),
     }
 }
@@ -232,7 +234,15 @@ pub fn train(
     on_epoch: impl FnMut(&EpochMetrics),
 ) -> Result<Trained> {
     let (gtr, gva) = split_holdout(ds.n_gen, settings.holdout, settings.seed);
-    let (mtr, mva) = split_holdout(ds.n_mod, settings.holdout, settings.seed ^ 0x4d4f_4431);
+    // the ash recording's samples (the last n_ash) are split on their own, so the other samples'
+    // split is that of the same dataset without them
+    let n_main = ds.n_mod - ds.n_ash;
+    let (mut mtr, mut mva) = split_holdout(n_main, settings.holdout, settings.seed ^ 0x4d4f_4431);
+    if ds.n_ash > 0 {
+        let (atr, ava) = split_holdout(ds.n_ash, settings.holdout, settings.seed ^ 0x4153_4831);
+        mtr.extend(atr.into_iter().map(|i| n_main + i));
+        mva.extend(ava.into_iter().map(|i| n_main + i));
+    }
     let tr = subset(ds, &gtr, &mtr);
     let va = subset(ds, &gva, &mva);
     let (mut model, grep, mrep, validation) = fit(&tr, &va, settings, on_epoch)?;
@@ -265,6 +275,14 @@ pub fn train(
         "time_scale": data_cfg.params.time_scale,
         "velocity_unit": "voxels/frame = world units/s · dt / voxel size (per axis), dt = time_scale / fps",
         "delta_v": match data_cfg.modifier_step {
+            ModifierStep::Frame if data_cfg.ash.is_some() => "the sum over the physics run's \
+                substeps_per_frame substeps of the integrator's own Δv (v after − v before each \
+                substep), voxels/frame: for the paper recording's samples that is v(end of the \
+                frame) − v(start); for the ash recording's (dataset.ash) the explicit ember terms \
+                (gravity on ash, wind and turbulence after each substep, flutter at the end of the \
+                frame) are not in it, the neural method applies them itself; the neural advector \
+                evaluates it once per frame (modifier_step = frame) and adds Δv/substeps before \
+                each position substep",
             ModifierStep::Frame if !data_cfg.params.ember.is_paper() => "the sum over the physics \
                 run's substeps_per_frame substeps of the integrator's own Δv (v after − v before \
                 each substep), voxels/frame: the explicit ember terms (gravity on ash, wind and \
@@ -437,6 +455,7 @@ mod tests {
             mod_y: my,
             n_mod: n,
             mod_dim: MOD_DIM,
+            n_ash: 0,
             scenes: vec![SceneCounts {
                 name: "synthetic".into(),
                 evaluated: 10,
