@@ -550,7 +550,7 @@ void sandbox_start() {
     if (C.memfd < 0) {
         int fd = memfd_create("fireflakes-frame", MFD_CLOEXEC | MFD_ALLOW_SEALING);
         if (fd < 0)
-            throw std::runtime_error(std::string("io: memfd_create failed: ") + strerror(errno));
+            throw std::runtime_error("io: memfd_create failed [errno " + std::to_string(errno) + "]");
         // the reader may grow it but never shrink it under the parent
         fcntl(fd, F_ADD_SEALS, F_SEAL_SHRINK | F_SEAL_SEAL);
         C.memfd = fd;
@@ -560,13 +560,13 @@ void sandbox_start() {
     for (int attempt = 0; attempt < 3; ++attempt) {
         int sv[2];
         if (socketpair(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0, sv) != 0)
-            throw std::runtime_error(std::string("io: socketpair failed: ") + strerror(errno));
+            throw std::runtime_error("io: socketpair failed [errno " + std::to_string(errno) + "]");
         pid_t pid = fork();
         if (pid < 0) {
             int e = errno;
             close(sv[0]);
             close(sv[1]);
-            throw std::runtime_error(std::string("io: fork failed: ") + strerror(e));
+            throw std::runtime_error("io: fork failed [errno " + std::to_string(e) + "]");
         }
         if (pid == 0) {
             close(sv[0]);

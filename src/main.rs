@@ -19,7 +19,7 @@ fn main() -> ExitCode {
         unsafe { mallopt(-8, 1) };
     }
     let args = cli::Cli::parse();
-    match cli::run(args) {
+    let code = match cli::run(args) {
         Ok(code) => code,
         Err(e) => {
             eprintln!("fireflakes: error: {}", cli::describe(&e));
@@ -28,5 +28,9 @@ fn main() -> ExitCode {
             }
             ExitCode::from(2)
         }
-    }
+    };
+    // the isolated reader process is this one's child: end and reap it here rather than leave a
+    // zombie for init to collect (it would count against a per-user process limit until then)
+    fireflakes::vdb::stop_isolated_reader();
+    code
 }

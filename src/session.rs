@@ -1533,99 +1533,95 @@ impl Session {
             // each thread returns how long it waited for the compute thread
             // named threads (ps -L, top -H, perf --sort comm): ff-reader, ff-writer; the isolated
             // reader process is ff-isolated (cpp/isolated.cpp)
-            let spawn = |name: &str| std::thread::Builder::new().name(name.to_string());
-            let reader = spawn("ff-reader")
-                .spawn_scoped(s, move || {
-                    let mut deferred = deferred;
-                    let mut waited = 0.0f64;
-                    let mut hand_over = |r: Result<Read>| {
-                        let t = Instant::now();
-                        let sent = rtx.send(r).is_ok();
-                        waited += t.elapsed().as_secs_f64() * 1e3;
-                        sent
+            // (a thread the system refuses is an error naming it, not a panic: crate::thread)
+            let reader = crate::base::thread::spawn_scoped(s, "ff-reader", move || {
+                let mut deferred = deferred;
+                let mut waited = 0.0f64;
+                let mut hand_over = |r: Result<Read>| {
+                    let t = Instant::now();
+                    let sent = rtx.send(r).is_ok();
+                    waited += t.elapsed().as_secs_f64() * 1e3;
+                    sent
+                };
+                let mut kept = std::collections::VecDeque::from(kept);
+                for f in todo {
+                    let t = Instant::now();
+                    // a frame the calibration pass kept (its fingerprint from before that read)
+                    let k = match kept.front() {
+                        Some(k) if k.frame == f.frame => kept.pop_front(),
+                        _ => None,
                     };
-                    let mut kept = std::collections::VecDeque::from(kept);
-                    for f in todo {
-                        let t = Instant::now();
-                        // a frame the calibration pass kept (its fingerprint from before that read)
-                        let k = match kept.front() {
-                            Some(k) if k.frame == f.frame => kept.pop_front(),
-                            _ => None,
-                        };
-                        if let Some(k) = k {
-                            let r = grids
-                                .frame(f.frame, true)
-                                .map(|g| (k.fire, g, t.elapsed().as_secs_f64() * 1e3, k.print));
-                            let stop = r.is_err();
-                            if !hand_over(r) || stop {
-                                break;
-                            }
-                            continue;
-                        }
-                        // the fingerprint is taken before the read: a file changed while it is read
-                        // does not match it afterwards
-                        let print = source.fingerprint(f);
-                        let reuse = frx.try_iter().last();
-                        // a frame the deferred source measurement reads: sampled on the way (only
-                        // this thread touches the measurement until the run is over)
-                        let read = match deferred.as_mut() {
-                            Some(d) if d.wants(f) => {
-                                source.read_sampled(f, reuse, &mut |raw| d.sample(f, raw))
-                            }
-                            _ => source.read_reusing(f, reuse),
-                        };
-                        let r = read.and_then(|fire| {
-                            let g = grids.frame(f.frame, true)?;
-                            Ok((fire, g, t.elapsed().as_secs_f64() * 1e3, print))
-                        });
+                    if let Some(k) = k {
+                        let r = grids
+                            .frame(f.frame, true)
+                            .map(|g| (k.fire, g, t.elapsed().as_secs_f64() * 1e3, k.print));
                         let stop = r.is_err();
                         if !hand_over(r) || stop {
                             break;
                         }
+                        continue;
                     }
-                    waited
-                })
-                .expect("failed to spawn thread");
+                    // the fingerprint is taken before the read: a file changed while it is read
+                    // does not match it afterwards
+                    let print = source.fingerprint(f);
+                    let reuse = frx.try_iter().last();
+                    // a frame the deferred source measurement reads: sampled on the way (only
+                    // this thread touches the measurement until the run is over)
+                    let read = match deferred.as_mut() {
+                        Some(d) if d.wants(f) => {
+                            source.read_sampled(f, reuse, &mut |raw| d.sample(f, raw))
+                        }
+                        _ => source.read_reusing(f, reuse),
+                    };
+                    let r = read.and_then(|fire| {
+                        let g = grids.frame(f.frame, true)?;
+                        Ok((fire, g, t.elapsed().as_secs_f64() * 1e3, print))
+                    });
+                    let stop = r.is_err();
+                    if !hand_over(r) || stop {
+                        break;
+                    }
+                }
+                waited
+            })?;
             // writer: caches (then the checkpoint) on their own thread, from a snapshot of the
             // flakes; it hands the snapshot's buffers back, and at most WRITE_SNAPSHOTS are in
             // flight (the compute thread waits for the writer rather than allocating another)
             let (wtx, wrx) = std::sync::mpsc::channel::<WriteJob>();
             let (dtx, drx) = std::sync::mpsc::channel::<(Result<(i64, f64)>, Flakes)>();
-            let writer = spawn("ff-writer")
-                .spawn_scoped(s, move || {
-                    let mut waited = 0.0f64;
-                    loop {
-                        let t = Instant::now();
-                        let Ok(job) = wrx.recv() else { break };
-                        waited += t.elapsed().as_secs_f64() * 1e3;
-                        let t = Instant::now();
-                        let mut r = match sink {
-                            Some(k) => k.write(job.frame, &job.flakes, job.voxel_size),
-                            None => Ok(()),
-                        };
-                        let mut flakes = job.flakes;
-                        if r.is_ok() {
-                            if let Some(dir) = ckdir {
-                                let c = Checkpoint {
-                                    key: key.clone(),
-                                    frame: job.frame,
-                                    next_id: job.next_id,
-                                    flakes,
-                                    inputs: job.inputs,
-                                };
-                                r = c.save(dir);
-                                flakes = c.flakes;
-                            }
-                        }
-                        let stop = r.is_err();
-                        let r = r.map(|_| (job.frame, t.elapsed().as_secs_f64() * 1e3));
-                        if dtx.send((r, flakes)).is_err() || stop {
-                            break;
+            let writer = crate::base::thread::spawn_scoped(s, "ff-writer", move || {
+                let mut waited = 0.0f64;
+                loop {
+                    let t = Instant::now();
+                    let Ok(job) = wrx.recv() else { break };
+                    waited += t.elapsed().as_secs_f64() * 1e3;
+                    let t = Instant::now();
+                    let mut r = match sink {
+                        Some(k) => k.write(job.frame, &job.flakes, job.voxel_size),
+                        None => Ok(()),
+                    };
+                    let mut flakes = job.flakes;
+                    if r.is_ok() {
+                        if let Some(dir) = ckdir {
+                            let c = Checkpoint {
+                                key: key.clone(),
+                                frame: job.frame,
+                                next_id: job.next_id,
+                                flakes,
+                                inputs: job.inputs,
+                            };
+                            r = c.save(dir);
+                            flakes = c.flakes;
                         }
                     }
-                    waited
-                })
-                .expect("failed to spawn thread");
+                    let stop = r.is_err();
+                    let r = r.map(|_| (job.frame, t.elapsed().as_secs_f64() * 1e3));
+                    if dtx.send((r, flakes)).is_err() || stop {
+                        break;
+                    }
+                }
+                waited
+            })?;
             let mut done = 0usize;
             let mut in_flight = 0usize;
             let mut spare: Vec<Flakes> = Vec::new();

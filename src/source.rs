@@ -916,7 +916,7 @@ fn samples_holding(input: &FireInput, list: &[FrameFile], iso: bool) -> Result<O
     let mut burning = Vec::new();
     std::thread::scope(|s| {
         let (tx, rx) = std::sync::mpsc::sync_channel::<FireFrame>(0);
-        s.spawn(move || {
+        crate::base::thread::spawn_scoped(s, "ff-sampler", move || {
             for f in list {
                 // a frame that cannot be read ends the sample: the run reports it when it gets
                 // there (after writing the frames before it), so the measurement must not fail
@@ -932,12 +932,13 @@ fn samples_holding(input: &FireInput, list: &[FrameFile], iso: bool) -> Result<O
                     break;
                 }
             }
-        });
+        })?;
         for fire in rx {
             burning_temperatures(&fire, &mut burning);
             raw.push(fire);
         }
-    });
+        Ok::<_, crate::Error>(())
+    })?;
     if raw.len() < 3 {
         return Ok(None);
     }
@@ -1013,7 +1014,9 @@ fn samples_streamed(input: &FireInput, list: &[FrameFile], iso: bool) -> Option<
     std::thread::scope(|s| {
         let (tx, rx) = std::sync::mpsc::sync_channel::<Result<FireFrame>>(0);
         let (btx, brx) = std::sync::mpsc::channel::<FireFrame>();
-        s.spawn(move || {
+        // a thread the system refuses: None, and the caller reads the frames the other way (which
+        // reports the refusal)
+        let spawned = crate::base::thread::spawn_scoped(s, "ff-sampler", move || {
             for f in list {
                 let read = vdb::with_isolation(iso, || {
                     vdb::read_frame_reusing(
@@ -1028,6 +1031,10 @@ fn samples_streamed(input: &FireInput, list: &[FrameFile], iso: bool) -> Option<
                 }
             }
         });
+        if spawned.is_err() {
+            plan.failed = true;
+            return;
+        }
         for (i, read) in rx.into_iter().enumerate() {
             match read {
                 Ok(fire) => {

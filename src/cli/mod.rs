@@ -150,6 +150,9 @@ pub fn describe(e: &anyhow::Error) -> String {
         .join(": ")
 }
 
+/// The hint for a thread or process the operating system refused.
+const REFUSED_THREAD: &str = "the system refused a new thread or process: raise the per-user process limit (`ulimit -u`, which counts threads) or run fewer jobs on this machine";
+
 /// What to change when the error has a flag that changes the outcome.
 pub fn hint(e: &anyhow::Error) -> Option<&'static str> {
     e.chain()
@@ -165,6 +168,7 @@ pub fn hint(e: &anyhow::Error) -> Option<&'static str> {
             fireflakes::Error::Param { field, .. } if field == "strict" => {
                 Some("--strict measures the source's units before the run writes anything")
             }
+            e if fireflakes::base::thread::is_refused_thread(e) => Some(REFUSED_THREAD),
             fireflakes::Error::Param { field, .. } if field == "ember" => Some(
                 "the default --preset is ember; a checkpoint written with the paper's settings (--preset paper, the default of earlier versions) resumes with --preset paper",
             ),
@@ -174,12 +178,28 @@ pub fn hint(e: &anyhow::Error) -> Option<&'static str> {
 
 /// Everything the process needs from the command line; returns the exit code.
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
-    if let Some(n) = cli.threads {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .build_global()
-            .map_err(|e| anyhow::anyhow!("--threads: {e}"))?;
-    }
+    // built here even without --threads (0 = rayon's default): rayon builds its global pool on
+    // first use and panics if the system refuses the threads; here that is an error (exit 2)
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(cli.threads.unwrap_or(0))
+        .build_global()
+        .map_err(|e| {
+            let what = match cli.threads {
+                Some(n) => format!("thread pool (--threads {n})"),
+                None => "thread pool".to_string(),
+            };
+            // the system's refusal as the library's own error (so it gets the same hint)
+            match std::error::Error::source(&e).and_then(|s| s.downcast_ref::<std::io::Error>()) {
+                Some(io) => anyhow::Error::new(fireflakes::Error::Io {
+                    subject: fireflakes::error::Subject::named(what),
+                    error: match io.raw_os_error() {
+                        Some(code) => std::io::Error::from_raw_os_error(code),
+                        None => std::io::Error::new(io.kind(), io.to_string()),
+                    },
+                }),
+                None => anyhow::anyhow!("{what}: {e}"),
+            }
+        })?;
     if cli.trust_input {
         fireflakes::vdb::set_isolated_validation(false);
     }

@@ -108,7 +108,7 @@ pub(super) fn with_reader<T>(
     for _ in 0..2 {
         if !ffi::sandbox_running() {
             let _x = vdb_exclusive();
-            ffi::sandbox_start().map_err(|e| map_err(path, e))?;
+            ffi::sandbox_start().map_err(start_error)?;
         }
         match f(path, timeout) {
             Ok(v) => return Ok(v),
@@ -148,11 +148,34 @@ pub fn isolated_reader_pid() -> Option<u32> {
     (p > 0).then_some(p as u32)
 }
 
-/// Stop the isolated reader (the next isolated read starts a new one; benches measure that start).
+/// Stop the isolated reader and reap it (the next isolated read starts a new one; benches measure
+/// that start). The binary calls it before it exits, so no zombie is left for init.
 #[doc(hidden)]
 pub fn stop_isolated_reader() {
     let _r = READER.lock().unwrap_or_else(|e| e.into_inner());
     ffi::sandbox_stop();
+}
+
+/// The isolated reader could not be started: about the process, not the file it was to read
+/// (a refused fork is the system's limit: `[errno N]` in the bridge's message becomes that OS
+/// error, which the binary's hint recognises).
+fn start_error(e: cxx::Exception) -> Error {
+    let msg = e.what();
+    let msg = msg.strip_prefix("io: ").unwrap_or(msg);
+    let errno = msg
+        .split_once("[errno ")
+        .and_then(|(_, r)| r.strip_suffix(']'))
+        .and_then(|n| n.parse::<i32>().ok());
+    let what = msg.split(" [errno ").next().unwrap_or(msg);
+    Error::Io {
+        subject: crate::error::Subject::named(format!(
+            "process ff-isolated (the isolated VDB reader: {what})"
+        )),
+        error: match errno {
+            Some(n) => std::io::Error::from_raw_os_error(n),
+            None => std::io::Error::other(what.to_string()),
+        },
+    }
 }
 
 /// Make the isolated reader crash (`kind` 1) or hang (`kind` 2) on its next request, answered
@@ -163,7 +186,7 @@ pub fn isolated_reader_fault(kind: u8, timeout: f64) -> Result<()> {
     let _r = READER.lock().unwrap_or_else(|e| e.into_inner());
     if !ffi::sandbox_running() {
         let _x = vdb_exclusive();
-        ffi::sandbox_start().map_err(|e| map_err(p, e))?;
+        ffi::sandbox_start().map_err(start_error)?;
     }
     ffi::sandbox_test_fault(kind, timeout).map_err(|e| map_err(p, e))
 }

@@ -1282,3 +1282,170 @@ fn a_file_size_limit_fails_every_writer_with_exit_2_and_loses_nothing() {
         .collect();
     assert!(left.is_empty(), "files left after a failed stage: {left:?}");
 }
+
+/// Tasks (threads) the user `uid` has running now, from /proc.
+fn tasks_of(uid: u32) -> u64 {
+    let mut n = 0;
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(s) = std::fs::read_to_string(e.path().join("status")) else {
+            continue;
+        };
+        let field = |k: &str| {
+            s.lines()
+                .find_map(|l| l.strip_prefix(k))
+                .and_then(|v| v.split_whitespace().next().map(str::to_string))
+        };
+        if field("Uid:").and_then(|u| u.parse::<u32>().ok()) == Some(uid) {
+            n += field("Threads:").and_then(|t| t.parse().ok()).unwrap_or(1);
+        }
+    }
+    n
+}
+
+/// A per-user process limit (`ulimit -u`, which counts threads, as on a farm node running many
+/// jobs as one user) that refuses one of the run's threads is an error naming the thread, with a
+/// hint, exit 2, and nothing written: never a panic. Every limit from the user's current task
+/// count up is tried, so each of the run's spawns (the thread pool, the sampler, the reader, the
+/// writer, the isolated reader process) is the one refused at some limit. The limit does not bind
+/// root, so the runs are made as `nobody` (from a directory it can read and write).
+#[test]
+fn a_refused_thread_is_an_error_naming_it_not_a_panic() {
+    use std::os::unix::fs::PermissionsExt;
+    use std::os::unix::process::CommandExt;
+    let d = tempfile::tempdir_in(std::env::temp_dir()).unwrap();
+    let w = d.path();
+    std::fs::set_permissions(w, std::fs::Permissions::from_mode(0o777)).unwrap();
+    let fire = w.join("fire.$F4.vdb").display().to_string();
+    accepted(
+        &[
+            "scene", "fireball", "--res", "17x33x33", "--frames", "3", "--out", &fire,
+        ],
+        w,
+    );
+    // SAFETY: getuid has no preconditions.
+    if unsafe { libc::getuid() } != 0 {
+        // the limit would count this test process's own threads and every process the other
+        // tests start meanwhile, so which spawn it refuses would be a race
+        crate::common::loud(
+            "SKIPPED a_refused_thread_is_an_error_naming_it_not_a_panic: needs root (to run the \
+             binary as `nobody`, whose task count nothing else changes)",
+        );
+        return;
+    }
+    let uid = 65534;
+    // the binary where `nobody` can reach it (the build tree may sit under a private home)
+    let bin = w.join("fireflakes");
+    let src = Path::new(env!("CARGO_BIN_EXE_fireflakes"));
+    if std::fs::hard_link(src, &bin).is_err() {
+        std::fs::copy(src, &bin).unwrap();
+    }
+    let limited = |limit: u64, args: &[&str], dir: &Path| {
+        let mut c = std::process::Command::new(&bin);
+        c.args(args).current_dir(dir);
+        // SAFETY: only async-signal-safe calls (setrlimit, setgroups, setgid, setuid) between
+        // fork and exec.
+        unsafe {
+            c.pre_exec(move || {
+                let r = libc::rlimit {
+                    rlim_cur: limit,
+                    rlim_max: limit,
+                };
+                if libc::setrlimit(libc::RLIMIT_NPROC, &r) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                if libc::setgroups(0, std::ptr::null()) != 0
+                    || libc::setgid(65534) != 0
+                    || libc::setuid(65534) != 0
+                {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+        c.output()
+    };
+    let base = tasks_of(uid);
+    let (mut refused, mut succeeded, mut pre_main) = (Vec::new(), 0, 0);
+    for limit in base..base + 20 {
+        let sub = w.join(format!("lim{limit}"));
+        std::fs::create_dir(&sub).unwrap();
+        std::fs::set_permissions(&sub, std::fs::Permissions::from_mode(0o777)).unwrap();
+        let args = [
+            "--threads",
+            "2",
+            "--progress",
+            "none",
+            "run",
+            "--input",
+            &fire,
+            "--output",
+            "o.$F4.bgeo",
+        ];
+        let o = match limited(limit, &args, &sub) {
+            Ok(o) => o,
+            // under the limit already at exec (EAGAIN), or `nobody` cannot reach the binary
+            Err(e) if e.raw_os_error() == Some(libc::EAGAIN) => continue,
+            Err(e) => {
+                crate::common::loud(&format!(
+                    "SKIPPED a_refused_thread_is_an_error_naming_it_not_a_panic: cannot run {} \
+                     under a process limit here: {e}",
+                    bin.display()
+                ));
+                return;
+            }
+        };
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        let written: Vec<String> = std::fs::read_dir(&sub)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        match o.status.code() {
+            Some(0) => {
+                assert_eq!(written.len(), 3, "limit {limit}: {written:?}");
+                succeeded += 1;
+            }
+            Some(2) => {
+                let line = err
+                    .lines()
+                    .find(|l| {
+                        l.starts_with("fireflakes: error: thread ")
+                            || l.starts_with("fireflakes: error: process ")
+                    })
+                    .unwrap_or_else(|| panic!("limit {limit}: not a refused thread: {err}"));
+                assert!(
+                    line.contains("Resource temporarily unavailable")
+                        && err.contains("fireflakes: hint: the system refused a new thread"),
+                    "limit {limit}: {err}"
+                );
+                assert!(
+                    written.is_empty(),
+                    "limit {limit}: {written:?} written: {err}"
+                );
+                refused.push(line.to_string());
+            }
+            other => {
+                // the one failure outside the program: OpenVDB's logging library (log4cplus)
+                // starts threads while the program loads, and aborts if it cannot, before main;
+                // `--version` (which starts nothing of ours) aborts at the same limit then
+                let v = limited(limit, &["--version"], &sub);
+                let early = matches!(&v, Ok(v) if v.status.code().is_none());
+                assert!(
+                    early && other.is_none() && !err.contains("panicked") && refused.is_empty(),
+                    "limit {limit}: exit {other:?} (not 0 or 2): {err}"
+                );
+                pre_main += 1;
+            }
+        }
+    }
+    assert!(
+        succeeded > 0,
+        "no run succeeded up to {} tasks (refused: {refused:?})",
+        base + 19
+    );
+    for who in ["thread pool", "process ff-isolated", "thread ff-writer"] {
+        assert!(
+            refused.iter().any(|l| l.contains(who)),
+            "no run's {who} was refused ({pre_main} aborted before main): {refused:?}"
+        );
+    }
+}

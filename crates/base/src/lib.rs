@@ -13,5 +13,6 @@ pub mod limits;
 pub mod math;
 pub mod meta;
 pub mod rng;
+pub mod thread;
 
 pub use error::{Error, Result};
