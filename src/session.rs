@@ -822,6 +822,8 @@ pub struct Session {
     calibration_keep: u64,
     /// The source measurement left to the run ([`Session::new_deferring`]).
     deferred: Option<crate::source::Deferred>,
+    /// What the run will do but may not be what was meant ([`Session::warnings`]).
+    warnings: Vec<String>,
 }
 
 impl std::fmt::Debug for Session {
@@ -974,7 +976,7 @@ impl Session {
         };
         // static collision / mask grids are read (and checked) here, before any frame
         let grids = EmberGrids::open(&spec.ember, spec.input.max_voxels)?;
-        Ok(Session {
+        let mut s = Session {
             spec,
             job,
             frames,
@@ -985,7 +987,38 @@ impl Session {
             model_hash,
             calibration_keep: CALIBRATION_KEEP_BYTES,
             deferred: None,
-        })
+            warnings: Vec::new(),
+        };
+        // the modifier's training step against this run's (a model trained at another frame
+        // rate or time scale moves the flakes plausibly but wrong): a warning, an error if strict
+        if let Some(m) = &s.model {
+            let p = s.params();
+            let name = match &s.spec.neural.model {
+                ModelSource::File(f) => f.display().to_string(),
+                ModelSource::Embedded => "the embedded default model".to_string(),
+            };
+            if let Some(w) = crate::neural::step_mismatch(m, &name, p.fps, p.time_scale, p.substeps)
+            {
+                if s.spec.input.source.as_ref().is_some_and(|r| r.strict) {
+                    return Err(Error::invalid(
+                        match &s.spec.neural.model {
+                            ModelSource::File(f) => Subject::File(f.clone()),
+                            ModelSource::Embedded => Subject::named("the embedded default model"),
+                        },
+                        format!("the run's step contradicts the model's (strict): {w}"),
+                    ));
+                }
+                s.warnings.push(w);
+            }
+        }
+        Ok(s)
+    }
+
+    /// What the run will do but may not be what the user meant, known before it starts (a
+    /// modifier trained at another step); the binary prints them, `--stats` records them. The
+    /// source detection's own warnings are in `spec().input.detection`.
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
     }
 
     pub fn spec(&self) -> &RunSpec {
@@ -1754,6 +1787,7 @@ impl Session {
             "pipeline": report.waits,
             "input": report.inputs,
             "source": self.spec.input.detection,
+            "warnings": self.warnings,
             "frames": report.stats,
         });
         let bytes = serde_json::to_vec_pretty(&doc).expect("statistics serialise");

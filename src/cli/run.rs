@@ -67,7 +67,9 @@ pub struct InputArgs {
     /// velocity and temperature scales from the data; the flags below override it.
     #[arg(long, value_parser = choice::<Source>(), default_value = "auto")]
     pub source: Source,
-    /// Refuse to run (exit 2) when the data contradicts the units by more than 3× (default: warn).
+    /// Refuse to run (exit 2) when the data contradicts the units by more than 3×, or the run's
+    /// step (fps, time scale, substeps) is not the one the neural model was trained at (default:
+    /// warn).
     #[arg(long)]
     pub strict: bool,
     /// Unit of the input velocity grid (default: from --source).
@@ -634,6 +636,9 @@ pub fn run(args: &RunArgs, progress: ProgressMode) -> anyhow::Result<ExitCode> {
             eprintln!("warning: {w}");
             warned = true;
         }
+    }
+    for w in session.warnings() {
+        eprintln!("warning: {w}");
     }
     let term = Terminal {
         mode: progress,

@@ -476,6 +476,53 @@ fn missing_frame_missing_grid_and_nan_are_errors_with_exit_2() {
     ok(&o);
 }
 
+/// A run at another frame step than the model was trained at (its fps, time scale and, per
+/// substep, substeps) moves the flakes plausibly but wrong: a warning on stderr and in `--stats`,
+/// exit 2 with `--strict` before anything is written; none at the model's own step or for physics.
+#[test]
+fn a_run_at_another_step_than_the_models_warns_and_strict_refuses() {
+    let d = tempfile::tempdir().unwrap();
+    let input = scene(d.path(), 2);
+    let stats = |dir: &str| -> serde_json::Value {
+        let p = d.path().join(format!("{dir}.json"));
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let go = |dir: &str, extra: &[&str]| {
+        let st = d.path().join(format!("{dir}.json")).display().to_string();
+        let mut a = vec!["--stats", st.as_str()];
+        a.extend_from_slice(extra);
+        run(&input, &d.path().join(dir), &a)
+    };
+    let o = go("same", &[]);
+    ok(&o);
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("warning:"));
+    assert_eq!(stats("same")["warnings"], serde_json::json!([]));
+    let o = go("thirty", &["--fps", "30"]);
+    ok(&o);
+    let e = String::from_utf8_lossy(&o.stderr);
+    let want = "warning: the embedded default model was trained with its Δv over 1/96 s";
+    assert!(
+        e.contains(want) && e.contains("over 1/120 s") && e.contains("0.800×"),
+        "{e}"
+    );
+    let w = stats("thirty")["warnings"].clone();
+    assert!(w[0].as_str().unwrap().contains("0.800×"), "{w}");
+    // physics has no model to mismatch
+    let o = go("phys", &["--fps", "30", "--method", "physics"]);
+    ok(&o);
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("warning:"));
+    // strict: exit 2 naming the model, nothing written
+    let o = go("strict", &["--substeps", "8", "--strict"]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("the embedded default model: invalid: the run's step contradicts the model's")
+            && e.contains("0.500×"),
+        "{e}"
+    );
+    assert!(!d.path().join("strict").exists() || caches(&d.path().join("strict")).is_empty());
+}
+
 #[test]
 fn bench_prints_both_methods_and_writes_csv() {
     let d = tempfile::tempdir().unwrap();

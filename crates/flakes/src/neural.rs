@@ -78,6 +78,75 @@ pub fn model_substeps(m: &Model) -> Option<u32> {
         .filter(|&s| s > 0)
 }
 
+/// The fire time one evaluation of the modifier spans, in seconds: `time_scale / fps`, divided by
+/// the substeps per frame for a per-substep model (its Δv is one substep's).
+fn step_seconds(step: ModifierStep, fps: f64, time_scale: f64, substeps: u32) -> f64 {
+    let frame = time_scale / fps;
+    match step {
+        ModifierStep::Substep => frame / substeps.max(1) as f64,
+        ModifierStep::Frame => frame,
+    }
+}
+
+/// The modifier's Δv is the drag and gravity over the step it was trained at
+/// (`training.fps`, `training.time_scale`, `training.substeps_per_frame`): a run stepping another
+/// fire time per evaluation gets the training step's Δv, a plausible but wrong motion. The
+/// warning when this run's step (`fps`, `time_scale`, `substeps` as resolved) is off by more than
+/// 1 % (`None` when it is within that, or when the model does not record its step); `model` names
+/// the model in the message.
+pub fn step_mismatch(
+    m: &Model,
+    model: &str,
+    fps: f32,
+    time_scale: f32,
+    substeps: u32,
+) -> Option<String> {
+    let t = &m.meta.training;
+    let num = |k: &str| {
+        t.get(k)
+            .and_then(|v| v.as_f64())
+            .filter(|x| x.is_finite() && *x > 0.0)
+    };
+    let (tf, tt) = (num("fps")?, num("time_scale")?);
+    let ts = model_substeps(m).unwrap_or(1);
+    let step = m.meta.modifier_step;
+    let trained = step_seconds(step, tf, tt, ts);
+    let here = step_seconds(step, fps as f64, time_scale as f64, substeps);
+    let r = here / trained;
+    if (r - 1.0).abs() <= 0.01 {
+        return None;
+    }
+    let what = |n: u32| match step {
+        ModifierStep::Substep => format!("one substep of {n} per frame"),
+        ModifierStep::Frame => "one frame".to_string(),
+    };
+    Some(format!(
+        "{model} was trained with its Δv over {} ({} at fps {}, time scale {}), this run applies it over {} ({} at fps {}, time scale {}), {r:.3}× that: the Δv is the drag and gravity over the training step, so the flakes will not move as the physics would; run at the training step (--fps, --time-scale{}) or train a model at this one (train --fps {}{})",
+        fmt_step(trained),
+        what(ts),
+        tf,
+        tt,
+        fmt_step(here),
+        what(substeps),
+        fps,
+        time_scale,
+        match step {
+            ModifierStep::Substep => ", --substeps",
+            ModifierStep::Frame => "",
+        },
+        fps / time_scale,
+        match step {
+            ModifierStep::Substep => format!(" --substeps {substeps}"),
+            ModifierStep::Frame => String::new(),
+        }
+    ))
+}
+
+/// A step in seconds as `1/N s` (N to 3 decimals: 1/96 s, 1/95.904 s).
+fn fmt_step(x: f64) -> String {
+    format!("1/{} s", ((1.0 / x) * 1e3).round() / 1e3)
+}
+
 /// Death rules a model learned from caches carries (`training.deaths`): the run uses them for
 /// every rule the user does not set.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -2307,6 +2376,46 @@ mod tests {
         }
         m.meta.birth_prior = serde_json::json!("half");
         assert!(model_prior(&m).unwrap_err().contains("no prior number"));
+    }
+
+    #[test]
+    fn a_run_at_another_step_than_the_models_training_is_named() {
+        let mut m = Model::untrained(1);
+        m.meta.training =
+            serde_json::json!({ "substeps_per_frame": 4, "fps": 24.0, "time_scale": 1.0 });
+        let w = |m: &Model, fps: f32, ts: f32, subs: u32| step_mismatch(m, "M", fps, ts, subs);
+        // per substep: the Δv spans dt / substeps
+        assert_eq!(w(&m, 24.0, 1.0, 4), None);
+        assert_eq!(
+            w(&m, 48.0, 2.0, 4),
+            None,
+            "the same step from another fps and time scale"
+        );
+        assert_eq!(w(&m, 23.976, 1.0, 4), None, "within 1 %");
+        let thirty = w(&m, 30.0, 1.0, 4).expect("30 fps is 0.8× the step");
+        assert!(
+            thirty.starts_with("M was trained with its Δv over 1/96 s (one substep of 4 per frame at fps 24, time scale 1), this run applies it over 1/120 s")
+                && thirty.contains("0.800×")
+                && thirty.contains("train --fps 30 --substeps 4"),
+            "{thirty}"
+        );
+        assert!(w(&m, 24.0, 1.0, 8).unwrap().contains("0.500×"));
+        assert!(w(&m, 24.0, 0.5, 4)
+            .unwrap()
+            .contains("train --fps 48 --substeps 4"));
+        // per frame: the substeps only split the move
+        m.meta.modifier_step = ModifierStep::Frame;
+        assert_eq!(w(&m, 24.0, 1.0, 8), None);
+        let pal = w(&m, 25.0, 1.0, 4).expect("25 fps is 0.96× the frame");
+        assert!(
+            pal.contains("over 1/24 s (one frame at fps 24")
+                && pal.contains("0.960×")
+                && pal.ends_with("(train --fps 25)"),
+            "{pal}"
+        );
+        // a model that does not record its step: nothing to compare
+        m.meta.training = serde_json::json!({ "substeps_per_frame": 4 });
+        assert_eq!(w(&m, 30.0, 1.0, 4), None);
     }
 
     #[test]
