@@ -438,6 +438,14 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
                     );
                 }
             }
+            // and at its own step: a rollout at another fps is not the motion `run` gives
+            let name = format!("--modifier-rollout {}", p.display());
+            let ts = Params::default().time_scale;
+            if let Some(w) =
+                fireflakes::neural::step_mismatch(&m, &name, args.fps, ts, args.substeps)
+            {
+                anyhow::bail!("{w}");
+            }
             Some(Arc::new(m))
         }
         None => None,

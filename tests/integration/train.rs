@@ -297,6 +297,16 @@ fn train_rejects_bad_flags_by_name() {
             ],
             "trained with 4 substeps per frame; give --substeps 4",
         ),
+        // ... and at 24 fps: a rollout at 30 is not the motion `run` would give it
+        (
+            vec![
+                "--fps",
+                "30",
+                "--modifier-rollout",
+                concat!(env!("CARGO_MANIFEST_DIR"), "/models/default.safetensors"),
+            ],
+            "default.safetensors was trained with its Δv over 1/96 s",
+        ),
     ] {
         let mut a = vec!["--progress", "none", "train", "--frames", "2"];
         if !args.contains(&"--out") {
