@@ -4,7 +4,8 @@
 // process: a long-lived reader forked from this one at first use (the "server" below). It opens
 // the file, lists its grids, decodes the grids a frame needs and fills the dense frame arrays
 // straight into a shared memory file (memfd) that the parent created before the fork; the parent
-// copies the arrays into the frame with pread() and never parses the file itself. A reader that
+// copies the arrays into the frame with memcpy from its own read-only mapping of that file (made
+// once, kept across frames) and never parses the file itself. A reader that
 // errors, crashes or times out makes the file Invalid; it is killed and a fresh one is forked for
 // the next file. The parent side (the "client") is called only under the Rust-side mutex
 // (src/vdb/isolation.rs), and `sandbox_start` only while no thread is inside OpenVDB (the fork
@@ -422,8 +423,32 @@ struct Client {
     int sock = -1;
     int memfd = -1;
     uint64_t memfd_len = 0;
+    // this process's read-only shared mapping of the whole memfd (memfd_len bytes), made once and
+    // kept across frames and readers: its pages stay allocated and mapped, so copying a grid out is
+    // a memcpy from resident memory (no pread: no per-page lookup in the shmem file, no fault)
+    const char *map = nullptr;
+    uint64_t map_len = 0;
 };
 Client C;
+
+// Map the memfd (all of its memfd_len bytes) read-only into this process, once per growth. The
+// memfd is sealed against shrinking (F_SEAL_SHRINK, set before the first reader was forked), so no
+// reader can make an access inside the mapping fault with SIGBUS; a reader may still write to its
+// pages at any time (as it could under pread), which can only change the floats the parent copies
+// out, never the parent's memory outside the frame arrays it copies them into.
+void ensure_client_map() {
+    if (C.map && C.map_len == C.memfd_len) return;
+    if (C.map) munmap(const_cast<char *>(C.map), C.map_len);
+    C.map = nullptr;
+    C.map_len = 0;
+    if (C.memfd_len == 0) return;
+    void *m = mmap(nullptr, C.memfd_len, PROT_READ, MAP_SHARED | MAP_POPULATE, C.memfd, 0);
+    if (m == MAP_FAILED)
+        throw std::runtime_error("io: cannot map the shared frame buffer (" +
+                                 std::to_string(C.memfd_len) + " bytes): " + strerror(errno));
+    C.map = static_cast<const char *>(m);
+    C.map_len = C.memfd_len;
+}
 
 using Clock = std::chrono::steady_clock;
 
@@ -653,22 +678,17 @@ void sandbox_read(rust::Str path_, rust::Slice<const ReadReqC> reqs, rust::Slice
             o.u64(v);
         }
     }
-    // grid k's arrays are copied out as soon as the reader reports them, while it decodes k+1
+    ensure_client_map();
+    // grid k's arrays are copied out of the mapping as soon as the reader reports them, while it
+    // decodes k+1 (every slot lies inside slot_bytes <= map_len: the offsets are this side's own)
     auto copy_out = [&](uint32_t k) {
         const auto &r = reqs[k];
         for (int c = 0; c < (r.vec3 ? 3 : 1); ++c) {
             auto &d = dst[r.dest + c];
-            char *p = reinterpret_cast<char *>(d.data());
-            size_t left = d.size() * 4;
-            off_t at = off_t(off[r.dest + c] * 4);
-            while (left > 0) {
-                ssize_t got = pread(C.memfd, p, left, at);
-                if (got < 0 && errno == EINTR) continue;
-                if (got <= 0) throw std::runtime_error("io: reading the shared frame buffer failed");
-                p += got;
-                at += got;
-                left -= size_t(got);
-            }
+            const uint64_t at = off[r.dest + c] * 4, bytes = uint64_t(d.size()) * 4;
+            if (at > C.map_len || C.map_len - at < bytes)
+                throw std::runtime_error("io: a grid outside the shared frame buffer");
+            std::memcpy(d.data(), C.map + at, bytes);
         }
     };
     std::string r = request(o.b, path, timeout, deadline);

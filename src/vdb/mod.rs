@@ -45,7 +45,9 @@
 //!   reused for every file after) opens it, lists its grids (this process resolves the roles, the
 //!   box and the budget from that list), decodes the grids a frame needs and fills the dense
 //!   arrays straight into a shared memory file (memfd) this process created before the fork; this
-//!   process copies each array into the frame while the reader decodes the next grid. So a frame
+//!   process copies each array into the frame (a `memcpy` from its own read-only mapping of the
+//!   memfd, made once and kept across frames; the memfd is sealed against shrinking, so no reader
+//!   can make that mapping fault) while the reader decodes the next grid. So a frame
 //!   costs one decompression, as with `--trust-input`, plus one memory copy. A reader that errors,
 //!   dies by a signal or does not answer in time (60 s + 1 s per 20 MB) makes the file `Invalid`
 //!   (naming it and the signal); it is killed and a fresh one forked for the next file.
