@@ -240,41 +240,108 @@ pub fn emit<S: Sink>(s: &mut S, flakes: &Flakes, meta: &CacheMeta) -> io::Result
     s.end_array()
 }
 
-/// `[xmin, xmax, ymin, ymax, zmin, zmax]` over finite positions (Houdini's `info.bounds` order).
+/// `[xmin, xmax, ymin, ymax, zmin, zmax]` over finite positions (Houdini's `info.bounds` order);
+/// all zeros when no x is finite.
+///
+/// Defined exactly, ties included: each column is split into 16 lanes (value `i` goes to lane
+/// `i % 16` while full groups of 16 last, the tail to lane 0, in order); a lane's minimum is
+/// replaced only by a finite value strictly less than it (its maximum: strictly greater), so of
+/// −0 and +0 the one seen first stays; then the lanes are folded in lane order the same way.
+/// This is what the earlier `f32::min` / `f32::max` loop compiled to on x86-64 (its `minnum` keeps
+/// the first operand on equal inputs), so the caches are byte-identical to it; the AVX-512 pass
+/// does the same operations on whole 16-lane groups.
 fn bounds(f: &Flakes) -> [f32; 6] {
-    let mut b = [
-        f32::INFINITY,
-        f32::NEG_INFINITY,
-        f32::INFINITY,
-        f32::NEG_INFINITY,
-        f32::INFINITY,
-        f32::NEG_INFINITY,
-    ];
-    // 16 lanes per column so the loop vectorizes; a non-finite value becomes NaN, which min and
-    // max skip (the same extremes as skipping it)
-    const L: usize = 16;
-    let fin = |v: f32| if v.is_finite() { v } else { f32::NAN };
+    let mut b = [0.0f32; 6];
     for (k, col) in [&f.px, &f.py, &f.pz].into_iter().enumerate() {
-        let mut lo = [f32::INFINITY; L];
-        let mut hi = [f32::NEG_INFINITY; L];
-        let mut chunks = col.chunks_exact(L);
-        for c in &mut chunks {
-            for i in 0..L {
-                lo[i] = lo[i].min(fin(c[i]));
-                hi[i] = hi[i].max(fin(c[i]));
-            }
-        }
-        for &v in chunks.remainder() {
-            lo[0] = lo[0].min(fin(v));
-            hi[0] = hi[0].max(fin(v));
-        }
-        b[2 * k] = lo.iter().fold(f32::INFINITY, |a, &v| a.min(v));
-        b[2 * k + 1] = hi.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
+        let (lo, hi) = column_bounds(col);
+        b[2 * k] = lo;
+        b[2 * k + 1] = hi;
     }
     if !b[0].is_finite() {
         return [0.0; 6];
     }
     b
+}
+
+/// Lanes of [`bounds`]' column pass.
+const LANES: usize = 16;
+
+/// One column's `(min, max)` over its finite values (`(+inf, −inf)` when there is none), with
+/// [`bounds`]' lanes and tie rule.
+fn column_bounds(col: &[f32]) -> (f32, f32) {
+    let mut lo = [f32::INFINITY; LANES];
+    let mut hi = [f32::NEG_INFINITY; LANES];
+    let full = col.len() / LANES * LANES;
+    #[cfg(target_arch = "x86_64")]
+    let done = if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: AVX-512F was detected at run time
+        unsafe { lanes_avx512(&col[..full], &mut lo, &mut hi) };
+        full
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = 0;
+    lanes_scalar(&col[done..full], &mut lo, &mut hi);
+    for &v in &col[full..] {
+        keep(&mut lo[0], &mut hi[0], v);
+    }
+    let (mut l, mut h) = (f32::INFINITY, f32::NEG_INFINITY);
+    for i in 0..LANES {
+        if lo[i] < l {
+            l = lo[i];
+        }
+        if hi[i] > h {
+            h = hi[i];
+        }
+    }
+    (l, h)
+}
+
+/// One value into a lane: replaced only by a finite value strictly beyond it.
+#[inline(always)]
+fn keep(lo: &mut f32, hi: &mut f32, v: f32) {
+    if v.is_finite() {
+        if v < *lo {
+            *lo = v;
+        }
+        if v > *hi {
+            *hi = v;
+        }
+    }
+}
+
+/// The column pass over whole groups of 16 (`col.len()` a multiple of [`LANES`]), one value at
+/// a time.
+fn lanes_scalar(col: &[f32], lo: &mut [f32; LANES], hi: &mut [f32; LANES]) {
+    for c in col.chunks_exact(LANES) {
+        for i in 0..LANES {
+            keep(&mut lo[i], &mut hi[i], c[i]);
+        }
+    }
+}
+
+/// [`lanes_scalar`] with AVX-512F: `vminps(x, lo)` is `x < lo ? x : lo` (the second operand on
+/// equal inputs and on NaN), masked to the finite lanes of `x` (|x| < inf, ordered), so every
+/// lane takes exactly the scalar pass's value.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn lanes_avx512(col: &[f32], lo: &mut [f32; LANES], hi: &mut [f32; LANES]) {
+    use std::arch::x86_64::*;
+    let mut l = _mm512_loadu_ps(lo.as_ptr());
+    let mut h = _mm512_loadu_ps(hi.as_ptr());
+    let abs = _mm512_set1_epi32(0x7fff_ffff);
+    let inf = _mm512_set1_ps(f32::INFINITY);
+    for c in col.chunks_exact(LANES) {
+        // SAFETY: `c` holds 16 floats
+        let x = _mm512_loadu_ps(c.as_ptr());
+        let ax = _mm512_castsi512_ps(_mm512_and_si512(_mm512_castps_si512(x), abs));
+        let fin = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(ax, inf);
+        l = _mm512_mask_min_ps(l, fin, x, l);
+        h = _mm512_mask_max_ps(h, fin, x, h);
+    }
+    _mm512_storeu_ps(lo.as_mut_ptr(), l);
+    _mm512_storeu_ps(hi.as_mut_ptr(), h);
 }
 
 /// Write a Houdini geometry file atomically.
@@ -313,5 +380,147 @@ pub fn encode<W: Write>(w: W, flakes: &Flakes, meta: &CacheMeta, enc: Encoding) 
             emit(&mut s, flakes, meta)?;
             s.w.write_all(b"\n")
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The loop `bounds` had before the AVX-512 pass (`f32::min` / `f32::max`, 16 lanes): the
+    /// caches written with it are the reference.
+    fn column_bounds_old(col: &[f32]) -> (f32, f32) {
+        const L: usize = 16;
+        let fin = |v: f32| if v.is_finite() { v } else { f32::NAN };
+        let mut lo = [f32::INFINITY; L];
+        let mut hi = [f32::NEG_INFINITY; L];
+        let mut chunks = col.chunks_exact(L);
+        for c in &mut chunks {
+            for i in 0..L {
+                lo[i] = lo[i].min(fin(c[i]));
+                hi[i] = hi[i].max(fin(c[i]));
+            }
+        }
+        for &v in chunks.remainder() {
+            lo[0] = lo[0].min(fin(v));
+            hi[0] = hi[0].max(fin(v));
+        }
+        (
+            lo.iter().fold(f32::INFINITY, |a, &v| a.min(v)),
+            hi.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v)),
+        )
+    }
+
+    /// The scalar definition (`lanes_scalar` for every group), whatever the CPU has.
+    fn column_bounds_scalar(col: &[f32]) -> (f32, f32) {
+        let mut lo = [f32::INFINITY; LANES];
+        let mut hi = [f32::NEG_INFINITY; LANES];
+        let full = col.len() / LANES * LANES;
+        lanes_scalar(&col[..full], &mut lo, &mut hi);
+        for &v in &col[full..] {
+            keep(&mut lo[0], &mut hi[0], v);
+        }
+        let (mut l, mut h) = (f32::INFINITY, f32::NEG_INFINITY);
+        for i in 0..LANES {
+            if lo[i] < l {
+                l = lo[i];
+            }
+            if hi[i] > h {
+                h = hi[i];
+            }
+        }
+        (l, h)
+    }
+
+    fn bits(p: (f32, f32)) -> (u32, u32) {
+        (p.0.to_bits(), p.1.to_bits())
+    }
+
+    #[test]
+    fn column_bounds_match_the_scalar_pass_and_the_old_loop_bit_for_bit() {
+        let special = [
+            0.0,
+            -0.0,
+            f32::NAN,
+            -f32::NAN,
+            f32::from_bits(0x7f80_0001), // signalling NaN
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::MIN_POSITIVE / 4.0, // subnormal
+            -f32::MIN_POSITIVE / 4.0,
+            f32::MAX,
+            f32::MIN,
+            1.5,
+            -2.25,
+        ];
+        // a small deterministic generator: columns of every length 0..=70 mixing the special
+        // values (so ±0 ties fall in the same lane and across lanes, both orders) with plain ones
+        let mut state = 0x9e37_79b9_u32;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            state
+        };
+        let mut checked = 0;
+        for len in 0..=70usize {
+            for round in 0..40 {
+                let col: Vec<f32> = (0..len)
+                    .map(|_| {
+                        let r = next();
+                        match (r >> 28, round % 4) {
+                            // only zeros and non-finite: the tie rule alone decides
+                            (_, 0) => special[(r % 7) as usize],
+                            (0..=7, _) => special[(r % special.len() as u32) as usize],
+                            _ => (r % 2001) as f32 / 100.0 - 10.0,
+                        }
+                    })
+                    .collect();
+                let want = bits(column_bounds_scalar(&col));
+                assert_eq!(bits(column_bounds(&col)), want, "{col:?}");
+                assert_eq!(bits(column_bounds_old(&col)), want, "old loop: {col:?}");
+                checked += 1;
+            }
+        }
+        assert_eq!(checked, 71 * 40);
+        // the first of ±0 stays, in a lane and across lanes
+        let mut col = vec![1.0f32; 32];
+        col[3] = -0.0;
+        col[19] = 0.0;
+        assert_eq!(bits(column_bounds(&col)).0, (-0.0f32).to_bits());
+        col[3] = 0.0;
+        col[19] = -0.0;
+        assert_eq!(bits(column_bounds(&col)).0, 0.0f32.to_bits());
+        col[19] = 1.0;
+        col[4] = -0.0; // lane 4 after lane 3: lane order decides
+        assert_eq!(bits(column_bounds(&col)).0, 0.0f32.to_bits());
+        assert_eq!(
+            column_bounds(&[f32::NAN; 20]),
+            (f32::INFINITY, f32::NEG_INFINITY)
+        );
+    }
+
+    #[test]
+    fn column_bounds_take_the_avx512_pass_when_the_cpu_has_it() {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            let col: Vec<f32> = (0..64).map(|i| (i as f32 - 20.0) * 0.5).collect();
+            let mut lo = [f32::INFINITY; LANES];
+            let mut hi = [f32::NEG_INFINITY; LANES];
+            // SAFETY: AVX-512F detected
+            unsafe { lanes_avx512(&col, &mut lo, &mut hi) };
+            for i in 0..LANES {
+                assert_eq!(lo[i], col[i]);
+                assert_eq!(hi[i], col[48 + i]);
+            }
+            return;
+        }
+        // straight to the process's stderr (libtest captures eprintln! of a passing test)
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "\n*** SKIPPED column_bounds_take_the_avx512_pass_when_the_cpu_has_it: this CPU lacks \
+             AVX-512F (only the scalar pass was checked) ***\n"
+        );
     }
 }
