@@ -622,6 +622,11 @@ fn local_base(arch: ModifierArch) -> usize {
 /// `i0 + 1` is the clamped corner `min(i0 + 1, d − 1)` bit for bit. What differs from
 /// [`local_inputs`] is only where `k` is applied (`Σ w·(u·k)` here, `(Σ w·u)·k` there: rounding),
 /// and on AMX the bf16 corners.
+///
+/// With `vox = Some((pad, lin))` the AVX-512 loop also writes the padded and unpadded voxel of the
+/// flakes it does ([`VelField::voxels`]' integers: it computes the same voxel per axis anyway);
+/// returns how many (a multiple of 16 from the start, 0 without the vector loop): the caller runs
+/// [`VelField::voxels`] on the rest.
 #[allow(clippy::too_many_arguments)]
 fn local_rows(
     src: Src,
@@ -633,7 +638,8 @@ fn local_rows(
     p: [&[f32]; 3],
     c: usize,
     out: &mut [LocTile],
-) {
+    vox: Option<(&mut [u32], &mut [u32])>,
+) -> usize {
     let unbf = |x: u64| f32::from_bits(((x & 0xffff) as u32) << 16);
     let round = |x: f32| f32::from_bits((vfield::bf16(x) as u32) << 16);
     // the AVX-512 loop on the padded field (the same bits), the scalar one on the rest
@@ -642,8 +648,10 @@ fn local_rows(
     if let (true, Src::Padded(..)) = (vector && vfield::avx512f() && vector_fits(field), src) {
         // SAFETY: AVX-512F checked; the field holds the form `bf16` names (built for this
         // frame); the slices hold c flakes
-        n0 = unsafe { local_rows_avx512(field, frame, bf16, p, c, out) };
+        n0 = unsafe { local_rows_avx512(field, frame, bf16, p, c, out, vox) };
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = vox;
     let _ = vector;
     let n = n0..c;
     match src {
@@ -668,6 +676,7 @@ fn local_rows(
             [vel[0][i] * kn[0], vel[1][i] * kn[1], vel[2][i] * kn[2]]
         }),
     }
+    n0
 }
 
 /// [`local_rows`] with the corner values of voxel index `i` (padded when `padded`, else the
@@ -736,11 +745,15 @@ fn vector_fits(field: &VelField) -> bool {
 /// AVX-512 [`local_rows_from`] from the padded field (its bf16 words when `bf16`, else its f32
 /// form), 16 flakes at a time: the same bits as the scalar loop (its arithmetic in its order, no
 /// FMA; `max(q, 0)` maps NaN to 0 like `f32::max`, the unsigned truncation saturates, NaN offsets
-/// masked to 0, `min`/`max` keep the scalar clamps' signed zeros). Returns the flakes done (a
-/// multiple of 16); the caller's scalar loop does the rest.
+/// masked to 0, `min`/`max` keep the scalar clamps' signed zeros). The bf16 corners are read by
+/// 64-bit gathers (one voxel's word per lane, 8 lanes: half the loads of two 32-bit gathers) and
+/// split into x, y, z by two `vpermt2d`. With `vox`, also the flakes' padded and unpadded voxels
+/// ([`VelField::voxels`]' integers). Returns the flakes done (a multiple of 16); the caller's
+/// scalar loop does the rest.
 ///
 /// # Safety
-/// AVX-512F; the field's form holds its padded length; `p` and `out` hold ≥ `c` flakes.
+/// AVX-512F; the field's form holds its padded length; `p` and `out` (and `vox`'s slices) hold
+/// ≥ `c` flakes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn local_rows_avx512(
@@ -750,6 +763,7 @@ unsafe fn local_rows_avx512(
     p: [&[f32]; 3],
     c: usize,
     out: &mut [LocTile],
+    mut vox: Option<(&mut [u32], &mut [u32])>,
 ) -> usize {
     use std::arch::x86_64::*;
     let len = field.pd.iter().product::<usize>();
@@ -758,6 +772,17 @@ unsafe fn local_rows_avx512(
     // would round d − 1 up to d and its upper corner would fall outside the halo)
     assert!(field.d.iter().all(|&x| x <= 1 << 24));
     assert!(p.iter().all(|x| x.len() >= c) && 16 * out.len() >= c);
+    assert!(vox
+        .as_ref()
+        .is_none_or(|(a, b)| a.len() >= c && b.len() >= c));
+    // the unpadded strides of `lin`
+    let dst = [1, field.d[0], field.d[0] * field.d[1]].map(|s| _mm512_set1_epi32(s as i32));
+    // 32-bit elements 2n (x | y << 16) and 2n + 1 (z | w << 16) of the 64-bit lanes of two
+    // registers (lanes 0..8, then 8..16)
+    let (even, odd) = (
+        _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0),
+        _mm512_set_epi32(31, 29, 27, 25, 23, 21, 19, 17, 15, 13, 11, 9, 7, 5, 3, 1),
+    );
     let inv = field.inv_h.map(|x| _mm512_set1_ps(x));
     let off = field.off.map(|x| _mm512_set1_ps(x));
     let (half, nhalf, z, one) = (
@@ -778,16 +803,20 @@ unsafe fn local_rows_avx512(
         let mut o = [z; 3];
         let mut f = [z; 3];
         let mut base = _mm512_setzero_si512();
+        let (mut pad, mut lin) = (_mm512_setzero_si512(), _mm512_setzero_si512());
         for a in 0..3 {
             // SAFETY: n + 16 ≤ c ≤ p[a].len()
             let x = unsafe { _mm512_loadu_ps(p[a].as_ptr().add(n)) };
             let q = _mm512_sub_ps(_mm512_mul_ps(x, inv[a]), off[a]);
             // VelField::axis_voxel
-            let vox = _mm512_min_epu32(
+            let v = _mm512_min_epu32(
                 _mm512_cvttps_epu32(_mm512_max_ps(_mm512_add_ps(q, half), z)),
                 dmax[a],
             );
-            let vf = _mm512_cvtepu32_ps(vox);
+            let vf = _mm512_cvtepu32_ps(v);
+            // VelField::voxels: Σ (v + 1)·padded stride, Σ v·stride (exact integers)
+            pad = _mm512_add_epi32(pad, _mm512_mullo_epi32(_mm512_add_epi32(v, one_i), stv[a]));
+            lin = _mm512_add_epi32(lin, _mm512_mullo_epi32(v, dst[a]));
             let d = _mm512_sub_ps(q, vf);
             let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(d, d);
             o[a] = _mm512_mask_mov_ps(_mm512_max_ps(_mm512_min_ps(d, half), nhalf), nan, z);
@@ -818,10 +847,14 @@ unsafe fn local_rows_avx512(
             // a form holding the padded length (asserted)
             let v = unsafe {
                 if bf16 {
-                    let ptr = field.bf.as_ptr() as *const i32;
-                    let i2 = _mm512_slli_epi32::<1>(idx);
-                    let xy = _mm512_i32gather_epi32::<4>(i2, ptr.cast());
-                    let zw = _mm512_i32gather_epi32::<4>(_mm512_add_epi32(i2, one_i), ptr.cast());
+                    let ptr = field.bf.as_ptr();
+                    let lo = _mm512_i32gather_epi64::<8>(_mm512_castsi512_si256(idx), ptr.cast());
+                    let hi = _mm512_i32gather_epi64::<8>(
+                        _mm512_extracti64x4_epi64::<1>(idx),
+                        ptr.cast(),
+                    );
+                    let xy = _mm512_permutex2var_epi32(lo, even, hi);
+                    let zw = _mm512_permutex2var_epi32(lo, odd, hi);
                     [
                         _mm512_castsi512_ps(_mm512_slli_epi32::<16>(xy)),
                         _mm512_castsi512_ps(_mm512_and_si512(xy, high16)),
@@ -840,6 +873,13 @@ unsafe fn local_rows_avx512(
             };
             for c in 0..3 {
                 s[c] = _mm512_add_ps(s[c], _mm512_mul_ps(w, v[c]));
+            }
+        }
+        if let Some((pv, lv)) = vox.as_mut() {
+            // SAFETY: n + 16 ≤ c ≤ their lengths (asserted)
+            unsafe {
+                _mm512_storeu_si512(pv.as_mut_ptr().add(n) as *mut _, pad);
+                _mm512_storeu_si512(lv.as_mut_ptr().add(n) as *mut _, lin);
             }
         }
         // n is a multiple of 16: the group's rows as they are
@@ -1160,8 +1200,8 @@ unsafe fn gather_tile_avx512(
             _mm512_permutex2var_epi64(w_lo, _mm512_set_epi64(15, 14, 7, 6, 13, 12, 5, 4), w_hi);
         _mm512_storeu_si512(vel.as_mut_ptr() as *mut _, first);
         _mm512_storeu_si512(vel.as_mut_ptr().add(8) as *mut _, second);
-        // the fourth lane of points 1..6 masked to 0; word 7 replaced by the velocity
-        let keep = _mm512_set_epi64(0, LOW48_I, LOW48_I, LOW48_I, LOW48_I, LOW48_I, LOW48_I, -1);
+        // the fourth lane of points 1..6 masked to 0; word 7 (the velocity, set before) kept
+        let keep = _mm512_set_epi64(-1, LOW48_I, LOW48_I, LOW48_I, LOW48_I, LOW48_I, LOW48_I, -1);
         let offs = _mm512_set_epi64(
             0,
             st[6] as i64,
@@ -1182,16 +1222,16 @@ unsafe fn gather_tile_avx512(
             [0, 2, 4].map(|j| _mm512_inserti64x4::<1>(_mm512_castsi256_si512(h[j]), h[j + 1]))
         });
         // flake s's input j goes to 16-bit element 4(j + 1) + 3 (the fourth lane of word j + 1):
-        // element 7, 15, 23 ← element s of the first half of [l0|l1], [l2|l3], [l4|l5], element
-        // 11, 19, 27 ← element 16 + s of the second half (one index vector, one mask per register)
+        // elements 7, 11, 15, 19 ← elements s, 16 + s, 32 + s, 48 + s of the pair of registers
+        // ([l0|l1], [l2|l3]) (one two-table `vpermt2w`), elements 23, 27 ← elements s, 16 + s of
+        // [l4|l5] (one `vpermw`); one index vector (+ s per flake) for both
         let mut ix = [0i16; 32];
-        for e in [11, 19, 27] {
-            ix[e] = 16;
+        for (e, v) in [(11, 16), (15, 32), (19, 48), (27, 16)] {
+            ix[e] = v;
         }
         let ix = _mm512_loadu_si512(ix.as_ptr() as *const _);
-        let masks: [__mmask32; 3] = [
-            (1 << 7) | (1 << 11),
-            (1 << 15) | (1 << 19),
+        let masks: [__mmask32; 2] = [
+            (1 << 7) | (1 << 11) | (1 << 15) | (1 << 19),
             (1 << 23) | (1 << 27),
         ];
         let base = bf.as_ptr();
@@ -1203,15 +1243,17 @@ unsafe fn gather_tile_avx512(
                 ip,
                 base as *const _,
             );
-            let mut w = _mm512_mask_set1_epi64(_mm512_and_si512(g, keep), 0x80, vel[s] as i64);
-            if let Some(l) = loc {
+            let w = _mm512_mask_set1_epi64(g, 0x80, vel[s] as i64);
+            let w = if let Some(l) = loc {
                 // the local inputs in the fourth lanes of words 1..6 (0 elsewhere)
                 let i = _mm512_add_epi16(ix, _mm512_set1_epi16(s as i16));
-                let mut x = _mm512_maskz_permutexvar_epi16(masks[0], i, l[0]);
-                x = _mm512_mask_permutexvar_epi16(x, masks[1], i, l[1]);
-                x = _mm512_mask_permutexvar_epi16(x, masks[2], i, l[2]);
-                w = _mm512_or_si512(w, x);
-            }
+                let x = _mm512_maskz_permutex2var_epi16(masks[0], l[0], i, l[1]);
+                let x = _mm512_mask_permutexvar_epi16(x, masks[1], i, l[2]);
+                // (w & keep) | x
+                _mm512_ternarylogic_epi64::<0xEA>(w, keep, x)
+            } else {
+                _mm512_and_si512(w, keep)
+            };
             _mm512_storeu_si512(row.as_mut_ptr() as *mut _, w);
         }
     }
@@ -1394,9 +1436,9 @@ impl Advector for NeuralAdvector {
                         }
                     }
                     for _ in 0..evals {
-                        // the voxel of every flake (clamped into the box), padded and unpadded
-                        field.voxels([&*px, &*py, &*pz], pad, lin, vector);
-                        if local {
+                        // the local inputs; their AVX-512 loop also gives the voxels of the
+                        // flakes it does (the same integers)
+                        let n0 = if local {
                             local_rows(
                                 src,
                                 field,
@@ -1407,8 +1449,19 @@ impl Advector for NeuralAdvector {
                                 [&*px, &*py, &*pz],
                                 c,
                                 loc,
-                            );
-                        }
+                                Some((&mut *pad, &mut *lin)),
+                            )
+                        } else {
+                            0
+                        };
+                        // the voxel of every other flake (clamped into the box), padded and
+                        // unpadded
+                        field.voxels(
+                            [&px[n0..], &py[n0..], &pz[n0..]],
+                            &mut pad[n0..],
+                            &mut lin[n0..],
+                            vector,
+                        );
                         let loc = &loc[..];
                         match tnet {
                             #[cfg(target_arch = "x86_64")]
@@ -2527,12 +2580,40 @@ mod tests {
                                 .collect()
                         };
                         let mut out = vec![[[f32::NAN; 16]; 6]; n.div_ceil(16)];
-                        local_rows(src, &field, frame, kn, bf16, false, p, n, &mut out);
+                        local_rows(src, &field, frame, kn, bf16, false, p, n, &mut out, None);
                         let out = rows(&out);
                         // the AVX-512 loop (where the CPU has it): the scalar loop's bits
                         let mut vec_out = vec![[[f32::NAN; 16]; 6]; n.div_ceil(16)];
-                        local_rows(src, &field, frame, kn, bf16, true, p, n, &mut vec_out);
+                        let (mut pad, mut lin) = (vec![u32::MAX; n], vec![u32::MAX; n]);
+                        let n0 = local_rows(
+                            src,
+                            &field,
+                            frame,
+                            kn,
+                            bf16,
+                            true,
+                            p,
+                            n,
+                            &mut vec_out,
+                            Some((&mut pad, &mut lin)),
+                        );
                         let vec_out = rows(&vec_out);
+                        // the voxels it gave: VelField::voxels' (scalar loop) for those flakes
+                        let (mut pad_s, mut lin_s) = (vec![0; n], vec![0; n]);
+                        field.voxels(p, &mut pad_s, &mut lin_s, false);
+                        assert_eq!(n0 % 16, 0);
+                        assert_eq!(
+                            &pad[..n0],
+                            &pad_s[..n0],
+                            "up {up:?} bf16 {bf16}: padded voxels"
+                        );
+                        assert_eq!(&lin[..n0], &lin_s[..n0], "up {up:?} bf16 {bf16}: voxels");
+                        assert!(pad[n0..].iter().chain(&lin[n0..]).all(|&x| x == u32::MAX));
+                        #[cfg(target_arch = "x86_64")]
+                        if vfield::avx512f() && matches!(src, Src::Padded(..)) {
+                            // the vector loop took every full group
+                            assert_eq!(n0, n / 16 * 16, "up {up:?} bf16 {bf16}");
+                        }
                         assert_eq!(
                             out.iter()
                                 .flat_map(|r| r.map(f32::to_bits))
@@ -2639,7 +2720,7 @@ mod tests {
         let (mut pad, mut lin) = (vec![0u32; c], vec![0u32; c]);
         field.voxels(p, &mut pad, &mut lin, false);
         let mut loc = vec![[[0f32; 16]; 6]; c.div_ceil(16)];
-        local_rows(src, &field, frame, kn, true, false, p, c, &mut loc);
+        local_rows(src, &field, frame, kn, true, false, p, c, &mut loc, None);
         // tiles 30..39: special values (the last tile keeps local_rows' values)
         let special = [
             0.0,
