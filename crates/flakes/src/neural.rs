@@ -623,10 +623,10 @@ fn local_base(arch: ModifierArch) -> usize {
 /// [`local_inputs`] is only where `k` is applied (`Σ w·(u·k)` here, `(Σ w·u)·k` there: rounding),
 /// and on AMX the bf16 corners.
 ///
-/// With `vox = Some((pad, lin))` the AVX-512 loop also writes the padded and unpadded voxel of the
-/// flakes it does ([`VelField::voxels`]' integers: it computes the same voxel per axis anyway);
-/// returns how many (a multiple of 16 from the start, 0 without the vector loop): the caller runs
-/// [`VelField::voxels`] on the rest.
+/// Returns how many flakes the AVX-512 loop did (a multiple of 16 from the start; 0 without it).
+/// With `vox = Some((pad, lin))` it also wrote their padded and unpadded voxels
+/// ([`VelField::voxels`]' integers: it computes the same voxel per axis anyway), and the caller
+/// runs [`VelField::voxels`] on the rest.
 #[allow(clippy::too_many_arguments)]
 fn local_rows(
     src: Src,
