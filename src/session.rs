@@ -822,6 +822,8 @@ pub struct Session {
     calibration_keep: u64,
     /// The source measurement left to the run ([`Session::new_deferring`]).
     deferred: Option<crate::source::Deferred>,
+    /// What the run will do but may not be what was meant ([`Session::warnings`]).
+    warnings: Vec<String>,
 }
 
 impl std::fmt::Debug for Session {
@@ -974,7 +976,7 @@ impl Session {
         };
         // static collision / mask grids are read (and checked) here, before any frame
         let grids = EmberGrids::open(&spec.ember, spec.input.max_voxels)?;
-        Ok(Session {
+        let mut s = Session {
             spec,
             job,
             frames,
@@ -985,7 +987,38 @@ impl Session {
             model_hash,
             calibration_keep: CALIBRATION_KEEP_BYTES,
             deferred: None,
-        })
+            warnings: Vec::new(),
+        };
+        // the modifier's training step against this run's (a model trained at another frame
+        // rate or time scale moves the flakes plausibly but wrong): a warning, an error if strict
+        if let Some(m) = &s.model {
+            let p = s.params();
+            let name = match &s.spec.neural.model {
+                ModelSource::File(f) => f.display().to_string(),
+                ModelSource::Embedded => "the embedded default model".to_string(),
+            };
+            if let Some(w) = crate::neural::step_mismatch(m, &name, p.fps, p.time_scale, p.substeps)
+            {
+                if s.spec.input.source.as_ref().is_some_and(|r| r.strict) {
+                    return Err(Error::invalid(
+                        match &s.spec.neural.model {
+                            ModelSource::File(f) => Subject::File(f.clone()),
+                            ModelSource::Embedded => Subject::named("the embedded default model"),
+                        },
+                        format!("the run's step contradicts the model's (strict): {w}"),
+                    ));
+                }
+                s.warnings.push(w);
+            }
+        }
+        Ok(s)
+    }
+
+    /// What the run will do but may not be what the user meant, known before it starts (a
+    /// modifier trained at another step); the binary prints them, `--stats` records them. The
+    /// source detection's own warnings are in `spec().input.detection`.
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
     }
 
     pub fn spec(&self) -> &RunSpec {
@@ -1533,99 +1566,95 @@ impl Session {
             // each thread returns how long it waited for the compute thread
             // named threads (ps -L, top -H, perf --sort comm): ff-reader, ff-writer; the isolated
             // reader process is ff-isolated (cpp/isolated.cpp)
-            let spawn = |name: &str| std::thread::Builder::new().name(name.to_string());
-            let reader = spawn("ff-reader")
-                .spawn_scoped(s, move || {
-                    let mut deferred = deferred;
-                    let mut waited = 0.0f64;
-                    let mut hand_over = |r: Result<Read>| {
-                        let t = Instant::now();
-                        let sent = rtx.send(r).is_ok();
-                        waited += t.elapsed().as_secs_f64() * 1e3;
-                        sent
+            // (a thread the system refuses is an error naming it, not a panic: crate::thread)
+            let reader = crate::base::thread::spawn_scoped(s, "ff-reader", move || {
+                let mut deferred = deferred;
+                let mut waited = 0.0f64;
+                let mut hand_over = |r: Result<Read>| {
+                    let t = Instant::now();
+                    let sent = rtx.send(r).is_ok();
+                    waited += t.elapsed().as_secs_f64() * 1e3;
+                    sent
+                };
+                let mut kept = std::collections::VecDeque::from(kept);
+                for f in todo {
+                    let t = Instant::now();
+                    // a frame the calibration pass kept (its fingerprint from before that read)
+                    let k = match kept.front() {
+                        Some(k) if k.frame == f.frame => kept.pop_front(),
+                        _ => None,
                     };
-                    let mut kept = std::collections::VecDeque::from(kept);
-                    for f in todo {
-                        let t = Instant::now();
-                        // a frame the calibration pass kept (its fingerprint from before that read)
-                        let k = match kept.front() {
-                            Some(k) if k.frame == f.frame => kept.pop_front(),
-                            _ => None,
-                        };
-                        if let Some(k) = k {
-                            let r = grids
-                                .frame(f.frame, true)
-                                .map(|g| (k.fire, g, t.elapsed().as_secs_f64() * 1e3, k.print));
-                            let stop = r.is_err();
-                            if !hand_over(r) || stop {
-                                break;
-                            }
-                            continue;
-                        }
-                        // the fingerprint is taken before the read: a file changed while it is read
-                        // does not match it afterwards
-                        let print = source.fingerprint(f);
-                        let reuse = frx.try_iter().last();
-                        // a frame the deferred source measurement reads: sampled on the way (only
-                        // this thread touches the measurement until the run is over)
-                        let read = match deferred.as_mut() {
-                            Some(d) if d.wants(f) => {
-                                source.read_sampled(f, reuse, &mut |raw| d.sample(f, raw))
-                            }
-                            _ => source.read_reusing(f, reuse),
-                        };
-                        let r = read.and_then(|fire| {
-                            let g = grids.frame(f.frame, true)?;
-                            Ok((fire, g, t.elapsed().as_secs_f64() * 1e3, print))
-                        });
+                    if let Some(k) = k {
+                        let r = grids
+                            .frame(f.frame, true)
+                            .map(|g| (k.fire, g, t.elapsed().as_secs_f64() * 1e3, k.print));
                         let stop = r.is_err();
                         if !hand_over(r) || stop {
                             break;
                         }
+                        continue;
                     }
-                    waited
-                })
-                .expect("failed to spawn thread");
+                    // the fingerprint is taken before the read: a file changed while it is read
+                    // does not match it afterwards
+                    let print = source.fingerprint(f);
+                    let reuse = frx.try_iter().last();
+                    // a frame the deferred source measurement reads: sampled on the way (only
+                    // this thread touches the measurement until the run is over)
+                    let read = match deferred.as_mut() {
+                        Some(d) if d.wants(f) => {
+                            source.read_sampled(f, reuse, &mut |raw| d.sample(f, raw))
+                        }
+                        _ => source.read_reusing(f, reuse),
+                    };
+                    let r = read.and_then(|fire| {
+                        let g = grids.frame(f.frame, true)?;
+                        Ok((fire, g, t.elapsed().as_secs_f64() * 1e3, print))
+                    });
+                    let stop = r.is_err();
+                    if !hand_over(r) || stop {
+                        break;
+                    }
+                }
+                waited
+            })?;
             // writer: caches (then the checkpoint) on their own thread, from a snapshot of the
             // flakes; it hands the snapshot's buffers back, and at most WRITE_SNAPSHOTS are in
             // flight (the compute thread waits for the writer rather than allocating another)
             let (wtx, wrx) = std::sync::mpsc::channel::<WriteJob>();
             let (dtx, drx) = std::sync::mpsc::channel::<(Result<(i64, f64)>, Flakes)>();
-            let writer = spawn("ff-writer")
-                .spawn_scoped(s, move || {
-                    let mut waited = 0.0f64;
-                    loop {
-                        let t = Instant::now();
-                        let Ok(job) = wrx.recv() else { break };
-                        waited += t.elapsed().as_secs_f64() * 1e3;
-                        let t = Instant::now();
-                        let mut r = match sink {
-                            Some(k) => k.write(job.frame, &job.flakes, job.voxel_size),
-                            None => Ok(()),
-                        };
-                        let mut flakes = job.flakes;
-                        if r.is_ok() {
-                            if let Some(dir) = ckdir {
-                                let c = Checkpoint {
-                                    key: key.clone(),
-                                    frame: job.frame,
-                                    next_id: job.next_id,
-                                    flakes,
-                                    inputs: job.inputs,
-                                };
-                                r = c.save(dir);
-                                flakes = c.flakes;
-                            }
-                        }
-                        let stop = r.is_err();
-                        let r = r.map(|_| (job.frame, t.elapsed().as_secs_f64() * 1e3));
-                        if dtx.send((r, flakes)).is_err() || stop {
-                            break;
+            let writer = crate::base::thread::spawn_scoped(s, "ff-writer", move || {
+                let mut waited = 0.0f64;
+                loop {
+                    let t = Instant::now();
+                    let Ok(job) = wrx.recv() else { break };
+                    waited += t.elapsed().as_secs_f64() * 1e3;
+                    let t = Instant::now();
+                    let mut r = match sink {
+                        Some(k) => k.write(job.frame, &job.flakes, job.voxel_size),
+                        None => Ok(()),
+                    };
+                    let mut flakes = job.flakes;
+                    if r.is_ok() {
+                        if let Some(dir) = ckdir {
+                            let c = Checkpoint {
+                                key: key.clone(),
+                                frame: job.frame,
+                                next_id: job.next_id,
+                                flakes,
+                                inputs: job.inputs,
+                            };
+                            r = c.save(dir);
+                            flakes = c.flakes;
                         }
                     }
-                    waited
-                })
-                .expect("failed to spawn thread");
+                    let stop = r.is_err();
+                    let r = r.map(|_| (job.frame, t.elapsed().as_secs_f64() * 1e3));
+                    if dtx.send((r, flakes)).is_err() || stop {
+                        break;
+                    }
+                }
+                waited
+            })?;
             let mut done = 0usize;
             let mut in_flight = 0usize;
             let mut spare: Vec<Flakes> = Vec::new();
@@ -1758,6 +1787,7 @@ impl Session {
             "pipeline": report.waits,
             "input": report.inputs,
             "source": self.spec.input.detection,
+            "warnings": self.warnings,
             "frames": report.stats,
         });
         let bytes = serde_json::to_vec_pretty(&doc).expect("statistics serialise");
