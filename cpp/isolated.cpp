@@ -319,7 +319,7 @@ void serve_one(Server &sv, const std::string &req) {
         rep.u8(0);
         break;
     }
-    case 'T': { // test faults: 1 crash, 2 hang
+    case 'T': { // test faults: 1 crash, 2 hang, 3 shrink and hole-punch the shared buffer
         uint8_t kind = in.u8();
         if (kind == 1) {
             signal(SIGSEGV, SIG_DFL);
@@ -327,6 +327,17 @@ void serve_one(Server &sv, const std::string &req) {
         }
         if (kind == 2)
             for (;;) pause();
+        if (kind == 3) {
+            // what a wild reader could do to the buffer the parent maps: the shrink must be
+            // refused (the seal; a shrink would be a SIGBUS in the parent), the punched pages
+            // read as zeros there until the next frame fills them
+            struct stat st;
+            if (fstat(sv.memfd, &st) != 0) throw std::runtime_error("io: fstat of the buffer failed");
+            bool shrank = ftruncate(sv.memfd, 0) == 0;
+            if (st.st_size > 0)
+                fallocate(sv.memfd, FALLOC_FL_PUNCH_HOLE | FALLOC_FL_KEEP_SIZE, 0, st.st_size);
+            if (shrank) throw std::runtime_error("invalid: the shared frame buffer could be shrunk");
+        }
         rep.u8(0);
         break;
     }
@@ -423,9 +434,11 @@ struct Client {
     int sock = -1;
     int memfd = -1;
     uint64_t memfd_len = 0;
-    // this process's read-only shared mapping of the whole memfd (memfd_len bytes), made once and
-    // kept across frames and readers: its pages stay allocated and mapped, so copying a grid out is
-    // a memcpy from resident memory (no pread: no per-page lookup in the shmem file, no fault)
+    // this process's read-only shared mapping of the whole memfd (memfd_len bytes), made once per
+    // growth and kept across frames and readers: its pages stay mapped, so copying a grid out is a
+    // memcpy from resident memory (no pread: no per-page lookup in the shmem file). No SIGBUS (the
+    // memfd cannot shrink); a reader can still zero or punch its pages, which only changes the
+    // floats copied out
     const char *map = nullptr;
     uint64_t map_len = 0;
 };
@@ -445,7 +458,8 @@ void ensure_client_map() {
     void *m = mmap(nullptr, C.memfd_len, PROT_READ, MAP_SHARED | MAP_POPULATE, C.memfd, 0);
     if (m == MAP_FAILED)
         throw std::runtime_error("io: cannot map the shared frame buffer (" +
-                                 std::to_string(C.memfd_len) + " bytes): " + strerror(errno));
+                                 std::to_string(C.memfd_len) + " bytes) [errno " +
+                                 std::to_string(errno) + "]");
     C.map = static_cast<const char *>(m);
     C.map_len = C.memfd_len;
 }
@@ -576,8 +590,15 @@ void sandbox_start() {
         int fd = memfd_create("fireflakes-frame", MFD_CLOEXEC | MFD_ALLOW_SEALING);
         if (fd < 0)
             throw std::runtime_error("io: memfd_create failed [errno " + std::to_string(errno) + "]");
-        // the reader may grow it but never shrink it under the parent
-        fcntl(fd, F_ADD_SEALS, F_SEAL_SHRINK | F_SEAL_SEAL);
+        // the reader may grow it but never shrink it under the parent: this process reads it
+        // through a mapping (ensure_client_map), where a shrink would be a SIGBUS here, so a seal
+        // that does not hold is an error, not a risk taken
+        if (fcntl(fd, F_ADD_SEALS, F_SEAL_SHRINK | F_SEAL_SEAL) != 0 ||
+            (fcntl(fd, F_GET_SEALS) & F_SEAL_SHRINK) == 0) {
+            int e = errno ? errno : EINVAL;
+            close(fd);
+            throw std::runtime_error("io: memfd sealing failed [errno " + std::to_string(e) + "]");
+        }
         C.memfd = fd;
         C.memfd_len = 0;
     }
@@ -654,9 +675,16 @@ void sandbox_read(rust::Str path_, rust::Slice<const ReadReqC> reqs, rust::Slice
         throw std::runtime_error("invalid: " + path + ": frame too large for the shared buffer");
     if (n == 0 || reqs.empty()) return;
     if (slot_bytes > C.memfd_len) {
-        if (ftruncate(C.memfd, off_t(slot_bytes)) != 0)
-            throw std::runtime_error("io: cannot grow the shared frame buffer to " +
-                                     std::to_string(slot_bytes) + " bytes: " + strerror(errno));
+        if (ftruncate(C.memfd, off_t(slot_bytes)) != 0) {
+            // a reader may have grown the memfd past memfd_len: ftruncate down to slot_bytes is
+            // then a shrink, which the seal refuses; the file is already large enough (and never
+            // shrinks), so that size is fine
+            int e = errno;
+            struct stat st;
+            if (fstat(C.memfd, &st) != 0 || uint64_t(st.st_size) < slot_bytes)
+                throw std::runtime_error("io: cannot grow the shared frame buffer to " +
+                                         std::to_string(slot_bytes) + " bytes: " + strerror(e));
+        }
         C.memfd_len = slot_bytes;
     }
     Out o;

@@ -113,9 +113,49 @@ impl FireInput {
 
     /// The frames to read, resolved on disk with the missing-frame policy; an error when none is
     /// found.
+    ///
+    /// Without a frame list the frames are those on disk, and a gap between the first and the
+    /// last is a missing frame like a requested one: an error by default (a run would otherwise
+    /// step once across it, compressing the fire's time), the closest earlier frame with
+    /// [`Missing::Hold`], left out only with [`Missing::Skip`].
     pub fn resolve(&self) -> Result<Vec<FrameFile>> {
         let seq = self.sequence()?;
-        let sources = seq.resolve(self.frames.as_deref(), self.missing)?;
+        let gapless;
+        let mut frames = self.frames.as_deref();
+        if frames.is_none() && !seq.is_single() && self.missing != Missing::Skip {
+            let on_disk = seq.discover()?;
+            if let Some(w) = on_disk
+                .windows(2)
+                .find(|w| w[1].checked_sub(w[0]) != Some(1))
+            {
+                let first_missing = w[0] + 1;
+                match self.missing {
+                    Missing::Error => {
+                        return Err(Error::MissingFrame {
+                            path: seq.path_for(first_missing),
+                            frame: first_missing,
+                        })
+                    }
+                    _ => {
+                        let (a, b) = (on_disk[0], on_disk[on_disk.len() - 1]);
+                        let n = (b as i128 - a as i128 + 1) as u64;
+                        if n > crate::sequence::MAX_FRAMES {
+                            return Err(Error::param(
+                                "missing",
+                                format!(
+                                    "input {}: holding frames {a}..{b} would make {n} frames, over the limit of {}",
+                                    self.pattern,
+                                    crate::sequence::MAX_FRAMES
+                                ),
+                            ));
+                        }
+                        gapless = (a..=b).collect::<Vec<i64>>();
+                        frames = Some(&gapless);
+                    }
+                }
+            }
+        }
+        let sources = seq.resolve(frames, self.missing)?;
         if sources.is_empty() {
             return Err(Error::invalid(
                 crate::error::Subject::named(format!("input {}", self.pattern)),

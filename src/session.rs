@@ -824,6 +824,8 @@ pub struct Session {
     deferred: Option<crate::source::Deferred>,
     /// What the run will do but may not be what was meant ([`Session::warnings`]).
     warnings: Vec<String>,
+    /// With strict: the model's step against the run's, refused when the run starts.
+    strict_step: Option<(Subject, String)>,
 }
 
 impl std::fmt::Debug for Session {
@@ -988,27 +990,43 @@ impl Session {
             calibration_keep: CALIBRATION_KEEP_BYTES,
             deferred: None,
             warnings: Vec::new(),
+            strict_step: None,
         };
         // the modifier's training step against this run's (a model trained at another frame
-        // rate or time scale moves the flakes plausibly but wrong): a warning, an error if strict
+        // rate, time scale or substep count moves the flakes plausibly but wrong): a warning,
+        // and with strict a refusal when the run starts (calibrating only counts births, which
+        // do not depend on the step)
         if let Some(m) = &s.model {
             let p = s.params();
-            let name = match &s.spec.neural.model {
-                ModelSource::File(f) => f.display().to_string(),
-                ModelSource::Embedded => "the embedded default model".to_string(),
+            let (name, subject) = match &s.spec.neural.model {
+                ModelSource::File(f) => (f.display().to_string(), Subject::File(f.clone())),
+                ModelSource::Embedded => (
+                    "the embedded default model".to_string(),
+                    Subject::named("the embedded default model"),
+                ),
             };
-            if let Some(w) = crate::neural::step_mismatch(m, &name, p.fps, p.time_scale, p.substeps)
-            {
+            let check =
+                |name: &str| crate::neural::step_mismatch(m, name, p.fps, p.time_scale, p.substeps);
+            if let (Some(w), Some(it)) = (check(&name), check("it")) {
+                let subs = |n: Option<u32>| n.map_or(String::new(), |n| format!(" --substeps {n}"));
+                let advice = format!(
+                    "give --fps and --time-scale with fps / time scale = {}{}, or train a model at this step (train --fps {}{})",
+                    w.trained_fps,
+                    w.trained_substeps
+                        .map_or(String::new(), |n| format!(" and --substeps {n}")),
+                    w.run_fps,
+                    subs(w.trained_substeps.map(|_| p.substeps)),
+                );
                 if s.spec.input.source.as_ref().is_some_and(|r| r.strict) {
-                    return Err(Error::invalid(
-                        match &s.spec.neural.model {
-                            ModelSource::File(f) => Subject::File(f.clone()),
-                            ModelSource::Embedded => Subject::named("the embedded default model"),
-                        },
-                        format!("the run's step contradicts the model's (strict): {w}"),
+                    s.strict_step = Some((
+                        subject,
+                        format!(
+                            "the run's step contradicts the model's (strict): {}; {advice}",
+                            it.what
+                        ),
                     ));
                 }
-                s.warnings.push(w);
+                s.warnings.push(format!("{}; {advice}", w.what));
             }
         }
         Ok(s)
@@ -1222,6 +1240,9 @@ impl Session {
 
     /// Run every frame (see the module documentation).
     pub fn run(&mut self, obs: &dyn Observer) -> Result<RunReport> {
+        if let Some((subject, msg)) = &self.strict_step {
+            return Err(Error::invalid(subject.clone(), msg.clone()));
+        }
         let wall = Instant::now();
         let (calibration, mut kept) = self.calibrate_keeping(self.calibration_keep)?;
         if let Some(c) = &calibration {
@@ -1566,7 +1587,7 @@ impl Session {
             // each thread returns how long it waited for the compute thread
             // named threads (ps -L, top -H, perf --sort comm): ff-reader, ff-writer; the isolated
             // reader process is ff-isolated (cpp/isolated.cpp)
-            // (a thread the system refuses is an error naming it, not a panic: crate::thread)
+            // (a thread the system refuses is an error naming it, not a panic: crate::base::thread)
             let reader = crate::base::thread::spawn_scoped(s, "ff-reader", move || {
                 let mut deferred = deferred;
                 let mut waited = 0.0f64;

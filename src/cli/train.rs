@@ -99,7 +99,8 @@ pub struct TrainArgs {
     /// run's ash (flakes that went out: cold, falling against the flow, states the paper run never
     /// has), speed-balanced with their own per-bin cap. The paper run's samples stay exactly those
     /// of the same command without this flag; burning flakes of the ember run are not used. With
-    /// --preset paper only; about twice the dataset time.
+    /// --preset paper only; one more physics recording per scene (the fire simulation is shared:
+    /// ≈ +10 % of the dataset time for L2's recipe).
     #[arg(long, value_parser = value::usize_in(limits::SAMPLES), value_name = "N")]
     pub ash_samples: Option<usize>,
     /// Modifier targets: Δv over a whole frame (applied once per frame, the paper's definition) or
@@ -460,7 +461,14 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
             if let Some(w) =
                 fireflakes::neural::step_mismatch(&m, &name, args.fps, ts, args.substeps)
             {
-                anyhow::bail!("{w}");
+                anyhow::bail!(
+                    "{}; give --fps {}{}, or a rollout model trained at --fps {}",
+                    w.what,
+                    w.trained_fps,
+                    w.trained_substeps
+                        .map_or(String::new(), |n| format!(" --substeps {n}")),
+                    w.run_fps
+                );
             }
             Some(Arc::new(m))
         }

@@ -178,7 +178,9 @@ fn start_error(e: cxx::Exception) -> Error {
     }
 }
 
-/// Make the isolated reader crash (`kind` 1) or hang (`kind` 2) on its next request, answered
+/// Make the isolated reader crash (`kind` 1), hang (`kind` 2) or try to shrink and hole-punch the
+/// shared frame buffer this process maps (`kind` 3: an error if the shrink was not refused) on
+/// its next request, answered
 /// within `timeout` seconds: the error the caller gets (tests of the crash and timeout handling).
 #[doc(hidden)]
 pub fn isolated_reader_fault(kind: u8, timeout: f64) -> Result<()> {

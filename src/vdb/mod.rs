@@ -46,8 +46,9 @@
 //!   box and the budget from that list), decodes the grids a frame needs and fills the dense
 //!   arrays straight into a shared memory file (memfd) this process created before the fork; this
 //!   process copies each array into the frame (a `memcpy` from its own read-only mapping of the
-//!   memfd, made once and kept across frames; the memfd is sealed against shrinking, so no reader
-//!   can make that mapping fault) while the reader decodes the next grid. So a frame
+//!   memfd, made once per growth of the memfd and kept across frames and readers; the memfd is
+//!   sealed against shrinking (a seal that does not hold fails the start), so no reader can make
+//!   that mapping fault with SIGBUS) while the reader decodes the next grid. So a frame
 //!   costs one decompression, as with `--trust-input`, plus one memory copy. A reader that errors,
 //!   dies by a signal or does not answer in time (60 s + 1 s per 20 MB) makes the file `Invalid`
 //!   (naming it and the signal); it is killed and a fresh one forked for the next file.
@@ -283,7 +284,21 @@ fn map_err(path: &Path, e: cxx::Exception) -> Error {
         m.trim_start_matches(": ").to_string()
     };
     if let Some(m) = msg.strip_prefix("io: ") {
-        Error::io(path, std::io::Error::other(strip(m)))
+        // "what [errno N]" from the bridge: the OS error itself, with its kind and text
+        let errno = m
+            .strip_suffix(']')
+            .and_then(|r| r.rsplit_once(" [errno "))
+            .and_then(|(what, n)| Some((what, n.parse::<i32>().ok()?)));
+        match errno {
+            Some((what, n)) => {
+                let os = std::io::Error::from_raw_os_error(n);
+                Error::io(
+                    path,
+                    std::io::Error::new(os.kind(), format!("{}: {os}", strip(what))),
+                )
+            }
+            None => Error::io(path, std::io::Error::other(strip(m))),
+        }
     } else if let Some(m) = msg.strip_prefix("notsupported: ") {
         Error::not_supported(path, strip(m))
     } else if let Some(m) = msg.strip_prefix("missinggrid: ") {

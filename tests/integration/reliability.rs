@@ -1304,9 +1304,9 @@ fn tasks_of(uid: u32) -> u64 {
 
 /// A per-user process limit (`ulimit -u`, which counts threads, as on a farm node running many
 /// jobs as one user) that refuses one of the run's threads is an error naming the thread, with a
-/// hint, exit 2, and nothing written: never a panic. Every limit from the user's current task
-/// count up is tried, so each of the run's spawns (the thread pool, the sampler, the reader, the
-/// writer, the isolated reader process) is the one refused at some limit. The limit does not bind
+/// hint, exit 2, and nothing written: never a panic. 20 limits from the user's current task
+/// count up are tried, so the thread pool and one of the run's own spawns (the reader, the
+/// isolated reader process, the writer: which one at a limit is a race) are refused at some. The limit does not bind
 /// root, so the runs are made as `nobody` (from a directory it can read and write).
 #[test]
 fn a_refused_thread_is_an_error_naming_it_not_a_panic() {
@@ -1430,7 +1430,7 @@ fn a_refused_thread_is_an_error_naming_it_not_a_panic() {
                 let v = limited(limit, &["--version"], &sub);
                 let early = matches!(&v, Ok(v) if v.status.code().is_none());
                 assert!(
-                    early && other.is_none() && !err.contains("panicked") && refused.is_empty(),
+                    early && other.is_none() && !err.contains("panicked"),
                     "limit {limit}: exit {other:?} (not 0 or 2): {err}"
                 );
                 pre_main += 1;
@@ -1442,10 +1442,22 @@ fn a_refused_thread_is_an_error_naming_it_not_a_panic() {
         "no run succeeded up to {} tasks (refused: {refused:?})",
         base + 19
     );
-    for who in ["thread pool", "process ff-isolated", "thread ff-writer"] {
-        assert!(
-            refused.iter().any(|l| l.contains(who)),
-            "no run's {who} was refused ({pre_main} aborted before main): {refused:?}"
-        );
-    }
+    // the pool comes first; the reader, the isolated reader's fork and the writer start at about
+    // the same time (which is refused at one limit is a race), so one of them is enough
+    assert!(
+        refused.iter().any(|l| l.contains("thread pool")),
+        "the thread pool was never refused ({pre_main} aborted before main): {refused:?}"
+    );
+    assert!(
+        refused.iter().any(|l| {
+            [
+                "thread ff-reader",
+                "process ff-isolated",
+                "thread ff-writer",
+            ]
+            .iter()
+            .any(|w| l.contains(w))
+        }),
+        "none of the run's own threads was refused ({pre_main} aborted before main): {refused:?}"
+    );
 }

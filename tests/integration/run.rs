@@ -442,6 +442,30 @@ fn missing_frame_missing_grid_and_nan_are_errors_with_exit_2() {
     assert_eq!(o.status.code(), Some(2));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("fire.0003.vdb") && e.contains("frame 3"), "{e}");
+    // without --frames, a gap between the frames on disk is a missing frame too (the run would
+    // otherwise step once from frame 2 to frame 4): an error, or held / skipped when asked
+    let o = run(&input, &d.path().join("gap"), &[]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("frame 3: ") && e.contains("fire.0003.vdb does not exist"),
+        "{e}"
+    );
+    assert!(e.contains("hint: --missing hold|skip"), "{e}");
+    assert!(!d.path().join("gap").exists() || caches(&d.path().join("gap")).is_empty());
+    let names = |dir: &str| -> Vec<String> {
+        caches(&d.path().join(dir))
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect()
+    };
+    ok(&run(&input, &d.path().join("hold"), &["--missing", "hold"]));
+    assert_eq!(
+        names("hold"),
+        ["fl.0001.ply", "fl.0002.ply", "fl.0003.ply", "fl.0004.ply"]
+    );
+    ok(&run(&input, &d.path().join("skip"), &["--missing", "skip"]));
+    assert_eq!(names("skip"), ["fl.0001.ply", "fl.0002.ply", "fl.0004.ply"]);
 
     let fx =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/invalid/semantic_no_velocity.vdb");
@@ -500,9 +524,12 @@ fn a_run_at_another_step_than_the_models_warns_and_strict_refuses() {
     let o = go("thirty", &["--fps", "30"]);
     ok(&o);
     let e = String::from_utf8_lossy(&o.stderr);
-    let want = "warning: the embedded default model was trained with its Δv over 1/96 s";
+    let want = "warning: the embedded default model was trained with frames of 1/24 s";
     assert!(
-        e.contains(want) && e.contains("over 1/120 s") && e.contains("0.800×"),
+        e.contains(want)
+            && e.contains("this run steps frames of 1/30 s")
+            && e.contains("0.800× the training frame step")
+            && e.contains("fps / time scale = 24 and --substeps 4"),
         "{e}"
     );
     let w = stats("thirty")["warnings"].clone();
@@ -516,8 +543,8 @@ fn a_run_at_another_step_than_the_models_warns_and_strict_refuses() {
     assert_eq!(o.status.code(), Some(2));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
-        e.contains("the embedded default model: invalid: the run's step contradicts the model's")
-            && e.contains("0.500×"),
+        e.contains("the embedded default model: invalid: the run's step contradicts the model's (strict): it was trained")
+            && e.contains("8 substeps per frame instead of 4"),
         "{e}"
     );
     assert!(!d.path().join("strict").exists() || caches(&d.path().join("strict")).is_empty());

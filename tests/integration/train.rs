@@ -370,7 +370,7 @@ fn train_rejects_bad_flags_by_name() {
                 "--modifier-rollout",
                 concat!(env!("CARGO_MANIFEST_DIR"), "/models/default.safetensors"),
             ],
-            "default.safetensors was trained with its Δv over 1/96 s",
+            "default.safetensors was trained with frames of 1/24 s (fps 24, time scale 1, 4 substeps per frame), this run steps frames of 1/30 s",
         ),
     ] {
         let mut a = vec!["--progress", "none", "train", "--frames", "2"];

@@ -788,9 +788,12 @@ fn isolated_and_in_process_reads_agree() {
         &WriteOptions::default(),
     )
     .unwrap();
+    // small, larger, largest, small again: the shared buffer grows (and is mapped again) on the
+    // way, when this test is the first to read in the process
     for p in [
-        fixture("valid/mantaflow/fire_0016.vdb"),
+        split.clone(),
         plain.clone(),
+        fixture("valid/mantaflow/fire_0016.vdb"),
         split.clone(),
     ] {
         let a = with_isolation(true, || read_frame(&p, &ReadOptions::default())).unwrap();
@@ -900,6 +903,10 @@ fn isolated_reader_crashes_and_hangs_are_errors() {
     assert!(t.elapsed().as_secs_f64() < 10.0, "{:?}", t.elapsed());
     assert!(matches!(e, Error::Invalid { .. }), "{e}");
     assert!(e.to_string().contains("did not finish within 1 s"), "{e}");
+    read_good();
+    // a reader shrinking the buffer this process reads through its mapping would be a SIGBUS
+    // here: the seal refuses it; punched pages only zero floats the next frame fills again
+    isolated_reader_fault(3, 30.0).unwrap();
     read_good();
     let mut crashed = Vec::new();
     for entry in std::fs::read_dir(fixture("invalid")).unwrap() {

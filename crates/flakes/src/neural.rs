@@ -78,29 +78,35 @@ pub fn model_substeps(m: &Model) -> Option<u32> {
         .filter(|&s| s > 0)
 }
 
-/// The fire time one evaluation of the modifier spans, in seconds: `time_scale / fps`, divided by
-/// the substeps per frame for a per-substep model (its Δv is one substep's).
-fn step_seconds(step: ModifierStep, fps: f64, time_scale: f64, substeps: u32) -> f64 {
-    let frame = time_scale / fps;
-    match step {
-        ModifierStep::Substep => frame / substeps.max(1) as f64,
-        ModifierStep::Frame => frame,
-    }
+/// A run whose step is not the one the modifier was trained at ([`step_mismatch`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepMismatch {
+    /// What differs, naming the model: both steps, the ratio or the substep counts.
+    pub what: String,
+    /// Frames per second at time scale 1 that give the training step (`fps / time_scale`).
+    pub trained_fps: f64,
+    /// The same for this run.
+    pub run_fps: f64,
+    /// A per-substep model's substep count (it must be the run's too); `None` per frame.
+    pub trained_substeps: Option<u32>,
 }
 
-/// The modifier's Δv is the drag and gravity over the step it was trained at
-/// (`training.fps`, `training.time_scale`, `training.substeps_per_frame`): a run stepping another
-/// fire time per evaluation gets the training step's Δv, a plausible but wrong motion. The
-/// warning when this run's step (`fps`, `time_scale`, `substeps` as resolved) is off by more than
-/// 1 % (`None` when it is within that, or when the model does not record its step); `model` names
-/// the model in the message.
+/// The modifier's Δv is the drag, lift and buoyancy over the step it was trained at
+/// (`training.fps`, `training.time_scale`, `training.substeps_per_frame`), in voxels per frame. A
+/// run stepping another fire time per frame than the training (`time_scale / fps`, off by more
+/// than 1 %), or, for a per-substep model, with another substep count (the terms scale
+/// differently with dt and the substep: the same dt / substeps is not the same Δv), gets the
+/// training step's Δv: a plausible but wrong motion. `None` when the step matches, or when the
+/// model does not record it (a per-substep model without its substep count included). `model`
+/// names the model in the text. Not checked: the voxel size (the training scenes' against the
+/// run's).
 pub fn step_mismatch(
     m: &Model,
     model: &str,
     fps: f32,
     time_scale: f32,
     substeps: u32,
-) -> Option<String> {
+) -> Option<StepMismatch> {
     let t = &m.meta.training;
     let num = |k: &str| {
         t.get(k)
@@ -108,38 +114,42 @@ pub fn step_mismatch(
             .filter(|x| x.is_finite() && *x > 0.0)
     };
     let (tf, tt) = (num("fps")?, num("time_scale")?);
-    let ts = model_substeps(m).unwrap_or(1);
     let step = m.meta.modifier_step;
-    let trained = step_seconds(step, tf, tt, ts);
-    let here = step_seconds(step, fps as f64, time_scale as f64, substeps);
+    let ts = match step {
+        ModifierStep::Substep => Some(model_substeps(m)?),
+        ModifierStep::Frame => None,
+    };
+    let (trained, here) = (tt / tf, time_scale as f64 / fps as f64);
     let r = here / trained;
-    if (r - 1.0).abs() <= 0.01 {
+    let dt_off = (r - 1.0).abs() > 0.01;
+    let subs_off = ts.is_some_and(|n| n != substeps);
+    if !dt_off && !subs_off {
         return None;
     }
-    let what = |n: u32| match step {
-        ModifierStep::Substep => format!("one substep of {n} per frame"),
-        ModifierStep::Frame => "one frame".to_string(),
+    let what = |n: Option<u32>| match n {
+        Some(n) => format!(", {n} substeps per frame"),
+        None => String::new(),
     };
-    Some(format!(
-        "{model} was trained with its Δv over {} ({} at fps {}, time scale {}), this run applies it over {} ({} at fps {}, time scale {}), {r:.3}× that: the Δv is the drag and gravity over the training step, so the flakes will not move as the physics would; run at the training step (--fps, --time-scale{}) or train a model at this one (train --fps {}{})",
-        fmt_step(trained),
-        what(ts),
-        tf,
-        tt,
-        fmt_step(here),
-        what(substeps),
-        fps,
-        time_scale,
-        match step {
-            ModifierStep::Substep => ", --substeps",
-            ModifierStep::Frame => "",
-        },
-        fps / time_scale,
-        match step {
-            ModifierStep::Substep => format!(" --substeps {substeps}"),
-            ModifierStep::Frame => String::new(),
-        }
-    ))
+    let mut differs = Vec::new();
+    if dt_off {
+        differs.push(format!("{r:.3}× the training frame step"));
+    }
+    if let (true, Some(n)) = (subs_off, ts) {
+        differs.push(format!("{substeps} substeps per frame instead of {n}"));
+    }
+    Some(StepMismatch {
+        what: format!(
+            "{model} was trained with frames of {} (fps {tf}, time scale {tt}{}), this run steps frames of {} (fps {fps}, time scale {time_scale}{}): {}; its Δv is the drag, lift and buoyancy over the training step, so the flakes will not move as the physics would",
+            fmt_step(trained),
+            what(ts),
+            fmt_step(here),
+            what(ts.map(|_| substeps)),
+            differs.join(", ")
+        ),
+        trained_fps: tf / tt,
+        run_fps: fps as f64 / time_scale as f64,
+        trained_substeps: ts,
+    })
 }
 
 /// A step in seconds as `1/N s` (N to 3 decimals: 1/96 s, 1/95.904 s).
@@ -1205,8 +1215,8 @@ fn gather_tiles(
 /// by `vcvtneps2bf16` (the bits of `vfield::bf16`, tested in vfield); `lanes` (the local
 /// modifiers: the tile's 16 flakes' 6 local inputs and their (μ, 1/σ)) normalised 16 flakes at a
 /// time (sub then mul, the scalar loop's arithmetic), converted the same way and moved into the
-/// fourth lanes of words 1..6 by `vpermw`. Returns false (nothing
-/// written) when an index would fall outside the field, so the checked scalar loop runs.
+/// fourth lanes of words 1..6 by one `vpermt2w`, one `vpermw` and one `vpternlogq`. Returns false
+/// (nothing written) when an index would fall outside the field, so the checked scalar loop runs.
 ///
 /// # Safety
 /// AVX-512F, AVX-512BW and AVX-512 BF16 are available; every slice holds at least 16 values.
@@ -2436,8 +2446,10 @@ mod tests {
         let mut m = Model::untrained(1);
         m.meta.training =
             serde_json::json!({ "substeps_per_frame": 4, "fps": 24.0, "time_scale": 1.0 });
-        let w = |m: &Model, fps: f32, ts: f32, subs: u32| step_mismatch(m, "M", fps, ts, subs);
-        // per substep: the Δv spans dt / substeps
+        let w = |m: &Model, fps: f32, ts: f32, subs: u32| {
+            step_mismatch(m, "M", fps, ts, subs).map(|x| x.what)
+        };
+        // per substep: the frame step and the substep count must both be the training's
         assert_eq!(w(&m, 24.0, 1.0, 4), None);
         assert_eq!(
             w(&m, 48.0, 2.0, 4),
@@ -2447,28 +2459,38 @@ mod tests {
         assert_eq!(w(&m, 23.976, 1.0, 4), None, "within 1 %");
         let thirty = w(&m, 30.0, 1.0, 4).expect("30 fps is 0.8× the step");
         assert!(
-            thirty.starts_with("M was trained with its Δv over 1/96 s (one substep of 4 per frame at fps 24, time scale 1), this run applies it over 1/120 s")
-                && thirty.contains("0.800×")
-                && thirty.contains("train --fps 30 --substeps 4"),
+            thirty.starts_with("M was trained with frames of 1/24 s (fps 24, time scale 1, 4 substeps per frame), this run steps frames of 1/30 s")
+                && thirty.contains("0.800× the training frame step"),
             "{thirty}"
         );
-        assert!(w(&m, 24.0, 1.0, 8).unwrap().contains("0.500×"));
-        assert!(w(&m, 24.0, 0.5, 4)
+        let s = step_mismatch(&m, "M", 30.0, 1.0, 4).unwrap();
+        assert_eq!(
+            (s.trained_fps, s.run_fps, s.trained_substeps),
+            (24.0, 30.0, Some(4))
+        );
+        assert!(w(&m, 24.0, 1.0, 8)
             .unwrap()
-            .contains("train --fps 48 --substeps 4"));
+            .contains("8 substeps per frame instead of 4"));
+        // the same dt / substeps is not the same Δv (buoyancy, lift and drag scale differently)
+        let half = w(&m, 48.0, 1.0, 2).expect("48 fps with 2 substeps");
+        assert!(half.contains("0.500×") && half.contains("2 substeps per frame instead of 4"));
+        assert_eq!(step_mismatch(&m, "M", 24.0, 0.5, 4).unwrap().run_fps, 48.0);
         // per frame: the substeps only split the move
         m.meta.modifier_step = ModifierStep::Frame;
         assert_eq!(w(&m, 24.0, 1.0, 8), None);
         let pal = w(&m, 25.0, 1.0, 4).expect("25 fps is 0.96× the frame");
         assert!(
-            pal.contains("over 1/24 s (one frame at fps 24")
-                && pal.contains("0.960×")
-                && pal.ends_with("(train --fps 25)"),
+            pal.contains("frames of 1/24 s (fps 24, time scale 1), this run")
+                && pal.contains("0.960×"),
             "{pal}"
         );
         // a model that does not record its step: nothing to compare
         m.meta.training = serde_json::json!({ "substeps_per_frame": 4 });
         assert_eq!(w(&m, 30.0, 1.0, 4), None);
+        // a per-substep model without its substep count: neither
+        m.meta.modifier_step = ModifierStep::Substep;
+        m.meta.training = serde_json::json!({ "fps": 24.0, "time_scale": 1.0 });
+        assert_eq!(w(&m, 24.0, 1.0, 4), None);
     }
 
     #[test]
@@ -2775,7 +2797,7 @@ mod tests {
 
     /// The AVX-512 tile gather writes the scalar loop's words bit for bit: the 7 stencil words,
     /// the velocity (and flake temperature) word, and the local modifiers' 6 normalised bf16 lanes
-    /// (`vpermw` placement) — for the local inputs `local_rows` gives at flakes through the box and
+    /// (`vpermt2w` / `vpermw` / ternlog placement) — for the local inputs `local_rows` gives at flakes through the box and
     /// beyond it, and for tiles of special values (±0, subnormals, the bf16 rounding ties, ±inf,
     /// NaN, huge values that overflow when normalised); with and without the temperatures.
     #[cfg(target_arch = "x86_64")]
