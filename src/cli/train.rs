@@ -237,6 +237,19 @@ fn build(
                 if fs.is_empty() {
                     anyhow::bail!("--input: no frames of {p} found on disk");
                 }
+                // the recording steps one frame per file: a gap would compress the fire's time
+                if let Some(w) = fs
+                    .windows(2)
+                    .find(|w| w[1].frame.checked_sub(w[0].frame) != Some(1))
+                {
+                    anyhow::bail!(
+                        "--input {p}: frame {}: {} does not exist (a gap between frames {} and {} on disk)",
+                        w[0].frame + 1,
+                        seq.path_for(w[0].frame + 1).display(),
+                        w[0].frame,
+                        w[1].frame
+                    );
+                }
                 frames_total += fs.len() as u64;
                 inputs.push(fs);
             }

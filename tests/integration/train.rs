@@ -390,6 +390,38 @@ fn train_rejects_bad_flags_by_name() {
         );
         assert!(!dir.path().join("m.safetensors").exists());
     }
+    // a gap in an --input sequence (the recording would step once across it)
+    let fire = dir.path().join("g.$F4.vdb").display().to_string();
+    let o = fireflakes(
+        [
+            "scene", "fireball", "--res", "12x24x12", "--frames", "3", "--out", &fire,
+        ],
+        dir.path(),
+    );
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    std::fs::remove_file(dir.path().join("g.0002.vdb")).unwrap();
+    let o = fireflakes(
+        [
+            "--progress",
+            "none",
+            "train",
+            "--input",
+            &fire,
+            "--frames",
+            "2",
+            "--out",
+            "m.safetensors",
+        ],
+        dir.path(),
+    );
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(
+        e.contains("frame 2: ")
+            && e.contains("g.0002.vdb does not exist (a gap between frames 1 and 3"),
+        "{e}"
+    );
+    assert!(!dir.path().join("m.safetensors").exists());
 }
 
 #[test]
