@@ -124,11 +124,7 @@ impl FireInput {
         let mut frames = self.frames.as_deref();
         if frames.is_none() && !seq.is_single() && self.missing != Missing::Skip {
             let on_disk = seq.discover()?;
-            if let Some(w) = on_disk
-                .windows(2)
-                .find(|w| w[1].checked_sub(w[0]) != Some(1))
-            {
-                let first_missing = w[0] + 1;
+            if let Some(&(first_missing, _)) = crate::sequence::gaps(&on_disk).first() {
                 match self.missing {
                     Missing::Error => {
                         return Err(Error::MissingFrame {

@@ -238,16 +238,13 @@ fn build(
                     anyhow::bail!("--input: no frames of {p} found on disk");
                 }
                 // the recording steps one frame per file: a gap would compress the fire's time
-                if let Some(w) = fs
-                    .windows(2)
-                    .find(|w| w[1].frame.checked_sub(w[0].frame) != Some(1))
-                {
+                let on_disk: Vec<i64> = fs.iter().map(|f| f.frame).collect();
+                if let Some(&(a, b)) = fireflakes::sequence::gaps(&on_disk).first() {
                     anyhow::bail!(
-                        "--input {p}: frame {}: {} does not exist (a gap between frames {} and {} on disk)",
-                        w[0].frame + 1,
-                        seq.path_for(w[0].frame + 1).display(),
-                        w[0].frame,
-                        w[1].frame
+                        "--input {p}: frame {a}: {} does not exist (a gap between frames {} and {} on disk)",
+                        seq.path_for(a).display(),
+                        a - 1,
+                        b + 1
                     );
                 }
                 frames_total += fs.len() as u64;
@@ -469,13 +466,11 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
                 }
             }
             // and at its own step: a rollout at another fps is not the motion `run` gives
-            let name = format!("--modifier-rollout {}", p.display());
             let ts = Params::default().time_scale;
-            if let Some(w) =
-                fireflakes::neural::step_mismatch(&m, &name, args.fps, ts, args.substeps)
-            {
+            if let Some(w) = fireflakes::neural::step_mismatch(&m, args.fps, ts, args.substeps) {
                 anyhow::bail!(
-                    "{}; give --fps {}{}, or a rollout model trained at --fps {}",
+                    "--modifier-rollout {} was {}; give --fps {}{}, or a rollout model trained at --fps {}",
+                    p.display(),
                     w.what,
                     w.trained_fps,
                     w.trained_substeps
