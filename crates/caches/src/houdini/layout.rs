@@ -269,19 +269,32 @@ const LANES: usize = 16;
 /// One column's `(min, max)` over its finite values (`(+inf, −inf)` when there is none), with
 /// [`bounds`]' lanes and tie rule.
 fn column_bounds(col: &[f32]) -> (f32, f32) {
+    #[cfg(target_arch = "x86_64")]
+    let avx512 = std::arch::is_x86_feature_detected!("avx512f");
+    #[cfg(not(target_arch = "x86_64"))]
+    let avx512 = false;
+    column_bounds_with(col, avx512)
+}
+
+/// [`column_bounds`] with the AVX-512 pass or without it (`avx512` true only where AVX-512F was
+/// detected: the tests compare both ways).
+fn column_bounds_with(col: &[f32], avx512: bool) -> (f32, f32) {
     let mut lo = [f32::INFINITY; LANES];
     let mut hi = [f32::NEG_INFINITY; LANES];
     let full = col.len() / LANES * LANES;
     #[cfg(target_arch = "x86_64")]
-    let done = if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: AVX-512F was detected at run time
+    let done = if avx512 {
+        // SAFETY: the callers pass true only when AVX-512F was detected at run time
         unsafe { lanes_avx512(&col[..full], &mut lo, &mut hi) };
         full
     } else {
         0
     };
     #[cfg(not(target_arch = "x86_64"))]
-    let done = 0;
+    let done = {
+        let _ = avx512;
+        0
+    };
     lanes_scalar(&col[done..full], &mut lo, &mut hi);
     for &v in &col[full..] {
         keep(&mut lo[0], &mut hi[0], v);
@@ -413,23 +426,7 @@ mod tests {
 
     /// The scalar definition (`lanes_scalar` for every group), whatever the CPU has.
     fn column_bounds_scalar(col: &[f32]) -> (f32, f32) {
-        let mut lo = [f32::INFINITY; LANES];
-        let mut hi = [f32::NEG_INFINITY; LANES];
-        let full = col.len() / LANES * LANES;
-        lanes_scalar(&col[..full], &mut lo, &mut hi);
-        for &v in &col[full..] {
-            keep(&mut lo[0], &mut hi[0], v);
-        }
-        let (mut l, mut h) = (f32::INFINITY, f32::NEG_INFINITY);
-        for i in 0..LANES {
-            if lo[i] < l {
-                l = lo[i];
-            }
-            if hi[i] > h {
-                h = hi[i];
-            }
-        }
-        (l, h)
+        column_bounds_with(col, false)
     }
 
     fn bits(p: (f32, f32)) -> (u32, u32) {
