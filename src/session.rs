@@ -1005,9 +1005,7 @@ impl Session {
                     Subject::named("the embedded default model"),
                 ),
             };
-            let check =
-                |name: &str| crate::neural::step_mismatch(m, name, p.fps, p.time_scale, p.substeps);
-            if let (Some(w), Some(it)) = (check(&name), check("it")) {
+            if let Some(w) = crate::neural::step_mismatch(m, p.fps, p.time_scale, p.substeps) {
                 let subs = |n: Option<u32>| n.map_or(String::new(), |n| format!(" --substeps {n}"));
                 let advice = format!(
                     "give --fps and --time-scale with fps / time scale = {}{}, or train a model at this step (train --fps {}{})",
@@ -1021,12 +1019,12 @@ impl Session {
                     s.strict_step = Some((
                         subject,
                         format!(
-                            "the run's step contradicts the model's (strict): {}; {advice}",
-                            it.what
+                            "the run's step contradicts the model's (strict): it was {}; {advice}",
+                            w.what
                         ),
                     ));
                 }
-                s.warnings.push(format!("{}; {advice}", w.what));
+                s.warnings.push(format!("{name} was {}; {advice}", w.what));
             }
         }
         Ok(s)

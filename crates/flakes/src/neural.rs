@@ -81,7 +81,8 @@ pub fn model_substeps(m: &Model) -> Option<u32> {
 /// A run whose step is not the one the modifier was trained at ([`step_mismatch`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct StepMismatch {
-    /// What differs, naming the model: both steps, the ratio or the substep counts.
+    /// What differs, after "MODEL was ": "trained with frames of …", both steps, the ratio or
+    /// the substep counts.
     pub what: String,
     /// Frames per second at time scale 1 that give the training step (`fps / time_scale`).
     pub trained_fps: f64,
@@ -97,16 +98,9 @@ pub struct StepMismatch {
 /// than 1 %), or, for a per-substep model, with another substep count (the terms scale
 /// differently with dt and the substep: the same dt / substeps is not the same Δv), gets the
 /// training step's Δv: a plausible but wrong motion. `None` when the step matches, or when the
-/// model does not record it (a per-substep model without its substep count included). `model`
-/// names the model in the text. Not checked: the voxel size (the training scenes' against the
-/// run's).
-pub fn step_mismatch(
-    m: &Model,
-    model: &str,
-    fps: f32,
-    time_scale: f32,
-    substeps: u32,
-) -> Option<StepMismatch> {
+/// model does not record it (a per-substep model without its substep count included). Not
+/// checked: the voxel size (the training scenes' against the run's).
+pub fn step_mismatch(m: &Model, fps: f32, time_scale: f32, substeps: u32) -> Option<StepMismatch> {
     let t = &m.meta.training;
     let num = |k: &str| {
         t.get(k)
@@ -139,7 +133,7 @@ pub fn step_mismatch(
     }
     Some(StepMismatch {
         what: format!(
-            "{model} was trained with frames of {} (fps {tf}, time scale {tt}{}), this run steps frames of {} (fps {fps}, time scale {time_scale}{}): {}; its Δv is the drag, lift and buoyancy over the training step, so the flakes will not move as the physics would",
+            "trained with frames of {} (fps {tf}, time scale {tt}{}), this run steps frames of {} (fps {fps}, time scale {time_scale}{}): {}; its Δv is the drag, lift and buoyancy over the training step, so the flakes will not move as the physics would",
             fmt_step(trained),
             what(ts),
             fmt_step(here),
@@ -2447,7 +2441,7 @@ mod tests {
         m.meta.training =
             serde_json::json!({ "substeps_per_frame": 4, "fps": 24.0, "time_scale": 1.0 });
         let w = |m: &Model, fps: f32, ts: f32, subs: u32| {
-            step_mismatch(m, "M", fps, ts, subs).map(|x| x.what)
+            step_mismatch(m, fps, ts, subs).map(|x| x.what)
         };
         // per substep: the frame step and the substep count must both be the training's
         assert_eq!(w(&m, 24.0, 1.0, 4), None);
@@ -2459,11 +2453,11 @@ mod tests {
         assert_eq!(w(&m, 23.976, 1.0, 4), None, "within 1 %");
         let thirty = w(&m, 30.0, 1.0, 4).expect("30 fps is 0.8× the step");
         assert!(
-            thirty.starts_with("M was trained with frames of 1/24 s (fps 24, time scale 1, 4 substeps per frame), this run steps frames of 1/30 s")
+            thirty.starts_with("trained with frames of 1/24 s (fps 24, time scale 1, 4 substeps per frame), this run steps frames of 1/30 s")
                 && thirty.contains("0.800× the training frame step"),
             "{thirty}"
         );
-        let s = step_mismatch(&m, "M", 30.0, 1.0, 4).unwrap();
+        let s = step_mismatch(&m, 30.0, 1.0, 4).unwrap();
         assert_eq!(
             (s.trained_fps, s.run_fps, s.trained_substeps),
             (24.0, 30.0, Some(4))
@@ -2474,7 +2468,7 @@ mod tests {
         // the same dt / substeps is not the same Δv (buoyancy, lift and drag scale differently)
         let half = w(&m, 48.0, 1.0, 2).expect("48 fps with 2 substeps");
         assert!(half.contains("0.500×") && half.contains("2 substeps per frame instead of 4"));
-        assert_eq!(step_mismatch(&m, "M", 24.0, 0.5, 4).unwrap().run_fps, 48.0);
+        assert_eq!(step_mismatch(&m, 24.0, 0.5, 4).unwrap().run_fps, 48.0);
         // per frame: the substeps only split the move
         m.meta.modifier_step = ModifierStep::Frame;
         assert_eq!(w(&m, 24.0, 1.0, 8), None);
