@@ -1475,8 +1475,22 @@ impl Session {
                         _ => 1,
                     }
                     .max(1);
+                    // an input frame on disk between the checkpoint and this run was skipped;
+                    // with none there (a sparse sequence: 1, 8, 16 chunked as `1,8` and `16`),
+                    // nothing was (the step alone would have asked for frame 15)
+                    let skipped_on_disk = || -> Option<Vec<i64>> {
+                        let on_disk = self.spec.input.sequence().ok()?.discover().ok()?;
+                        Some(
+                            on_disk
+                                .into_iter()
+                                .filter(|&f| f > c.frame && f < first)
+                                .collect(),
+                        )
+                    };
                     if c.frame + step == first {
                         Vec::new()
+                    } else if let Some(g) = skipped_on_disk() {
+                        g
                     } else {
                         let mut g = Vec::new();
                         let mut f = c.frame + step;

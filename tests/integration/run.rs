@@ -376,6 +376,62 @@ fn resume_refuses_to_guess_and_chunks_equal_one_run() {
 }
 
 #[test]
+fn a_resume_across_frames_not_on_disk_continues_and_across_frames_on_disk_is_refused() {
+    // a sparse sequence on disk (frames 1, 4, 9 of a 12-frame scene), chunked by hand as
+    // `--frames 1,4` and `--frames 9 --resume`: no input frame lies between the checkpoint (4)
+    // and the next run (9), so it continues, byte for byte the one run of `--frames 1,4,9`
+    let d = tempfile::tempdir().unwrap();
+    let full = scene(d.path(), 12);
+    let sparse = d.path().join("sparse");
+    std::fs::create_dir(&sparse).unwrap();
+    for k in [1, 4, 9] {
+        let name = format!("fire.{k:04}.vdb");
+        std::fs::copy(d.path().join(&name), sparse.join(&name)).unwrap();
+    }
+    let sparse = sparse.join("fire.$F4.vdb").to_string_lossy().into_owned();
+    let one = d.path().join("one");
+    ok(&run(&sparse, &one, &["--frames", "1,4,9"]));
+    let ck = d.path().join("ck").to_string_lossy().into_owned();
+    let out = d.path().join("chunks");
+    ok(&run(
+        &sparse,
+        &out,
+        &["--frames", "1,4", "--checkpoint", &ck],
+    ));
+    ok(&run(
+        &sparse,
+        &out,
+        &["--frames", "9", "--checkpoint", &ck, "--resume"],
+    ));
+    assert_eq!(
+        caches(&one),
+        caches(&out),
+        "two hand-made chunks == one run"
+    );
+    // the same chunks over the whole sequence skip frames 5..=8, which are on disk: refused,
+    // naming them (the step of the first chunk, 3, would have asked for frame 7 only)
+    let ck2 = d.path().join("ck2").to_string_lossy().into_owned();
+    let out2 = d.path().join("full");
+    ok(&run(
+        &full,
+        &out2,
+        &["--frames", "1,4", "--checkpoint", &ck2],
+    ));
+    let e = err(&run(
+        &full,
+        &out2,
+        &["--frames", "9", "--checkpoint", &ck2, "--resume"],
+    ));
+    assert!(e.contains("frame(s) 5..=8 were never run"), "{e}");
+    // a stepped list continues by its step although the frames between are on disk
+    ok(&run(
+        &full,
+        &out2,
+        &["--frames", "7", "--checkpoint", &ck2, "--resume"],
+    ));
+}
+
+#[test]
 fn a_killed_run_resumes_without_losing_or_duplicating_a_frame() {
     let d = tempfile::tempdir().unwrap();
     let input = scene(d.path(), 12);
