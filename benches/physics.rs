@@ -190,3 +190,92 @@ fn ember_term(b: divan::Bencher, term: &str) {
         fl
     });
 }
+
+/// Ash under the neural method (docs/physics.md, "Embers beyond the paper"): one frame of 50 000
+/// flakes, a fraction of them ash, under `models/per-frame-local.safetensors` (L2) with the ember
+/// preset's forces; the network evaluates every flake, and the ash then moves by the physics
+/// integrator (its packed field built on the frame: `pack_field` above alone). Compare each row
+/// with `0`: the difference over the ash count is the cost per ash flake.
+#[divan::bench(args = [0.0, 0.5, 1.0])]
+fn neural_ash(b: divan::Bencher, ash: f64) {
+    use fireflakes::ember::{EmberParams, Forces};
+    use fireflakes::neural::NeuralAdvector;
+    let (_, cur) = frames();
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/models/per-frame-local.safetensors"
+    );
+    let model = fireflakes::nn::Model::load(std::path::Path::new(path)).expect("the L2 model file");
+    let adv = NeuralAdvector::new(std::sync::Arc::new(model));
+    let m = MotionParams::default();
+    let forces = Forces::for_frame(&EmberParams::ember(), &m, 7, 1.7, true);
+    let ctx = AdvectContext {
+        frame: 41,
+        seed: 7,
+        dt: 1.0 / 24.0,
+        substeps: 4,
+        fire: cur,
+        collider: None,
+        forces: forces.as_ref(),
+    };
+    let n = 50_000;
+    let mut base = flakes(cur, n);
+    base.track_state();
+    let k = (ash * n as f64) as usize;
+    // every other flake first, so both halves of the chunks get ash
+    let s = base.state.as_mut().unwrap();
+    for i in (0..n).step_by(2).chain((1..n).step_by(2)).take(k) {
+        s[i] = fireflakes::flakes::state::ASH;
+    }
+    b.with_inputs(|| base.clone()).bench_local_values(|mut fl| {
+        adv.advect(&ctx, &mut fl);
+        fl
+    });
+}
+
+/// The cheapest motion of ash one could put in the physics integrator's place (not what the tool
+/// does: a measurement of what a closed form would save): one exact relaxation per frame of
+/// `dv/dτ = k (u − v) − g up` with `u` the fire velocity at the flake's voxel and the drag rate
+/// `k = c_flow + c_drag |u − v|` frozen at the start, and the trapezoid position step; 50 000
+/// flakes, 2 threads' chunks as the advectors use.
+#[divan::bench]
+fn ash_closed_form(b: divan::Bencher) {
+    use fireflakes::ember::fire_velocity;
+    use rayon::prelude::*;
+    let (_, cur) = frames();
+    let m = MotionParams::default();
+    let g = 9.81f32;
+    let dt = 1.0f32 / 24.0;
+    let base = flakes(cur, 50_000);
+    b.with_inputs(|| base.clone()).bench_local_values(|mut fl| {
+        let (px, py, pz) = (&mut fl.px, &mut fl.py, &mut fl.pz);
+        let (vx, vy, vz) = (&mut fl.vx, &mut fl.vy, &mut fl.vz);
+        (
+            px.par_chunks_mut(1024),
+            py.par_chunks_mut(1024),
+            pz.par_chunks_mut(1024),
+            vx.par_chunks_mut(1024),
+            vy.par_chunks_mut(1024),
+            vz.par_chunks_mut(1024),
+        )
+            .into_par_iter()
+            .for_each(|(px, py, pz, vx, vy, vz)| {
+                for i in 0..px.len() {
+                    let p = [px[i], py[i], pz[i]];
+                    let v = [vx[i], vy[i], vz[i]];
+                    let u = fire_velocity(cur, p);
+                    let r = [u[0] - v[0], u[1] - v[1], u[2] - v[2]];
+                    let k = m.c_flow + m.c_drag * (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+                    let e = (-k * dt).exp();
+                    let phi = (1.0 - e) / k;
+                    let a = [0.0, -g, 0.0];
+                    let w = [0, 1, 2].map(|c| u[c] - r[c] * e + a[c] * phi);
+                    px[i] += 0.5 * dt * (v[0] + w[0]);
+                    py[i] += 0.5 * dt * (v[1] + w[1]);
+                    pz[i] += 0.5 * dt * (v[2] + w[2]);
+                    [vx[i], vy[i], vz[i]] = w;
+                }
+            });
+        fl
+    });
+}

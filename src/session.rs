@@ -442,6 +442,12 @@ impl RunSpec {
         if self.method == Method::Neural {
             key["kernel"] =
                 serde_json::json!(self.neural.isa().map_or("unavailable", Kernel::recorded));
+            // kept ash moves by the physics integrator, not by the network (earlier versions
+            // moved it with the network's Δv and recorded nothing: such a checkpoint is refused)
+            let e = &params.ember;
+            if e.extinguish_temperature.is_finite() && e.ash != crate::ember::AshMode::Kill {
+                key["ash_motion"] = serde_json::json!("physics");
+            }
         }
         key
     }
@@ -1270,6 +1276,8 @@ impl Session {
                 a.frame = self.net_frame()?;
                 a.heat_rate = self.spec.motion.heat_rate;
                 a.cool_rate = self.spec.motion.cool_rate;
+                // ash moves by the physics integrator with the run's motion coefficients
+                a.motion = self.spec.motion;
                 (Box::new(b), Box::new(a))
             }
         };
@@ -1438,6 +1446,9 @@ impl Session {
             let name = |v: String| match (path.as_str(), v.as_str()) {
                 ("params.ember", "(not recorded)") => {
                     "(not recorded: the paper's, every ember term off)".to_string()
+                }
+                ("ash_motion", "(not recorded)") => {
+                    "(not recorded: an earlier version, whose network moved the ash)".to_string()
                 }
                 _ => v,
             };

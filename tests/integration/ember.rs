@@ -332,6 +332,34 @@ fn a_default_run_on_a_built_in_scene_is_an_ember_shower() {
         .unwrap()
         .iter()
         .any(|s| s & ASH != 0));
+    // a checkpoint of an earlier version (no `ash_motion` in its key: its network moved the
+    // ash) does not resume under the physics' ash motion; the message names the setting
+    let old = d.path().join("ck-old");
+    std::fs::create_dir(&old).unwrap();
+    let mut k = fireflakes::checkpoint::Checkpoint::load(Path::new(&ck))
+        .unwrap()
+        .expect("chunk 1's checkpoint");
+    assert_eq!(k.key["ash_motion"], "physics");
+    k.key.as_object_mut().unwrap().remove("ash_motion");
+    k.save(&old).unwrap();
+    let old_ck = old.to_string_lossy().into_owned();
+    let o = run(
+        &d.path().join("from-old"),
+        &[
+            "--frames",
+            "1-30",
+            "--checkpoint",
+            &old_ck,
+            "--chunk",
+            "2/2",
+            "--resume",
+        ],
+    );
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.code() == Some(2) && e.contains("ash_motion") && e.contains("earlier version"),
+        "{e}"
+    );
     ok(&run_with(
         "1",
         &chunked,
@@ -341,6 +369,41 @@ fn a_default_run_on_a_built_in_scene_is_an_ember_shower() {
         frames_of_ext(&chunked, "ply") == frames_of_ext(&neural, "ply"),
         "chunked + resumed differs from the one run"
     );
+    // the same with a per-frame local model (its ash, moved by the physics integrator after the
+    // network's pass): thread counts and chunks resumed from a checkpoint with ash give the bytes
+    // of one run
+    let l2 = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/models/per-frame-local.safetensors"
+    );
+    let m = ["--model", l2];
+    let l2_one = d.path().join("l2");
+    ok(&run(&l2_one, &m));
+    let l2_t1 = d.path().join("l2-one-thread");
+    ok(&run_with("1", &l2_t1, &m));
+    assert!(
+        frames_of_ext(&l2_t1, "ply") == frames_of_ext(&l2_one, "ply"),
+        "L2: --threads 1 and 2 differ"
+    );
+    let l2_ch = d.path().join("l2-chunked");
+    let ck2 = d.path().join("ck-l2").to_string_lossy().into_owned();
+    let c2 = ["--frames", "1-30", "--checkpoint", &ck2, "--chunk"];
+    ok(&run(&l2_ch, &[&c2[..], &["1/2"], &m].concat()));
+    ok(&run_with(
+        "1",
+        &l2_ch,
+        &[&c2[..], &["2/2", "--resume"], &m].concat(),
+    ));
+    assert!(
+        frames_of_ext(&l2_ch, "ply") == frames_of_ext(&l2_one, "ply"),
+        "L2: chunked + resumed differs from the one run"
+    );
+    assert!(cache(&l2_one, N)
+        .state
+        .as_ref()
+        .unwrap()
+        .iter()
+        .any(|s| s & ASH != 0));
     // --burn-rate 0.15/s of the preset, over one frame at 24 fps
     let shrink = (-0.15f64 / 24.0).exp();
     let mut prev: Option<Flakes> = None;

@@ -226,6 +226,7 @@ pub struct PackedField {
 
 impl PackedField {
     /// Fill from `fire` (parallel over z-slabs), reusing the allocation.
+    #[inline(never)] // once per frame; its own symbol in a profile
     pub fn rebuild(&mut self, fire: &FireFrame) {
         let d = fire.dims;
         self.dims = d.as_array();

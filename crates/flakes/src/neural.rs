@@ -11,11 +11,12 @@
 //! stream)`; work is split into fixed chunks (of voxels or flakes) whose results are concatenated in
 //! order, so the output does not depend on the thread count.
 
-use crate::advect::{AdvectContext, Advector};
+use crate::advect::{AdvectContext, Advector, MotionParams, PackedField};
 use crate::emit::{spawn_in_voxel, voxel_key, Births, EmitContext, Emitter};
 use crate::vfield::{self, VelField};
 use fireflakes_base::error::{Error, Result};
 use fireflakes_base::field::FireFrame;
+use fireflakes_base::flakes::state::ASH;
 use fireflakes_base::flakes::Flakes;
 use fireflakes_base::rng::{Counter, Stream};
 #[cfg(target_arch = "x86_64")]
@@ -568,6 +569,14 @@ pub struct NeuralAdvector {
     /// [`FIELD_FLAKES_PER_VOXEL`] flakes per padded voxel); the same bits either way on the f32
     /// paths.
     padded: Option<bool>,
+    /// The physics method's motion coefficients. Ash flakes (`state::ASH`, the ember life
+    /// cycle) are not moved by the network, whose training never saw them: they move by the
+    /// physics integrator with these coefficients (its temperature rates are `heat_rate` and
+    /// `cool_rate` above), exactly as under `--method physics` ([`ash_frame`]).
+    pub motion: MotionParams,
+    /// The frame's packed field the ash flakes' physics moves sample (built only on a frame
+    /// with ash; buffer kept).
+    ash_field: Mutex<PackedField>,
 }
 
 /// Flakes per padded voxel from which the padded field pays for its build (one pass over the grid
@@ -586,6 +595,41 @@ impl NeuralAdvector {
             frame: NetFrame::Y_UP,
             field: Mutex::new(VelField::default()),
             padded: None,
+            motion: m,
+            ash_field: Mutex::new(PackedField::default()),
+        }
+    }
+}
+
+/// One frame of an ash flake under the neural method: the physics method's own motion
+/// (`PhysicsAdvector`: per substep the integrator, then the explicit ember terms with the
+/// physics' weight, then the collision response), so ash moves exactly as under
+/// `--method physics`. `extra` is the flake's wind + turbulence of the frame (held over the
+/// substeps, as both methods do).
+#[allow(clippy::too_many_arguments)]
+#[inline(never)] // its own symbol in a profile (its cost per ash flake: BENCHMARKS.md)
+fn ash_frame(
+    m: &MotionParams,
+    field: &PackedField,
+    ctx: &AdvectContext,
+    extra: [f32; 3],
+    p: &mut [f32; 3],
+    v: &mut [f32; 3],
+    t: &mut f32,
+    st: &mut u8,
+) {
+    let steps = ctx.substeps.max(1);
+    let h = ctx.dt / steps as f32;
+    for _ in 0..steps {
+        let before = *v;
+        let p0 = *p;
+        m.substep(h, p, v, t, |x| field.sample(x));
+        if let Some(f) = ctx.forces {
+            let u = crate::ember::fire_velocity(ctx.fire, *p);
+            f.kick(h, 0.5, p, v, before, u, extra, *st);
+        }
+        if let Some(c) = ctx.collider {
+            c.resolve(h, p0, p, v, st);
         }
     }
 }
@@ -1438,6 +1482,24 @@ impl Advector for NeuralAdvector {
         let decay = (-rate * h).exp();
         let collider = ctx.collider;
         let forces = ctx.forces;
+        // ash flakes (the ember life cycle's `state::ASH`) move by the physics integrator, not by
+        // the network (its training never saw them; docs/neural.md): the physics' packed field
+        // is built only on a frame that has ash, so a run without ash does exactly what it did
+        let ash_guard = flakes
+            .state
+            .as_deref()
+            .is_some_and(|s| s.iter().any(|&b| b & ASH != 0))
+            .then(|| {
+                let mut g = self.ash_field.lock().unwrap_or_else(|e| e.into_inner());
+                g.rebuild(fire);
+                g
+            });
+        let ash_field: Option<&PackedField> = ash_guard.as_deref();
+        let ash_motion = MotionParams {
+            heat_rate: heat,
+            cool_rate: cool,
+            ..self.motion
+        };
         let mv = if moves > 1 {
             // v_s = v0 + (s/m)·Δv for s = 1..=m: Σ v_s·h = h·(m·v0 + (m+1)/2·Δv)
             vfield::Move {
@@ -1508,6 +1570,20 @@ impl Advector for NeuralAdvector {
                             extra[n] = f.air_extra([px[n], py[n], pz[n]]);
                         }
                     }
+                    // this chunk's ash flakes at the start of the frame: the network's moves
+                    // below pass them by (the closed-form pass moves them, then they are put
+                    // back), the physics integrator moves them after
+                    let ash: Vec<usize> = match (ash_field, st.as_deref()) {
+                        (Some(_), Some(s)) => (0..c).filter(|&n| s[n] & ASH != 0).collect(),
+                        _ => Vec::new(),
+                    };
+                    let ash_start: Vec<([f32; 3], [f32; 3], f32)> = ash
+                        .iter()
+                        .map(|&n| ([px[n], py[n], pz[n]], [vx[n], vy[n], vz[n]], tt[n]))
+                        .collect();
+                    let is_ash = |s: &Option<&mut [u8]>, n: usize| {
+                        !ash.is_empty() && s.as_deref().is_some_and(|s| s[n] & ASH != 0)
+                    };
                     for _ in 0..evals {
                         // the local inputs; their AVX-512 loop also gives the voxels of the
                         // flakes it does (the same integers)
@@ -1624,6 +1700,9 @@ impl Advector for NeuralAdvector {
                             dv[..3 * c].iter_mut().for_each(|d| *d *= share);
                         }
                         for n in 0..c {
+                            if is_ash(&st, n) {
+                                continue;
+                            }
                             // t relaxes towards heat·T/(heat+cool) (exact for frozen T)
                             let t_fire = fire.temperature[lin[n] as usize];
                             let eq = if rate > 0.0 {
@@ -1660,6 +1739,25 @@ impl Advector for NeuralAdvector {
                                     s[n] = b;
                                 }
                             }
+                        }
+                    }
+                    if let Some(field) = ash_field {
+                        for (&n, &(mut p, mut v, mut t)) in ash.iter().zip(&ash_start) {
+                            let s = st.as_deref_mut().expect("ash has a state column");
+                            let e = if forces.is_some() { extra[n] } else { [0.0; 3] };
+                            ash_frame(
+                                &ash_motion,
+                                field,
+                                ctx,
+                                e,
+                                &mut p,
+                                &mut v,
+                                &mut t,
+                                &mut s[n],
+                            );
+                            [px[n], py[n], pz[n]] = p;
+                            [vx[n], vy[n], vz[n]] = v;
+                            tt[n] = t;
                         }
                     }
                     for a in age.iter_mut() {
@@ -2004,6 +2102,127 @@ mod tests {
         assert!(a.stats.iter().all(|s| s.born > 0));
         let fewer = run(1, 0.01, 8);
         assert!(fewer.stats[0].born < a.stats[0].born);
+    }
+
+    /// Under the ember life cycle an ash flake (`state::ASH`) moves by the physics integrator, not
+    /// by the network: its position, velocity, temperature and state after a frame are those
+    /// `PhysicsAdvector` gives it, bit for bit, with the explicit terms (wind, turbulence,
+    /// gravity) on and off (the closed-form pass of a per-frame model), for a per-substep and a
+    /// per-frame local-extended model on every kernel path, 1 and 2 threads; the burning flakes
+    /// beside them get the bits they get when no flake is ash (the network's pass is theirs).
+    #[test]
+    fn ash_moves_by_the_physics_integrator_and_burning_flakes_keep_their_bits() {
+        use crate::advect::PhysicsAdvector;
+        use crate::ember::{EmberParams, Forces};
+        let fire = plume_frame(&PlumeParams::small(), 6);
+        let (lo, hi) = fire.world_bounds();
+        let mut c = Counter::new(11, 0, 0, Stream::Training);
+        let mut fl = Flakes::default();
+        // three chunks, the last one partial; every third flake is ash
+        let n = 2 * FLAKE_CHUNK + 300;
+        for id in 0..n as u32 {
+            fl.push(fireflakes_base::flakes::Flake {
+                p: [0, 1, 2].map(|a| lo[a] + (hi[a] - lo[a]) * (0.1 + 0.8 * c.uniform())),
+                v: [0, 1, 2].map(|_| c.normal()),
+                temperature: 0.3 * c.uniform(),
+                age: 0.0,
+                life: 10.0,
+                pscale: 0.01,
+                id,
+            });
+        }
+        fl.track_state();
+        let mut burning = fl.clone();
+        for (k, s) in fl.state.as_mut().unwrap().iter_mut().enumerate() {
+            if k % 3 == 0 {
+                *s = ASH;
+            }
+        }
+        let m = MotionParams::default();
+        let e = EmberParams {
+            wind: [0.4, 0.0, -0.2],
+            turbulence: 0.5,
+            ..EmberParams::ember()
+        };
+        let windy = Forces::for_frame(&e, &m, 3, 0.25, true);
+        assert!(windy.is_some());
+        let mut per_frame = lively_model_with(5, 2, ModifierArch::LocalExtended);
+        per_frame.meta.modifier_step = ModifierStep::Frame;
+        let models = [Arc::new(lively_model(7, 3)), Arc::new(per_frame)];
+        let physics = PhysicsAdvector::new(m);
+        for forces in [windy.as_ref(), None] {
+            let ctx = AdvectContext {
+                frame: 6,
+                seed: 3,
+                dt: 1.0 / 24.0,
+                substeps: 4,
+                fire: &fire,
+                collider: None,
+                forces,
+            };
+            let mut want = fl.clone();
+            physics.advect(&ctx, &mut want);
+            for model in &models {
+                for isa in Isa::available() {
+                    let mut adv = NeuralAdvector::new(model.clone());
+                    adv.isa = isa;
+                    let on = |threads: usize, f: &Flakes| {
+                        let mut f = f.clone();
+                        rayon::ThreadPoolBuilder::new()
+                            .num_threads(threads)
+                            .build()
+                            .unwrap()
+                            .install(|| adv.advect(&ctx, &mut f));
+                        f
+                    };
+                    let got = on(2, &fl);
+                    assert_eq!(got, on(1, &fl), "{}: 1 vs 2 threads", isa.name());
+                    let alone = on(2, &burning);
+                    let what =
+                        |k: usize| format!("{} forces {}, flake {k}", isa.name(), forces.is_some());
+                    let bits = |f: &Flakes, k: usize| {
+                        [
+                            f.px[k],
+                            f.py[k],
+                            f.pz[k],
+                            f.vx[k],
+                            f.vy[k],
+                            f.vz[k],
+                            f.temperature[k],
+                            f.age[k],
+                        ]
+                        .map(f32::to_bits)
+                    };
+                    for k in 0..n {
+                        let (g, w) = if k % 3 == 0 {
+                            (&want, "physics")
+                        } else {
+                            (&alone, "burning alone")
+                        };
+                        assert_eq!(bits(&got, k), bits(g, k), "{} vs {w}", what(k));
+                        assert_eq!(got.state_of(k), g.state_of(k), "{}", what(k));
+                    }
+                    // the network does move the ash differently (the test can fail)
+                    let k = (0..n)
+                        .step_by(3)
+                        .find(|&k| bits(&alone, k) != bits(&want, k));
+                    assert!(k.is_some(), "{}", what(0));
+                }
+            }
+        }
+        // a frame without ash does not build the physics' field
+        let adv = NeuralAdvector::new(models[0].clone());
+        let ctx = AdvectContext {
+            frame: 6,
+            seed: 3,
+            dt: 1.0 / 24.0,
+            substeps: 4,
+            fire: &fire,
+            collider: None,
+            forces: windy.as_ref(),
+        };
+        adv.advect(&ctx, &mut burning);
+        assert!(adv.ash_field.lock().unwrap().data.is_empty());
     }
 
     /// An untrained model (`seed`) whose modifier moves flakes like a trained one: weights × 0.3,
