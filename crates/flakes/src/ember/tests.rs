@@ -268,7 +268,8 @@ fn falling_ash_bounces_off_a_plane_with_the_restitution_and_never_ends_inside() 
             ..EmberParams::default()
         };
         // no drag: a ballistic flake (the physics integrator with zero coefficients; the neural
-        // method with a modifier that outputs Δv = 0)
+        // method, which moves ash by that integrator with its own coefficients, with the same
+        // ones and a modifier that outputs Δv = 0)
         let motion = MotionParams {
             c_flow: 0.0,
             c_drag: 0.0,
@@ -285,7 +286,8 @@ fn falling_ash_bounces_off_a_plane_with_the_restitution_and_never_ends_inside() 
             l.b.iter_mut().for_each(|b| *b = 0.0);
         }
         m.mod_out_norm.mean = vec![0.0; 3];
-        let neural = NeuralAdvector::new(Arc::new(m));
+        let mut neural = NeuralAdvector::new(Arc::new(m));
+        neural.motion = motion;
         let adv: &dyn crate::advect::Advector = if method == "physics" { &phys } else { &neural };
         let mut st = State::new();
         st.flakes.track_state();
