@@ -206,7 +206,8 @@ fn neural_ash(b: divan::Bencher, ash: f64) {
         "/models/per-frame-local.safetensors"
     );
     let model = fireflakes::nn::Model::load(std::path::Path::new(path)).expect("the L2 model file");
-    let adv = NeuralAdvector::new(std::sync::Arc::new(model));
+    let mut adv = NeuralAdvector::new(std::sync::Arc::new(model));
+    adv.ash_motion = fireflakes::neural::AshMotion::Physics;
     let m = MotionParams::default();
     let forces = Forces::for_frame(&EmberParams::ember(), &m, 7, 1.7, true);
     let ctx = AdvectContext {

@@ -27,7 +27,7 @@ use crate::grids::{EmberGrids, EmberInputs, FrameGrids};
 use crate::input::{FireInput, FrameFile};
 use crate::math::above;
 use crate::neural::{
-    calibrate_amount, model_deaths, model_substeps, BirthMode, NetFrame, NeuralAdvector,
+    calibrate_amount, model_deaths, model_substeps, AshMotion, BirthMode, NetFrame, NeuralAdvector,
     NeuralBirth,
 };
 use crate::nn::{Isa, Kernel, Model};
@@ -160,6 +160,8 @@ pub struct NeuralSpec {
     /// The velocity modifier's kernel path (the run key records the path it resolves to: a
     /// checkpoint is resumed only on the same one).
     pub kernel: Kernel,
+    /// Who moves ash flakes (`--ash-motion`; the run key records `physics`).
+    pub ash_motion: AshMotion,
 }
 
 impl NeuralSpec {
@@ -179,6 +181,7 @@ impl Default for NeuralSpec {
             amount: 1.0,
             target_count: None,
             kernel: Kernel::Auto,
+            ash_motion: AshMotion::Network,
         }
     }
 }
@@ -442,10 +445,13 @@ impl RunSpec {
         if self.method == Method::Neural {
             key["kernel"] =
                 serde_json::json!(self.neural.isa().map_or("unavailable", Kernel::recorded));
-            // kept ash moves by the physics integrator, not by the network (earlier versions
-            // moved it with the network's Δv and recorded nothing: such a checkpoint is refused)
+            // `--ash-motion physics`: kept ash moves by the physics integrator, not by the
+            // network (recorded only then, so the network's runs resume as before)
             let e = &params.ember;
-            if e.extinguish_temperature.is_finite() && e.ash != crate::ember::AshMode::Kill {
+            if self.neural.ash_motion == AshMotion::Physics
+                && e.extinguish_temperature.is_finite()
+                && e.ash != crate::ember::AshMode::Kill
+            {
                 key["ash_motion"] = serde_json::json!("physics");
             }
         }
@@ -1276,8 +1282,10 @@ impl Session {
                 a.frame = self.net_frame()?;
                 a.heat_rate = self.spec.motion.heat_rate;
                 a.cool_rate = self.spec.motion.cool_rate;
-                // ash moves by the physics integrator with the run's motion coefficients
+                // with --ash-motion physics, ash moves by the physics integrator with the run's
+                // motion coefficients
                 a.motion = self.spec.motion;
+                a.ash_motion = self.spec.neural.ash_motion;
                 (Box::new(b), Box::new(a))
             }
         };
@@ -1448,7 +1456,7 @@ impl Session {
                     "(not recorded: the paper's, every ember term off)".to_string()
                 }
                 ("ash_motion", "(not recorded)") => {
-                    "(not recorded: an earlier version, whose network moved the ash)".to_string()
+                    "(not recorded: network, the default)".to_string()
                 }
                 _ => v,
             };

@@ -18,7 +18,7 @@ use fireflakes::grids::{EmberInputs, GridSource};
 use fireflakes::input::{FireInput, Units};
 use fireflakes::limits;
 use fireflakes::math::{parse_box, parse_floats};
-use fireflakes::neural::{BirthMode, InputPolicy, NanPolicy};
+use fireflakes::neural::{AshMotion, BirthMode, InputPolicy, NanPolicy};
 use fireflakes::nn::{Kernel, Model};
 use fireflakes::pipeline::{Bounds, Params, VelocityUnit};
 use fireflakes::sequence::Missing;
@@ -173,6 +173,12 @@ pub struct NeuralArgs {
     /// Prior π of --birth-mode prior, a probability in (0, 1) (default: the model's birth_prior).
     #[arg(long, value_parser = value::f32_in(limits::OPEN_UNIT), value_name = "P")]
     pub birth_prior: Option<f32>,
+    /// Who moves a flake that has gone out (ash, under the ember life cycle): the network, as
+    /// it moves burning flakes (its training never saw ash), or the physics method's own
+    /// integrator (drag, lift, gravity), at ≈ +25 % CPU and one more field (32 B per voxel) on
+    /// frames with ash (docs/neural.md).
+    #[arg(long, value_parser = choice::<AshMotion>(), default_value = "network")]
+    pub ash_motion: AshMotion,
     #[command(flatten)]
     pub kernel: KernelArgs,
 }
@@ -201,6 +207,7 @@ impl NeuralArgs {
                 None => ModelSource::Embedded,
             },
             mode: self.birth_mode,
+            ash_motion: self.ash_motion,
             kernel: self.kernel.kernel,
             threshold: self.birth_threshold,
             prior: self.birth_prior,

@@ -332,32 +332,31 @@ fn a_default_run_on_a_built_in_scene_is_an_ember_shower() {
         .unwrap()
         .iter()
         .any(|s| s & ASH != 0));
-    // a checkpoint of an earlier version (no `ash_motion` in its key: its network moved the
-    // ash) does not resume under the physics' ash motion; the message names the setting
-    let old = d.path().join("ck-old");
-    std::fs::create_dir(&old).unwrap();
-    let mut k = fireflakes::checkpoint::Checkpoint::load(Path::new(&ck))
+    // the default moves ash with the network and records nothing of it (older checkpoints
+    // resume as before); a resume that asks for the physics' ash motion is refused, naming it
+    let k = fireflakes::checkpoint::Checkpoint::load(Path::new(&ck))
         .unwrap()
         .expect("chunk 1's checkpoint");
-    assert_eq!(k.key["ash_motion"], "physics");
-    k.key.as_object_mut().unwrap().remove("ash_motion");
-    k.save(&old).unwrap();
-    let old_ck = old.to_string_lossy().into_owned();
+    assert!(k.key.get("ash_motion").is_none(), "{}", k.key);
     let o = run(
-        &d.path().join("from-old"),
+        &d.path().join("from-network"),
         &[
             "--frames",
             "1-30",
             "--checkpoint",
-            &old_ck,
+            &ck,
             "--chunk",
             "2/2",
             "--resume",
+            "--ash-motion",
+            "physics",
         ],
     );
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
-        o.status.code() == Some(2) && e.contains("ash_motion") && e.contains("earlier version"),
+        o.status.code() == Some(2)
+            && e.contains("--ash-motion")
+            && e.contains("network, the default"),
         "{e}"
     );
     ok(&run_with(
@@ -369,14 +368,15 @@ fn a_default_run_on_a_built_in_scene_is_an_ember_shower() {
         frames_of_ext(&chunked, "ply") == frames_of_ext(&neural, "ply"),
         "chunked + resumed differs from the one run"
     );
-    // the same with a per-frame local model (its ash, moved by the physics integrator after the
-    // network's pass): thread counts and chunks resumed from a checkpoint with ash give the bytes
-    // of one run
+    // the same with a per-frame local model and `--ash-motion physics` (its ash moved by the
+    // physics integrator after the network's pass): thread counts and chunks resumed from a
+    // checkpoint with ash give the bytes of one run, and the ash moves otherwise than the
+    // network moves it
     let l2 = concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/models/per-frame-local.safetensors"
     );
-    let m = ["--model", l2];
+    let m = ["--model", l2, "--ash-motion", "physics"];
     let l2_one = d.path().join("l2");
     ok(&run(&l2_one, &m));
     let l2_t1 = d.path().join("l2-one-thread");
@@ -404,6 +404,12 @@ fn a_default_run_on_a_built_in_scene_is_an_ember_shower() {
         .unwrap()
         .iter()
         .any(|s| s & ASH != 0));
+    let l2_net = d.path().join("l2-network");
+    ok(&run(&l2_net, &["--model", l2]));
+    assert!(
+        cache(&l2_net, N) != cache(&l2_one, N),
+        "--ash-motion physics changes nothing"
+    );
     // --burn-rate 0.15/s of the preset, over one frame at 24 fps
     let shrink = (-0.15f64 / 24.0).exp();
     let mut prev: Option<Flakes> = None;

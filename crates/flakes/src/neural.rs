@@ -42,6 +42,17 @@ pub enum BirthMode {
     Prior,
 }
 
+/// Who moves ash flakes under the neural method (`--ash-motion`; docs/neural.md).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AshMotion {
+    /// The network's Δv, as for burning flakes (the default).
+    #[default]
+    Network,
+    /// The physics method's own integrator ([`ash_frame`]).
+    Physics,
+}
+fireflakes_base::choices!(AshMotion { Network = "network": "the network's Δv moves ash too, as it moves burning flakes (the paper's method; no extra cost)", Physics = "physics": "ash moves by the physics method's own integrator (drag, lift, gravity on its packed field): physically right ash, ≈ +25 % CPU and one more field (32 B per voxel) on frames with ash" });
 fireflakes_base::choices!(BirthMode { Classifier = "classifier": "the paper's rule: born where p(born) > the model's birth_threshold", Prior = "prior": "correct the balanced classifier with the prior birth rate, then a Bernoulli draw" });
 
 /// The prior birth rate π stored in a model's `birth_prior` metadata: a number, or an object with
@@ -569,11 +580,15 @@ pub struct NeuralAdvector {
     /// [`FIELD_FLAKES_PER_VOXEL`] flakes per padded voxel); the same bits either way on the f32
     /// paths.
     padded: Option<bool>,
-    /// The physics method's motion coefficients. Ash flakes (`state::ASH`, the ember life
-    /// cycle) are not moved by the network, whose training never saw them: they move by the
-    /// physics integrator with these coefficients (its temperature rates are `heat_rate` and
-    /// `cool_rate` above), exactly as under `--method physics` ([`ash_frame`]).
+    /// The physics method's motion coefficients. With [`AshMotion::Physics`], ash flakes
+    /// (`state::ASH`, the ember life cycle) are not moved by the network, whose training never
+    /// saw them: they move by the physics integrator with these coefficients (its temperature
+    /// rates are `heat_rate` and `cool_rate` above), exactly as under `--method physics`
+    /// ([`ash_frame`]).
     pub motion: MotionParams,
+    /// Who moves ash flakes: the network ([`AshMotion::Network`], the default) or the physics
+    /// integrator with [`Self::motion`] ([`AshMotion::Physics`], `--ash-motion physics`).
+    pub ash_motion: AshMotion,
     /// The frame's packed field the ash flakes' physics moves sample (built only on a frame
     /// with ash; buffer kept).
     ash_field: Mutex<PackedField>,
@@ -596,6 +611,7 @@ impl NeuralAdvector {
             field: Mutex::new(VelField::default()),
             padded: None,
             motion: m,
+            ash_motion: AshMotion::Network,
             ash_field: Mutex::new(PackedField::default()),
         }
     }
@@ -1482,18 +1498,20 @@ impl Advector for NeuralAdvector {
         let decay = (-rate * h).exp();
         let collider = ctx.collider;
         let forces = ctx.forces;
-        // ash flakes (the ember life cycle's `state::ASH`) move by the physics integrator, not by
-        // the network (its training never saw them; docs/neural.md): the physics' packed field
-        // is built only on a frame that has ash, so a run without ash does exactly what it did
-        let ash_guard = flakes
-            .state
-            .as_deref()
-            .is_some_and(|s| s.iter().any(|&b| b & ASH != 0))
-            .then(|| {
-                let mut g = self.ash_field.lock().unwrap_or_else(|e| e.into_inner());
-                g.rebuild(fire);
-                g
-            });
+        // with `--ash-motion physics`, ash flakes (the ember life cycle's `state::ASH`) move by
+        // the physics integrator, not by the network (its training never saw them;
+        // docs/neural.md): the physics' packed field is built only on a frame that has ash, so a
+        // run without ash does exactly what it did
+        let ash_guard = (self.ash_motion == AshMotion::Physics
+            && flakes
+                .state
+                .as_deref()
+                .is_some_and(|s| s.iter().any(|&b| b & ASH != 0)))
+        .then(|| {
+            let mut g = self.ash_field.lock().unwrap_or_else(|e| e.into_inner());
+            g.rebuild(fire);
+            g
+        });
         let ash_field: Option<&PackedField> = ash_guard.as_deref();
         let ash_motion = MotionParams {
             heat_rate: heat,
@@ -2166,6 +2184,7 @@ mod tests {
                 for isa in Isa::available() {
                     let mut adv = NeuralAdvector::new(model.clone());
                     adv.isa = isa;
+                    adv.ash_motion = AshMotion::Physics;
                     let on = |threads: usize, f: &Flakes| {
                         let mut f = f.clone();
                         rayon::ThreadPoolBuilder::new()
@@ -2207,11 +2226,22 @@ mod tests {
                         .step_by(3)
                         .find(|&k| bits(&alone, k) != bits(&want, k));
                     assert!(k.is_some(), "{}", what(0));
+                    // the default (`--ash-motion network`): the network moves the ash too, the
+                    // burning flakes' bits are the same either way
+                    adv.ash_motion = AshMotion::Network;
+                    let net = on(2, &fl);
+                    for k in 0..n {
+                        if k % 3 != 0 {
+                            assert_eq!(bits(&net, k), bits(&got, k), "network {}", what(k));
+                        }
+                    }
+                    let k = k.unwrap();
+                    assert_ne!(bits(&net, k), bits(&want, k), "network {}", what(k));
                 }
             }
         }
-        // a frame without ash does not build the physics' field
-        let adv = NeuralAdvector::new(models[0].clone());
+        // a frame without ash does not build the physics' field, nor one with ash under the
+        // default ash motion
         let ctx = AdvectContext {
             frame: 6,
             seed: 3,
@@ -2221,8 +2251,14 @@ mod tests {
             collider: None,
             forces: windy.as_ref(),
         };
+        let mut adv = NeuralAdvector::new(models[0].clone());
+        adv.advect(&ctx, &mut fl.clone());
+        assert!(adv.ash_field.lock().unwrap().data.is_empty());
+        adv.ash_motion = AshMotion::Physics;
         adv.advect(&ctx, &mut burning);
         assert!(adv.ash_field.lock().unwrap().data.is_empty());
+        adv.advect(&ctx, &mut fl.clone());
+        assert!(!adv.ash_field.lock().unwrap().data.is_empty());
     }
 
     /// An untrained model (`seed`) whose modifier moves flakes like a trained one: weights × 0.3,
