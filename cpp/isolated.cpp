@@ -14,7 +14,8 @@
 // Wire format (a Unix stream socket): every message is u32 length + payload, little endian
 // (this machine's order: both ends are this binary). Requests start with an op byte
 // (O open, R read, S stats, V validate all grids, T test fault); replies with a status byte
-// (0 ok + payload, 1 error + tagged message, 'g' + u32 k: grid k of a read is in the slot).
+// (0 ok + payload, 1 error + tagged message, 3 the header pass refused the file + tagged message,
+// 'g' + u32 k: grid k of a read is in the slot).
 #include "common.h"
 #include <fcntl.h>
 #include <malloc.h>
@@ -204,6 +205,12 @@ GridMeta get_meta(In &in) {
     return g;
 }
 
+// A file the header pass refused before OpenVDB saw it: answered with status 3 (the error, the
+// reader stays), the message already tagged.
+struct Refused : std::runtime_error {
+    using std::runtime_error::runtime_error;
+};
+
 GridBase::Ptr server_grid(Server &sv, const std::string &name) {
     if (!sv.file) throw std::runtime_error("invalid: no file open in the isolated reader");
     for (auto &g : *sv.meta)
@@ -237,6 +244,11 @@ void serve_one(Server &sv, const std::string &req) {
         sv.meta.reset();
         sv.file.reset();
         sv.path = path;
+        // the header pass (src/vdb/header.rs) on this process's own mapping of the file: a
+        // refusal is the parent's error as it would have found it, and leaves this reader as it
+        // was (nothing of OpenVDB ran); a file shortened under the mapping ends this process
+        std::string refused(isolated_header_check(rust::Str(path)));
+        if (!refused.empty()) throw Refused(refused);
         auto metas = guarded(path, [&] {
             init_once();
             auto f = std::make_unique<io::File>(path);
@@ -413,6 +425,12 @@ void close_other_fds(int a, int b) {
         if (!read_all_blocking(sock, &req[0], n)) _exit(0);
         try {
             serve_one(sv, req);
+        } catch (const Refused &e) {
+            alarm(0);
+            Out err;
+            err.u8(3);
+            err.str(std::string(e.what()).substr(0, 16384));
+            if (!send_msg(sock, err.b)) _exit(0);
         } catch (const std::exception &e) {
             alarm(0);
             Out err;
@@ -561,10 +579,19 @@ std::string request(const std::string &msg, const std::string &path, double time
 }
 
 // Status byte of a reply: 0 ok (returns the rest), 1 error (the reader is replaced: its heap may
-// be corrupt), 2 the reader failed (already reaped), 'g' progress.
+// be corrupt), 2 the reader failed (already reaped), 3 the header pass refused the file (the
+// reader stays: OpenVDB did not run), 'g' progress.
 void fail_on_error(In &in, const std::string &raw, uint8_t st) {
     if (st == 0 || st == 'g') return;
     if (st == 2) throw std::runtime_error(raw.substr(1));
+    if (st == 3) {
+        std::string m = in.str();
+        // only the tags a refusal carries (a reply is not trusted to pick any other)
+        if (m.rfind("invalid: ", 0) != 0 && m.rfind("notsupported: ", 0) != 0 &&
+            m.rfind("io: ", 0) != 0)
+            m = "invalid: " + m;
+        throw std::runtime_error(m);
+    }
     std::string m = st == 1 ? in.str() : "invalid: malformed reply from the isolated OpenVDB reader";
     kill_server();
     throw std::runtime_error(m);

@@ -189,6 +189,30 @@ pub(crate) mod ffi {
         ) -> Result<()>;
         fn read_points_grid(f: Pin<&mut VdbFile>, grid: &str) -> Result<PointsC>;
     }
+
+    extern "Rust" {
+        /// The header pass for the isolated reader process (cpp/isolated.cpp), before OpenVDB
+        /// opens `path`: "" when the file passes, else the refusal tagged as the bridge's errors
+        /// are ("invalid: ", "notsupported: ", "io: … [errno N]"), which this process turns back
+        /// into the same error.
+        fn isolated_header_check(path: &str) -> String;
+    }
 }
 
 pub(crate) use ffi::*;
+
+/// [`ffi::isolated_header_check`]: [`super::header::check_mapped`] (the reader maps the file; a
+/// `SIGBUS` there ends the reader, never this process), its error as a tagged message.
+fn isolated_header_check(path: &str) -> String {
+    use crate::error::Error;
+    match super::header::check_mapped(std::path::Path::new(path)) {
+        Ok(_) => String::new(),
+        Err(Error::Invalid { msg, .. }) => format!("invalid: {msg}"),
+        Err(Error::NotSupported { msg, .. }) => format!("notsupported: {msg}"),
+        Err(Error::Io { error, .. }) => match error.raw_os_error() {
+            Some(n) => format!("io: reading the header [errno {n}]"),
+            None => format!("io: {error}"),
+        },
+        Err(e) => format!("invalid: {e}"),
+    }
+}

@@ -25,12 +25,12 @@ pub const MAX_VERSION: u32 = 224;
 pub const MIN_VERSION: u32 = 213;
 
 /// The file, read piecewise through the capped little-endian reader; errors name the file.
-struct R<'a> {
-    s: LeStream<&'a mut File>,
+struct R<'a, S> {
+    s: LeStream<S>,
     path: &'a Path,
 }
 
-impl R<'_> {
+impl<S: std::io::Read + std::io::Seek> R<'_, S> {
     fn bad(&self, what: &str) -> Error {
         Error::invalid(
             self.path,
@@ -91,14 +91,114 @@ pub struct Descriptor {
     pub end_pos: i64,
 }
 
-/// Check a file's header and descriptors; return the format version and the descriptors.
+/// Check a file's header and descriptors; return the format version and the descriptors. The
+/// file is read piecewise (the header field by field, each grid's topology at once, its leaf
+/// buffers through a 64 KiB buffer): this process never maps it, so a file shortened while it is
+/// read is an error here, not a `SIGBUS`.
 pub fn check(path: &Path) -> Result<(u32, Vec<Descriptor>)> {
-    let mut f = File::open(path).map_err(|e| Error::io(path, e))?;
+    let f = File::open(path).map_err(|e| Error::io(path, e))?;
     let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
-    let mut r = R {
-        s: LeStream::new(&mut f, len),
-        path,
+    check_in(path, Src::File(&f), len)
+}
+
+/// [`check`] over a read-only mapping of the file instead of reads of it: the same checks in the
+/// same order with the same messages, but no byte is copied (the leaf walk touches only the few
+/// bytes per leaf it checks, where the file reads copy every byte of it). For the isolated reader
+/// process, which parses the file anyway: a file shortened while it is mapped makes an access past
+/// its new end raise `SIGBUS`, which ends that process (reported as its crash on this file) and
+/// never this one. A file that cannot be mapped (an empty file, a map refused for its size or the
+/// address-space limit) is checked by [`check`]'s reads.
+pub fn check_mapped(path: &Path) -> Result<(u32, Vec<Descriptor>)> {
+    let f = File::open(path).map_err(|e| Error::io(path, e))?;
+    let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
+    match Mapping::of(&f, len) {
+        Some(m) => check_in(path, Src::Mem(m.bytes()), len),
+        None => check_in(path, Src::File(&f), len),
+    }
+}
+
+/// A read-only private mapping of a whole file, unmapped on drop.
+struct Mapping {
+    at: *mut libc::c_void,
+    len: usize,
+}
+
+impl Mapping {
+    fn of(f: &File, len: u64) -> Option<Mapping> {
+        use std::os::fd::AsRawFd;
+        let len = usize::try_from(len).ok().filter(|&n| n > 0)?;
+        // SAFETY: a fresh read-only mapping of `len` bytes of an open file; the kernel picks the
+        // address; nothing else refers to it until `bytes`.
+        let at = unsafe {
+            libc::mmap(
+                std::ptr::null_mut(),
+                len,
+                libc::PROT_READ,
+                libc::MAP_PRIVATE,
+                f.as_raw_fd(),
+                0,
+            )
+        };
+        (at != libc::MAP_FAILED).then_some(Mapping { at, len })
+    }
+    fn bytes(&self) -> &[u8] {
+        // SAFETY: `len` readable bytes at `at` for the life of `self` (unmapped in `drop`). The
+        // file's pages can change under the mapping (another writer); the pass only reads bytes,
+        // every value is checked before use, and a read past a shortened file's end is a SIGBUS
+        // (see `check_mapped`: only the isolated reader maps files).
+        unsafe { std::slice::from_raw_parts(self.at.cast::<u8>(), self.len) }
+    }
+}
+
+impl Drop for Mapping {
+    fn drop(&mut self) {
+        // SAFETY: the mapping made in `of`, unmapped once; no borrow of `bytes` outlives `self`.
+        unsafe {
+            libc::munmap(self.at, self.len);
+        }
+    }
+}
+
+/// Where the pass reads a file from: the file itself, or a mapping of all its bytes.
+#[derive(Clone, Copy)]
+enum Src<'a> {
+    File(&'a File),
+    Mem(&'a [u8]),
+}
+
+fn check_in(path: &Path, src: Src<'_>, len: u64) -> Result<(u32, Vec<Descriptor>)> {
+    let (version, out) = match src {
+        Src::File(f) => descriptors(
+            R {
+                s: LeStream::new(f, len),
+                path,
+            },
+            len,
+        )?,
+        Src::Mem(m) => descriptors(
+            R {
+                s: LeStream::new(std::io::Cursor::new(m), len),
+                path,
+            },
+            len,
+        )?,
     };
+    if version >= tree::MIN_WALK_VERSION {
+        for d in &out {
+            if d.instance_parent.is_empty() {
+                tree::walk_grid(src, len, path, d)?;
+            }
+        }
+    }
+    Ok((version, out))
+}
+
+/// The header and the grid descriptors (no grid walked).
+fn descriptors<S: std::io::Read + std::io::Seek>(
+    mut r: R<'_, S>,
+    len: u64,
+) -> Result<(u32, Vec<Descriptor>)> {
+    let path = r.path;
     if len < 8 {
         return Err(Error::invalid(
             path,
@@ -199,13 +299,6 @@ pub fn check(path: &Path) -> Result<(u32, Vec<Descriptor>)> {
             end_pos,
         });
         r.seek(end_pos as u64)?;
-    }
-    if version >= tree::MIN_WALK_VERSION {
-        for d in &out {
-            if d.instance_parent.is_empty() {
-                tree::walk_grid(&mut f, len, path, d)?;
-            }
-        }
     }
     Ok((version, out))
 }
@@ -478,13 +571,8 @@ mod tree {
             let bytes = count * self.t.half_value;
             let comp = self.compression;
             let r = &mut self.r;
-            chunk(
-                comp,
-                bytes,
-                |n| r.take(n, "value chunk").map(|b| b.to_vec()),
-                |e| e,
-            )
-            .map_err(|m| self.bad(m))
+            chunk(comp, bytes, |n| r.take(n, "value chunk").map(head), |e| e)
+                .map_err(|m| self.bad(m))
         }
 
         /// An internal node of `levels[0]` (children of `levels[1..]`), or a leaf when
@@ -589,11 +677,13 @@ mod tree {
     /// for `-size` raw bytes, which must be exactly `bytes` (OpenVDB 10 reads a raw chunk of the
     /// stored size before comparing: a heap overflow), positive for a compressed chunk (blosc:
     /// its header's uncompressed size must be `bytes`, its compressed size the chunk's);
-    /// uncompressed grids store `bytes` raw.
+    /// uncompressed grids store `bytes` raw. `take(n)` consumes the next `n` bytes and gives their
+    /// first `min(n, 16)` (the rest of the 16 zero): the chunk's size and a blosc header are all
+    /// it looks at.
     fn chunk<E>(
         compression: u32,
         bytes: u64,
-        mut take: impl FnMut(u64) -> std::result::Result<Vec<u8>, E>,
+        mut take: impl FnMut(u64) -> std::result::Result<[u8; 16], E>,
         err: impl Fn(E) -> E,
     ) -> std::result::Result<(), String>
     where
@@ -619,7 +709,7 @@ mod tree {
         let n = n as u64;
         if compression & COMPRESS_BLOSC != 0 {
             let c = take(n).map_err(msg)?;
-            if c.len() < 16 {
+            if n < 16 {
                 return Err(format!("a {n}-byte blosc chunk (the header alone is 16)"));
             }
             let nbytes = u32::from_le_bytes(c[4..8].try_into().expect("4")) as u64;
@@ -636,43 +726,73 @@ mod tree {
         Ok(())
     }
 
-    /// The leaf buffers (`LeafNode::readBuffers` for every leaf, in order) through a buffered
-    /// reader: mask (skipped), compressed values.
+    /// The first `min(n, 16)` of `b`'s bytes, the rest zero (fixed-size copies: no `memcpy`
+    /// call per leaf field).
+    fn head(b: &[u8]) -> [u8; 16] {
+        let mut h = [0u8; 16];
+        if let Some(b16) = b.first_chunk::<16>() {
+            h = *b16;
+        } else if let Some(b8) = b.first_chunk::<8>() {
+            h[..8].copy_from_slice(b8);
+            for (d, s) in h[8..].iter_mut().zip(&b[8..]) {
+                *d = *s;
+            }
+        } else {
+            for (d, s) in h.iter_mut().zip(b) {
+                *d = *s;
+            }
+        }
+        h
+    }
+
+    /// The leaf buffers (`LeafNode::readBuffers` for every leaf, in order), read in order from
+    /// `pos` to the grid's `end`: masks and values are skipped, only flags, chunk sizes and blosc
+    /// headers are looked at (nothing allocated per leaf).
     struct Data<'a> {
-        r: BufReader<&'a File>,
+        src: DataSrc<'a>,
         pos: u64,
         end: u64,
     }
 
+    enum DataSrc<'a> {
+        /// The file through a 64 KiB buffer (skips within it are free; further ones seek).
+        File(BufReader<&'a File>),
+        /// A mapping of the whole file: a skip is an addition, and only the bytes looked at are
+        /// touched.
+        Mem(&'a [u8]),
+    }
+
     impl Data<'_> {
-        fn take(&mut self, n: u64, what: &'static str) -> std::result::Result<Vec<u8>, String> {
+        /// Consume the next `n` bytes; their first `min(n, 16)`.
+        fn take(&mut self, n: u64, what: &'static str) -> std::result::Result<[u8; 16], String> {
             if n > self.end - self.pos {
                 return Err(format!(
                     "{what}: {n} bytes needed at byte {} but the grid ends at {}",
                     self.pos, self.end
                 ));
             }
-            if n > 64 {
-                // skipped, never allocated (chunk sizes only matter for blosc headers: read
-                // the first 16 bytes)
-                let mut head = vec![0u8; 16];
-                self.r.read_exact(&mut head).map_err(|e| e.to_string())?;
-                self.r
-                    .seek_relative((n - 16) as i64)
-                    .map_err(|e| e.to_string())?;
-                self.pos += n;
-                return Ok(head);
-            }
-            let mut b = vec![0u8; n as usize];
-            self.r.read_exact(&mut b).map_err(|e| e.to_string())?;
+            let k = n.min(16) as usize;
+            let h = match &mut self.src {
+                DataSrc::File(r) => {
+                    let mut h = [0u8; 16];
+                    r.read_exact(&mut h[..k]).map_err(|e| e.to_string())?;
+                    if n > k as u64 {
+                        r.seek_relative((n - k as u64) as i64)
+                            .map_err(|e| e.to_string())?;
+                    }
+                    h
+                }
+                // `end` ≤ the mapping's length (the descriptors were checked against it)
+                DataSrc::Mem(m) => head(&m[self.pos as usize..(self.pos + n) as usize]),
+            };
             self.pos += n;
-            Ok(b)
+            Ok(h)
         }
     }
 
     /// Walk grid `d` (a file version ≥ [`MIN_WALK_VERSION`], grid offsets present).
-    pub fn walk_grid(
-        f: &mut File,
+    pub(super) fn walk_grid(
+        src: Src<'_>,
         len: u64,
         path: &Path,
         d: &Descriptor,
@@ -682,10 +802,19 @@ mod tree {
         };
         let (gp, bp, ep) = (d.grid_pos as u64, d.block_pos as u64, d.end_pos as u64);
         let io = |e: std::io::Error| Error::io(path, e);
-        f.seek(SeekFrom::Start(gp)).map_err(io)?;
-        let mut topo = crate::bytes::try_zeroed::<u8>((bp - gp) as usize, "grid topology")
-            .map_err(|e| Error::invalid(path, format!("grid {}: {e}", d.name)))?;
-        f.read_exact(&mut topo).map_err(io)?;
+        let read;
+        let topo: &[u8] = match src {
+            Src::File(f) => {
+                use std::os::unix::fs::FileExt;
+                let mut b = crate::bytes::try_zeroed::<u8>((bp - gp) as usize, "grid topology")
+                    .map_err(|e| Error::invalid(path, format!("grid {}: {e}", d.name)))?;
+                f.read_exact_at(&mut b, gp).map_err(io)?;
+                read = b;
+                &read
+            }
+            // gp ≤ bp ≤ ep ≤ the mapping's length (the descriptor checks)
+            Src::Mem(m) => &m[gp as usize..bp as usize],
+        };
         let standard = t.standard_leaves;
         let mut w = Topo {
             r: Le::new(&topo),
@@ -746,9 +875,14 @@ mod tree {
         let (value, half_value, compression) = (w.t.value, w.t.half_value, w.compression);
         let leaf_active = std::mem::take(&mut w.leaf_active);
         drop(w);
-        f.seek(SeekFrom::Start(bp)).map_err(io)?;
         let mut data = Data {
-            r: BufReader::with_capacity(1 << 16, &*f),
+            src: match src {
+                Src::File(mut f) => {
+                    f.seek(SeekFrom::Start(bp)).map_err(io)?;
+                    DataSrc::File(BufReader::with_capacity(1 << 16, f))
+                }
+                Src::Mem(m) => DataSrc::Mem(m),
+            },
             pos: bp,
             end: ep.min(len),
         };
@@ -823,7 +957,7 @@ mod tests {
     fn real_file_descriptors_cover_the_file() {
         let p =
             Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/valid/mantaflow/fire_0001.vdb");
-        let (v, d) = check(&p).unwrap();
+        let (v, d) = both(&p).unwrap();
         assert_eq!(v, 224);
         let names: Vec<_> = d.iter().map(|d| d.name.as_str()).collect();
         assert_eq!(names, ["density", "flame", "fuel", "heat", "vel"]);
@@ -845,12 +979,35 @@ mod tests {
 
     fn walk_all(p: &Path) -> Result<Vec<TreeSummary>> {
         let (_, ds) = check(p)?;
-        let mut f = File::open(p).unwrap();
+        let f = File::open(p).unwrap();
         let len = f.metadata().unwrap().len();
-        Ok(ds
+        let m = Mapping::of(&f, len).unwrap();
+        let read: Vec<_> = ds
             .iter()
-            .map(|d| walk_grid(&mut f, len, p, d).unwrap().unwrap())
-            .collect())
+            .map(|d| walk_grid(Src::File(&f), len, p, d).unwrap().unwrap())
+            .collect();
+        let mapped: Vec<_> = ds
+            .iter()
+            .map(|d| walk_grid(Src::Mem(m.bytes()), len, p, d).unwrap().unwrap())
+            .collect();
+        assert_eq!(read, mapped);
+        Ok(read)
+    }
+
+    /// [`check`] and [`check_mapped`] on `p`: the same result, or the same error (kind and
+    /// message); that result.
+    fn both(p: &Path) -> Result<(u32, Vec<Descriptor>)> {
+        let a = check(p);
+        let b = check_mapped(p);
+        match (&a, &b) {
+            (Ok(x), Ok(y)) => assert_eq!(x, y),
+            (Err(x), Err(y)) => {
+                assert_eq!(x.to_string(), y.to_string());
+                assert_eq!(std::mem::discriminant(x), std::mem::discriminant(y), "{x}");
+            }
+            _ => panic!("{}: read {a:?}, mapped {b:?}", p.display()),
+        }
+        a
     }
 
     #[test]
@@ -890,7 +1047,7 @@ mod tests {
             .position(|w| w == b"Tree_vec3s_5_4_3_HalfFloat")
             .unwrap();
         let (_d1, q) = edited(&data, |v| v[at + 9] = b'd');
-        let e = check(&q).unwrap_err().to_string();
+        let e = both(&q).unwrap_err().to_string();
         assert!(
             e.contains("grid vel") && e.contains("does not match its type Tree_vec3d"),
             "{e}"
@@ -901,14 +1058,14 @@ mod tests {
             v[root..root + 4].copy_from_slice(&u32::MAX.to_le_bytes())
         });
         let t = std::time::Instant::now();
-        let e = check(&q).unwrap_err().to_string();
+        let e = both(&q).unwrap_err().to_string();
         assert!(e.contains("root claims 4294967295 tiles"), "{e}");
         assert!(t.elapsed().as_secs() < 5);
         // a child count the bytes cannot hold
         let (_d3, q) = edited(&data, |v| {
             v[root + 4..root + 8].copy_from_slice(&1000u32.to_le_bytes())
         });
-        assert!(check(&q).unwrap_err().to_string().contains("1000 children"));
+        assert!(both(&q).unwrap_err().to_string().contains("1000 children"));
         // a grid metadata entry claiming a gigabyte
         let d0 = &ds[0];
         let meta_count_at = d0.grid_pos as usize + 4;
@@ -921,7 +1078,7 @@ mod tests {
         let (_d4, q) = edited(&data, |v| {
             v[size_at..size_at + 4].copy_from_slice(&(1u32 << 30).to_le_bytes())
         });
-        let e = check(&q).unwrap_err().to_string();
+        let e = both(&q).unwrap_err().to_string();
         assert!(e.contains("claims 1073741824 bytes"), "{e}");
         // a leaf chunk size changed: found by the data walk
         let (_d5, q) = edited(&data, |v| {
@@ -931,11 +1088,42 @@ mod tests {
             let n = i64::from_le_bytes(v[o..o + 8].try_into().unwrap());
             v[o..o + 8].copy_from_slice(&(n + 1).to_le_bytes());
         });
-        let e = check(&q).unwrap_err().to_string();
+        let e = both(&q).unwrap_err().to_string();
         assert!(
             e.contains("grid vel") && (e.contains("leaf") || e.contains("does not match")),
             "{e}"
         );
+    }
+
+    /// The mapped pass (the isolated reader's) refuses exactly what the file reads refuse, with
+    /// the same message: every byte of the header and descriptors and a stride through the
+    /// topology and leaf data flipped, and the file cut at the same places.
+    #[test]
+    fn the_mapped_pass_gives_the_same_verdicts_as_the_reads() {
+        let (p, data) = mantaflow();
+        let (_, ds) = check(&p).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let q = dir.path().join("m.vdb");
+        let first = ds[0].grid_pos as usize;
+        let mut at: Vec<usize> = (0..first + 64).collect();
+        at.extend((first + 64..data.len()).step_by(97));
+        let (mut refused, mut kinds) = (0, std::collections::BTreeSet::new());
+        for &k in &at {
+            for flip in [0xffu8, 0x01] {
+                let mut v = data.clone();
+                v[k] ^= flip;
+                std::fs::write(&q, &v).unwrap();
+                if let Err(e) = both(&q) {
+                    refused += 1;
+                    kinds.insert(std::mem::discriminant(&e));
+                }
+            }
+            std::fs::write(&q, &data[..k.max(1)]).unwrap();
+            assert!(both(&q).is_err(), "cut at {k}");
+        }
+        // the mutations reach the walk's refusals, not only the header's
+        assert!(refused > at.len() / 2, "{refused} of {}", 2 * at.len());
+        assert!(kinds.len() >= 2, "{kinds:?}");
     }
 
     #[test]
@@ -959,12 +1147,12 @@ mod tests {
             data.len() - 1,
         ] {
             std::fs::write(&q, &data[..cut]).unwrap();
-            let e = check(&q).unwrap_err();
+            let e = both(&q).unwrap_err();
             assert!(matches!(e, Error::Invalid { .. }), "cut {cut}: {e}");
         }
         let mut v = data.clone();
         v[8..12].copy_from_slice(&9999u32.to_le_bytes());
         std::fs::write(&q, &v).unwrap();
-        assert!(matches!(check(&q).unwrap_err(), Error::NotSupported { .. }));
+        assert!(matches!(both(&q).unwrap_err(), Error::NotSupported { .. }));
     }
 }

@@ -91,15 +91,16 @@ pub(super) fn conv<T>(
     })
 }
 
-/// Run `f(path, timeout)` against the isolated reader: header pass first, the reader started
-/// (forked, with the OpenVDB lock held exclusively) if it is not running, and `f` asked again
-/// once with a new reader if the old one had ended before the request.
+/// Run `f(path, timeout)` against the isolated reader: the reader started (forked, with the
+/// OpenVDB lock held exclusively) if it is not running, and `f` asked again once with a new reader
+/// if the old one had ended before the request. The header pass ([`header::check`]) runs in the
+/// reader, on its own mapping of the file, when `f` opens it ([`reader_open`]): its refusals are
+/// the same errors as in this process, and this process reads no byte of the file.
 pub(super) fn with_reader<T>(
     path: &Path,
     mut f: impl FnMut(&Path, f64) -> std::result::Result<T, Fail>,
 ) -> Result<T> {
     check_file(path)?;
-    header::check(path)?;
     path_str(path)?;
     let timeout = timeout_for(path);
     REQUESTS_HERE.with(|c| c.set(c.get() + 1));
@@ -120,7 +121,9 @@ pub(super) fn with_reader<T>(
 }
 
 /// The grids of `path` as the isolated reader lists them (the file stays open in the reader for
-/// the next request of the same [`with_reader`] call).
+/// the next request of the same [`with_reader`] call). The reader runs the header pass first
+/// ([`header::check_mapped`]) and refuses the file with its error before OpenVDB opens it; a
+/// refusal leaves the reader running (its OpenVDB state is untouched).
 pub(super) fn reader_open(path: &Path, timeout: f64) -> std::result::Result<Vec<GridInfo>, Fail> {
     let raw = conv(path, ffi::sandbox_open(path_str(path)?, timeout))?;
     Ok(raw

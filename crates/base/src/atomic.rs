@@ -185,6 +185,9 @@ impl<W: Write> Write for Counting<W> {
     }
 }
 
+/// The buffer of [`write_with`]'s writer.
+pub const WRITE_BUFFER: usize = 128 << 10;
+
 /// Write `target` atomically through a buffered writer. On any error (including a full disk,
 /// found by the write, the flush, the fsync or the length check) the temporary file is removed
 /// and `target` is left as it was.
@@ -204,7 +207,10 @@ where
             .create_new(true)
             .open(&tmp)
             .map_err(|e| Error::io(&tmp, e))?;
-        let mut w = BufWriter::with_capacity(1 << 20, file);
+        // 128 KiB: a cache writer's column chunks (192 KiB and more) pass straight to the file
+        // from where they are (a write at least the buffer's size is not copied into it); the
+        // small writes between them are gathered
+        let mut w = BufWriter::with_capacity(WRITE_BUFFER, file);
         f(&mut w)?;
         let file = w
             .into_inner()

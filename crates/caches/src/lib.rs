@@ -584,13 +584,15 @@ pub(crate) fn put_f32s(out: &mut Vec<u8>, vals: &[f32]) {
     }
 }
 
-/// Append the interleaved little-endian tuples `(a[k], b[k], c[k])` to `out`.
+/// The interleaved little-endian tuples `(a[k], b[k], c[k])` into the first `12 × n` bytes of
+/// `out` (`n` the shortest column): a buffer reused from chunk to chunk is not zeroed again.
 #[inline]
-pub(crate) fn put_f32x3(out: &mut Vec<u8>, a: &[f32], b: &[f32], c: &[f32]) {
-    let n = a.len().min(b.len()).min(c.len());
-    let start = out.len();
-    out.resize(start + n * 12, 0);
-    for (k, d) in out[start..].chunks_exact_mut(12).enumerate() {
+pub(crate) fn put_f32x3_into(out: &mut [u8], a: &[f32], b: &[f32], c: &[f32]) {
+    for (k, d) in out
+        .chunks_exact_mut(12)
+        .take(a.len().min(b.len()).min(c.len()))
+        .enumerate()
+    {
         d[0..4].copy_from_slice(&a[k].to_le_bytes());
         d[4..8].copy_from_slice(&b[k].to_le_bytes());
         d[8..12].copy_from_slice(&c[k].to_le_bytes());

@@ -17,7 +17,7 @@
 //! attributes out of it; topology, primitives and anything else are skipped, so Houdini's own files
 //! (with polygons) read fine.
 
-use crate::{flake_color, put_f32s, put_f32x3, state_flag, CacheMeta, Columns};
+use crate::{flake_color, put_f32s, put_f32x3_into, state_flag, CacheMeta, Columns};
 use fireflakes_base::error::{Error, Result};
 use fireflakes_base::flakes::{state, Flakes};
 use std::collections::HashMap;

@@ -32,6 +32,8 @@ pub struct BinarySink<W: Write> {
     w: W,
     tokens: HashMap<String, u64>,
     buf: Vec<u8>,
+    /// The interleaved chunk of [`Sink::f32_values`] (kept at its size: not zeroed per chunk).
+    tuples: Vec<u8>,
 }
 
 impl<W: Write> BinarySink<W> {
@@ -41,6 +43,7 @@ impl<W: Write> BinarySink<W> {
             w,
             tokens: HashMap::new(),
             buf: Vec::with_capacity(1 << 16),
+            tuples: Vec::new(),
         })
     }
     pub fn into_inner(self) -> W {
@@ -82,8 +85,27 @@ impl<W: Write> BinarySink<W> {
     }
 }
 
-/// Tuples per chunk when interleaving columns into bytes.
+/// Tuples per chunk when interleaving columns into bytes: 192 KiB of xyz tuples (they stay in
+/// the core's L2 between the interleave and the write), more than the atomic writer's 128 KiB
+/// `BufWriter`, which passes a write at least its size straight to the file (no second copy
+/// through its buffer).
 const CHUNK: usize = 16 * 1024;
+
+/// The bytes of `v` as stored in a little-endian file: on a little-endian machine, `v`'s own
+/// memory (a column is then written from where it is, with no copy in this process).
+fn le_f32_bytes(v: &[f32]) -> Option<&[u8]> {
+    // SAFETY: an f32 slice is `4 × len` initialised bytes with no padding, u8 needs no alignment,
+    // and the borrow keeps `v` alive and unchanged.
+    cfg!(target_endian = "little")
+        .then(|| unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), v.len() * 4) })
+}
+
+/// [`le_f32_bytes`] for u32 (int32 storage keeps the bits).
+fn le_u32_bytes(v: &[u32]) -> Option<&[u8]> {
+    // SAFETY: as in `le_f32_bytes`.
+    cfg!(target_endian = "little")
+        .then(|| unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), v.len() * 4) })
+}
 
 impl<W: Write> Sink for BinarySink<W> {
     fn begin_array(&mut self) -> io::Result<()> {
@@ -159,19 +181,29 @@ impl<W: Write> Sink for BinarySink<W> {
         self.key("rawpagedata")?;
         self.uniform_header(JID_REAL32, n * size)?;
         // Packing [size], no constant pages: the pages of interleaved tuples are contiguous, so
-        // the payload is simply the interleaved tuples.
+        // the payload is simply the interleaved tuples; one column is its own bytes
+        if let [a] = cols {
+            if let Some(b) = le_f32_bytes(a) {
+                return self.w.write_all(b);
+            }
+        }
         let mut start = 0;
         while start < n {
             let end = (start + CHUNK).min(n);
+            if let [a, b, c] = cols {
+                let len = (end - start) * 12;
+                if self.tuples.len() < len {
+                    self.tuples.resize(len, 0);
+                }
+                let t = &mut self.tuples[..len];
+                put_f32x3_into(t, &a[start..end], &b[start..end], &c[start..end]);
+                self.w.write_all(t)?;
+                start = end;
+                continue;
+            }
             self.buf.clear();
             match cols {
                 [a] => put_f32s(&mut self.buf, &a[start..end]),
-                [a, b, c] => put_f32x3(
-                    &mut self.buf,
-                    &a[start..end],
-                    &b[start..end],
-                    &c[start..end],
-                ),
                 _ => {
                     self.buf.reserve((end - start) * size * 4);
                     for k in start..end {
@@ -191,6 +223,9 @@ impl<W: Write> Sink for BinarySink<W> {
         self.int(PAGESIZE as i64)?;
         self.key("rawpagedata")?;
         self.uniform_header(JID_INT32, col.len())?;
+        if let Some(b) = le_u32_bytes(col) {
+            return self.w.write_all(b);
+        }
         for chunk in col.chunks(CHUNK) {
             self.buf.clear();
             self.buf.resize(chunk.len() * 4, 0);
