@@ -1107,7 +1107,7 @@ mod tests {
         let first = ds[0].grid_pos as usize;
         let mut at: Vec<usize> = (0..first + 64).collect();
         at.extend((first + 64..data.len()).step_by(97));
-        let (mut refused, mut kinds) = (0, std::collections::BTreeSet::new());
+        let (mut refused, mut kinds) = (0, std::collections::HashSet::new());
         for &k in &at {
             for flip in [0xffu8, 0x01] {
                 let mut v = data.clone();
