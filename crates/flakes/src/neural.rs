@@ -722,6 +722,12 @@ fn local_rows(
         // SAFETY: AVX-512F checked; the field holds the form `bf16` names (built for this
         // frame); the slices hold c flakes
         n0 = unsafe { local_rows_avx512(field, frame, bf16, p, c, out, vox) };
+    } else if let (true, false, Src::Padded(..)) =
+        (vector && vfield::avx2() && vector_fits(field), bf16, src)
+    {
+        // SAFETY: AVX2 checked; the field holds its f32 form (built for this frame, `bf16`
+        // false); the slices hold c flakes
+        n0 = unsafe { local_rows_avx2(field, frame, p, c, out, vox) };
     }
     #[cfg(not(target_arch = "x86_64"))]
     let _ = vox;
@@ -962,6 +968,170 @@ unsafe fn local_rows_avx512(
             unsafe {
                 _mm512_storeu_ps(t[a].as_mut_ptr(), _mm512_mul_ps(sgn[a], o[frame.axis[a]]));
                 _mm512_storeu_ps(t[3 + a].as_mut_ptr(), s[a]);
+            }
+        }
+        n += 16;
+    }
+    n
+}
+
+/// 8 flakes' `[x, y, z, _]` (one 128-bit vector each) as the rows x, y, z of 8 lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn transpose8x3(r: [std::arch::x86_64::__m128; 8]) -> [std::arch::x86_64::__m256; 3] {
+    use std::arch::x86_64::*;
+    // q[i] = [flake i | flake i + 4]
+    let q = [
+        _mm256_set_m128(r[4], r[0]),
+        _mm256_set_m128(r[5], r[1]),
+        _mm256_set_m128(r[6], r[2]),
+        _mm256_set_m128(r[7], r[3]),
+    ];
+    let (t0, t1) = (
+        _mm256_unpacklo_ps(q[0], q[1]),
+        _mm256_unpacklo_ps(q[2], q[3]),
+    );
+    let (t2, t3) = (
+        _mm256_unpackhi_ps(q[0], q[1]),
+        _mm256_unpackhi_ps(q[2], q[3]),
+    );
+    [
+        _mm256_shuffle_ps::<0x44>(t0, t1),
+        _mm256_shuffle_ps::<0xee>(t0, t1),
+        _mm256_shuffle_ps::<0x44>(t2, t3),
+    ]
+}
+
+/// AVX2 [`local_rows_from`] from the padded field's f32 form, 8 flakes at a time and 16 per
+/// step (so the count done is a multiple of 16): the per-axis arithmetic of
+/// [`local_rows_avx512`] on 8 lanes (the same bits as the scalar loop: its operations in its
+/// order, no FMA; the unsigned truncation of `VelField::axis_voxel` as a float clamp to
+/// `d − 1` before a signed one, the same integer), then each flake's 8 corners as 128-bit
+/// `(x, y, z, 0)` loads summed with `w·v` per lane (the scalar loop's sum, lane by lane), and
+/// the 8 sums transposed into the rows. With `vox`, also the flakes' padded and unpadded voxels.
+/// Returns the flakes done.
+///
+/// # Safety
+/// AVX2; the field's f32 form holds its padded length; `p` and `out` (and `vox`'s slices) hold
+/// ≥ `c` flakes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn local_rows_avx2(
+    field: &VelField,
+    frame: NetFrame,
+    p: [&[f32]; 3],
+    c: usize,
+    out: &mut [LocTile],
+    mut vox: Option<(&mut [u32], &mut [u32])>,
+) -> usize {
+    use std::arch::x86_64::*;
+    let len = field.pd.iter().product::<usize>();
+    assert!(field.f4.len() >= len && len < 1 << 29);
+    assert!(field.d.iter().all(|&x| x <= 1 << 24));
+    assert!(p.iter().all(|x| x.len() >= c) && 16 * out.len() >= c);
+    assert!(vox
+        .as_ref()
+        .is_none_or(|(a, b)| a.len() >= c && b.len() >= c));
+    let dst = [1, field.d[0], field.d[0] * field.d[1]].map(|s| _mm256_set1_epi32(s as i32));
+    let inv = field.inv_h.map(|x| _mm256_set1_ps(x));
+    let off = field.off.map(|x| _mm256_set1_ps(x));
+    let (half, nhalf, z) = (
+        _mm256_set1_ps(0.5),
+        _mm256_set1_ps(-0.5),
+        _mm256_setzero_ps(),
+    );
+    let one = _mm256_set1_ps(1.0);
+    // d − 1 exact in f32 (asserted): the clamp of the voxel before the truncation
+    let hi = field.d.map(|x| _mm256_set1_ps((x - 1) as f32));
+    let st = [1, field.pd[0], field.pd[0] * field.pd[1]];
+    let stv = st.map(|s| _mm256_set1_epi32(s as i32));
+    let one_i = _mm256_set1_epi32(1);
+    let sgn = [0, 1, 2].map(|a| _mm256_set1_ps(frame.sign(a)));
+    let f4 = field.f4.as_ptr();
+    // the corner offsets in voxels: +x by +1, the rest by row / plane pointers
+    let (sy, sz) = (st[1], st[2]);
+    let mut n = 0;
+    while n + 16 <= c {
+        for h in [n, n + 8] {
+            let mut o = [z; 3];
+            let mut f = [z; 3];
+            let mut base = _mm256_setzero_si256();
+            let (mut pad, mut lin) = (_mm256_setzero_si256(), _mm256_setzero_si256());
+            for a in 0..3 {
+                // SAFETY: h + 8 ≤ c ≤ p[a].len()
+                let x = unsafe { _mm256_loadu_ps(p[a].as_ptr().add(h)) };
+                let q = _mm256_sub_ps(_mm256_mul_ps(x, inv[a]), off[a]);
+                // VelField::axis_voxel: max(q + ½, 0) (NaN → 0), truncated, min d − 1; the
+                // clamp to d − 1 in f32 first (exact) gives the same integer as the unsigned
+                // truncation's saturation then min
+                let qv = _mm256_min_ps(_mm256_max_ps(_mm256_add_ps(q, half), z), hi[a]);
+                let v = _mm256_cvttps_epi32(qv);
+                let vf = _mm256_cvtepi32_ps(v);
+                pad = _mm256_add_epi32(pad, _mm256_mullo_epi32(_mm256_add_epi32(v, one_i), stv[a]));
+                lin = _mm256_add_epi32(lin, _mm256_mullo_epi32(v, dst[a]));
+                let d = _mm256_sub_ps(q, vf);
+                let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(d, d);
+                let cl = _mm256_max_ps(_mm256_min_ps(d, half), nhalf);
+                o[a] = _mm256_andnot_ps(nan, cl);
+                let y = _mm256_max_ps(_mm256_min_ps(_mm256_add_ps(vf, o[a]), hi[a]), z);
+                let i0 = _mm256_cvttps_epi32(y);
+                f[a] = _mm256_sub_ps(y, _mm256_cvtepi32_ps(i0));
+                base = _mm256_add_epi32(
+                    base,
+                    _mm256_mullo_epi32(_mm256_add_epi32(i0, one_i), stv[a]),
+                );
+            }
+            let g = f.map(|x| _mm256_sub_ps(one, x));
+            let mut w = [[0f32; 8]; 8];
+            for (m, wm) in w.iter_mut().enumerate() {
+                let (bx, by, bz) = (m & 1, (m >> 1) & 1, m >> 2);
+                let v = _mm256_mul_ps(
+                    _mm256_mul_ps(
+                        if bx == 1 { f[0] } else { g[0] },
+                        if by == 1 { f[1] } else { g[1] },
+                    ),
+                    if bz == 1 { f[2] } else { g[2] },
+                );
+                // SAFETY: 8 floats
+                unsafe { _mm256_storeu_ps(wm.as_mut_ptr(), v) };
+            }
+            let mut bi = [0u32; 8];
+            // SAFETY: 8 u32
+            unsafe { _mm256_storeu_si256(bi.as_mut_ptr() as *mut _, base) };
+            // (loops, not closures: a closure would not inherit the target feature)
+            let mut s = [_mm_setzero_ps(); 8];
+            for (i, acc) in s.iter_mut().enumerate() {
+                // SAFETY: every corner is a padded voxel (i0 + 1 ≤ d and i0 + 2 ≤ d + 1 per
+                // axis) of the f32 form (asserted to hold the padded length)
+                unsafe {
+                    let p0 = f4.add(bi[i] as usize) as *const f32;
+                    let rows = [p0, p0.add(4 * sy), p0.add(4 * sz), p0.add(4 * (sy + sz))];
+                    for (m, wm) in w.iter().enumerate() {
+                        let v = _mm_loadu_ps(rows[m >> 1].add(4 * (m & 1)));
+                        *acc = _mm_add_ps(*acc, _mm_mul_ps(_mm_set1_ps(wm[i]), v));
+                    }
+                }
+            }
+            let sv = transpose8x3(s);
+            if let Some((pv, lv)) = vox.as_mut() {
+                // SAFETY: h + 8 ≤ c ≤ their lengths (asserted)
+                unsafe {
+                    _mm256_storeu_si256(pv.as_mut_ptr().add(h) as *mut _, pad);
+                    _mm256_storeu_si256(lv.as_mut_ptr().add(h) as *mut _, lin);
+                }
+            }
+            let t = &mut out[h / 16];
+            let l = h % 16;
+            for a in 0..3 {
+                // SAFETY: lanes l..l + 8 of 16-float rows (l is 0 or 8)
+                unsafe {
+                    _mm256_storeu_ps(
+                        t[a].as_mut_ptr().add(l),
+                        _mm256_mul_ps(sgn[a], o[frame.axis[a]]),
+                    );
+                    _mm256_storeu_ps(t[3 + a].as_mut_ptr().add(l), sv[a]);
+                }
             }
         }
         n += 16;
@@ -1591,6 +1761,7 @@ impl Advector for NeuralAdvector {
                                     k: kn,
                                     extended: extended.then_some((&*tt, &fire.temperature[..])),
                                     local: local.then_some(loc),
+                                    vector,
                                 };
                                 model.infer(
                                     Head::DeltaV,
@@ -1707,6 +1878,8 @@ struct Stencil<'a> {
     extended: Option<(&'a [f32], &'a [f32])>,
     /// The local modifiers' last 6 inputs of every flake ([`local_rows`], raw).
     local: Option<&'a [LocTile]>,
+    /// Whether the AVX2 loop may run (every path but the scalar reference; the same bits).
+    vector: bool,
 }
 
 impl Stencil<'_> {
@@ -1716,7 +1889,14 @@ impl Stencil<'_> {
     fn write(&self, t0: usize, c: usize, buf: &mut [f32], s: usize, mr: &[(f32, f32); 32]) {
         let base = if self.extended.is_some() { 26 } else { 24 };
         let k = self.k;
-        for j in 0..c {
+        let mut j0 = 0;
+        #[cfg(target_arch = "x86_64")]
+        if self.vector && vfield::avx2() && !vfield::avx512f() {
+            // SAFETY: AVX2 checked; `buf` holds the features' rows at stride s ≥ c (the
+            // Features contract), the sources hold t0 + c flakes
+            j0 = unsafe { self.write_avx2(t0, c, buf, s, mr) };
+        }
+        for j in j0..c {
             let n = t0 + j;
             let w = self.src.stencil(self.pad[n], self.lin[n], k);
             for (p, v) in w.iter().enumerate() {
@@ -1740,6 +1920,125 @@ impl Stencil<'_> {
                 }
             }
         }
+    }
+}
+
+impl Stencil<'_> {
+    /// [`Stencil::write`] of the padded field's f32 form, 8 flakes at a time (flakes
+    /// `t0..t0 + 8·(c / 8)`, `t0` a multiple of 8; else nothing): each flake's 7 stencil voxels
+    /// as 128-bit `(x, y, z, 0)` loads, transposed into rows of 8 flakes, then the scalar loop's
+    /// `(x − μ)·r` (sub then mul) on 8 lanes; the velocity, temperatures and local inputs from
+    /// their rows. The same bits as the scalar loop. Returns the flakes done (0 when the source
+    /// is the frame's arrays or an index would leave the field or the temperature grid: the
+    /// checked scalar loop runs).
+    ///
+    /// # Safety
+    /// AVX2; `buf` holds the features' rows at stride `s ≥ c`; every source holds `t0 + c`
+    /// flakes.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn write_avx2(
+        &self,
+        t0: usize,
+        c: usize,
+        buf: &mut [f32],
+        s: usize,
+        mr: &[(f32, f32); 32],
+    ) -> usize {
+        use std::arch::x86_64::*;
+        let Src::Padded(field, st) = self.src else {
+            return 0;
+        };
+        let m = c / 8 * 8;
+        if m == 0 || t0 % 8 != 0 || s < c {
+            return 0;
+        }
+        let dim = if self.extended.is_some() { 26 } else { 24 }
+            + if self.local.is_some() { 6 } else { 0 };
+        assert!(buf.len() >= (dim - 1) * s + c);
+        let r = t0..t0 + m;
+        let (pad, lin) = (&self.pad[r.clone()], &self.lin[r.clone()]);
+        let (omin, omax) = (
+            st.iter().min().copied().unwrap_or(0),
+            st.iter().max().copied().unwrap_or(0),
+        );
+        let (lo, hi) = pad
+            .iter()
+            .fold((u32::MAX, 0), |(a, b), &x| (a.min(x), b.max(x)));
+        if lo as isize + omin < 0 || hi as isize + omax >= field.f4.len() as isize {
+            return 0;
+        }
+        if let Some((tt, temp)) = self.extended {
+            if tt.len() < t0 + m || lin.iter().any(|&l| l as usize >= temp.len()) {
+                return 0;
+            }
+        }
+        assert!(self.v.iter().all(|x| x.len() >= t0 + m));
+        assert!(self.local.is_none_or(|l| 16 * l.len() >= t0 + m));
+        // (loops and a macro, not closures: a closure would not inherit the target feature)
+        let mut nr = [(_mm256_setzero_ps(), _mm256_setzero_ps()); 32];
+        for (v, &(mu, r)) in nr.iter_mut().zip(mr) {
+            *v = (_mm256_set1_ps(mu), _mm256_set1_ps(r));
+        }
+        macro_rules! norm {
+            ($x:expr, $f:expr) => {
+                _mm256_mul_ps(_mm256_sub_ps($x, nr[$f].0), nr[$f].1)
+            };
+        }
+        let f4 = field.f4.as_ptr() as *const f32;
+        let bp = buf.as_mut_ptr();
+        let base = if self.extended.is_some() { 26 } else { 24 };
+        let mut j = 0;
+        while j < m {
+            let n = t0 + j;
+            // SAFETY: every stencil index is inside the f32 form (checked above); the stores
+            // write columns j..j + 8 ≤ c of rows f < dim at stride s ≥ c; the loads read flakes
+            // n..n + 8 ≤ t0 + m of every source (asserted or checked above)
+            unsafe {
+                let mut ctr = [f4; 8];
+                for (i, q) in ctr.iter_mut().enumerate() {
+                    *q = f4.add(4 * pad[j + i] as usize);
+                }
+                for (p, &o) in st.iter().enumerate() {
+                    let mut v = [_mm_setzero_ps(); 8];
+                    for (x, q) in v.iter_mut().zip(&ctr) {
+                        *x = _mm_loadu_ps(q.offset(4 * o));
+                    }
+                    let rows = transpose8x3(v);
+                    for (a, x) in rows.into_iter().enumerate() {
+                        let f = 3 * p + a;
+                        _mm256_storeu_ps(bp.add(f * s + j), norm!(x, f));
+                    }
+                }
+                for a in 0..3 {
+                    let f = 21 + a;
+                    let x = _mm256_mul_ps(
+                        _mm256_loadu_ps(self.v[a].as_ptr().add(n)),
+                        _mm256_set1_ps(self.k[a]),
+                    );
+                    _mm256_storeu_ps(bp.add(f * s + j), norm!(x, f));
+                }
+                if let Some((tt, temp)) = self.extended {
+                    _mm256_storeu_ps(
+                        bp.add(24 * s + j),
+                        norm!(_mm256_loadu_ps(tt.as_ptr().add(n)), 24),
+                    );
+                    let li = _mm256_loadu_si256(lin.as_ptr().add(j) as *const _);
+                    let tf = _mm256_i32gather_ps::<4>(temp.as_ptr(), li);
+                    _mm256_storeu_ps(bp.add(25 * s + j), norm!(tf, 25));
+                }
+                if let Some(l) = self.local {
+                    let g = &l[n / 16];
+                    for (i, row) in g.iter().enumerate() {
+                        let f = base + i;
+                        let x = _mm256_loadu_ps(row.as_ptr().add(n % 16));
+                        _mm256_storeu_ps(bp.add(f * s + j), norm!(x, f));
+                    }
+                }
+            }
+            j += 8;
+        }
+        m
     }
 }
 
@@ -2637,7 +2936,8 @@ mod tests {
     /// form, its bf16 words (AMX), the frame's arrays in f32 and bf16 — against
     /// [`local_inputs`] (the training features' function) at the same local coordinate, for
     /// positions inside the box, on its faces and corners, in and beyond the halo, ±inf and NaN,
-    /// in the Y-up and the Z-up network frame, the scalar and the AVX-512 loop (the same bits):
+    /// in the Y-up and the Z-up network frame, the scalar and the AVX-512 / AVX2 loop (the same
+    /// bits):
     /// with k = 1 (the signs of the frame exact) and
     /// velocities bf16 holds exactly, the same bits (the same corners, weights and sums: the
     /// halo is `FireFrame::corners`' clamping); with the frame's k within 1e-6 of the largest
@@ -2735,8 +3035,11 @@ mod tests {
                         assert_eq!(&lin[..n0], &lin_s[..n0], "up {up:?} bf16 {bf16}: voxels");
                         assert!(pad[n0..].iter().chain(&lin[n0..]).all(|&x| x == u32::MAX));
                         #[cfg(target_arch = "x86_64")]
-                        if vfield::avx512f() && matches!(src, Src::Padded(..)) {
-                            // the vector loop took every full group
+                        if matches!(src, Src::Padded(..))
+                            && (vfield::avx512f() || (vfield::avx2() && !bf16))
+                        {
+                            // the vector loop (AVX-512, or AVX2 on the f32 form) took every
+                            // full group
                             assert_eq!(n0, n / 16 * 16, "up {up:?} bf16 {bf16}");
                         }
                         assert_eq!(

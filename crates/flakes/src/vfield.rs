@@ -9,7 +9,8 @@
 //!
 //! [`VelField::voxels`] is the voxel index of a flake (`floor(p/h − origin + ½)` clamped into the
 //! box, NaN → 0), [`integrate`] the closed-form move of a frame without per-move terms; both have an
-//! AVX-512 form (run-time detected) that gives the same bits as the scalar one for every input.
+//! AVX-512 form and an AVX2 one (run-time detected; AVX2 where AVX-512F is missing) that give the
+//! same bits as the scalar one for every input.
 
 use fireflakes_base::field::FireFrame;
 use rayon::prelude::*;
@@ -188,10 +189,17 @@ impl VelField {
             unsafe { voxels_avx512(self, p, pad, lin) };
             return;
         }
+        let mut n0 = 0;
+        #[cfg(target_arch = "x86_64")]
+        if vector && avx2() && self.d.iter().all(|&x| x <= 1 << 24) {
+            // SAFETY: AVX2 checked; the slices hold m values (asserted); every axis's last
+            // voxel exact in f32 (checked).
+            n0 = unsafe { voxels_avx2(self, p, pad, lin) };
+        }
         let _ = vector;
         let [d0, d1, _] = self.d;
         let [p0, p1, _] = self.pd;
-        for n in 0..m {
+        for n in n0..m {
             let [i, j, k] = self.ijk([p[0][n], p[1][n], p[2][n]]).map(|x| x as usize);
             lin[n] = (i + d0 * (j + d1 * k)) as u32;
             pad[n] = (i + 1 + p0 * (j + 1 + p1 * (k + 1))) as u32;
@@ -232,6 +240,17 @@ pub(crate) fn avx512f() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// Whether the AVX2 loops may run (where AVX-512F is missing: the AVX-512 loops are preferred).
+#[inline]
+pub(crate) fn avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
     }
     #[cfg(not(target_arch = "x86_64"))]
     false
@@ -405,6 +424,61 @@ unsafe fn voxels_avx512(f: &VelField, p: [&[f32]; 3], pad: &mut [u32], lin: &mut
     }
 }
 
+/// AVX2 [`VelField::voxels`] of the full groups of 8 (returns how many flakes it did; the scalar
+/// loop does the rest): the AVX-512 loop's arithmetic, with the unsigned truncation and its
+/// `min(d − 1)` as a float clamp to `d − 1` (exact: d ≤ 2²⁴) before a signed truncation — the
+/// same integer for every input (NaN → 0 by `max(q, 0)`, +inf and large q → d − 1).
+///
+/// # Safety
+/// AVX2; the slices hold `p[0].len()` values; every `d[a] ≤ 2²⁴`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn voxels_avx2(f: &VelField, p: [&[f32]; 3], pad: &mut [u32], lin: &mut [u32]) -> usize {
+    use std::arch::x86_64::*;
+    let m = p[0].len();
+    let inv = f.inv_h.map(|x| _mm256_set1_ps(x));
+    let off = f.off.map(|x| _mm256_set1_ps(x));
+    let half = _mm256_set1_ps(0.5);
+    let hi = f.d.map(|x| _mm256_set1_ps((x - 1) as f32));
+    let one = _mm256_set1_epi32(1);
+    let (p0, p1) = (
+        _mm256_set1_epi32(f.pd[0] as i32),
+        _mm256_set1_epi32(f.pd[1] as i32),
+    );
+    let (d0, d1) = (
+        _mm256_set1_epi32(f.d[0] as i32),
+        _mm256_set1_epi32(f.d[1] as i32),
+    );
+    let z = _mm256_setzero_ps();
+    let mut s = 0;
+    while s + 8 <= m {
+        let mut ijk = [_mm256_setzero_si256(); 3];
+        for (a, v) in ijk.iter_mut().enumerate() {
+            // SAFETY: s + 8 ≤ m values in every row.
+            let x = unsafe { _mm256_loadu_ps(p[a].as_ptr().add(s)) };
+            // ((p·inv − off) + ½), the scalar order; max(q, 0) gives 0 for NaN like f32::max
+            let q = _mm256_add_ps(_mm256_sub_ps(_mm256_mul_ps(x, inv[a]), off[a]), half);
+            *v = _mm256_cvttps_epi32(_mm256_min_ps(_mm256_max_ps(q, z), hi[a]));
+        }
+        let t = _mm256_add_epi32(
+            ijk[0],
+            _mm256_mullo_epi32(d0, _mm256_add_epi32(ijk[1], _mm256_mullo_epi32(d1, ijk[2]))),
+        );
+        let q = ijk.map(|v| _mm256_add_epi32(v, one));
+        let padded = _mm256_add_epi32(
+            q[0],
+            _mm256_mullo_epi32(p0, _mm256_add_epi32(q[1], _mm256_mullo_epi32(p1, q[2]))),
+        );
+        // SAFETY: s + 8 ≤ m ≤ their lengths.
+        unsafe {
+            _mm256_storeu_si256(lin.as_mut_ptr().add(s) as *mut _, t);
+            _mm256_storeu_si256(pad.as_mut_ptr().add(s) as *mut _, padded);
+        }
+        s += 8;
+    }
+    s
+}
+
 /// The constants of a closed-form move ([`integrate`]).
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Move {
@@ -451,9 +525,26 @@ pub(crate) fn integrate(
     let _ = vector;
     let [px, py, pz] = p;
     let [vx, vy, vz] = v;
+    let mut n0 = 0;
+    #[cfg(target_arch = "x86_64")]
+    if vector && avx2() && temp.len() <= i32::MAX as usize {
+        // SAFETY: AVX2 checked; lengths and the temperature indices asserted above.
+        n0 = unsafe {
+            integrate_avx2(
+                mv,
+                temp,
+                lin,
+                dv,
+                ds,
+                [&mut *px, &mut *py, &mut *pz],
+                [&mut *vx, &mut *vy, &mut *vz],
+                tt,
+            )
+        };
+    }
     let (k, kinv, h) = (mv.k, mv.kinv, mv.h);
     let mf = mv.moves as f32;
-    for n in 0..m {
+    for n in n0..m {
         let t_fire = temp[lin[n] as usize];
         let eq = if mv.rate > 0.0 {
             mv.heat * t_fire / mv.rate
@@ -552,6 +643,80 @@ unsafe fn integrate_avx512(
         }
         s += 16;
     }
+}
+
+/// AVX2 [`integrate`] of the full groups of 8 (the AVX-512 loop's arithmetic: mul then add, no
+/// FMA, the same bits as the scalar loop); returns how many flakes it did.
+///
+/// # Safety
+/// AVX2; the lengths and the temperature indices as [`integrate`] asserts them;
+/// `temp.len() ≤ i32::MAX`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn integrate_avx2(
+    mv: &Move,
+    temp: &[f32],
+    lin: &[u32],
+    dv: &[f32],
+    ds: usize,
+    p: [&mut [f32]; 3],
+    v: [&mut [f32]; 3],
+    tt: &mut [f32],
+) -> usize {
+    use std::arch::x86_64::*;
+    let m = tt.len();
+    let hv = _mm256_set1_ps(mv.h);
+    let mh = _mm256_set1_ps(mv.moves as f32 * mv.h);
+    let ramp = _mm256_set1_ps(mv.ramp);
+    let kv = mv.k.map(|x| _mm256_set1_ps(x));
+    let ki = mv.kinv.map(|x| _mm256_set1_ps(x));
+    let (heat, rate, dc) = (
+        _mm256_set1_ps(mv.heat),
+        _mm256_set1_ps(mv.rate),
+        _mm256_set1_ps(mv.decay_m),
+    );
+    let hot = mv.rate > 0.0;
+    let [px, py, pz] = p;
+    let [vx, vy, vz] = v;
+    let (pp, vv) = (
+        [px.as_mut_ptr(), py.as_mut_ptr(), pz.as_mut_ptr()],
+        [vx.as_mut_ptr(), vy.as_mut_ptr(), vz.as_mut_ptr()],
+    );
+    let mut s = 0;
+    while s + 8 <= m {
+        // SAFETY: s + 8 ≤ m values in every row (lengths asserted by `integrate`); the gather
+        // indices are < temp.len() ≤ i32::MAX (asserted).
+        unsafe {
+            for a in 0..3 {
+                let d = _mm256_loadu_ps(dv.as_ptr().add(a * ds + s));
+                let v0 = _mm256_loadu_ps(vv[a].add(s));
+                let p0 = _mm256_loadu_ps(pp[a].add(s));
+                let (pn, vn) = if mv.moves == 1 {
+                    let vn = _mm256_mul_ps(_mm256_add_ps(_mm256_mul_ps(v0, kv[a]), d), ki[a]);
+                    (_mm256_add_ps(p0, _mm256_mul_ps(vn, hv)), vn)
+                } else {
+                    let d = _mm256_mul_ps(d, ki[a]);
+                    let step = _mm256_add_ps(_mm256_mul_ps(mh, v0), _mm256_mul_ps(ramp, d));
+                    (_mm256_add_ps(p0, step), _mm256_add_ps(v0, d))
+                };
+                _mm256_storeu_ps(vv[a].add(s), vn);
+                _mm256_storeu_ps(pp[a].add(s), pn);
+            }
+            let t0 = _mm256_loadu_ps(tt.as_ptr().add(s));
+            let eq = if hot {
+                let ti = _mm256_loadu_si256(lin.as_ptr().add(s) as *const _);
+                let tf = _mm256_i32gather_ps::<4>(temp.as_ptr(), ti);
+                _mm256_div_ps(_mm256_mul_ps(heat, tf), rate)
+            } else {
+                _mm256_setzero_ps()
+            };
+            let tn = _mm256_add_ps(eq, _mm256_mul_ps(_mm256_sub_ps(t0, eq), dc));
+            _mm256_storeu_ps(tt.as_mut_ptr().add(s), tn);
+        }
+        s += 8;
+    }
+    s
 }
 
 #[cfg(test)]
