@@ -1950,7 +1950,7 @@ impl Stencil<'_> {
             return 0;
         };
         let m = c / 8 * 8;
-        if m == 0 || t0 % 8 != 0 || s < c {
+        if m == 0 || !t0.is_multiple_of(8) || s < c {
             return 0;
         }
         let dim = if self.extended.is_some() { 26 } else { 24 }
