@@ -2481,10 +2481,14 @@ mod tests {
             physics.advect(&ctx, &mut want);
             for model in &models {
                 for isa in Isa::available() {
-                    let mut adv = NeuralAdvector::new(model.clone());
-                    adv.isa = isa;
-                    adv.ash_motion = AshMotion::Physics;
-                    let on = |threads: usize, f: &Flakes| {
+                    let with = |ash_motion: AshMotion| {
+                        let mut adv = NeuralAdvector::new(model.clone());
+                        adv.isa = isa;
+                        adv.ash_motion = ash_motion;
+                        adv
+                    };
+                    let (adv, net_adv) = (with(AshMotion::Physics), with(AshMotion::Network));
+                    let on_with = |adv: &NeuralAdvector, threads: usize, f: &Flakes| {
                         let mut f = f.clone();
                         rayon::ThreadPoolBuilder::new()
                             .num_threads(threads)
@@ -2493,6 +2497,7 @@ mod tests {
                             .install(|| adv.advect(&ctx, &mut f));
                         f
                     };
+                    let on = |threads: usize, f: &Flakes| on_with(&adv, threads, f);
                     let got = on(2, &fl);
                     assert_eq!(got, on(1, &fl), "{}: 1 vs 2 threads", isa.name());
                     let alone = on(2, &burning);
@@ -2527,8 +2532,7 @@ mod tests {
                     assert!(k.is_some(), "{}", what(0));
                     // the default (`--ash-motion network`): the network moves the ash too, the
                     // burning flakes' bits are the same either way
-                    adv.ash_motion = AshMotion::Network;
-                    let net = on(2, &fl);
+                    let net = on_with(&net_adv, 2, &fl);
                     for k in 0..n {
                         if k % 3 != 0 {
                             assert_eq!(bits(&net, k), bits(&got, k), "network {}", what(k));
