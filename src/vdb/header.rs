@@ -817,7 +817,7 @@ mod tree {
         };
         let standard = t.standard_leaves;
         let mut w = Topo {
-            r: Le::new(&topo),
+            r: Le::new(topo),
             base: gp,
             path,
             grid: &d.name,
