@@ -14,7 +14,9 @@ set -euo pipefail
 OUT="${1:-fidelity}"
 RES="${2:-65x130x130}"
 FRAMES="${3:-60}"
-FF="${FIREFLAKES:-target/release/fireflakes}"
+# paths relative to the repository (the script may run from any directory)
+ROOT=$(cd "$(dirname "$0")/.." && pwd)
+FF="${FIREFLAKES:-$ROOT/target/release/fireflakes}"
 PRESET="${PRESET:-paper}"
 SUFFIX=""; [ "$PRESET" = paper ] || SUFFIX="-$PRESET"   # OUT/fireball-ember/… next to OUT/fireball/…
 [ -x "$FF" ] || cargo build --release
@@ -55,5 +57,5 @@ for scene in fireball running; do
     fi
     pair "$scene" "$OUT/$scene/fire/fire.\$F4.vdb"
 done
-pair mantaflow '../shared/fixtures/mantaflow-plume/fire_####.vdb' \
+pair mantaflow "$ROOT/../shared/fixtures/mantaflow-plume/fire_####.vdb" \
     --velocity-unit voxels-per-time-unit --time-units-per-frame 1.2 --temperature-scale 1.4 --domain-padding 8
