@@ -446,11 +446,10 @@ impl RunSpec {
             key["kernel"] =
                 serde_json::json!(self.neural.isa().map_or("unavailable", Kernel::recorded));
             // `--ash-motion physics`: kept ash moves by the physics integrator, not by the
-            // network (recorded only then, so the network's runs resume as before)
+            // network (recorded only then, so the network's runs resume as before; whenever ash
+            // is kept, since any extinction temperature, even +inf, can make ash)
             let e = &params.ember;
-            if self.neural.ash_motion == AshMotion::Physics
-                && e.extinguish_temperature.is_finite()
-                && e.ash != crate::ember::AshMode::Kill
+            if self.neural.ash_motion == AshMotion::Physics && e.ash != crate::ember::AshMode::Kill
             {
                 key["ash_motion"] = serde_json::json!("physics");
             }
@@ -1495,10 +1494,17 @@ impl Session {
                     }
                     .max(1);
                     // an input frame on disk between the checkpoint and this run was skipped;
-                    // with none there (a sparse sequence: 1, 8, 16 chunked as `1,8` and `16`),
-                    // nothing was (the step alone would have asked for frame 15)
+                    // with none there, nothing was — asked only where the chunks already ran a
+                    // sparse list (the checkpoint's own inputs more than one frame apart: a
+                    // sparse sequence 1, 8, 16 chunked as `1,8` and `16`, where the step alone
+                    // would have asked for frame 15) or where gaps are skipped anyway (`--missing
+                    // skip`); a dense run continuing past frames absent on disk (not written
+                    // yet?) is refused by its step, and so is a single file (every frame is it)
+                    let sparse = matches!(&c.inputs[..], [.., a, b] if b.frame - a.frame > 1)
+                        || self.spec.input.missing == crate::sequence::Missing::Skip;
                     let skipped_on_disk = || -> Option<Vec<i64>> {
-                        let on_disk = self.spec.input.sequence().ok()?.discover().ok()?;
+                        let seq = self.spec.input.sequence().ok().filter(|q| !q.is_single())?;
+                        let on_disk = seq.discover().ok()?;
                         Some(
                             on_disk
                                 .into_iter()
@@ -1508,7 +1514,7 @@ impl Session {
                     };
                     if c.frame + step == first {
                         Vec::new()
-                    } else if let Some(g) = skipped_on_disk() {
+                    } else if let Some(g) = sparse.then(skipped_on_disk).flatten() {
                         g
                     } else {
                         let mut g = Vec::new();

@@ -423,6 +423,28 @@ fn a_resume_across_frames_not_on_disk_continues_and_across_frames_on_disk_is_ref
         &["--frames", "9", "--checkpoint", &ck2, "--resume"],
     ));
     assert!(e.contains("frame(s) 5..=8 were never run"), "{e}");
+    // a dense run continuing past frames absent on disk (deleted, or not written yet) is refused
+    // by its step: only a run that was already sparse is continued across what the disk lacks
+    let holed = d.path().join("holed");
+    std::fs::create_dir(&holed).unwrap();
+    for k in (1..=12).filter(|k| !(6..=7).contains(k)) {
+        let name = format!("fire.{k:04}.vdb");
+        std::fs::copy(d.path().join(&name), holed.join(&name)).unwrap();
+    }
+    let holed = holed.join("fire.$F4.vdb").to_string_lossy().into_owned();
+    let ck3 = d.path().join("ck3").to_string_lossy().into_owned();
+    let out3 = d.path().join("holed-out");
+    ok(&run(
+        &holed,
+        &out3,
+        &["--frames", "1-5", "--checkpoint", &ck3],
+    ));
+    let e = err(&run(
+        &holed,
+        &out3,
+        &["--frames", "8-12", "--checkpoint", &ck3, "--resume"],
+    ));
+    assert!(e.contains("frame(s) 6..=7 were never run"), "{e}");
     // a stepped list continues by its step although the frames between are on disk
     ok(&run(
         &full,

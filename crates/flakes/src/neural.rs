@@ -2085,7 +2085,11 @@ impl Stencil<'_> {
             return 0;
         }
         if let Some((tt, temp)) = self.extended {
-            if tt.len() < t0 + m || lin.iter().any(|&l| l as usize >= temp.len()) {
+            // the gather below takes i32 indices: a grid past 2^31 voxels takes the scalar loop
+            if tt.len() < t0 + m
+                || temp.len() > i32::MAX as usize
+                || lin.iter().any(|&l| l as usize >= temp.len())
+            {
                 return 0;
             }
         }
