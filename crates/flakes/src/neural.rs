@@ -49,7 +49,7 @@ pub enum AshMotion {
     /// The network's Δv, as for burning flakes (the default).
     #[default]
     Network,
-    /// The physics method's own integrator ([`ash_frame`]).
+    /// The physics method's own integrator (`ash_frame`).
     Physics,
 }
 fireflakes_base::choices!(AshMotion { Network = "network": "the network's Δv moves ash too, as it moves burning flakes (the paper's method; no extra cost)", Physics = "physics": "ash moves by the physics method's own integrator (drag, lift, gravity on its packed field): physically right ash, ≈ +25 % CPU and one more field (32 B per voxel) on frames with ash" });
@@ -584,7 +584,7 @@ pub struct NeuralAdvector {
     /// (`state::ASH`, the ember life cycle) are not moved by the network, whose training never
     /// saw them: they move by the physics integrator with these coefficients (its temperature
     /// rates are `heat_rate` and `cool_rate` above), exactly as under `--method physics`
-    /// ([`ash_frame`]).
+    /// (`ash_frame`).
     pub motion: MotionParams,
     /// Who moves ash flakes: the network ([`AshMotion::Network`], the default) or the physics
     /// integrator with [`Self::motion`] ([`AshMotion::Physics`], `--ash-motion physics`).
