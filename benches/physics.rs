@@ -234,6 +234,37 @@ fn neural_ash(b: divan::Bencher, ash: f64) {
     });
 }
 
+/// The neural method's advection alone (`models/per-frame-local.safetensors`, L2, the run's
+/// default kernel path) of `n` flakes in the plume column, put in the slab order every frame of a
+/// run leaves its flakes in: the per-flake cost next to `advect` (physics) above; at 100k and 1M
+/// the padded field is built every call (its per-frame cost is in these rows).
+#[divan::bench(args = [100_000, 1_000_000], sample_count = 20)]
+fn neural_advect(b: divan::Bencher, n: usize) {
+    use fireflakes::neural::NeuralAdvector;
+    let (_, cur) = frames();
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/models/per-frame-local.safetensors"
+    );
+    let model = fireflakes::nn::Model::load(std::path::Path::new(path)).expect("the L2 model file");
+    let adv = NeuralAdvector::new(std::sync::Arc::new(model));
+    let ctx = AdvectContext {
+        frame: 41,
+        seed: 7,
+        dt: 1.0 / 24.0,
+        substeps: 4,
+        fire: cur,
+        collider: None,
+        forces: None,
+    };
+    let mut base = flakes(cur, n);
+    fireflakes::pipeline::sort_by_slab(cur, &mut base);
+    b.with_inputs(|| base.clone()).bench_local_values(|mut fl| {
+        adv.advect(&ctx, &mut fl);
+        fl
+    });
+}
+
 /// The cheapest motion of ash one could put in the physics integrator's place (not what the tool
 /// does: a measurement of what a closed form would save): one exact relaxation per frame of
 /// `dv/dτ = k (u − v) − g up` with `u` the fire velocity at the flake's voxel and the drag rate
