@@ -14,6 +14,11 @@
 //! sample never depends on N, on the tiling or on the thread count. AVX-512 and AVX2 give the same
 //! bits; the scalar path rounds twice per step (mul then add), so it differs in the last bits.
 //!
+//! The generator shape (5→15→5→2) has a fused kernel with every activation of a pass in registers
+//! or a stack array: one vector of samples per pass on AVX-512, two on AVX2 (16 ymm registers: one
+//! vector spills and its 15→5 layer is 5 latency-bound FMA chains; two give 10 chains and share each
+//! weight broadcast). Its per-output arithmetic is the layered kernel's, so it gives the same bits.
+//!
 //! Execution ([`Exec`]): the path, and where the tiles run — on the calling thread with the
 //! caller's [`Scratch`], or over the rayon pool with one scratch per worker thread. Outputs are cut
 //! into disjoint per-tile slices (no shared raw pointers), so both give the same bits.
@@ -998,7 +1003,9 @@ mod tests {
             if isa == Isa::Scalar || isa.is_bf16() {
                 continue;
             }
-            for n in [1usize, 15, 16, 17, 300] {
+            for n in [
+                1usize, 7, 8, 9, 15, 16, 17, 24, 25, 31, 32, 33, 127, 128, 129, 300,
+            ] {
                 let x = random_input(5, n, 40 + n as u64);
                 let mut fused = vec![0.0; 2 * n];
                 let mut sc = Scratch::for_mlp(&m);
@@ -1015,6 +1022,50 @@ mod tests {
                 layer(isa, &m.layers[1], &a, n, &mut b, n, n, true);
                 layer(isa, &m.layers[2], &b, n, &mut layered, n, n, false);
                 assert_eq!(fused, layered, "{} n {n}", isa.name());
+            }
+        }
+    }
+
+    /// The AVX2 generator (two vectors per pass, `simd::generator2`) against the one-vector
+    /// kernel it replaced (`fused3`), bit for bit: every width up to 40 (the 16-sample passes, a
+    /// masked second vector, a tail of ≤ 8 on one vector), widths around the tile, row strides
+    /// wider than the width (columns past it untouched), NaN, ±inf, huge and signed-zero inputs.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn avx2_generator_equals_the_one_vector_kernel_bit_for_bit() {
+        if !Isa::Avx2Fma.is_available() {
+            eprintln!("NOTE: this CPU has no AVX2+FMA: the AVX2 generator is not tested here");
+            return;
+        }
+        let m = random_mlp(&[5, 15, 5, 2], 21);
+        let widths = (0usize..=40).chain([63, 64, 65, 127, 128, 129, 300]);
+        for width in widths {
+            let (xs, ys) = (width + 3, width + 5);
+            let mut x = random_input(5, xs, 100 + width as u64);
+            for (k, v) in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 3e38, -0.0]
+                .into_iter()
+                .enumerate()
+            {
+                if width > 2 * k + 1 {
+                    x[(k % 5) * xs + 2 * k + 1] = v;
+                }
+            }
+            let run = |f: unsafe fn(&Mlp, *const f32, usize, *mut f32, usize, usize)| {
+                let mut y = vec![f32::from_bits(0x7fc0_1234); 2 * ys];
+                // SAFETY: AVX2+FMA checked above; 5 rows of stride xs ≥ width, 2 of stride ys.
+                unsafe { f(&m, x.as_ptr(), xs, y.as_mut_ptr(), ys, width) };
+                y.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            };
+            let new = run(simd::fused_generator_avx2);
+            let old = run(simd::fused_generator_avx2_v1);
+            assert_eq!(new, old, "width {width}");
+            for r in 0..2 {
+                assert!(
+                    new[r * ys + width..(r + 1) * ys]
+                        .iter()
+                        .all(|&b| b == 0x7fc0_1234),
+                    "width {width}: a column past the width was written"
+                );
             }
         }
     }

@@ -275,6 +275,130 @@ unsafe fn dense_regs<V: Lanes, const I: usize, const O: usize>(
     acc
 }
 
+// ---------------- the generator on AVX2: two vectors of samples per pass ----------------
+// With 16 ymm registers `fused3` on one vector spills (5 inputs + 15 hidden > 16) and its 15→5 layer
+// is 5 dependency chains of 15 FMAs: latency-bound (Zen 2: 5-cycle FMA latency, 2 FMA pipes, so 10
+// chains keep them busy). This form runs 2 vectors (16 samples) per pass: 5→15 output by output on
+// both vectors (10 inputs in registers, each weight broadcast once for 2 FMAs; the hidden layer in a
+// stack array), 15→5 and 5→2 with the inputs outer and every output × vector inner (10 and 4
+// chains). Each output is still `acc = b; acc = fma(w_i, x_i, acc)` for i = 0, 1, … in order and
+// ReLU is the same `max(acc, 0)`, so every lane has `fused3`'s bits (and the layered kernel's).
+
+#[inline(always)]
+unsafe fn generator2<V: Lanes, const MASKED: bool>(
+    mlp: &Mlp,
+    x: *const f32,
+    xs: usize,
+    y: *mut f32,
+    ys: usize,
+    m: [V::Mask; 2],
+) {
+    let (l0, l1, l2) = (&mlp.layers[0], &mlp.layers[1], &mlp.layers[2]);
+    debug_assert!(l0.in_dim == 5 && l0.out_dim == 15 && l1.out_dim == 5 && l2.out_dim == 2);
+    let (w0, b0) = (l0.w.as_ptr(), l0.b.as_ptr());
+    let (w1, b1) = (l1.w.as_ptr(), l1.b.as_ptr());
+    let (w2, b2) = (l2.w.as_ptr(), l2.b.as_ptr());
+    let z = V::zero();
+    let mut xv = [[z; 2]; 5];
+    for (i, v) in xv.iter_mut().enumerate() {
+        for (k, e) in v.iter_mut().enumerate() {
+            let p = x.add(i * xs + k * V::N);
+            *e = if MASKED {
+                V::load_masked(p, m[k])
+            } else {
+                V::load(p)
+            };
+        }
+    }
+    // 5 → 15 (written in place: a zeroed array would cost a memset per pass)
+    let mut h1 = std::mem::MaybeUninit::<[[V; 2]; 15]>::uninit();
+    let hp = h1.as_mut_ptr() as *mut [V; 2];
+    for o in 0..15 {
+        let bo = V::splat(*b0.add(o));
+        let mut a = [bo, bo];
+        for (i, xi) in xv.iter().enumerate() {
+            let w = V::splat(*w0.add(o * 5 + i));
+            for (ak, xk) in a.iter_mut().zip(xi) {
+                *ak = V::fma(w, *xk, *ak);
+            }
+        }
+        *hp.add(o) = [V::max(a[0], z), V::max(a[1], z)];
+    }
+    let h1 = h1.assume_init();
+    // 15 → 5
+    let mut h2 = [[z; 2]; 5];
+    for (o, a) in h2.iter_mut().enumerate() {
+        let bo = V::splat(*b1.add(o));
+        *a = [bo, bo];
+    }
+    for (i, hi) in h1.iter().enumerate() {
+        for (o, a) in h2.iter_mut().enumerate() {
+            let w = V::splat(*w1.add(o * 15 + i));
+            for (ak, hk) in a.iter_mut().zip(hi) {
+                *ak = V::fma(w, *hk, *ak);
+            }
+        }
+    }
+    for a in h2.iter_mut() {
+        for ak in a.iter_mut() {
+            *ak = V::max(*ak, z);
+        }
+    }
+    // 5 → 2
+    let mut out = [[z; 2]; 2];
+    for (o, a) in out.iter_mut().enumerate() {
+        let bo = V::splat(*b2.add(o));
+        *a = [bo, bo];
+    }
+    for (i, hi) in h2.iter().enumerate() {
+        for (o, a) in out.iter_mut().enumerate() {
+            let w = V::splat(*w2.add(o * 5 + i));
+            for (ak, hk) in a.iter_mut().zip(hi) {
+                *ak = V::fma(w, *hk, *ak);
+            }
+        }
+    }
+    for (o, a) in out.iter().enumerate() {
+        for (k, ak) in a.iter().enumerate() {
+            let p = y.add(o * ys + k * V::N);
+            if MASKED {
+                V::store_masked(p, m[k], *ak)
+            } else {
+                V::store(p, *ak)
+            }
+        }
+    }
+}
+
+/// The generator shape 5→15→5→2 on AVX2: 16 samples per pass ([`generator2`]), a tail of up to 8
+/// on one masked vector (`fused3`); the bits of [`fused_generator_avx2_v1`] for every sample.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; `x` rows `0..5` (stride `xs`) and `y` rows `0..2` (stride `ys`)
+/// valid for `width` floats each and not overlapping; `mlp` has that shape.
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn fused_generator_avx2(
+    mlp: &Mlp,
+    x: *const f32,
+    xs: usize,
+    y: *mut f32,
+    ys: usize,
+    width: usize,
+) {
+    let mut s = 0;
+    while s + 2 * Y::N <= width {
+        generator2::<Y, false>(mlp, x.add(s), xs, y.add(s), ys, [Y::full(); 2]);
+        s += 2 * Y::N;
+    }
+    let r = width - s;
+    if r > Y::N {
+        let m = [Y::full(), Y::mask(r - Y::N)];
+        generator2::<Y, true>(mlp, x.add(s), xs, y.add(s), ys, m);
+    } else if r > 0 {
+        fused3::<Y, 5, 15, 5, 2>(mlp, x.add(s), xs, y.add(s), ys, r);
+    }
+}
+
 // ---------------- dot product (training's weight gradients) ----------------
 
 #[inline(always)]
@@ -419,11 +543,13 @@ macro_rules! entry_points {
             block::<$v, OB, SB>(d, x, xs, y, ys, s, o, relu, m)
         }
 
-        /// The generator shape 5→15→5→2 with every activation in registers.
+        /// The generator shape 5→15→5→2 with every activation in registers (one vector of
+        /// samples per pass).
         ///
         /// # Safety
         /// As the layer for the input and output rows; `mlp` has that shape.
         #[target_feature(enable = $feat)]
+        #[cfg_attr(not(test), allow(dead_code))]
         pub(super) unsafe fn $fused(
             mlp: &Mlp,
             x: *const f32,
@@ -461,6 +587,6 @@ entry_points!(
     layer_avx2,
     outs_avx2,
     block_avx2,
-    fused_generator_avx2,
+    fused_generator_avx2_v1,
     dot_avx2
 );
