@@ -94,6 +94,34 @@ fn modifier_train_epoch(b: Bencher) {
         .bench_local(|| optim::train_modifier(&x, &y, n, &cfg, None, |_| {}).unwrap());
 }
 
+/// GFLOP/s and ns per sample of `m` on one full tile already in the scratch (calls of
+/// [`Scratch::run`], best of batches over ≥ `secs`).
+fn tile_gflops(isa: Isa, m: &Mlp, secs: f64) -> (f64, f64) {
+    let mut sc = Scratch::new(m.max_width(), kernels::DEFAULT_TILE);
+    let t = sc.tile();
+    let x = inputs(m.in_dim(), t);
+    for f in 0..m.in_dim() {
+        sc.input()[f * t..(f + 1) * t].copy_from_slice(&x[f * t..(f + 1) * t]);
+    }
+    let calls = 200;
+    sc.run(isa, m, None, t);
+    let start = std::time::Instant::now();
+    let mut best = f64::INFINITY;
+    while start.elapsed().as_secs_f64() < secs {
+        let s = std::time::Instant::now();
+        for _ in 0..calls {
+            sc.run(isa, m, None, t);
+        }
+        best = best.min(s.elapsed().as_secs_f64());
+        std::hint::black_box(sc.output());
+    }
+    let samples = (calls * t) as f64;
+    (
+        2.0 * m.macs() as f64 * samples / best / 1e9,
+        best * 1e9 / samples,
+    )
+}
+
 fn gflops_table() {
     println!("FMA peak (single core, GFLOP/s):");
     let mut peak = 0.0f64;
@@ -128,6 +156,35 @@ fn gflops_table() {
                     g * 1e9 / (2.0 * m.macs() as f64) / 1e6
                 );
             }
+        }
+    }
+    // the flakes' path: the gather writes a tile of inputs into the scratch and the layers run on
+    // it (L1/L2-resident), unlike `forward` above, which streams every input row from memory
+    println!(
+        "tile-resident (input in the scratch, one call = one tile of {} samples, single thread, best of runs ≥ 0.3 s):",
+        kernels::DEFAULT_TILE
+    );
+    println!("  net          layer      isa        GFLOP/s  %peak  ns/sample");
+    let isa = Isa::detect();
+    for (name, dims) in [
+        ("L2 modifier", &[32usize, 30, 24, 12, 3][..]),
+        ("e1 modifier", &fireflakes::nn::mlp::MODIFIER_DIMS[..]),
+        ("generator", &fireflakes::nn::mlp::GENERATOR_DIMS[..]),
+    ] {
+        let whole = Mlp::he_init(dims, 1);
+        let mut rows = vec![("all".to_string(), whole)];
+        if dims.len() > 2 {
+            for w in dims.windows(2) {
+                rows.push((format!("{}->{}", w[0], w[1]), Mlp::he_init(w, 1)));
+            }
+        }
+        for (layer, m) in rows {
+            let (g, ns) = tile_gflops(isa, &m, 0.3);
+            println!(
+                "  {name:<12} {layer:<10} {:<9} {g:8.2} {:5.0}% {ns:10.2}",
+                isa.name(),
+                100.0 * g / peak
+            );
         }
     }
     println!(
