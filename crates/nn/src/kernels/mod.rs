@@ -6,8 +6,10 @@
 //! `SB` vectors of samples it keeps `OB·SB` accumulators in registers, broadcasts one weight at a time
 //! and streams the input rows; bias initialises the accumulators and ReLU is applied before the store.
 //!
-//! Dispatch ([`Isa`]): AVX-512F (16 lanes, up to 6 outputs × 4 vectors), AVX2+FMA (8 lanes, 6 × 2) —
-//! one generic kernel over a lane trait (`simd.rs`) — and a portable scalar path written as
+//! Dispatch ([`Isa`]): AVX-512F (16 lanes, up to 6 outputs × 4 vectors, every output block per
+//! 64 samples), AVX2+FMA (8 lanes, 6 × 2, each output block over all the samples of the call before
+//! the next: measured slightly faster in the advection) — one generic block over a lane trait
+//! (`simd.rs`) — and a portable scalar path written as
 //! `a * b + c` (never `f32::mul_add`, which is a libm call without the `fma` target feature). Tails use
 //! masked loads/stores, so within one ISA every sample goes through exactly the same arithmetic
 //! (`acc = b; acc = fma(w_i, x_i, acc)` for i = 0, 1, …) wherever it sits in a tile: the result of a
@@ -1066,6 +1068,68 @@ mod tests {
                         .all(|&b| b == 0x7fc0_1234),
                     "width {width}: a column past the width was written"
                 );
+            }
+        }
+    }
+
+    /// The AVX2 layer (output blocks outer) against the layered kernel it replaced (sample
+    /// blocks outer, `layer_avx2_v1`), bit for bit: the L2, e1 and generator layer shapes and odd
+    /// ones, with and without ReLU, every width up to 40 and around the tile, row strides wider
+    /// than the width (columns past it untouched), NaN, ±inf, huge and signed-zero inputs.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn avx2_layer_equals_the_sample_major_kernel_bit_for_bit() {
+        if !Isa::Avx2Fma.is_available() {
+            eprintln!("NOTE: this CPU has no AVX2+FMA: the AVX2 layer is not tested here");
+            return;
+        }
+        let shapes = [
+            (32usize, 30usize),
+            (30, 24),
+            (24, 30),
+            (24, 12),
+            (12, 3),
+            (5, 15),
+            (15, 5),
+            (5, 2),
+            (1, 1),
+            (7, 13),
+            (3, 7),
+        ];
+        for (k, &(ni, no)) in shapes.iter().enumerate() {
+            let m = random_mlp(&[ni, no], 200 + k as u64);
+            let d = &m.layers[0];
+            for width in (0usize..=40).chain([63, 64, 65, 127, 128, 129, 300]) {
+                let (xs, ys) = (width + 3, width + 5);
+                let mut x = random_input(ni, xs, 300 + width as u64);
+                for (j, v) in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 3e38, -0.0]
+                    .into_iter()
+                    .enumerate()
+                {
+                    if width > 2 * j + 1 {
+                        x[(j % ni) * xs + 2 * j + 1] = v;
+                    }
+                }
+                for relu in [false, true] {
+                    let run =
+                        |f: unsafe fn(&Dense, *const f32, usize, *mut f32, usize, usize, bool)| {
+                            let mut y = vec![f32::from_bits(0x7fc0_1234); no * ys];
+                            // SAFETY: AVX2+FMA checked above; ni rows of stride xs ≥ width, no of ys.
+                            unsafe { f(d, x.as_ptr(), xs, y.as_mut_ptr(), ys, width, relu) };
+                            y.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+                        };
+                    let new = run(simd::layer_avx2);
+                    let old = run(simd::layer_avx2_v1);
+                    assert_eq!(new, old, "{ni}→{no} width {width} relu {relu}");
+                    for r in 0..no {
+                        assert!(
+                            new[r * ys + width..(r + 1) * ys]
+                                .iter()
+                                .all(|&b| b == 0x7fc0_1234),
+                            "{ni}→{no} width {width}: a column past the width was written"
+                        );
+                    }
+                }
             }
         }
     }

@@ -399,6 +399,74 @@ pub(super) unsafe fn fused_generator_avx2(
     }
 }
 
+// ---------------- the dense layer on AVX2: output blocks outer ----------------
+// The same 6 × 2 blocks (`block`) in the other loop order: each block of up to 6 outputs runs over
+// all the sample vectors of the call before the next block starts (the layered `layer_avx2_v1`,
+// like the AVX-512 layer, runs every output block per 16 samples). One block's weight rows are
+// then reused by the whole tile back to back. Measured in the advection (perf samples in the layer,
+// five interleaved pairs): −3.4 %, 4 of 5 pairs lower; on a cached tile the same except the 12→3
+// layer (54 → 61 GFLOP/s). Each output's arithmetic is the block's, so the bits are
+// `layer_avx2_v1`'s (tested).
+
+/// One dense layer `y = act(W·x + b)` on `width` samples (AVX2: output blocks outer).
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; `x` rows `0..in_dim` (stride `xs`) and `y` rows `0..out_dim`
+/// (stride `ys`) valid for `width` floats each and not overlapping.
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn layer_avx2(
+    d: &Dense,
+    x: *const f32,
+    xs: usize,
+    y: *mut f32,
+    ys: usize,
+    width: usize,
+    relu: bool,
+) {
+    let no = d.out_dim;
+    let mut o = 0;
+    while o < no {
+        let r = (no - o).min(6);
+        match r {
+            6 => layer_block_avx2::<6>(d, x, xs, y, ys, width, o, relu),
+            5 => layer_block_avx2::<5>(d, x, xs, y, ys, width, o, relu),
+            4 => layer_block_avx2::<4>(d, x, xs, y, ys, width, o, relu),
+            3 => layer_block_avx2::<3>(d, x, xs, y, ys, width, o, relu),
+            2 => layer_block_avx2::<2>(d, x, xs, y, ys, width, o, relu),
+            _ => layer_block_avx2::<1>(d, x, xs, y, ys, width, o, relu),
+        }
+        o += r;
+    }
+}
+
+/// Outputs `o..o + OB` of [`layer_avx2`] for all `width` samples: 16 at a time, then 8, then a
+/// masked tail (inlined into `layer_avx2`, whose target features it runs under).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn layer_block_avx2<const OB: usize>(
+    d: &Dense,
+    x: *const f32,
+    xs: usize,
+    y: *mut f32,
+    ys: usize,
+    width: usize,
+    o: usize,
+    relu: bool,
+) {
+    let mut s = 0;
+    while s + 2 * Y::N <= width {
+        block::<Y, OB, 2>(d, x, xs, y, ys, s, o, relu, Y::full());
+        s += 2 * Y::N;
+    }
+    while s + Y::N <= width {
+        block::<Y, OB, 1>(d, x, xs, y, ys, s, o, relu, Y::full());
+        s += Y::N;
+    }
+    if s < width {
+        block::<Y, OB, 0>(d, x, xs, y, ys, s, o, relu, Y::mask(width - s));
+    }
+}
+
 // ---------------- dot product (training's weight gradients) ----------------
 
 #[inline(always)]
@@ -471,6 +539,7 @@ macro_rules! entry_points {
         /// `0..out_dim` (stride `ys`) valid for `width` floats each and not overlapping.
         #[target_feature(enable = $feat)]
         #[allow(clippy::too_many_arguments)]
+        #[cfg_attr(not(test), allow(dead_code))]
         pub(super) unsafe fn $layer(
             d: &Dense,
             x: *const f32,
@@ -584,7 +653,7 @@ entry_points!(
     "avx2,fma",
     Y,
     2,
-    layer_avx2,
+    layer_avx2_v1,
     outs_avx2,
     block_avx2,
     fused_generator_avx2_v1,
