@@ -401,8 +401,8 @@ pub(super) unsafe fn fused_generator_avx2(
 
 // ---------------- the dense layer on AVX2: output blocks outer ----------------
 // The same 6 × 2 blocks (`block`) in the other loop order: each block of up to 6 outputs runs over
-// all the sample vectors of the call before the next block starts (the layered `layer_avx2_v1`,
-// like the AVX-512 layer, runs every output block per 16 samples). One block's weight rows are
+// all the sample vectors of the call before the next block starts (`layer_avx2_v1` runs every
+// output block per 16 samples, the AVX-512 layer per 64). One block's weight rows are
 // then reused by the whole tile back to back. Measured in the advection (perf samples in the layer,
 // five interleaved pairs): −3.4 %, 4 of 5 pairs lower; on a cached tile the same except the 12→3
 // layer (54 → 61 GFLOP/s). Each output's arithmetic is the block's, so the bits are
