@@ -265,6 +265,30 @@ fn neural_advect(b: divan::Bencher, n: usize) {
     });
 }
 
+/// The end of a frame's compute at 600k flakes: the compaction gather (90 % survivors in an order
+/// like the slab sort's: mostly sequential) and the writer's snapshot copy, each column in
+/// parallel chunks; run with `RAYON_NUM_THREADS=1` for the one-thread figure.
+#[divan::bench(args = ["gather", "snapshot"], sample_count = 30)]
+fn frame_end(b: divan::Bencher, what: &str) {
+    let (_, cur) = frames();
+    let n = 600_000;
+    let base = flakes(cur, n);
+    let order: Vec<u32> = (0..n as u32).filter(|i| i % 10 != 3).collect();
+    match what {
+        "gather" => {
+            let mut sc = fireflakes::flakes::GatherScratch::default();
+            b.with_inputs(|| base.clone()).bench_local_values(|mut fl| {
+                fl.gather_order_with(&order, &mut sc);
+                fl
+            });
+        }
+        _ => {
+            let mut snap = base.clone();
+            b.bench_local(|| snap.copy_from(&base));
+        }
+    }
+}
+
 /// The cheapest motion of ash one could put in the physics integrator's place (not what the tool
 /// does: a measurement of what a closed form would save): one exact relaxation per frame of
 /// `dv/dτ = k (u − v) − g up` with `u` the fire velocity at the flake's voxel and the drag rate

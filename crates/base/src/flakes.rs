@@ -122,6 +122,23 @@ pub struct GatherScratch {
     state: Vec<u8>,
 }
 
+/// Values per parallel chunk of the column copies and gathers ([`Flakes::copy_from`],
+/// [`Flakes::gather_order_with`]): large enough that a chunk's work outweighs handing it to a
+/// thread, small enough that two threads share a column of a few thousand flakes.
+pub const COPY_CHUNK: usize = 1 << 14;
+
+/// `d` becomes a copy of `s` (its buffer reused), copied in parallel chunks.
+fn par_copy<T: Copy + Default + Send + Sync>(d: &mut Vec<T>, s: &[T]) {
+    use rayon::prelude::*;
+    if d.len() < s.len() {
+        d.resize(s.len(), T::default());
+    }
+    d.truncate(s.len());
+    d.par_chunks_mut(COPY_CHUNK)
+        .zip(s.par_chunks(COPY_CHUNK))
+        .for_each(|(d, s)| d.copy_from_slice(s));
+}
+
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Flakes {
     pub px: Vec<f32>,
@@ -378,15 +395,17 @@ impl Flakes {
     }
     /// Make `self` a copy of `src`, reusing `self`'s buffers (no allocation once they are large
     /// enough): a snapshot for a writer thread without a fresh allocation per frame.
+    /// The columns are copied in parallel chunks of [`COPY_CHUNK`] values (a memory copy: the
+    /// same bytes for any thread count).
     pub fn copy_from(&mut self, src: &Flakes) {
         for (d, s) in self.f32_columns_mut().into_iter().zip(src.f32_columns()) {
-            d.clone_from(s);
+            par_copy(d, s);
         }
-        self.id.clone_from(&src.id);
+        par_copy(&mut self.id, &src.id);
         match (&mut self.spin, &src.spin) {
             (Some(d), Some(s)) => {
                 for (dc, sc) in d.columns().into_iter().zip(s.columns_ref()) {
-                    dc.clone_from(sc);
+                    par_copy(dc, sc);
                 }
             }
             (d, s) => d.clone_from(s),
@@ -405,13 +424,33 @@ impl Flakes {
     /// [`Flakes::gather_order`] through the spare columns of `scratch`: each column is gathered
     /// into a spare, then the two swap, so the old column becomes the spare of the next one — no
     /// allocation per column or frame once the spares are as long as the columns (memory: one
-    /// spare column of each type instead of a fresh vector per column per frame). The f32 columns
-    /// run one after another beside the id and state columns. The result is the same as
-    /// [`Flakes::gather_order`]'s.
+    /// spare column of each type instead of a fresh vector per column per frame). Each column is
+    /// gathered in parallel chunks of [`COPY_CHUNK`] flakes of the new order. The result is the
+    /// same as [`Flakes::gather_order`]'s, for any thread count.
     pub fn gather_order_with(&mut self, order: &[u32], scratch: &mut GatherScratch) {
-        fn pick<T: Copy>(v: &mut Vec<T>, order: &[u32], spare: &mut Vec<T>) {
-            spare.clear();
-            spare.extend(order.iter().map(|&k| v[k as usize]));
+        // each column gathered into its spare in parallel chunks of the new order (a pure
+        // gather: the same values for any thread count), then the two swap
+        fn pick<T: Copy + Default + Send + Sync>(
+            v: &mut Vec<T>,
+            order: &[u32],
+            spare: &mut Vec<T>,
+        ) {
+            use rayon::prelude::*;
+            // every value below is written: a longer spare (the previous column) is cut, a
+            // shorter one (the first call, or more flakes than before) grows once
+            if spare.len() < order.len() {
+                spare.resize(order.len(), T::default());
+            }
+            spare.truncate(order.len());
+            let src = &v[..];
+            spare
+                .par_chunks_mut(COPY_CHUNK)
+                .zip(order.par_chunks(COPY_CHUNK))
+                .for_each(|(d, o)| {
+                    for (d, &k) in d.iter_mut().zip(o) {
+                        *d = src[k as usize];
+                    }
+                });
             std::mem::swap(v, spare);
         }
         // the columns spelled out (not `f32_columns_mut`): the borrows of spin, id and state
@@ -434,19 +473,13 @@ impl Flakes {
         let sf = &mut scratch.f;
         let (id, state) = (&mut self.id, &mut self.state);
         let (sid, sst) = (&mut scratch.id, &mut scratch.state);
-        rayon::join(
-            || {
-                for c in cols.iter_mut() {
-                    pick(c, order, sf);
-                }
-            },
-            || {
-                pick(id, order, sid);
-                if let Some(s) = state {
-                    pick(s, order, sst);
-                }
-            },
-        );
+        for c in cols.iter_mut() {
+            pick(c, order, sf);
+        }
+        pick(id, order, sid);
+        if let Some(s) = state {
+            pick(s, order, sst);
+        }
     }
     /// Keep the flakes for which `keep[n]` is true, preserving order (stable compaction).
     pub fn retain_mask(&mut self, keep: &[bool]) {
@@ -750,6 +783,54 @@ mod tests {
             f.gather_order_with(&order, &mut sc);
             assert_eq!(f, want, "{n} {order:?}");
             assert!(f.check());
+        }
+    }
+
+    /// Columns of several parallel chunks: the gather and the snapshot copy on 1 and 2 threads
+    /// give what `select` and `clone` give (chunk edges, a short last chunk, a spare that grows
+    /// and one that is cut).
+    #[test]
+    fn chunked_gather_and_copy_match_the_serial_results_on_any_thread_count() {
+        let n = 3 * COPY_CHUNK + 5;
+        let mut f = Flakes::new();
+        for i in 0..n as u32 {
+            let mut k = flake(i);
+            k.v = [i as f32 * 0.25, -(i as f32), 1.0 / (1.0 + i as f32)];
+            k.age = (i % 97) as f32;
+            f.push(k);
+        }
+        f.track_spin();
+        f.track_state();
+        for i in 0..n {
+            f.spin.as_mut().unwrap().qw[i] = i as f32;
+            f.state.as_mut().unwrap()[i] = (i % 5) as u8;
+        }
+        // survivors: every third flake dropped, the rest in an order that crosses chunk edges
+        let mut order: Vec<u32> = (0..n as u32).filter(|i| i % 3 != 1).collect();
+        order.reverse();
+        order[..COPY_CHUNK + 7].sort_unstable();
+        let want = f.select(&order.iter().map(|&k| k as usize).collect::<Vec<_>>());
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut sc = GatherScratch::default();
+                let mut g = f.clone();
+                g.gather_order_with(&order, &mut sc);
+                assert_eq!(g, want, "{threads} threads");
+                // again with spares longer than the new columns
+                let mut h = f.clone();
+                h.gather_order_with(&order[..order.len() / 2], &mut sc);
+                assert_eq!(h, want.select(&(0..order.len() / 2).collect::<Vec<_>>()));
+                let mut snap = Flakes::new();
+                snap.copy_from(&f);
+                assert_eq!(snap, f);
+                snap.copy_from(&want);
+                assert_eq!(snap, want);
+                assert!(snap.check());
+            });
         }
     }
 
