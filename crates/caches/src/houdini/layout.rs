@@ -249,7 +249,8 @@ pub fn emit<S: Sink>(s: &mut S, flakes: &Flakes, meta: &CacheMeta) -> io::Result
 /// −0 and +0 the one seen first stays; then the lanes are folded in lane order the same way.
 /// This is what the earlier `f32::min` / `f32::max` loop compiled to on x86-64 (its `minnum` keeps
 /// the first operand on equal inputs), so the caches are byte-identical to it; the AVX-512 pass
-/// does the same operations on whole 16-lane groups.
+/// (16 lanes) and the AVX pass (two 8-lane halves, where AVX-512F is missing) do the same
+/// operations on whole 16-lane groups.
 fn bounds(f: &Flakes) -> [f32; 6] {
     let mut b = [0.0f32; 6];
     for (k, col) in [&f.px, &f.py, &f.pz].into_iter().enumerate() {
@@ -266,33 +267,58 @@ fn bounds(f: &Flakes) -> [f32; 6] {
 /// Lanes of [`bounds`]' column pass.
 const LANES: usize = 16;
 
+/// The vector pass [`column_bounds`] takes for the whole groups of 16 (all give the same bits).
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Pass {
+    Scalar,
+    /// Two 8-lane halves per group (AVX, where AVX-512F is missing).
+    Avx2,
+    Avx512,
+}
+
 /// One column's `(min, max)` over its finite values (`(+inf, −inf)` when there is none), with
 /// [`bounds`]' lanes and tie rule.
 fn column_bounds(col: &[f32]) -> (f32, f32) {
-    #[cfg(target_arch = "x86_64")]
-    let avx512 = std::arch::is_x86_feature_detected!("avx512f");
-    #[cfg(not(target_arch = "x86_64"))]
-    let avx512 = false;
-    column_bounds_with(col, avx512)
+    column_bounds_with(col, best_pass())
 }
 
-/// [`column_bounds`] with the AVX-512 pass or without it (`avx512` true only where AVX-512F was
-/// detected: the tests compare both ways).
-fn column_bounds_with(col: &[f32], avx512: bool) -> (f32, f32) {
+/// The fastest [`Pass`] this CPU runs (detected at run time).
+fn best_pass() -> Pass {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return Pass::Avx512;
+        }
+        if std::arch::is_x86_feature_detected!("avx") {
+            return Pass::Avx2;
+        }
+    }
+    Pass::Scalar
+}
+
+/// [`column_bounds`] with the given pass for the whole groups (a vector pass only where the CPU
+/// has it: the tests compare every pass the CPU runs with the scalar one).
+fn column_bounds_with(col: &[f32], pass: Pass) -> (f32, f32) {
     let mut lo = [f32::INFINITY; LANES];
     let mut hi = [f32::NEG_INFINITY; LANES];
     let full = col.len() / LANES * LANES;
     #[cfg(target_arch = "x86_64")]
-    let done = if avx512 {
-        // SAFETY: the callers pass true only when AVX-512F was detected at run time
-        unsafe { lanes_avx512(&col[..full], &mut lo, &mut hi) };
-        full
-    } else {
-        0
+    let done = match pass {
+        // SAFETY: `best_pass` (or a test that checked) gives a vector pass only where the CPU
+        // has its instructions
+        Pass::Avx512 => {
+            unsafe { lanes_avx512(&col[..full], &mut lo, &mut hi) };
+            full
+        }
+        Pass::Avx2 => {
+            unsafe { lanes_avx(&col[..full], &mut lo, &mut hi) };
+            full
+        }
+        Pass::Scalar => 0,
     };
     #[cfg(not(target_arch = "x86_64"))]
     let done = {
-        let _ = avx512;
+        let _ = pass;
         0
     };
     lanes_scalar(&col[done..full], &mut lo, &mut hi);
@@ -355,6 +381,38 @@ unsafe fn lanes_avx512(col: &[f32], lo: &mut [f32; LANES], hi: &mut [f32; LANES]
     }
     _mm512_storeu_ps(lo.as_mut_ptr(), l);
     _mm512_storeu_ps(hi.as_mut_ptr(), h);
+}
+
+/// [`lanes_scalar`] with AVX on two 8-lane halves per group: `vminps(x, lo)` is
+/// `x < lo ? x : lo` (the second operand on equal inputs and on NaN), blended into the lanes where
+/// `x` is finite (|x| < inf, ordered), so every lane takes exactly the scalar pass's value.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn lanes_avx(col: &[f32], lo: &mut [f32; LANES], hi: &mut [f32; LANES]) {
+    use std::arch::x86_64::*;
+    let mut l = [
+        _mm256_loadu_ps(lo.as_ptr()),
+        _mm256_loadu_ps(lo.as_ptr().add(8)),
+    ];
+    let mut h = [
+        _mm256_loadu_ps(hi.as_ptr()),
+        _mm256_loadu_ps(hi.as_ptr().add(8)),
+    ];
+    let abs = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
+    let inf = _mm256_set1_ps(f32::INFINITY);
+    for c in col.chunks_exact(LANES) {
+        for k in 0..2 {
+            // SAFETY: `c` holds 16 floats
+            let x = _mm256_loadu_ps(c.as_ptr().add(8 * k));
+            let fin = _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(x, abs), inf);
+            l[k] = _mm256_blendv_ps(l[k], _mm256_min_ps(x, l[k]), fin);
+            h[k] = _mm256_blendv_ps(h[k], _mm256_max_ps(x, h[k]), fin);
+        }
+    }
+    for k in 0..2 {
+        _mm256_storeu_ps(lo.as_mut_ptr().add(8 * k), l[k]);
+        _mm256_storeu_ps(hi.as_mut_ptr().add(8 * k), h[k]);
+    }
 }
 
 /// Write a Houdini geometry file atomically.
@@ -426,7 +484,7 @@ mod tests {
 
     /// The scalar definition (`lanes_scalar` for every group), whatever the CPU has.
     fn column_bounds_scalar(col: &[f32]) -> (f32, f32) {
-        column_bounds_with(col, false)
+        column_bounds_with(col, Pass::Scalar)
     }
 
     fn bits(p: (f32, f32)) -> (u32, u32) {
@@ -475,6 +533,14 @@ mod tests {
                     .collect();
                 let want = bits(column_bounds_scalar(&col));
                 assert_eq!(bits(column_bounds(&col)), want, "{col:?}");
+                #[cfg(target_arch = "x86_64")]
+                if std::arch::is_x86_feature_detected!("avx") {
+                    assert_eq!(
+                        bits(column_bounds_with(&col, Pass::Avx2)),
+                        want,
+                        "avx: {col:?}"
+                    );
+                }
                 assert_eq!(bits(column_bounds_old(&col)), want, "old loop: {col:?}");
                 checked += 1;
             }
@@ -494,6 +560,32 @@ mod tests {
         assert_eq!(
             column_bounds(&[f32::NAN; 20]),
             (f32::INFINITY, f32::NEG_INFINITY)
+        );
+    }
+
+    #[test]
+    fn column_bounds_take_the_avx_pass_on_a_cpu_without_avx512() {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx") {
+            if !std::arch::is_x86_feature_detected!("avx512f") {
+                assert_eq!(best_pass(), Pass::Avx2);
+            }
+            let col: Vec<f32> = (0..64).map(|i| (i as f32 - 20.0) * 0.5).collect();
+            let mut lo = [f32::INFINITY; LANES];
+            let mut hi = [f32::NEG_INFINITY; LANES];
+            // SAFETY: AVX detected
+            unsafe { lanes_avx(&col, &mut lo, &mut hi) };
+            for i in 0..LANES {
+                assert_eq!(lo[i], col[i]);
+                assert_eq!(hi[i], col[48 + i]);
+            }
+            return;
+        }
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "\n*** SKIPPED column_bounds_take_the_avx_pass_on_a_cpu_without_avx512: this CPU lacks \
+             AVX (only the scalar pass was checked) ***\n"
         );
     }
 
