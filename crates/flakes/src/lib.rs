@@ -14,5 +14,6 @@ pub mod evaluate;
 pub mod neural;
 pub mod pipeline;
 pub mod plot;
+mod survive;
 pub mod train;
 mod vfield;

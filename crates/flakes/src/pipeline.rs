@@ -186,36 +186,21 @@ impl State {
     }
 }
 
-/// The slab (z voxel layer, clamped into the grid) of a world z in `fire`'s grid, and the slab
-/// count.
-fn slab_fn(fire: &FireFrame) -> (impl Fn(f32) -> u32 + Sync, usize) {
-    let nz = fire.dims.as_array()[2].max(1);
-    let t = &fire.transform;
-    let oz = (t.origin[2] / t.voxel_size[2] + fire.bbox.min[2] as f64) as f32;
-    let iz = (1.0 / t.voxel_size[2]) as f32;
-    let zmax = (nz - 1) as u32;
-    // floor clamped into 0..=zmax (NaN → 0) without the libm floor
-    (
-        move |z: f32| ((z * iz - oz + 0.5).max(0.0) as u32).min(zmax),
-        nz,
-    )
-}
-
 /// Puts `fl` in the order a frame of the pipeline leaves its survivors in ([`slab_order`] in
 /// `fire`'s grid), e.g. for benchmarks of seeded flakes.
 pub fn sort_by_slab(fire: &FireFrame, fl: &mut Flakes) {
-    let (slab, nz) = slab_fn(fire);
+    let slab = Slab::of_frame(fire);
     let slabs: Vec<u32> = fl
         .pz
         .par_iter()
         .with_min_len(4096)
-        .map(|&z| slab(z))
+        .map(|&z| slab.of(z))
         .collect();
-    fl.gather_order(&slab_order(&slabs, nz));
+    fl.gather_order(&slab_order(&slabs, slab.nz));
 }
 
-/// Slab of a flake that dies this frame.
-pub const DEAD_SLAB: u32 = u32::MAX;
+pub use crate::survive::DEAD_SLAB;
+use crate::survive::{Cols, Slab, Survival};
 
 /// The flakes' new order after a frame: the survivors (slab ≠ [`DEAD_SLAB`]) sorted by slab with a
 /// stable counting sort (within a slab, the previous order). The order is a function of the flake
@@ -450,33 +435,38 @@ fn step_impl(
     let kill_ash = em.ash == ember::AshMode::Kill;
     // one pass: the slab (z voxel layer of this frame's grid) of every surviving flake, or
     // `DEAD_SLAB` for a flake that dies; then a stable counting sort by slab is the compaction
-    let (slab, nz) = slab_fn(&fire);
+    let rule = Survival {
+        lo: domain.min,
+        hi: domain.max,
+        min2,
+        kill_ash,
+        slab: Slab::of_frame(&fire),
+    };
     let mut sc = std::mem::take(&mut state.scratch);
-    (0..fl.len())
-        .into_par_iter()
-        .with_min_len(4096)
-        .map(|n| {
-            let p = [fl.px[n], fl.py[n], fl.pz[n]];
-            let s2 = fl.vx[n] * fl.vx[n] + fl.vy[n] * fl.vy[n] + fl.vz[n] * fl.vz[n];
-            let st = fl.state_of(n);
-            // stuck flakes rest on their surface: they die by age, not by speed
-            let moving = s2 >= min2 || st & flake_state::STUCK != 0;
-            let gone = st & flake_state::DEAD != 0 || (kill_ash && st & flake_state::ASH != 0);
-            // NaN state never survives
-            let keep = domain.contains(p)
-                && moving
-                && !gone
-                && fl.age[n] < fl.life[n]
-                && fl.temperature[n].is_finite();
-            if keep {
-                slab(p[2])
-            } else {
-                DEAD_SLAB
-            }
-        })
-        .collect_into_vec(&mut sc.gather.id);
+    // in parallel chunks of the columns (the same slabs for any thread count)
+    let n = fl.len();
+    sc.gather.id.resize(n, 0);
+    sc.gather.id.truncate(n);
+    const KEEP_CHUNK: usize = 4096;
+    sc.gather
+        .id
+        .par_chunks_mut(KEEP_CHUNK)
+        .enumerate()
+        .for_each(|(k, out)| {
+            let r = k * KEEP_CHUNK..k * KEEP_CHUNK + out.len();
+            let cols = Cols {
+                p: [&fl.px[r.clone()], &fl.py[r.clone()], &fl.pz[r.clone()]],
+                v: [&fl.vx[r.clone()], &fl.vy[r.clone()], &fl.vz[r.clone()]],
+                age: &fl.age[r.clone()],
+                life: &fl.life[r.clone()],
+                temperature: &fl.temperature[r.clone()],
+                state: fl.state.as_deref().map(|s| &s[r.clone()]),
+            };
+            // the vector loop where the CPU has it (the same slabs)
+            rule.pass(&cols, out, true);
+        });
     let before = fl.len();
-    slab_order_into(&sc.gather.id, nz, &mut sc.order);
+    slab_order_into(&sc.gather.id, rule.slab.nz, &mut sc.order);
     state.flakes.gather_order_with(&sc.order, &mut sc.gather);
     state.scratch = sc;
     let died = (before - state.flakes.len()) as u64;
@@ -790,8 +780,8 @@ mod tests {
         assert_eq!(st.next_id as u64, total);
         // survivors are in slab order (z layer of the last frame's grid; within a slab the
         // previous frame's order); ids are unique
-        let (slab, _) = slab_fn(&plume_frame(&pp, 12));
-        let slabs: Vec<u32> = st.flakes.pz.iter().map(|&z| slab(z)).collect();
+        let slab = Slab::of_frame(&plume_frame(&pp, 12));
+        let slabs: Vec<u32> = st.flakes.pz.iter().map(|&z| slab.of(z)).collect();
         assert!(slabs.windows(2).all(|w| w[0] <= w[1]), "not in slab order");
         assert!(
             slabs
