@@ -1086,7 +1086,13 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     fn avx2_layer_equals_the_sample_major_kernel_bit_for_bit() {
         if !Isa::Avx2Fma.is_available() {
-            eprintln!("NOTE: this CPU has no AVX2+FMA: the AVX2 layer is not tested here");
+            // straight to the process's stderr (libtest captures eprintln! of a passing test)
+            use std::io::Write;
+            let _ = writeln!(
+                std::io::stderr(),
+                "\n*** SKIPPED avx2_layer_equals_the_sample_major_kernel_bit_for_bit: this CPU \
+                 lacks AVX2+FMA ***\n"
+            );
             return;
         }
         let shapes = [
