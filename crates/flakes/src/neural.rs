@@ -2078,9 +2078,9 @@ impl Stencil<'_> {
             st.iter().min().copied().unwrap_or(0),
             st.iter().max().copied().unwrap_or(0),
         );
-        let (lo, hi) = pad
-            .iter()
-            .fold((u32::MAX, 0), |(a, b), &x| (a.min(x), b.max(x)));
+        // two plain folds (they vectorise; one fold of a pair did not)
+        let lo = pad.iter().fold(u32::MAX, |a, &x| a.min(x));
+        let hi = pad.iter().fold(0, |a, &x| a.max(x));
         if lo as isize + omin < 0 || hi as isize + omax >= field.f4.len() as isize {
             return 0;
         }
