@@ -130,10 +130,8 @@ pub const COPY_CHUNK: usize = 1 << 14;
 /// `d` becomes a copy of `s` (its buffer reused), copied in parallel chunks.
 fn par_copy<T: Copy + Default + Send + Sync>(d: &mut Vec<T>, s: &[T]) {
     use rayon::prelude::*;
-    if d.len() < s.len() {
-        d.resize(s.len(), T::default());
-    }
-    d.truncate(s.len());
+    // every value is written below: `resize` only cuts, or grows once
+    d.resize(s.len(), T::default());
     d.par_chunks_mut(COPY_CHUNK)
         .zip(s.par_chunks(COPY_CHUNK))
         .for_each(|(d, s)| d.copy_from_slice(s));
@@ -438,10 +436,7 @@ impl Flakes {
             use rayon::prelude::*;
             // every value below is written: a longer spare (the previous column) is cut, a
             // shorter one (the first call, or more flakes than before) grows once
-            if spare.len() < order.len() {
-                spare.resize(order.len(), T::default());
-            }
-            spare.truncate(order.len());
+            spare.resize(order.len(), T::default());
             let src = &v[..];
             spare
                 .par_chunks_mut(COPY_CHUNK)

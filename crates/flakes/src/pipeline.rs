@@ -446,7 +446,6 @@ fn step_impl(
     // in parallel chunks of the columns (the same slabs for any thread count)
     let n = fl.len();
     sc.gather.id.resize(n, 0);
-    sc.gather.id.truncate(n);
     const KEEP_CHUNK: usize = 4096;
     sc.gather
         .id

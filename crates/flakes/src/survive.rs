@@ -139,9 +139,23 @@ impl Survival {
         }
         let n = out.len();
         let full = n / 8 * 8;
-        let ld = |s: &[f32], i: usize| _mm256_loadu_ps(s.as_ptr().add(i));
-        let lo = self.lo.map(|x| _mm256_set1_ps(x));
-        let hi = self.hi.map(|x| _mm256_set1_ps(x));
+        // a macro, not a closure: a closure does not inherit `target_feature` (its intrinsics
+        // would be calls)
+        macro_rules! ld {
+            ($s:expr, $i:expr) => {
+                _mm256_loadu_ps($s.as_ptr().add($i))
+            };
+        }
+        let lo = [
+            _mm256_set1_ps(self.lo[0]),
+            _mm256_set1_ps(self.lo[1]),
+            _mm256_set1_ps(self.lo[2]),
+        ];
+        let hi = [
+            _mm256_set1_ps(self.hi[0]),
+            _mm256_set1_ps(self.hi[1]),
+            _mm256_set1_ps(self.hi[2]),
+        ];
         let min2 = _mm256_set1_ps(self.min2);
         let abs = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
         let inf = _mm256_set1_ps(f32::INFINITY);
@@ -161,8 +175,8 @@ impl Survival {
         let zi = _mm256_setzero_si256();
         let mut i = 0;
         while i < full {
-            let (x, y, z) = (ld(c.p[0], i), ld(c.p[1], i), ld(c.p[2], i));
-            let (vx, vy, vz) = (ld(c.v[0], i), ld(c.v[1], i), ld(c.v[2], i));
+            let (x, y, z) = (ld!(c.p[0], i), ld!(c.p[1], i), ld!(c.p[2], i));
+            let (vx, vy, vz) = (ld!(c.v[0], i), ld!(c.v[1], i), ld!(c.v[2], i));
             let s2 = _mm256_add_ps(
                 _mm256_add_ps(_mm256_mul_ps(vx, vx), _mm256_mul_ps(vy, vy)),
                 _mm256_mul_ps(vz, vz),
@@ -175,9 +189,9 @@ impl Survival {
             keep = _mm256_and_ps(keep, _mm256_cmp_ps::<_CMP_LE_OQ>(z, hi[2]));
             keep = _mm256_and_ps(
                 keep,
-                _mm256_cmp_ps::<_CMP_LT_OQ>(ld(c.age, i), ld(c.life, i)),
+                _mm256_cmp_ps::<_CMP_LT_OQ>(ld!(c.age, i), ld!(c.life, i)),
             );
-            let t = ld(c.temperature, i);
+            let t = ld!(c.temperature, i);
             keep = _mm256_and_ps(
                 keep,
                 _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(t, abs), inf),
