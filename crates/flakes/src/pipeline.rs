@@ -436,8 +436,7 @@ fn step_impl(
     // one pass: the slab (z voxel layer of this frame's grid) of every surviving flake, or
     // `DEAD_SLAB` for a flake that dies; then a stable counting sort by slab is the compaction
     let rule = Survival {
-        lo: domain.min,
-        hi: domain.max,
+        domain,
         min2,
         kill_ash,
         slab: Slab::of_frame(&fire),

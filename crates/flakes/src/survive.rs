@@ -3,6 +3,7 @@
 //! every input: the same comparisons (ordered: NaN fails each), the same `vx·vx + vy·vy + vz·vz`
 //! (multiplies then adds, no FMA) and the same clamped truncation.
 
+use crate::pipeline::Bounds;
 use fireflakes_base::field::FireFrame;
 use fireflakes_base::flakes::state as flake_state;
 
@@ -54,8 +55,7 @@ impl Slab {
 #[derive(Clone, Copy, Debug)]
 pub struct Survival {
     /// The domain box (inclusive).
-    pub lo: [f32; 3],
-    pub hi: [f32; 3],
+    pub domain: Bounds,
     /// The square of the minimum speed.
     pub min2: f32,
     /// Ash dies (`--ash kill`).
@@ -84,11 +84,12 @@ impl Survival {
         // stuck flakes rest on their surface: they die by age, not by speed
         let moving = (s2 >= self.min2) | (st & flake_state::STUCK != 0);
         let gone = (st & flake_state::DEAD != 0) | (self.kill_ash & (st & flake_state::ASH != 0));
-        let (lo, hi) = (self.lo, self.hi);
-        let inside =
-            (x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1]) & (z >= lo[2]) & (z <= hi[2]);
         // NaN state never survives
-        let keep = inside & moving & !gone & (c.age[i] < c.life[i]) & c.temperature[i].is_finite();
+        let keep = self.domain.contains([x, y, z])
+            & moving
+            & !gone
+            & (c.age[i] < c.life[i])
+            & c.temperature[i].is_finite();
         if keep {
             self.slab.of(z)
         } else {
@@ -146,15 +147,17 @@ impl Survival {
                 _mm256_loadu_ps($s.as_ptr().add($i))
             };
         }
+        // `Bounds::contains` as ordered comparisons (NaN fails each)
+        let (b0, b1) = (self.domain.min, self.domain.max);
         let lo = [
-            _mm256_set1_ps(self.lo[0]),
-            _mm256_set1_ps(self.lo[1]),
-            _mm256_set1_ps(self.lo[2]),
+            _mm256_set1_ps(b0[0]),
+            _mm256_set1_ps(b0[1]),
+            _mm256_set1_ps(b0[2]),
         ];
         let hi = [
-            _mm256_set1_ps(self.hi[0]),
-            _mm256_set1_ps(self.hi[1]),
-            _mm256_set1_ps(self.hi[2]),
+            _mm256_set1_ps(b1[0]),
+            _mm256_set1_ps(b1[1]),
+            _mm256_set1_ps(b1[2]),
         ];
         let min2 = _mm256_set1_ps(self.min2);
         let abs = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
@@ -288,8 +291,10 @@ mod tests {
                     [(None, false), (Some(&st[..]), false), (Some(&st[..]), true)]
                 {
                     let rule = Survival {
-                        lo: [0.0, -0.1, 0.0],
-                        hi: [1.5, 1.4, 6.0],
+                        domain: Bounds {
+                            min: [0.0, -0.1, 0.0],
+                            max: [1.5, 1.4, 6.0],
+                        },
                         min2: if round % 3 == 0 { 0.0 } else { 0.2f32 * 0.2 },
                         kill_ash,
                         slab,
@@ -312,7 +317,8 @@ mod tests {
                         let b = state.map_or(0, |s| s[i]);
                         let q = [p[0][i], p[1][i], p[2][i]];
                         let s2 = v[0][i] * v[0][i] + v[1][i] * v[1][i] + v[2][i] * v[2][i];
-                        let keep = (0..3).all(|a| q[a] >= rule.lo[a] && q[a] <= rule.hi[a])
+                        let keep = (0..3)
+                            .all(|a| q[a] >= rule.domain.min[a] && q[a] <= rule.domain.max[a])
                             && (s2 >= rule.min2 || b & flake_state::STUCK != 0)
                             && b & flake_state::DEAD == 0
                             && !(kill_ash && b & flake_state::ASH != 0)
