@@ -46,6 +46,34 @@ fn flakes(f: &FireFrame, n: usize) -> Flakes {
     fl
 }
 
+/// The advection context every bench here uses: frame 41 of the plume, seed 7, 24 fps, the
+/// paper's 4 substeps.
+fn ctx<'a>(
+    fire: &'a FireFrame,
+    collider: Option<&'a fireflakes::ember::collide::Collider>,
+    forces: Option<&'a fireflakes::ember::Forces>,
+) -> AdvectContext<'a> {
+    AdvectContext {
+        frame: 41,
+        seed: 7,
+        dt: 1.0 / 24.0,
+        substeps: 4,
+        fire,
+        collider,
+        forces,
+    }
+}
+
+/// The neural advector with `models/per-frame-local.safetensors` (L2).
+fn l2_advector() -> fireflakes::neural::NeuralAdvector {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/models/per-frame-local.safetensors"
+    );
+    let model = fireflakes::nn::Model::load(std::path::Path::new(path)).expect("the L2 model file");
+    fireflakes::neural::NeuralAdvector::new(std::sync::Arc::new(model))
+}
+
 #[divan::bench]
 fn birth(b: divan::Bencher) {
     let (prev, cur) = frames();
@@ -89,15 +117,7 @@ fn advect_voxel_order(b: divan::Bencher, n: usize) {
 fn advect_with(b: divan::Bencher, n: usize, sorted: bool) {
     let (_, cur) = frames();
     let adv = PhysicsAdvector::new(MotionParams::default());
-    let ctx = AdvectContext {
-        frame: 41,
-        seed: 7,
-        dt: 1.0 / 24.0,
-        substeps: 4,
-        fire: cur,
-        collider: None,
-        forces: None,
-    };
+    let ctx = ctx(cur, None, None);
     let mut base = flakes(cur, n);
     if sorted {
         let key = |i: usize| {
@@ -153,15 +173,7 @@ fn ember_term(b: divan::Bencher, term: &str) {
     .unwrap();
     let collider = (term == "collision")
         .then(|| Collider::new(&sphere, None, 1.0 / 24.0, CollisionParams::default()));
-    let ctx = AdvectContext {
-        frame: 41,
-        seed: 7,
-        dt: 1.0 / 24.0,
-        substeps: 4,
-        fire: cur,
-        collider: collider.as_ref(),
-        forces: forces.as_ref(),
-    };
+    let ctx = ctx(cur, collider.as_ref(), forces.as_ref());
     let mut base = flakes(cur, 50_000);
     if ash || collider.is_some() || term == "life_cycle" {
         base.track_state();
@@ -199,26 +211,12 @@ fn ember_term(b: divan::Bencher, term: &str) {
 #[divan::bench(args = [0.0, 0.5, 1.0])]
 fn neural_ash(b: divan::Bencher, ash: f64) {
     use fireflakes::ember::{EmberParams, Forces};
-    use fireflakes::neural::NeuralAdvector;
     let (_, cur) = frames();
-    let path = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/models/per-frame-local.safetensors"
-    );
-    let model = fireflakes::nn::Model::load(std::path::Path::new(path)).expect("the L2 model file");
-    let mut adv = NeuralAdvector::new(std::sync::Arc::new(model));
+    let mut adv = l2_advector();
     adv.ash_motion = fireflakes::neural::AshMotion::Physics;
     let m = MotionParams::default();
     let forces = Forces::for_frame(&EmberParams::ember(), &m, 7, 1.7, true);
-    let ctx = AdvectContext {
-        frame: 41,
-        seed: 7,
-        dt: 1.0 / 24.0,
-        substeps: 4,
-        fire: cur,
-        collider: None,
-        forces: forces.as_ref(),
-    };
+    let ctx = ctx(cur, None, forces.as_ref());
     let n = 50_000;
     let mut base = flakes(cur, n);
     base.track_state();
@@ -240,23 +238,9 @@ fn neural_ash(b: divan::Bencher, ash: f64) {
 /// the padded field is built every call (its per-frame cost is in these rows).
 #[divan::bench(args = [100_000, 1_000_000], sample_count = 20)]
 fn neural_advect(b: divan::Bencher, n: usize) {
-    use fireflakes::neural::NeuralAdvector;
     let (_, cur) = frames();
-    let path = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/models/per-frame-local.safetensors"
-    );
-    let model = fireflakes::nn::Model::load(std::path::Path::new(path)).expect("the L2 model file");
-    let adv = NeuralAdvector::new(std::sync::Arc::new(model));
-    let ctx = AdvectContext {
-        frame: 41,
-        seed: 7,
-        dt: 1.0 / 24.0,
-        substeps: 4,
-        fire: cur,
-        collider: None,
-        forces: None,
-    };
+    let adv = l2_advector();
+    let ctx = ctx(cur, None, None);
     let mut base = flakes(cur, n);
     fireflakes::pipeline::sort_by_slab(cur, &mut base);
     b.with_inputs(|| base.clone()).bench_local_values(|mut fl| {
