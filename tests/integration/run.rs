@@ -382,13 +382,17 @@ fn a_resume_across_frames_not_on_disk_continues_and_across_frames_on_disk_is_ref
     // and the next run (9), so it continues, byte for byte the one run of `--frames 1,4,9`
     let d = tempfile::tempdir().unwrap();
     let full = scene(d.path(), 12);
-    let sparse = d.path().join("sparse");
-    std::fs::create_dir(&sparse).unwrap();
-    for k in [1, 4, 9] {
-        let name = format!("fire.{k:04}.vdb");
-        std::fs::copy(d.path().join(&name), sparse.join(&name)).unwrap();
-    }
-    let sparse = sparse.join("fire.$F4.vdb").to_string_lossy().into_owned();
+    // the scene's frames `ks` copied into the folder `name`, as an input pattern
+    let copy = |name: &str, ks: &mut dyn Iterator<Item = i32>| {
+        let dir = d.path().join(name);
+        std::fs::create_dir(&dir).unwrap();
+        for k in ks {
+            let f = format!("fire.{k:04}.vdb");
+            std::fs::copy(d.path().join(&f), dir.join(&f)).unwrap();
+        }
+        dir.join("fire.$F4.vdb").to_string_lossy().into_owned()
+    };
+    let sparse = copy("sparse", &mut [1, 4, 9].into_iter());
     let one = d.path().join("one");
     ok(&run(&sparse, &one, &["--frames", "1,4,9"]));
     let ck = d.path().join("ck").to_string_lossy().into_owned();
@@ -425,13 +429,7 @@ fn a_resume_across_frames_not_on_disk_continues_and_across_frames_on_disk_is_ref
     assert!(e.contains("frame(s) 5..=8 were never run"), "{e}");
     // a dense run continuing past frames absent on disk (deleted, or not written yet) is refused
     // by its step: only a run that was already sparse is continued across what the disk lacks
-    let holed = d.path().join("holed");
-    std::fs::create_dir(&holed).unwrap();
-    for k in (1..=12).filter(|k| !(6..=7).contains(k)) {
-        let name = format!("fire.{k:04}.vdb");
-        std::fs::copy(d.path().join(&name), holed.join(&name)).unwrap();
-    }
-    let holed = holed.join("fire.$F4.vdb").to_string_lossy().into_owned();
+    let holed = copy("holed", &mut (1..=12).filter(|k| !(6..=7).contains(k)));
     let ck3 = d.path().join("ck3").to_string_lossy().into_owned();
     let out3 = d.path().join("holed-out");
     ok(&run(
