@@ -325,39 +325,9 @@ unsafe fn generator2<V: Lanes, const MASKED: bool>(
         *hp.add(o) = [V::max(a[0], z), V::max(a[1], z)];
     }
     let h1 = h1.assume_init();
-    // 15 → 5
-    let mut h2 = [[z; 2]; 5];
-    for (o, a) in h2.iter_mut().enumerate() {
-        let bo = V::splat(*b1.add(o));
-        *a = [bo, bo];
-    }
-    for (i, hi) in h1.iter().enumerate() {
-        for (o, a) in h2.iter_mut().enumerate() {
-            let w = V::splat(*w1.add(o * 15 + i));
-            for (ak, hk) in a.iter_mut().zip(hi) {
-                *ak = V::fma(w, *hk, *ak);
-            }
-        }
-    }
-    for a in h2.iter_mut() {
-        for ak in a.iter_mut() {
-            *ak = V::max(*ak, z);
-        }
-    }
-    // 5 → 2
-    let mut out = [[z; 2]; 2];
-    for (o, a) in out.iter_mut().enumerate() {
-        let bo = V::splat(*b2.add(o));
-        *a = [bo, bo];
-    }
-    for (i, hi) in h2.iter().enumerate() {
-        for (o, a) in out.iter_mut().enumerate() {
-            let w = V::splat(*w2.add(o * 5 + i));
-            for (ak, hk) in a.iter_mut().zip(hi) {
-                *ak = V::fma(w, *hk, *ak);
-            }
-        }
-    }
+    // 15 → 5 and 5 → 2, inputs outer
+    let h2 = dense_pairs::<V, 15, 5>(w1, b1, &h1, true);
+    let out = dense_pairs::<V, 5, 2>(w2, b2, &h2, false);
     for (o, a) in out.iter().enumerate() {
         for (k, ak) in a.iter().enumerate() {
             let p = y.add(o * ys + k * V::N);
@@ -368,6 +338,39 @@ unsafe fn generator2<V: Lanes, const MASKED: bool>(
             }
         }
     }
+}
+
+/// One dense layer `I → O` on two vectors of samples with the inputs outer and every output ×
+/// vector inner (`2·O` FMA chains): each output still starts from its bias and adds
+/// `fma(w_i, x_i, acc)` for i = 0, 1, … in order, then ReLU as `max(acc, 0)` when `relu`.
+#[inline(always)]
+unsafe fn dense_pairs<V: Lanes, const I: usize, const O: usize>(
+    w: *const f32,
+    b: *const f32,
+    x: &[[V; 2]; I],
+    relu: bool,
+) -> [[V; 2]; O] {
+    let mut acc = [[V::zero(); 2]; O];
+    for (o, a) in acc.iter_mut().enumerate() {
+        let bo = V::splat(*b.add(o));
+        *a = [bo, bo];
+    }
+    for (i, xi) in x.iter().enumerate() {
+        for (o, a) in acc.iter_mut().enumerate() {
+            let wv = V::splat(*w.add(o * I + i));
+            for (ak, xk) in a.iter_mut().zip(xi) {
+                *ak = V::fma(wv, *xk, *ak);
+            }
+        }
+    }
+    if relu {
+        for a in acc.iter_mut() {
+            for ak in a.iter_mut() {
+                *ak = V::max(*ak, V::zero());
+            }
+        }
+    }
+    acc
 }
 
 /// The generator shape 5→15→5→2 on AVX2: 16 samples per pass ([`generator2`]), a tail of up to 8
