@@ -563,6 +563,25 @@ mod tests {
         );
     }
 
+    /// A vector pass over four groups of an increasing column leaves the first group in `lo` and
+    /// the last in `hi`, lane by lane.
+    ///
+    /// # Safety
+    /// The CPU has the pass's instructions.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn assert_takes_the_groups(
+        pass: unsafe fn(&[f32], &mut [f32; LANES], &mut [f32; LANES]),
+    ) {
+        let col: Vec<f32> = (0..64).map(|i| (i as f32 - 20.0) * 0.5).collect();
+        let mut lo = [f32::INFINITY; LANES];
+        let mut hi = [f32::NEG_INFINITY; LANES];
+        pass(&col, &mut lo, &mut hi);
+        for i in 0..LANES {
+            assert_eq!(lo[i], col[i]);
+            assert_eq!(hi[i], col[48 + i]);
+        }
+    }
+
     #[test]
     fn column_bounds_take_the_avx_pass_on_a_cpu_without_avx512() {
         #[cfg(target_arch = "x86_64")]
@@ -570,15 +589,8 @@ mod tests {
             if !std::arch::is_x86_feature_detected!("avx512f") {
                 assert_eq!(best_pass(), Pass::Avx2);
             }
-            let col: Vec<f32> = (0..64).map(|i| (i as f32 - 20.0) * 0.5).collect();
-            let mut lo = [f32::INFINITY; LANES];
-            let mut hi = [f32::NEG_INFINITY; LANES];
             // SAFETY: AVX detected
-            unsafe { lanes_avx(&col, &mut lo, &mut hi) };
-            for i in 0..LANES {
-                assert_eq!(lo[i], col[i]);
-                assert_eq!(hi[i], col[48 + i]);
-            }
+            unsafe { assert_takes_the_groups(lanes_avx) };
             return;
         }
         use std::io::Write;
@@ -593,15 +605,8 @@ mod tests {
     fn column_bounds_take_the_avx512_pass_when_the_cpu_has_it() {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx512f") {
-            let col: Vec<f32> = (0..64).map(|i| (i as f32 - 20.0) * 0.5).collect();
-            let mut lo = [f32::INFINITY; LANES];
-            let mut hi = [f32::NEG_INFINITY; LANES];
             // SAFETY: AVX-512F detected
-            unsafe { lanes_avx512(&col, &mut lo, &mut hi) };
-            for i in 0..LANES {
-                assert_eq!(lo[i], col[i]);
-                assert_eq!(hi[i], col[48 + i]);
-            }
+            unsafe { assert_takes_the_groups(lanes_avx512) };
             return;
         }
         // straight to the process's stderr (libtest captures eprintln! of a passing test)
