@@ -1028,6 +1028,42 @@ mod tests {
         }
     }
 
+    /// The widths the exact kernel tests run: every width up to 40 (full passes, masked
+    /// vectors, short tails) and widths around the tile.
+    fn exact_widths() -> impl Iterator<Item = usize> {
+        (0usize..=40).chain([63, 64, 65, 127, 128, 129, 300])
+    }
+
+    /// `rows` random input rows of stride `xs` with NaN, ±inf, a huge value and −0 placed inside
+    /// the first `width` columns (as many as fit).
+    fn hostile_input(rows: usize, xs: usize, width: usize, seed: u64) -> Vec<f32> {
+        let mut x = random_input(rows, xs, seed);
+        for (k, v) in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 3e38, -0.0]
+            .into_iter()
+            .enumerate()
+        {
+            if width > 2 * k + 1 {
+                x[(k % rows) * xs + 2 * k + 1] = v;
+            }
+        }
+        x
+    }
+
+    /// The bits the exact tests fill the outputs with before a kernel runs.
+    const UNWRITTEN: u32 = 0x7fc0_1234;
+
+    /// Output rows of stride `ys` (as bits) hold [`UNWRITTEN`] past column `width`.
+    fn assert_past_width_unwritten(y: &[u32], ys: usize, width: usize, what: &str) {
+        for r in 0..y.len() / ys {
+            assert!(
+                y[r * ys + width..(r + 1) * ys]
+                    .iter()
+                    .all(|&b| b == UNWRITTEN),
+                "{what} width {width}: a column past the width was written"
+            );
+        }
+    }
+
     /// The AVX2 generator (two vectors per pass, `simd::generator2`) against the one-vector
     /// kernel it replaced (`fused3`), bit for bit: every width up to 40 (the 16-sample passes, a
     /// masked second vector, a tail of ≤ 8 on one vector), widths around the tile, row strides
@@ -1046,20 +1082,11 @@ mod tests {
             return;
         }
         let m = random_mlp(&[5, 15, 5, 2], 21);
-        let widths = (0usize..=40).chain([63, 64, 65, 127, 128, 129, 300]);
-        for width in widths {
+        for width in exact_widths() {
             let (xs, ys) = (width + 3, width + 5);
-            let mut x = random_input(5, xs, 100 + width as u64);
-            for (k, v) in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 3e38, -0.0]
-                .into_iter()
-                .enumerate()
-            {
-                if width > 2 * k + 1 {
-                    x[(k % 5) * xs + 2 * k + 1] = v;
-                }
-            }
+            let x = hostile_input(5, xs, width, 100 + width as u64);
             let run = |f: unsafe fn(&Mlp, *const f32, usize, *mut f32, usize, usize)| {
-                let mut y = vec![f32::from_bits(0x7fc0_1234); 2 * ys];
+                let mut y = vec![f32::from_bits(UNWRITTEN); 2 * ys];
                 // SAFETY: AVX2+FMA checked above; 5 rows of stride xs ≥ width, 2 of stride ys.
                 unsafe { f(&m, x.as_ptr(), xs, y.as_mut_ptr(), ys, width) };
                 y.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
@@ -1067,14 +1094,7 @@ mod tests {
             let new = run(simd::fused_generator_avx2);
             let old = run(simd::fused_generator_avx2_v1);
             assert_eq!(new, old, "width {width}");
-            for r in 0..2 {
-                assert!(
-                    new[r * ys + width..(r + 1) * ys]
-                        .iter()
-                        .all(|&b| b == 0x7fc0_1234),
-                    "width {width}: a column past the width was written"
-                );
-            }
+            assert_past_width_unwritten(&new, ys, width, "generator");
         }
     }
 
@@ -1111,21 +1131,13 @@ mod tests {
         for (k, &(ni, no)) in shapes.iter().enumerate() {
             let m = random_mlp(&[ni, no], 200 + k as u64);
             let d = &m.layers[0];
-            for width in (0usize..=40).chain([63, 64, 65, 127, 128, 129, 300]) {
+            for width in exact_widths() {
                 let (xs, ys) = (width + 3, width + 5);
-                let mut x = random_input(ni, xs, 300 + width as u64);
-                for (j, v) in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 3e38, -0.0]
-                    .into_iter()
-                    .enumerate()
-                {
-                    if width > 2 * j + 1 {
-                        x[(j % ni) * xs + 2 * j + 1] = v;
-                    }
-                }
+                let x = hostile_input(ni, xs, width, 300 + width as u64);
                 for relu in [false, true] {
                     let run =
                         |f: unsafe fn(&Dense, *const f32, usize, *mut f32, usize, usize, bool)| {
-                            let mut y = vec![f32::from_bits(0x7fc0_1234); no * ys];
+                            let mut y = vec![f32::from_bits(UNWRITTEN); no * ys];
                             // SAFETY: AVX2+FMA checked above; ni rows of stride xs ≥ width, no of ys.
                             unsafe { f(d, x.as_ptr(), xs, y.as_mut_ptr(), ys, width, relu) };
                             y.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
@@ -1133,14 +1145,7 @@ mod tests {
                     let new = run(simd::layer_avx2);
                     let old = run(simd::layer_avx2_v1);
                     assert_eq!(new, old, "{ni}→{no} width {width} relu {relu}");
-                    for r in 0..no {
-                        assert!(
-                            new[r * ys + width..(r + 1) * ys]
-                                .iter()
-                                .all(|&b| b == 0x7fc0_1234),
-                            "{ni}→{no} width {width}: a column past the width was written"
-                        );
-                    }
+                    assert_past_width_unwritten(&new, ys, width, &format!("{ni}→{no}"));
                 }
             }
         }
