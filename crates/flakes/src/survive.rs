@@ -27,12 +27,21 @@ pub struct Slab {
 
 impl Slab {
     pub fn of_frame(fire: &FireFrame) -> Slab {
-        let nz = fire.dims.as_array()[2].max(1);
         let t = &fire.transform;
+        Slab::new(
+            (1.0 / t.voxel_size[2]) as f32,
+            (t.origin[2] / t.voxel_size[2] + fire.bbox.min[2] as f64) as f32,
+            fire.dims.as_array()[2],
+        )
+    }
+
+    /// The slab of `q = z·iz − oz + ½` in a grid of `nz` layers (at least one).
+    fn new(iz: f32, oz: f32, nz: usize) -> Slab {
+        let nz = nz.max(1);
         let zmax = (nz - 1) as u32;
         Slab {
-            iz: (1.0 / t.voxel_size[2]) as f32,
-            oz: (t.origin[2] / t.voxel_size[2] + fire.bbox.min[2] as f64) as f32,
+            iz,
+            oz,
             zmax,
             zmaxf: zmax as f32,
             exact: zmax < 1 << 24,
@@ -245,14 +254,7 @@ mod tests {
             s ^= s << 5;
             s
         };
-        let slab = Slab {
-            iz: 10.0,
-            oz: 0.25,
-            zmax: 63,
-            zmaxf: 63.0,
-            exact: true,
-            nz: 64,
-        };
+        let slab = Slab::new(10.0, 0.25, 64);
         let mut checked = 0;
         for n in [0usize, 1, 7, 8, 9, 31, 64, 203] {
             for round in 0..30 {
@@ -348,14 +350,8 @@ mod tests {
             (1 << 24) + 1,
             u32::MAX / 2,
         ] {
-            let sl = Slab {
-                iz: 1.0,
-                oz: 0.5,
-                zmax,
-                zmaxf: zmax as f32,
-                exact: zmax < 1 << 24,
-                nz: zmax as usize + 1,
-            };
+            let sl = Slab::new(1.0, 0.5, zmax as usize + 1);
+            assert_eq!(sl.exact, zmax < 1 << 24);
             for z in [
                 f32::NAN,
                 f32::NEG_INFINITY,
