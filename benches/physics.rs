@@ -249,16 +249,39 @@ fn neural_advect(b: divan::Bencher, n: usize) {
     });
 }
 
-/// The end of a frame's compute at 600k flakes: the compaction gather (90 % survivors in an order
-/// like the slab sort's: mostly sequential) and the writer's snapshot copy, each column in
-/// parallel chunks; run with `RAYON_NUM_THREADS=1` for the one-thread figure.
-#[divan::bench(args = ["gather", "snapshot"], sample_count = 30)]
+/// The end of a frame's compute at 600k flakes: the slab sort (`slab_order`: the survivors of
+/// flakes left in slab order by the previous frame, every tenth dead, the last 16k newborn in
+/// random slabs), the compaction gather (90 % survivors in an order like the slab sort's: mostly
+/// sequential) and the writer's snapshot copy, each column in parallel chunks; run with
+/// `RAYON_NUM_THREADS=1` for the one-thread figure.
+#[divan::bench(args = ["slab_order", "gather", "snapshot"], sample_count = 30)]
 fn frame_end(b: divan::Bencher, what: &str) {
     let (_, cur) = frames();
     let n = 600_000;
     let base = flakes(cur, n);
     let order: Vec<u32> = (0..n as u32).filter(|i| i % 10 != 3).collect();
     match what {
+        "slab_order" => {
+            let mut sorted = base.clone();
+            fireflakes::pipeline::sort_by_slab(cur, &mut sorted);
+            let nz = cur.dims.as_array()[2];
+            let (oz, h) = (cur.transform.origin[2], cur.transform.voxel_size[2]);
+            let layer = |z: f32| (((z as f64 - oz) / h + 0.5).max(0.0) as usize).min(nz - 1) as u32;
+            let mut c = Counter::new(3, 0, 0, Stream::Training);
+            let slabs: Vec<u32> = (0..n)
+                .map(|i| {
+                    if i >= n - 16_000 {
+                        (c.uniform() * nz as f32) as u32 % nz as u32
+                    } else if i % 10 == 3 {
+                        fireflakes::pipeline::DEAD_SLAB
+                    } else {
+                        layer(sorted.pz[i])
+                    }
+                })
+                .collect();
+            let mut out = Vec::new();
+            b.bench_local(|| fireflakes::pipeline::slab_order_into(&slabs, nz, &mut out));
+        }
         "gather" => {
             let mut sc = fireflakes::flakes::GatherScratch::default();
             b.with_inputs(|| base.clone()).bench_local_values(|mut fl| {

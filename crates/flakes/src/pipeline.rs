@@ -213,23 +213,100 @@ pub fn slab_order(slabs: &[u32], nslabs: usize) -> Vec<u32> {
 }
 
 /// [`slab_order`] into `order` (its buffer reused).
+///
+/// Flakes arrive mostly in runs of one slab (the previous frame's order, then the newborn), so
+/// both passes go run by run: a run is one count and one block of consecutive indices (no
+/// read-modify-write of the slab's counter per flake, which is a store-to-load chain). Chunks of
+/// the flakes are counted and scattered on the rayon pool, each chunk into its own ranges of the
+/// slabs (the stable order: slab by slab, chunk by chunk within a slab), so the order is the same
+/// for any thread count and any chunking.
 pub fn slab_order_into(slabs: &[u32], nslabs: usize, order: &mut Vec<u32>) {
-    let mut start = vec![0u32; nslabs + 1];
-    for &s in slabs {
-        if s != DEAD_SLAB {
-            start[s as usize + 1] += 1;
+    // chunks large enough that counting the slabs (nslabs counters each) stays small next to them
+    let chunk = (slabs.len() / rayon::current_num_threads().max(1))
+        .max(64 * 1024)
+        .max(4 * nslabs);
+    slab_order_chunked(slabs, nslabs, order, chunk);
+}
+
+/// [`slab_order_into`] with chunks of `chunk` flakes (≥ 1).
+fn slab_order_chunked(slabs: &[u32], nslabs: usize, order: &mut Vec<u32>, chunk: usize) {
+    assert!(slabs.len() <= u32::MAX as usize, "flake index past u32");
+    let chunk = chunk.max(1);
+    let chunks: Vec<&[u32]> = slabs.chunks(chunk).collect();
+    // per chunk: its runs (slab, first flake, length) and its count per slab
+    let mut parts: Vec<(Vec<[u32; 3]>, Vec<u32>)> = chunks
+        .par_iter()
+        .enumerate()
+        .map(|(c, part)| {
+            let base = (c * chunk) as u32;
+            let mut runs = Vec::new();
+            let mut k = vec![0u32; nslabs];
+            let mut i = 0;
+            while i < part.len() {
+                let s = part[i];
+                let j = run_end(part, i);
+                if s != DEAD_SLAB {
+                    k[s as usize] += (j - i) as u32;
+                    runs.push([s, base + i as u32, (j - i) as u32]);
+                }
+                i = j;
+            }
+            (runs, k)
+        })
+        .collect();
+    // offsets: slab by slab, chunk by chunk
+    let mut at = 0u32;
+    for s in 0..nslabs {
+        for (_, k) in parts.iter_mut() {
+            let n = k[s];
+            k[s] = at;
+            at += n;
         }
     }
-    for k in 0..nslabs {
-        start[k + 1] += start[k];
-    }
     order.clear();
-    order.resize(start[nslabs] as usize, 0);
-    for (n, &s) in slabs.iter().enumerate() {
-        if s != DEAD_SLAB {
-            let at = &mut start[s as usize];
-            order[*at as usize] = n as u32;
-            *at += 1;
+    order.resize(at as usize, 0);
+    let out = SharedOut(order.as_mut_ptr(), order.len());
+    parts.par_iter_mut().for_each(|(runs, next)| {
+        let out = &out;
+        for &[s, first, len] in runs.iter() {
+            let k = &mut next[s as usize];
+            // SAFETY: the offsets give every survivor of every chunk its own position below
+            // `order.len()` (this chunk's runs of slab `s` fill its range of that slab, from its
+            // offset to the next chunk's or slab's), so no two writes meet
+            unsafe { out.fill_iota(*k as usize, first, len as usize) };
+            *k += len;
+        }
+    });
+}
+
+/// The end of the run of one slab that starts at `i` (8 flakes a step while the run lasts).
+fn run_end(slabs: &[u32], i: usize) -> usize {
+    let s = slabs[i];
+    let mut j = i + 1;
+    while let Some(b) = slabs.get(j..j + 8) {
+        if b.iter().any(|&t| t != s) {
+            break;
+        }
+        j += 8;
+    }
+    j + slabs[j..].iter().take_while(|&&t| t == s).count()
+}
+
+/// `order`'s buffer, written at disjoint positions by the chunks of [`slab_order_into`].
+struct SharedOut(*mut u32, usize);
+// SAFETY: only `fill_iota` at disjoint ranges (the caller's guarantee) goes through it
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    /// Write `first, first + 1, …` (`len` values) at `at..at + len`.
+    ///
+    /// # Safety
+    /// `at + len` ≤ the buffer's length and no other thread writes or reads that range meanwhile.
+    unsafe fn fill_iota(&self, at: usize, first: u32, len: usize) {
+        assert!(at + len <= self.1, "slab order past its buffer");
+        let dst = std::slice::from_raw_parts_mut(self.0.add(at), len);
+        for (k, d) in dst.iter_mut().enumerate() {
+            *d = first + k as u32;
         }
     }
 }
@@ -716,6 +793,51 @@ mod tests {
         assert_eq!(slab_order(&slabs, 4), vec![2, 6, 4, 8, 7, 0, 3, 9]);
         assert!(slab_order(&[DEAD_SLAB; 5], 4).is_empty());
         assert!(slab_order(&[], 1).is_empty());
+    }
+
+    /// The chunked, run-by-run sort is the plain stable sort of the survivors by slab, for any
+    /// chunk size (chunk edges inside runs, one flake per chunk, one chunk) and thread count.
+    #[test]
+    fn slab_order_chunks_are_the_stable_sort() {
+        use fireflakes_base::rng::{Counter, Stream};
+        let mut c = Counter::new(5, 0, 0, Stream::Training);
+        let nslabs = 37;
+        // runs of 1..40 flakes of one slab (some dead), then scattered newborn
+        let mut slabs = Vec::new();
+        while slabs.len() < 150_000 {
+            let s = if c.uniform() < 0.1 {
+                DEAD_SLAB
+            } else {
+                (c.uniform() * nslabs as f32) as u32 % nslabs as u32
+            };
+            let run = 1 + (c.uniform() * 40.0) as usize;
+            slabs.extend(std::iter::repeat_n(s, run));
+        }
+        for _ in 0..5000 {
+            slabs.push((c.uniform() * nslabs as f32) as u32 % nslabs as u32);
+        }
+        let mut want: Vec<u32> = (0..slabs.len() as u32)
+            .filter(|&i| slabs[i as usize] != DEAD_SLAB)
+            .collect();
+        want.sort_by_key(|&i| slabs[i as usize]); // stable
+        let mut got = vec![7u32; 3];
+        for chunk in [1, 2, 39, 40, 1000, 65_536, slabs.len(), slabs.len() + 1] {
+            slab_order_chunked(&slabs, nslabs, &mut got, chunk);
+            assert_eq!(got, want, "chunk {chunk}");
+        }
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| slab_order_into(&slabs, nslabs, &mut got));
+            assert_eq!(got, want, "{threads} threads");
+        }
+        // every slab dead, none, one slab for all
+        slab_order_chunked(&[DEAD_SLAB; 100], 3, &mut got, 7);
+        assert!(got.is_empty());
+        slab_order_chunked(&[2; 100], 3, &mut got, 7);
+        assert_eq!(got, (0..100).collect::<Vec<u32>>());
         // a gather by the order moves every column with its id
         let pp = PlumeParams::small();
         let params = Params {
