@@ -252,9 +252,10 @@ fn neural_advect(b: divan::Bencher, n: usize) {
 /// The end of a frame's compute at 600k flakes: the slab sort (`slab_order`: the survivors of
 /// flakes left in slab order by the previous frame, every tenth dead, the last 16k newborn in
 /// random slabs), the compaction gather (90 % survivors in an order like the slab sort's: mostly
-/// sequential) and the writer's snapshot copy, each column in parallel chunks; run with
-/// `RAYON_NUM_THREADS=1` for the one-thread figure.
-#[divan::bench(args = ["slab_order", "gather", "snapshot"], sample_count = 30)]
+/// sequential), the writer's snapshot copy, and the gather that makes the snapshot in the same
+/// pass (`gather_copy`: what a run does, against `gather` + `snapshot`), each column in parallel
+/// chunks; run with `RAYON_NUM_THREADS=1` for the one-thread figure.
+#[divan::bench(args = ["slab_order", "gather", "snapshot", "gather_copy"], sample_count = 30)]
 fn frame_end(b: divan::Bencher, what: &str) {
     let (_, cur) = frames();
     let n = 600_000;
@@ -286,6 +287,14 @@ fn frame_end(b: divan::Bencher, what: &str) {
             let mut sc = fireflakes::flakes::GatherScratch::default();
             b.with_inputs(|| base.clone()).bench_local_values(|mut fl| {
                 fl.gather_order_with(&order, &mut sc);
+                fl
+            });
+        }
+        "gather_copy" => {
+            let mut sc = fireflakes::flakes::GatherScratch::default();
+            let mut snap = base.clone();
+            b.with_inputs(|| base.clone()).bench_local_values(|mut fl| {
+                fl.gather_order_copy(&order, &mut sc, &mut snap);
                 fl
             });
         }

@@ -717,6 +717,57 @@ const READ_AHEAD: usize = 0;
 /// copy of every flake column, the largest memory of a run with many flakes.
 const WRITE_SNAPSHOTS: usize = 1;
 
+/// What the writer thread sent back (each written snapshot's result and its buffer), kept by the
+/// compute thread: the buffers to fill next and the results to take into the frame statistics.
+struct Returns {
+    drx: std::sync::mpsc::Receiver<(Result<(i64, f64)>, Flakes)>,
+    /// Snapshots sent to the writer and not back yet.
+    in_flight: usize,
+    spare: Vec<Flakes>,
+    results: Vec<Result<(i64, f64)>>,
+    /// Time spent waiting for the writer to send a buffer back.
+    waited_ms: f64,
+}
+
+impl Returns {
+    /// Take in what the writer has sent back so far.
+    fn collect(&mut self) {
+        while let Ok((r, b)) = self.drx.try_recv() {
+            self.back(r, b);
+        }
+    }
+    fn back(&mut self, r: Result<(i64, f64)>, b: Flakes) {
+        self.in_flight -= 1;
+        self.spare.push(b);
+        self.results.push(r);
+    }
+    /// A buffer for the next snapshot, waiting for the writer while [`WRITE_SNAPSHOTS`] are out
+    /// (a new one while fewer are in use); `None` when the writer has stopped.
+    fn free_buffer(&mut self) -> Option<Flakes> {
+        self.collect();
+        if self.in_flight >= WRITE_SNAPSHOTS {
+            let t = Instant::now();
+            let r = self.drx.recv();
+            self.waited_ms += t.elapsed().as_secs_f64() * 1e3;
+            let (r, b) = r.ok()?;
+            self.back(r, b);
+        }
+        Some(self.spare.pop().unwrap_or_default())
+    }
+}
+
+/// [`Returns`] as the step's snapshot source.
+struct WriterReturns(std::sync::Mutex<Returns>);
+
+impl crate::ember::SnapshotSource for WriterReturns {
+    fn buffer(&self) -> Option<Flakes> {
+        self.0
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .free_buffer()
+    }
+}
+
 /// Per-frame input statistics (for choosing --temperature-scale / velocity units).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct InputStats {
@@ -1714,14 +1765,18 @@ impl Session {
                 waited
             })?;
             let mut done = 0usize;
-            let mut in_flight = 0usize;
-            let mut spare: Vec<Flakes> = Vec::new();
-            let absorb = |(r, buf): (Result<(i64, f64)>, Flakes),
-                          state: &mut State,
-                          (in_flight, spare): (&mut usize, &mut Vec<Flakes>)|
-             -> Result<()> {
-                *in_flight -= 1;
-                spare.push(buf);
+            // the writer's returned snapshot buffers; the step's compaction takes one to fill
+            // with the frame's flakes in the same pass (waiting for the writer while
+            // WRITE_SNAPSHOTS are out, as the copy after the step did)
+            let returns = WriterReturns(std::sync::Mutex::new(Returns {
+                drx,
+                in_flight: 0,
+                spare: Vec::new(),
+                results: Vec::new(),
+                waited_ms: 0.0,
+            }));
+            let lock = || returns.0.lock().unwrap_or_else(|p| p.into_inner());
+            let absorb = |r: Result<(i64, f64)>, state: &mut State| -> Result<()> {
                 let (f, ms) = r?;
                 if let Some(st) = state.stats.iter_mut().rev().find(|s| s.frame == f) {
                     st.times.write = ms;
@@ -1743,6 +1798,7 @@ impl Session {
                     mask: grids.mask.as_deref(),
                     collider: grids.collider.as_deref(),
                     collider_prev: grids.collider_prev.as_deref(),
+                    snapshot: Some(&returns),
                 };
                 state.recycle = true;
                 let st = pipeline::step_with(params, &fi, state, fire, emitter, advector)?;
@@ -1752,21 +1808,23 @@ impl Session {
                 if let Some(last) = state.stats.last_mut() {
                     last.times.read = read_ms;
                 }
-                while let Ok(r) = drx.try_recv() {
-                    absorb(r, state, (&mut in_flight, &mut spare))?;
+                let mut rt = lock();
+                rt.collect();
+                // the compaction's copy, or (the writer gone) a copy now
+                let snapshot = match state.snapshot.take() {
+                    Some(s) => Some(s),
+                    None => rt.free_buffer().map(|mut b| {
+                        b.copy_from(&state.flakes);
+                        b
+                    }),
+                };
+                for r in std::mem::take(&mut rt.results) {
+                    absorb(r, state)?;
                     done += 1;
                 }
-                if in_flight >= WRITE_SNAPSHOTS {
-                    let t = Instant::now();
-                    let r = drx.recv();
-                    waits.compute_waited_for_write_ms += t.elapsed().as_secs_f64() * 1e3;
-                    let Ok(r) = r else { break };
-                    absorb(r, state, (&mut in_flight, &mut spare))?;
-                    done += 1;
-                }
-                let mut snapshot = spare.pop().unwrap_or_default();
-                snapshot.copy_from(&state.flakes);
-                in_flight += 1;
+                let Some(snapshot) = snapshot else { break };
+                rt.in_flight += 1;
+                drop(rt);
                 if wtx
                     .send(WriteJob {
                         frame: st.frame,
@@ -1790,16 +1848,19 @@ impl Session {
                 });
                 if control == Control::Stop {
                     drop(wtx);
-                    for r in drx.iter() {
-                        absorb(r, state, (&mut in_flight, &mut spare))?;
+                    let rt = returns.0.into_inner().unwrap_or_else(|p| p.into_inner());
+                    for r in rt.results.into_iter().chain(rt.drx.iter().map(|(r, _)| r)) {
+                        absorb(r, state)?;
                     }
                     return Err(Error::Cancelled { frame: st.frame });
                 }
             }
             drop(wtx);
             let t = Instant::now();
-            for r in drx.iter() {
-                absorb(r, state, (&mut in_flight, &mut spare))?;
+            let rt = returns.0.into_inner().unwrap_or_else(|p| p.into_inner());
+            waits.compute_waited_for_write_ms += rt.waited_ms;
+            for r in rt.results.into_iter().chain(rt.drx.iter().map(|(r, _)| r)) {
+                absorb(r, state)?;
                 done += 1;
             }
             waits.compute_waited_for_write_ms += t.elapsed().as_secs_f64() * 1e3;

@@ -426,27 +426,81 @@ impl Flakes {
     /// gathered in parallel chunks of [`COPY_CHUNK`] flakes of the new order. The result is the
     /// same as [`Flakes::gather_order`]'s, for any thread count.
     pub fn gather_order_with(&mut self, order: &[u32], scratch: &mut GatherScratch) {
-        // each column gathered into its spare in parallel chunks of the new order (a pure
-        // gather: the same values for any thread count), then the two swap
+        self.gather_order_inner(order, scratch, None);
+    }
+
+    /// [`Flakes::gather_order_with`] that also makes `copy` a copy of the result (its buffers
+    /// reused, as [`Flakes::copy_from`] would after the gather): each value is read once and
+    /// written to both, so a writer's snapshot costs no second pass over the columns. `self` and
+    /// `copy` end the same as after `gather_order_with` then `copy.copy_from(self)`.
+    pub fn gather_order_copy(
+        &mut self,
+        order: &[u32],
+        scratch: &mut GatherScratch,
+        copy: &mut Flakes,
+    ) {
+        self.gather_order_inner(order, scratch, Some(copy));
+    }
+
+    fn gather_order_inner(
+        &mut self,
+        order: &[u32],
+        scratch: &mut GatherScratch,
+        copy: Option<&mut Flakes>,
+    ) {
+        // each column gathered into its spare (and the copy's column) in parallel chunks of the
+        // new order (a pure gather: the same values for any thread count), then column and spare
+        // swap
         fn pick<T: Copy + Default + Send + Sync>(
             v: &mut Vec<T>,
             order: &[u32],
             spare: &mut Vec<T>,
+            copy: Option<&mut Vec<T>>,
         ) {
             use rayon::prelude::*;
             // every value below is written: a longer spare (the previous column) is cut, a
             // shorter one (the first call, or more flakes than before) grows once
             spare.resize(order.len(), T::default());
             let src = &v[..];
-            spare
-                .par_chunks_mut(COPY_CHUNK)
-                .zip(order.par_chunks(COPY_CHUNK))
-                .for_each(|(d, o)| {
-                    for (d, &k) in d.iter_mut().zip(o) {
-                        *d = src[k as usize];
-                    }
-                });
+            match copy {
+                None => spare
+                    .par_chunks_mut(COPY_CHUNK)
+                    .zip(order.par_chunks(COPY_CHUNK))
+                    .for_each(|(d, o)| {
+                        for (d, &k) in d.iter_mut().zip(o) {
+                            *d = src[k as usize];
+                        }
+                    }),
+                Some(c) => {
+                    c.resize(order.len(), T::default());
+                    spare
+                        .par_chunks_mut(COPY_CHUNK)
+                        .zip(c.par_chunks_mut(COPY_CHUNK))
+                        .zip(order.par_chunks(COPY_CHUNK))
+                        .for_each(|((d, c), o)| {
+                            for ((d, c), &k) in d.iter_mut().zip(c).zip(o) {
+                                let x = src[k as usize];
+                                *d = x;
+                                *c = x;
+                            }
+                        })
+                }
+            }
             std::mem::swap(v, spare);
+        }
+        // the copy takes the shape of `self` (spin columns, a state column or none)
+        let mut copy = copy;
+        if let Some(c) = copy.as_deref_mut() {
+            match (&self.spin, &mut c.spin) {
+                (Some(_), Some(_)) | (None, None) => {}
+                (Some(_), d) => *d = Some(Spin::default()),
+                (None, d) => *d = None,
+            }
+            match (&self.state, &mut c.state) {
+                (Some(_), Some(_)) | (None, None) => {}
+                (Some(_), d) => *d = Some(Vec::new()),
+                (None, d) => *d = None,
+            }
         }
         // the columns spelled out (not `f32_columns_mut`): the borrows of spin, id and state
         // below must stay disjoint from these
@@ -468,12 +522,40 @@ impl Flakes {
         let sf = &mut scratch.f;
         let (id, state) = (&mut self.id, &mut self.state);
         let (sid, sst) = (&mut scratch.id, &mut scratch.state);
-        for c in cols.iter_mut() {
-            pick(c, order, sf);
-        }
-        pick(id, order, sid);
-        if let Some(s) = state {
-            pick(s, order, sst);
+        match copy {
+            None => {
+                for c in cols.iter_mut() {
+                    pick(c, order, sf, None);
+                }
+                pick(id, order, sid, None);
+                if let Some(s) = state {
+                    pick(s, order, sst, None);
+                }
+            }
+            Some(cp) => {
+                let mut dst: Vec<&mut Vec<f32>> = vec![
+                    &mut cp.px,
+                    &mut cp.py,
+                    &mut cp.pz,
+                    &mut cp.vx,
+                    &mut cp.vy,
+                    &mut cp.vz,
+                    &mut cp.temperature,
+                    &mut cp.age,
+                    &mut cp.life,
+                    &mut cp.pscale,
+                ];
+                if let Some(s) = &mut cp.spin {
+                    dst.extend(s.columns());
+                }
+                for (c, d) in cols.iter_mut().zip(dst) {
+                    pick(c, order, sf, Some(d));
+                }
+                pick(id, order, sid, Some(&mut cp.id));
+                if let (Some(s), Some(d)) = (state, cp.state.as_mut()) {
+                    pick(s, order, sst, Some(d));
+                }
+            }
         }
     }
     /// Keep the flakes for which `keep[n]` is true, preserving order (stable compaction).
@@ -775,6 +857,22 @@ mod tests {
             let mut g = f.clone();
             g.gather_order(&order);
             assert_eq!(g, want);
+            // the gather with a copy: into copies of the other shape (spin and state tracked or
+            // not) and of other lengths, each ends equal to the result
+            for mut cp in [Flakes::new(), {
+                let mut c = f.clone();
+                c.push(flake(99));
+                if !ember {
+                    c.track_spin();
+                    c.track_state();
+                }
+                c
+            }] {
+                let mut h = f.clone();
+                h.gather_order_copy(&order, &mut sc, &mut cp);
+                assert_eq!(h, want, "{n} {order:?}");
+                assert_eq!(cp, want, "copy {n} {order:?}");
+            }
             f.gather_order_with(&order, &mut sc);
             assert_eq!(f, want, "{n} {order:?}");
             assert!(f.check());
@@ -825,6 +923,13 @@ mod tests {
                 snap.copy_from(&want);
                 assert_eq!(snap, want);
                 assert!(snap.check());
+                // the gather with its copy, into a longer copy (cut) and an empty one (grown)
+                for mut cp in [f.clone(), Flakes::new()] {
+                    let mut g = f.clone();
+                    g.gather_order_copy(&order, &mut sc, &mut cp);
+                    assert_eq!(g, want, "{threads} threads");
+                    assert_eq!(cp, want, "copy, {threads} threads");
+                }
             });
         }
     }

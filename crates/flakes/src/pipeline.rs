@@ -167,6 +167,10 @@ pub struct State {
     pub recycle: bool,
     /// With [`State::recycle`]: the frame the last step replaced as `prev`.
     pub retired: Option<FireFrame>,
+    /// After a step given a [`FrameInputs::snapshot`] source: the copy of [`State::flakes`] its
+    /// compaction made in the same pass ([`Flakes::gather_order_copy`]), for the caller to take;
+    /// `None` when the step made none.
+    pub snapshot: Option<Flakes>,
     /// Buffers of the kill/re-order pass, kept between frames (no per-frame allocation of
     /// flake-sized vectors).
     scratch: StepScratch,
@@ -542,7 +546,13 @@ fn step_impl(
         });
     let before = fl.len();
     slab_order_into(&sc.gather.id, rule.slab.nz, &mut sc.order);
-    state.flakes.gather_order_with(&sc.order, &mut sc.gather);
+    state.snapshot = inputs.snapshot.and_then(|s| s.buffer());
+    match state.snapshot.as_mut() {
+        Some(copy) => state
+            .flakes
+            .gather_order_copy(&sc.order, &mut sc.gather, copy),
+        None => state.flakes.gather_order_with(&sc.order, &mut sc.gather),
+    }
     state.scratch = sc;
     let died = (before - state.flakes.len()) as u64;
     let t_advect = ms(t1);

@@ -165,7 +165,8 @@ impl EmberParams {
     }
 }
 
-/// Per-frame data of the ember terms that comes from files (the session reads them).
+/// Per-frame data of the ember terms that comes from files (the session reads them), and where
+/// the step's compaction takes a buffer for a snapshot of the frame's flakes.
 #[derive(Clone, Copy, Debug)]
 pub struct FrameInputs<'a> {
     /// The frame's keyed amount `a(f)` (1 when not keyed).
@@ -175,6 +176,23 @@ pub struct FrameInputs<'a> {
     /// Collision SDF of this frame, and of the previous frame of a moving obstacle.
     pub collider: Option<&'a WorldGrid>,
     pub collider_prev: Option<&'a WorldGrid>,
+    /// Asked once per step, just before the compaction, for a buffer that the compaction fills
+    /// with the frame's final flakes in the same pass ([`Flakes::gather_order_copy`]); the copy
+    /// is in [`crate::pipeline::State::snapshot`] after the step. `None`: no copy.
+    pub snapshot: Option<&'a dyn SnapshotSource>,
+}
+
+/// A source of snapshot buffers for [`FrameInputs::snapshot`] (a cache writer's returned
+/// buffers: the session waits there for its writer, as it would before copying).
+pub trait SnapshotSource: Sync {
+    /// A buffer to fill (any contents: its columns are reused), or `None` for no copy this frame.
+    fn buffer(&self) -> Option<Flakes>;
+}
+
+impl std::fmt::Debug for dyn SnapshotSource + '_ {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("SnapshotSource")
+    }
 }
 
 impl Default for FrameInputs<'_> {
@@ -184,6 +202,7 @@ impl Default for FrameInputs<'_> {
             mask: None,
             collider: None,
             collider_prev: None,
+            snapshot: None,
         }
     }
 }
