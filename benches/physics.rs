@@ -254,8 +254,11 @@ fn neural_advect(b: divan::Bencher, n: usize) {
 /// random slabs), the compaction gather (90 % survivors in an order like the slab sort's: mostly
 /// sequential), the writer's snapshot copy, and the gather that makes the snapshot in the same
 /// pass (`gather_copy`: what a run does, against `gather` + `snapshot`), each column in parallel
-/// chunks; run with `RAYON_NUM_THREADS=1` for the one-thread figure.
-#[divan::bench(args = ["slab_order", "gather", "snapshot", "gather_copy"], sample_count = 30)]
+/// chunks, and the frame's means (`means`, serial: `pipeline::frame_means`); run with `RAYON_NUM_THREADS=1` for the one-thread figure.
+#[divan::bench(
+    args = ["slab_order", "gather", "snapshot", "gather_copy", "means"],
+    sample_count = 30
+)]
 fn frame_end(b: divan::Bencher, what: &str) {
     let (_, cur) = frames();
     let n = 600_000;
@@ -289,6 +292,9 @@ fn frame_end(b: divan::Bencher, what: &str) {
                 fl.gather_order_with(&order, &mut sc);
                 fl
             });
+        }
+        "means" => {
+            b.bench_local(|| fireflakes::pipeline::frame_means(&base));
         }
         "gather_copy" => {
             let mut sc = fireflakes::flakes::GatherScratch::default();

@@ -595,15 +595,52 @@ pub fn frame_means(fl: &Flakes) -> (f64, f64, u64) {
     let zero: f64 = std::iter::empty::<f64>().sum();
     let (mut speed, mut temp) = (zero, zero);
     let (vx, vy, vz, t) = (&fl.vx[..n], &fl.vy[..n], &fl.vz[..n], &fl.temperature[..n]);
-    for k in 0..n {
+    let speed_of = |k: usize| {
         let (a, b, c) = (vx[k] as f64, vy[k] as f64, vz[k] as f64);
-        speed += (a * a + b * b + c * c).sqrt();
+        (a * a + b * b + c * c).sqrt()
+    };
+    // eight speeds at a time (independent: vector square roots, which bound the scalar loop),
+    // then added one by one in order, so the sums are the same as the plain loop's
+    const B: usize = 8;
+    let whole = n / B * B;
+    for k0 in (0..whole).step_by(B) {
+        let (x, y, z) = (&vx[k0..k0 + B], &vy[k0..k0 + B], &vz[k0..k0 + B]);
+        let mut sp = [0f64; B];
+        for j in 0..B {
+            let (a, b, c) = (x[j] as f64, y[j] as f64, z[j] as f64);
+            sp[j] = a * a + b * b + c * c;
+        }
+        sqrt8(&mut sp);
+        for (j, &v) in sp.iter().enumerate() {
+            speed += v;
+            temp += t[k0 + j] as f64;
+        }
+    }
+    for k in whole..n {
+        speed += speed_of(k);
         temp += t[k] as f64;
     }
     let ash = fl.state.as_ref().map_or(0, |s| {
         s.iter().filter(|&&b| b & flake_state::ASH != 0).count()
     });
     (speed / n as f64, temp / n as f64, ash as u64)
+}
+
+/// The square roots of eight values in place (correctly rounded, as `f64::sqrt`): two at a time
+/// with SSE2 (every x86-64 CPU has it; the compiler keeps this loop scalar otherwise).
+fn sqrt8(v: &mut [f64; 8]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_loadu_pd, _mm_sqrt_pd, _mm_storeu_pd};
+        for p in v.chunks_exact_mut(2) {
+            // SAFETY: SSE2 is part of x86-64; `p` holds two f64 (unaligned loads and stores)
+            unsafe { _mm_storeu_pd(p.as_mut_ptr(), _mm_sqrt_pd(_mm_loadu_pd(p.as_ptr()))) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    for x in v.iter_mut() {
+        *x = x.sqrt();
+    }
 }
 
 /// Per-stage medians over frames, in ms/frame.
@@ -776,6 +813,11 @@ mod tests {
         let one = fl.select(&[5]);
         assert_eq!(fused(&one), separate(&one));
         assert_eq!(fused(&Flakes::new()), separate(&Flakes::new()));
+        // every length around the blocks of eight speeds (a tail of 0..7 after whole blocks)
+        for n in [7usize, 8, 9, 15, 16, 17, 4093, 4999] {
+            let part = fl.select(&(0..n).collect::<Vec<_>>());
+            assert_eq!(fused(&part), separate(&part), "{n} flakes");
+        }
     }
     use crate::emit::PhysicsBirth;
     use fireflakes_firesim::plume::{plume_frame, PlumeParams};
