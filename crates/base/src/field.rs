@@ -142,6 +142,48 @@ impl Dims {
     pub fn as_array(&self) -> [usize; 3] {
         [self.nx, self.ny, self.nz]
     }
+    /// A cursor giving [`Dims::ijk`] of rising indices from `n` on without two divisions per
+    /// index (it steps row by row).
+    pub fn cursor(&self, n: usize) -> IjkCursor {
+        let [i, j, k] = self.ijk(n);
+        IjkCursor {
+            dims: *self,
+            row: n - i,
+            j,
+            k,
+        }
+    }
+}
+
+/// [`Dims::cursor`]: the row (x run) of the last index asked for.
+#[derive(Clone, Copy, Debug)]
+pub struct IjkCursor {
+    dims: Dims,
+    /// The linear index of the row's first voxel, and the row's j and k.
+    row: usize,
+    j: usize,
+    k: usize,
+}
+
+impl IjkCursor {
+    /// [`Dims::ijk`]`(n)`: row steps from the last index's row when `n` is not before it (the
+    /// divisions again when it is).
+    #[inline]
+    pub fn ijk(&mut self, n: usize) -> [usize; 3] {
+        if n < self.row {
+            *self = self.dims.cursor(n);
+        }
+        let nx = self.dims.nx;
+        while n - self.row >= nx {
+            self.row += nx;
+            self.j += 1;
+            if self.j == self.dims.ny {
+                self.j = 0;
+                self.k += 1;
+            }
+        }
+        [n - self.row, self.j, self.k]
+    }
 }
 
 /// All grids of one frame, dense on one index box.
@@ -480,6 +522,36 @@ pub fn trilinear_weights(f: [f32; 3]) -> [f32; 8] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The cursor gives `ijk` for rising indices with gaps of every size (inside a row, to the
+    /// next row, across whole slabs), repeats, and an index before the last one (a restart).
+    #[test]
+    fn ijk_cursor_is_ijk() {
+        for d in [[1, 1, 1], [1, 5, 3], [7, 1, 4], [5, 3, 4], [65, 130, 13]] {
+            let dims = Dims::new(d);
+            let n = dims.len();
+            let mut x = 0x2545_f491_4f6c_dd1du64;
+            for start in [0, n / 3, n - 1] {
+                let mut c = dims.cursor(start);
+                let mut v = start;
+                while v < n {
+                    assert_eq!(c.ijk(v), dims.ijk(v), "{d:?} {v}");
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    v += match x % 5 {
+                        0 => 0,
+                        1 => 1,
+                        2 => (x >> 8) as usize % (d[0] + 1),
+                        3 => (x >> 8) as usize % (d[0] * d[1] + 1),
+                        _ => d[0] * d[1] * 2 + 1,
+                    };
+                }
+                let back = start / 2;
+                assert_eq!(c.ijk(back), dims.ijk(back), "{d:?} back to {back}");
+            }
+        }
+    }
 
     fn ramp_frame() -> FireFrame {
         let bbox = IndexBox::new([10, 20, 30], [13, 24, 35]);

@@ -497,8 +497,10 @@ impl NeuralBirth {
                     &mut Exec::caller(sc).with_isa(isa),
                 );
             });
+            // the candidates rise: a row cursor instead of two divisions each
+            let mut at = f.dims.cursor(lo);
             for (&v, &p) in ch.cand.iter().zip(&ch.p) {
-                let ijk = f.dims.ijk(v as usize);
+                let ijk = at.ijk(v as usize);
                 let key = voxel_key(crate::emit::global_index(f, ijk));
                 if !self.classified(p, ctx.seed, ctx.frame, key) {
                     continue;
