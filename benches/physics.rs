@@ -96,6 +96,32 @@ fn birth(b: divan::Bencher) {
     });
 }
 
+/// The neural birth of the same frame (the embedded generator over every voxel with density > 0,
+/// then the classification and spawning of the kept ones).
+#[divan::bench]
+fn neural_birth(b: divan::Bencher) {
+    let (prev, cur) = frames();
+    let sp = SpawnParams::default();
+    let e = fireflakes::neural::NeuralBirth::new(std::sync::Arc::new(
+        fireflakes::nn::Model::embedded_default(),
+    ));
+    let ctx = EmitContext {
+        frame: 41,
+        seed: 7,
+        dt: 1.0 / 24.0,
+        cur,
+        prev: Some(prev),
+        spawn: &sp,
+        amount: 1.0,
+        mask: None,
+    };
+    let mut out = Births::new();
+    b.bench_local(|| {
+        e.emit(&ctx, &mut out);
+        out.len()
+    });
+}
+
 #[divan::bench]
 fn pack_field(b: divan::Bencher) {
     let (_, cur) = frames();
