@@ -6,8 +6,9 @@
 use crate::error::{Error, Result};
 use crate::field::FireFrame;
 use crate::field::IndexBox;
-use crate::neural::{apply_input_policy, InputPolicy};
-use crate::pipeline::{scale_velocity, velocity_factor, VelocityUnit};
+use crate::input_pass::{prepare_input, InputMaxima};
+use crate::neural::InputPolicy;
+use crate::pipeline::{velocity_factor, VelocityUnit};
 use crate::sequence::{parse_frames, Missing, Sequence};
 use crate::vdb::{self, GridNames, ReadOptions, DEFAULT_MAX_VOXELS};
 use serde::{Deserialize, Serialize};
@@ -192,7 +193,7 @@ impl FireInput {
         path: &std::path::Path,
         reuse: Option<FireFrame>,
     ) -> Result<FireFrame> {
-        self.read_raw(frame, path, reuse, None)
+        Ok(self.read_measured(frame, path, reuse, None)?.0)
     }
 
     /// [`FireInput::read_reusing`] that first shows `sample` the raw frame (stored units, before
@@ -205,18 +206,22 @@ impl FireInput {
         reuse: Option<FireFrame>,
         sample: &mut dyn FnMut(&FireFrame),
     ) -> Result<FireFrame> {
-        self.read_raw(frame, path, reuse, Some(sample))
+        Ok(self.read_measured(frame, path, reuse, Some(sample))?.0)
     }
 
-    /// The read of [`FireInput::read_reusing`]; with `sample`, flame and fuel are read too and
-    /// `sample` sees the raw frame before they are dropped and the policy and units applied.
-    fn read_raw(
+    /// [`FireInput::read_reusing`] (with `sample`: [`FireInput::read_reusing_sampled`]) and the
+    /// maxima of the frame it gives, measured in the same pass that applies the policy and the
+    /// units ([`prepare_input`]).
+    ///
+    /// With `sample`, flame and fuel are read too and `sample` sees the raw frame before they
+    /// are dropped and the policy and units applied.
+    pub fn read_measured(
         &self,
         frame: i64,
         path: &std::path::Path,
         reuse: Option<FireFrame>,
         sample: Option<&mut dyn FnMut(&FireFrame)>,
-    ) -> Result<FireFrame> {
+    ) -> Result<(FireFrame, InputMaxima)> {
         let opts = ReadOptions {
             flame_fuel: sample.is_some(),
             ..self.read_options(frame)
@@ -231,15 +236,15 @@ impl FireInput {
         self.finish_read(fire, frame, path)
     }
 
-    /// The policy and the unit conversion of a frame just read.
+    /// The policy and the unit conversion of a frame just read, in one pass that also measures
+    /// the maxima of the values it leaves.
     fn finish_read(
         &self,
         mut fire: FireFrame,
         frame: i64,
         path: &std::path::Path,
-    ) -> Result<FireFrame> {
+    ) -> Result<(FireFrame, InputMaxima)> {
         fire.frame = frame;
-        apply_input_policy(&mut fire, path, &self.policy)?;
         let factor = velocity_factor(
             self.units.velocity_unit,
             fire.voxel_size(),
@@ -247,8 +252,8 @@ impl FireInput {
             self.units.time_units_per_frame,
             self.units.velocity_scale,
         );
-        scale_velocity(&mut fire, factor);
-        Ok(fire)
+        let m = prepare_input(&mut fire, path, &self.policy, factor)?;
+        Ok((fire, m))
     }
 
     /// Check the values that do not depend on the files.

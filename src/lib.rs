@@ -17,7 +17,9 @@ pub use fireflakes_base::{atomic, bytes, error, field, flakes, image, limits, ma
 pub use fireflakes_base::{Error, Result};
 pub use fireflakes_firesim as firesim;
 pub use fireflakes_firesim::plume;
-pub use fireflakes_flakes::{advect, ember, emit, evaluate, neural, pipeline, plot, train};
+pub use fireflakes_flakes::{
+    advect, ember, emit, evaluate, input_pass, neural, pipeline, plot, train,
+};
 pub use fireflakes_nn as nn;
 
 pub mod cache;

@@ -25,6 +25,7 @@ use crate::field::FireFrame;
 use crate::flakes::Flakes;
 use crate::grids::{EmberGrids, EmberInputs, FrameGrids};
 use crate::input::{FireInput, FrameFile};
+use crate::input_pass::InputMaxima;
 use crate::math::above;
 use crate::neural::{
     calibrate_amount, model_deaths, model_substeps, AshMotion, BirthMode, NetFrame, NeuralAdvector,
@@ -498,6 +499,24 @@ pub trait FrameSource: Sync {
         let _ = sample;
         self.read_reusing(frame, reuse)
     }
+    /// [`FrameSource::read_reusing`] (with `sample`: [`FrameSource::read_sampled`]) and the
+    /// maxima the run reports for the frame ([`InputStats`]). The default measures them in a
+    /// read of the frame after it; a [`FireInput`] in the pass that applies its policy and
+    /// units. The run calls this on its reader thread, so the compute thread does not walk the
+    /// frame for them.
+    fn read_measured(
+        &self,
+        frame: &FrameFile,
+        reuse: Option<FireFrame>,
+        sample: Option<&mut dyn FnMut(&FireFrame)>,
+    ) -> Result<(FireFrame, InputMaxima)> {
+        let fire = match sample {
+            Some(s) => self.read_sampled(frame, reuse, s)?,
+            None => self.read_reusing(frame, reuse)?,
+        };
+        let m = InputMaxima::of(&fire);
+        Ok((fire, m))
+    }
 }
 
 impl FrameSource for FireInput {
@@ -514,6 +533,14 @@ impl FrameSource for FireInput {
         sample: &mut dyn FnMut(&FireFrame),
     ) -> Result<FireFrame> {
         FireInput::read_reusing_sampled(self, f.frame, &f.path, reuse, sample)
+    }
+    fn read_measured(
+        &self,
+        f: &FrameFile,
+        reuse: Option<FireFrame>,
+        sample: Option<&mut dyn FnMut(&FireFrame)>,
+    ) -> Result<(FireFrame, InputMaxima)> {
+        FireInput::read_measured(self, f.frame, &f.path, reuse, sample)
     }
 }
 
@@ -700,6 +727,7 @@ pub const CALIBRATION_KEEP_BYTES: u64 = 128 << 20;
 struct Kept {
     frame: i64,
     fire: FireFrame,
+    maxima: InputMaxima,
     print: Option<InputFingerprint>,
 }
 
@@ -728,30 +756,19 @@ pub struct InputStats {
 }
 
 impl InputStats {
+    /// The statistics of frame `f` as it is (one read of its grids).
     pub fn of(f: &FireFrame, dt: f32) -> Self {
-        use rayon::prelude::*;
-        let mx = |g: &[f32]| {
-            g.par_chunks(1 << 16)
-                .map(|c| c.iter().fold(0f32, |a, &b| a.max(b)))
-                .reduce(|| 0.0, f32::max)
-        };
-        let n = f.len();
-        let sp = (0..n.div_ceil(1 << 16))
-            .into_par_iter()
-            .map(|c| {
-                let mut m = 0f32;
-                for i in c << 16..((c + 1) << 16).min(n) {
-                    let s = f.vel[0][i].powi(2) + f.vel[1][i].powi(2) + f.vel[2][i].powi(2);
-                    m = m.max(s);
-                }
-                m
-            })
-            .reduce(|| 0.0, f32::max);
+        Self::from_maxima(f.frame, &InputMaxima::of(f), dt, f.voxel_size())
+    }
+
+    /// The statistics of a frame of `voxel_size` from the maxima its read measured
+    /// ([`FrameSource::read_measured`]): the speed `√(max |v|²) · dt / voxel_size`.
+    pub fn from_maxima(frame: i64, m: &InputMaxima, dt: f32, voxel_size: f64) -> Self {
         InputStats {
-            frame: f.frame,
-            max_temperature: mx(&f.temperature),
-            max_density: mx(&f.density),
-            max_speed_voxels_per_frame: sp.sqrt() * dt / f.voxel_size() as f32,
+            frame,
+            max_temperature: m.temperature,
+            max_density: m.density,
+            max_speed_voxels_per_frame: m.speed_squared.sqrt() * dt / voxel_size as f32,
         }
     }
 }
@@ -1197,7 +1214,7 @@ impl Session {
             } else {
                 None
             };
-            let fire = self.source.read(f)?;
+            let (fire, maxima) = self.source.read_measured(f, None, None)?;
             let grids = self.grids.frame(f.frame, false)?;
             let ctx = EmitContext {
                 frame: f.frame,
@@ -1217,6 +1234,7 @@ impl Session {
                 kept.push_back(Kept {
                     frame: f.frame,
                     fire,
+                    maxima,
                     print,
                 });
                 while kept_bytes > budget {
@@ -1616,7 +1634,15 @@ impl Session {
             // reader: frame N+1 (fire, collision and mask grids) is read while N is computed;
             // a rendezvous channel, so at most one frame is read ahead (the reader holds it until
             // the compute thread takes it, then starts the next)
-            type Read = (FireFrame, FrameGrids, f64, Option<InputFingerprint>);
+            // the frame, its input maxima (measured on this thread: the compute thread does
+            // not walk the frame for them), its grids, the read's ms and its fingerprint
+            type Read = (
+                FireFrame,
+                InputMaxima,
+                FrameGrids,
+                f64,
+                Option<InputFingerprint>,
+            );
             let (rtx, rrx) = std::sync::mpsc::sync_channel::<Result<Read>>(READ_AHEAD);
             // frames the compute thread is done with go back to the reader, which fills the next
             // frames into their arrays (no allocation, page faults or zeroing per frame)
@@ -1643,9 +1669,10 @@ impl Session {
                         _ => None,
                     };
                     if let Some(k) = k {
-                        let r = grids
-                            .frame(f.frame, true)
-                            .map(|g| (k.fire, g, t.elapsed().as_secs_f64() * 1e3, k.print));
+                        let r = grids.frame(f.frame, true).map(|g| {
+                            let ms = t.elapsed().as_secs_f64() * 1e3;
+                            (k.fire, k.maxima, g, ms, k.print)
+                        });
                         let stop = r.is_err();
                         if !hand_over(r) || stop {
                             break;
@@ -1660,13 +1687,13 @@ impl Session {
                     // this thread touches the measurement until the run is over)
                     let read = match deferred.as_mut() {
                         Some(d) if d.wants(f) => {
-                            source.read_sampled(f, reuse, &mut |raw| d.sample(f, raw))
+                            source.read_measured(f, reuse, Some(&mut |raw| d.sample(f, raw)))
                         }
-                        _ => source.read_reusing(f, reuse),
+                        _ => source.read_measured(f, reuse, None),
                     };
-                    let r = read.and_then(|fire| {
+                    let r = read.and_then(|(fire, maxima)| {
                         let g = grids.frame(f.frame, true)?;
-                        Ok((fire, g, t.elapsed().as_secs_f64() * 1e3, print))
+                        Ok((fire, maxima, g, t.elapsed().as_secs_f64() * 1e3, print))
                     });
                     let stop = r.is_err();
                     if !hand_over(r) || stop {
@@ -1732,11 +1759,16 @@ impl Session {
                 let t = Instant::now();
                 let Ok(r) = rrx.recv() else { break };
                 waits.compute_waited_for_read_ms += t.elapsed().as_secs_f64() * 1e3;
-                let (fire, grids, read_ms, print) = r?;
+                let (fire, maxima, grids, read_ms, print) = r?;
                 if let Some(p) = print {
                     inputs_read.push(p);
                 }
-                inputs.push(InputStats::of(&fire, params.dt()));
+                inputs.push(InputStats::from_maxima(
+                    fire.frame,
+                    &maxima,
+                    params.dt(),
+                    fire.voxel_size(),
+                ));
                 let voxel_size = fire.voxel_size();
                 let fi = FrameInputs {
                     amount: self.spec.frame_amount(fire.frame),

@@ -561,19 +561,51 @@ fn missing_frame_missing_grid_and_nan_are_errors_with_exit_2() {
     f.temperature[n + 1] = f32::INFINITY;
     let bad = d.path().join("nan.vdb");
     fireflakes::vdb::write_fire_frame(&bad, &f, &Default::default()).unwrap();
+    // and a NaN velocity (the temperature is reported: the grids are checked density,
+    // temperature, vel.x, vel.y, vel.z)
+    f.vel[1][n + 7] = f32::NAN;
+    let bad = d.path().join("nan.vdb");
+    fireflakes::vdb::write_fire_frame(&bad, &f, &Default::default()).unwrap();
     let o = run(&bad.to_string_lossy(), &d.path().join("n"), &[]);
     assert_eq!(o.status.code(), Some(2));
     let e = String::from_utf8_lossy(&o.stderr);
+    // the count and the first voxel (global index) of the grid as the file holds it
+    let f = fireflakes::vdb::read_frame(&bad, &Default::default()).unwrap();
+    let count = f.temperature.iter().filter(|v| !v.is_finite()).count();
+    assert!(count >= 1 && f.vel[1].iter().any(|v| v.is_nan()));
+    let at = f.temperature.iter().position(|v| !v.is_finite()).unwrap();
+    let ijk = f.dims.ijk(at);
+    let first: [i32; 3] = [0, 1, 2].map(|a| f.bbox.min[a] + ijk[a] as i32);
     assert!(
-        e.contains("nan.vdb") && e.contains("temperature") && e.contains("non-finite"),
+        e.contains("nan.vdb")
+            && e.contains(&format!("grid temperature: {count} non-finite"))
+            && e.contains(&format!("first at index {first:?}")),
         "{e}"
     );
+    // zeroed: the input statistics are the maxima of the zeroed grids
+    let st = d.path().join("n.json");
     let o = run(
         &bad.to_string_lossy(),
         &d.path().join("n"),
-        &["--nan", "zero"],
+        &["--nan", "zero", "--stats", &st.to_string_lossy()],
     );
     ok(&o);
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&st).unwrap()).unwrap();
+    let finite_max = |g: &[f32]| {
+        g.iter()
+            .filter(|v| v.is_finite())
+            .fold(0f32, |a, &b| a.max(b))
+    };
+    let input = &doc["input"][0];
+    assert_eq!(
+        input["max_temperature"].as_f64().unwrap() as f32,
+        finite_max(&f.temperature)
+    );
+    assert_eq!(
+        input["max_density"].as_f64().unwrap() as f32,
+        finite_max(&f.density)
+    );
+    assert!(input["max_speed_voxels_per_frame"].as_f64().unwrap() > 0.0);
 }
 
 /// A run at another frame step than the model was trained at (its fps, time scale and, per

@@ -1,5 +1,6 @@
 //! The flake simulation shared by both methods: birth ([`emit`], [`neural`]), advection
-//! ([`advect`], [`neural`]), the per-frame [`pipeline`], datasets and training from the physics
+//! ([`advect`], [`neural`]), a frame's input pass ([`input_pass`]: NaN policy, scales, units,
+//! maxima), the per-frame [`pipeline`], datasets and training from the physics
 //! method ([`train`]), and evaluation ([`evaluate`]: compare, render; [`plot`]: charts). The
 //! ember terms beyond the paper (life cycle, tumbling, collisions, wind, turbulence, emission
 //! control) are in [`ember`], shared by both methods.
@@ -11,6 +12,7 @@ pub mod advect;
 pub mod ember;
 pub mod emit;
 pub mod evaluate;
+pub mod input_pass;
 pub mod neural;
 pub mod pipeline;
 pub mod plot;

@@ -2227,63 +2227,14 @@ pub enum NanPolicy {
 
 fireflakes_base::choices!(NanPolicy { Error = "error": "stop, naming the file, grid, count and first voxel", Zero = "zero": "replace NaN/Inf voxels with 0" });
 
-/// Apply the NaN policy (first, on the raw values) and the scales to a frame read from `path`.
+/// Apply the NaN policy (first, on the raw values) and the scales to a frame read from `path`:
+/// [`crate::input_pass::prepare_input`] with velocity factor 1 (the maxima dropped).
 pub fn apply_input_policy(
     fire: &mut FireFrame,
     path: &std::path::Path,
     pol: &InputPolicy,
 ) -> Result<()> {
-    let bbox_min = fire.bbox.min;
-    let dims = fire.dims;
-    let mut grids: Vec<(&str, &mut Vec<f32>)> = vec![
-        ("density", &mut fire.density),
-        ("temperature", &mut fire.temperature),
-    ];
-    let [v0, v1, v2] = &mut fire.vel;
-    grids.push(("vel.x", v0));
-    grids.push(("vel.y", v1));
-    grids.push(("vel.z", v2));
-    if let Some(g) = fire.flame.as_mut() {
-        grids.push(("flame", g));
-    }
-    if let Some(g) = fire.fuel.as_mut() {
-        grids.push(("fuel", g));
-    }
-    for (name, g) in grids {
-        let count = g
-            .par_chunks(1 << 16)
-            .map(|c| c.iter().filter(|v| !v.is_finite()).count())
-            .sum::<usize>();
-        if count == 0 {
-            continue;
-        }
-        match pol.nan {
-            NanPolicy::Error => {
-                let n = g.iter().position(|v| !v.is_finite()).unwrap_or(0);
-                let ijk = dims.ijk(n);
-                return Err(Error::NonFinite {
-                    path: path.to_path_buf(),
-                    grid: name.to_string(),
-                    count,
-                    first: [0, 1, 2].map(|a| bbox_min[a] + ijk[a] as i32),
-                });
-            }
-            NanPolicy::Zero => g.par_iter_mut().with_min_len(1 << 14).for_each(|v| {
-                if !v.is_finite() {
-                    *v = 0.0
-                }
-            }),
-        }
-    }
-    for (s, g) in [
-        (pol.temperature_scale, &mut fire.temperature),
-        (pol.density_scale, &mut fire.density),
-    ] {
-        if s != 1.0 {
-            g.par_iter_mut().with_min_len(1 << 14).for_each(|v| *v *= s);
-        }
-    }
-    Ok(())
+    crate::input_pass::prepare_input(fire, path, pol, 1.0).map(drop)
 }
 
 #[cfg(test)]
