@@ -828,7 +828,10 @@ fn coarse(f: &FireFrame, bx: &IndexBox, k: usize) -> Coarse {
         let l = off[a] + v as i64;
         (0..d[a] as i64).contains(&l).then_some(l as usize)
     };
-    let xs: Vec<usize> = (0..fd[0]).filter(|&i| inside(0, i).is_some()).collect();
+    // the x voxels inside `bx` with their coarse x index (no division per voxel)
+    let xs: Vec<(usize, usize)> = (0..fd[0])
+        .filter_map(|i| inside(0, i).map(|l| (i, l / k)))
+        .collect();
     let cd = c.dims;
     for kz in 0..fd[2] {
         let Some(lz) = inside(2, kz) else { continue };
@@ -836,8 +839,8 @@ fn coarse(f: &FireFrame, bx: &IndexBox, k: usize) -> Coarse {
             let Some(ly) = inside(1, j) else { continue };
             let row = cd[0] * (ly / k + cd[1] * (lz / k));
             let fr = f.dims.idx(0, j, kz);
-            for &i in &xs {
-                let ci = row + (off[0] + i as i64) as usize / k;
+            for &(i, cx) in &xs {
+                let ci = row + cx;
                 let fi = fr + i;
                 c.density[ci] += clean(f.density[fi]);
                 c.temperature[ci] += clean(f.temperature[fi]);
@@ -1797,6 +1800,96 @@ mod tests {
         assert!(samples_streamed(&input, &bad, true).is_none());
         let held = samples_holding(&input, &bad, true).unwrap().unwrap();
         assert_eq!(held.frames.len(), 3);
+    }
+
+    /// The coarse grid of a frame is the voxel-by-voxel sums of the version before the x index
+    /// table (main c07b0a4), bit for bit: frame boxes inside, across and past the measured box,
+    /// block sizes 1 to 4 (the edge blocks cut), NaN and ±inf voxels (counted as 0).
+    #[test]
+    fn coarse_is_the_voxel_by_voxel_sums() {
+        fn reference(f: &FireFrame, bx: &IndexBox, k: usize) -> Coarse {
+            let d = bx.dims();
+            let mut c = Coarse::zeros(d.map(|x| x.div_ceil(k)));
+            let n = c.density.len();
+            let mut cnt = vec![0u32; n];
+            let fd = f.dims.as_array();
+            let clean = |v: f32| if v.is_finite() { v } else { 0.0 };
+            let off = [0, 1, 2].map(|a| f.bbox.min[a] as i64 - bx.min[a] as i64);
+            let inside = |a: usize, v: usize| {
+                let l = off[a] + v as i64;
+                (0..d[a] as i64).contains(&l).then_some(l as usize)
+            };
+            let xs: Vec<usize> = (0..fd[0]).filter(|&i| inside(0, i).is_some()).collect();
+            let cd = c.dims;
+            for kz in 0..fd[2] {
+                let Some(lz) = inside(2, kz) else { continue };
+                for j in 0..fd[1] {
+                    let Some(ly) = inside(1, j) else { continue };
+                    let row = cd[0] * (ly / k + cd[1] * (lz / k));
+                    let fr = f.dims.idx(0, j, kz);
+                    for &i in &xs {
+                        let ci = row + (off[0] + i as i64) as usize / k;
+                        let fi = fr + i;
+                        c.density[ci] += clean(f.density[fi]);
+                        c.temperature[ci] += clean(f.temperature[fi]);
+                        for a in 0..3 {
+                            c.vel[a][ci] += clean(f.vel[a][fi]);
+                        }
+                        cnt[ci] += 1;
+                    }
+                }
+            }
+            let kk = (k * k * k) as f32;
+            for ci in 0..n {
+                c.density[ci] /= kk;
+                c.temperature[ci] /= kk;
+                if cnt[ci] > 0 {
+                    for a in 0..3 {
+                        c.vel[a][ci] /= cnt[ci] as f32 * k as f32;
+                    }
+                }
+            }
+            c
+        }
+        let bits = |c: &Coarse| -> Vec<u32> {
+            [&c.density, &c.temperature, &c.vel[0], &c.vel[1], &c.vel[2]]
+                .into_iter()
+                .flat_map(|g| g.iter().map(|v| v.to_bits()))
+                .collect()
+        };
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        let bx = IndexBox::new([-2, 0, 3], [10, 8, 12]);
+        for (min, max) in [
+            ([-2, 0, 3], [10, 8, 12]),
+            ([-6, -3, 0], [4, 5, 20]),
+            ([1, 2, 4], [7, 6, 9]),
+            ([8, 6, 10], [15, 13, 18]),
+            ([20, 0, 3], [24, 8, 12]),
+        ] {
+            let mut f = FireFrame::zeroed(1, IndexBox::new(min, max), Transform::uniform(0.1));
+            let n = f.len();
+            let mut grids: Vec<&mut Vec<f32>> = vec![&mut f.density, &mut f.temperature];
+            grids.extend(f.vel.iter_mut());
+            for g in grids {
+                for v in g.iter_mut() {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    *v = match x % 29 {
+                        0 => f32::NAN,
+                        1 => f32::INFINITY,
+                        2 => -0.0,
+                        _ => (x % 4001) as f32 / 400.0 - 5.0,
+                    };
+                }
+            }
+            assert!(n > 0);
+            for k in 1..=4 {
+                let (a, b) = (coarse(&f, &bx, k), reference(&f, &bx, k));
+                assert_eq!(a.dims, b.dims);
+                assert!(bits(&a) == bits(&b), "box {min:?}..{max:?}, k {k}");
+            }
+        }
     }
 
     /// A uniform flow keeps its speed (in the new voxels' units) in every block, edge blocks
