@@ -1699,6 +1699,11 @@ impl Session {
                     if !hand_over(r) || stop {
                         break;
                     }
+                    // the measurement's fit once its last frame is sampled, while the compute
+                    // thread works on that frame (not serially after the run)
+                    if let Some(d) = deferred.as_mut() {
+                        d.measure_when_sampled();
+                    }
                 }
                 waited
             })?;

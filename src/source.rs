@@ -713,6 +713,7 @@ fn resolve(spec: &mut RunSpec, frames: &[FrameFile], defer: bool) -> Result<Opti
             window,
             plan,
             iso: vdb::isolated_validation(),
+            measured: None,
         });
         d
     } else {
@@ -1156,6 +1157,9 @@ pub struct Deferred {
     window: Option<Vec<FrameFile>>,
     plan: Option<StreamPlan>,
     iso: bool,
+    /// The measurement completed by the run's samples ([`Deferred::measure_when_sampled`]):
+    /// what [`Deferred::finish`] would compute from them.
+    measured: Option<Measurement>,
 }
 
 impl std::fmt::Debug for Deferred {
@@ -1191,6 +1195,24 @@ impl Deferred {
             }
         }
     }
+    /// Once the run has sampled every frame of the window, measure on them now (the velocity
+    /// fit is the measurement's costly part: on the reader thread, while the run computes,
+    /// instead of serially after the last frame). The same measurement [`Deferred::finish`]
+    /// makes from the same samples; does nothing until every frame is sampled, or after a
+    /// sample failed (`finish` then goes the other way).
+    pub fn measure_when_sampled(&mut self) {
+        let complete = self
+            .plan
+            .as_ref()
+            .is_some_and(|p| !p.failed && p.got.iter().all(Option::is_some));
+        if !complete || self.measured.is_some() {
+            return;
+        }
+        let samples = self.plan.take().and_then(StreamPlan::samples);
+        debug_assert!(samples.is_some(), "a complete plan gives its samples");
+        self.measured = Some(self.m.clone().measured(samples.as_ref()));
+    }
+
     /// Read the frames the run did not sample, measure and decide: the detection measuring first
     /// gives. Its units must be the ones the run used (the rule of `units_need_measurement`);
     /// if they are not, an error names the input and both (the run's output is not what
@@ -1204,8 +1226,37 @@ impl Deferred {
             window,
             plan,
             iso,
+            measured,
         } = self;
-        let samples = match window {
+        let measured = match measured {
+            Some(done) => done,
+            None => m.measured(Self::samples(window, plan, &probe, iso)?.as_ref()),
+        };
+        let pattern = measured.pattern.clone();
+        let d = decide(&measured, &req)?;
+        let got = run_units(&d);
+        if got != used {
+            // the library names the field, the CLI its flag (`--strict`) and the hint
+            return Err(Error::param(
+                "strict",
+                format!(
+                    "input {pattern}: the source measurement after the run gave other units than the run used ({}); the caches this run wrote have the run's units: rerun measuring the source first",
+                    units_difference(&used, &got)
+                ),
+            ));
+        }
+        Ok(d)
+    }
+
+    /// The window's samples: the run's, completed by reading the frames it did not sample (or
+    /// every frame held, when the streamed plan failed).
+    fn samples(
+        window: Option<Vec<FrameFile>>,
+        plan: Option<StreamPlan>,
+        probe: &FireInput,
+        iso: bool,
+    ) -> Result<Option<Samples>> {
+        Ok(match window {
             None => None,
             Some(w) => {
                 let streamed = plan.and_then(|mut p| {
@@ -1227,24 +1278,10 @@ impl Deferred {
                 });
                 match streamed {
                     Some(s) => Some(s),
-                    None => samples_holding(&probe, &w, iso)?,
+                    None => samples_holding(probe, &w, iso)?,
                 }
             }
-        };
-        let pattern = m.pattern.clone();
-        let d = decide(&m.measured(samples.as_ref()), &req)?;
-        let got = run_units(&d);
-        if got != used {
-            // the library names the field, the CLI its flag (`--strict`) and the hint
-            return Err(Error::param(
-                "strict",
-                format!(
-                    "input {pattern}: the source measurement after the run gave other units than the run used ({}); the caches this run wrote have the run's units: rerun measuring the source first",
-                    units_difference(&used, &got)
-                ),
-            ));
-        }
-        Ok(d)
+        })
     }
 }
 
@@ -1687,7 +1724,9 @@ mod tests {
         let want = first.input.detection.clone().unwrap();
         assert_eq!(want.warnings.len(), 1, "{:?}", want.warnings);
         assert!(want.measured_velocity.is_some() && want.measured_temperature.is_some());
-        for sampled in [16usize, 11, 0] {
+        // `early`: the run's reader measures once the window is sampled
+        // (Deferred::measure_when_sampled after each frame, as the run's reader thread does)
+        for (sampled, early_fit) in [(16usize, true), (16, false), (11, true), (0, false)] {
             let mut s = spec(given.clone());
             let d = resolve_spec_deferring(&mut s, &files).unwrap().unwrap();
             let early = s.input.detection.clone().unwrap();
@@ -1726,13 +1765,18 @@ mod tests {
                     s.input.read(f.frame, &f.path).unwrap().density
                 );
                 n += usize::from(wanted && !d.wants(f));
+                if early_fit {
+                    d.measure_when_sampled();
+                }
             }
+            // measured early exactly when the whole window was sampled
+            assert_eq!(d.measured.is_some(), early_fit && sampled >= 14);
             // the window is frames 8-14 (seven around two thirds of 16)
             assert_eq!(n, sampled.clamp(7, 14) - 7, "{sampled}");
             assert_eq!(
                 d.finish().unwrap(),
                 want,
-                "{sampled} frames sampled by the run"
+                "{sampled} frames sampled by the run (measured early: {early_fit})"
             );
         }
         // a run that used other units than the measurement ends with (the rules of
