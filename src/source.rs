@@ -1145,9 +1145,11 @@ impl StreamPlan {
 /// A measurement left to the run ([`resolve_spec_deferring`]): the run's units do not depend on it
 /// (the source or the flags fix the velocity magnitude and the temperature scale, and the request
 /// is not strict), so the run samples the measured frames as it reads them
-/// ([`Deferred::wants`], [`Deferred::sample`]) and [`Deferred::finish`] reads only the ones it did
-/// not (a chunk, a resumed run, frames past a short run). The detection is the one measuring
-/// first gives, value for value; only its warnings come after the run.
+/// ([`Deferred::wants`], [`Deferred::sample`]), fits as soon as it has them all
+/// ([`Deferred::measure_when_sampled`], on the run's reader thread) and [`Deferred::finish`]
+/// reads only the ones it did not (a chunk, a resumed run, frames past a short run). The
+/// detection is the one measuring first gives, value for value; only its warnings come after the
+/// run.
 pub struct Deferred {
     req: SourceRequest,
     /// What the run took from the detection made without the measurement ([`run_units`]).
