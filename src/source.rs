@@ -713,6 +713,7 @@ fn resolve(spec: &mut RunSpec, frames: &[FrameFile], defer: bool) -> Result<Opti
             window,
             plan,
             iso: vdb::isolated_validation(),
+            measured: None,
         });
         d
     } else {
@@ -828,7 +829,10 @@ fn coarse(f: &FireFrame, bx: &IndexBox, k: usize) -> Coarse {
         let l = off[a] + v as i64;
         (0..d[a] as i64).contains(&l).then_some(l as usize)
     };
-    let xs: Vec<usize> = (0..fd[0]).filter(|&i| inside(0, i).is_some()).collect();
+    // the x voxels inside `bx` with their coarse x index (no division per voxel)
+    let xs: Vec<(usize, usize)> = (0..fd[0])
+        .filter_map(|i| inside(0, i).map(|l| (i, l / k)))
+        .collect();
     let cd = c.dims;
     for kz in 0..fd[2] {
         let Some(lz) = inside(2, kz) else { continue };
@@ -836,8 +840,8 @@ fn coarse(f: &FireFrame, bx: &IndexBox, k: usize) -> Coarse {
             let Some(ly) = inside(1, j) else { continue };
             let row = cd[0] * (ly / k + cd[1] * (lz / k));
             let fr = f.dims.idx(0, j, kz);
-            for &i in &xs {
-                let ci = row + (off[0] + i as i64) as usize / k;
+            for &(i, cx) in &xs {
+                let ci = row + cx;
                 let fi = fr + i;
                 c.density[ci] += clean(f.density[fi]);
                 c.temperature[ci] += clean(f.temperature[fi]);
@@ -1141,9 +1145,11 @@ impl StreamPlan {
 /// A measurement left to the run ([`resolve_spec_deferring`]): the run's units do not depend on it
 /// (the source or the flags fix the velocity magnitude and the temperature scale, and the request
 /// is not strict), so the run samples the measured frames as it reads them
-/// ([`Deferred::wants`], [`Deferred::sample`]) and [`Deferred::finish`] reads only the ones it did
-/// not (a chunk, a resumed run, frames past a short run). The detection is the one measuring
-/// first gives, value for value; only its warnings come after the run.
+/// ([`Deferred::wants`], [`Deferred::sample`]), fits as soon as it has them all
+/// ([`Deferred::measure_when_sampled`], on the run's reader thread) and [`Deferred::finish`]
+/// reads only the ones it did not (a chunk, a resumed run, frames past a short run). The
+/// detection is the one measuring first gives, value for value; only its warnings come after the
+/// run.
 pub struct Deferred {
     req: SourceRequest,
     /// What the run took from the detection made without the measurement ([`run_units`]).
@@ -1153,6 +1159,9 @@ pub struct Deferred {
     window: Option<Vec<FrameFile>>,
     plan: Option<StreamPlan>,
     iso: bool,
+    /// The measurement completed by the run's samples ([`Deferred::measure_when_sampled`]):
+    /// what [`Deferred::finish`] would compute from them.
+    measured: Option<Measurement>,
 }
 
 impl std::fmt::Debug for Deferred {
@@ -1188,6 +1197,24 @@ impl Deferred {
             }
         }
     }
+    /// Once the run has sampled every frame of the window, measure on them now (the velocity
+    /// fit is the measurement's costly part: on the reader thread, while the run computes,
+    /// instead of serially after the last frame). The same measurement [`Deferred::finish`]
+    /// makes from the same samples; does nothing until every frame is sampled, or after a
+    /// sample failed (`finish` then goes the other way).
+    pub fn measure_when_sampled(&mut self) {
+        let complete = self
+            .plan
+            .as_ref()
+            .is_some_and(|p| !p.failed && p.got.iter().all(Option::is_some));
+        if !complete || self.measured.is_some() {
+            return;
+        }
+        let samples = self.plan.take().and_then(StreamPlan::samples);
+        debug_assert!(samples.is_some(), "a complete plan gives its samples");
+        self.measured = Some(self.m.clone().measured(samples.as_ref()));
+    }
+
     /// Read the frames the run did not sample, measure and decide: the detection measuring first
     /// gives. Its units must be the ones the run used (the rule of `units_need_measurement`);
     /// if they are not, an error names the input and both (the run's output is not what
@@ -1201,8 +1228,37 @@ impl Deferred {
             window,
             plan,
             iso,
+            measured,
         } = self;
-        let samples = match window {
+        let measured = match measured {
+            Some(done) => done,
+            None => m.measured(Self::samples(window, plan, &probe, iso)?.as_ref()),
+        };
+        let pattern = measured.pattern.clone();
+        let d = decide(&measured, &req)?;
+        let got = run_units(&d);
+        if got != used {
+            // the library names the field, the CLI its flag (`--strict`) and the hint
+            return Err(Error::param(
+                "strict",
+                format!(
+                    "input {pattern}: the source measurement after the run gave other units than the run used ({}); the caches this run wrote have the run's units: rerun measuring the source first",
+                    units_difference(&used, &got)
+                ),
+            ));
+        }
+        Ok(d)
+    }
+
+    /// The window's samples: the run's, completed by reading the frames it did not sample (or
+    /// every frame held, when the streamed plan failed).
+    fn samples(
+        window: Option<Vec<FrameFile>>,
+        plan: Option<StreamPlan>,
+        probe: &FireInput,
+        iso: bool,
+    ) -> Result<Option<Samples>> {
+        Ok(match window {
             None => None,
             Some(w) => {
                 let streamed = plan.and_then(|mut p| {
@@ -1224,24 +1280,10 @@ impl Deferred {
                 });
                 match streamed {
                     Some(s) => Some(s),
-                    None => samples_holding(&probe, &w, iso)?,
+                    None => samples_holding(probe, &w, iso)?,
                 }
             }
-        };
-        let pattern = m.pattern.clone();
-        let d = decide(&m.measured(samples.as_ref()), &req)?;
-        let got = run_units(&d);
-        if got != used {
-            // the library names the field, the CLI its flag (`--strict`) and the hint
-            return Err(Error::param(
-                "strict",
-                format!(
-                    "input {pattern}: the source measurement after the run gave other units than the run used ({}); the caches this run wrote have the run's units: rerun measuring the source first",
-                    units_difference(&used, &got)
-                ),
-            ));
-        }
-        Ok(d)
+        })
     }
 }
 
@@ -1684,7 +1726,9 @@ mod tests {
         let want = first.input.detection.clone().unwrap();
         assert_eq!(want.warnings.len(), 1, "{:?}", want.warnings);
         assert!(want.measured_velocity.is_some() && want.measured_temperature.is_some());
-        for sampled in [16usize, 11, 0] {
+        // `early`: the run's reader measures once the window is sampled
+        // (Deferred::measure_when_sampled after each frame, as the run's reader thread does)
+        for (sampled, early_fit) in [(16usize, true), (16, false), (11, true), (0, false)] {
             let mut s = spec(given.clone());
             let d = resolve_spec_deferring(&mut s, &files).unwrap().unwrap();
             let early = s.input.detection.clone().unwrap();
@@ -1723,13 +1767,18 @@ mod tests {
                     s.input.read(f.frame, &f.path).unwrap().density
                 );
                 n += usize::from(wanted && !d.wants(f));
+                if early_fit {
+                    d.measure_when_sampled();
+                }
             }
+            // measured early exactly when the whole window was sampled
+            assert_eq!(d.measured.is_some(), early_fit && sampled >= 14);
             // the window is frames 8-14 (seven around two thirds of 16)
             assert_eq!(n, sampled.clamp(7, 14) - 7, "{sampled}");
             assert_eq!(
                 d.finish().unwrap(),
                 want,
-                "{sampled} frames sampled by the run"
+                "{sampled} frames sampled by the run (measured early: {early_fit})"
             );
         }
         // a run that used other units than the measurement ends with (the rules of
@@ -1797,6 +1846,96 @@ mod tests {
         assert!(samples_streamed(&input, &bad, true).is_none());
         let held = samples_holding(&input, &bad, true).unwrap().unwrap();
         assert_eq!(held.frames.len(), 3);
+    }
+
+    /// The coarse grid of a frame is the voxel-by-voxel sums of the version before the x index
+    /// table (main c07b0a4), bit for bit: frame boxes inside, across and past the measured box,
+    /// block sizes 1 to 4 (the edge blocks cut), NaN and ±inf voxels (counted as 0).
+    #[test]
+    fn coarse_is_the_voxel_by_voxel_sums() {
+        fn reference(f: &FireFrame, bx: &IndexBox, k: usize) -> Coarse {
+            let d = bx.dims();
+            let mut c = Coarse::zeros(d.map(|x| x.div_ceil(k)));
+            let n = c.density.len();
+            let mut cnt = vec![0u32; n];
+            let fd = f.dims.as_array();
+            let clean = |v: f32| if v.is_finite() { v } else { 0.0 };
+            let off = [0, 1, 2].map(|a| f.bbox.min[a] as i64 - bx.min[a] as i64);
+            let inside = |a: usize, v: usize| {
+                let l = off[a] + v as i64;
+                (0..d[a] as i64).contains(&l).then_some(l as usize)
+            };
+            let xs: Vec<usize> = (0..fd[0]).filter(|&i| inside(0, i).is_some()).collect();
+            let cd = c.dims;
+            for kz in 0..fd[2] {
+                let Some(lz) = inside(2, kz) else { continue };
+                for j in 0..fd[1] {
+                    let Some(ly) = inside(1, j) else { continue };
+                    let row = cd[0] * (ly / k + cd[1] * (lz / k));
+                    let fr = f.dims.idx(0, j, kz);
+                    for &i in &xs {
+                        let ci = row + (off[0] + i as i64) as usize / k;
+                        let fi = fr + i;
+                        c.density[ci] += clean(f.density[fi]);
+                        c.temperature[ci] += clean(f.temperature[fi]);
+                        for a in 0..3 {
+                            c.vel[a][ci] += clean(f.vel[a][fi]);
+                        }
+                        cnt[ci] += 1;
+                    }
+                }
+            }
+            let kk = (k * k * k) as f32;
+            for ci in 0..n {
+                c.density[ci] /= kk;
+                c.temperature[ci] /= kk;
+                if cnt[ci] > 0 {
+                    for a in 0..3 {
+                        c.vel[a][ci] /= cnt[ci] as f32 * k as f32;
+                    }
+                }
+            }
+            c
+        }
+        let bits = |c: &Coarse| -> Vec<u32> {
+            [&c.density, &c.temperature, &c.vel[0], &c.vel[1], &c.vel[2]]
+                .into_iter()
+                .flat_map(|g| g.iter().map(|v| v.to_bits()))
+                .collect()
+        };
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        let bx = IndexBox::new([-2, 0, 3], [10, 8, 12]);
+        for (min, max) in [
+            ([-2, 0, 3], [10, 8, 12]),
+            ([-6, -3, 0], [4, 5, 20]),
+            ([1, 2, 4], [7, 6, 9]),
+            ([8, 6, 10], [15, 13, 18]),
+            ([20, 0, 3], [24, 8, 12]),
+        ] {
+            let mut f = FireFrame::zeroed(1, IndexBox::new(min, max), Transform::uniform(0.1));
+            let n = f.len();
+            let mut grids: Vec<&mut Vec<f32>> = vec![&mut f.density, &mut f.temperature];
+            grids.extend(f.vel.iter_mut());
+            for g in grids {
+                for v in g.iter_mut() {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    *v = match x % 29 {
+                        0 => f32::NAN,
+                        1 => f32::INFINITY,
+                        2 => -0.0,
+                        _ => (x % 4001) as f32 / 400.0 - 5.0,
+                    };
+                }
+            }
+            assert!(n > 0);
+            for k in 1..=4 {
+                let (a, b) = (coarse(&f, &bx, k), reference(&f, &bx, k));
+                assert_eq!(a.dims, b.dims);
+                assert!(bits(&a) == bits(&b), "box {min:?}..{max:?}, k {k}");
+            }
+        }
     }
 
     /// A uniform flow keeps its speed (in the new voxels' units) in every block, edge blocks
