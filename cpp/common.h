@@ -124,12 +124,19 @@ struct Par {
     int threads;
 };
 
+// Which copy of leaf blocks fill_grid uses for float and vec3s grids: Auto = the AVX2 block
+// kernels when the CPU has AVX2, else the voxel-at-a-time loop; Scalar = always that loop; Avx2 =
+// the kernels or a "notsupported" error. Both give the same bits; only the tests (through
+// read_grid_dense_kernel) pick one.
+enum class FillKernel : uint8_t { Auto = 0, Scalar = 1, Avx2 = 2 };
+
 // Fill the dense box `bb` (x fastest) from grid `g`. Scalar grids (float/double): out[0];
 // `axis` −1, or 0..2 for a grid staggered along that axis. Vec3 grids (vec3s/vec3d): out[0..2]
 // (SoA); `axis` −1, or 3 for a staggered grid (each component averaged along its own axis).
 // Every voxel of the box is written exactly once.
 void fill_grid(const openvdb::GridBase &g, const openvdb::CoordBBox &bb, bool vec3, int axis,
-               float *const out[3], Par par, const std::string &path);
+               float *const out[3], Par par, const std::string &path,
+               FillKernel kernel = FillKernel::Auto);
 
 struct GridStatsPlain {
     uint64_t value_count = 0, nonfinite = 0;

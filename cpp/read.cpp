@@ -12,8 +12,12 @@
 #include <limits>
 #include <system_error>
 #include <thread>
+#include <cstring>
 #include <fcntl.h>
 #include <unistd.h>
+#if defined(__x86_64__)
+#include <immintrin.h>
+#endif
 
 namespace ffvdb {
 
@@ -202,9 +206,14 @@ template <typename F> static void par_blocks(size_t n, Par par, const F &f) {
 // active or not; a leaf-sized block with no leaf takes the tile / background value there). The box
 // is cut into leaf-aligned 8^3 blocks processed in parallel (each block writes disjoint outputs,
 // so the result does not depend on the split). No staging buffer and no pre-fill of the output.
-template <typename TreeT, typename Store>
-static void fill_box(const TreeT &tree, const CoordBBox &bb, const Store &store, Par par) {
+// `block(leaf_buffer_or_null, tile_value, o, x0, x1, y0, y1, z0, z1)` may copy a whole block (its
+// part inside the box) itself and return true (the AVX2 kernels below); when it returns false the
+// block takes the voxel-at-a-time loop.
+template <typename TreeT, typename Store, typename Block>
+static void fill_box(const TreeT &tree, const CoordBBox &bb, const Store &store, Par par,
+                     const Block &block) {
     using LeafT = typename TreeT::LeafNodeType;
+    using V = typename TreeT::ValueType;
     constexpr int D = int(LeafT::DIM);
     constexpr int L = int(LeafT::LOG2DIM);
     const Coord lo = bb.min(), hi = bb.max();
@@ -212,16 +221,30 @@ static void fill_box(const TreeT &tree, const CoordBBox &bb, const Store &store,
     const size_t bx = size_t((hi.x() - b0.x()) / D) + 1, by = size_t((hi.y() - b0.y()) / D) + 1,
                  bz = size_t((hi.z() - b0.z()) / D) + 1;
     const size_t nx = size_t(bb.dim().x()), slab = nx * size_t(bb.dim().y());
+    auto origin = [&](size_t b) {
+        return Coord(b0.x() + int(b % bx) * D, b0.y() + int((b / bx) % by) * D,
+                     b0.z() + int(b / (bx * by)) * D);
+    };
     par_blocks(bx * by * bz, par, [&](size_t b_begin, size_t b_end) {
         tree::ValueAccessor<const TreeT> acc(tree);
+        // The trees are decoded whole before the fill, so a leaf buffer is rarely still in the
+        // cache: the next block's leaf is looked up one block ahead and its buffer prefetched
+        // while this block is copied (the copy is otherwise bound by those loads).
+        const LeafT *next = b_begin < b_end ? acc.probeConstLeaf(origin(b_begin)) : nullptr;
         for (size_t b = b_begin; b < b_end; ++b) {
-            const Coord o(b0.x() + int(b % bx) * D, b0.y() + int((b / bx) % by) * D,
-                          b0.z() + int(b / (bx * by)) * D);
+            const Coord o = origin(b);
+            const LeafT *leaf = next;
+            next = b + 1 < b_end ? acc.probeConstLeaf(origin(b + 1)) : nullptr;
+            if (next) {
+                const char *p = reinterpret_cast<const char *>(next->buffer().data());
+                for (size_t i = 0; i < sizeof(V) * LeafT::SIZE; i += 64) __builtin_prefetch(p + i);
+            }
             const int x0 = std::max(o.x(), lo.x()), x1 = std::min(o.x() + D - 1, hi.x());
             const int y0 = std::max(o.y(), lo.y()), y1 = std::min(o.y() + D - 1, hi.y());
             const int z0 = std::max(o.z(), lo.z()), z1 = std::min(o.z() + D - 1, hi.z());
-            if (const LeafT *leaf = acc.probeConstLeaf(o)) {
-                const auto *buf = leaf->buffer().data();
+            if (leaf) {
+                const V *buf = leaf->buffer().data();
+                if (block(buf, V(), o, x0, x1, y0, y1, z0, z1)) continue;
                 for (int z = z0; z <= z1; ++z)
                     for (int y = y0; y <= y1; ++y) {
                         size_t n = size_t(x0 - lo.x()) + nx * size_t(y - lo.y()) +
@@ -230,7 +253,8 @@ static void fill_box(const TreeT &tree, const CoordBBox &bb, const Store &store,
                         for (int x = x0; x <= x1; ++x, ++n) store(n, buf[((x & (D - 1)) << 2 * L) | s]);
                     }
             } else {
-                const auto v = acc.getValue(o);
+                const V v = acc.getValue(o);
+                if (block(static_cast<const V *>(nullptr), v, o, x0, x1, y0, y1, z0, z1)) continue;
                 for (int z = z0; z <= z1; ++z)
                     for (int y = y0; y <= y1; ++y) {
                         size_t n = size_t(x0 - lo.x()) + nx * size_t(y - lo.y()) +
@@ -241,6 +265,197 @@ static void fill_box(const TreeT &tree, const CoordBBox &bb, const Store &store,
         }
     });
 }
+
+// No block kernel: every block takes fill_box's voxel-at-a-time loop.
+struct NoBlockKernel {
+    template <typename... A> bool operator()(const A &...) const { return false; }
+};
+
+// ---- AVX2 block kernels for float and Vec3f leaves (x86-64; chosen at run time, see fill_grid)
+//
+// A leaf buffer is z fastest (index x << 6 | y << 3 | z) and the box x fastest, so for each y of a
+// block the 8x8 (x, z) plane is a transpose: load the 8 z-rows (one per x) of the plane, transpose
+// them in registers (unpack / shuffle / 128-bit lane permutes), store each of the 8 resulting
+// x-rows (one per z) as 8 contiguous floats of the output. A Vec3f row of 8 voxels is 3 loads of
+// 8 floats (x y z interleaved); each component is gathered from them with two blends and one
+// lane-crossing permute (vpermps) before its transpose, so the three SoA outputs are written
+// straight from registers. Only loads, shuffles, blends, permutes and stores: no arithmetic, so
+// every bit (NaN payloads, -0, denormals) is the scalar loop's. Rows of a block cut by the box in
+// x go through a small stack row; rows cut in z or y are skipped. A block without a leaf (tile or
+// background) stores the broadcast value.
+#if defined(__x86_64__)
+#define FF_AVX2 __attribute__((target("avx2")))
+#define FF_AVX2_INLINE __attribute__((target("avx2"), always_inline))
+
+FF_AVX2_INLINE static inline void transpose8(__m256 r[8]) {
+    const __m256 t0 = _mm256_unpacklo_ps(r[0], r[1]), t1 = _mm256_unpackhi_ps(r[0], r[1]);
+    const __m256 t2 = _mm256_unpacklo_ps(r[2], r[3]), t3 = _mm256_unpackhi_ps(r[2], r[3]);
+    const __m256 t4 = _mm256_unpacklo_ps(r[4], r[5]), t5 = _mm256_unpackhi_ps(r[4], r[5]);
+    const __m256 t6 = _mm256_unpacklo_ps(r[6], r[7]), t7 = _mm256_unpackhi_ps(r[6], r[7]);
+    const __m256 s0 = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(1, 0, 1, 0));
+    const __m256 s1 = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(3, 2, 3, 2));
+    const __m256 s2 = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(1, 0, 1, 0));
+    const __m256 s3 = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(3, 2, 3, 2));
+    const __m256 s4 = _mm256_shuffle_ps(t4, t6, _MM_SHUFFLE(1, 0, 1, 0));
+    const __m256 s5 = _mm256_shuffle_ps(t4, t6, _MM_SHUFFLE(3, 2, 3, 2));
+    const __m256 s6 = _mm256_shuffle_ps(t5, t7, _MM_SHUFFLE(1, 0, 1, 0));
+    const __m256 s7 = _mm256_shuffle_ps(t5, t7, _MM_SHUFFLE(3, 2, 3, 2));
+    r[0] = _mm256_permute2f128_ps(s0, s4, 0x20);
+    r[1] = _mm256_permute2f128_ps(s1, s5, 0x20);
+    r[2] = _mm256_permute2f128_ps(s2, s6, 0x20);
+    r[3] = _mm256_permute2f128_ps(s3, s7, 0x20);
+    r[4] = _mm256_permute2f128_ps(s0, s4, 0x31);
+    r[5] = _mm256_permute2f128_ps(s1, s5, 0x31);
+    r[6] = _mm256_permute2f128_ps(s2, s6, 0x31);
+    r[7] = _mm256_permute2f128_ps(s3, s7, 0x31);
+}
+
+// The box part of one block, as fill_box's loops see it.
+struct BlockPart {
+    int ox, x0, x1, y0, y1, oz, z0, z1;
+    Coord lo;
+    size_t nx, slab;
+    __attribute__((always_inline)) size_t at(int y, int z) const { // output index of (x0, y, z)
+        return size_t(x0 - lo.x()) + nx * size_t(y - lo.y()) + slab * size_t(z - lo.z());
+    }
+};
+
+// Store the 8 x-rows r[z - oz] of plane y (x lanes ox..ox+7) for z0..z1, lanes x0..x1 only.
+FF_AVX2_INLINE static inline void store_rows(const BlockPart &p, int y, const __m256 r[8], float *out) {
+    if (p.x0 == p.ox && p.x1 == p.ox + 7) {
+        if (p.z0 == p.oz && p.z1 == p.oz + 7) {
+            float *dst = out + p.at(y, p.z0);
+#pragma GCC unroll 8
+            for (int k = 0; k < 8; ++k) _mm256_storeu_ps(dst + p.slab * size_t(k), r[k]);
+        } else {
+            for (int z = p.z0; z <= p.z1; ++z) _mm256_storeu_ps(out + p.at(y, z), r[z - p.oz]);
+        }
+    } else {
+        alignas(32) float row[8];
+        const size_t bytes = size_t(p.x1 - p.x0 + 1) * sizeof(float);
+        for (int z = p.z0; z <= p.z1; ++z) {
+            _mm256_store_ps(row, r[z - p.oz]);
+            std::memcpy(out + p.at(y, z), row + (p.x0 - p.ox), bytes);
+        }
+    }
+}
+
+// Prefetch the output lines of plane y (the first and last float of each row z0..z1): the
+// stores of a block hit lines no cache holds (the x-neighbour block shares only some of them).
+FF_AVX2_INLINE static inline void prefetch_rows(const BlockPart &p, int y, float *out) {
+    if (y > p.y1) return;
+    const int last = p.x1 - p.x0;
+    for (int z = p.z0; z <= p.z1; ++z) {
+        float *row = out + p.at(y, z);
+        __builtin_prefetch(row, 1);
+        __builtin_prefetch(row + last, 1);
+    }
+}
+
+FF_AVX2_INLINE static inline void store_const(const BlockPart &p, float v, float *out) {
+    __m256 r[8];
+    for (int i = 0; i < 8; ++i) r[i] = _mm256_set1_ps(v);
+    for (int y = p.y0; y <= p.y1; ++y) store_rows(p, y, r, out);
+}
+
+// One block of a float leaf (buf: its 512 values) or tile (buf null, value v).
+FF_AVX2 static void block_f32_avx2(const BlockPart &p, const float *buf, float v, float *out) {
+    if (!buf) return store_const(p, v, out);
+    prefetch_rows(p, p.y0, out);
+    for (int y = p.y0; y <= p.y1; ++y) {
+        prefetch_rows(p, y + 1, out);
+        const float *plane = buf + ((y & 7) << 3);
+        __m256 r[8];
+        for (int x = 0; x < 8; ++x) r[x] = _mm256_loadu_ps(plane + (x << 6));
+        transpose8(r);
+        store_rows(p, y, r, out);
+    }
+}
+
+// Component C of the 8 voxels of a Vec3f row (x0 y0 z0 x1 y1 z1 x2 y2 | z2 x3 ... | ... z7):
+// component C of voxel k is float 3k + C, i.e. lane (3k + C) % 8 of load (3k + C) / 8; those lanes
+// of the three loads are disjoint, so two blends put all 8 in one register (voxel k in lane
+// (3k + C) % 8) and vpermps moves voxel k to lane k.
+template <int C> FF_AVX2_INLINE static inline __m256 vec3_component(const float *row) {
+    constexpr int m1 = C == 0 ? 0x92 : C == 1 ? 0x24 : 0x49; // lanes taken from the 2nd load
+    constexpr int m2 = C == 0 ? 0x24 : C == 1 ? 0x49 : 0x92; // lanes taken from the 3rd load
+    const __m256i perm = C == 0   ? _mm256_setr_epi32(0, 3, 6, 1, 4, 7, 2, 5)
+                         : C == 1 ? _mm256_setr_epi32(1, 4, 7, 2, 5, 0, 3, 6)
+                                  : _mm256_setr_epi32(2, 5, 0, 3, 6, 1, 4, 7);
+    const __m256 t = _mm256_blend_ps(_mm256_blend_ps(_mm256_loadu_ps(row), _mm256_loadu_ps(row + 8), m1),
+                                     _mm256_loadu_ps(row + 16), m2);
+    return _mm256_permutevar8x32_ps(t, perm);
+}
+
+template <int C> FF_AVX2_INLINE static inline void vec3_plane(const BlockPart &p, int y, const float *plane,
+                                                      float *out) {
+    __m256 r[8];
+    for (int x = 0; x < 8; ++x) r[x] = vec3_component<C>(plane + 3 * (x << 6));
+    transpose8(r);
+    store_rows(p, y, r, out);
+}
+
+// One block of a Vec3f leaf (buf: its 512 x 3 interleaved floats) or tile (buf null, value v).
+FF_AVX2 static void block_v3_avx2(const BlockPart &p, const float *buf, const float v[3],
+                                  float *const out[3]) {
+    if (!buf) {
+        for (int c = 0; c < 3; ++c) store_const(p, v[c], out[c]);
+        return;
+    }
+    for (int c = 0; c < 3; ++c) prefetch_rows(p, p.y0, out[c]);
+    for (int y = p.y0; y <= p.y1; ++y) {
+        for (int c = 0; c < 3; ++c) prefetch_rows(p, y + 1, out[c]);
+        const float *plane = buf + 3 * ((y & 7) << 3);
+        vec3_plane<0>(p, y, plane, out[0]);
+        vec3_plane<1>(p, y, plane, out[1]);
+        vec3_plane<2>(p, y, plane, out[2]);
+    }
+}
+#undef FF_AVX2
+#undef FF_AVX2_INLINE
+#endif
+
+static bool cpu_has_avx2() {
+#if defined(__x86_64__)
+    static const bool yes = __builtin_cpu_supports("avx2");
+    return yes;
+#else
+    return false;
+#endif
+}
+
+bool fill_avx2_available() { return cpu_has_avx2(); }
+
+// The block kernel fill_grid passes to fill_box for float and Vec3f trees (AVX2), or none.
+struct Avx2Blocks {
+    CoordBBox bb;
+    float *const *out;
+    BlockPart part(const Coord &o, int x0, int x1, int y0, int y1, int z0, int z1) const {
+        const size_t nx = size_t(bb.dim().x());
+        return BlockPart{o.x(), x0, x1, y0, y1, o.z(), z0, z1, bb.min(), nx, nx * size_t(bb.dim().y())};
+    }
+    bool operator()(const float *buf, float v, const Coord &o, int x0, int x1, int y0, int y1, int z0,
+                    int z1) const {
+#if defined(__x86_64__)
+        block_f32_avx2(part(o, x0, x1, y0, y1, z0, z1), buf, v, out[0]);
+        return true;
+#else
+        return false;
+#endif
+    }
+    bool operator()(const Vec3f *buf, const Vec3f &v, const Coord &o, int x0, int x1, int y0, int y1,
+                    int z0, int z1) const {
+#if defined(__x86_64__)
+        static_assert(sizeof(Vec3f) == 3 * sizeof(float), "Vec3f is three packed floats");
+        const float tile[3] = {v[0], v[1], v[2]};
+        block_v3_avx2(part(o, x0, x1, y0, y1, z0, z1), reinterpret_cast<const float *>(buf), tile,
+                      out);
+        return true;
+#else
+        return false;
+#endif
+    }
+};
 
 // Staggered (MAC) variant of fill_box: for every cell c of `bb`, `store(n, v, nb)` gets the value
 // at c and nb[a] = the value at c + e_a (a = 0, 1, 2), so the caller averages faces to centres in
@@ -311,21 +526,31 @@ template <typename GridT> static const GridT *as(const GridBase &g) {
 }
 
 void fill_grid(const GridBase &g, const CoordBBox &bb, bool vec3, int axis, float *const out[3],
-               Par par, const std::string &path) {
+               Par par, const std::string &path, FillKernel kernel) {
+    if (kernel == FillKernel::Avx2 && !cpu_has_avx2())
+        throw std::runtime_error("notsupported: the AVX2 fill kernel needs a CPU with AVX2");
+    // the AVX2 block kernels (same bits as the voxel loop) for float and vec3s trees, when the CPU
+    // has AVX2 and the caller did not ask for the scalar loop (tests compare the two)
+    const bool avx2 = kernel != FillKernel::Scalar && cpu_has_avx2();
+    const Avx2Blocks blocks{bb, out};
     if (!vec3) {
         if (axis < -1 || axis > 2) throw std::runtime_error("invalid: staggered axis out of range");
         float *o = out[0];
         const int a = axis;
         if (auto fg = as<FloatGrid>(g)) {
-            if (a < 0)
-                fill_box(fg->constTree(), bb, [o](size_t n, float v) { o[n] = v; }, par);
+            auto store = [o](size_t n, float v) { o[n] = v; };
+            if (a < 0 && avx2)
+                fill_box(fg->constTree(), bb, store, par, blocks);
+            else if (a < 0)
+                fill_box(fg->constTree(), bb, store, par, NoBlockKernel());
             else // out(c) = 0.5 (U(c) + U(c + e_axis)) (module docs of src/vdb/mod.rs)
                 fill_box_staggered(fg->constTree(), bb,
                                    [o, a](size_t n, float v, const float *nb) { o[n] = 0.5f * (v + nb[a]); },
                                    par);
         } else if (auto dg = as<DoubleGrid>(g)) {
             if (a < 0)
-                fill_box(dg->constTree(), bb, [o](size_t n, double v) { o[n] = float(v); }, par);
+                fill_box(dg->constTree(), bb, [o](size_t n, double v) { o[n] = float(v); }, par,
+                         NoBlockKernel());
             else
                 fill_box_staggered(dg->constTree(), bb,
                                    [o, a](size_t n, double v, const double *nb) {
@@ -351,13 +576,16 @@ void fill_grid(const GridBase &g, const CoordBBox &bb, bool vec3, int axis, floa
         for (int a = 0; a < 3; ++a) p[a][i] = 0.5f * (float(v[a]) + float(nb[a][a]));
     };
     if (auto vg = as<Vec3SGrid>(g)) {
-        if (axis < 0)
-            fill_box(vg->constTree(), bb, split, par);
+        if (axis < 0 && avx2)
+            fill_box(vg->constTree(), bb, split, par, blocks);
+        else if (axis < 0)
+            fill_box(vg->constTree(), bb, split, par, NoBlockKernel());
         else
             fill_box_staggered(vg->constTree(), bb, avg, par);
     } else if (auto dg = as<Vec3DGrid>(g)) {
         if (axis < 0)
-            fill_box(dg->constTree(), bb, [&](size_t i, const Vec3d &v) { split(i, Vec3f(v)); }, par);
+            fill_box(dg->constTree(), bb, [&](size_t i, const Vec3d &v) { split(i, Vec3f(v)); }, par,
+                     NoBlockKernel());
         else
             fill_box_staggered(dg->constTree(), bb, avg, par);
     } else {
@@ -365,9 +593,11 @@ void fill_grid(const GridBase &g, const CoordBBox &bb, bool vec3, int axis, floa
     }
 }
 
-void read_grid_dense(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bbox, bool vec3,
-                     int8_t axis, rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z) {
+void read_grid_dense_kernel(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bbox, bool vec3,
+                            int8_t axis, uint8_t kernel, rust::Slice<float> x, rust::Slice<float> y,
+                            rust::Slice<float> z) {
     auto &f = *vf.impl;
+    if (kernel > uint8_t(FillKernel::Avx2)) throw std::runtime_error("invalid: unknown fill kernel");
     std::string grid = s(grid_);
     guarded(f.path + ": grid '" + grid + "'", [&] {
         CoordBBox bb = to_bbox(bbox);
@@ -377,8 +607,13 @@ void read_grid_dense(VdbFile &vf, rust::Str grid_, rust::Slice<const int32_t> bb
         if (n == 0) return;
         GridBase::Ptr g = read_grid(f, grid);
         float *const out[3] = {x.data(), vec3 ? y.data() : nullptr, vec3 ? z.data() : nullptr};
-        fill_grid(*g, bb, vec3, axis, out, Par{true, 0}, f.path);
+        fill_grid(*g, bb, vec3, axis, out, Par{true, 0}, f.path, FillKernel(kernel));
     });
+}
+
+void read_grid_dense(VdbFile &vf, rust::Str grid, rust::Slice<const int32_t> bbox, bool vec3,
+                     int8_t axis, rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z) {
+    read_grid_dense_kernel(vf, grid, bbox, vec3, axis, uint8_t(FillKernel::Auto), x, y, z);
 }
 
 template <typename GridT> static GridStatsPlain scalar_stats(const GridT &g) {

@@ -38,6 +38,12 @@ rust::Vec<MetaC> file_metadata(const VdbFile &f);
 // Dense fill of one grid over `bbox` (see fill_grid in common.h for `vec3` / `axis`).
 void read_grid_dense(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox, bool vec3,
                      int8_t axis, rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z);
+// Tests: read_grid_dense with the fill kernel chosen (common.h FillKernel: 0 auto, 1 the scalar
+// loop, 2 AVX2), and whether this CPU can run the AVX2 one.
+void read_grid_dense_kernel(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox, bool vec3,
+                            int8_t axis, uint8_t kernel, rust::Slice<float> x, rust::Slice<float> y,
+                            rust::Slice<float> z);
+bool fill_avx2_available();
 StatsC grid_stats(VdbFile &f, rust::Str grid);
 double bench_bare_read(rust::Str path, rust::Str a, rust::Str b, rust::Str vel);
 // Drop a file from the page cache (benches: a cold read).

@@ -109,6 +109,22 @@ pub(crate) mod ffi {
             y: &mut [f32],
             z: &mut [f32],
         ) -> Result<()>;
+        /// Tests: `read_grid_dense` with the fill kernel chosen (0 auto, 1 the scalar voxel loop,
+        /// 2 the AVX2 block kernels: an error without AVX2).
+        #[allow(clippy::too_many_arguments)]
+        fn read_grid_dense_kernel(
+            f: Pin<&mut VdbFile>,
+            grid: &str,
+            bbox: &[i32],
+            vec3: bool,
+            axis: i8,
+            kernel: u8,
+            x: &mut [f32],
+            y: &mut [f32],
+            z: &mut [f32],
+        ) -> Result<()>;
+        /// Whether this CPU runs the AVX2 fill kernels (a run-time CPU check).
+        fn fill_avx2_available() -> bool;
         fn grid_stats(f: Pin<&mut VdbFile>, grid: &str) -> Result<StatsC>;
         fn bench_bare_read(path: &str, a: &str, b: &str, vel: &str) -> Result<f64>;
         fn drop_page_cache(path: &str) -> Result<()>;

@@ -71,3 +71,53 @@ pub fn bench_bare_read(path: &Path) -> Result<f64> {
 pub fn drop_page_cache(path: &Path) -> Result<()> {
     ffi::drop_page_cache(path_str(path)?).map_err(|e| map_err(path, e))
 }
+
+/// Which copy of leaf blocks the dense fill uses for float and vec3s grids (not staggered):
+/// `Auto` (what every read uses) = the AVX2 block kernels on a CPU with AVX2, else the
+/// voxel-at-a-time loop; `Scalar` = always that loop; `Avx2` = the kernels, or a `NotSupported`
+/// error without AVX2. All give the same bits: tests compare them ([`read_grid_dense_kernel`]).
+#[doc(hidden)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FillKernel {
+    Auto = 0,
+    Scalar = 1,
+    Avx2 = 2,
+}
+
+/// Tests and benches: the in-process dense fill of grid `grid` of `path` over `bbox` (as
+/// `read_frame` with `--trust-input` does it, with `vec3` / `axis` as the frame read passes them:
+/// `axis` −1, the staggered axis of a scalar grid, or 3 for a staggered vec3) through the fill
+/// kernel chosen, into x-fastest arrays of `bbox.voxel_count()` floats (`out[0]` for a scalar
+/// grid, all three for a vec3 grid; the others may be empty).
+#[doc(hidden)]
+pub fn read_grid_dense_kernel(
+    path: &Path,
+    grid: &str,
+    bbox: &IndexBox,
+    vec3: bool,
+    axis: i8,
+    kernel: FillKernel,
+    out: [&mut [f32]; 3],
+) -> Result<()> {
+    let mut o = Opened::open(path)?;
+    let [x, y, z] = out;
+    let _g = vdb_shared();
+    ffi::read_grid_dense_kernel(
+        o.f.pin_mut(),
+        grid,
+        &box6(bbox),
+        vec3,
+        axis,
+        kernel as u8,
+        x,
+        y,
+        z,
+    )
+    .map_err(|e| map_err(path, e))
+}
+
+/// Whether this CPU runs the AVX2 fill kernels ([`FillKernel::Avx2`]).
+#[doc(hidden)]
+pub fn fill_avx2_available() -> bool {
+    ffi::fill_avx2_available()
+}

@@ -91,7 +91,10 @@ pub use isolation::{
     isolated_validation, set_isolated_validation, stop_isolated_reader, validate, with_isolation,
 };
 use isolation::{vdb_shared, Opened};
-pub use list::{bench_bare_read, drop_page_cache, file_metadata, file_stats, list_grids};
+pub use list::{
+    bench_bare_read, drop_page_cache, file_metadata, file_stats, fill_avx2_available, list_grids,
+    read_grid_dense_kernel, FillKernel,
+};
 pub use points::{point_attributes, read_points, read_points_with_attributes, write_points};
 use read::grid_list;
 pub use read::{frame_box, read_frame, read_frame_reusing, roles, Roles};

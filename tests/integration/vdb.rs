@@ -1033,3 +1033,176 @@ fn run_over_a_file_that_crashes_openvdb_exits_2_naming_it() {
     written.sort();
     assert_eq!(written, ["fl.0001.ply"]);
 }
+
+/// The AVX2 block kernels of the dense fill (cpp/read.cpp: 8x8 transposes of float leaves, Vec3f
+/// leaves de-interleaved into the three outputs, broadcast tiles) give exactly the bits of the
+/// voxel-at-a-time loop, for float, half, vec3s and half vec3 grids and a level set (background
+/// +width, pruned −width tiles), over boxes not aligned to leaves, larger than the tree, outside
+/// it, one voxel / row / plane thin, and leaf blocks of random values with NaN payloads, −0,
+/// denormals and infinities, constant blocks (tiles), empty blocks (background) and sparse ones.
+#[test]
+fn fill_kernels_agree_bit_for_bit() {
+    if !vdb::fill_avx2_available() {
+        eprintln!("SKIPPED fill_kernels_agree_bit_for_bit: this CPU has no AVX2");
+        return;
+    }
+    let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+    let mut rnd = move || {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        seed
+    };
+    let special = [
+        f32::from_bits(0x7fc0_1234), // quiet NaN with a payload
+        f32::from_bits(0xffc0_0077), // negative quiet NaN with a payload
+        -0.0,
+        f32::from_bits(1),           // smallest denormal
+        f32::from_bits(0x8000_0303), // negative denormal
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::MAX,
+    ];
+    let b = IndexBox::new([-13, 5, -20], [29, 40, 17]);
+    let [nx, ny, nz] = [43usize, 36, 38];
+    assert_eq!(b.voxel_count() as usize, nx * ny * nz);
+    // per leaf-aligned 8³ block: 0 empty, 1 constant, 2 random with specials, 3 sparse
+    let mut fields: Vec<Vec<f32>> = Vec::new();
+    for _ in 0..4 {
+        let mut v = vec![0f32; nx * ny * nz];
+        let mut mode = std::collections::HashMap::new();
+        for k in 0..nz {
+            for j in 0..ny {
+                for i in 0..nx {
+                    let c = [i as i32 - 13, j as i32 + 5, k as i32 - 20];
+                    let key = (c[0] >> 3, c[1] >> 3, c[2] >> 3);
+                    let m = *mode.entry(key).or_insert_with(|| (rnd() % 4, rnd()));
+                    let r = rnd();
+                    v[i + nx * (j + ny * k)] = match m.0 {
+                        0 => 0.0,
+                        1 => (m.1 % 1000) as f32 * 0.25 - 100.0,
+                        2 if r % 7 == 0 => special[(r >> 8) as usize % special.len()],
+                        2 => (r >> 40) as f32 * 1e-4 - 800.0,
+                        _ if r % 9 == 0 => (r >> 40) as f32 * -3e-3,
+                        _ => 0.0,
+                    };
+                }
+            }
+        }
+        fields.push(v);
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let m = uniform_matrix(0.1);
+    let vec3 = |name: &str, half: bool| {
+        GridData::Vec3(Vec3GridData {
+            name: name.into(),
+            bbox: b,
+            values: [&fields[1], &fields[2], &fields[3]],
+            class: "unknown".into(),
+            vector_type: String::new(),
+            half,
+            transform: m,
+            metadata: vec![],
+        })
+    };
+    let mut half = fgrid("h", b, &fields[0], "fog volume", m);
+    if let GridData::Float(g) = &mut half {
+        g.half = true;
+    }
+    let p = dir.path().join("k.vdb");
+    write_grids(
+        &p,
+        &[
+            fgrid("f", b, &fields[0], "fog volume", m),
+            half,
+            vec3("v", false),
+            vec3("vh", true),
+        ],
+        &WriteOptions::default(),
+    )
+    .unwrap();
+    // a level set: a sphere's distance, clamped to the band
+    let ls = dir.path().join("ls.vdb");
+    let mut sdf = vec![0f32; nx * ny * nz];
+    for k in 0..nz {
+        for j in 0..ny {
+            for i in 0..nx {
+                let d = ((i as f32 - 20.0).powi(2)
+                    + (j as f32 - 17.0).powi(2)
+                    + (k as f32 - 19.0).powi(2))
+                .sqrt()
+                    - 14.0;
+                sdf[i + nx * (j + ny * k)] = d.clamp(-3.0, 3.0);
+            }
+        }
+    }
+    write_level_set(&ls, "surface", b, &Transform::uniform(0.1), &sdf, 3.0, &[]).unwrap();
+
+    // boxes: the grid's, larger, outside, thin, and random odd ones around it
+    let mut boxes = vec![
+        b,
+        IndexBox::new([-40, -17, -33], [44, 61, 30]),
+        IndexBox::new([100, 100, 100], [109, 103, 117]),
+        IndexBox::new([3, 9, -4], [3, 9, -4]),
+        IndexBox::new([-13, 12, 0], [29, 12, 0]),
+        IndexBox::new([-8, 5, -20], [-8, 40, 17]),
+        IndexBox::new([0, 8, -16], [15, 23, 7]),
+    ];
+    for _ in 0..40 {
+        let mut lo = [0i32; 3];
+        let mut hi = [0i32; 3];
+        for a in 0..3 {
+            let x0 = (rnd() % 70) as i32 - 30;
+            let w = (rnd() % 30) as i32;
+            lo[a] = x0;
+            hi[a] = x0 + w;
+        }
+        boxes.push(IndexBox::new(lo, hi));
+    }
+    let bits = |v: &[Vec<f32>]| {
+        v.iter()
+            .map(|c| c.iter().map(|x| x.to_bits()).collect::<Vec<_>>())
+            .collect::<Vec<_>>()
+    };
+    let mut leaf_values = 0usize;
+    for (file, grid, is_vec3) in [
+        (&p, "f", false),
+        (&p, "h", false),
+        (&p, "v", true),
+        (&p, "vh", true),
+        (&ls, "surface", false),
+    ] {
+        for bx in &boxes {
+            let read = |k| {
+                let n = bx.voxel_count() as usize;
+                let mut out = vec![vec![f32::NAN; n]; 3];
+                let [x, y, z] = &mut out[..] else {
+                    unreachable!()
+                };
+                let (y, z) = if is_vec3 {
+                    (&mut y[..], &mut z[..])
+                } else {
+                    (&mut [][..], &mut [][..])
+                };
+                read_grid_dense_kernel(file, grid, bx, is_vec3, -1, k, [x, y, z]).unwrap();
+                out.truncate(if is_vec3 { 3 } else { 1 });
+                out
+            };
+            let scalar = read(FillKernel::Scalar);
+            let avx2 = read(FillKernel::Avx2);
+            assert!(
+                bits(&scalar) == bits(&avx2),
+                "{grid} over {bx:?}: the AVX2 fill differs from the scalar one"
+            );
+            assert!(
+                bits(&scalar) == bits(&read(FillKernel::Auto)),
+                "{grid} {bx:?}"
+            );
+            leaf_values += scalar[0]
+                .iter()
+                .filter(|v| v.is_nan() || (**v != 0.0 && v.abs() != 3.0))
+                .count();
+        }
+    }
+    assert!(leaf_values > 100_000, "{leaf_values}");
+}
