@@ -2,8 +2,9 @@
 // reads an uncompressed chunk of the *stored* size into a buffer of the *expected* size before
 // comparing the two, corrupting the heap), so untrusted files are parsed only in a separate
 // process: a long-lived reader forked from this one at first use (the "server" below). It opens
-// the file, lists its grids, decodes the grids a frame needs and fills the dense frame arrays
-// straight into a shared memory file (memfd) that the parent created before the fork; the parent
+// the file, lists its grids, decodes the grids a frame needs (concurrently, see op 'R') and fills
+// the dense frame arrays straight into a shared memory file (memfd) that the parent created before
+// the fork; the parent
 // copies the arrays into the frame with memcpy from its own read-only mapping of that file (made
 // once, kept across frames) and never parses the file itself. A reader that
 // errors, crashes or times out makes the file Invalid; it is killed and a fresh one is forked for
@@ -528,6 +529,9 @@ void close_other_fds(int a, int b) {
     // next grid (and frame) reuses the same pages instead of faulting fresh zeroed ones in (glibc
     // would otherwise trim the heap and unmap large blocks after every grid). Fixed thresholds
     // also stop glibc's dynamic mmap threshold from growing.
+    // One arena for every thread: op 'R''s decode threads then reuse these pages too (a thread's
+    // own arena is trimmed as its trees are freed, and faults fresh pages in every frame).
+    mallopt(M_ARENA_MAX, 1);
     mallopt(M_MMAP_THRESHOLD, 32 << 20);
     mallopt(M_TRIM_THRESHOLD, 256 << 20);
     Server sv;
