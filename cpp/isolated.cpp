@@ -2,9 +2,8 @@
 // reads an uncompressed chunk of the *stored* size into a buffer of the *expected* size before
 // comparing the two, corrupting the heap), so untrusted files are parsed only in a separate
 // process: a long-lived reader forked from this one at first use (the "server" below). It opens
-// the file, lists its grids, decodes the grids a frame needs (concurrently, see op 'R') and fills
-// the dense frame arrays straight into a shared memory file (memfd) that the parent created before
-// the fork; the parent
+// the file, lists its grids, decodes the grids a frame needs and fills the dense frame arrays
+// straight into a shared memory file (memfd) that the parent created before the fork; the parent
 // copies the arrays into the frame with memcpy from its own read-only mapping of that file (made
 // once, kept across frames) and never parses the file itself. A reader that
 // errors, crashes or times out makes the file Invalid; it is killed and a fresh one is forked for
@@ -36,11 +35,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
-#include <atomic>
 #include <limits>
-#include <mutex>
-#include <system_error>
-#include <thread>
 
 namespace ffvdb {
 
@@ -138,20 +133,7 @@ struct Server {
     std::unique_ptr<io::File> file;
     GridPtrVecPtr meta;
     std::string path;
-    // identity (st_dev, st_ino) of `path` when `file` was opened (both stats agreed), or 0, 0:
-    // a read's helper threads open the path again only while it still names that file
-    dev_t dev = 0;
-    ino_t ino = 0;
 };
-
-// (st_dev, st_ino) of a path, or false.
-bool identity(const std::string &path, dev_t &dev, ino_t &ino) {
-    struct stat st;
-    if (stat(path.c_str(), &st) != 0) return false;
-    dev = st.st_dev;
-    ino = st.st_ino;
-    return true;
-}
 
 uint64_t vm_size() {
     // /proc/self/statm: total program size in pages
@@ -229,10 +211,10 @@ struct Refused : std::runtime_error {
     using std::runtime_error::runtime_error;
 };
 
-GridBase::Ptr server_grid(Server &sv, const std::string &name, io::File *file = nullptr) {
+GridBase::Ptr server_grid(Server &sv, const std::string &name) {
     if (!sv.file) throw std::runtime_error("invalid: no file open in the isolated reader");
     for (auto &g : *sv.meta)
-        if (g->getName() == name) return (file ? file : sv.file.get())->readGrid(name);
+        if (g->getName() == name) return sv.file->readGrid(name);
     throw std::runtime_error("missinggrid: " + sv.path + ": no grid named '" + name + "'");
 }
 
@@ -267,11 +249,6 @@ void serve_one(Server &sv, const std::string &req) {
         // was (nothing of OpenVDB ran); a file shortened under the mapping ends this process
         std::string refused(isolated_header_check(rust::Str(path)));
         if (!refused.empty()) throw Refused(refused);
-        sv.dev = 0;
-        sv.ino = 0;
-        dev_t dev0 = 0, dev1 = 0;
-        ino_t ino0 = 0, ino1 = 0;
-        const bool id0 = identity(path, dev0, ino0);
         auto metas = guarded(path, [&] {
             init_once();
             auto f = std::make_unique<io::File>(path);
@@ -281,10 +258,6 @@ void serve_one(Server &sv, const std::string &req) {
             sv.file = std::move(f);
             return grid_metas(*sv.file, *sv.meta, path);
         });
-        if (id0 && identity(path, dev1, ino1) && dev0 == dev1 && ino0 == ino1) {
-            sv.dev = dev0;
-            sv.ino = ino0;
-        }
         rep.u8(0);
         rep.u32(uint32_t(metas.size()));
         for (auto &g : metas) put_meta(rep, g);
@@ -297,133 +270,30 @@ void serve_one(Server &sv, const std::string &req) {
         for (int32_t &v : b) v = in.i32();
         uint64_t slot_bytes = in.u64();
         uint32_t nreq = in.count(1);
-        struct Req {
-            std::string name;
-            bool vec3;
-            int axis;
-            uint64_t off[3];
-        };
-        std::vector<Req> reqs;
-        for (uint32_t k = 0; k < nreq; ++k) {
-            Req r;
-            r.name = in.str();
-            r.vec3 = in.u8() != 0;
-            r.axis = int(int8_t(in.u8()));
-            for (uint64_t &o : r.off) o = in.u64();
-            reqs.push_back(std::move(r));
-        }
         arm(sv, timeout);
         CoordBBox bb = checked_box(b);
         size_t n = bbox_len(bb);
         guarded(sv.path, [&] { ensure_map(sv, slot_bytes); });
         const uint64_t slot_floats = slot_bytes / 4;
-        // decode + fill grid k from `file` (null: the file of 'O') with the fill spread over `par`
-        auto read_one = [&](uint32_t k, io::File *file, Par par) {
-            const Req &r = reqs[k];
-            guarded(sv.path + ": grid '" + r.name + "'", [&] {
+        for (uint32_t k = 0; k < nreq; ++k) {
+            std::string name = in.str();
+            bool vec3 = in.u8() != 0;
+            int axis = int(int8_t(in.u8()));
+            uint64_t off[3] = {in.u64(), in.u64(), in.u64()};
+            guarded(sv.path + ": grid '" + name + "'", [&] {
                 float *out[3] = {nullptr, nullptr, nullptr};
-                for (int c = 0; c < (r.vec3 ? 3 : 1); ++c) {
-                    if (r.off[c] > slot_floats || slot_floats - r.off[c] < n)
+                for (int c = 0; c < (vec3 ? 3 : 1); ++c) {
+                    if (off[c] > slot_floats || slot_floats - off[c] < n)
                         throw std::runtime_error("invalid: grid outside the shared frame buffer");
-                    out[c] = reinterpret_cast<float *>(sv.map) + r.off[c];
+                    out[c] = reinterpret_cast<float *>(sv.map) + off[c];
                 }
-                GridBase::Ptr g = server_grid(sv, r.name, file);
-                fill_grid(*g, bb, r.vec3, r.axis, out, par, sv.path);
+                GridBase::Ptr g = server_grid(sv, name);
+                fill_grid(*g, bb, vec3, axis, out, Par{false, threads}, sv.path);
             });
-        };
-        auto report = [&](uint32_t k) {
             Out prog;
             prog.u8('g');
             prog.u32(k);
             if (!send_msg(sv.sock, prog.b)) _exit(0);
-        };
-        // Several grids and fill threads: decode the grids concurrently (the decode of a grid is
-        // serial in OpenVDB, and a frame's read is otherwise one core's work), vec3 grids (the
-        // largest) first, each worker but this thread on its own io::File of the same path; a
-        // grid's fill takes all `threads` when it is the only grid in flight, one thread
-        // otherwise (the bits do not depend on the split). Only while the path still names the
-        // file of 'O' (else, or if a second open fails, the serial loop below reads the rest).
-        // The reply is what the serial loop gives: 'g' per filled grid (any order: the parent
-        // copies each as it comes) and, when grids fail, the error of the lowest-index failed one
-        // (grids after a failed one are not started; those already running finish).
-        std::vector<char> done(nreq, 0);
-        dev_t dev = 0;
-        ino_t ino = 0;
-        const size_t workers = std::min<size_t>(size_t(std::max(threads, 1)), nreq);
-        if (workers > 1 && sv.dev != 0 && identity(sv.path, dev, ino) && dev == sv.dev && ino == sv.ino) {
-            std::vector<uint32_t> order;
-            for (int pass = 0; pass < 2; ++pass)
-                for (uint32_t k = 0; k < nreq; ++k)
-                    if (reqs[k].vec3 == (pass == 0)) order.push_back(k);
-            std::vector<std::string> err(nreq);
-            std::atomic<uint32_t> first_failed{nreq};
-            std::atomic<size_t> next{0};
-            std::atomic<int> in_flight{0};
-            std::mutex send_mu;
-            auto work = [&](bool own_file) {
-                std::unique_ptr<io::File> file;
-                for (;;) {
-                    const size_t i = next.fetch_add(1);
-                    if (i >= order.size()) return;
-                    const uint32_t k = order[i];
-                    if (k > first_failed.load()) continue; // after a failed grid: not started
-                    if (own_file && !file) {
-                        try {
-                            auto f = std::make_unique<io::File>(sv.path);
-                            f->open(false);
-                            dev_t d = 0;
-                            ino_t in_ = 0;
-                            if (!identity(sv.path, d, in_) || d != sv.dev || in_ != sv.ino)
-                                throw std::runtime_error("replaced");
-                            file = std::move(f);
-                        } catch (...) {
-                            return; // this worker stops; k is read by the serial pass below
-                        }
-                    }
-                    in_flight.fetch_add(1);
-                    const bool alone = next.load() >= order.size() && in_flight.load() == 1;
-                    try {
-                        read_one(k, own_file ? file.get() : nullptr,
-                                 Par{false, alone ? threads : 1});
-                        in_flight.fetch_sub(1);
-                        std::lock_guard<std::mutex> l(send_mu);
-                        done[k] = 1;
-                        report(k);
-                    } catch (const std::exception &e) {
-                        in_flight.fetch_sub(1);
-                        std::lock_guard<std::mutex> l(send_mu);
-                        err[k] = e.what();
-                        uint32_t f = first_failed.load();
-                        while (k < f && !first_failed.compare_exchange_weak(f, k)) {
-                        }
-                    }
-                }
-            };
-            std::vector<std::thread> pool;
-            for (size_t t = 1; t < workers; ++t) {
-                try {
-                    pool.emplace_back(work, true);
-                } catch (const std::system_error &) {
-                    break; // fewer workers: this thread takes the rest
-                }
-            }
-            work(false);
-            for (auto &th : pool) th.join();
-            const uint32_t f = first_failed.load();
-            // grids before the first failure that a worker left undone go to the serial loop;
-            // the failure itself is thrown there in order
-            for (uint32_t k = 0; k < nreq && k < f; ++k)
-                if (!done[k]) {
-                    read_one(k, nullptr, Par{false, threads});
-                    done[k] = 1;
-                    report(k);
-                }
-            if (f < nreq) throw std::runtime_error(err[f]);
-        }
-        for (uint32_t k = 0; k < nreq; ++k) {
-            if (done[k]) continue;
-            read_one(k, nullptr, Par{false, threads});
-            report(k);
         }
         rep.u8(0);
         break;
@@ -529,9 +399,6 @@ void close_other_fds(int a, int b) {
     // next grid (and frame) reuses the same pages instead of faulting fresh zeroed ones in (glibc
     // would otherwise trim the heap and unmap large blocks after every grid). Fixed thresholds
     // also stop glibc's dynamic mmap threshold from growing.
-    // One arena for every thread: op 'R''s decode threads then reuse these pages too (a thread's
-    // own arena is trimmed as its trees are freed, and faults fresh pages in every frame).
-    mallopt(M_ARENA_MAX, 1);
     mallopt(M_MMAP_THRESHOLD, 32 << 20);
     mallopt(M_TRIM_THRESHOLD, 256 << 20);
     Server sv;
