@@ -74,11 +74,10 @@ fn l2_advector() -> fireflakes::neural::NeuralAdvector {
     fireflakes::neural::NeuralAdvector::new(std::sync::Arc::new(model))
 }
 
-#[divan::bench]
-fn birth(b: divan::Bencher) {
+/// The birth of frame 41 of the plume (seed 7, 24 fps, default spawn) by `e`.
+fn bench_birth(b: divan::Bencher, e: &dyn Emitter) {
     let (prev, cur) = frames();
     let sp = SpawnParams::default();
-    let e = PhysicsBirth::default();
     let ctx = EmitContext {
         frame: 41,
         seed: 7,
@@ -96,30 +95,19 @@ fn birth(b: divan::Bencher) {
     });
 }
 
+#[divan::bench]
+fn birth(b: divan::Bencher) {
+    bench_birth(b, &PhysicsBirth::default());
+}
+
 /// The neural birth of the same frame (the embedded generator over every voxel with density > 0,
 /// then the classification and spawning of the kept ones).
 #[divan::bench]
 fn neural_birth(b: divan::Bencher) {
-    let (prev, cur) = frames();
-    let sp = SpawnParams::default();
     let e = fireflakes::neural::NeuralBirth::new(std::sync::Arc::new(
         fireflakes::nn::Model::embedded_default(),
     ));
-    let ctx = EmitContext {
-        frame: 41,
-        seed: 7,
-        dt: 1.0 / 24.0,
-        cur,
-        prev: Some(prev),
-        spawn: &sp,
-        amount: 1.0,
-        mask: None,
-    };
-    let mut out = Births::new();
-    b.bench_local(|| {
-        e.emit(&ctx, &mut out);
-        out.len()
-    });
+    bench_birth(b, &e);
 }
 
 #[divan::bench]
