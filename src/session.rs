@@ -787,6 +787,20 @@ impl Returns {
 /// [`Returns`] as the step's snapshot source.
 struct WriterReturns(std::sync::Mutex<Returns>);
 
+impl WriterReturns {
+    /// After the last job was sent (the writer's channel closed): the time spent waiting for
+    /// the writer's buffers, and every result not yet taken in, then the writer's remaining ones
+    /// as it sends them until it ends.
+    fn finish(self) -> (f64, impl Iterator<Item = Result<(i64, f64)>>) {
+        let rt = self.0.into_inner().unwrap_or_else(|p| p.into_inner());
+        let rest = rt
+            .results
+            .into_iter()
+            .chain(rt.drx.into_iter().map(|(r, _)| r));
+        (rt.waited_ms, rest)
+    }
+}
+
 impl crate::ember::SnapshotSource for WriterReturns {
     fn buffer(&self) -> Option<Flakes> {
         self.0
@@ -1885,8 +1899,9 @@ impl Session {
                 });
                 if control == Control::Stop {
                     drop(wtx);
-                    let rt = returns.0.into_inner().unwrap_or_else(|p| p.into_inner());
-                    for r in rt.results.into_iter().chain(rt.drx.iter().map(|(r, _)| r)) {
+                    let (waited, rest) = returns.finish();
+                    waits.compute_waited_for_write_ms += waited;
+                    for r in rest {
                         absorb(r, state)?;
                     }
                     return Err(Error::Cancelled { frame: st.frame });
@@ -1894,9 +1909,9 @@ impl Session {
             }
             drop(wtx);
             let t = Instant::now();
-            let rt = returns.0.into_inner().unwrap_or_else(|p| p.into_inner());
-            waits.compute_waited_for_write_ms += rt.waited_ms;
-            for r in rt.results.into_iter().chain(rt.drx.iter().map(|(r, _)| r)) {
+            let (waited, rest) = returns.finish();
+            waits.compute_waited_for_write_ms += waited;
+            for r in rest {
                 absorb(r, state)?;
                 done += 1;
             }
