@@ -491,72 +491,53 @@ impl Flakes {
         // the copy takes the shape of `self` (spin columns, a state column or none)
         let mut copy = copy;
         if let Some(c) = copy.as_deref_mut() {
-            match (&self.spin, &mut c.spin) {
-                (Some(_), Some(_)) | (None, None) => {}
-                (Some(_), d) => *d = Some(Spin::default()),
-                (None, d) => *d = None,
+            if c.spin.is_some() != self.spin.is_some() {
+                c.spin = self.spin.as_ref().map(|_| Spin::default());
             }
-            match (&self.state, &mut c.state) {
-                (Some(_), Some(_)) | (None, None) => {}
-                (Some(_), d) => *d = Some(Vec::new()),
-                (None, d) => *d = None,
+            if c.state.is_some() != self.state.is_some() {
+                c.state = self.state.as_ref().map(|_| Vec::new());
             }
         }
-        // the columns spelled out (not `f32_columns_mut`): the borrows of spin, id and state
-        // below must stay disjoint from these
-        let mut cols: Vec<&mut Vec<f32>> = vec![
-            &mut self.px,
-            &mut self.py,
-            &mut self.pz,
-            &mut self.vx,
-            &mut self.vy,
-            &mut self.vz,
-            &mut self.temperature,
-            &mut self.age,
-            &mut self.life,
-            &mut self.pscale,
-        ];
-        if let Some(s) = &mut self.spin {
+        let (cols, id, state) = self.parts_mut();
+        let (mut dst, did, dstate) = match copy {
+            Some(cp) => {
+                let (c, i, s) = cp.parts_mut();
+                (c.into_iter().map(Some).collect(), Some(i), s)
+            }
+            None => (Vec::new(), None, None),
+        };
+        let sf = &mut scratch.f;
+        for (k, c) in cols.into_iter().enumerate() {
+            pick(c, order, sf, dst.get_mut(k).and_then(Option::take));
+        }
+        pick(id, order, &mut scratch.id, did);
+        if let Some(s) = state {
+            pick(s, order, &mut scratch.state, dstate);
+        }
+    }
+
+    /// Every f32 column (spin's included), the ids and the state column, as disjoint borrows.
+    fn parts_mut(&mut self) -> (Vec<&mut Vec<f32>>, &mut Vec<u32>, Option<&mut Vec<u8>>) {
+        let Flakes {
+            px,
+            py,
+            pz,
+            vx,
+            vy,
+            vz,
+            temperature,
+            age,
+            life,
+            pscale,
+            id,
+            spin,
+            state,
+        } = self;
+        let mut cols = vec![px, py, pz, vx, vy, vz, temperature, age, life, pscale];
+        if let Some(s) = spin {
             cols.extend(s.columns());
         }
-        let sf = &mut scratch.f;
-        let (id, state) = (&mut self.id, &mut self.state);
-        let (sid, sst) = (&mut scratch.id, &mut scratch.state);
-        match copy {
-            None => {
-                for c in cols.iter_mut() {
-                    pick(c, order, sf, None);
-                }
-                pick(id, order, sid, None);
-                if let Some(s) = state {
-                    pick(s, order, sst, None);
-                }
-            }
-            Some(cp) => {
-                let mut dst: Vec<&mut Vec<f32>> = vec![
-                    &mut cp.px,
-                    &mut cp.py,
-                    &mut cp.pz,
-                    &mut cp.vx,
-                    &mut cp.vy,
-                    &mut cp.vz,
-                    &mut cp.temperature,
-                    &mut cp.age,
-                    &mut cp.life,
-                    &mut cp.pscale,
-                ];
-                if let Some(s) = &mut cp.spin {
-                    dst.extend(s.columns());
-                }
-                for (c, d) in cols.iter_mut().zip(dst) {
-                    pick(c, order, sf, Some(d));
-                }
-                pick(id, order, sid, Some(&mut cp.id));
-                if let (Some(s), Some(d)) = (state, cp.state.as_mut()) {
-                    pick(s, order, sst, Some(d));
-                }
-            }
-        }
+        (cols, id, state.as_mut())
     }
     /// Keep the flakes for which `keep[n]` is true, preserving order (stable compaction).
     pub fn retain_mask(&mut self, keep: &[bool]) {
