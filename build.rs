@@ -17,6 +17,9 @@ fn main() {
     println!("cargo:rustc-link-lib=openvdb");
     println!("cargo:rustc-link-lib=tbb");
     println!("cargo:rustc-link-lib=Imath-3_1");
+    // the direct decoder (cpp/read.cpp) calls blosc and zlib itself (OpenVDB links both)
+    println!("cargo:rustc-link-lib=blosc");
+    println!("cargo:rustc-link-lib=z");
     for f in files
         .iter()
         .chain(["cpp/shim.h", "cpp/common.h", "src/vdb/ffi.rs"].iter())

@@ -138,6 +138,25 @@ void fill_grid(const openvdb::GridBase &g, const openvdb::CoordBBox &bb, bool ve
                float *const out[3], Par par, const std::string &path,
                FillKernel kernel = FillKernel::Auto);
 
+// A read-only private mapping of a whole file (the isolated reader keeps the open file's).
+struct FileMap {
+    const uint8_t *at = nullptr;
+    size_t len = 0;
+    FileMap() = default;
+    FileMap(const FileMap &) = delete;
+    FileMap &operator=(const FileMap &) = delete;
+    ~FileMap();
+    bool map(const std::string &path); // false: cannot be mapped (empty, refused)
+    void reset();
+};
+
+// The direct decoder (read.cpp): grid `g` of the mapped `file` into the box, or false when it is
+// not a grid it reads (OpenVDB's fill_grid then); throws when the grid does not decode.
+bool direct_fill(const uint8_t *file, size_t len, const GridPlanC &g, const openvdb::CoordBBox &bb,
+                 bool vec3, int axis, float *const out[3], FillKernel kernel = FillKernel::Auto);
+// The plan of the one grid named `name`, or null (none, or several of that name).
+const GridPlanC *unique_plan(const rust::Vec<GridPlanC> &plans, const std::string &name);
+
 struct GridStatsPlain {
     uint64_t value_count = 0, nonfinite = 0;
     std::vector<double> min, max;

@@ -133,6 +133,9 @@ struct Server {
     std::unique_ptr<io::File> file;
     GridPtrVecPtr meta;
     std::string path;
+    // the open file's mapping and the header pass's plans of its grids (the direct decoder)
+    FileMap fmap;
+    rust::Vec<GridPlanC> plans;
 };
 
 uint64_t vm_size() {
@@ -244,11 +247,24 @@ void serve_one(Server &sv, const std::string &req) {
         sv.meta.reset();
         sv.file.reset();
         sv.path = path;
+        sv.fmap.reset();
+        sv.plans.clear();
         // the header pass (src/vdb/header.rs) on this process's own mapping of the file: a
         // refusal is the parent's error as it would have found it, and leaves this reader as it
-        // was (nothing of OpenVDB ran); a file shortened under the mapping ends this process
-        std::string refused(isolated_header_check(rust::Str(path)));
-        if (!refused.empty()) throw Refused(refused);
+        // was (nothing of OpenVDB ran); a file shortened under the mapping ends this process.
+        // The mapping is kept for the file's reads (the direct decoder reads the grids the
+        // pass planned from it); a file that cannot be mapped is checked by reads, no plans.
+        std::string refused;
+        if (sv.fmap.map(path))
+            refused = std::string(isolated_header_plan(
+                rust::Str(path), rust::Slice<const uint8_t>(sv.fmap.at, sv.fmap.len), sv.plans));
+        else
+            refused = std::string(isolated_header_check(rust::Str(path)));
+        if (!refused.empty()) {
+            sv.fmap.reset();
+            sv.plans.clear();
+            throw Refused(refused);
+        }
         auto metas = guarded(path, [&] {
             init_once();
             auto f = std::make_unique<io::File>(path);
@@ -287,8 +303,21 @@ void serve_one(Server &sv, const std::string &req) {
                         throw std::runtime_error("invalid: grid outside the shared frame buffer");
                     out[c] = reinterpret_cast<float *>(sv.map) + off[c];
                 }
-                GridBase::Ptr g = server_grid(sv, name);
-                fill_grid(*g, bb, vec3, axis, out, Par{false, threads}, sv.path);
+                // the direct decoder for the grids it reads (float / vec3s of the standard
+                // tree, not staggered); OpenVDB for the others, and for a grid the decoder
+                // could not decode (OpenVDB's result or error is then the file's, as before)
+                bool direct = false;
+                if (const GridPlanC *p = sv.fmap.at ? unique_plan(sv.plans, name) : nullptr) {
+                    try {
+                        direct = direct_fill(sv.fmap.at, sv.fmap.len, *p, bb, vec3, axis, out);
+                    } catch (const std::exception &) {
+                        direct = false;
+                    }
+                }
+                if (!direct) {
+                    GridBase::Ptr g = server_grid(sv, name);
+                    fill_grid(*g, bb, vec3, axis, out, Par{false, threads}, sv.path);
+                }
             });
             Out prog;
             prog.u8('g');

@@ -14,7 +14,11 @@
 #include <thread>
 #include <cstring>
 #include <fcntl.h>
+#include <sys/mman.h>
+#include <sys/stat.h>
 #include <unistd.h>
+#include <blosc.h>
+#include <zlib.h>
 #if defined(__x86_64__)
 #include <immintrin.h>
 #endif
@@ -201,6 +205,32 @@ template <typename F> static void par_blocks(size_t n, Par par, const F &f) {
     for (auto &th : pool) th.join();
 }
 
+// One leaf-aligned block of D^3 voxels at origin `o`, its part inside `bb`: from a leaf buffer
+// `buf` (z fastest, index x << 2L | y << L | z), or the tile / background value `v` when `buf` is
+// null. `block` (the AVX2 kernels) may copy it and return true; else the voxel-at-a-time loop.
+template <int D, typename V, typename Store, typename Block>
+static inline void copy_block(const V *buf, const V &v, const Coord &o, const CoordBBox &bb,
+                              const Store &store, const Block &block) {
+    constexpr int L = D == 8 ? 3 : D == 16 ? 4 : D == 32 ? 5 : -1;
+    static_assert(L > 0, "block size");
+    const Coord lo = bb.min(), hi = bb.max();
+    const size_t nx = size_t(bb.dim().x()), slab = nx * size_t(bb.dim().y());
+    const int x0 = std::max(o.x(), lo.x()), x1 = std::min(o.x() + D - 1, hi.x());
+    const int y0 = std::max(o.y(), lo.y()), y1 = std::min(o.y() + D - 1, hi.y());
+    const int z0 = std::max(o.z(), lo.z()), z1 = std::min(o.z() + D - 1, hi.z());
+    if (block(buf, v, o, x0, x1, y0, y1, z0, z1)) return;
+    for (int z = z0; z <= z1; ++z)
+        for (int y = y0; y <= y1; ++y) {
+            size_t n = size_t(x0 - lo.x()) + nx * size_t(y - lo.y()) + slab * size_t(z - lo.z());
+            if (buf) {
+                const int s = ((y & (D - 1)) << L) | (z & (D - 1));
+                for (int x = x0; x <= x1; ++x, ++n) store(n, buf[((x & (D - 1)) << 2 * L) | s]);
+            } else {
+                for (int x = x0; x <= x1; ++x, ++n) store(n, v);
+            }
+        }
+}
+
 // Write every voxel of `bb` exactly once, x fastest: `store(n, v)` gets the linear index in the
 // box and the tree's value there (the same values as tools::copyToDense: leaves are copied,
 // active or not; a leaf-sized block with no leaf takes the tile / background value there). The box
@@ -215,12 +245,10 @@ static void fill_box(const TreeT &tree, const CoordBBox &bb, const Store &store,
     using LeafT = typename TreeT::LeafNodeType;
     using V = typename TreeT::ValueType;
     constexpr int D = int(LeafT::DIM);
-    constexpr int L = int(LeafT::LOG2DIM);
     const Coord lo = bb.min(), hi = bb.max();
     const Coord b0(lo.x() & ~(D - 1), lo.y() & ~(D - 1), lo.z() & ~(D - 1));
     const size_t bx = size_t((hi.x() - b0.x()) / D) + 1, by = size_t((hi.y() - b0.y()) / D) + 1,
                  bz = size_t((hi.z() - b0.z()) / D) + 1;
-    const size_t nx = size_t(bb.dim().x()), slab = nx * size_t(bb.dim().y());
     auto origin = [&](size_t b) {
         return Coord(b0.x() + int(b % bx) * D, b0.y() + int((b / bx) % by) * D,
                      b0.z() + int(b / (bx * by)) * D);
@@ -239,29 +267,10 @@ static void fill_box(const TreeT &tree, const CoordBBox &bb, const Store &store,
                 const char *p = reinterpret_cast<const char *>(next->buffer().data());
                 for (size_t i = 0; i < sizeof(V) * LeafT::SIZE; i += 64) __builtin_prefetch(p + i);
             }
-            const int x0 = std::max(o.x(), lo.x()), x1 = std::min(o.x() + D - 1, hi.x());
-            const int y0 = std::max(o.y(), lo.y()), y1 = std::min(o.y() + D - 1, hi.y());
-            const int z0 = std::max(o.z(), lo.z()), z1 = std::min(o.z() + D - 1, hi.z());
-            if (leaf) {
-                const V *buf = leaf->buffer().data();
-                if (block(buf, V(), o, x0, x1, y0, y1, z0, z1)) continue;
-                for (int z = z0; z <= z1; ++z)
-                    for (int y = y0; y <= y1; ++y) {
-                        size_t n = size_t(x0 - lo.x()) + nx * size_t(y - lo.y()) +
-                                   slab * size_t(z - lo.z());
-                        const int s = ((y & (D - 1)) << L) | (z & (D - 1));
-                        for (int x = x0; x <= x1; ++x, ++n) store(n, buf[((x & (D - 1)) << 2 * L) | s]);
-                    }
-            } else {
-                const V v = acc.getValue(o);
-                if (block(static_cast<const V *>(nullptr), v, o, x0, x1, y0, y1, z0, z1)) continue;
-                for (int z = z0; z <= z1; ++z)
-                    for (int y = y0; y <= y1; ++y) {
-                        size_t n = size_t(x0 - lo.x()) + nx * size_t(y - lo.y()) +
-                                   slab * size_t(z - lo.z());
-                        for (int x = x0; x <= x1; ++x, ++n) store(n, v);
-                    }
-            }
+            if (leaf)
+                copy_block<D>(leaf->buffer().data(), V(), o, bb, store, block);
+            else
+                copy_block<D>(static_cast<const V *>(nullptr), acc.getValue(o), o, bb, store, block);
         }
     });
 }
@@ -614,6 +623,399 @@ void read_grid_dense_kernel(VdbFile &vf, rust::Str grid_, rust::Slice<const int3
 void read_grid_dense(VdbFile &vf, rust::Str grid, rust::Slice<const int32_t> bbox, bool vec3,
                      int8_t axis, rust::Slice<float> x, rust::Slice<float> y, rust::Slice<float> z) {
     read_grid_dense_kernel(vf, grid, bbox, vec3, axis, uint8_t(FillKernel::Auto), x, y, z);
+}
+
+// ---- the direct decoder: float and vec3s grids of the standard 5-4-3 tree (full or half
+// floats), read from the file's bytes (the isolated reader's mapping) straight into the dense box.
+//
+// OpenVDB's read builds the whole tree first (one allocation per leaf, every byte through an
+// istream, a temporary buffer per compressed chunk) and the fill then copies the tree into the
+// box, each leaf buffer cold again. This decoder walks the same structure the header pass walked
+// (src/vdb/header.rs, which has already checked every size and chunk of the grid): the topology
+// (root tiles, the two internal levels with their tile values, the leaves' value masks), then
+// the leaf buffers in file order, each decoded into one small buffer and copied into the box at
+// once with fill_box's block copy (the same kernels). The decoding is io::readCompressedValues's,
+// step for step: the per-node flag, the inactive value(s) and selection mask, the active values
+// of a mask-compressed node, the chunk (blosc, zip, or raw; a negative size for a raw chunk), half
+// floats widened by the same conversion (Imath's half -> float), inactive values restored in the
+// same order. Blocks of the box no leaf covers take the value OpenVDB's accessor returns there:
+// the lower internal node's tile, else the upper one's, else a root tile, else the background.
+// So every voxel gets the bits tools::copyToDense / fill_box gives (tested against it on every
+// file the tests have and on written cases of each flag, compression and tile level).
+//
+// Anything else (other value types or trees, staggered grids, an instanced grid, a grid the
+// header pass did not walk to its end) is not decoded here: the caller reads it with OpenVDB.
+// A chunk that does not decode (or any inconsistency) throws DirectFail; the isolated reader then
+// reads the grid with OpenVDB, whose result or error is the one the file always had.
+namespace direct {
+
+struct DirectFail : std::runtime_error {
+    using std::runtime_error::runtime_error;
+};
+
+// A bounds-checked cursor over file bytes [p, e).
+struct Cur {
+    const uint8_t *p, *e;
+    const uint8_t *take(size_t n) {
+        if (size_t(e - p) < n) throw DirectFail("a chunk runs past the grid's bytes");
+        const uint8_t *r = p;
+        p += n;
+        return r;
+    }
+    template <typename T> T get() {
+        T v;
+        std::memcpy(&v, take(sizeof v), sizeof v);
+        return v;
+    }
+};
+
+inline bool bit(const uint8_t *m, size_t i) { return (m[i >> 3] >> (i & 7)) & 1; }
+
+// Set bits of a mask of `bytes` bytes (a multiple of 8: node masks are u64 words).
+inline size_t count_on(const uint8_t *m, size_t bytes) {
+    size_t n = 0;
+    for (size_t i = 0; i < bytes; i += 8) {
+        uint64_t w;
+        std::memcpy(&w, m + i, 8);
+        n += size_t(__builtin_popcountll(w));
+    }
+    return n;
+}
+
+template <typename V> struct HalfOf;
+template <> struct HalfOf<float> { using T = math::half; };
+template <> struct HalfOf<Vec3f> { using T = math::Vec3<math::half>; };
+
+constexpr uint32_t kZip = io::COMPRESS_ZIP, kMask = io::COMPRESS_ACTIVE_MASK,
+                   kBlosc = io::COMPRESS_BLOSC;
+
+template <typename V> struct Decoder {
+    using H = typename HalfOf<V>::T;
+    Cur c{nullptr, nullptr};
+    uint32_t comp = 0;
+    bool half = false;
+    V bg = V(0);
+    std::vector<V> active;  // a mask-compressed node's active values
+    std::vector<H> halves;  // half values before widening
+
+    // io::readData (through HalfReader when `half`): `count` values into dst.
+    void data(V *dst, size_t count) {
+        if (!half) return chunk(reinterpret_cast<char *>(dst), sizeof(V) * count);
+        if (count < 1) return; // HalfReader reads nothing for no values
+        halves.resize(count);
+        chunk(reinterpret_cast<char *>(halves.data()), sizeof(H) * count);
+        std::copy(halves.begin(), halves.begin() + ptrdiff_t(count), dst);
+    }
+
+    // One value chunk of `bytes` uncompressed bytes (bloscFromStream / unzipFromStream / raw).
+    void chunk(char *dst, size_t bytes) {
+        if (!(comp & (kBlosc | kZip))) {
+            std::memcpy(dst, c.take(bytes), bytes);
+            return;
+        }
+        const int64_t n = c.get<int64_t>();
+        if (n <= 0) {
+            if (uint64_t(0) - uint64_t(n) != uint64_t(bytes))
+                throw DirectFail("a raw chunk of another size than its values");
+            std::memcpy(dst, c.take(bytes), bytes);
+            return;
+        }
+        const uint8_t *src = c.take(size_t(n));
+        if (comp & kBlosc) {
+            // the header pass checked the blosc header against the chunk; checked again here
+            // because blosc reads as many bytes as its header says
+            if (n < 16) throw DirectFail("a blosc chunk shorter than its header");
+            uint32_t nbytes, cbytes;
+            std::memcpy(&nbytes, src + 4, 4);
+            std::memcpy(&cbytes, src + 12, 4);
+            if (uint64_t(cbytes) != uint64_t(n) || uint64_t(nbytes) != uint64_t(bytes))
+                throw DirectFail("a blosc chunk whose header does not match it");
+            if (int64_t(blosc_decompress_ctx(src, dst, bytes, 1)) != int64_t(bytes))
+                throw DirectFail("a blosc chunk that does not decompress");
+        } else {
+            uLongf out = uLongf(bytes);
+            if (uncompress(reinterpret_cast<Bytef *>(dst), &out, src, uLong(n)) != Z_OK ||
+                out != uLongf(bytes))
+                throw DirectFail("a zip chunk that does not decompress");
+        }
+    }
+
+    // io::readCompressedValues into dest[0..N) for a node whose value mask is `mask`.
+    void values(V *dest, size_t N, const uint8_t *mask) {
+        const uint8_t meta = c.get<uint8_t>();
+        if (meta > 6) throw DirectFail("a value compression flag above 6");
+        V in1 = bg, in0 = meta == 0 ? bg : math::negative(bg);
+        if (meta == 2 || meta == 4 || meta == 5) {
+            in0 = c.get<V>();
+            if (meta == 5) in1 = c.get<V>();
+        }
+        const uint8_t *sel = (meta >= 3 && meta <= 5) ? c.take(N / 8) : nullptr;
+        const size_t count = (comp & kMask) && meta != 6 ? count_on(mask, N / 8) : N;
+        if (count == N) return data(dest, N);
+        active.resize(std::max<size_t>(count, 1)); // never a null destination
+        data(active.data(), count);
+        for (size_t i = 0, t = 0; i < N; ++i) {
+            if (bit(mask, i)) {
+                if (t >= count) throw DirectFail("more active voxels than values");
+                dest[i] = active[t++];
+            } else {
+                dest[i] = sel && bit(sel, i) ? in1 : in0;
+            }
+        }
+    }
+};
+
+// The decoded topology of one grid: what a block without a leaf reads.
+template <typename V> struct Topo {
+    struct Tile {
+        Coord o;
+        V v;
+    };
+    struct Upper { // InternalNode<., 5>: 32^3 slots of 128^3 voxels
+        Coord o;
+        const uint8_t *child; // 4096 bytes in the file
+        size_t vals;          // first of its 32768 values in `values`
+        size_t lower0;        // index of its first child in `lowers`
+    };
+    struct Lower { // InternalNode<Leaf, 4>: 16^3 slots of 8^3 voxels
+        Coord o;
+        const uint8_t *child; // 512 bytes
+        size_t vals;          // first of its 4096 values
+    };
+    struct Leaf {
+        Coord o;
+        const uint8_t *mask; // 64 bytes (the topology's value mask)
+    };
+    std::vector<Tile> tiles;
+    std::vector<Upper> uppers;
+    std::vector<Lower> lowers;
+    std::vector<Leaf> leaves;
+    std::vector<V> values;
+    void clear() {
+        tiles.clear();
+        uppers.clear();
+        lowers.clear();
+        leaves.clear();
+        values.clear();
+    }
+
+    static bool in(const Coord &o, const Coord &at, int64_t dim) {
+        for (int a = 0; a < 3; ++a)
+            if (int64_t(o[a]) < int64_t(at[a]) || int64_t(o[a]) >= int64_t(at[a]) + dim) return false;
+        return true;
+    }
+
+    // The value at `o` (a block origin no leaf covers), as the accessor's getValue finds it.
+    V value_at(const Coord &o, const V &bg) const {
+        for (const Upper &u : uppers) {
+            if (!in(o, u.o, 4096)) continue;
+            const size_t i = size_t((o.x() - u.o.x()) >> 7) << 10 | size_t((o.y() - u.o.y()) >> 7) << 5 |
+                             size_t((o.z() - u.o.z()) >> 7);
+            if (!bit(u.child, i)) return values[u.vals + i];
+            // the lower node: the children of `u` precede it in `lowers` in slot order
+            size_t k = u.lower0;
+            for (size_t j = 0; j < i; ++j) k += bit(u.child, j);
+            const Lower &l = lowers[k];
+            const size_t m = size_t((o.x() - l.o.x()) >> 3) << 8 | size_t((o.y() - l.o.y()) >> 3) << 4 |
+                             size_t((o.z() - l.o.z()) >> 3);
+            if (bit(l.child, m)) throw DirectFail("a leaf block left unfilled");
+            return values[l.vals + m];
+        }
+        for (const Tile &t : tiles)
+            if (in(o, t.o, 4096)) return t.v;
+        return bg;
+    }
+};
+
+template <typename V> struct State {
+    Decoder<V> dec;
+    Topo<V> topo;
+    std::vector<uint8_t> done; // per box block
+};
+
+template <typename V> State<V> &state() {
+    static thread_local State<V> st;
+    return st;
+}
+
+// Decode grid `g` of `file` into `bb`: `store(n, v)` and `block` as fill_box's.
+template <typename V, typename Store, typename Block>
+void fill(const uint8_t *file, size_t len, const GridPlanC &g, bool half, const CoordBBox &bb,
+          const Store &store, const Block &block) {
+    State<V> &st = state<V>();
+    Decoder<V> &dec = st.dec;
+    Topo<V> &topo = st.topo;
+    topo.clear();
+    if (g.grid_pos + 4 > len || g.root_at < g.grid_pos + 4 + sizeof(V) || g.root_at > g.block_pos ||
+        g.block_pos > g.end_pos || g.end_pos > len)
+        throw DirectFail("a grid plan outside the file");
+    std::memcpy(&dec.comp, file + g.grid_pos, 4);
+    dec.half = half;
+    // the topology: background, root tiles and children, the internal nodes, the leaf masks
+    dec.c = Cur{file + (g.root_at - sizeof(V)), file + g.block_pos};
+    Cur &c = dec.c;
+    dec.bg = c.get<V>();
+    const uint32_t ntiles = c.get<uint32_t>(), nchildren = c.get<uint32_t>();
+    auto coord = [&c] {
+        const int32_t x = c.get<int32_t>(), y = c.get<int32_t>(), z = c.get<int32_t>();
+        return Coord(x, y, z);
+    };
+    for (uint32_t t = 0; t < ntiles; ++t) {
+        const Coord o = coord();
+        const V v = c.get<V>();
+        c.take(1); // active or not: getValue does not ask
+        topo.tiles.push_back({o, v});
+    }
+    for (uint32_t r = 0; r < nchildren; ++r) {
+        const Coord uo = coord();
+        const uint8_t *child = c.take(4096), *vmask = c.take(4096);
+        const size_t uv = topo.values.size();
+        topo.values.resize(uv + 32768);
+        dec.values(topo.values.data() + uv, 32768, vmask);
+        topo.uppers.push_back({uo, child, uv, topo.lowers.size()});
+        for (size_t i = 0; i < 32768; ++i) {
+            if (!bit(child, i)) continue;
+            const Coord lo = uo + Coord(int(i >> 10) << 7, int((i >> 5) & 31) << 7, int(i & 31) << 7);
+            const uint8_t *lchild = c.take(512), *lmask = c.take(512);
+            const size_t lv = topo.values.size();
+            topo.values.resize(lv + 4096);
+            dec.values(topo.values.data() + lv, 4096, lmask);
+            topo.lowers.push_back({lo, lchild, lv});
+            for (size_t j = 0; j < 4096; ++j) {
+                if (!bit(lchild, j)) continue;
+                const Coord fo = lo + Coord(int(j >> 8) << 3, int((j >> 4) & 15) << 3, int(j & 15) << 3);
+                topo.leaves.push_back({fo, c.take(64)});
+            }
+        }
+    }
+    if (c.p != c.e) throw DirectFail("the topology does not end where the leaf data starts");
+    // the leaf buffers, in the topology's order: each decoded, then copied into the box
+    const Coord lo = bb.min(), hi = bb.max();
+    const Coord b0(lo.x() & ~7, lo.y() & ~7, lo.z() & ~7);
+    // in 64 bits: a box may span the whole int32 range (b0 is up to 7 below its minimum)
+    const int64_t bx = (int64_t(hi.x()) - b0.x()) / 8 + 1, by = (int64_t(hi.y()) - b0.y()) / 8 + 1,
+                  bz = (int64_t(hi.z()) - b0.z()) / 8 + 1;
+    st.done.assign(size_t(bx * by * bz), 0);
+    alignas(64) V buf[512];
+    c = Cur{file + g.block_pos, file + g.end_pos};
+    for (const auto &leaf : topo.leaves) {
+        c.take(64); // the buffer's copy of the value mask (OpenVDB seeks over it too)
+        dec.values(buf, 512, leaf.mask);
+        const int64_t i = (int64_t(leaf.o.x()) - b0.x()) >> 3, j = (int64_t(leaf.o.y()) - b0.y()) >> 3,
+                      k = (int64_t(leaf.o.z()) - b0.z()) >> 3;
+        if (i < 0 || j < 0 || k < 0 || i >= bx || j >= by || k >= bz) continue;
+        st.done[size_t(i + bx * (j + by * k))] = 1;
+        copy_block<8>(static_cast<const V *>(buf), V(), leaf.o, bb, store, block);
+    }
+    if (c.p != c.e) throw DirectFail("the leaf data does not end where the grid ends");
+    // the blocks no leaf covers
+    for (int64_t k = 0; k < bz; ++k)
+        for (int64_t j = 0; j < by; ++j)
+            for (int64_t i = 0; i < bx; ++i) {
+                if (st.done[size_t(i + bx * (j + by * k))]) continue;
+                const Coord o(int(b0.x() + 8 * i), int(b0.y() + 8 * j), int(b0.z() + 8 * k));
+                copy_block<8>(static_cast<const V *>(nullptr), topo.value_at(o, dec.bg), o, bb, store,
+                              block);
+            }
+}
+
+} // namespace direct
+
+// Decode `g` (a plan of the header pass over `file`) into the box `bb` when it is a grid the
+// direct decoder reads (see above): true when done, false when the caller must read it with
+// OpenVDB; throws direct::DirectFail when the grid does not decode (the caller falls back too).
+bool direct_fill(const uint8_t *file, size_t len, const GridPlanC &g, const CoordBBox &bb, bool vec3,
+                 int axis, float *const out[3], FillKernel kernel) {
+    if (axis != -1) return false; // staggered grids: fill_box_staggered on OpenVDB's tree
+    const std::string type(g.grid_type.data(), g.grid_type.size());
+    bool half;
+    if (type == (vec3 ? "Tree_vec3s_5_4_3" : "Tree_float_5_4_3"))
+        half = false;
+    else if (type == (vec3 ? "Tree_vec3s_5_4_3_HalfFloat" : "Tree_float_5_4_3_HalfFloat"))
+        half = true;
+    else
+        return false;
+    if (kernel == FillKernel::Avx2 && !cpu_has_avx2())
+        throw std::runtime_error("notsupported: the AVX2 fill kernel needs a CPU with AVX2");
+    const bool avx2 = kernel != FillKernel::Scalar && cpu_has_avx2();
+    const Avx2Blocks blocks{bb, out};
+    if (!vec3) {
+        float *o = out[0];
+        auto store = [o](size_t n, float v) { o[n] = v; };
+        if (avx2)
+            direct::fill<float>(file, len, g, half, bb, store, blocks);
+        else
+            direct::fill<float>(file, len, g, half, bb, store, NoBlockKernel());
+        return true;
+    }
+    float *px = out[0], *py = out[1], *pz = out[2];
+    auto split = [=](size_t i, const Vec3f &v) {
+        px[i] = v[0];
+        py[i] = v[1];
+        pz[i] = v[2];
+    };
+    if (avx2)
+        direct::fill<Vec3f>(file, len, g, half, bb, split, blocks);
+    else
+        direct::fill<Vec3f>(file, len, g, half, bb, split, NoBlockKernel());
+    return true;
+}
+
+FileMap::~FileMap() { reset(); }
+
+void FileMap::reset() {
+    if (at) munmap(const_cast<uint8_t *>(at), len);
+    at = nullptr;
+    len = 0;
+}
+
+bool FileMap::map(const std::string &path) {
+    reset();
+    int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+    if (fd < 0) return false;
+    struct stat st;
+    if (fstat(fd, &st) == 0 && st.st_size > 0) {
+        void *m = mmap(nullptr, size_t(st.st_size), PROT_READ, MAP_PRIVATE, fd, 0);
+        if (m != MAP_FAILED) {
+            at = static_cast<const uint8_t *>(m);
+            len = size_t(st.st_size);
+        }
+    }
+    ::close(fd);
+    return at != nullptr;
+}
+
+const GridPlanC *unique_plan(const rust::Vec<GridPlanC> &plans, const std::string &name) {
+    const GridPlanC *found = nullptr;
+    for (const auto &p : plans) {
+        if (std::string(p.name.data(), p.name.size()) != name) continue;
+        if (found) return nullptr; // two grids of that name: OpenVDB picks one
+        found = &p;
+    }
+    return found;
+}
+
+bool read_grid_dense_direct(rust::Str path_, rust::Str grid_, rust::Slice<const int32_t> bbox, bool vec3,
+                            int8_t axis, uint8_t kernel, rust::Slice<float> x, rust::Slice<float> y,
+                            rust::Slice<float> z) {
+    const std::string path = s(path_), grid = s(grid_);
+    if (kernel > uint8_t(FillKernel::Avx2)) throw std::runtime_error("invalid: unknown fill kernel");
+    return guarded(path + ": grid '" + grid + "'", [&] {
+        CoordBBox bb = to_bbox(bbox);
+        size_t n = bbox_len(bb);
+        if (n != x.size() || (vec3 && (n != y.size() || n != z.size())))
+            throw std::runtime_error("invalid: output size mismatch");
+        FileMap fm;
+        if (!fm.map(path)) throw std::runtime_error("invalid: the file cannot be mapped");
+        rust::Vec<GridPlanC> plans;
+        std::string refused(isolated_header_plan(rust::Str(path), rust::Slice<const uint8_t>(fm.at, fm.len),
+                                                 plans));
+        if (!refused.empty()) throw std::runtime_error(refused);
+        const GridPlanC *g = unique_plan(plans, grid);
+        if (!g || n == 0) return false;
+        float *const out[3] = {x.data(), vec3 ? y.data() : nullptr, vec3 ? z.data() : nullptr};
+        return direct_fill(fm.at, fm.len, *g, bb, vec3, axis, out, FillKernel(kernel));
+    });
 }
 
 template <typename GridT> static GridStatsPlain scalar_stats(const GridT &g) {

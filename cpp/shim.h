@@ -43,6 +43,10 @@ void read_grid_dense(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox
 void read_grid_dense_kernel(VdbFile &f, rust::Str grid, rust::Slice<const int32_t> bbox, bool vec3,
                             int8_t axis, uint8_t kernel, rust::Slice<float> x, rust::Slice<float> y,
                             rust::Slice<float> z);
+bool read_grid_dense_direct(rust::Str path, rust::Str grid, rust::Slice<const int32_t> bbox, bool vec3,
+                            int8_t axis, uint8_t kernel, rust::Slice<float> x, rust::Slice<float> y,
+                            rust::Slice<float> z);
+void write_decoder_cases(rust::Str path, uint32_t compression, bool half);
 bool fill_avx2_available();
 StatsC grid_stats(VdbFile &f, rust::Str grid);
 double bench_bare_read(rust::Str path, rust::Str a, rust::Str b, rust::Str vel);

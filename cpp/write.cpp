@@ -135,3 +135,81 @@ std::unique_ptr<std::string> writer_encode(VdbWriter &w, rust::Str display_name,
 }
 
 } // namespace ffvdb
+
+namespace ffvdb {
+
+namespace {
+// The decoder's test cases in one tree of value type V (`mk(a)` builds a value from a float;
+// distinct floats give distinct values). Background `bg`; leaves near the origin whose inactive
+// voxels hold each encoding OpenVDB's writer picks (background only, minus background, one other
+// value, background and minus background, background and another, two others, three or more),
+// an all-active leaf, a leaf with no active voxel, special floats among the active values; tiles
+// of both internal levels and of the root, active and inactive; a second upper node at negative
+// coordinates.
+template <typename GridT, typename Mk> typename GridT::Ptr decoder_case_grid(const Mk &mk) {
+    using V = typename GridT::ValueType;
+    const V bg = mk(-2.5f);
+    typename GridT::Ptr g = GridT::create(bg);
+    auto &t = g->tree();
+    auto acc = g->getAccessor();
+    const float special[] = {std::numeric_limits<float>::quiet_NaN(), -0.0f, 1e-40f,
+                             std::numeric_limits<float>::infinity(), -3.0e38f};
+    // leaf k at (8k, 0, 0) for k = 0..8 (lower node at the origin), inactive values by pattern
+    for (int k = 0; k < 9; ++k) {
+        const Coord o(8 * k, 0, 0);
+        for (int i = 0; i < 512; ++i) {
+            const Coord c = o + Coord(i >> 6, (i >> 3) & 7, i & 7);
+            const bool on = k == 7 || (k != 8 && (i * 7 + k) % 3 == 0);
+            V inactive = bg;
+            switch (k) {
+            case 0: inactive = bg; break;
+            case 1: inactive = math::negative(bg); break;
+            case 2: inactive = mk(7.0f); break;
+            case 3: inactive = i % 2 ? bg : math::negative(bg); break;
+            case 4: inactive = i % 2 ? bg : mk(9.0f); break;
+            case 5: inactive = i % 2 ? mk(5.0f) : mk(6.0f); break;
+            case 6: inactive = mk(float(i % 5)); break;
+            case 8: inactive = mk(4.0f + float(i % 2)); break;
+            default: break;
+            }
+            if (on)
+                acc.setValueOn(c, i < 5 ? mk(special[i]) : mk(float(i) * 0.25f + float(k)));
+            else
+                acc.setValueOff(c, inactive);
+        }
+    }
+    // a leaf in another upper node (negative coordinates), a leaf inside lower node 2 of the
+    // origin's upper node
+    acc.setValueOn(Coord(-8, -8, -8), mk(1.5f));
+    acc.setValueOn(Coord(-1, -3, -5), mk(-1.25f));
+    acc.setValueOn(Coord(130, 1, 2), mk(2.75f));
+    // tiles: lower level (8^3), upper level (128^3), root (4096^3), active and inactive
+    t.addTile(1, Coord(80, 0, 0), mk(3.25f), true);
+    t.addTile(1, Coord(88, 0, 0), mk(-7.5f), false);
+    t.addTile(1, Coord(0, 8, 0), mk(8.5f), true);
+    t.addTile(2, Coord(256, 0, 0), mk(11.0f), true);
+    t.addTile(2, Coord(0, 128, 0), mk(12.0f), false);
+    t.addTile(3, Coord(4096, 0, 0), mk(13.0f), true);
+    t.addTile(3, Coord(0, -4096, 0), mk(14.0f), false);
+    return g;
+}
+} // namespace
+
+void write_decoder_cases(rust::Str path_, uint32_t compression, bool half) {
+    const std::string path = s(path_);
+    guarded(path, [&] {
+        init_once();
+        auto sg = decoder_case_grid<FloatGrid>([](float a) { return a; });
+        sg->setName("s");
+        auto vg = decoder_case_grid<Vec3SGrid>([](float a) { return Vec3f(a, -a, 0.5f * a); });
+        vg->setName("v");
+        sg->setSaveFloatAsHalf(half);
+        vg->setSaveFloatAsHalf(half);
+        io::File f(path);
+        f.setCompression(compression);
+        f.write(GridPtrVec{sg, vg});
+        f.close();
+    });
+}
+
+} // namespace ffvdb

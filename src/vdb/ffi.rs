@@ -40,6 +40,21 @@ pub(crate) mod ffi {
         i: i64,
     }
 
+    /// Where one grid's tree lies in its file, for the direct decoder (cpp/read.cpp
+    /// `direct_fill`): a grid the header pass walked to its end (file version ≥ 222, its own
+    /// tree, standard leaves). Byte offsets in the file.
+    struct GridPlanC {
+        name: String,
+        grid_type: String,
+        /// The grid's compression flags (a u32) are here.
+        grid_pos: u64,
+        /// The root's tile count (its background value is just before).
+        root_at: u64,
+        /// The leaf buffers start here (the topology ends).
+        block_pos: u64,
+        end_pos: u64,
+    }
+
     /// Active-value statistics (float: 1 component, vec3: 3).
     struct StatsC {
         value_count: u64,
@@ -123,6 +138,29 @@ pub(crate) mod ffi {
             y: &mut [f32],
             z: &mut [f32],
         ) -> Result<()>;
+        /// Tests: the direct decoder (the isolated reader's path for float and vec3s grids of
+        /// the standard tree) on `path` in this process: the file mapped, the header pass's plan,
+        /// then the grid decoded from the file's bytes into the box. `Ok(false)`: a grid it
+        /// does not decode (OpenVDB reads it); an error: the decoder's, where the isolated reader
+        /// would fall back to OpenVDB.
+        #[allow(clippy::too_many_arguments)]
+        fn read_grid_dense_direct(
+            path: &str,
+            grid: &str,
+            bbox: &[i32],
+            vec3: bool,
+            axis: i8,
+            kernel: u8,
+            x: &mut [f32],
+            y: &mut [f32],
+            z: &mut [f32],
+        ) -> Result<bool>;
+        /// Tests: write `path` with one float grid ("s") and one vec3s grid ("v") whose trees
+        /// hold every case the decoder handles (leaves with each inactive-value encoding, active
+        /// and inactive tiles at both internal levels and the root, a negative background),
+        /// with the compression flags `compression` (OpenVDB's io::COMPRESS_*) and half floats
+        /// or not.
+        fn write_decoder_cases(path: &str, compression: u32, half: bool) -> Result<()>;
         /// Whether this CPU runs the AVX2 fill kernels (a run-time CPU check).
         fn fill_avx2_available() -> bool;
         fn grid_stats(f: Pin<&mut VdbFile>, grid: &str) -> Result<StatsC>;
@@ -212,6 +250,9 @@ pub(crate) mod ffi {
         /// are ("invalid: ", "notsupported: ", "io: … [errno N]"), which this process turns back
         /// into the same error.
         fn isolated_header_check(path: &str) -> String;
+        /// [`isolated_header_check`] over the reader's own mapping `file` of `path` (all its
+        /// bytes), also giving the plans of the grids the direct decoder may read.
+        fn isolated_header_plan(path: &str, file: &[u8], plans: &mut Vec<GridPlanC>) -> String;
     }
 }
 
@@ -220,9 +261,29 @@ pub(crate) use ffi::*;
 /// [`ffi::isolated_header_check`]: [`super::header::check_mapped`] (the reader maps the file; a
 /// `SIGBUS` there ends the reader, never this process), its error as a tagged message.
 fn isolated_header_check(path: &str) -> String {
+    tagged(super::header::check_mapped(std::path::Path::new(path)).map(|_| ()))
+}
+
+/// [`ffi::isolated_header_plan`]: [`super::header::check_bytes`] on the reader's mapping.
+fn isolated_header_plan(path: &str, file: &[u8], plans: &mut Vec<GridPlanC>) -> String {
+    let r = super::header::check_bytes(std::path::Path::new(path), file).map(|(_, _, p)| {
+        plans.extend(p.into_iter().map(|p| GridPlanC {
+            name: p.name,
+            grid_type: p.grid_type,
+            grid_pos: p.grid_pos,
+            root_at: p.root_at,
+            block_pos: p.block_pos,
+            end_pos: p.end_pos,
+        }))
+    });
+    tagged(r)
+}
+
+/// A header-pass result as the isolated reader passes it: "" or the tagged error.
+fn tagged(r: crate::error::Result<()>) -> String {
     use crate::error::Error;
-    match super::header::check_mapped(std::path::Path::new(path)) {
-        Ok(_) => String::new(),
+    match r {
+        Ok(()) => String::new(),
         Err(Error::Invalid { msg, .. }) => format!("invalid: {msg}"),
         Err(Error::NotSupported { msg, .. }) => format!("notsupported: {msg}"),
         Err(Error::Io { error, .. }) => match error.raw_os_error() {

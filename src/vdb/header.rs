@@ -166,7 +166,37 @@ enum Src<'a> {
     Mem(&'a [u8]),
 }
 
+/// Where one walked grid's tree lies in the file (for the isolated reader's direct decoder).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct GridPlan {
+    pub name: String,
+    pub grid_type: String,
+    pub grid_pos: u64,
+    /// [`tree::TreeSummary::root_at`].
+    pub root_at: u64,
+    pub block_pos: u64,
+    pub end_pos: u64,
+}
+
+/// [`check_mapped`] over bytes the caller mapped (`file`: all of `path`'s bytes), also giving a
+/// [`GridPlan`] for each grid whose leaf buffers the pass walked to the grid's end (file version
+/// ≥ 222, a grid with its own tree and standard leaves).
+pub fn check_bytes(path: &Path, file: &[u8]) -> Result<(u32, Vec<Descriptor>, Vec<GridPlan>)> {
+    let mut plans = Vec::new();
+    let (v, d) = check_in_planned(path, Src::Mem(file), file.len() as u64, Some(&mut plans))?;
+    Ok((v, d, plans))
+}
+
 fn check_in(path: &Path, src: Src<'_>, len: u64) -> Result<(u32, Vec<Descriptor>)> {
+    check_in_planned(path, src, len, None)
+}
+
+fn check_in_planned(
+    path: &Path,
+    src: Src<'_>,
+    len: u64,
+    mut plans: Option<&mut Vec<GridPlan>>,
+) -> Result<(u32, Vec<Descriptor>)> {
     let (version, out) = match src {
         Src::File(f) => descriptors(
             R {
@@ -186,7 +216,19 @@ fn check_in(path: &Path, src: Src<'_>, len: u64) -> Result<(u32, Vec<Descriptor>
     if version >= tree::MIN_WALK_VERSION {
         for d in &out {
             if d.instance_parent.is_empty() {
-                tree::walk_grid(src, len, path, d)?;
+                let summary = tree::walk_grid(src, len, path, d)?;
+                if let (Some(p), Some(t)) = (plans.as_deref_mut(), summary) {
+                    if t.buffers_checked {
+                        p.push(GridPlan {
+                            name: d.name.clone(),
+                            grid_type: d.grid_type.clone(),
+                            grid_pos: d.grid_pos as u64,
+                            root_at: t.root_at,
+                            block_pos: d.block_pos as u64,
+                            end_pos: d.end_pos as u64,
+                        });
+                    }
+                }
             }
         }
     }

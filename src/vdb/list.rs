@@ -116,6 +116,56 @@ pub fn read_grid_dense_kernel(
     .map_err(|e| map_err(path, e))
 }
 
+/// Tests: the direct decoder (what the isolated reader uses for float and vec3s grids of the
+/// standard 5-4-3 tree, not staggered) run in this process on `path`'s grid `grid` over `bbox`,
+/// into arrays as [`read_grid_dense_kernel`] fills them. `Ok(false)`: not a grid it decodes
+/// (the reader uses OpenVDB for it); `Err`: the file refused by the header pass, or a grid that
+/// does not decode (the reader then falls back to OpenVDB).
+#[doc(hidden)]
+pub fn read_grid_dense_direct(
+    path: &Path,
+    grid: &str,
+    bbox: &IndexBox,
+    vec3: bool,
+    axis: i8,
+    kernel: FillKernel,
+    out: [&mut [f32]; 3],
+) -> Result<bool> {
+    let [x, y, z] = out;
+    ffi::read_grid_dense_direct(
+        path_str(path)?,
+        grid,
+        &box6(bbox),
+        vec3,
+        axis,
+        kernel as u8,
+        x,
+        y,
+        z,
+    )
+    .map_err(|e| map_err(path, e))
+}
+
+/// OpenVDB's `io::COMPRESS_*` flags, for [`write_decoder_cases`].
+#[doc(hidden)]
+pub mod compress {
+    pub const NONE: u32 = 0;
+    pub const ZIP: u32 = 0x1;
+    pub const ACTIVE_MASK: u32 = 0x2;
+    pub const BLOSC: u32 = 0x4;
+}
+
+/// Tests: write `path` with a float grid "s" and a vec3s grid "v" holding every case the direct
+/// decoder handles (each inactive-value encoding of a leaf, an all-active and an all-inactive
+/// leaf, special floats, tiles of both internal levels and the root, active and inactive, a
+/// second upper node at negative coordinates, background −2.5), written by OpenVDB with the
+/// compression flags `compression` ([`compress`]) and as half floats or not.
+#[doc(hidden)]
+pub fn write_decoder_cases(path: &Path, compression: u32, half: bool) -> Result<()> {
+    let _g = vdb_shared();
+    ffi::write_decoder_cases(path_str(path)?, compression, half).map_err(|e| map_err(path, e))
+}
+
 /// Whether this CPU runs the AVX2 fill kernels ([`FillKernel::Avx2`]).
 #[doc(hidden)]
 pub fn fill_avx2_available() -> bool {

@@ -53,7 +53,11 @@
 //!   memfd, made once per growth of the memfd and kept across frames and readers; the memfd is
 //!   sealed against shrinking (a seal that does not hold fails the start), so no reader can make
 //!   that mapping fault with SIGBUS) while the reader decodes the next grid. So a frame
-//!   costs one decompression, as with `--trust-input`, plus one memory copy. A reader that errors,
+//!   costs one decompression, as with `--trust-input`, plus one memory copy. The reader decodes
+//!   float and vec3s grids of the standard tree (not staggered) itself, from its mapping of the
+//!   file, by the plan the header pass made of each grid (`cpp/read.cpp` `direct_fill`: OpenVDB's
+//!   `readCompressedValues` step for step, no tree built, the same bits as OpenVDB's read and
+//!   fill); every other grid, and one the decoder cannot decode, is read by OpenVDB. A reader that errors,
 //!   dies by a signal or does not answer in time (60 s + 1 s per 20 MB) makes the file `Invalid`
 //!   (naming it and the signal); it is killed and a fresh one forked for the next file.
 //!   [`file_stats`] runs in the reader too. [`read_points`] and [`validate`] still parse in this
@@ -92,8 +96,8 @@ pub use isolation::{
 };
 use isolation::{vdb_shared, Opened};
 pub use list::{
-    bench_bare_read, drop_page_cache, file_metadata, file_stats, fill_avx2_available, list_grids,
-    read_grid_dense_kernel, FillKernel,
+    bench_bare_read, compress, drop_page_cache, file_metadata, file_stats, fill_avx2_available,
+    list_grids, read_grid_dense_direct, read_grid_dense_kernel, write_decoder_cases, FillKernel,
 };
 pub use points::{point_attributes, read_points, read_points_with_attributes, write_points};
 use read::grid_list;

@@ -1206,3 +1206,270 @@ fn fill_kernels_agree_bit_for_bit() {
     }
     assert!(leaf_values > 100_000, "{leaf_values}");
 }
+
+/// The direct decoder (the isolated reader's path for float and vec3s grids) gives OpenVDB's
+/// bits — `read_grid_dense_kernel`, i.e. OpenVDB's tree and the fill — for every grid of:
+/// OpenVDB-written cases of each leaf encoding, tile level and compression (none, zip, blosc,
+/// each with and without active-mask compression; full and half floats), every valid fixture,
+/// the mantaflow cache (half floats; its staggered velocity read as plain here), over boxes that
+/// hold the grid, exceed it, cut it, lie outside it and touch each tile, with the AVX2 kernels
+/// and the scalar loop. It declines (Ok(false)) what it does not decode: staggered reads, other
+/// types. A damaged chunk is an error from it (the reader then asks OpenVDB), and the isolated
+/// read of such a file answers exactly as the in-process OpenVDB read does.
+#[test]
+fn direct_decoder_matches_openvdb() {
+    use fireflakes::vdb::compress::*;
+    let dir = tempfile::tempdir().unwrap();
+    let mut files: Vec<PathBuf> = Vec::new();
+    for c in [
+        NONE,
+        ZIP,
+        ACTIVE_MASK,
+        ZIP | ACTIVE_MASK,
+        BLOSC,
+        BLOSC | ACTIVE_MASK,
+    ] {
+        for half in [false, true] {
+            let p = dir.path().join(format!("cases_{c}_{half}.vdb"));
+            write_decoder_cases(&p, c, half).unwrap();
+            files.push(p);
+        }
+    }
+    let cases = files.len();
+    // this tool's own writer: a fire frame (blosc + active mask, fog volumes), half floats, a
+    // level set (negative background, inactive values of both signs)
+    let plain = dir.path().join("plain.vdb");
+    let f = blob_frame(IndexBox::new([-2, 0, 3], [14, 12, 19]), 0.2);
+    write_fire_frame(&plain, &f, &WriteOptions::default()).unwrap();
+    let halfp = dir.path().join("half.vdb");
+    write_fire_frame(
+        &halfp,
+        &f,
+        &WriteOptions {
+            half_vel: true,
+            ..WriteOptions::default()
+        },
+    )
+    .unwrap();
+    let ls = dir.path().join("ls.vdb");
+    let lb = IndexBox::new([-13, 5, -20], [29, 40, 17]);
+    let d = [43usize, 36, 38];
+    let mut sdf = vec![0f32; d[0] * d[1] * d[2]];
+    for k in 0..d[2] {
+        for j in 0..d[1] {
+            for i in 0..d[0] {
+                let r = ((i as f32 - 20.0).powi(2)
+                    + (j as f32 - 17.0).powi(2)
+                    + (k as f32 - 19.0).powi(2))
+                .sqrt();
+                sdf[i + d[0] * (j + d[1] * k)] = (r - 14.0).clamp(-3.0, 3.0);
+            }
+        }
+    }
+    write_level_set(&ls, "surface", lb, &Transform::uniform(0.1), &sdf, 3.0, &[]).unwrap();
+    files.extend([plain, halfp, ls]);
+    let mut stack = vec![fixture("valid")];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| x == "vdb") {
+                files.push(p);
+            }
+        }
+    }
+    files.sort();
+    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures/mantaflow-plume");
+    for f in ["fire_0001.vdb", "fire_0016.vdb"] {
+        if shared.join(f).exists() {
+            files.push(shared.join(f));
+        } else {
+            eprintln!(
+                "NOTE direct_decoder_matches_openvdb: {} is not here (the fixtures/valid copy of the cache is read instead)",
+                shared.join(f).display()
+            );
+        }
+    }
+    assert!(files.len() > cases + 6, "{} files", files.len());
+    let bits = |v: &[Vec<f32>]| {
+        v.iter()
+            .map(|c| c.iter().map(|x| x.to_bits()).collect::<Vec<_>>())
+            .collect::<Vec<_>>()
+    };
+    let (mut decoded, mut tiles_seen) = (0usize, std::collections::BTreeSet::new());
+    for (fi, p) in files.iter().enumerate() {
+        let grids = list_grids(p).unwrap();
+        for g in &grids {
+            let vec3 = match g.value_type.as_str() {
+                "float" => false,
+                "vec3s" => true,
+                _ => continue,
+            };
+            let Some(b) = g.bbox else { continue };
+            let (lo, hi) = (b.min, b.max);
+            // 64-bit box corners clamped to int32 (the edge fixtures reach ±2^31)
+            let at = |v: i32, d: i64| (v as i64 + d).clamp(i32::MIN as i64, i32::MAX as i64) as i32;
+            let bx = |a: [i32; 3], da: [i64; 3], z: [i32; 3], dz: [i64; 3]| {
+                IndexBox::new(
+                    [at(a[0], da[0]), at(a[1], da[1]), at(a[2], da[2])],
+                    [at(z[0], dz[0]), at(z[1], dz[1]), at(z[2], dz[2])],
+                )
+            };
+            let mut boxes = if b.voxel_count() > 1 << 22 {
+                // a grid too large to read densely: boxes at both ends of each axis
+                vec![
+                    bx(lo, [-3, -3, -3], lo, [20, 9, 9]),
+                    bx(hi, [-20, -9, -9], hi, [3, 3, 3]),
+                    bx(lo, [0, 0, 0], lo, [0, 0, 0]),
+                    bx(hi, [-7, 0, 0], hi, [0, 0, 0]),
+                ]
+            } else {
+                vec![
+                    b,
+                    bx(lo, [-9, -5, -17], hi, [11, 8, 3]),
+                    bx(lo, [0, 0, 0], [lo[0], hi[1], lo[2]], [0, 0, 0]),
+                    bx(
+                        [hi[0], lo[1], lo[2]],
+                        [40, 0, 0],
+                        [hi[0], lo[1], lo[2]],
+                        [47, 3, 9],
+                    ),
+                    IndexBox::new(
+                        [lo[0] + (hi[0] - lo[0]) / 2, lo[1], lo[2]],
+                        [hi[0], lo[1] + (hi[1] - lo[1]) / 2, hi[2]],
+                    ),
+                ]
+            };
+            if fi < cases {
+                // the written cases' tiles: lower (80.., 88.., 0/8/0), upper (256.., 0/128/0),
+                // root (4096.., 0/-4096/0), and across the lower node's edge
+                boxes.extend([
+                    IndexBox::new([-20, -20, -20], [100, 20, 20]),
+                    IndexBox::new([250, -3, -3], [262, 4, 4]),
+                    IndexBox::new([-2, 125, -2], [3, 131, 3]),
+                    IndexBox::new([4090, -2, -2], [4101, 3, 3]),
+                    IndexBox::new([-3, -4101, -3], [3, -4090, 3]),
+                    IndexBox::new([120, -1, -1], [136, 9, 9]),
+                ]);
+            }
+            for bx in &boxes {
+                let n = bx.voxel_count() as usize;
+                let read = |direct: bool, k: FillKernel| {
+                    let mut out = vec![vec![f32::NAN; n]; 3];
+                    let [x, y, z] = &mut out[..] else {
+                        unreachable!()
+                    };
+                    let (y, z) = if vec3 {
+                        (&mut y[..], &mut z[..])
+                    } else {
+                        (&mut [][..], &mut [][..])
+                    };
+                    if direct {
+                        let used = read_grid_dense_direct(p, &g.name, bx, vec3, -1, k, [x, y, z])
+                            .unwrap_or_else(|e| panic!("{}: {}: {e}", p.display(), g.name));
+                        assert!(
+                            used,
+                            "{} grid {}: not decoded directly",
+                            p.display(),
+                            g.name
+                        );
+                    } else {
+                        read_grid_dense_kernel(p, &g.name, bx, vec3, -1, k, [x, y, z]).unwrap();
+                    }
+                    out.truncate(if vec3 { 3 } else { 1 });
+                    out
+                };
+                let want = read(false, FillKernel::Scalar);
+                let ks: &[FillKernel] = if vdb::fill_avx2_available() {
+                    &[FillKernel::Auto, FillKernel::Scalar]
+                } else {
+                    &[FillKernel::Scalar]
+                };
+                for &k in ks {
+                    let got = read(true, k);
+                    assert!(
+                        bits(&got) == bits(&want),
+                        "{} grid {} over {bx:?} ({k:?}): the direct decoder differs from OpenVDB",
+                        p.display(),
+                        g.name
+                    );
+                }
+                decoded += 1;
+                if fi < cases {
+                    for v in &want[0] {
+                        if [
+                            3.25f32, -7.5, 8.5, 11.0, 12.0, 13.0, 14.0, 7.0, 9.0, 5.0, 6.0, 2.5,
+                        ]
+                        .contains(v)
+                        {
+                            tiles_seen.insert(v.to_bits());
+                        }
+                    }
+                }
+            }
+            // staggered reads are OpenVDB's (fill_box_staggered)
+            let b = boxes[0];
+            let mut out = vec![vec![0f32; b.voxel_count() as usize]; 3];
+            let [x, y, z] = &mut out[..] else {
+                unreachable!()
+            };
+            let (axis, y, z) = if vec3 {
+                (3, &mut y[..], &mut z[..])
+            } else {
+                (0, &mut [][..], &mut [][..])
+            };
+            assert!(!read_grid_dense_direct(
+                p,
+                &g.name,
+                &b,
+                vec3,
+                axis,
+                FillKernel::Auto,
+                [x, y, z]
+            )
+            .unwrap());
+        }
+    }
+    assert!(decoded > 200, "{decoded} grid reads compared");
+    // every tile and inactive value of the written cases showed up in some box (half floats
+    // keep these values exactly)
+    assert_eq!(tiles_seen.len(), 12, "{tiles_seen:?}");
+
+    // a blosc chunk damaged inside its compressed bytes (its size and header intact, so the
+    // header pass lets it through): the decoder errs or gives OpenVDB's bits, and the isolated
+    // read answers as the in-process read does
+    let src = dir
+        .path()
+        .join(format!("cases_{}_false.vdb", BLOSC | ACTIVE_MASK));
+    let mut bytes = std::fs::read(&src).unwrap();
+    let len = bytes.len();
+    for i in (len / 3..len / 3 + 64).step_by(3) {
+        bytes[i] ^= 0x5a;
+    }
+    let bad = dir.path().join("damaged.vdb");
+    std::fs::write(&bad, &bytes).unwrap();
+    if check_header(&bad).is_ok() {
+        let o = ReadOptions {
+            names: GridNames {
+                density: vec!["s".into()],
+                temperature: vec!["s".into()],
+                vel: vec!["v".into()],
+                ..GridNames::default()
+            },
+            ..ReadOptions::default()
+        };
+        let a = with_isolation(true, || read_frame(&bad, &o));
+        let b = with_isolation(false, || read_frame(&bad, &o));
+        match (&a, &b) {
+            (Ok(a), Ok(b)) => assert_bits_same(a, b),
+            (Err(x), Err(y)) => assert!(
+                std::mem::discriminant(x) == std::mem::discriminant(y),
+                "{x} / {y}"
+            ),
+            _ => panic!("isolated {a:?} vs in-process {b:?}"),
+        }
+    } else {
+        eprintln!("NOTE direct_decoder_matches_openvdb: the damage hit a header the pass checks");
+    }
+}
