@@ -740,6 +740,29 @@ template <typename V> struct Decoder {
         }
     }
 
+    // Past one node's values as `values` reads them, decoding nothing (the chunk sizes only).
+    void skip_values(size_t N, const uint8_t *mask) {
+        const uint8_t meta = c.get<uint8_t>();
+        if (meta > 6) throw DirectFail("a value compression flag above 6");
+        if (meta == 2 || meta == 4 || meta == 5) c.take(sizeof(V) * (meta == 5 ? 2 : 1));
+        if (meta >= 3 && meta <= 5) c.take(N / 8);
+        const size_t count = (comp & kMask) && meta != 6 ? count_on(mask, N / 8) : N;
+        if (half && count < 1) return;
+        const size_t bytes = (half ? sizeof(H) : sizeof(V)) * count;
+        if (!(comp & (kBlosc | kZip))) {
+            c.take(bytes);
+            return;
+        }
+        const int64_t n = c.get<int64_t>();
+        if (n <= 0) {
+            if (uint64_t(0) - uint64_t(n) != uint64_t(bytes))
+                throw DirectFail("a raw chunk of another size than its values");
+            c.take(bytes);
+        } else {
+            c.take(size_t(n));
+        }
+    }
+
     // io::readCompressedValues into dest[0..N) for a node whose value mask is `mask`.
     void values(V *dest, size_t N, const uint8_t *mask) {
         const uint8_t meta = c.get<uint8_t>();
@@ -830,7 +853,9 @@ template <typename V> struct Topo {
 template <typename V> struct State {
     Decoder<V> dec;
     Topo<V> topo;
-    std::vector<uint8_t> done; // per box block
+    std::vector<size_t> slot;          // per box block: its leaf, or none
+    std::vector<const uint8_t *> at;   // per leaf: where its buffer starts (after the mask)
+    std::vector<size_t> outside;       // leaves outside the box
 };
 
 template <typename V> State<V> &state() {
@@ -889,33 +914,64 @@ void fill(const uint8_t *file, size_t len, const GridPlanC &g, bool half, const 
         }
     }
     if (c.p != c.e) throw DirectFail("the topology does not end where the leaf data starts");
-    // the leaf buffers, in the topology's order: each decoded, then copied into the box
+    // where each leaf's buffer starts (a pass over the sizes only), so that the leaves are
+    // decoded in the box's block order, x fastest: x-neighbour blocks share the output's cache
+    // lines (a row of 8 floats is half a line), which are then completed while still cached; in
+    // the file's order (z fastest) a line's second half came 256 leaves later, after its first
+    // half had been written back
     const Coord lo = bb.min(), hi = bb.max();
     const Coord b0(lo.x() & ~7, lo.y() & ~7, lo.z() & ~7);
     // in 64 bits: a box may span the whole int32 range (b0 is up to 7 below its minimum)
     const int64_t bx = (int64_t(hi.x()) - b0.x()) / 8 + 1, by = (int64_t(hi.y()) - b0.y()) / 8 + 1,
                   bz = (int64_t(hi.z()) - b0.z()) / 8 + 1;
-    st.done.assign(size_t(bx * by * bz), 0);
-    alignas(64) V buf[512];
+    constexpr size_t none = ~size_t(0);
+    st.slot.assign(size_t(bx * by * bz), none);
+    st.at.resize(topo.leaves.size());
+    st.outside.clear();
     c = Cur{file + g.block_pos, file + g.end_pos};
-    for (const auto &leaf : topo.leaves) {
+    for (size_t n = 0; n < topo.leaves.size(); ++n) {
+        const auto &leaf = topo.leaves[n];
         c.take(64); // the buffer's copy of the value mask (OpenVDB seeks over it too)
-        dec.values(buf, 512, leaf.mask);
+        st.at[n] = c.p;
+        dec.skip_values(512, leaf.mask);
         const int64_t i = (int64_t(leaf.o.x()) - b0.x()) >> 3, j = (int64_t(leaf.o.y()) - b0.y()) >> 3,
                       k = (int64_t(leaf.o.z()) - b0.z()) >> 3;
-        if (i < 0 || j < 0 || k < 0 || i >= bx || j >= by || k >= bz) continue;
-        st.done[size_t(i + bx * (j + by * k))] = 1;
-        copy_block<8>(static_cast<const V *>(buf), V(), leaf.o, bb, store, block);
+        if (i < 0 || j < 0 || k < 0 || i >= bx || j >= by || k >= bz)
+            st.outside.push_back(n);
+        else
+            st.slot[size_t(i + bx * (j + by * k))] = n;
     }
     if (c.p != c.e) throw DirectFail("the leaf data does not end where the grid ends");
-    // the blocks no leaf covers
-    for (int64_t k = 0; k < bz; ++k)
+    alignas(64) V buf[512];
+    const uint8_t *end = file + g.end_pos;
+    // leaves outside the box are decoded too: OpenVDB decodes every leaf, so a chunk that does
+    // not decode fails the read either way
+    for (size_t n : st.outside) {
+        c = Cur{st.at[n], end};
+        dec.values(buf, 512, topo.leaves[n].mask);
+    }
+    const size_t blocks = st.slot.size();
+    size_t next = none; // the next block's leaf, whose first bytes are prefetched
+    for (size_t b = 0; b < blocks && next == none; ++b) next = st.slot[b];
+    for (int64_t k = 0, b = 0; k < bz; ++k)
         for (int64_t j = 0; j < by; ++j)
-            for (int64_t i = 0; i < bx; ++i) {
-                if (st.done[size_t(i + bx * (j + by * k))]) continue;
+            for (int64_t i = 0; i < bx; ++i, ++b) {
                 const Coord o(int(b0.x() + 8 * i), int(b0.y() + 8 * j), int(b0.z() + 8 * k));
-                copy_block<8>(static_cast<const V *>(nullptr), topo.value_at(o, dec.bg), o, bb, store,
-                              block);
+                const size_t n = st.slot[size_t(b)];
+                if (n == none) {
+                    copy_block<8>(static_cast<const V *>(nullptr), topo.value_at(o, dec.bg), o, bb,
+                                  store, block);
+                    continue;
+                }
+                for (size_t q = size_t(b) + 1; q < blocks; ++q)
+                    if (st.slot[q] != none) {
+                        const uint8_t *p = st.at[st.slot[q]];
+                        for (int l = 0; l < 4; ++l) __builtin_prefetch(p + 64 * l);
+                        break;
+                    }
+                c = Cur{st.at[n], end};
+                dec.values(buf, 512, topo.leaves[n].mask);
+                copy_block<8>(static_cast<const V *>(buf), V(), o, bb, store, block);
             }
 }
 
