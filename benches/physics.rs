@@ -298,7 +298,9 @@ fn frame_end(b: divan::Bencher, what: &str) {
                 })
                 .collect();
             let mut out = Vec::new();
-            b.bench_local(|| fireflakes::pipeline::slab_order_into(&slabs, nz, &mut out));
+            // the run's path: the per-chunk buffers kept between calls (a frame's step keeps them)
+            let mut sc = fireflakes::pipeline::SlabScratch::default();
+            b.bench_local(|| fireflakes::pipeline::slab_order_with(&slabs, nz, &mut out, &mut sc));
         }
         "gather" => {
             let mut sc = fireflakes::flakes::GatherScratch::default();

@@ -176,12 +176,14 @@ pub struct State {
     scratch: StepScratch,
 }
 
-/// The kill/re-order pass's buffers: the new order and the spare columns (whose u32 spare holds
-/// every flake's slab until the order is made: one flake-sized u32 buffer less).
+/// The kill/re-order pass's buffers: the new order, the spare columns (whose u32 spare holds
+/// every flake's slab until the order is made: one flake-sized u32 buffer less) and the slab
+/// sort's per-chunk runs.
 #[derive(Clone, Debug, Default)]
 struct StepScratch {
     order: Vec<u32>,
     gather: fireflakes_base::flakes::GatherScratch,
+    slab: SlabScratch,
 }
 
 impl State {
@@ -225,26 +227,59 @@ pub fn slab_order(slabs: &[u32], nslabs: usize) -> Vec<u32> {
 /// slabs (the stable order: slab by slab, chunk by chunk within a slab), so the order is the same
 /// for any thread count and any chunking.
 pub fn slab_order_into(slabs: &[u32], nslabs: usize, order: &mut Vec<u32>) {
+    slab_order_with(slabs, nslabs, order, &mut SlabScratch::default());
+}
+
+/// The per-chunk buffers of [`slab_order_with`] (each chunk's runs and its count per slab), kept
+/// between calls: a frame's sort then allocates nothing once they are large enough (the runs of
+/// a fragmented order are several bytes per flake: a fresh mapping, page faults and kernel
+/// zeroing per frame otherwise). What they hold between calls is never read: every call clears
+/// them first.
+#[derive(Clone, Debug, Default)]
+pub struct SlabScratch {
+    parts: Vec<(Vec<[u32; 3]>, Vec<u32>)>,
+}
+
+/// [`slab_order_into`] through the buffers of `scratch` (the same order).
+pub fn slab_order_with(
+    slabs: &[u32],
+    nslabs: usize,
+    order: &mut Vec<u32>,
+    scratch: &mut SlabScratch,
+) {
     // chunks large enough that counting the slabs (nslabs counters each) stays small next to them
     let chunk = (slabs.len() / rayon::current_num_threads().max(1))
         .max(64 * 1024)
         .max(4 * nslabs);
-    slab_order_chunked(slabs, nslabs, order, chunk);
+    slab_order_chunked(slabs, nslabs, order, chunk, scratch);
 }
 
-/// [`slab_order_into`] with chunks of `chunk` flakes (≥ 1).
-fn slab_order_chunked(slabs: &[u32], nslabs: usize, order: &mut Vec<u32>, chunk: usize) {
+/// [`slab_order_with`] with chunks of `chunk` flakes (≥ 1).
+fn slab_order_chunked(
+    slabs: &[u32],
+    nslabs: usize,
+    order: &mut Vec<u32>,
+    chunk: usize,
+    scratch: &mut SlabScratch,
+) {
     assert!(slabs.len() <= u32::MAX as usize, "flake index past u32");
     let chunk = chunk.max(1);
-    let chunks: Vec<&[u32]> = slabs.chunks(chunk).collect();
-    // per chunk: its runs (slab, first flake, length) and its count per slab
-    let mut parts: Vec<(Vec<[u32; 3]>, Vec<u32>)> = chunks
-        .par_iter()
+    // per chunk: its runs (slab, first flake, length) and its count per slab, in buffers kept
+    // from the last call (more of them than chunks stay for a later call)
+    let nchunks = slabs.len().div_ceil(chunk);
+    if scratch.parts.len() < nchunks {
+        scratch.parts.resize_with(nchunks, Default::default);
+    }
+    let parts = &mut scratch.parts[..nchunks];
+    parts
+        .par_iter_mut()
+        .zip(slabs.par_chunks(chunk))
         .enumerate()
-        .map(|(c, part)| {
+        .for_each(|(c, ((runs, k), part))| {
             let base = (c * chunk) as u32;
-            let mut runs = Vec::new();
-            let mut k = vec![0u32; nslabs];
+            runs.clear();
+            k.clear();
+            k.resize(nslabs, 0);
             let mut i = 0;
             while i < part.len() {
                 let s = part[i];
@@ -255,9 +290,7 @@ fn slab_order_chunked(slabs: &[u32], nslabs: usize, order: &mut Vec<u32>, chunk:
                 }
                 i = j;
             }
-            (runs, k)
-        })
-        .collect();
+        });
     // offsets: slab by slab, chunk by chunk
     let mut at = 0u32;
     for s in 0..nslabs {
@@ -545,7 +578,7 @@ fn step_impl(
             rule.pass(&cols, out, true);
         });
     let before = fl.len();
-    slab_order_into(&sc.gather.id, rule.slab.nz, &mut sc.order);
+    slab_order_with(&sc.gather.id, rule.slab.nz, &mut sc.order, &mut sc.slab);
     state.snapshot = inputs.snapshot.and_then(|s| s.buffer());
     match state.snapshot.as_mut() {
         Some(copy) => state
@@ -873,9 +906,21 @@ mod tests {
             .collect();
         want.sort_by_key(|&i| slabs[i as usize]); // stable
         let mut got = vec![7u32; 3];
-        for chunk in [1, 2, 39, 40, 1000, 65_536, slabs.len(), slabs.len() + 1] {
-            slab_order_chunked(&slabs, nslabs, &mut got, chunk);
+        // one scratch for every call below: each starts from the buffers (runs, counts, more
+        // chunks than it needs) the call before left, and must give what a fresh one gives
+        let mut sc = SlabScratch::default();
+        for chunk in [1, 2, 39, 40, 1000, 65_536, slabs.len(), slabs.len() + 1, 3] {
+            slab_order_chunked(&slabs, nslabs, &mut got, chunk, &mut sc);
             assert_eq!(got, want, "chunk {chunk}");
+            let mut fresh = Vec::new();
+            slab_order_chunked(
+                &slabs,
+                nslabs,
+                &mut fresh,
+                chunk,
+                &mut SlabScratch::default(),
+            );
+            assert_eq!(fresh, want, "chunk {chunk}, fresh scratch");
         }
         for threads in [1, 2, 3] {
             let pool = rayon::ThreadPoolBuilder::new()
@@ -884,12 +929,22 @@ mod tests {
                 .unwrap();
             pool.install(|| slab_order_into(&slabs, nslabs, &mut got));
             assert_eq!(got, want, "{threads} threads");
+            pool.install(|| slab_order_with(&slabs, nslabs, &mut got, &mut sc));
+            assert_eq!(got, want, "{threads} threads, reused scratch");
         }
-        // every slab dead, none, one slab for all
-        slab_order_chunked(&[DEAD_SLAB; 100], 3, &mut got, 7);
+        // every slab dead, none, one slab for all, fewer slabs than the stale counts: through
+        // the scratch the 150k flakes left (stale runs in the chunks past the new ones' end)
+        slab_order_chunked(&[DEAD_SLAB; 100], 3, &mut got, 7, &mut sc);
         assert!(got.is_empty());
-        slab_order_chunked(&[2; 100], 3, &mut got, 7);
+        slab_order_chunked(&[2; 100], 3, &mut got, 7, &mut sc);
         assert_eq!(got, (0..100).collect::<Vec<u32>>());
+        slab_order_chunked(&[1, 0, 1, 0, 2], 3, &mut got, 2, &mut sc);
+        assert_eq!(got, vec![1, 3, 0, 2, 4]);
+        slab_order_chunked(&[], 3, &mut got, 2, &mut sc);
+        assert!(got.is_empty());
+        // and the 150k again after the small ones (stale short counts, the chunks regrown)
+        slab_order_chunked(&slabs, nslabs, &mut got, 39, &mut sc);
+        assert_eq!(got, want, "after the small sorts");
         // a gather by the order moves every column with its id
         let pp = PlumeParams::small();
         let params = Params {
