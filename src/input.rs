@@ -198,13 +198,15 @@ impl FireInput {
 
     /// [`FireInput::read_reusing`] that first shows `sample` the raw frame (stored units, before
     /// the policy and the scales, with flame and fuel: what the source measurement reads). The
-    /// frame returned is the one `read_reusing` gives (flame and fuel dropped).
+    /// frame returned is the one `read_reusing` gives (flame and fuel dropped, or taken by
+    /// `sample`: a reader keeps them to read the next sampled frame's into, see
+    /// [`FireInput::read_measured`]).
     pub fn read_reusing_sampled(
         &self,
         frame: i64,
         path: &std::path::Path,
         reuse: Option<FireFrame>,
-        sample: &mut dyn FnMut(&FireFrame),
+        sample: &mut dyn FnMut(&mut FireFrame),
     ) -> Result<FireFrame> {
         Ok(self.read_measured(frame, path, reuse, Some(sample))?.0)
     }
@@ -213,14 +215,16 @@ impl FireInput {
     /// maxima of the frame it gives, measured in the same pass that applies the policy and the
     /// units ([`prepare_input`]).
     ///
-    /// With `sample`, flame and fuel are read too and `sample` sees the raw frame before they
-    /// are dropped and the policy and units applied.
+    /// With `sample`, flame and fuel are read too (into `reuse`'s flame and fuel arrays when it
+    /// has them) and `sample` sees the raw frame before the policy and units are applied; it may
+    /// take the flame and fuel arrays (for the next sampled read), else they are dropped: the
+    /// frame goes on without them either way, and the policy never sees them.
     pub fn read_measured(
         &self,
         frame: i64,
         path: &std::path::Path,
         reuse: Option<FireFrame>,
-        sample: Option<&mut dyn FnMut(&FireFrame)>,
+        sample: Option<&mut dyn FnMut(&mut FireFrame)>,
     ) -> Result<(FireFrame, InputMaxima)> {
         let opts = ReadOptions {
             flame_fuel: sample.is_some(),
@@ -229,7 +233,7 @@ impl FireInput {
         let mut fire = vdb::read_frame_reusing(path, &opts, reuse)?;
         if let Some(sample) = sample {
             fire.frame = frame;
-            sample(&fire);
+            sample(&mut fire);
             fire.flame = None;
             fire.fuel = None;
         }

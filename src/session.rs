@@ -488,13 +488,15 @@ pub trait FrameSource: Sync {
         InputFingerprint::of(frame.frame, &frame.path)
     }
     /// [`FrameSource::read_reusing`] that first shows the raw frame to `sample` (a deferred
-    /// source measurement, [`crate::source::Deferred`]). The default does not (the measurement
-    /// then reads the frame itself at the end).
+    /// source measurement, [`crate::source::Deferred`]), which may take its flame and fuel
+    /// arrays (the run's reader keeps them for the next sampled read; the frame goes on without
+    /// them either way). The default does not (the measurement then reads the frame itself at
+    /// the end).
     fn read_sampled(
         &self,
         frame: &FrameFile,
         reuse: Option<FireFrame>,
-        sample: &mut dyn FnMut(&FireFrame),
+        sample: &mut dyn FnMut(&mut FireFrame),
     ) -> Result<FireFrame> {
         let _ = sample;
         self.read_reusing(frame, reuse)
@@ -508,7 +510,7 @@ pub trait FrameSource: Sync {
         &self,
         frame: &FrameFile,
         reuse: Option<FireFrame>,
-        sample: Option<&mut dyn FnMut(&FireFrame)>,
+        sample: Option<&mut dyn FnMut(&mut FireFrame)>,
     ) -> Result<(FireFrame, InputMaxima)> {
         let fire = match sample {
             Some(s) => self.read_sampled(frame, reuse, s)?,
@@ -530,7 +532,7 @@ impl FrameSource for FireInput {
         &self,
         f: &FrameFile,
         reuse: Option<FireFrame>,
-        sample: &mut dyn FnMut(&FireFrame),
+        sample: &mut dyn FnMut(&mut FireFrame),
     ) -> Result<FireFrame> {
         FireInput::read_reusing_sampled(self, f.frame, &f.path, reuse, sample)
     }
@@ -538,7 +540,7 @@ impl FrameSource for FireInput {
         &self,
         f: &FrameFile,
         reuse: Option<FireFrame>,
-        sample: Option<&mut dyn FnMut(&FireFrame)>,
+        sample: Option<&mut dyn FnMut(&mut FireFrame)>,
     ) -> Result<(FireFrame, InputMaxima)> {
         FireInput::read_measured(self, f.frame, &f.path, reuse, sample)
     }
@@ -740,6 +742,39 @@ fn frame_bytes(f: &FireFrame) -> u64 {
 /// Frames the reader thread reads ahead of the compute thread beyond the one it holds (0: a
 /// rendezvous; the reader reads frame N+1 while N is computed and hands it over when N is done).
 const READ_AHEAD: usize = 0;
+
+/// Frames the reader thread keeps of those the compute thread gave back ([`SpareFrames`]): the
+/// pipeline holds three (the one read, the one stepped, the previous one), so more than two back
+/// at once are frames it no longer needs.
+const SPARE_FRAMES: usize = 2;
+
+/// The frames the compute thread gave back to the reader thread, kept until a read fills one:
+/// a read that finds none allocates its frame afresh (zeroed: a page fault and the kernel's
+/// zeroing per 4 KiB of every grid), so every frame back is kept, not only the last one, up to
+/// [`SPARE_FRAMES`] (the ones with the least room go). A read fills every voxel of its box, so
+/// which frame it takes never shows in the values; it takes the one with the most room (the
+/// fewest arrays allocated afresh when the boxes differ).
+#[derive(Debug, Default)]
+struct SpareFrames(Vec<FireFrame>);
+
+impl SpareFrames {
+    /// Room of `f`: the voxels its grids hold without allocating (its five grids have one length
+    /// and grow together).
+    fn room(f: &FireFrame) -> usize {
+        f.density.capacity()
+    }
+    fn give(&mut self, back: impl IntoIterator<Item = FireFrame>) {
+        self.0.extend(back);
+        if self.0.len() > SPARE_FRAMES {
+            self.0.sort_by_key(|f| std::cmp::Reverse(Self::room(f)));
+            self.0.truncate(SPARE_FRAMES);
+        }
+    }
+    fn take(&mut self) -> Option<FireFrame> {
+        let i = (0..self.0.len()).max_by_key(|&i| Self::room(&self.0[i]))?;
+        Some(self.0.swap_remove(i))
+    }
+}
 
 /// Flake snapshots the writer thread may hold (the one it writes and the ones waiting): each is a
 /// copy of every flake column, the largest memory of a run with many flakes.
@@ -1726,7 +1761,10 @@ impl Session {
                     sent
                 };
                 let mut kept = std::collections::VecDeque::from(kept);
-                for f in todo {
+                let mut spares = SpareFrames::default();
+                // the flame and fuel arrays of the last sampled read, for the next one
+                let mut raw: (Option<Vec<f32>>, Option<Vec<f32>>) = Default::default();
+                for (i, f) in todo.iter().enumerate() {
                     let t = Instant::now();
                     // a frame the calibration pass kept (its fingerprint from before that read)
                     let k = match kept.front() {
@@ -1747,15 +1785,45 @@ impl Session {
                     // the fingerprint is taken before the read: a file changed while it is read
                     // does not match it afterwards
                     let print = source.fingerprint(f);
-                    let reuse = frx.try_iter().last();
+                    spares.give(frx.try_iter());
+                    let mut reuse = spares.take();
                     // a frame the deferred source measurement reads: sampled on the way (only
-                    // this thread touches the measurement until the run is over)
+                    // this thread touches the measurement until the run is over); its flame and
+                    // fuel grids (the measurement's, not the run's) are read into the arrays of
+                    // the last sampled read, which the sample takes back for the next one
                     let read = match deferred.as_mut() {
                         Some(d) if d.wants(f) => {
-                            source.read_measured(f, reuse, Some(&mut |raw| d.sample(f, raw)))
+                            let lent = match reuse.as_mut() {
+                                Some(r) if r.flame.is_none() && r.fuel.is_none() => {
+                                    (r.flame, r.fuel) = std::mem::take(&mut raw);
+                                    r.flame.is_some() || r.fuel.is_some()
+                                }
+                                _ => false,
+                            };
+                            let kept = &mut raw;
+                            let mut sample = |fire: &mut FireFrame| {
+                                d.sample(f, fire);
+                                *kept = (fire.flame.take(), fire.fuel.take());
+                            };
+                            let read = source.read_measured(f, reuse, Some(&mut sample));
+                            // a source that did not sample: the arrays lent come back here, not
+                            // with the frame to the compute thread
+                            read.map(|(mut fire, m)| {
+                                if lent && matches!(raw, (None, None)) {
+                                    raw = (fire.flame.take(), fire.fuel.take());
+                                }
+                                (fire, m)
+                            })
                         }
                         _ => source.read_measured(f, reuse, None),
                     };
+                    if !deferred
+                        .as_ref()
+                        .is_some_and(|d| todo[i + 1..].iter().any(|g| d.wants(g)))
+                    {
+                        // no sampled read to come: the arrays go
+                        raw = Default::default();
+                    }
                     let r = read.and_then(|(fire, maxima)| {
                         let g = grids.frame(f.frame, true)?;
                         Ok((fire, maxima, g, t.elapsed().as_secs_f64() * 1e3, print))
@@ -2214,6 +2282,32 @@ mod tests {
         let reused = reads.iter().filter(|r| r.1.is_some()).count();
         assert!(reused >= 1, "no read reused a frame: {reads:?}");
         assert!(reads[..2].iter().all(|r| r.1.is_none()), "{reads:?}");
+    }
+
+    /// The reader's spare frames: a read takes the one with the most room, every frame back is
+    /// kept (two back before a read: the second is there for the next read, not dropped), and
+    /// past [`SPARE_FRAMES`] the ones with the least room go.
+    #[test]
+    fn spare_frames_keep_what_comes_back_and_give_the_roomiest() {
+        use crate::field::{IndexBox, Transform};
+        let t = Transform {
+            voxel_size: [1.0; 3],
+            origin: [0.0; 3],
+        };
+        let frame =
+            |k: i64, nx: i32| FireFrame::zeroed(k, IndexBox::new([0; 3], [nx - 1, 0, 0]), t);
+        let mut sp = SpareFrames::default();
+        assert!(sp.take().is_none());
+        sp.give([frame(1, 8), frame(2, 16)]);
+        assert_eq!(sp.take().map(|f| f.frame), Some(2));
+        assert_eq!(sp.take().map(|f| f.frame), Some(1));
+        assert!(sp.take().is_none());
+        sp.give([frame(3, 4), frame(4, 32), frame(5, 8)]);
+        sp.give([frame(6, 2)]);
+        assert_eq!(sp.0.len(), SPARE_FRAMES);
+        let mut left: Vec<i64> = std::iter::from_fn(|| sp.take()).map(|f| f.frame).collect();
+        left.truncate(2);
+        assert_eq!(left, vec![4, 5]);
     }
 
     /// A Z-up input (the plume turned as Blender stores it) run with up Z: the neural method's

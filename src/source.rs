@@ -1644,7 +1644,8 @@ fn speed_p90(frames: &[(Coarse, i64)]) -> f64 {
 /// until the estimate is self-consistent: the fast voxels (90th percentile) move at most one
 /// coarse voxel per frame at the measured scale.
 fn measure_velocity(s: &Samples) -> Option<MeasuredVelocity> {
-    let mut frames = s.frames.clone();
+    // the samples' grids as they are until the first halving (no copy of them)
+    let mut frames = std::borrow::Cow::Borrowed(&s.frames[..]);
     let mut factor = 1usize;
     let solve = |frames: &[(Coarse, i64)]| -> Option<(f64, f64)> {
         let mut est = continuity_fit(&observations(frames, None))?;
@@ -1667,7 +1668,7 @@ fn measure_velocity(s: &Samples) -> Option<MeasuredVelocity> {
         if disp <= 1.0 || frames[0].0.dims.iter().any(|&n| n < 24) {
             break;
         }
-        frames = frames.iter().map(|(c, f)| (c.coarsen(2), *f)).collect();
+        frames = std::borrow::Cow::Owned(frames.iter().map(|(c, f)| (c.coarsen(2), *f)).collect());
         factor *= 2;
         est = solve(&frames)?;
     }
@@ -1696,6 +1697,62 @@ mod tests {
             .map(|a| a.join("shared/fixtures/mantaflow-plume"))
             .find(|p| p.join("fire_0001.vdb").is_file())
             .expect("../shared/fixtures/mantaflow-plume is missing (see ../shared/README.md)")
+    }
+
+    /// A sampled read into the flame and fuel arrays another sampled read left (its stale values,
+    /// another box) shows the sample the flame and fuel a fresh read shows and gives the frame a
+    /// fresh read gives (what the run's reader does, keeping the arrays between sampled reads);
+    /// the arrays are reused when they hold the box (no allocation), and the sample may take them
+    /// from the frame.
+    #[test]
+    fn a_sampled_read_into_kept_flame_and_fuel_arrays_is_a_fresh_one() {
+        let dir = plume_dir();
+        let input = FireInput::new(dir.join("fire_$F4.vdb").to_string_lossy());
+        let files = input.resolve().unwrap();
+        type Kept = (Option<Vec<f32>>, Option<Vec<f32>>);
+        let read = |f: &FrameFile, reuse: Option<FireFrame>| -> (FireFrame, FireFrame, Kept) {
+            let mut seen = None;
+            let mut kept = (None, None);
+            let fire = input
+                .read_reusing_sampled(f.frame, &f.path, reuse, &mut |raw| {
+                    seen = Some(raw.clone());
+                    kept = (raw.flame.take(), raw.fuel.take());
+                })
+                .unwrap();
+            assert!(fire.flame.is_none() && fire.fuel.is_none());
+            (fire, seen.unwrap(), kept)
+        };
+        let (a, b) = (&files[0], files.last().unwrap());
+        let (fire_a, raw_a, kept_a) = read(a, None);
+        let (fire_b, raw_b, kept_b) = read(b, None);
+        assert!(raw_a.flame.is_some() && raw_a.fuel.is_some());
+        assert_ne!(raw_a.bbox, raw_b.bbox, "the fixture's boxes differ");
+        let lend = |mut f: FireFrame, k: Kept| {
+            (f.flame, f.fuel) = k;
+            f
+        };
+        // each frame read into the other's arrays (frame and flame / fuel): one grows, one fits
+        let roomy = if raw_a.len() >= raw_b.len() { 0 } else { 1 };
+        for (k, (f, fresh, fresh_raw, reuse)) in [
+            (b, &fire_b, &raw_b, lend(fire_a.clone(), kept_a)),
+            (a, &fire_a, &raw_a, lend(fire_b.clone(), kept_b)),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let ptr = reuse.flame.as_ref().unwrap().as_ptr();
+            let (fire, raw, kept) = read(f, Some(reuse));
+            assert_eq!(&fire, fresh, "frame {}", f.frame);
+            assert_eq!(&raw, fresh_raw, "frame {}: the sample's raw frame", f.frame);
+            assert_eq!(kept.0.as_deref(), fresh_raw.flame.as_deref());
+            if k == roomy {
+                assert_eq!(
+                    kept.0.as_ref().unwrap().as_ptr(),
+                    ptr,
+                    "flame array not reused"
+                );
+            }
+        }
     }
 
     /// A measurement left to the run gives the detection of measuring first, value for value,
