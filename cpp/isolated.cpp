@@ -222,7 +222,10 @@ GridBase::Ptr server_grid(Server &sv, const std::string &name) {
 }
 
 void ensure_map(Server &sv, uint64_t bytes) {
-    if (sv.map && sv.map_len == bytes) return;
+    // a mapping at least as long as the request is kept: the memfd never shrinks (the parent
+    // seals it against that), so a smaller frame after a larger one (the sampled frames read
+    // flame and fuel too) does not map and fault the whole slot again
+    if (sv.map && sv.map_len >= bytes) return;
     if (sv.map) munmap(sv.map, sv.map_len);
     sv.map = nullptr;
     sv.map_len = 0;
