@@ -36,8 +36,9 @@ pub struct Cli {
     pub progress: ProgressMode,
     /// Input .vdb files come from a trusted writer: OpenVDB parses them in this process instead of
     /// the isolated reader process that guards against OpenVDB crashing on corrupt files (the
-    /// header check still runs). Saves about one memory copy per frame; a corrupt file may then
-    /// abort the process.
+    /// header check still runs); a corrupt file may then abort the process. Not faster: the
+    /// isolated reader decodes float and vec3s grids itself (the same bits) in less time than
+    /// OpenVDB's tree takes here.
     #[arg(long, global = true)]
     pub trust_input: bool,
     #[command(subcommand)]

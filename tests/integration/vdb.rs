@@ -1174,19 +1174,9 @@ fn fill_kernels_agree_bit_for_bit() {
     ] {
         for bx in &boxes {
             let read = |k| {
-                let n = bx.voxel_count() as usize;
-                let mut out = vec![vec![f32::NAN; n]; 3];
-                let [x, y, z] = &mut out[..] else {
-                    unreachable!()
-                };
-                let (y, z) = if is_vec3 {
-                    (&mut y[..], &mut z[..])
-                } else {
-                    (&mut [][..], &mut [][..])
-                };
-                read_grid_dense_kernel(file, grid, bx, is_vec3, -1, k, [x, y, z]).unwrap();
-                out.truncate(if is_vec3 { 3 } else { 1 });
-                out
+                dense_cols(bx.voxel_count() as usize, is_vec3, |o| {
+                    read_grid_dense_kernel(file, grid, bx, is_vec3, -1, k, o).unwrap()
+                })
             };
             let scalar = read(FillKernel::Scalar);
             let avx2 = read(FillKernel::Avx2);
@@ -1356,29 +1346,20 @@ fn direct_decoder_matches_openvdb() {
             for bx in &boxes {
                 let n = bx.voxel_count() as usize;
                 let read = |direct: bool, k: FillKernel| {
-                    let mut out = vec![vec![f32::NAN; n]; 3];
-                    let [x, y, z] = &mut out[..] else {
-                        unreachable!()
-                    };
-                    let (y, z) = if vec3 {
-                        (&mut y[..], &mut z[..])
-                    } else {
-                        (&mut [][..], &mut [][..])
-                    };
-                    if direct {
-                        let used = read_grid_dense_direct(p, &g.name, bx, vec3, -1, k, [x, y, z])
-                            .unwrap_or_else(|e| panic!("{}: {}: {e}", p.display(), g.name));
-                        assert!(
-                            used,
-                            "{} grid {}: not decoded directly",
-                            p.display(),
-                            g.name
-                        );
-                    } else {
-                        read_grid_dense_kernel(p, &g.name, bx, vec3, -1, k, [x, y, z]).unwrap();
-                    }
-                    out.truncate(if vec3 { 3 } else { 1 });
-                    out
+                    dense_cols(n, vec3, |o| {
+                        if direct {
+                            let used = read_grid_dense_direct(p, &g.name, bx, vec3, -1, k, o)
+                                .unwrap_or_else(|e| panic!("{}: {}: {e}", p.display(), g.name));
+                            assert!(
+                                used,
+                                "{} grid {}: not decoded directly",
+                                p.display(),
+                                g.name
+                            );
+                        } else {
+                            read_grid_dense_kernel(p, &g.name, bx, vec3, -1, k, o).unwrap();
+                        }
+                    })
                 };
                 let want = read(false, FillKernel::Scalar);
                 let ks: &[FillKernel] = if vdb::fill_avx2_available() {
@@ -1472,4 +1453,16 @@ fn direct_decoder_matches_openvdb() {
     } else {
         eprintln!("NOTE direct_decoder_matches_openvdb: the damage hit a header the pass checks");
     }
+}
+
+/// `n` NaN-filled values per column (three for a vec3 grid, one otherwise) filled by `read`
+/// (which gets empty y and z slices for a scalar grid).
+fn dense_cols(n: usize, vec3: bool, read: impl FnOnce([&mut [f32]; 3])) -> Vec<Vec<f32>> {
+    let mut out = vec![vec![f32::NAN; n]; if vec3 { 3 } else { 1 }];
+    match &mut out[..] {
+        [x, y, z] => read([x, y, z]),
+        [x] => read([x, &mut [], &mut []]),
+        _ => unreachable!(),
+    }
+    out
 }
