@@ -822,31 +822,58 @@ template <typename V> struct Topo {
         values.clear();
     }
 
-    static bool in(const Coord &o, const Coord &at, int64_t dim) {
-        for (int a = 0; a < 3; ++a)
-            if (int64_t(o[a]) < int64_t(at[a]) || int64_t(o[a]) >= int64_t(at[a]) + dim) return false;
-        return true;
+    // the root's entries (tiles and upper nodes) by origin, for a binary search per lookup
+    struct Entry {
+        Coord o;
+        bool upper;
+        size_t idx;
+        bool operator<(const Entry &e) const { return o < e.o; }
+    };
+    std::vector<Entry> root;
+    // per upper node, the set child bits before each 64-bit word of its child mask
+    std::vector<uint32_t> before;
+
+    // After the topology: the root's table sorted, the child-count prefixes.
+    void index() {
+        root.clear();
+        for (size_t i = 0; i < tiles.size(); ++i) root.push_back({tiles[i].o, false, i});
+        for (size_t i = 0; i < uppers.size(); ++i) root.push_back({uppers[i].o, true, i});
+        std::sort(root.begin(), root.end());
+        before.resize(uppers.size() * 512);
+        for (size_t u = 0; u < uppers.size(); ++u) {
+            uint32_t n = 0;
+            for (size_t w = 0; w < 512; ++w) {
+                before[u * 512 + w] = n;
+                uint64_t x;
+                std::memcpy(&x, uppers[u].child + 8 * w, 8);
+                n += uint32_t(__builtin_popcountll(x));
+            }
+        }
     }
 
-    // The value at `o` (a block origin no leaf covers), as the accessor's getValue finds it.
+    // The value at `o` (a block origin no leaf covers), as the accessor's getValue finds it:
+    // the root entry whose 4096^3 region holds `o` (the root's key: o with its low 12 bits
+    // cleared), then the upper node's slot, then the lower node's; O(log entries) per block.
     V value_at(const Coord &o, const V &bg) const {
-        for (const Upper &u : uppers) {
-            if (!in(o, u.o, 4096)) continue;
-            const size_t i = size_t((o.x() - u.o.x()) >> 7) << 10 | size_t((o.y() - u.o.y()) >> 7) << 5 |
-                             size_t((o.z() - u.o.z()) >> 7);
-            if (!bit(u.child, i)) return values[u.vals + i];
-            // the lower node: the children of `u` precede it in `lowers` in slot order
-            size_t k = u.lower0;
-            for (size_t j = 0; j < i; ++j) k += bit(u.child, j);
-            const Lower &l = lowers[k];
-            const size_t m = size_t((o.x() - l.o.x()) >> 3) << 8 | size_t((o.y() - l.o.y()) >> 3) << 4 |
-                             size_t((o.z() - l.o.z()) >> 3);
-            if (bit(l.child, m)) throw DirectFail("a leaf block left unfilled");
-            return values[l.vals + m];
-        }
-        for (const Tile &t : tiles)
-            if (in(o, t.o, 4096)) return t.v;
-        return bg;
+        const Coord key(o.x() & ~4095, o.y() & ~4095, o.z() & ~4095);
+        auto it = std::lower_bound(root.begin(), root.end(), Entry{key, false, 0});
+        if (it == root.end() || it->o != key) return bg;
+        if (!it->upper) return tiles[it->idx].v;
+        const size_t ui = it->idx;
+        const Upper &u = uppers[ui];
+        const size_t i = size_t((o.x() - u.o.x()) >> 7) << 10 | size_t((o.y() - u.o.y()) >> 7) << 5 |
+                         size_t((o.z() - u.o.z()) >> 7);
+        if (!bit(u.child, i)) return values[u.vals + i];
+        // the lower node: the children of `u` are in `lowers` in slot order from lower0
+        uint64_t w;
+        std::memcpy(&w, u.child + 8 * (i >> 6), 8);
+        const size_t k = u.lower0 + before[ui * 512 + (i >> 6)] +
+                         size_t(__builtin_popcountll(w & ((uint64_t(1) << (i & 63)) - 1)));
+        const Lower &l = lowers[k];
+        const size_t m = size_t((o.x() - l.o.x()) >> 3) << 8 | size_t((o.y() - l.o.y()) >> 3) << 4 |
+                         size_t((o.z() - l.o.z()) >> 3);
+        if (bit(l.child, m)) throw DirectFail("a leaf block left unfilled");
+        return values[l.vals + m];
     }
 };
 
@@ -914,6 +941,7 @@ void fill(const uint8_t *file, size_t len, const GridPlanC &g, bool half, const 
         }
     }
     if (c.p != c.e) throw DirectFail("the topology does not end where the leaf data starts");
+    topo.index();
     // where each leaf's buffer starts (a pass over the sizes only), so that the leaves are
     // decoded in the box's block order, x fastest: x-neighbour blocks share the output's cache
     // lines (a row of 8 floats is half a line), which are then completed while still cached; in

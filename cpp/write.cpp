@@ -183,10 +183,14 @@ template <typename GridT, typename Mk> typename GridT::Ptr decoder_case_grid(con
     acc.setValueOn(Coord(-8, -8, -8), mk(1.5f));
     acc.setValueOn(Coord(-1, -3, -5), mk(-1.25f));
     acc.setValueOn(Coord(130, 1, 2), mk(2.75f));
+    // a second lower node in the first word of the upper node's child mask (slot 1: z 128..255),
+    // with a tile of its own
+    acc.setValueOn(Coord(1, 2, 130), mk(0.75f));
     // tiles: lower level (8^3), upper level (128^3), root (4096^3), active and inactive
     t.addTile(1, Coord(80, 0, 0), mk(3.25f), true);
     t.addTile(1, Coord(88, 0, 0), mk(-7.5f), false);
     t.addTile(1, Coord(0, 8, 0), mk(8.5f), true);
+    t.addTile(1, Coord(0, 0, 136), mk(15.5f), true);
     t.addTile(2, Coord(256, 0, 0), mk(11.0f), true);
     t.addTile(2, Coord(0, 128, 0), mk(12.0f), false);
     t.addTile(3, Coord(4096, 0, 0), mk(13.0f), true);

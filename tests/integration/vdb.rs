@@ -1341,6 +1341,7 @@ fn direct_decoder_matches_openvdb() {
                     IndexBox::new([4090, -2, -2], [4101, 3, 3]),
                     IndexBox::new([-3, -4101, -3], [3, -4090, 3]),
                     IndexBox::new([120, -1, -1], [136, 9, 9]),
+                    IndexBox::new([-2, -2, 125], [3, 3, 145]),
                 ]);
             }
             for bx in &boxes {
@@ -1380,7 +1381,8 @@ fn direct_decoder_matches_openvdb() {
                 if fi < cases {
                     for v in &want[0] {
                         if [
-                            3.25f32, -7.5, 8.5, 11.0, 12.0, 13.0, 14.0, 7.0, 9.0, 5.0, 6.0, 2.5,
+                            3.25f32, -7.5, 8.5, 15.5, 11.0, 12.0, 13.0, 14.0, 7.0, 9.0, 5.0, 6.0,
+                            2.5,
                         ]
                         .contains(v)
                         {
@@ -1415,7 +1417,7 @@ fn direct_decoder_matches_openvdb() {
     assert!(decoded > 200, "{decoded} grid reads compared");
     // every tile and inactive value of the written cases showed up in some box (half floats
     // keep these values exactly)
-    assert_eq!(tiles_seen.len(), 12, "{tiles_seen:?}");
+    assert_eq!(tiles_seen.len(), 13, "{tiles_seen:?}");
 
     // a blosc chunk damaged inside its compressed bytes (its size and header intact, so the
     // header pass lets it through): the decoder errs or gives OpenVDB's bits, and the isolated
