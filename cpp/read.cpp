@@ -534,13 +534,28 @@ template <typename GridT> static const GridT *as(const GridBase &g) {
     return g.isType<GridT>() ? static_cast<const GridT *>(&g) : nullptr;
 }
 
-void fill_grid(const GridBase &g, const CoordBBox &bb, bool vec3, int axis, float *const out[3],
-               Par par, const std::string &path, FillKernel kernel) {
+// Whether a fill takes the AVX2 block kernels for `kernel` (Avx2 on a CPU without: an error).
+static bool use_avx2(FillKernel kernel) {
     if (kernel == FillKernel::Avx2 && !cpu_has_avx2())
         throw std::runtime_error("notsupported: the AVX2 fill kernel needs a CPU with AVX2");
+    return kernel != FillKernel::Scalar && cpu_has_avx2();
+}
+
+// The store of a vec3 fill: each value split into the three SoA outputs.
+struct SplitStore {
+    float *p[3];
+    void operator()(size_t i, const Vec3f &v) const {
+        p[0][i] = v[0];
+        p[1][i] = v[1];
+        p[2][i] = v[2];
+    }
+};
+
+void fill_grid(const GridBase &g, const CoordBBox &bb, bool vec3, int axis, float *const out[3],
+               Par par, const std::string &path, FillKernel kernel) {
     // the AVX2 block kernels (same bits as the voxel loop) for float and vec3s trees, when the CPU
     // has AVX2 and the caller did not ask for the scalar loop (tests compare the two)
-    const bool avx2 = kernel != FillKernel::Scalar && cpu_has_avx2();
+    const bool avx2 = use_avx2(kernel);
     const Avx2Blocks blocks{bb, out};
     if (!vec3) {
         if (axis < -1 || axis > 2) throw std::runtime_error("invalid: staggered axis out of range");
@@ -572,15 +587,10 @@ void fill_grid(const GridBase &g, const CoordBBox &bb, bool vec3, int axis, floa
         return;
     }
     if (axis != -1 && axis != 3) throw std::runtime_error("invalid: vec3 staggering out of range");
-    float *px = out[0], *py = out[1], *pz = out[2];
     // split into the three SoA outputs while copying (Vec3d: via Vec3f, as before)
-    auto split = [=](size_t i, const Vec3f &v) {
-        px[i] = v[0];
-        py[i] = v[1];
-        pz[i] = v[2];
-    };
+    const SplitStore split{{out[0], out[1], out[2]}};
     // staggered: x(c) = 0.5 (U(c).x + U(c + e_x).x), y with e_y, z with e_z (components as float first)
-    float *p[3] = {px, py, pz};
+    float *const *p = split.p;
     auto avg = [p](size_t i, const auto &v, const auto *nb) {
         for (int a = 0; a < 3; ++a) p[a][i] = 0.5f * (float(v[a]) + float(nb[a][a]));
     };
@@ -698,29 +708,35 @@ template <typename V> struct Decoder {
     std::vector<V> active;  // a mask-compressed node's active values
     std::vector<H> halves;  // half values before widening
 
-    // io::readData (through HalfReader when `half`): `count` values into dst.
+    // io::readData (through HalfReader when `half`): `count` values into dst; a null dst only
+    // moves past them (OpenVDB's seek).
     void data(V *dst, size_t count) {
         if (!half) return chunk(reinterpret_cast<char *>(dst), sizeof(V) * count);
         if (count < 1) return; // HalfReader reads nothing for no values
+        if (!dst) return chunk(nullptr, sizeof(H) * count);
         halves.resize(count);
         chunk(reinterpret_cast<char *>(halves.data()), sizeof(H) * count);
         std::copy(halves.begin(), halves.begin() + ptrdiff_t(count), dst);
     }
 
-    // One value chunk of `bytes` uncompressed bytes (bloscFromStream / unzipFromStream / raw).
+    // One value chunk of `bytes` uncompressed bytes (bloscFromStream / unzipFromStream / raw)
+    // into dst, or past it when dst is null (its sizes checked, nothing decompressed).
     void chunk(char *dst, size_t bytes) {
         if (!(comp & (kBlosc | kZip))) {
-            std::memcpy(dst, c.take(bytes), bytes);
+            const uint8_t *raw = c.take(bytes);
+            if (dst) std::memcpy(dst, raw, bytes);
             return;
         }
         const int64_t n = c.get<int64_t>();
         if (n <= 0) {
             if (uint64_t(0) - uint64_t(n) != uint64_t(bytes))
                 throw DirectFail("a raw chunk of another size than its values");
-            std::memcpy(dst, c.take(bytes), bytes);
+            const uint8_t *raw = c.take(bytes);
+            if (dst) std::memcpy(dst, raw, bytes);
             return;
         }
         const uint8_t *src = c.take(size_t(n));
+        if (!dst) return;
         if (comp & kBlosc) {
             // the header pass checked the blosc header against the chunk; checked again here
             // because blosc reads as many bytes as its header says
@@ -740,30 +756,8 @@ template <typename V> struct Decoder {
         }
     }
 
-    // Past one node's values as `values` reads them, decoding nothing (the chunk sizes only).
-    void skip_values(size_t N, const uint8_t *mask) {
-        const uint8_t meta = c.get<uint8_t>();
-        if (meta > 6) throw DirectFail("a value compression flag above 6");
-        if (meta == 2 || meta == 4 || meta == 5) c.take(sizeof(V) * (meta == 5 ? 2 : 1));
-        if (meta >= 3 && meta <= 5) c.take(N / 8);
-        const size_t count = (comp & kMask) && meta != 6 ? count_on(mask, N / 8) : N;
-        if (half && count < 1) return;
-        const size_t bytes = (half ? sizeof(H) : sizeof(V)) * count;
-        if (!(comp & (kBlosc | kZip))) {
-            c.take(bytes);
-            return;
-        }
-        const int64_t n = c.get<int64_t>();
-        if (n <= 0) {
-            if (uint64_t(0) - uint64_t(n) != uint64_t(bytes))
-                throw DirectFail("a raw chunk of another size than its values");
-            c.take(bytes);
-        } else {
-            c.take(size_t(n));
-        }
-    }
-
-    // io::readCompressedValues into dest[0..N) for a node whose value mask is `mask`.
+    // io::readCompressedValues into dest[0..N) for a node whose value mask is `mask`; a null
+    // dest only moves past the node's values (the chunk sizes checked, nothing decoded).
     void values(V *dest, size_t N, const uint8_t *mask) {
         const uint8_t meta = c.get<uint8_t>();
         if (meta > 6) throw DirectFail("a value compression flag above 6");
@@ -774,7 +768,7 @@ template <typename V> struct Decoder {
         }
         const uint8_t *sel = (meta >= 3 && meta <= 5) ? c.take(N / 8) : nullptr;
         const size_t count = (comp & kMask) && meta != 6 ? count_on(mask, N / 8) : N;
-        if (count == N) return data(dest, N);
+        if (count == N || !dest) return data(dest, count);
         active.resize(std::max<size_t>(count, 1)); // never a null destination
         data(active.data(), count);
         for (size_t i = 0, t = 0; i < N; ++i) {
@@ -961,7 +955,7 @@ void fill(const uint8_t *file, size_t len, const GridPlanC &g, bool half, const 
         const auto &leaf = topo.leaves[n];
         c.take(64); // the buffer's copy of the value mask (OpenVDB seeks over it too)
         st.at[n] = c.p;
-        dec.skip_values(512, leaf.mask);
+        dec.values(nullptr, 512, leaf.mask);
         const int64_t i = (int64_t(leaf.o.x()) - b0.x()) >> 3, j = (int64_t(leaf.o.y()) - b0.y()) >> 3,
                       k = (int64_t(leaf.o.z()) - b0.z()) >> 3;
         if (i < 0 || j < 0 || k < 0 || i >= bx || j >= by || k >= bz)
@@ -1019,9 +1013,7 @@ bool direct_fill(const uint8_t *file, size_t len, const GridPlanC &g, const Coor
         half = true;
     else
         return false;
-    if (kernel == FillKernel::Avx2 && !cpu_has_avx2())
-        throw std::runtime_error("notsupported: the AVX2 fill kernel needs a CPU with AVX2");
-    const bool avx2 = kernel != FillKernel::Scalar && cpu_has_avx2();
+    const bool avx2 = use_avx2(kernel);
     const Avx2Blocks blocks{bb, out};
     if (!vec3) {
         float *o = out[0];
@@ -1032,12 +1024,7 @@ bool direct_fill(const uint8_t *file, size_t len, const GridPlanC &g, const Coor
             direct::fill<float>(file, len, g, half, bb, store, NoBlockKernel());
         return true;
     }
-    float *px = out[0], *py = out[1], *pz = out[2];
-    auto split = [=](size_t i, const Vec3f &v) {
-        px[i] = v[0];
-        py[i] = v[1];
-        pz[i] = v[2];
-    };
+    const SplitStore split{{out[0], out[1], out[2]}};
     if (avx2)
         direct::fill<Vec3f>(file, len, g, half, bb, split, blocks);
     else
