@@ -378,18 +378,40 @@ impl Flakes {
     }
     /// [`Flakes::f32_columns`], mutable.
     fn f32_columns_mut(&mut self) -> [&mut Vec<f32>; 10] {
-        [
-            &mut self.px,
-            &mut self.py,
-            &mut self.pz,
-            &mut self.vx,
-            &mut self.vy,
-            &mut self.vz,
-            &mut self.temperature,
-            &mut self.age,
-            &mut self.life,
-            &mut self.pscale,
-        ]
+        self.split_mut().0
+    }
+    /// Every column as disjoint borrows: the ten f32 columns (in [`Flakes::f32_columns_mut`]'s
+    /// order), spin, the ids and the state column.
+    #[allow(clippy::type_complexity)]
+    fn split_mut(
+        &mut self,
+    ) -> (
+        [&mut Vec<f32>; 10],
+        Option<&mut Spin>,
+        &mut Vec<u32>,
+        Option<&mut Vec<u8>>,
+    ) {
+        let Flakes {
+            px,
+            py,
+            pz,
+            vx,
+            vy,
+            vz,
+            temperature,
+            age,
+            life,
+            pscale,
+            id,
+            spin,
+            state,
+        } = self;
+        (
+            [px, py, pz, vx, vy, vz, temperature, age, life, pscale],
+            spin.as_mut(),
+            id,
+            state.as_mut(),
+        )
     }
     /// Make `self` a copy of `src`, reusing `self`'s buffers (no allocation once they are large
     /// enough): a snapshot for a writer thread without a fresh allocation per frame.
@@ -518,26 +540,12 @@ impl Flakes {
 
     /// Every f32 column (spin's included), the ids and the state column, as disjoint borrows.
     fn parts_mut(&mut self) -> (Vec<&mut Vec<f32>>, &mut Vec<u32>, Option<&mut Vec<u8>>) {
-        let Flakes {
-            px,
-            py,
-            pz,
-            vx,
-            vy,
-            vz,
-            temperature,
-            age,
-            life,
-            pscale,
-            id,
-            spin,
-            state,
-        } = self;
-        let mut cols = vec![px, py, pz, vx, vy, vz, temperature, age, life, pscale];
+        let (f32s, spin, id, state) = self.split_mut();
+        let mut cols = Vec::from(f32s);
         if let Some(s) = spin {
             cols.extend(s.columns());
         }
-        (cols, id, state.as_mut())
+        (cols, id, state)
     }
     /// Keep the flakes for which `keep[n]` is true, preserving order (stable compaction).
     pub fn retain_mask(&mut self, keep: &[bool]) {
@@ -642,15 +650,8 @@ impl Flakes {
         first.map(|(c, n, v)| (c, n, v, count))
     }
     /// Apply `f` to every f32 column.
-    fn for_each_column(&mut self, mut f: impl FnMut(&mut Vec<f32>)) {
-        for c in self.f32_columns_mut() {
-            f(c);
-        }
-        if let Some(s) = &mut self.spin {
-            for c in s.columns() {
-                f(c);
-            }
-        }
+    fn for_each_column(&mut self, f: impl FnMut(&mut Vec<f32>)) {
+        self.parts_mut().0.into_iter().for_each(f);
     }
     /// Every column split into chunks of `size` flakes (the last one shorter), for parallel loops
     /// over whole flakes (`into_par_iter()` on the result). Optional columns are `Some` exactly when
@@ -658,31 +659,11 @@ impl Flakes {
     pub fn chunks_mut(&mut self, size: usize) -> Vec<ChunkMut<'_>> {
         let n = self.len();
         let size = size.max(1);
-        let Flakes {
-            px,
-            py,
-            pz,
-            vx,
-            vy,
-            vz,
-            temperature,
-            age,
-            life,
-            pscale,
-            id,
-            spin,
-            state,
-        } = self;
-        let mut it =
-            [px, py, pz, vx, vy, vz, temperature, age, life, pscale].map(|c| c.chunks_mut(size));
+        let (f32s, spin, id, state) = self.split_mut();
+        let mut it = f32s.map(|c| c.chunks_mut(size));
         let mut ids = id.chunks(size);
-        let mut sp = spin.as_mut().map(|s| {
-            [
-                &mut s.qx, &mut s.qy, &mut s.qz, &mut s.qw, &mut s.wx, &mut s.wy, &mut s.wz,
-            ]
-            .map(|c| c.chunks_mut(size))
-        });
-        let mut st = state.as_mut().map(|s| s.chunks_mut(size));
+        let mut sp = spin.map(|s| s.columns().map(|c| c.chunks_mut(size)));
+        let mut st = state.map(|s| s.chunks_mut(size));
         let mut out = Vec::with_capacity(n.div_ceil(size));
         for _ in 0..n.div_ceil(size) {
             let mut c = it.iter_mut().map(|c| c.next().expect("columns in step"));
