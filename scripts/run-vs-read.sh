@@ -19,7 +19,11 @@
 #   PRESET (default paper, the methods the issue 14 figures measured; ember: run's default);
 # - FF2=another/fireflakes: each repeat also runs that binary right after FF (same bare reads,
 #   order alternating between repeats), prints its line too and `cmp`s the two runs' caches
-#   (an old binary against a new one, side by side in one call).
+#   (an old binary against a new one, side by side in one call);
+# - then the steady state: the frames from the first with >= STEADY (default 500000) alive to the
+#   last, the run's time for them (from the frames' `done_ms` in --stats) against the bare reads of
+#   those frames only (goal 2 asks for the run at >= 500k live, not for an average with the
+#   sequence's first frames, which carry few flakes).
 #
 # Take only ratios measured in one call on a shared machine; the load average is printed.
 set -euo pipefail
@@ -69,11 +73,13 @@ for r in $(seq 1 "$R"); do
   b_def=$(echo "$bare" | awk '$1=="default"{print $2}')
   b_reu=$(echo "$bare" | awk '$1=="default_reused"{print $2}')
   b_all=$(echo "$bare" | awk '$1=="trusted_all"{print $2}')
+  dirs=()
   bins=("$FF")
   [ -n "${FF2:-}" ] && { if [ $((r % 2)) = 1 ]; then bins=("$FF" "$FF2"); else bins=("$FF2" "$FF"); fi; }
   for bin in "${bins[@]}"; do
   o="$out/$(basename "$(dirname "$bin")")-$(echo "$bin" | md5sum | cut -c1-6)"
   mkdir -p "$o"
+  dirs+=("$o")
   # CPU of the whole process tree (the isolated reader process included) when perf is there
   PS=()
   command -v perf >/dev/null && PS=(perf stat -x, -e task-clock -o "$o/pstat")
@@ -100,6 +106,32 @@ print(f"repeat {sys.argv[6]}: run wall {wall:.2f} s cpu {cpu:.1f} s (with the re
       f"sum read {s('read'):.1f} birth {s('birth'):.1f} advect {s('advect'):.1f} write {s('write'):.1f} s")
 EOF2
   done
+  # the steady state at >= STEADY live flakes (default 500000, goal 2's count): the frames from the
+  # first one with that many alive to the last, the run's time for them from the frames' done_ms
+  # against the bare reads of the same frames (the bench's sequence mode on links to them)
+  first_o=${dirs[0]}
+  k0=$(python3 -c 'import json,sys; a=[f["alive"] for f in json.load(open(sys.argv[1]))["frames"]]; print(next((i for i,x in enumerate(a) if x>=int(sys.argv[2])), -1))' "$first_o/stats.json" "${STEADY:-500000}")
+  if [ "$k0" -ge 1 ]; then
+    tail_dir="$DIR/tail$r"; rm -rf "$tail_dir"; mkdir -p "$tail_dir"
+    for f in $(seq $((k0 + 1)) "$N"); do ln -s "$(printf '%s/fb/fire.%04d.vdb' "$DIR" "$f")" "$tail_dir/"; done
+    tbare=$(FF_BENCH_SEQ="$tail_dir" FF_BENCH_SAMPLES=1 nice -n "$NICE" "$BENCH" --bench 2>&1)
+    t_cpp=$(echo "$tbare" | awk '$1=="bare_cpp"{print $2}')
+    t_tr=$(echo "$tbare" | awk '$1=="trusted"{print $2}')
+    rm -rf "$tail_dir"
+    for i in "${!dirs[@]}"; do
+      o=${dirs[$i]}
+      [ -n "${FF2:-}" ] && echo -n "[${bins[$i]}] "
+      python3 - "$o/stats.json" "$k0" "$t_cpp" "$t_tr" "$N" <<'EOF3'
+import json, sys
+fr = json.load(open(sys.argv[1]))["frames"]
+k0 = int(sys.argv[2]); cpp, tr = float(sys.argv[3]) / 1e3, float(sys.argv[4]) / 1e3
+run = (fr[-1]["done_ms"] - fr[k0 - 1]["done_ms"]) / 1e3
+n = len(fr) - k0
+print(f"steady state, frames {fr[k0]['frame']}-{fr[-1]['frame']} ({n} frames, {min(f['alive'] for f in fr[k0:])}-{max(f['alive'] for f in fr[k0:])} alive): "
+      f"run {run:.2f} s ({1e3 * run / n:.1f} ms/frame) | bare_cpp {cpp:.2f} s trusted {tr:.2f} s | run/bare_cpp {run / cpp:.2f}x run/trusted {run / tr:.2f}x")
+EOF3
+    done
+  fi
   if [ -n "${FF2:-}" ]; then
     d1="$out/$(basename "$(dirname "$FF")")-$(echo "$FF" | md5sum | cut -c1-6)"
     d2="$out/$(basename "$(dirname "$FF2")")-$(echo "$FF2" | md5sum | cut -c1-6)"

@@ -780,14 +780,18 @@ impl SpareFrames {
 /// copy of every flake column, the largest memory of a run with many flakes.
 const WRITE_SNAPSHOTS: usize = 1;
 
+/// What the writer thread reports per frame: the frame, the ms its cache (and checkpoint) took,
+/// and the ms since the frame loop started when they were written ([`FrameStats::done_ms`]).
+type Written = (i64, f64, f64);
+
 /// What the writer thread sent back (each written snapshot's result and its buffer), kept by the
 /// compute thread: the buffers to fill next and the results to take into the frame statistics.
 struct Returns {
-    drx: std::sync::mpsc::Receiver<(Result<(i64, f64)>, Flakes)>,
+    drx: std::sync::mpsc::Receiver<(Result<Written>, Flakes)>,
     /// Snapshots sent to the writer and not back yet.
     in_flight: usize,
     spare: Vec<Flakes>,
-    results: Vec<Result<(i64, f64)>>,
+    results: Vec<Result<Written>>,
     /// Time spent waiting for the writer to send a buffer back.
     waited_ms: f64,
 }
@@ -799,7 +803,7 @@ impl Returns {
             self.back(r, b);
         }
     }
-    fn back(&mut self, r: Result<(i64, f64)>, b: Flakes) {
+    fn back(&mut self, r: Result<Written>, b: Flakes) {
         self.in_flight -= 1;
         self.spare.push(b);
         self.results.push(r);
@@ -826,7 +830,7 @@ impl WriterReturns {
     /// After the last job was sent (the writer's channel closed): the time spent waiting for
     /// the writer's buffers, and every result not yet taken in, then the writer's remaining ones
     /// as it sends them until it ends.
-    fn finish(self) -> (f64, impl Iterator<Item = Result<(i64, f64)>>) {
+    fn finish(self) -> (f64, impl Iterator<Item = Result<Written>>) {
         let rt = self.0.into_inner().unwrap_or_else(|p| p.into_inner());
         let rest = rt
             .results
@@ -1719,6 +1723,8 @@ impl Session {
         waits: &mut PipelineWaits,
         kept: Vec<Kept>,
     ) -> Result<()> {
+        // the frames' `done_ms` count from here
+        let t0 = Instant::now();
         struct WriteJob {
             frame: i64,
             flakes: Flakes,
@@ -1844,7 +1850,7 @@ impl Session {
             // flakes; it hands the snapshot's buffers back, and at most WRITE_SNAPSHOTS are in
             // flight (the compute thread waits for the writer rather than allocating another)
             let (wtx, wrx) = std::sync::mpsc::channel::<WriteJob>();
-            let (dtx, drx) = std::sync::mpsc::channel::<(Result<(i64, f64)>, Flakes)>();
+            let (dtx, drx) = std::sync::mpsc::channel::<(Result<Written>, Flakes)>();
             let writer = crate::base::thread::spawn_scoped(s, "ff-writer", move || {
                 let mut waited = 0.0f64;
                 loop {
@@ -1871,7 +1877,10 @@ impl Session {
                         }
                     }
                     let stop = r.is_err();
-                    let r = r.map(|_| (job.frame, t.elapsed().as_secs_f64() * 1e3));
+                    let r = r.map(|_| {
+                        let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
+                        (job.frame, ms(t), ms(t0))
+                    });
                     if dtx.send((r, flakes)).is_err() || stop {
                         break;
                     }
@@ -1890,10 +1899,11 @@ impl Session {
                 waited_ms: 0.0,
             }));
             let lock = || returns.0.lock().unwrap_or_else(|p| p.into_inner());
-            let absorb = |r: Result<(i64, f64)>, state: &mut State| -> Result<()> {
-                let (f, ms) = r?;
+            let absorb = |r: Result<Written>, state: &mut State| -> Result<()> {
+                let (f, ms, done_ms) = r?;
                 if let Some(st) = state.stats.iter_mut().rev().find(|s| s.frame == f) {
                     st.times.write = ms;
+                    st.done_ms = done_ms;
                 }
                 Ok(())
             };
@@ -2200,6 +2210,14 @@ mod tests {
             assert_eq!(w.1 as u64, st.alive);
             assert!(st.times.read > 0.0);
         }
+        // each frame's done_ms: after its own write, in frame order, within the run's wall
+        let done: Vec<f64> = rep.stats.iter().map(|s| s.done_ms).collect();
+        assert!(
+            done[0] >= rep.stats[0].times.write && done[0] > 0.0,
+            "{done:?}"
+        );
+        assert!(done.windows(2).all(|w| w[0] <= w[1]), "{done:?}");
+        assert!(done[4] <= rep.wall_ms, "{done:?} {}", rep.wall_ms);
         assert!(written[4].1 > 0);
         // the same run through step() directly gives the same flakes
         let spec = physics_spec();

@@ -148,6 +148,12 @@ pub struct FrameStats {
     #[serde(default)]
     pub ash: u64,
     pub times: StageTimes,
+    /// Wall-clock milliseconds from the start of the frame loop (after a `--target-count`
+    /// calibration pass) until this frame's cache and checkpoint were written: the interval
+    /// between two frames' `done_ms` is what the pipeline takes per frame in its steady state.
+    /// 0 where nothing is written (a step without a writer).
+    #[serde(default)]
+    pub done_ms: f64,
 }
 
 /// The pipeline's state between frames.
@@ -605,6 +611,7 @@ fn step_impl(
             advect: t_advect,
             write: 0.0,
         },
+        done_ms: 0.0,
     };
     let old = state.prev.replace(fire);
     if state.recycle {
