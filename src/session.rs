@@ -252,6 +252,11 @@ pub struct RunSpec {
     pub chunk: Option<Chunk>,
     /// Write per-frame statistics as JSON here.
     pub stats: Option<PathBuf>,
+    /// Frames the reader thread may have read ahead of the compute thread beyond the one it
+    /// holds (0: a rendezvous: the reader reads frame N+1 while N is computed and hands it over
+    /// when N is done; 1: it may also have read N+2). Each costs a frame's arrays; no effect on
+    /// the results.
+    pub read_ahead: usize,
     /// Collision SDF, emission mask and keyframed amount (the ember parameters are in
     /// `params.ember`).
     pub ember: EmberInputs,
@@ -280,6 +285,7 @@ impl RunSpec {
             start_if_no_checkpoint: false,
             chunk: None,
             stats: None,
+            read_ahead: READ_AHEAD,
             ember: EmberInputs::default(),
         }
     }
@@ -299,6 +305,12 @@ impl RunSpec {
     pub fn validate(&self) -> Result<()> {
         self.params.validate()?;
         self.input.validate()?;
+        if self.read_ahead > READ_AHEAD_MAX {
+            return Err(Error::param(
+                "read_ahead",
+                format!("{}: at most {READ_AHEAD_MAX} frames", self.read_ahead),
+            ));
+        }
         if self.method == Method::Neural {
             self.neural.isa()?;
         }
@@ -739,9 +751,11 @@ fn frame_bytes(f: &FireFrame) -> u64 {
     f.len() as u64 * 4 * grids
 }
 
-/// Frames the reader thread reads ahead of the compute thread beyond the one it holds (0: a
-/// rendezvous; the reader reads frame N+1 while N is computed and hands it over when N is done).
-const READ_AHEAD: usize = 0;
+/// The default of [`RunSpec::read_ahead`] (`run --read-ahead`).
+pub const READ_AHEAD: usize = 1;
+
+/// The most frames `run --read-ahead` takes (each holds a frame's arrays).
+pub const READ_AHEAD_MAX: usize = 8;
 
 /// Frames the reader thread keeps of those the compute thread gave back ([`SpareFrames`]): the
 /// pipeline holds three (the one read, the one stepped, the previous one), so more than two back
@@ -910,13 +924,15 @@ pub struct RunReport {
 /// `"pipeline"`): the compute thread for the reader (the next frame not read yet) and for the
 /// writer (the flake snapshot buffer not back yet), the reader for the compute thread (a read
 /// frame held until it is taken) and the writer for the compute thread (no snapshot to write).
-/// A stage that never waits is the one the run's wall time follows.
+/// A stage that never waits is the one the run's wall time follows. `read_ahead` is the run's
+/// [`RunSpec::read_ahead`], beside the waits it shapes.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct PipelineWaits {
     pub compute_waited_for_read_ms: f64,
     pub compute_waited_for_write_ms: f64,
     pub read_waited_for_compute_ms: f64,
     pub write_waited_for_compute_ms: f64,
+    pub read_ahead: usize,
 }
 
 impl RunReport {
@@ -1441,7 +1457,10 @@ impl Session {
         kept.retain(|k| todo.iter().any(|f| f.frame == k.frame));
         obs.on_event(&Event::Started { frames: todo.len() });
         let mut inputs = Vec::new();
-        let mut waits = PipelineWaits::default();
+        let mut waits = PipelineWaits {
+            read_ahead: self.spec.read_ahead,
+            ..PipelineWaits::default()
+        };
         // the deferred source measurement samples the frames it wants on the reader thread
         let mut deferred = self.deferred.take();
         let result = self.step_all(
@@ -1738,8 +1757,9 @@ impl Session {
         let ckdir = self.spec.checkpoint.as_deref();
         std::thread::scope(|s| {
             // reader: frame N+1 (fire, collision and mask grids) is read while N is computed;
-            // a rendezvous channel, so at most one frame is read ahead (the reader holds it until
-            // the compute thread takes it, then starts the next)
+            // a channel of read_ahead frames (0: a rendezvous, the reader holds frame N+1 until
+            // the compute thread takes it, then starts the next; 1, the default: it may have
+            // N+2 read too, so a slow read or a frame's serial moments leave no core idle)
             // the frame, its input maxima (measured on this thread: the compute thread does
             // not walk the frame for them), its grids, the read's ms and its fingerprint
             type Read = (
@@ -1749,7 +1769,7 @@ impl Session {
                 f64,
                 Option<InputFingerprint>,
             );
-            let (rtx, rrx) = std::sync::mpsc::sync_channel::<Result<Read>>(READ_AHEAD);
+            let (rtx, rrx) = std::sync::mpsc::sync_channel::<Result<Read>>(self.spec.read_ahead);
             // frames the compute thread is done with go back to the reader, which fills the next
             // frames into their arrays (no allocation, page faults or zeroing per frame)
             let (ftx, frx) = std::sync::mpsc::channel::<FireFrame>();
@@ -2118,6 +2138,9 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let mut spec = physics_spec();
         spec.stats = Some(dir.join("stats.json"));
+        // a rendezvous (with the default read-ahead the reader would park frame 7 in the
+        // channel and never wait on three frames)
+        spec.read_ahead = 0;
         let mut s = Session::with_io(
             spec,
             frames(5..=7),
@@ -2155,6 +2178,7 @@ mod tests {
             doc["pipeline"]["read_waited_for_compute_ms"].as_f64(),
             w.read_waited_for_compute_ms,
         );
+        assert_eq!(doc["pipeline"]["read_ahead"].as_u64(), Some(0));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -2187,6 +2211,46 @@ mod tests {
             .recv_timeout(std::time::Duration::from_secs(60))
             .expect("the run did not end within 60 s after its sink panicked (a stall)");
         assert!(panicked, "the sink's panic was not passed on");
+    }
+
+    /// The frames the reader may read ahead change nothing but the timing: the same flakes in
+    /// every frame for 0, 1 (the default) and 3; more than READ_AHEAD_MAX is refused by name.
+    #[test]
+    #[allow(clippy::let_and_return)] // the guard must drop before `keep`
+    fn read_ahead_changes_no_result() {
+        struct Keep(Mutex<Vec<(i64, Flakes)>>);
+        impl FrameSink for Arc<Keep> {
+            fn write(&self, frame: i64, flakes: &Flakes, _: f64) -> Result<()> {
+                self.0.lock().unwrap().push((frame, flakes.clone()));
+                Ok(())
+            }
+        }
+        let pp = PlumeParams::small();
+        let run = |read_ahead: usize| {
+            let keep = Arc::new(Keep(Mutex::new(Vec::new())));
+            let mut spec = physics_spec();
+            spec.read_ahead = read_ahead;
+            let mut s = Session::with_io(
+                spec,
+                frames(3..=10),
+                Box::new(Plume(pp, None)),
+                Some(Box::new(keep.clone())),
+            )
+            .unwrap();
+            s.run(&Quiet).unwrap();
+            let written = std::mem::take(&mut *keep.0.lock().unwrap());
+            written
+        };
+        let base = run(0);
+        assert_eq!(base.len(), 8);
+        assert!(!base[7].1.is_empty());
+        for ra in [1, 3] {
+            assert_eq!(run(ra), base, "read_ahead {ra}");
+        }
+        let mut spec = physics_spec();
+        spec.read_ahead = READ_AHEAD_MAX + 1;
+        let e = spec.validate().unwrap_err().to_string();
+        assert!(e.contains("read_ahead") && e.contains("at most 8"), "{e}");
     }
 
     #[test]

@@ -345,6 +345,14 @@ pub struct OutputArgs {
     /// (docs/json.md, fireflakes.stats/1).
     #[arg(long, value_name = "FILE")]
     pub stats: Option<PathBuf>,
+    /// Frames the reader may have read ahead beyond the next one (0-8): each holds one frame's
+    /// fire arrays in memory (4 bytes × 5-7 grids per voxel: 22 MB at 65×130×130, 670 MB at
+    /// 256×512×256); 1 keeps both cores busy while reads and frames vary in length, 0 holds the
+    /// least memory. The results do not depend on it.
+    #[arg(long, value_name = "FRAMES", default_value_t = fireflakes::session::READ_AHEAD,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new()
+              .range(0..=fireflakes::session::READ_AHEAD_MAX as u64))]
+    pub read_ahead: usize,
 }
 
 /// Everything `fireflakes run` takes.
@@ -499,6 +507,7 @@ impl RunArgs {
             start_if_no_checkpoint: o.resume_or_start,
             chunk: o.chunk.as_deref().map(Chunk::parse).transpose()?,
             stats: o.stats.clone(),
+            read_ahead: o.read_ahead,
             ember: EmberInputs {
                 collision: self.ember.collision.clone(),
                 mask: self.ember.emit_mask.clone(),
