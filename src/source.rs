@@ -1398,6 +1398,69 @@ impl<const N: usize> Normal<N> {
             }
         }
     }
+}
+
+/// The normal equations of the transport fit's rows ([`continuity_fit`]): per observation `o`
+/// of weight `w`, `x` = (−adv (0 without `motion`), −q at `1 + 2·field`, 1 at `2 + 2·field`,
+/// zeros elsewhere) and `y` = dq, with the bits of [`Normal::add`] of each row in turn: only the
+/// products of a row's non-zero entries (9 of 30), each cell's sum in the rows' order, one
+/// field's run of rows at a time in registers.
+///
+/// With finite rows and weights the products left out are ±0, and adding ±0 changes no sum: a
+/// non-zero sum stays, and a zero sum is +0 (each starts at +0, and a round-to-nearest sum is −0
+/// only when both terms are), where +0 + ±0 = +0. Rows with a non-finite value (where 0·∞ is
+/// NaN) are added plainly.
+fn transport_normal(obs: &[Obs], w: &[f64], motion: bool) -> Normal<5> {
+    let mut n = Normal::<5>::new();
+    let x0 = |o: &Obs| if motion { -o.adv } else { 0.0 };
+    let finite = obs
+        .iter()
+        .zip(w)
+        .all(|(o, wt)| x0(o).is_finite() && o.q.is_finite() && o.dq.is_finite() && wt.is_finite());
+    if !finite {
+        for (o, &wt) in obs.iter().zip(w) {
+            let mut x = [0.0; 5];
+            x[0] = x0(o);
+            x[1 + 2 * o.field] = -o.q;
+            x[2 + 2 * o.field] = 1.0;
+            n.add(&x, o.dq, wt);
+        }
+        return n;
+    }
+    let (mut a00, mut b0) = (n.a[0][0], n.b[0]);
+    let mut at = 0;
+    for run in obs.chunk_by(|u, v| u.field == v.field) {
+        let ws = &w[at..at + run.len()];
+        at += run.len();
+        let (i, j) = (1 + 2 * run[0].field, 2 + 2 * run[0].field);
+        // a[j][0] = a[0][j] and a[j][i] = a[i][j] term by term: w·1·x0 = w·x0·1, w·1·xq = w·xq·1
+        let (mut a0i, mut a0j, mut ai0) = (n.a[0][i], n.a[0][j], n.a[i][0]);
+        let (mut aii, mut aij, mut ajj) = (n.a[i][i], n.a[i][j], n.a[j][j]);
+        let (mut bi, mut bj) = (n.b[i], n.b[j]);
+        for (o, &wt) in run.iter().zip(ws) {
+            let (x0, xq, y) = (x0(o), -o.q, o.dq);
+            // w·x[r] of the plain add (w·1 = w), times x[c] (·1 exact)
+            let (w0, wq) = (wt * x0, wt * xq);
+            b0 += w0 * y;
+            bi += wq * y;
+            bj += wt * y;
+            a00 += w0 * x0;
+            a0i += w0 * xq;
+            a0j += w0;
+            ai0 += wq * x0;
+            aii += wq * xq;
+            aij += wq;
+            ajj += wt;
+        }
+        (n.a[0][i], n.a[0][j], n.a[j][0], n.a[i][0]) = (a0i, a0j, a0j, ai0);
+        (n.a[i][i], n.a[i][j], n.a[j][i], n.a[j][j]) = (aii, aij, aij, ajj);
+        (n.b[i], n.b[j]) = (bi, bj);
+    }
+    (n.a[0][0], n.b[0]) = (a00, b0);
+    n
+}
+
+impl<const N: usize> Normal<N> {
     /// Gaussian elimination with partial pivoting; `None` when singular.
     fn solve(mut self) -> Option<[f64; N]> {
         for c in 0..N {
@@ -1433,6 +1496,12 @@ struct Obs {
 }
 
 /// Trilinear sample of a coarse grid at a continuous index (`None` outside the box).
+///
+/// The corners in the order x, then y, then z fastest-first, each weight `(wx·wy)·wz` and each
+/// corner of zero weight left out of the sum (0·∞ would be NaN), as the generic form of one
+/// loop over the eight corners and the three axes computes them (`sample_plain` in the tests:
+/// the same bits); the floor of a coordinate inside the box (≥ 0) is its truncation.
+#[inline]
 fn sample(g: &[f32], d: [usize; 3], q: [f64; 3]) -> Option<f64> {
     let mut i0 = [0usize; 3];
     let mut w = [0f64; 3];
@@ -1440,55 +1509,64 @@ fn sample(g: &[f32], d: [usize; 3], q: [f64; 3]) -> Option<f64> {
         if !(q[a] >= 0.0 && q[a] <= (d[a] - 1) as f64) {
             return None;
         }
-        let f = q[a].floor().min((d[a] - 2) as f64);
-        i0[a] = f as usize;
-        w[a] = q[a] - f;
+        let f = (q[a] as usize).min(d[a] - 2);
+        i0[a] = f;
+        w[a] = q[a] - f as f64;
     }
+    let [wx, wy, wz] = w;
+    let (vx, vy, vz) = (1.0 - wx, 1.0 - wy, 1.0 - wz);
+    let xy = [vx * vy, wx * vy, vx * wy, wx * wy];
+    let (sy, sz) = (d[0], d[0] * d[1]);
+    let base = i0[0] + sy * i0[1] + sz * i0[2];
+    let corners = &g[base..base + sz + sy + 2];
+    let at = [0, 1, sy, sy + 1];
+    // the sum starts at +0 and is never −0 (only −0 + −0 is), so adding +0 for a corner of zero
+    // weight is leaving it out
     let mut s = 0.0;
-    for c in 0..8 {
-        let o = [c & 1, (c >> 1) & 1, (c >> 2) & 1];
-        let mut wt = 1.0;
-        for a in 0..3 {
-            wt *= if o[a] == 1 { w[a] } else { 1.0 - w[a] };
-        }
-        if wt != 0.0 {
-            let i = [0, 1, 2].map(|a| i0[a] + o[a]);
-            s += wt * g[i[0] + d[0] * (i[1] + d[1] * i[2])] as f64;
+    for (wzc, oz) in [(vz, 0), (wz, sz)] {
+        for c in 0..4 {
+            let wt = xy[c] * wzc;
+            let v = corners[oz + at[c]] as f64;
+            s += if wt != 0.0 { wt * v } else { 0.0 };
         }
     }
     Some(s)
 }
 
-/// The observations of every centred triple of `frames` (interior voxels where the field or its
-/// change is non-zero), each field divided by its RMS change so density and heat weigh alike.
-///
-/// The advection term at scale `s` (voxels per frame per stored unit) is the centred difference of
-/// the middle frame along the velocity over the displacement of one frame step,
-/// `(q(x + s·g·u) − q(x − s·g·u)) / 2sg`, so that for a field carried by `s·u` the model
-/// `dq = −s·adv` holds exactly whatever the displacement: `q(t±g)(x) = q(t)(x ∓ s·g·u)`. Without
-/// `s` (the first guess) it is `u·∇q` by centred differences of one voxel.
-fn observations(frames: &[(Coarse, i64)], s: Option<f64>) -> Vec<Obs> {
+/// An interior voxel of the middle frame of a centred triple where a field carries signal (see
+/// [`signal_voxels`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Voxel {
+    /// The triple `frames[triple..triple + 3]`.
+    triple: u16,
+    field: u16,
+    p: [u32; 3],
+}
+
+/// The field of a coarse grid an observation is of: density (0) or temperature (1).
+fn field_of(f: &Coarse, field: usize) -> &[f32] {
+    if field == 0 {
+        &f.density
+    } else {
+        &f.temperature
+    }
+}
+
+/// The voxels [`observations`] observes at every scale, in its order (triple, field, z, y, x):
+/// the interior voxels of each centred triple's middle frame where a field reaches 1 % of its
+/// peak in the triple (below it they carry no signal, only noise around zero, and would
+/// collapse the robust scale). What does not depend on the scale, found once for the fit's
+/// rounds.
+fn signal_voxels(frames: &[(Coarse, i64)]) -> Vec<Voxel> {
     let mut out = Vec::new();
-    let mut scale = [0f64; 2];
-    let mut count = [0usize; 2];
-    for w in frames.windows(3) {
+    for (t, w) in frames.windows(3).enumerate() {
         let (a, b, c) = (&w[0].0, &w[1].0, &w[2].0);
-        let step = (w[2].1 - w[0].1) as f64 / 2.0;
         let d = b.dims;
         if d.iter().any(|&n| n < 3) {
             continue;
         }
         for field in 0..2 {
-            fn g(f: &Coarse, field: usize) -> &[f32] {
-                if field == 0 {
-                    &f.density
-                } else {
-                    &f.temperature
-                }
-            }
-            let (ga, gb, gc) = (g(a, field), g(b, field), g(c, field));
-            // voxels where the field is below 1 % of its peak in the triple carry no signal,
-            // only noise around zero (and would collapse the robust scale)
+            let (ga, gb, gc) = (field_of(a, field), field_of(b, field), field_of(c, field));
             let peak = [ga, gb, gc]
                 .iter()
                 .flat_map(|v| v.iter())
@@ -1501,38 +1579,72 @@ fn observations(frames: &[(Coarse, i64)], s: Option<f64>) -> Vec<Obs> {
                         if ga[i].abs().max(gb[i].abs()).max(gc[i].abs()) < floor {
                             continue;
                         }
-                        let dq = (gc[i] - ga[i]) as f64 / (2.0 * step);
-                        let q = gb[i] as f64;
-                        let u = [0, 1, 2].map(|k| b.vel[k][i] as f64);
-                        let adv = match s {
-                            Some(s) if s > 0.0 => {
-                                let h = s * step;
-                                let p = [x as f64, y as f64, z as f64];
-                                let fwd = sample(gb, d, [0, 1, 2].map(|k| p[k] + h * u[k]));
-                                let back = sample(gb, d, [0, 1, 2].map(|k| p[k] - h * u[k]));
-                                match (fwd, back) {
-                                    (Some(f), Some(bk)) => (f - bk) / (2.0 * h),
-                                    _ => continue,
-                                }
-                            }
-                            _ => {
-                                let grad = [
-                                    (gb[b.idx(x + 1, y, z)] - gb[b.idx(x - 1, y, z)]) as f64,
-                                    (gb[b.idx(x, y + 1, z)] - gb[b.idx(x, y - 1, z)]) as f64,
-                                    (gb[b.idx(x, y, z + 1)] - gb[b.idx(x, y, z - 1)]) as f64,
-                                ];
-                                (0..3).map(|k| u[k] * grad[k] / 2.0).sum()
-                            }
-                        };
-                        if (dq == 0.0 && adv == 0.0) || !(dq.is_finite() && adv.is_finite()) {
-                            continue;
-                        }
-                        scale[field] += dq * dq;
-                        count[field] += 1;
-                        out.push(Obs { field, dq, adv, q });
+                        out.push(Voxel {
+                            triple: t as u16,
+                            field: field as u16,
+                            p: [x as u32, y as u32, z as u32],
+                        });
                     }
                 }
             }
+        }
+    }
+    out
+}
+
+/// The observations of every centred triple of `frames` at the voxels of [`signal_voxels`]
+/// (`voxels`: of these frames) where the field or its change is non-zero, each field divided by
+/// its RMS change so density and heat weigh alike.
+///
+/// The advection term at scale `s` (voxels per frame per stored unit) is the centred difference of
+/// the middle frame along the velocity over the displacement of one frame step,
+/// `(q(x + s·g·u) − q(x − s·g·u)) / 2sg`, so that for a field carried by `s·u` the model
+/// `dq = −s·adv` holds exactly whatever the displacement: `q(t±g)(x) = q(t)(x ∓ s·g·u)`. Without
+/// `s` (the first guess) it is `u·∇q` by centred differences of one voxel.
+fn observations(frames: &[(Coarse, i64)], voxels: &[Voxel], s: Option<f64>) -> Vec<Obs> {
+    let mut out = Vec::with_capacity(voxels.len());
+    let mut scale = [0f64; 2];
+    let mut count = [0usize; 2];
+    // one run per triple and field
+    for run in voxels.chunk_by(|u, v| (u.triple, u.field) == (v.triple, v.field)) {
+        let (t, field) = (run[0].triple as usize, run[0].field as usize);
+        let w = &frames[t..t + 3];
+        let (a, b, c) = (&w[0].0, &w[1].0, &w[2].0);
+        let step = (w[2].1 - w[0].1) as f64 / 2.0;
+        let d = b.dims;
+        let (ga, gb, gc) = (field_of(a, field), field_of(b, field), field_of(c, field));
+        for v in run {
+            let [x, y, z] = v.p.map(|n| n as usize);
+            let i = b.idx(x, y, z);
+            let dq = (gc[i] - ga[i]) as f64 / (2.0 * step);
+            let q = gb[i] as f64;
+            let u = [0, 1, 2].map(|k| b.vel[k][i] as f64);
+            let adv = match s {
+                Some(s) if s > 0.0 => {
+                    let h = s * step;
+                    let p = [x as f64, y as f64, z as f64];
+                    let fwd = sample(gb, d, [0, 1, 2].map(|k| p[k] + h * u[k]));
+                    let back = sample(gb, d, [0, 1, 2].map(|k| p[k] - h * u[k]));
+                    match (fwd, back) {
+                        (Some(f), Some(bk)) => (f - bk) / (2.0 * h),
+                        _ => continue,
+                    }
+                }
+                _ => {
+                    let grad = [
+                        (gb[b.idx(x + 1, y, z)] - gb[b.idx(x - 1, y, z)]) as f64,
+                        (gb[b.idx(x, y + 1, z)] - gb[b.idx(x, y - 1, z)]) as f64,
+                        (gb[b.idx(x, y, z + 1)] - gb[b.idx(x, y, z - 1)]) as f64,
+                    ];
+                    (0..3).map(|k| u[k] * grad[k] / 2.0).sum()
+                }
+            };
+            if (dq == 0.0 && adv == 0.0) || !(dq.is_finite() && adv.is_finite()) {
+                continue;
+            }
+            scale[field] += dq * dq;
+            count[field] += 1;
+            out.push(Obs { field, dq, adv, q });
         }
     }
     let rms = [0, 1].map(|f| (scale[f] / count[f].max(1) as f64).sqrt());
@@ -1553,18 +1665,9 @@ fn continuity_fit(obs: &[Obs]) -> Option<(f64, f64)> {
     if obs.len() < 16 {
         return None;
     }
-    let row = |o: &Obs, motion: bool| -> [f64; 5] {
-        let mut x = [0.0; 5];
-        x[0] = if motion { -o.adv } else { 0.0 };
-        x[1 + 2 * o.field] = -o.q;
-        x[2 + 2 * o.field] = 1.0;
-        x
-    };
+    // a row: −adv (0 without motion) at 0, −q at 1 + 2·field, 1 at 2 + 2·field, zeros elsewhere
     let solve = |w: &[f64], motion: bool| -> Option<[f64; 5]> {
-        let mut n = Normal::<5>::new();
-        for (o, &wt) in obs.iter().zip(w) {
-            n.add(&row(o, motion), o.dq, wt);
-        }
+        let mut n = transport_normal(obs, w, motion);
         for i in 0..5 {
             if n.a[i][i] == 0.0 {
                 n.a[i][i] = 1.0;
@@ -1572,22 +1675,37 @@ fn continuity_fit(obs: &[Obs]) -> Option<(f64, f64)> {
         }
         n.solve()
     };
+    // dq − x·p over the row's non-zero entries in their order: the plain five-term sum's value
+    // but for the sign of a zero (its ±0 terms change no non-zero sum), which neither |r| nor r²
+    // sees
     let resid = |p: &[f64; 5], o: &Obs, motion: bool| -> f64 {
-        let x = row(o, motion);
-        o.dq - (0..5).map(|i| x[i] * p[i]).sum::<f64>()
+        let (i, j) = (1 + 2 * o.field, 2 + 2 * o.field);
+        let xq = -o.q * p[i];
+        if motion {
+            o.dq - ((-o.adv * p[0] + xq) + p[j])
+        } else {
+            o.dq - (xq + p[j])
+        }
     };
     let mut w = vec![1.0; obs.len()];
     let mut p = solve(&w, true)?;
+    // the residuals, and their magnitudes (reordered by the median's selection): two buffers
+    // for the eight rounds
+    let mut res = vec![0.0; obs.len()];
+    let mut r = vec![0.0; obs.len()];
     for _ in 0..8 {
-        let mut r: Vec<f64> = obs.iter().map(|o| resid(&p, o, true).abs()).collect();
+        for ((e, m), o) in res.iter_mut().zip(r.iter_mut()).zip(obs) {
+            *e = resid(&p, o, true);
+            *m = e.abs();
+        }
         let mid = r.len() / 2;
         let mad = *r.select_nth_unstable_by(mid, f64::total_cmp).1;
         // Tukey's cut at 4.685 robust standard deviations (never below a tenth of the RMS
         // residual, so a majority of near-perfect voxels cannot zero every other weight)
         let rms = (r.iter().map(|v| v * v).sum::<f64>() / r.len() as f64).sqrt();
         let cut = (4.685 * 1.4826 * mad).max(0.1 * rms).max(1e-12);
-        for (wt, o) in w.iter_mut().zip(obs) {
-            let u = resid(&p, o, true) / cut;
+        for (wt, e) in w.iter_mut().zip(&res) {
+            let u = e / cut;
             *wt = if u.abs() < 1.0 {
                 (1.0 - u * u).powi(2)
             } else {
@@ -1648,12 +1766,13 @@ fn measure_velocity(s: &Samples) -> Option<MeasuredVelocity> {
     let mut frames = std::borrow::Cow::Borrowed(&s.frames[..]);
     let mut factor = 1usize;
     let solve = |frames: &[(Coarse, i64)]| -> Option<(f64, f64)> {
-        let mut est = continuity_fit(&observations(frames, None))?;
+        let voxels = signal_voxels(frames);
+        let mut est = continuity_fit(&observations(frames, &voxels, None))?;
         for _ in 0..12 {
             if !(est.0.is_finite() && est.0 > 0.0) {
                 return None;
             }
-            let next = continuity_fit(&observations(frames, Some(est.0)))?;
+            let next = continuity_fit(&observations(frames, &voxels, Some(est.0)))?;
             let done = (next.0 / est.0 - 1.0).abs() < 1e-3;
             est = next;
             if done {
@@ -2015,5 +2134,472 @@ mod tests {
         // the corner block holds 1 of 8 voxels: density 1/8, the interior ones 1
         assert_eq!(h.density[h.idx(2, 3, 1)], 0.125);
         assert_eq!(h.density[h.idx(0, 0, 0)], 1.0);
+    }
+
+    /// xorshift64 for the bit-for-bit tests.
+    struct Rng(u64);
+
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            self.0
+        }
+        /// Uniform in [0, 1).
+        fn unit(&mut self) -> f64 {
+            (self.next() >> 11) as f64 / (1u64 << 53) as f64
+        }
+        /// Mostly ordinary values of mixed magnitude and sign, and the edges: ±0, 1, a
+        /// subnormal, tiny and huge values.
+        fn value(&mut self) -> f64 {
+            match self.next() % 16 {
+                0 => 0.0,
+                1 => -0.0,
+                2 => 1.0,
+                3 => f64::MIN_POSITIVE / 8.0,
+                4 => -1e-300,
+                5 => 1e300,
+                _ => (self.unit() - 0.5) * 10f64.powi((self.next() % 9) as i32 - 4),
+            }
+        }
+    }
+
+    fn obs_bits(o: &[Obs]) -> Vec<(usize, u64, u64, u64)> {
+        o.iter()
+            .map(|o| (o.field, o.dq.to_bits(), o.adv.to_bits(), o.q.to_bits()))
+            .collect()
+    }
+
+    /// The transport fit's normal equations from the non-zero products only are the plain
+    /// `Normal::add` of each full row, bit for bit: random rows of both fields in runs of any
+    /// length, with ±0, subnormal, tiny and huge entries and weights of 0 and −0; with and
+    /// without the motion term; and rows with ±∞ and NaN (added plainly).
+    #[test]
+    fn the_transport_normal_equations_are_the_plain_ones() {
+        let mut r = Rng(0x9e37_79b9_7f4a_7c15);
+        let bits = |n: &Normal<5>| -> Vec<u64> {
+            n.a.iter()
+                .flatten()
+                .chain(&n.b)
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        for case in 0..400 {
+            let len = 1 + (r.next() % 40) as usize;
+            let mut field = (r.next() % 2) as usize;
+            let mut obs = Vec::new();
+            let mut w = Vec::new();
+            while obs.len() < len {
+                for _ in 0..1 + r.next() % 6 {
+                    let mut o = Obs {
+                        field,
+                        dq: r.value(),
+                        adv: r.value(),
+                        q: r.value(),
+                    };
+                    // rows with non-finite values in a quarter of the cases
+                    if case % 4 == 3 && r.next().is_multiple_of(5) {
+                        let bad =
+                            [f64::INFINITY, f64::NEG_INFINITY, f64::NAN][r.next() as usize % 3];
+                        match r.next() % 3 {
+                            0 => o.dq = bad,
+                            1 => o.adv = bad,
+                            _ => o.q = bad,
+                        }
+                    }
+                    obs.push(o);
+                    w.push(match r.next() % 6 {
+                        0 => 0.0,
+                        1 => -0.0,
+                        2 => 1.0,
+                        _ => r.unit(),
+                    });
+                }
+                field = 1 - field;
+            }
+            for motion in [true, false] {
+                let mut plain = Normal::<5>::new();
+                for (o, &wt) in obs.iter().zip(&w) {
+                    let mut x = [0.0; 5];
+                    x[0] = if motion { -o.adv } else { 0.0 };
+                    x[1 + 2 * o.field] = -o.q;
+                    x[2 + 2 * o.field] = 1.0;
+                    plain.add(&x, o.dq, wt);
+                }
+                let fast = transport_normal(&obs, &w, motion);
+                assert!(
+                    bits(&fast) == bits(&plain),
+                    "case {case}, motion {motion}: {:?} against {:?}",
+                    (fast.a, fast.b),
+                    (plain.a, plain.b)
+                );
+            }
+        }
+    }
+
+    /// The trilinear sample is the generic one bit for bit: random grids with zeros, negative and
+    /// infinite voxels (a corner of zero weight must not make 0·∞), at random, integer, edge,
+    /// outside and NaN coordinates.
+    #[test]
+    fn the_trilinear_sample_is_the_plain_one() {
+        let mut r = Rng(0x2545_f491_4f6c_dd1d);
+        for _ in 0..200 {
+            let d = [0; 3].map(|_| 2 + (r.next() % 6) as usize);
+            let g: Vec<f32> = (0..d[0] * d[1] * d[2])
+                .map(|_| match r.next() % 12 {
+                    0 => 0.0,
+                    1 => f32::INFINITY,
+                    2 => -3.5,
+                    _ => r.value() as f32,
+                })
+                .collect();
+            for _ in 0..200 {
+                let q = [0, 1, 2].map(|a| {
+                    let n = (d[a] - 1) as f64;
+                    match r.next() % 10 {
+                        0 => (r.next() % d[a] as u64) as f64,
+                        1 => n,
+                        2 => n + 1e-9,
+                        3 => -1e-12,
+                        4 => -0.0,
+                        5 => f64::NAN,
+                        _ => r.unit() * n,
+                    }
+                });
+                let (fast, plain) = (sample(&g, d, q), plain::sample(&g, d, q));
+                assert_eq!(
+                    fast.map(f64::to_bits),
+                    plain.map(f64::to_bits),
+                    "{d:?} at {q:?}"
+                );
+            }
+        }
+    }
+
+    /// Random coarse frames: a few blobs of density and heat moved along a velocity field between
+    /// frames, with empty and negative voxels.
+    fn random_frames(r: &mut Rng, dims: [usize; 3], n: usize) -> Vec<(Coarse, i64)> {
+        let mut out = Vec::new();
+        let centre = [0, 1, 2].map(|a| dims[a] as f64 * (0.3 + 0.4 * r.unit()));
+        let vel = [0, 1, 2].map(|_| r.unit() - 0.5);
+        for t in 0..n {
+            let mut c = Coarse::zeros(dims);
+            for z in 0..dims[2] {
+                for y in 0..dims[1] {
+                    for x in 0..dims[0] {
+                        let i = c.idx(x, y, z);
+                        let p = [x as f64, y as f64, z as f64];
+                        let d2: f64 = (0..3)
+                            .map(|a| (p[a] - centre[a] - 0.7 * vel[a] * t as f64).powi(2))
+                            .sum();
+                        let blob = (-d2 / 6.0).exp();
+                        c.density[i] = if blob > 0.05 { blob as f32 } else { 0.0 };
+                        c.temperature[i] = (blob * 2.0 + 0.01 * (r.unit() - 0.5)) as f32;
+                        for a in 0..3 {
+                            c.vel[a][i] = (vel[a] + 0.1 * (r.unit() - 0.5)) as f32;
+                        }
+                    }
+                }
+            }
+            out.push((c, 3 + 2 * t as i64));
+        }
+        out
+    }
+
+    /// The observations from the voxels found once, the fit from the sparse normal equations and
+    /// the single-pass residuals, and so the measured velocity are main 202c3ae's bit for bit:
+    /// random moving blobs at several scales (none, 0, small, large: samples falling outside the
+    /// box), random observations with zero, tiny, huge and non-finite values, and the mantaflow
+    /// plume's samples (whose fit halves the grid twice) over three windows.
+    #[test]
+    fn the_velocity_fit_is_the_plain_one_bit_for_bit() {
+        let mut r = Rng(0x1234_5678_9abc_def1);
+        for dims in [[9, 11, 7], [16, 12, 20], [3, 5, 4], [2, 8, 8]] {
+            let frames = random_frames(&mut r, dims, 7);
+            let voxels = signal_voxels(&frames);
+            for s in [None, Some(0.0), Some(0.37), Some(1.0), Some(6.5)] {
+                let fast = observations(&frames, &voxels, s);
+                let plain = plain::observations(&frames, s);
+                assert!(obs_bits(&fast) == obs_bits(&plain), "{dims:?} at {s:?}");
+                let (a, b) = (continuity_fit(&fast), plain::continuity_fit(&plain));
+                assert_eq!(
+                    a.map(|(s, f)| (s.to_bits(), f.to_bits())),
+                    b.map(|(s, f)| (s.to_bits(), f.to_bits())),
+                    "{dims:?} at {s:?}"
+                );
+            }
+        }
+        for case in 0..60 {
+            let n = 16 + (r.next() % 300) as usize;
+            let obs: Vec<Obs> = (0..n)
+                .map(|k| {
+                    let mut o = Obs {
+                        field: usize::from(k * 3 > n * (1 + case % 2)),
+                        dq: r.value(),
+                        adv: r.value(),
+                        q: r.value(),
+                    };
+                    if case % 5 == 4 && r.next().is_multiple_of(40) {
+                        o.q = [f64::INFINITY, f64::NAN][r.next() as usize % 2];
+                    }
+                    o
+                })
+                .collect();
+            let (a, b) = (continuity_fit(&obs), plain::continuity_fit(&obs));
+            assert_eq!(
+                a.map(|(s, f)| (s.to_bits(), f.to_bits())),
+                b.map(|(s, f)| (s.to_bits(), f.to_bits())),
+                "random observations, case {case}"
+            );
+        }
+        let dir = plume_dir();
+        let mut input = FireInput::new(dir.join("fire_$F4.vdb").to_string_lossy());
+        input.names = names_for(&preset(Some(Source::Mantaflow)), &GridNames::default());
+        let files = input.resolve().unwrap();
+        let mut halved = 0;
+        for window in [&files[7..14], &files[0..7], &files[9..16]] {
+            let samples = samples_holding(&input, window, true).unwrap().unwrap();
+            let (fast, plain) = (
+                measure_velocity(&samples).unwrap(),
+                plain::measure_velocity(&samples).unwrap(),
+            );
+            let key = |m: &MeasuredVelocity| {
+                (
+                    m.voxels_per_frame_per_unit.to_bits(),
+                    m.fit.to_bits(),
+                    m.coarsened,
+                    m.frames.clone(),
+                )
+            };
+            assert_eq!(key(&fast), key(&plain), "window from {}", window[0].frame);
+            halved = halved.max(fast.coarsened);
+        }
+        assert!(halved >= 4, "the plume's fit halves the grid ({halved})");
+    }
+
+    /// The measurement's velocity fit as main 202c3ae had it (generic trilinear sample, full
+    /// 5x5 outer products, residuals from the rebuilt rows, every voxel scanned per round): the
+    /// reference the faster forms must equal bit for bit.
+    mod plain {
+        use super::super::{speed_p90, Coarse, MeasuredVelocity, Normal, Obs, Samples};
+
+        pub(super) fn sample(g: &[f32], d: [usize; 3], q: [f64; 3]) -> Option<f64> {
+            let mut i0 = [0usize; 3];
+            let mut w = [0f64; 3];
+            for a in 0..3 {
+                if !(q[a] >= 0.0 && q[a] <= (d[a] - 1) as f64) {
+                    return None;
+                }
+                let f = q[a].floor().min((d[a] - 2) as f64);
+                i0[a] = f as usize;
+                w[a] = q[a] - f;
+            }
+            let mut s = 0.0;
+            for c in 0..8 {
+                let o = [c & 1, (c >> 1) & 1, (c >> 2) & 1];
+                let mut wt = 1.0;
+                for a in 0..3 {
+                    wt *= if o[a] == 1 { w[a] } else { 1.0 - w[a] };
+                }
+                if wt != 0.0 {
+                    let i = [0, 1, 2].map(|a| i0[a] + o[a]);
+                    s += wt * g[i[0] + d[0] * (i[1] + d[1] * i[2])] as f64;
+                }
+            }
+            Some(s)
+        }
+
+        pub(super) fn observations(frames: &[(Coarse, i64)], s: Option<f64>) -> Vec<Obs> {
+            let mut out = Vec::new();
+            let mut scale = [0f64; 2];
+            let mut count = [0usize; 2];
+            for w in frames.windows(3) {
+                let (a, b, c) = (&w[0].0, &w[1].0, &w[2].0);
+                let step = (w[2].1 - w[0].1) as f64 / 2.0;
+                let d = b.dims;
+                if d.iter().any(|&n| n < 3) {
+                    continue;
+                }
+                for field in 0..2 {
+                    fn g(f: &Coarse, field: usize) -> &[f32] {
+                        if field == 0 {
+                            &f.density
+                        } else {
+                            &f.temperature
+                        }
+                    }
+                    let (ga, gb, gc) = (g(a, field), g(b, field), g(c, field));
+                    // voxels where the field is below 1 % of its peak in the triple carry no signal,
+                    // only noise around zero (and would collapse the robust scale)
+                    let peak = [ga, gb, gc]
+                        .iter()
+                        .flat_map(|v| v.iter())
+                        .fold(0f32, |m, &v| if v.is_finite() { m.max(v.abs()) } else { m });
+                    let floor = 0.01 * peak;
+                    for z in 1..d[2] - 1 {
+                        for y in 1..d[1] - 1 {
+                            for x in 1..d[0] - 1 {
+                                let i = b.idx(x, y, z);
+                                if ga[i].abs().max(gb[i].abs()).max(gc[i].abs()) < floor {
+                                    continue;
+                                }
+                                let dq = (gc[i] - ga[i]) as f64 / (2.0 * step);
+                                let q = gb[i] as f64;
+                                let u = [0, 1, 2].map(|k| b.vel[k][i] as f64);
+                                let adv = match s {
+                                    Some(s) if s > 0.0 => {
+                                        let h = s * step;
+                                        let p = [x as f64, y as f64, z as f64];
+                                        let fwd = sample(gb, d, [0, 1, 2].map(|k| p[k] + h * u[k]));
+                                        let back =
+                                            sample(gb, d, [0, 1, 2].map(|k| p[k] - h * u[k]));
+                                        match (fwd, back) {
+                                            (Some(f), Some(bk)) => (f - bk) / (2.0 * h),
+                                            _ => continue,
+                                        }
+                                    }
+                                    _ => {
+                                        let grad = [
+                                            (gb[b.idx(x + 1, y, z)] - gb[b.idx(x - 1, y, z)])
+                                                as f64,
+                                            (gb[b.idx(x, y + 1, z)] - gb[b.idx(x, y - 1, z)])
+                                                as f64,
+                                            (gb[b.idx(x, y, z + 1)] - gb[b.idx(x, y, z - 1)])
+                                                as f64,
+                                        ];
+                                        (0..3).map(|k| u[k] * grad[k] / 2.0).sum()
+                                    }
+                                };
+                                if (dq == 0.0 && adv == 0.0) || !(dq.is_finite() && adv.is_finite())
+                                {
+                                    continue;
+                                }
+                                scale[field] += dq * dq;
+                                count[field] += 1;
+                                out.push(Obs { field, dq, adv, q });
+                            }
+                        }
+                    }
+                }
+            }
+            let rms = [0, 1].map(|f| (scale[f] / count[f].max(1) as f64).sqrt());
+            out.retain(|o| rms[o.field] > 0.0);
+            for o in &mut out {
+                let r = rms[o.field];
+                o.dq /= r;
+                o.adv /= r;
+                o.q /= r;
+            }
+            out
+        }
+
+        pub(super) fn continuity_fit(obs: &[Obs]) -> Option<(f64, f64)> {
+            if obs.len() < 16 {
+                return None;
+            }
+            let row = |o: &Obs, motion: bool| -> [f64; 5] {
+                let mut x = [0.0; 5];
+                x[0] = if motion { -o.adv } else { 0.0 };
+                x[1 + 2 * o.field] = -o.q;
+                x[2 + 2 * o.field] = 1.0;
+                x
+            };
+            let solve = |w: &[f64], motion: bool| -> Option<[f64; 5]> {
+                let mut n = Normal::<5>::new();
+                for (o, &wt) in obs.iter().zip(w) {
+                    n.add(&row(o, motion), o.dq, wt);
+                }
+                for i in 0..5 {
+                    if n.a[i][i] == 0.0 {
+                        n.a[i][i] = 1.0;
+                    }
+                }
+                n.solve()
+            };
+            let resid = |p: &[f64; 5], o: &Obs, motion: bool| -> f64 {
+                let x = row(o, motion);
+                o.dq - (0..5).map(|i| x[i] * p[i]).sum::<f64>()
+            };
+            let mut w = vec![1.0; obs.len()];
+            let mut p = solve(&w, true)?;
+            for _ in 0..8 {
+                let mut r: Vec<f64> = obs.iter().map(|o| resid(&p, o, true).abs()).collect();
+                let mid = r.len() / 2;
+                let mad = *r.select_nth_unstable_by(mid, f64::total_cmp).1;
+                // Tukey's cut at 4.685 robust standard deviations (never below a tenth of the RMS
+                // residual, so a majority of near-perfect voxels cannot zero every other weight)
+                let rms = (r.iter().map(|v| v * v).sum::<f64>() / r.len() as f64).sqrt();
+                let cut = (4.685 * 1.4826 * mad).max(0.1 * rms).max(1e-12);
+                for (wt, o) in w.iter_mut().zip(obs) {
+                    let u = resid(&p, o, true) / cut;
+                    *wt = if u.abs() < 1.0 {
+                        (1.0 - u * u).powi(2)
+                    } else {
+                        0.0
+                    };
+                }
+                p = solve(&w, true)?;
+            }
+            let sse = |p: &[f64; 5], motion: bool| -> f64 {
+                obs.iter()
+                    .zip(&w)
+                    .map(|(o, wt)| wt * resid(p, o, motion).powi(2))
+                    .sum()
+            };
+            let p0 = solve(&w, false)?;
+            let (s1, s0) = (sse(&p, true), sse(&p0, false));
+            let fit = if s0 > 0.0 {
+                (s1 / s0).clamp(0.0, 1.0)
+            } else {
+                1.0
+            };
+            Some((p[0], fit))
+        }
+
+        pub(super) fn measure_velocity(s: &Samples) -> Option<MeasuredVelocity> {
+            // the samples' grids as they are until the first halving (no copy of them)
+            let mut frames = std::borrow::Cow::Borrowed(&s.frames[..]);
+            let mut factor = 1usize;
+            let solve = |frames: &[(Coarse, i64)]| -> Option<(f64, f64)> {
+                let mut est = continuity_fit(&observations(frames, None))?;
+                for _ in 0..12 {
+                    if !(est.0.is_finite() && est.0 > 0.0) {
+                        return None;
+                    }
+                    let next = continuity_fit(&observations(frames, Some(est.0)))?;
+                    let done = (next.0 / est.0 - 1.0).abs() < 1e-3;
+                    est = next;
+                    if done {
+                        break;
+                    }
+                }
+                Some(est)
+            };
+            let mut est = solve(&frames)?;
+            for _ in 0..3 {
+                let disp = est.0.abs() * speed_p90(&frames);
+                if disp <= 1.0 || frames[0].0.dims.iter().any(|&n| n < 24) {
+                    break;
+                }
+                frames = std::borrow::Cow::Owned(
+                    frames.iter().map(|(c, f)| (c.coarsen(2), *f)).collect(),
+                );
+                factor *= 2;
+                est = solve(&frames)?;
+            }
+            let (scale, fit) = est;
+            if !(scale.is_finite() && scale > 0.0) {
+                return None;
+            }
+            // the coarse velocity is in coarse voxels per unit, so the scale is in fine voxels per frame
+            // per unit at every level
+            Some(MeasuredVelocity {
+                voxels_per_frame_per_unit: scale,
+                fit,
+                frames: s.frames.iter().map(|f| f.1).collect(),
+                coarsened: factor as u32,
+            })
+        }
     }
 }
