@@ -829,26 +829,42 @@ fn coarse(f: &FireFrame, bx: &IndexBox, k: usize) -> Coarse {
         let l = off[a] + v as i64;
         (0..d[a] as i64).contains(&l).then_some(l as usize)
     };
-    // the x voxels inside `bx` with their coarse x index (no division per voxel)
-    let xs: Vec<(usize, usize)> = (0..fd[0])
-        .filter_map(|i| inside(0, i).map(|l| (i, l / k)))
-        .collect();
+    // the x voxels inside `bx` as runs of one coarse x index (no division per voxel): a run's
+    // voxels are summed into its coarse voxel in registers, in the same order (and so with the
+    // same bits) as one voxel after the other into the grid
+    let mut runs: Vec<(usize, usize, usize)> = Vec::new();
+    for i in 0..fd[0] {
+        let Some(l) = inside(0, i) else { continue };
+        match runs.last_mut() {
+            Some((_, end, cx)) if *cx == l / k && *end == i => *end = i + 1,
+            _ => runs.push((i, i + 1, l / k)),
+        }
+    }
     let cd = c.dims;
+    let [vx, vy, vz] = &mut c.vel;
     for kz in 0..fd[2] {
         let Some(lz) = inside(2, kz) else { continue };
         for j in 0..fd[1] {
             let Some(ly) = inside(1, j) else { continue };
             let row = cd[0] * (ly / k + cd[1] * (lz / k));
             let fr = f.dims.idx(0, j, kz);
-            for &(i, cx) in &xs {
+            for &(i0, i1, cx) in &runs {
                 let ci = row + cx;
-                let fi = fr + i;
-                c.density[ci] += clean(f.density[fi]);
-                c.temperature[ci] += clean(f.temperature[fi]);
-                for a in 0..3 {
-                    c.vel[a][ci] += clean(f.vel[a][fi]);
+                let r = fr + i0..fr + i1;
+                let (sd, st) = (&f.density[r.clone()], &f.temperature[r.clone()]);
+                let (su, sv, sw) = (&f.vel[0][r.clone()], &f.vel[1][r.clone()], &f.vel[2][r]);
+                let (mut d, mut t) = (c.density[ci], c.temperature[ci]);
+                let (mut u, mut v, mut w) = (vx[ci], vy[ci], vz[ci]);
+                for m in 0..sd.len() {
+                    d += clean(sd[m]);
+                    t += clean(st[m]);
+                    u += clean(su[m]);
+                    v += clean(sv[m]);
+                    w += clean(sw[m]);
                 }
-                cnt[ci] += 1;
+                (c.density[ci], c.temperature[ci]) = (d, t);
+                (vx[ci], vy[ci], vz[ci]) = (u, v, w);
+                cnt[ci] += (i1 - i0) as u32;
             }
         }
     }
