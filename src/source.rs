@@ -1350,12 +1350,7 @@ fn units_difference(
 /// Temperatures of the burning voxels of `f`: flame ≥ 10 % of its maximum when there is a flame
 /// grid, else temperature ≥ 25 % of its maximum.
 fn burning_temperatures(f: &FireFrame, out: &mut Vec<f32>) {
-    let max = |g: &[f32]| {
-        g.iter()
-            .copied()
-            .filter(|v| v.is_finite())
-            .fold(0f32, f32::max)
-    };
+    let max = finite_max;
     let flame_max = f.flame.as_deref().map(max);
     match (&f.flame, flame_max) {
         (Some(fl), Some(m)) if m > 0.0 => {
@@ -1374,6 +1369,24 @@ fn burning_temperatures(f: &FireFrame, out: &mut Vec<f32>) {
             }
         }
     }
+}
+
+/// The largest finite value of `g`, or 0 when none is positive: `fold(0, f32::max)` over the
+/// finite values (the same value; a zero's sign may differ, which the thresholds `0.1·max` and
+/// `0.25·max` compared with `>=` and `> 0` do not see), in eight lanes the compiler vectorises
+/// (a maximum does not depend on the order).
+fn finite_max(g: &[f32]) -> f32 {
+    const L: usize = 8;
+    let up = |m: f32, v: f32| if v.is_finite() && v > m { v } else { m };
+    let mut lanes = [0f32; L];
+    let chunks = g.chunks_exact(L);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for l in 0..L {
+            lanes[l] = up(lanes[l], c[l]);
+        }
+    }
+    lanes.into_iter().chain(rest.iter().copied()).fold(0.0, up)
 }
 
 fn measure_temperature(s: &Samples) -> Option<MeasuredTemperature> {
@@ -2290,6 +2303,35 @@ mod tests {
                     "{d:?} at {q:?}"
                 );
             }
+        }
+    }
+
+    /// The lane maximum is the fold of `f32::max` over the finite values: random arrays of any
+    /// length with NaN, ±∞, ±0 and negative values, all negative, all non-finite, empty.
+    #[test]
+    fn the_finite_maximum_is_the_folded_one() {
+        let mut r = Rng(0x0bad_cafe_f00d_1234);
+        let fold = |g: &[f32]| {
+            g.iter()
+                .copied()
+                .filter(|v| v.is_finite())
+                .fold(0f32, f32::max)
+        };
+        for case in 0..300 {
+            let n = (r.next() % 70) as usize;
+            let g: Vec<f32> = (0..n)
+                .map(|_| match r.next() % 10 {
+                    0 => f32::NAN,
+                    1 => f32::INFINITY,
+                    2 => f32::NEG_INFINITY,
+                    3 => -0.0,
+                    4 => 0.0,
+                    _ if case % 3 == 0 => -(r.unit() as f32),
+                    _ => r.value() as f32,
+                })
+                .collect();
+            let (a, b) = (finite_max(&g), fold(&g));
+            assert!(a == b && (a > 0.0) == (b > 0.0), "{g:?}: {a} against {b}");
         }
     }
 
