@@ -25,7 +25,11 @@
 #   those frames only (goal 2 asks for the run at >= 500k live, not for an average with the
 #   sequence's first frames, which carry few flakes).
 #
-# Take only ratios measured in one call on a shared machine; the load average is printed.
+# Take only ratios measured in one call on a shared machine; the load average is printed. With the
+# kernel's autogroup scheduling (/proc/sys/kernel/sched_autogroup_enabled = 1, Debian's default)
+# `nice` does not rank this script against other sessions (each session's group gets an equal
+# share); AUTOGROUP=-15 (root) gives this script's group that nice level instead.
+#
 set -euo pipefail
 N=48
 R=3
@@ -60,8 +64,11 @@ if [ ! -f "$last" ] || [ "$(ls "$DIR"/fb/*.vdb | wc -l)" -ne "$N" ]; then
   nice -n "$NICE" "$FF" --progress none scene fireball --res 65x130x130 --frames "$N" \
     --output "$DIR/fb/fire.\$F4.vdb" >&2
 fi
+if [ -n "${AUTOGROUP:-}" ]; then
+  echo "$AUTOGROUP" > /proc/$$/autogroup || { echo "AUTOGROUP=$AUTOGROUP: cannot set /proc/$$/autogroup" >&2; exit 2; }
+fi
 T=(/usr/bin/time -f '%e %U %S %M')
-echo "load before: $(cut -d' ' -f1-3 /proc/loadavg); frames $N; run args: --preset $PRESET ${EXTRA[*]:-}"
+echo "load before: $(cut -d' ' -f1-3 /proc/loadavg)$( [ -n "${AUTOGROUP:-}" ] && echo " (autogroup nice $AUTOGROUP)"); frames $N; run args: --preset $PRESET ${EXTRA[*]:-}"
 for r in $(seq 1 "$R"); do
   out="$DIR/o$r"
   rm -rf "$out"
