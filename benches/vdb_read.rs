@@ -18,7 +18,8 @@
 //! load average before and after.
 //!
 //! Run: `cargo bench --bench vdb_read` (`FF_BENCH_SAMPLES=N`, default 31; `FF_BENCH_SEQ=DIR` for
-//! whole sequences, see [`sequence`]).
+//! whole sequences, see [`sequence`]; `FF_BENCH_READER=DIR` for the isolated reader's own CPU and
+//! page faults per frame, see [`reader_cost`]).
 
 use fireflakes::field::{FireFrame, IndexBox, Transform};
 use fireflakes::vdb;
@@ -90,6 +91,82 @@ fn cpu_seconds(pid: &str) -> f64 {
             .unwrap_or(0.0)
     };
     (t(14) + t(15)) / 100.0
+}
+
+/// utime, stime (clock ticks of 1/100 s) and minor faults of a process (/proc/PID/stat).
+fn proc_counts(pid: &str) -> [u64; 3] {
+    let Ok(s) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return [0; 3];
+    };
+    let rest = &s[s.rfind(')').map_or(0, |i| i + 1)..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    // field 10 is minflt, 14 utime, 15 stime (field 3, the state, is the first after the ")")
+    let t = |i: usize| f.get(i - 3).and_then(|v| v.parse().ok()).unwrap_or(0);
+    [t(14), t(15), t(10)]
+}
+
+/// `FF_BENCH_READER=DIR`: every `.vdb` of DIR in name order read as `run`'s reader thread reads
+/// them (the isolated reader, into the arrays of the frame before, no flame/fuel), `FF_BENCH_SAMPLES`
+/// passes after a warm-up pass; prints per pass the isolated reader process's user and system CPU
+/// and minor page faults per frame, from its /proc stat (what the reader costs the machine, apart
+/// from this process's copy out of the shared buffer).
+fn reader_cost(dir: &Path, passes: usize) {
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "vdb"))
+        .collect();
+    files.sort();
+    assert!(!files.is_empty(), "no .vdb in {}", dir.display());
+    let opts = vdb::ReadOptions {
+        flame_fuel: false,
+        ..Default::default()
+    };
+    let mut old: Option<FireFrame> = None;
+    let mut pass = || {
+        for p in &files {
+            let f = vdb::with_isolation(true, || {
+                vdb::read_frame_reusing(p, &opts, old.take()).unwrap()
+            });
+            std::hint::black_box(sum(&f));
+            old = Some(f);
+        }
+    };
+    pass(); // warm-up: page cache, the reader process
+    let pid = vdb::isolated_reader_pid()
+        .expect("the isolated reader runs")
+        .to_string();
+    let n = files.len() as f64;
+    println!(
+        "vdb_read reader: {} frames of {}; load average {}",
+        files.len(),
+        dir.display(),
+        loadavg()
+    );
+    println!("pass  user ms/frame  sys ms/frame  minor faults/frame");
+    let (mut us, mut sy) = (0.0, 0.0);
+    for i in 0..passes {
+        let a = proc_counts(&pid);
+        pass();
+        let b = proc_counts(&pid);
+        let [u, s, f] = [0, 1, 2].map(|k| (b[k] - a[k]) as f64);
+        us += u;
+        sy += s;
+        println!(
+            "{i:>4} {:>14.2} {:>13.2} {:>19.0}",
+            u * 10.0 / n,
+            s * 10.0 / n,
+            f / n
+        );
+    }
+    let all = passes as f64 * n;
+    println!(
+        "all  {:>14.2} {:>13.2}   (user+sys {:.2} ms/frame; load average {})",
+        us * 10.0 / all,
+        sy * 10.0 / all,
+        (us + sy) * 10.0 / all,
+        loadavg()
+    );
 }
 
 /// CPU seconds of this process and of the isolated reader (if running).
@@ -202,6 +279,10 @@ fn main() {
         .unwrap_or(31);
     if let Some(d) = std::env::var_os("FF_BENCH_SEQ") {
         sequence(Path::new(&d), samples);
+        return;
+    }
+    if let Some(d) = std::env::var_os("FF_BENCH_READER") {
+        reader_cost(Path::new(&d), samples);
         return;
     }
     let dir = tempfile::tempdir().unwrap();
