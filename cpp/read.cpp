@@ -681,14 +681,30 @@ struct Cur {
 
 inline bool bit(const uint8_t *m, size_t i) { return (m[i >> 3] >> (i & 7)) & 1; }
 
-// Set bits of a mask of `bytes` bytes (a multiple of 8: node masks are u64 words).
-inline size_t count_on(const uint8_t *m, size_t bytes) {
+inline uint64_t word(const uint8_t *m, size_t w) {
+    uint64_t x;
+    std::memcpy(&x, m + 8 * w, 8);
+    return x;
+}
+
+// Set bits of a mask of `bytes` bytes (a multiple of 8: node masks are u64 words). This file is
+// built for the x86-64 baseline, where __builtin_popcountll is a call into libgcc per word
+// (1.1 % of the reader's samples); CPUs with the POPCNT instruction (every one with AVX2) count
+// with it.
+#if defined(__x86_64__)
+__attribute__((target("popcnt"))) static size_t count_on_popcnt(const uint8_t *m, size_t bytes) {
     size_t n = 0;
-    for (size_t i = 0; i < bytes; i += 8) {
-        uint64_t w;
-        std::memcpy(&w, m + i, 8);
-        n += size_t(__builtin_popcountll(w));
-    }
+    for (size_t i = 0; i < bytes / 8; ++i) n += size_t(__builtin_popcountll(word(m, i)));
+    return n;
+}
+static const bool has_popcnt = __builtin_cpu_supports("popcnt");
+#endif
+inline size_t count_on(const uint8_t *m, size_t bytes) {
+#if defined(__x86_64__)
+    if (has_popcnt) return count_on_popcnt(m, bytes);
+#endif
+    size_t n = 0;
+    for (size_t i = 0; i < bytes / 8; ++i) n += size_t(__builtin_popcountll(word(m, i)));
     return n;
 }
 
@@ -699,6 +715,134 @@ template <> struct HalfOf<Vec3f> { using T = math::Vec3<math::half>; };
 constexpr uint32_t kZip = io::COMPRESS_ZIP, kMask = io::COMPRESS_ACTIVE_MASK,
                    kBlosc = io::COMPRESS_BLOSC;
 
+// ---- blosc chunks as OpenVDB writes them (io::bloscToStream: blosc 1 format, LZ4, byte shuffle
+// of 4-byte elements, one block of the whole buffer), decoded here as libblosc 1.21's
+// blosc_decompress_ctx decodes them, without its per-call work (a temporary block allocated and
+// freed per chunk, an incompressible split copied into it before the unshuffle), which was about
+// as much of the reader's time as LZ4 itself: the header fields checked as blosc checks them (its
+// version, the compressor and its version, the flags, the sizes as the signed 32-bit values it
+// reads), the splits (one per byte of the type when the block has at least 128 elements and the
+// header does not say "not split", else one) with their offsets and sizes checked against the
+// chunk as blosc checks them, each split LZ4_decompress_safe'd (the function blosc calls, with
+// the same arguments) or, stored raw (its size equal to the split's), read in place; then the
+// bytes unshuffled into the destination; a chunk blosc stored as it is ("memcpyed": an
+// incompressible or short buffer) is copied, as blosc copies it. Any other chunk (another
+// compressor, a bit-shuffled chunk, another type size, several blocks, a block not a multiple of
+// 4 bytes), and
+// any chunk that does not decode here, is handed to blosc_decompress_ctx, whose verdict is then
+// the answer: so this gives blosc's bytes where blosc decodes, and an error where it does not.
+
+// liblz4's block decoder (the library libblosc links; declared here, so liblz4-dev is not needed)
+extern "C" int LZ4_decompress_safe(const char *src, char *dst, int compressedSize, int dstCapacity);
+
+inline int32_t le_i32(const uint8_t *p) {
+    int32_t v;
+    std::memcpy(&v, p, 4);
+    return v;
+}
+
+// blosc's unshuffle of 4-byte elements: dst[4 i + b] = plane[b][i] for the N elements.
+inline void unshuffle4(const uint8_t *const plane[4], size_t N, uint8_t *dst) {
+    size_t i = 0;
+#if defined(__SSE2__)
+    for (; i + 16 <= N; i += 16) {
+        const __m128i a = _mm_loadu_si128(reinterpret_cast<const __m128i *>(plane[0] + i)),
+                      b = _mm_loadu_si128(reinterpret_cast<const __m128i *>(plane[1] + i)),
+                      c = _mm_loadu_si128(reinterpret_cast<const __m128i *>(plane[2] + i)),
+                      d = _mm_loadu_si128(reinterpret_cast<const __m128i *>(plane[3] + i));
+        const __m128i ab0 = _mm_unpacklo_epi8(a, b), ab1 = _mm_unpackhi_epi8(a, b),
+                      cd0 = _mm_unpacklo_epi8(c, d), cd1 = _mm_unpackhi_epi8(c, d);
+        __m128i *o = reinterpret_cast<__m128i *>(dst + 4 * i);
+        _mm_storeu_si128(o, _mm_unpacklo_epi16(ab0, cd0));
+        _mm_storeu_si128(o + 1, _mm_unpackhi_epi16(ab0, cd0));
+        _mm_storeu_si128(o + 2, _mm_unpacklo_epi16(ab1, cd1));
+        _mm_storeu_si128(o + 3, _mm_unpackhi_epi16(ab1, cd1));
+    }
+#endif
+    for (; i < N; ++i)
+        for (int b = 0; b < 4; ++b) dst[4 * i + size_t(b)] = plane[b][i];
+}
+
+// The chunk of OpenVDB's kind decoded into dst (true), or false: not of that kind, or it does
+// not decode (the caller then asks blosc). `src` holds the chunk's n bytes; the caller checked
+// that its header's compressed size is n and its uncompressed size `bytes`.
+inline bool blosc_own(const uint8_t *src, size_t n, char *dst, size_t bytes, std::vector<uint8_t> &lz) {
+    constexpr uint8_t kShuffle = 0x1, kMemcpyed = 0x2, kBitshuffle = 0x4, kFuture = 0x8,
+                      kDontSplit = 0x10;
+    const uint8_t version = src[0], versionlz = src[1], flags = src[2], typesize = src[3];
+    // sizes blosc reads as int32: kept well inside (no sign or overflow differences)
+    if (n > (size_t(1) << 29) || bytes == 0 || bytes > (size_t(1) << 29)) return false;
+    const int32_t cbytes = int32_t(n), blocksize = le_i32(src + 8);
+    if (version != 2 || (flags & kFuture) || typesize == 0 || blocksize <= 0 || size_t(blocksize) > bytes)
+        return false;
+    if (flags & kMemcpyed) {
+        // stored as it is (blosc's verdict for incompressible or short buffers, 30 % of the
+        // chunks of a fire frame): the bytes after the header, whatever the block size
+        if (n != bytes + 16) return false;
+        std::memcpy(dst, src + 16, bytes);
+        return true;
+    }
+    if (n < 20 || versionlz != 1 || (flags >> 5) != 1 || (flags & kBitshuffle) ||
+        !(flags & kShuffle) || typesize != 4 || blocksize != int32_t(bytes) || bytes % 4)
+        return false;
+    // one block (nbytes == blocksize: no leftover), its start in bstarts[0]
+    const size_t nsplits = !(flags & kDontSplit) && bytes / 4 >= 128 ? 4 : 1;
+    const int32_t neblock = int32_t(bytes / nsplits);
+    int32_t off = le_i32(src + 16);
+    if (lz.size() < bytes) lz.resize(bytes);
+    const uint8_t *part[4];
+    for (size_t j = 0; j < nsplits; ++j) {
+        if (off < 0 || off > cbytes - 4) return false;
+        const int32_t cb = le_i32(src + off);
+        off += 4;
+        if (cb < 0 || cb > cbytes - off) return false;
+        if (cb == neblock) {
+            part[j] = src + off; // stored raw: read in place (blosc copies it first)
+        } else {
+            char *out = reinterpret_cast<char *>(lz.data()) + size_t(neblock) * j;
+            if (LZ4_decompress_safe(reinterpret_cast<const char *>(src + off), out, cb, neblock) != neblock)
+                return false;
+            part[j] = reinterpret_cast<const uint8_t *>(out);
+        }
+        off += cb;
+    }
+    // the block's byte planes: one per split, or the one split's four quarters
+    const size_t N = bytes / 4;
+    const uint8_t *plane[4];
+    for (size_t b = 0; b < 4; ++b) plane[b] = nsplits == 4 ? part[b] : part[0] + N * b;
+    unshuffle4(plane, N, reinterpret_cast<uint8_t *>(dst));
+    return true;
+}
+
+// Counts for the tests: chunks decoded by blosc_own, chunks handed to blosc; and, when `check`
+// is set, every chunk blosc_own decodes is decoded by blosc too and the two compared.
+struct BloscStats {
+    bool check = false;
+    uint64_t own = 0, blosc = 0;
+};
+inline BloscStats &blosc_stats() {
+    static thread_local BloscStats st;
+    return st;
+}
+
+// A blosc chunk (n bytes at src, header checked against n and `bytes` by the caller) into dst:
+// true when it decodes to `bytes` bytes (blosc_own's, else blosc_decompress_ctx's).
+inline bool blosc_chunk(const uint8_t *src, size_t n, char *dst, size_t bytes, std::vector<uint8_t> &lz) {
+    BloscStats &st = blosc_stats();
+    if (blosc_own(src, n, dst, bytes, lz)) {
+        ++st.own;
+        if (st.check) {
+            std::vector<char> ref(bytes);
+            if (int64_t(blosc_decompress_ctx(src, ref.data(), bytes, 1)) != int64_t(bytes) ||
+                std::memcmp(ref.data(), dst, bytes) != 0)
+                throw std::logic_error("a blosc chunk decoded otherwise than by blosc");
+        }
+        return true;
+    }
+    ++st.blosc;
+    return int64_t(blosc_decompress_ctx(src, dst, bytes, 1)) == int64_t(bytes);
+}
+
 template <typename V> struct Decoder {
     using H = typename HalfOf<V>::T;
     Cur c{nullptr, nullptr};
@@ -707,6 +851,7 @@ template <typename V> struct Decoder {
     V bg = V(0);
     std::vector<V> active;  // a mask-compressed node's active values
     std::vector<H> halves;  // half values before widening
+    std::vector<uint8_t> lz; // a blosc chunk's decompressed (shuffled) bytes
 
     // io::readData (through HalfReader when `half`): `count` values into dst; a null dst only
     // moves past them (OpenVDB's seek).
@@ -746,7 +891,7 @@ template <typename V> struct Decoder {
             std::memcpy(&cbytes, src + 12, 4);
             if (uint64_t(cbytes) != uint64_t(n) || uint64_t(nbytes) != uint64_t(bytes))
                 throw DirectFail("a blosc chunk whose header does not match it");
-            if (int64_t(blosc_decompress_ctx(src, dst, bytes, 1)) != int64_t(bytes))
+            if (!blosc_chunk(src, size_t(n), dst, bytes, lz))
                 throw DirectFail("a blosc chunk that does not decompress");
         } else {
             uLongf out = uLongf(bytes);
@@ -771,13 +916,26 @@ template <typename V> struct Decoder {
         if (count == N || !dest) return data(dest, count);
         active.resize(std::max<size_t>(count, 1)); // never a null destination
         data(active.data(), count);
-        for (size_t i = 0, t = 0; i < N; ++i) {
-            if (bit(mask, i)) {
-                if (t >= count) throw DirectFail("more active voxels than values");
-                dest[i] = active[t++];
-            } else {
-                dest[i] = sel && bit(sel, i) ? in1 : in0;
+        // the active values in mask order, the inactive ones in1 where the selection mask is
+        // set, else in0: word by word (N is a multiple of 64), a full word's 64 values at once,
+        // else the inactive value(s) first and the active values over them at the set bits.
+        // count is the mask's popcount here (count < N), so t never passes it.
+        const V *a = active.data();
+        for (size_t w = 0; w < N / 64; ++w) {
+            uint64_t m = word(mask, w);
+            V *d = dest + 64 * w;
+            if (m == ~uint64_t(0)) {
+                std::copy(a, a + 64, d);
+                a += 64;
+                continue;
             }
+            if (sel) {
+                const uint64_t s = word(sel, w);
+                for (int i = 0; i < 64; ++i) d[i] = (s >> i) & 1 ? in1 : in0;
+            } else {
+                std::fill(d, d + 64, in0);
+            }
+            for (; m; m &= m - 1) d[__builtin_ctzll(m)] = *a++;
         }
     }
 };
@@ -1030,6 +1188,33 @@ bool direct_fill(const uint8_t *file, size_t len, const GridPlanC &g, const Coor
     else
         direct::fill<Vec3f>(file, len, g, half, bb, split, NoBlockKernel());
     return true;
+}
+
+rust::Vec<uint64_t> direct_blosc_counts(bool check) {
+    direct::BloscStats &st = direct::blosc_stats();
+    rust::Vec<uint64_t> v;
+    v.push_back(st.own);
+    v.push_back(st.blosc);
+    st = direct::BloscStats();
+    st.check = check;
+    return v;
+}
+
+int32_t blosc_chunk_decode(rust::Slice<const uint8_t> chunk, bool own, rust::Slice<uint8_t> out) {
+    const size_t n = chunk.size(), bytes = out.size();
+    const uint8_t *src = chunk.data();
+    // Decoder::chunk's checks before blosc sees the chunk
+    if (n < 16) return -2;
+    uint32_t nbytes, cbytes;
+    std::memcpy(&nbytes, src + 4, 4);
+    std::memcpy(&cbytes, src + 12, 4);
+    if (uint64_t(cbytes) != uint64_t(n) || uint64_t(nbytes) != uint64_t(bytes)) return -2;
+    char *dst = reinterpret_cast<char *>(out.data());
+    if (own) {
+        std::vector<uint8_t> lz;
+        return direct::blosc_own(src, n, dst, bytes, lz) ? 1 : 0;
+    }
+    return int64_t(blosc_decompress_ctx(src, dst, bytes, 1)) == int64_t(bytes) ? 1 : -1;
 }
 
 FileMap::~FileMap() { reset(); }

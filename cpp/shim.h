@@ -48,6 +48,8 @@ bool read_grid_dense_direct(rust::Str path, rust::Str grid, rust::Slice<const in
                             rust::Slice<float> z);
 void write_decoder_cases(rust::Str path, uint32_t compression, bool half);
 bool fill_avx2_available();
+rust::Vec<uint64_t> direct_blosc_counts(bool check);
+int32_t blosc_chunk_decode(rust::Slice<const uint8_t> chunk, bool own, rust::Slice<uint8_t> out);
 StatsC grid_stats(VdbFile &f, rust::Str grid);
 double bench_bare_read(rust::Str path, rust::Str a, rust::Str b, rust::Str vel);
 // Drop a file from the page cache (benches: a cold read).

@@ -163,6 +163,16 @@ pub(crate) mod ffi {
         fn write_decoder_cases(path: &str, compression: u32, half: bool) -> Result<()>;
         /// Whether this CPU runs the AVX2 fill kernels (a run-time CPU check).
         fn fill_avx2_available() -> bool;
+        /// Tests: the blosc chunks the direct decoder decoded on this thread since the last
+        /// call, [by its own blosc decoder, by libblosc], counted from zero again; from now on
+        /// (`check`) every chunk its own decoder decodes is also decoded by libblosc and the
+        /// bytes compared (a difference fails the read).
+        fn direct_blosc_counts(check: bool) -> Vec<u64>;
+        /// Tests: one blosc chunk (all of `chunk`) of `out.len()` uncompressed bytes decoded as
+        /// the direct decoder decodes it: by its own decoder (`own`: 1 decoded, 0 declined or
+        /// did not decode, when it hands the chunk to libblosc) or by libblosc (1 decoded, -1
+        /// not); -2 when the header does not match the chunk (the decoder refuses it first).
+        fn blosc_chunk_decode(chunk: &[u8], own: bool, out: &mut [u8]) -> i32;
         fn grid_stats(f: Pin<&mut VdbFile>, grid: &str) -> Result<StatsC>;
         fn bench_bare_read(path: &str, a: &str, b: &str, vel: &str) -> Result<f64>;
         fn drop_page_cache(path: &str) -> Result<()>;

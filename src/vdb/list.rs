@@ -171,3 +171,21 @@ pub fn write_decoder_cases(path: &Path, compression: u32, half: bool) -> Result<
 pub fn fill_avx2_available() -> bool {
     ffi::fill_avx2_available()
 }
+
+/// Tests: the blosc chunks [`read_grid_dense_direct`] decoded on this thread since the last
+/// call, `[by the decoder's own blosc decoder, by libblosc]`; with `check`, from now on every
+/// chunk its own decoder decodes is decoded by libblosc too and a difference fails the read.
+#[doc(hidden)]
+pub fn direct_blosc_counts(check: bool) -> [u64; 2] {
+    let v = ffi::direct_blosc_counts(check);
+    [v[0], v[1]]
+}
+
+/// Tests: one blosc chunk (all of `chunk`, `out.len()` bytes uncompressed) decoded as the direct
+/// decoder decodes it, by its own decoder (`own`: `1` decoded, `0` handed to libblosc: not a
+/// chunk of OpenVDB's kind, or it does not decode) or by libblosc (`1` decoded, `-1` not); `-2`
+/// when the header's sizes do not match the chunk (refused before either sees it).
+#[doc(hidden)]
+pub fn blosc_chunk_decode(chunk: &[u8], own: bool, out: &mut [u8]) -> i32 {
+    ffi::blosc_chunk_decode(chunk, own, out)
+}

@@ -96,8 +96,9 @@ pub use isolation::{
 };
 use isolation::{vdb_shared, Opened};
 pub use list::{
-    bench_bare_read, compress, drop_page_cache, file_metadata, file_stats, fill_avx2_available,
-    list_grids, read_grid_dense_direct, read_grid_dense_kernel, write_decoder_cases, FillKernel,
+    bench_bare_read, blosc_chunk_decode, compress, direct_blosc_counts, drop_page_cache,
+    file_metadata, file_stats, fill_avx2_available, list_grids, read_grid_dense_direct,
+    read_grid_dense_kernel, write_decoder_cases, FillKernel,
 };
 pub use points::{point_attributes, read_points, read_points_with_attributes, write_points};
 use read::grid_list;

@@ -1288,6 +1288,9 @@ fn direct_decoder_matches_openvdb() {
             .collect::<Vec<_>>()
     };
     let (mut decoded, mut tiles_seen) = (0usize, std::collections::BTreeSet::new());
+    // every blosc chunk the decoder's own blosc decoder decodes is decoded by libblosc too and
+    // compared, byte for byte (a difference fails the read)
+    direct_blosc_counts(true);
     for (fi, p) in files.iter().enumerate() {
         let grids = list_grids(p).unwrap();
         for g in &grids {
@@ -1415,6 +1418,11 @@ fn direct_decoder_matches_openvdb() {
         }
     }
     assert!(decoded > 200, "{decoded} grid reads compared");
+    let [own, blosc] = direct_blosc_counts(false);
+    assert!(
+        own > 10_000,
+        "{own} blosc chunks decoded by the decoder's own blosc decoder ({blosc} by libblosc)"
+    );
     // every tile and inactive value of the written cases showed up in some box (half floats
     // keep these values exactly)
     assert_eq!(tiles_seen.len(), 13, "{tiles_seen:?}");
@@ -1455,6 +1463,139 @@ fn direct_decoder_matches_openvdb() {
     } else {
         eprintln!("NOTE direct_decoder_matches_openvdb: the damage hit a header the pass checks");
     }
+}
+
+/// The direct decoder's own blosc decoder against libblosc on single chunks: every blosc chunk
+/// of OpenVDB-written files (the decoder cases with blosc, ± active mask, full and half floats,
+/// and this tool's fire frames) decodes to libblosc's bytes, all of OpenVDB's kind by the own
+/// decoder; then each chunk damaged (every header and split-size byte and a spread of the
+/// compressed bytes flipped several ways, the chunk cut short with its header's size made to
+/// match, sizes set to extremes): whenever the own decoder decodes a chunk, libblosc decodes it
+/// to the same bytes; when it does not, the decoder hands the chunk to libblosc (whose verdict is
+/// then the decoder's). Nothing crashes.
+#[test]
+fn own_blosc_decoder_gives_libblosc_bytes() {
+    use fireflakes::vdb::compress::*;
+    let dir = tempfile::tempdir().unwrap();
+    let mut files = Vec::new();
+    for c in [BLOSC, BLOSC | ACTIVE_MASK] {
+        for half in [false, true] {
+            let p = dir.path().join(format!("cases_{c}_{half}.vdb"));
+            write_decoder_cases(&p, c, half).unwrap();
+            files.push(p);
+        }
+    }
+    let f = blob_frame(IndexBox::new([-2, 0, 3], [30, 28, 19]), 0.2);
+    for half_vel in [false, true] {
+        let p = dir.path().join(format!("frame_{half_vel}.vdb"));
+        let o = WriteOptions {
+            half_vel,
+            ..WriteOptions::default()
+        };
+        write_fire_frame(&p, &f, &o).unwrap();
+        files.push(p);
+    }
+    // the chunks: an i64 size n, then a blosc 1 header (version 2) whose compressed size is n
+    let mut chunks: Vec<(Vec<u8>, usize)> = Vec::new();
+    for p in &files {
+        let b = std::fs::read(p).unwrap();
+        let mut i = 0;
+        while i + 24 <= b.len() {
+            let n = i64::from_le_bytes(b[i..i + 8].try_into().unwrap());
+            let h = &b[i + 8..i + 24];
+            let u = |o: usize| u32::from_le_bytes(h[o..o + 4].try_into().unwrap()) as usize;
+            if h[0] == 2 && n >= 16 && u(12) as i64 == n && i + 8 + n as usize <= b.len() {
+                let n = n as usize;
+                chunks.push((b[i + 8..i + 8 + n].to_vec(), u(4)));
+                i += 8 + n;
+            } else {
+                i += 1;
+            }
+        }
+    }
+    assert!(chunks.len() > 100, "{} blosc chunks found", chunks.len());
+    let decode = |c: &[u8], bytes: usize, own: bool| {
+        let mut out = vec![0u8; bytes];
+        let r = blosc_chunk_decode(c, own, &mut out);
+        (r, out)
+    };
+    let (mut own_ok, mut split4, mut stored) = (0, 0, 0);
+    for (c, bytes) in &chunks {
+        let (r, want) = decode(c, *bytes, false);
+        assert_eq!(r, 1, "libblosc refuses a chunk OpenVDB wrote");
+        let (o, got) = decode(c, *bytes, true);
+        // OpenVDB's kind: stored as it is (flag 0x2), or LZ4 (flags >> 5 == 1), shuffled,
+        // type size 4, a multiple of 4 bytes; no bytes at all is libblosc's
+        if *bytes > 0 && (c[2] & 2 != 0 || (c[2] >> 5 == 1 && c[3] == 4 && bytes % 4 == 0)) {
+            assert_eq!(
+                o, 1,
+                "the own decoder declines an OpenVDB chunk of {bytes} bytes"
+            );
+        }
+        if o == 1 {
+            assert!(
+                got == want,
+                "a chunk of {bytes} bytes decoded otherwise than by libblosc"
+            );
+            own_ok += 1;
+            split4 += usize::from(bytes / 4 >= 128 && c[2] & 0x12 == 0);
+            stored += usize::from(c[2] & 2 != 0);
+        }
+    }
+    assert!(
+        own_ok > 100 && split4 > 10 && stored > 10,
+        "{own_ok} own decodes, {split4} of 4 splits, {stored} stored"
+    );
+    // damaged chunks: agreement whenever the own decoder answers "decoded"
+    let mut damaged = 0usize;
+    let mut check = |c: &[u8], bytes: usize| {
+        let (o, got) = decode(c, bytes, true);
+        if o == 1 {
+            let (r, want) = decode(c, bytes, false);
+            assert!(
+                r == 1 && got == want,
+                "the own decoder decodes a damaged chunk libblosc gives {r} for"
+            );
+        }
+        damaged += 1;
+    };
+    let mut picked: Vec<&(Vec<u8>, usize)> = chunks.iter().step_by(chunks.len() / 40 + 1).collect();
+    picked.extend(
+        chunks
+            .iter()
+            .filter(|(c, b)| b / 4 >= 128 && c[2] & 0x12 == 0)
+            .take(8),
+    );
+    picked.extend(chunks.iter().filter(|(c, _)| c[2] & 2 != 0).take(4));
+    for (c, bytes) in picked {
+        let n = c.len();
+        // the header (12..16 is the compressed size: a change is refused first) and the
+        // bstarts / first split size bytes, every byte; the rest on a stride
+        let positions: Vec<usize> = (0..n.min(40)).chain((40..n).step_by(7)).collect();
+        for &i in &positions {
+            for x in [0x01u8, 0x80, 0xff, 0x5a, 0x10, 0x20] {
+                let mut d = c.clone();
+                d[i] ^= x;
+                check(&d, *bytes);
+            }
+        }
+        for v in [0u32, 1, 3, 4, 0x7fff_ffff, 0x8000_0000, u32::MAX, n as u32] {
+            for at in [8usize, 16, 20].into_iter().filter(|&a| a + 4 <= n) {
+                let mut d = c.clone();
+                d[at..at + 4].copy_from_slice(&v.to_le_bytes());
+                check(&d, *bytes);
+            }
+        }
+        // cut short, the header's compressed size made to match
+        for cut in [n - 1, n - 5, n / 2, 24, 20, 17, 16] {
+            if cut >= 16 && cut < n {
+                let mut d = c[..cut].to_vec();
+                d[12..16].copy_from_slice(&(cut as u32).to_le_bytes());
+                check(&d, *bytes);
+            }
+        }
+    }
+    assert!(damaged > 1000, "{damaged} damaged chunks");
 }
 
 /// `n` NaN-filled values per column (three for a vec3 grid, one otherwise) filled by `read`
