@@ -741,9 +741,39 @@ inline int32_t le_i32(const uint8_t *p) {
     return v;
 }
 
-// blosc's unshuffle of 4-byte elements: dst[4 i + b] = plane[b][i] for the N elements.
+#if defined(__x86_64__)
+// unshuffle4's first elements, 32 at a time: the bytes interleaved within each 128-bit lane (the
+// low lane's elements 0-15 of the 32, the high lane's 16-31), then the lanes put in order; the
+// count done.
+__attribute__((target("avx2"))) static size_t unshuffle4_avx2(const uint8_t *const plane[4], size_t N, uint8_t *dst) {
+    size_t i = 0;
+    for (; i + 32 <= N; i += 32) {
+        const __m256i a = _mm256_loadu_si256(reinterpret_cast<const __m256i *>(plane[0] + i)),
+                      b = _mm256_loadu_si256(reinterpret_cast<const __m256i *>(plane[1] + i)),
+                      c = _mm256_loadu_si256(reinterpret_cast<const __m256i *>(plane[2] + i)),
+                      d = _mm256_loadu_si256(reinterpret_cast<const __m256i *>(plane[3] + i));
+        const __m256i ab0 = _mm256_unpacklo_epi8(a, b), ab1 = _mm256_unpackhi_epi8(a, b),
+                      cd0 = _mm256_unpacklo_epi8(c, d), cd1 = _mm256_unpackhi_epi8(c, d);
+        const __m256i e0 = _mm256_unpacklo_epi16(ab0, cd0), e1 = _mm256_unpackhi_epi16(ab0, cd0),
+                      e2 = _mm256_unpacklo_epi16(ab1, cd1), e3 = _mm256_unpackhi_epi16(ab1, cd1);
+        __m256i *o = reinterpret_cast<__m256i *>(dst + 4 * i);
+        _mm256_storeu_si256(o, _mm256_permute2x128_si256(e0, e1, 0x20));
+        _mm256_storeu_si256(o + 1, _mm256_permute2x128_si256(e2, e3, 0x20));
+        _mm256_storeu_si256(o + 2, _mm256_permute2x128_si256(e0, e1, 0x31));
+        _mm256_storeu_si256(o + 3, _mm256_permute2x128_si256(e2, e3, 0x31));
+    }
+    return i;
+}
+static const bool unshuffle_avx2 = cpu_has_avx2();
+#endif
+
+// blosc's unshuffle of 4-byte elements: dst[4 i + b] = plane[b][i] for the N elements (AVX2 or
+// SSE2 for runs of 32 or 16, byte by byte for the rest).
 inline void unshuffle4(const uint8_t *const plane[4], size_t N, uint8_t *dst) {
     size_t i = 0;
+#if defined(__x86_64__)
+    if (unshuffle_avx2) i = unshuffle4_avx2(plane, N, dst);
+#endif
 #if defined(__SSE2__)
     for (; i + 16 <= N; i += 16) {
         const __m128i a = _mm_loadu_si128(reinterpret_cast<const __m128i *>(plane[0] + i)),

@@ -444,8 +444,38 @@ mod tree {
         })
     }
 
+    /// Set bits of a node mask (the walk counts every leaf's: 4 % of the reader's instructions
+    /// went to counting them byte by byte); by 64-bit words, with POPCNT where the CPU has it
+    /// (this crate is built for the x86-64 baseline, which has no such instruction).
     fn popcount(mask: &[u8]) -> u64 {
-        mask.iter().map(|b| b.count_ones() as u64).sum()
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("popcnt") {
+            // SAFETY: the CPU has POPCNT (checked just above)
+            return unsafe { popcount_popcnt(mask) };
+        }
+        popcount_words(mask)
+    }
+
+    /// # Safety
+    /// Only on a CPU with POPCNT.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "popcnt")]
+    unsafe fn popcount_popcnt(mask: &[u8]) -> u64 {
+        popcount_words(mask)
+    }
+
+    #[inline(always)]
+    fn popcount_words(mask: &[u8]) -> u64 {
+        let mut words = mask.chunks_exact(8);
+        let n: u64 = words
+            .by_ref()
+            .map(|w| u64::from_le_bytes(w.try_into().expect("8 bytes")).count_ones() as u64)
+            .sum();
+        n + words
+            .remainder()
+            .iter()
+            .map(|b| b.count_ones() as u64)
+            .sum::<u64>()
     }
 
     struct Topo<'a> {
