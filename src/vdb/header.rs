@@ -862,38 +862,6 @@ mod tree {
         }
     }
 
-    /// The most bytes of one grid [`populate`] maps at once: a larger grid's pages are faulted in
-    /// as the walk and the reads touch them (as before), so that a file claiming a huge grid whose
-    /// walk then fails early does not make the reader map all of it first.
-    pub(super) const POPULATE_MAX: usize = 256 << 20;
-
-    /// Map the pages of `b` (a grid's bytes in the isolated reader's mapping of the file: its
-    /// topology and leaf buffers, every page of which the walk and then the direct decoder read)
-    /// in one `madvise(MADV_POPULATE_READ)` (Linux 5.14+) instead of one page fault per few pages
-    /// (the walk touches a few bytes per leaf, so most of its time was the faults). Any error (an
-    /// older kernel's `EINVAL`, a file shortened under the mapping) leaves the pages to be faulted
-    /// in as they are touched, as without this call; a grid above [`POPULATE_MAX`] bytes too.
-    fn populate(b: &[u8]) {
-        #[cfg(target_os = "linux")]
-        if !b.is_empty() && b.len() <= POPULATE_MAX {
-            // SAFETY: sysconf has no preconditions
-            let page = usize::try_from(unsafe { libc::sysconf(libc::_SC_PAGESIZE) })
-                .ok()
-                .filter(|p| p.is_power_of_two())
-                .unwrap_or(4096);
-            let start = b.as_ptr() as usize & !(page - 1);
-            let len = b.as_ptr() as usize + b.len() - start;
-            // SAFETY: [start, start + len) is the pages holding `b`'s bytes, all mapped (the
-            // first and last hold bytes of `b`); MADV_POPULATE_READ only faults them in for
-            // reading (it neither writes nor discards anything), its result is not needed.
-            unsafe {
-                libc::madvise(start as *mut libc::c_void, len, libc::MADV_POPULATE_READ);
-            }
-        }
-        #[cfg(not(target_os = "linux"))]
-        let _ = b;
-    }
-
     /// Walk grid `d` (a file version ≥ [`MIN_WALK_VERSION`], grid offsets present).
     pub(super) fn walk_grid(
         src: Src<'_>,
@@ -917,10 +885,7 @@ mod tree {
                 &read
             }
             // gp ≤ bp ≤ ep ≤ the mapping's length (the descriptor checks)
-            Src::Mem(m) => {
-                populate(&m[gp as usize..(ep as usize).min(m.len())]);
-                &m[gp as usize..bp as usize]
-            }
+            Src::Mem(m) => &m[gp as usize..bp as usize],
         };
         let standard = t.standard_leaves;
         let mut w = Topo {
