@@ -164,6 +164,31 @@ PointsC read_points_grid(VdbFile &vf, rust::Str grid_) {
                     throw std::runtime_error(std::string("notsupported: ") + f.path + ": grid '" + grid + "': attribute " + nm + " has type " + desc.valueType(ai));
                 h->reset(new points::AttributeHandle<int32_t>(leaf->constAttributeArray(ai)));
             }
+            // The point indices the voxels' offsets reach must be in every attribute array: a
+            // corrupt offset or array size would make AttributeHandle::get read past the array
+            // (an assertion abort in OpenVDB's headers, a wild read without them).
+            Index reach = 0;
+            for (Index k = 0; k < points::PointDataTree::LeafNodeType::SIZE; ++k)
+                reach = std::max(reach, Index(leaf->getValue(k)));
+            auto holds = [&](const auto *h, const char *nm) {
+                if (!h || h->isUniform() || Index(h->size()) >= reach) return;
+                const Coord o = leaf->origin();
+                throw std::runtime_error("invalid: " + f.path + ": grid '" + grid + "': the leaf at (" +
+                                         std::to_string(o.x()) + ", " + std::to_string(o.y()) + ", " +
+                                         std::to_string(o.z()) + ") indexes " + std::to_string(reach) +
+                                         " points but its attribute " + nm + " holds " +
+                                         std::to_string(h->size()) + " (corrupt)");
+            };
+            holds(&ph, "P");
+            holds(vh.get(), "v");
+            holds(id32.get(), id_name);
+            holds(id64.get(), id_name);
+            for (int k = 0; k < 4; ++k) holds(fh[k].get(), fnames[k]);
+            holds(qh.get(), "orient");
+            holds(wh.get(), "w");
+            holds(ch.get(), "Cd");
+            holds(ah.get(), "ash");
+            holds(sh.get(), "stuck");
             for (auto it = leaf->beginIndexOn(); it; ++it) {
                 Index i = *it;
                 Vec3d ip = it.getCoord().asVec3d() + Vec3d(ph.get(i));

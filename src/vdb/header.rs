@@ -487,6 +487,71 @@ mod tree {
         compression: u32,
         /// Active values per leaf, in buffer order.
         leaf_active: Vec<u64>,
+        /// The tree's active voxels (leaf voxels and the voxels of active tiles) and their
+        /// bounding box (`lo > hi` while there are none), as OpenVDB's `activeVoxelCount` and
+        /// `evalActiveVoxelBoundingBox` count them: what its writer stores as the grid's
+        /// `file_voxel_count`, `file_bbox_min` and `file_bbox_max`.
+        active: u128,
+        lo: [i64; 3],
+        hi: [i64; 3],
+    }
+
+    /// The statistics a grid's metadata claims (OpenVDB's writer stores them; readers that
+    /// list grids without their trees, this tool's included, take the box from them).
+    #[derive(Default)]
+    struct Claims {
+        delayed: Option<u64>,
+        count: Option<i64>,
+        bbox_min: Option<[i32; 3]>,
+        bbox_max: Option<[i32; 3]>,
+    }
+
+    /// The box of the set bits of a leaf's value mask of `log2` voxels per axis (bit
+    /// `(x << 2·log2) | (y << log2) | z`), relative to the leaf's origin; `None` for no bits.
+    fn mask_extent(m: &[u8], log2: u32) -> Option<([i64; 3], [i64; 3])> {
+        if log2 == 3 && m.len() == 64 {
+            // one u64 word per x; a word's byte y holds the z bits
+            let (mut xlo, mut xhi, mut or) = (8i64, -1i64, 0u64);
+            for x in 0..8 {
+                let w = u64::from_le_bytes(m[8 * x..8 * x + 8].try_into().expect("8 bytes"));
+                if w != 0 {
+                    xlo = xlo.min(x as i64);
+                    xhi = x as i64;
+                    or |= w;
+                }
+            }
+            if or == 0 {
+                return None;
+            }
+            let (ylo, yhi) = (or.trailing_zeros() / 8, (63 - or.leading_zeros()) / 8);
+            let z = or.to_le_bytes().iter().fold(0u8, |a, &b| a | b);
+            let (zlo, zhi) = (z.trailing_zeros(), 7 - z.leading_zeros());
+            return Some(([xlo, ylo as i64, zlo as i64], [xhi, yhi as i64, zhi as i64]));
+        }
+        let mut lo = [i64::MAX; 3];
+        let mut hi = [i64::MIN; 3];
+        for (byte, &b) in m.iter().enumerate() {
+            for bit in 0..8 {
+                if b >> bit & 1 == 1 {
+                    let c = local(byte as u64 * 8 + bit, log2);
+                    for a in 0..3 {
+                        lo[a] = lo[a].min(c[a]);
+                        hi[a] = hi[a].max(c[a]);
+                    }
+                }
+            }
+        }
+        (lo[0] <= hi[0]).then_some((lo, hi))
+    }
+
+    /// A node's table index as local coordinates (`offsetToLocalCoord`).
+    fn local(i: u64, log2: u32) -> [i64; 3] {
+        let m = (1u64 << log2) - 1;
+        [
+            (i >> (2 * log2)) as i64,
+            ((i >> log2) & m) as i64,
+            (i & m) as i64,
+        ]
     }
 
     impl Topo<'_> {
@@ -523,13 +588,23 @@ mod tree {
             Ok(String::from_utf8_lossy(&b).into_owned())
         }
 
-        /// `MetaMap::readMeta`; returns the delayed-load metadata's leaf count, if any.
-        fn metadata(&mut self) -> Result<Option<u64>> {
+        /// The voxels `lo..=hi` (`n` of them) are active.
+        fn extend(&mut self, lo: [i64; 3], hi: [i64; 3], n: u128) {
+            for a in 0..3 {
+                self.lo[a] = self.lo[a].min(lo[a]);
+                self.hi[a] = self.hi[a].max(hi[a]);
+            }
+            self.active = self.active.saturating_add(n);
+        }
+
+        /// `MetaMap::readMeta`; returns the delayed-load metadata's leaf count and the
+        /// statistics the metadata claims.
+        fn metadata(&mut self) -> Result<Claims> {
             let n = self.u32("grid metadata count")?;
             if n as u64 * 12 > self.r.remaining() {
                 return Err(self.bad(format!("grid metadata count {n} is larger than the grid")));
             }
-            let mut delayed = None;
+            let mut claims = Claims::default();
             for _ in 0..n {
                 let name = self.string("metadata name")?;
                 let ty = self.string("metadata type")?;
@@ -549,12 +624,26 @@ mod tree {
                 }
                 let at = self.r.position();
                 if ty == "__delayedload" && size > 0 {
-                    delayed = Some(self.delayed_load(size)?);
+                    claims.delayed = Some(self.delayed_load(size)?);
+                }
+                if ty == "vec3i" && (name == "file_bbox_min" || name == "file_bbox_max") {
+                    let b = self.take(12, "metadata value")?;
+                    let v =
+                        [0, 4, 8].map(|o| i32::from_le_bytes(b[o..o + 4].try_into().expect("4")));
+                    if name == "file_bbox_min" {
+                        claims.bbox_min = Some(v);
+                    } else {
+                        claims.bbox_max = Some(v);
+                    }
+                }
+                if ty == "int64" && name == "file_voxel_count" {
+                    let b = self.take(8, "metadata value")?;
+                    claims.count = Some(i64::from_le_bytes(b.try_into().expect("8")));
                 }
                 let consumed = self.r.position() - at;
                 self.skip(size - consumed, "metadata value")?;
             }
-            Ok(delayed)
+            Ok(claims)
         }
 
         /// `DelayedLoadMetadata::readValue`: u32 count, then a mask (blosc-compressed or `count`
@@ -649,17 +738,42 @@ mod tree {
 
         /// An internal node of `levels[0]` (children of `levels[1..]`), or a leaf when
         /// `levels` has one entry.
-        fn node(&mut self, levels: &[u32]) -> Result<()> {
-            let n = 1u64 << (3 * levels[0]);
+        fn node(&mut self, levels: &[u32], origin: [i64; 3]) -> Result<()> {
+            let log2 = levels[0];
+            let n = 1u64 << (3 * log2);
             if levels.len() == 1 {
                 let m = self.take(n / 8, "leaf value mask")?;
                 let a = popcount(m);
+                let ext = if a > 0 { mask_extent(m, log2) } else { None };
                 self.leaf_active.push(a);
+                if let Some((lo, hi)) = ext {
+                    let at = |c: [i64; 3]| [0, 1, 2].map(|k| origin[k] + c[k]);
+                    self.extend(at(lo), at(hi), a as u128);
+                }
                 return Ok(());
             }
+            // children and tiles of this node cover 2^shift voxels per axis
+            let shift: u32 = levels[1..].iter().sum();
             let child = self.take(n / 8, "child mask")?.to_vec();
             let value = self.take(n / 8, "value mask")?;
             let active = popcount(value);
+            // the active tiles: a value bit without a child bit
+            let mut tiles = Vec::new();
+            for (w, (v, c)) in value.chunks_exact(8).zip(child.chunks_exact(8)).enumerate() {
+                let v = u64::from_le_bytes(v.try_into().expect("8"));
+                let c = u64::from_le_bytes(c.try_into().expect("8"));
+                let mut t = v & !c;
+                while t != 0 {
+                    tiles.push(w as u64 * 64 + t.trailing_zeros() as u64);
+                    t &= t - 1;
+                }
+            }
+            for i in tiles {
+                let l = local(i, log2);
+                let lo = [0, 1, 2].map(|k| origin[k] + (l[k] << shift));
+                let hi = lo.map(|c| c + (1i64 << shift) - 1);
+                self.extend(lo, hi, 1u128 << (3 * shift));
+            }
             self.compressed_values(n, active)?;
             // each child needs at least its own masks: a mask claiming more children than the
             // bytes left is refused before the recursion
@@ -674,8 +788,9 @@ mod tree {
             for (byte, b) in child.iter().enumerate() {
                 for bit in 0..8 {
                     if b >> bit & 1 == 1 {
-                        let _ = byte;
-                        self.node(&levels[1..])?;
+                        let l = local(byte as u64 * 8 + bit, log2);
+                        let o = [0, 1, 2].map(|k| origin[k] + (l[k] << shift));
+                        self.node(&levels[1..], o)?;
                     }
                 }
             }
@@ -712,6 +827,10 @@ mod tree {
                 if active > 1 {
                     return Err(self.bad(format!("root tile active flag {active}")));
                 }
+                if active == 1 {
+                    let lo = o.map(|c| c as i64);
+                    self.extend(lo, lo.map(|c| c + dim - 1), (dim as u128).pow(3));
+                }
                 origins.push(o);
             }
             let levels = self.t.levels.clone();
@@ -728,7 +847,7 @@ mod tree {
                 }
                 last = Some(o);
                 origins.push(o);
-                self.node(&levels)?;
+                self.node(&levels, o.map(|c| c as i64))?;
             }
             for o in &origins {
                 if o.iter().any(|&c| (c as i64).rem_euclid(dim) != 0) {
@@ -862,6 +981,47 @@ mod tree {
         }
     }
 
+    /// The grid's statistics metadata against its walked tree (value grids; points grids are
+    /// listed from their trees). The listing takes a grid's active box and count from
+    /// `file_bbox_min` / `file_bbox_max` / `file_voxel_count` without reading the tree (as
+    /// OpenVDB's `readAllGridMetadata` readers do), and a run sizes the fire's box from that
+    /// box: a box that does not match the tree would crop the fire or pad it with a plausible
+    /// but wrong frame, and a box with its minimum above its maximum is no box. OpenVDB's writer
+    /// stores exactly the tree's values (or none, when its statistics are off: then the listing
+    /// reads the tree), so any difference is an edited or damaged file, or a writer that copied
+    /// another grid's statistics: refused, naming both. A count of 0 leaves the box unchecked
+    /// (OpenVDB stores an inverted box for an empty grid).
+    fn statistics_match(w: &Topo<'_>, c: &Claims, path: &Path, grid: &str) -> Result<()> {
+        // only what the listing trusts: the count and both corners (else it reads the tree)
+        let (Some(count), Some(_), Some(_)) = (c.count, c.bbox_min, c.bbox_max) else {
+            return Ok(());
+        };
+        let tree_box = |w: &Topo<'_>| {
+            if w.active == 0 {
+                "no active voxels".to_string()
+            } else {
+                format!("{} active voxels in {:?}..{:?}", w.active, w.lo, w.hi)
+            }
+        };
+
+        let count_ok = count >= 0 && count as u128 == w.active;
+        let (a, b) = (c.bbox_min.expect("checked"), c.bbox_max.expect("checked"));
+        let box_ok = count == 0 || (0..3).all(|k| a[k] as i64 == w.lo[k] && b[k] as i64 == w.hi[k]);
+        if count_ok && box_ok {
+            return Ok(());
+        }
+        Err(Error::invalid(
+            path,
+            format!(
+                "grid {grid}: its statistics metadata ({}) do not match its tree ({}): the file \
+                 was edited or damaged, or written by a program that did not update them; \
+                 re-save it with OpenVDB (which recomputes them) or remove those metadata entries",
+                format_args!("file_voxel_count {count}, file_bbox_min {a:?}, file_bbox_max {b:?}"),
+                tree_box(w)
+            ),
+        ))
+    }
+
     /// Walk grid `d` (a file version ≥ [`MIN_WALK_VERSION`], grid offsets present).
     pub(super) fn walk_grid(
         src: Src<'_>,
@@ -896,13 +1056,17 @@ mod tree {
             t,
             compression: 0,
             leaf_active: Vec::new(),
+            active: 0,
+            lo: [i64::MAX; 3],
+            hi: [i64::MIN; 3],
         };
         let c = w.u32("grid compression flags")?;
         if c & !(COMPRESS_ZIP | COMPRESS_ACTIVE_MASK | COMPRESS_BLOSC) != 0 {
             return Err(w.bad(format!("unknown compression flags {c:#x}")));
         }
         w.compression = c;
-        let delayed = w.metadata()?;
+        let claims = w.metadata()?;
+        let delayed = claims.delayed;
         w.transform(0)?;
         let buffers = w.u32("tree buffer count")?;
         if buffers != 1 {
@@ -932,6 +1096,9 @@ mod tree {
                     ),
                 ));
             }
+        }
+        if standard {
+            statistics_match(&w, &claims, path, &d.name)?;
         }
         let mut summary = TreeSummary {
             leaves,
@@ -1105,6 +1272,69 @@ mod tests {
         let q = dir.path().join("e.vdb");
         std::fs::write(&q, &v).unwrap();
         (dir, q)
+    }
+
+    /// A grid's statistics metadata (what the listing sizes the fire's box from) must be its
+    /// tree's: every OpenVDB-written file of the suite passes (the direct decoder's cases have
+    /// tiles at both internal levels and the root, active and inactive, and empty grids), and an
+    /// edited count or corner is refused, naming the grid, the claim and the tree's values.
+    #[test]
+    fn statistics_that_are_not_the_trees_are_refused() {
+        let (p, data) = mantaflow();
+        both(&p).unwrap();
+        let at = |key: &[u8], nth: usize| {
+            data.windows(key.len())
+                .enumerate()
+                .filter(|(_, w)| *w == key)
+                .nth(nth)
+                .map(|(i, _)| i)
+                .unwrap()
+        };
+        // name, then the type's u32 length and name, then the u32 size: the value
+        let value = |key: &[u8], ty: &str, nth: usize| at(key, nth) + key.len() + 4 + ty.len() + 4;
+        let grids = data.windows(13).filter(|w| *w == b"file_bbox_max").count();
+        assert!(grids >= 4, "{grids}");
+        let i32_at = |o: usize| i32::from_le_bytes(data[o..o + 4].try_into().unwrap());
+        let cases: Vec<(&str, Box<dyn Fn(&mut Vec<u8>)>, &str)> = vec![
+            (
+                "max x one voxel short (a plausible, cropped box)",
+                Box::new(|v: &mut Vec<u8>| {
+                    let o = value(b"file_bbox_max", "vec3i", 1);
+                    v[o..o + 4].copy_from_slice(&(i32_at(o) - 1).to_le_bytes());
+                }),
+                "file_bbox_max [",
+            ),
+            (
+                "min z above max z",
+                Box::new(|v: &mut Vec<u8>| {
+                    let o = value(b"file_bbox_min", "vec3i", 2) + 8;
+                    v[o..o + 4].copy_from_slice(&i32::MAX.to_le_bytes());
+                }),
+                "2147483647]",
+            ),
+            (
+                "one active voxel more",
+                Box::new(|v: &mut Vec<u8>| {
+                    let o = value(b"file_voxel_count", "int64", 0);
+                    let n = i64::from_le_bytes(v[o..o + 8].try_into().unwrap());
+                    v[o..o + 8].copy_from_slice(&(n + 1).to_le_bytes());
+                }),
+                "file_voxel_count ",
+            ),
+        ];
+        for (what, edit, claim) in cases {
+            let (_d, q) = edited(&data, |v| edit(v));
+            let e = both(&q).unwrap_err();
+            let m = e.to_string();
+            assert!(matches!(e, Error::Invalid { .. }), "{what}: {m}");
+            assert!(
+                m.contains("statistics metadata")
+                    && m.contains(claim)
+                    && m.contains("active voxels in [")
+                    && m.contains("re-save it with OpenVDB"),
+                "{what}: {m}"
+            );
+        }
     }
 
     #[test]

@@ -461,6 +461,87 @@ fn a_vec3s_tree_labelled_vec3d_is_refused() {
     assert!(!d.path().join("o.bgeo").exists());
 }
 
+/// A VDB points cache with one byte changed (fuzz seed 17, vdb-points-0643: a leaf's `life`
+/// array of 10 values where its voxels index 118 points): OpenVDB reads the tree, then the
+/// points' extraction read past the array and OpenVDB's header assertion aborted `compare`
+/// (SIGABRT). Now the leaf is refused, naming it and the attribute, in every command that reads
+/// points.
+#[test]
+fn a_points_attribute_shorter_than_its_points_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let f = fx("invalid/fuzz/points_attribute_short.vdb");
+    let want = [
+        "grid 'flakes'",
+        "indexes 118 points but its attribute life holds 10 (corrupt)",
+    ];
+    refused(&["compare", &f, &f, "--json"], d.path(), &want);
+    refused(&["inspect", &f], d.path(), &want);
+}
+
+/// The mantaflow frame with the `file_bbox_min` of its heat grid set past its maximum, and with
+/// the `file_bbox_max` of its density grid one voxel short (a plausible box): the grid listing
+/// takes the box from this metadata without reading the tree, so the first was printed by
+/// `inspect` as a box with its minimum above its maximum (exit 0; fuzz seed 16, vdb-volume-0597)
+/// and the second would have cropped the fire's box in `run`. Both are refused by the header
+/// pass, which compares them with the tree it walks.
+#[test]
+fn statistics_metadata_that_is_not_the_tree_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let b = std::fs::read(fixture("valid/mantaflow/fire_0001.vdb")).unwrap();
+    // the value of the `nth` metadata entry `key` (after its type's length and name and its size)
+    let value = |key: &[u8], ty: &str, nth: usize| {
+        let at = b
+            .windows(key.len())
+            .enumerate()
+            .filter(|(_, w)| *w == key)
+            .nth(nth)
+            .map(|(i, _)| i)
+            .unwrap();
+        at + key.len() + 4 + ty.len() + 4
+    };
+    let grid_of = |at: usize| {
+        // the grid whose name is written last before `at`
+        ["density", "flame", "fuel", "heat", "vel"]
+            .into_iter()
+            .max_by_key(|g| {
+                b[..at]
+                    .windows(g.len())
+                    .rposition(|w| w == g.as_bytes())
+                    .unwrap_or(0)
+            })
+            .unwrap()
+    };
+    let mut edits = Vec::new();
+    for nth in 0..5 {
+        let o = value(b"file_bbox_min", "vec3i", nth);
+        if grid_of(o) == "heat" {
+            edits.push(("inverted", o, i32::MAX, "heat"));
+        }
+        let o = value(b"file_bbox_max", "vec3i", nth);
+        if grid_of(o) == "density" {
+            let x = i32::from_le_bytes(b[o..o + 4].try_into().unwrap());
+            edits.push(("one short", o, x - 1, "density"));
+        }
+    }
+    assert_eq!(edits.len(), 2, "{edits:?}");
+    for (what, o, v, grid) in edits {
+        let mut e = b.clone();
+        e[o..o + 4].copy_from_slice(&v.to_le_bytes());
+        let p = d.path().join(format!("{}.vdb", what.replace(' ', "_")));
+        std::fs::write(&p, &e).unwrap();
+        let p = p.display().to_string();
+        let g = format!("grid {grid}: its statistics metadata");
+        for args in [
+            vec!["inspect", p.as_str()],
+            vec!["inspect", p.as_str(), "--read"],
+            vec!["run", "--input", p.as_str(), "--output", "o.bgeo"],
+        ] {
+            refused(&args, d.path(), &[g.as_str(), "do not match its tree"]);
+        }
+        assert!(!d.path().join("o.bgeo").exists());
+    }
+}
+
 #[test]
 fn text_caches_refuse_non_finite_numbers() {
     let d = tempfile::tempdir().unwrap();
