@@ -1295,7 +1295,8 @@ mod tests {
         let grids = data.windows(13).filter(|w| *w == b"file_bbox_max").count();
         assert!(grids >= 4, "{grids}");
         let i32_at = |o: usize| i32::from_le_bytes(data[o..o + 4].try_into().unwrap());
-        let cases: Vec<(&str, Box<dyn Fn(&mut Vec<u8>)>, &str)> = vec![
+        type Edit<'a> = Box<dyn Fn(&mut Vec<u8>) + 'a>;
+        let cases: Vec<(&str, Edit, &str)> = vec![
             (
                 "max x one voxel short (a plausible, cropped box)",
                 Box::new(|v: &mut Vec<u8>| {
