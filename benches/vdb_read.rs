@@ -105,12 +105,8 @@ fn proc_counts(pid: &str) -> [u64; 3] {
     [t(14), t(15), t(10)]
 }
 
-/// `FF_BENCH_READER=DIR`: every `.vdb` of DIR in name order read as `run`'s reader thread reads
-/// them (the isolated reader, into the arrays of the frame before, no flame/fuel), `FF_BENCH_SAMPLES`
-/// passes after a warm-up pass; prints per pass the isolated reader process's user and system CPU
-/// and minor page faults per frame, from its /proc stat (what the reader costs the machine, apart
-/// from this process's copy out of the shared buffer).
-fn reader_cost(dir: &Path, passes: usize) {
+/// Every `.vdb` of `dir`, in name order (at least one).
+fn vdb_files(dir: &Path) -> Vec<std::path::PathBuf> {
     let mut files: Vec<_> = std::fs::read_dir(dir)
         .unwrap()
         .map(|e| e.unwrap().path())
@@ -118,6 +114,16 @@ fn reader_cost(dir: &Path, passes: usize) {
         .collect();
     files.sort();
     assert!(!files.is_empty(), "no .vdb in {}", dir.display());
+    files
+}
+
+/// `FF_BENCH_READER=DIR`: every `.vdb` of DIR in name order read as `run`'s reader thread reads
+/// them (the isolated reader, into the arrays of the frame before, no flame/fuel), `FF_BENCH_SAMPLES`
+/// passes after a warm-up pass; prints per pass the isolated reader process's user and system CPU
+/// and minor page faults per frame, from its /proc stat (what the reader costs the machine, apart
+/// from this process's copy out of the shared buffer).
+fn reader_cost(dir: &Path, passes: usize) {
+    let files = vdb_files(dir);
     let opts = vdb::ReadOptions {
         flame_fuel: false,
         ..Default::default()
@@ -196,13 +202,7 @@ fn median(v: &mut [f64]) -> f64 {
 ///   thread does: no allocation or zeroing per frame);
 /// - `trusted_all`: `trusted` with flame and fuel too (the default [`vdb::ReadOptions`]).
 fn sequence(dir: &Path, passes: usize) {
-    let mut files: Vec<_> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|e| e == "vdb"))
-        .collect();
-    files.sort();
-    assert!(!files.is_empty(), "no .vdb in {}", dir.display());
+    let files = vdb_files(dir);
     let all = vdb::ReadOptions::default();
     let opts = vdb::ReadOptions {
         flame_fuel: false,
