@@ -41,10 +41,11 @@
 //!   independent Rust pass over the header and grid descriptors (magic, version 213..=224, every
 //!   count and string against the bytes left, every grid's end offset ≤ file length, every tree
 //!   and leaf buffer against the bytes present, every value grid's statistics metadata (the
-//!   active box and count [`list_grids`] reports and the box is sized from) against its tree; with isolation on, for [`read_frame`] and
-//!   [`file_stats`] it runs in the isolated reader, on that process's own read-only mapping of the
-//!   file, with the same messages, so this process reads no byte of the file; [`read_points`] and
-//!   the validation of [`list_grids`] still run it here); (2) with
+//!   active box and count [`list_grids`] reports and the box is sized from) against its tree;
+//!   with isolation on, for [`read_frame`] and [`file_stats`] it runs in the isolated reader,
+//!   on that process's own read-only mapping of the file, with the same messages, so this
+//!   process reads no byte of the file; [`read_points`] and the validation of [`list_grids`]
+//!   still run it here); (2) with
 //!   isolation on ([`set_isolated_validation`], the default) this process never parses the file:
 //!   a long-lived **isolated reader process** (`cpp/isolated.cpp`, forked once at first use and
 //!   reused for every file after) opens it, lists its grids (this process resolves the roles, the
