@@ -981,8 +981,9 @@ mod tree {
         }
     }
 
-    /// The grid's statistics metadata against its walked tree (value grids; points grids are
-    /// listed from their trees). The listing takes a grid's active box and count from
+    /// The grid's statistics metadata against its walked tree (every tree type the walk reads:
+    /// value, mask and points grids alike count the active voxels of their leaf masks and
+    /// tiles). The listing takes a grid's active box and count from
     /// `file_bbox_min` / `file_bbox_max` / `file_voxel_count` without reading the tree (as
     /// OpenVDB's `readAllGridMetadata` readers do), and a run sizes the fire's box from that
     /// box: a box that does not match the tree would crop the fire or pad it with a plausible
@@ -1097,9 +1098,7 @@ mod tree {
                 ));
             }
         }
-        if standard {
-            statistics_match(&w, &claims, path, &d.name)?;
-        }
+        statistics_match(&w, &claims, path, &d.name)?;
         let mut summary = TreeSummary {
             leaves,
             root_tiles: tiles,

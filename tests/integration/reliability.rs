@@ -542,6 +542,24 @@ fn statistics_metadata_that_is_not_the_tree_is_refused() {
     }
 }
 
+/// The ±2³¹ edge file with its velocity tree relabelled as a mask tree (which the header pass
+/// does not walk) and that grid's `file_bbox_max` below its minimum (fuzz seed 18,
+/// vdb-volume-0254): `inspect` printed the inverted box, exit 0. The listing refuses a box
+/// whose minimum is above its maximum for a grid with active voxels, whatever its tree type.
+#[test]
+fn an_inverted_statistics_box_is_refused_for_any_tree_type() {
+    let d = tempfile::tempdir().unwrap();
+    let f = fx("invalid/fuzz/mask_tree_inverted_box.vdb");
+    refused(
+        &["inspect", &f, "--json"],
+        d.path(),
+        &[
+            "grid 'vel'",
+            "file_bbox_min 0 is above its file_bbox_max -2147483648 on axis y",
+        ],
+    );
+}
+
 #[test]
 fn text_caches_refuse_non_finite_numbers() {
     let d = tempfile::tempdir().unwrap();

@@ -671,6 +671,42 @@ pub fn inspect_sane(v: &Value) -> Result<(), String> {
 }
 
 /// Point count by the independent decoder (`python3 TOOL FILE --json`), or its reason to reject.
+/// Python's `json.dumps` output as strict JSON: its bare `NaN`, `Infinity` and `-Infinity`
+/// (the decoders print the values they decoded, and a binary cache, or a text cache's value the
+/// tool does not read, may hold them) become `null`; strings are left as they are.
+fn python_json(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut rest = text;
+    let mut in_string = false;
+    while let Some(c) = rest.chars().next() {
+        if in_string {
+            out.push(c);
+            rest = &rest[c.len_utf8()..];
+            if c == '\\' {
+                if let Some(e) = rest.chars().next() {
+                    out.push(e);
+                    rest = &rest[e.len_utf8()..];
+                }
+            } else if c == '"' {
+                in_string = false;
+            }
+            continue;
+        }
+        if let Some(tok) = ["-Infinity", "Infinity", "NaN"]
+            .into_iter()
+            .find(|t| rest.starts_with(t))
+        {
+            out.push_str("null");
+            rest = &rest[tok.len()..];
+            continue;
+        }
+        in_string = c == '"';
+        out.push(c);
+        rest = &rest[c.len_utf8()..];
+    }
+    out
+}
+
 pub fn independent_count(t: Tool, dir: &Path, file: &Path) -> Result<u64, String> {
     let script = dir.join(match t {
         Tool::PlyDump => "ply_dump.py",
@@ -694,7 +730,8 @@ pub fn independent_count(t: Tool, dir: &Path, file: &Path) -> Result<u64, String
             .to_string();
         return Err(why);
     }
-    let v: Value = serde_json::from_str(text.trim()).map_err(|e| format!("decoder output: {e}"))?;
+    let v: Value = serde_json::from_str(&python_json(text.trim()))
+        .map_err(|e| format!("decoder output: {e}"))?;
     let n = match t {
         Tool::PlyDump => v["vertexcount"].as_u64(),
         Tool::GeoDump => v["pointcount"].as_u64(),
@@ -706,6 +743,16 @@ pub fn independent_count(t: Tool, dir: &Path, file: &Path) -> Result<u64, String
 mod tests {
     use super::*;
     use serde_json::json;
+
+    #[test]
+    fn python_json_tokens_become_null_outside_strings() {
+        let t = r#"{"a": [NaN, -Infinity, Infinity, 1.5], "s": "NaN \" Infinity", "n": 3}"#;
+        let v: Value = serde_json::from_str(&python_json(t)).unwrap();
+        assert_eq!(v["a"], json!([null, null, null, 1.5]));
+        assert_eq!(v["s"], json!("NaN \" Infinity"));
+        assert_eq!(v["n"], json!(3));
+        assert!(serde_json::from_str::<Value>(t).is_err());
+    }
 
     #[test]
     fn signatures_drop_numbers_and_work_dirs() {

@@ -213,6 +213,32 @@ mod tests {
         assert_eq!(f16_to_f32(0x0001), 2f32.powi(-24));
     }
 
+    /// A key twice in one key/value list (fuzz seed 18, geo-gz-0365: Houdini's box.geo with its
+    /// "info" key renamed "pointcount"): this reader took the first, others the last; refused.
+    #[test]
+    fn a_key_twice_in_one_list_is_refused() {
+        let one =
+            br#"["pointcount",1,"attributes",["pointattributes",[[["name","P","type","numeric"],
+            ["size",3,"storage","fpreal32","values",["size",3,"storage","fpreal32",
+            "tuples",[[1,2,3]]]]]]]]"#;
+        assert_eq!(flakes_from(&decode_ascii(one).unwrap()).unwrap().px, [1.0]);
+        let twice =
+            br#"["pointcount",1,"attributes",["pointattributes",[[["name","P","type","numeric"],
+            ["size",3,"storage","fpreal32","values",["size",3,"storage","fpreal32",
+            "tuples",[[1,2,3]]]]]]],"pointcount",{"a":1}]"#;
+        let e = flakes_from(&decode_ascii(twice).unwrap()).unwrap_err();
+        assert!(
+            e.contains("top level") && e.contains("\"pointcount\" appears more than once"),
+            "{e}"
+        );
+        let in_values =
+            br#"["pointcount",1,"attributes",["pointattributes",[[["name","P","type","numeric"],
+            ["size",3,"storage","fpreal32","values",["size",3,"storage","fpreal32",
+            "tuples",[[1,2,3]],"tuples",[[4,5,6]]]]]]]]"#;
+        let e = flakes_from(&decode_ascii(in_values).unwrap()).unwrap_err();
+        assert!(e.contains("\"tuples\" appears more than once"), "{e}");
+    }
+
     #[test]
     fn paged_layout_with_packing_and_constant_pages() {
         // 3 points, pagesize 2, packing [1,2]; group 0 page 1 constant

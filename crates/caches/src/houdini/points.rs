@@ -3,8 +3,11 @@
 use super::*;
 
 /// A key/value list (`["k", v, ...]`) or a map, as pairs.
+/// A key/value list (`[k, v, k, v, …]`, Houdini's form) or a map as its pairs. A key that
+/// appears twice is refused: readers disagree on which one counts (the first here, the last in
+/// others), so such a document has no one meaning.
 pub(super) fn kv<'v>(v: &'v Value, what: &str) -> R<Vec<(&'v str, &'v Value)>> {
-    match v {
+    let pairs: Vec<(&str, &Value)> = match v {
         Value::Array(a) => {
             if a.len() % 2 != 0 {
                 return Err(format!("{what} is not a key/value list (odd length)"));
@@ -14,12 +17,21 @@ pub(super) fn kv<'v>(v: &'v Value, what: &str) -> R<Vec<(&'v str, &'v Value)>> {
                     Value::Str(k) => Ok((k.as_str(), &p[1])),
                     _ => Err(format!("{what}: a key is not a string")),
                 })
-                .collect()
+                .collect::<R<_>>()?
         }
-        Value::Map(m) => Ok(m.iter().map(|(k, v)| (k.as_str(), v)).collect()),
-        Value::Nums(n) if n.is_empty() => Ok(vec![]),
-        _ => Err(format!("{what} is not a key/value list")),
+        Value::Map(m) => m.iter().map(|(k, v)| (k.as_str(), v)).collect(),
+        Value::Nums(n) if n.is_empty() => vec![],
+        _ => return Err(format!("{what} is not a key/value list")),
+    };
+    let mut keys: Vec<&str> = pairs.iter().map(|p| p.0).collect();
+    keys.sort_unstable();
+    if let Some(w) = keys.windows(2).find(|w| w[0] == w[1]) {
+        return Err(format!(
+            "{what}: the key {:?} appears more than once (an ambiguous document)",
+            w[0]
+        ));
     }
+    Ok(pairs)
 }
 
 fn get<'v>(pairs: &[(&str, &'v Value)], k: &str) -> Option<&'v Value> {
