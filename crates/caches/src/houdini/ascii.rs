@@ -41,7 +41,16 @@ impl<'a> Asc<'a> {
         {
             self.i += 1;
         }
-        std::str::from_utf8(&self.d[s..self.i]).map_err(|_| format!("bad number at byte {s}"))
+        let t = &self.d[s..self.i];
+        // JSON's grammar, which Houdini writes: a damaged "-0.5" → "-0." (or "1.", ".5",
+        // "+1", "01") is no JSON number, and reading it as -0 would be a plausible wrong value
+        if !json_number(t) {
+            return Err(format!(
+                "bad number {:?} at byte {s} (not a JSON number)",
+                String::from_utf8_lossy(t)
+            ));
+        }
+        std::str::from_utf8(t).map_err(|_| format!("bad number at byte {s}"))
     }
     fn number(&mut self) -> R<Value> {
         let at = self.i;
@@ -240,4 +249,42 @@ pub fn decode_ascii(d: &[u8]) -> R<Value> {
         return Err(format!("{} bytes after the document", d.len() - a.i));
     }
     Ok(v)
+}
+
+/// `-?(0|[1-9][0-9]*)(\.[0-9]+)?([eE][+-]?[0-9]+)?` (RFC 8259 §6).
+fn json_number(t: &[u8]) -> bool {
+    let digits = |i: &mut usize| {
+        let s = *i;
+        while *i < t.len() && t[*i].is_ascii_digit() {
+            *i += 1;
+        }
+        *i > s
+    };
+    let mut i = 0;
+    if t.first() == Some(&b'-') {
+        i += 1;
+    }
+    match t.get(i) {
+        Some(b'0') => i += 1,
+        Some(b'1'..=b'9') => {
+            digits(&mut i);
+        }
+        _ => return false,
+    }
+    if t.get(i) == Some(&b'.') {
+        i += 1;
+        if !digits(&mut i) {
+            return false;
+        }
+    }
+    if matches!(t.get(i), Some(b'e' | b'E')) {
+        i += 1;
+        if matches!(t.get(i), Some(b'+' | b'-')) {
+            i += 1;
+        }
+        if !digits(&mut i) {
+            return false;
+        }
+    }
+    i == t.len()
 }

@@ -213,6 +213,30 @@ mod tests {
         assert_eq!(f16_to_f32(0x0001), 2f32.powi(-24));
     }
 
+    /// Numbers are JSON's (fuzz seed 20, geo-0579: Houdini's box.geo with "-0.5" cut to "-0.",
+    /// which this reader took as -0).
+    #[test]
+    fn ascii_numbers_follow_the_json_grammar() {
+        for good in [
+            "0", "-0", "10", "-12", "0.5", "-0.5", "1.5e-3", "-12E+4", "3e7", "1e309",
+        ] {
+            let doc = format!("[{good}]");
+            assert!(decode_ascii(doc.as_bytes()).is_ok(), "{good}");
+        }
+        for bad in [
+            "-0.", "1.", ".5", "+1", "01", "-", "1e", "1e+", "1.e5", "--1", "1-2", "0x1",
+        ] {
+            let doc = format!("[{bad}]");
+            let e = decode_ascii(doc.as_bytes()).unwrap_err();
+            assert!(
+                e.contains("not a JSON number")
+                    || e.contains("bad number")
+                    || e.contains("expected"),
+                "{bad}: {e}"
+            );
+        }
+    }
+
     /// A key twice in one key/value list (fuzz seed 18, geo-gz-0365: Houdini's box.geo with its
     /// "info" key renamed "pointcount"): this reader took the first, others the last; refused.
     #[test]
