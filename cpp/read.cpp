@@ -78,16 +78,16 @@ std::vector<GridMeta> grid_metas(io::File &file, const GridPtrVec &meta, const s
         if (bmin && bmax) {
             have_bbox = true;
             Vec3i a = bmin->value(), b = bmax->value();
-            // a box with its minimum above its maximum is no box (OpenVDB writes that only for
-            // an empty grid); the header pass compares these with the tree for the tree types
-            // it walks, this catches the others
-            for (int k = 0; k < 3 && have_count && gi.active_voxels > 0; ++k)
-                if (a[k] > b[k])
-                    throw std::runtime_error("invalid: " + where + ": its file_bbox_min " + std::to_string(a[k]) +
-                                             " is above its file_bbox_max " + std::to_string(b[k]) + " on axis " +
-                                             "xyz"[k] + " for " + std::to_string(gi.active_voxels) +
-                                             " active voxels (corrupt statistics metadata)");
             if (have_count && gi.active_voxels > 0) {
+                // a box with its minimum above its maximum is no box (OpenVDB writes that only
+                // for an empty grid); the header pass compares these with the tree for the tree
+                // types it walks, this catches the others
+                for (int k = 0; k < 3; ++k)
+                    if (a[k] > b[k])
+                        throw std::runtime_error("invalid: " + where + ": its file_bbox_min " + std::to_string(a[k]) +
+                                                 " is above its file_bbox_max " + std::to_string(b[k]) + " on axis " +
+                                                 "xyz"[k] + " for " + std::to_string(gi.active_voxels) +
+                                                 " active voxels (corrupt statistics metadata)");
                 gi.has_bbox = true;
                 for (int k = 0; k < 3; ++k) {
                     gi.bbox[k] = a[k];

@@ -757,22 +757,25 @@ mod tree {
             let child = self.take(n / 8, "child mask")?.to_vec();
             let value = self.take(n / 8, "value mask")?;
             let active = popcount(value);
-            // the active tiles: a value bit without a child bit
-            let mut tiles = Vec::new();
+            // the active tiles (a value bit without a child bit), gathered while `value`
+            // borrows the reader and added in one `extend`
+            let (mut lo, mut hi, mut tiles) = ([i64::MAX; 3], [i64::MIN; 3], 0u128);
             for (w, (v, c)) in value.chunks_exact(8).zip(child.chunks_exact(8)).enumerate() {
                 let v = u64::from_le_bytes(v.try_into().expect("8"));
                 let c = u64::from_le_bytes(c.try_into().expect("8"));
                 let mut t = v & !c;
                 while t != 0 {
-                    tiles.push(w as u64 * 64 + t.trailing_zeros() as u64);
+                    let l = local(w as u64 * 64 + t.trailing_zeros() as u64, log2);
+                    for k in 0..3 {
+                        lo[k] = lo[k].min(origin[k] + (l[k] << shift));
+                        hi[k] = hi[k].max(origin[k] + (l[k] << shift) + (1i64 << shift) - 1);
+                    }
+                    tiles += 1;
                     t &= t - 1;
                 }
             }
-            for i in tiles {
-                let l = local(i, log2);
-                let lo = [0, 1, 2].map(|k| origin[k] + (l[k] << shift));
-                let hi = lo.map(|c| c + (1i64 << shift) - 1);
-                self.extend(lo, hi, 1u128 << (3 * shift));
+            if tiles > 0 {
+                self.extend(lo, hi, tiles << (3 * shift));
             }
             self.compressed_values(n, active)?;
             // each child needs at least its own masks: a mask claiming more children than the
@@ -994,31 +997,26 @@ mod tree {
     /// (OpenVDB stores an inverted box for an empty grid).
     fn statistics_match(w: &Topo<'_>, c: &Claims, path: &Path, grid: &str) -> Result<()> {
         // only what the listing trusts: the count and both corners (else it reads the tree)
-        let (Some(count), Some(_), Some(_)) = (c.count, c.bbox_min, c.bbox_max) else {
+        let (Some(count), Some(a), Some(b)) = (c.count, c.bbox_min, c.bbox_max) else {
             return Ok(());
         };
-        let tree_box = |w: &Topo<'_>| {
-            if w.active == 0 {
-                "no active voxels".to_string()
-            } else {
-                format!("{} active voxels in {:?}..{:?}", w.active, w.lo, w.hi)
-            }
-        };
-
         let count_ok = count >= 0 && count as u128 == w.active;
-        let (a, b) = (c.bbox_min.expect("checked"), c.bbox_max.expect("checked"));
         let box_ok = count == 0 || (0..3).all(|k| a[k] as i64 == w.lo[k] && b[k] as i64 == w.hi[k]);
         if count_ok && box_ok {
             return Ok(());
         }
+        let tree = if w.active == 0 {
+            "no active voxels".to_string()
+        } else {
+            format!("{} active voxels in {:?}..{:?}", w.active, w.lo, w.hi)
+        };
         Err(Error::invalid(
             path,
             format!(
-                "grid {grid}: its statistics metadata ({}) do not match its tree ({}): the file \
-                 was edited or damaged, or written by a program that did not update them; \
-                 re-save it with OpenVDB (which recomputes them) or remove those metadata entries",
-                format_args!("file_voxel_count {count}, file_bbox_min {a:?}, file_bbox_max {b:?}"),
-                tree_box(w)
+                "grid {grid}: its statistics metadata (file_voxel_count {count}, file_bbox_min \
+                 {a:?}, file_bbox_max {b:?}) do not match its tree ({tree}): the file was edited \
+                 or damaged, or written by a program that did not update them; re-save it with \
+                 OpenVDB (which recomputes them) or remove those metadata entries"
             ),
         ))
     }
