@@ -23,10 +23,15 @@ fn main() {
     // and LZ4's block decoder (its own blosc chunk decoder): liblz4.so.1 is libblosc1's
     // dependency, so no -dev package is needed for it (the one function is declared in read.cpp)
     println!("cargo:rustc-link-lib=dylib:+verbatim=liblz4.so.1");
-    for f in files
-        .iter()
-        .chain(["cpp/shim.h", "cpp/common.h", "src/vdb/ffi.rs"].iter())
-    {
+    for f in files.iter().chain(
+        [
+            "cpp/shim.h",
+            "cpp/common.h",
+            "cpp/points.h",
+            "src/vdb/ffi.rs",
+        ]
+        .iter(),
+    ) {
         println!("cargo:rerun-if-changed={f}");
     }
 }

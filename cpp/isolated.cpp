@@ -17,6 +17,7 @@
 // (0 ok + payload, 1 error + tagged message, 3 the header pass refused the file + tagged message,
 // 'g' + u32 k: grid k of a read is in the slot).
 #include "common.h"
+#include "points.h"
 #include <fcntl.h>
 #include <malloc.h>
 #include <poll.h>
@@ -356,9 +357,12 @@ void serve_one(Server &sv, const std::string &req) {
         arm(sv, timeout);
         if (!sv.meta) throw std::runtime_error("invalid: no file open in the isolated reader");
         for (auto &m : *sv.meta) {
-            // readGrid reads every buffer (no delayed loading)
-            guarded(sv.path + ": grid '" + m->getName() + "'",
-                    [&] { (void)server_grid(sv, m->getName()); });
+            // readGrid reads every buffer (no delayed loading); a points grid is read as the
+            // parent will read it (its descriptor and arrays), here first
+            guarded(sv.path + ": grid '" + m->getName() + "'", [&] {
+                GridBase::Ptr g = server_grid(sv, m->getName());
+                if (auto pg = gridPtrCast<points::PointDataGrid>(g)) (void)points_of(*pg, sv.path, m->getName());
+            });
         }
         rep.u8(0);
         break;

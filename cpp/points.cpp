@@ -2,7 +2,7 @@
 // optional ember attributes orient (quats), w (vec3s), ash, stuck (int32)) and read any
 // PointDataGrid back (missing attributes read as 0, missing ember attributes as empty columns;
 // the attribute names found are returned).
-#include "common.h"
+#include "points.h"
 #include <openvdb/points/PointAttribute.h>
 #include <openvdb/points/PointConversion.h>
 #include <openvdb/points/PointCount.h>
@@ -82,6 +82,151 @@ void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const P
     });
 }
 
+// Every position the descriptor's name map holds must name one of its types and one of the
+// leaf's arrays: OpenVDB reads the map as stored, and `Descriptor::type(pos)` (valueType) of a
+// position past its types is an assertion abort in its build (a read past the vector without
+// one).
+static void check_descriptor(const points::AttributeSet &set, const std::string &path, const std::string &grid) {
+    const auto &desc = set.descriptor();
+    for (const auto &kv : desc.map())
+        if (kv.second >= desc.size() || kv.second >= set.size())
+            throw std::runtime_error("invalid: " + path + ": grid '" + grid + "': its attribute descriptor puts '" +
+                                     kv.first + "' at position " + std::to_string(kv.second) + " of " +
+                                     std::to_string(std::min(desc.size(), set.size())) + " attributes (corrupt)");
+}
+
+PointsC points_of(const points::PointDataGrid &pg, const std::string &path, const std::string &grid) {
+    PointsC out;
+    const auto &xf = pg.transform();
+    for (auto leaf = pg.constTree().cbeginLeaf(); leaf; ++leaf) {
+        check_descriptor(leaf->attributeSet(), path, grid);
+        const auto &desc = leaf->attributeSet().descriptor();
+        auto pos_of = [&](const char *nm) { return desc.find(nm); };
+        auto type_is = [&](size_t i, const char *t) { return desc.valueType(i) == t; };
+        size_t pi = pos_of("P");
+        if (pi == points::AttributeSet::INVALID_POS)
+            throw std::runtime_error("invalid: " + path + ": grid '" + grid + "' has no P attribute");
+        points::AttributeHandle<Vec3f> ph(leaf->constAttributeArray(pi));
+        std::unique_ptr<points::AttributeHandle<Vec3f>> vh;
+        size_t vi = pos_of("v");
+        if (vi != points::AttributeSet::INVALID_POS) {
+            if (!type_is(vi, "vec3s"))
+                throw std::runtime_error("notsupported: " + path + ": grid '" + grid + "': attribute v has type " + desc.valueType(vi));
+            vh.reset(new points::AttributeHandle<Vec3f>(leaf->constAttributeArray(vi)));
+        }
+        if (out.attributes.empty())
+            for (const auto &kv : desc.map()) {
+                out.attributes.push_back(rust::String(kv.first));
+                out.attribute_types.push_back(rust::String(desc.valueType(kv.second)));
+            }
+        std::unique_ptr<points::AttributeHandle<int32_t>> id32;
+        std::unique_ptr<points::AttributeHandle<int64_t>> id64;
+        // the id: `id`, else `flake_id`
+        const char *id_name = "id";
+        size_t ii = pos_of("id");
+        if (ii == points::AttributeSet::INVALID_POS) {
+            id_name = "flake_id";
+            ii = pos_of("flake_id");
+        }
+        if (ii != points::AttributeSet::INVALID_POS) {
+            if (type_is(ii, "int32")) id32.reset(new points::AttributeHandle<int32_t>(leaf->constAttributeArray(ii)));
+            else if (type_is(ii, "int64")) id64.reset(new points::AttributeHandle<int64_t>(leaf->constAttributeArray(ii)));
+            else throw std::runtime_error("notsupported: " + path + ": grid '" + grid + "': attribute " + id_name + " has type " + desc.valueType(ii));
+        }
+        const char *fnames[4] = {"age", "life", "pscale", "temperature"};
+        std::unique_ptr<points::AttributeHandle<float>> fh[4];
+        for (int k = 0; k < 4; ++k) {
+            size_t ai = pos_of(fnames[k]);
+            if (ai == points::AttributeSet::INVALID_POS) continue;
+            if (!type_is(ai, "float"))
+                throw std::runtime_error("notsupported: " + path + ": grid '" + grid + "': attribute " + fnames[k] + " has type " + desc.valueType(ai));
+            fh[k].reset(new points::AttributeHandle<float>(leaf->constAttributeArray(ai)));
+        }
+        rust::Vec<float> *fouts[4] = {&out.age, &out.life, &out.pscale, &out.temperature};
+        // ember attributes: present in every leaf of a grid we wrote (one descriptor)
+        std::unique_ptr<points::AttributeHandle<math::Quats>> qh;
+        std::unique_ptr<points::AttributeHandle<Vec3f>> wh;
+        std::unique_ptr<points::AttributeHandle<int32_t>> ah, sh;
+        size_t qi = pos_of("orient");
+        if (qi != points::AttributeSet::INVALID_POS) {
+            if (!type_is(qi, "quats"))
+                throw std::runtime_error("notsupported: " + path + ": grid '" + grid + "': attribute orient has type " + desc.valueType(qi));
+            qh.reset(new points::AttributeHandle<math::Quats>(leaf->constAttributeArray(qi)));
+        }
+        std::unique_ptr<points::AttributeHandle<Vec3f>> ch;
+        size_t ci = pos_of("Cd");
+        if (ci != points::AttributeSet::INVALID_POS && type_is(ci, "vec3s"))
+            ch.reset(new points::AttributeHandle<Vec3f>(leaf->constAttributeArray(ci)));
+        size_t wi = pos_of("w");
+        if (wi != points::AttributeSet::INVALID_POS) {
+            if (!type_is(wi, "vec3s"))
+                throw std::runtime_error("notsupported: " + path + ": grid '" + grid + "': attribute w has type " + desc.valueType(wi));
+            wh.reset(new points::AttributeHandle<Vec3f>(leaf->constAttributeArray(wi)));
+        }
+        for (auto [nm, h] : {std::pair<const char *, std::unique_ptr<points::AttributeHandle<int32_t>> *>{"ash", &ah}, {"stuck", &sh}}) {
+            size_t ai = pos_of(nm);
+            if (ai == points::AttributeSet::INVALID_POS) continue;
+            if (!type_is(ai, "int32"))
+                throw std::runtime_error(std::string("notsupported: ") + path + ": grid '" + grid + "': attribute " + nm + " has type " + desc.valueType(ai));
+            h->reset(new points::AttributeHandle<int32_t>(leaf->constAttributeArray(ai)));
+        }
+        // The point indices the voxels' offsets reach must be in every attribute array: a
+        // corrupt offset or array size would make AttributeHandle::get read past the array
+        // (an assertion abort in OpenVDB's headers, a wild read without them).
+        Index reach = 0;
+        for (Index k = 0; k < points::PointDataTree::LeafNodeType::SIZE; ++k)
+            reach = std::max(reach, Index(leaf->getValue(k)));
+        auto holds = [&](const auto *h, const char *nm) {
+            if (!h || h->isUniform() || Index(h->size()) >= reach) return;
+            const Coord o = leaf->origin();
+            throw std::runtime_error("invalid: " + path + ": grid '" + grid + "': the leaf at (" +
+                                     std::to_string(o.x()) + ", " + std::to_string(o.y()) + ", " +
+                                     std::to_string(o.z()) + ") indexes " + std::to_string(reach) +
+                                     " points but its attribute " + nm + " holds " +
+                                     std::to_string(h->size()) + " (corrupt)");
+        };
+        holds(&ph, "P");
+        holds(vh.get(), "v");
+        holds(id32.get(), id_name);
+        holds(id64.get(), id_name);
+        for (int k = 0; k < 4; ++k) holds(fh[k].get(), fnames[k]);
+        holds(qh.get(), "orient");
+        holds(wh.get(), "w");
+        holds(ch.get(), "Cd");
+        holds(ah.get(), "ash");
+        holds(sh.get(), "stuck");
+        for (auto it = leaf->beginIndexOn(); it; ++it) {
+            Index i = *it;
+            Vec3d ip = it.getCoord().asVec3d() + Vec3d(ph.get(i));
+            Vec3d wp = xf.indexToWorld(ip);
+            out.px.push_back(float(wp[0]));
+            out.py.push_back(float(wp[1]));
+            out.pz.push_back(float(wp[2]));
+            Vec3f v = vh ? vh->get(i) : Vec3f(0.0f);
+            out.vx.push_back(v[0]);
+            out.vy.push_back(v[1]);
+            out.vz.push_back(v[2]);
+            out.id.push_back(id32 ? id32->get(i) : id64 ? int32_t(id64->get(i)) : 0);
+            for (int k = 0; k < 4; ++k) fouts[k]->push_back(fh[k] ? fh[k]->get(i) : 0.0f);
+            if (qh) {
+                math::Quats q = qh->get(i);
+                for (int c = 0; c < 4; ++c) out.orient.push_back(q[c]);
+            }
+            if (wh) {
+                Vec3f w = wh->get(i);
+                for (int c = 0; c < 3; ++c) out.w.push_back(w[c]);
+            }
+            if (ch) {
+                Vec3f c = ch->get(i);
+                for (int k = 0; k < 3; ++k) out.cd.push_back(c[k]);
+            }
+            if (ah) out.ash.push_back(ah->get(i));
+            if (sh) out.stuck.push_back(sh->get(i));
+        }
+    }
+    return out;
+}
+
 PointsC read_points_grid(VdbFile &vf, rust::Str grid_) {
     auto &f = *vf.impl;
     std::string grid = s(grid_);
@@ -91,134 +236,7 @@ PointsC read_points_grid(VdbFile &vf, rust::Str grid_) {
         if (!pg)
             throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid +
                                      "' is not a PointDataGrid");
-        PointsC out;
-        const auto &xf = pg->transform();
-        for (auto leaf = pg->constTree().cbeginLeaf(); leaf; ++leaf) {
-            const auto &desc = leaf->attributeSet().descriptor();
-            auto pos_of = [&](const char *nm) { return desc.find(nm); };
-            auto type_is = [&](size_t i, const char *t) { return desc.valueType(i) == t; };
-            size_t pi = pos_of("P");
-            if (pi == points::AttributeSet::INVALID_POS)
-                throw std::runtime_error("invalid: " + f.path + ": grid '" + grid + "' has no P attribute");
-            points::AttributeHandle<Vec3f> ph(leaf->constAttributeArray(pi));
-            std::unique_ptr<points::AttributeHandle<Vec3f>> vh;
-            size_t vi = pos_of("v");
-            if (vi != points::AttributeSet::INVALID_POS) {
-                if (!type_is(vi, "vec3s"))
-                    throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute v has type " + desc.valueType(vi));
-                vh.reset(new points::AttributeHandle<Vec3f>(leaf->constAttributeArray(vi)));
-            }
-            if (out.attributes.empty())
-                for (const auto &kv : desc.map()) {
-                    out.attributes.push_back(rust::String(kv.first));
-                    out.attribute_types.push_back(rust::String(desc.valueType(kv.second)));
-                }
-            std::unique_ptr<points::AttributeHandle<int32_t>> id32;
-            std::unique_ptr<points::AttributeHandle<int64_t>> id64;
-            // the id: `id`, else `flake_id`
-            const char *id_name = "id";
-            size_t ii = pos_of("id");
-            if (ii == points::AttributeSet::INVALID_POS) {
-                id_name = "flake_id";
-                ii = pos_of("flake_id");
-            }
-            if (ii != points::AttributeSet::INVALID_POS) {
-                if (type_is(ii, "int32")) id32.reset(new points::AttributeHandle<int32_t>(leaf->constAttributeArray(ii)));
-                else if (type_is(ii, "int64")) id64.reset(new points::AttributeHandle<int64_t>(leaf->constAttributeArray(ii)));
-                else throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute " + id_name + " has type " + desc.valueType(ii));
-            }
-            const char *fnames[4] = {"age", "life", "pscale", "temperature"};
-            std::unique_ptr<points::AttributeHandle<float>> fh[4];
-            for (int k = 0; k < 4; ++k) {
-                size_t ai = pos_of(fnames[k]);
-                if (ai == points::AttributeSet::INVALID_POS) continue;
-                if (!type_is(ai, "float"))
-                    throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute " + fnames[k] + " has type " + desc.valueType(ai));
-                fh[k].reset(new points::AttributeHandle<float>(leaf->constAttributeArray(ai)));
-            }
-            rust::Vec<float> *fouts[4] = {&out.age, &out.life, &out.pscale, &out.temperature};
-            // ember attributes: present in every leaf of a grid we wrote (one descriptor)
-            std::unique_ptr<points::AttributeHandle<math::Quats>> qh;
-            std::unique_ptr<points::AttributeHandle<Vec3f>> wh;
-            std::unique_ptr<points::AttributeHandle<int32_t>> ah, sh;
-            size_t qi = pos_of("orient");
-            if (qi != points::AttributeSet::INVALID_POS) {
-                if (!type_is(qi, "quats"))
-                    throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute orient has type " + desc.valueType(qi));
-                qh.reset(new points::AttributeHandle<math::Quats>(leaf->constAttributeArray(qi)));
-            }
-            std::unique_ptr<points::AttributeHandle<Vec3f>> ch;
-            size_t ci = pos_of("Cd");
-            if (ci != points::AttributeSet::INVALID_POS && type_is(ci, "vec3s"))
-                ch.reset(new points::AttributeHandle<Vec3f>(leaf->constAttributeArray(ci)));
-            size_t wi = pos_of("w");
-            if (wi != points::AttributeSet::INVALID_POS) {
-                if (!type_is(wi, "vec3s"))
-                    throw std::runtime_error("notsupported: " + f.path + ": grid '" + grid + "': attribute w has type " + desc.valueType(wi));
-                wh.reset(new points::AttributeHandle<Vec3f>(leaf->constAttributeArray(wi)));
-            }
-            for (auto [nm, h] : {std::pair<const char *, std::unique_ptr<points::AttributeHandle<int32_t>> *>{"ash", &ah}, {"stuck", &sh}}) {
-                size_t ai = pos_of(nm);
-                if (ai == points::AttributeSet::INVALID_POS) continue;
-                if (!type_is(ai, "int32"))
-                    throw std::runtime_error(std::string("notsupported: ") + f.path + ": grid '" + grid + "': attribute " + nm + " has type " + desc.valueType(ai));
-                h->reset(new points::AttributeHandle<int32_t>(leaf->constAttributeArray(ai)));
-            }
-            // The point indices the voxels' offsets reach must be in every attribute array: a
-            // corrupt offset or array size would make AttributeHandle::get read past the array
-            // (an assertion abort in OpenVDB's headers, a wild read without them).
-            Index reach = 0;
-            for (Index k = 0; k < points::PointDataTree::LeafNodeType::SIZE; ++k)
-                reach = std::max(reach, Index(leaf->getValue(k)));
-            auto holds = [&](const auto *h, const char *nm) {
-                if (!h || h->isUniform() || Index(h->size()) >= reach) return;
-                const Coord o = leaf->origin();
-                throw std::runtime_error("invalid: " + f.path + ": grid '" + grid + "': the leaf at (" +
-                                         std::to_string(o.x()) + ", " + std::to_string(o.y()) + ", " +
-                                         std::to_string(o.z()) + ") indexes " + std::to_string(reach) +
-                                         " points but its attribute " + nm + " holds " +
-                                         std::to_string(h->size()) + " (corrupt)");
-            };
-            holds(&ph, "P");
-            holds(vh.get(), "v");
-            holds(id32.get(), id_name);
-            holds(id64.get(), id_name);
-            for (int k = 0; k < 4; ++k) holds(fh[k].get(), fnames[k]);
-            holds(qh.get(), "orient");
-            holds(wh.get(), "w");
-            holds(ch.get(), "Cd");
-            holds(ah.get(), "ash");
-            holds(sh.get(), "stuck");
-            for (auto it = leaf->beginIndexOn(); it; ++it) {
-                Index i = *it;
-                Vec3d ip = it.getCoord().asVec3d() + Vec3d(ph.get(i));
-                Vec3d wp = xf.indexToWorld(ip);
-                out.px.push_back(float(wp[0]));
-                out.py.push_back(float(wp[1]));
-                out.pz.push_back(float(wp[2]));
-                Vec3f v = vh ? vh->get(i) : Vec3f(0.0f);
-                out.vx.push_back(v[0]);
-                out.vy.push_back(v[1]);
-                out.vz.push_back(v[2]);
-                out.id.push_back(id32 ? id32->get(i) : id64 ? int32_t(id64->get(i)) : 0);
-                for (int k = 0; k < 4; ++k) fouts[k]->push_back(fh[k] ? fh[k]->get(i) : 0.0f);
-                if (qh) {
-                    math::Quats q = qh->get(i);
-                    for (int c = 0; c < 4; ++c) out.orient.push_back(q[c]);
-                }
-                if (wh) {
-                    Vec3f w = wh->get(i);
-                    for (int c = 0; c < 3; ++c) out.w.push_back(w[c]);
-                }
-                if (ch) {
-                    Vec3f c = ch->get(i);
-                    for (int k = 0; k < 3; ++k) out.cd.push_back(c[k]);
-                }
-                if (ah) out.ash.push_back(ah->get(i));
-                if (sh) out.stuck.push_back(sh->get(i));
-            }
-        }
-        return out;
+        return points_of(*pg, f.path, grid);
     });
 }
 

@@ -478,6 +478,33 @@ fn a_points_attribute_shorter_than_its_points_is_refused() {
     refused(&["inspect", &f], d.path(), &want);
 }
 
+/// A VDB points cache with one byte changed in its attribute descriptor (fuzz seed 21,
+/// vdb-points-0218: the name map puts `ash` at position 32 of 11 attributes): OpenVDB reads
+/// the map as stored, and the points' extraction asked the descriptor for that position's type,
+/// an assertion abort in OpenVDB (SIGABRT in `render`; the isolated validation had only read the
+/// tree, which does not look). Now the isolated reader runs the parent's points extraction
+/// first, which refuses the descriptor naming the attribute and the position, and the same
+/// check refuses it in this process when the input is trusted.
+#[test]
+fn a_points_descriptor_position_past_its_attributes_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let f = fx("invalid/fuzz/points_descriptor_position.vdb");
+    let want = [
+        "grid 'flakes'",
+        "its attribute descriptor puts 'ash' at position 32 of 11 attributes (corrupt)",
+    ];
+    let png = d.path().join("r.png");
+    let png = png.to_str().unwrap();
+    refused(
+        &["render", "--flakes", &f, "--out", png, "--width", "64"],
+        d.path(),
+        &want,
+    );
+    assert!(!d.path().join("r.png").exists());
+    refused(&["compare", &f, &f, "--json"], d.path(), &want);
+    refused(&["--trust-input", "compare", &f, &f], d.path(), &want);
+}
+
 /// The mantaflow frame with the `file_bbox_min` of its heat grid set past its maximum, and with
 /// the `file_bbox_max` of its density grid one voxel short (a plausible box): the grid listing
 /// takes the box from this metadata without reading the tree, so the first was printed by

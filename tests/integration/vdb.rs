@@ -1043,7 +1043,7 @@ fn run_over_a_file_that_crashes_openvdb_exits_2_naming_it() {
 #[test]
 fn fill_kernels_agree_bit_for_bit() {
     if !vdb::fill_avx2_available() {
-        eprintln!("SKIPPED fill_kernels_agree_bit_for_bit: this CPU has no AVX2");
+        crate::common::loud("SKIPPED fill_kernels_agree_bit_for_bit: this CPU has no AVX2");
         return;
     }
     let mut seed = 0x9e37_79b9_7f4a_7c15u64;

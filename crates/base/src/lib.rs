@@ -16,3 +16,15 @@ pub mod rng;
 pub mod thread;
 
 pub use error::{Error, Result};
+
+/// Tell whoever runs the tests that `test` did not check what it is for here (`why`: the CPU
+/// lacks the path, a tool is absent), on the process's own stderr: libtest captures `eprintln!`
+/// of a passing test, so a skip written that way passes quietly. Every test that returns early
+/// for the machine's sake calls this; CI lists these lines after the tests (`.ci/run`).
+#[doc(hidden)]
+pub fn skipped(test: &str, why: &str) {
+    use std::io::Write;
+    // one write: lines of other tests' output do not land inside it
+    let line = format!("\n*** SKIPPED {test}: {why} ***\n");
+    let _ = std::io::stderr().lock().write_all(line.as_bytes());
+}

@@ -899,7 +899,10 @@ mod tests {
             }
             return;
         }
-        eprintln!("SKIPPED: no AVX2 on this CPU, the scalar loops are the only path");
+        fireflakes_base::skipped(
+            "the_avx2_kernels_are_the_scalar_loops",
+            "no AVX2 on this CPU, the scalar loops are the only path",
+        );
     }
 
     /// A mutation of the fused pass fails the comparison: the check itself can fail (a factor

@@ -2546,6 +2546,11 @@ mod tests {
     /// ≤ 0.05 voxel) with the same births.
     #[test]
     fn every_kernel_path_is_thread_independent_and_close_to_scalar() {
+        // the tests here that loop over the paths run this CPU's only: the others named
+        Isa::name_the_paths_not_run(
+            "the neural advection tests that loop over Isa::available() (and the AVX-512 \
+             gathers and local rows)",
+        );
         let m = lively_model(7, 3);
         let m = Arc::new(m);
         let scalar = run_on(1, 0.05, 8, Isa::Scalar, m.clone());
@@ -3317,12 +3322,9 @@ mod tests {
     #[test]
     fn the_vector_tile_gather_writes_the_scalar_loops_words() {
         if !tile_gather_features() {
-            // straight to the process's stderr (libtest captures eprintln! of a passing test)
-            use std::io::Write;
-            let _ = writeln!(
-                std::io::stderr(),
-                "\n*** SKIPPED the_vector_tile_gather_writes_the_scalar_loops_words: this CPU \
-                 lacks AVX-512F/BW/BF16 (only the scalar tile gather runs here) ***\n"
+            fireflakes_base::skipped(
+                "the_vector_tile_gather_writes_the_scalar_loops_words",
+                "this CPU lacks AVX-512F/BW/BF16 (only the scalar tile gather runs here)",
             );
             return;
         }

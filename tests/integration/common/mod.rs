@@ -23,7 +23,9 @@ where
 /// (a tool or file missing) — such a test must never pass quietly.
 pub fn loud(msg: &str) {
     use std::io::Write;
-    let _ = writeln!(std::io::stderr(), "\n*** {msg} ***\n");
+    // one write: lines of other tests' output do not land inside it
+    let line = format!("\n*** {msg} ***\n");
+    let _ = std::io::stderr().lock().write_all(line.as_bytes());
 }
 
 /// A path under the repository's fixtures/.

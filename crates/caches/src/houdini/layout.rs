@@ -593,11 +593,9 @@ mod tests {
             unsafe { assert_takes_the_groups(lanes_avx) };
             return;
         }
-        use std::io::Write;
-        let _ = writeln!(
-            std::io::stderr(),
-            "\n*** SKIPPED column_bounds_take_the_avx_pass_on_a_cpu_without_avx512: this CPU lacks \
-             AVX (only the scalar pass was checked) ***\n"
+        fireflakes_base::skipped(
+            "column_bounds_take_the_avx_pass_on_a_cpu_without_avx512",
+            "this CPU lacks AVX (only the scalar pass was checked)",
         );
     }
 
@@ -609,12 +607,9 @@ mod tests {
             unsafe { assert_takes_the_groups(lanes_avx512) };
             return;
         }
-        // straight to the process's stderr (libtest captures eprintln! of a passing test)
-        use std::io::Write;
-        let _ = writeln!(
-            std::io::stderr(),
-            "\n*** SKIPPED column_bounds_take_the_avx512_pass_when_the_cpu_has_it: this CPU lacks \
-             AVX-512F (only the scalar pass was checked) ***\n"
+        fireflakes_base::skipped(
+            "column_bounds_take_the_avx512_pass_when_the_cpu_has_it",
+            "this CPU lacks AVX-512F (only the scalar pass was checked)",
         );
     }
 }

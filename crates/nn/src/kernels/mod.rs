@@ -86,10 +86,31 @@ impl Isa {
 
     /// Every path this CPU supports, scalar first.
     pub fn available() -> Vec<Isa> {
-        [Isa::Scalar, Isa::Avx2Fma, Isa::Avx512, Isa::Amx]
-            .into_iter()
-            .filter(|i| i.is_available())
-            .collect()
+        Isa::ALL.into_iter().filter(|i| i.is_available()).collect()
+    }
+
+    /// Every path, scalar first.
+    pub const ALL: [Isa; 4] = [Isa::Scalar, Isa::Avx2Fma, Isa::Avx512, Isa::Amx];
+
+    /// Tests that loop over [`Isa::available`] check only this CPU's paths: name the others
+    /// loudly on behalf of `test` ([`fireflakes_base::skipped`]), never a quiet pass. Returns
+    /// the paths not run.
+    #[doc(hidden)]
+    pub fn name_the_paths_not_run(test: &str) -> Vec<Isa> {
+        let missing: Vec<Isa> = Isa::ALL.into_iter().filter(|i| !i.is_available()).collect();
+        if !missing.is_empty() {
+            let names: Vec<&str> = missing.iter().map(|i| i.name()).collect();
+            let ran: Vec<&str> = Isa::available().iter().map(|i| i.name()).collect();
+            fireflakes_base::skipped(
+                test,
+                &format!(
+                    "this CPU cannot run the {} path(s): checked only {}",
+                    names.join(", "),
+                    ran.join(", ")
+                ),
+            );
+        }
+        missing
     }
 
     pub fn name(self) -> &'static str {
@@ -864,6 +885,27 @@ pub fn measure_forward_gflops(isa: Isa, mlp: &Mlp, n: usize, min_seconds: f64) -
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The paths this CPU runs are the detected best and all below it, scalar always; the
+    /// ones it cannot run are named (every test here that loops over `Isa::available()` skips
+    /// them).
+    #[test]
+    fn the_kernel_paths_this_cpu_cannot_run_are_named() {
+        let ran = Isa::available();
+        assert_eq!(ran.first(), Some(&Isa::Scalar));
+        assert!(ran.contains(&Isa::detect()), "{ran:?}");
+        let missing =
+            Isa::name_the_paths_not_run("the kernel tests that loop over Isa::available()");
+        assert_eq!(ran.len() + missing.len(), Isa::ALL.len());
+        assert!(missing.iter().all(|i| !ran.contains(i)));
+        // a path's prerequisites: AMX needs the AVX-512 path, AVX-512 the AVX2 one
+        if ran.contains(&Isa::Amx) {
+            assert!(ran.contains(&Isa::Avx512));
+        }
+        if ran.contains(&Isa::Avx512) {
+            assert!(ran.contains(&Isa::Avx2Fma));
+        }
+    }
     use fireflakes_base::rng::{Counter, Stream};
 
     fn random_input(f: usize, n: usize, seed: u64) -> Vec<f32> {
@@ -1072,12 +1114,9 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     fn avx2_generator_equals_the_one_vector_kernel_bit_for_bit() {
         if !Isa::Avx2Fma.is_available() {
-            // straight to the process's stderr (libtest captures eprintln! of a passing test)
-            use std::io::Write;
-            let _ = writeln!(
-                std::io::stderr(),
-                "\n*** SKIPPED avx2_generator_equals_the_one_vector_kernel_bit_for_bit: this CPU \
-                 lacks AVX2+FMA ***\n"
+            fireflakes_base::skipped(
+                "avx2_generator_equals_the_one_vector_kernel_bit_for_bit",
+                "this CPU lacks AVX2+FMA",
             );
             return;
         }
@@ -1106,12 +1145,9 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     fn avx2_layer_equals_the_sample_major_kernel_bit_for_bit() {
         if !Isa::Avx2Fma.is_available() {
-            // straight to the process's stderr (libtest captures eprintln! of a passing test)
-            use std::io::Write;
-            let _ = writeln!(
-                std::io::stderr(),
-                "\n*** SKIPPED avx2_layer_equals_the_sample_major_kernel_bit_for_bit: this CPU \
-                 lacks AVX2+FMA ***\n"
+            fireflakes_base::skipped(
+                "avx2_layer_equals_the_sample_major_kernel_bit_for_bit",
+                "this CPU lacks AVX2+FMA",
             );
             return;
         }
@@ -1154,11 +1190,9 @@ mod tests {
     #[test]
     fn avx512_and_avx2_give_the_same_bits() {
         if !(Isa::Avx512.is_available() && Isa::Avx2Fma.is_available()) {
-            // straight to the process's stderr (libtest captures eprintln! of a passing test)
-            use std::io::Write;
-            let _ = writeln!(
-                std::io::stderr(),
-                "\n*** SKIPPED avx512_and_avx2_give_the_same_bits: this CPU lacks AVX-512 or AVX2 ***\n"
+            fireflakes_base::skipped(
+                "avx512_and_avx2_give_the_same_bits",
+                "this CPU lacks AVX-512 or AVX2",
             );
             return;
         }
@@ -1190,7 +1224,10 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     fn amx_tiles_input_equals_the_f32_input_path() {
         if !Isa::Amx.is_available() {
-            eprintln!("NOTE: this CPU/OS has no AMX-BF16: run_tiles is not tested here");
+            fireflakes_base::skipped(
+                "amx_tiles_input_equals_the_f32_input_path",
+                "this CPU/OS has no AMX-BF16 (run_tiles is not tested here)",
+            );
             return;
         }
         for dims in [
@@ -1244,7 +1281,10 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     fn amx_non_finite_samples_stay_in_their_row() {
         if !Isa::Amx.is_available() {
-            eprintln!("NOTE: this CPU/OS has no AMX-BF16: the AMX path is not tested here");
+            fireflakes_base::skipped(
+                "amx_non_finite_samples_stay_in_their_row",
+                "this CPU/OS has no AMX-BF16",
+            );
             return;
         }
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
@@ -1306,7 +1346,10 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     fn amx_path_matches_its_bf16_model_and_scalar_within_bounds() {
         if !Isa::Amx.is_available() {
-            eprintln!("NOTE: this CPU/OS has no AMX-BF16: the AMX path is not tested here");
+            fireflakes_base::skipped(
+                "amx_path_matches_its_bf16_model_and_scalar_within_bounds",
+                "this CPU/OS has no AMX-BF16",
+            );
             return;
         }
         for dims in [
