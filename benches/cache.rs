@@ -30,7 +30,7 @@ fn flakes(n: usize) -> Flakes {
 }
 
 const SIZES: [usize; 2] = [100_000, 1_000_000];
-const EXTS: [&str; 7] = [
+const EXTS: [&str; 8] = [
     "bgeo",
     "bgeo.gz",
     "geo",
@@ -38,9 +38,10 @@ const EXTS: [&str; 7] = [
     "ply",
     "ascii.ply",
     "usda",
+    "vdb",
 ];
 
-#[divan::bench(args = SIZES, consts = [0, 1, 2, 3, 4, 5, 6], sample_count = 10, sample_size = 1)]
+#[divan::bench(args = SIZES, consts = [0, 1, 2, 3, 4, 5, 6, 7], sample_count = 10, sample_size = 1)]
 fn write<const FMT: usize>(b: Bencher, n: usize) {
     let f = flakes(n);
     let dir = tempfile::tempdir().unwrap();

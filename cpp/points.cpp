@@ -8,11 +8,19 @@
 #include <openvdb/points/PointCount.h>
 #include <openvdb/points/PointDataGrid.h>
 #include <openvdb/tools/PointIndexGrid.h>
+#include <openvdb/tree/LeafManager.h>
+#include <tbb/parallel_for.h>
 
 namespace ffvdb {
 
 using namespace openvdb;
 
+// The values `at(i)` of one attribute (at descriptor position `pos`) for the points of `leaf`,
+// in the order of the index leaf's `indices` (the order createPointDataGrid gave the leaf's
+// points), then compacted: what OpenVDB's PopulateAttributeOp does, without its write handle's
+// indirect call per value.
+// OpenVDB's own way, one populateAttribute per attribute from a copy of its column: the
+// reference the fused pass below is tested against (the same file bytes).
 template <typename T, typename Src>
 static void populate(points::PointDataTree &tree, const tools::PointIndexTree &index,
                      const std::string &name, const Src &src) {
@@ -23,7 +31,48 @@ static void populate(points::PointDataTree &tree, const tools::PointIndexTree &i
                               points::PointAttributeVector<T>>(tree, index, name, wrap);
 }
 
-void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const PointsC &p) {
+static void populate_reference(points::PointDataTree &tree, const tools::PointIndexTree &itree,
+                               const PointsC &p) {
+    size_t n = p.px.size();
+    std::vector<Vec3f> vel(n);
+    for (size_t i = 0; i < n; ++i) vel[i] = Vec3f(p.vx[i], p.vy[i], p.vz[i]);
+    populate<Vec3f>(tree, itree, "v", vel);
+    populate<int32_t>(tree, itree, "id", p.id);
+    populate<float>(tree, itree, "age", p.age);
+    populate<float>(tree, itree, "life", p.life);
+    populate<float>(tree, itree, "pscale", p.pscale);
+    populate<float>(tree, itree, "temperature", p.temperature);
+    if (!p.orient.empty()) {
+        std::vector<math::Quats> q(n);
+        for (size_t i = 0; i < n; ++i)
+            q[i] = math::Quats(p.orient[4 * i], p.orient[4 * i + 1], p.orient[4 * i + 2], p.orient[4 * i + 3]);
+        populate<math::Quats>(tree, itree, "orient", q);
+    }
+    if (!p.w.empty()) {
+        std::vector<Vec3f> wv(n);
+        for (size_t i = 0; i < n; ++i) wv[i] = Vec3f(p.w[3 * i], p.w[3 * i + 1], p.w[3 * i + 2]);
+        populate<Vec3f>(tree, itree, "w", wv);
+    }
+    if (!p.cd.empty()) {
+        std::vector<Vec3f> cv(n);
+        for (size_t i = 0; i < n; ++i) cv[i] = Vec3f(p.cd[3 * i], p.cd[3 * i + 1], p.cd[3 * i + 2]);
+        populate<Vec3f>(tree, itree, "Cd", cv);
+    }
+    if (!p.ash.empty()) populate<int32_t>(tree, itree, "ash", p.ash);
+    if (!p.stuck.empty()) populate<int32_t>(tree, itree, "stuck", p.stuck);
+}
+
+template <typename T, typename LeafT, typename IndexArrayT, typename At>
+static void fill(LeafT &leaf, size_t pos, const IndexArrayT &indices, const At &at) {
+    auto *typed = dynamic_cast<points::TypedAttributeArray<T> *>(&leaf.attributeArray(pos));
+    if (!typed) throw std::runtime_error("invalid: an appended attribute has another type (internal error)");
+    typed->expand();
+    Index k = 0;
+    for (const Index64 i : indices) typed->setUnsafe(k++, at(i));
+    typed->compact();
+}
+
+void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const PointsC &p, bool reference) {
     std::string name = s(name_);
     guarded("points grid '" + name + "'", [&] {
         size_t n = p.px.size();
@@ -37,46 +86,73 @@ void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const P
             throw std::runtime_error("invalid: points grid '" + name + "': ember attribute lengths differ");
         if (!(voxel_size > 0.0) || !std::isfinite(voxel_size))
             throw std::runtime_error("invalid: points grid '" + name + "': voxel size must be > 0");
-        std::vector<Vec3f> pos(n), vel(n);
-        for (size_t i = 0; i < n; ++i) {
-            pos[i] = Vec3f(p.px[i], p.py[i], p.pz[i]);
-            vel[i] = Vec3f(p.vx[i], p.vy[i], p.vz[i]);
-        }
+        std::vector<Vec3f> pos(n);
+        const float *px = p.px.data(), *py = p.py.data(), *pz = p.pz.data();
+        for (size_t i = 0; i < n; ++i) pos[i] = Vec3f(px[i], py[i], pz[i]);
         points::PointAttributeVector<Vec3f> pw(pos);
         math::Transform::Ptr xf = math::Transform::createLinearTransform(voxel_size);
         auto index = tools::createPointIndexGrid<tools::PointIndexGrid>(pw, *xf);
         auto g = points::createPointDataGrid<points::NullCodec, points::PointDataGrid>(*index, pw, *xf);
         auto &tree = g->tree();
         const auto &itree = index->tree();
-        {
-            points::appendAttribute<Vec3f>(tree, "v");
-            points::PointAttributeVector<Vec3f> vw(vel);
-            points::populateAttribute<points::PointDataTree, tools::PointIndexTree,
-                                      points::PointAttributeVector<Vec3f>>(tree, itree, "v", vw);
+        if (reference) {
+            populate_reference(tree, itree, p);
+            g->setName(name);
+            w.impl->grids.push_back(g);
+            return;
         }
-        populate<int32_t>(tree, itree, "id", p.id);
-        populate<float>(tree, itree, "age", p.age);
-        populate<float>(tree, itree, "life", p.life);
-        populate<float>(tree, itree, "pscale", p.pscale);
-        populate<float>(tree, itree, "temperature", p.temperature);
-        if (!p.orient.empty()) {
-            std::vector<math::Quats> q(n);
-            for (size_t i = 0; i < n; ++i)
-                q[i] = math::Quats(p.orient[4 * i], p.orient[4 * i + 1], p.orient[4 * i + 2], p.orient[4 * i + 3]);
-            populate<math::Quats>(tree, itree, "orient", q);
+        // the attributes appended in this order (the descriptor's), then every leaf filled
+        // with all of them in one parallel pass over the leaves: populateAttribute walks the
+        // index tree once per attribute (eleven times with the ember attributes), and went
+        // through copies of every column; the file's bytes are the same
+        const char *fnames[4] = {"age", "life", "pscale", "temperature"};
+        const bool has_q = !p.orient.empty(), has_w = !p.w.empty(), has_cd = !p.cd.empty(),
+                   has_ash = !p.ash.empty(), has_stuck = !p.stuck.empty();
+        points::appendAttribute<Vec3f>(tree, "v");
+        points::appendAttribute<int32_t>(tree, "id");
+        for (const char *nm : fnames) points::appendAttribute<float>(tree, nm);
+        if (has_q) points::appendAttribute<math::Quats>(tree, "orient");
+        if (has_w) points::appendAttribute<Vec3f>(tree, "w");
+        if (has_cd) points::appendAttribute<Vec3f>(tree, "Cd");
+        if (has_ash) points::appendAttribute<int32_t>(tree, "ash");
+        if (has_stuck) points::appendAttribute<int32_t>(tree, "stuck");
+        tree::LeafManager<points::PointDataTree> leaves(tree);
+        if (leaves.leafCount() > 0) {
+            const auto &desc = leaves.leaf(0).attributeSet().descriptor();
+            auto at = [&](const char *nm) { return desc.find(nm); };
+            const size_t pv = at("v"), pid = at("id"), pq = at("orient"), pw = at("w"), pcd = at("Cd"),
+                         pash = at("ash"), pstuck = at("stuck");
+            size_t pf[4];
+            for (int k = 0; k < 4; ++k) pf[k] = at(fnames[k]);
+            const float *vx = p.vx.data(), *vy = p.vy.data(), *vz = p.vz.data();
+            const int32_t *id = p.id.data(), *ash = p.ash.data(), *stuck = p.stuck.data();
+            const float *fsrc[4] = {p.age.data(), p.life.data(), p.pscale.data(), p.temperature.data()};
+            const float *q = p.orient.data(), *wv = p.w.data(), *cd = p.cd.data();
+            using Range = tree::LeafManager<points::PointDataTree>::LeafRange;
+            tbb::parallel_for(leaves.leafRange(), [&](const Range &r) {
+                for (auto leaf = r.begin(); leaf; ++leaf) {
+                    const auto *il = itree.probeConstLeaf(leaf->origin());
+                    if (!il) continue;
+                    const auto &ix = il->indices();
+                    fill<Vec3f>(*leaf, pv, ix, [&](Index64 i) { return Vec3f(vx[i], vy[i], vz[i]); });
+                    fill<int32_t>(*leaf, pid, ix, [&](Index64 i) { return id[i]; });
+                    for (int k = 0; k < 4; ++k) {
+                        const float *src = fsrc[k];
+                        fill<float>(*leaf, pf[k], ix, [&](Index64 i) { return src[i]; });
+                    }
+                    if (has_q)
+                        fill<math::Quats>(*leaf, pq, ix, [&](Index64 i) {
+                            return math::Quats(q[4 * i], q[4 * i + 1], q[4 * i + 2], q[4 * i + 3]);
+                        });
+                    if (has_w)
+                        fill<Vec3f>(*leaf, pw, ix, [&](Index64 i) { return Vec3f(wv[3 * i], wv[3 * i + 1], wv[3 * i + 2]); });
+                    if (has_cd)
+                        fill<Vec3f>(*leaf, pcd, ix, [&](Index64 i) { return Vec3f(cd[3 * i], cd[3 * i + 1], cd[3 * i + 2]); });
+                    if (has_ash) fill<int32_t>(*leaf, pash, ix, [&](Index64 i) { return ash[i]; });
+                    if (has_stuck) fill<int32_t>(*leaf, pstuck, ix, [&](Index64 i) { return stuck[i]; });
+                }
+            });
         }
-        if (!p.w.empty()) {
-            std::vector<Vec3f> wv(n);
-            for (size_t i = 0; i < n; ++i) wv[i] = Vec3f(p.w[3 * i], p.w[3 * i + 1], p.w[3 * i + 2]);
-            populate<Vec3f>(tree, itree, "w", wv);
-        }
-        if (!p.cd.empty()) {
-            std::vector<Vec3f> cv(n);
-            for (size_t i = 0; i < n; ++i) cv[i] = Vec3f(p.cd[3 * i], p.cd[3 * i + 1], p.cd[3 * i + 2]);
-            populate<Vec3f>(tree, itree, "Cd", cv);
-        }
-        if (!p.ash.empty()) populate<int32_t>(tree, itree, "ash", p.ash);
-        if (!p.stuck.empty()) populate<int32_t>(tree, itree, "stuck", p.stuck);
         g->setName(name);
         w.impl->grids.push_back(g);
     });

@@ -89,7 +89,7 @@ std::unique_ptr<std::string> writer_encode(VdbWriter &w, rust::Str display_name,
                                            rust::Slice<const MetaIn> file_meta);
 
 // points.cpp
-void writer_add_points(VdbWriter &w, rust::Str name, double voxel_size, const PointsC &pts);
+void writer_add_points(VdbWriter &w, rust::Str name, double voxel_size, const PointsC &pts, bool reference);
 PointsC read_points_grid(VdbFile &f, rust::Str grid);
 
 } // namespace ffvdb

@@ -250,6 +250,7 @@ pub(crate) mod ffi {
             name: &str,
             voxel_size: f64,
             pts: &PointsC,
+            reference: bool,
         ) -> Result<()>;
         fn read_points_grid(f: Pin<&mut VdbFile>, grid: &str) -> Result<PointsC>;
     }

@@ -102,7 +102,10 @@ pub use list::{
     file_metadata, file_stats, fill_avx2_available, list_grids, read_grid_dense_direct,
     read_grid_dense_kernel, write_decoder_cases, FillKernel,
 };
-pub use points::{point_attributes, read_points, read_points_with_attributes, write_points};
+pub use points::{
+    point_attributes, read_points, read_points_with_attributes, write_points,
+    write_points_reference,
+};
 use read::grid_list;
 pub use read::{frame_box, read_frame, read_frame_reusing, roles, Roles};
 use write::finish;

@@ -16,6 +16,30 @@ pub fn write_points(
     metadata: &[(String, MetaValue)],
     with_cd: bool,
 ) -> Result<()> {
+    write_points_with(path, flakes, voxel_size, metadata, with_cd, false)
+}
+
+/// [`write_points`] through OpenVDB's `populateAttribute`, one pass per attribute (what the
+/// writer did before its fused pass): tests compare the two files byte for byte.
+#[doc(hidden)]
+pub fn write_points_reference(
+    path: &Path,
+    flakes: &Flakes,
+    voxel_size: f64,
+    metadata: &[(String, MetaValue)],
+    with_cd: bool,
+) -> Result<()> {
+    write_points_with(path, flakes, voxel_size, metadata, with_cd, true)
+}
+
+fn write_points_with(
+    path: &Path,
+    flakes: &Flakes,
+    voxel_size: f64,
+    metadata: &[(String, MetaValue)],
+    with_cd: bool,
+    reference: bool,
+) -> Result<()> {
     path_str(path)?;
     if !flakes.check() {
         return Err(Error::invalid(
@@ -61,7 +85,7 @@ pub fn write_points(
         // scoped: `finish` takes the lock again (std's RwLock is not reentrant: a nested read
         // behind a waiting writer deadlocks)
         let _g = vdb_shared();
-        ffi::writer_add_points(w.pin_mut(), "flakes", voxel_size, &pts)
+        ffi::writer_add_points(w.pin_mut(), "flakes", voxel_size, &pts, reference)
             .map_err(|e| map_err(path, e))?;
     }
     finish(path, w, metadata)

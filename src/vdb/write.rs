@@ -101,20 +101,63 @@ const UUID_LEN: usize = 36;
 /// A UUID for a .vdb file derived from its content (every byte but the UUID field): identical
 /// grids and metadata give identical files, any difference gives a different UUID (OpenVDB
 /// writes a random one per write, which made every output differ between identical runs).
-/// Formatted like a version-8 ("custom") RFC 9562 UUID: two FNV-1a 64 hashes with different
-/// offsets, version nibble 8, variant bits 10.
+/// Formatted like a version-8 ("custom") RFC 9562 UUID: 128 bits of a four-lane multiply–rotate
+/// hash over the little-endian 8-byte words of `head` and of `tail` (each zero-padded to 32
+/// bytes), with both lengths, through the MurmurHash3 finaliser; version nibble 8, variant bits
+/// 10. Not cryptographic (it names a file, it does not authenticate one). The lanes are
+/// independent, so it runs at several bytes per cycle: the byte-serial FNV-1a it replaced took
+/// 16 % of a 1M-point VDB write (two passes over 34 MB at one byte per 4 cycles).
 pub fn content_uuid(head: &[u8], tail: &[u8]) -> [u8; UUID_LEN] {
-    let fnv = |seed: u64| {
-        let mut h = seed;
-        for &b in head.iter().chain(tail) {
-            h ^= b as u64;
-            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    const K: [u64; 4] = [
+        0x9e37_79b9_7f4a_7c15,
+        0xc2b2_ae3d_27d4_eb4f,
+        0x1656_67b1_9e37_79f9,
+        0xd6e8_feb8_6659_fd93,
+    ];
+    fn block(s: &mut [u64; 4], b: &[u8]) {
+        for (i, h) in s.iter_mut().enumerate() {
+            let w = u64::from_le_bytes(b[8 * i..8 * i + 8].try_into().expect("8 bytes"));
+            *h = (*h ^ w).wrapping_mul(K[i]).rotate_left(29);
         }
-        h
-    };
+    }
+    fn absorb(s: &mut [u64; 4], data: &[u8]) {
+        let mut chunks = data.chunks_exact(32);
+        for c in &mut chunks {
+            block(s, c);
+        }
+        let r = chunks.remainder();
+        if !r.is_empty() {
+            let mut b = [0u8; 32];
+            b[..r.len()].copy_from_slice(r);
+            block(s, &b);
+        }
+    }
+    // MurmurHash3's fmix64
+    fn fmix(mut k: u64) -> u64 {
+        k ^= k >> 33;
+        k = k.wrapping_mul(0xff51_afd7_ed55_8ccd);
+        k ^= k >> 33;
+        k = k.wrapping_mul(0xc4ce_b9fe_1a85_ec53);
+        k ^ (k >> 33)
+    }
+    let mut s = [
+        0x243f_6a88_85a3_08d3u64,
+        0x1319_8a2e_0370_7344,
+        0xa409_3822_299f_31d0,
+        0x082e_fa98_ec4e_6c89,
+    ];
+    absorb(&mut s, head);
+    let mid = s;
+    absorb(&mut s, tail);
+    // the lengths (the zero padding of a partial block is not content) and where head ends
+    let (lh, lt) = (head.len() as u64, tail.len() as u64);
+    let x = fmix(s[0] ^ s[1].rotate_left(17) ^ lh.wrapping_mul(K[0]) ^ mid[2]);
+    let y = fmix(s[2] ^ s[3].rotate_left(41) ^ lt.wrapping_mul(K[1]) ^ mid[3]);
+    let hi = fmix(x ^ y.rotate_left(23) ^ s[3]);
+    let lo = fmix(y ^ x.rotate_left(47) ^ s[1]);
     let mut bytes = [0u8; 16];
-    bytes[..8].copy_from_slice(&fnv(0xcbf2_9ce4_8422_2325).to_be_bytes());
-    bytes[8..].copy_from_slice(&fnv(0x6c62_272e_07bb_0142).to_be_bytes());
+    bytes[..8].copy_from_slice(&hi.to_be_bytes());
+    bytes[8..].copy_from_slice(&lo.to_be_bytes());
     bytes[6] = (bytes[6] & 0x0f) | 0x80;
     bytes[8] = (bytes[8] & 0x3f) | 0x80;
     let hex = b"0123456789abcdef";
@@ -229,4 +272,66 @@ pub fn write_fire_frame(path: &Path, frame: &FireFrame, opts: &WriteOptions) -> 
         return write_grids(path, &grids, opts);
     }
     write_grids(path, &grids, opts)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn text(u: &[u8; UUID_LEN]) -> String {
+        String::from_utf8(u.to_vec()).unwrap()
+    }
+
+    /// The same content gives the same UUID; one bit changed anywhere (in the whole blocks, the
+    /// zero-padded last block, head or tail), a byte moved across the head/tail boundary, or a
+    /// zero byte appended (what the padding would hide) gives another; every UUID has the
+    /// RFC 9562 shape with version 8 and variant 10.
+    #[test]
+    fn content_uuids_follow_every_byte() {
+        let mut r = 0x2545_f491_4f6c_dd1du64;
+        let data: Vec<u8> = (0..301)
+            .map(|_| {
+                r ^= r << 13;
+                r ^= r >> 7;
+                r ^= r << 17;
+                r as u8
+            })
+            .collect();
+        let (head, tail) = data.split_at(UUID_AT);
+        let base = content_uuid(head, tail);
+        assert_eq!(base, content_uuid(head, tail));
+        let t = text(&base);
+        assert_eq!(t.len(), 36);
+        for (i, c) in t.chars().enumerate() {
+            if matches!(i, 8 | 13 | 18 | 23) {
+                assert_eq!(c, '-', "{t}");
+            } else {
+                assert!(c.is_ascii_hexdigit() && !c.is_ascii_uppercase(), "{t}");
+            }
+        }
+        assert_eq!(&t[14..15], "8", "{t}");
+        assert!("89ab".contains(&t[19..20]), "{t}");
+        let mut seen = std::collections::HashSet::new();
+        seen.insert(base);
+        for at in 0..data.len() {
+            for bit in [0u8, 3, 7] {
+                let mut d = data.clone();
+                d[at] ^= 1 << bit;
+                let (h, t) = d.split_at(UUID_AT);
+                assert!(seen.insert(content_uuid(h, t)), "byte {at} bit {bit}");
+            }
+        }
+        // the same bytes split elsewhere, and zeros appended to either part
+        for cut in [0, 1, UUID_AT - 1, UUID_AT + 1, 32, 64, data.len()] {
+            let (h, t) = data.split_at(cut);
+            assert!(seen.insert(content_uuid(h, t)), "cut {cut}");
+        }
+        let mut h0 = head.to_vec();
+        h0.push(0);
+        assert!(seen.insert(content_uuid(&h0, tail)));
+        let mut t0 = tail.to_vec();
+        t0.push(0);
+        assert!(seen.insert(content_uuid(head, &t0)));
+        assert!(seen.insert(content_uuid(&[], &[])));
+    }
 }

@@ -659,3 +659,48 @@ print(json.dumps({"type": str(q.GetTypeName()), "interp": q.GetInterpolation(), 
     assert_eq!(j["ash"], serde_json::json!([0, 1, 0]));
     assert_eq!(j["stuck"], serde_json::json!([0, 0, 1]));
 }
+
+/// The VDB points writer fills every attribute in one parallel pass over the leaves; OpenVDB's
+/// `populateAttribute` (one pass per attribute, the writer before) gives the same file, byte
+/// for byte: with and without the ember columns and Cd, for 0, 1 and 20 000 points (many
+/// leaves, points of one voxel in input order) and with constant columns (compacted to uniform
+/// arrays), at two voxel sizes.
+#[test]
+fn the_fused_vdb_points_writer_writes_openvdbs_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut constant = ember_sample(2000);
+    constant.pscale.iter_mut().for_each(|s| *s = 0.004);
+    constant
+        .state
+        .as_mut()
+        .unwrap()
+        .iter_mut()
+        .for_each(|b| *b = 0);
+    let cases: [(&str, Flakes, bool, f64); 7] = [
+        ("empty", sample(0), false, 0.1),
+        ("one", sample(1), true, 0.1),
+        ("plain", sample(20_000), false, 0.05),
+        ("plain_cd", sample(20_000), true, 0.5),
+        ("ember", ember_sample(20_000), false, 0.05),
+        ("ember_cd", ember_sample(20_000), true, 0.013),
+        ("constant", constant, true, 0.05),
+    ];
+    for (name, f, cd, voxel) in cases {
+        let a = dir.path().join(format!("{name}.fused.vdb"));
+        let b = dir.path().join(format!("{name}.reference.vdb"));
+        let meta = [("frame".to_string(), fireflakes::vdb::MetaValue::Int(7))];
+        fireflakes::vdb::write_points(&a, &f, voxel, &meta, cd).unwrap();
+        fireflakes::vdb::write_points_reference(&b, &f, voxel, &meta, cd).unwrap();
+        let (x, y) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+        assert_eq!(x.len(), y.len(), "{name}");
+        assert!(
+            x == y,
+            "{name}: the files differ at byte {:?}",
+            x.iter().zip(&y).position(|(p, q)| p != q)
+        );
+        if !f.is_empty() {
+            let back = cache::read(&a).unwrap();
+            assert_eq!(back.len(), f.len(), "{name}");
+        }
+    }
+}
