@@ -113,6 +113,48 @@ struct MemoryArchive : public io::Archive {
         this->write(os, grids, /*seekable=*/true, meta);
     }
 };
+
+// A seekable output buffer that is a std::string (the archive seeks back to patch each grid's
+// offsets): the encoded file is handed over by a move. An ostringstream's str() copied it (a
+// second copy of the file at the writer's peak: 34 MB for a frame of 1M VDB points).
+class StringOut : public std::streambuf {
+  public:
+    std::string data;
+
+  protected:
+    std::streamsize xsputn(const char *p, std::streamsize n) override {
+        put(p, size_t(n));
+        return n;
+    }
+    int_type overflow(int_type c) override {
+        if (!traits_type::eq_int_type(c, traits_type::eof())) {
+            char ch = traits_type::to_char_type(c);
+            put(&ch, 1);
+        }
+        return traits_type::not_eof(c);
+    }
+    pos_type seekoff(off_type off, std::ios_base::seekdir dir, std::ios_base::openmode which) override {
+        if (!(which & std::ios_base::out)) return pos_type(off_type(-1));
+        off_type base = dir == std::ios_base::beg ? 0 : dir == std::ios_base::cur ? off_type(at) : off_type(data.size());
+        off_type to = base + off;
+        if (to < 0 || to > off_type(data.size())) return pos_type(off_type(-1));
+        at = size_t(to);
+        return pos_type(to);
+    }
+    pos_type seekpos(pos_type to, std::ios_base::openmode which) override {
+        return seekoff(off_type(to), std::ios_base::beg, which);
+    }
+
+  private:
+    size_t at = 0;
+    void put(const char *p, size_t n) {
+        // over what is there (a patch after a seek back), then appended
+        size_t over = std::min(n, data.size() - at);
+        if (over) data.replace(at, over, p, over);
+        if (n > over) data.append(p + over, n - over);
+        at += n;
+    }
+};
 } // namespace
 
 std::unique_ptr<std::string> writer_encode(VdbWriter &w, rust::Str display_name,
@@ -126,11 +168,12 @@ std::unique_ptr<std::string> writer_encode(VdbWriter &w, rust::Str display_name,
         archive.setCompression(comp);
         MetaMap m;
         put_meta(m, file_meta);
-        std::ostringstream os(std::ios_base::out | std::ios_base::binary);
+        StringOut buf;
+        std::ostream os(&buf);
         GridCPtrVec grids(w.impl->grids.begin(), w.impl->grids.end());
         archive.encode(os, grids, m);
         if (!os) throw std::runtime_error("invalid: encoding the file failed (stream error)");
-        return std::make_unique<std::string>(os.str());
+        return std::make_unique<std::string>(std::move(buf.data));
     });
 }
 
