@@ -169,6 +169,12 @@ std::unique_ptr<std::string> writer_encode(VdbWriter &w, rust::Str display_name,
         MetaMap m;
         put_meta(m, file_meta);
         StringOut buf;
+        // room for the grids' uncompressed size up front: growing by doubling held the old and
+        // the new buffer at once (up to three times the file at the writer's peak) and copied
+        // it; the pages of the reserve that the file does not reach are never touched
+        size_t room = size_t(1) << 20;
+        for (const auto &g : w.impl->grids) room += size_t(g->memUsage());
+        buf.data.reserve(room);
         std::ostream os(&buf);
         GridCPtrVec grids(w.impl->grids.begin(), w.impl->grids.end());
         archive.encode(os, grids, m);

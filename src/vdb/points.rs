@@ -88,6 +88,9 @@ fn write_points_with(
         ffi::writer_add_points(w.pin_mut(), "flakes", voxel_size, &pts, reference)
             .map_err(|e| map_err(path, e))?;
     }
+    // the grid holds its own copy now: the columns are not kept through the encoding (the
+    // writer's peak)
+    drop(pts);
     finish(path, w, metadata)
 }
 
