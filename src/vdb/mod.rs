@@ -103,8 +103,7 @@ pub use list::{
     read_grid_dense_kernel, write_decoder_cases, FillKernel,
 };
 pub use points::{
-    point_attributes, read_points, read_points_with_attributes, write_points,
-    write_points_reference,
+    point_attributes, read_points, read_points_with_attributes, write_points, write_points_with,
 };
 use read::grid_list;
 pub use read::{frame_box, read_frame, read_frame_reusing, roles, Roles};

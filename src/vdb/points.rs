@@ -19,20 +19,11 @@ pub fn write_points(
     write_points_with(path, flakes, voxel_size, metadata, with_cd, false)
 }
 
-/// [`write_points`] through OpenVDB's `populateAttribute`, one pass per attribute (what the
-/// writer did before its fused pass): tests compare the two files byte for byte.
+/// [`write_points`], or with `reference` through OpenVDB's `populateAttribute`, one pass per
+/// attribute (what the writer did before its fused pass): tests compare the two files byte for
+/// byte.
 #[doc(hidden)]
-pub fn write_points_reference(
-    path: &Path,
-    flakes: &Flakes,
-    voxel_size: f64,
-    metadata: &[(String, MetaValue)],
-    with_cd: bool,
-) -> Result<()> {
-    write_points_with(path, flakes, voxel_size, metadata, with_cd, true)
-}
-
-fn write_points_with(
+pub fn write_points_with(
     path: &Path,
     flakes: &Flakes,
     voxel_size: f64,

@@ -690,7 +690,7 @@ fn the_fused_vdb_points_writer_writes_openvdbs_bytes() {
         let b = dir.path().join(format!("{name}.reference.vdb"));
         let meta = [("frame".to_string(), fireflakes::vdb::MetaValue::Int(7))];
         fireflakes::vdb::write_points(&a, &f, voxel, &meta, cd).unwrap();
-        fireflakes::vdb::write_points_reference(&b, &f, voxel, &meta, cd).unwrap();
+        fireflakes::vdb::write_points_with(&b, &f, voxel, &meta, cd, true).unwrap();
         let (x, y) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
         assert_eq!(x.len(), y.len(), "{name}");
         assert!(
