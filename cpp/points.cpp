@@ -15,10 +15,6 @@ namespace ffvdb {
 
 using namespace openvdb;
 
-// The values `at(i)` of one attribute (at descriptor position `pos`) for the points of `leaf`,
-// in the order of the index leaf's `indices` (the order createPointDataGrid gave the leaf's
-// points), then compacted: what OpenVDB's PopulateAttributeOp does, without its write handle's
-// indirect call per value.
 // OpenVDB's own way, one populateAttribute per attribute from a copy of its column: the
 // reference the fused pass below is tested against (the same file bytes).
 template <typename T, typename Src>
@@ -62,6 +58,10 @@ static void populate_reference(points::PointDataTree &tree, const tools::PointIn
     if (!p.stuck.empty()) populate<int32_t>(tree, itree, "stuck", p.stuck);
 }
 
+// The values `at(i)` of one attribute (at descriptor position `pos`) for the points of `leaf`,
+// in the order of the index leaf's `indices` (the order createPointDataGrid gave the leaf's
+// points), then compacted: what OpenVDB's PopulateAttributeOp does, without its write handle's
+// indirect call per value.
 template <typename T, typename LeafT, typename IndexArrayT, typename At>
 static void fill(LeafT &leaf, size_t pos, const IndexArrayT &indices, const At &at) {
     auto *typed = dynamic_cast<points::TypedAttributeArray<T> *>(&leaf.attributeArray(pos));
