@@ -215,6 +215,9 @@ struct Refused : std::runtime_error {
     using std::runtime_error::runtime_error;
 };
 
+// where the validation's fold of a points grid's values goes (volatile: the reads stay)
+volatile uint64_t fold_sink = 0;
+
 GridBase::Ptr server_grid(Server &sv, const std::string &name) {
     if (!sv.file) throw std::runtime_error("invalid: no file open in the isolated reader");
     for (auto &g : *sv.meta)
@@ -361,7 +364,7 @@ void serve_one(Server &sv, const std::string &req) {
             // parent will read it (its descriptor and arrays), here first
             guarded(sv.path + ": grid '" + m->getName() + "'", [&] {
                 GridBase::Ptr g = server_grid(sv, m->getName());
-                if (auto pg = gridPtrCast<points::PointDataGrid>(g)) (void)points_of(*pg, sv.path, m->getName());
+                if (auto pg = gridPtrCast<points::PointDataGrid>(g)) fold_sink = fold_sink + check_points(*pg, sv.path, m->getName());
             });
         }
         rep.u8(0);

@@ -9,6 +9,7 @@
 #include <openvdb/points/PointDataGrid.h>
 #include <openvdb/tools/PointIndexGrid.h>
 #include <openvdb/tree/LeafManager.h>
+#include <cstring>
 #include <tbb/parallel_for.h>
 
 namespace ffvdb {
@@ -171,8 +172,39 @@ static void check_descriptor(const points::AttributeSet &set, const std::string 
                                      std::to_string(std::min(desc.size(), set.size())) + " attributes (corrupt)");
 }
 
-PointsC points_of(const points::PointDataGrid &pg, const std::string &path, const std::string &grid) {
-    PointsC out;
+// A column that keeps nothing: it folds every value it is given into one word, so the reads
+// that fill a real column all happen (the isolated reader's validation: the extraction without
+// its copy of the points).
+struct Fold {
+    uint64_t *acc;
+    bool any = false;
+    void push_back(float v) {
+        uint32_t b;
+        std::memcpy(&b, &v, 4);
+        add(b);
+    }
+    void push_back(int32_t v) { add(uint32_t(v)); }
+    void push_back(const rust::String &v) { add(v.size()); }
+    bool empty() const { return !any; }
+
+  private:
+    void add(uint64_t b) {
+        any = true;
+        *acc += b;
+    }
+};
+
+struct PointsFold {
+    uint64_t acc = 0;
+    Fold px{&acc}, py{&acc}, pz{&acc}, vx{&acc}, vy{&acc}, vz{&acc}, temperature{&acc}, age{&acc}, life{&acc},
+        pscale{&acc}, id{&acc}, orient{&acc}, w{&acc}, ash{&acc}, stuck{&acc}, cd{&acc}, attributes{&acc},
+        attribute_types{&acc};
+};
+
+// The extraction into `out`: a PointsC (the points) or a PointsFold (the same reads, nothing kept).
+template <typename Out>
+static void points_into(const points::PointDataGrid &pg, const std::string &path, const std::string &grid,
+                        Out &out) {
     const auto &xf = pg.transform();
     for (auto leaf = pg.constTree().cbeginLeaf(); leaf; ++leaf) {
         check_descriptor(leaf->attributeSet(), path, grid);
@@ -218,7 +250,7 @@ PointsC points_of(const points::PointDataGrid &pg, const std::string &path, cons
                 throw std::runtime_error("notsupported: " + path + ": grid '" + grid + "': attribute " + fnames[k] + " has type " + desc.valueType(ai));
             fh[k].reset(new points::AttributeHandle<float>(leaf->constAttributeArray(ai)));
         }
-        rust::Vec<float> *fouts[4] = {&out.age, &out.life, &out.pscale, &out.temperature};
+        decltype(&out.age) fouts[4] = {&out.age, &out.life, &out.pscale, &out.temperature};
         // ember attributes: present in every leaf of a grid we wrote (one descriptor)
         std::unique_ptr<points::AttributeHandle<math::Quats>> qh;
         std::unique_ptr<points::AttributeHandle<Vec3f>> wh;
@@ -300,7 +332,18 @@ PointsC points_of(const points::PointDataGrid &pg, const std::string &path, cons
             if (sh) out.stuck.push_back(sh->get(i));
         }
     }
+}
+
+PointsC points_of(const points::PointDataGrid &pg, const std::string &path, const std::string &grid) {
+    PointsC out;
+    points_into(pg, path, grid, out);
     return out;
+}
+
+uint64_t check_points(const points::PointDataGrid &pg, const std::string &path, const std::string &grid) {
+    PointsFold fold;
+    points_into(pg, path, grid, fold);
+    return fold.acc;
 }
 
 PointsC read_points_grid(VdbFile &vf, rust::Str grid_) {
