@@ -16,6 +16,10 @@ namespace ffvdb {
 
 using namespace openvdb;
 
+// The float attributes a flake has, in the order the writer appends them and the reader's columns
+// (age, life, pscale, temperature) take them.
+static const char *const FLOAT_ATTRS[4] = {"age", "life", "pscale", "temperature"};
+
 // OpenVDB's own way, one populateAttribute per attribute from a copy of its column: the
 // reference the fused pass below is tested against (the same file bytes).
 template <typename T, typename Src>
@@ -106,12 +110,11 @@ void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const P
         // with all of them in one parallel pass over the leaves: populateAttribute walks the
         // index tree once per attribute (eleven times with the ember attributes), and went
         // through copies of every column; the file's bytes are the same
-        const char *fnames[4] = {"age", "life", "pscale", "temperature"};
         const bool has_q = !p.orient.empty(), has_w = !p.w.empty(), has_cd = !p.cd.empty(),
                    has_ash = !p.ash.empty(), has_stuck = !p.stuck.empty();
         points::appendAttribute<Vec3f>(tree, "v");
         points::appendAttribute<int32_t>(tree, "id");
-        for (const char *nm : fnames) points::appendAttribute<float>(tree, nm);
+        for (const char *nm : FLOAT_ATTRS) points::appendAttribute<float>(tree, nm);
         if (has_q) points::appendAttribute<math::Quats>(tree, "orient");
         if (has_w) points::appendAttribute<Vec3f>(tree, "w");
         if (has_cd) points::appendAttribute<Vec3f>(tree, "Cd");
@@ -124,7 +127,7 @@ void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const P
             const size_t pv = at("v"), pid = at("id"), pq = at("orient"), pw = at("w"), pcd = at("Cd"),
                          pash = at("ash"), pstuck = at("stuck");
             size_t pf[4];
-            for (int k = 0; k < 4; ++k) pf[k] = at(fnames[k]);
+            for (int k = 0; k < 4; ++k) pf[k] = at(FLOAT_ATTRS[k]);
             const float *vx = p.vx.data(), *vy = p.vy.data(), *vz = p.vz.data();
             const int32_t *id = p.id.data(), *ash = p.ash.data(), *stuck = p.stuck.data();
             const float *fsrc[4] = {p.age.data(), p.life.data(), p.pscale.data(), p.temperature.data()};
@@ -241,13 +244,12 @@ static void points_into(const points::PointDataGrid &pg, const std::string &path
             else if (type_is(ii, "int64")) id64.reset(new points::AttributeHandle<int64_t>(leaf->constAttributeArray(ii)));
             else throw std::runtime_error("notsupported: " + path + ": grid '" + grid + "': attribute " + id_name + " has type " + desc.valueType(ii));
         }
-        const char *fnames[4] = {"age", "life", "pscale", "temperature"};
         std::unique_ptr<points::AttributeHandle<float>> fh[4];
         for (int k = 0; k < 4; ++k) {
-            size_t ai = pos_of(fnames[k]);
+            size_t ai = pos_of(FLOAT_ATTRS[k]);
             if (ai == points::AttributeSet::INVALID_POS) continue;
             if (!type_is(ai, "float"))
-                throw std::runtime_error("notsupported: " + path + ": grid '" + grid + "': attribute " + fnames[k] + " has type " + desc.valueType(ai));
+                throw std::runtime_error("notsupported: " + path + ": grid '" + grid + "': attribute " + FLOAT_ATTRS[k] + " has type " + desc.valueType(ai));
             fh[k].reset(new points::AttributeHandle<float>(leaf->constAttributeArray(ai)));
         }
         decltype(&out.age) fouts[4] = {&out.age, &out.life, &out.pscale, &out.temperature};
@@ -297,7 +299,7 @@ static void points_into(const points::PointDataGrid &pg, const std::string &path
         holds(vh.get(), "v");
         holds(id32.get(), id_name);
         holds(id64.get(), id_name);
-        for (int k = 0; k < 4; ++k) holds(fh[k].get(), fnames[k]);
+        for (int k = 0; k < 4; ++k) holds(fh[k].get(), FLOAT_ATTRS[k]);
         holds(qh.get(), "orient");
         holds(wh.get(), "w");
         holds(ch.get(), "Cd");

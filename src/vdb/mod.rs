@@ -40,8 +40,9 @@
 //!   file for [`read_frame`], [`read_points`] and [`file_stats`]: (1) [`check_header`], an
 //!   independent Rust pass over the header and grid descriptors (magic, version 213..=224, every
 //!   count and string against the bytes left, every grid's end offset ≤ file length, every tree
-//!   and leaf buffer against the bytes present, every value grid's statistics metadata (the
-//!   active box and count [`list_grids`] reports and the box is sized from) against its tree;
+//!   and leaf buffer against the bytes present, every walked grid's statistics metadata (value,
+//!   mask and points trees: the active box and count [`list_grids`] reports and the box is
+//!   sized from) against its tree;
 //!   with isolation on, for [`read_frame`] and [`file_stats`] it runs in the isolated reader,
 //!   on that process's own read-only mapping of the file, with the same messages, so this
 //!   process reads no byte of the file; [`read_points`] and the validation of [`list_grids`]

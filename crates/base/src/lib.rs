@@ -17,14 +17,21 @@ pub mod thread;
 
 pub use error::{Error, Result};
 
-/// Tell whoever runs the tests that `test` did not check what it is for here (`why`: the CPU
-/// lacks the path, a tool is absent), on the process's own stderr: libtest captures `eprintln!`
-/// of a passing test, so a skip written that way passes quietly. Every test that returns early
-/// for the machine's sake calls this; CI lists these lines after the tests (`.ci/run`).
+/// Say `msg` where the person running `cargo test` sees it: on the process's own stderr, as
+/// `*** msg ***` on a line of its own (libtest captures `eprintln!` of a passing test, so a note
+/// written that way passes quietly).
 #[doc(hidden)]
-pub fn skipped(test: &str, why: &str) {
+pub fn loud(msg: &str) {
     use std::io::Write;
     // one write: lines of other tests' output do not land inside it
-    let line = format!("\n*** SKIPPED {test}: {why} ***\n");
+    let line = format!("\n*** {msg} ***\n");
     let _ = std::io::stderr().lock().write_all(line.as_bytes());
+}
+
+/// Tell whoever runs the tests that `test` did not check what it is for here (`why`: the CPU
+/// lacks the path, a tool is absent), [`loud`]ly. Every test that returns early for the
+/// machine's sake calls this; CI lists these lines after the tests (`.ci/run`).
+#[doc(hidden)]
+pub fn skipped(test: &str, why: &str) {
+    loud(&format!("SKIPPED {test}: {why}"));
 }

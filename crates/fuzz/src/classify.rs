@@ -670,7 +670,6 @@ pub fn inspect_sane(v: &Value) -> Result<(), String> {
     Ok(())
 }
 
-/// Point count by the independent decoder (`python3 TOOL FILE --json`), or its reason to reject.
 /// Python's `json.dumps` output as strict JSON: its bare `NaN`, `Infinity` and `-Infinity`
 /// (the decoders print the values they decoded, and a binary cache, or a text cache's value the
 /// tool does not read, may hold them) become `null`; strings are left as they are.
@@ -707,6 +706,7 @@ fn python_json(text: &str) -> String {
     out
 }
 
+/// Point count by the independent decoder (`python3 TOOL FILE --json`), or its reason to reject.
 pub fn independent_count(t: Tool, dir: &Path, file: &Path) -> Result<u64, String> {
     let script = dir.join(match t {
         Tool::PlyDump => "ply_dump.py",

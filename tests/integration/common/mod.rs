@@ -22,10 +22,7 @@ where
 /// libtest's capture (an `eprintln!` of a passing test is swallowed). For a check that did not run
 /// (a tool or file missing) — such a test must never pass quietly.
 pub fn loud(msg: &str) {
-    use std::io::Write;
-    // one write: lines of other tests' output do not land inside it
-    let line = format!("\n*** {msg} ***\n");
-    let _ = std::io::stderr().lock().write_all(line.as_bytes());
+    fireflakes::base::loud(msg);
 }
 
 /// A path under the repository's fixtures/.

@@ -2,7 +2,6 @@
 
 use super::*;
 
-/// A key/value list (`["k", v, ...]`) or a map, as pairs.
 /// A key/value list (`[k, v, k, v, …]`, Houdini's form) or a map as its pairs. A key that
 /// appears twice is refused: readers disagree on which one counts (the first here, the last in
 /// others), so such a document has no one meaning.

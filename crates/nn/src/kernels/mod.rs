@@ -885,6 +885,7 @@ pub fn measure_forward_gflops(isa: Isa, mlp: &Mlp, n: usize, min_seconds: f64) -
 #[cfg(test)]
 mod tests {
     use super::*;
+    use fireflakes_base::rng::{Counter, Stream};
 
     /// The paths this CPU runs are the detected best and all below it, scalar always; the
     /// ones it cannot run are named (every test here that loops over `Isa::available()` skips
@@ -906,7 +907,6 @@ mod tests {
             assert!(ran.contains(&Isa::Avx2Fma));
         }
     }
-    use fireflakes_base::rng::{Counter, Stream};
 
     fn random_input(f: usize, n: usize, seed: u64) -> Vec<f32> {
         let mut c = Counter::new(seed, 0, 0, Stream::Training);
