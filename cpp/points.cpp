@@ -33,35 +33,51 @@ static void populate(points::PointDataTree &tree, const tools::PointIndexTree &i
 }
 
 static void populate_reference(points::PointDataTree &tree, const tools::PointIndexTree &itree,
-                               const PointsC &p) {
+                               const PointsIn &p) {
     size_t n = p.px.size();
-    std::vector<Vec3f> vel(n);
-    for (size_t i = 0; i < n; ++i) vel[i] = Vec3f(p.vx[i], p.vy[i], p.vz[i]);
-    populate<Vec3f>(tree, itree, "v", vel);
+    auto vec3 = [n](const float *x, const float *y, const float *z) {
+        std::vector<Vec3f> v(n);
+        for (size_t i = 0; i < n; ++i) v[i] = Vec3f(x[i], y[i], z[i]);
+        return v;
+    };
+    populate<Vec3f>(tree, itree, "v", vec3(p.vx.data(), p.vy.data(), p.vz.data()));
     populate<int32_t>(tree, itree, "id", p.id);
     populate<float>(tree, itree, "age", p.age);
     populate<float>(tree, itree, "life", p.life);
     populate<float>(tree, itree, "pscale", p.pscale);
     populate<float>(tree, itree, "temperature", p.temperature);
-    if (!p.orient.empty()) {
+    if (!p.qx.empty()) {
         std::vector<math::Quats> q(n);
-        for (size_t i = 0; i < n; ++i)
-            q[i] = math::Quats(p.orient[4 * i], p.orient[4 * i + 1], p.orient[4 * i + 2], p.orient[4 * i + 3]);
+        for (size_t i = 0; i < n; ++i) q[i] = math::Quats(p.qx[i], p.qy[i], p.qz[i], p.qw[i]);
         populate<math::Quats>(tree, itree, "orient", q);
-    }
-    if (!p.w.empty()) {
-        std::vector<Vec3f> wv(n);
-        for (size_t i = 0; i < n; ++i) wv[i] = Vec3f(p.w[3 * i], p.w[3 * i + 1], p.w[3 * i + 2]);
-        populate<Vec3f>(tree, itree, "w", wv);
+        populate<Vec3f>(tree, itree, "w", vec3(p.wx.data(), p.wy.data(), p.wz.data()));
     }
     if (!p.cd.empty()) {
         std::vector<Vec3f> cv(n);
         for (size_t i = 0; i < n; ++i) cv[i] = Vec3f(p.cd[3 * i], p.cd[3 * i + 1], p.cd[3 * i + 2]);
         populate<Vec3f>(tree, itree, "Cd", cv);
     }
-    if (!p.ash.empty()) populate<int32_t>(tree, itree, "ash", p.ash);
-    if (!p.stuck.empty()) populate<int32_t>(tree, itree, "stuck", p.stuck);
+    if (!p.state.empty()) {
+        std::vector<int32_t> ash(n), stuck(n);
+        for (size_t i = 0; i < n; ++i) {
+            ash[i] = (p.state[i] & p.ash_bit) != 0;
+            stuck[i] = (p.state[i] & p.stuck_bit) != 0;
+        }
+        populate<int32_t>(tree, itree, "ash", ash);
+        populate<int32_t>(tree, itree, "stuck", stuck);
+    }
 }
+
+// The positions of the points, read from the three columns in place (what
+// PointAttributeVector<Vec3f> gives OpenVDB from an interleaved copy).
+struct ColumnPositions {
+    using PosType = Vec3f;
+    using value_type = Vec3f;
+    const float *x, *y, *z;
+    size_t n;
+    size_t size() const { return n; }
+    void getPos(size_t i, Vec3f &p) const { p = Vec3f(x[i], y[i], z[i]); }
+};
 
 // The values `at(i)` of one attribute (at descriptor position `pos`) for the points of `leaf`,
 // in the order of the index leaf's `indices` (the order createPointDataGrid gave the leaf's
@@ -77,7 +93,7 @@ static void fill(LeafT &leaf, size_t pos, const IndexArrayT &indices, const At &
     typed->compact();
 }
 
-void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const PointsC &p, bool reference) {
+void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const PointsIn &p, bool reference) {
     std::string name = s(name_);
     guarded("points grid '" + name + "'", [&] {
         size_t n = p.px.size();
@@ -85,19 +101,18 @@ void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const P
             p.vz.size() != n || p.id.size() != n || p.age.size() != n || p.life.size() != n ||
             p.pscale.size() != n || p.temperature.size() != n)
             throw std::runtime_error("invalid: points grid '" + name + "': attribute lengths differ");
-        if ((!p.orient.empty() && p.orient.size() != 4 * n) || (!p.w.empty() && p.w.size() != 3 * n) ||
-            (!p.ash.empty() && p.ash.size() != n) || (!p.stuck.empty() && p.stuck.size() != n) ||
-            (!p.cd.empty() && p.cd.size() != 3 * n))
+        const bool has_spin = !p.qx.empty(), has_cd = !p.cd.empty(), has_state = !p.state.empty();
+        for (const auto *c : {&p.qx, &p.qy, &p.qz, &p.qw, &p.wx, &p.wy, &p.wz})
+            if (c->size() != (has_spin ? n : 0))
+                throw std::runtime_error("invalid: points grid '" + name + "': ember attribute lengths differ");
+        if ((has_state && p.state.size() != n) || (has_cd && p.cd.size() != 3 * n))
             throw std::runtime_error("invalid: points grid '" + name + "': ember attribute lengths differ");
         if (!(voxel_size > 0.0) || !std::isfinite(voxel_size))
             throw std::runtime_error("invalid: points grid '" + name + "': voxel size must be > 0");
-        std::vector<Vec3f> pos(n);
-        const float *px = p.px.data(), *py = p.py.data(), *pz = p.pz.data();
-        for (size_t i = 0; i < n; ++i) pos[i] = Vec3f(px[i], py[i], pz[i]);
-        points::PointAttributeVector<Vec3f> pw(pos);
+        const ColumnPositions pos{p.px.data(), p.py.data(), p.pz.data(), n};
         math::Transform::Ptr xf = math::Transform::createLinearTransform(voxel_size);
-        auto index = tools::createPointIndexGrid<tools::PointIndexGrid>(pw, *xf);
-        auto g = points::createPointDataGrid<points::NullCodec, points::PointDataGrid>(*index, pw, *xf);
+        auto index = tools::createPointIndexGrid<tools::PointIndexGrid>(pos, *xf);
+        auto g = points::createPointDataGrid<points::NullCodec, points::PointDataGrid>(*index, pos, *xf);
         auto &tree = g->tree();
         const auto &itree = index->tree();
         if (reference) {
@@ -107,19 +122,21 @@ void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const P
             return;
         }
         // the attributes appended in this order (the descriptor's), then every leaf filled
-        // with all of them in one parallel pass over the leaves: populateAttribute walks the
-        // index tree once per attribute (eleven times with the ember attributes), and went
-        // through copies of every column; the file's bytes are the same
-        const bool has_q = !p.orient.empty(), has_w = !p.w.empty(), has_cd = !p.cd.empty(),
-                   has_ash = !p.ash.empty(), has_stuck = !p.stuck.empty();
+        // with all of them in one parallel pass over the leaves, from the columns in place:
+        // populateAttribute walks the index tree once per attribute (eleven times with the
+        // ember attributes), from a copy of every column; the file's bytes are the same
         points::appendAttribute<Vec3f>(tree, "v");
         points::appendAttribute<int32_t>(tree, "id");
         for (const char *nm : FLOAT_ATTRS) points::appendAttribute<float>(tree, nm);
-        if (has_q) points::appendAttribute<math::Quats>(tree, "orient");
-        if (has_w) points::appendAttribute<Vec3f>(tree, "w");
+        if (has_spin) {
+            points::appendAttribute<math::Quats>(tree, "orient");
+            points::appendAttribute<Vec3f>(tree, "w");
+        }
         if (has_cd) points::appendAttribute<Vec3f>(tree, "Cd");
-        if (has_ash) points::appendAttribute<int32_t>(tree, "ash");
-        if (has_stuck) points::appendAttribute<int32_t>(tree, "stuck");
+        if (has_state) {
+            points::appendAttribute<int32_t>(tree, "ash");
+            points::appendAttribute<int32_t>(tree, "stuck");
+        }
         tree::LeafManager<points::PointDataTree> leaves(tree);
         if (leaves.leafCount() > 0) {
             const auto &desc = leaves.leaf(0).attributeSet().descriptor();
@@ -129,9 +146,12 @@ void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const P
             size_t pf[4];
             for (int k = 0; k < 4; ++k) pf[k] = at(FLOAT_ATTRS[k]);
             const float *vx = p.vx.data(), *vy = p.vy.data(), *vz = p.vz.data();
-            const int32_t *id = p.id.data(), *ash = p.ash.data(), *stuck = p.stuck.data();
+            const uint32_t *id = p.id.data();
+            const uint8_t *st = p.state.data();
+            const uint8_t ash_bit = p.ash_bit, stuck_bit = p.stuck_bit;
             const float *fsrc[4] = {p.age.data(), p.life.data(), p.pscale.data(), p.temperature.data()};
-            const float *q = p.orient.data(), *wv = p.w.data(), *cd = p.cd.data();
+            const float *qx = p.qx.data(), *qy = p.qy.data(), *qz = p.qz.data(), *qw = p.qw.data();
+            const float *wx = p.wx.data(), *wy = p.wy.data(), *wz = p.wz.data(), *cd = p.cd.data();
             using Range = tree::LeafManager<points::PointDataTree>::LeafRange;
             tbb::parallel_for(leaves.leafRange(), [&](const Range &r) {
                 for (auto leaf = r.begin(); leaf; ++leaf) {
@@ -139,21 +159,22 @@ void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const P
                     if (!il) continue;
                     const auto &ix = il->indices();
                     fill<Vec3f>(*leaf, pv, ix, [&](Index64 i) { return Vec3f(vx[i], vy[i], vz[i]); });
-                    fill<int32_t>(*leaf, pid, ix, [&](Index64 i) { return id[i]; });
+                    // the u32 id as its int32 bit pattern
+                    fill<int32_t>(*leaf, pid, ix, [&](Index64 i) { return int32_t(id[i]); });
                     for (int k = 0; k < 4; ++k) {
                         const float *src = fsrc[k];
                         fill<float>(*leaf, pf[k], ix, [&](Index64 i) { return src[i]; });
                     }
-                    if (has_q)
-                        fill<math::Quats>(*leaf, pq, ix, [&](Index64 i) {
-                            return math::Quats(q[4 * i], q[4 * i + 1], q[4 * i + 2], q[4 * i + 3]);
-                        });
-                    if (has_w)
-                        fill<Vec3f>(*leaf, pw, ix, [&](Index64 i) { return Vec3f(wv[3 * i], wv[3 * i + 1], wv[3 * i + 2]); });
+                    if (has_spin) {
+                        fill<math::Quats>(*leaf, pq, ix, [&](Index64 i) { return math::Quats(qx[i], qy[i], qz[i], qw[i]); });
+                        fill<Vec3f>(*leaf, pw, ix, [&](Index64 i) { return Vec3f(wx[i], wy[i], wz[i]); });
+                    }
                     if (has_cd)
                         fill<Vec3f>(*leaf, pcd, ix, [&](Index64 i) { return Vec3f(cd[3 * i], cd[3 * i + 1], cd[3 * i + 2]); });
-                    if (has_ash) fill<int32_t>(*leaf, pash, ix, [&](Index64 i) { return ash[i]; });
-                    if (has_stuck) fill<int32_t>(*leaf, pstuck, ix, [&](Index64 i) { return stuck[i]; });
+                    if (has_state) {
+                        fill<int32_t>(*leaf, pash, ix, [&](Index64 i) { return int32_t((st[i] & ash_bit) != 0); });
+                        fill<int32_t>(*leaf, pstuck, ix, [&](Index64 i) { return int32_t((st[i] & stuck_bit) != 0); });
+                    }
                 }
             });
         }

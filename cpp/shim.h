@@ -14,6 +14,7 @@ struct MetaC;
 struct MetaIn;
 struct StatsC;
 struct PointsC;
+struct PointsIn;
 struct ReadReqC;
 
 // An open .vdb file (opaque to Rust); the OpenVDB state lives in Impl (common.h).
@@ -85,11 +86,10 @@ void writer_add_level_set(VdbWriter &w, rust::Str name, rust::Slice<const int32_
                           rust::Slice<const float> values, float half_width,
                           rust::Slice<const double> transform);
 // The whole .vdb file, encoded in memory (the caller writes it atomically and checked).
-std::unique_ptr<std::string> writer_encode(VdbWriter &w, rust::Str display_name,
-                                           rust::Slice<const MetaIn> file_meta);
+uint64_t writer_encode_fd(VdbWriter &w, rust::Str display_name, rust::Slice<const MetaIn> file_meta, int32_t fd);
 
 // points.cpp
-void writer_add_points(VdbWriter &w, rust::Str name, double voxel_size, const PointsC &pts, bool reference);
+void writer_add_points(VdbWriter &w, rust::Str name, double voxel_size, const PointsIn &pts, bool reference);
 PointsC read_points_grid(VdbFile &f, rust::Str grid);
 
 } // namespace ffvdb

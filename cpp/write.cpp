@@ -1,7 +1,9 @@
 // Writing float / vec3 grids built from dense x-fastest arrays, and the file itself.
 #include "common.h"
 #include <openvdb/tools/Dense.h>
-#include <sstream>
+#include <cerrno>
+#include <cstring>
+#include <unistd.h>
 #include <openvdb/tools/Prune.h>
 #include <openvdb/tools/SignedFloodFill.h>
 
@@ -105,40 +107,66 @@ void writer_add_level_set(VdbWriter &w, rust::Str name, rust::Slice<const int32_
 
 namespace {
 // Archive::write(std::ostream&, …, seekable, …) is what io::File::write runs on its ofstream;
-// it is protected, so a subclass exposes it for an in-memory stream. The bytes are the ones
-// io::File would write (grid offsets included), except the random UUID, which the Rust side
-// replaces with one derived from the content.
-struct MemoryArchive : public io::Archive {
+// it is protected, so a subclass exposes it for our own stream. The bytes are the ones io::File
+// would write (grid offsets included), except the random UUID, which the Rust side replaces
+// with one derived from the content.
+struct StreamArchive : public io::Archive {
     void encode(std::ostream &os, const GridCPtrVec &grids, const MetaMap &meta) const {
         this->write(os, grids, /*seekable=*/true, meta);
     }
 };
 
-// A seekable output buffer that is a std::string (the archive seeks back to patch each grid's
-// offsets): the encoded file is handed over by a move. An ostringstream's str() copied it (a
-// second copy of the file at the writer's peak: 34 MB for a frame of 1M VDB points).
-class StringOut : public std::streambuf {
+// A seekable output buffer onto a file descriptor the caller opened (the temporary file of an
+// atomic write): the archive's bytes go to the file in 1 MiB writes at their offsets (pwrite),
+// and the archive's seeks back to patch a grid's offsets rewrite them in place. The file never
+// sits in memory whole (34 MB for a frame of 1M VDB points, held with the grid at the writer's
+// peak when it was encoded into a string first). A failed write is kept (its errno) and the
+// rest discarded, so OpenVDB finishes its pass and `finish` reports the first error.
+class FdOut : public std::streambuf {
   public:
-    std::string data;
+    explicit FdOut(int fd) : fd_(fd), buf_(size_t(1) << 20) {}
+    // The file's length, after the last bytes went out; the first write error as
+    // "io: <what> [errno N]".
+    uint64_t finish(const std::string &what) {
+        flush();
+        if (err_) throw std::runtime_error("io: " + what + " [errno " + std::to_string(err_) + "]");
+        return end_;
+    }
 
   protected:
     std::streamsize xsputn(const char *p, std::streamsize n) override {
-        put(p, size_t(n));
+        size_t k = size_t(n);
+        while (k > 0) {
+            if (used_ == buf_.size()) flush();
+            const size_t m = std::min(k, buf_.size() - used_);
+            std::memcpy(buf_.data() + used_, p, m);
+            used_ += m;
+            p += m;
+            k -= m;
+        }
         return n;
     }
     int_type overflow(int_type c) override {
         if (!traits_type::eq_int_type(c, traits_type::eof())) {
-            char ch = traits_type::to_char_type(c);
-            put(&ch, 1);
+            const char ch = traits_type::to_char_type(c);
+            xsputn(&ch, 1);
         }
         return traits_type::not_eof(c);
     }
+    int sync() override {
+        flush();
+        return 0;
+    }
     pos_type seekoff(off_type off, std::ios_base::seekdir dir, std::ios_base::openmode which) override {
         if (!(which & std::ios_base::out)) return pos_type(off_type(-1));
-        off_type base = dir == std::ios_base::beg ? 0 : dir == std::ios_base::cur ? off_type(at) : off_type(data.size());
-        off_type to = base + off;
-        if (to < 0 || to > off_type(data.size())) return pos_type(off_type(-1));
-        at = size_t(to);
+        const uint64_t here = at_ + used_, extent = std::max(end_, here);
+        // tellp: where the next byte goes, nothing written yet
+        if (dir == std::ios_base::cur && off == 0) return pos_type(off_type(here));
+        const off_type base = dir == std::ios_base::beg ? 0 : dir == std::ios_base::cur ? off_type(here) : off_type(extent);
+        const off_type to = base + off;
+        if (to < 0 || uint64_t(to) > extent) return pos_type(off_type(-1));
+        flush();
+        at_ = uint64_t(to);
         return pos_type(to);
     }
     pos_type seekpos(pos_type to, std::ios_base::openmode which) override {
@@ -146,41 +174,63 @@ class StringOut : public std::streambuf {
     }
 
   private:
-    size_t at = 0;
-    void put(const char *p, size_t n) {
-        // over what is there (a patch after a seek back), then appended
-        size_t over = std::min(n, data.size() - at);
-        if (over) data.replace(at, over, p, over);
-        if (n > over) data.append(p + over, n - over);
-        at += n;
+    int fd_;
+    std::vector<char> buf_;
+    uint64_t at_ = 0;  // the file offset of buf_[0]
+    size_t used_ = 0;  // bytes in buf_
+    uint64_t end_ = 0; // the file's length so far
+    int err_ = 0;      // the first write's errno, 0 while none failed
+
+    void flush() {
+        const char *p = buf_.data();
+        size_t k = used_;
+        uint64_t o = at_;
+        while (k > 0 && err_ == 0) {
+            const ssize_t r = ::pwrite(fd_, p, k, off_t(o));
+            if (r < 0) {
+                if (errno == EINTR) continue;
+                err_ = errno;
+            } else if (r == 0) {
+                err_ = EIO;
+            } else {
+                p += r;
+                k -= size_t(r);
+                o += uint64_t(r);
+            }
+        }
+        at_ += used_;
+        used_ = 0;
+        end_ = std::max(end_, at_);
     }
 };
 } // namespace
 
-std::unique_ptr<std::string> writer_encode(VdbWriter &w, rust::Str display_name,
-                                           rust::Slice<const MetaIn> file_meta) {
-    return guarded(s(display_name), [&] {
-        MemoryArchive archive;
-        // OpenVDB skips zip for fog volumes; blosc is used for every grid.
-        uint32_t comp = io::COMPRESS_ACTIVE_MASK;
-        if (io::Archive::hasBloscCompression()) comp |= io::COMPRESS_BLOSC;
-        else comp |= io::COMPRESS_ZIP;
-        archive.setCompression(comp);
-        MetaMap m;
-        put_meta(m, file_meta);
-        StringOut buf;
-        // room for the grids' uncompressed size up front: growing by doubling held the old and
-        // the new buffer at once (up to three times the file at the writer's peak) and copied
-        // it; the pages of the reserve that the file does not reach are never touched
-        size_t room = size_t(1) << 20;
-        for (const auto &g : w.impl->grids) room += size_t(g->memUsage());
-        buf.data.reserve(room);
-        std::ostream os(&buf);
-        GridCPtrVec grids(w.impl->grids.begin(), w.impl->grids.end());
-        archive.encode(os, grids, m);
-        if (!os) throw std::runtime_error("invalid: encoding the file failed (stream error)");
-        return std::make_unique<std::string>(std::move(buf.data));
-    });
+uint64_t writer_encode_fd(VdbWriter &w, rust::Str display_name, rust::Slice<const MetaIn> file_meta, int32_t fd) {
+    FdOut buf(fd);
+    try {
+        guarded(s(display_name), [&] {
+            StreamArchive archive;
+            // OpenVDB skips zip for fog volumes; blosc is used for every grid.
+            uint32_t comp = io::COMPRESS_ACTIVE_MASK;
+            if (io::Archive::hasBloscCompression()) comp |= io::COMPRESS_BLOSC;
+            else comp |= io::COMPRESS_ZIP;
+            archive.setCompression(comp);
+            MetaMap m;
+            put_meta(m, file_meta);
+            std::ostream os(&buf);
+            GridCPtrVec grids(w.impl->grids.begin(), w.impl->grids.end());
+            archive.encode(os, grids, m);
+            os.flush();
+            if (!os) throw std::runtime_error("invalid: encoding the file failed (stream error)");
+        });
+    } catch (...) {
+        // a failed write first (what went wrong), then OpenVDB's own error
+        buf.finish("writing the file");
+        throw;
+    }
+    // the write error, tagged for the Rust side's io error (not through `guarded`, which tags
+    // everything else invalid)
+    return buf.finish("writing the file");
 }
 
 } // namespace ffvdb

@@ -101,6 +101,36 @@ pub(crate) mod ffi {
         attribute_types: Vec<String>,
     }
 
+    /// The flakes a points grid is written from, borrowed (no copy of a column crosses the
+    /// bridge): the columns of [`Flakes`](crate::flakes::Flakes) as they are. `id` is the u32 id,
+    /// stored as its int32 bit pattern; `qx`…`wz` are empty when the run does not tumble;
+    /// `state` is empty when it tracks no life cycle (`ash`/`stuck` are its bits `ash_bit` and
+    /// `stuck_bit`); `cd` (r, g, b per point) is empty when no colour is written.
+    struct PointsIn<'a> {
+        px: &'a [f32],
+        py: &'a [f32],
+        pz: &'a [f32],
+        vx: &'a [f32],
+        vy: &'a [f32],
+        vz: &'a [f32],
+        temperature: &'a [f32],
+        age: &'a [f32],
+        life: &'a [f32],
+        pscale: &'a [f32],
+        id: &'a [u32],
+        qx: &'a [f32],
+        qy: &'a [f32],
+        qz: &'a [f32],
+        qw: &'a [f32],
+        wx: &'a [f32],
+        wy: &'a [f32],
+        wz: &'a [f32],
+        state: &'a [u8],
+        ash_bit: u8,
+        stuck_bit: u8,
+        cd: &'a [f32],
+    }
+
     unsafe extern "C++" {
         include!("fireflakes/cpp/shim.h");
 
@@ -239,17 +269,20 @@ pub(crate) mod ffi {
             half_width: f32,
             transform: &[f64],
         ) -> Result<()>;
-        /// The whole file, encoded in memory (written atomically by the caller).
-        fn writer_encode(
+        /// The whole file, encoded onto `fd` (the caller's temporary file, written from offset
+        /// 0 with pwrite; the caller commits it): its length. A failed write is
+        /// "io: … [errno N]".
+        fn writer_encode_fd(
             w: Pin<&mut VdbWriter>,
             display_name: &str,
             file_meta: &[MetaIn],
-        ) -> Result<UniquePtr<CxxString>>;
+            fd: i32,
+        ) -> Result<u64>;
         fn writer_add_points(
             w: Pin<&mut VdbWriter>,
             name: &str,
             voxel_size: f64,
-            pts: &PointsC,
+            pts: &PointsIn,
             reference: bool,
         ) -> Result<()>;
         fn read_points_grid(f: Pin<&mut VdbFile>, grid: &str) -> Result<PointsC>;

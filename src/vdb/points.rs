@@ -38,35 +38,40 @@ pub fn write_points_with(
             "flake attribute arrays differ in length",
         ));
     }
-    let pts = ffi::PointsC {
-        px: flakes.px.clone(),
-        py: flakes.py.clone(),
-        pz: flakes.pz.clone(),
-        vx: flakes.vx.clone(),
-        vy: flakes.vy.clone(),
-        vz: flakes.vz.clone(),
-        temperature: flakes.temperature.clone(),
-        age: flakes.age.clone(),
-        life: flakes.life.clone(),
-        pscale: flakes.pscale.clone(),
-        id: flakes.id.iter().map(|&i| i as i32).collect(),
-        orient: flakes.spin.as_ref().map_or_else(Vec::new, |s| {
-            (0..flakes.len()).flat_map(|k| s.orient(k)).collect()
-        }),
-        w: flakes.spin.as_ref().map_or_else(Vec::new, |s| {
-            (0..flakes.len()).flat_map(|k| s.w(k)).collect()
-        }),
-        ash: flag(flakes, state::ASH),
-        stuck: flag(flakes, state::STUCK),
-        cd: if with_cd {
-            (0..flakes.len())
-                .flat_map(|k| fireflakes_caches::flake_color(flakes, k))
-                .collect()
-        } else {
-            Vec::new()
-        },
-        attributes: Vec::new(),
-        attribute_types: Vec::new(),
+    let cd: Vec<f32> = if with_cd {
+        (0..flakes.len())
+            .flat_map(|k| fireflakes_caches::flake_color(flakes, k))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let sp = flakes.spin.as_ref();
+    fn col(c: Option<&Vec<f32>>) -> &[f32] {
+        c.map_or(&[], |v| v)
+    }
+    let pts = ffi::PointsIn {
+        px: &flakes.px,
+        py: &flakes.py,
+        pz: &flakes.pz,
+        vx: &flakes.vx,
+        vy: &flakes.vy,
+        vz: &flakes.vz,
+        temperature: &flakes.temperature,
+        age: &flakes.age,
+        life: &flakes.life,
+        pscale: &flakes.pscale,
+        id: &flakes.id,
+        qx: col(sp.map(|s| &s.qx)),
+        qy: col(sp.map(|s| &s.qy)),
+        qz: col(sp.map(|s| &s.qz)),
+        qw: col(sp.map(|s| &s.qw)),
+        wx: col(sp.map(|s| &s.wx)),
+        wy: col(sp.map(|s| &s.wy)),
+        wz: col(sp.map(|s| &s.wz)),
+        state: flakes.state.as_deref().unwrap_or(&[]),
+        ash_bit: state::ASH,
+        stuck_bit: state::STUCK,
+        cd: &cd,
     };
     let mut w = {
         let _g = vdb_shared();
@@ -79,9 +84,8 @@ pub fn write_points_with(
         ffi::writer_add_points(w.pin_mut(), "flakes", voxel_size, &pts, reference)
             .map_err(|e| map_err(path, e))?;
     }
-    // the grid holds its own copy now: the columns are not kept through the encoding (the
-    // writer's peak)
-    drop(pts);
+    // the grid holds its own copy now: the colour column is not kept through the encoding
+    drop(cd);
     finish(path, w, metadata)
 }
 
@@ -168,12 +172,4 @@ fn points_grid(path: &Path) -> Result<ffi::PointsC> {
     let _g = vdb_shared();
     let p = ffi::read_points_grid(o.f.pin_mut(), &g.name).map_err(|e| map_err(path, e))?;
     Ok(p)
-}
-
-/// The 0/1 values of state bit `bit` per flake; empty when the state is not tracked.
-fn flag(f: &Flakes, bit: u8) -> Vec<i32> {
-    match &f.state {
-        Some(s) => s.iter().map(|&b| i32::from(b & bit != 0)).collect(),
-        None => Vec::new(),
-    }
 }

@@ -107,102 +107,182 @@ const UUID_LEN: usize = 36;
 /// 10. Not cryptographic (it names a file, it does not authenticate one). The lanes are
 /// independent, so it runs at several bytes per cycle: the byte-serial FNV-1a it replaced took
 /// 16 % of a 1M-point VDB write (two passes over 34 MB at one byte per 4 cycles).
+#[cfg(test)]
 pub fn content_uuid(head: &[u8], tail: &[u8]) -> [u8; UUID_LEN] {
+    let mut h = ContentHash::new(head);
+    h.tail(tail);
+    h.uuid()
+}
+
+/// [`content_uuid`] over a tail given in pieces (a file read back in chunks): every piece but
+/// the last a whole number of 32-byte blocks.
+pub struct ContentHash {
+    s: [u64; 4],
+    mid: [u64; 4],
+    head: u64,
+    tail: u64,
+    /// A piece that was not whole blocks has been absorbed (zero-padded): it must be the last.
+    ended: bool,
+}
+
+impl ContentHash {
     const K: [u64; 4] = [
         0x9e37_79b9_7f4a_7c15,
         0xc2b2_ae3d_27d4_eb4f,
         0x1656_67b1_9e37_79f9,
         0xd6e8_feb8_6659_fd93,
     ];
-    fn block(s: &mut [u64; 4], b: &[u8]) {
-        for (i, h) in s.iter_mut().enumerate() {
-            let w = u64::from_le_bytes(b[8 * i..8 * i + 8].try_into().expect("8 bytes"));
-            *h = (*h ^ w).wrapping_mul(K[i]).rotate_left(29);
-        }
+
+    /// The hash with the bytes before the UUID field absorbed.
+    pub fn new(head: &[u8]) -> ContentHash {
+        let mut h = ContentHash {
+            s: [
+                0x243f_6a88_85a3_08d3u64,
+                0x1319_8a2e_0370_7344,
+                0xa409_3822_299f_31d0,
+                0x082e_fa98_ec4e_6c89,
+            ],
+            mid: [0; 4],
+            head: head.len() as u64,
+            tail: 0,
+            ended: false,
+        };
+        h.absorb(head);
+        h.mid = h.s;
+        h.ended = false;
+        h
     }
-    fn absorb(s: &mut [u64; 4], data: &[u8]) {
+
+    /// The next piece of the bytes after the UUID field.
+    pub fn tail(&mut self, piece: &[u8]) {
+        assert!(
+            !self.ended,
+            "ContentHash: a piece after one that was not whole 32-byte blocks"
+        );
+        self.tail += piece.len() as u64;
+        self.absorb(piece);
+    }
+
+    fn absorb(&mut self, data: &[u8]) {
+        let block = |s: &mut [u64; 4], b: &[u8]| {
+            for (i, h) in s.iter_mut().enumerate() {
+                let w = u64::from_le_bytes(b[8 * i..8 * i + 8].try_into().expect("8 bytes"));
+                *h = (*h ^ w).wrapping_mul(Self::K[i]).rotate_left(29);
+            }
+        };
         let mut chunks = data.chunks_exact(32);
         for c in &mut chunks {
-            block(s, c);
+            block(&mut self.s, c);
         }
         let r = chunks.remainder();
         if !r.is_empty() {
             let mut b = [0u8; 32];
             b[..r.len()].copy_from_slice(r);
-            block(s, &b);
+            block(&mut self.s, &b);
+            self.ended = true;
         }
     }
-    // MurmurHash3's fmix64
-    fn fmix(mut k: u64) -> u64 {
-        k ^= k >> 33;
-        k = k.wrapping_mul(0xff51_afd7_ed55_8ccd);
-        k ^= k >> 33;
-        k = k.wrapping_mul(0xc4ce_b9fe_1a85_ec53);
-        k ^ (k >> 33)
-    }
-    let mut s = [
-        0x243f_6a88_85a3_08d3u64,
-        0x1319_8a2e_0370_7344,
-        0xa409_3822_299f_31d0,
-        0x082e_fa98_ec4e_6c89,
-    ];
-    absorb(&mut s, head);
-    let mid = s;
-    absorb(&mut s, tail);
-    // the lengths (the zero padding of a partial block is not content) and where head ends
-    let (lh, lt) = (head.len() as u64, tail.len() as u64);
-    let x = fmix(s[0] ^ s[1].rotate_left(17) ^ lh.wrapping_mul(K[0]) ^ mid[2]);
-    let y = fmix(s[2] ^ s[3].rotate_left(41) ^ lt.wrapping_mul(K[1]) ^ mid[3]);
-    let hi = fmix(x ^ y.rotate_left(23) ^ s[3]);
-    let lo = fmix(y ^ x.rotate_left(47) ^ s[1]);
-    let mut bytes = [0u8; 16];
-    bytes[..8].copy_from_slice(&hi.to_be_bytes());
-    bytes[8..].copy_from_slice(&lo.to_be_bytes());
-    bytes[6] = (bytes[6] & 0x0f) | 0x80;
-    bytes[8] = (bytes[8] & 0x3f) | 0x80;
-    let hex = b"0123456789abcdef";
-    let mut out = [0u8; UUID_LEN];
-    let mut k = 0;
-    for (i, b) in bytes.iter().enumerate() {
-        if matches!(i, 4 | 6 | 8 | 10) {
-            out[k] = b'-';
-            k += 1;
+
+    /// The UUID's 36 ASCII characters.
+    pub fn uuid(&self) -> [u8; UUID_LEN] {
+        // MurmurHash3's fmix64
+        fn fmix(mut k: u64) -> u64 {
+            k ^= k >> 33;
+            k = k.wrapping_mul(0xff51_afd7_ed55_8ccd);
+            k ^= k >> 33;
+            k = k.wrapping_mul(0xc4ce_b9fe_1a85_ec53);
+            k ^ (k >> 33)
         }
-        out[k] = hex[(b >> 4) as usize];
-        out[k + 1] = hex[(b & 15) as usize];
-        k += 2;
+        let (s, mid, k) = (&self.s, &self.mid, &Self::K);
+        // the lengths (the zero padding of a partial block is not content) and where head ends
+        let (lh, lt) = (self.head, self.tail);
+        let x = fmix(s[0] ^ s[1].rotate_left(17) ^ lh.wrapping_mul(k[0]) ^ mid[2]);
+        let y = fmix(s[2] ^ s[3].rotate_left(41) ^ lt.wrapping_mul(k[1]) ^ mid[3]);
+        let hi = fmix(x ^ y.rotate_left(23) ^ s[3]);
+        let lo = fmix(y ^ x.rotate_left(47) ^ s[1]);
+        let mut bytes = [0u8; 16];
+        bytes[..8].copy_from_slice(&hi.to_be_bytes());
+        bytes[8..].copy_from_slice(&lo.to_be_bytes());
+        bytes[6] = (bytes[6] & 0x0f) | 0x80;
+        bytes[8] = (bytes[8] & 0x3f) | 0x80;
+        let hex = b"0123456789abcdef";
+        let mut out = [0u8; UUID_LEN];
+        let mut k = 0;
+        for (i, b) in bytes.iter().enumerate() {
+            if matches!(i, 4 | 6 | 8 | 10) {
+                out[k] = b'-';
+                k += 1;
+            }
+            out[k] = hex[(b >> 4) as usize];
+            out[k + 1] = hex[(b & 15) as usize];
+            k += 2;
+        }
+        out
     }
-    out
 }
 
-/// Encode the assembled grids in memory, give the file its content UUID and write it
-/// atomically (checked writes, length check, fsync, rename, directory fsync: a full disk is an
-/// error and leaves nothing under `path`).
-pub(super) fn finish(
-    path: &Path,
-    mut w: cxx::UniquePtr<ffi::VdbWriter>,
-    meta: &[(String, MetaValue)],
-) -> Result<()> {
-    let bytes = {
-        let _g = vdb_shared();
-        ffi::writer_encode(w.pin_mut(), &path.to_string_lossy(), &meta_in(meta))
-            .map_err(|e| map_err(path, e))?
-    };
-    let b = bytes.as_bytes();
-    if b.len() < UUID_AT + UUID_LEN
-        || !b[UUID_AT..UUID_AT + UUID_LEN]
-            .iter()
-            .all(|c| c.is_ascii_graphic())
-    {
+/// The read-back of [`finish`]: the tail of the file in pieces of this many bytes (whole
+/// 32-byte blocks) into [`ContentHash`].
+const READ_BACK: usize = 1 << 20;
+
+/// Give the encoded file of `len` bytes on `file` its content UUID: check OpenVDB's UUID field,
+/// hash the rest read back in pieces (from the page cache: the file was just written), write
+/// the UUID over the field.
+fn stamp_content_uuid(path: &Path, file: &std::fs::File, len: u64) -> Result<()> {
+    use std::os::unix::fs::FileExt;
+    let io = |e| Error::io(path, e);
+    let mut head = [0u8; UUID_AT + UUID_LEN];
+    if len < head.len() as u64 {
         return Err(Error::invalid(
             path,
             "OpenVDB wrote a header without a 36-character UUID (internal error)",
         ));
     }
-    let (head, rest) = b.split_at(UUID_AT);
-    let tail = &rest[UUID_LEN..];
-    let uuid = content_uuid(head, tail);
-    atomic::write_pieces(path, &[head, &uuid, tail])
+    file.read_exact_at(&mut head, 0).map_err(io)?;
+    if !head[UUID_AT..].iter().all(|c| c.is_ascii_graphic()) {
+        return Err(Error::invalid(
+            path,
+            "OpenVDB wrote a header without a 36-character UUID (internal error)",
+        ));
+    }
+    let mut h = ContentHash::new(&head[..UUID_AT]);
+    let mut buf = vec![0u8; READ_BACK];
+    let mut at = head.len() as u64;
+    while at < len {
+        let n = READ_BACK.min((len - at) as usize);
+        file.read_exact_at(&mut buf[..n], at).map_err(io)?;
+        h.tail(&buf[..n]);
+        at += n as u64;
+    }
+    file.write_all_at(&h.uuid(), UUID_AT as u64).map_err(io)
+}
+
+/// Encode the assembled grids straight into the temporary file of an atomic write, give it its
+/// content UUID and commit it (checked writes, length check, fsync, rename, directory fsync: a
+/// full disk is an error and leaves nothing under `path`). The file is never held in memory
+/// whole: beside the grids, the writer holds 1 MiB of output buffer and 1 MiB of read-back.
+pub(super) fn finish(
+    path: &Path,
+    mut w: cxx::UniquePtr<ffi::VdbWriter>,
+    meta: &[(String, MetaValue)],
+) -> Result<()> {
+    use std::os::fd::AsRawFd;
+    atomic::write_file_with(path, |file| {
+        let len = {
+            let _g = vdb_shared();
+            ffi::writer_encode_fd(
+                w.pin_mut(),
+                &path.to_string_lossy(),
+                &meta_in(meta),
+                file.as_raw_fd(),
+            )
+            .map_err(|e| map_err(path, e))?
+        };
+        // the grids are not needed for the read-back
+        drop(w);
+        stamp_content_uuid(path, file, len)?;
+        Ok(len)
+    })
 }
 
 /// Write arbitrary float / vec3 grids (tests, scene generator).
@@ -333,5 +413,34 @@ mod tests {
         t0.push(0);
         assert!(seen.insert(content_uuid(head, &t0)));
         assert!(seen.insert(content_uuid(&[], &[])));
+    }
+
+    /// The read-back's hash: a tail given in whole-block pieces (the last one any length) gives
+    /// the one-shot UUID, for every split; a piece after a partial one is refused (its zero
+    /// padding would be hashed as content).
+    #[test]
+    fn content_hash_in_pieces_is_the_one_shot_uuid() {
+        let data: Vec<u8> = (0..3000u32)
+            .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+            .collect();
+        let (head, tail) = data.split_at(UUID_AT);
+        let whole = content_uuid(head, tail);
+        for piece in [32, 64, 96, 1024, 2944] {
+            let mut h = ContentHash::new(head);
+            for p in tail.chunks(piece) {
+                h.tail(p);
+            }
+            assert_eq!(h.uuid(), whole, "pieces of {piece}");
+        }
+        let mut h = ContentHash::new(head);
+        h.tail(&[]);
+        h.tail(tail);
+        assert_eq!(h.uuid(), whole, "an empty piece first");
+        let partial = std::panic::catch_unwind(|| {
+            let mut h = ContentHash::new(head);
+            h.tail(&tail[..33]);
+            h.tail(&tail[33..]);
+        });
+        assert!(partial.is_err(), "a piece after a partial one was taken");
     }
 }

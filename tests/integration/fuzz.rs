@@ -7,7 +7,6 @@
 //! table is printed and kept in `$CARGO_TARGET_TMPDIR/fuzz-ci-report.txt`.
 
 use fireflakes_fuzz::campaign::{self, Options};
-use fireflakes_fuzz::classify::Class;
 use fireflakes_fuzz::kinds::Kind;
 use fireflakes_fuzz::report;
 use fireflakes_fuzz::runner::Limits;
@@ -86,13 +85,8 @@ fn bounded_fuzz_run_finds_no_crash_stall_or_overuse() {
         .chain(
             r.baselines
                 .iter()
-                // the valid files at the ±2^31 edges have boxes of 2^32 voxels: a clean refusal
-                // (over the voxel budget, with the true count) is their right outcome; a wrapped
-                // number in the message would make it insane
-                .filter(|b| {
-                    !(b.outcome.class == Class::Exit0
-                        || (b.seed.starts_with("edge/") && b.outcome.class == Class::Exit2))
-                })
+                // the ±2^31-edge files' refusal by the axis limit is their right outcome
+                .filter(|b| !b.baseline_ok())
                 .map(|b| {
                     format!(
                         "baseline {} is {}: {}",

@@ -226,6 +226,39 @@ where
     }
 }
 
+/// Write `target` atomically through the temporary file itself: `f` writes it from offset 0
+/// however it likes (positioned writes, another library on its descriptor) and returns the
+/// file's length, which is checked after the fsync. On any error the temporary file is
+/// removed and `target` is left as it was.
+pub fn write_file_with<F>(target: &Path, f: F) -> Result<()>
+where
+    F: FnOnce(&File) -> Result<u64>,
+{
+    let dir = dir_of(target);
+    if !dir.is_dir() {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    clean_once(dir);
+    let tmp = temp_path_for(target);
+    let result = (|| {
+        let file = File::options()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .open(&tmp)
+            .map_err(|e| Error::io(&tmp, e))?;
+        let len = f(&file)?;
+        finish_file(target, file, Some(len))
+    })();
+    match result {
+        Ok(()) => commit(&tmp, target),
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            Err(e)
+        }
+    }
+}
+
 /// fsync `file` and check its length (`expect`, or its own position when `None`).
 fn finish_file(target: &Path, mut file: File, expect: Option<u64>) -> Result<()> {
     use std::io::Seek;

@@ -38,6 +38,19 @@ pub struct Record {
     pub outcome: Outcome,
 }
 
+impl Record {
+    /// A baseline (an unmutated seed through one of its commands) came out right: a sane exit
+    /// 0, or for the valid files at the ±2³¹ index edges (boxes of 2³² voxels) the clean
+    /// refusal by the axis limit with the true extent (a wrapped number would not say
+    /// "voxels along"). The harness's exit code, its notes and the CI gate use this one rule.
+    pub fn baseline_ok(&self) -> bool {
+        self.outcome.class == Class::Exit0
+            || (self.seed.starts_with("edge/")
+                && self.outcome.class == Class::Exit2
+                && self.outcome.detail.contains("voxels along"))
+    }
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub struct Group {
     pub kind: Kind,
@@ -298,7 +311,7 @@ pub fn run(opts: &Options) -> Result<Report, String> {
     };
     let baselines = pool(&base, opts.workers, |_, m| run_one(m, "baseline-"));
     for b in &baselines {
-        if b.outcome.class != Class::Exit0 {
+        if !b.baseline_ok() {
             notes.push(format!(
                 "baseline {} ({}) is {}: {} — the unmutated seed already fails",
                 b.id,
@@ -470,6 +483,35 @@ mod tests {
         assert_eq!(shell_arg("{W}/o.$F4.bgeo"), "\"$W\"'/o.$F4.bgeo'");
         assert_eq!(shell_arg("it's"), r"'it'\''s'");
         assert_eq!(shell_arg(""), "''");
+    }
+
+    /// The baseline rule: exit 0 always; exit 2 only for an edge seed refused by the axis limit
+    /// (the true extent named), not for any other seed or message (a wrapped count).
+    #[test]
+    fn only_the_edge_seeds_refusal_by_the_axis_limit_is_a_right_baseline() {
+        let rec = |seed: &str, class, detail: &str| Record {
+            id: "b".into(),
+            kind: Kind::VdbVolume,
+            index: 0,
+            seed: seed.into(),
+            ops: vec![],
+            args: vec![],
+            outcome: Outcome {
+                class,
+                signature: String::new(),
+                detail: detail.into(),
+                status: crate::runner::Status::Exited(2),
+                wall_ms: 0,
+                max_rss: 0,
+            },
+        };
+        let axis = "the frame's box (from grid density to grid vel) 4294967294x1x1 is 4294967294 voxels along x, over the limit of 16777216 voxels per axis";
+        assert!(rec("fire/fire.0001.vdb", Class::Exit0, "").baseline_ok());
+        assert!(rec("edge/x_full_i32.vdb", Class::Exit0, "").baseline_ok());
+        assert!(rec("edge/x_full_i32.vdb", Class::Exit2, axis).baseline_ok());
+        assert!(!rec("fire/fire.0001.vdb", Class::Exit2, axis).baseline_ok());
+        assert!(!rec("edge/x_full_i32.vdb", Class::Exit2, "0x0x1 = 0 voxels").baseline_ok());
+        assert!(!rec("edge/x_full_i32.vdb", Class::Crash, axis).baseline_ok());
     }
 
     #[test]

@@ -1,7 +1,6 @@
 //! `fireflakes-fuzz`: run a seeded fuzzing campaign against a fireflakes binary.
 
 use fireflakes_fuzz::campaign::{self, Options};
-use fireflakes_fuzz::classify::Class;
 use fireflakes_fuzz::kinds::Kind;
 use fireflakes_fuzz::report;
 use fireflakes_fuzz::runner::Limits;
@@ -184,7 +183,7 @@ fn real_main() -> Result<ExitCode, String> {
         .rows
         .iter()
         .any(|row| row.counts.iter().any(|(c, n)| c.is_failure() && *n > 0))
-        || r.baselines.iter().any(|b| b.outcome.class != Class::Exit0);
+        || r.baselines.iter().any(|b| !b.baseline_ok());
     Ok(if failed {
         ExitCode::from(1)
     } else {

@@ -64,15 +64,16 @@ pub fn table(r: &Report) -> String {
 pub fn text(r: &Report) -> String {
     let mut s = table(r);
     s.push_str("\nexit1 = a golden drift (the gate's verdict, clean); insane = exit 0 with a result that fails its check or an input that must be refused; other = any other exit.\n");
-    let bad: Vec<_> = r
+    let refused = r
         .baselines
         .iter()
-        .filter(|b| b.outcome.class != Class::Exit0)
-        .collect();
+        .filter(|b| b.outcome.class != Class::Exit0 && b.baseline_ok())
+        .count();
+    let bad = r.baselines.iter().filter(|b| !b.baseline_ok()).count();
     s.push_str(&format!(
-        "\nbaselines (unmutated seeds through the same commands): {} run, {} not exit 0\n",
+        "\nbaselines (unmutated seeds through the same commands): {} run, {} exit 0, {refused} refused as they must be (the ±2³¹-edge files, by the axis limit), {bad} failed\n",
         r.baselines.len(),
-        bad.len()
+        r.baselines.len() - refused - bad,
     ));
     s.push_str(&format!(
         "\n{} distinct failure(s) (kind, class, signature; count; example; reproducer):\n",
