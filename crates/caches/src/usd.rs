@@ -13,9 +13,10 @@
 //!
 //! [`write()`] writes one frame as one time sample at its frame (so value clips stitch); [`UsdAnimationWriter`] writes one
 //! file with `timeSamples` for a whole range, streaming each attribute's samples to its own
-//! temporary file and concatenating them at [`UsdAnimationWriter::finish`], so memory stays one
-//! frame. [`read`] / [`read_frame`] parse what these writers produce (and hand-edited files of the
-//! same shape).
+//! temporary file and concatenating them at [`UsdAnimationWriter::finish`]. Both stream each
+//! array value chunk by chunk as `par_text` formats it (a few MB of buffers whatever the
+//! flake count; nothing n-sized is built). [`read`] / [`read_frame`] parse what these writers
+//! produce (and hand-edited files of the same shape).
 
 use super::{flake_color, CacheMeta, EmberColumns, UpAxis};
 use fireflakes_base::error::{Error, Result};
@@ -124,56 +125,62 @@ fn num(out: &mut Vec<u8>, b: &mut ryu::Buffer, v: f32) {
     }
 }
 
-/// Append the USDA array value of attribute `a` (index into [`ATTRS`]) for `f`.
-fn value(out: &mut Vec<u8>, a: usize, f: &Flakes) {
-    let mut b = ryu::Buffer::new();
+/// A sink for encoded text: each call hands on the next bytes, in order.
+type Emit<'a> = dyn FnMut(&[u8]) -> io::Result<()> + 'a;
+
+/// Emit the USDA array `[e0, e1, …]` of `n` elements, `elem(k, out, ryu)` appending element `k`:
+/// formatted in parallel in ordered chunks of [`super::par_text`] and emitted chunk by chunk, so
+/// the memory is a few chunk buffers whatever `n` is.
+fn array<F>(n: usize, emit: &mut Emit<'_>, elem: F) -> io::Result<()>
+where
+    F: Fn(usize, &mut Vec<u8>, &mut ryu::Buffer) + Sync,
+{
+    emit(b"[")?;
+    super::par_text(
+        n,
+        |s, e, out| {
+            let mut b = ryu::Buffer::new();
+            for k in s..e {
+                if k > 0 {
+                    out.extend_from_slice(b", ");
+                }
+                elem(k, out, &mut b);
+            }
+        },
+        emit,
+    )?;
+    emit(b"]")
+}
+
+/// Append the tuple `(v0, v1, …)`.
+#[inline]
+fn tuple(out: &mut Vec<u8>, b: &mut ryu::Buffer, v: &[f32]) {
+    out.push(b'(');
+    for (c, &x) in v.iter().enumerate() {
+        if c > 0 {
+            out.extend_from_slice(b", ");
+        }
+        num(out, b, x);
+    }
+    out.push(b')');
+}
+
+/// Emit the array of 3-tuples `(x[k], y[k], z[k])`.
+fn vec3(emit: &mut Emit<'_>, x: &[f32], y: &[f32], z: &[f32]) -> io::Result<()> {
+    let n = x.len().min(y.len()).min(z.len());
+    array(n, emit, |k, out, b| tuple(out, b, &[x[k], y[k], z[k]]))
+}
+
+/// Emit the array of `x[k] * scale`.
+fn scalars(emit: &mut Emit<'_>, x: &[f32], scale: f32) -> io::Result<()> {
+    array(x.len(), emit, |k, out, b| num(out, b, x[k] * scale))
+}
+
+/// Emit the USDA array value of attribute `a` (index into [`ATTRS`]) for `f` to `emit`, in
+/// pieces of at most one [`super::par_text`] chunk (nothing n-sized is built); the first error
+/// of `emit` is returned.
+fn value(emit: &mut Emit<'_>, a: usize, f: &Flakes) -> io::Result<()> {
     let n = f.len();
-    let vec3 = |out: &mut Vec<u8>, _: &mut ryu::Buffer, x: &[f32], y: &[f32], z: &[f32]| {
-        out.push(b'[');
-        let _ = super::par_text(
-            x.len(),
-            |s, e, out| {
-                let mut b = ryu::Buffer::new();
-                for k in s..e {
-                    if k > 0 {
-                        out.extend_from_slice(b", ");
-                    }
-                    out.push(b'(');
-                    num(out, &mut b, x[k]);
-                    out.extend_from_slice(b", ");
-                    num(out, &mut b, y[k]);
-                    out.extend_from_slice(b", ");
-                    num(out, &mut b, z[k]);
-                    out.push(b')');
-                }
-            },
-            &mut |t| {
-                out.extend_from_slice(t);
-                Ok(())
-            },
-        );
-        out.push(b']');
-    };
-    let scalars = |out: &mut Vec<u8>, _: &mut ryu::Buffer, x: &[f32], scale: f32| {
-        out.push(b'[');
-        let _ = super::par_text(
-            x.len(),
-            |s, e, out| {
-                let mut b = ryu::Buffer::new();
-                for (k, &v) in x.iter().enumerate().take(e).skip(s) {
-                    if k > 0 {
-                        out.extend_from_slice(b", ");
-                    }
-                    num(out, &mut b, v * scale);
-                }
-            },
-            &mut |t| {
-                out.extend_from_slice(t);
-                Ok(())
-            },
-        );
-        out.push(b']');
-    };
     match ATTRS[a].name {
         "extent" => {
             let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
@@ -188,98 +195,36 @@ fn value(out: &mut Vec<u8>, a: usize, f: &Flakes) {
                 }
             }
             if n == 0 || !lo[0].is_finite() {
-                out.extend_from_slice(b"[]");
+                emit(b"[]")
             } else {
-                vec3(
-                    out,
-                    &mut b,
-                    &[lo[0], hi[0]],
-                    &[lo[1], hi[1]],
-                    &[lo[2], hi[2]],
-                );
+                vec3(emit, &[lo[0], hi[0]], &[lo[1], hi[1]], &[lo[2], hi[2]])
             }
         }
-        "ids" => {
-            out.push(b'[');
-            let _ = super::par_text(
-                n,
-                |s, e, out| {
-                    for (k, id) in f.id.iter().enumerate().take(e).skip(s) {
-                        if k > 0 {
-                            out.extend_from_slice(b", ");
-                        }
-                        let _ = write!(out, "{id}");
-                    }
-                },
-                &mut |t| {
-                    out.extend_from_slice(t);
-                    Ok(())
-                },
-            );
-            out.push(b']');
-        }
-        "primvars:id" => {
-            // Blender imports only int primvars as its stable `id` (int64 `ids` are dropped);
-            // the u32 ids are written as their int32 bit pattern (exact below 2^31)
-            out.push(b'[');
-            let _ = super::par_text(
-                n,
-                |s, e, out| {
-                    for (k, id) in f.id.iter().enumerate().take(e).skip(s) {
-                        if k > 0 {
-                            out.extend_from_slice(b", ");
-                        }
-                        let _ = write!(out, "{}", *id as i32);
-                    }
-                },
-                &mut |t| {
-                    out.extend_from_slice(t);
-                    Ok(())
-                },
-            );
-            out.push(b']');
-        }
-        "points" => vec3(out, &mut b, &f.px, &f.py, &f.pz),
-        "velocities" => vec3(out, &mut b, &f.vx, &f.vy, &f.vz),
-        "primvars:displayColor" => {
-            let c: Vec<[f32; 3]> = (0..n).map(|k| flake_color(f, k)).collect();
-            let r: Vec<f32> = c.iter().map(|c| c[0]).collect();
-            let g: Vec<f32> = c.iter().map(|c| c[1]).collect();
-            let bl: Vec<f32> = c.iter().map(|c| c[2]).collect();
-            vec3(out, &mut b, &r, &g, &bl);
-        }
-        "primvars:age" => scalars(out, &mut b, &f.age, 1.0),
-        "primvars:life" => scalars(out, &mut b, &f.life, 1.0),
-        "primvars:temperature" => scalars(out, &mut b, &f.temperature, 1.0),
-        "widths" => scalars(out, &mut b, &f.pscale, 2.0),
-        "primvars:orient" => {
-            // USDA quaternion literals are (real, i, j, k); untracked: identity
-            let sp = f
-                .spin
-                .clone()
-                .unwrap_or_else(|| fireflakes_base::flakes::Spin::identity(n));
-            out.push(b'[');
-            for k in 0..n {
-                if k > 0 {
-                    out.extend_from_slice(b", ");
-                }
-                out.push(b'(');
-                for (c, v) in [sp.qw[k], sp.qx[k], sp.qy[k], sp.qz[k]]
-                    .into_iter()
-                    .enumerate()
-                {
-                    if c > 0 {
-                        out.extend_from_slice(b", ");
-                    }
-                    num(out, &mut b, v);
-                }
-                out.push(b')');
-            }
-            out.push(b']');
-        }
+        "ids" => array(n, emit, |k, out, _| {
+            let _ = write!(out, "{}", f.id[k]);
+        }),
+        // Blender imports only int primvars as its stable `id` (int64 `ids` are dropped); the
+        // u32 ids are written as their int32 bit pattern (exact below 2^31)
+        "primvars:id" => array(n, emit, |k, out, _| {
+            let _ = write!(out, "{}", f.id[k] as i32);
+        }),
+        "points" => vec3(emit, &f.px, &f.py, &f.pz),
+        "velocities" => vec3(emit, &f.vx, &f.vy, &f.vz),
+        "primvars:displayColor" => array(n, emit, |k, out, b| tuple(out, b, &flake_color(f, k))),
+        "primvars:age" => scalars(emit, &f.age, 1.0),
+        "primvars:life" => scalars(emit, &f.life, 1.0),
+        "primvars:temperature" => scalars(emit, &f.temperature, 1.0),
+        "widths" => scalars(emit, &f.pscale, 2.0),
+        // USDA quaternion literals are (real, i, j, k); untracked: the identity
+        "primvars:orient" => match &f.spin {
+            Some(sp) => array(n, emit, |k, out, b| {
+                tuple(out, b, &[sp.qw[k], sp.qx[k], sp.qy[k], sp.qz[k]])
+            }),
+            None => array(n, emit, |_, out, b| tuple(out, b, &[1.0, 0.0, 0.0, 0.0])),
+        },
         "primvars:w" => match &f.spin {
-            Some(sp) => vec3(out, &mut b, &sp.wx, &sp.wy, &sp.wz),
-            None => vec3(out, &mut b, &vec![0.0; n], &vec![0.0; n], &vec![0.0; n]),
+            Some(sp) => vec3(emit, &sp.wx, &sp.wy, &sp.wz),
+            None => array(n, emit, |_, out, b| tuple(out, b, &[0.0; 3])),
         },
         "primvars:ash" | "primvars:stuck" => {
             let bit = if ATTRS[a].name == "primvars:ash" {
@@ -287,14 +232,9 @@ fn value(out: &mut Vec<u8>, a: usize, f: &Flakes) {
             } else {
                 state::STUCK
             };
-            out.push(b'[');
-            for k in 0..n {
-                if k > 0 {
-                    out.extend_from_slice(b", ");
-                }
-                out.push(if f.state_of(k) & bit != 0 { b'1' } else { b'0' });
-            }
-            out.push(b']');
+            array(n, emit, |k, out, _| {
+                out.push(if f.state_of(k) & bit != 0 { b'1' } else { b'0' })
+            })
         }
         other => unreachable!("attribute {other}"),
     }
@@ -337,16 +277,22 @@ pub fn encode<W: Write>(w: &mut W, f: &Flakes, meta: &CacheMeta) -> io::Result<(
 
 /// Encode one frame to any writer: every attribute as one time sample at `meta.frame` (not a
 /// default value), so that value clips over per-frame files animate; the layer declares `up`.
+/// Streams: the values reach `w` in pieces of at most one `par_text` chunk (≈ 0.6 MB),
+/// the declarations between them in small writes (hand it a buffered writer); the first error of
+/// `w` is returned.
 pub fn encode_with_up<W: Write>(
     w: &mut W,
     f: &Flakes,
     meta: &CacheMeta,
     up: UpAxis,
 ) -> io::Result<()> {
-    let mut out = Vec::with_capacity(1 << 16);
+    // the header and the declarations are small writes (a buffered writer gathers them: the
+    // files of `write` go through the 128 KiB `BufWriter` of `atomic::write_with`); the values
+    // stream in chunks of at most one `par_text` chunk each
+    let mut head = Vec::with_capacity(512);
     let frame = meta.frame as f64;
     layer_header(
-        &mut out,
+        &mut head,
         frame,
         frame,
         meta.fps,
@@ -357,30 +303,26 @@ pub fn encode_with_up<W: Write>(
             meta.frame
         ),
     );
+    w.write_all(&head)?;
+    let cols = EmberColumns::of(f);
     for (a, spec) in ATTRS.iter().enumerate() {
-        if !wanted(a, meta.with_cd, EmberColumns::of(f)) {
+        if !wanted(a, meta.with_cd, cols) {
             continue;
         }
         if spec.vertex {
-            out.extend_from_slice(
-                format!(
-                    "    {} {} (\n        interpolation = \"vertex\"\n    )\n",
-                    spec.ty, spec.name
-                )
-                .as_bytes(),
-            );
+            write!(
+                w,
+                "    {} {} (\n        interpolation = \"vertex\"\n    )\n",
+                spec.ty, spec.name
+            )?;
         }
-        out.extend_from_slice(
-            format!(
-                "    {} {}.timeSamples = {{\n        {}: ",
-                spec.ty, spec.name, meta.frame
-            )
-            .as_bytes(),
-        );
-        value(&mut out, a, f);
-        out.extend_from_slice(b",\n    }\n");
-        w.write_all(&out)?;
-        out.clear();
+        write!(
+            w,
+            "    {} {}.timeSamples = {{\n        {}: ",
+            spec.ty, spec.name, meta.frame
+        )?;
+        value(&mut |t| w.write_all(t), a, f)?;
+        w.write_all(b",\n    }\n")?;
     }
     w.write_all(b"}\n")
 }
@@ -413,7 +355,6 @@ pub struct UsdAnimationWriter {
     first: Option<i64>,
     last: Option<i64>,
     frames: usize,
-    buf: Vec<u8>,
 }
 
 impl UsdAnimationWriter {
@@ -438,7 +379,6 @@ impl UsdAnimationWriter {
             first: None,
             last: None,
             frames: 0,
-            buf: Vec::with_capacity(1 << 16),
         };
         w.open_parts(EmberColumns {
             spin: false,
@@ -490,13 +430,10 @@ impl UsdAnimationWriter {
             let Some((_, w)) = &mut self.parts[a] else {
                 continue;
             };
-            self.buf.clear();
-            self.buf
-                .extend_from_slice(format!("        {frame}: ").as_bytes());
-            value(&mut self.buf, a, f);
-            self.buf.extend_from_slice(b",\n");
             // named by the layer the user asked for (the part is only a temporary file)
-            w.write_all(&self.buf)
+            write!(w, "        {frame}: ")
+                .and_then(|()| value(&mut |t| w.write_all(t), a, f))
+                .and_then(|()| w.write_all(b",\n"))
                 .map_err(|e| Error::io(&self.target, e))?;
         }
         self.first.get_or_insert(frame);
@@ -1120,5 +1057,225 @@ mod tests {
         // real part first in the file
         assert!(text.contains("(0.70710677, 0, 0, 0.70710677)"), "{text}");
         assert!(text.contains("int[] primvars:ash.timeSamples"));
+    }
+
+    /// 50 000 flakes with every optional column (spin, state, colour): every attribute's value
+    /// is well over 1 MB of text for `points`.
+    fn ember_frame(n: u32) -> Flakes {
+        let mut f = sample(n, 0.5);
+        f.track_spin();
+        f.track_state();
+        let sp = f.spin.as_mut().unwrap();
+        for k in 0..n as usize {
+            let a = k as f32 * 0.001;
+            let (s, c) = (a * 0.5).sin_cos();
+            sp.qx[k] = s * 0.6;
+            sp.qy[k] = -s * 0.8;
+            sp.qz[k] = 0.0;
+            sp.qw[k] = c;
+            sp.wx[k] = a;
+            sp.wy[k] = -a * 3.0;
+            sp.wz[k] = 1.0 / (a + 1.0);
+        }
+        let st = f.state.as_mut().unwrap();
+        for (k, s) in st.iter_mut().enumerate() {
+            *s = match k % 5 {
+                0 => state::ASH,
+                1 => state::STUCK,
+                2 => state::ASH | state::STUCK,
+                _ => 0,
+            };
+        }
+        for (k, t) in f.temperature.iter_mut().enumerate() {
+            *t = (k as f32 * 0.37).fract() * 1.5;
+        }
+        f
+    }
+
+    /// Records every write: the bytes, the largest single write and how many there were.
+    #[derive(Default)]
+    struct Recorder {
+        bytes: Vec<u8>,
+        largest: usize,
+        writes: usize,
+    }
+
+    impl Write for Recorder {
+        fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+            self.largest = self.largest.max(buf.len());
+            self.writes += 1;
+            self.bytes.extend_from_slice(buf);
+            Ok(buf.len())
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn encode_streams_in_bounded_pieces() {
+        let n = 50_000;
+        let f = ember_frame(n);
+        let meta = CacheMeta {
+            frame: 12,
+            with_cd: true,
+            ..Default::default()
+        };
+        let mut rec = Recorder::default();
+        encode(&mut rec, &f, &meta).unwrap();
+        let mut whole = Vec::new();
+        encode(&mut whole, &f, &meta).unwrap();
+        assert_eq!(rec.bytes, whole);
+        let text = String::from_utf8(rec.bytes).unwrap();
+        // one attribute alone is bigger than the bound, so a writer handed whole values fails it
+        let points = text.find("point3f[] points").unwrap();
+        let after = points + text[points..].find("    }\n").unwrap();
+        assert!(
+            after - points > 1 << 20,
+            "points is {} bytes",
+            after - points
+        );
+        assert!(rec.largest <= 1 << 20, "a write of {} bytes", rec.largest);
+        assert!(rec.writes > 14 * 6, "{} writes", rec.writes);
+        // the changed attributes against a plain serial formatting of their columns
+        let serial = |elem: &dyn Fn(usize, &mut Vec<u8>, &mut ryu::Buffer)| {
+            let mut out = b"[".to_vec();
+            let mut b = ryu::Buffer::new();
+            for k in 0..n as usize {
+                if k > 0 {
+                    out.extend_from_slice(b", ");
+                }
+                elem(k, &mut out, &mut b);
+            }
+            out.push(b']');
+            String::from_utf8(out).unwrap()
+        };
+        let sp = f.spin.as_ref().unwrap();
+        let nums = |out: &mut Vec<u8>, b: &mut ryu::Buffer, v: &[f32]| {
+            let s: Vec<String> = v
+                .iter()
+                .map(|&x| {
+                    let mut o = Vec::new();
+                    num(&mut o, b, x);
+                    String::from_utf8(o).unwrap()
+                })
+                .collect();
+            out.extend_from_slice(format!("({})", s.join(", ")).as_bytes());
+        };
+        let want = [
+            (
+                "quatf[] primvars:orient",
+                serial(&|k, o, b| nums(o, b, &[sp.qw[k], sp.qx[k], sp.qy[k], sp.qz[k]])),
+            ),
+            (
+                "vector3f[] primvars:w",
+                serial(&|k, o, b| nums(o, b, &[sp.wx[k], sp.wy[k], sp.wz[k]])),
+            ),
+            (
+                "color3f[] primvars:displayColor",
+                serial(&|k, o, b| nums(o, b, &flake_color(&f, k))),
+            ),
+            (
+                "int[] primvars:ash",
+                serial(&|k, o, _| o.push(b'0' + (k % 5 == 0 || k % 5 == 2) as u8)),
+            ),
+            (
+                "int[] primvars:stuck",
+                serial(&|k, o, _| o.push(b'0' + (k % 5 == 1 || k % 5 == 2) as u8)),
+            ),
+        ];
+        for (decl, v) in want {
+            let sampled = format!("{decl}.timeSamples = {{\n        12: {v},\n    }}\n");
+            assert!(text.contains(&sampled), "{decl} differs");
+        }
+        assert!(text.contains("primvars:orient.timeSamples = {\n        12: [(1, 0, -0, 0), ("));
+        assert!(text.ends_with("    }\n}\n"));
+        // and it reads back
+        assert_eq!(read_bytes(text.as_bytes(), Path::new("x.usda")).unwrap(), f);
+    }
+
+    #[test]
+    fn untracked_spin_values_are_the_identity_and_zero() {
+        let f = sample(3, 0.0);
+        let idx = |name: &str| ATTRS.iter().position(|a| a.name == name).unwrap();
+        let text = |a: usize| {
+            let mut out = Vec::new();
+            value(
+                &mut |t| {
+                    out.extend_from_slice(t);
+                    Ok(())
+                },
+                a,
+                &f,
+            )
+            .unwrap();
+            String::from_utf8(out).unwrap()
+        };
+        assert_eq!(
+            text(idx("primvars:orient")),
+            "[(1, 0, 0, 0), (1, 0, 0, 0), (1, 0, 0, 0)]"
+        );
+        assert_eq!(text(idx("primvars:w")), "[(0, 0, 0), (0, 0, 0), (0, 0, 0)]");
+        assert_eq!(text(idx("primvars:ash")), "[0, 0, 0]");
+    }
+
+    /// Accepts `left` bytes, then fails every write and counts the calls after the first failure.
+    struct FailAfter {
+        left: usize,
+        failed: bool,
+        calls_after: usize,
+    }
+
+    impl Write for FailAfter {
+        fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+            if self.failed {
+                self.calls_after += 1;
+                return Err(io::Error::other("disk full (again)"));
+            }
+            if buf.len() > self.left {
+                self.failed = true;
+                return Err(io::Error::new(io::ErrorKind::StorageFull, "disk full"));
+            }
+            self.left -= buf.len();
+            Ok(buf.len())
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_failing_sink_fails_the_encode() {
+        let f = ember_frame(50_000);
+        let meta = CacheMeta {
+            with_cd: true,
+            ..Default::default()
+        };
+        let mut whole = Vec::new();
+        encode(&mut whole, &f, &meta).unwrap();
+        // inside the header, inside `points` (the second chunk), inside the last attribute, at
+        // the closing brace
+        for k in [10, 1 << 20, whole.len() - 300_000, whole.len() - 1] {
+            let mut w = FailAfter {
+                left: k,
+                failed: false,
+                calls_after: 0,
+            };
+            let e = encode(&mut w, &f, &meta).unwrap_err();
+            assert_eq!(e.kind(), io::ErrorKind::StorageFull, "after {k} bytes");
+            assert_eq!(e.to_string(), "disk full");
+            assert!(w.failed);
+            assert_eq!(w.calls_after, 0, "writes after the error (after {k} bytes)");
+        }
+        // `value` alone, as the animation writer hands it its part files: the error, at once
+        let mut w = FailAfter {
+            left: 1 << 20,
+            failed: false,
+            calls_after: 0,
+        };
+        let pts = ATTRS.iter().position(|a| a.name == "points").unwrap();
+        let e = value(&mut |t| w.write_all(t), pts, &f).unwrap_err();
+        assert_eq!(e.kind(), io::ErrorKind::StorageFull);
+        assert_eq!(w.calls_after, 0);
     }
 }
