@@ -758,8 +758,9 @@ pub const READ_AHEAD: usize = 1;
 pub const READ_AHEAD_MAX: usize = 8;
 
 /// Frames the reader thread keeps of those the compute thread gave back ([`SpareFrames`]): the
-/// pipeline holds three (the one read, the one stepped, the previous one), so more than two back
-/// at once are frames it no longer needs.
+/// pipeline holds three (the one read, the one stepped, and the previous one for the physics
+/// birth; the generator's frames go back at the end of their step, `Emitter::needs_prev`), so
+/// more than two back at once are frames it no longer needs.
 const SPARE_FRAMES: usize = 2;
 
 /// The frames the compute thread gave back to the reader thread, kept until a read fills one:

@@ -111,6 +111,13 @@ impl Births {
 pub trait Emitter: Sync {
     /// Clear `out` and fill it with this frame's births.
     fn emit(&self, ctx: &EmitContext, out: &mut Births);
+    /// Whether [`emit`](Emitter::emit) reads the grids of [`EmitContext::prev`]. A pipeline
+    /// whose emitter does not hands each frame back at the end of its step instead of keeping
+    /// it for the next one (a frame's grids less in memory: 22 MB at 65×130×130); the next
+    /// frame's transform check needs only the previous frame's number and transform.
+    fn needs_prev(&self) -> bool {
+        true
+    }
 }
 
 /// A 64-bit key for a voxel from its global index (21 bits per axis, two's complement wrapped):

@@ -545,6 +545,10 @@ impl Emitter for NeuralBirth {
         }
         self.give_back(work);
     }
+    /// The generator classifies the voxels of the current frame only.
+    fn needs_prev(&self) -> bool {
+        false
+    }
 }
 
 /// The `--amount` that gives exactly `target` births, from the ratios of every classified

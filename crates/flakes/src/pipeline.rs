@@ -6,7 +6,7 @@ use crate::ember::collide::Collider;
 use crate::ember::{self, EmberParams, FrameInputs};
 use crate::emit::{Births, EmitContext, Emitter, SpawnParams};
 use fireflakes_base::error::{Error, Result, Subject};
-use fireflakes_base::field::FireFrame;
+use fireflakes_base::field::{FireFrame, Transform};
 use fireflakes_base::flakes::state as flake_state;
 use fireflakes_base::flakes::Flakes;
 use fireflakes_base::limits;
@@ -160,7 +160,11 @@ pub struct FrameStats {
 #[derive(Clone, Debug, Default)]
 pub struct State {
     pub flakes: Flakes,
+    /// The previous frame, kept when the emitter reads it ([`Emitter::needs_prev`]).
     pub prev: Option<FireFrame>,
+    /// The previous frame's number and transform (the next frame's check), also when its grids
+    /// were not kept.
+    pub prev_transform: Option<(i64, Transform)>,
     /// The next id to give a newborn (ids are never reused within a run).
     pub next_id: u32,
     /// The last frame stepped (None before the first).
@@ -362,8 +366,9 @@ fn frame_path(f: &FireFrame) -> Subject {
     Subject::named(format!("frame {}", f.frame))
 }
 
-/// Check that a frame's grids are consistent (and consistent with the previous frame).
-fn check_frame(fire: &FireFrame, prev: Option<&FireFrame>) -> Result<()> {
+/// Check that a frame's grids are consistent (and consistent with the previous frame: its
+/// number and transform).
+fn check_frame(fire: &FireFrame, prev: Option<(i64, &Transform)>) -> Result<()> {
     let n = fire.dims.len();
     if fire.dims.as_array() != fire.bbox.dims() {
         return Err(Error::invalid(
@@ -382,13 +387,13 @@ fn check_frame(fire: &FireFrame, prev: Option<&FireFrame>) -> Result<()> {
     if fire.transform.voxel_size.iter().any(|&h| !above(h, 0.0)) {
         return Err(Error::invalid(frame_path(fire), "voxel size must be > 0"));
     }
-    if let Some(p) = prev {
-        if p.transform != fire.transform {
+    if let Some((pframe, ptransform)) = prev {
+        if *ptransform != fire.transform {
             return Err(Error::not_supported(
                 frame_path(fire),
                 format!(
-                    "the transform changed since frame {} ({:?} → {:?}); energy changes need one voxel grid",
-                    p.frame, p.transform, fire.transform
+                    "the transform changed since frame {pframe} ({ptransform:?} → {:?}); energy changes need one voxel grid",
+                    fire.transform
                 ),
             ));
         }
@@ -458,7 +463,12 @@ fn step_impl(
     advect: impl FnOnce(&AdvectContext, &mut Flakes),
 ) -> Result<FrameStats> {
     params.validate()?;
-    check_frame(&fire, state.prev.as_ref())?;
+    // the kept previous frame (a resume sets it) or the last step's number and transform
+    let prev = match &state.prev {
+        Some(p) => Some((p.frame, &p.transform)),
+        None => state.prev_transform.as_ref().map(|(f, t)| (*f, t)),
+    };
+    check_frame(&fire, prev)?;
     if !(inputs.amount >= 0.0 && inputs.amount.is_finite()) {
         return Err(Error::param(
             "amount",
@@ -613,7 +623,15 @@ fn step_impl(
         },
         done_ms: 0.0,
     };
-    let old = state.prev.replace(fire);
+    state.prev_transform = Some((frame, fire.transform));
+    // the frame stays for the next step's birth when the emitter reads it; else it goes back
+    // now (with a previous frame a resume had read)
+    let old = if emitter.needs_prev() {
+        state.prev.replace(fire)
+    } else {
+        state.prev = None;
+        Some(fire)
+    };
     if state.recycle {
         state.retired = old;
     }
@@ -877,6 +895,61 @@ mod tests {
             step(params, &mut st, plume_frame(pp, f), &birth, &adv).unwrap();
         }
         st
+    }
+
+    /// An emitter that does not read the previous frame (as the generator): each frame goes
+    /// back at the end of its step ([`State::retired`]) instead of staying as `prev`, and the
+    /// next frame's transform check still runs, for it and for the physics birth that keeps
+    /// its frame; a previous frame a resume had set is let go at the first step.
+    #[test]
+    fn frames_go_back_at_once_when_the_emitter_does_not_read_the_previous_one() {
+        struct CurrentOnly;
+        impl Emitter for CurrentOnly {
+            fn emit(&self, _: &EmitContext, out: &mut Births) {
+                out.clear();
+            }
+            fn needs_prev(&self) -> bool {
+                false
+            }
+        }
+        let pp = PlumeParams::small();
+        let params = Params::default();
+        let adv = PhysicsAdvector::new(MotionParams::default());
+        let physics = PhysicsBirth::default();
+        for (name, em) in [
+            ("current only", &CurrentOnly as &dyn Emitter),
+            ("physics", &physics),
+        ] {
+            let keeps = em.needs_prev();
+            let mut st = State {
+                recycle: true,
+                // as a resume sets it
+                prev: Some(plume_frame(&pp, 1)),
+                ..State::new()
+            };
+            for f in 2..=3 {
+                step(&params, &mut st, plume_frame(&pp, f), em, &adv).unwrap();
+                assert_eq!(
+                    st.prev.as_ref().map(|p| p.frame),
+                    keeps.then_some(f),
+                    "{name}"
+                );
+                assert_eq!(
+                    st.retired.take().map(|p| p.frame),
+                    Some(if keeps { f - 1 } else { f }),
+                    "{name}, frame {f}"
+                );
+                assert_eq!(st.prev_transform.map(|(k, _)| k), Some(f), "{name}");
+            }
+            let mut moved = plume_frame(&pp, 4);
+            moved.transform.origin[0] += 0.5;
+            let e = step(&params, &mut st, moved, em, &adv).unwrap_err();
+            assert!(
+                e.to_string()
+                    .contains("the transform changed since frame 3"),
+                "{name}: {e}"
+            );
+        }
     }
 
     #[test]
