@@ -1016,9 +1016,12 @@ impl Session {
             Some(o) => {
                 let output = Sequence::parse(&o.pattern)
                     .map_err(|e| Error::param("output", e.to_string()))?;
-                // the cache format, before anything is read
-                cache::format_for(&output.path_for(0))
-                    .map_err(|e| Error::param("output", e.to_string()))?;
+                // the cache format, before anything is read; an unknown one named by the
+                // pattern given (its frame-0 name is no file of the run)
+                cache::format_for(&output.path_for(0)).map_err(|e| {
+                    let named = cache::format_for(std::path::Path::new(&o.pattern)).err();
+                    Error::param("output", named.unwrap_or(e).to_string())
+                })?;
                 let animated = output.is_single()
                     && cache::format_for(&output.path_for(0))? == cache::Format::Usda;
                 if animated && spec.resume {

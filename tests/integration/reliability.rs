@@ -819,6 +819,40 @@ fn models_are_read_capped_and_their_priors_checked() {
     );
 }
 
+/// An output format fireflakes cannot write is refused before anything is read or written,
+/// named by the pattern given (not its frame-0 name), with what to write instead.
+#[test]
+fn an_unknown_output_format_is_refused_by_its_pattern() {
+    let d = tempfile::tempdir().unwrap();
+    let w = d.path();
+    let fire = w.join("fire.$F4.vdb").display().to_string();
+    accepted(
+        &[
+            "scene", "fireball", "--res", "9x17x17", "--frames", "2", "--out", &fire,
+        ],
+        w,
+    );
+    for (out, want) in [
+        ("o.$F4.usdc", ".usdc is not supported, write .usda"),
+        ("o.$F4.abc", "unknown cache format (supported: .bgeo"),
+        ("o.$F4.bgeo.sc", "use .bgeo.gz or .bgeo instead"),
+        ("o.####", "unknown cache format"),
+    ] {
+        let err = refused(
+            &["run", "--input", &fire, "--output", out, "--method", "physics"],
+            w,
+            &["--output", &format!("{out}: not supported"), want],
+        );
+        assert!(!err.contains("0000"), "named by a frame-0 name: {err}");
+    }
+    let left: Vec<_> = std::fs::read_dir(w)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| !n.starts_with("fire."))
+        .collect();
+    assert!(left.is_empty(), "written: {left:?}");
+}
+
 #[test]
 fn outputs_never_overwrite_inputs() {
     let d = tempfile::tempdir().unwrap();

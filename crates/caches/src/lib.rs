@@ -125,8 +125,9 @@ pub fn format_for(path: &Path) -> Result<Format> {
     } else if name.ends_with(".sc") {
         return Err(Error::not_supported(
             path,
-            "Blosc-compressed Houdini geometry (.bgeo.sc, the File Cache SOP's default) cannot be \
-             read: write .bgeo.gz or .bgeo instead, or decompress each file with Houdini's `hsc -d`",
+            "Blosc-compressed Houdini geometry (.bgeo.sc, the File Cache SOP's default) is neither \
+             read nor written: use .bgeo.gz or .bgeo instead (decompress existing files with \
+             Houdini's `hsc -d`)",
         ));
     } else {
         return Err(Error::not_supported(
