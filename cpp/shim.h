@@ -85,7 +85,8 @@ void writer_add_vec3(VdbWriter &w, rust::Str name, rust::Slice<const int32_t> bb
 void writer_add_level_set(VdbWriter &w, rust::Str name, rust::Slice<const int32_t> bbox,
                           rust::Slice<const float> values, float half_width,
                           rust::Slice<const double> transform);
-// The whole .vdb file, encoded in memory (the caller writes it atomically and checked).
+// The whole .vdb file, encoded onto `fd` (the caller's temporary file, from offset 0; the caller
+// stamps the content UUID and commits it): its length; a failed write is "io: … [errno N]".
 uint64_t writer_encode_fd(VdbWriter &w, rust::Str display_name, rust::Slice<const MetaIn> file_meta, int32_t fd);
 
 // points.cpp

@@ -839,7 +839,9 @@ fn an_unknown_output_format_is_refused_by_its_pattern() {
         ("o.####", "unknown cache format"),
     ] {
         let err = refused(
-            &["run", "--input", &fire, "--output", out, "--method", "physics"],
+            &[
+                "run", "--input", &fire, "--output", out, "--method", "physics",
+            ],
             w,
             &["--output", &format!("{out}: not supported"), want],
         );
