@@ -850,7 +850,8 @@ fn an_unknown_output_format_is_refused_by_its_pattern() {
     let left: Vec<_> = std::fs::read_dir(w)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .filter(|n| !n.starts_with("fire."))
+        // the fire frames and the harness's own .stdout / .stderr captures
+        .filter(|n| !n.starts_with("fire.") && !n.starts_with('.'))
         .collect();
     assert!(left.is_empty(), "written: {left:?}");
 }
