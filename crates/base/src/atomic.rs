@@ -188,12 +188,14 @@ impl<W: Write> Write for Counting<W> {
 /// The buffer of [`write_with`]'s writer.
 pub const WRITE_BUFFER: usize = 128 << 10;
 
-/// Write `target` atomically through a buffered writer. On any error (including a full disk,
-/// found by the write, the flush, the fsync or the length check) the temporary file is removed
-/// and `target` is left as it was.
-pub fn write_with<F>(target: &Path, f: F) -> Result<()>
+/// The skeleton of every atomic write: `target`'s directory made, stale temporary files of dead
+/// processes there removed (once), a new temporary file beside `target` opened for reading and
+/// writing, `fill` run on it (it must leave it complete and fsynced: [`finish_file`]), then the
+/// rename onto `target`; on any error the temporary file is removed and `target` is left as it
+/// was.
+fn through_temp<F>(target: &Path, fill: F) -> Result<()>
 where
-    F: FnOnce(&mut BufWriter<File>) -> Result<()>,
+    F: FnOnce(File) -> Result<()>,
 {
     let dir = dir_of(target);
     if !dir.is_dir() {
@@ -201,12 +203,30 @@ where
     }
     clean_once(dir);
     let tmp = temp_path_for(target);
-    let result = (|| {
-        let file = File::options()
-            .write(true)
-            .create_new(true)
-            .open(&tmp)
-            .map_err(|e| Error::io(&tmp, e))?;
+    let result = File::options()
+        .read(true)
+        .write(true)
+        .create_new(true)
+        .open(&tmp)
+        .map_err(|e| Error::io(&tmp, e))
+        .and_then(fill);
+    match result {
+        Ok(()) => commit(&tmp, target),
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            Err(e)
+        }
+    }
+}
+
+/// Write `target` atomically through a buffered writer. On any error (including a full disk,
+/// found by the write, the flush, the fsync or the length check) the temporary file is removed
+/// and `target` is left as it was.
+pub fn write_with<F>(target: &Path, f: F) -> Result<()>
+where
+    F: FnOnce(&mut BufWriter<File>) -> Result<()>,
+{
+    through_temp(target, |file| {
         // 128 KiB: a cache writer's column chunks (192 KiB and more) pass straight to the file
         // from where they are (a write at least the buffer's size is not copied into it); the
         // small writes between them are gathered
@@ -216,14 +236,7 @@ where
             .into_inner()
             .map_err(|e| Error::io(target, e.into_error()))?;
         finish_file(target, file, None)
-    })();
-    match result {
-        Ok(()) => commit(&tmp, target),
-        Err(e) => {
-            let _ = std::fs::remove_file(&tmp);
-            Err(e)
-        }
-    }
+    })
 }
 
 /// Write `target` atomically through the temporary file itself: `f` writes it from offset 0
@@ -234,29 +247,10 @@ pub fn write_file_with<F>(target: &Path, f: F) -> Result<()>
 where
     F: FnOnce(&File) -> Result<u64>,
 {
-    let dir = dir_of(target);
-    if !dir.is_dir() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    }
-    clean_once(dir);
-    let tmp = temp_path_for(target);
-    let result = (|| {
-        let file = File::options()
-            .read(true)
-            .write(true)
-            .create_new(true)
-            .open(&tmp)
-            .map_err(|e| Error::io(&tmp, e))?;
+    through_temp(target, |file| {
         let len = f(&file)?;
         finish_file(target, file, Some(len))
-    })();
-    match result {
-        Ok(()) => commit(&tmp, target),
-        Err(e) => {
-            let _ = std::fs::remove_file(&tmp);
-            Err(e)
-        }
-    }
+    })
 }
 
 /// fsync `file` and check its length (`expect`, or its own position when `None`).
@@ -282,19 +276,8 @@ fn finish_file(target: &Path, mut file: File, expect: Option<u64>) -> Result<()>
 
 /// Write byte pieces atomically (one file, the pieces in order; no copy into one buffer).
 pub fn write_pieces(target: &Path, pieces: &[&[u8]]) -> Result<()> {
-    let dir = dir_of(target);
-    if !dir.is_dir() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    }
-    clean_once(dir);
-    let tmp = temp_path_for(target);
     let total: u64 = pieces.iter().map(|p| p.len() as u64).sum();
-    let result = (|| {
-        let file = File::options()
-            .write(true)
-            .create_new(true)
-            .open(&tmp)
-            .map_err(|e| Error::io(&tmp, e))?;
+    through_temp(target, |file| {
         let mut w = Counting { inner: file, n: 0 };
         for p in pieces {
             w.write_all(p).map_err(|e| Error::io(target, e))?;
@@ -310,14 +293,7 @@ pub fn write_pieces(target: &Path, pieces: &[&[u8]]) -> Result<()> {
                 ))
             }
         })
-    })();
-    match result {
-        Ok(()) => commit(&tmp, target),
-        Err(e) => {
-            let _ = std::fs::remove_file(&tmp);
-            Err(e)
-        }
-    }
+    })
 }
 
 /// Write a whole byte buffer atomically.
