@@ -278,6 +278,19 @@ pub fn fmt_ranges(frames: &[i64]) -> String {
 }
 
 pub fn run(a: &InspectArgs) -> anyhow::Result<ExitCode> {
+    // a flake cache is no VDB file ("magic number 0x88b1f"): say what reads it
+    if let Ok(f) = fireflakes::cache::format_for(Path::new(&a.path)) {
+        if f != fireflakes::cache::Format::Vdb {
+            return Err(fireflakes::Error::not_supported(
+                Path::new(&a.path),
+                format!(
+                    "inspect lists the grids of .vdb files; this is a .{} flake cache (`fireflakes compare FILE FILE --json` reads it and prints its counts, `render --flakes FILE` draws it)",
+                    f.extension()
+                ),
+            )
+            .into());
+        }
+    }
     let seq = Sequence::parse(&a.path)?;
     let wanted = a.frames.as_deref().map(parse_frames).transpose()?;
     let sources = seq.resolve(wanted.as_deref(), a.missing)?;

@@ -505,6 +505,45 @@ fn a_points_descriptor_position_past_its_attributes_is_refused() {
     refused(&["--trust-input", "compare", &f, &f], d.path(), &want);
 }
 
+/// A `.geo.gz` cache whose `orient` values are named `rawpagedata` but hold the tuples (fuzz
+/// seed 26, geo-gz-0027: "tuples" renamed): this reader flattened them and read the file (exit
+/// 0), while the independent decoder (../shared/tools/geo_dump.py) refuses it. `rawpagedata` is
+/// one flat list of numbers; nested, it is refused naming the attribute, in every command.
+#[test]
+fn a_geo_cache_with_tuples_under_rawpagedata_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let f = fx("invalid/fuzz/geo_nested_rawpagedata.geo.gz");
+    let want = [
+        "geo_nested_rawpagedata.geo.gz",
+        "attribute orient: rawpagedata is not a flat list of numbers",
+    ];
+    refused(&["compare", &f, &f, "--json"], d.path(), &want);
+    // inspect reads .vdb files only, and says what reads a cache
+    refused(
+        &["inspect", &f],
+        d.path(),
+        &[
+            "inspect lists the grids of .vdb files; this is a .geo.gz flake cache",
+            "compare",
+        ],
+    );
+    let png = d.path().join("r.png");
+    refused(
+        &[
+            "render",
+            "--flakes",
+            &f,
+            "--out",
+            png.to_str().unwrap(),
+            "--width",
+            "64",
+        ],
+        d.path(),
+        &want,
+    );
+    assert!(!png.exists());
+}
+
 /// The mantaflow frame with the `file_bbox_min` of its heat grid set past its maximum, and with
 /// the `file_bbox_max` of its density grid one voxel short (a plausible box): the grid listing
 /// takes the box from this metadata without reading the tree, so the first was printed by

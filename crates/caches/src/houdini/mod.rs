@@ -280,4 +280,36 @@ mod tests {
         assert_eq!(f.pscale, [1.0; 3]);
         assert_eq!(f.id, [0, 1, 2]);
     }
+
+    /// `rawpagedata` is one flat list of numbers: tuples nested in it (fuzz seed 26: "tuples"
+    /// renamed "rawpagedata" in a .geo.gz) are refused, not flattened, as the independent
+    /// reader refuses them; the flat list of the same values reads.
+    #[test]
+    fn nested_rawpagedata_is_refused() {
+        let doc = |raw: &str| {
+            let text = format!(
+                r#"["pointcount",2,"attributes",["pointattributes",[[["name","P","type","numeric"],
+                ["size",3,"storage","fpreal32","values",["size",3,"storage","fpreal32",
+                "rawpagedata",{raw}]]]]]]"#
+            );
+            decode_ascii(text.as_bytes()).unwrap()
+        };
+        let f = flakes_from(&doc("[1,2,3,4,5,6]")).unwrap();
+        assert_eq!(
+            (f.px, f.py, f.pz),
+            (vec![1.0, 4.0], vec![2.0, 5.0], vec![3.0, 6.0])
+        );
+        for raw in [
+            "[[1,2,3],[4,5,6]]",
+            "[1,2,3,[4,5,6]]",
+            "[1,2,3,4,5,{\"a\":6}]",
+            "7",
+        ] {
+            let e = flakes_from(&doc(raw)).unwrap_err();
+            assert!(
+                e.contains("attribute P: rawpagedata is not a flat list of numbers"),
+                "{raw}: {e}"
+            );
+        }
+    }
 }

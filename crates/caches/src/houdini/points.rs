@@ -199,6 +199,21 @@ fn attr_values<T: Elem + 'static>(
         return Ok(out);
     }
     if let Some(raw) = get(&v, "rawpagedata") {
+        // one number per component, pages and packing groups in turn: never nested (a list of
+        // tuples there is no layout Houdini writes, and flattening it would read a paged
+        // attribute in the wrong order)
+        let flat = match raw {
+            Value::Nums(_) => true,
+            Value::Array(a) => a
+                .iter()
+                .all(|x| !matches!(x, Value::Array(_) | Value::Map(_) | Value::Nums(_))),
+            _ => false,
+        };
+        if !flat {
+            return Err(format!(
+                "attribute {name}: rawpagedata is not a flat list of numbers"
+            ));
+        }
         let mut data: Vec<T> = Vec::new();
         flatten(raw, &mut data, name)?;
         let pagesize = match get(&v, "pagesize") {
