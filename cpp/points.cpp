@@ -93,6 +93,68 @@ static void fill(LeafT &leaf, size_t pos, const IndexArrayT &indices, const At &
     typed->compact();
 }
 
+// Every attribute appended (in the descriptor's order), then every leaf filled with all of them
+// in one parallel pass over the leaves, from the columns in place: populateAttribute walks the
+// index tree once per attribute (eleven times with the ember attributes), from a copy of every
+// column; the file's bytes are the same.
+static void populate_fused(points::PointDataTree &tree, const tools::PointIndexTree &itree,
+                           const PointsIn &p) {
+    const bool has_spin = !p.qx.empty(), has_cd = !p.cd.empty(), has_state = !p.state.empty();
+    points::appendAttribute<Vec3f>(tree, "v");
+    points::appendAttribute<int32_t>(tree, "id");
+    for (const char *nm : FLOAT_ATTRS) points::appendAttribute<float>(tree, nm);
+    if (has_spin) {
+        points::appendAttribute<math::Quats>(tree, "orient");
+        points::appendAttribute<Vec3f>(tree, "w");
+    }
+    if (has_cd) points::appendAttribute<Vec3f>(tree, "Cd");
+    if (has_state) {
+        points::appendAttribute<int32_t>(tree, "ash");
+        points::appendAttribute<int32_t>(tree, "stuck");
+    }
+    tree::LeafManager<points::PointDataTree> leaves(tree);
+    if (leaves.leafCount() > 0) {
+        const auto &desc = leaves.leaf(0).attributeSet().descriptor();
+        auto at = [&](const char *nm) { return desc.find(nm); };
+        const size_t pv = at("v"), pid = at("id"), pq = at("orient"), pw = at("w"), pcd = at("Cd"),
+                     pash = at("ash"), pstuck = at("stuck");
+        size_t pf[4];
+        for (int k = 0; k < 4; ++k) pf[k] = at(FLOAT_ATTRS[k]);
+        const float *vx = p.vx.data(), *vy = p.vy.data(), *vz = p.vz.data();
+        const uint32_t *id = p.id.data();
+        const uint8_t *st = p.state.data();
+        const uint8_t ash_bit = p.ash_bit, stuck_bit = p.stuck_bit;
+        const float *fsrc[4] = {p.age.data(), p.life.data(), p.pscale.data(), p.temperature.data()};
+        const float *qx = p.qx.data(), *qy = p.qy.data(), *qz = p.qz.data(), *qw = p.qw.data();
+        const float *wx = p.wx.data(), *wy = p.wy.data(), *wz = p.wz.data(), *cd = p.cd.data();
+        using Range = tree::LeafManager<points::PointDataTree>::LeafRange;
+        tbb::parallel_for(leaves.leafRange(), [&](const Range &r) {
+            for (auto leaf = r.begin(); leaf; ++leaf) {
+                const auto *il = itree.probeConstLeaf(leaf->origin());
+                if (!il) continue;
+                const auto &ix = il->indices();
+                fill<Vec3f>(*leaf, pv, ix, [&](Index64 i) { return Vec3f(vx[i], vy[i], vz[i]); });
+                // the u32 id as its int32 bit pattern
+                fill<int32_t>(*leaf, pid, ix, [&](Index64 i) { return int32_t(id[i]); });
+                for (int k = 0; k < 4; ++k) {
+                    const float *src = fsrc[k];
+                    fill<float>(*leaf, pf[k], ix, [&](Index64 i) { return src[i]; });
+                }
+                if (has_spin) {
+                    fill<math::Quats>(*leaf, pq, ix, [&](Index64 i) { return math::Quats(qx[i], qy[i], qz[i], qw[i]); });
+                    fill<Vec3f>(*leaf, pw, ix, [&](Index64 i) { return Vec3f(wx[i], wy[i], wz[i]); });
+                }
+                if (has_cd)
+                    fill<Vec3f>(*leaf, pcd, ix, [&](Index64 i) { return Vec3f(cd[3 * i], cd[3 * i + 1], cd[3 * i + 2]); });
+                if (has_state) {
+                    fill<int32_t>(*leaf, pash, ix, [&](Index64 i) { return int32_t((st[i] & ash_bit) != 0); });
+                    fill<int32_t>(*leaf, pstuck, ix, [&](Index64 i) { return int32_t((st[i] & stuck_bit) != 0); });
+                }
+            }
+        });
+    }
+}
+
 void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const PointsIn &p, bool reference) {
     std::string name = s(name_);
     guarded("points grid '" + name + "'", [&] {
@@ -115,69 +177,8 @@ void writer_add_points(VdbWriter &w, rust::Str name_, double voxel_size, const P
         auto g = points::createPointDataGrid<points::NullCodec, points::PointDataGrid>(*index, pos, *xf);
         auto &tree = g->tree();
         const auto &itree = index->tree();
-        if (reference) {
-            populate_reference(tree, itree, p);
-            g->setName(name);
-            w.impl->grids.push_back(g);
-            return;
-        }
-        // the attributes appended in this order (the descriptor's), then every leaf filled
-        // with all of them in one parallel pass over the leaves, from the columns in place:
-        // populateAttribute walks the index tree once per attribute (eleven times with the
-        // ember attributes), from a copy of every column; the file's bytes are the same
-        points::appendAttribute<Vec3f>(tree, "v");
-        points::appendAttribute<int32_t>(tree, "id");
-        for (const char *nm : FLOAT_ATTRS) points::appendAttribute<float>(tree, nm);
-        if (has_spin) {
-            points::appendAttribute<math::Quats>(tree, "orient");
-            points::appendAttribute<Vec3f>(tree, "w");
-        }
-        if (has_cd) points::appendAttribute<Vec3f>(tree, "Cd");
-        if (has_state) {
-            points::appendAttribute<int32_t>(tree, "ash");
-            points::appendAttribute<int32_t>(tree, "stuck");
-        }
-        tree::LeafManager<points::PointDataTree> leaves(tree);
-        if (leaves.leafCount() > 0) {
-            const auto &desc = leaves.leaf(0).attributeSet().descriptor();
-            auto at = [&](const char *nm) { return desc.find(nm); };
-            const size_t pv = at("v"), pid = at("id"), pq = at("orient"), pw = at("w"), pcd = at("Cd"),
-                         pash = at("ash"), pstuck = at("stuck");
-            size_t pf[4];
-            for (int k = 0; k < 4; ++k) pf[k] = at(FLOAT_ATTRS[k]);
-            const float *vx = p.vx.data(), *vy = p.vy.data(), *vz = p.vz.data();
-            const uint32_t *id = p.id.data();
-            const uint8_t *st = p.state.data();
-            const uint8_t ash_bit = p.ash_bit, stuck_bit = p.stuck_bit;
-            const float *fsrc[4] = {p.age.data(), p.life.data(), p.pscale.data(), p.temperature.data()};
-            const float *qx = p.qx.data(), *qy = p.qy.data(), *qz = p.qz.data(), *qw = p.qw.data();
-            const float *wx = p.wx.data(), *wy = p.wy.data(), *wz = p.wz.data(), *cd = p.cd.data();
-            using Range = tree::LeafManager<points::PointDataTree>::LeafRange;
-            tbb::parallel_for(leaves.leafRange(), [&](const Range &r) {
-                for (auto leaf = r.begin(); leaf; ++leaf) {
-                    const auto *il = itree.probeConstLeaf(leaf->origin());
-                    if (!il) continue;
-                    const auto &ix = il->indices();
-                    fill<Vec3f>(*leaf, pv, ix, [&](Index64 i) { return Vec3f(vx[i], vy[i], vz[i]); });
-                    // the u32 id as its int32 bit pattern
-                    fill<int32_t>(*leaf, pid, ix, [&](Index64 i) { return int32_t(id[i]); });
-                    for (int k = 0; k < 4; ++k) {
-                        const float *src = fsrc[k];
-                        fill<float>(*leaf, pf[k], ix, [&](Index64 i) { return src[i]; });
-                    }
-                    if (has_spin) {
-                        fill<math::Quats>(*leaf, pq, ix, [&](Index64 i) { return math::Quats(qx[i], qy[i], qz[i], qw[i]); });
-                        fill<Vec3f>(*leaf, pw, ix, [&](Index64 i) { return Vec3f(wx[i], wy[i], wz[i]); });
-                    }
-                    if (has_cd)
-                        fill<Vec3f>(*leaf, pcd, ix, [&](Index64 i) { return Vec3f(cd[3 * i], cd[3 * i + 1], cd[3 * i + 2]); });
-                    if (has_state) {
-                        fill<int32_t>(*leaf, pash, ix, [&](Index64 i) { return int32_t((st[i] & ash_bit) != 0); });
-                        fill<int32_t>(*leaf, pstuck, ix, [&](Index64 i) { return int32_t((st[i] & stuck_bit) != 0); });
-                    }
-                }
-            });
-        }
+        if (reference) populate_reference(tree, itree, p);
+        else populate_fused(tree, itree, p);
         g->setName(name);
         w.impl->grids.push_back(g);
     });

@@ -232,14 +232,11 @@ fn stamp_content_uuid(path: &Path, file: &std::fs::File, len: u64) -> Result<()>
     use std::os::unix::fs::FileExt;
     let io = |e| Error::io(path, e);
     let mut head = [0u8; UUID_AT + UUID_LEN];
-    if len < head.len() as u64 {
-        return Err(Error::invalid(
-            path,
-            "OpenVDB wrote a header without a 36-character UUID (internal error)",
-        ));
+    let whole = len >= head.len() as u64;
+    if whole {
+        file.read_exact_at(&mut head, 0).map_err(io)?;
     }
-    file.read_exact_at(&mut head, 0).map_err(io)?;
-    if !head[UUID_AT..].iter().all(|c| c.is_ascii_graphic()) {
+    if !whole || !head[UUID_AT..].iter().all(|c| c.is_ascii_graphic()) {
         return Err(Error::invalid(
             path,
             "OpenVDB wrote a header without a 36-character UUID (internal error)",
