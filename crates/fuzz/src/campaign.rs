@@ -47,7 +47,7 @@ impl Record {
         self.outcome.class == Class::Exit0
             || (self.seed.starts_with("edge/")
                 && self.outcome.class == Class::Exit2
-                && self.outcome.detail.contains("voxels along"))
+                && self.outcome.axis_limit)
     }
 }
 
@@ -289,6 +289,7 @@ pub fn run(opts: &Options) -> Result<Report, String> {
                 class: Class::Other,
                 signature: format!("harness error: {e}"),
                 detail: format!("harness error: {e}"),
+                axis_limit: false,
                 status: runner::Status::Exited(-1),
                 wall_ms: 0,
                 max_rss: 0,
@@ -486,32 +487,78 @@ mod tests {
     }
 
     /// The baseline rule: exit 0 always; exit 2 only for an edge seed refused by the axis limit
-    /// (the true extent named), not for any other seed or message (a wrapped count).
+    /// (the true extent named), not for any other seed or message (a wrapped count). The
+    /// outcomes come from `classify` on the child's stderr, with work paths as long as a deep
+    /// CI checkout's: the rule once read the 200-character report line, and a path 2
+    /// characters longer than ours cut "voxels along" off it (CI exit 101, ten "failed"
+    /// baselines that were right).
     #[test]
     fn only_the_edge_seeds_refusal_by_the_axis_limit_is_a_right_baseline() {
-        let rec = |seed: &str, class, detail: &str| Record {
-            id: "b".into(),
-            kind: Kind::VdbVolume,
-            index: 0,
-            seed: seed.into(),
-            ops: vec![],
-            args: vec![],
-            outcome: Outcome {
-                class,
-                signature: String::new(),
-                detail: detail.into(),
-                status: crate::runner::Status::Exited(2),
-                wall_ms: 0,
-                max_rss: 0,
+        use crate::kinds::{Check, Mutant};
+        use crate::runner::{Limits, RunResult, Status};
+        let ctx = crate::classify::Ctx {
+            binary: std::path::Path::new("/bin/false"),
+            limits: Limits {
+                mem_cap: 1 << 31,
+                timeout: std::time::Duration::from_secs(1),
             },
+            tools: None,
         };
-        let axis = "the frame's box (from grid density to grid vel) 4294967294x1x1 is 4294967294 voxels along x, over the limit of 16777216 voxels per axis";
-        assert!(rec("fire/fire.0001.vdb", Class::Exit0, "").baseline_ok());
-        assert!(rec("edge/x_full_i32.vdb", Class::Exit0, "").baseline_ok());
-        assert!(rec("edge/x_full_i32.vdb", Class::Exit2, axis).baseline_ok());
-        assert!(!rec("fire/fire.0001.vdb", Class::Exit2, axis).baseline_ok());
-        assert!(!rec("edge/x_full_i32.vdb", Class::Exit2, "0x0x1 = 0 voxels").baseline_ok());
-        assert!(!rec("edge/x_full_i32.vdb", Class::Crash, axis).baseline_ok());
+        let rec = |seed: &str, code: i32, stderr: &str| {
+            let m = Mutant {
+                kind: Kind::VdbVolume,
+                index: 0,
+                seed: seed.into(),
+                ops: vec![],
+                files: vec![],
+                keep: vec![],
+                args: vec!["inspect".into(), "in.vdb".into()],
+                check: Check::None,
+                verdict_codes: vec![],
+                refuse: None,
+            };
+            let r = RunResult {
+                status: Status::Exited(code),
+                stdout: vec![],
+                stderr: stderr.as_bytes().to_vec(),
+                wall: std::time::Duration::ZERO,
+                max_rss: 0,
+            };
+            let outcome =
+                crate::classify::classify(&m, &r, std::path::Path::new("/nonexistent"), &ctx);
+            Record {
+                id: "b".into(),
+                kind: Kind::VdbVolume,
+                index: 0,
+                seed: seed.into(),
+                ops: vec![],
+                args: vec![],
+                outcome,
+            }
+        };
+        for depth in [0usize, 16, 200, 2000] {
+            let dir = format!(
+                "/{}/target/tmp/fuzz-ci/work/work-baseline-vdb-volume-0061",
+                "d".repeat(depth.max(1))
+            );
+            let axis = format!("fireflakes: error: {dir}/in.vdb: not supported: the frame's box (from grid density to grid vel) 4294967294x1x1 is 4294967294 voxels along x, over the limit of 16777216 voxels per axis\n");
+            let r = rec("edge/x_near_pm2p31.vdb", 2, &axis);
+            assert!(
+                r.baseline_ok(),
+                "work path of {} characters: {:?}",
+                dir.len(),
+                r.outcome
+            );
+            assert!(!rec("fire/fire.0001.vdb", 2, &axis).baseline_ok());
+            let other = format!(
+                "fireflakes: error: {dir}/in.vdb: invalid: grid density: 0x0x1 = 0 voxels\n"
+            );
+            assert!(!rec("edge/x_full_i32.vdb", 2, &other).baseline_ok());
+            // The same message with exit 1 (not a refusal) is no right baseline either.
+            assert!(!rec("edge/x_full_i32.vdb", 1, &axis).baseline_ok());
+        }
+        assert!(rec("fire/fire.0001.vdb", 0, "").baseline_ok());
+        assert!(rec("edge/x_full_i32.vdb", 0, "").baseline_ok());
     }
 
     #[test]

@@ -68,8 +68,13 @@ pub struct Outcome {
     pub class: Class,
     /// Short, number-free key of the failure (for de-duplication); empty for clean outcomes.
     pub signature: String,
-    /// One line for the report.
+    /// One line for the report (shortened: never a rule's input, see `axis_limit`).
     pub detail: String,
+    /// Exit 2 whose whole message is the axis-limit refusal naming the true extent
+    /// ("… is N voxels along x, over the limit of M voxels per axis"). Decided on the full
+    /// stderr line: `detail` is cut to 200 characters, and a long work path (a CI checkout
+    /// deeper than ours) pushed "voxels along" past the cut.
+    pub axis_limit: bool,
     pub status: Status,
     pub wall_ms: u64,
     pub max_rss: u64,
@@ -241,15 +246,17 @@ pub fn classify(m: &Mutant, r: &RunResult, work: &Path, ctx: &Ctx) -> Outcome {
         .find(|a| !a.starts_with("--"))
         .cloned()
         .unwrap_or_default();
+    let line = key_line(&err);
+    let axis_limit = r.status == Status::Exited(2) && refused_by_axis_limit(&line);
     let mk = |class: Class, signature: String, detail: String| Outcome {
         class,
         signature,
         detail,
+        axis_limit,
         status: r.status,
         wall_ms: r.wall.as_millis() as u64,
         max_rss: r.max_rss,
     };
-    let line = key_line(&err);
     match r.status {
         Status::TimedOut => mk(
             Class::Stall,
@@ -359,6 +366,11 @@ pub fn classify(m: &Mutant, r: &RunResult, work: &Path, ctx: &Ctx) -> Outcome {
             }
         }
     }
+}
+
+/// The axis-limit refusal (src/vdb/read.rs): the extent and the limit both named.
+pub fn refused_by_axis_limit(line: &str) -> bool {
+    line.contains(" voxels along ") && line.contains("voxels per axis")
 }
 
 fn short(s: &str) -> String {
