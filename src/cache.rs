@@ -41,6 +41,43 @@ pub fn read_with_attributes(path: &Path) -> Result<(Flakes, Attributes)> {
 /// VDB points through the OpenVDB bridge (atomic there): a PointDataGrid "flakes" with voxel size
 /// `meta.voxel_size`, file metadata `fireflakes_frame`, `fireflakes_fps`, `creator`.
 fn write_vdb(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
+    prepare_vdb(path, flakes, meta)?.write()
+}
+
+/// A cache whose encoding no longer needs the flakes: built from them on one thread, written
+/// (encoded, atomically) on another. Only VDB points have one ([`prepare`]): their grid holds a
+/// copy of every attribute, so a run hands the grid to its writer instead of a copy of the
+/// flakes, and the frame's flakes are held once instead of twice.
+#[derive(Debug)]
+pub struct Prepared {
+    path: std::path::PathBuf,
+    grid: crate::vdb::PointsGrid,
+    metadata: Vec<(String, MetaValue)>,
+}
+
+impl Prepared {
+    /// Write the cache to the path it was prepared for (the same bytes as [`write`]).
+    pub fn write(self) -> Result<()> {
+        self.grid.write(&self.path, &self.metadata)
+    }
+}
+
+/// Whether caches of `format` are [`prepare`]d (known before a run starts).
+pub fn prepares(format: Format) -> bool {
+    format == Format::Vdb
+}
+
+/// The cache [`write`] would write to `path`, built now and written by [`Prepared::write`]
+/// (later, on any thread); `None` for the formats that encode straight from the flakes
+/// ([`prepares`] is false).
+pub fn prepare(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<Option<Prepared>> {
+    match format_for(path)? {
+        Format::Vdb => prepare_vdb(path, flakes, meta).map(Some),
+        _ => Ok(None),
+    }
+}
+
+fn prepare_vdb(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<Prepared> {
     if !(meta.voxel_size.is_finite() && meta.voxel_size > 0.0) {
         return Err(Error::invalid(
             path,
@@ -56,7 +93,7 @@ fn write_vdb(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
             "flake columns have different lengths (internal error)",
         ));
     }
-    let md = vec![
+    let metadata = vec![
         ("fireflakes_frame".to_string(), MetaValue::Int(meta.frame)),
         ("fireflakes_fps".to_string(), MetaValue::Float(meta.fps)),
         (
@@ -64,7 +101,12 @@ fn write_vdb(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<()> {
             MetaValue::Str(concat!("fireflakes ", env!("CARGO_PKG_VERSION")).to_string()),
         ),
     ];
-    crate::vdb::write_points(path, flakes, meta.voxel_size, &md, meta.with_cd)
+    let grid = crate::vdb::build_points(path, flakes, meta.voxel_size, meta.with_cd)?;
+    Ok(Prepared {
+        path: path.to_path_buf(),
+        grid,
+        metadata,
+    })
 }
 
 /// The frames of one animated `.usda` (a stage written by `run --output flakes.usda`): every time

@@ -562,6 +562,24 @@ impl FrameSource for FireInput {
 pub trait FrameSink: Send + Sync {
     /// Write frame `frame`'s flakes; `voxel_size` is the fire's (VDB points use it).
     fn write(&self, frame: i64, flakes: &Flakes, voxel_size: f64) -> Result<()>;
+    /// Whether [`FrameSink::prepare`] prepares this run's frames (asked once, before the run).
+    fn prepares(&self) -> bool {
+        false
+    }
+    /// The part of frame `frame`'s write that reads the flakes, done now (on the compute
+    /// thread) for a format whose encoding then needs nothing else ([`cache::prepare`]: the
+    /// grid of VDB points); the writer thread writes it. A run whose sink [`prepares`] keeps no
+    /// copy of the flakes for its writer. `Ok(None)`: [`FrameSink::write`] takes the flakes.
+    ///
+    /// [`prepares`]: FrameSink::prepares
+    fn prepare(
+        &self,
+        _frame: i64,
+        _flakes: &Flakes,
+        _voxel_size: f64,
+    ) -> Result<Option<cache::Prepared>> {
+        Ok(None)
+    }
     /// Every frame was written: complete the output (an animated layer is written here). Not
     /// called for a failed or cancelled run.
     fn finish(&self) -> Result<()> {
@@ -624,6 +642,19 @@ impl FrameSink for CacheSink {
             cache::Format::Usda => cache::usd::write_with_up(&path, &flakes, &meta, self.up_axis),
             _ => cache::write(&path, &flakes, &meta),
         }
+    }
+    fn prepares(&self) -> bool {
+        cache::format_for(&self.output.path_for(0)).is_ok_and(cache::prepares)
+    }
+    fn prepare(
+        &self,
+        frame: i64,
+        flakes: &Flakes,
+        voxel_size: f64,
+    ) -> Result<Option<cache::Prepared>> {
+        let meta = self.meta(frame, voxel_size);
+        let path = self.output.path_for(frame);
+        cache::prepare(&path, &reorient(flakes, self.input_up, self.up_axis), &meta)
     }
 }
 
@@ -934,6 +965,23 @@ pub struct PipelineWaits {
     pub read_waited_for_compute_ms: f64,
     pub write_waited_for_compute_ms: f64,
     pub read_ahead: usize,
+    /// What the writer thread was given of each frame.
+    pub writer_input: WriterInput,
+}
+
+/// What a run's writer thread is given of each frame ([`PipelineWaits::writer_input`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WriterInput {
+    /// No output and no checkpoint: the writer only reports the frames (no copy is made).
+    #[default]
+    Nothing,
+    /// A copy of the frame's flakes (made by the step's compaction): every output format but
+    /// `.vdb`, and every run with `--checkpoint`.
+    Snapshot,
+    /// The frame's cache built on the compute thread ([`FrameSink::prepare`]: the points grid
+    /// of a `.vdb` output without `--checkpoint`), so the flakes are held once, not twice.
+    Prepared,
 }
 
 impl RunReport {
@@ -1750,7 +1798,11 @@ impl Session {
         let t0 = Instant::now();
         struct WriteJob {
             frame: i64,
+            /// The frame's flakes, or an empty buffer when `prepared` holds the frame's cache.
             flakes: Flakes,
+            prepared: Option<cache::Prepared>,
+            /// The ms the compute thread spent preparing it (counted as the frame's write).
+            prepare_ms: f64,
             next_id: u32,
             voxel_size: f64,
             inputs: Vec<InputFingerprint>,
@@ -1759,6 +1811,19 @@ impl Session {
         let grids = &self.grids;
         let sink = self.sink.as_deref();
         let ckdir = self.spec.checkpoint.as_deref();
+        // the sink's format encodes from a structure built from the flakes (VDB points' grid):
+        // built on the compute thread after the step and handed to the writer, so no snapshot
+        // of the flakes is kept (a checkpoint needs the flakes, so a run that writes them keeps
+        // the snapshot)
+        let prepared_writes = sink.is_some_and(|k| k.prepares()) && ckdir.is_none();
+        let writer_input = if prepared_writes {
+            WriterInput::Prepared
+        } else if sink.is_some() || ckdir.is_some() {
+            WriterInput::Snapshot
+        } else {
+            WriterInput::Nothing
+        };
+        waits.writer_input = writer_input;
         std::thread::scope(|s| {
             // reader: frame N+1 (fire, collision and mask grids) is read while N is computed;
             // a channel of read_ahead frames (0: a rendezvous, the reader holds frame N+1 until
@@ -1882,9 +1947,10 @@ impl Session {
                     let Ok(job) = wrx.recv() else { break };
                     waited += t.elapsed().as_secs_f64() * 1e3;
                     let t = Instant::now();
-                    let mut r = match sink {
-                        Some(k) => k.write(job.frame, &job.flakes, job.voxel_size),
-                        None => Ok(()),
+                    let mut r = match (job.prepared, sink) {
+                        (Some(p), _) => p.write(),
+                        (None, Some(k)) => k.write(job.frame, &job.flakes, job.voxel_size),
+                        (None, None) => Ok(()),
                     };
                     let mut flakes = job.flakes;
                     if r.is_ok() {
@@ -1903,7 +1969,7 @@ impl Session {
                     let stop = r.is_err();
                     let r = r.map(|_| {
                         let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
-                        (job.frame, ms(t), ms(t0))
+                        (job.frame, ms(t) + job.prepare_ms, ms(t0))
                     });
                     if dtx.send((r, flakes)).is_err() || stop {
                         break;
@@ -1951,7 +2017,7 @@ impl Session {
                     mask: grids.mask.as_deref(),
                     collider: grids.collider.as_deref(),
                     collider_prev: grids.collider_prev.as_deref(),
-                    snapshot: Some(&returns),
+                    snapshot: (writer_input == WriterInput::Snapshot).then_some(&returns),
                 };
                 state.recycle = true;
                 let st = pipeline::step_with(params, &fi, state, fire, emitter, advector)?;
@@ -1963,13 +2029,31 @@ impl Session {
                 }
                 let mut rt = lock();
                 rt.collect();
-                // the compaction's copy, or (the writer gone) a copy now
+                // the compaction's copy; or (the writer gone, a prepared write, or nothing to
+                // write) a buffer once the writer is done with the last frame, and the frame's
+                // cache prepared now or the flakes copied into it (it stays empty for a
+                // prepared write and for a run that writes nothing)
+                let mut prepared = None;
+                let mut prepare_ms = 0.0;
                 let snapshot = match state.snapshot.take() {
                     Some(s) => Some(s),
-                    None => rt.free_buffer().map(|mut b| {
-                        b.copy_from(&state.flakes);
-                        b
-                    }),
+                    None => match rt.free_buffer() {
+                        None => None,
+                        Some(mut b) => {
+                            if prepared_writes {
+                                let t = Instant::now();
+                                prepared = match sink {
+                                    Some(k) => k.prepare(st.frame, &state.flakes, voxel_size)?,
+                                    None => None,
+                                };
+                                prepare_ms = t.elapsed().as_secs_f64() * 1e3;
+                            }
+                            if prepared.is_none() && writer_input != WriterInput::Nothing {
+                                b.copy_from(&state.flakes);
+                            }
+                            Some(b)
+                        }
+                    },
                 };
                 for r in std::mem::take(&mut rt.results) {
                     absorb(r, state)?;
@@ -1982,6 +2066,8 @@ impl Session {
                     .send(WriteJob {
                         frame: st.frame,
                         flakes: snapshot,
+                        prepared,
+                        prepare_ms,
                         next_id: state.next_id,
                         voxel_size,
                         inputs: if ckdir.is_some() {
@@ -2183,6 +2269,99 @@ mod tests {
             w.read_waited_for_compute_ms,
         );
         assert_eq!(doc["pipeline"]["read_ahead"].as_u64(), Some(0));
+        assert_eq!(doc["pipeline"]["writer_input"], "snapshot");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A sink that prepares its frames (as a `.vdb` output does) is asked to on the compute
+    /// thread and never given a copy of the flakes to write; the writer thread writes what it
+    /// prepared. An error preparing frame 7 ends the run with that error: the frames before
+    /// it are written whole, frame 7 is not, and nothing waits for ever.
+    #[test]
+    fn a_preparing_sink_prepares_on_the_compute_thread_and_its_error_ends_the_run() {
+        struct Prep {
+            dir: PathBuf,
+            log: Mutex<Vec<String>>,
+        }
+        impl FrameSink for Arc<Prep> {
+            fn write(&self, frame: i64, _: &Flakes, _: f64) -> Result<()> {
+                self.log.lock().unwrap().push(format!("write {frame}"));
+                Ok(())
+            }
+            fn prepares(&self) -> bool {
+                true
+            }
+            fn prepare(
+                &self,
+                frame: i64,
+                flakes: &Flakes,
+                voxel_size: f64,
+            ) -> Result<Option<cache::Prepared>> {
+                if frame == 7 {
+                    return Err(Error::invalid(
+                        Subject::named("the test's sink"),
+                        "refuses frame 7",
+                    ));
+                }
+                let on = std::thread::current().name().unwrap_or("").to_string();
+                self.log
+                    .lock()
+                    .unwrap()
+                    .push(format!("prepare {frame} ({} flakes) on {on}", flakes.len()));
+                let meta = CacheMeta {
+                    frame,
+                    fps: 24.0,
+                    ply_ascii: false,
+                    with_cd: false,
+                    voxel_size,
+                };
+                cache::prepare(&self.dir.join(format!("fl.{frame}.vdb")), flakes, &meta)
+            }
+        }
+        let dir = std::env::temp_dir().join(format!("ff-prepare-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let sink = Arc::new(Prep {
+            dir: dir.clone(),
+            log: Mutex::new(Vec::new()),
+        });
+        let (tx, rx) = std::sync::mpsc::channel();
+        let s2 = sink.clone();
+        std::thread::Builder::new()
+            .name("ff-test-compute".into())
+            .spawn(move || {
+                let mut s = Session::with_io(
+                    physics_spec(),
+                    frames(5..=8),
+                    Box::new(Plume(PlumeParams::small(), None)),
+                    Some(Box::new(s2)),
+                )
+                .unwrap();
+                let _ = tx.send(s.run(&Quiet).map(|r| r.waits.writer_input));
+            })
+            .unwrap();
+        let r = rx
+            .recv_timeout(std::time::Duration::from_secs(60))
+            .expect("the run did not end within 60 s after its sink refused a frame (a stall)");
+        let e = r.expect_err("the sink's refusal of frame 7 was not passed on");
+        assert!(e.to_string().contains("refuses frame 7"), "{e}");
+        let log = sink.log.lock().unwrap().clone();
+        assert_eq!(log.len(), 2, "{log:?}");
+        for (line, frame) in log.iter().zip([5, 6]) {
+            assert!(line.starts_with(&format!("prepare {frame} (")), "{log:?}");
+            assert!(line.ends_with("on ff-test-compute"), "{log:?}");
+        }
+        for frame in [5, 6] {
+            let f = crate::vdb::read_points(&dir.join(format!("fl.{frame}.vdb"))).unwrap();
+            let want: usize = log[frame as usize - 5]
+                .split(['(', ' '])
+                .nth(3)
+                .unwrap()
+                .parse()
+                .unwrap();
+            assert_eq!(f.len(), want, "frame {frame}");
+            assert!(frame == 5 || want > 0, "{log:?}");
+        }
+        assert!(!dir.join("fl.7.vdb").exists());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -2464,6 +2643,32 @@ mod tests {
             (side_w - side_y).abs() > 0.1 * rise_y,
             "{side_w} vs {side_y}"
         );
+    }
+
+    /// A run without a sink or a checkpoint hands its writer nothing (no copy of the flakes
+    /// per frame) and computes what a run with a sink does.
+    #[test]
+    fn a_run_without_a_sink_copies_nothing_and_computes_the_same() {
+        let alive = |sink: Option<Box<dyn FrameSink>>| {
+            let mut s = Session::with_io(
+                physics_spec(),
+                frames(1..=4),
+                Box::new(Plume(PlumeParams::small(), None)),
+                sink,
+            )
+            .unwrap();
+            let r = s.run(&Quiet).unwrap();
+            let alive: Vec<usize> = r.stats.iter().map(|f| f.alive as usize).collect();
+            (alive, r.waits.writer_input)
+        };
+        let mem = Arc::new(Memory::default());
+        let (with, wi) = alive(Some(Box::new(mem.clone())));
+        let (without, wo) = alive(None);
+        assert_eq!((wi, wo), (WriterInput::Snapshot, WriterInput::Nothing));
+        assert_eq!(with, without);
+        assert!(with[3] > 0, "{with:?}");
+        let written: Vec<usize> = mem.0.lock().unwrap().iter().map(|w| w.1).collect();
+        assert_eq!(written, with);
     }
 
     #[test]

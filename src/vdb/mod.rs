@@ -104,7 +104,8 @@ pub use list::{
     read_grid_dense_kernel, write_decoder_cases, FillKernel,
 };
 pub use points::{
-    point_attributes, read_points, read_points_with_attributes, write_points, write_points_with,
+    build_points, point_attributes, read_points, read_points_with_attributes, write_points,
+    write_points_with, PointsGrid,
 };
 use read::grid_list;
 pub use read::{frame_box, read_frame, read_frame_reusing, roles, Roles};

@@ -31,6 +31,51 @@ pub fn write_points_with(
     with_cd: bool,
     reference: bool,
 ) -> Result<()> {
+    build_points_with(path, flakes, voxel_size, with_cd, reference)?.write(path, metadata)
+}
+
+/// The PointDataGrid of a points file, built and holding its own copy of every attribute: the
+/// flakes it came from are no longer needed. [`PointsGrid::write`] encodes it into the file.
+/// A run builds it on its compute thread and hands it to its writer thread instead of a copy
+/// of the flakes (the grid is the only copy then).
+pub struct PointsGrid {
+    w: cxx::UniquePtr<ffi::VdbWriter>,
+}
+
+// SAFETY: the writer owns its grids (OpenVDB shared pointers nobody else holds) and nothing in
+// them is tied to the thread that built them; it is only used by value or through `&mut`.
+unsafe impl Send for PointsGrid {}
+
+impl std::fmt::Debug for PointsGrid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("PointsGrid")
+    }
+}
+
+impl PointsGrid {
+    /// Write the grid to `path` (atomically) with the file metadata `metadata`.
+    pub fn write(self, path: &Path, metadata: &[(String, MetaValue)]) -> Result<()> {
+        finish(path, self.w, metadata)
+    }
+}
+
+/// The grid [`write_points`] writes to `path` (named in errors), built now.
+pub fn build_points(
+    path: &Path,
+    flakes: &Flakes,
+    voxel_size: f64,
+    with_cd: bool,
+) -> Result<PointsGrid> {
+    build_points_with(path, flakes, voxel_size, with_cd, false)
+}
+
+fn build_points_with(
+    path: &Path,
+    flakes: &Flakes,
+    voxel_size: f64,
+    with_cd: bool,
+    reference: bool,
+) -> Result<PointsGrid> {
     path_str(path)?;
     if !flakes.check() {
         return Err(Error::invalid(
@@ -84,9 +129,7 @@ pub fn write_points_with(
         ffi::writer_add_points(w.pin_mut(), "flakes", voxel_size, &pts, reference)
             .map_err(|e| map_err(path, e))?;
     }
-    // the grid holds its own copy now: the colour column is not kept through the encoding
-    drop(cd);
-    finish(path, w, metadata)
+    Ok(PointsGrid { w })
 }
 
 /// Read the points of a file: the grid "flakes" if present, else the first PointDataGrid. Missing

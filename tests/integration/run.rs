@@ -112,6 +112,104 @@ fn neural_run_writes_every_frame_and_is_thread_independent() {
     assert_ne!(caches(&c), ca);
 }
 
+/// A `.vdb` output is built on the compute thread and handed to the writer as its grid (no copy
+/// of the flakes kept for it); with `--checkpoint` the writer gets the copy and builds the grid
+/// itself. Both give the same bytes, for 1 and 2 threads and with the ember attributes, and the
+/// stats name which way the run took (`pipeline.writer_input`).
+#[test]
+fn a_vdb_run_writes_the_same_bytes_from_its_prepared_grid_as_from_a_snapshot() {
+    let d = tempfile::tempdir().unwrap();
+    let input = scene(d.path(), 6);
+    let writer_input = |stats: &Path| -> String {
+        let doc: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(stats).unwrap()).unwrap();
+        doc["pipeline"]["writer_input"]
+            .as_str()
+            .unwrap()
+            .to_string()
+    };
+    let vdbs = |dir: &Path| -> Vec<(String, Vec<u8>)> {
+        let mut v: Vec<_> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|e| e == "vdb"))
+            .map(|p| {
+                let name = p.file_name().unwrap().to_string_lossy().into_owned();
+                (name, std::fs::read(&p).unwrap())
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    for ember in [
+        &[][..],
+        &["--tumble", "on", "--ash", "keep", "--with-cd"][..],
+    ] {
+        let mut outputs = Vec::new();
+        for (k, (threads, checkpoint)) in [("1", false), ("2", false), ("2", true)]
+            .into_iter()
+            .enumerate()
+        {
+            let out = d.path().join(format!("o{}-{k}", ember.len()));
+            let stats = out.join("s.json");
+            let mut c = Command::new(bin());
+            c.args(["--threads", threads, "run", "--input", &input, "--output"])
+                .arg(out.join("fl.$F4.vdb"))
+                .args(["--amount", "0.3", "--seed", "4", "--stats"])
+                .arg(&stats)
+                .args(ember);
+            if checkpoint {
+                c.arg("--checkpoint").arg(out.join("ck"));
+            }
+            ok(&c.output().unwrap());
+            let expect = if checkpoint { "snapshot" } else { "prepared" };
+            assert_eq!(writer_input(&stats), expect, "threads {threads}, {ember:?}");
+            let files = vdbs(&out);
+            assert_eq!(files.len(), 6);
+            outputs.push(files);
+        }
+        assert_eq!(
+            outputs[0], outputs[1],
+            "--threads 1 and 2 differ ({ember:?})"
+        );
+        assert_eq!(
+            outputs[1], outputs[2],
+            "the prepared grid and the snapshot's differ ({ember:?})"
+        );
+        // the last frame holds flakes, with their attributes
+        let last = d
+            .path()
+            .join(format!("o{}-0", ember.len()))
+            .join("fl.0006.vdb");
+        let fl = fireflakes::vdb::read_points(&last).unwrap();
+        assert!(fl.len() > 20, "{}", fl.len());
+        let names: Vec<String> = fireflakes::vdb::point_attributes(&last)
+            .unwrap()
+            .into_iter()
+            .map(|a| a.0)
+            .collect();
+        for a in ["P", "v", "id", "age", "temperature"] {
+            assert!(names.iter().any(|n| n == a), "{a} missing: {names:?}");
+        }
+        assert_eq!(
+            names.iter().any(|n| n == "Cd"),
+            !ember.is_empty(),
+            "{names:?}"
+        );
+    }
+    // a .bgeo output gets the snapshot
+    let stats = d.path().join("b.json");
+    let o = Command::new(bin())
+        .args(["run", "--input", &input, "--output"])
+        .arg(d.path().join("b/fl.$F4.bgeo"))
+        .args(["--amount", "0.3", "--seed", "4", "--stats"])
+        .arg(&stats)
+        .output()
+        .unwrap();
+    ok(&o);
+    assert_eq!(writer_input(&stats), "snapshot");
+}
+
 #[test]
 fn chunked_resumed_run_equals_one_run_byte_for_byte_and_target_count_is_exact() {
     let d = tempfile::tempdir().unwrap();
