@@ -125,7 +125,13 @@ fn ember_spin_columns(f: &Flakes) -> Vec<(&'static str, &Vec<f32>)> {
 
 /// FNV-1a, 64 bit.
 pub fn fnv1a64(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    fnv1a64_more(FNV_OFFSET, bytes)
+}
+
+const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// FNV-1a 64 of the bytes hashed into `h` so far followed by `bytes`.
+fn fnv1a64_more(mut h: u64, bytes: &[u8]) -> u64 {
     for &b in bytes {
         h ^= b as u64;
         h = h.wrapping_mul(0x0000_0100_0000_01b3);
@@ -133,12 +139,60 @@ pub fn fnv1a64(bytes: &[u8]) -> u64 {
     h
 }
 
+/// A writer that hashes (FNV-1a 64) every byte it passes on.
+struct Hashing<W> {
+    inner: W,
+    h: u64,
+}
+
+impl<W: std::io::Write> std::io::Write for Hashing<W> {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(b)?;
+        self.h = fnv1a64_more(self.h, &b[..n]);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+/// Values per piece of a column on its way to the file (64 KiB of f32).
+const PIECE: usize = 16 * 1024;
+
+/// The little-endian bytes of `vals` to `w`, [`PIECE`] values at a time through `piece`.
+fn put_le<T: Copy, const K: usize>(
+    w: &mut impl std::io::Write,
+    piece: &mut Vec<u8>,
+    vals: &[T],
+    le: fn(T) -> [u8; K],
+) -> std::io::Result<()> {
+    for chunk in vals.chunks(PIECE) {
+        piece.clear();
+        for &v in chunk {
+            piece.extend_from_slice(&le(v));
+        }
+        w.write_all(piece)?;
+    }
+    Ok(())
+}
+
 pub fn path_in(dir: &Path) -> PathBuf {
     dir.join(FILE_NAME)
 }
 
 impl Checkpoint {
+    /// The file's bytes ([`Checkpoint::write_to`] into memory; tests and tools).
     pub fn to_bytes(&self) -> Vec<u8> {
+        let mut b = Vec::new();
+        self.write_to(&mut b).expect("a Vec takes every write");
+        b
+    }
+
+    /// Write the file's bytes to `w` in pieces of [`PIECE`] values (no copy of the flakes: a
+    /// checkpoint of 1M flakes is ≈ 44 MB, written after every frame), the checksum hashed on
+    /// the way.
+    pub fn write_to<W: std::io::Write>(&self, w: W) -> std::io::Result<()> {
+        use std::io::Write;
         let f = &self.flakes;
         let n = f.len();
         let cols = f.float_columns();
@@ -177,30 +231,27 @@ impl Checkpoint {
             inputs: self.inputs.clone(),
         })
         .expect("the header serialises");
-        let mut b = Vec::with_capacity(24 + header.len() + 4 * (cols.len() + 1) * n);
-        b.extend_from_slice(MAGIC);
-        b.extend_from_slice(&VERSION.to_le_bytes());
-        b.extend_from_slice(&(header.len() as u32).to_le_bytes());
-        b.extend_from_slice(&header);
+        let mut w = Hashing {
+            inner: w,
+            h: FNV_OFFSET,
+        };
+        w.write_all(MAGIC)?;
+        w.write_all(&VERSION.to_le_bytes())?;
+        w.write_all(&(header.len() as u32).to_le_bytes())?;
+        w.write_all(&header)?;
+        let mut piece = Vec::with_capacity(4 * PIECE.min(n));
         for (_, c) in &cols {
-            for v in c.iter() {
-                b.extend_from_slice(&v.to_le_bytes());
-            }
+            put_le(&mut w, &mut piece, c, f32::to_le_bytes)?;
         }
-        for v in &f.id {
-            b.extend_from_slice(&v.to_le_bytes());
-        }
+        put_le(&mut w, &mut piece, &f.id, u32::to_le_bytes)?;
         for (_, c) in &spin {
-            for v in c.iter() {
-                b.extend_from_slice(&v.to_le_bytes());
-            }
+            put_le(&mut w, &mut piece, c, f32::to_le_bytes)?;
         }
         if let Some(st) = &f.state {
-            b.extend_from_slice(st);
+            w.write_all(st)?;
         }
-        let h = fnv1a64(&b);
-        b.extend_from_slice(&h.to_le_bytes());
-        b
+        let h = w.h;
+        w.inner.write_all(&h.to_le_bytes())
     }
 
     pub fn from_bytes(b: &[u8], path: &Path) -> Result<Self> {
@@ -379,7 +430,8 @@ impl Checkpoint {
     /// Write `DIR/checkpoint.ffck` atomically (creating DIR).
     pub fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        crate::atomic::write_bytes(&path_in(dir), &self.to_bytes())
+        let path = path_in(dir);
+        crate::atomic::write_with(&path, |w| self.write_to(w).map_err(|e| Error::io(&path, e)))
     }
 
     /// Load `DIR/checkpoint.ffck`; `Ok(None)` when there is none. Reads at most [`MAX_BYTES`].
@@ -487,6 +539,104 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("wz"), "{e}");
+    }
+
+    /// The file is written in pieces (no copy of the flakes in memory): for a checkpoint of
+    /// several pieces per column, with the ember columns, the bytes are the documented layout
+    /// built here by hand (the columns in order, the checksum of everything before it), also
+    /// through a writer that takes at most 7 bytes per call, and in the file `save` writes.
+    #[test]
+    fn the_streamed_file_is_the_layout_built_by_hand() {
+        let mut c = sample();
+        let n = 2 * PIECE + 5;
+        for i in 5..n as u32 {
+            c.flakes.push(Flake {
+                p: [i as f32 * 0.5, -(i as f32), 1.0 / i as f32],
+                v: [0.25, i as f32, -3.0],
+                temperature: 0.5 + (i % 7) as f32,
+                age: i as f32 * 1e-3,
+                life: 9.0,
+                pscale: 0.02,
+                id: 100 + i,
+            });
+        }
+        c.next_id = 100 + n as u32;
+        c.flakes.track_spin();
+        c.flakes.track_state();
+        {
+            let s = c.flakes.spin.as_mut().unwrap();
+            s.qx[PIECE + 1] = 0.6;
+            s.qw[PIECE + 1] = 0.8;
+            s.wy[n - 1] = 2.5;
+        }
+        c.flakes.state.as_mut().unwrap()[PIECE] = crate::flakes::state::STUCK;
+        let b = c.to_bytes();
+        let hl = u32::from_le_bytes(b[12..16].try_into().unwrap()) as usize;
+        let header: serde_json::Value = serde_json::from_slice(&b[16..16 + hl]).unwrap();
+        assert_eq!(header["count"], n as u64);
+        let mut want = Vec::new();
+        want.extend_from_slice(MAGIC);
+        want.extend_from_slice(&2u32.to_le_bytes());
+        want.extend_from_slice(&(hl as u32).to_le_bytes());
+        want.extend_from_slice(&b[16..16 + hl]);
+        let f = &c.flakes;
+        let sp = f.spin.as_ref().unwrap();
+        for col in header["columns"].as_array().unwrap() {
+            let name = col["name"].as_str().unwrap();
+            let floats: Option<&Vec<f32>> = match name {
+                "px" => Some(&f.px),
+                "py" => Some(&f.py),
+                "pz" => Some(&f.pz),
+                "vx" => Some(&f.vx),
+                "vy" => Some(&f.vy),
+                "vz" => Some(&f.vz),
+                "temperature" => Some(&f.temperature),
+                "age" => Some(&f.age),
+                "life" => Some(&f.life),
+                "pscale" => Some(&f.pscale),
+                "qx" => Some(&sp.qx),
+                "qy" => Some(&sp.qy),
+                "qz" => Some(&sp.qz),
+                "qw" => Some(&sp.qw),
+                "wx" => Some(&sp.wx),
+                "wy" => Some(&sp.wy),
+                "wz" => Some(&sp.wz),
+                _ => None,
+            };
+            match (name, floats) {
+                (_, Some(v)) => v
+                    .iter()
+                    .for_each(|x| want.extend_from_slice(&x.to_le_bytes())),
+                ("id", None) => {
+                    f.id.iter()
+                        .for_each(|x| want.extend_from_slice(&x.to_le_bytes()))
+                }
+                ("state", None) => want.extend_from_slice(f.state.as_ref().unwrap()),
+                (other, None) => panic!("a column this test does not know: {other}"),
+            }
+        }
+        let sum = fnv1a64(&want);
+        want.extend_from_slice(&sum.to_le_bytes());
+        assert_eq!(b.len(), want.len());
+        assert!(b == want, "the streamed bytes differ from the layout");
+        struct Short(Vec<u8>);
+        impl std::io::Write for Short {
+            fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+                let k = b.len().min(7);
+                self.0.extend_from_slice(&b[..k]);
+                Ok(k)
+            }
+            fn flush(&mut self) -> std::io::Result<()> {
+                Ok(())
+            }
+        }
+        let mut short = Short(Vec::new());
+        c.write_to(&mut short).unwrap();
+        assert!(short.0 == want, "short writes changed the bytes");
+        let dir = tempfile::tempdir().unwrap();
+        c.save(dir.path()).unwrap();
+        assert!(std::fs::read(path_in(dir.path())).unwrap() == want);
+        assert_eq!(Checkpoint::load(dir.path()).unwrap().unwrap(), c);
     }
 
     fn sample() -> Checkpoint {

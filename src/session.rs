@@ -2273,6 +2273,32 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// Frames 5–8 of the small physics plume into `sink`, run by `f` on a thread named
+    /// `ff-test-compute`: what `f` returns, within 60 s (longer fails the test as a stall after
+    /// `what`).
+    fn run_on_a_thread<T: Send + 'static>(
+        sink: Box<dyn FrameSink>,
+        what: &str,
+        f: impl FnOnce(Session) -> T + Send + 'static,
+    ) -> T {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::Builder::new()
+            .name("ff-test-compute".into())
+            .spawn(move || {
+                let s = Session::with_io(
+                    physics_spec(),
+                    frames(5..=8),
+                    Box::new(Plume(PlumeParams::small(), None)),
+                    Some(sink),
+                )
+                .unwrap();
+                let _ = tx.send(f(s));
+            })
+            .unwrap();
+        rx.recv_timeout(std::time::Duration::from_secs(60))
+            .unwrap_or_else(|_| panic!("the run did not end within 60 s after {what} (a stall)"))
+    }
+
     /// A sink that prepares its frames (as a `.vdb` output does) is asked to on the compute
     /// thread and never given a copy of the flakes to write; the writer thread writes what it
     /// prepared. An error preparing frame 7 ends the run with that error: the frames before
@@ -2324,24 +2350,11 @@ mod tests {
             dir: dir.clone(),
             log: Mutex::new(Vec::new()),
         });
-        let (tx, rx) = std::sync::mpsc::channel();
-        let s2 = sink.clone();
-        std::thread::Builder::new()
-            .name("ff-test-compute".into())
-            .spawn(move || {
-                let mut s = Session::with_io(
-                    physics_spec(),
-                    frames(5..=8),
-                    Box::new(Plume(PlumeParams::small(), None)),
-                    Some(Box::new(s2)),
-                )
-                .unwrap();
-                let _ = tx.send(s.run(&Quiet).map(|r| r.waits.writer_input));
-            })
-            .unwrap();
-        let r = rx
-            .recv_timeout(std::time::Duration::from_secs(60))
-            .expect("the run did not end within 60 s after its sink refused a frame (a stall)");
+        let r = run_on_a_thread(
+            Box::new(sink.clone()),
+            "its sink refused a frame",
+            |mut s| s.run(&Quiet).map(|r| r.waits.writer_input),
+        );
         let e = r.expect_err("the sink's refusal of frame 7 was not passed on");
         assert!(e.to_string().contains("refuses frame 7"), "{e}");
         let log = sink.log.lock().unwrap().clone();
@@ -2376,23 +2389,12 @@ mod tests {
                 Ok(())
             }
         }
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            let r = std::panic::catch_unwind(|| {
-                let mut s = Session::with_io(
-                    physics_spec(),
-                    frames(5..=8),
-                    Box::new(Plume(PlumeParams::small(), None)),
-                    Some(Box::new(Panics)),
-                )
-                .unwrap();
+        let panicked = run_on_a_thread(Box::new(Panics), "its sink panicked", |mut s| {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                 let _ = s.run(&Quiet);
-            });
-            let _ = tx.send(r.is_err());
+            }))
+            .is_err()
         });
-        let panicked = rx
-            .recv_timeout(std::time::Duration::from_secs(60))
-            .expect("the run did not end within 60 s after its sink panicked (a stall)");
         assert!(panicked, "the sink's panic was not passed on");
     }
 
