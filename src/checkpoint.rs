@@ -192,66 +192,14 @@ impl Checkpoint {
     /// checkpoint of 1M flakes is ≈ 44 MB, written after every frame), the checksum hashed on
     /// the way.
     pub fn write_to<W: std::io::Write>(&self, w: W) -> std::io::Result<()> {
-        use std::io::Write;
-        let f = &self.flakes;
-        let n = f.len();
-        let cols = f.float_columns();
-        let mut columns: Vec<Column> = cols
-            .iter()
-            .map(|(name, _)| Column {
-                name: name.to_string(),
-                ty: "f32".into(),
-            })
-            .collect();
-        columns.push(Column {
-            name: "id".into(),
-            ty: "u32".into(),
-        });
-        // the ember columns, when the run tracks them (docs/physics.md, "Embers"): a paper run's
-        // checkpoint has none
-        let spin = ember_spin_columns(f);
-        for (name, _) in &spin {
-            columns.push(Column {
-                name: name.to_string(),
-                ty: "f32".into(),
-            });
-        }
-        if f.state.is_some() {
-            columns.push(Column {
-                name: "state".into(),
-                ty: "u8".into(),
-            });
-        }
-        let header = serde_json::to_vec(&Header {
-            key: self.key.clone(),
-            frame: self.frame,
-            next_id: self.next_id,
-            count: n as u64,
-            columns,
-            inputs: self.inputs.clone(),
-        })
-        .expect("the header serialises");
-        let mut w = Hashing {
-            inner: w,
-            h: FNV_OFFSET,
-        };
-        w.write_all(MAGIC)?;
-        w.write_all(&VERSION.to_le_bytes())?;
-        w.write_all(&(header.len() as u32).to_le_bytes())?;
-        w.write_all(&header)?;
-        let mut piece = Vec::with_capacity(4 * PIECE.min(n));
-        for (_, c) in &cols {
-            put_le(&mut w, &mut piece, c, f32::to_le_bytes)?;
-        }
-        put_le(&mut w, &mut piece, &f.id, u32::to_le_bytes)?;
-        for (_, c) in &spin {
-            put_le(&mut w, &mut piece, c, f32::to_le_bytes)?;
-        }
-        if let Some(st) = &f.state {
-            w.write_all(st)?;
-        }
-        let h = w.h;
-        w.inner.write_all(&h.to_le_bytes())
+        write_parts(
+            w,
+            &self.key,
+            self.frame,
+            self.next_id,
+            &self.flakes,
+            &self.inputs,
+        )
     }
 
     pub fn from_bytes(b: &[u8], path: &Path) -> Result<Self> {
@@ -490,6 +438,95 @@ pub fn key_difference(
         v.map_or("(not recorded)".into(), |v| v.to_string())
     }
     walk(checkpoint, run, "")
+}
+
+/// [`Checkpoint::write_to`] from borrowed parts (a run stages its checkpoint from its live
+/// flakes, [`stage`]).
+fn write_parts<W: std::io::Write>(
+    w: W,
+    key: &serde_json::Value,
+    frame: i64,
+    next_id: u32,
+    f: &Flakes,
+    inputs: &[InputFingerprint],
+) -> std::io::Result<()> {
+    use std::io::Write;
+
+    let n = f.len();
+    let cols = f.float_columns();
+    let mut columns: Vec<Column> = cols
+        .iter()
+        .map(|(name, _)| Column {
+            name: name.to_string(),
+            ty: "f32".into(),
+        })
+        .collect();
+    columns.push(Column {
+        name: "id".into(),
+        ty: "u32".into(),
+    });
+    // the ember columns, when the run tracks them (docs/physics.md, "Embers"): a paper run's
+    // checkpoint has none
+    let spin = ember_spin_columns(f);
+    for (name, _) in &spin {
+        columns.push(Column {
+            name: name.to_string(),
+            ty: "f32".into(),
+        });
+    }
+    if f.state.is_some() {
+        columns.push(Column {
+            name: "state".into(),
+            ty: "u8".into(),
+        });
+    }
+    let header = serde_json::to_vec(&Header {
+        key: key.clone(),
+        frame,
+        next_id,
+        count: n as u64,
+        columns,
+        inputs: inputs.to_vec(),
+    })
+    .expect("the header serialises");
+    let mut w = Hashing {
+        inner: w,
+        h: FNV_OFFSET,
+    };
+    w.write_all(MAGIC)?;
+    w.write_all(&VERSION.to_le_bytes())?;
+    w.write_all(&(header.len() as u32).to_le_bytes())?;
+    w.write_all(&header)?;
+    let mut piece = Vec::with_capacity(4 * PIECE.min(n));
+    for (_, c) in &cols {
+        put_le(&mut w, &mut piece, c, f32::to_le_bytes)?;
+    }
+    put_le(&mut w, &mut piece, &f.id, u32::to_le_bytes)?;
+    for (_, c) in &spin {
+        put_le(&mut w, &mut piece, c, f32::to_le_bytes)?;
+    }
+    if let Some(st) = &f.state {
+        w.write_all(st)?;
+    }
+    let h = w.h;
+    w.inner.write_all(&h.to_le_bytes())
+}
+
+/// The checkpoint of frame `frame` in `DIR/checkpoint.ffck`, written now under its temporary
+/// name from the run's live flakes; [`crate::atomic::Staged::commit`] puts it in place (the run
+/// commits it once the frame's cache is written). The same bytes as [`Checkpoint::save`].
+pub fn stage(
+    dir: &Path,
+    key: &serde_json::Value,
+    frame: i64,
+    next_id: u32,
+    flakes: &Flakes,
+    inputs: &[InputFingerprint],
+) -> Result<crate::atomic::Staged> {
+    let path = path_in(dir);
+    crate::atomic::stage_with(&path, |w| {
+        write_parts(w, key, frame, next_id, flakes, inputs).map_err(|e| Error::io(&path, e))
+    })
 }
 
 #[cfg(test)]

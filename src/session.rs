@@ -977,10 +977,11 @@ pub enum WriterInput {
     #[default]
     Nothing,
     /// A copy of the frame's flakes (made by the step's compaction): every output format but
-    /// `.vdb`, and every run with `--checkpoint`.
+    /// `.vdb` (with `--checkpoint`, the writer saves the checkpoint from it too).
     Snapshot,
     /// The frame's cache built on the compute thread ([`FrameSink::prepare`]: the points grid
-    /// of a `.vdb` output without `--checkpoint`), so the flakes are held once, not twice.
+    /// of a `.vdb` output), and with `--checkpoint` the checkpoint written there into its
+    /// temporary file (the writer commits it after the cache): the flakes are held once.
     Prepared,
 }
 
@@ -1801,7 +1802,10 @@ impl Session {
             /// The frame's flakes, or an empty buffer when `prepared` holds the frame's cache.
             flakes: Flakes,
             prepared: Option<cache::Prepared>,
-            /// The ms the compute thread spent preparing it (counted as the frame's write).
+            /// With `prepared`, the frame's checkpoint written under its temporary name from the
+            /// live flakes, committed once the cache is written.
+            checkpoint: Option<crate::atomic::Staged>,
+            /// The ms the compute thread spent preparing them (counted as the frame's write).
             prepare_ms: f64,
             next_id: u32,
             voxel_size: f64,
@@ -1813,9 +1817,9 @@ impl Session {
         let ckdir = self.spec.checkpoint.as_deref();
         // the sink's format encodes from a structure built from the flakes (VDB points' grid):
         // built on the compute thread after the step and handed to the writer, so no snapshot
-        // of the flakes is kept (a checkpoint needs the flakes, so a run that writes them keeps
-        // the snapshot)
-        let prepared_writes = sink.is_some_and(|k| k.prepares()) && ckdir.is_none();
+        // of the flakes is kept; the checkpoint, if any, is then written on the compute thread
+        // too (into its temporary file) and committed by the writer after the cache
+        let prepared_writes = sink.is_some_and(|k| k.prepares());
         let writer_input = if prepared_writes {
             WriterInput::Prepared
         } else if sink.is_some() || ckdir.is_some() {
@@ -1954,7 +1958,9 @@ impl Session {
                     };
                     let mut flakes = job.flakes;
                     if r.is_ok() {
-                        if let Some(dir) = ckdir {
+                        if let Some(staged) = job.checkpoint {
+                            r = staged.commit();
+                        } else if let Some(dir) = ckdir {
                             let c = Checkpoint {
                                 key: key.clone(),
                                 frame: job.frame,
@@ -2034,6 +2040,7 @@ impl Session {
                 // cache prepared now or the flakes copied into it (it stays empty for a
                 // prepared write and for a run that writes nothing)
                 let mut prepared = None;
+                let mut checkpoint = None;
                 let mut prepare_ms = 0.0;
                 let snapshot = match state.snapshot.take() {
                     Some(s) => Some(s),
@@ -2046,6 +2053,16 @@ impl Session {
                                     Some(k) => k.prepare(st.frame, &state.flakes, voxel_size)?,
                                     None => None,
                                 };
+                                if let (Some(dir), Some(_)) = (ckdir, &prepared) {
+                                    checkpoint = Some(crate::checkpoint::stage(
+                                        dir,
+                                        key,
+                                        st.frame,
+                                        state.next_id,
+                                        &state.flakes,
+                                        &inputs_read,
+                                    )?);
+                                }
                                 prepare_ms = t.elapsed().as_secs_f64() * 1e3;
                             }
                             if prepared.is_none() && writer_input != WriterInput::Nothing {
@@ -2061,16 +2078,19 @@ impl Session {
                 }
                 let Some(snapshot) = snapshot else { break };
                 rt.in_flight += 1;
+                // the writer saves a checkpoint from the snapshot unless one is staged
+                let checkpoint_is_none = checkpoint.is_none();
                 drop(rt);
                 if wtx
                     .send(WriteJob {
                         frame: st.frame,
                         flakes: snapshot,
                         prepared,
+                        checkpoint,
                         prepare_ms,
                         next_id: state.next_id,
                         voxel_size,
-                        inputs: if ckdir.is_some() {
+                        inputs: if ckdir.is_some() && checkpoint_is_none {
                             inputs_read.clone()
                         } else {
                             Vec::new()
@@ -2396,6 +2416,89 @@ mod tests {
             .is_err()
         });
         assert!(panicked, "the sink's panic was not passed on");
+    }
+
+    /// A `.vdb` output's grid built on the compute thread (and its checkpoint written there,
+    /// committed by the writer) gives the bytes of the snapshot path: the same sink with
+    /// `prepares` false writes the same caches and the same checkpoint, for the physics and the
+    /// ember state the plume makes.
+    #[test]
+    fn a_prepared_vdb_write_and_staged_checkpoint_are_the_snapshots_bytes() {
+        struct NoPrepare(CacheSink);
+        impl FrameSink for NoPrepare {
+            fn write(&self, frame: i64, flakes: &Flakes, voxel_size: f64) -> Result<()> {
+                self.0.write(frame, flakes, voxel_size)
+            }
+        }
+        let dir = std::env::temp_dir().join(format!("ff-prepared-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let out = dir.join("run");
+        let sink = || CacheSink {
+            output: Sequence::parse(&out.join("fl.$F4.vdb").to_string_lossy()).unwrap(),
+            fps: 24.0,
+            ply_ascii: false,
+            with_cd: true,
+            input_up: UpAxis::Y,
+            up_axis: UpAxis::Y,
+        };
+        let mut files = Vec::new();
+        for (k, prepared) in [false, true].into_iter().enumerate() {
+            let mut spec = physics_spec();
+            spec.checkpoint = Some(out.join("ck"));
+            let sink: Box<dyn FrameSink> = if prepared {
+                Box::new(sink())
+            } else {
+                Box::new(NoPrepare(sink()))
+            };
+            let mut s = Session::with_io(
+                spec,
+                frames(3..=8),
+                Box::new(Plume(PlumeParams::small(), None)),
+                Some(sink),
+            )
+            .unwrap();
+            let r = s.run(&Quiet).unwrap();
+            let want = if prepared {
+                WriterInput::Prepared
+            } else {
+                WriterInput::Snapshot
+            };
+            assert_eq!(r.waits.writer_input, want);
+            assert!(r.stats.last().unwrap().alive > 0);
+            // the same paths for both runs (the run key holds the output's): the first run's
+            // files move aside
+            let kept = dir.join(format!("kept-{k}"));
+            std::fs::rename(&out, &kept).unwrap();
+            let mut names: Vec<_> = std::fs::read_dir(&kept)
+                .unwrap()
+                .map(|e| e.unwrap().file_name())
+                .collect();
+            names.sort();
+            let mut all: Vec<(String, Vec<u8>)> = names
+                .iter()
+                .filter(|n| n.to_string_lossy().ends_with(".vdb"))
+                .map(|n| {
+                    let p = kept.join(n);
+                    (n.to_string_lossy().into_owned(), std::fs::read(p).unwrap())
+                })
+                .collect();
+            assert_eq!(all.len(), 6, "{names:?}");
+            let ck = kept.join("ck").join(crate::checkpoint::FILE_NAME);
+            all.push(("checkpoint".into(), std::fs::read(&ck).unwrap()));
+            // nothing else in the checkpoint folder (a staged file left behind)
+            assert_eq!(std::fs::read_dir(kept.join("ck")).unwrap().count(), 1);
+            files.push(all);
+        }
+        assert_eq!(files[0].len(), files[1].len());
+        for (a, b) in files[0].iter().zip(&files[1]) {
+            assert_eq!(a.0, b.0);
+            assert!(
+                a.1 == b.1,
+                "{} differs between the snapshot and the prepared write",
+                a.0
+            );
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     /// The frames the reader may read ahead change nothing but the timing: the same flakes in

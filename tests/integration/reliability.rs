@@ -1237,6 +1237,7 @@ one() {{
   for f in "$F"/* "$F"/.[!.]*; do [ -e "$f" ] || continue
     case "$f" in
       *.tmp-*) echo "TEMP $f" ;;
+      *.ffck) echo "CKPT $f" ;;
       *.vdb) if "$BIN" inspect "$f" >/dev/null 2>&1; then echo "OK $f"; else echo "UNREADABLE $f"; fi ;;
       *) if "$BIN" compare "$f" "$f" >/dev/null 2>&1; then echo "OK $f"; else echo "UNREADABLE $f"; fi ;;
     esac
@@ -1248,6 +1249,8 @@ one 8k run --input "$IN" --output "$F/o.\$F4.geo" --method physics
 one 8k run --input "$IN" --output "$F/o.\$F4.ply" --method physics --ply-ascii
 one 8k run --input "$IN" --output "$F/o.\$F4.usda" --method physics
 one 64k run --input "$IN" --output "$F/o.\$F4.vdb" --method physics
+# the checkpoint of a .vdb run is written on the compute thread and committed by the writer
+one 64k run --input "$IN" --output "$F/o.\$F4.vdb" --method physics --checkpoint "$F"
 one 300k scene fireball --res 17x33x33 --frames 3 --out "$F/s.\$F4.vdb"
 # the single animated stage (no frame token): on 8k its per-attribute parts do not fit; then a
 # disk where the parts fit and the assembled layer does not (sized from the layer written on a
@@ -1276,7 +1279,7 @@ one $(( kb + 64 ))k run --input "$IN" --output "$F/anim.usda" --method physics -
         String::from_utf8_lossy(&o.stderr)
     );
     let blocks: Vec<&str> = out.split("=== ").filter(|b| !b.is_empty()).collect();
-    assert_eq!(blocks.len(), 8, "{out}");
+    assert_eq!(blocks.len(), 9, "{out}");
     // the layer must be larger than the 64k of slack of the last case (or it would fit)
     let kb: u64 = out
         .split("layer ")
@@ -1315,6 +1318,10 @@ one $(( kb + 64 ))k run --input "$IN" --output "$F/anim.usda" --method physics -
             "a cut file under a final name:\n{b}"
         );
         assert!(!b.contains("TEMP "), "a temporary file left behind:\n{b}");
+        if b.contains("--checkpoint") {
+            // the frame that fitted has its checkpoint in place (committed after its cache)
+            assert!(b.contains("CKPT "), "no checkpoint of the written frame:\n{b}");
+        }
     }
 }
 

@@ -113,11 +113,14 @@ fn neural_run_writes_every_frame_and_is_thread_independent() {
 }
 
 /// A `.vdb` output is built on the compute thread and handed to the writer as its grid (no copy
-/// of the flakes kept for it); with `--checkpoint` the writer gets the copy and builds the grid
-/// itself. Both give the same bytes, for 1 and 2 threads and with the ember attributes, and the
-/// stats name which way the run took (`pipeline.writer_input`).
+/// of the flakes kept for it), with `--checkpoint` too (the checkpoint written on the compute
+/// thread, committed by the writer after the cache): the same bytes for 1 and 2 threads and for
+/// a run in two chunks resumed from that checkpoint, plain and with the ember attributes; the
+/// stats name the way (`pipeline.writer_input`); a `.bgeo` output gets the snapshot. (The
+/// snapshot path's bytes for `.vdb`: the session unit test
+/// `a_prepared_vdb_write_and_staged_checkpoint_are_the_snapshots_bytes`.)
 #[test]
-fn a_vdb_run_writes_the_same_bytes_from_its_prepared_grid_as_from_a_snapshot() {
+fn a_vdb_run_writes_the_same_bytes_from_its_prepared_grid_chunked_or_not() {
     let d = tempfile::tempdir().unwrap();
     let input = scene(d.path(), 6);
     let writer_input = |stats: &Path| -> String {
@@ -146,24 +149,40 @@ fn a_vdb_run_writes_the_same_bytes_from_its_prepared_grid_as_from_a_snapshot() {
         &["--tumble", "on", "--ash", "keep", "--with-cd"][..],
     ] {
         let mut outputs = Vec::new();
-        for (k, (threads, checkpoint)) in [("1", false), ("2", false), ("2", true)]
+        for (k, (threads, chunked)) in [("1", false), ("2", false), ("2", true)]
             .into_iter()
             .enumerate()
         {
             let out = d.path().join(format!("o{}-{k}", ember.len()));
             let stats = out.join("s.json");
-            let mut c = Command::new(bin());
-            c.args(["--threads", threads, "run", "--input", &input, "--output"])
-                .arg(out.join("fl.$F4.vdb"))
-                .args(["--amount", "0.3", "--seed", "4", "--stats"])
-                .arg(&stats)
-                .args(ember);
-            if checkpoint {
-                c.arg("--checkpoint").arg(out.join("ck"));
+            // chunked: frames 1-3 with a checkpoint, then 4-6 resumed from it
+            let parts: &[(&str, bool)] = if chunked {
+                &[("1-3", false), ("1-6", true)]
+            } else {
+                &[("1-6", false)]
+            };
+            for &(frames, resume) in parts {
+                let mut c = Command::new(bin());
+                c.args(["--threads", threads, "run", "--input", &input, "--output"])
+                    .arg(out.join("fl.$F4.vdb"))
+                    .args([
+                        "--frames", frames, "--amount", "0.3", "--seed", "4", "--stats",
+                    ])
+                    .arg(&stats)
+                    .args(ember);
+                if chunked {
+                    c.arg("--checkpoint").arg(out.join("ck"));
+                }
+                if resume {
+                    c.arg("--resume");
+                }
+                ok(&c.output().unwrap());
+                assert_eq!(
+                    writer_input(&stats),
+                    "prepared",
+                    "threads {threads}, {ember:?}"
+                );
             }
-            ok(&c.output().unwrap());
-            let expect = if checkpoint { "snapshot" } else { "prepared" };
-            assert_eq!(writer_input(&stats), expect, "threads {threads}, {ember:?}");
             let files = vdbs(&out);
             assert_eq!(files.len(), 6);
             outputs.push(files);
@@ -174,7 +193,7 @@ fn a_vdb_run_writes_the_same_bytes_from_its_prepared_grid_as_from_a_snapshot() {
         );
         assert_eq!(
             outputs[1], outputs[2],
-            "the prepared grid and the snapshot's differ ({ember:?})"
+            "the chunked run (its checkpoint staged, then resumed) differs ({ember:?})"
         );
         // the last frame holds flakes, with their attributes
         let last = d

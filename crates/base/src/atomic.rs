@@ -226,17 +226,84 @@ pub fn write_with<F>(target: &Path, f: F) -> Result<()>
 where
     F: FnOnce(&mut BufWriter<File>) -> Result<()>,
 {
-    through_temp(target, |file| {
-        // 128 KiB: a cache writer's column chunks (192 KiB and more) pass straight to the file
-        // from where they are (a write at least the buffer's size is not copied into it); the
-        // small writes between them are gathered
-        let mut w = BufWriter::with_capacity(WRITE_BUFFER, file);
-        f(&mut w)?;
-        let file = w
-            .into_inner()
-            .map_err(|e| Error::io(target, e.into_error()))?;
-        finish_file(target, file, None)
-    })
+    stage_with(target, f)?.commit()
+}
+
+/// A file written under its temporary name and not yet moved onto its target
+/// ([`stage_with`]). [`Staged::commit`] fsyncs it, checks its length and renames it onto the
+/// target; dropped without a commit (or a failed one), the temporary file is removed and the
+/// target stays as it was. A run writes its checkpoint this way on one thread and commits it on
+/// another, once the frame's cache is written (a checkpoint never names a frame whose cache is
+/// not there).
+#[derive(Debug)]
+pub struct Staged {
+    target: PathBuf,
+    /// Empty once committed (or removed).
+    tmp: PathBuf,
+    file: Option<File>,
+}
+
+/// [`write_with`] up to the commit: the bytes `f` writes are in the temporary file beside
+/// `target` (written and checked, not yet fsynced).
+pub fn stage_with<F>(target: &Path, f: F) -> Result<Staged>
+where
+    F: FnOnce(&mut BufWriter<File>) -> Result<()>,
+{
+    let dir = dir_of(target);
+    if !dir.is_dir() {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    clean_once(dir);
+    let tmp = temp_path_for(target);
+    let file = File::options()
+        .read(true)
+        .write(true)
+        .create_new(true)
+        .open(&tmp)
+        .map_err(|e| Error::io(&tmp, e))?;
+    // from here on an error drops `staged`, which removes the temporary file
+    let mut staged = Staged {
+        target: target.to_path_buf(),
+        tmp,
+        file: None,
+    };
+    // 128 KiB: a cache writer's column chunks (192 KiB and more) pass straight to the file from
+    // where they are (a write at least the buffer's size is not copied into it); the small
+    // writes between them are gathered
+    let mut w = BufWriter::with_capacity(WRITE_BUFFER, file);
+    f(&mut w)?;
+    let file = w
+        .into_inner()
+        .map_err(|e| Error::io(target, e.into_error()))?;
+    staged.file = Some(file);
+    Ok(staged)
+}
+
+impl Staged {
+    /// The file this will become.
+    pub fn target(&self) -> &Path {
+        &self.target
+    }
+
+    /// fsync, length check, rename onto the target, fsync of the directory (as [`write_with`]
+    /// ends); on an error the temporary file is removed.
+    pub fn commit(mut self) -> Result<()> {
+        let file = self
+            .file
+            .take()
+            .expect("a staged file has its file until the commit");
+        finish_file(&self.target, file, None)?;
+        let tmp = std::mem::take(&mut self.tmp);
+        commit(&tmp, &self.target)
+    }
+}
+
+impl Drop for Staged {
+    fn drop(&mut self) {
+        if !self.tmp.as_os_str().is_empty() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
 }
 
 /// Write `target` atomically through the temporary file itself: `f` writes it from offset 0
@@ -379,6 +446,59 @@ mod tests {
         );
         write_pieces(&p, &[b"ne", b"", b"w"]).unwrap();
         assert_eq!(std::fs::read(&p).unwrap(), b"new");
+    }
+
+    /// A staged file is written beside its target and is not the target until committed:
+    /// dropped uncommitted it goes and the old file stays; committed it replaces it; a failed
+    /// fill leaves nothing.
+    #[test]
+    fn a_staged_file_becomes_the_target_only_when_committed() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("ck.bin");
+        write_bytes(&p, b"frame 3").unwrap();
+        let listing = || -> Vec<String> {
+            let mut v: Vec<String> = std::fs::read_dir(dir.path())
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .collect();
+            v.sort();
+            v
+        };
+        let st = stage_with(&p, |w| {
+            w.write_all(b"frame 4").map_err(|e| Error::io(&p, e))
+        })
+        .unwrap();
+        assert_eq!(st.target(), p);
+        assert_eq!(std::fs::read(&p).unwrap(), b"frame 3");
+        let names = listing();
+        assert_eq!(names.len(), 2, "{names:?}");
+        assert!(
+            names.iter().any(|n| parse_temp_name(n).is_some()),
+            "{names:?}"
+        );
+        drop(st);
+        assert_eq!(listing(), ["ck.bin"]);
+        assert_eq!(std::fs::read(&p).unwrap(), b"frame 3");
+        let st = stage_with(&p, |w| {
+            w.write_all(b"frame 5").map_err(|e| Error::io(&p, e))
+        })
+        .unwrap();
+        st.commit().unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"frame 5");
+        assert_eq!(listing(), ["ck.bin"]);
+        let r = stage_with(&p, |w| {
+            w.write_all(b"half").unwrap();
+            Err(Error::io(
+                &p,
+                std::io::Error::from_raw_os_error(libc::ENOSPC),
+            ))
+        });
+        assert!(r
+            .unwrap_err()
+            .to_string()
+            .contains("No space left on device"));
+        assert_eq!(listing(), ["ck.bin"]);
+        assert_eq!(std::fs::read(&p).unwrap(), b"frame 5");
     }
 
     #[test]
