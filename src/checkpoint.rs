@@ -1,6 +1,8 @@
 //! Run checkpoints for farm chunks and crash recovery (README "Render farm", docs/neural.md).
 //!
-//! Layout of `DIR/checkpoint.ffck` (little-endian), rewritten atomically after every frame:
+//! Layout of `DIR/checkpoint.ffck` (little-endian), rewritten atomically after every frame's
+//! cache (streamed into the temporary file, [`Checkpoint::write_to`]; a `.vdb` run writes it on
+//! its compute thread, [`stage`], and its writer renames it into place after the cache):
 //!
 //! ```text
 //! magic       8 bytes  "FFCKPT\0\x01"
