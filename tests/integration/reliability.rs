@@ -1320,7 +1320,10 @@ one $(( kb + 64 ))k run --input "$IN" --output "$F/anim.usda" --method physics -
         assert!(!b.contains("TEMP "), "a temporary file left behind:\n{b}");
         if b.contains("--checkpoint") {
             // the frame that fitted has its checkpoint in place (committed after its cache)
-            assert!(b.contains("CKPT "), "no checkpoint of the written frame:\n{b}");
+            assert!(
+                b.contains("CKPT "),
+                "no checkpoint of the written frame:\n{b}"
+            );
         }
     }
 }
