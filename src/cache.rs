@@ -56,7 +56,7 @@ pub struct Prepared {
 }
 
 impl Prepared {
-    /// Write the cache to the path it was prepared for (the same bytes as [`write`]).
+    /// Write the cache to the path it was prepared for (the same bytes as [`write()`]).
     pub fn write(self) -> Result<()> {
         self.grid.write(&self.path, &self.metadata)
     }
@@ -67,7 +67,7 @@ pub fn prepares(format: Format) -> bool {
     format == Format::Vdb
 }
 
-/// The cache [`write`] would write to `path`, built now and written by [`Prepared::write`]
+/// The cache [`write()`] would write to `path`, built now and written by [`Prepared::write`]
 /// (later, on any thread); `None` for the formats that encode straight from the flakes
 /// ([`prepares`] is false).
 pub fn prepare(path: &Path, flakes: &Flakes, meta: &CacheMeta) -> Result<Option<Prepared>> {

@@ -190,7 +190,7 @@ impl Checkpoint {
         b
     }
 
-    /// Write the file's bytes to `w` in pieces of [`PIECE`] values (no copy of the flakes: a
+    /// Write the file's bytes to `w` in pieces of 16 Ki values (no copy of the flakes: a
     /// checkpoint of 1M flakes is ≈ 44 MB, written after every frame), the checksum hashed on
     /// the way.
     pub fn write_to<W: std::io::Write>(&self, w: W) -> std::io::Result<()> {

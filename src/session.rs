@@ -562,6 +562,12 @@ impl FrameSource for FireInput {
 pub trait FrameSink: Send + Sync {
     /// Write frame `frame`'s flakes; `voxel_size` is the fire's (VDB points use it).
     fn write(&self, frame: i64, flakes: &Flakes, voxel_size: f64) -> Result<()>;
+    /// [`FrameSink::write`] of the writer thread's own copy of the flakes: a sink may change it
+    /// while it writes (turn it to another up axis in place) but leaves it as it was given (a
+    /// checkpoint is written from it next).
+    fn write_mut(&self, frame: i64, flakes: &mut Flakes, voxel_size: f64) -> Result<()> {
+        self.write(frame, flakes, voxel_size)
+    }
     /// Whether [`FrameSink::prepare`] prepares this run's frames (asked once, before the run).
     fn prepares(&self) -> bool {
         false
@@ -570,12 +576,14 @@ pub trait FrameSink: Send + Sync {
     /// thread) for a format whose encoding then needs nothing else ([`cache::prepare`]: the
     /// grid of VDB points); the writer thread writes it. A run whose sink [`prepares`] keeps no
     /// copy of the flakes for its writer. `Ok(None)`: [`FrameSink::write`] takes the flakes.
+    /// `flakes` are the run's own: a sink may change them while it prepares but leaves them as
+    /// they were given.
     ///
     /// [`prepares`]: FrameSink::prepares
     fn prepare(
         &self,
         _frame: i64,
-        _flakes: &Flakes,
+        _flakes: &mut Flakes,
         _voxel_size: f64,
     ) -> Result<Option<cache::Prepared>> {
         Ok(None)
@@ -599,13 +607,42 @@ pub struct CacheSink {
     pub up_axis: UpAxis,
 }
 
-/// Rotate flakes from up axis `from` to `to` (a quarter turn about X; positions and velocities).
-pub fn reorient(flakes: &Flakes, from: UpAxis, to: UpAxis) -> std::borrow::Cow<'_, Flakes> {
-    if from == to {
-        return std::borrow::Cow::Borrowed(flakes);
+/// Flakes turned in place from one up axis to another ([`turn_up`]); dropping it turns them
+/// back to the bits they had.
+pub struct Turned<'a> {
+    flakes: &'a mut Flakes,
+    /// (from, to) of the turn made, and the orientation columns before it.
+    undo: Option<(UpAxis, UpAxis, Option<Orientations>)>,
+}
+
+/// The four orientation columns (qx qy qz qw) of flakes.
+type Orientations = [Vec<f32>; 4];
+
+impl std::ops::Deref for Turned<'_> {
+    type Target = Flakes;
+    fn deref(&self) -> &Flakes {
+        self.flakes
     }
-    let mut f = flakes.clone();
-    let turn = |y: &mut Vec<f32>, z: &mut Vec<f32>| {
+}
+
+impl Drop for Turned<'_> {
+    fn drop(&mut self) {
+        if let Some((from, to, q)) = self.undo.take() {
+            turn_vectors(self.flakes, to, from);
+            if let (Some(s), Some([qx, qy, qz, qw])) = (self.flakes.spin.as_mut(), q) {
+                (s.qx, s.qy, s.qz, s.qw) = (qx, qy, qz, qw);
+            }
+        }
+    }
+}
+
+/// The vectors of `f` (positions, velocities, angular velocities) turned from up axis `from` to
+/// `to`: a quarter turn about X, exact (a swap and a negation), so turning back restores the bits.
+fn turn_vectors(f: &mut Flakes, from: UpAxis, to: UpAxis) {
+    if from == to {
+        return;
+    }
+    let turn = |y: &mut [f32], z: &mut [f32]| {
         for (y, z) in y.iter_mut().zip(z.iter_mut()) {
             let (a, b) = (*y, *z);
             match to {
@@ -618,7 +655,41 @@ pub fn reorient(flakes: &Flakes, from: UpAxis, to: UpAxis) -> std::borrow::Cow<'
     };
     turn(&mut f.py, &mut f.pz);
     turn(&mut f.vy, &mut f.vz);
-    std::borrow::Cow::Owned(f)
+    if let Some(s) = f.spin.as_mut() {
+        turn(&mut s.wy, &mut s.wz);
+    }
+}
+
+/// Turn flakes in place from up axis `from` to `to`: a quarter turn about X of the positions,
+/// velocities and angular velocities, and the orientations composed with it (`r ⊗ q`, `r` the
+/// turn's quaternion: a flake lying flat in the input lies flat in the output). Dropping the
+/// result turns them back bit for bit (the vectors turn exactly; the orientation columns are
+/// kept and put back), so a cache writer can turn the copy a checkpoint is written from next.
+/// Memory: the four orientation columns (16 B per flake), not a copy of the flakes.
+pub fn turn_up(flakes: &mut Flakes, from: UpAxis, to: UpAxis) -> Turned<'_> {
+    if from == to {
+        return Turned { flakes, undo: None };
+    }
+    turn_vectors(flakes, from, to);
+    let q = flakes.spin.as_mut().map(|s| {
+        let old = [s.qx.clone(), s.qy.clone(), s.qz.clone(), s.qw.clone()];
+        // r = (±sin 45°, 0, 0, cos 45°): +90° about X takes Y up to Z up, −90° back
+        let h = std::f32::consts::FRAC_1_SQRT_2;
+        let rx = if to == UpAxis::Z { h } else { -h };
+        let rw = h;
+        for k in 0..s.qx.len() {
+            let (x, y, z, w) = (s.qx[k], s.qy[k], s.qz[k], s.qw[k]);
+            s.qx[k] = rw * x + rx * w;
+            s.qy[k] = rw * y - rx * z;
+            s.qz[k] = rw * z + rx * y;
+            s.qw[k] = rw * w - rx * x;
+        }
+        old
+    });
+    Turned {
+        flakes,
+        undo: Some((from, to, q)),
+    }
 }
 
 impl CacheSink {
@@ -633,15 +704,29 @@ impl CacheSink {
     }
 }
 
-impl FrameSink for CacheSink {
-    fn write(&self, frame: i64, flakes: &Flakes, voxel_size: f64) -> Result<()> {
+impl CacheSink {
+    /// Write `flakes`, already turned to the caches' up axis.
+    fn write_turned(&self, frame: i64, flakes: &Flakes, voxel_size: f64) -> Result<()> {
         let meta = self.meta(frame, voxel_size);
         let path = self.output.path_for(frame);
-        let flakes = reorient(flakes, self.input_up, self.up_axis);
         match cache::format_for(&path)? {
-            cache::Format::Usda => cache::usd::write_with_up(&path, &flakes, &meta, self.up_axis),
-            _ => cache::write(&path, &flakes, &meta),
+            cache::Format::Usda => cache::usd::write_with_up(&path, flakes, &meta, self.up_axis),
+            _ => cache::write(&path, flakes, &meta),
         }
+    }
+}
+
+impl FrameSink for CacheSink {
+    fn write(&self, frame: i64, flakes: &Flakes, voxel_size: f64) -> Result<()> {
+        if self.input_up == self.up_axis {
+            return self.write_turned(frame, flakes, voxel_size);
+        }
+        // a caller's flakes that must stay as they are: turned in a copy
+        self.write_mut(frame, &mut flakes.clone(), voxel_size)
+    }
+    fn write_mut(&self, frame: i64, flakes: &mut Flakes, voxel_size: f64) -> Result<()> {
+        let turned = turn_up(flakes, self.input_up, self.up_axis);
+        self.write_turned(frame, &turned, voxel_size)
     }
     fn prepares(&self) -> bool {
         cache::format_for(&self.output.path_for(0)).is_ok_and(cache::prepares)
@@ -649,12 +734,12 @@ impl FrameSink for CacheSink {
     fn prepare(
         &self,
         frame: i64,
-        flakes: &Flakes,
+        flakes: &mut Flakes,
         voxel_size: f64,
     ) -> Result<Option<cache::Prepared>> {
         let meta = self.meta(frame, voxel_size);
         let path = self.output.path_for(frame);
-        cache::prepare(&path, &reorient(flakes, self.input_up, self.up_axis), &meta)
+        cache::prepare(&path, &turn_up(flakes, self.input_up, self.up_axis), &meta)
     }
 }
 
@@ -681,22 +766,35 @@ impl AnimationSink {
 }
 
 impl FrameSink for AnimationSink {
-    fn write(&self, frame: i64, flakes: &Flakes, _: f64) -> Result<()> {
-        let flakes = reorient(flakes, self.sink.input_up, self.sink.up_axis);
-        let mut g = self.writer.lock().unwrap_or_else(|e| e.into_inner());
-        match g.as_mut() {
-            Some(w) => w.add_frame(frame, &flakes),
-            None => Err(Error::invalid(
-                self.sink.output.path_for(0),
-                "the animated layer was already finished",
-            )),
+    fn write(&self, frame: i64, flakes: &Flakes, voxel_size: f64) -> Result<()> {
+        if self.sink.input_up == self.sink.up_axis {
+            return self.add_turned(frame, flakes);
         }
+        self.write_mut(frame, &mut flakes.clone(), voxel_size)
+    }
+    fn write_mut(&self, frame: i64, flakes: &mut Flakes, _: f64) -> Result<()> {
+        let turned = turn_up(flakes, self.sink.input_up, self.sink.up_axis);
+        self.add_turned(frame, &turned)
     }
     fn finish(&self) -> Result<()> {
         let w = self.writer.lock().unwrap_or_else(|e| e.into_inner()).take();
         match w {
             Some(w) => w.finish(),
             None => Ok(()),
+        }
+    }
+}
+
+impl AnimationSink {
+    /// Add frame `frame`'s flakes, already turned to the layer's up axis.
+    fn add_turned(&self, frame: i64, flakes: &Flakes) -> Result<()> {
+        let mut g = self.writer.lock().unwrap_or_else(|e| e.into_inner());
+        match g.as_mut() {
+            Some(w) => w.add_frame(frame, flakes),
+            None => Err(Error::invalid(
+                self.sink.output.path_for(0),
+                "the animated layer was already finished",
+            )),
         }
     }
 }
@@ -1951,12 +2049,12 @@ impl Session {
                     let Ok(job) = wrx.recv() else { break };
                     waited += t.elapsed().as_secs_f64() * 1e3;
                     let t = Instant::now();
+                    let mut flakes = job.flakes;
                     let mut r = match (job.prepared, sink) {
                         (Some(p), _) => p.write(),
-                        (None, Some(k)) => k.write(job.frame, &job.flakes, job.voxel_size),
+                        (None, Some(k)) => k.write_mut(job.frame, &mut flakes, job.voxel_size),
                         (None, None) => Ok(()),
                     };
-                    let mut flakes = job.flakes;
                     if r.is_ok() {
                         if let Some(staged) = job.checkpoint {
                             r = staged.commit();
@@ -2050,7 +2148,9 @@ impl Session {
                             if prepared_writes {
                                 let t = Instant::now();
                                 prepared = match sink {
-                                    Some(k) => k.prepare(st.frame, &state.flakes, voxel_size)?,
+                                    Some(k) => {
+                                        k.prepare(st.frame, &mut state.flakes, voxel_size)?
+                                    }
                                     None => None,
                                 };
                                 if let (Some(dir), Some(_)) = (ckdir, &prepared) {
@@ -2340,7 +2440,7 @@ mod tests {
             fn prepare(
                 &self,
                 frame: i64,
-                flakes: &Flakes,
+                flakes: &mut Flakes,
                 voxel_size: f64,
             ) -> Result<Option<cache::Prepared>> {
                 if frame == 7 {
@@ -2497,6 +2597,179 @@ mod tests {
                 "{} differs between the snapshot and the prepared write",
                 a.0
             );
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// `q` applied to `v` (`q v q*`).
+    fn rotate(q: [f32; 4], v: [f32; 3]) -> [f32; 3] {
+        let [x, y, z, w] = q.map(f64::from);
+        let v = v.map(f64::from);
+        let cross = |a: [f64; 3], b: [f64; 3]| {
+            [
+                a[1] * b[2] - a[2] * b[1],
+                a[2] * b[0] - a[0] * b[2],
+                a[0] * b[1] - a[1] * b[0],
+            ]
+        };
+        let t = cross([x, y, z], v).map(|c| 2.0 * c);
+        let u = cross([x, y, z], t);
+        [0, 1, 2].map(|i| (v[i] + w * t[i] + u[i]) as f32)
+    }
+
+    fn bits(f: &Flakes) -> Vec<Vec<u32>> {
+        let mut cols: Vec<&Vec<f32>> = vec![&f.px, &f.py, &f.pz, &f.vx, &f.vy, &f.vz];
+        if let Some(s) = &f.spin {
+            cols.extend([&s.qx, &s.qy, &s.qz, &s.qw, &s.wx, &s.wy, &s.wz]);
+        }
+        cols.iter()
+            .map(|c| c.iter().map(|v| v.to_bits()).collect())
+            .collect()
+    }
+
+    /// Turning flakes to the other up axis turns every vector (positions, velocities, angular
+    /// velocities) a quarter about X and composes every orientation with that turn — a flake
+    /// lying flat (its local Y on the input's up) lies flat on the output's up, and each local
+    /// axis turns as the points do — and undoing it restores every bit (−0, ∞, a NaN payload).
+    #[test]
+    fn turning_up_turns_points_vectors_and_orientations_and_undoes_to_the_bits() {
+        let mut f = Flakes::default();
+        for i in 0..5u32 {
+            f.push(crate::flakes::Flake {
+                p: [i as f32, 1.5 - i as f32, 0.25 * i as f32],
+                v: [0.5, -2.0 * i as f32, 3.0],
+                temperature: 1.0,
+                age: 0.0,
+                life: 2.0,
+                pscale: 0.01,
+                id: i,
+            });
+        }
+        f.py[1] = -0.0;
+        f.pz[2] = f32::INFINITY;
+        f.vy[3] = f32::from_bits(0x7fc0_1234);
+        f.track_spin();
+        {
+            let s = f.spin.as_mut().unwrap();
+            let qs = [
+                [0.0, 0.0, 0.0, 1.0],
+                [0.3, -0.5, 0.1, 0.8],
+                [-0.7, 0.1, 0.7, 0.1],
+                [0.0, 1.0, 0.0, 0.0],
+                [0.5, 0.5, -0.5, 0.5],
+            ];
+            for (k, q) in qs.iter().enumerate() {
+                let n = q.iter().map(|c: &f32| c * c).sum::<f32>().sqrt();
+                (s.qx[k], s.qy[k], s.qz[k], s.qw[k]) = (q[0] / n, q[1] / n, q[2] / n, q[3] / n);
+                (s.wx[k], s.wy[k], s.wz[k]) = (k as f32, 2.0 - k as f32, -0.5);
+            }
+        }
+        let before = bits(&f);
+        for (from, to) in [(UpAxis::Y, UpAxis::Z), (UpAxis::Z, UpAxis::Y)] {
+            let orig = f.clone();
+            // the turn of a vector: Y up → Z up (x, −z, y); Z up → Y up (x, z, −y)
+            let turn = |v: [f32; 3]| match to {
+                UpAxis::Z => [v[0], -v[2], v[1]],
+                UpAxis::Y => [v[0], v[2], -v[1]],
+            };
+            {
+                let t = turn_up(&mut f, from, to);
+                let (s, so) = (t.spin.as_ref().unwrap(), orig.spin.as_ref().unwrap());
+                for k in 0..5 {
+                    let p = turn([orig.px[k], orig.py[k], orig.pz[k]]);
+                    assert_eq!(
+                        [t.px[k], t.py[k], t.pz[k]].map(f32::to_bits),
+                        p.map(f32::to_bits)
+                    );
+                    let v = turn([orig.vx[k], orig.vy[k], orig.vz[k]]);
+                    assert_eq!(
+                        [t.vx[k], t.vy[k], t.vz[k]].map(f32::to_bits),
+                        v.map(f32::to_bits)
+                    );
+                    assert_eq!(
+                        [s.wx[k], s.wy[k], s.wz[k]],
+                        turn([so.wx[k], so.wy[k], so.wz[k]])
+                    );
+                    let q = [s.qx[k], s.qy[k], s.qz[k], s.qw[k]];
+                    let qo = [so.qx[k], so.qy[k], so.qz[k], so.qw[k]];
+                    for axis in [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] {
+                        let want = turn(rotate(qo, axis));
+                        let got = rotate(q, axis);
+                        for c in 0..3 {
+                            assert!(
+                                (got[c] - want[c]).abs() < 1e-6,
+                                "flake {k}: {got:?} vs {want:?}"
+                            );
+                        }
+                    }
+                    assert!((q.iter().map(|c| c * c).sum::<f32>() - 1.0).abs() < 1e-6);
+                }
+                // the identity orientation (flake 0), lying flat on the input's up: flat on the
+                // output's
+                let up = |a: UpAxis| match a {
+                    UpAxis::Y => [0.0, 1.0, 0.0],
+                    UpAxis::Z => [0.0, 0.0, 1.0],
+                };
+                let n = rotate([s.qx[0], s.qy[0], s.qz[0], s.qw[0]], up(from));
+                for c in 0..3 {
+                    assert!((n[c] - up(to)[c]).abs() < 1e-6, "{n:?}");
+                }
+            }
+            assert_eq!(
+                bits(&f),
+                before,
+                "turning back {from:?} -> {to:?} changed a bit"
+            );
+        }
+        // no turn: nothing changes, nothing kept
+        let t = turn_up(&mut f, UpAxis::Z, UpAxis::Z);
+        assert!(t.undo.is_none());
+        drop(t);
+        assert_eq!(bits(&f), before);
+    }
+
+    /// A cache sink that turns its caches to another up axis writes the same file from its own
+    /// copy (`write_mut`, turned in place and back) as from a shared one (`write`, turned in a
+    /// clone), and leaves its copy as it was.
+    #[test]
+    fn a_turning_sink_writes_the_same_file_in_place_and_leaves_the_flakes_as_they_were() {
+        let dir = std::env::temp_dir().join(format!("ff-turn-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut f = Flakes::default();
+        for i in 0..40u32 {
+            f.push(crate::flakes::Flake {
+                p: [0.1 * i as f32, 0.2, -0.05 * i as f32],
+                v: [0.0, 1.0 + i as f32, 0.5],
+                temperature: 0.8,
+                age: 0.1,
+                life: 3.0,
+                pscale: 0.02,
+                id: i,
+            });
+        }
+        f.track_spin();
+        f.spin.as_mut().unwrap().qx[3] = 0.6;
+        f.spin.as_mut().unwrap().qw[3] = 0.8;
+        let before = bits(&f);
+        for ext in ["bgeo", "ply", "usda", "vdb"] {
+            let sink = |name: &str| CacheSink {
+                output: Sequence::parse(&dir.join(format!("{name}.$F4.{ext}")).to_string_lossy())
+                    .unwrap(),
+                fps: 24.0,
+                ply_ascii: false,
+                with_cd: false,
+                input_up: UpAxis::Y,
+                up_axis: UpAxis::Z,
+            };
+            sink("shared").write(1, &f, 0.1).unwrap();
+            sink("own").write_mut(1, &mut f, 0.1).unwrap();
+            assert_eq!(bits(&f), before, "{ext}");
+            let read = |name: &str| std::fs::read(dir.join(format!("{name}.0001.{ext}"))).unwrap();
+            // (a VDB file's content UUID is a hash of its bytes: equal files too)
+            assert!(read("shared") == read("own"), "{ext}");
+            let back = cache::read(&dir.join(format!("own.0001.{ext}"))).unwrap();
+            let k = back.id.iter().position(|&i| i == 7).unwrap();
+            assert!((back.py[k] - 0.35).abs() < 1e-6 && (back.pz[k] - 0.2).abs() < 1e-6);
         }
         std::fs::remove_dir_all(&dir).unwrap();
     }
