@@ -318,7 +318,8 @@ pub struct OutputArgs {
     #[arg(long)]
     pub with_cd: bool,
     /// Up axis of the caches (default: the input's, from --source): the USD layer declares it,
-    /// and points are turned a quarter about X when it differs from the input's.
+    /// and the flakes are turned a quarter about X when it differs from the input's (positions,
+    /// velocities, w; orient composed with the turn).
     #[arg(long, value_parser = choice::<UpAxis>())]
     pub up_axis: Option<UpAxis>,
     /// PLY output as `format ascii 1.0` instead of binary little-endian.
