@@ -104,3 +104,30 @@ fn ply_encode_ply_rs(b: Bencher, n: usize) {
         ply::encode_with_ply_rs(&mut buf, &f, &CacheMeta::default()).unwrap();
     });
 }
+
+/// A run checkpoint (`checkpoint.ffck`, written after every frame of a farm chunk) encoded into
+/// nothing: the column pieces and the checksum, no disk (≈ 44 B per flake).
+#[divan::bench(args = SIZES, sample_count = 10, sample_size = 1)]
+fn checkpoint_encode(b: Bencher, n: usize) {
+    let c = fireflakes::checkpoint::Checkpoint {
+        key: serde_json::json!({"bench": 1}),
+        frame: 84,
+        next_id: n as u32,
+        flakes: flakes(n),
+        inputs: Vec::new(),
+    };
+    let bytes = c.to_bytes().len() as u64;
+    b.counter(BytesCount::new(bytes))
+        .bench(|| c.write_to(std::io::sink()).unwrap());
+}
+
+/// The checkpoint checksums over a 1M-flake checkpoint's bytes: version 2's byte-serial FNV-1a 64
+/// against version 3's four-lane checksum.
+#[divan::bench(consts = [2, 3], sample_count = 10, sample_size = 1)]
+fn checkpoint_checksum<const VERSION: u32>(b: Bencher) {
+    let data: Vec<u8> = (0..44_000_000u32)
+        .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+        .collect();
+    b.counter(BytesCount::new(data.len()))
+        .bench(|| fireflakes::checkpoint::checksum(VERSION, &data));
+}

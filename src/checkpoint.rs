@@ -6,12 +6,17 @@
 //!
 //! ```text
 //! magic       8 bytes  "FFCKPT\0\x01"
-//! version     u32      2
+//! version     u32      3
 //! header_len  u32      length of the header
 //! header      header_len bytes of UTF-8 JSON (below)
 //! columns     for each entry of header.columns, in order: count values of its type
-//! checksum    u64      FNV-1a 64 of every byte above
+//! checksum    u64      base::hash::Lanes of every byte above
 //! ```
+//!
+//! Version 2 (until wave 19) is the same layout with an FNV-1a 64 checksum; it is still read, so
+//! a farm job checkpointed by the previous build resumes. FNV-1a is byte-serial (one multiply's
+//! latency per byte): at 1M flakes its 44 MB took ≈ 60 ms of the writer thread after every frame;
+//! the four-lane checksum takes a few ms.
 //!
 //! The header is `{"key": {…}, "frame", "next_id", "count", "columns": [{"name", "type"}],
 //! "inputs": [{"frame", "path", "size", "mtime_ns"}]}`:
@@ -35,6 +40,7 @@
 //! [`Checkpoint::validate`] checks what a checksum cannot: ids unique and below `next_id`, every
 //! value finite (`life` may be +∞), the column lengths.
 
+use crate::base::hash::Lanes;
 use crate::bytes::{Le, ReadError, ReadLe};
 use crate::error::{Error, Result};
 use crate::flakes::{Flakes, Spin};
@@ -43,8 +49,11 @@ use std::path::{Path, PathBuf};
 
 pub const MAGIC: &[u8; 8] = b"FFCKPT\0\x01";
 /// 1: fixed columns and a text key (until issue 13); 2: JSON header with a column table and input
-/// fingerprints.
-pub const VERSION: u32 = 2;
+/// fingerprints, FNV-1a 64 checksum; 3: the same with the four-lane checksum
+/// ([`crate::base::hash::Lanes`]). Written: 3; read: 2 and 3.
+pub const VERSION: u32 = 3;
+/// The oldest version read.
+pub const OLDEST_READ: u32 = 2;
 /// The file name inside the checkpoint directory.
 pub const FILE_NAME: &str = "checkpoint.ffck";
 /// The largest checkpoint read (1 GiB: ~20 M flakes).
@@ -125,15 +134,9 @@ fn ember_spin_columns(f: &Flakes) -> Vec<(&'static str, &Vec<f32>)> {
     }
 }
 
-/// FNV-1a, 64 bit.
+/// FNV-1a, 64 bit (the checksum of version-2 checkpoints; the run key's model hash).
 pub fn fnv1a64(bytes: &[u8]) -> u64 {
-    fnv1a64_more(FNV_OFFSET, bytes)
-}
-
-const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
-
-/// FNV-1a 64 of the bytes hashed into `h` so far followed by `bytes`.
-fn fnv1a64_more(mut h: u64, bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for &b in bytes {
         h ^= b as u64;
         h = h.wrapping_mul(0x0000_0100_0000_01b3);
@@ -141,16 +144,25 @@ fn fnv1a64_more(mut h: u64, bytes: &[u8]) -> u64 {
     h
 }
 
-/// A writer that hashes (FNV-1a 64) every byte it passes on.
+/// The checksum a checkpoint of `version` carries over `body` (every byte before it).
+pub fn checksum(version: u32, body: &[u8]) -> u64 {
+    if version == 2 {
+        fnv1a64(body)
+    } else {
+        Lanes::of(body)
+    }
+}
+
+/// A writer that hashes every byte it passes on (the version-3 checksum).
 struct Hashing<W> {
     inner: W,
-    h: u64,
+    h: Lanes,
 }
 
 impl<W: std::io::Write> std::io::Write for Hashing<W> {
     fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
         let n = self.inner.write(b)?;
-        self.h = fnv1a64_more(self.h, &b[..n]);
+        self.h.update(&b[..n]);
         Ok(n)
     }
     fn flush(&mut self) -> std::io::Result<()> {
@@ -212,23 +224,23 @@ impl Checkpoint {
         if &b[..8] != MAGIC {
             return Err(bad("not a fireflakes checkpoint (bad magic)"));
         }
+        let version = u32::from_le_bytes(b[8..12].try_into().expect("4 bytes"));
+        if !(OLDEST_READ..=VERSION).contains(&version) {
+            return Err(Error::not_supported(
+                path,
+                format!(
+                    "checkpoint version {version} (this build reads versions {OLDEST_READ}..={VERSION}); start the run again without --resume"
+                ),
+            ));
+        }
         let (body, tail) = b.split_at(b.len() - 8);
         let want = u64::from_le_bytes(tail.try_into().expect("8 bytes"));
-        if fnv1a64(body) != want {
+        if checksum(version, body) != want {
             return Err(bad("checksum mismatch (corrupt or truncated)"));
         }
         let mut r = Le::new(body);
         let bad_read = |e: ReadError| bad(&e.to_string());
-        r.skip(8, "magic").map_err(bad_read)?;
-        let version = r.u32("version").map_err(bad_read)?;
-        if version != VERSION {
-            return Err(Error::not_supported(
-                path,
-                format!(
-                    "checkpoint version {version} (this build reads {VERSION}); start the run again without --resume"
-                ),
-            ));
-        }
+        r.skip(12, "magic and version").map_err(bad_read)?;
         let hl = r.u32("header length").map_err(bad_read)?;
         let text = r
             .string(hl as u64, MAX_HEADER, "header")
@@ -493,7 +505,7 @@ fn write_parts<W: std::io::Write>(
     .expect("the header serialises");
     let mut w = Hashing {
         inner: w,
-        h: FNV_OFFSET,
+        h: Lanes::new(),
     };
     w.write_all(MAGIC)?;
     w.write_all(&VERSION.to_le_bytes())?;
@@ -510,7 +522,7 @@ fn write_parts<W: std::io::Write>(
     if let Some(st) = &f.state {
         w.write_all(st)?;
     }
-    let h = w.h;
+    let h = w.h.finish();
     w.inner.write_all(&h.to_le_bytes())
 }
 
@@ -572,7 +584,7 @@ mod tests {
         out.extend_from_slice(&(text.len() as u32).to_le_bytes());
         out.extend_from_slice(&text);
         out.extend_from_slice(&b[16 + hl..b.len() - 8 - 4 * n]);
-        let sum = fnv1a64(&out);
+        let sum = checksum(VERSION, &out);
         out.extend_from_slice(&sum.to_le_bytes());
         let e = Checkpoint::from_bytes(&out, Path::new("ck"))
             .unwrap_err()
@@ -615,7 +627,7 @@ mod tests {
         assert_eq!(header["count"], n as u64);
         let mut want = Vec::new();
         want.extend_from_slice(MAGIC);
-        want.extend_from_slice(&2u32.to_le_bytes());
+        want.extend_from_slice(&3u32.to_le_bytes());
         want.extend_from_slice(&(hl as u32).to_le_bytes());
         want.extend_from_slice(&b[16..16 + hl]);
         let f = &c.flakes;
@@ -654,7 +666,7 @@ mod tests {
                 (other, None) => panic!("a column this test does not know: {other}"),
             }
         }
-        let sum = fnv1a64(&want);
+        let sum = Lanes::of(&want);
         want.extend_from_slice(&sum.to_le_bytes());
         assert_eq!(b.len(), want.len());
         assert!(b == want, "the streamed bytes differ from the layout");
@@ -676,6 +688,49 @@ mod tests {
         c.save(dir.path()).unwrap();
         assert!(std::fs::read(path_in(dir.path())).unwrap() == want);
         assert_eq!(Checkpoint::load(dir.path()).unwrap().unwrap(), c);
+    }
+
+    /// A farm job checkpointed by the previous build (version 2: the same layout, an FNV-1a 64
+    /// checksum) resumes with this one; a version-2 file with a version-3 checksum, or the other
+    /// way round, is corrupt; a newer version is refused by number.
+    #[test]
+    fn version_2_files_are_read_and_versions_are_not_mixed() {
+        let mut c = sample();
+        c.flakes.track_spin();
+        let v3 = c.to_bytes();
+        assert_eq!(&v3[8..12], &3u32.to_le_bytes());
+        let n = v3.len() - 8;
+        assert_eq!(v3[n..], Lanes::of(&v3[..n]).to_le_bytes());
+        let mut v2 = v3[..n].to_vec();
+        v2[8..12].copy_from_slice(&2u32.to_le_bytes());
+        let sum = fnv1a64(&v2);
+        v2.extend_from_slice(&sum.to_le_bytes());
+        assert_eq!(Checkpoint::from_bytes(&v2, Path::new("ck")).unwrap(), c);
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(path_in(dir.path()), &v2).unwrap();
+        assert_eq!(Checkpoint::load(dir.path()).unwrap().unwrap(), c);
+        // the checksums are not interchangeable
+        let mut mixed = v3.clone();
+        mixed[8..12].copy_from_slice(&2u32.to_le_bytes());
+        let e = Checkpoint::from_bytes(&mixed, Path::new("ck")).unwrap_err();
+        assert!(e.to_string().contains("checksum mismatch"), "{e}");
+        let mut mixed = v2.clone();
+        mixed[8..12].copy_from_slice(&3u32.to_le_bytes());
+        let e = Checkpoint::from_bytes(&mixed, Path::new("ck")).unwrap_err();
+        assert!(e.to_string().contains("checksum mismatch"), "{e}");
+        for v in [0u32, 1, 4, u32::MAX] {
+            let mut b = v3.clone();
+            b[8..12].copy_from_slice(&v.to_le_bytes());
+            let e = Checkpoint::from_bytes(&b, Path::new("ck"))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(&format!(
+                    "checkpoint version {v} (this build reads versions 2..=3)"
+                )) && e.contains("without --resume"),
+                "{e}"
+            );
+        }
     }
 
     fn sample() -> Checkpoint {
@@ -740,7 +795,7 @@ mod tests {
         let mut old = b.clone();
         old[8..12].copy_from_slice(&1u32.to_le_bytes());
         let n = old.len() - 8;
-        let h = fnv1a64(&old[..n]);
+        let h = checksum(VERSION, &old[..n]);
         old[n..].copy_from_slice(&h.to_le_bytes());
         let e = Checkpoint::from_bytes(&old, p).unwrap_err().to_string();
         assert!(
@@ -787,7 +842,7 @@ mod tests {
         let at = 16 + text.find("\"count\":5").unwrap() + 8;
         b[at] = b'6';
         let n = b.len() - 8;
-        let h = fnv1a64(&b[..n]);
+        let h = checksum(VERSION, &b[..n]);
         b[n..].copy_from_slice(&h.to_le_bytes());
         let e = Checkpoint::from_bytes(&b, p).unwrap_err().to_string();
         assert!(e.contains("do not match"), "{e}");
@@ -829,7 +884,7 @@ mod tests {
             out.extend_from_slice(&(text.len() as u32).to_le_bytes());
             out.extend_from_slice(&text);
             out.extend_from_slice(&b[16 + hl..b.len() - 8]);
-            let h = fnv1a64(&out);
+            let h = checksum(VERSION, &out);
             out.extend_from_slice(&h.to_le_bytes());
             out
         };

@@ -1,6 +1,7 @@
 //! Writing dense grids (fire frames, test fixtures).
 
 use super::*;
+use crate::base::hash::{block, fmix64, K};
 
 fn meta_in(m: &[(String, MetaValue)]) -> Vec<ffi::MetaIn> {
     m.iter()
@@ -126,13 +127,6 @@ pub struct ContentHash {
 }
 
 impl ContentHash {
-    const K: [u64; 4] = [
-        0x9e37_79b9_7f4a_7c15,
-        0xc2b2_ae3d_27d4_eb4f,
-        0x1656_67b1_9e37_79f9,
-        0xd6e8_feb8_6659_fd93,
-    ];
-
     /// The hash with the bytes before the UUID field absorbed.
     pub fn new(head: &[u8]) -> ContentHash {
         let mut h = ContentHash {
@@ -164,15 +158,9 @@ impl ContentHash {
     }
 
     fn absorb(&mut self, data: &[u8]) {
-        let block = |s: &mut [u64; 4], b: &[u8]| {
-            for (i, h) in s.iter_mut().enumerate() {
-                let w = u64::from_le_bytes(b[8 * i..8 * i + 8].try_into().expect("8 bytes"));
-                *h = (*h ^ w).wrapping_mul(Self::K[i]).rotate_left(29);
-            }
-        };
         let mut chunks = data.chunks_exact(32);
         for c in &mut chunks {
-            block(&mut self.s, c);
+            block(&mut self.s, c.try_into().expect("32 bytes"));
         }
         let r = chunks.remainder();
         if !r.is_empty() {
@@ -185,15 +173,8 @@ impl ContentHash {
 
     /// The UUID's 36 ASCII characters.
     pub fn uuid(&self) -> [u8; UUID_LEN] {
-        // MurmurHash3's fmix64
-        fn fmix(mut k: u64) -> u64 {
-            k ^= k >> 33;
-            k = k.wrapping_mul(0xff51_afd7_ed55_8ccd);
-            k ^= k >> 33;
-            k = k.wrapping_mul(0xc4ce_b9fe_1a85_ec53);
-            k ^ (k >> 33)
-        }
-        let (s, mid, k) = (&self.s, &self.mid, &Self::K);
+        let fmix = fmix64;
+        let (s, mid, k) = (&self.s, &self.mid, &K);
         // the lengths (the zero padding of a partial block is not content) and where head ends
         let (lh, lt) = (self.head, self.tail);
         let x = fmix(s[0] ^ s[1].rotate_left(17) ^ lh.wrapping_mul(k[0]) ^ mid[2]);

@@ -1,7 +1,9 @@
-//! Format-aware edits of run checkpoints (`checkpoint.ffck`, format 2, layout in the main crate's
-//! `src/checkpoint.rs` docs): `magic[8] version:u32 header_len:u32 header(JSON: key, frame,
-//! next_id, count, columns [{name, type}], inputs) columns(count values each, f32/u32, in the
-//! header's order) checksum:u64` (FNV-1a 64 of everything before it).
+//! Format-aware edits of run checkpoints (`checkpoint.ffck`, formats 2 and 3, layout in the main
+//! crate's `src/checkpoint.rs` docs): `magic[8] version:u32 header_len:u32 header(JSON: key,
+//! frame, next_id, count, columns [{name, type}], inputs) columns(count values each, f32/u32, in
+//! the header's order) checksum:u64` of everything before it: FNV-1a 64 in version 2, the
+//! four-lane checksum in version 3 (written here again from its definition, [`lanes64`], so a
+//! change to the main crate's is caught, not followed).
 //!
 //! Raw edits leave the checksum as it is (they must be caught by it); forged edits recompute it so
 //! they reach the field validation — the ones that make nonsense state (duplicate ids, ids at or
@@ -19,6 +21,55 @@ pub fn fnv1a64(bytes: &[u8]) -> u64 {
         h = h.wrapping_mul(0x0000_0100_0000_01b3);
     }
     h
+}
+
+/// The version-3 checksum (`fireflakes_base::hash::Lanes`), one piece: the bytes zero-padded to
+/// 32-byte blocks, lane `i` takes little-endian word `i` of each block (xor, multiply, rotate 29),
+/// then the lanes and the length through MurmurHash3's finaliser.
+pub fn lanes64(bytes: &[u8]) -> u64 {
+    const K: [u64; 4] = [
+        0x9e37_79b9_7f4a_7c15,
+        0xc2b2_ae3d_27d4_eb4f,
+        0x1656_67b1_9e37_79f9,
+        0xd6e8_feb8_6659_fd93,
+    ];
+    let mut s: [u64; 4] = [
+        0x4528_21e6_38d0_1377,
+        0xbe54_66cf_34e9_0c6c,
+        0xc0ac_29b7_c97c_50dd,
+        0x3f84_d5b5_b547_0917,
+    ];
+    let mut padded = bytes.to_vec();
+    padded.resize(bytes.len().div_ceil(32) * 32, 0);
+    for blk in padded.chunks(32) {
+        for (i, lane) in s.iter_mut().enumerate() {
+            let mut w = [0u8; 8];
+            w.copy_from_slice(&blk[8 * i..8 * i + 8]);
+            *lane = (*lane ^ u64::from_le_bytes(w))
+                .wrapping_mul(K[i])
+                .rotate_left(29);
+        }
+    }
+    let fmix = |mut k: u64| {
+        k ^= k >> 33;
+        k = k.wrapping_mul(0xff51_afd7_ed55_8ccd);
+        k ^= k >> 33;
+        k = k.wrapping_mul(0xc4ce_b9fe_1a85_ec53);
+        k ^ (k >> 33)
+    };
+    let len = bytes.len() as u64;
+    let x = fmix(s[0] ^ s[1].rotate_left(17) ^ len.wrapping_mul(K[0]));
+    let y = fmix(s[2] ^ s[3].rotate_left(41) ^ len.wrapping_mul(K[1]));
+    fmix(x ^ y.rotate_left(23))
+}
+
+/// The checksum a checkpoint whose version field says `version` carries.
+pub fn checksum(version: u32, body: &[u8]) -> u64 {
+    if version == 2 {
+        fnv1a64(body)
+    } else {
+        lanes64(body)
+    }
 }
 
 const MAGIC: &[u8; 8] = b"FFCKPT\0\x01";
@@ -44,7 +95,10 @@ impl Layout {
 }
 
 pub fn layout(d: &[u8]) -> Option<Layout> {
-    if d.len() < 24 || &d[..8] != MAGIC || u32::from_le_bytes(d[8..12].try_into().ok()?) != 2 {
+    if d.len() < 24
+        || &d[..8] != MAGIC
+        || !matches!(u32::from_le_bytes(d[8..12].try_into().ok()?), 2 | 3)
+    {
         return None;
     }
     let hl = u32::from_le_bytes(d[12..16].try_into().ok()?) as usize;
@@ -81,11 +135,12 @@ fn set_header(d: &mut Vec<u8>, l: &Layout, h: &Value) {
     d[12..16].copy_from_slice(&hl.to_le_bytes());
 }
 
-/// Recompute the trailing checksum.
+/// Recompute the trailing checksum (the one of the version the file now says).
 pub fn reseal(d: &mut [u8]) {
-    if d.len() >= 8 {
+    if d.len() >= 12 {
         let n = d.len() - 8;
-        let h = fnv1a64(&d[..n]);
+        let v = u32::from_le_bytes(d[8..12].try_into().expect("4 bytes"));
+        let h = checksum(v, &d[..n]);
         d[n..].copy_from_slice(&h.to_le_bytes());
     }
 }
@@ -214,7 +269,8 @@ pub fn mutate(rng: &mut Rng, d: &mut Vec<u8>, last_frame: i64) -> Option<Edit> {
             }
         }
         _ => {
-            let v: u32 = *rng.pick(&[0, 1, 3, u32::MAX]);
+            // 2: a valid older file (its checksum recomputed for it); the others are refused
+            let v: u32 = *rng.pick(&[0, 1, 2, 4, u32::MAX]);
             d[8..12].copy_from_slice(&v.to_le_bytes());
             forged(format!("checkpoint version = {v}"), None, d)
         }
@@ -246,7 +302,7 @@ pub(crate) mod tests {
         });
         let hb = serde_json::to_vec(&header).unwrap();
         let mut d = MAGIC.to_vec();
-        d.extend_from_slice(&2u32.to_le_bytes());
+        d.extend_from_slice(&3u32.to_le_bytes());
         d.extend_from_slice(&(hb.len() as u32).to_le_bytes());
         d.extend_from_slice(&hb);
         for c in 0..10 {
@@ -260,6 +316,27 @@ pub(crate) mod tests {
         d.extend_from_slice(&[0; 8]);
         reseal(&mut d);
         d
+    }
+
+    /// This crate's own version-3 checksum gives the values `fireflakes_base::hash`'s
+    /// `known_answers` pins (the two are written apart; a forged checkpoint must carry the
+    /// binary's checksum to reach its field checks).
+    #[test]
+    fn the_version_3_checksum_is_the_main_crates() {
+        let bytes: Vec<u8> = (0..1000usize).map(|i| (i * 131 + 7) as u8).collect();
+        let got = [
+            lanes64(b""),
+            lanes64(b"a"),
+            lanes64(b"fireflakes checkpoint"),
+            lanes64(&bytes),
+        ];
+        let want: [u64; 4] = [
+            0xca8e_7bfc_3239_bf5d,
+            0x94d3_c55d_2d14_f68a,
+            0xd15a_f49d_943c_d7b9,
+            0xd037_27fd_f197_3ae0,
+        ];
+        assert_eq!(got, want, "{got:#018x?}");
     }
 
     #[test]
@@ -276,7 +353,8 @@ pub(crate) mod tests {
             let e = mutate(&mut r, &mut m, 3).unwrap();
             if e.desc.ends_with("(checksum recomputed)") {
                 let n = m.len() - 8;
-                assert_eq!(fnv1a64(&m[..n]).to_le_bytes(), m[n..], "{}", e.desc);
+                let v = u32::from_le_bytes(m[8..12].try_into().unwrap());
+                assert_eq!(checksum(v, &m[..n]).to_le_bytes(), m[n..], "{}", e.desc);
             }
             refused += e.refuse.is_some() as usize;
         }
