@@ -197,26 +197,32 @@ fn through_temp<F>(target: &Path, fill: F) -> Result<()>
 where
     F: FnOnce(File) -> Result<()>,
 {
-    let dir = dir_of(target);
-    if !dir.is_dir() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    }
-    clean_once(dir);
-    let tmp = temp_path_for(target);
-    let result = File::options()
-        .read(true)
-        .write(true)
-        .create_new(true)
-        .open(&tmp)
-        .map_err(|e| Error::io(&tmp, e))
-        .and_then(fill);
-    match result {
+    let (tmp, file) = open_temp(target)?;
+    match fill(file) {
         Ok(()) => commit(&tmp, target),
         Err(e) => {
             let _ = std::fs::remove_file(&tmp);
             Err(e)
         }
     }
+}
+
+/// `target`'s directory made, stale temporary files of dead processes there removed (once), and
+/// a new temporary file beside `target` opened for reading and writing: its name and the file.
+fn open_temp(target: &Path) -> Result<(PathBuf, File)> {
+    let dir = dir_of(target);
+    if !dir.is_dir() {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    clean_once(dir);
+    let tmp = temp_path_for(target);
+    let file = File::options()
+        .read(true)
+        .write(true)
+        .create_new(true)
+        .open(&tmp)
+        .map_err(|e| Error::io(&tmp, e))?;
+    Ok((tmp, file))
 }
 
 /// Write `target` atomically through a buffered writer. On any error (including a full disk,
@@ -249,18 +255,7 @@ pub fn stage_with<F>(target: &Path, f: F) -> Result<Staged>
 where
     F: FnOnce(&mut BufWriter<File>) -> Result<()>,
 {
-    let dir = dir_of(target);
-    if !dir.is_dir() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    }
-    clean_once(dir);
-    let tmp = temp_path_for(target);
-    let file = File::options()
-        .read(true)
-        .write(true)
-        .create_new(true)
-        .open(&tmp)
-        .map_err(|e| Error::io(&tmp, e))?;
+    let (tmp, file) = open_temp(target)?;
     // from here on an error drops `staged`, which removes the temporary file
     let mut staged = Staged {
         target: target.to_path_buf(),
