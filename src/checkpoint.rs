@@ -389,11 +389,17 @@ impl Checkpoint {
         Ok(())
     }
 
-    /// Write `DIR/checkpoint.ffck` atomically (creating DIR).
+    /// Write `DIR/checkpoint.ffck` atomically (creating DIR): [`stage`] and commit.
     pub fn save(&self, dir: &Path) -> Result<()> {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        let path = path_in(dir);
-        crate::atomic::write_with(&path, |w| self.write_to(w).map_err(|e| Error::io(&path, e)))
+        stage(
+            dir,
+            &self.key,
+            self.frame,
+            self.next_id,
+            &self.flakes,
+            &self.inputs,
+        )?
+        .commit()
     }
 
     /// Load `DIR/checkpoint.ffck`; `Ok(None)` when there is none. Reads at most [`MAX_BYTES`].

@@ -2178,23 +2178,22 @@ impl Session {
                 }
                 let Some(snapshot) = snapshot else { break };
                 rt.in_flight += 1;
-                // the writer saves a checkpoint from the snapshot unless one is staged
-                let checkpoint_is_none = checkpoint.is_none();
                 drop(rt);
                 if wtx
                     .send(WriteJob {
                         frame: st.frame,
                         flakes: snapshot,
                         prepared,
-                        checkpoint,
-                        prepare_ms,
-                        next_id: state.next_id,
-                        voxel_size,
-                        inputs: if ckdir.is_some() && checkpoint_is_none {
+                        // the writer saves a checkpoint from the snapshot unless one is staged
+                        inputs: if ckdir.is_some() && checkpoint.is_none() {
                             inputs_read.clone()
                         } else {
                             Vec::new()
                         },
+                        checkpoint,
+                        prepare_ms,
+                        next_id: state.next_id,
+                        voxel_size,
                     })
                     .is_err()
                 {

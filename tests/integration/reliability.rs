@@ -56,6 +56,25 @@ fn refused(args: &[&str], cwd: &Path, want: &[&str]) -> String {
     r.err
 }
 
+/// `render --flakes FLAKES` into a small PNG in `cwd` refused with `want`, and no PNG written.
+fn render_refused(flakes: &str, cwd: &Path, want: &[&str]) {
+    let png = cwd.join("r.png");
+    refused(
+        &[
+            "render",
+            "--flakes",
+            flakes,
+            "--out",
+            png.to_str().unwrap(),
+            "--width",
+            "64",
+        ],
+        cwd,
+        want,
+    );
+    assert!(!png.exists(), "{} was written", png.display());
+}
+
 fn accepted(args: &[&str], cwd: &Path) -> String {
     let r = capped(args, cwd);
     assert_eq!(
@@ -493,14 +512,7 @@ fn a_points_descriptor_position_past_its_attributes_is_refused() {
         "grid 'flakes'",
         "its attribute descriptor puts 'ash' at position 32 of 11 attributes (corrupt)",
     ];
-    let png = d.path().join("r.png");
-    let png = png.to_str().unwrap();
-    refused(
-        &["render", "--flakes", &f, "--out", png, "--width", "64"],
-        d.path(),
-        &want,
-    );
-    assert!(!d.path().join("r.png").exists());
+    render_refused(&f, d.path(), &want);
     refused(&["compare", &f, &f, "--json"], d.path(), &want);
     refused(&["--trust-input", "compare", &f, &f], d.path(), &want);
 }
@@ -527,21 +539,7 @@ fn a_geo_cache_with_tuples_under_rawpagedata_is_refused() {
             "compare",
         ],
     );
-    let png = d.path().join("r.png");
-    refused(
-        &[
-            "render",
-            "--flakes",
-            &f,
-            "--out",
-            png.to_str().unwrap(),
-            "--width",
-            "64",
-        ],
-        d.path(),
-        &want,
-    );
-    assert!(!png.exists());
+    render_refused(&f, d.path(), &want);
 }
 
 /// The mantaflow frame with the `file_bbox_min` of its heat grid set past its maximum, and with
