@@ -121,17 +121,13 @@ struct Header {
 }
 
 /// The names of the spin columns (orientation quaternion x y z w, angular velocity x y z).
-const SPIN_COLUMNS: [&str; 7] = ["qx", "qy", "qz", "qw", "wx", "wy", "wz"];
+const SPIN_COLUMNS: [&str; 7] = Spin::NAMES;
 
 /// The spin columns of `f` by name, empty when it does not track them.
 fn ember_spin_columns(f: &Flakes) -> Vec<(&'static str, &Vec<f32>)> {
-    match &f.spin {
-        Some(s) => SPIN_COLUMNS
-            .into_iter()
-            .zip([&s.qx, &s.qy, &s.qz, &s.qw, &s.wx, &s.wy, &s.wz])
-            .collect(),
-        None => Vec::new(),
-    }
+    f.spin
+        .as_ref()
+        .map_or_else(Vec::new, |s| s.named_columns().to_vec())
 }
 
 /// FNV-1a, 64 bit (the checksum of version-2 checkpoints; the run key's model hash).
@@ -834,6 +830,19 @@ mod tests {
         let mut c = sample();
         c.flakes.life[1] = f32::NAN;
         check(c, "life");
+        // the ember columns too (fuzz seed 30: a NaN orientation or an infinite angular
+        // velocity resumed, and the caches carried them)
+        for (k, v) in [(3, f32::NAN), (5, f32::NEG_INFINITY), (0, f32::INFINITY)] {
+            let mut c = sample();
+            c.flakes.track_spin();
+            let s = c.flakes.spin.as_mut().unwrap();
+            let col = [
+                &mut s.qx, &mut s.qy, &mut s.qz, &mut s.qw, &mut s.wx, &mut s.wy, &mut s.wz,
+            ];
+            let name = Spin::NAMES[k];
+            col.into_iter().nth(k).unwrap()[2] = v;
+            check(c, &format!("first {name} = {v} of flake id"));
+        }
         let mut c = sample();
         c.inputs.swap(0, 1);
         check(c, "out of order");

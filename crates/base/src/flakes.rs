@@ -50,10 +50,19 @@ impl Spin {
             &mut self.wz,
         ]
     }
+    /// The column names, in [`Spin::named_columns`] order (the checkpoint's column names).
+    pub const NAMES: [&'static str; 7] = ["qx", "qy", "qz", "qw", "wx", "wy", "wz"];
+
     fn columns_ref(&self) -> [&Vec<f32>; 7] {
         [
             &self.qx, &self.qy, &self.qz, &self.qw, &self.wx, &self.wy, &self.wz,
         ]
+    }
+
+    /// Every column with its name ([`Spin::NAMES`]).
+    pub fn named_columns(&self) -> [(&'static str, &Vec<f32>); 7] {
+        let c = self.columns_ref();
+        std::array::from_fn(|k| (Self::NAMES[k], c[k]))
     }
     fn lens_are(&self, n: usize) -> bool {
         self.columns_ref().iter().all(|c| c.len() == n)
@@ -630,11 +639,17 @@ impl Flakes {
         ]
     }
     /// The first non-finite value of a column where only finite values are meaningful (`life`
-    /// may be +∞: no age limit), as (column, flake slot, value), and how many there are.
+    /// may be +∞: no age limit), as (column, flake slot, value), and how many there are. The
+    /// ember columns (orientation, angular velocity) count when tracked.
     pub fn non_finite(&self) -> Option<(&'static str, usize, f32, usize)> {
         let mut first = None;
         let mut count = 0;
-        for (name, col) in self.float_columns() {
+        let spin = self.spin.as_ref().map(Spin::named_columns);
+        for (name, col) in self
+            .float_columns()
+            .into_iter()
+            .chain(spin.into_iter().flatten())
+        {
             for (n, &v) in col.iter().enumerate() {
                 let ok = if name == "life" {
                     !v.is_nan() && v != f32::NEG_INFINITY
