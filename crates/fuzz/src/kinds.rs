@@ -172,13 +172,7 @@ fn n_ops(rng: &mut Rng) -> usize {
 }
 
 /// Edit a file of `kind` once (format-aware when that applies, else a byte edit).
-fn edit_once(
-    rng: &mut Rng,
-    kind: Kind,
-    d: &mut Vec<u8>,
-    refuse: &mut Option<String>,
-    last_frame: i64,
-) -> String {
+fn edit_once(rng: &mut Rng, kind: Kind, d: &mut Vec<u8>, refuse: &mut Option<String>) -> String {
     let aware = rng.chance(3, 5);
     let n = d.len();
     let fallback = |rng: &mut Rng, d: &mut Vec<u8>, bounds: &[usize]| {
@@ -239,7 +233,7 @@ fn edit_once(
                     } else {
                         Kind::Geo
                     };
-                    let what = edit_once(rng, ik, &mut inner, refuse, last_frame);
+                    let what = edit_once(rng, ik, &mut inner, refuse);
                     *d = gz::gzip(&inner);
                     return format!("inside gzip: {what}");
                 }
@@ -263,11 +257,9 @@ fn edit_once(
             fallback(rng, d, &b)
         }
         Kind::Checkpoint => {
-            if let Some(e) = checkpoint::mutate(rng, d, last_frame) {
-                if e.refuse.is_some() {
-                    *refuse = e.refuse;
-                }
-                return e.desc;
+            // what must be refused is judged on the final file (`file_mutant`)
+            if let Some(desc) = checkpoint::mutate(rng, d) {
+                return desc;
             }
             fallback(rng, d, &[])
         }
@@ -347,13 +339,16 @@ fn file_mutant(rng: &mut Rng, kind: Kind, index: usize, seeds: &Seeds) -> Mutant
             // an edit that changed nothing is tried again (a type swapped for itself, …)
             for attempt in 0..4 {
                 let before = d.clone();
-                let what = edit_once(rng, kind, &mut d, &mut refuse, last);
+                let what = edit_once(rng, kind, &mut d, &mut refuse);
                 if d != before || attempt == 3 {
                     ops.push(what);
                     break;
                 }
             }
         }
+    }
+    if kind == Kind::Checkpoint {
+        refuse = checkpoint::must_refuse(&d, last);
     }
     let forced_prior = refuse.as_deref().is_some_and(|r| r.contains("birth_prior"));
     let v = if kind == Kind::Model && forced_prior {

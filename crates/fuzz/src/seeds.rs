@@ -10,6 +10,7 @@
 //! - models: the repository's `models/default.safetensors` (the embedded one) and a tiny model
 //!   from `fireflakes train`.
 
+use crate::formats::checkpoint;
 use crate::kinds::Kind;
 use crate::runner::{self, Limits, Status};
 use std::collections::BTreeMap;
@@ -315,11 +316,21 @@ pub fn make(
         &ckout_dir,
         &mut made,
     )?;
+    let ck_seed = dir.join("ck/checkpoint.ffck");
     s.add(
         Kind::Checkpoint,
         "ck/checkpoint.ffck (after frame 2)",
-        &dir.join("ck/checkpoint.ffck"),
+        &ck_seed,
     )?;
+    // the format-aware edits (forged checkpoints) need the layout: a seed this crate cannot lay
+    // out would leave only raw edits, quietly
+    let ck_data = s.files(Kind::Checkpoint).last().map(|f| &f.data);
+    if ck_data.and_then(|d| checkpoint::layout(d)).is_none() {
+        return Err(format!(
+            "seed {}: the binary's checkpoint is not laid out as crates/fuzz/src/formats/checkpoint.rs reads it (a new version or column type?): no forged checkpoint could be made; update its layout",
+            ck_seed.display()
+        ));
+    }
     // models
     if let Some(r) = repo {
         let p = r.join("models/default.safetensors");
