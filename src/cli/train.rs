@@ -112,6 +112,18 @@ pub struct TrainArgs {
     /// the model (file version 3 for extended: older builds refuse it).
     #[arg(long, value_parser = choice::<ModifierArch>(), default_value = "paper")]
     pub modifier_arch: ModifierArch,
+    /// Hidden layer sizes of the velocity modifier, comma-separated (the paper's 30,24,12).
+    /// Narrower layers advect faster and may follow the physics less closely: measure with
+    /// `compare` (docs/fidelity.md) before using such a model. Recorded in the model's
+    /// `modifier_arch`; every build that reads the model file version reads any sizes.
+    #[arg(
+        long,
+        value_name = "UNITS",
+        value_delimiter = ',',
+        value_parser = value::usize_in(limits::HIDDEN_WIDTH),
+        default_value = "30,24,12"
+    )]
+    pub modifier_hidden: Vec<usize>,
     /// Also learn from a neural run with this model (DAgger, one round): every training scene is
     /// run a second time with the physics births and this model's motion, and each of its flakes
     /// gets the physics' Δv from its state there as a modifier sample (same speed bins and caps
@@ -320,6 +332,9 @@ pub(super) fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSe
     if args.frames == 0 {
         anyhow::bail!("--frames: must be at least 1");
     }
+    if let Err(e) = limits::HIDDEN_LAYERS.check(args.modifier_hidden.len() as u64) {
+        anyhow::bail!("--modifier-hidden: the number of hidden layers {e}");
+    }
     let params = Params {
         seed: args.seed,
         fps: args.fps,
@@ -378,6 +393,7 @@ pub(super) fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSe
             ..TrainConfig::modifier_fast()
         },
         seed: args.seed,
+        modifier_hidden: args.modifier_hidden.clone(),
         ..TrainSettings::default()
     };
     Ok((cfg, settings))

@@ -232,6 +232,79 @@ fn train_with_a_rollout_adds_the_models_states_and_records_where_they_came_from(
     assert_eq!(m1.modifier, m.modifier);
 }
 
+/// `--modifier-hidden`: the modifier gets the layer sizes asked for (the generator and the samples
+/// are those of the paper's sizes, the same seed), the file records them, and `run` advects with
+/// the model the same bytes on 1 and 2 threads.
+#[test]
+fn train_modifier_hidden_sets_the_modifiers_layers_and_run_advects_with_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let (paper, _) = train_hellfire(dir.path(), None, "6", &[], "paper.safetensors");
+    let (narrow, _) = train_hellfire(
+        dir.path(),
+        None,
+        "6",
+        &["--modifier-hidden", "12", "--modifier-arch", "extended"],
+        "narrow.safetensors",
+    );
+    let (two, _) = train_hellfire(
+        dir.path(),
+        None,
+        "6",
+        &["--modifier-hidden", "16,8"],
+        "two.safetensors",
+    );
+    assert_eq!(paper.meta.modifier_arch, "24-30-24-12-3");
+    assert_eq!(narrow.meta.modifier_arch, "26-12-3");
+    assert_eq!(narrow.modifier.dims(), vec![26, 12, 3]);
+    assert_eq!(two.meta.modifier_arch, "24-16-8-3");
+    assert_eq!(two.modifier.dims(), vec![24, 16, 8, 3]);
+    assert_eq!(
+        narrow.meta.training["modifier_hidden"],
+        serde_json::json!([12])
+    );
+    assert_eq!(
+        paper.meta.training["modifier_hidden"],
+        serde_json::json!([30, 24, 12])
+    );
+    assert_eq!(two.generator, paper.generator);
+    assert_eq!(two.meta.sample_counts, paper.meta.sample_counts);
+    assert_ne!(two.modifier, paper.modifier);
+    // a run with the narrow model: the same caches on 1 and 2 threads, and flakes that moved
+    let fire = dir.path().join("f.$F4.vdb").display().to_string();
+    let o = fireflakes(
+        [
+            "scene", "hellfire", "--res", "12x24x12", "--frames", "6", "--out", &fire,
+        ],
+        dir.path(),
+    );
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let run = |threads: &str, out: &str| {
+        let o = fireflakes(
+            [
+                "--progress",
+                "none",
+                "--threads",
+                threads,
+                "run",
+                "--input",
+                &fire,
+                "--frames",
+                "1-6",
+                "--model",
+                "narrow.safetensors",
+                "--output",
+                out,
+            ],
+            dir.path(),
+        );
+        assert_eq!(code(&o), 0, "{}", stderr(&o));
+        std::fs::read(dir.path().join(out.replace("$F4", "0006"))).unwrap()
+    };
+    let (a, b) = (run("1", "a.$F4.ply"), run("2", "b.$F4.ply"));
+    assert_eq!(a, b, "1 vs 2 threads");
+    assert!(a.len() > 400, "{}", a.len());
+}
+
 #[test]
 fn train_preset_ember_labels_a_run_with_the_life_cycle_and_paper_stays_the_default() {
     let dir = tempfile::tempdir().unwrap();
@@ -330,6 +403,13 @@ fn train_rejects_bad_flags_by_name() {
         (vec!["--birth-chance", "0"], "--birth-chance"),
         (vec!["--preset", "campfire"], "--preset"),
         (vec!["--ash-samples", "0"], "--ash-samples"),
+        (vec!["--modifier-hidden", "0"], "--modifier-hidden"),
+        (vec!["--modifier-hidden", "12,257"], "--modifier-hidden"),
+        (vec!["--modifier-hidden", "12,"], "--modifier-hidden"),
+        (
+            vec!["--modifier-hidden", "1,2,3,4,5,6,7,8,9"],
+            "--modifier-hidden: the number of hidden layers must be in 1..=8, got 9",
+        ),
         // the ash recording sits beside a paper recording
         (
             vec!["--ash-samples", "9", "--preset", "ember"],

@@ -192,6 +192,11 @@ pub const SPEED_BINS: Count = Count::new(1, 4096);
 pub const PREVIEW_FRAMES: Count = Count::new(0, 1000);
 /// Occupancy histogram bins per axis (0 = automatic).
 pub const BINS: Count = Count::new(0, 256);
+/// Units of one hidden layer of a trained modifier (the AMX path packs layers up to 32 wide and
+/// runs wider ones on the f32 paths).
+pub const HIDDEN_WIDTH: Count = Count::new(1, 256);
+/// Hidden layers of a trained modifier.
+pub const HIDDEN_LAYERS: Count = Count::new(1, 8);
 
 #[cfg(test)]
 mod tests {

@@ -2533,7 +2533,14 @@ mod tests {
 
     /// [`lively_model`] with the given modifier inputs.
     fn lively_model_with(seed: u64, noise: u64, arch: ModifierArch) -> Model {
+        lively_model_sized(seed, noise, arch, &fireflakes_nn::paper_hidden())
+    }
+
+    /// [`lively_model_with`] with the given hidden layer sizes of the modifier.
+    fn lively_model_sized(seed: u64, noise: u64, arch: ModifierArch, hidden: &[usize]) -> Model {
         let mut m = Model::untrained_with(seed, arch);
+        m.modifier = fireflakes_nn::Mlp::he_init(&arch.dims_with(hidden), seed ^ 0x6d6f_6469);
+        m.meta.modifier_arch = m.modifier.arch();
         let mut c = Counter::new(noise, 0, 0, Stream::Training);
         for l in &mut m.modifier.layers {
             l.w.iter_mut().for_each(|w| *w *= 0.3);
@@ -2601,22 +2608,45 @@ mod tests {
     /// ones (all on AMX's gathered tiles).
     #[test]
     fn edge_halo_and_non_finite_flakes_agree_on_every_path() {
+        let paper = fireflakes_nn::paper_hidden();
         for arch in ModifierArch::ALL {
-            edge_halo_and_non_finite_flakes_agree_on_every_path_with(arch);
+            edge_halo_and_non_finite_flakes_agree_on_every_path_with(arch, &paper);
+        }
+        // other hidden sizes (`train --modifier-hidden`): one layer, two narrow ones, and one
+        // wider than the AMX tiles (that path then runs the f32 inference)
+        for (arch, hidden) in [
+            (ModifierArch::Paper, &[12][..]),
+            (ModifierArch::Extended, &[12]),
+            (ModifierArch::LocalExtended, &[16, 8]),
+            (ModifierArch::Local, &[40, 5]),
+        ] {
+            edge_halo_and_non_finite_flakes_agree_on_every_path_with(arch, hidden);
         }
     }
 
     /// [`edge_halo_and_non_finite_flakes_agree_on_every_path`] for one modifier architecture (the
     /// extended one also sees the flake's and the fire's temperature: the flakes' temperatures
-    /// vary).
-    fn edge_halo_and_non_finite_flakes_agree_on_every_path_with(arch: ModifierArch) {
-        let mut base = lively_model_with(11, 4, arch);
+    /// vary) and hidden layer sizes.
+    fn edge_halo_and_non_finite_flakes_agree_on_every_path_with(
+        arch: ModifierArch,
+        hidden: &[usize],
+    ) {
+        let mut base = lively_model_sized(11, 4, arch, hidden);
+        base.validate(&fireflakes_base::error::Subject::named("t"))
+            .unwrap();
         let dim = arch.inputs();
         base.mod_in_norm.mean = (0..dim).map(|f| 0.1 * (f % 3) as f32).collect();
         base.mod_in_norm.std = (0..dim).map(|f| 0.5 + 0.05 * f as f32).collect();
-        // the AMX path runs the gathered tiles for both (not the generic inference)
+        // the AMX path runs the gathered tiles for every layer up to 32 wide (not the generic
+        // inference)
         #[cfg(target_arch = "x86_64")]
-        assert!(tile_net(&base).is_some(), "{arch:?}");
+        assert_eq!(
+            tile_net(&base).is_some(),
+            hidden
+                .iter()
+                .all(|&w| w <= fireflakes_nn::kernels::amx::MAX_DIM),
+            "{arch:?} {hidden:?}"
+        );
         let fire = plume_frame(&PlumeParams::small(), 4);
         let h = fire.voxel_size() as f32;
         let (lo, hi) = fire.world_bounds();

@@ -25,7 +25,7 @@ pub use kernels::{
     fma_peak_gflops, forward, measure_forward_gflops, measure_tiles_gflops, Exec, Isa, Kernel,
     Scratch, Threads, DEFAULT_TILE,
 };
-pub use mlp::{Dense, Mlp};
+pub use mlp::{paper_hidden, Dense, Mlp};
 pub use model::{
     Features, Head, Model, ModelMeta, ModifierArch, ModifierStep, Normalizer, Soa, MAX_MODEL_BYTES,
 };

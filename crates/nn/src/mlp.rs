@@ -7,6 +7,12 @@ pub const GENERATOR_DIMS: [usize; 4] = [5, 15, 5, 2];
 /// Velocity modifier architecture: 7×3 stencil velocities + 3 flake velocity → Δv.
 pub const MODIFIER_DIMS: [usize; 5] = [24, 30, 24, 12, 3];
 
+/// The paper's hidden sizes of the velocity modifier (30, 24, 12): what `train` uses unless told
+/// otherwise (`--modifier-hidden`).
+pub fn paper_hidden() -> Vec<usize> {
+    MODIFIER_DIMS[1..MODIFIER_DIMS.len() - 1].to_vec()
+}
+
 /// One fully connected layer, `y = W·x + b`, in PyTorch `nn.Linear` layout: `w` is `out_dim × in_dim`
 /// row-major (`w[o * in_dim + i]`).
 #[derive(Clone, Debug, PartialEq)]

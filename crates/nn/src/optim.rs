@@ -712,23 +712,41 @@ pub fn train_modifier<P: FnMut(&EpochMetrics)>(
     val: Option<(&[f32], &[f32], usize)>,
     progress: P,
 ) -> Result<(Mlp, Normalizer, Normalizer, TrainReport)> {
-    train_modifier_arch(x_soa, y_soa, n, ModifierArch::Paper, cfg, val, progress)
+    let hidden = crate::mlp::paper_hidden();
+    train_modifier_arch(
+        x_soa,
+        y_soa,
+        n,
+        ModifierArch::Paper,
+        &hidden,
+        cfg,
+        val,
+        progress,
+    )
 }
 
-/// [`train_modifier`] for the given modifier inputs: `arch.inputs() × n` features, layer sizes
-/// [`ModifierArch::dims`].
+/// [`train_modifier`] for the given modifier inputs and hidden sizes: `arch.inputs() × n`
+/// features, layer sizes [`ModifierArch::dims_with`] `hidden` (the paper's: 30, 24, 12).
+#[allow(clippy::too_many_arguments)]
 pub fn train_modifier_arch<P: FnMut(&EpochMetrics)>(
     x_soa: &[f32],
     y_soa: &[f32],
     n: usize,
     arch: ModifierArch,
+    hidden: &[usize],
     cfg: &TrainConfig,
     val: Option<(&[f32], &[f32], usize)>,
     progress: P,
 ) -> Result<(Mlp, Normalizer, Normalizer, TrainReport)> {
     cfg.validate()?;
-    let dims = arch.dims();
-    let (din, dout) = (dims[0], dims[4]);
+    if hidden.is_empty() || hidden.contains(&0) {
+        return Err(Error::param(
+            "modifier_hidden",
+            format!("hidden sizes {hidden:?}: at least one layer, each at least 1 unit wide"),
+        ));
+    }
+    let dims = arch.dims_with(hidden);
+    let (din, dout) = (dims[0], dims[dims.len() - 1]);
     if n == 0 {
         return Err(Error::invalid(
             Subject::named("modifier training data"),
@@ -966,6 +984,38 @@ mod tests {
         let last = rep.last().unwrap();
         let (mse, mz) = (last.mse.unwrap(), last.mse_zero.unwrap());
         assert!(mse < 0.02 * mz, "mse {mse} vs predicting zero {mz}");
+        // other hidden sizes: the network has them and learns the same map
+        let sized = |hidden: &[usize], val| {
+            train_modifier_arch(
+                &xt,
+                &yt,
+                tr.len(),
+                ModifierArch::Paper,
+                hidden,
+                &cfg,
+                val,
+                |_| {},
+            )
+        };
+        for hidden in [&[12][..], &[16, 8]] {
+            let (m, _, _, rep) = sized(hidden, Some((&xv, &yv, va.len()))).unwrap();
+            let want: Vec<usize> = [&[24][..], hidden, &[3]].concat();
+            assert_eq!(m.dims(), want);
+            let last = rep.last().unwrap();
+            let (mse, mz) = (last.mse.unwrap(), last.mse_zero.unwrap());
+            assert!(
+                mse < 0.02 * mz,
+                "{hidden:?}: mse {mse} vs predicting zero {mz}"
+            );
+        }
+        // no hidden layer, or one of no units: named
+        for hidden in [&[][..], &[12, 0]] {
+            let e = sized(hidden, None).unwrap_err().to_string();
+            assert!(
+                e.contains("modifier_hidden") && e.contains("at least"),
+                "{e}"
+            );
+        }
     }
 
     #[test]

@@ -34,6 +34,10 @@ pub struct TrainSettings {
     pub holdout: f64,
     /// Seed of the split (the networks' seeds are in their configs).
     pub seed: u64,
+    /// Hidden layer sizes of the velocity modifier (the paper's 30, 24, 12 unless set; files
+    /// record the result in `modifier_arch`).
+    #[serde(default = "fireflakes_nn::paper_hidden")]
+    pub modifier_hidden: Vec<usize>,
 }
 
 impl Default for TrainSettings {
@@ -43,6 +47,7 @@ impl Default for TrainSettings {
             modifier: TrainConfig::modifier_fast(),
             holdout: HOLDOUT,
             seed: 0,
+            modifier_hidden: fireflakes_nn::paper_hidden(),
         }
     }
 }
@@ -176,12 +181,15 @@ pub fn fit(
         &train.mod_y,
         train.n_mod,
         arch,
+        &settings.modifier_hidden,
         &settings.modifier,
         mval,
         &mut on_epoch,
     )?;
     let mut meta = ModelMeta::default();
     meta.set_modifier_inputs(arch);
+    // the layer sizes the network has (the hidden ones may be other than the paper's)
+    meta.modifier_arch = modi.arch();
     let model = Model {
         generator: gen,
         gen_norm,
@@ -297,6 +305,7 @@ pub fn train(
         },
         "generator": settings.generator,
         "modifier": settings.modifier,
+        "modifier_hidden": settings.modifier_hidden,
         "holdout": settings.holdout,
         "split_seed": settings.seed,
         "dataset": data_cfg,
@@ -365,6 +374,7 @@ pub fn train_from_caches(
         },
         "generator": settings.generator,
         "modifier": settings.modifier,
+        "modifier_hidden": settings.modifier_hidden,
         "dataset": cfg,
     });
     Ok(Trained {

@@ -100,6 +100,14 @@ impl ModifierArch {
         d
     }
 
+    /// Layer sizes with the given hidden sizes: the inputs, `hidden`, 3 outputs.
+    pub fn dims_with(self, hidden: &[usize]) -> Vec<usize> {
+        let mut d = vec![self.inputs()];
+        d.extend_from_slice(hidden);
+        d.push(MODIFIER_DIMS[4]);
+        d
+    }
+
     /// Feature names in input order (what `modifier_features` must list for an extended model).
     pub fn feature_names(self) -> Vec<String> {
         let mut v = modifier_feature_names();
