@@ -81,22 +81,26 @@ fn caches(dir: &Path, frames: &[i64], bad: i64, make_bad: impl Fn(&Path)) {
 }
 
 fn train(dir: &Path) -> std::process::Output {
-    fireflakes(
-        [
-            "--progress",
-            "none",
-            "train",
-            "--fire",
-            "fire.$F4.vdb",
-            "--flakes",
-            "fl.$F4.ply",
-            "--epochs",
-            "1",
-            "--output",
-            "m.safetensors",
-        ],
-        dir,
-    )
+    train_with(dir, &[])
+}
+
+/// `train --fire fire.$F4.vdb --flakes fl.$F4.ply --epochs 1 --output m.safetensors` + `extra`.
+fn train_with(dir: &Path, extra: &[&str]) -> std::process::Output {
+    let mut a = vec![
+        "--progress",
+        "none",
+        "train",
+        "--fire",
+        "fire.$F4.vdb",
+        "--flakes",
+        "fl.$F4.ply",
+        "--epochs",
+        "1",
+        "--output",
+        "m.safetensors",
+    ];
+    a.extend_from_slice(extra);
+    fireflakes(a, dir)
 }
 
 /// Exit 2, the message names every one of `parts`, and no model was written.
@@ -206,22 +210,7 @@ fn train_caches_with_mismatched_frame_ranges_are_refused() {
         ],
     );
     // an explicit frame list must exist on both sides
-    let out = fireflakes(
-        [
-            "--progress",
-            "none",
-            "train",
-            "--fire",
-            "fire.$F4.vdb",
-            "--flakes",
-            "fl.$F4.ply",
-            "--cache-frames",
-            "3-6",
-            "--output",
-            "m.safetensors",
-        ],
-        d,
-    );
+    let out = train_with(d, &["--cache-frames", "3-6"]);
     refused(d, &out, &["frame 5", "fire.0005.vdb"]);
 }
 
@@ -233,18 +222,48 @@ fn train_caches_refuse_the_extended_modifier_and_a_rollout() {
     ] {
         let dir = tempfile::tempdir().unwrap();
         let d = dir.path();
-        let mut a = vec![
-            "--progress",
-            "none",
-            "train",
-            "--fire",
-            "fire.$F4.vdb",
-            "--flakes",
-            "fl.$F4.ply",
-        ];
-        a.extend(flag);
-        a.extend(["--output", "m.safetensors"]);
-        let out = fireflakes(&a, d);
+        let out = train_with(d, &flag);
         refused(d, &out, &[flag[0], needle]);
     }
+}
+
+#[test]
+fn train_caches_take_the_modifier_hidden_sizes() {
+    let d = tempfile::tempdir().unwrap();
+    let ok = |a: &[&str]| {
+        let o = fireflakes(a, d.path());
+        assert_eq!(code(&o), 0, "{a:?}: {}", stderr(&o));
+    };
+    ok(&[
+        "scene",
+        "hellfire",
+        "--res",
+        "12x24x12",
+        "--frames",
+        "8",
+        "--out",
+        "fire.$F4.vdb",
+    ]);
+    ok(&[
+        "--progress",
+        "none",
+        "run",
+        "--method",
+        "physics",
+        "--input",
+        "fire.$F4.vdb",
+        "--frames",
+        "1-8",
+        "--output",
+        "fl.$F4.ply",
+    ]);
+    let o = train_with(d.path(), &["--modifier-hidden", "16,8"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let m = fireflakes::nn::Model::load(&d.path().join("m.safetensors")).unwrap();
+    assert_eq!(m.meta.modifier_arch, "24-16-8-3");
+    assert_eq!(m.modifier.dims(), vec![24, 16, 8, 3]);
+    assert_eq!(
+        m.meta.training["modifier_hidden"],
+        serde_json::json!([16, 8])
+    );
 }
