@@ -115,7 +115,7 @@ pub struct TrainArgs {
     /// Hidden layer sizes of the velocity modifier, comma-separated (the paper's 30,24,12).
     /// Narrower layers advect faster and may follow the physics less closely: measure with
     /// `compare` (docs/fidelity.md) before using such a model. Recorded in the model's
-    /// `modifier_arch`; every build that reads the model file version reads any sizes.
+    /// `modifier_arch`, where the model reader takes the layer sizes from (any sizes).
     #[arg(
         long,
         value_name = "UNITS",
