@@ -120,9 +120,6 @@ struct Header {
     inputs: Vec<InputFingerprint>,
 }
 
-/// The names of the spin columns (orientation quaternion x y z w, angular velocity x y z).
-const SPIN_COLUMNS: [&str; 7] = Spin::NAMES;
-
 /// The spin columns of `f` by name, empty when it does not track them.
 fn ember_spin_columns(f: &Flakes) -> Vec<(&'static str, &Vec<f32>)> {
     f.spin
@@ -290,7 +287,7 @@ impl Checkpoint {
                 f.state = Some(r.take(n, "state").map_err(bad_read)?.to_vec());
                 continue;
             }
-            if let Some(k) = SPIN_COLUMNS.iter().position(|s| *s == c.name) {
+            if let Some(k) = Spin::NAMES.iter().position(|s| *s == c.name) {
                 if c.ty != "f32" {
                     return Err(bad(&format!("column {:?} must be f32", c.name)));
                 }
@@ -324,7 +321,7 @@ impl Checkpoint {
         }
         f.id = id.ok_or_else(|| bad("column \"id\" is missing"))?;
         if f.spin.is_some() {
-            if let Some(c) = SPIN_COLUMNS.iter().find(|c| !seen.contains(c)) {
+            if let Some(c) = Spin::NAMES.iter().find(|c| !seen.contains(c)) {
                 return Err(bad(&format!(
                     "column {c:?} is missing (the spin columns go together)"
                 )));
