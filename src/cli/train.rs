@@ -131,6 +131,13 @@ pub struct TrainArgs {
     /// those states goes into the metadata (sample_counts.scenes[].rollout) and to stderr.
     #[arg(long, value_name = "FILE")]
     pub modifier_rollout: Option<PathBuf>,
+    /// Also learn from perturbed states: each frame the physics advects a second copy of its
+    /// flakes with every velocity scaled by 1 + F·u (u uniform in [−1, 1) per flake and frame) and
+    /// labels each with the physics' Δv from there, so the modifier learns how the physics pulls
+    /// a flake that is slower or faster than the flow back towards it (same speed bins and caps
+    /// as the physics run's samples). F is a fraction in (0, 1], e.g. 0.1.
+    #[arg(long, value_name = "F", value_parser = value::f32_in(limits::PERTURB_SPREAD))]
+    pub modifier_perturb: Option<f32>,
     /// Longest flake life in the physics run, seconds.
     #[arg(long, value_parser = value::f32_in(limits::MAX_AGE), default_value_t = 3.0)]
     pub max_age: f32,
@@ -294,6 +301,9 @@ fn build(
                         shadow +=
                             &format!(" (ember {}, ash records {})", fc.ash_alive, fc.ash_records);
                     }
+                    if cfg.modifier_perturb.is_some() {
+                        shadow += &format!(" (perturbed records {})", fc.perturb_records);
+                    }
                     bar.inc(&format!(
                         "{name} frame {} born {} alive {}{shadow}",
                         fc.frame, fc.born, fc.alive
@@ -365,6 +375,7 @@ pub(super) fn config(args: &TrainArgs) -> anyhow::Result<(DatasetConfig, TrainSe
             .modifier_rollout
             .as_ref()
             .map(|p| p.display().to_string()),
+        modifier_perturb: args.modifier_perturb,
         ash: args.ash_samples.map(|n| train::AshRecording {
             max_samples: n,
             ember: super::ember::Preset::Ember.params(),

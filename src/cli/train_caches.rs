@@ -128,6 +128,12 @@ pub fn run(args: &TrainArgs, progress: ProgressMode) -> anyhow::Result<ExitCode>
              from --scenes/--input, not from caches"
         );
     }
+    if args.modifier_perturb.is_some() {
+        bail!(
+            "--modifier-perturb: labels perturbed states with the physics method, so it trains \
+             from --scenes/--input, not from caches"
+        );
+    }
     if args.ash_samples.is_some() {
         bail!(
             "--ash-samples: records the physics method under the ember preset, so it trains from \

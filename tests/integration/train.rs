@@ -232,6 +232,43 @@ fn train_with_a_rollout_adds_the_models_states_and_records_where_they_came_from(
     assert_eq!(m1.modifier, m.modifier);
 }
 
+/// `--modifier-perturb`: the physics run is the same, each of its flakes gets a second sample from
+/// a scaled velocity, the spread and the counts are in the metadata, and 1 and 2 threads give the
+/// same model.
+#[test]
+fn train_modifier_perturb_adds_a_scaled_copy_of_every_flake_and_records_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = |threads: Option<&str>, extra: &[&str], out: &str| {
+        train_hellfire(dir.path(), threads, "8", extra, out)
+    };
+    let (plain, _) = train(None, &[], "plain.safetensors");
+    let (m, _) = train(Some("2"), &["--modifier-perturb", "0.1"], "p.safetensors");
+    let t = &m.meta.training;
+    assert_eq!(
+        t["dataset"]["modifier_perturb"].as_f64(),
+        Some(0.1f32 as f64)
+    );
+    assert!(plain.meta.training["dataset"]
+        .get("modifier_perturb")
+        .is_none());
+    let (s, p) = (
+        &m.meta.sample_counts["scenes"][0],
+        &plain.meta.sample_counts["scenes"][0],
+    );
+    assert_eq!(s["records"], p["records"], "the physics run is the same");
+    assert_eq!(s["born"], p["born"]);
+    assert_eq!(s["perturb_records"], s["records"]);
+    assert!(p.get("perturb_records").is_none(), "{p}");
+    // the caps are not reached at this size: twice the samples of the plain run
+    let n = |m: &Model| m.meta.sample_counts["modifier"]["total"].as_u64().unwrap();
+    assert_eq!(n(&m), 2 * n(&plain));
+    assert_ne!(m.modifier, plain.modifier);
+    let (m1, _) = train(Some("1"), &["--modifier-perturb", "0.1"], "p1.safetensors");
+    assert_eq!(m1.meta.sample_counts, m.meta.sample_counts);
+    assert_eq!(m1.modifier, m.modifier);
+    assert_eq!(m1.generator, m.generator);
+}
+
 /// `--modifier-hidden`: the modifier gets the layer sizes asked for (the generator and the samples
 /// are those of the paper's sizes, the same seed), the file records them, and `run` advects with
 /// the model the same bytes on 1 and 2 threads.
@@ -406,6 +443,9 @@ fn train_rejects_bad_flags_by_name() {
         (vec!["--modifier-hidden", "0"], "--modifier-hidden"),
         (vec!["--modifier-hidden", "12,257"], "--modifier-hidden"),
         (vec!["--modifier-hidden", "12,"], "--modifier-hidden"),
+        (vec!["--modifier-perturb", "0"], "--modifier-perturb"),
+        (vec!["--modifier-perturb", "1.5"], "--modifier-perturb"),
+        (vec!["--modifier-perturb", "nan"], "--modifier-perturb"),
         (
             vec!["--modifier-hidden", "1,2,3,4,5,6,7,8,9"],
             "--modifier-hidden: the number of hidden layers must be in 1..=8, got 9",

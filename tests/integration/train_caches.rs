@@ -215,10 +215,11 @@ fn train_caches_with_mismatched_frame_ranges_are_refused() {
 }
 
 #[test]
-fn train_caches_refuse_the_extended_modifier_and_a_rollout() {
+fn train_caches_refuse_the_extended_modifier_a_rollout_and_perturbation() {
     for (flag, needle) in [
         (["--modifier-arch", "extended"], "paper's inputs only"),
         (["--modifier-rollout", "m0.safetensors"], "not from caches"),
+        (["--modifier-perturb", "0.1"], "not from caches"),
     ] {
         let dir = tempfile::tempdir().unwrap();
         let d = dir.path();

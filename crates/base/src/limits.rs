@@ -197,6 +197,8 @@ pub const BINS: Count = Count::new(0, 256);
 pub const HIDDEN_WIDTH: Count = Count::new(1, 256);
 /// Hidden layers of a trained modifier.
 pub const HIDDEN_LAYERS: Count = Count::new(1, 8);
+/// Spread of the perturbed-state labels' velocity factor (`train --modifier-perturb`): `(0, 1]`.
+pub const PERTURB_SPREAD: Interval = Interval::above(0.0, 1.0);
 
 #[cfg(test)]
 mod tests {

@@ -71,6 +71,10 @@ pub const ROLLOUT_SALT: u64 = 0x524f_4c4c_4f55_5431;
 /// Salt of the ash samples' keys ([`AshRecording`]), so they never share a key with the paper
 /// run's samples of the same flake id and frame.
 pub const ASH_SALT: u64 = 0x4153_4852_4543_3031;
+/// Salt of the perturbed-state samples ([`DatasetConfig::modifier_perturb`]): their keys and the
+/// draw of each flake's velocity factor, so they never share a key with the physics run's samples
+/// of the same flake id and frame.
+pub const PERTURB_SALT: u64 = 0x5045_5254_5552_4231;
 
 /// A second recording of every scene beside the paper one (`--ash-samples`): the same frames,
 /// births and death rules under the ember life cycle `ember`, of which only the records of flakes
@@ -131,6 +135,14 @@ pub struct DatasetConfig {
     /// when there is none.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub modifier_rollout: Option<String>,
+    /// Perturbed-state labels (`--modifier-perturb F`): each frame the physics also advects a
+    /// copy of its flakes whose velocities are scaled by `1 + F·u`, `u` uniform in [−1, 1) per
+    /// flake and frame (keyed by [`PERTURB_SALT`]), and labels each with the physics' Δv from
+    /// that state, so the modifier sees how the physics pulls a flake that is slower or faster
+    /// than its own run back towards the flow. The samples share the speed bins and caps of the
+    /// physics run's. Not serialised when there is none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub modifier_perturb: Option<f32>,
     /// The ember recording whose ash records are added ([`AshRecording`]); not serialised when
     /// there is none (the metadata of earlier versions).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -158,6 +170,7 @@ impl Default for DatasetConfig {
             modifier_step: ModifierStep::Substep,
             modifier_arch: ModifierArch::Paper,
             modifier_rollout: None,
+            modifier_perturb: None,
             ash: None,
         }
     }
@@ -206,6 +219,14 @@ impl DatasetConfig {
         }
         if self.max_positives_per_frame == 0 {
             return Err(Error::param("max_positives_per_frame", "must be ≥ 1"));
+        }
+        if let Some(f) = self.modifier_perturb {
+            if !(f > 0.0 && f <= 1.0) {
+                return Err(Error::param(
+                    "modifier_perturb",
+                    format!("the velocity factor's spread must be in (0, 1], got {f}"),
+                ));
+            }
         }
         if let Some(a) = &self.ash {
             if a.max_samples == 0 {
@@ -378,6 +399,9 @@ pub struct FrameCounts {
     /// Flakes alive in the rollout after the frame.
     #[serde(default)]
     pub rollout_alive: u64,
+    /// Substep records of the frame's perturbed copy (0 without perturbation).
+    #[serde(default)]
+    pub perturb_records: u64,
     /// Substep records of the ash recording's flakes that were ash at the start of the frame
     /// (0 without one), and its flakes alive after the frame.
     #[serde(default, skip_serializing_if = "is_zero")]
@@ -420,6 +444,10 @@ pub struct SceneCounts {
     /// The rollout's frames (empty without a rollout).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub rollout: Vec<RolloutFrame>,
+    /// Substep records of the perturbed copies ([`DatasetConfig::modifier_perturb`]; included in
+    /// `records_per_bin`; 0 without perturbation).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub perturb_records: u64,
     /// The ash recording ([`AshRecording`]; 0 / empty without one): its substep records of ash
     /// flakes, its candidates per speed bin (before the cap) and the samples kept per bin.
     #[serde(default, skip_serializing_if = "is_zero")]
@@ -461,6 +489,8 @@ pub struct SceneCollector {
     state: State,
     advector: PhysicsAdvector,
     recs: Vec<StepRecord>,
+    /// The records of the frame's perturbed copy ([`DatasetConfig::modifier_perturb`]).
+    perturbed: Vec<StepRecord>,
     generator: Vec<GenSample>,
     bins: Vec<BottomK<([f32; MOD_MAX], [f32; MOD_OUT])>>,
     counts: SceneCounts,
@@ -551,6 +581,41 @@ impl Advector for RolloutAdvector {
             f.dv_physics[a] /= d;
         }
         *self.last.lock().unwrap_or_else(|e| e.into_inner()) = f;
+    }
+}
+
+/// The physics advector of a [`DatasetConfig::modifier_perturb`] recording: each call first
+/// advects a copy of the flakes whose velocities are scaled by [`perturb_factor`] (its records
+/// into `recs.1`), then the flakes themselves exactly as [`PhysicsAdvector`] does (into `recs.0`),
+/// so the physics run and its samples are those of a recording without perturbation.
+struct PerturbRecorder<'a> {
+    physics: &'a PhysicsAdvector,
+    spread: f32,
+    seed: u64,
+    recs: Mutex<(Vec<StepRecord>, Vec<StepRecord>)>,
+}
+
+/// The velocity factor of flake `id` in `frame` under `--modifier-perturb spread`: `1 + spread·u`,
+/// `u` uniform in [−1, 1) from `Counter(seed ^ PERTURB_SALT, frame, id)`.
+pub fn perturb_factor(seed: u64, spread: f32, frame: i64, id: u32) -> f32 {
+    let u = Counter::new(seed ^ PERTURB_SALT, frame, u64::from(id), Stream::Training).uniform();
+    1.0 + spread * (2.0 * u - 1.0)
+}
+
+impl Advector for PerturbRecorder<'_> {
+    fn advect(&self, ctx: &AdvectContext, flakes: &mut Flakes) {
+        let mut g = self.recs.lock().unwrap_or_else(|e| e.into_inner());
+        let (main, perturbed) = &mut *g;
+        let mut copy = flakes.clone();
+        for n in 0..copy.len() {
+            let k = perturb_factor(self.seed, self.spread, ctx.frame, copy.id[n]);
+            copy.vx[n] *= k;
+            copy.vy[n] *= k;
+            copy.vz[n] *= k;
+        }
+        self.physics
+            .advect_recording(ctx, &mut copy, Some(perturbed));
+        self.physics.advect_recording(ctx, flakes, Some(main));
     }
 }
 
@@ -645,6 +710,7 @@ impl SceneCollector {
             state: State::new(),
             advector: PhysicsAdvector::new(cfg.motion),
             recs: Vec::new(),
+            perturbed: Vec::new(),
             generator: Vec::new(),
             bins: (0..cfg.speed_bins).map(|_| BottomK::new(bin_cap)).collect(),
             counts: SceneCounts {
@@ -690,14 +756,32 @@ impl SceneCollector {
         let ash_fire = self.ash.is_some().then(|| fire.clone());
         let cfg = &self.cfg;
         self.recs.clear();
-        let st = pipeline::step_recorded(
-            &cfg.params,
-            &mut self.state,
-            fire,
-            &cfg.birth,
-            &self.advector,
-            &mut self.recs,
-        )?;
+        self.perturbed.clear();
+        let st = match cfg.modifier_perturb {
+            None => pipeline::step_recorded(
+                &cfg.params,
+                &mut self.state,
+                fire,
+                &cfg.birth,
+                &self.advector,
+                &mut self.recs,
+            )?,
+            Some(spread) => {
+                let rec = PerturbRecorder {
+                    physics: &self.advector,
+                    spread,
+                    seed: cfg.seed,
+                    recs: Mutex::new((
+                        std::mem::take(&mut self.recs),
+                        std::mem::take(&mut self.perturbed),
+                    )),
+                };
+                let st = pipeline::step(&cfg.params, &mut self.state, fire, &cfg.birth, &rec);
+                (self.recs, self.perturbed) =
+                    rec.recs.into_inner().unwrap_or_else(|e| e.into_inner());
+                st?
+            }
+        };
         let fire = self
             .state
             .prev
@@ -743,6 +827,21 @@ impl SceneCollector {
             &mut self.bins,
             &mut self.counts.records_per_bin,
         );
+
+        // the perturbed copy: the same flakes at other speeds, labelled by the physics
+        if cfg.modifier_perturb.is_some() {
+            bin_records(
+                cfg,
+                &self.perturbed,
+                fire,
+                fac,
+                MOD_SALT ^ PERTURB_SALT,
+                &mut self.bins,
+                &mut self.counts.records_per_bin,
+            );
+            fc.perturb_records = self.perturbed.len() as u64;
+            self.counts.perturb_records += fc.perturb_records;
+        }
 
         // the rollout: the same frame with the model's motion, labelled by the physics
         if let (Some(r), Some(sf)) = (self.rollout.as_mut(), shadow) {
@@ -1664,11 +1763,11 @@ mod tests {
         m
     }
 
-    #[test]
-    fn rollout_advector_labels_the_models_states_with_the_physics_step() {
-        // a sheared, hot flow: every physics term (drag, lift from the vorticity, buoyancy) acts
-        let h = 0.1;
-        let mut fire = uniform_frame(4, [0.0; 3], h);
+    /// A sheared, hot flow in frame 4 (every physics term — drag, lift from the vorticity,
+    /// buoyancy — acts) and `count` flakes along a diagonal through it, `s` voxels apart per
+    /// step (scaled from the rollout test's 40 flakes), ids 7n + 1.
+    fn sheared_case(count: u32, s: f32) -> (FireFrame, Flakes) {
+        let mut fire = uniform_frame(4, [0.0; 3], 0.1);
         for n in 0..fire.len() {
             let [i, j, k] = fire.dims.ijk(n);
             fire.vel[0][n] = 0.3 * j as f32 - 0.1 * k as f32;
@@ -1676,36 +1775,44 @@ mod tests {
             fire.vel[2][n] = -0.2 * i as f32 + 0.07 * j as f32;
         }
         let mut flakes = Flakes::new();
-        for n in 0..40u32 {
-            let q = [
-                2.3 + 0.17 * n as f32,
-                3.1 + 0.11 * n as f32,
-                6.0 - 0.09 * n as f32,
-            ];
+        for n in 0..count {
+            let t = s * n as f32;
+            let q = [2.3 + 0.17 * t, 3.1 + 0.11 * t, 6.0 - 0.09 * t];
             flakes.push(fireflakes_base::flakes::Flake {
                 p: fire.local_to_world(q),
-                v: [0.4 - 0.02 * n as f32, 0.1 * (n % 5) as f32, -0.3],
-                temperature: 0.2 + 0.03 * n as f32,
+                v: [0.4 - 0.02 * t, 0.1 * (n % 5) as f32, -0.3],
+                temperature: 0.2 + 0.03 * t,
                 age: 0.0,
                 life: 3.0,
                 pscale: 0.01,
-                id: n,
+                id: 7 * n + 1,
             });
         }
+        (fire, flakes)
+    }
+
+    /// The advection context of [`sheared_case`]'s frame: 24 fps, 4 substeps, no collider or forces.
+    fn sheared_ctx(fire: &FireFrame) -> AdvectContext<'_> {
+        AdvectContext {
+            frame: fire.frame,
+            seed: 0,
+            dt: 1.0 / 24.0,
+            substeps: 4,
+            fire,
+            collider: None,
+            forces: None,
+        }
+    }
+
+    #[test]
+    fn rollout_advector_labels_the_models_states_with_the_physics_step() {
+        let (fire, mut flakes) = sheared_case(40, 1.0);
         let motion = MotionParams::default();
         let mut model = Model::untrained(11);
         model.meta.modifier_step = ModifierStep::Frame;
         let model = Arc::new(model);
         let adv = RolloutAdvector::new(motion, model.clone());
-        let ctx = AdvectContext {
-            frame: 4,
-            seed: 0,
-            dt: 1.0 / 24.0,
-            substeps: 4,
-            fire: &fire,
-            collider: None,
-            forces: None,
-        };
+        let ctx = sheared_ctx(&fire);
         let start = flakes.clone();
         adv.advect(&ctx, &mut flakes);
         // the flakes moved as the neural advector moves them on the f32 path (never bf16) …
@@ -1759,33 +1866,43 @@ mod tests {
         );
     }
 
-    #[test]
-    fn rollout_samples_are_physics_labels_on_the_rollouts_states() {
-        // uniform flow that turns after frame 1, only the Stokes term: the physics Δv over a frame
-        // is (u − v)(1 − e^{−c_flow dt}) from ANY state. The rollout's model never changes a
-        // velocity, so its flakes born in frame 1 still have v = u1 at the start of frame 3, where
-        // the physics flakes have relaxed towards u2.
-        let cfg = DatasetConfig {
+    /// The turning uniform flow of the rollout and perturbation tests: voxels of 0.1, frames 1–3,
+    /// the flow turns after frame 1.
+    const TURNING_FLOWS: [[f32; 3]; 3] = [[0.6, 1.2, -0.3], [-0.6, 0.6, 0.9], [-0.6, 0.6, 0.9]];
+
+    /// Per-frame samples, seed 3, only the Stokes term: the physics Δv over a frame is
+    /// (u − v)(1 − e^{−c_flow dt}) from ANY state.
+    fn stokes_cfg() -> DatasetConfig {
+        DatasetConfig {
             motion: flow_only(),
             seed: 3,
             modifier_step: ModifierStep::Frame,
             ..DatasetConfig::default()
-        };
-        let h = 0.1;
-        let flows = [[0.6, 1.2, -0.3], [-0.6, 0.6, 0.9], [-0.6, 0.6, 0.9]];
-        let collect = |rollout: bool| {
-            let mut c = SceneCollector::new("r", &cfg, 100_000).unwrap();
-            if rollout {
-                c = c.with_rollout(Arc::new(still_model()));
-            }
-            let fcs: Vec<FrameCounts> = (1..=3)
-                .zip(flows)
-                .map(|(fr, u)| c.push(uniform_frame(fr, u, h)).unwrap())
-                .collect();
-            (fcs, c.finish())
-        };
-        let (plain_fc, plain) = collect(false);
-        let (fcs, data) = collect(true);
+        }
+    }
+
+    /// `cfg`'s collector (changed by `with`) over [`TURNING_FLOWS`]: the frames' counts and the data.
+    fn collect_turning(
+        cfg: &DatasetConfig,
+        with: impl FnOnce(SceneCollector) -> SceneCollector,
+    ) -> (Vec<FrameCounts>, SceneData) {
+        let mut c = with(SceneCollector::new("t", cfg, 100_000).unwrap());
+        let fcs: Vec<FrameCounts> = (1..=3)
+            .zip(TURNING_FLOWS)
+            .map(|(fr, u)| c.push(uniform_frame(fr, u, 0.1)).unwrap())
+            .collect();
+        (fcs, c.finish())
+    }
+
+    #[test]
+    fn rollout_samples_are_physics_labels_on_the_rollouts_states() {
+        // the turning Stokes flow: the rollout's model never changes a velocity, so its flakes
+        // born in frame 1 still have v = u1 at the start of frame 3, where the physics flakes have
+        // relaxed towards u2.
+        let cfg = stokes_cfg();
+        let (h, flows) = (0.1, TURNING_FLOWS);
+        let (plain_fc, plain) = collect_turning(&cfg, |c| c);
+        let (fcs, data) = collect_turning(&cfg, |c| c.with_rollout(Arc::new(still_model())));
         let params = Params {
             seed: 3,
             ..cfg.params
@@ -1846,6 +1963,171 @@ mod tests {
         assert_eq!(back, data.counts);
         let pj = serde_json::to_value(&plain.counts).unwrap();
         assert!(pj.get("rollout").is_none() && pj.get("rollout_records").is_none());
+    }
+
+    #[test]
+    fn perturb_recorder_labels_scaled_copies_and_moves_the_flakes_as_the_physics() {
+        let (fire, flakes) = sheared_case(300, 0.13);
+        let physics = PhysicsAdvector::new(MotionParams::default());
+        let ctx = sheared_ctx(&fire);
+        let spread = 0.2;
+        let run = |threads: usize| {
+            let rec = PerturbRecorder {
+                physics: &physics,
+                spread,
+                seed: 9,
+                recs: Mutex::new((Vec::new(), Vec::new())),
+            };
+            let mut f = flakes.clone();
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| rec.advect(&ctx, &mut f));
+            let (main, pert) = rec.recs.into_inner().unwrap();
+            (f, main, pert)
+        };
+        let (moved, main, pert) = run(1);
+        assert_eq!(
+            run(2),
+            (moved.clone(), main.clone(), pert.clone()),
+            "1 vs 2 threads"
+        );
+        // the flakes and their records are the physics' own, bit for bit
+        let mut want = flakes.clone();
+        let mut want_recs = Vec::new();
+        physics.advect_recording(&ctx, &mut want, Some(&mut want_recs));
+        assert_eq!(moved, want);
+        assert_eq!(main, want_recs);
+        // the perturbed records are the physics' from the copy scaled by each flake's factor
+        let mut copy = flakes.clone();
+        let mut ks = Vec::new();
+        for n in 0..copy.len() {
+            let k = perturb_factor(9, spread, 4, copy.id[n]);
+            assert!((1.0 - spread..1.0 + spread).contains(&k), "{k}");
+            ks.push(k);
+            copy.vx[n] *= k;
+            copy.vy[n] *= k;
+            copy.vz[n] *= k;
+        }
+        let mut want_pert = Vec::new();
+        physics.advect_recording(&ctx, &mut copy, Some(&mut want_pert));
+        assert_eq!(pert, want_pert);
+        assert_eq!(pert.len(), 4 * 300);
+        for (n, g) in pert.chunks(4).enumerate() {
+            assert_eq!(g[0].id, flakes.id[n]);
+            assert_eq!(g[0].p_before, flakes.get(n).p, "flake {n}: same position");
+            let v = flakes.get(n).v;
+            assert_eq!(
+                g[0].v_before,
+                v.map(|c| c * ks[n]),
+                "flake {n}: scaled velocity"
+            );
+        }
+        // the factors spread over the interval: mean ≈ 1, both sides, other seeds other factors
+        let mean = ks.iter().map(|&k| f64::from(k)).sum::<f64>() / ks.len() as f64;
+        assert!((mean - 1.0).abs() < 0.03, "{mean}");
+        assert!(
+            ks.iter().any(|&k| k < 0.9) && ks.iter().any(|&k| k > 1.1),
+            "{ks:?}"
+        );
+        assert_ne!(
+            perturb_factor(9, spread, 4, 1),
+            perturb_factor(10, spread, 4, 1)
+        );
+        assert_ne!(
+            perturb_factor(9, spread, 4, 1),
+            perturb_factor(9, spread, 5, 1)
+        );
+    }
+
+    #[test]
+    fn perturbed_samples_are_physics_labels_and_leave_the_physics_run_alone() {
+        // the turning Stokes flow: every label can be checked
+        let base = stokes_cfg();
+        let (plain_fc, plain) = collect_turning(&base, |c| c);
+        let perturbed = DatasetConfig {
+            modifier_perturb: Some(0.25),
+            ..base.clone()
+        };
+        let (fcs, data) = collect_turning(&perturbed, |c| c);
+        for (a, b) in plain_fc.iter().zip(&fcs) {
+            assert_eq!((a.born, a.alive, a.records), (b.born, b.alive, b.records));
+            assert_eq!(a.perturb_records, 0);
+            assert_eq!(
+                b.perturb_records, b.records,
+                "one perturbed copy of every flake"
+            );
+        }
+        assert_eq!(plain.modifier.len() * 2, data.modifier.len());
+        assert_eq!(data.counts.perturb_records, data.counts.records);
+        // the physics run's own samples are all there, unchanged
+        let key = |x: &[f32; MOD_MAX], y: &[f32; MOD_OUT]| {
+            x.iter().chain(y).map(|v| v.to_bits()).collect::<Vec<u32>>()
+        };
+        let mut all: Vec<Vec<u32>> = data.modifier.iter().map(|(_, x, y)| key(x, y)).collect();
+        all.sort();
+        for (_, x, y) in &plain.modifier {
+            assert!(all.binary_search(&key(x, y)).is_ok(), "{x:?}");
+        }
+        // every label, perturbed or not, is the physics step from its sample's own state
+        let params = Params {
+            seed: 3,
+            ..base.params
+        };
+        let g = 1.0 - (-base.motion.c_flow * params.dt()).exp();
+        for (_, x, y) in &data.modifier {
+            for a in 0..3 {
+                let want = (x[a] - x[21 + a]) * g;
+                assert!((y[a] - want).abs() < 2e-6, "Δv {y:?} vs {want} ({x:?})");
+            }
+        }
+        // the perturbed half: speeds spread around the physics run's, within ±25 %
+        let speed = |x: &[f32; MOD_MAX]| (x[21] * x[21] + x[22] * x[22] + x[23] * x[23]).sqrt();
+        let mut sp: Vec<f32> = plain.modifier.iter().map(|(_, x, _)| speed(x)).collect();
+        sp.sort_by(f32::total_cmp);
+        let (lo, hi) = (sp[0], sp[sp.len() - 1]);
+        let (mut slower, mut faster) = (0, 0);
+        for (_, x, _) in &data.modifier {
+            let s = speed(x);
+            assert!(
+                s >= 0.75 * lo - 1e-6 && s <= 1.25 * hi + 1e-6,
+                "{s} outside"
+            );
+            slower += usize::from(s < 0.95 * lo);
+            faster += usize::from(s > 1.05 * hi);
+        }
+        assert!(slower > 5 && faster > 5, "{slower} slower, {faster} faster");
+        // the spread is in the metadata, and a config without it serialises as before
+        let j = serde_json::to_value(DatasetConfig {
+            modifier_perturb: Some(0.25),
+            ..base.clone()
+        })
+        .unwrap();
+        assert_eq!(j["modifier_perturb"], serde_json::json!(0.25));
+        assert!(serde_json::to_value(&base)
+            .unwrap()
+            .get("modifier_perturb")
+            .is_none());
+        let cj = serde_json::to_value(&plain.counts).unwrap();
+        assert!(cj.get("perturb_records").is_none());
+        // out-of-range spreads are refused by name
+        for bad in [0.0, -0.1, 1.5, f32::NAN, f32::INFINITY] {
+            let cfg = DatasetConfig {
+                modifier_perturb: Some(bad),
+                ..base.clone()
+            };
+            match cfg.validate() {
+                Err(Error::Param { field, .. }) => assert_eq!(field, "modifier_perturb"),
+                other => panic!("{bad}: {other:?}"),
+            }
+        }
+        DatasetConfig {
+            modifier_perturb: Some(1.0),
+            ..base
+        }
+        .validate()
+        .unwrap();
     }
 
     #[test]

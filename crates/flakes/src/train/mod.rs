@@ -8,9 +8,9 @@ pub mod dataset;
 pub use fireflakes_nn::DEFAULT_MODEL_BYTES;
 
 pub use dataset::{
-    modifier_sample, to_vpf, vpf_factor, AshRecording, Dataset, DatasetConfig, FrameCounts,
-    RolloutAdvector, RolloutFrame, SceneCollector, SceneCounts, SceneData, GEN_DIM, MOD_DIM,
-    MOD_MAX, MOD_OUT,
+    modifier_sample, perturb_factor, to_vpf, vpf_factor, AshRecording, Dataset, DatasetConfig,
+    FrameCounts, RolloutAdvector, RolloutFrame, SceneCollector, SceneCounts, SceneData, GEN_DIM,
+    MOD_DIM, MOD_MAX, MOD_OUT,
 };
 
 use crate::plot::{figure, Chart};
