@@ -25,6 +25,10 @@
 #   those frames only (goal 2 asks for the run at >= 500k live, not for an average with the
 #   sequence's first frames, which carry few flakes).
 #
+# - BARE_SETS (default 3): the steady state's bare C++ read runs in that many processes, the k-th
+#   starting k - 1 frames later, and the run is also given against the fastest per frame (one
+#   process reads a whole sequence at one of two speeds, by glibc malloc's state).
+#
 # Take only ratios measured in one call on a shared machine; the load average is printed. With the
 # kernel's autogroup scheduling (/proc/sys/kernel/sched_autogroup_enabled = 1, Debian's default)
 # `nice` does not rank this script against other sessions (each session's group gets an equal
@@ -125,17 +129,33 @@ EOF2
     t_cpp=$(echo "$tbare" | awk '$1=="bare_cpp"{print $2}')
     t_tr=$(echo "$tbare" | awk '$1=="trusted"{print $2}')
     rm -rf "$tail_dir"
+    # the same bare read in BARE_SETS - 1 more processes (default 2), each starting one frame later:
+    # a process reads the whole sequence at one of two speeds (glibc malloc's state after its first
+    # frames decides whether each frame's fresh arrays fault their pages in: 36-40 against 63-71
+    # ms per frame on the same frames; BENCHMARKS.md "Issue 14 wave 22"), so a single process may
+    # report the slow one. Prints every set's ms per frame and the run against the fastest.
+    sets="$(awk -v a="$t_cpp" -v n="$((N - k0))" 'BEGIN{printf "%.2f", a / n}')"
+    for j in $(seq 1 $(( ${BARE_SETS:-3} - 1 ))); do
+      [ $((k0 + 1 + j)) -le "$N" ] || break
+      mkdir -p "$tail_dir"
+      for f in $(seq $((k0 + 1 + j)) "$N"); do ln -s "$(printf '%s/fb/fire.%04d.vdb' "$DIR" "$f")" "$tail_dir/"; done
+      sb=$(FF_BENCH_SEQ="$tail_dir" FF_BENCH_SAMPLES=1 nice -n "$NICE" "$BENCH" --bench 2>&1 | awk '$1=="bare_cpp"{print $3}')
+      sets="$sets $sb"
+      rm -rf "$tail_dir"
+    done
     for i in "${!dirs[@]}"; do
       o=${dirs[$i]}
       [ -n "${FF2:-}" ] && echo -n "[${bins[$i]}] "
-      python3 - "$o/stats.json" "$k0" "$t_cpp" "$t_tr" "$N" <<'EOF3'
+      python3 - "$o/stats.json" "$k0" "$t_cpp" "$t_tr" "$N" "$sets" <<'EOF3'
 import json, sys
 fr = json.load(open(sys.argv[1]))["frames"]
 k0 = int(sys.argv[2]); cpp, tr = float(sys.argv[3]) / 1e3, float(sys.argv[4]) / 1e3
+sets = [float(x) for x in sys.argv[6].split()]
 run = (fr[-1]["done_ms"] - fr[k0 - 1]["done_ms"]) / 1e3
 n = len(fr) - k0
 print(f"steady state, frames {fr[k0]['frame']}-{fr[-1]['frame']} ({n} frames, {min(f['alive'] for f in fr[k0:])}-{max(f['alive'] for f in fr[k0:])} alive): "
-      f"run {run:.2f} s ({1e3 * run / n:.1f} ms/frame) | bare_cpp {cpp:.2f} s trusted {tr:.2f} s | run/bare_cpp {run / cpp:.2f}x run/trusted {run / tr:.2f}x")
+      f"run {run:.2f} s ({1e3 * run / n:.1f} ms/frame) | bare_cpp {cpp:.2f} s trusted {tr:.2f} s | run/bare_cpp {run / cpp:.2f}x run/trusted {run / tr:.2f}x | "
+      f"bare_cpp ms/frame from {len(sets)} first frames: {' / '.join(f'{x:.1f}' for x in sets)}; run/fastest {1e3 * run / n / min(sets):.2f}x")
 EOF3
     done
   fi
