@@ -55,6 +55,10 @@ FF=${FF:-$ROOT/target/release/fireflakes}
 # the issue 14 figures are the paper's methods (then the default); PRESET=ember for the run default
 PRESET=${PRESET:-paper}
 NICE=${NICE:-15}
+BARE_SETS=${BARE_SETS:-3}
+case "$BARE_SETS" in
+  '' | *[!0-9]* | 0) echo "BARE_SETS=$BARE_SETS: give a number of processes, at least 1" >&2; exit 2 ;;
+esac
 if [ -z "${BENCH:-}" ]; then
   BENCH=$(ls -t "$ROOT"/target/release/deps/vdb_read-* 2>/dev/null | grep -v '\.d$' | head -1 || true)
 fi
@@ -135,7 +139,7 @@ EOF2
     # ms per frame on the same frames; BENCHMARKS.md "Issue 14 wave 22"), so a single process may
     # report the slow one. Prints every set's ms per frame and the run against the fastest.
     sets="$(awk -v a="$t_cpp" -v n="$((N - k0))" 'BEGIN{printf "%.2f", a / n}')"
-    for j in $(seq 1 $(( ${BARE_SETS:-3} - 1 ))); do
+    for j in $(seq 1 $((BARE_SETS - 1))); do
       [ $((k0 + 1 + j)) -le "$N" ] || break
       mkdir -p "$tail_dir"
       for f in $(seq $((k0 + 1 + j)) "$N"); do ln -s "$(printf '%s/fb/fire.%04d.vdb' "$DIR" "$f")" "$tail_dir/"; done
