@@ -221,12 +221,14 @@ impl DatasetConfig {
             return Err(Error::param("max_positives_per_frame", "must be ≥ 1"));
         }
         if let Some(f) = self.modifier_perturb {
-            if !(f > 0.0 && f <= 1.0) {
-                return Err(Error::param(
-                    "modifier_perturb",
-                    format!("the velocity factor's spread must be in (0, 1], got {f}"),
-                ));
-            }
+            fireflakes_base::limits::PERTURB_SPREAD
+                .check(f)
+                .map_err(|m| {
+                    Error::param(
+                        "modifier_perturb",
+                        format!("the velocity factor's spread {m}"),
+                    )
+                })?;
         }
         if let Some(a) = &self.ash {
             if a.max_samples == 0 {
