@@ -201,6 +201,12 @@ fn median(v: &mut [f64]) -> f64 {
 /// - `default_reused`: `default` into the arrays of the frame read before (as `run`'s reader
 ///   thread does: no allocation or zeroing per frame);
 /// - `trusted_all`: `trusted` with flame and fuel too (the default [`vdb::ReadOptions`]).
+///
+/// `FF_BENCH_WAYS=a,b,…` runs only those ways (names as above; an unknown or repeated name, or
+/// none, exits 2 naming it before any read): glibc's allocator state after a process's first
+/// frames sets the speed a process reads a whole sequence at (BENCHMARKS.md "Issue 14 wave 22"),
+/// and ways that share a process share that state, so `scripts/run-vs-read.sh` reads each way in
+/// processes of its own.
 fn sequence(dir: &Path, passes: usize) {
     let files = vdb_files(dir);
     let all = vdb::ReadOptions::default();
@@ -215,6 +221,16 @@ fn sequence(dir: &Path, passes: usize) {
         "default_reused",
         "trusted_all",
     ];
+    let chosen = match std::env::var("FF_BENCH_WAYS") {
+        Ok(list) => match choose_ways(&list, &names) {
+            Ok(c) => c,
+            Err(e) => {
+                eprintln!("FF_BENCH_WAYS={list}: {e}");
+                std::process::exit(2);
+            }
+        },
+        Err(_) => (0..names.len()).collect(),
+    };
     let ways = names.len();
     let pass = |k: usize| -> f64 {
         let t = Instant::now();
@@ -238,14 +254,14 @@ fn sequence(dir: &Path, passes: usize) {
         }
         t.elapsed().as_secs_f64() * 1e3
     };
-    for k in 0..ways {
+    for &k in &chosen {
         pass(k); // warm-up: page cache, the reader process
     }
     let load0 = loadavg();
     let mut wall = vec![Vec::new(); ways];
     for i in 0..passes {
-        for j in 0..ways {
-            let k = (i + j) % ways;
+        for j in 0..chosen.len() {
+            let k = chosen[(i + j) % chosen.len()];
             wall[k].push(pass(k));
         }
     }
@@ -259,16 +275,47 @@ fn sequence(dir: &Path, passes: usize) {
         "{:<14} {:>14} {:>12} {:>10}",
         "read", "median pass ms", "ms/frame", "/ trusted"
     );
-    let med: Vec<f64> = wall.iter_mut().map(|v| median(v)).collect();
-    for k in 0..ways {
+    // (a way not chosen has no passes: its entry is never read)
+    let med: Vec<f64> = wall
+        .iter_mut()
+        .map(|v| if v.is_empty() { f64::NAN } else { median(v) })
+        .collect();
+    for &k in &chosen {
+        // the ratio to `trusted` only when that way ran in this process
+        let ratio = if chosen.contains(&1) {
+            format!("{:>9.3}x", med[k] / med[1])
+        } else {
+            format!("{:>10}", "-")
+        };
         println!(
-            "{:<14} {:>14.1} {:>12.2} {:>9.3}x",
+            "{:<14} {:>14.1} {:>12.2} {ratio}",
             names[k],
             med[k],
             med[k] / files.len() as f64,
-            med[k] / med[1]
         );
     }
+}
+
+/// The ways `FF_BENCH_WAYS` names, in its order (indices into `names`).
+fn choose_ways(list: &str, names: &[&str]) -> Result<Vec<usize>, String> {
+    let mut out = Vec::new();
+    for w in list.split(',') {
+        let w = w.trim();
+        let Some(k) = names.iter().position(|n| *n == w) else {
+            return Err(format!(
+                "no way named '{w}' (the ways: {})",
+                names.join(", ")
+            ));
+        };
+        if out.contains(&k) {
+            return Err(format!("'{w}' named twice"));
+        }
+        out.push(k);
+    }
+    if out.is_empty() {
+        return Err("name at least one way".into());
+    }
+    Ok(out)
 }
 
 fn main() {

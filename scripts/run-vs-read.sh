@@ -25,9 +25,11 @@
 #   those frames only (goal 2 asks for the run at >= 500k live, not for an average with the
 #   sequence's first frames, which carry few flakes).
 #
-# - BARE_SETS (default 3): the steady state's bare C++ read runs in that many processes, the k-th
-#   starting k - 1 frames later, and the run is also given against the fastest per frame (one
-#   process reads a whole sequence at one of two speeds, by glibc malloc's state).
+# - BARE_SETS (default 3): the steady state is also read by bare_cpp, trusted and default_reused
+#   each in processes of its own, BARE_SETS per way, the k-th starting k - 1 frames later; the run
+#   is given against the fastest bare_cpp per frame and the default read against the fastest
+#   trusted (a process reads a whole sequence at one of two speeds, by glibc malloc's state, and
+#   ways that share a process share it).
 #
 # Take only ratios measured in one call on a shared machine; the load average is printed. With the
 # kernel's autogroup scheduling (/proc/sys/kernel/sched_autogroup_enabled = 1, Debian's default)
@@ -133,33 +135,44 @@ EOF2
     t_cpp=$(echo "$tbare" | awk '$1=="bare_cpp"{print $2}')
     t_tr=$(echo "$tbare" | awk '$1=="trusted"{print $2}')
     rm -rf "$tail_dir"
-    # the same bare read in BARE_SETS - 1 more processes (default 2), each starting one frame later:
-    # a process reads the whole sequence at one of two speeds (glibc malloc's state after its first
-    # frames decides whether each frame's fresh arrays fault their pages in: 36-40 against 63-71
-    # ms per frame on the same frames; BENCHMARKS.md "Issue 14 wave 22"), so a single process may
-    # report the slow one. Prints every set's ms per frame and the run against the fastest.
-    sets="$(awk -v a="$t_cpp" -v n="$((N - k0))" 'BEGIN{printf "%.2f", a / n}')"
-    for j in $(seq 1 $((BARE_SETS - 1))); do
+    # every way again in processes of its own: BARE_SETS of them per way, the j-th starting j frames
+    # later (j = 0, 1, ...). A process reads a whole sequence at one of two speeds (glibc malloc's
+    # state after its first frames decides whether each frame's fresh arrays fault their pages in:
+    # 36-40 against 63-71 ms per frame on the same frames; BENCHMARKS.md "Issue 14 wave 22"), and
+    # ways sharing a process share that state, so one process may report the slow one. The
+    # fastest per frame of each way is what the run (goal 2) and the default read (goal 3) are
+    # divided by; `default_reused` is the default read as the run's reader does it.
+    declare -A way_sets=()
+    for j in $(seq 0 $((BARE_SETS - 1))); do
       [ $((k0 + 1 + j)) -le "$N" ] || break
       mkdir -p "$tail_dir"
       for f in $(seq $((k0 + 1 + j)) "$N"); do ln -s "$(printf '%s/fb/fire.%04d.vdb' "$DIR" "$f")" "$tail_dir/"; done
-      sb=$(FF_BENCH_SEQ="$tail_dir" FF_BENCH_SAMPLES=1 nice -n "$NICE" "$BENCH" --bench 2>&1 | awk '$1=="bare_cpp"{print $3}')
-      sets="$sets $sb"
+      for w in bare_cpp trusted default_reused; do
+        ms=$(FF_BENCH_SEQ="$tail_dir" FF_BENCH_SAMPLES=1 FF_BENCH_WAYS=$w nice -n "$NICE" "$BENCH" --bench 2>&1 | awk -v w=$w '$1==w{print $3}')
+        [ -n "$ms" ] || { echo "the vdb_read bench printed no $w line (FF_BENCH_WAYS needs this commit's bench: cargo bench --bench vdb_read --no-run)" >&2; exit 2; }
+        way_sets[$w]="${way_sets[$w]:-}${way_sets[$w]:+ }$ms"
+      done
       rm -rf "$tail_dir"
     done
+    sets="${way_sets[bare_cpp]}"
     for i in "${!dirs[@]}"; do
       o=${dirs[$i]}
       [ -n "${FF2:-}" ] && echo -n "[${bins[$i]}] "
-      python3 - "$o/stats.json" "$k0" "$t_cpp" "$t_tr" "$N" "$sets" <<'EOF3'
+      python3 - "$o/stats.json" "$k0" "$t_cpp" "$t_tr" "$N" "$sets" "${way_sets[trusted]}" "${way_sets[default_reused]}" <<'EOF3'
 import json, sys
 fr = json.load(open(sys.argv[1]))["frames"]
 k0 = int(sys.argv[2]); cpp, tr = float(sys.argv[3]) / 1e3, float(sys.argv[4]) / 1e3
 sets = [float(x) for x in sys.argv[6].split()]
+tr_sets = [float(x) for x in sys.argv[7].split()]
+def_sets = [float(x) for x in sys.argv[8].split()]
 run = (fr[-1]["done_ms"] - fr[k0 - 1]["done_ms"]) / 1e3
 n = len(fr) - k0
 print(f"steady state, frames {fr[k0]['frame']}-{fr[-1]['frame']} ({n} frames, {min(f['alive'] for f in fr[k0:])}-{max(f['alive'] for f in fr[k0:])} alive): "
       f"run {run:.2f} s ({1e3 * run / n:.1f} ms/frame) | bare_cpp {cpp:.2f} s trusted {tr:.2f} s | run/bare_cpp {run / cpp:.2f}x run/trusted {run / tr:.2f}x | "
       f"bare_cpp ms/frame from {len(sets)} first frames: {' / '.join(f'{x:.1f}' for x in sets)}; run/fastest {1e3 * run / n / min(sets):.2f}x")
+fmt = lambda v: ' / '.join(f'{x:.1f}' for x in v)
+print(f"  each way in its own processes, ms/frame from {len(sets)} first frames: bare_cpp {fmt(sets)}, trusted {fmt(tr_sets)}, "
+      f"default_reused {fmt(def_sets)}; fastest default_reused / fastest trusted {min(def_sets) / min(tr_sets):.3f}")
 EOF3
     done
   fi
