@@ -192,7 +192,7 @@ fn median(v: &mut [f64]) -> f64 {
     v[v.len() / 2]
 }
 
-/// `FF_BENCH_SEQ=DIR`: every `.vdb` of DIR in name order read once per pass, five ways (passes
+/// `FF_BENCH_SEQ=DIR`: every `.vdb` of DIR in name order read once per pass, six ways (passes
 /// interleaved and rotated); prints the median pass time and ms per frame (the bare read of a
 /// sequence that `run` is compared with in BENCHMARKS.md). Every way but `trusted_all` reads what
 /// `run` reads and what `bare_cpp` reads: density, temperature and vel (flame and fuel are not
@@ -200,7 +200,9 @@ fn median(v: &mut [f64]) -> f64 {
 /// - `bare_cpp`, `trusted`, `default` as in the module docs;
 /// - `default_reused`: `default` into the arrays of the frame read before (as `run`'s reader
 ///   thread does: no allocation or zeroing per frame);
-/// - `trusted_all`: `trusted` with flame and fuel too (the default [`vdb::ReadOptions`]).
+/// - `trusted_all`: `trusted` with flame and fuel too (the default [`vdb::ReadOptions`]);
+/// - `trusted_reused`: `trusted` into the arrays of the frame read before (`run --trust-input`'s
+///   reader thread; the like-for-like peer of `default_reused`).
 ///
 /// `FF_BENCH_WAYS=a,b,…` runs only those ways (names as above; an unknown or repeated name, or
 /// none, exits 2 naming it before any read): glibc's allocator state after a process's first
@@ -220,6 +222,7 @@ fn sequence(dir: &Path, passes: usize) {
         "default",
         "default_reused",
         "trusted_all",
+        "trusted_reused",
     ];
     let chosen = match std::env::var("FF_BENCH_WAYS") {
         Ok(list) => match choose_ways(&list, &names) {
@@ -248,7 +251,15 @@ fn sequence(dir: &Path, passes: usize) {
                     old = Some(f);
                     s
                 }
-                _ => vdb::with_isolation(false, || sum(&vdb::read_frame(p, &all).unwrap())),
+                4 => vdb::with_isolation(false, || sum(&vdb::read_frame(p, &all).unwrap())),
+                _ => {
+                    let f = vdb::with_isolation(false, || {
+                        vdb::read_frame_reusing(p, &opts, old.take()).unwrap()
+                    });
+                    let s = sum(&f);
+                    old = Some(f);
+                    s
+                }
             };
             std::hint::black_box(s);
         }

@@ -25,11 +25,12 @@
 #   those frames only (goal 2 asks for the run at >= 500k live, not for an average with the
 #   sequence's first frames, which carry few flakes).
 #
-# - BARE_SETS (default 3): the steady state is also read by bare_cpp, trusted and default_reused
-#   each in processes of its own, BARE_SETS per way, the k-th starting k - 1 frames later; the run
-#   is given against the fastest bare_cpp per frame and the default read against the fastest
-#   trusted (a process reads a whole sequence at one of two speeds, by glibc malloc's state, and
-#   ways that share a process share it).
+# - BARE_SETS (default 3): the steady state is also read by bare_cpp, trusted, default_reused and
+#   trusted_reused each in processes of its own, BARE_SETS per way, the k-th starting k - 1 frames
+#   later; the run is given against the fastest bare_cpp per frame and the default read (as the
+#   run reads: default_reused) against the fastest trusted_reused, the trusted read as
+#   `run --trust-input` reads (a process reads a whole sequence at one of two speeds, by glibc
+#   malloc's state, and ways that share a process share it).
 #
 # Take only ratios measured in one call on a shared machine; the load average is printed. With the
 # kernel's autogroup scheduling (/proc/sys/kernel/sched_autogroup_enabled = 1, Debian's default)
@@ -141,13 +142,14 @@ EOF2
     # 36-40 against 63-71 ms per frame on the same frames; BENCHMARKS.md "Issue 14 wave 22"), and
     # ways sharing a process share that state, so one process may report the slow one. The
     # fastest per frame of each way is what the run (goal 2) and the default read (goal 3) are
-    # divided by; `default_reused` is the default read as the run's reader does it.
+    # divided by; `default_reused` and `trusted_reused` are the two reads as the run's reader
+    # does them.
     declare -A way_sets=()
     for j in $(seq 0 $((BARE_SETS - 1))); do
       [ $((k0 + 1 + j)) -le "$N" ] || break
       mkdir -p "$tail_dir"
       for f in $(seq $((k0 + 1 + j)) "$N"); do ln -s "$(printf '%s/fb/fire.%04d.vdb' "$DIR" "$f")" "$tail_dir/"; done
-      for w in bare_cpp trusted default_reused; do
+      for w in bare_cpp trusted default_reused trusted_reused; do
         ms=$(FF_BENCH_SEQ="$tail_dir" FF_BENCH_SAMPLES=1 FF_BENCH_WAYS=$w nice -n "$NICE" "$BENCH" --bench 2>&1 | awk -v w=$w '$1==w{print $3}')
         [ -n "$ms" ] || { echo "the vdb_read bench printed no $w line (FF_BENCH_WAYS needs this commit's bench: cargo bench --bench vdb_read --no-run)" >&2; exit 2; }
         way_sets[$w]="${way_sets[$w]:-}${way_sets[$w]:+ }$ms"
@@ -158,13 +160,14 @@ EOF2
     for i in "${!dirs[@]}"; do
       o=${dirs[$i]}
       [ -n "${FF2:-}" ] && echo -n "[${bins[$i]}] "
-      python3 - "$o/stats.json" "$k0" "$t_cpp" "$t_tr" "$N" "$sets" "${way_sets[trusted]}" "${way_sets[default_reused]}" <<'EOF3'
+      python3 - "$o/stats.json" "$k0" "$t_cpp" "$t_tr" "$N" "$sets" "${way_sets[trusted]}" "${way_sets[default_reused]}" "${way_sets[trusted_reused]}" <<'EOF3'
 import json, sys
 fr = json.load(open(sys.argv[1]))["frames"]
 k0 = int(sys.argv[2]); cpp, tr = float(sys.argv[3]) / 1e3, float(sys.argv[4]) / 1e3
 sets = [float(x) for x in sys.argv[6].split()]
 tr_sets = [float(x) for x in sys.argv[7].split()]
 def_sets = [float(x) for x in sys.argv[8].split()]
+trr_sets = [float(x) for x in sys.argv[9].split()]
 run = (fr[-1]["done_ms"] - fr[k0 - 1]["done_ms"]) / 1e3
 n = len(fr) - k0
 print(f"steady state, frames {fr[k0]['frame']}-{fr[-1]['frame']} ({n} frames, {min(f['alive'] for f in fr[k0:])}-{max(f['alive'] for f in fr[k0:])} alive): "
@@ -172,7 +175,8 @@ print(f"steady state, frames {fr[k0]['frame']}-{fr[-1]['frame']} ({n} frames, {m
       f"bare_cpp ms/frame from {len(sets)} first frames: {' / '.join(f'{x:.1f}' for x in sets)}; run/fastest {1e3 * run / n / min(sets):.2f}x")
 fmt = lambda v: ' / '.join(f'{x:.1f}' for x in v)
 print(f"  each way in its own processes, ms/frame from {len(sets)} first frames: bare_cpp {fmt(sets)}, trusted {fmt(tr_sets)}, "
-      f"default_reused {fmt(def_sets)}; fastest default_reused / fastest trusted {min(def_sets) / min(tr_sets):.3f}")
+      f"default_reused {fmt(def_sets)}, trusted_reused {fmt(trr_sets)}; fastest default_reused / fastest trusted_reused {min(def_sets) / min(trr_sets):.3f} "
+      f"(/ fastest trusted {min(def_sets) / min(tr_sets):.3f})")
 EOF3
     done
   fi
