@@ -87,7 +87,10 @@ template <typename T, typename LeafT, typename IndexArrayT, typename At>
 static void fill(LeafT &leaf, size_t pos, const IndexArrayT &indices, const At &at) {
     auto *typed = dynamic_cast<points::TypedAttributeArray<T> *>(&leaf.attributeArray(pos));
     if (!typed) throw std::runtime_error("invalid: an appended attribute has another type (internal error)");
-    typed->expand();
+    // the loop below sets every element when the leaf's indices are its points (as
+    // createPointDataGrid makes them): the array is then allocated without the fill pass of its
+    // uniform default; otherwise filled as OpenVDB does, so no element is ever left unset
+    typed->expand(Index64(indices.size()) != Index64(typed->dataSize()));
     Index k = 0;
     for (const Index64 i : indices) typed->setUnsafe(k++, at(i));
     typed->compact();
