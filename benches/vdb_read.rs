@@ -323,9 +323,7 @@ fn choose_ways(list: &str, names: &[&str]) -> Result<Vec<usize>, String> {
         }
         out.push(k);
     }
-    if out.is_empty() {
-        return Err("name at least one way".into());
-    }
+    // (never empty: an empty list splits into one empty name, refused above)
     Ok(out)
 }
 
