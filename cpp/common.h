@@ -148,6 +148,9 @@ struct FileMap {
     ~FileMap();
     bool map(const std::string &path); // false: cannot be mapped (empty, refused)
     void reset();
+
+  private:
+    void populate(); // the pages in one call for a VDB file of at most 256 MiB (read.cpp)
 };
 
 // The direct decoder (read.cpp): grid `g` of the mapped `file` into the box, or false when it is

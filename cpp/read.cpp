@@ -1277,7 +1277,29 @@ bool FileMap::map(const std::string &path) {
         }
     }
     ::close(fd);
+    if (at) populate();
     return at != nullptr;
+}
+
+void FileMap::populate() {
+    // The header pass walks every leaf, so it faults in every page, one fault per 16 pages;
+    // mapping them in one call instead costs 3.0 against 4.2 ms per 13.7 MB frame in the page
+    // cache, unmap included (BENCHMARKS.md, issue 14 wave 24). Only for a file that starts with
+    // VDB's magic number and is at most kPopulateMax bytes: a file the header pass refuses at
+    // its first bytes (a sparse or foreign file of any size) costs no read of the rest, and a
+    // larger one is faulted in as the pass reaches it. Advice only: a kernel without
+    // MADV_POPULATE_READ (before 5.14), or a file shortened meanwhile, leaves the faults to the
+    // pass, which reports such a file as before.
+#ifndef MADV_POPULATE_READ
+#define MADV_POPULATE_READ 22
+#endif
+    constexpr size_t kPopulateMax = size_t(1) << 28;
+    constexpr int64_t kVdbMagic = 0x56444220;
+    int64_t magic = 0;
+    if (len < sizeof magic || len > kPopulateMax) return;
+    std::memcpy(&magic, at, sizeof magic);
+    if (magic != kVdbMagic) return;
+    (void)madvise(const_cast<uint8_t *>(at), len, MADV_POPULATE_READ);
 }
 
 const GridPlanC *unique_plan(const rust::Vec<GridPlanC> &plans, const std::string &name) {
