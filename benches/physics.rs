@@ -265,12 +265,13 @@ fn neural_advect(b: divan::Bencher, n: usize) {
 
 /// The end of a frame's compute at 600k flakes: the slab sort (`slab_order`: the survivors of
 /// flakes left in slab order by the previous frame, every tenth dead, the last 16k newborn in
-/// random slabs), the compaction gather (90 % survivors in an order like the slab sort's: mostly
+/// random slabs; `slab_order_fragmented`: the same with 12 % of the survivors moved to a
+/// neighbouring slab, runs of a few flakes as in a run of fireball), the compaction gather (90 % survivors in an order like the slab sort's: mostly
 /// sequential), the writer's snapshot copy, and the gather that makes the snapshot in the same
 /// pass (`gather_copy`: what a run does, against `gather` + `snapshot`), each column in parallel
 /// chunks, and the frame's means (`means`, serial: `pipeline::frame_means`); run with `RAYON_NUM_THREADS=1` for the one-thread figure.
 #[divan::bench(
-    args = ["slab_order", "gather", "snapshot", "gather_copy", "means"],
+    args = ["slab_order", "slab_order_fragmented", "gather", "snapshot", "gather_copy", "means"],
     sample_count = 30
 )]
 fn frame_end(b: divan::Bencher, what: &str) {
@@ -279,7 +280,8 @@ fn frame_end(b: divan::Bencher, what: &str) {
     let base = flakes(cur, n);
     let order: Vec<u32> = (0..n as u32).filter(|i| i % 10 != 3).collect();
     match what {
-        "slab_order" => {
+        "slab_order" | "slab_order_fragmented" => {
+            let fragmented = what == "slab_order_fragmented";
             let mut sorted = base.clone();
             fireflakes::pipeline::sort_by_slab(cur, &mut sorted);
             let nz = cur.dims.as_array()[2];
@@ -292,6 +294,14 @@ fn frame_end(b: divan::Bencher, what: &str) {
                         (c.uniform() * nz as f32) as u32 % nz as u32
                     } else if i % 10 == 3 {
                         fireflakes::pipeline::DEAD_SLAB
+                    } else if fragmented && c.uniform() < 0.12 {
+                        // a flake that crossed into a neighbouring layer this frame
+                        let l = layer(sorted.pz[i]);
+                        if c.uniform() < 0.5 {
+                            l.saturating_sub(1)
+                        } else {
+                            (l + 1).min(nz as u32 - 1)
+                        }
                     } else {
                         layer(sorted.pz[i])
                     }

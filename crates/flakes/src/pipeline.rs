@@ -230,24 +230,25 @@ pub fn slab_order(slabs: &[u32], nslabs: usize) -> Vec<u32> {
 
 /// [`slab_order`] into `order` (its buffer reused).
 ///
-/// Flakes arrive mostly in runs of one slab (the previous frame's order, then the newborn), so
-/// both passes go run by run: a run is one count and one block of consecutive indices (no
-/// read-modify-write of the slab's counter per flake, which is a store-to-load chain). Chunks of
-/// the flakes are counted and scattered on the rayon pool, each chunk into its own ranges of the
+/// Flakes arrive in runs of one slab (the previous frame's order, broken where a flake crossed
+/// a layer, then the newborn: 4.6 flakes per run in a 600k-flake frame of fireball). The count
+/// keeps four histograms (flakes `i mod 4`), so a run's increments do not form one counter's
+/// store-to-load chain; the scatter writes a group of eight flakes of one slab as one block of
+/// consecutive indices, other groups flake by flake. (Until wave 24 both passes went run by
+/// run through a list of the runs: 2× slower on such short runs, BENCHMARKS.md.) Chunks of the
+/// flakes are counted and scattered on the rayon pool, each chunk into its own ranges of the
 /// slabs (the stable order: slab by slab, chunk by chunk within a slab), so the order is the same
 /// for any thread count and any chunking.
 pub fn slab_order_into(slabs: &[u32], nslabs: usize, order: &mut Vec<u32>) {
     slab_order_with(slabs, nslabs, order, &mut SlabScratch::default());
 }
 
-/// The per-chunk buffers of [`slab_order_with`] (each chunk's runs and its count per slab), kept
-/// between calls: a frame's sort then allocates nothing once they are large enough (the runs of
-/// a fragmented order are several bytes per flake: a fresh mapping, page faults and kernel
-/// zeroing per frame otherwise). What they hold between calls is never read: every call clears
-/// them first.
+/// The per-chunk buffers of [`slab_order_with`] (each chunk's count per slab, four histograms
+/// while it counts), kept between calls: a frame's sort then allocates nothing once they are
+/// large enough. What they hold between calls is never read: every call clears them first.
 #[derive(Clone, Debug, Default)]
 pub struct SlabScratch {
-    parts: Vec<(Vec<[u32; 3]>, Vec<u32>)>,
+    parts: Vec<Vec<u32>>,
 }
 
 /// [`slab_order_into`] through the buffers of `scratch` (the same order).
@@ -274,8 +275,8 @@ fn slab_order_chunked(
 ) {
     assert!(slabs.len() <= u32::MAX as usize, "flake index past u32");
     let chunk = chunk.max(1);
-    // per chunk: its runs (slab, first flake, length) and its count per slab, in buffers kept
-    // from the last call (more of them than chunks stay for a later call)
+    // per chunk: its count per slab, in buffers kept from the last call (more of them than
+    // chunks stay for a later call)
     let nchunks = slabs.len().div_ceil(chunk);
     if scratch.parts.len() < nchunks {
         scratch.parts.resize_with(nchunks, Default::default);
@@ -284,27 +285,11 @@ fn slab_order_chunked(
     parts
         .par_iter_mut()
         .zip(slabs.par_chunks(chunk))
-        .enumerate()
-        .for_each(|(c, ((runs, k), part))| {
-            let base = (c * chunk) as u32;
-            runs.clear();
-            k.clear();
-            k.resize(nslabs, 0);
-            let mut i = 0;
-            while i < part.len() {
-                let s = part[i];
-                let j = run_end(part, i);
-                if s != DEAD_SLAB {
-                    k[s as usize] += (j - i) as u32;
-                    runs.push([s, base + i as u32, (j - i) as u32]);
-                }
-                i = j;
-            }
-        });
+        .for_each(|(k, part)| count_slabs(part, nslabs, k));
     // offsets: slab by slab, chunk by chunk
     let mut at = 0u32;
     for s in 0..nslabs {
-        for (_, k) in parts.iter_mut() {
+        for k in parts.iter_mut() {
             let n = k[s];
             k[s] = at;
             at += n;
@@ -313,47 +298,101 @@ fn slab_order_chunked(
     order.clear();
     order.resize(at as usize, 0);
     let out = SharedOut(order.as_mut_ptr(), order.len());
-    parts.par_iter_mut().for_each(|(runs, next)| {
-        let out = &out;
-        for &[s, first, len] in runs.iter() {
-            let k = &mut next[s as usize];
+    parts
+        .par_iter_mut()
+        .zip(slabs.par_chunks(chunk))
+        .enumerate()
+        .for_each(|(c, (next, part))| {
             // SAFETY: the offsets give every survivor of every chunk its own position below
-            // `order.len()` (this chunk's runs of slab `s` fill its range of that slab, from its
-            // offset to the next chunk's or slab's), so no two writes meet
-            unsafe { out.fill_iota(*k as usize, first, len as usize) };
-            *k += len;
-        }
-    });
+            // `order.len()` (this chunk's flakes of slab `s` fill its range of that slab, from
+            // its offset to the next chunk's or slab's), so no two writes meet
+            unsafe { out.scatter(part, (c * chunk) as u32, next) };
+        });
 }
 
-/// The end of the run of one slab that starts at `i` (8 flakes a step while the run lasts).
-fn run_end(slabs: &[u32], i: usize) -> usize {
-    let s = slabs[i];
-    let mut j = i + 1;
-    while let Some(b) = slabs.get(j..j + 8) {
-        if b.iter().any(|&t| t != s) {
-            break;
+/// `k` becomes the count of `part`'s flakes in each of the `nslabs` slabs (the dead, and any
+/// slab past the last, not counted). Four histograms for the flakes at `i mod 4`, summed at the
+/// end: flakes of one slab follow each other in runs (4.6 flakes on average in a 600k-flake
+/// frame of fireball), and one counter's increments would form a store-to-load chain.
+fn count_slabs(part: &[u32], nslabs: usize, k: &mut Vec<u32>) {
+    let w = nslabs + 1; // the last bin takes the dead
+    k.clear();
+    k.resize(4 * w, 0);
+    let bin = |s: u32| (s as usize).min(nslabs);
+    {
+        let (h0, rest) = k.split_at_mut(w);
+        let (h1, rest) = rest.split_at_mut(w);
+        let (h2, h3) = rest.split_at_mut(w);
+        let mut q = part.chunks_exact(4);
+        for g in &mut q {
+            h0[bin(g[0])] += 1;
+            h1[bin(g[1])] += 1;
+            h2[bin(g[2])] += 1;
+            h3[bin(g[3])] += 1;
         }
-        j += 8;
+        for &s in q.remainder() {
+            h0[bin(s)] += 1;
+        }
     }
-    j + slabs[j..].iter().take_while(|&&t| t == s).count()
+    for s in 0..nslabs {
+        k[s] += k[w + s] + k[2 * w + s] + k[3 * w + s];
+    }
+    k.truncate(nslabs);
 }
 
 /// `order`'s buffer, written at disjoint positions by the chunks of [`slab_order_into`].
 struct SharedOut(*mut u32, usize);
-// SAFETY: only `fill_iota` at disjoint ranges (the caller's guarantee) goes through it
+// SAFETY: only `scatter` at disjoint positions (the caller's guarantee) goes through it
 unsafe impl Sync for SharedOut {}
 
 impl SharedOut {
-    /// Write `first, first + 1, …` (`len` values) at `at..at + len`.
+    /// Write `base + i` at position `next[s]` for each flake `i` of `part` in slab `s` (in
+    /// `part`'s order, each slab's position then advanced); the dead (any slab past
+    /// `next`'s, i.e. [`DEAD_SLAB`]) are skipped.
     ///
     /// # Safety
-    /// `at + len` ≤ the buffer's length and no other thread writes or reads that range meanwhile.
-    unsafe fn fill_iota(&self, at: usize, first: u32, len: usize) {
-        assert!(at + len <= self.1, "slab order past its buffer");
-        let dst = std::slice::from_raw_parts_mut(self.0.add(at), len);
-        for (k, d) in dst.iter_mut().enumerate() {
-            *d = first + k as u32;
+    /// For each slab `s`, `next[s]` + the count of `part`'s flakes in `s` ≤ the buffer's length,
+    /// and no other thread writes or reads those positions meanwhile.
+    unsafe fn scatter(&self, part: &[u32], base: u32, next: &mut [u32]) {
+        // eight flakes at a time: all of one slab (a run: eight consecutive indices at once),
+        // else one by one
+        let mut groups = part.chunks_exact(8);
+        let mut i = base;
+        for g in &mut groups {
+            let s = g[0];
+            if g.iter().all(|&t| t == s) {
+                if let Some(k) = next.get_mut(s as usize) {
+                    let at = *k as usize;
+                    assert!(at + 8 <= self.1, "slab order past its buffer");
+                    let dst = std::slice::from_raw_parts_mut(self.0.add(at), 8);
+                    for (t, d) in dst.iter_mut().enumerate() {
+                        *d = i + t as u32;
+                    }
+                    *k += 8;
+                }
+            } else {
+                for (t, &s) in g.iter().enumerate() {
+                    self.put(next, s, i + t as u32);
+                }
+            }
+            i += 8;
+        }
+        for (t, &s) in groups.remainder().iter().enumerate() {
+            self.put(next, s, i + t as u32);
+        }
+    }
+
+    /// Write `value` at `next[s]` and advance it (nothing for a dead flake: `s` past `next`).
+    ///
+    /// # Safety
+    /// As [`SharedOut::scatter`].
+    #[inline]
+    unsafe fn put(&self, next: &mut [u32], s: u32, value: u32) {
+        if let Some(k) = next.get_mut(s as usize) {
+            let at = *k as usize;
+            assert!(at < self.1, "slab order past its buffer");
+            *self.0.add(at) = value;
+            *k += 1;
         }
     }
 }
@@ -960,14 +999,22 @@ mod tests {
         assert!(slab_order(&[], 1).is_empty());
     }
 
-    /// The chunked, run-by-run sort is the plain stable sort of the survivors by slab, for any
-    /// chunk size (chunk edges inside runs, one flake per chunk, one chunk) and thread count.
+    /// The chunked sort is the plain stable sort of the survivors by slab, for any chunk size
+    /// (chunk edges inside runs and inside the scatter's groups of eight, one flake per chunk,
+    /// one chunk) and thread count, with long runs of one slab and with short ones (a frame
+    /// of fireball: 4.6 flakes per run).
     #[test]
     fn slab_order_chunks_are_the_stable_sort() {
+        for max_run in [40.0, 3.0] {
+            slab_order_chunks_are_the_stable_sort_with(max_run);
+        }
+    }
+
+    fn slab_order_chunks_are_the_stable_sort_with(max_run: f32) {
         use fireflakes_base::rng::{Counter, Stream};
         let mut c = Counter::new(5, 0, 0, Stream::Training);
         let nslabs = 37;
-        // runs of 1..40 flakes of one slab (some dead), then scattered newborn
+        // runs of 1..max_run flakes of one slab (some dead), then scattered newborn
         let mut slabs = Vec::new();
         while slabs.len() < 150_000 {
             let s = if c.uniform() < 0.1 {
@@ -975,7 +1022,7 @@ mod tests {
             } else {
                 (c.uniform() * nslabs as f32) as u32 % nslabs as u32
             };
-            let run = 1 + (c.uniform() * 40.0) as usize;
+            let run = 1 + (c.uniform() * max_run) as usize;
             slabs.extend(std::iter::repeat_n(s, run));
         }
         for _ in 0..5000 {
@@ -989,7 +1036,20 @@ mod tests {
         // one scratch for every call below: each starts from the buffers (runs, counts, more
         // chunks than it needs) the call before left, and must give what a fresh one gives
         let mut sc = SlabScratch::default();
-        for chunk in [1, 2, 39, 40, 1000, 65_536, slabs.len(), slabs.len() + 1, 3] {
+        for chunk in [
+            1,
+            2,
+            7,
+            8,
+            9,
+            39,
+            40,
+            1000,
+            65_536,
+            slabs.len(),
+            slabs.len() + 1,
+            3,
+        ] {
             slab_order_chunked(&slabs, nslabs, &mut got, chunk, &mut sc);
             assert_eq!(got, want, "chunk {chunk}");
             let mut fresh = Vec::new();
