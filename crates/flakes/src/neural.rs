@@ -467,11 +467,7 @@ impl NeuralBirth {
             ch.amount_r.clear();
             let lo = c * VOXEL_CHUNK;
             let hi = (lo + VOXEL_CHUNK).min(n);
-            for (i, &rho) in f.density[lo..hi].iter().enumerate() {
-                if rho > 0.0 {
-                    ch.cand.push((lo + i) as u32);
-                }
-            }
+            candidates(&f.density[lo..hi], lo as u32, &mut ch.cand);
             let m = ch.cand.len();
             if m == 0 {
                 return;
@@ -533,6 +529,36 @@ impl NeuralBirth {
             out.extend_from_slice(&ch.amount_r);
         }
         self.give_back(work);
+    }
+}
+
+/// Appends `base + i` for every `i` with `density[i] > 0` (NaN is not), in rising order: the
+/// generator's candidate voxels. Eight voxels at a time: a group with none (the empty air
+/// around a fire) costs one test, a group of eight one block of indices; mixed groups go bit
+/// by bit. The same indices as the plain loop (whose scan and pushes were the largest part of a
+/// fireball frame's birth; BENCHMARKS.md, issue 14 wave 24).
+fn candidates(density: &[f32], base: u32, out: &mut Vec<u32>) {
+    let mut groups = density.chunks_exact(8);
+    let mut at = base;
+    for g in &mut groups {
+        let mut m = 0u32;
+        for (j, &rho) in g.iter().enumerate() {
+            m |= u32::from(rho > 0.0) << j;
+        }
+        if m == 0xff {
+            out.extend(at..at + 8);
+        } else {
+            while m != 0 {
+                out.push(at + m.trailing_zeros());
+                m &= m - 1;
+            }
+        }
+        at += 8;
+    }
+    for (j, &rho) in groups.remainder().iter().enumerate() {
+        if rho > 0.0 {
+            out.push(at + j as u32);
+        }
     }
 }
 
@@ -2246,6 +2272,54 @@ pub fn apply_input_policy(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The grouped candidate scan gives the plain loop's indices: every length 0–40 (empty
+    /// groups, full groups, a tail), densities with ±0, negatives, NaN, ±inf and subnormals.
+    #[test]
+    fn candidate_scan_is_the_plain_loop() {
+        let vals = [
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            1e-40,
+            0.5,
+        ];
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        for len in 0..=40usize {
+            for fill in [0.0, 0.3, 0.9, 1.0] {
+                let d: Vec<f32> = (0..len)
+                    .map(|_| {
+                        x ^= x << 13;
+                        x ^= x >> 7;
+                        x ^= x << 17;
+                        let u = (x >> 40) as f32 / (1u64 << 24) as f32;
+                        if u < fill {
+                            vals[(x % vals.len() as u64) as usize]
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect();
+                let base = (len as u32) * 1000;
+                let want: Vec<u32> = (0..len)
+                    .filter(|&i| d[i] > 0.0)
+                    .map(|i| base + i as u32)
+                    .collect();
+                let mut got = vec![7];
+                candidates(&d, base, &mut got);
+                assert_eq!(got[0], 7, "appends");
+                assert_eq!(&got[1..], &want[..], "len {len} fill {fill}");
+            }
+        }
+        // all positive: whole groups as blocks
+        let mut got = Vec::new();
+        candidates(&[2.0; 19], 5, &mut got);
+        assert_eq!(got, (5..24).collect::<Vec<u32>>());
+    }
     use crate::emit::SpawnParams;
     use crate::pipeline::{step, Params, State};
     use fireflakes_firesim::plume::{plume_frame, PlumeParams};
