@@ -310,15 +310,17 @@ fn slab_order_chunked(
         });
 }
 
-/// `k` becomes the count of `part`'s flakes in each of the `nslabs` slabs (the dead, and any
-/// slab past the last, not counted). Four histograms for the flakes at `i mod 4`, summed at the
-/// end: flakes of one slab follow each other in runs (4.6 flakes on average in a 600k-flake
-/// frame of fireball), and one counter's increments would form a store-to-load chain.
+/// `k` becomes the count of `part`'s flakes in each of the `nslabs` slabs (the dead not
+/// counted). Four histograms for the flakes at `i mod 4`, summed at the end: flakes of one slab
+/// follow each other in runs (4.6 flakes on average in a 600k-flake frame of fireball), and one
+/// counter's increments would form a store-to-load chain. A slab past the last that is not
+/// [`DEAD_SLAB`] (a broken caller) panics, as an index out of its bounds.
 fn count_slabs(part: &[u32], nslabs: usize, k: &mut Vec<u32>) {
-    let w = nslabs + 1; // the last bin takes the dead
+    // bin 0 takes the dead (DEAD_SLAB + 1 wraps to 0), bin s + 1 slab s
+    let w = nslabs + 1;
     k.clear();
     k.resize(4 * w, 0);
-    let bin = |s: u32| (s as usize).min(nslabs);
+    let bin = |s: u32| s.wrapping_add(1) as usize;
     {
         let (h0, rest) = k.split_at_mut(w);
         let (h1, rest) = rest.split_at_mut(w);
@@ -334,8 +336,10 @@ fn count_slabs(part: &[u32], nslabs: usize, k: &mut Vec<u32>) {
             h0[bin(s)] += 1;
         }
     }
+    // slab s's four bins into k[s] (rising s: bin s + 1 of the first histogram is read before
+    // k[s + 1] is written)
     for s in 0..nslabs {
-        k[s] += k[w + s] + k[2 * w + s] + k[3 * w + s];
+        k[s] = k[s + 1] + k[w + s + 1] + k[2 * w + s + 1] + k[3 * w + s + 1];
     }
     k.truncate(nslabs);
 }
@@ -1008,6 +1012,15 @@ mod tests {
         for max_run in [40.0, 3.0] {
             slab_order_chunks_are_the_stable_sort_with(max_run);
         }
+    }
+
+    /// A slab past the last that is not `DEAD_SLAB` is a broken caller: it panics (as an index
+    /// out of bounds) instead of dropping the flake as dead.
+    #[test]
+    #[should_panic]
+    fn a_slab_past_the_last_panics() {
+        let mut got = Vec::new();
+        slab_order_chunked(&[0, 1, 3, 1], 3, &mut got, 2, &mut SlabScratch::default());
     }
 
     fn slab_order_chunks_are_the_stable_sort_with(max_run: f32) {
