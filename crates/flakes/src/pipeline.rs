@@ -258,10 +258,11 @@ pub fn slab_order_with(
     order: &mut Vec<u32>,
     scratch: &mut SlabScratch,
 ) {
-    // chunks large enough that counting the slabs (nslabs counters each) stays small next to them
+    // chunks large enough that counting the slabs (four histograms of nslabs + 1 counters each,
+    // cleared and summed per chunk) stays small next to them: ≤ 1 counter per 4 flakes
     let chunk = (slabs.len() / rayon::current_num_threads().max(1))
         .max(64 * 1024)
-        .max(4 * nslabs);
+        .max(16 * (nslabs + 1));
     slab_order_chunked(slabs, nslabs, order, chunk, scratch);
 }
 
