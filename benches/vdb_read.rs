@@ -239,27 +239,27 @@ fn sequence(dir: &Path, passes: usize) {
         let t = Instant::now();
         let mut old: Option<FireFrame> = None;
         for p in &files {
-            let s = match k {
-                0 => vdb::bench_bare_read(p).unwrap(),
-                1 => vdb::with_isolation(false, || sum(&vdb::read_frame(p, &opts).unwrap())),
-                2 => vdb::with_isolation(true, || sum(&vdb::read_frame(p, &opts).unwrap())),
-                3 => {
-                    let f = vdb::with_isolation(true, || {
-                        vdb::read_frame_reusing(p, &opts, old.take()).unwrap()
-                    });
-                    let s = sum(&f);
+            let s = if k == 0 {
+                vdb::bench_bare_read(p).unwrap()
+            } else {
+                // the reader ways: (isolated reader, options, into the frame read before)
+                let (isolated, o, reuse) = match k {
+                    1 => (false, &opts, false),
+                    2 => (true, &opts, false),
+                    3 => (true, &opts, true),
+                    4 => (false, &all, false),
+                    _ => (false, &opts, true),
+                };
+                let f = vdb::with_isolation(isolated, || match reuse {
+                    true => vdb::read_frame_reusing(p, o, old.take()),
+                    false => vdb::read_frame(p, o),
+                })
+                .unwrap();
+                let s = sum(&f);
+                if reuse {
                     old = Some(f);
-                    s
                 }
-                4 => vdb::with_isolation(false, || sum(&vdb::read_frame(p, &all).unwrap())),
-                _ => {
-                    let f = vdb::with_isolation(false, || {
-                        vdb::read_frame_reusing(p, &opts, old.take()).unwrap()
-                    });
-                    let s = sum(&f);
-                    old = Some(f);
-                    s
-                }
+                s
             };
             std::hint::black_box(s);
         }

@@ -2272,6 +2272,9 @@ pub fn apply_input_policy(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::emit::SpawnParams;
+    use crate::pipeline::{step, Params, State};
+    use fireflakes_firesim::plume::{plume_frame, PlumeParams};
 
     /// The grouped candidate scan gives the plain loop's indices: every length 0–40 (empty
     /// groups, full groups, a tail), densities with ±0, negatives, NaN, ±inf and subnormals.
@@ -2320,9 +2323,6 @@ mod tests {
         candidates(&[2.0; 19], 5, &mut got);
         assert_eq!(got, (5..24).collect::<Vec<u32>>());
     }
-    use crate::emit::SpawnParams;
-    use crate::pipeline::{step, Params, State};
-    use fireflakes_firesim::plume::{plume_frame, PlumeParams};
 
     fn model() -> Arc<Model> {
         Arc::new(Model::untrained(7))
